@@ -1,0 +1,274 @@
+"""Configuration: ``default_config()`` and its validation.
+
+Users override any key through ``gym.make(..., config={...})`` or
+``gtpslam_env.parallel_env(config={...})``. Unknown keys and bad values raise
+:class:`ConfigError`, which names the key, the value and what was expected.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+from typing import Any, Callable, Mapping
+
+
+class ConfigError(ValueError):
+    """An invalid configuration key or value."""
+
+
+def default_config() -> dict[str, Any]:
+    """The default configuration: the 4-vehicle, 1 km highway scenario of the paper."""
+    return {
+        # --- road and vehicles ---------------------------------------------------
+        "road_length": 1000.0,  # [m]
+        "lanes_count": 3,
+        "lane_width": 4.0,  # [m]
+        "speed": 30.0,  # [m/s], constant (Dubins)
+        "dt": 0.2,  # [s], simulation and policy period (5 Hz)
+        "max_yaw_rate": 0.5,  # [rad/s], bound of the yaw-rate action
+        "horizon": None,  # steps K; None: the steps that cover road_length (166)
+        # --- the scenario: one entry per vehicle, vehicle_0 is the ego -----------
+        "start_lanes": [1, 0, 2, 1],
+        "start_offsets": [20.0, 28.0, 10.0, 0.0],  # initial x [m]
+        # lane changes asked for during the episode: [vehicle, step, target lane]
+        "lane_changes": [[0, 40, 0], [1, 40, 1], [2, 90, 1], [3, 95, 2]],
+        "initial_state_std": [1.0, 0.2, 0.01],  # seeded perturbation σ (x, y, θ)
+        # --- landmarks -----------------------------------------------------------
+        "landmarks_count": 20,
+        "landmark_offset_range": [2.0, 8.0],  # distance beyond the road edge [m]
+        "landmark_jitter": 15.0,  # seeded jitter of the even x spacing [m]
+        # --- sensors -------------------------------------------------------------
+        "noise_std": 0.1,  # the benchmark's single noise level σ
+        "bearing_scale": 0.01,  # σ_bearing = σ · bearing_scale [rad]
+        "sensing_range": 100.0,  # [m]; None: every landmark at every step (paper)
+        "field_of_view": None,  # [rad] centred on the heading; None: 360°
+        "observer": 0,  # the vehicle whose returns an estimator is given
+        # --- the world differs from what an estimator is told --------------------
+        "process_noise_std": [0.02, 0.02, 1e-4],  # per step (x, y, θ); zeros: off
+        "known_initial_states": "ego",  # "ego" | "all"
+        "driver_lane_offset_std": 0.0,  # hidden per-driver lane offset σ [m]
+        "driver_weight_std": 0.0,  # hidden per-driver log-scale σ of the weights
+        # --- the game's cost weights (standard deviations) ------------------------
+        "sigma_lane": 1.0,  # [m]
+        "sigma_heading": 0.1,  # [rad]
+        "sigma_control": 0.03,  # [rad/s]
+        "sigma_dynamics": [3e-4, 3e-4, 3e-5],  # (x [m], y [m], θ [rad])
+        "sigma_interaction": 0.05,  # [1/m], on b = 1/distance
+        # --- the front ends ------------------------------------------------------
+        "opponent": "lane-keeping",  # policy of the non-ego vehicles (Gymnasium)
+        "opponent_options": {},
+        "estimator": None,  # name of an estimator run at the episode's end
+        "estimator_options": {},
+        "terminate_on_collision": True,
+        "terminate_off_road": True,
+        "screen_width": 900,
+        "screen_height": 220,
+        "scaling": 5.0,  # rendering pixels per metre
+        "render_fps": 5,
+    }
+
+
+def _number(lo: float | None = None, hi: float | None = None, *, strict_lo: bool = False):
+    def check(value: Any) -> str | None:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return "a number"
+        if not math.isfinite(value):
+            return "a finite number"
+        if lo is not None and (value <= lo if strict_lo else value < lo):
+            return f"a number {'>' if strict_lo else '>='} {lo}"
+        if hi is not None and value > hi:
+            return f"a number <= {hi}"
+        return None
+
+    return check
+
+
+def _integer(lo: int, hi: int | None = None):
+    def check(value: Any) -> str | None:
+        if isinstance(value, bool) or not isinstance(value, int):
+            return "an integer"
+        if value < lo or (hi is not None and value > hi):
+            return f"an integer in [{lo}, {hi if hi is not None else '∞'}]"
+        return None
+
+    return check
+
+
+def _optional(check: Callable[[Any], str | None]):
+    def wrapped(value: Any) -> str | None:
+        if value is None:
+            return None
+        msg = check(value)
+        return None if msg is None else f"None or {msg}"
+
+    return wrapped
+
+
+def _vector(length: int, lo: float = 0.0):
+    def check(value: Any) -> str | None:
+        if not isinstance(value, (list, tuple)) or len(value) != length:
+            return f"a list of {length} numbers >= {lo}"
+        for v in value:
+            if _number(lo)(v) is not None:
+                return f"a list of {length} finite numbers >= {lo}"
+        return None
+
+    return check
+
+
+def _choice(*options: Any):
+    def check(value: Any) -> str | None:
+        return None if value in options else "one of " + ", ".join(repr(o) for o in options)
+
+    return check
+
+
+def _string_or_none(value: Any) -> str | None:
+    return None if value is None or isinstance(value, str) else "None or a registered name"
+
+
+def _mapping(value: Any) -> str | None:
+    return None if isinstance(value, Mapping) else "a dict of options"
+
+
+def _boolean(value: Any) -> str | None:
+    return None if isinstance(value, bool) else "True or False"
+
+
+def _per_vehicle_numbers(value: Any) -> str | None:
+    if not isinstance(value, (list, tuple)) or not value:
+        return "a non-empty list with one entry per vehicle"
+    for v in value:
+        if _number()(v) is not None:
+            return "a list of finite numbers, one per vehicle"
+    return None
+
+
+def _per_vehicle_lanes(value: Any) -> str | None:
+    if not isinstance(value, (list, tuple)) or not value:
+        return "a non-empty list of lane indices, one per vehicle"
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            return "a list of lane indices (integers >= 0), one per vehicle"
+    return None
+
+
+def _lane_changes(value: Any) -> str | None:
+    expected = "a list of [vehicle, step, lane] triples of integers >= 0"
+    if not isinstance(value, (list, tuple)):
+        return expected
+    for entry in value:
+        if not isinstance(entry, (list, tuple)) or len(entry) != 3:
+            return expected
+        if any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in entry):
+            return expected
+    return None
+
+
+def _range_pair(value: Any) -> str | None:
+    if _vector(2)(value) is not None or value[0] > value[1]:
+        return "a list [low, high] of numbers with 0 <= low <= high"
+    return None
+
+
+_CHECKS: dict[str, Callable[[Any], str | None]] = {
+    "road_length": _number(50.0),
+    "lanes_count": _integer(1, 10),
+    "lane_width": _number(0.0, strict_lo=True),
+    "speed": _number(0.0, strict_lo=True),
+    "dt": _number(0.0, 1.0, strict_lo=True),
+    "max_yaw_rate": _number(0.0, strict_lo=True),
+    "horizon": _optional(_integer(1, 100_000)),
+    "start_lanes": _per_vehicle_lanes,
+    "start_offsets": _per_vehicle_numbers,
+    "lane_changes": _lane_changes,
+    "initial_state_std": _vector(3),
+    "landmarks_count": _integer(0, 10_000),
+    "landmark_offset_range": _range_pair,
+    "landmark_jitter": _number(0.0),
+    "noise_std": _number(0.0, strict_lo=True),
+    "bearing_scale": _number(0.0, strict_lo=True),
+    "sensing_range": _optional(_number(0.0, strict_lo=True)),
+    "field_of_view": _optional(_number(0.0, 2 * math.pi, strict_lo=True)),
+    "observer": _integer(0),
+    "process_noise_std": _vector(3),
+    "known_initial_states": _choice("ego", "all"),
+    "driver_lane_offset_std": _number(0.0),
+    "driver_weight_std": _number(0.0),
+    "sigma_lane": _number(0.0, strict_lo=True),
+    "sigma_heading": _number(0.0, strict_lo=True),
+    "sigma_control": _number(0.0, strict_lo=True),
+    "sigma_dynamics": _vector(3, lo=1e-12),
+    "sigma_interaction": _number(0.0, strict_lo=True),
+    "opponent": _string_or_none,
+    "opponent_options": _mapping,
+    "estimator": _string_or_none,
+    "estimator_options": _mapping,
+    "terminate_on_collision": _boolean,
+    "terminate_off_road": _boolean,
+    "screen_width": _integer(16, 10_000),
+    "screen_height": _integer(16, 10_000),
+    "scaling": _number(0.0, strict_lo=True),
+    "render_fps": _integer(1, 1000),
+}
+
+
+def validate_config(overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Merge ``overrides`` into :func:`default_config` and validate the result.
+
+    Raises :class:`ConfigError` naming the first unknown key (with the closest known
+    key) or bad value (with what was expected).
+    """
+    config = default_config()
+    if overrides is None:
+        return config
+    if not isinstance(overrides, Mapping):
+        raise ConfigError(f"config must be a dict, got {type(overrides).__name__}: {overrides!r}")
+    for key, value in overrides.items():
+        if key not in config:
+            close = difflib.get_close_matches(str(key), list(config), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"unknown config key {key!r}{hint} (known keys: {', '.join(sorted(config))})")
+        config[key] = copy.deepcopy(value)
+    for key, check in _CHECKS.items():
+        expected = check(config[key])
+        if expected is not None:
+            raise ConfigError(f"config[{key!r}] = {config[key]!r} is invalid: expected {expected}")
+    _check_consistency(config)
+    return config
+
+
+def _check_consistency(config: dict[str, Any]) -> None:
+    n = len(config["start_lanes"])
+    if n < 1:
+        raise ConfigError("config['start_lanes'] must name at least one vehicle")
+    if len(config["start_offsets"]) != n:
+        raise ConfigError(
+            f"config['start_offsets'] has {len(config['start_offsets'])} entries but "
+            f"config['start_lanes'] has {n}: expected one per vehicle"
+        )
+    lanes = config["lanes_count"]
+    for lane in config["start_lanes"]:
+        if lane >= lanes:
+            raise ConfigError(
+                f"config['start_lanes'] contains lane {lane}: expected a lane index in [0, {lanes - 1}]"
+            )
+    for vehicle, step, lane in config["lane_changes"]:
+        if vehicle >= n:
+            raise ConfigError(
+                f"config['lane_changes'] names vehicle {vehicle}: expected an index in [0, {n - 1}]"
+            )
+        if lane >= lanes:
+            raise ConfigError(
+                f"config['lane_changes'] asks for lane {lane}: expected a lane index in [0, {lanes - 1}]"
+            )
+    if config["observer"] >= n:
+        raise ConfigError(f"config['observer'] = {config['observer']} is invalid: expected an index in [0, {n - 1}]")
+
+
+def horizon(config: Mapping[str, Any]) -> int:
+    """The number of steps K of an episode: the configured horizon or the steps covering the road."""
+    if config["horizon"] is not None:
+        return int(config["horizon"])
+    return int(config["road_length"] // (config["speed"] * config["dt"]))

@@ -1,0 +1,63 @@
+"""Constant-speed Dubins dynamics f: the single source of the motion model.
+
+The step is the forward-Euler Dubins step, written on SE(2) as
+``x_{k+1} = x_k ∘ (v·dt, 0, ω·dt)``::
+
+    px' = px + v·dt·cos(θ)
+    py' = py + v·dt·sin(θ)
+    θ'  = θ + ω·dt
+
+The simulator, the Nash agents and every estimator call these functions; nothing
+else in the package writes the motion model again.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gtpslam_env.angles import wrap_angle
+
+STATE_DIM = 3
+CONTROL_DIM = 1
+
+
+def step(states: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> np.ndarray:
+    """Propagate states ``(..., 3)`` by yaw rates ``(...)`` over one step of ``dt``."""
+    states = np.asarray(states, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    theta = states[..., 2]
+    out = np.empty(np.broadcast_shapes(states.shape, controls.shape + (3,)))
+    out[..., 0] = states[..., 0] + speed * dt * np.cos(theta)
+    out[..., 1] = states[..., 1] + speed * dt * np.sin(theta)
+    out[..., 2] = wrap_angle(theta + controls * dt)
+    return out
+
+
+def step_jacobians(
+    states: np.ndarray, controls: np.ndarray, speed: float, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of :func:`step`: ``A = ∂f/∂x`` ``(..., 3, 3)`` and ``B = ∂f/∂u`` ``(..., 3, 1)``."""
+    states = np.asarray(states, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    theta = states[..., 2]
+    shape = np.broadcast_shapes(theta.shape, controls.shape)
+    a = np.zeros(shape + (3, 3))
+    a[..., 0, 0] = 1.0
+    a[..., 1, 1] = 1.0
+    a[..., 2, 2] = 1.0
+    a[..., 0, 2] = -speed * dt * np.sin(theta)
+    a[..., 1, 2] = speed * dt * np.cos(theta)
+    b = np.zeros(shape + (3, 1))
+    b[..., 2, 0] = dt
+    return a, b
+
+
+def rollout(initial_state: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> np.ndarray:
+    """States ``(..., K+1, 3)`` reached from ``initial_state`` ``(..., 3)`` under controls ``(..., K)``."""
+    controls = np.asarray(controls, dtype=float)
+    x = np.asarray(initial_state, dtype=float)
+    out = np.empty(controls.shape + (3,))
+    out = np.concatenate([x[..., None, :], out], axis=-2)
+    for k in range(controls.shape[-1]):
+        out[..., k + 1, :] = step(out[..., k, :], controls[..., k], speed, dt)
+    return out

@@ -1,0 +1,270 @@
+"""The highway game's cost terms: one residual function per term type.
+
+Every term is a whitened residual ``r`` (divided by its σ); its cost is ``‖r‖²``. A
+player's objective is the squared norm of :func:`player_residuals`. The terms and the
+variables each touches (0-based: states ``x_0 … x_K``, controls ``u_0 … u_{K-1}``):
+
+============== ================================ =====================================
+term           residual                         applies to
+============== ================================ =====================================
+initial prior  (x_0 − x̄_0) / σ_0 (θ wrapped)    x_0 of a player whose σ_0 > 0
+lane tracking  (p_y − y_target) / σ_lane        x_0 … x_K
+heading        wrap(θ) / σ_heading              x_0 … x_K
+control effort u / σ_control                    u_0 … u_{K-1}
+dynamics       (f(x_k, u_k) − x_{k+1}) / σ_dyn  k = 0 … K−1 (θ wrapped)
+interaction    (1 / ‖p_i − p_j‖) / σ_b          each pair, x_0 … x_K (symmetric)
+landmark       (h(x, ℓ) − z) / σ (β wrapped)    each landmark return (ego's objective)
+relative       (h̄(x_o, x_t) − z) / σ            each inter-vehicle return (pairwise)
+============== ================================ =====================================
+
+A player's objective ``L^i = C^i + Σ_j C^{ij}``: its unary terms (initial prior, lane,
+heading, effort, dynamics and, for the observer, its landmark returns) and the pairwise
+terms it shares with each other player (interaction, and the returns between them).
+Pairwise terms are symmetric, so the game is a potential game with potential
+``p = Σ_i C^i + Σ_{i<j} C^{ij}`` (:func:`potential_residuals`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from gtpslam_env import dynamics, sensors
+from gtpslam_env.angles import wrap_angle
+from gtpslam_env.measurements import (
+    LandmarkReturns,
+    RelativeReturns,
+    empty_landmark_returns,
+    empty_relative_returns,
+)
+
+
+@dataclass(frozen=True)
+class Game:
+    """One instance of the highway game: every player's objective and initial-state knowledge.
+
+    Arrays are indexed by player first. ``initial_std[i] == 0`` means player ``i``'s
+    initial state is known exactly (held fixed at ``initial_states[i]``); otherwise
+    ``initial_states[i]`` is a Gaussian prior mean with that σ.
+    """
+
+    speed: float
+    dt: float
+    lane_targets: np.ndarray  # (N, K+1) lateral target y [m] of each state
+    sigma_lane: np.ndarray  # (N,)
+    sigma_heading: np.ndarray  # (N,)
+    sigma_control: np.ndarray  # (N,)
+    sigma_dynamics: np.ndarray  # (3,)
+    sigma_interaction: float
+    initial_states: np.ndarray  # (N, 3)
+    initial_std: np.ndarray  # (N, 3)
+    interactions: bool = True
+
+    @property
+    def n_players(self) -> int:
+        return int(self.lane_targets.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.lane_targets.shape[1] - 1)
+
+    def fixed_initial(self, i: int) -> bool:
+        """Whether player ``i``'s initial state is known exactly."""
+        return bool(np.all(self.initial_std[i] == 0.0))
+
+    def without_interactions(self) -> "Game":
+        """The same game with the 1/d interaction terms removed."""
+        return replace(self, interactions=False)
+
+
+@dataclass(frozen=True)
+class Observations:
+    """The measurement terms added to the game in the estimation game."""
+
+    landmark_returns: LandmarkReturns = field(default_factory=empty_landmark_returns)
+    relative_returns: RelativeReturns = field(default_factory=empty_relative_returns)
+
+
+# --- residual functions, one per term type (vectorised over leading axes) -------------
+
+
+def initial_residual(x0: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    r = np.asarray(x0, dtype=float) - mean
+    r[..., 2] = wrap_angle(r[..., 2])
+    return r / std
+
+
+def lane_residual(states: np.ndarray, lane_y: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    return ((states[..., 1] - lane_y) / sigma)[..., None]
+
+
+def heading_residual(states: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    return (wrap_angle(states[..., 2]) / sigma)[..., None]
+
+
+def control_residual(controls: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    return (np.asarray(controls, dtype=float) / sigma)[..., None]
+
+
+def dynamics_residual(
+    states: np.ndarray, controls: np.ndarray, next_states: np.ndarray, speed: float, dt: float, sigma: np.ndarray
+) -> np.ndarray:
+    r = dynamics.step(states, controls, speed, dt) - next_states
+    r[..., 2] = wrap_angle(r[..., 2])
+    return r / sigma
+
+
+def dynamics_residual_jacobians(
+    states: np.ndarray, controls: np.ndarray, speed: float, dt: float, sigma: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """∂r/∂x_k ``(..., 3, 3)``, ∂r/∂u_k ``(..., 3, 1)``, ∂r/∂x_{k+1} ``(..., 3, 3)``."""
+    a, b = dynamics.step_jacobians(states, controls, speed, dt)
+    inv = (1.0 / np.asarray(sigma))[:, None]
+    c = np.broadcast_to(-np.eye(3) * inv, a.shape)
+    return a * inv, b * inv, c
+
+
+def interaction_residual(states_i: np.ndarray, states_j: np.ndarray, sigma: float) -> np.ndarray:
+    d = np.hypot(states_i[..., 0] - states_j[..., 0], states_i[..., 1] - states_j[..., 1])
+    return (1.0 / (d * sigma))[..., None]
+
+
+def interaction_residual_jacobians(
+    states_i: np.ndarray, states_j: np.ndarray, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """∂r/∂x_i and ∂r/∂x_j, each ``(..., 1, 3)``."""
+    dx = states_i[..., 0] - states_j[..., 0]
+    dy = states_i[..., 1] - states_j[..., 1]
+    d3 = np.hypot(dx, dy) ** 3 * sigma
+    hi = np.zeros(dx.shape + (1, 3))
+    hi[..., 0, 0] = -dx / d3
+    hi[..., 0, 1] = -dy / d3
+    return hi, -hi
+
+
+def landmark_residual(states: np.ndarray, landmarks: np.ndarray, values: np.ndarray, std: np.ndarray) -> np.ndarray:
+    r = sensors.range_bearing(states, landmarks) - values
+    r[..., 1] = wrap_angle(r[..., 1])
+    return r / std
+
+
+def relative_residual(observers: np.ndarray, targets: np.ndarray, values: np.ndarray, std: np.ndarray) -> np.ndarray:
+    return (sensors.relative_position(observers, targets) - values) / std
+
+
+# --- objectives -------------------------------------------------------------------
+
+
+def _unary_residuals(i: int, states: np.ndarray, controls: np.ndarray, game: Game) -> list[np.ndarray]:
+    x, u = states[i], controls[i]
+    parts = []
+    if not game.fixed_initial(i):
+        parts.append(initial_residual(x[0], game.initial_states[i], game.initial_std[i]))
+    parts.append(lane_residual(x, game.lane_targets[i], game.sigma_lane[i]))
+    parts.append(heading_residual(x, game.sigma_heading[i]))
+    parts.append(control_residual(u, game.sigma_control[i]))
+    parts.append(dynamics_residual(x[:-1], u, x[1:], game.speed, game.dt, game.sigma_dynamics))
+    return parts
+
+
+def _pair_residuals(
+    i: int, j: int, states: np.ndarray, game: Game, observations: Observations | None
+) -> list[np.ndarray]:
+    parts = []
+    if game.interactions:
+        parts.append(interaction_residual(states[i], states[j], game.sigma_interaction))
+    if observations is not None:
+        rel = observations.relative_returns
+        mask = ((rel.observer == i) & (rel.target == j)) | ((rel.observer == j) & (rel.target == i))
+        if np.any(mask):
+            r = rel.select(mask)
+            parts.append(relative_residual(states[r.observer, r.step], states[r.target, r.step], r.values, r.std))
+    return parts
+
+
+def _landmark_residuals(
+    i: int, states: np.ndarray, landmarks: np.ndarray | None, observations: Observations | None
+) -> list[np.ndarray]:
+    if observations is None or landmarks is None:
+        return []
+    lm = observations.landmark_returns
+    mask = lm.observer == i
+    if not np.any(mask):
+        return []
+    r = lm.select(mask)
+    return [landmark_residual(states[i, r.step], landmarks[r.landmark], r.values, r.std)]
+
+
+def _flat(parts: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate([p.reshape(-1) for p in parts]) if parts else np.zeros(0)
+
+
+def player_residuals(
+    i: int,
+    states: np.ndarray,
+    controls: np.ndarray,
+    game: Game,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+) -> np.ndarray:
+    """Whitened residuals of player ``i``'s objective ``L^i``; their squared norm is its cost.
+
+    ``states`` ``(N, K+1, 3)``, ``controls`` ``(N, K)``. With ``observations`` (and the
+    ``landmarks`` they refer to) this is the estimation game's objective: player ``i``
+    also owns its landmark returns and the inter-vehicle returns it shares with others.
+    """
+    parts = _unary_residuals(i, states, controls, game)
+    parts += _landmark_residuals(i, states, landmarks, observations)
+    for j in range(game.n_players):
+        if j != i:
+            parts += _pair_residuals(i, j, states, game, observations)
+    return _flat(parts)
+
+
+def player_cost(i: int, states: np.ndarray, controls: np.ndarray, game: Game, **kwargs) -> float:
+    """Player ``i``'s cost ``‖player_residuals(i, …)‖²``."""
+    r = player_residuals(i, states, controls, game, **kwargs)
+    return float(r @ r)
+
+
+def potential_residuals(
+    states: np.ndarray,
+    controls: np.ndarray,
+    game: Game,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+) -> np.ndarray:
+    """Whitened residuals of the potential ``p``: every unary term, each pairwise term once."""
+    parts: list[np.ndarray] = []
+    for i in range(game.n_players):
+        parts += _unary_residuals(i, states, controls, game)
+        parts += _landmark_residuals(i, states, landmarks, observations)
+        for j in range(i + 1, game.n_players):
+            parts += _pair_residuals(i, j, states, game, observations)
+    return _flat(parts)
+
+
+def potential(states: np.ndarray, controls: np.ndarray, game: Game, **kwargs) -> float:
+    """The potential ``p = Σ_i C^i + Σ_{i<j} C^{ij}`` (squared norm of :func:`potential_residuals`)."""
+    r = potential_residuals(states, controls, game, **kwargs)
+    return float(r @ r)
+
+
+def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: Game) -> np.ndarray:
+    """Each player's stage cost ``(N,)`` on reaching states ``x_k`` ``(N, 3)`` with ``u_{k-1}``.
+
+    Lane tracking, heading and control effort plus the interaction with every other
+    player. The dynamics term is left out: the simulator satisfies it by construction
+    (process noise is the world's, not the player's). The RL reward is minus this.
+    """
+    lane = lane_residual(states_k, game.lane_targets[:, k], game.sigma_lane)[:, 0]
+    heading = heading_residual(states_k, game.sigma_heading)[:, 0]
+    effort = control_residual(controls_prev, game.sigma_control)[:, 0]
+    cost = lane**2 + heading**2 + effort**2
+    if game.interactions and game.n_players > 1:
+        with np.errstate(divide="ignore"):  # the diagonal (a player with itself) is dropped
+            b = interaction_residual(states_k[:, None, :], states_k[None, :, :], game.sigma_interaction)[..., 0]
+        np.fill_diagonal(b, 0.0)
+        cost = cost + (b**2).sum(axis=1)
+    return cost

@@ -1,0 +1,142 @@
+"""The scenario: road, landmarks, vehicles' starts and lane targets, and what differs
+between the world and what an estimator is told.
+
+:func:`make_scenario` turns a validated config and a seed into a :class:`Scenario`.
+Independent random streams (derived from the seed) draw the landmark layout, the
+initial-state perturbation and the hidden driver variation, so changing one setting
+(say the noise level) leaves the others' draws unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from gtpslam_env.config import horizon as config_horizon
+from gtpslam_env.game import Game
+
+LANDMARK_KINDS = ("speed_limit_sign", "exit_sign", "light_pole")
+STREAMS = ("layout", "perturbation", "driver", "process", "sensors")
+
+
+def random_streams(seed: int | None) -> dict[str, np.random.Generator]:
+    """One independent generator per purpose (see ``STREAMS``), all derived from ``seed``."""
+    children = np.random.SeedSequence(seed).spawn(len(STREAMS))
+    return {name: np.random.default_rng(child) for name, child in zip(STREAMS, children)}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything about an episode that is fixed before the first step."""
+
+    config: dict[str, Any]
+    seed: int | None
+    lane_centers: np.ndarray  # (lanes,) y of each lane centre [m]
+    road_edges: tuple[float, float]  # (y_min, y_max) [m]
+    landmarks: np.ndarray  # (L, 2)
+    landmark_kinds: np.ndarray  # (L,) str, one of LANDMARK_KINDS
+    nominal_initial_states: np.ndarray  # (N, 3)
+    initial_states: np.ndarray  # (N, 3): the perturbed truth
+    lane_plan: np.ndarray  # (N, K+1) int: target lane of each state
+    driver_lane_offsets: np.ndarray  # (N,) hidden [m]
+    driver_weight_scales: np.ndarray  # (N, 3) hidden scales of σ_lane, σ_heading, σ_control
+    true_game: Game  # the drivers' objectives, from their true initial states
+    nominal_game: Game  # what an estimator is told: nominal objectives, initial knowledge
+
+    @property
+    def n_vehicles(self) -> int:
+        return int(self.initial_states.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.lane_plan.shape[1] - 1)
+
+
+def lane_plan(config: Mapping[str, Any], horizon: int) -> np.ndarray:
+    """Target lane ``(N, K+1)`` of each vehicle's state at each step, from the start lanes
+    and the ``lane_changes`` ([vehicle, step, lane]: from state ``step`` on)."""
+    start = np.asarray(config["start_lanes"], dtype=np.int64)
+    plan = np.repeat(start[:, None], horizon + 1, axis=1)
+    for vehicle, step, lane in sorted(config["lane_changes"], key=lambda c: c[1]):
+        if step <= horizon:
+            plan[vehicle, step:] = lane
+    return plan
+
+
+def _landmarks(config: Mapping[str, Any], edges: tuple[float, float], rng: np.random.Generator):
+    count = config["landmarks_count"]
+    length = config["road_length"]
+    spacing = length / max(count, 1)
+    x = (np.arange(count) + 0.5) * spacing + rng.uniform(-1.0, 1.0, count) * min(config["landmark_jitter"], spacing / 2)
+    lo, hi = config["landmark_offset_range"]
+    offset = rng.uniform(lo, hi, count)
+    side = np.arange(count) % 2 == 0  # alternate shoulders
+    y = np.where(side, edges[0] - offset, edges[1] + offset)
+    kinds = np.asarray(LANDMARK_KINDS, dtype=object)[rng.integers(0, len(LANDMARK_KINDS), count)].astype(str)
+    return np.stack([x, y], axis=1), kinds
+
+
+def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenario:
+    """Build the scenario of one episode from a validated config and a seed."""
+    streams = random_streams(seed)
+    k = config_horizon(config)
+    width = config["lane_width"]
+    centers = np.arange(config["lanes_count"]) * width
+    edges = (float(centers[0] - width / 2), float(centers[-1] + width / 2))
+    landmarks, kinds = _landmarks(config, edges, streams["layout"])
+
+    n = len(config["start_lanes"])
+    nominal = np.zeros((n, 3))
+    nominal[:, 0] = config["start_offsets"]
+    nominal[:, 1] = centers[np.asarray(config["start_lanes"])]
+    init_std = np.asarray(config["initial_state_std"], dtype=float)
+    initial = nominal + streams["perturbation"].standard_normal((n, 3)) * init_std
+
+    offsets = streams["driver"].standard_normal(n) * config["driver_lane_offset_std"]
+    scales = np.exp(streams["driver"].standard_normal((n, 3)) * config["driver_weight_std"])
+
+    plan = lane_plan(config, k)
+    targets = centers[plan]
+    ones = np.ones(n)
+    common = dict(
+        speed=float(config["speed"]),
+        dt=float(config["dt"]),
+        sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
+        sigma_interaction=float(config["sigma_interaction"]),
+    )
+    true_game = Game(
+        lane_targets=targets + offsets[:, None],
+        sigma_lane=config["sigma_lane"] * scales[:, 0],
+        sigma_heading=config["sigma_heading"] * scales[:, 1],
+        sigma_control=config["sigma_control"] * scales[:, 2],
+        initial_states=initial,
+        initial_std=np.zeros((n, 3)),
+        **common,
+    )
+    known = np.ones(n, dtype=bool) if config["known_initial_states"] == "all" else np.arange(n) == config["observer"]
+    nominal_game = Game(
+        lane_targets=targets.astype(float),
+        sigma_lane=config["sigma_lane"] * ones,
+        sigma_heading=config["sigma_heading"] * ones,
+        sigma_control=config["sigma_control"] * ones,
+        initial_states=np.where(known[:, None], initial, nominal),
+        initial_std=np.where(known[:, None], 0.0, np.broadcast_to(init_std, (n, 3))),
+        **common,
+    )
+    return Scenario(
+        config=dict(config),
+        seed=seed,
+        lane_centers=centers.astype(float),
+        road_edges=edges,
+        landmarks=landmarks,
+        landmark_kinds=kinds,
+        nominal_initial_states=nominal,
+        initial_states=initial,
+        lane_plan=plan,
+        driver_lane_offsets=offsets,
+        driver_weight_scales=scales,
+        true_game=true_game,
+        nominal_game=nominal_game,
+    )

@@ -1,0 +1,104 @@
+"""Sensor models: landmark lidar h and inter-vehicle position h̄, with Jacobians.
+
+``h(x, ℓ) = (‖ℓ − p‖, wrap(atan2(Δy, Δx) − θ))`` is a range-bearing return of landmark
+``ℓ`` seen from state ``x = (px, py, θ)``; ``h̄(x_i, x_j) = R(θ_i)ᵀ (p_j − p_i)`` is
+vehicle ``j``'s planar position in vehicle ``i``'s frame. The simulator, the
+estimators and the tests call these functions and nothing else.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gtpslam_env.angles import wrap_angle
+
+LANDMARK_MEASUREMENT_DIM = 2  # (range [m], bearing [rad])
+RELATIVE_MEASUREMENT_DIM = 2  # (x, y) in the observer's frame [m]
+
+
+def range_bearing(states: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+    """Range and bearing ``(..., 2)`` of landmarks ``(..., 2)`` from states ``(..., 3)``.
+
+    Shapes broadcast: states ``(N, 1, 3)`` against landmarks ``(L, 2)`` give ``(N, L, 2)``.
+    """
+    states = np.asarray(states, dtype=float)
+    landmarks = np.asarray(landmarks, dtype=float)
+    dx = landmarks[..., 0] - states[..., 0]
+    dy = landmarks[..., 1] - states[..., 1]
+    out = np.empty(np.broadcast_shapes(dx.shape, dy.shape) + (2,))
+    out[..., 0] = np.hypot(dx, dy)
+    out[..., 1] = wrap_angle(np.arctan2(dy, dx) - states[..., 2])
+    return out
+
+
+def range_bearing_jacobians(
+    states: np.ndarray, landmarks: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of :func:`range_bearing`: ``∂h/∂x`` ``(..., 2, 3)`` and ``∂h/∂ℓ`` ``(..., 2, 2)``."""
+    states = np.asarray(states, dtype=float)
+    landmarks = np.asarray(landmarks, dtype=float)
+    dx = landmarks[..., 0] - states[..., 0]
+    dy = landmarks[..., 1] - states[..., 1]
+    r2 = dx * dx + dy * dy
+    r = np.sqrt(r2)
+    shape = dx.shape
+    hx = np.zeros(shape + (2, 3))
+    hl = np.zeros(shape + (2, 2))
+    hl[..., 0, 0] = dx / r
+    hl[..., 0, 1] = dy / r
+    hl[..., 1, 0] = -dy / r2
+    hl[..., 1, 1] = dx / r2
+    hx[..., :, :2] = -hl
+    hx[..., 1, 2] = -1.0
+    return hx, hl
+
+
+def relative_position(observers: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Targets' planar positions ``(..., 2)`` in the observers' frames: ``R(θ_i)ᵀ (p_j − p_i)``."""
+    observers = np.asarray(observers, dtype=float)
+    targets = np.asarray(targets, dtype=float)
+    dx = targets[..., 0] - observers[..., 0]
+    dy = targets[..., 1] - observers[..., 1]
+    c = np.cos(observers[..., 2])
+    s = np.sin(observers[..., 2])
+    out = np.empty(np.broadcast_shapes(dx.shape, c.shape) + (2,))
+    out[..., 0] = c * dx + s * dy
+    out[..., 1] = -s * dx + c * dy
+    return out
+
+
+def relative_position_jacobians(
+    observers: np.ndarray, targets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of :func:`relative_position`: w.r.t. the observer and the target, each ``(..., 2, 3)``."""
+    observers = np.asarray(observers, dtype=float)
+    targets = np.asarray(targets, dtype=float)
+    z = relative_position(observers, targets)
+    c = np.cos(observers[..., 2])
+    s = np.sin(observers[..., 2])
+    shape = z.shape[:-1]
+    ht = np.zeros(shape + (2, 3))
+    ht[..., 0, 0] = c
+    ht[..., 0, 1] = s
+    ht[..., 1, 0] = -s
+    ht[..., 1, 1] = c
+    ho = np.zeros(shape + (2, 3))
+    ho[..., :, :2] = -ht[..., :, :2]
+    ho[..., 0, 2] = z[..., 1]
+    ho[..., 1, 2] = -z[..., 0]
+    return ho, ht
+
+
+def in_view(
+    ranges: np.ndarray,
+    bearings: np.ndarray,
+    sensing_range: float | None,
+    field_of_view: float | None,
+) -> np.ndarray:
+    """Mask of returns inside the sensing range and the (centred) field of view [rad]."""
+    mask = np.ones(np.shape(ranges), dtype=bool)
+    if sensing_range is not None:
+        mask &= np.asarray(ranges) <= sensing_range
+    if field_of_view is not None:
+        mask &= np.abs(np.asarray(bearings)) <= 0.5 * field_of_view
+    return mask
