@@ -10,7 +10,8 @@ from __future__ import annotations
 import copy
 import difflib
 import math
-from typing import Any, Callable, Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 
 class ConfigError(ValueError):
@@ -251,18 +252,12 @@ def _check_consistency(config: dict[str, Any]) -> None:
     lanes = config["lanes_count"]
     for lane in config["start_lanes"]:
         if lane >= lanes:
-            raise ConfigError(
-                f"config['start_lanes'] contains lane {lane}: expected a lane index in [0, {lanes - 1}]"
-            )
-    for vehicle, step, lane in config["lane_changes"]:
+            raise ConfigError(f"config['start_lanes'] contains lane {lane}: expected a lane index in [0, {lanes - 1}]")
+    for vehicle, _step, lane in config["lane_changes"]:
         if vehicle >= n:
-            raise ConfigError(
-                f"config['lane_changes'] names vehicle {vehicle}: expected an index in [0, {n - 1}]"
-            )
+            raise ConfigError(f"config['lane_changes'] names vehicle {vehicle}: expected an index in [0, {n - 1}]")
         if lane >= lanes:
-            raise ConfigError(
-                f"config['lane_changes'] asks for lane {lane}: expected a lane index in [0, {lanes - 1}]"
-            )
+            raise ConfigError(f"config['lane_changes'] asks for lane {lane}: expected a lane index in [0, {lanes - 1}]")
     if config["observer"] >= n:
         raise ConfigError(f"config['observer'] = {config['observer']} is invalid: expected an index in [0, {n - 1}]")
 

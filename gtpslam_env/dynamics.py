@@ -33,9 +33,7 @@ def step(states: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> n
     return out
 
 
-def step_jacobians(
-    states: np.ndarray, controls: np.ndarray, speed: float, dt: float
-) -> tuple[np.ndarray, np.ndarray]:
+def step_jacobians(states: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of :func:`step`: ``A = ∂f/∂x`` ``(..., 3, 3)`` and ``B = ∂f/∂u`` ``(..., 3, 1)``."""
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)

@@ -73,7 +73,7 @@ class Game:
         """Whether player ``i``'s initial state is known exactly."""
         return bool(np.all(self.initial_std[i] == 0.0))
 
-    def without_interactions(self) -> "Game":
+    def without_interactions(self) -> Game:
         """The same game with the 1/d interaction terms removed."""
         return replace(self, interactions=False)
 

@@ -23,7 +23,7 @@ class LandmarkReturns:
     def __len__(self) -> int:
         return int(self.step.shape[0])
 
-    def select(self, mask: np.ndarray) -> "LandmarkReturns":
+    def select(self, mask: np.ndarray) -> LandmarkReturns:
         return LandmarkReturns(*(a[mask] for a in (self.step, self.observer, self.landmark, self.values, self.std)))
 
 
@@ -40,7 +40,7 @@ class RelativeReturns:
     def __len__(self) -> int:
         return int(self.step.shape[0])
 
-    def select(self, mask: np.ndarray) -> "RelativeReturns":
+    def select(self, mask: np.ndarray) -> RelativeReturns:
         return RelativeReturns(*(a[mask] for a in (self.step, self.observer, self.target, self.values, self.std)))
 
 

@@ -7,8 +7,9 @@ error at 100 m). Process noise and the initial-state perturbation are also drawn
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +23,7 @@ class SensorNoise:
     relative_std: float
 
     @classmethod
-    def from_level(cls, noise_std: float, bearing_scale: float = 0.01) -> "SensorNoise":
+    def from_level(cls, noise_std: float, bearing_scale: float = 0.01) -> SensorNoise:
         """The sensor noise set by the benchmark's single noise level ``noise_std``."""
         return cls(
             range_std=float(noise_std),
@@ -31,7 +32,7 @@ class SensorNoise:
         )
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any]) -> "SensorNoise":
+    def from_config(cls, config: Mapping[str, Any]) -> SensorNoise:
         return cls.from_level(config["noise_std"], config["bearing_scale"])
 
     @property

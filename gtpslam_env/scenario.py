@@ -9,8 +9,9 @@ initial-state perturbation and the hidden driver variation, so changing one sett
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +25,7 @@ STREAMS = ("layout", "perturbation", "driver", "process", "sensors")
 def random_streams(seed: int | None) -> dict[str, np.random.Generator]:
     """One independent generator per purpose (see ``STREAMS``), all derived from ``seed``."""
     children = np.random.SeedSequence(seed).spawn(len(STREAMS))
-    return {name: np.random.default_rng(child) for name, child in zip(STREAMS, children)}
+    return {name: np.random.default_rng(child) for name, child in zip(STREAMS, children, strict=False)}
 
 
 @dataclass(frozen=True)

@@ -31,9 +31,7 @@ def range_bearing(states: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
     return out
 
 
-def range_bearing_jacobians(
-    states: np.ndarray, landmarks: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def range_bearing_jacobians(states: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of :func:`range_bearing`: ``∂h/∂x`` ``(..., 2, 3)`` and ``∂h/∂ℓ`` ``(..., 2, 2)``."""
     states = np.asarray(states, dtype=float)
     landmarks = np.asarray(landmarks, dtype=float)
@@ -67,9 +65,7 @@ def relative_position(observers: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return out
 
 
-def relative_position_jacobians(
-    observers: np.ndarray, targets: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def relative_position_jacobians(observers: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of :func:`relative_position`: w.r.t. the observer and the target, each ``(..., 2, 3)``."""
     observers = np.asarray(observers, dtype=float)
     targets = np.asarray(targets, dtype=float)
