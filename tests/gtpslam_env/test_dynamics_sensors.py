@@ -1,0 +1,101 @@
+"""The model formulas: dynamics and sensor Jacobians against numerical derivatives."""
+
+import numpy as np
+import pytest
+
+from gtpslam_env import dynamics, sensors
+from gtpslam_env.angles import wrap_angle
+
+
+def numerical_jacobian(fn, x, eps=1e-6):
+    x = np.asarray(x, dtype=float)
+    f0 = np.asarray(fn(x))
+    jac = np.zeros(f0.shape + x.shape)
+    for idx in np.ndindex(x.shape):
+        dx = np.zeros_like(x)
+        dx[idx] = eps
+        diff = np.asarray(fn(x + dx)) - np.asarray(fn(x - dx))
+        jac[(...,) + idx] = diff / (2 * eps)
+    return jac
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(7)
+
+
+def test_step_is_euler_dubins():
+    x = np.array([1.0, 2.0, 0.3])
+    out = dynamics.step(x, 0.1, speed=30.0, dt=0.2)
+    np.testing.assert_allclose(out, [1 + 6 * np.cos(0.3), 2 + 6 * np.sin(0.3), 0.3 + 0.02])
+
+
+def test_step_vectorises_over_vehicles(rng):
+    x = rng.normal(size=(4, 3))
+    u = rng.normal(size=4)
+    batch = dynamics.step(x, u, 30.0, 0.2)
+    for i in range(4):
+        np.testing.assert_allclose(batch[i], dynamics.step(x[i], u[i], 30.0, 0.2))
+
+
+def test_step_jacobians_match_numerical(rng):
+    for _ in range(5):
+        x, u = rng.normal(size=3), rng.normal()
+        a, b = dynamics.step_jacobians(x, u, 30.0, 0.2)
+        np.testing.assert_allclose(a, numerical_jacobian(lambda s: dynamics.step(s, u, 30.0, 0.2), x), atol=1e-6)
+        num_b = numerical_jacobian(lambda v: dynamics.step(x, v[0], 30.0, 0.2), np.array([u]))
+        np.testing.assert_allclose(b, num_b, atol=1e-6)
+
+
+def test_rollout_matches_repeated_steps(rng):
+    x0 = np.array([0.0, 4.0, 0.01])
+    u = rng.normal(scale=0.05, size=10)
+    traj = dynamics.rollout(x0, u, 30.0, 0.2)
+    assert traj.shape == (11, 3)
+    x = x0
+    for k in range(10):
+        x = dynamics.step(x, u[k], 30.0, 0.2)
+        np.testing.assert_allclose(traj[k + 1], x)
+
+
+def test_range_bearing_values():
+    z = sensors.range_bearing(np.array([0.0, 0.0, np.pi / 2]), np.array([3.0, 4.0]))
+    np.testing.assert_allclose(z, [5.0, wrap_angle(np.arctan2(4, 3) - np.pi / 2)])
+
+
+def test_range_bearing_broadcasts_vehicles_by_landmarks(rng):
+    states = rng.normal(size=(4, 3))
+    lms = rng.normal(size=(20, 2)) * 50
+    z = sensors.range_bearing(states[:, None, :], lms)
+    assert z.shape == (4, 20, 2)
+    np.testing.assert_allclose(z[2, 7], sensors.range_bearing(states[2], lms[7]))
+
+
+def test_range_bearing_jacobians_match_numerical(rng):
+    for _ in range(5):
+        x = rng.normal(size=3)
+        lm = rng.normal(size=2) * 20
+        hx, hl = sensors.range_bearing_jacobians(x, lm)
+        np.testing.assert_allclose(hx, numerical_jacobian(lambda s: sensors.range_bearing(s, lm), x), atol=1e-6)
+        np.testing.assert_allclose(hl, numerical_jacobian(lambda m: sensors.range_bearing(x, m), lm), atol=1e-6)
+
+
+def test_relative_position_is_target_in_observer_frame():
+    z = sensors.relative_position(np.array([1.0, 1.0, np.pi / 2]), np.array([1.0, 3.0, 0.0]))
+    np.testing.assert_allclose(z, [2.0, 0.0], atol=1e-12)
+
+
+def test_relative_position_jacobians_match_numerical(rng):
+    for _ in range(5):
+        xo, xt = rng.normal(size=3), rng.normal(size=3) * 10
+        ho, ht = sensors.relative_position_jacobians(xo, xt)
+        np.testing.assert_allclose(ho, numerical_jacobian(lambda s: sensors.relative_position(s, xt), xo), atol=1e-6)
+        np.testing.assert_allclose(ht, numerical_jacobian(lambda s: sensors.relative_position(xo, s), xt), atol=1e-6)
+
+
+def test_in_view_masks_range_and_field_of_view():
+    ranges = np.array([10.0, 150.0, 50.0])
+    bearings = np.array([0.1, 0.0, 2.0])
+    np.testing.assert_array_equal(sensors.in_view(ranges, bearings, 100.0, None), [True, False, True])
+    np.testing.assert_array_equal(sensors.in_view(ranges, bearings, 100.0, np.pi), [True, False, False])
+    np.testing.assert_array_equal(sensors.in_view(ranges, bearings, None, None), [True, True, True])

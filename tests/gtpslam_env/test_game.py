@@ -1,0 +1,134 @@
+"""The game's cost terms, the players' objectives and the potential."""
+
+import numpy as np
+import pytest
+
+from gtpslam_env import game, sensors
+from gtpslam_env.config import validate_config
+from gtpslam_env.dynamics import rollout
+from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.scenario import make_scenario
+from tests.gtpslam_env.test_dynamics_sensors import numerical_jacobian
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return make_scenario(validate_config(), seed=3)
+
+
+def dead_reckoning(g):
+    controls = np.zeros((g.n_players, g.horizon))
+    return rollout(g.initial_states, controls, g.speed, g.dt), controls
+
+
+def test_dynamics_residual_zero_on_rollout(scenario):
+    g = scenario.true_game
+    states, controls = dead_reckoning(g)
+    r = game.dynamics_residual(states[:, :-1], controls, states[:, 1:], g.speed, g.dt, g.sigma_dynamics)
+    assert np.abs(r).max() < 1e-9
+
+
+def test_dynamics_residual_jacobians_match_numerical():
+    rng = np.random.default_rng(0)
+    sigma = np.array([3e-4, 3e-4, 3e-5])
+    x, u, xn = rng.normal(size=3), rng.normal(), rng.normal(size=3)
+    ja, jb, jc = game.dynamics_residual_jacobians(x, u, 30.0, 0.2, sigma)
+
+    def r(a, b, c):
+        return game.dynamics_residual(a, b, c, 30.0, 0.2, sigma)
+
+    np.testing.assert_allclose(ja, numerical_jacobian(lambda s: r(s, u, xn), x), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(jb, numerical_jacobian(lambda v: r(x, v[0], xn), np.array([u])), rtol=1e-5)
+    np.testing.assert_allclose(jc, numerical_jacobian(lambda s: r(x, u, s), xn), rtol=1e-5)
+
+
+def test_interaction_is_symmetric_with_correct_jacobians():
+    rng = np.random.default_rng(1)
+    xi, xj = rng.normal(size=3) * 5, rng.normal(size=3) * 5
+    assert game.interaction_residual(xi, xj, 0.05) == pytest.approx(game.interaction_residual(xj, xi, 0.05))
+    hi, hj = game.interaction_residual_jacobians(xi, xj, 0.05)
+    np.testing.assert_allclose(hi, numerical_jacobian(lambda s: game.interaction_residual(s, xj, 0.05), xi), rtol=1e-5)
+    np.testing.assert_allclose(hj, numerical_jacobian(lambda s: game.interaction_residual(xi, s, 0.05), xj), rtol=1e-5)
+
+
+def test_lane_and_heading_residuals():
+    s = np.array([[10.0, 5.0, 0.2]])
+    assert game.lane_residual(s, np.array([4.0]), 0.5)[0, 0] == pytest.approx(2.0)
+    assert game.heading_residual(s, 0.1)[0, 0] == pytest.approx(2.0)
+    assert game.heading_residual(np.array([[0, 0, 2 * np.pi + 0.1]]), 0.1)[0, 0] == pytest.approx(1.0)
+
+
+def test_potential_differs_from_each_objective_by_terms_of_others(scenario):
+    """The potential-game identity: p − L^i does not depend on player i's variables."""
+    g = scenario.true_game
+    states, controls = dead_reckoning(g)
+    rng = np.random.default_rng(2)
+    for i in range(g.n_players):
+        s2, u2 = states.copy(), controls.copy()
+        s2[i, 1:, :2] += rng.normal(scale=0.5, size=(g.horizon, 2))
+        u2[i] += rng.normal(scale=0.01, size=g.horizon)
+        d_potential = game.potential(s2, u2, g) - game.potential(states, controls, g)
+        d_player = game.player_cost(i, s2, u2, g) - game.player_cost(i, states, controls, g)
+        assert d_potential == pytest.approx(d_player, rel=1e-9)
+
+
+def test_potential_identity_holds_with_measurements(scenario):
+    g = scenario.nominal_game
+    states, controls = dead_reckoning(g)
+    lms = scenario.landmarks
+    steps = np.arange(0, g.horizon + 1, 10)
+    z_lm = sensors.range_bearing(states[0, steps][:, None, :], lms[:3])
+    lm = LandmarkReturns(
+        np.repeat(steps, 3),
+        np.zeros(3 * len(steps), dtype=np.int64),
+        np.tile(np.arange(3), len(steps)),
+        z_lm.reshape(-1, 2) + 0.1,
+        np.full((3 * len(steps), 2), 0.1),
+    )
+    z_rel = sensors.relative_position(states[0, steps], states[2, steps])
+    rel = RelativeReturns(
+        steps, np.zeros_like(steps), np.full_like(steps, 2), z_rel + 0.2, np.full((len(steps), 2), 0.1)
+    )
+    obs = game.Observations(lm, rel)
+    kw = dict(landmarks=lms, observations=obs)
+    base_p = game.potential(states, controls, g, **kw)
+    for i in (0, 2):
+        s2 = states.copy()
+        s2[i, 1:, 1] += 0.3
+        d_potential = game.potential(s2, controls, g, **kw) - base_p
+        d_player = game.player_cost(i, s2, controls, g, **kw) - game.player_cost(i, states, controls, g, **kw)
+        assert d_potential == pytest.approx(d_player, rel=1e-9)
+    # the ego's objective holds its landmark returns, the others' do not
+    assert len(game.player_residuals(0, states, controls, g, **kw)) > len(game.player_residuals(0, states, controls, g))
+    assert len(game.player_residuals(1, states, controls, g, **kw)) == len(
+        game.player_residuals(1, states, controls, g)
+    )
+
+
+def test_initial_prior_only_for_unknown_initial_states(scenario):
+    g = scenario.nominal_game
+    states, controls = dead_reckoning(g)
+    assert g.fixed_initial(0) and not g.fixed_initial(1)
+    n0 = len(game.player_residuals(0, states, controls, g))
+    n1 = len(game.player_residuals(1, states, controls, g))
+    assert n1 == n0 + 3
+
+
+def test_stage_costs_match_terms(scenario):
+    g = scenario.true_game
+    states, controls = dead_reckoning(g)
+    k = 10
+    cost = game.stage_costs(states[:, k], controls[:, k - 1], k, g)
+    i = 1
+    expected = (
+        game.lane_residual(states[i, k], g.lane_targets[i, k], g.sigma_lane[i])[0] ** 2
+        + game.heading_residual(states[i, k], g.sigma_heading[i])[0] ** 2
+        + sum(
+            game.interaction_residual(states[i, k], states[j, k], g.sigma_interaction)[0] ** 2
+            for j in range(4)
+            if j != i
+        )
+    )
+    assert cost[i] == pytest.approx(expected)
+    no_int = game.stage_costs(states[:, k], controls[:, k - 1], k, g.without_interactions())
+    assert np.all(no_int < cost)
