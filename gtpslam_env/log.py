@@ -227,6 +227,9 @@ class EpisodeLog:
         )
 
 
+_KIND_NAMES = {np.floating: "a float dtype", np.integer: "an integer dtype", np.str_: "a string dtype"}
+
+
 def _cut(game: Game, steps: int) -> Game:
     return replace(game, lane_targets=np.asarray(game.lane_targets)[:, : steps + 1].copy())
 
@@ -244,7 +247,7 @@ def _check(
         raise KeyError(f"missing array {name!r}")
     arr = a[name]
     if not np.issubdtype(arr.dtype, kind):
-        raise TypeError(f"array {name!r} has dtype {arr.dtype}, expected {np.dtype(kind).name}")
+        raise TypeError(f"array {name!r} has dtype {arr.dtype}, expected {_KIND_NAMES[kind]}")
     if shape is not None and arr.shape != shape:
         raise ValueError(f"array {name!r} has shape {arr.shape}, expected {shape}")
     if ndim is not None and arr.ndim != ndim:
