@@ -51,6 +51,16 @@ def range_bearing_jacobians(states: np.ndarray, landmarks: np.ndarray) -> tuple[
     return hx, hl
 
 
+def landmark_from_range_bearing(states: np.ndarray, returns: np.ndarray) -> np.ndarray:
+    """The landmark position ``(..., 2)`` that a (range, bearing) return places: the inverse of h."""
+    states = np.asarray(states, dtype=float)
+    returns = np.asarray(returns, dtype=float)
+    angle = states[..., 2] + returns[..., 1]
+    return np.stack(
+        [states[..., 0] + returns[..., 0] * np.cos(angle), states[..., 1] + returns[..., 0] * np.sin(angle)], axis=-1
+    )
+
+
 def relative_position(observers: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """Targets' planar positions ``(..., 2)`` in the observers' frames: ``R(θ_i)ᵀ (p_j − p_i)``."""
     observers = np.asarray(observers, dtype=float)

@@ -99,3 +99,10 @@ def test_in_view_masks_range_and_field_of_view():
     np.testing.assert_array_equal(sensors.in_view(ranges, bearings, 100.0, None), [True, False, True])
     np.testing.assert_array_equal(sensors.in_view(ranges, bearings, 100.0, np.pi), [True, False, False])
     np.testing.assert_array_equal(sensors.in_view(ranges, bearings, None, None), [True, True, True])
+
+
+def test_landmark_from_range_bearing_inverts_h(rng):
+    states = rng.normal(size=(6, 3))
+    lms = rng.normal(size=(6, 2)) * 30
+    z = sensors.range_bearing(states, lms)
+    np.testing.assert_allclose(sensors.landmark_from_range_bearing(states, z), lms, atol=1e-9)

@@ -1,0 +1,127 @@
+"""The estimator plugin interface: :class:`Estimator`, :class:`Estimate`, :class:`Diagnostics`.
+
+An estimator reads an :class:`~gtpslam_env.log.Problem` (what ``EpisodeLog.problem()``
+returns: the observer's measurements, the initial-state knowledge and the nominal
+objectives, and no ground truth) and returns an :class:`Estimate` of every vehicle's
+states and controls and of the landmark map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Protocol, runtime_checkable
+
+import numpy as np
+
+from gtpslam_env.log import Problem
+
+
+class EstimatorError(ValueError):
+    """An unknown estimator, a bad option, or a problem an estimator cannot handle."""
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """How an estimate was reached."""
+
+    converged: bool
+    wall_time: float  # [s]
+    lm_iterations: int = 0
+    ibr_rounds: int = 0
+    potential: float = float("nan")  # value of the estimation game's potential at the estimate
+    player_costs: tuple[float, ...] = ()
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """An estimator's answer: states ``(N, K+1, 3)``, controls ``(N, K)``, landmarks ``(L, 2)``."""
+
+    states: np.ndarray
+    controls: np.ndarray
+    landmarks: np.ndarray
+    diagnostics: Diagnostics
+
+    def check(self, problem: Problem) -> Estimate:
+        """Raise :class:`EstimatorError` unless the arrays fit ``problem``; returns ``self``."""
+        n, k = problem.n_players, problem.horizon
+        expected = {"states": (n, k + 1, 3), "controls": (n, k), "landmarks": (problem.n_landmarks, 2)}
+        for name, shape in expected.items():
+            value = np.asarray(getattr(self, name))
+            if value.shape != shape:
+                raise EstimatorError(f"estimate.{name} has shape {value.shape}, expected {shape}")
+        return self
+
+
+@runtime_checkable
+class Estimator(Protocol):
+    """What the benchmark and the environments call. Any object with these members works."""
+
+    name: str
+    options: Mapping[str, Any]
+
+    def estimate(self, problem: Problem) -> Estimate: ...
+
+
+class OptionsEstimator:
+    """Base class for estimators whose options are a frozen dataclass ``Options``.
+
+    Subclasses set ``name`` and ``Options``; the constructor rejects unknown option
+    names and values of the wrong type with an :class:`EstimatorError` naming them.
+    """
+
+    name: ClassVar[str]
+    Options: ClassVar[type]
+
+    def __init__(self, **options: Any) -> None:
+        known = {f.name: f for f in dataclasses.fields(self.Options)}
+        hints = typing.get_type_hints(self.Options)
+        for key, value in options.items():
+            if key not in known:
+                raise EstimatorError(
+                    f"estimator {self.name!r} has no option {key!r}; its options are: {', '.join(known) or 'none'}"
+                )
+            _check_type(self.name, key, value, hints[key])
+        try:
+            self._options = self.Options(**options)
+        except (TypeError, ValueError) as exc:
+            raise EstimatorError(f"estimator {self.name!r}: {exc}") from exc
+
+    @property
+    def options(self) -> dict[str, Any]:
+        return dataclasses.asdict(self._options)
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.options.items())
+        return f"{type(self).__name__}({args})"
+
+
+def _check_type(estimator: str, key: str, value: Any, hint: Any) -> None:
+    origin = typing.get_origin(hint)
+    allowed = typing.get_args(hint) if origin in (typing.Union, types.UnionType) else ()
+    candidates = allowed or (hint,)
+    for cand in candidates:
+        if cand is type(None) and value is None:
+            return
+        base = typing.get_origin(cand) or cand
+        if base is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return
+        if base is int and isinstance(value, int) and not isinstance(value, bool):
+            return
+        if base in (tuple, list) and isinstance(value, (tuple, list)):
+            return
+        if isinstance(base, type) and base not in (float, int, tuple, list) and isinstance(value, base):
+            return
+        if typing.get_origin(cand) is typing.Literal and value in typing.get_args(cand):
+            return
+    raise EstimatorError(f"estimator {estimator!r}: option {key}={value!r} is invalid: expected {_describe(hint)}")
+
+
+def _describe(hint: Any) -> str:
+    if typing.get_origin(hint) is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(hint))
+    return getattr(hint, "__name__", str(hint))
