@@ -1,0 +1,238 @@
+"""The Monte Carlo sweep: plan the experiments, run them on a backend, resume after a crash.
+
+Each finished experiment is written atomically to ``OUT/experiments/<key>.json`` as soon
+as it finishes; a rerun of the same command skips every experiment whose file exists, so
+an interrupted sweep loses at most the runs in flight and never leaves a partial row.
+The tables, the figure and the manifest are rebuilt from those files at the end.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gtpslam_env.atomic import atomic_write_text
+from gtpslam_env.benchmark.experiment import Experiment, experiment_seed, run_experiment
+from gtpslam_env.config import validate_config
+
+PAPER_NOISE = tuple(round(0.05 * i, 2) for i in range(1, 21))
+PRESETS: dict[str, dict[str, Any]] = {
+    # about two minutes on a 2-core machine, and still shows the comparison
+    "quick": {"noise": (0.05, 0.2, 0.5, 1.0), "runs": 6},
+    # the paper's study (§V): 20 levels × 50 runs
+    "paper": {"noise": PAPER_NOISE, "runs": 50},
+}
+DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "game-prior")
+
+
+class BenchmarkError(ValueError):
+    """A bad benchmark request (bad preset, noise level, estimator spec, or output folder)."""
+
+
+@dataclass(frozen=True)
+class BenchmarkSpec:
+    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``."""
+
+    noise: tuple[float, ...] = PRESETS["quick"]["noise"]
+    runs: int = PRESETS["quick"]["runs"]
+    seed: int = 0
+    estimators: tuple[str, ...] = DEFAULT_ESTIMATORS
+    config: dict[str, Any] = field(default_factory=dict)  # environment overrides (mismatch settings)
+
+    def __post_init__(self) -> None:
+        if not self.noise:
+            raise BenchmarkError("at least one noise level is needed")
+        for s in self.noise:
+            if not isinstance(s, (int, float)) or isinstance(s, bool) or not s > 0 or s != s:
+                raise BenchmarkError(f"noise level {s!r} is invalid: expected a number > 0")
+        if isinstance(self.runs, bool) or not isinstance(self.runs, int) or self.runs < 1:
+            raise BenchmarkError(f"runs = {self.runs!r} is invalid: expected an integer >= 1")
+        if not self.estimators:
+            raise BenchmarkError("at least one estimator is needed")
+        if "noise_std" in self.config:
+            raise BenchmarkError("config must not set 'noise_std': the sweep sets it per level")
+        try:
+            validate_config(self.config)
+        except ValueError as exc:
+            raise BenchmarkError(str(exc)) from exc
+        labels = [e for e in self.estimators]
+        if len(set(labels)) != len(labels):
+            raise BenchmarkError(f"estimators {labels} name one spec twice")
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> BenchmarkSpec:
+        if name not in PRESETS:
+            raise BenchmarkError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}})
+
+    def estimator_entries(self) -> tuple[tuple[str, str, dict[str, Any]], ...]:
+        """(label, registered name, options) for each spec, checked against the registry."""
+        import estimators
+
+        out = []
+        for spec in self.estimators:
+            try:
+                name, options = estimators.parse_spec(spec)
+                estimators.make(name, **options)  # fail now, not in a worker an hour later
+            except ValueError as exc:
+                raise BenchmarkError(f"estimator spec {spec!r}: {exc}") from exc
+            out.append((spec, name, options))
+        return tuple(out)
+
+    def fingerprint(self) -> str:
+        """A hash of everything that decides the results."""
+        blob = json.dumps({**asdict(self), "noise": [float(s) for s in self.noise]}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def experiments(self) -> list[Experiment]:
+        entries = self.estimator_entries()
+        return [
+            Experiment(
+                noise_std=float(s),
+                run=r,
+                seed=experiment_seed(self.seed, s, r),
+                config={**self.config, "noise_std": float(s)},
+                estimators=entries,
+            )
+            for s in self.noise
+            for r in range(self.runs)
+        ]
+
+
+# --- backends: each yields results as experiments finish ----------------------------
+
+
+def _serial(experiments: list[Experiment], workers: int, address: str | None) -> Iterator[dict[str, Any]]:
+    for exp in experiments:
+        yield run_experiment(exp)
+
+
+def _local_pool(experiments: list[Experiment], workers: int, address: str | None) -> Iterator[dict[str, Any]]:
+    if workers <= 1:
+        yield from _serial(experiments, workers, address)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn: workers start clean (no forked pygame/GTSAM state) and the results stay seed-determined
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(run_experiment, exp) for exp in experiments]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _ray(experiments: list[Experiment], workers: int, address: str | None) -> Iterator[dict[str, Any]]:
+    try:
+        import ray
+    except ImportError as exc:
+        raise BenchmarkError("the ray backend needs Ray: pip install 'gtpslam-env[ray]'") from exc
+    started = False
+    if not ray.is_initialized():
+        kwargs = {"address": address} if address else {"num_cpus": max(workers, 1)}
+        ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(run_experiment)
+        pending = [remote.remote(exp) for exp in experiments]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+BACKENDS: dict[str, Callable[[list[Experiment], int, str | None], Iterable[dict[str, Any]]]] = {
+    "local": _local_pool,
+    "ray": _ray,
+}
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    out: Path
+    done: int  # experiments finished in this call
+    skipped: int  # experiments found finished from an earlier call
+    elapsed: float  # [s]
+    records: list[dict[str, Any]]  # every finished experiment, in plan order
+
+    @property
+    def experiments_per_second(self) -> float:
+        return self.done / self.elapsed if self.elapsed > 0 and self.done else float("nan")
+
+
+def run_sweep(
+    spec: BenchmarkSpec,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    backend: str = "local",
+    address: str | None = None,
+    progress: bool = True,
+) -> SweepResult:
+    """Run (or resume) the sweep ``spec`` into folder ``out``."""
+    if backend not in BACKENDS:
+        raise BenchmarkError(f"unknown backend {backend!r}: expected one of {', '.join(BACKENDS)}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise BenchmarkError(f"workers = {workers!r} is invalid: expected an integer >= 1")
+    out = Path(out)
+    exp_dir = out / "experiments"
+    _claim(out, spec)
+    experiments = spec.experiments()
+    finished = {p.stem for p in exp_dir.glob("*.json")} if exp_dir.exists() else set()
+    pending = [e for e in experiments if e.key not in finished]
+    skipped = len(experiments) - len(pending)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(experiments), initial=skipped, unit="exp", desc="benchmark", dynamic_ncols=True)
+    start = time.perf_counter()
+    done = 0
+    try:
+        for result in BACKENDS[backend](pending, workers, address):
+            atomic_write_text(exp_dir / f"{result['key']}.json", json.dumps(result, allow_nan=True))
+            done += 1
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    elapsed = time.perf_counter() - start
+    records = []
+    for exp in experiments:
+        path = exp_dir / f"{exp.key}.json"
+        if path.exists():
+            records.append(json.loads(path.read_text()))
+    return SweepResult(out=out, done=done, skipped=skipped, elapsed=elapsed, records=records)
+
+
+def _claim(out: Path, spec: BenchmarkSpec) -> None:
+    """Mark ``out`` as this spec's folder, or refuse a folder that holds another sweep."""
+    stamp = out / "spec.json"
+    body = json.dumps({"fingerprint": spec.fingerprint(), "spec": asdict(spec)}, indent=2, default=list)
+    if stamp.exists():
+        try:
+            theirs = json.loads(stamp.read_text()).get("fingerprint")
+        except ValueError as exc:
+            raise BenchmarkError(f"{stamp} is not valid JSON ({exc}); remove it or pick another --out") from exc
+        if theirs != spec.fingerprint():
+            raise BenchmarkError(
+                f"{out} holds results of a different benchmark (spec {theirs}, this one {spec.fingerprint()}): "
+                "pick another --out, or delete the folder to start over"
+            )
+        return
+    if out.exists() and any(out.iterdir()):
+        raise BenchmarkError(f"{out} exists and is not a benchmark folder: pick another --out")
+    atomic_write_text(stamp, body)
