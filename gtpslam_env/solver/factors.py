@@ -1,0 +1,488 @@
+"""Factor builders, one per term type, and the least-squares :class:`Problem` they form.
+
+Native GTSAM factors are used where their whitened error equals the game's residual
+(:mod:`gtpslam_env.game`) exactly: lane tracking (``PoseTranslationPrior2D`` with precision
+0 on x), heading (``PoseRotationPrior2D``), control effort (``PriorFactorVector``), the
+initial prior (translation + rotation priors), landmark returns (``BearingRangeFactor2D``,
+error order [bearing, range]) and inter-vehicle returns of a fixed target seen from a
+variable observer (``KnownLandmarkFactorPose2``: ``R(θ)ᵀ(t − p) − z``). The dynamics step
+with an explicit control, the 1/d interaction, inter-vehicle returns with a variable
+target, and landmark returns from a fixed pose are ``gtsam.CustomFactor``s whose
+callbacks call the residual and Jacobian functions of ``game``/``sensors``/``dynamics``.
+
+Custom factors come in :class:`CustomTerm` groups. A term evaluates all its factors in one
+vectorised call when :meth:`CustomTerm.prime`\\ d with the arrays of the ``Values`` about to
+be linearised (the Python LM does this, see :mod:`gtpslam_env.solver.lm`); the callbacks
+then only hand out slices. Unprimed (e.g. inside GTSAM's own optimizers) each callback
+reads its variables from the ``Values`` it is given and evaluates the same functions.
+Constants (other players' states held fixed, a known ``x_0``) are taken from the base
+arrays the term was built with.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
+
+import gtsam
+import numpy as np
+
+from gtpslam_env import game as game_terms
+from gtpslam_env import sensors
+from gtpslam_env.game import Game, Observations
+from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.solver.variables import (
+    Layout,
+    control_key,
+    landmark_key,
+    pose_array,
+    state_key,
+    to_pose_tangent,
+)
+
+Arrays = tuple[np.ndarray, np.ndarray, np.ndarray | None]
+
+
+def _isotropic(sigma: float, dim: int = 1) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Isotropic.Sigma(dim, float(sigma))
+
+
+_UNIT_MODELS: dict[int, gtsam.noiseModel.Base] = {}
+
+
+def _unit(dim: int) -> gtsam.noiseModel.Base:
+    """A shared unit noise model (custom factors return whitened residuals)."""
+    model = _UNIT_MODELS.get(dim)
+    if model is None:
+        model = _UNIT_MODELS[dim] = gtsam.noiseModel.Unit.Create(dim)
+    return model
+
+
+# --- native factors ---------------------------------------------------------------
+
+
+def add_initial_prior(graph: gtsam.NonlinearFactorGraph, i: int, game: Game) -> None:
+    """Player ``i``'s prior on ``x_0`` (translation and rotation priors, world frame)."""
+    mean, std = game.initial_states[i], game.initial_std[i]
+    key = state_key(i, 0)
+    graph.add(gtsam.PoseTranslationPrior2D(key, mean[:2].copy(), gtsam.noiseModel.Diagonal.Sigmas(std[:2].copy())))
+    graph.add(gtsam.PoseRotationPrior2D(key, gtsam.Rot2(float(mean[2])), _isotropic(std[2])))
+
+
+def add_lane_tracking(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Sequence[int]) -> None:
+    """Lane tracking ``(p_y − y_target)/σ_lane`` on player ``i``'s states at ``steps``."""
+    model = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 1.0 / game.sigma_lane[i] ** 2]))
+    for k in steps:
+        target = np.array([0.0, game.lane_targets[i, k]])
+        graph.add(gtsam.PoseTranslationPrior2D(state_key(i, k), target, model))
+
+
+def add_heading(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Sequence[int]) -> None:
+    """Heading alignment ``wrap(θ)/σ_heading`` on player ``i``'s states at ``steps``."""
+    model = _isotropic(game.sigma_heading[i])
+    zero = gtsam.Rot2(0.0)
+    for k in steps:
+        graph.add(gtsam.PoseRotationPrior2D(state_key(i, k), zero, model))
+
+
+def add_control_effort(graph: gtsam.NonlinearFactorGraph, i: int, game: Game) -> None:
+    """Control effort ``u/σ_control`` on each of player ``i``'s controls."""
+    model = _isotropic(game.sigma_control[i])
+    zero = np.zeros(1)
+    for k in range(game.horizon):
+        graph.add(gtsam.PriorFactorVector(control_key(i, k), zero, model))
+
+
+def add_landmark_returns(graph: gtsam.NonlinearFactorGraph, returns: LandmarkReturns) -> None:
+    """``BearingRangeFactor2D`` per return (observer pose and landmark both variables)."""
+    for m in range(len(returns)):
+        r, b = returns.values[m]
+        sr, sb = returns.std[m]
+        graph.add(
+            gtsam.BearingRangeFactor2D(
+                state_key(int(returns.observer[m]), int(returns.step[m])),
+                landmark_key(int(returns.landmark[m])),
+                gtsam.Rot2(float(b)),
+                float(r),
+                gtsam.noiseModel.Diagonal.Sigmas(np.array([sb, sr])),
+            )
+        )
+
+
+def add_relative_returns_fixed_target(
+    graph: gtsam.NonlinearFactorGraph, returns: RelativeReturns, states: np.ndarray
+) -> None:
+    """``KnownLandmarkFactorPose2`` per return whose target is a constant (from ``states``)."""
+    for m in range(len(returns)):
+        target = states[int(returns.target[m]), int(returns.step[m]), :2].copy()
+        graph.add(
+            gtsam.KnownLandmarkFactorPose2(
+                state_key(int(returns.observer[m]), int(returns.step[m])),
+                target,
+                returns.values[m].copy(),
+                gtsam.noiseModel.Diagonal.Sigmas(returns.std[m].copy()),
+            )
+        )
+
+
+# --- custom factors ---------------------------------------------------------------
+
+
+class CustomTerm:
+    """A group of CustomFactors of one term type, evaluated together when primed.
+
+    Subclasses define ``_arrays_inputs(states, controls, landmarks)`` (inputs of every
+    factor, stacked along axis 0), ``_values_inputs(m, values)`` (inputs of factor ``m``
+    alone, read from a ``Values``) and ``_compute(*inputs)`` returning the whitened
+    residuals ``(rows, ...)`` and a dict slot → tangent Jacobians ``(rows, ..., dim)``.
+    Factor ``m`` owns ``rows[m]`` of a primed evaluation (``local_rows[m]`` of its own
+    unprimed one) and has one key per slot in ``slots[m]``.
+    """
+
+    def __init__(self) -> None:
+        self.factors: list[gtsam.CustomFactor] = []
+        self._rows: list[int | slice] = []
+        self._local_rows: list[int | slice] = []
+        self._slots: list[tuple] = []
+        self._primed: tuple[np.ndarray, dict] | None = None
+
+    def _add(self, keys: list[int], slots: tuple, row: int | slice, dim: int, local_row: int | slice = 0) -> None:
+        m = len(self.factors)
+        self._rows.append(row)
+        self._local_rows.append(local_row)
+        self._slots.append(slots)
+        self.factors.append(gtsam.CustomFactor(_unit(dim), keys, partial(self._error, m)))
+
+    def prime(self, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None) -> None:
+        """Evaluate every factor at these arrays; callbacks return the cached results."""
+        self._primed = self._compute(*self._arrays_inputs(states, controls, landmarks))
+
+    def unprime(self) -> None:
+        self._primed = None
+
+    def _error(self, m: int, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+        primed = self._primed
+        if primed is None:
+            r, jac = self._compute(*self._values_inputs(m, values))
+            row = self._local_rows[m]
+        else:
+            r, jac = primed
+            row = self._rows[m]
+        if H is not None:
+            for h, s in enumerate(self._slots[m]):
+                H[h] = jac[s][row]
+        return r[row]
+
+    def _arrays_inputs(self, states, controls, landmarks) -> tuple:
+        raise NotImplementedError
+
+    def _values_inputs(self, m: int, values: gtsam.Values) -> tuple:
+        raise NotImplementedError
+
+    def _compute(self, *inputs) -> tuple[np.ndarray, dict]:
+        raise NotImplementedError
+
+
+def _pose_or_constant(values: gtsam.Values, player: int, step: int, layout: Layout, base: np.ndarray) -> np.ndarray:
+    if player in layout.players and step >= layout.first_step(player):
+        return pose_array(values.atPose2(state_key(player, step)))
+    return base[player, step]
+
+
+class DynamicsTerm(CustomTerm):
+    """Dynamics ``(f(x_k, u_k) − x_{k+1})/σ_dyn`` of player ``i``: factors on ``(x_k, u_k, x_{k+1})``.
+
+    With ``x_0`` fixed the first factor is on ``(u_0, x_1)`` with ``x_0`` a constant.
+    """
+
+    def __init__(self, i: int, game: Game, layout: Layout, base_states: np.ndarray) -> None:
+        super().__init__()
+        self.i, self.game, self.layout = i, game, layout
+        self.x0 = np.array(base_states[i, 0], dtype=float)
+        for k in range(game.horizon):
+            if k >= layout.first_step(i):
+                keys, slots = [state_key(i, k), control_key(i, k), state_key(i, k + 1)], (0, 1, 2)
+            else:
+                keys, slots = [control_key(i, k), state_key(i, k + 1)], (1, 2)
+            self._add(keys, slots, k, 3)
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        x = states[self.i]
+        return x[:-1], controls[self.i], x[1:]
+
+    def _values_inputs(self, k, values):
+        i = self.i
+        if k >= self.layout.first_step(i):
+            xk = pose_array(values.atPose2(state_key(i, k)))
+        else:
+            xk = self.x0
+        u = values.atVector(control_key(i, k))
+        xk1 = pose_array(values.atPose2(state_key(i, k + 1)))
+        return xk[None], u[:1], xk1[None]
+
+    def _compute(self, xk, u, xk1):
+        g = self.game
+        r = game_terms.dynamics_residual(xk, u, xk1, g.speed, g.dt, g.sigma_dynamics)
+        a, b, c = game_terms.dynamics_residual_jacobians(xk, u, g.speed, g.dt, g.sigma_dynamics)
+        return r, {0: to_pose_tangent(a, xk[..., 2]), 1: b, 2: to_pose_tangent(c, xk1[..., 2])}
+
+
+class InteractionTerm(CustomTerm):
+    """Interaction ``(1/‖p_a − p_b‖)/σ_b`` for a list of player pairs: one factor per step.
+
+    The factor at step ``k`` stacks every pair's residual and has a key for each
+    variable state among the pairs' players at ``k``; the other players' states are
+    constants from ``base_states``. Steps with no variable state are left out.
+    """
+
+    def __init__(self, pairs: Sequence[tuple[int, int]], game: Game, layout: Layout, base_states: np.ndarray) -> None:
+        super().__init__()
+        self.game, self.layout = game, layout
+        self.base = np.array(base_states, dtype=float)
+        self.a = np.array([p[0] for p in pairs], dtype=np.int64)
+        self.b = np.array([p[1] for p in pairs], dtype=np.int64)
+        involved = sorted(set(self.a.tolist()) | set(self.b.tolist()))
+        self.variable_players = [p for p in involved if p in layout.players]
+        self._masks = {p: ((self.a == p)[:, None], (self.b == p)[:, None]) for p in self.variable_players}
+        self._steps: list[int] = []
+        for k in range(game.horizon + 1):
+            slots = tuple(p for p in self.variable_players if k >= layout.first_step(p))
+            if slots:
+                self._steps.append(k)
+                self._add([state_key(p, k) for p in slots], slots, k, len(pairs))
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        x = states.transpose(1, 0, 2)  # (K+1, N, 3)
+        return x[:, self.a], x[:, self.b]
+
+    def _values_inputs(self, m, values):
+        k = self._steps[m]
+        xa = np.array([_pose_or_constant(values, p, k, self.layout, self.base) for p in self.a])
+        xb = np.array([_pose_or_constant(values, p, k, self.layout, self.base) for p in self.b])
+        return xa[None], xb[None]
+
+    def _compute(self, xa, xb):
+        sigma = self.game.sigma_interaction
+        r = game_terms.interaction_residual(xa, xb, sigma)[..., 0]  # (M, P)
+        ha, hb = game_terms.interaction_residual_jacobians(xa, xb, sigma)
+        ha = to_pose_tangent(ha, xa[..., 2])[..., 0, :]  # (M, P, 3)
+        hb = to_pose_tangent(hb, xb[..., 2])[..., 0, :]
+        jac = {p: ha * ma + hb * mb for p, (ma, mb) in self._masks.items()}
+        return r, jac
+
+
+class RelativeTerm(CustomTerm):
+    """Inter-vehicle returns ``(h̄(x_o, x_t) − z)/σ``: one factor per step.
+
+    The factor at step ``k`` stacks that step's returns and has a key for each variable
+    state among their observers and targets; the rest are constants from ``base_states``.
+    """
+
+    def __init__(self, returns: RelativeReturns, layout: Layout, base_states: np.ndarray) -> None:
+        super().__init__()
+        order = np.argsort(returns.step, kind="stable")
+        self.ret = returns.select(order)
+        self.layout = layout
+        self.base = np.array(base_states, dtype=float)
+        players = sorted(set(self.ret.observer.tolist()) | set(self.ret.target.tolist()))
+        self.variable_players = [p for p in players if p in layout.players]
+        self._starts: list[slice] = []
+        steps, starts = np.unique(self.ret.step, return_index=True)
+        ends = list(starts[1:]) + [len(self.ret)]
+        for k, start, end in zip(steps.tolist(), starts.tolist(), ends, strict=True):
+            rows = slice(start, int(end))
+            present = set(self.ret.observer[rows].tolist()) | set(self.ret.target[rows].tolist())
+            slots = tuple(p for p in self.variable_players if p in present and k >= layout.first_step(p))
+            if slots:
+                self._starts.append(rows)
+                n_rows = 2 * (int(end) - start)
+                self._add(
+                    [state_key(p, k) for p in slots], slots, slice(2 * start, 2 * int(end)), n_rows, slice(0, n_rows)
+                )
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        r = self.ret
+        return states[r.observer, r.step], states[r.target, r.step], r.values, r.std, r.observer, r.target
+
+    def _values_inputs(self, m, values):
+        rows = self._starts[m]
+        r = self.ret
+        obs = np.array(
+            [
+                _pose_or_constant(values, o, k, self.layout, self.base)
+                for o, k in zip(r.observer[rows], r.step[rows], strict=True)
+            ]
+        )
+        tgt = np.array(
+            [
+                _pose_or_constant(values, t, k, self.layout, self.base)
+                for t, k in zip(r.target[rows], r.step[rows], strict=True)
+            ]
+        )
+        return obs, tgt, r.values[rows], r.std[rows], r.observer[rows], r.target[rows]
+
+    def _compute(self, obs, tgt, z, std, observer, target):
+        res = game_terms.relative_residual(obs, tgt, z, std)  # (M, 2)
+        ho, ht = sensors.relative_position_jacobians(obs, tgt)
+        ho = to_pose_tangent(ho / std[..., None], obs[..., 2])
+        ht = to_pose_tangent(ht / std[..., None], tgt[..., 2])
+        jac = {
+            p: (ho * (observer == p)[:, None, None] + ht * (target == p)[:, None, None]).reshape(-1, 3)
+            for p in self.variable_players
+        }
+        return res.reshape(-1), jac
+
+
+class FixedPoseLandmarkTerm(CustomTerm):
+    """Landmark returns ``(h(x, ℓ) − z)/σ`` taken from a constant pose: unary on the landmark."""
+
+    def __init__(self, returns: LandmarkReturns, base_states: np.ndarray) -> None:
+        super().__init__()
+        self.ret = returns
+        self.poses = np.array(base_states[returns.observer, returns.step], dtype=float)
+        for m in range(len(returns)):
+            self._add([landmark_key(int(returns.landmark[m]))], (0,), m, 2)
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        return self.poses, landmarks[self.ret.landmark], self.ret.values, self.ret.std
+
+    def _values_inputs(self, m, values):
+        lm = values.atVector(landmark_key(int(self.ret.landmark[m])))
+        return self.poses[m : m + 1], lm[None], self.ret.values[m : m + 1], self.ret.std[m : m + 1]
+
+    def _compute(self, poses, lms, z, std):
+        r = game_terms.landmark_residual(poses, lms, z, std)
+        _, hl = sensors.range_bearing_jacobians(poses, lms)
+        return r, {0: hl / std[..., None]}
+
+
+# --- problems ---------------------------------------------------------------------
+
+
+@dataclass
+class Problem:
+    """One nonlinear least-squares problem: a factor graph over ``layout``'s variables.
+
+    ``cost(states, controls, landmarks)`` is the objective from :mod:`gtpslam_env.game`
+    (a player's ``L^i`` or the potential) on full arrays; it equals
+    ``2 · graph.error(values)`` plus terms that involve no variable.
+    """
+
+    graph: gtsam.NonlinearFactorGraph
+    layout: Layout
+    terms: list[CustomTerm]
+    base: Arrays
+    cost: Callable[[np.ndarray, np.ndarray, np.ndarray | None], float]
+
+    def initial_values(self) -> gtsam.Values:
+        return self.layout.to_values(*self.base)
+
+    def arrays(self, values: gtsam.Values) -> Arrays:
+        return self.layout.from_values(values, *self.base)
+
+    def prime(self, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None) -> None:
+        for term in self.terms:
+            term.prime(states, controls, landmarks)
+
+    def unprime(self) -> None:
+        for term in self.terms:
+            term.unprime()
+
+
+def observed_landmarks(observations: Observations | None, observer: int | None = None) -> tuple[int, ...]:
+    """Sorted indices of the landmarks with at least one return (by ``observer``, if given)."""
+    if observations is None:
+        return ()
+    lm = observations.landmark_returns
+    mask = np.ones(len(lm), dtype=bool) if observer is None else lm.observer == observer
+    return tuple(sorted(set(lm.landmark[mask].tolist())))
+
+
+def build_problem(
+    game: Game,
+    objective: int | None,
+    states: np.ndarray,
+    controls: np.ndarray,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+) -> Problem:
+    """The best-response problem of player ``objective`` (others fixed), or the joint
+    potential problem over every player when ``objective`` is None.
+
+    ``states`` ``(N, K+1, 3)``, ``controls`` ``(N, K)``, ``landmarks`` ``(L, 2)`` are the
+    initial guess of the variables and the values of the constants.
+    """
+    n = game.n_players
+    players = tuple(range(n)) if objective is None else (objective,)
+    has_landmark_terms = observations is not None and landmarks is not None
+    variable_landmarks = observed_landmarks(observations, objective) if has_landmark_terms else ()
+    layout = Layout(
+        players=players,
+        free_initial=tuple(not game.fixed_initial(i) for i in range(n)),
+        horizon=game.horizon,
+        landmarks=variable_landmarks,
+    )
+    base = (np.array(states, dtype=float), np.array(controls, dtype=float), None)
+    if landmarks is not None:
+        base = (base[0], base[1], np.array(landmarks, dtype=float))
+    graph = gtsam.NonlinearFactorGraph()
+    terms: list[CustomTerm] = []
+
+    for i in players:
+        first = layout.first_step(i)
+        if first == 0:
+            add_initial_prior(graph, i, game)
+        steps = range(first, game.horizon + 1)
+        add_lane_tracking(graph, i, game, steps)
+        add_heading(graph, i, game, steps)
+        add_control_effort(graph, i, game)
+        terms.append(DynamicsTerm(i, game, layout, base[0]))
+
+    if objective is None:
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    else:
+        pairs = [(objective, j) for j in range(n) if j != objective]
+    if game.interactions and pairs:
+        terms.append(InteractionTerm(pairs, game, layout, base[0]))
+
+    if observations is not None:
+        rel = observations.relative_returns
+        if objective is None:
+            mask = rel.observer != rel.target
+        else:
+            mask = (rel.observer == objective) ^ (rel.target == objective)
+        rel = rel.select(mask)
+        obs_var = np.isin(rel.observer, players)
+        tgt_var = np.isin(rel.target, players)
+        first_steps = np.array([layout.first_step(p) for p in range(n)])
+        obs_var &= rel.step >= first_steps[rel.observer]
+        tgt_var &= rel.step >= first_steps[rel.target]
+        add_relative_returns_fixed_target(graph, rel.select(obs_var & ~tgt_var), base[0])
+        custom = rel.select(tgt_var)
+        if len(custom):
+            terms.append(RelativeTerm(custom, layout, base[0]))
+
+        if has_landmark_terms:
+            lm = observations.landmark_returns
+            lm = lm.select(np.isin(lm.observer, players))
+            pose_var = lm.step >= first_steps[lm.observer]
+            add_landmark_returns(graph, lm.select(pose_var))
+            fixed = lm.select(~pose_var)
+            if len(fixed):
+                terms.append(FixedPoseLandmarkTerm(fixed, base[0]))
+
+    for term in terms:
+        for factor in term.factors:
+            graph.add(factor)
+
+    if objective is None:
+
+        def cost(s, u, lms):
+            return game_terms.potential(s, u, game, landmarks=lms, observations=observations)
+    else:
+
+        def cost(s, u, lms):
+            return game_terms.player_cost(objective, s, u, game, landmarks=lms, observations=observations)
+
+    return Problem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)

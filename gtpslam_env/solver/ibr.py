@@ -1,0 +1,315 @@
+"""Best responses, iterative best response (IBR) and the joint minimiser of the potential.
+
+A best response minimises one player's objective ``L^i`` (:func:`gtpslam_env.game.player_residuals`)
+over its own states, controls and, if it is the landmark observer, the landmarks, with
+every other variable held fixed. IBR runs best responses in rounds until no trajectory
+moves more than ``tol`` metres in a round. The joint method runs one LM on the potential
+``p`` over every variable; a minimiser of ``p`` is a Nash equilibrium (the paper's Lemma 1).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env import dynamics
+from gtpslam_env import game as game_terms
+from gtpslam_env.game import Game, Observations
+from gtpslam_env.solver.factors import build_problem
+from gtpslam_env.solver.lm import LMOptions, LMResult, gtsam_levenberg_marquardt, levenberg_marquardt
+
+DEFAULT_ORDER = (1, 2, 3, 0)  # the paper's order 2, 3, 4, 1 (0-based)
+ENGINES = ("python", "gtsam")
+
+
+def default_order(n_players: int) -> tuple[int, ...]:
+    """The non-ego players first, then the ego: ``(1, 2, …, N−1, 0)`` (``DEFAULT_ORDER`` for 4)."""
+    return tuple(range(1, n_players)) + (0,)
+
+
+@dataclass(frozen=True)
+class BestResponseRecord:
+    """One best response inside IBR: player ``player``'s move in round ``round`` (1-based)."""
+
+    round: int
+    player: int
+    cost_before: float
+    cost_after: float
+    potential_after: float
+    change: float  # [m], max over steps of the player's position change
+    iterations: int
+    converged: bool
+
+
+@dataclass(frozen=True)
+class GameSolution:
+    """A solution of the game: trajectories, landmarks and how they were found.
+
+    ``potentials`` holds the potential at the initial guess and after each IBR round
+    (for the joint method: at the initial guess and at the result); ``costs`` each
+    player's final objective ``L^i``; ``max_change`` the largest trajectory change [m]
+    of any player in the last IBR round; ``iterations`` the total LM linearisations.
+    """
+
+    states: np.ndarray  # (N, K+1, 3)
+    controls: np.ndarray  # (N, K)
+    landmarks: np.ndarray | None  # (L, 2)
+    method: str  # "ibr" | "potential"
+    converged: bool
+    rounds: int
+    potentials: tuple[float, ...]
+    costs: np.ndarray  # (N,)
+    iterations: int
+    wall_time: float  # [s]
+    max_change: float = float("nan")
+    history: tuple[BestResponseRecord, ...] = field(default=())
+
+    @property
+    def potential(self) -> float:
+        """The potential at the solution."""
+        return self.potentials[-1]
+
+
+@dataclass(frozen=True)
+class BestResponse:
+    """Player ``player``'s best response: the full arrays with its variables replaced."""
+
+    player: int
+    states: np.ndarray
+    controls: np.ndarray
+    landmarks: np.ndarray | None
+    cost_before: float
+    cost: float
+    iterations: int
+    converged: bool
+    change: float  # [m], max over steps of the player's position change
+
+
+def dead_reckoning(game: Game) -> tuple[np.ndarray, np.ndarray]:
+    """Each player's rollout of zero controls from its initial state: ``(N, K+1, 3)``, ``(N, K)``."""
+    controls = np.zeros((game.n_players, game.horizon))
+    return dynamics.rollout(game.initial_states, controls, game.speed, game.dt), controls
+
+
+def trajectory_change(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """Per player, the largest position change [m] over the steps: ``(..., K+1, 3)`` → ``(...)``."""
+    d = np.hypot(new[..., 0] - old[..., 0], new[..., 1] - old[..., 1])
+    return d.max(axis=-1)
+
+
+def _check_observations(observations: Observations | None, landmarks: np.ndarray | None) -> None:
+    if observations is None:
+        return
+    lm = observations.landmark_returns
+    if len(lm) == 0:
+        return
+    if landmarks is None:
+        raise ValueError("observations contain landmark returns: pass `landmarks`, an initial guess (L, 2)")
+    observers = np.unique(lm.observer)
+    if observers.size > 1:
+        raise ValueError(
+            f"landmark returns from several observers {observers.tolist()}: the map must have one owner "
+            "(the ego) for the game to stay a potential game"
+        )
+    if lm.landmark.size and lm.landmark.max() >= len(landmarks):
+        raise ValueError(f"landmark returns refer to landmark {lm.landmark.max()}, but landmarks has {len(landmarks)}")
+
+
+def initial_arrays(
+    game: Game, initial: Any = None, landmarks: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The starting arrays from ``initial``: None (dead reckoning), a :class:`GameSolution`,
+    a mapping with ``states``/``controls`` (and ``landmarks``), or a tuple
+    ``(states, controls[, landmarks])``. Fixed initial states are reset to the game's.
+    ``landmarks``, if given, overrides the initial guess's.
+    """
+    guess_landmarks = None
+    if initial is None:
+        states, controls = dead_reckoning(game)
+    elif isinstance(initial, (GameSolution, BestResponse)):
+        states, controls, guess_landmarks = initial.states, initial.controls, initial.landmarks
+    elif isinstance(initial, Mapping):
+        states, controls = initial["states"], initial["controls"]
+        guess_landmarks = initial.get("landmarks")
+    elif isinstance(initial, Sequence) and len(initial) in (2, 3):
+        states, controls = initial[0], initial[1]
+        guess_landmarks = initial[2] if len(initial) == 3 else None
+    else:
+        raise TypeError(
+            "initial must be None, a GameSolution, a mapping or (states, controls[, landmarks]), "
+            f"got {type(initial).__name__}"
+        )
+    n, k = game.n_players, game.horizon
+    states = np.array(states, dtype=float)
+    controls = np.array(controls, dtype=float)
+    if states.shape != (n, k + 1, 3) or controls.shape != (n, k):
+        raise ValueError(
+            f"initial states {states.shape} / controls {controls.shape}: expected {(n, k + 1, 3)} / {(n, k)}"
+        )
+    for i in range(n):
+        if game.fixed_initial(i):
+            states[i, 0] = game.initial_states[i]
+    lms = landmarks if landmarks is not None else guess_landmarks
+    lms = None if lms is None else np.array(lms, dtype=float)
+    if lms is not None and (lms.ndim != 2 or lms.shape[1] != 2):
+        raise ValueError(f"landmarks must be (L, 2), got {lms.shape}")
+    return states, controls, lms
+
+
+def _minimise(problem, lm_options: LMOptions | None, engine: str) -> LMResult:
+    if engine == "python":
+        return levenberg_marquardt(problem, lm_options)
+    if engine == "gtsam":
+        return gtsam_levenberg_marquardt(problem, lm_options)
+    raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+
+
+def best_response(
+    i: int,
+    game: Game,
+    states: np.ndarray,
+    controls: np.ndarray,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+    *,
+    lm_options: LMOptions | None = None,
+    engine: str = "python",
+) -> BestResponse:
+    """Player ``i``'s best response to the others' current trajectories.
+
+    Minimises ``L^i`` over player ``i``'s states (``x_0`` only if not fixed), controls
+    and, when ``observations`` hold its landmark returns, the landmarks it observes,
+    starting from the given arrays. ``engine="gtsam"`` uses GTSAM's stock C++ LM on the
+    same factor graph (slow with custom factors; for comparison).
+    """
+    states = np.asarray(states, dtype=float)
+    problem = build_problem(game, i, states, controls, landmarks, observations)
+    result = _minimise(problem, lm_options, engine)
+    new_states, new_controls, new_landmarks = result.arrays
+    return BestResponse(
+        player=i,
+        states=new_states,
+        controls=new_controls,
+        landmarks=new_landmarks,
+        cost_before=result.initial_cost,
+        cost=result.cost,
+        iterations=result.iterations,
+        converged=result.converged,
+        change=float(trajectory_change(states[i], new_states[i])),
+    )
+
+
+def _player_costs(game, states, controls, landmarks, observations) -> np.ndarray:
+    return np.array(
+        [
+            game_terms.player_cost(i, states, controls, game, landmarks=landmarks, observations=observations)
+            for i in range(game.n_players)
+        ]
+    )
+
+
+def solve_ibr(
+    game: Game,
+    *,
+    initial: Any = None,
+    order: Sequence[int] | None = None,
+    tol: float = 1e-3,
+    max_rounds: int = 50,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+    lm_options: LMOptions | None = None,
+    engine: str = "python",
+) -> GameSolution:
+    """Iterative best response (the paper's Algorithm 1).
+
+    Rounds over the players in ``order`` (0-based; default :func:`default_order`, for four
+    players ``(1, 2, 3, 0)``, the paper's 2, 3, 4, 1), each best-responding to the others'
+    latest trajectories, until the largest position change [m] of any player over a whole
+    round is below ``tol`` (then ``converged``) or ``max_rounds`` rounds have run.
+    ``initial``: see :func:`initial_arrays` (default: dead reckoning). ``landmarks``: initial guess of the
+    landmark positions ``(L, 2)`` for the estimation game; with ``observations`` None the
+    problem is the pure driving game. ``engine="gtsam"`` solves each best response with
+    GTSAM's stock LM (for comparison). Never raises for non-convergence.
+    """
+    start = time.perf_counter()
+    n = game.n_players
+    order = default_order(n) if order is None else tuple(int(i) for i in order)
+    if sorted(order) != list(range(n)):
+        raise ValueError(f"order must be a permutation of the players 0..{n - 1}, got {order}")
+    states, controls, lms = initial_arrays(game, initial, landmarks)
+    _check_observations(observations, lms)
+    pot = game_terms.potential(states, controls, game, landmarks=lms, observations=observations)
+    potentials = [pot]
+    history: list[BestResponseRecord] = []
+    iterations = 0
+    converged = False
+    rounds = 0
+    max_change = float("nan")
+    for q in range(1, max_rounds + 1):
+        rounds = q
+        max_change = 0.0
+        for i in order:
+            br = best_response(i, game, states, controls, lms, observations, lm_options=lm_options, engine=engine)
+            states, controls, lms = br.states, br.controls, br.landmarks
+            pot = game_terms.potential(states, controls, game, landmarks=lms, observations=observations)
+            iterations += br.iterations
+            max_change = max(max_change, br.change)
+            history.append(
+                BestResponseRecord(q, i, br.cost_before, br.cost, pot, br.change, br.iterations, br.converged)
+            )
+        potentials.append(pot)
+        if max_change < tol:
+            converged = True
+            break
+    return GameSolution(
+        states=states,
+        controls=controls,
+        landmarks=lms,
+        method="ibr",
+        converged=converged,
+        rounds=rounds,
+        potentials=tuple(potentials),
+        costs=_player_costs(game, states, controls, lms, observations),
+        iterations=iterations,
+        wall_time=time.perf_counter() - start,
+        max_change=max_change,
+        history=tuple(history),
+    )
+
+
+def solve_potential(
+    game: Game,
+    *,
+    initial: Any = None,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+    lm_options: LMOptions | None = None,
+    engine: str = "python",
+) -> GameSolution:
+    """One joint LM on the potential ``p`` over every player's variables (and the landmarks).
+
+    A minimiser of ``p`` is an open-loop Nash equilibrium of the game; the result can
+    seed :func:`solve_ibr` (``initial=solution``). Arguments as in :func:`solve_ibr`.
+    """
+    start = time.perf_counter()
+    states, controls, lms = initial_arrays(game, initial, landmarks)
+    _check_observations(observations, lms)
+    problem = build_problem(game, None, states, controls, lms, observations)
+    result = _minimise(problem, lm_options, engine)
+    states, controls, lms = result.arrays
+    return GameSolution(
+        states=states,
+        controls=controls,
+        landmarks=lms,
+        method="potential",
+        converged=result.converged,
+        rounds=0,
+        potentials=(result.initial_cost, result.cost),
+        costs=_player_costs(game, states, controls, lms, observations),
+        iterations=result.iterations,
+        wall_time=time.perf_counter() - start,
+    )

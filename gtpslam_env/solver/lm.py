@@ -1,0 +1,162 @@
+"""Levenberg–Marquardt driven from Python on GTSAM's linearisation and linear solver.
+
+Not GTSAM's LevenbergMarquardtOptimizer: inside GTSAM's C++ optimizers every CustomFactor
+callback receives a deep copy of the whole ``Values`` (measured: ~150 µs per call at 1.4k
+variables), while ``graph.linearize`` on a ``Values`` Python owns passes it without a copy.
+
+Each iteration: prime the custom terms with the current arrays, let GTSAM linearise the
+graph, add the damping ``λ‖δ‖²`` (unit-weight unary factors), let GTSAM eliminate and
+solve, retract, and evaluate the objective of :mod:`gtpslam_env.game` at the candidate;
+Python accepts the step if the objective decreased and adapts λ from the ratio of actual
+to predicted decrease (Nielsen's rule). :func:`gtsam_levenberg_marquardt` runs GTSAM's
+stock optimizer on the same problem, for comparison (see the solver benchmark).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import gtsam
+import numpy as np
+
+from gtpslam_env.solver.factors import Arrays, Problem
+from gtpslam_env.solver.variables import Layout
+
+
+@dataclass(frozen=True)
+class LMOptions:
+    """Levenberg–Marquardt settings (costs are ``‖r‖²`` of the whitened residuals).
+
+    λ moves on the grid ``lambda_initial · 10^e``: down one decade after a step that
+    the linear model predicted well, up one, two, three… decades after consecutive
+    rejections. Stops (converged) when an accepted step decreases the cost by less than
+    ``relative_tol · cost + absolute_tol`` or its largest component (tangent units:
+    metres, radians, rad/s) is below ``step_tol``; gives up (not converged) after
+    ``max_iterations`` linearisations or when λ exceeds ``lambda_max``.
+    """
+
+    max_iterations: int = 100
+    relative_tol: float = 1e-8
+    absolute_tol: float = 1e-10
+    step_tol: float = 1e-6
+    lambda_initial: float = 1.0
+    lambda_min: float = 1e-9
+    lambda_max: float = 1e12
+
+
+@dataclass(frozen=True)
+class LMResult:
+    """The best iterate of one LM run."""
+
+    values: gtsam.Values
+    arrays: Arrays
+    cost: float
+    initial_cost: float
+    iterations: int  # linearisations
+    converged: bool
+
+
+@lru_cache(maxsize=256)
+def _damping(layout: Layout, lam: float) -> gtsam.GaussianFactorGraph:
+    """The unary factors ``√λ·I δ = 0`` on every variable (cached: IBR revisits the same ones)."""
+    damp = gtsam.GaussianFactorGraph()
+    scale = math.sqrt(lam)
+    keys_dims = layout.keys_with_dims()
+    blocks = {d: np.eye(d) * scale for d in {d for _, d in keys_dims}}
+    zeros = {d: np.zeros(d) for d in blocks}
+    for key, d in keys_dims:
+        damp.add(key, blocks[d], zeros[d])
+    return damp
+
+
+def _max_abs(delta: gtsam.VectorValues) -> float:
+    v = delta.vector()
+    return float(np.max(np.abs(v))) if v.size else 0.0
+
+
+def levenberg_marquardt(problem: Problem, options: LMOptions | None = None) -> LMResult:
+    """Minimise ``problem.cost`` from ``problem.base`` with the Python-driven LM loop.
+
+    Every accepted step decreases the cost, so the result is never worse than the start.
+    """
+    opts = options or LMOptions()
+    values = problem.initial_values()
+    arrays = problem.arrays(values)
+    cost = initial_cost = problem.cost(*arrays)
+    if values.size() == 0:
+        return LMResult(values, arrays, cost, initial_cost, 0, True)
+    ordering = problem.graph.orderingCOLAMD()
+    exponent = 0
+    converged = False
+    gave_up = False
+    iterations = 0
+    while iterations < opts.max_iterations and not (converged or gave_up):
+        problem.prime(*arrays)
+        try:
+            linear = problem.graph.linearize(values)
+        finally:
+            problem.unprime()
+        iterations += 1
+        base_error = linear.error(values.zeroVectors())
+        raise_by = 1
+        while True:
+            lam = max(opts.lambda_initial * 10.0**exponent, opts.lambda_min)
+            if lam > opts.lambda_max:
+                gave_up = True
+                break
+            damped = gtsam.GaussianFactorGraph()
+            damped.push_back(linear)
+            damped.push_back(_damping(problem.layout, lam))
+            try:
+                delta = damped.optimize(ordering)
+            except RuntimeError:  # indeterminant linear system: damp harder
+                delta = None
+            if delta is not None:
+                predicted = 2.0 * (base_error - linear.error(delta))
+                candidate = values.retract(delta)
+                cand_arrays = problem.arrays(candidate)
+                cand_cost = problem.cost(*cand_arrays)
+                actual = cost - cand_cost
+                if actual > 0.0 and math.isfinite(cand_cost):
+                    rho = actual / predicted if predicted > 0.0 else 1.0
+                    if lam > opts.lambda_min:
+                        exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
+                    if rho < 0.1:
+                        exponent += 1
+                    step = _max_abs(delta)
+                    values, arrays, cost = candidate, cand_arrays, cand_cost
+                    converged = actual <= opts.relative_tol * cost + opts.absolute_tol or step <= opts.step_tol
+                    break
+                # No decrease while the model predicts next to none: at the optimum.
+                if predicted <= opts.relative_tol * cost + opts.absolute_tol:
+                    converged = True
+                    break
+            exponent += raise_by
+            raise_by += 1
+    return LMResult(values, arrays, cost, initial_cost, iterations, converged)
+
+
+def gtsam_levenberg_marquardt(problem: Problem, options: LMOptions | None = None) -> LMResult:
+    """The same problem with GTSAM's stock C++ ``LevenbergMarquardtOptimizer`` (for comparison).
+
+    GTSAM's relative/absolute error tolerances are set from ``options`` (its error is
+    half our cost); the custom terms are evaluated unprimed, in their callbacks.
+    """
+    opts = options or LMOptions()
+    values = problem.initial_values()
+    initial_cost = problem.cost(*problem.arrays(values))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(opts.max_iterations)
+    params.setRelativeErrorTol(opts.relative_tol)
+    params.setAbsoluteErrorTol(0.5 * opts.absolute_tol)
+    params.setlambdaInitial(opts.lambda_initial)
+    params.setlambdaFactor(10.0)
+    params.setlambdaLowerBound(opts.lambda_min)
+    params.setlambdaUpperBound(opts.lambda_max)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(problem.graph, values, params)
+    result = optimizer.optimize()
+    arrays = problem.arrays(result)
+    iterations = optimizer.iterations()
+    return LMResult(result, arrays, problem.cost(*arrays), initial_cost, iterations, iterations < opts.max_iterations)

@@ -1,0 +1,93 @@
+"""The unilateral-deviation check of an open-loop Nash equilibrium.
+
+For each player, re-solve its best response with every other player held fixed, from
+the candidate itself and from perturbed starts, and compare the best cost found with
+the candidate's: at an equilibrium no player can lower its cost by deviating alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env import dynamics
+from gtpslam_env import game as game_terms
+from gtpslam_env.game import Game, Observations
+from gtpslam_env.solver.ibr import best_response, initial_arrays
+from gtpslam_env.solver.lm import LMOptions
+
+# Largest relative cost decrease (c − c_deviation) / c a unilateral deviation may achieve
+# for the candidate to count as a Nash equilibrium. Converged IBR and joint solutions of
+# the default scenario reach about 1e-9; one round short of convergence is far above.
+NASH_TOLERANCE = 1e-3
+
+STARTS = ("solution", "perturbed", "dead_reckoning")
+
+
+@dataclass(frozen=True)
+class NashGap:
+    """Per player: the candidate's cost, the best unilateral deviation's, the relative drop."""
+
+    gaps: np.ndarray  # (N,) relative drop max(0, (cost − deviation) / cost)
+    costs: np.ndarray  # (N,) L^i at the candidate
+    deviation_costs: np.ndarray  # (N,) the lowest L^i found by a unilateral deviation
+    tolerance: float
+
+    @property
+    def max_gap(self) -> float:
+        """The largest relative drop over the players."""
+        return float(np.max(self.gaps)) if self.gaps.size else 0.0
+
+    @property
+    def passed(self) -> bool:
+        """Whether no player can lower its cost by more than ``tolerance`` (relative)."""
+        return self.max_gap <= self.tolerance
+
+
+def nash_gap(
+    solution_or_arrays: Any,
+    game: Game,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+    *,
+    tolerance: float = NASH_TOLERANCE,
+    starts: Sequence[str] = ("solution", "perturbed"),
+    perturbation: float = 3.0,
+    seed: int = 0,
+    lm_options: LMOptions | None = None,
+) -> NashGap:
+    """How much each player could lower its cost by deviating alone from a candidate.
+
+    ``solution_or_arrays``: a :class:`~gtpslam_env.solver.ibr.GameSolution` or
+    ``(states, controls[, landmarks])``. For each player ``i`` its best response (others
+    fixed) is re-solved from each of ``starts``: ``"solution"`` (the candidate itself),
+    ``"perturbed"`` (the candidate's controls plus Gaussian noise of ``perturbation`` ×
+    σ_control, rolled out from its ``x_0``), ``"dead_reckoning"`` (zero controls). The
+    gap of player ``i`` is ``max(0, (L^i − min deviation cost) / L^i)``.
+    """
+    for s in starts:
+        if s not in STARTS:
+            raise ValueError(f"unknown start {s!r}: expected one of {STARTS}")
+    states, controls, lms = initial_arrays(game, solution_or_arrays, landmarks)
+    rng = np.random.default_rng(seed)
+    n, k = game.n_players, game.horizon
+    costs = np.empty(n)
+    best = np.empty(n)
+    for i in range(n):
+        costs[i] = game_terms.player_cost(i, states, controls, game, landmarks=lms, observations=observations)
+        best[i] = costs[i]
+        for start in starts:
+            s0, u0 = states.copy(), controls.copy()
+            if start == "perturbed":
+                u0[i] = controls[i] + rng.normal(0.0, perturbation * game.sigma_control[i], k)
+            elif start == "dead_reckoning":
+                u0[i] = 0.0
+            if start != "solution":
+                s0[i] = dynamics.rollout(states[i, 0], u0[i], game.speed, game.dt)
+            br = best_response(i, game, s0, u0, lms, observations, lm_options=lm_options)
+            best[i] = min(best[i], br.cost)
+    gaps = np.maximum(0.0, (costs - best) / np.maximum(np.abs(costs), 1e-12))
+    return NashGap(gaps=gaps, costs=costs, deviation_costs=best, tolerance=tolerance)

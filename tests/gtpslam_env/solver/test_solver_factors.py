@@ -1,0 +1,227 @@
+"""Factors: native factors equal the game's residuals, Jacobians match numerical derivatives,
+primed and unprimed evaluation agree, and each graph's error is the game's objective."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from solver_helpers import random_arrays, random_observations, small_game
+
+from gtpslam_env import game as G
+from gtpslam_env import sensors
+from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.solver import factors
+from gtpslam_env.solver.factors import build_problem
+from gtpslam_env.solver.variables import Layout, landmark_key, state_key, to_pose_tangent
+
+
+def _values_of(*entries):
+    v = gtsam.Values()
+    for key, x in entries:
+        if isinstance(x, gtsam.Pose2):
+            v.insert(key, x)
+        else:
+            v.insert(key, np.asarray(x, dtype=float))
+    return v
+
+
+def _pose(x):
+    return gtsam.Pose2(float(x[0]), float(x[1]), float(x[2]))
+
+
+def _sub_values(values: gtsam.Values, keys) -> gtsam.Values:
+    sub = gtsam.Values()
+    for key in keys:
+        if gtsam.Symbol(key).chr() == ord("x"):
+            sub.insert(key, values.atPose2(key))
+        else:
+            sub.insert(key, values.atVector(key))
+    return sub
+
+
+def numerical_jacobians(factor, values: gtsam.Values, h: float = 1e-6) -> list[np.ndarray]:
+    """Central differences of the whitened error w.r.t. each key's tangent (via Values.retract)."""
+    keys = list(factor.keys())
+    sub = _sub_values(values, keys)
+    zero = sub.zeroVectors()
+    dims = {key: zero.at(key).size for key in keys}
+    out = []
+    for key in keys:
+        cols = []
+        for d in range(dims[key]):
+            errs = []
+            for sign in (1.0, -1.0):
+                delta = gtsam.VectorValues()
+                for k2 in keys:
+                    e = np.zeros(dims[k2])
+                    if k2 == key:
+                        e[d] = sign * h
+                    delta.insert(k2, e)
+                errs.append(factor.whitenedError(sub.retract(delta)))
+            cols.append((errs[0] - errs[1]) / (2 * h))
+        out.append(np.stack(cols, axis=1))
+    return out
+
+
+def analytic_jacobians(factor, values: gtsam.Values) -> list[np.ndarray]:
+    jf = gtsam.JacobianFactor(factor.linearize(values))
+    a, _ = jf.jacobian()
+    out, col = [], 0
+    for key in factor.keys():
+        d = values.zeroVectors().at(key).size
+        out.append(a[:, col : col + d])
+        col += d
+    return out
+
+
+# --- native factors equal the game's residuals -----------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_native_factor_errors_equal_game_residuals(seed):
+    rng = np.random.default_rng(seed)
+    game = small_game(seed=seed)
+    x = np.array([rng.normal() * 50, rng.normal() * 5, rng.uniform(-3, 3)])
+    key = state_key(1, 0)
+    v = _values_of((key, _pose(x)))
+
+    # lane tracking: PoseTranslationPrior2D, precision 0 on x
+    g = gtsam.NonlinearFactorGraph()
+    factors.add_lane_tracking(g, 1, game, [0])
+    expected = G.lane_residual(x, game.lane_targets[1, 0], game.sigma_lane[1])
+    assert g.at(0).whitenedError(v)[1] == pytest.approx(expected[0], rel=1e-12)
+    assert 2 * g.error(v) == pytest.approx(float(expected @ expected), rel=1e-12)
+
+    # heading: PoseRotationPrior2D
+    g = gtsam.NonlinearFactorGraph()
+    factors.add_heading(g, 1, game, [0])
+    expected = G.heading_residual(x, game.sigma_heading[1])
+    np.testing.assert_allclose(g.at(0).whitenedError(v), expected, rtol=1e-12)
+
+    # initial prior: translation + rotation priors
+    g = gtsam.NonlinearFactorGraph()
+    factors.add_initial_prior(g, 1, game)
+    expected = G.initial_residual(x, game.initial_states[1], game.initial_std[1])
+    got = np.concatenate([g.at(0).whitenedError(v), g.at(1).whitenedError(v)])
+    np.testing.assert_allclose(got, expected, rtol=1e-10)
+
+    # control effort: PriorFactorVector
+    u = rng.normal()
+    g = gtsam.NonlinearFactorGraph()
+    factors.add_control_effort(g, 1, game)
+    vu = _values_of((gtsam.symbol("u", 1 * (1 << 24) + 0), [u]))
+    expected = G.control_residual(u, game.sigma_control[1])
+    np.testing.assert_allclose(g.at(0).whitenedError(vu), expected, rtol=1e-12)
+
+    # landmark return: BearingRangeFactor2D, error order [bearing, range]
+    lm = x[:2] + rng.normal(size=2) * 30
+    z = sensors.range_bearing(x, lm) + rng.normal(size=2) * [0.5, 0.3]
+    std = rng.uniform(0.05, 0.5, 2)
+    returns = LandmarkReturns(np.array([0]), np.array([1]), np.array([3]), z[None], std[None])
+    g = gtsam.NonlinearFactorGraph()
+    factors.add_landmark_returns(g, returns)
+    v2 = _values_of((key, _pose(x)), (landmark_key(3), lm))
+    expected = G.landmark_residual(x, lm, z, std)
+    np.testing.assert_allclose(g.at(0).whitenedError(v2)[::-1], expected, rtol=1e-9, atol=1e-12)
+
+    # inter-vehicle return of a fixed target: KnownLandmarkFactorPose2
+    states = np.zeros((3, game.horizon + 1, 3))
+    states[2, 0] = x + rng.normal(size=3) * 20
+    zr = sensors.relative_position(x, states[2, 0]) + rng.normal(size=2)
+    rel = RelativeReturns(np.array([0]), np.array([1]), np.array([2]), zr[None], std[None])
+    g = gtsam.NonlinearFactorGraph()
+    factors.add_relative_returns_fixed_target(g, rel, states)
+    expected = G.relative_residual(x, states[2, 0], zr, std)
+    np.testing.assert_allclose(g.at(0).whitenedError(v), expected, rtol=1e-9, atol=1e-12)
+
+
+def test_to_pose_tangent_matches_retraction():
+    rng = np.random.default_rng(3)
+    x = np.array([3.0, -2.0, 0.7])
+    j_world = rng.normal(size=(2, 3))
+    delta = rng.normal(size=3) * 1e-6
+    moved = _pose(x).retract(delta)
+    dx = np.array([moved.x(), moved.y(), moved.theta()]) - x
+    np.testing.assert_allclose(j_world @ dx, to_pose_tangent(j_world, x[2]) @ delta, rtol=1e-5)
+
+
+# --- Jacobians of every factor of every problem -----------------------------------------
+
+
+def _problems(seed):
+    rng = np.random.default_rng(seed)
+    game = small_game(seed=seed)
+    states, controls, landmarks = random_arrays(game, rng)
+    obs = random_observations(game, states, landmarks, rng)
+    # the variables are evaluated away from the base (constants) to catch mix-ups
+    moved = (states + rng.normal(size=states.shape) * [0.5, 0.5, 0.05], controls + 0.1, landmarks + 0.5)
+    out = []
+    for objective in (0, 1, 2, None):
+        problem = build_problem(game, objective, states, controls, landmarks, obs)
+        out.append((problem, problem.layout.to_values(*moved)))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_every_factor_jacobian_matches_numerical_derivative(seed):
+    checked_custom = 0
+    for problem, values in _problems(seed):
+        for m in range(problem.graph.size()):
+            factor = problem.graph.at(m)
+            checked_custom += isinstance(factor, gtsam.CustomFactor)
+            for a, n in zip(analytic_jacobians(factor, values), numerical_jacobians(factor, values), strict=True):
+                np.testing.assert_allclose(a, n, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(n).max()))
+    assert checked_custom > 50
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_primed_linearisation_equals_unprimed(seed):
+    for problem, values in _problems(seed):
+        plain = problem.graph.linearize(values).jacobian()
+        problem.prime(*problem.arrays(values))
+        primed = problem.graph.linearize(values).jacobian()
+        problem.unprime()
+        np.testing.assert_allclose(primed[0], plain[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(primed[1], plain[1], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_graph_error_is_the_objective_up_to_constant_terms(seed):
+    rng = np.random.default_rng(seed)
+    for problem, _ in _problems(seed):
+        offsets = []
+        for _ in range(2):
+            s, u, lms = problem.base
+            trial = (s + rng.normal(size=s.shape) * 0.3, u + rng.normal(size=u.shape) * 0.1, lms + 0.2)
+            v = problem.layout.to_values(*trial)
+            offsets.append(problem.cost(*problem.arrays(v)) - 2.0 * problem.graph.error(v))
+        # the offset is the sum of the terms that involve no variable: it must not change
+        assert offsets[0] == pytest.approx(offsets[1], rel=1e-9, abs=1e-7)
+
+
+def test_potential_graph_error_equals_potential_without_constants():
+    game = small_game(free_initial=(True, True, True), seed=4)
+    rng = np.random.default_rng(4)
+    states, controls, landmarks = random_arrays(game, rng)
+    obs = random_observations(game, states, landmarks, rng)
+    problem = build_problem(game, None, states, controls, landmarks, obs)
+    values = problem.initial_values()
+    expected = G.potential(states, controls, game, landmarks=landmarks, observations=obs)
+    assert 2.0 * problem.graph.error(values) == pytest.approx(expected, rel=1e-12)
+
+
+def test_values_round_trip():
+    game = small_game(seed=5)
+    rng = np.random.default_rng(5)
+    states, controls, landmarks = random_arrays(game, rng)
+    layout = Layout(players=(0, 2), free_initial=(False, True, True), horizon=game.horizon, landmarks=(1, 3))
+    values = layout.to_values(states, controls, landmarks)
+    other = (np.zeros_like(states), np.zeros_like(controls), np.zeros_like(landmarks))
+    s, u, lms = layout.from_values(values, *other)
+    np.testing.assert_allclose(s[0, 1:], states[0, 1:])
+    np.testing.assert_allclose(s[2], states[2])
+    assert np.all(s[0, 0] == 0) and np.all(s[1] == 0)
+    np.testing.assert_allclose(u[[0, 2]], controls[[0, 2]])
+    np.testing.assert_allclose(lms[[1, 3]], landmarks[[1, 3]])
+    assert np.all(lms[[0, 2]] == 0)

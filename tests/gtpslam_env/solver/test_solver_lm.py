@@ -1,0 +1,68 @@
+"""The Python-driven LM: same optimum as GTSAM's stock LM, monotone, honest about non-convergence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from solver_helpers import make_observations, random_arrays, small_game
+
+from gtpslam_env.config import validate_config
+from gtpslam_env.scenario import make_scenario
+from gtpslam_env.solver import dead_reckoning, solve_potential
+from gtpslam_env.solver.factors import build_problem
+from gtpslam_env.solver.lm import LMOptions, gtsam_levenberg_marquardt, levenberg_marquardt
+
+
+def _problem(objective, seed=0):
+    """A short (K = 30) version of the default scenario's estimation game, from dead reckoning."""
+    scenario = make_scenario(validate_config({"horizon": 30}), seed=seed)
+    rng = np.random.default_rng(seed)
+    truth = solve_potential(scenario.true_game).states
+    obs = make_observations(truth, scenario.landmarks, rng)
+    states, controls = dead_reckoning(scenario.nominal_game)
+    guess = scenario.landmarks + rng.normal(size=scenario.landmarks.shape)
+    return build_problem(scenario.nominal_game, objective, states, controls, guess, obs)
+
+
+def test_python_lm_reaches_the_stock_lm_optimum():
+    for objective in (0, 1, None):
+        ours = levenberg_marquardt(_problem(objective))
+        stock = gtsam_levenberg_marquardt(_problem(objective))
+        assert ours.converged
+        assert ours.cost < ours.initial_cost
+        assert ours.cost <= stock.cost * (1 + 1e-8)
+        np.testing.assert_allclose(ours.arrays[0], stock.arrays[0], atol=1e-4)
+        np.testing.assert_allclose(ours.arrays[2], stock.arrays[2], atol=1e-4)
+
+
+def test_lm_never_increases_the_cost_and_reports_non_convergence():
+    problem = _problem(None, seed=1)
+    result = levenberg_marquardt(problem, LMOptions(max_iterations=1))
+    assert not result.converged
+    assert result.iterations == 1
+    assert result.cost <= result.initial_cost
+    full = levenberg_marquardt(problem)
+    assert full.converged and full.cost <= result.cost
+
+
+def test_lm_without_variables_is_a_no_op():
+    game = small_game(n=1, free_initial=(False,), horizon=3)
+    rng = np.random.default_rng(0)
+    states, controls, _ = random_arrays(game, rng)
+    problem = build_problem(game, 0, states, controls)
+    result = levenberg_marquardt(problem)
+    assert result.converged and result.cost <= result.initial_cost
+
+
+def test_stock_engine_gives_the_same_best_response():
+    from gtpslam_env.solver import best_response
+
+    game = make_scenario(validate_config(), seed=0).true_game
+    states, controls = dead_reckoning(game)
+    ours = best_response(3, game, states, controls)
+    stock = best_response(3, game, states, controls, engine="gtsam")
+    assert ours.converged and stock.converged
+    assert np.abs(ours.states - stock.states)[..., :2].max() < 1e-4
+    assert ours.cost <= stock.cost * (1 + 1e-8)
+    with pytest.raises(ValueError, match="engine"):
+        best_response(3, game, states, controls, engine="scipy")
