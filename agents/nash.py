@@ -1,0 +1,234 @@
+"""Nash-equilibrium drivers: the built-in opponents and the source of every benchmark episode.
+
+The drivers play a local open-loop Nash equilibrium of the highway game, found by
+iterative best response in :mod:`gtpslam_env.solver` (the same solver GTP-SLAM uses).
+The vehicles of an episode share one solve (:class:`NashPlan`); each :class:`NashAgent`
+reads its own yaw rates from it. :class:`RecedingHorizonNash` re-solves from the current
+states every ``replan_every`` steps, for opponents that react to a learning agent.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env.config import validate_config
+from gtpslam_env.dynamics import rollout
+from gtpslam_env.game import Game
+from gtpslam_env.scenario import Scenario, make_scenario
+from gtpslam_env.solver import GameSolution, solve_ibr, solve_potential
+
+METHODS = ("ibr", "potential")
+
+
+def solve_equilibrium(
+    game: Game | None = None,
+    *,
+    initial_states: np.ndarray | None = None,
+    config: dict[str, Any] | None = None,
+    seed: int | None = 0,
+    method: str = "ibr",
+    **solver_options: Any,
+) -> GameSolution:
+    """The open-loop Nash equilibrium of the driving game (no measurement terms).
+
+    ``game``: the players' objectives and initial states (default: the true game of the
+    scenario made from ``config`` and ``seed``, i.e. with no arguments the default
+    scenario); ``initial_states`` ``(N, 3)`` replaces the game's. ``method``: ``"ibr"``
+    (iterative best response, the paper's) or ``"potential"`` (one joint LM on the
+    potential; its minimiser is an equilibrium too). ``solver_options`` go to
+    :func:`gtpslam_env.solver.solve_ibr` / :func:`~gtpslam_env.solver.solve_potential`.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if game is None:
+        game = make_scenario(validate_config(config), seed).true_game
+    elif config is not None:
+        raise ValueError("pass either a game or a config, not both")
+    if initial_states is not None:
+        initial_states = np.asarray(initial_states, dtype=float)
+        if initial_states.shape != (game.n_players, 3) or not np.all(np.isfinite(initial_states)):
+            raise ValueError(
+                f"initial_states must be finite with shape {(game.n_players, 3)}, got {initial_states.shape}"
+            )
+        game = replace(game, initial_states=initial_states, initial_std=np.zeros((game.n_players, 3)))
+    solve = solve_ibr if method == "ibr" else solve_potential
+    return solve(game, **solver_options)
+
+
+class NashPlan:
+    """One equilibrium solve shared by all the vehicles of an episode."""
+
+    def __init__(self, game: Game, method: str = "ibr", **solver_options: Any) -> None:
+        self.game = game
+        self.solution = solve_equilibrium(game, method=method, **solver_options)
+
+    def control(self, player: int, step: int) -> float:
+        """Player ``player``'s planned yaw rate at ``step`` (0 past the plan's horizon)."""
+        controls = self.solution.controls
+        return float(controls[player, step]) if step < controls.shape[1] else 0.0
+
+    def controls(self, step: int) -> np.ndarray:
+        """Every player's planned yaw rate at ``step``, ``(N,)``."""
+        return np.array([self.control(i, step) for i in range(self.game.n_players)])
+
+
+def shared_plan(scenario: Scenario, method: str = "ibr", **solver_options: Any) -> NashPlan:
+    """The equilibrium of ``scenario``'s true game, solved once and shared by its agents."""
+    key = (id(scenario), method, tuple(sorted(solver_options.items())))
+    entry = _PLANS.get(key)
+    if entry is not None and entry[0]() is scenario:
+        return entry[1]
+    plan = NashPlan(scenario.true_game, method=method, **solver_options)
+    for stale in [k for k, (ref, _) in _PLANS.items() if ref() is None]:
+        del _PLANS[stale]
+    _PLANS[key] = (weakref.ref(scenario), plan)
+    return plan
+
+
+_PLANS: dict[tuple, tuple[weakref.ref, NashPlan]] = {}
+
+
+class NashAgent:
+    """Plays vehicle ``agent_index``'s share of the open-loop Nash equilibrium.
+
+    Built as an opponent policy (``config["opponent"] = "nash"``):
+    ``NashAgent(scenario, agent_index, method="ibr", **solver_options)``; the vehicles of
+    one scenario share one solve. Called once per step, ``agent(observation)`` returns
+    the planned yaw rate at that step as a ``(1,)`` array. Open loop: the observation is
+    not used, so with process noise on the realised trajectory departs from the plan,
+    as it should. Pass a :class:`NashPlan` instead of a scenario to share a plan
+    explicitly.
+    """
+
+    def __init__(self, scenario: Scenario | NashPlan, agent_index: int, method: str = "ibr", **solver_options: Any):
+        plan = scenario if isinstance(scenario, NashPlan) else shared_plan(scenario, method, **solver_options)
+        if not 0 <= agent_index < plan.game.n_players:
+            raise ValueError(f"agent_index {agent_index} is not a player of the plan (0..{plan.game.n_players - 1})")
+        self.plan = plan
+        self.agent_index = agent_index
+        self.step = 0
+
+    def __call__(self, observation: Any = None) -> np.ndarray:
+        action = np.array([self.plan.control(self.agent_index, self.step)], dtype=np.float32)
+        self.step += 1
+        return action
+
+    act = __call__
+
+    def reset(self) -> None:
+        """Start again from step 0 (a new episode of the same scenario)."""
+        self.step = 0
+
+
+class RecedingHorizonNash:
+    """Re-solves the equilibrium from the current states every ``replan_every`` steps.
+
+    ``controls(step, states)`` takes every vehicle's current state ``(N, 3)``; at a replan
+    step it solves the game over the remaining horizon from there (warm-started from the
+    previous plan) and returns the new plan's first yaw rates.
+    """
+
+    def __init__(self, game: Game, replan_every: int = 10, method: str = "ibr", **solver_options: Any) -> None:
+        if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1:
+            raise ValueError(f"replan_every must be an integer >= 1, got {replan_every!r}")
+        self.game = game
+        self.replan_every = replan_every
+        self.method = method
+        self.solver_options = solver_options
+        self._plan: GameSolution | None = None
+        self._plan_start = 0
+        self.solves = 0
+
+    @property
+    def plan(self) -> GameSolution | None:
+        """The current plan (``None`` before the first call)."""
+        return self._plan
+
+    @property
+    def plan_start(self) -> int:
+        """The step the current plan starts at."""
+        return self._plan_start
+
+    def controls(self, step: int, states: np.ndarray) -> np.ndarray:
+        if step >= self.game.horizon:
+            return np.zeros(self.game.n_players)
+        if self._plan is None or step - self._plan_start >= self.replan_every:
+            self._replan(step, np.asarray(states, dtype=float))
+        return self._plan.controls[:, step - self._plan_start].copy()
+
+    def _replan(self, step: int, states: np.ndarray) -> None:
+        sub = replace(
+            self.game,
+            lane_targets=self.game.lane_targets[:, step:].copy(),
+            initial_states=states.copy(),
+            initial_std=np.zeros_like(states),
+        )
+        initial = None
+        if self._plan is not None:  # warm start: the rest of the previous plan, padded straight
+            offset = step - self._plan_start
+            old_u = self._plan.controls[:, offset:]
+            pad = sub.horizon - old_u.shape[1]
+            u = np.concatenate([old_u, np.zeros((sub.n_players, pad))], axis=1)
+            initial = (rollout(states, u, sub.speed, sub.dt), u)
+        self._plan = solve_equilibrium(sub, method=self.method, initial=initial, **self.solver_options)
+        self._plan_start = step
+        self.solves += 1
+
+
+def _shared_team(scenario: Scenario, replan_every: int, method: str, **solver_options: Any) -> RecedingHorizonNash:
+    key = ("receding", id(scenario), replan_every, method, tuple(sorted(solver_options.items())))
+    entry = _PLANS.get(key)
+    if entry is not None and entry[0]() is scenario:
+        return entry[1]
+    team = RecedingHorizonNash(scenario.true_game, replan_every=replan_every, method=method, **solver_options)
+    _PLANS[key] = (weakref.ref(scenario), team)
+    return team
+
+
+class RecedingHorizonNashAgent:
+    """A Nash opponent that re-solves the equilibrium every ``replan_every`` steps from
+    what it sees, so it reacts to a learning ego (``config["opponent"] =
+    "nash-receding"``, ``config["opponent_options"] = {"replan_every": 10}``).
+
+    At a replan step the vehicles' shared planner takes the calling vehicle's own state
+    and its inter-vehicle returns (the others' positions in its frame, turned into world
+    positions; their headings from the previous plan) as the new initial states.
+    """
+
+    def __init__(
+        self, scenario: Scenario, agent_index: int, replan_every: int = 10, method: str = "ibr", **solver_options: Any
+    ) -> None:
+        self.team = _shared_team(scenario, replan_every, method, **solver_options)
+        self.agent_index = agent_index
+        self.n = scenario.n_vehicles
+        self.step = 0
+        self._guess = scenario.nominal_initial_states.copy()
+
+    def __call__(self, observation: Any) -> np.ndarray:
+        states = self._states_seen(observation)
+        action = self.team.controls(self.step, states)[self.agent_index]
+        self.step += 1
+        return np.array([action], dtype=np.float32)
+
+    act = __call__
+
+    def _states_seen(self, observation: Any) -> np.ndarray:
+        plan = self.team.plan
+        if plan is not None:
+            offset = min(self.step - self.team.plan_start, plan.states.shape[1] - 1)
+            states = plan.states[:, offset].copy()
+        else:
+            states = self._guess.copy()
+        own = np.asarray(observation["state"], dtype=float)
+        states[self.agent_index] = own
+        others = [j for j in range(self.n) if j != self.agent_index]
+        c, s = np.cos(own[2]), np.sin(own[2])
+        for slot, j in enumerate(others):
+            if observation["vehicles_mask"][slot]:
+                zx, zy = observation["vehicles"][slot]
+                states[j, :2] = own[:2] + (c * zx - s * zy, s * zx + c * zy)
+        return states
