@@ -98,7 +98,8 @@ class NashAgent:
     Built as an opponent policy (``config["opponent"] = "nash"``):
     ``NashAgent(scenario, agent_index, method="ibr", **solver_options)``; the vehicles of
     one scenario share one solve. Called once per step, ``agent(observation)`` returns
-    the planned yaw rate at that step as a ``(1,)`` array. Open loop: the observation is
+    the planned yaw rate at that step as a ``(1,)`` array (``agent(observation, step)``
+    names the step explicitly). Open loop: the observation is
     not used, so with process noise on the realised trajectory departs from the plan,
     as it should. Pass a :class:`NashPlan` instead of a scenario to share a plan
     explicitly.
@@ -112,7 +113,9 @@ class NashAgent:
         self.agent_index = agent_index
         self.step = 0
 
-    def __call__(self, observation: Any = None) -> np.ndarray:
+    def __call__(self, observation: Any = None, step: int | None = None) -> np.ndarray:
+        if step is not None:
+            self.step = int(step)
         action = np.array([self.plan.control(self.agent_index, self.step)], dtype=np.float32)
         self.step += 1
         return action
@@ -179,47 +182,46 @@ class RecedingHorizonNash:
         self.solves += 1
 
 
-def _shared_team(scenario: Scenario, replan_every: int, method: str, **solver_options: Any) -> RecedingHorizonNash:
-    key = ("receding", id(scenario), replan_every, method, tuple(sorted(solver_options.items())))
-    entry = _PLANS.get(key)
-    if entry is not None and entry[0]() is scenario:
-        return entry[1]
-    team = RecedingHorizonNash(scenario.true_game, replan_every=replan_every, method=method, **solver_options)
-    _PLANS[key] = (weakref.ref(scenario), team)
-    return team
-
-
 class RecedingHorizonNashAgent:
     """A Nash opponent that re-solves the equilibrium every ``replan_every`` steps from
     what it sees, so it reacts to a learning ego (``config["opponent"] =
     "nash-receding"``, ``config["opponent_options"] = {"replan_every": 10}``).
 
-    At a replan step the vehicles' shared planner takes the calling vehicle's own state
-    and its inter-vehicle returns (the others' positions in its frame, turned into world
-    positions; their headings from the previous plan) as the new initial states.
+    Each driver plans for itself: at a replan step it solves the game over the remaining
+    horizon from its own state and its inter-vehicle returns (the others' positions in
+    its frame, turned into world positions; their headings as its previous plan predicted
+    them) and plays its own part of that equilibrium until the next replan.
     """
 
     def __init__(
         self, scenario: Scenario, agent_index: int, replan_every: int = 10, method: str = "ibr", **solver_options: Any
     ) -> None:
-        self.team = _shared_team(scenario, replan_every, method, **solver_options)
+        if not 0 <= agent_index < scenario.n_vehicles:
+            raise ValueError(
+                f"agent_index {agent_index} is not a vehicle of the scenario (0..{scenario.n_vehicles - 1})"
+            )
+        self.planner = RecedingHorizonNash(
+            scenario.true_game, replan_every=replan_every, method=method, **solver_options
+        )
         self.agent_index = agent_index
         self.n = scenario.n_vehicles
         self.step = 0
         self._guess = scenario.nominal_initial_states.copy()
 
-    def __call__(self, observation: Any) -> np.ndarray:
+    def __call__(self, observation: Any, step: int | None = None) -> np.ndarray:
+        if step is not None:
+            self.step = int(step)
         states = self._states_seen(observation)
-        action = self.team.controls(self.step, states)[self.agent_index]
+        action = self.planner.controls(self.step, states)[self.agent_index]
         self.step += 1
         return np.array([action], dtype=np.float32)
 
     act = __call__
 
     def _states_seen(self, observation: Any) -> np.ndarray:
-        plan = self.team.plan
+        plan = self.planner.plan
         if plan is not None:
-            offset = min(self.step - self.team.plan_start, plan.states.shape[1] - 1)
+            offset = min(self.step - self.planner.plan_start, plan.states.shape[1] - 1)
             states = plan.states[:, offset].copy()
         else:
             states = self._guess.copy()
