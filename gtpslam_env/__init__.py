@@ -6,8 +6,36 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
+import gymnasium
+
 from gtpslam_env.config import ConfigError, default_config, validate_config
+from gtpslam_env.log import EpisodeLog, LogFormatError
+
+if TYPE_CHECKING:
+    from gtpslam_env.envs.parallel import HighwayParallelEnv
 
 __version__ = "0.1.0"
 
-__all__ = ["ConfigError", "default_config", "validate_config", "__version__"]
+__all__ = [
+    "ConfigError",
+    "EpisodeLog",
+    "LogFormatError",
+    "default_config",
+    "parallel_env",
+    "validate_config",
+    "__version__",
+]
+
+if "gtpslam_env/Highway-v0" not in gymnasium.registry:
+    gymnasium.register(
+        id="gtpslam_env/Highway-v0", entry_point="gtpslam_env.envs.single:HighwayEnv", max_episode_steps=None
+    )
+
+
+def parallel_env(config: dict[str, Any] | None = None, render_mode: str | None = None) -> HighwayParallelEnv:
+    """The four-vehicle PettingZoo ``ParallelEnv`` (:class:`gtpslam_env.envs.HighwayParallelEnv`)."""
+    from gtpslam_env.envs.parallel import HighwayParallelEnv
+
+    return HighwayParallelEnv(config=config, render_mode=render_mode)

@@ -44,7 +44,9 @@ class Scenario:
     driver_lane_offsets: np.ndarray  # (N,) hidden [m]
     driver_weight_scales: np.ndarray  # (N, 3) hidden scales of σ_lane, σ_heading, σ_control
     true_game: Game  # the drivers' objectives, from their true initial states
-    nominal_game: Game  # what an estimator is told: nominal objectives, initial knowledge
+    # what an estimator is told: the nominal objectives, the initial-state knowledge, and a
+    # dynamics σ that adds the process noise to the drivers' planning σ (hypot, per component)
+    nominal_game: Game
 
     @property
     def n_vehicles(self) -> int:
@@ -117,6 +119,9 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
         **common,
     )
     known = np.ones(n, dtype=bool) if config["known_initial_states"] == "all" else np.arange(n) == config["observer"]
+    # The estimator's dynamics factor models the world's process noise too (the paper's Σ_f):
+    # a stiffer one cannot follow the true, noise-driven trajectories.
+    told_dynamics = np.hypot(common["sigma_dynamics"], np.asarray(config["process_noise_std"], dtype=float))
     nominal_game = Game(
         lane_targets=targets.astype(float),
         sigma_lane=config["sigma_lane"] * ones,
@@ -124,7 +129,7 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
         sigma_control=config["sigma_control"] * ones,
         initial_states=np.where(known[:, None], initial, nominal),
         initial_std=np.where(known[:, None], 0.0, np.broadcast_to(init_std, (n, 3))),
-        **common,
+        **{**common, "sigma_dynamics": told_dynamics},
     )
     return Scenario(
         config=dict(config),

@@ -1,0 +1,103 @@
+"""Simple scripted drivers: lane keeping by feedback, and uniform random yaw rates.
+
+Both follow the opponent protocol of :mod:`gtpslam_env.opponents`: constructed once per
+episode as ``cls(scenario, agent_index, **options)`` and called
+``policy(observation, step)`` (or ``policy.act(...)``; ``step`` may be left out) once per
+step, returning a yaw-rate action of shape ``(1,)`` (``float32``, within
+``[-max_yaw_rate, max_yaw_rate]``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from gtpslam_env.angles import wrap_angle
+from gtpslam_env.scenario import Scenario
+
+
+class LaneKeepingAgent:
+    """Steer to the vehicle's lane target with a PD law on lateral error and heading.
+
+    ``ω = clip(−gain_lateral·(p_y − y_target(k)) − gain_heading·θ, ±max_yaw_rate)``, where
+    ``y_target(k)`` is the driver's own lane target at the current step ``k`` (from the
+    scenario's lane plan, with its hidden lane offset: ``scenario.true_game.lane_targets``)
+    and ``k`` is the ``step`` passed in or, when it is left out, the number of calls since
+    construction (one per step: make one agent per episode, or call :meth:`reset`). The
+    observation's ``"state"`` is the vehicle's own true state. The default gains are
+    about critically damped at 30 m/s and 5 Hz: a 4 m lane change comes within 0.4 m of
+    the new lane in about 3 s, without overshoot.
+
+    Args:
+        scenario: the episode's :class:`~gtpslam_env.scenario.Scenario`.
+        agent_index: the vehicle this agent drives.
+        gain_lateral: [rad/s per m] of lateral error.
+        gain_heading: [1/s]: rad/s per rad of heading.
+        max_yaw_rate: the bound [rad/s]; default the scenario's ``max_yaw_rate``.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        agent_index: int,
+        *,
+        gain_lateral: float = 0.06,
+        gain_heading: float = 2.7,
+        max_yaw_rate: float | None = None,
+    ) -> None:
+        self.agent_index = int(agent_index)
+        self.lane_targets = np.asarray(scenario.true_game.lane_targets[self.agent_index], dtype=float)
+        self.gain_lateral = float(gain_lateral)
+        self.gain_heading = float(gain_heading)
+        self.max_yaw_rate = float(scenario.config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
+        self.step = 0
+
+    def reset(self) -> None:
+        """Start again at step 0."""
+        self.step = 0
+
+    def act(self, observation: Mapping[str, np.ndarray], step: int | None = None) -> np.ndarray:
+        """The yaw rate ``(1,)`` for the observation of state ``step`` (default: the call count)."""
+        if step is not None:
+            self.step = int(step)
+        _, y, theta = np.asarray(observation["state"], dtype=float)
+        target = self.lane_targets[min(self.step, self.lane_targets.shape[0] - 1)]
+        self.step += 1
+        omega = -self.gain_lateral * (y - target) - self.gain_heading * float(wrap_angle(theta))
+        omega = min(max(omega, -self.max_yaw_rate), self.max_yaw_rate)
+        return np.array([omega], dtype=np.float32)
+
+    __call__ = act
+
+
+class RandomAgent:
+    """A uniform random yaw rate in ``[-max_yaw_rate, max_yaw_rate]`` at every step.
+
+    Seeded: ``seed`` (default: the scenario's seed) is combined with ``agent_index``, so
+    each vehicle draws its own sequence and the same seed repeats it. With neither a seed
+    nor a seeded scenario the draws are unseeded.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario | None = None,
+        agent_index: int = 0,
+        *,
+        seed: int | None = None,
+        max_yaw_rate: float | None = None,
+    ) -> None:
+        self.agent_index = int(agent_index)
+        if max_yaw_rate is None:
+            max_yaw_rate = scenario.config["max_yaw_rate"] if scenario is not None else 0.5
+        self.max_yaw_rate = float(max_yaw_rate)
+        if seed is None and scenario is not None:
+            seed = scenario.seed
+        entropy = None if seed is None else [int(seed), self.agent_index]
+        self.rng = np.random.default_rng(np.random.SeedSequence(entropy))
+
+    def act(self, observation: Mapping[str, np.ndarray] | None = None, step: int | None = None) -> np.ndarray:
+        """A fresh uniform yaw rate ``(1,)`` (the observation is ignored)."""
+        return self.rng.uniform(-self.max_yaw_rate, self.max_yaw_rate, size=1).astype(np.float32)
+
+    __call__ = act

@@ -1,0 +1,27 @@
+"""The environment front ends: :class:`HighwayEnv` (Gymnasium, the ego's view) and
+:class:`HighwayParallelEnv` (PettingZoo, all four vehicles).
+
+Both import highway-env; they are loaded on first attribute access.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from gtpslam_env.envs.parallel import HighwayParallelEnv
+    from gtpslam_env.envs.single import HighwayEnv
+
+__all__ = ["HighwayEnv", "HighwayParallelEnv"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "HighwayEnv":
+        from gtpslam_env.envs.single import HighwayEnv
+
+        return HighwayEnv
+    if name == "HighwayParallelEnv":
+        from gtpslam_env.envs.parallel import HighwayParallelEnv
+
+        return HighwayParallelEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

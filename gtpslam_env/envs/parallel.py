@@ -1,0 +1,243 @@
+"""The four-vehicle PettingZoo ``ParallelEnv``."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from gtpslam_env.envs._estimator_hook import make_estimator_hook
+from gtpslam_env.highway.action import yaw_rate
+from gtpslam_env.highway.errors import ActionError, AgentKeyError, EpisodeOverError
+from gtpslam_env.highway.world import HighwayWorld
+from gtpslam_env.log import EpisodeLog
+from gtpslam_env.scenario import Scenario
+
+
+class HighwayParallelEnv(ParallelEnv):
+    """
+    ## Description
+
+    Four vehicles drive a straight 1 km, three-lane highway at a constant 30 m/s and
+    interact: each is asked for lane changes during the episode (its lane plan) and pays
+    for being close to the others. Each vehicle senses roadside landmarks (signs, poles)
+    with a noisy range-bearing lidar and the other vehicles' planar positions in its own
+    frame: the multi-agent SLAM benchmark of GTP-SLAM. The episode's log
+    (:attr:`episode_log`) holds the ground truth and every vehicle's measurements, for the
+    estimators. ``vehicle_0`` is the ego. Simulation and decisions run at 5 Hz
+    (``dt = 0.2`` s); the motion model is the Euler Dubins step
+    (:func:`gtpslam_env.dynamics.step`) with small process noise.
+
+    ## Action Space
+
+    Per agent ``Box(-max_yaw_rate, max_yaw_rate, (1,), float32)``: the yaw rate ω [rad/s]
+    (default bound 0.5). Finite values outside the bound are clipped to it (the
+    Gymnasium/PettingZoo ``Box`` convention); NaN or ±inf, a wrong shape, a missing or
+    unknown agent key raise :class:`~gtpslam_env.highway.errors.ActionError` /
+    :class:`~gtpslam_env.highway.errors.AgentKeyError`. Actions for agents that have
+    already finished are ignored.
+
+    ## Observation Space
+
+    Per agent a ``Dict`` (``L`` landmarks, ``N`` vehicles; float64 unless noted):
+
+    | key              | shape    | content                                                     |
+    |------------------|----------|-------------------------------------------------------------|
+    | `state`          | (3,)     | the agent's own true state (px [m], py [m], θ [rad])        |
+    | `landmarks`      | (L, 2)   | noisy (range [m], bearing [rad]) of landmark l, 0 if none   |
+    | `landmarks_mask` | (L,) int8| 1 if landmark l is within `sensing_range`/`field_of_view`   |
+    | `vehicles`       | (N-1, 2) | noisy position of each other vehicle (index order) in the agent's frame |
+    | `vehicles_mask`  | (N-1,) int8 | 1 while that vehicle (and the agent) are still driving   |
+
+    ## Rewards
+
+    Minus the agent's stage cost in its own game objective
+    (:func:`gtpslam_env.game.stage_costs`): squared whitened lane-tracking error, heading
+    and yaw-rate effort, plus the interaction term ``(1/(d·σ_b))²`` with every other
+    driving vehicle. The weights are the config's ``sigma_*`` values.
+
+    ## Starting State
+
+    Vehicles start at the config's lanes and x offsets, perturbed per seed by
+    ``initial_state_std`` (default σ = 1 m, 0.2 m, 0.01 rad). The landmark layout is
+    drawn per seed. Process and sensor noise come from independent streams of the seed.
+
+    ## Episode End
+
+    An agent is terminated when it collides with another vehicle
+    (``terminate_on_collision``) or its centre leaves the road (``terminate_off_road``);
+    it then leaves ``agents``, no longer senses or is sensed, and its logged state coasts
+    with zero yaw rate. All agents are truncated at the horizon (default 166 steps: the
+    1 km stretch at 30 m/s). Stepping after every agent finished raises
+    :class:`~gtpslam_env.highway.errors.EpisodeOverError`. ``info[agent]`` holds
+    ``"step"``, ``"collision"`` and ``"off_road"``; with ``config["estimator"]`` set, the
+    last step's infos also carry ``"estimator"``: that estimator's metrics on the episode.
+
+    ## Arguments
+
+    ```python
+    import gtpslam_env
+    env = gtpslam_env.parallel_env(config={"noise_std": 0.5}, render_mode="rgb_array")
+    ```
+
+    - `config`: overrides of :func:`gtpslam_env.config.default_config` (validated; a bad
+      key or value raises :class:`~gtpslam_env.config.ConfigError`).
+    - `render_mode`: `None`, `"human"` or `"rgb_array"` (an `(H, W, 3)` uint8 frame of
+      `screen_height` × `screen_width`).
+
+    ## Example
+
+    >>> import gtpslam_env
+    >>> from agents import LaneKeepingAgent
+    >>> env = gtpslam_env.parallel_env(config={"noise_std": 0.5})
+    >>> observations, infos = env.reset(seed=0)
+    >>> drivers = {agent: LaneKeepingAgent(env.scenario, i) for i, agent in enumerate(env.possible_agents)}
+    >>> while env.agents:
+    ...     actions = {agent: drivers[agent](observations[agent]) for agent in env.agents}
+    ...     observations, rewards, terminations, truncations, infos = env.step(actions)
+    >>> log = env.episode_log
+    >>> log.states.shape, log.controls.shape
+    ((4, 167, 3), (4, 166))
+    >>> env.close()
+    """
+
+    metadata = {
+        "name": "gtpslam_env_highway_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 5,
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, config: Mapping[str, Any] | None = None, render_mode: str | None = None) -> None:
+        self.world = HighwayWorld(config, render_mode)
+        cfg = self.world.env_config
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
+        self.possible_agents = list(self.world.agent_names)
+        self.agents: list[str] = []
+        self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
+        self.observation_spaces = {a: self.world.observation_types[i].space() for a, i in self._index.items()}
+        self.action_spaces = {a: self.world.action_types[i].space() for a, i in self._index.items()}
+        state_box = self.observation_spaces[self.possible_agents[0]]["state"]
+        n = len(self.possible_agents)
+        self.state_space = spaces.Box(np.tile(state_box.low, (n, 1)), np.tile(state_box.high, (n, 1)), dtype=np.float64)
+        self._max_yaw_rate = float(cfg["max_yaw_rate"])
+        self._estimator = make_estimator_hook(cfg)
+        self._who = {a: f"actions[{a!r}]" for a in self.possible_agents}
+
+    def observation_space(self, agent: str) -> spaces.Dict:
+        """The observation space of ``agent`` (the same object on every call)."""
+        try:
+            return self.observation_spaces[agent]
+        except (KeyError, TypeError):
+            raise AgentKeyError(f"unknown agent {agent!r}: expected one of {self.possible_agents}") from None
+
+    def action_space(self, agent: str) -> spaces.Box:
+        """The action space of ``agent`` (the same object on every call, so seeding it sticks)."""
+        try:
+            return self.action_spaces[agent]
+        except (KeyError, TypeError):
+            raise AgentKeyError(f"unknown agent {agent!r}: expected one of {self.possible_agents}") from None
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
+        """Start an episode (``seed``: the scenario's seed; ``options`` are accepted and unused)."""
+        world = self.world
+        world.new_episode(seed)
+        self.agents = list(self.possible_agents)
+        frame = world.frame
+        collision, off_road = world.collision.tolist(), world.off_road.tolist()
+        observations = {a: frame.observation(i) for a, i in self._index.items()}
+        infos = {a: {"step": 0, "collision": collision[i], "off_road": off_road[i]} for a, i in self._index.items()}
+        return observations, infos
+
+    def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """Apply one yaw rate per live agent (see the class docstring) and advance 5 Hz."""
+        if not self.agents:
+            if self.world.scenario is None:
+                raise EpisodeOverError("step before reset: call reset() to start an episode")
+            raise EpisodeOverError(
+                f"the episode is over (every agent finished by step {self.world.k}): call reset() first"
+            )
+        out = self.world.step_all(self._controls(actions))
+        frame = self.world.frame
+        k = out.step
+        costs = out.costs.tolist()
+        collision, off_road, terminated = out.collision.tolist(), out.off_road.tolist(), out.terminated.tolist()
+        truncated = out.truncated
+        observations, rewards, terminations, truncations, infos = {}, {}, {}, {}, {}
+        live = []
+        for agent in self.agents:
+            i = self._index[agent]
+            observations[agent] = frame.observation(i)
+            rewards[agent] = -costs[i]
+            terminations[agent] = terminated[i]
+            truncations[agent] = truncated
+            infos[agent] = {"step": k, "collision": collision[i], "off_road": off_road[i]}
+            if not (terminated[i] or truncated):
+                live.append(agent)
+        self.agents = live
+        if not live and self._estimator is not None:
+            metrics = self._estimator(self.world.episode_log)
+            for info in infos.values():
+                info["estimator"] = metrics
+        return observations, rewards, terminations, truncations, infos
+
+    def _controls(self, actions: Mapping[str, Any]) -> np.ndarray:
+        if not isinstance(actions, Mapping):
+            raise ActionError(
+                f"actions = {actions!r} is a {type(actions).__name__}: expected a dict with one action per live agent "
+                f"({self.agents})"
+            )
+        controls = np.zeros(len(self.possible_agents))
+        m = self._max_yaw_rate
+        for agent in self.agents:
+            try:
+                action = actions[agent]
+            except KeyError:
+                raise AgentKeyError(
+                    f"no action for agent {agent!r}: expected one action per live agent {self.agents}"
+                ) from None
+            controls[self._index[agent]] = yaw_rate(action, m, self._who[agent])
+        if len(actions) == len(self.agents):
+            return controls  # exactly the live agents
+        for key in actions:
+            if key not in self._index:
+                raise AgentKeyError(
+                    f"unknown agent {key!r} in actions: expected the live agents {self.agents} "
+                    f"(possible agents: {self.possible_agents})"
+                )
+        return controls
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The validated config (defaults merged with the overrides)."""
+        return self.world.env_config
+
+    @property
+    def scenario(self) -> Scenario | None:
+        """The current episode's :class:`~gtpslam_env.scenario.Scenario` (``None`` before the first reset)."""
+        return self.world.scenario
+
+    @property
+    def episode_log(self) -> EpisodeLog:
+        """The :class:`~gtpslam_env.log.EpisodeLog` of the current episode so far."""
+        return self.world.episode_log
+
+    def state(self) -> np.ndarray:
+        """The global state: every vehicle's true state ``(N, 3)`` (for centralised critics)."""
+        if self.world.states is None:
+            raise EpisodeOverError("no episode yet: call reset() first")
+        return self.world.states.copy()
+
+    def render(self) -> np.ndarray | None:
+        """Draw the scene (see :meth:`gtpslam_env.highway.HighwayWorld.render`)."""
+        return self.world.render()
+
+    def close(self) -> None:
+        """Close the viewer, if any (safe to call twice)."""
+        self.world.close()

@@ -1,0 +1,155 @@
+"""The ego's single-agent Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env.envs._estimator_hook import make_estimator_hook
+from gtpslam_env.highway.action import yaw_rate
+from gtpslam_env.highway.errors import EpisodeOverError
+from gtpslam_env.highway.world import HighwayWorld
+from gtpslam_env.opponents import make_opponent, opponent_class
+
+
+class HighwayEnv(HighwayWorld):
+    """
+    ## Description
+
+    The ego vehicle (``vehicle_0``) drives a straight 1 km, three-lane highway at a
+    constant 30 m/s among three other vehicles, which are driven by an opponent policy
+    (``config["opponent"]``, see :mod:`gtpslam_env.opponents`: by default ``"nash"``, each
+    playing its share of the open-loop Nash equilibrium of the game; ``"lane-keeping"``,
+    ``"random"``, ``None`` for straight driving, and others). Every vehicle is
+    asked for lane changes during the episode (its lane plan) and pays for being close to
+    the others. The ego senses roadside landmarks with a noisy range-bearing lidar and the
+    other vehicles' planar positions in its own frame. ``env.unwrapped.episode_log`` holds
+    the ground truth and every vehicle's measurements, for the estimators. Simulation and
+    decisions run at 5 Hz (``dt = 0.2`` s); the motion model is the Euler Dubins step
+    (:func:`gtpslam_env.dynamics.step`) with small process noise. This is highway-env's
+    :class:`~highway_env.envs.common.abstract.AbstractEnv` underneath, so its viewer and
+    video recording work as usual.
+
+    ## Action Space
+
+    ``Box(-max_yaw_rate, max_yaw_rate, (1,), float32)``: the ego's yaw rate ω [rad/s]
+    (default bound 0.5). Finite values outside the bound are clipped to it (the
+    Gymnasium ``Box`` convention); NaN or ±inf and wrong shapes raise
+    :class:`~gtpslam_env.highway.errors.ActionError`.
+
+    ## Observation Space
+
+    A ``Dict`` (``L`` landmarks, ``N`` vehicles; float64 unless noted):
+
+    | key              | shape    | content                                                     |
+    |------------------|----------|-------------------------------------------------------------|
+    | `state`          | (3,)     | the ego's true state (px [m], py [m], θ [rad])              |
+    | `landmarks`      | (L, 2)   | noisy (range [m], bearing [rad]) of landmark l, 0 if none   |
+    | `landmarks_mask` | (L,) int8| 1 if landmark l is within `sensing_range`/`field_of_view`   |
+    | `vehicles`       | (N-1, 2) | noisy position of vehicles 1..N-1 in the ego's frame        |
+    | `vehicles_mask`  | (N-1,) int8 | 1 while that vehicle is still driving                    |
+
+    ## Rewards
+
+    Minus the ego's stage cost in its own game objective
+    (:func:`gtpslam_env.game.stage_costs`): squared whitened lane-tracking error, heading
+    and yaw-rate effort, plus the interaction term ``(1/(d·σ_b))²`` with every other
+    driving vehicle. The weights are the config's ``sigma_*`` values.
+
+    ## Starting State
+
+    Vehicles start at the config's lanes and x offsets, perturbed per seed by
+    ``initial_state_std`` (default σ = 1 m, 0.2 m, 0.01 rad). The landmark layout is
+    drawn per seed. Process and sensor noise come from independent streams of the seed.
+
+    ## Episode End
+
+    Terminated when the ego collides with another vehicle (``terminate_on_collision``)
+    or its centre leaves the road (``terminate_off_road``). Truncated at the horizon
+    (default 166 steps: the 1 km stretch at 30 m/s). Another vehicle that finishes leaves
+    the game (not sensed, no collisions). Stepping after the end raises
+    :class:`~gtpslam_env.highway.errors.EpisodeOverError`. ``info`` holds ``"step"``,
+    ``"collision"`` and ``"off_road"``; with ``config["estimator"]`` set, the last step's
+    info also carries ``"estimator"``: that estimator's metrics on the episode.
+
+    ## Arguments
+
+    ```python
+    import gymnasium as gym, gtpslam_env
+    env = gym.make("gtpslam_env/Highway-v0", config={"noise_std": 0.5}, render_mode="rgb_array")
+    ```
+
+    - `config`: overrides of :func:`gtpslam_env.config.default_config` (validated; a bad
+      key or value raises :class:`~gtpslam_env.config.ConfigError`).
+    - `render_mode`: `None`, `"human"` or `"rgb_array"` (an `(H, W, 3)` uint8 frame of
+      `screen_height` × `screen_width`).
+
+    ## Example
+
+    >>> import gymnasium as gym, gtpslam_env
+    >>> from agents import LaneKeepingAgent
+    >>> env = gym.make("gtpslam_env/Highway-v0", config={"noise_std": 0.5})
+    >>> observation, info = env.reset(seed=0)
+    >>> ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
+    >>> done, episode_return = False, 0.0
+    >>> while not done:
+    ...     observation, reward, terminated, truncated, info = env.step(ego(observation))
+    ...     episode_return += reward
+    ...     done = terminated or truncated
+    >>> info["step"], info["collision"], info["off_road"]
+    (166, False, False)
+    >>> env.unwrapped.episode_log.states.shape
+    (4, 167, 3)
+    >>> env.close()
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 5}
+
+    def __init__(self, config: Mapping[str, Any] | None = None, render_mode: str | None = None) -> None:
+        super().__init__(config, render_mode)
+        self._opponents: list = []
+        self._configured()
+
+    def _configured(self) -> None:
+        cfg = self.env_config
+        opponent_class(cfg["opponent"])  # fail now on an unknown or unavailable opponent
+        self._estimator = make_estimator_hook(cfg)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode (``seed``: the scenario's seed; ``options`` are accepted and unused)."""
+        if self._in_init:  # AbstractEnv.__init__ resets; an episode starts at the caller's reset
+            return None
+        self.new_episode(seed)
+        cfg = self.env_config
+        self._opponents = [
+            make_opponent(cfg["opponent"], self.scenario, i, **cfg["opponent_options"])
+            for i in range(1, self.n_vehicles)
+        ]
+        info = {"step": 0, "collision": bool(self.collision[0]), "off_road": bool(self.off_road[0])}
+        return self.frame.observation(0), info
+
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Apply the ego's yaw rate (the opponents act on their own observations) and advance 5 Hz."""
+        if self.scenario is None:
+            raise EpisodeOverError("step before reset: call reset() to start an episode")
+        if self.done:
+            raise EpisodeOverError(f"the episode is over (it ended at step {self.k}): call reset() first")
+        m = self.action_type.max_yaw_rate
+        controls = np.zeros(self.n_vehicles)
+        controls[0] = yaw_rate(action, m, "action")
+        frame, active, k = self.frame, self.active, self.k
+        for i, policy in enumerate(self._opponents, start=1):
+            if active[i]:
+                controls[i] = yaw_rate(policy(frame.observation(i), k), m, f"the action of opponent vehicle_{i}")
+        out = self.step_all(controls)
+        terminated = bool(out.terminated[0])
+        if terminated:
+            self.done = True  # the ego's episode ends even if others still drive
+        info = {"step": out.step, "collision": bool(out.collision[0]), "off_road": bool(out.off_road[0])}
+        if (terminated or out.truncated) and self._estimator is not None:
+            info["estimator"] = self._estimator(self.episode_log)
+        return self.frame.observation(0), -float(out.costs[0]), terminated, out.truncated, info

@@ -1,0 +1,113 @@
+"""The opponent registry: driver policies found by name, imported lazily.
+
+``config["opponent"]`` names the policy that drives the non-ego vehicles of the
+Gymnasium env (and every vehicle in ``gtpslam episode``); ``config["opponent_options"]``
+are passed to its constructor. Known names:
+
+============== ==================================== ===========================================
+name           class                                what it does
+============== ==================================== ===========================================
+lane-keeping   ``agents.scripted.LaneKeepingAgent`` feedback on lateral error and heading
+random         ``agents.scripted.RandomAgent``      seeded uniform yaw rate
+nash           ``agents.nash.NashAgent``            its part of the open-loop Nash equilibrium
+nash-receding  ``agents.nash.RecedingHorizonNash…`` re-solves every ``replan_every`` steps
+``None``       (built in)                           zero yaw rate (drives straight)
+============== ==================================== ===========================================
+
+The protocol. A policy is built once per episode, per vehicle, by
+``cls.from_scenario(scenario, agent_index, **options)`` if the class defines that
+classmethod (a Nash driver uses it to share one equilibrium solve between the vehicles
+of an episode), else by ``cls(scenario, agent_index, **options)``. It is then called as
+``policy(observation, step) -> action`` once per step while its vehicle drives, with that
+vehicle's observation dict (see :mod:`gtpslam_env.highway.observation`) and the index
+``k`` of the state it shows (0 at reset); the action is a yaw rate, shape ``(1,)``.
+``gtpslam_env`` imports no policy module until one is asked for by name.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+import numpy as np
+
+from gtpslam_env.config import ConfigError
+from gtpslam_env.scenario import Scenario
+
+OPPONENTS: dict[str, tuple[str, str]] = {
+    "lane-keeping": ("agents.scripted", "LaneKeepingAgent"),
+    "random": ("agents.scripted", "RandomAgent"),
+    "nash": ("agents.nash", "NashAgent"),
+    "nash-receding": ("agents.nash", "RecedingHorizonNashAgent"),
+}
+
+
+class Policy(Protocol):
+    """A driver: observation dict (and the step index) in, yaw-rate action ``(1,)`` out."""
+
+    def __call__(self, observation: Mapping[str, np.ndarray], step: int | None = None) -> np.ndarray: ...
+
+
+class StraightPolicy:
+    """Zero yaw rate at every step (``config["opponent"] = None``)."""
+
+    def __init__(self, scenario: Scenario | None = None, agent_index: int = 0) -> None:
+        self.agent_index = agent_index
+
+    def __call__(self, observation: Mapping[str, np.ndarray] | None = None, step: int | None = None) -> np.ndarray:
+        return np.zeros(1, dtype=np.float32)
+
+    act = __call__
+
+
+def names() -> list[str]:
+    """The registered opponent names."""
+    return sorted(OPPONENTS)
+
+
+def opponent_class(name: str | None) -> type:
+    """The policy class registered as ``name``, imported now.
+
+    Raises :class:`~gtpslam_env.config.ConfigError` for an unknown name (listing the known
+    ones) or a registered one whose module or class is not available.
+    """
+    if name is None:
+        return StraightPolicy
+    if name not in OPPONENTS:
+        raise ConfigError(
+            f"config['opponent'] = {name!r} is not a known opponent: expected None or one of "
+            + ", ".join(repr(n) for n in names())
+        )
+    module_name, attr = OPPONENTS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name is None or not module_name.startswith(exc.name):
+            raise  # the policy module exists but one of its own imports is missing
+        raise ConfigError(
+            f"config['opponent'] = {name!r} needs {module_name}.{attr}, but module {module_name!r} "
+            f"is not available ({exc}); known opponents: {', '.join(names())}"
+        ) from exc
+    cls = getattr(module, attr, None)
+    if cls is None:
+        raise ConfigError(
+            f"config['opponent'] = {name!r} needs {module_name}.{attr}, but {module_name} has no {attr!r} (yet)"
+        )
+    return cls
+
+
+def make_opponent(name: str | None, scenario: Scenario, agent_index: int, **options: Any) -> Policy:
+    """Construct the policy ``name`` driving vehicle ``agent_index`` of ``scenario``.
+
+    ``options`` go to the constructor; options it does not accept raise
+    :class:`~gtpslam_env.config.ConfigError` naming them.
+    """
+    cls = opponent_class(name)
+    build = getattr(cls, "from_scenario", cls)
+    try:
+        inspect.signature(build).bind(scenario, agent_index, **options)
+    except TypeError as exc:
+        raise ConfigError(f"config['opponent_options'] = {options!r} is invalid for opponent {name!r}: {exc}") from exc
+    return build(scenario, agent_index, **options)

@@ -1,0 +1,71 @@
+"""Rendering headless (SDL dummy driver): frames, landmarks drawn, human mode, RecordVideo."""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import RecordVideo
+
+import gtpslam_env
+from agents import LaneKeepingAgent
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+
+def frame_after(config: dict, steps: int = 5, seed: int = 0) -> np.ndarray:
+    env = gtpslam_env.parallel_env(config=config, render_mode="rgb_array")
+    env.reset(seed=seed)
+    for _ in range(steps):
+        env.step({a: np.zeros(1, dtype=np.float32) for a in env.agents})
+    frame = env.render()
+    env.close()
+    return frame
+
+
+def test_rgb_array_has_the_configured_size():
+    frame = frame_after({"screen_width": 640, "screen_height": 160})
+    assert frame.shape == (160, 640, 3) and frame.dtype == np.uint8
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 3  # road, lane lines, vehicles
+
+
+def test_vehicles_and_landmarks_are_drawn():
+    with_landmarks = frame_after({})
+    without = frame_after({"landmarks_count": 0})
+    assert with_landmarks.shape == without.shape
+    differ = np.any(with_landmarks != without, axis=2)
+    assert differ.sum() > 20
+    # the differing pixels carry highway-env's landmark colours (blue; green when measured)
+    colours = {tuple(c) for c in with_landmarks[differ]}
+    assert colours & {(100, 200, 255), (50, 200, 0)}
+    ego_green = np.all(without == (50, 200, 0), axis=2).sum()
+    assert ego_green > 20  # the ego is drawn in highway-env's ego colour
+
+
+def test_single_env_rgb_array_and_human_mode():
+    env = gym.make("gtpslam_env/Highway-v0", render_mode="rgb_array", config={"screen_width": 300})
+    env.reset(seed=0)
+    assert env.render().shape == (220, 300, 3)
+    env.close()
+    human = gtpslam_env.parallel_env(render_mode="human")
+    human.reset(seed=0)  # human mode renders at reset and at each step
+    human.step({a: np.zeros(1, dtype=np.float32) for a in human.agents})
+    assert human.render() is None
+    human.close()
+    human.close()  # closing twice is fine
+
+
+def test_record_video_writes_a_file(tmp_path):
+    env = gym.make("gtpslam_env/Highway-v0", render_mode="rgb_array", config={"horizon": 15, "render_fps": 10})
+    folder = tmp_path / "videos"
+    env = RecordVideo(env, video_folder=str(folder), episode_trigger=lambda _: True, name_prefix="clip")
+    observation, _ = env.reset(seed=0)
+    ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
+    done = False
+    while not done:
+        observation, _, terminated, truncated, _ = env.step(ego(observation))
+        done = terminated or truncated
+    env.close()
+    videos = list(folder.glob("clip-episode-0.mp4"))
+    assert videos and videos[0].stat().st_size > 1000
