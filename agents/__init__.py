@@ -5,29 +5,31 @@
   :class:`RecedingHorizonNashAgent` (re-solve every M steps);
 - :mod:`agents.episodes`: :func:`play_episode`, an episode of Nash drivers;
 - :mod:`agents.scripted`: :class:`LaneKeepingAgent` and :class:`RandomAgent`.
+
+The Nash names load GTSAM on first use, so ``from agents import LaneKeepingAgent`` stays light.
 """
 
 from __future__ import annotations
 
-from agents.episodes import play_episode
-from agents.nash import (
-    NashAgent,
-    NashPlan,
-    RecedingHorizonNash,
-    RecedingHorizonNashAgent,
-    shared_plan,
-    solve_equilibrium,
-)
+import importlib
+from typing import Any
+
 from agents.scripted import LaneKeepingAgent, RandomAgent
 
-__all__ = [
-    "LaneKeepingAgent",
-    "NashAgent",
-    "NashPlan",
-    "RandomAgent",
-    "RecedingHorizonNash",
-    "RecedingHorizonNashAgent",
-    "play_episode",
-    "shared_plan",
-    "solve_equilibrium",
-]
+_LAZY = {
+    "play_episode": "agents.episodes",
+    "NashAgent": "agents.nash",
+    "NashPlan": "agents.nash",
+    "RecedingHorizonNash": "agents.nash",
+    "RecedingHorizonNashAgent": "agents.nash",
+    "shared_plan": "agents.nash",
+    "solve_equilibrium": "agents.nash",
+}
+
+__all__ = ["LaneKeepingAgent", "RandomAgent", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'agents' has no attribute {name!r}")
