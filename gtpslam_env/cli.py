@@ -202,5 +202,189 @@ def record_video(config: dict[str, Any] | None, seed: int, folder: Path) -> Path
 register("episode", "run one seeded episode and print its summary", _episode_arguments, run_episode)
 
 
+# --- gtpslam estimate -----------------------------------------------------------------
+
+
+def _estimate_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", type=Path, help="an episode log (.npz) from `gtpslam episode --save` or EpisodeLog.save")
+    p.add_argument(
+        "--estimator",
+        default="gtp-slam",
+        help="a registered estimator, with options as name:key=value,... (default gtp-slam)",
+    )
+    p.add_argument("--plot", type=Path, help="save truth against estimate to this image (png, svg, pdf)")
+    p.add_argument("--json", action="store_true", help="print the metrics and diagnostics as JSON")
+
+
+def run_estimate(args: argparse.Namespace) -> int:
+    import estimators
+    from gtpslam_env.log import EpisodeLog, LogFormatError
+    from gtpslam_env.metrics import rmse
+
+    try:
+        log = EpisodeLog.load(args.log)
+    except FileNotFoundError:
+        print(f"gtpslam estimate: error: no such file: {args.log}", file=sys.stderr)
+        return 2
+    except LogFormatError as exc:
+        print(f"gtpslam estimate: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        name, options = estimators.parse_spec(args.estimator)
+        estimate = estimators.make(name, **options).estimate(log.problem())
+    except estimators.EstimatorError as exc:
+        print(f"gtpslam estimate: error: {exc}", file=sys.stderr)
+        return 2
+    metrics = rmse(estimate, log)
+    d = estimate.diagnostics
+    report = {
+        "estimator": args.estimator,
+        "metrics": metrics,
+        "diagnostics": {
+            "converged": d.converged,
+            "wall_time": d.wall_time,
+            "lm_iterations": d.lm_iterations,
+            "ibr_rounds": d.ibr_rounds,
+            "potential": d.potential,
+            **{k: v for k, v in d.extra.items() if k != "potentials"},
+        },
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(
+            f"{args.estimator} on {args.log} (seed {log.seed}, noise σ = {log.config['noise_std']}, {log.steps} steps)"
+        )
+        print(f"  vehicle position RMSE  {metrics['position']:.4f} m  (ego {metrics['ego_position']:.4f} m)")
+        print("  per vehicle            " + "  ".join(f"{v:.4f}" for v in metrics["vehicle_position"]))
+        print(f"  heading RMSE           {metrics['heading']:.5f} rad")
+        print(f"  landmark RMSE          {metrics['landmark']:.4f} m  ({metrics['landmarks_measured']} measured)")
+        print(
+            f"  converged {d.converged}, {d.lm_iterations} LM iterations, {d.ibr_rounds} IBR rounds, "
+            f"{d.wall_time:.3f} s"
+        )
+        for key in ("potential_gap", "nash_gap"):
+            if key in d.extra:
+                print(f"  {key} {d.extra[key]:.3g}")
+    if args.plot:
+        from gtpslam_env.plotting import plot_estimate
+
+        title = f"{args.estimator}: vehicle RMSE {metrics['position']:.3f} m, landmark RMSE {metrics['landmark']:.3f} m"
+        print(f"  plot: {plot_estimate(estimate, log, args.plot, title=title)}")
+    return 0
+
+
+register("estimate", "run an estimator on an episode log and print its RMSE", _estimate_arguments, run_estimate)
+
+
+# --- gtpslam benchmark ----------------------------------------------------------------
+
+DRIVER_VARIATION = {"driver_lane_offset_std": 0.3, "driver_weight_std": 0.2}
+
+
+def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
+    from gtpslam_env.benchmark import DEFAULT_ESTIMATORS, PRESETS
+
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="quick (default, ~2 min) or paper")
+    p.add_argument("--noise", type=float, nargs="+", help="noise levels σ (default: the preset's)")
+    p.add_argument("--runs", type=int, help="experiments per noise level (default: the preset's)")
+    p.add_argument(
+        "--estimators",
+        nargs="+",
+        default=list(DEFAULT_ESTIMATORS),
+        help="registered estimators, each with options as name:key=value (default: %(default)s)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="base seed; each run's seed derives from (seed, σ, run)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: the CPU count)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local process pool or Ray")
+    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--out", type=Path, help="output folder (default: runs/<preset>-<spec hash>)")
+    p.add_argument(
+        "--driver-variation",
+        action="store_true",
+        help=f"hidden per-driver variation of the objectives ({DRIVER_VARIATION})",
+    )
+    p.add_argument("--known-initial-states", choices=("ego", "all"), default=None, help="what an estimator knows")
+    p.add_argument("--config", type=config_argument, default=None, help="more environment overrides (JSON)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_benchmark_command(args: argparse.Namespace) -> int:
+    import os
+
+    from gtpslam_env.benchmark import BenchmarkError, BenchmarkSpec, format_summary, run_benchmark, summarise
+
+    config = dict(args.config or {})
+    if args.driver_variation:
+        config.update(DRIVER_VARIATION)
+    if args.known_initial_states:
+        config["known_initial_states"] = args.known_initial_states
+    try:
+        spec = BenchmarkSpec.preset(
+            args.preset,
+            noise=tuple(args.noise) if args.noise else None,
+            runs=args.runs,
+            seed=args.seed,
+            estimators=tuple(args.estimators),
+            config=config,
+        )
+        out = args.out or Path("runs") / f"{args.preset}-{spec.fingerprint()}"
+        workers = args.workers or os.cpu_count() or 1
+        n = len(spec.noise) * spec.runs
+        print(
+            f"benchmark: {len(spec.noise)} noise levels x {spec.runs} runs = {n} experiments, "
+            f"estimators {', '.join(spec.estimators)}, {workers} workers ({args.backend}) -> {out}"
+        )
+        result = run_benchmark(
+            spec, out, workers=workers, backend=args.backend, address=args.address, progress=not args.no_progress
+        )
+    except BenchmarkError as exc:
+        print(f"gtpslam benchmark: error: {exc}", file=sys.stderr)
+        return 2
+    timing = result["timing"]
+    rows = [row for rec in result["result"].records for row in rec["rows"]]
+    print(format_summary(summarise(rows)))
+    rate = timing["experiments_per_s"]
+    print(
+        f"{timing['experiments_run']} experiments run, {timing['experiments_resumed']} resumed, "
+        f"in {timing['elapsed_s']:.1f} s ({rate:.2f} experiments/s)"
+    )
+    failed = sum(r["status"] == "failed" for r in rows)
+    if failed:
+        print(f"{failed} estimator runs failed: see the error column of {result['paths']['results']}")
+    for name, path in result["paths"].items():
+        print(f"  {name}: {path}")
+    return 0
+
+
+register(
+    "benchmark", "run the Monte Carlo benchmark (the paper's comparison)", _benchmark_arguments, run_benchmark_command
+)
+
+
+# --- gtpslam speed ----------------------------------------------------------------------
+
+SPEED_MODULES = {
+    "env": "gtpslam_env.speed.env",
+    "solver": "gtpslam_env.speed.solver",
+    "estimators": "gtpslam_env.speed.estimators",
+}
+
+
+def _speed_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("what", choices=sorted(SPEED_MODULES), help="which speed benchmark to run")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="its own options (see gtpslam speed WHAT --help)")
+
+
+def run_speed(args: argparse.Namespace) -> int:
+    import importlib
+
+    module = importlib.import_module(SPEED_MODULES[args.what])
+    return int(module.main(args.rest) or 0)
+
+
+register("speed", "print the speed figures of the env, the solver or the estimators", _speed_arguments, run_speed)
+
+
 if __name__ == "__main__":
     sys.exit(main())

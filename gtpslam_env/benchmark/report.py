@@ -178,6 +178,7 @@ def write_outputs(out: Path, spec: Any, records: list[dict[str, Any]], timing: d
 def format_summary(summary: list[dict[str, Any]]) -> str:
     """The summary as a fixed-width text table (medians [IQR])."""
     lines = [f"{'sigma':>6}  {'estimator':<28} {'vehicle RMSE [m]':>24} {'landmark RMSE [m]':>24} {'time [s]':>9} fail"]
+
     def cell(r: dict[str, Any], m: str) -> str:
         return f"{r[m + '_median']:.3f} [{r[m + '_q25']:.3f}, {r[m + '_q75']:.3f}]"
 

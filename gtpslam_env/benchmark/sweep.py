@@ -189,6 +189,8 @@ def run_sweep(
     exp_dir = out / "experiments"
     _claim(out, spec)
     experiments = spec.experiments()
+    for stale in exp_dir.glob(".*.tmp") if exp_dir.exists() else ():
+        stale.unlink(missing_ok=True)  # a write cut short by a kill: its run is simply redone
     finished = {p.stem for p in exp_dir.glob("*.json")} if exp_dir.exists() else set()
     pending = [e for e in experiments if e.key not in finished]
     skipped = len(experiments) - len(pending)

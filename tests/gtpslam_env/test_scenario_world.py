@@ -116,7 +116,7 @@ def test_off_road_is_the_centre_beyond_a_road_edge():
 
 
 def test_environment_speed_benchmark_runs_and_is_fast():
-    from gtpslam_env.benchmarks.env_speed import parallel_env_speed
+    from gtpslam_env.speed.env import parallel_env_speed
 
     result = parallel_env_speed(episodes=3)
     assert result["episode_steps"] == 166

@@ -1,7 +1,7 @@
 """Environment speed: steps per second of the four-vehicle ParallelEnv next to highway-env's
 ``highway-fast-v0``, measured in the same run.
 
-    python -m gtpslam_env.benchmarks.env_speed [--episodes 20] [--highway-steps 300]
+    python -m gtpslam_env.speed.env [--episodes 20] [--highway-steps 300]
 
 The ParallelEnv runs with sensors on and no rendering, every agent sending a zero yaw
 rate; initial states are not perturbed so that all four vehicles drive the whole 1 km
@@ -75,7 +75,7 @@ def highway_fast_speed(steps: int = 300, seed: int = 0) -> dict[str, float]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Measure and print both environments' speed."""
-    parser = argparse.ArgumentParser(prog="python -m gtpslam_env.benchmarks.env_speed", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m gtpslam_env.speed.env", description=__doc__)
     parser.add_argument("--episodes", type=int, default=20, help="ParallelEnv episodes (default 20)")
     parser.add_argument("--highway-steps", type=int, default=300, help="highway-fast-v0 steps (default 300)")
     parser.add_argument("--seed", type=int, default=0)

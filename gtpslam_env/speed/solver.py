@@ -4,7 +4,7 @@ Prints IBR (Python-driven LM) wall time, rounds and LM iterations; the joint pot
 LM; and the same best responses solved by GTSAM's stock C++ LevenbergMarquardtOptimizer
 on the same factor graphs (CustomFactors included), with the speed-up factor.
 
-    python -m gtpslam_env.benchmarks.solver_speed [--repeats 3] [--seed 0]
+    python -m gtpslam_env.speed.solver [--repeats 3] [--seed 0]
 """
 
 from __future__ import annotations

@@ -1,0 +1,1 @@
+"""Speed benchmarks (``gtpslam speed env|solver|estimators``): scripts that print figures."""
