@@ -1,9 +1,11 @@
 """GTSAM keys and the conversion between ``gtsam.Values`` and the solver's arrays.
 
 States are ``gtsam.Pose2`` (key ``x``), controls 1-dim vectors (key ``u``), landmarks
-``Point2`` (key ``l``). A :class:`Layout` says which of them are variables of one
-least-squares problem (a best response or the joint potential); everything else is a
-constant taken from the base arrays.
+``Point2`` (key ``l``), and, for problems that estimate only where a vehicle is (the
+bundle-adjustment baseline), vehicle positions ``Point2`` (key ``p``). A :class:`Layout`
+says which of them are variables of one least-squares problem (a best response, the
+joint potential, a bundle adjustment); everything else is a constant taken from the
+base arrays.
 
 GTSAM's Pose2 tangent is the body frame: a pose ``(p, θ)`` retracted by ``δ`` has world
 position ``p + R(θ) δ_xy``, so a Jacobian taken w.r.t. the world-frame state ``(px, py, θ)``
@@ -37,6 +39,11 @@ def landmark_key(index: int) -> int:
     return gtsam.symbol("l", index)
 
 
+def position_key(player: int, step: int) -> int:
+    """Key of player ``player``'s planar position ``p_step`` (a Point2; no heading)."""
+    return gtsam.symbol("p", player * STRIDE + step)
+
+
 def to_pose_tangent(jac_world: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """Turn Jacobians ``(..., d, 3)`` w.r.t. world-frame states into Pose2 tangent Jacobians.
 
@@ -64,13 +71,21 @@ class Layout:
 
     ``players``: the players whose trajectories are variables, in increasing order;
     ``free_initial[i]``: whether player ``i``'s ``x_0`` is a variable (its initial state
-    is not fixed); ``landmarks``: indices of the landmarks that are variables.
+    is not fixed); ``landmarks``: indices of the landmarks that are variables;
+    ``positions``: sorted ``(player, step)`` pairs whose planar position alone is a
+    variable (a Point2 written to ``states[player, step, :2]``; the heading stays a
+    constant). A player in ``players`` must not appear in ``positions``.
     """
 
     players: tuple[int, ...]
     free_initial: tuple[bool, ...]  # indexed by player, all N players
     horizon: int
     landmarks: tuple[int, ...] = ()
+    positions: tuple[tuple[int, int], ...] = ()
+
+    def __post_init__(self) -> None:
+        if list(self.positions) != sorted(set(self.positions)):
+            raise ValueError("Layout.positions must be sorted (player, step) pairs without repeats")
 
     def first_step(self, player: int) -> int:
         """The first step whose state is a variable (0, or 1 when ``x_0`` is fixed)."""
@@ -89,6 +104,7 @@ class Layout:
             out += [(key, 3) for key in self.state_keys(i)]
             out += [(key, 1) for key in self.control_keys(i)]
         out += [(landmark_key(j), 2) for j in self.landmarks]
+        out += [(position_key(i, k), 2) for i, k in self.positions]
         return out
 
     def to_values(self, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None) -> gtsam.Values:
@@ -103,6 +119,8 @@ class Layout:
                 values.insert(key, np.array([controls[i, k]], dtype=float))
         for j in self.landmarks:
             values.insert(landmark_key(j), np.asarray(landmarks[j], dtype=float).copy())
+        for i, k in self.positions:
+            values.insert(position_key(i, k), np.array(states[i, k, :2], dtype=float))
         return values
 
     def from_values(
@@ -126,4 +144,8 @@ class Layout:
         if self.landmarks:
             ls = gtsam.utilities.extractVectors(values, "l")
             landmarks[list(self.landmarks)] = ls
+        if self.positions:
+            ps = gtsam.utilities.extractVectors(values, "p")  # key order: player-major, then step
+            i, k = np.array(self.positions).T
+            states[i, k, :2] = ps
         return states, controls, landmarks
