@@ -89,6 +89,11 @@ class GTPSLAM(OptionsEstimator):
     def estimate(self, problem: Problem) -> Estimate:
         _check_problem(self.name, problem)
         o = self._options
+        if o.order is not None and sorted(o.order) != list(range(problem.n_players)):
+            raise EstimatorError(
+                f"estimator 'gtp-slam': order={o.order!r} is not a permutation of the players "
+                f"0..{problem.n_players - 1}"
+            )
         start = time.perf_counter()
         states, controls, landmarks = initial_guess(problem)
         g, obs = problem.game, problem.observations

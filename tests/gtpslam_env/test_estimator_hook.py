@@ -1,0 +1,45 @@
+"""config["estimator"]: at the episode's last step, info carries the estimator's metrics."""
+
+import numpy as np
+import pytest
+
+import agents
+import gtpslam_env
+from gtpslam_env import ConfigError
+
+
+def test_parallel_env_reports_the_estimator_metrics_at_the_end():
+    env = gtpslam_env.parallel_env(config={"estimator": "potential", "noise_std": 0.2})
+    obs, infos = env.reset(seed=1)
+    assert all("estimator" not in info for info in infos.values())
+    drivers = {a: agents.NashAgent(env.scenario, i) for i, a in enumerate(env.possible_agents)}
+    last = None
+    while env.agents:
+        obs, _, _, _, infos = env.step({a: drivers[a](obs[a]) for a in env.agents})
+        if env.agents:
+            assert all("estimator" not in info for info in infos.values())
+        last = infos
+    assert set(last) == set(env.possible_agents)
+    metrics = last["vehicle_2"]["estimator"]
+    assert metrics["position"] < 1.0 and metrics["landmarks_measured"] > 0
+    assert all(info["estimator"] == metrics for info in last.values())
+
+
+def test_gymnasium_env_reports_the_estimator_metrics_at_the_end():
+    import gymnasium as gym
+
+    env = gym.make("gtpslam_env/Highway-v0", config={"estimator": "bundle-adjustment"})
+    env.reset(seed=0)
+    plan = agents.NashPlan(env.unwrapped.scenario.true_game)
+    k, done, info = 0, False, {}
+    while not done:
+        _, _, terminated, truncated, info = env.step(np.array([plan.control(0, k)], dtype=np.float32))
+        done, k = terminated or truncated, k + 1
+    assert info["estimator"]["position"] < 2.0
+    env.close()
+
+
+def test_unknown_estimator_is_refused_up_front():
+    with pytest.raises(ConfigError, match="gtp-slamm"):
+        env = gtpslam_env.parallel_env(config={"estimator": "gtp-slamm"})
+        env.reset(seed=0)
