@@ -100,7 +100,7 @@ def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = N
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.0, 4.2), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(9.0, 4.4), constrained_layout=True)
     estimators = list(dict.fromkeys(r["estimator"] for r in summary))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for idx, name in enumerate(estimators):
@@ -118,7 +118,7 @@ def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = N
     ax.set_ylabel("RMSE [m]")
     ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     if title:
         ax.set_title(title, fontsize=9)
     for path in paths:

@@ -23,7 +23,7 @@ from gtpslam_env.config import validate_config
 PAPER_NOISE = tuple(round(0.05 * i, 2) for i in range(1, 21))
 PRESETS: dict[str, dict[str, Any]] = {
     # about two minutes on a 2-core machine, and still shows the comparison
-    "quick": {"noise": (0.05, 0.2, 0.5, 1.0), "runs": 6},
+    "quick": {"noise": (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0), "runs": 20},
     # the paper's study (§V): 20 levels × 50 runs
     "paper": {"noise": PAPER_NOISE, "runs": 50},
 }
