@@ -29,6 +29,7 @@ from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr
 from gtpslam_env.solver.point_factors import PointRelativeTerm
 from gtpslam_env.solver.variables import Layout, position_key, state_key
+from tests.factor_checks import analytic_jacobians, numerical_jacobians
 
 # --- synthetic episodes -------------------------------------------------------------------
 
@@ -288,38 +289,6 @@ def _pose(x):
     return gtsam.Pose2(float(x[0]), float(x[1]), float(x[2]))
 
 
-def _numerical_jacobians(factor, values: gtsam.Values, h: float = 1e-6) -> list[np.ndarray]:
-    """Central differences of the whitened error w.r.t. each key's tangent (via Values.retract)."""
-    keys = list(factor.keys())
-    dims = {key: values.zeroVectors().at(key).size for key in keys}
-    out = []
-    for key in keys:
-        cols = []
-        for d in range(dims[key]):
-            errs = []
-            for sign in (1.0, -1.0):
-                delta = gtsam.VectorValues()
-                for k2 in keys:
-                    e = np.zeros(dims[k2])
-                    if k2 == key:
-                        e[d] = sign * h
-                    delta.insert(k2, e)
-                errs.append(factor.whitenedError(values.retract(delta)))
-            cols.append((errs[0] - errs[1]) / (2 * h))
-        out.append(np.stack(cols, axis=1))
-    return out
-
-
-def _analytic_jacobians(factor, values: gtsam.Values) -> list[np.ndarray]:
-    a, _ = gtsam.JacobianFactor(factor.linearize(values)).jacobian()
-    out, col = [], 0
-    for key in factor.keys():
-        d = values.zeroVectors().at(key).size
-        out.append(a[:, col : col + d])
-        col += d
-    return out
-
-
 def test_point_relative_factor_jacobians_match_numerical_derivatives():
     rng = np.random.default_rng(5)
     horizon = 4
@@ -344,14 +313,14 @@ def test_point_relative_factor_jacobians_match_numerical_derivatives():
     values = layout.to_values(states, np.zeros((3, horizon)), None)
     keysets = {tuple(f.keys()) for f in term.factors}
     assert (position_key(1, 0),) in keysets and (state_key(0, 3), position_key(2, 3)) in keysets
-    numeric = [_numerical_jacobians(f, values) for f in term.factors]  # unprimed: reads the Values
+    numeric = [numerical_jacobians(f, values) for f in term.factors]  # unprimed: reads the Values
     r = term.ret
     expected = (sensors.relative_position(states[0, r.step], states[r.target, r.step]) - r.values) / r.std
     for primed in (False, True):
         if primed:
             term.prime(states, None, None)
         for m, factor in enumerate(term.factors):
-            analytic = _analytic_jacobians(factor, values)
+            analytic = analytic_jacobians(factor, values)
             for a, b in zip(analytic, numeric[m], strict=True):
                 np.testing.assert_allclose(a, b, atol=1e-6, rtol=1e-6)
             np.testing.assert_allclose(factor.whitenedError(values), expected[m], rtol=1e-12)

@@ -14,6 +14,7 @@ from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.solver import factors
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.variables import Layout, landmark_key, state_key, to_pose_tangent
+from tests.factor_checks import analytic_jacobians, numerical_jacobians
 
 
 def _values_of(*entries):
@@ -28,51 +29,6 @@ def _values_of(*entries):
 
 def _pose(x):
     return gtsam.Pose2(float(x[0]), float(x[1]), float(x[2]))
-
-
-def _sub_values(values: gtsam.Values, keys) -> gtsam.Values:
-    sub = gtsam.Values()
-    for key in keys:
-        if gtsam.Symbol(key).chr() == ord("x"):
-            sub.insert(key, values.atPose2(key))
-        else:
-            sub.insert(key, values.atVector(key))
-    return sub
-
-
-def numerical_jacobians(factor, values: gtsam.Values, h: float = 1e-6) -> list[np.ndarray]:
-    """Central differences of the whitened error w.r.t. each key's tangent (via Values.retract)."""
-    keys = list(factor.keys())
-    sub = _sub_values(values, keys)
-    zero = sub.zeroVectors()
-    dims = {key: zero.at(key).size for key in keys}
-    out = []
-    for key in keys:
-        cols = []
-        for d in range(dims[key]):
-            errs = []
-            for sign in (1.0, -1.0):
-                delta = gtsam.VectorValues()
-                for k2 in keys:
-                    e = np.zeros(dims[k2])
-                    if k2 == key:
-                        e[d] = sign * h
-                    delta.insert(k2, e)
-                errs.append(factor.whitenedError(sub.retract(delta)))
-            cols.append((errs[0] - errs[1]) / (2 * h))
-        out.append(np.stack(cols, axis=1))
-    return out
-
-
-def analytic_jacobians(factor, values: gtsam.Values) -> list[np.ndarray]:
-    jf = gtsam.JacobianFactor(factor.linearize(values))
-    a, _ = jf.jacobian()
-    out, col = [], 0
-    for key in factor.keys():
-        d = values.zeroVectors().at(key).size
-        out.append(a[:, col : col + d])
-        col += d
-    return out
 
 
 # --- native factors equal the game's residuals -----------------------------------------
