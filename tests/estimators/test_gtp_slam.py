@@ -56,6 +56,7 @@ def test_recovers_the_truth_as_noise_vanishes(name, sensing_range):
 
 def test_beats_bundle_adjustment_and_the_game_prior_at_low_noise(low_noise):
     gtp, ba, prior = (low_noise[n] for n in COMPARED)
+    assert prior[0] > 1.0  # the priors alone are metres off: the benchmark is not degenerate
     # measured medians over seeds 0-9: GTP-SLAM ~0.22 m / 0.21 m, BA ~0.27 / 0.26, prior ~9 / 0.4
     assert gtp[0] < 0.9 * ba[0] and gtp[1] < 0.95 * ba[1]
     assert gtp[0] < 0.2 * prior[0] and gtp[1] < prior[1]

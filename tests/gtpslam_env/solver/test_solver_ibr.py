@@ -103,7 +103,7 @@ def test_interactions_move_the_trajectories(ibr_solution, scenario):
     assert _min_distance(alone.states) < _min_distance(ibr_solution.states)
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("seed", range(1, 21))
 def test_ibr_converges_on_seeded_scenarios(seed):
     game = make_scenario(validate_config(), seed=seed).true_game
     sol = solve_ibr(game, max_rounds=20)
