@@ -125,3 +125,25 @@ def _describe(hint: Any) -> str:
     if typing.get_origin(hint) is typing.Literal:
         return "one of " + ", ".join(repr(a) for a in typing.get_args(hint))
     return getattr(hint, "__name__", str(hint))
+
+
+def check_problem(name: str, problem: Problem) -> None:
+    """Raise :class:`EstimatorError` unless ``problem`` is a well-formed estimation problem."""
+    if not isinstance(problem, Problem):
+        raise EstimatorError(f"estimator {name!r} takes an EpisodeLog.problem(), got {type(problem).__name__}")
+    obs = problem.observations
+    for label, returns, count in (
+        ("landmark", obs.landmark_returns, problem.n_landmarks),
+        ("inter-vehicle", obs.relative_returns, problem.n_players),
+    ):
+        if not len(returns):
+            continue
+        index = returns.landmark if label == "landmark" else returns.target
+        if np.any(returns.observer != problem.observer):
+            raise EstimatorError(f"the problem's {label} returns come from a vehicle other than its observer")
+        if index.min() < 0 or index.max() >= count or returns.step.min() < 0 or returns.step.max() > problem.horizon:
+            raise EstimatorError(f"the problem's {label} returns refer to a step or index outside the problem")
+        if not (np.all(np.isfinite(returns.values)) and np.all(returns.std > 0)):
+            raise EstimatorError(f"the problem's {label} returns hold non-finite values or non-positive σ")
+    if len(obs.relative_returns) and np.any(obs.relative_returns.target == problem.observer):
+        raise EstimatorError("the problem holds inter-vehicle returns of the observer by itself")

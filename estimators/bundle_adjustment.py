@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from estimators.base import Diagnostics, Estimate, EstimatorError, OptionsEstimator
+from estimators.base import Diagnostics, Estimate, OptionsEstimator, check_problem
 from estimators.initial import initial_guess
 from gtpslam_env import game as game_terms
 from gtpslam_env.angles import wrap_angle
@@ -91,7 +91,7 @@ class BundleAdjustment(OptionsEstimator):
     Options = BundleAdjustmentOptions
 
     def estimate(self, problem: Problem) -> Estimate:
-        _check_problem(self.name, problem)
+        check_problem(self.name, problem)
         start = time.perf_counter()
         states, controls, landmarks = initial_guess(problem)
         ls = build_bundle_adjustment(problem, states, controls, landmarks)
@@ -132,27 +132,6 @@ class BundleAdjustment(OptionsEstimator):
             },
         )
         return Estimate(states, controls, landmarks, diagnostics).check(problem)
-
-
-def _check_problem(name: str, problem: Problem) -> None:
-    if not isinstance(problem, Problem):
-        raise EstimatorError(f"estimator {name!r} takes an EpisodeLog.problem(), got {type(problem).__name__}")
-    obs = problem.observations
-    for label, returns, count in (
-        ("landmark", obs.landmark_returns, problem.n_landmarks),
-        ("inter-vehicle", obs.relative_returns, problem.n_players),
-    ):
-        if not len(returns):
-            continue
-        index = returns.landmark if label == "landmark" else returns.target
-        if np.any(returns.observer != problem.observer):
-            raise EstimatorError(f"the problem's {label} returns come from a vehicle other than its observer")
-        if index.min() < 0 or index.max() >= count or returns.step.min() < 0 or returns.step.max() > problem.horizon:
-            raise EstimatorError(f"the problem's {label} returns refer to a step or index outside the problem")
-        if not (np.all(np.isfinite(returns.values)) and np.all(returns.std > 0)):
-            raise EstimatorError(f"the problem's {label} returns hold non-finite values or non-positive σ")
-    if len(obs.relative_returns) and np.any(obs.relative_returns.target == problem.observer):
-        raise EstimatorError("the problem holds inter-vehicle returns of the observer by itself")
 
 
 def build_bundle_adjustment(

@@ -26,27 +26,11 @@ from typing import Literal
 
 import numpy as np
 
-from estimators.base import Diagnostics, Estimate, EstimatorError, OptionsEstimator
+from estimators.base import Diagnostics, Estimate, EstimatorError, OptionsEstimator, check_problem
 from estimators.initial import initial_guess, landmark_guess
 from gtpslam_env import game as game_terms
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import GameSolution, LMOptions, solve_ibr, solve_potential
-
-
-def _check_problem(name: str, problem: Problem) -> None:
-    if not isinstance(problem, Problem):
-        raise EstimatorError(f"estimator {name!r} takes an EpisodeLog.problem(), got {type(problem).__name__}")
-    lm = problem.observations.landmark_returns
-    if len(lm) and (lm.landmark.max() >= problem.n_landmarks or lm.landmark.min() < 0):
-        raise EstimatorError(
-            f"the problem's landmark returns name landmark {int(lm.landmark.max())}, "
-            f"but it has {problem.n_landmarks} landmarks"
-        )
-    if len(lm) and np.any(lm.observer != problem.observer):
-        raise EstimatorError("the problem's landmark returns come from more than one observer")
-    for returns in (lm, problem.observations.relative_returns):
-        if len(returns) and not (np.all(np.isfinite(returns.values)) and np.all(returns.std > 0)):
-            raise EstimatorError("the problem's measurements hold non-finite values or non-positive σ")
 
 
 def _lm(max_iterations: int) -> LMOptions:
@@ -87,7 +71,7 @@ class GTPSLAM(OptionsEstimator):
     Options = GTPSLAMOptions
 
     def estimate(self, problem: Problem) -> Estimate:
-        _check_problem(self.name, problem)
+        check_problem(self.name, problem)
         o = self._options
         if o.order is not None and sorted(o.order) != list(range(problem.n_players)):
             raise EstimatorError(
@@ -152,7 +136,7 @@ class PotentialSolve(OptionsEstimator):
     Options = PotentialOptions
 
     def estimate(self, problem: Problem) -> Estimate:
-        _check_problem(self.name, problem)
+        check_problem(self.name, problem)
         start = time.perf_counter()
         states, controls, landmarks = initial_guess(problem)
         sol = solve_potential(
@@ -189,7 +173,7 @@ class GamePrior(OptionsEstimator):
     Options = GamePriorOptions
 
     def estimate(self, problem: Problem) -> Estimate:
-        _check_problem(self.name, problem)
+        check_problem(self.name, problem)
         start = time.perf_counter()
         states, controls, _ = initial_guess(problem)
         solve = solve_potential if self._options.method == "potential" else solve_ibr
