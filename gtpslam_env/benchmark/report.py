@@ -145,12 +145,14 @@ def write_outputs(out: Path, spec: Any, records: list[dict[str, Any]], timing: d
     paths = {
         "results": out / "results.csv",
         "summary": out / "summary.csv",
+        "summary_md": out / "summary.md",
         "figure_png": out / "rmse.png",
         "figure_svg": out / "rmse.svg",
         "manifest": out / "manifest.json",
     }
     atomic_write_text(paths["results"], _csv(rows, ROW_COLUMNS))
     atomic_write_text(paths["summary"], _csv(summary, SUMMARY_COLUMNS))
+    atomic_write_text(paths["summary_md"], format_markdown(summary))
     if summary:
         plot(summary, [paths["figure_png"], paths["figure_svg"]], title=f"{len(records)} experiments")
     from dataclasses import asdict
@@ -173,6 +175,37 @@ def write_outputs(out: Path, spec: Any, records: list[dict[str, Any]], timing: d
     }
     atomic_write_text(paths["manifest"], json.dumps(manifest, indent=2, allow_nan=True, default=list))
     return paths
+
+
+def format_markdown(summary: list[dict[str, Any]], reference: str = "bundle-adjustment") -> str:
+    """A Markdown table: one row per σ, median vehicle / landmark RMSE [m] per estimator,
+    and whether the first estimator's vehicle and landmark medians beat ``reference``'s."""
+    names = list(dict.fromkeys(r["estimator"] for r in summary))
+    cell = {(r["noise_std"], r["estimator"]): r for r in summary}
+    sigmas = sorted({r["noise_std"] for r in summary})
+    first = names[0] if names else ""
+    compare = reference in names and first != reference
+    head = (
+        "| σ | " + " | ".join(f"{n} (veh / lm)" for n in names) + (f" | {first} < {reference}? |" if compare else " |")
+    )
+    lines = [head, "|" + "---|" * (len(names) + 1 + compare)]
+    for sig in sigmas:
+        row = [f"{sig:.2f}"]
+        for n in names:
+            r = cell.get((sig, n))
+            row.append("—" if r is None else f"{r['position_median']:.3f} / {r['landmark_median']:.3f}")
+        if compare:
+            a, b = cell.get((sig, first)), cell.get((sig, reference))
+            if a is None or b is None:
+                row.append("—")
+            else:
+                veh = a["position_median"] < b["position_median"]
+                lm = a["landmark_median"] < b["landmark_median"]
+                row.append(
+                    {(True, True): "yes", (False, False): "no"}.get((veh, lm), "vehicles" if veh else "landmarks")
+                )
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def format_summary(summary: list[dict[str, Any]]) -> str:
