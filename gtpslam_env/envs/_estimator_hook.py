@@ -19,26 +19,13 @@ class EstimatorHook:
     :func:`gtpslam_env.metrics.rmse` against the log's ground truth."""
 
     def __init__(self, name: str, options: Mapping[str, Any] | None = None) -> None:
+        import estimators
+
         try:
-            import estimators
-        except ImportError as exc:
-            raise ConfigError(
-                f"config['estimator'] = {name!r} needs the 'estimators' package, which cannot be imported: {exc}"
-            ) from exc
-        registered = getattr(estimators, "names", None)
-        if registered is None or not hasattr(estimators, "make"):
-            raise ConfigError(
-                f"config['estimator'] = {name!r}: the installed 'estimators' package has no names()/make(); "
-                "expected the estimator registry"
-            )
-        known = list(registered())
-        if name not in known:
-            raise ConfigError(
-                f"config['estimator'] = {name!r} is not a registered estimator: expected None or one of "
-                + ", ".join(repr(n) for n in known)
-            )
+            self.estimator = estimators.make(name, **dict(options or {}))
+        except estimators.EstimatorError as exc:
+            raise ConfigError(f"config['estimator'] = {name!r} with estimator_options {options!r}: {exc}") from exc
         self.name = name
-        self.estimator = estimators.make(name, **dict(options or {}))
 
     def __call__(self, log: EpisodeLog) -> Any:
         from gtpslam_env import metrics
