@@ -90,6 +90,16 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     return {"key": exp.key, "rows": rows, "episode_time": episode_time}
 
 
+def crashed_result(exp: Experiment, error: str) -> dict[str, Any]:
+    """The record of an experiment whose process died: every estimator's row failed."""
+    base = {"noise_std": exp.noise_std, "run": exp.run, "seed": exp.seed}
+    return {
+        "key": exp.key,
+        "rows": [_failed(base, label, error) for label, _, _ in exp.estimators],
+        "episode_time": 0.0,
+    }
+
+
 def _error(exc: BaseException) -> str:
     last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
     where = f" (at {last[0].filename.rsplit('/', 1)[-1]}:{last[0].lineno})" if last else ""

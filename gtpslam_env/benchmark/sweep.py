@@ -10,14 +10,17 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import time
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from gtpslam_env.atomic import atomic_write_text
-from gtpslam_env.benchmark.experiment import Experiment, experiment_seed, run_experiment
+from gtpslam_env.benchmark.experiment import Experiment, crashed_result, experiment_seed, run_experiment
 from gtpslam_env.config import validate_config
 
 PAPER_NOISE = tuple(round(0.05 * i, 2) for i in range(1, 21))
@@ -112,15 +115,37 @@ def _serial(experiments: list[Experiment], workers: int, address: str | None) ->
         yield run_experiment(exp)
 
 
+TASKS_PER_WORKER = 50  # recycle worker processes, so no library's slow leak can add up over a long sweep
+
+
 def _local_pool(experiments: list[Experiment], workers: int, address: str | None) -> Iterator[dict[str, Any]]:
+    """A process pool that survives a worker dying (a crash, the OOM killer): the pool is
+    restarted, the first unfinished experiment is retried alone, and if it kills its
+    worker again it is recorded as failed; the sweep goes on."""
     if workers <= 1:
         yield from _serial(experiments, workers, address)
         return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    queue = list(experiments)
+    while queue:
+        finished: set[str] = set()
+        try:
+            for result in _pool_run(queue, workers):
+                finished.add(result["key"])
+                yield result
+            return
+        except BrokenProcessPool:
+            queue = [e for e in queue if e.key not in finished]
+        head, queue = queue[0], queue[1:]
+        try:
+            yield next(_pool_run([head], 1))
+        except BrokenProcessPool:
+            yield crashed_result(head, "the worker process died (killed by the system or crashed) twice")
 
-    # spawn: workers start clean (no forked pygame/GTSAM state) and the results stay seed-determined
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+
+def _pool_run(experiments: list[Experiment], workers: int) -> Iterator[dict[str, Any]]:
+    # spawn: workers start clean (no forked pygame/GTSAM state); results depend on the seeds alone
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER) as pool:
         futures = [pool.submit(run_experiment, exp) for exp in experiments]
         try:
             for fut in as_completed(futures):

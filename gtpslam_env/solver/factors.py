@@ -21,6 +21,7 @@ arrays the term was built with.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -152,7 +153,9 @@ class CustomTerm:
         self._rows.append(row)
         self._local_rows.append(local_row)
         self._slots.append(slots)
-        self.factors.append(gtsam.CustomFactor(_unit(dim), keys, partial(self._error, m)))
+        # A weak reference: a callback holding its term strongly would form a cycle through C++
+        # (term -> factor -> callback -> term) that Python's GC cannot see, leaking every graph.
+        self.factors.append(gtsam.CustomFactor(_unit(dim), keys, partial(_call_term, weakref.ref(self), m)))
 
     def prime(self, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None) -> None:
         """Evaluate every factor at these arrays; callbacks return the cached results."""
@@ -182,6 +185,13 @@ class CustomTerm:
 
     def _compute(self, *inputs) -> tuple[np.ndarray, dict]:
         raise NotImplementedError
+
+
+def _call_term(term: weakref.ref, m: int, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+    owner = term()
+    if owner is None:
+        raise RuntimeError("a custom factor outlived the term that computes it: keep the solver Problem alive")
+    return owner._error(m, this, values, H)
 
 
 def _pose_or_constant(values: gtsam.Values, player: int, step: int, layout: Layout, base: np.ndarray) -> np.ndarray:

@@ -169,3 +169,44 @@ def test_unknown_preset_and_backend(tmp_path):
         BenchmarkSpec.preset("fast")
     with pytest.raises(BenchmarkError, match="unknown backend 'dask'"):
         run_benchmark(small_spec(), tmp_path / "y", backend="dask", progress=False)
+
+
+KILLER = '''
+import os, signal
+from estimators import OptionsEstimator
+from dataclasses import dataclass
+
+@dataclass(frozen=True)
+class Options:
+    pass
+
+class Killer(OptionsEstimator):
+    """Kills its own process on the σ = 0.3 episodes (as the OOM killer would)."""
+    name = "killer"
+    Options = Options
+
+    def estimate(self, problem):
+        if abs(problem.observations.relative_returns.std[0, 0] - 0.3) < 1e-9:
+            os.kill(os.getpid(), signal.SIGKILL)
+        raise RuntimeError("not an estimator")
+'''
+
+
+def test_a_worker_killed_mid_run_fails_its_experiment_and_the_sweep_goes_on(tmp_path, monkeypatch):
+    (tmp_path / "killer_plugin.py").write_text(KILLER)
+    dist = tmp_path / "killer_plugin-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: killer-plugin\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[gtpslam_env.estimators]\nkiller = killer_plugin:Killer\n")
+    monkeypatch.syspath_prepend(str(tmp_path))  # spawned workers inherit sys.path
+    spec = BenchmarkSpec(noise=(0.1, 0.3), runs=2, estimators=("potential", "killer"))
+    run_benchmark(spec, tmp_path / "k", workers=2, progress=False)
+    rows = read_table(tmp_path / "k" / "results.csv")
+    assert len(rows) == 8
+    for r in rows:
+        if r["noise_std"] == 0.3:
+            assert r["status"] == "failed" and "worker process died" in r["error"]
+        elif r["estimator"] == "potential":
+            assert r["status"] == "ok"
+        else:
+            assert r["status"] == "failed" and "not an estimator" in r["error"]
