@@ -116,7 +116,9 @@ def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = N
             ax.fill_between(sigma, lo, hi, color=color, alpha=0.18 if metric == "position" else 0.08, lw=0)
     ax.set_xlabel("measurement noise level σ")
     ax.set_ylabel("RMSE [m]")
-    ax.set_yscale("log")
+    values = np.array([r[f"{m}_median"] for r in summary for m in ("position", "landmark")], dtype=float)
+    if np.any(np.isfinite(values) & (values > 0)):  # all runs failed: nothing to put on a log axis
+        ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     if title:

@@ -115,24 +115,27 @@ def _serial(experiments: list[Experiment], workers: int, address: str | None) ->
         yield run_experiment(exp)
 
 
-TASKS_PER_WORKER = 50  # recycle worker processes, so no library's slow leak can add up over a long sweep
+TASKS_PER_WORKER = 50  # then fresh worker processes, so no library's slow leak can add up over a long sweep
 
 
 def _local_pool(experiments: list[Experiment], workers: int, address: str | None) -> Iterator[dict[str, Any]]:
     """A process pool that survives a worker dying (a crash, the OOM killer): the pool is
     restarted, the first unfinished experiment is retried alone, and if it kills its
-    worker again it is recorded as failed; the sweep goes on."""
+    worker again it is recorded as failed; the sweep goes on. A fresh pool is started for
+    every ``TASKS_PER_WORKER × workers`` experiments."""
     if workers <= 1:
         yield from _serial(experiments, workers, address)
         return
     queue = list(experiments)
     while queue:
+        chunk = queue[: TASKS_PER_WORKER * workers]
         finished: set[str] = set()
         try:
-            for result in _pool_run(queue, workers):
+            for result in _pool_run(chunk, workers):
                 finished.add(result["key"])
                 yield result
-            return
+            queue = queue[len(chunk) :]
+            continue
         except BrokenProcessPool:
             queue = [e for e in queue if e.key not in finished]
         head, queue = queue[0], queue[1:]
@@ -143,9 +146,10 @@ def _local_pool(experiments: list[Experiment], workers: int, address: str | None
 
 
 def _pool_run(experiments: list[Experiment], workers: int) -> Iterator[dict[str, Any]]:
-    # spawn: workers start clean (no forked pygame/GTSAM state); results depend on the seeds alone
+    # spawn: workers start clean (no forked pygame/GTSAM state); results depend on the seeds alone.
+    # (max_tasks_per_child is not used: CPython's pool can hang when its workers retire.)
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER) as pool:
+    with ProcessPoolExecutor(max_workers=min(workers, len(experiments)), mp_context=context) as pool:
         futures = [pool.submit(run_experiment, exp) for exp in experiments]
         try:
             for fut in as_completed(futures):

@@ -102,6 +102,8 @@ def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path):
     assert rows["broken-test"]["status"] == "failed"
     assert "RuntimeError: singular system at step 12" in rows["broken-test"]["error"]
     assert rows["potential"]["status"] == "ok" and rows["potential"]["position"] < 5
+    only_failures = run_benchmark(BenchmarkSpec(noise=(0.2,), runs=1, estimators=("broken-test",)), tmp_path / "f")
+    assert only_failures["paths"]["figure_png"].exists()  # nothing to plot on a log axis, and no crash
 
 
 def test_crash_keeps_finished_runs(tmp_path, monkeypatch):
