@@ -31,7 +31,7 @@ def default_config() -> dict[str, Any]:
         "horizon": None,  # steps K; None: the steps that cover road_length (166)
         # --- the scenario: one entry per vehicle, vehicle_0 is the ego -----------
         "start_lanes": [1, 0, 2, 1],
-        "start_offsets": [20.0, 28.0, 10.0, 0.0],  # initial x [m]
+        "start_offsets": [20.0, 31.0, 10.0, 0.0],  # initial x [m]
         # lane changes asked for during the episode: [vehicle, step, target lane]
         "lane_changes": [[0, 40, 0], [1, 40, 1], [2, 90, 1], [3, 95, 2]],
         "initial_state_std": [1.0, 0.2, 0.01],  # seeded perturbation σ (x, y, θ)

@@ -64,6 +64,9 @@ class EpisodeLog:
     the applied yaw rates. ``true_game`` holds the drivers' true objectives and initial
     states, ``nominal_game`` the objectives and initial-state knowledge an estimator is
     told. The returns hold every vehicle's measurements (``observer`` column).
+    ``finish_steps`` ``(N,)``: the step at which each vehicle stopped driving (collision or
+    leaving the road; ``K`` if it drove to the end). After it a vehicle neither senses nor
+    is sensed, and its logged states coast on with zero yaw rate.
     """
 
     config: dict[str, Any]
@@ -77,10 +80,16 @@ class EpisodeLog:
     relative_returns: RelativeReturns
     true_game: Game
     nominal_game: Game
+    finish_steps: np.ndarray  # (N,) int
 
     @property
     def n_vehicles(self) -> int:
         return int(self.states.shape[0])
+
+    @property
+    def ended_early(self) -> np.ndarray:
+        """``(N,)`` bool: which vehicles stopped before the last step (crashed or left the road)."""
+        return self.finish_steps < self.steps
 
     @property
     def steps(self) -> int:
@@ -117,9 +126,13 @@ class EpisodeLog:
         relative_returns: RelativeReturns,
         true_game: Game,
         nominal_game: Game,
+        finish_steps: np.ndarray | None = None,
     ) -> EpisodeLog:
-        """A log of the first ``K = controls.shape[1]`` steps (games cut to match)."""
+        """A log of the first ``K = controls.shape[1]`` steps (games cut to match);
+        ``finish_steps`` defaults to every vehicle driving to the end."""
         steps = int(np.shape(controls)[1])
+        n = int(np.shape(states)[0])
+        finish = np.full(n, steps, dtype=np.int64) if finish_steps is None else np.asarray(finish_steps, np.int64)
         return cls(
             config=dict(config),
             seed=seed,
@@ -132,6 +145,7 @@ class EpisodeLog:
             relative_returns=relative_returns,
             true_game=_cut(true_game, steps),
             nominal_game=_cut(nominal_game, steps),
+            finish_steps=finish.copy(),
         )
 
     # --- persistence ------------------------------------------------------------------
@@ -181,6 +195,7 @@ class EpisodeLog:
             "controls": self.controls,
             "landmarks": self.landmarks,
             "landmark_kinds": np.asarray(self.landmark_kinds, dtype=str),
+            "finish_steps": np.asarray(self.finish_steps, dtype=np.int64),
         }
         for prefix, rec in (("landmark_returns", self.landmark_returns), ("relative_returns", self.relative_returns)):
             for f in fields(rec):
@@ -203,6 +218,9 @@ class EpisodeLog:
         lm = _returns(a, "landmark_returns", LandmarkReturns, "landmark", n, k1, landmarks.shape[0])
         rel = _returns(a, "relative_returns", RelativeReturns, "target", n, k1, n)
         games = [_game(a, prefix, n, k1) for prefix in ("true_game", "nominal_game")]
+        finish = _check(a, "finish_steps", np.integer, shape=(n,))
+        if n and (finish.min() < 0 or finish.max() > k1 - 1):
+            raise ValueError(f"finish_steps holds a step outside [0, {k1 - 1}]")
         return cls(
             config=config,
             seed=header.get("seed"),
@@ -215,6 +233,7 @@ class EpisodeLog:
             relative_returns=rel,
             true_game=games[0],
             nominal_game=games[1],
+            finish_steps=finish,
         )
 
 

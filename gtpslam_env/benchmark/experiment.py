@@ -16,7 +16,17 @@ import numpy as np
 
 METRIC_COLUMNS = ("position", "ego_position", "heading", "landmark", "landmarks_measured")
 DIAGNOSTIC_COLUMNS = ("wall_time", "lm_iterations", "ibr_rounds", "converged", "potential")
-ROW_COLUMNS = ("noise_std", "run", "seed", "estimator", "status", *METRIC_COLUMNS, *DIAGNOSTIC_COLUMNS, "error")
+ROW_COLUMNS = (
+    "noise_std",
+    "run",
+    "seed",
+    "estimator",
+    "status",
+    *METRIC_COLUMNS,
+    *DIAGNOSTIC_COLUMNS,
+    "vehicles_ended_early",
+    "error",
+)
 
 
 def experiment_seed(base_seed: int, noise_std: float, run: int) -> int:
@@ -65,6 +75,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
         return {"key": exp.key, "rows": rows, "episode_time": time.perf_counter() - start}
     episode_time = time.perf_counter() - start
     problem = log.problem()
+    ended_early = int(log.ended_early.sum())  # crashed or left the road: flagged in every row
     rows = []
     for label, name, options in exp.estimators:
         try:
@@ -82,11 +93,12 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
                     "ibr_rounds": d.ibr_rounds,
                     "converged": bool(d.converged),
                     "potential": d.potential,
+                    "vehicles_ended_early": ended_early,
                     "error": "",
                 }
             )
         except Exception as exc:
-            rows.append(_failed(base, label, _error(exc)))
+            rows.append({**_failed(base, label, _error(exc)), "vehicles_ended_early": ended_early})
     return {"key": exp.key, "rows": rows, "episode_time": episode_time}
 
 
@@ -109,5 +121,5 @@ def _error(exc: BaseException) -> str:
 def _failed(base: dict[str, Any], label: str, error: str) -> dict[str, Any]:
     row = {c: float("nan") for c in ROW_COLUMNS}
     row.update(base, estimator=label, status="failed", error=error, converged=False)
-    row.update(lm_iterations=0, ibr_rounds=0, landmarks_measured=0)
+    row.update(lm_iterations=0, ibr_rounds=0, landmarks_measured=0, vehicles_ended_early=0)
     return row

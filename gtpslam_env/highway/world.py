@@ -439,6 +439,7 @@ class HighwayWorld(AbstractEnv):
             relative_returns=rel,
             true_game=sc.true_game,
             nominal_game=sc.nominal_game,
+            finish_steps=np.where(self.finish_steps < 0, self.k, self.finish_steps),
         )
 
     # --- rendering ------------------------------------------------------------------

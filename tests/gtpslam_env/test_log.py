@@ -55,6 +55,8 @@ def test_round_trip_preserves_every_field(log, tmp_path):
     np.testing.assert_array_equal(loaded.relative_returns.target, log.relative_returns.target)
     np.testing.assert_array_equal(loaded.nominal_game.initial_std, log.nominal_game.initial_std)
     assert loaded.true_game.sigma_interaction == log.true_game.sigma_interaction
+    np.testing.assert_array_equal(loaded.finish_steps, log.finish_steps)
+    assert not loaded.ended_early.any()
     assert not list(tmp_path.glob(".*.tmp")), "no temporary file is left behind"
 
 

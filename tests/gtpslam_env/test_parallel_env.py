@@ -323,3 +323,18 @@ def test_observations_are_not_overwritten_by_later_steps():
     np.testing.assert_array_equal(env.state(), before)
     assert len(env.episode_log.landmark_returns) > 0
     np.testing.assert_array_equal(env.episode_log.states[:, -1], before)
+
+
+def test_the_log_records_when_vehicles_stopped():
+    """Two vehicles started at the same spot collide at once; the log says when they stopped."""
+    import gtpslam_env
+
+    config = {"start_lanes": [1, 1, 0], "start_offsets": [0.0, 1.0, 40.0], "lane_changes": [],
+              "initial_state_std": [0.0, 0.0, 0.0], "opponent": "lane-keeping"}  # fmt: skip
+    env = gtpslam_env.parallel_env(config=config)
+    env.reset(seed=0)
+    while env.agents:
+        env.step({a: np.zeros(1, dtype=np.float32) for a in env.agents})
+    log = env.episode_log
+    assert log.finish_steps[0] == log.finish_steps[1] == 1 and log.finish_steps[2] == log.steps
+    np.testing.assert_array_equal(log.ended_early, [True, True, False])

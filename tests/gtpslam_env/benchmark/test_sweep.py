@@ -39,6 +39,7 @@ def test_outputs_exist_and_agree(finished):
     rows = read_table(out / "results.csv")
     assert len(rows) == 2 * 2 * 2  # σ × runs × estimators
     assert {r["status"] for r in rows} <= {"ok", "not-converged"}
+    assert all(r["vehicles_ended_early"] == 0 for r in rows)  # no episode crashed
     summary = read_table(out / "summary.csv")
     assert len(summary) == 4
     for s in summary:
