@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from gtpslam_env import sensors
 from gtpslam_env.config import validate_config
 from gtpslam_env.dynamics import rollout
 from gtpslam_env.game import Game
@@ -227,10 +228,7 @@ class RecedingHorizonNashAgent:
             states = self._guess.copy()
         own = np.asarray(observation["state"], dtype=float)
         states[self.agent_index] = own
-        others = [j for j in range(self.n) if j != self.agent_index]
-        c, s = np.cos(own[2]), np.sin(own[2])
-        for slot, j in enumerate(others):
-            if observation["vehicles_mask"][slot]:
-                zx, zy = observation["vehicles"][slot]
-                states[j, :2] = own[:2] + (c * zx - s * zy, s * zx + c * zy)
+        others = np.array([j for j in range(self.n) if j != self.agent_index])
+        seen = np.asarray(observation["vehicles_mask"], dtype=bool)
+        states[others[seen], :2] = sensors.position_from_relative(own, np.asarray(observation["vehicles"])[seen])
         return states

@@ -61,6 +61,19 @@ def landmark_from_range_bearing(states: np.ndarray, returns: np.ndarray) -> np.n
     )
 
 
+def position_from_relative(observers: np.ndarray, returns: np.ndarray) -> np.ndarray:
+    """The world position ``(..., 2)`` that an inter-vehicle return places: the inverse of h̄."""
+    observers = np.asarray(observers, dtype=float)
+    returns = np.asarray(returns, dtype=float)
+    c = np.cos(observers[..., 2])
+    s = np.sin(observers[..., 2])
+    return np.stack(
+        [observers[..., 0] + c * returns[..., 0] - s * returns[..., 1],
+         observers[..., 1] + s * returns[..., 0] + c * returns[..., 1]],
+        axis=-1,
+    )  # fmt: skip
+
+
 def relative_position(observers: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """Targets' planar positions ``(..., 2)`` in the observers' frames: ``R(θ_i)ᵀ (p_j − p_i)``."""
     observers = np.asarray(observers, dtype=float)

@@ -106,3 +106,10 @@ def test_landmark_from_range_bearing_inverts_h(rng):
     lms = rng.normal(size=(6, 2)) * 30
     z = sensors.range_bearing(states, lms)
     np.testing.assert_allclose(sensors.landmark_from_range_bearing(states, z), lms, atol=1e-9)
+
+
+def test_position_from_relative_inverts_h_bar(rng):
+    observers = rng.normal(size=(6, 3)) * [20, 5, 1]
+    targets = rng.normal(size=(6, 3)) * [20, 5, 1]
+    z = sensors.relative_position(observers, targets)
+    np.testing.assert_allclose(sensors.position_from_relative(observers, z), targets[:, :2], atol=1e-9)
