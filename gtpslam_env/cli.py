@@ -168,8 +168,10 @@ def run_episode(args: argparse.Namespace) -> int:
     if args.render:
         import matplotlib.image
 
-        args.render.parent.mkdir(parents=True, exist_ok=True)
-        matplotlib.image.imsave(args.render, frame)
+        from gtpslam_env.atomic import atomic_open
+
+        with atomic_open(args.render, "wb") as fh:
+            matplotlib.image.imsave(fh, frame, format=args.render.suffix.lstrip(".") or "png")
         print(f"saved frame: {args.render}")
     if args.video:
         print(f"saved video: {record_video(args.config, args.seed, args.video)}")
