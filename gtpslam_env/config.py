@@ -44,6 +44,8 @@ def default_config() -> dict[str, Any]:
         "bearing_scale": 0.01,  # σ_bearing = σ · bearing_scale [rad]
         "sensing_range": 100.0,  # [m]; None: every landmark at every step (paper)
         "field_of_view": None,  # [rad] centred on the heading; None: 360°
+        "vehicle_sensing_range": None,  # [m] of inter-vehicle returns; None: unlimited (paper)
+        "vehicle_field_of_view": None,  # [rad] full angle centred on the heading; None: 360° (paper)
         "observer": 0,  # the vehicle whose returns an estimator is given
         # --- the world differs from what an estimator is told --------------------
         "process_noise_std": [0.02, 0.02, 1e-4],  # per step (x, y, θ); zeros: off
@@ -192,6 +194,8 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "bearing_scale": _number(0.0, strict_lo=True),
     "sensing_range": _optional(_number(0.0, strict_lo=True)),
     "field_of_view": _optional(_number(0.0, 2 * math.pi, strict_lo=True)),
+    "vehicle_sensing_range": _optional(_number(0.0, strict_lo=True)),
+    "vehicle_field_of_view": _optional(_number(0.0, 2 * math.pi, strict_lo=True)),
     "observer": _integer(0),
     "process_noise_std": _vector(3),
     "known_initial_states": _choice("ego", "all"),

@@ -205,6 +205,8 @@ class HighwayWorld(AbstractEnv):
         self._rel_std = noise.relative_position_std
         self._speed, self._dt = float(cfg["speed"]), float(cfg["dt"])
         self._sensing = (cfg["sensing_range"], cfg["field_of_view"])
+        self._vehicle_sensing = (cfg["vehicle_sensing_range"], cfg["vehicle_field_of_view"])
+        self._vehicle_limited = any(v is not None for v in self._vehicle_sensing)
         self._terminate = (bool(cfg["terminate_on_collision"]), bool(cfg["terminate_off_road"]))
         self._edges = sc.road_edges
         self._landmarks = sc.landmarks
@@ -347,6 +349,11 @@ class HighwayWorld(AbstractEnv):
         else:
             lm_mask &= self.active[:, None]
             rel_mask = self.active[:, None] & self.active[self._others]
+        if self._vehicle_limited:
+            rel_mask = rel_mask & sensors.in_view(
+                np.hypot(rel[..., 0], rel[..., 1]), np.arctan2(rel[..., 1], rel[..., 0]), *self._vehicle_sensing
+            )
+        if not (self._all_active and not self._vehicle_limited):
             zr = np.where(rel_mask[..., None], zr, 0.0)
         z = np.where(lm_mask[..., None], z, 0.0)
         k = self.k

@@ -121,3 +121,25 @@ def test_environment_speed_benchmark_runs():
     result = parallel_env_speed(episodes=3)
     assert result["episode_steps"] == 166
     assert result["steps_per_s"] > 0  # a figure, not a timed test: see `gtpslam speed env`
+
+
+def test_vehicle_sensing_range_and_field_of_view_limit_inter_vehicle_returns():
+    import gtpslam_env
+
+    fov = 2 * np.pi / 3
+    env = gtpslam_env.parallel_env(config={"vehicle_sensing_range": 15.0, "vehicle_field_of_view": fov})
+    observations, _ = env.reset(seed=0)
+    states = env.state()
+    for i, agent in enumerate(env.possible_agents):
+        others = [j for j in range(4) if j != i]
+        d = states[others, :2] - states[i, :2]
+        c, s = np.cos(states[i, 2]), np.sin(states[i, 2])
+        local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+        expected = (np.hypot(*local.T) <= 15.0) & (np.abs(np.arctan2(local[:, 1], local[:, 0])) <= fov / 2)
+        np.testing.assert_array_equal(observations[agent]["vehicles_mask"].astype(bool), expected)
+        assert np.all(observations[agent]["vehicles"][~expected] == 0.0)
+    # the default scenario: vehicle_1 is 11 m ahead of the ego, vehicles 2 and 3 behind it
+    np.testing.assert_array_equal(observations["vehicle_0"]["vehicles_mask"], [1, 0, 0])
+    log = env.episode_log
+    ego_targets = log.relative_returns.target[log.relative_returns.observer == 0]
+    np.testing.assert_array_equal(ego_targets, [1])
