@@ -23,6 +23,7 @@ from gtpslam_env.solver.factors import (
     add_initial_prior,
     add_landmark_returns,
     add_lane_tracking,
+    add_odometry,
     observed_landmarks,
 )
 from gtpslam_env.solver.factors import Problem as LeastSquares
@@ -169,6 +170,7 @@ def build_bundle_adjustment(
     add_lane_tracking(graph, ego, g, range(first, horizon + 1))
     add_heading(graph, ego, g, range(first, horizon + 1))
     add_control_effort(graph, ego, g)
+    add_odometry(graph, obs.odometry.select(obs.odometry.observer == ego))
     terms: list[CustomTerm] = [DynamicsTerm(ego, g, layout, states)]
     lm = obs.landmark_returns
     pose_var = lm.step >= first
@@ -182,7 +184,7 @@ def build_bundle_adjustment(
             graph.add(factor)
 
     game = g.without_interactions()
-    observations = Observations(landmark_returns=lm, relative_returns=rel)
+    observations = Observations(landmark_returns=lm, relative_returns=rel, odometry=obs.odometry)
 
     def cost(s, u, lms):
         return game_terms.player_cost(ego, s, u, game, landmarks=lms, observations=observations)

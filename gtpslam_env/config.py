@@ -47,6 +47,9 @@ def default_config() -> dict[str, Any]:
         "vehicle_sensing_range": None,  # [m] of inter-vehicle returns; None: unlimited (paper)
         "vehicle_field_of_view": None,  # [rad] full angle centred on the heading; None: 360° (paper)
         "observer": 0,  # the vehicle whose returns an estimator is given
+        # σ [rad/s] of ego odometry: each vehicle's own applied yaw rates plus this noise are
+        # measurements of its controls; None: no odometry (the paper's setting)
+        "ego_odometry_std": None,
         # --- the world differs from what an estimator is told --------------------
         "process_noise_std": [0.02, 0.02, 1e-4],  # per step (x, y, θ); zeros: off
         "known_initial_states": "ego",  # "ego" | "all"
@@ -197,6 +200,7 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "vehicle_sensing_range": _optional(_number(0.0, strict_lo=True)),
     "vehicle_field_of_view": _optional(_number(0.0, 2 * math.pi, strict_lo=True)),
     "observer": _integer(0),
+    "ego_odometry_std": _optional(_number(0.0, strict_lo=True)),
     "process_noise_std": _vector(3),
     "known_initial_states": _choice("ego", "all"),
     "driver_lane_offset_std": _number(0.0),

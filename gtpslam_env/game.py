@@ -15,10 +15,11 @@ dynamics       (f(x_k, u_k) − x_{k+1}) / σ_dyn  k = 0 … K−1 (θ wrapped)
 interaction    (1 / ‖p_i − p_j‖) / σ_b          each pair, x_0 … x_K (symmetric)
 landmark       (h(x, ℓ) − z) / σ (β wrapped)    each landmark return (ego's objective)
 relative       (h̄(x_o, x_t) − z) / σ            each inter-vehicle return (pairwise)
+odometry       (u − z) / σ                      each odometry return (observer's own u)
 ============== ================================ =====================================
 
 A player's objective ``L^i = C^i + Σ_j C^{ij}``: its unary terms (initial prior, lane,
-heading, effort, dynamics and, for the observer, its landmark returns) and the pairwise
+heading, effort, dynamics and, for the observer, its landmark and odometry returns) and the pairwise
 terms it shares with each other player (interaction, and the returns between them).
 Pairwise terms are symmetric, so the game is a potential game with potential
 ``p = Σ_i C^i + Σ_{i<j} C^{ij}`` (:func:`potential_residuals`).
@@ -34,8 +35,10 @@ from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.measurements import (
     LandmarkReturns,
+    OdometryReturns,
     RelativeReturns,
     empty_landmark_returns,
+    empty_odometry_returns,
     empty_relative_returns,
 )
 
@@ -80,10 +83,15 @@ class Game:
 
 @dataclass(frozen=True)
 class Observations:
-    """The measurement terms added to the game in the estimation game."""
+    """The measurement terms added to the game in the estimation game.
+
+    ``odometry`` (empty unless the config's ``ego_odometry_std`` is set): the observer's
+    own applied yaw rates with noise, one return per control ``u_k`` it drove.
+    """
 
     landmark_returns: LandmarkReturns = field(default_factory=empty_landmark_returns)
     relative_returns: RelativeReturns = field(default_factory=empty_relative_returns)
+    odometry: OdometryReturns = field(default_factory=empty_odometry_returns)
 
 
 # --- residual functions, one per term type (vectorised over leading axes) -------------
@@ -105,6 +113,11 @@ def heading_residual(states: np.ndarray, sigma: np.ndarray) -> np.ndarray:
 
 def control_residual(controls: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return (np.asarray(controls, dtype=float) / sigma)[..., None]
+
+
+def odometry_residual(controls: np.ndarray, values: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """The control measurement ``(u_k − z) / σ`` of an odometry return (yaw rates [rad/s])."""
+    return ((np.asarray(controls, dtype=float) - values) / std)[..., None]
 
 
 def dynamics_residual(
@@ -196,6 +209,17 @@ def _landmark_residuals(
     return [landmark_residual(states[i, r.step], landmarks[r.landmark], r.values, r.std)]
 
 
+def _odometry_residuals(i: int, controls: np.ndarray, observations: Observations | None) -> list[np.ndarray]:
+    if observations is None:
+        return []
+    od = observations.odometry
+    mask = od.observer == i
+    if not np.any(mask):
+        return []
+    r = od.select(mask)
+    return [odometry_residual(controls[i, r.step], r.values, r.std)]
+
+
 def _flat(parts: list[np.ndarray]) -> np.ndarray:
     return np.concatenate([p.reshape(-1) for p in parts]) if parts else np.zeros(0)
 
@@ -212,10 +236,11 @@ def player_residuals(
 
     ``states`` ``(N, K+1, 3)``, ``controls`` ``(N, K)``. With ``observations`` (and the
     ``landmarks`` they refer to) this is the estimation game's objective: player ``i``
-    also owns its landmark returns and the inter-vehicle returns it shares with others.
+    also owns its landmark and odometry returns and the inter-vehicle returns it shares with others.
     """
     parts = _unary_residuals(i, states, controls, game)
     parts += _landmark_residuals(i, states, landmarks, observations)
+    parts += _odometry_residuals(i, controls, observations)
     for j in range(game.n_players):
         if j != i:
             parts += _pair_residuals(i, j, states, game, observations)
@@ -240,6 +265,7 @@ def potential_residuals(
     for i in range(game.n_players):
         parts += _unary_residuals(i, states, controls, game)
         parts += _landmark_residuals(i, states, landmarks, observations)
+        parts += _odometry_residuals(i, controls, observations)
         for j in range(i + 1, game.n_players):
             parts += _pair_residuals(i, j, states, game, observations)
     return _flat(parts)

@@ -7,6 +7,9 @@ with the schema name and version, the config and the seed, and one array per fie
 an interrupted save never leaves a half-written log. :meth:`EpisodeLog.load` checks the
 schema, version, every shape and dtype; a truncated, corrupted or foreign file raises
 :class:`LogFormatError`.
+
+Schema versions: 2 (current) adds the odometry returns and makes ``finish_steps``
+mandatory. Version-1 files are read by migration (:meth:`EpisodeLog.load`).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +25,12 @@ import numpy as np
 
 from gtpslam_env.atomic import atomic_open
 from gtpslam_env.game import Game, Observations
-from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns, empty_odometry_returns
+from gtpslam_env.scenario import nominal_initial_states, random_streams
 
 SCHEMA = "gtpslam-env/episode-log"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 class LogFormatError(ValueError):
@@ -38,14 +43,32 @@ class Problem:
     and the nominal objectives (inside ``game``), and nothing of the ground truth beyond
     the observer's (ego's) initial state.
 
-    ``game.initial_std[i] == 0`` marks an initial state that is known exactly.
+    - ``game``: the nominal game. ``game.initial_std[i] == 0`` marks an initial state
+      known exactly (held at ``game.initial_states[i]``): the observer's own, or every
+      vehicle's with ``known_initial_states="all"``; the others are Gaussian priors
+      around their nominal starts with σ ``initial_state_std``.
+    - ``observations``: the observer's landmark, inter-vehicle and odometry returns. The
+      landmark returns' ``landmark`` column is the problem's local index ``0 … M−1``.
+    - ``n_landmarks`` ``M``: the landmarks the observer measured at least once; nothing is
+      told of the others (neither their count nor their kinds). An estimate's
+      ``landmarks`` is ``(M, 2)`` in this order.
+    - ``landmark_kinds`` ``(M,)``: the kinds of those landmarks.
+    - ``landmark_ids`` ``(M,)``: the log's ids of those landmarks (sorted), so an
+      estimate can be scored against the log; estimators need not read it.
+    - ``last_sensed_steps`` ``(N,)``: for the observer, its own finish step (the last
+      step it drove, ``K`` if it drove to the end); for every other vehicle, the last
+      step at which the observer sensed it (an inter-vehicle return), −1 if never. After
+      it nothing is known of the vehicle: a vehicle that finished (crashed, left the road)
+      or drove out of view may be dropped from the interaction terms from there on.
     """
 
     game: Game
     observations: Observations
     n_landmarks: int
-    landmark_kinds: np.ndarray  # (L,) str
+    landmark_kinds: np.ndarray  # (M,) str
     observer: int
+    landmark_ids: np.ndarray  # (M,) int, the log's landmark ids
+    last_sensed_steps: np.ndarray  # (N,) int
 
     @property
     def n_players(self) -> int:
@@ -67,6 +90,9 @@ class EpisodeLog:
     ``finish_steps`` ``(N,)``: the step at which each vehicle stopped driving (collision or
     leaving the road; ``K`` if it drove to the end). After it a vehicle neither senses nor
     is sensed, and its logged states coast on with zero yaw rate.
+    ``odometry``: with ``ego_odometry_std`` set, each vehicle's applied yaw rates
+    ``u_0 … u_{f−1}`` (the steps it drove, ``f`` its finish step) plus Gaussian noise of
+    that σ; empty otherwise.
     """
 
     config: dict[str, Any]
@@ -81,6 +107,7 @@ class EpisodeLog:
     true_game: Game
     nominal_game: Game
     finish_steps: np.ndarray  # (N,) int
+    odometry: OdometryReturns = field(default_factory=empty_odometry_returns)
 
     @property
     def n_vehicles(self) -> int:
@@ -96,21 +123,58 @@ class EpisodeLog:
         """The number of steps K played."""
         return int(self.controls.shape[1])
 
-    def problem(self, observer: int | None = None) -> Problem:
-        """The estimation problem: the ``observer``'s returns (default: the config's) and
-        the nominal game, cut to the steps played."""
+    def measured_landmarks(self, observer: int | None = None) -> np.ndarray:
+        """Sorted ids of the landmarks ``observer`` (default: the config's) measured at least once:
+        the landmarks of its :meth:`problem`, in order."""
+        observer = self._observer(observer)
+        lm = self.landmark_returns
+        return np.unique(lm.landmark[lm.observer == observer]).astype(np.int64)
+
+    def _observer(self, observer: int | None) -> int:
         observer = int(self.config["observer"] if observer is None else observer)
         if not 0 <= observer < self.n_vehicles:
             raise ValueError(f"observer {observer} is not a vehicle of this log: expected 0..{self.n_vehicles - 1}")
-        lm = self.landmark_returns
-        rel = self.relative_returns
+        return observer
+
+    def problem(self, observer: int | None = None) -> Problem:
+        """The estimation problem of ``observer`` (default: the config's): its returns, the
+        nominal game cut to the steps played, and the initial-state knowledge.
+
+        The observer's own start is known exactly (its true start); every other vehicle's
+        start is a prior around its nominal start (config ``start_offsets``, ``start_lanes``)
+        with σ ``initial_state_std``, unless ``known_initial_states`` is ``"all"`` (every start
+        known). Only the landmarks the observer measured appear, re-indexed ``0 … M−1``
+        (:attr:`Problem.landmark_ids` maps them back to the log's ids).
+        """
+        observer = self._observer(observer)
+        lm = self.landmark_returns.select(self.landmark_returns.observer == observer)
+        rel = self.relative_returns.select(self.relative_returns.observer == observer)
+        odo = self.odometry.select(self.odometry.observer == observer)
+        ids = np.unique(lm.landmark).astype(np.int64)
+        lm = replace(lm, landmark=np.searchsorted(ids, lm.landmark).astype(np.int64))
+        last = np.full(self.n_vehicles, -1, dtype=np.int64)
+        np.maximum.at(last, rel.target, rel.step)
+        last[observer] = self.finish_steps[observer]
         return Problem(
-            game=self.nominal_game,
-            observations=Observations(lm.select(lm.observer == observer), rel.select(rel.observer == observer)),
-            n_landmarks=int(self.landmarks.shape[0]),
-            landmark_kinds=self.landmark_kinds.copy(),
+            game=self._told_game(observer),
+            observations=Observations(lm, rel, odo),
+            n_landmarks=int(ids.size),
+            landmark_kinds=np.asarray(self.landmark_kinds)[ids].copy(),
             observer=observer,
+            landmark_ids=ids,
+            last_sensed_steps=last,
         )
+
+    def _told_game(self, observer: int) -> Game:
+        """The nominal game with ``observer``'s initial-state knowledge."""
+        g = self.nominal_game
+        if observer == int(self.config["observer"]) or self.config["known_initial_states"] == "all":
+            return g  # the scenario already told exactly this (the observer's or every true start)
+        initial = nominal_initial_states(self.config)
+        std = np.broadcast_to(np.asarray(self.config["initial_state_std"], dtype=float), initial.shape).copy()
+        initial[observer] = self.states[observer, 0]
+        std[observer] = 0.0
+        return replace(g, initial_states=initial, initial_std=std)
 
     @classmethod
     def from_episode(
@@ -129,10 +193,15 @@ class EpisodeLog:
         finish_steps: np.ndarray | None = None,
     ) -> EpisodeLog:
         """A log of the first ``K = controls.shape[1]`` steps (games cut to match);
-        ``finish_steps`` defaults to every vehicle driving to the end."""
+        ``finish_steps`` defaults to every vehicle driving to the end.
+
+        With ``config["ego_odometry_std"]`` set, the odometry returns are drawn here from the
+        seed's ``"odometry"`` stream (:data:`gtpslam_env.scenario.STREAMS`): one draw per step
+        and vehicle in step order, so a log cut at an earlier step holds the same values."""
         steps = int(np.shape(controls)[1])
         n = int(np.shape(states)[0])
         finish = np.full(n, steps, dtype=np.int64) if finish_steps is None else np.asarray(finish_steps, np.int64)
+        odometry = _draw_odometry(config, seed, np.asarray(controls, dtype=float), finish)
         return cls(
             config=dict(config),
             seed=seed,
@@ -146,6 +215,7 @@ class EpisodeLog:
             true_game=_cut(true_game, steps),
             nominal_game=_cut(nominal_game, steps),
             finish_steps=finish.copy(),
+            odometry=odometry,
         )
 
     # --- persistence ------------------------------------------------------------------
@@ -162,7 +232,18 @@ class EpisodeLog:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> EpisodeLog:
-        """Read a log written by :meth:`save`; raises :class:`LogFormatError` if it is not one."""
+        """Read a log written by :meth:`save`; raises :class:`LogFormatError` if it is not one.
+
+        Version-1 files are migrated: they have no odometry (it did not exist; the log gets
+        none) and, if written before ``finish_steps`` was recorded, no finish steps. Those
+        are recovered from the returns: in version 1 inter-vehicle sensing was unlimited, so
+        every driving vehicle sensed and was sensed by every other driving vehicle at every
+        step. A vehicle's finish step is then the last step at which it appears in any
+        inter-vehicle return (as observer or target), except for the vehicle(s) seen last,
+        which drove until the log ends (``K``: the episode ends when the last one stops). A
+        version-1 file whose config limits inter-vehicle sensing and that lacks
+        ``finish_steps`` cannot be migrated and raises :class:`LogFormatError`.
+        """
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as data:
@@ -179,12 +260,15 @@ class EpisodeLog:
             raise LogFormatError(f"{path}: the header is not valid JSON: {exc}") from exc
         if not isinstance(header, dict) or header.get("schema") != SCHEMA:
             raise LogFormatError(f"{path} is not a gtpslam-env episode log (schema {header.get('schema')!r})")
-        if header.get("version") != SCHEMA_VERSION:
+        version = header.get("version")
+        if version not in READABLE_VERSIONS:
             raise LogFormatError(
-                f"{path} has episode-log version {header.get('version')!r}; "
-                f"this gtpslam-env reads version {SCHEMA_VERSION}"
+                f"{path} has episode-log version {version!r}; this gtpslam-env reads versions "
+                f"{', '.join(map(str, READABLE_VERSIONS))}: re-record the episode with this version"
             )
         try:
+            if version == 1:
+                arrays = _migrate_v1(header, arrays)
             return cls._from_arrays(header, arrays)
         except (KeyError, ValueError, TypeError, IndexError) as exc:
             raise LogFormatError(f"{path}: {exc}") from exc
@@ -197,7 +281,12 @@ class EpisodeLog:
             "landmark_kinds": np.asarray(self.landmark_kinds, dtype=str),
             "finish_steps": np.asarray(self.finish_steps, dtype=np.int64),
         }
-        for prefix, rec in (("landmark_returns", self.landmark_returns), ("relative_returns", self.relative_returns)):
+        records = (
+            ("landmark_returns", self.landmark_returns),
+            ("relative_returns", self.relative_returns),
+            ("odometry", self.odometry),
+        )
+        for prefix, rec in records:
             for f in fields(rec):
                 out[f"{prefix}/{f.name}"] = np.asarray(getattr(rec, f.name))
         for prefix, game in (("true_game", self.true_game), ("nominal_game", self.nominal_game)):
@@ -221,6 +310,7 @@ class EpisodeLog:
         finish = _check(a, "finish_steps", np.integer, shape=(n,))
         if n and (finish.min() < 0 or finish.max() > k1 - 1):
             raise ValueError(f"finish_steps holds a step outside [0, {k1 - 1}]")
+        odometry = _odometry(a, n, k1 - 1)
         return cls(
             config=config,
             seed=header.get("seed"),
@@ -234,6 +324,7 @@ class EpisodeLog:
             true_game=games[0],
             nominal_game=games[1],
             finish_steps=finish,
+            odometry=odometry,
         )
 
 
@@ -280,6 +371,61 @@ def _returns(a, prefix: str, cls, index_name: str, n: int, k1: int, n_index: int
         if m and (col.min() < 0 or col.max() >= hi):
             raise ValueError(f"{prefix} holds an index outside [0, {hi - 1}]")
     return cls(step, observer, index, values, std)
+
+
+def _odometry(a, n: int, k: int) -> OdometryReturns:
+    step = _check(a, "odometry/step", np.integer, ndim=1)
+    m = step.shape[0]
+    observer = _check(a, "odometry/observer", np.integer, shape=(m,))
+    values = _check(a, "odometry/values", np.floating, shape=(m,))
+    std = _check(a, "odometry/std", np.floating, shape=(m,))
+    for col, hi in ((step, k), (observer, n)):
+        if m and (col.min() < 0 or col.max() >= hi):
+            raise ValueError(f"odometry holds an index outside [0, {hi - 1}]")
+    if m and std.min() <= 0:
+        raise ValueError("odometry holds a non-positive σ")
+    return OdometryReturns(step, observer, values, std)
+
+
+def _draw_odometry(config: dict[str, Any], seed: int | None, controls: np.ndarray, finish: np.ndarray):
+    """Each vehicle's applied yaw rates on the steps it drove plus N(0, σ²), σ = ``ego_odometry_std``."""
+    sigma = config.get("ego_odometry_std")
+    if sigma is None:
+        return empty_odometry_returns()
+    n, k = controls.shape
+    noise = random_streams(seed)["odometry"].standard_normal((k, n)).T * float(sigma)  # step-major: prefix-stable
+    vehicle, step = np.nonzero(np.arange(k)[None, :] < finish[:, None])
+    return OdometryReturns(
+        step=step.astype(np.int64),
+        observer=vehicle.astype(np.int64),
+        values=controls[vehicle, step] + noise[vehicle, step],
+        std=np.full(step.shape, float(sigma)),
+    )
+
+
+def _migrate_v1(header: dict[str, Any], a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Version-1 arrays as version 2 (see :meth:`EpisodeLog.load`)."""
+    a = dict(a)
+    empty = np.zeros(0, dtype=np.int64)
+    for name, value in (("step", empty), ("observer", empty), ("values", np.zeros(0)), ("std", np.zeros(0))):
+        a.setdefault(f"odometry/{name}", value)
+    if "finish_steps" in a:
+        return a
+    config = header.get("config") or {}
+    if any(config.get(key) is not None for key in ("vehicle_sensing_range", "vehicle_field_of_view")):
+        raise ValueError(
+            "this version-1 log has no finish_steps and limits inter-vehicle sensing, so they cannot be "
+            "recovered: re-record the episode with this gtpslam-env"
+        )
+    states = _check(a, "states", np.floating, ndim=3, last=3)
+    n, k = states.shape[0], states.shape[1] - 1
+    step = _check(a, "relative_returns/step", np.integer, ndim=1)
+    last = np.full(n, -1, dtype=np.int64)
+    for column in ("observer", "target"):
+        index = _check(a, f"relative_returns/{column}", np.integer, shape=step.shape)
+        np.maximum.at(last, index, step)
+    a["finish_steps"] = np.where(last == last.max(), k, last) if n else last
+    return a
 
 
 def _game(a, prefix: str, n: int, k1: int) -> Game:

@@ -44,6 +44,26 @@ class RelativeReturns:
         return RelativeReturns(*(a[mask] for a in (self.step, self.observer, self.target, self.values, self.std)))
 
 
+@dataclass(frozen=True)
+class OdometryReturns:
+    """Ego odometry: each vehicle's own applied yaw rate ``z = u_step + noise`` [rad/s].
+
+    ``values`` ``(M,)`` the measured yaw rates, ``std`` ``(M,)`` their noise σ
+    (config ``ego_odometry_std``); ``observer`` is the vehicle that commanded it.
+    """
+
+    step: np.ndarray  # (M,) int: the control u_step
+    observer: np.ndarray  # (M,) int
+    values: np.ndarray  # (M,)
+    std: np.ndarray  # (M,)
+
+    def __len__(self) -> int:
+        return int(self.step.shape[0])
+
+    def select(self, mask: np.ndarray) -> OdometryReturns:
+        return OdometryReturns(*(a[mask] for a in (self.step, self.observer, self.values, self.std)))
+
+
 def empty_landmark_returns() -> LandmarkReturns:
     z = np.zeros(0, dtype=np.int64)
     return LandmarkReturns(z, z.copy(), z.copy(), np.zeros((0, 2)), np.zeros((0, 2)))
@@ -52,3 +72,8 @@ def empty_landmark_returns() -> LandmarkReturns:
 def empty_relative_returns() -> RelativeReturns:
     z = np.zeros(0, dtype=np.int64)
     return RelativeReturns(z, z.copy(), z.copy(), np.zeros((0, 2)), np.zeros((0, 2)))
+
+
+def empty_odometry_returns() -> OdometryReturns:
+    z = np.zeros(0, dtype=np.int64)
+    return OdometryReturns(z, z.copy(), np.zeros(0), np.zeros(0))

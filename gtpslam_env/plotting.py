@@ -33,10 +33,10 @@ def plot_estimate(estimate, log: EpisodeLog, path: str | Path, title: str = "") 
         err = np.linalg.norm(est[i, :, :2] - truth[i, :, :2], axis=-1)
         bottom.plot(np.arange(len(err)) * log.dt, err, color=c, label=f"vehicle_{i}")
     lm_true = log.landmarks
-    measured = np.unique(log.problem().observations.landmark_returns.landmark)
+    measured = log.measured_landmarks()  # the problem's landmarks, in the estimate's order
     top.scatter(lm_true[:, 0], lm_true[:, 1], facecolors="none", edgecolors="k", s=30, label="landmarks (truth)")
     if estimate.landmarks is not None and measured.size:
-        lm_est = np.asarray(estimate.landmarks)[measured]
+        lm_est = np.asarray(estimate.landmarks)
         top.scatter(lm_est[:, 0], lm_est[:, 1], marker="x", c="k", s=25, label="landmarks (estimate)")
         for a, b in zip(lm_true[measured], lm_est, strict=True):
             top.plot([a[0], b[0]], [a[1], b[1]], "k-", lw=0.6)

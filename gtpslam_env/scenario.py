@@ -19,7 +19,9 @@ from gtpslam_env.config import horizon as config_horizon
 from gtpslam_env.game import Game
 
 LANDMARK_KINDS = ("speed_limit_sign", "exit_sign", "light_pole")
-STREAMS = ("layout", "perturbation", "driver", "process", "sensors")
+# New streams go at the end: SeedSequence.spawn gives child i the same entropy whatever
+# the count, so appending a name leaves every existing stream's draws unchanged.
+STREAMS = ("layout", "perturbation", "driver", "process", "sensors", "odometry")
 
 
 def random_streams(seed: int | None) -> dict[str, np.random.Generator]:
@@ -81,6 +83,16 @@ def _landmarks(config: Mapping[str, Any], edges: tuple[float, float], rng: np.ra
     return np.stack([x, y], axis=1), kinds
 
 
+def nominal_initial_states(config: Mapping[str, Any]) -> np.ndarray:
+    """The nominal (unperturbed) initial states ``(N, 3)``: ``start_offsets`` along the road,
+    the centre of each vehicle's ``start_lanes`` lane, heading 0."""
+    n = len(config["start_lanes"])
+    nominal = np.zeros((n, 3))
+    nominal[:, 0] = config["start_offsets"]
+    nominal[:, 1] = np.asarray(config["start_lanes"]) * float(config["lane_width"])
+    return nominal
+
+
 def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenario:
     """Build the scenario of one episode from a validated config and a seed."""
     streams = random_streams(seed)
@@ -91,9 +103,7 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     landmarks, kinds = _landmarks(config, edges, streams["layout"])
 
     n = len(config["start_lanes"])
-    nominal = np.zeros((n, 3))
-    nominal[:, 0] = config["start_offsets"]
-    nominal[:, 1] = centers[np.asarray(config["start_lanes"])]
+    nominal = nominal_initial_states(config)
     init_std = np.asarray(config["initial_state_std"], dtype=float)
     initial = nominal + streams["perturbation"].standard_normal((n, 3)) * init_std
 

@@ -2,7 +2,7 @@
 
 Native GTSAM factors are used where their whitened error equals the game's residual
 (:mod:`gtpslam_env.game`) exactly: lane tracking (``PoseTranslationPrior2D`` with precision
-0 on x), heading (``PoseRotationPrior2D``), control effort (``PriorFactorVector``), the
+0 on x), heading (``PoseRotationPrior2D``), control effort and odometry (``PriorFactorVector``), the
 initial prior (translation + rotation priors), landmark returns (``BearingRangeFactor2D``,
 error order [bearing, range]) and inter-vehicle returns of a fixed target seen from a
 variable observer (``KnownLandmarkFactorPose2``: ``R(θ)ᵀ(t − p) − z``). The dynamics step
@@ -32,7 +32,7 @@ import numpy as np
 from gtpslam_env import game as game_terms
 from gtpslam_env import sensors
 from gtpslam_env.game import Game, Observations
-from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns
 from gtpslam_env.solver.variables import (
     Layout,
     control_key,
@@ -93,6 +93,19 @@ def add_control_effort(graph: gtsam.NonlinearFactorGraph, i: int, game: Game) ->
     zero = np.zeros(1)
     for k in range(game.horizon):
         graph.add(gtsam.PriorFactorVector(control_key(i, k), zero, model))
+
+
+def add_odometry(graph: gtsam.NonlinearFactorGraph, returns: OdometryReturns) -> None:
+    """Odometry ``(u_k − z)/σ`` (``game.odometry_residual``): a ``PriorFactorVector`` on each
+    returned control ``u_k`` of its observer."""
+    for m in range(len(returns)):
+        graph.add(
+            gtsam.PriorFactorVector(
+                control_key(int(returns.observer[m]), int(returns.step[m])),
+                np.array([returns.values[m]], dtype=float),
+                _isotropic(returns.std[m]),
+            )
+        )
 
 
 def add_landmark_returns(graph: gtsam.NonlinearFactorGraph, returns: LandmarkReturns) -> None:
@@ -472,6 +485,9 @@ def build_problem(
         custom = rel.select(tgt_var)
         if len(custom):
             terms.append(RelativeTerm(custom, layout, base[0]))
+
+        odometry = observations.odometry
+        add_odometry(graph, odometry.select(np.isin(odometry.observer, players)))
 
         if has_landmark_terms:
             lm = observations.landmark_returns
