@@ -239,10 +239,13 @@ class EpisodeLog:
         are recovered from the returns: in version 1 inter-vehicle sensing was unlimited, so
         every driving vehicle sensed and was sensed by every other driving vehicle at every
         step. A vehicle's finish step is then the last step at which it appears in any
-        inter-vehicle return (as observer or target), except for the vehicle(s) seen last,
-        which drove until the log ends (``K``: the episode ends when the last one stops). A
-        version-1 file whose config limits inter-vehicle sensing and that lacks
-        ``finish_steps`` cannot be migrated and raises :class:`LogFormatError`.
+        inter-vehicle return (as observer or target), except for the one that drove on after
+        the others stopped, which drove until the log ends (``K``: the episode ends when the
+        last vehicle stops). If several were last seen together before ``K``, the one that
+        drove on is the one with a landmark return or a non-zero yaw rate after that step (a
+        finished vehicle coasts with zero yaw rate). A version-1 file without
+        ``finish_steps`` whose config limits inter-vehicle sensing, or where that vehicle is
+        ambiguous, cannot be migrated and raises :class:`LogFormatError` saying so.
         """
         path = Path(path)
         try:
@@ -419,12 +422,29 @@ def _migrate_v1(header: dict[str, Any], a: dict[str, np.ndarray]) -> dict[str, n
         )
     states = _check(a, "states", np.floating, ndim=3, last=3)
     n, k = states.shape[0], states.shape[1] - 1
+    controls = _check(a, "controls", np.floating, shape=(n, k))
     step = _check(a, "relative_returns/step", np.integer, ndim=1)
     last = np.full(n, -1, dtype=np.int64)
     for column in ("observer", "target"):
         index = _check(a, f"relative_returns/{column}", np.integer, shape=step.shape)
         np.maximum.at(last, index, step)
-    a["finish_steps"] = np.where(last == last.max(), k, last) if n else last
+    finish = last.copy()
+    seen_last = np.flatnonzero(last == last.max()) if n else last
+    if n and last.max() < k and seen_last.size > 1:
+        # several vehicles were last seen together at step M < K: at most one drove on (alone,
+        # unseen); it is the one that sensed a landmark or steered after M
+        lm_step = _check(a, "landmark_returns/step", np.integer, ndim=1)
+        lm_observer = _check(a, "landmark_returns/observer", np.integer, shape=lm_step.shape)
+        m = int(last.max())
+        drove = [i for i in seen_last if np.any(lm_step[lm_observer == i] > m) or np.any(controls[i, m:] != 0.0)]
+        if len(drove) != 1:
+            raise ValueError(
+                f"this version-1 log has no finish_steps and vehicles {seen_last.tolist()} were last seen together "
+                f"at step {m}, so which one drove on cannot be recovered: re-record the episode with this gtpslam-env"
+            )
+        seen_last = np.array(drove)
+    finish[seen_last] = k
+    a["finish_steps"] = finish
     return a
 
 
