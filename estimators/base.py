@@ -13,7 +13,7 @@ import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -39,7 +39,12 @@ class Diagnostics:
 
 @dataclass(frozen=True)
 class Estimate:
-    """An estimator's answer: states ``(N, K+1, 3)``, controls ``(N, K)``, landmarks ``(L, 2)``."""
+    """An estimator's answer: states ``(N, K+1, 3)``, controls ``(N, K)``, landmarks ``(M, 2)``.
+
+    ``landmarks`` are the problem's ``M = problem.n_landmarks`` landmarks (those the
+    observer measured), in the problem's order (``problem.landmark_ids`` holds their ids
+    in the log).
+    """
 
     states: np.ndarray
     controls: np.ndarray
@@ -57,14 +62,41 @@ class Estimate:
         return self
 
 
-@runtime_checkable
 class Estimator(Protocol):
-    """What the benchmark and the environments call. Any object with these members works."""
+    """What the benchmark and the environments call.
+
+    The contract: a callable ``estimate(problem) -> Estimate``. ``name`` (a string) and
+    ``options`` (a mapping) are optional: :func:`estimators.make` sets ``name`` to the
+    registered name and ``options`` to ``{}`` on an estimator that lacks them. A plugin
+    can be as small as::
+
+        class Straight:
+            def estimate(self, problem):
+                ...
+                return Estimate(states, controls, landmarks, Diagnostics(True, 0.0))
+    """
 
     name: str
     options: Mapping[str, Any]
 
     def estimate(self, problem: Problem) -> Estimate: ...
+
+
+def contract_violation(obj: Any) -> str | None:
+    """What ``obj`` lacks to be an :class:`Estimator` (None if nothing): a callable
+    ``estimate``, and ``name``/``options`` of the right type where present."""
+    kind = type(obj).__name__
+    estimate = getattr(obj, "estimate", None)
+    if estimate is None:
+        return f"{kind} has no callable estimate(problem)"
+    if not callable(estimate):
+        got = type(estimate).__name__
+        return f"{kind}.estimate is not callable (it is a {got}): expected a method estimate(problem)"
+    if hasattr(obj, "name") and not isinstance(obj.name, str):
+        return f"{kind}.name = {obj.name!r} is not a string"
+    if hasattr(obj, "options") and not isinstance(obj.options, Mapping):
+        return f"{kind}.options = {obj.options!r} is not a mapping of option names to values"
+    return None
 
 
 class OptionsEstimator:

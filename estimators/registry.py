@@ -6,16 +6,20 @@ keyword arguments and returning an :class:`~estimators.base.Estimator`)::
 
     [project.entry-points."gtpslam_env.estimators"]
     dead-reckoning = "my_package.module:DeadReckoning"
+
+The object the factory returns needs only a callable ``estimate(problem)``; :func:`make`
+gives it ``name`` (the registered name) and ``options`` (``{}``) if it has none.
 """
 
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any
 
-from estimators.base import Estimator, EstimatorError
+from estimators.base import Estimator, EstimatorError, contract_violation
 
 ENTRY_POINT_GROUP = "gtpslam_env.estimators"
 
@@ -66,11 +70,57 @@ def factory(name: str) -> Callable[..., Estimator]:
 
 
 def make(name: str, **options: Any) -> Estimator:
-    """Create the estimator ``name`` with ``options``."""
-    est = factory(name)(**options)
-    if not isinstance(est, Estimator):
-        raise EstimatorError(f"estimator {name!r} returned {type(est).__name__}, which has no estimate(problem) method")
+    """Create the estimator ``name`` with ``options``.
+
+    Returns the factory's object, with ``name`` set to ``name`` and ``options`` to ``{}``
+    where it has none of its own. :class:`EstimatorError` if the factory does not take
+    the options or its object has no callable ``estimate`` (the message says which).
+    """
+    make_one = factory(name)
+    try:
+        est = make_one(**options)
+    except TypeError as exc:
+        if not options or _accepts(make_one, options):
+            raise
+        raise EstimatorError(
+            f"estimator {name!r} does not take the options {', '.join(sorted(options))}: {exc}"
+        ) from exc
+    problem = contract_violation(est)
+    if problem is not None:
+        raise EstimatorError(f"estimator {name!r}: {problem}")
+    missing = {attr: default for attr, default in (("name", name), ("options", {})) if not hasattr(est, attr)}
+    try:
+        for attr, default in missing.items():
+            setattr(est, attr, default)
+    except (AttributeError, TypeError):  # __slots__, a frozen dataclass, ...: wrap it instead
+        return _Named(est, **missing)
     return est
+
+
+def _accepts(make_one: Callable[..., Any], options: dict[str, Any]) -> bool:
+    try:
+        inspect.signature(make_one).bind(**options)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+class _Named:
+    """A plugin object that cannot take attributes, with the default ``name``/``options`` added."""
+
+    def __init__(self, inner: Any, **defaults: Any) -> None:
+        self._inner = inner
+        self.name = defaults.get("name", getattr(inner, "name", None))
+        self.options = defaults.get("options", getattr(inner, "options", None))
+
+    def estimate(self, problem):
+        return self._inner.estimate(problem)
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self._inner, attr)
+
+    def __repr__(self) -> str:
+        return repr(self._inner)
 
 
 def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:

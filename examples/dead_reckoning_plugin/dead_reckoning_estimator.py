@@ -1,7 +1,9 @@
 """A third-party estimator: drive every vehicle straight from what is known of its start.
 
-It shows the whole plugin contract: a name, options (a frozen dataclass, validated by
-``OptionsEstimator``), and ``estimate(problem) -> Estimate``.
+The plugin contract is a callable ``estimate(problem) -> Estimate``; ``name`` defaults to
+the registered name and ``options`` to ``{}``. This one also has options (a frozen
+dataclass, validated by ``OptionsEstimator``). Its landmarks are the problem's
+``problem.n_landmarks`` landmarks (the ones the observer measured), in the problem's order.
 """
 
 from __future__ import annotations

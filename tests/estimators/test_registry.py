@@ -6,13 +6,24 @@ import numpy as np
 import pytest
 
 import estimators
-from estimators import EstimatorError
+from estimators import Diagnostics, Estimate, EstimatorError
+from estimators import registry as registry_module
+from estimators.initial import initial_guess
 from gtpslam_env.config import validate_config
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.measurements import empty_landmark_returns, empty_relative_returns
 from gtpslam_env.scenario import make_scenario
 
 EXAMPLE = __import__("pathlib").Path(__file__).parents[2] / "examples" / "dead_reckoning_plugin"
+
+
+@pytest.fixture(autouse=True)
+def restore_registry():
+    """Every test leaves the process registry as it found it."""
+    before = dict(registry_module._registered)
+    yield
+    registry_module._registered.clear()
+    registry_module._registered.update(before)
 
 
 @pytest.fixture
@@ -91,14 +102,67 @@ def test_register_in_process_and_refuse_builtin_names(log):
 
     estimators.register("zero-test", Zero)
     assert "zero-test" in estimators.names()
-    assert isinstance(estimators.make("zero-test"), Zero)
+    est = estimators.make("zero-test")
+    assert isinstance(est, Zero) and est.name == "zero"  # its own name is kept
     with pytest.raises(EstimatorError, match="built-in"):
         estimators.register("gtp-slam", Zero)
 
 
+def test_registrations_do_not_leak_between_tests():
+    assert "zero-test" not in estimators.names() and "not-an-estimator" not in estimators.names()
+
+
+class Straight:
+    """A plugin as users write it: just estimate(problem)."""
+
+    def estimate(self, problem):
+        states, controls, landmarks = initial_guess(problem)
+        return Estimate(states, controls, landmarks, Diagnostics(converged=True, wall_time=0.0))
+
+
+def test_a_plugin_with_just_estimate_works(log):
+    estimators.register("straight", Straight)
+    est = estimators.make("straight")
+    assert isinstance(est, Straight) and est.name == "straight" and est.options == {}
+    problem = log.problem()
+    est.estimate(problem).check(problem)
+
+
+def test_a_plugin_that_takes_no_attributes_is_wrapped(log):
+    class Slotted:
+        __slots__ = ()
+
+        def estimate(self, problem):
+            return Straight().estimate(problem)
+
+    estimators.register("slotted", Slotted)
+    est = estimators.make("slotted")
+    assert est.name == "slotted" and est.options == {}
+    problem = log.problem()
+    est.estimate(problem).check(problem)
+
+
+def test_what_a_plugin_lacks_is_named():
+    class NotCallable:
+        estimate = 3
+
+    class BadName(Straight):
+        name = 7
+
+    estimators.register("not-callable", NotCallable)
+    with pytest.raises(EstimatorError, match=r"'not-callable': NotCallable.estimate is not callable \(it is a int\)"):
+        estimators.make("not-callable")
+    estimators.register("bad-name", BadName)
+    with pytest.raises(EstimatorError, match="BadName.name = 7 is not a string"):
+        estimators.make("bad-name")
+    estimators.register("straight", Straight)
+    with pytest.raises(EstimatorError, match="'straight' does not take the options speed"):
+        estimators.make("straight", speed=1.0)
+
+
 def test_factory_returning_a_non_estimator_is_rejected():
     estimators.register("not-an-estimator", lambda: object())
-    with pytest.raises(EstimatorError, match="no estimate"):
+    with pytest.raises(EstimatorError, match=r"'not-an-estimator': object has no callable estimate\(problem\)"):
         estimators.make("not-an-estimator")
 
 
