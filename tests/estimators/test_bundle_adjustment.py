@@ -1,6 +1,6 @@
 """The bundle-adjustment baseline on synthetic episodes (no environment): accuracy at low
 and high noise, the point factor's Jacobians, cost == 2·graph.error + const, filling of
-unobserved steps, and that it never reads the ground truth."""
+unobserved steps (that it never reads the ground truth: tests/estimators/test_no_truth.py)."""
 
 from __future__ import annotations
 
@@ -144,17 +144,6 @@ def test_registered_under_its_name():
     assert isinstance(est, BundleAdjustment) and est.options["max_iterations"] == 20
     with pytest.raises(EstimatorError, match="heading_window"):
         estimators.make("bundle-adjustment", heading_window=0)
-
-
-def test_never_reads_the_ground_truth():
-    log = make_log(0.05)
-    problem = log.problem()
-    before = BundleAdjustment().estimate(problem)
-    for arr in (log.states, log.controls, log.landmarks, log.true_game.initial_states, log.true_game.lane_targets):
-        arr[...] = 1e3
-    after = BundleAdjustment().estimate(problem)
-    for name in ("states", "controls", "landmarks"):
-        np.testing.assert_array_equal(getattr(after, name), getattr(before, name))
 
 
 def test_does_not_converge_within_one_iteration_and_returns_its_best_iterate():

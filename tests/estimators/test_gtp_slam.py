@@ -1,7 +1,5 @@
 """GTP-SLAM and the estimators on the same game: recovery, comparison, equilibrium, cold start."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -102,18 +100,6 @@ def test_cold_ibr_stalls_at_low_noise_and_says_so():
     assert cold.diagnostics.ibr_rounds == 10 and not cold.diagnostics.converged
     assert cold.diagnostics.extra["potential_gap"] > 100.0
     assert rmse(cold, log)["position"] > 5 * rmse(warm, log)["position"]
-
-
-def test_estimators_never_read_the_ground_truth(episode):
-    problem = episode.problem()
-    before = {n: estimators.make(n).estimate(problem) for n in ("gtp-slam", "potential", "game-prior")}
-    poisoned = dataclasses.replace(
-        episode, states=np.full_like(episode.states, np.nan), landmarks=np.full_like(episode.landmarks, np.nan)
-    )
-    for name, est in before.items():
-        again = estimators.make(name).estimate(poisoned.problem())
-        np.testing.assert_array_equal(again.states, est.states)
-        np.testing.assert_array_equal(again.landmarks, est.landmarks)
 
 
 def test_non_convergence_is_flagged_not_raised(episode):
