@@ -41,7 +41,8 @@ def rmse(estimate: HasTrajectories, log: EpisodeLog, observer: int | None = None
     - ``ego_position``: the same for the observer (ego) only;
     - ``vehicle_position``: a list with each vehicle's position RMSE [m] (NaN for a
       vehicle with no scored step);
-    - ``heading``: heading RMSE [rad] over every scored (vehicle, step);
+    - ``heading``: heading RMSE [rad] over every scored (vehicle, step), and
+      ``ego_heading``: the same for the observer only;
     - ``scored_steps``: the number of scored (vehicle, step) pairs, and
       ``vehicle_scored_steps``: a list with each vehicle's count;
     - ``landmark``: landmark position RMSE [m] over the problem's landmarks (those the
@@ -80,6 +81,7 @@ def rmse(estimate: HasTrajectories, log: EpisodeLog, observer: int | None = None
         "ego_position": float(per_vehicle[observer]),
         "vehicle_position": [float(v) for v in per_vehicle],
         "heading": float(np.sqrt(heading.sum() / total)) if total else nan,
+        "ego_heading": float(np.sqrt(heading[observer].sum() / count[observer])) if count[observer] else nan,
         "scored_steps": total,
         "vehicle_scored_steps": [int(c) for c in count],
         "landmark": landmark,

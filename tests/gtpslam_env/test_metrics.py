@@ -59,6 +59,7 @@ def test_each_vehicle_is_scored_only_up_to_its_finish_step():
     assert m["ego_position"] == pytest.approx(5.0)
     assert m["position"] == pytest.approx(math.sqrt(3 * 25.0 / 4))
     assert m["heading"] == pytest.approx(math.sqrt(3 * 0.01 / 4))
+    assert m["ego_heading"] == pytest.approx(0.1)
     np.testing.assert_array_equal(scored_mask(log), [[False, True, True, True], [False, True, False, False]])
 
 
