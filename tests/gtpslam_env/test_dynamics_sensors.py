@@ -1,4 +1,5 @@
-"""The model formulas: dynamics and sensor Jacobians against numerical derivatives."""
+"""The model formulas: dynamics against closed-form cases, sensor values, Jacobians against
+numerical derivatives."""
 
 import numpy as np
 import pytest
@@ -47,15 +48,33 @@ def test_step_jacobians_match_numerical(rng):
         np.testing.assert_allclose(b, num_b, atol=1e-6)
 
 
-def test_rollout_matches_repeated_steps(rng):
-    x0 = np.array([0.0, 4.0, 0.01])
-    u = rng.normal(scale=0.05, size=10)
-    traj = dynamics.rollout(x0, u, 30.0, 0.2)
-    assert traj.shape == (11, 3)
-    x = x0
-    for k in range(10):
-        x = dynamics.step(x, u[k], 30.0, 0.2)
-        np.testing.assert_allclose(traj[k + 1], x)
+def test_rollout_of_zero_yaw_rate_is_a_straight_line():
+    x0 = np.array([5.0, 4.0, 0.2])
+    traj = dynamics.rollout(x0, np.zeros(12), 30.0, 0.2)
+    assert traj.shape == (13, 3)
+    k = np.arange(13)
+    np.testing.assert_allclose(traj[:, 0], 5.0 + 6.0 * k * np.cos(0.2), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(traj[:, 1], 4.0 + 6.0 * k * np.sin(0.2), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(traj[:, 2], 0.2, rtol=0, atol=1e-15)
+
+
+def test_rollout_of_constant_yaw_rate_is_a_circle_arc():
+    """Constant ω: the Euler Dubins steps are chords of length v·dt turning by ω·dt, so the
+    positions are the vertices of a regular polygon inscribed in a circle of radius
+    R = v·dt / (2 sin(ω·dt/2)) (→ v/ω as dt → 0), and in closed form
+    p_k = p_0 + v·dt·e^{iθ_0}(1 − e^{ikω·dt})/(1 − e^{iω·dt}) (a geometric sum)."""
+    v, dt, omega, theta0 = 30.0, 0.2, 0.4, 0.3
+    k = np.arange(41)  # 8 s: a turn of 3.2 rad, past the half circle, so θ wraps on the way
+    traj = dynamics.rollout(np.array([2.0, -1.0, theta0]), np.full(40, omega), v, dt)
+    w = omega * dt
+    p = (2.0 - 1.0j) + v * dt * np.exp(1j * theta0) * (1 - np.exp(1j * k * w)) / (1 - np.exp(1j * w))
+    np.testing.assert_allclose(traj[:, 0] + 1j * traj[:, 1], p, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(traj[:, 2], wrap_angle(theta0 + k * w), rtol=0, atol=1e-12)
+    radius = v * dt / (2 * np.sin(w / 2))
+    center = (2.0 - 1.0j) + radius * np.exp(1j * (theta0 - w / 2 + np.pi / 2))  # left of the first chord
+    np.testing.assert_allclose(np.abs(traj[:, 0] + 1j * traj[:, 1] - center), radius, rtol=1e-12)
+    assert radius == pytest.approx(v / omega, rel=(w**2) / 24 * 1.01)  # 75.02 m against v/ω = 75 m
+    assert abs(traj[-1, 2]) < np.pi and theta0 + 40 * w > np.pi  # wrapped
 
 
 def test_range_bearing_values():

@@ -16,16 +16,20 @@ def scenario():
     return make_scenario(validate_config(), seed=3)
 
 
-def dead_reckoning(g):
+def zero_control_rollout(g):
     controls = np.zeros((g.n_players, g.horizon))
     return rollout(g.initial_states, controls, g.speed, g.dt), controls
 
 
-def test_dynamics_residual_zero_on_rollout(scenario):
-    g = scenario.true_game
-    states, controls = dead_reckoning(g)
-    r = game.dynamics_residual(states[:, :-1], controls, states[:, 1:], g.speed, g.dt, g.sigma_dynamics)
-    assert np.abs(r).max() < 1e-9
+def test_dynamics_residual_by_hand():
+    """From (1, 2, 0.3) at 30 m/s for 0.2 s with ω = 0.5: the next state is
+    (1 + 6 cos 0.3, 2 + 6 sin 0.3, 0.4); the residual is (f − x_next)/σ, θ wrapped."""
+    sigma = np.array([0.5, 0.25, 0.1])
+    x, u = np.array([1.0, 2.0, 0.3]), 0.5
+    exact = np.array([1 + 6 * np.cos(0.3), 2 + 6 * np.sin(0.3), 0.4])
+    np.testing.assert_allclose(game.dynamics_residual(x, u, exact, 30.0, 0.2, sigma), 0.0, atol=1e-12)
+    off = exact + np.array([1.0, -0.5, 0.2 - 2 * np.pi])  # the heading off by 0.2 − 2π: wraps to −0.2
+    np.testing.assert_allclose(game.dynamics_residual(x, u, off, 30.0, 0.2, sigma), [-2.0, 2.0, -2.0], atol=1e-12)
 
 
 def test_dynamics_residual_jacobians_match_numerical():
@@ -51,6 +55,10 @@ def test_interaction_is_symmetric_with_correct_jacobians():
     np.testing.assert_allclose(hj, numerical_jacobian(lambda s: game.interaction_residual(xi, s, 0.05), xj), rtol=1e-5)
 
 
+def test_control_effort_by_hand():
+    np.testing.assert_allclose(game.control_residual(np.array([0.06, -0.015, 0.0]), 0.03)[:, 0], [2.0, -0.5, 0.0])
+
+
 def test_lane_and_heading_residuals():
     s = np.array([[10.0, 5.0, 0.2]])
     assert game.lane_residual(s, np.array([4.0]), 0.5)[0, 0] == pytest.approx(2.0)
@@ -61,7 +69,7 @@ def test_lane_and_heading_residuals():
 def test_potential_differs_from_each_objective_by_terms_of_others(scenario):
     """The potential-game identity: p − L^i does not depend on player i's variables."""
     g = scenario.true_game
-    states, controls = dead_reckoning(g)
+    states, controls = zero_control_rollout(g)
     rng = np.random.default_rng(2)
     for i in range(g.n_players):
         s2, u2 = states.copy(), controls.copy()
@@ -74,7 +82,7 @@ def test_potential_differs_from_each_objective_by_terms_of_others(scenario):
 
 def test_potential_identity_holds_with_measurements(scenario):
     g = scenario.nominal_game
-    states, controls = dead_reckoning(g)
+    states, controls = zero_control_rollout(g)
     lms = scenario.landmarks
     steps = np.arange(0, g.horizon + 1, 10)
     z_lm = sensors.range_bearing(states[0, steps][:, None, :], lms[:3])
@@ -107,7 +115,7 @@ def test_potential_identity_holds_with_measurements(scenario):
 
 def test_initial_prior_only_for_unknown_initial_states(scenario):
     g = scenario.nominal_game
-    states, controls = dead_reckoning(g)
+    states, controls = zero_control_rollout(g)
     assert g.fixed_initial(0) and not g.fixed_initial(1)
     n0 = len(game.player_residuals(0, states, controls, g))
     n1 = len(game.player_residuals(1, states, controls, g))
@@ -116,7 +124,7 @@ def test_initial_prior_only_for_unknown_initial_states(scenario):
 
 def test_stage_costs_match_terms(scenario):
     g = scenario.true_game
-    states, controls = dead_reckoning(g)
+    states, controls = zero_control_rollout(g)
     k = 10
     cost = game.stage_costs(states[:, k], controls[:, k - 1], k, g)
     i = 1
@@ -130,5 +138,10 @@ def test_stage_costs_match_terms(scenario):
         )
     )
     assert cost[i] == pytest.approx(expected)
+    # with non-zero controls the effort term (u/σ_control)² adds on, by hand
+    u = np.array([0.0, 0.06, -0.03, 0.01])
+    with_effort = game.stage_costs(states[:, k], u, k, g)
+    np.testing.assert_allclose(g.sigma_control, 0.03)
+    np.testing.assert_allclose(with_effort - cost, [0.0, 4.0, 1.0, 1.0 / 9.0], rtol=1e-12)
     no_int = game.stage_costs(states[:, k], controls[:, k - 1], k, g.without_interactions())
     assert np.all(no_int < cost)
