@@ -179,3 +179,11 @@ def check_problem(name: str, problem: Problem) -> None:
             raise EstimatorError(f"the problem's {label} returns hold non-finite values or non-positive σ")
     if len(obs.relative_returns) and np.any(obs.relative_returns.target == problem.observer):
         raise EstimatorError("the problem holds inter-vehicle returns of the observer by itself")
+    od = obs.odometry
+    if len(od):
+        if np.any(od.observer != problem.observer):
+            raise EstimatorError("the problem's odometry returns come from a vehicle other than its observer")
+        if od.step.min() < 0 or od.step.max() >= problem.horizon:
+            raise EstimatorError(f"the problem's odometry returns refer to a control outside 0..{problem.horizon - 1}")
+        if not (np.all(np.isfinite(od.values)) and np.all(od.std > 0)):
+            raise EstimatorError("the problem's odometry returns hold non-finite values or non-positive σ")

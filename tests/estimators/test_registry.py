@@ -1,5 +1,6 @@
 """The estimator registry: built-ins, entry-point plugins, and clear errors."""
 
+import dataclasses
 import sys
 
 import numpy as np
@@ -171,3 +172,24 @@ def test_parse_spec():
     assert estimators.parse_spec("bundle-adjustment") == ("bundle-adjustment", {})
     with pytest.raises(EstimatorError, match="key=value"):
         estimators.parse_spec("gtp-slam:cold")
+
+
+def test_check_problem_names_bad_odometry(log):
+    from estimators.base import check_problem
+    from gtpslam_env.measurements import OdometryReturns
+
+    problem = log.problem()
+    k = problem.horizon
+
+    def with_odometry(step, observer, value, std):
+        od = OdometryReturns(np.array([step]), np.array([observer]), np.array([value]), np.array([std]))
+        obs = dataclasses.replace(problem.observations, odometry=od)
+        return dataclasses.replace(problem, observations=obs)
+
+    check_problem("x", with_odometry(k - 1, 0, 0.1, 0.01))
+    with pytest.raises(EstimatorError, match="odometry returns come from a vehicle other than its observer"):
+        check_problem("x", with_odometry(0, 1, 0.1, 0.01))
+    with pytest.raises(EstimatorError, match=f"control outside 0..{k - 1}"):
+        check_problem("x", with_odometry(k, 0, 0.1, 0.01))
+    with pytest.raises(EstimatorError, match="non-finite values or non-positive σ"):
+        check_problem("x", with_odometry(0, 0, np.nan, 0.01))
