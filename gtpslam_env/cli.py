@@ -285,9 +285,16 @@ DRIVER_VARIATION = {"driver_lane_offset_std": 0.3, "driver_weight_std": 0.2}
 
 
 def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
-    from gtpslam_env.benchmark import DEFAULT_ESTIMATORS, PRESETS
+    from gtpslam_env.benchmark import DEFAULT_ESTIMATORS, DRIVERS, PRESETS, SPARSE_SENSING
 
-    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="quick (default, ~2 min) or paper")
+    p.add_argument(
+        "--preset",
+        choices=list(PRESETS),
+        default="quick",
+        help="quick (default, ~2 min), paper (20 levels x 50 runs) or sparse (paper's levels and runs, "
+        f"inter-vehicle sensing {SPARSE_SENSING}); --config, --driver-variation, --known-initial-states and "
+        "--drivers apply on top",
+    )
     p.add_argument("--noise", type=float, nargs="+", help="noise levels σ (default: the preset's)")
     p.add_argument("--runs", type=int, help="experiments per noise level (default: the preset's)")
     p.add_argument(
@@ -308,6 +315,12 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--known-initial-states", choices=("ego", "all"), default=None, help="what an estimator knows")
     p.add_argument("--config", type=config_argument, default=None, help="more environment overrides (JSON)")
+    p.add_argument(
+        "--drivers",
+        choices=DRIVERS,
+        default=DRIVERS[0],
+        help="how the episode's vehicles drive their Nash plan (agents.play_episode; default %(default)s)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -329,13 +342,15 @@ def run_benchmark_command(args: argparse.Namespace) -> int:
             seed=args.seed,
             estimators=tuple(args.estimators),
             config=config,
+            drivers=args.drivers,
         )
         out = args.out or Path("runs") / f"{args.preset}-{spec.fingerprint()}"
         workers = args.workers or os.cpu_count() or 1
         n = len(spec.noise) * spec.runs
         print(
             f"benchmark: {len(spec.noise)} noise levels x {spec.runs} runs = {n} experiments, "
-            f"estimators {', '.join(spec.estimators)}, {workers} workers ({args.backend}) -> {out}"
+            f"estimators {', '.join(spec.estimators)}, drivers {spec.drivers}, "
+            f"{workers} workers ({args.backend}) -> {out}"
         )
         result = run_benchmark(
             spec, out, workers=workers, backend=args.backend, address=args.address, progress=not args.no_progress

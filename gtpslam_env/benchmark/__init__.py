@@ -5,12 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from gtpslam_env.benchmark.experiment import Experiment, experiment_seed, run_experiment
-from gtpslam_env.benchmark.report import format_summary, read_table, summarise, write_outputs
+from gtpslam_env.benchmark.experiment import DRIVERS, Experiment, experiment_seed, run_experiment
+from gtpslam_env.benchmark.report import GUARD, REFERENCE, format_summary, read_table, summarise, write_outputs
+from gtpslam_env.benchmark.stats import bootstrap_median_ci, paired_comparison, sign_test
 from gtpslam_env.benchmark.sweep import (
     BACKENDS,
     DEFAULT_ESTIMATORS,
     PRESETS,
+    SPARSE_SENSING,
     BenchmarkError,
     BenchmarkSpec,
     SweepResult,
@@ -45,17 +47,24 @@ def run_benchmark(
 __all__ = [
     "BACKENDS",
     "DEFAULT_ESTIMATORS",
+    "DRIVERS",
+    "GUARD",
     "PRESETS",
+    "REFERENCE",
+    "SPARSE_SENSING",
     "BenchmarkError",
     "BenchmarkSpec",
     "Experiment",
     "SweepResult",
+    "bootstrap_median_ci",
     "experiment_seed",
     "format_summary",
+    "paired_comparison",
     "read_table",
     "run_benchmark",
     "run_experiment",
     "run_sweep",
+    "sign_test",
     "summarise",
     "write_outputs",
 ]

@@ -24,9 +24,12 @@ ROW_COLUMNS = (
     "status",
     *METRIC_COLUMNS,
     *DIAGNOSTIC_COLUMNS,
+    "scored_steps",
     "vehicles_ended_early",
     "error",
 )
+START_PREFIX = "start_dx_"  # start_dx_<j>: signed along-road start error of non-ego vehicle j [m]
+DRIVERS = ("open-loop", "feedback")  # agents.play_episode(drivers=...); the first is its default
 
 
 def experiment_seed(base_seed: int, noise_std: float, run: int) -> int:
@@ -44,6 +47,7 @@ class Experiment:
     seed: int
     config: dict[str, Any]  # overrides of the environment config (noise_std included)
     estimators: tuple[tuple[str, str, dict[str, Any]], ...]  # (label, registered name, options)
+    drivers: str = DRIVERS[0]  # how the episode's vehicles are driven (agents.play_episode)
     key: str = field(init=False)
 
     def __post_init__(self) -> None:
@@ -54,12 +58,19 @@ def experiment_key(noise_std: float, run: int) -> str:
     return f"sigma{noise_std:.4f}_run{run:04d}"
 
 
+def start_columns(n_vehicles: int, observer: int) -> tuple[str, ...]:
+    """The start-error columns of an episode: ``start_dx_<j>`` for every vehicle ``j`` but the observer."""
+    return tuple(f"{START_PREFIX}{j}" for j in range(n_vehicles) if j != observer)
+
+
 def run_experiment(exp: Experiment) -> dict[str, Any]:
     """Play the episode and run the estimators; never raises for a failing estimator.
 
     Returns ``{"key", "rows", "episode_time"}`` with one row (a dict of
-    :data:`ROW_COLUMNS`) per estimator; a failure is a row with status ``"failed"``
-    and its error.
+    :data:`ROW_COLUMNS` and the :func:`start_columns`) per estimator; a failure is a
+    row with status ``"failed"`` and its error. ``start_dx_<j>`` is the estimate's
+    initial x of vehicle ``j`` minus the true one (along the road, [m], signed);
+    ``scored_steps`` the steps ``metrics.rmse`` scored, where it reports them (else NaN).
     """
     import agents
     import estimators
@@ -68,7 +79,9 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     base = {"noise_std": exp.noise_std, "run": exp.run, "seed": exp.seed}
     start = time.perf_counter()
     try:
-        log = agents.play_episode(config=exp.config, seed=exp.seed)
+        # drivers= only when asked for: the default works with every play_episode
+        driving = {} if exp.drivers == DRIVERS[0] else {"drivers": exp.drivers}
+        log = agents.play_episode(config=exp.config, seed=exp.seed, **driving)
     except Exception as exc:  # the episode itself failed: every estimator's row says why
         err = _error(exc)
         rows = [_failed(base, label, err) for label, _, _ in exp.estimators]
@@ -76,11 +89,15 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     episode_time = time.perf_counter() - start
     problem = log.problem()
     ended_early = int(log.ended_early.sum())  # crashed or left the road: flagged in every row
+    observer = int(log.config["observer"])
+    others = [j for j in range(log.n_vehicles) if j != observer]
+    columns = start_columns(log.n_vehicles, observer)
     rows = []
     for label, name, options in exp.estimators:
         try:
             estimate = estimators.make(name, **options).estimate(problem)
             metrics = rmse(estimate, log)
+            start_dx = np.asarray(estimate.states, dtype=float)[others, 0, 0] - log.states[others, 0, 0]
             d = estimate.diagnostics
             rows.append(
                 {
@@ -93,12 +110,15 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
                     "ibr_rounds": d.ibr_rounds,
                     "converged": bool(d.converged),
                     "potential": d.potential,
+                    "scored_steps": _scored_steps(metrics),
                     "vehicles_ended_early": ended_early,
                     "error": "",
+                    **{c: float(v) for c, v in zip(columns, start_dx, strict=True)},
                 }
             )
         except Exception as exc:
-            rows.append({**_failed(base, label, _error(exc)), "vehicles_ended_early": ended_early})
+            failed = _failed(base, label, _error(exc))
+            rows.append({**failed, "vehicles_ended_early": ended_early, **dict.fromkeys(columns, float("nan"))})
     return {"key": exp.key, "rows": rows, "episode_time": episode_time}
 
 
@@ -110,6 +130,14 @@ def crashed_result(exp: Experiment, error: str) -> dict[str, Any]:
         "rows": [_failed(base, label, error) for label, _, _ in exp.estimators],
         "episode_time": 0.0,
     }
+
+
+def _scored_steps(metrics: dict[str, Any]) -> float:
+    """The steps ``metrics.rmse`` scored (summed over vehicles if it reports them per vehicle), else NaN."""
+    value = metrics.get("scored_steps")
+    if value is None:
+        return float("nan")
+    return float(np.sum(value))
 
 
 def _error(exc: BaseException) -> str:

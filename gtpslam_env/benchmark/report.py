@@ -16,9 +16,14 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.atomic import atomic_open, atomic_write_text
-from gtpslam_env.benchmark.experiment import ROW_COLUMNS
+from gtpslam_env.benchmark.experiment import ROW_COLUMNS, START_PREFIX
+from gtpslam_env.benchmark.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_median_ci, paired_comparison
 
 SUMMARY_METRICS = ("position", "landmark", "ego_position", "heading", "wall_time")
+CI_METRICS = ("position", "landmark", "ego_position", "heading")  # median with a bootstrap interval
+PAIRED_METRICS = ("position", "landmark")  # paired against the reference and the guard
+REFERENCE = "bundle-adjustment"  # what every estimator is compared with, episode by episode
+GUARD = "prediction"  # the degeneracy guard: the drivers' game with no measurements, where present
 SUMMARY_COLUMNS = (
     "noise_std",
     "estimator",
@@ -26,6 +31,12 @@ SUMMARY_COLUMNS = (
     "failed",
     "not_converged",
     *(f"{m}_{q}" for m in SUMMARY_METRICS for q in ("median", "q25", "q75")),
+    *(f"{m}_ci_{end}" for m in CI_METRICS for end in ("low", "high")),
+    "reference",
+    *(f"{m}_vs_reference_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
+    "guard",
+    *(f"{m}_vs_guard_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
+    "scored_steps_median",
 )
 PACKAGES = ("gtpslam-env", "numpy", "gtsam", "highway-env", "gymnasium", "pettingzoo", "matplotlib")
 
@@ -64,8 +75,43 @@ def read_table(path: str | Path) -> list[dict[str, Any]]:
     return out
 
 
-def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Median and quartiles per (σ, estimator) over the runs that did not fail."""
+def start_columns_of(rows: list[dict[str, Any]], suffix: str = "") -> tuple[str, ...]:
+    """The ``start_dx_<j><suffix>`` columns found in ``rows``, in vehicle order."""
+    found = {}
+    for row in rows:
+        for k in row:
+            j = k[len(START_PREFIX) : len(k) - len(suffix)]
+            if k.startswith(START_PREFIX) and k.endswith(suffix) and j.isdigit():
+                found[k] = int(j)
+    return tuple(sorted(found, key=found.__getitem__))
+
+
+def result_columns(rows: list[dict[str, Any]]) -> tuple[str, ...]:
+    """The columns of results.csv: :data:`ROW_COLUMNS` with the start errors before ``error``."""
+    return (*ROW_COLUMNS[:-1], *start_columns_of(rows), ROW_COLUMNS[-1])
+
+
+def summary_columns(summary: list[dict[str, Any]]) -> tuple[str, ...]:
+    """The columns of summary.csv: :data:`SUMMARY_COLUMNS` and the mean start error of each vehicle."""
+    return (*SUMMARY_COLUMNS, *start_columns_of(summary, "_mean"))
+
+
+def _value(row: dict[str, Any] | None, column: str) -> float:
+    if row is None or row.get("status") == "failed":
+        return float("nan")
+    try:
+        return float(row.get(column, float("nan")))
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: str = GUARD) -> list[dict[str, Any]]:
+    """Per (σ, estimator), over the runs that did not fail: median and quartiles of every
+    metric, the median's bootstrap 95 % interval (seeded: the same rows give the same
+    interval), the paired comparison against ``reference`` and against ``guard`` on the
+    same runs (fraction of runs with a lower RMSE, two-sided sign-test p-value; NaN for
+    the estimator itself or where it did not run), the median scored steps and the mean
+    signed start error ``start_dx_<j>_mean`` of each non-ego vehicle ``j`` [m]."""
     groups: dict[tuple[float, str], list[dict[str, Any]]] = defaultdict(list)
     order: list[tuple[float, str]] = []
     for row in rows:
@@ -73,6 +119,8 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         if key not in groups:
             order.append(key)
         groups[key].append(row)
+    starts = start_columns_of(rows)
+    by_run = {key: {int(r["run"]): r for r in group} for key, group in groups.items()}
     out = []
     for key in sorted(order, key=lambda k: (k[0], order.index(k))):
         group = groups[key]
@@ -85,16 +133,36 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "not_converged": sum(r["status"] == "not-converged" for r in group),
         }
         for m in SUMMARY_METRICS:
-            values = np.array([float(r[m]) for r in ok], dtype=float)
+            values = np.array([_value(r, m) for r in ok], dtype=float)
             values = values[np.isfinite(values)]
             q = np.percentile(values, [50, 25, 75]) if values.size else [float("nan")] * 3
             entry.update({f"{m}_median": float(q[0]), f"{m}_q25": float(q[1]), f"{m}_q75": float(q[2])})
+            if m in CI_METRICS:
+                entry[f"{m}_ci_low"], entry[f"{m}_ci_high"] = bootstrap_median_ci(values)
+        for role, other in (("reference", reference), ("guard", guard)):
+            theirs = by_run.get((key[0], other))
+            entry[role] = other if theirs is not None else ""
+            for m in PAIRED_METRICS:
+                cells = dict.fromkeys(("pairs", "better", "p"), float("nan"))
+                if theirs is not None and other != key[1]:
+                    runs = sorted(by_run[key])
+                    mine = [_value(by_run[key][r], m) for r in runs]
+                    paired = paired_comparison(np.array(mine), np.array([_value(theirs.get(r), m) for r in runs]))
+                    cells = {"pairs": paired.pairs, "better": paired.better_fraction, "p": paired.p_value}
+                entry.update({f"{m}_vs_{role}_{q}": v for q, v in cells.items()})
+        steps = np.array([_value(r, "scored_steps") for r in ok], dtype=float)
+        entry["scored_steps_median"] = (
+            float(np.median(steps[np.isfinite(steps)])) if np.isfinite(steps).any() else float("nan")
+        )
+        for c in starts:
+            dx = np.array([_value(r, c) for r in ok], dtype=float)
+            entry[f"{c}_mean"] = float(dx[np.isfinite(dx)].mean()) if np.isfinite(dx).any() else float("nan")
         out.append(entry)
     return out
 
 
 def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = None) -> None:
-    """RMSE against σ: vehicles thick, landmarks thin, median with an interquartile band."""
+    """RMSE against σ: vehicles thick, landmarks thin; the median with its bootstrap 95 % interval as a band."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -108,14 +176,18 @@ def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = N
         sigma = np.array([r["noise_std"] for r in rows])
         color = colors[idx % len(colors)]
         for metric, width, label in (("position", 2.6, "vehicles"), ("landmark", 1.0, "landmarks")):
-            med = np.array([r[f"{metric}_median"] for r in rows])
-            lo = np.array([r[f"{metric}_q25"] for r in rows])
-            hi = np.array([r[f"{metric}_q75"] for r in rows])
+            med = np.array([r[f"{metric}_median"] for r in rows], dtype=float)
+            lo = np.array([r[f"{metric}_ci_low"] for r in rows], dtype=float)
+            hi = np.array([r[f"{metric}_ci_high"] for r in rows], dtype=float)
             style = "-" if metric == "position" else "--"
-            ax.plot(sigma, med, style, color=color, lw=width, label=f"{name} ({label})")
-            ax.fill_between(sigma, lo, hi, color=color, alpha=0.18 if metric == "position" else 0.08, lw=0)
+            ax.plot(sigma, med, style, color=color, lw=width, marker="o" if sigma.size == 1 else None,
+                    label=f"{name} ({label})")  # fmt: skip
+            if sigma.size == 1:  # a band needs two levels: draw the interval as an error bar
+                ax.errorbar(sigma, med, yerr=[med - lo, hi - med], color=color, lw=width / 2, capsize=3)
+            else:
+                ax.fill_between(sigma, lo, hi, color=color, alpha=0.22 if metric == "position" else 0.1, lw=0)
     ax.set_xlabel("measurement noise level σ")
-    ax.set_ylabel("RMSE [m]")
+    ax.set_ylabel("RMSE [m]: median, band = bootstrap 95 % interval")
     values = np.array([r[f"{m}_median"] for r in summary for m in ("position", "landmark")], dtype=float)
     if np.any(np.isfinite(values) & (values > 0)):  # all runs failed: nothing to put on a log axis
         ax.set_yscale("log")
@@ -152,8 +224,8 @@ def write_outputs(out: Path, spec: Any, records: list[dict[str, Any]], timing: d
         "figure_svg": out / "rmse.svg",
         "manifest": out / "manifest.json",
     }
-    atomic_write_text(paths["results"], _csv(rows, ROW_COLUMNS))
-    atomic_write_text(paths["summary"], _csv(summary, SUMMARY_COLUMNS))
+    atomic_write_text(paths["results"], _csv(rows, result_columns(rows)))
+    atomic_write_text(paths["summary"], _csv(summary, summary_columns(summary)))
     atomic_write_text(paths["summary_md"], format_markdown(summary))
     if summary:
         plot(summary, [paths["figure_png"], paths["figure_svg"]], title=f"{len(records)} experiments")
@@ -179,47 +251,94 @@ def write_outputs(out: Path, spec: Any, records: list[dict[str, Any]], timing: d
     return paths
 
 
-def format_markdown(summary: list[dict[str, Any]], reference: str = "bundle-adjustment") -> str:
-    """A Markdown table: one row per σ, median vehicle / landmark RMSE [m] per estimator,
-    and whether the first estimator's vehicle and landmark medians beat ``reference``'s."""
+def _ci_cell(r: dict[str, Any] | None, m: str) -> str:
+    if r is None or not math.isfinite(r[f"{m}_median"]):
+        return "—"
+    return f"{r[m + '_median']:.3f} [{r[m + '_ci_low']:.3f}, {r[m + '_ci_high']:.3f}]"
+
+
+def _p(p: float) -> str:
+    return "—" if not math.isfinite(p) else f"{p:.2g}" if p >= 1e-3 else f"{p:.1e}"
+
+
+def _paired_cell(r: dict[str, Any] | None, m: str, role: str) -> str:
+    if r is None or not math.isfinite(r.get(f"{m}_vs_{role}_better", float("nan"))):
+        return "—"
+    pairs = int(r[f"{m}_vs_{role}_pairs"])
+    wins = round(r[f"{m}_vs_{role}_better"] * pairs)
+    return f"{wins}/{pairs} (p {_p(r[f'{m}_vs_{role}_p'])})"
+
+
+def format_markdown(summary: list[dict[str, Any]]) -> str:
+    """Markdown tables per σ (rows) and estimator (columns): vehicle and landmark RMSE
+    [m] as median [bootstrap 95 % interval]; the runs in which each estimator beat the
+    reference (bundle adjustment) and the degeneracy guard on the same episode, with
+    the two-sided sign-test p-value; and the mean signed along-road start error of each
+    non-ego vehicle."""
     names = list(dict.fromkeys(r["estimator"] for r in summary))
     cell = {(r["noise_std"], r["estimator"]): r for r in summary}
     sigmas = sorted({r["noise_std"] for r in summary})
-    first = names[0] if names else ""
-    compare = reference in names and first != reference
-    head = (
-        "| σ | " + " | ".join(f"{n} (veh / lm)" for n in names) + (f" | {first} < {reference}? |" if compare else " |")
-    )
-    lines = [head, "|" + "---|" * (len(names) + 1 + compare)]
-    for sig in sigmas:
-        row = [f"{sig:.2f}"]
-        for n in names:
-            r = cell.get((sig, n))
-            row.append("—" if r is None else f"{r['position_median']:.3f} / {r['landmark_median']:.3f}")
-        if compare:
-            a, b = cell.get((sig, first)), cell.get((sig, reference))
-            if a is None or b is None:
-                row.append("—")
-            else:
-                veh = a["position_median"] < b["position_median"]
-                lm = a["landmark_median"] < b["landmark_median"]
-                row.append(
-                    {(True, True): "yes", (False, False): "no"}.get((veh, lm), "vehicles" if veh else "landmarks")
-                )
-        lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines) + "\n"
+    roles = {role: next((r[role] for r in summary if r.get(role)), "") for role in ("reference", "guard")}
+
+    def table(columns: list[str], value) -> list[str]:
+        lines = ["| σ | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 1)]
+        for sig in sigmas:
+            lines.append(f"| {sig:.2f} | " + " | ".join(value(cell.get((sig, n))) for n in columns) + " |")
+        return lines
+
+    out = [
+        f"Medians over the runs that did not fail, with the bootstrap 95 % interval of the median "
+        f"({BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}) in brackets.",
+        "",
+        "Vehicle position RMSE [m]:",
+        "",
+        *table(names, lambda r: _ci_cell(r, "position")),
+        "",
+        "Landmark RMSE [m]:",
+        "",
+        *table(names, lambda r: _ci_cell(r, "landmark")),
+    ]
+    for role, what in (("reference", "the reference"), ("guard", "the degeneracy guard")):
+        other = roles[role]
+        if not other or (role == "guard" and other == roles["reference"]):
+            continue
+        others = [n for n in names if n != other]
+        if not others:
+            continue
+        out += [
+            "",
+            f"Paired against {what} `{other}` on the same episodes: runs with a lower vehicle RMSE / "
+            "lower landmark RMSE, each with its two-sided sign-test p-value (ties left out):",
+            "",
+            *table(
+                others,
+                lambda r, role=role: f"{_paired_cell(r, 'position', role)} / {_paired_cell(r, 'landmark', role)}",
+            ),
+        ]
+    starts = start_columns_of(summary, "_mean")
+    if starts:
+        vehicles = " / ".join(c[len(START_PREFIX) : -len("_mean")] for c in starts)
+        out += [
+            "",
+            f"Mean signed along-road start error [m] of vehicles {vehicles} (estimate − truth of x at step 0):",
+            "",
+            *table(names, lambda r: "—" if r is None else " / ".join(f"{r[c]:+.2f}" for c in starts)),
+        ]
+    return "\n".join(out) + "\n"
 
 
 def format_summary(summary: list[dict[str, Any]]) -> str:
-    """The summary as a fixed-width text table (medians [IQR])."""
-    lines = [f"{'sigma':>6}  {'estimator':<28} {'vehicle RMSE [m]':>24} {'landmark RMSE [m]':>24} {'time [s]':>9} fail"]
-
-    def cell(r: dict[str, Any], m: str) -> str:
-        return f"{r[m + '_median']:.3f} [{r[m + '_q25']:.3f}, {r[m + '_q75']:.3f}]"
-
+    """The summary as a fixed-width text table: median [bootstrap 95 % interval], and the
+    runs in which the estimator's vehicle RMSE beat the reference's, with the sign-test p."""
+    reference = next((r["reference"] for r in summary if r.get("reference")), "")
+    vs = f"veh. better than {reference}" if reference else ""
+    lines = [
+        f"{'sigma':>6}  {'estimator':<28} {'vehicle RMSE [m], 95% CI':>26} {'landmark RMSE [m], 95% CI':>26} "
+        f"{vs:>30} {'time [s]':>9} fail"
+    ]
     for r in summary:
         lines.append(
-            f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {cell(r, 'position'):>24} {cell(r, 'landmark'):>24} "
-            f"{r['wall_time_median']:>9.3f} {int(r['failed']):>4}"
+            f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {_ci_cell(r, 'position'):>26} {_ci_cell(r, 'landmark'):>26} "
+            f"{_paired_cell(r, 'position', 'reference'):>30} {r['wall_time_median']:>9.3f} {int(r['failed']):>4}"
         )
     return "\n".join(lines)

@@ -9,7 +9,9 @@ The tables, the figure and the manifest are rebuilt from those files at the end.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
+import math
 import multiprocessing
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -20,17 +22,22 @@ from pathlib import Path
 from typing import Any
 
 from gtpslam_env.atomic import atomic_write_text
-from gtpslam_env.benchmark.experiment import Experiment, crashed_result, experiment_seed, run_experiment
+from gtpslam_env.benchmark.experiment import DRIVERS, Experiment, crashed_result, experiment_seed, run_experiment
 from gtpslam_env.config import validate_config
 
 PAPER_NOISE = tuple(round(0.05 * i, 2) for i in range(1, 21))
+# inter-vehicle returns within 15 m and ±60° of the heading: the other vehicles are out of view for stretches
+SPARSE_SENSING = {"vehicle_sensing_range": 15.0, "vehicle_field_of_view": 2 * math.pi / 3}
 PRESETS: dict[str, dict[str, Any]] = {
     # about two minutes on a 2-core machine, and still shows the comparison
     "quick": {"noise": (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0), "runs": 20},
     # the paper's study (§V): 20 levels × 50 runs
     "paper": {"noise": PAPER_NOISE, "runs": 50},
+    # the paper's levels and runs with sparse inter-vehicle sensing
+    "sparse": {"noise": PAPER_NOISE, "runs": 50, "config": SPARSE_SENSING},
 }
-DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "game-prior")
+# `prediction` (the drivers' game with no measurements) is the degeneracy guard: see report.GUARD
+DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "prediction")
 
 
 class BenchmarkError(ValueError):
@@ -46,6 +53,7 @@ class BenchmarkSpec:
     seed: int = 0
     estimators: tuple[str, ...] = DEFAULT_ESTIMATORS
     config: dict[str, Any] = field(default_factory=dict)  # environment overrides (mismatch settings)
+    drivers: str = DRIVERS[0]  # agents.play_episode(drivers=...): "open-loop" (default) or "feedback"
 
     def __post_init__(self) -> None:
         if not self.noise:
@@ -66,12 +74,19 @@ class BenchmarkSpec:
         labels = [e for e in self.estimators]
         if len(set(labels)) != len(labels):
             raise BenchmarkError(f"estimators {labels} name one spec twice")
+        if self.drivers not in DRIVERS:
+            raise BenchmarkError(f"drivers = {self.drivers!r} is invalid: expected one of {', '.join(DRIVERS)}")
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> BenchmarkSpec:
+        """The preset ``name`` with ``overrides`` (None: the preset's). A ``config`` override is
+        merged over the preset's config (its keys win), so presets compose with mismatch settings."""
         if name not in PRESETS:
             raise BenchmarkError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
-        return cls(**{**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}})
+        given = {k: v for k, v in overrides.items() if v is not None}
+        fields = {**PRESETS[name], **given}
+        fields["config"] = {**PRESETS[name].get("config", {}), **given.get("config", {})}
+        return cls(**fields)
 
     def estimator_entries(self) -> tuple[tuple[str, str, dict[str, Any]], ...]:
         """(label, registered name, options) for each spec, checked against the registry."""
@@ -87,13 +102,29 @@ class BenchmarkSpec:
             out.append((spec, name, options))
         return tuple(out)
 
+    def check_drivers(self) -> None:
+        """Refuse drivers this install's ``agents.play_episode`` cannot take (before any run)."""
+        if self.drivers == DRIVERS[0]:
+            return
+        import agents
+
+        if "drivers" not in inspect.signature(agents.play_episode).parameters:
+            raise BenchmarkError(
+                f"drivers = {self.drivers!r} needs agents.play_episode(drivers=...), which this install lacks"
+            )
+
     def fingerprint(self) -> str:
-        """A hash of everything that decides the results."""
-        blob = json.dumps({**asdict(self), "noise": [float(s) for s in self.noise]}, sort_keys=True)
+        """A hash of everything that decides the results. The default drivers are left out of
+        it, so folders written before the drivers option existed keep their fingerprint."""
+        fields = {**asdict(self), "noise": [float(s) for s in self.noise]}
+        if fields["drivers"] == DRIVERS[0]:
+            del fields["drivers"]
+        blob = json.dumps(fields, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def experiments(self) -> list[Experiment]:
         entries = self.estimator_entries()
+        self.check_drivers()
         return [
             Experiment(
                 noise_std=float(s),
@@ -101,6 +132,7 @@ class BenchmarkSpec:
                 seed=experiment_seed(self.seed, s, r),
                 config={**self.config, "noise_std": float(s)},
                 estimators=entries,
+                drivers=self.drivers,
             )
             for s in self.noise
             for r in range(self.runs)
