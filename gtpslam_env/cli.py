@@ -324,26 +324,34 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def run_benchmark_command(args: argparse.Namespace) -> int:
-    import os
-
-    from gtpslam_env.benchmark import BenchmarkError, BenchmarkSpec, format_summary, run_benchmark, summarise
+def benchmark_spec(args: argparse.Namespace):
+    """The :class:`~gtpslam_env.benchmark.BenchmarkSpec` of parsed ``gtpslam benchmark`` arguments:
+    the preset, then ``--config``, ``--driver-variation`` and ``--known-initial-states`` over its config."""
+    from gtpslam_env.benchmark import BenchmarkSpec
 
     config = dict(args.config or {})
     if args.driver_variation:
         config.update(DRIVER_VARIATION)
     if args.known_initial_states:
         config["known_initial_states"] = args.known_initial_states
+    return BenchmarkSpec.preset(
+        args.preset,
+        noise=tuple(args.noise) if args.noise else None,
+        runs=args.runs,
+        seed=args.seed,
+        estimators=tuple(args.estimators),
+        config=config,
+        drivers=args.drivers,
+    )
+
+
+def run_benchmark_command(args: argparse.Namespace) -> int:
+    import os
+
+    from gtpslam_env.benchmark import BenchmarkError, format_summary, run_benchmark, summarise
+
     try:
-        spec = BenchmarkSpec.preset(
-            args.preset,
-            noise=tuple(args.noise) if args.noise else None,
-            runs=args.runs,
-            seed=args.seed,
-            estimators=tuple(args.estimators),
-            config=config,
-            drivers=args.drivers,
-        )
+        spec = benchmark_spec(args)
         out = args.out or Path("runs") / f"{args.preset}-{spec.fingerprint()}"
         workers = args.workers or os.cpu_count() or 1
         n = len(spec.noise) * spec.runs

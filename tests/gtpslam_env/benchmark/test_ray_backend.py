@@ -14,7 +14,7 @@ def test_ray_backend_matches_the_local_pool(tmp_path):
     assert local["timing"]["experiments_run"] == remote["timing"]["experiments_run"] == 4
     assert not ray.is_initialized()  # the backend shuts down the instance it started
 
-    def strip(rows):
-        return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    def strip(rows):  # NaN (a column the metrics do not report) compares equal to NaN here
+        return [{k: "nan" if v != v else v for k, v in r.items() if k != "wall_time"} for r in rows]
 
     assert strip(read_table(tmp_path / "ray" / "results.csv")) == strip(read_table(tmp_path / "local" / "results.csv"))

@@ -1,4 +1,5 @@
-"""The Monte Carlo benchmark: outputs that agree, seeds independent of workers, resume after a kill."""
+"""The Monte Carlo benchmark: outputs that agree, seeds independent of workers, resume after a kill,
+presets that compose, the drivers option and the start-error columns."""
 
 import csv
 import json
@@ -12,11 +13,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import agents
 import estimators
-from gtpslam_env.benchmark import BenchmarkError, BenchmarkSpec, experiment_seed, read_table, run_benchmark
+from estimators import registry
+from gtpslam_env import cli
+from gtpslam_env.benchmark import (
+    SPARSE_SENSING,
+    BenchmarkError,
+    BenchmarkSpec,
+    experiment_seed,
+    read_table,
+    run_benchmark,
+)
 from gtpslam_env.benchmark import sweep as sweep_module
+from gtpslam_env.benchmark.stats import bootstrap_median_ci
 
-SMALL = {"noise": (0.1, 0.5), "runs": 2, "estimators": ("potential", "game-prior")}
+SMALL = {"noise": (0.1, 0.5), "runs": 2, "estimators": ("potential", "bundle-adjustment")}
 
 
 def small_spec(**kw):
@@ -30,8 +42,8 @@ def finished(tmp_path_factory):
     return out, result
 
 
-def _strip_timing(rows):
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+def _strip_timing(rows):  # NaN (a column the metrics do not report) compares equal to NaN here
+    return [{k: "nan" if v != v else v for k, v in r.items() if k != "wall_time"} for r in rows]
 
 
 def test_outputs_exist_and_agree(finished):
@@ -40,6 +52,9 @@ def test_outputs_exist_and_agree(finished):
     assert len(rows) == 2 * 2 * 2  # σ × runs × estimators
     assert {r["status"] for r in rows} <= {"ok", "not-converged"}
     assert all(r["vehicles_ended_early"] == 0 for r in rows)  # no episode crashed
+    # every non-ego vehicle's start error, finite; the ego (observer 0) has none
+    assert all(np.isfinite([r["start_dx_1"], r["start_dx_2"], r["start_dx_3"]]).all() for r in rows)
+    assert "start_dx_0" not in rows[0]
     summary = read_table(out / "summary.csv")
     assert len(summary) == 4
     for s in summary:
@@ -47,9 +62,24 @@ def test_outputs_exist_and_agree(finished):
         assert s["runs"] == len(group) == 2
         assert s["position_median"] == pytest.approx(np.median([r["position"] for r in group]))
         assert s["landmark_q75"] == pytest.approx(np.percentile([r["landmark"] for r in group], 75))
+        ci = bootstrap_median_ci(np.array([r["position"] for r in group]))
+        assert (s["position_ci_low"], s["position_ci_high"]) == pytest.approx(ci)
+        assert s["start_dx_3_mean"] == pytest.approx(np.mean([r["start_dx_3"] for r in group]))
+        assert s["reference"] == "bundle-adjustment"
+    potential = {s["noise_std"]: s for s in summary if s["estimator"] == "potential"}
+    # measured: the potential solve beats bundle adjustment in both σ = 0.5 runs (0.166 / 0.171 m against
+    # 0.723 / 0.832 m), so 2/2 pairs, sign-test p = 2 · 0.5² = 0.5
+    assert potential[0.5]["position_vs_reference_better"] == 1.0 and potential[0.5]["position_vs_reference_p"] == 0.5
+    ba = {r["run"]: r["position"] for r in rows if r["noise_std"] == 0.5 and r["estimator"] == "bundle-adjustment"}
+    pot = {r["run"]: r["position"] for r in rows if r["noise_std"] == 0.5 and r["estimator"] == "potential"}
+    assert max(pot.values()) < 0.26 and max(ba.values()) < 1.25  # measured max 0.171 / 0.832 m; margin 1.5×
     table = (out / "summary.md").read_text().splitlines()
-    assert table[0].startswith("| σ | potential (veh / lm) | game-prior (veh / lm)") and len(table) == 2 + 2
-    assert f"{summary[0]['position_median']:.3f}" in table[2]
+    vehicles = table.index("Vehicle position RMSE [m]:")
+    assert table[vehicles + 2] == "| σ | potential | bundle-adjustment |"
+    s0 = summary[0]
+    assert f"| 0.10 | {s0['position_median']:.3f} [{s0['position_ci_low']:.3f}, " in table[vehicles + 4]
+    assert any(line.startswith("| 0.50 | 2/2 (p 0.5) / ") for line in table)  # the paired table
+    assert any(line.startswith("Mean signed along-road start error [m] of vehicles 1 / 2 / 3") for line in table)
     assert (out / "rmse.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "<svg" in (out / "rmse.svg").read_text()
     manifest = json.loads((out / "manifest.json").read_text())
@@ -102,7 +132,8 @@ def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path):
     rows = {r["estimator"]: r for r in read_table(tmp_path / "b" / "results.csv")}
     assert rows["broken-test"]["status"] == "failed"
     assert "RuntimeError: singular system at step 12" in rows["broken-test"]["error"]
-    assert rows["potential"]["status"] == "ok" and rows["potential"]["position"] < 5
+    # measured 0.159 m (σ = 0.2, run 0); margin 1.5×
+    assert rows["potential"]["status"] == "ok" and rows["potential"]["position"] < 0.24
     only_failures = run_benchmark(BenchmarkSpec(noise=(0.2,), runs=1, estimators=("broken-test",)), tmp_path / "f")
     assert only_failures["paths"]["figure_png"].exists()  # nothing to plot on a log axis, and no crash
 
@@ -213,3 +244,122 @@ def test_a_worker_killed_mid_run_fails_its_experiment_and_the_sweep_goes_on(tmp_
             assert r["status"] == "ok"
         else:
             assert r["status"] == "failed" and "not an estimator" in r["error"]
+
+
+# --- presets, the drivers option, the start errors ------------------------------------
+
+
+def _parse(*argv):
+    return cli.benchmark_spec(cli.build_parser().parse_args(["benchmark", *argv]))
+
+
+def test_sparse_preset_composes_with_the_mismatch_flags():
+    spec = _parse("--preset", "sparse", "--estimators", "potential")
+    assert spec.noise == BenchmarkSpec.preset("paper").noise and spec.runs == 50  # the paper's levels and runs
+    assert spec.config == SPARSE_SENSING == {"vehicle_sensing_range": 15.0, "vehicle_field_of_view": 2 * np.pi / 3}
+    both = _parse(
+        "--preset", "sparse", "--driver-variation", "--known-initial-states", "all", "--runs", "3",
+        "--config", '{"vehicle_sensing_range": 25.0, "process_noise_std": [0, 0, 0]}', "--estimators", "potential",
+    )  # fmt: skip
+    assert both.runs == 3
+    assert both.config == {
+        "vehicle_sensing_range": 25.0,  # --config wins over the preset
+        "vehicle_field_of_view": 2 * np.pi / 3,
+        "process_noise_std": [0, 0, 0],
+        "driver_lane_offset_std": 0.3,
+        "driver_weight_std": 0.2,
+        "known_initial_states": "all",
+    }
+    assert both.experiments()[0].config == {**both.config, "noise_std": 0.05}
+    assert _parse("--preset", "paper", "--estimators", "potential").config == {}
+    with pytest.raises(BenchmarkError, match="vehicle_field_of_view"):
+        BenchmarkSpec.preset("sparse", config={"vehicle_field_of_view": 7.0})
+
+
+def test_in_the_sparse_preset_other_vehicles_are_out_of_view_for_stretches():
+    exp = BenchmarkSpec.preset("sparse", noise=(0.1,), runs=1, estimators=("potential",)).experiments()[0]
+    unseen = {}
+    for name, config in (("dense", {"noise_std": 0.1}), ("sparse", exp.config)):
+        log = agents.play_episode(config=config, seed=exp.seed)
+        rel = log.relative_returns
+        seen = [np.unique(rel.step[(rel.observer == 0) & (rel.target == j)]).size for j in range(1, 4)]
+        unseen[name] = [log.steps + 1 - n for n in seen]
+    assert unseen["dense"] == [0, 0, 0]  # the paper's setting: every vehicle at every step
+    # measured: vehicle 1 (ahead) in view at all 167 steps, vehicles 2 and 3 (behind) never
+    assert max(unseen["sparse"]) >= 100
+
+
+def test_drivers_are_part_of_the_fingerprint_and_checked():
+    default = small_spec()
+    assert small_spec(drivers="open-loop").fingerprint() == default.fingerprint()
+    assert small_spec(drivers="feedback").fingerprint() != default.fingerprint()
+    with pytest.raises(BenchmarkError, match="drivers = 'closed' is invalid: expected one of open-loop, feedback"):
+        small_spec(drivers="closed")
+    assert _parse("--drivers", "feedback", "--estimators", "potential").drivers == "feedback"
+
+
+def test_the_fingerprint_of_a_spec_without_drivers_is_unchanged():
+    # the fingerprint examples/paper/manifest.json was written with, before the drivers option existed
+    manifest = json.loads((Path(__file__).parents[3] / "examples" / "paper" / "manifest.json").read_text())
+    fields = manifest["spec"]
+    spec = BenchmarkSpec(**{**fields, "noise": tuple(fields["noise"]), "estimators": tuple(fields["estimators"])})
+    assert spec.fingerprint() == manifest["fingerprint"]
+
+
+@pytest.fixture
+def own_registry(monkeypatch):
+    """Registrations made by a test stay in that test."""
+    monkeypatch.setattr(registry, "_registered", dict(registry._registered))
+
+
+SHIFT = np.array([0.0, 1.5, -2.0, 0.25])  # along-road offsets per vehicle [m]
+
+
+def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkeypatch, own_registry):
+    calls, logs = [], []
+    real = agents.play_episode
+
+    def recording(config=None, seed=0, **kwargs):  # records what the benchmark asks for
+        calls.append(kwargs)
+        logs.append(real(config=config, seed=seed))  # without drivers=: runs on every agents version
+        return logs[-1]
+
+    class ShiftedTruth:
+        """The true trajectories with each vehicle moved by SHIFT along the road."""
+
+        name = "shifted-truth"
+        options: dict = {}
+
+        def estimate(self, problem):
+            log = logs[-1]
+            states = log.states + np.stack([SHIFT, np.zeros(4), np.zeros(4)], axis=-1)[:, None, :]
+            diag = estimators.Diagnostics(converged=True, wall_time=0.0)
+            return estimators.Estimate(states, log.controls, log.landmarks, diag)
+
+    monkeypatch.setattr(agents, "play_episode", recording)
+    estimators.register("shifted-truth", ShiftedTruth)
+    run_benchmark(BenchmarkSpec(noise=(0.2,), runs=1, estimators=("shifted-truth",)), tmp_path / "o", progress=False)
+    (row,) = read_table(tmp_path / "o" / "results.csv")
+    assert calls == [{}]  # the default drivers: play_episode is called as before the option existed
+    assert (row["start_dx_1"], row["start_dx_2"], row["start_dx_3"]) == pytest.approx(SHIFT[1:], abs=1e-9)
+    assert row["position"] == pytest.approx(np.sqrt(np.mean(SHIFT**2)), rel=1e-9)  # every step shifted alike
+    summary = read_table(tmp_path / "o" / "summary.csv")[0]
+    assert summary["start_dx_2_mean"] == pytest.approx(-2.0, abs=1e-9)
+
+    def with_drivers(config=None, seed=0, *, drivers="open-loop"):
+        calls.append({"drivers": drivers})
+        logs.append(real(config=config, seed=seed))
+        return logs[-1]
+
+    monkeypatch.setattr(agents, "play_episode", with_drivers)
+    spec = BenchmarkSpec(noise=(0.2,), runs=1, estimators=("shifted-truth",), drivers="feedback")
+    run_benchmark(spec, tmp_path / "f", progress=False)
+    assert calls[-1] == {"drivers": "feedback"}
+    assert json.loads((tmp_path / "f" / "spec.json").read_text())["spec"]["drivers"] == "feedback"
+
+
+def test_feedback_drivers_are_refused_where_play_episode_has_no_drivers_option(tmp_path, monkeypatch):
+    monkeypatch.setattr(agents, "play_episode", lambda config=None, seed=0: None)
+    spec = small_spec(estimators=("potential",), drivers="feedback")
+    with pytest.raises(BenchmarkError, match=r"needs agents.play_episode\(drivers=...\)"):
+        run_benchmark(spec, tmp_path / "n", progress=False)

@@ -1,0 +1,123 @@
+"""The summary from hand-made rows: medians with intervals, paired comparisons against the
+reference and the guard, start errors and scored steps; and the tables that show them."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gtpslam_env.benchmark import summarise
+from gtpslam_env.benchmark.report import format_markdown, format_summary, result_columns, summary_columns
+from gtpslam_env.benchmark.stats import bootstrap_median_ci, sign_test
+
+
+def _row(sigma, run, estimator, position, landmark=None, status="ok", **extra):
+    return {
+        "noise_std": sigma,
+        "run": run,
+        "seed": 100 + run,
+        "estimator": estimator,
+        "status": status,
+        "position": position,
+        "landmark": position / 2 if landmark is None else landmark,
+        "ego_position": position / 3,
+        "heading": 0.01,
+        "wall_time": 0.1,
+        **extra,
+    }
+
+
+# 6 runs at σ = 0.1: "good" beats "ba" in runs 0-4 and loses run 5; "guard" is always worst;
+# "good" failed nothing, "ba" failed run 2 (so that pair is dropped)
+GOOD = [0.10, 0.20, 0.30, 0.40, 0.50, 0.90]
+BA = [0.20, 0.30, 0.35, 0.60, 0.70, 0.80]
+GUARD = [5.0, 6.0, 7.0, 8.0, 9.0, 10.0]
+DX = {"start_dx_1": [1.0, -1.0, 2.0, 0.0, 1.0, 3.0], "start_dx_3": [-0.5] * 6}
+
+
+def rows():
+    out = []
+    for run in range(6):
+        dx = {k: v[run] for k, v in DX.items()}
+        out.append(_row(0.1, run, "good", GOOD[run], scored_steps=600 + run, **dx))
+        status = "failed" if run == 2 else "ok"
+        out.append(_row(0.1, run, "ba", BA[run] if run != 2 else math.nan, status=status, **dx))
+        out.append(_row(0.1, run, "guard", GUARD[run], **dx))
+    return out
+
+
+@pytest.fixture
+def summary():
+    return {r["estimator"]: r for r in summarise(rows(), reference="ba", guard="guard")}
+
+
+def test_median_interval_and_counts(summary):
+    good = summary["good"]
+    assert good["runs"] == 6 and good["failed"] == 0
+    assert good["position_median"] == pytest.approx(np.median(GOOD))
+    assert (good["position_ci_low"], good["position_ci_high"]) == bootstrap_median_ci(np.array(GOOD))
+    assert good["position_ci_low"] <= good["position_median"] <= good["position_ci_high"]
+    assert summary["ba"]["failed"] == 1 and summary["ba"]["position_median"] == pytest.approx(0.6)
+
+
+def test_paired_against_reference_and_guard(summary):
+    good = summary["good"]
+    # run 2 is unpaired (ba failed): wins in runs 0, 1, 3, 4, a loss in run 5
+    assert good["reference"] == "ba" and good["position_vs_reference_pairs"] == 5
+    assert good["position_vs_reference_better"] == pytest.approx(4 / 5)
+    assert good["position_vs_reference_p"] == pytest.approx(sign_test(4, 1)) and sign_test(4, 1) == 0.375
+    # landmarks are position / 2 for both: the same verdicts
+    assert good["landmark_vs_reference_better"] == pytest.approx(4 / 5)
+    # against the guard: all 6 won, p = 2 · 0.5^6
+    assert good["guard"] == "guard" and good["position_vs_guard_better"] == 1.0
+    assert good["position_vs_guard_p"] == pytest.approx(2 * 0.5**6)
+    assert summary["guard"]["position_vs_reference_better"] == 0.0  # 0 of 5
+    for role in ("reference", "guard"):  # nobody is compared with itself
+        own = summary["ba" if role == "reference" else "guard"]
+        assert math.isnan(own[f"position_vs_{role}_better"]) and math.isnan(own[f"position_vs_{role}_p"])
+
+
+def test_start_errors_and_scored_steps(summary):
+    good = summary["good"]
+    assert good["start_dx_1_mean"] == pytest.approx(1.0)  # (1 - 1 + 2 + 0 + 1 + 3) / 6
+    assert good["start_dx_3_mean"] == pytest.approx(-0.5)
+    assert summary["ba"]["start_dx_1_mean"] == pytest.approx(4.0 / 5)  # the failed run is left out
+    assert good["scored_steps_median"] == pytest.approx(602.5)
+    assert math.isnan(summary["ba"]["scored_steps_median"])  # rows without the column (metrics before H-log)
+    assert summary_columns(list(summary.values()))[-2:] == ("start_dx_1_mean", "start_dx_3_mean")
+    cols = result_columns(rows())
+    assert cols[-3:] == ("start_dx_1", "start_dx_3", "error")
+
+
+def test_missing_reference_and_guard_leave_the_comparison_empty():
+    only = summarise([r for r in rows() if r["estimator"] == "good"], reference="ba", guard="guard")
+    assert only[0]["reference"] == "" and math.isnan(only[0]["position_vs_reference_better"])
+    text = format_markdown(only)
+    assert "Paired" not in text and "0.350 [" in text
+
+
+def test_old_rows_without_the_new_columns_summarise():
+    old = [{k: v for k, v in r.items() if not k.startswith("start_dx") and k != "scored_steps"} for r in rows()]
+    summary = summarise(old, reference="ba", guard="guard")
+    assert all(not any(k.startswith("start_dx") for k in s) for s in summary)
+    assert "start error" not in format_markdown(summary)
+
+
+def test_tables_show_intervals_paired_counts_and_start_errors(summary):
+    listed = list(summary.values())
+    md = format_markdown(listed).splitlines()
+    good = summary["good"]
+    ci = f"{good['position_median']:.3f} [{good['position_ci_low']:.3f}, {good['position_ci_high']:.3f}]"
+    vehicle_table = md[md.index("Vehicle position RMSE [m]:") + 2 :]
+    assert vehicle_table[0] == "| σ | good | ba | guard |" and ci in vehicle_table[2]
+    reference = next(i for i, line in enumerate(md) if line.startswith("Paired against the reference `ba`"))
+    assert md[reference + 2] == "| σ | good | guard |"
+    assert md[reference + 4].startswith("| 0.10 | 4/5 (p 0.38) / 4/5 (p 0.38) | 0/5 (p 0.062)")
+    guard = next(i for i, line in enumerate(md) if line.startswith("Paired against the degeneracy guard `guard`"))
+    assert md[guard + 4].startswith("| 0.10 | 6/6 (p 0.031)")
+    start = next(
+        i for i, line in enumerate(md) if line.startswith("Mean signed along-road start error [m] of vehicles 1 / 3")
+    )
+    assert md[start + 4] == "| 0.10 | +1.00 / -0.50 | +0.80 / -0.50 | +1.00 / -0.50 |"
+    printed = format_summary(listed)
+    assert ci in printed and "4/5 (p 0.38)" in printed and "better than ba" in printed.splitlines()[0]
