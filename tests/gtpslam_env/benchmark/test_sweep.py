@@ -35,6 +35,12 @@ def small_spec(**kw):
     return BenchmarkSpec(**{**SMALL, **kw})
 
 
+@pytest.fixture
+def own_registry(monkeypatch):
+    """Registrations made by a test stay in that test."""
+    monkeypatch.setattr(registry, "_registered", dict(registry._registered))
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "small"
@@ -118,7 +124,7 @@ def test_seeds_depend_on_base_sigma_and_run_only():
     assert len({a, experiment_seed(1, 0.05, 3), experiment_seed(0, 0.1, 3), experiment_seed(0, 0.05, 4)}) == 4
 
 
-def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path):
+def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path, own_registry):
     class Broken:
         name = "broken-test"
         options: dict = {}
@@ -306,12 +312,6 @@ def test_the_fingerprint_of_a_spec_without_drivers_is_unchanged():
     assert spec.fingerprint() == manifest["fingerprint"]
 
 
-@pytest.fixture
-def own_registry(monkeypatch):
-    """Registrations made by a test stay in that test."""
-    monkeypatch.setattr(registry, "_registered", dict(registry._registered))
-
-
 SHIFT = np.array([0.0, 1.5, -2.0, 0.25])  # along-road offsets per vehicle [m]
 
 
@@ -334,7 +334,9 @@ def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkey
             log = logs[-1]
             states = log.states + np.stack([SHIFT, np.zeros(4), np.zeros(4)], axis=-1)[:, None, :]
             diag = estimators.Diagnostics(converged=True, wall_time=0.0)
-            return estimators.Estimate(states, log.controls, log.landmarks, diag)
+            ids = getattr(problem, "landmark_ids", None)  # a problem may hold only the measured landmarks
+            landmarks = log.landmarks if ids is None else log.landmarks[ids]
+            return estimators.Estimate(states, log.controls, landmarks, diag)
 
     monkeypatch.setattr(agents, "play_episode", recording)
     estimators.register("shifted-truth", ShiftedTruth)
