@@ -187,7 +187,7 @@ def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = N
             else:
                 ax.fill_between(sigma, lo, hi, color=color, alpha=0.22 if metric == "position" else 0.1, lw=0)
     ax.set_xlabel("measurement noise level σ")
-    ax.set_ylabel("RMSE [m]: median, band = bootstrap 95 % interval")
+    ax.set_ylabel("median RMSE [m]")
     values = np.array([r[f"{m}_median"] for r in summary for m in ("position", "landmark")], dtype=float)
     if np.any(np.isfinite(values) & (values > 0)):  # all runs failed: nothing to put on a log axis
         ax.set_yscale("log")
@@ -228,7 +228,11 @@ def write_outputs(out: Path, spec: Any, records: list[dict[str, Any]], timing: d
     atomic_write_text(paths["summary"], _csv(summary, summary_columns(summary)))
     atomic_write_text(paths["summary_md"], format_markdown(summary))
     if summary:
-        plot(summary, [paths["figure_png"], paths["figure_svg"]], title=f"{len(records)} experiments")
+        plot(
+            summary,
+            [paths["figure_png"], paths["figure_svg"]],
+            title=f"{len(records)} experiments; bands: bootstrap 95 % interval of the median",
+        )
     from dataclasses import asdict
 
     manifest = {
