@@ -212,10 +212,19 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def write_outputs(out: Path, spec: Any, records: list[dict[str, Any]], timing: dict[str, Any]) -> dict[str, Path]:
-    """Write results.csv, summary.csv, rmse.png, rmse.svg and manifest.json into ``out``."""
+def write_outputs(
+    out: Path,
+    spec: Any,
+    records: list[dict[str, Any]],
+    timing: dict[str, Any],
+    *,
+    reference: str = REFERENCE,
+    guard: str = GUARD,
+) -> dict[str, Path]:
+    """Write results.csv, summary.csv, summary.md, rmse.png, rmse.svg and manifest.json into
+    ``out``; the summary compares every estimator with ``reference`` and ``guard`` (see :func:`summarise`)."""
     rows = rows_of(records)
-    summary = summarise(rows)
+    summary = summarise(rows, reference=reference, guard=guard)
     paths = {
         "results": out / "results.csv",
         "summary": out / "summary.csv",
