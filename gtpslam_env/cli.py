@@ -285,15 +285,18 @@ DRIVER_VARIATION = {"driver_lane_offset_std": 0.3, "driver_weight_std": 0.2}
 
 
 def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
+    import math
+
     from gtpslam_env.benchmark import DEFAULT_ESTIMATORS, DRIVERS, PRESETS, SPARSE_SENSING
 
     p.add_argument(
         "--preset",
         choices=list(PRESETS),
         default="quick",
-        help="quick (default, ~2 min), paper (20 levels x 50 runs) or sparse (paper's levels and runs, "
-        f"inter-vehicle sensing {SPARSE_SENSING}); --config, --driver-variation, --known-initial-states and "
-        "--drivers apply on top",
+        help="quick (default, ~2 min), paper (20 levels x 50 runs) or sparse (the paper's levels and runs, "
+        f"inter-vehicle returns only within {SPARSE_SENSING['vehicle_sensing_range']:g} m and a "
+        f"{math.degrees(SPARSE_SENSING['vehicle_field_of_view']):.0f}° field of view); --config, "
+        "--driver-variation, --known-initial-states and --drivers apply on top",
     )
     p.add_argument("--noise", type=float, nargs="+", help="noise levels σ (default: the preset's)")
     p.add_argument("--runs", type=int, help="experiments per noise level (default: the preset's)")
@@ -319,7 +322,8 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
         "--drivers",
         choices=DRIVERS,
         default=DRIVERS[0],
-        help="how the episode's vehicles drive their Nash plan (agents.play_episode; default %(default)s)",
+        help="open-loop (default): the vehicles replay their Nash plan; feedback: they play feedback Nash "
+        "strategies on the true states (agents.play_episode's drivers)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
