@@ -285,9 +285,19 @@ DRIVER_VARIATION = {"driver_lane_offset_std": 0.3, "driver_weight_std": 0.2}
 
 
 def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
-    from gtpslam_env.benchmark import DEFAULT_ESTIMATORS, PRESETS
+    import math
 
-    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="quick (default, ~2 min) or paper")
+    from gtpslam_env.benchmark import DEFAULT_ESTIMATORS, DRIVERS, PRESETS, SPARSE_SENSING
+
+    p.add_argument(
+        "--preset",
+        choices=list(PRESETS),
+        default="quick",
+        help="quick (default, ~2 min), paper (20 levels x 50 runs) or sparse (the paper's levels and runs, "
+        f"inter-vehicle returns only within {SPARSE_SENSING['vehicle_sensing_range']:g} m and a "
+        f"{math.degrees(SPARSE_SENSING['vehicle_field_of_view']):.0f}° field of view); --config, "
+        "--driver-variation, --known-initial-states and --drivers apply on top",
+    )
     p.add_argument("--noise", type=float, nargs="+", help="noise levels σ (default: the preset's)")
     p.add_argument("--runs", type=int, help="experiments per noise level (default: the preset's)")
     p.add_argument(
@@ -308,34 +318,51 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--known-initial-states", choices=("ego", "all"), default=None, help="what an estimator knows")
     p.add_argument("--config", type=config_argument, default=None, help="more environment overrides (JSON)")
+    p.add_argument(
+        "--drivers",
+        choices=DRIVERS,
+        default=DRIVERS[0],
+        help="open-loop (default): the vehicles replay their Nash plan; feedback: they play feedback Nash "
+        "strategies on the true states (agents.play_episode's drivers)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def run_benchmark_command(args: argparse.Namespace) -> int:
-    import os
-
-    from gtpslam_env.benchmark import BenchmarkError, BenchmarkSpec, format_summary, run_benchmark, summarise
+def benchmark_spec(args: argparse.Namespace):
+    """The :class:`~gtpslam_env.benchmark.BenchmarkSpec` of parsed ``gtpslam benchmark`` arguments:
+    the preset, then ``--config``, ``--driver-variation`` and ``--known-initial-states`` over its config."""
+    from gtpslam_env.benchmark import BenchmarkSpec
 
     config = dict(args.config or {})
     if args.driver_variation:
         config.update(DRIVER_VARIATION)
     if args.known_initial_states:
         config["known_initial_states"] = args.known_initial_states
+    return BenchmarkSpec.preset(
+        args.preset,
+        noise=tuple(args.noise) if args.noise else None,
+        runs=args.runs,
+        seed=args.seed,
+        estimators=tuple(args.estimators),
+        config=config,
+        drivers=args.drivers,
+    )
+
+
+def run_benchmark_command(args: argparse.Namespace) -> int:
+    import os
+
+    from gtpslam_env.benchmark import BenchmarkError, format_summary, run_benchmark, summarise
+
     try:
-        spec = BenchmarkSpec.preset(
-            args.preset,
-            noise=tuple(args.noise) if args.noise else None,
-            runs=args.runs,
-            seed=args.seed,
-            estimators=tuple(args.estimators),
-            config=config,
-        )
+        spec = benchmark_spec(args)
         out = args.out or Path("runs") / f"{args.preset}-{spec.fingerprint()}"
         workers = args.workers or os.cpu_count() or 1
         n = len(spec.noise) * spec.runs
         print(
             f"benchmark: {len(spec.noise)} noise levels x {spec.runs} runs = {n} experiments, "
-            f"estimators {', '.join(spec.estimators)}, {workers} workers ({args.backend}) -> {out}"
+            f"estimators {', '.join(spec.estimators)}, drivers {spec.drivers}, "
+            f"{workers} workers ({args.backend}) -> {out}"
         )
         result = run_benchmark(
             spec, out, workers=workers, backend=args.backend, address=args.address, progress=not args.no_progress
