@@ -22,6 +22,7 @@ from gtpslam_env.solver.ibr import (
     trajectory_change,
 )
 from gtpslam_env.solver.lm import LMOptions, LMResult
+from gtpslam_env.solver.lq import FeedbackGains, LQGame, SingularRiccatiError, feedback_nash_gains, lq_approximation
 from gtpslam_env.solver.nash import NASH_TOLERANCE, NashGap, nash_gap
 
 __all__ = [
@@ -29,14 +30,19 @@ __all__ = [
     "NASH_TOLERANCE",
     "BestResponse",
     "BestResponseRecord",
+    "FeedbackGains",
     "GameSolution",
     "LMOptions",
     "LMResult",
+    "LQGame",
     "NashGap",
+    "SingularRiccatiError",
     "best_response",
     "dead_reckoning",
+    "feedback_nash_gains",
     "default_order",
     "initial_arrays",
+    "lq_approximation",
     "nash_gap",
     "solve_ibr",
     "solve_potential",

@@ -1,0 +1,280 @@
+"""Feedback Nash drivers: reactive equilibrium players at the cost of a matrix–vector product per step.
+
+:class:`FeedbackNash` holds one scenario's feedback Nash strategies: the open-loop Nash
+equilibrium ``(x̄, ū)`` solved from the scenario's NOMINAL initial states (so it does not
+depend on the seed's start perturbation), the LQ approximation of the game along it and
+its coupled-Riccati gains ``P_k^i`` (:mod:`gtpslam_env.solver.lq`). Each player ``i`` plays
+
+    u_k^i = clip(ū_k^i − P_k^i (x_k − x̄_k), ±max_yaw_rate)
+
+on the TRUE states ``x_k`` of all vehicles (full-state feedback), so it reacts to what the
+others actually do, ego included, and absorbs the start perturbation and the process noise.
+:func:`feedback_strategies` caches one :class:`FeedbackNash` per game content (every field
+of the true game except its initial states, plus the nominal starts): with hidden driver
+variation off, every seed of a config shares one solve; with it on, each seed's game differs
+and gets its own. :class:`NashFeedbackAgent` is the opponent ``"nash-feedback"``.
+
+Far from the nominal. The gains are a local (first-order) approximation: for a large
+deviation (say an ego swerving into a neighbour's lane) the feedback term grows linearly
+and the action saturates at ``±max_yaw_rate``; the strategy is not re-linearised. A
+vehicle that has left the game (crashed, off the road) is treated as on its nominal (its
+deviation is dropped from the others' feedback). Past the horizon the action is 0.
+
+Errors. A scenario whose equilibrium cannot be solved (IBR not converged, a nominal start
+off the road) or whose Riccati recursion stays singular after regularisation raises
+:class:`FeedbackNashError` naming the seed and the step; non-finite states raise it at the
+step they are met. No NaN action is ever returned.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env import sensors
+from gtpslam_env.game import Game
+from gtpslam_env.scenario import Scenario
+from gtpslam_env.solver import GameSolution
+from gtpslam_env.solver.lq import (
+    FeedbackGains,
+    SingularRiccatiError,
+    feedback_nash_gains,
+    lq_approximation,
+    state_deviation,
+)
+
+CACHE_SIZE = 64
+
+
+class FeedbackNashError(RuntimeError):
+    """A feedback Nash driver cannot act: names the seed and the step."""
+
+    def __init__(self, seed: int | None, step: int, message: str) -> None:
+        super().__init__(f"feedback Nash driver, seed {seed}, step {step}: {message}")
+        self.seed = seed
+        self.step = step
+
+
+class FeedbackNash:
+    """The feedback Nash strategies of one scenario's game around its nominal open-loop equilibrium.
+
+    Args:
+        game: the drivers' objectives (its initial states are replaced by ``nominal_initial_states``).
+        nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
+        max_yaw_rate: the action bound [rad/s].
+        road_edges: ``(y_min, y_max)``; a nominal start outside is an error.
+        seed: named in errors only.
+        method, solver_options: as in :func:`agents.nash.solve_equilibrium`.
+
+    Attributes: ``solution`` (the nominal :class:`~gtpslam_env.solver.GameSolution`),
+    ``gains`` (:class:`~gtpslam_env.solver.lq.FeedbackGains`), ``game`` (the nominal-start game).
+    """
+
+    def __init__(
+        self,
+        game: Game,
+        nominal_initial_states: np.ndarray,
+        *,
+        max_yaw_rate: float,
+        road_edges: tuple[float, float] | None = None,
+        seed: int | None = None,
+        method: str = "ibr",
+        **solver_options: Any,
+    ) -> None:
+        from agents.nash import solve_equilibrium
+
+        nominal = np.asarray(nominal_initial_states, dtype=float)
+        self.seed = seed
+        if nominal.shape != (game.n_players, 3) or not np.all(np.isfinite(nominal)):
+            raise FeedbackNashError(seed, 0, f"nominal initial states must be finite {(game.n_players, 3)}")
+        if road_edges is not None:
+            lo, hi = road_edges
+            off = np.flatnonzero((nominal[:, 1] < lo) | (nominal[:, 1] > hi))
+            if off.size:
+                raise FeedbackNashError(
+                    seed, 0, f"nominal start of vehicle(s) {off.tolist()} is off the road (y outside [{lo}, {hi}])"
+                )
+        self.game = replace(game, initial_states=nominal, initial_std=np.zeros_like(nominal))
+        self.max_yaw_rate = float(max_yaw_rate)
+        self.solution: GameSolution = solve_equilibrium(self.game, method=method, **solver_options)
+        if not self.solution.converged:
+            raise FeedbackNashError(
+                seed, 0, f"the open-loop equilibrium ({method}) did not converge from the nominal starts"
+            )
+        try:
+            self.gains: FeedbackGains = feedback_nash_gains(
+                lq_approximation(self.game, self.solution.states, self.solution.controls)
+            )
+        except SingularRiccatiError as exc:
+            raise FeedbackNashError(seed, exc.step, str(exc)) from exc
+        self._states = self.solution.states
+        self._controls = self.solution.controls
+        self._P = self.gains.P
+        self.horizon = self.game.horizon
+
+    def controls(self, step: int, states: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+        """Every player's yaw rate ``(N,)`` at ``step`` given the true states ``(N, 3)``.
+
+        ``active`` ``(N,)`` bool: vehicles still in the game (default all); the others'
+        deviations are dropped. Past the horizon: zeros.
+        """
+        step = int(step)
+        if step >= self.horizon:
+            return np.zeros(self.game.n_players)
+        if step < 0:
+            raise FeedbackNashError(self.seed, step, "negative step")
+        states = np.asarray(states, dtype=float)
+        if states.shape != (self.game.n_players, 3):
+            raise FeedbackNashError(self.seed, step, f"states have shape {states.shape}: expected {self._states[:, 0].shape}")
+        if not np.all(np.isfinite(states)):
+            raise FeedbackNashError(self.seed, step, f"the states are not finite: {states.tolist()}")
+        deviation = state_deviation(states, self._states[:, step])
+        if active is not None:
+            deviation[~np.asarray(active, dtype=bool)] = 0.0
+        u = self._controls[:, step] - self._P[step] @ deviation.reshape(-1)
+        return np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+
+    def control(self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None) -> float:
+        """Player ``player``'s yaw rate at ``step`` (see :meth:`controls`)."""
+        step = int(step)
+        if step >= self.horizon:
+            return 0.0
+        return float(self.controls(step, states, active)[player])
+
+
+def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str, options: dict) -> str:
+    h = hashlib.sha1()
+    for arr in (
+        game.lane_targets,
+        game.sigma_lane,
+        game.sigma_heading,
+        game.sigma_control,
+        game.sigma_dynamics,
+        nominal,
+    ):
+        a = np.ascontiguousarray(np.asarray(arr, dtype=float))
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    h.update(repr((game.speed, game.dt, game.sigma_interaction, game.interactions, max_yaw_rate, method)).encode())
+    h.update(repr(sorted(options.items())).encode())
+    return h.hexdigest()
+
+
+_CACHE: OrderedDict[str, FeedbackNash] = OrderedDict()
+
+
+def feedback_strategies(scenario: Scenario, method: str = "ibr", **solver_options: Any) -> FeedbackNash:
+    """The :class:`FeedbackNash` of ``scenario``'s true game from its nominal starts, cached.
+
+    The cache key is the game's content without its initial states (lane targets, every
+    σ, speed, dt, interactions), the nominal starts, the action bound, ``method`` and the
+    solver options; the last 64 are kept. Seeds of one config share an entry unless hidden
+    driver variation (``driver_lane_offset_std``/``driver_weight_std``) makes their games differ.
+    """
+    max_yaw_rate = float(scenario.config["max_yaw_rate"])
+    key = _game_key(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate, method, solver_options)
+    strategies = _CACHE.get(key)
+    if strategies is not None:
+        _CACHE.move_to_end(key)
+        return strategies
+    strategies = FeedbackNash(
+        scenario.true_game,
+        scenario.nominal_initial_states,
+        max_yaw_rate=max_yaw_rate,
+        road_edges=scenario.road_edges,
+        seed=scenario.seed,
+        method=method,
+        **solver_options,
+    )
+    _CACHE[key] = strategies
+    while len(_CACHE) > CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return strategies
+
+
+def clear_cache() -> None:
+    """Forget every cached :class:`FeedbackNash` (the next scenario solves again)."""
+    _CACHE.clear()
+
+
+class NashFeedbackAgent:
+    """Plays vehicle ``agent_index``'s feedback Nash strategy (``config["opponent"] = "nash-feedback"``).
+
+    ``u_k = clip(ū_k − P_k (x_k − x̄_k), ±max_yaw_rate)`` on every vehicle's true state
+    (see :mod:`agents.feedback`; the equilibrium and gains are solved once per scenario
+    content, from the nominal starts, and shared across seeds and vehicles). Called
+    ``agent(observation, step, world_states)`` with ``world_states`` the ``(N, 3)`` true
+    states at ``step`` (``uses_world_state = True`` asks the environment for them). If
+    ``world_states`` is left out, they are reconstructed from the observation: the own
+    state, the sensed vehicles' noisy positions, the others' headings (and unsensed
+    vehicles) from the nominal. A vehicle whose position did not change since the previous
+    step has left the game and is treated as on its nominal. Returns a ``(1,)`` float32.
+
+    Options (``config["opponent_options"]``): ``method`` (``"ibr"`` or ``"potential"``) and
+    the solver's options.
+    """
+
+    uses_world_state = True
+
+    def __init__(self, scenario: Scenario, agent_index: int, method: str = "ibr", **solver_options: Any) -> None:
+        if not 0 <= agent_index < scenario.n_vehicles:
+            raise ValueError(
+                f"agent_index {agent_index} is not a vehicle of the scenario (0..{scenario.n_vehicles - 1})"
+            )
+        self.strategies = feedback_strategies(scenario, method, **solver_options)
+        self.agent_index = int(agent_index)
+        self.n = scenario.n_vehicles
+        self.step = 0
+        self._last: tuple[int, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        """Start again from step 0."""
+        self.step = 0
+        self._last = None
+
+    def __call__(
+        self, observation: Any = None, step: int | None = None, world_states: np.ndarray | None = None
+    ) -> np.ndarray:
+        if step is not None:
+            self.step = int(step)
+        k = self.step
+        fb = self.strategies
+        if world_states is None:
+            states, active = self._states_seen(observation, k)
+        else:
+            states = np.asarray(world_states, dtype=float)
+            if states.shape != (self.n, 3) or not np.all(np.isfinite(states)):
+                raise FeedbackNashError(
+                    fb.seed, k, f"world_states must be finite with shape {(self.n, 3)}, got {states.tolist()}"
+                )
+            active = np.ones(self.n, dtype=bool)
+            if self._last is not None and self._last[0] == k - 1:
+                active = np.any(states[:, :2] != self._last[1][:, :2], axis=1)
+                active[self.agent_index] = True
+            self._last = (k, states.copy())
+        action = fb.control(self.agent_index, k, states, active)
+        self.step = k + 1
+        return np.array([action], dtype=np.float32)
+
+    act = __call__
+
+    def _states_seen(self, observation: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
+        fb = self.strategies
+        nominal = fb.solution.states[:, min(k, fb.horizon)]
+        states = nominal.copy()
+        if observation is None:
+            raise FeedbackNashError(fb.seed, k, "neither world_states nor an observation was given")
+        own = np.asarray(observation["state"], dtype=float)
+        states[self.agent_index] = own
+        others = np.array([j for j in range(self.n) if j != self.agent_index], dtype=np.int64)
+        seen = np.asarray(observation["vehicles_mask"], dtype=bool)
+        positions = np.asarray(observation["vehicles"], dtype=float)[seen]
+        states[others[seen], :2] = sensors.position_from_relative(own, positions)
+        active = np.zeros(self.n, dtype=bool)
+        active[self.agent_index] = True
+        active[others[seen]] = True
+        return states, active

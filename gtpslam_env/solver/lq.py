@@ -1,0 +1,235 @@
+"""The LQ approximation of the highway game along a nominal trajectory, and its feedback Nash gains.
+
+Around a nominal trajectory ``(x̄_k, ū_k)`` (typically the open-loop equilibrium of
+:func:`~gtpslam_env.solver.solve_ibr`), in deviation coordinates ``δx_k = x_k − x̄_k``
+(all players stacked, ``n = 3N``, headings wrapped) and ``δu_k^i = u_k^i − ū_k^i``:
+
+- dynamics ``δx_{k+1} = A_k δx_k + Σ_i B_k^i δu_k^i`` from :func:`gtpslam_env.dynamics.step_jacobians`
+  (block diagonal over the players; the dynamics are a constraint, not a cost);
+- player ``i``'s cost ``Σ_k δx_kᵀ Q_k^i δx_k + Σ_k R_k^i (δu_k^i)²`` with the Gauss–Newton
+  Hessians ``JᵀJ`` of the whitened residuals of :mod:`gtpslam_env.game` it owns (lane
+  tracking, heading, control effort, and the 1/d interaction with every other player), so
+  ``Q_k^i`` is positive semi-definite by construction. The Jacobians of the lane, heading
+  and effort residuals are taken from :mod:`gtpslam_env.game`'s residual functions by a
+  central difference (exact to round-off: they are affine); the interaction's from
+  :func:`gtpslam_env.game.interaction_residual_jacobians`.
+
+:func:`feedback_nash_gains` runs the coupled Riccati recursion of N-player LQ games
+(Başar & Olsder ch. 6; iLQGames, Fridovich-Keil et al., ICRA 2020), homogeneous part only,
+so that with no deviation the strategies ``u_k^i = ū_k^i − P_k^i δx_k`` reproduce the nominal:
+
+    (R_k^i + B_k^iᵀ Z_{k+1}^i B_k^i) P_k^i + B_k^iᵀ Z_{k+1}^i Σ_{j≠i} B_k^j P_k^j = B_k^iᵀ Z_{k+1}^i A_k
+    Z_k^i = F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i + Q_k^i,    F_k = A_k − Σ_j B_k^j P_k^j,   Z_K^i = Q_K^i
+
+    from gtpslam_env.solver import solve_ibr, lq_approximation, feedback_nash_gains
+    eq = solve_ibr(game)
+    gains = feedback_nash_gains(lq_approximation(game, eq.states, eq.controls))
+    gains.P[k, i]   # (3N,): player i's gain at step k
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from gtpslam_env import dynamics
+from gtpslam_env import game as game_terms
+from gtpslam_env.angles import wrap_angle
+from gtpslam_env.game import Game
+
+# A stage's coupled system is regularised when its condition number exceeds this.
+MAX_CONDITION = 1e10
+FD_STEP = 1e-3  # central-difference step of the (affine) unary residuals' Jacobians
+
+
+class SingularRiccatiError(ValueError):
+    """The coupled Riccati recursion met a system it cannot solve, even regularised."""
+
+    def __init__(self, step: int, message: str) -> None:
+        super().__init__(f"feedback Nash gains, step {step}: {message}")
+        self.step = step
+
+
+@dataclass(frozen=True)
+class LQGame:
+    """The LQ approximation of an N-player game along a nominal trajectory (one control per player).
+
+    ``A`` ``(K, n, n)``, ``B`` ``(K, n, N)`` (column ``i`` is ``B_k^i``), ``Q`` ``(N, K+1, n, n)``
+    (player ``i``'s state Hessian at each state), ``R`` ``(N, K)`` (its control Hessian),
+    with ``n = 3N``; ``states`` ``(N, K+1, 3)`` and ``controls`` ``(N, K)`` the nominal.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    states: np.ndarray
+    controls: np.ndarray
+
+    @property
+    def n_players(self) -> int:
+        return int(self.R.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.R.shape[1])
+
+
+@dataclass(frozen=True)
+class FeedbackGains:
+    """Feedback Nash gains ``P`` ``(K, N, n)``: ``δu_k^i = −P[k, i] · δx_k``.
+
+    ``Z`` ``(N, K+1, n, n)``: each player's value-function Hessian (``Z[:, K] = Q_K``).
+    ``regularised``: the steps whose coupled system got ``μ`` added to its diagonal
+    (condition number above ``MAX_CONDITION``), with the ``μ`` used in ``mu``;
+    ``max_condition``: the largest condition number met (before regularisation).
+    """
+
+    P: np.ndarray
+    Z: np.ndarray
+    regularised: tuple[int, ...]
+    mu: tuple[float, ...]
+    max_condition: float
+    wall_time: float  # [s]
+
+    def deviation_controls(self, step: int, deviation: np.ndarray) -> np.ndarray:
+        """Every player's control deviation ``δu_k = −P_k δx_k`` ``(N,)`` for ``δx_k`` ``(N, 3)``."""
+        return -(self.P[step] @ np.asarray(deviation, dtype=float).reshape(-1))
+
+
+def state_deviation(states: np.ndarray, nominal: np.ndarray) -> np.ndarray:
+    """``x − x̄`` with the heading difference wrapped to ``[−π, π)``: ``(..., 3)``."""
+    d = np.asarray(states, dtype=float) - nominal
+    d[..., 2] = wrap_angle(d[..., 2])
+    return d
+
+
+def _unary_jacobian(residual, x: np.ndarray) -> np.ndarray:
+    """``∂r/∂x`` ``(..., d, c)`` of ``residual(x)`` ``(..., d)`` by central differences on ``x`` ``(..., c)``."""
+    cols = []
+    for c in range(x.shape[-1]):
+        xp, xm = x.copy(), x.copy()
+        xp[..., c] += FD_STEP
+        xm[..., c] -= FD_STEP
+        cols.append((residual(xp) - residual(xm)) / (2.0 * FD_STEP))
+    return np.stack(cols, axis=-1)
+
+
+def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQGame:
+    """The LQ approximation of ``game``'s driving objectives along ``(states, controls)``.
+
+    ``states`` ``(N, K+1, 3)``, ``controls`` ``(N, K)`` (usually an open-loop equilibrium
+    of ``game``). Measurement terms and the initial prior are not part of it: the drivers'
+    initial states are known, and the strategies act on true states.
+    """
+    states = np.asarray(states, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    n_players, k_max = game.n_players, game.horizon
+    if states.shape != (n_players, k_max + 1, 3) or controls.shape != (n_players, k_max):
+        raise ValueError(
+            f"nominal states {states.shape} / controls {controls.shape}: expected "
+            f"{(n_players, k_max + 1, 3)} / {(n_players, k_max)}"
+        )
+    if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
+        raise ValueError("the nominal trajectory has non-finite entries")
+    n = 3 * n_players
+    a, b = dynamics.step_jacobians(states[:, :-1], controls, game.speed, game.dt)  # (N, K, 3, 3), (N, K, 3, 1)
+    A = np.zeros((k_max, n, n))
+    B = np.zeros((k_max, n, n_players))
+    for i in range(n_players):
+        s = slice(3 * i, 3 * i + 3)
+        A[:, s, s] = a[i]
+        B[:, s, i] = b[i, :, :, 0]
+
+    sigma_lane = np.asarray(game.sigma_lane, dtype=float)[:, None]
+    sigma_heading = np.asarray(game.sigma_heading, dtype=float)[:, None]
+    sigma_control = np.asarray(game.sigma_control, dtype=float)[:, None]
+    j_lane = _unary_jacobian(lambda x: game_terms.lane_residual(x, game.lane_targets, sigma_lane), states)
+    j_heading = _unary_jacobian(lambda x: game_terms.heading_residual(x, sigma_heading), states)
+    own = np.einsum("nkdc,nkde->nkce", j_lane, j_lane) + np.einsum("nkdc,nkde->nkce", j_heading, j_heading)
+    Q = np.zeros((n_players, k_max + 1, n, n))
+    for i in range(n_players):
+        s = slice(3 * i, 3 * i + 3)
+        Q[i, :, s, s] = own[i]
+    if game.interactions:
+        for i in range(n_players):
+            for j in range(i + 1, n_players):
+                hi, hj = game_terms.interaction_residual_jacobians(states[i], states[j], game.sigma_interaction)
+                jac = np.zeros((k_max + 1, 1, n))
+                jac[:, :, 3 * i : 3 * i + 3] = hi
+                jac[:, :, 3 * j : 3 * j + 3] = hj
+                gn = np.einsum("kdc,kde->kce", jac, jac)
+                Q[i] += gn  # the pairwise term is in both players' objectives
+                Q[j] += gn
+    u = controls[..., None]
+    j_control = _unary_jacobian(lambda v: game_terms.control_residual(v[..., 0], sigma_control), u)  # (N,K,1,1,1)
+    R = j_control.reshape(n_players, k_max) ** 2
+    return LQGame(A=A, B=B, Q=Q, R=R, states=states, controls=controls)
+
+
+def feedback_nash_gains(lq: LQGame, *, max_condition: float = MAX_CONDITION) -> FeedbackGains:
+    """The feedback Nash gains of the LQ game ``lq`` by the coupled Riccati recursion.
+
+    At each step the ``N × N`` coupled system is solved; if its condition number exceeds
+    ``max_condition`` (or the solve fails), ``μ`` (starting at ``1e-8`` × its largest
+    diagonal entry, ×10 per retry, at most 8 retries) is added to its diagonal, i.e. to
+    every player's ``R_k^i``, and the step is recorded in ``FeedbackGains.regularised``.
+    Raises :class:`SingularRiccatiError` naming the step if it stays singular or a value
+    Hessian turns non-finite.
+    """
+    start = time.perf_counter()
+    k_max, n_players = lq.horizon, lq.n_players
+    n = lq.A.shape[1]
+    idx = np.arange(n_players)
+    P = np.empty((k_max, n_players, n))
+    Zs = np.empty((n_players, k_max + 1, n, n))
+    Z = lq.Q[:, k_max].copy()
+    Zs[:, k_max] = Z
+    regularised: list[int] = []
+    mus: list[float] = []
+    worst = 0.0
+    for k in range(k_max - 1, -1, -1):
+        A, B = lq.A[k], lq.B[k]
+        BZ = (B.T[:, None, :] @ Z)[:, 0]  # row i: B_k^iᵀ Z_{k+1}^i, (N, n)
+        S = BZ @ B  # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j
+        S[idx, idx] += lq.R[:, k]
+        Y = BZ @ A
+        cond = float(np.linalg.cond(S)) if np.all(np.isfinite(S)) else float("inf")
+        worst = max(worst, cond)
+        Pk = None
+        if cond <= max_condition:
+            Pk = np.linalg.solve(S, Y)
+        else:
+            scale = float(np.max(np.abs(np.diag(S)))) if np.all(np.isfinite(S)) else 0.0
+            mu = 1e-8 * scale
+            for _ in range(8):
+                if not np.isfinite(mu) or mu <= 0.0:
+                    break
+                Sr = S + mu * np.eye(n_players)
+                if float(np.linalg.cond(Sr)) <= max_condition:
+                    Pk = np.linalg.solve(Sr, Y)
+                    regularised.append(k)
+                    mus.append(mu)
+                    break
+                mu *= 10.0
+            if Pk is None:
+                raise SingularRiccatiError(
+                    k, f"the coupled {n_players}x{n_players} system is singular (condition number {cond:.3g})"
+                )
+        F = A - B @ Pk
+        Z = F.T @ (Z @ F) + lq.R[:, k, None, None] * (Pk[:, :, None] * Pk[:, None, :]) + lq.Q[:, k]
+        Z = 0.5 * (Z + np.swapaxes(Z, 1, 2))
+        if not np.all(np.isfinite(Z)):
+            raise SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
+        P[k] = Pk
+        Zs[:, k] = Z
+    return FeedbackGains(
+        P=P,
+        Z=Zs,
+        regularised=tuple(regularised[::-1]),
+        mu=tuple(mus[::-1]),
+        max_condition=worst,
+        wall_time=time.perf_counter() - start,
+    )
