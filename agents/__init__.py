@@ -3,7 +3,10 @@
 - :mod:`agents.nash`: :func:`solve_equilibrium`, :class:`NashPlan`, :class:`NashAgent`
   (open-loop Nash equilibrium), :class:`RecedingHorizonNash` and
   :class:`RecedingHorizonNashAgent` (re-solve every M steps);
-- :mod:`agents.episodes`: :func:`play_episode`, an episode of Nash drivers;
+- :mod:`agents.feedback`: :class:`FeedbackNash` (feedback Nash strategies of the LQ game around
+  the nominal equilibrium, cached per scenario by :func:`feedback_strategies`) and
+  :class:`NashFeedbackAgent` (the reactive opponent ``"nash-feedback"``);
+- :mod:`agents.episodes`: :func:`play_episode`, an episode of Nash drivers (open-loop or feedback);
 - :mod:`agents.scripted`: :class:`LaneKeepingAgent` and :class:`RandomAgent`.
 
 The Nash names load GTSAM on first use, so ``from agents import LaneKeepingAgent`` stays light.
@@ -18,6 +21,11 @@ from agents.scripted import LaneKeepingAgent, RandomAgent
 
 _LAZY = {
     "play_episode": "agents.episodes",
+    "DRIVERS": "agents.episodes",
+    "FeedbackNash": "agents.feedback",
+    "FeedbackNashError": "agents.feedback",
+    "NashFeedbackAgent": "agents.feedback",
+    "feedback_strategies": "agents.feedback",
     "NashAgent": "agents.nash",
     "NashPlan": "agents.nash",
     "RecedingHorizonNash": "agents.nash",

@@ -1,4 +1,4 @@
-"""Nash episodes: every vehicle driven by its share of the open-loop Nash equilibrium.
+"""Nash episodes: every vehicle driven by its share of a Nash equilibrium, open loop or in feedback.
 
 The benchmark's episodes and the estimator tests come from :func:`play_episode`.
 """
@@ -7,8 +7,12 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from agents.nash import NashAgent, NashPlan
 from gtpslam_env.log import EpisodeLog
+
+DRIVERS = ("open-loop", "feedback")
 
 
 def play_episode(
@@ -16,25 +20,46 @@ def play_episode(
     seed: int | None = 0,
     *,
     method: str = "ibr",
+    drivers: str = "open-loop",
     render_mode: str | None = None,
     **solver_options: Any,
 ) -> EpisodeLog:
     """Run one episode of the PettingZoo environment with all vehicles played by Nash
-    agents and return its :class:`~gtpslam_env.log.EpisodeLog`.
+    drivers and return its :class:`~gtpslam_env.log.EpisodeLog`.
 
-    The drivers solve the game with their true objectives from their true (perturbed)
-    initial states (one solve shared by all); the simulator adds its process noise.
-    ``config``: environment overrides; ``seed``: the episode's seed.
+    ``drivers="open-loop"`` (default): the drivers solve the game with their true
+    objectives from their true (perturbed) initial states (one solve shared by all) and
+    replay that plan; the simulator's process noise makes the world depart from it.
+    ``drivers="feedback"``: every vehicle, ego included, plays its feedback Nash strategy
+    (:class:`agents.feedback.FeedbackNash`, solved once per scenario content from the
+    nominal starts and cached across seeds) on the true states, which corrects the
+    process noise and the start perturbation. ``config``: environment overrides;
+    ``seed``: the episode's seed.
     """
     import gtpslam_env
 
+    if drivers not in DRIVERS:
+        raise ValueError(f"drivers must be one of {DRIVERS}, got {drivers!r}")
     env = gtpslam_env.parallel_env(config=config, render_mode=render_mode)
     try:
         observations, _ = env.reset(seed=seed)
+        if drivers == "feedback":
+            from agents.feedback import feedback_strategies
+
+            strategies = feedback_strategies(env.scenario, method, **solver_options)
+            index = {agent: i for i, agent in enumerate(env.possible_agents)}
+            k = 0
+            while env.agents:
+                active = np.zeros(len(index), dtype=bool)
+                active[[index[a] for a in env.agents]] = True
+                u = strategies.controls(k, env.state(), active)
+                observations, *_ = env.step({a: np.array([u[index[a]]], dtype=np.float32) for a in env.agents})
+                k += 1
+            return env.episode_log
         plan = NashPlan(env.scenario.true_game, method=method, **solver_options)
-        drivers = {agent: NashAgent(plan, i) for i, agent in enumerate(env.possible_agents)}
+        players = {agent: NashAgent(plan, i) for i, agent in enumerate(env.possible_agents)}
         while env.agents:
-            actions = {agent: drivers[agent](observations[agent]) for agent in env.agents}
+            actions = {agent: players[agent](observations[agent]) for agent in env.agents}
             observations, *_ = env.step(actions)
         return env.episode_log
     finally:

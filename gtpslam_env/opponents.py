@@ -10,6 +10,7 @@ name           class                                what it does
 lane-keeping   ``agents.scripted.LaneKeepingAgent`` feedback on lateral error and heading
 random         ``agents.scripted.RandomAgent``      seeded uniform yaw rate
 nash           ``agents.nash.NashAgent``            its part of the open-loop Nash equilibrium
+nash-feedback  ``agents.feedback.NashFeedbackAgent`` feedback Nash strategy on the true states
 nash-receding  ``agents.nash.RecedingHorizonNash…`` re-solves every ``replan_every`` steps
 ``None``       (built in)                           zero yaw rate (drives straight)
 ============== ==================================== ===========================================
@@ -21,6 +22,9 @@ of an episode), else by ``cls(scenario, agent_index, **options)``. It is then ca
 ``policy(observation, step) -> action`` once per step while its vehicle drives, with that
 vehicle's observation dict (see :mod:`gtpslam_env.highway.observation`) and the index
 ``k`` of the state it shows (0 at reset); the action is a yaw rate, shape ``(1,)``.
+A policy class with ``uses_world_state = True`` (``"nash-feedback"``) is called
+``policy(observation, step, world_states)`` with every vehicle's true state ``(N, 3)`` at
+step ``k`` (full-state feedback).
 ``gtpslam_env`` imports no policy module until one is asked for by name.
 """
 
@@ -40,6 +44,7 @@ OPPONENTS: dict[str, tuple[str, str]] = {
     "lane-keeping": ("agents.scripted", "LaneKeepingAgent"),
     "random": ("agents.scripted", "RandomAgent"),
     "nash": ("agents.nash", "NashAgent"),
+    "nash-feedback": ("agents.feedback", "NashFeedbackAgent"),
     "nash-receding": ("agents.nash", "RecedingHorizonNashAgent"),
 }
 

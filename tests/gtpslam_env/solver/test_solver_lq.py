@@ -1,0 +1,140 @@
+"""The LQ approximation of the game and its feedback Nash gains (coupled Riccati recursion)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gtpslam_env import dynamics
+from gtpslam_env import game as game_terms
+from gtpslam_env.solver import (
+    LQGame,
+    SingularRiccatiError,
+    feedback_nash_gains,
+    lq_approximation,
+)
+
+
+def lqr_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Single-agent finite-horizon LQR, written independently: K_k = (R + BᵀZB)⁻¹BᵀZA, Z ← Q + AᵀZ(A − BK)."""
+    k_max = A.shape[0]
+    Z = Q[k_max]
+    gains = np.empty((k_max, B.shape[2], A.shape[1]))
+    for k in range(k_max - 1, -1, -1):
+        a, b = A[k], B[k]
+        gain = np.linalg.solve(R[k] + b.T @ Z @ b, b.T @ Z @ a)
+        Z = Q[k] + a.T @ Z @ (a - b @ gain)
+        Z = 0.5 * (Z + Z.T)
+        gains[k] = gain
+    return gains
+
+
+def assert_each_gain_is_a_best_response(lq: LQGame, P: np.ndarray, atol: float) -> None:
+    """With the others' feedback fixed, each player's gain is the LQR gain of its closed-loop problem."""
+    n_players = lq.n_players
+    for i in range(n_players):
+        others = [j for j in range(n_players) if j != i]
+        A_cl = lq.A - np.einsum("knj,kjm->knm", lq.B[:, :, others], P[:, others])
+        own = lqr_gains(A_cl, lq.B[:, :, [i]], lq.Q[i], lq.R[i][:, None, None])
+        np.testing.assert_allclose(own[:, 0], P[:, i], atol=atol, rtol=0)
+
+
+def random_lq_game(n_players: int = 2, n: int = 3, k_max: int = 20, seed: int = 0) -> LQGame:
+    rng = np.random.default_rng(seed)
+    A = np.eye(n) + 0.1 * rng.normal(size=(k_max, n, n))
+    B = rng.normal(size=(k_max, n, n_players))
+    L = rng.normal(size=(n_players, k_max + 1, n, n))
+    Q = L @ np.swapaxes(L, -1, -2) / n
+    R = rng.uniform(0.5, 2.0, size=(n_players, k_max))
+    return LQGame(A=A, B=B, Q=Q, R=R, states=np.zeros((n_players, k_max + 1, 3)), controls=np.zeros((n_players, k_max)))
+
+
+def test_gains_of_a_random_game_are_mutual_best_responses():
+    """The notes' check (2 players, 3 states, 20 steps): measured agreement 6e-16; asserted 1e-12."""
+    for seed in range(3):
+        lq = random_lq_game(seed=seed)
+        gains = feedback_nash_gains(lq)
+        assert gains.P.shape == (20, 2, 3) and gains.regularised == ()
+        assert_each_gain_is_a_best_response(lq, gains.P, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def highway_lq(scenario, ibr_solution):
+    return lq_approximation(scenario.true_game, ibr_solution.states, ibr_solution.controls)
+
+
+def test_gains_of_the_highway_game_are_mutual_best_responses(highway_lq):
+    """The default scenario's LQ game (4 players, 12 states, 166 steps); gains are O(1), measured agreement 9e-16; asserted 1e-12."""
+    gains = feedback_nash_gains(highway_lq)
+    assert gains.P.shape == (166, 4, 12) and gains.regularised == () and np.all(np.isfinite(gains.P))
+    assert_each_gain_is_a_best_response(highway_lq, gains.P, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(gains.Z) > -1e-9)  # each value Hessian is PSD
+
+
+def test_lq_dynamics_and_hessians_match_the_game(scenario, ibr_solution, highway_lq):
+    """A, B predict the Dubins step; Q^i is JᵀJ of player i's stage residuals (numerical Jacobian); R^i = 1/σ_u²."""
+    game, lq = scenario.true_game, highway_lq
+    x, u = ibr_solution.states, ibr_solution.controls
+    rng = np.random.default_rng(0)
+    k, eps = 60, 1e-6
+    dx = rng.normal(size=(4, 3)) * eps
+    du = rng.normal(size=4) * eps
+    base = dynamics.step(x[:, k], u[:, k], game.speed, game.dt).reshape(-1)
+    predicted = base + lq.A[k] @ dx.reshape(-1) + lq.B[k] @ du
+    stepped = dynamics.step(x[:, k] + dx, u[:, k] + du, game.speed, game.dt)
+    np.testing.assert_allclose(stepped.reshape(-1), predicted, atol=1e-11)
+
+    def stage_residuals(i: int, states_k: np.ndarray) -> np.ndarray:
+        parts = [
+            game_terms.lane_residual(states_k[i], game.lane_targets[i, k], game.sigma_lane[i]),
+            game_terms.heading_residual(states_k[i], game.sigma_heading[i]),
+        ]
+        parts += [
+            game_terms.interaction_residual(states_k[i], states_k[j], game.sigma_interaction)
+            for j in range(4)
+            if j != i
+        ]
+        return np.concatenate(parts)
+
+    h = 1e-6
+    for i in range(4):
+        J = np.empty((5, 12))
+        for c in range(12):
+            e = np.zeros(12)
+            e[c] = h
+            J[:, c] = (
+                stage_residuals(i, x[:, k] + e.reshape(4, 3)) - stage_residuals(i, x[:, k] - e.reshape(4, 3))
+            ) / (2 * h)
+        np.testing.assert_allclose(lq.Q[i, k], J.T @ J, atol=1e-6 * np.abs(J.T @ J).max())
+        assert np.linalg.eigvalsh(lq.Q[i, k]).min() > -1e-12
+    np.testing.assert_allclose(lq.R, np.broadcast_to((1.0 / game.sigma_control**2)[:, None], lq.R.shape), rtol=1e-9)
+
+
+def test_an_ill_conditioned_step_is_regularised_and_reported():
+    lq = random_lq_game(seed=1)
+    B = lq.B.copy()
+    B[7, :, 1] = B[7, :, 0]  # at step 7 both players' controls act identically ...
+    R = lq.R.copy()
+    R[:, 7] = 0.0  # ... and are free: the coupled system is singular there
+    gains = feedback_nash_gains(LQGame(lq.A, B, lq.Q, R, lq.states, lq.controls))
+    assert 7 in gains.regularised and all(mu > 0 for mu in gains.mu)
+    assert np.all(np.isfinite(gains.P))
+
+
+def test_a_singular_step_names_the_step():
+    lq = random_lq_game(seed=2)
+    Q = np.zeros_like(lq.Q)
+    R = lq.R.copy()
+    R[:, 12] = 0.0  # no cost at all on the future and none on the controls at step 12: S = 0
+    Q[:, 13:] = 0.0
+    with pytest.raises(SingularRiccatiError, match="step 12: .*singular"):
+        feedback_nash_gains(LQGame(lq.A, lq.B, Q, R, lq.states, lq.controls))
+
+
+def test_bad_nominal_is_rejected(scenario, ibr_solution):
+    with pytest.raises(ValueError, match="expected"):
+        lq_approximation(scenario.true_game, ibr_solution.states[:, :-1], ibr_solution.controls)
+    bad = ibr_solution.states.copy()
+    bad[1, 5, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        lq_approximation(scenario.true_game, bad, ibr_solution.controls)
