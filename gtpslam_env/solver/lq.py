@@ -56,8 +56,11 @@ class SingularRiccatiError(ValueError):
 class LQGame:
     """The LQ approximation of an N-player game along a nominal trajectory (one control per player).
 
+    Player ``i``'s cost is ``Σ_k ½δx_kᵀQ_k^iδx_k + q_k^iᵀδx_k + Σ_k ½R_k^i(δu_k^i)² + r_k^i δu_k^i``
+    (up to a constant; half the Gauss–Newton model of ``‖residuals‖²``, which has the same minimisers).
     ``A`` ``(K, n, n)``, ``B`` ``(K, n, N)`` (column ``i`` is ``B_k^i``), ``Q`` ``(N, K+1, n, n)``
-    (player ``i``'s state Hessian at each state), ``R`` ``(N, K)`` (its control Hessian),
+    (player ``i``'s state Hessian ``JᵀJ`` at each state), ``R`` ``(N, K)`` (its control Hessian),
+    ``q`` ``(N, K+1, n)`` and ``r`` ``(N, K)`` the gradients ``Jᵀ·residual`` (``None``: zero),
     with ``n = 3N``; ``states`` ``(N, K+1, 3)`` and ``controls`` ``(N, K)`` the nominal.
     """
 
@@ -67,6 +70,8 @@ class LQGame:
     R: np.ndarray
     states: np.ndarray
     controls: np.ndarray
+    q: np.ndarray | None = None
+    r: np.ndarray | None = None
 
     @property
     def n_players(self) -> int:
@@ -79,9 +84,10 @@ class LQGame:
 
 @dataclass(frozen=True)
 class FeedbackGains:
-    """Feedback Nash gains ``P`` ``(K, N, n)``: ``δu_k^i = −P[k, i] · δx_k``.
+    """Feedback Nash gains ``P`` ``(K, N, n)``: ``δu_k^i = −P[k, i] · δx_k − alpha[k, i]``.
 
-    ``Z`` ``(N, K+1, n, n)``: each player's value-function Hessian (``Z[:, K] = Q_K``).
+    ``Z`` ``(N, K+1, n, n)``: each player's value-function Hessian (``Z[:, K] = Q_K``);
+    ``alpha`` ``(K, N)`` and ``zeta`` ``(N, K+1, n)`` the affine terms (zero for the homogeneous recursion).
     ``regularised``: the steps whose coupled system got ``μ`` added to its diagonal
     (condition number above ``MAX_CONDITION``), with the ``μ`` used in ``mu``;
     ``max_condition``: the largest condition number met (before regularisation).
@@ -89,6 +95,8 @@ class FeedbackGains:
 
     P: np.ndarray
     Z: np.ndarray
+    alpha: np.ndarray
+    zeta: np.ndarray
     regularised: tuple[int, ...]
     mu: tuple[float, ...]
     max_condition: float
@@ -96,7 +104,7 @@ class FeedbackGains:
 
     def deviation_controls(self, step: int, deviation: np.ndarray) -> np.ndarray:
         """Every player's control deviation ``δu_k = −P_k δx_k`` ``(N,)`` for ``δx_k`` ``(N, 3)``."""
-        return -(self.P[step] @ np.asarray(deviation, dtype=float).reshape(-1))
+        return -(self.P[step] @ np.asarray(deviation, dtype=float).reshape(-1)) - self.alpha[step]
 
 
 def state_deviation(states: np.ndarray, nominal: np.ndarray) -> np.ndarray:
@@ -148,11 +156,16 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
     sigma_control = np.asarray(game.sigma_control, dtype=float)[:, None]
     j_lane = _unary_jacobian(lambda x: game_terms.lane_residual(x, game.lane_targets, sigma_lane), states)
     j_heading = _unary_jacobian(lambda x: game_terms.heading_residual(x, sigma_heading), states)
+    r_lane = game_terms.lane_residual(states, game.lane_targets, sigma_lane)
+    r_heading = game_terms.heading_residual(states, sigma_heading)
     own = np.einsum("nkdc,nkde->nkce", j_lane, j_lane) + np.einsum("nkdc,nkde->nkce", j_heading, j_heading)
+    own_grad = np.einsum("nkdc,nkd->nkc", j_lane, r_lane) + np.einsum("nkdc,nkd->nkc", j_heading, r_heading)
     Q = np.zeros((n_players, k_max + 1, n, n))
+    q = np.zeros((n_players, k_max + 1, n))
     for i in range(n_players):
         s = slice(3 * i, 3 * i + 3)
         Q[i, :, s, s] = own[i]
+        q[i, :, s] = own_grad[i]
     if game.interactions:
         for i in range(n_players):
             for j in range(i + 1, n_players):
@@ -161,16 +174,37 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
                 jac[:, :, 3 * i : 3 * i + 3] = hi
                 jac[:, :, 3 * j : 3 * j + 3] = hj
                 gn = np.einsum("kdc,kde->kce", jac, jac)
+                grad = np.einsum("kdc,kd->kc", jac, game_terms.interaction_residual(states[i], states[j], game.sigma_interaction))
                 Q[i] += gn  # the pairwise term is in both players' objectives
                 Q[j] += gn
+                q[i] += grad
+                q[j] += grad
     u = controls[..., None]
     j_control = _unary_jacobian(lambda v: game_terms.control_residual(v[..., 0], sigma_control), u)  # (N,K,1,1,1)
-    R = j_control.reshape(n_players, k_max) ** 2
-    return LQGame(A=A, B=B, Q=Q, R=R, states=states, controls=controls)
+    j_control = j_control.reshape(n_players, k_max)
+    R = j_control**2
+    r = j_control * game_terms.control_residual(controls, sigma_control)[..., 0]
+    return LQGame(A=A, B=B, Q=Q, R=R, states=states, controls=controls, q=q, r=r)
 
 
-def feedback_nash_gains(lq: LQGame, *, max_condition: float = MAX_CONDITION) -> FeedbackGains:
+def feedback_nash_gains(
+    lq: LQGame,
+    *,
+    affine: bool = False,
+    terminal: tuple[np.ndarray, np.ndarray] | None = None,
+    max_condition: float = MAX_CONDITION,
+) -> FeedbackGains:
     """The feedback Nash gains of the LQ game ``lq`` by the coupled Riccati recursion.
+
+    ``affine=False`` (default): the homogeneous part only (``alpha = 0``), so that the
+    strategies reproduce the nominal when nobody deviates. ``affine=True``: also the affine
+    terms from the gradients ``lq.q``, ``lq.r`` (one iLQGames step):
+
+        S_k α_k = [B_k^iᵀ ζ_{k+1}^i + r_k^i]_i,   β_k = −Σ_j B_k^j α_k^j
+        ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i,   ζ_K^i = q_K^i
+
+    ``terminal``: ``(Z_K, ζ_K)`` ``(N, n, n)``, ``(N, n)`` replacing ``(Q_K, q_K)`` (a value
+    function for what lies beyond the window).
 
     At each step the ``N × N`` coupled system is solved; if its condition number exceeds
     ``max_condition`` (or the solve fails), ``μ`` (starting at ``1e-8`` × its largest
@@ -185,8 +219,17 @@ def feedback_nash_gains(lq: LQGame, *, max_condition: float = MAX_CONDITION) -> 
     idx = np.arange(n_players)
     P = np.empty((k_max, n_players, n))
     Zs = np.empty((n_players, k_max + 1, n, n))
-    Z = lq.Q[:, k_max].copy()
+    alpha = np.zeros((k_max, n_players))
+    zetas = np.zeros((n_players, k_max + 1, n))
+    if affine and (lq.q is None or lq.r is None):
+        raise ValueError("affine=True needs the gradients lq.q and lq.r")
+    if terminal is not None:
+        Z, zeta = np.array(terminal[0], dtype=float), np.array(terminal[1], dtype=float)
+    else:
+        Z = lq.Q[:, k_max].copy()
+        zeta = lq.q[:, k_max].copy() if affine else np.zeros((n_players, n))
     Zs[:, k_max] = Z
+    zetas[:, k_max] = zeta
     regularised: list[int] = []
     mus: list[float] = []
     worst = 0.0
@@ -199,8 +242,9 @@ def feedback_nash_gains(lq: LQGame, *, max_condition: float = MAX_CONDITION) -> 
         cond = float(np.linalg.cond(S)) if np.all(np.isfinite(S)) else float("inf")
         worst = max(worst, cond)
         Pk = None
+        rhs = np.concatenate([Y, (np.einsum("ai,ia->i", B, zeta) + lq.r[:, k])[:, None]], axis=1) if affine else Y
         if cond <= max_condition:
-            Pk = np.linalg.solve(S, Y)
+            Pk = np.linalg.solve(S, rhs)
         else:
             scale = float(np.max(np.abs(np.diag(S)))) if np.all(np.isfinite(S)) else 0.0
             mu = 1e-8 * scale
@@ -209,7 +253,7 @@ def feedback_nash_gains(lq: LQGame, *, max_condition: float = MAX_CONDITION) -> 
                     break
                 Sr = S + mu * np.eye(n_players)
                 if float(np.linalg.cond(Sr)) <= max_condition:
-                    Pk = np.linalg.solve(Sr, Y)
+                    Pk = np.linalg.solve(Sr, rhs)
                     regularised.append(k)
                     mus.append(mu)
                     break
@@ -218,7 +262,14 @@ def feedback_nash_gains(lq: LQGame, *, max_condition: float = MAX_CONDITION) -> 
                 raise SingularRiccatiError(
                     k, f"the coupled {n_players}x{n_players} system is singular (condition number {cond:.3g})"
                 )
+        if affine:
+            Pk, ak = Pk[:, :n], Pk[:, n]
         F = A - B @ Pk
+        if affine:  # with Z = Z_{k+1} still
+            beta = -(B @ ak)
+            zeta = (zeta + Z @ beta) @ F + Pk * (lq.R[:, k] * ak - lq.r[:, k])[:, None] + lq.q[:, k]
+            alpha[k] = ak
+            zetas[:, k] = zeta
         Z = F.T @ (Z @ F) + lq.R[:, k, None, None] * (Pk[:, :, None] * Pk[:, None, :]) + lq.Q[:, k]
         Z = 0.5 * (Z + np.swapaxes(Z, 1, 2))
         if not np.all(np.isfinite(Z)):
@@ -228,6 +279,8 @@ def feedback_nash_gains(lq: LQGame, *, max_condition: float = MAX_CONDITION) -> 
     return FeedbackGains(
         P=P,
         Z=Zs,
+        alpha=alpha,
+        zeta=zetas,
         regularised=tuple(regularised[::-1]),
         mu=tuple(mus[::-1]),
         max_condition=worst,

@@ -29,6 +29,25 @@ def lqr_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     return gains
 
 
+def affine_lqr(A, B, c, Q, q, R, r):
+    """Single-agent LQR with affine dynamics x' = Ax + Bu + c and linear cost terms, written independently:
+    u = −Kx − k, V = ½xᵀZx + ζᵀx."""
+    k_max = A.shape[0]
+    Z, zeta = Q[k_max], q[k_max]
+    K_all = np.empty((k_max, B.shape[2], A.shape[1]))
+    k_all = np.empty((k_max, B.shape[2]))
+    for t in range(k_max - 1, -1, -1):
+        a, b = A[t], B[t]
+        H = R[t] + b.T @ Z @ b
+        K = np.linalg.solve(H, b.T @ Z @ a)
+        kk = np.linalg.solve(H, b.T @ (zeta + Z @ c[t]) + r[t])
+        zeta = q[t] + K.T @ R[t] @ kk - K.T @ r[t] + (a - b @ K).T @ (Z @ (c[t] - b @ kk) + zeta)
+        Z = Q[t] + a.T @ Z @ (a - b @ K)
+        Z = 0.5 * (Z + Z.T)
+        K_all[t], k_all[t] = K, kk
+    return K_all, k_all
+
+
 def assert_each_gain_is_a_best_response(lq: LQGame, P: np.ndarray, atol: float) -> None:
     """With the others' feedback fixed, each player's gain is the LQR gain of its closed-loop problem."""
     n_players = lq.n_players
@@ -46,7 +65,10 @@ def random_lq_game(n_players: int = 2, n: int = 3, k_max: int = 20, seed: int = 
     L = rng.normal(size=(n_players, k_max + 1, n, n))
     Q = L @ np.swapaxes(L, -1, -2) / n
     R = rng.uniform(0.5, 2.0, size=(n_players, k_max))
-    return LQGame(A=A, B=B, Q=Q, R=R, states=np.zeros((n_players, k_max + 1, 3)), controls=np.zeros((n_players, k_max)))
+    q = rng.normal(size=(n_players, k_max + 1, n))
+    r = rng.normal(size=(n_players, k_max))
+    zeros = (np.zeros((n_players, k_max + 1, 3)), np.zeros((n_players, k_max)))
+    return LQGame(A=A, B=B, Q=Q, R=R, states=zeros[0], controls=zeros[1], q=q, r=r)
 
 
 def test_gains_of_a_random_game_are_mutual_best_responses():
@@ -56,6 +78,23 @@ def test_gains_of_a_random_game_are_mutual_best_responses():
         gains = feedback_nash_gains(lq)
         assert gains.P.shape == (20, 2, 3) and gains.regularised == ()
         assert_each_gain_is_a_best_response(lq, gains.P, atol=1e-12)
+
+
+def test_affine_terms_are_mutual_best_responses():
+    """Affine terms (one iLQGames step): with the others' affine policies fixed, each player's (P, α) is the
+    affine-LQR optimum of its problem. Measured agreement 1e-15; asserted 1e-11."""
+    for seed in range(3):
+        lq = random_lq_game(n_players=3, n=4, k_max=15, seed=seed)
+        gains = feedback_nash_gains(lq, affine=True)
+        assert np.abs(gains.alpha).max() > 0.1  # the gradients move the controls
+        np.testing.assert_allclose(feedback_nash_gains(lq).P, gains.P, atol=1e-13)  # same gains as homogeneous
+        for i in range(3):
+            others = [j for j in range(3) if j != i]
+            A_cl = lq.A - np.einsum("knj,kjm->knm", lq.B[:, :, others], gains.P[:, others])
+            c = -np.einsum("knj,kj->kn", lq.B[:, :, others], gains.alpha[:, others])
+            K, k = affine_lqr(A_cl, lq.B[:, :, [i]], c, lq.Q[i], lq.q[i], lq.R[i][:, None, None], lq.r[i][:, None])
+            np.testing.assert_allclose(K[:, 0], gains.P[:, i], atol=1e-11, rtol=0)
+            np.testing.assert_allclose(k[:, 0], gains.alpha[:, i], atol=1e-11, rtol=0)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +111,7 @@ def test_gains_of_the_highway_game_are_mutual_best_responses(highway_lq):
 
 
 def test_lq_dynamics_and_hessians_match_the_game(scenario, ibr_solution, highway_lq):
-    """A, B predict the Dubins step; Q^i is JᵀJ of player i's stage residuals (numerical Jacobian); R^i = 1/σ_u²."""
+    """A, B predict the Dubins step; Q^i, q^i are JᵀJ, Jᵀr of player i's stage residuals (numerical J); R^i = 1/σ_u²."""
     game, lq = scenario.true_game, highway_lq
     x, u = ibr_solution.states, ibr_solution.controls
     rng = np.random.default_rng(0)
@@ -106,8 +145,11 @@ def test_lq_dynamics_and_hessians_match_the_game(scenario, ibr_solution, highway
                 stage_residuals(i, x[:, k] + e.reshape(4, 3)) - stage_residuals(i, x[:, k] - e.reshape(4, 3))
             ) / (2 * h)
         np.testing.assert_allclose(lq.Q[i, k], J.T @ J, atol=1e-6 * np.abs(J.T @ J).max())
+        g = J.T @ stage_residuals(i, x[:, k])
+        np.testing.assert_allclose(lq.q[i, k], g, atol=1e-6 * np.abs(g).max())
         assert np.linalg.eigvalsh(lq.Q[i, k]).min() > -1e-12
     np.testing.assert_allclose(lq.R, np.broadcast_to((1.0 / game.sigma_control**2)[:, None], lq.R.shape), rtol=1e-9)
+    np.testing.assert_allclose(lq.r, u / game.sigma_control[:, None] ** 2, rtol=1e-9, atol=1e-12)
 
 
 def test_an_ill_conditioned_step_is_regularised_and_reported():
