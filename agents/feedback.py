@@ -14,11 +14,20 @@ of the true game except its initial states, plus the nominal starts): with hidde
 variation off, every seed of a config shares one solve; with it on, each seed's game differs
 and gets its own. :class:`NashFeedbackAgent` is the opponent ``"nash-feedback"``.
 
-Far from the nominal. The gains are a local (first-order) approximation: for a large
-deviation (say an ego swerving into a neighbour's lane) the feedback term grows linearly
-and the action saturates at ``±max_yaw_rate``; the strategy is not re-linearised. A
-vehicle that has left the game (crashed, off the road) is treated as on its nominal (its
-deviation is dropped from the others' feedback). Past the horizon the action is 0.
+Far from the nominal. Lane, heading and effort terms are quadratic, so the LQ model is exact
+for them; only the 1/d interaction is not, and its curvature grows as 1/d⁴: gains made at the
+nominal distances hardly react to a vehicle much closer than planned. So when some pair of
+vehicles is closer than ``relinearise_ratio`` (default 0.85) times its nominal distance at
+that step, the step is re-linearised (one iLQGames step, Fridovich-Keil et al. 2020): the
+current strategies are rolled out from the true states over ``relinearise_horizon`` steps
+(default 20, 4 s), the game is approximated along that rollout (gradients included), the
+coupled recursion with its affine terms is run back to the current step with the nominal
+value Hessian ``Z`` as terminal cost, and its first affine term ``α_k`` corrects the action:
+``u_k = û_k − (α_k − ᾱ_k)``, where ``ᾱ_k`` is the same step taken from the nominal (so that
+nothing changes when nobody deviates). It costs about 2 ms per re-linearised step and none
+otherwise. Whatever the deviation, the action is clipped to ``±max_yaw_rate``. A vehicle
+that has left the game (crashed, off the road) is dropped: its deviation is left out of the
+others' feedback and of the re-linearised game. Past the horizon the action is 0.
 
 Errors. A scenario whose equilibrium cannot be solved (IBR not converged, a nominal start
 off the road) or whose Riccati recursion stays singular after regularisation raises
@@ -35,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from gtpslam_env import sensors
+from gtpslam_env import dynamics, sensors
 from gtpslam_env.game import Game
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.solver import GameSolution
@@ -64,6 +73,9 @@ class FeedbackNash:
 
     Args:
         game: the drivers' objectives (its initial states are replaced by ``nominal_initial_states``).
+        relinearise_ratio: re-linearise a step when a pair is closer than this times its nominal
+            distance (0: never; see the module docstring).
+        relinearise_horizon: the re-linearised window [steps].
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
         road_edges: ``(y_min, y_max)``; a nominal start outside is an error.
@@ -83,9 +95,20 @@ class FeedbackNash:
         road_edges: tuple[float, float] | None = None,
         seed: int | None = None,
         method: str = "ibr",
+        relinearise_ratio: float = 0.85,
+        relinearise_horizon: int = 20,
         **solver_options: Any,
     ) -> None:
         from agents.nash import solve_equilibrium
+
+        if isinstance(relinearise_ratio, bool) or not isinstance(relinearise_ratio, (int, float)):
+            raise ValueError(f"relinearise_ratio must be a number in [0, 1], got {relinearise_ratio!r}")
+        if not 0.0 <= relinearise_ratio <= 1.0:
+            raise ValueError(f"relinearise_ratio must be a number in [0, 1] (0: never), got {relinearise_ratio!r}")
+        if isinstance(relinearise_horizon, bool) or not isinstance(relinearise_horizon, int) or relinearise_horizon < 1:
+            raise ValueError(f"relinearise_horizon must be an integer >= 1, got {relinearise_horizon!r}")
+        self.relinearise_ratio = float(relinearise_ratio)
+        self.relinearise_horizon = int(relinearise_horizon)
 
         nominal = np.asarray(nominal_initial_states, dtype=float)
         self.seed = seed
@@ -115,6 +138,13 @@ class FeedbackNash:
         self._controls = self.solution.controls
         self._P = self.gains.P
         self.horizon = self.game.horizon
+        n = self.game.n_players
+        self._pairs = np.triu_indices(n, 1)
+        xy = self._states[..., :2]
+        self._nominal_distance = np.hypot(*(xy[self._pairs[0]] - xy[self._pairs[1]]).transpose(2, 0, 1))  # (pairs, K+1)
+        self._nominal_alpha: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
+        self._last_call: tuple[int, bytes, bytes, np.ndarray] | None = None
+        self.relinearised_steps = 0  # how many calls re-linearised (for diagnostics)
 
     def controls(self, step: int, states: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         """Every player's yaw rate ``(N,)`` at ``step`` given the true states ``(N, 3)``.
@@ -132,11 +162,70 @@ class FeedbackNash:
             raise FeedbackNashError(self.seed, step, f"states have shape {states.shape}: expected {self._states[:, 0].shape}")
         if not np.all(np.isfinite(states)):
             raise FeedbackNashError(self.seed, step, f"the states are not finite: {states.tolist()}")
+        active = np.ones(self.game.n_players, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        key = (step, states.tobytes(), active.tobytes())
+        if self._last_call is not None and self._last_call[:3] == key:
+            return self._last_call[3].copy()
         deviation = state_deviation(states, self._states[:, step])
-        if active is not None:
-            deviation[~np.asarray(active, dtype=bool)] = 0.0
+        deviation[~active] = 0.0
         u = self._controls[:, step] - self._P[step] @ deviation.reshape(-1)
-        return np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+        if self._closer_than_planned(step, states, active):
+            idx = np.flatnonzero(active)
+            correction = self._window_alpha(step, states, idx) - self._window_alpha(step, None, idx)
+            if not np.all(np.isfinite(correction)):
+                raise FeedbackNashError(self.seed, step, "the re-linearised step gave a non-finite correction")
+            u[idx] -= correction
+            self.relinearised_steps += 1
+        u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+        self._last_call = (*key, u.copy())
+        return u
+
+    def _closer_than_planned(self, step: int, states: np.ndarray, active: np.ndarray) -> bool:
+        if self.relinearise_ratio <= 0.0:
+            return False
+        a, b = self._pairs
+        both = active[a] & active[b]
+        if not both.any():
+            return False
+        d = np.hypot(states[a, 0] - states[b, 0], states[a, 1] - states[b, 1])
+        return bool(np.any(both & (d < self.relinearise_ratio * self._nominal_distance[:, step])))
+
+    def _window_alpha(self, step: int, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
+        """The first affine term of one iLQGames step over the window from ``step`` (``None``: from the nominal)."""
+        key = (step, tuple(idx.tolist()))
+        if states is None and key in self._nominal_alpha:
+            return self._nominal_alpha[key]
+        end = min(step + self.relinearise_horizon, self.horizon)
+        cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
+        P = self._P[step:end][:, idx][:, :, cols]
+        nominal = self._states[idx, step : end + 1]
+        x = np.empty_like(nominal)
+        u = np.empty((idx.size, end - step))
+        x[:, 0] = nominal[:, 0] if states is None else states[idx]
+        g = self.game
+        for t in range(end - step):
+            dev = state_deviation(x[:, t], nominal[:, t]).reshape(-1)
+            u[:, t] = np.clip(self._controls[idx, step + t] - P[t] @ dev, -self.max_yaw_rate, self.max_yaw_rate)
+            x[:, t + 1] = dynamics.step(x[:, t], u[:, t], g.speed, g.dt)
+        sub = replace(
+            g,
+            lane_targets=g.lane_targets[idx, step : end + 1],
+            sigma_lane=g.sigma_lane[idx],
+            sigma_heading=g.sigma_heading[idx],
+            sigma_control=g.sigma_control[idx],
+            initial_states=x[:, 0],
+            initial_std=np.zeros((idx.size, 3)),
+        )
+        z_end = self.gains.Z[idx, end][:, cols][:, :, cols]
+        zeta_end = z_end @ state_deviation(x[:, -1], nominal[:, -1]).reshape(-1)
+        try:
+            window = feedback_nash_gains(lq_approximation(sub, x, u), affine=True, terminal=(z_end, zeta_end))
+        except SingularRiccatiError as exc:
+            raise FeedbackNashError(self.seed, step + exc.step, f"re-linearised step: {exc}") from exc
+        alpha = window.alpha[0]
+        if states is None:
+            self._nominal_alpha[key] = alpha
+        return alpha
 
     def control(self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None) -> float:
         """Player ``player``'s yaw rate at ``step`` (see :meth:`controls`)."""
