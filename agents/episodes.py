@@ -52,7 +52,7 @@ def play_episode(
             while env.agents:
                 active = np.zeros(len(index), dtype=bool)
                 active[[index[a] for a in env.agents]] = True
-                u = strategies.controls(k, env.state(), active)
+                u = strategies.controls(k, env.state(), active, seed=seed)
                 observations, *_ = env.step({a: np.array([u[index[a]]], dtype=np.float32) for a in env.agents})
                 k += 1
             return env.episode_log

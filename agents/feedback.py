@@ -146,22 +146,26 @@ class FeedbackNash:
         self._last_call: tuple[int, bytes, bytes, np.ndarray] | None = None
         self.relinearised_steps = 0  # how many calls re-linearised (for diagnostics)
 
-    def controls(self, step: int, states: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+    def controls(
+        self, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None
+    ) -> np.ndarray:
         """Every player's yaw rate ``(N,)`` at ``step`` given the true states ``(N, 3)``.
 
         ``active`` ``(N,)`` bool: vehicles still in the game (default all); the others'
-        deviations are dropped. Past the horizon: zeros.
+        deviations are dropped. Past the horizon: zeros. ``seed``: the episode's seed, named
+        in errors (default: the seed the strategies were solved for; they are shared by seeds).
         """
+        seed = self.seed if seed is None else seed
         step = int(step)
         if step >= self.horizon:
             return np.zeros(self.game.n_players)
         if step < 0:
-            raise FeedbackNashError(self.seed, step, "negative step")
+            raise FeedbackNashError(seed, step, "negative step")
         states = np.asarray(states, dtype=float)
         if states.shape != (self.game.n_players, 3):
-            raise FeedbackNashError(self.seed, step, f"states have shape {states.shape}: expected {self._states[:, 0].shape}")
+            raise FeedbackNashError(seed, step, f"states have shape {states.shape}: expected {self._states[:, 0].shape}")
         if not np.all(np.isfinite(states)):
-            raise FeedbackNashError(self.seed, step, f"the states are not finite: {states.tolist()}")
+            raise FeedbackNashError(seed, step, f"the states are not finite: {states.tolist()}")
         active = np.ones(self.game.n_players, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         key = (step, states.tobytes(), active.tobytes())
         if self._last_call is not None and self._last_call[:3] == key:
@@ -171,9 +175,12 @@ class FeedbackNash:
         u = self._controls[:, step] - self._P[step] @ deviation.reshape(-1)
         if self._closer_than_planned(step, states, active):
             idx = np.flatnonzero(active)
-            correction = self._window_alpha(step, states, idx) - self._window_alpha(step, None, idx)
+            try:
+                correction = self._window_alpha(step, states, idx) - self._window_alpha(step, None, idx)
+            except SingularRiccatiError as exc:
+                raise FeedbackNashError(seed, step + exc.step, f"re-linearised step: {exc}") from exc
             if not np.all(np.isfinite(correction)):
-                raise FeedbackNashError(self.seed, step, "the re-linearised step gave a non-finite correction")
+                raise FeedbackNashError(seed, step, "the re-linearised step gave a non-finite correction")
             u[idx] -= correction
             self.relinearised_steps += 1
         u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
@@ -218,21 +225,20 @@ class FeedbackNash:
         )
         z_end = self.gains.Z[idx, end][:, cols][:, :, cols]
         zeta_end = z_end @ state_deviation(x[:, -1], nominal[:, -1]).reshape(-1)
-        try:
-            window = feedback_nash_gains(lq_approximation(sub, x, u), affine=True, terminal=(z_end, zeta_end))
-        except SingularRiccatiError as exc:
-            raise FeedbackNashError(self.seed, step + exc.step, f"re-linearised step: {exc}") from exc
+        window = feedback_nash_gains(lq_approximation(sub, x, u), affine=True, terminal=(z_end, zeta_end))
         alpha = window.alpha[0]
         if states is None:
             self._nominal_alpha[key] = alpha
         return alpha
 
-    def control(self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None) -> float:
+    def control(
+        self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None
+    ) -> float:
         """Player ``player``'s yaw rate at ``step`` (see :meth:`controls`)."""
         step = int(step)
         if step >= self.horizon:
             return 0.0
-        return float(self.controls(step, states, active)[player])
+        return float(self.controls(step, states, active, seed=seed)[player])
 
 
 def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str, options: dict) -> str:
@@ -315,6 +321,7 @@ class NashFeedbackAgent:
                 f"agent_index {agent_index} is not a vehicle of the scenario (0..{scenario.n_vehicles - 1})"
             )
         self.strategies = feedback_strategies(scenario, method, **solver_options)
+        self.seed = scenario.seed
         self.agent_index = int(agent_index)
         self.n = scenario.n_vehicles
         self.step = 0
@@ -338,14 +345,14 @@ class NashFeedbackAgent:
             states = np.asarray(world_states, dtype=float)
             if states.shape != (self.n, 3) or not np.all(np.isfinite(states)):
                 raise FeedbackNashError(
-                    fb.seed, k, f"world_states must be finite with shape {(self.n, 3)}, got {states.tolist()}"
+                    self.seed, k, f"world_states must be finite with shape {(self.n, 3)}, got {states.tolist()}"
                 )
             active = np.ones(self.n, dtype=bool)
             if self._last is not None and self._last[0] == k - 1:
                 active = np.any(states[:, :2] != self._last[1][:, :2], axis=1)
                 active[self.agent_index] = True
             self._last = (k, states.copy())
-        action = fb.control(self.agent_index, k, states, active)
+        action = fb.control(self.agent_index, k, states, active, seed=self.seed)
         self.step = k + 1
         return np.array([action], dtype=np.float32)
 
@@ -356,7 +363,7 @@ class NashFeedbackAgent:
         nominal = fb.solution.states[:, min(k, fb.horizon)]
         states = nominal.copy()
         if observation is None:
-            raise FeedbackNashError(fb.seed, k, "neither world_states nor an observation was given")
+            raise FeedbackNashError(self.seed, k, "neither world_states nor an observation was given")
         own = np.asarray(observation["state"], dtype=float)
         states[self.agent_index] = own
         others = np.array([j for j in range(self.n) if j != self.agent_index], dtype=np.int64)
