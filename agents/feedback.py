@@ -18,7 +18,8 @@ Far from the nominal. Lane, heading and effort terms are quadratic, so the LQ mo
 for them; only the 1/d interaction is not, and its curvature grows as 1/d⁴: gains made at the
 nominal distances hardly react to a vehicle much closer than planned. So when some pair of
 vehicles is closer than ``relinearise_ratio`` (default 0.85) times its nominal distance at
-that step, the step is re-linearised (one iLQGames step, Fridovich-Keil et al. 2020): the
+that step and closer than ``relinearise_distance`` (default 8 m, where ``1/(d·σ_b)`` passes
+2.5), the step is re-linearised (one iLQGames step, Fridovich-Keil et al. 2020): the
 current strategies are rolled out from the true states over ``relinearise_horizon`` steps
 (default 20, 4 s), the game is approximated along that rollout (gradients included), the
 coupled recursion with its affine terms is run back to the current step with the nominal
@@ -74,7 +75,8 @@ class FeedbackNash:
     Args:
         game: the drivers' objectives (its initial states are replaced by ``nominal_initial_states``).
         relinearise_ratio: re-linearise a step when a pair is closer than this times its nominal
-            distance (0: never; see the module docstring).
+            distance (0: never; see the module docstring) ...
+        relinearise_distance: ... and closer than this [m].
         relinearise_horizon: the re-linearised window [steps].
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
@@ -96,6 +98,7 @@ class FeedbackNash:
         seed: int | None = None,
         method: str = "ibr",
         relinearise_ratio: float = 0.85,
+        relinearise_distance: float = 8.0,
         relinearise_horizon: int = 20,
         **solver_options: Any,
     ) -> None:
@@ -105,9 +108,14 @@ class FeedbackNash:
             raise ValueError(f"relinearise_ratio must be a number in [0, 1], got {relinearise_ratio!r}")
         if not 0.0 <= relinearise_ratio <= 1.0:
             raise ValueError(f"relinearise_ratio must be a number in [0, 1] (0: never), got {relinearise_ratio!r}")
+        if isinstance(relinearise_distance, bool) or not isinstance(relinearise_distance, (int, float)):
+            raise ValueError(f"relinearise_distance must be a number >= 0 [m], got {relinearise_distance!r}")
+        if not 0.0 <= relinearise_distance < float("inf"):
+            raise ValueError(f"relinearise_distance must be a finite number >= 0 [m], got {relinearise_distance!r}")
         if isinstance(relinearise_horizon, bool) or not isinstance(relinearise_horizon, int) or relinearise_horizon < 1:
             raise ValueError(f"relinearise_horizon must be an integer >= 1, got {relinearise_horizon!r}")
         self.relinearise_ratio = float(relinearise_ratio)
+        self.relinearise_distance = float(relinearise_distance)
         self.relinearise_horizon = int(relinearise_horizon)
 
         nominal = np.asarray(nominal_initial_states, dtype=float)
@@ -163,7 +171,8 @@ class FeedbackNash:
             raise FeedbackNashError(seed, step, "negative step")
         states = np.asarray(states, dtype=float)
         if states.shape != (self.game.n_players, 3):
-            raise FeedbackNashError(seed, step, f"states have shape {states.shape}: expected {self._states[:, 0].shape}")
+            expected = (self.game.n_players, 3)
+            raise FeedbackNashError(seed, step, f"states have shape {states.shape}: expected {expected}")
         if not np.all(np.isfinite(states)):
             raise FeedbackNashError(seed, step, f"the states are not finite: {states.tolist()}")
         active = np.ones(self.game.n_players, dtype=bool) if active is None else np.asarray(active, dtype=bool)
@@ -195,7 +204,8 @@ class FeedbackNash:
         if not both.any():
             return False
         d = np.hypot(states[a, 0] - states[b, 0], states[a, 1] - states[b, 1])
-        return bool(np.any(both & (d < self.relinearise_ratio * self._nominal_distance[:, step])))
+        closer = (d < self.relinearise_ratio * self._nominal_distance[:, step]) & (d < self.relinearise_distance)
+        return bool(np.any(both & closer))
 
     def _window_alpha(self, step: int, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
         """The first affine term of one iLQGames step over the window from ``step`` (``None``: from the nominal)."""

@@ -59,7 +59,7 @@ def default_config() -> dict[str, Any]:
         "sigma_dynamics": [3e-4, 3e-4, 3e-5],  # (x [m], y [m], θ [rad])
         "sigma_interaction": 0.05,  # [1/m], on b = 1/distance
         # --- the front ends ------------------------------------------------------
-        "opponent": "nash",  # policy of the non-ego vehicles (Gymnasium); see gtpslam_env.opponents
+        "opponent": "nash-feedback",  # policy of the non-ego vehicles (Gymnasium); see gtpslam_env.opponents
         "opponent_options": {},
         "estimator": None,  # name of an estimator run at the episode's end
         "estimator_options": {},

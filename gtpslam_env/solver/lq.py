@@ -174,7 +174,8 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
                 jac[:, :, 3 * i : 3 * i + 3] = hi
                 jac[:, :, 3 * j : 3 * j + 3] = hj
                 gn = np.einsum("kdc,kde->kce", jac, jac)
-                grad = np.einsum("kdc,kd->kc", jac, game_terms.interaction_residual(states[i], states[j], game.sigma_interaction))
+                residual = game_terms.interaction_residual(states[i], states[j], game.sigma_interaction)
+                grad = np.einsum("kdc,kd->kc", jac, residual)
                 Q[i] += gn  # the pairwise term is in both players' objectives
                 Q[j] += gn
                 q[i] += grad

@@ -1,12 +1,17 @@
-"""Environment speed: steps per second of the four-vehicle ParallelEnv next to highway-env's
-``highway-fast-v0``, measured in the same run.
+"""Environment speed, one run: the Gymnasium env with its default reactive opponents, the
+four-vehicle ParallelEnv, and highway-env's ``highway-fast-v0``.
 
-    python -m gtpslam_env.speed.env [--episodes 20] [--highway-steps 300]
+    python -m gtpslam_env speed env [--episodes 20] [--gym-episodes 20] [--highway-steps 300]
 
-The ParallelEnv runs with sensors on and no rendering, every agent sending a zero yaw
-rate; initial states are not perturbed so that all four vehicles drive the whole 1 km
-(166 steps) and every step simulates four agents. Resets are included in the timing.
-highway-fast-v0 runs with a continuous action (random actions), resets included.
+- Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``, default config): the ego driven by
+  :class:`agents.LaneKeepingAgent` so that episodes run to the end of the stretch, the three
+  opponents by the default ``"nash-feedback"`` policy; a new seed every episode, resets
+  included. The one-off equilibrium solve and gain recursion of the config (cached, shared by
+  every seed) is made before the timing and printed on its own line.
+- ParallelEnv: sensors on, no rendering, every agent sending a zero yaw rate; initial states
+  not perturbed so that all four vehicles drive the whole 1 km (166 steps) and every step
+  simulates four agents. Resets included.
+- highway-fast-v0: continuous action (random actions), resets included.
 """
 
 from __future__ import annotations
@@ -52,6 +57,57 @@ def parallel_env_speed(episodes: int = 20, seed: int = 0) -> dict[str, float]:
     }
 
 
+def gym_env_speed(episodes: int = 20, seed: int = 0) -> dict[str, float]:
+    """Steps/s of the Gymnasium env with its default opponents and a lane-keeping ego (resets included)."""
+    import gymnasium as gym
+
+    import gtpslam_env  # noqa: F401  (registers the ids)
+    from agents import LaneKeepingAgent
+    from agents.feedback import clear_cache, feedback_strategies
+
+    env = gym.make("gtpslam_env/Highway-v0")
+    opponent = env.unwrapped.env_config["opponent"]
+    clear_cache()
+    t0 = time.perf_counter()
+    env.reset(seed=seed)  # the one-off solve of the config's equilibrium and gains
+    setup_s = time.perf_counter() - t0
+    gains_s = float("nan")
+    relinearised = 0
+    strategies = None
+    if opponent == "nash-feedback":
+        strategies = feedback_strategies(env.unwrapped.scenario)
+        gains_s = strategies.gains.wall_time
+        relinearised = strategies.relinearised_steps
+    steps, ended_early, reset_times = 0, 0, []
+    start = time.perf_counter()
+    for episode in range(episodes):
+        t0 = time.perf_counter()
+        observation, _ = env.reset(seed=seed + episode)
+        reset_times.append(time.perf_counter() - t0)
+        ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
+        done = False
+        while not done:
+            observation, _, terminated, truncated, _ = env.step(ego(observation))
+            steps += 1
+            done = terminated or truncated
+        ended_early += bool(terminated)
+    elapsed = time.perf_counter() - start
+    env.close()
+    if strategies is not None:
+        relinearised = strategies.relinearised_steps - relinearised
+    return {
+        "opponent": opponent,
+        "steps": steps,
+        "episodes": episodes,
+        "ended_early": ended_early,
+        "steps_per_s": steps / elapsed,
+        "reset_s": float(np.mean(reset_times)),
+        "setup_s": setup_s,
+        "gains_s": gains_s,
+        "relinearised": relinearised,
+    }
+
+
 def highway_fast_speed(steps: int = 300, seed: int = 0) -> dict[str, float]:
     """Steps/s of highway-env's ``highway-fast-v0`` with a continuous action (random actions)."""
     import gymnasium as gym
@@ -77,24 +133,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Measure and print both environments' speed."""
     parser = argparse.ArgumentParser(prog="python -m gtpslam_env.speed.env", description=__doc__)
     parser.add_argument("--episodes", type=int, default=20, help="ParallelEnv episodes (default 20)")
+    parser.add_argument("--gym-episodes", type=int, default=20, help="Gymnasium env episodes (default 20)")
     parser.add_argument("--highway-steps", type=int, default=300, help="highway-fast-v0 steps (default 300)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
+    gym_row = gym_env_speed(args.gym_episodes, args.seed)
     ours = parallel_env_speed(args.episodes, args.seed)
     theirs = highway_fast_speed(args.highway_steps, args.seed)
     print("environment speed (one process, no rendering; resets included)")
-    print(f"{'environment':<44} {'steps/s':>10}")
+    print(f"{'environment':<64} {'steps/s':>10}")
     print(
-        f"{'gtpslam_env ParallelEnv (4 agents, sensors on)':<44} {ours['steps_per_s']:>10.0f}"
+        f"{'gtpslam_env Highway-v0, ' + gym_row['opponent'] + ' opponents, lane-keeping ego':<64} "
+        f"{gym_row['steps_per_s']:>10.0f}   ({gym_row['steps']} steps, {gym_row['episodes']} seeds, "
+        f"{gym_row['ended_early']} ended early; reset {gym_row['reset_s'] * 1e3:.1f} ms)"
+    )
+    print(
+        f"{'gtpslam_env ParallelEnv (4 agents, zero yaw, sensors on)':<64} {ours['steps_per_s']:>10.0f}"
         f"   ({ours['agent_steps_per_s']:.0f} agent-steps/s, {ours['steps']} steps)"
     )
-    print(f"{'highway-env highway-fast-v0 (' + theirs['action'] + ')':<44} {theirs['steps_per_s']:>10.0f}")
+    highway_name = "highway-env highway-fast-v0 (" + theirs["action"] + ", random actions)"
+    print(f"{highway_name:<64} {theirs['steps_per_s']:>10.0f}")
+    print(
+        f"Highway-v0 / highway-fast-v0: {gym_row['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s (target >= 30x)"
+    )
+    if gym_row["opponent"] == "nash-feedback":
+        print(
+            f"one-off per config, not in the timing: equilibrium solve + gains {gym_row['setup_s'] * 1e3:.0f} ms "
+            f"(the coupled Riccati recursion alone {gym_row['gains_s'] * 1e3:.1f} ms); "
+            f"re-linearised steps in the timed episodes: {gym_row['relinearised']}"
+        )
     print(
         f"full 1 km episode ({ours['episode_steps']:.0f} steps, reset and log included): "
         f"{ours['episode_s'] * 1e3:.1f} ms"
     )
-    print(f"ratio: {ours['steps_per_s'] / theirs['steps_per_s']:.1f}x highway-fast-v0 steps/s")
+    print(f"ParallelEnv / highway-fast-v0: {ours['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s")
     print(
         f"(a step is {ours['dt']:g} s of driving here and {theirs['dt']:g} s in highway-fast-v0: "
         f"{ours['steps_per_s'] * ours['dt']:.0f} vs {theirs['steps_per_s'] * theirs['dt']:.0f} simulated s per wall s)"

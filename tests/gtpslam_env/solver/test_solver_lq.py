@@ -103,7 +103,8 @@ def highway_lq(scenario, ibr_solution):
 
 
 def test_gains_of_the_highway_game_are_mutual_best_responses(highway_lq):
-    """The default scenario's LQ game (4 players, 12 states, 166 steps); gains are O(1), measured agreement 9e-16; asserted 1e-12."""
+    """The default scenario's LQ game (4 players, 12 states, 166 steps); gains are O(1), measured agreement
+    9e-16; asserted 1e-12."""
     gains = feedback_nash_gains(highway_lq)
     assert gains.P.shape == (166, 4, 12) and gains.regularised == () and np.all(np.isfinite(gains.P))
     assert_each_gain_is_a_best_response(highway_lq, gains.P, atol=1e-12)
