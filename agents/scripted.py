@@ -4,7 +4,8 @@ Both follow the opponent protocol of :mod:`gtpslam_env.opponents`: constructed o
 episode as ``cls(scenario, agent_index, **options)`` and called
 ``policy(observation, step)`` (or ``policy.act(...)``; ``step`` may be left out) once per
 step, returning a yaw-rate action of shape ``(1,)`` (``float32``, within
-``[-max_yaw_rate, max_yaw_rate]``).
+``[-max_yaw_rate, max_yaw_rate]``). The observation may be the dict or the flat vector of
+``config["observation"] = "flat"`` (see :mod:`gtpslam_env.observation`).
 """
 
 from __future__ import annotations
@@ -14,18 +15,22 @@ from collections.abc import Mapping
 import numpy as np
 
 from gtpslam_env.angles import wrap_angle
+from gtpslam_env.observation import flat_layout
 from gtpslam_env.scenario import Scenario
 
 
 class LaneKeepingAgent:
     """Steer to the vehicle's lane target with a PD law on lateral error and heading.
 
-    ``ω = clip(−gain_lateral·(p_y − y_target(k)) − gain_heading·θ, ±max_yaw_rate)``, where
-    ``y_target(k)`` is the driver's own lane target at the current step ``k`` (from the
-    scenario's lane plan, with its hidden lane offset: ``scenario.true_game.lane_targets``)
-    and ``k`` is the ``step`` passed in or, when it is left out, the number of calls since
-    construction (one per step: make one agent per episode, or call :meth:`reset`). The
-    observation's ``"state"`` is the vehicle's own true state. The default gains are
+    ``ω = clip(−gain_lateral·(p_y − y_target) − gain_heading·θ, ±max_yaw_rate)``, where
+    ``y_target`` is the driver's own lane target now, read from the observation's
+    ``"lane_target"`` (its first entry) and ``(p_y, θ)`` from its ``"state"`` (the vehicle's
+    own true state). A flat observation (``config["observation"] = "flat"``) is unflattened
+    with the scenario's config. Given an observation without ``"lane_target"``, the target
+    is the scenario's lane plan (with the driver's hidden lane offset:
+    ``scenario.true_game.lane_targets``) at step ``k``: the ``step`` passed in or, when it is
+    left out, the number of calls since construction (one per step: make one agent per
+    episode, or call :meth:`reset`). The default gains are
     about critically damped at 30 m/s and 5 Hz: a 4 m lane change comes within 0.4 m of
     the new lane in about 3 s, without overshoot.
 
@@ -52,17 +57,27 @@ class LaneKeepingAgent:
         self.gain_heading = float(gain_heading)
         self.max_yaw_rate = float(scenario.config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
         self.step = 0
+        layout = flat_layout(scenario.config)
+        self._flat_size = next(reversed(layout.values()))[0].stop
+        self._state_slice, self._target_index = layout["state"][0], layout["lane_target"][0].start
 
     def reset(self) -> None:
         """Start again at step 0."""
         self.step = 0
 
     def act(self, observation: Mapping[str, np.ndarray], step: int | None = None) -> np.ndarray:
-        """The yaw rate ``(1,)`` for the observation of state ``step`` (default: the call count)."""
+        """The yaw rate ``(1,)`` for an observation (dict or flat) of state ``step`` (default: the call count)."""
         if step is not None:
             self.step = int(step)
-        _, y, theta = np.asarray(observation["state"], dtype=float)
-        target = self.lane_targets[min(self.step, self.lane_targets.shape[0] - 1)]
+        if isinstance(observation, np.ndarray) and observation.shape == (self._flat_size,):
+            _, y, theta = observation[self._state_slice].astype(float)
+            target = float(observation[self._target_index])
+        else:
+            _, y, theta = np.asarray(observation["state"], dtype=float)
+            if "lane_target" in observation:
+                target = float(observation["lane_target"][0])
+            else:
+                target = self.lane_targets[min(self.step, self.lane_targets.shape[0] - 1)]
         self.step += 1
         omega = -self.gain_lateral * (y - target) - self.gain_heading * float(wrap_angle(theta))
         omega = min(max(omega, -self.max_yaw_rate), self.max_yaw_rate)

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium
 
-from gtpslam_env.config import ConfigError, default_config, validate_config
+from gtpslam_env.config import ConfigError, default_config, horizon, validate_config
 from gtpslam_env.log import EpisodeLog, LogFormatError
 
 if TYPE_CHECKING:
@@ -28,9 +28,13 @@ __all__ = [
     "__version__",
 ]
 
+# max_episode_steps: the default horizon (166 steps). The env truncates at its configured horizon
+# itself; for a longer one, pass max_episode_steps=... to gym.make as well.
 if "gtpslam_env/Highway-v0" not in gymnasium.registry:
     gymnasium.register(
-        id="gtpslam_env/Highway-v0", entry_point="gtpslam_env.envs.single:HighwayEnv", max_episode_steps=None
+        id="gtpslam_env/Highway-v0",
+        entry_point="gtpslam_env.envs.single:HighwayEnv",
+        max_episode_steps=horizon(default_config()),
     )
 
 

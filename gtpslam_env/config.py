@@ -65,6 +65,13 @@ def default_config() -> dict[str, Any]:
         "estimator_options": {},
         "terminate_on_collision": True,
         "terminate_off_road": True,
+        "observation": "dict",  # "dict" | "flat": one Box per agent (gtpslam_env.highway.observation)
+        # --- the RL reward (gtpslam_env.reward) -----------------------------------
+        "reward_progress_weight": 1.0,  # per step-length v·dt of progress along the road
+        "reward_cost_weight": 0.5,  # bound of the stage-cost term w_c · c/(c + c_half)
+        "reward_cost_scale": 10.0,  # c_half: the stage cost that is charged w_c / 2
+        "collision_penalty": 50.0,  # charged at the step of a collision
+        "off_road_penalty": 50.0,  # charged at a step with the centre off the road
         "screen_width": 900,
         "screen_height": 220,
         "scaling": 5.0,  # rendering pixels per metre
@@ -212,6 +219,12 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "estimator_options": _mapping,
     "terminate_on_collision": _boolean,
     "terminate_off_road": _boolean,
+    "observation": _choice("dict", "flat"),
+    "reward_progress_weight": _number(0.0),
+    "reward_cost_weight": _number(0.0),
+    "reward_cost_scale": _number(0.0, strict_lo=True),
+    "collision_penalty": _number(0.0),
+    "off_road_penalty": _number(0.0),
     "screen_width": _integer(16, 10_000),
     "screen_height": _integer(16, 10_000),
     "scaling": _number(0.0, strict_lo=True),

@@ -22,6 +22,15 @@ of an episode), else by ``cls(scenario, agent_index, **options)``. It is then ca
 vehicle's observation dict (see :mod:`gtpslam_env.highway.observation`) and the index
 ``k`` of the state it shows (0 at reset); the action is a yaw rate, shape ``(1,)``.
 ``gtpslam_env`` imports no policy module until one is asked for by name.
+
+World state. A policy object with the attribute ``uses_world_state = True`` is called by the
+Gymnasium env as ``policy(observation, step, world_states)`` instead, where
+``world_states`` is the ``(N, 3)`` array of every vehicle's true state ``(px, py, θ)`` at
+step ``k`` (the states the observation shows; vehicles that finished keep coasting, see
+:mod:`gtpslam_env.highway.world`): a feedback or game-theoretic driver reacts to what the
+others, the ego included, actually did. The array belongs to the simulator: read it, do not
+modify it. Opponents always receive the observation dict, also under
+``config["observation"] = "flat"``.
 """
 
 from __future__ import annotations

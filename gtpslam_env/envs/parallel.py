@@ -14,6 +14,7 @@ from gtpslam_env.highway.action import yaw_rate
 from gtpslam_env.highway.errors import ActionError, AgentKeyError, EpisodeOverError
 from gtpslam_env.highway.world import HighwayWorld
 from gtpslam_env.log import EpisodeLog
+from gtpslam_env.observation import observation_spaces
 from gtpslam_env.scenario import Scenario
 
 
@@ -42,22 +43,52 @@ class HighwayParallelEnv(ParallelEnv):
 
     ## Observation Space
 
-    Per agent a ``Dict`` (``L`` landmarks, ``N`` vehicles; float64 unless noted):
+    Per agent a ``Dict`` (``L`` landmarks, ``N`` vehicles, ``K`` the horizon, ``k`` the step of the
+    state shown; float64 unless noted):
 
     | key              | shape    | content                                                     |
     |------------------|----------|-------------------------------------------------------------|
     | `state`          | (3,)     | the agent's own true state (px [m], py [m], θ [rad])        |
+    | `lane_target`    | (3,)     | (y_now [m], y_next [m], t_next [s]): see below             |
+    | `progress`       | (1,)     | k / K: how far through the episode (0 at reset, 1 at the end) |
     | `landmarks`      | (L, 2)   | noisy (range [m], bearing [rad]) of landmark l, 0 if none   |
     | `landmarks_mask` | (L,) int8| 1 if landmark l is within `sensing_range`/`field_of_view`   |
     | `vehicles`       | (N-1, 2) | noisy position of each other vehicle (index order) in the agent's frame |
-    | `vehicles_mask`  | (N-1,) int8 | 1 while that vehicle (and the agent) are still driving   |
+    | `vehicles_mask`  | (N-1,) int8 | 1 while that vehicle is still driving (and sensed)       |
+
+    ``lane_target``: the agent's lane target y at step ``k`` (what the reward's lane term
+    charges), the target of its next lane change, and the time until that change,
+    ``(k_next − k)·dt``; with no change left, ``y_next = y_now`` and ``t_next = (K − k)·dt``.
+
+    With ``config["observation"] = "flat"`` the observation is instead one float32 ``Box``
+    of ``7 + 3·L + 3·(N−1)`` entries (76 by default; the same space for every agent): the
+    keys above in that order, each flattened in C order, masks as 0.0/1.0
+    (``[state | lane_target | progress | landmarks | landmarks_mask | vehicles | vehicles_mask]``).
+    :func:`gtpslam_env.observation.unflatten` turns it back into the dict;
+    :func:`gtpslam_env.observation.flat_layout` gives each key's slice.
 
     ## Rewards
 
-    Minus the agent's stage cost in its own game objective
-    (:func:`gtpslam_env.game.stage_costs`): squared whitened lane-tracking error, heading
-    and yaw-rate effort, plus the interaction term ``(1/(d·σ_b))²`` with every other
-    driving vehicle. The weights are the config's ``sigma_*`` values.
+    One definition for both front ends (:func:`gtpslam_env.reward.rewards`). The step that
+    takes the agent from ``x_(k-1)`` to ``x_k`` pays
+
+    ``r_k = w_p·Δx/(v·dt) − w_c·c_k/(c_k + c_½) − P_col·collision_k − P_off·off_road_k``
+
+    - ``Δx/(v·dt)``: the progress along the road in step lengths (``cos θ``, about 1 per step
+      when driving along the road); ``w_p = reward_progress_weight`` (default 1.0);
+    - ``c_k``: the agent's stage cost in its own game objective
+      (:func:`gtpslam_env.game.stage_costs`: squared whitened lane-tracking error, heading
+      and yaw-rate effort, plus ``(1/(d·σ_b))²`` with every other driving vehicle; the
+      ``sigma_*`` keys weight it), entering bounded: 0 for a perfect step, ``w_c/2`` at
+      ``c = c_½``, below ``w_c`` always; ``w_c = reward_cost_weight`` (0.5),
+      ``c_½ = reward_cost_scale`` (10.0). The raw ``c_k`` is ``info["stage_cost"]``;
+    - ``P_col = collision_penalty`` (50.0) at a step with a collision, ``P_off =
+      off_road_penalty`` (50.0) at a step with the centre off the road (once, since
+      either ends the agent's episode by default).
+
+    A driving step facing forward thus earns between about ``1 − w_c`` and 1, so finishing
+    the stretch (about 131 with the lane-keeping driver) beats every policy that ends early
+    (about −30 to −48 for leaving the road within 5–40 steps).
 
     ## Starting State
 
@@ -73,8 +104,10 @@ class HighwayParallelEnv(ParallelEnv):
     with zero yaw rate. All agents are truncated at the horizon (default 166 steps: the
     1 km stretch at 30 m/s). Stepping after every agent finished raises
     :class:`~gtpslam_env.highway.errors.EpisodeOverError`. ``info[agent]`` holds
-    ``"step"``, ``"collision"`` and ``"off_road"``; with ``config["estimator"]`` set, the
-    last step's infos also carry ``"estimator"``: that estimator's metrics on the episode.
+    ``"step"``, ``"collision"``, ``"off_road"`` and, after a step, ``"stage_cost"`` (the
+    agent's raw :func:`~gtpslam_env.game.stage_costs`, see Rewards); with
+    ``config["estimator"]`` set, the last step's infos also carry ``"estimator"``: that
+    estimator's metrics on the episode.
 
     ## Arguments
 
@@ -121,14 +154,15 @@ class HighwayParallelEnv(ParallelEnv):
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
         self.observation_spaces = {a: self.world.observation_types[i].space() for a, i in self._index.items()}
         self.action_spaces = {a: self.world.action_types[i].space() for a, i in self._index.items()}
-        state_box = self.observation_spaces[self.possible_agents[0]]["state"]
+        state_box = observation_spaces(cfg)["state"]
         n = len(self.possible_agents)
         self.state_space = spaces.Box(np.tile(state_box.low, (n, 1)), np.tile(state_box.high, (n, 1)), dtype=np.float64)
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
+        self._flat = cfg["observation"] == "flat"
         self._estimator = make_estimator_hook(cfg)
         self._who = {a: f"actions[{a!r}]" for a in self.possible_agents}
 
-    def observation_space(self, agent: str) -> spaces.Dict:
+    def observation_space(self, agent: str) -> spaces.Space:
         """The observation space of ``agent`` (the same object on every call)."""
         try:
             return self.observation_spaces[agent]
@@ -151,7 +185,10 @@ class HighwayParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         frame = world.frame
         collision, off_road = world.collision.tolist(), world.off_road.tolist()
-        observations = {a: frame.observation(i) for a, i in self._index.items()}
+        if self._flat:
+            observations = {a: frame.flat[i] for a, i in self._index.items()}
+        else:
+            observations = {a: frame.observation(i) for a, i in self._index.items()}
         infos = {a: {"step": 0, "collision": collision[i], "off_road": off_road[i]} for a, i in self._index.items()}
         return observations, infos
 
@@ -166,18 +203,19 @@ class HighwayParallelEnv(ParallelEnv):
         out = self.world.step_all(self._controls(actions))
         frame = self.world.frame
         k = out.step
-        costs = out.costs.tolist()
+        costs, step_rewards = out.costs.tolist(), out.rewards.tolist()
+        flat = frame.flat
         collision, off_road, terminated = out.collision.tolist(), out.off_road.tolist(), out.terminated.tolist()
         truncated = out.truncated
         observations, rewards, terminations, truncations, infos = {}, {}, {}, {}, {}
         live = []
         for agent in self.agents:
             i = self._index[agent]
-            observations[agent] = frame.observation(i)
-            rewards[agent] = -costs[i]
+            observations[agent] = frame.observation(i) if flat is None else flat[i]
+            rewards[agent] = step_rewards[i]
             terminations[agent] = terminated[i]
             truncations[agent] = truncated
-            infos[agent] = {"step": k, "collision": collision[i], "off_road": off_road[i]}
+            infos[agent] = {"step": k, "collision": collision[i], "off_road": off_road[i], "stage_cost": costs[i]}
             if not (terminated[i] or truncated):
                 live.append(agent)
         self.agents = live

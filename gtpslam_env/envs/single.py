@@ -41,22 +41,52 @@ class HighwayEnv(HighwayWorld):
 
     ## Observation Space
 
-    A ``Dict`` (``L`` landmarks, ``N`` vehicles; float64 unless noted):
+    A ``Dict`` (``L`` landmarks, ``N`` vehicles, ``K`` the horizon, ``k`` the step of the
+    state shown; float64 unless noted):
 
     | key              | shape    | content                                                     |
     |------------------|----------|-------------------------------------------------------------|
-    | `state`          | (3,)     | the ego's true state (px [m], py [m], θ [rad])              |
+    | `state`          | (3,)     | the ego's true state (px [m], py [m], θ [rad])        |
+    | `lane_target`    | (3,)     | (y_now [m], y_next [m], t_next [s]): see below             |
+    | `progress`       | (1,)     | k / K: how far through the episode (0 at reset, 1 at the end) |
     | `landmarks`      | (L, 2)   | noisy (range [m], bearing [rad]) of landmark l, 0 if none   |
     | `landmarks_mask` | (L,) int8| 1 if landmark l is within `sensing_range`/`field_of_view`   |
-    | `vehicles`       | (N-1, 2) | noisy position of vehicles 1..N-1 in the ego's frame        |
-    | `vehicles_mask`  | (N-1,) int8 | 1 while that vehicle is still driving                    |
+    | `vehicles`       | (N-1, 2) | noisy position of vehicles 1..N-1 in the ego's frame |
+    | `vehicles_mask`  | (N-1,) int8 | 1 while that vehicle is still driving (and sensed)       |
+
+    ``lane_target``: the ego's lane target y at step ``k`` (what the reward's lane term
+    charges), the target of its next lane change, and the time until that change,
+    ``(k_next − k)·dt``; with no change left, ``y_next = y_now`` and ``t_next = (K − k)·dt``.
+
+    With ``config["observation"] = "flat"`` the observation is instead one float32 ``Box``
+    of ``7 + 3·L + 3·(N−1)`` entries (76 by default; the same space for every agent): the
+    keys above in that order, each flattened in C order, masks as 0.0/1.0
+    (``[state | lane_target | progress | landmarks | landmarks_mask | vehicles | vehicles_mask]``).
+    :func:`gtpslam_env.observation.unflatten` turns it back into the dict;
+    :func:`gtpslam_env.observation.flat_layout` gives each key's slice.
 
     ## Rewards
 
-    Minus the ego's stage cost in its own game objective
-    (:func:`gtpslam_env.game.stage_costs`): squared whitened lane-tracking error, heading
-    and yaw-rate effort, plus the interaction term ``(1/(d·σ_b))²`` with every other
-    driving vehicle. The weights are the config's ``sigma_*`` values.
+    One definition for both front ends (:func:`gtpslam_env.reward.rewards`). The step that
+    takes the ego from ``x_(k-1)`` to ``x_k`` pays
+
+    ``r_k = w_p·Δx/(v·dt) − w_c·c_k/(c_k + c_½) − P_col·collision_k − P_off·off_road_k``
+
+    - ``Δx/(v·dt)``: the progress along the road in step lengths (``cos θ``, about 1 per step
+      when driving along the road); ``w_p = reward_progress_weight`` (default 1.0);
+    - ``c_k``: the ego's stage cost in its own game objective
+      (:func:`gtpslam_env.game.stage_costs`: squared whitened lane-tracking error, heading
+      and yaw-rate effort, plus ``(1/(d·σ_b))²`` with every other driving vehicle; the
+      ``sigma_*`` keys weight it), entering bounded: 0 for a perfect step, ``w_c/2`` at
+      ``c = c_½``, below ``w_c`` always; ``w_c = reward_cost_weight`` (0.5),
+      ``c_½ = reward_cost_scale`` (10.0). The raw ``c_k`` is ``info["stage_cost"]``;
+    - ``P_col = collision_penalty`` (50.0) at a step with a collision, ``P_off =
+      off_road_penalty`` (50.0) at a step with the centre off the road (once, since
+      either ends the ego's episode by default).
+
+    A driving step facing forward thus earns between about ``1 − w_c`` and 1, so finishing
+    the stretch (about 131 with the lane-keeping driver) beats every policy that ends early
+    (about −30 to −48 for leaving the road within 5–40 steps).
 
     ## Starting State
 
@@ -68,11 +98,15 @@ class HighwayEnv(HighwayWorld):
 
     Terminated when the ego collides with another vehicle (``terminate_on_collision``)
     or its centre leaves the road (``terminate_off_road``). Truncated at the horizon
-    (default 166 steps: the 1 km stretch at 30 m/s). Another vehicle that finishes leaves
-    the game (not sensed, no collisions). Stepping after the end raises
+    (default 166 steps: the 1 km stretch at 30 m/s; the registration's
+    ``max_episode_steps`` is that default horizon, so with a longer configured horizon pass
+    ``max_episode_steps=`` to ``gym.make`` too, or ``TimeLimit`` cuts the episode short).
+    Another vehicle that finishes leaves the game (not sensed, no collisions). Stepping
+    after the end raises
     :class:`~gtpslam_env.highway.errors.EpisodeOverError`. ``info`` holds ``"step"``,
-    ``"collision"`` and ``"off_road"``; with ``config["estimator"]`` set, the last step's
-    info also carries ``"estimator"``: that estimator's metrics on the episode.
+    ``"collision"``, ``"off_road"`` and, after a step, ``"stage_cost"`` (the ego's raw
+    :func:`~gtpslam_env.game.stage_costs`, see Rewards); with ``config["estimator"]`` set,
+    the last step's info also carries ``"estimator"``: that estimator's metrics on the episode.
 
     ## Arguments
 
@@ -110,6 +144,7 @@ class HighwayEnv(HighwayWorld):
     def __init__(self, config: Mapping[str, Any] | None = None, render_mode: str | None = None) -> None:
         super().__init__(config, render_mode)
         self._opponents: list = []
+        self._world_state: list[bool] = []
         self._configured()
 
     def _configured(self) -> None:
@@ -129,8 +164,12 @@ class HighwayEnv(HighwayWorld):
             make_opponent(cfg["opponent"], self.scenario, i, **cfg["opponent_options"])
             for i in range(1, self.n_vehicles)
         ]
+        self._world_state = [bool(getattr(policy, "uses_world_state", False)) for policy in self._opponents]
         info = {"step": 0, "collision": bool(self.collision[0]), "off_road": bool(self.off_road[0])}
-        return self.frame.observation(0), info
+        return self._ego_observation(), info
+
+    def _ego_observation(self) -> dict[str, np.ndarray] | np.ndarray:
+        return self.frame.flat[0] if self._flat else self.frame.observation(0)
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Apply the ego's yaw rate (the opponents act on their own observations) and advance 5 Hz."""
@@ -141,15 +180,22 @@ class HighwayEnv(HighwayWorld):
         m = self.action_type.max_yaw_rate
         controls = np.zeros(self.n_vehicles)
         controls[0] = yaw_rate(action, m, "action")
-        frame, active, k = self.frame, self.active, self.k
-        for i, policy in enumerate(self._opponents, start=1):
+        frame, active, k, states = self.frame, self.active, self.k, self.states
+        for i, (policy, world_state) in enumerate(zip(self._opponents, self._world_state, strict=True), start=1):
             if active[i]:
-                controls[i] = yaw_rate(policy(frame.observation(i), k), m, f"the action of opponent vehicle_{i}")
+                observation = frame.observation(i)
+                action = policy(observation, k, states) if world_state else policy(observation, k)
+                controls[i] = yaw_rate(action, m, f"the action of opponent vehicle_{i}")
         out = self.step_all(controls)
         terminated = bool(out.terminated[0])
         if terminated:
             self.done = True  # the ego's episode ends even if others still drive
-        info = {"step": out.step, "collision": bool(out.collision[0]), "off_road": bool(out.off_road[0])}
+        info = {
+            "step": out.step,
+            "collision": bool(out.collision[0]),
+            "off_road": bool(out.off_road[0]),
+            "stage_cost": float(out.costs[0]),
+        }
         if (terminated or out.truncated) and self._estimator is not None:
             info["estimator"] = self._estimator(self.episode_log)
-        return self.frame.observation(0), -float(out.costs[0]), terminated, out.truncated, info
+        return self._ego_observation(), float(out.rewards[0]), terminated, out.truncated, info

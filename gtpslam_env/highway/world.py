@@ -45,12 +45,21 @@ from gtpslam_env.game import Game, stage_costs
 from gtpslam_env.highway.action import YawRateAction
 from gtpslam_env.highway.errors import EpisodeOverError
 from gtpslam_env.highway.objects import LandmarkObject
-from gtpslam_env.highway.observation import SensorFrame, SlamObservation, observation_spaces
+from gtpslam_env.highway.observation import SlamObservation
 from gtpslam_env.highway.road import highway_network
 from gtpslam_env.highway.vehicle import DubinsVehicle
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.noise import SensorNoise, gaussian
+from gtpslam_env.observation import (
+    SensorFrame,
+    flat_layout,
+    flatten_frame,
+    lane_target_table,
+    observation_space,
+    progress_table,
+)
+from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.scenario import Scenario, make_scenario, random_streams
 
 EGO_COLOR = VehicleGraphics.EGO_COLOR
@@ -73,7 +82,8 @@ class StepOutcome:
 
     step: int  # the step index k of the states just reached
     stepped: np.ndarray  # (N,) bool: driving at the start of this step
-    costs: np.ndarray  # (N,) stage cost of reaching x_k (reward = -cost)
+    costs: np.ndarray  # (N,) stage cost of reaching x_k (gtpslam_env.game.stage_costs)
+    rewards: np.ndarray  # (N,) the RL reward of the step (gtpslam_env.reward.rewards)
     collision: np.ndarray  # (N,) bool
     off_road: np.ndarray  # (N,) bool
     terminated: np.ndarray  # (N,) bool: finished at this step by collision / leaving the road
@@ -123,7 +133,7 @@ class HighwayWorld(AbstractEnv):
         if config:
             merged = {**self._overrides, **config}
             new = validate_config(merged)
-            if observation_spaces(new) != observation_spaces(self.env_config) or (
+            if observation_space(new) != observation_space(self.env_config) or (
                 new["max_yaw_rate"] != self.env_config["max_yaw_rate"]
             ):
                 raise ConfigError(
@@ -208,6 +218,9 @@ class HighwayWorld(AbstractEnv):
         self._vehicle_sensing = (cfg["vehicle_sensing_range"], cfg["vehicle_field_of_view"])
         self._vehicle_limited = any(v is not None for v in self._vehicle_sensing)
         self._terminate = (bool(cfg["terminate_on_collision"]), bool(cfg["terminate_off_road"]))
+        self._weights = RewardWeights.from_config(cfg)
+        self._flat = cfg["observation"] == "flat"
+        self._flat_layout = flat_layout(cfg)
         self._edges = sc.road_edges
         self._landmarks = sc.landmarks
 
@@ -221,6 +234,8 @@ class HighwayWorld(AbstractEnv):
         self._lm_mask_hist = np.zeros((k_max + 1, n, n_lm), dtype=bool)
         self._rel_hist = np.zeros((k_max + 1, n, n - 1, 2))
         self._rel_mask_hist = np.zeros((k_max + 1, n, n - 1), dtype=bool)
+        self._lane_target_table = lane_target_table(sc.true_game.lane_targets, self._dt)
+        self._progress_table = progress_table(k_max, n)
         self.active = np.ones(n, dtype=bool)
         self._all_active = True
         self._game = sc.true_game
@@ -268,6 +283,7 @@ class HighwayWorld(AbstractEnv):
                 f"the episode is over (it ended at step {self.k} of {self.scenario.horizon}): call reset() first"
             )
         stepped = self.active.copy()
+        x_before = self.states[:, 0]
         controls = np.asarray(controls, dtype=float)
         if not self._all_active:
             controls = np.where(stepped, controls, 0.0)
@@ -292,6 +308,9 @@ class HighwayWorld(AbstractEnv):
         self._sense()
         self.collision, self.off_road = self._contacts()
         costs = self._stage_costs(controls)
+        step_rewards = rewards(
+            x_before, new[:, 0], costs, self.collision, self.off_road, self._speed * self._dt, self._weights
+        )
 
         on_collision, on_off_road = self._terminate
         terminated = np.zeros(self.n_vehicles, dtype=bool)
@@ -309,7 +328,7 @@ class HighwayWorld(AbstractEnv):
             self.done = True
         if self.render_mode == "human":
             self.render()
-        return StepOutcome(k, stepped, costs, self.collision, self.off_road, terminated, truncated)
+        return StepOutcome(k, stepped, costs, step_rewards, self.collision, self.off_road, terminated, truncated)
 
     def _finish(self, mask: np.ndarray) -> None:
         for i in np.flatnonzero(mask).tolist():
@@ -361,13 +380,16 @@ class HighwayWorld(AbstractEnv):
         self._lm_mask_hist[k] = lm_mask
         self._rel_hist[k] = zr
         self._rel_mask_hist[k] = rel_mask
-        self.frame = SensorFrame(
-            state=s.copy(),
-            landmarks=z,
-            landmarks_mask=lm_mask.view(np.int8),
-            vehicles=zr,
-            vehicles_mask=rel_mask.view(np.int8),
-        )
+        parts = {
+            "state": s.copy(),
+            "lane_target": self._lane_target_table[k],
+            "progress": self._progress_table[k],
+            "landmarks": z,
+            "landmarks_mask": lm_mask.view(np.int8),
+            "vehicles": zr,
+            "vehicles_mask": rel_mask.view(np.int8),
+        }
+        self.frame = SensorFrame(**parts, flat=flatten_frame(parts, self._flat_layout) if self._flat else None)
 
     def _contacts(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-vehicle collision and off-road flags of the driving vehicles at the current step."""

@@ -81,3 +81,18 @@ class StepRecorder:
     def __call__(self, observation, step: int) -> np.ndarray:
         self.steps.append(step)
         return np.array([self.rate])
+
+
+class WorldStateRecorder(StepRecorder):
+    """An opponent that asks for the world state (``uses_world_state``) and records it."""
+
+    uses_world_state = True
+    built: list[WorldStateRecorder] = []
+
+    def __init__(self, agent_index: int, rate: float) -> None:
+        super().__init__(agent_index, rate)
+        self.world_states: list[np.ndarray] = []
+
+    def __call__(self, observation, step: int, world_states: np.ndarray) -> np.ndarray:
+        self.world_states.append(np.array(world_states))
+        return super().__call__(observation, step)

@@ -126,20 +126,58 @@ def test_truncation_at_the_horizon():
         assert not any(truncs.values()) and not any(terms.values())
         assert not any(i["collision"] or i["off_road"] for i in infos.values())
     assert log.steps == 166
-    assert all(np.isfinite(r) and r <= 0.0 for r in rewards.values())
+    # a lane-keeping step on the road: progress ≈ 1 minus a bounded cost in [0, 0.5)
+    assert all(0.5 < r <= 1.01 for r in rewards.values())
 
 
-def test_reward_is_minus_the_stage_cost_of_the_true_game():
-    env = gtpslam_env.parallel_env()
-    observations, _ = env.reset(seed=4)
+HAND = {
+    # two vehicles two lanes apart (d = 8 m), exact starts, no process noise, no lane changes
+    "start_lanes": [0, 2],
+    "start_offsets": [0.0, 0.0],
+    "lane_changes": [],
+    "initial_state_std": [0.0, 0.0, 0.0],
+    "process_noise_std": [0.0, 0.0, 0.0],
+}
+
+
+def test_rewards_and_stage_costs_of_hand_computed_steps():
+    """Values worked out by hand from the Rewards formula (default weights) and the game's
+    stage cost (σ_lane = 1, σ_heading = 0.1, σ_control = 0.03, σ_b = 0.05, v·dt = 6 m)."""
+    env = gtpslam_env.parallel_env(config=HAND)
+    env.reset(seed=0)
+    # step 1: vehicle_0 turns at 0.3 rad/s, vehicle_1 drives straight. Euler: both gain Δx = 6 m
+    # (θ_0 = 0), vehicle_0 reaches θ = 0.06 rad; their distance stays 8 m.
+    _, rewards, _, _, infos = env.step({"vehicle_0": np.array([0.3]), "vehicle_1": np.array([0.0])})
+    interaction = (1 / (8 * 0.05)) ** 2  # 6.25
+    cost_0 = (0.06 / 0.1) ** 2 + (0.3 / 0.03) ** 2 + interaction  # 0.36 + 100 + 6.25 = 106.61
+    assert infos["vehicle_0"]["stage_cost"] == pytest.approx(106.61)
+    assert infos["vehicle_1"]["stage_cost"] == pytest.approx(6.25)
+    assert rewards["vehicle_0"] == pytest.approx(1 - 0.5 * 106.61 / 116.61)  # 0.54288
+    assert rewards["vehicle_1"] == pytest.approx(1 - 0.5 * 6.25 / 16.25)  # 0.80769
+    # step 2: both straight. vehicle_0 gains 6·cos(0.06) = 5.98920 m, rises 6·sin(0.06) = 0.35978 m
+    _, rewards, _, _, infos = env.step({"vehicle_0": np.array([0.0]), "vehicle_1": np.array([0.0])})
+    d = np.hypot(6 * np.cos(0.06) - 6.0, 8.0 - 6 * np.sin(0.06))  # 7.64031 m
+    cost_0 = 0.35978**2 + 0.6**2 + 0 + 1 / (d * 0.05) ** 2  # lane + heading + effort + interaction
+    assert infos["vehicle_0"]["stage_cost"] == pytest.approx(cost_0, rel=1e-4)
+    assert rewards["vehicle_0"] == pytest.approx(np.cos(0.06) - 0.5 * cost_0 / (cost_0 + 10.0), rel=1e-4)
+
+
+def test_collision_and_off_road_steps_pay_their_penalties():
+    env = gtpslam_env.parallel_env(config={**COLLIDE, "process_noise_std": [0.0, 0.0, 0.0]})
+    observations, _ = env.reset(seed=0)
     drivers = lane_keeping_drivers(env)
-    actions = {a: drivers[a](observations[a]) for a in env.agents}
-    _, rewards, *_ = env.step(actions)
-    log = env.episode_log
-    from gtpslam_env.game import stage_costs
-
-    costs = stage_costs(log.states[:, 1], log.controls[:, 0], 1, env.scenario.true_game)
-    np.testing.assert_allclose([rewards[a] for a in env.possible_agents], -costs)
+    while "vehicle_0" in env.agents:
+        observations, rewards, terminations, _, infos = env.step({a: drivers[a](observations[a]) for a in env.agents})
+    assert infos["vehicle_0"]["collision"] and terminations["vehicle_0"]
+    # the step's progress and bounded cost lie within [-0.5, 1]: the penalty of 50 dominates
+    assert -50.5 <= rewards["vehicle_0"] <= -49.0
+    env = gtpslam_env.parallel_env(config={**HAND, "collision_penalty": 0.0, "off_road_penalty": 7.0})
+    env.reset(seed=0)
+    rewards = {}
+    while "vehicle_0" in env.agents:
+        _, rewards, terminations, _, infos = env.step({a: np.array([-0.5]) for a in env.agents})
+    assert infos["vehicle_0"]["off_road"] and terminations["vehicle_0"]
+    assert -8.0 <= rewards["vehicle_0"] <= -6.0
 
 
 COLLIDE = {

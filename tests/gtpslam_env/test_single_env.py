@@ -53,14 +53,15 @@ def test_check_env_passes():
 
 def test_registration_spaces_and_episode():
     env = gym.make("gtpslam_env/Highway-v0", config={"noise_std": 0.2})
-    assert env.spec.max_episode_steps is None
+    assert env.spec.max_episode_steps == 166  # the default horizon
     assert env.observation_space["landmarks"].shape == (20, 2)
     assert env.action_space.shape == (1,)
     records = play(env, seed=0)
     assert len(records) == 167
     observation, reward, terminated, truncated, info = records[-1]
     assert truncated and not terminated
-    assert info == {"step": 166, "collision": False, "off_road": False}
+    assert info.keys() == {"step", "collision", "off_road", "stage_cost"}
+    assert (info["step"], info["collision"], info["off_road"]) == (166, False, False)
     for obs, *_ in records:
         assert obs in env.observation_space
     log = env.unwrapped.episode_log

@@ -1,0 +1,191 @@
+"""What a vehicle observes: the observation layout, its spaces, and the flat ``Box`` form.
+
+Every vehicle's observation at one step (``L`` landmarks, ``N`` vehicles, ``K`` the horizon,
+``k`` the index of the state shown, 0 at reset; float64 unless noted):
+
+================= ========== =====================================================================
+key               shape      content
+================= ========== =====================================================================
+``state``         (3,)       the vehicle's own true state ``(px [m], py [m], θ [rad])``
+``lane_target``   (3,)       ``(y_now [m], y_next [m], t_next [s])``: its lane target y at step ``k``
+                             (what the reward's lane term charges), the target of its next change,
+                             and the time until that change, ``(k_next − k)·dt``; with no change
+                             left, ``y_next = y_now`` and ``t_next = (K − k)·dt`` (the time left)
+``progress``      (1,)       ``k / K``: how far through the episode (0 at reset, 1 at the horizon)
+``landmarks``     (L, 2)     its noisy ``(range [m], bearing [rad])`` return of landmark ``l`` (slot
+                             ``l`` is landmark ``l``), zeros where there is no return
+``landmarks_mask`` (L,) int8 1 where slot ``l`` holds a return (within ``sensing_range`` and
+                             ``field_of_view``), else 0
+``vehicles``      (N-1, 2)   the other vehicles' noisy planar positions in its frame,
+                             ``R(θ)ᵀ (p_j − p)``, in index order, zeros where there is no return
+``vehicles_mask`` (N-1,) int8 1 where that slot holds a return (that vehicle, and the observer, still
+                             drive and it is within ``vehicle_sensing_range``/``vehicle_field_of_view``)
+================= ========== =====================================================================
+
+With ``config["observation"] = "dict"`` (the default) an observation is a ``Dict`` of these
+keys. With ``"flat"`` it is one float32 ``Box`` of ``7 + 3·L + 3·(N−1)`` entries (76 by
+default), the same space for every agent: the keys above in that order, each flattened in C
+order, masks as 0.0/1.0::
+
+    [ state(3) | lane_target(3) | progress(1) | landmarks(2L: r_0, β_0, r_1, β_1, …)
+      | landmarks_mask(L) | vehicles(2(N−1): x, y of each) | vehicles_mask(N−1) ]
+
+:func:`flat_layout` gives each key's slice, :func:`unflatten` turns a flat observation back
+into the dict (so scripted agents work in both modes). Masks are ``int8`` 0/1 boxes in the
+dict (``MultiBinary`` cannot have zero entries). Noisy values are unbounded (Gaussian noise);
+``"state"`` is bounded by how far a vehicle can drive in the horizon.
+
+This module does not import highway-env.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from gtpslam_env.config import horizon
+
+OBSERVATION_KEYS = (
+    "state",
+    "lane_target",
+    "progress",
+    "landmarks",
+    "landmarks_mask",
+    "vehicles",
+    "vehicles_mask",
+)
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    """Every vehicle's observation at one step, batched over vehicles (first axis).
+
+    Arrays are never overwritten by later steps (fresh each step, or rows of per-episode
+    tables), so a vehicle's observation (views into them) stays as it was. ``flat`` holds the
+    flat observations ``(N, D)`` float32 when the config asks for them, else ``None``.
+    """
+
+    state: np.ndarray  # (N, 3)
+    lane_target: np.ndarray  # (N, 3)
+    progress: np.ndarray  # (N, 1)
+    landmarks: np.ndarray  # (N, L, 2)
+    landmarks_mask: np.ndarray  # (N, L) int8
+    vehicles: np.ndarray  # (N, N-1, 2)
+    vehicles_mask: np.ndarray  # (N, N-1) int8
+    flat: np.ndarray | None = None  # (N, D) float32
+
+    def observation(self, i: int) -> dict[str, np.ndarray]:
+        """Vehicle ``i``'s observation dict (views into the frame)."""
+        return {
+            "state": self.state[i],
+            "lane_target": self.lane_target[i],
+            "progress": self.progress[i],
+            "landmarks": self.landmarks[i],
+            "landmarks_mask": self.landmarks_mask[i],
+            "vehicles": self.vehicles[i],
+            "vehicles_mask": self.vehicles_mask[i],
+        }
+
+
+def flatten_frame(parts: Mapping[str, np.ndarray], layout: Mapping[str, tuple[slice, tuple[int, ...]]]) -> np.ndarray:
+    """The flat observations ``(N, D)`` float32 of every vehicle, from the batched keys and
+    :func:`flat_layout`."""
+    n = parts["state"].shape[0]
+    out = np.empty((n, next(reversed(layout.values()))[0].stop), dtype=np.float32)
+    for key, (s, _shape) in layout.items():
+        out[:, s] = parts[key].reshape(n, -1)
+    return out
+
+
+def observation_spaces(config: Mapping[str, Any]) -> dict[str, spaces.Box]:
+    """The component spaces of one vehicle's observation (the dict form) for a validated config."""
+    n = len(config["start_lanes"])
+    n_landmarks = int(config["landmarks_count"])
+    k = horizon(config)
+    reach = k * config["speed"] * config["dt"] + 50.0
+    offsets = np.asarray(config["start_offsets"], dtype=float)
+    top = (config["lanes_count"] - 1) * config["lane_width"]
+    state_low = np.array([offsets.min() - reach, -reach, -math.pi])
+    state_high = np.array([offsets.max() + reach, top + reach, math.pi])
+    lm_low = np.tile([-np.inf, -math.pi], (n_landmarks, 1))
+    lm_high = np.tile([np.inf, math.pi], (n_landmarks, 1))
+    return {
+        "state": spaces.Box(state_low, state_high, dtype=np.float64),
+        "lane_target": spaces.Box(
+            np.array([-np.inf, -np.inf, 0.0]), np.array([np.inf, np.inf, k * config["dt"]]), dtype=np.float64
+        ),
+        "progress": spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float64),
+        "landmarks": spaces.Box(lm_low, lm_high, shape=(n_landmarks, 2), dtype=np.float64),
+        "landmarks_mask": spaces.Box(0, 1, shape=(n_landmarks,), dtype=np.int8),
+        "vehicles": spaces.Box(-np.inf, np.inf, shape=(n - 1, 2), dtype=np.float64),
+        "vehicles_mask": spaces.Box(0, 1, shape=(n - 1,), dtype=np.int8),
+    }
+
+
+def flat_layout(config: Mapping[str, Any]) -> dict[str, tuple[slice, tuple[int, ...]]]:
+    """Each key's ``(slice, shape)`` in the flat observation of a validated config."""
+    parts = observation_spaces(config)
+    layout, start = {}, 0
+    for key in OBSERVATION_KEYS:
+        shape = parts[key].shape
+        size = int(np.prod(shape))
+        layout[key] = (slice(start, start + size), shape)
+        start += size
+    return layout
+
+
+def flat_space(config: Mapping[str, Any]) -> spaces.Box:
+    """The flat observation space (float32 ``Box``, the same for every agent) of a validated config."""
+    parts = observation_spaces(config)
+    low = np.concatenate([np.broadcast_to(parts[k].low, parts[k].shape).reshape(-1) for k in OBSERVATION_KEYS])
+    high = np.concatenate([np.broadcast_to(parts[k].high, parts[k].shape).reshape(-1) for k in OBSERVATION_KEYS])
+    return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+
+def observation_space(config: Mapping[str, Any]) -> spaces.Space:
+    """One vehicle's observation space: the ``Dict`` or, with ``config["observation"] == "flat"``, the flat ``Box``."""
+    if config["observation"] == "flat":
+        return flat_space(config)
+    return spaces.Dict(observation_spaces(config))
+
+
+def unflatten(observation: np.ndarray, config: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The observation dict of a flat observation ``(D,)`` (views into it; masks as floats)."""
+    flat = np.asarray(observation)
+    layout = flat_layout(config)
+    size = next(reversed(layout.values()))[0].stop
+    if flat.shape != (size,):
+        raise ValueError(f"a flat observation has shape ({size},) for this config: got {flat.shape}")
+    return {key: flat[s].reshape(shape) for key, (s, shape) in layout.items()}
+
+
+def lane_target_table(lane_targets: np.ndarray, dt: float) -> np.ndarray:
+    """The ``lane_target`` entries ``(K+1, N, 3)`` of every step from the lane targets ``(N, K+1)``.
+
+    Computed once per episode (at reset); a step's observation is one row.
+    """
+    targets = np.asarray(lane_targets, dtype=float)
+    n, k1 = targets.shape
+    k_max = k1 - 1
+    steps = np.arange(k1)
+    # first step j > k whose target differs from step j-1 (k_max + 1: none)
+    change = np.where(targets[:, 1:] != targets[:, :-1], steps[1:], k_max + 1)  # (N, K)
+    change = np.concatenate([change, np.full((n, 1), k_max + 1)], axis=1)  # (N, K+1), entry k: changes at j >= k+1
+    nxt = np.minimum.accumulate(change[:, ::-1], axis=1)[:, ::-1]
+    none = nxt > k_max
+    table = np.empty((k1, n, 3))
+    table[:, :, 0] = targets.T
+    table[:, :, 1] = np.where(none, targets, np.take_along_axis(targets, np.minimum(nxt, k_max), axis=1)).T
+    table[:, :, 2] = (np.where(none, k_max, nxt) - steps).T * dt
+    return table
+
+
+def progress_table(horizon_steps: int, n: int) -> np.ndarray:
+    """The ``progress`` entries ``(K+1, N, 1)``: ``k / K`` at every step, for each of ``n`` vehicles."""
+    k = np.arange(horizon_steps + 1, dtype=float) / horizon_steps
+    return np.repeat(k[:, None, None], n, axis=1)
