@@ -26,6 +26,15 @@ A policy class with ``uses_world_state = True`` (``"nash-feedback"``) is called
 ``policy(observation, step, world_states)`` with every vehicle's true state ``(N, 3)`` at
 step ``k`` (full-state feedback).
 ``gtpslam_env`` imports no policy module until one is asked for by name.
+
+World state. A policy object with the attribute ``uses_world_state = True`` is called by the
+Gymnasium env as ``policy(observation, step, world_states)`` instead, where
+``world_states`` is the ``(N, 3)`` array of every vehicle's true state ``(px, py, θ)`` at
+step ``k`` (the states the observation shows; vehicles that finished keep coasting, see
+:mod:`gtpslam_env.highway.world`): a feedback or game-theoretic driver reacts to what the
+others, the ego included, actually did. The array belongs to the simulator: read it, do not
+modify it. Opponents always receive the observation dict, also under
+``config["observation"] = "flat"``.
 """
 
 from __future__ import annotations
