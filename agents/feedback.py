@@ -316,8 +316,10 @@ class NashFeedbackAgent:
     states at ``step`` (``uses_world_state = True`` asks the environment for them). If
     ``world_states`` is left out, they are reconstructed from the observation: the own
     state, the sensed vehicles' noisy positions, the others' headings (and unsensed
-    vehicles) from the nominal. A vehicle whose position did not change since the previous
-    step has left the game and is treated as on its nominal. Returns a ``(1,)`` float32.
+    vehicles) from the nominal. Vehicles that have left the game (crashed, off the road: they
+    coast on in the simulator) are read from the observation's ``vehicles_mask`` when
+    inter-vehicle sensing is unlimited (the default) and dropped from the feedback; with a
+    limited vehicle sensing range every vehicle counts as driving. Returns a ``(1,)`` float32.
 
     Options (``config["opponent_options"]``): ``method`` (``"ibr"`` or ``"potential"``) and
     the solver's options.
@@ -335,12 +337,13 @@ class NashFeedbackAgent:
         self.agent_index = int(agent_index)
         self.n = scenario.n_vehicles
         self.step = 0
-        self._last: tuple[int, np.ndarray] | None = None
+        self._others = np.array([j for j in range(self.n) if j != self.agent_index], dtype=np.int64)
+        cfg = scenario.config
+        self._mask_is_active = cfg.get("vehicle_sensing_range") is None and cfg.get("vehicle_field_of_view") is None
 
     def reset(self) -> None:
         """Start again from step 0."""
         self.step = 0
-        self._last = None
 
     def __call__(
         self, observation: Any = None, step: int | None = None, world_states: np.ndarray | None = None
@@ -357,16 +360,25 @@ class NashFeedbackAgent:
                 raise FeedbackNashError(
                     self.seed, k, f"world_states must be finite with shape {(self.n, 3)}, got {states.tolist()}"
                 )
-            active = np.ones(self.n, dtype=bool)
-            if self._last is not None and self._last[0] == k - 1:
-                active = np.any(states[:, :2] != self._last[1][:, :2], axis=1)
-                active[self.agent_index] = True
-            self._last = (k, states.copy())
+            active = self._active(observation)
         action = fb.control(self.agent_index, k, states, active, seed=self.seed)
         self.step = k + 1
         return np.array([action], dtype=np.float32)
 
     act = __call__
+
+    def _active(self, observation: Any) -> np.ndarray | None:
+        """Which vehicles still drive, from the observation's ``vehicles_mask`` when sensing is
+        unlimited (then it is exactly that); ``None`` (all) otherwise or without an observation."""
+        if not self._mask_is_active or observation is None:
+            return None
+        try:
+            seen = np.asarray(observation["vehicles_mask"], dtype=bool)
+        except (KeyError, TypeError, IndexError):
+            return None
+        active = np.ones(self.n, dtype=bool)
+        active[self._others] = seen
+        return active
 
     def _states_seen(self, observation: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
         fb = self.strategies

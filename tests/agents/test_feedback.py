@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
 import agents
-import gtpslam_env
+import gtpslam_env  # noqa: F401  (registers the env ids)
 from agents.feedback import FeedbackNash, FeedbackNashError, NashFeedbackAgent, feedback_strategies
 from gtpslam_env.config import validate_config
 from gtpslam_env.opponents import make_opponent
@@ -52,29 +53,24 @@ class LaneKeeping:
         return self.agent(observation, step)
 
 
-def _act(policy, observation, step, states):
-    if getattr(policy, "uses_world_state", False):
-        return policy(observation, step, states)
-    return policy(observation, step)
-
-
 def drive(ego, opponent: str, seed: int, config: dict | None = None):
-    """One episode: ``ego(scenario)`` drives vehicle 0, ``opponent`` the others. Returns the log,
-    whether the ego collided and the smallest ego–other distance while the ego drove."""
-    env = gtpslam_env.parallel_env(config=config)
-    observations, _ = env.reset(seed=seed)
-    scenario = env.scenario
-    ego_policy = ego(scenario)
-    others = {a: make_opponent(opponent, scenario, i) for i, a in enumerate(env.possible_agents) if i > 0}
-    collided, k = False, 0
-    while "vehicle_0" in env.agents:
-        states = env.state()
-        actions = {"vehicle_0": _act(ego_policy, observations["vehicle_0"], k, states)}
-        actions.update({a: _act(others[a], observations[a], k, states) for a in env.agents if a != "vehicle_0"})
-        observations, _, _, _, infos = env.step(actions)
-        collided |= bool(infos["vehicle_0"]["collision"])
-        k += 1
-    log = env.episode_log
+    """One episode of ``gym.make("gtpslam_env/Highway-v0")``: ``ego(scenario)`` drives vehicle 0 (called
+    with the world states if it asks for them), ``config["opponent"] = opponent`` the others. Returns
+    the log, whether the ego collided and the smallest ego–other distance while the ego drove."""
+    env = gym.make("gtpslam_env/Highway-v0", config={**(config or {}), "opponent": opponent})
+    observation, _ = env.reset(seed=seed)
+    world = env.unwrapped
+    policy = ego(world.scenario)
+    collided, done, k = False, False, 0
+    while not done:
+        if getattr(policy, "uses_world_state", False):
+            action = policy(observation, k, world.states)
+        else:
+            action = policy(observation, k)
+        observation, _, terminated, truncated, info = env.step(action)
+        collided |= bool(info["collision"])
+        done, k = terminated or truncated, k + 1
+    log = world.episode_log
     env.close()
     s = log.states[:, : int(log.finish_steps[0]) + 1, :2]
     min_distance = float(np.hypot(*(s[1:] - s[0]).transpose(2, 0, 1)).min())
@@ -84,7 +80,7 @@ def drive(ego, opponent: str, seed: int, config: dict | None = None):
 def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts():
     """Against an ego replaying its equilibrium share, the opponents (gains made from the NOMINAL starts)
     stay near the open-loop equilibrium of the true, perturbed starts. Seeds 0-9, measured: without
-    process noise at most 0.10 m (asserted 0.5 m); with it, laterally at most 0.30 m (asserted 0.5 m;
+    process noise at most 0.27 m (asserted 0.5 m); with it, laterally at most 0.43 m (asserted 0.5 m;
     the process noise's along-track random walk cannot be steered away at constant speed)."""
     for config, key in ((NO_PROCESS_NOISE, "distance"), (None, "lateral")):
         worst = 0.0
@@ -100,7 +96,7 @@ def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts(
 
 def test_opponents_react_to_the_ego_only_in_feedback():
     """Same seed, two egos (lane keeping; swerving at the nearest neighbour), both driving the whole
-    stretch: the feedback opponents drive differently (measured up to 0.15 m apart; asserted > 0.05 m),
+    stretch: the feedback opponents drive differently (measured up to 0.13 m apart; asserted > 0.05 m),
     the open-loop replay identically (exactly)."""
     a, _, _ = drive(LaneKeeping, "nash-feedback", 3)
     b, _, _ = drive(SwerveAt, "nash-feedback", 3)
@@ -115,7 +111,7 @@ def test_opponents_react_to_the_ego_only_in_feedback():
 def test_a_swerving_ego_meets_opponents_that_give_way():
     """An ego steering at its nearest neighbour, 20 seeds of a dense start (7 m gaps). Measured: feedback
     opponents 2 collisions, mean minimum ego distance 6.0970 m; open-loop replay 2 collisions, 6.0948 m
-    (per seed between 2.3 cm closer and 1.6 cm farther).
+    (per seed between 1.9 cm closer and 1.8 cm farther; asserted: never 3 cm closer).
     The feedback opponents give way, but little: in this game swerving is expensive (σ_control =
     0.03 rad/s, σ_heading = 0.1 rad against σ_b = 0.05 on 1/d), and an open-loop re-solve from the same
     states moves them as little (see test_feedback_is_the_equilibrium_response_of_a_re_solve)."""

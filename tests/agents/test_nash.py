@@ -80,10 +80,10 @@ def test_the_vehicles_of_a_scenario_share_one_solve():
         agents.NashAgent(scenario, 4)
 
 
-def test_nash_is_the_default_opponent_of_the_gymnasium_env():
+def test_nash_opponents_replay_the_equilibrium_in_the_gymnasium_env():
     import gymnasium as gym
 
-    env = gym.make("gtpslam_env/Highway-v0", config=NO_PROCESS_NOISE)
+    env = gym.make("gtpslam_env/Highway-v0", config={**NO_PROCESS_NOISE, "opponent": "nash"})
     env.reset(seed=0)
     plan = agents.NashPlan(env.unwrapped.scenario.true_game)
     for k in range(plan.solution.controls.shape[1]):
@@ -92,6 +92,18 @@ def test_nash_is_the_default_opponent_of_the_gymnasium_env():
             break
     log = env.unwrapped.episode_log
     assert np.abs(log.states - plan.solution.states).max() < 1e-3
+    env.close()
+
+
+def test_nash_feedback_is_the_default_opponent_of_the_gymnasium_env():
+    import gymnasium as gym
+
+    from agents.feedback import NashFeedbackAgent
+
+    env = gym.make("gtpslam_env/Highway-v0")
+    env.reset(seed=0)
+    assert env.unwrapped.env_config["opponent"] == "nash-feedback"
+    assert all(isinstance(p, NashFeedbackAgent) for p in env.unwrapped._opponents)
     env.close()
 
 
