@@ -132,14 +132,27 @@ class RecedingHorizonNash:
     """Re-solves the equilibrium from the current states every ``replan_every`` steps.
 
     ``controls(step, states)`` takes every vehicle's current state ``(N, 3)``; at a replan
-    step it solves the game over the remaining horizon from there (warm-started from the
-    previous plan) and returns the new plan's first yaw rates.
+    step it solves the game from there over the next ``horizon`` steps (``None``: to the end
+    of the stretch), warm-started from the previous plan shifted to the new start (padded
+    with straight driving), and returns the new plan's first yaw rates.
     """
 
-    def __init__(self, game: Game, replan_every: int = 10, method: str = "ibr", **solver_options: Any) -> None:
+    def __init__(
+        self,
+        game: Game,
+        replan_every: int = 10,
+        method: str = "ibr",
+        horizon: int | None = None,
+        **solver_options: Any,
+    ) -> None:
         if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1:
             raise ValueError(f"replan_every must be an integer >= 1, got {replan_every!r}")
+        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
+            raise ValueError(f"horizon must be None or an integer >= 1 [steps], got {horizon!r}")
+        if horizon is not None and horizon < replan_every:
+            raise ValueError(f"horizon {horizon} must be at least replan_every {replan_every}")
         self.game = game
+        self.horizon = horizon
         self.replan_every = replan_every
         self.method = method
         self.solver_options = solver_options
@@ -165,16 +178,17 @@ class RecedingHorizonNash:
         return self._plan.controls[:, step - self._plan_start].copy()
 
     def _replan(self, step: int, states: np.ndarray) -> None:
+        end = self.game.horizon if self.horizon is None else min(step + self.horizon, self.game.horizon)
         sub = replace(
             self.game,
-            lane_targets=self.game.lane_targets[:, step:].copy(),
+            lane_targets=self.game.lane_targets[:, step : end + 1].copy(),
             initial_states=states.copy(),
             initial_std=np.zeros_like(states),
         )
         initial = None
         if self._plan is not None:  # warm start: the rest of the previous plan, padded straight
             offset = step - self._plan_start
-            old_u = self._plan.controls[:, offset:]
+            old_u = self._plan.controls[:, offset : offset + sub.horizon]
             pad = sub.horizon - old_u.shape[1]
             u = np.concatenate([old_u, np.zeros((sub.n_players, pad))], axis=1)
             initial = (rollout(states, u, sub.speed, sub.dt), u)
@@ -186,23 +200,38 @@ class RecedingHorizonNash:
 class RecedingHorizonNashAgent:
     """A Nash opponent that re-solves the equilibrium every ``replan_every`` steps from
     what it sees, so it reacts to a learning ego (``config["opponent"] =
-    "nash-receding"``, ``config["opponent_options"] = {"replan_every": 10}``).
+    "nash-receding"``, ``config["opponent_options"] = {"replan_every": 10, "horizon": 30}``).
 
-    Each driver plans for itself: at a replan step it solves the game over the remaining
-    horizon from its own state and its inter-vehicle returns (the others' positions in
-    its frame, turned into world positions; their headings as its previous plan predicted
-    them) and plays its own part of that equilibrium until the next replan.
+    Each driver plans for itself: at a replan step it solves the game over the next
+    ``horizon`` steps (default 30, 6 s; ``None``: to the end of the stretch) from its own
+    state and its inter-vehicle returns (the others' positions in its frame, turned into
+    world positions; their headings as its previous plan predicted them), warm-started from
+    its previous plan shifted to the new start, and plays its own part of that equilibrium
+    until the next replan.
+
+    Cost: one GTSAM equilibrium solve per opponent per replan. Measured on this project's
+    2-core machine, Gymnasium env, lane-keeping ego, seeds 0-1 (``python -m gtpslam_env speed
+    env`` prints the first row): defaults (horizon 30, IBR, replan every 10 steps) about 6 s
+    per 166-step episode; ``"method": "potential"`` about 3.2 s; ``"horizon": None`` (the
+    whole remaining stretch) about 17 s. For fast reactive opponents use ``"nash-feedback"``
+    (:class:`agents.feedback.NashFeedbackAgent`, thousands of steps per second).
     """
 
     def __init__(
-        self, scenario: Scenario, agent_index: int, replan_every: int = 10, method: str = "ibr", **solver_options: Any
+        self,
+        scenario: Scenario,
+        agent_index: int,
+        replan_every: int = 10,
+        method: str = "ibr",
+        horizon: int | None = 30,
+        **solver_options: Any,
     ) -> None:
         if not 0 <= agent_index < scenario.n_vehicles:
             raise ValueError(
                 f"agent_index {agent_index} is not a vehicle of the scenario (0..{scenario.n_vehicles - 1})"
             )
         self.planner = RecedingHorizonNash(
-            scenario.true_game, replan_every=replan_every, method=method, **solver_options
+            scenario.true_game, replan_every=replan_every, method=method, horizon=horizon, **solver_options
         )
         self.agent_index = agent_index
         self.n = scenario.n_vehicles

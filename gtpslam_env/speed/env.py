@@ -8,6 +8,8 @@ four-vehicle ParallelEnv, and highway-env's ``highway-fast-v0``.
   opponents by the default ``"nash-feedback"`` policy; a new seed every episode, resets
   included. The one-off equilibrium solve and gain recursion of the config (cached, shared by
   every seed) is made before the timing and printed on its own line.
+- the same with ``"nash-receding"`` opponents (``--receding-episodes``, default 1): what
+  re-solving the game costs, for comparison.
 - ParallelEnv: sensors on, no rendering, every agent sending a zero yaw rate; initial states
   not perturbed so that all four vehicles drive the whole 1 km (166 steps) and every step
   simulates four agents. Resets included.
@@ -57,15 +59,16 @@ def parallel_env_speed(episodes: int = 20, seed: int = 0) -> dict[str, float]:
     }
 
 
-def gym_env_speed(episodes: int = 20, seed: int = 0) -> dict[str, float]:
-    """Steps/s of the Gymnasium env with its default opponents and a lane-keeping ego (resets included)."""
+def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None) -> dict[str, float]:
+    """Steps/s of the Gymnasium env with a lane-keeping ego (resets included); ``config``: overrides
+    (default: none, i.e. the default ``"nash-feedback"`` opponents)."""
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
     from agents import LaneKeepingAgent
     from agents.feedback import clear_cache, feedback_strategies
 
-    env = gym.make("gtpslam_env/Highway-v0")
+    env = gym.make("gtpslam_env/Highway-v0", config=config)
     opponent = env.unwrapped.env_config["opponent"]
     clear_cache()
     t0 = time.perf_counter()
@@ -134,11 +137,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m gtpslam_env.speed.env", description=__doc__)
     parser.add_argument("--episodes", type=int, default=20, help="ParallelEnv episodes (default 20)")
     parser.add_argument("--gym-episodes", type=int, default=20, help="Gymnasium env episodes (default 20)")
+    parser.add_argument(
+        "--receding-episodes",
+        type=int,
+        default=1,
+        help='Gymnasium env episodes with "nash-receding" opponents (default 1, about 6 s each; 0: skip)',
+    )
     parser.add_argument("--highway-steps", type=int, default=300, help="highway-fast-v0 steps (default 300)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
     gym_row = gym_env_speed(args.gym_episodes, args.seed)
+    receding = None
+    if args.receding_episodes > 0:
+        receding = gym_env_speed(args.receding_episodes, args.seed, {"opponent": "nash-receding"})
     ours = parallel_env_speed(args.episodes, args.seed)
     theirs = highway_fast_speed(args.highway_steps, args.seed)
     print("environment speed (one process, no rendering; resets included)")
@@ -152,6 +164,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{'gtpslam_env ParallelEnv (4 agents, zero yaw, sensors on)':<64} {ours['steps_per_s']:>10.0f}"
         f"   ({ours['agent_steps_per_s']:.0f} agent-steps/s, {ours['steps']} steps)"
     )
+    if receding is not None:
+        print(
+            f"{'gtpslam_env Highway-v0, nash-receding opponents, lane-keeping ego':<64} "
+            f"{receding['steps_per_s']:>10.0f}   ({receding['steps']} steps, "
+            f"{receding['steps'] / receding['steps_per_s']:.1f} s; re-solves every 10 steps per opponent)"
+        )
     highway_name = "highway-env highway-fast-v0 (" + theirs["action"] + ", random actions)"
     print(f"{highway_name:<64} {theirs['steps_per_s']:>10.0f}")
     print(

@@ -194,3 +194,5 @@ def test_the_policy_protocol_and_bad_input():
     with pytest.raises(ValueError, match="relinearise_ratio must be a number in"):
         NashFeedbackAgent(scenario, 1, relinearise_ratio=2.0)
     assert agent(None, 166, scenario.initial_states)[0] == 0.0  # past the horizon
+    with pytest.raises(ValueError, match="drivers must be one of"):
+        agents.play_episode(drivers="closed-loop")

@@ -112,7 +112,9 @@ def _receding_episode(ego_keeps_lane: bool):
     env = gtpslam_env.parallel_env(config=config)
     obs, _ = env.reset(seed=0)
     scenario = env.scenario
-    drivers = {a: agents.RecedingHorizonNashAgent(scenario, i, replan_every=40) for i, a in enumerate(env.agents)}
+    drivers = {
+        a: agents.RecedingHorizonNashAgent(scenario, i, replan_every=40, horizon=None) for i, a in enumerate(env.agents)
+    }
     while env.agents:
         actions = {a: drivers[a](obs[a]) for a in env.agents}
         if ego_keeps_lane:  # the ego refuses its lane change at step 40 and holds lane 1
@@ -120,6 +122,24 @@ def _receding_episode(ego_keeps_lane: bool):
             actions["vehicle_0"] = np.array([np.clip(-0.1 * (x[1] - 4.0) - 1.0 * x[2], -0.5, 0.5)], dtype=np.float32)
         obs, *_ = env.step(actions)
     return env.episode_log, drivers, agents.solve_equilibrium(scenario.true_game)
+
+
+def test_receding_horizon_bad_options():
+    scenario = make_scenario(validate_config(), seed=0)
+    with pytest.raises(ValueError, match="horizon must be None or an integer >= 1"):
+        agents.RecedingHorizonNashAgent(scenario, 1, horizon=0)
+    with pytest.raises(ValueError, match="horizon 5 must be at least replan_every 10"):
+        agents.RecedingHorizonNashAgent(scenario, 1, horizon=5)
+
+
+def test_short_horizon_receding_plans_cover_the_window():
+    game = make_scenario(validate_config(NO_PROCESS_NOISE), seed=0).true_game
+    planner = agents.RecedingHorizonNash(game, replan_every=10, horizon=30)
+    states = game.initial_states.copy()
+    planner.controls(0, states)
+    assert planner.plan.controls.shape == (4, 30) and planner.plan.converged
+    planner.controls(160, planner.plan.states[:, 10])  # near the end the window is cut at the horizon
+    assert planner.plan.controls.shape == (4, 6) and planner.plan_start == 160
 
 
 def test_receding_horizon_agents_react_to_the_ego():
