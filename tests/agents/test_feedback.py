@@ -145,6 +145,35 @@ def test_feedback_is_the_equilibrium_response_of_a_re_solve():
             assert abs(u[who] - resolved[who]) < 0.05 * abs(change)
 
 
+def test_close_encounters_are_re_linearised():
+    """Displace a vehicle to 5-7 m of a neighbour (planned: 11-13 m). The gains made at the nominal
+    distances miss most of the neighbour's response (the 1/d curvature grows as 1/d⁴); the re-linearised
+    step reproduces the open-loop re-solve. Measured: re-linearised within 1.1e-3 rad/s of the re-solve
+    for every control (asserted 2e-3); for the nearest neighbour its error is 2-17 % of the gains-only
+    error (asserted < 25 %)."""
+    scenario = make_scenario(validate_config(), 0)
+    strategies = feedback_strategies(scenario)
+    gains_only = FeedbackNash(
+        scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_ratio=0
+    )
+    game = strategies.game
+    for k, who, shift in ((30, 0, [-5.0, 2.5, 0.0]), (30, 0, [4.0, -2.5, 0.0]), (100, 2, [-5.0, -2.5, 0.0])):
+        states = strategies.solution.states[:, k].copy()
+        states[who] += shift
+        distance = np.hypot(*(states[:, :2] - states[who, :2]).T)
+        distance[who] = np.inf
+        neighbour = int(np.argmin(distance))
+        assert distance[neighbour] < 8.0
+        sub = replace(game, lane_targets=game.lane_targets[:, k:], initial_states=states)
+        resolved = agents.solve_equilibrium(sub).controls[:, 0]
+        before = strategies.relinearised_steps
+        u = strategies.controls(k, states)
+        assert strategies.relinearised_steps == before + 1
+        linear = gains_only.controls(k, states)
+        assert np.abs(u - resolved).max() < 2e-3
+        assert abs(u[neighbour] - resolved[neighbour]) < 0.25 * abs(linear[neighbour] - resolved[neighbour])
+
+
 def test_feedback_drivers_do_not_drift_off_the_road():
     """Heading noise 5e-4 rad per step, seeds 0-9: open-loop plans end early (off the road) in 6 episodes,
     feedback drivers in none (asserted >= 4 and 0). Default noise, 200 seeds: open-loop 5 (seeds 55, 56,
