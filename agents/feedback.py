@@ -39,6 +39,7 @@ step they are met. No NaN action is ever returned.
 from __future__ import annotations
 
 import hashlib
+import warnings
 from collections import OrderedDict
 from dataclasses import replace
 from typing import Any
@@ -46,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env import dynamics, sensors
+from gtpslam_env.config import ConfigError
 from gtpslam_env.game import Game
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.solver import GameSolution
@@ -142,6 +144,13 @@ class FeedbackNash:
             )
         except SingularRiccatiError as exc:
             raise FeedbackNashError(seed, exc.step, str(exc)) from exc
+        if self.gains.regularised:
+            warnings.warn(
+                f"feedback Nash gains, seed {seed}: the coupled system was ill-conditioned at steps "
+                f"{list(self.gains.regularised)} and was regularised (mu = {list(self.gains.mu)} added to R)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         self._states = self.solution.states
         self._controls = self.solution.controls
         self._P = self.gains.P
@@ -321,8 +330,10 @@ class NashFeedbackAgent:
     inter-vehicle sensing is unlimited (the default) and dropped from the feedback; with a
     limited vehicle sensing range every vehicle counts as driving. Returns a ``(1,)`` float32.
 
-    Options (``config["opponent_options"]``): ``method`` (``"ibr"`` or ``"potential"``) and
-    the solver's options.
+    Options (``config["opponent_options"]``): ``method`` (``"ibr"`` or ``"potential"``),
+    ``relinearise_ratio``, ``relinearise_distance``, ``relinearise_horizon`` (see
+    :class:`FeedbackNash`) and the solver's options; a bad one raises
+    :class:`~gtpslam_env.config.ConfigError` at reset.
     """
 
     uses_world_state = True
@@ -332,7 +343,13 @@ class NashFeedbackAgent:
             raise ValueError(
                 f"agent_index {agent_index} is not a vehicle of the scenario (0..{scenario.n_vehicles - 1})"
             )
-        self.strategies = feedback_strategies(scenario, method, **solver_options)
+        try:
+            self.strategies = feedback_strategies(scenario, method, **solver_options)
+        except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
+            options = {"method": method, **solver_options}
+            raise ConfigError(
+                f"config['opponent_options'] = {options!r} is invalid for opponent 'nash-feedback': {exc}"
+            ) from exc
         self.seed = scenario.seed
         self.agent_index = int(agent_index)
         self.n = scenario.n_vehicles

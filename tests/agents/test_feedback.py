@@ -11,7 +11,7 @@ import pytest
 import agents
 import gtpslam_env  # noqa: F401  (registers the env ids)
 from agents.feedback import FeedbackNash, FeedbackNashError, NashFeedbackAgent, feedback_strategies
-from gtpslam_env.config import validate_config
+from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.opponents import make_opponent
 from gtpslam_env.scenario import make_scenario
 
@@ -220,8 +220,14 @@ def test_the_policy_protocol_and_bad_input():
     with pytest.raises(FeedbackNashError, match="seed 4, step 0: .*off the road"):
         FeedbackNash(scenario.true_game, scenario.nominal_initial_states + [0.0, 20.0, 0.0],
                      max_yaw_rate=0.5, road_edges=scenario.road_edges, seed=4)  # fmt: skip
-    with pytest.raises(ValueError, match="relinearise_ratio must be a number in"):
+    with pytest.raises(ConfigError, match="opponent_options.*relinearise_ratio must be a number in"):
         NashFeedbackAgent(scenario, 1, relinearise_ratio=2.0)
+    env = gym.make("gtpslam_env/Highway-v0", config={"opponent_options": {"max_round": 3}})
+    with pytest.raises(ConfigError, match="'max_round'"):
+        env.reset(seed=0)
+    env.close()
+    with pytest.raises(ConfigError, match="method must be one of"):
+        NashFeedbackAgent(scenario, 1, method="magic")
     assert agent(None, 166, scenario.initial_states)[0] == 0.0  # past the horizon
     with pytest.raises(ValueError, match="drivers must be one of"):
         agents.play_episode(drivers="closed-loop")
