@@ -129,7 +129,13 @@ def run_episode(args: argparse.Namespace) -> int:
     ended: dict[str, str] = {}
     while env.agents:
         k = env.world.k
-        actions = {agent: drivers[agent](observations[agent], k) for agent in env.agents}
+        states = env.world.states  # for drivers with uses_world_state (the Gymnasium env's protocol)
+        actions = {
+            agent: drivers[agent](observations[agent], k, states)
+            if getattr(drivers[agent], "uses_world_state", False)
+            else drivers[agent](observations[agent], k)
+            for agent in env.agents
+        }
         observations, rewards, terminations, truncations, infos = env.step(actions)
         for agent, reward in rewards.items():
             returns[agent] += reward
@@ -195,7 +201,11 @@ def record_video(config: dict[str, Any] | None, seed: int, folder: Path) -> Path
     ego = make_opponent(cfg["opponent"], env.unwrapped.scenario, 0, **cfg["opponent_options"])
     done, k = False, 0
     while not done:
-        observation, _, terminated, truncated, info = env.step(ego(observation, k))
+        if getattr(ego, "uses_world_state", False):
+            action = ego(observation, k, env.unwrapped.states)
+        else:
+            action = ego(observation, k)
+        observation, _, terminated, truncated, info = env.step(action)
         done, k = terminated or truncated, info["step"]
     env.close()
     return folder / f"{prefix}-episode-0.mp4"
