@@ -10,7 +10,7 @@ name           class                                what it does
 lane-keeping   ``agents.scripted.LaneKeepingAgent`` feedback on lateral error and heading
 random         ``agents.scripted.RandomAgent``      seeded uniform yaw rate
 nash           ``agents.nash.NashAgent``            its part of the open-loop Nash equilibrium
-nash-feedback  ``agents.feedback.NashFeedbackAgent`` feedback Nash strategy on the true states
+nash-feedback  ``agents.feedback.NashFeedback…``    feedback Nash strategy on the true states
 nash-receding  ``agents.nash.RecedingHorizonNash…`` re-solves every ``replan_every`` steps
 ``None``       (built in)                           zero yaw rate (drives straight)
 ============== ==================================== ===========================================
@@ -22,9 +22,6 @@ of an episode), else by ``cls(scenario, agent_index, **options)``. It is then ca
 ``policy(observation, step) -> action`` once per step while its vehicle drives, with that
 vehicle's observation dict (see :mod:`gtpslam_env.highway.observation`) and the index
 ``k`` of the state it shows (0 at reset); the action is a yaw rate, shape ``(1,)``.
-A policy class with ``uses_world_state = True`` (``"nash-feedback"``) is called
-``policy(observation, step, world_states)`` with every vehicle's true state ``(N, 3)`` at
-step ``k`` (full-state feedback).
 ``gtpslam_env`` imports no policy module until one is asked for by name.
 
 World state. A policy object with the attribute ``uses_world_state = True`` is called by the
@@ -32,8 +29,8 @@ Gymnasium env as ``policy(observation, step, world_states)`` instead, where
 ``world_states`` is the ``(N, 3)`` array of every vehicle's true state ``(px, py, θ)`` at
 step ``k`` (the states the observation shows; vehicles that finished keep coasting, see
 :mod:`gtpslam_env.highway.world`): a feedback or game-theoretic driver reacts to what the
-others, the ego included, actually did. The array belongs to the simulator: read it, do not
-modify it. Opponents always receive the observation dict, also under
+others, the ego included, actually did (``"nash-feedback"`` is one). The array belongs to
+the simulator: read it, do not modify it. Opponents always receive the observation dict, also under
 ``config["observation"] = "flat"``.
 """
 
