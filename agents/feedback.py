@@ -1,0 +1,415 @@
+"""Feedback Nash drivers: reactive equilibrium players at the cost of a matrix–vector product per step.
+
+:class:`FeedbackNash` holds one scenario's feedback Nash strategies: the open-loop Nash
+equilibrium ``(x̄, ū)`` solved from the scenario's NOMINAL initial states (so it does not
+depend on the seed's start perturbation), the LQ approximation of the game along it and
+its coupled-Riccati gains ``P_k^i`` (:mod:`gtpslam_env.solver.lq`). Each player ``i`` plays
+
+    u_k^i = clip(ū_k^i − P_k^i (x_k − x̄_k), ±max_yaw_rate)
+
+on the TRUE states ``x_k`` of all vehicles (full-state feedback), so it reacts to what the
+others actually do, ego included, and absorbs the start perturbation and the process noise.
+:func:`feedback_strategies` caches one :class:`FeedbackNash` per game content (every field
+of the true game except its initial states, plus the nominal starts): with hidden driver
+variation off, every seed of a config shares one solve; with it on, each seed's game differs
+and gets its own. :class:`NashFeedbackAgent` is the opponent ``"nash-feedback"``.
+
+Far from the nominal. Lane, heading and effort terms are quadratic, so the LQ model is exact
+for them; only the 1/d interaction is not, and its curvature grows as 1/d⁴: gains made at the
+nominal distances hardly react to a vehicle much closer than planned. So when some pair of
+vehicles is closer than ``relinearise_ratio`` (default 0.85) times its nominal distance at
+that step and closer than ``relinearise_distance`` (default 8 m, where ``1/(d·σ_b)`` passes
+2.5), the step is re-linearised (one iLQGames step, Fridovich-Keil et al. 2020): the
+current strategies are rolled out from the true states over ``relinearise_horizon`` steps
+(default 20, 4 s), the game is approximated along that rollout (gradients included), the
+coupled recursion with its affine terms is run back to the current step with the nominal
+value Hessian ``Z`` as terminal cost, and its first affine term ``α_k`` corrects the action:
+``u_k = û_k − (α_k − ᾱ_k)``, where ``ᾱ_k`` is the same step taken from the nominal (so that
+nothing changes when nobody deviates). It costs about 2 ms per re-linearised step and none
+otherwise. Whatever the deviation, the action is clipped to ``±max_yaw_rate``. A vehicle
+that has left the game (crashed, off the road) is dropped: its deviation is left out of the
+others' feedback and of the re-linearised game. Past the horizon the action is 0.
+
+Errors. A scenario whose equilibrium cannot be solved (IBR not converged, a nominal start
+off the road) or whose Riccati recursion stays singular after regularisation raises
+:class:`FeedbackNashError` naming the seed and the step; non-finite states raise it at the
+step they are met. No NaN action is ever returned.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from collections import OrderedDict
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env import dynamics, sensors
+from gtpslam_env.config import ConfigError
+from gtpslam_env.game import Game
+from gtpslam_env.scenario import Scenario
+from gtpslam_env.solver import GameSolution
+from gtpslam_env.solver.lq import (
+    FeedbackGains,
+    SingularRiccatiError,
+    feedback_nash_gains,
+    lq_approximation,
+    state_deviation,
+)
+
+CACHE_SIZE = 64
+
+
+class FeedbackNashError(RuntimeError):
+    """A feedback Nash driver cannot act: names the seed and the step."""
+
+    def __init__(self, seed: int | None, step: int, message: str) -> None:
+        super().__init__(f"feedback Nash driver, seed {seed}, step {step}: {message}")
+        self.seed = seed
+        self.step = step
+
+
+class FeedbackNash:
+    """The feedback Nash strategies of one scenario's game around its nominal open-loop equilibrium.
+
+    Args:
+        game: the drivers' objectives (its initial states are replaced by ``nominal_initial_states``).
+        relinearise_ratio: re-linearise a step when a pair is closer than this times its nominal
+            distance (0: never; see the module docstring) ...
+        relinearise_distance: ... and closer than this [m].
+        relinearise_horizon: the re-linearised window [steps].
+        nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
+        max_yaw_rate: the action bound [rad/s].
+        road_edges: ``(y_min, y_max)``; a nominal start outside is an error.
+        seed: named in errors only.
+        method, solver_options: as in :func:`agents.nash.solve_equilibrium`.
+
+    Attributes: ``solution`` (the nominal :class:`~gtpslam_env.solver.GameSolution`),
+    ``gains`` (:class:`~gtpslam_env.solver.lq.FeedbackGains`), ``game`` (the nominal-start game).
+    """
+
+    def __init__(
+        self,
+        game: Game,
+        nominal_initial_states: np.ndarray,
+        *,
+        max_yaw_rate: float,
+        road_edges: tuple[float, float] | None = None,
+        seed: int | None = None,
+        method: str = "ibr",
+        relinearise_ratio: float = 0.85,
+        relinearise_distance: float = 8.0,
+        relinearise_horizon: int = 20,
+        **solver_options: Any,
+    ) -> None:
+        from agents.nash import solve_equilibrium
+
+        if isinstance(relinearise_ratio, bool) or not isinstance(relinearise_ratio, (int, float)):
+            raise ValueError(f"relinearise_ratio must be a number in [0, 1], got {relinearise_ratio!r}")
+        if not 0.0 <= relinearise_ratio <= 1.0:
+            raise ValueError(f"relinearise_ratio must be a number in [0, 1] (0: never), got {relinearise_ratio!r}")
+        if isinstance(relinearise_distance, bool) or not isinstance(relinearise_distance, (int, float)):
+            raise ValueError(f"relinearise_distance must be a number >= 0 [m], got {relinearise_distance!r}")
+        if not 0.0 <= relinearise_distance < float("inf"):
+            raise ValueError(f"relinearise_distance must be a finite number >= 0 [m], got {relinearise_distance!r}")
+        if isinstance(relinearise_horizon, bool) or not isinstance(relinearise_horizon, int) or relinearise_horizon < 1:
+            raise ValueError(f"relinearise_horizon must be an integer >= 1, got {relinearise_horizon!r}")
+        self.relinearise_ratio = float(relinearise_ratio)
+        self.relinearise_distance = float(relinearise_distance)
+        self.relinearise_horizon = int(relinearise_horizon)
+
+        nominal = np.asarray(nominal_initial_states, dtype=float)
+        self.seed = seed
+        if nominal.shape != (game.n_players, 3) or not np.all(np.isfinite(nominal)):
+            raise FeedbackNashError(seed, 0, f"nominal initial states must be finite {(game.n_players, 3)}")
+        if road_edges is not None:
+            lo, hi = road_edges
+            off = np.flatnonzero((nominal[:, 1] < lo) | (nominal[:, 1] > hi))
+            if off.size:
+                raise FeedbackNashError(
+                    seed, 0, f"nominal start of vehicle(s) {off.tolist()} is off the road (y outside [{lo}, {hi}])"
+                )
+        self.game = replace(game, initial_states=nominal, initial_std=np.zeros_like(nominal))
+        self.max_yaw_rate = float(max_yaw_rate)
+        self.solution: GameSolution = solve_equilibrium(self.game, method=method, **solver_options)
+        if not self.solution.converged:
+            raise FeedbackNashError(
+                seed, 0, f"the open-loop equilibrium ({method}) did not converge from the nominal starts"
+            )
+        try:
+            self.gains: FeedbackGains = feedback_nash_gains(
+                lq_approximation(self.game, self.solution.states, self.solution.controls)
+            )
+        except SingularRiccatiError as exc:
+            raise FeedbackNashError(seed, exc.step, str(exc)) from exc
+        if self.gains.regularised:
+            warnings.warn(
+                f"feedback Nash gains, seed {seed}: the coupled system was ill-conditioned at steps "
+                f"{list(self.gains.regularised)} and was regularised (mu = {list(self.gains.mu)} added to R)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        self._states = self.solution.states
+        self._controls = self.solution.controls
+        self._P = self.gains.P
+        self.horizon = self.game.horizon
+        n = self.game.n_players
+        self._pairs = np.triu_indices(n, 1)
+        xy = self._states[..., :2]
+        self._nominal_distance = np.hypot(*(xy[self._pairs[0]] - xy[self._pairs[1]]).transpose(2, 0, 1))  # (pairs, K+1)
+        self._nominal_alpha: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
+        self._last_call: tuple[int, bytes, bytes, np.ndarray] | None = None
+        self.relinearised_steps = 0  # how many calls re-linearised (for diagnostics)
+
+    def controls(
+        self, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None
+    ) -> np.ndarray:
+        """Every player's yaw rate ``(N,)`` at ``step`` given the true states ``(N, 3)``.
+
+        ``active`` ``(N,)`` bool: vehicles still in the game (default all); the others'
+        deviations are dropped. Past the horizon: zeros. ``seed``: the episode's seed, named
+        in errors (default: the seed the strategies were solved for; they are shared by seeds).
+        """
+        seed = self.seed if seed is None else seed
+        step = int(step)
+        if step >= self.horizon:
+            return np.zeros(self.game.n_players)
+        if step < 0:
+            raise FeedbackNashError(seed, step, "negative step")
+        states = np.asarray(states, dtype=float)
+        if states.shape != (self.game.n_players, 3):
+            expected = (self.game.n_players, 3)
+            raise FeedbackNashError(seed, step, f"states have shape {states.shape}: expected {expected}")
+        if not np.all(np.isfinite(states)):
+            raise FeedbackNashError(seed, step, f"the states are not finite: {states.tolist()}")
+        active = np.ones(self.game.n_players, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        key = (step, states.tobytes(), active.tobytes())
+        if self._last_call is not None and self._last_call[:3] == key:
+            return self._last_call[3].copy()
+        deviation = state_deviation(states, self._states[:, step])
+        deviation[~active] = 0.0
+        u = self._controls[:, step] - self._P[step] @ deviation.reshape(-1)
+        if self._closer_than_planned(step, states, active):
+            idx = np.flatnonzero(active)
+            try:
+                correction = self._window_alpha(step, states, idx) - self._window_alpha(step, None, idx)
+            except SingularRiccatiError as exc:
+                raise FeedbackNashError(seed, step + exc.step, f"re-linearised step: {exc}") from exc
+            if not np.all(np.isfinite(correction)):
+                raise FeedbackNashError(seed, step, "the re-linearised step gave a non-finite correction")
+            u[idx] -= correction
+            self.relinearised_steps += 1
+        u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+        self._last_call = (*key, u.copy())
+        return u
+
+    def _closer_than_planned(self, step: int, states: np.ndarray, active: np.ndarray) -> bool:
+        if self.relinearise_ratio <= 0.0:
+            return False
+        a, b = self._pairs
+        both = active[a] & active[b]
+        if not both.any():
+            return False
+        d = np.hypot(states[a, 0] - states[b, 0], states[a, 1] - states[b, 1])
+        closer = (d < self.relinearise_ratio * self._nominal_distance[:, step]) & (d < self.relinearise_distance)
+        return bool(np.any(both & closer))
+
+    def _window_alpha(self, step: int, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
+        """The first affine term of one iLQGames step over the window from ``step`` (``None``: from the nominal)."""
+        key = (step, tuple(idx.tolist()))
+        if states is None and key in self._nominal_alpha:
+            return self._nominal_alpha[key]
+        end = min(step + self.relinearise_horizon, self.horizon)
+        cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
+        P = self._P[step:end][:, idx][:, :, cols]
+        nominal = self._states[idx, step : end + 1]
+        x = np.empty_like(nominal)
+        u = np.empty((idx.size, end - step))
+        x[:, 0] = nominal[:, 0] if states is None else states[idx]
+        g = self.game
+        for t in range(end - step):
+            dev = state_deviation(x[:, t], nominal[:, t]).reshape(-1)
+            u[:, t] = np.clip(self._controls[idx, step + t] - P[t] @ dev, -self.max_yaw_rate, self.max_yaw_rate)
+            x[:, t + 1] = dynamics.step(x[:, t], u[:, t], g.speed, g.dt)
+        sub = replace(
+            g,
+            lane_targets=g.lane_targets[idx, step : end + 1],
+            sigma_lane=g.sigma_lane[idx],
+            sigma_heading=g.sigma_heading[idx],
+            sigma_control=g.sigma_control[idx],
+            initial_states=x[:, 0],
+            initial_std=np.zeros((idx.size, 3)),
+        )
+        z_end = self.gains.Z[idx, end][:, cols][:, :, cols]
+        zeta_end = z_end @ state_deviation(x[:, -1], nominal[:, -1]).reshape(-1)
+        window = feedback_nash_gains(lq_approximation(sub, x, u), affine=True, terminal=(z_end, zeta_end))
+        alpha = window.alpha[0]
+        if states is None:
+            self._nominal_alpha[key] = alpha
+        return alpha
+
+    def control(
+        self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None
+    ) -> float:
+        """Player ``player``'s yaw rate at ``step`` (see :meth:`controls`)."""
+        step = int(step)
+        if step >= self.horizon:
+            return 0.0
+        return float(self.controls(step, states, active, seed=seed)[player])
+
+
+def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str, options: dict) -> str:
+    h = hashlib.sha1()
+    for arr in (
+        game.lane_targets,
+        game.sigma_lane,
+        game.sigma_heading,
+        game.sigma_control,
+        game.sigma_dynamics,
+        nominal,
+    ):
+        a = np.ascontiguousarray(np.asarray(arr, dtype=float))
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    h.update(repr((game.speed, game.dt, game.sigma_interaction, game.interactions, max_yaw_rate, method)).encode())
+    h.update(repr(sorted(options.items())).encode())
+    return h.hexdigest()
+
+
+_CACHE: OrderedDict[str, FeedbackNash] = OrderedDict()
+
+
+def feedback_strategies(scenario: Scenario, method: str = "ibr", **solver_options: Any) -> FeedbackNash:
+    """The :class:`FeedbackNash` of ``scenario``'s true game from its nominal starts, cached.
+
+    The cache key is the game's content without its initial states (lane targets, every
+    σ, speed, dt, interactions), the nominal starts, the action bound, ``method`` and the
+    solver options; the last 64 are kept. Seeds of one config share an entry unless hidden
+    driver variation (``driver_lane_offset_std``/``driver_weight_std``) makes their games differ.
+    """
+    max_yaw_rate = float(scenario.config["max_yaw_rate"])
+    key = _game_key(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate, method, solver_options)
+    strategies = _CACHE.get(key)
+    if strategies is not None:
+        _CACHE.move_to_end(key)
+        return strategies
+    strategies = FeedbackNash(
+        scenario.true_game,
+        scenario.nominal_initial_states,
+        max_yaw_rate=max_yaw_rate,
+        road_edges=scenario.road_edges,
+        seed=scenario.seed,
+        method=method,
+        **solver_options,
+    )
+    _CACHE[key] = strategies
+    while len(_CACHE) > CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return strategies
+
+
+def clear_cache() -> None:
+    """Forget every cached :class:`FeedbackNash` (the next scenario solves again)."""
+    _CACHE.clear()
+
+
+class NashFeedbackAgent:
+    """Plays vehicle ``agent_index``'s feedback Nash strategy (``config["opponent"] = "nash-feedback"``).
+
+    ``u_k = clip(ū_k − P_k (x_k − x̄_k), ±max_yaw_rate)`` on every vehicle's true state
+    (see :mod:`agents.feedback`; the equilibrium and gains are solved once per scenario
+    content, from the nominal starts, and shared across seeds and vehicles). Called
+    ``agent(observation, step, world_states)`` with ``world_states`` the ``(N, 3)`` true
+    states at ``step`` (``uses_world_state = True`` asks the environment for them). If
+    ``world_states`` is left out, they are reconstructed from the observation: the own
+    state, the sensed vehicles' noisy positions, the others' headings (and unsensed
+    vehicles) from the nominal. Vehicles that have left the game (crashed, off the road: they
+    coast on in the simulator) are read from the observation's ``vehicles_mask`` when
+    inter-vehicle sensing is unlimited (the default) and dropped from the feedback; with a
+    limited vehicle sensing range every vehicle counts as driving. Returns a ``(1,)`` float32.
+
+    Options (``config["opponent_options"]``): ``method`` (``"ibr"`` or ``"potential"``),
+    ``relinearise_ratio``, ``relinearise_distance``, ``relinearise_horizon`` (see
+    :class:`FeedbackNash`) and the solver's options; a bad one raises
+    :class:`~gtpslam_env.config.ConfigError` at reset.
+    """
+
+    uses_world_state = True
+
+    def __init__(self, scenario: Scenario, agent_index: int, method: str = "ibr", **solver_options: Any) -> None:
+        if not 0 <= agent_index < scenario.n_vehicles:
+            raise ValueError(
+                f"agent_index {agent_index} is not a vehicle of the scenario (0..{scenario.n_vehicles - 1})"
+            )
+        try:
+            self.strategies = feedback_strategies(scenario, method, **solver_options)
+        except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
+            options = {"method": method, **solver_options}
+            raise ConfigError(
+                f"config['opponent_options'] = {options!r} is invalid for opponent 'nash-feedback': {exc}"
+            ) from exc
+        self.seed = scenario.seed
+        self.agent_index = int(agent_index)
+        self.n = scenario.n_vehicles
+        self.step = 0
+        self._others = np.array([j for j in range(self.n) if j != self.agent_index], dtype=np.int64)
+        cfg = scenario.config
+        self._mask_is_active = cfg.get("vehicle_sensing_range") is None and cfg.get("vehicle_field_of_view") is None
+
+    def reset(self) -> None:
+        """Start again from step 0."""
+        self.step = 0
+
+    def __call__(
+        self, observation: Any = None, step: int | None = None, world_states: np.ndarray | None = None
+    ) -> np.ndarray:
+        if step is not None:
+            self.step = int(step)
+        k = self.step
+        fb = self.strategies
+        if world_states is None:
+            states, active = self._states_seen(observation, k)
+        else:
+            states = np.asarray(world_states, dtype=float)
+            if states.shape != (self.n, 3) or not np.all(np.isfinite(states)):
+                raise FeedbackNashError(
+                    self.seed, k, f"world_states must be finite with shape {(self.n, 3)}, got {states.tolist()}"
+                )
+            active = self._active(observation)
+        action = fb.control(self.agent_index, k, states, active, seed=self.seed)
+        self.step = k + 1
+        return np.array([action], dtype=np.float32)
+
+    act = __call__
+
+    def _active(self, observation: Any) -> np.ndarray | None:
+        """Which vehicles still drive, from the observation's ``vehicles_mask`` when sensing is
+        unlimited (then it is exactly that); ``None`` (all) otherwise or without an observation."""
+        if not self._mask_is_active or observation is None:
+            return None
+        try:
+            seen = np.asarray(observation["vehicles_mask"], dtype=bool)
+        except (KeyError, TypeError, IndexError):
+            return None
+        active = np.ones(self.n, dtype=bool)
+        active[self._others] = seen
+        return active
+
+    def _states_seen(self, observation: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
+        fb = self.strategies
+        nominal = fb.solution.states[:, min(k, fb.horizon)]
+        states = nominal.copy()
+        if observation is None:
+            raise FeedbackNashError(self.seed, k, "neither world_states nor an observation was given")
+        own = np.asarray(observation["state"], dtype=float)
+        states[self.agent_index] = own
+        others = np.array([j for j in range(self.n) if j != self.agent_index], dtype=np.int64)
+        seen = np.asarray(observation["vehicles_mask"], dtype=bool)
+        positions = np.asarray(observation["vehicles"], dtype=float)[seen]
+        states[others[seen], :2] = sensors.position_from_relative(own, positions)
+        active = np.zeros(self.n, dtype=bool)
+        active[self.agent_index] = True
+        active[others[seen]] = True
+        return states, active

@@ -1,0 +1,251 @@
+"""Feedback Nash drivers (``opponent="nash-feedback"``): reactive, cached per scenario, never NaN."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import agents
+import gtpslam_env
+from agents.feedback import FeedbackNash, FeedbackNashError, NashFeedbackAgent, feedback_strategies
+from gtpslam_env.config import ConfigError, validate_config
+from gtpslam_env.opponents import make_opponent
+from gtpslam_env.scenario import make_scenario
+
+NO_PROCESS_NOISE = {"process_noise_std": [0.0, 0.0, 0.0]}
+# 5.5 m gaps instead of the default 10-11 m, so that an ego swerving at a neighbour can touch it
+DENSE = {"start_offsets": [20.0, 25.5, 14.5, 0.0]}
+
+
+class SwerveAt:
+    """Steers at the nearest other vehicle's lateral position (the lane-keeping PD law, its target swapped)."""
+
+    uses_world_state = True
+
+    def __init__(self, scenario, agent_index=0):
+        self.m = scenario.config["max_yaw_rate"]
+
+    def __call__(self, observation, step, world_states):
+        x, y, theta = world_states[0]
+        d = np.hypot(*(world_states[1:, :2] - world_states[0, :2]).T)
+        target = world_states[1 + int(np.argmin(d)), 1]
+        return np.array([np.clip(0.06 * (target - y) - 2.7 * theta, -self.m, self.m)], dtype=np.float32)
+
+
+class PlanReplay:
+    """The ego's share of the open-loop equilibrium of its true (perturbed) starts."""
+
+    def __init__(self, scenario, agent_index=0):
+        self.agent = agents.NashAgent(scenario, 0)
+
+    def __call__(self, observation, step):
+        return self.agent(observation, step)
+
+
+class LaneKeeping:
+    def __init__(self, scenario, agent_index=0, **gains):
+        self.agent = agents.LaneKeepingAgent(scenario, 0, **gains)
+
+    def __call__(self, observation, step):
+        return self.agent(observation, step)
+
+
+def drive(ego, opponent: str, seed: int, config: dict | None = None):
+    """One episode of ``gym.make("gtpslam_env/Highway-v0")``: ``ego(scenario)`` drives vehicle 0 (called
+    with the world states if it asks for them), ``config["opponent"] = opponent`` the others. Returns
+    the log, whether the ego collided and the smallest ego–other distance while the ego drove."""
+    env = gym.make("gtpslam_env/Highway-v0", config={**(config or {}), "opponent": opponent})
+    observation, _ = env.reset(seed=seed)
+    world = env.unwrapped
+    policy = ego(world.scenario)
+    collided, done, k = False, False, 0
+    while not done:
+        if getattr(policy, "uses_world_state", False):
+            action = policy(observation, k, world.states)
+        else:
+            action = policy(observation, k)
+        observation, _, terminated, truncated, info = env.step(action)
+        collided |= bool(info["collision"])
+        done, k = terminated or truncated, k + 1
+    log = world.episode_log
+    env.close()
+    s = log.states[:, : int(log.finish_steps[0]) + 1, :2]
+    min_distance = float(np.hypot(*(s[1:] - s[0]).transpose(2, 0, 1)).min())
+    return log, collided, min_distance
+
+
+def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts():
+    """Against an ego replaying its equilibrium share, the opponents (gains made from the NOMINAL starts)
+    stay near the open-loop equilibrium of the true, perturbed starts. Seeds 0-9, measured: without
+    process noise at most 0.27 m (asserted 0.5 m); with it, laterally at most 0.43 m (asserted 0.5 m;
+    the process noise's along-track random walk cannot be steered away at constant speed)."""
+    for config, key in ((NO_PROCESS_NOISE, "distance"), (None, "lateral")):
+        worst = 0.0
+        for seed in range(10):
+            log, _, _ = drive(PlanReplay, "nash-feedback", seed, config)
+            assert log.steps == 166 and not log.ended_early.any()
+            eq = agents.solve_equilibrium(make_scenario(validate_config(config), seed).true_game)
+            d = log.states[1:, :, :2] - eq.states[1:, :, :2]
+            gap = np.hypot(d[..., 0], d[..., 1]) if key == "distance" else np.abs(d[..., 1])
+            worst = max(worst, float(gap.max()))
+        assert worst < 0.5, (key, worst)
+
+
+def test_opponents_react_to_the_ego_only_in_feedback():
+    """Same seed, two egos (lane keeping; swerving at the nearest neighbour), both driving the whole
+    stretch: the feedback opponents drive differently (measured up to 0.13 m apart; asserted > 0.05 m),
+    the open-loop replay identically (exactly)."""
+    a, _, _ = drive(LaneKeeping, "nash-feedback", 3)
+    b, _, _ = drive(SwerveAt, "nash-feedback", 3)
+    assert a.steps == b.steps == 166 and not (a.ended_early.any() or b.ended_early.any())
+    assert np.abs(a.states[0] - b.states[0]).max() > 5.0  # the egos differ
+    assert np.abs(a.states[1:] - b.states[1:]).max() > 0.05
+    c, _, _ = drive(LaneKeeping, "nash", 3)
+    d, _, _ = drive(SwerveAt, "nash", 3)
+    np.testing.assert_array_equal(c.states[1:], d.states[1:])
+
+
+def test_a_swerving_ego_meets_opponents_that_give_way():
+    """An ego steering at its nearest neighbour, 20 seeds of a dense start (5.5 m gaps, so that the swerve
+    reaches its neighbours; the default 10-11 m gaps cannot be closed at one common speed). Measured:
+    feedback opponents 14 collisions, mean minimum ego distance 5.076 m; open-loop replay 15 collisions,
+    5.069 m (per seed between 6.6 cm closer and 5.7 cm farther). With 7 m gaps: 2 and 2 collisions,
+    6.0970 and 6.0948 m. The feedback opponents give way, but little: in this game swerving is expensive
+    (σ_control = 0.03 rad/s, σ_heading = 0.1 rad against σ_b = 0.05 on 1/d), and an open-loop re-solve
+    from the same states moves them as little (test_feedback_is_the_equilibrium_response_of_a_re_solve,
+    test_close_encounters_are_re_linearised)."""
+    results = {}
+    for opponent in ("nash-feedback", "nash"):
+        runs = [drive(SwerveAt, opponent, seed, DENSE) for seed in range(20)]
+        results[opponent] = (sum(r[1] for r in runs), np.array([r[2] for r in runs]))
+    (fb_hits, fb_dist), (ol_hits, ol_dist) = results["nash-feedback"], results["nash"]
+    assert fb_hits < ol_hits
+    assert fb_dist.mean() > ol_dist.mean()
+
+
+def test_feedback_is_the_equilibrium_response_of_a_re_solve():
+    """Displace one vehicle from the nominal (1.5 m, 1 m and 0.05 rad, 0.8 m at steps 20, 60, 100): the
+    feedback controls match the first controls of the open-loop equilibrium re-solved from the displaced
+    states. Measured: every control within 6e-4 rad/s (asserted 1e-3); the displaced vehicle's change from
+    the nominal reproduced to within 1.8 % (asserted 5 %)."""
+    strategies = feedback_strategies(make_scenario(validate_config(), 0))
+    game = strategies.game
+    for k, shift in ((20, [0.0, 1.5, 0.0]), (60, [0.0, -1.0, 0.05]), (100, [0.0, 0.8, 0.0])):
+        for who in (0, 2):
+            states = strategies.solution.states[:, k].copy()
+            states[who] += shift
+            sub = replace(game, lane_targets=game.lane_targets[:, k:], initial_states=states)
+            resolved = agents.solve_equilibrium(sub).controls[:, 0]
+            u = strategies.controls(k, states)
+            assert np.abs(u - resolved).max() < 1e-3
+            change = resolved[who] - strategies.solution.controls[who, k]
+            assert abs(u[who] - resolved[who]) < 0.05 * abs(change)
+
+
+def test_close_encounters_are_re_linearised():
+    """Displace a vehicle to 5-7 m of a neighbour (planned: 11-13 m). The gains made at the nominal
+    distances miss most of the neighbour's response (the 1/d curvature grows as 1/d⁴); the re-linearised
+    step reproduces the open-loop re-solve. Measured: re-linearised within 1.1e-3 rad/s of the re-solve
+    for every control (asserted 2e-3); for the nearest neighbour its error is 2-17 % of the gains-only
+    error (asserted < 25 %)."""
+    scenario = make_scenario(validate_config(), 0)
+    strategies = feedback_strategies(scenario)
+    gains_only = FeedbackNash(
+        scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_ratio=0
+    )
+    game = strategies.game
+    for k, who, shift in ((30, 0, [-5.0, 2.5, 0.0]), (30, 0, [4.0, -2.5, 0.0]), (100, 2, [-5.0, -2.5, 0.0])):
+        states = strategies.solution.states[:, k].copy()
+        states[who] += shift
+        distance = np.hypot(*(states[:, :2] - states[who, :2]).T)
+        distance[who] = np.inf
+        neighbour = int(np.argmin(distance))
+        assert distance[neighbour] < 8.0
+        sub = replace(game, lane_targets=game.lane_targets[:, k:], initial_states=states)
+        resolved = agents.solve_equilibrium(sub).controls[:, 0]
+        before = strategies.relinearised_steps
+        u = strategies.controls(k, states)
+        assert strategies.relinearised_steps == before + 1
+        linear = gains_only.controls(k, states)
+        assert np.abs(u - resolved).max() < 2e-3
+        assert abs(u[neighbour] - resolved[neighbour]) < 0.25 * abs(linear[neighbour] - resolved[neighbour])
+
+
+def test_feedback_drivers_do_not_drift_off_the_road():
+    """Heading noise 5e-4 rad per step, seeds 0-9: open-loop plans end early (off the road) in 6 episodes,
+    feedback drivers in none (asserted >= 4 and 0). Default noise, 200 seeds: open-loop 5 (seeds 55, 56,
+    165, 194, 196), feedback 0; those five are checked here."""
+    noisy = {"process_noise_std": [0.02, 0.02, 5e-4]}
+    early = {
+        d: sum(bool(agents.play_episode(noisy, s, drivers=d).ended_early.any()) for s in range(10))
+        for d in agents.DRIVERS
+    }
+    assert early["open-loop"] >= 4 and early["feedback"] == 0
+    for seed in (55, 56, 165, 194, 196):
+        assert agents.play_episode(seed=seed).ended_early.any()
+        log = agents.play_episode(seed=seed, drivers="feedback")
+        assert log.steps == 166 and not log.ended_early.any()
+
+
+def test_without_world_states_the_agent_reads_its_observation():
+    """Called ``agent(observation, step)`` (no world states), the driver reconstructs the states from its
+    own state and the noisy inter-vehicle returns: measured within 5e-5 rad/s of the world-state action
+    over the first 20 steps of seed 0 (σ = 0.1 m returns; asserted 1e-3)."""
+    env = gtpslam_env.parallel_env()
+    observations, _ = env.reset(seed=0)
+    with_states = NashFeedbackAgent(env.scenario, 1)
+    from_observation = NashFeedbackAgent(env.scenario, 1)
+    worst = 0.0
+    for k in range(20):
+        a = with_states(observations["vehicle_1"], k, env.state())
+        b = from_observation(observations["vehicle_1"], k)
+        worst = max(worst, abs(float(a[0] - b[0])))
+        observations, *_ = env.step({agent: np.zeros(1, dtype=np.float32) for agent in env.agents})
+    env.close()
+    assert 0.0 < worst < 1e-3
+
+
+def test_one_solve_per_scenario_content():
+    agents.feedback.clear_cache()
+    a, b = make_scenario(validate_config(), 1), make_scenario(validate_config(), 2)
+    assert not np.allclose(a.initial_states, b.initial_states)
+    assert feedback_strategies(a) is feedback_strategies(b)  # starts differ, the game does not
+    drivers = [NashFeedbackAgent(a, i) for i in range(1, 4)]
+    assert all(d.strategies is drivers[0].strategies for d in drivers)
+    varied = validate_config({"driver_lane_offset_std": 0.3})
+    c, d = make_scenario(varied, 1), make_scenario(varied, 2)
+    assert feedback_strategies(c) is not feedback_strategies(d)  # hidden driver variation: a solve per seed
+    np.testing.assert_allclose(feedback_strategies(a).solution.states[:, 0], a.nominal_initial_states)
+
+
+def test_the_policy_protocol_and_bad_input():
+    scenario = make_scenario(validate_config(), 4)
+    agent = make_opponent("nash-feedback", scenario, 2)
+    assert isinstance(agent, NashFeedbackAgent) and agent.uses_world_state
+    action = agent(None, 0, scenario.initial_states)
+    assert action.shape == (1,) and action.dtype == np.float32
+    far = scenario.initial_states.copy()
+    far[2, 1] += 30.0  # far off the road: the action saturates, it is never NaN
+    far_action = agent(None, 1, far)
+    assert np.isfinite(far_action).all() and abs(far_action[0]) == pytest.approx(0.5)
+    bad = scenario.initial_states.copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(FeedbackNashError, match="seed 4, step 7: world_states must be finite"):
+        agent(None, 7, bad)
+    with pytest.raises(FeedbackNashError, match="seed 4, step 0: .*off the road"):
+        FeedbackNash(scenario.true_game, scenario.nominal_initial_states + [0.0, 20.0, 0.0],
+                     max_yaw_rate=0.5, road_edges=scenario.road_edges, seed=4)  # fmt: skip
+    with pytest.raises(ConfigError, match="opponent_options.*relinearise_ratio must be a number in"):
+        NashFeedbackAgent(scenario, 1, relinearise_ratio=2.0)
+    env = gym.make("gtpslam_env/Highway-v0", config={"opponent_options": {"max_round": 3}})
+    with pytest.raises(ConfigError, match="'max_round'"):
+        env.reset(seed=0)
+    env.close()
+    with pytest.raises(ConfigError, match="method must be one of"):
+        NashFeedbackAgent(scenario, 1, method="magic")
+    assert agent(None, 166, scenario.initial_states)[0] == 0.0  # past the horizon
+    with pytest.raises(ValueError, match="drivers must be one of"):
+        agents.play_episode(drivers="closed-loop")
