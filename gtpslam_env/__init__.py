@@ -33,7 +33,7 @@ __all__ = [
 if "gtpslam_env/Highway-v0" not in gymnasium.registry:
     gymnasium.register(
         id="gtpslam_env/Highway-v0",
-        entry_point="gtpslam_env.envs.single:HighwayEnv",
+        entry_point="gtpslam_env.envs.single:HighwaySlamEnv",
         max_episode_steps=horizon(default_config()),
     )
 

@@ -128,7 +128,7 @@ def run_episode(args: argparse.Namespace) -> int:
     returns = dict.fromkeys(env.possible_agents, 0.0)
     ended: dict[str, str] = {}
     while env.agents:
-        k = env.world.k
+        k = env.sim.k
         actions = {agent: drivers[agent](observations[agent], k) for agent in env.agents}
         observations, rewards, terminations, truncations, infos = env.step(actions)
         for agent, reward in rewards.items():
@@ -140,7 +140,7 @@ def run_episode(args: argparse.Namespace) -> int:
                 ended[agent] = f"truncated at step {infos[agent]['step']}"
     frame = env.render() if args.render else None
     log = env.episode_log
-    finish = env.world.finish_steps.copy()
+    finish = env.sim.finish_steps.copy()
     env.close()
     wall = time.perf_counter() - started
 

@@ -65,7 +65,7 @@ def default_config() -> dict[str, Any]:
         "estimator_options": {},
         "terminate_on_collision": True,
         "terminate_off_road": True,
-        "observation": "dict",  # "dict" | "flat": one Box per agent (gtpslam_env.highway.observation)
+        "observation": "dict",  # "dict" | "flat": one Box per agent (gtpslam_env.observation)
         # --- the RL reward (gtpslam_env.reward) -----------------------------------
         "reward_progress_weight": 1.0,  # per step-length v·dt of progress along the road
         "reward_cost_weight": 0.5,  # bound of the stage-cost term w_c · c/(c + c_half)

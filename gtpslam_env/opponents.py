@@ -19,7 +19,7 @@ The protocol. A policy is built once per episode, per vehicle, by
 classmethod (a Nash driver uses it to share one equilibrium solve between the vehicles
 of an episode), else by ``cls(scenario, agent_index, **options)``. It is then called as
 ``policy(observation, step) -> action`` once per step while its vehicle drives, with that
-vehicle's observation dict (see :mod:`gtpslam_env.highway.observation`) and the index
+vehicle's observation dict (see :mod:`gtpslam_env.observation`) and the index
 ``k`` of the state it shows (0 at reset); the action is a yaw rate, shape ``(1,)``.
 ``gtpslam_env`` imports no policy module until one is asked for by name.
 
@@ -27,7 +27,7 @@ World state. A policy object with the attribute ``uses_world_state = True`` is c
 Gymnasium env as ``policy(observation, step, world_states)`` instead, where
 ``world_states`` is the ``(N, 3)`` array of every vehicle's true state ``(px, py, θ)`` at
 step ``k`` (the states the observation shows; vehicles that finished keep coasting, see
-:mod:`gtpslam_env.highway.world`): a feedback or game-theoretic driver reacts to what the
+:mod:`gtpslam_env.simulation`): a feedback or game-theoretic driver reacts to what the
 others, the ego included, actually did. The array belongs to the simulator: read it, do not
 modify it. Opponents always receive the observation dict, also under
 ``config["observation"] = "flat"``.

@@ -1,7 +1,7 @@
-"""The environment front ends: :class:`HighwayEnv` (Gymnasium, the ego's view) and
+"""The environment front ends: :class:`HighwaySlamEnv` (Gymnasium, the ego's view) and
 :class:`HighwayParallelEnv` (PettingZoo, all four vehicles).
 
-Both import highway-env; they are loaded on first attribute access.
+Both import highway-env (for drawing); they are loaded on first attribute access.
 """
 
 from __future__ import annotations
@@ -10,16 +10,16 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from gtpslam_env.envs.parallel import HighwayParallelEnv
-    from gtpslam_env.envs.single import HighwayEnv
+    from gtpslam_env.envs.single import HighwaySlamEnv
 
-__all__ = ["HighwayEnv", "HighwayParallelEnv"]
+__all__ = ["HighwayParallelEnv", "HighwaySlamEnv"]
 
 
 def __getattr__(name: str) -> Any:
-    if name == "HighwayEnv":
-        from gtpslam_env.envs.single import HighwayEnv
+    if name == "HighwaySlamEnv":
+        from gtpslam_env.envs.single import HighwaySlamEnv
 
-        return HighwayEnv
+        return HighwaySlamEnv
     if name == "HighwayParallelEnv":
         from gtpslam_env.envs.parallel import HighwayParallelEnv
 

@@ -9,13 +9,15 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from gtpslam_env.action import action_space, yaw_rate
+from gtpslam_env.config import validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
-from gtpslam_env.highway.action import yaw_rate
-from gtpslam_env.highway.errors import ActionError, AgentKeyError, EpisodeOverError
-from gtpslam_env.highway.world import HighwayWorld
+from gtpslam_env.errors import ActionError, AgentKeyError, EpisodeOverError
+from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
-from gtpslam_env.observation import observation_spaces
+from gtpslam_env.observation import observation_space, observation_spaces
 from gtpslam_env.scenario import Scenario
+from gtpslam_env.simulation import Simulation
 
 
 class HighwayParallelEnv(ParallelEnv):
@@ -145,15 +147,18 @@ class HighwayParallelEnv(ParallelEnv):
     }
 
     def __init__(self, config: Mapping[str, Any] | None = None, render_mode: str | None = None) -> None:
-        self.world = HighwayWorld(config, render_mode)
-        cfg = self.world.env_config
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode = {render_mode!r} is invalid: expected None, 'human' or 'rgb_array'")
+        cfg = validate_config(config)
+        self.sim = Simulation(cfg)
+        self.scene = HighwayScene(cfg, render_mode)
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
-        self.possible_agents = list(self.world.agent_names)
+        self.possible_agents = list(self.sim.agent_names)
         self.agents: list[str] = []
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
-        self.observation_spaces = {a: self.world.observation_types[i].space() for a, i in self._index.items()}
-        self.action_spaces = {a: self.world.action_types[i].space() for a, i in self._index.items()}
+        self.observation_spaces = {a: observation_space(cfg) for a in self.possible_agents}
+        self.action_spaces = {a: action_space(cfg["max_yaw_rate"]) for a in self.possible_agents}
         state_box = observation_spaces(cfg)["state"]
         n = len(self.possible_agents)
         self.state_space = spaces.Box(np.tile(state_box.low, (n, 1)), np.tile(state_box.high, (n, 1)), dtype=np.float64)
@@ -180,28 +185,31 @@ class HighwayParallelEnv(ParallelEnv):
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
         """Start an episode (``seed``: the scenario's seed; ``options`` are accepted and unused)."""
-        world = self.world
-        world.new_episode(seed)
+        sim = self.sim
+        sim.start(seed)
+        self.scene.build(sim)
         self.agents = list(self.possible_agents)
-        frame = world.frame
-        collision, off_road = world.collision.tolist(), world.off_road.tolist()
+        frame = sim.frame
+        collision, off_road = sim.collision.tolist(), sim.off_road.tolist()
         if self._flat:
             observations = {a: frame.flat[i] for a, i in self._index.items()}
         else:
             observations = {a: frame.observation(i) for a, i in self._index.items()}
         infos = {a: {"step": 0, "collision": collision[i], "off_road": off_road[i]} for a, i in self._index.items()}
+        if self.render_mode == "human":
+            self.scene.render()
         return observations, infos
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Apply one yaw rate per live agent (see the class docstring) and advance 5 Hz."""
         if not self.agents:
-            if self.world.scenario is None:
+            if self.sim.scenario is None:
                 raise EpisodeOverError("step before reset: call reset() to start an episode")
             raise EpisodeOverError(
-                f"the episode is over (every agent finished by step {self.world.k}): call reset() first"
+                f"the episode is over (every agent finished by step {self.sim.k}): call reset() first"
             )
-        out = self.world.step_all(self._controls(actions))
-        frame = self.world.frame
+        out = self.sim.step(self._controls(actions))
+        frame = self.sim.frame
         k = out.step
         costs, step_rewards = out.costs.tolist(), out.rewards.tolist()
         flat = frame.flat
@@ -220,9 +228,11 @@ class HighwayParallelEnv(ParallelEnv):
                 live.append(agent)
         self.agents = live
         if not live and self._estimator is not None:
-            metrics = self._estimator(self.world.episode_log)
+            metrics = self._estimator(self.sim.episode_log)
             for info in infos.values():
                 info["estimator"] = metrics
+        if self.render_mode == "human":
+            self.scene.render()
         return observations, rewards, terminations, truncations, infos
 
     def _controls(self, actions: Mapping[str, Any]) -> np.ndarray:
@@ -254,28 +264,29 @@ class HighwayParallelEnv(ParallelEnv):
     @property
     def config(self) -> dict[str, Any]:
         """The validated config (defaults merged with the overrides)."""
-        return self.world.env_config
+        return self.sim.config
 
     @property
     def scenario(self) -> Scenario | None:
         """The current episode's :class:`~gtpslam_env.scenario.Scenario` (``None`` before the first reset)."""
-        return self.world.scenario
+        return self.sim.scenario
 
     @property
     def episode_log(self) -> EpisodeLog:
         """The :class:`~gtpslam_env.log.EpisodeLog` of the current episode so far."""
-        return self.world.episode_log
+        return self.sim.episode_log
 
     def state(self) -> np.ndarray:
         """The global state: every vehicle's true state ``(N, 3)`` (for centralised critics)."""
-        if self.world.states is None:
+        if self.sim.states is None:
             raise EpisodeOverError("no episode yet: call reset() first")
-        return self.world.states.copy()
+        return self.sim.states.copy()
 
     def render(self) -> np.ndarray | None:
-        """Draw the scene (see :meth:`gtpslam_env.highway.HighwayWorld.render`)."""
-        return self.world.render()
+        """Draw the scene (see :class:`gtpslam_env.highway.HighwayScene`): an ``(H, W, 3)`` uint8
+        array (``"rgb_array"``), a window (``"human"``)."""
+        return self.scene.render()
 
     def close(self) -> None:
         """Close the viewer, if any (safe to call twice)."""
-        self.world.close()
+        self.scene.close()

@@ -5,16 +5,23 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
+from gtpslam_env.action import action_space, yaw_rate
+from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
-from gtpslam_env.highway.action import yaw_rate
-from gtpslam_env.highway.errors import EpisodeOverError
-from gtpslam_env.highway.world import HighwayWorld
+from gtpslam_env.errors import EpisodeOverError
+from gtpslam_env.game import Game
+from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
+from gtpslam_env.log import EpisodeLog
+from gtpslam_env.observation import observation_space
 from gtpslam_env.opponents import make_opponent, opponent_class
+from gtpslam_env.scenario import Scenario
+from gtpslam_env.simulation import Simulation
 
 
-class HighwayEnv(HighwayWorld):
+class HighwaySlamEnv(gym.Env):
     """
     ## Description
 
@@ -28,9 +35,10 @@ class HighwayEnv(HighwayWorld):
     other vehicles' planar positions in its own frame. ``env.unwrapped.episode_log`` holds
     the ground truth and every vehicle's measurements, for the estimators. Simulation and
     decisions run at 5 Hz (``dt = 0.2`` s); the motion model is the Euler Dubins step
-    (:func:`gtpslam_env.dynamics.step`) with small process noise. This is highway-env's
-    :class:`~highway_env.envs.common.abstract.AbstractEnv` underneath, so its viewer and
-    video recording work as usual.
+    (:func:`gtpslam_env.dynamics.step`) with small process noise. The simulator is
+    :class:`gtpslam_env.simulation.Simulation` (``env.unwrapped.sim``); frames are drawn by
+    highway-env's viewer (:class:`gtpslam_env.highway.HighwayScene`), and Gymnasium's
+    ``RecordVideo`` works as usual.
 
     ## Action Space
 
@@ -139,57 +147,117 @@ class HighwayEnv(HighwayWorld):
     >>> env.close()
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 5}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 5}
 
     def __init__(self, config: Mapping[str, Any] | None = None, render_mode: str | None = None) -> None:
-        super().__init__(config, render_mode)
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode = {render_mode!r} is invalid: expected None, 'human' or 'rgb_array'")
+        self.render_mode = render_mode
+        self._overrides: dict[str, Any] = dict(config or {})
+        self.env_config = validate_config(config)
         self._opponents: list = []
         self._world_state: list[bool] = []
-        self._configured()
+        self.scene: HighwayScene | None = None
+        self._build(self.env_config)
+        self.observation_space = observation_space(self.env_config)
+        self.action_space = action_space(self.env_config["max_yaw_rate"])
 
-    def _configured(self) -> None:
-        cfg = self.env_config
+    def _build(self, cfg: dict[str, Any]) -> None:
         opponent_class(cfg["opponent"])  # fail now on an unknown or unavailable opponent
-        self._estimator = make_estimator_hook(cfg)
+        estimator = make_estimator_hook(cfg)
+        if self.scene is not None:
+            self.scene.close()
+        self.sim = Simulation(cfg)
+        self.scene = HighwayScene(cfg, self.render_mode)
+        self._estimator = estimator
+        self._max_yaw_rate = float(cfg["max_yaw_rate"])
+        self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
+
+    def configure(self, config: Mapping[str, Any] | None) -> None:
+        """Change config keys; they take effect at the next reset.
+
+        Keys that would change the observation or action space raise
+        :class:`~gtpslam_env.config.ConfigError`: make a new environment for those.
+        """
+        if not config:
+            return
+        merged = {**self._overrides, **config}
+        new = validate_config(merged)
+        if observation_space(new) != self.observation_space or new["max_yaw_rate"] != self.env_config["max_yaw_rate"]:
+            raise ConfigError(
+                f"configure({dict(config)!r}) would change the observation or action spaces: "
+                "expected keys that keep them; create a new environment instead"
+            )
+        self._build(new)
+        self._overrides, self.env_config = merged, new
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The validated config (defaults merged with the overrides)."""
+        return self.env_config
+
+    @property
+    def scenario(self) -> Scenario | None:
+        """The current episode's :class:`~gtpslam_env.scenario.Scenario` (``None`` before the first reset)."""
+        return self.sim.scenario
+
+    @property
+    def game(self) -> Game:
+        """The drivers' true game of the current episode."""
+        return self.sim.game
+
+    @property
+    def episode_log(self) -> EpisodeLog:
+        """The :class:`~gtpslam_env.log.EpisodeLog` of the current episode so far."""
+        return self.sim.episode_log
+
+    @property
+    def states(self) -> np.ndarray | None:
+        """Every vehicle's true state ``(N, 3)`` now (``None`` before the first reset)."""
+        return self.sim.states
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    ) -> tuple[dict[str, np.ndarray] | np.ndarray, dict[str, Any]]:
         """Start an episode (``seed``: the scenario's seed; ``options`` are accepted and unused)."""
-        if self._in_init:  # AbstractEnv.__init__ resets; an episode starts at the caller's reset
-            return None
-        self.new_episode(seed)
-        cfg = self.env_config
+        super().reset(seed=seed)
+        sim, cfg = self.sim, self.env_config
+        scenario = sim.start(seed)
+        self.scene.build(sim)
         self._opponents = [
-            make_opponent(cfg["opponent"], self.scenario, i, **cfg["opponent_options"])
-            for i in range(1, self.n_vehicles)
+            make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
         ]
         self._world_state = [bool(getattr(policy, "uses_world_state", False)) for policy in self._opponents]
-        info = {"step": 0, "collision": bool(self.collision[0]), "off_road": bool(self.off_road[0])}
+        self._flat = cfg["observation"] == "flat"
+        info = {"step": 0, "collision": bool(sim.collision[0]), "off_road": bool(sim.off_road[0])}
+        if self.render_mode == "human":
+            self.scene.render()
         return self._ego_observation(), info
 
     def _ego_observation(self) -> dict[str, np.ndarray] | np.ndarray:
-        return self.frame.flat[0] if self._flat else self.frame.observation(0)
+        frame = self.sim.frame
+        return frame.flat[0] if self._flat else frame.observation(0)
 
-    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray] | np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply the ego's yaw rate (the opponents act on their own observations) and advance 5 Hz."""
-        if self.scenario is None:
+        sim = self.sim
+        if sim.scenario is None:
             raise EpisodeOverError("step before reset: call reset() to start an episode")
-        if self.done:
-            raise EpisodeOverError(f"the episode is over (it ended at step {self.k}): call reset() first")
-        m = self.action_type.max_yaw_rate
-        controls = np.zeros(self.n_vehicles)
+        if sim.done:
+            raise EpisodeOverError(f"the episode is over (it ended at step {sim.k}): call reset() first")
+        m = self._max_yaw_rate
+        controls = np.zeros(sim.n_vehicles)
         controls[0] = yaw_rate(action, m, "action")
-        frame, active, k, states = self.frame, self.active, self.k, self.states
+        frame, active, k, states = sim.frame, sim.active, sim.k, sim.states
         for i, (policy, world_state) in enumerate(zip(self._opponents, self._world_state, strict=True), start=1):
             if active[i]:
                 observation = frame.observation(i)
                 action = policy(observation, k, states) if world_state else policy(observation, k)
                 controls[i] = yaw_rate(action, m, f"the action of opponent vehicle_{i}")
-        out = self.step_all(controls)
+        out = sim.step(controls)
         terminated = bool(out.terminated[0])
         if terminated:
-            self.done = True  # the ego's episode ends even if others still drive
+            sim.done = True  # the ego's episode ends even if others still drive
         info = {
             "step": out.step,
             "collision": bool(out.collision[0]),
@@ -197,5 +265,16 @@ class HighwayEnv(HighwayWorld):
             "stage_cost": float(out.costs[0]),
         }
         if (terminated or out.truncated) and self._estimator is not None:
-            info["estimator"] = self._estimator(self.episode_log)
+            info["estimator"] = self._estimator(sim.episode_log)
+        if self.render_mode == "human":
+            self.scene.render()
         return self._ego_observation(), float(out.rewards[0]), terminated, out.truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """Draw the scene (see :class:`gtpslam_env.highway.HighwayScene`): an ``(H, W, 3)`` uint8
+        array (``"rgb_array"``), a window (``"human"``)."""
+        return self.scene.render()
+
+    def close(self) -> None:
+        """Close the viewer, if any (safe to call twice)."""
+        self.scene.close()

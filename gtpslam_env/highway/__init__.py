@@ -1,41 +1,26 @@
-"""The highway-env integration: road, Dubins vehicles, landmarks, yaw-rate action, sensor
-observations, and :class:`HighwayWorld`, the simulator behind both environment front ends.
+"""The highway-env adapter: road, Dubins vehicles and landmarks as highway-env objects, and
+:class:`HighwayScene`, which draws a :class:`~gtpslam_env.simulation.Simulation` with
+highway-env's viewer.
 
-Importing this package imports highway-env (and pygame); ``import gtpslam_env`` does not.
+Importing this package imports highway-env (and pygame); ``import gtpslam_env`` does not,
+nor does the simulator (:mod:`gtpslam_env.simulation`).
 """
 
 from __future__ import annotations
 
-from gtpslam_env.highway.action import YawRateAction, yaw_rate
-from gtpslam_env.highway.errors import ActionError, AgentKeyError, EpisodeOverError
+from gtpslam_env.errors import ActionError, AgentKeyError, EpisodeOverError
 from gtpslam_env.highway.objects import LandmarkObject
-from gtpslam_env.highway.observation import (
-    LandmarkLidarObservation,
-    SensorFrame,
-    SlamObservation,
-    VehicleObservation,
-    observation_spaces,
-)
 from gtpslam_env.highway.road import highway_network, road_extent
+from gtpslam_env.highway.scene import HighwayScene
 from gtpslam_env.highway.vehicle import DubinsVehicle
-from gtpslam_env.highway.world import HighwayWorld, StepOutcome, agent_names
 
 __all__ = [
     "ActionError",
     "AgentKeyError",
     "DubinsVehicle",
     "EpisodeOverError",
-    "HighwayWorld",
-    "LandmarkLidarObservation",
+    "HighwayScene",
     "LandmarkObject",
-    "SensorFrame",
-    "SlamObservation",
-    "StepOutcome",
-    "VehicleObservation",
-    "YawRateAction",
-    "agent_names",
     "highway_network",
-    "observation_spaces",
     "road_extent",
-    "yaw_rate",
 ]

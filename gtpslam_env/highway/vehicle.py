@@ -1,24 +1,21 @@
-"""The constant-speed Dubins vehicle as a highway-env :class:`~highway_env.vehicle.kinematics.Vehicle`."""
+"""The constant-speed Dubins vehicle as a highway-env ``Vehicle`` (drawn, not driven)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.kinematics import Vehicle
 
-from gtpslam_env import dynamics
-
 
 class DubinsVehicle(Vehicle):
-    """A highway-env vehicle moving by :func:`gtpslam_env.dynamics.step` at constant speed.
+    """A highway-env vehicle that shows a Dubins vehicle's pose (:func:`gtpslam_env.dynamics.step`).
 
-    The control is a yaw rate ``ω`` [rad/s] (:meth:`act`); speed never changes. The
-    environments advance all vehicles at once with one vectorised step and only write the
-    resulting pose back (:meth:`set_pose`); :meth:`step` is there so the vehicle also
-    behaves like any highway-env vehicle when driven by ``Road.step``.
+    The simulator (:class:`gtpslam_env.simulation.Simulation`) advances all vehicles at once
+    with one vectorised step; the scene copies the resulting pose here (:meth:`set_pose`)
+    when it draws a frame. Speed never changes.
 
     ``lane_index`` and ``lane`` are derived from the current position when read (the
     closest lane), so they never go stale and cost nothing when unused.
@@ -26,7 +23,6 @@ class DubinsVehicle(Vehicle):
 
     def __init__(self, road: Road | None, position: Sequence[float], heading: float = 0.0, speed: float = 0.0):
         super().__init__(road, position, heading, speed)
-        self.yaw_rate = 0.0
         self.action = {"steering": 0.0, "acceleration": 0.0}
 
     # lane_index / lane: computed on demand (Vehicle assigns them; those writes are ignored)
@@ -59,21 +55,6 @@ class DubinsVehicle(Vehicle):
         self.position[0] = x
         self.position[1] = y
         self.heading = heading
-
-    def act(self, action: float | Mapping[str, float] | None = None) -> None:
-        """Set the yaw rate [rad/s]: a number, or a dict with key ``"yaw_rate"``."""
-        if action is None:
-            return
-        if isinstance(action, Mapping):
-            action = action["yaw_rate"]
-        self.yaw_rate = float(action)
-
-    def step(self, dt: float) -> None:
-        """Advance by ``dt`` with the Dubins model at the current yaw rate."""
-        x = dynamics.step(self.state, np.asarray(self.yaw_rate), self.speed, dt)
-        self.position = x[:2].copy()
-        self.heading = float(x[2])
-        self.on_state_update()
 
     def on_state_update(self) -> None:
         # the lane is derived on demand; only the display history needs updating

@@ -40,7 +40,7 @@ def test_parallel_bad_action_values(penv, action, message):
     with pytest.raises(ActionError, match=message):
         penv.step(actions)
     assert issubclass(ActionError, ValueError)
-    assert penv.world.k == 0  # nothing was applied
+    assert penv.sim.k == 0  # nothing was applied
 
 
 def test_parallel_missing_and_unknown_agents(penv):
@@ -112,7 +112,7 @@ def test_single_bad_actions_and_end():
     with pytest.raises(EpisodeOverError, match="over"):
         env.step(np.zeros(1, dtype=np.float32))
     with pytest.raises(EpisodeOverError, match="reset"):
-        gtpslam_env.envs.HighwayEnv().step(np.zeros(1))
+        gtpslam_env.envs.HighwaySlamEnv().step(np.zeros(1))
 
 
 def test_opponent_returning_nan_is_named(monkeypatch):
@@ -134,11 +134,38 @@ def test_bad_config_and_render_mode():
         gtpslam_env.parallel_env(render_mode="rgb")
 
 
-def test_world_gym_api_points_to_the_front_ends():
-    from gtpslam_env.highway import HighwayWorld
+def test_simulation_step_before_start_is_a_clear_error():
+    from gtpslam_env.config import validate_config
+    from gtpslam_env.simulation import Simulation
 
-    world = HighwayWorld()
-    with pytest.raises(NotImplementedError, match="HighwayEnv and HighwayParallelEnv"):
-        world.reset(seed=0)
     with pytest.raises(EpisodeOverError, match="reset"):
-        world.step_all(np.zeros(4))
+        Simulation(validate_config()).step(np.zeros(4))
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [
+        ("observation", "box", "one of 'dict', 'flat'"),
+        ("observation", None, "one of 'dict', 'flat'"),
+        ("reward_progress_weight", -1.0, "a number >= 0.0"),
+        ("reward_cost_weight", float("nan"), "a finite number"),
+        ("reward_cost_scale", 0.0, "a number > 0.0"),
+        ("reward_cost_scale", "10", "a number"),
+        ("collision_penalty", True, "a number"),
+        ("off_road_penalty", -5, "a number >= 0.0"),
+    ],
+)
+def test_bad_reward_weights_and_observation_mode(key, value, expected):
+    message = rf"config\['{key}'\] = .* is invalid: expected {expected}"
+    with pytest.raises(ConfigError, match=message):
+        gtpslam_env.parallel_env(config={key: value})
+    with pytest.raises(ConfigError, match=message):
+        gym.make("gtpslam_env/Highway-v0", config={key: value})
+
+
+def test_configure_cannot_switch_the_observation_mode():
+    env = gym.make("gtpslam_env/Highway-v0", config={"opponent": None}).unwrapped
+    with pytest.raises(ConfigError, match="observation or action spaces"):
+        env.configure({"observation": "flat"})
+    env.configure({"collision_penalty": 5.0})  # reward weights keep the spaces
+    assert env.config["collision_penalty"] == 5.0

@@ -216,7 +216,7 @@ def test_agents_shrink_on_collision_and_the_others_continue():
     assert np.all(log.controls[:2, finished_at:] == 0.0)
     assert log.relative_returns.step.max() == finished_at  # vehicle_2 has nobody left to see
     assert not np.any(np.isin(log.landmark_returns.observer[log.landmark_returns.step > finished_at], [0, 1]))
-    np.testing.assert_array_equal(env.world.finish_steps, [finished_at, finished_at, 166])
+    np.testing.assert_array_equal(env.sim.finish_steps, [finished_at, finished_at, 166])
 
 
 def test_collision_reported_but_not_terminal_when_disabled():

@@ -1,23 +1,18 @@
-"""The highway-env integration pieces and the world's per-step models."""
+"""The simulator's per-step models and the highway-env adapter pieces."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from highway_env import utils
 from highway_env.road.road import Road
+from highway_env.vehicle.kinematics import Vehicle
 
-from gtpslam_env import dynamics
+import gtpslam_env
+from gtpslam_env.action import action_space
 from gtpslam_env.config import horizon, validate_config
-from gtpslam_env.highway import (
-    DubinsVehicle,
-    HighwayWorld,
-    LandmarkLidarObservation,
-    LandmarkObject,
-    VehicleObservation,
-    YawRateAction,
-    highway_network,
-    road_extent,
-)
+from gtpslam_env.highway import DubinsVehicle, LandmarkObject, highway_network, road_extent
+from gtpslam_env.simulation import VEHICLE_LENGTH, VEHICLE_WIDTH, Simulation, rectangles_overlap
 
 
 def test_road_network_follows_highway_env_conventions():
@@ -34,84 +29,76 @@ def test_road_network_follows_highway_env_conventions():
     assert end - start < config["road_length"] + 300.0  # "slightly longer"
 
 
-def test_dubins_vehicle_steps_with_the_motion_model():
+def test_dubins_vehicle_shows_a_pose_and_derives_its_lane():
     road = Road(network=highway_network(validate_config()))
     v = DubinsVehicle(road, [10.0, 4.0], 0.05, 30.0)
-    assert v.lane_index == ("0", "1", 1)
-    v.act(0.3)
-    v.step(0.2)
-    expected = dynamics.step(np.array([10.0, 4.0, 0.05]), np.array(0.3), 30.0, 0.2)
-    np.testing.assert_allclose(v.state, expected)
-    assert v.speed == 30.0
-    v.act({"yaw_rate": -0.1})
-    assert v.yaw_rate == -0.1
-    v.set_pose(50.0, 0.3, 0.0)
+    assert v.lane_index == ("0", "1", 1) and v.speed == 30.0
+    v.set_pose(50.0, 0.3, 0.1)
+    np.testing.assert_allclose(v.state, [50.0, 0.3, 0.1])
     assert v.lane_index == ("0", "1", 0)  # derived from the position, never stale
+    assert (DubinsVehicle.LENGTH, DubinsVehicle.WIDTH) == (VEHICLE_LENGTH, VEHICLE_WIDTH)
+    assert (Vehicle.LENGTH, Vehicle.WIDTH) == (VEHICLE_LENGTH, VEHICLE_WIDTH)  # what the viewer draws
 
 
-def test_yaw_rate_action_type():
-    world = HighwayWorld({"max_yaw_rate": 0.3})
-    world.new_episode(0)
-    action = world.action_types[2]
-    assert isinstance(action, YawRateAction) and action.space() is action.space()
-    assert action.space().low[0] == pytest.approx(-0.3) and action.vehicle_class is DubinsVehicle
-    action.act(np.array([1.0]))
-    assert world.controlled_vehicles[2].yaw_rate == pytest.approx(0.3)
-
-
-def test_component_observation_types():
-    world = HighwayWorld()
-    world.new_episode(0)
-    lidar = LandmarkLidarObservation(world, observer=1).observe()
-    assert set(lidar) == {"landmarks", "landmarks_mask"}
-    np.testing.assert_array_equal(lidar["landmarks"], world.frame.landmarks[1])
-    vehicles = VehicleObservation(world, observer=3).observe()
-    assert vehicles["vehicles"].shape == (3, 2)
-    assert vehicles in VehicleObservation(world).space()
+def test_action_space():
+    space = action_space(0.3)
+    assert space.shape == (1,) and space.dtype == np.float32
+    assert space.low[0] == pytest.approx(-0.3) and space.high[0] == pytest.approx(0.3)
 
 
 def test_landmarks_are_non_collidable_road_objects():
-    world = HighwayWorld()
-    world.new_episode(0)
-    objects = world.road.objects
+    env = gtpslam_env.parallel_env()
+    env.reset(seed=0)
+    objects = env.scene.road.objects
     assert len(objects) == 20 and all(isinstance(o, LandmarkObject) for o in objects)
     assert not any(o.collidable for o in objects)
-    np.testing.assert_array_equal([o.position for o in objects], world.scenario.landmarks)
+    np.testing.assert_array_equal([o.position for o in objects], env.scenario.landmarks)
     assert {o.kind for o in objects} <= {"speed_limit_sign", "exit_sign", "light_pole"}
 
 
-def place(world: HighwayWorld, states) -> tuple[np.ndarray, np.ndarray]:
-    world.states = np.asarray(states, dtype=float)
-    for v, (x, y, h) in zip(world.controlled_vehicles, world.states.tolist(), strict=True):
-        v.set_pose(x, y, h)
-    return world._contacts()
+def started() -> Simulation:
+    sim = Simulation(validate_config())
+    sim.start(0)
+    return sim
 
 
 def test_collision_uses_the_vehicle_rectangles():
-    world = HighwayWorld()
-    world.new_episode(0)
+    sim = started()
     far = [[0.0, 0.0, 0.0], [50.0, 0.0, 0.0], [100.0, 4.0, 0.0], [150.0, 8.0, 0.0]]
-    collision, off_road = place(world, far)
+    collision, off_road = sim.contacts(np.array(far))
     assert not collision.any() and not off_road.any()
     # side by side 2.5 m apart: inside the distance pre-filter but the 2 m wide bodies do not touch
-    collision, _ = place(world, [[0.0, 0.0, 0.0], [0.0, 2.5, 0.0], *far[2:]])
+    collision, _ = sim.contacts(np.array([[0.0, 0.0, 0.0], [0.0, 2.5, 0.0], *far[2:]]))
     assert not collision.any()
     # 4.5 m nose to tail in one lane: the 5 m long bodies overlap
-    collision, _ = place(world, [[0.0, 0.0, 0.0], [4.5, 0.0, 0.0], *far[2:]])
+    collision, _ = sim.contacts(np.array([[0.0, 0.0, 0.0], [4.5, 0.0, 0.0], *far[2:]]))
     np.testing.assert_array_equal(collision, [True, True, False, False])
     # diagonal: 3.5 m apart along x and 2.5 m along y; rotated by 0.6 rad, its rear corner cuts in
-    collision, _ = place(world, [[0.0, 0.0, 0.0], [3.5, 2.5, 0.6], *far[2:]])
+    collision, _ = sim.contacts(np.array([[0.0, 0.0, 0.0], [3.5, 2.5, 0.6], *far[2:]]))
     assert collision[0] and collision[1]
     # the same offset turned the other way: the rectangles miss each other
-    collision, _ = place(world, [[0.0, 0.0, 0.0], [3.5, 2.5, -0.6], *far[2:]])
+    collision, _ = sim.contacts(np.array([[0.0, 0.0, 0.0], [3.5, 2.5, -0.6], *far[2:]]))
     assert not collision.any()
+
+
+def test_rectangle_test_agrees_with_highway_envs_polygon_test():
+    rng = np.random.default_rng(0)
+    a = np.column_stack([np.zeros(2000), np.zeros(2000), rng.uniform(-np.pi, np.pi, 2000)])
+    b = np.column_stack([rng.uniform(-6, 6, 2000), rng.uniform(-4, 4, 2000), rng.uniform(-np.pi, np.pi, 2000)])
+    ours = rectangles_overlap(a, b, VEHICLE_LENGTH, VEHICLE_WIDTH)
+    theirs = []
+    for sa, sb in zip(a, b, strict=True):
+        va, vb = Vehicle(None, sa[:2], sa[2]), Vehicle(None, sb[:2], sb[2])
+        theirs.append(utils.are_polygons_intersecting(va.polygon(), vb.polygon(), np.zeros(2), np.zeros(2))[0])
+    np.testing.assert_array_equal(ours, theirs)
+    assert 0.2 < ours.mean() < 0.8  # both outcomes are well represented
 
 
 def test_off_road_is_the_centre_beyond_a_road_edge():
-    world = HighwayWorld()
-    world.new_episode(0)
-    y_min, y_max = world.scenario.road_edges
-    _, off_road = place(world, [[0, y_min - 0.01, 0], [50, y_max + 0.01, 0], [100, y_min + 0.01, 0], [150, y_max, 0]])
+    sim = started()
+    y_min, y_max = sim.scenario.road_edges
+    states = np.array([[0, y_min - 0.01, 0], [50, y_max + 0.01, 0], [100, y_min + 0.01, 0], [150, y_max, 0]])
+    _, off_road = sim.contacts(states)
     np.testing.assert_array_equal(off_road, [True, True, False, False])
 
 

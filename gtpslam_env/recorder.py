@@ -1,0 +1,93 @@
+"""The log builder: an episode's states, controls and returns, kept as they happen, as an :class:`EpisodeLog`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gtpslam_env.log import EpisodeLog
+from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.scenario import Scenario
+
+
+class EpisodeRecorder:
+    """Preallocated per-step histories of one episode (``K`` steps, ``N`` vehicles, ``L`` landmarks).
+
+    The simulator writes each step's rows (:meth:`record_states`, :meth:`record_controls`,
+    :meth:`record_returns`); :meth:`log` assembles the :class:`~gtpslam_env.log.EpisodeLog`
+    of the steps so far.
+
+    Args:
+        scenario: the episode's scenario (sizes, ground truth, games).
+        others: ``(N, N-1)`` the vehicle index of each inter-vehicle return slot.
+        range_bearing_std: ``(2,)`` σ of a landmark return.
+        relative_std: ``(2,)`` σ of an inter-vehicle return.
+    """
+
+    def __init__(
+        self, scenario: Scenario, others: np.ndarray, range_bearing_std: np.ndarray, relative_std: np.ndarray
+    ) -> None:
+        n, n_lm, k_max = scenario.n_vehicles, scenario.landmarks.shape[0], scenario.horizon
+        self.scenario = scenario
+        self.others = others
+        self.range_bearing_std = np.asarray(range_bearing_std, dtype=float)
+        self.relative_std = np.asarray(relative_std, dtype=float)
+        self.states = np.empty((n, k_max + 1, 3))
+        self.controls = np.zeros((n, k_max))
+        self.landmark_values = np.zeros((k_max + 1, n, n_lm, 2))
+        self.landmark_mask = np.zeros((k_max + 1, n, n_lm), dtype=bool)
+        self.relative_values = np.zeros((k_max + 1, n, n - 1, 2))
+        self.relative_mask = np.zeros((k_max + 1, n, n - 1), dtype=bool)
+
+    def record_states(self, k: int, states: np.ndarray) -> None:
+        """Every vehicle's true state ``(N, 3)`` at step ``k``."""
+        self.states[:, k] = states
+
+    def record_controls(self, k: int, controls: np.ndarray) -> None:
+        """The yaw rates ``(N,)`` applied from step ``k`` to ``k + 1``."""
+        self.controls[:, k] = controls
+
+    def record_returns(
+        self, k: int, landmarks: np.ndarray, landmark_mask: np.ndarray, relative: np.ndarray, relative_mask: np.ndarray
+    ) -> None:
+        """Every vehicle's returns at step ``k`` (values ``(N, L, 2)``/``(N, N-1, 2)`` and their masks)."""
+        self.landmark_values[k] = landmarks
+        self.landmark_mask[k] = landmark_mask
+        self.relative_values[k] = relative
+        self.relative_mask[k] = relative_mask
+
+    def log(self, k: int, finish_steps: np.ndarray) -> EpisodeLog:
+        """The :class:`~gtpslam_env.log.EpisodeLog` of steps ``0 … k``; ``finish_steps`` ``(N,)``
+        holds the step each vehicle finished at, ``-1`` for one still driving (logged as ``k``)."""
+        sc = self.scenario
+        k1 = k + 1
+        step, observer, landmark = np.nonzero(self.landmark_mask[:k1])
+        values = self.landmark_values[step, observer, landmark]
+        lm = LandmarkReturns(
+            step=step.astype(np.int64),
+            observer=observer.astype(np.int64),
+            landmark=landmark.astype(np.int64),
+            values=values,
+            std=np.tile(self.range_bearing_std, (values.shape[0], 1)),
+        )
+        step, observer, slot = np.nonzero(self.relative_mask[:k1])
+        values = self.relative_values[step, observer, slot]
+        rel = RelativeReturns(
+            step=step.astype(np.int64),
+            observer=observer.astype(np.int64),
+            target=self.others[observer, slot].astype(np.int64),
+            values=values,
+            std=np.tile(self.relative_std, (values.shape[0], 1)),
+        )
+        return EpisodeLog.from_episode(
+            config=sc.config,
+            seed=sc.seed,
+            states=self.states[:, :k1],
+            controls=self.controls[:, :k],
+            landmarks=sc.landmarks,
+            landmark_kinds=sc.landmark_kinds,
+            landmark_returns=lm,
+            relative_returns=rel,
+            true_game=sc.true_game,
+            nominal_game=sc.nominal_game,
+            finish_steps=np.where(finish_steps < 0, k, finish_steps),
+        )
