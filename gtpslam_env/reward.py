@@ -99,7 +99,11 @@ def rewards(
     :func:`gtpslam_env.game.stage_costs` of the step; ``collision``/``off_road``: the step's
     flags; ``step_length``: ``v·dt`` [m].
     """
-    progress = (np.asarray(x_after, dtype=float) - x_before) / step_length
-    r = weights.progress * progress - cost_term(stage_cost, weights)
-    collision, off_road = np.asarray(collision, dtype=float), np.asarray(off_road, dtype=float)
-    return r - weights.collision * collision - weights.off_road * off_road
+    w = weights
+    r = (np.asarray(x_after, dtype=float) - x_before) * (w.progress / step_length) - cost_term(stage_cost, w)
+    collision, off_road = np.asarray(collision), np.asarray(off_road)
+    if collision.any():
+        r = r - w.collision * collision
+    if off_road.any():
+        r = r - w.off_road * off_road
+    return r

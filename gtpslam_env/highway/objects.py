@@ -9,9 +9,9 @@ from highway_env.vehicle.objects import Landmark
 # drawn footprint (length, width) [m] of each kind in gtpslam_env.scenario.LANDMARK_KINDS,
 # larger than life so a landmark is a few pixels wide at the default 5 px/m
 LANDMARK_SIZES: dict[str, tuple[float, float]] = {
-    "speed_limit_sign": (2.0, 2.0),
-    "exit_sign": (3.0, 1.5),
-    "light_pole": (1.4, 1.4),
+    "speed_limit_sign": (3.0, 3.0),
+    "exit_sign": (4.0, 2.0),
+    "light_pole": (2.0, 2.0),
 }
 
 

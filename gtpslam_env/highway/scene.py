@@ -8,10 +8,11 @@ highway-env's viewer. The simulation never reads these objects: poses are copied
 only when a frame is drawn, so an episode without rendering costs nothing here.
 
 A frame, centred on the observer (``config["observer"]``, the ego by default), shows the
-road; the landmarks (blue, green while the observer measures them); the observer's returns
-of this step as rays from it to where each return places the landmark (green) or vehicle
-(orange), so the sensor noise shows; its ``sensing_range`` as a circle; and the vehicles
-(the ego green, others yellow, red after a collision).
+road; the landmarks (highway-env's blue, green while the observer measures them); the
+observer's returns of this step as rays from it to where each return places the landmark
+(teal) or vehicle (orange), so the sensor noise shows; and the vehicles (the ego green,
+others yellow, red after a collision). The view is centred on the observer, so at the
+default 5 px/m and 900 px it spans ±90 m, about the default 100 m ``sensing_range``.
 
 Headless runs stay quiet: when ``XDG_RUNTIME_DIR`` is unset, a private one is made before
 pygame's display starts (SDL would print "XDG_RUNTIME_DIR is invalid or not set").
@@ -42,9 +43,8 @@ from gtpslam_env.simulation import Simulation
 EGO_COLOR = VehicleGraphics.EGO_COLOR
 OTHER_COLOR = VehicleGraphics.YELLOW
 CRASHED_COLOR = VehicleGraphics.RED
-LANDMARK_RAY_COLOR = (50, 200, 0)
-VEHICLE_RAY_COLOR = (255, 150, 40)
-RANGE_COLOR = (140, 140, 140)
+LANDMARK_RAY_COLOR = (0, 230, 170)  # teal: a landmark return of the observer
+VEHICLE_RAY_COLOR = (255, 150, 40)  # orange: an inter-vehicle return of the observer
 RENDER_MODES = ("human", "rgb_array")
 
 
@@ -148,13 +148,11 @@ class HighwayScene:
             obj.hit = bool(seen)
 
     def draw_returns(self, surface) -> None:
-        """The observer's sensing range and its returns of this step, as rays (world → pixels)."""
+        """The observer's returns of this step, as rays (world → pixels)."""
         sim, i = self._sim, self.observer
         frame = sim.frame
         state = frame.state[i]
         origin = surface.vec2pix(state[:2])
-        if sim.config["sensing_range"] is not None:
-            pygame.draw.circle(surface, RANGE_COLOR, origin, surface.pix(sim.config["sensing_range"]), 1)
         seen = frame.landmarks_mask[i].astype(bool)
         for point in sensors.landmark_from_range_bearing(state, frame.landmarks[i][seen]):
             pygame.draw.line(surface, LANDMARK_RAY_COLOR, origin, surface.vec2pix(point), 1)

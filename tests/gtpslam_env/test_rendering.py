@@ -69,3 +69,33 @@ def test_record_video_writes_a_file(tmp_path):
     env.close()
     videos = list(folder.glob("clip-episode-0.mp4"))
     assert videos and videos[0].stat().st_size > 1000
+
+
+def colour_count(frame: np.ndarray, colour: tuple[int, int, int]) -> int:
+    return int(np.all(frame == colour, axis=2).sum())
+
+
+def test_the_observers_returns_are_drawn_as_rays():
+    from gtpslam_env.highway.scene import LANDMARK_RAY_COLOR, VEHICLE_RAY_COLOR
+
+    frame = frame_after({})
+    # measured at seed 0, step 5: about 900 teal and 300 orange pixels; a margin of 3x below
+    assert colour_count(frame, LANDMARK_RAY_COLOR) > 300
+    assert colour_count(frame, VEHICLE_RAY_COLOR) > 100
+    blind = frame_after({"sensing_range": 1.0, "vehicle_sensing_range": 1.0})
+    assert colour_count(blind, LANDMARK_RAY_COLOR) == 0 and colour_count(blind, VEHICLE_RAY_COLOR) == 0
+
+
+def test_headless_rendering_prints_nothing():
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np, gtpslam_env; env = gtpslam_env.parallel_env(render_mode='rgb_array'); "
+        "env.reset(seed=0); print(env.render().shape)"
+    )
+    environment = {k: v for k, v in os.environ.items() if k not in ("XDG_RUNTIME_DIR", "SDL_VIDEODRIVER", "DISPLAY")}
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=environment, check=False)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "(220, 900, 3)"
+    assert "XDG_RUNTIME_DIR" not in result.stderr and "error" not in result.stderr.lower(), result.stderr
