@@ -11,18 +11,31 @@ from gtpslam_env.log import EpisodeLog
 
 
 def plot_estimate(estimate, log: EpisodeLog, path: str | Path, title: str = "") -> Path:
-    """Draw truth against ``estimate`` for every vehicle and landmark and save it to ``path``.
+    """Draw truth against ``estimate`` for every vehicle and landmark (:func:`estimate_figure`)
+    and save it to ``path`` (png, svg, pdf: from the suffix), atomically."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig = estimate_figure(estimate, log, title)
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format=path.suffix.lstrip(".") or "png", dpi=130)
+    plt.close(fig)
+    return path
+
+
+def estimate_figure(estimate, log: EpisodeLog, title: str = ""):
+    """The matplotlib figure of truth against ``estimate``.
 
     Top: the road seen from above (lateral axis stretched), true tracks solid and
     estimated tracks dashed, true landmarks as circles and estimated ones as crosses
-    joined by their error. Bottom: each vehicle's position error over the episode.
+    joined by their error; its legend above it and the title (a figure title) above that.
+    Bottom: each vehicle's position error over the episode.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = Path(path)
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(10, 6.5), constrained_layout=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     truth, est = log.states, np.asarray(estimate.states)
@@ -45,13 +58,12 @@ def plot_estimate(estimate, log: EpisodeLog, path: str | Path, title: str = "") 
         top.axhline(y, color="0.6", lw=0.8)
     top.set_xlabel("x [m]")
     top.set_ylabel("y [m]")
-    top.legend(fontsize=7, ncol=5, loc="upper center", bbox_to_anchor=(0.5, 1.25))
-    top.set_title(title, fontsize=9, pad=38)
+    # the legend sits just above the road axes, the title above it (constrained layout makes room for both)
+    top.legend(fontsize=7, ncol=5, loc="lower center", bbox_to_anchor=(0.5, 1.02), borderaxespad=0.0)
+    if title:
+        fig.suptitle(title, fontsize=9)
     bottom.set_xlabel("time [s]")
     bottom.set_ylabel("position error [m]")
     bottom.grid(alpha=0.3)
     bottom.legend(fontsize=7)
-    with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format=path.suffix.lstrip(".") or "png", dpi=130)
-    plt.close(fig)
-    return path
+    return fig
