@@ -9,6 +9,8 @@ from gtpslam_env import ConfigError
 
 
 def test_parallel_env_reports_the_estimator_metrics_at_the_end():
+    """Measured (seed 1, σ = 0.2, Nash drivers): position RMSE 0.400 m, landmark RMSE 0.373 m,
+    all 20 landmarks measured; the thresholds allow 25 % more."""
     env = gtpslam_env.parallel_env(config={"estimator": "potential", "noise_std": 0.2})
     obs, infos = env.reset(seed=1)
     assert all("estimator" not in info for info in infos.values())
@@ -21,21 +23,23 @@ def test_parallel_env_reports_the_estimator_metrics_at_the_end():
         last = infos
     assert set(last) == set(env.possible_agents)
     metrics = last["vehicle_2"]["estimator"]
-    assert metrics["position"] < 1.0 and metrics["landmarks_measured"] > 0
+    assert metrics["position"] < 0.50 and metrics["landmark"] < 0.47 and metrics["landmarks_measured"] == 20
     assert all(info["estimator"] == metrics for info in last.values())
 
 
 def test_gymnasium_env_reports_the_estimator_metrics_at_the_end():
+    """Measured (seed 0, the ego on its Nash plan, "nash" opponents): bundle adjustment's
+    position RMSE 0.477 m, landmark RMSE 0.457 m; the thresholds allow 25 % more."""
     import gymnasium as gym
 
-    env = gym.make("gtpslam_env/Highway-v0", config={"estimator": "bundle-adjustment"})
+    env = gym.make("gtpslam_env/Highway-v0", config={"estimator": "bundle-adjustment", "opponent": "nash"})
     env.reset(seed=0)
     plan = agents.NashPlan(env.unwrapped.scenario.true_game)
     k, done, info = 0, False, {}
     while not done:
         _, _, terminated, truncated, info = env.step(np.array([plan.control(0, k)], dtype=np.float32))
         done, k = terminated or truncated, k + 1
-    assert info["estimator"]["position"] < 2.0
+    assert info["estimator"]["position"] < 0.60 and info["estimator"]["landmark"] < 0.57
     env.close()
 
 
