@@ -105,9 +105,11 @@ class HighwayParallelEnv(ParallelEnv):
     it then leaves ``agents``, no longer senses or is sensed, and its logged state coasts
     with zero yaw rate. All agents are truncated at the horizon (default 166 steps: the
     1 km stretch at 30 m/s). Stepping after every agent finished raises
-    :class:`~gtpslam_env.highway.errors.EpisodeOverError`. ``info[agent]`` holds
-    ``"step"``, ``"collision"``, ``"off_road"`` and, after a step, ``"stage_cost"`` (the
-    agent's raw :func:`~gtpslam_env.game.stage_costs`, see Rewards); with
+    :class:`~gtpslam_env.highway.errors.EpisodeOverError`, except a step with no actions
+    (one per live agent: none), which returns five empty dicts (SuperSuit's ``black_death_v3``
+    sends it). ``info[agent]`` holds
+    ``"step"``, ``"collision"``, ``"off_road"`` and ``"stage_cost"`` (the agent's raw
+    :func:`~gtpslam_env.game.stage_costs` of the step, see Rewards; 0.0 at reset); with
     ``config["estimator"]`` set, the last step's infos also carry ``"estimator"``: that
     estimator's metrics on the episode.
 
@@ -195,7 +197,11 @@ class HighwayParallelEnv(ParallelEnv):
             observations = {a: frame.flat[i] for a, i in self._index.items()}
         else:
             observations = {a: frame.observation(i) for a, i in self._index.items()}
-        infos = {a: {"step": 0, "collision": collision[i], "off_road": off_road[i]} for a, i in self._index.items()}
+        # the same keys as a step's infos (TorchRL's PettingZooWrapper sizes its info spec from these)
+        infos = {
+            a: {"step": 0, "collision": collision[i], "off_road": off_road[i], "stage_cost": 0.0}
+            for a, i in self._index.items()
+        }
         if self.render_mode == "human":
             self.scene.render()
         return observations, infos
@@ -205,6 +211,8 @@ class HighwayParallelEnv(ParallelEnv):
         if not self.agents:
             if self.sim.scenario is None:
                 raise EpisodeOverError("step before reset: call reset() to start an episode")
+            if isinstance(actions, Mapping) and not actions:
+                return {}, {}, {}, {}, {}  # the live agents' actions, none: SuperSuit's black_death_v3 sends it
             raise EpisodeOverError(
                 f"the episode is over (every agent finished by step {self.sim.k}): call reset() first"
             )

@@ -27,8 +27,9 @@ class HighwaySlamEnv(gym.Env):
 
     The ego vehicle (``vehicle_0``) drives a straight 1 km, three-lane highway at a
     constant 30 m/s among three other vehicles, which are driven by an opponent policy
-    (``config["opponent"]``, see :mod:`gtpslam_env.opponents`: by default ``"nash"``, each
-    playing its share of the open-loop Nash equilibrium of the game; ``"lane-keeping"``,
+    (``config["opponent"]``, see :mod:`gtpslam_env.opponents`: the default is named in
+    :func:`gtpslam_env.config.default_config`; ``"nash"`` plays each vehicle's share of the
+    open-loop Nash equilibrium of the game; ``"lane-keeping"``,
     ``"random"``, ``None`` for straight driving, and others). Every vehicle is
     asked for lane changes during the episode (its lane plan) and pays for being close to
     the others. The ego senses roadside landmarks with a noisy range-bearing lidar and the

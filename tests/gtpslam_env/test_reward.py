@@ -27,12 +27,14 @@ def constant(yaw_rate: float):
     return lambda scenario: lambda observation: action
 
 
+@pytest.mark.parametrize("opponent", ["nash", "default"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_finishing_beats_every_constant_yaw_and_the_random_policy_that_end_early(seed):
-    """Measured (default config, "nash" opponents, seeds 0-2): the lane-keeping ego finishes
-    with 128-132; the constant yaw rates leave the road within 5-139 steps with -48 to +36
-    (zero yaw drifts off last), random within 11-39 steps with -44 to -27."""
-    env = gym.make("gtpslam_env/Highway-v0")
+def test_finishing_beats_every_constant_yaw_and_the_random_policy_that_end_early(seed, opponent):
+    """Measured ("nash" opponents, seeds 0-2): the lane-keeping ego finishes with 128-132; the
+    constant yaw rates leave the road within 5-139 steps with -48 to +36 (zero yaw drifts off
+    last), random within 11-39 steps with -44 to -27. The same order holds with the default
+    opponents."""
+    env = gym.make("gtpslam_env/Highway-v0", config={} if opponent == "default" else {"opponent": opponent})
     finish, finished, steps = episode(env, seed, lambda sc: LaneKeepingAgent(sc, 0))
     assert finished and steps == 166
     m = env.unwrapped.env_config["max_yaw_rate"]
