@@ -159,13 +159,13 @@ class HighwaySlamEnv(gym.Env):
         self._opponents: list = []
         self._world_state: list[bool] = []
         self.scene: HighwayScene | None = None
-        self._build(self.env_config)
+        self._pending: dict[str, Any] | None = None
+        self._build(self.env_config, make_estimator_hook(self.env_config))
         self.observation_space = observation_space(self.env_config)
         self.action_space = action_space(self.env_config["max_yaw_rate"])
 
-    def _build(self, cfg: dict[str, Any]) -> None:
+    def _build(self, cfg: dict[str, Any], estimator: Any) -> None:
         opponent_class(cfg["opponent"])  # fail now on an unknown or unavailable opponent
-        estimator = make_estimator_hook(cfg)
         if self.scene is not None:
             self.scene.close()
         self.sim = Simulation(cfg)
@@ -189,8 +189,9 @@ class HighwaySlamEnv(gym.Env):
                 f"configure({dict(config)!r}) would change the observation or action spaces: "
                 "expected keys that keep them; create a new environment instead"
             )
-        self._build(new)
-        self._overrides, self.env_config = merged, new
+        opponent_class(new["opponent"])  # fail now, not at the next reset
+        self._pending_estimator = make_estimator_hook(new)
+        self._overrides, self.env_config, self._pending = merged, new, new
 
     @property
     def config(self) -> dict[str, Any]:
@@ -222,6 +223,9 @@ class HighwaySlamEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray] | np.ndarray, dict[str, Any]]:
         """Start an episode (``seed``: the scenario's seed; ``options`` are accepted and unused)."""
         super().reset(seed=seed)
+        if self._pending is not None:
+            self._build(self._pending, self._pending_estimator)
+            self._pending = None
         sim, cfg = self.sim, self.env_config
         scenario = sim.start(seed)
         self.scene.build(sim)

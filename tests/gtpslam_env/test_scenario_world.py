@@ -130,3 +130,17 @@ def test_vehicle_sensing_range_and_field_of_view_limit_inter_vehicle_returns():
     log = env.episode_log
     ego_targets = log.relative_returns.target[log.relative_returns.observer == 0]
     np.testing.assert_array_equal(ego_targets, [1])
+
+
+def test_the_simulation_alone_reproduces_the_parallel_env_episode():
+    from agents import LaneKeepingAgent
+    from tests.gtpslam_env.env_helpers import logs_equal, run_parallel
+
+    _, parallel_log = run_parallel(seed=5)
+    sim = Simulation(validate_config())
+    sim.start(5)
+    drivers = [LaneKeepingAgent(sim.scenario, i) for i in range(sim.n_vehicles)]
+    while not sim.done:
+        controls = np.array([float(d(sim.frame.observation(i))[0]) for i, d in enumerate(drivers)])
+        sim.step(controls)
+    logs_equal(sim.episode_log, parallel_log)

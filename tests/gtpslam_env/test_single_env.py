@@ -42,6 +42,18 @@ def test_importing_the_package_imports_no_simulator_agents_or_estimators():
     assert result.returncode == 0, result.stdout + result.stderr
 
 
+def test_the_simulator_and_its_models_import_no_highway_env():
+    import subprocess
+
+    code = (
+        "import sys, gtpslam_env.simulation, gtpslam_env.observation, gtpslam_env.reward, gtpslam_env.recorder, "
+        "agents.scripted; bad = [m for m in sys.modules if m.split('.')[0] in ('highway_env', 'pygame')]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
 def test_check_env_passes():
     env = gym.make("gtpslam_env/Highway-v0")
     with warnings.catch_warnings():
