@@ -89,8 +89,10 @@ class HighwayParallelEnv(ParallelEnv):
       either ends the agent's episode by default).
 
     A driving step facing forward thus earns between about ``1 − w_c`` and 1, so finishing
-    the stretch (about 131 with the lane-keeping driver) beats every policy that ends early
-    (about −30 to −48 for leaving the road within 5–40 steps).
+    the stretch beats ending early. Measured on the Gymnasium env (seeds 0–2): the
+    lane-keeping ego finishes with 128–132; constant yaw rates and the random policy leave
+    the road within 5–139 steps with −48 to +36; an ego steering into its neighbour crashes
+    within 3–5 steps with about −48.
 
     ## Starting State
 
