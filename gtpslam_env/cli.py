@@ -128,8 +128,8 @@ def run_episode(args: argparse.Namespace) -> int:
     returns = dict.fromkeys(env.possible_agents, 0.0)
     ended: dict[str, str] = {}
     while env.agents:
-        k = env.world.k
-        states = env.world.states  # for drivers with uses_world_state (the Gymnasium env's protocol)
+        k = env.sim.k
+        states = env.sim.states  # for drivers with uses_world_state (the Gymnasium env's protocol)
         actions = {
             agent: drivers[agent](observations[agent], k, states)
             if getattr(drivers[agent], "uses_world_state", False)
@@ -146,7 +146,7 @@ def run_episode(args: argparse.Namespace) -> int:
                 ended[agent] = f"truncated at step {infos[agent]['step']}"
     frame = env.render() if args.render else None
     log = env.episode_log
-    finish = env.world.finish_steps.copy()
+    finish = env.sim.finish_steps.copy()
     env.close()
     wall = time.perf_counter() - started
 
