@@ -10,7 +10,7 @@ from tests.gtpslam_env.env_helpers import run_parallel
 
 def test_title_and_legend_do_not_overlap_and_fit_the_figure(tmp_path):
     _, log = run_parallel(config={"horizon": 20}, seed=0)
-    estimate = SimpleNamespace(states=log.states + 0.3, landmarks=log.landmarks + 0.2)
+    estimate = SimpleNamespace(states=log.states + 0.3, landmarks=log.landmarks[log.measured_landmarks()] + 0.2)
     fig = estimate_figure(estimate, log, title="gtp-slam: vehicle RMSE 0.3 m, landmark RMSE 0.2 m")
     fig.canvas.draw()
     renderer = fig.canvas.get_renderer()
