@@ -2,7 +2,7 @@
 
 >>> import estimators
 >>> estimators.names()[:4]
-['gtp-slam', 'potential', 'bundle-adjustment', 'game-prior']
+['gtp-slam', 'potential', 'bundle-adjustment', 'prediction']
 """
 
 from estimators.base import Diagnostics, Estimate, Estimator, EstimatorError, OptionsEstimator

@@ -1,4 +1,4 @@
-"""GTP-SLAM (the paper's Algorithm 1) and the estimators built on the same estimation game.
+"""GTP-SLAM: iterative best response (the paper's Algorithm 1) on the estimation game.
 
 The estimation game is the driving game of :mod:`gtpslam_env.game` told to the estimator
 (nominal objectives, the initial-state knowledge) plus the observer's measurements: the
@@ -7,15 +7,22 @@ other vehicles and its interactions; a non-ego player's Lⁱ its priors, dynamic
 ego's return of it and its interactions. All solves use :mod:`gtpslam_env.solver`, the
 same IBR and joint LM that find the drivers' equilibrium.
 
-- ``"gtp-slam"``: iterative best response on the estimation game. By default
-  (``init="potential"``) IBR starts from the joint minimiser of the game's potential and
-  certifies it as a Nash equilibrium (it stops within a round or two). ``init="cold"``
-  starts from dead reckoning, as the paper's algorithm is written; at low noise that
-  stalls far from the equilibrium (a common rotation of all vehicles and the map is held
-  only by the priors, and each best response barely moves it), which its diagnostics show.
-- ``"potential"``: the joint LM on the estimation game's potential alone.
-- ``"game-prior"``: the estimation game with no measurements: what the priors alone
-  predict. Landmarks are placed by inverting their first return from its ego trajectory.
+What the default does, plainly: ``init="potential"`` first minimises the game's potential
+jointly (one LM over every variable; a minimiser of the potential is a Nash equilibrium,
+the paper's Lemma 1) and then starts IBR from that minimiser, which certifies it as an
+equilibrium in one round (no best response moves it). The paper's Algorithm 1 *as
+written* is ``init="cold"``: IBR from dead reckoning. At low noise that stalls far from the
+equilibrium (a common rotation of all vehicles and the map is held only by the priors,
+and each best response barely moves it), which its diagnostics show.
+
+Starts (``starts``): by default (``"conditional"``) the game is a prior on the
+trajectories *given* the starts, so the game's terms cannot move an uncertain start
+beyond what its prior and the measurements support (:mod:`gtpslam_env.solver.starts`):
+the estimate is an equilibrium of the estimation game with each uncertain start's prior
+mean moved to cancel the game's push, found by a short fixed point. ``starts="free"`` is
+the earlier behaviour (the starts are decisions of the players, free under their prior;
+the 1/d terms then push an unseen vehicle's start metres along the road), kept for
+comparison.
 """
 
 from __future__ import annotations
@@ -24,47 +31,54 @@ import time
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
-
 from estimators.base import Diagnostics, Estimate, EstimatorError, OptionsEstimator, check_problem
-from estimators.initial import initial_guess, landmark_guess
-from gtpslam_env import game as game_terms
+from estimators.estimation_game import landmarks_or, last_round_cost_drop, start_diagnostics
+from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
-from gtpslam_env.solver import GameSolution, LMOptions, solve_ibr, solve_potential
-
-
-def _lm(max_iterations: int) -> LMOptions:
-    return LMOptions(max_iterations=max_iterations)
-
-
-def _last_round_gap(solution: GameSolution) -> float:
-    """The largest relative cost drop of any player's best response in IBR's last round:
-    how far the result is from an equilibrium, as IBR itself measured it."""
-    last = [h for h in solution.history if h.round == solution.rounds]
-    drops = [max(0.0, (h.cost_before - h.cost_after) / h.cost_before) for h in last if h.cost_before > 0]
-    return float(max(drops)) if drops else float("nan")
+from gtpslam_env.solver import LMOptions, solve_ibr, solve_potential
+from gtpslam_env.solver.starts import solve_start_conditioned
 
 
 @dataclass(frozen=True)
 class GTPSLAMOptions:
     init: Literal["potential", "cold"] = "potential"
+    starts: Literal["conditional", "free"] = "conditional"
     order: tuple[int, ...] | None = None  # 0-based player order; None: (1, 2, 3, 0), the paper's 2, 3, 4, 1
-    tol: float = 1e-3  # [m] IBR stops when no trajectory moves more than this in a round
-    max_rounds: int = 20  # Q
+    tol: float = 1e-3  # [m] IBR position/landmark tolerance (see solve_ibr for the whole-state test)
+    max_rounds: int = 20  # Q, per IBR run
     max_iterations: int = 100  # per LM solve
+    start_tol: float = 0.05  # [prior σ] the start fixed point stops when no start moves more than this
+    start_iterations: int = 8  # at most this many start fixed-point iterations
     report_potential_gap: bool = True  # with init="cold", also solve the joint LM to report the gap
 
     def __post_init__(self) -> None:
         if self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
             raise ValueError(f"tol must be > 0 and max_rounds, max_iterations >= 1, got {self}")
+        if self.start_tol <= 0 or self.start_iterations < 1:
+            raise ValueError(f"start_tol must be > 0 and start_iterations >= 1, got {self}")
 
 
 class GTPSLAM(OptionsEstimator):
     """GTP-SLAM: iterative best response on the estimation game (see the module docstring).
 
-    Diagnostics ``extra``: ``potential_gap`` (final potential minus the joint minimum's;
-    ~0 at the joint minimiser), ``nash_gap`` (largest relative cost drop in IBR's last
-    round), ``joint_iterations``, ``init``, ``potentials`` (per IBR round).
+    Options: ``init`` (``"potential"``: IBR started from the joint potential minimiser,
+    which it certifies in one round; ``"cold"``: IBR from dead reckoning, the paper's
+    Algorithm 1 as written), ``starts`` (``"conditional"``, default, or ``"free"``),
+    ``order`` (0-based best-response order; default non-ego players then the ego),
+    ``tol``/``max_rounds`` (IBR's stopping test and round limit Q), ``max_iterations``
+    (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point).
+
+    With ``starts="conditional"`` and ``init="cold"`` every start fixed-point iteration runs
+    IBR (the first from dead reckoning, later ones from the previous result).
+
+    Diagnostics: ``ibr_rounds`` (all IBR rounds run), ``potential`` and ``player_costs`` of
+    the solved game; ``extra``: ``init``, ``starts``, ``potential_gap`` (final potential
+    minus the joint minimum's; ~0 at the joint minimiser), ``last_round_cost_drop``
+    (largest relative cost drop of a best response in IBR's last round; not
+    :func:`gtpslam_env.solver.nash_gap`, which re-solves every player's deviation),
+    ``joint_iterations``, ``potentials`` (per IBR round of the last run),
+    ``start_iterations``, ``start_moves`` and ``start_prior_shift`` (per player, how far
+    the start prior mean was moved, in prior σ).
     """
 
     name = "gtp-slam"
@@ -79,115 +93,63 @@ class GTPSLAM(OptionsEstimator):
                 f"0..{problem.n_players - 1}"
             )
         start = time.perf_counter()
-        states, controls, landmarks = initial_guess(problem)
-        g, obs = problem.game, problem.observations
-        lm = _lm(o.max_iterations)
-        joint = None
-        if o.init == "potential" or o.report_potential_gap:
-            joint = solve_potential(g, initial=(states, controls), landmarks=landmarks, observations=obs, lm_options=lm)
-        ibr_start = joint if o.init == "potential" else (states, controls, landmarks)
-        ibr = solve_ibr(
-            g,
-            initial=ibr_start,
-            order=o.order,
-            tol=o.tol,
-            max_rounds=o.max_rounds,
-            observations=obs,
-            lm_options=lm,
-        )
+        guess = initial_guess(problem)
+        obs = problem.observations
+        lm = LMOptions(max_iterations=o.max_iterations)
+        rounds: list[int] = []
+
+        def joint(game, initial):
+            return solve_potential(game, initial=initial[:2], landmarks=initial[2], observations=obs, lm_options=lm)
+
+        def ibr(game, initial):
+            sol = solve_ibr(
+                game, initial=initial, order=o.order, tol=o.tol, max_rounds=o.max_rounds, observations=obs, lm_options=lm
+            )
+            rounds.append(sol.rounds)
+            return sol
+
+        inner = joint if o.init == "potential" else ibr
+        cond = None
+        if o.starts == "conditional":
+            cond = solve_start_conditioned(
+                problem.game, inner, initial=guess, tol=o.start_tol, max_iterations=o.start_iterations, lm_options=lm
+            )
+            game, first = cond.game, cond.solution
+        else:
+            game, first = problem.game, inner(problem.game, guess)
+        joint_sol = first if o.init == "potential" else None
+        if o.init == "potential":
+            final = ibr(game, first)  # the certificate: IBR from the joint minimiser
+        else:
+            final = first
+            if o.report_potential_gap:
+                joint_sol = joint(game, guess)
         wall = time.perf_counter() - start
-        final = ibr.potentials[-1] if ibr.potentials else float("nan")
-        joint_min = joint.potentials[-1] if joint is not None and joint.potentials else float("nan")
+        potential = final.potentials[-1] if final.potentials else float("nan")
+        joint_min = joint_sol.potentials[-1] if joint_sol is not None else float("nan")
+        lm_its = (cond.lm_iterations if cond is not None else first.iterations) + (
+            final.iterations if o.init == "potential" else 0
+        )
+        if o.init == "cold" and joint_sol is not None:
+            lm_its += joint_sol.iterations
+        converged = final.converged and (cond is None or cond.converged)
+        if o.init == "potential":
+            converged = converged and first.converged
         diagnostics = Diagnostics(
-            converged=bool(ibr.converged and (joint is None or joint.converged or o.init == "cold")),
+            converged=bool(converged),
             wall_time=wall,
-            lm_iterations=int(ibr.iterations + (joint.iterations if joint is not None else 0)),
-            ibr_rounds=int(ibr.rounds),
-            potential=float(final),
-            player_costs=tuple(float(c) for c in ibr.costs),
+            lm_iterations=int(lm_its),
+            ibr_rounds=int(sum(rounds)),
+            potential=float(potential),
+            player_costs=tuple(float(c) for c in final.costs),
             extra={
                 "init": o.init,
-                "potential_gap": float(final - joint_min),
-                "nash_gap": _last_round_gap(ibr),
-                "joint_iterations": int(joint.iterations) if joint is not None else 0,
-                "potentials": [float(p) for p in ibr.potentials],
+                "starts": o.starts,
+                "potential_gap": float(potential - joint_min),
+                "last_round_cost_drop": last_round_cost_drop(final),
+                "joint_iterations": int(joint_sol.iterations) if joint_sol is not None else 0,
+                "potentials": [float(p) for p in final.potentials],
+                **start_diagnostics(problem.game, cond),
             },
         )
-        return Estimate(ibr.states, ibr.controls, _landmarks_or(ibr, landmarks), diagnostics).check(problem)
-
-
-def _landmarks_or(solution: GameSolution, guess: np.ndarray) -> np.ndarray:
-    return np.array(solution.landmarks if solution.landmarks is not None else guess, dtype=float)
-
-
-@dataclass(frozen=True)
-class PotentialOptions:
-    max_iterations: int = 100
-
-    def __post_init__(self) -> None:
-        if self.max_iterations < 1:
-            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
-
-
-class PotentialSolve(OptionsEstimator):
-    """One joint LM on the estimation game's potential (its minimiser is a Nash equilibrium)."""
-
-    name = "potential"
-    Options = PotentialOptions
-
-    def estimate(self, problem: Problem) -> Estimate:
-        check_problem(self.name, problem)
-        start = time.perf_counter()
-        states, controls, landmarks = initial_guess(problem)
-        sol = solve_potential(
-            problem.game,
-            initial=(states, controls),
-            landmarks=landmarks,
-            observations=problem.observations,
-            lm_options=_lm(self._options.max_iterations),
-        )
-        diagnostics = Diagnostics(
-            converged=bool(sol.converged),
-            wall_time=time.perf_counter() - start,
-            lm_iterations=int(sol.iterations),
-            potential=float(sol.potentials[-1]),
-            player_costs=tuple(float(c) for c in sol.costs),
-        )
-        return Estimate(sol.states, sol.controls, _landmarks_or(sol, landmarks), diagnostics).check(problem)
-
-
-@dataclass(frozen=True)
-class GamePriorOptions:
-    method: Literal["potential", "ibr"] = "potential"
-    max_iterations: int = 100
-
-
-class GamePrior(OptionsEstimator):
-    """The estimation game solved with no measurements: what the priors alone predict.
-
-    ``method="potential"`` (default) minimises the game's potential jointly;
-    ``"ibr"`` runs iterative best response. Both reach the same equilibrium.
-    """
-
-    name = "game-prior"
-    Options = GamePriorOptions
-
-    def estimate(self, problem: Problem) -> Estimate:
-        check_problem(self.name, problem)
-        start = time.perf_counter()
-        states, controls, _ = initial_guess(problem)
-        solve = solve_potential if self._options.method == "potential" else solve_ibr
-        sol = solve(problem.game, initial=(states, controls), lm_options=_lm(self._options.max_iterations))
-        landmarks = landmark_guess(problem, sol.states[problem.observer])
-        potential = game_terms.potential(
-            sol.states, sol.controls, problem.game, landmarks=landmarks, observations=problem.observations
-        )
-        diagnostics = Diagnostics(
-            converged=bool(sol.converged),
-            wall_time=time.perf_counter() - start,
-            lm_iterations=int(sol.iterations),
-            ibr_rounds=int(sol.rounds) if self._options.method == "ibr" else 0,
-            potential=float(potential),
-            player_costs=tuple(float(c) for c in sol.costs),
-        )
-        return Estimate(sol.states, sol.controls, landmarks, diagnostics).check(problem)
+        return Estimate(final.states, final.controls, landmarks_or(final, guess[2]), diagnostics).check(problem)

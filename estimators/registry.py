@@ -22,9 +22,9 @@ ENTRY_POINT_GROUP = "gtpslam_env.estimators"
 # Built-ins, imported only when asked for (GTSAM loads lazily).
 BUILTINS: dict[str, str] = {
     "gtp-slam": "estimators.gtp_slam:GTPSLAM",
-    "potential": "estimators.gtp_slam:PotentialSolve",
+    "potential": "estimators.potential:PotentialSolve",
     "bundle-adjustment": "estimators.bundle_adjustment:BundleAdjustment",
-    "game-prior": "estimators.gtp_slam:GamePrior",
+    "prediction": "estimators.prediction:Prediction",
 }
 
 _registered: dict[str, Callable[..., Estimator]] = {}

@@ -370,6 +370,7 @@ SPEED_MODULES = {
     "env": "gtpslam_env.speed.env",
     "solver": "gtpslam_env.speed.solver",
     "estimators": "gtpslam_env.speed.estimators",
+    "start_bias": "gtpslam_env.speed.start_bias",
 }
 
 

@@ -30,7 +30,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the paper's study (§V): 20 levels × 50 runs
     "paper": {"noise": PAPER_NOISE, "runs": 50},
 }
-DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "game-prior")
+DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "prediction")
 
 
 class BenchmarkError(ValueError):

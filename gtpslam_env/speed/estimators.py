@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-DEFAULT = ("gtp-slam", "potential", "bundle-adjustment", "game-prior", "gtp-slam:init=cold")
+DEFAULT = ("gtp-slam", "potential", "bundle-adjustment", "prediction", "gtp-slam:init=cold")
 
 
 def measure(specs: Sequence[str], noise: Sequence[float], seeds: int) -> list[dict[str, float | str]]:

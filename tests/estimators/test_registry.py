@@ -51,7 +51,7 @@ def log():
 
 
 def test_builtins_are_listed_first():
-    assert estimators.names()[:4] == ["gtp-slam", "potential", "bundle-adjustment", "game-prior"]
+    assert estimators.names()[:4] == ["gtp-slam", "potential", "bundle-adjustment", "prediction"]
 
 
 def test_plugin_is_discovered_through_its_entry_point(installed_plugin, log):

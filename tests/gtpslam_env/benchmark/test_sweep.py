@@ -16,7 +16,7 @@ import estimators
 from gtpslam_env.benchmark import BenchmarkError, BenchmarkSpec, experiment_seed, read_table, run_benchmark
 from gtpslam_env.benchmark import sweep as sweep_module
 
-SMALL = {"noise": (0.1, 0.5), "runs": 2, "estimators": ("potential", "game-prior")}
+SMALL = {"noise": (0.1, 0.5), "runs": 2, "estimators": ("potential", "prediction")}
 
 
 def small_spec(**kw):
@@ -48,7 +48,7 @@ def test_outputs_exist_and_agree(finished):
         assert s["position_median"] == pytest.approx(np.median([r["position"] for r in group]))
         assert s["landmark_q75"] == pytest.approx(np.percentile([r["landmark"] for r in group], 75))
     table = (out / "summary.md").read_text().splitlines()
-    assert table[0].startswith("| σ | potential (veh / lm) | game-prior (veh / lm)") and len(table) == 2 + 2
+    assert table[0].startswith("| σ | potential (veh / lm) | prediction (veh / lm)") and len(table) == 2 + 2
     assert f"{summary[0]['position_median']:.3f}" in table[2]
     assert (out / "rmse.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "<svg" in (out / "rmse.svg").read_text()

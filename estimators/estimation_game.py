@@ -1,0 +1,40 @@
+"""Helpers shared by the estimators built on the estimation game (gtp-slam, potential)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env.game import Game
+from gtpslam_env.solver import GameSolution
+from gtpslam_env.solver.starts import StartConditioned
+
+
+def landmarks_or(solution: GameSolution, guess: np.ndarray) -> np.ndarray:
+    """The solution's landmarks, or ``guess`` if the solve had none."""
+    return np.array(solution.landmarks if solution.landmarks is not None else guess, dtype=float)
+
+
+def last_round_cost_drop(solution: GameSolution) -> float:
+    """The largest relative cost drop of any player's best response in IBR's last round
+    (how far the result was from an equilibrium as IBR itself measured it; NaN without
+    IBR). Not :func:`gtpslam_env.solver.nash_gap`, which re-solves each deviation."""
+    last = [h for h in solution.history if h.round == solution.rounds]
+    drops = [max(0.0, (h.cost_before - h.cost_after) / h.cost_before) for h in last if h.cost_before > 0]
+    return float(max(drops)) if drops else float("nan")
+
+
+def start_diagnostics(game: Game, conditioned: StartConditioned | None) -> dict[str, Any]:
+    """``start_iterations``, ``start_moves`` (per iteration, largest start move [prior σ])
+    and ``start_prior_shift`` (per player, the largest component of ``(μ' − μ)/σ``; 0 for a
+    known start) of a start-conditioned solve; zeros and empty lists for ``starts="free"``."""
+    if conditioned is None:
+        return {"start_iterations": 0, "start_moves": [], "start_prior_shift": [0.0] * game.n_players}
+    std = np.where(game.initial_std > 0, game.initial_std, 1.0)
+    shift = np.abs(conditioned.game.initial_states - game.initial_states) / std
+    return {
+        "start_iterations": int(conditioned.iterations),
+        "start_moves": [float(m) for m in conditioned.moves],
+        "start_prior_shift": [float(s) for s in shift.max(axis=1)],
+    }
