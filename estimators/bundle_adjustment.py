@@ -18,6 +18,7 @@ from gtpslam_env.solver.factors import (
     CustomTerm,
     DynamicsTerm,
     FixedPoseLandmarkTerm,
+    LeastSquaresProblem,
     add_control_effort,
     add_heading,
     add_initial_prior,
@@ -25,7 +26,6 @@ from gtpslam_env.solver.factors import (
     add_lane_tracking,
     observed_landmarks,
 )
-from gtpslam_env.solver.factors import Problem as LeastSquares
 from gtpslam_env.solver.lm import LMOptions, levenberg_marquardt
 from gtpslam_env.solver.point_factors import PointRelativeTerm
 from gtpslam_env.solver.variables import Layout
@@ -136,7 +136,7 @@ class BundleAdjustment(OptionsEstimator):
 
 def build_bundle_adjustment(
     problem: Problem, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray
-) -> LeastSquares:
+) -> LeastSquaresProblem:
     """The bundle-adjustment least-squares problem (see :class:`BundleAdjustment`) at the
     initial guess ``states`` ``(N, K+1, 3)``, ``controls`` ``(N, K)``, ``landmarks`` ``(L, 2)``.
 
@@ -187,7 +187,7 @@ def build_bundle_adjustment(
     def cost(s, u, lms):
         return game_terms.player_cost(ego, s, u, game, landmarks=lms, observations=observations)
 
-    return LeastSquares(graph=graph, layout=layout, terms=terms, base=base, cost=cost)
+    return LeastSquaresProblem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)
 
 
 def fill_positions(estimated: np.ndarray, guess: np.ndarray, known: np.ndarray) -> np.ndarray:

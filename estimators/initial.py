@@ -4,16 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtpslam_env import dynamics, sensors
+from gtpslam_env import sensors
 from gtpslam_env.log import Problem
-
-
-def dead_reckoning(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
-    """States ``(N, K+1, 3)`` and controls ``(N, K)``: each vehicle driven straight from
-    its known or nominal initial state with zero yaw rate."""
-    g = problem.game
-    controls = np.zeros((g.n_players, g.horizon))
-    return dynamics.rollout(g.initial_states, controls, g.speed, g.dt), controls
+from gtpslam_env.solver import dead_reckoning
 
 
 def landmark_guess(problem: Problem, observer_states: np.ndarray) -> np.ndarray:
@@ -30,6 +23,8 @@ def landmark_guess(problem: Problem, observer_states: np.ndarray) -> np.ndarray:
 
 
 def initial_guess(problem: Problem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The common initial guess: dead reckoning and landmarks from their first returns."""
-    states, controls = dead_reckoning(problem)
+    """The common initial guess: dead reckoning (each vehicle driven straight from its known
+    or nominal initial state with zero yaw rate, :func:`gtpslam_env.solver.dead_reckoning`)
+    and landmarks from their first returns."""
+    states, controls = dead_reckoning(problem.game)
     return states, controls, landmark_guess(problem, states[problem.observer])

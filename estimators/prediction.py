@@ -28,10 +28,10 @@ from typing import Literal
 import numpy as np
 
 from estimators.base import Diagnostics, Estimate, OptionsEstimator, check_problem
-from estimators.initial import dead_reckoning, landmark_guess
+from estimators.initial import landmark_guess
 from gtpslam_env import game as game_terms
 from gtpslam_env.log import Problem
-from gtpslam_env.solver import LMOptions
+from gtpslam_env.solver import LMOptions, dead_reckoning
 from gtpslam_env.solver.starts import held_starts, predict
 
 
@@ -66,7 +66,7 @@ class Prediction(OptionsEstimator):
         start = time.perf_counter()
         lm = LMOptions(max_iterations=o.max_iterations)
         g = problem.game
-        mean = predict(g, initial=dead_reckoning(problem), lm_options=lm)
+        mean = predict(g, initial=dead_reckoning(g), lm_options=lm)
         states, controls = mean.states, mean.controls
         iterations, converged, solves = mean.iterations, mean.converged, 1
         if o.starts == "samples":

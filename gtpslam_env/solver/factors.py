@@ -1,4 +1,4 @@
-"""Factor builders, one per term type, and the least-squares :class:`Problem` they form.
+"""Factor builders, one per term type, and the :class:`LeastSquaresProblem` they form.
 
 Native GTSAM factors are used where their whitened error equals the game's residual
 (:mod:`gtpslam_env.game`) exactly: lane tracking (``PoseTranslationPrior2D`` with precision
@@ -190,7 +190,7 @@ class CustomTerm:
 def _call_term(term: weakref.ref, m: int, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
     owner = term()
     if owner is None:
-        raise RuntimeError("a custom factor outlived the term that computes it: keep the solver Problem alive")
+        raise RuntimeError("a custom factor outlived the term that computes it: keep the LeastSquaresProblem alive")
     return owner._error(m, this, values, H)
 
 
@@ -371,7 +371,7 @@ class FixedPoseLandmarkTerm(CustomTerm):
 
 
 @dataclass
-class Problem:
+class LeastSquaresProblem:
     """One nonlinear least-squares problem: a factor graph over ``layout``'s variables.
 
     ``cost(states, controls, landmarks)`` is the objective from :mod:`gtpslam_env.game`
@@ -416,7 +416,7 @@ def build_problem(
     controls: np.ndarray,
     landmarks: np.ndarray | None = None,
     observations: Observations | None = None,
-) -> Problem:
+) -> LeastSquaresProblem:
     """The best-response problem of player ``objective`` (others fixed), or the joint
     potential problem over every player when ``objective`` is None.
 
@@ -495,4 +495,4 @@ def build_problem(
         def cost(s, u, lms):
             return game_terms.player_cost(objective, s, u, game, landmarks=lms, observations=observations)
 
-    return Problem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)
+    return LeastSquaresProblem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)

@@ -2,8 +2,10 @@
 
 A best response minimises one player's objective ``L^i`` (:func:`gtpslam_env.game.player_residuals`)
 over its own states, controls and, if it is the landmark observer, the landmarks, with
-every other variable held fixed. IBR runs best responses in rounds until no trajectory
-moves more than ``tol`` metres in a round. The joint method runs one LM on the potential
+every other variable held fixed. IBR runs best responses in rounds until, over a whole
+round, no part of the state moves more than its tolerance: positions and landmarks
+``tol`` [m], headings ``heading_tol`` [rad], controls ``control_tol`` [rad/s] (the
+paper's test on the whole state, each part in its own units). The joint method runs one LM on the potential
 ``p`` over every variable; a minimiser of ``p`` is a Nash equilibrium (the paper's Lemma 1).
 """
 
@@ -18,6 +20,7 @@ import numpy as np
 
 from gtpslam_env import dynamics
 from gtpslam_env import game as game_terms
+from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.lm import LMOptions, LMResult, gtsam_levenberg_marquardt, levenberg_marquardt
@@ -43,6 +46,9 @@ class BestResponseRecord:
     change: float  # [m], max over steps of the player's position change
     iterations: int
     converged: bool
+    heading_change: float = 0.0  # [rad], max over steps
+    control_change: float = 0.0  # [rad/s], max over steps
+    landmark_change: float = 0.0  # [m], max over the landmarks it moved
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,9 @@ class BestResponse:
     iterations: int
     converged: bool
     change: float  # [m], max over steps of the player's position change
+    heading_change: float = 0.0  # [rad], max over steps of the player's heading change
+    control_change: float = 0.0  # [rad/s], max over steps of the player's control change
+    landmark_change: float = 0.0  # [m], max over landmarks of the position change
 
 
 def dead_reckoning(game: Game) -> tuple[np.ndarray, np.ndarray]:
@@ -200,7 +209,16 @@ def best_response(
         iterations=result.iterations,
         converged=result.converged,
         change=float(trajectory_change(states[i], new_states[i])),
+        heading_change=float(np.max(np.abs(wrap_angle(new_states[i, :, 2] - states[i, :, 2])))),
+        control_change=float(np.max(np.abs(new_controls[i] - np.asarray(controls)[i]), initial=0.0)),
+        landmark_change=_landmark_change(landmarks, new_landmarks),
     )
+
+
+def _landmark_change(old: np.ndarray | None, new: np.ndarray | None) -> float:
+    if old is None or new is None or len(old) == 0:
+        return 0.0
+    return float(np.max(np.hypot(*(np.asarray(new) - np.asarray(old)).T)))
 
 
 def _player_costs(game, states, controls, landmarks, observations) -> np.ndarray:
@@ -223,13 +241,18 @@ def solve_ibr(
     observations: Observations | None = None,
     lm_options: LMOptions | None = None,
     engine: str = "python",
+    heading_tol: float = 1e-4,
+    control_tol: float = 1e-3,
 ) -> GameSolution:
     """Iterative best response (the paper's Algorithm 1).
 
     Rounds over the players in ``order`` (0-based; default :func:`default_order`, for four
     players ``(1, 2, 3, 0)``, the paper's 2, 3, 4, 1), each best-responding to the others'
-    latest trajectories, until the largest position change [m] of any player over a whole
-    round is below ``tol`` (then ``converged``) or ``max_rounds`` rounds have run.
+    latest trajectories, until over a whole round the whole state has stopped moving (then
+    ``converged``): every position and landmark by less than ``tol`` [m], every heading by
+    less than ``heading_tol`` [rad] and every control by less than ``control_tol`` [rad/s]
+    (defaults 1 mm, 1e-4 rad, 1e-3 rad/s: a heading change of 1e-4 rad moves the next
+    position by 0.6 mm at 6 m per step); or ``max_rounds`` rounds have run.
     ``initial``: see :func:`initial_arrays` (default: dead reckoning). ``landmarks``: initial guess of the
     landmark positions ``(L, 2)`` for the estimation game; with ``observations`` None the
     problem is the pure driving game. ``engine="gtsam"`` solves each best response with
@@ -238,6 +261,8 @@ def solve_ibr(
     start = time.perf_counter()
     n = game.n_players
     order = default_order(n) if order is None else tuple(int(i) for i in order)
+    if not (tol > 0 and heading_tol > 0 and control_tol > 0):
+        raise ValueError(f"tol, heading_tol and control_tol must be > 0, got {tol}, {heading_tol}, {control_tol}")
     if sorted(order) != list(range(n)):
         raise ValueError(f"order must be a permutation of the players 0..{n - 1}, got {order}")
     states, controls, lms = initial_arrays(game, initial, landmarks)
@@ -252,17 +277,32 @@ def solve_ibr(
     for q in range(1, max_rounds + 1):
         rounds = q
         max_change = 0.0
+        others = 0.0  # the largest heading/control/landmark change relative to its tolerance
         for i in order:
             br = best_response(i, game, states, controls, lms, observations, lm_options=lm_options, engine=engine)
             states, controls, lms = br.states, br.controls, br.landmarks
             pot = game_terms.potential(states, controls, game, landmarks=lms, observations=observations)
             iterations += br.iterations
             max_change = max(max_change, br.change)
+            others = max(others, br.heading_change / heading_tol, br.control_change / control_tol)
+            others = max(others, br.landmark_change / tol)
             history.append(
-                BestResponseRecord(q, i, br.cost_before, br.cost, pot, br.change, br.iterations, br.converged)
+                BestResponseRecord(
+                    q,
+                    i,
+                    br.cost_before,
+                    br.cost,
+                    pot,
+                    br.change,
+                    br.iterations,
+                    br.converged,
+                    br.heading_change,
+                    br.control_change,
+                    br.landmark_change,
+                )
             )
         potentials.append(pot)
-        if max_change < tol:
+        if max_change < tol and others < 1.0:
             converged = True
             break
     return GameSolution(

@@ -21,7 +21,7 @@ from functools import lru_cache
 import gtsam
 import numpy as np
 
-from gtpslam_env.solver.factors import Arrays, Problem
+from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem
 from gtpslam_env.solver.variables import Layout
 
 
@@ -76,7 +76,7 @@ def _max_abs(delta: gtsam.VectorValues) -> float:
     return float(np.max(np.abs(v))) if v.size else 0.0
 
 
-def levenberg_marquardt(problem: Problem, options: LMOptions | None = None) -> LMResult:
+def levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None = None) -> LMResult:
     """Minimise ``problem.cost`` from ``problem.base`` with the Python-driven LM loop.
 
     Every accepted step decreases the cost, so the result is never worse than the start.
@@ -138,7 +138,7 @@ def levenberg_marquardt(problem: Problem, options: LMOptions | None = None) -> L
     return LMResult(values, arrays, cost, initial_cost, iterations, converged)
 
 
-def gtsam_levenberg_marquardt(problem: Problem, options: LMOptions | None = None) -> LMResult:
+def gtsam_levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None = None) -> LMResult:
     """The same problem with GTSAM's stock C++ ``LevenbergMarquardtOptimizer`` (for comparison).
 
     GTSAM's relative/absolute error tolerances are set from ``options`` (its error is

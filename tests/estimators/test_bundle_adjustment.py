@@ -25,6 +25,7 @@ from gtpslam_env.config import validate_config
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.metrics import rmse
+from gtpslam_env.noise import SensorNoise, gaussian
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr
 from gtpslam_env.solver.point_factors import PointRelativeTerm
@@ -46,23 +47,26 @@ def _truth(known: str = "ego"):
 
 
 def make_log(sigma: float, noise_seed: int = 1, known: str = "ego") -> EpisodeLog:
-    """An episode log with the ego's returns of the landmarks in range and of every other vehicle."""
+    """An episode log with the ego's returns of the landmarks in view and of every other vehicle,
+    drawn with the sensor model's own functions (sensors, noise)."""
     config, scenario, eq = _truth(known)
     config = dict(config, noise_std=sigma)
+    noise = SensorNoise.from_config(config)
     rng = np.random.default_rng(noise_seed)
     states, ego = eq.states, config["observer"]
     n, k1, _ = states.shape
     rb = sensors.range_bearing(states[ego][:, None, :], scenario.landmarks[None])  # (K+1, L, 2)
-    steps, idx = np.nonzero(rb[..., 0] <= config["sensing_range"])
-    std = np.tile([sigma, sigma * config["bearing_scale"]], (len(steps), 1))
-    values = rb[steps, idx] + rng.normal(size=std.shape) * std
+    visible = sensors.in_view(rb[..., 0], rb[..., 1], config["sensing_range"], config["field_of_view"])
+    steps, idx = np.nonzero(visible)
+    std = np.tile(noise.range_bearing_std, (len(steps), 1))
+    values = rb[steps, idx] + gaussian(rng, noise.range_bearing_std, (len(steps),))
+    values[:, 1] = wrap_angle(values[:, 1])
     lm = LandmarkReturns(steps, np.full_like(steps, ego), idx, values, std)
     others = [j for j in range(n) if j != ego]
     rs, rt = (a.ravel() for a in np.meshgrid(np.arange(k1), others, indexing="ij"))
     z = sensors.relative_position(states[ego, rs], states[rt, rs])
-    rel = RelativeReturns(
-        rs, np.full_like(rs, ego), rt, z + rng.normal(size=z.shape) * sigma, np.full((len(rs), 2), sigma)
-    )
+    rstd = np.tile(noise.relative_position_std, (len(rs), 1))
+    rel = RelativeReturns(rs, np.full_like(rs, ego), rt, z + gaussian(rng, noise.relative_position_std, (len(rs),)), rstd)
     return EpisodeLog.from_episode(
         config=config,
         seed=3,

@@ -1,12 +1,17 @@
-"""Helpers of the solver tests: observations, small random games and arrays."""
+"""Helpers of the solver tests: observations, small random games and arrays.
+
+Observations are drawn with the sensor model's own functions (:mod:`gtpslam_env.sensors`
+for the returns and what is in view, :mod:`gtpslam_env.noise` for σ and the noise)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from gtpslam_env import sensors
+from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.noise import SensorNoise, gaussian
 
 
 def make_observations(
@@ -20,19 +25,22 @@ def make_observations(
 ) -> Observations:
     """Noisy returns of the landmarks and of the other vehicles, seen by ``observer`` along ``states``."""
     n, k1, _ = states.shape
+    noise = SensorNoise(range_std=sigma, bearing_std=bearing_sigma, relative_std=sigma)
     rb = sensors.range_bearing(states[observer][:, None, :], landmarks[None])  # (K+1, L, 2)
-    steps, idx = np.nonzero(rb[..., 0] <= sensing_range)
-    std = np.tile([sigma, bearing_sigma], (len(steps), 1))
-    values = rb[steps, idx] + rng.normal(size=std.shape) * std
+    steps, idx = np.nonzero(sensors.in_view(rb[..., 0], rb[..., 1], sensing_range, None))
+    std = np.tile(noise.range_bearing_std, (len(steps), 1))
+    values = rb[steps, idx] + gaussian(rng, noise.range_bearing_std, (len(steps),))
+    values[:, 1] = wrap_angle(values[:, 1])
     lm = LandmarkReturns(steps, np.full_like(steps, observer), idx, values, std)
     others = np.array([j for j in range(n) if j != observer])
     rs, rt = np.meshgrid(np.arange(k1), others, indexing="ij")
     rs, rt = rs.ravel(), rt.ravel()
     z = sensors.relative_position(states[observer, rs], states[rt, rs])
-    keep = np.hypot(z[:, 0], z[:, 1]) <= sensing_range
+    keep = sensors.in_view(np.hypot(z[:, 0], z[:, 1]), np.arctan2(z[:, 1], z[:, 0]), sensing_range, None)
     rs, rt, z = rs[keep], rt[keep], z[keep]
-    rstd = np.full((len(rs), 2), sigma)
-    rel = RelativeReturns(rs, np.full_like(rs, observer), rt, z + rng.normal(size=z.shape) * sigma, rstd)
+    rstd = np.tile(noise.relative_position_std, (len(rs), 1))
+    values = z + gaussian(rng, noise.relative_position_std, (len(rs),))
+    rel = RelativeReturns(rs, np.full_like(rs, observer), rt, values, rstd)
     return Observations(landmark_returns=lm, relative_returns=rel)
 
 

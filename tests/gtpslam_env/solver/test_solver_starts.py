@@ -1,0 +1,93 @@
+"""Start conditioning: the envelope theorem behind the start gradient, the moved priors,
+and that the game cannot push an unseen player's start while a seen one is still fitted."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from solver_helpers import make_observations, small_game
+
+from gtpslam_env import game as G
+from gtpslam_env.solver import LMOptions, solve_potential
+from gtpslam_env.solver.starts import (
+    held_starts,
+    predict,
+    shifted_start_priors,
+    solve_start_conditioned,
+    start_gradient,
+)
+
+TIGHT = LMOptions(max_iterations=200, relative_tol=1e-14, absolute_tol=1e-14, step_tol=1e-12)
+
+
+def _crowded_game(horizon: int = 12):
+    """Three players close together (1/d matters), player 0's start known, 1 and 2 uncertain."""
+    g = small_game(n=3, horizon=horizon, free_initial=(False, True, True), seed=2)
+    initial = np.array([[10.0, 4.0, 0.0], [16.0, 4.0, 0.0], [4.0, 4.0, 0.0]])
+    return replace(g, initial_states=initial, lane_targets=np.full_like(g.lane_targets, 4.0))
+
+
+def test_start_gradient_is_the_gradient_of_the_prediction_value():
+    """Envelope theorem: ∂P/∂x_0 at the prediction equals dV/dx_0, V(x_0) = min_z P(z; x_0),
+    measured by re-solving the prediction from perturbed starts."""
+    game = _crowded_game()
+    pred = predict(game, lm_options=TIGHT)
+    g = start_gradient(game, pred.states, pred.controls)
+    h = 1e-3
+    for i, d in ((1, 0), (2, 0), (1, 1)):
+        values = []
+        for s in (h, -h):
+            x0 = game.initial_states.copy()
+            x0[i, d] += s
+            sol = predict(replace(game, initial_states=x0), initial=pred, lm_options=TIGHT)
+            values.append(G.potential(sol.states, sol.controls, held_starts(game, x0)))
+        assert g[i, d] == pytest.approx((values[0] - values[1]) / (2 * h), rel=1e-3, abs=1e-6)
+    assert abs(g[1, 0]) > 1.0  # the 1/d push is material here (the player ahead is pushed forward)
+
+
+def test_moved_prior_adds_the_constant_force_minus_g():
+    game = _crowded_game()
+    g = np.array([[5.0, -3.0, 1.0], [40.0, -2.0, 30.0], [-7.0, 1.0, -9.0]])
+    moved = shifted_start_priors(game, g)
+    np.testing.assert_array_equal(moved.initial_states[0], game.initial_states[0])  # a known start stays
+    rng = np.random.default_rng(0)
+    for i in (1, 2):
+        x = game.initial_states[i] + rng.normal(size=3) * 0.1
+        sigma = game.initial_std[i]
+
+        def grad(mean, x=x, sigma=sigma):
+            return 2 * G.initial_residual(x, mean, sigma) / sigma
+
+        np.testing.assert_allclose(grad(moved.initial_states[i]), grad(game.initial_states[i]) - g[i], rtol=1e-9)
+
+
+def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted():
+    """Player 2 is never measured: with free starts the 1/d terms push it away, start
+    conditioning keeps it at its prior mean; player 1 is measured and its start follows
+    the measurements (the truth here) in both."""
+    game = _crowded_game()
+    true_x0 = game.initial_states[1] + np.array([0.8, 0.1, 0.0])  # player 1 really started elsewhere
+    truth = predict(replace(game, initial_states=np.array([game.initial_states[0], true_x0, game.initial_states[2]])))
+    rng = np.random.default_rng(3)
+    obs = make_observations(truth.states, np.array([[30.0, -6.0], [60.0, 14.0]]), rng, sigma=0.05)
+    rel = obs.relative_returns
+    obs = replace(obs, relative_returns=rel.select(rel.target == 1))
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+
+    def joint(g, initial):
+        return solve_potential(g, initial=initial[:2], landmarks=initial[2], observations=obs, lm_options=TIGHT)
+
+    prior_prediction = predict(game)
+    guess = (prior_prediction.states, prior_prediction.controls, landmarks)
+    free = joint(game, guess)
+    cond = solve_start_conditioned(game, joint, initial=guess, tol=1e-3, max_iterations=20, lm_options=TIGHT)
+    assert cond.converged and cond.iterations >= 2
+    push_free = abs(free.states[2, 0, 0] - game.initial_states[2, 0])
+    push_cond = abs(cond.solution.states[2, 0, 0] - game.initial_states[2, 0])
+    # measured: free 4.9 m, conditioned 0.06 m (3x margin)
+    assert push_free > 2.0 and push_cond < 0.2
+    # player 1's start is fitted to the measurements in both (measured 0.02 m and 0.003 m)
+    for sol in (free, cond.solution):
+        assert abs(sol.states[1, 0, 0] - true_x0[0]) < 0.1
