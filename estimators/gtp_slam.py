@@ -103,7 +103,13 @@ class GTPSLAM(OptionsEstimator):
 
         def ibr(game, initial):
             sol = solve_ibr(
-                game, initial=initial, order=o.order, tol=o.tol, max_rounds=o.max_rounds, observations=obs, lm_options=lm
+                game,
+                initial=initial,
+                order=o.order,
+                tol=o.tol,
+                max_rounds=o.max_rounds,
+                observations=obs,
+                lm_options=lm,
             )
             rounds.append(sol.rounds)
             return sol

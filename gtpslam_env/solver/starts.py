@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env import game as game_terms
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game
 from gtpslam_env.solver.ibr import GameSolution, solve_potential
 from gtpslam_env.solver.lm import LMOptions
 

@@ -34,9 +34,7 @@ def measure(specs: Sequence[str], noise: Sequence[float], seeds: int, settings: 
     rows = []
     for setting in settings:
         for sigma in noise:
-            logs = [
-                agents.play_episode(config={**SETTINGS[setting], "noise_std": sigma}, seed=s) for s in range(seeds)
-            ]
+            logs = [agents.play_episode(config={**SETTINGS[setting], "noise_std": sigma}, seed=s) for s in range(seeds)]
             for spec, est in built:
                 bias, pos, wall = [], [], []
                 for log in logs:

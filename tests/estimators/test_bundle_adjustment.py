@@ -66,7 +66,8 @@ def make_log(sigma: float, noise_seed: int = 1, known: str = "ego") -> EpisodeLo
     rs, rt = (a.ravel() for a in np.meshgrid(np.arange(k1), others, indexing="ij"))
     z = sensors.relative_position(states[ego, rs], states[rt, rs])
     rstd = np.tile(noise.relative_position_std, (len(rs), 1))
-    rel = RelativeReturns(rs, np.full_like(rs, ego), rt, z + gaussian(rng, noise.relative_position_std, (len(rs),)), rstd)
+    values = z + gaussian(rng, noise.relative_position_std, (len(rs),))
+    rel = RelativeReturns(rs, np.full_like(rs, ego), rt, values, rstd)
     return EpisodeLog.from_episode(
         config=config,
         seed=3,
