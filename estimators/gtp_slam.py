@@ -15,13 +15,16 @@ written* is ``init="cold"``: IBR from dead reckoning. At low noise that stalls f
 equilibrium (a common rotation of all vehicles and the map is held only by the priors,
 and each best response barely moves it), which its diagnostics show.
 
-Starts (``starts``): by default (``"conditional"``) the game is a prior on the
-trajectories *given* the starts, so the game's terms cannot move an uncertain start
-beyond what its prior and the measurements support (:mod:`gtpslam_env.solver.starts`):
-the estimate is an equilibrium of the estimation game with each uncertain start's prior
-mean moved to cancel the game's push, found by a short fixed point. ``starts="free"`` is
-the earlier behaviour (the starts are decisions of the players, free under their prior;
-the 1/d terms then push an unseen vehicle's start metres along the road), kept for
+Starts (``starts``): real drivers cannot choose where they start, so by default
+(``"conditional"``) an uncertain start is a *parameter* of the players' best responses,
+not one of their decisions: the game's terms exert no force on it, and it is fitted to
+its prior and to the measurements through the equilibrium's response
+(:mod:`gtpslam_env.solver.starts`). The estimate is an equilibrium of the estimation game
+with each uncertain start's prior mean moved to cancel the game's push, found by a short
+fixed point (a few joint solves). ``"value"`` cancels instead the push at the
+measurement-free prediction (the game as a Laplace-normalised prior ``p(z | x_0)``), an
+ablation; ``"free"`` is the earlier behaviour (the starts free under their prior: the
+1/d terms then push an unseen vehicle's start metres along the road), kept for
 comparison.
 """
 
@@ -42,7 +45,7 @@ from gtpslam_env.solver.starts import solve_start_conditioned
 @dataclass(frozen=True)
 class GTPSLAMOptions:
     init: Literal["potential", "cold"] = "potential"
-    starts: Literal["conditional", "free"] = "conditional"
+    starts: Literal["conditional", "value", "free"] = "conditional"
     order: tuple[int, ...] | None = None  # 0-based player order; None: (1, 2, 3, 0), the paper's 2, 3, 4, 1
     tol: float = 1e-3  # [m] IBR position/landmark tolerance (see solve_ibr for the whole-state test)
     max_rounds: int = 20  # Q, per IBR run
@@ -63,7 +66,8 @@ class GTPSLAM(OptionsEstimator):
 
     Options: ``init`` (``"potential"``: IBR started from the joint potential minimiser,
     which it certifies in one round; ``"cold"``: IBR from dead reckoning, the paper's
-    Algorithm 1 as written), ``starts`` (``"conditional"``, default, or ``"free"``),
+    Algorithm 1 as written), ``starts`` (``"conditional"``, default; ``"value"``;
+    ``"free"``),
     ``order`` (0-based best-response order; default non-ego players then the ego),
     ``tol``/``max_rounds`` (IBR's stopping test and round limit Q), ``max_iterations``
     (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point).
@@ -116,9 +120,16 @@ class GTPSLAM(OptionsEstimator):
 
         inner = joint if o.init == "potential" else ibr
         cond = None
-        if o.starts == "conditional":
+        if o.starts != "free":
             cond = solve_start_conditioned(
-                problem.game, inner, initial=guess, tol=o.start_tol, max_iterations=o.start_iterations, lm_options=lm
+                problem.game,
+                inner,
+                initial=guess,
+                observations=problem.observations,
+                push="equilibrium" if o.starts == "conditional" else "value",
+                tol=o.start_tol,
+                max_iterations=o.start_iterations,
+                lm_options=lm,
             )
             game, first = cond.game, cond.solution
         else:

@@ -2,7 +2,7 @@
 
 A minimiser of the potential is a Nash equilibrium of the estimation game (the paper's
 Lemma 1); ``gtp-slam`` (default) starts IBR from it. The starts are handled as in
-:mod:`estimators.gtp_slam`: ``starts="conditional"`` (default) or ``"free"``.
+:mod:`estimators.gtp_slam`: ``starts="conditional"`` (default), ``"value"`` or ``"free"``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from gtpslam_env.solver.starts import solve_start_conditioned
 
 @dataclass(frozen=True)
 class PotentialOptions:
-    starts: Literal["conditional", "free"] = "conditional"
+    starts: Literal["conditional", "value", "free"] = "conditional"
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ]
     start_iterations: int = 8
@@ -55,9 +55,16 @@ class PotentialSolve(OptionsEstimator):
             )
 
         cond = None
-        if o.starts == "conditional":
+        if o.starts != "free":
             cond = solve_start_conditioned(
-                problem.game, joint, initial=guess, tol=o.start_tol, max_iterations=o.start_iterations, lm_options=lm
+                problem.game,
+                joint,
+                initial=guess,
+                observations=problem.observations,
+                push="equilibrium" if o.starts == "conditional" else "value",
+                tol=o.start_tol,
+                max_iterations=o.start_iterations,
+                lm_options=lm,
             )
             sol, iterations, converged = cond.solution, cond.lm_iterations, cond.converged and cond.solution.converged
         else:

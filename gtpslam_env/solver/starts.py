@@ -14,7 +14,7 @@ start-conditioned estimate minimises
 
     J(x_0, z) = prior(x_0) + meas(x_0, z) + P(z; x_0) − V(x_0).
 
-By the envelope theorem ``∇V(x_0) = ∂P/∂x_0`` at the prediction ``z*(x_0)``: exactly the
+(``push="value"`` below.) By the envelope theorem ``∇V(x_0) = ∂P/∂x_0`` at the prediction ``z*(x_0)``: exactly the
 push, which ``J`` cancels (for an unseen vehicle ``z ≈ z*(x_0)``, so its start stays at
 its prior mean; for a linear-Gaussian game ``P − V`` is constant along ``z = z*(x_0)``, so
 the starts are set by their prior and the measurements alone).
@@ -29,6 +29,18 @@ conditions are exactly ``J``'s, and the estimate is a Nash equilibrium of a game
 with the moved priors), so the IBR certificate applies to it unchanged. The iteration is
 Anderson-accelerated (the weakly determined mode, an unseen vehicle's start, otherwise
 contracts slowly: by ``H_V / (H_V + 2/σ²)`` per step, ``H_V`` the curvature of ``V``).
+
+Measured, that cancellation is exact only where the estimate's configuration matches the
+prediction's: where they differ (an unseen vehicle next to a measured one that is not
+where the prediction put it) the game's forces at the estimate and at the prediction
+differ, and with the game's stiff weights the difference still moves starts by metres.
+The default (``push="equilibrium"``, :func:`equilibrium_push`) therefore cancels the
+game's force along the path the estimate itself follows: the start is a *parameter* of
+the players' best responses, fitted to its prior and the measurements through the
+equilibrium's response ``dz/dx_0`` (the equilibrium's sensitivity to its starts, from the
+Gauss–Newton Hessian). Its stationarity condition is ``∇prior + d meas/dx_0 = 0``, with
+``d/dx_0`` the total derivative along the equilibrium; in the linear-Gaussian case the
+start is then set by its prior and the measurements alone.
 """
 
 from __future__ import annotations
@@ -38,12 +50,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
+import gtsam
 import numpy as np
 
 from gtpslam_env import game as game_terms
-from gtpslam_env.game import Game
+from gtpslam_env.game import Game, Observations
+from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.ibr import GameSolution, solve_potential
 from gtpslam_env.solver.lm import LMOptions
+from gtpslam_env.solver.variables import state_key
 
 GRADIENT_STEP = 1e-5  # [m, rad] central-difference step of start_gradient
 
@@ -99,19 +114,83 @@ def shifted_start_priors(game: Game, gradient: np.ndarray) -> Game:
     return replace(game, initial_states=mean)
 
 
+def _linearize(problem) -> gtsam.GaussianFactorGraph:
+    problem.prime(*problem.base)
+    try:
+        return problem.graph.linearize(problem.initial_values())
+    finally:
+        problem.unprime()
+
+
+def equilibrium_push(
+    game: Game,
+    states: np.ndarray,
+    controls: np.ndarray,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+) -> np.ndarray:
+    """``dP/dx_0`` ``(N, 3)`` along the estimation game's equilibrium path: the total
+    derivative of the drivers' game potential ``P`` (no start priors, no measurements) with
+    respect to each uncertain start when the trajectories ``z`` follow the equilibrium of
+    the estimation game (measurements included) from those starts.
+
+    ``dP/dx_0 = ∂P/∂x_0 − H_{x z} H_{z z}⁻¹ ∂P/∂z`` with ``H`` the Gauss–Newton Hessian of the
+    estimation game's potential at ``states``/``controls``/``landmarks`` (an equilibrium: the
+    sensitivity ``dz/dx_0 = −H_{z z}⁻¹ H_{z x}`` of the equilibrium to the starts), solved by
+    GTSAM's sparse elimination. Rows of known starts are zero.
+
+    Moving each start prior mean by ``σ² g / 2`` with this ``g`` makes the start's
+    stationarity condition ``∇prior + d meas/dx_0 = 0``: the start is fitted to its prior and
+    to the measurements through the equilibrium's response, and the game's own terms exert no
+    force on it (an unseen vehicle's start stays at its prior mean).
+    """
+    n = game.n_players
+    free = [i for i in range(n) if not game.fixed_initial(i)]
+    out = np.zeros((n, 3))
+    if not free:
+        return out
+    states = np.asarray(states, dtype=float)
+    full = build_problem(game, None, states, controls, landmarks, observations)
+    linear = _linearize(full)
+    # P alone: the same trajectories, start priors so wide that they contribute nothing
+    wide = replace(game, initial_std=np.where(game.initial_std > 0, 1e12, 0.0))
+    grad_p = _linearize(build_problem(wide, None, states, controls, None, None)).gradientAtZero()  # Jᵀr = ½∇P
+    starts = [state_key(i, 0) for i in free]
+    system = gtsam.GaussianFactorGraph()
+    system.push_back(linear)
+    for key in starts:  # δx_0 = 0: solve in z alone
+        system.add(key, np.eye(3) * 1e8, np.zeros(3))
+    eps = 1e-6  # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z
+    for key, dim in full.layout.keys_with_dims():
+        if key not in starts:
+            g = grad_p.at(key) if grad_p.exists(key) else np.zeros(dim)
+            system.add(key, np.eye(dim) * eps, g / eps)
+    delta = system.optimize()
+    lam = gtsam.VectorValues()
+    for key, dim in full.layout.keys_with_dims():
+        lam.insert(key, np.zeros(dim) if key in starts else delta.at(key))
+    h_lam = linear.gradient(lam)  # Aᵀ(Aλ − b)
+    h_zero = linear.gradientAtZero()  # −Aᵀb
+    for i, key in zip(free, starts, strict=True):
+        tangent = grad_p.at(key) - (h_lam.at(key) - h_zero.at(key))
+        c, s = np.cos(states[i, 0, 2]), np.sin(states[i, 0, 2])
+        out[i] = 2.0 * np.array([c * tangent[0] - s * tangent[1], s * tangent[0] + c * tangent[1], tangent[2]])
+    return out
+
+
 @dataclass(frozen=True)
 class StartConditioned:
     """The result of :func:`solve_start_conditioned`.
 
     ``solution``: the estimate, an equilibrium of ``game`` (the estimation game with the
-    moved start priors); ``prediction``: the drivers' game solved from the final start
-    estimate; ``iterations``: fixed-point iterations; ``moves``: after each, the largest
-    change of the start estimate in prior σ; ``converged``: the last move was below ``tol``.
+    moved start priors); ``push``: the ``g`` ``(N, 3)`` the priors were moved by;
+    ``iterations``: estimation solves; ``moves``: after each, the largest change of the
+    start estimate in prior σ; ``converged``: the last move was below ``tol``.
     """
 
     solution: GameSolution
     game: Game
-    prediction: GameSolution
+    push: np.ndarray
     iterations: int
     moves: tuple[float, ...]
     converged: bool
@@ -120,6 +199,7 @@ class StartConditioned:
 
 
 Solve = Callable[[Game, Any], GameSolution]
+PUSHES = ("equilibrium", "value")
 
 
 def solve_start_conditioned(
@@ -127,6 +207,8 @@ def solve_start_conditioned(
     solve: Solve,
     *,
     initial: Any,
+    observations: Observations | None = None,
+    push: str = "equilibrium",
     tol: float = 0.05,
     max_iterations: int = 8,
     memory: int = 3,
@@ -134,54 +216,79 @@ def solve_start_conditioned(
 ) -> StartConditioned:
     """The start-conditioned estimate (see the module docstring).
 
-    ``solve(game, initial)`` solves the estimation game ``game`` (its observations and
-    landmarks bound in by the caller) from ``initial`` and returns a :class:`GameSolution`;
-    ``initial``: the first guess ``(states, controls, landmarks)``, also the first
-    prediction's warm start. Stops when the start estimate moves less than ``tol`` prior σ
-    (every component) or after ``max_iterations``; Anderson mixing over the last ``memory``
-    iterates (0: the plain fixed point).
+    ``solve(game, initial)`` solves the estimation game ``game`` (with ``observations``,
+    which the caller binds in) from ``initial`` ``(states, controls, landmarks)`` and
+    returns a :class:`GameSolution`. ``push``: which ``g`` moves the start priors:
+
+    - ``"equilibrium"`` (default): :func:`equilibrium_push` at the current estimate, so the
+      game exerts no force on the starts (each start fitted to its prior and the
+      measurements through the equilibrium's response);
+    - ``"value"``: ``∇V(x̂_0)`` from the prediction from the current start estimate
+      (:func:`start_gradient` at :func:`predict`), the Laplace-normalised game prior ``J``.
+
+    Both begin from ``∇V`` at the prior means (one prediction). The iterate (the push for
+    ``"equilibrium"``, the start estimate for ``"value"``) is Anderson-mixed over the last
+    ``memory`` iterations; stops when the start estimate moves less than ``tol`` prior σ
+    (every component) or after ``max_iterations`` estimation solves.
     """
+    if push not in PUSHES:
+        raise ValueError(f"push must be one of {PUSHES}, got {push!r}")
     start = time.perf_counter()
     free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
-    if not free:  # every start known: nothing pushes, the plain estimation game
+    if not free:  # every start known: nothing to condition
         sol = solve(game, initial)
-        pred = predict(game, initial=initial, lm_options=lm_options)
-        return StartConditioned(sol, game, pred, 1, (0.0,), True, sol.iterations + pred.iterations, sol.wall_time)
+        return StartConditioned(sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0)
     scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
+    pred = predict(game, initial=initial[:2], lm_options=lm_options)
+    lm_iterations = pred.iterations
+    g = start_gradient(game, pred.states, pred.controls, free)
     x0 = np.array(game.initial_states, dtype=float)
-    pred_initial, est_initial = initial[:2], initial
+    pred_initial, est_initial = (pred.states, pred.controls), initial
     xs: list[np.ndarray] = []
-    gs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
     moves: list[float] = []
-    lm_iterations = 0
     converged = False
     for _ in range(max_iterations):
-        pred = predict(replace(game, initial_states=x0), initial=pred_initial, lm_options=lm_options)
-        pred_initial = (pred.states, pred.controls)
-        shifted = shifted_start_priors(game, start_gradient(game, pred.states, pred.controls, free))
+        shifted = shifted_start_priors(game, g)
         sol = solve(shifted, est_initial)
         est_initial = (sol.states, sol.controls, sol.landmarks)
-        lm_iterations += pred.iterations + sol.iterations
+        lm_iterations += sol.iterations
         x_in = (x0[free] / scale).ravel()
         x_out = (sol.states[free, 0] / scale).ravel()
         moves.append(float(np.abs(x_out - x_in).max()))
         if moves[-1] < tol:
             converged = True
             break
-        xs, gs = (xs + [x_in])[-(memory + 1) :], (gs + [x_out])[-(memory + 1) :]
-        x_next = _anderson(xs, gs)
-        x0 = x0.copy()
-        x0[free] = x_next.reshape(-1, 3) * scale
+        if push == "equilibrium":
+            x0 = np.array(sol.states[:, 0], dtype=float)
+            g_new = equilibrium_push(game, sol.states, sol.controls, sol.landmarks, observations)
+            xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
+            g = g.copy()
+            g[free] = _anderson(xs, ys).reshape(-1, 3)
+        else:
+            xs, ys = (xs + [x_in])[-(memory + 1) :], (ys + [x_out])[-(memory + 1) :]
+            x0 = x0.copy()
+            x0[free] = _anderson(xs, ys).reshape(-1, 3) * scale
+            pred = predict(replace(game, initial_states=x0), initial=pred_initial, lm_options=lm_options)
+            pred_initial = (pred.states, pred.controls)
+            lm_iterations += pred.iterations
+            g = start_gradient(game, pred.states, pred.controls, free)
     return StartConditioned(
         solution=sol,
         game=shifted,
-        prediction=pred,
+        push=shifted_push(game, shifted),
         iterations=len(moves),
         moves=tuple(moves),
         converged=converged,
         lm_iterations=lm_iterations,
         wall_time=time.perf_counter() - start,
     )
+
+
+def shifted_push(game: Game, shifted: Game) -> np.ndarray:
+    """The ``g`` that :func:`shifted_start_priors` turned ``game`` into ``shifted`` with."""
+    std2 = np.where(game.initial_std > 0, game.initial_std**2, 1.0)
+    return 2.0 * (shifted.initial_states - game.initial_states) / std2
 
 
 def _anderson(xs: list[np.ndarray], gs: list[np.ndarray]) -> np.ndarray:
