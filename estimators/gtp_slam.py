@@ -38,7 +38,7 @@ from estimators.base import Diagnostics, Estimate, EstimatorError, OptionsEstima
 from estimators.estimation_game import landmarks_or, last_round_cost_drop, start_diagnostics
 from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
-from gtpslam_env.solver import LMOptions, solve_ibr, solve_potential
+from gtpslam_env.solver import LMOptions, default_order, solve_ibr, solve_potential
 from gtpslam_env.solver.starts import solve_start_conditioned
 
 
@@ -76,7 +76,8 @@ class GTPSLAM(OptionsEstimator):
     IBR (the first from dead reckoning, later ones from the previous result).
 
     Diagnostics: ``ibr_rounds`` (all IBR rounds run), ``potential`` and ``player_costs`` of
-    the solved game; ``extra``: ``init``, ``starts``, ``potential_gap`` (final potential
+    the solved game; ``extra``: ``init``, ``starts``, ``order`` (the best-response order
+    used), ``potential_gap`` (final potential
     minus the joint minimum's; ~0 at the joint minimiser), ``last_round_cost_drop``
     (largest relative cost drop of a best response in IBR's last round; not
     :func:`gtpslam_env.solver.nash_gap`, which re-solves every player's deviation),
@@ -162,6 +163,7 @@ class GTPSLAM(OptionsEstimator):
             extra={
                 "init": o.init,
                 "starts": o.starts,
+                "order": list(o.order) if o.order is not None else list(default_order(problem.n_players)),
                 "potential_gap": float(potential - joint_min),
                 "last_round_cost_drop": last_round_cost_drop(final),
                 "joint_iterations": int(joint_sol.iterations) if joint_sol is not None else 0,

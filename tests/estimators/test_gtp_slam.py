@@ -1,6 +1,8 @@
-"""GTP-SLAM and the estimators on the same game: recovery, comparison, equilibrium, cold start."""
+"""GTP-SLAM and the estimators on the same game: recovery, comparison, sparse sensing and
+the starts, equilibrium, cold start, player order."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -12,17 +14,19 @@ from gtpslam_env.metrics import rmse
 from gtpslam_env.solver import nash_gap
 
 SEEDS = range(10)
-COMPARED = ("gtp-slam", "bundle-adjustment", "game-prior")
+COMPARED = ("gtp-slam", "bundle-adjustment", "prediction")
 CONSISTENT = {"known_initial_states": "all", "process_noise_std": [0.0, 0.0, 0.0]}
+SPARSE = {"vehicle_sensing_range": 15.0, "vehicle_field_of_view": 2 * math.pi / 3}
 
 
-def _scores(sigma):
-    out = {name: [] for name in COMPARED}
-    for seed in SEEDS:
-        log = agents.play_episode(config={"noise_std": sigma}, seed=seed)
+def _scores(sigma, config=None, seeds=SEEDS, names=COMPARED):
+    out = {name: [] for name in names}
+    for seed in seeds:
+        log = agents.play_episode(config={**(config or {}), "noise_std": sigma}, seed=seed)
         problem = log.problem()
-        for name in COMPARED:
-            m = rmse(estimators.make(name).estimate(problem), log)
+        for name in names:
+            spec, options = estimators.parse_spec(name)
+            m = rmse(estimators.make(spec, **options).estimate(problem), log)
             out[name].append((m["position"], m["landmark"]))
     return {name: np.median(np.array(v), axis=0) for name, v in out.items()}
 
@@ -54,19 +58,46 @@ def test_recovers_the_truth_as_noise_vanishes(name, sensing_range):
     assert errors[0] / errors[1] > 5  # linear in σ
 
 
-def test_beats_bundle_adjustment_and_the_game_prior_at_low_noise(low_noise):
-    gtp, ba, prior = (low_noise[n] for n in COMPARED)
-    assert prior[0] > 1.0  # the priors alone are metres off: the benchmark is not degenerate
-    # measured medians over seeds 0-9: GTP-SLAM ~0.22 m / 0.21 m, BA ~0.27 / 0.26, prior ~9 / 0.4
-    assert gtp[0] < 0.9 * ba[0] and gtp[1] < 0.95 * ba[1]
-    assert gtp[0] < 0.2 * prior[0] and gtp[1] < prior[1]
+def test_beats_bundle_adjustment_and_the_prediction_at_low_noise(low_noise):
+    gtp, ba, pred = (low_noise[n] for n in COMPARED)
+    print("σ = 0.05 medians (position, landmark):", {n: low_noise[n].round(3).tolist() for n in COMPARED})
+    assert pred[0] > 0.8  # the prediction alone is a metre off: the benchmark is not degenerate
+    # measured medians over seeds 0-9: GTP-SLAM 0.23 m / 0.22 m, BA 0.26 / 0.25, prediction 1.10 / 0.45
+    assert gtp[0] < 0.27 and gtp[1] < 0.26  # ~15 % above GTP-SLAM's measured medians
+    assert gtp[0] < 0.95 * ba[0] and gtp[1] < 0.95 * ba[1]
+    assert gtp[0] < 0.3 * pred[0] and gtp[1] < pred[1]
 
 
-def test_beats_bundle_adjustment_and_the_game_prior_at_high_noise(high_noise):
-    gtp, ba, prior = (high_noise[n] for n in COMPARED)
-    # measured medians over seeds 0-9: GTP-SLAM ~0.29 m / 0.24 m, BA ~0.69 / 0.31, prior ~9 / 0.8
-    assert gtp[0] < 0.6 * ba[0] and gtp[1] < 0.9 * ba[1]
-    assert gtp[0] < 0.2 * prior[0] and gtp[1] < prior[1]
+def test_beats_bundle_adjustment_and_the_prediction_at_high_noise(high_noise):
+    gtp, ba, pred = (high_noise[n] for n in COMPARED)
+    print("σ = 0.5 medians (position, landmark):", {n: high_noise[n].round(3).tolist() for n in COMPARED})
+    # measured medians over seeds 0-9: GTP-SLAM 0.28 m / 0.24 m, BA 0.71 / 0.35, prediction 1.10 / 0.79
+    assert gtp[0] < 0.33 and gtp[1] < 0.28  # ~15 % above GTP-SLAM's measured medians
+    assert gtp[0] < 0.5 * ba[0] and gtp[1] < 0.8 * ba[1]
+    assert gtp[0] < 0.35 * pred[0] and gtp[1] < 0.4 * pred[1]
+
+
+def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prior():
+    """Inter-vehicle returns cut to 15 m and a 2π/3 forward field of view: the two vehicles
+    behind the ego (2 and 3) are never seen. Their starts stay at the prior means (the
+    game cannot move them), where with free starts the 1/d terms push them metres back."""
+    seeds = range(4)
+    scores = _scores(0.5, SPARSE, seeds, COMPARED + ("gtp-slam:starts=free",))
+    print("sparse σ = 0.5 medians (position, landmark):", {n: v.round(3).tolist() for n, v in scores.items()})
+    gtp, ba, pred, free = (scores[n][0] for n in COMPARED + ("gtp-slam:starts=free",))
+    # measured medians over seeds 0-3: GTP-SLAM MEASURED_GTP, BA MEASURED_BA, prediction MEASURED_PRED, free MEASURED_FREE
+    assert gtp < 0.95 * pred and gtp < 0.7 * ba and gtp < 0.3 * free
+    log = agents.play_episode(config={**SPARSE, "noise_std": 0.5}, seed=0)
+    problem = log.problem()
+    assert not np.isin([2, 3], problem.observations.relative_returns.target).any()
+    mean = problem.game.initial_states
+    moved = {}
+    for starts in ("conditional", "free"):
+        est = estimators.make("gtp-slam", starts=starts).estimate(problem)
+        moved[starts] = np.abs(est.states[[2, 3], 0, 0] - mean[[2, 3], 0])
+    print("unseen starts moved from the prior mean [m]:", {k: v.round(3).tolist() for k, v in moved.items()})
+    # measured (seed 0): conditional MEASURED_COND m, free MEASURED_FREE_MOVE m
+    assert moved["conditional"].max() < 0.3 and moved["free"].min() > 3.0
 
 
 @pytest.fixture(scope="module")
@@ -75,16 +106,18 @@ def episode():
 
 
 def test_result_is_a_nash_equilibrium_of_the_estimation_game(episode):
+    """The estimate is an equilibrium of the estimation game with the moved start priors
+    (``extra["start_prior_means"]``), certified by IBR in one round and by the
+    unilateral-deviation check."""
     problem = episode.problem()
     est = estimators.make("gtp-slam").estimate(problem)
     d = est.diagnostics
-    assert d.converged and d.ibr_rounds <= 2  # it certifies the joint minimiser
+    assert d.converged and d.ibr_rounds == 1  # it certifies the joint minimiser in one round
     assert abs(d.extra["potential_gap"]) < 1e-6 * d.potential
+    assert d.extra["last_round_cost_drop"] < 1e-6
+    game = dataclasses.replace(problem.game, initial_states=np.array(d.extra["start_prior_means"]))
     gap = nash_gap(
-        (est.states, est.controls, est.landmarks),
-        problem.game,
-        landmarks=est.landmarks,
-        observations=problem.observations,
+        (est.states, est.controls, est.landmarks), game, landmarks=est.landmarks, observations=problem.observations
     )
     assert gap.passed, gap.gaps
     joint = estimators.make("potential").estimate(problem)
@@ -93,12 +126,13 @@ def test_result_is_a_nash_equilibrium_of_the_estimation_game(episode):
 
 
 def test_cold_ibr_stalls_at_low_noise_and_says_so():
-    """The paper's algorithm as written (dead-reckoning start) at σ = 0.05: IBR uses all its
-    rounds, its potential stays far above the joint minimum, and the error is metres."""
+    """The paper's algorithm as written (dead-reckoning start, the starts free) at σ = 0.05:
+    IBR uses all its rounds, its potential stays far above the joint minimum, and the error
+    is metres."""
     log = agents.play_episode(config={"noise_std": 0.05}, seed=0)
     problem = log.problem()
-    cold = estimators.make("gtp-slam", init="cold", max_rounds=10).estimate(problem)
-    warm = estimators.make("gtp-slam").estimate(problem)
+    cold = estimators.make("gtp-slam", init="cold", starts="free", max_rounds=10).estimate(problem)
+    warm = estimators.make("gtp-slam", starts="free").estimate(problem)
     assert cold.diagnostics.ibr_rounds == 10 and not cold.diagnostics.converged
     assert cold.diagnostics.extra["potential_gap"] > 100.0
     assert rmse(cold, log)["position"] > 5 * rmse(warm, log)["position"]
@@ -106,7 +140,7 @@ def test_cold_ibr_stalls_at_low_noise_and_says_so():
 
 def test_estimators_never_read_the_ground_truth(episode):
     problem = episode.problem()
-    before = {n: estimators.make(n).estimate(problem) for n in ("gtp-slam", "potential", "game-prior")}
+    before = {n: estimators.make(n).estimate(problem) for n in ("gtp-slam", "potential", "prediction")}
     poisoned = dataclasses.replace(
         episode, states=np.full_like(episode.states, np.nan), landmarks=np.full_like(episode.landmarks, np.nan)
     )
@@ -125,16 +159,32 @@ def test_non_convergence_is_flagged_not_raised(episode):
 def test_bad_options_and_inputs():
     with pytest.raises(EstimatorError, match=r"option init='warm' is invalid: expected one of 'potential', 'cold'"):
         estimators.make("gtp-slam", init="warm")
+    with pytest.raises(EstimatorError, match=r"expected one of 'conditional', 'value', 'free'"):
+        estimators.make("gtp-slam", starts="fixed")
     with pytest.raises(EstimatorError, match="tol must be > 0"):
         estimators.make("gtp-slam", tol=0.0)
+    with pytest.raises(EstimatorError, match="start_tol must be > 0"):
+        estimators.make("gtp-slam", start_tol=0.0)
     with pytest.raises(EstimatorError, match="takes an EpisodeLog.problem"):
         estimators.make("gtp-slam").estimate({"states": None})
 
 
-def test_player_order_is_configurable(episode):
+def test_player_order_is_configurable_and_observable(episode):
+    """From a cold start two rounds of IBR in different orders reach different iterates (each
+    best response answers different trajectories); from the joint minimiser both certify the
+    same equilibrium."""
     problem = episode.problem()
-    est = estimators.make("gtp-slam", order=(0, 1, 2, 3)).estimate(problem)
+    paper = estimators.make("gtp-slam", init="cold", starts="free", max_rounds=2, report_potential_gap=False)
+    ego_first = estimators.make(
+        "gtp-slam", init="cold", starts="free", max_rounds=2, report_potential_gap=False, order=(0, 1, 2, 3)
+    )
+    a, b = paper.estimate(problem), ego_first.estimate(problem)
+    assert a.diagnostics.extra["order"] == [1, 2, 3, 0] and b.diagnostics.extra["order"] == [0, 1, 2, 3]
+    diff = np.abs(a.states[..., :2] - b.states[..., :2]).max()
+    print("cold, 2 rounds: largest position difference between the orders [m]:", diff)
+    assert diff > 0.0
+    warm = estimators.make("gtp-slam", order=(0, 1, 2, 3)).estimate(problem)
     ref = estimators.make("gtp-slam").estimate(problem)
-    assert np.abs(est.states - ref.states).max() < 0.01
+    assert np.abs(warm.states - ref.states).max() < 0.01
     with pytest.raises(EstimatorError, match=r"order=\(0, 0, 1, 2\) is not a permutation"):
         estimators.make("gtp-slam", order=(0, 0, 1, 2)).estimate(problem)

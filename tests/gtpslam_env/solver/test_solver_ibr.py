@@ -131,3 +131,18 @@ def test_non_convergence_returns_the_best_iterate_without_raising(scenario):
     assert sol.potential < sol.potentials[0]
     short = solve_potential(game, lm_options=LMOptions(max_iterations=1))
     assert not short.converged and short.potential < short.potentials[0]
+
+
+def test_ibr_stops_on_the_whole_state(ibr_solution, scenario):
+    """The stopping test reads positions, headings and controls: each round's record holds
+    every part's change, and a control tolerance nothing meets keeps IBR going to its limit."""
+    last = [h for h in ibr_solution.history if h.round == ibr_solution.rounds]
+    assert all(h.change < 1e-3 and h.heading_change < 1e-4 and h.control_change < 1e-3 for h in last)
+    first = [h for h in ibr_solution.history if h.round == 1]
+    assert max(h.heading_change for h in first) > 1e-3 and max(h.control_change for h in first) > 1e-3
+    strict = solve_ibr(scenario.true_game, initial=ibr_solution, control_tol=1e-300, max_rounds=2)
+    assert not strict.converged and strict.rounds == 2
+    relaxed = solve_ibr(scenario.true_game, initial=ibr_solution, max_rounds=2)
+    assert relaxed.converged and relaxed.rounds == 1
+    with pytest.raises(ValueError, match="heading_tol"):
+        solve_ibr(scenario.true_game, heading_tol=0.0)

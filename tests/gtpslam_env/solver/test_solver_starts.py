@@ -12,6 +12,7 @@ from solver_helpers import make_observations, small_game
 from gtpslam_env import game as G
 from gtpslam_env.solver import LMOptions, solve_potential
 from gtpslam_env.solver.starts import (
+    equilibrium_push,
     held_starts,
     predict,
     shifted_start_priors,
@@ -63,17 +64,49 @@ def test_moved_prior_adds_the_constant_force_minus_g():
         np.testing.assert_allclose(grad(moved.initial_states[i]), grad(game.initial_states[i]) - g[i], rtol=1e-9)
 
 
-def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted():
-    """Player 2 is never measured: with free starts the 1/d terms push it away, start
-    conditioning keeps it at its prior mean; player 1 is measured and its start follows
-    the measurements (the truth here) in both."""
-    game = _crowded_game()
+def _one_player_seen(game):
+    """Observations of player 1 only (player 2 never seen), from a truth where player 1
+    started 0.8 m ahead of and 0.1 m left of its prior mean."""
     true_x0 = game.initial_states[1] + np.array([0.8, 0.1, 0.0])  # player 1 really started elsewhere
     truth = predict(replace(game, initial_states=np.array([game.initial_states[0], true_x0, game.initial_states[2]])))
     rng = np.random.default_rng(3)
     obs = make_observations(truth.states, np.array([[30.0, -6.0], [60.0, 14.0]]), rng, sigma=0.05)
     rel = obs.relative_returns
     obs = replace(obs, relative_returns=rel.select(rel.target == 1))
+    return obs, true_x0
+
+
+def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
+    """dP/dx_0 with the trajectories re-solved (measurements included) from perturbed
+    starts, by finite differences, against the Gauss-Newton sensitivity."""
+    game = _crowded_game()
+    obs, _ = _one_player_seen(game)
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+    pred = predict(game)
+    sol = solve_potential(game, initial=pred, landmarks=landmarks, observations=obs, lm_options=TIGHT)
+    g = equilibrium_push(game, sol.states, sol.controls, sol.landmarks, obs)
+    np.testing.assert_array_equal(g[0], 0.0)  # a known start
+    h = 1e-4
+    for i, d in ((1, 0), (2, 0), (2, 1)):
+        values = []
+        for s in (h, -h):
+            x0 = sol.states[:, 0].copy()
+            x0[i, d] += s
+            held = held_starts(game, x0)
+            re = solve_potential(held, initial=sol, landmarks=sol.landmarks, observations=obs, lm_options=TIGHT)
+            values.append(G.potential(re.states, re.controls, held))
+        fd = (values[0] - values[1]) / (2 * h)
+        # Gauss-Newton drops second-order residual terms: measured within 1 % (0.004 absolute)
+        assert g[i, d] == pytest.approx(fd, rel=0.03, abs=0.02)
+
+
+@pytest.mark.parametrize("push", ["equilibrium", "value"])
+def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted(push):
+    """Player 2 is never measured: with free starts the 1/d terms push it away, start
+    conditioning keeps it at its prior mean; player 1 is measured and its start follows
+    the measurements (the truth here) in both."""
+    game = _crowded_game()
+    obs, true_x0 = _one_player_seen(game)
     landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
 
     def joint(g, initial):
@@ -82,12 +115,14 @@ def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted():
     prior_prediction = predict(game)
     guess = (prior_prediction.states, prior_prediction.controls, landmarks)
     free = joint(game, guess)
-    cond = solve_start_conditioned(game, joint, initial=guess, tol=1e-3, max_iterations=20, lm_options=TIGHT)
+    cond = solve_start_conditioned(
+        game, joint, initial=guess, observations=obs, push=push, tol=1e-3, max_iterations=20, lm_options=TIGHT
+    )
     assert cond.converged and cond.iterations >= 2
     push_free = abs(free.states[2, 0, 0] - game.initial_states[2, 0])
     push_cond = abs(cond.solution.states[2, 0, 0] - game.initial_states[2, 0])
-    # measured: free 4.9 m, conditioned 0.06 m (3x margin)
+    # measured: free 4.9 m; conditioned 0.010 m (equilibrium push), 0.063 m (value push)
     assert push_free > 2.0 and push_cond < 0.2
-    # player 1's start is fitted to the measurements in both (measured 0.02 m and 0.003 m)
+    # player 1's start is fitted to the measurements in both (measured 0.02 m, 0.02 / 0.003 m)
     for sol in (free, cond.solution):
         assert abs(sol.states[1, 0, 0] - true_x0[0]) < 0.1
