@@ -60,19 +60,17 @@ def test_recovers_the_truth_as_noise_vanishes(name, sensing_range):
 
 def test_beats_bundle_adjustment_and_the_prediction_at_low_noise(low_noise):
     gtp, ba, pred = (low_noise[n] for n in COMPARED)
-    print("σ = 0.05 medians (position, landmark):", {n: low_noise[n].round(3).tolist() for n in COMPARED})
     assert pred[0] > 0.8  # the prediction alone is a metre off: the benchmark is not degenerate
-    # measured medians over seeds 0-9: GTP-SLAM 0.23 m / 0.22 m, BA 0.26 / 0.25, prediction 1.10 / 0.45
-    assert gtp[0] < 0.27 and gtp[1] < 0.26  # ~15 % above GTP-SLAM's measured medians
+    # measured medians over seeds 0-9: GTP-SLAM 0.225 m / 0.218 m, BA 0.258 / 0.248, prediction 1.10 / 0.45
+    assert gtp[0] < 0.26 and gtp[1] < 0.25  # ~15 % above GTP-SLAM's measured medians
     assert gtp[0] < 0.95 * ba[0] and gtp[1] < 0.95 * ba[1]
     assert gtp[0] < 0.3 * pred[0] and gtp[1] < pred[1]
 
 
 def test_beats_bundle_adjustment_and_the_prediction_at_high_noise(high_noise):
     gtp, ba, pred = (high_noise[n] for n in COMPARED)
-    print("σ = 0.5 medians (position, landmark):", {n: high_noise[n].round(3).tolist() for n in COMPARED})
-    # measured medians over seeds 0-9: GTP-SLAM 0.28 m / 0.24 m, BA 0.71 / 0.35, prediction 1.10 / 0.79
-    assert gtp[0] < 0.33 and gtp[1] < 0.28  # ~15 % above GTP-SLAM's measured medians
+    # measured medians over seeds 0-9: GTP-SLAM 0.275 m / 0.233 m, BA 0.71 / 0.35, prediction 1.10 / 0.79
+    assert gtp[0] < 0.32 and gtp[1] < 0.27  # ~15 % above GTP-SLAM's measured medians
     assert gtp[0] < 0.5 * ba[0] and gtp[1] < 0.8 * ba[1]
     assert gtp[0] < 0.35 * pred[0] and gtp[1] < 0.4 * pred[1]
 
@@ -83,10 +81,11 @@ def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prio
     game cannot move them), where with free starts the 1/d terms push them metres back."""
     seeds = range(4)
     scores = _scores(0.5, SPARSE, seeds, COMPARED + ("gtp-slam:starts=free",))
-    print("sparse σ = 0.5 medians (position, landmark):", {n: v.round(3).tolist() for n, v in scores.items()})
     gtp, ba, pred, free = (scores[n][0] for n in COMPARED + ("gtp-slam:starts=free",))
-    # measured medians over seeds 0-3: GTP-SLAM MEASURED_GTP, BA MEASURED_BA, prediction MEASURED_PRED, free MEASURED_FREE
-    assert gtp < 0.95 * pred and gtp < 0.7 * ba and gtp < 0.3 * free
+    # measured medians over seeds 0-3: GTP-SLAM 1.08 m, BA 2.07, prediction 1.17, free starts 7.61.
+    # The margin over the prediction is thin (8 %): the unseen vehicles are as uncertain as
+    # their prior, and only the seen ones gain from the measurements.
+    assert gtp < pred and gtp < 0.7 * ba and gtp < 0.3 * free
     log = agents.play_episode(config={**SPARSE, "noise_std": 0.5}, seed=0)
     problem = log.problem()
     assert not np.isin([2, 3], problem.observations.relative_returns.target).any()
@@ -95,8 +94,7 @@ def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prio
     for starts in ("conditional", "free"):
         est = estimators.make("gtp-slam", starts=starts).estimate(problem)
         moved[starts] = np.abs(est.states[[2, 3], 0, 0] - mean[[2, 3], 0])
-    print("unseen starts moved from the prior mean [m]:", {k: v.round(3).tolist() for k, v in moved.items()})
-    # measured (seed 0): conditional MEASURED_COND m, free MEASURED_FREE_MOVE m
+    # measured (seed 0): conditional 0.02 and 0.06 m, free 5.0 and 12.8 m
     assert moved["conditional"].max() < 0.3 and moved["free"].min() > 3.0
 
 
@@ -181,8 +179,7 @@ def test_player_order_is_configurable_and_observable(episode):
     a, b = paper.estimate(problem), ego_first.estimate(problem)
     assert a.diagnostics.extra["order"] == [1, 2, 3, 0] and b.diagnostics.extra["order"] == [0, 1, 2, 3]
     diff = np.abs(a.states[..., :2] - b.states[..., :2]).max()
-    print("cold, 2 rounds: largest position difference between the orders [m]:", diff)
-    assert diff > 0.0
+    assert diff > 1.0  # measured 6.8 m
     warm = estimators.make("gtp-slam", order=(0, 1, 2, 3)).estimate(problem)
     ref = estimators.make("gtp-slam").estimate(problem)
     assert np.abs(warm.states - ref.states).max() < 0.01
