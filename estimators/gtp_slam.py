@@ -72,8 +72,10 @@ class GTPSLAM(OptionsEstimator):
     ``tol``/``max_rounds`` (IBR's stopping test and round limit Q), ``max_iterations``
     (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point).
 
-    With ``starts="conditional"`` and ``init="cold"`` every start fixed-point iteration runs
-    IBR (the first from dead reckoning, later ones from the previous result).
+    With ``starts`` other than ``"free"`` the game with moved start priors is found first,
+    by the start fixed point on joint solves; then IBR solves that game, from the joint
+    minimiser (``init="potential"``) or from dead reckoning (``init="cold"``), so the two
+    inits differ only in the IBR algorithm, on the same game.
 
     Diagnostics: ``ibr_rounds`` (all IBR rounds run), ``potential`` and ``player_costs`` of
     the solved game; ``extra``: ``init``, ``starts``, ``order`` (the best-response order
@@ -119,12 +121,13 @@ class GTPSLAM(OptionsEstimator):
             rounds.append(sol.rounds)
             return sol
 
-        inner = joint if o.init == "potential" else ibr
         cond = None
-        if o.starts != "free":
+        joint_sol = None
+        game = problem.game
+        if o.starts != "free":  # the game with moved start priors, by the joint fixed point
             cond = solve_start_conditioned(
                 problem.game,
-                inner,
+                joint,
                 initial=guess,
                 observations=problem.observations,
                 push="equilibrium" if o.starts == "conditional" else "value",
@@ -132,27 +135,25 @@ class GTPSLAM(OptionsEstimator):
                 max_iterations=o.start_iterations,
                 lm_options=lm,
             )
-            game, first = cond.game, cond.solution
-        else:
-            game, first = problem.game, inner(problem.game, guess)
-        joint_sol = first if o.init == "potential" else None
+            game, joint_sol = cond.game, cond.solution
+        lm_its = cond.lm_iterations if cond is not None else 0
         if o.init == "potential":
-            final = ibr(game, first)  # the certificate: IBR from the joint minimiser
-        else:
-            final = first
-            if o.report_potential_gap:
+            if joint_sol is None:
                 joint_sol = joint(game, guess)
+                lm_its += joint_sol.iterations
+            final = ibr(game, joint_sol)  # the certificate: IBR from the joint minimiser
+        else:
+            final = ibr(game, guess)  # the paper's Algorithm 1 as written: IBR from dead reckoning
+            if joint_sol is None and o.report_potential_gap:
+                joint_sol = joint(game, guess)
+                lm_its += joint_sol.iterations
+        lm_its += final.iterations
         wall = time.perf_counter() - start
         potential = final.potentials[-1] if final.potentials else float("nan")
         joint_min = joint_sol.potentials[-1] if joint_sol is not None else float("nan")
-        lm_its = (cond.lm_iterations if cond is not None else first.iterations) + (
-            final.iterations if o.init == "potential" else 0
-        )
-        if o.init == "cold" and joint_sol is not None:
-            lm_its += joint_sol.iterations
         converged = final.converged and (cond is None or cond.converged)
         if o.init == "potential":
-            converged = converged and first.converged
+            converged = converged and joint_sol.converged
         diagnostics = Diagnostics(
             converged=bool(converged),
             wall_time=wall,
