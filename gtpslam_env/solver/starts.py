@@ -61,6 +61,7 @@ from gtpslam_env.solver.lm import LMOptions
 from gtpslam_env.solver.variables import state_key
 
 GRADIENT_STEP = 1e-5  # [m, rad] central-difference step of start_gradient
+SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
 
 
 def held_starts(game: Game, starts: np.ndarray | None = None) -> Game:
@@ -226,7 +227,8 @@ def solve_start_conditioned(
     - ``"value"``: ``∇V(x̂_0)`` from the prediction from the current start estimate
       (:func:`start_gradient` at :func:`predict`), the Laplace-normalised game prior ``J``.
 
-    Both begin from ``∇V`` at the prior means (one prediction). The iterate (the push for
+    Both begin from ``∇V`` at the prior means (one prediction, at most
+    :data:`SEED_PREDICTION_ITERATIONS` LM iterations: it only seeds the fixed point). The iterate (the push for
     ``"equilibrium"``, the start estimate for ``"value"``) is Anderson-mixed over the last
     ``memory`` iterations; stops when the start estimate moves less than ``tol`` prior σ
     (every component) or after ``max_iterations`` estimation solves.
@@ -239,7 +241,8 @@ def solve_start_conditioned(
         sol = solve(game, initial)
         return StartConditioned(sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0)
     scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
-    pred = predict(game, initial=initial[:2], lm_options=lm_options)
+    seed_options = replace(lm_options or LMOptions(), max_iterations=SEED_PREDICTION_ITERATIONS)
+    pred = predict(game, initial=initial[:2], lm_options=seed_options)  # it only seeds the first push
     lm_iterations = pred.iterations
     g = start_gradient(game, pred.states, pred.controls, free)
     x0 = np.array(game.initial_states, dtype=float)
