@@ -84,8 +84,10 @@ class GTPSLAM(OptionsEstimator):
     (largest relative cost drop of a best response in IBR's last round; not
     :func:`gtpslam_env.solver.nash_gap`, which re-solves every player's deviation),
     ``joint_iterations``, ``potentials`` (per IBR round of the last run),
-    ``start_iterations``, ``start_moves`` and ``start_prior_shift`` (per player, how far
-    the start prior mean was moved, in prior σ).
+    ``start_iterations``, ``start_moves``, ``start_prior_shift`` (per player, how far the
+    start prior mean was moved, in prior σ) and ``start_prior_means`` (the moved means: with
+    them, ``dataclasses.replace(problem.game, initial_states=...)`` is the game solved, the
+    one :func:`gtpslam_env.solver.nash_gap` certifies the estimate against).
     """
 
     name = "gtp-slam"
