@@ -1,0 +1,306 @@
+"""Start conditioning: the game as a prior on the trajectories *given* the starts.
+
+Real drivers cannot choose where they start. In the estimation game the uncertain starts
+``x_0`` are variables, and the drivers' game terms ``P(z; x_0)`` (lane, heading, effort,
+dynamics, the 1/d interactions; ``z`` the rest of the trajectories) push them: the 1/d
+terms summed over the horizon move an unseen vehicle's start metres along the road, many
+prior σ from where its prior and the measurements put it.
+
+Read the game as a prior on ``z`` given the starts, ``p(z | x_0) ∝ exp(−P(z; x_0)) / Z(x_0)``.
+Minimising ``prior(x_0) + meas + P`` jointly drops the normaliser; its Laplace
+approximation is ``−log Z(x_0) ≈ −V(x_0)`` with ``V(x_0) = min_z P(z; x_0)``, the value of
+the drivers' game from those starts with no measurements (the *prediction*). The
+start-conditioned estimate minimises
+
+    J(x_0, z) = prior(x_0) + meas(x_0, z) + P(z; x_0) − V(x_0).
+
+(``push="value"`` below.) By the envelope theorem ``∇V(x_0) = ∂P/∂x_0`` at the prediction ``z*(x_0)``: exactly the
+push, which ``J`` cancels (for an unseen vehicle ``z ≈ z*(x_0)``, so its start stays at
+its prior mean; for a linear-Gaussian game ``P − V`` is constant along ``z = z*(x_0)``, so
+the starts are set by their prior and the measurements alone).
+
+:func:`solve_start_conditioned` finds a stationary point of ``J`` by a fixed point on the
+start estimate ``x̂_0``: (a) solve the prediction from ``x̂_0`` (warm-started) and take
+``g = ∂P/∂x_0`` there (:func:`start_gradient`); (b) solve the estimation game with each
+uncertain start's prior mean moved to ``μ' = μ + σ² g / 2`` (:func:`shifted_start_priors`;
+costs are ``‖(x − μ)/σ‖²``, so the moved prior adds the force ``−g``); (c) repeat from the
+new ``x̂_0`` until it moves less than ``tol`` prior σ. At the fixed point the stationarity
+conditions are exactly ``J``'s, and the estimate is a Nash equilibrium of a game (the one
+with the moved priors), so the IBR certificate applies to it unchanged. The iteration is
+Anderson-accelerated (the weakly determined mode, an unseen vehicle's start, otherwise
+contracts slowly: by ``H_V / (H_V + 2/σ²)`` per step, ``H_V`` the curvature of ``V``).
+
+Measured, that cancellation is exact only where the estimate's configuration matches the
+prediction's: where they differ (an unseen vehicle next to a measured one that is not
+where the prediction put it) the game's forces at the estimate and at the prediction
+differ, and with the game's stiff weights the difference still moves starts by metres.
+The default (``push="equilibrium"``, :func:`equilibrium_push`) therefore cancels the
+game's force along the path the estimate itself follows: the start is a *parameter* of
+the players' best responses, fitted to its prior and the measurements through the
+equilibrium's response ``dz/dx_0`` (the equilibrium's sensitivity to its starts, from the
+Gauss–Newton Hessian). Its stationarity condition is ``∇prior + d meas/dx_0 = 0``, with
+``d/dx_0`` the total derivative along the equilibrium; in the linear-Gaussian case the
+start is then set by its prior and the measurements alone.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from gtpslam_env import game as game_terms
+from gtpslam_env.game import Game, Observations
+from gtpslam_env.solver.factors import build_problem
+from gtpslam_env.solver.ibr import GameSolution, solve_potential
+from gtpslam_env.solver.lm import LMOptions
+from gtpslam_env.solver.variables import state_key
+
+GRADIENT_STEP = 1e-5  # [m, rad] central-difference step of start_gradient
+SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
+
+
+def held_starts(game: Game, starts: np.ndarray | None = None) -> Game:
+    """The drivers' game with every start held fixed: at ``starts`` ``(N, 3)``, or at the
+    known states and prior means of ``game``. No start prior remains."""
+    x0 = np.array(game.initial_states if starts is None else starts, dtype=float)
+    if x0.shape != game.initial_states.shape:
+        raise ValueError(f"starts must be {game.initial_states.shape}, got {x0.shape}")
+    return replace(game, initial_states=x0, initial_std=np.zeros_like(game.initial_std))
+
+
+def predict(game: Game, *, initial: Any = None, lm_options: LMOptions | None = None) -> GameSolution:
+    """The prediction: the drivers' game (no measurements) solved with the starts held at
+    ``game.initial_states`` (known states and prior means), by the joint potential LM.
+    ``initial``: a warm start (see :func:`gtpslam_env.solver.initial_arrays`)."""
+    return solve_potential(held_starts(game), initial=initial, lm_options=lm_options)
+
+
+def start_gradient(game: Game, states: np.ndarray, controls: np.ndarray, players=None) -> np.ndarray:
+    """``∂P/∂x_0`` ``(N, 3)``: the gradient of the drivers' game potential (no start priors,
+    no measurements) with respect to each player's start, at ``states``/``controls``.
+
+    Central differences (step :data:`GRADIENT_STEP`) of :func:`gtpslam_env.game.potential_residuals`,
+    ``2 Jᵀ r``; rows of players not in ``players`` (default: every player) are zero. At a
+    prediction ``z*(x_0)`` this is ``∇V(x_0)`` (envelope theorem)."""
+    states = np.array(states, dtype=float)
+    held = held_starts(game, states[:, 0])
+    r0 = game_terms.potential_residuals(states, controls, held)
+    out = np.zeros((game.n_players, 3))
+    for i in range(game.n_players) if players is None else players:
+        for d in range(3):
+            plus, minus = states.copy(), states.copy()
+            plus[i, 0, d] += GRADIENT_STEP
+            minus[i, 0, d] -= GRADIENT_STEP
+            jac = game_terms.potential_residuals(plus, controls, held) - game_terms.potential_residuals(
+                minus, controls, held
+            )
+            out[i, d] = float(jac @ r0) / GRADIENT_STEP  # 2 · (Δr / 2h) · r
+    return out
+
+
+def shifted_start_priors(game: Game, gradient: np.ndarray) -> Game:
+    """``game`` with each uncertain start's prior mean moved to ``μ + σ² g / 2``.
+
+    The moved prior ``‖(x_0 − μ')/σ‖²`` has gradient ``2(x_0 − μ)/σ² − g``: it adds the
+    constant force ``−g`` (``g`` = ``gradient`` ``(N, 3)``). Known starts are unchanged."""
+    mean = np.array(game.initial_states, dtype=float) + game.initial_std**2 * np.asarray(gradient) / 2.0
+    for i in range(game.n_players):
+        if game.fixed_initial(i):
+            mean[i] = game.initial_states[i]
+    return replace(game, initial_states=mean)
+
+
+def _linearize(problem) -> gtsam.GaussianFactorGraph:
+    problem.prime(*problem.base)
+    try:
+        return problem.graph.linearize(problem.initial_values())
+    finally:
+        problem.unprime()
+
+
+def equilibrium_push(
+    game: Game,
+    states: np.ndarray,
+    controls: np.ndarray,
+    landmarks: np.ndarray | None = None,
+    observations: Observations | None = None,
+) -> np.ndarray:
+    """``dP/dx_0`` ``(N, 3)`` along the estimation game's equilibrium path: the total
+    derivative of the drivers' game potential ``P`` (no start priors, no measurements) with
+    respect to each uncertain start when the trajectories ``z`` follow the equilibrium of
+    the estimation game (measurements included) from those starts.
+
+    ``dP/dx_0 = ∂P/∂x_0 − H_{x z} H_{z z}⁻¹ ∂P/∂z`` with ``H`` the Gauss–Newton Hessian of the
+    estimation game's potential at ``states``/``controls``/``landmarks`` (an equilibrium: the
+    sensitivity ``dz/dx_0 = −H_{z z}⁻¹ H_{z x}`` of the equilibrium to the starts), solved by
+    GTSAM's sparse elimination. Rows of known starts are zero.
+
+    Moving each start prior mean by ``σ² g / 2`` with this ``g`` makes the start's
+    stationarity condition ``∇prior + d meas/dx_0 = 0``: the start is fitted to its prior and
+    to the measurements through the equilibrium's response, and the game's own terms exert no
+    force on it (an unseen vehicle's start stays at its prior mean).
+    """
+    n = game.n_players
+    free = [i for i in range(n) if not game.fixed_initial(i)]
+    out = np.zeros((n, 3))
+    if not free:
+        return out
+    states = np.asarray(states, dtype=float)
+    full = build_problem(game, None, states, controls, landmarks, observations)
+    linear = _linearize(full)
+    # P alone: the same trajectories, start priors so wide that they contribute nothing
+    wide = replace(game, initial_std=np.where(game.initial_std > 0, 1e12, 0.0))
+    grad_p = _linearize(build_problem(wide, None, states, controls, None, None)).gradientAtZero()  # Jᵀr = ½∇P
+    starts = [state_key(i, 0) for i in free]
+    system = gtsam.GaussianFactorGraph()
+    system.push_back(linear)
+    for key in starts:  # δx_0 = 0: solve in z alone
+        system.add(key, np.eye(3) * 1e8, np.zeros(3))
+    eps = 1e-6  # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z
+    for key, dim in full.layout.keys_with_dims():
+        if key not in starts:
+            g = grad_p.at(key) if grad_p.exists(key) else np.zeros(dim)
+            system.add(key, np.eye(dim) * eps, g / eps)
+    delta = system.optimize()
+    lam = gtsam.VectorValues()
+    for key, dim in full.layout.keys_with_dims():
+        lam.insert(key, np.zeros(dim) if key in starts else delta.at(key))
+    h_lam = linear.gradient(lam)  # Aᵀ(Aλ − b)
+    h_zero = linear.gradientAtZero()  # −Aᵀb
+    for i, key in zip(free, starts, strict=True):
+        tangent = grad_p.at(key) - (h_lam.at(key) - h_zero.at(key))
+        c, s = np.cos(states[i, 0, 2]), np.sin(states[i, 0, 2])
+        out[i] = 2.0 * np.array([c * tangent[0] - s * tangent[1], s * tangent[0] + c * tangent[1], tangent[2]])
+    return out
+
+
+@dataclass(frozen=True)
+class StartConditioned:
+    """The result of :func:`solve_start_conditioned`.
+
+    ``solution``: the estimate, an equilibrium of ``game`` (the estimation game with the
+    moved start priors); ``push``: the ``g`` ``(N, 3)`` the priors were moved by;
+    ``iterations``: estimation solves; ``moves``: after each, the largest change of the
+    start estimate in prior σ; ``converged``: the last move was below ``tol``.
+    """
+
+    solution: GameSolution
+    game: Game
+    push: np.ndarray
+    iterations: int
+    moves: tuple[float, ...]
+    converged: bool
+    lm_iterations: int
+    wall_time: float
+
+
+Solve = Callable[[Game, Any], GameSolution]
+PUSHES = ("equilibrium", "value")
+
+
+def solve_start_conditioned(
+    game: Game,
+    solve: Solve,
+    *,
+    initial: Any,
+    observations: Observations | None = None,
+    push: str = "equilibrium",
+    tol: float = 0.05,
+    max_iterations: int = 8,
+    memory: int = 3,
+    lm_options: LMOptions | None = None,
+) -> StartConditioned:
+    """The start-conditioned estimate (see the module docstring).
+
+    ``solve(game, initial)`` solves the estimation game ``game`` (with ``observations``,
+    which the caller binds in) from ``initial`` ``(states, controls, landmarks)`` and
+    returns a :class:`GameSolution`. ``push``: which ``g`` moves the start priors:
+
+    - ``"equilibrium"`` (default): :func:`equilibrium_push` at the current estimate, so the
+      game exerts no force on the starts (each start fitted to its prior and the
+      measurements through the equilibrium's response);
+    - ``"value"``: ``∇V(x̂_0)`` from the prediction from the current start estimate
+      (:func:`start_gradient` at :func:`predict`), the Laplace-normalised game prior ``J``.
+
+    Both begin from ``∇V`` at the prior means (one prediction, at most
+    :data:`SEED_PREDICTION_ITERATIONS` LM iterations: it only seeds the fixed point). The iterate (the push for
+    ``"equilibrium"``, the start estimate for ``"value"``) is Anderson-mixed over the last
+    ``memory`` iterations; stops when the start estimate moves less than ``tol`` prior σ
+    (every component) or after ``max_iterations`` estimation solves.
+    """
+    if push not in PUSHES:
+        raise ValueError(f"push must be one of {PUSHES}, got {push!r}")
+    start = time.perf_counter()
+    free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
+    if not free:  # every start known: nothing to condition
+        sol = solve(game, initial)
+        return StartConditioned(sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0)
+    scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
+    seed_options = replace(lm_options or LMOptions(), max_iterations=SEED_PREDICTION_ITERATIONS)
+    pred = predict(game, initial=initial[:2], lm_options=seed_options)  # it only seeds the first push
+    lm_iterations = pred.iterations
+    g = start_gradient(game, pred.states, pred.controls, free)
+    x0 = np.array(game.initial_states, dtype=float)
+    pred_initial, est_initial = (pred.states, pred.controls), initial
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    moves: list[float] = []
+    converged = False
+    for _ in range(max_iterations):
+        shifted = shifted_start_priors(game, g)
+        sol = solve(shifted, est_initial)
+        est_initial = (sol.states, sol.controls, sol.landmarks)
+        lm_iterations += sol.iterations
+        x_in = (x0[free] / scale).ravel()
+        x_out = (sol.states[free, 0] / scale).ravel()
+        moves.append(float(np.abs(x_out - x_in).max()))
+        if moves[-1] < tol:
+            converged = True
+            break
+        if push == "equilibrium":
+            x0 = np.array(sol.states[:, 0], dtype=float)
+            g_new = equilibrium_push(game, sol.states, sol.controls, sol.landmarks, observations)
+            xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
+            g = g.copy()
+            g[free] = _anderson(xs, ys).reshape(-1, 3)
+        else:
+            xs, ys = (xs + [x_in])[-(memory + 1) :], (ys + [x_out])[-(memory + 1) :]
+            x0 = x0.copy()
+            x0[free] = _anderson(xs, ys).reshape(-1, 3) * scale
+            pred = predict(replace(game, initial_states=x0), initial=pred_initial, lm_options=lm_options)
+            pred_initial = (pred.states, pred.controls)
+            lm_iterations += pred.iterations
+            g = start_gradient(game, pred.states, pred.controls, free)
+    return StartConditioned(
+        solution=sol,
+        game=shifted,
+        push=shifted_push(game, shifted),
+        iterations=len(moves),
+        moves=tuple(moves),
+        converged=converged,
+        lm_iterations=lm_iterations,
+        wall_time=time.perf_counter() - start,
+    )
+
+
+def shifted_push(game: Game, shifted: Game) -> np.ndarray:
+    """The ``g`` that :func:`shifted_start_priors` turned ``game`` into ``shifted`` with."""
+    std2 = np.where(game.initial_std > 0, game.initial_std**2, 1.0)
+    return 2.0 * (shifted.initial_states - game.initial_states) / std2
+
+
+def _anderson(xs: list[np.ndarray], gs: list[np.ndarray]) -> np.ndarray:
+    """Anderson mixing (type II) of fixed-point iterates ``g_k = T(x_k)``: the plain step
+    ``g_k`` with one iterate, else ``g_k − ΔG γ`` with ``γ`` minimising ``‖f_k − ΔF γ‖``."""
+    if len(xs) < 2:
+        return gs[-1]
+    f = [g - x for x, g in zip(xs, gs, strict=True)]
+    d_f = np.stack([b - a for a, b in zip(f[:-1], f[1:], strict=True)], axis=1)
+    d_g = np.stack([b - a for a, b in zip(gs[:-1], gs[1:], strict=True)], axis=1)
+    gamma = np.linalg.lstsq(d_f, f[-1], rcond=None)[0]
+    return gs[-1] - d_g @ gamma
