@@ -72,7 +72,9 @@ class HighwayParallelEnv(ParallelEnv):
     it then leaves ``agents``, no longer senses or is sensed, and its logged state coasts
     with zero yaw rate. All agents are truncated at the horizon (default 166 steps: the
     1 km stretch at 30 m/s). Stepping after every agent finished raises
-    :class:`~gtpslam_env.highway.errors.EpisodeOverError`. ``info[agent]`` holds
+    :class:`~gtpslam_env.highway.errors.EpisodeOverError`, except a step with no actions
+    (one per live agent: none), which returns five empty dicts (SuperSuit's ``black_death_v3``
+    sends it). ``info[agent]`` holds
     ``"step"``, ``"collision"`` and ``"off_road"``; with ``config["estimator"]`` set, the
     last step's infos also carry ``"estimator"``: that estimator's metrics on the episode.
 
@@ -160,6 +162,8 @@ class HighwayParallelEnv(ParallelEnv):
         if not self.agents:
             if self.world.scenario is None:
                 raise EpisodeOverError("step before reset: call reset() to start an episode")
+            if isinstance(actions, Mapping) and not actions:
+                return {}, {}, {}, {}, {}  # the live agents' actions, none: SuperSuit's black_death_v3 sends it
             raise EpisodeOverError(
                 f"the episode is over (every agent finished by step {self.world.k}): call reset() first"
             )
