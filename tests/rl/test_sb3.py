@@ -75,7 +75,9 @@ def test_subproc_vec_env_separates_termination_from_truncation():
 
     The id is given as ``"gtpslam_env:gtpslam_env/Highway-v0"``: SB3's workers start fresh
     interpreters (forkserver) that import the module before ``gym.make`` looks the id up."""
-    venv = make_vec_env(f"gtpslam_env:{ENV_ID}", n_envs=2, seed=7, vec_env_cls=SubprocVecEnv, env_kwargs={"config": SHORT})
+    venv = make_vec_env(
+        f"gtpslam_env:{ENV_ID}", n_envs=2, seed=7, vec_env_cls=SubprocVecEnv, env_kwargs={"config": SHORT}
+    )
     try:
         _same_start_as_in_process(venv.reset(), [7, 8], SHORT)
         actions = np.array([[LEAVE_ROAD], [STRAIGHT]], dtype=np.float32)
