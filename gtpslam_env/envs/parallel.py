@@ -106,8 +106,8 @@ class HighwayParallelEnv(ParallelEnv):
     :class:`~gtpslam_env.highway.errors.EpisodeOverError`, except a step with no actions
     (one per live agent: none), which returns five empty dicts (SuperSuit's ``black_death_v3``
     sends it). ``info[agent]`` holds
-    ``"step"``, ``"collision"``, ``"off_road"`` and, after a step, ``"stage_cost"`` (the
-    agent's raw :func:`~gtpslam_env.game.stage_costs`, see Rewards); with
+    ``"step"``, ``"collision"``, ``"off_road"`` and ``"stage_cost"`` (the agent's raw
+    :func:`~gtpslam_env.game.stage_costs` of the step, see Rewards; 0.0 at reset); with
     ``config["estimator"]`` set, the last step's infos also carry ``"estimator"``: that
     estimator's metrics on the episode.
 
@@ -191,7 +191,11 @@ class HighwayParallelEnv(ParallelEnv):
             observations = {a: frame.flat[i] for a, i in self._index.items()}
         else:
             observations = {a: frame.observation(i) for a, i in self._index.items()}
-        infos = {a: {"step": 0, "collision": collision[i], "off_road": off_road[i]} for a, i in self._index.items()}
+        # the same keys as a step's infos (TorchRL's PettingZooWrapper sizes its info spec from these)
+        infos = {
+            a: {"step": 0, "collision": collision[i], "off_road": off_road[i], "stage_cost": 0.0}
+            for a, i in self._index.items()
+        }
         return observations, infos
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:

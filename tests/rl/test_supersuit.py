@@ -19,6 +19,7 @@ pytest.importorskip("stable_baselines3")
 
 from gymnasium import spaces  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
+from stable_baselines3.common.utils import set_random_seed  # noqa: E402
 
 HORIZON = 20
 FLAT = {"observation": "flat", "horizon": HORIZON}
@@ -119,8 +120,9 @@ def test_parallel_env_accepts_the_empty_step_after_the_end():
 def test_sb3_ppo_trains_through_the_pipeline():
     """The tutorial's last step: SB3 PPO with a shared MLP policy on ``base_class="stable_baselines3"``."""
     torch.set_num_threads(1)
+    set_random_seed(0)  # not PPO(seed=...): SuperSuit's SB3 wrapper cannot seed Gymnasium 1.x vector envs
     venv = pipeline(FLAT, copies=1, base_class="stable_baselines3")
-    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=2, seed=0, device="cpu")
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=2, device="cpu")
     model.learn(total_timesteps=256)  # 4 agents × 64 steps per update
     assert model.num_timesteps == 256
     assert np.isfinite(model.logger.name_to_value["train/value_loss"])
