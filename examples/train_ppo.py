@@ -2,8 +2,10 @@
 
 The environment runs with its default settings (default config, default opponents); only
 PPO's own settings are chosen here. For each training seed, PPO (``MultiInputPolicy`` on the
-``Dict`` observation, observations and rewards normalised by SB3's ``VecNormalize``) trains in
-one process on one thread; then PPO (deterministic actions), the lane-keeping driver
+``Dict`` observation, observations and rewards normalised by SB3's ``VecNormalize``, actions in
+``[-1, 1]`` mapped onto the yaw-rate bound by Gymnasium's ``RescaleAction``, as SB3's tips
+advise; the ``int8`` masks are left unnormalised, see :func:`train`) trains in one process on
+one thread; then PPO (deterministic actions), the lane-keeping driver
 (:class:`agents.LaneKeepingAgent`) and the random policy (:class:`agents.RandomAgent`) each drive
 the same evaluation episodes (seeds ``--eval-seed``, ``--eval-seed`` + 1, ...). An episode is
 *finished* when the ego reaches the end of the stretch: it is truncated at the horizon, not
@@ -99,8 +101,13 @@ def train(seed: int, args: argparse.Namespace) -> TrainingRun:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     torch.set_num_threads(1)
-    venv = DummyVecEnv([lambda: Monitor(gym.make(ENV_ID))])
-    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=args.gamma)
+    venv = DummyVecEnv([lambda: Monitor(gym.wrappers.RescaleAction(gym.make(ENV_ID), -1.0, 1.0))])
+    # Normalise the float keys only: SB3's DictRolloutBuffer stores each key in its space's dtype, so
+    # normalised int8 masks would be truncated in the buffer and PPO's updates would see other
+    # inputs than its rollouts did (measured: the policy then collapses onto leaving the road).
+    spaces = venv.observation_space.spaces
+    float_keys = [key for key, space in spaces.items() if np.issubdtype(space.dtype, np.floating)]
+    venv = VecNormalize(venv, norm_obs=True, norm_obs_keys=float_keys, norm_reward=True, gamma=args.gamma)
     steps: list[int] = []
     episodes: list[Episode] = []
     running = {"return": 0.0, "length": 0}
@@ -156,9 +163,11 @@ def evaluate(make_policy: Callable[[gym.Env], Callable[[Any], np.ndarray]], args
 
 def ppo_policy(run: TrainingRun) -> Callable[[gym.Env], Callable[[Any], np.ndarray]]:
     def make(env: gym.Env) -> Callable[[Any], np.ndarray]:
+        bound = env.action_space.high
+
         def act(observation: dict[str, np.ndarray]) -> np.ndarray:
             action, _ = run.model.predict(run.normalizer.normalize_obs(observation), deterministic=True)
-            return action
+            return action * bound  # undo RescaleAction: PPO acts in [-1, 1]
 
         return act
 
