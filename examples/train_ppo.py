@@ -19,7 +19,8 @@ Writes into ``--out`` (atomically):
 - ``results.md`` and ``results.csv``: return (mean ± std) and finish rate per policy and
   seed on the evaluation episodes, with the command, the opponent, the versions and the
   training speed;
-- ``training.csv``: every training episode (seed, step at its end, return, length, finished).
+- ``training.csv``: every training episode (seed, step at its end, return, length, finished,
+  collision, off road).
 
 Needs the ``rl`` extra: ``pip install torch==2.13.0 && pip install -e ".[rl]"``. Example::
 
@@ -56,6 +57,8 @@ class Episode:
     episode_return: float
     length: int
     finished: bool
+    collision: bool = False  # the episode ended in a collision
+    off_road: bool = False  # the episode ended off the road
 
 
 @dataclass(frozen=True)
@@ -118,7 +121,9 @@ def train(seed: int, args: argparse.Namespace) -> TrainingRun:
             running["length"] += 1
             if self.locals["dones"][0]:
                 info = self.locals["infos"][0]
-                episodes.append(Episode(running["return"], running["length"], bool(info["TimeLimit.truncated"])))
+                finished = bool(info["TimeLimit.truncated"])
+                ending = Episode(running["return"], running["length"], finished, info["collision"], info["off_road"])
+                episodes.append(ending)
                 steps.append(self.num_timesteps)
                 running.update({"return": 0.0, "length": 0})
             return True
@@ -152,11 +157,12 @@ def evaluate(make_policy: Callable[[gym.Env], Callable[[Any], np.ndarray]], args
         policy = make_policy(env)
         total, length, done = 0.0, 0, False
         while not done:
-            observation, reward, terminated, truncated, _ = env.step(policy(observation))
+            observation, reward, terminated, truncated, info = env.step(policy(observation))
             total += float(reward)
             length += 1
             done = terminated or truncated
-        out.append(Episode(total, length, bool(truncated and not terminated)))
+        finished = bool(truncated and not terminated)
+        out.append(Episode(total, length, finished, bool(info["collision"]), bool(info["off_road"])))
     env.close()
     return out
 
@@ -194,6 +200,8 @@ def summary_rows(results: dict[tuple[str, str], list[Episode]]) -> list[dict[str
                 "return_mean": float(returns.mean()),
                 "return_std": float(returns.std()),
                 "finish_rate": float(np.mean([e.finished for e in episodes])),
+                "collisions": sum(e.collision for e in episodes),
+                "off_road": sum(e.off_road for e in episodes),
                 "mean_length": float(np.mean([e.length for e in episodes])),
             }
         )
@@ -248,10 +256,11 @@ def write_tables(rows, runs, args, out: Path, argv: Sequence[str], opponent: str
         w.writerows(rows)
     with atomic_open(out / "training.csv", "w") as fh:
         w = csv.writer(fh)
-        w.writerow(["training_seed", "step", "return", "length", "finished"])
+        w.writerow(["training_seed", "step", "return", "length", "finished", "collision", "off_road"])
         for run in runs:
             for step, e in zip(run.steps.tolist(), run.episodes, strict=True):
-                w.writerow([run.seed, step, f"{e.episode_return:.6g}", e.length, int(e.finished)])
+                row = [run.seed, step, f"{e.episode_return:.6g}", e.length, int(e.finished)]
+                w.writerow([*row, int(e.collision), int(e.off_road)])
     total_steps = sum(args.timesteps for _ in runs)
     wall = sum(r.seconds for r in runs)
     cpu = sum(r.cpu_seconds for r in runs)
@@ -267,12 +276,12 @@ def write_tables(rows, runs, args, out: Path, argv: Sequence[str], opponent: str
         "*Finished*: truncated at the horizon (the end of the stretch), not terminated by a collision or by "
         "leaving the road.\n\n"
     )
-    text.write("| policy | training seed | episodes | return (mean ± std) | finish rate | mean length |\n")
-    text.write("|---|---|---|---|---|---|\n")
+    text.write("| policy | training seed | episodes | return (mean ± std) | finish rate | collisions | off road |")
+    text.write(" mean length |\n|---|---|---|---|---|---|---|---|\n")
     for r in rows:
         text.write(
             f"| {r['policy']} | {r['training_seed']} | {r['episodes']} | {r['return_mean']:.1f} ± {r['return_std']:.1f}"
-            f" | {r['finish_rate']:.0%} | {r['mean_length']:.1f} |\n"
+            f" | {r['finish_rate']:.0%} | {r['collisions']} | {r['off_road']} | {r['mean_length']:.1f} |\n"
         )
     text.write(
         f"\nVersions: gtpslam-env {gtpslam_env.__version__}, stable-baselines3 {stable_baselines3.__version__}, "
