@@ -282,7 +282,8 @@ def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: G
 
     Lane tracking, heading and control effort plus the interaction with every other
     player. The dynamics term is left out: the simulator satisfies it by construction
-    (process noise is the world's, not the player's). The RL reward is minus this.
+    (process noise is the world's, not the player's). The RL reward
+    (:mod:`gtpslam_env.reward`) charges a bounded transform of it.
     """
     lane = lane_residual(states_k, game.lane_targets[:, k], game.sigma_lane)[:, 0]
     heading = heading_residual(states_k, game.sigma_heading)[:, 0]
