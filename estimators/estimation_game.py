@@ -7,8 +7,9 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.game import Game
-from gtpslam_env.solver import GameSolution
-from gtpslam_env.solver.starts import StartConditioned
+from gtpslam_env.log import Problem
+from gtpslam_env.solver import GameSolution, LMOptions
+from gtpslam_env.solver.starts import StartConditioned, solve_start_conditioned
 
 
 def landmarks_or(solution: GameSolution, guess: np.ndarray) -> np.ndarray:
@@ -46,3 +47,23 @@ def start_diagnostics(game: Game, conditioned: StartConditioned | None) -> dict[
         "start_prior_shift": [float(s) for s in shift.max(axis=1)],
         "start_prior_means": conditioned.game.initial_states.tolist(),
     }
+
+
+def condition_starts(
+    problem: Problem, joint, guess, starts: str, tol: float, max_iterations: int, lm: LMOptions
+) -> StartConditioned | None:
+    """The start-conditioned estimation game (``starts="conditional"`` or ``"value"``) found
+    by the joint fixed point of :func:`gtpslam_env.solver.starts.solve_start_conditioned`
+    with the joint solve ``joint(game, initial)``; ``None`` for ``starts="free"``."""
+    if starts == "free":
+        return None
+    return solve_start_conditioned(
+        problem.game,
+        joint,
+        initial=guess,
+        observations=problem.observations,
+        push="equilibrium" if starts == "conditional" else "value",
+        tol=tol,
+        max_iterations=max_iterations,
+        lm_options=lm,
+    )

@@ -35,11 +35,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 from estimators.base import Diagnostics, Estimate, EstimatorError, OptionsEstimator, check_problem
-from estimators.estimation_game import landmarks_or, last_round_cost_drop, start_diagnostics
+from estimators.estimation_game import condition_starts, landmarks_or, last_round_cost_drop, start_diagnostics
 from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions, default_order, solve_ibr, solve_potential
-from gtpslam_env.solver.starts import solve_start_conditioned
 
 
 @dataclass(frozen=True)
@@ -123,20 +122,11 @@ class GTPSLAM(OptionsEstimator):
             rounds.append(sol.rounds)
             return sol
 
-        cond = None
         joint_sol = None
         game = problem.game
-        if o.starts != "free":  # the game with moved start priors, by the joint fixed point
-            cond = solve_start_conditioned(
-                problem.game,
-                joint,
-                initial=guess,
-                observations=problem.observations,
-                push="equilibrium" if o.starts == "conditional" else "value",
-                tol=o.start_tol,
-                max_iterations=o.start_iterations,
-                lm_options=lm,
-            )
+        # the game with moved start priors, by the joint fixed point
+        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm)
+        if cond is not None:
             game, joint_sol = cond.game, cond.solution
         lm_its = cond.lm_iterations if cond is not None else 0
         if o.init == "potential":

@@ -12,11 +12,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 from estimators.base import Diagnostics, Estimate, OptionsEstimator, check_problem
-from estimators.estimation_game import landmarks_or, start_diagnostics
+from estimators.estimation_game import condition_starts, landmarks_or, start_diagnostics
 from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions, solve_potential
-from gtpslam_env.solver.starts import solve_start_conditioned
 
 
 @dataclass(frozen=True)
@@ -54,18 +53,8 @@ class PotentialSolve(OptionsEstimator):
                 game, initial=initial[:2], landmarks=initial[2], observations=problem.observations, lm_options=lm
             )
 
-        cond = None
-        if o.starts != "free":
-            cond = solve_start_conditioned(
-                problem.game,
-                joint,
-                initial=guess,
-                observations=problem.observations,
-                push="equilibrium" if o.starts == "conditional" else "value",
-                tol=o.start_tol,
-                max_iterations=o.start_iterations,
-                lm_options=lm,
-            )
+        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm)
+        if cond is not None:
             sol, iterations, converged = cond.solution, cond.lm_iterations, cond.converged and cond.solution.converged
         else:
             sol = joint(problem.game, guess)
