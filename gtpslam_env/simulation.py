@@ -77,7 +77,10 @@ def rectangles_overlap(a: np.ndarray, b: np.ndarray, length: float, width: float
     oriented by their headings, overlap (touching counts): ``(M,)`` bool.
 
     The separating-axis test: two convex shapes are apart iff their projections on one of
-    the four edge normals are apart.
+    the four edge normals are apart. Written here rather than calling highway-env's
+    ``utils.are_polygons_intersecting`` so the simulation needs no highway-env vehicle objects
+    (their poses are copied only when a frame is drawn) and tests all close pairs in one
+    vectorised call; a test checks it agrees with highway-env's on 2,000 random pairs.
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     ca, sa, cb, sb = np.cos(a[:, 2]), np.sin(a[:, 2]), np.cos(b[:, 2]), np.sin(b[:, 2])
