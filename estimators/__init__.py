@@ -6,10 +6,36 @@
 """
 
 from estimators.base import Diagnostics, Estimate, Estimator, EstimatorError, OptionsEstimator
-from estimators.registry import ENTRY_POINT_GROUP, factory, make, names, parse_spec, register
+from estimators.online import (
+    ONLINE_ENTRY_POINT_GROUP,
+    OnlineEstimate,
+    OnlineEstimator,
+    OnlineInputError,
+    OnlineRun,
+    OnlineStart,
+    StepReturns,
+    run_online,
+)
+from estimators.registry import (
+    ENTRY_POINT_GROUP,
+    factory,
+    make,
+    make_online,
+    names,
+    online_names,
+    parse_spec,
+    register,
+)
 
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "ONLINE_ENTRY_POINT_GROUP",
+    "OnlineEstimate",
+    "OnlineEstimator",
+    "OnlineInputError",
+    "OnlineRun",
+    "OnlineStart",
+    "StepReturns",
     "Diagnostics",
     "Estimate",
     "Estimator",
@@ -17,7 +43,10 @@ __all__ = [
     "OptionsEstimator",
     "factory",
     "make",
+    "make_online",
     "names",
+    "online_names",
     "parse_spec",
     "register",
+    "run_online",
 ]

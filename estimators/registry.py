@@ -31,6 +31,12 @@ BUILTINS: dict[str, str] = {
     "prediction": "estimators.prediction:Prediction",
 }
 
+# Online built-ins (estimators.online); plugins register under ONLINE_ENTRY_POINT_GROUP.
+ONLINE_BUILTINS: dict[str, str] = {
+    "gtp-slam-online": "estimators.gtp_slam_online:GTPSLAMOnline",
+    "bundle-adjustment-online": "estimators.bundle_adjustment_online:BundleAdjustmentOnline",
+}
+
 _registered: dict[str, Callable[..., Estimator]] = {}
 
 
@@ -138,3 +144,57 @@ def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
         except ValueError:
             options[key] = value
     return name, options
+
+
+# --- online estimators (estimators.online) -------------------------------------------
+
+
+def _online_plugins() -> dict[str, Any]:
+    from estimators.online import ONLINE_ENTRY_POINT_GROUP
+
+    return {ep.name: ep for ep in entry_points(group=ONLINE_ENTRY_POINT_GROUP)}
+
+
+def online_names() -> list[str]:
+    """Every available online estimator: the built-ins first, then plugins in name order."""
+    return list(ONLINE_BUILTINS) + sorted(set(_online_plugins()) - set(ONLINE_BUILTINS))
+
+
+def make_online(name: str, **options: Any) -> Any:
+    """Create the online estimator ``name`` (:mod:`estimators.online`) with ``options``.
+
+    :class:`EstimatorError` if there is none of that name, it does not take the options,
+    or its object lacks ``start``/``update``/``current`` (the message says which).
+    """
+    from estimators.online import online_contract_violation
+
+    if name in ONLINE_BUILTINS:
+        module, attr = ONLINE_BUILTINS[name].split(":")
+        make_one = getattr(importlib.import_module(module), attr)
+    else:
+        plugin = _online_plugins().get(name)
+        if plugin is None:
+            hint = " (a batch estimator: use estimators.make)" if name in names() else ""
+            raise EstimatorError(f"unknown online estimator {name!r}{hint}; available: {', '.join(online_names())}")
+        try:
+            make_one = plugin.load()
+        except Exception as exc:
+            raise EstimatorError(f"online estimator plugin {name!r} ({plugin.value}) failed to load: {exc}") from exc
+    try:
+        est = make_one(**options)
+    except TypeError as exc:
+        if not options or _accepts(make_one, options):
+            raise
+        raise EstimatorError(
+            f"online estimator {name!r} does not take the options {', '.join(sorted(options))}: {exc}"
+        ) from exc
+    problem = online_contract_violation(est)
+    if problem is not None:
+        raise EstimatorError(f"online estimator {name!r}: {problem}")
+    for attr, default in (("name", name), ("options", {})):
+        if not hasattr(est, attr):
+            try:
+                setattr(est, attr, default)
+            except (AttributeError, TypeError):
+                pass
+    return est
