@@ -289,6 +289,70 @@ def run_estimate(args: argparse.Namespace) -> int:
 register("estimate", "run an estimator on an episode log and print its RMSE", _estimate_arguments, run_estimate)
 
 
+# --- gtpslam export -------------------------------------------------------------------
+
+
+def _export_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", type=Path, help="an episode log (.npz) from `gtpslam episode --save` or EpisodeLog.save")
+    p.add_argument(
+        "--estimator",
+        default="gtp-slam",
+        help="a registered estimator, with options as name:key=value,... (default gtp-slam)",
+    )
+    p.add_argument("--format", default="tum", help="the file format (default tum; the only one so far)")
+    p.add_argument("--out", type=Path, required=True, help="the folder to write (created if missing)")
+
+
+def run_export(args: argparse.Namespace) -> int:
+    import estimators
+    from gtpslam_env.export import FORMATS, ExportError, export
+    from gtpslam_env.log import EpisodeLog, LogFormatError
+    from gtpslam_env.metrics import rmse, rpe
+
+    def fail(message: str) -> int:
+        print(f"gtpslam export: error: {message}", file=sys.stderr)
+        return 2
+
+    if args.format not in FORMATS:  # before the estimator runs
+        return fail(f"unknown format {args.format!r}: expected one of {', '.join(FORMATS)}")
+    try:
+        log = EpisodeLog.load(args.log)
+    except FileNotFoundError:
+        return fail(f"no such file: {args.log}")
+    except LogFormatError as exc:
+        return fail(str(exc))
+    try:
+        name, options = estimators.parse_spec(args.estimator)
+        estimate = estimators.make(name, **options).estimate(log.problem())
+    except estimators.EstimatorError as exc:
+        return fail(str(exc))
+    try:
+        written = export(estimate, log, args.out, format=args.format)
+    except ExportError as exc:
+        return fail(str(exc))
+    except OSError as exc:
+        return fail(f"cannot write {args.out}: {exc}")
+    absolute, relative = rmse(estimate, log), rpe(estimate, log)
+    print(f"{args.estimator} on {args.log} (seed {log.seed}, {log.steps} steps): {args.format} files in {args.out}")
+    for i, (truth, est) in enumerate(zip(written.truth, written.estimate, strict=True)):
+        print(f"  vehicle_{i}: {truth.name}, {est.name} (steps 0..{int(log.finish_steps[i])})")
+    print(f"  {written.landmarks.name}: {absolute['landmarks_measured']} landmarks")
+    print(
+        f"  position RMSE {absolute['position']:.4f} m (steps k >= 1), "
+        f"RPE (delta 1) {relative['position']:.4f} m, {relative['heading']:.5f} rad"
+    )
+    print(f"  e.g. evo_ape tum {written.truth[0]} {written.estimate[0]}")
+    return 0
+
+
+register(
+    "export",
+    "run an estimator on an episode log and write truth and estimate as files for evo (TUM)",
+    _export_arguments,
+    run_export,
+)
+
+
 # --- gtpslam benchmark ----------------------------------------------------------------
 
 DRIVER_VARIATION = {"driver_lane_offset_std": 0.3, "driver_weight_std": 0.2}

@@ -129,7 +129,7 @@ def rpe(estimate: HasTrajectories, log: EpisodeLog, delta: int = 1, observer: in
         raise ValueError(f"delta = {delta!r} is invalid: expected a whole number of steps >= 1")
     delta = int(delta)
     truth = log.states
-    states = _estimate_states(estimate, log)
+    states = estimate_states(estimate, log)
     observer = log._observer(observer)
     valid = scored_mask(log)[:, delta:]  # (N, K+1−δ): pair (k, k+δ) scored when k+δ is
     count = valid.sum(axis=1)
@@ -159,8 +159,8 @@ def rpe(estimate: HasTrajectories, log: EpisodeLog, delta: int = 1, observer: in
     }
 
 
-def _estimate_states(estimate: HasTrajectories, log: EpisodeLog) -> np.ndarray:
-    """``estimate.states`` as floats, checked against the log's shape and for finite values."""
+def estimate_states(estimate: HasTrajectories, log: EpisodeLog) -> np.ndarray:
+    """``estimate.states`` as a float array, checked: the log's shape ``(N, K+1, 3)``, finite (ValueError if not)."""
     states = np.asarray(estimate.states, dtype=float)
     if states.shape != log.states.shape:
         raise ValueError(f"estimate.states has shape {states.shape}, expected {log.states.shape} (the log's states)")
