@@ -99,3 +99,48 @@ def test_bad_estimates_are_named():
     bad[0, 1, 2] = np.inf
     with pytest.raises(ValueError, match="non-finite"):
         rpe(estimate(bad, None), log)
+
+
+# --- against evo ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """A real episode (vehicle 2 cut short at step 25), gtp-slam's estimate and its exported TUM files."""
+    import estimators
+    from gtpslam_env.export import export_tum
+    from tests.gtpslam_env.test_export import episode
+
+    tmp = tmp_path_factory.mktemp("rpe")
+    log, _ = episode(tmp)
+    est = estimators.make("gtp-slam").estimate(log.problem())
+    return log, est, export_tum(est, log, tmp / "tum")
+
+
+@pytest.mark.parametrize(("delta", "all_pairs"), [(1, False), (1, True), (3, True), (7, True)])
+def test_rpe_is_evos_on_the_exported_files(exported, delta, all_pairs):
+    """evo's RPE (delta in frames, no alignment) on each vehicle's files is rpe's per vehicle:
+    translation part to 1e-6 m, rotation angle to 1e-9 rad. evo's default (consecutive pairs
+    0→δ, δ→2δ, …) is rpe's only at δ = 1; rpe scores every pair (evo's all_pairs)."""
+    pytest.importorskip("evo")
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    log, est, written = exported
+    m = rpe(est, log, delta=delta)
+    for i, (truth, estimate_file) in enumerate(zip(written.truth, written.estimate, strict=True)):
+        ref, traj = sync.associate_trajectories(
+            file_interface.read_tum_trajectory_file(str(truth)),
+            file_interface.read_tum_trajectory_file(str(estimate_file)),
+        )
+        errors = {}
+        for relation in (metrics.PoseRelation.translation_part, metrics.PoseRelation.rotation_angle_rad):
+            evo_rpe = metrics.RPE(relation, delta=delta, delta_unit=metrics.Unit.frames, all_pairs=all_pairs)
+            evo_rpe.process_data((ref, traj))
+            errors[relation] = np.asarray(evo_rpe.error)
+        translation = errors[metrics.PoseRelation.translation_part]
+        assert translation.size == m["vehicle_pairs"][i]
+        assert math.sqrt(np.mean(translation**2)) == pytest.approx(m["vehicle_position"][i], abs=1e-6)
+        rotation = errors[metrics.PoseRelation.rotation_angle_rad]
+        assert math.sqrt(np.mean(rotation**2)) == pytest.approx(m["vehicle_heading"][i], abs=1e-9)
+    assert m["position"] > 1e-3 and m["heading"] > 1e-5  # a real estimate: not a comparison of zeros
