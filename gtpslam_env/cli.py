@@ -399,6 +399,13 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
         help="open-loop (default): the vehicles replay their Nash plan; feedback: they play feedback Nash "
         "strategies on the true states (agents.play_episode's drivers)",
     )
+    p.add_argument(
+        "--rpe-delta",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="the step offset of the relative pose error columns (metrics.rpe; default 1)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -420,6 +427,7 @@ def benchmark_spec(args: argparse.Namespace):
         estimators=tuple(args.estimators),
         config=config,
         drivers=args.drivers,
+        rpe_delta=args.rpe_delta,
     )
 
 

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 
 METRIC_COLUMNS = ("position", "ego_position", "heading", "landmark", "landmarks_measured")
+# metrics.rpe over rpe_delta steps: translation [m] and heading [rad] RMSE of the relative motion
+RPE_COLUMNS = ("rpe_position", "rpe_heading", "rpe_delta")
 DIAGNOSTIC_COLUMNS = ("wall_time", "lm_iterations", "ibr_rounds", "converged", "potential")
 ROW_COLUMNS = (
     "noise_std",
@@ -23,6 +25,7 @@ ROW_COLUMNS = (
     "estimator",
     "status",
     *METRIC_COLUMNS,
+    *RPE_COLUMNS,
     *DIAGNOSTIC_COLUMNS,
     "scored_steps",
     "vehicles_ended_early",
@@ -48,6 +51,7 @@ class Experiment:
     config: dict[str, Any]  # overrides of the environment config (noise_std included)
     estimators: tuple[tuple[str, str, dict[str, Any]], ...]  # (label, registered name, options)
     drivers: str = DRIVERS[0]  # how the episode's vehicles are driven (agents.play_episode)
+    rpe_delta: int = 1  # the step offset of the relative pose error (metrics.rpe)
     key: str = field(init=False)
 
     def __post_init__(self) -> None:
@@ -70,11 +74,12 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     :data:`ROW_COLUMNS` and the :func:`start_columns`) per estimator; a failure is a
     row with status ``"failed"`` and its error. ``start_dx_<j>`` is the estimate's
     initial x of vehicle ``j`` minus the true one (along the road, [m], signed);
-    ``scored_steps`` the steps ``metrics.rmse`` scored, where it reports them (else NaN).
+    ``scored_steps`` the steps ``metrics.rmse`` scored, where it reports them (else NaN);
+    ``rpe_position`` [m] and ``rpe_heading`` [rad] ``metrics.rpe`` over ``rpe_delta`` steps.
     """
     import agents
     import estimators
-    from gtpslam_env.metrics import rmse
+    from gtpslam_env.metrics import rmse, rpe
 
     base = {"noise_std": exp.noise_std, "run": exp.run, "seed": exp.seed}
     start = time.perf_counter()
@@ -97,6 +102,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
         try:
             estimate = estimators.make(name, **options).estimate(problem)
             metrics = rmse(estimate, log)
+            relative = rpe(estimate, log, delta=exp.rpe_delta)
             start_dx = np.asarray(estimate.states, dtype=float)[others, 0, 0] - log.states[others, 0, 0]
             d = estimate.diagnostics
             rows.append(
@@ -105,6 +111,9 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
                     "estimator": label,
                     "status": "ok" if d.converged else "not-converged",
                     **{c: metrics[c] for c in METRIC_COLUMNS},
+                    "rpe_position": relative["position"],
+                    "rpe_heading": relative["heading"],
+                    "rpe_delta": exp.rpe_delta,
                     "wall_time": d.wall_time,
                     "lm_iterations": d.lm_iterations,
                     "ibr_rounds": d.ibr_rounds,

@@ -19,8 +19,8 @@ from gtpslam_env.atomic import atomic_open, atomic_write_text
 from gtpslam_env.benchmark.experiment import ROW_COLUMNS, START_PREFIX
 from gtpslam_env.benchmark.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_median_ci, paired_comparison
 
-SUMMARY_METRICS = ("position", "landmark", "ego_position", "heading", "wall_time")
-CI_METRICS = ("position", "landmark", "ego_position", "heading")  # median with a bootstrap interval
+SUMMARY_METRICS = ("position", "landmark", "ego_position", "heading", "rpe_position", "rpe_heading", "wall_time")
+CI_METRICS = ("position", "landmark", "ego_position", "heading", "rpe_position")  # median with a bootstrap interval
 PAIRED_METRICS = ("position", "landmark")  # paired against the reference and the guard
 REFERENCE = "bundle-adjustment"  # what every estimator is compared with, episode by episode
 GUARD = "prediction"  # the degeneracy guard: the drivers' game with no measurements, where present
@@ -37,6 +37,7 @@ SUMMARY_COLUMNS = (
     "guard",
     *(f"{m}_vs_guard_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
     "scored_steps_median",
+    "rpe_delta",
 )
 PACKAGES = ("gtpslam-env", "numpy", "gtsam", "highway-env", "gymnasium", "pettingzoo", "matplotlib")
 
@@ -110,8 +111,9 @@ def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: 
     metric, the median's bootstrap 95 % interval (seeded: the same rows give the same
     interval), the paired comparison against ``reference`` and against ``guard`` on the
     same runs (fraction of runs with a lower RMSE, two-sided sign-test p-value; NaN for
-    the estimator itself or where it did not run), the median scored steps and the mean
-    signed start error ``start_dx_<j>_mean`` of each non-ego vehicle ``j`` [m]."""
+    the estimator itself or where it did not run), the median scored steps, the step offset
+    ``rpe_delta`` of the relative pose error columns ``rpe_*`` (NaN in rows without them) and
+    the mean signed start error ``start_dx_<j>_mean`` of each non-ego vehicle ``j`` [m]."""
     groups: dict[tuple[float, str], list[dict[str, Any]]] = defaultdict(list)
     order: list[tuple[float, str]] = []
     for row in rows:
@@ -154,6 +156,8 @@ def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: 
         entry["scored_steps_median"] = (
             float(np.median(steps[np.isfinite(steps)])) if np.isfinite(steps).any() else float("nan")
         )
+        deltas = np.array([_value(r, "rpe_delta") for r in ok], dtype=float)
+        entry["rpe_delta"] = float(deltas[np.isfinite(deltas)][0]) if np.isfinite(deltas).any() else float("nan")
         for c in starts:
             dx = np.array([_value(r, c) for r in ok], dtype=float)
             entry[f"{c}_mean"] = float(dx[np.isfinite(dx)].mean()) if np.isfinite(dx).any() else float("nan")
@@ -265,7 +269,7 @@ def write_outputs(
 
 
 def _ci_cell(r: dict[str, Any] | None, m: str) -> str:
-    if r is None or not math.isfinite(r[f"{m}_median"]):
+    if r is None or not math.isfinite(r.get(f"{m}_median", float("nan"))):
         return "—"
     return f"{r[m + '_median']:.3f} [{r[m + '_ci_low']:.3f}, {r[m + '_ci_high']:.3f}]"
 
@@ -284,7 +288,8 @@ def _paired_cell(r: dict[str, Any] | None, m: str, role: str) -> str:
 
 def format_markdown(summary: list[dict[str, Any]]) -> str:
     """Markdown tables per σ (rows) and estimator (columns): vehicle and landmark RMSE
-    [m] as median [bootstrap 95 % interval]; the runs in which each estimator beat the
+    [m] and, where the rows have it, the vehicle relative pose error [m] as median
+    [bootstrap 95 % interval]; the runs in which each estimator beat the
     reference (bundle adjustment) and the degeneracy guard on the same episode, with
     the two-sided sign-test p-value; and the mean signed along-road start error of each
     non-ego vehicle."""
@@ -311,6 +316,14 @@ def format_markdown(summary: list[dict[str, Any]]) -> str:
         "",
         *table(names, lambda r: _ci_cell(r, "landmark")),
     ]
+    if any(math.isfinite(r.get("rpe_position_median", float("nan"))) for r in summary):
+        out += [
+            "",
+            f"Vehicle relative pose error [m] over δ = {_rpe_delta(summary)} step(s) (metrics.rpe: the error of each "
+            "vehicle's motion between two steps, seen from its pose at the first; blind to a constant offset):",
+            "",
+            *table(names, lambda r: _ci_cell(r, "rpe_position")),
+        ]
     for role, what in (("reference", "the reference"), ("guard", "the degeneracy guard")):
         other = roles[role]
         if not other or (role == "guard" and other == roles["reference"]):
@@ -340,18 +353,28 @@ def format_markdown(summary: list[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+def _rpe_delta(summary: list[dict[str, Any]]) -> str:
+    """The summary's ``rpe_delta`` (one value per benchmark) as text, ``"?"`` if no row has it."""
+    delta = next((r["rpe_delta"] for r in summary if math.isfinite(r.get("rpe_delta", float("nan")))), None)
+    return "?" if delta is None else str(int(delta))
+
+
 def format_summary(summary: list[dict[str, Any]]) -> str:
-    """The summary as a fixed-width text table: median [bootstrap 95 % interval], and the
-    runs in which the estimator's vehicle RMSE beat the reference's, with the sign-test p."""
+    """The summary as a fixed-width text table: median [bootstrap 95 % interval] of the vehicle
+    RMSE, the vehicle relative pose error over the benchmark's δ (``metrics.rpe``) and the
+    landmark RMSE, and the runs in which the estimator's vehicle RMSE beat the reference's,
+    with the sign-test p."""
     reference = next((r["reference"] for r in summary if r.get("reference")), "")
     vs = f"veh. better than {reference}" if reference else ""
+    rpe = f"RPE δ={_rpe_delta(summary)} [m], 95% CI"
     lines = [
-        f"{'sigma':>6}  {'estimator':<28} {'vehicle RMSE [m], 95% CI':>26} {'landmark RMSE [m], 95% CI':>26} "
+        f"{'sigma':>6}  {'estimator':<28} {'vehicle RMSE [m], 95% CI':>26} {rpe:>26} {'landmark RMSE [m], 95% CI':>26} "
         f"{vs:>30} {'time [s]':>9} fail"
     ]
     for r in summary:
         lines.append(
-            f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {_ci_cell(r, 'position'):>26} {_ci_cell(r, 'landmark'):>26} "
+            f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {_ci_cell(r, 'position'):>26} "
+            f"{_ci_cell(r, 'rpe_position'):>26} {_ci_cell(r, 'landmark'):>26} "
             f"{_paired_cell(r, 'position', 'reference'):>30} {r['wall_time_median']:>9.3f} {int(r['failed']):>4}"
         )
     return "\n".join(lines)

@@ -54,6 +54,7 @@ class BenchmarkSpec:
     estimators: tuple[str, ...] = DEFAULT_ESTIMATORS
     config: dict[str, Any] = field(default_factory=dict)  # environment overrides (mismatch settings)
     drivers: str = DRIVERS[0]  # agents.play_episode(drivers=...): "open-loop" (default) or "feedback"
+    rpe_delta: int = 1  # the step offset of the rows' relative pose error (metrics.rpe)
 
     def __post_init__(self) -> None:
         if not self.noise:
@@ -76,6 +77,8 @@ class BenchmarkSpec:
             raise BenchmarkError(f"estimators {labels} name one spec twice")
         if self.drivers not in DRIVERS:
             raise BenchmarkError(f"drivers = {self.drivers!r} is invalid: expected one of {', '.join(DRIVERS)}")
+        if isinstance(self.rpe_delta, bool) or not isinstance(self.rpe_delta, int) or self.rpe_delta < 1:
+            raise BenchmarkError(f"rpe_delta = {self.rpe_delta!r} is invalid: expected a whole number of steps >= 1")
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> BenchmarkSpec:
@@ -114,11 +117,13 @@ class BenchmarkSpec:
             )
 
     def fingerprint(self) -> str:
-        """A hash of everything that decides the results. The default drivers are left out of
-        it, so folders written before the drivers option existed keep their fingerprint."""
+        """A hash of everything that decides the results. The default drivers and RPE offset are
+        left out of it, so folders written before those options existed keep their fingerprint."""
         fields = {**asdict(self), "noise": [float(s) for s in self.noise]}
         if fields["drivers"] == DRIVERS[0]:
             del fields["drivers"]
+        if fields["rpe_delta"] == 1:
+            del fields["rpe_delta"]
         blob = json.dumps(fields, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -133,6 +138,7 @@ class BenchmarkSpec:
                 config={**self.config, "noise_std": float(s)},
                 estimators=entries,
                 drivers=self.drivers,
+                rpe_delta=self.rpe_delta,
             )
             for s in self.noise
             for r in range(self.runs)

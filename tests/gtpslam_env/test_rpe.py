@@ -2,6 +2,7 @@
 against evo's RPE on the files gtpslam_env.export writes (that pins the convention)."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -144,3 +145,72 @@ def test_rpe_is_evos_on_the_exported_files(exported, delta, all_pairs):
         rotation = errors[metrics.PoseRelation.rotation_angle_rad]
         assert math.sqrt(np.mean(rotation**2)) == pytest.approx(m["vehicle_heading"][i], abs=1e-9)
     assert m["position"] > 1e-3 and m["heading"] > 1e-5  # a real estimate: not a comparison of zeros
+
+
+# --- the benchmark's RPE columns ----------------------------------------------------------
+
+
+def test_benchmark_rows_carry_the_rpe_of_the_estimate(tmp_path):
+    """run_experiment's rpe_* columns are metrics.rpe of the estimate over the spec's rpe_delta,
+    and `gtpslam benchmark --rpe-delta` sets it; the results, the summary and both tables show it."""
+    import agents
+    import estimators
+    from gtpslam_env import cli
+    from gtpslam_env.benchmark import read_table, run_benchmark
+
+    spec = cli.benchmark_spec(
+        cli.build_parser().parse_args(
+            ["benchmark", "--noise", "0.3", "--runs", "1", "--estimators", "prediction", "--rpe-delta", "5"]
+        )
+    )
+    assert spec.rpe_delta == 5 and spec.fingerprint() != replace(spec, rpe_delta=1).fingerprint()
+    exp = spec.experiments()[0]
+    result = run_benchmark(spec, tmp_path / "bench", workers=1, progress=False)
+    log = agents.play_episode(config=exp.config, seed=exp.seed)
+    expected = rpe(estimators.make("prediction").estimate(log.problem()), log, delta=5)
+    row = read_table(result["paths"]["results"])[0]
+    assert row["rpe_delta"] == 5 and expected["position"] > 0.01
+    assert row["rpe_position"] == pytest.approx(expected["position"], rel=1e-12)
+    assert row["rpe_heading"] == pytest.approx(expected["heading"], rel=1e-12)
+    summary = read_table(result["paths"]["summary"])[0]
+    assert summary["rpe_position_median"] == pytest.approx(expected["position"], rel=1e-12)
+    assert summary["rpe_delta"] == 5 and summary["rpe_position_ci_low"] <= summary["rpe_position_median"]
+    md = result["paths"]["summary_md"].read_text()
+    assert "Vehicle relative pose error [m] over δ = 5 step(s)" in md and f"{expected['position']:.3f} [" in md
+
+
+def test_summary_tables_show_the_rpe_beside_the_rmse():
+    from gtpslam_env.benchmark import summarise
+    from gtpslam_env.benchmark.report import format_markdown, format_summary
+
+    def row(run, rpe_position=None):
+        r = {"noise_std": 0.1, "run": run, "seed": run, "estimator": "e", "status": "ok", "position": 1.0 + run}
+        r.update(landmark=0.5, ego_position=0.2, heading=0.01, wall_time=0.1)
+        return r if rpe_position is None else {**r, "rpe_position": rpe_position, "rpe_heading": 0.001, "rpe_delta": 1}
+
+    values = [0.02, 0.03, 0.05, 0.04]
+    summary = summarise([row(run, v) for run, v in enumerate(values)])
+    assert summary[0]["rpe_position_median"] == pytest.approx(0.035) and summary[0]["rpe_delta"] == 1
+    assert summary[0]["rpe_heading_median"] == pytest.approx(0.001)
+    header, line = format_summary(summary).splitlines()
+    assert "RPE δ=1 [m], 95% CI" in header
+    assert header.index("vehicle RMSE") < header.index("RPE δ=1") < header.index("landmark RMSE")
+    assert f"0.035 [{summary[0]['rpe_position_ci_low']:.3f}, {summary[0]['rpe_position_ci_high']:.3f}]" in line
+    assert "over δ = 1 step(s)" in format_markdown(summary)
+    old = summarise([row(run) for run in range(4)])  # rows written before the RPE columns
+    assert math.isnan(old[0]["rpe_position_median"]) and math.isnan(old[0]["rpe_delta"])
+    assert "relative pose error" not in format_markdown(old) and "RPE δ=? [m]" in format_summary(old)
+
+
+@pytest.mark.parametrize("delta", [0, 2.0, True])
+def test_a_bad_rpe_delta_is_refused_before_any_run(delta):
+    from gtpslam_env.benchmark import BenchmarkError, BenchmarkSpec
+
+    with pytest.raises(BenchmarkError, match=rf"rpe_delta = {delta!r} is invalid: expected a whole number of steps"):
+        BenchmarkSpec(rpe_delta=delta)
+
+
+def test_the_default_rpe_delta_keeps_the_fingerprint():
+    from gtpslam_env.benchmark import BenchmarkSpec
+
+    assert BenchmarkSpec(rpe_delta=1).fingerprint() == BenchmarkSpec().fingerprint()
