@@ -87,11 +87,13 @@ def add_heading(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Se
         graph.add(gtsam.PoseRotationPrior2D(state_key(i, k), zero, model))
 
 
-def add_control_effort(graph: gtsam.NonlinearFactorGraph, i: int, game: Game) -> None:
-    """Control effort ``u/σ_control`` on each of player ``i``'s controls."""
+def add_control_effort(
+    graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Sequence[int] | None = None
+) -> None:
+    """Control effort ``u/σ_control`` on player ``i``'s controls ``u_k``, ``k`` in ``steps`` (default: all)."""
     model = _isotropic(game.sigma_control[i])
     zero = np.zeros(1)
-    for k in range(game.horizon):
+    for k in range(game.horizon) if steps is None else steps:
         graph.add(gtsam.PriorFactorVector(control_key(i, k), zero, model))
 
 

@@ -1,0 +1,512 @@
+"""Online GTP-SLAM: the estimation game's potential grown step by step with GTSAM's ISAM2,
+its equilibrium certified by iterative best response on a schedule.
+
+At step ``k`` the estimator adds to one ``gtsam.ISAM2`` only the factors and values that
+are new at ``k`` (never the graph so far again: that would count factors twice):
+
+- every growing player's game terms at ``k``: the dynamics step ``x_{k−1}, u_{k−1} → x_k``,
+  the control effort on ``u_{k−1}``, lane tracking and heading at ``x_k`` and the 1/d
+  interactions between the growing players at ``k`` (at ``k = 0`` the start priors);
+- the observer's returns at ``k``: landmark returns (``BearingRangeFactor2D``),
+  inter-vehicle returns and odometry.
+
+The factors are the solver's own (:mod:`gtpslam_env.solver.factors`): native GTSAM factors
+where one fits (priors, lane, heading, effort, odometry, landmark returns), its
+``CustomTerm``\\ s for the dynamics, the interactions and the inter-vehicle returns. New
+variables start at the prediction from the current estimate (the dynamics step with the
+measured or last estimated yaw rate); a landmark first returned at ``k`` starts where that
+return places it from the predicted observer pose; keys stay (landmarks are keyed by the
+log's ids).
+
+Because the potential's minimiser is a Nash equilibrium of the estimation game (the paper's
+Lemma 1), ISAM2's estimate is the equilibrium's candidate. It is *certified* at steps
+``certify_every, 2·certify_every, …`` and at the last step: IBR
+(:func:`gtpslam_env.solver.solve_ibr`) runs on the problem so far (the game cut to steps
+``0 … k`` and the returns so far), warm-started from the ISAM2 estimate; the estimate
+answered at a certified step is IBR's. ``extra`` records which steps were certified, IBR's
+rounds and ``last_round_cost_drop``.
+
+Starts (``starts="conditional"``, as the batch ``gtp-slam``): each uncertain start's prior
+mean is moved to cancel the game's push on it (:mod:`gtpslam_env.solver.starts`). Online
+the push (:func:`~gtpslam_env.solver.starts.equilibrium_push` on the problem so far) is
+recomputed at each certified step, one fixed-point iteration per certification, and the
+start prior factors inside ISAM2 are swapped for the moved ones (``removeFactorIndices``);
+at the last step the fixed point is iterated to ``start_tol`` (at most
+``start_iterations``). ``starts="free"`` leaves the priors where the game puts them.
+
+A vehicle that is no longer returned (``finish_after`` consecutive steps without an
+inter-vehicle return of it; for the observer, without any return of its own) has finished
+(crashed, left the road): its variables stop growing, its later states are the coasting
+prediction (zero yaw rate), and returns of it that still arrive are dropped (counted in
+``extra["dropped_returns"]``). ``finish_after=None`` keeps every vehicle growing with the game's
+terms (as the batch estimators do), e.g. with a limited ``vehicle_sensing_range``. The
+certification's IBR runs on the batch formulation of the problem so far (every player over
+every step), so past a finish it also predicts the finished vehicle's tail by the game.
+
+An update that fails (GTSAM raises or the estimate is not finite) keeps the last estimate
+extended by the prediction, answers ``converged=False`` with the reason in
+``extra["failure"]``, and the next update rebuilds ISAM2 from every factor so far.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields, replace
+from typing import Any, Literal
+
+import gtsam
+import numpy as np
+
+from estimators.base import EstimatorError, OptionsEstimator
+from estimators.estimation_game import last_round_cost_drop
+from estimators.online import OnlineEstimate, OnlineStart, StepReturns
+from gtpslam_env import dynamics, sensors
+from gtpslam_env.game import Game, Observations
+from gtpslam_env.measurements import (
+    LandmarkReturns,
+    OdometryReturns,
+    RelativeReturns,
+    empty_landmark_returns,
+    empty_odometry_returns,
+    empty_relative_returns,
+)
+from gtpslam_env.solver import LMOptions, default_order, solve_ibr
+from gtpslam_env.solver.factors import (
+    CustomTerm,
+    DynamicsTerm,
+    FixedPoseLandmarkTerm,
+    InteractionTerm,
+    RelativeTerm,
+    add_control_effort,
+    add_heading,
+    add_initial_prior,
+    add_lane_tracking,
+    add_landmark_returns,
+    add_odometry,
+)
+from gtpslam_env.solver.starts import equilibrium_push, shifted_start_priors
+from gtpslam_env.solver.variables import Layout, control_key, landmark_key, state_key
+
+
+@dataclass(frozen=True)
+class GTPSLAMOnlineOptions:
+    certify_every: int = 50  # IBR certification every this many steps (and at the last); 0: last step only
+    starts: Literal["conditional", "free"] = "conditional"
+    relinearize_threshold: float = 0.01  # ISAM2: relinearise a variable whose delta exceeds this
+    relinearize_skip: int = 1  # ISAM2: check for relinearisation every this many updates
+    certify_updates: int = 2  # extra ISAM2 iterations (no new factors) before each certification
+    finish_after: int | None = 1  # steps without a return after which a vehicle has finished; None: never
+    order: tuple[int, ...] | None = None  # IBR's 0-based player order; None: non-ego players, then the ego
+    tol: float = 1e-3  # [m] IBR position/landmark tolerance
+    max_rounds: int = 20  # IBR rounds per certification
+    max_iterations: int = 100  # per LM solve inside IBR
+    start_tol: float = 0.05  # [prior σ] the last step's start fixed point stops below this move
+    start_iterations: int = 4  # at most this many start fixed-point iterations at the last step
+
+    def __post_init__(self) -> None:
+        if self.certify_every < 0 or self.relinearize_skip < 1 or self.certify_updates < 0:
+            raise ValueError(f"certify_every, certify_updates must be >= 0 and relinearize_skip >= 1, got {self}")
+        if self.relinearize_threshold <= 0 or self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
+            raise ValueError(f"relinearize_threshold, tol must be > 0, max_rounds, max_iterations >= 1, got {self}")
+        if self.finish_after is not None and self.finish_after < 1:
+            raise ValueError(f"finish_after must be >= 1 or None, got {self.finish_after}")
+        if self.start_tol <= 0 or self.start_iterations < 1:
+            raise ValueError(f"start_tol must be > 0 and start_iterations >= 1, got {self}")
+
+
+def _cut(game: Game, k: int) -> Game:
+    """``game`` over steps ``0 … k`` (its lane targets cut)."""
+    return replace(game, lane_targets=np.asarray(game.lane_targets)[:, : k + 1].copy())
+
+
+def _counted(term: CustomTerm, counter: list[int]) -> CustomTerm:
+    """``term`` with every callback evaluation counted in ``counter[0]`` (relinearisations)."""
+    evaluate = term._error
+
+    def counting(m, this, values, H):
+        counter[0] += 1
+        return evaluate(m, this, values, H)
+
+    term._error = counting
+    return term
+
+
+class GTPSLAMOnline(OptionsEstimator):
+    """Online GTP-SLAM (see the module docstring): ``start``, then ``update`` once per step.
+
+    Options: ``certify_every`` (IBR certification every this many steps and at the last;
+    0: the last step only), ``starts`` (``"conditional"``, default, or ``"free"``),
+    ``relinearize_threshold``/``relinearize_skip`` (ISAM2's), ``certify_updates`` (extra
+    ISAM2 iterations before a certification), ``finish_after`` (steps without a return after
+    which a vehicle has finished; None: never), ``order``/``tol``/``max_rounds``/
+    ``max_iterations`` (IBR's, as for ``gtp-slam``), ``start_tol``/``start_iterations``
+    (the start fixed point at the last step).
+
+    ``OnlineEstimate.extra`` of each update: ``custom_linearizations`` (CustomFactor
+    callbacks evaluated inside ISAM2: the factors it (re)linearised that copy ``Values``),
+    ``factors_recalculated`` and ``variables_relinearized`` (ISAM2's result), ``new_factors``,
+    ``grown_steps`` (per player, the last step that is a variable), ``certified`` (whether
+    this step was certified), ``certified_steps`` (so far) and, at a certified step,
+    ``ibr_rounds``, ``ibr_converged``, ``last_round_cost_drop``, ``first_round_change`` [m]
+    (how far IBR's first round moved the ISAM2 estimate), ``certify_time`` [s],
+    ``start_prior_shift`` (per player, in prior σ), ``start_moves``; ``failure`` on a
+    failed update.
+    """
+
+    name = "gtp-slam-online"
+    Options = GTPSLAMOnlineOptions
+
+    # --- the online contract -------------------------------------------------------
+
+    def start(self, start: OnlineStart) -> None:
+        """Begin an episode: nothing is estimated yet."""
+        o = self._options
+        game = start.game
+        n = game.n_players
+        if o.order is not None and sorted(o.order) != list(range(n)):
+            raise EstimatorError(
+                f"estimator {self.name!r}: order={o.order!r} is not a permutation of the players 0..{n - 1}"
+            )
+        self._start = start
+        self._game = game  # the nominal game; self._solved has the moved start priors
+        self._solved = game
+        self._layout = Layout(
+            players=tuple(range(n)), free_initial=tuple(not game.fixed_initial(i) for i in range(n)), horizon=game.horizon
+        )
+        k1 = game.horizon + 1
+        self._states = np.zeros((n, k1, 3))
+        self._states[:, 0] = game.initial_states
+        self._controls = np.zeros((n, game.horizon))
+        self._base = self._states.copy()  # constants: the known starts
+        self._counter = [0]
+        self._dynamics = [_counted(DynamicsTerm(i, game, self._layout, self._base), self._counter) for i in range(n)]
+        self._interactions: dict[tuple[int, ...], InteractionTerm] = {}
+        self._terms: list[CustomTerm] = list(self._dynamics)  # the factors hold their terms weakly
+        self._grown = np.full(n, -1, dtype=np.int64)
+        self._live = np.ones(n, dtype=bool)
+        self._silent = np.zeros(n, dtype=np.int64)
+        self._landmarks: dict[int, np.ndarray] = {}
+        self._prior_indices: list[int] = []
+        self._prior_factors = gtsam.NonlinearFactorGraph()
+        self._all = gtsam.NonlinearFactorGraph()  # every factor committed but the priors, for a rebuild
+        self._pending = gtsam.NonlinearFactorGraph()  # added but not yet in ISAM2 (after a failure)
+        self._pending_values = gtsam.Values()
+        self._priors_in = False
+        self._broken = False
+        self._isam = self._new_isam()
+        self._lm_returns: list[LandmarkReturns] = []
+        self._rel_returns: list[RelativeReturns] = []
+        self._odo_returns: list[OdometryReturns] = []
+        self._certified: list[int] = []
+        self._dropped = 0
+        self._last: OnlineEstimate | None = None
+
+    def update(self, returns: StepReturns) -> OnlineEstimate:
+        """Add step ``returns.step``'s factors, update ISAM2, certify on schedule; the estimate."""
+        if not hasattr(self, "_start"):
+            raise EstimatorError(f"estimator {self.name!r}: update() before start()")
+        k = returns.step
+        expected = 0 if self._last is None else self._last.step + 1
+        if k != expected:
+            raise EstimatorError(f"estimator {self.name!r}: returns of step {k} arrived, expected step {expected}")
+        self._certificate = None
+        growing = self._growing(returns)
+        graph, values = self._step_factors(k, growing, returns)
+        self._pending.push_back(graph)
+        self._pending_values.insert(values)
+        self._counter[0] = 0
+        extra: dict[str, Any] = {"new_factors": int(graph.size())}
+        converged = True
+        try:
+            result = self._commit()
+            extra["factors_recalculated"] = int(result.getFactorsRecalculated())
+            extra["variables_relinearized"] = int(result.getVariablesRelinearized())
+            self._read_estimate()
+        except (RuntimeError, ValueError, FloatingPointError) as exc:
+            converged = False
+            self._broken = True
+            extra["failure"] = f"{type(exc).__name__}: {exc}"
+        extra["custom_linearizations"] = int(self._counter[0])
+        last = k == self._game.horizon
+        certify = converged and (last or (self._options.certify_every and k > 0 and k % self._options.certify_every == 0))
+        extra["certified"] = False
+        if certify:
+            extra.update(self._certify(k, last))
+        extra["certified_steps"] = list(self._certified)
+        extra["grown_steps"] = self._grown.tolist()
+        extra["dropped_returns"] = int(self._dropped)
+        states, controls = self._extended(k)
+        ids = np.array(sorted(self._landmarks), dtype=np.int64)
+        lms = np.array([self._landmarks[j] for j in ids.tolist()], dtype=float).reshape(-1, 2)
+        if certify and self._certificate is not None:
+            states, controls, lms = self._certificate
+        self._last = OnlineEstimate(k, states, controls, ids, lms, converged=converged, extra=extra)
+        return self._last
+
+    def current(self) -> OnlineEstimate:
+        """The estimate after the last update."""
+        if self._last is None:
+            raise EstimatorError(f"estimator {self.name!r}: no step has been fed yet")
+        return self._last
+
+    # --- growing the graph -------------------------------------------------------------
+
+    def _new_isam(self) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self._options.relinearize_threshold)
+        params.relinearizeSkip = self._options.relinearize_skip
+        return gtsam.ISAM2(params)
+
+    def _growing(self, returns: StepReturns) -> list[int]:
+        """The players whose state ``x_k`` becomes a variable (or, at ``k = 0``, is known) now."""
+        k, n = returns.step, self._start.n_players
+        if k == 0:
+            return list(range(n))
+        ego = self._start.observer
+        returned = np.zeros(n, dtype=bool)
+        returned[np.asarray(returns.vehicles.target, dtype=np.int64)] = True
+        returned[ego] = bool(len(returns.landmarks) or len(returns.vehicles) or len(returns.odometry))
+        self._silent = np.where(returned, 0, self._silent + 1)
+        if self._options.finish_after is not None:
+            self._live &= self._silent < self._options.finish_after
+        return [i for i in range(n) if self._live[i]]
+
+    def _predict(self, i: int, k: int, odometry: OdometryReturns) -> tuple[np.ndarray, float]:
+        """Player ``i``'s predicted ``x_k`` and ``u_{k−1}``: the measured yaw rate, else the last estimated one."""
+        rows = odometry.select(odometry.observer == i)
+        if len(rows):
+            u = float(rows.values[0])
+        else:
+            u = float(self._controls[i, k - 2]) if k >= 2 else 0.0
+        g = self._game
+        return dynamics.step(self._states[i, k - 1], u, g.speed, g.dt), u
+
+    def _interaction(self, players: tuple[int, ...]) -> InteractionTerm:
+        term = self._interactions.get(players)
+        if term is None:
+            pairs = [(a, b) for a in players for b in players if a < b]
+            term = _counted(InteractionTerm(pairs, self._game, self._layout, self._base), self._counter)
+            self._interactions[players] = term
+            self._terms.append(term)
+        return term
+
+    def _step_factors(self, k: int, growing: list[int], returns: StepReturns):
+        game, graph, values = self._game, gtsam.NonlinearFactorGraph(), gtsam.Values()
+        grow = set(growing)
+        for i in growing:
+            if k == 0:
+                if not game.fixed_initial(i):
+                    add_initial_prior(self._prior_factors, i, game)
+                    x = game.initial_states[i]
+                    values.insert(state_key(i, 0), gtsam.Pose2(*map(float, x)))
+                    add_lane_tracking(graph, i, game, [0])
+                    add_heading(graph, i, game, [0])
+            else:
+                x, u = self._predict(i, k, returns.odometry)
+                self._states[i, k], self._controls[i, k - 1] = x, u
+                values.insert(state_key(i, k), gtsam.Pose2(*map(float, x)))
+                values.insert(control_key(i, k - 1), np.array([u]))
+                graph.add(self._dynamics[i].factors[k - 1])
+                add_control_effort(graph, i, game, [k - 1])
+                add_lane_tracking(graph, i, game, [k])
+                add_heading(graph, i, game, [k])
+            self._grown[i] = k
+        if game.interactions and len(growing) > 1:
+            term = self._interaction(tuple(growing))
+            if k in term._steps:
+                graph.add(term.factors[term._steps.index(k)])
+        ego = self._start.observer
+        odo = returns.odometry
+        if ego in grow and len(odo):
+            add_odometry(graph, odo)
+            self._odo_returns.append(odo)
+        elif len(odo):
+            self._dropped += len(odo)
+        rel = returns.vehicles
+        keep = np.isin(rel.target, growing) & (ego in grow)
+        self._dropped += int((~keep).sum())
+        rel = rel.select(keep)
+        if len(rel):
+            term = _counted(RelativeTerm(rel, self._layout, self._base), self._counter)
+            self._terms.append(term)
+            for factor in term.factors:
+                graph.add(factor)
+            self._rel_returns.append(rel)
+        lm = returns.landmarks
+        if len(lm) and ego not in grow:
+            self._dropped += len(lm)
+        elif len(lm):
+            pose = self._states[ego, k]
+            for row in range(len(lm)):
+                j = int(lm.landmark[row])
+                if j not in self._landmarks:
+                    self._landmarks[j] = sensors.landmark_from_range_bearing(pose, lm.values[row])
+                    values.insert(landmark_key(j), np.array(self._landmarks[j], dtype=float))
+            if k >= self._layout.first_step(ego):
+                add_landmark_returns(graph, lm)
+            else:  # from the known start: a constant pose
+                term = _counted(FixedPoseLandmarkTerm(lm, self._base), self._counter)
+                self._terms.append(term)
+                for factor in term.factors:
+                    graph.add(factor)
+            self._lm_returns.append(lm)
+        return graph, values
+
+    def _commit(self) -> gtsam.ISAM2Result:
+        """Hand the pending factors and values to ISAM2 (rebuilt from everything after a failure).
+
+        The start priors are kept apart (:meth:`_shift_priors` swaps them) and enter ISAM2
+        first, the first time or after a rebuild."""
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if self._broken:
+            self._isam = self._new_isam()
+            self._priors_in = False
+            values = self._current_values()
+            graph.push_back(self._all)
+        priors = not self._priors_in
+        if priors:
+            graph.push_back(self._prior_factors)
+        graph.push_back(self._pending)
+        values.insert(self._pending_values)
+        result = self._isam.update(graph, values)
+        self._broken = False
+        if priors:
+            start = graph.size() - self._pending.size() - self._prior_factors.size()
+            indices = list(result.getNewFactorsIndices())
+            self._prior_indices = indices[start : start + self._prior_factors.size()]
+            self._priors_in = True
+        self._all.push_back(self._pending)
+        self._pending, self._pending_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        return result
+
+    def _current_values(self) -> gtsam.Values:
+        """The last estimate of every variable committed so far, as ``Values``."""
+        values = gtsam.Values()
+        game = self._game
+        for i in range(game.n_players):
+            first = self._layout.first_step(i)
+            for k in range(first, int(self._grown[i]) + 1):
+                if self._pending_values.exists(state_key(i, k)):
+                    continue
+                values.insert(state_key(i, k), gtsam.Pose2(*map(float, self._states[i, k])))
+                if k >= 1:
+                    values.insert(control_key(i, k - 1), np.array([self._controls[i, k - 1]]))
+        for j, pos in self._landmarks.items():
+            if not self._pending_values.exists(landmark_key(j)):
+                values.insert(landmark_key(j), np.array(pos, dtype=float))
+        return values
+
+    def _read_estimate(self) -> None:
+        est = self._isam.calculateEstimate()
+        states, controls = self._states.copy(), self._controls.copy()
+        for i in range(self._start.n_players):
+            first, last = self._layout.first_step(i), int(self._grown[i])
+            for k in range(first, last + 1):
+                p = est.atPose2(state_key(i, k))
+                states[i, k] = (p.x(), p.y(), p.theta())
+            for k in range(last):
+                controls[i, k] = est.atVector(control_key(i, k))[0]
+        lms = {j: np.array(est.atVector(landmark_key(j)), dtype=float) for j in self._landmarks}
+        if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
+            raise FloatingPointError("ISAM2's estimate is not finite")
+        if any(not np.all(np.isfinite(v)) for v in lms.values()):
+            raise FloatingPointError("ISAM2's landmark estimate is not finite")
+        self._states, self._controls, self._landmarks = states, controls, lms
+
+    def _extended(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The estimate of steps ``0 … k``, each player's beyond its last grown step coasted (zero yaw rate)."""
+        states = self._states[:, : k + 1].copy()
+        controls = self._controls[:, :k].copy()
+        g = self._game
+        for i in range(self._start.n_players):
+            last = int(self._grown[i])
+            if last < k:
+                controls[i, last:] = 0.0
+                states[i, last:] = dynamics.rollout(states[i, last], controls[i, last:], g.speed, g.dt)
+        return states, controls
+
+    # --- certification and start conditioning -------------------------------------------
+
+    def _observations(self, ids: np.ndarray) -> Observations:
+        """Every return in ISAM2 so far, the landmarks indexed into ``ids`` (as in a batch problem)."""
+        lm = _concat(LandmarkReturns, self._lm_returns)
+        lm = replace(lm, landmark=np.searchsorted(ids, lm.landmark).astype(np.int64))
+        return Observations(lm, _concat(RelativeReturns, self._rel_returns), _concat(OdometryReturns, self._odo_returns))
+
+    def _iterate_isam(self) -> None:
+        for _ in range(self._options.certify_updates):
+            self._isam.update()
+        self._read_estimate()
+
+    def _shift_priors(self, game: Game) -> None:
+        """Swap the start prior factors in ISAM2 for ``game``'s (moved) ones."""
+        priors = gtsam.NonlinearFactorGraph()
+        for i in range(game.n_players):
+            if not game.fixed_initial(i):
+                add_initial_prior(priors, i, game)
+        result = self._isam.update(priors, gtsam.Values(), self._prior_indices)
+        self._prior_indices = list(result.getNewFactorsIndices())
+        self._prior_factors = priors
+        self._solved = game
+
+    def _certify(self, k: int, last: bool) -> dict[str, Any]:
+        """Converge ISAM2, condition the starts, run IBR on the problem so far from the estimate."""
+        o = self._options
+        t0 = time.perf_counter()
+        self._iterate_isam()
+        ids = np.array(sorted(self._landmarks), dtype=np.int64)
+        obs = self._observations(ids)
+        game = self._game
+        free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
+        moves: list[float] = []
+        if o.starts == "conditional" and free:
+            scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
+            for _ in range(o.start_iterations if last else 1):
+                states, controls = self._extended(k)
+                lms = np.array([self._landmarks[j] for j in ids.tolist()]).reshape(-1, 2)
+                push = equilibrium_push(_cut(game, k), states, controls, lms if len(ids) else None, obs)
+                before = states[free, 0] / scale
+                self._shift_priors(shifted_start_priors(game, push))
+                self._iterate_isam()
+                moves.append(float(np.abs(self._states[free, 0] / scale - before).max()))
+                if moves[-1] < o.start_tol:
+                    break
+        states, controls = self._extended(k)
+        lms = np.array([self._landmarks[j] for j in ids.tolist()]).reshape(-1, 2)
+        sol = solve_ibr(
+            _cut(self._solved, k),
+            initial=(states, controls, lms if len(ids) else None),
+            order=o.order,
+            tol=o.tol,
+            max_rounds=o.max_rounds,
+            observations=obs,
+            lm_options=LMOptions(max_iterations=o.max_iterations),
+        )
+        first = [h for h in sol.history if h.round == 1]
+        landmarks = np.array(sol.landmarks if sol.landmarks is not None else lms, dtype=float).reshape(-1, 2)
+        self._certificate = (sol.states, sol.controls, landmarks)
+        if sol.converged:
+            self._certified.append(k)
+        std = np.where(game.initial_std > 0, game.initial_std, 1.0)
+        return {
+            "certified": bool(sol.converged),
+            "ibr_rounds": int(sol.rounds),
+            "ibr_converged": bool(sol.converged),
+            "last_round_cost_drop": last_round_cost_drop(sol),
+            "first_round_change": float(max((max(h.change, h.landmark_change) for h in first), default=0.0)),
+            "order": list(o.order) if o.order is not None else list(default_order(game.n_players)),
+            "start_moves": moves,
+            "start_prior_shift": [float(s) for s in (np.abs(self._solved.initial_states - game.initial_states) / std).max(axis=1)],
+            "certify_time": time.perf_counter() - t0,
+        }
+
+
+def _concat(cls, parts: list):
+    """The returns ``parts`` of one record type, stacked (an empty record if none)."""
+    empty = {LandmarkReturns: empty_landmark_returns, RelativeReturns: empty_relative_returns}.get(
+        cls, empty_odometry_returns
+    )()
+    if not parts:
+        return empty
+    names = [f.name for f in fields(cls)]
+    return cls(*(np.concatenate([getattr(p, name) for p in parts]) for name in names))
