@@ -61,6 +61,7 @@ from estimators.base import EstimatorError, OptionsEstimator
 from estimators.estimation_game import last_round_cost_drop
 from estimators.online import OnlineEstimate, OnlineStart, StepReturns
 from gtpslam_env import dynamics, sensors
+from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.measurements import (
     LandmarkReturns,
@@ -85,7 +86,9 @@ from gtpslam_env.solver.factors import (
     add_odometry,
 )
 from gtpslam_env.solver.starts import equilibrium_push, shifted_start_priors
-from gtpslam_env.solver.variables import Layout, control_key, landmark_key, state_key
+from gtpslam_env.solver.variables import STRIDE, Layout, control_key, landmark_key, state_key
+
+POLISH_THRESHOLD = 1e-6  # [m, rad, rad/s] before a certification: relinearise what moved more than this
 
 
 @dataclass(frozen=True)
@@ -188,7 +191,14 @@ class GTPSLAMOnline(OptionsEstimator):
         self._landmarks: dict[int, np.ndarray] = {}
         self._prior_indices: list[int] = []
         self._prior_factors = gtsam.NonlinearFactorGraph()
-        self._all = gtsam.NonlinearFactorGraph()  # every factor committed but the priors, for a rebuild
+        self._all = gtsam.NonlinearFactorGraph()  # every native factor committed but the priors, for a rebuild
+        self._custom: dict[tuple, gtsam.CustomFactor] = {}  # every custom factor, by id
+        self._custom_index: dict[tuple, int] = {}  # its linearisation's factor index in ISAM2
+        self._touch: dict[int, list[tuple]] = {}  # key -> ids of the custom factors on it
+        self._relinearise: set[tuple] = set()  # custom factors to (re)linearise at the next commit
+        self._lin_states = self._states.copy()  # where the custom factors are linearised
+        self._lin_controls = self._controls.copy()
+        self._lin_landmarks: dict[int, np.ndarray] = {}
         self._pending = gtsam.NonlinearFactorGraph()  # added but not yet in ISAM2 (after a failure)
         self._pending_values = gtsam.Values()
         self._priors_in = False
@@ -215,7 +225,10 @@ class GTPSLAMOnline(OptionsEstimator):
         self._pending.push_back(graph)
         self._pending_values.insert(values)
         self._counter[0] = 0
-        extra: dict[str, Any] = {"new_factors": int(graph.size())}
+        self._linearised = 0
+        extra: dict[str, Any] = {"new_factors": int(graph.size()) + len(self._relinearise)}
+        if k % self._options.relinearize_skip == 0:
+            self._mark_moved(self._options.relinearize_threshold)
         converged = True
         try:
             result = self._commit()
@@ -226,7 +239,8 @@ class GTPSLAMOnline(OptionsEstimator):
             converged = False
             self._broken = True
             extra["failure"] = f"{type(exc).__name__}: {exc}"
-        extra["custom_linearizations"] = int(self._counter[0])
+        extra["custom_linearizations"] = int(self._linearised)
+        extra["custom_callbacks"] = int(self._counter[0])
         last = k == self._game.horizon
         certify = converged and (last or (self._options.certify_every and k > 0 and k % self._options.certify_every == 0))
         extra["certified"] = False
@@ -304,9 +318,10 @@ class GTPSLAMOnline(OptionsEstimator):
             else:
                 x, u = self._predict(i, k, returns.odometry)
                 self._states[i, k], self._controls[i, k - 1] = x, u
+                self._lin_states[i, k], self._lin_controls[i, k - 1] = x, u
                 values.insert(state_key(i, k), gtsam.Pose2(*map(float, x)))
                 values.insert(control_key(i, k - 1), np.array([u]))
-                graph.add(self._dynamics[i].factors[k - 1])
+                self._add_custom(("d", i, k - 1), self._dynamics[i].factors[k - 1])
                 add_control_effort(graph, i, game, [k - 1])
                 add_lane_tracking(graph, i, game, [k])
                 add_heading(graph, i, game, [k])
@@ -314,7 +329,7 @@ class GTPSLAMOnline(OptionsEstimator):
         if game.interactions and len(growing) > 1:
             term = self._interaction(tuple(growing))
             if k in term._steps:
-                graph.add(term.factors[term._steps.index(k)])
+                self._add_custom(("i", k), term.factors[term._steps.index(k)])
         ego = self._start.observer
         odo = returns.odometry
         if ego in grow and len(odo):
@@ -329,8 +344,8 @@ class GTPSLAMOnline(OptionsEstimator):
         if len(rel):
             term = _counted(RelativeTerm(rel, self._layout, self._base), self._counter)
             self._terms.append(term)
-            for factor in term.factors:
-                graph.add(factor)
+            for m, factor in enumerate(term.factors):
+                self._add_custom(("r", k, m), factor)
             self._rel_returns.append(rel)
         lm = returns.landmarks
         if len(lm) and ego not in grow:
@@ -341,19 +356,79 @@ class GTPSLAMOnline(OptionsEstimator):
                 j = int(lm.landmark[row])
                 if j not in self._landmarks:
                     self._landmarks[j] = sensors.landmark_from_range_bearing(pose, lm.values[row])
+                    self._lin_landmarks[j] = self._landmarks[j].copy()
                     values.insert(landmark_key(j), np.array(self._landmarks[j], dtype=float))
             if k >= self._layout.first_step(ego):
                 add_landmark_returns(graph, lm)
             else:  # from the known start: a constant pose
                 term = _counted(FixedPoseLandmarkTerm(lm, self._base), self._counter)
                 self._terms.append(term)
-                for factor in term.factors:
-                    graph.add(factor)
+                for m, factor in enumerate(term.factors):
+                    self._add_custom(("l", k, m), factor)
             self._lm_returns.append(lm)
         return graph, values
 
-    def _commit(self) -> gtsam.ISAM2Result:
-        """Hand the pending factors and values to ISAM2 (rebuilt from everything after a failure).
+    def _add_custom(self, fid: tuple, factor: gtsam.CustomFactor) -> None:
+        self._custom[fid] = factor
+        self._relinearise.add(fid)
+        for key in factor.keys():
+            self._touch.setdefault(key, []).append(fid)
+
+    def _lin_value(self, key: int, values: gtsam.Values) -> None:
+        sym = gtsam.Symbol(key)
+        kind, index = chr(sym.chr()), sym.index()
+        if kind == "l":
+            values.insert(key, np.array(self._lin_landmarks[index], dtype=float))
+            return
+        i, k = divmod(index, STRIDE)
+        if kind == "x":
+            values.insert(key, gtsam.Pose2(*map(float, self._lin_states[i, k])))
+        else:
+            values.insert(key, np.array([self._lin_controls[i, k]]))
+
+    def _mark_moved(self, threshold: float) -> None:
+        """Move the linearisation point of every variable whose estimate left it by more than
+        ``threshold`` (tangent units) to the estimate; mark the custom factors on it."""
+        moved: list[int] = []
+        for i in range(self._start.n_players):
+            first, last = self._layout.first_step(i), int(self._grown[i])
+            if last < first:
+                continue
+            d = self._states[i, first : last + 1] - self._lin_states[i, first : last + 1]
+            d[:, 2] = wrap_angle(d[:, 2])
+            for k in (np.flatnonzero(np.abs(d).max(axis=1) > threshold) + first).tolist():
+                self._lin_states[i, k] = self._states[i, k]
+                moved.append(state_key(i, k))
+            du = np.abs(self._controls[i, :last] - self._lin_controls[i, :last])
+            for k in np.flatnonzero(du > threshold).tolist():
+                self._lin_controls[i, k] = self._controls[i, k]
+                moved.append(control_key(i, k))
+        for j, lin in self._lin_landmarks.items():
+            if np.abs(self._landmarks[j] - lin).max() > threshold:
+                self._lin_landmarks[j] = self._landmarks[j].copy()
+                moved.append(landmark_key(j))
+        for key in moved:
+            self._relinearise.update(self._touch.get(key, ()))
+
+    def _linearised_customs(self, fids: list[tuple]) -> gtsam.NonlinearFactorGraph:
+        """The custom factors ``fids`` linearised from Python at their variables' linearisation
+        points (no ``Values`` copy), each as a native ``LinearContainerFactor``."""
+        graph, point = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for fid in fids:
+            factor = self._custom[fid]
+            graph.add(factor)
+            for key in factor.keys():
+                if not point.exists(key):
+                    self._lin_value(key, point)
+        linear = graph.linearize(point)
+        out = gtsam.NonlinearFactorGraph()
+        for m in range(linear.size()):
+            out.add(gtsam.LinearContainerFactor(linear.at(m), point))
+        return out
+
+    def _commit(self, force: bool = False) -> gtsam.ISAM2Result:
+        """Hand the pending factors and values to ISAM2 (rebuilt from everything after a failure),
+        with the custom factors marked for relinearisation swapped for new linearisations.
 
         The start priors are kept apart (:meth:`_shift_priors` swaps them) and enter ISAM2
         first, the first time or after a rebuild."""
@@ -361,20 +436,30 @@ class GTPSLAMOnline(OptionsEstimator):
         if self._broken:
             self._isam = self._new_isam()
             self._priors_in = False
+            self._custom_index.clear()
+            self._relinearise = set(self._custom)
             values = self._current_values()
             graph.push_back(self._all)
         priors = not self._priors_in
         if priors:
             graph.push_back(self._prior_factors)
         graph.push_back(self._pending)
+        n_native = graph.size()
+        fids = sorted(self._relinearise, key=repr)
+        remove = [self._custom_index[f] for f in fids if f in self._custom_index]
+        graph.push_back(self._linearised_customs(fids))
         values.insert(self._pending_values)
-        result = self._isam.update(graph, values)
+        self._linearised += len(fids)
+        result = self._isam.update(graph, values, remove, None, None, None, force)
         self._broken = False
+        indices = list(result.getNewFactorsIndices())
         if priors:
-            start = graph.size() - self._pending.size() - self._prior_factors.size()
-            indices = list(result.getNewFactorsIndices())
+            start = n_native - self._pending.size() - self._prior_factors.size()
             self._prior_indices = indices[start : start + self._prior_factors.size()]
             self._priors_in = True
+        for fid, index in zip(fids, indices[n_native:], strict=True):
+            self._custom_index[fid] = index
+        self._relinearise = set()
         self._all.push_back(self._pending)
         self._pending, self._pending_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         return result
@@ -435,8 +520,9 @@ class GTPSLAMOnline(OptionsEstimator):
 
     def _iterate_isam(self) -> None:
         for _ in range(self._options.certify_updates):
-            self._isam.update()
-        self._read_estimate()
+            self._mark_moved(POLISH_THRESHOLD)
+            self._commit(force=True)
+            self._read_estimate()
 
     def _shift_priors(self, game: Game) -> None:
         """Swap the start prior factors in ISAM2 for ``game``'s (moved) ones."""
