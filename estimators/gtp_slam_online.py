@@ -88,8 +88,6 @@ from gtpslam_env.solver.factors import (
 from gtpslam_env.solver.starts import equilibrium_push, shifted_start_priors
 from gtpslam_env.solver.variables import STRIDE, Layout, control_key, landmark_key, state_key
 
-POLISH_THRESHOLD = 1e-6  # [m, rad, rad/s] before a certification: relinearise what moved more than this
-
 
 @dataclass(frozen=True)
 class GTPSLAMOnlineOptions:
@@ -97,7 +95,8 @@ class GTPSLAMOnlineOptions:
     starts: Literal["conditional", "free"] = "conditional"
     relinearize_threshold: float = 0.01  # ISAM2: relinearise a variable whose delta exceeds this
     relinearize_skip: int = 1  # ISAM2: check for relinearisation every this many updates
-    certify_updates: int = 2  # extra ISAM2 iterations (no new factors) before each certification
+    certify_updates: int = 1  # polishing ISAM2 iterations (no new factors) before each certification
+    polish_threshold: float = 1e-6  # [m, rad, rad/s] a polishing iteration relinearises what moved more
     finish_after: int | None = 1  # steps without a return after which a vehicle has finished; None: never
     order: tuple[int, ...] | None = None  # IBR's 0-based player order; None: non-ego players, then the ego
     tol: float = 1e-3  # [m] IBR position/landmark tolerance
@@ -193,6 +192,7 @@ class GTPSLAMOnline(OptionsEstimator):
         self._prior_factors = gtsam.NonlinearFactorGraph()
         self._all = gtsam.NonlinearFactorGraph()  # every native factor committed but the priors, for a rebuild
         self._custom: dict[tuple, gtsam.CustomFactor] = {}  # every custom factor, by id
+        self._term_of: dict[tuple, CustomTerm] = {}  # the term that evaluates it
         self._custom_index: dict[tuple, int] = {}  # its linearisation's factor index in ISAM2
         self._touch: dict[int, list[tuple]] = {}  # key -> ids of the custom factors on it
         self._relinearise: set[tuple] = set()  # custom factors to (re)linearise at the next commit
@@ -321,7 +321,7 @@ class GTPSLAMOnline(OptionsEstimator):
                 self._lin_states[i, k], self._lin_controls[i, k - 1] = x, u
                 values.insert(state_key(i, k), gtsam.Pose2(*map(float, x)))
                 values.insert(control_key(i, k - 1), np.array([u]))
-                self._add_custom(("d", i, k - 1), self._dynamics[i].factors[k - 1])
+                self._add_custom(("d", i, k - 1), self._dynamics[i], k - 1)
                 add_control_effort(graph, i, game, [k - 1])
                 add_lane_tracking(graph, i, game, [k])
                 add_heading(graph, i, game, [k])
@@ -329,7 +329,7 @@ class GTPSLAMOnline(OptionsEstimator):
         if game.interactions and len(growing) > 1:
             term = self._interaction(tuple(growing))
             if k in term._steps:
-                self._add_custom(("i", k), term.factors[term._steps.index(k)])
+                self._add_custom(("i", k), term, term._steps.index(k))
         ego = self._start.observer
         odo = returns.odometry
         if ego in grow and len(odo):
@@ -344,8 +344,8 @@ class GTPSLAMOnline(OptionsEstimator):
         if len(rel):
             term = _counted(RelativeTerm(rel, self._layout, self._base), self._counter)
             self._terms.append(term)
-            for m, factor in enumerate(term.factors):
-                self._add_custom(("r", k, m), factor)
+            for m in range(len(term.factors)):
+                self._add_custom(("r", k, m), term, m)
             self._rel_returns.append(rel)
         lm = returns.landmarks
         if len(lm) and ego not in grow:
@@ -363,13 +363,15 @@ class GTPSLAMOnline(OptionsEstimator):
             else:  # from the known start: a constant pose
                 term = _counted(FixedPoseLandmarkTerm(lm, self._base), self._counter)
                 self._terms.append(term)
-                for m, factor in enumerate(term.factors):
-                    self._add_custom(("l", k, m), factor)
+                for m in range(len(term.factors)):
+                    self._add_custom(("l", k, m), term, m)
             self._lm_returns.append(lm)
         return graph, values
 
-    def _add_custom(self, fid: tuple, factor: gtsam.CustomFactor) -> None:
+    def _add_custom(self, fid: tuple, term: CustomTerm, m: int) -> None:
+        factor = term.factors[m]
         self._custom[fid] = factor
+        self._term_of[fid] = term
         self._relinearise.add(fid)
         for key in factor.keys():
             self._touch.setdefault(key, []).append(fid)
@@ -414,13 +416,29 @@ class GTPSLAMOnline(OptionsEstimator):
         """The custom factors ``fids`` linearised from Python at their variables' linearisation
         points (no ``Values`` copy), each as a native ``LinearContainerFactor``."""
         graph, point = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        terms: dict[int, CustomTerm] = {}
         for fid in fids:
             factor = self._custom[fid]
             graph.add(factor)
+            term = self._term_of[fid]
+            terms[id(term)] = term
             for key in factor.keys():
                 if not point.exists(key):
                     self._lin_value(key, point)
-        linear = graph.linearize(point)
+        # every term evaluated once, vectorised, at the linearisation point; steps not yet
+        # grown hold placeholders (their rows are never read)
+        ids = list(self._lin_landmarks)
+        lms = np.zeros((max(ids, default=-1) + 1, 2))
+        for j in ids:
+            lms[j] = self._lin_landmarks[j]
+        with np.errstate(all="ignore"):
+            for term in terms.values():
+                term.prime(self._lin_states, self._lin_controls, lms)
+        try:
+            linear = graph.linearize(point)
+        finally:
+            for term in terms.values():
+                term.unprime()
         out = gtsam.NonlinearFactorGraph()
         for m in range(linear.size()):
             out.add(gtsam.LinearContainerFactor(linear.at(m), point))
@@ -483,15 +501,21 @@ class GTPSLAMOnline(OptionsEstimator):
 
     def _read_estimate(self) -> None:
         est = self._isam.calculateEstimate()
+        poses = gtsam.utilities.extractPose2(est)  # key order: player-major, then step
+        us = gtsam.utilities.extractVectors(est, "u")
         states, controls = self._states.copy(), self._controls.copy()
+        at_pose = at_u = 0
         for i in range(self._start.n_players):
             first, last = self._layout.first_step(i), int(self._grown[i])
-            for k in range(first, last + 1):
-                p = est.atPose2(state_key(i, k))
-                states[i, k] = (p.x(), p.y(), p.theta())
-            for k in range(last):
-                controls[i, k] = est.atVector(control_key(i, k))[0]
-        lms = {j: np.array(est.atVector(landmark_key(j)), dtype=float) for j in self._landmarks}
+            if last < first:
+                continue
+            states[i, first : last + 1] = poses[at_pose : at_pose + last + 1 - first]
+            if last:
+                controls[i, :last] = us[at_u : at_u + last, 0]
+            at_pose, at_u = at_pose + last + 1 - first, at_u + last
+        ids = sorted(self._landmarks)
+        ls = gtsam.utilities.extractVectors(est, "l") if ids else np.zeros((0, 2))
+        lms = {j: np.array(ls[m], dtype=float) for m, j in enumerate(ids)}
         if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
             raise FloatingPointError("ISAM2's estimate is not finite")
         if any(not np.all(np.isfinite(v)) for v in lms.values()):
@@ -520,9 +544,9 @@ class GTPSLAMOnline(OptionsEstimator):
 
     def _iterate_isam(self) -> None:
         for _ in range(self._options.certify_updates):
-            self._mark_moved(POLISH_THRESHOLD)
+            self._mark_moved(self._options.polish_threshold)
             self._commit(force=True)
-            self._read_estimate()
+        self._read_estimate()
 
     def _shift_priors(self, game: Game) -> None:
         """Swap the start prior factors in ISAM2 for ``game``'s (moved) ones."""
