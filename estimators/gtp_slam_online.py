@@ -63,6 +63,7 @@ from estimators.online import OnlineEstimate, OnlineStart, StepReturns
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, Observations
+from gtpslam_env.log import Problem
 from gtpslam_env.measurements import (
     LandmarkReturns,
     OdometryReturns,
@@ -81,8 +82,8 @@ from gtpslam_env.solver.factors import (
     add_control_effort,
     add_heading,
     add_initial_prior,
-    add_lane_tracking,
     add_landmark_returns,
+    add_lane_tracking,
     add_odometry,
 )
 from gtpslam_env.solver.starts import equilibrium_push, shifted_start_priors
@@ -93,10 +94,10 @@ from gtpslam_env.solver.variables import STRIDE, Layout, control_key, landmark_k
 class GTPSLAMOnlineOptions:
     certify_every: int = 50  # IBR certification every this many steps (and at the last); 0: last step only
     starts: Literal["conditional", "free"] = "conditional"
-    relinearize_threshold: float = 0.01  # ISAM2: relinearise a variable whose delta exceeds this
+    relinearize_threshold: float = 0.05  # [m, rad, rad/s] relinearise a variable that moved more than this
     relinearize_skip: int = 1  # ISAM2: check for relinearisation every this many updates
     certify_updates: int = 1  # polishing ISAM2 iterations (no new factors) before each certification
-    polish_threshold: float = 1e-6  # [m, rad, rad/s] a polishing iteration relinearises what moved more
+    polish_threshold: float = 1e-4  # [m, rad, rad/s] a polishing iteration relinearises what moved more
     finish_after: int | None = 1  # steps without a return after which a vehicle has finished; None: never
     order: tuple[int, ...] | None = None  # IBR's 0-based player order; None: non-ego players, then the ego
     tol: float = 1e-3  # [m] IBR position/landmark tolerance
@@ -173,7 +174,9 @@ class GTPSLAMOnline(OptionsEstimator):
         self._game = game  # the nominal game; self._solved has the moved start priors
         self._solved = game
         self._layout = Layout(
-            players=tuple(range(n)), free_initial=tuple(not game.fixed_initial(i) for i in range(n)), horizon=game.horizon
+            players=tuple(range(n)),
+            free_initial=tuple(not game.fixed_initial(i) for i in range(n)),
+            horizon=game.horizon,
         )
         k1 = game.horizon + 1
         self._states = np.zeros((n, k1, 3))
@@ -220,6 +223,8 @@ class GTPSLAMOnline(OptionsEstimator):
         if k != expected:
             raise EstimatorError(f"estimator {self.name!r}: returns of step {k} arrived, expected step {expected}")
         self._certificate = None
+        self._times = dict.fromkeys(("build", "linearise", "isam2", "estimate"), 0.0)
+        t0 = time.perf_counter()
         growing = self._growing(returns)
         graph, values = self._step_factors(k, growing, returns)
         self._pending.push_back(graph)
@@ -229,6 +234,7 @@ class GTPSLAMOnline(OptionsEstimator):
         extra: dict[str, Any] = {"new_factors": int(graph.size()) + len(self._relinearise)}
         if k % self._options.relinearize_skip == 0:
             self._mark_moved(self._options.relinearize_threshold)
+        self._times["build"] += time.perf_counter() - t0
         converged = True
         try:
             result = self._commit()
@@ -242,13 +248,16 @@ class GTPSLAMOnline(OptionsEstimator):
         extra["custom_linearizations"] = int(self._linearised)
         extra["custom_callbacks"] = int(self._counter[0])
         last = k == self._game.horizon
-        certify = converged and (last or (self._options.certify_every and k > 0 and k % self._options.certify_every == 0))
+        certify = converged and (
+            last or (self._options.certify_every and k > 0 and k % self._options.certify_every == 0)
+        )
         extra["certified"] = False
         if certify:
             extra.update(self._certify(k, last))
         extra["certified_steps"] = list(self._certified)
         extra["grown_steps"] = self._grown.tolist()
         extra["dropped_returns"] = int(self._dropped)
+        extra.update({f"time_{name}": float(t) for name, t in self._times.items()})
         states, controls = self._extended(k)
         ids = np.array(sorted(self._landmarks), dtype=np.int64)
         lms = np.array([self._landmarks[j] for j in ids.tolist()], dtype=float).reshape(-1, 2)
@@ -415,6 +424,7 @@ class GTPSLAMOnline(OptionsEstimator):
     def _linearised_customs(self, fids: list[tuple]) -> gtsam.NonlinearFactorGraph:
         """The custom factors ``fids`` linearised from Python at their variables' linearisation
         points (no ``Values`` copy), each as a native ``LinearContainerFactor``."""
+        t0 = time.perf_counter()
         graph, point = gtsam.NonlinearFactorGraph(), gtsam.Values()
         terms: dict[int, CustomTerm] = {}
         for fid in fids:
@@ -439,6 +449,7 @@ class GTPSLAMOnline(OptionsEstimator):
         finally:
             for term in terms.values():
                 term.unprime()
+        self._times["linearise"] += time.perf_counter() - t0
         out = gtsam.NonlinearFactorGraph()
         for m in range(linear.size()):
             out.add(gtsam.LinearContainerFactor(linear.at(m), point))
@@ -468,7 +479,9 @@ class GTPSLAMOnline(OptionsEstimator):
         graph.push_back(self._linearised_customs(fids))
         values.insert(self._pending_values)
         self._linearised += len(fids)
+        t0 = time.perf_counter()
         result = self._isam.update(graph, values, remove, None, None, None, force)
+        self._times["isam2"] += time.perf_counter() - t0
         self._broken = False
         indices = list(result.getNewFactorsIndices())
         if priors:
@@ -500,6 +513,7 @@ class GTPSLAMOnline(OptionsEstimator):
         return values
 
     def _read_estimate(self) -> None:
+        t0 = time.perf_counter()
         est = self._isam.calculateEstimate()
         poses = gtsam.utilities.extractPose2(est)  # key order: player-major, then step
         us = gtsam.utilities.extractVectors(est, "u")
@@ -521,6 +535,7 @@ class GTPSLAMOnline(OptionsEstimator):
         if any(not np.all(np.isfinite(v)) for v in lms.values()):
             raise FloatingPointError("ISAM2's landmark estimate is not finite")
         self._states, self._controls, self._landmarks = states, controls, lms
+        self._times["estimate"] += time.perf_counter() - t0
 
     def _extended(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The estimate of steps ``0 … k``, each player's beyond its last grown step coasted (zero yaw rate)."""
@@ -540,7 +555,9 @@ class GTPSLAMOnline(OptionsEstimator):
         """Every return in ISAM2 so far, the landmarks indexed into ``ids`` (as in a batch problem)."""
         lm = _concat(LandmarkReturns, self._lm_returns)
         lm = replace(lm, landmark=np.searchsorted(ids, lm.landmark).astype(np.int64))
-        return Observations(lm, _concat(RelativeReturns, self._rel_returns), _concat(OdometryReturns, self._odo_returns))
+        return Observations(
+            lm, _concat(RelativeReturns, self._rel_returns), _concat(OdometryReturns, self._odo_returns)
+        )
 
     def _iterate_isam(self) -> None:
         for _ in range(self._options.certify_updates):
@@ -606,9 +623,38 @@ class GTPSLAMOnline(OptionsEstimator):
             "first_round_change": float(max((max(h.change, h.landmark_change) for h in first), default=0.0)),
             "order": list(o.order) if o.order is not None else list(default_order(game.n_players)),
             "start_moves": moves,
-            "start_prior_shift": [float(s) for s in (np.abs(self._solved.initial_states - game.initial_states) / std).max(axis=1)],
+            "start_prior_shift": [
+                float(s) for s in (np.abs(self._solved.initial_states - game.initial_states) / std).max(axis=1)
+            ],
+            "start_prior_means": self._solved.initial_states.tolist(),
             "certify_time": time.perf_counter() - t0,
         }
+
+
+def problem_so_far(problem: Problem, k: int) -> Problem:
+    """``problem`` as known after step ``k``: the game cut to steps ``0 … k``, the returns up to
+    ``k`` (odometry of ``u_0 … u_{k−1}``), the landmarks returned so far (re-indexed ``0 … M_k−1``).
+    The problem :class:`GTPSLAMOnline` certifies at step ``k``, and a batch re-solve at ``k`` solves."""
+    if not 0 <= k <= problem.horizon:
+        raise EstimatorError(f"step {k} is outside the problem's steps 0..{problem.horizon}")
+    obs = problem.observations
+    lm = obs.landmark_returns.select(obs.landmark_returns.step <= k)
+    seen = np.unique(lm.landmark).astype(np.int64)
+    lm = replace(lm, landmark=np.searchsorted(seen, lm.landmark).astype(np.int64))
+    rel = obs.relative_returns.select(obs.relative_returns.step <= k)
+    last = np.minimum(problem.last_sensed_steps, k)
+    last[(problem.last_sensed_steps > k) & (np.arange(problem.n_players) != problem.observer)] = -1
+    for t in np.unique(rel.target).tolist():
+        last[t] = int(rel.step[rel.target == t].max())
+    return Problem(
+        game=_cut(problem.game, k),
+        observations=Observations(lm, rel, obs.odometry.select(obs.odometry.step < k)),
+        n_landmarks=int(seen.size),
+        landmark_kinds=np.asarray(problem.landmark_kinds)[seen].copy(),
+        observer=problem.observer,
+        landmark_ids=np.asarray(problem.landmark_ids)[seen].copy(),
+        last_sensed_steps=last,
+    )
 
 
 def _concat(cls, parts: list):
