@@ -159,6 +159,10 @@ class GTPSLAMOnline(OptionsEstimator):
     name = "gtp-slam-online"
     Options = GTPSLAMOnlineOptions
 
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        self._last: OnlineEstimate | None = None
+
     # --- the online contract -------------------------------------------------------
 
     def start(self, start: OnlineStart) -> None:
