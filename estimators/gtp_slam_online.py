@@ -12,19 +12,29 @@ are new at ``k`` (never the graph so far again: that would count factors twice):
 
 The factors are the solver's own (:mod:`gtpslam_env.solver.factors`): native GTSAM factors
 where one fits (priors, lane, heading, effort, odometry, landmark returns), its
-``CustomTerm``\\ s for the dynamics, the interactions and the inter-vehicle returns. New
-variables start at the prediction from the current estimate (the dynamics step with the
-measured or last estimated yaw rate); a landmark first returned at ``k`` starts where that
-return places it from the predicted observer pose; keys stay (landmarks are keyed by the
-log's ids).
+``CustomTerm``\ s for the dynamics, the interactions and the inter-vehicle returns. ISAM2
+never calls a custom factor (inside GTSAM each callback receives a deep copy of the whole
+``Values``): each is linearised from Python, its term evaluated vectorised at the
+variables' linearisation point, and handed to ISAM2 as a native ``LinearContainerFactor``.
+When a variable's estimate leaves its linearisation point by more than
+``relinearize_threshold`` (checked every ``relinearize_skip`` steps), the custom factors on
+it are linearised again there and swapped in (``removeFactorIndices``): ISAM2's own
+relinearisation rule, run in Python for these factors; ISAM2 relinearises the native ones
+with the same threshold. New variables start at the prediction from the current estimate
+(the dynamics step with the measured or the last estimated yaw rate); a landmark first
+returned at ``k`` starts where that return places it from the predicted observer pose; keys
+stay (landmarks are keyed by the log's ids).
 
 Because the potential's minimiser is a Nash equilibrium of the estimation game (the paper's
 Lemma 1), ISAM2's estimate is the equilibrium's candidate. It is *certified* at steps
 ``certify_every, 2·certify_every, …`` and at the last step: IBR
 (:func:`gtpslam_env.solver.solve_ibr`) runs on the problem so far (the game cut to steps
 ``0 … k`` and the returns so far), warm-started from the ISAM2 estimate; the estimate
-answered at a certified step is IBR's. ``extra`` records which steps were certified, IBR's
-rounds and ``last_round_cost_drop``.
+answered at a certified step is IBR's. Before IBR, ``certify_updates`` polishing ISAM2
+iterations relinearise every variable that moved more than ``polish_threshold``: IBR's best
+responses are ill-conditioned (a weakly held common mode) and, measured, move metres from an
+estimate a centimetre off the minimiser, but not from a polished one. ``extra`` records
+which steps were certified, IBR's rounds and ``last_round_cost_drop``.
 
 Starts (``starts="conditional"``, as the batch ``gtp-slam``): each uncertain start's prior
 mean is moved to cancel the game's push on it (:mod:`gtpslam_env.solver.starts`). Online
@@ -257,7 +267,11 @@ class GTPSLAMOnline(OptionsEstimator):
         )
         extra["certified"] = False
         if certify:
-            extra.update(self._certify(k, last))
+            try:
+                extra.update(self._certify(k, last))
+            except (RuntimeError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+                self._certificate = None
+                extra["certify_failure"] = f"{type(exc).__name__}: {exc}"
         extra["certified_steps"] = list(self._certified)
         extra["grown_steps"] = self._grown.tolist()
         extra["dropped_returns"] = int(self._dropped)
