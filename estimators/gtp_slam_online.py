@@ -12,7 +12,7 @@ are new at ``k`` (never the graph so far again: that would count factors twice):
 
 The factors are the solver's own (:mod:`gtpslam_env.solver.factors`): native GTSAM factors
 where one fits (priors, lane, heading, effort, odometry, landmark returns), its
-``CustomTerm``\ s for the dynamics, the interactions and the inter-vehicle returns. ISAM2
+``CustomTerm`` groups for the dynamics, the interactions and the inter-vehicle returns. ISAM2
 never calls a custom factor (inside GTSAM each callback receives a deep copy of the whole
 ``Values``): each is linearised from Python, its term evaluated vectorised at the
 variables' linearisation point, and handed to ISAM2 as a native ``LinearContainerFactor``.
