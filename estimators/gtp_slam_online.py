@@ -594,8 +594,31 @@ class GTPSLAMOnline(OptionsEstimator):
         self._prior_factors = priors
         self._solved = game
 
+    def _push(self, k: int, ids: np.ndarray, obs: Observations, states, controls, lms) -> float:
+        """One start fixed-point iteration at an equilibrium estimate: move the start priors by
+        the game's push there (:func:`equilibrium_push` on the problem so far); the largest
+        change of a prior mean, in prior σ."""
+        game = self._game
+        push = equilibrium_push(_cut(game, k), states, controls, lms if len(ids) else None, obs)
+        shifted = shifted_start_priors(game, push)
+        std = np.where(game.initial_std > 0, game.initial_std, 1.0)
+        change = float((np.abs(shifted.initial_states - self._solved.initial_states) / std).max())
+        self._shift_priors(shifted)
+        return change
+
+    def _arrays(self, k: int, ids: np.ndarray):
+        states, controls = self._extended(k)
+        lms = np.array([self._landmarks[j] for j in ids.tolist()], dtype=float).reshape(-1, 2)
+        return states, controls, lms
+
     def _certify(self, k: int, last: bool) -> dict[str, Any]:
-        """Converge ISAM2, condition the starts, run IBR on the problem so far from the estimate."""
+        """Polish ISAM2's estimate and run IBR on the problem so far from it; condition the starts.
+
+        At an intermediate step IBR certifies the game with the start priors in force, and one
+        start fixed-point iteration at IBR's equilibrium moves the priors for the steps that
+        follow. At the last step the fixed point runs first (push, swap the priors, polish;
+        until the start estimate moves less than ``start_tol`` prior σ, at most
+        ``start_iterations`` times) and IBR certifies the final game."""
         o = self._options
         t0 = time.perf_counter()
         self._iterate_isam()
@@ -603,23 +626,21 @@ class GTPSLAMOnline(OptionsEstimator):
         obs = self._observations(ids)
         game = self._game
         free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
+        conditional = o.starts == "conditional" and bool(free)
         moves: list[float] = []
-        if o.starts == "conditional" and free:
+        if conditional and last:
             scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
-            for _ in range(o.start_iterations if last else 1):
-                states, controls = self._extended(k)
-                lms = np.array([self._landmarks[j] for j in ids.tolist()]).reshape(-1, 2)
-                push = equilibrium_push(_cut(game, k), states, controls, lms if len(ids) else None, obs)
-                before = states[free, 0] / scale
-                self._shift_priors(shifted_start_priors(game, push))
+            for _ in range(o.start_iterations):
+                arrays = self._arrays(k, ids)
+                self._push(k, ids, obs, *arrays)
                 self._iterate_isam()
-                moves.append(float(np.abs(self._states[free, 0] / scale - before).max()))
+                moves.append(float(np.abs((self._states[free, 0] - arrays[0][free, 0]) / scale).max()))
                 if moves[-1] < o.start_tol:
                     break
-        states, controls = self._extended(k)
-        lms = np.array([self._landmarks[j] for j in ids.tolist()]).reshape(-1, 2)
+        states, controls, lms = self._arrays(k, ids)
+        solved = self._solved
         sol = solve_ibr(
-            _cut(self._solved, k),
+            _cut(solved, k),
             initial=(states, controls, lms if len(ids) else None),
             order=o.order,
             tol=o.tol,
@@ -632,6 +653,9 @@ class GTPSLAMOnline(OptionsEstimator):
         self._certificate = (sol.states, sol.controls, landmarks)
         if sol.converged:
             self._certified.append(k)
+        if conditional and not last:
+            moves.append(self._push(k, ids, obs, sol.states, sol.controls, landmarks))
+            self._read_estimate()
         std = np.where(game.initial_std > 0, game.initial_std, 1.0)
         return {
             "certified": bool(sol.converged),
@@ -641,10 +665,8 @@ class GTPSLAMOnline(OptionsEstimator):
             "first_round_change": float(max((max(h.change, h.landmark_change) for h in first), default=0.0)),
             "order": list(o.order) if o.order is not None else list(default_order(game.n_players)),
             "start_moves": moves,
-            "start_prior_shift": [
-                float(s) for s in (np.abs(self._solved.initial_states - game.initial_states) / std).max(axis=1)
-            ],
-            "start_prior_means": self._solved.initial_states.tolist(),
+            "start_prior_shift": [float(v) for v in (np.abs(solved.initial_states - game.initial_states) / std).max(1)],
+            "start_prior_means": solved.initial_states.tolist(),
             "certify_time": time.perf_counter() - t0,
         }
 
