@@ -38,11 +38,13 @@ which steps were certified, IBR's rounds and ``last_round_cost_drop``.
 
 Starts (``starts="conditional"``, as the batch ``gtp-slam``): each uncertain start's prior
 mean is moved to cancel the game's push on it (:mod:`gtpslam_env.solver.starts`). Online
-the push (:func:`~gtpslam_env.solver.starts.equilibrium_push` on the problem so far) is
-recomputed at each certified step, one fixed-point iteration per certification, and the
-start prior factors inside ISAM2 are swapped for the moved ones (``removeFactorIndices``);
-at the last step the fixed point is iterated to ``start_tol`` (at most
-``start_iterations``). ``starts="free"`` leaves the priors where the game puts them.
+the batch's fixed point is spread over the certifications: at an intermediate certified
+step, after IBR, one fixed-point iteration at IBR's equilibrium
+(:func:`~gtpslam_env.solver.starts.equilibrium_push` on the problem so far) moves the
+priors, swapped inside ISAM2 (``removeFactorIndices``) for the steps that follow; at the
+last step the fixed point (push, swap, polish) runs until the start estimate moves less
+than ``start_tol`` prior σ (at most ``start_iterations`` times; warm, it takes one or two)
+and IBR certifies that game, the batch's. ``starts="free"`` leaves the priors unmoved.
 
 A vehicle that is no longer returned (``finish_after`` consecutive steps without an
 inter-vehicle return of it; for the observer, without any return of its own) has finished
@@ -155,15 +157,23 @@ class GTPSLAMOnline(OptionsEstimator):
     ``max_iterations`` (IBR's, as for ``gtp-slam``), ``start_tol``/``start_iterations``
     (the start fixed point at the last step).
 
-    ``OnlineEstimate.extra`` of each update: ``custom_linearizations`` (CustomFactor
-    callbacks evaluated inside ISAM2: the factors it (re)linearised that copy ``Values``),
-    ``factors_recalculated`` and ``variables_relinearized`` (ISAM2's result), ``new_factors``,
-    ``grown_steps`` (per player, the last step that is a variable), ``certified`` (whether
-    this step was certified), ``certified_steps`` (so far) and, at a certified step,
-    ``ibr_rounds``, ``ibr_converged``, ``last_round_cost_drop``, ``first_round_change`` [m]
-    (how far IBR's first round moved the ISAM2 estimate), ``certify_time`` [s],
-    ``start_prior_shift`` (per player, in prior σ), ``start_moves``; ``failure`` on a
-    failed update.
+    ``OnlineEstimate.extra`` of each update: ``custom_linearizations`` (custom factors
+    linearised from Python this update: new ones and those whose variables moved),
+    ``custom_callbacks`` (custom factor evaluations: equal to it, none happens inside ISAM2),
+    ``factors_recalculated`` and ``variables_relinearized`` (ISAM2's result: the native and
+    ``LinearContainerFactor`` factors it relinearised), ``new_factors``, ``grown_steps`` (per
+    player, the last step that is a variable), ``dropped_returns``, ``time_build``/
+    ``time_linearise``/``time_isam2``/``time_estimate`` [s] (where the update's time went),
+    ``certified`` (whether this step was certified), ``certified_steps`` (so far) and, at a
+    certification, ``ibr_rounds``, ``ibr_converged``, ``last_round_cost_drop``,
+    ``first_round_change`` [m] (how far IBR's first round moved the polished ISAM2 estimate),
+    ``certify_time`` [s], ``start_prior_means``/``start_prior_shift`` (the certified game's
+    start prior means, and per player their shift in prior σ), ``start_moves`` (per start
+    fixed-point iteration, in prior σ); ``failure`` on a failed update, ``certify_failure``
+    when a certification raised (the ISAM2 estimate is answered).
+
+    The answer at a certified step is IBR's equilibrium of the problem so far
+    (:func:`problem_so_far`) with the start priors ``start_prior_means``.
     """
 
     name = "gtp-slam-online"
@@ -210,6 +220,7 @@ class GTPSLAMOnline(OptionsEstimator):
         self._all = gtsam.NonlinearFactorGraph()  # every native factor committed but the priors, for a rebuild
         self._custom: dict[tuple, gtsam.CustomFactor] = {}  # every custom factor, by id
         self._term_of: dict[tuple, CustomTerm] = {}  # the term that evaluates it
+        self._keys: dict[int, tuple] = {}  # key -> ("x"|"u", player, step) or ("l", id)
         self._custom_index: dict[tuple, int] = {}  # its linearisation's factor index in ISAM2
         self._touch: dict[int, list[tuple]] = {}  # key -> ids of the custom factors on it
         self._relinearise: set[tuple] = set()  # custom factors to (re)linearise at the next commit
@@ -404,16 +415,17 @@ class GTPSLAMOnline(OptionsEstimator):
             self._touch.setdefault(key, []).append(fid)
 
     def _lin_value(self, key: int, values: gtsam.Values) -> None:
-        sym = gtsam.Symbol(key)
-        kind, index = chr(sym.chr()), sym.index()
-        if kind == "l":
-            values.insert(key, np.array(self._lin_landmarks[index], dtype=float))
-            return
-        i, k = divmod(index, STRIDE)
-        if kind == "x":
-            values.insert(key, gtsam.Pose2(*map(float, self._lin_states[i, k])))
+        info = self._keys.get(key)
+        if info is None:
+            sym = gtsam.Symbol(key)
+            kind, index = chr(sym.chr()), sym.index()
+            info = self._keys[key] = (kind, index) if kind == "l" else (kind, *divmod(index, STRIDE))
+        if info[0] == "l":
+            values.insert(key, np.array(self._lin_landmarks[info[1]], dtype=float))
+        elif info[0] == "x":
+            values.insert(key, gtsam.Pose2(*map(float, self._lin_states[info[1], info[2]])))
         else:
-            values.insert(key, np.array([self._lin_controls[i, k]]))
+            values.insert(key, np.array([self._lin_controls[info[1], info[2]]]))
 
     def _mark_moved(self, threshold: float) -> None:
         """Move the linearisation point of every variable whose estimate left it by more than
