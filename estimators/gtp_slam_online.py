@@ -30,8 +30,11 @@ Lemma 1), ISAM2's estimate is the equilibrium's candidate. It is *certified* at 
 ``certify_every, 2·certify_every, …`` and at the last step: IBR
 (:func:`gtpslam_env.solver.solve_ibr`) runs on the problem so far (the game cut to steps
 ``0 … k`` and the returns so far), warm-started from the ISAM2 estimate; the estimate
-answered at a certified step is IBR's. Before IBR, ``certify_updates`` polishing ISAM2
-iterations relinearise every variable that moved more than ``polish_threshold``: IBR's best
+answered at a certified step is IBR's. Before IBR, polishing ISAM2 iterations relinearise
+every variable that moved more than ``polish_threshold`` until an iteration moves no
+variable more than ``polish_tol`` (at most ``polish_iterations``; Gauss–Newton converges
+quadratically: measured, one iteration that moves less than 1 cm leaves the estimate
+within 0.2 mm of the minimiser): IBR's best
 responses are ill-conditioned (a weakly held common mode) and, measured, move metres from an
 estimate a centimetre off the minimiser, but not from a polished one. ``extra`` records
 which steps were certified, IBR's rounds and ``last_round_cost_drop``.
@@ -46,8 +49,9 @@ last step the fixed point (push, swap, polish) runs until the start estimate mov
 than ``start_tol`` prior σ (at most ``start_iterations`` times; warm, it takes one or two)
 and IBR certifies that game, the batch's. ``starts="free"`` leaves the priors unmoved.
 
-A vehicle that is no longer returned (``finish_after`` consecutive steps without an
-inter-vehicle return of it; for the observer, without any return of its own) has finished
+A vehicle that is no longer returned (returned before, then ``finish_after`` consecutive
+steps without an inter-vehicle return of it; for the observer, without any return of its
+own) has finished
 (crashed, left the road): its variables stop growing, its later states are the coasting
 prediction (zero yaw rate), and returns of it that still arrive are dropped (counted in
 ``extra["dropped_returns"]``). ``finish_after=None`` keeps every vehicle growing with the game's
@@ -98,8 +102,10 @@ from gtpslam_env.solver.factors import (
     add_lane_tracking,
     add_odometry,
 )
-from gtpslam_env.solver.starts import equilibrium_push, shifted_start_priors
+from gtpslam_env.solver.starts import _anderson, equilibrium_push, shifted_push, shifted_start_priors
 from gtpslam_env.solver.variables import STRIDE, Layout, control_key, landmark_key, state_key
+
+ANDERSON_MEMORY = 3  # iterations the last step's start fixed point mixes (as the batch's)
 
 
 @dataclass(frozen=True)
@@ -108,7 +114,8 @@ class GTPSLAMOnlineOptions:
     starts: Literal["conditional", "free"] = "conditional"
     relinearize_threshold: float = 0.05  # [m, rad, rad/s] relinearise a variable that moved more than this
     relinearize_skip: int = 1  # ISAM2: check for relinearisation every this many updates
-    certify_updates: int = 1  # polishing ISAM2 iterations (no new factors) before each certification
+    polish_iterations: int = 10  # at most this many polishing ISAM2 iterations (no new factors) per solve
+    polish_tol: float = 0.01  # [m, rad, rad/s] polishing stops after an iteration that moved nothing more
     polish_threshold: float = 1e-4  # [m, rad, rad/s] a polishing iteration relinearises what moved more
     finish_after: int | None = 1  # steps without a return after which a vehicle has finished; None: never
     order: tuple[int, ...] | None = None  # IBR's 0-based player order; None: non-ego players, then the ego
@@ -116,11 +123,13 @@ class GTPSLAMOnlineOptions:
     max_rounds: int = 20  # IBR rounds per certification
     max_iterations: int = 100  # per LM solve inside IBR
     start_tol: float = 0.05  # [prior σ] the last step's start fixed point stops below this move
-    start_iterations: int = 4  # at most this many start fixed-point iterations at the last step
+    start_iterations: int = 8  # at most this many start fixed-point iterations at the last step
 
     def __post_init__(self) -> None:
-        if self.certify_every < 0 or self.relinearize_skip < 1 or self.certify_updates < 0:
-            raise ValueError(f"certify_every, certify_updates must be >= 0 and relinearize_skip >= 1, got {self}")
+        if self.certify_every < 0 or self.relinearize_skip < 1 or self.polish_iterations < 0:
+            raise ValueError(f"certify_every, polish_iterations must be >= 0 and relinearize_skip >= 1, got {self}")
+        if self.polish_threshold <= 0 or self.polish_tol <= 0:
+            raise ValueError(f"polish_threshold and polish_tol must be > 0, got {self}")
         if self.relinearize_threshold <= 0 or self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
             raise ValueError(f"relinearize_threshold, tol must be > 0, max_rounds, max_iterations >= 1, got {self}")
         if self.finish_after is not None and self.finish_after < 1:
@@ -151,9 +160,10 @@ class GTPSLAMOnline(OptionsEstimator):
 
     Options: ``certify_every`` (IBR certification every this many steps and at the last;
     0: the last step only), ``starts`` (``"conditional"``, default, or ``"free"``),
-    ``relinearize_threshold``/``relinearize_skip`` (ISAM2's), ``certify_updates`` (extra
-    ISAM2 iterations before a certification), ``finish_after`` (steps without a return after
-    which a vehicle has finished; None: never), ``order``/``tol``/``max_rounds``/
+    ``relinearize_threshold``/``relinearize_skip`` (relinearisation), ``polish_threshold``/
+    ``polish_iterations``/``polish_tol`` (the polishing ISAM2 iterations before a certification),
+    ``finish_after`` (steps without a return after which a vehicle seen before has
+    finished; None: never), ``order``/``tol``/``max_rounds``/
     ``max_iterations`` (IBR's, as for ``gtp-slam``), ``start_tol``/``start_iterations``
     (the start fixed point at the last step).
 
@@ -214,6 +224,7 @@ class GTPSLAMOnline(OptionsEstimator):
         self._grown = np.full(n, -1, dtype=np.int64)
         self._live = np.ones(n, dtype=bool)
         self._silent = np.zeros(n, dtype=np.int64)
+        self._seen = np.zeros(n, dtype=bool)
         self._landmarks: dict[int, np.ndarray] = {}
         self._prior_indices: list[int] = []
         self._prior_factors = gtsam.NonlinearFactorGraph()
@@ -318,9 +329,10 @@ class GTPSLAMOnline(OptionsEstimator):
         returned = np.zeros(n, dtype=bool)
         returned[np.asarray(returns.vehicles.target, dtype=np.int64)] = True
         returned[ego] = bool(len(returns.landmarks) or len(returns.vehicles) or len(returns.odometry))
+        self._seen |= returned
         self._silent = np.where(returned, 0, self._silent + 1)
         if self._options.finish_after is not None:
-            self._live &= self._silent < self._options.finish_after
+            self._live &= ~self._seen | (self._silent < self._options.finish_after)
         return [i for i in range(n) if self._live[i]]
 
     def _predict(self, i: int, k: int, odometry: OdometryReturns) -> tuple[np.ndarray, float]:
@@ -589,11 +601,24 @@ class GTPSLAMOnline(OptionsEstimator):
             lm, _concat(RelativeReturns, self._rel_returns), _concat(OdometryReturns, self._odo_returns)
         )
 
-    def _iterate_isam(self) -> None:
-        for _ in range(self._options.certify_updates):
-            self._mark_moved(self._options.polish_threshold)
+    def _iterate_isam(self) -> int:
+        """Polish: relinearise what moved more than ``polish_threshold`` and iterate ISAM2 until an
+        iteration moves no variable more than ``polish_tol`` (at most ``polish_iterations``); the
+        iterations run."""
+        o = self._options
+        for it in range(o.polish_iterations):
+            before = self._states.copy(), self._controls.copy(), dict(self._landmarks)
+            self._mark_moved(o.polish_threshold)
             self._commit(force=True)
+            self._read_estimate()
+            d = self._states - before[0]
+            d[..., 2] = wrap_angle(d[..., 2])
+            moved = max(np.abs(d).max(), np.abs(self._controls - before[1]).max(initial=0.0))
+            moved = max([moved] + [float(np.abs(v - before[2][j]).max()) for j, v in self._landmarks.items()])
+            if moved < o.polish_tol:
+                return it + 1
         self._read_estimate()
+        return o.polish_iterations
 
     def _shift_priors(self, game: Game) -> None:
         """Swap the start prior factors in ISAM2 for ``game``'s (moved) ones."""
@@ -606,12 +631,19 @@ class GTPSLAMOnline(OptionsEstimator):
         self._prior_factors = priors
         self._solved = game
 
-    def _push(self, k: int, ids: np.ndarray, obs: Observations, states, controls, lms) -> float:
+    def _push(self, k: int, ids: np.ndarray, obs: Observations, states, controls, lms, history=None) -> float:
         """One start fixed-point iteration at an equilibrium estimate: move the start priors by
-        the game's push there (:func:`equilibrium_push` on the problem so far); the largest
-        change of a prior mean, in prior σ."""
+        the game's push there (:func:`equilibrium_push` on the problem so far), Anderson-mixed
+        with the iterations in ``history`` (a list this call extends) as the batch's fixed
+        point does; the largest change of a prior mean, in prior σ."""
         game = self._game
+        free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
         push = equilibrium_push(_cut(game, k), states, controls, lms if len(ids) else None, obs)
+        if history is not None:
+            history.append((shifted_push(game, self._solved)[free].ravel(), push[free].ravel()))
+            del history[: -(ANDERSON_MEMORY + 1)]
+            push = push.copy()
+            push[free] = _anderson([x for x, _ in history], [y for _, y in history]).reshape(-1, 3)
         shifted = shifted_start_priors(game, push)
         std = np.where(game.initial_std > 0, game.initial_std, 1.0)
         change = float((np.abs(shifted.initial_states - self._solved.initial_states) / std).max())
@@ -633,7 +665,7 @@ class GTPSLAMOnline(OptionsEstimator):
         ``start_iterations`` times) and IBR certifies the final game."""
         o = self._options
         t0 = time.perf_counter()
-        self._iterate_isam()
+        polish = [self._iterate_isam()]
         ids = np.array(sorted(self._landmarks), dtype=np.int64)
         obs = self._observations(ids)
         game = self._game
@@ -642,10 +674,11 @@ class GTPSLAMOnline(OptionsEstimator):
         moves: list[float] = []
         if conditional and last:
             scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
+            history: list = []
             for _ in range(o.start_iterations):
                 arrays = self._arrays(k, ids)
-                self._push(k, ids, obs, *arrays)
-                self._iterate_isam()
+                self._push(k, ids, obs, *arrays, history=history)
+                polish.append(self._iterate_isam())
                 moves.append(float(np.abs((self._states[free, 0] - arrays[0][free, 0]) / scale).max()))
                 if moves[-1] < o.start_tol:
                     break
@@ -677,6 +710,7 @@ class GTPSLAMOnline(OptionsEstimator):
             "first_round_change": float(max((max(h.change, h.landmark_change) for h in first), default=0.0)),
             "order": list(o.order) if o.order is not None else list(default_order(game.n_players)),
             "start_moves": moves,
+            "polish_iterations": polish,
             "start_prior_shift": [float(v) for v in (np.abs(solved.initial_states - game.initial_states) / std).max(1)],
             "start_prior_means": solved.initial_states.tolist(),
             "certify_time": time.perf_counter() - t0,
