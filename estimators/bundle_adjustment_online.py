@@ -1,0 +1,406 @@
+"""The bundle-adjustment baseline grown step by step with GTSAM's ISAM2 (an online estimator)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from estimators.base import EstimatorError, OptionsEstimator
+from estimators.bundle_adjustment import fill_positions, headings_from_track
+from estimators.online import OnlineEstimate, OnlineStart, StepReturns
+from gtpslam_env import dynamics, sensors
+from gtpslam_env.angles import wrap_angle
+from gtpslam_env.measurements import RelativeReturns, empty_relative_returns
+from gtpslam_env.solver import dead_reckoning
+from gtpslam_env.solver.factors import (
+    DynamicsTerm,
+    FixedPoseLandmarkTerm,
+    add_control_effort,
+    add_heading,
+    add_initial_prior,
+    add_landmark_returns,
+    add_lane_tracking,
+    add_odometry,
+)
+from gtpslam_env.solver.point_factors import PointRelativeTerm
+from gtpslam_env.solver.variables import Layout, control_key, landmark_key, position_key, state_key
+
+
+@dataclass(frozen=True)
+class BundleAdjustmentOnlineOptions:
+    heading_window: int = 3  # as bundle-adjustment's: non-ego headings from the 2w positions around each step
+    relinearize_threshold: float = 0.01  # ISAM2: relinearise a variable whose delta exceeds this (tangent units)
+    relinearize_skip: int = 1  # ISAM2: check for relinearisation every this many updates
+    final_updates: int = 10  # extra ISAM2 updates after the last step, until no variable is relinearised
+    lag: float | None = None  # [s] incremental fixed-lag smoothing window (None: full smoothing, ISAM2)
+
+    def __post_init__(self) -> None:
+        if self.heading_window < 1 or self.relinearize_skip < 1 or self.final_updates < 0:
+            raise ValueError(f"heading_window, relinearize_skip must be >= 1 and final_updates >= 0, got {self}")
+        if not (self.relinearize_threshold > 0 and math.isfinite(self.relinearize_threshold)):
+            raise ValueError(f"relinearize_threshold must be a positive number, got {self.relinearize_threshold}")
+        if self.lag is not None and not (self.lag > 0 and math.isfinite(self.lag)):
+            raise ValueError(f"lag must be a positive number of seconds or None, got {self.lag}")
+
+
+class _Calls:
+    """How many times ISAM2 called the Python callbacks of the custom factors."""
+
+    def __init__(self) -> None:
+        self.linearize = 0  # calls with Jacobians (a linearisation)
+        self.error = 0  # calls without (an error evaluation)
+
+
+class _Counted:
+    """A custom term whose callbacks count themselves in ``self.calls`` (a :class:`_Calls`)."""
+
+    calls: _Calls
+
+    def _error(self, m, this, values, H):  # noqa: N803 (GTSAM's name)
+        if H is None:
+            self.calls.error += 1
+        else:
+            self.calls.linearize += 1
+        return super()._error(m, this, values, H)
+
+
+class _Dynamics(_Counted, DynamicsTerm):
+    pass
+
+
+class _FixedPoseLandmarks(_Counted, FixedPoseLandmarkTerm):
+    pass
+
+
+class _PointRelative(_Counted, PointRelativeTerm):
+    pass
+
+
+def _counted(term: Any, calls: _Calls) -> Any:
+    term.calls = calls
+    return term
+
+
+class _Step:
+    """The factors and new variables of one step, before they reach ISAM2."""
+
+    def __init__(self) -> None:
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.terms: list[Any] = []  # custom terms whose factors are in graph (kept alive: weak callbacks)
+        self.landmarks: list[int] = []  # ids of the landmarks that become variables at this step
+        self.positions: list[tuple[int, int]] = []  # (vehicle, step) of the new Point2 variables
+        self.closed_form: RelativeReturns = empty_relative_returns()  # the returns placed in closed form
+
+    def add(self, graph: gtsam.NonlinearFactorGraph) -> None:
+        for m in range(graph.size()):
+            self.graph.add(graph.at(m))
+
+    def add_term(self, term: Any) -> None:
+        self.terms.append(term)
+        for factor in term.factors:
+            self.graph.add(factor)
+
+
+class BundleAdjustmentOnline(OptionsEstimator):
+    """Bundle adjustment grown online: the batch ``bundle-adjustment`` objective over the
+    steps seen so far, kept up to date by ``gtsam.ISAM2`` one step at a time.
+
+    The terms are exactly those of :class:`~estimators.bundle_adjustment.BundleAdjustment`
+    and are built with the same builders (:mod:`gtpslam_env.solver.factors`): the ego's
+    lane-tracking, heading and control-effort priors, its dynamics (a ``CustomFactor``
+    per step: no native factor takes a control), its initial prior only if its ``x_0``
+    is not known exactly, its odometry returns, every landmark return
+    (``BearingRangeFactor2D``) and every inter-vehicle return (the target a Point2
+    position at each step it was returned, ``PointRelativeTerm``). Step ``k``'s update
+    hands ISAM2 only what is new at ``k``: ``x_k``, ``u_{k−1}`` and their priors and
+    dynamics step, the step's returns, a landmark's position at its first return
+    (inverted from the predicted ego pose) and each returned vehicle's position at ``k``.
+    Re-observed landmarks keep their keys; a finished vehicle produces no returns, so
+    its variables stop growing. After the last step ISAM2 is updated up to
+    ``final_updates`` more times, until no variable is relinearised.
+
+    Each answer holds the trajectories ``x_0 … x_k`` completed as the batch estimator
+    completes them (:func:`~estimators.bundle_adjustment.fill_positions`,
+    :func:`~estimators.bundle_adjustment.headings_from_track`) and the landmarks seen.
+
+    An update that fails (ISAM2 raises, e.g. an indeterminant linear system, or its
+    estimate is not finite) answers with the last estimate extended by the prediction
+    (``converged`` False, ``extra["failure"]`` the reason); ISAM2 is then rebuilt from
+    every earlier step and this step's ego priors and dynamics, without this step's
+    returns (``extra["dropped_returns"]``), and the episode goes on.
+
+    ``extra`` of each answer: ``new_factors`` (factors handed to ISAM2 this update, all
+    linearised), ``custom_linearizations`` (how many times ISAM2 linearised a Python
+    ``CustomFactor`` this update: new ones and relinearised ones; each call copies the
+    whole ``Values``), ``factors_recalculated``, ``variables_relinearized`` (ISAM2's
+    count of the variables marked: relinearised or touched by new factors),
+    ``variables_reeliminated`` (ISAM2Result), ``factors``/``variables`` (totals) and
+    ``isam_updates`` (ISAM2 updates so far, with the final ones).
+    """
+
+    name = "bundle-adjustment-online"
+    Options = BundleAdjustmentOnlineOptions
+
+    # --- the online contract ----------------------------------------------------------
+
+    def start(self, start: OnlineStart) -> None:
+        """Begin an episode: the nominal game and observer of ``start``; nothing seen yet."""
+        g, ego = start.game, start.observer
+        horizon = g.horizon
+        self._start, self._game, self._ego = start, g, ego
+        self._fixed = np.array([g.fixed_initial(i) for i in range(g.n_players)])
+        guess, _ = dead_reckoning(g)
+        guess[self._fixed, 0] = g.initial_states[self._fixed]
+        self._guess = guess  # (N, K+1, 3): the common initial guess; holds the constants (known x_0)
+        self._first = 1 if self._fixed[ego] else 0
+        self._free_initial = tuple(bool(not f) for f in self._fixed)
+        layout = Layout(players=(ego,), free_initial=self._free_initial, horizon=horizon)
+        self._calls = _Calls()
+        self._dynamics = _counted(_Dynamics(ego, g, layout, guess), self._calls)
+        self._effort = gtsam.NonlinearFactorGraph()
+        add_control_effort(self._effort, ego, g)
+        self._history: list[_Step] = []  # every step ISAM2 took (replayed after a failure)
+        self._ego_states = np.array(guess[ego])
+        self._ego_controls = np.zeros(horizon)
+        self._landmarks: dict[int, np.ndarray] = {}  # id -> position (the estimate; a fallback if no variable)
+        # Non-ego positions: Point2 variables of ISAM2 (or a fallback) where known; returns placed in closed form.
+        self._positions = np.zeros((g.n_players, horizon + 1, 2))
+        self._known = np.zeros((g.n_players, horizon + 1), dtype=bool)
+        self._closed_form: list[RelativeReturns] = []
+        self._last: OnlineEstimate | None = None
+        self._reset_isam()
+
+    def update(self, returns: StepReturns) -> OnlineEstimate:
+        """Take step ``returns.step``'s returns (checked by the caller, in order) and answer."""
+        k = returns.step
+        step, predicted = self._build_step(returns)
+        if len(step.closed_form):
+            self._closed_form.append(step.closed_form)
+        converged = True
+        try:
+            extra = self._apply(step, k)
+            if k == self._game.horizon:
+                extra.update(self._finish(k))
+            self._history.append(step)
+        except (RuntimeError, ValueError, FloatingPointError) as exc:
+            converged = False
+            extra = {"failure": f"step {k}: {type(exc).__name__}: {exc}"}
+            extra.update(self._rebuild(returns, predicted))
+        answer = self._answer(k, converged, extra)
+        self._last = answer
+        return answer
+
+    def current(self) -> OnlineEstimate:
+        """The last answer; :class:`EstimatorError` before the first update."""
+        if self._last is None:
+            raise EstimatorError(f"{self.name}: current() before the first update")
+        return self._last
+
+    # --- building a step --------------------------------------------------------------
+
+    def _build_step(self, returns: StepReturns, with_returns: bool = True) -> tuple[_Step, dict[str, Any]]:
+        """Step ``k``'s factors and new variables, and the prediction: ego ``x_k`` and ``u_{k−1}``."""
+        g, ego, k = self._game, self._ego, returns.step
+        step = _Step()
+        u = None
+        if k == 0:
+            x = np.array(g.initial_states[ego], dtype=float)
+            if self._first == 0:
+                prior = gtsam.NonlinearFactorGraph()
+                add_initial_prior(prior, ego, g)
+                step.add(prior)
+        else:
+            odo = returns.odometry
+            u = float(odo.values[0]) if len(odo) else float(self._ego_controls[k - 2]) if k >= 2 else 0.0
+            x = dynamics.step(self._ego_states[k - 1], np.array(u), g.speed, g.dt)
+            step.values.insert(control_key(ego, k - 1), np.array([u]))
+            terms = gtsam.NonlinearFactorGraph()
+            terms.add(self._effort.at(k - 1))
+            add_odometry(terms, odo)
+            terms.add(self._dynamics.factors[k - 1])
+            step.add(terms)
+        if k >= self._first:
+            step.values.insert(state_key(ego, k), gtsam.Pose2(float(x[0]), float(x[1]), float(x[2])))
+            priors = gtsam.NonlinearFactorGraph()
+            add_lane_tracking(priors, ego, g, [k])
+            add_heading(priors, ego, g, [k])
+            step.add(priors)
+        if with_returns:
+            self._add_returns(step, returns, x)
+        return step, {"x": x, "u": u}
+
+    def _add_returns(self, step: _Step, returns: StepReturns, x: np.ndarray) -> None:
+        k, ego = returns.step, self._ego
+        lm = returns.landmarks
+        if len(lm):
+            for m in range(len(lm)):
+                j = int(lm.landmark[m])
+                if j not in self._landmark_vars and j not in step.landmarks:
+                    step.landmarks.append(j)
+                    step.values.insert(landmark_key(j), sensors.landmark_from_range_bearing(x, lm.values[m]))
+            if k >= self._first:
+                graph = gtsam.NonlinearFactorGraph()
+                add_landmark_returns(graph, lm)
+                step.add(graph)
+            else:
+                step.add_term(_counted(_FixedPoseLandmarks(lm, self._guess), self._calls))
+        rel = returns.vehicles
+        if len(rel):
+            free = ~((k == 0) & self._fixed[rel.target])  # a known x_0 is no variable: its returns are constants
+            targets, counts = np.unique(rel.target[free], return_counts=True)
+            single = np.isin(rel.target, targets[counts == 1]) & free
+            step.closed_form = rel.select(single)
+            several = rel.select(np.isin(rel.target, targets[counts > 1]) & free)
+            if len(several):
+                for t in targets[counts > 1].tolist():
+                    m = int(np.flatnonzero(several.target == t)[0])
+                    step.positions.append((t, k))
+                    step.values.insert(position_key(t, k), sensors.position_from_relative(x, several.values[m]))
+                layout = Layout(
+                    players=(ego,),
+                    free_initial=self._free_initial,
+                    horizon=self._game.horizon,
+                    positions=tuple(step.positions),
+                )
+                step.add_term(_counted(_PointRelative(several, layout, self._guess), self._calls))
+
+    # --- ISAM2 ------------------------------------------------------------------------
+
+    def _reset_isam(self) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self._options.relinearize_threshold)
+        params.relinearizeSkip = self._options.relinearize_skip
+        self._isam = gtsam.ISAM2(params)
+        self._landmark_vars: list[int] = []  # sorted ids of the landmarks that are ISAM2 variables
+        self._position_vars: list[tuple[int, int]] = []  # sorted (vehicle, step) of the Point2 variables
+        self._n_factors = 0
+        self._n_variables = 0
+        self._isam_updates = 0
+
+    def _apply(self, step: _Step, k: int) -> dict[str, Any]:
+        """Hand ``step`` to ISAM2 and read the estimate back; raises on failure or a non-finite estimate."""
+        before = self._calls.linearize
+        result = self._isam.update(step.graph, step.values)
+        self._isam_updates += 1
+        self._n_factors += step.graph.size()
+        self._n_variables += step.values.size()
+        if step.landmarks:
+            self._landmark_vars = sorted(self._landmark_vars + step.landmarks)
+        if step.positions:
+            self._position_vars = sorted(self._position_vars + step.positions)
+        self._read_estimate(k)
+        return {
+            "new_factors": int(step.graph.size()),
+            "custom_linearizations": self._calls.linearize - before,
+            "factors_recalculated": int(result.getFactorsRecalculated()),
+            "variables_relinearized": int(result.getVariablesRelinearized()),
+            "variables_reeliminated": int(result.getVariablesReeliminated()),
+            "factors": self._n_factors,
+            "variables": self._n_variables,
+            "isam_updates": self._isam_updates,
+        }
+
+    def _finish(self, k: int) -> dict[str, Any]:
+        """More ISAM2 updates after the last step, until none relinearises a variable."""
+        before = self._calls.linearize
+        done = 0
+        for _ in range(self._options.final_updates):
+            result = self._isam.update()
+            self._isam_updates += 1
+            done += 1
+            if result.getVariablesRelinearized() == 0:
+                break
+        self._read_estimate(k)
+        return {
+            "final_updates": done,
+            "final_custom_linearizations": self._calls.linearize - before,
+            "isam_updates": self._isam_updates,
+        }
+
+    def _read_estimate(self, k: int) -> None:
+        values = self._isam.calculateEstimate()
+        poses = gtsam.utilities.extractPose2(values)
+        us = gtsam.utilities.extractVectors(values, "u")
+        lms = gtsam.utilities.extractVectors(values, "l")
+        ps = gtsam.utilities.extractVectors(values, "p")
+        if not all(np.all(np.isfinite(a)) for a in (poses, us, lms, ps)):
+            raise FloatingPointError(f"ISAM2's estimate at step {k} is not finite")
+        self._ego_states[self._first : self._first + len(poses)] = poses
+        self._ego_controls[: len(us)] = us.reshape(len(us), -1)[:, 0] if len(us) else []
+        self._landmarks.update(zip(self._landmark_vars, lms.reshape(-1, 2), strict=True))
+        if self._position_vars:
+            t, s = np.array(self._position_vars).T
+            self._positions[t, s] = ps.reshape(-1, 2)
+            self._known[t, s] = True
+
+    # --- failures ---------------------------------------------------------------------
+
+    def _rebuild(self, returns: StepReturns, predicted: dict[str, Any]) -> dict[str, Any]:
+        """After a failed update: a fresh ISAM2 from every earlier step plus this step's
+        ego terms (its returns dropped); this step's answer is the last estimate extended
+        by the prediction, its returns placed from the predicted pose."""
+        k, x = returns.step, predicted["x"]
+        states, controls = self._ego_states.copy(), self._ego_controls.copy()
+        landmarks, positions, known = dict(self._landmarks), self._positions.copy(), self._known.copy()
+        extra: dict[str, Any] = {"dropped_returns": len(returns.landmarks) + len(returns.vehicles)}
+        self._reset_isam()
+        step, _ = self._build_step(returns, with_returns=False)
+        try:
+            for s, old in enumerate([*self._history, step]):
+                self._apply(old, s)
+            self._history.append(step)
+        except (RuntimeError, ValueError, FloatingPointError) as exc:
+            extra["rebuild_failure"] = f"{type(exc).__name__}: {exc}"
+        states[k] = x
+        if k >= 1:
+            controls[k - 1] = predicted["u"]
+        lm = returns.landmarks
+        for m in range(len(lm)):
+            landmarks.setdefault(int(lm.landmark[m]), sensors.landmark_from_range_bearing(x, lm.values[m]))
+        rel = returns.vehicles
+        for m in range(len(rel)):
+            t = int(rel.target[m])
+            if not (k == 0 and self._fixed[t]) and not known[t, k]:
+                positions[t, k] = sensors.position_from_relative(x, rel.values[m])
+                known[t, k] = True
+        self._ego_states, self._ego_controls = states, controls
+        self._landmarks, self._positions, self._known = landmarks, positions, known
+        return extra
+
+    # --- the answer -------------------------------------------------------------------
+
+    def _answer(self, k: int, converged: bool, extra: dict[str, Any]) -> OnlineEstimate:
+        g, ego, n = self._game, self._ego, self._game.n_players
+        states = np.array(self._guess[:, : k + 1])
+        controls = np.zeros((n, k))
+        states[ego] = self._ego_states[: k + 1]
+        controls[ego] = self._ego_controls[:k]
+        positions, known = self._positions[:, : k + 1].copy(), self._known[:, : k + 1].copy()
+        if self._closed_form:
+            t, s, z = (np.concatenate([getattr(r, a) for r in self._closed_form]) for a in ("target", "step", "values"))
+            positions[t, s] = sensors.position_from_relative(self._ego_states[s], z)
+            known[t, s] = True
+        for j in range(n):
+            if j == ego:
+                continue
+            known_j = known[j]
+            if self._fixed[j]:
+                known_j[0] = True
+                positions[j, 0] = g.initial_states[j, :2]
+            if not known_j.any():
+                continue  # nothing seen of it yet: the initial guess
+            track = fill_positions(positions[j], self._guess[j, : k + 1, :2], known_j)
+            headings = headings_from_track(track, self._options.heading_window)
+            if self._fixed[j]:
+                headings[0] = g.initial_states[j, 2]
+            states[j, :, :2] = track
+            states[j, :, 2] = headings
+            controls[j] = wrap_angle(np.diff(headings)) / g.dt
+        ids = np.array(sorted(self._landmarks), dtype=np.int64)
+        landmarks = np.array([self._landmarks[j] for j in ids], dtype=float).reshape(-1, 2)
+        return OnlineEstimate(k, states, controls, ids, landmarks, converged, extra)
