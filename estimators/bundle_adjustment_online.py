@@ -33,7 +33,8 @@ from gtpslam_env.solver.variables import Layout, control_key, landmark_key, posi
 @dataclass(frozen=True)
 class BundleAdjustmentOnlineOptions:
     heading_window: int = 3  # as bundle-adjustment's: non-ego headings from the 2w positions around each step
-    relinearize_threshold: float = 0.01  # ISAM2: relinearise a variable whose delta exceeds this (tangent units)
+    relinearize_threshold: float = 0.5  # ISAM2: relinearise a position/landmark [m] or control [rad/s] moved by more
+    relinearize_heading: float = 0.005  # ISAM2: relinearise an ego pose whose heading moved by more than this [rad]
     relinearize_skip: int = 1  # ISAM2: check for relinearisation every this many updates
     final_updates: int = 10  # extra ISAM2 updates after the last step, until no variable is relinearised
     lag: float | None = None  # [s] incremental fixed-lag smoothing window (None: full smoothing, ISAM2)
@@ -41,8 +42,10 @@ class BundleAdjustmentOnlineOptions:
     def __post_init__(self) -> None:
         if self.heading_window < 1 or self.relinearize_skip < 1 or self.final_updates < 0:
             raise ValueError(f"heading_window, relinearize_skip must be >= 1 and final_updates >= 0, got {self}")
-        if not (self.relinearize_threshold > 0 and math.isfinite(self.relinearize_threshold)):
-            raise ValueError(f"relinearize_threshold must be a positive number, got {self.relinearize_threshold}")
+        for name in ("relinearize_threshold", "relinearize_heading"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a positive number, got {value}")
         if self.lag is not None and not (self.lag > 0 and math.isfinite(self.lag)):
             raise ValueError(f"lag must be a positive number of seconds or None, got {self.lag}")
 
@@ -273,7 +276,14 @@ class BundleAdjustmentOnline(OptionsEstimator):
 
     def _reset_isam(self) -> None:
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self._options.relinearize_threshold)
+        o = self._options
+        thresholds = gtsam.ISAM2ThresholdMap()
+        for kind, dims in (("x", 3), ("u", 1), ("l", 2), ("p", 2)):
+            values = np.full(dims, o.relinearize_threshold)
+            if kind == "x":
+                values[2] = o.relinearize_heading
+            thresholds.insert((kind, values))
+        params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = self._options.relinearize_skip
         self._isam = gtsam.ISAM2(params)
         self._landmark_vars: list[int] = []  # sorted ids of the landmarks that are ISAM2 variables
