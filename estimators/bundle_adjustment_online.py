@@ -88,6 +88,13 @@ def _counted(term: Any, calls: _Calls) -> Any:
     return term
 
 
+def _concatenate(a: RelativeReturns, b: RelativeReturns) -> RelativeReturns:
+    return RelativeReturns(*(np.concatenate([getattr(a, f), getattr(b, f)]) for f in _RELATIVE_FIELDS))
+
+
+_RELATIVE_FIELDS = ("step", "observer", "target", "values", "std")
+
+
 class _Step:
     """The factors and new variables of one step, before they reach ISAM2."""
 
@@ -174,7 +181,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
         # Non-ego positions: Point2 variables of ISAM2 (or a fallback) where known; returns placed in closed form.
         self._positions = np.zeros((g.n_players, horizon + 1, 2))
         self._known = np.zeros((g.n_players, horizon + 1), dtype=bool)
-        self._closed_form: list[RelativeReturns] = []
+        self._closed_form = empty_relative_returns()  # every return placed in closed form so far
         self._last: OnlineEstimate | None = None
         self._reset_isam()
 
@@ -183,7 +190,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
         k = returns.step
         step, predicted = self._build_step(returns)
         if len(step.closed_form):
-            self._closed_form.append(step.closed_form)
+            self._closed_form = _concatenate(self._closed_form, step.closed_form)
         converged = True
         try:
             extra = self._apply(step, k)
@@ -256,6 +263,9 @@ class BundleAdjustmentOnline(OptionsEstimator):
         if len(rel):
             free = ~((k == 0) & self._fixed[rel.target])  # a known x_0 is no variable: its returns are constants
             targets, counts = np.unique(rel.target[free], return_counts=True)
+            if np.all(counts == 1):
+                step.closed_form = rel if free.all() else rel.select(free)
+                return
             single = np.isin(rel.target, targets[counts == 1]) & free
             step.closed_form = rel.select(single)
             several = rel.select(np.isin(rel.target, targets[counts > 1]) & free)
@@ -391,10 +401,10 @@ class BundleAdjustmentOnline(OptionsEstimator):
         states[ego] = self._ego_states[: k + 1]
         controls[ego] = self._ego_controls[:k]
         positions, known = self._positions[:, : k + 1].copy(), self._known[:, : k + 1].copy()
-        if self._closed_form:
-            t, s, z = (np.concatenate([getattr(r, a) for r in self._closed_form]) for a in ("target", "step", "values"))
-            positions[t, s] = sensors.position_from_relative(self._ego_states[s], z)
-            known[t, s] = True
+        cf = self._closed_form
+        if len(cf):
+            positions[cf.target, cf.step] = sensors.position_from_relative(self._ego_states[cf.step], cf.values)
+            known[cf.target, cf.step] = True
         for j in range(n):
             if j == ego:
                 continue
@@ -404,7 +414,9 @@ class BundleAdjustmentOnline(OptionsEstimator):
                 positions[j, 0] = g.initial_states[j, :2]
             if not known_j.any():
                 continue  # nothing seen of it yet: the initial guess
-            track = fill_positions(positions[j], self._guess[j, : k + 1, :2], known_j)
+            track = positions[j]
+            if not known_j.all():
+                track = fill_positions(track, self._guess[j, : k + 1, :2], known_j)
             headings = headings_from_track(track, self._options.heading_window)
             if self._fixed[j]:
                 headings[0] = g.initial_states[j, 2]

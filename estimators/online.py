@@ -36,13 +36,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
 
 from estimators.base import Diagnostics, Estimate, EstimatorError
-from gtpslam_env.game import Game
+from gtpslam_env.game import Game, Observations
 from gtpslam_env.log import EpisodeLog, Problem
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns
 
@@ -104,6 +104,35 @@ class StepReturns:
         rel = obs.relative_returns.select(obs.relative_returns.step == k)
         odo = obs.odometry.select(obs.odometry.step == k - 1)
         return cls(step=int(k), landmarks=lm, vehicles=rel, odometry=odo)
+
+
+def cut_problem(problem: Problem, k: int) -> Problem:
+    """The batch problem of the first ``k`` steps of ``problem``: what a batch estimator
+    re-solving from scratch at step ``k`` is given (the returns of steps ``0 … k``, the
+    odometry of ``u_0 … u_{k−1}``, the game cut to ``k`` steps, the landmarks returned
+    by then, re-indexed ``0 … M_k−1`` in ascending log id). Equal to the problem of the
+    episode's log cut at step ``k``; ``cut_problem(p, p.horizon)`` is ``p``'s content."""
+    if not 0 <= k <= problem.horizon:
+        raise EstimatorError(f"cannot cut a problem of {problem.horizon} steps at step {k}")
+    obs = problem.observations
+    lm = obs.landmark_returns.select(obs.landmark_returns.step <= k)
+    rel = obs.relative_returns.select(obs.relative_returns.step <= k)
+    odo = obs.odometry.select(obs.odometry.step < k)
+    local = np.unique(lm.landmark)  # the problem's indices of the landmarks returned by step k
+    lm = LandmarkReturns(lm.step, lm.observer, np.searchsorted(local, lm.landmark), lm.values, lm.std)
+    last = np.full(problem.n_players, -1, dtype=np.int64)
+    np.maximum.at(last, rel.target, rel.step)
+    last[problem.observer] = min(int(problem.last_sensed_steps[problem.observer]), k)
+    game = replace(problem.game, lane_targets=np.asarray(problem.game.lane_targets)[:, : k + 1].copy())
+    return Problem(
+        game=game,
+        observations=Observations(lm, rel, odo),
+        n_landmarks=int(local.size),
+        landmark_kinds=np.asarray(problem.landmark_kinds)[local].copy(),
+        observer=problem.observer,
+        landmark_ids=np.asarray(problem.landmark_ids, dtype=np.int64)[local].copy(),
+        last_sensed_steps=last,
+    )
 
 
 @dataclass(frozen=True)

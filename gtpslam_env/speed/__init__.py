@@ -1,1 +1,1 @@
-"""Speed benchmarks (``gtpslam speed env|solver|estimators``): scripts that print figures."""
+"""Speed benchmarks (``gtpslam speed env|solver|estimators|online``): scripts that print figures."""
