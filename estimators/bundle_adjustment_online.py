@@ -199,7 +199,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
             self._history.append(step)
         except (RuntimeError, ValueError, FloatingPointError) as exc:
             converged = False
-            extra = {"failure": f"step {k}: {type(exc).__name__}: {exc}"}
+            extra = {"failure": f"step {k}: {type(exc).__name__}: {' '.join(str(exc).split())[:240]}"}
             extra.update(self._rebuild(returns, predicted))
         answer = self._answer(k, converged, extra)
         self._last = answer
@@ -375,7 +375,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
                 self._apply(old, s)
             self._history.append(step)
         except (RuntimeError, ValueError, FloatingPointError) as exc:
-            extra["rebuild_failure"] = f"{type(exc).__name__}: {exc}"
+            extra["rebuild_failure"] = f"{type(exc).__name__}: {' '.join(str(exc).split())[:240]}"
         states[k] = x
         if k >= 1:
             controls[k - 1] = predicted["u"]
