@@ -1,0 +1,307 @@
+"""The online estimator interface (estimators.online): run_online, the driver's checks of
+the returns, the filtered trajectory, make_online and third-party online plugins."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from functools import cache
+
+import numpy as np
+import pytest
+
+import agents
+import estimators
+from estimators import EstimatorError, OnlineEstimate, OnlineInputError, OnlineStart, StepReturns, run_online
+from estimators.online import OnlineDriver, cut_problem
+from gtpslam_env import dynamics
+from gtpslam_env.log import EpisodeLog
+from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+
+
+@cache
+def episode(noise: float = 0.05, horizon: int = 40, **config) -> EpisodeLog:
+    return agents.play_episode(config={"noise_std": noise, "horizon": horizon, **config}, seed=2)
+
+
+class Smoothing:
+    """A third-party online estimator: dead reckoning from the known start, whose every answer
+    also moves the whole past by the step (so the filtered row k differs from the final one)."""
+
+    def __init__(self, shift: float = 0.01) -> None:
+        self.shift = shift
+
+    def start(self, start: OnlineStart) -> None:
+        g = start.game
+        self.start_info = start
+        self.states = dynamics.rollout(g.initial_states, np.zeros((g.n_players, g.horizon)), g.speed, g.dt)
+        self.seen: set[int] = set()
+        self.last = None
+
+    def update(self, returns: StepReturns) -> OnlineEstimate:
+        k = returns.step
+        self.seen.update(int(j) for j in returns.landmarks.landmark)
+        states = self.states[:, : k + 1].copy()
+        states[..., 1] += self.shift * k  # the whole past moves with each step
+        ids = np.array(sorted(self.seen), dtype=np.int64)
+        n = self.start_info.n_players
+        self.last = OnlineEstimate(k, states, np.zeros((n, k)), ids, np.zeros((len(ids), 2)), extra={"k": k})
+        return self.last
+
+    def current(self) -> OnlineEstimate:
+        return self.last
+
+
+# --- run_online -----------------------------------------------------------------------------
+
+
+def test_run_online_shapes_latencies_and_final_estimate():
+    log = episode()
+    problem = log.problem()
+    n, k = problem.n_players, problem.horizon
+    run = run_online(Smoothing(), log)
+    assert run.estimate.states.shape == (n, k + 1, 3) and run.estimate.controls.shape == (n, k)
+    assert run.estimate.landmarks.shape == (problem.n_landmarks, 2)
+    assert run.filtered.shape == (n, k + 1, 3) and np.all(np.isfinite(run.filtered))
+    assert run.latencies.shape == (k + 1,) and np.all(run.latencies > 0)
+    assert [u["k"] for u in run.updates] == list(range(k + 1))
+    d = run.estimate.diagnostics
+    assert d.converged and d.extra["failed_updates"] == []
+    assert d.wall_time == pytest.approx(run.latencies.sum())
+    assert d.extra["final_k"] == k
+
+
+def test_filtered_row_k_is_the_estimate_available_at_step_k():
+    log = episode()
+    problem = log.problem()
+    driver = OnlineDriver(Smoothing(), OnlineStart.of_problem(problem))
+    answers = [driver.update(StepReturns.of_problem(problem, k)).states.copy() for k in range(problem.horizon + 1)]
+    run = driver.result(problem)
+    for k, states in enumerate(answers):
+        np.testing.assert_array_equal(run.filtered[:, k], states[:, k])
+    # The past moved after it was filtered: row k of the final estimate is not row k of the filtered one.
+    assert not np.allclose(run.filtered[:, 1:-1], run.estimate.states[:, 1:-1])
+    np.testing.assert_array_equal(run.filtered[:, -1], run.estimate.states[:, -1])
+
+
+def test_step_returns_of_a_problem_hold_exactly_its_returns():
+    problem = episode().problem()
+    steps = [StepReturns.of_problem(problem, k) for k in range(problem.horizon + 1)]
+    obs = problem.observations
+    assert sum(len(s.landmarks) for s in steps) == len(obs.landmark_returns)
+    assert sum(len(s.vehicles) for s in steps) == len(obs.relative_returns)
+    seen = np.unique(np.concatenate([s.landmarks.landmark for s in steps]))
+    np.testing.assert_array_equal(seen, problem.landmark_ids)  # keyed by the log's ids
+
+
+def test_run_online_rejects_options_with_an_object_and_a_wrong_answer():
+    log = episode()
+    with pytest.raises(EstimatorError, match="only with an estimator name"):
+        run_online(Smoothing(), log, shift=0.1)
+
+    class WrongStep(Smoothing):
+        def update(self, returns):
+            answer = super().update(returns)
+            return dataclasses.replace(answer, step=answer.step + 1, states=answer.states)
+
+    with pytest.raises(EstimatorError, match="states has shape"):
+        run_online(WrongStep(), log)
+
+    class Forgets(Smoothing):
+        def update(self, returns):
+            answer = super().update(returns)
+            return dataclasses.replace(answer, landmark_ids=answer.landmark_ids[:0], landmarks=np.zeros((0, 2)))
+
+    with pytest.raises(EstimatorError, match="the problem's are"):
+        run_online(Forgets(), log)
+
+
+# --- bad input ------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def driver():
+    problem = episode().problem()
+    d = OnlineDriver(Smoothing(), OnlineStart.of_problem(problem))
+    for k in range(3):
+        d.update(StepReturns.of_problem(problem, k))
+    return d, problem
+
+
+def _with_vehicle_target(returns: StepReturns, target: int) -> StepReturns:
+    v = returns.vehicles
+    rel = RelativeReturns(v.step, v.observer, np.full_like(v.target, target), v.values, v.std)
+    return dataclasses.replace(returns, vehicles=rel)
+
+
+def test_a_return_of_an_unknown_vehicle_raises_naming_the_step(driver):
+    d, problem = driver
+    returns = StepReturns.of_problem(problem, 3)
+    assert len(returns.vehicles)
+    for target in (problem.n_players, -1, problem.observer):
+        with pytest.raises(OnlineInputError, match=r"step 3: inter-vehicle returns of unknown vehicle"):
+            d.update(_with_vehicle_target(returns, target))
+    d.update(returns)  # the rejected returns changed nothing: the right ones are still taken
+
+
+def test_a_negative_landmark_id_raises_naming_the_step(driver):
+    d, problem = driver
+    returns = StepReturns.of_problem(problem, 3)
+    lm = returns.landmarks
+    assert len(lm)
+    bad = LandmarkReturns(lm.step, lm.observer, lm.landmark - 1000, lm.values, lm.std)
+    with pytest.raises(OnlineInputError, match=r"step 3: landmark returns of negative landmark id"):
+        d.update(dataclasses.replace(returns, landmarks=bad))
+
+
+def test_a_step_out_of_order_raises_naming_it(driver):
+    d, problem = driver
+    for k in (2, 4, 0):
+        with pytest.raises(OnlineInputError, match=rf"returns of step {k} arrived out of order: expected step 3"):
+            d.update(StepReturns.of_problem(problem, k))
+    returns = StepReturns.of_problem(problem, 3)
+    lm = returns.landmarks
+    shifted = LandmarkReturns(lm.step + 1, lm.observer, lm.landmark, lm.values, lm.std)
+    with pytest.raises(OnlineInputError, match=r"step 3: landmark returns carry step\(s\) \[4\], expected 3"):
+        d.update(dataclasses.replace(returns, landmarks=shifted))
+
+
+def test_a_nan_value_raises_naming_the_step(driver):
+    d, problem = driver
+    returns = StepReturns.of_problem(problem, 3)
+    lm = returns.landmarks
+    values = lm.values.copy()
+    values[0, 1] = np.nan
+    with pytest.raises(OnlineInputError, match=r"step 3: landmark returns hold non-finite values"):
+        d.update(
+            dataclasses.replace(returns, landmarks=LandmarkReturns(lm.step, lm.observer, lm.landmark, values, lm.std))
+        )
+    v = returns.vehicles
+    vv = v.values.copy()
+    vv[0, 0] = np.inf
+    with pytest.raises(OnlineInputError, match=r"step 3: inter-vehicle returns hold non-finite values"):
+        d.update(dataclasses.replace(returns, vehicles=RelativeReturns(v.step, v.observer, v.target, vv, v.std)))
+    with pytest.raises(OnlineInputError, match=r"update\(\) takes StepReturns"):
+        d.update(problem)
+
+
+def test_returns_after_the_last_step_raise():
+    problem = episode().problem()
+    d = OnlineDriver(Smoothing(), OnlineStart.of_problem(problem))
+    for k in range(problem.horizon + 1):
+        d.update(StepReturns.of_problem(problem, k))
+    late = StepReturns.of_problem(problem, problem.horizon)
+    with pytest.raises(OnlineInputError, match=rf"step {problem.horizon + 1}|out of order"):
+        d.update(dataclasses.replace(late, step=problem.horizon + 1))
+
+
+# --- cut problems ---------------------------------------------------------------------------
+
+
+def test_cut_problem_is_the_problem_of_the_log_cut_at_that_step():
+    log = episode(ego_odometry_std=0.01)
+    k = 17
+    lm = log.landmark_returns.select(log.landmark_returns.step <= k)
+    rel = log.relative_returns.select(log.relative_returns.step <= k)
+    short = EpisodeLog.from_episode(
+        config=log.config,
+        seed=log.seed,
+        states=log.states[:, : k + 1],
+        controls=log.controls[:, :k],
+        landmarks=log.landmarks,
+        landmark_kinds=log.landmark_kinds,
+        landmark_returns=lm,
+        relative_returns=rel,
+        true_game=log.true_game,
+        nominal_game=log.nominal_game,
+        finish_steps=np.minimum(log.finish_steps, k),
+    )
+    expected, cut = short.problem(), cut_problem(log.problem(), k)
+    assert cut.n_landmarks == expected.n_landmarks < log.problem().n_landmarks
+    for name in ("landmark_ids", "landmark_kinds", "last_sensed_steps"):
+        np.testing.assert_array_equal(getattr(cut, name), getattr(expected, name))
+    np.testing.assert_array_equal(cut.game.lane_targets, expected.game.lane_targets)
+    for part in ("landmark_returns", "relative_returns", "odometry"):
+        a, b = getattr(cut.observations, part), getattr(expected.observations, part)
+        for f in dataclasses.fields(a):
+            np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name))
+    assert len(cut.observations.odometry) == k
+    with pytest.raises(EstimatorError, match="cannot cut"):
+        cut_problem(log.problem(), log.steps + 1)
+
+
+# --- make_online and plugins ----------------------------------------------------------------
+
+PLUGIN = '''
+import numpy as np
+from estimators import OnlineEstimate
+
+
+class Still:
+    """Every vehicle stays at its initial state."""
+
+    def __init__(self, scale=1.0):
+        self.scale = scale
+
+    def start(self, start):
+        self.game, self.n, self.last = start.game, start.n_players, None
+        self.seen = set()
+
+    def update(self, returns):
+        k = returns.step
+        self.seen.update(int(j) for j in returns.landmarks.landmark)
+        states = np.repeat(self.game.initial_states[:, None, :], k + 1, axis=1) * self.scale
+        ids = np.array(sorted(self.seen), dtype=np.int64)
+        self.last = OnlineEstimate(k, states, np.zeros((self.n, k)), ids, np.zeros((len(ids), 2)))
+        return self.last
+
+    def current(self):
+        return self.last
+
+
+class Lacking:
+    def start(self, start):
+        pass
+'''
+
+
+@pytest.fixture
+def online_plugins(tmp_path, monkeypatch):
+    """Install online plugins the way pip does: a dist-info with entry_points.txt on sys.path."""
+    dist = tmp_path / "gtpslam_still-0.1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: gtpslam-still\nVersion: 0.1.0\n")
+    (dist / "entry_points.txt").write_text(
+        "[gtpslam_env.online_estimators]\nstill = still_online:Still\nlacking = still_online:Lacking\n"
+        "broken-online = no_such_module_here:Thing\n"
+    )
+    (tmp_path / "still_online.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield
+    sys.modules.pop("still_online", None)
+
+
+def test_a_third_party_online_plugin_runs_through_run_online(online_plugins):
+    assert estimators.online_names()[:2] == ["gtp-slam-online", "bundle-adjustment-online"]
+    assert "still" in estimators.online_names()
+    est = estimators.make_online("still", scale=1.0)
+    assert est.name == "still" and est.options == {}
+    log = episode()
+    run = run_online("still", log)
+    np.testing.assert_array_equal(run.estimate.states[:, -1], log.problem().game.initial_states)
+    assert run.latencies.shape == (log.steps + 1,)
+
+
+def test_make_online_errors_name_the_problem(online_plugins):
+    with pytest.raises(EstimatorError, match=r"unknown online estimator 'nope'; available: gtp-slam-online"):
+        estimators.make_online("nope")
+    with pytest.raises(EstimatorError, match=r"'bundle-adjustment'.*a batch estimator: use estimators.make"):
+        estimators.make_online("bundle-adjustment")
+    with pytest.raises(EstimatorError, match=r"'still' does not take the options colour"):
+        estimators.make_online("still", colour="red")
+    with pytest.raises(EstimatorError, match=r"'lacking': Lacking has no callable update"):
+        estimators.make_online("lacking")
+    with pytest.raises(EstimatorError, match=r"'broken-online' \(no_such_module_here:Thing\) failed to load"):
+        estimators.make_online("broken-online")
+    with pytest.raises(EstimatorError, match=r"has no option 'colour'"):
+        estimators.make_online("bundle-adjustment-online", colour="red")
