@@ -27,7 +27,7 @@ from gtpslam_env.solver.factors import (
     add_odometry,
 )
 from gtpslam_env.solver.point_factors import PointRelativeTerm
-from gtpslam_env.solver.variables import Layout, control_key, landmark_key, position_key, state_key
+from gtpslam_env.solver.variables import STRIDE, Layout, control_key, landmark_key, position_key, state_key
 
 
 @dataclass(frozen=True)
@@ -105,6 +105,7 @@ class _Step:
         self.landmarks: list[int] = []  # ids of the landmarks that become variables at this step
         self.positions: list[tuple[int, int]] = []  # (vehicle, step) of the new Point2 variables
         self.closed_form: RelativeReturns = empty_relative_returns()  # the returns placed in closed form
+        self.timestamps: dict[int, float] = {}  # fixed-lag smoothing: key -> time [s] (new and refreshed keys)
 
     def add(self, graph: gtsam.NonlinearFactorGraph) -> None:
         for m in range(graph.size()):
@@ -125,14 +126,21 @@ class BundleAdjustmentOnline(OptionsEstimator):
     lane-tracking, heading and control-effort priors, its dynamics (a ``CustomFactor``
     per step: no native factor takes a control), its initial prior only if its ``x_0``
     is not known exactly, its odometry returns, every landmark return
-    (``BearingRangeFactor2D``) and every inter-vehicle return (the target a Point2
-    position at each step it was returned, ``PointRelativeTerm``). Step ``k``'s update
-    hands ISAM2 only what is new at ``k``: ``x_k``, ``u_{k−1}`` and their priors and
-    dynamics step, the step's returns, a landmark's position at its first return
-    (inverted from the predicted ego pose) and each returned vehicle's position at ``k``.
-    Re-observed landmarks keep their keys; a finished vehicle produces no returns, so
-    its variables stop growing. After the last step ISAM2 is updated up to
+    (``BearingRangeFactor2D``) and every inter-vehicle return, the target a Point2
+    position at each step it was returned. Step ``k``'s update hands ISAM2 only what is
+    new at ``k``: ``x_k``, ``u_{k−1}`` and their priors and dynamics step, the step's
+    returns, and a landmark's position at its first return (inverted from the predicted
+    ego pose). Re-observed landmarks keep their keys; a finished vehicle produces no
+    returns, so its variables stop growing. After the last step ISAM2 is updated up to
     ``final_updates`` more times, until no variable is relinearised.
+
+    A vehicle returned once at a step is placed in closed form,
+    ``p = sensors.position_from_relative(x_k, z)`` from the current ego estimate, and
+    not handed to ISAM2: its Point2 enters only that return, which it then meets
+    exactly (two equations, two unknowns), so the return adds nothing to the rest of the
+    problem and the optimum is the batch one, at no cost. A vehicle returned several
+    times at one step is a Point2 variable of ISAM2 with its returns as
+    ``PointRelativeTerm`` factors, as in the batch problem.
 
     Each answer holds the trajectories ``x_0 … x_k`` completed as the batch estimator
     completes them (:func:`~estimators.bundle_adjustment.fill_positions`,
@@ -229,6 +237,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
             u = float(odo.values[0]) if len(odo) else float(self._ego_controls[k - 2]) if k >= 2 else 0.0
             x = dynamics.step(self._ego_states[k - 1], np.array(u), g.speed, g.dt)
             step.values.insert(control_key(ego, k - 1), np.array([u]))
+            step.timestamps[control_key(ego, k - 1)] = k * g.dt
             terms = gtsam.NonlinearFactorGraph()
             terms.add(self._effort.at(k - 1))
             add_odometry(terms, odo)
@@ -236,6 +245,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
             step.add(terms)
         if k >= self._first:
             step.values.insert(state_key(ego, k), gtsam.Pose2(float(x[0]), float(x[1]), float(x[2])))
+            step.timestamps[state_key(ego, k)] = k * g.dt
             priors = gtsam.NonlinearFactorGraph()
             add_lane_tracking(priors, ego, g, [k])
             add_heading(priors, ego, g, [k])
@@ -248,11 +258,19 @@ class BundleAdjustmentOnline(OptionsEstimator):
         k, ego = returns.step, self._ego
         lm = returns.landmarks
         if len(lm):
+            present = self._landmark_set
             for m in range(len(lm)):
                 j = int(lm.landmark[m])
-                if j not in self._landmark_vars and j not in step.landmarks:
+                key = landmark_key(j)
+                step.timestamps[key] = k * self._game.dt  # new, or re-observed: refreshed (fixed-lag smoothing)
+                if j not in present and j not in step.landmarks:
                     step.landmarks.append(j)
-                    step.values.insert(landmark_key(j), sensors.landmark_from_range_bearing(x, lm.values[m]))
+                    # At its first return: inverted from the predicted pose; after its marginalisation
+                    # (fixed-lag smoothing), a new variable of the same key from its last estimate.
+                    last = self._landmarks.get(j)
+                    step.values.insert(
+                        key, sensors.landmark_from_range_bearing(x, lm.values[m]) if last is None else last
+                    )
             if k >= self._first:
                 graph = gtsam.NonlinearFactorGraph()
                 add_landmark_returns(graph, lm)
@@ -274,6 +292,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
                     m = int(np.flatnonzero(several.target == t)[0])
                     step.positions.append((t, k))
                     step.values.insert(position_key(t, k), sensors.position_from_relative(x, several.values[m]))
+                    step.timestamps[position_key(t, k)] = k * self._game.dt
                 layout = Layout(
                     players=(ego,),
                     free_initial=self._free_initial,
@@ -295,8 +314,13 @@ class BundleAdjustmentOnline(OptionsEstimator):
             thresholds.insert((kind, values))
         params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = self._options.relinearize_skip
-        self._isam = gtsam.ISAM2(params)
+        if o.lag is None:
+            self._isam, self._smoother = gtsam.ISAM2(params), None
+        else:
+            self._smoother = gtsam.IncrementalFixedLagSmoother(o.lag, params)
+            self._isam = None
         self._landmark_vars: list[int] = []  # sorted ids of the landmarks that are ISAM2 variables
+        self._landmark_set: set[int] = set()
         self._position_vars: list[tuple[int, int]] = []  # sorted (vehicle, step) of the Point2 variables
         self._n_factors = 0
         self._n_variables = 0
@@ -305,12 +329,17 @@ class BundleAdjustmentOnline(OptionsEstimator):
     def _apply(self, step: _Step, k: int) -> dict[str, Any]:
         """Hand ``step`` to ISAM2 and read the estimate back; raises on failure or a non-finite estimate."""
         before = self._calls.linearize
-        result = self._isam.update(step.graph, step.values)
+        if self._smoother is None:
+            result = self._isam.update(step.graph, step.values)
+        else:
+            self._smoother.update(step.graph, step.values, step.timestamps)
+            result = self._smoother.getISAM2Result()
         self._isam_updates += 1
         self._n_factors += step.graph.size()
         self._n_variables += step.values.size()
         if step.landmarks:
             self._landmark_vars = sorted(self._landmark_vars + step.landmarks)
+            self._landmark_set.update(step.landmarks)
         if step.positions:
             self._position_vars = sorted(self._position_vars + step.positions)
         self._read_estimate(k)
@@ -323,6 +352,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
             "factors": self._n_factors,
             "variables": self._n_variables,
             "isam_updates": self._isam_updates,
+            **({} if self._smoother is None else {"window_variables": self._window}),
         }
 
     def _finish(self, k: int) -> dict[str, Any]:
@@ -330,7 +360,11 @@ class BundleAdjustmentOnline(OptionsEstimator):
         before = self._calls.linearize
         done = 0
         for _ in range(self._options.final_updates):
-            result = self._isam.update()
+            if self._smoother is None:
+                result = self._isam.update()
+            else:
+                self._smoother.update()
+                result = self._smoother.getISAM2Result()
             self._isam_updates += 1
             done += 1
             if result.getVariablesRelinearized() == 0:
@@ -343,6 +377,9 @@ class BundleAdjustmentOnline(OptionsEstimator):
         }
 
     def _read_estimate(self, k: int) -> None:
+        if self._smoother is not None:
+            self._read_window(k)
+            return
         values = self._isam.calculateEstimate()
         poses = gtsam.utilities.extractPose2(values)
         us = gtsam.utilities.extractVectors(values, "u")
@@ -357,6 +394,31 @@ class BundleAdjustmentOnline(OptionsEstimator):
             t, s = np.array(self._position_vars).T
             self._positions[t, s] = ps.reshape(-1, 2)
             self._known[t, s] = True
+
+    def _read_window(self, k: int) -> None:
+        """Fixed-lag smoothing: the estimate of the variables still in the window (the rest keep theirs)."""
+        values = self._smoother.calculateEstimate()
+        poses = gtsam.utilities.extractPose2(values)  # x_{k-n+1} ... x_k
+        us = gtsam.utilities.extractVectors(values, "u").reshape(-1)  # u_{k-n} ... u_{k-1}
+        lms = gtsam.utilities.extractVectors(values, "l").reshape(-1, 2)
+        ps = gtsam.utilities.extractVectors(values, "p").reshape(-1, 2)
+        if not all(np.all(np.isfinite(a)) for a in (poses, us, lms, ps)):
+            raise FloatingPointError(f"the fixed-lag smoother's estimate at step {k} is not finite")
+        if len(poses):
+            self._ego_states[k + 1 - len(poses) : k + 1] = poses
+        if len(us):
+            self._ego_controls[k - len(us) : k] = us
+        symbols = [gtsam.Symbol(key) for key in values.keys()]
+        ids = [int(sym.index()) for sym in symbols if sym.chr() == ord("l")]
+        self._landmark_vars, self._landmark_set = ids, set(ids)
+        self._landmarks.update(zip(ids, lms, strict=True))
+        points = [divmod(int(sym.index()), STRIDE) for sym in symbols if sym.chr() == ord("p")]
+        self._position_vars = points
+        if points:
+            t, s = np.array(points).T
+            self._positions[t, s] = ps
+            self._known[t, s] = True
+        self._window = values.size()
 
     # --- failures ---------------------------------------------------------------------
 
