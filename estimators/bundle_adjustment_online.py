@@ -146,6 +146,21 @@ class BundleAdjustmentOnline(OptionsEstimator):
     completes them (:func:`~estimators.bundle_adjustment.fill_positions`,
     :func:`~estimators.bundle_adjustment.headings_from_track`) and the landmarks seen.
 
+    With ``lag`` (seconds) the estimate is a fixed-lag smoother
+    (``gtsam.IncrementalFixedLagSmoother``, ISAM2 inside): every variable is stamped
+    with the time of the step that created it, a landmark's stamp is refreshed at each
+    return, and variables older than ``lag`` are marginalised out; they keep their last
+    estimate in the answers. A landmark returned again after it was marginalised becomes
+    a variable again under its key, from its last estimate (the information of its
+    earlier returns then stays with the marginalised past).
+
+    Options: ``heading_window`` (as the batch estimator's), ``relinearize_threshold``
+    (ISAM2 relinearises a variable whose update exceeds it: metres for positions and
+    landmarks, rad/s for controls; default 0.5), ``relinearize_heading`` (the same for
+    the ego's heading [rad], default 0.005: the dynamics and bearing Jacobians depend on
+    it), ``relinearize_skip`` (ISAM2 checks every this many updates, default 1),
+    ``final_updates`` (default 10), ``lag`` (default None: full smoothing).
+
     An update that fails (ISAM2 raises, e.g. an indeterminant linear system, or its
     estimate is not finite) answers with the last estimate extended by the prediction
     (``converged`` False, ``extra["failure"]`` the reason); ISAM2 is then rebuilt from
@@ -157,8 +172,10 @@ class BundleAdjustmentOnline(OptionsEstimator):
     ``CustomFactor`` this update: new ones and relinearised ones; each call copies the
     whole ``Values``), ``factors_recalculated``, ``variables_relinearized`` (ISAM2's
     count of the variables marked: relinearised or touched by new factors),
-    ``variables_reeliminated`` (ISAM2Result), ``factors``/``variables`` (totals) and
-    ``isam_updates`` (ISAM2 updates so far, with the final ones).
+    ``variables_reeliminated`` (ISAM2Result), ``factors``/``variables`` (totals handed to
+    ISAM2 so far), ``window_variables`` (with ``lag``: the variables in the window) and
+    ``isam_updates`` (ISAM2 updates so far); the last step's also ``final_updates`` and
+    ``final_custom_linearizations``.
     """
 
     name = "bundle-adjustment-online"
