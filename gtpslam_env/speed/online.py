@@ -37,25 +37,34 @@ class OnlineTiming:
 
     wall: np.ndarray  # (K+1,)
     cpu: np.ndarray  # (K+1,)
+    start_wall: float  # start(): what the estimator prepares before the first step
+    start_cpu: float
     run: object  # estimators.online.OnlineRun
 
 
-def time_online(name: str, log, repeats: int) -> OnlineTiming:
-    """The quietest of ``repeats`` runs (least total wall time) of the online estimator ``name`` over ``log``."""
+def time_online(spec: str, log, repeats: int) -> OnlineTiming:
+    """The quietest of ``repeats`` runs (least total wall time) of the online estimator ``spec``
+    (``name`` or ``name:key=value,...``) over ``log``."""
+    import estimators
     from estimators.online import OnlineDriver, OnlineStart, StepReturns
-    from estimators.registry import make_online
 
+    name, options = estimators.parse_spec(spec)
     problem = log.problem()
     best = None
     for _ in range(max(1, repeats)):
-        driver = OnlineDriver(make_online(name), OnlineStart.of_problem(problem))
+        est = estimators.make_online(name, **options)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        driver = OnlineDriver(est, OnlineStart.of_problem(problem))
+        start_wall, start_cpu = time.perf_counter() - t0, time.thread_time() - c0
         cpu = []
         for k in range(problem.horizon + 1):
             returns = StepReturns.of_problem(problem, k)
             t0 = time.thread_time()
             driver.update(returns)
             cpu.append(time.thread_time() - t0)
-        timing = OnlineTiming(np.asarray(driver.latencies), np.asarray(cpu), driver.result(problem))
+        timing = OnlineTiming(
+            np.asarray(driver.latencies), np.asarray(cpu), start_wall, start_cpu, driver.result(problem)
+        )
         if best is None or timing.wall.sum() < best.wall.sum():
             best = timing
     return best
@@ -82,8 +91,8 @@ def _ms(x: float) -> str:
 def speed_report(names: Sequence[str], noise: float, seed: int, repeats: int) -> int:
     """Print the latency table of each online estimator in ``names`` on one episode; returns 0."""
     import agents
+    import estimators
     from estimators.online import cut_problem
-    from estimators.registry import make_online
 
     log = agents.play_episode(config={"noise_std": noise}, seed=seed)
     problem = log.problem()
@@ -93,15 +102,16 @@ def speed_report(names: Sequence[str], noise: float, seed: int, repeats: int) ->
         f"one Nash episode of the default scenario: seed {seed}, noise_std {noise}, "
         f"{problem.n_players} vehicles, K = {horizon}; best of {repeats} runs; times in ms (wall / CPU)"
     )
-    for name in names:
+    for spec in names:
+        name, options = estimators.parse_spec(spec)
         try:
-            make_online(name)
+            estimators.make_online(name, **options)
         except Exception as exc:  # another helper's estimator may not import yet: say so, go on
-            print(f"\n{name}: skipped, it does not load ({type(exc).__name__}: {exc})")
+            print(f"\n{spec}: skipped, it does not load ({type(exc).__name__}: {exc})")
             continue
         batch = batch_counterpart(name)
-        timing = time_online(name, log, repeats)
-        print(f"\n{name}" + (f"  (batch counterpart: {batch})" if batch else "  (no batch counterpart)"))
+        timing = time_online(spec, log, repeats)
+        print(f"\n{spec}" + (f"  (batch counterpart: {batch})" if batch else "  (no batch counterpart)"))
         for label, lat in (("wall", timing.wall), ("cpu", timing.cpu)):
             print(
                 f"  per-step update [{label:>4}]: median {_ms(np.median(lat))}  p95 {_ms(np.percentile(lat, 95))}  "
@@ -124,13 +134,14 @@ def speed_report(names: Sequence[str], noise: float, seed: int, repeats: int) ->
             )
         med_w = float(np.median(timing.wall))
         episode_w, episode_c = time_batch(batch, problem, repeats)
+        total_w, total_c = timing.wall.sum() + timing.start_wall, timing.cpu.sum() + timing.start_cpu
         print(
-            f"  whole episode online {_ms(timing.wall.sum()).strip()} ms wall ({_ms(timing.cpu.sum()).strip()} cpu) vs "
-            f"one batch solve {_ms(episode_w).strip()} ms wall ({_ms(episode_c).strip()} cpu): "
-            f"{timing.wall.sum() / episode_w:.2f} batch solves wall, {timing.cpu.sum() / episode_c:.2f} cpu "
-            f"(target < {TARGET_EPISODE:.0f})"
+            f"  whole episode online (start + every update) {_ms(total_w).strip()} ms wall ({_ms(total_c).strip()} cpu;"
+            f" start {_ms(timing.start_wall).strip()}) vs one batch solve {_ms(episode_w).strip()} ms wall"
+            f" ({_ms(episode_c).strip()} cpu): {total_w / episode_w:.2f} batch solves wall, {total_c / episode_c:.2f}"
+            f" cpu (target < {TARGET_EPISODE:.0f})"
         )
-        episode_ok = timing.wall.sum() < TARGET_EPISODE * episode_w
+        episode_ok = timing.wall.sum() + timing.start_wall < TARGET_EPISODE * episode_w
         print(
             f"  targets: median <= {TARGET_MEDIAN * 1e3:.0f} ms: {'yes' if med_w <= TARGET_MEDIAN else 'NO'} (wall), "
             f"p95 <= {TARGET_P95 * 1e3:.0f} ms: {'yes' if np.percentile(timing.wall, 95) <= TARGET_P95 else 'NO'}"
@@ -167,12 +178,13 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int) ->
     print(header + f" {'lm final':>9} {'lm batch':>9} {'final/batch':>11}")
     for sigma in noise:
         logs = [agents.play_episode(config={"noise_std": sigma}, seed=s) for s in range(seeds)]
-        for name in names:
+        for spec in names:
+            name, options = estimators.parse_spec(spec)
             batch = batch_counterpart(name)
             try:
-                runs = [run_online(name, log) for log in logs]
+                runs = [run_online(name, log, **options) for log in logs]
             except Exception as exc:
-                print(f"{sigma:>6.2f} {name:<26} skipped ({type(exc).__name__}: {exc})")
+                print(f"{sigma:>6.2f} {spec:<26} skipped ({type(exc).__name__}: {exc})")
                 continue
             rows = []
             for log, run in zip(logs, runs, strict=True):
@@ -191,7 +203,7 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int) ->
                 )
             m = np.median(np.asarray(rows), axis=0)
             print(
-                f"{sigma:>6.2f} {name:<26} {m[0]:>9.4f} {m[1]:>9.4f} {m[2]:>9.4f} {m[0] / m[2]:>11.4f}"
+                f"{sigma:>6.2f} {spec:<26} {m[0]:>9.4f} {m[1]:>9.4f} {m[2]:>9.4f} {m[0] / m[2]:>11.4f}"
                 f" {m[3]:>9.4f} {m[4]:>9.4f} {m[3] / m[4]:>11.4f}"
             )
     return 0
@@ -210,7 +222,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="episode seed for the latency table (default 0)")
     parser.add_argument("--noise", type=float, default=0.05, help="noise_std of that episode (default 0.05)")
     parser.add_argument("--repeats", type=int, default=3, help="runs per timing; the quietest is shown (default 3)")
-    parser.add_argument("--estimators", nargs="+", default=None, help="online estimators (default: all registered)")
+    parser.add_argument(
+        "--estimators",
+        nargs="+",
+        default=None,
+        help="online estimators: name[:key=value,...] (default: all)",
+    )
     parser.add_argument("--accuracy", action="store_true", help="also print final/filtered RMSE against batch")
     parser.add_argument("--seeds", type=int, default=10, help="episodes per noise level for --accuracy (default 10)")
     parser.add_argument("--accuracy-noise", type=float, nargs="+", default=[0.05, 0.5])
