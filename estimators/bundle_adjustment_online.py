@@ -107,10 +107,6 @@ class _Step:
         self.closed_form: RelativeReturns = empty_relative_returns()  # the returns placed in closed form
         self.timestamps: dict[int, float] = {}  # fixed-lag smoothing: key -> time [s] (new and refreshed keys)
 
-    def add(self, graph: gtsam.NonlinearFactorGraph) -> None:
-        for m in range(graph.size()):
-            self.graph.add(graph.at(m))
-
     def add_term(self, term: Any) -> None:
         self.terms.append(term)
         for factor in term.factors:
@@ -168,14 +164,16 @@ class BundleAdjustmentOnline(OptionsEstimator):
     returns (``extra["dropped_returns"]``), and the episode goes on.
 
     ``extra`` of each answer: ``new_factors`` (factors handed to ISAM2 this update, all
-    linearised), ``custom_linearizations`` (how many times ISAM2 linearised a Python
+    linearised), ``custom_linearizations`` (exactly how many times ISAM2 linearised a Python
     ``CustomFactor`` this update: new ones and relinearised ones; each call copies the
-    whole ``Values``), ``factors_recalculated``, ``variables_relinearized`` (ISAM2's
+    whole ``Values``), ``factors_recalculated`` (ISAM2's count of the factors taken
+    into this update's re-elimination: new, relinearised or from its linearisation cache, so
+    at least those relinearised), ``variables_relinearized`` (ISAM2's
     count of the variables marked: relinearised or touched by new factors),
     ``variables_reeliminated`` (ISAM2Result), ``factors``/``variables`` (totals handed to
     ISAM2 so far), ``window_variables`` (with ``lag``: the variables in the window) and
-    ``isam_updates`` (ISAM2 updates so far); the last step's also ``final_updates`` and
-    ``final_custom_linearizations``.
+    ``isam_updates`` (ISAM2 updates so far); the last step's also ``closing_updates`` and
+    ``closing_custom_linearizations`` (the extra updates after the last step).
     """
 
     name = "bundle-adjustment-online"
@@ -246,27 +244,21 @@ class BundleAdjustmentOnline(OptionsEstimator):
         if k == 0:
             x = np.array(g.initial_states[ego], dtype=float)
             if self._first == 0:
-                prior = gtsam.NonlinearFactorGraph()
-                add_initial_prior(prior, ego, g)
-                step.add(prior)
+                add_initial_prior(step.graph, ego, g)
         else:
             odo = returns.odometry
             u = float(odo.values[0]) if len(odo) else float(self._ego_controls[k - 2]) if k >= 2 else 0.0
             x = dynamics.step(self._ego_states[k - 1], np.array(u), g.speed, g.dt)
             step.values.insert(control_key(ego, k - 1), np.array([u]))
             step.timestamps[control_key(ego, k - 1)] = k * g.dt
-            terms = gtsam.NonlinearFactorGraph()
-            terms.add(self._effort.at(k - 1))
-            add_odometry(terms, odo)
-            terms.add(self._dynamics.factors[k - 1])
-            step.add(terms)
+            step.graph.add(self._effort.at(k - 1))
+            add_odometry(step.graph, odo)
+            step.graph.add(self._dynamics.factors[k - 1])
         if k >= self._first:
             step.values.insert(state_key(ego, k), gtsam.Pose2(float(x[0]), float(x[1]), float(x[2])))
             step.timestamps[state_key(ego, k)] = k * g.dt
-            priors = gtsam.NonlinearFactorGraph()
-            add_lane_tracking(priors, ego, g, [k])
-            add_heading(priors, ego, g, [k])
-            step.add(priors)
+            add_lane_tracking(step.graph, ego, g, [k])
+            add_heading(step.graph, ego, g, [k])
         if with_returns:
             self._add_returns(step, returns, x)
         return step, {"x": x, "u": u}
@@ -289,9 +281,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
                         key, sensors.landmark_from_range_bearing(x, lm.values[m]) if last is None else last
                     )
             if k >= self._first:
-                graph = gtsam.NonlinearFactorGraph()
-                add_landmark_returns(graph, lm)
-                step.add(graph)
+                add_landmark_returns(step.graph, lm)
             else:
                 step.add_term(_counted(_FixedPoseLandmarks(lm, self._guess), self._calls))
         rel = returns.vehicles
@@ -388,8 +378,8 @@ class BundleAdjustmentOnline(OptionsEstimator):
                 break
         self._read_estimate(k)
         return {
-            "final_updates": done,
-            "final_custom_linearizations": self._calls.linearize - before,
+            "closing_updates": done,
+            "closing_custom_linearizations": self._calls.linearize - before,
             "isam_updates": self._isam_updates,
         }
 

@@ -158,7 +158,7 @@ def test_relinearisation_diagnostics():
     assert all(a.extra["variables_reeliminated"] < 0.25 * a.extra["variables"] for a in late)
     counts = np.array([a.extra["custom_linearizations"] for a in answers])
     assert np.median(counts) <= 3  # measured: 1 (relinearisations are rare at the default thresholds)
-    assert run.estimate.diagnostics.extra["final_final_updates"] >= 1
+    assert run.estimate.diagnostics.extra["final_closing_updates"] >= 1
     assert answers[-1].extra["factors"] > answers[10].extra["factors"]
 
 
