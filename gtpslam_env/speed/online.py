@@ -88,13 +88,14 @@ def _ms(x: float) -> str:
     return f"{x * 1e3:8.2f}"
 
 
-def speed_report(names: Sequence[str], noise: float, seed: int, repeats: int) -> int:
-    """Print the latency table of each online estimator in ``names`` on one episode; returns 0."""
+def speed_report(names: Sequence[str], noise: float, seed: int, repeats: int, horizon: int | None = None) -> int:
+    """Print the latency table of each online estimator in ``names`` on one episode (``horizon``
+    steps, default the scenario's); returns 0."""
     import agents
     import estimators
     from estimators.online import cut_problem
 
-    log = agents.play_episode(config={"noise_std": noise}, seed=seed)
+    log = agents.play_episode(config={"noise_std": noise, "horizon": horizon}, seed=seed)
     problem = log.problem()
     horizon = problem.horizon
     cuts = sorted({max(1, round(f * horizon)) for f in CUT_FRACTIONS})
@@ -166,7 +167,7 @@ def _print_relinearization(run) -> None:
     )
 
 
-def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int) -> int:
+def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int, horizon: int | None = None) -> int:
     """Print median RMSE of each online estimator's final and filtered estimates against its batch counterpart."""
     import agents
     import estimators
@@ -177,7 +178,7 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int) ->
     header = f"{'sigma':>6} {'estimator':<26} {'veh final':>9} {'veh filt':>9} {'veh batch':>9} {'final/batch':>11}"
     print(header + f" {'lm final':>9} {'lm batch':>9} {'final/batch':>11}")
     for sigma in noise:
-        logs = [agents.play_episode(config={"noise_std": sigma}, seed=s) for s in range(seeds)]
+        logs = [agents.play_episode(config={"noise_std": sigma, "horizon": horizon}, seed=s) for s in range(seeds)]
         for spec in names:
             name, options = estimators.parse_spec(spec)
             batch = batch_counterpart(name)
@@ -228,14 +229,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="online estimators: name[:key=value,...] (default: all)",
     )
+    parser.add_argument("--horizon", type=int, default=None, help="steps of the episode (default: the scenario's)")
     parser.add_argument("--accuracy", action="store_true", help="also print final/filtered RMSE against batch")
     parser.add_argument("--seeds", type=int, default=10, help="episodes per noise level for --accuracy (default 10)")
     parser.add_argument("--accuracy-noise", type=float, nargs="+", default=[0.05, 0.5])
     args = parser.parse_args(argv)
     names = args.estimators or estimators.online_names()
-    speed_report(names, args.noise, args.seed, args.repeats)
+    speed_report(names, args.noise, args.seed, args.repeats, args.horizon)
     if args.accuracy:
-        accuracy_report(names, args.accuracy_noise, args.seeds)
+        accuracy_report(names, args.accuracy_noise, args.seeds, args.horizon)
     return 0
 
 

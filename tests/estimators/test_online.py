@@ -305,3 +305,23 @@ def test_make_online_errors_name_the_problem(online_plugins):
         estimators.make_online("broken-online")
     with pytest.raises(EstimatorError, match=r"has no option 'colour'"):
         estimators.make_online("bundle-adjustment-online", colour="red")
+
+
+# --- gtpslam speed online -------------------------------------------------------------------
+
+
+def test_speed_online_prints_its_table_and_skips_what_does_not_load(capsys):
+    from gtpslam_env.speed.online import main
+
+    argv = ["--horizon", "12", "--repeats", "1", "--estimators", "bundle-adjustment-online", "no-such-online"]
+    assert main([*argv, "--accuracy", "--seeds", "1", "--accuracy-noise", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "no-such-online: skipped, it does not load" in out
+    assert "bundle-adjustment-online  (batch counterpart: bundle-adjustment)" in out
+    assert "per-step update [wall]: median" in out and "per-step update [ cpu]: median" in out
+    rows = [line.split() for line in out.splitlines() if line.strip().split(" ")[0] in {"3", "6", "9", "12"}]
+    assert [int(r[0]) for r in rows] == [3, 6, 9, 12]  # the batch re-solves at K/4, K/2, 3K/4, K
+    assert all(float(r[3]) > 0 for r in rows)  # a figure, not a timed test: see `gtpslam speed online`
+    assert "whole episode online (start + every update)" in out
+    accuracy = [line for line in out.splitlines() if line.strip().startswith("0.50 bundle-adjustment-online")]
+    assert len(accuracy) == 1 and float(accuracy[0].split()[5]) == pytest.approx(1.0, abs=0.05)
