@@ -4,7 +4,11 @@ whole episode online against three batch solves, on one Nash episode of the defa
 scenario (with ``--accuracy``: final and filtered RMSE against the batch estimator over
 several seeds and noise levels).
 
-    python -m gtpslam_env speed online [--seed 0] [--noise 0.05] [--repeats 3] [--accuracy]
+    python -m gtpslam_env speed online [--seed 0] [--noise 0.05] [--repeats 3] [--horizon K]
+        [--estimators NAME[:key=value,...] ...] [--accuracy [--seeds 10] [--accuracy-noise 0.05 0.5]]
+
+Times are wall clock and CPU (thread) time: on a shared machine the CPU figures are the
+steadier ones. The whole-episode figure counts ``start`` and every update.
 """
 
 from __future__ import annotations

@@ -162,9 +162,10 @@ def test_relinearisation_diagnostics():
     assert answers[-1].extra["factors"] > answers[10].extra["factors"]
 
 
-def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on():
+@pytest.mark.parametrize("lag", [None, 2.0])
+def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on(lag):
     problem = episode(0.05).problem()
-    est = BundleAdjustmentOnline()
+    est = BundleAdjustmentOnline(lag=lag)
     driver = OnlineDriver(est, OnlineStart.of_problem(problem))
     answers = []
     for k in range(problem.horizon + 1):
@@ -191,7 +192,7 @@ def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on():
     assert np.all(np.isfinite(failed.states))
     assert all(a.converged for a in answers[21:])
     assert est.current() is answers[-1]
-    good = online(problem)[1].estimate
+    good = online(problem, lag=lag)[1].estimate
     final = answers[-1]
     veh = np.hypot(*(final.states[..., :2] - good.states[..., :2]).transpose(2, 0, 1)).max()
     assert veh < 0.1  # one step's returns lost: the rest of the episode is estimated as before (measured: mm)
