@@ -77,10 +77,13 @@ def time_online(spec: str, log, repeats: int) -> OnlineTiming:
 def time_batch(name: str, problem, repeats: int) -> tuple[float, float]:
     """Least wall and CPU time [s] of ``repeats`` from-scratch solves of ``problem`` by the batch estimator ``name``."""
     import estimators
+    from gtpslam_env.solver import lm
 
     est = estimators.make(name)
     walls, cpus = [], []
     for _ in range(max(1, repeats)):
+        # From scratch: a re-solve at a new step has a new layout, so the LM damping cache never hits.
+        lm._damping.cache_clear()
         t0, c0 = time.perf_counter(), time.thread_time()
         est.estimate(problem)
         walls.append(time.perf_counter() - t0)
