@@ -107,6 +107,15 @@ def test_run_online_rejects_options_with_an_object_and_a_wrong_answer():
     with pytest.raises(EstimatorError, match="states has shape"):
         run_online(WrongStep(), log)
 
+    class Lags(Smoothing):
+        def update(self, returns):
+            previous = self.last
+            answer = super().update(returns)
+            return answer if previous is None else previous  # the estimate of the step before
+
+    with pytest.raises(EstimatorError, match="answered step 1 with an estimate of step 0"):
+        run_online(Lags(), log)
+
     class Forgets(Smoothing):
         def update(self, returns):
             answer = super().update(returns)
