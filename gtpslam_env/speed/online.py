@@ -182,7 +182,7 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int, ho
     from gtpslam_env.metrics import rmse
 
     print(f"\naccuracy: medians over seeds 0..{seeds - 1} of Nash episodes of the default scenario")
-    header = f"{'sigma':>6} {'estimator':<26} {'veh final':>9} {'veh filt':>9} {'veh batch':>9} {'final/batch':>11}"
+    header = f"{'sigma':>6} {'estimator':<34} {'veh final':>9} {'veh filt':>9} {'veh batch':>9} {'final/batch':>11}"
     print(header + f" {'lm final':>9} {'lm batch':>9} {'final/batch':>11}")
     for sigma in noise:
         logs = [agents.play_episode(config={"noise_std": sigma, "horizon": horizon}, seed=s) for s in range(seeds)]
@@ -192,7 +192,7 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int, ho
             try:
                 runs = [run_online(name, log, **options) for log in logs]
             except Exception as exc:
-                print(f"{sigma:>6.2f} {spec:<26} skipped ({type(exc).__name__}: {exc})")
+                print(f"{sigma:>6.2f} {spec:<34} skipped ({type(exc).__name__}: {exc})")
                 continue
             rows = []
             for log, run in zip(logs, runs, strict=True):
@@ -211,7 +211,7 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int, ho
                 )
             m = np.median(np.asarray(rows), axis=0)
             print(
-                f"{sigma:>6.2f} {spec:<26} {m[0]:>9.4f} {m[1]:>9.4f} {m[2]:>9.4f} {m[0] / m[2]:>11.4f}"
+                f"{sigma:>6.2f} {spec:<34} {m[0]:>9.4f} {m[1]:>9.4f} {m[2]:>9.4f} {m[0] / m[2]:>11.4f}"
                 f" {m[3]:>9.4f} {m[4]:>9.4f} {m[3] / m[4]:>11.4f}"
             )
     return 0
