@@ -206,6 +206,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
         self._known = np.zeros((g.n_players, horizon + 1), dtype=bool)
         self._closed_form = empty_relative_returns()  # every return placed in closed form so far
         self._last: OnlineEstimate | None = None
+        self._broken: str | None = None  # why estimation stopped (a rebuild after a failure failed too)
         self._reset_isam()
 
     def update(self, returns: StepReturns) -> OnlineEstimate:
@@ -215,6 +216,10 @@ class BundleAdjustmentOnline(OptionsEstimator):
         if len(step.closed_form):
             self._closed_form = _concatenate(self._closed_form, step.closed_form)
         converged = True
+        if self._broken is not None:  # a rebuild failed earlier: predict only
+            answer = self._answer(k, False, {"failure": self._broken, **self._predict(returns, predicted)})
+            self._last = answer
+            return answer
         try:
             extra = self._apply(step, k)
             if k == self._game.horizon:
@@ -432,19 +437,29 @@ class BundleAdjustmentOnline(OptionsEstimator):
     def _rebuild(self, returns: StepReturns, predicted: dict[str, Any]) -> dict[str, Any]:
         """After a failed update: a fresh ISAM2 from every earlier step plus this step's
         ego terms (its returns dropped); this step's answer is the last estimate extended
-        by the prediction, its returns placed from the predicted pose."""
-        k, x = returns.step, predicted["x"]
+        by the prediction (:meth:`_predict`). If the rebuild fails too, every later step
+        is answered by prediction alone."""
         states, controls = self._ego_states.copy(), self._ego_controls.copy()
         landmarks, positions, known = dict(self._landmarks), self._positions.copy(), self._known.copy()
-        extra: dict[str, Any] = {"dropped_returns": len(returns.landmarks) + len(returns.vehicles)}
         self._reset_isam()
         step, _ = self._build_step(returns, with_returns=False)
+        extra: dict[str, Any] = {}
         try:
             for s, old in enumerate([*self._history, step]):
                 self._apply(old, s)
             self._history.append(step)
         except (RuntimeError, ValueError, FloatingPointError) as exc:
             extra["rebuild_failure"] = f"{type(exc).__name__}: {' '.join(str(exc).split())[:240]}"
+            self._broken = f"estimation stopped at step {returns.step}: {extra['rebuild_failure']}"
+        self._ego_states, self._ego_controls = states, controls
+        self._landmarks, self._positions, self._known = landmarks, positions, known
+        return {**extra, **self._predict(returns, predicted)}
+
+    def _predict(self, returns: StepReturns, predicted: dict[str, Any]) -> dict[str, Any]:
+        """The last estimate extended by the prediction to step ``k``; the step's returns placed from it."""
+        k, x = returns.step, predicted["x"]
+        states, controls = self._ego_states, self._ego_controls
+        landmarks, positions, known = self._landmarks, self._positions, self._known
         states[k] = x
         if k >= 1:
             controls[k - 1] = predicted["u"]
@@ -457,9 +472,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
             if not (k == 0 and self._fixed[t]) and not known[t, k]:
                 positions[t, k] = sensors.position_from_relative(x, rel.values[m])
                 known[t, k] = True
-        self._ego_states, self._ego_controls = states, controls
-        self._landmarks, self._positions, self._known = landmarks, positions, known
-        return extra
+        return {"dropped_returns": len(returns.landmarks) + len(returns.vehicles)}
 
     # --- the answer -------------------------------------------------------------------
 

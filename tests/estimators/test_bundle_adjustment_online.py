@@ -237,3 +237,29 @@ def test_fixed_lag_smoothing_keeps_a_bounded_window_and_stays_close_to_batch(lag
 def test_fixed_lag_option_is_checked():
     with pytest.raises(EstimatorError, match="lag must be a positive number of seconds or None"):
         BundleAdjustmentOnline(lag=-1.0)
+
+
+def test_when_isam2_keeps_failing_every_later_step_is_predicted_and_the_episode_ends():
+    log = episode(0.05)
+    problem = log.problem()
+    est = BundleAdjustmentOnline()
+    apply = est._apply
+
+    def failing_from_step_20(step, k):  # ISAM2 failing for good (the rebuild too)
+        if k >= 20 or len(est._history) >= 20:
+            raise RuntimeError("Indeterminate linear system detected (simulated)")
+        return apply(step, k)
+
+    est._apply = failing_from_step_20
+    driver = OnlineDriver(est, OnlineStart.of_problem(problem))
+    answers = [driver.update(StepReturns.of_problem(problem, k)) for k in range(problem.horizon + 1)]
+    assert all(a.converged for a in answers[:20]) and not any(a.converged for a in answers[20:])
+    assert "rebuild_failure" in answers[20].extra and "estimation stopped at step 20" in answers[-1].extra["failure"]
+    run = driver.result(problem)  # the episode ends with every landmark seen, placed from the predicted poses
+    assert run.estimate.diagnostics.extra["failed_updates"] == list(range(20, problem.horizon + 1))
+    g = problem.game
+    for k in (20, 40, problem.horizon):  # dead reckoning from the last estimate with its last control
+        expected = dynamics.step(answers[k - 1].states[0, k - 1], answers[19].controls[0, 18], g.speed, g.dt)
+        np.testing.assert_allclose(answers[k].states[0, k], expected)
+    # Dead reckoning for 40 of 60 steps: measured 1.9 m (0.17 m when estimating); finite, metres, not a fit.
+    assert 0.5 < rmse(run.estimate, log)["position"] < 5.0
