@@ -424,7 +424,12 @@ def run_speed(args: argparse.Namespace) -> int:
     return int(module.main(args.rest) or 0)
 
 
-register("speed", "print the speed figures of the env, the solver or the estimators", _speed_arguments, run_speed)
+register(
+    "speed",
+    "print the speed figures of the env, the solver, the estimators or the online estimators",
+    _speed_arguments,
+    run_speed,
+)
 
 
 if __name__ == "__main__":

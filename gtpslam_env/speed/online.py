@@ -1,8 +1,10 @@
-"""Online estimator speed: per-step update latency of each online estimator against
-re-solving its batch counterpart from scratch on the problem cut at a few steps, and the
-whole episode online against three batch solves, on one Nash episode of the default
-scenario (with ``--accuracy``: final and filtered RMSE against the batch estimator over
-several seeds and noise levels).
+"""Online estimator speed: per-step update latency against batch re-solves from scratch.
+
+Each online estimator's update latency on one Nash episode of the default scenario,
+against re-solving its batch counterpart from scratch on the problem cut at a few steps
+(K/4, K/2, 3K/4, K), and the whole episode online against three batch solves; with
+``--accuracy``, the final and filtered RMSE against the batch estimator over several
+seeds and noise levels.
 
     python -m gtpslam_env speed online [--seed 0] [--noise 0.05] [--repeats 3] [--horizon K]
         [--estimators NAME[:key=value,...] ...] [--accuracy [--seeds 10] [--accuracy-noise 0.05 0.5]]
