@@ -480,6 +480,7 @@ SPEED_MODULES = {
     "solver": "gtpslam_env.speed.solver",
     "estimators": "gtpslam_env.speed.estimators",
     "start_bias": "gtpslam_env.speed.start_bias",
+    "online": "gtpslam_env.speed.online",
 }
 
 
@@ -495,7 +496,12 @@ def run_speed(args: argparse.Namespace) -> int:
     return int(module.main(args.rest) or 0)
 
 
-register("speed", "print the speed figures of the env, the solver or the estimators", _speed_arguments, run_speed)
+register(
+    "speed",
+    "print the speed figures of the env, the solver, the estimators or the online estimators",
+    _speed_arguments,
+    run_speed,
+)
 
 
 if __name__ == "__main__":
