@@ -79,7 +79,6 @@ from estimators.online import OnlineEstimate, OnlineStart, StepReturns
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, Observations
-from gtpslam_env.log import Problem
 from gtpslam_env.measurements import (
     LandmarkReturns,
     OdometryReturns,
@@ -183,7 +182,7 @@ class GTPSLAMOnline(OptionsEstimator):
     when a certification raised (the ISAM2 estimate is answered).
 
     The answer at a certified step is IBR's equilibrium of the problem so far
-    (:func:`problem_so_far`) with the start priors ``start_prior_means``.
+    (:func:`estimators.online.cut_problem`) with the start priors ``start_prior_means``.
     """
 
     name = "gtp-slam-online"
@@ -715,32 +714,6 @@ class GTPSLAMOnline(OptionsEstimator):
             "start_prior_means": solved.initial_states.tolist(),
             "certify_time": time.perf_counter() - t0,
         }
-
-
-def problem_so_far(problem: Problem, k: int) -> Problem:
-    """``problem`` as known after step ``k``: the game cut to steps ``0 … k``, the returns up to
-    ``k`` (odometry of ``u_0 … u_{k−1}``), the landmarks returned so far (re-indexed ``0 … M_k−1``).
-    The problem :class:`GTPSLAMOnline` certifies at step ``k``, and a batch re-solve at ``k`` solves."""
-    if not 0 <= k <= problem.horizon:
-        raise EstimatorError(f"step {k} is outside the problem's steps 0..{problem.horizon}")
-    obs = problem.observations
-    lm = obs.landmark_returns.select(obs.landmark_returns.step <= k)
-    seen = np.unique(lm.landmark).astype(np.int64)
-    lm = replace(lm, landmark=np.searchsorted(seen, lm.landmark).astype(np.int64))
-    rel = obs.relative_returns.select(obs.relative_returns.step <= k)
-    last = np.minimum(problem.last_sensed_steps, k)
-    last[(problem.last_sensed_steps > k) & (np.arange(problem.n_players) != problem.observer)] = -1
-    for t in np.unique(rel.target).tolist():
-        last[t] = int(rel.step[rel.target == t].max())
-    return Problem(
-        game=_cut(problem.game, k),
-        observations=Observations(lm, rel, obs.odometry.select(obs.odometry.step < k)),
-        n_landmarks=int(seen.size),
-        landmark_kinds=np.asarray(problem.landmark_kinds)[seen].copy(),
-        observer=problem.observer,
-        landmark_ids=np.asarray(problem.landmark_ids)[seen].copy(),
-        last_sensed_steps=last,
-    )
 
 
 def _concat(cls, parts: list):

@@ -10,8 +10,7 @@ import pytest
 import agents
 import estimators
 from estimators import EstimatorError
-from estimators.gtp_slam_online import problem_so_far
-from estimators.online import OnlineDriver, OnlineStart, StepReturns
+from estimators.online import OnlineDriver, OnlineStart, StepReturns, cut_problem
 from gtpslam_env import dynamics
 from gtpslam_env.metrics import rmse
 from gtpslam_env.solver import solve_ibr
@@ -69,7 +68,7 @@ def test_certified_steps_are_equilibria(episode):
         extra = answers[k].extra
         assert extra["certified"] and extra["ibr_converged"]
         assert extra["first_round_change"] < 1e-3
-        so_far = problem_so_far(problem, k)
+        so_far = cut_problem(problem, k)
         game = dataclasses.replace(so_far.game, initial_states=np.array(extra["start_prior_means"]))
         a = answers[k]
         check = solve_ibr(
