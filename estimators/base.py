@@ -38,18 +38,38 @@ class Diagnostics:
 
 
 @dataclass(frozen=True)
+class Covariances:
+    """Marginal covariances of an estimate, in the world frame.
+
+    ``states`` ``(N, K+1, 3, 3)``: of each vehicle's ``(p_x, p_y, θ)`` at each step (world
+    axes: GTSAM's body-frame Pose2 marginals already rotated, see
+    :mod:`gtpslam_env.solver.covariance`); ``landmarks`` ``(M, 2, 2)``: of each of the
+    problem's landmarks. Entries are honest about what the estimator knows: zeros for a
+    state known exactly (the ego's ``x_0``), NaN where the estimator has no covariance
+    (a quantity it fixed or derived rather than estimated, e.g. bundle adjustment's
+    interpolated positions and track headings); :func:`gtpslam_env.metrics.nees` skips
+    NaN entries.
+    """
+
+    states: np.ndarray
+    landmarks: np.ndarray
+
+
+@dataclass(frozen=True)
 class Estimate:
     """An estimator's answer: states ``(N, K+1, 3)``, controls ``(N, K)``, landmarks ``(M, 2)``.
 
     ``landmarks`` are the problem's ``M = problem.n_landmarks`` landmarks (those the
     observer measured), in the problem's order (``problem.landmark_ids`` holds their ids
-    in the log).
+    in the log). ``covariances``: optional :class:`Covariances` (None: the estimator gave
+    none; a plugin may leave it out).
     """
 
     states: np.ndarray
     controls: np.ndarray
     landmarks: np.ndarray
     diagnostics: Diagnostics
+    covariances: Covariances | None = None
 
     def check(self, problem: Problem) -> Estimate:
         """Raise :class:`EstimatorError` unless the arrays fit ``problem``; returns ``self``."""
@@ -59,6 +79,16 @@ class Estimate:
             value = np.asarray(getattr(self, name))
             if value.shape != shape:
                 raise EstimatorError(f"estimate.{name} has shape {value.shape}, expected {shape}")
+        if self.covariances is not None:
+            if not isinstance(self.covariances, Covariances):
+                raise EstimatorError(
+                    f"estimate.covariances is a {type(self.covariances).__name__}, expected a Covariances or None"
+                )
+            cov_shapes = {"states": (n, k + 1, 3, 3), "landmarks": (problem.n_landmarks, 2, 2)}
+            for name, shape in cov_shapes.items():
+                value = np.asarray(getattr(self.covariances, name))
+                if value.shape != shape:
+                    raise EstimatorError(f"estimate.covariances.{name} has shape {value.shape}, expected {shape}")
         return self
 
 

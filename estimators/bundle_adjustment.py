@@ -8,12 +8,13 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from estimators.base import Diagnostics, Estimate, OptionsEstimator, check_problem
+from estimators.base import Covariances, Diagnostics, Estimate, OptionsEstimator, check_problem
 from estimators.initial import initial_guess
 from gtpslam_env import game as game_terms
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Observations
 from gtpslam_env.log import Problem
+from gtpslam_env.solver.covariance import covariance_diagnostics, marginal_covariances
 from gtpslam_env.solver.factors import (
     CustomTerm,
     DynamicsTerm,
@@ -36,6 +37,7 @@ from gtpslam_env.solver.variables import Layout
 class BundleAdjustmentOptions:
     max_iterations: int = 100  # LM linearisations
     heading_window: int = 3  # w: non-ego headings from the 2w positions around each step (w = 1: p_{k+1} − p_k)
+    covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1 or self.heading_window < 1:
@@ -86,6 +88,18 @@ class BundleAdjustment(OptionsEstimator):
     ``map_cost`` and ``initial_cost`` (the objective above, ``‖r‖²`` of the whitened
     residuals, at the estimate and at the initial guess), ``unobserved_vehicles`` and
     ``interpolated_steps`` (per vehicle, the steps whose position was filled in).
+
+    Covariances (option ``covariances=True``; off by default, and then nothing more is
+    computed): ``estimate.covariances`` holds the Laplace approximation of the MAP
+    posterior, the inverse Gauss–Newton Hessian of the objective above at the estimate
+    (GTSAM ``Marginals`` on the graph linearised there; :mod:`gtpslam_env.solver.covariance`),
+    in the world frame. The ego's states and the landmarks get their marginals; a non-ego
+    vehicle's estimated positions get their 2×2 position block with the heading row and
+    column NaN (its heading is derived from the track, not estimated); filled-in positions
+    and everything of an unobserved vehicle are NaN; a known ``x_0`` is zero. ``extra``
+    then also holds ``covariance_time`` [s] (not in ``wall_time``, which stays the
+    estimate's own time) and ``covariance_issue`` (``""``, or why a covariance is not
+    positive definite).
     """
 
     name = "bundle-adjustment"
@@ -98,6 +112,8 @@ class BundleAdjustment(OptionsEstimator):
         ls = build_bundle_adjustment(problem, states, controls, landmarks)
         result = levenberg_marquardt(ls, LMOptions(max_iterations=self._options.max_iterations))
         states, controls, landmarks = result.arrays
+        # at the LM result, before the non-ego tracks are filled in (that writes into these arrays)
+        cov = marginal_covariances(ls, result.arrays) if self._options.covariances else None
         estimated = set(ls.layout.positions)
         guess = ls.base[0]
         unobserved, filled = [], {}
@@ -121,7 +137,7 @@ class BundleAdjustment(OptionsEstimator):
             filled[j] = [int(k) for k in np.flatnonzero(~known)]
         diagnostics = Diagnostics(
             converged=bool(result.converged),
-            wall_time=time.perf_counter() - start,
+            wall_time=time.perf_counter() - start - (cov.wall_time if cov is not None else 0.0),
             lm_iterations=int(result.iterations),
             potential=float("nan"),
             player_costs=(),
@@ -130,9 +146,11 @@ class BundleAdjustment(OptionsEstimator):
                 "initial_cost": float(result.initial_cost),
                 "unobserved_vehicles": unobserved,
                 "interpolated_steps": filled,
+                **(covariance_diagnostics(cov) if cov is not None else {}),
             },
         )
-        return Estimate(states, controls, landmarks, diagnostics).check(problem)
+        covariances = Covariances(cov.states, cov.landmarks) if cov is not None else None
+        return Estimate(states, controls, landmarks, diagnostics, covariances).check(problem)
 
 
 def build_bundle_adjustment(

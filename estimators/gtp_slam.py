@@ -34,11 +34,12 @@ import time
 from dataclasses import dataclass
 from typing import Literal
 
-from estimators.base import Diagnostics, Estimate, EstimatorError, OptionsEstimator, check_problem
+from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError, OptionsEstimator, check_problem
 from estimators.estimation_game import condition_starts, landmarks_or, last_round_cost_drop, start_diagnostics
 from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions, default_order, solve_ibr, solve_potential
+from gtpslam_env.solver.covariance import covariance_diagnostics, potential_covariances
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,7 @@ class GTPSLAMOptions:
     start_tol: float = 0.05  # [prior σ] the start fixed point stops when no start moves more than this
     start_iterations: int = 8  # at most this many start fixed-point iterations
     report_potential_gap: bool = True  # with init="cold", also solve the joint LM to report the gap
+    covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
 
     def __post_init__(self) -> None:
         if self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
@@ -87,6 +89,27 @@ class GTPSLAM(OptionsEstimator):
     start prior mean was moved, in prior σ) and ``start_prior_means`` (the moved means: with
     them, ``dataclasses.replace(problem.game, initial_states=...)`` is the game solved, the
     one :func:`gtpslam_env.solver.nash_gap` certifies the estimate against).
+
+    Covariances (option ``covariances=True``; off by default, and then nothing more is
+    computed): ``estimate.covariances`` is the inverse Gauss–Newton Hessian of the solved
+    game's potential at the estimate (GTSAM ``Marginals`` on the joint potential graph
+    linearised there, :mod:`gtpslam_env.solver.covariance`), in the world frame; a known
+    ``x_0`` is zero. What it approximates: the estimate minimises the potential (IBR
+    certifies the minimiser as an equilibrium), and ``exp(−potential / 2)`` is a density
+    over the trajectories and the map whose factors are the measurement likelihoods, each
+    counted once, *and* the game's terms: the players' lane, heading, effort and dynamics
+    priors, their 1/d interaction terms and the start priors (moved, with
+    ``starts="conditional"``). The covariance is the Laplace approximation of that
+    "game-prior posterior" at its mode. It is not the Bayesian posterior of the
+    measurements: the game terms are the players' objectives, not a calibrated model of how
+    the world moves (the true drivers' costs and starts differ from the nominal ones, the
+    simulator's process noise is far larger than the dynamics weights, the 1/d terms are
+    costs, not likelihoods), so it states how sharply the game plus the measurements pin
+    the estimate, which can be far over-confident against the truth (measure it with
+    :func:`gtpslam_env.metrics.nees`).
+    With ``init="cold"`` the estimate need not be the minimiser and the Hessian is taken
+    wherever IBR stopped. ``extra`` then also holds ``covariance_time`` [s] (not in
+    ``wall_time``) and ``covariance_issue`` (``""``, or why it is not positive definite).
     """
 
     name = "gtp-slam"
@@ -141,6 +164,9 @@ class GTPSLAM(OptionsEstimator):
                 lm_its += joint_sol.iterations
         lm_its += final.iterations
         wall = time.perf_counter() - start
+        cov = None
+        if o.covariances:
+            cov = potential_covariances(game, final.states, final.controls, final.landmarks, obs, problem.n_landmarks)
         potential = final.potentials[-1] if final.potentials else float("nan")
         joint_min = joint_sol.potentials[-1] if joint_sol is not None else float("nan")
         converged = final.converged and (cond is None or cond.converged)
@@ -162,6 +188,10 @@ class GTPSLAM(OptionsEstimator):
                 "joint_iterations": int(joint_sol.iterations) if joint_sol is not None else 0,
                 "potentials": [float(p) for p in final.potentials],
                 **start_diagnostics(problem.game, cond),
+                **(covariance_diagnostics(cov) if cov is not None else {}),
             },
         )
-        return Estimate(final.states, final.controls, landmarks_or(final, guess[2]), diagnostics).check(problem)
+        covariances = Covariances(cov.states, cov.landmarks) if cov is not None else None
+        return Estimate(final.states, final.controls, landmarks_or(final, guess[2]), diagnostics, covariances).check(
+            problem
+        )

@@ -11,11 +11,12 @@ import time
 from dataclasses import dataclass
 from typing import Literal
 
-from estimators.base import Diagnostics, Estimate, OptionsEstimator, check_problem
+from estimators.base import Covariances, Diagnostics, Estimate, OptionsEstimator, check_problem
 from estimators.estimation_game import condition_starts, landmarks_or, start_diagnostics
 from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions, solve_potential
+from gtpslam_env.solver.covariance import covariance_diagnostics, potential_covariances
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,7 @@ class PotentialOptions:
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ]
     start_iterations: int = 8
+    covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1 or self.start_iterations < 1 or self.start_tol <= 0:
@@ -36,6 +38,13 @@ class PotentialSolve(OptionsEstimator):
     Diagnostics: ``potential`` and ``player_costs`` of the solved game (with
     ``starts="conditional"``, the one with moved start priors); ``extra``: ``starts``,
     ``start_iterations``, ``start_moves``, ``start_prior_shift`` (see ``gtp-slam``).
+
+    Covariances (option ``covariances=True``; off by default, and then nothing more is
+    computed): the inverse Gauss–Newton Hessian of the solved game's potential at the
+    estimate, a Laplace approximation of the game-prior posterior (see ``gtp-slam``, whose
+    estimate is this one certified by IBR, for what that is and is not), in the world
+    frame; a known ``x_0`` is zero. ``extra`` then also holds ``covariance_time`` [s] (not
+    in ``wall_time``) and ``covariance_issue`` (``""``, or why it is not positive definite).
     """
 
     name = "potential"
@@ -59,12 +68,25 @@ class PotentialSolve(OptionsEstimator):
         else:
             sol = joint(problem.game, guess)
             iterations, converged = sol.iterations, sol.converged
+        wall_time = time.perf_counter() - start
+        landmarks = landmarks_or(sol, guess[2])
+        cov = None
+        if o.covariances:
+            game = cond.game if cond is not None else problem.game  # the game solved
+            cov = potential_covariances(
+                game, sol.states, sol.controls, sol.landmarks, problem.observations, problem.n_landmarks
+            )
         diagnostics = Diagnostics(
             converged=bool(converged),
-            wall_time=time.perf_counter() - start,
+            wall_time=wall_time,
             lm_iterations=int(iterations),
             potential=float(sol.potentials[-1]),
             player_costs=tuple(float(c) for c in sol.costs),
-            extra={"starts": o.starts, **start_diagnostics(problem.game, cond)},
+            extra={
+                "starts": o.starts,
+                **start_diagnostics(problem.game, cond),
+                **(covariance_diagnostics(cov) if cov is not None else {}),
+            },
         )
-        return Estimate(sol.states, sol.controls, landmarks_or(sol, guess[2]), diagnostics).check(problem)
+        covariances = Covariances(cov.states, cov.landmarks) if cov is not None else None
+        return Estimate(sol.states, sol.controls, landmarks, diagnostics, covariances).check(problem)

@@ -1,0 +1,176 @@
+"""Marginal covariances of a least-squares problem's variables, in the world frame.
+
+The covariance of a solution of ``min ‖r(z)‖²`` (whitened residuals, the objectives of
+:mod:`gtpslam_env.game`) is the Laplace approximation ``(JᵀJ)⁻¹`` at the solution: the
+inverse Gauss–Newton Hessian, exactly what GTSAM's ``Marginals`` computes from the graph
+linearised there. :func:`marginal_covariances` linearises the problem's graph at given
+arrays with its custom terms primed (as the Python LM does, :mod:`gtpslam_env.solver.lm`),
+eliminates it once into a Bayes tree (GTSAM's sparse multifrontal Cholesky) and reads
+each variable's marginal block with ``Marginals.marginalCovariance`` (per key: the Bayes
+tree caches the separator marginals it passes through, so the whole set costs about one
+more sweep of the tree; no dense inverse of the information matrix is formed).
+
+Frames. GTSAM's Pose2 tangent is the body frame: a pose ``(p, θ)`` retracted by ``δ`` has
+world position ``p + R(θ) δ_xy`` and heading ``θ + δ_θ``, so a Pose2 marginal ``Σ_body``
+is in the world frame ``T Σ_body Tᵀ`` with ``T = blockdiag(R(θ), 1)``
+(:func:`pose_covariance_to_world`). Point2 tangents (landmarks, bundle adjustment's
+vehicle positions) are already world-frame.
+
+What is filled in, for ``states`` ``(N, K+1, 3, 3)`` and ``landmarks`` ``(L, 2, 2)``:
+
+- a Pose2 state variable: its world-frame 3×3 marginal;
+- a Point2 position variable (``layout.positions``): the 2×2 position block, the heading
+  row and column NaN (the heading is not a variable of the problem);
+- a known start (``layout.free_initial[i]`` False): zeros (known exactly);
+- everything else (states of players the problem does not estimate, landmarks that are
+  not variables): NaN, "no covariance".
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from gtpslam_env.game import Game, Observations
+from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem, build_problem
+from gtpslam_env.solver.variables import landmark_key, position_key, state_key
+
+
+@dataclass(frozen=True)
+class MarginalCovariances:
+    """World-frame marginal covariances of a problem's variables (see the module docstring).
+
+    ``issue`` is ``""`` when every filled block is finite and positive definite, else why
+    not (the system was singular, or which blocks are not PD); the blocks are kept as
+    computed either way. ``wall_time`` [s]: linearisation, elimination and read-out.
+    """
+
+    states: np.ndarray  # (N, K+1, 3, 3)
+    landmarks: np.ndarray  # (L, 2, 2)
+    issue: str
+    wall_time: float
+
+
+def rotation_to_world(theta: np.ndarray) -> np.ndarray:
+    """``T = blockdiag(R(θ), 1)`` ``(..., 3, 3)``: body-frame Pose2 tangent → world-frame ``(x, y, θ)``."""
+    theta = np.asarray(theta, dtype=float)
+    c, s = np.cos(theta), np.sin(theta)
+    t = np.zeros(theta.shape + (3, 3))
+    t[..., 0, 0], t[..., 0, 1] = c, -s
+    t[..., 1, 0], t[..., 1, 1] = s, c
+    t[..., 2, 2] = 1.0
+    return t
+
+
+def pose_covariance_to_world(cov_body: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """World-frame covariances ``T Σ Tᵀ`` of GTSAM Pose2 marginals ``Σ`` ``(..., 3, 3)`` (body-frame
+    tangent ``[x_body, y_body, θ]``) of poses with headings ``theta`` ``(...)``."""
+    t = rotation_to_world(theta)
+    return t @ np.asarray(cov_body, dtype=float) @ np.swapaxes(t, -1, -2)
+
+
+def linearize_at(
+    problem: LeastSquaresProblem, arrays: Arrays | None = None
+) -> tuple[gtsam.GaussianFactorGraph, gtsam.Values]:
+    """``problem.graph`` linearised at ``arrays`` (default ``problem.base``), custom terms primed."""
+    arrays = problem.base if arrays is None else arrays
+    values = problem.layout.to_values(*arrays)
+    problem.prime(*arrays)
+    try:
+        return problem.graph.linearize(values), values
+    finally:
+        problem.unprime()
+
+
+def marginal_covariances(
+    problem: LeastSquaresProblem, arrays: Arrays | None = None, *, n_landmarks: int | None = None
+) -> MarginalCovariances:
+    """World-frame marginal covariances of ``problem``'s variables at ``arrays`` (default its
+    ``base``; pass the solution): ``(JᵀJ)⁻¹`` of the graph linearised there.
+
+    ``n_landmarks``: rows of the landmark output (default ``len(arrays[2])``, 0 without
+    landmarks). Never raises for a singular or indefinite system: the result's ``issue``
+    says what went wrong (a singular system leaves every block NaN).
+    """
+    start = time.perf_counter()
+    arrays = problem.base if arrays is None else arrays
+    states = np.asarray(arrays[0], dtype=float)
+    n, k1 = states.shape[:2]
+    n_lm = (0 if arrays[2] is None else len(arrays[2])) if n_landmarks is None else int(n_landmarks)
+    layout = problem.layout
+    out_states = np.full((n, k1, 3, 3), np.nan)
+    out_lms = np.full((n_lm, 2, 2), np.nan)
+    for i in range(n):
+        if not layout.free_initial[i]:
+            out_states[i, 0] = 0.0
+    issue = ""
+    if layout.keys_with_dims():
+        linear, values = linearize_at(problem, arrays)
+        try:
+            marginals = gtsam.Marginals(linear, values)
+        except RuntimeError as exc:  # an indeterminant (singular) system
+            marginals = None
+            issue = f"the information matrix is singular at the estimate ({_first_line(exc)})"
+        if marginals is not None:
+            issue = _read_out(marginals, layout, states, out_states, out_lms)
+    return MarginalCovariances(out_states, out_lms, issue, time.perf_counter() - start)
+
+
+def _read_out(marginals: gtsam.Marginals, layout, states: np.ndarray, out_states, out_lms) -> str:
+    bad: list[str] = []
+    for i in layout.players:
+        first = layout.first_step(i)
+        body = np.array([marginals.marginalCovariance(state_key(i, k)) for k in range(first, layout.horizon + 1)])
+        out_states[i, first:] = pose_covariance_to_world(body, states[i, first:, 2])
+        bad += [f"x[{i},{k}]" for k in first + np.flatnonzero(~positive_definite(out_states[i, first:]))]
+    if layout.positions:
+        i, k = np.array(layout.positions).T
+        out_states[i, k, :2, :2] = [marginals.marginalCovariance(position_key(*ik)) for ik in layout.positions]
+        bad += [f"p[{i[m]},{k[m]}]" for m in np.flatnonzero(~positive_definite(out_states[i, k, :2, :2]))]
+    if layout.landmarks:
+        j = np.array(layout.landmarks)
+        out_lms[j] = [marginals.marginalCovariance(landmark_key(int(m))) for m in j]
+        bad += [f"landmark {j[m]}" for m in np.flatnonzero(~positive_definite(out_lms[j]))]
+    if not bad:
+        return ""
+    more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+    return f"marginal covariances not positive definite: {', '.join(bad[:5])}{more}"
+
+
+def positive_definite(cov: np.ndarray) -> np.ndarray:
+    """Per matrix of ``cov`` ``(..., d, d)``: finite and positive definite (smallest eigenvalue of
+    its symmetric part > 0). ``(...)`` bool."""
+    cov = np.asarray(cov, dtype=float)
+    finite = np.all(np.isfinite(cov), axis=(-1, -2))
+    sym = np.where(finite[..., None, None], 0.5 * (cov + np.swapaxes(cov, -1, -2)), 0.0)
+    return finite & (np.linalg.eigvalsh(sym)[..., 0] > 0.0)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def potential_covariances(
+    game: Game,
+    states: np.ndarray,
+    controls: np.ndarray,
+    landmarks: np.ndarray | None,
+    observations: Observations | None,
+    n_landmarks: int,
+) -> MarginalCovariances:
+    """World-frame marginal covariances of the estimation game's joint potential problem
+    (:func:`gtpslam_env.solver.factors.build_problem` with every player's variables) at
+    ``states``/``controls``/``landmarks``: the inverse Gauss–Newton Hessian of the
+    potential of ``game`` with ``observations`` there."""
+    problem = build_problem(game, None, states, controls, landmarks, observations)
+    return marginal_covariances(problem, n_landmarks=n_landmarks)
+
+
+def covariance_diagnostics(cov: MarginalCovariances) -> dict[str, float | str]:
+    """The ``diagnostics.extra`` entries of a covariance recovery: ``covariance_time`` [s] and
+    ``covariance_issue`` (``""``: every block positive definite)."""
+    return {"covariance_time": float(cov.wall_time), "covariance_issue": cov.issue}
