@@ -303,18 +303,26 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
         "--preset",
         choices=list(PRESETS),
         default="quick",
-        help="quick (default, ~2 min), paper (20 levels x 50 runs) or sparse (the paper's levels and runs, "
+        help="quick (default, ~2 min), paper (20 levels x 50 runs), sparse (the paper's levels and runs, "
         f"inter-vehicle returns only within {SPARSE_SENSING['vehicle_sensing_range']:g} m and a "
-        f"{math.degrees(SPARSE_SENSING['vehicle_field_of_view']):.0f}° field of view); --config, "
-        "--driver-variation, --known-initial-states and --drivers apply on top",
+        f"{math.degrees(SPARSE_SENSING['vehicle_field_of_view']):.0f}° field of view) or matched (the ego "
+        "alone in a world bundle adjustment models exactly, with covariances: the consistency check); "
+        "--config, --driver-variation, --known-initial-states and --drivers apply on top",
     )
     p.add_argument("--noise", type=float, nargs="+", help="noise levels σ (default: the preset's)")
     p.add_argument("--runs", type=int, help="experiments per noise level (default: the preset's)")
     p.add_argument(
         "--estimators",
         nargs="+",
-        default=list(DEFAULT_ESTIMATORS),
-        help="registered estimators, each with options as name:key=value (default: %(default)s)",
+        default=None,
+        help="registered estimators, each with options as name:key=value (default: the preset's, else "
+        f"{' '.join(DEFAULT_ESTIMATORS)})",
+    )
+    p.add_argument(
+        "--covariances",
+        action="store_true",
+        help="covariances=True to the estimators that take it: NEES per row, ANEES in the summary and "
+        "consistency.png (the matched preset sets it)",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed; each run's seed derives from (seed, σ, run)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: the CPU count)")
@@ -353,9 +361,10 @@ def benchmark_spec(args: argparse.Namespace):
         noise=tuple(args.noise) if args.noise else None,
         runs=args.runs,
         seed=args.seed,
-        estimators=tuple(args.estimators),
+        estimators=tuple(args.estimators) if args.estimators else None,
         config=config,
         drivers=args.drivers,
+        covariances=True if args.covariances else None,
     )
 
 

@@ -8,10 +8,18 @@ step (``log.finish_steps``; ``K`` if it drove to the end). After a collision or 
 the road a vehicle's logged states coast on with zero yaw rate, which no estimator is
 asked to follow, so those steps are not scored. ``x_0`` is never scored (the ego's is
 known; the others' are a prior, not an estimate of the episode).
+
+Consistency (:func:`nees`, :func:`anees`): whether an estimate's covariances
+(``estimate.covariances``, world frame) describe its actual errors. The normalised
+estimation error squared ``eᵀ P⁻¹ e`` of a 2-D position is χ²(2) distributed, mean 2,
+when the error ``e`` is Gaussian with covariance ``P``; averaged over independent runs
+and divided by the dof, the ANEES is 1 for a consistent estimator, above the upper χ²
+bound for an over-confident one and below the lower for an over-cautious one.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -23,6 +31,9 @@ from gtpslam_env.log import EpisodeLog
 class HasTrajectories(Protocol):
     states: np.ndarray  # (N, K+1, 3)
     landmarks: np.ndarray | None  # (M, 2), the problem's landmarks
+
+
+POSITION_DOF = 2  # a planar position (vehicle or landmark)
 
 
 def scored_mask(log: EpisodeLog) -> np.ndarray:
@@ -87,3 +98,166 @@ def rmse(estimate: HasTrajectories, log: EpisodeLog, observer: int | None = None
         "landmark": landmark,
         "landmarks_measured": int(ids.size),
     }
+
+
+def nees(estimate: Any, log: EpisodeLog, observer: int | None = None) -> dict[str, Any]:
+    """Normalised estimation error squared of ``estimate`` (of ``log.problem(observer)``),
+    from its world-frame ``estimate.covariances``, against ``log``'s ground truth.
+
+    A vehicle's position NEES at a step is ``eᵀ P⁻¹ e`` with ``e`` the estimated minus the
+    true position and ``P`` the 2×2 position block of ``covariances.states``; a landmark's
+    likewise with ``covariances.landmarks`` (both 2-dof: mean 2 if consistent). Vehicles
+    are scored on the steps :func:`rmse` scores (:func:`scored_mask`); entries whose block
+    holds NaN (the estimator has no covariance there) are skipped. Returns a dict with
+
+    - ``position``: the mean position NEES over every scored (vehicle, step) with a
+      covariance; ``ego_position``: the same for the observer; ``vehicle_position``: a
+      list per vehicle (NaN for a vehicle with none); ``position_steps``: the ``(N, K+1)``
+      per-step values (NaN where not scored or skipped); ``position_count``: the entries
+      averaged;
+    - ``landmark``: the mean landmark NEES over the problem's landmarks with a covariance,
+      ``landmark_values`` ``(M,)``, ``landmark_count``;
+    - ``dof``: 2; ``reason``: ``""``, or why a value is NaN: the estimate carries no
+      covariances, a scored block is not positive definite (then that value is NaN: a
+      broken covariance is not averaged over), or no entry has a covariance.
+    """
+    nan = float("nan")
+    cov = getattr(estimate, "covariances", None)
+    n, k1 = log.states.shape[:2]
+    ids = log.measured_landmarks(int(log.config["observer"] if observer is None else observer))
+    empty = {
+        "position": nan,
+        "ego_position": nan,
+        "vehicle_position": [nan] * n,
+        "position_steps": np.full((n, k1), nan),
+        "position_count": 0,
+        "landmark": nan,
+        "landmark_values": np.full(ids.size, nan),
+        "landmark_count": 0,
+        "dof": POSITION_DOF,
+    }
+    if cov is None:
+        return {**empty, "reason": "the estimate carries no covariances"}
+    observer = int(log.config["observer"] if observer is None else observer)
+    states = np.asarray(estimate.states, dtype=float)
+    p_states = np.asarray(cov.states, dtype=float)
+    if states.shape != log.states.shape or p_states.shape != (n, k1, 3, 3):
+        raise ValueError(
+            f"estimate.states {states.shape} / covariances.states {p_states.shape} do not fit the log's "
+            f"states {log.states.shape} (expected covariances.states {(n, k1, 3, 3)})"
+        )
+    reasons: list[str] = []
+    steps, bad = _nees_blocks(states[..., :2] - log.states[..., :2], p_states[..., :2, :2], scored_mask(log))
+    finite = np.isfinite(steps)
+    sums = np.where(finite, steps, 0.0).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_vehicle = sums / finite.sum(axis=1)
+    count = int(finite.sum())
+    position = float(sums.sum() / count) if count else nan
+    ego = float(per_vehicle[observer])
+    vehicle = [float(v) for v in per_vehicle]
+    if bad:
+        reasons.append(f"{bad} scored vehicle position covariances are not positive definite")
+        position, ego, vehicle = nan, nan, [nan] * n
+    elif not count:
+        reasons.append("no scored vehicle position has a covariance")
+    landmark, lm_values, lm_count = nan, np.full(ids.size, nan), 0
+    if ids.size and estimate.landmarks is not None:
+        p_lms = np.asarray(cov.landmarks, dtype=float)
+        est_lm = np.asarray(estimate.landmarks, dtype=float)
+        if p_lms.shape != (ids.size, 2, 2) or est_lm.shape != (ids.size, 2):
+            raise ValueError(
+                f"estimate.landmarks {est_lm.shape} / covariances.landmarks {p_lms.shape} do not fit the "
+                f"{ids.size} landmarks observer {observer} measured (expected {(ids.size, 2)} / {(ids.size, 2, 2)})"
+            )
+        lm_values, lm_bad = _nees_blocks(est_lm - log.landmarks[ids], p_lms, np.ones(ids.size, dtype=bool))
+        lm_count = int(np.isfinite(lm_values).sum())
+        if lm_bad:
+            reasons.append(f"{lm_bad} landmark covariances are not positive definite")
+        elif lm_count:
+            landmark = float(lm_values[np.isfinite(lm_values)].mean())
+        else:
+            reasons.append("no landmark has a covariance")
+    return {
+        **empty,
+        "position": position,
+        "ego_position": ego,
+        "vehicle_position": vehicle,
+        "position_steps": steps,
+        "position_count": count,
+        "landmark": landmark,
+        "landmark_values": lm_values,
+        "landmark_count": lm_count,
+        "reason": "; ".join(reasons),
+    }
+
+
+def _nees_blocks(errors: np.ndarray, covs: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """``eᵀ P⁻¹ e`` per entry of ``errors`` ``(..., 2)`` / ``covs`` ``(..., 2, 2)`` where ``mask`` and the
+    block is finite (else NaN), and the number of masked finite blocks that are not positive definite."""
+    out = np.full(mask.shape, np.nan)
+    use = mask & np.all(np.isfinite(covs), axis=(-1, -2))
+    if not use.any():
+        return out, 0
+    p = covs[use]
+    p = 0.5 * (p + np.swapaxes(p, -1, -2))
+    pd = np.linalg.eigvalsh(p)[:, 0] > 0.0
+    e = errors[use]
+    values = np.full(len(p), np.nan)
+    if pd.any():
+        values[pd] = np.einsum("mi,mi->m", e[pd], np.linalg.solve(p[pd], e[pd][..., None])[..., 0])
+    out[use] = values
+    return out, int((~pd).sum())
+
+
+@dataclass(frozen=True)
+class ANEES:
+    """The average NEES over runs, divided by the dof (1 if consistent), with its two-sided χ² bounds.
+
+    ``runs``: the finite per-run values averaged; ``low``/``high``: the bounds of
+    :func:`anees_bounds` for that many runs (NaN without runs).
+    """
+
+    value: float
+    low: float
+    high: float
+    runs: int
+    dof: int
+    confidence: float
+
+    @property
+    def inside(self) -> bool:
+        """Whether the ANEES lies within its bounds (False without runs)."""
+        return bool(self.low <= self.value <= self.high)
+
+
+def anees_bounds(runs: int, dof: int = POSITION_DOF, confidence: float = 0.95) -> tuple[float, float]:
+    """Two-sided ``confidence`` bounds of the ANEES of ``runs`` independent runs of a ``dof``-dof NEES:
+    ``χ²_{(1∓c)/2}(runs·dof) / (runs·dof)``, from ``ANEES · runs·dof ~ χ²(runs·dof)``.
+
+    Exact when each run contributes one NEES value (one step). A run's value averaged over
+    steps (:func:`nees`) has the same mean and a variance no larger than one χ²(dof) draw's
+    (the steps' errors are correlated: equal only when fully so), so for it these bounds
+    are conservative (at least as wide as its true spread)."""
+    if isinstance(runs, bool) or not isinstance(runs, (int, np.integer)) or runs < 1:
+        raise ValueError(f"runs = {runs!r} is invalid: expected an integer >= 1")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence = {confidence!r} is invalid: expected a number in (0, 1)")
+    from scipy.stats import chi2
+
+    total = int(runs) * int(dof)
+    tail = 0.5 * (1.0 - confidence)
+    return float(chi2.ppf(tail, total) / total), float(chi2.ppf(1.0 - tail, total) / total)
+
+
+def anees(values: Any, dof: int = POSITION_DOF, confidence: float = 0.95) -> ANEES:
+    """The ANEES of per-run NEES ``values`` (e.g. ``nees(...)["position"]`` of each run, mean
+    ``dof`` if consistent): their mean over the finite ones divided by ``dof``, with the
+    two-sided ``confidence`` χ² bounds for that many runs (:func:`anees_bounds`)."""
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    if not v.size:
+        nan = float("nan")
+        return ANEES(nan, nan, nan, 0, int(dof), float(confidence))
+    low, high = anees_bounds(int(v.size), dof, confidence)
+    return ANEES(float(v.mean() / dof), low, high, int(v.size), int(dof), float(confidence))

@@ -10,7 +10,9 @@ from gtpslam_env.benchmark.report import GUARD, REFERENCE, format_summary, read_
 from gtpslam_env.benchmark.stats import bootstrap_median_ci, paired_comparison, sign_test
 from gtpslam_env.benchmark.sweep import (
     BACKENDS,
+    COVARIANCE_ESTIMATORS,
     DEFAULT_ESTIMATORS,
+    MATCHED,
     PRESETS,
     SPARSE_SENSING,
     BenchmarkError,
@@ -46,9 +48,11 @@ def run_benchmark(
 
 __all__ = [
     "BACKENDS",
+    "COVARIANCE_ESTIMATORS",
     "DEFAULT_ESTIMATORS",
     "DRIVERS",
     "GUARD",
+    "MATCHED",
     "PRESETS",
     "REFERENCE",
     "SPARSE_SENSING",

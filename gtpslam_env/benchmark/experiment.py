@@ -16,6 +16,9 @@ import numpy as np
 
 METRIC_COLUMNS = ("position", "ego_position", "heading", "landmark", "landmarks_measured")
 DIAGNOSTIC_COLUMNS = ("wall_time", "lm_iterations", "ibr_rounds", "converged", "potential")
+# consistency (metrics.nees) of an estimate with covariances, else NaN; nees_note: why a NEES is NaN
+# though the estimate has covariances (not positive definite, ...), or ""
+NEES_COLUMNS = ("nees_position", "nees_landmark", "covariance_time", "nees_note")
 ROW_COLUMNS = (
     "noise_std",
     "run",
@@ -26,6 +29,7 @@ ROW_COLUMNS = (
     *DIAGNOSTIC_COLUMNS,
     "scored_steps",
     "vehicles_ended_early",
+    *NEES_COLUMNS,
     "error",
 )
 START_PREFIX = "start_dx_"  # start_dx_<j>: signed along-road start error of non-ego vehicle j [m]
@@ -70,7 +74,8 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     :data:`ROW_COLUMNS` and the :func:`start_columns`) per estimator; a failure is a
     row with status ``"failed"`` and its error. ``start_dx_<j>`` is the estimate's
     initial x of vehicle ``j`` minus the true one (along the road, [m], signed);
-    ``scored_steps`` the steps ``metrics.rmse`` scored, where it reports them (else NaN).
+    ``scored_steps`` the steps ``metrics.rmse`` scored, where it reports them (else NaN);
+    the :data:`NEES_COLUMNS` from :func:`nees_cells`.
     """
     import agents
     import estimators
@@ -112,6 +117,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
                     "potential": d.potential,
                     "scored_steps": _scored_steps(metrics),
                     "vehicles_ended_early": ended_early,
+                    **nees_cells(estimate, log),
                     "error": "",
                     **{c: float(v) for c, v in zip(columns, start_dx, strict=True)},
                 }
@@ -120,6 +126,31 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
             failed = _failed(base, label, _error(exc))
             rows.append({**failed, "vehicles_ended_early": ended_early, **dict.fromkeys(columns, float("nan"))})
     return {"key": exp.key, "rows": rows, "episode_time": episode_time}
+
+
+def nees_cells(estimate: Any, log: Any) -> dict[str, Any]:
+    """The :data:`NEES_COLUMNS` of a row: ``metrics.nees``'s mean position and landmark NEES of
+    an estimate that carries covariances (NaN without), the ``covariance_time`` [s] its
+    diagnostics report (NaN if none), and ``nees_note``: why a NEES is NaN although there are
+    covariances (the estimator's ``covariance_issue`` and ``nees``'s reason), or ``""``.
+    Never raises: a NEES that cannot be computed is NaN with the error in the note."""
+    from gtpslam_env.metrics import nees
+
+    extra = getattr(getattr(estimate, "diagnostics", None), "extra", None) or {}
+    cells = {
+        "nees_position": float("nan"),
+        "nees_landmark": float("nan"),
+        "covariance_time": float(extra.get("covariance_time", float("nan"))),
+        "nees_note": "",
+    }
+    if getattr(estimate, "covariances", None) is None:
+        return cells
+    try:
+        m = nees(estimate, log)
+    except Exception as exc:
+        return {**cells, "nees_note": f"NEES not computed: {_error(exc)}"}
+    notes = [n for n in (str(extra.get("covariance_issue", "")), m["reason"]) if n]
+    return {**cells, "nees_position": m["position"], "nees_landmark": m["landmark"], "nees_note": "; ".join(notes)}
 
 
 def crashed_result(exp: Experiment, error: str) -> dict[str, Any]:
@@ -149,5 +180,5 @@ def _error(exc: BaseException) -> str:
 def _failed(base: dict[str, Any], label: str, error: str) -> dict[str, Any]:
     row = {c: float("nan") for c in ROW_COLUMNS}
     row.update(base, estimator=label, status="failed", error=error, converged=False)
-    row.update(lm_iterations=0, ibr_rounds=0, landmarks_measured=0, vehicles_ended_early=0)
+    row.update(lm_iterations=0, ibr_rounds=0, landmarks_measured=0, vehicles_ended_early=0, nees_note="")
     return row

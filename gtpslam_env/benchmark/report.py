@@ -38,6 +38,11 @@ SUMMARY_COLUMNS = (
     *(f"{m}_vs_guard_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
     "scored_steps_median",
 )
+# consistency (metrics.anees over the runs with a finite NEES; NaN without covariances): the ANEES
+# (1 if consistent), its two-sided 95 % χ² bounds for that run count, and the count
+NEES_METRICS = ("position", "landmark")
+CONSISTENCY_COLUMNS = tuple(f"anees_{m}{q}" for m in NEES_METRICS for q in ("", "_low", "_high", "_runs"))
+SUMMARY_COLUMNS = (*SUMMARY_COLUMNS, *CONSISTENCY_COLUMNS)
 PACKAGES = ("gtpslam-env", "numpy", "gtsam", "highway-env", "gymnasium", "pettingzoo", "matplotlib")
 
 
@@ -157,7 +162,21 @@ def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: 
         for c in starts:
             dx = np.array([_value(r, c) for r in ok], dtype=float)
             entry[f"{c}_mean"] = float(dx[np.isfinite(dx)].mean()) if np.isfinite(dx).any() else float("nan")
+        entry.update(consistency_cells(ok))
         out.append(entry)
+    return out
+
+
+def consistency_cells(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The :data:`CONSISTENCY_COLUMNS` of one (σ, estimator) group: ``metrics.anees`` of its
+    rows' ``nees_position``/``nees_landmark`` (2-dof) over the runs where they are finite."""
+    from gtpslam_env.metrics import POSITION_DOF, anees
+
+    out: dict[str, Any] = {}
+    for m in NEES_METRICS:
+        a = anees([_value(r, f"nees_{m}") for r in rows], POSITION_DOF)
+        out.update({f"anees_{m}": a.value, f"anees_{m}_low": a.low, f"anees_{m}_high": a.high})
+        out[f"anees_{m}_runs"] = a.runs
     return out
 
 
@@ -202,6 +221,72 @@ def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = N
     plt.close(fig)
 
 
+def has_consistency(summary: list[dict[str, Any]]) -> bool:
+    """Whether any (σ, estimator) of ``summary`` has an ANEES (some estimator gave covariances)."""
+    return any(math.isfinite(float(r.get(f"anees_{m}", float("nan")))) for r in summary for m in NEES_METRICS)
+
+
+def plot_consistency(summary: list[dict[str, Any]], paths: list[Path], title: str | None = None) -> None:
+    """ANEES against σ per estimator (vehicle positions thick, landmarks thin), with the two-sided
+    95 % χ² bounds for each level's run count as a grey band (dotted in the estimator's colour
+    where its run count differs from the band's); 1 is consistent, above the band over-confident."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9.0, 4.4), constrained_layout=True)
+    rows_with = [r for r in summary if math.isfinite(float(r.get("anees_position", float("nan"))))]
+    estimators = [n for n in dict.fromkeys(r["estimator"] for r in summary) if any(
+        math.isfinite(float(r.get(f"anees_{m}", float("nan")))) for r in summary if r["estimator"] == n
+        for m in NEES_METRICS)]  # fmt: skip
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    # the band: per σ, the bounds of the largest run count among the estimators
+    band: dict[float, dict[str, Any]] = {}
+    for r in rows_with:
+        if r["noise_std"] not in band or r["anees_position_runs"] > band[r["noise_std"]]["anees_position_runs"]:
+            band[r["noise_std"]] = r
+    if band:
+        sig = np.array(sorted(band))
+        lo = np.array([band[s]["anees_position_low"] for s in sig], dtype=float)
+        hi = np.array([band[s]["anees_position_high"] for s in sig], dtype=float)
+        runs = sorted({int(band[s]["anees_position_runs"]) for s in sig})
+        label = f"95 % χ² bounds ({'/'.join(str(n) for n in runs)} runs)"
+        if sig.size == 1:
+            ax.errorbar(sig, [1.0], yerr=[[1.0 - lo[0]], [hi[0] - 1.0]], color="0.5", capsize=6, label=label)
+        else:
+            ax.fill_between(sig, lo, hi, color="0.6", alpha=0.3, lw=0, label=label)
+    ax.axhline(1.0, color="0.4", lw=0.8)
+    for idx, name in enumerate(estimators):
+        rows = [r for r in summary if r["estimator"] == name]
+        sigma = np.array([r["noise_std"] for r in rows])
+        color = colors[idx % len(colors)]
+        for metric, width, what in (("position", 2.6, "vehicles"), ("landmark", 1.0, "landmarks")):
+            value = np.array([r[f"anees_{metric}"] for r in rows], dtype=float)
+            style = "-" if metric == "position" else "--"
+            ax.plot(sigma, value, style, color=color, lw=width, marker="o", ms=3, label=f"{name} ({what})")
+        own = [r for r in rows if r["noise_std"] in band and r["anees_position_runs"] != band[r["noise_std"]][
+            "anees_position_runs"]]  # fmt: skip
+        if own:
+            s_own = np.array([r["noise_std"] for r in own])
+            for end in ("low", "high"):
+                ax.plot(s_own, [r[f"anees_position_{end}"] for r in own], ":", color=color, lw=1.0)
+    ax.set_xlabel("measurement noise level σ")
+    ax.set_ylabel("ANEES (NEES / dof, mean over runs)")
+    values = np.array([r[f"anees_{m}"] for r in summary for m in NEES_METRICS], dtype=float)
+    if np.any(np.isfinite(values) & (values > 0)):
+        ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    if title:
+        ax.set_title(title, fontsize=9)
+    for path in paths:
+        suffix = path.suffix.lstrip(".")
+        with atomic_open(path, "wb") as fh:
+            fig.savefig(fh, format=suffix, dpi=150)
+    plt.close(fig)
+
+
 def package_versions() -> dict[str, str]:
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
     for name in PACKAGES:
@@ -222,7 +307,9 @@ def write_outputs(
     guard: str = GUARD,
 ) -> dict[str, Path]:
     """Write results.csv, summary.csv, summary.md, rmse.png, rmse.svg and manifest.json into
-    ``out``; the summary compares every estimator with ``reference`` and ``guard`` (see :func:`summarise`)."""
+    ``out``; the summary compares every estimator with ``reference`` and ``guard`` (see :func:`summarise`).
+    Where some estimator gave covariances, also consistency.png and consistency.svg
+    (:func:`plot_consistency`)."""
     rows = rows_of(records)
     summary = summarise(rows, reference=reference, guard=guard)
     paths = {
@@ -241,6 +328,14 @@ def write_outputs(
             summary,
             [paths["figure_png"], paths["figure_svg"]],
             title=f"{len(records)} experiments; bands: bootstrap 95 % interval of the median",
+        )
+    if has_consistency(summary):
+        paths["consistency_png"] = out / "consistency.png"
+        paths["consistency_svg"] = out / "consistency.svg"
+        plot_consistency(
+            summary,
+            [paths["consistency_png"], paths["consistency_svg"]],
+            title=f"{len(records)} experiments; consistency of the estimators' covariances",
         )
     from dataclasses import asdict
 
@@ -282,12 +377,25 @@ def _paired_cell(r: dict[str, Any] | None, m: str, role: str) -> str:
     return f"{wins}/{pairs} (p {_p(r[f'{m}_vs_{role}_p'])})"
 
 
+def _anees_cell(r: dict[str, Any] | None) -> str:
+    if r is None:
+        return "—"
+    parts = []
+    for m in NEES_METRICS:
+        v = float(r.get(f"anees_{m}", math.nan))
+        if not math.isfinite(v):
+            parts.append("—")
+            continue
+        parts.append(f"{v:.3g} [{r[f'anees_{m}_low']:.2f}, {r[f'anees_{m}_high']:.2f}] (n {int(r[f'anees_{m}_runs'])})")
+    return " / ".join(parts)
+
+
 def format_markdown(summary: list[dict[str, Any]]) -> str:
     """Markdown tables per σ (rows) and estimator (columns): vehicle and landmark RMSE
     [m] as median [bootstrap 95 % interval]; the runs in which each estimator beat the
     reference (bundle adjustment) and the degeneracy guard on the same episode, with
-    the two-sided sign-test p-value; and the mean signed along-road start error of each
-    non-ego vehicle."""
+    the two-sided sign-test p-value; where estimators gave covariances, their ANEES with
+    its χ² bounds; and the mean signed along-road start error of each non-ego vehicle."""
     names = list(dict.fromkeys(r["estimator"] for r in summary))
     cell = {(r["noise_std"], r["estimator"]): r for r in summary}
     sigmas = sorted({r["noise_std"] for r in summary})
@@ -328,6 +436,18 @@ def format_markdown(summary: list[dict[str, Any]]) -> str:
                 lambda r, role=role: f"{_paired_cell(r, 'position', role)} / {_paired_cell(r, 'landmark', role)}",
             ),
         ]
+    if has_consistency(summary):
+        with_nees = [n for n in names if any(math.isfinite(float(r.get("anees_position", math.nan)))
+                                             or math.isfinite(float(r.get("anees_landmark", math.nan)))
+                                             for r in summary if r["estimator"] == n)]  # fmt: skip
+        out += [
+            "",
+            "Consistency: ANEES of vehicle positions / landmarks (mean NEES over the runs divided by the "
+            "2 dof; 1 if the covariances are right) with the two-sided 95 % χ² bounds for the runs counted "
+            "(n); above the bounds the estimator is over-confident:",
+            "",
+            *table(with_nees, _anees_cell),
+        ]
     starts = start_columns_of(summary, "_mean")
     if starts:
         vehicles = " / ".join(c[len(START_PREFIX) : -len("_mean")] for c in starts)
@@ -354,4 +474,9 @@ def format_summary(summary: list[dict[str, Any]]) -> str:
             f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {_ci_cell(r, 'position'):>26} {_ci_cell(r, 'landmark'):>26} "
             f"{_paired_cell(r, 'position', 'reference'):>30} {r['wall_time_median']:>9.3f} {int(r['failed']):>4}"
         )
+    if has_consistency(summary):
+        lines += ["", f"{'sigma':>6}  {'estimator':<28} ANEES vehicles / landmarks [95% chi2 bounds] (runs)"]
+        for r in summary:
+            if any(math.isfinite(float(r.get(f"anees_{m}", math.nan))) for m in NEES_METRICS):
+                lines.append(f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {_anees_cell(r)}")
     return "\n".join(lines)

@@ -28,6 +28,38 @@ from gtpslam_env.config import validate_config
 PAPER_NOISE = tuple(round(0.05 * i, 2) for i in range(1, 21))
 # inter-vehicle returns within 15 m and ±60° of the heading: the other vehicles are out of view for stretches
 SPARSE_SENSING = {"vehicle_sensing_range": 15.0, "vehicle_field_of_view": 2 * math.pi / 3}
+# The matched setting: a world that bundle adjustment's model describes exactly, in which its
+# covariances must be consistent (ANEES inside the χ² bounds; tests/gtpslam_env/test_nees.py).
+# - the ego alone (no other vehicle, no inter-vehicle return, no game interaction), starting on
+#   its lane centre with heading 0 (no start perturbation; its x_0 is known anyway), no lane
+#   change: its Nash plan is u = 0 exactly;
+# - the estimator's dynamics factor is told σ = hypot(sigma_dynamics, process_noise_std)
+#   (gtpslam_env.scenario): with sigma_dynamics negligible (1e-6) that is the simulator's
+#   process noise, the default [0.02, 0.02, 1e-4], to a relative 1e-9;
+# - the lane, heading and control-effort priors flat (σ = 1e3): the truth is not a draw from
+#   them, so informative ones would act as pseudo-measurements whose errors are not what they
+#   claim; the unknown controls are measured by odometry (σ 0.01 rad/s, the applied yaw rate
+#   plus Gaussian noise, as the estimator models it);
+# - landmark returns as always: range and bearing plus Gaussian noise of the σ the estimator
+#   is given, the bearing wrapped (so is the residual), selected by the true range only.
+# Tried and rejected (measured over 50 runs): informative priors (ANEES 0.5–0.7 at σ ≥ 0.2:
+# over-cautious); the process noise [3e-4, 3e-4, 3e-5] (the along-track position is then pinned
+# to millimetres while cos θ's curvature in the heading error adds a bias: ANEES 1.6 at σ 0.2,
+# 5.8 at 0.5); no odometry with flat effort priors (only the step-0 returns anchor the rotation:
+# rare runs with NEES ~ 50–90 at σ 0.5).
+MATCHED: dict[str, Any] = {
+    "start_lanes": [1],
+    "start_offsets": [0.0],
+    "lane_changes": [],
+    "initial_state_std": [0.0, 0.0, 0.0],
+    "sigma_dynamics": [1e-6, 1e-6, 1e-7],
+    "process_noise_std": [0.02, 0.02, 1e-4],
+    "sigma_lane": 1e3,
+    "sigma_heading": 1e3,
+    "sigma_control": 1e3,
+    "ego_odometry_std": 0.01,
+}
+COVARIANCE_ESTIMATORS = ("bundle-adjustment", "potential", "gtp-slam")  # those with a covariances option
 PRESETS: dict[str, dict[str, Any]] = {
     # about two minutes on a 2-core machine, and still shows the comparison
     "quick": {"noise": (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0), "runs": 20},
@@ -35,6 +67,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"noise": PAPER_NOISE, "runs": 50},
     # the paper's levels and runs with sparse inter-vehicle sensing
     "sparse": {"noise": PAPER_NOISE, "runs": 50, "config": SPARSE_SENSING},
+    # the consistency check: the matched world (MATCHED), covariances on
+    "matched": {
+        "noise": (0.05, 0.2, 0.5),
+        "runs": 50,
+        "config": MATCHED,
+        "estimators": COVARIANCE_ESTIMATORS,
+        "covariances": True,
+    },
 }
 # `prediction` (the drivers' game with no measurements) is the degeneracy guard: see report.GUARD
 DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "prediction")
@@ -46,7 +86,12 @@ class BenchmarkError(ValueError):
 
 @dataclass(frozen=True)
 class BenchmarkSpec:
-    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``."""
+    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``.
+
+    ``covariances``: pass ``covariances=True`` to every estimator that has that option (unless
+    its spec sets it), so the rows carry its NEES and the summary its ANEES; off by default
+    (covariance recovery costs time; see ``gtpslam speed covariance``).
+    """
 
     noise: tuple[float, ...] = PRESETS["quick"]["noise"]
     runs: int = PRESETS["quick"]["runs"]
@@ -54,6 +99,7 @@ class BenchmarkSpec:
     estimators: tuple[str, ...] = DEFAULT_ESTIMATORS
     config: dict[str, Any] = field(default_factory=dict)  # environment overrides (mismatch settings)
     drivers: str = DRIVERS[0]  # agents.play_episode(drivers=...): "open-loop" (default) or "feedback"
+    covariances: bool = False  # covariances=True to the estimators that take it: NEES/ANEES columns
 
     def __post_init__(self) -> None:
         if not self.noise:
@@ -74,6 +120,8 @@ class BenchmarkSpec:
         labels = [e for e in self.estimators]
         if len(set(labels)) != len(labels):
             raise BenchmarkError(f"estimators {labels} name one spec twice")
+        if not isinstance(self.covariances, bool):
+            raise BenchmarkError(f"covariances = {self.covariances!r} is invalid: expected True or False")
         if self.drivers not in DRIVERS:
             raise BenchmarkError(f"drivers = {self.drivers!r} is invalid: expected one of {', '.join(DRIVERS)}")
 
@@ -96,7 +144,9 @@ class BenchmarkSpec:
         for spec in self.estimators:
             try:
                 name, options = estimators.parse_spec(spec)
-                estimators.make(name, **options)  # fail now, not in a worker an hour later
+                made = estimators.make(name, **options)  # fail now, not in a worker an hour later
+                if self.covariances and "covariances" in getattr(made, "options", {}):
+                    options = {"covariances": True, **options}
             except ValueError as exc:
                 raise BenchmarkError(f"estimator spec {spec!r}: {exc}") from exc
             out.append((spec, name, options))
@@ -114,11 +164,14 @@ class BenchmarkSpec:
             )
 
     def fingerprint(self) -> str:
-        """A hash of everything that decides the results. The default drivers are left out of
-        it, so folders written before the drivers option existed keep their fingerprint."""
+        """A hash of everything that decides the results. The default drivers and
+        ``covariances=False`` are left out of it, so folders written before those options
+        existed keep their fingerprint."""
         fields = {**asdict(self), "noise": [float(s) for s in self.noise]}
         if fields["drivers"] == DRIVERS[0]:
             del fields["drivers"]
+        if not fields["covariances"]:
+            del fields["covariances"]
         blob = json.dumps(fields, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
