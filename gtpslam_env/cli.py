@@ -417,6 +417,7 @@ SPEED_MODULES = {
     "solver": "gtpslam_env.speed.solver",
     "estimators": "gtpslam_env.speed.estimators",
     "start_bias": "gtpslam_env.speed.start_bias",
+    "covariance": "gtpslam_env.speed.covariance",
 }
 
 

@@ -1,1 +1,1 @@
-"""Speed benchmarks (``gtpslam speed env|solver|estimators``): scripts that print figures."""
+"""Speed benchmarks (``gtpslam speed env|solver|estimators|start_bias|covariance``): scripts that print figures."""
