@@ -5,7 +5,7 @@
 ['gtp-slam', 'potential', 'bundle-adjustment', 'prediction']
 """
 
-from estimators.base import Diagnostics, Estimate, Estimator, EstimatorError, OptionsEstimator
+from estimators.base import Covariances, Diagnostics, Estimate, Estimator, EstimatorError, OptionsEstimator
 from estimators.online import (
     ONLINE_ENTRY_POINT_GROUP,
     OnlineEstimate,
@@ -36,6 +36,7 @@ __all__ = [
     "OnlineRun",
     "OnlineStart",
     "StepReturns",
+    "Covariances",
     "Diagnostics",
     "Estimate",
     "Estimator",

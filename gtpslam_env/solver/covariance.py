@@ -116,6 +116,7 @@ def marginal_covariances(
             issue = f"the information matrix is singular at the estimate ({_first_line(exc)})"
         if marginals is not None:
             issue = _read_out(marginals, layout, states, out_states, out_lms)
+        del linear, values, marginals  # the Bayes tree's teardown is part of the time
     return MarginalCovariances(out_states, out_lms, issue, time.perf_counter() - start)
 
 
