@@ -8,7 +8,10 @@ arrays with its custom terms primed (as the Python LM does, :mod:`gtpslam_env.so
 eliminates it once into a Bayes tree (GTSAM's sparse multifrontal Cholesky) and reads
 each variable's marginal block with ``Marginals.marginalCovariance`` (per key: the Bayes
 tree caches the separator marginals it passes through, so the whole set costs about one
-more sweep of the tree; no dense inverse of the information matrix is formed).
+more sweep of the tree; no dense inverse of the information matrix is formed). Bundle
+adjustment's vehicle positions, leaves of its graph, get theirs from their one factor and
+the observer pose's marginal instead (exact, and about 5× faster than the per-key read-out:
+see ``_position_marginals``).
 
 Frames. GTSAM's Pose2 tangent is the body frame: a pose ``(p, θ)`` retracted by ``δ`` has
 world position ``p + R(θ) δ_xy`` and heading ``θ + δ_θ``, so a Pose2 marginal ``Σ_body``
@@ -115,21 +118,26 @@ def marginal_covariances(
             marginals = None
             issue = f"the information matrix is singular at the estimate ({_first_line(exc)})"
         if marginals is not None:
-            issue = _read_out(marginals, layout, states, out_states, out_lms)
+            issue = _read_out(marginals, linear, layout, states, out_states, out_lms)
         del linear, values, marginals  # the Bayes tree's teardown is part of the time
     return MarginalCovariances(out_states, out_lms, issue, time.perf_counter() - start)
 
 
-def _read_out(marginals: gtsam.Marginals, layout, states: np.ndarray, out_states, out_lms) -> str:
+def _read_out(
+    marginals: gtsam.Marginals, linear: gtsam.GaussianFactorGraph, layout, states: np.ndarray, out_states, out_lms
+) -> str:
     bad: list[str] = []
+    pose_body: dict[int, np.ndarray] = {}
     for i in layout.players:
         first = layout.first_step(i)
-        body = np.array([marginals.marginalCovariance(state_key(i, k)) for k in range(first, layout.horizon + 1)])
+        keys = [state_key(i, k) for k in range(first, layout.horizon + 1)]
+        body = np.array([marginals.marginalCovariance(key) for key in keys])
+        pose_body.update(zip(keys, body, strict=True))
         out_states[i, first:] = pose_covariance_to_world(body, states[i, first:, 2])
         bad += [f"x[{i},{k}]" for k in first + np.flatnonzero(~positive_definite(out_states[i, first:]))]
     if layout.positions:
         i, k = np.array(layout.positions).T
-        out_states[i, k, :2, :2] = [marginals.marginalCovariance(position_key(*ik)) for ik in layout.positions]
+        out_states[i, k, :2, :2] = _position_marginals(marginals, linear, layout, pose_body)
         bad += [f"p[{i[m]},{k[m]}]" for m in np.flatnonzero(~positive_definite(out_states[i, k, :2, :2]))]
     if layout.landmarks:
         j = np.array(layout.landmarks)
@@ -139,6 +147,53 @@ def _read_out(marginals: gtsam.Marginals, layout, states: np.ndarray, out_states
         return ""
     more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
     return f"marginal covariances not positive definite: {', '.join(bad[:5])}{more}"
+
+
+def _position_marginals(
+    marginals: gtsam.Marginals, linear: gtsam.GaussianFactorGraph, layout, pose_body: dict[int, np.ndarray]
+) -> np.ndarray:
+    """Marginal covariances ``(P, 2, 2)`` of the Point2 positions of ``layout.positions``.
+
+    A position in exactly one linear factor ``A_p δp + A_x δx − b`` whose only other key (if
+    any) is a pose with a known marginal ``Σ_x`` (bundle adjustment's inter-vehicle return: a
+    non-ego position seen from the ego's pose) is a leaf of the graph: the joint density is
+    ``p(δp | δx) p(δx)`` with ``δp | δx ~ N(−G δx + c, (A_pᵀA_p)⁻¹)``, ``G = (A_pᵀA_p)⁻¹A_pᵀA_x``, so
+    ``Σ_p = (A_pᵀA_p)⁻¹ + G Σ_x Gᵀ`` exactly; these are computed together in NumPy. Any other
+    position is read from the Bayes tree (``marginalCovariance``)."""
+    keys = [position_key(i, k) for i, k in layout.positions]
+    index = {key: m for m, key in enumerate(keys)}
+    owners: list[list[int]] = [[] for _ in keys]
+    for f in range(linear.size()):
+        for key in linear.at(f).keys():
+            m = index.get(key)
+            if m is not None:
+                owners[m].append(f)
+    out = np.empty((len(keys), 2, 2))
+    leaves: dict[int, list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = {}  # rows -> (m, A_p, A_x, Σ_x)
+    for m, key in enumerate(keys):
+        factor = linear.at(owners[m][0]) if len(owners[m]) == 1 else None
+        fkeys = list(factor.keys()) if factor is not None else []
+        others = [k for k in fkeys if k != key]
+        if factor is None or len(others) > 1 or any(o not in pose_body for o in others):
+            out[m] = marginals.marginalCovariance(key)
+            continue
+        a, _ = factor.jacobian()
+        at = 0 if fkeys[0] == key else 3  # columns in key order: Point2 2, Pose2 3
+        a_p = a[:, at : at + 2]
+        a_x = np.delete(a, np.s_[at : at + 2], axis=1) if others else np.zeros((a.shape[0], 3))
+        sigma_x = pose_body[others[0]] if others else np.zeros((3, 3))
+        leaves.setdefault(a.shape[0], []).append((m, a_p, a_x, sigma_x))
+    for group in leaves.values():
+        m = np.array([g[0] for g in group])
+        a_p, a_x, sigma_x = (np.array([g[j] for g in group]) for j in (1, 2, 3))
+        info = np.swapaxes(a_p, 1, 2) @ a_p
+        ok = np.linalg.eigvalsh(info)[:, 0] > 1e-12 * np.maximum(np.abs(info).max(axis=(1, 2)), 1e-300)
+        for j in m[~ok]:  # a degenerate factor: let the Bayes tree answer (or fail) for it
+            out[j] = marginals.marginalCovariance(keys[j])
+        info_inv = np.linalg.inv(info[ok])
+        gain = info_inv @ np.swapaxes(a_p[ok], 1, 2) @ a_x[ok]
+        out[m[ok]] = info_inv + gain @ sigma_x[ok] @ np.swapaxes(gain, 1, 2)
+    return out
 
 
 def positive_definite(cov: np.ndarray) -> np.ndarray:

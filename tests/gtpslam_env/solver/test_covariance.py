@@ -12,14 +12,18 @@ from solver_helpers import make_observations, small_game
 import agents
 import estimators
 from estimators.base import Covariances, Estimate, EstimatorError
+from estimators.bundle_adjustment import build_bundle_adjustment
+from estimators.initial import initial_guess
 from gtpslam_env.solver.covariance import (
+    linearize_at,
     marginal_covariances,
     pose_covariance_to_world,
     positive_definite,
 )
 from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import solve_potential
-from gtpslam_env.solver.variables import Layout, control_key, landmark_key, state_key
+from gtpslam_env.solver.lm import levenberg_marquardt
+from gtpslam_env.solver.variables import Layout, control_key, landmark_key, position_key, state_key
 
 
 def single_pose_problem(graph: gtsam.NonlinearFactorGraph, pose: np.ndarray) -> LeastSquaresProblem:
@@ -154,6 +158,20 @@ def test_bundle_adjustment_covariances_are_honest_about_what_it_estimates(short_
     # the option changes nothing else
     plain = estimators.make("bundle-adjustment").estimate(problem)
     np.testing.assert_array_equal(plain.states, est.states)
+
+
+def test_bundle_adjustment_leaf_positions_match_the_bayes_tree(short_episode):
+    """The non-ego positions' marginals from their one factor (the leaf formula) equal GTSAM's."""
+    problem = short_episode.problem()
+    est = estimators.make("bundle-adjustment", covariances=True).estimate(problem)
+    ls = build_bundle_adjustment(problem, *initial_guess(problem))
+    result = levenberg_marquardt(ls)
+    linear, values = linearize_at(ls, result.arrays)
+    marginals = gtsam.Marginals(linear, values)
+    assert len(ls.layout.positions) > 50
+    for i, k in ls.layout.positions:
+        expected = marginals.marginalCovariance(position_key(i, k))
+        np.testing.assert_allclose(est.covariances.states[i, k, :2, :2], expected, rtol=1e-6, atol=1e-14)
 
 
 def test_game_estimators_share_the_potential_covariance(short_episode):
