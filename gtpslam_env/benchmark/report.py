@@ -275,7 +275,13 @@ def plot_consistency(summary: list[dict[str, Any]], paths: list[Path], title: st
     ax.set_ylabel("ANEES (NEES / dof, mean over runs)")
     values = np.array([r[f"anees_{m}"] for r in summary for m in NEES_METRICS], dtype=float)
     if np.any(np.isfinite(values) & (values > 0)):
+        from matplotlib.ticker import ScalarFormatter
+
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(ScalarFormatter())
+        positive = values[np.isfinite(values) & (values > 0)]
+        if positive.max() / min(positive.min(), 0.5) < 30:  # within about a decade and a half: label minor ticks
+            ax.yaxis.set_minor_formatter(ScalarFormatter())
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     if title:
