@@ -42,11 +42,12 @@ SPARSE_SENSING = {"vehicle_sensing_range": 15.0, "vehicle_field_of_view": 2 * ma
 #   plus Gaussian noise, as the estimator models it);
 # - landmark returns as always: range and bearing plus Gaussian noise of the σ the estimator
 #   is given, the bearing wrapped (so is the residual), selected by the true range only.
-# Tried and rejected (measured over 50 runs): informative priors (ANEES 0.5–0.7 at σ ≥ 0.2:
-# over-cautious); the process noise [3e-4, 3e-4, 3e-5] (the along-track position is then pinned
-# to millimetres while cos θ's curvature in the heading error adds a bias: ANEES 1.6 at σ 0.2,
-# 5.8 at 0.5); no odometry with flat effort priors (only the step-0 returns anchor the rotation:
-# rare runs with NEES ~ 50–90 at σ 0.5).
+# Tried and rejected (bundle adjustment, 50 runs each): the default lane/heading/effort priors
+# (40 steps, process noise 3e-4: ANEES 0.74 at σ 0.2, 0.69 at 0.5, over-cautious); the process
+# noise [3e-4, 3e-4, 3e-5] with flat priors and odometry (the along-track position is then
+# pinned to millimetres while cos θ's curvature in the heading error adds a bias: ANEES 1.6 at
+# σ 0.2, 5.8 at 0.5 over the full horizon); flat priors without odometry (only the step-0
+# returns anchor the rotation: at σ 0.5 single runs with NEES 45–94).
 MATCHED: dict[str, Any] = {
     "start_lanes": [1],
     "start_offsets": [0.0],

@@ -115,10 +115,9 @@ def test_bundle_adjustment_is_consistent_in_the_matched_setting(sigma):
 
     Measured (seeds 0–49): position 0.89 at σ 0.2, 0.95 at σ 0.5; landmarks 0.89, 0.95; bounds
     [0.742, 1.296]. What moves it out (measured): a σ off by a factor 2 scales it by 4 or 1/4;
-    the lane/heading/effort priors at their defaults give 0.5–0.7 at σ ≥ 0.2 (over-cautious);
-    the process noise at [3e-4, 3e-4, 3e-5] (told exactly) gives 1.6 and 5.8 over the full
-    horizon (cos θ's curvature against a millimetre along-track σ).
-    """
+    the default lane/heading/effort priors give 0.740 (at the lower bound) and 0.69 (over-cautious; with process
+    noise 3e-4); the process noise at [3e-4, 3e-4, 3e-5] (told exactly) gives 1.6 and 5.8 over
+    the full horizon (cos θ's curvature against a millimetre along-track σ)."""
     values, landmark_values = [], []
     estimator = estimators.make("bundle-adjustment", covariances=True)
     for seed in range(50):
