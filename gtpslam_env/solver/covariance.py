@@ -10,7 +10,7 @@ each variable's marginal block with ``Marginals.marginalCovariance`` (per key: t
 tree caches the separator marginals it passes through, so the whole set costs about one
 more sweep of the tree; no dense inverse of the information matrix is formed). Bundle
 adjustment's vehicle positions, leaves of its graph, get theirs from their one factor and
-the observer pose's marginal instead (exact, and about 5× faster than the per-key read-out:
+the observer pose's marginal instead (exact, and about 3× faster than the per-key read-out:
 see ``_position_marginals``).
 
 Frames. GTSAM's Pose2 tangent is the body frame: a pose ``(p, θ)`` retracted by ``δ`` has
