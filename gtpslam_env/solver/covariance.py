@@ -118,7 +118,10 @@ def marginal_covariances(
             marginals = None
             issue = f"the information matrix is singular at the estimate ({_first_line(exc)})"
         if marginals is not None:
-            issue = _read_out(marginals, linear, layout, states, out_states, out_lms)
+            try:
+                issue = _read_out(marginals, linear, layout, states, out_states, out_lms)
+            except (RuntimeError, np.linalg.LinAlgError) as exc:  # GTSAM refused a marginal
+                issue = f"a marginal covariance could not be read from the Bayes tree ({_first_line(exc)})"
         del linear, values, marginals  # the Bayes tree's teardown is part of the time
     return MarginalCovariances(out_states, out_lms, issue, time.perf_counter() - start)
 
