@@ -35,7 +35,9 @@ SPARSE_SENSING = {"vehicle_sensing_range": 15.0, "vehicle_field_of_view": 2 * ma
 #   change: its Nash plan is u = 0 exactly;
 # - the estimator's dynamics factor is told σ = hypot(sigma_dynamics, process_noise_std)
 #   (gtpslam_env.scenario): with sigma_dynamics negligible (1e-6) that is the simulator's
-#   process noise, the default [0.02, 0.02, 1e-4], to a relative 1e-6;
+#   process noise, the default [0.02, 0.02, 1e-4], to a relative 1e-6 (the drivers plan with
+#   that stiff a dynamics weight too: their LM then barely steers, harmless here, where the
+#   plan from the lane centre is u = 0; do not perturb the start in this world);
 # - the lane, heading and control-effort priors flat (σ = 1e3): the truth is not a draw from
 #   them, so informative ones would act as pseudo-measurements whose errors are not what they
 #   claim; the unknown controls are measured by odometry (σ 0.01 rad/s, the applied yaw rate
