@@ -181,9 +181,9 @@ def _position_marginals(
             out[m] = marginals.marginalCovariance(key)
             continue
         a, _ = factor.jacobian()
-        at = 0 if fkeys[0] == key else 3  # columns in key order: Point2 2, Pose2 3
-        a_p = a[:, at : at + 2]
-        a_x = np.delete(a, np.s_[at : at + 2], axis=1) if others else np.zeros((a.shape[0], 3))
+        first = fkeys[0] == key  # columns in key order: Point2 2, Pose2 3
+        a_p = a[:, :2] if first else a[:, 3:5]
+        a_x = (a[:, 2:5] if first else a[:, :3]) if others else np.zeros((a.shape[0], 3))
         sigma_x = pose_body[others[0]] if others else np.zeros((3, 3))
         leaves.setdefault(a.shape[0], []).append((m, a_p, a_x, sigma_x))
     for group in leaves.values():
