@@ -28,6 +28,41 @@ from gtpslam_env.config import validate_config
 PAPER_NOISE = tuple(round(0.05 * i, 2) for i in range(1, 21))
 # inter-vehicle returns within 15 m and ±60° of the heading: the other vehicles are out of view for stretches
 SPARSE_SENSING = {"vehicle_sensing_range": 15.0, "vehicle_field_of_view": 2 * math.pi / 3}
+# The matched setting: a world that bundle adjustment's model describes exactly, in which its
+# covariances must be consistent (ANEES inside the χ² bounds; tests/gtpslam_env/test_nees.py).
+# - the ego alone (no other vehicle, no inter-vehicle return, no game interaction), starting on
+#   its lane centre with heading 0 (no start perturbation; its x_0 is known anyway), no lane
+#   change: its Nash plan is u = 0 exactly;
+# - the estimator's dynamics factor is told σ = hypot(sigma_dynamics, process_noise_std)
+#   (gtpslam_env.scenario): with sigma_dynamics negligible (1e-6) that is the simulator's
+#   process noise, the default [0.02, 0.02, 1e-4], to a relative 1e-6 (the drivers plan with
+#   that stiff a dynamics weight too: their LM then barely steers, harmless here, where the
+#   plan from the lane centre is u = 0; do not perturb the start in this world);
+# - the lane, heading and control-effort priors flat (σ = 1e3): the truth is not a draw from
+#   them, so informative ones would act as pseudo-measurements whose errors are not what they
+#   claim; the unknown controls are measured by odometry (σ 0.01 rad/s, the applied yaw rate
+#   plus Gaussian noise, as the estimator models it);
+# - landmark returns as always: range and bearing plus Gaussian noise of the σ the estimator
+#   is given, the bearing wrapped (so is the residual), selected by the true range only.
+# Tried and rejected (bundle adjustment, 50 runs each): the default lane/heading/effort priors
+# (40 steps, process noise 3e-4: ANEES 0.74 at σ 0.2, 0.69 at 0.5, over-cautious); the process
+# noise [3e-4, 3e-4, 3e-5] with flat priors and odometry (the along-track position is then
+# pinned to millimetres while cos θ's curvature in the heading error adds a bias: ANEES 1.6 at
+# σ 0.2, 5.8 at 0.5 over the full horizon); flat priors without odometry (only the step-0
+# returns anchor the rotation: at σ 0.5 single runs with NEES 45–94).
+MATCHED: dict[str, Any] = {
+    "start_lanes": [1],
+    "start_offsets": [0.0],
+    "lane_changes": [],
+    "initial_state_std": [0.0, 0.0, 0.0],
+    "sigma_dynamics": [1e-6, 1e-6, 1e-7],
+    "process_noise_std": [0.02, 0.02, 1e-4],
+    "sigma_lane": 1e3,
+    "sigma_heading": 1e3,
+    "sigma_control": 1e3,
+    "ego_odometry_std": 0.01,
+}
+COVARIANCE_ESTIMATORS = ("bundle-adjustment", "potential", "gtp-slam")  # those with a covariances option
 PRESETS: dict[str, dict[str, Any]] = {
     # about two minutes on a 2-core machine, and still shows the comparison
     "quick": {"noise": (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0), "runs": 20},
@@ -35,6 +70,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"noise": PAPER_NOISE, "runs": 50},
     # the paper's levels and runs with sparse inter-vehicle sensing
     "sparse": {"noise": PAPER_NOISE, "runs": 50, "config": SPARSE_SENSING},
+    # the consistency check: the matched world (MATCHED), covariances on
+    "matched": {
+        "noise": (0.05, 0.2, 0.5),
+        "runs": 50,
+        "config": MATCHED,
+        "estimators": COVARIANCE_ESTIMATORS,
+        "covariances": True,
+    },
 }
 # `prediction` (the drivers' game with no measurements) is the degeneracy guard: see report.GUARD
 DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "prediction")
@@ -46,7 +89,12 @@ class BenchmarkError(ValueError):
 
 @dataclass(frozen=True)
 class BenchmarkSpec:
-    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``."""
+    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``.
+
+    ``covariances``: pass ``covariances=True`` to every estimator that has that option (unless
+    its spec sets it), so the rows carry its NEES and the summary its ANEES; off by default
+    (covariance recovery costs time; see ``gtpslam speed covariance``).
+    """
 
     noise: tuple[float, ...] = PRESETS["quick"]["noise"]
     runs: int = PRESETS["quick"]["runs"]
@@ -55,6 +103,7 @@ class BenchmarkSpec:
     config: dict[str, Any] = field(default_factory=dict)  # environment overrides (mismatch settings)
     drivers: str = DRIVERS[0]  # agents.play_episode(drivers=...): "open-loop" (default) or "feedback"
     rpe_delta: int = 1  # the step offset of the rows' relative pose error (metrics.rpe)
+    covariances: bool = False  # covariances=True to the estimators that take it: NEES/ANEES columns
 
     def __post_init__(self) -> None:
         if not self.noise:
@@ -75,6 +124,8 @@ class BenchmarkSpec:
         labels = [e for e in self.estimators]
         if len(set(labels)) != len(labels):
             raise BenchmarkError(f"estimators {labels} name one spec twice")
+        if not isinstance(self.covariances, bool):
+            raise BenchmarkError(f"covariances = {self.covariances!r} is invalid: expected True or False")
         if self.drivers not in DRIVERS:
             raise BenchmarkError(f"drivers = {self.drivers!r} is invalid: expected one of {', '.join(DRIVERS)}")
         if isinstance(self.rpe_delta, bool) or not isinstance(self.rpe_delta, int) or self.rpe_delta < 1:
@@ -99,7 +150,9 @@ class BenchmarkSpec:
         for spec in self.estimators:
             try:
                 name, options = estimators.parse_spec(spec)
-                estimators.make(name, **options)  # fail now, not in a worker an hour later
+                made = estimators.make(name, **options)  # fail now, not in a worker an hour later
+                if self.covariances and "covariances" in getattr(made, "options", {}):
+                    options = {"covariances": True, **options}
             except ValueError as exc:
                 raise BenchmarkError(f"estimator spec {spec!r}: {exc}") from exc
             out.append((spec, name, options))
@@ -117,13 +170,16 @@ class BenchmarkSpec:
             )
 
     def fingerprint(self) -> str:
-        """A hash of everything that decides the results. The default drivers and RPE offset are
-        left out of it, so folders written before those options existed keep their fingerprint."""
+        """A hash of everything that decides the results. The default drivers, RPE offset and
+        ``covariances=False`` are left out of it, so folders written before those options
+        existed keep their fingerprint."""
         fields = {**asdict(self), "noise": [float(s) for s in self.noise]}
         if fields["drivers"] == DRIVERS[0]:
             del fields["drivers"]
         if fields["rpe_delta"] == 1:
             del fields["rpe_delta"]
+        if not fields["covariances"]:
+            del fields["covariances"]
         blob = json.dumps(fields, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

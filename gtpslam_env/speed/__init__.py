@@ -1,1 +1,2 @@
-"""Speed benchmarks (``gtpslam speed env|solver|estimators|online``): scripts that print figures."""
+"""Speed benchmarks (``gtpslam speed env|solver|estimators|start_bias|online|covariance``): scripts
+that print figures."""
