@@ -69,6 +69,7 @@ class Problem:
     observer: int
     landmark_ids: np.ndarray  # (M,) int, the log's landmark ids
     last_sensed_steps: np.ndarray  # (N,) int
+    objectives: str = "nominal"  # "nominal" | "true" (an oracle's problem)
 
     @property
     def n_players(self) -> int:
@@ -164,6 +165,24 @@ class EpisodeLog:
             landmark_ids=ids,
             last_sensed_steps=last,
         )
+
+    def oracle_problem(self, observer: int | None = None) -> Problem:
+        """An ORACLE's problem: :meth:`problem` with the told objectives replaced by the drivers'
+        TRUE ones (every driver's lane targets and σ_lane, σ_heading, σ_control from
+        :attr:`true_game`), ``objectives="true"``. The initial-state knowledge, the told
+        dynamics σ and the measurements are :meth:`problem`'s. It reads the ground truth: the
+        benchmark hands it only to estimators flagged ``reads_truth`` (``oracle-objectives``).
+        """
+        problem = self.problem(observer)
+        t = self.true_game
+        game = replace(
+            problem.game,
+            lane_targets=np.array(t.lane_targets, dtype=float),
+            sigma_lane=np.array(t.sigma_lane, dtype=float),
+            sigma_heading=np.array(t.sigma_heading, dtype=float),
+            sigma_control=np.array(t.sigma_control, dtype=float),
+        )
+        return replace(problem, game=game, objectives="true")
 
     def _told_game(self, observer: int) -> Game:
         """The nominal game with ``observer``'s initial-state knowledge."""

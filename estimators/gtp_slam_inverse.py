@@ -1,0 +1,322 @@
+"""GTP-SLAM with unknown objectives: each non-ego driver's objective inferred with the SLAM estimate.
+
+GTP-SLAM (:mod:`estimators.gtp_slam`) is told every driver's objective. Here each non-ego
+driver ``i`` has unknown objective parameters ``θ_i = (b_i, s_i)``: a lane offset ``b_i``
+[m] added to its lane targets, and log-scales ``s_i = (s_lane, s_heading, s_control)`` of
+its cost σ's (``σ_lane · e^{s_lane}``, ...), exactly what ``driver_lane_offset_std`` /
+``driver_weight_std`` (``--driver-variation``) perturb in :mod:`gtpslam_env.scenario`. The
+told (nominal) objective is the prior: ``b_i ~ N(0, σ_b²)``, ``s_i ~ N(0, σ_s² I)`` with
+``σ_b``, ``σ_s`` the benchmark's driver-variation σ's (:data:`gtpslam_env.cli.DRIVER_VARIATION`,
+options ``lane_offset_prior_std``, ``log_weight_prior_std``).
+
+The trap. Putting ``θ`` into the estimation game's potential and minimising over it makes
+the weights collapse: shrinking a weight lowers every cost. The weights therefore enter
+through the *equilibrium conditions*, as in Peters, Fridovich-Keil, Rubies-Royo, Tomlin and
+Stachniss, "Inferring objectives in continuous dynamic games from noise-corrupted partial
+state observations" (RSS 2021): the estimate must satisfy each player's first-order
+stationarity (KKT) conditions with respect to its own variables, as soft residuals next to
+the measurements.
+
+The KKT residual used here. Player ``i``'s driving-game objective is
+``L^i = Σ_k w_lane (y_k − t_k − b)² + w_heading θ_k² + w_control u_k² + interactions`` (the
+residuals of :mod:`gtpslam_env.game`, ``w = 1/σ²``), with the dynamics ``x_{k+1} = f(x_k, u_k)``
+as constraints with multipliers ``λ_{k+1}`` (Peters et al.'s formulation; the estimation
+game's stiff soft dynamics is the same condition with ``λ`` the scaled dynamics defect). Its
+own variables are ``x_1 … x_K, u_0 … u_{K−1}`` (a driver does not choose its start).
+Eliminating ``λ`` by the backward (costate) recursion ``λ_K = g_K``,
+``λ_k = g_k + A_kᵀ λ_{k+1}`` (``g_k = ½∂L^i/∂x_k``, ``A_k, B_k`` the dynamics Jacobians of
+:mod:`gtpslam_env.dynamics`) leaves one condition per control, ``w_control u_k + B_kᵀ λ_{k+1} = 0``.
+Divided by ``w_control`` it is a control deviation [rad/s] (how far ``u_k`` is from the
+player's best response):
+
+    r_k(z; θ) = u_k + ρ_lane F_k^lane − ρ_lane b F_k^offset + ρ_heading F_k^heading + ρ_b F_k^interaction,
+
+with ``ρ_lane = w_lane / w_control``, ``ρ_heading = w_heading / w_control``,
+``ρ_b = 1 / w_control`` and ``F`` the costate-propagated gradients of each term at the
+trajectory ``z`` (:func:`kkt_features`). For fixed ``z`` it is LINEAR in
+``φ = (ρ_lane, ρ_lane b, ρ_heading, ρ_b)``, which is in one-to-one correspondence with
+``θ_i``. It cannot be lowered by shrinking every weight: the control term ``u_k`` carries
+the scale, and a smaller ``w_control`` makes the fixed 1/d interaction relatively stronger.
+
+The algorithm: alternation (block coordinate descent) between
+
+(a) the estimation game given ``θ`` — GTP-SLAM itself (:class:`estimators.gtp_slam.GTPSLAM`,
+    start conditioning and the IBR certificate included) on the told game with each
+    driver's objective replaced by ``θ̂_i``; and
+(b) for each non-ego driver, at the trajectories ``z`` of (a), the small nonlinear least
+    squares in its four parameters ``‖r(z; θ_i)/σ_kkt‖² + (b_i/σ_b)² + ‖s_i/σ_s‖²``
+    (Levenberg–Marquardt in ``θ_i``; the residual is linear in ``φ(θ_i)``).
+
+At ``z`` the equilibrium of (a) the driving-game residual ``r`` equals the measurement force
+on player ``i``'s controls (divided by ``w_control``); so (b) moves ``θ_i`` until the game's
+equilibrium no longer needs the measurements to pull it, i.e. until the equilibrium fits
+them. The measurement fit enters through ``z``. (a)–(b) repeat until no parameter moves
+more than ``tol`` prior σ, or ``iterations`` times; the estimate is step (a)'s last solve.
+
+``σ_kkt`` (``kkt_std``; default: the player's nominal σ_control, the scale at which the
+game itself weighs a control deviation) is how far a real driver's controls may be from an
+exact best response.
+
+Range: a parameter is valid while finite and within ``max_prior_sigmas`` prior σ of nominal
+(so every weight stays positive and finite). If step (b) leaves that range the alternation
+stops, ``θ`` stays at its last valid value (the estimate is finite), and the diagnostics say
+``converged=False`` with the reason in ``extra["objective_error"]``.
+
+Diagnostics ``extra`` (besides GTP-SLAM's, from the final solve): ``objectives`` (per
+player ``{"lane_offset", "log_weights", "estimated"}``: ``log_weights`` are the log-scales of
+``σ_lane, σ_heading, σ_control``; the ego's stay nominal, ``estimated`` False),
+``objective_iterations``, ``objective_moves`` (per alternation, the largest parameter move
+[prior σ]), ``kkt_rms`` (per player, RMS of ``r`` [rad/s] at the estimate),
+``objective_converged`` and ``objective_error``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+
+from estimators.base import Estimate, EstimatorError, OptionsEstimator, check_problem
+from estimators.gtp_slam import GTPSLAM
+from gtpslam_env import game as game_terms
+from gtpslam_env.cli import DRIVER_VARIATION
+from gtpslam_env.config import default_config
+from gtpslam_env.game import Game
+from gtpslam_env.log import Problem
+from gtpslam_env.measurements import RelativeReturns
+from gtpslam_env.solver import LMOptions, best_response
+from gtpslam_env.solver.starts import held_starts
+
+# which σ each log-weight scales, in order (the scenario's driver_weight_scales columns)
+WEIGHT_TERMS = ("sigma_lane", "sigma_heading", "sigma_control")
+PARAMETERS = ("lane_offset", *(f"log_{t}" for t in WEIGHT_TERMS))
+FD_STEPS = np.array([1e-3, 1e-3, 1e-3, 1e-3])  # forward-difference steps of (b [m], s_lane, s_heading, s_control)
+
+
+def objective_game(game: Game, offsets: np.ndarray, log_scales: np.ndarray) -> Game:
+    """``game`` with player ``i``'s lane targets moved by ``offsets[i]`` [m] and its
+    ``σ_lane, σ_heading, σ_control`` scaled by ``exp(log_scales[i])`` ``(N, 3)``: the
+    driver variation of :func:`gtpslam_env.scenario.make_scenario` with these values."""
+    scales = np.exp(np.asarray(log_scales, dtype=float))
+    return replace(
+        game,
+        lane_targets=np.asarray(game.lane_targets, dtype=float) + np.asarray(offsets, dtype=float)[:, None],
+        **{name: np.asarray(getattr(game, name), dtype=float) * scales[:, c] for c, name in enumerate(WEIGHT_TERMS)},
+    )
+
+
+def plan_game(game: Game, theta: np.ndarray, starts: np.ndarray, plan_dynamics_std: np.ndarray) -> Game:
+    """The drivers' game a driver plans in: ``game``'s objectives moved by ``theta`` ``(N, 4)``,
+    its dynamics σ the planning σ ``plan_dynamics_std`` (the drivers' near-hard dynamics,
+    not the estimator's process-noise-inflated one) and every start held at ``starts``."""
+    moved = objective_game(game, theta[:, 0], theta[:, 1:])
+    return held_starts(replace(moved, sigma_dynamics=np.asarray(plan_dynamics_std, dtype=float)), starts)
+
+
+@dataclass(frozen=True)
+class ObjectiveFit:
+    theta: np.ndarray  # (4,)
+    cost: float
+    measurement_rms: float  # whitened RMS of the driver's returns at its equilibrium response
+    iterations: int
+    converged: bool
+
+
+def fit_objective(
+    i: int,
+    game: Game,
+    theta: np.ndarray,
+    states: np.ndarray,
+    controls: np.ndarray,
+    returns: RelativeReturns,
+    prior_std: np.ndarray,
+    plan_dynamics_std: np.ndarray,
+    lm_options: LMOptions,
+    max_iterations: int = 6,
+    fd_steps: np.ndarray = FD_STEPS,
+) -> ObjectiveFit:
+    """Step (b) for driver ``i``: minimise ``‖r_meas(z_i*(θ_i))‖² + ‖θ_i/prior_std‖²`` over its
+    four parameters by Levenberg–Marquardt, where ``z_i*(θ_i)`` is its best response (the
+    trajectory that satisfies its stationarity conditions exactly) in :func:`plan_game` to the
+    others' ``states`` from its start ``states[i, 0]``, and ``r_meas`` the whitened returns
+    ``returns`` of it (``game.relative_residual`` against the observers' ``states``).
+    Jacobians by forward differences (``fd_steps``). Never raises; the caller checks the range."""
+    starts = np.asarray(states[:, 0], dtype=float)
+
+    def respond(theta_i, warm):
+        full = theta.copy()
+        full[i] = theta_i
+        br = best_response(i, plan_game(game, full, starts, plan_dynamics_std), warm[0], warm[1], lm_options=lm_options)
+        return br
+
+    def residual(x_i):
+        r = game_terms.relative_residual(
+            states[returns.observer, returns.step], x_i[returns.step], returns.values, returns.std
+        ).reshape(-1)
+        return r
+
+    t = np.array(theta[i], dtype=float)
+    base = respond(t, (states, controls))
+    warm = (base.states, base.controls)
+    r_meas = residual(base.states[i])
+    r = np.concatenate([r_meas, t / prior_std])
+    cost = float(r @ r)
+    lam = 1e-2
+    converged = False
+    its = 0
+    for its in range(1, max_iterations + 1):
+        jac = np.empty((r.size, 4))
+        for c in range(4):
+            tc = t.copy()
+            tc[c] += fd_steps[c]
+            rc = np.concatenate([residual(respond(tc, warm).states[i]), tc / prior_std])
+            jac[:, c] = (rc - r) / fd_steps[c]
+        h, g = jac.T @ jac, jac.T @ r
+        accepted = False
+        while lam <= 1e8:
+            step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), -g)
+            cand = t + step
+            if not np.all(np.isfinite(cand)) or np.any(np.abs(cand) > 50.0 * prior_std):
+                lam *= 10.0
+                continue
+            br = respond(cand, warm)
+            r_c = np.concatenate([residual(br.states[i]), cand / prior_std])
+            cost_c = float(r_c @ r_c)
+            if math.isfinite(cost_c) and cost_c < cost:
+                accepted = True
+                small = np.max(np.abs(step) / prior_std) < 1e-3
+                t, r, cost, warm = cand, r_c, cost_c, (br.states, br.controls)
+                lam = max(lam / 10.0, 1e-6)
+                break
+            lam *= 10.0
+        if not accepted or small:
+            converged = True
+            break
+    n_meas = r.size - 4
+    meas = r[:n_meas]
+    return ObjectiveFit(t, cost, float(np.sqrt(np.mean(meas**2))) if n_meas else float("nan"), its, converged)
+
+
+@dataclass(frozen=True)
+class GTPSLAMInverseOptions:
+    iterations: int = 2  # at most this many (a)–(b) alternations (then one last solve (a))
+    tol: float = 0.05  # [prior σ] stop when no parameter moves more than this in a step (b)
+    fit_iterations: int = 6  # Levenberg–Marquardt iterations of each step (b)
+    # [m, m, rad] the drivers' planning dynamics σ; None: the config default (default_config()["sigma_dynamics"])
+    plan_dynamics_std: tuple[float, float, float] | None = None
+    lane_offset_prior_std: float = DRIVER_VARIATION["driver_lane_offset_std"]  # [m]
+    log_weight_prior_std: float = DRIVER_VARIATION["driver_weight_std"]
+    max_prior_sigmas: float = 6.0  # a parameter further than this from nominal [prior σ] is out of range
+    players: Literal["others", "all"] = "others"  # whose objectives are inferred (the ego's too with "all")
+    init: Literal["potential", "cold"] = "potential"  # step (a)'s GTP-SLAM options
+    starts: Literal["conditional", "value", "free"] = "conditional"
+    max_iterations: int = 100  # per LM solve of step (a)
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1 or self.max_iterations < 1:
+            raise ValueError(f"iterations and max_iterations must be >= 1, got {self}")
+        for name in ("tol", "lane_offset_prior_std", "log_weight_prior_std", "max_prior_sigmas"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} = {value!r} is invalid: expected a finite number > 0")
+        if self.fit_iterations < 1:
+            raise ValueError(f"fit_iterations must be >= 1, got {self.fit_iterations}")
+        if self.plan_dynamics_std is not None and (
+            len(self.plan_dynamics_std) != 3 or not all(math.isfinite(v) and v > 0 for v in self.plan_dynamics_std)
+        ):
+            raise ValueError(f"plan_dynamics_std = {self.plan_dynamics_std!r} is invalid: expected 3 finite numbers > 0")
+
+
+class GTPSLAMInverse(OptionsEstimator):
+    """GTP-SLAM that infers each non-ego driver's objective (lane offset and log-scale weights)
+    from the KKT residuals of its equilibrium conditions (see the module docstring).
+
+    Options: ``iterations``/``tol`` (the (a)–(b) alternation), ``kkt_std`` (σ of the
+    control-normalised KKT residual [rad/s]; None: the player's nominal σ_control),
+    ``lane_offset_prior_std`` [m] and ``log_weight_prior_std`` (the prior; defaults: the
+    benchmark's ``--driver-variation``), ``max_prior_sigmas`` (the valid range),
+    ``players`` (``"others"``: the non-ego drivers; ``"all"``: the ego's own objective too),
+    and ``init``/``starts``/``max_iterations`` passed to each GTP-SLAM solve.
+    """
+
+    name = "gtp-slam-inverse"
+    Options = GTPSLAMInverseOptions
+
+    def estimate(self, problem: Problem) -> Estimate:
+        check_problem(self.name, problem)
+        o = self._options
+        start = time.perf_counter()
+        game = problem.game
+        n = problem.n_players
+        sigma_nominal = np.stack([np.asarray(getattr(game, t), dtype=float) for t in WEIGHT_TERMS], axis=1)
+        if not np.all(np.isfinite(sigma_nominal) & (sigma_nominal > 0)):
+            raise EstimatorError(f"estimator {self.name!r}: the told game holds a non-positive or non-finite cost σ")
+        inferred = [i for i in range(n) if o.players == "all" or i != problem.observer]
+        prior_std = np.array([o.lane_offset_prior_std] + [o.log_weight_prior_std] * 3)
+        theta = np.zeros((n, 4))
+        solver = GTPSLAM(init=o.init, starts=o.starts, max_iterations=o.max_iterations)
+        plan_std = np.asarray(
+            o.plan_dynamics_std if o.plan_dynamics_std is not None else default_config()["sigma_dynamics"], dtype=float
+        )
+        lm = LMOptions(max_iterations=o.max_iterations)
+        rel = problem.observations.relative_returns
+        moves: list[float] = []
+        error = ""
+        converged_theta = False
+        fit_rms = [float("nan")] * n
+        estimate = solver.estimate(replace(problem, game=objective_game(game, theta[:, 0], theta[:, 1:])))
+        for _ in range(o.iterations):
+            new = theta.copy()
+            for i in inferred:
+                returns = rel.select(rel.target == i)
+                if not len(returns):
+                    continue  # never seen: nothing to infer its objective from (the prior)
+                fit = fit_objective(
+                    i, game, theta, estimate.states, estimate.controls, returns, prior_std, plan_std, lm,
+                    max_iterations=o.fit_iterations,
+                )  # fmt: skip
+                new[i] = fit.theta
+                fit_rms[i] = fit.measurement_rms
+            bad = ~np.all(np.isfinite(new), axis=1) | np.any(np.abs(new) > o.max_prior_sigmas * prior_std, axis=1)
+            if np.any(bad):
+                i = int(np.flatnonzero(bad)[0])
+                error = (
+                    f"driver {i}'s objective left its valid range (finite, within {o.max_prior_sigmas:g} prior σ "
+                    f"of nominal, so every weight positive): {dict(zip(PARAMETERS, new[i].tolist(), strict=True))}; "
+                    "kept the last valid objectives"
+                )
+                break
+            moves.append(float(np.max(np.abs(new - theta) / prior_std)))
+            theta = new
+            estimate = solver.estimate(replace(problem, game=objective_game(game, theta[:, 0], theta[:, 1:])))
+            if moves[-1] < o.tol:
+                converged_theta = True
+                break
+        d = estimate.diagnostics
+        objectives = [
+            {
+                "lane_offset": float(theta[i, 0]),
+                "log_weights": [float(v) for v in theta[i, 1:]],
+                "estimated": i in inferred,
+            }
+            for i in range(n)
+        ]
+        extra = {
+            **d.extra,
+            "objectives": objectives,
+            "objective_iterations": len(moves) + (1 if error else 0),
+            "objective_moves": moves,
+            "fit_rms": fit_rms,
+            "objective_converged": bool(converged_theta and not error),
+            "objective_error": error,
+        }
+        diagnostics = replace(
+            d,
+            converged=bool(d.converged and not error),
+            wall_time=time.perf_counter() - start,
+            extra=extra,
+        )
+        return Estimate(estimate.states, estimate.controls, estimate.landmarks, diagnostics).check(problem)
