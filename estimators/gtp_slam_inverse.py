@@ -81,19 +81,15 @@ import numpy as np
 
 from estimators.base import Estimate, EstimatorError, OptionsEstimator, check_problem
 from estimators.gtp_slam import GTPSLAM
+from gtpslam_env import dynamics
 from gtpslam_env import game as game_terms
 from gtpslam_env.cli import DRIVER_VARIATION
-from gtpslam_env.config import default_config
 from gtpslam_env.game import Game
 from gtpslam_env.log import Problem
-from gtpslam_env.measurements import RelativeReturns
-from gtpslam_env.solver import LMOptions, best_response
-from gtpslam_env.solver.starts import held_starts
 
 # which σ each log-weight scales, in order (the scenario's driver_weight_scales columns)
 WEIGHT_TERMS = ("sigma_lane", "sigma_heading", "sigma_control")
 PARAMETERS = ("lane_offset", *(f"log_{t}" for t in WEIGHT_TERMS))
-FD_STEPS = np.array([1e-3, 1e-3, 1e-3, 1e-3])  # forward-difference steps of (b [m], s_lane, s_heading, s_control)
 
 
 def objective_game(game: Game, offsets: np.ndarray, log_scales: np.ndarray) -> Game:
@@ -108,105 +104,138 @@ def objective_game(game: Game, offsets: np.ndarray, log_scales: np.ndarray) -> G
     )
 
 
-def plan_game(game: Game, theta: np.ndarray, starts: np.ndarray, plan_dynamics_std: np.ndarray) -> Game:
-    """The drivers' game a driver plans in: ``game``'s objectives moved by ``theta`` ``(N, 4)``,
-    its dynamics σ the planning σ ``plan_dynamics_std`` (the drivers' near-hard dynamics,
-    not the estimator's process-noise-inflated one) and every start held at ``starts``."""
-    moved = objective_game(game, theta[:, 0], theta[:, 1:])
-    return held_starts(replace(moved, sigma_dynamics=np.asarray(plan_dynamics_std, dtype=float)), starts)
+def kkt_features(game: Game, i: int, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Player ``i``'s control-normalised KKT residual ``r = u + F φ`` at ``states``/``controls``.
+
+    Returns ``u`` ``(K,)`` and ``F`` ``(K, 4)``: per control ``u_k``, the costate-propagated
+    gradient ``B_kᵀ λ_{k+1}`` (module docstring) of, in order, the lane term at unit weight
+    ``(y − t)`` with ``t`` = ``game.lane_targets[i]`` (the told targets), the lane offset
+    (``−1`` on ``y``), the heading term at unit weight, and the interaction terms of
+    :mod:`gtpslam_env.game` (their own σ_b). ``φ = (ρ_lane, ρ_lane·b, ρ_heading, 1/w_control)``.
+    """
+    x = np.asarray(states[i], dtype=float)
+    u = np.asarray(controls[i], dtype=float)
+    horizon = u.shape[0]
+    grads = np.zeros((4, horizon + 1, 3))  # ½ ∂(term)/∂x_k, world frame; row 0 (x_0) unused
+    # lane and heading residuals are linear in p_y and θ (wrap' = 1): their unit-weight
+    # gradients are the residuals themselves on that component
+    grads[0, :, 1] = game_terms.lane_residual(x, game.lane_targets[i], 1.0)[:, 0]
+    grads[1, :, 1] = -1.0
+    grads[2, :, 2] = game_terms.heading_residual(x, 1.0)[:, 0]
+    if game.interactions:
+        for j in range(game.n_players):
+            if j != i:
+                r = game_terms.interaction_residual(x, states[j], game.sigma_interaction)  # (K+1, 1)
+                hi, _ = game_terms.interaction_residual_jacobians(x, states[j], game.sigma_interaction)
+                grads[3] += r[:, 0, None] * hi[:, 0, :]
+    a, b = dynamics.step_jacobians(x[:-1], u, game.speed, game.dt)  # (K, 3, 3), (K, 3, 1)
+    lam = grads[:, horizon].copy()  # λ_K = g_K
+    features = np.zeros((horizon, 4))
+    for k in range(horizon - 1, -1, -1):
+        features[k] = lam @ b[k][:, 0]  # B_kᵀ λ_{k+1}
+        if k >= 1:
+            lam = grads[:, k] + lam @ a[k]  # λ_k = g_k + A_kᵀ λ_{k+1}
+    return game_terms.control_residual(u, 1.0)[:, 0], features
+
+
+def phi(theta: np.ndarray, sigma_nominal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``φ(θ)`` (4,) and ``∂φ/∂θ`` (4, 4) for ``θ = (b, s_lane, s_heading, s_control)`` and the
+    told ``(σ_lane, σ_heading, σ_control)``: ``(ρ_lane, ρ_lane·b, ρ_heading, 1/w_control)``."""
+    b, s_lane, s_head, s_ctrl = (float(v) for v in theta)
+    sl, sh, sc = (float(v) for v in sigma_nominal)
+    rho_l = (sc / sl) ** 2 * math.exp(2 * (s_ctrl - s_lane))
+    rho_h = (sc / sh) ** 2 * math.exp(2 * (s_ctrl - s_head))
+    rho_b = sc**2 * math.exp(2 * s_ctrl)
+    value = np.array([rho_l, rho_l * b, rho_h, rho_b])
+    jac = np.array(
+        [
+            [0.0, -2 * rho_l, 0.0, 2 * rho_l],
+            [rho_l, -2 * rho_l * b, 0.0, 2 * rho_l * b],
+            [0.0, 0.0, -2 * rho_h, 2 * rho_h],
+            [0.0, 0.0, 0.0, 2 * rho_b],
+        ]
+    )
+    return value, jac
+
+
+def residual_scale(r: np.ndarray) -> float:
+    """σ_kkt from the residuals ``r`` themselves: their RMS, inflated by ``√(K / K_eff)`` with
+    ``K_eff = K (1 − ρ₁)/(1 + ρ₁)`` the effective count of an AR(1) sequence of lag-1
+    autocorrelation ``ρ₁`` (the costate sums make neighbouring residuals strongly correlated)."""
+    r = np.asarray(r, dtype=float)
+    rms = float(np.sqrt(np.mean(r**2)))
+    if r.size < 3 or rms == 0.0:
+        return rms
+    rho = float(np.clip(np.dot(r[1:], r[:-1]) / np.dot(r, r), 0.0, 0.999))
+    return rms * math.sqrt((1.0 + rho) / (1.0 - rho))
 
 
 @dataclass(frozen=True)
 class ObjectiveFit:
     theta: np.ndarray  # (4,)
     cost: float
-    measurement_rms: float  # whitened RMS of the driver's returns at its equilibrium response
+    kkt_std: float  # [rad/s] σ_kkt used
+    kkt_rms: float  # [rad/s] RMS of the KKT residual at theta
     iterations: int
-    converged: bool
 
 
 def fit_objective(
-    i: int,
-    game: Game,
-    theta: np.ndarray,
-    states: np.ndarray,
-    controls: np.ndarray,
-    returns: RelativeReturns,
+    u: np.ndarray,
+    features: np.ndarray,
+    sigma_nominal: np.ndarray,
     prior_std: np.ndarray,
-    plan_dynamics_std: np.ndarray,
-    lm_options: LMOptions,
-    max_iterations: int = 6,
-    fd_steps: np.ndarray = FD_STEPS,
+    theta0: np.ndarray,
+    kkt_std: float | None = None,
+    max_iterations: int = 50,
 ) -> ObjectiveFit:
-    """Step (b) for driver ``i``: minimise ``‖r_meas(z_i*(θ_i))‖² + ‖θ_i/prior_std‖²`` over its
-    four parameters by Levenberg–Marquardt, where ``z_i*(θ_i)`` is its best response (the
-    trajectory that satisfies its stationarity conditions exactly) in :func:`plan_game` to the
-    others' ``states`` from its start ``states[i, 0]``, and ``r_meas`` the whitened returns
-    ``returns`` of it (``game.relative_residual`` against the observers' ``states``).
-    Jacobians by forward differences (``fd_steps``). Never raises; the caller checks the range."""
-    starts = np.asarray(states[:, 0], dtype=float)
+    """Step (b) for one driver: minimise ``‖(u + F φ(θ))/σ_kkt‖² + ‖θ/prior_std‖²`` by
+    Levenberg–Marquardt from ``theta0`` (4 parameters). ``kkt_std`` None: :func:`residual_scale`
+    of the residual at ``theta0``. Never raises; may return a non-finite ``θ`` (the caller
+    diagnoses it)."""
+    mask = np.all(np.isfinite(features), axis=1) & np.isfinite(u)
+    u, features = u[mask], features[mask]
+    if kkt_std is None:
+        kkt_std = residual_scale(u + features @ phi(theta0, sigma_nominal)[0])
+    if not (math.isfinite(kkt_std) and kkt_std > 0):
+        return ObjectiveFit(np.array(theta0, dtype=float), float("nan"), float(kkt_std), float("nan"), 0)
 
-    def respond(theta_i, warm):
-        full = theta.copy()
-        full[i] = theta_i
-        br = best_response(i, plan_game(game, full, starts, plan_dynamics_std), warm[0], warm[1], lm_options=lm_options)
-        return br
+    def residual(theta):
+        value, jac = phi(theta, sigma_nominal)
+        r = np.concatenate([(u + features @ value) / kkt_std, theta / prior_std])
+        return r, np.vstack([features @ jac / kkt_std, np.diag(1.0 / prior_std)])
 
-    def residual(x_i):
-        r = game_terms.relative_residual(
-            states[returns.observer, returns.step], x_i[returns.step], returns.values, returns.std
-        ).reshape(-1)
-        return r
-
-    t = np.array(theta[i], dtype=float)
-    base = respond(t, (states, controls))
-    warm = (base.states, base.controls)
-    r_meas = residual(base.states[i])
-    r = np.concatenate([r_meas, t / prior_std])
+    theta = np.array(theta0, dtype=float)
+    r, j = residual(theta)
     cost = float(r @ r)
-    lam = 1e-2
-    converged = False
-    its = 0
-    for its in range(1, max_iterations + 1):
-        jac = np.empty((r.size, 4))
-        for c in range(4):
-            tc = t.copy()
-            tc[c] += fd_steps[c]
-            rc = np.concatenate([residual(respond(tc, warm).states[i]), tc / prior_std])
-            jac[:, c] = (rc - r) / fd_steps[c]
-        h, g = jac.T @ jac, jac.T @ r
-        accepted = False
-        while lam <= 1e8:
-            step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), -g)
-            cand = t + step
-            if not np.all(np.isfinite(cand)) or np.any(np.abs(cand) > 50.0 * prior_std):
-                lam *= 10.0
-                continue
-            br = respond(cand, warm)
-            r_c = np.concatenate([residual(br.states[i]), cand / prior_std])
+    lam = 1e-3
+    iterations = 0
+    while iterations < max_iterations and lam <= 1e10:
+        iterations += 1
+        h = j.T @ j
+        step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), -(j.T @ r))
+        cand = theta + step
+        try:
+            r_c, j_c = residual(cand)
             cost_c = float(r_c @ r_c)
-            if math.isfinite(cost_c) and cost_c < cost:
-                accepted = True
-                small = np.max(np.abs(step) / prior_std) < 1e-3
-                t, r, cost, warm = cand, r_c, cost_c, (br.states, br.controls)
-                lam = max(lam / 10.0, 1e-6)
+        except OverflowError:
+            cost_c = math.inf
+        if math.isfinite(cost_c) and cost_c < cost:
+            done = cost - cost_c <= 1e-10 * cost or np.max(np.abs(step) / prior_std) < 1e-6
+            theta, r, j, cost = cand, r_c, j_c, cost_c
+            lam = max(lam / 10.0, 1e-9)
+            if done:
                 break
+        else:
             lam *= 10.0
-        if not accepted or small:
-            converged = True
-            break
-    n_meas = r.size - 4
-    meas = r[:n_meas]
-    return ObjectiveFit(t, cost, float(np.sqrt(np.mean(meas**2))) if n_meas else float("nan"), its, converged)
+    kkt = u + features @ phi(theta, sigma_nominal)[0]
+    return ObjectiveFit(theta, cost, float(kkt_std), float(np.sqrt(np.mean(kkt**2))), iterations)
 
 
 @dataclass(frozen=True)
 class GTPSLAMInverseOptions:
     iterations: int = 2  # at most this many (a)–(b) alternations (then one last solve (a))
     tol: float = 0.05  # [prior σ] stop when no parameter moves more than this in a step (b)
-    fit_iterations: int = 6  # Levenberg–Marquardt iterations of each step (b)
-    # [m, m, rad] the drivers' planning dynamics σ; None: the config default (default_config()["sigma_dynamics"])
-    plan_dynamics_std: tuple[float, float, float] | None = None
+    kkt_std: float | None = None  # [rad/s] σ of the KKT residual; None: from the residuals (residual_scale)
     lane_offset_prior_std: float = DRIVER_VARIATION["driver_lane_offset_std"]  # [m]
     log_weight_prior_std: float = DRIVER_VARIATION["driver_weight_std"]
     max_prior_sigmas: float = 6.0  # a parameter further than this from nominal [prior σ] is out of range
@@ -222,12 +251,8 @@ class GTPSLAMInverseOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} = {value!r} is invalid: expected a finite number > 0")
-        if self.fit_iterations < 1:
-            raise ValueError(f"fit_iterations must be >= 1, got {self.fit_iterations}")
-        if self.plan_dynamics_std is not None and (
-            len(self.plan_dynamics_std) != 3 or not all(math.isfinite(v) and v > 0 for v in self.plan_dynamics_std)
-        ):
-            raise ValueError(f"plan_dynamics_std = {self.plan_dynamics_std!r} is invalid: expected 3 finite numbers > 0")
+        if self.kkt_std is not None and not (math.isfinite(self.kkt_std) and self.kkt_std > 0):
+            raise ValueError(f"kkt_std = {self.kkt_std!r} is invalid: expected None or a finite number > 0")
 
 
 class GTPSLAMInverse(OptionsEstimator):
@@ -258,28 +283,17 @@ class GTPSLAMInverse(OptionsEstimator):
         prior_std = np.array([o.lane_offset_prior_std] + [o.log_weight_prior_std] * 3)
         theta = np.zeros((n, 4))
         solver = GTPSLAM(init=o.init, starts=o.starts, max_iterations=o.max_iterations)
-        plan_std = np.asarray(
-            o.plan_dynamics_std if o.plan_dynamics_std is not None else default_config()["sigma_dynamics"], dtype=float
-        )
-        lm = LMOptions(max_iterations=o.max_iterations)
-        rel = problem.observations.relative_returns
         moves: list[float] = []
         error = ""
         converged_theta = False
-        fit_rms = [float("nan")] * n
+        kkt_std = [float("nan")] * n
         estimate = solver.estimate(replace(problem, game=objective_game(game, theta[:, 0], theta[:, 1:])))
         for _ in range(o.iterations):
             new = theta.copy()
             for i in inferred:
-                returns = rel.select(rel.target == i)
-                if not len(returns):
-                    continue  # never seen: nothing to infer its objective from (the prior)
-                fit = fit_objective(
-                    i, game, theta, estimate.states, estimate.controls, returns, prior_std, plan_std, lm,
-                    max_iterations=o.fit_iterations,
-                )  # fmt: skip
-                new[i] = fit.theta
-                fit_rms[i] = fit.measurement_rms
+                u, features = kkt_features(game, i, estimate.states, estimate.controls)
+                fit = fit_objective(u, features, sigma_nominal[i], prior_std, theta[i], o.kkt_std)
+                new[i], kkt_std[i] = fit.theta, fit.kkt_std
             bad = ~np.all(np.isfinite(new), axis=1) | np.any(np.abs(new) > o.max_prior_sigmas * prior_std, axis=1)
             if np.any(bad):
                 i = int(np.flatnonzero(bad)[0])
@@ -295,6 +309,10 @@ class GTPSLAMInverse(OptionsEstimator):
             if moves[-1] < o.tol:
                 converged_theta = True
                 break
+        kkt_rms = [float("nan")] * n
+        for i in inferred:  # the KKT residual at the estimate
+            u, features = kkt_features(game, i, estimate.states, estimate.controls)
+            kkt_rms[i] = float(np.sqrt(np.mean((u + features @ phi(theta[i], sigma_nominal[i])[0]) ** 2)))
         d = estimate.diagnostics
         objectives = [
             {
@@ -309,7 +327,8 @@ class GTPSLAMInverse(OptionsEstimator):
             "objectives": objectives,
             "objective_iterations": len(moves) + (1 if error else 0),
             "objective_moves": moves,
-            "fit_rms": fit_rms,
+            "kkt_rms": kkt_rms,
+            "kkt_std": kkt_std,
             "objective_converged": bool(converged_theta and not error),
             "objective_error": error,
         }

@@ -29,6 +29,8 @@ BUILTINS: dict[str, str] = {
     "potential": "estimators.potential:PotentialSolve",
     "bundle-adjustment": "estimators.bundle_adjustment:BundleAdjustment",
     "prediction": "estimators.prediction:Prediction",
+    "gtp-slam-inverse": "estimators.gtp_slam_inverse:GTPSLAMInverse",
+    "oracle-objectives": "estimators.oracle_objectives:OracleObjectives",  # ORACLE: reads the truth (reads_truth)
 }
 
 # Online built-ins (estimators.online); plugins register under ONLINE_ENTRY_POINT_GROUP.

@@ -16,6 +16,11 @@ import numpy as np
 
 METRIC_COLUMNS = ("position", "ego_position", "heading", "landmark", "landmarks_measured")
 DIAGNOSTIC_COLUMNS = ("wall_time", "lm_iterations", "ibr_rounds", "converged", "potential")
+# objective recovery (estimators that report diagnostics.extra["objectives"], and the oracle, told
+# the truth): lane-offset RMSE [m] over the non-ego drivers, and the weight error as the cosine
+# distance between the true and estimated weight vectors (Peters et al., RSS 2021); "_prior" is the
+# nominal objectives' (what GTP-SLAM is told), the same in every row of an episode
+RECOVERY_COLUMNS = ("lane_offset_rmse", "weight_cosine", "lane_offset_prior_rmse", "weight_cosine_prior")
 ROW_COLUMNS = (
     "noise_std",
     "run",
@@ -24,6 +29,7 @@ ROW_COLUMNS = (
     "status",
     *METRIC_COLUMNS,
     *DIAGNOSTIC_COLUMNS,
+    *RECOVERY_COLUMNS,
     "scored_steps",
     "vehicles_ended_early",
     "error",
@@ -63,6 +69,47 @@ def start_columns(n_vehicles: int, observer: int) -> tuple[str, ...]:
     return tuple(f"{START_PREFIX}{j}" for j in range(n_vehicles) if j != observer)
 
 
+def true_objectives(log) -> tuple[np.ndarray, np.ndarray]:
+    """The drivers' true objectives relative to the told ones: lane offsets ``(N,)`` [m] (mean
+    target difference) and log-scales ``(N, 3)`` of σ_lane, σ_heading, σ_control (true / told)."""
+    t, g = log.true_game, log.nominal_game
+    offsets = np.mean(np.asarray(t.lane_targets) - np.asarray(g.lane_targets), axis=1)
+    names = ("sigma_lane", "sigma_heading", "sigma_control")
+    logs = np.log(np.stack([np.asarray(getattr(t, a)) / np.asarray(getattr(g, a)) for a in names], axis=1))
+    return offsets, logs
+
+
+def weight_cosine_distance(true_log_scales: np.ndarray, log_scales: np.ndarray) -> np.ndarray:
+    """Per driver, ``1 − cos`` of the angle between the true and estimated weight vectors, each
+    the precisions ``(1/σ_lane², 1/σ_heading², 1/σ_control²)`` relative to the told ones
+    (``exp(−2 s)``: raw precisions would be dominated by σ_control's). Scale-free, as the
+    weights' common scale is not identifiable (Peters et al., RSS 2021)."""
+    a, b = np.exp(-2.0 * np.asarray(true_log_scales)), np.exp(-2.0 * np.asarray(log_scales))
+    return 1.0 - np.sum(a * b, axis=-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+
+
+def recovery(log, estimate, reads_truth: bool) -> dict[str, float]:
+    """The :data:`RECOVERY_COLUMNS` of ``estimate`` over the non-ego drivers of ``log``."""
+    offsets, logs = true_objectives(log)
+    others = [j for j in range(log.n_vehicles) if j != int(log.config["observer"])]
+    b, s = offsets[others], logs[others]
+    out = {
+        "lane_offset_prior_rmse": float(np.sqrt(np.mean(b**2))),
+        "weight_cosine_prior": float(np.mean(weight_cosine_distance(s, np.zeros_like(s)))),
+        "lane_offset_rmse": float("nan"),
+        "weight_cosine": float("nan"),
+    }
+    reported = estimate.diagnostics.extra.get("objectives") if estimate.diagnostics.extra else None
+    if reads_truth:  # told the true objectives
+        out.update(lane_offset_rmse=0.0, weight_cosine=0.0)
+    elif reported is not None:
+        b_hat = np.array([reported[j]["lane_offset"] for j in others], dtype=float)
+        s_hat = np.array([reported[j]["log_weights"] for j in others], dtype=float)
+        out["lane_offset_rmse"] = float(np.sqrt(np.mean((b_hat - b) ** 2)))
+        out["weight_cosine"] = float(np.mean(weight_cosine_distance(s, s_hat)))
+    return out
+
+
 def run_experiment(exp: Experiment) -> dict[str, Any]:
     """Play the episode and run the estimators; never raises for a failing estimator.
 
@@ -95,7 +142,9 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     rows = []
     for label, name, options in exp.estimators:
         try:
-            estimate = estimators.make(name, **options).estimate(problem)
+            # an oracle (reads_truth, e.g. oracle-objectives) is handed the true objectives; no other estimator is
+            reads_truth = bool(getattr(estimators.factory(name), "reads_truth", False))
+            estimate = estimators.make(name, **options).estimate(log.oracle_problem() if reads_truth else problem)
             metrics = rmse(estimate, log)
             start_dx = np.asarray(estimate.states, dtype=float)[others, 0, 0] - log.states[others, 0, 0]
             d = estimate.diagnostics
@@ -110,6 +159,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
                     "ibr_rounds": d.ibr_rounds,
                     "converged": bool(d.converged),
                     "potential": d.potential,
+                    **recovery(log, estimate, reads_truth),
                     "scored_steps": _scored_steps(metrics),
                     "vehicles_ended_early": ended_early,
                     "error": "",

@@ -24,6 +24,15 @@ CI_METRICS = ("position", "landmark", "ego_position", "heading")  # median with 
 PAIRED_METRICS = ("position", "landmark")  # paired against the reference and the guard
 REFERENCE = "bundle-adjustment"  # what every estimator is compared with, episode by episode
 GUARD = "prediction"  # the degeneracy guard: the drivers' game with no measurements, where present
+# objective recovery (experiment.RECOVERY_COLUMNS): medians, and the lane-offset RMSE pooled over every driver
+RECOVERY_SUMMARY = (
+    "lane_offset_rmse_pooled",
+    "lane_offset_prior_rmse_pooled",
+    "weight_cosine_median",
+    "weight_cosine_prior_median",
+)
+OBJECTIVES_BASELINE = "gtp-slam"  # told the nominal objectives
+OBJECTIVES_ORACLE = "oracle-objectives"  # told the true objectives
 SUMMARY_COLUMNS = (
     "noise_std",
     "estimator",
@@ -37,6 +46,7 @@ SUMMARY_COLUMNS = (
     "guard",
     *(f"{m}_vs_guard_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
     "scored_steps_median",
+    *RECOVERY_SUMMARY,
 )
 PACKAGES = ("gtpslam-env", "numpy", "gtsam", "highway-env", "gymnasium", "pettingzoo", "matplotlib")
 
@@ -154,10 +164,83 @@ def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: 
         entry["scored_steps_median"] = (
             float(np.median(steps[np.isfinite(steps)])) if np.isfinite(steps).any() else float("nan")
         )
+        entry.update(_recovery_summary(ok))
         for c in starts:
             dx = np.array([_value(r, c) for r in ok], dtype=float)
             entry[f"{c}_mean"] = float(dx[np.isfinite(dx)].mean()) if np.isfinite(dx).any() else float("nan")
         out.append(entry)
+    return out
+
+
+def _recovery_summary(ok: list[dict[str, Any]]) -> dict[str, float]:
+    """:data:`RECOVERY_SUMMARY` over the rows ``ok`` (every episode has the same number of non-ego
+    drivers, so the RMS of the per-episode RMSEs is the RMSE pooled over every driver)."""
+    out = {}
+    for column in ("lane_offset_rmse", "lane_offset_prior_rmse"):
+        v = np.array([_value(r, column) for r in ok], dtype=float)
+        v = v[np.isfinite(v)]
+        out[f"{column}_pooled"] = float(np.sqrt(np.mean(v**2))) if v.size else float("nan")
+    for column in ("weight_cosine", "weight_cosine_prior"):
+        v = np.array([_value(r, column) for r in ok], dtype=float)
+        v = v[np.isfinite(v)]
+        out[f"{column}_median"] = float(np.median(v)) if v.size else float("nan")
+    return out
+
+
+def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]]) -> list[str]:
+    """The objective-inference section (where both :data:`OBJECTIVES_BASELINE` and
+    :data:`OBJECTIVES_ORACLE` ran): per σ and inferring estimator (one reporting objectives),
+    the fraction of the baseline-to-oracle gap in median vehicle RMSE it closes, its paired
+    comparison with each on the same episodes (sign test), its pooled lane-offset RMSE against
+    the prior's and its median weight cosine distance against the prior's."""
+    cell = {(r["noise_std"], r["estimator"]): r for r in summary}
+    names = list(dict.fromkeys(r["estimator"] for r in summary))
+    inferring = [
+        n for n in names if n not in (OBJECTIVES_BASELINE, OBJECTIVES_ORACLE)
+        and any(math.isfinite(r.get("lane_offset_rmse_pooled", float("nan"))) for r in summary if r["estimator"] == n)
+    ]  # fmt: skip
+    if OBJECTIVES_BASELINE not in names or OBJECTIVES_ORACLE not in names or not inferring:
+        return []
+    by = defaultdict(dict)
+    for row in rows:
+        by[(float(row["noise_std"]), str(row["estimator"]))][int(row["run"])] = row
+
+    def paired(sig: float, mine: str, other: str) -> str:
+        runs = sorted(by[(sig, mine)])
+        a = np.array([_value(by[(sig, mine)][r], "position") for r in runs])
+        b = np.array([_value(by[(sig, other)].get(r), "position") for r in runs])
+        p = paired_comparison(a, b)
+        return f"{p.wins}/{p.pairs} (p {_p(p.p_value)})"
+
+    out = [
+        "",
+        f"Objective inference: the gap in median vehicle RMSE between `{OBJECTIVES_BASELINE}` (told the nominal "
+        f"objectives) and `{OBJECTIVES_ORACLE}` (told the true ones) closed, "
+        "(baseline − estimator)/(baseline − oracle); runs with a lower vehicle RMSE than each (sign-test p); "
+        "lane-offset RMSE [m] over the non-ego drivers pooled over the runs (the prior's, the nominal offsets, in "
+        "brackets); median weight cosine distance (the prior's in brackets):",
+        "",
+        "| σ | estimator | baseline / oracle / estimator [m] | gap closed | vs baseline | vs oracle "
+        "| lane offset RMSE [m] | weight cosine |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for sig in sorted({r["noise_std"] for r in summary}):
+        base, oracle = cell.get((sig, OBJECTIVES_BASELINE)), cell.get((sig, OBJECTIVES_ORACLE))
+        if base is None or oracle is None:
+            continue
+        for name in inferring:
+            r = cell.get((sig, name))
+            if r is None:
+                continue
+            gap = base["position_median"] - oracle["position_median"]
+            closed = (base["position_median"] - r["position_median"]) / gap if gap != 0 else float("nan")
+            out.append(
+                f"| {sig:.2f} | {name} | {base['position_median']:.3f} / {oracle['position_median']:.3f} / "
+                f"{r['position_median']:.3f} | {closed:+.0%} | {paired(sig, name, OBJECTIVES_BASELINE)} | "
+                f"{paired(sig, name, OBJECTIVES_ORACLE)} | {r['lane_offset_rmse_pooled']:.3f} "
+                f"[{r['lane_offset_prior_rmse_pooled']:.3f}] | {r['weight_cosine_median']:.4f} "
+                f"[{r['weight_cosine_prior_median']:.4f}] |"
+            )
     return out
 
 
@@ -235,7 +318,7 @@ def write_outputs(
     }
     atomic_write_text(paths["results"], _csv(rows, result_columns(rows)))
     atomic_write_text(paths["summary"], _csv(summary, summary_columns(summary)))
-    atomic_write_text(paths["summary_md"], format_markdown(summary))
+    atomic_write_text(paths["summary_md"], format_markdown(summary) + "\n".join(objectives_markdown(summary, rows)))
     if summary:
         plot(
             summary,
