@@ -81,15 +81,21 @@ import numpy as np
 
 from estimators.base import Estimate, EstimatorError, OptionsEstimator, check_problem
 from estimators.gtp_slam import GTPSLAM
-from gtpslam_env import dynamics
 from gtpslam_env import game as game_terms
 from gtpslam_env.cli import DRIVER_VARIATION
-from gtpslam_env.game import Game
+from gtpslam_env.config import default_config
+from gtpslam_env.game import Game, Observations
 from gtpslam_env.log import Problem
+from gtpslam_env.measurements import OdometryReturns, RelativeReturns
+from gtpslam_env.solver import LMOptions, best_response, solve_potential
+from gtpslam_env.solver.starts import held_starts
 
 # which σ each log-weight scales, in order (the scenario's driver_weight_scales columns)
 WEIGHT_TERMS = ("sigma_lane", "sigma_heading", "sigma_control")
 PARAMETERS = ("lane_offset", *(f"log_{t}" for t in WEIGHT_TERMS))
+FD_STEPS = np.array([1e-3, 1e-3, 1e-3, 1e-3])  # forward-difference steps of (b [m], s_lane, s_heading, s_control)
+HOLD_STD = 1e-4  # [rad/s] σ of the factors holding a driver's controls at its plan in the smoother
+FREE_STD = 1e6  # σ of the objective terms switched off in tracking_game
 
 
 def objective_game(game: Game, offsets: np.ndarray, log_scales: np.ndarray) -> Game:
@@ -104,138 +110,141 @@ def objective_game(game: Game, offsets: np.ndarray, log_scales: np.ndarray) -> G
     )
 
 
-def kkt_features(game: Game, i: int, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Player ``i``'s control-normalised KKT residual ``r = u + F φ`` at ``states``/``controls``.
+def plan_game(game: Game, theta: np.ndarray, starts: np.ndarray, plan_dynamics_std: np.ndarray) -> Game:
+    """The game the drivers plan in: ``game``'s objectives moved by ``theta`` ``(N, 4)``, the
+    drivers' planning dynamics σ ``plan_dynamics_std`` (not the estimator's, which adds the
+    process noise) and every start held at ``starts`` ``(N, 3)``."""
+    moved = objective_game(game, theta[:, 0], theta[:, 1:])
+    return held_starts(replace(moved, sigma_dynamics=np.asarray(plan_dynamics_std, dtype=float)), starts)
 
-    Returns ``u`` ``(K,)`` and ``F`` ``(K, 4)``: per control ``u_k``, the costate-propagated
-    gradient ``B_kᵀ λ_{k+1}`` (module docstring) of, in order, the lane term at unit weight
-    ``(y − t)`` with ``t`` = ``game.lane_targets[i]`` (the told targets), the lane offset
-    (``−1`` on ``y``), the heading term at unit weight, and the interaction terms of
-    :mod:`gtpslam_env.game` (their own σ_b). ``φ = (ρ_lane, ρ_lane·b, ρ_heading, 1/w_control)``.
+
+def tracking_game(game: Game) -> Game:
+    """``game`` with the objective terms switched off (σ_lane, σ_heading, σ_control
+    :data:`FREE_STD`, no interactions): left are the start priors and the dynamics with the
+    told σ, the process-noise model. With a player's controls held at its plan it is the
+    smoother of :func:`plan_fit_residuals`."""
+    free = np.full(game.n_players, FREE_STD)
+    return replace(game, sigma_lane=free, sigma_heading=free, sigma_control=free.copy(), interactions=False)
+
+
+@dataclass(frozen=True)
+class PlanFit:
+    """:func:`plan_fit_residuals`'s result: the whitened residuals (returns, dynamics defects,
+    start prior, the held controls) and the plan and smoothed arrays (warm starts)."""
+
+    residuals: np.ndarray
+    plan: tuple[np.ndarray, np.ndarray]
+    smoothed: tuple[np.ndarray, np.ndarray]
+
+
+def plan_fit_residuals(
+    i: int,
+    game: Game,
+    theta: np.ndarray,
+    starts: np.ndarray,
+    plan: tuple[np.ndarray, np.ndarray],
+    smoothed: tuple[np.ndarray, np.ndarray],
+    returns: RelativeReturns,
+    plan_dynamics_std: np.ndarray,
+    lm: LMOptions,
+) -> PlanFit:
+    """Driver ``i``'s fit residuals for objectives ``theta`` ``(N, 4)``.
+
+    (1) Its plan: its best response in :func:`plan_game` (from ``starts``) to the others'
+    planned trajectories ``plan`` — a trajectory that satisfies its stationarity (KKT)
+    conditions exactly. (2) The world drives those controls through the process noise: the
+    trajectory that best explains the ``returns`` of it given the plan's controls (held by
+    odometry factors of σ :data:`HOLD_STD`) and the told dynamics σ, from its start prior
+    (:func:`tracking_game`). Returns that smoother's whitened residuals
+    (:func:`gtpslam_env.game.player_residuals`), warm-started from ``smoothed``.
     """
-    x = np.asarray(states[i], dtype=float)
-    u = np.asarray(controls[i], dtype=float)
-    horizon = u.shape[0]
-    grads = np.zeros((4, horizon + 1, 3))  # ½ ∂(term)/∂x_k, world frame; row 0 (x_0) unused
-    # lane and heading residuals are linear in p_y and θ (wrap' = 1): their unit-weight
-    # gradients are the residuals themselves on that component
-    grads[0, :, 1] = game_terms.lane_residual(x, game.lane_targets[i], 1.0)[:, 0]
-    grads[1, :, 1] = -1.0
-    grads[2, :, 2] = game_terms.heading_residual(x, 1.0)[:, 0]
-    if game.interactions:
-        for j in range(game.n_players):
-            if j != i:
-                r = game_terms.interaction_residual(x, states[j], game.sigma_interaction)  # (K+1, 1)
-                hi, _ = game_terms.interaction_residual_jacobians(x, states[j], game.sigma_interaction)
-                grads[3] += r[:, 0, None] * hi[:, 0, :]
-    a, b = dynamics.step_jacobians(x[:-1], u, game.speed, game.dt)  # (K, 3, 3), (K, 3, 1)
-    lam = grads[:, horizon].copy()  # λ_K = g_K
-    features = np.zeros((horizon, 4))
-    for k in range(horizon - 1, -1, -1):
-        features[k] = lam @ b[k][:, 0]  # B_kᵀ λ_{k+1}
-        if k >= 1:
-            lam = grads[:, k] + lam @ a[k]  # λ_k = g_k + A_kᵀ λ_{k+1}
-    return game_terms.control_residual(u, 1.0)[:, 0], features
-
-
-def phi(theta: np.ndarray, sigma_nominal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``φ(θ)`` (4,) and ``∂φ/∂θ`` (4, 4) for ``θ = (b, s_lane, s_heading, s_control)`` and the
-    told ``(σ_lane, σ_heading, σ_control)``: ``(ρ_lane, ρ_lane·b, ρ_heading, 1/w_control)``."""
-    b, s_lane, s_head, s_ctrl = (float(v) for v in theta)
-    sl, sh, sc = (float(v) for v in sigma_nominal)
-    rho_l = (sc / sl) ** 2 * math.exp(2 * (s_ctrl - s_lane))
-    rho_h = (sc / sh) ** 2 * math.exp(2 * (s_ctrl - s_head))
-    rho_b = sc**2 * math.exp(2 * s_ctrl)
-    value = np.array([rho_l, rho_l * b, rho_h, rho_b])
-    jac = np.array(
-        [
-            [0.0, -2 * rho_l, 0.0, 2 * rho_l],
-            [rho_l, -2 * rho_l * b, 0.0, 2 * rho_l * b],
-            [0.0, 0.0, -2 * rho_h, 2 * rho_h],
-            [0.0, 0.0, 0.0, 2 * rho_b],
-        ]
-    )
-    return value, jac
-
-
-def residual_scale(r: np.ndarray) -> float:
-    """σ_kkt from the residuals ``r`` themselves: their RMS, inflated by ``√(K / K_eff)`` with
-    ``K_eff = K (1 − ρ₁)/(1 + ρ₁)`` the effective count of an AR(1) sequence of lag-1
-    autocorrelation ``ρ₁`` (the costate sums make neighbouring residuals strongly correlated)."""
-    r = np.asarray(r, dtype=float)
-    rms = float(np.sqrt(np.mean(r**2)))
-    if r.size < 3 or rms == 0.0:
-        return rms
-    rho = float(np.clip(np.dot(r[1:], r[:-1]) / np.dot(r, r), 0.0, 0.999))
-    return rms * math.sqrt((1.0 + rho) / (1.0 - rho))
+    br = best_response(i, plan_game(game, theta, starts, plan_dynamics_std), plan[0], plan[1], lm_options=lm)
+    u = br.controls[i]
+    k = u.shape[0]
+    held = OdometryReturns(np.arange(k), np.full(k, i), u.copy(), np.full(k, HOLD_STD))
+    observations = Observations(relative_returns=returns, odometry=held)
+    tracking = tracking_game(game)
+    controls = np.array(smoothed[1], dtype=float)
+    controls[i] = u
+    sm = best_response(i, tracking, smoothed[0], controls, observations=observations, lm_options=lm)
+    r = game_terms.player_residuals(i, sm.states, sm.controls, tracking, observations=observations)
+    return PlanFit(r, (br.states, br.controls), (sm.states, sm.controls))
 
 
 @dataclass(frozen=True)
 class ObjectiveFit:
-    theta: np.ndarray  # (4,)
+    theta: np.ndarray  # (4,) the driver's fitted (b, s_lane, s_heading, s_control)
     cost: float
-    kkt_std: float  # [rad/s] σ_kkt used
-    kkt_rms: float  # [rad/s] RMS of the KKT residual at theta
-    iterations: int
+    evaluations: int  # plan fits run
+    smoothed: tuple[np.ndarray, np.ndarray]
 
 
 def fit_objective(
-    u: np.ndarray,
-    features: np.ndarray,
-    sigma_nominal: np.ndarray,
+    i: int,
+    game: Game,
+    theta: np.ndarray,
+    starts: np.ndarray,
+    plan: tuple[np.ndarray, np.ndarray],
+    smoothed: tuple[np.ndarray, np.ndarray],
+    returns: RelativeReturns,
     prior_std: np.ndarray,
-    theta0: np.ndarray,
-    kkt_std: float | None = None,
-    max_iterations: int = 50,
+    plan_dynamics_std: np.ndarray,
+    lm: LMOptions,
+    iterations: int = 3,
 ) -> ObjectiveFit:
-    """Step (b) for one driver: minimise ``‖(u + F φ(θ))/σ_kkt‖² + ‖θ/prior_std‖²`` by
-    Levenberg–Marquardt from ``theta0`` (4 parameters). ``kkt_std`` None: :func:`residual_scale`
-    of the residual at ``theta0``. Never raises; may return a non-finite ``θ`` (the caller
-    diagnoses it)."""
-    mask = np.all(np.isfinite(features), axis=1) & np.isfinite(u)
-    u, features = u[mask], features[mask]
-    if kkt_std is None:
-        kkt_std = residual_scale(u + features @ phi(theta0, sigma_nominal)[0])
-    if not (math.isfinite(kkt_std) and kkt_std > 0):
-        return ObjectiveFit(np.array(theta0, dtype=float), float("nan"), float(kkt_std), float("nan"), 0)
+    """Step (b) for driver ``i``: minimise ``‖plan_fit_residuals(θ)‖² + ‖θ_i/prior_std‖²`` over its
+    four parameters ``θ_i = theta[i]`` (the others' held) by Levenberg–Marquardt with
+    forward-difference Jacobians (steps :data:`FD_STEPS`), at most ``iterations`` Jacobians.
+    Never raises; the caller checks the range of the result."""
 
-    def residual(theta):
-        value, jac = phi(theta, sigma_nominal)
-        r = np.concatenate([(u + features @ value) / kkt_std, theta / prior_std])
-        return r, np.vstack([features @ jac / kkt_std, np.diag(1.0 / prior_std)])
+    def evaluate(t_i, warm_plan, warm_smoothed):
+        full = np.array(theta, dtype=float)
+        full[i] = t_i
+        fit = plan_fit_residuals(i, game, full, starts, warm_plan, warm_smoothed, returns, plan_dynamics_std, lm)
+        return np.concatenate([fit.residuals, t_i / prior_std]), fit
 
-    theta = np.array(theta0, dtype=float)
-    r, j = residual(theta)
+    t = np.array(theta[i], dtype=float)
+    r, fit = evaluate(t, plan, smoothed)
     cost = float(r @ r)
-    lam = 1e-3
-    iterations = 0
-    while iterations < max_iterations and lam <= 1e10:
-        iterations += 1
-        h = j.T @ j
-        step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), -(j.T @ r))
-        cand = theta + step
-        try:
-            r_c, j_c = residual(cand)
+    evaluations = 1
+    lam = 1e-2
+    for _ in range(iterations):
+        jac = np.empty((r.size, 4))
+        for c in range(4):
+            tc = t.copy()
+            tc[c] += FD_STEPS[c]
+            jac[:, c] = (evaluate(tc, fit.plan, fit.smoothed)[0] - r) / FD_STEPS[c]
+            evaluations += 1
+        h, g = jac.T @ jac, jac.T @ r
+        accepted = False
+        while lam <= 1e6:
+            step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), -g)
+            cand = t + step
+            if not np.all(np.isfinite(cand)):
+                lam *= 10.0
+                continue
+            r_c, fit_c = evaluate(cand, fit.plan, fit.smoothed)
+            evaluations += 1
             cost_c = float(r_c @ r_c)
-        except OverflowError:
-            cost_c = math.inf
-        if math.isfinite(cost_c) and cost_c < cost:
-            done = cost - cost_c <= 1e-10 * cost or np.max(np.abs(step) / prior_std) < 1e-6
-            theta, r, j, cost = cand, r_c, j_c, cost_c
-            lam = max(lam / 10.0, 1e-9)
-            if done:
+            if math.isfinite(cost_c) and cost_c < cost:
+                accepted = True
+                small = bool(np.max(np.abs(step) / prior_std) < 1e-3)
+                t, r, cost, fit = cand, r_c, cost_c, fit_c
+                lam = max(lam / 10.0, 1e-6)
                 break
-        else:
             lam *= 10.0
-    kkt = u + features @ phi(theta, sigma_nominal)[0]
-    return ObjectiveFit(theta, cost, float(kkt_std), float(np.sqrt(np.mean(kkt**2))), iterations)
+        if not accepted or small:
+            break
+    return ObjectiveFit(t, cost, evaluations, fit.smoothed)
 
 
 @dataclass(frozen=True)
 class GTPSLAMInverseOptions:
-    iterations: int = 2  # at most this many (a)–(b) alternations (then one last solve (a))
-    tol: float = 0.05  # [prior σ] stop when no parameter moves more than this in a step (b)
-    kkt_std: float | None = None  # [rad/s] σ of the KKT residual; None: from the residuals (residual_scale)
+    iterations: int = 1  # (b)–(a) alternations after the first GTP-SLAM solve
+    tol: float = 0.05  # [prior σ] stop alternating when no parameter moved more than this
+    fit_iterations: int = 3  # Levenberg–Marquardt Jacobians per driver in each step (b)
+    # [m, m, rad] the drivers' planning dynamics σ; None: the config default (default_config()["sigma_dynamics"])
+    plan_dynamics_std: tuple[float, float, float] | None = None
     lane_offset_prior_std: float = DRIVER_VARIATION["driver_lane_offset_std"]  # [m]
     log_weight_prior_std: float = DRIVER_VARIATION["driver_weight_std"]
     max_prior_sigmas: float = 6.0  # a parameter further than this from nominal [prior σ] is out of range
@@ -251,8 +260,11 @@ class GTPSLAMInverseOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} = {value!r} is invalid: expected a finite number > 0")
-        if self.kkt_std is not None and not (math.isfinite(self.kkt_std) and self.kkt_std > 0):
-            raise ValueError(f"kkt_std = {self.kkt_std!r} is invalid: expected None or a finite number > 0")
+        if self.fit_iterations < 1:
+            raise ValueError(f"fit_iterations must be >= 1, got {self.fit_iterations}")
+        plan = self.plan_dynamics_std
+        if plan is not None and (len(plan) != 3 or not all(math.isfinite(v) and v > 0 for v in plan)):
+            raise ValueError(f"plan_dynamics_std = {plan!r} is invalid: expected None or 3 finite numbers > 0")
 
 
 class GTPSLAMInverse(OptionsEstimator):
@@ -283,17 +295,34 @@ class GTPSLAMInverse(OptionsEstimator):
         prior_std = np.array([o.lane_offset_prior_std] + [o.log_weight_prior_std] * 3)
         theta = np.zeros((n, 4))
         solver = GTPSLAM(init=o.init, starts=o.starts, max_iterations=o.max_iterations)
+        plan_std = np.asarray(
+            o.plan_dynamics_std if o.plan_dynamics_std is not None else default_config()["sigma_dynamics"], dtype=float
+        )
+        lm = LMOptions(max_iterations=o.max_iterations)
+        rel = problem.observations.relative_returns
         moves: list[float] = []
         error = ""
         converged_theta = False
-        kkt_std = [float("nan")] * n
+        evaluations = 0
         estimate = solver.estimate(replace(problem, game=objective_game(game, theta[:, 0], theta[:, 1:])))
         for _ in range(o.iterations):
+            starts = np.array(estimate.states[:, 0], dtype=float)
+            # the drivers' joint plan at the current objectives, from the estimated starts
+            joint = solve_potential(
+                plan_game(game, theta, starts, plan_std), initial=(estimate.states, estimate.controls), lm_options=lm
+            )
+            plan = (joint.states, joint.controls)
             new = theta.copy()
             for i in inferred:
-                u, features = kkt_features(game, i, estimate.states, estimate.controls)
-                fit = fit_objective(u, features, sigma_nominal[i], prior_std, theta[i], o.kkt_std)
-                new[i], kkt_std[i] = fit.theta, fit.kkt_std
+                returns = rel.select(rel.target == i)
+                if not len(returns):
+                    continue  # never sensed: nothing to infer its objective from, it keeps the prior's
+                fit = fit_objective(
+                    i, game, theta, starts, plan, (estimate.states, estimate.controls), returns, prior_std,
+                    plan_std, lm, iterations=o.fit_iterations,
+                )  # fmt: skip
+                new[i] = fit.theta
+                evaluations += fit.evaluations
             bad = ~np.all(np.isfinite(new), axis=1) | np.any(np.abs(new) > o.max_prior_sigmas * prior_std, axis=1)
             if np.any(bad):
                 i = int(np.flatnonzero(bad)[0])
@@ -309,10 +338,6 @@ class GTPSLAMInverse(OptionsEstimator):
             if moves[-1] < o.tol:
                 converged_theta = True
                 break
-        kkt_rms = [float("nan")] * n
-        for i in inferred:  # the KKT residual at the estimate
-            u, features = kkt_features(game, i, estimate.states, estimate.controls)
-            kkt_rms[i] = float(np.sqrt(np.mean((u + features @ phi(theta[i], sigma_nominal[i])[0]) ** 2)))
         d = estimate.diagnostics
         objectives = [
             {
@@ -327,8 +352,7 @@ class GTPSLAMInverse(OptionsEstimator):
             "objectives": objectives,
             "objective_iterations": len(moves) + (1 if error else 0),
             "objective_moves": moves,
-            "kkt_rms": kkt_rms,
-            "kkt_std": kkt_std,
+            "plan_fits": evaluations,
             "objective_converged": bool(converged_theta and not error),
             "objective_error": error,
         }
