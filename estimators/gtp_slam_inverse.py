@@ -6,68 +6,61 @@ driver ``i`` has unknown objective parameters ``θ_i = (b_i, s_i)``: a lane offs
 its cost σ's (``σ_lane · e^{s_lane}``, ...), exactly what ``driver_lane_offset_std`` /
 ``driver_weight_std`` (``--driver-variation``) perturb in :mod:`gtpslam_env.scenario`. The
 told (nominal) objective is the prior: ``b_i ~ N(0, σ_b²)``, ``s_i ~ N(0, σ_s² I)`` with
-``σ_b``, ``σ_s`` the benchmark's driver-variation σ's (:data:`gtpslam_env.cli.DRIVER_VARIATION`,
+``σ_b``, ``σ_s`` the benchmark's driver-variation σ's (:data:`gtpslam_env.cli.DRIVER_VARIATION`;
 options ``lane_offset_prior_std``, ``log_weight_prior_std``).
 
 The trap. Putting ``θ`` into the estimation game's potential and minimising over it makes
-the weights collapse: shrinking a weight lowers every cost. The weights therefore enter
-through the *equilibrium conditions*, as in Peters, Fridovich-Keil, Rubies-Royo, Tomlin and
-Stachniss, "Inferring objectives in continuous dynamic games from noise-corrupted partial
-state observations" (RSS 2021): the estimate must satisfy each player's first-order
-stationarity (KKT) conditions with respect to its own variables, as soft residuals next to
-the measurements.
+the weights collapse: shrinking a weight lowers every cost. Here ``θ`` never enters a cost
+that is minimised over it: it enters only through the drivers' *equilibrium conditions*,
+following Peters, Fridovich-Keil, Rubies-Royo, Tomlin and Stachniss, "Inferring objectives
+in continuous dynamic games from noise-corrupted partial state observations" (RSS 2021):
+minimise the observation error over ``θ`` and trajectories that satisfy each player's
+first-order (KKT) stationarity conditions for ``θ``. Their formulation is the constrained one
+(the KKT conditions hold exactly) and so is this one; it adds the world's process noise,
+which the benchmark's drivers do not correct.
 
-The KKT residual used here. Player ``i``'s driving-game objective is
-``L^i = Σ_k w_lane (y_k − t_k − b)² + w_heading θ_k² + w_control u_k² + interactions`` (the
-residuals of :mod:`gtpslam_env.game`, ``w = 1/σ²``), with the dynamics ``x_{k+1} = f(x_k, u_k)``
-as constraints with multipliers ``λ_{k+1}`` (Peters et al.'s formulation; the estimation
-game's stiff soft dynamics is the same condition with ``λ`` the scaled dynamics defect). Its
-own variables are ``x_1 … x_K, u_0 … u_{K−1}`` (a driver does not choose its start).
-Eliminating ``λ`` by the backward (costate) recursion ``λ_K = g_K``,
-``λ_k = g_k + A_kᵀ λ_{k+1}`` (``g_k = ½∂L^i/∂x_k``, ``A_k, B_k`` the dynamics Jacobians of
-:mod:`gtpslam_env.dynamics`) leaves one condition per control, ``w_control u_k + B_kᵀ λ_{k+1} = 0``.
-Divided by ``w_control`` it is a control deviation [rad/s] (how far ``u_k`` is from the
-player's best response):
+Why not the soft KKT residuals at the estimate. The benchmark's drivers replay their Nash
+plan open loop while the process noise (σ_θ 1e-4 rad per step) integrates to ~0.6 m of
+lateral drift over the horizon, more than the offsets (σ 0.3 m). Measured (σ = 0.3,
+driver variation on): on seeds 101 and 102 the stationarity residual of the *true*
+trajectories with the *true* objectives (the costate-eliminated ``∇_u L^i / w_control``) has
+an RMS of 0.09–6 rad/s per driver, against σ_control = 0.03; on seeds 101–103 the mean
+lateral offset of the true trajectory from its nominal target differs from ``b`` by up to
+0.6 m; and fitting ``θ`` to those residuals (alternating with GTP-SLAM) gave lane offsets
+further from the truth than the prior on seeds 101–103. The drift has to be modelled as
+noise, not read as the drivers' choice.
 
-    r_k(z; θ) = u_k + ρ_lane F_k^lane − ρ_lane b F_k^offset + ρ_heading F_k^heading + ρ_b F_k^interaction,
+The formulation: for driver ``i``, with the others' plans and every start held,
 
-with ``ρ_lane = w_lane / w_control``, ``ρ_heading = w_heading / w_control``,
-``ρ_b = 1 / w_control`` and ``F`` the costate-propagated gradients of each term at the
-trajectory ``z`` (:func:`kkt_features`). For fixed ``z`` it is LINEAR in
-``φ = (ρ_lane, ρ_lane b, ρ_heading, ρ_b)``, which is in one-to-one correspondence with
-``θ_i``. It cannot be lowered by shrinking every weight: the control term ``u_k`` carries
-the scale, and a smaller ``w_control`` makes the fixed 1/d interaction relatively stronger.
+    min_θi  ‖r_returns(x)‖² + ‖w(x, u*(θ))‖² + ‖x_0 prior‖²  +  (b_i/σ_b)² + ‖s_i/σ_s‖²,
+            x = argmin of the same returns/defect/prior terms with u = u*(θ_i) (a smoother),
 
-The algorithm: alternation (block coordinate descent) between
+where ``u*(θ_i)`` are the controls of driver ``i``'s plan: its best response in the drivers'
+game with objective ``θ_i`` and the drivers' planning dynamics σ (an exact solution of its
+stationarity conditions ``∇_{z_i} L^i(z; θ_i) = 0``; :func:`plan_fit_residuals`), and ``x`` the
+trajectory those controls produce under the process noise ``w`` (the defects of the told
+dynamics σ, which include the process noise) that best explains the ego's returns of it.
+The weights' common scale, unidentifiable from one driver's behaviour alone, is fixed by the
+fixed interaction and dynamics terms and the prior. Solved by Levenberg–Marquardt in the four
+parameters with forward-difference Jacobians (:func:`fit_objective`).
 
-(a) the estimation game given ``θ`` — GTP-SLAM itself (:class:`estimators.gtp_slam.GTPSLAM`,
-    start conditioning and the IBR certificate included) on the told game with each
-    driver's objective replaced by ``θ̂_i``; and
-(b) for each non-ego driver, at the trajectories ``z`` of (a), the small nonlinear least
-    squares in its four parameters ``‖r(z; θ_i)/σ_kkt‖² + (b_i/σ_b)² + ‖s_i/σ_s‖²``
-    (Levenberg–Marquardt in ``θ_i``; the residual is linear in ``φ(θ_i)``).
-
-At ``z`` the equilibrium of (a) the driving-game residual ``r`` equals the measurement force
-on player ``i``'s controls (divided by ``w_control``); so (b) moves ``θ_i`` until the game's
-equilibrium no longer needs the measurements to pull it, i.e. until the equilibrium fits
-them. The measurement fit enters through ``z``. (a)–(b) repeat until no parameter moves
-more than ``tol`` prior σ, or ``iterations`` times; the estimate is step (a)'s last solve.
-
-``σ_kkt`` (``kkt_std``; default: the player's nominal σ_control, the scale at which the
-game itself weighs a control deviation) is how far a real driver's controls may be from an
-exact best response.
+The algorithm: (a) GTP-SLAM with the nominal objectives; the drivers' joint plan from its
+estimated starts (the potential minimiser of the drivers' game); (b) each driver's fit
+above, against the others' plans; (a) GTP-SLAM again, told the fitted objectives — the
+estimate. ``iterations`` > 1 repeats (b)–(a) (until no parameter moves more than ``tol``
+prior σ). A driver the ego never sensed keeps the prior (nominal) objective.
 
 Range: a parameter is valid while finite and within ``max_prior_sigmas`` prior σ of nominal
-(so every weight stays positive and finite). If step (b) leaves that range the alternation
-stops, ``θ`` stays at its last valid value (the estimate is finite), and the diagnostics say
-``converged=False`` with the reason in ``extra["objective_error"]``.
+(so every weight is positive and finite). If step (b) leaves that range the alternation
+stops, ``θ`` stays at its last valid value (the estimate is GTP-SLAM's at it, finite), and
+the diagnostics say ``converged=False`` with the reason in ``extra["objective_error"]``.
 
 Diagnostics ``extra`` (besides GTP-SLAM's, from the final solve): ``objectives`` (per
 player ``{"lane_offset", "log_weights", "estimated"}``: ``log_weights`` are the log-scales of
 ``σ_lane, σ_heading, σ_control``; the ego's stay nominal, ``estimated`` False),
 ``objective_iterations``, ``objective_moves`` (per alternation, the largest parameter move
-[prior σ]), ``kkt_rms`` (per player, RMS of ``r`` [rad/s] at the estimate),
-``objective_converged`` and ``objective_error``.
+[prior σ]), ``objective_converged`` (the last move was below ``tol``), ``objective_error``
+and ``plan_fits`` (evaluations of :func:`plan_fit_residuals`).
 """
 
 from __future__ import annotations
@@ -269,11 +262,12 @@ class GTPSLAMInverseOptions:
 
 class GTPSLAMInverse(OptionsEstimator):
     """GTP-SLAM that infers each non-ego driver's objective (lane offset and log-scale weights)
-    from the KKT residuals of its equilibrium conditions (see the module docstring).
+    through its equilibrium conditions: the plan it would play must explain the returns of it
+    (see the module docstring).
 
-    Options: ``iterations``/``tol`` (the (a)–(b) alternation), ``kkt_std`` (σ of the
-    control-normalised KKT residual [rad/s]; None: the player's nominal σ_control),
-    ``lane_offset_prior_std`` [m] and ``log_weight_prior_std`` (the prior; defaults: the
+    Options: ``iterations``/``tol`` (the (b)–(a) alternation), ``fit_iterations`` (LM Jacobians
+    per driver fit), ``plan_dynamics_std`` (the drivers' planning dynamics σ; None: the config
+    default), ``lane_offset_prior_std`` [m] and ``log_weight_prior_std`` (the prior; defaults: the
     benchmark's ``--driver-variation``), ``max_prior_sigmas`` (the valid range),
     ``players`` (``"others"``: the non-ego drivers; ``"all"``: the ego's own objective too),
     and ``init``/``starts``/``max_iterations`` passed to each GTP-SLAM solve.

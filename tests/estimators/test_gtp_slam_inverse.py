@@ -1,0 +1,76 @@
+"""gtp-slam-inverse: the objectives it infers, their range check, and its registration."""
+
+import numpy as np
+import pytest
+
+import agents
+import estimators
+import estimators.gtp_slam_inverse as inverse
+from gtpslam_env.benchmark.experiment import true_objectives
+
+# the truth has nominal weights (driver_weight_std 0) and planted lane offsets (σ 0.3 m); low noise
+CONFIG = {"noise_std": 0.05, "horizon": 80, "driver_lane_offset_std": 0.3}
+
+
+@pytest.fixture(scope="module")
+def episode():
+    return agents.play_episode(config=CONFIG, seed=1)
+
+
+@pytest.fixture(scope="module")
+def inferred(episode):
+    return estimators.make("gtp-slam-inverse").estimate(episode.problem())
+
+
+def _others(log):
+    return [j for j in range(log.n_vehicles) if j != int(log.config["observer"])]
+
+
+def test_registered_builtin():
+    assert "gtp-slam-inverse" in estimators.names()
+    assert not getattr(estimators.factory("gtp-slam-inverse"), "reads_truth", False)
+
+
+def test_weights_do_not_collapse(episode, inferred):
+    # measured on this episode: largest |log-scale| 0.07 (0.26 on seed 2); tolerance 0.3 = 1.5 prior σ
+    objectives = inferred.diagnostics.extra["objectives"]
+    logs = np.array([objectives[j]["log_weights"] for j in _others(episode)])
+    assert np.all(np.abs(logs) < 0.3), logs
+    assert inferred.diagnostics.converged
+
+
+def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
+    offsets, _ = true_objectives(episode)
+    others = _others(episode)
+    estimated = np.array([inferred.diagnostics.extra["objectives"][j]["lane_offset"] for j in others])
+    error = np.sqrt(np.mean((estimated - offsets[others]) ** 2))
+    prior = np.sqrt(np.mean(offsets[others] ** 2))  # the nominal offsets' error
+    # measured: 0.031 m against the prior's 0.264 m (0.06 vs 0.22 and 0.17 on seeds 2, 3); margin 2x
+    assert error < 0.5 * prior, (error, prior)
+    ego = inferred.diagnostics.extra["objectives"][int(episode.config["observer"])]
+    assert ego == {"lane_offset": 0.0, "log_weights": [0.0, 0.0, 0.0], "estimated": False}
+
+
+def test_an_out_of_range_weight_is_a_diagnosed_non_convergence(episode, monkeypatch):
+    def zero_weight(i, game, theta, *args, **kwargs):  # σ_lane → ∞: a lane weight of 0
+        t = np.array(theta[i], dtype=float)
+        t[1] = np.inf
+        return inverse.ObjectiveFit(t, float("nan"), 1, (np.zeros(0), np.zeros(0)))
+
+    monkeypatch.setattr(inverse, "fit_objective", zero_weight)
+    est = estimators.make("gtp-slam-inverse").estimate(episode.problem())
+    d = est.diagnostics
+    assert d.converged is False
+    assert "valid range" in d.extra["objective_error"] and "log_sigma_lane" in d.extra["objective_error"]
+    assert not d.extra["objective_converged"]
+    for field in ("states", "controls", "landmarks"):
+        assert np.all(np.isfinite(getattr(est, field)))
+    # it kept the last valid (nominal) objectives
+    assert all(o["lane_offset"] == 0.0 and o["log_weights"] == [0.0, 0.0, 0.0] for o in d.extra["objectives"])
+
+
+def test_bad_options_are_rejected():
+    with pytest.raises(estimators.EstimatorError, match="lane_offset_prior_std"):
+        estimators.make("gtp-slam-inverse", lane_offset_prior_std=0.0)
+    with pytest.raises(estimators.EstimatorError, match="plan_dynamics_std"):
+        estimators.make("gtp-slam-inverse", plan_dynamics_std=[1e-4, -1.0, 1e-5])
