@@ -69,7 +69,7 @@ class Problem:
     observer: int
     landmark_ids: np.ndarray  # (M,) int, the log's landmark ids
     last_sensed_steps: np.ndarray  # (N,) int
-    objectives: str = "nominal"  # "nominal" | "true" (an oracle's problem)
+    objectives: str = "nominal"  # "nominal" | "true" | "true-others" (an oracle's problem)
 
     @property
     def n_players(self) -> int:
@@ -166,23 +166,29 @@ class EpisodeLog:
             last_sensed_steps=last,
         )
 
-    def oracle_problem(self, observer: int | None = None) -> Problem:
+    def oracle_problem(self, observer: int | None = None, players: str = "all") -> Problem:
         """An ORACLE's problem: :meth:`problem` with the told objectives replaced by the drivers'
-        TRUE ones (every driver's lane targets and σ_lane, σ_heading, σ_control from
-        :attr:`true_game`), ``objectives="true"``. The initial-state knowledge, the told
-        dynamics σ and the measurements are :meth:`problem`'s. It reads the ground truth: the
-        benchmark hands it only to estimators flagged ``reads_truth`` (``oracle-objectives``).
+        TRUE ones (lane targets and σ_lane, σ_heading, σ_control from :attr:`true_game`): every
+        driver's (``players="all"``, ``objectives="true"``) or every driver's but the
+        observer's (``"others"``, ``objectives="true-others"``; the observer keeps its told
+        one). The initial-state knowledge, the told dynamics σ and the measurements are
+        :meth:`problem`'s. It reads the ground truth: the benchmark hands it only to estimators
+        flagged ``reads_truth`` (``oracle-objectives``).
         """
+        if players not in ("all", "others"):
+            raise ValueError(f"players = {players!r} is invalid: expected 'all' or 'others'")
         problem = self.problem(observer)
-        t = self.true_game
-        game = replace(
-            problem.game,
-            lane_targets=np.array(t.lane_targets, dtype=float),
-            sigma_lane=np.array(t.sigma_lane, dtype=float),
-            sigma_heading=np.array(t.sigma_heading, dtype=float),
-            sigma_control=np.array(t.sigma_control, dtype=float),
-        )
-        return replace(problem, game=game, objectives="true")
+        told, t = problem.game, self.true_game
+        rows = np.arange(self.n_vehicles) != (problem.observer if players == "others" else -1)
+
+        def pick(name: str) -> np.ndarray:
+            return np.where(
+                rows.reshape((-1,) + (1,) * (np.ndim(getattr(t, name)) - 1)), getattr(t, name), getattr(told, name)
+            )
+
+        names = ("lane_targets", "sigma_lane", "sigma_heading", "sigma_control")
+        game = replace(told, **{name: np.array(pick(name), dtype=float) for name in names})
+        return replace(problem, game=game, objectives="true" if players == "all" else "true-others")
 
     def _told_game(self, observer: int) -> Game:
         """The nominal game with ``observer``'s initial-state knowledge."""

@@ -143,8 +143,10 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     for label, name, options in exp.estimators:
         try:
             # an oracle (reads_truth, e.g. oracle-objectives) is handed the true objectives; no other estimator is
-            reads_truth = bool(getattr(estimators.factory(name), "reads_truth", False))
-            estimate = estimators.make(name, **options).estimate(log.oracle_problem() if reads_truth else problem)
+            est = estimators.make(name, **options)
+            reads_truth = bool(getattr(est, "reads_truth", False))
+            oracle = log.oracle_problem(players=getattr(est, "oracle_players", "all")) if reads_truth else None
+            estimate = est.estimate(oracle if reads_truth else problem)
             metrics = rmse(estimate, log)
             start_dx = np.asarray(estimate.states, dtype=float)[others, 0, 0] - log.states[others, 0, 0]
             d = estimate.diagnostics

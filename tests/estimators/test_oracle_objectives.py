@@ -54,3 +54,20 @@ def test_the_benchmark_hands_the_oracle_the_true_objectives():
     assert np.isnan(told["lane_offset_rmse"])  # reports no objectives: it was told the nominal ones
     assert told["lane_offset_prior_rmse"] == oracle["lane_offset_prior_rmse"] > 0.0
     assert oracle["position"] != told["position"]
+
+
+def test_oracle_for_the_others_keeps_the_observers_told_objective(episode):
+    told, oracle = episode.problem(), episode.oracle_problem(players="others")
+    assert oracle.objectives == "true-others"
+    ego = told.observer
+    for name in ("lane_targets", "sigma_lane", "sigma_heading", "sigma_control"):
+        np.testing.assert_array_equal(getattr(oracle.game, name)[ego], getattr(told.game, name)[ego])
+        others = [j for j in range(told.n_players) if j != ego]
+        np.testing.assert_array_equal(getattr(oracle.game, name)[others], getattr(episode.true_game, name)[others])
+    est = estimators.make("oracle-objectives", players="others")
+    assert est.oracle_players == "others"
+    with pytest.raises(estimators.EstimatorError, match="true-others"):
+        est.estimate(episode.oracle_problem())
+    assert est.estimate(oracle).diagnostics.extra["oracle_players"] == "others"
+    with pytest.raises(ValueError, match="players"):
+        episode.oracle_problem(players="ego")
