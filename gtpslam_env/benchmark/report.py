@@ -234,9 +234,10 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
                 continue
             gap = base["position_median"] - oracle["position_median"]
             closed = (base["position_median"] - r["position_median"]) / gap if gap != 0 else float("nan")
+            closed_cell = f"{closed:+.0%}" if math.isfinite(closed) else "—"
             out.append(
                 f"| {sig:.2f} | {name} | {base['position_median']:.3f} / {oracle['position_median']:.3f} / "
-                f"{r['position_median']:.3f} | {closed:+.0%} | {paired(sig, name, OBJECTIVES_BASELINE)} | "
+                f"{r['position_median']:.3f} | {closed_cell} | {paired(sig, name, OBJECTIVES_BASELINE)} | "
                 f"{paired(sig, name, OBJECTIVES_ORACLE)} | {r['lane_offset_rmse_pooled']:.3f} "
                 f"[{r['lane_offset_prior_rmse_pooled']:.3f}] | {r['weight_cosine_median']:.4f} "
                 f"[{r['weight_cosine_prior_median']:.4f}] |"
