@@ -79,7 +79,7 @@ from gtpslam_env.cli import DRIVER_VARIATION
 from gtpslam_env.config import default_config
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.log import Problem
-from gtpslam_env.measurements import OdometryReturns, RelativeReturns
+from gtpslam_env.measurements import OdometryReturns
 from gtpslam_env.solver import LMOptions, best_response, solve_potential
 from gtpslam_env.solver.starts import held_starts
 
@@ -136,8 +136,8 @@ def plan_fit_residuals(
     theta: np.ndarray,
     starts: np.ndarray,
     plan: tuple[np.ndarray, np.ndarray],
-    smoothed: tuple[np.ndarray, np.ndarray],
-    returns: RelativeReturns,
+    smoothed: tuple[np.ndarray, np.ndarray, np.ndarray | None],
+    observations: Observations,
     plan_dynamics_std: np.ndarray,
     lm: LMOptions,
 ) -> PlanFit:
@@ -146,22 +146,32 @@ def plan_fit_residuals(
     (1) Its plan: its best response in :func:`plan_game` (from ``starts``) to the others'
     planned trajectories ``plan`` — a trajectory that satisfies its stationarity (KKT)
     conditions exactly. (2) The world drives those controls through the process noise: the
-    trajectory that best explains the ``returns`` of it given the plan's controls (held by
-    odometry factors of σ :data:`HOLD_STD`) and the told dynamics σ, from its start prior
-    (:func:`tracking_game`). Returns that smoother's whitened residuals
-    (:func:`gtpslam_env.game.player_residuals`), warm-started from ``smoothed``.
+    trajectory that best explains the ``observations`` of it (a non-ego driver: the ego's
+    returns of it; the ego: its own returns, with the landmarks free) given the plan's controls
+    (held by odometry factors of σ :data:`HOLD_STD`) and the told dynamics σ, from its start
+    prior (:func:`tracking_game`). Returns that smoother's whitened residuals
+    (:func:`gtpslam_env.game.player_residuals`), warm-started from ``smoothed``
+    ``(states, controls, landmarks)``.
     """
     br = best_response(i, plan_game(game, theta, starts, plan_dynamics_std), plan[0], plan[1], lm_options=lm)
     u = br.controls[i]
     k = u.shape[0]
-    held = OdometryReturns(np.arange(k), np.full(k, i), u.copy(), np.full(k, HOLD_STD))
-    observations = Observations(relative_returns=returns, odometry=held)
+    od = observations.odometry
+    held = OdometryReturns(
+        np.concatenate([od.step, np.arange(k)]),
+        np.concatenate([od.observer, np.full(k, i)]),
+        np.concatenate([od.values, u]),
+        np.concatenate([od.std, np.full(k, HOLD_STD)]),
+    )
+    observations = replace(observations, odometry=held)
     tracking = tracking_game(game)
     controls = np.array(smoothed[1], dtype=float)
     controls[i] = u
-    sm = best_response(i, tracking, smoothed[0], controls, observations=observations, lm_options=lm)
-    r = game_terms.player_residuals(i, sm.states, sm.controls, tracking, observations=observations)
-    return PlanFit(r, (br.states, br.controls), (sm.states, sm.controls))
+    sm = best_response(i, tracking, smoothed[0], controls, smoothed[2], observations, lm_options=lm)
+    r = game_terms.player_residuals(
+        i, sm.states, sm.controls, tracking, landmarks=sm.landmarks, observations=observations
+    )
+    return PlanFit(r, (br.states, br.controls), (sm.states, sm.controls, sm.landmarks))
 
 
 @dataclass(frozen=True)
@@ -169,7 +179,7 @@ class ObjectiveFit:
     theta: np.ndarray  # (4,) the driver's fitted (b, s_lane, s_heading, s_control)
     cost: float
     evaluations: int  # plan fits run
-    smoothed: tuple[np.ndarray, np.ndarray]
+    smoothed: tuple[np.ndarray, np.ndarray, np.ndarray | None]
 
 
 def fit_objective(
@@ -178,8 +188,8 @@ def fit_objective(
     theta: np.ndarray,
     starts: np.ndarray,
     plan: tuple[np.ndarray, np.ndarray],
-    smoothed: tuple[np.ndarray, np.ndarray],
-    returns: RelativeReturns,
+    smoothed: tuple[np.ndarray, np.ndarray, np.ndarray | None],
+    observations: Observations,
     prior_std: np.ndarray,
     plan_dynamics_std: np.ndarray,
     lm: LMOptions,
@@ -193,7 +203,7 @@ def fit_objective(
     def evaluate(t_i, warm_plan, warm_smoothed):
         full = np.array(theta, dtype=float)
         full[i] = t_i
-        fit = plan_fit_residuals(i, game, full, starts, warm_plan, warm_smoothed, returns, plan_dynamics_std, lm)
+        fit = plan_fit_residuals(i, game, full, starts, warm_plan, warm_smoothed, observations, plan_dynamics_std, lm)
         return np.concatenate([fit.residuals, t_i / prior_std]), fit
 
     t = np.array(theta[i], dtype=float)
@@ -307,13 +317,17 @@ class GTPSLAMInverse(OptionsEstimator):
             )
             plan = (joint.states, joint.controls)
             new = theta.copy()
+            smoothed = (estimate.states, estimate.controls, estimate.landmarks)
             for i in inferred:
-                returns = rel.select(rel.target == i)
-                if not len(returns):
-                    continue  # never sensed: nothing to infer its objective from, it keeps the prior's
+                if i == problem.observer:
+                    observations = problem.observations  # its own returns (landmarks, others, odometry)
+                else:
+                    observations = Observations(relative_returns=rel.select(rel.target == i))
+                    if not len(observations.relative_returns):
+                        continue  # never sensed: nothing to infer its objective from, it keeps the prior's
                 fit = fit_objective(
-                    i, game, theta, starts, plan, (estimate.states, estimate.controls), returns, prior_std,
-                    plan_std, lm, iterations=o.fit_iterations,
+                    i, game, theta, starts, plan, smoothed, observations, prior_std, plan_std, lm,
+                    iterations=o.fit_iterations,
                 )  # fmt: skip
                 new[i] = fit.theta
                 evaluations += fit.evaluations
