@@ -50,6 +50,12 @@ above, against the others' plans; (a) GTP-SLAM again, told the fitted objectives
 estimate. ``iterations`` > 1 repeats (b)–(a) (until no parameter moves more than ``tol``
 prior σ). A driver the ego never sensed keeps the prior (nominal) objective.
 
+``players="all"`` infers the ego's own objective too, the same way: its plan against its own
+returns (landmark returns with the landmarks free, its returns of the others, its odometry),
+from its known start. Under ``--driver-variation`` the ego is a driver like the others, told
+its nominal objective while its own is perturbed; GTP-SLAM told every driver's true objective
+(``oracle-objectives``) owes most of its advantage to the ego's (``examples/inverse``).
+
 Range: a parameter is valid while finite and within ``max_prior_sigmas`` prior σ of nominal
 (so every weight is positive and finite). If step (b) leaves that range the alternation
 stops, ``θ`` stays at its last valid value (the estimate is GTP-SLAM's at it, finite), and
