@@ -86,7 +86,7 @@ def weight_cosine_distance(true_log_scales: np.ndarray, log_scales: np.ndarray) 
     weights' common scale is not identifiable (Peters et al., RSS 2021)."""
     a, b = np.exp(-2.0 * np.asarray(true_log_scales)), np.exp(-2.0 * np.asarray(log_scales))
     cosine = np.sum(a * b, axis=-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
-    return np.clip(1.0 - cosine, 0.0, 2.0)  # no -0.0 from rounding
+    return np.clip(1.0 - cosine, 0.0, 2.0) + 0.0  # rounding can give 1 − cos < 0, and clip keeps -0.0
 
 
 def recovery(log, estimate, reads_truth: bool) -> dict[str, float]:
