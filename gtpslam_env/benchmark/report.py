@@ -183,7 +183,8 @@ def _recovery_summary(ok: list[dict[str, Any]]) -> dict[str, float]:
     for column in ("weight_cosine", "weight_cosine_prior"):
         v = np.array([_value(r, column) for r in ok], dtype=float)
         v = v[np.isfinite(v)]
-        out[f"{column}_median"] = float(np.median(v)) + 0.0 if v.size else float("nan")  # + 0.0: no -0.0
+        # a distance ≥ 0: rows written before experiment.weight_cosine_distance clipped may hold -1e-17
+        out[f"{column}_median"] = max(0.0, float(np.median(v))) if v.size else float("nan")
     return out
 
 
