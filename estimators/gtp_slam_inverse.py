@@ -66,7 +66,9 @@ player ``{"lane_offset", "log_weights", "estimated"}``: ``log_weights`` are the 
 ``σ_lane, σ_heading, σ_control``; the ego's stay nominal, ``estimated`` False),
 ``objective_iterations``, ``objective_moves`` (per alternation, the largest parameter move
 [prior σ]), ``objective_converged`` (the last move was below ``tol``), ``objective_error``
-and ``plan_fits`` (evaluations of :func:`plan_fit_residuals`).
+and ``plan_fits`` (evaluations of :func:`plan_fit_residuals`, two best responses each, not
+in ``lm_iterations``, which counts the GTP-SLAM solves and the joint plans; ``ibr_rounds``
+sums the GTP-SLAM solves').
 """
 
 from __future__ import annotations
@@ -315,6 +317,7 @@ class GTPSLAMInverse(OptionsEstimator):
         converged_theta = False
         evaluations = 0
         estimate = solver.estimate(replace(problem, game=objective_game(game, theta[:, 0], theta[:, 1:])))
+        lm_iterations, ibr_rounds = estimate.diagnostics.lm_iterations, estimate.diagnostics.ibr_rounds
         for _ in range(o.iterations):
             starts = np.array(estimate.states[:, 0], dtype=float)
             # the drivers' joint plan at the current objectives, from the estimated starts
@@ -322,6 +325,7 @@ class GTPSLAMInverse(OptionsEstimator):
                 plan_game(game, theta, starts, plan_std), initial=(estimate.states, estimate.controls), lm_options=lm
             )
             plan = (joint.states, joint.controls)
+            lm_iterations += joint.iterations
             new = theta.copy()
             smoothed = (estimate.states, estimate.controls, estimate.landmarks)
             for i in inferred:
@@ -349,6 +353,8 @@ class GTPSLAMInverse(OptionsEstimator):
             moves.append(float(np.max(np.abs(new - theta) / prior_std)))
             theta = new
             estimate = solver.estimate(replace(problem, game=objective_game(game, theta[:, 0], theta[:, 1:])))
+            lm_iterations += estimate.diagnostics.lm_iterations
+            ibr_rounds += estimate.diagnostics.ibr_rounds
             if moves[-1] < o.tol:
                 converged_theta = True
                 break
@@ -374,6 +380,8 @@ class GTPSLAMInverse(OptionsEstimator):
             d,
             converged=bool(d.converged and not error),
             wall_time=time.perf_counter() - start,
+            lm_iterations=int(lm_iterations),
+            ibr_rounds=int(ibr_rounds),
             extra=extra,
         )
         return Estimate(estimate.states, estimate.controls, estimate.landmarks, diagnostics).check(problem)
