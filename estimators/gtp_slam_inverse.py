@@ -50,11 +50,8 @@ above, against the others' plans; (a) GTP-SLAM again, told the fitted objectives
 estimate. ``iterations`` > 1 repeats (b)–(a) (until no parameter moves more than ``tol``
 prior σ). A driver the ego never sensed keeps the prior (nominal) objective.
 
-``players="all"`` infers the ego's own objective too, the same way: its plan against its own
-returns (landmark returns with the landmarks free, its returns of the others, its odometry),
-from its known start. Under ``--driver-variation`` the ego is a driver like the others, told
-its nominal objective while its own is perturbed; GTP-SLAM told every driver's true objective
-(``oracle-objectives``) owes most of its advantage to the ego's (``examples/inverse``).
+The ego's own objective is not inferred: the ego knows the plan it drives, and the problem
+tells it its own objective (:class:`gtpslam_env.log.Problem`), as it tells it its own start.
 
 Range: a parameter is valid while finite and within ``max_prior_sigmas`` prior σ of nominal
 (so every weight is positive and finite). If step (b) leaves that range the alternation
@@ -63,7 +60,7 @@ the diagnostics say ``converged=False`` with the reason in ``extra["objective_er
 
 Diagnostics ``extra`` (besides GTP-SLAM's, from the final solve): ``objectives`` (per
 player ``{"lane_offset", "log_weights", "estimated"}``: ``log_weights`` are the log-scales of
-``σ_lane, σ_heading, σ_control``; the ego's stay nominal, ``estimated`` False),
+``σ_lane, σ_heading, σ_control``; the ego's stay its told (its own) objective, ``estimated`` False),
 ``objective_iterations``, ``objective_moves`` (per alternation, the largest parameter move
 [prior σ]), ``objective_converged`` (the last move was below ``tol``), ``objective_error``
 and ``plan_fits`` (evaluations of :func:`plan_fit_residuals`, two best responses each, not
@@ -154,8 +151,7 @@ def plan_fit_residuals(
     (1) Its plan: its best response in :func:`plan_game` (from ``starts``) to the others'
     planned trajectories ``plan`` — a trajectory that satisfies its stationarity (KKT)
     conditions exactly. (2) The world drives those controls through the process noise: the
-    trajectory that best explains the ``observations`` of it (a non-ego driver: the ego's
-    returns of it; the ego: its own returns, with the landmarks free) given the plan's controls
+    trajectory that best explains the ``observations`` of it (the ego's returns of it) given the plan's controls
     (held by odometry factors of σ :data:`HOLD_STD`) and the told dynamics σ, from its start
     prior (:func:`tracking_game`). Returns that smoother's whitened residuals
     (:func:`gtpslam_env.game.player_residuals`), warm-started from ``smoothed``
@@ -259,7 +255,6 @@ class GTPSLAMInverseOptions:
     lane_offset_prior_std: float = DRIVER_VARIATION["driver_lane_offset_std"]  # [m]
     log_weight_prior_std: float = DRIVER_VARIATION["driver_weight_std"]
     max_prior_sigmas: float = 6.0  # a parameter further than this from nominal [prior σ] is out of range
-    players: Literal["others", "all"] = "others"  # whose objectives are inferred (the ego's too with "all")
     init: Literal["potential", "cold"] = "potential"  # step (a)'s GTP-SLAM options
     starts: Literal["conditional", "value", "free"] = "conditional"
     max_iterations: int = 100  # per LM solve of step (a)
@@ -287,7 +282,6 @@ class GTPSLAMInverse(OptionsEstimator):
     per driver fit), ``plan_dynamics_std`` (the drivers' planning dynamics σ; None: the config
     default), ``lane_offset_prior_std`` [m] and ``log_weight_prior_std`` (the prior; defaults: the
     benchmark's ``--driver-variation``), ``max_prior_sigmas`` (the valid range),
-    ``players`` (``"others"``: the non-ego drivers; ``"all"``: the ego's own objective too),
     and ``init``/``starts``/``max_iterations`` passed to each GTP-SLAM solve.
     """
 
@@ -303,7 +297,7 @@ class GTPSLAMInverse(OptionsEstimator):
         sigma_nominal = np.stack([np.asarray(getattr(game, t), dtype=float) for t in WEIGHT_TERMS], axis=1)
         if not np.all(np.isfinite(sigma_nominal) & (sigma_nominal > 0)):
             raise EstimatorError(f"estimator {self.name!r}: the told game holds a non-positive or non-finite cost σ")
-        inferred = [i for i in range(n) if o.players == "all" or i != problem.observer]
+        inferred = [i for i in range(n) if i != problem.observer]
         prior_std = np.array([o.lane_offset_prior_std] + [o.log_weight_prior_std] * 3)
         theta = np.zeros((n, 4))
         solver = GTPSLAM(init=o.init, starts=o.starts, max_iterations=o.max_iterations)
@@ -329,12 +323,9 @@ class GTPSLAMInverse(OptionsEstimator):
             new = theta.copy()
             smoothed = (estimate.states, estimate.controls, estimate.landmarks)
             for i in inferred:
-                if i == problem.observer:
-                    observations = problem.observations  # its own returns (landmarks, others, odometry)
-                else:
-                    observations = Observations(relative_returns=rel.select(rel.target == i))
-                    if not len(observations.relative_returns):
-                        continue  # never sensed: nothing to infer its objective from, it keeps the prior's
+                observations = Observations(relative_returns=rel.select(rel.target == i))
+                if not len(observations.relative_returns):
+                    continue  # never sensed: nothing to infer its objective from, it keeps the prior's
                 fit = fit_objective(
                     i, game, theta, starts, plan, smoothed, observations, prior_std, plan_std, lm,
                     iterations=o.fit_iterations,

@@ -41,9 +41,11 @@ class LogFormatError(ValueError):
 class Problem:
     """What an estimator is given: the observer's measurements, the initial-state knowledge
     and the nominal objectives (inside ``game``), and nothing of the ground truth beyond
-    the observer's (ego's) initial state.
+    what the observer (ego) knows of itself: its initial state and its own objective.
 
-    - ``game``: the nominal game. ``game.initial_std[i] == 0`` marks an initial state
+    - ``game``: the nominal game, with the observer's own objective (its lane targets and
+      cost σ's) its true one: the ego knows the plan it drives, as it knows its start
+      (they differ only with driver variation). ``game.initial_std[i] == 0`` marks an initial state
       known exactly (held at ``game.initial_states[i]``): the observer's own, or every
       vehicle's with ``known_initial_states="all"``; the others are Gaussian priors
       around their nominal starts with σ ``initial_state_std``.
@@ -69,7 +71,7 @@ class Problem:
     observer: int
     landmark_ids: np.ndarray  # (M,) int, the log's landmark ids
     last_sensed_steps: np.ndarray  # (N,) int
-    objectives: str = "nominal"  # "nominal" | "true" | "true-others" (an oracle's problem)
+    objectives: str = "nominal"  # "nominal" (the others' told objectives) | "true" (an oracle's problem)
 
     @property
     def n_players(self) -> int:
@@ -141,7 +143,9 @@ class EpisodeLog:
         """The estimation problem of ``observer`` (default: the config's): its returns, the
         nominal game cut to the steps played, and the initial-state knowledge.
 
-        The observer's own start is known exactly (its true start); every other vehicle's
+        The observer's own start and objective are known exactly (its true ones: with
+        ``driver_lane_offset_std`` / ``driver_weight_std`` set, the others' objectives are
+        told nominal, its own is not hidden from itself); every other vehicle's
         start is a prior around its nominal start (config ``start_offsets``, ``start_lanes``)
         with σ ``initial_state_std``, unless ``known_initial_states`` is ``"all"`` (every start
         known). Only the landmarks the observer measured appear, re-indexed ``0 … M−1``
@@ -166,35 +170,26 @@ class EpisodeLog:
             last_sensed_steps=last,
         )
 
-    def oracle_problem(self, observer: int | None = None, players: str = "all") -> Problem:
-        """An ORACLE's problem: :meth:`problem` with the told objectives replaced by the drivers'
-        TRUE ones (lane targets and σ_lane, σ_heading, σ_control from :attr:`true_game`): every
-        driver's (``players="all"``, ``objectives="true"``) or every driver's but the
-        observer's (``"others"``, ``objectives="true-others"``; the observer keeps its told
-        one). The initial-state knowledge, the told dynamics σ and the measurements are
-        :meth:`problem`'s. It reads the ground truth: the benchmark hands it only to estimators
-        flagged ``reads_truth`` (``oracle-objectives``).
+    def oracle_problem(self, observer: int | None = None) -> Problem:
+        """An ORACLE's problem: :meth:`problem` with every driver's told objective replaced by its
+        TRUE one (lane targets and σ_lane, σ_heading, σ_control from :attr:`true_game`;
+        ``objectives="true"``). The initial-state knowledge, the told dynamics σ and the
+        measurements are :meth:`problem`'s. It reads the ground truth: the benchmark hands it
+        only to estimators flagged ``reads_truth`` (``oracle-objectives``).
         """
-        if players not in ("all", "others"):
-            raise ValueError(f"players = {players!r} is invalid: expected 'all' or 'others'")
         problem = self.problem(observer)
-        told, t = problem.game, self.true_game
-        rows = np.arange(self.n_vehicles) != (problem.observer if players == "others" else -1)
-
-        def pick(name: str) -> np.ndarray:
-            return np.where(
-                rows.reshape((-1,) + (1,) * (np.ndim(getattr(t, name)) - 1)), getattr(t, name), getattr(told, name)
-            )
-
-        names = ("lane_targets", "sigma_lane", "sigma_heading", "sigma_control")
-        game = replace(told, **{name: np.array(pick(name), dtype=float) for name in names})
-        return replace(problem, game=game, objectives="true" if players == "all" else "true-others")
+        game = replace(problem.game, **{name: np.array(getattr(self.true_game, name)) for name in OBJECTIVE_FIELDS})
+        return replace(problem, game=game, objectives="true")
 
     def _told_game(self, observer: int) -> Game:
-        """The nominal game with ``observer``'s initial-state knowledge."""
+        """The nominal game with ``observer``'s knowledge: its own true start and objective."""
         g = self.nominal_game
+        own = {name: np.array(getattr(g, name), dtype=float) for name in OBJECTIVE_FIELDS}
+        for name in OBJECTIVE_FIELDS:  # the observer knows its own plan's objective, as it knows its start
+            own[name][observer] = np.asarray(getattr(self.true_game, name))[observer]
+        g = replace(g, **own)
         if observer == int(self.config["observer"]) or self.config["known_initial_states"] == "all":
-            return g  # the scenario already told exactly this (the observer's or every true start)
+            return g  # the scenario already told exactly this start knowledge (the observer's or every true start)
         initial = nominal_initial_states(self.config)
         std = np.broadcast_to(np.asarray(self.config["initial_state_std"], dtype=float), initial.shape).copy()
         initial[observer] = self.states[observer, 0]
@@ -357,6 +352,9 @@ class EpisodeLog:
 
 
 _KIND_NAMES = {np.floating: "a float dtype", np.integer: "an integer dtype", np.str_: "a string dtype"}
+
+
+OBJECTIVE_FIELDS = ("lane_targets", "sigma_lane", "sigma_heading", "sigma_control")  # a driver's objective in Game
 
 
 def _cut(game: Game, steps: int) -> Game:

@@ -156,7 +156,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
             # an oracle (reads_truth, e.g. oracle-objectives) is handed the true objectives; no other estimator is
             est = estimators.make(name, **options)
             reads_truth = bool(getattr(est, "reads_truth", False))
-            oracle = log.oracle_problem(players=getattr(est, "oracle_players", "all")) if reads_truth else None
+            oracle = log.oracle_problem() if reads_truth else None
             estimate = est.estimate(oracle if reads_truth else problem)
             metrics = rmse(estimate, log)
             relative = rpe(estimate, log, delta=exp.rpe_delta)

@@ -74,15 +74,3 @@ def test_bad_options_are_rejected():
         estimators.make("gtp-slam-inverse", lane_offset_prior_std=0.0)
     with pytest.raises(estimators.EstimatorError, match="plan_dynamics_std"):
         estimators.make("gtp-slam-inverse", plan_dynamics_std=[1e-4, -1.0, 1e-5])
-
-
-def test_players_all_infers_the_egos_own_objective(episode):
-    est = estimators.make("gtp-slam-inverse", players="all").estimate(episode.problem())
-    offsets, _ = true_objectives(episode)
-    ego = int(episode.config["observer"])
-    mine = est.diagnostics.extra["objectives"][ego]
-    assert mine["estimated"] is True
-    # measured: 0.382 m against the true 0.433 m (0.461 against 0.445 on seed 2); the prior says 0
-    assert abs(mine["lane_offset"] - offsets[ego]) < 0.3 * abs(offsets[ego])
-    # its weights are nominal in the truth: measured largest |log-scale| 0.011 (0.115 on seed 2)
-    assert np.all(np.abs(mine["log_weights"]) < 0.3)

@@ -9,7 +9,7 @@ import pytest
 import agents
 import estimators
 from estimators.registry import BUILTINS
-from gtpslam_env.log import EpisodeLog
+from gtpslam_env.log import OBJECTIVE_FIELDS, EpisodeLog
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +20,7 @@ def episode():
 
 def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
     """``log`` with NaN in everything ``log.problem(observer)`` must not reveal: the states (but
-    the observer's own start, which it knows), the controls, the landmarks (and two more that
+    the observer's own start and objective, which it knows), the controls, the landmarks (and two more that
     nobody measured, of a kind no one uses), the true game, and the other vehicles' returns."""
     nan = float("nan")
     states = np.full_like(log.states, nan)
@@ -34,6 +34,12 @@ def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
         },
     )
     true_game = dataclasses.replace(true_game, speed=nan, dt=nan, sigma_interaction=nan)
+    own = {}  # but the observer's own objective, which it knows (it drives its plan)
+    for name in OBJECTIVE_FIELDS:
+        value = np.array(getattr(true_game, name))
+        value[observer] = np.asarray(getattr(log.true_game, name))[observer]
+        own[name] = value
+    true_game = dataclasses.replace(true_game, **own)
 
     def others(rec):
         values = np.array(rec.values, dtype=float)

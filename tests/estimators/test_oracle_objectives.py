@@ -26,7 +26,7 @@ def test_oracle_problem_holds_the_true_objectives_and_the_told_knowledge(episode
     assert told.objectives == "nominal" and oracle.objectives == "true"
     for name in ("lane_targets", "sigma_lane", "sigma_heading", "sigma_control"):
         np.testing.assert_array_equal(getattr(oracle.game, name), getattr(episode.true_game, name))
-        assert not np.array_equal(getattr(told.game, name), getattr(episode.true_game, name))
+        assert not np.array_equal(getattr(told.game, name)[1:], getattr(episode.true_game, name)[1:])
     for name in ("initial_states", "initial_std", "sigma_dynamics"):
         np.testing.assert_array_equal(getattr(oracle.game, name), getattr(told.game, name))
     told_values = told.observations.relative_returns.values
@@ -56,18 +56,13 @@ def test_the_benchmark_hands_the_oracle_the_true_objectives():
     assert oracle["position"] != told["position"]
 
 
-def test_oracle_for_the_others_keeps_the_observers_told_objective(episode):
-    told, oracle = episode.problem(), episode.oracle_problem(players="others")
-    assert oracle.objectives == "true-others"
-    ego = told.observer
+def test_the_observer_is_told_its_own_objective_and_the_others_nominal(episode):
+    told, ego = episode.problem(), int(episode.config["observer"])
+    others = [j for j in range(episode.n_vehicles) if j != ego]
     for name in ("lane_targets", "sigma_lane", "sigma_heading", "sigma_control"):
-        np.testing.assert_array_equal(getattr(oracle.game, name)[ego], getattr(told.game, name)[ego])
-        others = [j for j in range(told.n_players) if j != ego]
-        np.testing.assert_array_equal(getattr(oracle.game, name)[others], getattr(episode.true_game, name)[others])
-    est = estimators.make("oracle-objectives", players="others")
-    assert est.oracle_players == "others"
-    with pytest.raises(estimators.EstimatorError, match="true-others"):
-        est.estimate(episode.oracle_problem())
-    assert est.estimate(oracle).diagnostics.extra["oracle_players"] == "others"
-    with pytest.raises(ValueError, match="players"):
-        episode.oracle_problem(players="ego")
+        np.testing.assert_array_equal(getattr(told.game, name)[ego], getattr(episode.true_game, name)[ego])
+        np.testing.assert_array_equal(getattr(told.game, name)[others], getattr(episode.nominal_game, name)[others])
+    assert not np.array_equal(told.game.lane_targets[others], episode.true_game.lane_targets[others])
+    other = episode.problem(observer=1)  # another observer knows its own objective, not the config observer's
+    np.testing.assert_array_equal(other.game.lane_targets[1], episode.true_game.lane_targets[1])
+    np.testing.assert_array_equal(other.game.lane_targets[ego], episode.nominal_game.lane_targets[ego])

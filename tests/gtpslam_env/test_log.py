@@ -156,8 +156,11 @@ def test_problem_of_another_observer_knows_only_its_own_start(log):
     np.testing.assert_array_equal(nominal[0], [cfg["start_offsets"][0], cfg["start_lanes"][0] * cfg["lane_width"], 0.0])
     assert not np.allclose(g.initial_states[0], log.states[0, 0])  # vehicle 0's true start is not handed out
     assert set(problem.observations.landmark_returns.observer.tolist()) == {2}
-    # the configured observer's problem is the scenario's told game
-    assert log.problem().game is log.nominal_game
+    # the configured observer's problem is the scenario's told game (no driver variation here:
+    # its own objective, which it is told, is the nominal one)
+    told = log.problem().game
+    for f in dataclasses.fields(told):
+        np.testing.assert_array_equal(getattr(told, f.name), getattr(log.nominal_game, f.name))
 
 
 def test_known_initial_states_all_tells_every_start_to_every_observer():
