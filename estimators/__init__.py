@@ -25,6 +25,7 @@ from estimators.registry import (
     online_names,
     parse_spec,
     register,
+    register_online,
 )
 
 __all__ = [
@@ -48,5 +49,6 @@ __all__ = [
     "online_names",
     "parse_spec",
     "register",
+    "register_online",
     "run_online",
 ]

@@ -155,9 +155,24 @@ def _online_plugins() -> dict[str, Any]:
     return {ep.name: ep for ep in entry_points(group=ONLINE_ENTRY_POINT_GROUP)}
 
 
+_online_registered: dict[str, Callable[..., Any]] = {}
+
+
+def register_online(name: str, factory: Callable[..., Any]) -> None:
+    """Register the online estimator ``factory`` under ``name`` for this process (entry points
+    need no call); like :func:`register`, a built-in cannot be replaced."""
+    if not isinstance(name, str) or not name:
+        raise EstimatorError(f"an online estimator name must be a non-empty string, got {name!r}")
+    if name in ONLINE_BUILTINS:
+        raise EstimatorError(f"{name!r} is a built-in online estimator and cannot be replaced")
+    _online_registered[name] = factory
+
+
 def online_names() -> list[str]:
-    """Every available online estimator: the built-ins first, then plugins in name order."""
-    return list(ONLINE_BUILTINS) + sorted(set(_online_plugins()) - set(ONLINE_BUILTINS))
+    """Every available online estimator: the built-ins first, then plugins and process-local
+    registrations (:func:`register_online`) in name order."""
+    extra = (set(_online_plugins()) | set(_online_registered)) - set(ONLINE_BUILTINS)
+    return list(ONLINE_BUILTINS) + sorted(extra)
 
 
 def make_online(name: str, **options: Any) -> Any:
@@ -171,6 +186,8 @@ def make_online(name: str, **options: Any) -> Any:
     if name in ONLINE_BUILTINS:
         module, attr = ONLINE_BUILTINS[name].split(":")
         make_one = getattr(importlib.import_module(module), attr)
+    elif name in _online_registered:
+        make_one = _online_registered[name]
     else:
         plugin = _online_plugins().get(name)
         if plugin is None:

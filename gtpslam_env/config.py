@@ -66,6 +66,11 @@ def default_config() -> dict[str, Any]:
         "opponent_options": {},
         "estimator": None,  # name of an estimator run at the episode's end
         "estimator_options": {},
+        # name of an online estimator (estimators.online_names()) run during the episode on the
+        # observer's returns; each step's info carries its estimate (info[...]["estimate"])
+        "online_estimator": None,
+        "online_estimator_options": {},
+        "ego_observation": "true",  # "true" | "estimate": the observer's state/vehicles entries from the estimate
         "terminate_on_collision": True,
         "terminate_off_road": True,
         "observation": "dict",  # "dict" | "flat": one Box per agent (gtpslam_env.observation)
@@ -221,6 +226,9 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "opponent_options": _mapping,
     "estimator": _string_or_none,
     "estimator_options": _mapping,
+    "online_estimator": _string_or_none,
+    "online_estimator_options": _mapping,
+    "ego_observation": _choice("true", "estimate"),
     "terminate_on_collision": _boolean,
     "terminate_off_road": _boolean,
     "observation": _choice("dict", "flat"),
@@ -281,6 +289,11 @@ def _check_consistency(config: dict[str, Any]) -> None:
             raise ConfigError(f"config['lane_changes'] asks for lane {lane}: expected a lane index in [0, {lanes - 1}]")
     if config["observer"] >= n:
         raise ConfigError(f"config['observer'] = {config['observer']} is invalid: expected an index in [0, {n - 1}]")
+    if config["ego_observation"] == "estimate" and config["online_estimator"] is None:
+        raise ConfigError(
+            "config['ego_observation'] = 'estimate' needs an online estimator: set config['online_estimator'] "
+            "to one of estimators.online_names(), or use ego_observation 'true'"
+        )
 
 
 def horizon(config: Mapping[str, Any]) -> int:

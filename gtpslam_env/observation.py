@@ -31,7 +31,15 @@ order, masks as 0.0/1.0::
       | landmarks_mask(L) | vehicles(2(N−1): x, y of each) | vehicles_mask(N−1) ]
 
 :func:`flat_layout` gives each key's slice, :func:`unflatten` turns a flat observation back
-into the dict (so scripted agents work in both modes). Masks are ``int8`` 0/1 boxes in the
+into the dict (so scripted agents work in both modes).
+
+With ``config["ego_observation"] = "estimate"`` (and an online estimator), the observer's
+``state`` and ``vehicles`` entries are computed from the online estimate of every vehicle's
+state instead of the truth and the returns (:func:`estimated_entries`,
+:func:`with_estimate`): its own estimated state, and every other vehicle's estimated
+position in its estimated frame, ``R(θ̂)ᵀ (p̂_j − p̂)``, for every vehicle (the belief
+exists where there is no return); ``vehicles_mask`` still marks the vehicles sensed at
+that step. Masks are ``int8`` 0/1 boxes in the
 dict (``MultiBinary`` cannot have zero entries). Noisy values are unbounded (Gaussian noise);
 ``"state"`` is bounded by how far a vehicle can drive in the horizon.
 
@@ -48,6 +56,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from gtpslam_env import sensors
+from gtpslam_env.angles import wrap_angle
 from gtpslam_env.config import horizon
 
 OBSERVATION_KEYS = (
@@ -189,3 +199,35 @@ def progress_table(horizon_steps: int, n: int) -> np.ndarray:
     """The ``progress`` entries ``(K+1, N, 1)``: ``k / K`` at every step, for each of ``n`` vehicles."""
     k = np.arange(horizon_steps + 1, dtype=float) / horizon_steps
     return np.repeat(k[:, None, None], n, axis=1)
+
+
+def estimated_entries(states: np.ndarray, i: int) -> dict[str, np.ndarray]:
+    """Vehicle ``i``'s ``state`` ``(3,)`` and ``vehicles`` ``(N-1, 2)`` entries computed from
+    estimated states ``(N, 3)``: its own state (heading wrapped to ``[-π, π)``) and the other
+    vehicles' positions in its frame, in index order (:func:`gtpslam_env.sensors.relative_position`)."""
+    states = np.asarray(states, dtype=float)
+    n = states.shape[0]
+    if states.shape != (n, 3) or not 0 <= i < n:
+        raise ValueError(f"estimated states must be (N, 3) with vehicle {i} among them: got shape {states.shape}")
+    own = states[i].copy()
+    own[2] = wrap_angle(own[2])
+    others = np.array([j for j in range(n) if j != i], dtype=np.int64)
+    return {"state": own, "vehicles": sensors.relative_position(own, states[others])}
+
+
+def with_estimate(
+    observation: Mapping[str, np.ndarray] | np.ndarray,
+    states: np.ndarray,
+    i: int,
+    layout: Mapping[str, tuple[slice, tuple[int, ...]]] | None = None,
+) -> dict[str, np.ndarray] | np.ndarray:
+    """Vehicle ``i``'s observation with ``state`` and ``vehicles`` from estimated states ``(N, 3)``
+    (:func:`estimated_entries`); a new dict, or with ``layout`` (:func:`flat_layout`) a new flat
+    float32 row. ``observation`` itself is left as it was."""
+    entries = estimated_entries(states, i)
+    if layout is None:
+        return {**observation, **entries}
+    flat = np.array(observation, dtype=np.float32, copy=True)
+    for key, value in entries.items():
+        flat[layout[key][0]] = value.reshape(-1)
+    return flat

@@ -10,12 +10,13 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from gtpslam_env.action import action_space, yaw_rate
-from gtpslam_env.config import validate_config
+from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
+from gtpslam_env.envs._online_hook import make_online_hook
 from gtpslam_env.errors import ActionError, AgentKeyError, EpisodeOverError
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
-from gtpslam_env.observation import observation_space, observation_spaces
+from gtpslam_env.observation import flat_layout, observation_space, observation_spaces, with_estimate
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
 
@@ -169,6 +170,10 @@ class HighwayParallelEnv(ParallelEnv):
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
         self._flat = cfg["observation"] == "flat"
         self._estimator = make_estimator_hook(cfg)
+        self._online = make_online_hook(cfg)
+        self._observer = self.possible_agents[cfg["observer"]]
+        self._estimate_observation = cfg["ego_observation"] == "estimate"
+        self._layout = flat_layout(cfg) if self._flat else None
         self._who = {a: f"actions[{a!r}]" for a in self.possible_agents}
 
     def observation_space(self, agent: str) -> spaces.Space:
@@ -204,9 +209,22 @@ class HighwayParallelEnv(ParallelEnv):
             a: {"step": 0, "collision": collision[i], "off_road": off_road[i], "stage_cost": 0.0}
             for a, i in self._index.items()
         }
+        if self._online is not None:
+            self._online.start(sim)
+            self._add_estimate(observations, infos)
         if self.render_mode == "human":
             self.scene.render()
         return observations, infos
+
+    def _add_estimate(self, observations: dict[str, Any], infos: dict[str, dict[str, Any]]) -> None:
+        """The observer's ``info["estimate"]`` and, with ``ego_observation="estimate"``, its estimated observation."""
+        agent = self._observer
+        if agent not in infos:
+            return  # the observer finished earlier: the estimator still runs, nobody to tell
+        infos[agent]["estimate"] = self._online.info()
+        if self._estimate_observation:
+            i = self._index[agent]
+            observations[agent] = with_estimate(observations[agent], self._online.states, i, self._layout)
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Apply one yaw rate per live agent (see the class docstring) and advance 5 Hz."""
@@ -237,6 +255,9 @@ class HighwayParallelEnv(ParallelEnv):
             if not (terminated[i] or truncated):
                 live.append(agent)
         self.agents = live
+        if self._online is not None:
+            self._online.step(self.sim)
+            self._add_estimate(observations, infos)
         if not live and self._estimator is not None:
             metrics = self._estimator(self.sim.episode_log)
             for info in infos.values():
@@ -285,6 +306,23 @@ class HighwayParallelEnv(ParallelEnv):
     def episode_log(self) -> EpisodeLog:
         """The :class:`~gtpslam_env.log.EpisodeLog` of the current episode so far."""
         return self.sim.episode_log
+
+    @property
+    def online_estimate(self) -> dict[str, Any] | None:
+        """The online estimator's current estimate (what ``info[observer]["estimate"]`` holds;
+        ``None`` without ``config["online_estimator"]`` or before the first reset)."""
+        if self._online is None or self._online.last is None:
+            return None
+        return self._online.info()
+
+    def online_run(self) -> Any:
+        """The online estimator's :class:`~estimators.online.OnlineRun` of the episode so far: the
+        final estimate (of ``episode_log.problem()``), the filtered trajectory and every update's latency."""
+        if self._online is None:
+            raise ConfigError("online_run() needs an online estimator: set config['online_estimator']")
+        if self._online.last is None:
+            raise EpisodeOverError("no episode yet: call reset() first")
+        return self._online.run(self.sim)
 
     def state(self) -> np.ndarray:
         """The global state: every vehicle's true state ``(N, 3)`` (for centralised critics)."""

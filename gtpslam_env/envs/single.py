@@ -11,14 +11,24 @@ import numpy as np
 from gtpslam_env.action import action_space, yaw_rate
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
+from gtpslam_env.envs._online_hook import make_online_hook
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
-from gtpslam_env.observation import observation_space
+from gtpslam_env.observation import flat_layout, observation_space, with_estimate
 from gtpslam_env.opponents import make_opponent, opponent_class
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
+
+
+def _online_hook(cfg: dict[str, Any]) -> Any:
+    if cfg["ego_observation"] == "estimate" and cfg["observer"] != 0:
+        raise ConfigError(
+            f"config['ego_observation'] = 'estimate' with config['observer'] = {cfg['observer']}: the Gymnasium "
+            "env's ego is vehicle_0, so its observation can carry only its own estimate: expected observer 0"
+        )
+    return make_online_hook(cfg)
 
 
 class HighwaySlamEnv(gym.Env):
@@ -164,17 +174,19 @@ class HighwaySlamEnv(gym.Env):
         self._world_state: list[bool] = []
         self.scene: HighwayScene | None = None
         self._pending: dict[str, Any] | None = None
-        self._build(self.env_config, make_estimator_hook(self.env_config))
+        self._build(self.env_config, make_estimator_hook(self.env_config), _online_hook(self.env_config))
         self.observation_space = observation_space(self.env_config)
         self.action_space = action_space(self.env_config["max_yaw_rate"])
 
-    def _build(self, cfg: dict[str, Any], estimator: Any) -> None:
+    def _build(self, cfg: dict[str, Any], estimator: Any, online: Any) -> None:
         opponent_class(cfg["opponent"])  # fail now on an unknown or unavailable opponent
         if self.scene is not None:
             self.scene.close()
         self.sim = Simulation(cfg)
         self.scene = HighwayScene(cfg, self.render_mode)
         self._estimator = estimator
+        self._online = online
+        self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
         self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
 
@@ -195,6 +207,7 @@ class HighwaySlamEnv(gym.Env):
             )
         opponent_class(new["opponent"])  # fail now, not at the next reset
         self._pending_estimator = make_estimator_hook(new)
+        self._pending_online = _online_hook(new)
         self._overrides, self.env_config, self._pending = merged, new, new
 
     @property
@@ -218,6 +231,23 @@ class HighwaySlamEnv(gym.Env):
         return self.sim.episode_log
 
     @property
+    def online_estimate(self) -> dict[str, Any] | None:
+        """The online estimator's current estimate (what ``info["estimate"]`` holds; ``None``
+        without ``config["online_estimator"]`` or before the first reset)."""
+        if self._online is None or self._online.last is None:
+            return None
+        return self._online.info()
+
+    def online_run(self) -> Any:
+        """The online estimator's :class:`~estimators.online.OnlineRun` of the episode so far: the
+        final estimate (of ``episode_log.problem()``), the filtered trajectory and every update's latency."""
+        if self._online is None:
+            raise ConfigError("online_run() needs an online estimator: set config['online_estimator']")
+        if self._online.last is None:
+            raise EpisodeOverError("no episode yet: call reset() first")
+        return self._online.run(self.sim)
+
+    @property
     def states(self) -> np.ndarray | None:
         """Every vehicle's true state ``(N, 3)`` now (``None`` before the first reset)."""
         return self.sim.states
@@ -228,7 +258,7 @@ class HighwaySlamEnv(gym.Env):
         """Start an episode (``seed``: the scenario's seed; ``options`` are accepted and unused)."""
         super().reset(seed=seed)
         if self._pending is not None:
-            self._build(self._pending, self._pending_estimator)
+            self._build(self._pending, self._pending_estimator, self._pending_online)
             self._pending = None
         sim, cfg = self.sim, self.env_config
         scenario = sim.start(seed)
@@ -238,14 +268,21 @@ class HighwaySlamEnv(gym.Env):
         ]
         self._world_state = [bool(getattr(policy, "uses_world_state", False)) for policy in self._opponents]
         self._flat = cfg["observation"] == "flat"
+        self._layout = flat_layout(cfg) if self._flat else None
         info = {"step": 0, "collision": bool(sim.collision[0]), "off_road": bool(sim.off_road[0])}
+        if self._online is not None:
+            self._online.start(sim)
+            info["estimate"] = self._online.info()
         if self.render_mode == "human":
             self.scene.render()
         return self._ego_observation(), info
 
     def _ego_observation(self) -> dict[str, np.ndarray] | np.ndarray:
         frame = self.sim.frame
-        return frame.flat[0] if self._flat else frame.observation(0)
+        observation = frame.flat[0] if self._flat else frame.observation(0)
+        if self._estimate_observation:
+            return with_estimate(observation, self._online.states, 0, self._layout)
+        return observation
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray] | np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply the ego's yaw rate (the opponents act on their own observations) and advance 5 Hz."""
@@ -273,6 +310,9 @@ class HighwaySlamEnv(gym.Env):
             "off_road": bool(out.off_road[0]),
             "stage_cost": float(out.costs[0]),
         }
+        if self._online is not None:
+            self._online.step(sim)
+            info["estimate"] = self._online.info()
         if (terminated or out.truncated) and self._estimator is not None:
             info["estimator"] = self._estimator(sim.episode_log)
         if self.render_mode == "human":

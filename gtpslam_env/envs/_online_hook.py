@@ -1,0 +1,97 @@
+"""Run the configured online estimator during the episode (``config["online_estimator"]``).
+
+At reset the hook starts a fresh estimator (:func:`estimators.make_online`) with what the
+observer knows before the first step and feeds it step 0's returns; after every step it
+feeds that step's returns. The returns fed are the episode log's own: step ``k``'s are
+:meth:`estimators.online.StepReturns.of_problem` of the log so far, so an episode's final
+online estimate is :func:`estimators.online.run_online` of its log. The ``estimators``
+package is imported only when an online estimator is configured; an unknown name or a
+bad option fails when the environment is built.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env.config import ConfigError
+from gtpslam_env.simulation import Simulation
+
+
+class OnlineHook:
+    """Feeds one episode's observer returns to an online estimator, step by step.
+
+    ``start(sim)`` at reset (after the simulator's ``start``), ``step(sim)`` after each
+    simulator step; :meth:`info` is what ``info[...]["estimate"]`` holds, :meth:`run` the
+    episode's :class:`~estimators.online.OnlineRun` so far.
+    """
+
+    def __init__(self, name: str, options: Mapping[str, Any] | None, observer: int) -> None:
+        import estimators
+
+        self.name, self.options, self.observer = name, dict(options or {}), int(observer)
+        try:
+            self._fresh = estimators.make_online(name, **self.options)  # fail now, not at reset
+        except estimators.EstimatorError as exc:
+            raise ConfigError(
+                f"config['online_estimator'] = {name!r} with online_estimator_options {self.options!r}: {exc}"
+            ) from exc
+        self.driver = None
+        self.last = None
+
+    def start(self, sim: Simulation) -> None:
+        """Start a fresh estimator on ``sim``'s new episode and feed it step 0's returns."""
+        from estimators import make_online
+        from estimators.online import OnlineDriver, OnlineStart
+
+        estimator = self._fresh if self._fresh is not None else make_online(self.name, **self.options)
+        self._fresh = None
+        problem = sim.episode_log.problem()
+        # the observer's initial-state knowledge as the log tells it, with the objectives of the whole horizon
+        game = replace(problem.game, lane_targets=sim.scenario.nominal_game.lane_targets)
+        self.driver = OnlineDriver(estimator, OnlineStart(game=game, observer=self.observer))
+        self._feed(problem, 0)
+
+    def step(self, sim: Simulation) -> None:
+        """Feed the returns of the step ``sim`` just took."""
+        self._feed(sim.episode_log.problem(), sim.k)
+
+    def _feed(self, problem: Any, k: int) -> None:
+        from estimators.online import StepReturns
+
+        self.last = self.driver.update(StepReturns.of_problem(problem, k))
+
+    def info(self) -> dict[str, Any]:
+        """The current estimate: ``step``, ``states`` ``(N, 3)`` (every vehicle's ``x_k``),
+        ``landmark_ids`` ``(M_k,)`` and ``landmarks`` ``(M_k, 2)``, ``latency`` [s] of the
+        update, ``converged`` and ``failed_updates`` (the steps whose update did not converge)."""
+        last, k = self.last, self.last.step
+        return {
+            "step": k,
+            "states": np.array(np.asarray(last.states)[:, k], dtype=float),
+            "landmark_ids": np.array(last.landmark_ids, dtype=np.int64),
+            "landmarks": np.array(last.landmarks, dtype=float),
+            "latency": float(self.driver.latencies[-1]),
+            "converged": bool(last.converged),
+            "failed_updates": list(self.driver.failed),
+        }
+
+    @property
+    def states(self) -> np.ndarray:
+        """Every vehicle's current estimated state ``(N, 3)``."""
+        return np.asarray(self.last.states)[:, self.last.step]
+
+    def run(self, sim: Simulation) -> Any:
+        """The :class:`~estimators.online.OnlineRun` of ``sim``'s episode so far."""
+        return self.driver.result(sim.episode_log.problem())
+
+
+def make_online_hook(config: Mapping[str, Any]) -> OnlineHook | None:
+    """The hook of ``config["online_estimator"]`` (``None`` when none is configured)."""
+    name = config["online_estimator"]
+    if name is None:
+        return None
+    return OnlineHook(name, config["online_estimator_options"], config["observer"])
