@@ -51,7 +51,7 @@ class HighwayParallelEnv(ParallelEnv):
 
     | key              | shape    | content                                                     |
     |------------------|----------|-------------------------------------------------------------|
-    | `state`          | (3,)     | the agent's own true state (px [m], py [m], θ [rad])        |
+    | `state`          | (3,)     | the agent's own true state (px [m], py [m], θ [rad]); estimated, see Arguments |
     | `lane_target`    | (3,)     | (y_now [m], y_next [m], t_next [s]): see below             |
     | `progress`       | (1,)     | k / K: how far through the episode (0 at reset, 1 at the end) |
     | `landmarks`      | (L, 2)   | noisy (range [m], bearing [rad]) of landmark l, 0 if none   |
@@ -114,7 +114,8 @@ class HighwayParallelEnv(ParallelEnv):
     ``"step"``, ``"collision"``, ``"off_road"`` and ``"stage_cost"`` (the agent's raw
     :func:`~gtpslam_env.game.stage_costs` of the step, see Rewards; 0.0 at reset); with
     ``config["estimator"]`` set, the last step's infos also carry ``"estimator"``: that
-    estimator's metrics on the episode.
+    estimator's metrics on the episode; with ``config["online_estimator"]`` set,
+    the observer's info carries ``"estimate"`` (see Arguments).
 
     ## Arguments
 
@@ -127,6 +128,28 @@ class HighwayParallelEnv(ParallelEnv):
       key or value raises :class:`~gtpslam_env.config.ConfigError`).
     - `render_mode`: `None`, `"human"` or `"rgb_array"` (an `(H, W, 3)` uint8 frame of
       `screen_height` × `screen_width`).
+
+    Online estimation (the belief of the observer, ``config["observer"]``, default ``vehicle_0``):
+
+    - `config["online_estimator"]`: `None` (default) or a name in
+      :func:`estimators.online_names` (e.g. `"gtp-slam-online"`, `"bundle-adjustment-online"`),
+      with `config["online_estimator_options"]` (a dict) for it; an unknown name or option
+      raises :class:`~gtpslam_env.config.ConfigError` when the env is built. The estimator is
+      restarted at each reset and fed the observer's returns of every step (step 0's at reset)
+      exactly as the episode log holds them, so its final estimate is
+      :func:`estimators.run_online` of :attr:`episode_log` (:meth:`online_run` gives that run:
+      final estimate, filtered trajectory, latencies). While the observer drives,
+      ``info[observer]["estimate"]`` (at reset and every step) holds ``"step"`` ``k``,
+      ``"states"`` ``(N, 3)`` (every vehicle's estimated ``x_k``), ``"landmark_ids"``
+      ``(M_k,)`` and ``"landmarks"`` ``(M_k, 2)`` (the map so far), ``"latency"`` [s] of the
+      update, ``"converged"`` (an update that fails to converge keeps the last estimate, and
+      the episode goes on) and ``"failed_updates"`` (the steps so far whose update did not converge).
+    - `config["ego_observation"]`: `"true"` (default) or `"estimate"` (needs an online
+      estimator): the observer's `state` and `vehicles` entries (dict and flat alike) then come
+      from the estimate instead of the truth and the returns: its estimated state and every
+      other vehicle's estimated position in its estimated frame, for every vehicle
+      (`vehicles_mask` still marks the vehicles sensed at that step), so a policy can be
+      trained on its own belief. The other agents' observations are unchanged.
 
     ## Example
 

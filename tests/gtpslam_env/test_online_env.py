@@ -1,0 +1,166 @@
+"""config["online_estimator"]: an online estimator runs during the episode; its estimate is in
+the infos and, with ego_observation="estimate", in the observer's observation."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import estimators
+import gtpslam_env
+from gtpslam_env import ConfigError, sensors
+from gtpslam_env.observation import unflatten
+from tests.gtpslam_env.env_helpers import lane_keeping_drivers
+from tests.gtpslam_env.online_helpers import NAME
+
+# odometry on, landmarks within 60 m: every kind of return, arriving and leaving during the episode
+CONFIG = {"online_estimator": NAME, "ego_odometry_std": 0.01, "noise_std": 0.3, "sensing_range": 60.0}
+
+
+def play_parallel(config: dict, seed: int, steps: int | None = None, lane_keeping: bool = True):
+    """One episode of the ParallelEnv, lane keeping (or at zero yaw rate); the env and every (observations, infos)."""
+    env = gtpslam_env.parallel_env(config=config)
+    obs, infos = env.reset(seed=seed)
+    records = [(obs, infos)]
+    drivers = lane_keeping_drivers(env)
+    zero = np.zeros(1, dtype=np.float32)
+    while env.agents and (steps is None or len(records) <= steps):
+        obs, _, _, _, infos = env.step({a: drivers[a](obs[a]) if lane_keeping else zero for a in env.agents})
+        records.append((obs, infos))
+    return env, records
+
+
+def assert_same_run(run, ref) -> None:
+    for name in ("states", "controls", "landmarks"):
+        np.testing.assert_allclose(getattr(run.estimate, name), getattr(ref.estimate, name), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(run.filtered, ref.filtered, rtol=0, atol=1e-9)
+    assert run.estimate.diagnostics.extra["failed_updates"] == ref.estimate.diagnostics.extra["failed_updates"]
+
+
+def test_parallel_episode_ends_with_run_online_of_its_log():
+    env, records = play_parallel(CONFIG, seed=3)
+    log = env.episode_log
+    first = records[0][1]["vehicle_0"]["estimate"]["landmark_ids"]
+    assert log.steps == 166 and len(log.odometry) and first.size < log.measured_landmarks().size  # maps grow
+    assert_same_run(env.online_run(), estimators.run_online(NAME, log))
+    # each step's info held the estimate of x_k then, which is the filtered trajectory's row k
+    filtered = env.online_run().filtered
+    for k, (_, infos) in enumerate(records):
+        estimate = infos["vehicle_0"]["estimate"]
+        assert estimate["step"] == k and estimate["converged"] and estimate["latency"] >= 0.0
+        np.testing.assert_array_equal(estimate["states"], filtered[:, k])
+        assert all("estimate" not in info for agent, info in infos.items() if agent != "vehicle_0")
+    # the ego's start is known exactly; the map is the landmarks seen so far
+    np.testing.assert_array_equal(records[0][1]["vehicle_0"]["estimate"]["states"][0], log.states[0, 0])
+    last = records[-1][1]["vehicle_0"]["estimate"]
+    np.testing.assert_array_equal(last["landmark_ids"], log.measured_landmarks())
+    assert last["landmarks"].shape == (log.measured_landmarks().size, 2)
+
+
+def test_an_episode_cut_short_matches_its_cut_log_and_a_new_episode_restarts():
+    env, _ = play_parallel(CONFIG, seed=4, steps=30)
+    assert env.episode_log.steps == 30
+    assert_same_run(env.online_run(), estimators.run_online(NAME, env.episode_log))
+    obs, infos = env.reset(seed=5)
+    assert infos["vehicle_0"]["estimate"]["step"] == 0 and env.online_run().latencies.shape == (1,)
+
+
+def test_gymnasium_episode_ends_with_run_online_of_its_log_also_when_the_ego_crashes():
+    env = gym.make("gtpslam_env/Highway-v0", config={**CONFIG, "opponent": "lane-keeping"})
+    for seed, yaw_rate in ((0, None), (1, 0.3)):  # lane keeping to the end; steering off the road
+        obs, info = env.reset(seed=seed)
+        assert info["estimate"]["step"] == 0
+        ego = agents_lane_keeping(env)
+        done, k = False, 0
+        while not done:
+            action = ego(obs) if yaw_rate is None else np.array([yaw_rate], dtype=np.float32)
+            obs, _, terminated, truncated, info = env.step(action)
+            done, k = terminated or truncated, k + 1
+            assert info["estimate"]["step"] == k
+        log = env.unwrapped.episode_log
+        assert (log.steps == 166) == (yaw_rate is None)  # the crash ends the episode early
+        run = env.unwrapped.online_run()
+        assert_same_run(run, estimators.run_online(NAME, log))
+        np.testing.assert_array_equal(info["estimate"]["states"], run.estimate.states[:, -1])
+    env.close()
+
+
+def agents_lane_keeping(env):
+    from agents import LaneKeepingAgent
+
+    return LaneKeepingAgent(env.unwrapped.scenario, 0)
+
+
+def test_estimate_observation_carries_the_belief_in_dict_and_flat_form():
+    config = {**CONFIG, "ego_observation": "estimate"}
+    # zero yaw rates: the same episode whatever the observations (a policy would act on the belief)
+    env, records = play_parallel(config, seed=3, steps=40, lane_keeping=False)
+    _, true_records = play_parallel(CONFIG, seed=3, steps=40, lane_keeping=False)
+    _, flat_records = play_parallel({**config, "observation": "flat"}, seed=3, steps=40, lane_keeping=False)
+    for (obs, infos), (true_obs, _), (flat_obs, _) in zip(records, true_records, flat_records, strict=True):
+        states = infos["vehicle_0"]["estimate"]["states"]
+        ego = obs["vehicle_0"]
+        np.testing.assert_allclose(ego["state"], states[0], atol=1e-12)
+        np.testing.assert_allclose(ego["vehicles"], sensors.relative_position(states[0], states[1:]), atol=1e-12)
+        for key in ("lane_target", "progress", "landmarks", "landmarks_mask", "vehicles_mask"):
+            np.testing.assert_array_equal(ego[key], true_obs["vehicle_0"][key])
+        for agent in ("vehicle_1", "vehicle_2", "vehicle_3"):  # only the observer's belief changes
+            np.testing.assert_array_equal(obs[agent]["state"], true_obs[agent]["state"])
+        flat = unflatten(flat_obs["vehicle_0"], env.config)
+        for key in ego:
+            np.testing.assert_allclose(flat[key], ego[key], rtol=1e-6, atol=1e-4)  # float32
+    # the belief differs from the truth (dead reckoning drifts), so the observation really is the estimate
+    assert np.abs(records[-1][0]["vehicle_0"]["state"] - env.state()[0]).max() > 1e-3
+
+
+def test_gymnasium_estimate_observation_and_its_space():
+    env = gym.make("gtpslam_env/Highway-v0", config={**CONFIG, "ego_observation": "estimate", "opponent": None})
+    obs, info = env.reset(seed=2)
+    assert env.observation_space.contains(obs)
+    for _ in range(20):
+        obs, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
+        np.testing.assert_allclose(obs["state"], info["estimate"]["states"][0], atol=1e-12)
+        assert env.observation_space.contains(obs)
+    env.close()
+
+
+def test_an_update_that_does_not_converge_is_flagged_and_the_episode_goes_on():
+    config = {**CONFIG, "online_estimator_options": {"fail_steps": [10, 11]}}
+    env, records = play_parallel(config, seed=3)
+    flags = [infos["vehicle_0"]["estimate"]["converged"] for _, infos in records]
+    assert len(records) == 167 and [k for k, ok in enumerate(flags) if not ok] == [10, 11]
+    assert records[-1][1]["vehicle_0"]["estimate"]["failed_updates"] == [10, 11]
+    run = env.online_run()
+    assert run.estimate.diagnostics.extra["failed_updates"] == [10, 11]
+    assert_same_run(run, estimators.run_online(NAME, env.episode_log, fail_steps=[10, 11]))
+
+
+@pytest.mark.parametrize(
+    "config, match",
+    [
+        ({"online_estimator": "gtp-slam-onlin"}, "unknown online estimator 'gtp-slam-onlin'"),
+        ({"online_estimator": "gtp-slam"}, "a batch estimator"),
+        ({"online_estimator": 3}, r"config\['online_estimator'\] = 3 is invalid"),
+        ({"online_estimator": NAME, "online_estimator_options": {"bogus": 1}}, "does not take the options bogus"),
+        ({"online_estimator": NAME, "online_estimator_options": [1]}, "expected a dict of options"),
+        ({"ego_observation": "belief"}, "expected one of 'true', 'estimate'"),
+        ({"ego_observation": "estimate"}, "needs an online estimator"),
+    ],
+)
+def test_bad_online_config_is_refused_when_the_env_is_built(config, match):
+    with pytest.raises(ConfigError, match=match):
+        gtpslam_env.parallel_env(config=config)
+    with pytest.raises(ConfigError, match=match):
+        gym.make("gtpslam_env/Highway-v0", config=config)
+
+
+def test_gymnasium_estimate_observation_needs_the_ego_as_observer():
+    with pytest.raises(ConfigError, match="expected observer 0"):
+        gym.make("gtpslam_env/Highway-v0", config={**CONFIG, "ego_observation": "estimate", "observer": 2})
+
+
+def test_no_online_estimator_no_estimate():
+    env = gtpslam_env.parallel_env()
+    _, infos = env.reset(seed=0)
+    assert all("estimate" not in info for info in infos.values()) and env.online_estimate is None
+    with pytest.raises(ConfigError, match="online_estimator"):
+        env.online_run()
