@@ -1,6 +1,11 @@
 """One experiment of the Monte Carlo study: play a Nash episode at noise level σ, run
 every estimator on its log, and return one row per estimator.
 
+An online estimator (a name in :func:`estimators.online_names`) runs like a batch one:
+:func:`estimators.run_online` replays the log step by step; its row holds the final
+estimate's RMSE in the usual metric columns, plus :data:`ONLINE_COLUMNS` (NaN for a
+batch estimator).
+
 An experiment's seed is derived from (base seed, σ, run) alone, so results do not
 depend on the worker count, the backend or the order in which runs finish.
 """
@@ -16,6 +21,17 @@ import numpy as np
 
 METRIC_COLUMNS = ("position", "ego_position", "heading", "landmark", "landmarks_measured")
 DIAGNOSTIC_COLUMNS = ("wall_time", "lm_iterations", "ibr_rounds", "converged", "potential")
+# online estimators only (NaN for batch ones): the RMSE of the filtered trajectory (row k the estimate of
+# x_k right after step k's update, gtpslam_env.metrics.rmse), the per-step update latency [s] (median and
+# 95th percentile over the episode's K+1 updates) and the number of updates that did not converge
+ONLINE_COLUMNS = (
+    "filtered_position",
+    "filtered_ego_position",
+    "filtered_heading",
+    "latency_median",
+    "latency_p95",
+    "failed_updates",
+)
 ROW_COLUMNS = (
     "noise_std",
     "run",
@@ -24,6 +40,7 @@ ROW_COLUMNS = (
     "status",
     *METRIC_COLUMNS,
     *DIAGNOSTIC_COLUMNS,
+    *ONLINE_COLUMNS,
     "scored_steps",
     "vehicles_ended_early",
     "error",
@@ -71,6 +88,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     row with status ``"failed"`` and its error. ``start_dx_<j>`` is the estimate's
     initial x of vehicle ``j`` minus the true one (along the road, [m], signed);
     ``scored_steps`` the steps ``metrics.rmse`` scored, where it reports them (else NaN).
+    An online estimator's row also fills :data:`ONLINE_COLUMNS` (:func:`online_cells`).
     """
     import agents
     import estimators
@@ -92,10 +110,16 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     observer = int(log.config["observer"])
     others = [j for j in range(log.n_vehicles) if j != observer]
     columns = start_columns(log.n_vehicles, observer)
+    online = online_estimator_names()
     rows = []
     for label, name, options in exp.estimators:
         try:
-            estimate = estimators.make(name, **options).estimate(problem)
+            if name in online:
+                run = estimators.run_online(name, log, **options)
+                estimate, cells = run.estimate, online_cells(run, log)
+            else:
+                estimate = estimators.make(name, **options).estimate(problem)
+                cells = dict.fromkeys(ONLINE_COLUMNS, float("nan"))
             metrics = rmse(estimate, log)
             start_dx = np.asarray(estimate.states, dtype=float)[others, 0, 0] - log.states[others, 0, 0]
             d = estimate.diagnostics
@@ -110,6 +134,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
                     "ibr_rounds": d.ibr_rounds,
                     "converged": bool(d.converged),
                     "potential": d.potential,
+                    **cells,
                     "scored_steps": _scored_steps(metrics),
                     "vehicles_ended_early": ended_early,
                     "error": "",
@@ -120,6 +145,38 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
             failed = _failed(base, label, _error(exc))
             rows.append({**failed, "vehicles_ended_early": ended_early, **dict.fromkeys(columns, float("nan"))})
     return {"key": exp.key, "rows": rows, "episode_time": episode_time}
+
+
+def online_estimator_names() -> frozenset[str]:
+    """The names run as online estimators: those of :func:`estimators.online_names` that are
+    not batch estimators (a batch estimator of the same name wins, as before online ones existed)."""
+    import estimators
+
+    return frozenset(estimators.online_names()) - frozenset(estimators.names())
+
+
+@dataclass(frozen=True)
+class _Trajectories:
+    states: np.ndarray
+    landmarks: None = None
+
+
+def online_cells(run: Any, log: Any) -> dict[str, float]:
+    """The :data:`ONLINE_COLUMNS` of an :class:`~estimators.online.OnlineRun` of ``log``:
+    :func:`gtpslam_env.metrics.rmse` of the filtered trajectory, the latencies' median and
+    95th percentile [s], the count of updates that did not converge."""
+    from gtpslam_env.metrics import rmse
+
+    filtered = rmse(_Trajectories(np.asarray(run.filtered, dtype=float)), log)
+    latencies = np.asarray(run.latencies, dtype=float)
+    return {
+        "filtered_position": filtered["position"],
+        "filtered_ego_position": filtered["ego_position"],
+        "filtered_heading": filtered["heading"],
+        "latency_median": float(np.median(latencies)),
+        "latency_p95": float(np.percentile(latencies, 95)),
+        "failed_updates": float(len(run.estimate.diagnostics.extra.get("failed_updates", ()))),
+    }
 
 
 def crashed_result(exp: Experiment, error: str) -> dict[str, Any]:

@@ -20,6 +20,14 @@ from gtpslam_env.benchmark.experiment import ROW_COLUMNS, START_PREFIX
 from gtpslam_env.benchmark.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_median_ci, paired_comparison
 
 SUMMARY_METRICS = ("position", "landmark", "ego_position", "heading", "wall_time")
+# online estimators (experiment.ONLINE_COLUMNS; NaN for batch ones): median and quartiles over the runs
+ONLINE_SUMMARY_METRICS = (
+    "filtered_position",
+    "filtered_ego_position",
+    "filtered_heading",
+    "latency_median",
+    "latency_p95",
+)
 CI_METRICS = ("position", "landmark", "ego_position", "heading")  # median with a bootstrap interval
 PAIRED_METRICS = ("position", "landmark")  # paired against the reference and the guard
 REFERENCE = "bundle-adjustment"  # what every estimator is compared with, episode by episode
@@ -31,6 +39,8 @@ SUMMARY_COLUMNS = (
     "failed",
     "not_converged",
     *(f"{m}_{q}" for m in SUMMARY_METRICS for q in ("median", "q25", "q75")),
+    *(f"{m}_{q}" for m in ONLINE_SUMMARY_METRICS for q in ("median", "q25", "q75")),
+    "failed_updates_total",
     *(f"{m}_ci_{end}" for m in CI_METRICS for end in ("low", "high")),
     "reference",
     *(f"{m}_vs_reference_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
@@ -132,7 +142,7 @@ def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: 
             "failed": len(group) - len(ok),
             "not_converged": sum(r["status"] == "not-converged" for r in group),
         }
-        for m in SUMMARY_METRICS:
+        for m in (*SUMMARY_METRICS, *ONLINE_SUMMARY_METRICS):
             values = np.array([_value(r, m) for r in ok], dtype=float)
             values = values[np.isfinite(values)]
             q = np.percentile(values, [50, 25, 75]) if values.size else [float("nan")] * 3
@@ -150,6 +160,9 @@ def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: 
                     paired = paired_comparison(np.array(mine), np.array([_value(theirs.get(r), m) for r in runs]))
                     cells = {"pairs": paired.pairs, "better": paired.better_fraction, "p": paired.p_value}
                 entry.update({f"{m}_vs_{role}_{q}": v for q, v in cells.items()})
+        updates = np.array([_value(r, "failed_updates") for r in ok], dtype=float)
+        updates = updates[np.isfinite(updates)]
+        entry["failed_updates_total"] = float(updates.sum()) if updates.size else float("nan")
         steps = np.array([_value(r, "scored_steps") for r in ok], dtype=float)
         entry["scored_steps_median"] = (
             float(np.median(steps[np.isfinite(steps)])) if np.isfinite(steps).any() else float("nan")
@@ -162,7 +175,8 @@ def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: 
 
 
 def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = None) -> None:
-    """RMSE against σ: vehicles thick, landmarks thin; the median with its bootstrap 95 % interval as a band."""
+    """RMSE against σ: vehicles thick, landmarks thin; the median with its bootstrap 95 % interval as a band;
+    an online estimator's filtered vehicle RMSE (median) dotted."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -186,6 +200,10 @@ def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = N
                 ax.errorbar(sigma, med, yerr=[med - lo, hi - med], color=color, lw=width / 2, capsize=3)
             else:
                 ax.fill_between(sigma, lo, hi, color=color, alpha=0.22 if metric == "position" else 0.1, lw=0)
+        filtered = np.array([r.get("filtered_position_median", float("nan")) for r in rows], dtype=float)
+        if np.isfinite(filtered).any():  # an online estimator: its filtered trajectory too, dotted
+            ax.plot(sigma, filtered, ":", color=color, lw=1.8, marker="o" if sigma.size == 1 else None,
+                    label=f"{name} (vehicles, filtered)")  # fmt: skip
     ax.set_xlabel("measurement noise level σ")
     ax.set_ylabel("median RMSE [m]")
     values = np.array([r[f"{m}_median"] for r in summary for m in ("position", "landmark")], dtype=float)
@@ -328,6 +346,7 @@ def format_markdown(summary: list[dict[str, Any]]) -> str:
                 lambda r, role=role: f"{_paired_cell(r, 'position', role)} / {_paired_cell(r, 'landmark', role)}",
             ),
         ]
+    out += online_markdown(summary)
     starts = start_columns_of(summary, "_mean")
     if starts:
         vehicles = " / ".join(c[len(START_PREFIX) : -len("_mean")] for c in starts)
@@ -338,6 +357,43 @@ def format_markdown(summary: list[dict[str, Any]]) -> str:
             *table(names, lambda r: "—" if r is None else " / ".join(f"{r[c]:+.2f}" for c in starts)),
         ]
     return "\n".join(out) + "\n"
+
+
+def _online(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The summary entries of online estimators (those with a filtered RMSE)."""
+    return [r for r in summary if math.isfinite(r.get("filtered_position_median", float("nan")))]
+
+
+def online_markdown(summary: list[dict[str, Any]]) -> list[str]:
+    """The online estimators' table (no lines if there are none): per σ and estimator, the
+    median final and filtered vehicle RMSE, ego RMSE and heading RMSE, the filtered/final
+    ratio of the medians, the update latency (median over runs of each run's median and
+    95th percentile) and the updates that did not converge."""
+    rows = _online(summary)
+    if not rows:
+        return []
+    out = [
+        "",
+        "Online estimators, medians over the runs: final (after the last step) and filtered (each step's "
+        "estimate right after its update) RMSE; update latency per step [ms], the median over runs of each "
+        "run's median and 95th percentile; updates that did not converge (all runs):",
+        "",
+        "| σ | estimator | vehicle final [m] | vehicle filtered [m] | filtered / final | ego final [m] "
+        "| ego filtered [m] | heading final [rad] | heading filtered [rad] | latency median [ms] "
+        "| latency p95 [ms] | failed updates |",
+        "|" + "---|" * 12,
+    ]
+    for r in rows:
+        final, filtered = r["position_median"], r["filtered_position_median"]
+        ratio = filtered / final if final > 0 else float("nan")
+        out.append(
+            f"| {r['noise_std']:.2f} | {r['estimator']} | {final:.3f} | {filtered:.3f} | {ratio:.2f} "
+            f"| {r['ego_position_median']:.3f} | {r['filtered_ego_position_median']:.3f} "
+            f"| {r['heading_median']:.4f} | {r['filtered_heading_median']:.4f} "
+            f"| {1e3 * r['latency_median_median']:.2f} | {1e3 * r['latency_p95_median']:.2f} "
+            f"| {int(r['failed_updates_total'])} |"
+        )
+    return out
 
 
 def format_summary(summary: list[dict[str, Any]]) -> str:
@@ -354,4 +410,16 @@ def format_summary(summary: list[dict[str, Any]]) -> str:
             f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {_ci_cell(r, 'position'):>26} {_ci_cell(r, 'landmark'):>26} "
             f"{_paired_cell(r, 'position', 'reference'):>30} {r['wall_time_median']:>9.3f} {int(r['failed']):>4}"
         )
+    online = _online(summary)
+    if online:
+        lines.append(
+            f"{'sigma':>6}  {'online estimator':<28} {'veh. final [m]':>15} {'veh. filtered [m]':>18} "
+            f"{'latency median [ms]':>20} {'p95 [ms]':>9}"
+        )
+        for r in online:
+            lines.append(
+                f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {r['position_median']:>15.3f} "
+                f"{r['filtered_position_median']:>18.3f} {1e3 * r['latency_median_median']:>20.2f} "
+                f"{1e3 * r['latency_p95_median']:>9.2f}"
+            )
     return "\n".join(lines)

@@ -46,7 +46,8 @@ class BenchmarkError(ValueError):
 
 @dataclass(frozen=True)
 class BenchmarkSpec:
-    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``."""
+    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``: batch
+    estimators (:func:`estimators.names`) or online ones (:func:`estimators.online_names`)."""
 
     noise: tuple[float, ...] = PRESETS["quick"]["noise"]
     runs: int = PRESETS["quick"]["runs"]
@@ -91,13 +92,21 @@ class BenchmarkSpec:
     def estimator_entries(self) -> tuple[tuple[str, str, dict[str, Any]], ...]:
         """(label, registered name, options) for each spec, checked against the registry."""
         import estimators
+        from gtpslam_env.benchmark.experiment import online_estimator_names
 
+        online = online_estimator_names()
         out = []
         for spec in self.estimators:
             try:
                 name, options = estimators.parse_spec(spec)
-                estimators.make(name, **options)  # fail now, not in a worker an hour later
-            except ValueError as exc:
+                if name not in online and name not in estimators.names():
+                    raise estimators.EstimatorError(
+                        f"unknown estimator {name!r}; batch estimators: {', '.join(estimators.names())}; "
+                        f"online estimators: {', '.join(estimators.online_names())}"
+                    )
+                # fail now, not in a worker an hour later (an online name runs through run_online)
+                (estimators.make_online if name in online else estimators.make)(name, **options)
+            except (ValueError, ImportError) as exc:  # ImportError: a built-in whose module is not installed
                 raise BenchmarkError(f"estimator spec {spec!r}: {exc}") from exc
             out.append((spec, name, options))
         return tuple(out)
