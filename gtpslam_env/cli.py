@@ -241,9 +241,16 @@ def run_estimate(args: argparse.Namespace) -> int:
     except LogFormatError as exc:
         print(f"gtpslam estimate: error: {exc}", file=sys.stderr)
         return 2
+    from gtpslam_env.benchmark.experiment import online_cells, online_estimator_names
+
+    online = None
     try:
         name, options = estimators.parse_spec(args.estimator)
-        estimate = estimators.make(name, **options).estimate(log.problem())
+        if name in online_estimator_names():  # replayed step by step: the final estimate, plus the filtered one
+            run = estimators.run_online(name, log, **options)
+            estimate, online = run.estimate, online_cells(run, log)
+        else:
+            estimate = estimators.make(name, **options).estimate(log.problem())
     except estimators.EstimatorError as exc:
         print(f"gtpslam estimate: error: {exc}", file=sys.stderr)
         return 2
@@ -261,6 +268,8 @@ def run_estimate(args: argparse.Namespace) -> int:
             **{k: v for k, v in d.extra.items() if k != "potentials"},
         },
     }
+    if online is not None:
+        report["online"] = online
     if args.json:
         print(json.dumps(report, indent=2))
     else:
@@ -278,6 +287,13 @@ def run_estimate(args: argparse.Namespace) -> int:
         for key in ("potential_gap", "nash_gap"):
             if key in d.extra:
                 print(f"  {key} {d.extra[key]:.3g}")
+        if online is not None:
+            print(
+                f"  online: filtered vehicle RMSE {online['filtered_position']:.4f} m "
+                f"(ego {online['filtered_ego_position']:.4f} m), update latency median "
+                f"{1e3 * online['latency_median']:.2f} ms, p95 {1e3 * online['latency_p95']:.2f} ms, "
+                f"{int(online['failed_updates'])} updates did not converge"
+            )
     if args.plot:
         from gtpslam_env.plotting import plot_estimate
 
@@ -314,7 +330,9 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
         "--estimators",
         nargs="+",
         default=list(DEFAULT_ESTIMATORS),
-        help="registered estimators, each with options as name:key=value (default: %(default)s)",
+        help="registered estimators, each with options as name:key=value (default: %(default)s); online "
+        "estimators (estimators.online_names(), e.g. gtp-slam-online) replay each episode's log step by step "
+        "and add the filtered RMSE and the per-step latency to their rows",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed; each run's seed derives from (seed, σ, run)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: the CPU count)")

@@ -72,3 +72,18 @@ def test_an_unknown_estimator_names_the_batch_and_online_ones():
         BenchmarkSpec(noise=(0.2,), runs=1, estimators=("gtp-slam-onlin",)).experiments()
     with pytest.raises(BenchmarkError, match="does not take the options bogus"):
         BenchmarkSpec(noise=(0.2,), runs=1, estimators=(f"{NAME}:bogus=1",)).experiments()
+
+
+def test_gtpslam_estimate_replays_a_log_through_an_online_estimator(tmp_path, capsys):
+    import json
+
+    from gtpslam_env.cli import main
+
+    log = agents.play_episode(config={"noise_std": 0.2}, seed=1)
+    path = log.save(tmp_path / "episode.npz")
+    assert main(["estimate", str(path), "--estimator", NAME, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    run = estimators.run_online(NAME, log)
+    assert report["metrics"]["position"] == pytest.approx(rmse(run.estimate, log)["position"], rel=1e-12)
+    assert report["online"]["filtered_position"] == pytest.approx(rmse(_States(run.filtered), log)["position"])
+    assert report["online"]["latency_median"] > 0
