@@ -53,6 +53,7 @@ class OnlineHook:
         # the observer's initial-state knowledge as the log tells it, with the objectives of the whole horizon
         game = replace(problem.game, lane_targets=sim.scenario.nominal_game.lane_targets)
         self.driver = OnlineDriver(estimator, OnlineStart(game=game, observer=self.observer))
+        self.n_landmarks = int(sim.scenario.landmarks.shape[0])
         self._feed(problem, 0)
 
     def step(self, sim: Simulation) -> None:
@@ -65,18 +66,25 @@ class OnlineHook:
         self.last = self.driver.update(StepReturns.of_problem(problem, k))
 
     def info(self) -> dict[str, Any]:
-        """The current estimate: ``step``, ``states`` ``(N, 3)`` (every vehicle's ``x_k``),
-        ``landmark_ids`` ``(M_k,)`` and ``landmarks`` ``(M_k, 2)``, ``latency`` [s] of the
-        update, ``converged`` and ``failed_updates`` (the steps whose update did not converge)."""
+        """The current estimate, in fixed shapes (so vector envs can stack it): ``step`` ``k``,
+        ``states`` ``(N, 3)`` (every vehicle's estimated ``x_k``), ``landmarks`` ``(L, 2)`` (slot
+        ``l`` landmark ``l``'s estimated position, zeros for one not returned yet) and
+        ``landmarks_mask`` ``(L,)`` int8 (1 where estimated), ``latency`` [s] of the update,
+        ``converged`` and ``failed_updates`` (how many updates so far did not converge)."""
         last, k = self.last, self.last.step
+        landmarks = np.zeros((self.n_landmarks, 2))
+        mask = np.zeros(self.n_landmarks, dtype=np.int8)
+        ids = np.asarray(last.landmark_ids, dtype=np.int64)
+        landmarks[ids] = np.asarray(last.landmarks, dtype=float)
+        mask[ids] = 1
         return {
             "step": k,
             "states": np.array(np.asarray(last.states)[:, k], dtype=float),
-            "landmark_ids": np.array(last.landmark_ids, dtype=np.int64),
-            "landmarks": np.array(last.landmarks, dtype=float),
+            "landmarks": landmarks,
+            "landmarks_mask": mask,
             "latency": float(self.driver.latencies[-1]),
             "converged": bool(last.converged),
-            "failed_updates": list(self.driver.failed),
+            "failed_updates": len(self.driver.failed),
         }
 
     @property

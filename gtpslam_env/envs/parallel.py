@@ -140,10 +140,12 @@ class HighwayParallelEnv(ParallelEnv):
       :func:`estimators.run_online` of :attr:`episode_log` (:meth:`online_run` gives that run:
       final estimate, filtered trajectory, latencies). While the observer drives,
       ``info[observer]["estimate"]`` (at reset and every step) holds ``"step"`` ``k``,
-      ``"states"`` ``(N, 3)`` (every vehicle's estimated ``x_k``), ``"landmark_ids"``
-      ``(M_k,)`` and ``"landmarks"`` ``(M_k, 2)`` (the map so far), ``"latency"`` [s] of the
-      update, ``"converged"`` (an update that fails to converge keeps the last estimate, and
-      the episode goes on) and ``"failed_updates"`` (the steps so far whose update did not converge).
+      ``"states"`` ``(N, 3)`` (every vehicle's estimated ``x_k``), ``"landmarks"`` ``(L, 2)``
+      (the map so far: slot ``l`` is landmark ``l``, zeros until it is returned) with
+      ``"landmarks_mask"`` ``(L,)`` int8, ``"latency"`` [s] of the update, ``"converged"`` (an
+      update that fails to converge keeps the last estimate, and the episode goes on) and
+      ``"failed_updates"`` (how many updates so far did not converge); fixed shapes, so vector
+      envs stack them.
     - `config["ego_observation"]`: `"true"` (default) or `"estimate"` (needs an online
       estimator): the observer's `state` and `vehicles` entries (dict and flat alike) then come
       from the estimate instead of the truth and the returns: its estimated state and every

@@ -39,8 +39,8 @@ def assert_same_run(run, ref) -> None:
 def test_parallel_episode_ends_with_run_online_of_its_log():
     env, records = play_parallel(CONFIG, seed=3)
     log = env.episode_log
-    first = records[0][1]["vehicle_0"]["estimate"]["landmark_ids"]
-    assert log.steps == 166 and len(log.odometry) and first.size < log.measured_landmarks().size  # maps grow
+    first = records[0][1]["vehicle_0"]["estimate"]["landmarks_mask"]
+    assert log.steps == 166 and len(log.odometry) and first.sum() < log.measured_landmarks().size  # maps grow
     assert_same_run(env.online_run(), estimators.run_online(NAME, log))
     # each step's info held the estimate of x_k then, which is the filtered trajectory's row k
     filtered = env.online_run().filtered
@@ -52,8 +52,8 @@ def test_parallel_episode_ends_with_run_online_of_its_log():
     # the ego's start is known exactly; the map is the landmarks seen so far
     np.testing.assert_array_equal(records[0][1]["vehicle_0"]["estimate"]["states"][0], log.states[0, 0])
     last = records[-1][1]["vehicle_0"]["estimate"]
-    np.testing.assert_array_equal(last["landmark_ids"], log.measured_landmarks())
-    assert last["landmarks"].shape == (log.measured_landmarks().size, 2)
+    np.testing.assert_array_equal(np.flatnonzero(last["landmarks_mask"]), log.measured_landmarks())
+    np.testing.assert_array_equal(last["landmarks"][log.measured_landmarks()], env.online_run().estimate.landmarks)
 
 
 def test_an_episode_cut_short_matches_its_cut_log_and_a_new_episode_restarts():
@@ -128,7 +128,7 @@ def test_an_update_that_does_not_converge_is_flagged_and_the_episode_goes_on():
     env, records = play_parallel(config, seed=3)
     flags = [infos["vehicle_0"]["estimate"]["converged"] for _, infos in records]
     assert len(records) == 167 and [k for k, ok in enumerate(flags) if not ok] == [10, 11]
-    assert records[-1][1]["vehicle_0"]["estimate"]["failed_updates"] == [10, 11]
+    assert [infos["vehicle_0"]["estimate"]["failed_updates"] for _, infos in records[9:13]] == [0, 1, 2, 2]
     run = env.online_run()
     assert run.estimate.diagnostics.extra["failed_updates"] == [10, 11]
     assert_same_run(run, estimators.run_online(NAME, env.episode_log, fail_steps=[10, 11]))
@@ -164,3 +164,17 @@ def test_no_online_estimator_no_estimate():
     assert all("estimate" not in info for info in infos.values()) and env.online_estimate is None
     with pytest.raises(ConfigError, match="online_estimator"):
         env.online_run()
+
+
+def test_vector_envs_stack_the_estimates():
+    """Different seeds see different landmarks at the same step: the info shapes must not depend on it."""
+    config = {**CONFIG, "opponent": None, "sensing_range": 40.0}
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("gtpslam_env/Highway-v0", config=config)] * 2)
+    envs.reset(seed=[0, 7])
+    masks = []
+    for _ in range(30):
+        *_, info = envs.step(np.zeros((2, 1), dtype=np.float32))
+        masks.append(info["estimate"]["landmarks_mask"])
+    assert info["estimate"]["states"].shape == (2, 4, 3) and info["estimate"]["landmarks"].shape == (2, 20, 2)
+    assert any((m[0] != m[1]).any() for m in masks)  # the two maps differed on the way
+    envs.close()
