@@ -1,6 +1,8 @@
 """config["online_estimator"]: an online estimator runs during the episode; its estimate is in
 the infos and, with ego_observation="estimate", in the observer's observation."""
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -178,3 +180,21 @@ def test_vector_envs_stack_the_estimates():
     assert info["estimate"]["states"].shape == (2, 4, 3) and info["estimate"]["landmarks"].shape == (2, 20, 2)
     assert any((m[0] != m[1]).any() for m in masks)  # the two maps differed on the way
     envs.close()
+
+
+@pytest.mark.parametrize("observation", ["dict", "flat"])
+def test_the_api_checkers_pass_with_estimate_observations(observation, monkeypatch):
+    """Gymnasium's check_env and PettingZoo's parallel_api_test. check_env compares the infos of two
+    runs of one seed: everything in them is deterministic but the latency (wall time), set to 0 here."""
+    from gymnasium.utils.env_checker import check_env
+    from pettingzoo.test import parallel_api_test
+
+    from gtpslam_env.envs._online_hook import OnlineHook
+
+    info = OnlineHook.info
+    monkeypatch.setattr(OnlineHook, "info", lambda self: {**info(self), "latency": 0.0})
+    config = {"online_estimator": NAME, "ego_observation": "estimate", "observation": observation}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the unbounded noisy returns' Box: the plain env's warning too
+        check_env(gym.make("gtpslam_env/Highway-v0", config=config).unwrapped, skip_render_check=True)
+        parallel_api_test(gtpslam_env.parallel_env(config=config), num_cycles=200)
