@@ -304,8 +304,9 @@ def format_markdown(summary: list[dict[str, Any]]) -> str:
     """Markdown tables per σ (rows) and estimator (columns): vehicle and landmark RMSE
     [m] as median [bootstrap 95 % interval]; the runs in which each estimator beat the
     reference (bundle adjustment) and the degeneracy guard on the same episode, with
-    the two-sided sign-test p-value; and the mean signed along-road start error of each
-    non-ego vehicle."""
+    the two-sided sign-test p-value; the online estimators' final and filtered RMSE and
+    update latency (:func:`online_markdown`, where there are any); and the mean signed
+    along-road start error of each non-ego vehicle."""
     names = list(dict.fromkeys(r["estimator"] for r in summary))
     cell = {(r["noise_std"], r["estimator"]): r for r in summary}
     sigmas = sorted({r["noise_std"] for r in summary})

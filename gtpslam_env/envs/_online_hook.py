@@ -61,9 +61,15 @@ class OnlineHook:
         self._feed(sim.episode_log.problem(), sim.k)
 
     def _feed(self, problem: Any, k: int) -> None:
+        from estimators import EstimatorError
         from estimators.online import StepReturns
 
         self.last = self.driver.update(StepReturns.of_problem(problem, k))
+        if not np.all(np.isfinite(np.asarray(self.last.states)[:, k])):
+            raise EstimatorError(
+                f"online estimator {self.name!r} answered step {k} with non-finite states: "
+                f"{np.asarray(self.last.states)[:, k].tolist()}"
+            )
 
     def info(self) -> dict[str, Any]:
         """The current estimate, in fixed shapes (so vector envs can stack it): ``step`` ``k``,

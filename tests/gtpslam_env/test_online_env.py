@@ -12,7 +12,7 @@ import gtpslam_env
 from gtpslam_env import ConfigError, sensors
 from gtpslam_env.observation import unflatten
 from tests.gtpslam_env.env_helpers import lane_keeping_drivers
-from tests.gtpslam_env.online_helpers import NAME
+from tests.gtpslam_env.online_helpers import NAME, DeadReckoningOnline
 
 # odometry on, landmarks within 60 m: every kind of return, arriving and leaving during the episode
 CONFIG = {"online_estimator": NAME, "ego_odometry_std": 0.01, "noise_std": 0.3, "sensing_range": 60.0}
@@ -198,3 +198,24 @@ def test_the_api_checkers_pass_with_estimate_observations(observation, monkeypat
         warnings.simplefilter("ignore")  # the unbounded noisy returns' Box: the plain env's warning too
         check_env(gym.make("gtpslam_env/Highway-v0", config=config).unwrapped, skip_render_check=True)
         parallel_api_test(gtpslam_env.parallel_env(config=config), num_cycles=200)
+
+
+class _NaNAfter(DeadReckoningOnline):
+    """Answers non-finite states from step 5 on: a broken estimator."""
+
+    def update(self, returns):
+        answer = super().update(returns)
+        if returns.step >= 5:
+            answer.states[:, returns.step] = np.nan
+        return answer
+
+
+def test_a_non_finite_estimate_is_an_error_naming_the_step():
+    estimators.register_online("test-nan-after-5", _NaNAfter)
+    env = gtpslam_env.parallel_env(config={"online_estimator": "test-nan-after-5"})
+    env.reset(seed=0)
+    zero = {a: np.zeros(1, dtype=np.float32) for a in env.agents}
+    for _ in range(4):
+        env.step(zero)
+    with pytest.raises(estimators.EstimatorError, match="'test-nan-after-5' answered step 5 with non-finite states"):
+        env.step(zero)
