@@ -219,3 +219,15 @@ def test_a_non_finite_estimate_is_an_error_naming_the_step():
         env.step(zero)
     with pytest.raises(estimators.EstimatorError, match="'test-nan-after-5' answered step 5 with non-finite states"):
         env.step(zero)
+
+
+def test_configure_switches_the_online_estimator_at_the_next_reset():
+    env = gym.make("gtpslam_env/Highway-v0", config={"opponent": None})
+    _, info = env.reset(seed=0)
+    assert "estimate" not in info
+    with pytest.raises(ConfigError, match="unknown online estimator 'nope'"):
+        env.unwrapped.configure({"online_estimator": "nope"})
+    env.unwrapped.configure({"online_estimator": NAME, "ego_observation": "estimate"})
+    obs, info = env.reset(seed=0)
+    np.testing.assert_allclose(obs["state"], info["estimate"]["states"][0], atol=1e-12)
+    env.close()
