@@ -2,9 +2,11 @@
 
 At reset the hook starts a fresh estimator (:func:`estimators.make_online`) with what the
 observer knows before the first step and feeds it step 0's returns; after every step it
-feeds that step's returns. The returns fed are the episode log's own: step ``k``'s are
-:meth:`estimators.online.StepReturns.of_problem` of the log so far, so an episode's final
-online estimate is :func:`estimators.online.run_online` of its log. The ``estimators``
+feeds that step's returns. The returns fed are the episode log's own (:func:`step_returns`):
+the observer's row ``k`` of the recorder's landmark and inter-vehicle tables, which the log
+is assembled from, and the odometry of ``u_{k−1}`` read from the log so far (it is drawn
+when the log is built), so an episode's final online estimate is
+:func:`estimators.online.run_online` of its log. The ``estimators``
 package is imported only when an online estimator is configured; an unknown name or a
 bad option fails when the environment is built.
 """
@@ -18,7 +20,41 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.config import ConfigError
+from gtpslam_env.measurements import LandmarkReturns, RelativeReturns, empty_odometry_returns
 from gtpslam_env.simulation import Simulation
+
+
+def step_returns(sim: Simulation, observer: int) -> Any:
+    """The :class:`~estimators.online.StepReturns` of ``observer`` at ``sim``'s current step ``k``:
+    exactly the rows of step ``k`` in ``sim.episode_log.problem()`` (landmarks keyed by the log's ids).
+
+    Landmark and inter-vehicle returns come from the recorder's row ``k`` (O(1) per step); the
+    odometry, when ``ego_odometry_std`` is set, from the log so far (O(k): the log draws it)."""
+    from estimators.online import StepReturns
+
+    rec, k, i = sim.recorder, sim.k, observer
+    ids = np.flatnonzero(rec.landmark_mask[k, i]).astype(np.int64)
+    slots = np.flatnonzero(rec.relative_mask[k, i])
+    m, r = ids.size, slots.size
+    landmarks = LandmarkReturns(
+        step=np.full(m, k, dtype=np.int64),
+        observer=np.full(m, i, dtype=np.int64),
+        landmark=ids,
+        values=rec.landmark_values[k, i, ids],
+        std=np.tile(rec.range_bearing_std, (m, 1)),
+    )
+    vehicles = RelativeReturns(
+        step=np.full(r, k, dtype=np.int64),
+        observer=np.full(r, i, dtype=np.int64),
+        target=rec.others[i, slots].astype(np.int64),
+        values=rec.relative_values[k, i, slots],
+        std=np.tile(rec.relative_std, (r, 1)),
+    )
+    odometry = empty_odometry_returns()
+    if k > 0 and sim.config["ego_odometry_std"] is not None:
+        odo = sim.episode_log.odometry
+        odometry = odo.select((odo.observer == i) & (odo.step == k - 1))
+    return StepReturns(step=k, landmarks=landmarks, vehicles=vehicles, odometry=odometry)
 
 
 class OnlineHook:
@@ -54,17 +90,14 @@ class OnlineHook:
         game = replace(problem.game, lane_targets=sim.scenario.nominal_game.lane_targets)
         self.driver = OnlineDriver(estimator, OnlineStart(game=game, observer=self.observer))
         self.n_landmarks = int(sim.scenario.landmarks.shape[0])
-        self._feed(problem, 0)
+        self.step(sim)
 
     def step(self, sim: Simulation) -> None:
-        """Feed the returns of the step ``sim`` just took."""
-        self._feed(sim.episode_log.problem(), sim.k)
-
-    def _feed(self, problem: Any, k: int) -> None:
+        """Feed the returns of ``sim``'s current step (step 0 at reset, then the step just taken)."""
         from estimators import EstimatorError
-        from estimators.online import StepReturns
 
-        self.last = self.driver.update(StepReturns.of_problem(problem, k))
+        k = sim.k
+        self.last = self.driver.update(step_returns(sim, self.observer))
         if not np.all(np.isfinite(np.asarray(self.last.states)[:, k])):
             raise EstimatorError(
                 f"online estimator {self.name!r} answered step {k} with non-finite states: "

@@ -10,6 +10,7 @@ import pytest
 import estimators
 import gtpslam_env
 from gtpslam_env import ConfigError, sensors
+from gtpslam_env.benchmark import SPARSE_SENSING
 from gtpslam_env.observation import unflatten
 from tests.gtpslam_env.env_helpers import lane_keeping_drivers
 from tests.gtpslam_env.online_helpers import NAME, DeadReckoningOnline
@@ -38,11 +39,19 @@ def assert_same_run(run, ref) -> None:
     assert run.estimate.diagnostics.extra["failed_updates"] == ref.estimate.diagnostics.extra["failed_updates"]
 
 
-def test_parallel_episode_ends_with_run_online_of_its_log():
-    env, records = play_parallel(CONFIG, seed=3)
+# no odometry, inter-vehicle returns within 15 m and ±60°: the other vehicles drop in and out of view
+SPARSE = {"online_estimator": NAME, "noise_std": 0.3, **SPARSE_SENSING}
+
+
+@pytest.mark.parametrize("config", [CONFIG, SPARSE], ids=["odometry", "sparse"])
+def test_parallel_episode_ends_with_run_online_of_its_log(config):
+    env, records = play_parallel(config, seed=3)
     log = env.episode_log
     first = records[0][1]["vehicle_0"]["estimate"]["landmarks_mask"]
-    assert log.steps == 166 and len(log.odometry) and first.sum() < log.measured_landmarks().size  # maps grow
+    assert log.steps == 166 and first.sum() < log.measured_landmarks().size  # the map grows
+    assert bool(len(log.odometry)) == (config is CONFIG)
+    if config is SPARSE:  # some steps without a return of some vehicle
+        assert len(log.problem().observations.relative_returns) < 3 * 167
     assert_same_run(env.online_run(), estimators.run_online(NAME, log))
     # each step's info held the estimate of x_k then, which is the filtered trajectory's row k
     filtered = env.online_run().filtered
