@@ -242,11 +242,12 @@ def test_configure_switches_the_online_estimator_at_the_next_reset():
     env.close()
 
 
-@pytest.mark.parametrize(("name", "steps"), [("bundle-adjustment-online", None), ("gtp-slam-online", 25)])
-def test_the_built_in_online_estimators_in_the_env_match_run_online(name, steps):
-    """The built-ins through the env and through run_online on its log (gtp-slam-online on a cut
-    episode: about 70 ms per update)."""
-    env, records = play_parallel({**CONFIG, "online_estimator": name}, seed=3, steps=steps)
-    assert env.episode_log.steps == (steps or 166)
+@pytest.mark.parametrize("name", ["bundle-adjustment-online", "gtp-slam-online"])
+def test_the_built_in_online_estimators_in_the_env_match_run_online(name):
+    """The built-ins through the env and through run_online on its log. A whole episode: the env
+    tells the estimator the configured horizon at reset, run_online the log's steps, and
+    gtp-slam-online uses the objectives of the whole horizon (see the env docstrings)."""
+    env, records = play_parallel({**CONFIG, "online_estimator": name}, seed=3)
+    assert env.episode_log.steps == 166
     assert_same_run(env.online_run(), estimators.run_online(name, env.episode_log))
     assert all(infos["vehicle_0"]["estimate"]["converged"] for _, infos in records)
