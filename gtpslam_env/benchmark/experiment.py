@@ -1,6 +1,11 @@
 """One experiment of the Monte Carlo study: play a Nash episode at noise level σ, run
 every estimator on its log, and return one row per estimator.
 
+An online estimator (a name in :func:`estimators.online_names`) runs like a batch one:
+:func:`estimators.run_online` replays the log step by step; its row holds the final
+estimate's RMSE in the usual metric columns, plus :data:`ONLINE_COLUMNS` (NaN for a
+batch estimator).
+
 An experiment's seed is derived from (base seed, σ, run) alone, so results do not
 depend on the worker count, the backend or the order in which runs finish.
 """
@@ -26,6 +31,17 @@ NEES_COLUMNS = ("nees_position", "nees_landmark", "covariance_time", "nees_note"
 # distance between the true and estimated weight vectors (Peters et al., RSS 2021); "_prior" is the
 # nominal objectives' (what GTP-SLAM is told), the same in every row of an episode
 RECOVERY_COLUMNS = ("lane_offset_rmse", "weight_cosine", "lane_offset_prior_rmse", "weight_cosine_prior")
+# online estimators only (NaN for batch ones): the RMSE of the filtered trajectory (row k the estimate of
+# x_k right after step k's update, gtpslam_env.metrics.rmse), the per-step update latency [s] (median and
+# 95th percentile over the episode's K+1 updates) and the number of updates that did not converge
+ONLINE_COLUMNS = (
+    "filtered_position",
+    "filtered_ego_position",
+    "filtered_heading",
+    "latency_median",
+    "latency_p95",
+    "failed_updates",
+)
 ROW_COLUMNS = (
     "noise_std",
     "run",
@@ -36,6 +52,7 @@ ROW_COLUMNS = (
     *RPE_COLUMNS,
     *DIAGNOSTIC_COLUMNS,
     *RECOVERY_COLUMNS,
+    *ONLINE_COLUMNS,
     "scored_steps",
     "vehicles_ended_early",
     *NEES_COLUMNS,
@@ -129,6 +146,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     ``scored_steps`` the steps ``metrics.rmse`` scored, where it reports them (else NaN);
     ``rpe_position`` [m] and ``rpe_heading`` [rad] ``metrics.rpe`` over ``rpe_delta`` steps;
     the :data:`NEES_COLUMNS` from :func:`nees_cells`.
+    An online estimator's row also fills :data:`ONLINE_COLUMNS` (:func:`online_cells`).
     """
     import agents
     import estimators
@@ -150,14 +168,19 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     observer = int(log.config["observer"])
     others = [j for j in range(log.n_vehicles) if j != observer]
     columns = start_columns(log.n_vehicles, observer)
+    online = online_estimator_names()
     rows = []
     for label, name, options in exp.estimators:
         try:
-            # an oracle (reads_truth, e.g. oracle-objectives) is handed the true objectives; no other estimator is
-            est = estimators.make(name, **options)
-            reads_truth = bool(getattr(est, "reads_truth", False))
-            oracle = log.oracle_problem() if reads_truth else None
-            estimate = est.estimate(oracle if reads_truth else problem)
+            if name in online:
+                run = estimators.run_online(name, log, **options)
+                estimate, cells, reads_truth = run.estimate, online_cells(run, log), False
+            else:
+                # an oracle (reads_truth, e.g. oracle-objectives) is handed the true objectives; no other estimator is
+                est = estimators.make(name, **options)
+                reads_truth = bool(getattr(est, "reads_truth", False))
+                estimate = est.estimate(log.oracle_problem() if reads_truth else problem)
+                cells = dict.fromkeys(ONLINE_COLUMNS, float("nan"))
             metrics = rmse(estimate, log)
             relative = rpe(estimate, log, delta=exp.rpe_delta)
             start_dx = np.asarray(estimate.states, dtype=float)[others, 0, 0] - log.states[others, 0, 0]
@@ -177,6 +200,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
                     "converged": bool(d.converged),
                     "potential": d.potential,
                     **recovery(log, estimate, reads_truth),
+                    **cells,
                     "scored_steps": _scored_steps(metrics),
                     "vehicles_ended_early": ended_early,
                     **nees_cells(estimate, log),
@@ -213,6 +237,38 @@ def nees_cells(estimate: Any, log: Any) -> dict[str, Any]:
         return {**cells, "nees_note": f"NEES not computed: {_error(exc)}"}
     notes = [n for n in (str(extra.get("covariance_issue", "")), m["reason"]) if n]
     return {**cells, "nees_position": m["position"], "nees_landmark": m["landmark"], "nees_note": "; ".join(notes)}
+
+
+def online_estimator_names() -> frozenset[str]:
+    """The names run as online estimators: those of :func:`estimators.online_names` that are
+    not batch estimators (a batch estimator of the same name wins, as before online ones existed)."""
+    import estimators
+
+    return frozenset(estimators.online_names()) - frozenset(estimators.names())
+
+
+@dataclass(frozen=True)
+class _Trajectories:
+    states: np.ndarray
+    landmarks: None = None
+
+
+def online_cells(run: Any, log: Any) -> dict[str, float]:
+    """The :data:`ONLINE_COLUMNS` of an :class:`~estimators.online.OnlineRun` of ``log``:
+    :func:`gtpslam_env.metrics.rmse` of the filtered trajectory, the latencies' median and
+    95th percentile [s], the count of updates that did not converge."""
+    from gtpslam_env.metrics import rmse
+
+    filtered = rmse(_Trajectories(np.asarray(run.filtered, dtype=float)), log)
+    latencies = np.asarray(run.latencies, dtype=float)
+    return {
+        "filtered_position": filtered["position"],
+        "filtered_ego_position": filtered["ego_position"],
+        "filtered_heading": filtered["heading"],
+        "latency_median": float(np.median(latencies)),
+        "latency_p95": float(np.percentile(latencies, 95)),
+        "failed_updates": float(len(run.estimate.diagnostics.extra.get("failed_updates", ()))),
+    }
 
 
 def crashed_result(exp: Experiment, error: str) -> dict[str, Any]:

@@ -89,7 +89,8 @@ class BenchmarkError(ValueError):
 
 @dataclass(frozen=True)
 class BenchmarkSpec:
-    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``.
+    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``: batch
+    estimators (:func:`estimators.names`) or online ones (:func:`estimators.online_names`).
 
     ``covariances``: pass ``covariances=True`` to every estimator that has that option (unless
     its spec sets it), so the rows carry its NEES and the summary its ANEES; off by default
@@ -145,15 +146,23 @@ class BenchmarkSpec:
     def estimator_entries(self) -> tuple[tuple[str, str, dict[str, Any]], ...]:
         """(label, registered name, options) for each spec, checked against the registry."""
         import estimators
+        from gtpslam_env.benchmark.experiment import online_estimator_names
 
+        online = online_estimator_names()
         out = []
         for spec in self.estimators:
             try:
                 name, options = estimators.parse_spec(spec)
-                made = estimators.make(name, **options)  # fail now, not in a worker an hour later
+                if name not in online and name not in estimators.names():
+                    raise estimators.EstimatorError(
+                        f"unknown estimator {name!r}; batch estimators: {', '.join(estimators.names())}; "
+                        f"online estimators: {', '.join(estimators.online_names())}"
+                    )
+                # fail now, not in a worker an hour later (an online name runs through run_online)
+                made = (estimators.make_online if name in online else estimators.make)(name, **options)
                 if self.covariances and "covariances" in getattr(made, "options", {}):
                     options = {"covariances": True, **options}
-            except ValueError as exc:
+            except (ValueError, ImportError) as exc:  # ImportError: a built-in whose module is not installed
                 raise BenchmarkError(f"estimator spec {spec!r}: {exc}") from exc
             out.append((spec, name, options))
         return tuple(out)

@@ -11,14 +11,24 @@ import numpy as np
 from gtpslam_env.action import action_space, yaw_rate
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
+from gtpslam_env.envs._online_hook import make_online_hook
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
-from gtpslam_env.observation import observation_space
+from gtpslam_env.observation import flat_layout, observation_space, with_estimate
 from gtpslam_env.opponents import make_opponent, opponent_class
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
+
+
+def _online_hook(cfg: dict[str, Any]) -> Any:
+    if cfg["ego_observation"] == "estimate" and cfg["observer"] != 0:
+        raise ConfigError(
+            f"config['ego_observation'] = 'estimate' with config['observer'] = {cfg['observer']}: the Gymnasium "
+            "env's ego is vehicle_0, so its observation can carry only its own estimate: expected observer 0"
+        )
+    return make_online_hook(cfg)
 
 
 class HighwaySlamEnv(gym.Env):
@@ -57,7 +67,7 @@ class HighwaySlamEnv(gym.Env):
 
     | key              | shape    | content                                                     |
     |------------------|----------|-------------------------------------------------------------|
-    | `state`          | (3,)     | the ego's true state (px [m], py [m], θ [rad])        |
+    | `state`          | (3,)     | the ego's true state (px [m], py [m], θ [rad]); estimated, see Arguments |
     | `lane_target`    | (3,)     | (y_now [m], y_next [m], t_next [s]): see below             |
     | `progress`       | (1,)     | k / K: how far through the episode (0 at reset, 1 at the end) |
     | `landmarks`      | (L, 2)   | noisy (range [m], bearing [rad]) of landmark l, 0 if none   |
@@ -119,7 +129,8 @@ class HighwaySlamEnv(gym.Env):
     :class:`~gtpslam_env.highway.errors.EpisodeOverError`. ``info`` holds ``"step"``,
     ``"collision"``, ``"off_road"`` and, after a step, ``"stage_cost"`` (the ego's raw
     :func:`~gtpslam_env.game.stage_costs`, see Rewards); with ``config["estimator"]`` set,
-    the last step's info also carries ``"estimator"``: that estimator's metrics on the episode.
+    the last step's info also carries ``"estimator"``: that estimator's metrics on the episode;
+    with ``config["online_estimator"]`` set, every info carries ``"estimate"`` (see Arguments).
 
     ## Arguments
 
@@ -132,6 +143,34 @@ class HighwaySlamEnv(gym.Env):
       key or value raises :class:`~gtpslam_env.config.ConfigError`).
     - `render_mode`: `None`, `"human"` or `"rgb_array"` (an `(H, W, 3)` uint8 frame of
       `screen_height` × `screen_width`).
+
+    Online estimation (the ego's belief):
+
+    - `config["online_estimator"]`: `None` (default) or a name in
+      :func:`estimators.online_names` (e.g. `"gtp-slam-online"`, `"bundle-adjustment-online"`),
+      with `config["online_estimator_options"]` (a dict) for it; an unknown name or option
+      raises :class:`~gtpslam_env.config.ConfigError` when the env is built. The estimator is
+      restarted at each reset and fed the returns of ``config["observer"]`` (the ego by
+      default) of every step (step 0's at reset) exactly as the episode log holds them, so its
+      final estimate is :func:`estimators.run_online` of ``env.unwrapped.episode_log``
+      (``env.unwrapped.online_run()`` gives that run: final estimate, filtered trajectory,
+      latencies). That holds for an episode that reaches the horizon: the estimator is told
+      the configured horizon's objectives at reset, so after an episode that ended early (the
+      ego crashed or left the road, or the episode was stopped) an estimator that uses the
+      future objectives (`gtp-slam-online`) differs from `run_online` of the shorter log, which
+      is told only the steps played. ``info["estimate"]`` (at reset and every step) holds ``"step"`` ``k``,
+      ``"states"`` ``(N, 3)`` (every vehicle's estimated ``x_k``), ``"landmarks"`` ``(L, 2)``
+      (the map so far: slot ``l`` is landmark ``l``, zeros until it is returned) with
+      ``"landmarks_mask"`` ``(L,)`` int8, ``"latency"`` [s] of the update, ``"converged"`` (an
+      update that fails to converge keeps the last estimate, and the episode goes on) and
+      ``"failed_updates"`` (how many updates so far did not converge); fixed shapes, so vector
+      envs stack them.
+    - `config["ego_observation"]`: `"true"` (default) or `"estimate"` (needs an online
+      estimator and ``observer`` 0): the observation's `state` and `vehicles` entries (dict
+      and flat alike) then come from the estimate instead of the truth and the returns: the
+      ego's estimated state and every other vehicle's estimated position in its estimated
+      frame, for every vehicle (`vehicles_mask` still marks the vehicles sensed at that step),
+      so a policy can be trained on its own belief. The opponents still act on their own observations.
 
     ## Example
 
@@ -164,17 +203,19 @@ class HighwaySlamEnv(gym.Env):
         self._world_state: list[bool] = []
         self.scene: HighwayScene | None = None
         self._pending: dict[str, Any] | None = None
-        self._build(self.env_config, make_estimator_hook(self.env_config))
+        self._build(self.env_config, make_estimator_hook(self.env_config), _online_hook(self.env_config))
         self.observation_space = observation_space(self.env_config)
         self.action_space = action_space(self.env_config["max_yaw_rate"])
 
-    def _build(self, cfg: dict[str, Any], estimator: Any) -> None:
+    def _build(self, cfg: dict[str, Any], estimator: Any, online: Any) -> None:
         opponent_class(cfg["opponent"])  # fail now on an unknown or unavailable opponent
         if self.scene is not None:
             self.scene.close()
         self.sim = Simulation(cfg)
         self.scene = HighwayScene(cfg, self.render_mode)
         self._estimator = estimator
+        self._online = online
+        self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
         self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
 
@@ -195,6 +236,7 @@ class HighwaySlamEnv(gym.Env):
             )
         opponent_class(new["opponent"])  # fail now, not at the next reset
         self._pending_estimator = make_estimator_hook(new)
+        self._pending_online = _online_hook(new)
         self._overrides, self.env_config, self._pending = merged, new, new
 
     @property
@@ -218,6 +260,23 @@ class HighwaySlamEnv(gym.Env):
         return self.sim.episode_log
 
     @property
+    def online_estimate(self) -> dict[str, Any] | None:
+        """The online estimator's current estimate (what ``info["estimate"]`` holds; ``None``
+        without ``config["online_estimator"]`` or before the first reset)."""
+        if self._online is None or self._online.last is None:
+            return None
+        return self._online.info()
+
+    def online_run(self) -> Any:
+        """The online estimator's :class:`~estimators.online.OnlineRun` of the episode so far: the
+        final estimate (of ``episode_log.problem()``), the filtered trajectory and every update's latency."""
+        if self._online is None:
+            raise ConfigError("online_run() needs an online estimator: set config['online_estimator']")
+        if self._online.last is None:
+            raise EpisodeOverError("no episode yet: call reset() first")
+        return self._online.run(self.sim)
+
+    @property
     def states(self) -> np.ndarray | None:
         """Every vehicle's true state ``(N, 3)`` now (``None`` before the first reset)."""
         return self.sim.states
@@ -228,7 +287,7 @@ class HighwaySlamEnv(gym.Env):
         """Start an episode (``seed``: the scenario's seed; ``options`` are accepted and unused)."""
         super().reset(seed=seed)
         if self._pending is not None:
-            self._build(self._pending, self._pending_estimator)
+            self._build(self._pending, self._pending_estimator, self._pending_online)
             self._pending = None
         sim, cfg = self.sim, self.env_config
         scenario = sim.start(seed)
@@ -238,14 +297,21 @@ class HighwaySlamEnv(gym.Env):
         ]
         self._world_state = [bool(getattr(policy, "uses_world_state", False)) for policy in self._opponents]
         self._flat = cfg["observation"] == "flat"
+        self._layout = flat_layout(cfg) if self._flat else None
         info = {"step": 0, "collision": bool(sim.collision[0]), "off_road": bool(sim.off_road[0])}
+        if self._online is not None:
+            self._online.start(sim)
+            info["estimate"] = self._online.info()
         if self.render_mode == "human":
             self.scene.render()
         return self._ego_observation(), info
 
     def _ego_observation(self) -> dict[str, np.ndarray] | np.ndarray:
         frame = self.sim.frame
-        return frame.flat[0] if self._flat else frame.observation(0)
+        observation = frame.flat[0] if self._flat else frame.observation(0)
+        if self._estimate_observation:
+            return with_estimate(observation, self._online.states, 0, self._layout)
+        return observation
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray] | np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply the ego's yaw rate (the opponents act on their own observations) and advance 5 Hz."""
@@ -273,6 +339,9 @@ class HighwaySlamEnv(gym.Env):
             "off_road": bool(out.off_road[0]),
             "stage_cost": float(out.costs[0]),
         }
+        if self._online is not None:
+            self._online.step(sim)
+            info["estimate"] = self._online.info()
         if (terminated or out.truncated) and self._estimator is not None:
             info["estimator"] = self._estimator(sim.episode_log)
         if self.render_mode == "human":

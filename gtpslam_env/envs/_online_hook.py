@@ -1,0 +1,144 @@
+"""Run the configured online estimator during the episode (``config["online_estimator"]``).
+
+At reset the hook starts a fresh estimator (:func:`estimators.make_online`) with what the
+observer knows before the first step and feeds it step 0's returns; after every step it
+feeds that step's returns. The returns fed are the episode log's own (:func:`step_returns`):
+the observer's row ``k`` of the recorder's landmark and inter-vehicle tables, which the log
+is assembled from, and the odometry of ``u_{k−1}`` read from the log so far (it is drawn
+when the log is built), so an episode's final online estimate is
+:func:`estimators.online.run_online` of its log. The ``estimators``
+package is imported only when an online estimator is configured; an unknown name or a
+bad option fails when the environment is built.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env.config import ConfigError
+from gtpslam_env.measurements import LandmarkReturns, RelativeReturns, empty_odometry_returns
+from gtpslam_env.simulation import Simulation
+
+
+def step_returns(sim: Simulation, observer: int) -> Any:
+    """The :class:`~estimators.online.StepReturns` of ``observer`` at ``sim``'s current step ``k``:
+    exactly the rows of step ``k`` in ``sim.episode_log.problem()`` (landmarks keyed by the log's ids).
+
+    Landmark and inter-vehicle returns come from the recorder's row ``k`` (O(1) per step); the
+    odometry, when ``ego_odometry_std`` is set, from the log so far (O(k): the log draws it)."""
+    from estimators.online import StepReturns
+
+    rec, k, i = sim.recorder, sim.k, observer
+    ids = np.flatnonzero(rec.landmark_mask[k, i]).astype(np.int64)
+    slots = np.flatnonzero(rec.relative_mask[k, i])
+    m, r = ids.size, slots.size
+    landmarks = LandmarkReturns(
+        step=np.full(m, k, dtype=np.int64),
+        observer=np.full(m, i, dtype=np.int64),
+        landmark=ids,
+        values=rec.landmark_values[k, i, ids],
+        std=np.tile(rec.range_bearing_std, (m, 1)),
+    )
+    vehicles = RelativeReturns(
+        step=np.full(r, k, dtype=np.int64),
+        observer=np.full(r, i, dtype=np.int64),
+        target=rec.others[i, slots].astype(np.int64),
+        values=rec.relative_values[k, i, slots],
+        std=np.tile(rec.relative_std, (r, 1)),
+    )
+    odometry = empty_odometry_returns()
+    if k > 0 and sim.config["ego_odometry_std"] is not None:
+        odo = sim.episode_log.odometry
+        odometry = odo.select((odo.observer == i) & (odo.step == k - 1))
+    return StepReturns(step=k, landmarks=landmarks, vehicles=vehicles, odometry=odometry)
+
+
+class OnlineHook:
+    """Feeds one episode's observer returns to an online estimator, step by step.
+
+    ``start(sim)`` at reset (after the simulator's ``start``), ``step(sim)`` after each
+    simulator step; :meth:`info` is what ``info[...]["estimate"]`` holds, :meth:`run` the
+    episode's :class:`~estimators.online.OnlineRun` so far.
+    """
+
+    def __init__(self, name: str, options: Mapping[str, Any] | None, observer: int) -> None:
+        import estimators
+
+        self.name, self.options, self.observer = name, dict(options or {}), int(observer)
+        try:
+            self._fresh = estimators.make_online(name, **self.options)  # fail now, not at reset
+        except estimators.EstimatorError as exc:
+            raise ConfigError(
+                f"config['online_estimator'] = {name!r} with online_estimator_options {self.options!r}: {exc}"
+            ) from exc
+        self.driver = None
+        self.last = None
+
+    def start(self, sim: Simulation) -> None:
+        """Start a fresh estimator on ``sim``'s new episode and feed it step 0's returns."""
+        from estimators import make_online
+        from estimators.online import OnlineDriver, OnlineStart
+
+        estimator = self._fresh if self._fresh is not None else make_online(self.name, **self.options)
+        self._fresh = None
+        problem = sim.episode_log.problem()
+        # the observer's initial-state knowledge as the log tells it, with the objectives of the whole horizon
+        game = replace(problem.game, lane_targets=sim.scenario.nominal_game.lane_targets)
+        self.driver = OnlineDriver(estimator, OnlineStart(game=game, observer=self.observer))
+        self.n_landmarks = int(sim.scenario.landmarks.shape[0])
+        self.step(sim)
+
+    def step(self, sim: Simulation) -> None:
+        """Feed the returns of ``sim``'s current step (step 0 at reset, then the step just taken)."""
+        from estimators import EstimatorError
+
+        k = sim.k
+        self.last = self.driver.update(step_returns(sim, self.observer))
+        if not np.all(np.isfinite(np.asarray(self.last.states)[:, k])):
+            raise EstimatorError(
+                f"online estimator {self.name!r} answered step {k} with non-finite states: "
+                f"{np.asarray(self.last.states)[:, k].tolist()}"
+            )
+
+    def info(self) -> dict[str, Any]:
+        """The current estimate, in fixed shapes (so vector envs can stack it): ``step`` ``k``,
+        ``states`` ``(N, 3)`` (every vehicle's estimated ``x_k``), ``landmarks`` ``(L, 2)`` (slot
+        ``l`` landmark ``l``'s estimated position, zeros for one not returned yet) and
+        ``landmarks_mask`` ``(L,)`` int8 (1 where estimated), ``latency`` [s] of the update,
+        ``converged`` and ``failed_updates`` (how many updates so far did not converge)."""
+        last, k = self.last, self.last.step
+        landmarks = np.zeros((self.n_landmarks, 2))
+        mask = np.zeros(self.n_landmarks, dtype=np.int8)
+        ids = np.asarray(last.landmark_ids, dtype=np.int64)
+        landmarks[ids] = np.asarray(last.landmarks, dtype=float)
+        mask[ids] = 1
+        return {
+            "step": k,
+            "states": np.array(np.asarray(last.states)[:, k], dtype=float),
+            "landmarks": landmarks,
+            "landmarks_mask": mask,
+            "latency": float(self.driver.latencies[-1]),
+            "converged": bool(last.converged),
+            "failed_updates": len(self.driver.failed),
+        }
+
+    @property
+    def states(self) -> np.ndarray:
+        """Every vehicle's current estimated state ``(N, 3)``."""
+        return np.asarray(self.last.states)[:, self.last.step]
+
+    def run(self, sim: Simulation) -> Any:
+        """The :class:`~estimators.online.OnlineRun` of ``sim``'s episode so far."""
+        return self.driver.result(sim.episode_log.problem())
+
+
+def make_online_hook(config: Mapping[str, Any]) -> OnlineHook | None:
+    """The hook of ``config["online_estimator"]`` (``None`` when none is configured)."""
+    name = config["online_estimator"]
+    if name is None:
+        return None
+    return OnlineHook(name, config["online_estimator_options"], config["observer"])
