@@ -11,6 +11,7 @@ import estimators
 import gtpslam_env
 from gtpslam_env import ConfigError, sensors
 from gtpslam_env.benchmark import SPARSE_SENSING
+from gtpslam_env.cli import DRIVER_VARIATION
 from gtpslam_env.observation import unflatten
 from tests.gtpslam_env.env_helpers import lane_keeping_drivers
 from tests.gtpslam_env.online_helpers import NAME, DeadReckoningOnline
@@ -242,12 +243,17 @@ def test_configure_switches_the_online_estimator_at_the_next_reset():
     env.close()
 
 
-@pytest.mark.parametrize("name", ["bundle-adjustment-online", "gtp-slam-online"])
-def test_the_built_in_online_estimators_in_the_env_match_run_online(name):
+@pytest.mark.parametrize(
+    ("name", "variation"),
+    [("bundle-adjustment-online", {}), ("gtp-slam-online", DRIVER_VARIATION)],
+    ids=["bundle-adjustment-online", "gtp-slam-online-driver-variation"],
+)
+def test_the_built_in_online_estimators_in_the_env_match_run_online(name, variation):
     """The built-ins through the env and through run_online on its log. A whole episode: the env
     tells the estimator the configured horizon at reset, run_online the log's steps, and
-    gtp-slam-online uses the objectives of the whole horizon (see the env docstrings)."""
-    env, records = play_parallel({**CONFIG, "online_estimator": name}, seed=3)
+    gtp-slam-online uses the objectives of the whole horizon (see the env docstrings). With
+    driver variation the ego is told its own true objective in both, the others' nominal ones."""
+    env, records = play_parallel({**CONFIG, **variation, "online_estimator": name}, seed=3)
     assert env.episode_log.steps == 166
     assert_same_run(env.online_run(), estimators.run_online(name, env.episode_log))
     assert all(infos["vehicle_0"]["estimate"]["converged"] for _, infos in records)
