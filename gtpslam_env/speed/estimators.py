@@ -14,8 +14,12 @@ import numpy as np
 DEFAULT = ("gtp-slam", "potential", "bundle-adjustment", "prediction", "gtp-slam:init=cold")
 
 
-def measure(specs: Sequence[str], noise: Sequence[float], seeds: int) -> list[dict[str, float | str]]:
-    """One row per (σ, estimator): medians over ``seeds`` episodes."""
+def measure(
+    specs: Sequence[str], noise: Sequence[float], seeds: int, config: dict | None = None
+) -> list[dict[str, float | str]]:
+    """One row per (σ, estimator): medians over ``seeds`` episodes (``config`` on top of the
+    default scenario). An oracle (``reads_truth``) is given the log's oracle problem, as in the
+    benchmark."""
     import agents
     import estimators
     from gtpslam_env.metrics import rmse
@@ -26,12 +30,16 @@ def measure(specs: Sequence[str], noise: Sequence[float], seeds: int) -> list[di
         built.append((spec, estimators.make(name, **options)))
     rows = []
     for sigma in noise:
-        logs = [agents.play_episode(config={"noise_std": sigma}, seed=s) for s in range(seeds)]
+        logs = [agents.play_episode(config={**(config or {}), "noise_std": sigma}, seed=s) for s in range(seeds)]
         for spec, est in built:
-            est.estimate(logs[0].problem())  # warm-up (imports, caches)
+
+            def problem(log, est=est):
+                return log.oracle_problem() if getattr(est, "reads_truth", False) else log.problem()
+
+            est.estimate(problem(logs[0]))  # warm-up (imports, caches)
             runs = []
             for log in logs:
-                e = est.estimate(log.problem())
+                e = est.estimate(problem(log))
                 m = rmse(e, log)
                 d = e.diagnostics
                 runs.append((d.wall_time, d.lm_iterations, d.ibr_rounds, m["position"], m["landmark"]))
@@ -55,8 +63,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=3, help="episodes per noise level (default 3)")
     parser.add_argument("--noise", type=float, nargs="+", default=[0.05, 0.5])
     parser.add_argument("--estimators", nargs="+", default=list(DEFAULT))
+    parser.add_argument(
+        "--driver-variation", action="store_true", help="hidden per-driver objectives, as gtpslam benchmark's"
+    )
     args = parser.parse_args(argv)
-    rows = measure(args.estimators, args.noise, args.seeds)
+    from gtpslam_env.cli import DRIVER_VARIATION
+
+    rows = measure(args.estimators, args.noise, args.seeds, DRIVER_VARIATION if args.driver_variation else None)
     print(f"medians over {args.seeds} Nash episodes of the default scenario (4 vehicles, K=166)")
     print(f"{'sigma':>6}  {'estimator':<22} {'time [s]':>9} {'LM it':>6} {'rounds':>6} {'veh RMSE':>9} {'lm RMSE':>8}")
     for r in rows:
