@@ -489,6 +489,13 @@ def run_benchmark_command(args: argparse.Namespace) -> int:
     failed = sum(r["status"] == "failed" for r in rows)
     if failed:
         print(f"{failed} estimator runs failed: see the error column of {result['paths']['results']}")
+    if timing.get("experiments_from_other_code"):
+        print(
+            f"warning: {timing['experiments_from_other_code']} of the resumed experiments were computed by other "
+            f"code than this (gtpslam_env, estimators, agents changed since): delete {Path(out) / 'experiments'} "
+            "to recompute them, or pick another --out",
+            file=sys.stderr,
+        )
     for name, path in result["paths"].items():
         print(f"  {name}: {path}")
     return 0

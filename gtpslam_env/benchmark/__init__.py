@@ -18,6 +18,7 @@ from gtpslam_env.benchmark.sweep import (
     BenchmarkError,
     BenchmarkSpec,
     SweepResult,
+    code_fingerprint,
     run_sweep,
 )
 
@@ -37,6 +38,7 @@ def run_benchmark(
         "experiments_total": len(result.records),
         "experiments_run": result.done,
         "experiments_resumed": result.skipped,
+        "experiments_from_other_code": result.other_code,
         "elapsed_s": result.elapsed,
         "experiments_per_s": result.experiments_per_second,
         "workers": workers,
@@ -61,6 +63,7 @@ __all__ = [
     "Experiment",
     "SweepResult",
     "bootstrap_median_ci",
+    "code_fingerprint",
     "experiment_seed",
     "format_summary",
     "paired_comparison",

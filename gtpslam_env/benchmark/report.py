@@ -452,6 +452,8 @@ def write_outputs(
         )
     from dataclasses import asdict
 
+    from gtpslam_env.benchmark.sweep import code_fingerprint
+
     manifest = {
         "spec": asdict(spec),
         "fingerprint": spec.fingerprint(),
@@ -467,6 +469,7 @@ def write_outputs(
         ],
         "timing": timing,
         "versions": package_versions(),
+        "code": code_fingerprint(),  # of the code that wrote these outputs; each experiment file has its own
     }
     atomic_write_text(paths["manifest"], json.dumps(manifest, indent=2, allow_nan=True, default=list))
     return paths

@@ -4,6 +4,11 @@ Each finished experiment is written atomically to ``OUT/experiments/<key>.json``
 as it finishes; a rerun of the same command skips every experiment whose file exists, so
 an interrupted sweep loses at most the runs in flight and never leaves a partial row.
 The tables, the figure and the manifest are rebuilt from those files at the end.
+
+Each experiment file records the :func:`code_fingerprint` of the code that computed it; a
+rerun counts the resumed experiments computed by other code (``SweepResult.other_code``),
+which ``gtpslam benchmark`` warns about: the spec's fingerprint alone cannot tell a folder
+written before a change of the model or an estimator.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -290,6 +296,23 @@ BACKENDS: dict[str, Callable[[list[Experiment], int, str | None], Iterable[dict[
 }
 
 
+CODE_PACKAGES = ("gtpslam_env", "estimators", "agents")  # the code a row depends on
+
+
+@lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """A hash of the Python source of :data:`CODE_PACKAGES` (paths and contents), 16 hex digits."""
+    import importlib
+
+    digest = hashlib.sha256()
+    for name in CODE_PACKAGES:
+        root = Path(importlib.import_module(name).__file__).parent
+        for path in sorted(root.rglob("*.py")):
+            digest.update(f"{name}/{path.relative_to(root).as_posix()}".encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 @dataclass(frozen=True)
 class SweepResult:
     out: Path
@@ -297,6 +320,7 @@ class SweepResult:
     skipped: int  # experiments found finished from an earlier call
     elapsed: float  # [s]
     records: list[dict[str, Any]]  # every finished experiment, in plan order
+    other_code: int = 0  # finished experiments computed by code other than this (code_fingerprint)
 
     @property
     def experiments_per_second(self) -> float:
@@ -334,8 +358,10 @@ def run_sweep(
         bar = tqdm(total=len(experiments), initial=skipped, unit="exp", desc="benchmark", dynamic_ncols=True)
     start = time.perf_counter()
     done = 0
+    code = code_fingerprint()
     try:
         for result in BACKENDS[backend](pending, workers, address):
+            result = {**result, "code": code}
             atomic_write_text(exp_dir / f"{result['key']}.json", json.dumps(result, allow_nan=True))
             done += 1
             if bar is not None:
@@ -349,7 +375,8 @@ def run_sweep(
         path = exp_dir / f"{exp.key}.json"
         if path.exists():
             records.append(json.loads(path.read_text()))
-    return SweepResult(out=out, done=done, skipped=skipped, elapsed=elapsed, records=records)
+    other = sum(r.get("code") != code for r in records)
+    return SweepResult(out=out, done=done, skipped=skipped, elapsed=elapsed, records=records, other_code=other)
 
 
 def _claim(out: Path, spec: BenchmarkSpec) -> None:

@@ -105,6 +105,23 @@ def test_rerun_resumes_everything(finished):
     assert (out / "results.csv").read_text() == before
 
 
+def test_resumed_experiments_of_other_code_are_counted_and_warned_about(tmp_path, capsys):
+    out = tmp_path / "bench"
+    first = run_benchmark(small_spec(runs=1), out, workers=1, progress=False)
+    assert first["timing"]["experiments_from_other_code"] == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["code"] == sweep_module.code_fingerprint()
+    path = sorted((out / "experiments").glob("*.json"))[0]
+    record = json.loads(path.read_text())
+    assert record["code"] == sweep_module.code_fingerprint()
+    path.write_text(json.dumps({**record, "code": "0123456789abcdef"}))  # as if written before a change
+    again = run_benchmark(small_spec(runs=1), out, workers=1, progress=False)
+    assert again["timing"]["experiments_run"] == 0 and again["timing"]["experiments_from_other_code"] == 1
+    args = ["benchmark", "--noise", "0.1", "0.5", "--runs", "1", "--estimators", "potential", "bundle-adjustment"]
+    assert cli.main([*args, "--workers", "1", "--no-progress", "--out", str(out)]) == 0
+    assert "1 of the resumed experiments were computed by other code" in capsys.readouterr().err
+
+
 def test_results_do_not_depend_on_worker_count(finished, tmp_path):
     out, _ = finished
     parallel = run_benchmark(small_spec(), tmp_path / "two", workers=2, progress=False)
