@@ -45,6 +45,7 @@ from estimators.base import Diagnostics, Estimate, EstimatorError
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.log import EpisodeLog, Problem
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns
+from gtpslam_env.scenario import make_scenario
 
 ONLINE_ENTRY_POINT_GROUP = "gtpslam_env.online_estimators"
 
@@ -74,9 +75,18 @@ class OnlineStart:
         return self.game.horizon
 
     @classmethod
-    def of_problem(cls, problem: Problem) -> OnlineStart:
-        """The start of the online run whose returns, all together, are ``problem``'s."""
-        return cls(game=problem.game, observer=problem.observer)
+    def of_problem(cls, problem: Problem, scenario: Any = None) -> OnlineStart:
+        """The start of the online run whose returns, all together, are ``problem``'s.
+
+        With the episode's ``scenario`` (:func:`gtpslam_env.scenario.make_scenario`) the
+        objectives are those of its whole configured horizon, as an estimator running during
+        the episode knows them (the others' nominal lane targets, the observer's own true
+        ones); without, those of the problem's steps."""
+        if scenario is None:
+            return cls(game=problem.game, observer=problem.observer)
+        targets = np.array(scenario.nominal_game.lane_targets, dtype=float)
+        targets[problem.observer] = scenario.true_game.lane_targets[problem.observer]
+        return cls(game=replace(problem.game, lane_targets=targets), observer=problem.observer)
 
 
 @dataclass(frozen=True)
@@ -332,7 +342,11 @@ def run_online(name: str | OnlineEstimator, log: EpisodeLog, **options: Any) -> 
     registered name, created with ``options``, or an estimator object).
 
     Returns the final estimate, the filtered trajectory and every update's latency
-    (:class:`OnlineRun`). The returns fed are exactly ``log.problem()``'s, step by step.
+    (:class:`OnlineRun`). The returns fed are exactly ``log.problem()``'s, step by step; the
+    start is what the environments tell an online estimator at reset (the objectives of the
+    configured horizon, from the scenario of the log's config and seed; a log without a seed:
+    those of its steps), so an episode run with ``config["online_estimator"]`` ends with this
+    estimate, also when it ended early.
     """
     from estimators.registry import make_online
 
@@ -343,7 +357,10 @@ def run_online(name: str | OnlineEstimator, log: EpisodeLog, **options: Any) -> 
     else:
         estimator = name
     problem = log.problem()
-    driver = OnlineDriver(estimator, OnlineStart.of_problem(problem))
+    # the episode's scenario, rebuilt from the log's config and seed: the objectives of the whole
+    # configured horizon, as the environments tell them at reset (an episode may end early)
+    scenario = make_scenario(log.config, log.seed) if log.seed is not None else None
+    driver = OnlineDriver(estimator, OnlineStart.of_problem(problem, scenario))
     for k in range(problem.horizon + 1):
         driver.update(StepReturns.of_problem(problem, k))
     return driver.result(problem)

@@ -14,7 +14,6 @@ bad option fails when the environment is built.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -86,12 +85,8 @@ class OnlineHook:
         estimator = self._fresh if self._fresh is not None else make_online(self.name, **self.options)
         self._fresh = None
         problem = sim.episode_log.problem()
-        # the observer's knowledge as the log tells it (its own start and objective), the objectives of the
-        # whole horizon: the others' nominal lane targets, its own true ones
-        targets = np.array(sim.scenario.nominal_game.lane_targets, dtype=float)
-        targets[self.observer] = sim.scenario.true_game.lane_targets[self.observer]
-        game = replace(problem.game, lane_targets=targets)
-        self.driver = OnlineDriver(estimator, OnlineStart(game=game, observer=self.observer))
+        # the observer's knowledge as the log tells it, with the objectives of the whole horizon
+        self.driver = OnlineDriver(estimator, OnlineStart.of_problem(problem, sim.scenario))
         self.n_landmarks = int(sim.scenario.landmarks.shape[0])
         self.step(sim)
 

@@ -154,11 +154,9 @@ class HighwaySlamEnv(gym.Env):
       default) of every step (step 0's at reset) exactly as the episode log holds them, so its
       final estimate is :func:`estimators.run_online` of ``env.unwrapped.episode_log``
       (``env.unwrapped.online_run()`` gives that run: final estimate, filtered trajectory,
-      latencies). That holds for an episode that reaches the horizon: the estimator is told
-      the configured horizon's objectives at reset, so after an episode that ended early (the
-      ego crashed or left the road, or the episode was stopped) an estimator that uses the
-      future objectives (`gtp-slam-online`) differs from `run_online` of the shorter log, which
-      is told only the steps played. ``info["estimate"]`` (at reset and every step) holds ``"step"`` ``k``,
+      latencies), also after an episode that ended early: both tell the estimator the
+      objectives of the whole configured horizon at step 0 (``run_online`` rebuilds them from
+      the log's config and seed). ``info["estimate"]`` (at reset and every step) holds ``"step"`` ``k``,
       ``"states"`` ``(N, 3)`` (every vehicle's estimated ``x_k``), ``"landmarks"`` ``(L, 2)``
       (the map so far: slot ``l`` is landmark ``l``, zeros until it is returned) with
       ``"landmarks_mask"`` ``(L,)`` int8, ``"latency"`` [s] of the update, ``"converged"`` (an

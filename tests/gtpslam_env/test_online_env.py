@@ -249,11 +249,15 @@ def test_configure_switches_the_online_estimator_at_the_next_reset():
     ids=["bundle-adjustment-online", "gtp-slam-online-driver-variation"],
 )
 def test_the_built_in_online_estimators_in_the_env_match_run_online(name, variation):
-    """The built-ins through the env and through run_online on its log. A whole episode: the env
-    tells the estimator the configured horizon at reset, run_online the log's steps, and
-    gtp-slam-online uses the objectives of the whole horizon (see the env docstrings). With
-    driver variation the ego is told its own true objective in both, the others' nominal ones."""
+    """The built-ins through the env and through run_online on its log. The env
+    and run_online both tell the estimator the configured horizon's objectives at step 0, which
+    gtp-slam-online uses, also for an episode cut short. With driver variation the ego is told
+    its own true objective in both, the others' nominal ones."""
     env, records = play_parallel({**CONFIG, **variation, "online_estimator": name}, seed=3)
     assert env.episode_log.steps == 166
     assert_same_run(env.online_run(), estimators.run_online(name, env.episode_log))
+    # an episode stopped early: run_online tells the estimator the whole horizon's objectives too
+    cut, _ = play_parallel({**CONFIG, **variation, "online_estimator": name}, seed=3, steps=25)
+    assert cut.episode_log.steps == 25
+    assert_same_run(cut.online_run(), estimators.run_online(name, cut.episode_log))
     assert all(infos["vehicle_0"]["estimate"]["converged"] for _, infos in records)
