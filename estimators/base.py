@@ -122,6 +122,12 @@ def contract_violation(obj: Any) -> str | None:
     if not callable(estimate):
         got = type(estimate).__name__
         return f"{kind}.estimate is not callable (it is a {got}): expected a method estimate(problem)"
+    return name_options_violation(obj)
+
+
+def name_options_violation(obj: Any) -> str | None:
+    """What is wrong with ``obj``'s optional ``name`` (a string) and ``options`` (a mapping), or None."""
+    kind = type(obj).__name__
     if hasattr(obj, "name") and not isinstance(obj.name, str):
         return f"{kind}.name = {obj.name!r} is not a string"
     if hasattr(obj, "options") and not isinstance(obj.options, Mapping):

@@ -82,37 +82,24 @@ from estimators.gtp_slam import GTPSLAM
 from gtpslam_env import game as game_terms
 from gtpslam_env.cli import DRIVER_VARIATION
 from gtpslam_env.config import default_config
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import WEIGHT_FIELDS, Game, Observations, with_objectives
 from gtpslam_env.log import Problem
 from gtpslam_env.measurements import OdometryReturns
 from gtpslam_env.solver import LMOptions, best_response, solve_potential
 from gtpslam_env.solver.starts import held_starts
 
-# which σ each log-weight scales, in order (the scenario's driver_weight_scales columns)
-WEIGHT_TERMS = ("sigma_lane", "sigma_heading", "sigma_control")
-PARAMETERS = ("lane_offset", *(f"log_{t}" for t in WEIGHT_TERMS))
+# θ_i: the lane offset, then the log-scales of the σ's in game.WEIGHT_FIELDS (the scenario's driver_weight_scales)
+PARAMETERS = ("lane_offset", *(f"log_{t}" for t in WEIGHT_FIELDS))
 FD_STEPS = np.array([1e-3, 1e-3, 1e-3, 1e-3])  # forward-difference steps of (b [m], s_lane, s_heading, s_control)
 HOLD_STD = 1e-4  # [rad/s] σ of the factors holding a driver's controls at its plan in the smoother
 FREE_STD = 1e6  # σ of the objective terms switched off in tracking_game
-
-
-def objective_game(game: Game, offsets: np.ndarray, log_scales: np.ndarray) -> Game:
-    """``game`` with player ``i``'s lane targets moved by ``offsets[i]`` [m] and its
-    ``σ_lane, σ_heading, σ_control`` scaled by ``exp(log_scales[i])`` ``(N, 3)``: the
-    driver variation of :func:`gtpslam_env.scenario.make_scenario` with these values."""
-    scales = np.exp(np.asarray(log_scales, dtype=float))
-    return replace(
-        game,
-        lane_targets=np.asarray(game.lane_targets, dtype=float) + np.asarray(offsets, dtype=float)[:, None],
-        **{name: np.asarray(getattr(game, name), dtype=float) * scales[:, c] for c, name in enumerate(WEIGHT_TERMS)},
-    )
 
 
 def plan_game(game: Game, theta: np.ndarray, starts: np.ndarray, plan_dynamics_std: np.ndarray) -> Game:
     """The game the drivers plan in: ``game``'s objectives moved by ``theta`` ``(N, 4)``, the
     drivers' planning dynamics σ ``plan_dynamics_std`` (not the estimator's, which adds the
     process noise) and every start held at ``starts`` ``(N, 3)``."""
-    moved = objective_game(game, theta[:, 0], theta[:, 1:])
+    moved = with_objectives(game, theta[:, 0], theta[:, 1:])
     return held_starts(replace(moved, sigma_dynamics=np.asarray(plan_dynamics_std, dtype=float)), starts)
 
 
@@ -294,7 +281,7 @@ class GTPSLAMInverse(OptionsEstimator):
         start = time.perf_counter()
         game = problem.game
         n = problem.n_players
-        sigma_nominal = np.stack([np.asarray(getattr(game, t), dtype=float) for t in WEIGHT_TERMS], axis=1)
+        sigma_nominal = np.stack([np.asarray(getattr(game, t), dtype=float) for t in WEIGHT_FIELDS], axis=1)
         if not np.all(np.isfinite(sigma_nominal) & (sigma_nominal > 0)):
             raise EstimatorError(f"estimator {self.name!r}: the told game holds a non-positive or non-finite cost σ")
         inferred = [i for i in range(n) if i != problem.observer]
@@ -310,7 +297,7 @@ class GTPSLAMInverse(OptionsEstimator):
         error = ""
         converged_theta = False
         evaluations = 0
-        estimate = solver.estimate(replace(problem, game=objective_game(game, theta[:, 0], theta[:, 1:])))
+        estimate = solver.estimate(replace(problem, game=with_objectives(game, theta[:, 0], theta[:, 1:])))
         lm_iterations, ibr_rounds = estimate.diagnostics.lm_iterations, estimate.diagnostics.ibr_rounds
         for _ in range(o.iterations):
             starts = np.array(estimate.states[:, 0], dtype=float)
@@ -343,7 +330,7 @@ class GTPSLAMInverse(OptionsEstimator):
                 break
             moves.append(float(np.max(np.abs(new - theta) / prior_std)))
             theta = new
-            estimate = solver.estimate(replace(problem, game=objective_game(game, theta[:, 0], theta[:, 1:])))
+            estimate = solver.estimate(replace(problem, game=with_objectives(game, theta[:, 0], theta[:, 1:])))
             lm_iterations += estimate.diagnostics.lm_iterations
             ibr_rounds += estimate.diagnostics.ibr_rounds
             if moves[-1] < o.tol:

@@ -101,7 +101,7 @@ from gtpslam_env.solver.factors import (
     add_lane_tracking,
     add_odometry,
 )
-from gtpslam_env.solver.starts import _anderson, equilibrium_push, shifted_push, shifted_start_priors
+from gtpslam_env.solver.starts import anderson_step, equilibrium_push, shifted_push, shifted_start_priors
 from gtpslam_env.solver.variables import STRIDE, Layout, control_key, landmark_key, state_key
 
 ANDERSON_MEMORY = 3  # iterations the last step's start fixed point mixes (as the batch's)
@@ -642,7 +642,7 @@ class GTPSLAMOnline(OptionsEstimator):
             history.append((shifted_push(game, self._solved)[free].ravel(), push[free].ravel()))
             del history[: -(ANDERSON_MEMORY + 1)]
             push = push.copy()
-            push[free] = _anderson([x for x, _ in history], [y for _, y in history]).reshape(-1, 3)
+            push[free] = anderson_step([x for x, _ in history], [y for _, y in history]).reshape(-1, 3)
         shifted = shifted_start_priors(game, push)
         std = np.where(game.initial_std > 0, game.initial_std, 1.0)
         change = float((np.abs(shifted.initial_states - self._solved.initial_states) / std).max())

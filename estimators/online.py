@@ -41,7 +41,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from estimators.base import Diagnostics, Estimate, EstimatorError
+from estimators.base import Diagnostics, Estimate, EstimatorError, name_options_violation
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.log import EpisodeLog, Problem
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns
@@ -212,11 +212,7 @@ def online_contract_violation(obj: Any) -> str | None:
     for method in ("start", "update", "current"):
         if not callable(getattr(obj, method, None)):
             return f"{kind} has no callable {method}(...): an online estimator needs start, update and current"
-    if hasattr(obj, "name") and not isinstance(obj.name, str):
-        return f"{kind}.name = {obj.name!r} is not a string"
-    if hasattr(obj, "options") and not isinstance(obj.options, Mapping):
-        return f"{kind}.options = {obj.options!r} is not a mapping of option names to values"
-    return None
+    return name_options_violation(obj)
 
 
 def check_step_returns(returns: StepReturns, expected_step: int, start: OnlineStart) -> None:

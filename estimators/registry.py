@@ -84,24 +84,30 @@ def make(name: str, **options: Any) -> Estimator:
     where it has none of its own. :class:`EstimatorError` if the factory does not take
     the options or its object has no callable ``estimate`` (the message says which).
     """
-    make_one = factory(name)
-    try:
-        est = make_one(**options)
-    except TypeError as exc:
-        if not options or _accepts(make_one, options):
-            raise
-        raise EstimatorError(
-            f"estimator {name!r} does not take the options {', '.join(sorted(options))}: {exc}"
-        ) from exc
-    problem = contract_violation(est)
-    if problem is not None:
-        raise EstimatorError(f"estimator {name!r}: {problem}")
+    est = _construct("estimator", name, factory(name), options, contract_violation)
     missing = {attr: default for attr, default in (("name", name), ("options", {})) if not hasattr(est, attr)}
     try:
         for attr, default in missing.items():
             setattr(est, attr, default)
     except (AttributeError, TypeError):  # __slots__, a frozen dataclass, ...: wrap it instead
         return _Named(est, **missing)
+    return est
+
+
+def _construct(
+    kind: str, name: str, make_one: Callable[..., Any], options: dict[str, Any], violation: Callable[[Any], str | None]
+) -> Any:
+    """``make_one(**options)``; :class:`EstimatorError` if it does not take the options or its
+    object breaks the contract ``violation`` checks (the message names the ``kind`` and ``name``)."""
+    try:
+        est = make_one(**options)
+    except TypeError as exc:
+        if not options or _accepts(make_one, options):
+            raise
+        raise EstimatorError(f"{kind} {name!r} does not take the options {', '.join(sorted(options))}: {exc}") from exc
+    problem = violation(est)
+    if problem is not None:
+        raise EstimatorError(f"{kind} {name!r}: {problem}")
     return est
 
 
@@ -199,17 +205,7 @@ def make_online(name: str, **options: Any) -> Any:
             make_one = plugin.load()
         except Exception as exc:
             raise EstimatorError(f"online estimator plugin {name!r} ({plugin.value}) failed to load: {exc}") from exc
-    try:
-        est = make_one(**options)
-    except TypeError as exc:
-        if not options or _accepts(make_one, options):
-            raise
-        raise EstimatorError(
-            f"online estimator {name!r} does not take the options {', '.join(sorted(options))}: {exc}"
-        ) from exc
-    problem = online_contract_violation(est)
-    if problem is not None:
-        raise EstimatorError(f"online estimator {name!r}: {problem}")
+    est = _construct("online estimator", name, make_one, options, online_contract_violation)
     for attr, default in (("name", name), ("options", {})):
         if not hasattr(est, attr):
             try:

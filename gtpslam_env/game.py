@@ -81,6 +81,23 @@ class Game:
         return replace(self, interactions=False)
 
 
+WEIGHT_FIELDS = ("sigma_lane", "sigma_heading", "sigma_control")  # a driver's cost weights in Game (as σ's)
+OBJECTIVE_FIELDS = ("lane_targets", *WEIGHT_FIELDS)  # a driver's objective in Game
+
+
+def with_objectives(game: Game, lane_offsets: np.ndarray, log_weight_scales: np.ndarray) -> Game:
+    """``game`` with player ``i``'s lane targets moved by ``lane_offsets[i]`` [m] and its
+    :data:`WEIGHT_FIELDS` σ's scaled by ``exp(log_weight_scales[i])`` ``(N, 3)``: a driver's
+    objective parameters (the scenario's hidden driver variation, and what
+    ``gtp-slam-inverse`` estimates)."""
+    scales = np.exp(np.asarray(log_weight_scales, dtype=float))
+    return replace(
+        game,
+        lane_targets=np.asarray(game.lane_targets, dtype=float) + np.asarray(lane_offsets, dtype=float)[:, None],
+        **{name: np.asarray(getattr(game, name), dtype=float) * scales[:, c] for c, name in enumerate(WEIGHT_FIELDS)},
+    )
+
+
 @dataclass(frozen=True)
 class Observations:
     """The measurement terms added to the game in the estimation game.

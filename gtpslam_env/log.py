@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.atomic import atomic_open
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import OBJECTIVE_FIELDS, Game, Observations
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns, empty_odometry_returns
 from gtpslam_env.scenario import nominal_initial_states, random_streams
 
@@ -352,9 +352,6 @@ class EpisodeLog:
 
 
 _KIND_NAMES = {np.floating: "a float dtype", np.integer: "an integer dtype", np.str_: "a string dtype"}
-
-
-OBJECTIVE_FIELDS = ("lane_targets", "sigma_lane", "sigma_heading", "sigma_control")  # a driver's objective in Game
 
 
 def _cut(game: Game, steps: int) -> Game:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.config import horizon as config_horizon
-from gtpslam_env.game import Game
+from gtpslam_env.game import Game, with_objectives
 
 LANDMARK_KINDS = ("speed_limit_sign", "exit_sign", "light_pole")
 # New streams go at the end: SeedSequence.spawn gives child i the same entropy whatever
@@ -108,7 +108,7 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     initial = nominal + streams["perturbation"].standard_normal((n, 3)) * init_std
 
     offsets = streams["driver"].standard_normal(n) * config["driver_lane_offset_std"]
-    scales = np.exp(streams["driver"].standard_normal((n, 3)) * config["driver_weight_std"])
+    log_scales = streams["driver"].standard_normal((n, 3)) * config["driver_weight_std"]
 
     plan = lane_plan(config, k)
     targets = centers[plan]
@@ -119,24 +119,21 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
         sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
         sigma_interaction=float(config["sigma_interaction"]),
     )
-    true_game = Game(
-        lane_targets=targets + offsets[:, None],
-        sigma_lane=config["sigma_lane"] * scales[:, 0],
-        sigma_heading=config["sigma_heading"] * scales[:, 1],
-        sigma_control=config["sigma_control"] * scales[:, 2],
-        initial_states=initial,
-        initial_std=np.zeros((n, 3)),
-        **common,
+    told_objectives = dict(
+        lane_targets=targets.astype(float),
+        sigma_lane=config["sigma_lane"] * ones,
+        sigma_heading=config["sigma_heading"] * ones,
+        sigma_control=config["sigma_control"] * ones,
+    )
+    true_game = with_objectives(
+        Game(**told_objectives, initial_states=initial, initial_std=np.zeros((n, 3)), **common), offsets, log_scales
     )
     known = np.ones(n, dtype=bool) if config["known_initial_states"] == "all" else np.arange(n) == config["observer"]
     # The estimator's dynamics factor models the world's process noise too (the paper's Σ_f):
     # a stiffer one cannot follow the true, noise-driven trajectories.
     told_dynamics = np.hypot(common["sigma_dynamics"], np.asarray(config["process_noise_std"], dtype=float))
     nominal_game = Game(
-        lane_targets=targets.astype(float),
-        sigma_lane=config["sigma_lane"] * ones,
-        sigma_heading=config["sigma_heading"] * ones,
-        sigma_control=config["sigma_control"] * ones,
+        **told_objectives,
         initial_states=np.where(known[:, None], initial, nominal),
         initial_std=np.where(known[:, None], 0.0, np.broadcast_to(init_std, (n, 3))),
         **{**common, "sigma_dynamics": told_dynamics},
@@ -152,7 +149,7 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
         initial_states=initial,
         lane_plan=plan,
         driver_lane_offsets=offsets,
-        driver_weight_scales=scales,
+        driver_weight_scales=np.exp(log_scales),
         true_game=true_game,
         nominal_game=nominal_game,
     )

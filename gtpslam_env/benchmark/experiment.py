@@ -99,8 +99,9 @@ def true_objectives(log) -> tuple[np.ndarray, np.ndarray]:
     target difference) and log-scales ``(N, 3)`` of σ_lane, σ_heading, σ_control (true / told)."""
     t, g = log.true_game, log.nominal_game
     offsets = np.mean(np.asarray(t.lane_targets) - np.asarray(g.lane_targets), axis=1)
-    names = ("sigma_lane", "sigma_heading", "sigma_control")
-    logs = np.log(np.stack([np.asarray(getattr(t, a)) / np.asarray(getattr(g, a)) for a in names], axis=1))
+    from gtpslam_env.game import WEIGHT_FIELDS
+
+    logs = np.log(np.stack([np.asarray(getattr(t, a)) / np.asarray(getattr(g, a)) for a in WEIGHT_FIELDS], axis=1))
     return offsets, logs
 
 

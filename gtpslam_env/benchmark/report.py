@@ -317,6 +317,13 @@ def plot(summary: list[dict[str, Any]], paths: list[Path], title: str | None = N
     values = np.array([r[f"{m}_median"] for r in summary for m in ("position", "landmark")], dtype=float)
     if np.any(np.isfinite(values) & (values > 0)):  # all runs failed: nothing to put on a log axis
         ax.set_yscale("log")
+    _finish(fig, ax, paths, title)
+
+
+def _finish(fig, ax, paths: list[Path], title: str | None) -> None:
+    """Grid, legend right of the axes and title of a benchmark figure; write it to ``paths`` atomically."""
+    import matplotlib.pyplot as plt
+
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     if title:
@@ -389,15 +396,7 @@ def plot_consistency(summary: list[dict[str, Any]], paths: list[Path], title: st
         positive = values[np.isfinite(values) & (values > 0)]
         if positive.max() / min(positive.min(), 0.5) < 30:  # within about a decade and a half: label minor ticks
             ax.yaxis.set_minor_formatter(ScalarFormatter())
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
-    if title:
-        ax.set_title(title, fontsize=9)
-    for path in paths:
-        suffix = path.suffix.lstrip(".")
-        with atomic_open(path, "wb") as fh:
-            fig.savefig(fh, format=suffix, dpi=150)
-    plt.close(fig)
+    _finish(fig, ax, paths, title)
 
 
 def package_versions() -> dict[str, str]:

@@ -134,6 +134,25 @@ class OnlineHook:
         return self.driver.result(sim.episode_log.problem())
 
 
+def current_estimate(hook: OnlineHook | None) -> dict[str, Any] | None:
+    """``hook``'s current estimate (:meth:`OnlineHook.info`), ``None`` without a hook or an episode."""
+    if hook is None or hook.last is None:
+        return None
+    return hook.info()
+
+
+def online_run(hook: OnlineHook | None, sim: Simulation) -> Any:
+    """``hook``'s :class:`~estimators.online.OnlineRun` of ``sim``'s episode so far; a
+    :class:`ConfigError` without an online estimator, an ``EpisodeOverError`` before the first reset."""
+    from gtpslam_env.errors import EpisodeOverError
+
+    if hook is None:
+        raise ConfigError("online_run() needs an online estimator: set config['online_estimator']")
+    if hook.last is None:
+        raise EpisodeOverError("no episode yet: call reset() first")
+    return hook.run(sim)
+
+
 def make_online_hook(config: Mapping[str, Any]) -> OnlineHook | None:
     """The hook of ``config["online_estimator"]`` (``None`` when none is configured)."""
     name = config["online_estimator"]

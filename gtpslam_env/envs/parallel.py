@@ -10,9 +10,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from gtpslam_env.action import action_space, yaw_rate
-from gtpslam_env.config import ConfigError, validate_config
+from gtpslam_env.config import validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
-from gtpslam_env.envs._online_hook import make_online_hook
+from gtpslam_env.envs._online_hook import current_estimate, make_online_hook, online_run
 from gtpslam_env.errors import ActionError, AgentKeyError, EpisodeOverError
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
@@ -338,18 +338,12 @@ class HighwayParallelEnv(ParallelEnv):
     def online_estimate(self) -> dict[str, Any] | None:
         """The online estimator's current estimate (what ``info[observer]["estimate"]`` holds;
         ``None`` without ``config["online_estimator"]`` or before the first reset)."""
-        if self._online is None or self._online.last is None:
-            return None
-        return self._online.info()
+        return current_estimate(self._online)
 
     def online_run(self) -> Any:
         """The online estimator's :class:`~estimators.online.OnlineRun` of the episode so far: the
         final estimate (of ``episode_log.problem()``), the filtered trajectory and every update's latency."""
-        if self._online is None:
-            raise ConfigError("online_run() needs an online estimator: set config['online_estimator']")
-        if self._online.last is None:
-            raise EpisodeOverError("no episode yet: call reset() first")
-        return self._online.run(self.sim)
+        return online_run(self._online, self.sim)
 
     def state(self) -> np.ndarray:
         """The global state: every vehicle's true state ``(N, 3)`` (for centralised critics)."""

@@ -11,7 +11,7 @@ import numpy as np
 from gtpslam_env.action import action_space, yaw_rate
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
-from gtpslam_env.envs._online_hook import make_online_hook
+from gtpslam_env.envs._online_hook import current_estimate, make_online_hook, online_run
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
@@ -261,18 +261,12 @@ class HighwaySlamEnv(gym.Env):
     def online_estimate(self) -> dict[str, Any] | None:
         """The online estimator's current estimate (what ``info["estimate"]`` holds; ``None``
         without ``config["online_estimator"]`` or before the first reset)."""
-        if self._online is None or self._online.last is None:
-            return None
-        return self._online.info()
+        return current_estimate(self._online)
 
     def online_run(self) -> Any:
         """The online estimator's :class:`~estimators.online.OnlineRun` of the episode so far: the
         final estimate (of ``episode_log.problem()``), the filtered trajectory and every update's latency."""
-        if self._online is None:
-            raise ConfigError("online_run() needs an online estimator: set config['online_estimator']")
-        if self._online.last is None:
-            raise EpisodeOverError("no episode yet: call reset() first")
-        return self._online.run(self.sim)
+        return online_run(self._online, self.sim)
 
     @property
     def states(self) -> np.ndarray | None:

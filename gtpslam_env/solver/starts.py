@@ -267,11 +267,11 @@ def solve_start_conditioned(
             g_new = equilibrium_push(game, sol.states, sol.controls, sol.landmarks, observations)
             xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
             g = g.copy()
-            g[free] = _anderson(xs, ys).reshape(-1, 3)
+            g[free] = anderson_step(xs, ys).reshape(-1, 3)
         else:
             xs, ys = (xs + [x_in])[-(memory + 1) :], (ys + [x_out])[-(memory + 1) :]
             x0 = x0.copy()
-            x0[free] = _anderson(xs, ys).reshape(-1, 3) * scale
+            x0[free] = anderson_step(xs, ys).reshape(-1, 3) * scale
             pred = predict(replace(game, initial_states=x0), initial=pred_initial, lm_options=lm_options)
             pred_initial = (pred.states, pred.controls)
             lm_iterations += pred.iterations
@@ -294,7 +294,7 @@ def shifted_push(game: Game, shifted: Game) -> np.ndarray:
     return 2.0 * (shifted.initial_states - game.initial_states) / std2
 
 
-def _anderson(xs: list[np.ndarray], gs: list[np.ndarray]) -> np.ndarray:
+def anderson_step(xs: list[np.ndarray], gs: list[np.ndarray]) -> np.ndarray:
     """Anderson mixing (type II) of fixed-point iterates ``g_k = T(x_k)``: the plain step
     ``g_k`` with one iterate, else ``g_k − ΔG γ`` with ``γ`` minimising ``‖f_k − ΔF γ‖``."""
     if len(xs) < 2:

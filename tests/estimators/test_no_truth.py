@@ -9,7 +9,8 @@ import pytest
 import agents
 import estimators
 from estimators.registry import BUILTINS
-from gtpslam_env.log import OBJECTIVE_FIELDS, EpisodeLog
+from gtpslam_env.game import OBJECTIVE_FIELDS
+from gtpslam_env.log import EpisodeLog
 
 
 @pytest.fixture(scope="module")

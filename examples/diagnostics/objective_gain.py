@@ -1,0 +1,75 @@
+"""Where the oracle's gain under driver variation comes from, and what gtp-slam-inverse recovers of it.
+
+On the benchmark's episodes (base seed 0, runs 0 … N−1 at one σ, ``--driver-variation``), GTP-SLAM
+told each combination of objectives: the nominal ones (gtp-slam), the true ones (the oracle), the
+true lane offsets with nominal weights and vice versa, and the offsets gtp-slam-inverse estimated
+with the true weights. Prints the median vehicle RMSE of each, the inverse's own, and the
+regression slope of its estimated on the true lane offsets (1: unbiased; 0: the prior).
+
+    python examples/diagnostics/objective_gain.py --noise 0.5 --runs 20
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+import numpy as np
+
+import agents
+import estimators
+from gtpslam_env.benchmark.experiment import experiment_seed, true_objectives
+from gtpslam_env.cli import DRIVER_VARIATION
+from gtpslam_env.game import with_objectives
+from gtpslam_env.metrics import rmse
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--noise", type=float, default=0.5)
+    parser.add_argument("--runs", type=int, default=20)
+    args = parser.parse_args()
+    gtp_slam = estimators.make("gtp-slam")
+    rows: dict[str, list[float]] = {}
+    true_b, est_b = [], []
+    for run in range(args.runs):
+        seed = experiment_seed(0, args.noise, run)
+        log = agents.play_episode(config={**DRIVER_VARIATION, "noise_std": args.noise}, seed=seed)
+        problem, ego = log.problem(), int(log.config["observer"])
+        b, s = true_objectives(log)
+        b, s = np.array(b, dtype=float), np.array(s, dtype=float)
+        b[ego], s[ego] = 0.0, 0.0  # the problem already tells the ego its own objective
+
+        def told(offsets, log_scales, problem=problem, log=log):
+            game = with_objectives(problem.game, offsets, log_scales)
+            return rmse(gtp_slam.estimate(replace(problem, game=game)), log)["position"]
+
+        inverse = estimators.make("gtp-slam-inverse").estimate(problem)
+        fitted = inverse.diagnostics.extra["objectives"]
+        b_hat = np.array([o["lane_offset"] for o in fitted], dtype=float)
+        none_b, none_s = np.zeros_like(b), np.zeros_like(s)
+        cells = {
+            "nominal (gtp-slam)": told(none_b, none_s),
+            "true (oracle)": told(b, s),
+            "true offsets, nominal weights": told(b, none_s),
+            "nominal offsets, true weights": told(none_b, s),
+            "inverse's offsets, true weights": told(b_hat, s),
+            "gtp-slam-inverse": rmse(inverse, log)["position"],
+        }
+        for name, value in cells.items():
+            rows.setdefault(name, []).append(value)
+        others = [j for j in range(log.n_vehicles) if j != ego]
+        true_b += b[others].tolist()
+        est_b += b_hat[others].tolist()
+        print(f"run {run}: " + ", ".join(f"{v:.3f}" for v in cells.values()), flush=True)
+    print(f"\nσ = {args.noise}, {args.runs} episodes with driver variation; median vehicle RMSE [m], GTP-SLAM told:")
+    for name, values in rows.items():
+        print(f"  {name:<34} {np.median(values):.3f}")
+    tb, eb = np.array(true_b), np.array(est_b)
+    slope = float(np.polyfit(tb, eb, 1)[0])
+    error, prior = np.sqrt(np.mean((eb - tb) ** 2)), np.sqrt(np.mean(tb**2))
+    print(f"lane offsets: RMSE {error:.3f} m (prior {prior:.3f} m), slope of estimated on true {slope:.2f}")
+
+
+if __name__ == "__main__":
+    main()
