@@ -44,11 +44,28 @@ The weights' common scale, unidentifiable from one driver's behaviour alone, is 
 fixed interaction and dynamics terms and the prior. Solved by Levenberg–Marquardt in the four
 parameters with forward-difference Jacobians (:func:`fit_objective`).
 
-The algorithm: (a) GTP-SLAM with the nominal objectives; the drivers' joint plan from its
-estimated starts (the potential minimiser of the drivers' game); (b) each driver's fit
-above, against the others' plans; (a) GTP-SLAM again, told the fitted objectives — the
-estimate. ``iterations`` > 1 repeats (b)–(a) (until no parameter moves more than ``tol``
-prior σ). A driver the ego never sensed keeps the prior (nominal) objective.
+The algorithm: (a) GTP-SLAM with the drivers' lane-tracking terms off (``first_solve=
+"free-lanes"``, the default; ``"nominal"``: told the nominal objectives); the drivers' joint
+plan from its estimated starts (the potential minimiser of the drivers' game, nominal
+objectives); (b) each driver's fit above, against the others' plans; (c) GTP-SLAM told the
+fitted objectives — the estimate. ``iterations`` > 1 repeats (b)–(c) from (c)'s estimate
+(until no parameter moves more than ``tol`` prior σ). A driver the ego never sensed keeps
+the prior (nominal) objective.
+
+Why (a) frees the drivers' lanes. Every return of a driver is relative to the ego, so what a
+fit can learn of the offsets is their position relative to the ego's estimate; the absolute
+lateral reference they share has to come from the ego's estimate. Told the nominal lanes,
+that estimate is itself pulled towards them (hundreds of lane terms, σ_lane 1 m), so a fit
+against it learns offsets shrunk towards nominal, and the final solve, told them, keeps the
+error. Measured on the first 12 benchmark episodes at σ 0.5 with ``--driver-variation``
+(nominal first solve): correcting only the offsets' error shared by an episode's drivers
+(RMS 0.10 m) brings GTP-SLAM told them from 0.238 m median vehicle RMSE to 0.197 m (the
+oracle: 0.206 m), correcting only the rest (RMS 0.13 m) to 0.236 m. With the lanes free in
+(a), nothing in the estimate the offsets are fitted against assumes them; the shared error
+falls to 0.086 m and the median to 0.206 m. A joint fit of the offsets with every trajectory
+(one smoother of the ego, the drivers and the map under the plans) was tried and did not
+help (lane-offset RMSE 0.20 against 0.20 m on 3 episodes), nor did the offsets as variables
+of the potential (0.43 m: the lane term reads the open-loop drift as offset).
 
 The ego's own objective is not inferred: the ego knows the plan it drives, and the problem
 tells it its own objective (:class:`gtpslam_env.log.Problem`), as it tells it its own start.
@@ -101,6 +118,20 @@ def plan_game(game: Game, theta: np.ndarray, starts: np.ndarray, plan_dynamics_s
     process noise) and every start held at ``starts`` ``(N, 3)``."""
     moved = with_objectives(game, theta[:, 0], theta[:, 1:])
     return held_starts(replace(moved, sigma_dynamics=np.asarray(plan_dynamics_std, dtype=float)), starts)
+
+
+FIRST_SOLVES = ("free-lanes", "nominal")
+
+
+def first_solve_game(game: Game, inferred: list[int], first_solve: str) -> Game:
+    """Step (a)'s game, the estimate the objectives are fitted against: with ``"free-lanes"``
+    the ``inferred`` drivers' lane-tracking terms are off (σ_lane :data:`FREE_STD`), as their
+    offsets are what is unknown; ``"nominal"``: ``game`` as told."""
+    if first_solve == "nominal":
+        return game
+    sigma_lane = np.array(game.sigma_lane, dtype=float)
+    sigma_lane[inferred] = FREE_STD
+    return replace(game, sigma_lane=sigma_lane)
 
 
 def tracking_game(game: Game) -> Game:
@@ -242,6 +273,8 @@ class GTPSLAMInverseOptions:
     lane_offset_prior_std: float = DRIVER_VARIATION["driver_lane_offset_std"]  # [m]
     log_weight_prior_std: float = DRIVER_VARIATION["driver_weight_std"]
     max_prior_sigmas: float = 6.0  # a parameter further than this from nominal [prior σ] is out of range
+    # step (a)'s first solve: the drivers' lane terms off ("free-lanes": their offsets are unknown) or nominal
+    first_solve: Literal["free-lanes", "nominal"] = "free-lanes"
     init: Literal["potential", "cold"] = "potential"  # step (a)'s GTP-SLAM options
     starts: Literal["conditional", "value", "free"] = "conditional"
     max_iterations: int = 100  # per LM solve of step (a)
@@ -253,6 +286,8 @@ class GTPSLAMInverseOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} = {value!r} is invalid: expected a finite number > 0")
+        if self.first_solve not in FIRST_SOLVES:
+            raise ValueError(f"first_solve = {self.first_solve!r} is invalid: expected one of {FIRST_SOLVES}")
         if self.fit_iterations < 1:
             raise ValueError(f"fit_iterations must be >= 1, got {self.fit_iterations}")
         plan = self.plan_dynamics_std
@@ -269,6 +304,7 @@ class GTPSLAMInverse(OptionsEstimator):
     per driver fit), ``plan_dynamics_std`` (the drivers' planning dynamics σ; None: the config
     default), ``lane_offset_prior_std`` [m] and ``log_weight_prior_std`` (the prior; defaults: the
     benchmark's ``--driver-variation``), ``max_prior_sigmas`` (the valid range),
+    ``first_solve`` (``"free-lanes"``: step (a) without the drivers' lane terms; ``"nominal"``),
     and ``init``/``starts``/``max_iterations`` passed to each GTP-SLAM solve.
     """
 
@@ -297,7 +333,7 @@ class GTPSLAMInverse(OptionsEstimator):
         error = ""
         converged_theta = False
         evaluations = 0
-        estimate = solver.estimate(replace(problem, game=with_objectives(game, theta[:, 0], theta[:, 1:])))
+        estimate = solver.estimate(replace(problem, game=first_solve_game(game, inferred, o.first_solve)))
         lm_iterations, ibr_rounds = estimate.diagnostics.lm_iterations, estimate.diagnostics.ibr_rounds
         for _ in range(o.iterations):
             starts = np.array(estimate.states[:, 0], dtype=float)
