@@ -79,7 +79,8 @@ Diagnostics ``extra`` (besides GTP-SLAM's, from the final solve): ``objectives``
 player ``{"lane_offset", "log_weights", "estimated"}``: ``log_weights`` are the log-scales of
 ``σ_lane, σ_heading, σ_control``; the ego's stay its told (its own) objective, ``estimated`` False),
 ``objective_iterations``, ``objective_moves`` (per alternation, the largest parameter move
-[prior σ]), ``objective_converged`` (the last move was below ``tol``), ``objective_error``
+[prior σ]), ``objective_converged`` (the last move was below ``tol``; ``None`` when the
+single fit of ``iterations=1``, the default, moved θ: nothing then tests convergence), ``objective_error``
 and ``plan_fits`` (evaluations of :func:`plan_fit_residuals`, two best responses each, not
 in ``lm_iterations``, which counts the GTP-SLAM solves and the joint plans; ``ibr_rounds``
 sums the GTP-SLAM solves').
@@ -387,7 +388,12 @@ class GTPSLAMInverse(OptionsEstimator):
             "objective_iterations": len(moves) + (1 if error else 0),
             "objective_moves": moves,
             "plan_fits": evaluations,
-            "objective_converged": bool(converged_theta and not error),
+            # a single fit (the default) that moved θ tests nothing: None, not False
+            "objective_converged": (
+                None
+                if (o.iterations == 1 and not converged_theta and not error)
+                else bool(converged_theta and not error)
+            ),
             "objective_error": error,
         }
         diagnostics = replace(

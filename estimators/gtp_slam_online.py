@@ -55,7 +55,10 @@ own) has finished
 (crashed, left the road): its variables stop growing, its later states are the coasting
 prediction (zero yaw rate), and returns of it that still arrive are dropped (counted in
 ``extra["dropped_returns"]``). ``finish_after=None`` keeps every vehicle growing with the game's
-terms (as the batch estimators do), e.g. with a limited ``vehicle_sensing_range``. The
+terms (as the batch estimators do); the default ``"auto"`` is 1 when the start says every vehicle
+is always in view (:attr:`~estimators.online.OnlineStart.vehicles_always_in_view`) and None
+when it is not (a limited ``vehicle_sensing_range`` or field of view: vehicles leave and
+re-enter view, and going unreturned does not mean finished). The
 certification's IBR runs on the batch formulation of the problem so far (every player over
 every step), so past a finish it also predicts the finished vehicle's tail by the game.
 
@@ -116,7 +119,9 @@ class GTPSLAMOnlineOptions:
     polish_iterations: int = 10  # at most this many polishing ISAM2 iterations (no new factors) per solve
     polish_tol: float = 0.01  # [m, rad, rad/s] polishing stops after an iteration that moved nothing more
     polish_threshold: float = 1e-4  # [m, rad, rad/s] a polishing iteration relinearises what moved more
-    finish_after: int | None = 1  # steps without a return after which a vehicle has finished; None: never
+    # steps without a return after which a vehicle has finished; None: never; "auto": 1 if the
+    # start says every vehicle is always in view (OnlineStart.vehicles_always_in_view), else None
+    finish_after: int | None | Literal["auto"] = "auto"
     order: tuple[int, ...] | None = None  # IBR's 0-based player order; None: non-ego players, then the ego
     tol: float = 1e-3  # [m] IBR position/landmark tolerance
     max_rounds: int = 20  # IBR rounds per certification
@@ -131,8 +136,9 @@ class GTPSLAMOnlineOptions:
             raise ValueError(f"polish_threshold and polish_tol must be > 0, got {self}")
         if self.relinearize_threshold <= 0 or self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
             raise ValueError(f"relinearize_threshold, tol must be > 0, max_rounds, max_iterations >= 1, got {self}")
-        if self.finish_after is not None and self.finish_after < 1:
-            raise ValueError(f"finish_after must be >= 1 or None, got {self.finish_after}")
+        f = self.finish_after
+        if not (f is None or f == "auto" or (isinstance(f, int) and not isinstance(f, bool) and f >= 1)):
+            raise ValueError(f"finish_after = {f!r} is invalid: expected an integer >= 1, None or 'auto'")
         if self.start_tol <= 0 or self.start_iterations < 1:
             raise ValueError(f"start_tol must be > 0 and start_iterations >= 1, got {self}")
 
@@ -162,8 +168,9 @@ class GTPSLAMOnline(OptionsEstimator):
     ``relinearize_threshold``/``relinearize_skip`` (relinearisation), ``polish_threshold``/
     ``polish_iterations``/``polish_tol`` (the polishing ISAM2 iterations before a certification),
     ``finish_after`` (steps without a return after which a vehicle seen before has
-    finished; None: never), ``order``/``tol``/``max_rounds``/
-    ``max_iterations`` (IBR's, as for ``gtp-slam``), ``start_tol``/``start_iterations``
+    finished; None: never; ``"auto"``, default: 1 with every vehicle always in view, else
+    None), ``order``/``tol``/``max_rounds``/``max_iterations`` (IBR's, as for ``gtp-slam``),
+    ``start_tol``/``start_iterations``
     (the start fixed point at the last step).
 
     ``OnlineEstimate.extra`` of each update: ``custom_linearizations`` (custom factors
@@ -222,6 +229,8 @@ class GTPSLAMOnline(OptionsEstimator):
         self._terms: list[CustomTerm] = list(self._dynamics)  # the factors hold their terms weakly
         self._grown = np.full(n, -1, dtype=np.int64)
         self._live = np.ones(n, dtype=bool)
+        finish = self._options.finish_after
+        self._finish_after = (1 if start.vehicles_always_in_view else None) if finish == "auto" else finish
         self._silent = np.zeros(n, dtype=np.int64)
         self._seen = np.zeros(n, dtype=bool)
         self._landmarks: dict[int, np.ndarray] = {}
@@ -330,8 +339,8 @@ class GTPSLAMOnline(OptionsEstimator):
         returned[ego] = bool(len(returns.landmarks) or len(returns.vehicles) or len(returns.odometry))
         self._seen |= returned
         self._silent = np.where(returned, 0, self._silent + 1)
-        if self._options.finish_after is not None:
-            self._live &= ~self._seen | (self._silent < self._options.finish_after)
+        if self._finish_after is not None:
+            self._live &= ~self._seen | (self._silent < self._finish_after)
         return [i for i in range(n) if self._live[i]]
 
     def _predict(self, i: int, k: int, odometry: OdometryReturns) -> tuple[np.ndarray, float]:

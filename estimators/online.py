@@ -60,11 +60,15 @@ class OnlineStart:
 
     ``game``: the nominal game (objectives for the whole horizon ``K``, the initial-state
     knowledge: ``initial_std[i] == 0`` marks a start known exactly, the observer's own);
-    ``observer``: the vehicle whose returns arrive.
+    ``observer``: the vehicle whose returns arrive; ``vehicles_always_in_view``: whether the
+    observer's sensor returns every vehicle that still drives at every step (no
+    ``vehicle_sensing_range`` or ``vehicle_field_of_view`` in the config: the ego knows its own
+    sensor), so a vehicle that goes unreturned has finished; False: vehicles leave and re-enter view.
     """
 
     game: Game
     observer: int
+    vehicles_always_in_view: bool = True
 
     @property
     def n_players(self) -> int:
@@ -81,12 +85,19 @@ class OnlineStart:
         With the episode's ``scenario`` (:func:`gtpslam_env.scenario.make_scenario`) the
         objectives are those of its whole configured horizon, as an estimator running during
         the episode knows them (the others' nominal lane targets, the observer's own true
-        ones); without, those of the problem's steps."""
+        ones), and ``vehicles_always_in_view`` from its config; without, the objectives of the
+        problem's steps and every vehicle in view."""
         if scenario is None:
             return cls(game=problem.game, observer=problem.observer)
         targets = np.array(scenario.nominal_game.lane_targets, dtype=float)
         targets[problem.observer] = scenario.true_game.lane_targets[problem.observer]
-        return cls(game=replace(problem.game, lane_targets=targets), observer=problem.observer)
+        config = scenario.config
+        in_view = config.get("vehicle_sensing_range") is None and config.get("vehicle_field_of_view") is None
+        return cls(
+            game=replace(problem.game, lane_targets=targets),
+            observer=problem.observer,
+            vehicles_always_in_view=bool(in_view),
+        )
 
 
 @dataclass(frozen=True)

@@ -270,8 +270,8 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
             if r is None:
                 continue
             gap = base["position_median"] - oracle["position_median"]
-            closed = (base["position_median"] - r["position_median"]) / gap if gap != 0 else float("nan")
-            closed_cell = f"{closed:+.0%}" if math.isfinite(closed) else "—"
+            closed = (base["position_median"] - r["position_median"]) / gap if gap > 0 else float("nan")
+            closed_cell = f"{closed:+.0%}" if math.isfinite(closed) else "— (the oracle is not better)"
             out.append(
                 f"| {sig:.2f} | {name} | {base['position_median']:.3f} / {oracle['position_median']:.3f} / "
                 f"{r['position_median']:.3f} | {closed_cell} | {paired(sig, name, OBJECTIVES_BASELINE)} | "

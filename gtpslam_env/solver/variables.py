@@ -139,7 +139,8 @@ class Layout:
             n = self.horizon + 1 - first
             states[i, first:] = poses[start_pose : start_pose + n]
             start_pose += n
-            controls[i] = us[start_u : start_u + self.horizon, 0]
+            if self.horizon:  # with no controls extractVectors returns a flat empty array
+                controls[i] = us[start_u : start_u + self.horizon, 0]
             start_u += self.horizon
         if self.landmarks:
             ls = gtsam.utilities.extractVectors(values, "l")

@@ -37,6 +37,18 @@ def test_weights_do_not_collapse(episode, inferred):
     logs = np.array([objectives[j]["log_weights"] for j in _others(episode)])
     assert np.all(np.abs(logs) < 0.3), logs
     assert inferred.diagnostics.converged
+    # one fit (iterations=1, the default) moved θ: nothing tested its convergence
+    assert inferred.diagnostics.extra["objective_converged"] is None
+
+
+def test_the_first_solve_frees_exactly_the_inferred_drivers_lanes(episode):
+    game = episode.problem().game
+    free = inverse.first_solve_game(game, [1, 3], "free-lanes")
+    assert np.all(free.sigma_lane[[1, 3]] == inverse.FREE_STD)
+    np.testing.assert_array_equal(free.sigma_lane[[0, 2]], game.sigma_lane[[0, 2]])
+    for name in ("lane_targets", "sigma_heading", "sigma_control", "initial_states", "initial_std"):
+        np.testing.assert_array_equal(getattr(free, name), getattr(game, name))
+    assert inverse.first_solve_game(game, [1, 3], "nominal") is game
 
 
 def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
@@ -74,3 +86,5 @@ def test_bad_options_are_rejected():
         estimators.make("gtp-slam-inverse", lane_offset_prior_std=0.0)
     with pytest.raises(estimators.EstimatorError, match="plan_dynamics_std"):
         estimators.make("gtp-slam-inverse", plan_dynamics_std=[1e-4, -1.0, 1e-5])
+    with pytest.raises(estimators.EstimatorError, match="first_solve"):
+        estimators.make("gtp-slam-inverse", first_solve="lanes")

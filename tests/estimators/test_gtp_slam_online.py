@@ -10,9 +10,11 @@ import pytest
 import agents
 import estimators
 from estimators import EstimatorError
-from estimators.online import OnlineDriver, OnlineStart, StepReturns, cut_problem
+from estimators.online import OnlineDriver, OnlineStart, StepReturns, cut_problem, run_online
 from gtpslam_env import dynamics
+from gtpslam_env.config import default_config
 from gtpslam_env.metrics import rmse
+from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr
 
 
@@ -163,3 +165,21 @@ def test_options_and_order_are_checked():
         est.start(OnlineStart.of_problem(log.problem()))
     with pytest.raises(EstimatorError, match="no step"):
         estimators.make_online("gtp-slam-online").current()
+
+
+def test_finish_after_follows_the_sensing_config():
+    # with a limited vehicle sensing range vehicles leave and re-enter view: going unreturned is not finishing
+    config = {"noise_std": 0.1, "horizon": 80, "vehicle_sensing_range": 20.0}
+    log = agents.play_episode(config=config, seed=0)  # one driver leaves view and comes back
+    scenario = make_scenario(log.config, log.seed)
+    assert OnlineStart.of_problem(log.problem(), scenario).vehicles_always_in_view is False
+    assert OnlineStart.of_problem(log.problem(), make_scenario(default_config(), 0)).vehicles_always_in_view is True
+    auto = run_online("gtp-slam-online", log)
+    assert auto.updates[-1]["dropped_returns"] == 0
+    # the rule that suits full sensing drops the returns of a vehicle back in view
+    once = run_online("gtp-slam-online", log, finish_after=1)
+    assert once.updates[-1]["dropped_returns"] > 0
+    never = run_online("gtp-slam-online", log, finish_after=None)
+    np.testing.assert_array_equal(auto.estimate.states, never.estimate.states)
+    with pytest.raises(EstimatorError, match="finish_after"):
+        estimators.make_online("gtp-slam-online", finish_after=0)

@@ -121,3 +121,32 @@ def test_tables_show_intervals_paired_counts_and_start_errors(summary):
     assert md[start + 4] == "| 0.10 | +1.00 / -0.50 | +0.80 / -0.50 | +1.00 / -0.50 |"
     printed = format_summary(listed)
     assert ci in printed and "4/5 (p 0.38)" in printed and "better than ba" in printed.splitlines()[0]
+
+
+def test_objective_inference_table_reports_the_gap_closed_and_no_gap():
+    from gtpslam_env.benchmark.report import objectives_markdown
+
+    recovery = {
+        "lane_offset_rmse": 0.1,
+        "lane_offset_prior_rmse": 0.3,
+        "weight_cosine": 0.01,
+        "weight_cosine_prior": 0.03,
+    }
+    told = {
+        "gtp-slam": [0.30, 0.40, 0.50],
+        "oracle-objectives": [0.20, 0.30, 0.40],
+        "gtp-slam-inverse": [0.25, 0.35, 0.45],
+    }
+    out = []
+    for sigma, shift in ((0.1, 0.0), (0.5, None)):
+        for name, values in told.items():
+            for run, v in enumerate(values):
+                if shift is None and name == "oracle-objectives":
+                    v = v + 0.2  # at σ 0.5 the oracle is worse than the baseline: no gap to close
+                extra = recovery if name != "gtp-slam" else {}
+                out.append(_row(sigma, run, name, v, **extra))
+    summary = summarise(out, reference="gtp-slam", guard="none")
+    lines = "\n".join(objectives_markdown(summary, out))
+    assert "| 0.10 | gtp-slam-inverse | 0.400 / 0.300 / 0.350 | +50% | 3/3 (p 0.25) | 0/3 (p 0.25) |" in lines
+    assert "| 0.50 | gtp-slam-inverse | 0.400 / 0.500 / 0.350 | — (the oracle is not better) |" in lines
+    assert "0.100 [0.300]" in lines
