@@ -216,7 +216,7 @@ def fit_objective(
     prior_std: np.ndarray,
     plan_dynamics_std: np.ndarray,
     lm: LMOptions,
-    iterations: int = 3,
+    iterations: int = 2,
 ) -> ObjectiveFit:
     """Step (b) for driver ``i``: minimise ``‖plan_fit_residuals(θ)‖² + ‖θ_i/prior_std‖²`` over its
     four parameters ``θ_i = theta[i]`` (the others' held) by Levenberg–Marquardt with
@@ -268,7 +268,9 @@ def fit_objective(
 class GTPSLAMInverseOptions:
     iterations: int = 1  # (b)–(a) alternations after the first GTP-SLAM solve
     tol: float = 0.05  # [prior σ] stop alternating when no parameter moved more than this
-    fit_iterations: int = 3  # Levenberg–Marquardt Jacobians per driver in each step (b)
+    # Levenberg–Marquardt Jacobians per driver in each step (b). Measured on 25 episodes at σ 0.5: 2 and
+    # 3 give the same median vehicle RMSE (0.216 m) and lane-offset RMSE (0.171, 0.170 m), 1 gives 0.221 / 0.173
+    fit_iterations: int = 2
     # [m, m, rad] the drivers' planning dynamics σ; None: the config default (default_config()["sigma_dynamics"])
     plan_dynamics_std: tuple[float, float, float] | None = None
     lane_offset_prior_std: float = DRIVER_VARIATION["driver_lane_offset_std"]  # [m]

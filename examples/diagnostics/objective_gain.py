@@ -2,11 +2,15 @@
 
 On the benchmark's episodes (base seed 0, runs 0 … N−1 at one σ, ``--driver-variation``), GTP-SLAM
 told each combination of objectives: the nominal ones (gtp-slam), the true ones (the oracle), the
-true lane offsets with nominal weights and vice versa, and the offsets gtp-slam-inverse estimated
-with the true weights. Prints the median vehicle RMSE of each, the inverse's own, and the
-regression slope of its estimated on the true lane offsets (1: unbiased; 0: the prior).
+true lane offsets with nominal weights and vice versa, the offsets gtp-slam-inverse estimated
+with the true weights, and its estimated objectives with the part of the offsets' error shared by
+an episode's drivers removed (an oracle correction), or the rest removed. Prints the median
+vehicle RMSE of each, the inverse's own, the regression slope of its estimated on the true lane
+offsets (1: unbiased; 0: the prior) and the RMS of the shared and the remaining offset error.
+``--first-solve nominal`` runs the inverse as it was before its first solve freed the drivers' lanes.
 
     python examples/diagnostics/objective_gain.py --noise 0.5 --runs 20
+    python examples/diagnostics/objective_gain.py --noise 0.5 --runs 12 --first-solve nominal
 """
 
 from __future__ import annotations
@@ -28,10 +32,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--noise", type=float, default=0.5)
     parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--first-solve", choices=("free-lanes", "nominal"), default="free-lanes")
     args = parser.parse_args()
     gtp_slam = estimators.make("gtp-slam")
     rows: dict[str, list[float]] = {}
-    true_b, est_b = [], []
+    true_b, est_b, shared, rest = [], [], [], []
     for run in range(args.runs):
         seed = experiment_seed(0, args.noise, run)
         log = agents.play_episode(config={**DRIVER_VARIATION, "noise_std": args.noise}, seed=seed)
@@ -44,9 +49,13 @@ def main() -> None:
             game = with_objectives(problem.game, offsets, log_scales)
             return rmse(gtp_slam.estimate(replace(problem, game=game)), log)["position"]
 
-        inverse = estimators.make("gtp-slam-inverse").estimate(problem)
+        inverse = estimators.make("gtp-slam-inverse", first_solve=args.first_solve).estimate(problem)
         fitted = inverse.diagnostics.extra["objectives"]
         b_hat = np.array([o["lane_offset"] for o in fitted], dtype=float)
+        s_hat = np.array([o["log_weights"] for o in fitted], dtype=float)
+        others = [j for j in range(log.n_vehicles) if j != ego]
+        common = np.zeros_like(b)
+        common[others] = np.mean(b_hat[others] - b[others])  # the offsets' error shared by the drivers
         none_b, none_s = np.zeros_like(b), np.zeros_like(s)
         cells = {
             "nominal (gtp-slam)": told(none_b, none_s),
@@ -54,21 +63,31 @@ def main() -> None:
             "true offsets, nominal weights": told(b, none_s),
             "nominal offsets, true weights": told(none_b, s),
             "inverse's offsets, true weights": told(b_hat, s),
+            "inverse's, shared error removed": told(b_hat - common, s_hat),
+            "inverse's, the rest removed": told(b + common, s_hat),
             "gtp-slam-inverse": rmse(inverse, log)["position"],
         }
         for name, value in cells.items():
             rows.setdefault(name, []).append(value)
-        others = [j for j in range(log.n_vehicles) if j != ego]
         true_b += b[others].tolist()
         est_b += b_hat[others].tolist()
+        shared.append(common[others[0]])
+        rest += (b_hat - b - common)[others].tolist()
         print(f"run {run}: " + ", ".join(f"{v:.3f}" for v in cells.values()), flush=True)
-    print(f"\nσ = {args.noise}, {args.runs} episodes with driver variation; median vehicle RMSE [m], GTP-SLAM told:")
+    print(
+        f"\nσ = {args.noise}, {args.runs} episodes with driver variation, first solve {args.first_solve}; "
+        "median vehicle RMSE [m], GTP-SLAM told:"
+    )
     for name, values in rows.items():
         print(f"  {name:<34} {np.median(values):.3f}")
     tb, eb = np.array(true_b), np.array(est_b)
     slope = float(np.polyfit(tb, eb, 1)[0])
     error, prior = np.sqrt(np.mean((eb - tb) ** 2)), np.sqrt(np.mean(tb**2))
     print(f"lane offsets: RMSE {error:.3f} m (prior {prior:.3f} m), slope of estimated on true {slope:.2f}")
+    print(
+        f"offset error shared by an episode's drivers: RMS {np.sqrt(np.mean(np.square(shared))):.3f} m; "
+        f"the rest: RMS {np.sqrt(np.mean(np.square(rest))):.3f} m"
+    )
 
 
 if __name__ == "__main__":

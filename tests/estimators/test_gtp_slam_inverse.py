@@ -32,7 +32,7 @@ def test_registered_builtin():
 
 
 def test_weights_do_not_collapse(episode, inferred):
-    # measured on this episode: largest |log-scale| 0.07 (0.26 on seed 2); tolerance 0.3 = 1.5 prior σ
+    # measured on this episode: largest |log-scale| 0.08 (0.23 on seed 2, 0.13 on 3); tolerance 0.3 = 1.5 prior σ
     objectives = inferred.diagnostics.extra["objectives"]
     logs = np.array([objectives[j]["log_weights"] for j in _others(episode)])
     assert np.all(np.abs(logs) < 0.3), logs
@@ -57,7 +57,7 @@ def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
     estimated = np.array([inferred.diagnostics.extra["objectives"][j]["lane_offset"] for j in others])
     error = np.sqrt(np.mean((estimated - offsets[others]) ** 2))
     prior = np.sqrt(np.mean(offsets[others] ** 2))  # the nominal offsets' error
-    # measured: 0.031 m against the prior's 0.264 m (0.06 vs 0.22 and 0.17 on seeds 2, 3); margin 2x
+    # measured: 0.045 m against the prior's 0.264 m (0.048 vs 0.22 and 0.055 vs 0.17 on seeds 2, 3); margin 2x
     assert error < 0.5 * prior, (error, prior)
     ego = inferred.diagnostics.extra["objectives"][int(episode.config["observer"])]
     assert ego == {"lane_offset": 0.0, "log_weights": [0.0, 0.0, 0.0], "estimated": False}
