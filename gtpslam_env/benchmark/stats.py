@@ -1,6 +1,6 @@
-"""The benchmark's statistics: a bootstrap interval of the median and a paired sign test.
+"""The benchmark's statistics: bootstrap intervals (of the median, of the gap closed) and a paired sign test.
 
-Both are plain functions of arrays, deterministic for a given seed, and independent of
+All are plain functions of arrays, deterministic for a given seed, and independent of
 the rest of the benchmark so that they can be checked on cases with known answers.
 """
 
@@ -42,6 +42,46 @@ def bootstrap_median_ci(
     alpha = (1.0 - confidence) / 2.0
     lo, hi = np.quantile(medians, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
+
+
+def bootstrap_gap_closed_ci(
+    baseline: np.ndarray,
+    oracle: np.ndarray,
+    estimator: np.ndarray,
+    *,
+    confidence: float = CONFIDENCE,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float, float]:
+    """The paired percentile-bootstrap interval of the gap closed,
+    ``(median(baseline) − median(estimator)) / (median(baseline) − median(oracle))``.
+
+    The three arrays hold one value per episode (the same episodes, in the same order);
+    episodes where any is non-finite are dropped, and each resample draws whole episodes.
+    Returns ``(low, high, share)``: the interval over the resamples with a positive gap
+    (the oracle better), and the share of resamples that have one; ``(nan, nan, share)``
+    when fewer than half do (the gap itself is not resolved).
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence = {confidence!r} is invalid: expected a number in (0, 1)")
+    b, o, e = (np.asarray(v, dtype=float).ravel() for v in (baseline, oracle, estimator))
+    if not b.shape == o.shape == e.shape:
+        raise ValueError(f"the arrays have {b.size}, {o.size} and {e.size} entries: expected one per episode in each")
+    ok = np.isfinite(b) & np.isfinite(o) & np.isfinite(e)
+    b, o, e = b[ok], o[ok], e[ok]
+    if b.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    idx = np.random.default_rng(seed).integers(0, b.size, size=(resamples, b.size))
+    mb, mo, me = (np.median(v[idx], axis=1) for v in (b, o, e))
+    gap = mb - mo
+    positive = gap > 0
+    share = float(np.mean(positive))
+    if share < 0.5:
+        return float("nan"), float("nan"), share
+    closed = (mb[positive] - me[positive]) / gap[positive]
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(closed, [alpha, 1.0 - alpha])
+    return float(lo), float(hi), share
 
 
 def sign_test(wins: int, losses: int) -> float:

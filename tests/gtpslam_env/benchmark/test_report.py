@@ -147,6 +147,10 @@ def test_objective_inference_table_reports_the_gap_closed_and_no_gap():
                 out.append(_row(sigma, run, name, v, **extra))
     summary = summarise(out, reference="gtp-slam", guard="none")
     lines = "\n".join(objectives_markdown(summary, out))
-    assert "| 0.10 | gtp-slam-inverse | 0.400 / 0.300 / 0.350 | +50% | 3/3 (p 0.25) | 0/3 (p 0.25) |" in lines
-    assert "| 0.50 | gtp-slam-inverse | 0.400 / 0.500 / 0.350 | — (the oracle is not better) |" in lines
+    # every episode's values differ by the same amounts: every paired resample closes half the gap
+    assert (
+        "| 0.10 | gtp-slam-inverse | 0.400 / 0.300 / 0.350 | +50% [+50%, +50%] | 3/3 (p 0.25) | 0/3 (p 0.25) |" in lines
+    )
+    row = "| 0.50 | gtp-slam-inverse | 0.400 / 0.500 / 0.350 | — (the oracle is not better) [gap in 0% of resamples] |"
+    assert row in lines
     assert "0.100 [0.300]" in lines

@@ -6,7 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from gtpslam_env.benchmark.stats import BOOTSTRAP_RESAMPLES, bootstrap_median_ci, paired_comparison, sign_test
+from gtpslam_env.benchmark.stats import (
+    BOOTSTRAP_RESAMPLES,
+    bootstrap_gap_closed_ci,
+    bootstrap_median_ci,
+    paired_comparison,
+    sign_test,
+)
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 10, 50])
@@ -94,3 +100,23 @@ def test_bootstrap_interval_is_seeded_and_well_behaved():
 def test_bootstrap_names_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         bootstrap_median_ci(np.ones(3), **kwargs)
+
+
+def test_gap_closed_interval():
+    rng = np.random.default_rng(3)
+    base = 1.0 + rng.normal(0.0, 0.1, 40)
+    # the same shifts in every episode: the interval is the point
+    lo, hi, share = bootstrap_gap_closed_ci(base, base - 0.2, base - 0.1)
+    assert share == 1.0 and lo == pytest.approx(0.5) and hi == pytest.approx(0.5)
+    # noisy shifts: the interval holds the point estimate and widens as the gap shrinks against the noise
+    oracle, estimator = base - 0.2 + rng.normal(0, 0.05, 40), base - 0.1 + rng.normal(0, 0.05, 40)
+    lo, hi, _ = bootstrap_gap_closed_ci(base, oracle, estimator)
+    point = (np.median(base) - np.median(estimator)) / (np.median(base) - np.median(oracle))
+    assert lo < point < hi
+    lo2, hi2, _ = bootstrap_gap_closed_ci(base, base - 0.05 + rng.normal(0, 0.05, 40), estimator)
+    assert hi2 - lo2 > hi - lo
+    # no gap (the oracle worse): no interval, and the share of resamples with one
+    lo, hi, share = bootstrap_gap_closed_ci(base, base + 0.2, estimator)
+    assert np.isnan(lo) and np.isnan(hi) and share == 0.0
+    with pytest.raises(ValueError, match="one per episode"):
+        bootstrap_gap_closed_ci(base, base[:-1], base)
