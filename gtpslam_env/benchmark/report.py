@@ -248,14 +248,14 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
     for row in rows:
         by[(float(row["noise_std"]), str(row["estimator"]))][int(row["run"])] = row
 
-    def gap_interval(sig: float, mine: str) -> str:
+    def gap_interval(sig: float, mine: str, point: float) -> str:
         runs = sorted(by[(sig, mine)])
         values = [
             np.array([_value(by[(sig, name)].get(r), "position") for r in runs])
             for name in (OBJECTIVES_BASELINE, OBJECTIVES_ORACLE, mine)
         ]
         lo, hi, share = bootstrap_gap_closed_ci(*values)
-        if not math.isfinite(lo):
+        if not (math.isfinite(lo) and math.isfinite(point)):
             return f" [gap in {share:.0%} of resamples]" if math.isfinite(share) else ""
         return f" [{lo:+.0%}, {hi:+.0%}]"
 
@@ -271,7 +271,8 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
         f"Objective inference: the gap in median vehicle RMSE between `{OBJECTIVES_BASELINE}` (told the nominal "
         f"objectives) and `{OBJECTIVES_ORACLE}` (told the true ones) closed, "
         "(baseline − estimator)/(baseline − oracle), with its paired bootstrap 95% interval over the resamples "
-        "where the oracle is better (or the share of resamples where it is, when under half are); "
+        "where the oracle is better (or the share of resamples where it is, when under half are "
+        "or the medians show no gap); "
         "runs with a lower vehicle RMSE than each (sign-test p); "
         "lane-offset RMSE [m] over the non-ego drivers pooled over the runs (the prior's, the nominal offsets, in "
         "brackets); median weight cosine distance (the prior's in brackets):",
@@ -291,7 +292,7 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
             gap = base["position_median"] - oracle["position_median"]
             closed = (base["position_median"] - r["position_median"]) / gap if gap > 0 else float("nan")
             closed_cell = f"{closed:+.0%}" if math.isfinite(closed) else "— (the oracle is not better)"
-            closed_cell += gap_interval(sig, name)
+            closed_cell += gap_interval(sig, name, closed)
             out.append(
                 f"| {sig:.2f} | {name} | {base['position_median']:.3f} / {oracle['position_median']:.3f} / "
                 f"{r['position_median']:.3f} | {closed_cell} | {paired(sig, name, OBJECTIVES_BASELINE)} | "
