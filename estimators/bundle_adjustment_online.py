@@ -50,44 +50,6 @@ class BundleAdjustmentOnlineOptions:
             raise ValueError(f"lag must be a positive number of seconds or None, got {self.lag}")
 
 
-class _Calls:
-    """How many times ISAM2 called the Python callbacks of the custom factors."""
-
-    def __init__(self) -> None:
-        self.linearize = 0  # calls with Jacobians (a linearisation)
-        self.error = 0  # calls without (an error evaluation)
-
-
-class _Counted:
-    """A custom term whose callbacks count themselves in ``self.calls`` (a :class:`_Calls`)."""
-
-    calls: _Calls
-
-    def _error(self, m, this, values, H):  # noqa: N803 (GTSAM's name)
-        if H is None:
-            self.calls.error += 1
-        else:
-            self.calls.linearize += 1
-        return super()._error(m, this, values, H)
-
-
-class _Dynamics(_Counted, DynamicsTerm):
-    pass
-
-
-class _FixedPoseLandmarks(_Counted, FixedPoseLandmarkTerm):
-    pass
-
-
-class _PointRelative(_Counted, PointRelativeTerm):
-    pass
-
-
-def _counted(term: Any, calls: _Calls) -> Any:
-    term.calls = calls
-    return term
-
-
 def _concatenate(a: RelativeReturns, b: RelativeReturns) -> RelativeReturns:
     return RelativeReturns(*(np.concatenate([getattr(a, f), getattr(b, f)]) for f in _RELATIVE_FIELDS))
 
@@ -193,8 +155,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
         self._first = 1 if self._fixed[ego] else 0
         self._free_initial = tuple(bool(not f) for f in self._fixed)
         layout = Layout(players=(ego,), free_initial=self._free_initial, horizon=horizon)
-        self._calls = _Calls()
-        self._dynamics = _counted(_Dynamics(ego, g, layout, guess), self._calls)
+        self._dynamics = DynamicsTerm(ego, g, layout, guess)
         self._effort = gtsam.NonlinearFactorGraph()
         add_control_effort(self._effort, ego, g)
         self._history: list[_Step] = []  # every step ISAM2 took (replayed after a failure)
@@ -288,7 +249,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
             if k >= self._first:
                 add_landmark_returns(step.graph, lm)
             else:
-                step.add_term(_counted(_FixedPoseLandmarks(lm, self._guess), self._calls))
+                step.add_term(FixedPoseLandmarkTerm(lm, self._guess))
         rel = returns.vehicles
         if len(rel):
             free = ~((k == 0) & self._fixed[rel.target])  # a known x_0 is no variable: its returns are constants
@@ -311,7 +272,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
                     horizon=self._game.horizon,
                     positions=tuple(step.positions),
                 )
-                step.add_term(_counted(_PointRelative(several, layout, self._guess), self._calls))
+                step.add_term(PointRelativeTerm(several, layout, self._guess))
 
     # --- ISAM2 ------------------------------------------------------------------------
 
@@ -338,9 +299,14 @@ class BundleAdjustmentOnline(OptionsEstimator):
         self._n_variables = 0
         self._isam_updates = 0
 
+    def _linearizations(self, step: _Step | None = None) -> int:
+        """The custom factors' linearisations so far (every live term's :attr:`CustomTerm.linearizations`)."""
+        steps = [*self._history, *([step] if step is not None else [])]
+        return int(self._dynamics.linearizations + sum(t.linearizations for st in steps for t in st.terms))
+
     def _apply(self, step: _Step, k: int) -> dict[str, Any]:
         """Hand ``step`` to ISAM2 and read the estimate back; raises on failure or a non-finite estimate."""
-        before = self._calls.linearize
+        before = self._linearizations(step)
         if self._smoother is None:
             result = self._isam.update(step.graph, step.values)
         else:
@@ -357,7 +323,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
         self._read_estimate(k)
         return {
             "new_factors": int(step.graph.size()),
-            "custom_linearizations": self._calls.linearize - before,
+            "custom_linearizations": self._linearizations(step) - before,
             "factors_recalculated": int(result.getFactorsRecalculated()),
             "variables_relinearized": int(result.getVariablesRelinearized()),
             "variables_reeliminated": int(result.getVariablesReeliminated()),
@@ -369,7 +335,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
 
     def _finish(self, k: int) -> dict[str, Any]:
         """More ISAM2 updates after the last step, until none relinearises a variable."""
-        before = self._calls.linearize
+        before = self._linearizations()
         done = 0
         for _ in range(self._options.final_updates):
             if self._smoother is None:
@@ -384,7 +350,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
         self._read_estimate(k)
         return {
             "closing_updates": done,
-            "closing_custom_linearizations": self._calls.linearize - before,
+            "closing_custom_linearizations": self._linearizations() - before,
             "isam_updates": self._isam_updates,
         }
 

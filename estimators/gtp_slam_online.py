@@ -148,18 +148,6 @@ def _cut(game: Game, k: int) -> Game:
     return replace(game, lane_targets=np.asarray(game.lane_targets)[:, : k + 1].copy())
 
 
-def _counted(term: CustomTerm, counter: list[int]) -> CustomTerm:
-    """``term`` with every callback evaluation counted in ``counter[0]`` (relinearisations)."""
-    evaluate = term._error
-
-    def counting(m, this, values, H):
-        counter[0] += 1
-        return evaluate(m, this, values, H)
-
-    term._error = counting
-    return term
-
-
 class GTPSLAMOnline(OptionsEstimator):
     """Online GTP-SLAM (see the module docstring): ``start``, then ``update`` once per step.
 
@@ -223,8 +211,7 @@ class GTPSLAMOnline(OptionsEstimator):
         self._states[:, 0] = game.initial_states
         self._controls = np.zeros((n, game.horizon))
         self._base = self._states.copy()  # constants: the known starts
-        self._counter = [0]
-        self._dynamics = [_counted(DynamicsTerm(i, game, self._layout, self._base), self._counter) for i in range(n)]
+        self._dynamics = [DynamicsTerm(i, game, self._layout, self._base) for i in range(n)]
         self._interactions: dict[tuple[int, ...], InteractionTerm] = {}
         self._terms: list[CustomTerm] = list(self._dynamics)  # the factors hold their terms weakly
         self._grown = np.full(n, -1, dtype=np.int64)
@@ -273,7 +260,7 @@ class GTPSLAMOnline(OptionsEstimator):
         graph, values = self._step_factors(k, growing, returns)
         self._pending.push_back(graph)
         self._pending_values.insert(values)
-        self._counter[0] = 0
+        callbacks = self._callbacks()
         self._linearised = 0
         extra: dict[str, Any] = {"new_factors": int(graph.size()) + len(self._relinearise)}
         if k % self._options.relinearize_skip == 0:
@@ -290,7 +277,7 @@ class GTPSLAMOnline(OptionsEstimator):
             self._broken = True
             extra["failure"] = f"{type(exc).__name__}: {exc}"
         extra["custom_linearizations"] = int(self._linearised)
-        extra["custom_callbacks"] = int(self._counter[0])
+        extra["custom_callbacks"] = self._callbacks() - callbacks
         last = k == self._game.horizon
         certify = converged and (
             last or (self._options.certify_every and k > 0 and k % self._options.certify_every == 0)
@@ -353,11 +340,15 @@ class GTPSLAMOnline(OptionsEstimator):
         g = self._game
         return dynamics.step(self._states[i, k - 1], u, g.speed, g.dt), u
 
+    def _callbacks(self) -> int:
+        """The custom-factor callbacks answered so far (every term's :attr:`CustomTerm.evaluations`)."""
+        return int(sum(t.evaluations for t in self._terms))
+
     def _interaction(self, players: tuple[int, ...]) -> InteractionTerm:
         term = self._interactions.get(players)
         if term is None:
             pairs = [(a, b) for a in players for b in players if a < b]
-            term = _counted(InteractionTerm(pairs, self._game, self._layout, self._base), self._counter)
+            term = InteractionTerm(pairs, self._game, self._layout, self._base)
             self._interactions[players] = term
             self._terms.append(term)
         return term
@@ -386,8 +377,9 @@ class GTPSLAMOnline(OptionsEstimator):
             self._grown[i] = k
         if game.interactions and len(growing) > 1:
             term = self._interaction(tuple(growing))
-            if k in term._steps:
-                self._add_custom(("i", k), term, term._steps.index(k))
+            m = term.factor_at(k)
+            if m is not None:
+                self._add_custom(("i", k), term, m)
         ego = self._start.observer
         odo = returns.odometry
         if ego in grow and len(odo):
@@ -400,7 +392,7 @@ class GTPSLAMOnline(OptionsEstimator):
         self._dropped += int((~keep).sum())
         rel = rel.select(keep)
         if len(rel):
-            term = _counted(RelativeTerm(rel, self._layout, self._base), self._counter)
+            term = RelativeTerm(rel, self._layout, self._base)
             self._terms.append(term)
             for m in range(len(term.factors)):
                 self._add_custom(("r", k, m), term, m)
@@ -419,7 +411,7 @@ class GTPSLAMOnline(OptionsEstimator):
             if k >= self._layout.first_step(ego):
                 add_landmark_returns(graph, lm)
             else:  # from the known start: a constant pose
-                term = _counted(FixedPoseLandmarkTerm(lm, self._base), self._counter)
+                term = FixedPoseLandmarkTerm(lm, self._base)
                 self._terms.append(term)
                 for m in range(len(term.factors)):
                     self._add_custom(("l", k, m), term, m)

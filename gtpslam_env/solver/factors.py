@@ -162,6 +162,9 @@ class CustomTerm:
         self._local_rows: list[int | slice] = []
         self._slots: list[tuple] = []
         self._primed: tuple[np.ndarray, dict] | None = None
+        # callbacks answered so far (primed or not), and those of them with Jacobians (linearisations)
+        self.evaluations = 0
+        self.linearizations = 0
 
     def _add(self, keys: list[int], slots: tuple, row: int | slice, dim: int, local_row: int | slice = 0) -> None:
         m = len(self.factors)
@@ -180,6 +183,8 @@ class CustomTerm:
         self._primed = None
 
     def _error(self, m: int, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+        self.evaluations += 1
+        self.linearizations += H is not None
         primed = self._primed
         if primed is None:
             r, jac = self._compute(*self._values_inputs(m, values))
@@ -276,6 +281,11 @@ class InteractionTerm(CustomTerm):
             if slots:
                 self._steps.append(k)
                 self._add([state_key(p, k) for p in slots], slots, k, len(pairs))
+        self._factor_of_step = {k: m for m, k in enumerate(self._steps)}
+
+    def factor_at(self, k: int) -> int | None:
+        """The index in ``factors`` of step ``k``'s factor (``None``: no variable state at ``k``)."""
+        return self._factor_of_step.get(k)
 
     def _arrays_inputs(self, states, controls, landmarks):
         x = states.transpose(1, 0, 2)  # (K+1, N, 3)
