@@ -11,6 +11,7 @@ offsets (1: unbiased; 0: the prior) and the RMS of the shared and the remaining 
 
     python examples/diagnostics/objective_gain.py --noise 0.5 --runs 20
     python examples/diagnostics/objective_gain.py --noise 0.5 --runs 12 --first-solve nominal
+    python examples/diagnostics/objective_gain.py --noise 0.3 --runs 12 --drivers feedback
 """
 
 from __future__ import annotations
@@ -33,13 +34,14 @@ def main() -> None:
     parser.add_argument("--noise", type=float, default=0.5)
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--first-solve", choices=("free-lanes", "nominal"), default="free-lanes")
+    parser.add_argument("--drivers", choices=("open-loop", "feedback"), default="open-loop")
     args = parser.parse_args()
     gtp_slam = estimators.make("gtp-slam")
     rows: dict[str, list[float]] = {}
     true_b, est_b, shared, rest = [], [], [], []
     for run in range(args.runs):
         seed = experiment_seed(0, args.noise, run)
-        log = agents.play_episode(config={**DRIVER_VARIATION, "noise_std": args.noise}, seed=seed)
+        log = agents.play_episode(config={**DRIVER_VARIATION, "noise_std": args.noise}, seed=seed, drivers=args.drivers)
         problem, ego = log.problem(), int(log.config["observer"])
         b, s = true_objectives(log)
         b, s = np.array(b, dtype=float), np.array(s, dtype=float)
@@ -75,7 +77,7 @@ def main() -> None:
         rest += (b_hat - b - common)[others].tolist()
         print(f"run {run}: " + ", ".join(f"{v:.3f}" for v in cells.values()), flush=True)
     print(
-        f"\nσ = {args.noise}, {args.runs} episodes with driver variation, first solve {args.first_solve}; "
+        f"\nσ = {args.noise}, {args.runs} episodes with driver variation ({args.drivers} drivers), first solve {args.first_solve}; "
         "median vehicle RMSE [m], GTP-SLAM told:"
     )
     for name, values in rows.items():
