@@ -77,8 +77,8 @@ def main() -> None:
         rest += (b_hat - b - common)[others].tolist()
         print(f"run {run}: " + ", ".join(f"{v:.3f}" for v in cells.values()), flush=True)
     print(
-        f"\nσ = {args.noise}, {args.runs} episodes with driver variation ({args.drivers} drivers), first solve {args.first_solve}; "
-        "median vehicle RMSE [m], GTP-SLAM told:"
+        f"\nσ = {args.noise}, {args.runs} episodes with driver variation ({args.drivers} drivers), "
+        f"first solve {args.first_solve}; median vehicle RMSE [m], GTP-SLAM told:"
     )
     for name, values in rows.items():
         print(f"  {name:<34} {np.median(values):.3f}")
