@@ -47,7 +47,13 @@ step, after IBR, one fixed-point iteration at IBR's equilibrium
 priors, swapped inside ISAM2 (``removeFactorIndices``) for the steps that follow; at the
 last step the fixed point (push, swap, polish) runs until the start estimate moves less
 than ``start_tol`` prior σ (at most ``start_iterations`` times; warm, it takes one or two)
-and IBR certifies that game, the batch's. ``starts="free"`` leaves the priors unmoved.
+and IBR certifies that game, the batch's. If the polish there does not converge, or the fixed
+point does not, the last step instead runs the batch's fixed point on joint LM solves,
+warm-started at the online estimate (``extra["start_fallback"]``): with vehicles nothing
+measures (sparse sensing) ISAM2's undamped Gauss–Newton stalls on their weak modes, and the
+online fixed point on an unconverged estimate had ended 1.6 m from the batch's (seed 0, 60
+steps, σ 0.5; with the fallback 1 mm). With every vehicle in view it is not needed.
+``starts="free"`` leaves the priors unmoved.
 
 A vehicle that is no longer returned (returned before, then ``finish_after`` consecutive
 steps without an inter-vehicle return of it; for the observer, without any return of its
@@ -90,7 +96,7 @@ from gtpslam_env.measurements import (
     empty_odometry_returns,
     empty_relative_returns,
 )
-from gtpslam_env.solver import LMOptions, default_order, solve_ibr
+from gtpslam_env.solver import LMOptions, default_order, solve_ibr, solve_potential
 from gtpslam_env.solver.factors import (
     CustomTerm,
     DynamicsTerm,
@@ -104,7 +110,13 @@ from gtpslam_env.solver.factors import (
     add_lane_tracking,
     add_odometry,
 )
-from gtpslam_env.solver.starts import anderson_step, equilibrium_push, shifted_push, shifted_start_priors
+from gtpslam_env.solver.starts import (
+    anderson_step,
+    equilibrium_push,
+    shifted_push,
+    shifted_start_priors,
+    solve_start_conditioned,
+)
 from gtpslam_env.solver.variables import STRIDE, Layout, control_key, landmark_key, state_key
 
 ANDERSON_MEMORY = 3  # iterations the last step's start fixed point mixes (as the batch's)
@@ -173,7 +185,8 @@ class GTPSLAMOnline(OptionsEstimator):
     ``first_round_change`` [m] (how far IBR's first round moved the polished ISAM2 estimate),
     ``certify_time`` [s], ``start_prior_means``/``start_prior_shift`` (the certified game's
     start prior means, and per player their shift in prior σ), ``start_moves`` (per start
-    fixed-point iteration, in prior σ); ``failure`` on a failed update, ``certify_failure``
+    fixed-point iteration, in prior σ), ``start_fallback`` (the last step ran the batch's fixed
+    point), ``polish_iterations``; ``failure`` on a failed update, ``certify_failure``
     when a certification raised (the ISAM2 estimate is answered).
 
     The answer at a certified step is IBR's equilibrium of the problem so far
@@ -220,6 +233,7 @@ class GTPSLAMOnline(OptionsEstimator):
         self._finish_after = (1 if start.vehicles_always_in_view else None) if finish == "auto" else finish
         self._silent = np.zeros(n, dtype=np.int64)
         self._seen = np.zeros(n, dtype=bool)
+        self._polished = False  # whether the last polish converged (moved nothing more than polish_tol)
         self._landmarks: dict[int, np.ndarray] = {}
         self._prior_indices: list[int] = []
         self._prior_factors = gtsam.NonlinearFactorGraph()
@@ -616,8 +630,10 @@ class GTPSLAMOnline(OptionsEstimator):
             moved = max(np.abs(d).max(), np.abs(self._controls - before[1]).max(initial=0.0))
             moved = max([moved] + [float(np.abs(v - before[2][j]).max()) for j, v in self._landmarks.items()])
             if moved < o.polish_tol:
+                self._polished = True
                 return it + 1
         self._read_estimate()
+        self._polished = o.polish_iterations == 0
         return o.polish_iterations
 
     def _shift_priors(self, game: Game) -> None:
@@ -672,7 +688,7 @@ class GTPSLAMOnline(OptionsEstimator):
         free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
         conditional = o.starts == "conditional" and bool(free)
         moves: list[float] = []
-        if conditional and last:
+        if conditional and last and self._polished:  # (unpolished, the fixed point below falls back at once)
             scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
             history: list = []
             for _ in range(o.start_iterations):
@@ -683,6 +699,27 @@ class GTPSLAMOnline(OptionsEstimator):
                 if moves[-1] < o.start_tol:
                     break
         states, controls, lms = self._arrays(k, ids)
+        fallback = conditional and last and not (moves and moves[-1] < o.start_tol and self._polished)
+        if fallback:
+            # ISAM2's undamped Gauss–Newton stalls on the weak modes of vehicles nothing measures (sparse
+            # sensing: the polish does not converge, nor then the fixed point on it): finish with the
+            # batch's fixed point (joint LM solves), warm-started here
+            lm_options = LMOptions(max_iterations=o.max_iterations)
+            cond = solve_start_conditioned(
+                _cut(game, k),
+                lambda g, initial: solve_potential(
+                    g, initial=initial[:2], landmarks=initial[2], observations=obs, lm_options=lm_options
+                ),
+                initial=(states, controls, lms if len(ids) else None),
+                observations=obs,
+                tol=o.start_tol,
+                max_iterations=o.start_iterations,
+                lm_options=lm_options,
+            )
+            self._solved = replace(game, initial_states=cond.game.initial_states)
+            states, controls = cond.solution.states, cond.solution.controls
+            lms = cond.solution.landmarks if cond.solution.landmarks is not None else lms
+            moves += [float(m) for m in cond.moves]
         solved = self._solved
         sol = solve_ibr(
             _cut(solved, k),
@@ -710,6 +747,7 @@ class GTPSLAMOnline(OptionsEstimator):
             "first_round_change": float(max((max(h.change, h.landmark_change) for h in first), default=0.0)),
             "order": list(o.order) if o.order is not None else list(default_order(game.n_players)),
             "start_moves": moves,
+            "start_fallback": bool(fallback),
             "polish_iterations": polish,
             "start_prior_shift": [float(v) for v in (np.abs(solved.initial_states - game.initial_states) / std).max(1)],
             "start_prior_means": solved.initial_states.tolist(),

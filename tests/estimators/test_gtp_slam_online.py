@@ -12,6 +12,7 @@ import estimators
 from estimators import EstimatorError
 from estimators.online import OnlineDriver, OnlineStart, StepReturns, cut_problem, run_online
 from gtpslam_env import dynamics
+from gtpslam_env.benchmark import SPARSE_SENSING
 from gtpslam_env.config import default_config
 from gtpslam_env.metrics import rmse
 from gtpslam_env.scenario import make_scenario
@@ -183,3 +184,15 @@ def test_finish_after_follows_the_sensing_config():
     np.testing.assert_array_equal(auto.estimate.states, never.estimate.states)
     with pytest.raises(EstimatorError, match="finish_after"):
         estimators.make_online("gtp-slam-online", finish_after=0)
+
+
+def test_sparse_sensing_final_estimate_matches_batch():
+    # vehicles nothing measures: ISAM2's polish does not converge, so the last step falls back to the
+    # batch's start fixed point (warm). Measured (seed 0, 60 steps, σ 0.5): online 0.515 m, batch 0.514 m,
+    # largest state difference 1 mm; before the fallback online was 1.218 m, 1.56 m off the batch
+    log = agents.play_episode(config={"noise_std": 0.5, "horizon": 60, **SPARSE_SENSING}, seed=0)
+    batch = estimators.make("gtp-slam").estimate(log.problem())
+    run = run_online("gtp-slam-online", log)
+    assert run.updates[-1]["start_fallback"] is True
+    assert np.abs(run.estimate.states[..., :2] - batch.states[..., :2]).max() < 0.05
+    assert abs(rmse(run.estimate, log)["position"] - rmse(batch, log)["position"]) < 0.02 * rmse(batch, log)["position"]
