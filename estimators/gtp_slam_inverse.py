@@ -57,15 +57,18 @@ fit can learn of the offsets is their position relative to the ego's estimate; t
 lateral reference they share has to come from the ego's estimate. Told the nominal lanes,
 that estimate is itself pulled towards them (hundreds of lane terms, σ_lane 1 m), so a fit
 against it learns offsets shrunk towards nominal, and the final solve, told them, keeps the
-error. Measured on the first 12 benchmark episodes at σ 0.5 with ``--driver-variation``
-(nominal first solve): correcting only the offsets' error shared by an episode's drivers
-(RMS 0.10 m) brings GTP-SLAM told them from 0.238 m median vehicle RMSE to 0.197 m (the
-oracle: 0.206 m), correcting only the rest (RMS 0.13 m) to 0.236 m. With the lanes free in
-(a), nothing in the estimate the offsets are fitted against assumes them; the shared error
-falls to 0.086 m and the median to 0.206 m. A joint fit of the offsets with every trajectory
-(one smoother of the ego, the drivers and the map under the plans) was tried and did not
-help (lane-offset RMSE 0.20 against 0.20 m on 3 episodes), nor did the offsets as variables
-of the potential (0.43 m: the lane term reads the open-loop drift as offset).
+error. Measured on the 20 benchmark episodes at σ 0.5 with ``--driver-variation``
+(``python examples/diagnostics/objective_gain.py --noise 0.5 --runs 20 --first-solve nominal``):
+the inverse with a nominal first solve gets 0.240 m median vehicle RMSE (GTP-SLAM told the
+nominal objectives 0.236 m, the oracle 0.215 m); removing only the offsets' error shared by an
+episode's drivers (RMS 0.089 m) brings it to 0.211 m, removing only the rest (RMS 0.125 m) to
+0.236 m. With the lanes free in (a), nothing in the estimate the offsets are fitted against
+assumes them: the shared error falls to 0.077 m and the median to 0.214 m. A joint fit of
+the offsets with every trajectory (one smoother of the ego, the drivers and the map under the
+plans) was tried and did not help (lane-offset RMSE 0.215 against 0.202 m on 3 episodes), nor
+did the offsets as variables of the potential (0.43 m: the lane term reads the open-loop drift
+as offset), nor freeing the ego's own lanes too (shared error 0.19 m: the ego's own objective
+is the best lateral reference it has).
 
 The ego's own objective is not inferred: the ego knows the plan it drives, and the problem
 tells it its own objective (:class:`gtpslam_env.log.Problem`), as it tells it its own start.
