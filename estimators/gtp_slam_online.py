@@ -233,7 +233,6 @@ class GTPSLAMOnline(OptionsEstimator):
         self._finish_after = (1 if start.vehicles_always_in_view else None) if finish == "auto" else finish
         self._silent = np.zeros(n, dtype=np.int64)
         self._seen = np.zeros(n, dtype=bool)
-        self._polished = False  # whether the last polish converged (moved nothing more than polish_tol)
         self._landmarks: dict[int, np.ndarray] = {}
         self._prior_indices: list[int] = []
         self._prior_factors = gtsam.NonlinearFactorGraph()
@@ -615,10 +614,10 @@ class GTPSLAMOnline(OptionsEstimator):
             lm, _concat(RelativeReturns, self._rel_returns), _concat(OdometryReturns, self._odo_returns)
         )
 
-    def _iterate_isam(self) -> int:
+    def _iterate_isam(self) -> tuple[int, bool]:
         """Polish: relinearise what moved more than ``polish_threshold`` and iterate ISAM2 until an
         iteration moves no variable more than ``polish_tol`` (at most ``polish_iterations``); the
-        iterations run."""
+        iterations run, and whether that test was met."""
         o = self._options
         for it in range(o.polish_iterations):
             before = self._states.copy(), self._controls.copy(), dict(self._landmarks)
@@ -630,11 +629,9 @@ class GTPSLAMOnline(OptionsEstimator):
             moved = max(np.abs(d).max(), np.abs(self._controls - before[1]).max(initial=0.0))
             moved = max([moved] + [float(np.abs(v - before[2][j]).max()) for j, v in self._landmarks.items()])
             if moved < o.polish_tol:
-                self._polished = True
-                return it + 1
+                return it + 1, True
         self._read_estimate()
-        self._polished = o.polish_iterations == 0
-        return o.polish_iterations
+        return o.polish_iterations, o.polish_iterations == 0
 
     def _shift_priors(self, game: Game) -> None:
         """Swap the start prior factors in ISAM2 for ``game``'s (moved) ones."""
@@ -681,25 +678,27 @@ class GTPSLAMOnline(OptionsEstimator):
         ``start_iterations`` times) and IBR certifies the final game."""
         o = self._options
         t0 = time.perf_counter()
-        polish = [self._iterate_isam()]
+        iterations, polished = self._iterate_isam()
+        polish = [iterations]
         ids = np.array(sorted(self._landmarks), dtype=np.int64)
         obs = self._observations(ids)
         game = self._game
         free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
         conditional = o.starts == "conditional" and bool(free)
         moves: list[float] = []
-        if conditional and last and self._polished:  # (unpolished, the fixed point below falls back at once)
+        if conditional and last and polished:  # (unpolished, the fixed point below falls back at once)
             scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
             history: list = []
             for _ in range(o.start_iterations):
                 arrays = self._arrays(k, ids)
                 self._push(k, ids, obs, *arrays, history=history)
-                polish.append(self._iterate_isam())
+                iterations, polished = self._iterate_isam()
+                polish.append(iterations)
                 moves.append(float(np.abs((self._states[free, 0] - arrays[0][free, 0]) / scale).max()))
                 if moves[-1] < o.start_tol:
                     break
         states, controls, lms = self._arrays(k, ids)
-        fallback = conditional and last and not (moves and moves[-1] < o.start_tol and self._polished)
+        fallback = conditional and last and not (moves and moves[-1] < o.start_tol and polished)
         if fallback:
             # ISAM2's undamped Gauss–Newton stalls on the weak modes of vehicles nothing measures (sparse
             # sensing: the polish does not converge, nor then the fixed point on it): finish with the

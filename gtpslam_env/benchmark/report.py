@@ -248,12 +248,13 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
     for row in rows:
         by[(float(row["noise_std"]), str(row["estimator"]))][int(row["run"])] = row
 
+    def positions(sig: float, name: str, runs: list[int]) -> np.ndarray:
+        """``name``'s vehicle RMSE on each of ``runs`` at ``sig`` (NaN where it has no row)."""
+        return np.array([_value(by[(sig, name)].get(r), "position") for r in runs])
+
     def gap_interval(sig: float, mine: str, point: float) -> str:
         runs = sorted(by[(sig, mine)])
-        values = [
-            np.array([_value(by[(sig, name)].get(r), "position") for r in runs])
-            for name in (OBJECTIVES_BASELINE, OBJECTIVES_ORACLE, mine)
-        ]
+        values = [positions(sig, name, runs) for name in (OBJECTIVES_BASELINE, OBJECTIVES_ORACLE, mine)]
         lo, hi, share = bootstrap_gap_closed_ci(*values)
         if not (math.isfinite(lo) and math.isfinite(point)):
             return f" [gap in {share:.0%} of resamples]" if math.isfinite(share) else ""
@@ -261,9 +262,7 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
 
     def paired(sig: float, mine: str, other: str) -> str:
         runs = sorted(by[(sig, mine)])
-        a = np.array([_value(by[(sig, mine)][r], "position") for r in runs])
-        b = np.array([_value(by[(sig, other)].get(r), "position") for r in runs])
-        p = paired_comparison(a, b)
+        p = paired_comparison(positions(sig, mine, runs), positions(sig, other, runs))
         return f"{p.wins}/{p.pairs} (p {_p(p.p_value)})"
 
     out = [
