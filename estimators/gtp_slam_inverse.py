@@ -271,8 +271,8 @@ def fit_objective(
 class GTPSLAMInverseOptions:
     iterations: int = 1  # (b)–(a) alternations after the first GTP-SLAM solve
     tol: float = 0.05  # [prior σ] stop alternating when no parameter moved more than this
-    # Levenberg–Marquardt Jacobians per driver in each step (b). Measured on 25 episodes at σ 0.5: 2 and
-    # 3 give the same median vehicle RMSE (0.216 m) and lane-offset RMSE (0.171, 0.170 m), 1 gives 0.221 / 0.173
+    # Levenberg–Marquardt Jacobians per driver in each step (b). Measured (gtpslam benchmark --noise 0.5 --runs 25
+    # --driver-variation, fit_iterations 2 / 3 / 1): median vehicle RMSE 0.216 / 0.216 / 0.221 m
     fit_iterations: int = 2
     # [m, m, rad] the drivers' planning dynamics σ; None: the config default (default_config()["sigma_dynamics"])
     plan_dynamics_std: tuple[float, float, float] | None = None
