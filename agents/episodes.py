@@ -10,9 +10,8 @@ from typing import Any
 import numpy as np
 
 from agents.nash import NashAgent, NashPlan
+from gtpslam_env.benchmark.presets import DRIVERS
 from gtpslam_env.log import EpisodeLog
-
-DRIVERS = ("open-loop", "feedback")
 
 
 def play_episode(
@@ -20,7 +19,7 @@ def play_episode(
     seed: int | None = 0,
     *,
     method: str = "ibr",
-    drivers: str = "open-loop",
+    drivers: str = DRIVERS[0],
     render_mode: str | None = None,
     **solver_options: Any,
 ) -> EpisodeLog:

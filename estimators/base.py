@@ -1,6 +1,6 @@
 """The estimator plugin interface: :class:`Estimator`, :class:`Estimate`, :class:`Diagnostics`.
 
-An estimator reads an :class:`~gtpslam_env.log.Problem` (what ``EpisodeLog.problem()``
+An estimator reads an :class:`~gtpslam_env.problem.Problem` (what ``EpisodeLog.problem()``
 returns: the observer's measurements, the initial-state knowledge and the nominal
 objectives, and no ground truth) and returns an :class:`Estimate` of every vehicle's
 states and controls and of the landmark map.
@@ -17,7 +17,7 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
-from gtpslam_env.log import Problem
+from gtpslam_env.problem import Problem
 
 
 class EstimatorError(ValueError):

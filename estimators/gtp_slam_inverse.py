@@ -6,7 +6,7 @@ driver ``i`` has unknown objective parameters ``θ_i = (b_i, s_i)``: a lane offs
 its cost σ's (``σ_lane · e^{s_lane}``, ...), exactly what ``driver_lane_offset_std`` /
 ``driver_weight_std`` (``--driver-variation``) perturb in :mod:`gtpslam_env.scenario`. The
 told (nominal) objective is the prior: ``b_i ~ N(0, σ_b²)``, ``s_i ~ N(0, σ_s² I)`` with
-``σ_b``, ``σ_s`` the benchmark's driver-variation σ's (:data:`gtpslam_env.cli.DRIVER_VARIATION`;
+``σ_b``, ``σ_s`` the benchmark's driver-variation σ's (:data:`gtpslam_env.benchmark.presets.DRIVER_VARIATION`;
 options ``lane_offset_prior_std``, ``log_weight_prior_std``).
 
 The trap. Putting ``θ`` into the estimation game's potential and minimising over it makes
@@ -101,11 +101,11 @@ import numpy as np
 from estimators.base import Estimate, EstimatorError, OptionsEstimator, check_problem
 from estimators.gtp_slam import GTPSLAM
 from gtpslam_env import game as game_terms
-from gtpslam_env.cli import DRIVER_VARIATION
+from gtpslam_env.benchmark.presets import DRIVER_VARIATION
 from gtpslam_env.config import default_config
 from gtpslam_env.game import WEIGHT_FIELDS, Game, Observations, with_objectives
-from gtpslam_env.log import Problem
 from gtpslam_env.measurements import OdometryReturns
+from gtpslam_env.problem import Problem
 from gtpslam_env.solver import LMOptions, best_response, solve_potential
 from gtpslam_env.solver.starts import held_starts
 

@@ -96,6 +96,7 @@ from gtpslam_env.measurements import (
     empty_odometry_returns,
     empty_relative_returns,
 )
+from gtpslam_env.problem import cut_game
 from gtpslam_env.solver import LMOptions, default_order, solve_ibr, solve_potential
 from gtpslam_env.solver.factors import (
     CustomTerm,
@@ -155,11 +156,6 @@ class GTPSLAMOnlineOptions:
             raise ValueError(f"start_tol must be > 0 and start_iterations >= 1, got {self}")
 
 
-def _cut(game: Game, k: int) -> Game:
-    """``game`` over steps ``0 … k`` (its lane targets cut)."""
-    return replace(game, lane_targets=np.asarray(game.lane_targets)[:, : k + 1].copy())
-
-
 class GTPSLAMOnline(OptionsEstimator):
     """Online GTP-SLAM (see the module docstring): ``start``, then ``update`` once per step.
 
@@ -190,7 +186,7 @@ class GTPSLAMOnline(OptionsEstimator):
     when a certification raised (the ISAM2 estimate is answered).
 
     The answer at a certified step is IBR's equilibrium of the problem so far
-    (:func:`estimators.online.cut_problem`) with the start priors ``start_prior_means``.
+    (:func:`gtpslam_env.problem.cut_problem`) with the start priors ``start_prior_means``.
     """
 
     name = "gtp-slam-online"
@@ -651,7 +647,7 @@ class GTPSLAMOnline(OptionsEstimator):
         point does; the largest change of a prior mean, in prior σ."""
         game = self._game
         free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
-        push = equilibrium_push(_cut(game, k), states, controls, lms if len(ids) else None, obs)
+        push = equilibrium_push(cut_game(game, k), states, controls, lms if len(ids) else None, obs)
         if history is not None:
             history.append((shifted_push(game, self._solved)[free].ravel(), push[free].ravel()))
             del history[: -(ANDERSON_MEMORY + 1)]
@@ -705,7 +701,7 @@ class GTPSLAMOnline(OptionsEstimator):
             # batch's fixed point (joint LM solves), warm-started here
             lm_options = LMOptions(max_iterations=o.max_iterations)
             cond = solve_start_conditioned(
-                _cut(game, k),
+                cut_game(game, k),
                 lambda g, initial: solve_potential(
                     g, initial=initial[:2], landmarks=initial[2], observations=obs, lm_options=lm_options
                 ),
@@ -721,7 +717,7 @@ class GTPSLAMOnline(OptionsEstimator):
             moves += [float(m) for m in cond.moves]
         solved = self._solved
         sol = solve_ibr(
-            _cut(solved, k),
+            cut_game(solved, k),
             initial=(states, controls, lms if len(ids) else None),
             order=o.order,
             tol=o.tol,

@@ -1,7 +1,7 @@
 """The online estimator interface: estimates that grow step by step while the episode runs.
 
 A batch estimator (:class:`~estimators.base.Estimator`) reads a finished episode's
-:class:`~gtpslam_env.log.Problem`. An *online* estimator is started with what a problem
+:class:`~gtpslam_env.problem.Problem`. An *online* estimator is started with what a problem
 knows before the first step (:class:`OnlineStart`: the observer, its initial-state
 knowledge and the nominal objectives, inside ``game``), is given each step's returns as
 they arrive (:class:`StepReturns`, steps ``0, 1, …, K`` in order) and answers each
@@ -16,8 +16,8 @@ The contract is three methods::
         def current(self) -> OnlineEstimate: ...
 
 ``name`` and ``options`` are optional, as for batch estimators. Online plugins register
-under their own entry-point group, :data:`ONLINE_ENTRY_POINT_GROUP`
-(``gtpslam_env.online_estimators``), and are created with :func:`estimators.make_online`.
+under the one entry-point group ``gtpslam_env.estimators`` (:mod:`estimators.registry`),
+are created with :func:`estimators.make` and run on a log with :func:`estimators.run`.
 
 Landmarks are keyed by the log's landmark ids (the sensor's data association): a
 landmark first returned at step ``k`` enters the estimate at ``k``. The final estimate's
@@ -42,12 +42,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from estimators.base import Diagnostics, Estimate, EstimatorError, name_options_violation
-from gtpslam_env.game import Game, Observations
-from gtpslam_env.log import EpisodeLog, Problem
+from gtpslam_env.game import Game
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns
-from gtpslam_env.scenario import make_scenario
-
-ONLINE_ENTRY_POINT_GROUP = "gtpslam_env.online_estimators"
+from gtpslam_env.problem import Problem
 
 
 class OnlineInputError(EstimatorError):
@@ -127,35 +124,6 @@ class StepReturns:
         return cls(step=int(k), landmarks=lm, vehicles=rel, odometry=odo)
 
 
-def cut_problem(problem: Problem, k: int) -> Problem:
-    """The batch problem of the first ``k`` steps of ``problem``: what a batch estimator
-    re-solving from scratch at step ``k`` is given (the returns of steps ``0 … k``, the
-    odometry of ``u_0 … u_{k−1}``, the game cut to ``k`` steps, the landmarks returned
-    by then, re-indexed ``0 … M_k−1`` in ascending log id). Equal to the problem of the
-    episode's log cut at step ``k``; ``cut_problem(p, p.horizon)`` is ``p``'s content."""
-    if not 0 <= k <= problem.horizon:
-        raise EstimatorError(f"cannot cut a problem of {problem.horizon} steps at step {k}")
-    obs = problem.observations
-    lm = obs.landmark_returns.select(obs.landmark_returns.step <= k)
-    rel = obs.relative_returns.select(obs.relative_returns.step <= k)
-    odo = obs.odometry.select(obs.odometry.step < k)
-    local = np.unique(lm.landmark)  # the problem's indices of the landmarks returned by step k
-    lm = LandmarkReturns(lm.step, lm.observer, np.searchsorted(local, lm.landmark), lm.values, lm.std)
-    last = np.full(problem.n_players, -1, dtype=np.int64)
-    np.maximum.at(last, rel.target, rel.step)
-    last[problem.observer] = min(int(problem.last_sensed_steps[problem.observer]), k)
-    game = replace(problem.game, lane_targets=np.asarray(problem.game.lane_targets)[:, : k + 1].copy())
-    return Problem(
-        game=game,
-        observations=Observations(lm, rel, odo),
-        n_landmarks=int(local.size),
-        landmark_kinds=np.asarray(problem.landmark_kinds)[local].copy(),
-        observer=problem.observer,
-        landmark_ids=np.asarray(problem.landmark_ids, dtype=np.int64)[local].copy(),
-        last_sensed_steps=last,
-    )
-
-
 @dataclass(frozen=True)
 class OnlineEstimate:
     """An online estimator's answer after the update of step ``k``.
@@ -205,7 +173,7 @@ class OnlineEstimate:
 
 
 class OnlineEstimator(Protocol):
-    """What :func:`run_online` and the environments call (see the module docstring)."""
+    """What :func:`estimators.run` and the environments call (see the module docstring)."""
 
     name: str
     options: Mapping[str, Any]
@@ -266,25 +234,30 @@ def check_step_returns(returns: StepReturns, expected_step: int, start: OnlineSt
 
 @dataclass(frozen=True)
 class OnlineRun:
-    """What :func:`run_online` returns.
+    """An online run (:attr:`estimators.runner.Run.online`).
 
     ``estimate``: the final estimate as a batch :class:`Estimate` of ``log.problem()``
     (``diagnostics.wall_time`` the sum of the update latencies, ``converged`` whether
     the last update converged, ``extra["failed_updates"]`` the steps whose update did not);
     ``filtered`` ``(N, K+1, 3)``: row ``k`` is the estimate of ``x_k`` available right after
     step ``k``'s update; ``latencies`` ``(K+1,)`` [s]: each update's wall time;
-    ``updates``: every step's :class:`OnlineEstimate` ``extra``.
+    ``updates``: every step's :class:`OnlineEstimate` ``extra``; ``cpu_latencies`` ``(K+1,)``
+    [s]: each update's CPU (thread) time; ``start_wall``/``start_cpu`` [s]: the wall and CPU
+    time of the estimator's ``start``.
     """
 
     estimate: Estimate
     filtered: np.ndarray
     latencies: np.ndarray
     updates: tuple[Mapping[str, Any], ...]
+    cpu_latencies: np.ndarray | None = None
+    start_wall: float = float("nan")
+    start_cpu: float = float("nan")
 
 
 class OnlineDriver:
     """Feeds one online estimator step by step: checks the returns, times the update,
-    keeps the filtered trajectory. :func:`run_online` and the environments both use it."""
+    keeps the filtered trajectory. :func:`estimators.run` and the environments both use it."""
 
     def __init__(self, estimator: OnlineEstimator, start: OnlineStart) -> None:
         self.estimator, self.start = estimator, start
@@ -294,7 +267,10 @@ class OnlineDriver:
         self.updates: list[Mapping[str, Any]] = []
         self.failed: list[int] = []
         self.last: OnlineEstimate | None = None
+        self.cpu: list[float] = []
+        t0, c0 = time.perf_counter(), time.thread_time()
         estimator.start(start)
+        self.start_wall, self.start_cpu = time.perf_counter() - t0, time.thread_time() - c0
 
     @property
     def next_step(self) -> int:
@@ -303,9 +279,9 @@ class OnlineDriver:
     def update(self, returns: StepReturns) -> OnlineEstimate:
         """Check ``returns`` (the next step's) and hand them to the estimator; its answer."""
         check_step_returns(returns, self.next_step, self.start)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         answer = self.estimator.update(returns)
-        latency = time.perf_counter() - t0
+        latency, cpu = time.perf_counter() - t0, time.thread_time() - c0
         answer.check(self.start)
         if answer.step != returns.step:
             raise EstimatorError(
@@ -314,6 +290,7 @@ class OnlineDriver:
         k = returns.step
         self.filtered[:, k] = np.asarray(answer.states)[:, k]
         self.latencies.append(latency)
+        self.cpu.append(cpu)
         self.updates.append(dict(answer.extra))
         if not answer.converged:
             self.failed.append(k)
@@ -341,33 +318,7 @@ class OnlineDriver:
             filtered=self.filtered[:, :k1].copy(),
             latencies=lat,
             updates=tuple(self.updates),
+            cpu_latencies=np.asarray(self.cpu),
+            start_wall=self.start_wall,
+            start_cpu=self.start_cpu,
         )
-
-
-def run_online(name: str | OnlineEstimator, log: EpisodeLog, **options: Any) -> OnlineRun:
-    """Replay ``log``'s episode step by step through the online estimator ``name`` (a
-    registered name, created with ``options``, or an estimator object).
-
-    Returns the final estimate, the filtered trajectory and every update's latency
-    (:class:`OnlineRun`). The returns fed are exactly ``log.problem()``'s, step by step; the
-    start is what the environments tell an online estimator at reset (the objectives of the
-    configured horizon, from the scenario of the log's config and seed; a log without a seed:
-    those of its steps), so an episode run with ``config["online_estimator"]`` ends with this
-    estimate, also when it ended early.
-    """
-    from estimators.registry import make_online
-
-    if isinstance(name, str):
-        estimator = make_online(name, **options)
-    elif options:
-        raise EstimatorError("run_online takes options only with an estimator name, not with an estimator object")
-    else:
-        estimator = name
-    problem = log.problem()
-    # the episode's scenario, rebuilt from the log's config and seed: the objectives of the whole
-    # configured horizon, as the environments tell them at reset (an episode may end early)
-    scenario = make_scenario(log.config, log.seed) if log.seed is not None else None
-    driver = OnlineDriver(estimator, OnlineStart.of_problem(problem, scenario))
-    for k in range(problem.horizon + 1):
-        driver.update(StepReturns.of_problem(problem, k))
-    return driver.result(problem)

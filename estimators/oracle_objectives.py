@@ -19,7 +19,7 @@ from typing import ClassVar
 
 from estimators.base import Estimate, EstimatorError, check_problem
 from estimators.gtp_slam import GTPSLAM
-from gtpslam_env.log import Problem
+from gtpslam_env.problem import Problem
 
 
 class OracleObjectives(GTPSLAM):

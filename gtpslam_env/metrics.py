@@ -23,6 +23,9 @@ estimation error squared ``eᵀ P⁻¹ e`` of a 2-D position is χ²(2) distribu
 when the error ``e`` is Gaussian with covariance ``P``; averaged over independent runs
 and divided by the dof, the ANEES is 1 for a consistent estimator, above the upper χ²
 bound for an over-confident one and below the lower for an over-cautious one.
+
+Episode metrics (:func:`lane_changes`, :func:`closest_approach`) describe the driving itself
+(what ``gtpslam episode`` prints), not an estimate.
 """
 
 from __future__ import annotations
@@ -341,3 +344,32 @@ def anees(values: Any, dof: int = POSITION_DOF, confidence: float = 0.95) -> ANE
         return ANEES(nan, nan, nan, 0, int(dof), float(confidence))
     low, high = anees_bounds(int(v.size), dof, confidence)
     return ANEES(float(v.mean() / dof), low, high, int(v.size), int(dof), float(confidence))
+
+
+# --- episode metrics ----------------------------------------------------------------------
+
+
+def lane_changes(y: np.ndarray, centers: np.ndarray, start_lane: int, settle: float = 1.0) -> int:
+    """Lane changes along lateral positions ``y``: arrivals within ``settle`` [m] of another lane's centre."""
+    lane, count = int(start_lane), 0
+    for value in y.tolist():
+        near = np.flatnonzero(np.abs(centers - value) < settle)
+        if near.size and int(near[0]) != lane:
+            lane, count = int(near[0]), count + 1
+    return count
+
+
+def closest_approach(states: np.ndarray, finish_steps: np.ndarray) -> tuple[float, int, int, int]:
+    """Smallest distance between two vehicles while both drove: ``(d, i, j, step)``."""
+    best = (float("inf"), -1, -1, -1)
+    last = states.shape[1] - 1
+    for i in range(states.shape[0]):
+        for j in range(i + 1, states.shape[0]):
+            end = min(
+                last if finish_steps[i] < 0 else finish_steps[i], last if finish_steps[j] < 0 else finish_steps[j]
+            )
+            d = np.hypot(*(states[i, : end + 1, :2] - states[j, : end + 1, :2]).T)
+            k = int(np.argmin(d))
+            if d[k] < best[0]:
+                best = (float(d[k]), i, j, k)
+    return best

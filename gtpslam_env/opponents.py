@@ -24,8 +24,9 @@ vehicle's observation dict (see :mod:`gtpslam_env.observation`) and the index
 ``k`` of the state it shows (0 at reset); the action is a yaw rate, shape ``(1,)``.
 ``gtpslam_env`` imports no policy module until one is asked for by name.
 
-World state. A policy object with the attribute ``uses_world_state = True`` is called by the
-Gymnasium env as ``policy(observation, step, world_states)`` instead, where
+World state. A policy object with the attribute ``uses_world_state = True`` is called
+(:func:`act`, by the Gymnasium env and ``gtpslam episode``) as
+``policy(observation, step, world_states)`` instead, where
 ``world_states`` is the ``(N, 3)`` array of every vehicle's true state ``(px, py, θ)`` at
 step ``k`` (the states the observation shows; vehicles that finished keep coasting, see
 :mod:`gtpslam_env.simulation`): a feedback or game-theoretic driver reacts to what the
@@ -101,12 +102,15 @@ def opponent_class(name: str | None) -> type:
             f"config['opponent'] = {name!r} needs {module_name}.{attr}, but module {module_name!r} "
             f"is not available ({exc}); known opponents: {', '.join(names())}"
         ) from exc
-    cls = getattr(module, attr, None)
-    if cls is None:
-        raise ConfigError(
-            f"config['opponent'] = {name!r} needs {module_name}.{attr}, but {module_name} has no {attr!r} (yet)"
-        )
-    return cls
+    return getattr(module, attr)
+
+
+def act(policy: Policy, observation: Mapping[str, np.ndarray], step: int, world_states: np.ndarray) -> np.ndarray:
+    """``policy``'s action at ``step``: ``policy(observation, step, world_states)`` for a policy
+    with ``uses_world_state = True``, else ``policy(observation, step)`` (see the module docstring)."""
+    if getattr(policy, "uses_world_state", False):
+        return policy(observation, step, world_states)
+    return policy(observation, step)
 
 
 def make_opponent(name: str | None, scenario: Scenario, agent_index: int, **options: Any) -> Policy:

@@ -1,30 +1,59 @@
-"""The Monte Carlo benchmark (``gtpslam benchmark``): the paper's comparison across noise levels."""
+"""The Monte Carlo benchmark (``gtpslam benchmark``): the paper's comparison across noise levels.
+
+- :mod:`~gtpslam_env.benchmark.presets`: the presets and the settings they are built from;
+- :mod:`~gtpslam_env.benchmark.experiment`: one experiment (an episode, every estimator on it);
+- :mod:`~gtpslam_env.benchmark.sweep`: the sweep (plan, backends, resume);
+- :mod:`~gtpslam_env.benchmark.stats`: the statistics and the summary of the rows;
+- :mod:`~gtpslam_env.benchmark.tables`, :mod:`~gtpslam_env.benchmark.figures`: the outputs,
+  written by :mod:`~gtpslam_env.benchmark.report`.
+
+The names below load their module on first use, so reading the presets loads nothing else.
+"""
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 from typing import Any
 
-from gtpslam_env.benchmark.experiment import DRIVERS, Experiment, experiment_seed, run_experiment
-from gtpslam_env.benchmark.report import GUARD, REFERENCE, format_summary, read_table, summarise, write_outputs
-from gtpslam_env.benchmark.stats import bootstrap_median_ci, paired_comparison, sign_test
-from gtpslam_env.benchmark.sweep import (
-    BACKENDS,
-    COVARIANCE_ESTIMATORS,
-    DEFAULT_ESTIMATORS,
-    MATCHED,
-    PRESETS,
-    SPARSE_SENSING,
-    BenchmarkError,
-    BenchmarkSpec,
-    SweepResult,
-    code_fingerprint,
-    run_sweep,
-)
+_LAZY = {
+    "DRIVERS": "presets",
+    "DRIVER_VARIATION": "presets",
+    "COVARIANCE_ESTIMATORS": "presets",
+    "DEFAULT_ESTIMATORS": "presets",
+    "MATCHED": "presets",
+    "PAPER_NOISE": "presets",
+    "PRESETS": "presets",
+    "SPARSE_SENSING": "presets",
+    "Experiment": "experiment",
+    "experiment_seed": "experiment",
+    "run_experiment": "experiment",
+    "GUARD": "stats",
+    "REFERENCE": "stats",
+    "bootstrap_median_ci": "stats",
+    "paired_comparison": "stats",
+    "sign_test": "stats",
+    "summarise": "stats",
+    "format_summary": "tables",
+    "read_table": "tables",
+    "write_outputs": "report",
+    "BACKENDS": "sweep",
+    "BenchmarkError": "sweep",
+    "BenchmarkSpec": "sweep",
+    "SweepResult": "sweep",
+    "code_fingerprint": "sweep",
+    "run_sweep": "sweep",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"gtpslam_env.benchmark.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'gtpslam_env.benchmark' has no attribute {name!r}")
 
 
 def run_benchmark(
-    spec: BenchmarkSpec,
+    spec: Any,
     out: str | Path,
     *,
     workers: int = 1,
@@ -32,7 +61,11 @@ def run_benchmark(
     address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run or resume ``spec`` into ``out`` and write every output; returns paths and timing."""
+    """Run or resume ``spec`` (a :class:`~gtpslam_env.benchmark.sweep.BenchmarkSpec`) into ``out``
+    and write every output; returns paths and timing."""
+    from gtpslam_env.benchmark.report import write_outputs
+    from gtpslam_env.benchmark.sweep import run_sweep
+
     result = run_sweep(spec, out, workers=workers, backend=backend, address=address, progress=progress)
     timing = {
         "experiments_total": len(result.records),
@@ -48,30 +81,4 @@ def run_benchmark(
     return {"paths": paths, "timing": timing, "result": result}
 
 
-__all__ = [
-    "BACKENDS",
-    "COVARIANCE_ESTIMATORS",
-    "DEFAULT_ESTIMATORS",
-    "DRIVERS",
-    "GUARD",
-    "MATCHED",
-    "PRESETS",
-    "REFERENCE",
-    "SPARSE_SENSING",
-    "BenchmarkError",
-    "BenchmarkSpec",
-    "Experiment",
-    "SweepResult",
-    "bootstrap_median_ci",
-    "code_fingerprint",
-    "experiment_seed",
-    "format_summary",
-    "paired_comparison",
-    "read_table",
-    "run_benchmark",
-    "run_experiment",
-    "run_sweep",
-    "sign_test",
-    "summarise",
-    "write_outputs",
-]
+__all__ = [*_LAZY, "run_benchmark"]

@@ -1,10 +1,10 @@
 """One experiment of the Monte Carlo study: play a Nash episode at noise level σ, run
-every estimator on its log, and return one row per estimator.
+every estimator on its log (:func:`estimators.run`), and return one row per estimator.
 
-An online estimator (a name in :func:`estimators.online_names`) runs like a batch one:
-:func:`estimators.run_online` replays the log step by step; its row holds the final
-estimate's RMSE in the usual metric columns, plus :data:`ONLINE_COLUMNS` (NaN for a
-batch estimator).
+An online estimator runs like a batch one: :func:`estimators.run` replays the log step by
+step; its row holds the final estimate's RMSE in the usual metric columns, plus
+:data:`ONLINE_COLUMNS` (NaN for a batch estimator). An oracle (``reads_truth``) is handed
+the log's oracle problem by :func:`estimators.run`.
 
 An experiment's seed is derived from (base seed, σ, run) alone, so results do not
 depend on the worker count, the backend or the order in which runs finish.
@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from gtpslam_env.benchmark.presets import DRIVERS
 
 METRIC_COLUMNS = ("position", "ego_position", "heading", "landmark", "landmarks_measured")
 # metrics.rpe over rpe_delta steps: translation [m] and heading [rad] RMSE of the relative motion
@@ -59,7 +61,6 @@ ROW_COLUMNS = (
     "error",
 )
 START_PREFIX = "start_dx_"  # start_dx_<j>: signed along-road start error of non-ego vehicle j [m]
-DRIVERS = ("open-loop", "feedback")  # agents.play_episode(drivers=...); the first is its default
 
 
 def experiment_seed(base_seed: int, noise_std: float, run: int) -> int:
@@ -156,32 +157,22 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     base = {"noise_std": exp.noise_std, "run": exp.run, "seed": exp.seed}
     start = time.perf_counter()
     try:
-        # drivers= only when asked for: the default works with every play_episode
-        driving = {} if exp.drivers == DRIVERS[0] else {"drivers": exp.drivers}
-        log = agents.play_episode(config=exp.config, seed=exp.seed, **driving)
+        log = agents.play_episode(config=exp.config, seed=exp.seed, drivers=exp.drivers)
     except Exception as exc:  # the episode itself failed: every estimator's row says why
         err = _error(exc)
         rows = [_failed(base, label, err) for label, _, _ in exp.estimators]
         return {"key": exp.key, "rows": rows, "episode_time": time.perf_counter() - start}
     episode_time = time.perf_counter() - start
-    problem = log.problem()
     ended_early = int(log.ended_early.sum())  # crashed or left the road: flagged in every row
     observer = int(log.config["observer"])
     others = [j for j in range(log.n_vehicles) if j != observer]
     columns = start_columns(log.n_vehicles, observer)
-    online = online_estimator_names()
     rows = []
     for label, name, options in exp.estimators:
         try:
-            if name in online:
-                run = estimators.run_online(name, log, **options)
-                estimate, cells, reads_truth = run.estimate, online_cells(run, log), False
-            else:
-                # an oracle (reads_truth, e.g. oracle-objectives) is handed the true objectives; no other estimator is
-                est = estimators.make(name, **options)
-                reads_truth = bool(getattr(est, "reads_truth", False))
-                estimate = est.estimate(log.oracle_problem() if reads_truth else problem)
-                cells = dict.fromkeys(ONLINE_COLUMNS, float("nan"))
+            run = estimators.run(estimators.make(name, **options), log)
+            estimate = run.estimate
+            cells = online_cells(run.online, log) if run.online is not None else dict.fromkeys(ONLINE_COLUMNS, np.nan)
             metrics = rmse(estimate, log)
             relative = rpe(estimate, log, delta=exp.rpe_delta)
             start_dx = np.asarray(estimate.states, dtype=float)[others, 0, 0] - log.states[others, 0, 0]
@@ -200,7 +191,7 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
                     "ibr_rounds": d.ibr_rounds,
                     "converged": bool(d.converged),
                     "potential": d.potential,
-                    **recovery(log, estimate, reads_truth),
+                    **recovery(log, estimate, run.reads_truth),
                     **cells,
                     "scored_steps": _scored_steps(metrics),
                     "vehicles_ended_early": ended_early,
@@ -238,14 +229,6 @@ def nees_cells(estimate: Any, log: Any) -> dict[str, Any]:
         return {**cells, "nees_note": f"NEES not computed: {_error(exc)}"}
     notes = [n for n in (str(extra.get("covariance_issue", "")), m["reason"]) if n]
     return {**cells, "nees_position": m["position"], "nees_landmark": m["landmark"], "nees_note": "; ".join(notes)}
-
-
-def online_estimator_names() -> frozenset[str]:
-    """The names run as online estimators: those of :func:`estimators.online_names` that are
-    not batch estimators (a batch estimator of the same name wins, as before online ones existed)."""
-    import estimators
-
-    return frozenset(estimators.online_names()) - frozenset(estimators.names())
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,7 @@ written before a change of the model or an estimator.
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
-import math
 import multiprocessing
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -28,65 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from gtpslam_env.atomic import atomic_write_text
-from gtpslam_env.benchmark.experiment import DRIVERS, Experiment, crashed_result, experiment_seed, run_experiment
+from gtpslam_env.benchmark.experiment import Experiment, crashed_result, experiment_seed, run_experiment
+from gtpslam_env.benchmark.presets import DEFAULT_ESTIMATORS, DRIVERS, PRESETS
 from gtpslam_env.config import validate_config
-
-PAPER_NOISE = tuple(round(0.05 * i, 2) for i in range(1, 21))
-# inter-vehicle returns within 15 m and ±60° of the heading: the other vehicles are out of view for stretches
-SPARSE_SENSING = {"vehicle_sensing_range": 15.0, "vehicle_field_of_view": 2 * math.pi / 3}
-# The matched setting: a world that bundle adjustment's model describes exactly, in which its
-# covariances must be consistent (ANEES inside the χ² bounds; tests/gtpslam_env/test_nees.py).
-# - the ego alone (no other vehicle, no inter-vehicle return, no game interaction), starting on
-#   its lane centre with heading 0 (no start perturbation; its x_0 is known anyway), no lane
-#   change: its Nash plan is u = 0 exactly;
-# - the estimator's dynamics factor is told σ = hypot(sigma_dynamics, process_noise_std)
-#   (gtpslam_env.scenario): with sigma_dynamics negligible (1e-6) that is the simulator's
-#   process noise, the default [0.02, 0.02, 1e-4], to a relative 1e-6 (the drivers plan with
-#   that stiff a dynamics weight too: their LM then barely steers, harmless here, where the
-#   plan from the lane centre is u = 0; do not perturb the start in this world);
-# - the lane, heading and control-effort priors flat (σ = 1e3): the truth is not a draw from
-#   them, so informative ones would act as pseudo-measurements whose errors are not what they
-#   claim; the unknown controls are measured by odometry (σ 0.01 rad/s, the applied yaw rate
-#   plus Gaussian noise, as the estimator models it);
-# - landmark returns as always: range and bearing plus Gaussian noise of the σ the estimator
-#   is given, the bearing wrapped (so is the residual), selected by the true range only.
-# Tried and rejected (bundle adjustment, 50 runs each): the default lane/heading/effort priors
-# (40 steps, process noise 3e-4: ANEES 0.74 at σ 0.2, 0.69 at 0.5, over-cautious); the process
-# noise [3e-4, 3e-4, 3e-5] with flat priors and odometry (the along-track position is then
-# pinned to millimetres while cos θ's curvature in the heading error adds a bias: ANEES 1.6 at
-# σ 0.2, 5.8 at 0.5 over the full horizon); flat priors without odometry (only the step-0
-# returns anchor the rotation: at σ 0.5 single runs with NEES 45–94).
-MATCHED: dict[str, Any] = {
-    "start_lanes": [1],
-    "start_offsets": [0.0],
-    "lane_changes": [],
-    "initial_state_std": [0.0, 0.0, 0.0],
-    "sigma_dynamics": [1e-6, 1e-6, 1e-7],
-    "process_noise_std": [0.02, 0.02, 1e-4],
-    "sigma_lane": 1e3,
-    "sigma_heading": 1e3,
-    "sigma_control": 1e3,
-    "ego_odometry_std": 0.01,
-}
-COVARIANCE_ESTIMATORS = ("bundle-adjustment", "potential", "gtp-slam")  # those with a covariances option
-PRESETS: dict[str, dict[str, Any]] = {
-    # about two minutes on a 2-core machine, and still shows the comparison
-    "quick": {"noise": (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0), "runs": 20},
-    # the paper's study (§V): 20 levels × 50 runs
-    "paper": {"noise": PAPER_NOISE, "runs": 50},
-    # the paper's levels and runs with sparse inter-vehicle sensing
-    "sparse": {"noise": PAPER_NOISE, "runs": 50, "config": SPARSE_SENSING},
-    # the consistency check: the matched world (MATCHED), covariances on
-    "matched": {
-        "noise": (0.05, 0.2, 0.5),
-        "runs": 50,
-        "config": MATCHED,
-        "estimators": COVARIANCE_ESTIMATORS,
-        "covariances": True,
-    },
-}
-# `prediction` (the drivers' game with no measurements) is the degeneracy guard: see report.GUARD
-DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "prediction")
 
 
 class BenchmarkError(ValueError):
@@ -95,8 +37,8 @@ class BenchmarkError(ValueError):
 
 @dataclass(frozen=True)
 class BenchmarkSpec:
-    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."``: batch
-    estimators (:func:`estimators.names`) or online ones (:func:`estimators.online_names`).
+    """What to sweep. ``estimators`` are specs ``"name"`` or ``"name:key=value,..."`` of any
+    registered estimator (:func:`estimators.names`: batch, online or oracle).
 
     ``covariances``: pass ``covariances=True`` to every estimator that has that option (unless
     its spec sets it), so the rows carry its NEES and the summary its ANEES; off by default
@@ -152,37 +94,18 @@ class BenchmarkSpec:
     def estimator_entries(self) -> tuple[tuple[str, str, dict[str, Any]], ...]:
         """(label, registered name, options) for each spec, checked against the registry."""
         import estimators
-        from gtpslam_env.benchmark.experiment import online_estimator_names
 
-        online = online_estimator_names()
         out = []
         for spec in self.estimators:
             try:
                 name, options = estimators.parse_spec(spec)
-                if name not in online and name not in estimators.names():
-                    raise estimators.EstimatorError(
-                        f"unknown estimator {name!r}; batch estimators: {', '.join(estimators.names())}; "
-                        f"online estimators: {', '.join(estimators.online_names())}"
-                    )
-                # fail now, not in a worker an hour later (an online name runs through run_online)
-                made = (estimators.make_online if name in online else estimators.make)(name, **options)
+                made = estimators.make(name, **options)  # fail now, not in a worker an hour later
                 if self.covariances and "covariances" in getattr(made, "options", {}):
                     options = {"covariances": True, **options}
             except (ValueError, ImportError) as exc:  # ImportError: a built-in whose module is not installed
                 raise BenchmarkError(f"estimator spec {spec!r}: {exc}") from exc
             out.append((spec, name, options))
         return tuple(out)
-
-    def check_drivers(self) -> None:
-        """Refuse drivers this install's ``agents.play_episode`` cannot take (before any run)."""
-        if self.drivers == DRIVERS[0]:
-            return
-        import agents
-
-        if "drivers" not in inspect.signature(agents.play_episode).parameters:
-            raise BenchmarkError(
-                f"drivers = {self.drivers!r} needs agents.play_episode(drivers=...), which this install lacks"
-            )
 
     def fingerprint(self) -> str:
         """A hash of everything that decides the results. The default drivers, RPE offset and
@@ -200,7 +123,6 @@ class BenchmarkSpec:
 
     def experiments(self) -> list[Experiment]:
         entries = self.estimator_entries()
-        self.check_drivers()
         return [
             Experiment(
                 noise_std=float(s),

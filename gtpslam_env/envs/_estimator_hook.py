@@ -2,7 +2,9 @@
 
 The ``estimators`` package is found lazily: nothing is imported unless an estimator is
 configured, and an unknown name fails when the environment is built, not at the end of
-an episode.
+an episode. The estimator runs through :func:`estimators.run`, so an oracle
+(``reads_truth``, e.g. ``"oracle-objectives"``) is handed the log's oracle problem and an
+online estimator replays the log step by step.
 """
 
 from __future__ import annotations
@@ -15,8 +17,9 @@ from gtpslam_env.log import EpisodeLog
 
 
 class EstimatorHook:
-    """``hook(log)``: the estimate of ``log.problem()`` by the named estimator, scored by
-    :func:`gtpslam_env.metrics.rmse` against the log's ground truth."""
+    """``hook(log)``: :func:`estimators.run` of the named estimator on ``log``, scored by
+    :func:`gtpslam_env.metrics.rmse` against the log's ground truth (with ``reads_truth``:
+    whether the estimator read the truth)."""
 
     def __init__(self, name: str, options: Mapping[str, Any] | None = None) -> None:
         import estimators
@@ -28,10 +31,11 @@ class EstimatorHook:
         self.name = name
 
     def __call__(self, log: EpisodeLog) -> Any:
+        import estimators
         from gtpslam_env import metrics
 
-        estimate = self.estimator.estimate(log.problem())
-        return metrics.rmse(estimate, log)
+        run = estimators.run(self.estimator, log)
+        return {**metrics.rmse(run.estimate, log), "reads_truth": run.reads_truth}
 
 
 def make_estimator_hook(config: Mapping[str, Any]) -> EstimatorHook | None:

@@ -1,14 +1,13 @@
 """Run the configured online estimator during the episode (``config["online_estimator"]``).
 
-At reset the hook starts a fresh estimator (:func:`estimators.make_online`) with what the
+At reset the hook starts a fresh estimator (:func:`estimators.make`) with what the
 observer knows before the first step and feeds it step 0's returns; after every step it
-feeds that step's returns. The returns fed are the episode log's own (:func:`step_returns`):
-the observer's row ``k`` of the recorder's landmark and inter-vehicle tables, which the log
-is assembled from, and the odometry of ``u_{k−1}`` read from the log so far (it is drawn
-when the log is built), so an episode's final online estimate is
-:func:`estimators.online.run_online` of its log. The ``estimators``
-package is imported only when an online estimator is configured; an unknown name or a
-bad option fails when the environment is built.
+feeds that step's returns, through the driver :func:`estimators.run` replays a log with
+(:class:`~estimators.online.OnlineDriver`). The returns fed are the episode log's own
+(:func:`step_returns`): the observer's row ``k`` of the recorder's tables, which the log is
+assembled from, so an episode's final online estimate is :func:`estimators.run` of its log.
+The ``estimators`` package is imported only when an online estimator is configured; an
+unknown name, a batch estimator or a bad option fails when the environment is built.
 """
 
 from __future__ import annotations
@@ -25,10 +24,8 @@ from gtpslam_env.simulation import Simulation
 
 def step_returns(sim: Simulation, observer: int) -> Any:
     """The :class:`~estimators.online.StepReturns` of ``observer`` at ``sim``'s current step ``k``:
-    exactly the rows of step ``k`` in ``sim.episode_log.problem()`` (landmarks keyed by the log's ids).
-
-    Landmark and inter-vehicle returns come from the recorder's row ``k`` (O(1) per step); the
-    odometry, when ``ego_odometry_std`` is set, from the log so far (O(k): the log draws it)."""
+    exactly the rows of step ``k`` in ``sim.episode_log.problem()`` (landmarks keyed by the log's
+    ids), read from the recorder's row ``k`` (O(1) per step: the log is not built)."""
     from estimators.online import StepReturns
 
     rec, k, i = sim.recorder, sim.k, observer
@@ -50,9 +47,9 @@ def step_returns(sim: Simulation, observer: int) -> Any:
         std=np.tile(rec.relative_std, (r, 1)),
     )
     odometry = empty_odometry_returns()
-    if k > 0 and sim.config["ego_odometry_std"] is not None:
-        odo = sim.episode_log.odometry
-        odometry = odo.select((odo.observer == i) & (odo.step == k - 1))
+    finish = int(sim.finish_steps[i])
+    if k > 0 and (finish < 0 or k - 1 < finish):  # u_{k-1} was applied: the observer drove step k-1
+        odometry = rec.odometry(k - 1, i)
     return StepReturns(step=k, landmarks=landmarks, vehicles=vehicles, odometry=odometry)
 
 
@@ -65,12 +62,10 @@ class OnlineHook:
     """
 
     def __init__(self, name: str, options: Mapping[str, Any] | None, observer: int) -> None:
-        import estimators
-
         self.name, self.options, self.observer = name, dict(options or {}), int(observer)
         try:
-            self._fresh = estimators.make_online(name, **self.options)  # fail now, not at reset
-        except estimators.EstimatorError as exc:
+            self._fresh = _make_online(name, self.options)  # fail now, not at reset
+        except ValueError as exc:  # EstimatorError
             raise ConfigError(
                 f"config['online_estimator'] = {name!r} with online_estimator_options {self.options!r}: {exc}"
             ) from exc
@@ -79,10 +74,9 @@ class OnlineHook:
 
     def start(self, sim: Simulation) -> None:
         """Start a fresh estimator on ``sim``'s new episode and feed it step 0's returns."""
-        from estimators import make_online
         from estimators.online import OnlineDriver, OnlineStart
 
-        estimator = self._fresh if self._fresh is not None else make_online(self.name, **self.options)
+        estimator = self._fresh if self._fresh is not None else _make_online(self.name, self.options)
         self._fresh = None
         problem = sim.episode_log.problem()
         # the observer's knowledge as the log tells it, with the objectives of the whole horizon
@@ -132,6 +126,20 @@ class OnlineHook:
     def run(self, sim: Simulation) -> Any:
         """The :class:`~estimators.online.OnlineRun` of ``sim``'s episode so far."""
         return self.driver.result(sim.episode_log.problem())
+
+
+def _make_online(name: str, options: Mapping[str, Any]) -> Any:
+    """The online estimator ``name`` with ``options``; :class:`~estimators.EstimatorError` if
+    there is none of that name, it does not take the options, or it is a batch estimator."""
+    import estimators
+
+    est = estimators.make(name, **options)
+    if estimators.kind_of_object(est) != "online":
+        raise estimators.EstimatorError(
+            f"{name!r} is a batch estimator, run at the episode's end with config['estimator']; "
+            f"online estimators: {', '.join(estimators.names(kind='online'))}"
+        )
+    return est
 
 
 def current_estimate(hook: OnlineHook | None) -> dict[str, Any] | None:

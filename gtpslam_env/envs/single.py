@@ -17,7 +17,7 @@ from gtpslam_env.game import Game
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.observation import flat_layout, observation_space, with_estimate
-from gtpslam_env.opponents import make_opponent, opponent_class
+from gtpslam_env.opponents import act, make_opponent, opponent_class
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
 
@@ -198,7 +198,6 @@ class HighwaySlamEnv(gym.Env):
         self._overrides: dict[str, Any] = dict(config or {})
         self.env_config = validate_config(config)
         self._opponents: list = []
-        self._world_state: list[bool] = []
         self.scene: HighwayScene | None = None
         self._pending: dict[str, Any] | None = None
         self._build(self.env_config, make_estimator_hook(self.env_config), _online_hook(self.env_config))
@@ -287,7 +286,6 @@ class HighwaySlamEnv(gym.Env):
         self._opponents = [
             make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
         ]
-        self._world_state = [bool(getattr(policy, "uses_world_state", False)) for policy in self._opponents]
         self._flat = cfg["observation"] == "flat"
         self._layout = flat_layout(cfg) if self._flat else None
         info = {"step": 0, "collision": bool(sim.collision[0]), "off_road": bool(sim.off_road[0])}
@@ -316,10 +314,10 @@ class HighwaySlamEnv(gym.Env):
         controls = np.zeros(sim.n_vehicles)
         controls[0] = yaw_rate(action, m, "action")
         frame, active, k, states = sim.frame, sim.active, sim.k, sim.states
-        for i, (policy, world_state) in enumerate(zip(self._opponents, self._world_state, strict=True), start=1):
+        for i, policy in enumerate(self._opponents, start=1):
             if active[i]:
                 observation = frame.observation(i)
-                action = policy(observation, k, states) if world_state else policy(observation, k)
+                action = act(policy, observation, k, states)
                 controls[i] = yaw_rate(action, m, f"the action of opponent vehicle_{i}")
         out = sim.step(controls)
         terminated = bool(out.terminated[0])

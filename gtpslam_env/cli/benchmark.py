@@ -1,0 +1,145 @@
+"""``gtpslam benchmark``: run the Monte Carlo benchmark (the paper's comparison) from a preset
+(:mod:`gtpslam_env.benchmark.presets`) and the options over it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from gtpslam_env.cli import config_argument, register
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    import math
+
+    from gtpslam_env.benchmark.presets import DEFAULT_ESTIMATORS, DRIVER_VARIATION, DRIVERS, PRESETS, SPARSE_SENSING
+
+    p.add_argument(
+        "--preset",
+        choices=list(PRESETS),
+        default="quick",
+        help="quick (default, ~2 min), paper (20 levels x 50 runs), sparse (the paper's levels and runs, "
+        f"inter-vehicle returns only within {SPARSE_SENSING['vehicle_sensing_range']:g} m and a "
+        f"{math.degrees(SPARSE_SENSING['vehicle_field_of_view']):.0f}° field of view) or matched (the ego "
+        "alone in a world bundle adjustment models exactly, with covariances: the consistency check); "
+        "--config, --driver-variation, --known-initial-states and --drivers apply on top",
+    )
+    p.add_argument("--noise", type=float, nargs="+", help="noise levels σ (default: the preset's)")
+    p.add_argument("--runs", type=int, help="experiments per noise level (default: the preset's)")
+    p.add_argument(
+        "--estimators",
+        nargs="+",
+        default=None,
+        help="registered estimators, each with options as name:key=value (default: the preset's, else "
+        f"{' '.join(DEFAULT_ESTIMATORS)}); online estimators (estimators.names(kind='online'), e.g. "
+        "gtp-slam-online) replay each episode's log step by step and add the filtered RMSE and the per-step "
+        "latency to their rows; an oracle (oracle-objectives) is given the true objectives",
+    )
+    p.add_argument(
+        "--covariances",
+        action="store_true",
+        help="covariances=True to the estimators that take it: NEES per row, ANEES in the summary and "
+        "consistency.png (the matched preset sets it)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="base seed; each run's seed derives from (seed, σ, run)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: the CPU count)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local process pool or Ray")
+    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--out", type=Path, help="output folder (default: runs/<preset>-<spec hash>)")
+    p.add_argument(
+        "--driver-variation",
+        action="store_true",
+        help=f"hidden per-driver variation of the objectives ({DRIVER_VARIATION})",
+    )
+    p.add_argument("--known-initial-states", choices=("ego", "all"), default=None, help="what an estimator knows")
+    p.add_argument("--config", type=config_argument, default=None, help="more environment overrides (JSON)")
+    p.add_argument(
+        "--drivers",
+        choices=DRIVERS,
+        default=DRIVERS[0],
+        help="open-loop (default): the vehicles replay their Nash plan; feedback: they play feedback Nash "
+        "strategies on the true states (agents.play_episode's drivers)",
+    )
+    p.add_argument(
+        "--rpe-delta",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="the step offset of the relative pose error columns (metrics.rpe; default 1)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def benchmark_spec(args: argparse.Namespace):
+    """The :class:`~gtpslam_env.benchmark.BenchmarkSpec` of parsed ``gtpslam benchmark`` arguments:
+    the preset, then ``--config``, ``--driver-variation`` and ``--known-initial-states`` over its config."""
+    from gtpslam_env.benchmark.presets import DRIVER_VARIATION
+    from gtpslam_env.benchmark.sweep import BenchmarkSpec
+
+    config = dict(args.config or {})
+    if args.driver_variation:
+        config.update(DRIVER_VARIATION)
+    if args.known_initial_states:
+        config["known_initial_states"] = args.known_initial_states
+    return BenchmarkSpec.preset(
+        args.preset,
+        noise=tuple(args.noise) if args.noise else None,
+        runs=args.runs,
+        seed=args.seed,
+        estimators=tuple(args.estimators) if args.estimators else None,
+        config=config,
+        drivers=args.drivers,
+        rpe_delta=args.rpe_delta,
+        covariances=True if args.covariances else None,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+
+    from gtpslam_env.benchmark import run_benchmark
+    from gtpslam_env.benchmark.stats import summarise
+    from gtpslam_env.benchmark.sweep import BenchmarkError
+    from gtpslam_env.benchmark.tables import format_summary
+
+    try:
+        spec = benchmark_spec(args)
+        out = args.out or Path("runs") / f"{args.preset}-{spec.fingerprint()}"
+        workers = args.workers or os.cpu_count() or 1
+        n = len(spec.noise) * spec.runs
+        print(
+            f"benchmark: {len(spec.noise)} noise levels x {spec.runs} runs = {n} experiments, "
+            f"estimators {', '.join(spec.estimators)}, drivers {spec.drivers}, "
+            f"{workers} workers ({args.backend}) -> {out}"
+        )
+        result = run_benchmark(
+            spec, out, workers=workers, backend=args.backend, address=args.address, progress=not args.no_progress
+        )
+    except BenchmarkError as exc:
+        print(f"gtpslam benchmark: error: {exc}", file=sys.stderr)
+        return 2
+    timing = result["timing"]
+    rows = [row for rec in result["result"].records for row in rec["rows"]]
+    print(format_summary(summarise(rows)))
+    rate = timing["experiments_per_s"]
+    print(
+        f"{timing['experiments_run']} experiments run, {timing['experiments_resumed']} resumed, "
+        f"in {timing['elapsed_s']:.1f} s ({rate:.2f} experiments/s)"
+    )
+    failed = sum(r["status"] == "failed" for r in rows)
+    if failed:
+        print(f"{failed} estimator runs failed: see the error column of {result['paths']['results']}")
+    if timing.get("experiments_from_other_code"):
+        print(
+            f"warning: {timing['experiments_from_other_code']} of the resumed experiments were computed by other "
+            f"code than this (gtpslam_env, estimators, agents changed since): delete {Path(out) / 'experiments'} "
+            "to recompute them, or pick another --out",
+            file=sys.stderr,
+        )
+    for name, path in result["paths"].items():
+        print(f"  {name}: {path}")
+    return 0
+
+
+register("benchmark", "run the Monte Carlo benchmark (the paper's comparison)", add_arguments, run)

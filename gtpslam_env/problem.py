@@ -1,0 +1,90 @@
+"""The estimation problem: what an estimator is given (:class:`Problem`), and the cut of a
+game or a problem to its first ``k`` steps (:func:`cut_game`, :func:`cut_problem`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from gtpslam_env.game import Game, Observations
+from gtpslam_env.measurements import LandmarkReturns
+
+
+@dataclass(frozen=True)
+class Problem:
+    """What an estimator is given: the observer's measurements, the initial-state knowledge
+    and the nominal objectives (inside ``game``), and nothing of the ground truth beyond
+    what the observer (ego) knows of itself: its initial state and its own objective.
+
+    - ``game``: the nominal game, with the observer's own objective (its lane targets and
+      cost σ's) its true one: the ego knows the plan it drives, as it knows its start
+      (they differ only with driver variation). ``game.initial_std[i] == 0`` marks an initial state
+      known exactly (held at ``game.initial_states[i]``): the observer's own, or every
+      vehicle's with ``known_initial_states="all"``; the others are Gaussian priors
+      around their nominal starts with σ ``initial_state_std``.
+    - ``observations``: the observer's landmark, inter-vehicle and odometry returns. The
+      landmark returns' ``landmark`` column is the problem's local index ``0 … M−1``.
+    - ``n_landmarks`` ``M``: the landmarks the observer measured at least once; nothing is
+      told of the others (neither their count nor their kinds). An estimate's
+      ``landmarks`` is ``(M, 2)`` in this order.
+    - ``landmark_kinds`` ``(M,)``: the kinds of those landmarks.
+    - ``landmark_ids`` ``(M,)``: the log's ids of those landmarks (sorted), so an
+      estimate can be scored against the log; estimators need not read it.
+    - ``last_sensed_steps`` ``(N,)``: for the observer, its own finish step (the last
+      step it drove, ``K`` if it drove to the end); for every other vehicle, the last
+      step at which the observer sensed it (an inter-vehicle return), −1 if never. After
+      it nothing is known of the vehicle: a vehicle that finished (crashed, left the road)
+      or drove out of view may be dropped from the interaction terms from there on.
+    """
+
+    game: Game
+    observations: Observations
+    n_landmarks: int
+    landmark_kinds: np.ndarray  # (M,) str
+    observer: int
+    landmark_ids: np.ndarray  # (M,) int, the log's landmark ids
+    last_sensed_steps: np.ndarray  # (N,) int
+    objectives: str = "nominal"  # "nominal" (the others' told objectives) | "true" (an oracle's problem)
+
+    @property
+    def n_players(self) -> int:
+        return self.game.n_players
+
+    @property
+    def horizon(self) -> int:
+        return self.game.horizon
+
+
+def cut_game(game: Game, k: int) -> Game:
+    """``game`` over steps ``0 … k``: its lane targets cut to ``k + 1`` columns (the rest is per player)."""
+    return replace(game, lane_targets=np.asarray(game.lane_targets)[:, : k + 1].copy())
+
+
+def cut_problem(problem: Problem, k: int) -> Problem:
+    """The problem of the first ``k`` steps of ``problem``: what a batch estimator re-solving
+    from scratch at step ``k`` is given (the returns of steps ``0 … k``, the odometry of
+    ``u_0 … u_{k−1}``, the game cut to ``k`` steps, the landmarks returned by then,
+    re-indexed ``0 … M_k−1`` in ascending log id). Equal to the problem of the episode's log
+    cut at step ``k``; ``cut_problem(p, p.horizon)`` is ``p``'s content. :class:`ValueError`
+    for a step outside ``0 … problem.horizon``."""
+    if not 0 <= k <= problem.horizon:
+        raise ValueError(f"cannot cut a problem of {problem.horizon} steps at step {k}")
+    obs = problem.observations
+    lm = obs.landmark_returns.select(obs.landmark_returns.step <= k)
+    rel = obs.relative_returns.select(obs.relative_returns.step <= k)
+    odo = obs.odometry.select(obs.odometry.step < k)
+    local = np.unique(lm.landmark)  # the problem's indices of the landmarks returned by step k
+    lm = LandmarkReturns(lm.step, lm.observer, np.searchsorted(local, lm.landmark), lm.values, lm.std)
+    last = np.full(problem.n_players, -1, dtype=np.int64)
+    np.maximum.at(last, rel.target, rel.step)
+    last[problem.observer] = min(int(problem.last_sensed_steps[problem.observer]), k)
+    return replace(
+        problem,
+        game=cut_game(problem.game, k),
+        observations=Observations(lm, rel, odo),
+        n_landmarks=int(local.size),
+        landmark_kinds=np.asarray(problem.landmark_kinds)[local].copy(),
+        landmark_ids=np.asarray(problem.landmark_ids, dtype=np.int64)[local].copy(),
+        last_sensed_steps=last,
+    )
