@@ -26,11 +26,14 @@ DEFAULT = ("bundle-adjustment", "potential", "gtp-slam")
 
 
 def _best(est, problem, repeats: int) -> tuple[float, float, float]:
-    """(own wall time, covariance time, whole call) of ``est`` on ``problem``: minima over ``repeats``."""
+    """(own wall time, covariance time, whole call) of ``est`` on ``problem`` (:func:`estimators.run`):
+    minima over ``repeats``."""
+    import estimators
+
     own, cov, call = [], [], []
     for _ in range(repeats):
         start = time.perf_counter()
-        e = est.estimate(problem)
+        e = estimators.run(est, problem).estimate
         call.append(time.perf_counter() - start)
         own.append(e.diagnostics.wall_time)
         cov.append(float(e.diagnostics.extra.get("covariance_time", float("nan"))))
@@ -46,10 +49,9 @@ def measure(specs: Sequence[str], noise: Sequence[float], seeds: int, repeats: i
     for sigma in noise:
         problems = [agents.play_episode(config={"noise_std": sigma}, seed=s).problem() for s in range(seeds)]
         for spec in specs:
-            name, options = estimators.parse_spec(spec)
-            plain = estimators.make(name, **{**options, "covariances": False})
-            with_cov = estimators.make(name, **{**options, "covariances": True})
-            with_cov.estimate(problems[0])  # warm-up (imports, caches)
+            plain = estimators.make(spec, covariances=False)
+            with_cov = estimators.make(spec, covariances=True)
+            estimators.run(with_cov, problems[0])  # warm-up (imports, caches)
             runs = []
             for problem in problems:
                 own, _, plain_call = _best(plain, problem, repeats)

@@ -18,28 +18,21 @@ def measure(
     specs: Sequence[str], noise: Sequence[float], seeds: int, config: dict | None = None
 ) -> list[dict[str, float | str]]:
     """One row per (σ, estimator): medians over ``seeds`` episodes (``config`` on top of the
-    default scenario). An oracle (``reads_truth``) is given the log's oracle problem, as in the
-    benchmark."""
+    default scenario), each run with :func:`estimators.run` (an oracle is given the log's oracle
+    problem, as in the benchmark)."""
     import agents
     import estimators
     from gtpslam_env.metrics import rmse
 
-    built = []
-    for spec in specs:
-        name, options = estimators.parse_spec(spec)
-        built.append((spec, estimators.make(name, **options)))
+    built = [(spec, estimators.make(spec)) for spec in specs]
     rows = []
     for sigma in noise:
         logs = [agents.play_episode(config={**(config or {}), "noise_std": sigma}, seed=s) for s in range(seeds)]
         for spec, est in built:
-
-            def problem(log, est=est):
-                return log.oracle_problem() if getattr(est, "reads_truth", False) else log.problem()
-
-            est.estimate(problem(logs[0]))  # warm-up (imports, caches)
+            estimators.run(est, logs[0])  # warm-up (imports, caches)
             runs = []
             for log in logs:
-                e = est.estimate(problem(log))
+                e = estimators.run(est, log).estimate
                 m = rmse(e, log)
                 d = e.diagnostics
                 runs.append((d.wall_time, d.lm_iterations, d.ibr_rounds, m["position"], m["landmark"]))
@@ -67,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--driver-variation", action="store_true", help="hidden per-driver objectives, as gtpslam benchmark's"
     )
     args = parser.parse_args(argv)
-    from gtpslam_env.cli import DRIVER_VARIATION
+    from gtpslam_env.benchmark.presets import DRIVER_VARIATION
 
     rows = measure(args.estimators, args.noise, args.seeds, DRIVER_VARIATION if args.driver_variation else None)
     print(f"medians over {args.seeds} Nash episodes of the default scenario (4 vehicles, K=166)")

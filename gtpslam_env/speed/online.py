@@ -34,7 +34,7 @@ def batch_counterpart(name: str) -> str | None:
     import estimators
 
     base = name.removesuffix("-online")
-    return base if base != name and base in estimators.names() else None
+    return base if base != name and base in estimators.names(kind="batch") else None
 
 
 @dataclass(frozen=True)
@@ -50,27 +50,14 @@ class OnlineTiming:
 
 def time_online(spec: str, log, repeats: int) -> OnlineTiming:
     """The quietest of ``repeats`` runs (least total wall time) of the online estimator ``spec``
-    (``name`` or ``name:key=value,...``) over ``log``."""
+    (``name`` or ``name:key=value,...``) over ``log``'s problem (:func:`estimators.run`)."""
     import estimators
-    from estimators.online import OnlineDriver, OnlineStart, StepReturns
 
-    name, options = estimators.parse_spec(spec)
     problem = log.problem()
     best = None
     for _ in range(max(1, repeats)):
-        est = estimators.make_online(name, **options)
-        t0, c0 = time.perf_counter(), time.thread_time()
-        driver = OnlineDriver(est, OnlineStart.of_problem(problem))
-        start_wall, start_cpu = time.perf_counter() - t0, time.thread_time() - c0
-        cpu = []
-        for k in range(problem.horizon + 1):
-            returns = StepReturns.of_problem(problem, k)
-            t0 = time.thread_time()
-            driver.update(returns)
-            cpu.append(time.thread_time() - t0)
-        timing = OnlineTiming(
-            np.asarray(driver.latencies), np.asarray(cpu), start_wall, start_cpu, driver.result(problem)
-        )
+        run = estimators.run(estimators.make(spec), problem).online
+        timing = OnlineTiming(run.latencies, run.cpu_latencies, run.start_wall, run.start_cpu, run)
         if best is None or timing.wall.sum() < best.wall.sum():
             best = timing
     return best
@@ -87,7 +74,7 @@ def time_batch(name: str, problem, repeats: int) -> tuple[float, float]:
         # From scratch: a re-solve at a new step has a new layout, so the LM damping cache never hits.
         lm._damping.cache_clear()
         t0, c0 = time.perf_counter(), time.thread_time()
-        est.estimate(problem)
+        estimators.run(est, problem)
         walls.append(time.perf_counter() - t0)
         cpus.append(time.thread_time() - c0)
     return min(walls), min(cpus)
@@ -102,7 +89,7 @@ def speed_report(names: Sequence[str], noise: float, seed: int, repeats: int, ho
     steps, default the scenario's); returns 0."""
     import agents
     import estimators
-    from estimators.online import cut_problem
+    from gtpslam_env.problem import cut_problem
 
     log = agents.play_episode(config={"noise_std": noise, "horizon": horizon}, seed=seed)
     problem = log.problem()
@@ -113,9 +100,10 @@ def speed_report(names: Sequence[str], noise: float, seed: int, repeats: int, ho
         f"{problem.n_players} vehicles, K = {horizon}; best of {repeats} runs; times in ms (wall / CPU)"
     )
     for spec in names:
-        name, options = estimators.parse_spec(spec)
+        name, _ = estimators.parse_spec(spec)
         try:
-            estimators.make_online(name, **options)
+            if estimators.kind_of_object(estimators.make(spec)) != "online":
+                raise estimators.EstimatorError(f"{name!r} is a batch estimator")
         except Exception as exc:  # another helper's estimator may not import yet: say so, go on
             print(f"\n{spec}: skipped, it does not load ({type(exc).__name__}: {exc})")
             continue
@@ -180,7 +168,6 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int, ho
     """Print median RMSE of each online estimator's final and filtered estimates against its batch counterpart."""
     import agents
     import estimators
-    from estimators.online import run_online
     from gtpslam_env.metrics import rmse
 
     print(f"\naccuracy: medians over seeds 0..{seeds - 1} of Nash episodes of the default scenario")
@@ -189,10 +176,10 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int, ho
     for sigma in noise:
         logs = [agents.play_episode(config={"noise_std": sigma, "horizon": horizon}, seed=s) for s in range(seeds)]
         for spec in names:
-            name, options = estimators.parse_spec(spec)
+            name, _ = estimators.parse_spec(spec)
             batch = batch_counterpart(name)
             try:
-                runs = [run_online(name, log, **options) for log in logs]
+                runs = [estimators.run(spec, log).online for log in logs]
             except Exception as exc:
                 print(f"{sigma:>6.2f} {spec:<34} skipped ({type(exc).__name__}: {exc})")
                 continue
@@ -200,7 +187,7 @@ def accuracy_report(names: Sequence[str], noise: Sequence[float], seeds: int, ho
             for log, run in zip(logs, runs, strict=True):
                 final = rmse(run.estimate, log)
                 filtered = rmse(_Trajectories(run.filtered, run.estimate.landmarks), log)
-                b = rmse(estimators.make(batch).estimate(log.problem()), log) if batch else None
+                b = rmse(estimators.run(batch, log).estimate, log) if batch else None
                 nan = float("nan")
                 rows.append(
                     (
@@ -243,7 +230,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=10, help="episodes per noise level for --accuracy (default 10)")
     parser.add_argument("--accuracy-noise", type=float, nargs="+", default=[0.05, 0.5])
     args = parser.parse_args(argv)
-    names = args.estimators or estimators.online_names()
+    names = args.estimators or estimators.names(kind="online")
     speed_report(names, args.noise, args.seed, args.repeats, args.horizon)
     if args.accuracy:
         accuracy_report(names, args.accuracy_noise, args.seeds, args.horizon)

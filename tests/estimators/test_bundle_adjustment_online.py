@@ -16,11 +16,12 @@ import agents
 import estimators
 from estimators import EstimatorError, OnlineStart, StepReturns
 from estimators.bundle_adjustment_online import BundleAdjustmentOnline
-from estimators.online import OnlineDriver, cut_problem
+from estimators.online import OnlineDriver
 from gtpslam_env import dynamics
 from gtpslam_env.log import Problem
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.metrics import rmse
+from gtpslam_env.problem import cut_problem
 
 
 @cache

@@ -10,11 +10,12 @@ import pytest
 import agents
 import estimators
 from estimators import EstimatorError
-from estimators.online import OnlineDriver, OnlineStart, StepReturns, cut_problem, run_online
+from estimators.online import OnlineDriver, OnlineStart, StepReturns
 from gtpslam_env import dynamics
 from gtpslam_env.benchmark import SPARSE_SENSING
 from gtpslam_env.config import default_config
 from gtpslam_env.metrics import rmse
+from gtpslam_env.problem import cut_problem
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr
 
@@ -22,7 +23,7 @@ from gtpslam_env.solver import solve_ibr
 def _drive(log, **options):
     """Every step's OnlineEstimate and the run's result."""
     problem = log.problem()
-    driver = OnlineDriver(estimators.make_online("gtp-slam-online", **options), OnlineStart.of_problem(problem))
+    driver = OnlineDriver(estimators.make("gtp-slam-online", **options), OnlineStart.of_problem(problem))
     answers = [driver.update(StepReturns.of_problem(problem, k)) for k in range(problem.horizon + 1)]
     return answers, driver.result(problem)
 
@@ -135,7 +136,7 @@ def test_a_failed_update_keeps_the_last_estimate():
         def update(self, *args, **kwargs):
             raise RuntimeError("indeterminant linear system (injected)")
 
-    est = estimators.make_online("gtp-slam-online")
+    est = estimators.make("gtp-slam-online")
     driver = OnlineDriver(est, OnlineStart.of_problem(problem))
     for k in range(20):
         before = driver.update(StepReturns.of_problem(problem, k))
@@ -157,15 +158,15 @@ def test_a_failed_update_keeps_the_last_estimate():
 
 def test_options_and_order_are_checked():
     with pytest.raises(EstimatorError, match="certify_every"):
-        estimators.make_online("gtp-slam-online", certify_every=-1)
+        estimators.make("gtp-slam-online", certify_every=-1)
     with pytest.raises(EstimatorError, match="no option"):
-        estimators.make_online("gtp-slam-online", horizon=3)
-    est = estimators.make_online("gtp-slam-online", order=[0, 0, 1, 2])
+        estimators.make("gtp-slam-online", horizon=3)
+    est = estimators.make("gtp-slam-online", order=[0, 0, 1, 2])
     log = agents.play_episode(config={"noise_std": 0.05, "horizon": 5}, seed=0)
     with pytest.raises(EstimatorError, match="permutation"):
         est.start(OnlineStart.of_problem(log.problem()))
     with pytest.raises(EstimatorError, match="no step"):
-        estimators.make_online("gtp-slam-online").current()
+        estimators.make("gtp-slam-online").current()
 
 
 def test_finish_after_follows_the_sensing_config():
@@ -175,15 +176,15 @@ def test_finish_after_follows_the_sensing_config():
     scenario = make_scenario(log.config, log.seed)
     assert OnlineStart.of_problem(log.problem(), scenario).vehicles_always_in_view is False
     assert OnlineStart.of_problem(log.problem(), make_scenario(default_config(), 0)).vehicles_always_in_view is True
-    auto = run_online("gtp-slam-online", log)
+    auto = estimators.run("gtp-slam-online", log).online
     assert auto.updates[-1]["dropped_returns"] == 0
     # the rule that suits full sensing drops the returns of a vehicle back in view
-    once = run_online("gtp-slam-online", log, finish_after=1)
+    once = estimators.run(estimators.make("gtp-slam-online", finish_after=1), log).online
     assert once.updates[-1]["dropped_returns"] > 0
-    never = run_online("gtp-slam-online", log, finish_after=None)
+    never = estimators.run(estimators.make("gtp-slam-online", finish_after=None), log).online
     np.testing.assert_array_equal(auto.estimate.states, never.estimate.states)
     with pytest.raises(EstimatorError, match="finish_after"):
-        estimators.make_online("gtp-slam-online", finish_after=0)
+        estimators.make("gtp-slam-online", finish_after=0)
 
 
 def test_sparse_sensing_final_estimate_matches_batch():
@@ -192,7 +193,7 @@ def test_sparse_sensing_final_estimate_matches_batch():
     # largest state difference 1 mm; before the fallback online was 1.218 m, 1.56 m off the batch
     log = agents.play_episode(config={"noise_std": 0.5, "horizon": 60, **SPARSE_SENSING}, seed=0)
     batch = estimators.make("gtp-slam").estimate(log.problem())
-    run = run_online("gtp-slam-online", log)
+    run = estimators.run("gtp-slam-online", log).online
     assert run.updates[-1]["start_fallback"] is True
     assert np.abs(run.estimate.states[..., :2] - batch.states[..., :2]).max() < 0.05
     assert abs(rmse(run.estimate, log)["position"] - rmse(batch, log)["position"]) < 0.02 * rmse(batch, log)["position"]

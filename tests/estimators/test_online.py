@@ -1,5 +1,6 @@
-"""The online estimator interface (estimators.online): run_online, the driver's checks of
-the returns, the filtered trajectory, make_online and third-party online plugins."""
+"""The online estimator interface (estimators.online): online runs through estimators.run, the
+driver's checks of the returns, the filtered trajectory, the registry's online entries and
+third-party online plugins."""
 
 from __future__ import annotations
 
@@ -12,11 +13,20 @@ import pytest
 
 import agents
 import estimators
-from estimators import EstimatorError, OnlineEstimate, OnlineInputError, OnlineStart, StepReturns, run_online
-from estimators.online import OnlineDriver, cut_problem
+from estimators import EstimatorError, OnlineEstimate, OnlineInputError, OnlineStart, StepReturns
+from estimators.online import OnlineDriver
 from gtpslam_env import dynamics
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.problem import cut_problem
+from gtpslam_env.recorder import draw_odometry
+
+
+def run_online(estimator, log):
+    """The online run of ``estimator`` (a name or an object) on ``log``, through estimators.run."""
+    run = estimators.run(estimator, log)
+    assert run.kind == "online" and run.online.estimate is run.estimate
+    return run.online
 
 
 @cache
@@ -52,10 +62,10 @@ class Smoothing:
         return self.last
 
 
-# --- run_online -----------------------------------------------------------------------------
+# --- online runs -----------------------------------------------------------------------------
 
 
-def test_run_online_shapes_latencies_and_final_estimate():
+def test_an_online_run_has_shapes_latencies_and_the_final_estimate():
     log = episode()
     problem = log.problem()
     n, k = problem.n_players, problem.horizon
@@ -64,6 +74,7 @@ def test_run_online_shapes_latencies_and_final_estimate():
     assert run.estimate.landmarks.shape == (problem.n_landmarks, 2)
     assert run.filtered.shape == (n, k + 1, 3) and np.all(np.isfinite(run.filtered))
     assert run.latencies.shape == (k + 1,) and np.all(run.latencies > 0)
+    assert run.cpu_latencies.shape == (k + 1,) and np.all(run.cpu_latencies >= 0) and run.start_wall >= 0
     assert [u["k"] for u in run.updates] == list(range(k + 1))
     d = run.estimate.diagnostics
     assert d.converged and d.extra["failed_updates"] == []
@@ -94,10 +105,8 @@ def test_step_returns_of_a_problem_hold_exactly_its_returns():
     np.testing.assert_array_equal(seen, problem.landmark_ids)  # keyed by the log's ids
 
 
-def test_run_online_rejects_options_with_an_object_and_a_wrong_answer():
+def test_an_online_run_rejects_a_wrong_answer():
     log = episode()
-    with pytest.raises(EstimatorError, match="only with an estimator name"):
-        run_online(Smoothing(), log, shift=0.1)
 
     class WrongStep(Smoothing):
         def update(self, returns):
@@ -224,6 +233,7 @@ def test_cut_problem_is_the_problem_of_the_log_cut_at_that_step():
         true_game=log.true_game,
         nominal_game=log.nominal_game,
         finish_steps=np.minimum(log.finish_steps, k),
+        odometry=draw_odometry(log.config, log.seed, log.controls[:, :k], np.minimum(log.finish_steps, k)),
     )
     expected, cut = short.problem(), cut_problem(log.problem(), k)
     assert cut.n_landmarks == expected.n_landmarks < log.problem().n_landmarks
@@ -235,11 +245,11 @@ def test_cut_problem_is_the_problem_of_the_log_cut_at_that_step():
         for f in dataclasses.fields(a):
             np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name))
     assert len(cut.observations.odometry) == k
-    with pytest.raises(EstimatorError, match="cannot cut"):
+    with pytest.raises(ValueError, match="cannot cut"):
         cut_problem(log.problem(), log.steps + 1)
 
 
-# --- make_online and plugins ----------------------------------------------------------------
+# --- the registry's online entries and plugins -----------------------------------------------
 
 PLUGIN = '''
 import numpy as np
@@ -274,26 +284,33 @@ class Lacking:
 '''
 
 
-@pytest.fixture
-def online_plugins(tmp_path, monkeypatch):
-    """Install online plugins the way pip does: a dist-info with entry_points.txt on sys.path."""
+def _install(tmp_path, monkeypatch, group: str) -> None:
+    """Install the online plugins the way pip does: a dist-info with entry_points.txt on sys.path."""
     dist = tmp_path / "gtpslam_still-0.1.0.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: gtpslam-still\nVersion: 0.1.0\n")
     (dist / "entry_points.txt").write_text(
-        "[gtpslam_env.online_estimators]\nstill = still_online:Still\nlacking = still_online:Lacking\n"
+        f"[{group}]\nstill = still_online:Still\nlacking = still_online:Lacking\n"
         "broken-online = no_such_module_here:Thing\n"
     )
     (tmp_path / "still_online.py").write_text(PLUGIN)
     monkeypatch.syspath_prepend(str(tmp_path))
+
+
+@pytest.fixture
+def online_plugins(tmp_path, monkeypatch):
+    """Online plugins registered under the one entry-point group, gtpslam_env.estimators."""
+    _install(tmp_path, monkeypatch, estimators.ENTRY_POINT_GROUP)
     yield
     sys.modules.pop("still_online", None)
 
 
-def test_a_third_party_online_plugin_runs_through_run_online(online_plugins):
-    assert estimators.online_names()[:2] == ["gtp-slam-online", "bundle-adjustment-online"]
-    assert "still" in estimators.online_names()
-    est = estimators.make_online("still", scale=1.0)
+def test_a_third_party_online_plugin_runs_through_estimators_run(online_plugins):
+    assert estimators.names(kind="online")[:2] == ["gtp-slam-online", "bundle-adjustment-online"]
+    assert "still" in estimators.names(kind="online") and "still" not in estimators.names(kind="batch")
+    assert "lacking" not in estimators.names(kind="online")  # it is no estimator of either kind
+    assert estimators.kind_of("still") == "online" and estimators.kind_of("gtp-slam") == "batch"
+    est = estimators.make("still", scale=1.0)
     assert est.name == "still" and est.options == {}
     log = episode()
     run = run_online("still", log)
@@ -301,19 +318,31 @@ def test_a_third_party_online_plugin_runs_through_run_online(online_plugins):
     assert run.latencies.shape == (log.steps + 1,)
 
 
-def test_make_online_errors_name_the_problem(online_plugins):
-    with pytest.raises(EstimatorError, match=r"unknown online estimator 'nope'; available: gtp-slam-online"):
-        estimators.make_online("nope")
-    with pytest.raises(EstimatorError, match=r"'bundle-adjustment'.*a batch estimator: use estimators.make"):
-        estimators.make_online("bundle-adjustment")
+def test_the_old_online_group_is_read_with_a_deprecation_warning(tmp_path, monkeypatch):
+    _install(tmp_path, monkeypatch, estimators.DEPRECATED_ONLINE_GROUP)
+    try:
+        with pytest.warns(DeprecationWarning, match="gtpslam_env.online_estimators.*deprecated"):
+            assert "still" in estimators.names(kind="online")
+        with pytest.warns(DeprecationWarning):
+            run = run_online("still", episode())
+        assert run.latencies.shape == (episode().steps + 1,)
+    finally:
+        sys.modules.pop("still_online", None)
+
+
+def test_online_registry_errors_name_the_problem(online_plugins):
+    with pytest.raises(EstimatorError, match=r"unknown estimator 'nope'; available: gtp-slam, .*gtp-slam-online"):
+        estimators.make("nope")
     with pytest.raises(EstimatorError, match=r"'still' does not take the options colour"):
-        estimators.make_online("still", colour="red")
+        estimators.make("still", colour="red")
     with pytest.raises(EstimatorError, match=r"'lacking': Lacking has no callable update"):
-        estimators.make_online("lacking")
+        estimators.make("lacking")
     with pytest.raises(EstimatorError, match=r"'broken-online' \(no_such_module_here:Thing\) failed to load"):
-        estimators.make_online("broken-online")
+        estimators.make("broken-online")
     with pytest.raises(EstimatorError, match=r"has no option 'colour'"):
-        estimators.make_online("bundle-adjustment-online", colour="red")
+        estimators.make("bundle-adjustment-online", colour="red")
+    with pytest.raises(EstimatorError, match=r"estimator 'gtp-slam-online' has no option 'colour'"):
+        estimators.make("gtp-slam-online:colour=red")
 
 
 # --- gtpslam speed online -------------------------------------------------------------------

@@ -11,11 +11,11 @@ import estimators
 from estimators import Diagnostics, Estimate, EstimatorError
 from estimators import registry as registry_module
 from estimators.initial import initial_guess
-from estimators.online import cut_problem
 from estimators.registry import BUILTINS
 from gtpslam_env.config import validate_config
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.measurements import empty_landmark_returns, empty_relative_returns
+from gtpslam_env.problem import cut_problem
 from gtpslam_env.scenario import make_scenario
 
 EXAMPLE = __import__("pathlib").Path(__file__).parents[2] / "examples" / "dead_reckoning_plugin"
@@ -200,10 +200,11 @@ def test_check_problem_names_bad_odometry(log):
 
 @pytest.mark.parametrize("name", [n for n in BUILTINS if not getattr(estimators.factory(n), "reads_truth", False)])
 def test_every_builtin_estimates_a_problem_of_no_steps(name):
-    # an episode cut at step 0 (estimators.online.cut_problem): only x_0 and the first returns
+    # an episode cut at step 0 (gtpslam_env.problem.cut_problem): only x_0 and the first returns;
+    # batch and online built-ins alike, through estimators.run
     log = agents.play_episode(config={"horizon": 5}, seed=1)
     problem = cut_problem(log.problem(), 0)
-    est = estimators.make(name).estimate(problem)
+    est = estimators.run(name, problem).estimate
     assert est.states.shape == (log.n_vehicles, 1, 3) and est.controls.shape == (log.n_vehicles, 0)
     assert np.all(np.isfinite(est.states))
     np.testing.assert_allclose(est.states[0, 0], log.states[0, 0])  # the ego's known start

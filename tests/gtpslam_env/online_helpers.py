@@ -74,5 +74,5 @@ class DeadReckoningOnline:
         return self.last
 
 
-if NAME not in estimators.online_names():
-    estimators.register_online(NAME, DeadReckoningOnline)
+if NAME not in estimators.names(kind="online"):
+    estimators.register(NAME, DeadReckoningOnline, kind="online")

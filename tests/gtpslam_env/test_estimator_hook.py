@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import agents
+import estimators
 import gtpslam_env
 from gtpslam_env import ConfigError
 
@@ -47,3 +48,29 @@ def test_unknown_estimator_is_refused_up_front():
     with pytest.raises(ConfigError, match="gtp-slamm"):
         env = gtpslam_env.parallel_env(config={"estimator": "gtp-slamm"})
         env.reset(seed=0)
+
+
+def test_an_oracle_runs_at_the_end_and_says_it_read_the_truth():
+    """config["estimator"] = "oracle-objectives": handed the log's oracle problem (estimators.run)."""
+    config = {"estimator": "oracle-objectives", "horizon": 8, "driver_lane_offset_std": 0.3}
+    env = gtpslam_env.parallel_env(config=config)
+    obs, _ = env.reset(seed=1)
+    drivers = {a: agents.NashAgent(env.scenario, i) for i, a in enumerate(env.possible_agents)}
+    infos = {}
+    while env.agents:
+        obs, _, _, _, infos = env.step({a: drivers[a](obs[a]) for a in env.agents})
+    metrics = infos["vehicle_0"]["estimator"]
+    assert metrics["reads_truth"] is True and np.isfinite(metrics["position"])
+    from gtpslam_env.metrics import rmse
+
+    by_hand = estimators.make("oracle-objectives").estimate(env.episode_log.oracle_problem())
+    assert metrics["position"] == pytest.approx(rmse(by_hand, env.episode_log)["position"], abs=1e-9)
+
+
+def test_an_ordinary_estimator_does_not_read_the_truth():
+    env = gtpslam_env.parallel_env(config={"estimator": "prediction", "horizon": 4})
+    env.reset(seed=0)
+    infos = {}
+    while env.agents:
+        _, _, _, _, infos = env.step({a: np.zeros(1, dtype=np.float32) for a in env.agents})
+    assert infos["vehicle_0"]["estimator"]["reads_truth"] is False

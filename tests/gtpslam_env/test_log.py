@@ -13,6 +13,7 @@ from gtpslam_env.config import validate_config
 from gtpslam_env.dynamics import rollout
 from gtpslam_env.log import EpisodeLog, LogFormatError
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.recorder import draw_odometry
 from gtpslam_env.scenario import STREAMS, make_scenario, nominal_initial_states, random_streams
 
 
@@ -281,7 +282,9 @@ def test_odometry_is_off_by_default_and_drawn_from_its_own_stream(log, tmp_path)
     config = {**log.config, "ego_odometry_std": sigma}
     fields = {f.name: getattr(log, f.name) for f in dataclasses.fields(log)}
     fields.pop("dt"), fields.pop("odometry")
-    on = EpisodeLog.from_episode(**{**fields, "config": config, "finish_steps": np.array([log.steps, 9, log.steps, 4])})
+    finish = np.array([log.steps, 9, log.steps, 4])
+    drawn = draw_odometry(config, log.seed, log.controls, finish)
+    on = EpisodeLog.from_episode(**{**fields, "config": config, "finish_steps": finish, "odometry": drawn})
     od = on.odometry
     # every vehicle's controls on the steps it drove, no more
     assert len(od) == 2 * log.steps + 9 + 4
@@ -289,8 +292,10 @@ def test_odometry_is_off_by_default_and_drawn_from_its_own_stream(log, tmp_path)
     err = od.values - on.controls[od.observer, od.step]
     assert abs(err.std() - sigma) < 0.1 * sigma and np.all(od.std == sigma)  # 350 draws: ±10 %
     # a log cut at an earlier step holds the same draws (the stream is step-major)
+    short_odometry = draw_odometry(config, log.seed, log.controls[:, :10], np.full(4, 10))
     short = EpisodeLog.from_episode(
-        **{**fields, "config": config, "states": log.states[:, :11], "controls": log.controls[:, :10]}
+        **{**fields, "config": config, "states": log.states[:, :11], "controls": log.controls[:, :10]},
+        odometry=short_odometry,
     )
     first = (od.step < 10) & (od.observer == 0)
     np.testing.assert_array_equal(short.odometry.values[short.odometry.observer == 0], od.values[first])

@@ -11,7 +11,7 @@ import estimators
 import gtpslam_env
 from gtpslam_env import ConfigError, sensors
 from gtpslam_env.benchmark import SPARSE_SENSING
-from gtpslam_env.cli import DRIVER_VARIATION
+from gtpslam_env.benchmark.presets import DRIVER_VARIATION
 from gtpslam_env.observation import unflatten
 from tests.gtpslam_env.env_helpers import lane_keeping_drivers
 from tests.gtpslam_env.online_helpers import NAME, DeadReckoningOnline
@@ -45,7 +45,7 @@ SPARSE = {"online_estimator": NAME, "noise_std": 0.3, **SPARSE_SENSING}
 
 
 @pytest.mark.parametrize("config", [CONFIG, SPARSE], ids=["odometry", "sparse"])
-def test_parallel_episode_ends_with_run_online_of_its_log(config):
+def test_parallel_episode_ends_with_estimators_run_of_its_log(config):
     env, records = play_parallel(config, seed=3)
     log = env.episode_log
     first = records[0][1]["vehicle_0"]["estimate"]["landmarks_mask"]
@@ -53,7 +53,7 @@ def test_parallel_episode_ends_with_run_online_of_its_log(config):
     assert bool(len(log.odometry)) == (config is CONFIG)
     if config is SPARSE:  # some steps without a return of some vehicle
         assert len(log.problem().observations.relative_returns) < 3 * 167
-    assert_same_run(env.online_run(), estimators.run_online(NAME, log))
+    assert_same_run(env.online_run(), estimators.run(NAME, log).online)
     # each step's info held the estimate of x_k then, which is the filtered trajectory's row k
     filtered = env.online_run().filtered
     for k, (_, infos) in enumerate(records):
@@ -71,12 +71,12 @@ def test_parallel_episode_ends_with_run_online_of_its_log(config):
 def test_an_episode_cut_short_matches_its_cut_log_and_a_new_episode_restarts():
     env, _ = play_parallel(CONFIG, seed=4, steps=30)
     assert env.episode_log.steps == 30
-    assert_same_run(env.online_run(), estimators.run_online(NAME, env.episode_log))
+    assert_same_run(env.online_run(), estimators.run(NAME, env.episode_log).online)
     obs, infos = env.reset(seed=5)
     assert infos["vehicle_0"]["estimate"]["step"] == 0 and env.online_run().latencies.shape == (1,)
 
 
-def test_gymnasium_episode_ends_with_run_online_of_its_log_also_when_the_ego_crashes():
+def test_gymnasium_episode_ends_with_estimators_run_of_its_log_also_when_the_ego_crashes():
     env = gym.make("gtpslam_env/Highway-v0", config={**CONFIG, "opponent": "lane-keeping"})
     for seed, yaw_rate in ((0, None), (1, 0.3)):  # lane keeping to the end; steering off the road
         obs, info = env.reset(seed=seed)
@@ -91,7 +91,7 @@ def test_gymnasium_episode_ends_with_run_online_of_its_log_also_when_the_ego_cra
         log = env.unwrapped.episode_log
         assert (log.steps == 166) == (yaw_rate is None)  # the crash ends the episode early
         run = env.unwrapped.online_run()
-        assert_same_run(run, estimators.run_online(NAME, log))
+        assert_same_run(run, estimators.run(NAME, log).online)
         np.testing.assert_array_equal(info["estimate"]["states"], run.estimate.states[:, -1])
     env.close()
 
@@ -143,7 +143,7 @@ def test_an_update_that_does_not_converge_is_flagged_and_the_episode_goes_on():
     assert [infos["vehicle_0"]["estimate"]["failed_updates"] for _, infos in records[9:13]] == [0, 1, 2, 2]
     run = env.online_run()
     assert run.estimate.diagnostics.extra["failed_updates"] == [10, 11]
-    assert_same_run(run, estimators.run_online(NAME, env.episode_log, fail_steps=[10, 11]))
+    assert_same_run(run, estimators.run(estimators.make(NAME, fail_steps=[10, 11]), env.episode_log).online)
 
 
 @pytest.mark.parametrize(
@@ -221,7 +221,7 @@ class _NaNAfter(DeadReckoningOnline):
 
 
 def test_a_non_finite_estimate_is_an_error_naming_the_step():
-    estimators.register_online("test-nan-after-5", _NaNAfter)
+    estimators.register("test-nan-after-5", _NaNAfter, kind="online")
     env = gtpslam_env.parallel_env(config={"online_estimator": "test-nan-after-5"})
     env.reset(seed=0)
     zero = {a: np.zeros(1, dtype=np.float32) for a in env.agents}
@@ -248,16 +248,16 @@ def test_configure_switches_the_online_estimator_at_the_next_reset():
     [("bundle-adjustment-online", {}), ("gtp-slam-online", DRIVER_VARIATION)],
     ids=["bundle-adjustment-online", "gtp-slam-online-driver-variation"],
 )
-def test_the_built_in_online_estimators_in_the_env_match_run_online(name, variation):
-    """The built-ins through the env and through run_online on its log. The env
-    and run_online both tell the estimator the configured horizon's objectives at step 0, which
+def test_the_built_in_online_estimators_in_the_env_match_estimators_run(name, variation):
+    """The built-ins through the env and through estimators.run on its log. The env
+    and estimators.run both tell the estimator the configured horizon's objectives at step 0, which
     gtp-slam-online uses, also for an episode cut short. With driver variation the ego is told
     its own true objective in both, the others' nominal ones."""
     env, records = play_parallel({**CONFIG, **variation, "online_estimator": name}, seed=3)
     assert env.episode_log.steps == 166
-    assert_same_run(env.online_run(), estimators.run_online(name, env.episode_log))
-    # an episode stopped early: run_online tells the estimator the whole horizon's objectives too
+    assert_same_run(env.online_run(), estimators.run(name, env.episode_log).online)
+    # an episode stopped early: estimators.run tells the estimator the whole horizon's objectives too
     cut, _ = play_parallel({**CONFIG, **variation, "online_estimator": name}, seed=3, steps=25)
     assert cut.episode_log.steps == 25
-    assert_same_run(cut.online_run(), estimators.run_online(name, cut.episode_log))
+    assert_same_run(cut.online_run(), estimators.run(name, cut.episode_log).online)
     assert all(infos["vehicle_0"]["estimate"]["converged"] for _, infos in records)

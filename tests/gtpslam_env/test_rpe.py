@@ -158,7 +158,7 @@ def test_benchmark_rows_carry_the_rpe_of_the_estimate(tmp_path):
     from gtpslam_env import cli
     from gtpslam_env.benchmark import read_table, run_benchmark
 
-    spec = cli.benchmark_spec(
+    spec = cli.benchmark.benchmark_spec(
         cli.build_parser().parse_args(
             ["benchmark", "--noise", "0.3", "--runs", "1", "--estimators", "prediction", "--rpe-delta", "5"]
         )
@@ -181,7 +181,7 @@ def test_benchmark_rows_carry_the_rpe_of_the_estimate(tmp_path):
 
 def test_summary_tables_show_the_rpe_beside_the_rmse():
     from gtpslam_env.benchmark import summarise
-    from gtpslam_env.benchmark.report import format_markdown, format_summary
+    from gtpslam_env.benchmark.tables import format_markdown, format_summary
 
     def row(run, rpe_position=None):
         r = {"noise_std": 0.1, "run": run, "seed": run, "estimator": "e", "status": "ok", "position": 1.0 + run}

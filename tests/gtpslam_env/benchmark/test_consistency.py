@@ -31,7 +31,7 @@ def own_registry(monkeypatch):
 
 
 def _parse(*argv):
-    return cli.benchmark_spec(cli.build_parser().parse_args(["benchmark", *argv]))
+    return cli.benchmark.benchmark_spec(cli.build_parser().parse_args(["benchmark", *argv]))
 
 
 def test_the_flag_reaches_the_estimators_that_take_it():

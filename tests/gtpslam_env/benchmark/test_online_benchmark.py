@@ -1,4 +1,4 @@
-"""Online estimators in the benchmark: run through run_online on each episode's log, with the
+"""Online estimators in the benchmark: run through estimators.run on each episode's log, with the
 final and filtered RMSE and the update latencies in their rows and in the summary."""
 
 import math
@@ -31,7 +31,7 @@ def test_online_rows_hold_the_final_and_filtered_rmse_and_latencies(sweep):
     for record, exp in zip(records, spec.experiments(), strict=True):
         rows = {row["estimator"]: row for row in record["rows"]}
         log = agents.play_episode(config=exp.config, seed=exp.seed)  # the experiment's episode again
-        run = estimators.run_online(NAME, log)
+        run = estimators.run(NAME, log).online
         final, filtered = rmse(run.estimate, log), rmse(_States(run.filtered), log)
         row = rows[NAME]
         assert row["status"] == "ok" and row["error"] == ""
@@ -83,7 +83,7 @@ def test_gtpslam_estimate_replays_a_log_through_an_online_estimator(tmp_path, ca
     path = log.save(tmp_path / "episode.npz")
     assert main(["estimate", str(path), "--estimator", NAME, "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    run = estimators.run_online(NAME, log)
+    run = estimators.run(NAME, log).online
     assert report["metrics"]["position"] == pytest.approx(rmse(run.estimate, log)["position"], rel=1e-12)
     assert report["online"]["filtered_position"] == pytest.approx(rmse(_States(run.filtered), log)["position"])
     assert report["online"]["latency_median"] > 0

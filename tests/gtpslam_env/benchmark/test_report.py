@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from gtpslam_env.benchmark import summarise
-from gtpslam_env.benchmark.report import format_markdown, format_summary, result_columns, summary_columns
 from gtpslam_env.benchmark.stats import bootstrap_median_ci, sign_test
+from gtpslam_env.benchmark.tables import format_markdown, format_summary, result_columns, summary_columns
 
 
 def _row(sigma, run, estimator, position, landmark=None, status="ok", **extra):
@@ -124,7 +124,7 @@ def test_tables_show_intervals_paired_counts_and_start_errors(summary):
 
 
 def test_objective_inference_table_reports_the_gap_closed_and_no_gap():
-    from gtpslam_env.benchmark.report import objectives_markdown
+    from gtpslam_env.benchmark.tables import objectives_markdown
 
     recovery = {
         "lane_offset_rmse": 0.1,

@@ -273,7 +273,7 @@ def test_a_worker_killed_mid_run_fails_its_experiment_and_the_sweep_goes_on(tmp_
 
 
 def _parse(*argv):
-    return cli.benchmark_spec(cli.build_parser().parse_args(["benchmark", *argv]))
+    return cli.benchmark.benchmark_spec(cli.build_parser().parse_args(["benchmark", *argv]))
 
 
 def test_sparse_preset_composes_with_the_mismatch_flags():
