@@ -56,7 +56,8 @@ def run(spec: Any, log: EpisodeLog | Problem, *, observer: int | None = None) ->
     online estimator then starts with the problem's own objectives; ``observer`` must be None).
 
     :class:`~estimators.base.EstimatorError` for an unknown name, a bad option, or an answer
-    that does not fit the problem.
+    whose states, controls or landmarks do not fit the problem (covariances that do not are
+    left to :func:`gtpslam_env.metrics.nees`, which says why it cannot score them).
     """
     estimator = make(spec) if isinstance(spec, str) else spec
     kind = kind_of_object(estimator)
@@ -78,7 +79,7 @@ def run(spec: Any, log: EpisodeLog | Problem, *, observer: int | None = None) ->
         if not isinstance(estimate, Estimate):
             got = type(estimate).__name__
             raise EstimatorError(f"estimator {_name(estimator)!r} returned a {got}, expected an Estimate")
-        estimate.check(problem)
+        replace(estimate, covariances=None).check(problem)  # the covariances are metrics.nees's to judge
     if reads_truth and is_dataclass(estimate.diagnostics):
         extra = {**estimate.diagnostics.extra, "reads_truth": True}
         estimate = replace(estimate, diagnostics=replace(estimate.diagnostics, extra=extra))

@@ -149,7 +149,7 @@ def test_an_update_that_does_not_converge_is_flagged_and_the_episode_goes_on():
 @pytest.mark.parametrize(
     "config, match",
     [
-        ({"online_estimator": "gtp-slam-onlin"}, "unknown online estimator 'gtp-slam-onlin'"),
+        ({"online_estimator": "gtp-slam-onlin"}, "unknown estimator 'gtp-slam-onlin'"),
         ({"online_estimator": "gtp-slam"}, "a batch estimator"),
         ({"online_estimator": 3}, r"config\['online_estimator'\] = 3 is invalid"),
         ({"online_estimator": NAME, "online_estimator_options": {"bogus": 1}}, "does not take the options bogus"),
@@ -235,7 +235,7 @@ def test_configure_switches_the_online_estimator_at_the_next_reset():
     env = gym.make("gtpslam_env/Highway-v0", config={"opponent": None})
     _, info = env.reset(seed=0)
     assert "estimate" not in info
-    with pytest.raises(ConfigError, match="unknown online estimator 'nope'"):
+    with pytest.raises(ConfigError, match="unknown estimator 'nope'"):
         env.unwrapped.configure({"online_estimator": "nope"})
     env.unwrapped.configure({"online_estimator": NAME, "ego_observation": "estimate"})
     obs, info = env.reset(seed=0)

@@ -68,7 +68,7 @@ def test_the_outputs_carry_the_online_columns(sweep):
 
 
 def test_an_unknown_estimator_names_the_batch_and_online_ones():
-    with pytest.raises(BenchmarkError, match=r"'gtp-slam-onlin'.*online estimators: .*gtp-slam-online"):
+    with pytest.raises(BenchmarkError, match=r"'gtp-slam-onlin'; available: gtp-slam, .*, gtp-slam-online"):
         BenchmarkSpec(noise=(0.2,), runs=1, estimators=("gtp-slam-onlin",)).experiments()
     with pytest.raises(BenchmarkError, match="does not take the options bogus"):
         BenchmarkSpec(noise=(0.2,), runs=1, estimators=(f"{NAME}:bogus=1",)).experiments()
