@@ -51,7 +51,7 @@ def main() -> None:
             ("bundle-adjustment", "bundle-adjustment", problem)
         ]
         for label, name, p in runs:
-            m = rmse(estimators.make(name).estimate(p), log)
+            m = rmse(estimators.run(name, p).estimate, log)
             results.setdefault(label, []).append((m["position"], m["ego_position"], m["landmark"]))
     print(f"{args.setting}, σ = {args.noise}, seeds 0..{args.seeds - 1}: median RMSE [m] (vehicles, ego, landmarks)")
     for label, values in results.items():

@@ -24,7 +24,7 @@ import numpy as np
 import agents
 import estimators
 from gtpslam_env.benchmark.experiment import experiment_seed, true_objectives
-from gtpslam_env.cli import DRIVER_VARIATION
+from gtpslam_env.benchmark.presets import DRIVER_VARIATION
 from gtpslam_env.game import with_objectives
 from gtpslam_env.metrics import rmse
 
@@ -49,9 +49,9 @@ def main() -> None:
 
         def told(offsets, log_scales, problem=problem, log=log):
             game = with_objectives(problem.game, offsets, log_scales)
-            return rmse(gtp_slam.estimate(replace(problem, game=game)), log)["position"]
+            return rmse(estimators.run(gtp_slam, replace(problem, game=game)).estimate, log)["position"]
 
-        inverse = estimators.make("gtp-slam-inverse", first_solve=args.first_solve).estimate(problem)
+        inverse = estimators.run(estimators.make("gtp-slam-inverse", first_solve=args.first_solve), problem).estimate
         fitted = inverse.diagnostics.extra["objectives"]
         b_hat = np.array([o["lane_offset"] for o in fitted], dtype=float)
         s_hat = np.array([o["log_weights"] for o in fitted], dtype=float)

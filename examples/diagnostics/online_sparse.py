@@ -1,7 +1,7 @@
 """gtp-slam-online against the batch gtp-slam under sparse sensing (the sparse preset's SPARSE_SENSING).
 
 For each seed: a Nash episode (open-loop drivers) at one σ, the batch estimate, and the online
-run of its log (estimators.run_online). Prints the final vehicle RMSE of both and their largest
+run of its log (estimators.run). Prints the final vehicle RMSE of both and their largest
 state difference, whether the last step fell back to the batch's start fixed point, the
 filtered vehicle RMSE (each step's estimate of x_k right after step k), the episode's total
 update time and median latency, and each certification's time and IBR rounds. Timings are wall
@@ -20,7 +20,6 @@ import numpy as np
 
 import agents
 import estimators
-from estimators.online import run_online
 from gtpslam_env.benchmark import SPARSE_SENSING
 from gtpslam_env.metrics import rmse
 
@@ -38,9 +37,9 @@ def main() -> None:
     for seed in args.seeds:
         log = agents.play_episode(config=config, seed=seed)
         t0 = time.perf_counter()
-        batch = estimators.make("gtp-slam").estimate(log.problem())
+        batch = estimators.run("gtp-slam", log).estimate
         batch_time = time.perf_counter() - t0
-        run = run_online("gtp-slam-online", log, certify_every=args.certify_every)
+        run = estimators.run(f"gtp-slam-online:certify_every={args.certify_every}", log).online
         err = np.hypot(*(run.filtered[..., :2] - log.states[..., :2]).transpose(2, 0, 1))
         diff = np.abs(run.estimate.states[..., :2] - batch.states[..., :2]).max()
         latencies = np.asarray(run.latencies)

@@ -30,7 +30,7 @@ def measure(specs: Sequence[str], noise: Sequence[float], seeds: int, settings: 
     import estimators
     from gtpslam_env.metrics import rmse
 
-    built = [(spec, estimators.make(name, **opts)) for spec in specs for name, opts in [estimators.parse_spec(spec)]]
+    built = [(spec, estimators.make(spec)) for spec in specs]
     rows = []
     for setting in settings:
         for sigma in noise:
@@ -38,7 +38,7 @@ def measure(specs: Sequence[str], noise: Sequence[float], seeds: int, settings: 
             for spec, est in built:
                 bias, pos, wall = [], [], []
                 for log in logs:
-                    e = est.estimate(log.problem())
+                    e = estimators.run(est, log).estimate
                     bias.append(e.states[:, 0, 0] - log.states[:, 0, 0])
                     pos.append(rmse(e, log)["position"])
                     wall.append(e.diagnostics.wall_time)
