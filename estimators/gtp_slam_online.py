@@ -1,76 +1,7 @@
-"""Online GTP-SLAM: the estimation game's potential grown step by step with GTSAM's ISAM2,
-its equilibrium certified by iterative best response on a schedule.
-
-At step ``k`` the estimator adds to one ``gtsam.ISAM2`` only the factors and values that
-are new at ``k`` (never the graph so far again: that would count factors twice):
-
-- every growing player's game terms at ``k``: the dynamics step ``x_{k−1}, u_{k−1} → x_k``,
-  the control effort on ``u_{k−1}``, lane tracking and heading at ``x_k`` and the 1/d
-  interactions between the growing players at ``k`` (at ``k = 0`` the start priors);
-- the observer's returns at ``k``: landmark returns (``BearingRangeFactor2D``),
-  inter-vehicle returns and odometry.
-
-The factors are the solver's own (:mod:`gtpslam_env.solver.factors`): native GTSAM factors
-where one fits (priors, lane, heading, effort, odometry, landmark returns), its
-``CustomTerm`` groups for the dynamics, the interactions and the inter-vehicle returns. ISAM2
-never calls a custom factor (inside GTSAM each callback receives a deep copy of the whole
-``Values``): each is linearised from Python, its term evaluated vectorised at the
-variables' linearisation point, and handed to ISAM2 as a native ``LinearContainerFactor``.
-When a variable's estimate leaves its linearisation point by more than
-``relinearize_threshold`` (checked every ``relinearize_skip`` steps), the custom factors on
-it are linearised again there and swapped in (``removeFactorIndices``): ISAM2's own
-relinearisation rule, run in Python for these factors; ISAM2 relinearises the native ones
-with the same threshold. New variables start at the prediction from the current estimate
-(the dynamics step with the measured or the last estimated yaw rate); a landmark first
-returned at ``k`` starts where that return places it from the predicted observer pose; keys
-stay (landmarks are keyed by the log's ids).
-
-Because the potential's minimiser is a Nash equilibrium of the estimation game (the paper's
-Lemma 1), ISAM2's estimate is the equilibrium's candidate. It is *certified* at steps
-``certify_every, 2·certify_every, …`` and at the last step: IBR
-(:func:`gtpslam_env.solver.solve_ibr`) runs on the problem so far (the game cut to steps
-``0 … k`` and the returns so far), warm-started from the ISAM2 estimate; the estimate
-answered at a certified step is IBR's. Before IBR, polishing ISAM2 iterations relinearise
-every variable that moved more than ``polish_threshold`` until an iteration moves no
-variable more than ``polish_tol`` (at most ``polish_iterations``; Gauss–Newton converges
-quadratically: measured, one iteration that moves less than 1 cm leaves the estimate
-within 0.2 mm of the minimiser): IBR's best
-responses are ill-conditioned (a weakly held common mode) and, measured, move metres from an
-estimate a centimetre off the minimiser, but not from a polished one. ``extra`` records
-which steps were certified, IBR's rounds and ``last_round_cost_drop``.
-
-Starts (``starts="conditional"``, as the batch ``gtp-slam``): each uncertain start's prior
-mean is moved to cancel the game's push on it (:mod:`gtpslam_env.solver.starts`). Online
-the batch's fixed point is spread over the certifications: at an intermediate certified
-step, after IBR, one fixed-point iteration at IBR's equilibrium
-(:func:`~gtpslam_env.solver.starts.equilibrium_push` on the problem so far) moves the
-priors, swapped inside ISAM2 (``removeFactorIndices``) for the steps that follow; at the
-last step the fixed point (push, swap, polish) runs until the start estimate moves less
-than ``start_tol`` prior σ (at most ``start_iterations`` times; warm, it takes one or two)
-and IBR certifies that game, the batch's. If the polish there does not converge, or the fixed
-point does not, the last step instead runs the batch's fixed point on joint LM solves,
-warm-started at the online estimate (``extra["start_fallback"]``): with vehicles nothing
-measures (sparse sensing) ISAM2's undamped Gauss–Newton stalls on their weak modes, and the
-online fixed point on an unconverged estimate had ended 1.6 m from the batch's (seed 0, 60
-steps, σ 0.5; with the fallback 1 mm). With every vehicle in view it is not needed.
-``starts="free"`` leaves the priors unmoved.
-
-A vehicle that is no longer returned (returned before, then ``finish_after`` consecutive
-steps without an inter-vehicle return of it; for the observer, without any return of its
-own) has finished
-(crashed, left the road): its variables stop growing, its later states are the coasting
-prediction (zero yaw rate), and returns of it that still arrive are dropped (counted in
-``extra["dropped_returns"]``). ``finish_after=None`` keeps every vehicle growing with the game's
-terms (as the batch estimators do); the default ``"auto"`` is 1 when the start says every vehicle
-is always in view (:attr:`~estimators.online.OnlineStart.vehicles_always_in_view`) and None
-when it is not (a limited ``vehicle_sensing_range`` or field of view: vehicles leave and
-re-enter view, and going unreturned does not mean finished). The
-certification's IBR runs on the batch formulation of the problem so far (every player over
-every step), so past a finish it also predicts the finished vehicle's tail by the game.
-
-An update that fails (GTSAM raises or the estimate is not finite) keeps the last estimate
-extended by the prediction, answers ``converged=False`` with the reason in
-``extra["failure"]``, and the next update rebuilds ISAM2 from every factor so far.
+"""Online GTP-SLAM (``gtp-slam-online``): the estimation game's potential grown one step at a time
+in an ISAM2 (:class:`gtpslam_env.solver.isam.PythonLinearisedISAM2`), its estimate certified as
+a Nash equilibrium by iterative best response on a schedule (``certify_every``), with the start
+priors conditioned as the batch ``gtp-slam``'s. How and why, with measurements: docs/online.md.
 """
 
 from __future__ import annotations
@@ -111,6 +42,7 @@ from gtpslam_env.solver.factors import (
     add_lane_tracking,
     add_odometry,
 )
+from gtpslam_env.solver.isam import TIMERS, PythonLinearisedISAM2
 from gtpslam_env.solver.starts import (
     anderson_step,
     equilibrium_push,
@@ -118,7 +50,7 @@ from gtpslam_env.solver.starts import (
     shifted_start_priors,
     solve_start_conditioned,
 )
-from gtpslam_env.solver.variables import STRIDE, Layout, control_key, landmark_key, state_key
+from gtpslam_env.solver.variables import Layout, control_key, landmark_key, state_key
 
 ANDERSON_MEMORY = 3  # iterations the last step's start fixed point mixes (as the batch's)
 
@@ -157,7 +89,7 @@ class GTPSLAMOnlineOptions:
 
 
 class GTPSLAMOnline(OptionsEstimator):
-    """Online GTP-SLAM (see the module docstring): ``start``, then ``update`` once per step.
+    """Online GTP-SLAM (how it works: docs/online.md): ``start``, then ``update`` once per step.
 
     Options: ``certify_every`` (IBR certification every this many steps and at the last;
     0: the last step only), ``starts`` (``"conditional"``, default, or ``"free"``),
@@ -196,6 +128,23 @@ class GTPSLAMOnline(OptionsEstimator):
         super().__init__(**options)
         self._last: OnlineEstimate | None = None
 
+    # the current estimate, kept by the ISAM2 (gtpslam_env.solver.isam)
+    @property
+    def _states(self) -> np.ndarray:
+        return self._isam.states
+
+    @property
+    def _controls(self) -> np.ndarray:
+        return self._isam.controls
+
+    @property
+    def _landmarks(self) -> dict[int, np.ndarray]:
+        return self._isam.landmarks
+
+    @property
+    def _grown(self) -> np.ndarray:
+        return self._isam.grown
+
     # --- the online contract -------------------------------------------------------
 
     def start(self, start: OnlineStart) -> None:
@@ -216,37 +165,21 @@ class GTPSLAMOnline(OptionsEstimator):
             horizon=game.horizon,
         )
         k1 = game.horizon + 1
-        self._states = np.zeros((n, k1, 3))
-        self._states[:, 0] = game.initial_states
-        self._controls = np.zeros((n, game.horizon))
-        self._base = self._states.copy()  # constants: the known starts
+        states = np.zeros((n, k1, 3))
+        states[:, 0] = game.initial_states
+        self._base = states.copy()  # constants: the known starts
+        o = self._options
+        self._isam = PythonLinearisedISAM2(
+            self._layout, states, np.zeros((n, game.horizon)), o.relinearize_threshold, o.relinearize_skip
+        )
         self._dynamics = [DynamicsTerm(i, game, self._layout, self._base) for i in range(n)]
         self._interactions: dict[tuple[int, ...], InteractionTerm] = {}
         self._terms: list[CustomTerm] = list(self._dynamics)  # the factors hold their terms weakly
-        self._grown = np.full(n, -1, dtype=np.int64)
         self._live = np.ones(n, dtype=bool)
         finish = self._options.finish_after
         self._finish_after = (1 if start.vehicles_always_in_view else None) if finish == "auto" else finish
         self._silent = np.zeros(n, dtype=np.int64)
         self._seen = np.zeros(n, dtype=bool)
-        self._landmarks: dict[int, np.ndarray] = {}
-        self._prior_indices: list[int] = []
-        self._prior_factors = gtsam.NonlinearFactorGraph()
-        self._all = gtsam.NonlinearFactorGraph()  # every native factor committed but the priors, for a rebuild
-        self._custom: dict[tuple, gtsam.CustomFactor] = {}  # every custom factor, by id
-        self._term_of: dict[tuple, CustomTerm] = {}  # the term that evaluates it
-        self._keys: dict[int, tuple] = {}  # key -> ("x"|"u", player, step) or ("l", id)
-        self._custom_index: dict[tuple, int] = {}  # its linearisation's factor index in ISAM2
-        self._touch: dict[int, list[tuple]] = {}  # key -> ids of the custom factors on it
-        self._relinearise: set[tuple] = set()  # custom factors to (re)linearise at the next commit
-        self._lin_states = self._states.copy()  # where the custom factors are linearised
-        self._lin_controls = self._controls.copy()
-        self._lin_landmarks: dict[int, np.ndarray] = {}
-        self._pending = gtsam.NonlinearFactorGraph()  # added but not yet in ISAM2 (after a failure)
-        self._pending_values = gtsam.Values()
-        self._priors_in = False
-        self._broken = False
-        self._isam = self._new_isam()
         self._lm_returns: list[LandmarkReturns] = []
         self._rel_returns: list[RelativeReturns] = []
         self._odo_returns: list[OdometryReturns] = []
@@ -263,29 +196,29 @@ class GTPSLAMOnline(OptionsEstimator):
         if k != expected:
             raise EstimatorError(f"estimator {self.name!r}: returns of step {k} arrived, expected step {expected}")
         self._certificate = None
-        self._times = dict.fromkeys(("build", "linearise", "isam2", "estimate"), 0.0)
+        isam = self._isam
+        isam.times = dict.fromkeys(TIMERS, 0.0)
         t0 = time.perf_counter()
         growing = self._growing(returns)
         graph, values = self._step_factors(k, growing, returns)
-        self._pending.push_back(graph)
-        self._pending_values.insert(values)
+        isam.add(graph, values)
         callbacks = self._callbacks()
-        self._linearised = 0
-        extra: dict[str, Any] = {"new_factors": int(graph.size()) + len(self._relinearise)}
+        isam.linearised = 0
+        extra: dict[str, Any] = {"new_factors": int(graph.size()) + len(isam.relinearise)}
         if k % self._options.relinearize_skip == 0:
-            self._mark_moved(self._options.relinearize_threshold)
-        self._times["build"] += time.perf_counter() - t0
+            isam.mark_moved(self._options.relinearize_threshold)
+        isam.times["build"] += time.perf_counter() - t0
         converged = True
         try:
-            result = self._commit()
+            result = isam.commit()
             extra["factors_recalculated"] = int(result.getFactorsRecalculated())
             extra["variables_relinearized"] = int(result.getVariablesRelinearized())
-            self._read_estimate()
+            isam.read_estimate()
         except (RuntimeError, ValueError, FloatingPointError) as exc:
             converged = False
-            self._broken = True
+            isam.broken = True
             extra["failure"] = f"{type(exc).__name__}: {exc}"
-        extra["custom_linearizations"] = int(self._linearised)
+        extra["custom_linearizations"] = int(isam.linearised)
         extra["custom_callbacks"] = self._callbacks() - callbacks
         last = k == self._game.horizon
         certify = converged and (
@@ -301,7 +234,7 @@ class GTPSLAMOnline(OptionsEstimator):
         extra["certified_steps"] = list(self._certified)
         extra["grown_steps"] = self._grown.tolist()
         extra["dropped_returns"] = int(self._dropped)
-        extra.update({f"time_{name}": float(t) for name, t in self._times.items()})
+        extra.update({f"time_{name}": float(t) for name, t in isam.times.items()})
         states, controls = self._extended(k)
         ids = np.array(sorted(self._landmarks), dtype=np.int64)
         lms = np.array([self._landmarks[j] for j in ids.tolist()], dtype=float).reshape(-1, 2)
@@ -317,12 +250,6 @@ class GTPSLAMOnline(OptionsEstimator):
         return self._last
 
     # --- growing the graph -------------------------------------------------------------
-
-    def _new_isam(self) -> gtsam.ISAM2:
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self._options.relinearize_threshold)
-        params.relinearizeSkip = self._options.relinearize_skip
-        return gtsam.ISAM2(params)
 
     def _growing(self, returns: StepReturns) -> list[int]:
         """The players whose state ``x_k`` becomes a variable (or, at ``k = 0``, is known) now."""
@@ -368,18 +295,17 @@ class GTPSLAMOnline(OptionsEstimator):
         for i in growing:
             if k == 0:
                 if not game.fixed_initial(i):
-                    add_initial_prior(self._prior_factors, i, game)
+                    add_initial_prior(self._isam.prior_factors, i, game)
                     x = game.initial_states[i]
                     values.insert(state_key(i, 0), gtsam.Pose2(*map(float, x)))
                     add_lane_tracking(graph, i, game, [0])
                     add_heading(graph, i, game, [0])
             else:
                 x, u = self._predict(i, k, returns.odometry)
-                self._states[i, k], self._controls[i, k - 1] = x, u
-                self._lin_states[i, k], self._lin_controls[i, k - 1] = x, u
+                self._isam.new_variable(i, k, x, u)
                 values.insert(state_key(i, k), gtsam.Pose2(*map(float, x)))
                 values.insert(control_key(i, k - 1), np.array([u]))
-                self._add_custom(("d", i, k - 1), self._dynamics[i], k - 1)
+                self._isam.add_custom(("d", i, k - 1), self._dynamics[i], k - 1)
                 add_control_effort(graph, i, game, [k - 1])
                 add_lane_tracking(graph, i, game, [k])
                 add_heading(graph, i, game, [k])
@@ -388,7 +314,7 @@ class GTPSLAMOnline(OptionsEstimator):
             term = self._interaction(tuple(growing))
             m = term.factor_at(k)
             if m is not None:
-                self._add_custom(("i", k), term, m)
+                self._isam.add_custom(("i", k), term, m)
         ego = self._start.observer
         odo = returns.odometry
         if ego in grow and len(odo):
@@ -404,7 +330,7 @@ class GTPSLAMOnline(OptionsEstimator):
             term = RelativeTerm(rel, self._layout, self._base)
             self._terms.append(term)
             for m in range(len(term.factors)):
-                self._add_custom(("r", k, m), term, m)
+                self._isam.add_custom(("r", k, m), term, m)
             self._rel_returns.append(rel)
         lm = returns.landmarks
         if len(lm) and ego not in grow:
@@ -414,8 +340,7 @@ class GTPSLAMOnline(OptionsEstimator):
             for row in range(len(lm)):
                 j = int(lm.landmark[row])
                 if j not in self._landmarks:
-                    self._landmarks[j] = sensors.landmark_from_range_bearing(pose, lm.values[row])
-                    self._lin_landmarks[j] = self._landmarks[j].copy()
+                    self._isam.new_landmark(j, sensors.landmark_from_range_bearing(pose, lm.values[row]))
                     values.insert(landmark_key(j), np.array(self._landmarks[j], dtype=float))
             if k >= self._layout.first_step(ego):
                 add_landmark_returns(graph, lm)
@@ -423,170 +348,9 @@ class GTPSLAMOnline(OptionsEstimator):
                 term = FixedPoseLandmarkTerm(lm, self._base)
                 self._terms.append(term)
                 for m in range(len(term.factors)):
-                    self._add_custom(("l", k, m), term, m)
+                    self._isam.add_custom(("l", k, m), term, m)
             self._lm_returns.append(lm)
         return graph, values
-
-    def _add_custom(self, fid: tuple, term: CustomTerm, m: int) -> None:
-        factor = term.factors[m]
-        self._custom[fid] = factor
-        self._term_of[fid] = term
-        self._relinearise.add(fid)
-        for key in factor.keys():
-            self._touch.setdefault(key, []).append(fid)
-
-    def _lin_value(self, key: int, values: gtsam.Values) -> None:
-        info = self._keys.get(key)
-        if info is None:
-            sym = gtsam.Symbol(key)
-            kind, index = chr(sym.chr()), sym.index()
-            info = self._keys[key] = (kind, index) if kind == "l" else (kind, *divmod(index, STRIDE))
-        if info[0] == "l":
-            values.insert(key, np.array(self._lin_landmarks[info[1]], dtype=float))
-        elif info[0] == "x":
-            values.insert(key, gtsam.Pose2(*map(float, self._lin_states[info[1], info[2]])))
-        else:
-            values.insert(key, np.array([self._lin_controls[info[1], info[2]]]))
-
-    def _mark_moved(self, threshold: float) -> None:
-        """Move the linearisation point of every variable whose estimate left it by more than
-        ``threshold`` (tangent units) to the estimate; mark the custom factors on it."""
-        moved: list[int] = []
-        for i in range(self._start.n_players):
-            first, last = self._layout.first_step(i), int(self._grown[i])
-            if last < first:
-                continue
-            d = self._states[i, first : last + 1] - self._lin_states[i, first : last + 1]
-            d[:, 2] = wrap_angle(d[:, 2])
-            for k in (np.flatnonzero(np.abs(d).max(axis=1) > threshold) + first).tolist():
-                self._lin_states[i, k] = self._states[i, k]
-                moved.append(state_key(i, k))
-            du = np.abs(self._controls[i, :last] - self._lin_controls[i, :last])
-            for k in np.flatnonzero(du > threshold).tolist():
-                self._lin_controls[i, k] = self._controls[i, k]
-                moved.append(control_key(i, k))
-        for j, lin in self._lin_landmarks.items():
-            if np.abs(self._landmarks[j] - lin).max() > threshold:
-                self._lin_landmarks[j] = self._landmarks[j].copy()
-                moved.append(landmark_key(j))
-        for key in moved:
-            self._relinearise.update(self._touch.get(key, ()))
-
-    def _linearised_customs(self, fids: list[tuple]) -> gtsam.NonlinearFactorGraph:
-        """The custom factors ``fids`` linearised from Python at their variables' linearisation
-        points (no ``Values`` copy), each as a native ``LinearContainerFactor``."""
-        t0 = time.perf_counter()
-        graph, point = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        terms: dict[int, CustomTerm] = {}
-        for fid in fids:
-            factor = self._custom[fid]
-            graph.add(factor)
-            term = self._term_of[fid]
-            terms[id(term)] = term
-            for key in factor.keys():
-                if not point.exists(key):
-                    self._lin_value(key, point)
-        # every term evaluated once, vectorised, at the linearisation point; steps not yet
-        # grown hold placeholders (their rows are never read)
-        ids = list(self._lin_landmarks)
-        lms = np.zeros((max(ids, default=-1) + 1, 2))
-        for j in ids:
-            lms[j] = self._lin_landmarks[j]
-        with np.errstate(all="ignore"):
-            for term in terms.values():
-                term.prime(self._lin_states, self._lin_controls, lms)
-        try:
-            linear = graph.linearize(point)
-        finally:
-            for term in terms.values():
-                term.unprime()
-        self._times["linearise"] += time.perf_counter() - t0
-        out = gtsam.NonlinearFactorGraph()
-        for m in range(linear.size()):
-            out.add(gtsam.LinearContainerFactor(linear.at(m), point))
-        return out
-
-    def _commit(self, force: bool = False) -> gtsam.ISAM2Result:
-        """Hand the pending factors and values to ISAM2 (rebuilt from everything after a failure),
-        with the custom factors marked for relinearisation swapped for new linearisations.
-
-        The start priors are kept apart (:meth:`_shift_priors` swaps them) and enter ISAM2
-        first, the first time or after a rebuild."""
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        if self._broken:
-            self._isam = self._new_isam()
-            self._priors_in = False
-            self._custom_index.clear()
-            self._relinearise = set(self._custom)
-            values = self._current_values()
-            graph.push_back(self._all)
-        priors = not self._priors_in
-        if priors:
-            graph.push_back(self._prior_factors)
-        graph.push_back(self._pending)
-        n_native = graph.size()
-        fids = sorted(self._relinearise, key=repr)
-        remove = [self._custom_index[f] for f in fids if f in self._custom_index]
-        graph.push_back(self._linearised_customs(fids))
-        values.insert(self._pending_values)
-        self._linearised += len(fids)
-        t0 = time.perf_counter()
-        result = self._isam.update(graph, values, remove, None, None, None, force)
-        self._times["isam2"] += time.perf_counter() - t0
-        self._broken = False
-        indices = list(result.getNewFactorsIndices())
-        if priors:
-            start = n_native - self._pending.size() - self._prior_factors.size()
-            self._prior_indices = indices[start : start + self._prior_factors.size()]
-            self._priors_in = True
-        for fid, index in zip(fids, indices[n_native:], strict=True):
-            self._custom_index[fid] = index
-        self._relinearise = set()
-        self._all.push_back(self._pending)
-        self._pending, self._pending_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        return result
-
-    def _current_values(self) -> gtsam.Values:
-        """The last estimate of every variable committed so far, as ``Values``."""
-        values = gtsam.Values()
-        game = self._game
-        for i in range(game.n_players):
-            first = self._layout.first_step(i)
-            for k in range(first, int(self._grown[i]) + 1):
-                if self._pending_values.exists(state_key(i, k)):
-                    continue
-                values.insert(state_key(i, k), gtsam.Pose2(*map(float, self._states[i, k])))
-                if k >= 1:
-                    values.insert(control_key(i, k - 1), np.array([self._controls[i, k - 1]]))
-        for j, pos in self._landmarks.items():
-            if not self._pending_values.exists(landmark_key(j)):
-                values.insert(landmark_key(j), np.array(pos, dtype=float))
-        return values
-
-    def _read_estimate(self) -> None:
-        t0 = time.perf_counter()
-        est = self._isam.calculateEstimate()
-        poses = gtsam.utilities.extractPose2(est)  # key order: player-major, then step
-        us = gtsam.utilities.extractVectors(est, "u")
-        states, controls = self._states.copy(), self._controls.copy()
-        at_pose = at_u = 0
-        for i in range(self._start.n_players):
-            first, last = self._layout.first_step(i), int(self._grown[i])
-            if last < first:
-                continue
-            states[i, first : last + 1] = poses[at_pose : at_pose + last + 1 - first]
-            if last:
-                controls[i, :last] = us[at_u : at_u + last, 0]
-            at_pose, at_u = at_pose + last + 1 - first, at_u + last
-        ids = sorted(self._landmarks)
-        ls = gtsam.utilities.extractVectors(est, "l") if ids else np.zeros((0, 2))
-        lms = {j: np.array(ls[m], dtype=float) for m, j in enumerate(ids)}
-        if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
-            raise FloatingPointError("ISAM2's estimate is not finite")
-        if any(not np.all(np.isfinite(v)) for v in lms.values()):
-            raise FloatingPointError("ISAM2's landmark estimate is not finite")
-        self._states, self._controls, self._landmarks = states, controls, lms
-        self._times["estimate"] += time.perf_counter() - t0
 
     def _extended(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The estimate of steps ``0 … k``, each player's beyond its last grown step coasted (zero yaw rate)."""
@@ -617,16 +381,16 @@ class GTPSLAMOnline(OptionsEstimator):
         o = self._options
         for it in range(o.polish_iterations):
             before = self._states.copy(), self._controls.copy(), dict(self._landmarks)
-            self._mark_moved(o.polish_threshold)
-            self._commit(force=True)
-            self._read_estimate()
+            self._isam.mark_moved(o.polish_threshold)
+            self._isam.commit(force=True)
+            self._isam.read_estimate()
             d = self._states - before[0]
             d[..., 2] = wrap_angle(d[..., 2])
             moved = max(np.abs(d).max(), np.abs(self._controls - before[1]).max(initial=0.0))
             moved = max([moved] + [float(np.abs(v - before[2][j]).max()) for j, v in self._landmarks.items()])
             if moved < o.polish_tol:
                 return it + 1, True
-        self._read_estimate()
+        self._isam.read_estimate()
         return o.polish_iterations, o.polish_iterations == 0
 
     def _shift_priors(self, game: Game) -> None:
@@ -635,9 +399,7 @@ class GTPSLAMOnline(OptionsEstimator):
         for i in range(game.n_players):
             if not game.fixed_initial(i):
                 add_initial_prior(priors, i, game)
-        result = self._isam.update(priors, gtsam.Values(), self._prior_indices)
-        self._prior_indices = list(result.getNewFactorsIndices())
-        self._prior_factors = priors
+        self._isam.shift_priors(priors)
         self._solved = game
 
     def _push(self, k: int, ids: np.ndarray, obs: Observations, states, controls, lms, history=None) -> float:
@@ -732,7 +494,7 @@ class GTPSLAMOnline(OptionsEstimator):
             self._certified.append(k)
         if conditional and not last:
             moves.append(self._push(k, ids, obs, sol.states, sol.controls, landmarks))
-            self._read_estimate()
+            self._isam.read_estimate()
         std = np.where(game.initial_std > 0, game.initial_std, 1.0)
         return {
             "certified": bool(sol.converged),
