@@ -140,7 +140,7 @@ def test_a_failed_update_keeps_the_last_estimate():
     driver = OnlineDriver(est, OnlineStart.of_problem(problem))
     for k in range(20):
         before = driver.update(StepReturns.of_problem(problem, k))
-    est._isam = Failing()
+    est._isam.isam = Failing()  # the gtsam.ISAM2 inside (gtpslam_env.solver.isam)
     failed = driver.update(StepReturns.of_problem(problem, 20))
     assert not failed.converged and "injected" in failed.extra["failure"]
     np.testing.assert_array_equal(failed.states[:, :20], before.states)
