@@ -66,7 +66,7 @@ def default_config() -> dict[str, Any]:
         "opponent_options": {},
         "estimator": None,  # name of an estimator run at the episode's end
         "estimator_options": {},
-        # name of an online estimator (estimators.online_names()) run during the episode on the
+        # name of an online estimator (estimators.names(kind="online")) run during the episode on the
         # observer's returns; each step's info carries its estimate (info[...]["estimate"])
         "online_estimator": None,
         "online_estimator_options": {},
@@ -292,7 +292,7 @@ def _check_consistency(config: dict[str, Any]) -> None:
     if config["ego_observation"] == "estimate" and config["online_estimator"] is None:
         raise ConfigError(
             "config['ego_observation'] = 'estimate' needs an online estimator: set config['online_estimator'] "
-            "to one of estimators.online_names(), or use ego_observation 'true'"
+            "to one of estimators.names(kind='online'), or use ego_observation 'true'"
         )
 
 

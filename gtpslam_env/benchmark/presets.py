@@ -68,5 +68,5 @@ PRESETS: dict[str, dict[str, Any]] = {
         "covariances": True,
     },
 }
-# `prediction` (the drivers' game with no measurements) is the degeneracy guard: see report.GUARD
+# `prediction` (the drivers' game with no measurements) is the degeneracy guard: see stats.GUARD
 DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "prediction")
