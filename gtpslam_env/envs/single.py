@@ -147,15 +147,15 @@ class HighwaySlamEnv(gym.Env):
     Online estimation (the ego's belief):
 
     - `config["online_estimator"]`: `None` (default) or a name in
-      :func:`estimators.online_names` (e.g. `"gtp-slam-online"`, `"bundle-adjustment-online"`),
+      :func:`estimators.names` of kind online (e.g. `"gtp-slam-online"`, `"bundle-adjustment-online"`),
       with `config["online_estimator_options"]` (a dict) for it; an unknown name or option
       raises :class:`~gtpslam_env.config.ConfigError` when the env is built. The estimator is
       restarted at each reset and fed the returns of ``config["observer"]`` (the ego by
       default) of every step (step 0's at reset) exactly as the episode log holds them, so its
-      final estimate is :func:`estimators.run_online` of ``env.unwrapped.episode_log``
+      final estimate is :func:`estimators.run` of ``env.unwrapped.episode_log``
       (``env.unwrapped.online_run()`` gives that run: final estimate, filtered trajectory,
       latencies), also after an episode that ended early: both tell the estimator the
-      objectives of the whole configured horizon at step 0 (``run_online`` rebuilds them from
+      objectives of the whole configured horizon at step 0 (``estimators.run`` rebuilds them from
       the log's config and seed). ``info["estimate"]`` (at reset and every step) holds ``"step"`` ``k``,
       ``"states"`` ``(N, 3)`` (every vehicle's estimated ``x_k``), ``"landmarks"`` ``(L, 2)``
       (the map so far: slot ``l`` is landmark ``l``, zeros until it is returned) with
