@@ -61,8 +61,12 @@ def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
 
 
 @pytest.mark.parametrize("observer", [0, 2])
-# every estimator but the oracle (reads_truth: oracle-objectives, tests/estimators/test_oracle_objectives.py)
-@pytest.mark.parametrize("name", [n for n in BUILTINS if not getattr(estimators.factory(n), "reads_truth", False)])
+# every batch estimator but the oracle (reads_truth: oracle-objectives, tests/estimators/test_oracle_objectives.py);
+# the online ones are given the same problem, step by step (estimators.run)
+@pytest.mark.parametrize(
+    "name",
+    [n for n, e in BUILTINS.items() if e.kind == "batch" and not getattr(estimators.factory(n), "reads_truth", False)],
+)
 def test_estimators_never_read_the_ground_truth(episode, name, observer):
     assert len(episode.odometry) and len(episode.problem(observer).observations.odometry)
     clean = estimators.make(name).estimate(episode.problem(observer))
