@@ -29,6 +29,7 @@ BUILTINS: dict[str, str] = {
     "potential": "estimators.potential:PotentialSolve",
     "bundle-adjustment": "estimators.bundle_adjustment:BundleAdjustment",
     "prediction": "estimators.prediction:Prediction",
+    "motion-priors": "estimators.motion_priors:MotionPriors",  # the ablation: gtp-slam without interactions
     "gtp-slam-inverse": "estimators.gtp_slam_inverse:GTPSLAMInverse",
     "oracle-objectives": "estimators.oracle_objectives:OracleObjectives",  # ORACLE: reads the truth (reads_truth)
 }
