@@ -111,7 +111,7 @@ def test_bad_input_and_bad_answers_are_named(log):
 
 def test_one_registry_with_a_kind_per_entry():
     assert estimators.names(kind="batch")[:4] == ["gtp-slam", "potential", "bundle-adjustment", "prediction"]
-    assert estimators.names(kind="online") == ["gtp-slam-online", "bundle-adjustment-online"]
+    assert estimators.names(kind="online")[:2] == ["gtp-slam-online", "bundle-adjustment-online"]  # then plugins
     assert set(estimators.names()) == set(estimators.names(kind="batch")) | set(estimators.names(kind="online"))
     estimators.register("told-test", Told)
     assert estimators.kind_of("told-test") == "batch" and "told-test" in estimators.names(kind="batch")

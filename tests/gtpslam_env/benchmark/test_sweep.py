@@ -338,7 +338,7 @@ def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkey
 
     def recording(config=None, seed=0, **kwargs):  # records what the benchmark asks for
         calls.append(kwargs)
-        logs.append(real(config=config, seed=seed))  # without drivers=: runs on every agents version
+        logs.append(real(config=config, seed=seed))  # open loop, whatever was asked
         return logs[-1]
 
     class ShiftedTruth:
@@ -359,7 +359,7 @@ def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkey
     estimators.register("shifted-truth", ShiftedTruth)
     run_benchmark(BenchmarkSpec(noise=(0.2,), runs=1, estimators=("shifted-truth",)), tmp_path / "o", progress=False)
     (row,) = read_table(tmp_path / "o" / "results.csv")
-    assert calls == [{}]  # the default drivers: play_episode is called as before the option existed
+    assert calls == [{"drivers": "open-loop"}]  # the default drivers
     assert (row["start_dx_1"], row["start_dx_2"], row["start_dx_3"]) == pytest.approx(SHIFT[1:], abs=1e-9)
     assert row["position"] == pytest.approx(np.sqrt(np.mean(SHIFT**2)), rel=1e-9)  # every step shifted alike
     summary = read_table(tmp_path / "o" / "summary.csv")[0]
@@ -375,10 +375,3 @@ def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkey
     run_benchmark(spec, tmp_path / "f", progress=False)
     assert calls[-1] == {"drivers": "feedback"}
     assert json.loads((tmp_path / "f" / "spec.json").read_text())["spec"]["drivers"] == "feedback"
-
-
-def test_feedback_drivers_are_refused_where_play_episode_has_no_drivers_option(tmp_path, monkeypatch):
-    monkeypatch.setattr(agents, "play_episode", lambda config=None, seed=0: None)
-    spec = small_spec(estimators=("potential",), drivers="feedback")
-    with pytest.raises(BenchmarkError, match=r"needs agents.play_episode\(drivers=...\)"):
-        run_benchmark(spec, tmp_path / "n", progress=False)
