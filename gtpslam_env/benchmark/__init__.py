@@ -29,6 +29,7 @@ _LAZY = {
     "experiment_seed": "experiment",
     "run_experiment": "experiment",
     "GUARD": "stats",
+    "ABLATION": "stats",
     "REFERENCE": "stats",
     "bootstrap_median_ci": "stats",
     "paired_comparison": "stats",

@@ -68,5 +68,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "covariances": True,
     },
 }
-# `prediction` (the drivers' game with no measurements) is the degeneracy guard: see stats.GUARD
-DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment", "prediction")
+# `prediction` (the drivers' game with no measurements) is the degeneracy guard (stats.GUARD), `motion-priors`
+# (gtp-slam without its interaction terms) the game-prior ablation (stats.ABLATION)
+DEFAULT_ESTIMATORS = ("gtp-slam", "motion-priors", "bundle-adjustment", "prediction")

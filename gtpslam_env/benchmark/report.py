@@ -12,7 +12,7 @@ from typing import Any
 
 from gtpslam_env.atomic import atomic_write_text
 from gtpslam_env.benchmark.figures import plot, plot_consistency
-from gtpslam_env.benchmark.stats import GUARD, REFERENCE, has_consistency, summarise
+from gtpslam_env.benchmark.stats import ABLATION, GUARD, REFERENCE, has_consistency, summarise
 from gtpslam_env.benchmark.tables import (
     csv_text,
     format_markdown,
@@ -43,13 +43,15 @@ def write_outputs(
     *,
     reference: str = REFERENCE,
     guard: str = GUARD,
+    ablation: str = ABLATION,
 ) -> dict[str, Path]:
     """Write results.csv, summary.csv, summary.md, rmse.png, rmse.svg and manifest.json into
-    ``out``; the summary compares every estimator with ``reference`` and ``guard`` (see :func:`summarise`).
+    ``out``; the summary compares every estimator with ``reference``, ``guard`` and ``ablation`` (see
+    :func:`summarise`).
     Where some estimator gave covariances, also consistency.png and consistency.svg
     (:func:`plot_consistency`)."""
     rows = rows_of(records)
-    summary = summarise(rows, reference=reference, guard=guard)
+    summary = summarise(rows, reference=reference, guard=guard, ablation=ablation)
     paths = {
         "results": out / "results.csv",
         "summary": out / "summary.csv",

@@ -145,9 +145,11 @@ ONLINE_SUMMARY_METRICS = (
     "latency_median",
     "latency_p95",
 )
-PAIRED_METRICS = ("position", "landmark")  # paired against the reference and the guard
+PAIRED_METRICS = ("position", "landmark")  # paired against the reference, the guard and the ablation
 REFERENCE = "bundle-adjustment"  # what every estimator is compared with, episode by episode
 GUARD = "prediction"  # the degeneracy guard: the drivers' game with no measurements, where present
+ABLATION = "motion-priors"  # the game-prior ablation: gtp-slam without its interaction terms, where present
+PAIRED_ROLES = ("reference", "guard", "ablation")
 # objective recovery (experiment.RECOVERY_COLUMNS): medians, and the lane-offset RMSE pooled over every driver
 RECOVERY_SUMMARY = (
     "lane_offset_rmse_pooled",
@@ -175,6 +177,8 @@ SUMMARY_COLUMNS = (
     *(f"{m}_vs_reference_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
     "guard",
     *(f"{m}_vs_guard_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
+    "ablation",
+    *(f"{m}_vs_ablation_{q}" for m in PAIRED_METRICS for q in ("pairs", "better", "p")),
     "scored_steps_median",
     "rpe_delta",
     *RECOVERY_SUMMARY,
@@ -203,10 +207,12 @@ def row_value(row: dict[str, Any] | None, column: str) -> float:
         return float("nan")
 
 
-def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: str = GUARD) -> list[dict[str, Any]]:
+def summarise(
+    rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: str = GUARD, ablation: str = ABLATION
+) -> list[dict[str, Any]]:
     """Per (σ, estimator), over the runs that did not fail: median and quartiles of every
     metric, the median's bootstrap 95 % interval (seeded: the same rows give the same
-    interval), the paired comparison against ``reference`` and against ``guard`` on the
+    interval), the paired comparison against ``reference``, ``guard`` and ``ablation`` on the
     same runs (fraction of runs with a lower RMSE, two-sided sign-test p-value; NaN for
     the estimator itself or where it did not run), the median scored steps, the step offset
     ``rpe_delta`` of the relative pose error columns ``rpe_*`` (NaN in rows without them) and
@@ -238,7 +244,7 @@ def summarise(rows: list[dict[str, Any]], *, reference: str = REFERENCE, guard: 
             entry.update({f"{m}_median": float(q[0]), f"{m}_q25": float(q[1]), f"{m}_q75": float(q[2])})
             if m in CI_METRICS:
                 entry[f"{m}_ci_low"], entry[f"{m}_ci_high"] = bootstrap_median_ci(values)
-        for role, other in (("reference", reference), ("guard", guard)):
+        for role, other in zip(PAIRED_ROLES, (reference, guard, ablation), strict=True):
             theirs = by_run.get((key[0], other))
             entry[role] = other if theirs is not None else ""
             for m in PAIRED_METRICS:

@@ -19,6 +19,7 @@ from gtpslam_env.benchmark.stats import (
     NEES_METRICS,
     OBJECTIVES_BASELINE,
     OBJECTIVES_ORACLE,
+    PAIRED_ROLES,
     SUMMARY_COLUMNS,
     bootstrap_gap_closed_ci,
     has_consistency,
@@ -187,7 +188,7 @@ def format_markdown(summary: list[dict[str, Any]]) -> str:
     names = list(dict.fromkeys(r["estimator"] for r in summary))
     cell = {(r["noise_std"], r["estimator"]): r for r in summary}
     sigmas = sorted({r["noise_std"] for r in summary})
-    roles = {role: next((r[role] for r in summary if r.get(role)), "") for role in ("reference", "guard")}
+    roles = {role: next((r[role] for r in summary if r.get(role)), "") for role in PAIRED_ROLES}
 
     def table(columns: list[str], value) -> list[str]:
         lines = ["| σ | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 1)]
@@ -215,10 +216,12 @@ def format_markdown(summary: list[dict[str, Any]]) -> str:
             "",
             *table(names, lambda r: _ci_cell(r, "rpe_position")),
         ]
-    for role, what in (("reference", "the reference"), ("guard", "the degeneracy guard")):
+    shown: set[str] = set()
+    for role, what in (("reference", "the reference"), ("guard", "the degeneracy guard"), ("ablation", "the ablation")):
         other = roles[role]
-        if not other or (role == "guard" and other == roles["reference"]):
+        if not other or other in shown:
             continue
+        shown.add(other)
         others = [n for n in names if n != other]
         if not others:
             continue
@@ -304,19 +307,23 @@ def format_summary(summary: list[dict[str, Any]]) -> str:
     """The summary as a fixed-width text table: median [bootstrap 95 % interval] of the vehicle
     RMSE, the vehicle relative pose error over the benchmark's δ (``metrics.rpe``) and the
     landmark RMSE, and the runs in which the estimator's vehicle RMSE beat the reference's,
-    with the sign-test p."""
+    with the sign-test p, and where the game-prior ablation ran, the same against it."""
     reference = next((r["reference"] for r in summary if r.get("reference")), "")
+    ablation = next((r["ablation"] for r in summary if r.get("ablation")), "")
     vs = f"veh. better than {reference}" if reference else ""
+    vs_ablation = f"  {'veh. better than ' + ablation:>34}" if ablation else ""
     rpe = f"RPE δ={_rpe_delta(summary)} [m], 95% CI"
     lines = [
         f"{'sigma':>6}  {'estimator':<28} {'vehicle RMSE [m], 95% CI':>26} {rpe:>26} {'landmark RMSE [m], 95% CI':>26} "
-        f"{vs:>30} {'time [s]':>9} fail"
+        f"{vs:>30}{vs_ablation} {'time [s]':>9} fail"
     ]
     for r in summary:
         lines.append(
             f"{r['noise_std']:>6.2f}  {r['estimator']:<28} {_ci_cell(r, 'position'):>26} "
             f"{_ci_cell(r, 'rpe_position'):>26} {_ci_cell(r, 'landmark'):>26} "
-            f"{_paired_cell(r, 'position', 'reference'):>30} {r['wall_time_median']:>9.3f} {int(r['failed']):>4}"
+            f"{_paired_cell(r, 'position', 'reference'):>30}"
+            + (f"  {_paired_cell(r, 'position', 'ablation'):>34}" if ablation else "")
+            + f" {r['wall_time_median']:>9.3f} {int(r['failed']):>4}"
         )
     if has_consistency(summary):
         lines += ["", f"{'sigma':>6}  {'estimator':<28} ANEES vehicles / landmarks [95% chi2 bounds] (runs)"]

@@ -123,6 +123,24 @@ def test_tables_show_intervals_paired_counts_and_start_errors(summary):
     assert ci in printed and "4/5 (p 0.38)" in printed and "better than ba" in printed.splitlines()[0]
 
 
+def test_paired_against_the_game_prior_ablation():
+    """Every estimator is also paired with the ablation (by default `motion-priors`), and the
+    tables say how often the game priors beat it."""
+    summary = {r["estimator"]: r for r in summarise(rows(), reference="ba", guard="none", ablation="guard")}
+    good = summary["good"]
+    assert good["ablation"] == "guard" and good["position_vs_ablation_pairs"] == 6
+    assert good["position_vs_ablation_better"] == 1.0
+    assert math.isnan(summary["guard"]["position_vs_ablation_better"])  # not compared with itself
+    md = format_markdown(list(summary.values())).splitlines()
+    ablation = next(i for i, line in enumerate(md) if line.startswith("Paired against the ablation `guard`"))
+    assert md[ablation + 4].startswith("| 0.10 | 6/6 (p 0.031)")
+    header = format_summary(list(summary.values())).splitlines()[0]
+    assert "better than ba" in header and "better than guard" in header
+    absent = summarise(rows(), reference="ba", guard="guard", ablation="motion-priors")
+    assert all(r["ablation"] == "" for r in absent)
+    assert "better than motion-priors" not in format_summary(absent)
+
+
 def test_objective_inference_table_reports_the_gap_closed_and_no_gap():
     from gtpslam_env.benchmark.tables import objectives_markdown
 
