@@ -30,7 +30,7 @@ from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr
 from gtpslam_env.solver.point_factors import PointRelativeTerm
 from gtpslam_env.solver.variables import Layout, position_key, state_key
-from tests.factor_checks import analytic_jacobians, numerical_jacobians
+from tests.helpers import analytic_jacobians, numerical_jacobians
 
 # --- synthetic episodes -------------------------------------------------------------------
 

@@ -6,18 +6,7 @@ import pytest
 
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
-
-
-def numerical_jacobian(fn, x, eps=1e-6):
-    x = np.asarray(x, dtype=float)
-    f0 = np.asarray(fn(x))
-    jac = np.zeros(f0.shape + x.shape)
-    for idx in np.ndindex(x.shape):
-        dx = np.zeros_like(x)
-        dx[idx] = eps
-        diff = np.asarray(fn(x + dx)) - np.asarray(fn(x - dx))
-        jac[(...,) + idx] = diff / (2 * eps)
-    return jac
+from tests.helpers import numerical_jacobian
 
 
 @pytest.fixture

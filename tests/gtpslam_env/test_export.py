@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,16 +15,7 @@ from gtpslam_env import cli
 from gtpslam_env.export import ExportError, export, export_tum
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.metrics import rmse
-from tests.gtpslam_env.test_metrics import estimate, tiny_log
-
-
-def episode(tmp: Path, horizon: int = 40) -> tuple[EpisodeLog, Path]:
-    """A short seeded episode saved to ``tmp/ep.npz``, with vehicle 2 cut short at step 25 (as if it crashed)."""
-    import agents
-
-    log = agents.play_episode(config={"noise_std": 0.3, "horizon": horizon}, seed=4)
-    log = replace(log, finish_steps=np.array([horizon, horizon, 25, horizon]))
-    return log, log.save(tmp / "ep.npz")
+from tests.helpers import estimate, saved_episode, tiny_log
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +24,7 @@ def exported(tmp_path_factory):
     import estimators
 
     tmp = tmp_path_factory.mktemp("export")
-    log, path = episode(tmp)
+    log, path = saved_episode(tmp)
     assert cli.main(["export", str(path), "--estimator", "gtp-slam", "--format", "tum", "--out", str(tmp / "tum")]) == 0
     est = estimators.make("gtp-slam").estimate(EpisodeLog.load(path).problem())
     return log, est, tmp / "tum"

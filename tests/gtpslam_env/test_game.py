@@ -8,7 +8,7 @@ from gtpslam_env.config import validate_config
 from gtpslam_env.dynamics import rollout
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.scenario import make_scenario
-from tests.gtpslam_env.test_dynamics_sensors import numerical_jacobian
+from tests.helpers import numerical_jacobian
 
 
 @pytest.fixture(scope="module")

@@ -1,49 +1,12 @@
 """metrics.rmse on hand-computed cases: which steps are scored, what is counted, landmarks by id."""
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from gtpslam_env.config import validate_config
-from gtpslam_env.dynamics import rollout
-from gtpslam_env.log import EpisodeLog
-from gtpslam_env.measurements import LandmarkReturns, empty_relative_returns
 from gtpslam_env.metrics import rmse, scored_mask
-from gtpslam_env.scenario import make_scenario
-
-
-def tiny_log(finish_steps=(3, 3), measured=(0, 2)):
-    """Two vehicles, K = 3 steps, three landmarks of which the observer (0) measures ``measured``."""
-    config = validate_config(
-        {"horizon": 3, "start_lanes": [1, 0], "start_offsets": [10.0, 0.0], "lane_changes": [], "landmarks_count": 3}
-    )
-    sc = make_scenario(config, seed=0)
-    g = sc.true_game
-    controls = np.zeros((2, 3))
-    states = rollout(g.initial_states, controls, g.speed, g.dt)
-    m = len(measured)
-    lm = LandmarkReturns(
-        np.zeros(m, np.int64), np.zeros(m, np.int64), np.array(measured, np.int64), np.ones((m, 2)), np.ones((m, 2))
-    )
-    return EpisodeLog.from_episode(
-        config=config,
-        seed=0,
-        states=states,
-        controls=controls,
-        landmarks=sc.landmarks,
-        landmark_kinds=sc.landmark_kinds,
-        landmark_returns=lm,
-        relative_returns=empty_relative_returns(),
-        true_game=sc.true_game,
-        nominal_game=sc.nominal_game,
-        finish_steps=np.array(finish_steps),
-    )
-
-
-def estimate(states, landmarks):
-    return SimpleNamespace(states=states, landmarks=landmarks)
+from tests.helpers import estimate, tiny_log
 
 
 def test_each_vehicle_is_scored_only_up_to_its_finish_step():

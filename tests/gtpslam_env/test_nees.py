@@ -13,7 +13,7 @@ import estimators
 from estimators.base import Covariances
 from gtpslam_env.benchmark import MATCHED
 from gtpslam_env.metrics import anees, anees_bounds, nees
-from tests.gtpslam_env.test_metrics import tiny_log
+from tests.helpers import tiny_log
 
 
 def fake_estimate(log, position_error, state_cov, landmark_error, landmark_cov):

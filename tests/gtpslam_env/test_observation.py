@@ -10,7 +10,7 @@ import gtpslam_env
 from agents import LaneKeepingAgent
 from gtpslam_env import opponents
 from gtpslam_env.observation import OBSERVATION_KEYS, flat_layout, lane_target_table, unflatten
-from tests.gtpslam_env.env_helpers import lane_keeping_drivers
+from tests.helpers import lane_keeping_drivers
 
 
 def test_lane_target_and_progress_show_the_plan_and_the_time():
@@ -96,7 +96,7 @@ def test_flat_gymnasium_env_terminates_and_truncates_distinctly():
 
 
 def test_opponents_asking_for_the_world_state_get_the_true_states(monkeypatch):
-    from tests.gtpslam_env.env_helpers import WorldStateRecorder
+    from tests.helpers import WorldStateRecorder
 
     monkeypatch.setitem(opponents.OPPONENTS, "nash", ("tests.gtpslam_env.env_helpers", "WorldStateRecorder"))
     monkeypatch.setattr(WorldStateRecorder, "built", [])

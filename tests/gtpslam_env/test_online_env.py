@@ -13,8 +13,9 @@ from gtpslam_env import ConfigError, sensors
 from gtpslam_env.benchmark import SPARSE_SENSING
 from gtpslam_env.cli import DRIVER_VARIATION
 from gtpslam_env.observation import unflatten
-from tests.gtpslam_env.env_helpers import lane_keeping_drivers
-from tests.gtpslam_env.online_helpers import NAME, DeadReckoningOnline
+from tests.helpers import DeadReckoningOnline, lane_keeping_drivers, register_dead_reckoning_online
+
+NAME = register_dead_reckoning_online()
 
 # odometry on, landmarks within 60 m: every kind of return, arriving and leaving during the episode
 CONFIG = {"online_estimator": NAME, "ego_odometry_std": 0.01, "noise_std": 0.3, "sensing_range": 60.0}

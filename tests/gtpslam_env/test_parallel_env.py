@@ -11,7 +11,7 @@ from pettingzoo.test import parallel_api_test
 import gtpslam_env
 from gtpslam_env import dynamics
 from gtpslam_env.highway.errors import EpisodeOverError
-from tests.gtpslam_env.env_helpers import assert_same, lane_keeping_drivers, logs_equal, run_parallel
+from tests.helpers import assert_same, lane_keeping_drivers, logs_equal, run_parallel
 
 
 def test_parallel_api_test_passes():

@@ -5,7 +5,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 from gtpslam_env.plotting import estimate_figure, plot_estimate
-from tests.gtpslam_env.env_helpers import run_parallel
+from tests.helpers import run_parallel
 
 
 def test_title_and_legend_do_not_overlap_and_fit_the_figure(tmp_path):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gtpslam_env.metrics import driven_mask, rpe, scored_mask
-from tests.gtpslam_env.test_metrics import estimate, tiny_log
+from tests.helpers import estimate, tiny_log
 
 
 def straight_log(finish_steps=(3, 3)):
@@ -110,7 +110,7 @@ def exported(tmp_path_factory):
     """A real episode (vehicle 2 cut short at step 25), gtp-slam's estimate and its exported TUM files."""
     import estimators
     from gtpslam_env.export import export_tum
-    from tests.gtpslam_env.test_export import episode
+    from tests.helpers import saved_episode as episode
 
     tmp = tmp_path_factory.mktemp("rpe")
     log, _ = episode(tmp)

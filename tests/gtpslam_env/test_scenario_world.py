@@ -134,7 +134,7 @@ def test_vehicle_sensing_range_and_field_of_view_limit_inter_vehicle_returns():
 
 def test_the_simulation_alone_reproduces_the_parallel_env_episode():
     from agents import LaneKeepingAgent
-    from tests.gtpslam_env.env_helpers import logs_equal, run_parallel
+    from tests.helpers import logs_equal, run_parallel
 
     _, parallel_log = run_parallel(seed=5)
     sim = Simulation(validate_config())

@@ -15,7 +15,7 @@ import gtpslam_env
 from agents import LaneKeepingAgent
 from gtpslam_env import opponents
 from gtpslam_env.config import ConfigError
-from tests.gtpslam_env.env_helpers import assert_same, logs_equal, run_parallel
+from tests.helpers import assert_same, logs_equal, run_parallel
 
 
 def play(env, seed: int, ego=None):
@@ -137,7 +137,7 @@ def test_unavailable_opponent_module_is_a_clear_error(monkeypatch):
 
 
 def test_opponent_protocol_from_scenario_and_step(monkeypatch):
-    from tests.gtpslam_env.env_helpers import StepRecorder
+    from tests.helpers import StepRecorder
 
     monkeypatch.setitem(opponents.OPPONENTS, "nash", ("tests.gtpslam_env.env_helpers", "StepRecorder"))
     monkeypatch.setattr(StepRecorder, "built", [])

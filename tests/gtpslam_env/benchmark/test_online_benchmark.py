@@ -11,7 +11,9 @@ import estimators
 from gtpslam_env.benchmark import BenchmarkError, BenchmarkSpec, read_table, run_benchmark
 from gtpslam_env.benchmark.experiment import ONLINE_COLUMNS
 from gtpslam_env.metrics import rmse
-from tests.gtpslam_env.online_helpers import NAME
+from tests.helpers import register_dead_reckoning_online
+
+NAME = register_dead_reckoning_online()
 
 FAILING = f"{NAME}:fail_steps=[3]"
 

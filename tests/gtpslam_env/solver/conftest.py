@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from solver_helpers import make_observations
 
 from gtpslam_env.config import validate_config
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr, solve_potential
+from tests.helpers import make_observations
 
 
 @pytest.fixture(scope="session")

@@ -7,7 +7,6 @@ import math
 import gtsam
 import numpy as np
 import pytest
-from solver_helpers import make_observations, small_game
 
 import agents
 import estimators
@@ -24,6 +23,7 @@ from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import solve_potential
 from gtpslam_env.solver.lm import levenberg_marquardt
 from gtpslam_env.solver.variables import Layout, control_key, landmark_key, position_key, state_key
+from tests.helpers import make_observations, small_game
 
 
 def single_pose_problem(graph: gtsam.NonlinearFactorGraph, pose: np.ndarray) -> LeastSquaresProblem:

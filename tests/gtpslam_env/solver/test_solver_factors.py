@@ -6,7 +6,6 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from solver_helpers import random_arrays, random_observations, small_game
 
 from gtpslam_env import game as G
 from gtpslam_env import sensors
@@ -14,7 +13,7 @@ from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.solver import factors
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.variables import Layout, landmark_key, state_key, to_pose_tangent
-from tests.factor_checks import analytic_jacobians, numerical_jacobians
+from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_observations, small_game
 
 
 def _values_of(*entries):

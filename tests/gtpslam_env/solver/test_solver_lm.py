@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from solver_helpers import make_observations, random_arrays, small_game
 
 from gtpslam_env.config import validate_config
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import dead_reckoning, solve_potential
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.lm import LMOptions, gtsam_levenberg_marquardt, levenberg_marquardt
+from tests.helpers import make_observations, random_arrays, small_game
 
 
 def _problem(objective, seed=0):

@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from solver_helpers import make_observations, small_game
 
 from gtpslam_env import game as G
 from gtpslam_env.solver import LMOptions, solve_potential
@@ -19,6 +18,7 @@ from gtpslam_env.solver.starts import (
     solve_start_conditioned,
     start_gradient,
 )
+from tests.helpers import make_observations, small_game
 
 TIGHT = LMOptions(max_iterations=200, relative_tol=1e-14, absolute_tol=1e-14, step_tol=1e-12)
 
