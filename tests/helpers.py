@@ -24,6 +24,7 @@ positions its returns place.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import fields, is_dataclass, replace
 from functools import cache
 from pathlib import Path
@@ -49,6 +50,7 @@ from gtpslam_env.noise import SensorNoise, gaussian
 from gtpslam_env.scenario import make_scenario
 
 VALUES = Path(__file__).parent / "regression" / "values.json"
+REMEASURE = "GTPSLAM_REMEASURE"  # set by tests/regression/remeasure.py: a file to record the values in
 
 
 @cache
@@ -56,11 +58,27 @@ def _values() -> dict[str, dict[str, Any]]:
     return json.loads(VALUES.read_text())
 
 
-def measured(key: str) -> Any:
-    """The value measured for ``key`` (an entry of ``tests/regression/values.json``)."""
+def measured(key: str, actual: Any = None) -> Any:
+    """The value measured for ``key`` on fixed seeds (``tests/regression/values.json``), for a test
+    that compares ``actual`` (what it computed now) with it.
+
+    In a re-measure run (``tests/regression/remeasure.py`` sets ``GTPSLAM_REMEASURE`` to a file)
+    ``actual`` is recorded there and returned, so the comparison passes and the run reports the
+    new value. Without ``actual`` (a value the test replays, such as the seeds a scan found) a
+    re-measure run returns the scan's new value."""
+    record = os.environ.get(REMEASURE)
+    if record and actual is not None:
+        test = os.environ.get("PYTEST_CURRENT_TEST", "").rsplit(" ", 1)[0]
+        with open(record, "a") as fd:
+            fd.write(json.dumps({"key": key, "value": np.asarray(actual).tolist(), "test": test}) + "\n")
+        return actual
+    if record and os.environ.get(REMEASURE + "_SCANS"):
+        scans = json.loads(Path(os.environ[REMEASURE + "_SCANS"]).read_text())
+        if key in scans:
+            return scans[key]
     values = _values()
     if key not in values:
-        raise KeyError(f"{key!r} is not in {VALUES}; add it to tests/regression/remeasure.py and run it with --write")
+        raise KeyError(f"{key!r} is not in {VALUES}: run python tests/regression/remeasure.py --write")
     return values[key]["value"]
 
 

@@ -14,6 +14,7 @@ from agents.feedback import FeedbackNash, FeedbackNashError, NashFeedbackAgent, 
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.opponents import make_opponent
 from gtpslam_env.scenario import make_scenario
+from tests.helpers import measured
 
 NO_PROCESS_NOISE = {"process_noise_std": [0.0, 0.0, 0.0]}
 # 5.5 m gaps instead of the default 10-11 m, so that an ego swerving at a neighbour can touch it
@@ -174,17 +175,21 @@ def test_close_encounters_are_re_linearised():
         assert abs(u[neighbour] - resolved[neighbour]) < 0.25 * abs(linear[neighbour] - resolved[neighbour])
 
 
+@pytest.mark.regression
 def test_feedback_drivers_do_not_drift_off_the_road():
     """Heading noise 5e-4 rad per step, seeds 0-9: open-loop plans end early (off the road) in 6 episodes,
-    feedback drivers in none (asserted >= 4 and 0). Default noise, 200 seeds: open-loop 5 (seeds 55, 56,
-    165, 194, 196), feedback 0; those five are checked here."""
+    feedback drivers in none (asserted >= 4 and 0). Default noise: the seeds of 0-199 on which the
+    open-loop drivers end early (measured, ``feedback.open_loop_off_road_seeds``; feedback drivers on
+    none of the 200) are checked here."""
     noisy = {"process_noise_std": [0.02, 0.02, 5e-4]}
     early = {
         d: sum(bool(agents.play_episode(noisy, s, drivers=d).ended_early.any()) for s in range(10))
         for d in agents.DRIVERS
     }
     assert early["open-loop"] >= 4 and early["feedback"] == 0
-    for seed in (55, 56, 165, 194, 196):
+    seeds = measured("feedback.open_loop_off_road_seeds")
+    assert seeds  # the default world's drift does send some open-loop episodes off the road
+    for seed in seeds:
         assert agents.play_episode(seed=seed).ended_early.any()
         log = agents.play_episode(seed=seed, drivers="feedback")
         assert log.steps == 166 and not log.ended_early.any()

@@ -12,6 +12,7 @@ import estimators
 from estimators import EstimatorError
 from gtpslam_env.metrics import rmse
 from gtpslam_env.solver import nash_gap
+from tests.helpers import measured
 
 SEEDS = range(10)
 COMPARED = ("gtp-slam", "bundle-adjustment", "prediction")
@@ -58,19 +59,22 @@ def test_recovers_the_truth_as_noise_vanishes(name, sensing_range):
     assert errors[0] / errors[1] > 5  # linear in σ
 
 
+@pytest.mark.regression
 def test_beats_bundle_adjustment_and_the_prediction_at_low_noise(low_noise):
     gtp, ba, pred = (low_noise[n] for n in COMPARED)
     assert pred[0] > 0.8  # the prediction alone is a metre off: the benchmark is not degenerate
-    # measured medians over seeds 0-9: GTP-SLAM 0.225 m / 0.218 m, BA 0.258 / 0.248, prediction 1.10 / 0.45
-    assert gtp[0] < 0.26 and gtp[1] < 0.25  # ~15 % above GTP-SLAM's measured medians
+    # medians over seeds 0-9 (vehicles, landmarks) of GTP-SLAM, BA and the prediction, as measured
+    was = measured("gtp_slam.low_noise.median_rmse", np.array([gtp, ba, pred]))
+    assert gtp[0] < 1.15 * was[0][0] and gtp[1] < 1.15 * was[0][1]  # within 15 % of GTP-SLAM's measured medians
     assert gtp[0] < 0.95 * ba[0] and gtp[1] < 0.95 * ba[1]
     assert gtp[0] < 0.3 * pred[0] and gtp[1] < pred[1]
 
 
+@pytest.mark.regression
 def test_beats_bundle_adjustment_and_the_prediction_at_high_noise(high_noise):
     gtp, ba, pred = (high_noise[n] for n in COMPARED)
-    # measured medians over seeds 0-9: GTP-SLAM 0.275 m / 0.233 m, BA 0.71 / 0.35, prediction 1.10 / 0.79
-    assert gtp[0] < 0.32 and gtp[1] < 0.27  # ~15 % above GTP-SLAM's measured medians
+    was = measured("gtp_slam.high_noise.median_rmse", np.array([gtp, ba, pred]))  # as at low noise
+    assert gtp[0] < 1.15 * was[0][0] and gtp[1] < 1.15 * was[0][1]  # within 15 % of GTP-SLAM's measured medians
     assert gtp[0] < 0.5 * ba[0] and gtp[1] < 0.8 * ba[1]
     assert gtp[0] < 0.35 * pred[0] and gtp[1] < 0.4 * pred[1]
 

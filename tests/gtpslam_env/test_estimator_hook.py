@@ -6,11 +6,12 @@ import pytest
 import agents
 import gtpslam_env
 from gtpslam_env import ConfigError
+from tests.helpers import measured
 
 
+@pytest.mark.regression
 def test_parallel_env_reports_the_estimator_metrics_at_the_end():
-    """Measured (seed 1, σ = 0.2, Nash drivers): position RMSE 0.400 m, landmark RMSE 0.373 m,
-    all 20 landmarks measured; the thresholds allow 25 % more."""
+    """Seed 1, σ = 0.2, Nash drivers: all 20 landmarks measured; the RMSEs within 25 % of those measured."""
     env = gtpslam_env.parallel_env(config={"estimator": "potential", "noise_std": 0.2})
     obs, infos = env.reset(seed=1)
     assert all("estimator" not in info for info in infos.values())
@@ -23,13 +24,16 @@ def test_parallel_env_reports_the_estimator_metrics_at_the_end():
         last = infos
     assert set(last) == set(env.possible_agents)
     metrics = last["vehicle_2"]["estimator"]
-    assert metrics["position"] < 0.50 and metrics["landmark"] < 0.47 and metrics["landmarks_measured"] == 20
+    position, landmark = measured("estimator_hook.parallel.potential_rmse", [metrics["position"], metrics["landmark"]])
+    assert metrics["position"] < 1.25 * position and metrics["landmark"] < 1.25 * landmark
+    assert metrics["landmarks_measured"] == 20
     assert all(info["estimator"] == metrics for info in last.values())
 
 
+@pytest.mark.regression
 def test_gymnasium_env_reports_the_estimator_metrics_at_the_end():
-    """Measured (seed 0, the ego on its Nash plan, "nash" opponents): bundle adjustment's
-    position RMSE 0.477 m, landmark RMSE 0.457 m; the thresholds allow 25 % more."""
+    """Seed 0, the ego on its Nash plan, "nash" opponents: bundle adjustment's RMSEs within 25 % of
+    those measured."""
     import gymnasium as gym
 
     env = gym.make("gtpslam_env/Highway-v0", config={"estimator": "bundle-adjustment", "opponent": "nash"})
@@ -39,7 +43,9 @@ def test_gymnasium_env_reports_the_estimator_metrics_at_the_end():
     while not done:
         _, _, terminated, truncated, info = env.step(np.array([plan.control(0, k)], dtype=np.float32))
         done, k = terminated or truncated, k + 1
-    assert info["estimator"]["position"] < 0.60 and info["estimator"]["landmark"] < 0.57
+    m = info["estimator"]
+    position, landmark = measured("estimator_hook.gymnasium.bundle_adjustment_rmse", [m["position"], m["landmark"]])
+    assert m["position"] < 1.25 * position and m["landmark"] < 1.25 * landmark
     env.close()
 
 

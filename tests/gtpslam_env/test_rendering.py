@@ -79,7 +79,7 @@ def test_the_observers_returns_are_drawn_as_rays():
     from gtpslam_env.highway.scene import LANDMARK_RAY_COLOR, VEHICLE_RAY_COLOR
 
     frame = frame_after({})
-    # measured at seed 0, step 5: about 900 teal and 300 orange pixels; a margin of 3x below
+    # seed 0, step 5: hundreds of teal (landmark) and orange (vehicle) ray pixels (measured 512 and 283)
     assert colour_count(frame, LANDMARK_RAY_COLOR) > 300
     assert colour_count(frame, VEHICLE_RAY_COLOR) > 100
     blind = frame_after({"sensing_range": 1.0, "vehicle_sensing_range": 1.0})

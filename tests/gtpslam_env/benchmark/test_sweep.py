@@ -27,6 +27,7 @@ from gtpslam_env.benchmark import (
 )
 from gtpslam_env.benchmark import sweep as sweep_module
 from gtpslam_env.benchmark.stats import bootstrap_median_ci
+from tests.helpers import measured
 
 SMALL = {"noise": (0.1, 0.5), "runs": 2, "estimators": ("potential", "bundle-adjustment")}
 
@@ -52,6 +53,7 @@ def _strip_timing(rows):  # NaN (a column the metrics do not report) compares eq
     return [{k: "nan" if v != v else v for k, v in r.items() if k != "wall_time"} for r in rows]
 
 
+@pytest.mark.regression
 def test_outputs_exist_and_agree(finished):
     out, result = finished
     rows = read_table(out / "results.csv")
@@ -73,12 +75,12 @@ def test_outputs_exist_and_agree(finished):
         assert s["start_dx_3_mean"] == pytest.approx(np.mean([r["start_dx_3"] for r in group]))
         assert s["reference"] == "bundle-adjustment"
     potential = {s["noise_std"]: s for s in summary if s["estimator"] == "potential"}
-    # measured: the potential solve beats bundle adjustment in both σ = 0.5 runs (0.166 / 0.171 m against
-    # 0.723 / 0.832 m), so 2/2 pairs, sign-test p = 2 · 0.5² = 0.5
+    # the potential solve beats bundle adjustment in both σ = 0.5 runs, so 2/2 pairs, sign-test p = 2 · 0.5² = 0.5
     assert potential[0.5]["position_vs_reference_better"] == 1.0 and potential[0.5]["position_vs_reference_p"] == 0.5
     ba = {r["run"]: r["position"] for r in rows if r["noise_std"] == 0.5 and r["estimator"] == "bundle-adjustment"}
     pot = {r["run"]: r["position"] for r in rows if r["noise_std"] == 0.5 and r["estimator"] == "potential"}
-    assert max(pot.values()) < 0.26 and max(ba.values()) < 1.25  # measured max 0.171 / 0.832 m; margin 1.5×
+    worst = measured("sweep.quick_outputs.worst_position_rmse", [max(pot.values()), max(ba.values())])
+    assert max(pot.values()) < 1.5 * worst[0] and max(ba.values()) < 1.5 * worst[1]  # potential, BA: margin 1.5×
     table = (out / "summary.md").read_text().splitlines()
     vehicles = table.index("Vehicle position RMSE [m]:")
     assert table[vehicles + 2] == "| σ | potential | bundle-adjustment |"
@@ -141,6 +143,7 @@ def test_seeds_depend_on_base_sigma_and_run_only():
     assert len({a, experiment_seed(1, 0.05, 3), experiment_seed(0, 0.1, 3), experiment_seed(0, 0.05, 4)}) == 4
 
 
+@pytest.mark.regression
 def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path, own_registry):
     class Broken:
         name = "broken-test"
@@ -155,8 +158,9 @@ def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path, own_regis
     rows = {r["estimator"]: r for r in read_table(tmp_path / "b" / "results.csv")}
     assert rows["broken-test"]["status"] == "failed"
     assert "RuntimeError: singular system at step 12" in rows["broken-test"]["error"]
-    # measured 0.159 m (σ = 0.2, run 0); margin 1.5×
-    assert rows["potential"]["status"] == "ok" and rows["potential"]["position"] < 0.24
+    assert rows["potential"]["status"] == "ok"
+    position = rows["potential"]["position"]
+    assert position < 1.5 * measured("sweep.failing_estimator.potential_position_rmse", position)  # σ 0.2, run 0
     only_failures = run_benchmark(BenchmarkSpec(noise=(0.2,), runs=1, estimators=("broken-test",)), tmp_path / "f")
     assert only_failures["paths"]["figure_png"].exists()  # nothing to plot on a log axis, and no crash
 
