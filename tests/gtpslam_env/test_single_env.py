@@ -139,7 +139,7 @@ def test_unavailable_opponent_module_is_a_clear_error(monkeypatch):
 def test_opponent_protocol_from_scenario_and_step(monkeypatch):
     from tests.helpers import StepRecorder
 
-    monkeypatch.setitem(opponents.OPPONENTS, "nash", ("tests.gtpslam_env.env_helpers", "StepRecorder"))
+    monkeypatch.setitem(opponents.OPPONENTS, "nash", ("tests.helpers", "StepRecorder"))
     monkeypatch.setattr(StepRecorder, "built", [])
     env = gym.make(
         "gtpslam_env/Highway-v0", config={"opponent": "nash", "opponent_options": {"rate": 0.01}, "horizon": 5}
