@@ -78,6 +78,7 @@ def drive(ego, opponent: str, seed: int, config: dict | None = None):
     return log, collided, min_distance
 
 
+@pytest.mark.slow
 def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts():
     """Against an ego replaying its equilibrium share, the opponents (gains made from the NOMINAL starts)
     stay near the open-loop equilibrium of the true, perturbed starts. Seeds 0-9, measured: without
@@ -95,6 +96,7 @@ def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts(
         assert worst < 0.5, (key, worst)
 
 
+@pytest.mark.slow
 def test_opponents_react_to_the_ego_only_in_feedback():
     """Same seed, two egos (lane keeping; swerving at the nearest neighbour), both driving the whole
     stretch: the feedback opponents drive differently (measured up to 0.13 m apart; asserted > 0.05 m),
@@ -109,6 +111,7 @@ def test_opponents_react_to_the_ego_only_in_feedback():
     np.testing.assert_array_equal(c.states[1:], d.states[1:])
 
 
+@pytest.mark.slow
 def test_a_swerving_ego_meets_opponents_that_give_way():
     """An ego steering at its nearest neighbour, 20 seeds of a dense start (5.5 m gaps, so that the swerve
     reaches its neighbours; the default 10-11 m gaps cannot be closed at one common speed). Measured:
@@ -127,6 +130,7 @@ def test_a_swerving_ego_meets_opponents_that_give_way():
     assert fb_dist.mean() > ol_dist.mean()
 
 
+@pytest.mark.slow
 def test_feedback_is_the_equilibrium_response_of_a_re_solve():
     """Displace one vehicle from the nominal (1.5 m, 1 m and 0.05 rad, 0.8 m at steps 20, 60, 100): the
     feedback controls match the first controls of the open-loop equilibrium re-solved from the displaced
@@ -146,6 +150,7 @@ def test_feedback_is_the_equilibrium_response_of_a_re_solve():
             assert abs(u[who] - resolved[who]) < 0.05 * abs(change)
 
 
+@pytest.mark.slow
 def test_close_encounters_are_re_linearised():
     """Displace a vehicle to 5-7 m of a neighbour (planned: 11-13 m). The gains made at the nominal
     distances miss most of the neighbour's response (the 1/d curvature grows as 1/d⁴); the re-linearised
@@ -176,6 +181,7 @@ def test_close_encounters_are_re_linearised():
 
 
 @pytest.mark.regression
+@pytest.mark.slow
 def test_feedback_drivers_do_not_drift_off_the_road():
     """Heading noise 5e-4 rad per step, seeds 0-9: open-loop plans end early (off the road) in 6 episodes,
     feedback drivers in none (asserted >= 4 and 0). Default noise: the seeds of 0-199 on which the
@@ -213,6 +219,7 @@ def test_without_world_states_the_agent_reads_its_observation():
     assert 0.0 < worst < 1e-3
 
 
+@pytest.mark.slow
 def test_one_solve_per_scenario_content():
     agents.feedback.clear_cache()
     a, b = make_scenario(validate_config(), 1), make_scenario(validate_config(), 2)

@@ -17,6 +17,7 @@ def default_equilibrium():
     return agents.solve_equilibrium()
 
 
+@pytest.mark.slow
 def test_solve_equilibrium_defaults_to_the_default_scenario(default_equilibrium):
     eq = default_equilibrium
     game = make_scenario(validate_config(), seed=0).true_game
@@ -26,12 +27,14 @@ def test_solve_equilibrium_defaults_to_the_default_scenario(default_equilibrium)
     assert nash_gap(eq, game).passed
 
 
+@pytest.mark.slow
 def test_both_methods_reach_the_same_equilibrium(default_equilibrium):
     joint = agents.solve_equilibrium(method="potential")
     assert joint.method == "potential" and joint.converged
     assert np.abs(joint.states[..., :2] - default_equilibrium.states[..., :2]).max() < 0.01
 
 
+@pytest.mark.slow
 def test_initial_states_override_and_bad_input():
     game = make_scenario(validate_config(), seed=0).true_game
     shifted = game.initial_states + np.array([0.0, 0.3, 0.0])
@@ -43,6 +46,7 @@ def test_initial_states_override_and_bad_input():
         agents.solve_equilibrium(method="magic")
 
 
+@pytest.mark.slow
 def test_environment_reproduces_the_plan_without_process_noise(default_equilibrium):
     """Dynamics consistency: the equilibrium controls, simulated, give the solver's states."""
     log = agents.play_episode(config=NO_PROCESS_NOISE, seed=0)
@@ -51,6 +55,7 @@ def test_environment_reproduces_the_plan_without_process_noise(default_equilibri
     np.testing.assert_allclose(log.controls, default_equilibrium.controls, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_process_noise_makes_the_world_depart_from_the_plan(default_equilibrium):
     log = agents.play_episode(seed=0)
     departure = np.abs(log.states[..., :2] - default_equilibrium.states[..., :2]).max()
@@ -59,6 +64,7 @@ def test_process_noise_makes_the_world_depart_from_the_plan(default_equilibrium)
     assert lateral.max() < 2.0  # yet the vehicles keep their lanes
 
 
+@pytest.mark.slow
 def test_play_episode_is_seeded():
     a, b = agents.play_episode(seed=5), agents.play_episode(seed=5)
     np.testing.assert_array_equal(a.states, b.states)
@@ -67,6 +73,7 @@ def test_play_episode_is_seeded():
     assert not np.allclose(a.states[:, 0], c.states[:, 0])
 
 
+@pytest.mark.slow
 def test_the_vehicles_of_a_scenario_share_one_solve():
     scenario = make_scenario(validate_config(), seed=2)
     drivers = [agents.NashAgent(scenario, i) for i in range(4)]
@@ -80,6 +87,7 @@ def test_the_vehicles_of_a_scenario_share_one_solve():
         agents.NashAgent(scenario, 4)
 
 
+@pytest.mark.slow
 def test_nash_opponents_replay_the_equilibrium_in_the_gymnasium_env():
     import gymnasium as gym
 
@@ -132,6 +140,7 @@ def test_receding_horizon_bad_options():
         agents.RecedingHorizonNashAgent(scenario, 1, horizon=5)
 
 
+@pytest.mark.slow
 def test_short_horizon_receding_plans_cover_the_window():
     game = make_scenario(validate_config(NO_PROCESS_NOISE), seed=0).true_game
     planner = agents.RecedingHorizonNash(game, replan_every=10, horizon=30)
@@ -142,6 +151,7 @@ def test_short_horizon_receding_plans_cover_the_window():
     assert planner.plan.controls.shape == (4, 6) and planner.plan_start == 160
 
 
+@pytest.mark.slow
 def test_receding_horizon_agents_react_to_the_ego():
     """Opponents that re-solve from what they see: their drive changes when the ego deviates."""
     following, _, open_loop = _receding_episode(ego_keeps_lane=False)

@@ -102,6 +102,7 @@ def high_noise():
 # --- accuracy -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_near_zero_noise_recovers_positions_landmarks_and_headings(low_noise):
     log, est = low_noise
     m = rmse(est, log)
@@ -114,6 +115,7 @@ def test_near_zero_noise_recovers_positions_landmarks_and_headings(low_noise):
     assert heading_rmse(est, log, [1, 2, 3]) < 0.005  # derived from the track: measured 3e-4
 
 
+@pytest.mark.slow
 def test_high_noise_errors_are_of_the_order_of_sigma(high_noise):
     log, est = high_noise
     m = rmse(est, log)
@@ -162,6 +164,7 @@ def test_does_not_converge_within_one_iteration_and_returns_its_best_iterate():
 # --- steps and vehicles without returns -----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_steps_without_returns_are_filled_and_unseen_vehicles_keep_the_guess():
     log = make_log(0.05)
     rel = log.relative_returns
@@ -211,6 +214,7 @@ def test_fill_positions_interpolates_inside_and_follows_the_guess_outside():
 # --- initial-state knowledge ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_known_initial_states_of_all_vehicles_are_held_fixed():
     log = make_log(0.05, known="all")
     problem = log.problem()
@@ -221,6 +225,7 @@ def test_known_initial_states_of_all_vehicles_are_held_fixed():
     assert rmse(est, log)["position"] < 0.7  # the prior-bias floor (see the README): measured 0.42
 
 
+@pytest.mark.slow
 def test_an_unknown_ego_start_gets_its_initial_prior():
     log = make_log(0.05)
     problem = log.problem()
@@ -254,6 +259,7 @@ def test_returns_of_another_observer_are_refused():
 
 
 @pytest.mark.parametrize("case", ["default", "known-all", "free-ego-start"])
+@pytest.mark.slow
 def test_cost_is_twice_the_graph_error_plus_a_constant(case):
     log = make_log(0.2, known="all" if case == "known-all" else "ego")
     problem = log.problem()

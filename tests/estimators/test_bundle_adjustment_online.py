@@ -55,6 +55,7 @@ def largest_difference(a, b) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize("noise", [0.05, 0.5])
+@pytest.mark.slow
 def test_final_estimate_matches_batch_bundle_adjustment(noise):
     log = episode(noise, horizon=None, seed=0)  # the default scenario, K = 166
     problem = log.problem()
@@ -71,6 +72,7 @@ def test_final_estimate_matches_batch_bundle_adjustment(noise):
     assert run.estimate.diagnostics.converged and run.estimate.diagnostics.extra["failed_updates"] == []
 
 
+@pytest.mark.slow
 def test_estimate_at_step_k_matches_batch_of_the_problem_cut_at_k():
     problem = episode(0.5).problem()
     answers, _ = online(problem)
@@ -83,6 +85,7 @@ def test_estimate_at_step_k_matches_batch_of_the_problem_cut_at_k():
         assert veh < 0.05 and lm < 0.08, (k, veh, lm)
 
 
+@pytest.mark.slow
 def test_filtered_trajectory_is_each_steps_own_estimate_and_close_to_the_final():
     log = episode(0.5)
     answers, run = online(log.problem())
@@ -99,6 +102,7 @@ def test_filtered_trajectory_is_each_steps_own_estimate_and_close_to_the_final()
     "variant",
     ["free ego start", "a vehicle returned twice at some steps", "a vehicle no longer returned", "known starts"],
 )
+@pytest.mark.slow
 def test_every_path_matches_batch(variant):
     problem = episode(0.5).problem()
     obs, rel = problem.observations, problem.observations.relative_returns
@@ -133,6 +137,7 @@ _FIELDS = ("step", "observer", "target", "values", "std")
 # --- landmarks, diagnostics --------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_landmarks_enter_at_their_first_return_and_keep_their_keys():
     problem = episode(0.05).problem()
     answers, _ = online(problem)
@@ -148,6 +153,7 @@ def test_landmarks_enter_at_their_first_return_and_keep_their_keys():
     assert all(v == 3 for v in vehicles)  # ... while three vehicles are returned every step
 
 
+@pytest.mark.slow
 def test_relinearisation_diagnostics():
     answers, run = online(episode(0.05).problem())
     for a in answers[1:-1]:
@@ -163,6 +169,7 @@ def test_relinearisation_diagnostics():
 
 
 @pytest.mark.parametrize("lag", [None, 2.0])
+@pytest.mark.slow
 def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on(lag):
     problem = episode(0.05).problem()
     est = BundleAdjustmentOnline(lag=lag)
@@ -216,6 +223,7 @@ def test_options_are_checked():
 
 
 @pytest.mark.parametrize("lag", [1.0, 4.0])
+@pytest.mark.slow
 def test_fixed_lag_smoothing_keeps_a_bounded_window_and_stays_close_to_batch(lag):
     log = episode(0.5)
     problem = log.problem()
@@ -239,6 +247,7 @@ def test_fixed_lag_option_is_checked():
         BundleAdjustmentOnline(lag=-1.0)
 
 
+@pytest.mark.slow
 def test_when_isam2_keeps_failing_every_later_step_is_predicted_and_the_episode_ends():
     log = episode(0.05)
     problem = log.problem()

@@ -44,6 +44,7 @@ def high_noise():
 
 @pytest.mark.parametrize("name", ["gtp-slam", "potential"])
 @pytest.mark.parametrize("sensing_range", [None, 100.0])
+@pytest.mark.slow
 def test_recovers_the_truth_as_noise_vanishes(name, sensing_range):
     """With the world exactly as told (all initial states known, no process noise, no driver
     variation) the error shrinks in proportion to σ: no bias floor. With every landmark in view
@@ -60,6 +61,7 @@ def test_recovers_the_truth_as_noise_vanishes(name, sensing_range):
 
 
 @pytest.mark.regression
+@pytest.mark.slow
 def test_beats_bundle_adjustment_and_the_prediction_at_low_noise(low_noise):
     gtp, ba, pred = (low_noise[n] for n in COMPARED)
     assert pred[0] > 0.8  # the prediction alone is a metre off: the benchmark is not degenerate
@@ -71,6 +73,7 @@ def test_beats_bundle_adjustment_and_the_prediction_at_low_noise(low_noise):
 
 
 @pytest.mark.regression
+@pytest.mark.slow
 def test_beats_bundle_adjustment_and_the_prediction_at_high_noise(high_noise):
     gtp, ba, pred = (high_noise[n] for n in COMPARED)
     was = measured("gtp_slam.high_noise.median_rmse", np.array([gtp, ba, pred]))  # as at low noise
@@ -79,6 +82,7 @@ def test_beats_bundle_adjustment_and_the_prediction_at_high_noise(high_noise):
     assert gtp[0] < 0.35 * pred[0] and gtp[1] < 0.4 * pred[1]
 
 
+@pytest.mark.slow
 def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prior():
     """Inter-vehicle returns cut to 15 m and a 2π/3 forward field of view: the two vehicles
     behind the ego (2 and 3) are never seen. Their starts stay at the prior means (the
@@ -107,6 +111,7 @@ def episode():
     return agents.play_episode(config={"noise_std": 0.2}, seed=3)
 
 
+@pytest.mark.slow
 def test_result_is_a_nash_equilibrium_of_the_estimation_game(episode):
     """The estimate is an equilibrium of the estimation game with the moved start priors
     (``extra["start_prior_means"]``), certified by IBR in one round and by the
@@ -127,6 +132,7 @@ def test_result_is_a_nash_equilibrium_of_the_estimation_game(episode):
     assert np.abs(joint.landmarks - est.landmarks).max() < 0.01
 
 
+@pytest.mark.slow
 def test_cold_ibr_stalls_at_low_noise_and_says_so():
     """The paper's algorithm as written (dead-reckoning start, the starts free) at σ = 0.05:
     IBR uses all its rounds, its potential stays far above the joint minimum, and the error
@@ -140,6 +146,7 @@ def test_cold_ibr_stalls_at_low_noise_and_says_so():
     assert rmse(cold, log)["position"] > 5 * rmse(warm, log)["position"]
 
 
+@pytest.mark.slow
 def test_non_convergence_is_flagged_not_raised(episode):
     est = estimators.make("potential", max_iterations=1).estimate(episode.problem())
     assert not est.diagnostics.converged
@@ -159,6 +166,7 @@ def test_bad_options_and_inputs():
         estimators.make("gtp-slam").estimate({"states": None})
 
 
+@pytest.mark.slow
 def test_player_order_is_configurable_and_observable(episode):
     """From a cold start two rounds of IBR in different orders reach different iterates (each
     best response answers different trajectories); from the joint minimiser both certify the

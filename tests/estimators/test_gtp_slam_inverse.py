@@ -31,6 +31,7 @@ def test_registered_builtin():
     assert not getattr(estimators.factory("gtp-slam-inverse"), "reads_truth", False)
 
 
+@pytest.mark.slow
 def test_weights_do_not_collapse(episode, inferred):
     # measured on this episode: largest |log-scale| 0.08 (0.23 on seed 2, 0.13 on 3); tolerance 0.3 = 1.5 prior σ
     objectives = inferred.diagnostics.extra["objectives"]
@@ -63,6 +64,7 @@ def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
     assert ego == {"lane_offset": 0.0, "log_weights": [0.0, 0.0, 0.0], "estimated": False}
 
 
+@pytest.mark.slow
 def test_an_out_of_range_weight_is_a_diagnosed_non_convergence(episode, monkeypatch):
     def zero_weight(i, game, theta, *args, **kwargs):  # σ_lane → ∞: a lane weight of 0
         t = np.array(theta[i], dtype=float)

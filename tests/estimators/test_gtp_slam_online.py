@@ -35,6 +35,7 @@ def episode():
     return log, answers, run, batch
 
 
+@pytest.mark.slow
 def test_final_estimate_matches_batch(episode):
     """Measured (seed 0, σ 0.05): position RMSE 0.2202 m online vs 0.2199 m batch, landmarks
     0.2084 vs 0.2081, largest state difference 2.6 mm. Bounds: 2 % of the batch RMSE, 2 cm."""
@@ -59,6 +60,7 @@ def test_custom_factors_are_linearised_from_python(episode):
     assert np.median(steady) < 40  # measured 14 per step: the step's ~6 new ones and the moved recent ones
 
 
+@pytest.mark.slow
 def test_certified_steps_are_equilibria(episode):
     """At every certified step IBR from ISAM2's estimate did not move it (first round below IBR's
     1 mm tolerance; measured 0.2 mm), and a fresh best-response round from the answered estimate
@@ -99,6 +101,7 @@ def test_landmarks_enter_when_first_returned(episode):
     assert np.abs(run.estimate.landmarks - batch.landmarks).max() < 0.02
 
 
+@pytest.mark.slow
 def test_a_finished_vehicle_stops_growing():
     """Vehicle 2 finishes at step 60 (its returns stop): its variables stop at x_60, its later
     states coast on with zero yaw rate until a certification, and the others keep growing."""
@@ -123,6 +126,7 @@ def test_a_finished_vehicle_stops_growing():
     assert online["position"] < 1.05 * offline["position"]
 
 
+@pytest.mark.slow
 def test_a_failed_update_keeps_the_last_estimate():
     """An update whose ISAM2 step raises answers the last estimate extended by the prediction,
     flags it, and the next update rebuilds ISAM2 from every factor: the run ends where an
@@ -168,6 +172,7 @@ def test_options_and_order_are_checked():
         estimators.make_online("gtp-slam-online").current()
 
 
+@pytest.mark.slow
 def test_finish_after_follows_the_sensing_config():
     # with a limited vehicle sensing range vehicles leave and re-enter view: going unreturned is not finishing
     config = {"noise_std": 0.1, "horizon": 80, "vehicle_sensing_range": 20.0}
@@ -186,6 +191,7 @@ def test_finish_after_follows_the_sensing_config():
         estimators.make_online("gtp-slam-online", finish_after=0)
 
 
+@pytest.mark.slow
 def test_sparse_sensing_final_estimate_matches_batch():
     # vehicles nothing measures: ISAM2's polish does not converge, so the last step falls back to the
     # batch's start fixed point (warm). Measured (seed 0, 60 steps, σ 0.5): online 0.515 m, batch 0.514 m,

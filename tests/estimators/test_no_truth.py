@@ -63,6 +63,7 @@ def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
 @pytest.mark.parametrize("observer", [0, 2])
 # every estimator but the oracle (reads_truth: oracle-objectives, tests/estimators/test_oracle_objectives.py)
 @pytest.mark.parametrize("name", [n for n in BUILTINS if not getattr(estimators.factory(n), "reads_truth", False)])
+@pytest.mark.slow
 def test_estimators_never_read_the_ground_truth(episode, name, observer):
     assert len(episode.odometry) and len(episode.problem(observer).observations.odometry)
     clean = estimators.make(name).estimate(episode.problem(observer))

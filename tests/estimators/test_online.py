@@ -55,6 +55,7 @@ class Smoothing:
 # --- run_online -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_run_online_shapes_latencies_and_final_estimate():
     log = episode()
     problem = log.problem()
@@ -207,6 +208,7 @@ def test_returns_after_the_last_step_raise():
 # --- cut problems ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cut_problem_is_the_problem_of_the_log_cut_at_that_step():
     log = episode(ego_odometry_std=0.01)
     k = 17
@@ -301,6 +303,7 @@ def test_a_third_party_online_plugin_runs_through_run_online(online_plugins):
     assert run.latencies.shape == (log.steps + 1,)
 
 
+@pytest.mark.slow
 def test_make_online_errors_name_the_problem(online_plugins):
     with pytest.raises(EstimatorError, match=r"unknown online estimator 'nope'; available: gtp-slam-online"):
         estimators.make_online("nope")
@@ -319,6 +322,7 @@ def test_make_online_errors_name_the_problem(online_plugins):
 # --- gtpslam speed online -------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_speed_online_prints_its_table_and_skips_what_does_not_load(capsys):
     from gtpslam_env.speed.online import main
 

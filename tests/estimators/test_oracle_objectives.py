@@ -21,6 +21,7 @@ def test_flagged_as_an_oracle_and_only_one():
     assert readers == ["oracle-objectives"]
 
 
+@pytest.mark.slow
 def test_oracle_problem_holds_the_true_objectives_and_the_told_knowledge(episode):
     told, oracle = episode.problem(), episode.oracle_problem()
     assert told.objectives == "nominal" and oracle.objectives == "true"
@@ -39,6 +40,7 @@ def test_refuses_a_problem_without_the_true_objectives(episode):
         estimators.make("oracle-objectives").estimate(episode.problem())
 
 
+@pytest.mark.slow
 def test_the_benchmark_hands_the_oracle_the_true_objectives():
     exp = Experiment(
         noise_std=0.2,

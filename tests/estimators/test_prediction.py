@@ -16,6 +16,7 @@ def episode():
     return agents.play_episode(config={"noise_std": 0.2}, seed=3)
 
 
+@pytest.mark.slow
 def test_holds_the_starts_at_the_prior_means_and_solves_the_drivers_game(episode):
     problem = episode.problem()
     est = estimators.make("prediction").estimate(problem)
@@ -29,6 +30,7 @@ def test_holds_the_starts_at_the_prior_means_and_solves_the_drivers_game(episode
     assert "predicted ego track" in est.diagnostics.extra["landmarks_from"]
 
 
+@pytest.mark.slow
 def test_is_metres_off_but_not_absurd(episode):
     """The degeneracy guard: measured 1.12 m (seed 3); the start perturbation
     alone is 1 m σ along the road, so well under a metre would mean a degenerate benchmark."""
@@ -36,6 +38,7 @@ def test_is_metres_off_but_not_absurd(episode):
     assert 0.5 < m["position"] < 3.0
 
 
+@pytest.mark.slow
 def test_sampled_starts_are_seeded_and_averaged(episode):
     problem = episode.problem()
     a = estimators.make("prediction", starts="samples", samples=4, seed=1).estimate(problem)

@@ -199,6 +199,7 @@ def test_check_problem_names_bad_odometry(log):
 
 
 @pytest.mark.parametrize("name", [n for n in BUILTINS if not getattr(estimators.factory(n), "reads_truth", False)])
+@pytest.mark.slow
 def test_every_builtin_estimates_a_problem_of_no_steps(name):
     # an episode cut at step 0 (estimators.online.cut_problem): only x_0 and the first returns
     log = agents.play_episode(config={"horizon": 5}, seed=1)

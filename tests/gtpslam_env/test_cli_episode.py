@@ -7,6 +7,7 @@ import pytest
 from gtpslam_env import EpisodeLog, cli
 
 
+@pytest.mark.slow
 def test_episode_summary_log_and_frame(tmp_path, capsys):
     log_path, png = tmp_path / "out" / "log.npz", tmp_path / "frame.png"
     code = cli.main(["episode", "--seed", "2", "--save", str(log_path), "--render", str(png)])
@@ -24,6 +25,7 @@ def test_episode_summary_log_and_frame(tmp_path, capsys):
     assert matplotlib.image.imread(png).shape[:2] == (220, 900)
 
 
+@pytest.mark.slow
 def test_episode_config_json_and_file(tmp_path, capsys):
     path = tmp_path / "config.json"
     path.write_text('{"horizon": 12, "opponent": "random"}')
@@ -41,6 +43,7 @@ def test_episode_bad_config_is_a_clear_error(capsys):
     assert "neither a JSON file nor a JSON object" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_episode_video(tmp_path, capsys):
     folder = tmp_path / "videos"
     assert cli.main(["episode", "--config", '{"horizon": 10}', "--video", str(folder)]) == 0

@@ -10,6 +10,7 @@ from tests.helpers import measured
 
 
 @pytest.mark.regression
+@pytest.mark.slow
 def test_parallel_env_reports_the_estimator_metrics_at_the_end():
     """Seed 1, σ = 0.2, Nash drivers: all 20 landmarks measured; the RMSEs within 25 % of those measured."""
     env = gtpslam_env.parallel_env(config={"estimator": "potential", "noise_std": 0.2})
@@ -31,6 +32,7 @@ def test_parallel_env_reports_the_estimator_metrics_at_the_end():
 
 
 @pytest.mark.regression
+@pytest.mark.slow
 def test_gymnasium_env_reports_the_estimator_metrics_at_the_end():
     """Seed 0, the ego on its Nash plan, "nash" opponents: bundle adjustment's RMSEs within 25 % of
     those measured."""

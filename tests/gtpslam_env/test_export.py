@@ -36,6 +36,7 @@ def read_tum(path: Path) -> np.ndarray:
     return rows
 
 
+@pytest.mark.slow
 def test_the_files_hold_every_driven_step_of_truth_and_estimate(exported):
     log, est, out = exported
     assert sorted(p.name for p in out.iterdir()) == sorted(
@@ -93,6 +94,7 @@ def test_bad_estimates_and_formats_raise_and_write_nothing(tmp_path):
     assert not any((tmp_path / d).exists() for d in "abc")
 
 
+@pytest.mark.slow
 def test_cli_bad_input_is_a_clear_error(tmp_path, capsys):
     log = tiny_log()
     path = log.save(tmp_path / "tiny.npz")
@@ -133,6 +135,7 @@ def evo_ape_errors(truth: Path, est: Path) -> np.ndarray:
     return np.asarray(ape.error)
 
 
+@pytest.mark.slow
 def test_evo_ape_matches_the_project_rmse(exported):
     """evo's APE on each vehicle's files, over the steps rmse scores (k ≥ 1: evo's error at k = 0 is
     left out), is rmse's per-vehicle and pooled position RMSE to 1e-6 m."""

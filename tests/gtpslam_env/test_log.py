@@ -106,6 +106,7 @@ def _rewrite(path, out, **changes):
     np.savez(out, **arrays)
 
 
+@pytest.mark.slow
 def test_other_version_and_bad_shapes_are_named(log, tmp_path):
     path = log.save(tmp_path / "episode.npz")
     header = json.loads(str(np.load(path)["header"]))

@@ -83,6 +83,7 @@ def test_an_estimate_without_covariances():
     assert m["reason"] == "the estimate carries no covariances"
 
 
+@pytest.mark.slow
 def test_anees_bounds_are_the_chi2_quantiles():
     # χ²(100) quantiles 0.025 / 0.975: 74.2219 / 129.5612 (tables)
     low, high = anees_bounds(50, 2)
@@ -108,6 +109,7 @@ def test_anees_bounds_cover_95_percent_of_consistent_runs():
 
 
 @pytest.mark.parametrize("sigma", [0.2, 0.5])
+@pytest.mark.slow
 def test_bundle_adjustment_is_consistent_in_the_matched_setting(sigma):
     """The matched world (gtpslam_env.benchmark.MATCHED: the ego alone, the estimator told the
     simulator's process noise, flat priors, odometry), 50 runs of 40 steps: the ANEES of the

@@ -13,6 +13,7 @@ from gtpslam_env.observation import OBSERVATION_KEYS, flat_layout, lane_target_t
 from tests.helpers import lane_keeping_drivers
 
 
+@pytest.mark.slow
 def test_lane_target_and_progress_show_the_plan_and_the_time():
     env = gtpslam_env.parallel_env()
     observations, _ = env.reset(seed=0)
@@ -64,6 +65,7 @@ def test_flat_observation_is_one_box_with_the_documented_layout():
         unflatten(np.zeros(5), env.config)
 
 
+@pytest.mark.slow
 def test_lane_keeping_drives_the_same_from_flat_and_dict_observations():
     logs = []
     for mode in ("dict", "flat"):
@@ -79,6 +81,7 @@ def test_lane_keeping_drives_the_same_from_flat_and_dict_observations():
     np.testing.assert_allclose(logs[0].states, logs[1].states, atol=1e-4)  # float32 rounding only
 
 
+@pytest.mark.slow
 def test_flat_gymnasium_env_terminates_and_truncates_distinctly():
     env = gym.make("gtpslam_env/Highway-v0", config={"observation": "flat", "opponent": "lane-keeping"})
     observation, _ = env.reset(seed=0)
@@ -111,6 +114,7 @@ def test_opponents_asking_for_the_world_state_get_the_true_states(monkeypatch):
         np.testing.assert_array_equal(np.stack(policy.world_states), states[:, :6].transpose(1, 0, 2))
 
 
+@pytest.mark.slow
 def test_max_episode_steps_is_registered_and_can_follow_a_longer_horizon():
     env = gym.make("gtpslam_env/Highway-v0", config={"opponent": None})
     assert env.spec.max_episode_steps == 166

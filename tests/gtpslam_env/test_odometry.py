@@ -38,6 +38,7 @@ def episode():
     return agents.play_episode(config={"noise_std": 0.5, "horizon": 30, "ego_odometry_std": 0.005}, seed=1)
 
 
+@pytest.mark.slow
 def test_the_observers_objective_and_the_potential_hold_it(episode):
     problem = episode.problem()
     g, obs = problem.game, problem.observations
@@ -68,6 +69,7 @@ def test_factor_error_is_the_residual():
     np.testing.assert_allclose([graph.at(m).whitenedError(values)[0] for m in range(2)], [2.0, 1.0])
 
 
+@pytest.mark.slow
 def test_graphs_pick_the_odometry_up(episode):
     """The potential graph, the observer's best response and bundle adjustment: each graph's
     error grows by exactly the odometry cost (2·error = Σ r²)."""
@@ -92,6 +94,7 @@ def test_graphs_pick_the_odometry_up(episode):
     assert other.graph.size() == other_off.graph.size()
 
 
+@pytest.mark.slow
 def test_odometry_sharpens_the_ego_heading_at_high_noise():
     """σ = 0.5, seeds 0-5, odometry σ 0.005 rad/s. Measured medians (ego heading RMSE [rad] /
     ego position RMSE [m]): gtp-slam 0.00216 / 0.1646 without, 0.00135 / 0.1637 with; bundle

@@ -46,6 +46,7 @@ SPARSE = {"online_estimator": NAME, "noise_std": 0.3, **SPARSE_SENSING}
 
 
 @pytest.mark.parametrize("config", [CONFIG, SPARSE], ids=["odometry", "sparse"])
+@pytest.mark.slow
 def test_parallel_episode_ends_with_run_online_of_its_log(config):
     env, records = play_parallel(config, seed=3)
     log = env.episode_log
@@ -69,6 +70,7 @@ def test_parallel_episode_ends_with_run_online_of_its_log(config):
     np.testing.assert_array_equal(last["landmarks"][log.measured_landmarks()], env.online_run().estimate.landmarks)
 
 
+@pytest.mark.slow
 def test_an_episode_cut_short_matches_its_cut_log_and_a_new_episode_restarts():
     env, _ = play_parallel(CONFIG, seed=4, steps=30)
     assert env.episode_log.steps == 30
@@ -77,6 +79,7 @@ def test_an_episode_cut_short_matches_its_cut_log_and_a_new_episode_restarts():
     assert infos["vehicle_0"]["estimate"]["step"] == 0 and env.online_run().latencies.shape == (1,)
 
 
+@pytest.mark.slow
 def test_gymnasium_episode_ends_with_run_online_of_its_log_also_when_the_ego_crashes():
     env = gym.make("gtpslam_env/Highway-v0", config={**CONFIG, "opponent": "lane-keeping"})
     for seed, yaw_rate in ((0, None), (1, 0.3)):  # lane keeping to the end; steering off the road
@@ -103,6 +106,7 @@ def agents_lane_keeping(env):
     return LaneKeepingAgent(env.unwrapped.scenario, 0)
 
 
+@pytest.mark.slow
 def test_estimate_observation_carries_the_belief_in_dict_and_flat_form():
     config = {**CONFIG, "ego_observation": "estimate"}
     # zero yaw rates: the same episode whatever the observations (a policy would act on the belief)
@@ -136,6 +140,7 @@ def test_gymnasium_estimate_observation_and_its_space():
     env.close()
 
 
+@pytest.mark.slow
 def test_an_update_that_does_not_converge_is_flagged_and_the_episode_goes_on():
     config = {**CONFIG, "online_estimator_options": {"fail_steps": [10, 11]}}
     env, records = play_parallel(config, seed=3)
@@ -159,6 +164,7 @@ def test_an_update_that_does_not_converge_is_flagged_and_the_episode_goes_on():
         ({"ego_observation": "estimate"}, "needs an online estimator"),
     ],
 )
+@pytest.mark.slow
 def test_bad_online_config_is_refused_when_the_env_is_built(config, match):
     with pytest.raises(ConfigError, match=match):
         gtpslam_env.parallel_env(config=config)
@@ -179,6 +185,7 @@ def test_no_online_estimator_no_estimate():
         env.online_run()
 
 
+@pytest.mark.slow
 def test_vector_envs_stack_the_estimates():
     """Different seeds see different landmarks at the same step: the info shapes must not depend on it."""
     config = {**CONFIG, "opponent": None, "sensing_range": 40.0}
@@ -194,6 +201,7 @@ def test_vector_envs_stack_the_estimates():
 
 
 @pytest.mark.parametrize("observation", ["dict", "flat"])
+@pytest.mark.slow
 def test_the_api_checkers_pass_with_estimate_observations(observation, monkeypatch):
     """Gymnasium's check_env and PettingZoo's parallel_api_test. check_env compares the infos of two
     runs of one seed: everything in them is deterministic but the latency (wall time), set to 0 here."""
@@ -249,6 +257,7 @@ def test_configure_switches_the_online_estimator_at_the_next_reset():
     [("bundle-adjustment-online", {}), ("gtp-slam-online", DRIVER_VARIATION)],
     ids=["bundle-adjustment-online", "gtp-slam-online-driver-variation"],
 )
+@pytest.mark.slow
 def test_the_built_in_online_estimators_in_the_env_match_run_online(name, variation):
     """The built-ins through the env and through run_online on its log. The env
     and run_online both tell the estimator the configured horizon's objectives at step 0, which

@@ -33,6 +33,7 @@ def test_metadata_and_agents():
     assert env.agents is not env.possible_agents
 
 
+@pytest.mark.slow
 def test_spaces_are_cached_and_contain_every_observation():
     env = gtpslam_env.parallel_env()
     for agent in env.possible_agents:
@@ -81,6 +82,7 @@ def test_observation_content_matches_truth_and_masks():
         np.testing.assert_array_equal(obs["vehicles_mask"], np.ones(3, dtype=np.int8))
 
 
+@pytest.mark.slow
 def test_same_seed_same_episode_different_seed_differs():
     first, log_a = run_parallel(seed=7)
     second, log_b = run_parallel(seed=7)
@@ -219,6 +221,7 @@ def test_agents_shrink_on_collision_and_the_others_continue():
     np.testing.assert_array_equal(env.sim.finish_steps, [finished_at, finished_at, 166])
 
 
+@pytest.mark.slow
 def test_collision_reported_but_not_terminal_when_disabled():
     env = gtpslam_env.parallel_env(config={**COLLIDE, "terminate_on_collision": False})
     observations, _ = env.reset(seed=0)
@@ -259,6 +262,7 @@ def test_off_road_not_terminal_when_disabled():
     assert off
 
 
+@pytest.mark.slow
 def test_process_noise_on_by_default_and_off_with_zeros():
     _, log = run_parallel(seed=5)
     rollout = dynamics.rollout(log.states[:, 0], log.controls, log.config["speed"], log.dt)
@@ -270,6 +274,7 @@ def test_process_noise_on_by_default_and_off_with_zeros():
     np.testing.assert_array_equal(quiet.states, rollout)
 
 
+@pytest.mark.slow
 def test_truth_does_not_depend_on_the_noise_level():
     _, low = run_parallel(config={"noise_std": 0.05}, seed=6)
     _, high = run_parallel(config={"noise_std": 2.0}, seed=6)
@@ -279,6 +284,7 @@ def test_truth_does_not_depend_on_the_noise_level():
 
 
 @pytest.mark.parametrize("sensing_range", [30.0, 100.0])
+@pytest.mark.slow
 def test_landmark_returns_respect_the_sensing_range(sensing_range):
     _, log = run_parallel(config={"sensing_range": sensing_range}, seed=1)
     lm = log.landmark_returns
@@ -292,6 +298,7 @@ def test_landmark_returns_respect_the_sensing_range(sensing_range):
     assert len(lm) == int(np.count_nonzero(d <= sensing_range))
 
 
+@pytest.mark.slow
 def test_field_of_view_and_unlimited_range():
     _, log = run_parallel(config={"sensing_range": None, "field_of_view": np.pi / 2}, seed=1)
     lm = log.landmark_returns
@@ -302,6 +309,7 @@ def test_field_of_view_and_unlimited_range():
     assert len(everything.landmark_returns) == 4 * 167 * 20
 
 
+@pytest.mark.slow
 def test_episode_log_shapes_noise_and_round_trip(tmp_path):
     _, log = run_parallel(config={"noise_std": 0.3}, seed=9)
     n, k = 4, 166

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import pytest
+
 from gtpslam_env.plotting import estimate_figure, plot_estimate
 from tests.helpers import run_parallel
 
 
+@pytest.mark.slow
 def test_title_and_legend_do_not_overlap_and_fit_the_figure(tmp_path):
     _, log = run_parallel(config={"horizon": 20}, seed=0)
     estimate = SimpleNamespace(states=log.states + 0.3, landmarks=log.landmarks[log.measured_landmarks()] + 0.2)

@@ -6,6 +6,7 @@ import os
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.wrappers import RecordVideo
 
 import gtpslam_env
@@ -24,6 +25,7 @@ def frame_after(config: dict, steps: int = 5, seed: int = 0) -> np.ndarray:
     return frame
 
 
+@pytest.mark.slow
 def test_rgb_array_has_the_configured_size():
     frame = frame_after({"screen_width": 640, "screen_height": 160})
     assert frame.shape == (160, 640, 3) and frame.dtype == np.uint8
@@ -56,6 +58,7 @@ def test_single_env_rgb_array_and_human_mode():
     human.close()  # closing twice is fine
 
 
+@pytest.mark.slow
 def test_record_video_writes_a_file(tmp_path):
     env = gym.make("gtpslam_env/Highway-v0", render_mode="rgb_array", config={"horizon": 15, "render_fps": 10})
     folder = tmp_path / "videos"
@@ -86,6 +89,7 @@ def test_the_observers_returns_are_drawn_as_rays():
     assert colour_count(blind, LANDMARK_RAY_COLOR) == 0 and colour_count(blind, VEHICLE_RAY_COLOR) == 0
 
 
+@pytest.mark.slow
 def test_headless_rendering_prints_nothing():
     import subprocess
     import sys

@@ -29,6 +29,7 @@ def constant(yaw_rate: float):
 
 @pytest.mark.parametrize("opponent", ["nash", "default"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.slow
 def test_finishing_beats_every_constant_yaw_and_the_random_policy_that_end_early(seed, opponent):
     """Measured ("nash" opponents, seeds 0-2): the lane-keeping ego finishes with 128-132; the
     constant yaw rates leave the road within 5-139 steps with -48 to +36 (zero yaw drifts off

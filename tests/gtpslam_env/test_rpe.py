@@ -119,6 +119,7 @@ def exported(tmp_path_factory):
 
 
 @pytest.mark.parametrize(("delta", "all_pairs"), [(1, False), (1, True), (3, True), (7, True)])
+@pytest.mark.slow
 def test_rpe_is_evos_on_the_exported_files(exported, delta, all_pairs):
     """evo's RPE (delta in frames, no alignment) on each vehicle's files is rpe's per vehicle:
     translation part to 1e-6 m, rotation angle to 1e-9 rad. evo's default (consecutive pairs
@@ -150,6 +151,7 @@ def test_rpe_is_evos_on_the_exported_files(exported, delta, all_pairs):
 # --- the benchmark's RPE columns ----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_benchmark_rows_carry_the_rpe_of_the_estimate(tmp_path):
     """run_experiment's rpe_* columns are metrics.rpe of the estimate over the spec's rpe_delta,
     and `gtpslam benchmark --rpe-delta` sets it; the results, the summary and both tables show it."""

@@ -81,6 +81,7 @@ def test_collision_uses_the_vehicle_rectangles():
     assert not collision.any()
 
 
+@pytest.mark.slow
 def test_rectangle_test_agrees_with_highway_envs_polygon_test():
     rng = np.random.default_rng(0)
     a = np.column_stack([np.zeros(2000), np.zeros(2000), rng.uniform(-np.pi, np.pi, 2000)])
@@ -102,6 +103,7 @@ def test_off_road_is_the_centre_beyond_a_road_edge():
     np.testing.assert_array_equal(off_road, [True, True, False, False])
 
 
+@pytest.mark.slow
 def test_environment_speed_benchmark_runs():
     from gtpslam_env.speed.env import parallel_env_speed
 
@@ -132,6 +134,7 @@ def test_vehicle_sensing_range_and_field_of_view_limit_inter_vehicle_returns():
     np.testing.assert_array_equal(ego_targets, [1])
 
 
+@pytest.mark.slow
 def test_the_simulation_alone_reproduces_the_parallel_env_episode():
     from agents import LaneKeepingAgent
     from tests.helpers import logs_equal, run_parallel

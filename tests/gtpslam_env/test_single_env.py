@@ -30,6 +30,7 @@ def play(env, seed: int, ego=None):
     return records
 
 
+@pytest.mark.slow
 def test_importing_the_package_imports_no_simulator_agents_or_estimators():
     import subprocess
 
@@ -42,6 +43,7 @@ def test_importing_the_package_imports_no_simulator_agents_or_estimators():
     assert result.returncode == 0, result.stdout + result.stderr
 
 
+@pytest.mark.slow
 def test_the_simulator_and_its_models_import_no_highway_env():
     import subprocess
 
@@ -63,6 +65,7 @@ def test_check_env_passes():
     env.close()
 
 
+@pytest.mark.slow
 def test_registration_spaces_and_episode():
     env = gym.make("gtpslam_env/Highway-v0", config={"noise_std": 0.2})
     assert env.spec.max_episode_steps == 166  # the default horizon
@@ -85,6 +88,7 @@ def test_registration_spaces_and_episode():
 LANE_KEEPING = {"opponent": "lane-keeping"}
 
 
+@pytest.mark.slow
 def test_single_env_is_the_ego_view_of_the_parallel_env():
     records = play(gym.make("gtpslam_env/Highway-v0", config=LANE_KEEPING), seed=5)
     parallel, parallel_log = run_parallel(config=LANE_KEEPING, seed=5)
@@ -105,6 +109,7 @@ def test_terminates_when_the_ego_leaves_the_road():
     assert env.unwrapped.episode_log.steps == info["step"]
 
 
+@pytest.mark.slow
 def test_random_opponents_are_seeded():
     config = {"opponent": "random", "opponent_options": {"max_yaw_rate": 0.05}}
     a = play(gym.make("gtpslam_env/Highway-v0", config=config), seed=2)
@@ -169,6 +174,7 @@ def test_configure_keeps_spaces():
     env.reset(seed=0)
 
 
+@pytest.mark.slow
 def test_docstring_examples_run():
     from gtpslam_env.envs import parallel, single
 

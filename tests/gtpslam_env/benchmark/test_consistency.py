@@ -34,6 +34,7 @@ def _parse(*argv):
     return cli.benchmark_spec(cli.build_parser().parse_args(["benchmark", *argv]))
 
 
+@pytest.mark.slow
 def test_the_flag_reaches_the_estimators_that_take_it():
     spec = BenchmarkSpec(
         noise=(0.2,),
@@ -62,6 +63,7 @@ def test_cli_flag_and_matched_preset():
     assert _parse("--preset", "matched", "--estimators", "potential").estimators == ("potential",)
 
 
+@pytest.mark.slow
 def test_matched_sweep_writes_nees_anees_and_the_consistency_figure(tmp_path):
     config = {**MATCHED, "horizon": 30}
     spec = BenchmarkSpec.preset("matched", noise=(0.2,), runs=3, config=config)
@@ -85,6 +87,7 @@ def test_matched_sweep_writes_nees_anees_and_the_consistency_figure(tmp_path):
     assert "Consistency: ANEES" in (tmp_path / "m" / "summary.md").read_text()
 
 
+@pytest.mark.slow
 def test_without_covariances_the_columns_are_nan_and_there_is_no_figure(tmp_path):
     spec = BenchmarkSpec(noise=(0.2,), runs=1, estimators=("bundle-adjustment",), config={"horizon": 20})
     run_benchmark(spec, tmp_path / "o", progress=False)
@@ -95,6 +98,7 @@ def test_without_covariances_the_columns_are_nan_and_there_is_no_figure(tmp_path
     assert not (tmp_path / "o" / "consistency.png").exists()
 
 
+@pytest.mark.slow
 def test_broken_covariances_give_nan_with_the_reason_and_the_sweep_goes_on(tmp_path, own_registry, monkeypatch):
     logs = []
     real = agents.play_episode

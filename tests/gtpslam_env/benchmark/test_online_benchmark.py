@@ -26,6 +26,7 @@ def sweep(tmp_path_factory):
     return spec, result
 
 
+@pytest.mark.slow
 def test_online_rows_hold_the_final_and_filtered_rmse_and_latencies(sweep):
     spec, result = sweep
     records = result["result"].records
@@ -69,6 +70,7 @@ def test_the_outputs_carry_the_online_columns(sweep):
     assert len(online_lines) == 2 and f"| {ours['position_median']:.3f} |" in online_lines[0]
 
 
+@pytest.mark.slow
 def test_an_unknown_estimator_names_the_batch_and_online_ones():
     with pytest.raises(BenchmarkError, match=r"'gtp-slam-onlin'.*online estimators: .*gtp-slam-online"):
         BenchmarkSpec(noise=(0.2,), runs=1, estimators=("gtp-slam-onlin",)).experiments()
@@ -76,6 +78,7 @@ def test_an_unknown_estimator_names_the_batch_and_online_ones():
         BenchmarkSpec(noise=(0.2,), runs=1, estimators=(f"{NAME}:bogus=1",)).experiments()
 
 
+@pytest.mark.slow
 def test_gtpslam_estimate_replays_a_log_through_an_online_estimator(tmp_path, capsys):
     import json
 

@@ -78,6 +78,7 @@ def test_bootstrap_interval_matches_the_exact_bootstrap_distribution():
         assert bootstrap_median_ci(x, seed=seed) == (order[lo - 1], order[hi - 1])
 
 
+@pytest.mark.slow
 def test_bootstrap_interval_is_seeded_and_well_behaved():
     x = np.random.default_rng(3).normal(size=40)
     a = bootstrap_median_ci(x)

@@ -54,6 +54,7 @@ def _strip_timing(rows):  # NaN (a column the metrics do not report) compares eq
 
 
 @pytest.mark.regression
+@pytest.mark.slow
 def test_outputs_exist_and_agree(finished):
     out, result = finished
     rows = read_table(out / "results.csv")
@@ -99,6 +100,7 @@ def test_outputs_exist_and_agree(finished):
     assert result["timing"]["experiments_run"] == 4
 
 
+@pytest.mark.slow
 def test_rerun_resumes_everything(finished):
     out, _ = finished
     before = (out / "results.csv").read_text()
@@ -107,6 +109,7 @@ def test_rerun_resumes_everything(finished):
     assert (out / "results.csv").read_text() == before
 
 
+@pytest.mark.slow
 def test_resumed_experiments_of_other_code_are_counted_and_warned_about(tmp_path, capsys):
     out = tmp_path / "bench"
     first = run_benchmark(small_spec(runs=1), out, workers=1, progress=False)
@@ -124,6 +127,7 @@ def test_resumed_experiments_of_other_code_are_counted_and_warned_about(tmp_path
     assert "1 of the resumed experiments were computed by other code" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_worker_count(finished, tmp_path):
     out, _ = finished
     parallel = run_benchmark(small_spec(), tmp_path / "two", workers=2, progress=False)
@@ -144,6 +148,7 @@ def test_seeds_depend_on_base_sigma_and_run_only():
 
 
 @pytest.mark.regression
+@pytest.mark.slow
 def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path, own_registry):
     class Broken:
         name = "broken-test"
@@ -165,6 +170,7 @@ def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path, own_regis
     assert only_failures["paths"]["figure_png"].exists()  # nothing to plot on a log axis, and no crash
 
 
+@pytest.mark.slow
 def test_crash_keeps_finished_runs(tmp_path, monkeypatch):
     calls = []
     real = sweep_module.run_experiment
@@ -184,6 +190,7 @@ def test_crash_keeps_finished_runs(tmp_path, monkeypatch):
     assert resumed["timing"]["experiments_resumed"] == 2 and resumed["timing"]["experiments_run"] == 2
 
 
+@pytest.mark.slow
 def test_resume_after_a_real_kill(tmp_path):
     """Kill `gtpslam benchmark` mid-sweep with SIGKILL; the rerun skips what finished."""
     out = tmp_path / "killed"
@@ -253,6 +260,7 @@ class Killer(OptionsEstimator):
 '''
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_run_fails_its_experiment_and_the_sweep_goes_on(tmp_path, monkeypatch):
     (tmp_path / "killer_plugin.py").write_text(KILLER)
     dist = tmp_path / "killer_plugin-0.1.dist-info"
@@ -303,6 +311,7 @@ def test_sparse_preset_composes_with_the_mismatch_flags():
         BenchmarkSpec.preset("sparse", config={"vehicle_field_of_view": 7.0})
 
 
+@pytest.mark.slow
 def test_in_the_sparse_preset_other_vehicles_are_out_of_view_for_stretches():
     exp = BenchmarkSpec.preset("sparse", noise=(0.1,), runs=1, estimators=("potential",)).experiments()[0]
     unseen = {}
@@ -336,6 +345,7 @@ def test_the_fingerprint_of_a_spec_without_drivers_is_unchanged():
 SHIFT = np.array([0.0, 1.5, -2.0, 0.25])  # along-road offsets per vehicle [m]
 
 
+@pytest.mark.slow
 def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkeypatch, own_registry):
     calls, logs = [], []
     real = agents.play_episode

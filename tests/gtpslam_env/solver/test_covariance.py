@@ -62,6 +62,7 @@ def test_world_frame_translation_prior_comes_back_unrotated():
     np.testing.assert_allclose(pose_covariance_to_world(body, pose[2]), cov.states[0, 0], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_marginals_equal_the_blocks_of_the_dense_inverse():
     """On a small estimation game (3 players, 6 steps, landmarks), every block read from the
     Bayes tree equals the block of the dense inverse of JᵀJ, rotated into the world frame."""
@@ -128,6 +129,7 @@ def short_episode():
     return agents.play_episode(config={"noise_std": 0.2, "horizon": 30}, seed=4)
 
 
+@pytest.mark.slow
 def test_default_path_computes_no_covariances(short_episode):
     for name in ("bundle-adjustment", "potential", "gtp-slam"):
         est = estimators.make(name).estimate(short_episode.problem())
@@ -135,6 +137,7 @@ def test_default_path_computes_no_covariances(short_episode):
         assert "covariance_time" not in est.diagnostics.extra
 
 
+@pytest.mark.slow
 def test_bundle_adjustment_covariances_are_honest_about_what_it_estimates(short_episode):
     problem = short_episode.problem()
     est = estimators.make("bundle-adjustment", covariances=True).estimate(problem)
@@ -160,6 +163,7 @@ def test_bundle_adjustment_covariances_are_honest_about_what_it_estimates(short_
     np.testing.assert_array_equal(plain.states, est.states)
 
 
+@pytest.mark.slow
 def test_bundle_adjustment_leaf_positions_match_the_bayes_tree(short_episode):
     """The non-ego positions' marginals from their one factor (the leaf formula) equal GTSAM's."""
     problem = short_episode.problem()
@@ -174,6 +178,7 @@ def test_bundle_adjustment_leaf_positions_match_the_bayes_tree(short_episode):
         np.testing.assert_allclose(est.covariances.states[i, k, :2, :2], expected, rtol=1e-6, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_game_estimators_share_the_potential_covariance(short_episode):
     """gtp-slam's estimate is the potential minimiser certified by IBR: the same covariance."""
     problem = short_episode.problem()

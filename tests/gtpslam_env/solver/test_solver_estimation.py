@@ -15,6 +15,7 @@ def joint(estimation):
     return solve_potential(e["game"], landmarks=e["landmarks_guess"], observations=e["observations"])
 
 
+@pytest.mark.slow
 def test_joint_lm_recovers_the_landmarks_and_trajectories(joint, estimation):
     seen = np.unique(estimation["observations"].landmark_returns.landmark)
     assert joint.converged and len(seen) > 10
@@ -26,6 +27,7 @@ def test_joint_lm_recovers_the_landmarks_and_trajectories(joint, estimation):
     assert np.sqrt((pos**2).sum(-1).mean()) < 0.2
 
 
+@pytest.mark.slow
 def test_ibr_started_from_the_joint_minimiser_certifies_it(joint, estimation):
     e = estimation
     sol = solve_ibr(e["game"], initial=joint, observations=e["observations"])
@@ -35,6 +37,7 @@ def test_ibr_started_from_the_joint_minimiser_certifies_it(joint, estimation):
     assert gap.passed
 
 
+@pytest.mark.slow
 def test_only_the_observer_moves_the_landmarks(joint, estimation):
     e = estimation
     guess = joint.landmarks + 0.5
@@ -47,6 +50,7 @@ def test_only_the_observer_moves_the_landmarks(joint, estimation):
     np.testing.assert_array_equal(ego.landmarks[unseen], guess[unseen])
 
 
+@pytest.mark.slow
 def test_landmark_returns_need_an_initial_landmark_guess(estimation):
     with pytest.raises(ValueError, match="landmarks"):
         solve_potential(estimation["game"], observations=estimation["observations"])

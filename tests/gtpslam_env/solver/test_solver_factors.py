@@ -119,6 +119,7 @@ def _problems(seed):
 
 
 @pytest.mark.parametrize("seed", range(2))
+@pytest.mark.slow
 def test_every_factor_jacobian_matches_numerical_derivative(seed):
     checked_custom = 0
     for problem, values in _problems(seed):

@@ -54,6 +54,7 @@ def test_potential_never_increases_and_moves_exactly_with_each_best_response(ibr
     assert final == pytest.approx(ibr_solution.potential, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_best_response_changes_only_its_player():
     game = make_scenario(validate_config(), seed=0).true_game
     states, controls = dead_reckoning(game)
@@ -75,6 +76,7 @@ def test_equilibrium_is_plausible(ibr_solution, scenario):
     assert 5.0 < _min_distance(s) < 10.0
 
 
+@pytest.mark.slow
 def test_rollout_of_the_equilibrium_controls_reproduces_the_states(ibr_solution, potential_solution, scenario):
     game = scenario.true_game
     for sol in (ibr_solution, potential_solution):
@@ -89,12 +91,14 @@ def test_ibr_and_joint_potential_reach_the_same_equilibrium(ibr_solution, potent
     assert np.abs(pot.states[..., :2] - ibr_solution.states[..., :2]).max() < 5e-3
 
 
+@pytest.mark.slow
 def test_ibr_from_the_joint_minimiser_certifies_it_in_one_round(potential_solution, scenario):
     sol = solve_ibr(scenario.true_game, initial=potential_solution)
     assert sol.converged and sol.rounds == 1
     assert np.abs(sol.states - potential_solution.states)[..., :2].max() < 1e-3
 
 
+@pytest.mark.slow
 def test_interactions_move_the_trajectories(ibr_solution, scenario):
     alone = solve_ibr(scenario.true_game.without_interactions())
     assert alone.converged
@@ -104,6 +108,7 @@ def test_interactions_move_the_trajectories(ibr_solution, scenario):
 
 
 @pytest.mark.parametrize("seed", range(1, 21))
+@pytest.mark.slow
 def test_ibr_converges_on_seeded_scenarios(seed):
     game = make_scenario(validate_config(), seed=seed).true_game
     sol = solve_ibr(game, max_rounds=20)
@@ -112,6 +117,7 @@ def test_ibr_converges_on_seeded_scenarios(seed):
     assert _min_distance(sol.states) > 5.0
 
 
+@pytest.mark.slow
 def test_initial_guess_forms_and_validation(scenario, ibr_solution):
     game = scenario.true_game
     arrays = (ibr_solution.states, ibr_solution.controls)
@@ -124,6 +130,7 @@ def test_initial_guess_forms_and_validation(scenario, ibr_solution):
         solve_ibr(game, order=[0, 1, 1, 2])
 
 
+@pytest.mark.slow
 def test_non_convergence_returns_the_best_iterate_without_raising(scenario):
     game = scenario.true_game
     sol = solve_ibr(game, max_rounds=1)
@@ -133,6 +140,7 @@ def test_non_convergence_returns_the_best_iterate_without_raising(scenario):
     assert not short.converged and short.potential < short.potentials[0]
 
 
+@pytest.mark.slow
 def test_ibr_stops_on_the_whole_state(ibr_solution, scenario):
     """The stopping test reads positions, headings and controls: each round's record holds
     every part's change, and a control tolerance nothing meets keeps IBR going to its limit."""

@@ -24,6 +24,7 @@ def _problem(objective, seed=0):
     return build_problem(scenario.nominal_game, objective, states, controls, guess, obs)
 
 
+@pytest.mark.slow
 def test_python_lm_reaches_the_stock_lm_optimum():
     for objective in (0, 1, None):
         ours = levenberg_marquardt(_problem(objective))
@@ -35,6 +36,7 @@ def test_python_lm_reaches_the_stock_lm_optimum():
         np.testing.assert_allclose(ours.arrays[2], stock.arrays[2], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_lm_never_increases_the_cost_and_reports_non_convergence():
     problem = _problem(None, seed=1)
     result = levenberg_marquardt(problem, LMOptions(max_iterations=1))
@@ -54,6 +56,7 @@ def test_lm_without_variables_is_a_no_op():
     assert result.converged and result.cost <= result.initial_cost
 
 
+@pytest.mark.slow
 def test_stock_engine_gives_the_same_best_response():
     from gtpslam_env.solver import best_response
 

@@ -30,6 +30,7 @@ def _crowded_game(horizon: int = 12):
     return replace(g, initial_states=initial, lane_targets=np.full_like(g.lane_targets, 4.0))
 
 
+@pytest.mark.slow
 def test_start_gradient_is_the_gradient_of_the_prediction_value():
     """Envelope theorem: ∂P/∂x_0 at the prediction equals dV/dx_0, V(x_0) = min_z P(z; x_0),
     measured by re-solving the prediction from perturbed starts."""
@@ -76,6 +77,7 @@ def _one_player_seen(game):
     return obs, true_x0
 
 
+@pytest.mark.slow
 def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
     """dP/dx_0 with the trajectories re-solved (measurements included) from perturbed
     starts, by finite differences, against the Gauss-Newton sensitivity."""
@@ -101,6 +103,7 @@ def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
 
 
 @pytest.mark.parametrize("push", ["equilibrium", "value"])
+@pytest.mark.slow
 def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted(push):
     """Player 2 is never measured: with free starts the 1/d terms push it away, start
     conditioning keeps it at its prior mean; player 1 is measured and its start follows
