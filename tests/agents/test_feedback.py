@@ -201,6 +201,7 @@ def test_feedback_drivers_do_not_drift_off_the_road():
         assert log.steps == 166 and not log.ended_early.any()
 
 
+@pytest.mark.slow
 def test_without_world_states_the_agent_reads_its_observation():
     """Called ``agent(observation, step)`` (no world states), the driver reconstructs the states from its
     own state and the noisy inter-vehicle returns: measured within 5e-5 rad/s of the world-state action
@@ -233,6 +234,7 @@ def test_one_solve_per_scenario_content():
     np.testing.assert_allclose(feedback_strategies(a).solution.states[:, 0], a.nominal_initial_states)
 
 
+@pytest.mark.slow
 def test_the_policy_protocol_and_bad_input():
     scenario = make_scenario(validate_config(), 4)
     agent = make_opponent("nash-feedback", scenario, 2)

@@ -103,6 +103,7 @@ def test_nash_opponents_replay_the_equilibrium_in_the_gymnasium_env():
     env.close()
 
 
+@pytest.mark.slow
 def test_nash_feedback_is_the_default_opponent_of_the_gymnasium_env():
     import gymnasium as gym
 

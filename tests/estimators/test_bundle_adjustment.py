@@ -129,6 +129,7 @@ def test_high_noise_errors_are_of_the_order_of_sigma(high_noise):
     assert heading_rmse(est, log, [0]) < 0.05
 
 
+@pytest.mark.slow
 def test_estimate_shapes_and_diagnostics(high_noise):
     log, est = high_noise
     n, k = log.n_vehicles, log.steps
@@ -153,6 +154,7 @@ def test_registered_under_its_name():
         estimators.make("bundle-adjustment", heading_window=0)
 
 
+@pytest.mark.slow
 def test_does_not_converge_within_one_iteration_and_returns_its_best_iterate():
     log = make_log(0.05)
     est = BundleAdjustment(max_iterations=1).estimate(log.problem())
@@ -245,6 +247,7 @@ def test_an_unknown_ego_start_gets_its_initial_prior():
     assert np.sqrt((shifted**2).sum(-1).mean()) < 0.7
 
 
+@pytest.mark.slow
 def test_returns_of_another_observer_are_refused():
     log = make_log(0.05)
     problem = log.problem()

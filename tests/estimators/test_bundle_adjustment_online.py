@@ -205,6 +205,7 @@ def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on(lag):
     assert veh < 0.1  # one step's returns lost: the rest of the episode is estimated as before (measured: mm)
 
 
+@pytest.mark.slow
 def test_options_are_checked():
     with pytest.raises(EstimatorError, match="relinearize_heading must be a positive number"):
         BundleAdjustmentOnline(relinearize_heading=0.0)

@@ -42,6 +42,7 @@ def test_weights_do_not_collapse(episode, inferred):
     assert inferred.diagnostics.extra["objective_converged"] is None
 
 
+@pytest.mark.slow
 def test_the_first_solve_frees_exactly_the_inferred_drivers_lanes(episode):
     game = episode.problem().game
     free = inverse.first_solve_game(game, [1, 3], "free-lanes")
@@ -52,6 +53,7 @@ def test_the_first_solve_frees_exactly_the_inferred_drivers_lanes(episode):
     assert inverse.first_solve_game(game, [1, 3], "nominal") is game
 
 
+@pytest.mark.slow
 def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
     offsets, _ = true_objectives(episode)
     others = _others(episode)

@@ -50,6 +50,7 @@ def test_final_estimate_matches_batch(episode):
     assert filtered < 1.3 * offline["position"]
 
 
+@pytest.mark.slow
 def test_custom_factors_are_linearised_from_python(episode):
     """ISAM2 holds no CustomFactor: every callback evaluation is one of the Python-side
     linearisations (none from inside ISAM2, which would copy the Values each call)."""
@@ -83,6 +84,7 @@ def test_certified_steps_are_equilibria(episode):
     assert not answers[49].extra["certified"] and "ibr_rounds" not in answers[49].extra
 
 
+@pytest.mark.slow
 def test_landmarks_enter_when_first_returned(episode):
     """A landmark enters the estimate at its first return, placed near the truth by it, and
     keeps its key (the final map holds every landmark, within the batch's error of it)."""
@@ -159,6 +161,7 @@ def test_a_failed_update_keeps_the_last_estimate():
     assert np.abs(run.estimate.states - clean.estimate.states).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_options_and_order_are_checked():
     with pytest.raises(EstimatorError, match="certify_every"):
         estimators.make_online("gtp-slam-online", certify_every=-1)

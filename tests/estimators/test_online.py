@@ -72,6 +72,7 @@ def test_run_online_shapes_latencies_and_final_estimate():
     assert d.extra["final_k"] == k
 
 
+@pytest.mark.slow
 def test_filtered_row_k_is_the_estimate_available_at_step_k():
     log = episode()
     problem = log.problem()
@@ -85,6 +86,7 @@ def test_filtered_row_k_is_the_estimate_available_at_step_k():
     np.testing.assert_array_equal(run.filtered[:, -1], run.estimate.states[:, -1])
 
 
+@pytest.mark.slow
 def test_step_returns_of_a_problem_hold_exactly_its_returns():
     problem = episode().problem()
     steps = [StepReturns.of_problem(problem, k) for k in range(problem.horizon + 1)]
@@ -95,6 +97,7 @@ def test_step_returns_of_a_problem_hold_exactly_its_returns():
     np.testing.assert_array_equal(seen, problem.landmark_ids)  # keyed by the log's ids
 
 
+@pytest.mark.slow
 def test_run_online_rejects_options_with_an_object_and_a_wrong_answer():
     log = episode()
     with pytest.raises(EstimatorError, match="only with an estimator name"):
@@ -292,6 +295,7 @@ def online_plugins(tmp_path, monkeypatch):
     sys.modules.pop("still_online", None)
 
 
+@pytest.mark.slow
 def test_a_third_party_online_plugin_runs_through_run_online(online_plugins):
     assert estimators.online_names()[:2] == ["gtp-slam-online", "bundle-adjustment-online"]
     assert "still" in estimators.online_names()

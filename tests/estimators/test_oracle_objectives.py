@@ -35,6 +35,7 @@ def test_oracle_problem_holds_the_true_objectives_and_the_told_knowledge(episode
     np.testing.assert_array_equal(oracle.last_sensed_steps, told.last_sensed_steps)
 
 
+@pytest.mark.slow
 def test_refuses_a_problem_without_the_true_objectives(episode):
     with pytest.raises(estimators.EstimatorError, match="oracle"):
         estimators.make("oracle-objectives").estimate(episode.problem())
@@ -58,6 +59,7 @@ def test_the_benchmark_hands_the_oracle_the_true_objectives():
     assert oracle["position"] != told["position"]
 
 
+@pytest.mark.slow
 def test_the_observer_is_told_its_own_objective_and_the_others_nominal(episode):
     told, ego = episode.problem(), int(episode.config["observer"])
     others = [j for j in range(episode.n_vehicles) if j != ego]

@@ -69,6 +69,7 @@ def test_builtins_are_listed_first():
     assert estimators.names()[:4] == ["gtp-slam", "potential", "bundle-adjustment", "prediction"]
 
 
+@pytest.mark.slow
 def test_plugin_is_discovered_through_its_entry_point(installed_plugin, log):
     assert "dead-reckoning" in estimators.names()
     est = estimators.make("dead-reckoning", yaw_rate=0.0)
@@ -89,6 +90,7 @@ def test_unknown_name_lists_the_available_ones():
         estimators.make("gtp-slamm")
 
 
+@pytest.mark.slow
 def test_bad_options_are_named(installed_plugin):
     with pytest.raises(EstimatorError, match="no option 'yawrate'; its options are: yaw_rate"):
         estimators.make("dead-reckoning", yawrate=1.0)

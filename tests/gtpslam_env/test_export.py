@@ -56,6 +56,7 @@ def test_the_files_hold_every_driven_step_of_truth_and_estimate(exported):
     assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporary file
 
 
+@pytest.mark.slow
 def test_landmarks_csv_holds_the_problems_landmarks(exported):
     log, est, out = exported
     problem = log.problem()

@@ -256,6 +256,7 @@ def _as_version_1(log, path, out, keep_finish=False):
 
 
 @pytest.mark.parametrize("finish", [(12, 12, 12, 12), (12, 5, 9, 5), (7, 7, 3, 12), (12, 4, 9, 9)])
+@pytest.mark.slow
 def test_version_1_files_are_migrated(finish, tmp_path):
     log = _unlimited_log(finish)
     v1 = _as_version_1(log, log.save(tmp_path / "v2.npz"), tmp_path / "v1.npz")

@@ -97,6 +97,7 @@ def test_anees_bounds_are_the_chi2_quantiles():
         anees_bounds(0)
 
 
+@pytest.mark.slow
 def test_anees_bounds_cover_95_percent_of_consistent_runs():
     """Per-run NEES drawn from χ²(2), 50 runs, 4000 repetitions: the ANEES lies inside its
     bounds in 95 % of them (binomial σ 0.35 %: the margin is about 3σ)."""

@@ -129,6 +129,7 @@ def test_estimate_observation_carries_the_belief_in_dict_and_flat_form():
     assert np.abs(records[-1][0]["vehicle_0"]["state"] - env.state()[0]).max() > 1e-3
 
 
+@pytest.mark.slow
 def test_gymnasium_estimate_observation_and_its_space():
     env = gym.make("gtpslam_env/Highway-v0", config={**CONFIG, "ego_observation": "estimate", "opponent": None})
     obs, info = env.reset(seed=2)
@@ -240,6 +241,7 @@ def test_a_non_finite_estimate_is_an_error_naming_the_step():
         env.step(zero)
 
 
+@pytest.mark.slow
 def test_configure_switches_the_online_estimator_at_the_next_reset():
     env = gym.make("gtpslam_env/Highway-v0", config={"opponent": None})
     _, info = env.reset(seed=0)

@@ -14,6 +14,7 @@ from gtpslam_env.highway.errors import EpisodeOverError
 from tests.helpers import assert_same, lane_keeping_drivers, logs_equal, run_parallel
 
 
+@pytest.mark.slow
 def test_parallel_api_test_passes():
     env = gtpslam_env.parallel_env()
     with warnings.catch_warnings():
@@ -111,6 +112,7 @@ def test_unseeded_resets_continue_the_seeded_sequence():
     assert not np.array_equal(second["vehicle_0"]["state"], third["vehicle_0"]["state"])
 
 
+@pytest.mark.slow
 def test_random_policy_episode_is_deterministic():
     a, log_a = run_parallel(seed=3, drivers="random")
     b, log_b = run_parallel(seed=3, drivers="random")
@@ -118,6 +120,7 @@ def test_random_policy_episode_is_deterministic():
     logs_equal(log_a, log_b)
 
 
+@pytest.mark.slow
 def test_truncation_at_the_horizon():
     records, log = run_parallel(seed=0)
     _, rewards, terminations, truncations, infos = records[-1]
@@ -191,6 +194,7 @@ COLLIDE = {
 }
 
 
+@pytest.mark.slow
 def test_agents_shrink_on_collision_and_the_others_continue():
     env = gtpslam_env.parallel_env(config=COLLIDE)
     observations, _ = env.reset(seed=0)
@@ -235,6 +239,7 @@ def test_collision_reported_but_not_terminal_when_disabled():
     assert env.episode_log.steps == 166
 
 
+@pytest.mark.slow
 def test_off_road_terminates_the_agent():
     env = gtpslam_env.parallel_env()
     observations, _ = env.reset(seed=0)
@@ -371,6 +376,7 @@ def test_observations_are_not_overwritten_by_later_steps():
     np.testing.assert_array_equal(env.episode_log.states[:, -1], before)
 
 
+@pytest.mark.slow
 def test_the_log_records_when_vehicles_stopped():
     """Two vehicles started at the same spot collide at once; the log says when they stopped."""
     import gtpslam_env

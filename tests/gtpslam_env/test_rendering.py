@@ -32,6 +32,7 @@ def test_rgb_array_has_the_configured_size():
     assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 3  # road, lane lines, vehicles
 
 
+@pytest.mark.slow
 def test_vehicles_and_landmarks_are_drawn():
     with_landmarks = frame_after({})
     without = frame_after({"landmarks_count": 0})
@@ -45,6 +46,7 @@ def test_vehicles_and_landmarks_are_drawn():
     assert ego_green > 20  # the ego is drawn in highway-env's ego colour
 
 
+@pytest.mark.slow
 def test_single_env_rgb_array_and_human_mode():
     env = gym.make("gtpslam_env/Highway-v0", render_mode="rgb_array", config={"screen_width": 300})
     env.reset(seed=0)
@@ -78,6 +80,7 @@ def colour_count(frame: np.ndarray, colour: tuple[int, int, int]) -> int:
     return int(np.all(frame == colour, axis=2).sum())
 
 
+@pytest.mark.slow
 def test_the_observers_returns_are_drawn_as_rays():
     from gtpslam_env.highway.scene import LANDMARK_RAY_COLOR, VEHICLE_RAY_COLOR
 

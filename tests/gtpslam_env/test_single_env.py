@@ -56,6 +56,7 @@ def test_the_simulator_and_its_models_import_no_highway_env():
     assert result.returncode == 0, result.stdout + result.stderr
 
 
+@pytest.mark.slow
 def test_check_env_passes():
     env = gym.make("gtpslam_env/Highway-v0")
     with warnings.catch_warnings():
@@ -100,6 +101,7 @@ def test_single_env_is_the_ego_view_of_the_parallel_env():
         assert single[1] == multi[1]["vehicle_0"]
 
 
+@pytest.mark.slow
 def test_terminates_when_the_ego_leaves_the_road():
     env = gym.make("gtpslam_env/Highway-v0")
     records = play(env, seed=0, ego=lambda obs: np.array([-0.5], dtype=np.float32))

@@ -54,6 +54,7 @@ class _States:
         self.states, self.landmarks = np.asarray(states), None
 
 
+@pytest.mark.slow
 def test_the_outputs_carry_the_online_columns(sweep):
     _, result = sweep
     paths = result["paths"]

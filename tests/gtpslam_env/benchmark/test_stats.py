@@ -103,6 +103,7 @@ def test_bootstrap_names_bad_arguments(kwargs, match):
         bootstrap_median_ci(np.ones(3), **kwargs)
 
 
+@pytest.mark.slow
 def test_gap_closed_interval():
     rng = np.random.default_rng(3)
     base = 1.0 + rng.normal(0.0, 0.1, 40)

@@ -135,6 +135,7 @@ def test_results_do_not_depend_on_worker_count(finished, tmp_path):
     assert _strip_timing(read_table(tmp_path / "two" / "results.csv")) == _strip_timing(read_table(out / "results.csv"))
 
 
+@pytest.mark.slow
 def test_a_folder_of_another_benchmark_is_refused(finished):
     out, _ = finished
     with pytest.raises(BenchmarkError, match="different benchmark"):
@@ -226,6 +227,7 @@ def test_resume_after_a_real_kill(tmp_path):
         ({"estimators": ("potential:max_iterations=zero",)}, "max_iterations"),
     ],
 )
+@pytest.mark.slow
 def test_bad_requests_are_named(kwargs, match, tmp_path):
     with pytest.raises(BenchmarkError, match=match):
         spec = small_spec(**kwargs)
@@ -288,6 +290,7 @@ def _parse(*argv):
     return cli.benchmark_spec(cli.build_parser().parse_args(["benchmark", *argv]))
 
 
+@pytest.mark.slow
 def test_sparse_preset_composes_with_the_mismatch_flags():
     spec = _parse("--preset", "sparse", "--estimators", "potential")
     assert spec.noise == BenchmarkSpec.preset("paper").noise and spec.runs == 50  # the paper's levels and runs
@@ -391,6 +394,7 @@ def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkey
     assert json.loads((tmp_path / "f" / "spec.json").read_text())["spec"]["drivers"] == "feedback"
 
 
+@pytest.mark.slow
 def test_feedback_drivers_are_refused_where_play_episode_has_no_drivers_option(tmp_path, monkeypatch):
     monkeypatch.setattr(agents, "play_episode", lambda config=None, seed=0: None)
     spec = small_spec(estimators=("potential",), drivers="feedback")

@@ -195,6 +195,7 @@ def test_game_estimators_share_the_potential_covariance(short_episode):
     np.testing.assert_allclose(gtp.covariances.landmarks, pot.covariances.landmarks, rtol=1e-3, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_estimate_check_rejects_covariances_of_the_wrong_shape(short_episode):
     problem = short_episode.problem()
     est = estimators.make("bundle-adjustment").estimate(problem)

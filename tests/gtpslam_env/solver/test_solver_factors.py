@@ -143,6 +143,7 @@ def test_primed_linearisation_equals_unprimed(seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
+@pytest.mark.slow
 def test_graph_error_is_the_objective_up_to_constant_terms(seed):
     rng = np.random.default_rng(seed)
     for problem, _ in _problems(seed):

@@ -28,6 +28,7 @@ def _min_distance(states):
     return float(d.min())
 
 
+@pytest.mark.slow
 def test_ibr_converges_within_the_round_limit(ibr_solution, scenario):
     sol = ibr_solution
     assert isinstance(sol, GameSolution) and sol.method == "ibr"
@@ -40,6 +41,7 @@ def test_ibr_converges_within_the_round_limit(ibr_solution, scenario):
     assert sol.wall_time > 0
 
 
+@pytest.mark.slow
 def test_potential_never_increases_and_moves_exactly_with_each_best_response(ibr_solution, scenario):
     game = scenario.true_game
     pots = np.array(ibr_solution.potentials)
@@ -67,6 +69,7 @@ def test_best_response_changes_only_its_player():
     assert br.cost == pytest.approx(G.player_cost(2, br.states, br.controls, game), rel=1e-12)
 
 
+@pytest.mark.slow
 def test_equilibrium_is_plausible(ibr_solution, scenario):
     game, s = scenario.true_game, ibr_solution.states
     # every requested lane change happens: the final lateral position is near the target
@@ -84,6 +87,7 @@ def test_rollout_of_the_equilibrium_controls_reproduces_the_states(ibr_solution,
         assert np.abs(replay[..., :2] - sol.states[..., :2]).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_ibr_and_joint_potential_reach_the_same_equilibrium(ibr_solution, potential_solution):
     pot = potential_solution
     assert pot.method == "potential" and pot.converged and pot.iterations > 0

@@ -80,6 +80,7 @@ def test_gains_of_a_random_game_are_mutual_best_responses():
         assert_each_gain_is_a_best_response(lq, gains.P, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_affine_terms_are_mutual_best_responses():
     """Affine terms (one iLQGames step): with the others' affine policies fixed, each player's (P, α) is the
     affine-LQR optimum of its problem. Measured agreement 1e-15; asserted 1e-11."""
@@ -102,6 +103,7 @@ def highway_lq(scenario, ibr_solution):
     return lq_approximation(scenario.true_game, ibr_solution.states, ibr_solution.controls)
 
 
+@pytest.mark.slow
 def test_gains_of_the_highway_game_are_mutual_best_responses(highway_lq):
     """The default scenario's LQ game (4 players, 12 states, 166 steps); gains are O(1), measured agreement
     9e-16; asserted 1e-12."""
