@@ -14,6 +14,7 @@ from agents.feedback import FeedbackNash, FeedbackNashError, NashFeedbackAgent, 
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.opponents import make_opponent
 from gtpslam_env.scenario import make_scenario
+from tests.helpers import measured
 
 NO_PROCESS_NOISE = {"process_noise_std": [0.0, 0.0, 0.0]}
 # 5.5 m gaps instead of the default 10-11 m, so that an ego swerving at a neighbour can touch it
@@ -77,6 +78,7 @@ def drive(ego, opponent: str, seed: int, config: dict | None = None):
     return log, collided, min_distance
 
 
+@pytest.mark.slow
 def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts():
     """Against an ego replaying its equilibrium share, the opponents (gains made from the NOMINAL starts)
     stay near the open-loop equilibrium of the true, perturbed starts. Seeds 0-9, measured: without
@@ -94,6 +96,7 @@ def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts(
         assert worst < 0.5, (key, worst)
 
 
+@pytest.mark.slow
 def test_opponents_react_to_the_ego_only_in_feedback():
     """Same seed, two egos (lane keeping; swerving at the nearest neighbour), both driving the whole
     stretch: the feedback opponents drive differently (measured up to 0.13 m apart; asserted > 0.05 m),
@@ -108,6 +111,7 @@ def test_opponents_react_to_the_ego_only_in_feedback():
     np.testing.assert_array_equal(c.states[1:], d.states[1:])
 
 
+@pytest.mark.slow
 def test_a_swerving_ego_meets_opponents_that_give_way():
     """An ego steering at its nearest neighbour, 20 seeds of a dense start (5.5 m gaps, so that the swerve
     reaches its neighbours; the default 10-11 m gaps cannot be closed at one common speed). Measured:
@@ -126,6 +130,7 @@ def test_a_swerving_ego_meets_opponents_that_give_way():
     assert fb_dist.mean() > ol_dist.mean()
 
 
+@pytest.mark.slow
 def test_feedback_is_the_equilibrium_response_of_a_re_solve():
     """Displace one vehicle from the nominal (1.5 m, 1 m and 0.05 rad, 0.8 m at steps 20, 60, 100): the
     feedback controls match the first controls of the open-loop equilibrium re-solved from the displaced
@@ -145,6 +150,7 @@ def test_feedback_is_the_equilibrium_response_of_a_re_solve():
             assert abs(u[who] - resolved[who]) < 0.05 * abs(change)
 
 
+@pytest.mark.slow
 def test_close_encounters_are_re_linearised():
     """Displace a vehicle to 5-7 m of a neighbour (planned: 11-13 m). The gains made at the nominal
     distances miss most of the neighbour's response (the 1/d curvature grows as 1/d⁴); the re-linearised
@@ -174,22 +180,28 @@ def test_close_encounters_are_re_linearised():
         assert abs(u[neighbour] - resolved[neighbour]) < 0.25 * abs(linear[neighbour] - resolved[neighbour])
 
 
+@pytest.mark.regression
+@pytest.mark.slow
 def test_feedback_drivers_do_not_drift_off_the_road():
     """Heading noise 5e-4 rad per step, seeds 0-9: open-loop plans end early (off the road) in 6 episodes,
-    feedback drivers in none (asserted >= 4 and 0). Default noise, 200 seeds: open-loop 5 (seeds 55, 56,
-    165, 194, 196), feedback 0; those five are checked here."""
+    feedback drivers in none (asserted >= 4 and 0). Default noise: the seeds of 0-199 on which the
+    open-loop drivers end early (measured, ``feedback.open_loop_off_road_seeds``; feedback drivers on
+    none of the 200) are checked here."""
     noisy = {"process_noise_std": [0.02, 0.02, 5e-4]}
     early = {
         d: sum(bool(agents.play_episode(noisy, s, drivers=d).ended_early.any()) for s in range(10))
         for d in agents.DRIVERS
     }
     assert early["open-loop"] >= 4 and early["feedback"] == 0
-    for seed in (55, 56, 165, 194, 196):
+    seeds = measured("feedback.open_loop_off_road_seeds")
+    assert seeds  # the default world's drift does send some open-loop episodes off the road
+    for seed in seeds:
         assert agents.play_episode(seed=seed).ended_early.any()
         log = agents.play_episode(seed=seed, drivers="feedback")
         assert log.steps == 166 and not log.ended_early.any()
 
 
+@pytest.mark.slow
 def test_without_world_states_the_agent_reads_its_observation():
     """Called ``agent(observation, step)`` (no world states), the driver reconstructs the states from its
     own state and the noisy inter-vehicle returns: measured within 5e-5 rad/s of the world-state action
@@ -208,6 +220,7 @@ def test_without_world_states_the_agent_reads_its_observation():
     assert 0.0 < worst < 1e-3
 
 
+@pytest.mark.slow
 def test_one_solve_per_scenario_content():
     agents.feedback.clear_cache()
     a, b = make_scenario(validate_config(), 1), make_scenario(validate_config(), 2)
@@ -221,6 +234,7 @@ def test_one_solve_per_scenario_content():
     np.testing.assert_allclose(feedback_strategies(a).solution.states[:, 0], a.nominal_initial_states)
 
 
+@pytest.mark.slow
 def test_the_policy_protocol_and_bad_input():
     scenario = make_scenario(validate_config(), 4)
     agent = make_opponent("nash-feedback", scenario, 2)

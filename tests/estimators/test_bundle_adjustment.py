@@ -30,7 +30,7 @@ from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr
 from gtpslam_env.solver.point_factors import PointRelativeTerm
 from gtpslam_env.solver.variables import Layout, position_key, state_key
-from tests.factor_checks import analytic_jacobians, numerical_jacobians
+from tests.helpers import analytic_jacobians, numerical_jacobians
 
 # --- synthetic episodes -------------------------------------------------------------------
 
@@ -102,6 +102,7 @@ def high_noise():
 # --- accuracy -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_near_zero_noise_recovers_positions_landmarks_and_headings(low_noise):
     log, est = low_noise
     m = rmse(est, log)
@@ -114,6 +115,7 @@ def test_near_zero_noise_recovers_positions_landmarks_and_headings(low_noise):
     assert heading_rmse(est, log, [1, 2, 3]) < 0.005  # derived from the track: measured 3e-4
 
 
+@pytest.mark.slow
 def test_high_noise_errors_are_of_the_order_of_sigma(high_noise):
     log, est = high_noise
     m = rmse(est, log)
@@ -127,6 +129,7 @@ def test_high_noise_errors_are_of_the_order_of_sigma(high_noise):
     assert heading_rmse(est, log, [0]) < 0.05
 
 
+@pytest.mark.slow
 def test_estimate_shapes_and_diagnostics(high_noise):
     log, est = high_noise
     n, k = log.n_vehicles, log.steps
@@ -151,6 +154,7 @@ def test_registered_under_its_name():
         estimators.make("bundle-adjustment", heading_window=0)
 
 
+@pytest.mark.slow
 def test_does_not_converge_within_one_iteration_and_returns_its_best_iterate():
     log = make_log(0.05)
     est = BundleAdjustment(max_iterations=1).estimate(log.problem())
@@ -162,6 +166,7 @@ def test_does_not_converge_within_one_iteration_and_returns_its_best_iterate():
 # --- steps and vehicles without returns -----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_steps_without_returns_are_filled_and_unseen_vehicles_keep_the_guess():
     log = make_log(0.05)
     rel = log.relative_returns
@@ -211,6 +216,7 @@ def test_fill_positions_interpolates_inside_and_follows_the_guess_outside():
 # --- initial-state knowledge ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_known_initial_states_of_all_vehicles_are_held_fixed():
     log = make_log(0.05, known="all")
     problem = log.problem()
@@ -221,6 +227,7 @@ def test_known_initial_states_of_all_vehicles_are_held_fixed():
     assert rmse(est, log)["position"] < 0.7  # the prior-bias floor (see the README): measured 0.42
 
 
+@pytest.mark.slow
 def test_an_unknown_ego_start_gets_its_initial_prior():
     log = make_log(0.05)
     problem = log.problem()
@@ -240,6 +247,7 @@ def test_an_unknown_ego_start_gets_its_initial_prior():
     assert np.sqrt((shifted**2).sum(-1).mean()) < 0.7
 
 
+@pytest.mark.slow
 def test_returns_of_another_observer_are_refused():
     log = make_log(0.05)
     problem = log.problem()
@@ -254,6 +262,7 @@ def test_returns_of_another_observer_are_refused():
 
 
 @pytest.mark.parametrize("case", ["default", "known-all", "free-ego-start"])
+@pytest.mark.slow
 def test_cost_is_twice_the_graph_error_plus_a_constant(case):
     log = make_log(0.2, known="all" if case == "known-all" else "ego")
     problem = log.problem()

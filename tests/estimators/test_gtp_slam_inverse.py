@@ -31,6 +31,7 @@ def test_registered_builtin():
     assert not getattr(estimators.factory("gtp-slam-inverse"), "reads_truth", False)
 
 
+@pytest.mark.slow
 def test_weights_do_not_collapse(episode, inferred):
     # measured on this episode: largest |log-scale| 0.08 (0.23 on seed 2, 0.13 on 3); tolerance 0.3 = 1.5 prior σ
     objectives = inferred.diagnostics.extra["objectives"]
@@ -41,6 +42,7 @@ def test_weights_do_not_collapse(episode, inferred):
     assert inferred.diagnostics.extra["objective_converged"] is None
 
 
+@pytest.mark.slow
 def test_the_first_solve_frees_exactly_the_inferred_drivers_lanes(episode):
     game = episode.problem().game
     free = inverse.first_solve_game(game, [1, 3], "free-lanes")
@@ -51,6 +53,7 @@ def test_the_first_solve_frees_exactly_the_inferred_drivers_lanes(episode):
     assert inverse.first_solve_game(game, [1, 3], "nominal") is game
 
 
+@pytest.mark.slow
 def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
     offsets, _ = true_objectives(episode)
     others = _others(episode)
@@ -63,6 +66,7 @@ def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
     assert ego == {"lane_offset": 0.0, "log_weights": [0.0, 0.0, 0.0], "estimated": False}
 
 
+@pytest.mark.slow
 def test_an_out_of_range_weight_is_a_diagnosed_non_convergence(episode, monkeypatch):
     def zero_weight(i, game, theta, *args, **kwargs):  # σ_lane → ∞: a lane weight of 0
         t = np.array(theta[i], dtype=float)

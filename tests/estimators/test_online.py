@@ -65,6 +65,7 @@ class Smoothing:
 # --- online runs -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_an_online_run_has_shapes_latencies_and_the_final_estimate():
     log = episode()
     problem = log.problem()
@@ -82,6 +83,7 @@ def test_an_online_run_has_shapes_latencies_and_the_final_estimate():
     assert d.extra["final_k"] == k
 
 
+@pytest.mark.slow
 def test_filtered_row_k_is_the_estimate_available_at_step_k():
     log = episode()
     problem = log.problem()
@@ -95,6 +97,7 @@ def test_filtered_row_k_is_the_estimate_available_at_step_k():
     np.testing.assert_array_equal(run.filtered[:, -1], run.estimate.states[:, -1])
 
 
+@pytest.mark.slow
 def test_step_returns_of_a_problem_hold_exactly_its_returns():
     problem = episode().problem()
     steps = [StepReturns.of_problem(problem, k) for k in range(problem.horizon + 1)]
@@ -105,6 +108,7 @@ def test_step_returns_of_a_problem_hold_exactly_its_returns():
     np.testing.assert_array_equal(seen, problem.landmark_ids)  # keyed by the log's ids
 
 
+@pytest.mark.slow
 def test_an_online_run_rejects_a_wrong_answer():
     log = episode()
 
@@ -216,6 +220,7 @@ def test_returns_after_the_last_step_raise():
 # --- cut problems ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cut_problem_is_the_problem_of_the_log_cut_at_that_step():
     log = episode(ego_odometry_std=0.01)
     k = 17
@@ -305,6 +310,7 @@ def online_plugins(tmp_path, monkeypatch):
     sys.modules.pop("still_online", None)
 
 
+@pytest.mark.slow
 def test_a_third_party_online_plugin_runs_through_estimators_run(online_plugins):
     assert estimators.names(kind="online")[:2] == ["gtp-slam-online", "bundle-adjustment-online"]
     assert "still" in estimators.names(kind="online") and "still" not in estimators.names(kind="batch")
@@ -330,6 +336,7 @@ def test_the_old_online_group_is_read_with_a_deprecation_warning(tmp_path, monke
         sys.modules.pop("still_online", None)
 
 
+@pytest.mark.slow
 def test_online_registry_errors_name_the_problem(online_plugins):
     with pytest.raises(EstimatorError, match=r"unknown estimator 'nope'; available: gtp-slam, .*gtp-slam-online"):
         estimators.make("nope")
@@ -348,6 +355,7 @@ def test_online_registry_errors_name_the_problem(online_plugins):
 # --- gtpslam speed online -------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_speed_online_prints_its_table_and_skips_what_does_not_load(capsys):
     from gtpslam_env.speed.online import main
 

@@ -21,6 +21,7 @@ def test_flagged_as_an_oracle_and_only_one():
     assert readers == ["oracle-objectives"]
 
 
+@pytest.mark.slow
 def test_oracle_problem_holds_the_true_objectives_and_the_told_knowledge(episode):
     told, oracle = episode.problem(), episode.oracle_problem()
     assert told.objectives == "nominal" and oracle.objectives == "true"
@@ -34,11 +35,13 @@ def test_oracle_problem_holds_the_true_objectives_and_the_told_knowledge(episode
     np.testing.assert_array_equal(oracle.last_sensed_steps, told.last_sensed_steps)
 
 
+@pytest.mark.slow
 def test_refuses_a_problem_without_the_true_objectives(episode):
     with pytest.raises(estimators.EstimatorError, match="oracle"):
         estimators.make("oracle-objectives").estimate(episode.problem())
 
 
+@pytest.mark.slow
 def test_the_benchmark_hands_the_oracle_the_true_objectives():
     exp = Experiment(
         noise_std=0.2,
@@ -56,6 +59,7 @@ def test_the_benchmark_hands_the_oracle_the_true_objectives():
     assert oracle["position"] != told["position"]
 
 
+@pytest.mark.slow
 def test_the_observer_is_told_its_own_objective_and_the_others_nominal(episode):
     told, ego = episode.problem(), int(episode.config["observer"])
     others = [j for j in range(episode.n_vehicles) if j != ego]

@@ -69,6 +69,7 @@ def test_builtins_are_listed_first():
     assert estimators.names()[:4] == ["gtp-slam", "potential", "bundle-adjustment", "prediction"]
 
 
+@pytest.mark.slow
 def test_plugin_is_discovered_through_its_entry_point(installed_plugin, log):
     assert "dead-reckoning" in estimators.names()
     est = estimators.make("dead-reckoning", yaw_rate=0.0)
@@ -89,6 +90,7 @@ def test_unknown_name_lists_the_available_ones():
         estimators.make("gtp-slamm")
 
 
+@pytest.mark.slow
 def test_bad_options_are_named(installed_plugin):
     with pytest.raises(EstimatorError, match="no option 'yawrate'; its options are: yaw_rate"):
         estimators.make("dead-reckoning", yawrate=1.0)
@@ -199,6 +201,7 @@ def test_check_problem_names_bad_odometry(log):
 
 
 @pytest.mark.parametrize("name", [n for n in BUILTINS if not getattr(estimators.factory(n), "reads_truth", False)])
+@pytest.mark.slow
 def test_every_builtin_estimates_a_problem_of_no_steps(name):
     # an episode cut at step 0 (gtpslam_env.problem.cut_problem): only x_0 and the first returns;
     # batch and online built-ins alike, through estimators.run

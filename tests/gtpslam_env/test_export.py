@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,16 +15,7 @@ from gtpslam_env import cli
 from gtpslam_env.export import ExportError, export, export_tum
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.metrics import rmse
-from tests.gtpslam_env.test_metrics import estimate, tiny_log
-
-
-def episode(tmp: Path, horizon: int = 40) -> tuple[EpisodeLog, Path]:
-    """A short seeded episode saved to ``tmp/ep.npz``, with vehicle 2 cut short at step 25 (as if it crashed)."""
-    import agents
-
-    log = agents.play_episode(config={"noise_std": 0.3, "horizon": horizon}, seed=4)
-    log = replace(log, finish_steps=np.array([horizon, horizon, 25, horizon]))
-    return log, log.save(tmp / "ep.npz")
+from tests.helpers import estimate, saved_episode, tiny_log
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +24,7 @@ def exported(tmp_path_factory):
     import estimators
 
     tmp = tmp_path_factory.mktemp("export")
-    log, path = episode(tmp)
+    log, path = saved_episode(tmp)
     assert cli.main(["export", str(path), "--estimator", "gtp-slam", "--format", "tum", "--out", str(tmp / "tum")]) == 0
     est = estimators.make("gtp-slam").estimate(EpisodeLog.load(path).problem())
     return log, est, tmp / "tum"
@@ -46,6 +36,7 @@ def read_tum(path: Path) -> np.ndarray:
     return rows
 
 
+@pytest.mark.slow
 def test_the_files_hold_every_driven_step_of_truth_and_estimate(exported):
     log, est, out = exported
     assert sorted(p.name for p in out.iterdir()) == sorted(
@@ -65,6 +56,7 @@ def test_the_files_hold_every_driven_step_of_truth_and_estimate(exported):
     assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporary file
 
 
+@pytest.mark.slow
 def test_landmarks_csv_holds_the_problems_landmarks(exported):
     log, est, out = exported
     problem = log.problem()
@@ -103,6 +95,7 @@ def test_bad_estimates_and_formats_raise_and_write_nothing(tmp_path):
     assert not any((tmp_path / d).exists() for d in "abc")
 
 
+@pytest.mark.slow
 def test_cli_bad_input_is_a_clear_error(tmp_path, capsys):
     log = tiny_log()
     path = log.save(tmp_path / "tiny.npz")
@@ -143,6 +136,7 @@ def evo_ape_errors(truth: Path, est: Path) -> np.ndarray:
     return np.asarray(ape.error)
 
 
+@pytest.mark.slow
 def test_evo_ape_matches_the_project_rmse(exported):
     """evo's APE on each vehicle's files, over the steps rmse scores (k ≥ 1: evo's error at k = 0 is
     left out), is rmse's per-vehicle and pooled position RMSE to 1e-6 m."""

@@ -13,7 +13,7 @@ import estimators
 from estimators.base import Covariances
 from gtpslam_env.benchmark import MATCHED
 from gtpslam_env.metrics import anees, anees_bounds, nees
-from tests.gtpslam_env.test_metrics import tiny_log
+from tests.helpers import tiny_log
 
 
 def fake_estimate(log, position_error, state_cov, landmark_error, landmark_cov):
@@ -83,6 +83,7 @@ def test_an_estimate_without_covariances():
     assert m["reason"] == "the estimate carries no covariances"
 
 
+@pytest.mark.slow
 def test_anees_bounds_are_the_chi2_quantiles():
     # χ²(100) quantiles 0.025 / 0.975: 74.2219 / 129.5612 (tables)
     low, high = anees_bounds(50, 2)
@@ -96,6 +97,7 @@ def test_anees_bounds_are_the_chi2_quantiles():
         anees_bounds(0)
 
 
+@pytest.mark.slow
 def test_anees_bounds_cover_95_percent_of_consistent_runs():
     """Per-run NEES drawn from χ²(2), 50 runs, 4000 repetitions: the ANEES lies inside its
     bounds in 95 % of them (binomial σ 0.35 %: the margin is about 3σ)."""
@@ -108,6 +110,7 @@ def test_anees_bounds_cover_95_percent_of_consistent_runs():
 
 
 @pytest.mark.parametrize("sigma", [0.2, 0.5])
+@pytest.mark.slow
 def test_bundle_adjustment_is_consistent_in_the_matched_setting(sigma):
     """The matched world (gtpslam_env.benchmark.MATCHED: the ego alone, the estimator told the
     simulator's process noise, flat priors, odometry), 50 runs of 40 steps: the ANEES of the

@@ -10,8 +10,9 @@ import numpy as np
 import gtpslam_env
 from gtpslam_env.recorder import draw_odometry
 from gtpslam_env.simulation import Simulation
-from tests.gtpslam_env.env_helpers import lane_keeping_drivers
-from tests.gtpslam_env.online_helpers import NAME
+from tests.helpers import lane_keeping_drivers, register_dead_reckoning_online
+
+NAME = register_dead_reckoning_online()
 
 CONFIG = {"ego_odometry_std": 0.05, "horizon": 20, "noise_std": 0.3}
 

@@ -6,6 +6,7 @@ import os
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.wrappers import RecordVideo
 
 import gtpslam_env
@@ -24,12 +25,14 @@ def frame_after(config: dict, steps: int = 5, seed: int = 0) -> np.ndarray:
     return frame
 
 
+@pytest.mark.slow
 def test_rgb_array_has_the_configured_size():
     frame = frame_after({"screen_width": 640, "screen_height": 160})
     assert frame.shape == (160, 640, 3) and frame.dtype == np.uint8
     assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 3  # road, lane lines, vehicles
 
 
+@pytest.mark.slow
 def test_vehicles_and_landmarks_are_drawn():
     with_landmarks = frame_after({})
     without = frame_after({"landmarks_count": 0})
@@ -43,6 +46,7 @@ def test_vehicles_and_landmarks_are_drawn():
     assert ego_green > 20  # the ego is drawn in highway-env's ego colour
 
 
+@pytest.mark.slow
 def test_single_env_rgb_array_and_human_mode():
     env = gym.make("gtpslam_env/Highway-v0", render_mode="rgb_array", config={"screen_width": 300})
     env.reset(seed=0)
@@ -56,6 +60,7 @@ def test_single_env_rgb_array_and_human_mode():
     human.close()  # closing twice is fine
 
 
+@pytest.mark.slow
 def test_record_video_writes_a_file(tmp_path):
     env = gym.make("gtpslam_env/Highway-v0", render_mode="rgb_array", config={"horizon": 15, "render_fps": 10})
     folder = tmp_path / "videos"
@@ -75,17 +80,19 @@ def colour_count(frame: np.ndarray, colour: tuple[int, int, int]) -> int:
     return int(np.all(frame == colour, axis=2).sum())
 
 
+@pytest.mark.slow
 def test_the_observers_returns_are_drawn_as_rays():
     from gtpslam_env.highway.scene import LANDMARK_RAY_COLOR, VEHICLE_RAY_COLOR
 
     frame = frame_after({})
-    # measured at seed 0, step 5: about 900 teal and 300 orange pixels; a margin of 3x below
+    # seed 0, step 5: hundreds of teal (landmark) and orange (vehicle) ray pixels (measured 512 and 283)
     assert colour_count(frame, LANDMARK_RAY_COLOR) > 300
     assert colour_count(frame, VEHICLE_RAY_COLOR) > 100
     blind = frame_after({"sensing_range": 1.0, "vehicle_sensing_range": 1.0})
     assert colour_count(blind, LANDMARK_RAY_COLOR) == 0 and colour_count(blind, VEHICLE_RAY_COLOR) == 0
 
 
+@pytest.mark.slow
 def test_headless_rendering_prints_nothing():
     import subprocess
     import sys

@@ -11,7 +11,9 @@ import estimators
 from gtpslam_env.benchmark import BenchmarkError, BenchmarkSpec, read_table, run_benchmark
 from gtpslam_env.benchmark.experiment import ONLINE_COLUMNS
 from gtpslam_env.metrics import rmse
-from tests.gtpslam_env.online_helpers import NAME
+from tests.helpers import register_dead_reckoning_online
+
+NAME = register_dead_reckoning_online()
 
 FAILING = f"{NAME}:fail_steps=[3]"
 
@@ -24,6 +26,7 @@ def sweep(tmp_path_factory):
     return spec, result
 
 
+@pytest.mark.slow
 def test_online_rows_hold_the_final_and_filtered_rmse_and_latencies(sweep):
     spec, result = sweep
     records = result["result"].records
@@ -51,6 +54,7 @@ class _States:
         self.states, self.landmarks = np.asarray(states), None
 
 
+@pytest.mark.slow
 def test_the_outputs_carry_the_online_columns(sweep):
     _, result = sweep
     paths = result["paths"]
@@ -67,6 +71,7 @@ def test_the_outputs_carry_the_online_columns(sweep):
     assert len(online_lines) == 2 and f"| {ours['position_median']:.3f} |" in online_lines[0]
 
 
+@pytest.mark.slow
 def test_an_unknown_estimator_names_the_batch_and_online_ones():
     with pytest.raises(BenchmarkError, match=r"'gtp-slam-onlin'; available: gtp-slam, .*, gtp-slam-online"):
         BenchmarkSpec(noise=(0.2,), runs=1, estimators=("gtp-slam-onlin",)).experiments()
@@ -74,6 +79,7 @@ def test_an_unknown_estimator_names_the_batch_and_online_ones():
         BenchmarkSpec(noise=(0.2,), runs=1, estimators=(f"{NAME}:bogus=1",)).experiments()
 
 
+@pytest.mark.slow
 def test_gtpslam_estimate_replays_a_log_through_an_online_estimator(tmp_path, capsys):
     import json
 

@@ -78,6 +78,7 @@ def test_bootstrap_interval_matches_the_exact_bootstrap_distribution():
         assert bootstrap_median_ci(x, seed=seed) == (order[lo - 1], order[hi - 1])
 
 
+@pytest.mark.slow
 def test_bootstrap_interval_is_seeded_and_well_behaved():
     x = np.random.default_rng(3).normal(size=40)
     a = bootstrap_median_ci(x)
@@ -102,6 +103,7 @@ def test_bootstrap_names_bad_arguments(kwargs, match):
         bootstrap_median_ci(np.ones(3), **kwargs)
 
 
+@pytest.mark.slow
 def test_gap_closed_interval():
     rng = np.random.default_rng(3)
     base = 1.0 + rng.normal(0.0, 0.1, 40)

@@ -27,6 +27,7 @@ from gtpslam_env.benchmark import (
 )
 from gtpslam_env.benchmark import sweep as sweep_module
 from gtpslam_env.benchmark.stats import bootstrap_median_ci
+from tests.helpers import measured
 
 SMALL = {"noise": (0.1, 0.5), "runs": 2, "estimators": ("potential", "bundle-adjustment")}
 
@@ -52,6 +53,8 @@ def _strip_timing(rows):  # NaN (a column the metrics do not report) compares eq
     return [{k: "nan" if v != v else v for k, v in r.items() if k != "wall_time"} for r in rows]
 
 
+@pytest.mark.regression
+@pytest.mark.slow
 def test_outputs_exist_and_agree(finished):
     out, result = finished
     rows = read_table(out / "results.csv")
@@ -73,12 +76,12 @@ def test_outputs_exist_and_agree(finished):
         assert s["start_dx_3_mean"] == pytest.approx(np.mean([r["start_dx_3"] for r in group]))
         assert s["reference"] == "bundle-adjustment"
     potential = {s["noise_std"]: s for s in summary if s["estimator"] == "potential"}
-    # measured: the potential solve beats bundle adjustment in both σ = 0.5 runs (0.166 / 0.171 m against
-    # 0.723 / 0.832 m), so 2/2 pairs, sign-test p = 2 · 0.5² = 0.5
+    # the potential solve beats bundle adjustment in both σ = 0.5 runs, so 2/2 pairs, sign-test p = 2 · 0.5² = 0.5
     assert potential[0.5]["position_vs_reference_better"] == 1.0 and potential[0.5]["position_vs_reference_p"] == 0.5
     ba = {r["run"]: r["position"] for r in rows if r["noise_std"] == 0.5 and r["estimator"] == "bundle-adjustment"}
     pot = {r["run"]: r["position"] for r in rows if r["noise_std"] == 0.5 and r["estimator"] == "potential"}
-    assert max(pot.values()) < 0.26 and max(ba.values()) < 1.25  # measured max 0.171 / 0.832 m; margin 1.5×
+    worst = measured("sweep.quick_outputs.worst_position_rmse", [max(pot.values()), max(ba.values())])
+    assert max(pot.values()) < 1.5 * worst[0] and max(ba.values()) < 1.5 * worst[1]  # potential, BA: margin 1.5×
     table = (out / "summary.md").read_text().splitlines()
     vehicles = table.index("Vehicle position RMSE [m]:")
     assert table[vehicles + 2] == "| σ | potential | bundle-adjustment |"
@@ -97,6 +100,7 @@ def test_outputs_exist_and_agree(finished):
     assert result["timing"]["experiments_run"] == 4
 
 
+@pytest.mark.slow
 def test_rerun_resumes_everything(finished):
     out, _ = finished
     before = (out / "results.csv").read_text()
@@ -105,6 +109,7 @@ def test_rerun_resumes_everything(finished):
     assert (out / "results.csv").read_text() == before
 
 
+@pytest.mark.slow
 def test_resumed_experiments_of_other_code_are_counted_and_warned_about(tmp_path, capsys):
     out = tmp_path / "bench"
     first = run_benchmark(small_spec(runs=1), out, workers=1, progress=False)
@@ -122,6 +127,7 @@ def test_resumed_experiments_of_other_code_are_counted_and_warned_about(tmp_path
     assert "1 of the resumed experiments were computed by other code" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_worker_count(finished, tmp_path):
     out, _ = finished
     parallel = run_benchmark(small_spec(), tmp_path / "two", workers=2, progress=False)
@@ -129,6 +135,7 @@ def test_results_do_not_depend_on_worker_count(finished, tmp_path):
     assert _strip_timing(read_table(tmp_path / "two" / "results.csv")) == _strip_timing(read_table(out / "results.csv"))
 
 
+@pytest.mark.slow
 def test_a_folder_of_another_benchmark_is_refused(finished):
     out, _ = finished
     with pytest.raises(BenchmarkError, match="different benchmark"):
@@ -141,6 +148,8 @@ def test_seeds_depend_on_base_sigma_and_run_only():
     assert len({a, experiment_seed(1, 0.05, 3), experiment_seed(0, 0.1, 3), experiment_seed(0, 0.05, 4)}) == 4
 
 
+@pytest.mark.regression
+@pytest.mark.slow
 def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path, own_registry):
     class Broken:
         name = "broken-test"
@@ -155,12 +164,14 @@ def test_failing_estimator_is_recorded_and_the_sweep_goes_on(tmp_path, own_regis
     rows = {r["estimator"]: r for r in read_table(tmp_path / "b" / "results.csv")}
     assert rows["broken-test"]["status"] == "failed"
     assert "RuntimeError: singular system at step 12" in rows["broken-test"]["error"]
-    # measured 0.159 m (σ = 0.2, run 0); margin 1.5×
-    assert rows["potential"]["status"] == "ok" and rows["potential"]["position"] < 0.24
+    assert rows["potential"]["status"] == "ok"
+    position = rows["potential"]["position"]
+    assert position < 1.5 * measured("sweep.failing_estimator.potential_position_rmse", position)  # σ 0.2, run 0
     only_failures = run_benchmark(BenchmarkSpec(noise=(0.2,), runs=1, estimators=("broken-test",)), tmp_path / "f")
     assert only_failures["paths"]["figure_png"].exists()  # nothing to plot on a log axis, and no crash
 
 
+@pytest.mark.slow
 def test_crash_keeps_finished_runs(tmp_path, monkeypatch):
     calls = []
     real = sweep_module.run_experiment
@@ -180,6 +191,7 @@ def test_crash_keeps_finished_runs(tmp_path, monkeypatch):
     assert resumed["timing"]["experiments_resumed"] == 2 and resumed["timing"]["experiments_run"] == 2
 
 
+@pytest.mark.slow
 def test_resume_after_a_real_kill(tmp_path):
     """Kill `gtpslam benchmark` mid-sweep with SIGKILL; the rerun skips what finished."""
     out = tmp_path / "killed"
@@ -215,6 +227,7 @@ def test_resume_after_a_real_kill(tmp_path):
         ({"estimators": ("potential:max_iterations=zero",)}, "max_iterations"),
     ],
 )
+@pytest.mark.slow
 def test_bad_requests_are_named(kwargs, match, tmp_path):
     with pytest.raises(BenchmarkError, match=match):
         spec = small_spec(**kwargs)
@@ -249,6 +262,7 @@ class Killer(OptionsEstimator):
 '''
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_run_fails_its_experiment_and_the_sweep_goes_on(tmp_path, monkeypatch):
     (tmp_path / "killer_plugin.py").write_text(KILLER)
     dist = tmp_path / "killer_plugin-0.1.dist-info"
@@ -276,6 +290,7 @@ def _parse(*argv):
     return cli.benchmark.benchmark_spec(cli.build_parser().parse_args(["benchmark", *argv]))
 
 
+@pytest.mark.slow
 def test_sparse_preset_composes_with_the_mismatch_flags():
     spec = _parse("--preset", "sparse", "--estimators", "potential")
     assert spec.noise == BenchmarkSpec.preset("paper").noise and spec.runs == 50  # the paper's levels and runs
@@ -299,6 +314,7 @@ def test_sparse_preset_composes_with_the_mismatch_flags():
         BenchmarkSpec.preset("sparse", config={"vehicle_field_of_view": 7.0})
 
 
+@pytest.mark.slow
 def test_in_the_sparse_preset_other_vehicles_are_out_of_view_for_stretches():
     exp = BenchmarkSpec.preset("sparse", noise=(0.1,), runs=1, estimators=("potential",)).experiments()[0]
     unseen = {}
@@ -332,6 +348,7 @@ def test_the_fingerprint_of_a_spec_without_drivers_is_unchanged():
 SHIFT = np.array([0.0, 1.5, -2.0, 0.25])  # along-road offsets per vehicle [m]
 
 
+@pytest.mark.slow
 def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkeypatch, own_registry):
     calls, logs = [], []
     real = agents.play_episode

@@ -6,7 +6,6 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from solver_helpers import random_arrays, random_observations, small_game
 
 from gtpslam_env import game as G
 from gtpslam_env import sensors
@@ -14,7 +13,7 @@ from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.solver import factors
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.variables import Layout, landmark_key, state_key, to_pose_tangent
-from tests.factor_checks import analytic_jacobians, numerical_jacobians
+from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_observations, small_game
 
 
 def _values_of(*entries):
@@ -120,6 +119,7 @@ def _problems(seed):
 
 
 @pytest.mark.parametrize("seed", range(2))
+@pytest.mark.slow
 def test_every_factor_jacobian_matches_numerical_derivative(seed):
     checked_custom = 0
     for problem, values in _problems(seed):
@@ -143,6 +143,7 @@ def test_primed_linearisation_equals_unprimed(seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
+@pytest.mark.slow
 def test_graph_error_is_the_objective_up_to_constant_terms(seed):
     rng = np.random.default_rng(seed)
     for problem, _ in _problems(seed):
