@@ -68,6 +68,7 @@ nav:
       - estimators/index.md
       - Writing a plugin: estimators/plugins.md
       - Online estimation: estimators/online.md
+      - How gtp-slam-online works: estimators/gtp-slam-online.md
       - Uncertainty and evo: estimators/uncertainty.md
   - Benchmark:
       - benchmark/index.md

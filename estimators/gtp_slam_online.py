@@ -1,7 +1,7 @@
 """Online GTP-SLAM (``gtp-slam-online``): the estimation game's potential grown one step at a time
 in an ISAM2 (:class:`gtpslam_env.solver.isam.PythonLinearisedISAM2`), its estimate certified as
 a Nash equilibrium by iterative best response on a schedule (``certify_every``), with the start
-priors conditioned as the batch ``gtp-slam``'s. How and why, with measurements: docs/online.md.
+priors conditioned as the batch ``gtp-slam``'s. How and why, with measurements: docs/estimators/gtp-slam-online.md.
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ class GTPSLAMOnlineOptions:
 
 
 class GTPSLAMOnline(OptionsEstimator):
-    """Online GTP-SLAM (how it works: docs/online.md): ``start``, then ``update`` once per step.
+    """Online GTP-SLAM (how it works: docs/estimators/gtp-slam-online.md): ``start``, then ``update`` once per step.
 
     Options: ``certify_every`` (IBR certification every this many steps and at the last;
     0: the last step only), ``starts`` (``"conditional"``, default, or ``"free"``),
