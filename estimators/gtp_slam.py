@@ -38,8 +38,9 @@ from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError, 
 from estimators.estimation_game import condition_starts, landmarks_or, last_round_cost_drop, start_diagnostics
 from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
-from gtpslam_env.solver import LMOptions, default_order, solve_ibr, solve_potential
+from gtpslam_env.solver import LMOptions, default_order, solve_ibr
 from gtpslam_env.solver.covariance import covariance_diagnostics, potential_covariances
+from gtpslam_env.solver.ibr import PotentialSolver
 
 
 @dataclass(frozen=True)
@@ -129,8 +130,7 @@ class GTPSLAM(OptionsEstimator):
         lm = LMOptions(max_iterations=o.max_iterations)
         rounds: list[int] = []
 
-        def joint(game, initial):
-            return solve_potential(game, initial=initial[:2], landmarks=initial[2], observations=obs, lm_options=lm)
+        joint = PotentialSolver(obs, lm)  # the joint solves share one factor graph
 
         def ibr(game, initial):
             sol = solve_ibr(

@@ -15,8 +15,9 @@ from estimators.base import Covariances, Diagnostics, Estimate, OptionsEstimator
 from estimators.estimation_game import condition_starts, landmarks_or, start_diagnostics
 from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
-from gtpslam_env.solver import LMOptions, solve_potential
+from gtpslam_env.solver import LMOptions
 from gtpslam_env.solver.covariance import covariance_diagnostics, potential_covariances
+from gtpslam_env.solver.ibr import PotentialSolver
 
 
 @dataclass(frozen=True)
@@ -57,10 +58,7 @@ class PotentialSolve(OptionsEstimator):
         guess = initial_guess(problem)
         lm = LMOptions(max_iterations=o.max_iterations)
 
-        def joint(game, initial):
-            return solve_potential(
-                game, initial=initial[:2], landmarks=initial[2], observations=problem.observations, lm_options=lm
-            )
+        joint = PotentialSolver(problem.observations, lm)  # the joint solves share one factor graph
 
         cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm)
         if cond is not None:

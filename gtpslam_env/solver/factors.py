@@ -410,6 +410,7 @@ class LeastSquaresProblem:
     terms: list[CustomTerm]
     base: Arrays
     cost: Callable[[np.ndarray, np.ndarray, np.ndarray | None], float]
+    ordering: gtsam.Ordering | None = None  # the elimination ordering, if known (default: COLAMD of graph)
 
     def initial_values(self) -> gtsam.Values:
         return self.layout.to_values(*self.base)
@@ -442,12 +443,20 @@ def build_problem(
     controls: np.ndarray,
     landmarks: np.ndarray | None = None,
     observations: Observations | None = None,
+    *,
+    start_priors: bool = True,
+    driver_terms: bool = True,
 ) -> LeastSquaresProblem:
     """The best-response problem of player ``objective`` (others fixed), or the joint
     potential problem over every player when ``objective`` is None.
 
     ``states`` ``(N, K+1, 3)``, ``controls`` ``(N, K)``, ``landmarks`` ``(L, 2)`` are the
     initial guess of the variables and the values of the constants.
+
+    Parts, for a caller that assembles the graph itself (:class:`gtpslam_env.solver.ibr.PotentialSolver`):
+    ``start_priors=False`` leaves the uncertain starts' prior factors out of the graph,
+    ``driver_terms=False`` the drivers' lane, heading, effort, dynamics and interaction
+    terms (leaving the measurements). ``cost`` is the whole objective either way.
     """
     n = game.n_players
     players = tuple(range(n)) if objective is None else (objective,)
@@ -467,19 +476,20 @@ def build_problem(
 
     for i in players:
         first = layout.first_step(i)
-        if first == 0:
+        if first == 0 and start_priors:
             add_initial_prior(graph, i, game)
-        steps = range(first, game.horizon + 1)
-        add_lane_tracking(graph, i, game, steps)
-        add_heading(graph, i, game, steps)
-        add_control_effort(graph, i, game)
-        terms.append(DynamicsTerm(i, game, layout, base[0]))
+        if driver_terms:
+            steps = range(first, game.horizon + 1)
+            add_lane_tracking(graph, i, game, steps)
+            add_heading(graph, i, game, steps)
+            add_control_effort(graph, i, game)
+            terms.append(DynamicsTerm(i, game, layout, base[0]))
 
     if objective is None:
         pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     else:
         pairs = [(objective, j) for j in range(n) if j != objective]
-    if game.interactions and pairs:
+    if driver_terms and game.interactions and pairs:
         terms.append(InteractionTerm(pairs, game, layout, base[0]))
 
     if observations is not None:

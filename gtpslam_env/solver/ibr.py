@@ -13,16 +13,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
+import gtsam
 import numpy as np
 
 from gtpslam_env import dynamics
 from gtpslam_env import game as game_terms
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, Observations
-from gtpslam_env.solver.factors import build_problem
+from gtpslam_env.solver.factors import LeastSquaresProblem, add_initial_prior, build_problem
 from gtpslam_env.solver.lm import LMOptions, LMResult, gtsam_levenberg_marquardt, levenberg_marquardt
 
 DEFAULT_ORDER = (1, 2, 3, 0)  # the paper's order 2, 3, 4, 1 (0-based)
@@ -339,7 +340,10 @@ def solve_potential(
     states, controls, lms = initial_arrays(game, initial, landmarks)
     _check_observations(observations, lms)
     problem = build_problem(game, None, states, controls, lms, observations)
-    result = _minimise(problem, lm_options, engine)
+    return _joint_solution(game, problem, observations, _minimise(problem, lm_options, engine), start)
+
+
+def _joint_solution(game, problem, observations, result: LMResult, start: float) -> GameSolution:
     states, controls, lms = result.arrays
     return GameSolution(
         states=states,
@@ -353,3 +357,90 @@ def solve_potential(
         iterations=result.iterations,
         wall_time=time.perf_counter() - start,
     )
+
+
+def same_but_start_means(a: Game, b: Game) -> bool:
+    """Whether games ``a`` and ``b`` differ at most in their uncertain starts' prior means
+    (everything else equal, the same starts known and at the same states)."""
+    for f in fields(Game):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "initial_states":
+            continue
+        if va is not vb and not np.array_equal(va, vb):
+            return False
+    fixed = np.all(np.asarray(a.initial_std) == 0.0, axis=1)
+    return bool(np.array_equal(np.asarray(a.initial_states)[fixed], np.asarray(b.initial_states)[fixed]))
+
+
+class PotentialSolver:
+    """:func:`solve_potential` (Python LM) for a sequence of games that differ only in their
+    uncertain starts' prior means, as the start fixed point solves them
+    (:mod:`gtpslam_env.solver.starts`): the factor graphs of the drivers' terms and of the
+    measurements and their elimination ordering are built once; only the start prior factors
+    are made anew for each game. ``solver(game, initial)`` with ``initial`` as in
+    :func:`initial_arrays` (a tuple ``(states, controls, landmarks)``); a game of another
+    structure rebuilds the graphs. The result is :func:`solve_potential`'s.
+    """
+
+    def __init__(self, observations: Observations | None = None, lm_options: LMOptions | None = None) -> None:
+        self.observations = observations
+        self.lm_options = lm_options
+        # (game, landmarks given, drivers' part, measurement part, joint graph, ordering)
+        self._core: tuple | None = None
+        self.builds = 0  # how many times the graphs were built
+
+    def _parts(self, game: Game, states, controls, landmarks):
+        core = self._core
+        if core is None or core[1] != (landmarks is not None) or not same_but_start_means(core[0], game):
+            drivers = build_problem(game, None, states, controls, None, None, start_priors=False)
+            measured = build_problem(
+                game, None, states, controls, landmarks, self.observations, start_priors=False, driver_terms=False
+            )
+            graph = gtsam.NonlinearFactorGraph()
+            graph.push_back(drivers.graph)
+            graph.push_back(measured.graph)
+            core = self._core = (game, landmarks is not None, drivers, measured, graph, graph.orderingCOLAMD())
+            self.builds += 1
+        return core
+
+    def problem(
+        self, game: Game, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None
+    ) -> LeastSquaresProblem:
+        """The joint potential problem of ``game`` at these arrays (as :func:`build_problem` builds it)."""
+        _, _, drivers, measured, shared, ordering = self._parts(game, states, controls, landmarks)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.push_back(shared)
+        for i in range(game.n_players):
+            if not game.fixed_initial(i):
+                add_initial_prior(graph, i, game)
+        base = (np.array(states, dtype=float), np.array(controls, dtype=float), None)
+        if landmarks is not None:
+            base = (base[0], base[1], np.array(landmarks, dtype=float))
+        observations = self.observations
+
+        def cost(s, u, lms):
+            return game_terms.potential(s, u, game, landmarks=lms, observations=observations)
+
+        return LeastSquaresProblem(graph, measured.layout, drivers.terms + measured.terms, base, cost, ordering)
+
+    def linearize_parts(
+        self, game: Game, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None
+    ) -> tuple[gtsam.GaussianFactorGraph, gtsam.GaussianFactorGraph, LeastSquaresProblem]:
+        """The drivers' terms (no start priors) and the measurements, each linearised at these
+        arrays, and the problem whose variables they are on."""
+        problem = self.problem(game, states, controls, landmarks)
+        _, _, drivers, measured, _, _ = self._core
+        values = problem.initial_values()
+        problem.prime(*problem.base)
+        try:
+            return drivers.graph.linearize(values), measured.graph.linearize(values), problem
+        finally:
+            problem.unprime()
+
+    def __call__(self, game: Game, initial: Any) -> GameSolution:
+        start = time.perf_counter()
+        landmarks = initial[2] if isinstance(initial, Sequence) and len(initial) == 3 else None
+        states, controls, lms = initial_arrays(game, initial, landmarks)
+        _check_observations(self.observations, lms)
+        problem = self.problem(game, states, controls, lms)
+        return _joint_solution(game, problem, self.observations, levenberg_marquardt(problem, self.lm_options), start)

@@ -87,7 +87,7 @@ def levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None 
     cost = initial_cost = problem.cost(*arrays)
     if values.size() == 0:
         return LMResult(values, arrays, cost, initial_cost, 0, True)
-    ordering = problem.graph.orderingCOLAMD()
+    ordering = problem.ordering if problem.ordering is not None else problem.graph.orderingCOLAMD()
     exponent = 0
     converged = False
     gave_up = False

@@ -55,8 +55,7 @@ import numpy as np
 
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Observations
-from gtpslam_env.solver.factors import build_problem
-from gtpslam_env.solver.ibr import GameSolution, solve_potential
+from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potential
 from gtpslam_env.solver.lm import LMOptions
 from gtpslam_env.solver.variables import state_key
 
@@ -115,20 +114,14 @@ def shifted_start_priors(game: Game, gradient: np.ndarray) -> Game:
     return replace(game, initial_states=mean)
 
 
-def _linearize(problem) -> gtsam.GaussianFactorGraph:
-    problem.prime(*problem.base)
-    try:
-        return problem.graph.linearize(problem.initial_values())
-    finally:
-        problem.unprime()
-
-
 def equilibrium_push(
     game: Game,
     states: np.ndarray,
     controls: np.ndarray,
     landmarks: np.ndarray | None = None,
     observations: Observations | None = None,
+    *,
+    solver: PotentialSolver | None = None,
 ) -> np.ndarray:
     """``dP/dx_0`` ``(N, 3)`` along the estimation game's equilibrium path: the total
     derivative of the drivers' game potential ``P`` (no start priors, no measurements) with
@@ -138,7 +131,9 @@ def equilibrium_push(
     ``dP/dx_0 = ∂P/∂x_0 − H_{x z} H_{z z}⁻¹ ∂P/∂z`` with ``H`` the Gauss–Newton Hessian of the
     estimation game's potential at ``states``/``controls``/``landmarks`` (an equilibrium: the
     sensitivity ``dz/dx_0 = −H_{z z}⁻¹ H_{z x}`` of the equilibrium to the starts), solved by
-    GTSAM's sparse elimination. Rows of known starts are zero.
+    GTSAM's sparse elimination. Rows of known starts are zero. ``solver``: a
+    :class:`~gtpslam_env.solver.ibr.PotentialSolver` of the estimation game (with
+    ``observations``) whose graphs to reuse; default: built here.
 
     Moving each start prior mean by ``σ² g / 2`` with this ``g`` makes the start's
     stationarity condition ``∇prior + d meas/dx_0 = 0``: the start is fitted to its prior and
@@ -151,24 +146,27 @@ def equilibrium_push(
     if not free:
         return out
     states = np.asarray(states, dtype=float)
-    full = build_problem(game, None, states, controls, landmarks, observations)
-    linear = _linearize(full)
-    # P alone: the same trajectories, start priors so wide that they contribute nothing
-    wide = replace(game, initial_std=np.where(game.initial_std > 0, 1e12, 0.0))
-    grad_p = _linearize(build_problem(wide, None, states, controls, None, None)).gradientAtZero()  # Jᵀr = ½∇P
+    solver = solver if solver is not None else PotentialSolver(observations)
+    # the start priors are left out: they touch only x_0, which δx_0 = 0 below holds, so they change nothing
+    drivers, measured, problem = solver.linearize_parts(game, states, controls, landmarks)
+    linear = gtsam.GaussianFactorGraph()
+    linear.push_back(drivers)
+    linear.push_back(measured)
+    grad_p = drivers.gradientAtZero()  # Jᵀr = ½∇P
     starts = [state_key(i, 0) for i in free]
+    keys_dims = problem.layout.keys_with_dims()
     system = gtsam.GaussianFactorGraph()
     system.push_back(linear)
     for key in starts:  # δx_0 = 0: solve in z alone
         system.add(key, np.eye(3) * 1e8, np.zeros(3))
     eps = 1e-6  # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z
-    for key, dim in full.layout.keys_with_dims():
+    for key, dim in keys_dims:
         if key not in starts:
             g = grad_p.at(key) if grad_p.exists(key) else np.zeros(dim)
             system.add(key, np.eye(dim) * eps, g / eps)
     delta = system.optimize()
     lam = gtsam.VectorValues()
-    for key, dim in full.layout.keys_with_dims():
+    for key, dim in keys_dims:
         lam.insert(key, np.zeros(dim) if key in starts else delta.at(key))
     h_lam = linear.gradient(lam)  # Aᵀ(Aλ − b)
     h_zero = linear.gradientAtZero()  # −Aᵀb
@@ -231,7 +229,8 @@ def solve_start_conditioned(
     :data:`SEED_PREDICTION_ITERATIONS` LM iterations: it only seeds the fixed point). The iterate (the push for
     ``"equilibrium"``, the start estimate for ``"value"``) is Anderson-mixed over the last
     ``memory`` iterations; stops when the start estimate moves less than ``tol`` prior σ
-    (every component) or after ``max_iterations`` estimation solves.
+    (every component) or after ``max_iterations`` estimation solves. When ``solve`` is a
+    :class:`~gtpslam_env.solver.ibr.PotentialSolver`, the pushes reuse its graphs.
     """
     if push not in PUSHES:
         raise ValueError(f"push must be one of {PUSHES}, got {push!r}")
@@ -264,7 +263,9 @@ def solve_start_conditioned(
             break
         if push == "equilibrium":
             x0 = np.array(sol.states[:, 0], dtype=float)
-            g_new = equilibrium_push(game, sol.states, sol.controls, sol.landmarks, observations)
+            g_new = equilibrium_push(
+                game, sol.states, sol.controls, sol.landmarks, observations, solver=_solver_of(solve, observations)
+            )
             xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
             g = g.copy()
             g[free] = anderson_step(xs, ys).reshape(-1, 3)
@@ -286,6 +287,11 @@ def solve_start_conditioned(
         lm_iterations=lm_iterations,
         wall_time=time.perf_counter() - start,
     )
+
+
+def _solver_of(solve: Solve, observations: Observations | None) -> PotentialSolver | None:
+    """``solve`` if it is a PotentialSolver of these observations (its graphs serve the push)."""
+    return solve if isinstance(solve, PotentialSolver) and solve.observations is observations else None
 
 
 def shifted_push(game: Game, shifted: Game) -> np.ndarray:
