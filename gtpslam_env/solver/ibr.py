@@ -359,6 +359,15 @@ def _joint_solution(game, problem, observations, result: LMResult, start: float)
     )
 
 
+def start_prior_graph(game: Game) -> gtsam.NonlinearFactorGraph:
+    """The prior factors of ``game``'s uncertain starts."""
+    graph = gtsam.NonlinearFactorGraph()
+    for i in range(game.n_players):
+        if not game.fixed_initial(i):
+            add_initial_prior(graph, i, game)
+    return graph
+
+
 def same_but_start_means(a: Game, b: Game) -> bool:
     """Whether games ``a`` and ``b`` differ at most in their uncertain starts' prior means
     (everything else equal, the same starts known and at the same states)."""
@@ -410,18 +419,29 @@ class PotentialSolver:
         _, _, drivers, measured, shared, ordering = self._parts(game, states, controls, landmarks)
         graph = gtsam.NonlinearFactorGraph()
         graph.push_back(shared)
-        for i in range(game.n_players):
-            if not game.fixed_initial(i):
-                add_initial_prior(graph, i, game)
+        graph.push_back(start_prior_graph(game))
         base = (np.array(states, dtype=float), np.array(controls, dtype=float), None)
         if landmarks is not None:
             base = (base[0], base[1], np.array(landmarks, dtype=float))
+        return LeastSquaresProblem(
+            graph, measured.layout, drivers.terms + measured.terms, base, self.cost_of(game), ordering
+        )
+
+    def cost_of(self, game: Game):
+        """The potential of ``game`` with these observations, as a function of the full arrays."""
         observations = self.observations
 
         def cost(s, u, lms):
             return game_terms.potential(s, u, game, landmarks=lms, observations=observations)
 
-        return LeastSquaresProblem(graph, measured.layout, drivers.terms + measured.terms, base, cost, ordering)
+        return cost
+
+    def parts(
+        self, game: Game, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None
+    ) -> tuple[LeastSquaresProblem, LeastSquaresProblem]:
+        """The drivers' terms (no start priors) and the measurements of ``game``'s joint problem."""
+        core = self._parts(game, states, controls, landmarks)
+        return core[2], core[3]
 
     def linearize_parts(
         self, game: Game, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None

@@ -15,6 +15,7 @@ stock optimizer on the same problem, for comparison (see the solver benchmark).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -76,6 +77,79 @@ def _max_abs(delta: gtsam.VectorValues) -> float:
     return float(np.max(np.abs(v))) if v.size else 0.0
 
 
+@dataclass
+class LMState:
+    """The iterate of a Python-driven LM loop: ``values``/``arrays`` at ``cost``; λ is
+    ``lambda_initial · 10^exponent``."""
+
+    values: gtsam.Values
+    arrays: Arrays
+    cost: float
+    exponent: int = 0
+    converged: bool = False
+    gave_up: bool = False
+
+
+def lm_step(
+    state: LMState,
+    linear: gtsam.GaussianFactorGraph,
+    cost: Callable[[np.ndarray, np.ndarray, np.ndarray | None], float],
+    arrays_of: Callable[[gtsam.Values], Arrays],
+    layout: Layout,
+    ordering: gtsam.Ordering,
+    opts: LMOptions,
+) -> None:
+    """One LM iteration on the linearisation ``linear`` at ``state.values``: damp, solve,
+    accept the first step that decreases ``cost`` (raising λ after each rejection), adapt λ;
+    updates ``state`` (``converged``: the accepted step's decrease or size is below the
+    tolerances, or the model predicts next to no decrease; ``gave_up``: λ above its maximum)."""
+    base_error = linear.error(state.values.zeroVectors())
+    raise_by = 1
+    while True:
+        lam = max(opts.lambda_initial * 10.0**state.exponent, opts.lambda_min)
+        if lam > opts.lambda_max:
+            state.gave_up = True
+            return
+        damped = gtsam.GaussianFactorGraph()
+        damped.push_back(linear)
+        damped.push_back(_damping(layout, lam))
+        try:
+            delta = damped.optimize(ordering)
+        except RuntimeError:  # indeterminant linear system: damp harder
+            delta = None
+        if delta is not None:
+            predicted = 2.0 * (base_error - linear.error(delta))
+            candidate = state.values.retract(delta)
+            cand_arrays = arrays_of(candidate)
+            cand_cost = cost(*cand_arrays)
+            actual = state.cost - cand_cost
+            if actual > 0.0 and math.isfinite(cand_cost):
+                rho = actual / predicted if predicted > 0.0 else 1.0
+                if lam > opts.lambda_min:
+                    state.exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
+                if rho < 0.1:
+                    state.exponent += 1
+                step = _max_abs(delta)
+                state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
+                state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
+                return
+            # No decrease while the model predicts next to none: at the optimum.
+            if predicted <= opts.relative_tol * state.cost + opts.absolute_tol:
+                state.converged = True
+                return
+        state.exponent += raise_by
+        raise_by += 1
+
+
+def linearize(problem: LeastSquaresProblem, values: gtsam.Values, arrays: Arrays) -> gtsam.GaussianFactorGraph:
+    """``problem.graph`` linearised at ``values`` (whose full arrays are ``arrays``), its custom terms primed."""
+    problem.prime(*arrays)
+    try:
+        return problem.graph.linearize(values)
+    finally:
+        problem.unprime()
+
+
 def levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None = None) -> LMResult:
     """Minimise ``problem.cost`` from ``problem.base`` with the Python-driven LM loop.
 
@@ -88,54 +162,13 @@ def levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None 
     if values.size() == 0:
         return LMResult(values, arrays, cost, initial_cost, 0, True)
     ordering = problem.ordering if problem.ordering is not None else problem.graph.orderingCOLAMD()
-    exponent = 0
-    converged = False
-    gave_up = False
+    state = LMState(values, arrays, cost)
     iterations = 0
-    while iterations < opts.max_iterations and not (converged or gave_up):
-        problem.prime(*arrays)
-        try:
-            linear = problem.graph.linearize(values)
-        finally:
-            problem.unprime()
+    while iterations < opts.max_iterations and not (state.converged or state.gave_up):
+        linear = linearize(problem, state.values, state.arrays)
         iterations += 1
-        base_error = linear.error(values.zeroVectors())
-        raise_by = 1
-        while True:
-            lam = max(opts.lambda_initial * 10.0**exponent, opts.lambda_min)
-            if lam > opts.lambda_max:
-                gave_up = True
-                break
-            damped = gtsam.GaussianFactorGraph()
-            damped.push_back(linear)
-            damped.push_back(_damping(problem.layout, lam))
-            try:
-                delta = damped.optimize(ordering)
-            except RuntimeError:  # indeterminant linear system: damp harder
-                delta = None
-            if delta is not None:
-                predicted = 2.0 * (base_error - linear.error(delta))
-                candidate = values.retract(delta)
-                cand_arrays = problem.arrays(candidate)
-                cand_cost = problem.cost(*cand_arrays)
-                actual = cost - cand_cost
-                if actual > 0.0 and math.isfinite(cand_cost):
-                    rho = actual / predicted if predicted > 0.0 else 1.0
-                    if lam > opts.lambda_min:
-                        exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
-                    if rho < 0.1:
-                        exponent += 1
-                    step = _max_abs(delta)
-                    values, arrays, cost = candidate, cand_arrays, cand_cost
-                    converged = actual <= opts.relative_tol * cost + opts.absolute_tol or step <= opts.step_tol
-                    break
-                # No decrease while the model predicts next to none: at the optimum.
-                if predicted <= opts.relative_tol * cost + opts.absolute_tol:
-                    converged = True
-                    break
-            exponent += raise_by
-            raise_by += 1
-    return LMResult(values, arrays, cost, initial_cost, iterations, converged)
+        lm_step(state, linear, problem.cost, problem.arrays, problem.layout, ordering, opts)
+    return LMResult(state.values, state.arrays, state.cost, initial_cost, iterations, state.converged)
 
 
 def gtsam_levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None = None) -> LMResult:

@@ -55,8 +55,8 @@ import numpy as np
 
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Observations
-from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potential
-from gtpslam_env.solver.lm import LMOptions
+from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potential, start_prior_graph
+from gtpslam_env.solver.lm import LMOptions, LMState, lm_step
 from gtpslam_env.solver.variables import state_key
 
 GRADIENT_STEP = 1e-5  # [m, rad] central-difference step of start_gradient
@@ -149,12 +149,25 @@ def equilibrium_push(
     solver = solver if solver is not None else PotentialSolver(observations)
     # the start priors are left out: they touch only x_0, which δx_0 = 0 below holds, so they change nothing
     drivers, measured, problem = solver.linearize_parts(game, states, controls, landmarks)
+    return _push_from_linear(game, states, free, drivers, measured, problem.layout)
+
+
+def _push_from_linear(
+    game: Game,
+    states: np.ndarray,
+    free: list[int],
+    drivers: gtsam.GaussianFactorGraph,
+    measured: gtsam.GaussianFactorGraph,
+    layout,
+) -> np.ndarray:
+    """:func:`equilibrium_push` from the drivers' terms and the measurements linearised at ``states``."""
+    out = np.zeros((game.n_players, 3))
     linear = gtsam.GaussianFactorGraph()
     linear.push_back(drivers)
     linear.push_back(measured)
     grad_p = drivers.gradientAtZero()  # Jᵀr = ½∇P
     starts = [state_key(i, 0) for i in free]
-    keys_dims = problem.layout.keys_with_dims()
+    keys_dims = layout.keys_with_dims()
     system = gtsam.GaussianFactorGraph()
     system.push_back(linear)
     for key in starts:  # δx_0 = 0: solve in z alone
@@ -212,6 +225,7 @@ def solve_start_conditioned(
     max_iterations: int = 8,
     memory: int = 3,
     lm_options: LMOptions | None = None,
+    interleave: bool = True,
 ) -> StartConditioned:
     """The start-conditioned estimate (see the module docstring).
 
@@ -231,6 +245,15 @@ def solve_start_conditioned(
     ``memory`` iterations; stops when the start estimate moves less than ``tol`` prior σ
     (every component) or after ``max_iterations`` estimation solves. When ``solve`` is a
     :class:`~gtpslam_env.solver.ibr.PotentialSolver`, the pushes reuse its graphs.
+
+    With ``push="equilibrium"``, ``solve`` a PotentialSolver and ``interleave`` (default),
+    the solves after the first are not run to convergence one by one: one LM loop
+    (:func:`interleaved_fixed_point`) takes one step per push, each push evaluated on the
+    step's own linearisation, until the start estimate moves less than ``tol`` prior σ in
+    a step; then the push is held and the LM runs to convergence. The stationarity
+    conditions at the end are the same (the solution minimises the returned game, moved
+    by the push at a point within ``tol`` of it), at about a third of the linearisations.
+    ``interleave=False`` runs every solve to convergence (the fixed point as first built).
     """
     if push not in PUSHES:
         raise ValueError(f"push must be one of {PUSHES}, got {push!r}")
@@ -261,6 +284,20 @@ def solve_start_conditioned(
         if moves[-1] < tol:
             converged = True
             break
+        if push == "equilibrium" and interleave and isinstance(solve, PotentialSolver):
+            return interleaved_fixed_point(
+                game,
+                solve,
+                sol,
+                g,
+                tol=tol,
+                max_pushes=max_iterations - len(moves),
+                memory=memory,
+                lm_options=lm_options,
+                moves=moves,
+                lm_iterations=lm_iterations,
+                start=start,
+            )
         if push == "equilibrium":
             x0 = np.array(sol.states[:, 0], dtype=float)
             g_new = equilibrium_push(
@@ -285,6 +322,104 @@ def solve_start_conditioned(
         moves=tuple(moves),
         converged=converged,
         lm_iterations=lm_iterations,
+        wall_time=time.perf_counter() - start,
+    )
+
+
+def interleaved_fixed_point(
+    game: Game,
+    solver: PotentialSolver,
+    solution: GameSolution,
+    push: np.ndarray,
+    *,
+    tol: float,
+    max_pushes: int,
+    memory: int = 3,
+    lm_options: LMOptions | None = None,
+    moves: list[float] | None = None,
+    lm_iterations: int = 0,
+    start: float | None = None,
+) -> StartConditioned:
+    """The start fixed point continued from ``solution``, a converged solve of
+    ``shifted_start_priors(game, push)``, as one LM loop (see :func:`solve_start_conditioned`).
+
+    Each iteration linearises the drivers' terms and the measurements once at the current
+    iterate, takes the push there (:func:`equilibrium_push`'s formula on that linearisation),
+    Anderson-mixes it with the earlier ones (``memory``), moves the start priors by it and
+    takes one LM step on that game. When a step moves the start estimate less than ``tol``
+    prior σ (or after ``max_pushes`` pushes) the push is held and the LM steps on to
+    convergence. ``moves``: earlier moves to extend (the first solve's).
+    """
+    start = time.perf_counter() if start is None else start
+    opts = lm_options or LMOptions()
+    free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
+    scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
+    arrays = (solution.states, solution.controls, solution.landmarks)
+    drivers, measured = solver.parts(game, *arrays)
+    problem = solver.problem(shifted_start_priors(game, push), *arrays)
+    ordering = problem.ordering if problem.ordering is not None else problem.graph.orderingCOLAMD()
+    values = problem.initial_values()
+    state = LMState(values, problem.arrays(values), 0.0)
+    moves = list(moves or [])
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    g = np.array(push, dtype=float)
+    shifted = shifted_start_priors(game, g)
+    pushes, held, iterations = 0, max_pushes <= 0, 0
+    while iterations < opts.max_iterations and not (state.gave_up or (held and state.converged)):
+        problem.prime(*state.arrays)
+        try:
+            lin_d = drivers.graph.linearize(state.values)
+            lin_m = measured.graph.linearize(state.values)
+        finally:
+            problem.unprime()
+        iterations += 1
+        if not held:
+            g_new = _push_from_linear(game, state.arrays[0], free, lin_d, lin_m, problem.layout)
+            xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
+            g = g.copy()
+            g[free] = anderson_step(xs, ys).reshape(-1, 3)
+            shifted = shifted_start_priors(game, g)
+            pushes += 1
+        linear = gtsam.GaussianFactorGraph()
+        linear.push_back(lin_d)
+        linear.push_back(lin_m)
+        linear.push_back(start_prior_graph(shifted).linearize(state.values))
+        cost = solver.cost_of(shifted)
+        state.cost = cost(*state.arrays)
+        state.converged = False
+        x_in = state.arrays[0][free, 0] / scale
+        lm_step(state, linear, cost, problem.arrays, problem.layout, ordering, opts)
+        if not held:
+            moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
+            held = moves[-1] < tol or pushes >= max_pushes
+    states, controls, lms = state.arrays
+    observations = solver.observations
+    sol = GameSolution(
+        states=states,
+        controls=controls,
+        landmarks=lms,
+        method="potential",
+        converged=state.converged,
+        rounds=0,
+        potentials=(solution.potentials[0], state.cost),
+        costs=np.array(
+            [
+                game_terms.player_cost(i, states, controls, shifted, landmarks=lms, observations=observations)
+                for i in range(game.n_players)
+            ]
+        ),
+        iterations=solution.iterations + iterations,
+        wall_time=solution.wall_time + time.perf_counter() - start,
+    )
+    return StartConditioned(
+        solution=sol,
+        game=shifted,
+        push=shifted_push(game, shifted),
+        iterations=len(moves),
+        moves=tuple(moves),
+        converged=bool(moves and moves[-1] < tol and state.converged),
+        lm_iterations=lm_iterations + iterations,
         wall_time=time.perf_counter() - start,
     )
 
