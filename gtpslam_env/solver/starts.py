@@ -48,6 +48,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Any
 
 import gtsam
@@ -57,7 +58,7 @@ from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potential, start_prior_graph
 from gtpslam_env.solver.lm import LMOptions, LMState, lm_step
-from gtpslam_env.solver.variables import state_key
+from gtpslam_env.solver.variables import Layout, control_key, state_key
 
 GRADIENT_STEP = 1e-5  # [m, rad] central-difference step of start_gradient
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
@@ -152,6 +153,35 @@ def equilibrium_push(
     return _push_from_linear(game, states, free, drivers, measured, problem.layout)
 
 
+_EPS = 1e-6
+
+
+@lru_cache(maxsize=64)
+def _linear_term_groups(layout: Layout, starts: tuple[int, ...]) -> list[tuple[list, np.ndarray]]:
+    """The keys of the drivers' gradient grouped as ``(x_k, u_k)`` per player (``x_0`` of
+    ``starts`` left out): per group the arguments ``key, A, key, A, …`` of a Jacobian factor
+    ``ε δ`` on them and the group's entries in ``VectorValues.vector()`` (key order) of a
+    gradient over every state and control of ``layout``."""
+    dims = {key: dim for key, dim in layout.keys_with_dims() if gtsam.Symbol(key).chr() in (ord("x"), ord("u"))}
+    offsets, at = {}, 0
+    for key in sorted(dims):
+        offsets[key] = at
+        at += dims[key]
+    groups = []
+    for i in layout.players:
+        for k in range(layout.horizon + 1):
+            keys = [key for key in (state_key(i, k), control_key(i, k)) if key in dims and key not in starts]
+            if keys:
+                rows = np.concatenate([np.arange(offsets[key], offsets[key] + dims[key]) for key in keys])
+                eye = np.eye(len(rows)) * _EPS
+                blocks, col = [], 0
+                for key in keys:
+                    blocks += [key, np.ascontiguousarray(eye[:, col : col + dims[key]])]
+                    col += dims[key]
+                groups.append((blocks, rows))
+    return groups
+
+
 def _push_from_linear(
     game: Game,
     states: np.ndarray,
@@ -167,20 +197,20 @@ def _push_from_linear(
     linear.push_back(measured)
     grad_p = drivers.gradientAtZero()  # Jᵀr = ½∇P
     starts = [state_key(i, 0) for i in free]
-    keys_dims = layout.keys_with_dims()
     system = gtsam.GaussianFactorGraph()
     system.push_back(linear)
     for key in starts:  # δx_0 = 0: solve in z alone
         system.add(key, np.eye(3) * 1e8, np.zeros(3))
-    eps = 1e-6  # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z
-    for key, dim in keys_dims:
-        if key not in starts:
-            g = grad_p.at(key) if grad_p.exists(key) else np.zeros(dim)
-            system.add(key, np.eye(dim) * eps, g / eps)
+    # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z, one factor per (x_k, u_k) of a player
+    # (they share a dynamics factor already, so the pairs add no fill-in)
+    grad = grad_p.vector()
+    for blocks, rows in _linear_term_groups(layout, tuple(starts)):
+        system.add(*blocks, grad[rows] / _EPS)
     delta = system.optimize()
-    lam = gtsam.VectorValues()
-    for key, dim in keys_dims:
-        lam.insert(key, np.zeros(dim) if key in starts else delta.at(key))
+    zeros = gtsam.VectorValues()
+    for key in starts:
+        zeros.insert(key, np.zeros(3))
+    lam = delta.update(zeros)  # λ: δ with δx_0 exactly 0
     h_lam = linear.gradient(lam)  # Aᵀ(Aλ − b)
     h_zero = linear.gradientAtZero()  # −Aᵀb
     for i, key in zip(free, starts, strict=True):

@@ -11,6 +11,7 @@ from solver_helpers import make_observations, small_game
 
 from gtpslam_env import game as G
 from gtpslam_env.solver import LMOptions, solve_potential
+from gtpslam_env.solver.ibr import PotentialSolver
 from gtpslam_env.solver.starts import (
     equilibrium_push,
     held_starts,
@@ -126,3 +127,59 @@ def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted(push):
     # player 1's start is fitted to the measurements in both (measured 0.02 m, 0.02 / 0.003 m)
     for sol in (free, cond.solution):
         assert abs(sol.states[1, 0, 0] - true_x0[0]) < 0.1
+
+
+def test_potential_solver_builds_once_and_solves_as_solve_potential():
+    """The joint solves of the fixed point share one graph; each equals solve_potential's."""
+    game = _crowded_game()
+    obs, _ = _one_player_seen(game)
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+    guess = predict(game)
+    solver = PotentialSolver(obs, TIGHT)
+    for g in (np.zeros((3, 3)), np.array([[0.0, 0.0, 0.0], [40.0, -2.0, 30.0], [-7.0, 1.0, -9.0]])):
+        shifted = shifted_start_priors(game, g)
+        ours = solver(shifted, (guess.states, guess.controls, landmarks))
+        ref = solve_potential(shifted, initial=guess, landmarks=landmarks, observations=obs, lm_options=TIGHT)
+        # the same minimum; the elimination ordering differs (round-off): measured 1.4e-6 m
+        np.testing.assert_allclose(ours.states, ref.states, atol=1e-5)
+        np.testing.assert_allclose(ours.landmarks, ref.landmarks, atol=1e-5)
+        assert ours.potential == pytest.approx(ref.potential, rel=1e-9)
+    assert solver.builds == 1
+    solver(replace(game, sigma_interaction=2 * game.sigma_interaction), (guess.states, guess.controls, landmarks))
+    assert solver.builds == 2  # another game: built anew
+
+
+def test_interleaved_fixed_point_reaches_the_nested_one():
+    """One LM loop with a push per step reaches the fixed point of full solves between pushes,
+    with fewer linearisations."""
+    game = _crowded_game()
+    obs, _ = _one_player_seen(game)
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+    guess = predict(game)
+    initial = (guess.states, guess.controls, landmarks)
+    runs = {}
+    for interleave in (False, True):
+        runs[interleave] = solve_start_conditioned(
+            game,
+            PotentialSolver(obs, TIGHT),
+            initial=initial,
+            observations=obs,
+            tol=1e-4,
+            max_iterations=30,
+            lm_options=TIGHT,
+            interleave=interleave,
+        )
+    nested, interleaved = runs[False], runs[True]
+    assert nested.converged and interleaved.converged
+    assert interleaved.iterations >= 2  # the pushes were interleaved, not a single solve
+    np.testing.assert_allclose(interleaved.solution.states, nested.solution.states, atol=2e-3)
+    # the moved prior means: the unseen player's is the least determined (measured 5.3e-3 m apart)
+    np.testing.assert_allclose(interleaved.game.initial_states, nested.game.initial_states, atol=1e-2)
+    # the result is an equilibrium of the game it returns: its push there is the one the priors were moved by
+    g = equilibrium_push(game, *initial_arrays_of(interleaved.solution), obs)
+    np.testing.assert_allclose(g, interleaved.push, atol=0.05 * np.abs(interleaved.push).max())
+    assert interleaved.lm_iterations < nested.lm_iterations
+
+
+def initial_arrays_of(solution):
+    return solution.states, solution.controls, solution.landmarks
