@@ -21,11 +21,11 @@ not one of their decisions: the game's terms exert no force on it, and it is fit
 its prior and to the measurements through the equilibrium's response
 (:mod:`gtpslam_env.solver.starts`). The estimate is an equilibrium of the estimation game
 with each uncertain start's prior mean moved to cancel the game's push, found by a short
-fixed point (a few joint solves). ``"value"`` cancels instead the push at the
-measurement-free prediction (the game as a Laplace-normalised prior ``p(z | x_0)``), an
-ablation; ``"free"`` is the earlier behaviour (the starts free under their prior: the
-1/d terms then push an unseen vehicle's start metres along the road), kept for
-comparison.
+fixed point (a joint solve, then one LM loop that moves the priors at every step).
+``"value"`` cancels instead the push at the measurement-free prediction (the game as a
+Laplace-normalised prior ``p(z | x_0)``), an ablation; ``"free"`` is the earlier
+behaviour (the starts free under their prior: the 1/d terms then push an unseen
+vehicle's start metres along the road), kept for comparison.
 """
 
 from __future__ import annotations

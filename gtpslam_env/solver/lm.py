@@ -59,16 +59,33 @@ class LMResult:
     converged: bool
 
 
-@lru_cache(maxsize=256)
-def _damping(layout: Layout, lam: float) -> gtsam.GaussianFactorGraph:
-    """The unary factors ``√λ·I δ = 0`` on every variable (cached: IBR revisits the same ones)."""
+@lru_cache(maxsize=1024)
+def _unit_blocks(keys_dims: tuple[tuple[int, int], ...], lam: float) -> gtsam.GaussianFactorGraph:
     damp = gtsam.GaussianFactorGraph()
     scale = math.sqrt(lam)
-    keys_dims = layout.keys_with_dims()
     blocks = {d: np.eye(d) * scale for d in {d for _, d in keys_dims}}
     zeros = {d: np.zeros(d) for d in blocks}
     for key, d in keys_dims:
         damp.add(key, blocks[d], zeros[d])
+    return damp
+
+
+@lru_cache(maxsize=256)
+def _damping(layout: Layout, lam: float) -> gtsam.GaussianFactorGraph:
+    """The unary factors ``√λ·I δ = 0`` on every variable, assembled from per-player pieces
+    (cached: IBR's best responses and the joint solves share them)."""
+    damp = gtsam.GaussianFactorGraph()
+    for i in layout.players:
+        piece = Layout(players=(i,), free_initial=layout.free_initial, horizon=layout.horizon)
+        damp.push_back(_unit_blocks(tuple(piece.keys_with_dims()), lam))
+    rest = Layout(
+        players=(),
+        free_initial=layout.free_initial,
+        horizon=layout.horizon,
+        landmarks=layout.landmarks,
+        positions=layout.positions,
+    )
+    damp.push_back(_unit_blocks(tuple(rest.keys_with_dims()), lam))
     return damp
 
 

@@ -56,11 +56,11 @@ import numpy as np
 
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Observations
+from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potential, start_prior_graph
 from gtpslam_env.solver.lm import LMOptions, LMState, lm_step
 from gtpslam_env.solver.variables import Layout, control_key, state_key
 
-GRADIENT_STEP = 1e-5  # [m, rad] central-difference step of start_gradient
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
 
 
@@ -80,26 +80,44 @@ def predict(game: Game, *, initial: Any = None, lm_options: LMOptions | None = N
     return solve_potential(held_starts(game), initial=initial, lm_options=lm_options)
 
 
-def start_gradient(game: Game, states: np.ndarray, controls: np.ndarray, players=None) -> np.ndarray:
+def start_gradient(
+    game: Game,
+    states: np.ndarray,
+    controls: np.ndarray,
+    players=None,
+    *,
+    solver: PotentialSolver | None = None,
+    landmarks: np.ndarray | None = None,
+) -> np.ndarray:
     """``∂P/∂x_0`` ``(N, 3)``: the gradient of the drivers' game potential (no start priors,
     no measurements) with respect to each player's start, at ``states``/``controls``.
 
-    Central differences (step :data:`GRADIENT_STEP`) of :func:`gtpslam_env.game.potential_residuals`,
-    ``2 Jᵀ r``; rows of players not in ``players`` (default: every player) are zero. At a
-    prediction ``z*(x_0)`` this is ``∇V(x_0)`` (envelope theorem)."""
+    ``2 Jᵀr`` of the drivers' terms linearised there (their analytic Jacobians, those of
+    :func:`gtpslam_env.game.potential_residuals`), turned from GTSAM's body-frame tangent
+    into the world frame; rows of players not in ``players`` (default: every player) are
+    zero. At a prediction ``z*(x_0)`` this is ``∇V(x_0)`` (envelope theorem). ``solver``:
+    a :class:`~gtpslam_env.solver.ibr.PotentialSolver` of ``game`` (with ``landmarks``, the
+    guess its graphs are keyed on) whose drivers' graph to reuse when every player in
+    ``players`` has an uncertain start; default: a graph built here."""
     states = np.array(states, dtype=float)
-    held = held_starts(game, states[:, 0])
-    r0 = game_terms.potential_residuals(states, controls, held)
-    out = np.zeros((game.n_players, 3))
-    for i in range(game.n_players) if players is None else players:
-        for d in range(3):
-            plus, minus = states.copy(), states.copy()
-            plus[i, 0, d] += GRADIENT_STEP
-            minus[i, 0, d] -= GRADIENT_STEP
-            jac = game_terms.potential_residuals(plus, controls, held) - game_terms.potential_residuals(
-                minus, controls, held
-            )
-            out[i, d] = float(jac @ r0) / GRADIENT_STEP  # 2 · (Δr / 2h) · r
+    n = game.n_players
+    players = list(range(n)) if players is None else list(players)
+    if solver is not None and all(not game.fixed_initial(i) for i in players):
+        drivers, _ = solver.parts(game, states, controls, landmarks)
+    else:  # every start a variable (the graph holds no start prior, so the σ's do not matter)
+        free = replace(game, initial_states=states[:, 0], initial_std=np.ones_like(game.initial_std))
+        drivers = build_problem(free, None, states, controls, None, None, start_priors=False)
+    values = drivers.layout.to_values(states, controls, None)
+    drivers.prime(states, controls, None)
+    try:
+        grad = drivers.graph.linearize(values).gradientAtZero()  # Jᵀr in the tangent = ½∇P
+    finally:
+        drivers.unprime()
+    out = np.zeros((n, 3))
+    for i in players:
+        t = grad.at(state_key(i, 0))
+        c, s = np.cos(states[i, 0, 2]), np.sin(states[i, 0, 2])
+        out[i] = 2.0 * np.array([c * t[0] - s * t[1], s * t[0] + c * t[1], t[2]])
     return out
 
 
@@ -226,8 +244,10 @@ class StartConditioned:
 
     ``solution``: the estimate, an equilibrium of ``game`` (the estimation game with the
     moved start priors); ``push``: the ``g`` ``(N, 3)`` the priors were moved by;
-    ``iterations``: estimation solves; ``moves``: after each, the largest change of the
-    start estimate in prior σ; ``converged``: the last move was below ``tol``.
+    ``iterations``: estimation solves (interleaved: the first solve plus one per push);
+    ``moves``: after each, the largest change of the start estimate in prior σ (interleaved:
+    the first solve's, then each pushed LM step's); ``converged``: the last move was below
+    ``tol`` (and, interleaved, the LM converged after it).
     """
 
     solution: GameSolution
@@ -296,7 +316,9 @@ def solve_start_conditioned(
     seed_options = replace(lm_options or LMOptions(), max_iterations=SEED_PREDICTION_ITERATIONS)
     pred = predict(game, initial=initial[:2], lm_options=seed_options)  # it only seeds the first push
     lm_iterations = pred.iterations
-    g = start_gradient(game, pred.states, pred.controls, free)
+    g = start_gradient(
+        game, pred.states, pred.controls, free, solver=_solver_of(solve, observations), landmarks=initial[2]
+    )
     x0 = np.array(game.initial_states, dtype=float)
     pred_initial, est_initial = (pred.states, pred.controls), initial
     xs: list[np.ndarray] = []
