@@ -5,7 +5,9 @@ the three lanes a few car lengths apart (gaps of ``--gap`` metres along each lan
 asked for one lane change at a staggered step. For each N and seed: the Nash episode, then
 ``estimators.make(spec).estimate(log.problem())``; prints wall time, LM iterations, IBR
 rounds, the start fixed point's iterations and the vehicle RMSE, then the ratio of the
-median times. Timings are wall time on this machine (noisy if it is shared).
+median times. Each problem is estimated ``--repeats`` times, the sizes taking turns, and
+its fastest time kept (on a shared machine the load changes within a run). Timings are
+wall time on this machine.
 
     python examples/diagnostics/cost_growth.py --seeds 1 --noise 0.1
     python examples/diagnostics/cost_growth.py --sizes 4 8 16 --estimator gtp-slam:starts=free
@@ -44,27 +46,32 @@ def main() -> None:
     parser.add_argument("--noise", type=float, default=0.1)
     parser.add_argument("--gap", type=float, default=25.0, help="[m] along-lane gap between vehicles")
     parser.add_argument("--estimator", default="gtp-slam")
+    parser.add_argument("--repeats", type=int, default=3, help="estimates per problem; the fastest is kept")
     args = parser.parse_args()
     name, options = estimators.parse_spec(args.estimator)
     est = estimators.make(name, **options)
+    logs = {
+        (n, seed): agents.play_episode(config={**road_config(n, args.gap), "noise_std": args.noise}, seed=seed)
+        for n in args.sizes
+        for seed in range(args.seeds)
+    }
+    best: dict[tuple[int, int], float] = {}
+    results = {}
+    for _ in range(args.repeats):
+        for key, log in logs.items():
+            t0 = time.perf_counter()
+            results[key] = est.estimate(log.problem())
+            best[key] = min(best.get(key, float("inf")), time.perf_counter() - t0)
     medians = {}
     for n in args.sizes:
-        config = {**road_config(n, args.gap), "noise_std": args.noise}
-        times = []
         for seed in range(args.seeds):
-            log = agents.play_episode(config=config, seed=seed)
-            problem = log.problem()
-            t0 = time.perf_counter()
-            e = est.estimate(problem)
-            wall = time.perf_counter() - t0
-            times.append(wall)
-            d = e.diagnostics
+            e, d = results[n, seed], results[n, seed].diagnostics
             print(
-                f"N={n:>3} seed {seed}: {wall:7.2f} s, LM it {d.lm_iterations:>4}, IBR rounds {d.ibr_rounds:>3}, "
-                f"start it {d.extra.get('start_iterations', 0)}, converged {d.converged}, "
-                f"vehicle RMSE {rmse(e, log)['position']:.3f} m"
+                f"N={n:>3} seed {seed}: {best[n, seed]:7.2f} s, LM it {d.lm_iterations:>4}, "
+                f"IBR rounds {d.ibr_rounds:>3}, start it {d.extra.get('start_iterations', 0)}, "
+                f"converged {d.converged}, vehicle RMSE {rmse(e, logs[n, seed])['position']:.3f} m"
             )
-        medians[n] = float(np.median(times))
+        medians[n] = float(np.median([best[n, seed] for seed in range(args.seeds)]))
     base = args.sizes[0]
     for n in args.sizes[1:]:
         print(f"median time N={n} / N={base}: {medians[n] / medians[base]:.2f}x")
