@@ -1,7 +1,11 @@
 """Estimator speed: wall time, LM iterations and IBR rounds of each estimator on Nash
 episodes of the default scenario at σ = 0.05 and σ = 0.5 (with their RMSE, for context).
 
-    python -m gtpslam_env.speed.estimators [--seeds 3] [--estimators gtp-slam potential ...]
+    python -m gtpslam_env.speed.estimators [--seeds 3] [--repeats 1] [--estimators gtp-slam potential ...]
+
+With ``--repeats R`` every estimator runs R times on every episode, the estimators taking
+turns, and each episode's fastest time counts (on a shared machine the load changes within a
+run; the fastest of a few is the steadiest figure of each estimator's own cost).
 """
 
 from __future__ import annotations
@@ -15,11 +19,13 @@ DEFAULT = ("gtp-slam", "potential", "bundle-adjustment", "prediction", "gtp-slam
 
 
 def measure(
-    specs: Sequence[str], noise: Sequence[float], seeds: int, config: dict | None = None
+    specs: Sequence[str], noise: Sequence[float], seeds: int, config: dict | None = None, repeats: int = 1
 ) -> list[dict[str, float | str]]:
     """One row per (σ, estimator): medians over ``seeds`` episodes (``config`` on top of the
-    default scenario). An oracle (``reads_truth``) is given the log's oracle problem, as in the
-    benchmark."""
+    default scenario) of each episode's fastest of ``repeats`` wall times. An oracle
+    (``reads_truth``) is given the log's oracle problem, as in the benchmark."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
     import agents
     import estimators
     from gtpslam_env.metrics import rmse
@@ -31,28 +37,34 @@ def measure(
     rows = []
     for sigma in noise:
         logs = [agents.play_episode(config={**(config or {}), "noise_std": sigma}, seed=s) for s in range(seeds)]
-        for spec, est in built:
 
-            def problem(log, est=est):
-                return log.oracle_problem() if getattr(est, "reads_truth", False) else log.problem()
+        def problem(log, est):
+            return log.oracle_problem() if getattr(est, "reads_truth", False) else log.problem()
 
-            est.estimate(problem(logs[0]))  # warm-up (imports, caches)
-            runs = []
-            for log in logs:
-                e = est.estimate(problem(log))
-                m = rmse(e, log)
-                d = e.diagnostics
-                runs.append((d.wall_time, d.lm_iterations, d.ibr_rounds, m["position"], m["landmark"]))
-            med = np.median(np.array(runs), axis=0)
+        for _, est in built:
+            est.estimate(problem(logs[0], est))  # warm-up (imports, caches)
+        runs: dict[str, list[tuple]] = {}
+        fastest: dict[tuple[str, int], float] = {}
+        for _ in range(repeats):
+            for spec, est in built:
+                runs[spec] = []
+                for s, log in enumerate(logs):
+                    e = est.estimate(problem(log, est))
+                    m = rmse(e, log)
+                    d = e.diagnostics
+                    fastest[spec, s] = min(fastest.get((spec, s), float("inf")), d.wall_time)
+                    runs[spec].append((d.lm_iterations, d.ibr_rounds, m["position"], m["landmark"]))
+        for spec, _ in built:
+            med = np.median(np.array(runs[spec]), axis=0)
             rows.append(
                 {
                     "noise_std": sigma,
                     "estimator": spec,
-                    "wall_time": med[0],
-                    "lm_iterations": med[1],
-                    "ibr_rounds": med[2],
-                    "position": med[3],
-                    "landmark": med[4],
+                    "wall_time": float(np.median([fastest[spec, s] for s in range(len(logs))])),
+                    "lm_iterations": med[0],
+                    "ibr_rounds": med[1],
+                    "position": med[2],
+                    "landmark": med[3],
                 }
             )
     return rows
@@ -63,14 +75,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=3, help="episodes per noise level (default 3)")
     parser.add_argument("--noise", type=float, nargs="+", default=[0.05, 0.5])
     parser.add_argument("--estimators", nargs="+", default=list(DEFAULT))
+    parser.add_argument("--repeats", type=int, default=1, help="runs per episode, the fastest counts (default 1)")
     parser.add_argument(
         "--driver-variation", action="store_true", help="hidden per-driver objectives, as gtpslam benchmark's"
     )
     args = parser.parse_args(argv)
     from gtpslam_env.cli import DRIVER_VARIATION
 
-    rows = measure(args.estimators, args.noise, args.seeds, DRIVER_VARIATION if args.driver_variation else None)
-    print(f"medians over {args.seeds} Nash episodes of the default scenario (4 vehicles, K=166)")
+    config = DRIVER_VARIATION if args.driver_variation else None
+    rows = measure(args.estimators, args.noise, args.seeds, config, args.repeats)
+    fastest = f", each the fastest of {args.repeats} runs" if args.repeats > 1 else ""
+    print(f"medians over {args.seeds} Nash episodes of the default scenario (4 vehicles, K=166){fastest}")
     print(f"{'sigma':>6}  {'estimator':<22} {'time [s]':>9} {'LM it':>6} {'rounds':>6} {'veh RMSE':>9} {'lm RMSE':>8}")
     for r in rows:
         print(

@@ -1,0 +1,39 @@
+"""The estimator speed command: one row per (σ, estimator), the fastest of the repeats."""
+
+from __future__ import annotations
+
+import pytest
+
+from gtpslam_env.speed import estimators as speed
+
+
+def test_measure_keeps_the_fastest_of_the_repeats_per_episode(monkeypatch):
+    import estimators
+
+    times = iter([5.0, 0.5, 0.7, 3.0])  # warm-up, then episode 0 three times (the fastest is 0.5 s)
+    real = estimators.make
+
+    def timed(name, **options):
+        est = real(name, **options)
+        estimate = est.estimate
+
+        def wrapped(problem):
+            e = estimate(problem)
+            object.__setattr__(e.diagnostics, "wall_time", next(times))
+            return e
+
+        est.estimate = wrapped
+        return est
+
+    monkeypatch.setattr(estimators, "make", timed)
+    rows = speed.measure(["bundle-adjustment"], [0.1], seeds=1, config={"horizon": 20}, repeats=3)
+    assert len(rows) == 1
+    row = rows[0]
+    assert row["estimator"] == "bundle-adjustment" and row["noise_std"] == 0.1
+    assert row["wall_time"] == 0.5
+    assert row["lm_iterations"] >= 1 and row["position"] > 0
+
+
+def test_measure_rejects_no_repeats():
+    with pytest.raises(ValueError, match="repeats must be >= 1, got 0"):
+        speed.measure(["bundle-adjustment"], [0.1], seeds=1, repeats=0)
