@@ -6,8 +6,9 @@ asked for one lane change at a staggered step. For each N and seed: the Nash epi
 ``estimators.make(spec).estimate(log.problem())``; prints wall time, LM iterations, IBR
 rounds, the start fixed point's iterations and the vehicle RMSE, then the ratio of the
 median times. Each problem is estimated ``--repeats`` times, the sizes taking turns, and
-its fastest time kept (on a shared machine the load changes within a run). Timings are
-wall time on this machine.
+its fastest time kept (on a shared machine the load changes within a run), both wall
+time and the process's CPU time (GTSAM runs single-threaded here, so unloaded the two agree;
+under load the CPU time is the steadier measure of the estimator's own cost).
 
     python examples/diagnostics/cost_growth.py --seeds 1 --noise 0.1
     python examples/diagnostics/cost_growth.py --sizes 4 8 16 --estimator gtp-slam:starts=free
@@ -56,25 +57,31 @@ def main() -> None:
         for seed in range(args.seeds)
     }
     best: dict[tuple[int, int], float] = {}
+    cpu: dict[tuple[int, int], float] = {}
     results = {}
     for _ in range(args.repeats):
         for key, log in logs.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             results[key] = est.estimate(log.problem())
             best[key] = min(best.get(key, float("inf")), time.perf_counter() - t0)
+            cpu[key] = min(cpu.get(key, float("inf")), time.process_time() - c0)
     medians = {}
     for n in args.sizes:
         for seed in range(args.seeds):
             e, d = results[n, seed], results[n, seed].diagnostics
             print(
-                f"N={n:>3} seed {seed}: {best[n, seed]:7.2f} s, LM it {d.lm_iterations:>4}, "
-                f"IBR rounds {d.ibr_rounds:>3}, start it {d.extra.get('start_iterations', 0)}, "
+                f"N={n:>3} seed {seed}: {best[n, seed]:7.2f} s wall, {cpu[n, seed]:7.2f} s CPU, "
+                f"LM it {d.lm_iterations:>4}, IBR rounds {d.ibr_rounds:>3}, "
+                f"start it {d.extra.get('start_iterations', 0)}, "
                 f"converged {d.converged}, vehicle RMSE {rmse(e, logs[n, seed])['position']:.3f} m"
             )
-        medians[n] = float(np.median([best[n, seed] for seed in range(args.seeds)]))
+        medians[n] = tuple(float(np.median([t[n, seed] for seed in range(args.seeds)])) for t in (best, cpu))
     base = args.sizes[0]
     for n in args.sizes[1:]:
-        print(f"median time N={n} / N={base}: {medians[n] / medians[base]:.2f}x")
+        print(
+            f"median time N={n} / N={base}: {medians[n][0] / medians[base][0]:.2f}x wall, "
+            f"{medians[n][1] / medians[base][1]:.2f}x CPU"
+        )
 
 
 if __name__ == "__main__":

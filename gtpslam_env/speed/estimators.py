@@ -5,12 +5,15 @@ episodes of the default scenario at σ = 0.05 and σ = 0.5 (with their RMSE, for
 
 With ``--repeats R`` every estimator runs R times on every episode, the estimators taking
 turns, and each episode's fastest time counts (on a shared machine the load changes within a
-run; the fastest of a few is the steadiest figure of each estimator's own cost).
+run; the fastest of a few is the steadiest figure of each estimator's own cost). The CPU
+column is the process time of the same calls (GTSAM runs single-threaded here: unloaded it
+equals the wall time; under load it is the steadier of the two).
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -45,11 +48,15 @@ def measure(
             est.estimate(problem(logs[0], est))  # warm-up (imports, caches)
         runs: dict[str, list[tuple]] = {}
         fastest: dict[tuple[str, int], float] = {}
+        cpu: dict[tuple[str, int], float] = {}
         for _ in range(repeats):
             for spec, est in built:
                 runs[spec] = []
                 for s, log in enumerate(logs):
-                    e = est.estimate(problem(log, est))
+                    p = problem(log, est)
+                    c0 = time.process_time()
+                    e = est.estimate(p)
+                    cpu[spec, s] = min(cpu.get((spec, s), float("inf")), time.process_time() - c0)
                     m = rmse(e, log)
                     d = e.diagnostics
                     fastest[spec, s] = min(fastest.get((spec, s), float("inf")), d.wall_time)
@@ -61,6 +68,7 @@ def measure(
                     "noise_std": sigma,
                     "estimator": spec,
                     "wall_time": float(np.median([fastest[spec, s] for s in range(len(logs))])),
+                    "cpu_time": float(np.median([cpu[spec, s] for s in range(len(logs))])),
                     "lm_iterations": med[0],
                     "ibr_rounds": med[1],
                     "position": med[2],
@@ -86,11 +94,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = measure(args.estimators, args.noise, args.seeds, config, args.repeats)
     fastest = f", each the fastest of {args.repeats} runs" if args.repeats > 1 else ""
     print(f"medians over {args.seeds} Nash episodes of the default scenario (4 vehicles, K=166){fastest}")
-    print(f"{'sigma':>6}  {'estimator':<22} {'time [s]':>9} {'LM it':>6} {'rounds':>6} {'veh RMSE':>9} {'lm RMSE':>8}")
+    print(
+        f"{'sigma':>6}  {'estimator':<22} {'time [s]':>9} {'CPU [s]':>8} {'LM it':>6} {'rounds':>6} "
+        f"{'veh RMSE':>9} {'lm RMSE':>8}"
+    )
     for r in rows:
         print(
-            f"{r['noise_std']:>6.2f}  {r['estimator']:<22} {r['wall_time']:>9.3f} {r['lm_iterations']:>6.0f} "
-            f"{r['ibr_rounds']:>6.0f} {r['position']:>9.3f} {r['landmark']:>8.3f}"
+            f"{r['noise_std']:>6.2f}  {r['estimator']:<22} {r['wall_time']:>9.3f} {r['cpu_time']:>8.3f} "
+            f"{r['lm_iterations']:>6.0f} {r['ibr_rounds']:>6.0f} {r['position']:>9.3f} {r['landmark']:>8.3f}"
         )
     return 0
 

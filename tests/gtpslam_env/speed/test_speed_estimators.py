@@ -30,7 +30,7 @@ def test_measure_keeps_the_fastest_of_the_repeats_per_episode(monkeypatch):
     assert len(rows) == 1
     row = rows[0]
     assert row["estimator"] == "bundle-adjustment" and row["noise_std"] == 0.1
-    assert row["wall_time"] == 0.5
+    assert row["wall_time"] == 0.5 and row["cpu_time"] > 0
     assert row["lm_iterations"] >= 1 and row["position"] > 0
 
 
