@@ -21,11 +21,11 @@ not one of their decisions: the game's terms exert no force on it, and it is fit
 its prior and to the measurements through the equilibrium's response
 (:mod:`gtpslam_env.solver.starts`). The estimate is an equilibrium of the estimation game
 with each uncertain start's prior mean moved to cancel the game's push, found by a short
-fixed point (a few joint solves). ``"value"`` cancels instead the push at the
-measurement-free prediction (the game as a Laplace-normalised prior ``p(z | x_0)``), an
-ablation; ``"free"`` is the earlier behaviour (the starts free under their prior: the
-1/d terms then push an unseen vehicle's start metres along the road), kept for
-comparison.
+fixed point (a joint solve, then one LM loop that moves the priors at every step).
+``"value"`` cancels instead the push at the measurement-free prediction (the game as a
+Laplace-normalised prior ``p(z | x_0)``), an ablation; ``"free"`` is the earlier
+behaviour (the starts free under their prior: the 1/d terms then push an unseen
+vehicle's start metres along the road), kept for comparison.
 """
 
 from __future__ import annotations
@@ -38,8 +38,9 @@ from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError, 
 from estimators.estimation_game import condition_starts, landmarks_or, last_round_cost_drop, start_diagnostics
 from estimators.initial import initial_guess
 from gtpslam_env.log import Problem
-from gtpslam_env.solver import LMOptions, default_order, solve_ibr, solve_potential
+from gtpslam_env.solver import LMOptions, default_order, solve_ibr
 from gtpslam_env.solver.covariance import covariance_diagnostics, potential_covariances
+from gtpslam_env.solver.ibr import PotentialSolver
 
 
 @dataclass(frozen=True)
@@ -129,8 +130,7 @@ class GTPSLAM(OptionsEstimator):
         lm = LMOptions(max_iterations=o.max_iterations)
         rounds: list[int] = []
 
-        def joint(game, initial):
-            return solve_potential(game, initial=initial[:2], landmarks=initial[2], observations=obs, lm_options=lm)
+        joint = PotentialSolver(obs, lm)  # the joint solves share one factor graph
 
         def ibr(game, initial):
             sol = solve_ibr(

@@ -48,6 +48,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Any
 
 import gtsam
@@ -56,11 +57,10 @@ import numpy as np
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.solver.factors import build_problem
-from gtpslam_env.solver.ibr import GameSolution, solve_potential
-from gtpslam_env.solver.lm import LMOptions
-from gtpslam_env.solver.variables import state_key
+from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potential, start_prior_graph
+from gtpslam_env.solver.lm import LMOptions, LMState, lm_step
+from gtpslam_env.solver.variables import Layout, control_key, state_key
 
-GRADIENT_STEP = 1e-5  # [m, rad] central-difference step of start_gradient
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
 
 
@@ -80,26 +80,44 @@ def predict(game: Game, *, initial: Any = None, lm_options: LMOptions | None = N
     return solve_potential(held_starts(game), initial=initial, lm_options=lm_options)
 
 
-def start_gradient(game: Game, states: np.ndarray, controls: np.ndarray, players=None) -> np.ndarray:
+def start_gradient(
+    game: Game,
+    states: np.ndarray,
+    controls: np.ndarray,
+    players=None,
+    *,
+    solver: PotentialSolver | None = None,
+    landmarks: np.ndarray | None = None,
+) -> np.ndarray:
     """``∂P/∂x_0`` ``(N, 3)``: the gradient of the drivers' game potential (no start priors,
     no measurements) with respect to each player's start, at ``states``/``controls``.
 
-    Central differences (step :data:`GRADIENT_STEP`) of :func:`gtpslam_env.game.potential_residuals`,
-    ``2 Jᵀ r``; rows of players not in ``players`` (default: every player) are zero. At a
-    prediction ``z*(x_0)`` this is ``∇V(x_0)`` (envelope theorem)."""
+    ``2 Jᵀr`` of the drivers' terms linearised there (their analytic Jacobians, those of
+    :func:`gtpslam_env.game.potential_residuals`), turned from GTSAM's body-frame tangent
+    into the world frame; rows of players not in ``players`` (default: every player) are
+    zero. At a prediction ``z*(x_0)`` this is ``∇V(x_0)`` (envelope theorem). ``solver``:
+    a :class:`~gtpslam_env.solver.ibr.PotentialSolver` of ``game`` (with ``landmarks``, the
+    guess its graphs are keyed on) whose drivers' graph to reuse when every player in
+    ``players`` has an uncertain start; default: a graph built here."""
     states = np.array(states, dtype=float)
-    held = held_starts(game, states[:, 0])
-    r0 = game_terms.potential_residuals(states, controls, held)
-    out = np.zeros((game.n_players, 3))
-    for i in range(game.n_players) if players is None else players:
-        for d in range(3):
-            plus, minus = states.copy(), states.copy()
-            plus[i, 0, d] += GRADIENT_STEP
-            minus[i, 0, d] -= GRADIENT_STEP
-            jac = game_terms.potential_residuals(plus, controls, held) - game_terms.potential_residuals(
-                minus, controls, held
-            )
-            out[i, d] = float(jac @ r0) / GRADIENT_STEP  # 2 · (Δr / 2h) · r
+    n = game.n_players
+    players = list(range(n)) if players is None else list(players)
+    if solver is not None and all(not game.fixed_initial(i) for i in players):
+        drivers, _ = solver.parts(game, states, controls, landmarks)
+    else:  # every start a variable (the graph holds no start prior, so the σ's do not matter)
+        free = replace(game, initial_states=states[:, 0], initial_std=np.ones_like(game.initial_std))
+        drivers = build_problem(free, None, states, controls, None, None, start_priors=False)
+    values = drivers.layout.to_values(states, controls, None)
+    drivers.prime(states, controls, None)
+    try:
+        grad = drivers.graph.linearize(values).gradientAtZero()  # Jᵀr in the tangent = ½∇P
+    finally:
+        drivers.unprime()
+    out = np.zeros((n, 3))
+    for i in players:
+        t = grad.at(state_key(i, 0))
+        c, s = np.cos(states[i, 0, 2]), np.sin(states[i, 0, 2])
+        out[i] = 2.0 * np.array([c * t[0] - s * t[1], s * t[0] + c * t[1], t[2]])
     return out
 
 
@@ -115,20 +133,14 @@ def shifted_start_priors(game: Game, gradient: np.ndarray) -> Game:
     return replace(game, initial_states=mean)
 
 
-def _linearize(problem) -> gtsam.GaussianFactorGraph:
-    problem.prime(*problem.base)
-    try:
-        return problem.graph.linearize(problem.initial_values())
-    finally:
-        problem.unprime()
-
-
 def equilibrium_push(
     game: Game,
     states: np.ndarray,
     controls: np.ndarray,
     landmarks: np.ndarray | None = None,
     observations: Observations | None = None,
+    *,
+    solver: PotentialSolver | None = None,
 ) -> np.ndarray:
     """``dP/dx_0`` ``(N, 3)`` along the estimation game's equilibrium path: the total
     derivative of the drivers' game potential ``P`` (no start priors, no measurements) with
@@ -138,7 +150,9 @@ def equilibrium_push(
     ``dP/dx_0 = ∂P/∂x_0 − H_{x z} H_{z z}⁻¹ ∂P/∂z`` with ``H`` the Gauss–Newton Hessian of the
     estimation game's potential at ``states``/``controls``/``landmarks`` (an equilibrium: the
     sensitivity ``dz/dx_0 = −H_{z z}⁻¹ H_{z x}`` of the equilibrium to the starts), solved by
-    GTSAM's sparse elimination. Rows of known starts are zero.
+    GTSAM's sparse elimination. Rows of known starts are zero. ``solver``: a
+    :class:`~gtpslam_env.solver.ibr.PotentialSolver` of the estimation game (with
+    ``observations``) whose graphs to reuse; default: built here.
 
     Moving each start prior mean by ``σ² g / 2`` with this ``g`` makes the start's
     stationarity condition ``∇prior + d meas/dx_0 = 0``: the start is fitted to its prior and
@@ -151,25 +165,70 @@ def equilibrium_push(
     if not free:
         return out
     states = np.asarray(states, dtype=float)
-    full = build_problem(game, None, states, controls, landmarks, observations)
-    linear = _linearize(full)
-    # P alone: the same trajectories, start priors so wide that they contribute nothing
-    wide = replace(game, initial_std=np.where(game.initial_std > 0, 1e12, 0.0))
-    grad_p = _linearize(build_problem(wide, None, states, controls, None, None)).gradientAtZero()  # Jᵀr = ½∇P
+    solver = solver if solver is not None else PotentialSolver(observations)
+    # the start priors are left out: they touch only x_0, which δx_0 = 0 below holds, so they change nothing
+    drivers, measured, problem = solver.linearize_parts(game, states, controls, landmarks)
+    return _push_from_linear(game, states, free, drivers, measured, problem.layout)
+
+
+_EPS = 1e-6
+
+
+@lru_cache(maxsize=64)
+def _linear_term_groups(layout: Layout, starts: tuple[int, ...]) -> list[tuple[list, np.ndarray]]:
+    """The keys of the drivers' gradient grouped as ``(x_k, u_k)`` per player (``x_0`` of
+    ``starts`` left out): per group the arguments ``key, A, key, A, …`` of a Jacobian factor
+    ``ε δ`` on them and the group's entries in ``VectorValues.vector()`` (key order) of a
+    gradient over every state and control of ``layout``."""
+    dims = {key: dim for key, dim in layout.keys_with_dims() if gtsam.Symbol(key).chr() in (ord("x"), ord("u"))}
+    offsets, at = {}, 0
+    for key in sorted(dims):
+        offsets[key] = at
+        at += dims[key]
+    groups = []
+    for i in layout.players:
+        for k in range(layout.horizon + 1):
+            keys = [key for key in (state_key(i, k), control_key(i, k)) if key in dims and key not in starts]
+            if keys:
+                rows = np.concatenate([np.arange(offsets[key], offsets[key] + dims[key]) for key in keys])
+                eye = np.eye(len(rows)) * _EPS
+                blocks, col = [], 0
+                for key in keys:
+                    blocks += [key, np.ascontiguousarray(eye[:, col : col + dims[key]])]
+                    col += dims[key]
+                groups.append((blocks, rows))
+    return groups
+
+
+def _push_from_linear(
+    game: Game,
+    states: np.ndarray,
+    free: list[int],
+    drivers: gtsam.GaussianFactorGraph,
+    measured: gtsam.GaussianFactorGraph,
+    layout,
+) -> np.ndarray:
+    """:func:`equilibrium_push` from the drivers' terms and the measurements linearised at ``states``."""
+    out = np.zeros((game.n_players, 3))
+    linear = gtsam.GaussianFactorGraph()
+    linear.push_back(drivers)
+    linear.push_back(measured)
+    grad_p = drivers.gradientAtZero()  # Jᵀr = ½∇P
     starts = [state_key(i, 0) for i in free]
     system = gtsam.GaussianFactorGraph()
     system.push_back(linear)
     for key in starts:  # δx_0 = 0: solve in z alone
         system.add(key, np.eye(3) * 1e8, np.zeros(3))
-    eps = 1e-6  # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z
-    for key, dim in full.layout.keys_with_dims():
-        if key not in starts:
-            g = grad_p.at(key) if grad_p.exists(key) else np.zeros(dim)
-            system.add(key, np.eye(dim) * eps, g / eps)
+    # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z, one factor per (x_k, u_k) of a player
+    # (they share a dynamics factor already, so the pairs add no fill-in)
+    grad = grad_p.vector()
+    for blocks, rows in _linear_term_groups(layout, tuple(starts)):
+        system.add(*blocks, grad[rows] / _EPS)
     delta = system.optimize()
-    lam = gtsam.VectorValues()
-    for key, dim in full.layout.keys_with_dims():
-        lam.insert(key, np.zeros(dim) if key in starts else delta.at(key))
+    zeros = gtsam.VectorValues()
+    for key in starts:
+        zeros.insert(key, np.zeros(3))
+    lam = delta.update(zeros)  # λ: δ with δx_0 exactly 0
     h_lam = linear.gradient(lam)  # Aᵀ(Aλ − b)
     h_zero = linear.gradientAtZero()  # −Aᵀb
     for i, key in zip(free, starts, strict=True):
@@ -185,8 +244,10 @@ class StartConditioned:
 
     ``solution``: the estimate, an equilibrium of ``game`` (the estimation game with the
     moved start priors); ``push``: the ``g`` ``(N, 3)`` the priors were moved by;
-    ``iterations``: estimation solves; ``moves``: after each, the largest change of the
-    start estimate in prior σ; ``converged``: the last move was below ``tol``.
+    ``iterations``: estimation solves (interleaved: the first solve plus one per push);
+    ``moves``: after each, the largest change of the start estimate in prior σ (interleaved:
+    the first solve's, then each pushed LM step's); ``converged``: the last move was below
+    ``tol`` (and, interleaved, the LM converged after it).
     """
 
     solution: GameSolution
@@ -214,6 +275,7 @@ def solve_start_conditioned(
     max_iterations: int = 8,
     memory: int = 3,
     lm_options: LMOptions | None = None,
+    interleave: bool = True,
 ) -> StartConditioned:
     """The start-conditioned estimate (see the module docstring).
 
@@ -231,7 +293,17 @@ def solve_start_conditioned(
     :data:`SEED_PREDICTION_ITERATIONS` LM iterations: it only seeds the fixed point). The iterate (the push for
     ``"equilibrium"``, the start estimate for ``"value"``) is Anderson-mixed over the last
     ``memory`` iterations; stops when the start estimate moves less than ``tol`` prior σ
-    (every component) or after ``max_iterations`` estimation solves.
+    (every component) or after ``max_iterations`` estimation solves. When ``solve`` is a
+    :class:`~gtpslam_env.solver.ibr.PotentialSolver`, the pushes reuse its graphs.
+
+    With ``push="equilibrium"``, ``solve`` a PotentialSolver and ``interleave`` (default),
+    the solves after the first are not run to convergence one by one: one LM loop
+    (:func:`interleaved_fixed_point`) takes one step per push, each push evaluated on the
+    step's own linearisation, until the start estimate moves less than ``tol`` prior σ in
+    a step; then the push is held and the LM runs to convergence. The stationarity
+    conditions at the end are the same (the solution minimises the returned game, moved
+    by the push at a point within ``tol`` of it), at about a third of the linearisations.
+    ``interleave=False`` runs every solve to convergence (the fixed point as first built).
     """
     if push not in PUSHES:
         raise ValueError(f"push must be one of {PUSHES}, got {push!r}")
@@ -244,7 +316,9 @@ def solve_start_conditioned(
     seed_options = replace(lm_options or LMOptions(), max_iterations=SEED_PREDICTION_ITERATIONS)
     pred = predict(game, initial=initial[:2], lm_options=seed_options)  # it only seeds the first push
     lm_iterations = pred.iterations
-    g = start_gradient(game, pred.states, pred.controls, free)
+    g = start_gradient(
+        game, pred.states, pred.controls, free, solver=_solver_of(solve, observations), landmarks=initial[2]
+    )
     x0 = np.array(game.initial_states, dtype=float)
     pred_initial, est_initial = (pred.states, pred.controls), initial
     xs: list[np.ndarray] = []
@@ -262,9 +336,25 @@ def solve_start_conditioned(
         if moves[-1] < tol:
             converged = True
             break
+        if push == "equilibrium" and interleave and isinstance(solve, PotentialSolver):
+            return interleaved_fixed_point(
+                game,
+                solve,
+                sol,
+                g,
+                tol=tol,
+                max_pushes=max_iterations - len(moves),
+                memory=memory,
+                lm_options=lm_options,
+                moves=moves,
+                lm_iterations=lm_iterations,
+                start=start,
+            )
         if push == "equilibrium":
             x0 = np.array(sol.states[:, 0], dtype=float)
-            g_new = equilibrium_push(game, sol.states, sol.controls, sol.landmarks, observations)
+            g_new = equilibrium_push(
+                game, sol.states, sol.controls, sol.landmarks, observations, solver=_solver_of(solve, observations)
+            )
             xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
             g = g.copy()
             g[free] = anderson_step(xs, ys).reshape(-1, 3)
@@ -286,6 +376,109 @@ def solve_start_conditioned(
         lm_iterations=lm_iterations,
         wall_time=time.perf_counter() - start,
     )
+
+
+def interleaved_fixed_point(
+    game: Game,
+    solver: PotentialSolver,
+    solution: GameSolution,
+    push: np.ndarray,
+    *,
+    tol: float,
+    max_pushes: int,
+    memory: int = 3,
+    lm_options: LMOptions | None = None,
+    moves: list[float] | None = None,
+    lm_iterations: int = 0,
+    start: float | None = None,
+) -> StartConditioned:
+    """The start fixed point continued from ``solution``, a converged solve of
+    ``shifted_start_priors(game, push)``, as one LM loop (see :func:`solve_start_conditioned`).
+
+    Each iteration linearises the drivers' terms and the measurements once at the current
+    iterate, takes the push there (:func:`equilibrium_push`'s formula on that linearisation),
+    Anderson-mixes it with the earlier ones (``memory``), moves the start priors by it and
+    takes one LM step on that game. When a step moves the start estimate less than ``tol``
+    prior σ (or after ``max_pushes`` pushes) the push is held and the LM steps on to
+    convergence. ``moves``: earlier moves to extend (the first solve's).
+    """
+    start = time.perf_counter() if start is None else start
+    opts = lm_options or LMOptions()
+    free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
+    scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
+    arrays = (solution.states, solution.controls, solution.landmarks)
+    drivers, measured = solver.parts(game, *arrays)
+    problem = solver.problem(shifted_start_priors(game, push), *arrays)
+    ordering = problem.ordering if problem.ordering is not None else problem.graph.orderingCOLAMD()
+    values = problem.initial_values()
+    state = LMState(values, problem.arrays(values), 0.0)
+    moves = list(moves or [])
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    g = np.array(push, dtype=float)
+    shifted = shifted_start_priors(game, g)
+    pushes, held, iterations = 0, max_pushes <= 0, 0
+    while iterations < opts.max_iterations and not (state.gave_up or (held and state.converged)):
+        problem.prime(*state.arrays)
+        try:
+            lin_d = drivers.graph.linearize(state.values)
+            lin_m = measured.graph.linearize(state.values)
+        finally:
+            problem.unprime()
+        iterations += 1
+        if not held:
+            g_new = _push_from_linear(game, state.arrays[0], free, lin_d, lin_m, problem.layout)
+            xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
+            g = g.copy()
+            g[free] = anderson_step(xs, ys).reshape(-1, 3)
+            shifted = shifted_start_priors(game, g)
+            pushes += 1
+        linear = gtsam.GaussianFactorGraph()
+        linear.push_back(lin_d)
+        linear.push_back(lin_m)
+        linear.push_back(start_prior_graph(shifted).linearize(state.values))
+        cost = solver.cost_of(shifted)
+        state.cost = cost(*state.arrays)
+        state.converged = False
+        x_in = state.arrays[0][free, 0] / scale
+        lm_step(state, linear, cost, problem.arrays, problem.layout, ordering, opts)
+        if not held:
+            moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
+            held = moves[-1] < tol or pushes >= max_pushes
+    states, controls, lms = state.arrays
+    observations = solver.observations
+    sol = GameSolution(
+        states=states,
+        controls=controls,
+        landmarks=lms,
+        method="potential",
+        converged=state.converged,
+        rounds=0,
+        potentials=(solution.potentials[0], state.cost),
+        costs=np.array(
+            [
+                game_terms.player_cost(i, states, controls, shifted, landmarks=lms, observations=observations)
+                for i in range(game.n_players)
+            ]
+        ),
+        iterations=solution.iterations + iterations,
+        wall_time=solution.wall_time + time.perf_counter() - start,
+    )
+    return StartConditioned(
+        solution=sol,
+        game=shifted,
+        push=shifted_push(game, shifted),
+        iterations=len(moves),
+        moves=tuple(moves),
+        converged=bool(moves and moves[-1] < tol and state.converged),
+        lm_iterations=lm_iterations + iterations,
+        wall_time=time.perf_counter() - start,
+    )
+
+
+def _solver_of(solve: Solve, observations: Observations | None) -> PotentialSolver | None:
+    """``solve`` if it is a PotentialSolver of these observations (its graphs serve the push)."""
+    return solve if isinstance(solve, PotentialSolver) and solve.observations is observations else None
 
 
 def shifted_push(game: Game, shifted: Game) -> np.ndarray:
