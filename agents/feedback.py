@@ -232,13 +232,10 @@ class FeedbackNash:
         for t in range(end - step):
             dev = state_deviation(x[:, t], nominal[:, t]).reshape(-1)
             u[:, t] = np.clip(self._controls[idx, step + t] - P[t] @ dev, -self.max_yaw_rate, self.max_yaw_rate)
-            x[:, t + 1] = dynamics.step(x[:, t], u[:, t], g.speed, g.dt)
+            x[:, t + 1] = dynamics.step(x[:, t], u[:, t], g.speed[idx], g.dt)
         sub = replace(
-            g,
+            g.players(idx),
             lane_targets=g.lane_targets[idx, step : end + 1],
-            sigma_lane=g.sigma_lane[idx],
-            sigma_heading=g.sigma_heading[idx],
-            sigma_control=g.sigma_control[idx],
             initial_states=x[:, 0],
             initial_std=np.zeros((idx.size, 3)),
         )
@@ -268,12 +265,13 @@ def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str,
         game.sigma_heading,
         game.sigma_control,
         game.sigma_dynamics,
+        game.speed,
         nominal,
     ):
         a = np.ascontiguousarray(np.asarray(arr, dtype=float))
         h.update(repr(a.shape).encode())
         h.update(a.tobytes())
-    h.update(repr((game.speed, game.dt, game.sigma_interaction, game.interactions, max_yaw_rate, method)).encode())
+    h.update(repr((game.dt, game.sigma_interaction, game.interactions, max_yaw_rate, method)).encode())
     h.update(repr(sorted(options.items())).encode())
     return h.hexdigest()
 

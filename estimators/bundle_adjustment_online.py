@@ -214,7 +214,7 @@ class BundleAdjustmentOnline(OptionsEstimator):
         else:
             odo = returns.odometry
             u = float(odo.values[0]) if len(odo) else float(self._ego_controls[k - 2]) if k >= 2 else 0.0
-            x = dynamics.step(self._ego_states[k - 1], np.array(u), g.speed, g.dt)
+            x = dynamics.step(self._ego_states[k - 1], np.array(u), g.speed[ego], g.dt)
             step.values.insert(control_key(ego, k - 1), np.array([u]))
             step.timestamps[control_key(ego, k - 1)] = k * g.dt
             step.graph.add(self._effort.at(k - 1))

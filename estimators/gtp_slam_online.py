@@ -351,7 +351,7 @@ class GTPSLAMOnline(OptionsEstimator):
         else:
             u = float(self._controls[i, k - 2]) if k >= 2 else 0.0
         g = self._game
-        return dynamics.step(self._states[i, k - 1], u, g.speed, g.dt), u
+        return dynamics.step(self._states[i, k - 1], u, g.speed[i], g.dt), u
 
     def _callbacks(self) -> int:
         """The custom-factor callbacks answered so far (every term's :attr:`CustomTerm.evaluations`)."""
@@ -601,7 +601,7 @@ class GTPSLAMOnline(OptionsEstimator):
             last = int(self._grown[i])
             if last < k:
                 controls[i, last:] = 0.0
-                states[i, last:] = dynamics.rollout(states[i, last], controls[i, last:], g.speed, g.dt)
+                states[i, last:] = dynamics.rollout(states[i, last], controls[i, last:], g.speed[i], g.dt)
         return states, controls
 
     # --- certification and start conditioning -------------------------------------------

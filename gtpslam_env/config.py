@@ -13,6 +13,11 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import numpy as np
+
+from gtpslam_env.scenarios import DEFAULT_SCENARIO, PER_VEHICLE_KEYS, SCENARIOS
+from gtpslam_env.scenarios import defaults as scenario_defaults
+
 
 class ConfigError(ValueError):
     """An invalid configuration key or value."""
@@ -21,11 +26,16 @@ class ConfigError(ValueError):
 def default_config() -> dict[str, Any]:
     """The default configuration: the 4-vehicle, 1 km highway scenario of the paper."""
     return {
+        # the scenario whose defaults sit between these and the user's keys (gtpslam_env.scenarios)
+        "scenario": "highway",
         # --- road and vehicles ---------------------------------------------------
         "road_length": 1000.0,  # [m]
         "lanes_count": 3,
         "lane_width": 4.0,  # [m]
-        "speed": 30.0,  # [m/s], constant (Dubins)
+        # x [m] where lane 0 ends (an on-ramp: off the road beyond it); None: every lane runs on
+        "ramp_end": None,
+        "speed": 30.0,  # [m/s], constant (Dubins); every vehicle's unless ``speeds`` is set
+        "speeds": None,  # [m/s] one constant speed per vehicle; None: every vehicle at ``speed``
         "dt": 0.2,  # [s], simulation and policy period (5 Hz)
         "max_yaw_rate": 0.5,  # [rad/s], bound of the yaw-rate action
         "horizon": None,  # steps K; None: the steps that cover road_length (166)
@@ -163,6 +173,15 @@ def _per_vehicle_numbers(value: Any) -> str | None:
     return None
 
 
+def _per_vehicle_speeds(value: Any) -> str | None:
+    if not isinstance(value, (list, tuple)) or not value:
+        return "a non-empty list of speeds [m/s], one per vehicle"
+    for v in value:
+        if _number(0.0, strict_lo=True)(v) is not None:
+            return "a list of finite speeds > 0 [m/s], one per vehicle"
+    return None
+
+
 def _per_vehicle_lanes(value: Any) -> str | None:
     if not isinstance(value, (list, tuple)) or not value:
         return "a non-empty list of lane indices, one per vehicle"
@@ -191,10 +210,13 @@ def _range_pair(value: Any) -> str | None:
 
 
 _CHECKS: dict[str, Callable[[Any], str | None]] = {
+    "scenario": lambda value: None if isinstance(value, str) else "a scenario name",
     "road_length": _number(50.0),
+    "ramp_end": _optional(_number(0.0, strict_lo=True)),
     "lanes_count": _integer(1, 10),
     "lane_width": _number(0.0, strict_lo=True),
     "speed": _number(0.0, strict_lo=True),
+    "speeds": _optional(_per_vehicle_speeds),
     "dt": _number(0.0, 1.0, strict_lo=True),
     "max_yaw_rate": _number(0.0, strict_lo=True),
     "horizon": _optional(_integer(1, 100_000)),
@@ -244,17 +266,39 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
 }
 
 
+def scenario_config(name: str) -> dict[str, Any]:
+    """:func:`default_config` with scenario ``name``'s defaults on top (:mod:`gtpslam_env.scenarios`)."""
+    if not isinstance(name, str) or name not in SCENARIOS:
+        raise ConfigError(
+            f"config['scenario'] = {name!r} is invalid: expected one of {', '.join(repr(s) for s in SCENARIOS)}"
+        )
+    config = default_config()
+    config.update(scenario_defaults(name))
+    config["scenario"] = name
+    return config
+
+
 def validate_config(overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Merge ``overrides`` into :func:`default_config` and validate the result.
+    """Merge ``overrides`` into the defaults of their ``scenario`` (default ``"highway"``: just
+    :func:`default_config`) and validate the result.
+
+    Speeds: ``speeds`` (one per vehicle) wins over ``speed``. A ``speed`` that differs from the
+    scenario's means every vehicle at that speed: given without ``speeds`` it replaces the
+    scenario's ``speeds``; given with ``speeds`` every entry must equal it. Validating a
+    validated config returns it unchanged.
 
     Raises :class:`ConfigError` naming the first unknown key (with the closest known
-    key) or bad value (with what was expected).
+    key), bad value (with what was expected), unknown scenario (with the choices), or a key
+    that contradicts the scenario's others (a ``speeds`` or ``start_offsets`` list whose
+    length is not the scenario's number of vehicles).
     """
-    config = default_config()
     if overrides is None:
-        return config
+        return default_config()
     if not isinstance(overrides, Mapping):
         raise ConfigError(f"config must be a dict, got {type(overrides).__name__}: {overrides!r}")
+    name = overrides.get("scenario", DEFAULT_SCENARIO)
+    config = scenario_config(name)
+    layer_speed = config["speed"]
     for key, value in overrides.items():
         if key not in config:
             close = difflib.get_close_matches(str(key), list(config), n=1)
@@ -265,7 +309,22 @@ def validate_config(overrides: Mapping[str, Any] | None = None) -> dict[str, Any
         expected = check(config[key])
         if expected is not None:
             raise ConfigError(f"config[{key!r}] = {config[key]!r} is invalid: expected {expected}")
-    _check_consistency(config)
+    if "speed" in overrides and config["speed"] != layer_speed:
+        given = overrides.get("speeds")
+        if given is None:
+            config["speeds"] = None
+        elif any(s != config["speed"] for s in given):
+            raise ConfigError(
+                f"config['speed'] = {config['speed']!r} and config['speeds'] = {given!r} disagree: give one speed "
+                "for every vehicle, or per-vehicle speeds (with speed left at its default)"
+            )
+    try:
+        _check_consistency(config)
+    except ConfigError as exc:
+        if name == DEFAULT_SCENARIO:
+            raise
+        keys = ", ".join(k for k in (*PER_VEHICLE_KEYS, "lane_changes") if k not in overrides)
+        raise ConfigError(f"{exc} (scenario {name!r} sets {keys}: override them together)") from None
     return config
 
 
@@ -287,6 +346,22 @@ def _check_consistency(config: dict[str, Any]) -> None:
             raise ConfigError(f"config['lane_changes'] names vehicle {vehicle}: expected an index in [0, {n - 1}]")
         if lane >= lanes:
             raise ConfigError(f"config['lane_changes'] asks for lane {lane}: expected a lane index in [0, {lanes - 1}]")
+    speeds = config["speeds"]
+    if speeds is not None and len(speeds) != n:
+        raise ConfigError(
+            f"config['speeds'] has {len(speeds)} entries but there are {n} vehicles (config['start_lanes']): "
+            f"expected a list of {n} speeds"
+        )
+    ramp = config["ramp_end"]
+    if ramp is not None:
+        if config["lanes_count"] < 2:
+            raise ConfigError(f"config['ramp_end'] = {ramp!r} needs a road beside the ramp: expected lanes_count >= 2")
+        for i, (lane, x) in enumerate(zip(config["start_lanes"], config["start_offsets"], strict=True)):
+            if lane == 0 and x >= ramp:
+                raise ConfigError(
+                    f"vehicle {i} starts on the ramp (lane 0) at x = {x} beyond config['ramp_end'] = {ramp}: "
+                    "expected ramp starts before the ramp's end"
+                )
     if config["observer"] >= n:
         raise ConfigError(f"config['observer'] = {config['observer']} is invalid: expected an index in [0, {n - 1}]")
     if config["ego_observation"] == "estimate" and config["online_estimator"] is None:
@@ -294,6 +369,13 @@ def _check_consistency(config: dict[str, Any]) -> None:
             "config['ego_observation'] = 'estimate' needs an online estimator: set config['online_estimator'] "
             "to one of estimators.online_names(), or use ego_observation 'true'"
         )
+
+
+def vehicle_speeds(config: Mapping[str, Any]) -> np.ndarray:
+    """Each vehicle's constant speed ``(N,)`` [m/s] of a validated config: ``speeds``, or ``speed`` for all."""
+    if config.get("speeds") is not None:
+        return np.asarray(config["speeds"], dtype=float)
+    return np.full(len(config["start_lanes"]), float(config["speed"]))
 
 
 def horizon(config: Mapping[str, Any]) -> int:

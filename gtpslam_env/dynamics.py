@@ -8,7 +8,9 @@ The step is the forward-Euler Dubins step, written on SE(2) as
     θ'  = θ + ω·dt
 
 The simulator, the Nash agents and every estimator call these functions; nothing
-else in the package writes the motion model again.
+else in the package writes the motion model again. ``speed`` [m/s] is a scalar or an array
+that broadcasts against the leading axes of ``states`` (each vehicle's own constant speed:
+``(N,)`` for states ``(N, 3)``, ``(N, 1)`` for states ``(N, K, 3)``).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ STATE_DIM = 3
 CONTROL_DIM = 1
 
 
-def step(states: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> np.ndarray:
+def step(states: np.ndarray, controls: np.ndarray, speed: float | np.ndarray, dt: float) -> np.ndarray:
     """Propagate states ``(..., 3)`` by yaw rates ``(...)`` over one step of ``dt``."""
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
@@ -33,7 +35,9 @@ def step(states: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> n
     return out
 
 
-def step_jacobians(states: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def step_jacobians(
+    states: np.ndarray, controls: np.ndarray, speed: float | np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of :func:`step`: ``A = ∂f/∂x`` ``(..., 3, 3)`` and ``B = ∂f/∂u`` ``(..., 3, 1)``."""
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
@@ -50,7 +54,7 @@ def step_jacobians(states: np.ndarray, controls: np.ndarray, speed: float, dt: f
     return a, b
 
 
-def rollout(initial_state: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> np.ndarray:
+def rollout(initial_state: np.ndarray, controls: np.ndarray, speed: float | np.ndarray, dt: float) -> np.ndarray:
     """States ``(..., K+1, 3)`` reached from ``initial_state`` ``(..., 3)`` under controls ``(..., K)``."""
     controls = np.asarray(controls, dtype=float)
     x = np.asarray(initial_state, dtype=float)

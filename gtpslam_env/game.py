@@ -49,10 +49,12 @@ class Game:
 
     Arrays are indexed by player first. ``initial_std[i] == 0`` means player ``i``'s
     initial state is known exactly (held fixed at ``initial_states[i]``); otherwise
-    ``initial_states[i]`` is a Gaussian prior mean with that σ.
+    ``initial_states[i]`` is a Gaussian prior mean with that σ. ``speed`` is each player's
+    constant speed ``(N,)`` [m/s]; a scalar given here means every player alike (it is stored
+    as the ``(N,)`` array).
     """
 
-    speed: float
+    speed: np.ndarray  # (N,) [m/s]; a scalar argument is broadcast
     dt: float
     lane_targets: np.ndarray  # (N, K+1) lateral target y [m] of each state
     sigma_lane: np.ndarray  # (N,)
@@ -63,6 +65,15 @@ class Game:
     initial_states: np.ndarray  # (N, 3)
     initial_std: np.ndarray  # (N, 3)
     interactions: bool = True
+
+    def __post_init__(self) -> None:
+        n = int(np.shape(self.lane_targets)[0])
+        speed = np.asarray(self.speed, dtype=float)
+        if speed.ndim == 0:
+            speed = np.full(n, float(speed))
+        if speed.shape != (n,) or not np.all(np.isfinite(speed)) or np.any(speed <= 0.0):
+            raise ValueError(f"speed must be a positive number or one per player {(n,)}, got {self.speed!r}")
+        object.__setattr__(self, "speed", speed)
 
     @property
     def n_players(self) -> int:
@@ -79,6 +90,20 @@ class Game:
     def without_interactions(self) -> Game:
         """The same game with the 1/d interaction terms removed."""
         return replace(self, interactions=False)
+
+    def players(self, idx: np.ndarray) -> Game:
+        """The game of the players ``idx`` only (their per-player fields; the shared ones kept)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        return replace(
+            self,
+            speed=self.speed[idx],
+            lane_targets=self.lane_targets[idx],
+            sigma_lane=self.sigma_lane[idx],
+            sigma_heading=self.sigma_heading[idx],
+            sigma_control=self.sigma_control[idx],
+            initial_states=self.initial_states[idx],
+            initial_std=self.initial_std[idx],
+        )
 
 
 WEIGHT_FIELDS = ("sigma_lane", "sigma_heading", "sigma_control")  # a driver's cost weights in Game (as σ's)
@@ -194,7 +219,7 @@ def _unary_residuals(i: int, states: np.ndarray, controls: np.ndarray, game: Gam
     parts.append(lane_residual(x, game.lane_targets[i], game.sigma_lane[i]))
     parts.append(heading_residual(x, game.sigma_heading[i]))
     parts.append(control_residual(u, game.sigma_control[i]))
-    parts.append(dynamics_residual(x[:-1], u, x[1:], game.speed, game.dt, game.sigma_dynamics))
+    parts.append(dynamics_residual(x[:-1], u, x[1:], game.speed[i], game.dt, game.sigma_dynamics))
     return parts
 
 

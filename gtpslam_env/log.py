@@ -468,6 +468,13 @@ def _migrate_v1(header: dict[str, Any], a: dict[str, np.ndarray]) -> dict[str, n
     return a
 
 
+def _speed(speed: np.ndarray, n: int) -> np.ndarray:
+    """A game's speeds ``(n,)``: logs before per-vehicle speeds hold one scalar for all."""
+    if speed.shape not in ((), (n,)):
+        raise ValueError(f"array 'speed' has shape {speed.shape}: expected () or {(n,)}")
+    return np.broadcast_to(speed, (n,)).astype(float)
+
+
 def _game(a, prefix: str, n: int, k1: int) -> Game:
     def f(name, **kw):
         return _check(a, f"{prefix}/{name}", np.floating, **kw)
@@ -476,7 +483,7 @@ def _game(a, prefix: str, n: int, k1: int) -> Game:
     if interactions is None or interactions.dtype != np.bool_ or interactions.shape != ():
         raise ValueError(f"array {prefix + '/interactions'!r} is missing or not a boolean scalar")
     return Game(
-        speed=float(f("speed", shape=())),
+        speed=_speed(f("speed"), n),
         dt=float(f("dt", shape=())),
         lane_targets=f("lane_targets", shape=(n, k1)),
         sigma_lane=f("sigma_lane", shape=(n,)),

@@ -58,7 +58,7 @@ from gymnasium import spaces
 
 from gtpslam_env import sensors
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.config import horizon
+from gtpslam_env.config import horizon, vehicle_speeds
 
 OBSERVATION_KEYS = (
     "state",
@@ -117,7 +117,7 @@ def observation_spaces(config: Mapping[str, Any]) -> dict[str, spaces.Box]:
     n = len(config["start_lanes"])
     n_landmarks = int(config["landmarks_count"])
     k = horizon(config)
-    reach = k * config["speed"] * config["dt"] + 50.0
+    reach = k * float(vehicle_speeds(config).max()) * config["dt"] + 50.0
     offsets = np.asarray(config["start_offsets"], dtype=float)
     top = (config["lanes_count"] - 1) * config["lane_width"]
     state_low = np.array([offsets.min() - reach, -reach, -math.pi])

@@ -2,7 +2,7 @@
 
 One step's reward of a vehicle that drives from ``x_{k-1}`` to ``x_k`` with yaw rate ``u_{k-1}``::
 
-    r_k = w_p · Δx / (v·dt)                          progress along the stretch (≈ 1 per step)
+    r_k = w_p · Δx / (v·dt)                          progress along the stretch (≈ 1 per step; v its own speed)
         − w_c · c_k / (c_k + c_½)                    the game's stage cost, bounded to [0, w_c)
         − P_col · collision_k − P_off · off_road_k   penalties at the step the event is flagged
 
@@ -90,14 +90,14 @@ def rewards(
     stage_cost: np.ndarray,
     collision: np.ndarray,
     off_road: np.ndarray,
-    step_length: float,
+    step_length: float | np.ndarray,
     weights: RewardWeights,
 ) -> np.ndarray:
     """Each vehicle's reward ``(N,)`` of one step (the formula of the module docstring).
 
     ``x_before``/``x_after``: the vehicles' x [m] before and after the step; ``stage_cost``:
     :func:`gtpslam_env.game.stage_costs` of the step; ``collision``/``off_road``: the step's
-    flags; ``step_length``: ``v·dt`` [m].
+    flags; ``step_length``: each vehicle's ``v·dt`` [m], ``(N,)`` (or one for all).
     """
     w = weights
     r = (np.asarray(x_after, dtype=float) - x_before) * (w.progress / step_length) - cost_term(stage_cost, w)

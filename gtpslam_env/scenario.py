@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.config import horizon as config_horizon
+from gtpslam_env.config import vehicle_speeds
 from gtpslam_env.game import Game, with_objectives
 
 LANDMARK_KINDS = ("speed_limit_sign", "exit_sign", "light_pole")
@@ -31,6 +32,34 @@ def random_streams(seed: int | None) -> dict[str, np.random.Generator]:
 
 
 @dataclass(frozen=True)
+class StraightRoad:
+    """The straight road along +x: lane centres, edges and, for an on-ramp, where lane 0 ends.
+
+    ``ramp_end`` (``None``: no ramp): lane 0 exists only for ``x <= ramp_end``; beyond it the
+    road's lower edge is lane 1's. The off-road test (:meth:`off_road`) is the simulator's.
+    """
+
+    lane_centers: np.ndarray  # (lanes,) y of each lane centre [m]
+    lane_width: float
+    ramp_end: float | None = None
+
+    @property
+    def edges(self) -> tuple[float, float]:
+        """``(y_min, y_max)`` [m] of the widest stretch."""
+        half = self.lane_width / 2
+        return float(self.lane_centers[0] - half), float(self.lane_centers[-1] + half)
+
+    def off_road(self, states: np.ndarray) -> np.ndarray:
+        """Whether each state's centre ``(..., 3)`` is beyond a road edge: ``(...)`` bool."""
+        lo, hi = self.edges
+        y = states[..., 1]
+        off = (y < lo) | (y > hi)
+        if self.ramp_end is not None:
+            off |= (states[..., 0] > self.ramp_end) & (y < lo + self.lane_width)
+        return off
+
+
+@dataclass(frozen=True)
 class Scenario:
     """Everything about an episode that is fixed before the first step."""
 
@@ -38,6 +67,7 @@ class Scenario:
     seed: int | None
     lane_centers: np.ndarray  # (lanes,) y of each lane centre [m]
     road_edges: tuple[float, float]  # (y_min, y_max) [m]
+    road: StraightRoad
     landmarks: np.ndarray  # (L, 2)
     landmark_kinds: np.ndarray  # (L,) str, one of LANDMARK_KINDS
     nominal_initial_states: np.ndarray  # (N, 3)
@@ -99,7 +129,8 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     k = config_horizon(config)
     width = config["lane_width"]
     centers = np.arange(config["lanes_count"]) * width
-    edges = (float(centers[0] - width / 2), float(centers[-1] + width / 2))
+    road = StraightRoad(centers.astype(float), float(width), config.get("ramp_end"))
+    edges = road.edges
     landmarks, kinds = _landmarks(config, edges, streams["layout"])
 
     n = len(config["start_lanes"])
@@ -114,7 +145,7 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     targets = centers[plan]
     ones = np.ones(n)
     common = dict(
-        speed=float(config["speed"]),
+        speed=vehicle_speeds(config),
         dt=float(config["dt"]),
         sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
         sigma_interaction=float(config["sigma_interaction"]),
@@ -143,6 +174,7 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
         seed=seed,
         lane_centers=centers.astype(float),
         road_edges=edges,
+        road=road,
         landmarks=landmarks,
         landmark_kinds=kinds,
         nominal_initial_states=nominal,

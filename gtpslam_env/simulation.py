@@ -27,7 +27,7 @@ drive it through :meth:`Simulation.start` and :meth:`Simulation.step`.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -35,6 +35,7 @@ from gymnasium.utils import seeding
 
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
+from gtpslam_env.config import vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game, stage_costs
 from gtpslam_env.log import EpisodeLog
@@ -124,7 +125,7 @@ class Simulation:
         noise = SensorNoise.from_config(config)
         self._rb_std = noise.range_bearing_std
         self._rel_std = noise.relative_position_std
-        self._speed, self._dt = float(config["speed"]), float(config["dt"])
+        self._speed, self._dt = vehicle_speeds(config), float(config["dt"])
         self._sensing = (config["sensing_range"], config["field_of_view"])
         self._vehicle_sensing = (config["vehicle_sensing_range"], config["vehicle_field_of_view"])
         self._vehicle_limited = any(v is not None for v in self._vehicle_sensing)
@@ -150,7 +151,7 @@ class Simulation:
         self.scenario = sc
         self._process_rng = streams["process"]
         self._sensor_rng = streams["sensors"]
-        self._edges = sc.road_edges
+        self._road = sc.road
         self._landmarks = sc.landmarks
         n, k_max = sc.n_vehicles, sc.horizon
         self.recorder = EpisodeRecorder(sc, self._others, self._rb_std, self._rel_std)
@@ -226,16 +227,7 @@ class Simulation:
         self.active = self.active & ~mask
         self._all_active = bool(self.active.all())
         idx = np.flatnonzero(self.active)
-        g = self.scenario.true_game
-        self._game = replace(
-            g,
-            lane_targets=g.lane_targets[idx],
-            sigma_lane=g.sigma_lane[idx],
-            sigma_heading=g.sigma_heading[idx],
-            sigma_control=g.sigma_control[idx],
-            initial_states=g.initial_states[idx],
-            initial_std=g.initial_std[idx],
-        )
+        self._game = self.scenario.true_game.players(idx)
 
     # --- the per-step models ------------------------------------------------------------
 
@@ -277,8 +269,7 @@ class Simulation:
 
     def contacts(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-vehicle collision and off-road flags ``(N,)`` of the driving vehicles at ``states`` ``(N, 3)``."""
-        y = states[:, 1]
-        off_road = ((y < self._edges[0]) | (y > self._edges[1])) & self.active
+        off_road = self._road.off_road(states) & self.active
         collision = np.zeros(self.n_vehicles, dtype=bool)
         a, b = self._pairs
         if a.size:

@@ -1,4 +1,8 @@
-"""The straight highway as a highway-env :class:`~highway_env.road.road.RoadNetwork`."""
+"""The straight highway as a highway-env :class:`~highway_env.road.road.RoadNetwork`.
+
+With ``ramp_end`` set, lane 0 is an on-ramp: drawn up to ``ramp_end``, after which lane 1's
+outer line is continuous (the road's edge).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,7 @@ import numpy as np
 from highway_env.road.lane import LineType, StraightLane
 from highway_env.road.road import RoadNetwork
 
-from gtpslam_env.config import horizon
+from gtpslam_env.config import horizon, vehicle_speeds
 
 ROAD_MARGIN = 50.0  # [m] of road drawn before the first start and after the last reachable x
 
@@ -18,7 +22,7 @@ def road_extent(config: Mapping[str, Any]) -> tuple[float, float]:
     """The x range ``(start, end)`` [m] of the drawn road: slightly longer than ``road_length`` and
     than the distance the vehicles can cover in the horizon, so the episode ends on the road."""
     offsets = np.asarray(config["start_offsets"], dtype=float)
-    reach = horizon(config) * config["speed"] * config["dt"]
+    reach = horizon(config) * float(vehicle_speeds(config).max()) * config["dt"]
     start = min(0.0, float(offsets.min())) - ROAD_MARGIN
     end = max(float(config["road_length"]), float(offsets.max()) + reach) + ROAD_MARGIN
     return start, end
@@ -26,10 +30,13 @@ def road_extent(config: Mapping[str, Any]) -> tuple[float, float]:
 
 def highway_network(config: Mapping[str, Any]) -> RoadNetwork:
     """``lanes_count`` straight lanes of ``lane_width`` along +x, lane ``i`` centred at
-    ``y = i · lane_width`` (highway-env's convention), between nodes ``"0"`` and ``"1"``."""
+    ``y = i · lane_width`` (highway-env's convention), between nodes ``"0"`` and ``"1"``; with a
+    ramp, lane 0 runs from ``"0"`` to ``"ramp"`` only and lane 1 is split there."""
     start, end = road_extent(config)
     lanes = config["lanes_count"]
     width = float(config["lane_width"])
+    limit = float(vehicle_speeds(config).max())
+    ramp = config.get("ramp_end")
     net = RoadNetwork()
     for i in range(lanes):
         y = i * width
@@ -37,9 +44,20 @@ def highway_network(config: Mapping[str, Any]) -> RoadNetwork:
             LineType.CONTINUOUS_LINE if i == 0 else LineType.STRIPED,
             LineType.CONTINUOUS_LINE if i == lanes - 1 else LineType.NONE,
         )
-        net.add_lane(
-            "0",
-            "1",
-            StraightLane([start, y], [end, y], width=width, line_types=line_types, speed_limit=config["speed"]),
-        )
+        if ramp is None or i > 1:
+            net.add_lane(
+                "0", "1", StraightLane([start, y], [end, y], width=width, line_types=line_types, speed_limit=limit)
+            )
+        elif i == 0:
+            net.add_lane(
+                "0", "ramp", StraightLane([start, y], [ramp, y], width=width, line_types=line_types, speed_limit=limit)
+            )
+        else:
+            net.add_lane(
+                "0", "ramp", StraightLane([start, y], [ramp, y], width=width, line_types=line_types, speed_limit=limit)
+            )
+            after = (LineType.CONTINUOUS_LINE, line_types[1])
+            net.add_lane(
+                "ramp", "1", StraightLane([ramp, y], [end, y], width=width, line_types=after, speed_limit=limit)
+            )
     return net

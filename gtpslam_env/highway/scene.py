@@ -34,6 +34,7 @@ from highway_env.road.road import Road
 from highway_env.vehicle.graphics import VehicleGraphics
 
 from gtpslam_env import sensors
+from gtpslam_env.config import vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.highway.objects import LandmarkObject
 from gtpslam_env.highway.road import highway_network
@@ -122,8 +123,9 @@ class HighwayScene:
         sc = sim.scenario
         road = Road(network=self.network, np_random=np.random.default_rng(0), record_history=False)
         vehicles = []
+        speeds = vehicle_speeds(sim.config)
         for i, (x, y, heading) in enumerate(sim.states.tolist()):
-            v = DubinsVehicle(road, [x, y], heading, sim.config["speed"])
+            v = DubinsVehicle(road, [x, y], heading, float(speeds[i]))
             v.color = EGO_COLOR if i == 0 else OTHER_COLOR
             vehicles.append(v)
         road.vehicles = list(vehicles)

@@ -254,8 +254,9 @@ class DynamicsTerm(CustomTerm):
 
     def _compute(self, xk, u, xk1):
         g = self.game
-        r = game_terms.dynamics_residual(xk, u, xk1, g.speed, g.dt, g.sigma_dynamics)
-        a, b, c = game_terms.dynamics_residual_jacobians(xk, u, g.speed, g.dt, g.sigma_dynamics)
+        v = g.speed[self.i]
+        r = game_terms.dynamics_residual(xk, u, xk1, v, g.dt, g.sigma_dynamics)
+        a, b, c = game_terms.dynamics_residual_jacobians(xk, u, v, g.dt, g.sigma_dynamics)
         return r, {0: to_pose_tangent(a, xk[..., 2]), 1: b, 2: to_pose_tangent(c, xk1[..., 2])}
 
 

@@ -143,7 +143,7 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
     if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
         raise ValueError("the nominal trajectory has non-finite entries")
     n = 3 * n_players
-    a, b = dynamics.step_jacobians(states[:, :-1], controls, game.speed, game.dt)  # (N, K, 3, 3), (N, K, 3, 1)
+    a, b = dynamics.step_jacobians(states[:, :-1], controls, game.speed[:, None], game.dt)  # (N, K, 3, 3), (N, K, 3, 1)
     A = np.zeros((k_max, n, n))
     B = np.zeros((k_max, n, n_players))
     for i in range(n_players):

@@ -86,7 +86,7 @@ def nash_gap(
             elif start == "dead_reckoning":
                 u0[i] = 0.0
             if start != "solution":
-                s0[i] = dynamics.rollout(states[i, 0], u0[i], game.speed, game.dt)
+                s0[i] = dynamics.rollout(states[i, 0], u0[i], game.speed[i], game.dt)
             br = best_response(i, game, s0, u0, lms, observations, lm_options=lm_options)
             best[i] = min(best[i], br.cost)
     gaps = np.maximum(0.0, (costs - best) / np.maximum(np.abs(costs), 1e-12))

@@ -1,0 +1,158 @@
+"""The scenario suite: named sets of config defaults (config key ``scenario``).
+
+A scenario is a set of config values (vehicles, speeds, lanes, starts, lane changes, road,
+landmarks) layered between :func:`gtpslam_env.config.default_config` and the user's config:
+``default_config() ← SCENARIOS[name].defaults ← the user's overrides``. So
+``config={"scenario": "merge", "noise_std": 0.5}`` is the merge scenario at σ = 0.5, and a
+user key replaces the scenario's. :func:`gtpslam_env.config.validate_config` applies the
+layers and checks the result: a user key that contradicts the scenario (``speeds`` or
+``start_offsets`` of another length than the scenario's vehicles) is a
+:class:`~gtpslam_env.config.ConfigError` naming the scenario.
+
+Every scenario keeps the paper's game (1/d interaction at σ_b = 0.05, the paper's weights):
+the passing, merging and giving way below come from the equilibrium, not from scripted
+manoeuvres. The drivers' lane plans say only where each driver wants to be; where plans
+conflict (a faster driver behind a slower one in the same lane, a merger aimed at an occupied
+stretch, two drivers changing into the same gap), the interaction terms decide who moves.
+
+========== ======= ==========================================================================
+scenario   N       what happens
+========== ======= ==========================================================================
+highway    4       the paper's: 1 km, 3 lanes, 30 m/s, four lane changes (the default)
+overtaking 8       speeds spread ±15 % around 30 m/s; faster drivers start behind slower ones
+                   in their lane and pass them (and one another) on the 3 lanes
+merge      6       an on-ramp (lane 0, ends at ``ramp_end`` = 450 m) beside a 2-lane road; the
+                   three ramp drivers must join lane 1 among the three drivers already there
+dense      16      4 lanes, gaps of about two car lengths, 8 lane changes into occupied lanes
+========== ======= ==========================================================================
+
+This module is data only (no imports from the package), so the config can read it.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+# Keys a scenario sets per vehicle: a subset of its vehicles keeps these entries.
+PER_VEHICLE_KEYS = ("start_lanes", "start_offsets", "speeds")
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """One scenario of the suite: a name, one line of description and its config defaults."""
+
+    name: str
+    description: str
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    gym_id: str = ""
+
+    @property
+    def n_vehicles(self) -> int | None:
+        lanes = self.defaults.get("start_lanes")
+        return None if lanes is None else len(lanes)
+
+
+def _spec(name: str, description: str, defaults: dict[str, Any]) -> ScenarioSpec:
+    return ScenarioSpec(name, description, defaults, f"gtpslam_env/{name.capitalize()}-v0")
+
+
+SCENARIOS: dict[str, ScenarioSpec] = {
+    spec.name: spec
+    for spec in (
+        _spec("highway", "the paper's 4-vehicle, 1 km, 3-lane highway at 30 m/s (the default)", {}),
+        _spec(
+            "overtaking",
+            "8 vehicles at speeds spread ±15 % around 30 m/s; faster drivers come up behind slower ones and pass",
+            {
+                "road_length": 1000.0,
+                "lanes_count": 3,
+                "start_lanes": [1, 1, 0, 0, 2, 2, 1, 0],
+                "start_offsets": [20.0, 75.0, 10.0, 70.0, 0.0, 55.0, 150.0, 130.0],
+                "speeds": [34.5, 28.5, 33.0, 27.0, 33.5, 26.5, 25.5, 30.0],
+                "lane_changes": [],
+                "landmarks_count": 24,
+            },
+        ),
+        _spec(
+            "merge",
+            "an on-ramp that ends at 450 m beside a 2-lane road; its drivers join between the drivers already there",
+            {
+                "road_length": 800.0,
+                "lanes_count": 3,
+                "ramp_end": 450.0,
+                "start_lanes": [1, 1, 1, 0, 0, 0, 2],
+                "start_offsets": [60.0, 30.0, 0.0, 65.0, 35.0, 5.0, 30.0],
+                "speeds": None,
+                "lane_changes": [[3, 40, 1], [4, 40, 1], [5, 40, 1]],
+                "landmarks_count": 16,
+            },
+        ),
+        _spec(
+            "dense",
+            "16 vehicles on 4 lanes with gaps of about two car lengths and conflicting lane changes",
+            {
+                "road_length": 600.0,
+                "lanes_count": 4,
+                "start_lanes": [1, 2, 0, 3, 1, 2, 0, 3, 1, 2, 0, 3, 1, 2, 0, 3],
+                "start_offsets": [
+                    60.0,
+                    65.0,
+                    62.0,
+                    67.0,
+                    45.0,
+                    50.0,
+                    47.0,
+                    52.0,
+                    30.0,
+                    35.0,
+                    32.0,
+                    37.0,
+                    15.0,
+                    20.0,
+                    17.0,
+                    22.0,
+                ],  # fmt: skip
+                "speeds": None,
+                "lane_changes": [[0, 30, 2], [1, 30, 1], [6, 30, 1], [7, 30, 2], [8, 50, 0], [11, 50, 2]],
+                "landmarks_count": 16,
+            },
+        ),
+    )
+}
+
+DEFAULT_SCENARIO = "highway"
+
+
+def names() -> tuple[str, ...]:
+    """The scenario names, the default first."""
+    return tuple(SCENARIOS)
+
+
+def defaults(name: str) -> dict[str, Any]:
+    """A deep copy of scenario ``name``'s config defaults (``KeyError`` for an unknown name)."""
+    return copy.deepcopy(dict(SCENARIOS[name].defaults))
+
+
+def first_vehicles(name: str, n: int) -> dict[str, Any]:
+    """The config of scenario ``name`` with only its first ``n`` vehicles (their starts, speeds
+    and lane changes): the same road with fewer drivers, for scaling studies."""
+    spec = SCENARIOS[name]
+    total = spec.n_vehicles
+    if total is None:
+        from gtpslam_env.config import default_config
+
+        total = len(default_config()["start_lanes"])
+        base = {k: default_config()[k] for k in ("start_lanes", "start_offsets", "lane_changes")}
+    else:
+        base = defaults(name)
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= total:
+        raise ValueError(f"n = {n!r} vehicles: scenario {name!r} has {total}, expected an integer in [1, {total}]")
+    out: dict[str, Any] = {"scenario": name}
+    for key in PER_VEHICLE_KEYS:
+        if base.get(key) is not None:
+            out[key] = list(base[key])[:n]
+    out["lane_changes"] = [c for c in base.get("lane_changes", []) if c[0] < n]
+    return out

@@ -1,0 +1,45 @@
+"""The default config reproduces, to 1e-9, what the code gave before per-vehicle speeds and the
+scenario suite: ``data/reference_default.npz`` was written by the original code (commit 0ca6bc4,
+``play_episode`` of the paper preset's default config, open-loop drivers at σ = 0.3 and feedback
+drivers, and the gtp-slam and bundle-adjustment estimates of the first)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import agents
+import estimators
+
+REFERENCE = Path(__file__).parent / "data" / "reference_default.npz"
+
+
+@pytest.fixture(scope="module")
+def reference():
+    with np.load(REFERENCE) as data:
+        return {k: data[k] for k in data.files}
+
+
+@pytest.fixture(scope="module")
+def open_loop_log():
+    return agents.play_episode(config={"noise_std": 0.3}, seed=50811456)
+
+
+def test_default_open_loop_episode_reproduces(reference, open_loop_log):
+    np.testing.assert_allclose(open_loop_log.states, reference["open_states"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(open_loop_log.controls, reference["open_controls"], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["gtp-slam", "bundle-adjustment"])
+def test_default_estimates_reproduce(reference, open_loop_log, name):
+    estimate = estimators.make(name).estimate(open_loop_log.problem())
+    np.testing.assert_allclose(estimate.states, reference[f"open_{name}_states"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(estimate.landmarks, reference[f"open_{name}_landmarks"], rtol=0, atol=1e-9)
+
+
+def test_default_feedback_episode_reproduces(reference):
+    log = agents.play_episode(seed=3, drivers="feedback")
+    np.testing.assert_allclose(log.states, reference["feedback_states"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(log.controls, reference["feedback_controls"], rtol=0, atol=1e-9)
