@@ -234,8 +234,7 @@ class FeedbackNash:
             u[:, t] = np.clip(self._controls[idx, step + t] - P[t] @ dev, -self.max_yaw_rate, self.max_yaw_rate)
             x[:, t + 1] = dynamics.step(x[:, t], u[:, t], g.speed[idx], g.dt)
         sub = replace(
-            g.players(idx),
-            lane_targets=g.lane_targets[idx, step : end + 1],
+            g.players(idx).window(step, end),
             initial_states=x[:, 0],
             initial_std=np.zeros((idx.size, 3)),
         )

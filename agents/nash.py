@@ -180,8 +180,7 @@ class RecedingHorizonNash:
     def _replan(self, step: int, states: np.ndarray) -> None:
         end = self.game.horizon if self.horizon is None else min(step + self.horizon, self.game.horizon)
         sub = replace(
-            self.game,
-            lane_targets=self.game.lane_targets[:, step : end + 1].copy(),
+            self.game.window(step, end),
             initial_states=states.copy(),
             initial_std=np.zeros_like(states),
         )

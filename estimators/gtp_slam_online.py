@@ -157,7 +157,7 @@ class GTPSLAMOnlineOptions:
 
 def _cut(game: Game, k: int) -> Game:
     """``game`` over steps ``0 … k`` (its lane targets cut)."""
-    return replace(game, lane_targets=np.asarray(game.lane_targets)[:, : k + 1].copy())
+    return game.window(0, k)
 
 
 class GTPSLAMOnline(OptionsEstimator):

@@ -144,7 +144,7 @@ def cut_problem(problem: Problem, k: int) -> Problem:
     last = np.full(problem.n_players, -1, dtype=np.int64)
     np.maximum.at(last, rel.target, rel.step)
     last[problem.observer] = min(int(problem.last_sensed_steps[problem.observer]), k)
-    game = replace(problem.game, lane_targets=np.asarray(problem.game.lane_targets)[:, : k + 1].copy())
+    game = problem.game.window(0, k)
     return Problem(
         game=game,
         observations=Observations(lm, rel, odo),

@@ -1,7 +1,10 @@
 """gtpslam-env: the GTP-SLAM highway benchmark on highway-env.
 
 ``gym.make("gtpslam_env/Highway-v0")`` is the ego's single-agent view;
-:func:`parallel_env` is the four-vehicle PettingZoo ``ParallelEnv``.
+:func:`parallel_env` is the four-vehicle PettingZoo ``ParallelEnv``. The scenario suite
+(:mod:`gtpslam_env.scenarios`) has one Gymnasium id per scenario
+(``gtpslam_env/Overtaking-v0``, ``gtpslam_env/Merge-v0``, ``gtpslam_env/Dense-v0``) and
+``parallel_env(config={"scenario": "merge"})`` (or ``parallel_env(scenario="merge")``).
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import gymnasium
 
 from gtpslam_env.config import ConfigError, default_config, horizon, validate_config
 from gtpslam_env.log import EpisodeLog, LogFormatError
+from gtpslam_env.scenarios import SCENARIOS
 
 if TYPE_CHECKING:
     from gtpslam_env.envs.parallel import HighwayParallelEnv
@@ -23,6 +27,7 @@ __all__ = [
     "EpisodeLog",
     "LogFormatError",
     "default_config",
+    "make_env",
     "parallel_env",
     "validate_config",
     "__version__",
@@ -36,10 +41,41 @@ if "gtpslam_env/Highway-v0" not in gymnasium.registry:
         entry_point="gtpslam_env.envs.single:HighwaySlamEnv",
         max_episode_steps=horizon(default_config()),
     )
+for _spec in SCENARIOS.values():
+    if _spec.name != "highway" and _spec.gym_id not in gymnasium.registry:
+        gymnasium.register(
+            id=_spec.gym_id,
+            entry_point="gtpslam_env:make_env",
+            kwargs={"scenario": _spec.name},
+            max_episode_steps=horizon(validate_config({"scenario": _spec.name})),
+        )
 
 
-def parallel_env(config: dict[str, Any] | None = None, render_mode: str | None = None) -> HighwayParallelEnv:
-    """The four-vehicle PettingZoo ``ParallelEnv`` (:class:`gtpslam_env.envs.HighwayParallelEnv`)."""
+def _with_scenario(config: dict[str, Any] | None, scenario: str | None) -> dict[str, Any] | None:
+    if scenario is None:
+        return config
+    given = (config or {}).get("scenario", scenario)
+    if given != scenario:
+        raise ConfigError(
+            f"config['scenario'] = {given!r} contradicts the scenario {scenario!r} of this constructor: "
+            "leave it out, or use the constructor of that scenario"
+        )
+    return {**(config or {}), "scenario": scenario}
+
+
+def make_env(scenario: str = "highway", config: dict[str, Any] | None = None, **kwargs: Any):
+    """The single-agent env of ``scenario`` (the entry point of the suite's Gymnasium ids):
+    :class:`gtpslam_env.envs.HighwaySlamEnv` with ``config["scenario"] = scenario``."""
+    from gtpslam_env.envs.single import HighwaySlamEnv
+
+    return HighwaySlamEnv(config=_with_scenario(config, scenario), **kwargs)
+
+
+def parallel_env(
+    config: dict[str, Any] | None = None, render_mode: str | None = None, *, scenario: str | None = None
+) -> HighwayParallelEnv:
+    """The PettingZoo ``ParallelEnv`` (:class:`gtpslam_env.envs.HighwayParallelEnv`), one agent per
+    vehicle; ``scenario`` (or ``config["scenario"]``) picks the scenario (default ``"highway"``)."""
     from gtpslam_env.envs.parallel import HighwayParallelEnv
 
-    return HighwayParallelEnv(config=config, render_mode=render_mode)
+    return HighwayParallelEnv(config=_with_scenario(config, scenario), render_mode=render_mode)

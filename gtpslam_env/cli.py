@@ -537,6 +537,7 @@ register(
     run_speed,
 )
 
+from gtpslam_env import interaction as _interaction  # noqa: E402, F401  (registers "scenario")
 
 if __name__ == "__main__":
     sys.exit(main())

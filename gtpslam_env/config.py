@@ -71,6 +71,12 @@ def default_config() -> dict[str, Any]:
         "sigma_control": 0.03,  # [rad/s]
         "sigma_dynamics": [3e-4, 3e-4, 3e-5],  # (x [m], y [m], θ [rad])
         "sigma_interaction": 0.05,  # [1/m], on b = 1/distance
+        # the traffic extensions of the game (gtpslam_env.game; off in the paper's highway):
+        # proximity: [a, b] semi-axes [m] (along, across the road) of the safety ellipse; None: off
+        "proximity": None,
+        "sigma_proximity": 0.05,  # σ_p of the hinge max(0, 1 − e)
+        "road_margin": None,  # [m] the road term keeps each centre this far inside the edges; None: off
+        "sigma_road": 0.1,  # [m]
         # --- the front ends ------------------------------------------------------
         "opponent": "nash-feedback",  # policy of the non-ego vehicles (Gymnasium); see gtpslam_env.opponents
         "opponent_options": {},
@@ -244,6 +250,10 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "sigma_control": _number(0.0, strict_lo=True),
     "sigma_dynamics": _vector(3, lo=1e-12),
     "sigma_interaction": _number(0.0, strict_lo=True),
+    "proximity": _optional(_vector(2, lo=1e-3)),
+    "sigma_proximity": _number(0.0, strict_lo=True),
+    "road_margin": _optional(_number(0.0)),
+    "sigma_road": _number(0.0, strict_lo=True),
     "opponent": _string_or_none,
     "opponent_options": _mapping,
     "estimator": _string_or_none,

@@ -13,6 +13,9 @@ heading        wrap(θ) / σ_heading              x_0 … x_K
 control effort u / σ_control                    u_0 … u_{K-1}
 dynamics       (f(x_k, u_k) − x_{k+1}) / σ_dyn  k = 0 … K−1 (θ wrapped)
 interaction    (1 / ‖p_i − p_j‖) / σ_b          each pair, x_0 … x_K (symmetric)
+proximity      max(0, 1 − e_ij) / σ_p           each pair, x_0 … x_K (symmetric; off by default)
+road           (max(0, y_lo − p_y)              x_0 … x_K (off by default)
+               + max(0, p_y − y_hi)) / σ_road
 landmark       (h(x, ℓ) − z) / σ (β wrapped)    each landmark return (ego's objective)
 relative       (h̄(x_o, x_t) − z) / σ            each inter-vehicle return (pairwise)
 odometry       (u − z) / σ                      each odometry return (observer's own u)
@@ -23,6 +26,22 @@ heading, effort, dynamics and, for the observer, its landmark and odometry retur
 terms it shares with each other player (interaction, and the returns between them).
 Pairwise terms are symmetric, so the game is a potential game with potential
 ``p = Σ_i C^i + Σ_{i<j} C^{ij}`` (:func:`potential_residuals`).
+
+The proximity and road terms extend the paper's game for traffic that must pass, merge and
+give way (the ``overtaking``, ``merge`` and ``dense`` scenarios; the paper's ``highway`` has
+them off). With the paper's weights alone, drivers of different speeds close to 3 m of each
+other (centre to centre: a collision of two 5 m cars) and push slower drivers off the road,
+because 1/d costs ``(1/(d·σ_b))²`` = 44 at 3 m, no more than a lane offset of 6.7 m.
+
+- proximity: ``e_ij = ‖((x_i − x_j)/a, (y_i − y_j)/b)‖`` is the distance in units of a safety
+  ellipse with semi-axes ``a`` along the road and ``b`` across it (``proximity_length``,
+  ``proximity_width``); the residual ``max(0, 1 − e)/σ_p`` is zero outside the ellipse and
+  grows linearly inside (its cost, a squared hinge, is continuously differentiable). It
+  acts only when two cars are about to touch, so lane keeping beside a car in the next lane
+  (``e > 1`` there) costs nothing extra.
+- road: ``y_lo``/``y_hi`` ``(N, K+1)`` are the lateral limits of each driver's centre at each
+  step (the road's edges at its nominal position ``x_0 + v·k·dt``, inset by half a car;
+  an on-ramp's lane ends there), so a driver keeps its car on the road.
 """
 
 from __future__ import annotations
@@ -65,9 +84,23 @@ class Game:
     initial_states: np.ndarray  # (N, 3)
     initial_std: np.ndarray  # (N, 3)
     interactions: bool = True
+    # the traffic extensions (module docstring); the defaults are the paper's game
+    proximity_length: float = 0.0  # [m] safety-ellipse semi-axis along the road; 0: no proximity term
+    proximity_width: float = 0.0  # [m] semi-axis across the road
+    sigma_proximity: float = 1.0  # σ_p of the hinge 1 − e (dimensionless)
+    road_low: np.ndarray | None = None  # (N, K+1) lowest centre y [m] of each driver's state; None: no road term
+    road_high: np.ndarray | None = None  # (N, K+1) highest centre y [m]
+    sigma_road: float = 1.0  # [m]
 
     def __post_init__(self) -> None:
-        n = int(np.shape(self.lane_targets)[0])
+        shape = np.shape(self.lane_targets)
+        for name in ("road_low", "road_high"):
+            value = getattr(self, name)
+            if value is not None and np.shape(value) != shape:
+                raise ValueError(f"{name} must have the lane targets' shape {shape}, got {np.shape(value)}")
+        if (self.road_low is None) != (self.road_high is None):
+            raise ValueError("road_low and road_high go together: give both or neither")
+        n = int(shape[0])
         speed = np.asarray(self.speed, dtype=float)
         if speed.ndim == 0:
             speed = np.full(n, float(speed))
@@ -82,6 +115,22 @@ class Game:
     @property
     def horizon(self) -> int:
         return int(self.lane_targets.shape[1] - 1)
+
+    @property
+    def proximity(self) -> bool:
+        """Whether the proximity term is on (and interactions are)."""
+        return self.interactions and self.proximity_length > 0.0 and self.proximity_width > 0.0
+
+    @property
+    def road(self) -> bool:
+        """Whether the road term is on."""
+        return self.road_low is not None
+
+    def window(self, start: int, end: int) -> Game:
+        """The game of steps ``start … end`` (its time-indexed fields sliced; initial states kept)."""
+        cut = slice(int(start), int(end) + 1)
+        road = {} if not self.road else {"road_low": self.road_low[:, cut], "road_high": self.road_high[:, cut]}
+        return replace(self, lane_targets=self.lane_targets[:, cut], **road)
 
     def fixed_initial(self, i: int) -> bool:
         """Whether player ``i``'s initial state is known exactly."""
@@ -103,6 +152,8 @@ class Game:
             sigma_control=self.sigma_control[idx],
             initial_states=self.initial_states[idx],
             initial_std=self.initial_std[idx],
+            road_low=None if self.road_low is None else self.road_low[idx],
+            road_high=None if self.road_high is None else self.road_high[idx],
         )
 
 
@@ -198,6 +249,42 @@ def interaction_residual_jacobians(
     return hi, -hi
 
 
+def proximity_residual(
+    states_i: np.ndarray, states_j: np.ndarray, length: float, width: float, sigma: float
+) -> np.ndarray:
+    """The proximity hinge ``max(0, 1 − e)/σ_p`` of each pair (module docstring), ``(..., 1)``."""
+    e = np.hypot((states_i[..., 0] - states_j[..., 0]) / length, (states_i[..., 1] - states_j[..., 1]) / width)
+    return (np.maximum(0.0, 1.0 - e) / sigma)[..., None]
+
+
+def proximity_residual_jacobians(
+    states_i: np.ndarray, states_j: np.ndarray, length: float, width: float, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """∂r/∂x_i and ∂r/∂x_j of :func:`proximity_residual`, each ``(..., 1, 3)`` (zero outside the ellipse)."""
+    dx = (states_i[..., 0] - states_j[..., 0]) / length
+    dy = (states_i[..., 1] - states_j[..., 1]) / width
+    e = np.hypot(dx, dy)
+    scale = np.where(e < 1.0, -1.0 / (np.maximum(e, 1e-9) * sigma), 0.0)
+    hi = np.zeros(dx.shape + (1, 3))
+    hi[..., 0, 0] = scale * dx / length
+    hi[..., 0, 1] = scale * dy / width
+    return hi, -hi
+
+
+def road_residual(states: np.ndarray, low: np.ndarray, high: np.ndarray, sigma: float) -> np.ndarray:
+    """The road hinge ``(max(0, y_lo − p_y) + max(0, p_y − y_hi))/σ_road``, ``(..., 1)``."""
+    y = states[..., 1]
+    return ((np.maximum(0.0, low - y) + np.maximum(0.0, y - high)) / sigma)[..., None]
+
+
+def road_residual_jacobian(states: np.ndarray, low: np.ndarray, high: np.ndarray, sigma: float) -> np.ndarray:
+    """∂r/∂x of :func:`road_residual`, ``(..., 1, 3)``."""
+    y = states[..., 1]
+    h = np.zeros(y.shape + (1, 3))
+    h[..., 0, 1] = (np.where(y > high, 1.0, 0.0) - np.where(y < low, 1.0, 0.0)) / sigma
+    return h
+
+
 def landmark_residual(states: np.ndarray, landmarks: np.ndarray, values: np.ndarray, std: np.ndarray) -> np.ndarray:
     r = sensors.range_bearing(states, landmarks) - values
     r[..., 1] = wrap_angle(r[..., 1])
@@ -220,7 +307,13 @@ def _unary_residuals(i: int, states: np.ndarray, controls: np.ndarray, game: Gam
     parts.append(heading_residual(x, game.sigma_heading[i]))
     parts.append(control_residual(u, game.sigma_control[i]))
     parts.append(dynamics_residual(x[:-1], u, x[1:], game.speed[i], game.dt, game.sigma_dynamics))
+    if game.road:
+        parts.append(road_residual(x, game.road_low[i], game.road_high[i], game.sigma_road))
     return parts
+
+
+def _proximity(states_i: np.ndarray, states_j: np.ndarray, game: Game) -> np.ndarray:
+    return proximity_residual(states_i, states_j, game.proximity_length, game.proximity_width, game.sigma_proximity)
 
 
 def _pair_residuals(
@@ -229,6 +322,8 @@ def _pair_residuals(
     parts = []
     if game.interactions:
         parts.append(interaction_residual(states[i], states[j], game.sigma_interaction))
+    if game.proximity:
+        parts.append(_proximity(states[i], states[j], game))
     if observations is not None:
         rel = observations.relative_returns
         mask = ((rel.observer == i) & (rel.target == j)) | ((rel.observer == j) & (rel.target == i))
@@ -322,18 +417,24 @@ def potential(states: np.ndarray, controls: np.ndarray, game: Game, **kwargs) ->
 def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: Game) -> np.ndarray:
     """Each player's stage cost ``(N,)`` on reaching states ``x_k`` ``(N, 3)`` with ``u_{k-1}``.
 
-    Lane tracking, heading and control effort plus the interaction with every other
-    player. The dynamics term is left out: the simulator satisfies it by construction
-    (process noise is the world's, not the player's). The RL reward
+    Lane tracking, heading and control effort (and the road term, if on) plus the interaction
+    (and proximity, if on) with every other player. The dynamics term is left out: the
+    simulator satisfies it by construction (process noise is the world's, not the player's). The RL reward
     (:mod:`gtpslam_env.reward`) charges a bounded transform of it.
     """
     lane = lane_residual(states_k, game.lane_targets[:, k], game.sigma_lane)[:, 0]
     heading = heading_residual(states_k, game.sigma_heading)[:, 0]
     effort = control_residual(controls_prev, game.sigma_control)[:, 0]
     cost = lane**2 + heading**2 + effort**2
+    if game.road:
+        cost = cost + road_residual(states_k, game.road_low[:, k], game.road_high[:, k], game.sigma_road)[:, 0] ** 2
     if game.interactions and game.n_players > 1:
         with np.errstate(divide="ignore"):  # the diagonal (a player with itself) is dropped
             b = interaction_residual(states_k[:, None, :], states_k[None, :, :], game.sigma_interaction)[..., 0]
         np.fill_diagonal(b, 0.0)
         cost = cost + (b**2).sum(axis=1)
+        if game.proximity:
+            p = _proximity(states_k[:, None, :], states_k[None, :, :], game)[..., 0]
+            np.fill_diagonal(p, 0.0)
+            cost = cost + (p**2).sum(axis=1)
     return cost

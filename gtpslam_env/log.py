@@ -314,7 +314,8 @@ class EpisodeLog:
                 out[f"{prefix}/{f.name}"] = np.asarray(getattr(rec, f.name))
         for prefix, game in (("true_game", self.true_game), ("nominal_game", self.nominal_game)):
             for f in fields(game):
-                out[f"{prefix}/{f.name}"] = np.asarray(getattr(game, f.name))
+                if getattr(game, f.name) is not None:  # an optional term that is off is left out
+                    out[f"{prefix}/{f.name}"] = np.asarray(getattr(game, f.name))
         return out
 
     @classmethod
@@ -355,7 +356,7 @@ _KIND_NAMES = {np.floating: "a float dtype", np.integer: "an integer dtype", np.
 
 
 def _cut(game: Game, steps: int) -> Game:
-    return replace(game, lane_targets=np.asarray(game.lane_targets)[:, : steps + 1].copy())
+    return game.window(0, steps)
 
 
 def _check(
@@ -494,4 +495,17 @@ def _game(a, prefix: str, n: int, k1: int) -> Game:
         initial_states=f("initial_states", shape=(n, 3)),
         initial_std=f("initial_std", shape=(n, 3)),
         interactions=bool(interactions),
+        **_traffic_terms(a, prefix, n, k1),
     )
+
+
+def _traffic_terms(a, prefix: str, n: int, k1: int) -> dict[str, Any]:
+    """The proximity and road terms' fields (absent in logs of games without them: their defaults)."""
+    out: dict[str, Any] = {}
+    for name in ("proximity_length", "proximity_width", "sigma_proximity", "sigma_road"):
+        if f"{prefix}/{name}" in a:
+            out[name] = float(_check(a, f"{prefix}/{name}", np.floating, shape=()))
+    for name in ("road_low", "road_high"):
+        if f"{prefix}/{name}" in a:
+            out[name] = _check(a, f"{prefix}/{name}", np.floating, shape=(n, k1))
+    return out

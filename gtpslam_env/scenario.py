@@ -49,6 +49,14 @@ class StraightRoad:
         half = self.lane_width / 2
         return float(self.lane_centers[0] - half), float(self.lane_centers[-1] + half)
 
+    def lower_edge(self, x: np.ndarray) -> np.ndarray:
+        """The road's lowest y [m] at each ``x``: lane 0's edge, or lane 1's beyond a ramp's end."""
+        lo = self.edges[0]
+        x = np.asarray(x, dtype=float)
+        if self.ramp_end is None:
+            return np.full(x.shape, lo)
+        return np.where(x > self.ramp_end, lo + self.lane_width, lo)
+
     def off_road(self, states: np.ndarray) -> np.ndarray:
         """Whether each state's centre ``(..., 3)`` is beyond a road edge: ``(...)`` bool."""
         lo, hi = self.edges
@@ -123,6 +131,31 @@ def nominal_initial_states(config: Mapping[str, Any]) -> np.ndarray:
     return nominal
 
 
+def traffic_terms(
+    config: Mapping[str, Any], road: StraightRoad, nominal: np.ndarray, speeds: np.ndarray, horizon: int
+) -> dict[str, Any]:
+    """The game's proximity and road fields of a config (:mod:`gtpslam_env.game`; empty when off).
+
+    The road limits of driver ``i`` at step ``k`` are the road's edges at its nominal position
+    ``x̄_0 + v_i·k·dt``, inset by ``road_margin``: time-indexed like its lane targets.
+    """
+    out: dict[str, Any] = {}
+    if config.get("proximity") is not None:
+        a, b = config["proximity"]
+        out.update(
+            proximity_length=float(a), proximity_width=float(b), sigma_proximity=float(config["sigma_proximity"])
+        )
+    margin = config.get("road_margin")
+    if margin is not None:
+        x = nominal[:, :1] + speeds[:, None] * float(config["dt"]) * np.arange(horizon + 1)[None, :]
+        out.update(
+            road_low=road.lower_edge(x) + margin,
+            road_high=np.full(x.shape, road.edges[1] - margin),
+            sigma_road=float(config["sigma_road"]),
+        )
+    return out
+
+
 def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenario:
     """Build the scenario of one episode from a validated config and a seed."""
     streams = random_streams(seed)
@@ -144,11 +177,13 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     plan = lane_plan(config, k)
     targets = centers[plan]
     ones = np.ones(n)
+    speeds = vehicle_speeds(config)
     common = dict(
-        speed=vehicle_speeds(config),
+        speed=speeds,
         dt=float(config["dt"]),
         sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
         sigma_interaction=float(config["sigma_interaction"]),
+        **traffic_terms(config, road, nominal, speeds, k),
     )
     told_objectives = dict(
         lane_targets=targets.astype(float),

@@ -309,6 +309,47 @@ class InteractionTerm(CustomTerm):
         return r, jac
 
 
+class ProximityTerm(InteractionTerm):
+    """Proximity ``max(0, 1 − e)/σ_p`` (:func:`gtpslam_env.game.proximity_residual`) for a list of
+    player pairs: one factor per step, laid out as :class:`InteractionTerm`."""
+
+    def _compute(self, xa, xb):
+        g = self.game
+        args = (g.proximity_length, g.proximity_width, g.sigma_proximity)
+        r = game_terms.proximity_residual(xa, xb, *args)[..., 0]  # (M, P)
+        ha, hb = game_terms.proximity_residual_jacobians(xa, xb, *args)
+        ha = to_pose_tangent(ha, xa[..., 2])[..., 0, :]  # (M, P, 3)
+        hb = to_pose_tangent(hb, xb[..., 2])[..., 0, :]
+        jac = {p: ha * ma + hb * mb for p, (ma, mb) in self._masks.items()}
+        return r, jac
+
+
+class RoadTerm(CustomTerm):
+    """Road ``(max(0, y_lo − p_y) + max(0, p_y − y_hi))/σ_road`` of player ``i``: a factor per variable state."""
+
+    def __init__(self, i: int, game: Game, layout: Layout) -> None:
+        super().__init__()
+        self.i, self.game = i, game
+        self.steps = np.arange(layout.first_step(i), game.horizon + 1)
+        for m, k in enumerate(self.steps.tolist()):
+            self._add([state_key(i, k)], (0,), m, 1)
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        g, s = self.game, self.steps
+        return states[self.i, s], g.road_low[self.i, s], g.road_high[self.i, s]
+
+    def _values_inputs(self, m, values):
+        g, k = self.game, int(self.steps[m])
+        x = pose_array(values.atPose2(state_key(self.i, k)))
+        return x[None], g.road_low[self.i, k : k + 1], g.road_high[self.i, k : k + 1]
+
+    def _compute(self, x, low, high):
+        sigma = self.game.sigma_road
+        r = game_terms.road_residual(x, low, high, sigma)  # (M, 1)
+        h = game_terms.road_residual_jacobian(x, low, high, sigma)
+        return r, {0: to_pose_tangent(h, x[..., 2])}  # (M, 1, 3)
+
+
 class RelativeTerm(CustomTerm):
     """Inter-vehicle returns ``(h̄(x_o, x_t) − z)/σ``: one factor per step.
 
@@ -475,6 +516,8 @@ def build_problem(
         add_heading(graph, i, game, steps)
         add_control_effort(graph, i, game)
         terms.append(DynamicsTerm(i, game, layout, base[0]))
+        if game.road:
+            terms.append(RoadTerm(i, game, layout))
 
     if objective is None:
         pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
@@ -482,6 +525,8 @@ def build_problem(
         pairs = [(objective, j) for j in range(n) if j != objective]
     if game.interactions and pairs:
         terms.append(InteractionTerm(pairs, game, layout, base[0]))
+    if game.proximity and pairs:
+        terms.append(ProximityTerm(pairs, game, layout, base[0]))
 
     if observations is not None:
         rel = observations.relative_returns

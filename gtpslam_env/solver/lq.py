@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -160,21 +161,43 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
     r_heading = game_terms.heading_residual(states, sigma_heading)
     own = np.einsum("nkdc,nkde->nkce", j_lane, j_lane) + np.einsum("nkdc,nkde->nkce", j_heading, j_heading)
     own_grad = np.einsum("nkdc,nkd->nkc", j_lane, r_lane) + np.einsum("nkdc,nkd->nkc", j_heading, r_heading)
+    if game.road:
+        j_road = game_terms.road_residual_jacobian(states, game.road_low, game.road_high, game.sigma_road)
+        r_road = game_terms.road_residual(states, game.road_low, game.road_high, game.sigma_road)
+        own = own + np.einsum("nkdc,nkde->nkce", j_road, j_road)
+        own_grad = own_grad + np.einsum("nkdc,nkd->nkc", j_road, r_road)
     Q = np.zeros((n_players, k_max + 1, n, n))
     q = np.zeros((n_players, k_max + 1, n))
     for i in range(n_players):
         s = slice(3 * i, 3 * i + 3)
         Q[i, :, s, s] = own[i]
         q[i, :, s] = own_grad[i]
+    pair_terms = []
     if game.interactions:
+        sigma = game.sigma_interaction
+        pair_terms.append(
+            (
+                partial(game_terms.interaction_residual, sigma=sigma),
+                partial(game_terms.interaction_residual_jacobians, sigma=sigma),
+            )
+        )
+    if game.proximity:
+        args = (game.proximity_length, game.proximity_width, game.sigma_proximity)
+        pair_terms.append(
+            (
+                lambda a, b: game_terms.proximity_residual(a, b, *args),
+                lambda a, b: game_terms.proximity_residual_jacobians(a, b, *args),
+            )
+        )
+    for residual_of, jacobians_of in pair_terms:
         for i in range(n_players):
             for j in range(i + 1, n_players):
-                hi, hj = game_terms.interaction_residual_jacobians(states[i], states[j], game.sigma_interaction)
+                hi, hj = jacobians_of(states[i], states[j])
                 jac = np.zeros((k_max + 1, 1, n))
                 jac[:, :, 3 * i : 3 * i + 3] = hi
                 jac[:, :, 3 * j : 3 * j + 3] = hj
                 gn = np.einsum("kdc,kde->kce", jac, jac)
-                residual = game_terms.interaction_residual(states[i], states[j], game.sigma_interaction)
+                residual = residual_of(states[i], states[j])
                 grad = np.einsum("kdc,kd->kc", jac, residual)
                 Q[i] += gn  # the pairwise term is in both players' objectives
                 Q[j] += gn

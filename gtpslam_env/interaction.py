@@ -1,0 +1,230 @@
+"""How much the drivers of a scenario interact: ``python -m gtpslam_env scenario NAME [--seeds N]``.
+
+Per seed, the scenario's true game (:func:`gtpslam_env.scenario.make_scenario`) is solved twice
+from the same true starts: the open-loop Nash equilibrium (IBR, as the drivers play it) and the
+same game with the interaction terms off (:meth:`gtpslam_env.game.Game.without_interactions`:
+each driver's plan if nobody else were on the road). A vehicle's **departure** is the largest
+distance, over the horizon, between its equilibrium and its non-interacting positions: what the
+game moved it. The episode is then played with the default drivers (:func:`agents.play_episode`)
+and scored for its smallest gap, lane changes and collisions.
+
+Printed per scenario: the smallest centre-to-centre gap between two driving vehicles (the
+played episodes' minimum), the departures (median and maximum over every vehicle of every
+seed), the lane changes per episode, and in how many seeds two equilibrium drivers collided.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env.config import validate_config
+from gtpslam_env.scenarios import names as scenario_names
+
+
+@dataclass(frozen=True)
+class SeedInteraction:
+    """One seed's interaction figures."""
+
+    seed: int
+    departures: np.ndarray  # (N,) [m], per vehicle
+    equilibrium_gap: float  # [m], smallest gap of the open-loop equilibrium
+    gap: float  # [m], smallest gap of the played episode while both vehicles drove
+    lane_changes: int  # in the played episode, all vehicles
+    collided: bool  # two vehicles collided in the played episode
+    off_road: bool  # a vehicle left the road in the played episode
+    converged: bool  # the equilibrium's IBR converged
+
+
+@dataclass(frozen=True)
+class ScenarioInteraction:
+    """A scenario's interaction figures over seeds (see the module docstring)."""
+
+    scenario: str
+    drivers: str
+    seeds: tuple[SeedInteraction, ...]
+
+    @property
+    def departures(self) -> np.ndarray:
+        """Every vehicle's departure of every seed [m], pooled."""
+        return np.concatenate([s.departures for s in self.seeds])
+
+    @property
+    def collisions(self) -> int:
+        """Seeds with a collision between two drivers."""
+        return sum(s.collided for s in self.seeds)
+
+    def summary(self) -> dict[str, float | int | str]:
+        """The printed row."""
+        d = self.departures
+        return {
+            "scenario": self.scenario,
+            "vehicles": int(self.seeds[0].departures.size),
+            "seeds": len(self.seeds),
+            "drivers": self.drivers,
+            "smallest_gap": float(min(s.gap for s in self.seeds)),
+            "equilibrium_gap": float(min(s.equilibrium_gap for s in self.seeds)),
+            "departure_median": float(np.median(d)),
+            "departure_max": float(d.max()),
+            "lane_changes": float(np.mean([s.lane_changes for s in self.seeds])),
+            "collisions": self.collisions,
+            "off_road": sum(s.off_road for s in self.seeds),
+            "converged": sum(s.converged for s in self.seeds),
+        }
+
+
+def departures(equilibrium_states: np.ndarray, free_states: np.ndarray) -> np.ndarray:
+    """Each vehicle's largest distance ``(N,)`` [m] between two ``(N, K+1, 3)`` trajectories."""
+    diff = np.asarray(equilibrium_states)[..., :2] - np.asarray(free_states)[..., :2]
+    return np.hypot(diff[..., 0], diff[..., 1]).max(axis=1)
+
+
+def smallest_gap(states: np.ndarray, finish_steps: np.ndarray | None = None) -> float:
+    """The smallest centre distance [m] between two vehicles of ``(N, K+1, 3)`` while both drove
+    (``finish_steps`` ``(N,)``: the last step each drove; ``None`` or −1: all of them)."""
+    states = np.asarray(states)
+    n, k1 = states.shape[:2]
+    if n < 2:
+        return float("inf")
+    last = np.full(n, k1 - 1) if finish_steps is None else np.where(finish_steps < 0, k1 - 1, finish_steps)
+    i, j = np.triu_indices(n, 1)
+    d = np.hypot(*(states[i, :, :2] - states[j, :, :2]).transpose(2, 0, 1))  # (pairs, K+1)
+    steps = np.arange(k1)
+    d = np.where(steps[None, :] <= np.minimum(last[i], last[j])[:, None], d, np.inf)
+    return float(d.min())
+
+
+def count_lane_changes(states: np.ndarray, centers: np.ndarray, settle: float = 1.0) -> int:
+    """Lane changes of all vehicles: arrivals within ``settle`` [m] of another lane's centre than
+    the last one reached (the start lane: the nearest centre)."""
+    total = 0
+    for y in np.asarray(states)[..., 1]:
+        near = np.abs(y[:, None] - centers[None, :]) < settle  # (K+1, lanes)
+        lane = int(np.argmin(np.abs(centers - y[0])))
+        for row in near:
+            hit = np.flatnonzero(row)
+            if hit.size and int(hit[0]) != lane:
+                lane, total = int(hit[0]), total + 1
+    return total
+
+
+def measure_seed(
+    config: Mapping[str, Any], seed: int, drivers: str = "open-loop", **solver_options: Any
+) -> SeedInteraction:
+    """The interaction figures of one seed of a validated ``config``."""
+    import agents
+    from agents.nash import solve_equilibrium
+    from gtpslam_env.scenario import make_scenario
+
+    sc = make_scenario(config, seed)
+    eq = solve_equilibrium(sc.true_game, **solver_options)
+    free = solve_equilibrium(sc.true_game.without_interactions(), **solver_options)
+    options = dict(solver_options)
+    if drivers == "open-loop":  # the drivers' own solve, warm-started at this one (it certifies it)
+        options["initial"] = (eq.states, eq.controls)
+    log = agents.play_episode(config=dict(config), seed=seed, drivers=drivers, **options)
+    collided, off = _events(log, sc)
+    return SeedInteraction(
+        seed=int(seed),
+        departures=departures(eq.states, free.states),
+        equilibrium_gap=smallest_gap(eq.states),
+        gap=smallest_gap(log.states, log.finish_steps),
+        lane_changes=count_lane_changes(log.states, sc.lane_centers),
+        collided=collided,
+        off_road=off,
+        converged=bool(eq.converged),
+    )
+
+
+def _events(log, scenario) -> tuple[bool, bool]:
+    """Whether the played episode had a collision / a vehicle off the road (re-tested on its states)."""
+    from gtpslam_env.simulation import VEHICLE_LENGTH, VEHICLE_WIDTH, rectangles_overlap
+
+    states = log.states
+    n, k1 = states.shape[:2]
+    last = np.where(log.finish_steps < 0, k1 - 1, log.finish_steps)
+    steps = np.arange(k1)
+    driving = steps[None, :] <= last[:, None]  # (N, K+1)
+    off = bool(np.any(scenario.road.off_road(states) & driving))
+    i, j = np.triu_indices(n, 1)
+    both = driving[i] & driving[j]
+    d = np.hypot(*(states[i, :, :2] - states[j, :, :2]).transpose(2, 0, 1))
+    pi, kk = np.nonzero(both & (d < np.hypot(VEHICLE_LENGTH, VEHICLE_WIDTH)))
+    hit = rectangles_overlap(states[i[pi], kk], states[j[pi], kk], VEHICLE_LENGTH, VEHICLE_WIDTH) if pi.size else []
+    return bool(np.any(hit)), off
+
+
+def measure(
+    scenario: str,
+    seeds: int | Sequence[int] = 5,
+    config: Mapping[str, Any] | None = None,
+    drivers: str = "open-loop",
+    **solver_options: Any,
+) -> ScenarioInteraction:
+    """The interaction figures of ``scenario`` over ``seeds`` (a count: seeds 0…N−1, or the seeds)."""
+    cfg = validate_config({**(config or {}), "scenario": scenario})
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
+    rows = tuple(measure_seed(cfg, s, drivers, **solver_options) for s in seed_list)
+    return ScenarioInteraction(scenario, drivers, rows)
+
+
+def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The printed table of :meth:`ScenarioInteraction.summary` rows."""
+    head = (
+        f"{'scenario':<11} {'N':>3} {'seeds':>5} {'drivers':<9} {'gap [m]':>8} {'eq gap':>7} "
+        f"{'dep med':>8} {'dep max':>8} {'lanechg':>8} {'collide':>8} {'offroad':>8} {'conv':>5}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(
+            f"{r['scenario']:<11} {r['vehicles']:>3} {r['seeds']:>5} {r['drivers']:<9} {r['smallest_gap']:>8.2f} "
+            f"{r['equilibrium_gap']:>7.2f} {r['departure_median']:>8.2f} {r['departure_max']:>8.2f} "
+            f"{r['lane_changes']:>8.1f} {r['collisions']:>8} {r['off_road']:>8} {r['converged']:>5}"
+        )
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``scenario`` command's options."""
+    p.add_argument("names", nargs="*", metavar="NAME", help=f"scenarios (default all: {', '.join(scenario_names())})")
+    p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 (default 5)")
+    p.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
+    p.add_argument(
+        "--drivers", choices=("open-loop", "feedback"), default="open-loop", help="the played episodes' drivers"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the interaction table of the named scenarios."""
+    from gtpslam_env.config import ConfigError
+
+    chosen = args.names or list(scenario_names())
+    unknown = [n for n in chosen if n not in scenario_names()]
+    if unknown:
+        raise ConfigError(f"unknown scenario {unknown[0]!r}: expected one of {', '.join(scenario_names())}")
+    if args.seeds < 1:
+        raise ConfigError(f"--seeds {args.seeds}: expected an integer >= 1")
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    rows = []
+    for name in chosen:
+        rows.append(measure(name, seeds, drivers=args.drivers).summary())
+        print(format_table(rows[-1:]) if len(rows) == 1 else format_table(rows[-1:]).splitlines()[-1], flush=True)
+    return 0
+
+
+def _register() -> None:
+    from gtpslam_env.cli import register
+
+    register(
+        "scenario",
+        "measure how much a scenario's drivers interact (departure from non-interacting plans, gaps, collisions)",
+        add_arguments,
+        run,
+    )
+
+
+_register()
