@@ -20,14 +20,16 @@ def play_episode(
     seed: int | None = 0,
     *,
     method: str = "ibr",
-    drivers: str = "open-loop",
+    drivers: str | None = None,
     render_mode: str | None = None,
     **solver_options: Any,
 ) -> EpisodeLog:
     """Run one episode of the PettingZoo environment with all vehicles played by Nash
     drivers and return its :class:`~gtpslam_env.log.EpisodeLog`.
 
-    ``drivers="open-loop"`` (default): the drivers solve the game with their true
+    ``drivers``: ``None`` (default) is the scenario's default drivers
+    (:attr:`gtpslam_env.scenarios.ScenarioSpec.drivers`: ``"open-loop"`` for the paper's highway).
+    ``drivers="open-loop"``: the drivers solve the game with their true
     objectives from their true (perturbed) initial states (one solve shared by all) and
     replay that plan; the simulator's process noise makes the world depart from it.
     ``drivers="feedback"``: every vehicle, ego included, plays its feedback Nash strategy
@@ -38,6 +40,11 @@ def play_episode(
     """
     import gtpslam_env
 
+    if drivers is None:
+        from gtpslam_env.config import validate_config
+        from gtpslam_env.scenarios import SCENARIOS
+
+        drivers = SCENARIOS[validate_config(config)["scenario"]].drivers
     if drivers not in DRIVERS:
         raise ValueError(f"drivers must be one of {DRIVERS}, got {drivers!r}")
     env = gtpslam_env.parallel_env(config=config, render_mode=render_mode)

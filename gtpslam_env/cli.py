@@ -515,6 +515,7 @@ SPEED_MODULES = {
     "start_bias": "gtpslam_env.speed.start_bias",
     "online": "gtpslam_env.speed.online",
     "covariance": "gtpslam_env.speed.covariance",
+    "scale": "gtpslam_env.speed.scale",
 }
 
 

@@ -23,21 +23,22 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.config import validate_config
+from gtpslam_env.scenarios import SCENARIOS
 from gtpslam_env.scenarios import names as scenario_names
 
 
 @dataclass(frozen=True)
 class SeedInteraction:
-    """One seed's interaction figures."""
+    """One seed's interaction figures (the equilibrium's are ``None`` for a seed only played)."""
 
     seed: int
-    departures: np.ndarray  # (N,) [m], per vehicle
-    equilibrium_gap: float  # [m], smallest gap of the open-loop equilibrium
     gap: float  # [m], smallest gap of the played episode while both vehicles drove
     lane_changes: int  # in the played episode, all vehicles
     collided: bool  # two vehicles collided in the played episode
     off_road: bool  # a vehicle left the road in the played episode
-    converged: bool  # the equilibrium's IBR converged
+    departures: np.ndarray | None = None  # (N,) [m], per vehicle
+    equilibrium_gap: float | None = None  # [m], smallest gap of the open-loop equilibrium
+    converged: bool | None = None  # the equilibrium's IBR converged
 
 
 @dataclass(frozen=True)
@@ -49,9 +50,14 @@ class ScenarioInteraction:
     seeds: tuple[SeedInteraction, ...]
 
     @property
+    def solved(self) -> tuple[SeedInteraction, ...]:
+        """The seeds whose equilibrium and non-interacting plans were solved."""
+        return tuple(s for s in self.seeds if s.departures is not None)
+
+    @property
     def departures(self) -> np.ndarray:
-        """Every vehicle's departure of every seed [m], pooled."""
-        return np.concatenate([s.departures for s in self.seeds])
+        """Every vehicle's departure of every solved seed [m], pooled."""
+        return np.concatenate([s.departures for s in self.solved])
 
     @property
     def collisions(self) -> int:
@@ -61,19 +67,21 @@ class ScenarioInteraction:
     def summary(self) -> dict[str, float | int | str]:
         """The printed row."""
         d = self.departures
+        solved = self.solved
         return {
             "scenario": self.scenario,
-            "vehicles": int(self.seeds[0].departures.size),
-            "seeds": len(self.seeds),
+            "vehicles": int(solved[0].departures.size),
+            "seeds": len(solved),
+            "played": len(self.seeds),
             "drivers": self.drivers,
             "smallest_gap": float(min(s.gap for s in self.seeds)),
-            "equilibrium_gap": float(min(s.equilibrium_gap for s in self.seeds)),
+            "equilibrium_gap": float(min(s.equilibrium_gap for s in solved)),
             "departure_median": float(np.median(d)),
             "departure_max": float(d.max()),
             "lane_changes": float(np.mean([s.lane_changes for s in self.seeds])),
             "collisions": self.collisions,
             "off_road": sum(s.off_road for s in self.seeds),
-            "converged": sum(s.converged for s in self.seeds),
+            "converged": sum(bool(s.converged) for s in solved),
         }
 
 
@@ -113,30 +121,36 @@ def count_lane_changes(states: np.ndarray, centers: np.ndarray, settle: float = 
 
 
 def measure_seed(
-    config: Mapping[str, Any], seed: int, drivers: str = "open-loop", **solver_options: Any
+    config: Mapping[str, Any], seed: int, drivers: str | None = None, *, solve: bool = True, **solver_options: Any
 ) -> SeedInteraction:
-    """The interaction figures of one seed of a validated ``config``."""
+    """The interaction figures of one seed of a validated ``config`` (``drivers`` of the played
+    episode: ``None`` is the scenario's default; ``solve=False``: only play and score it)."""
     import agents
     from agents.nash import solve_equilibrium
     from gtpslam_env.scenario import make_scenario
 
+    drivers = drivers or SCENARIOS[config["scenario"]].drivers
     sc = make_scenario(config, seed)
-    eq = solve_equilibrium(sc.true_game, **solver_options)
-    free = solve_equilibrium(sc.true_game.without_interactions(), **solver_options)
-    options = dict(solver_options)
-    if drivers == "open-loop":  # the drivers' own solve, warm-started at this one (it certifies it)
-        options["initial"] = (eq.states, eq.controls)
+    options, solved = dict(solver_options), {}
+    if solve:
+        eq = solve_equilibrium(sc.true_game, **solver_options)
+        free = solve_equilibrium(sc.true_game.without_interactions(), **solver_options)
+        solved = dict(
+            departures=departures(eq.states, free.states),
+            equilibrium_gap=smallest_gap(eq.states),
+            converged=bool(eq.converged),
+        )
+        if drivers == "open-loop":  # the drivers' own solve, warm-started at this one (it certifies it)
+            options["initial"] = (eq.states, eq.controls)
     log = agents.play_episode(config=dict(config), seed=seed, drivers=drivers, **options)
     collided, off = _events(log, sc)
     return SeedInteraction(
         seed=int(seed),
-        departures=departures(eq.states, free.states),
-        equilibrium_gap=smallest_gap(eq.states),
         gap=smallest_gap(log.states, log.finish_steps),
         lane_changes=count_lane_changes(log.states, sc.lane_centers),
         collided=collided,
         off_road=off,
-        converged=bool(eq.converged),
+        **solved,
     )
 
 
@@ -162,26 +176,37 @@ def measure(
     scenario: str,
     seeds: int | Sequence[int] = 5,
     config: Mapping[str, Any] | None = None,
-    drivers: str = "open-loop",
+    drivers: str | None = None,
+    played: int | Sequence[int] | None = None,
     **solver_options: Any,
 ) -> ScenarioInteraction:
-    """The interaction figures of ``scenario`` over ``seeds`` (a count: seeds 0…N−1, or the seeds)."""
+    """The interaction figures of ``scenario`` over ``seeds`` (a count: seeds 0…N−1, or the seeds);
+    ``drivers``: of the played episodes (``None``: the scenario's default); ``played``: more seeds
+    only played and scored for gaps and collisions (no equilibrium solves)."""
     cfg = validate_config({**(config or {}), "scenario": scenario})
-    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
-    rows = tuple(measure_seed(cfg, s, drivers, **solver_options) for s in seed_list)
-    return ScenarioInteraction(scenario, drivers, rows)
+    drivers = drivers or SCENARIOS[scenario].drivers
+
+    def as_list(value):
+        return [] if value is None else list(range(value)) if isinstance(value, int) else [int(s) for s in value]
+
+    seed_list = as_list(seeds)
+    rows = [measure_seed(cfg, s, drivers, **solver_options) for s in seed_list]
+    extra = [s for s in as_list(played) if s not in seed_list]
+    rows += [measure_seed(cfg, s, drivers, solve=False, **solver_options) for s in extra]
+    return ScenarioInteraction(scenario, drivers, tuple(rows))
 
 
 def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """The printed table of :meth:`ScenarioInteraction.summary` rows."""
     head = (
-        f"{'scenario':<11} {'N':>3} {'seeds':>5} {'drivers':<9} {'gap [m]':>8} {'eq gap':>7} "
+        f"{'scenario':<11} {'N':>3} {'seeds':>5} {'played':>6} {'drivers':<9} {'gap [m]':>8} {'eq gap':>7} "
         f"{'dep med':>8} {'dep max':>8} {'lanechg':>8} {'collide':>8} {'offroad':>8} {'conv':>5}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
-            f"{r['scenario']:<11} {r['vehicles']:>3} {r['seeds']:>5} {r['drivers']:<9} {r['smallest_gap']:>8.2f} "
+            f"{r['scenario']:<11} {r['vehicles']:>3} {r['seeds']:>5} {r['played']:>6} {r['drivers']:<9} "
+            f"{r['smallest_gap']:>8.2f} "
             f"{r['equilibrium_gap']:>7.2f} {r['departure_median']:>8.2f} {r['departure_max']:>8.2f} "
             f"{r['lane_changes']:>8.1f} {r['collisions']:>8} {r['off_road']:>8} {r['converged']:>5}"
         )
@@ -191,10 +216,23 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``scenario`` command's options."""
     p.add_argument("names", nargs="*", metavar="NAME", help=f"scenarios (default all: {', '.join(scenario_names())})")
+    from gtpslam_env.cli import config_argument
+
     p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 (default 5)")
+    p.add_argument("--config", type=config_argument, default=None, help="config overrides on top of each scenario")
     p.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     p.add_argument(
-        "--drivers", choices=("open-loop", "feedback"), default="open-loop", help="the played episodes' drivers"
+        "--collision-seeds",
+        type=int,
+        default=None,
+        help="play seeds first-seed..first-seed+M-1 for the gaps and collisions (default: --seeds); "
+        "those beyond --seeds are only played, not solved",
+    )
+    p.add_argument(
+        "--drivers",
+        choices=("open-loop", "feedback"),
+        default=None,
+        help="the played episodes' drivers (default: the scenario's)",
     )
 
 
@@ -209,9 +247,10 @@ def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ConfigError(f"--seeds {args.seeds}: expected an integer >= 1")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
+    played = None if args.collision_seeds is None else range(args.first_seed, args.first_seed + args.collision_seeds)
     rows = []
     for name in chosen:
-        rows.append(measure(name, seeds, drivers=args.drivers).summary())
+        rows.append(measure(name, seeds, config=args.config, drivers=args.drivers, played=played).summary())
         print(format_table(rows[-1:]) if len(rows) == 1 else format_table(rows[-1:]).splitlines()[-1], flush=True)
     return 0
 

@@ -48,6 +48,9 @@ class ScenarioSpec:
     description: str
     defaults: Mapping[str, Any] = field(default_factory=dict)
     gym_id: str = ""
+    # the drivers of agents.play_episode(drivers=None): "open-loop" (replay of the equilibrium
+    # solved from the true starts) or "feedback" (feedback Nash strategies on the true states)
+    drivers: str = "open-loop"
 
     @property
     def n_vehicles(self) -> int | None:

@@ -1,2 +1,2 @@
-"""Speed benchmarks (``gtpslam speed env|solver|estimators|start_bias|online|covariance``): scripts
+"""Speed benchmarks (``gtpslam speed env|solver|estimators|start_bias|online|covariance|scale``): scripts
 that print figures."""

@@ -1,0 +1,116 @@
+"""Scale, one run: the Nash solve, the estimators and an env step against the number of vehicles.
+
+    python -m gtpslam_env speed scale [--vehicles 4 8 12 16] [--seeds 1] [--estimators gtp-slam bundle-adjustment]
+
+On the ``dense`` road (:mod:`gtpslam_env.scenarios`) with its first N vehicles
+(:func:`gtpslam_env.scenarios.first_vehicles`), per N and seed:
+
+- Nash solve: :func:`agents.solve_equilibrium` (IBR, the drivers' solve) of the true game;
+- the episode played by those drivers (:func:`agents.play_episode`, warm-started at that solve);
+- each estimator's ``estimate(log.problem())`` (after one warm-up call at the smallest N);
+- an env step: the ParallelEnv stepped with zero yaw rates over one episode (no rendering), per step.
+
+Every time is the median over seeds; the ratio columns divide by the first N's time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+DEFAULT_VEHICLES = (4, 8, 12, 16)
+DEFAULT_ESTIMATORS = ("gtp-slam", "bundle-adjustment")
+SCENARIO = "dense"
+
+
+def env_step_seconds(config: dict, seed: int) -> float:
+    """Mean wall time [s] of one ParallelEnv step (zero yaw rates, the whole episode)."""
+    import gtpslam_env
+
+    env = gtpslam_env.parallel_env(config={**config, "initial_state_std": [0.0, 0.0, 0.0]})
+    zero = {agent: np.zeros(1, dtype=np.float32) for agent in env.possible_agents}
+    env.reset(seed=seed)
+    steps, start = 0, time.perf_counter()
+    while env.agents:
+        env.step({agent: zero[agent] for agent in env.agents})
+        steps += 1
+    elapsed = time.perf_counter() - start
+    env.close()
+    return elapsed / max(steps, 1)
+
+
+def measure(
+    vehicles: Sequence[int] = DEFAULT_VEHICLES,
+    seeds: int = 1,
+    specs: Sequence[str] = DEFAULT_ESTIMATORS,
+    scenario: str = SCENARIO,
+) -> list[dict[str, float]]:
+    """One row per N: median wall times [s] over ``seeds`` of the solve, each estimator and an env step."""
+    import agents
+    import estimators
+    from gtpslam_env.config import validate_config
+    from gtpslam_env.scenario import make_scenario
+    from gtpslam_env.scenarios import first_vehicles
+
+    built = []
+    for spec in specs:
+        name, options = estimators.parse_spec(spec)
+        built.append((spec, estimators.make(name, **options)))
+    rows, warmed = [], False
+    for n in vehicles:
+        config = validate_config(first_vehicles(scenario, int(n)))
+        times: dict[str, list[float]] = {"nash": [], "env_step": [], **{spec: [] for spec, _ in built}}
+        for seed in range(seeds):
+            sc = make_scenario(config, seed)
+            t0 = time.perf_counter()
+            eq = agents.solve_equilibrium(sc.true_game)
+            times["nash"].append(time.perf_counter() - t0)
+            log = agents.play_episode(config=dict(config), seed=seed, initial=(eq.states, eq.controls))
+            problem = log.problem()
+            for spec, est in built:
+                if not warmed:
+                    est.estimate(problem)  # imports and caches
+                t0 = time.perf_counter()
+                est.estimate(problem)
+                times[spec].append(time.perf_counter() - t0)
+            warmed = True
+            times["env_step"].append(env_step_seconds(dict(config), seed))
+        rows.append({"vehicles": int(n), **{k: float(np.median(v)) for k, v in times.items()}})
+    return rows
+
+
+def format_table(rows: Sequence[dict[str, float]], specs: Sequence[str]) -> str:
+    """The printed table: times and ratios to the first row."""
+    columns = ["nash", *specs, "env_step"]
+    head = f"{'N':>3} " + " ".join(f"{c + ' [s]':>22} {'x':>5}" for c in columns)
+    lines = [head, "-" * len(head)]
+    first = rows[0]
+    for r in rows:
+        cells = []
+        for c in columns:
+            value = r[c] * 1e3 if c == "env_step" else r[c]
+            unit = "ms" if c == "env_step" else "s"
+            cells.append(f"{value:>19.3f} {unit:<2} {r[c] / first[c]:>5.2f}")
+        lines.append(f"{r['vehicles']:>3} " + " ".join(cells))
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="gtpslam speed scale", description=__doc__.splitlines()[0])
+    p.add_argument("--vehicles", type=int, nargs="+", default=list(DEFAULT_VEHICLES), help="the N values")
+    p.add_argument("--seeds", type=int, default=1, help="seeds per N (default 1)")
+    p.add_argument("--estimators", nargs="+", default=list(DEFAULT_ESTIMATORS), help="estimator specs")
+    args = p.parse_args(argv)
+    if args.seeds < 1 or any(n < 1 for n in args.vehicles):
+        p.error("--seeds and --vehicles must be >= 1")
+    rows = measure(args.vehicles, args.seeds, args.estimators)
+    print(f"scale on the {SCENARIO!r} road, {args.seeds} seed(s) per N, one run (medians)")
+    print(format_table(rows, args.estimators))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,66 @@
+"""The interaction measure (``python -m gtpslam_env scenario``): its figures on hand-made
+trajectories, and one short run of the command."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gtpslam_env import interaction
+from gtpslam_env.cli import main
+
+
+def test_departure_is_each_vehicles_largest_distance():
+    a = np.zeros((2, 4, 3))
+    b = a.copy()
+    b[0, 2, :2] = [3.0, 4.0]
+    b[1, 1, 1] = -1.5
+    np.testing.assert_allclose(interaction.departures(a, b), [5.0, 1.5])
+
+
+def test_smallest_gap_counts_only_steps_both_drove():
+    s = np.zeros((3, 5, 3))
+    s[0, :, 0] = np.arange(5) * 10.0
+    s[1, :, 0] = np.arange(5) * 10.0 + 8.0
+    s[2, :, 0] = [100.0, 50.0, 45.0, 35.0, 30.0]  # meets vehicle 1 at step 3 (3 m apart)
+    assert interaction.smallest_gap(s) == pytest.approx(3.0)
+    assert interaction.smallest_gap(s, np.array([-1, 2, -1])) == pytest.approx(5.0)  # vehicles 0 and 2, step 3
+
+
+def test_lane_changes_count_arrivals_at_another_lane():
+    centers = np.array([0.0, 4.0, 8.0])
+    s = np.zeros((2, 6, 3))
+    s[0, :, 1] = [0.0, 1.5, 3.5, 4.2, 6.0, 8.1]  # 0 → 1 → 2
+    s[1, :, 1] = [4.0, 3.0, 2.5, 3.8, 4.0, 4.0]  # wanders, never arrives elsewhere
+    assert interaction.count_lane_changes(s, centers) == 2
+
+
+def test_events_flag_a_collision_and_leaving_the_road():
+    from types import SimpleNamespace
+
+    from gtpslam_env.config import validate_config
+    from gtpslam_env.scenario import make_scenario
+
+    sc = make_scenario(validate_config(), 0)
+    s = np.zeros((2, 3, 3))
+    s[0, :, 0] = [0.0, 10.0, 20.0]
+    s[1, :, 0] = [30.0, 20.0, 21.0]  # overlaps vehicle 0 at step 2
+    s[1, 2, 1] = 1.0
+    log = SimpleNamespace(states=s, finish_steps=np.array([-1, -1]))
+    assert interaction._events(log, sc) == (True, False)
+    s[1, 2, 1] = 20.0  # far off the road, no contact
+    assert interaction._events(log, sc) == (False, True)
+
+
+def test_the_scenario_command_prints_a_row(capsys):
+    assert main(["scenario", "highway", "--seeds", "1", "--collision-seeds", "2", "--config", '{"horizon": 20}']) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "dep med" in out[0]
+    row = out[-1].split()
+    assert row[:5] == ["highway", "4", "1", "2", "open-loop"]  # scenario, N, seeds solved, played, drivers
+    assert int(row[-3]) == 0  # no collision in the first 20 steps of the default world
+
+
+def test_the_scenario_command_rejects_an_unknown_name(capsys):
+    assert main(["scenario", "roundabout"]) == 2
+    assert "roundabout" in capsys.readouterr().err
