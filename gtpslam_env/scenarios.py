@@ -58,8 +58,14 @@ class ScenarioSpec:
         return None if lanes is None else len(lanes)
 
 
-def _spec(name: str, description: str, defaults: dict[str, Any]) -> ScenarioSpec:
-    return ScenarioSpec(name, description, defaults, f"gtpslam_env/{name.capitalize()}-v0")
+# The traffic extensions of the game (gtpslam_env.game) that every scenario but the paper's uses:
+# a safety ellipse of 10 m (two car lengths) along the road and 4 m (a lane) across it, and the road
+# limits with the centre kept 1 m (half a car) inside the edges.
+TRAFFIC: dict[str, Any] = {"proximity": [10.0, 4.0], "road_margin": 1.0}
+
+
+def _spec(name: str, description: str, defaults: dict[str, Any], drivers: str = "open-loop") -> ScenarioSpec:
+    return ScenarioSpec(name, description, defaults, f"gtpslam_env/{name.capitalize()}-v0", drivers)
 
 
 SCENARIOS: dict[str, ScenarioSpec] = {
@@ -70,58 +76,65 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "overtaking",
             "8 vehicles at speeds spread ±15 % around 30 m/s; faster drivers come up behind slower ones and pass",
             {
-                "road_length": 1000.0,
+                "road_length": 600.0,
                 "lanes_count": 3,
                 "start_lanes": [1, 1, 0, 0, 2, 2, 1, 0],
-                "start_offsets": [20.0, 75.0, 10.0, 70.0, 0.0, 55.0, 150.0, 130.0],
-                "speeds": [34.5, 28.5, 33.0, 27.0, 33.5, 26.5, 25.5, 30.0],
+                "start_offsets": [20.0, 70.0, 0.0, 60.0, 10.0, 80.0, 130.0, 120.0],
+                "speeds": [34.5, 27.0, 33.5, 26.0, 33.0, 25.5, 28.0, 26.5],
                 "lane_changes": [],
-                "landmarks_count": 24,
+                "landmarks_count": 16,
+                **TRAFFIC,
             },
+            drivers="feedback",
         ),
         _spec(
             "merge",
-            "an on-ramp that ends at 450 m beside a 2-lane road; its drivers join between the drivers already there",
+            "an on-ramp that ends at 300 m beside a 2-lane road; its drivers join between the drivers already there",
             {
-                "road_length": 800.0,
+                "road_length": 450.0,
                 "lanes_count": 3,
-                "ramp_end": 450.0,
+                "ramp_end": 300.0,
                 "start_lanes": [1, 1, 1, 0, 0, 0, 2],
-                "start_offsets": [60.0, 30.0, 0.0, 65.0, 35.0, 5.0, 30.0],
-                "speeds": None,
-                "lane_changes": [[3, 40, 1], [4, 40, 1], [5, 40, 1]],
-                "landmarks_count": 16,
+                "start_offsets": [60.0, 30.0, 0.0, 62.0, 32.0, 2.0, 45.0],
+                "speeds": [31.0, 31.0, 31.0, 27.0, 27.0, 27.0, 30.0],
+                "lane_changes": [[3, 20, 1], [4, 20, 1], [5, 20, 1]],
+                "landmarks_count": 12,
+                **TRAFFIC,
             },
+            drivers="feedback",
         ),
         _spec(
             "dense",
-            "16 vehicles on 4 lanes with gaps of about two car lengths and conflicting lane changes",
+            "16 vehicles on 4 lanes, gaps of about two car lengths, speeds ±5 %: passes in a full road",
             {
-                "road_length": 600.0,
+                "road_length": 300.0,
                 "lanes_count": 4,
-                "start_lanes": [1, 2, 0, 3, 1, 2, 0, 3, 1, 2, 0, 3, 1, 2, 0, 3],
+                "start_lanes": [0, 1, 2, 3] * 4,
                 "start_offsets": [
-                    60.0,
-                    65.0,
-                    62.0,
-                    67.0,
                     45.0,
-                    50.0,
-                    47.0,
-                    52.0,
+                    52.5,
+                    45.0,
+                    52.5,
                     30.0,
-                    35.0,
-                    32.0,
-                    37.0,
+                    37.5,
+                    30.0,
+                    37.5,
                     15.0,
-                    20.0,
-                    17.0,
-                    22.0,
-                ],  # fmt: skip
-                "speeds": None,
-                "lane_changes": [[0, 30, 2], [1, 30, 1], [6, 30, 1], [7, 30, 2], [8, 50, 0], [11, 50, 2]],
-                "landmarks_count": 16,
+                    22.5,
+                    15.0,
+                    22.5,
+                    0.0,
+                    7.5,
+                    0.0,
+                    7.5,
+                ],
+                "speeds": [28.5] * 4 + [31.5] * 4 + [28.5] * 4 + [31.5] * 4,  # every other row faster
+                "lane_changes": [],
+                "sigma_interaction": 0.1,
+                "landmarks_count": 12,
+                **TRAFFIC,
             },
+            drivers="feedback",
         ),
     )
 }
