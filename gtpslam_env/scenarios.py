@@ -9,24 +9,36 @@ layers and checks the result: a user key that contradicts the scenario (``speeds
 ``start_offsets`` of another length than the scenario's vehicles) is a
 :class:`~gtpslam_env.config.ConfigError` naming the scenario.
 
-Every scenario keeps the paper's game (1/d interaction at σ_b = 0.05, the paper's weights):
-the passing, merging and giving way below come from the equilibrium, not from scripted
-manoeuvres. The drivers' lane plans say only where each driver wants to be; where plans
-conflict (a faster driver behind a slower one in the same lane, a merger aimed at an occupied
-stretch, two drivers changing into the same gap), the interaction terms decide who moves.
+The paper's ``highway`` keeps the paper's game exactly. The other scenarios add the traffic
+extensions of the game (:mod:`gtpslam_env.game`: a proximity hinge on a 10 m × 4 m safety
+ellipse, and road limits; :data:`TRAFFIC`), used by the world's drivers and by the game every
+estimator is told, because with the paper's 1/d term alone drivers of different speeds close to
+3 m and pass each other through the road's edge. ``dense`` also halves the paper's 1/d weight
+(σ_b = 0.1 instead of 0.05): in a road this full, the paper's weight charges a lane change more
+for the cars beside the target slot than a 4 m lane error costs, so nobody changes lanes.
+The drivers' lane plans say only where each driver wants to be; the passing, merging and
+giving way come from the equilibrium, not from scripted manoeuvres.
 
-========== ======= ==========================================================================
-scenario   N       what happens
-========== ======= ==========================================================================
-highway    4       the paper's: 1 km, 3 lanes, 30 m/s, four lane changes (the default)
-overtaking 8       speeds spread ±15 % around 30 m/s; faster drivers start behind slower ones
-                   in their lane and pass them (and one another) on the 3 lanes
-merge      6       an on-ramp (lane 0, ends at ``ramp_end`` = 450 m) beside a 2-lane road; the
-                   three ramp drivers must join lane 1 among the three drivers already there
-dense      16      4 lanes, gaps of about two car lengths, 8 lane changes into occupied lanes
-========== ======= ==========================================================================
+========== == ========= ======================================================================
+scenario   N drivers   what happens
+========== == ========= ======================================================================
+highway    4 open-loop the paper's: 1 km, 3 lanes, 30 m/s, four lane changes (the default)
+overtaking 8 feedback  600 m, 3 lanes, speeds 25.5–34.5 m/s (±15 %): in every lane a faster
+                       driver starts behind a slower one and passes it
+merge      7 feedback  450 m; an on-ramp (lane 0) that ends at 300 m beside a 2-lane road; its
+                       three drivers (27 m/s) join lane 1 between the three drivers there (31 m/s)
+dense      16 feedback 300 m, 4 lanes, rows of four 15 m apart (two car lengths of gap), every
+                       other row 10 % faster: passes through a full road
+========== == ========= ======================================================================
 
-This module is data only (no imports from the package), so the config can read it.
+Drivers (``agents.play_episode(drivers=None)``): open-loop replays of the per-seed equilibrium
+collided in ``overtaking`` and ``dense`` (the process noise and the start perturbation move
+drivers that pass at 3–4 m), so their default drivers play the feedback Nash strategies
+(:mod:`agents.feedback`), which react to the true states. ``merge`` uses them too, although its
+open-loop replays did not collide in the four seeds tried: one solve per scenario (cached across
+seeds) instead of one per seed keeps the suite's drivers alike and 100-seed checks affordable.
+
+This module imports nothing from the package at import time, so the config can read it.
 """
 
 from __future__ import annotations
