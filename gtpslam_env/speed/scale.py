@@ -85,15 +85,12 @@ def measure(
 def format_table(rows: Sequence[dict[str, float]], specs: Sequence[str]) -> str:
     """The printed table: times and ratios to the first row."""
     columns = ["nash", *specs, "env_step"]
-    head = f"{'N':>3} " + " ".join(f"{c + ' [s]':>22} {'x':>5}" for c in columns)
+    labels = {c: c + (" [ms]" if c == "env_step" else " [s]") for c in columns}
+    head = f"{'N':>3} " + " ".join(f"{labels[c]:>22} {'x':>5}" for c in columns)
     lines = [head, "-" * len(head)]
     first = rows[0]
     for r in rows:
-        cells = []
-        for c in columns:
-            value = r[c] * 1e3 if c == "env_step" else r[c]
-            unit = "ms" if c == "env_step" else "s"
-            cells.append(f"{value:>19.3f} {unit:<2} {r[c] / first[c]:>5.2f}")
+        cells = [f"{r[c] * (1e3 if c == 'env_step' else 1.0):>22.3f} {r[c] / first[c]:>5.2f}" for c in columns]
         lines.append(f"{r['vehicles']:>3} " + " ".join(cells))
     return "\n".join(lines)
 

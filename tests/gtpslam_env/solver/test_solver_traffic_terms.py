@@ -36,9 +36,7 @@ def _problems(seed):
     states, controls, _ = random_arrays(game, rng)
     states[..., 1] = rng.uniform(-2.0, 10.0, states.shape[:2])  # some beyond each road limit
     moved = (states + rng.normal(size=states.shape) * [0.5, 0.5, 0.05], controls + 0.1, None)
-    return game, [
-        (build_problem(game, objective, states, controls), moved) for objective in (0, 1, None)
-    ], rng
+    return game, [(build_problem(game, objective, states, controls), moved) for objective in (0, 1, None)], rng
 
 
 @pytest.mark.parametrize("seed", range(2))
