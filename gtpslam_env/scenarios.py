@@ -25,8 +25,8 @@ scenario   N drivers   what happens
 highway    4 open-loop the paper's: 1 km, 3 lanes, 30 m/s, four lane changes (the default)
 overtaking 8 feedback  600 m, 3 lanes, speeds 25.5–34.5 m/s (±15 %): in every lane a faster
                        driver starts behind a slower one and passes it
-merge      7 feedback  450 m; an on-ramp (lane 0) that ends at 300 m beside a 2-lane road; its
-                       three drivers (27 m/s) join lane 1 between the three drivers there (31 m/s)
+merge      8 feedback  450 m; an on-ramp (lane 0) that ends at 300 m beside a 2-lane road; its
+                       three drivers (27 m/s) join lane 1 between the four drivers there (31 m/s)
 dense      16 feedback 300 m, 4 lanes, rows of four 15 m apart (two car lengths of gap), every
                        other row 10 % faster: passes through a full road
 ========== == ========= ======================================================================
@@ -106,9 +106,9 @@ SCENARIOS: dict[str, ScenarioSpec] = {
                 "road_length": 450.0,
                 "lanes_count": 3,
                 "ramp_end": 300.0,
-                "start_lanes": [1, 1, 1, 0, 0, 0, 2],
-                "start_offsets": [60.0, 30.0, 0.0, 62.0, 32.0, 2.0, 45.0],
-                "speeds": [31.0, 31.0, 31.0, 27.0, 27.0, 27.0, 30.0],
+                "start_lanes": [1, 1, 1, 0, 0, 0, 2, 1],
+                "start_offsets": [60.0, 30.0, 0.0, 62.0, 32.0, 2.0, 45.0, -28.0],
+                "speeds": [31.0, 31.0, 31.0, 27.0, 27.0, 27.0, 30.0, 31.0],
                 "lane_changes": [[3, 20, 1], [4, 20, 1], [5, 20, 1]],
                 "landmarks_count": 12,
                 **TRAFFIC,
