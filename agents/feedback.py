@@ -266,11 +266,13 @@ def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str,
         game.sigma_dynamics,
         game.speed,
         nominal,
+        *(() if game.road_low is None else (game.road_low, game.road_high)),
     ):
         a = np.ascontiguousarray(np.asarray(arr, dtype=float))
         h.update(repr(a.shape).encode())
         h.update(a.tobytes())
     h.update(repr((game.dt, game.sigma_interaction, game.interactions, max_yaw_rate, method)).encode())
+    h.update(repr((game.proximity_length, game.proximity_width, game.sigma_proximity, game.sigma_road)).encode())
     h.update(repr(sorted(options.items())).encode())
     return h.hexdigest()
 
