@@ -27,8 +27,8 @@ overtaking 8 feedback  600 m, 3 lanes, speeds 25.5–34.5 m/s (±15 %): in every
                        driver starts behind a slower one and passes it
 merge      8 feedback  450 m; an on-ramp (lane 0) that ends at 300 m beside a 2-lane road; its
                        three drivers (27 m/s) join lane 1 between the four drivers there (31 m/s)
-dense      16 feedback 300 m, 4 lanes, rows of four 15 m apart (two car lengths of gap), every
-                       other row 10 % faster: passes through a full road
+dense      16 feedback 360 m, 4 lanes, four per lane 20 m apart (three car lengths of gap),
+                       eight lane changes into the gaps beside them (some into gaps others leave)
 ========== == ========= ======================================================================
 
 Drivers (``agents.play_episode(drivers=None)``): open-loop replays of the per-seed equilibrium
@@ -117,31 +117,18 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         ),
         _spec(
             "dense",
-            "16 vehicles on 4 lanes, gaps of about two car lengths, speeds ±5 %: passes in a full road",
+            "16 vehicles on 4 lanes, gaps of about two car lengths, eight lane changes into the gaps",
             {
-                "road_length": 300.0,
+                "road_length": 360.0,
                 "lanes_count": 4,
-                "start_lanes": [0, 1, 2, 3] * 4,
-                "start_offsets": [
-                    45.0,
-                    52.5,
-                    45.0,
-                    52.5,
-                    30.0,
-                    37.5,
-                    30.0,
-                    37.5,
-                    15.0,
-                    22.5,
-                    15.0,
-                    22.5,
-                    0.0,
-                    7.5,
-                    0.0,
-                    7.5,
-                ],
-                "speeds": [28.5] * 4 + [31.5] * 4 + [28.5] * 4 + [31.5] * 4,  # every other row faster
-                "lane_changes": [],
+                "start_lanes": [1, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3],
+                # four per lane, 20 m apart (three car lengths of gap), lanes 0 and 2 10 m ahead of 1 and 3
+                "start_offsets": [40.0, 10.0, 30.0, 50.0, 70.0, 0.0, 20.0, 60.0, 10.0, 30.0, 50.0, 70.0]
+                + [0.0, 20.0, 40.0, 60.0],
+                "speeds": None,
+                # [vehicle, step, lane]: each into the gap beside it, some into gaps that others leave
+                "lane_changes": [[2, 10, 1], [4, 20, 1], [12, 10, 2], [14, 20, 2], [5, 30, 0], [10, 30, 3]]
+                + [[7, 40, 2], [8, 40, 1]],
                 "sigma_interaction": 0.1,
                 "landmarks_count": 12,
                 **TRAFFIC,
