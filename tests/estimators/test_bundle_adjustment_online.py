@@ -185,7 +185,7 @@ def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on(lag):
     np.testing.assert_array_equal(failed.states[:, :20, :2], answers[19].states[:, :20, :2])
     np.testing.assert_array_equal(failed.states[0], np.vstack([answers[19].states[0], failed.states[0, 20]]))
     g = problem.game
-    predicted = dynamics.step(answers[19].states[0, 19], answers[19].controls[0, 18], g.speed, g.dt)
+    predicted = dynamics.step(answers[19].states[0, 19], answers[19].controls[0, 18], g.speed[0], g.dt)
     np.testing.assert_allclose(failed.states[0, 20], predicted)  # ... extended by the prediction
     previous = np.isin(failed.landmark_ids, answers[19].landmark_ids)
     np.testing.assert_array_equal(failed.landmarks[previous], answers[19].landmarks)
@@ -259,7 +259,7 @@ def test_when_isam2_keeps_failing_every_later_step_is_predicted_and_the_episode_
     assert run.estimate.diagnostics.extra["failed_updates"] == list(range(20, problem.horizon + 1))
     g = problem.game
     for k in (20, 40, problem.horizon):  # dead reckoning from the last estimate with its last control
-        expected = dynamics.step(answers[k - 1].states[0, k - 1], answers[19].controls[0, 18], g.speed, g.dt)
+        expected = dynamics.step(answers[k - 1].states[0, k - 1], answers[19].controls[0, 18], g.speed[0], g.dt)
         np.testing.assert_allclose(answers[k].states[0, k], expected)
     # Dead reckoning for 40 of 60 steps: measured 1.9 m (0.17 m when estimating); finite, metres, not a fit.
     assert 0.5 < rmse(run.estimate, log)["position"] < 5.0

@@ -113,7 +113,7 @@ def test_a_finished_vehicle_stops_growing():
         extra = answers[k].extra
         assert extra["grown_steps"] == [k, k, 60, k]
         x = answers[k].states[2]
-        tail = dynamics.rollout(x[60], np.zeros(k - 60), log.nominal_game.speed, log.dt)
+        tail = dynamics.rollout(x[60], np.zeros(k - 60), log.nominal_game.speed[2], log.dt)
         np.testing.assert_allclose(x[60:], tail, atol=1e-9)
         assert np.all(answers[k].controls[2, 60:] == 0.0)
     batch = estimators.make("gtp-slam").estimate(crashed.problem())

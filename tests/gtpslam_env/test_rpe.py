@@ -15,7 +15,7 @@ def straight_log(finish_steps=(3, 3)):
     """tiny_log: two vehicles driving straight (constant heading) for K = 3 steps of length ``step``."""
     log = tiny_log(finish_steps=finish_steps)
     np.testing.assert_allclose(log.states[..., 2], np.broadcast_to(log.states[:, :1, 2], (2, 4)), atol=1e-15)
-    return log, log.true_game.speed * log.dt
+    return log, float(log.true_game.speed[0]) * log.dt
 
 
 def test_a_constant_offset_of_the_whole_trajectory_has_no_relative_error():
