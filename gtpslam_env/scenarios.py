@@ -32,11 +32,10 @@ dense      16 feedback 360 m, 4 lanes, four per lane 20 m apart (three car lengt
 ========== == ========= ======================================================================
 
 Drivers (``agents.play_episode(drivers=None)``): open-loop replays of the per-seed equilibrium
-collided in ``overtaking`` and ``dense`` (the process noise and the start perturbation move
-drivers that pass at 3–4 m), so their default drivers play the feedback Nash strategies
-(:mod:`agents.feedback`), which react to the true states. ``merge`` uses them too, although its
-open-loop replays did not collide in the four seeds tried: one solve per scenario (cached across
-seeds) instead of one per seed keeps the suite's drivers alike and 100-seed checks affordable.
+collided in trial designs (overtaking: 1 of 2 seeds; a passing dense road: 1 of 1), because the
+process noise and the start perturbation move drivers that pass at 3–4 m, so the suite's default
+drivers play the feedback Nash strategies (:mod:`agents.feedback`), which react to the true
+states. They also cost one solve per scenario (cached across seeds) instead of one per seed.
 
 This module imports nothing from the package at import time, so the config can read it.
 """
