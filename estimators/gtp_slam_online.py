@@ -1,7 +1,7 @@
 """Online GTP-SLAM (``gtp-slam-online``): the estimation game's potential grown one step at a time
 in an ISAM2 (:class:`gtpslam_env.solver.isam.PythonLinearisedISAM2`), its estimate certified as
 a Nash equilibrium by iterative best response on a schedule (``certify_every``), with the start
-priors conditioned as the batch ``gtp-slam``'s. How and why, with measurements: docs/estimators/gtp-slam-online.md.
+priors conditioned as the batch ``gtp-slam``'s. How and why, with measurements: docs/online.md.
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ class GTPSLAMOnlineOptions:
 
 
 class GTPSLAMOnline(OptionsEstimator):
-    """Online GTP-SLAM (how it works: docs/estimators/gtp-slam-online.md): ``start``, then ``update`` once per step.
+    """Online GTP-SLAM (how it works: docs/online.md): ``start``, then ``update`` once per step.
 
     Options: ``certify_every`` (IBR certification every this many steps and at the last;
     0: the last step only), ``starts`` (``"conditional"``, default, or ``"free"``),
@@ -274,7 +274,7 @@ class GTPSLAMOnline(OptionsEstimator):
         else:
             u = float(self._controls[i, k - 2]) if k >= 2 else 0.0
         g = self._game
-        return dynamics.step(self._states[i, k - 1], u, g.speed, g.dt), u
+        return dynamics.step(self._states[i, k - 1], u, g.speed[i], g.dt), u
 
     def _callbacks(self) -> int:
         """The custom-factor callbacks answered so far (every term's :attr:`CustomTerm.evaluations`)."""
@@ -361,7 +361,7 @@ class GTPSLAMOnline(OptionsEstimator):
             last = int(self._grown[i])
             if last < k:
                 controls[i, last:] = 0.0
-                states[i, last:] = dynamics.rollout(states[i, last], controls[i, last:], g.speed, g.dt)
+                states[i, last:] = dynamics.rollout(states[i, last], controls[i, last:], g.speed[i], g.dt)
         return states, controls
 
     # --- certification and start conditioning -------------------------------------------

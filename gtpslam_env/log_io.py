@@ -111,7 +111,8 @@ def _arrays(log: Any) -> dict[str, np.ndarray]:
             out[f"{prefix}/{f.name}"] = np.asarray(getattr(rec, f.name))
     for prefix, game in (("true_game", log.true_game), ("nominal_game", log.nominal_game)):
         for f in fields(game):
-            out[f"{prefix}/{f.name}"] = np.asarray(getattr(game, f.name))
+            if getattr(game, f.name) is not None:  # an optional term that is off is left out
+                out[f"{prefix}/{f.name}"] = np.asarray(getattr(game, f.name))
     return out
 
 
@@ -253,7 +254,7 @@ def _game(a, prefix: str, n: int, k1: int) -> Game:
     if interactions is None or interactions.dtype != np.bool_ or interactions.shape != ():
         raise ValueError(f"array {prefix + '/interactions'!r} is missing or not a boolean scalar")
     return Game(
-        speed=float(f("speed", shape=())),
+        speed=_speed(f("speed"), n),
         dt=float(f("dt", shape=())),
         lane_targets=f("lane_targets", shape=(n, k1)),
         sigma_lane=f("sigma_lane", shape=(n,)),
@@ -264,4 +265,24 @@ def _game(a, prefix: str, n: int, k1: int) -> Game:
         initial_states=f("initial_states", shape=(n, 3)),
         initial_std=f("initial_std", shape=(n, 3)),
         interactions=bool(interactions),
+        **_traffic_terms(a, prefix, n, k1),
     )
+
+
+def _speed(speed: np.ndarray, n: int) -> np.ndarray:
+    """A game's speeds ``(n,)``: logs before per-vehicle speeds hold one scalar for all."""
+    if speed.shape not in ((), (n,)):
+        raise ValueError(f"array 'speed' has shape {speed.shape}: expected () or {(n,)}")
+    return np.broadcast_to(speed, (n,)).astype(float)
+
+
+def _traffic_terms(a, prefix: str, n: int, k1: int) -> dict[str, Any]:
+    """The proximity and road terms' fields (absent in logs of games without them: their defaults)."""
+    out: dict[str, Any] = {}
+    for name in ("proximity_length", "proximity_width", "sigma_proximity", "sigma_road"):
+        if f"{prefix}/{name}" in a:
+            out[name] = float(_check(a, f"{prefix}/{name}", np.floating, shape=()))
+    for name in ("road_low", "road_high"):
+        if f"{prefix}/{name}" in a:
+            out[name] = _check(a, f"{prefix}/{name}", np.floating, shape=(n, k1))
+    return out

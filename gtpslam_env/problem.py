@@ -57,8 +57,8 @@ class Problem:
 
 
 def cut_game(game: Game, k: int) -> Game:
-    """``game`` over steps ``0 … k``: its lane targets cut to ``k + 1`` columns (the rest is per player)."""
-    return replace(game, lane_targets=np.asarray(game.lane_targets)[:, : k + 1].copy())
+    """``game`` over steps ``0 … k`` (:meth:`~gtpslam_env.game.Game.window`: its time-indexed fields cut)."""
+    return game.window(0, k)
 
 
 def cut_problem(problem: Problem, k: int) -> Problem:

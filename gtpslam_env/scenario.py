@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.config import horizon as config_horizon
+from gtpslam_env.config import vehicle_speeds
 from gtpslam_env.game import Game, with_objectives
 
 LANDMARK_KINDS = ("speed_limit_sign", "exit_sign", "light_pole")
@@ -31,6 +32,42 @@ def random_streams(seed: int | None) -> dict[str, np.random.Generator]:
 
 
 @dataclass(frozen=True)
+class StraightRoad:
+    """The straight road along +x: lane centres, edges and, for an on-ramp, where lane 0 ends.
+
+    ``ramp_end`` (``None``: no ramp): lane 0 exists only for ``x <= ramp_end``; beyond it the
+    road's lower edge is lane 1's. The off-road test (:meth:`off_road`) is the simulator's.
+    """
+
+    lane_centers: np.ndarray  # (lanes,) y of each lane centre [m]
+    lane_width: float
+    ramp_end: float | None = None
+
+    @property
+    def edges(self) -> tuple[float, float]:
+        """``(y_min, y_max)`` [m] of the widest stretch."""
+        half = self.lane_width / 2
+        return float(self.lane_centers[0] - half), float(self.lane_centers[-1] + half)
+
+    def lower_edge(self, x: np.ndarray) -> np.ndarray:
+        """The road's lowest y [m] at each ``x``: lane 0's edge, or lane 1's beyond a ramp's end."""
+        lo = self.edges[0]
+        x = np.asarray(x, dtype=float)
+        if self.ramp_end is None:
+            return np.full(x.shape, lo)
+        return np.where(x > self.ramp_end, lo + self.lane_width, lo)
+
+    def off_road(self, states: np.ndarray) -> np.ndarray:
+        """Whether each state's centre ``(..., 3)`` is beyond a road edge: ``(...)`` bool."""
+        lo, hi = self.edges
+        y = states[..., 1]
+        off = (y < lo) | (y > hi)
+        if self.ramp_end is not None:
+            off |= (states[..., 0] > self.ramp_end) & (y < lo + self.lane_width)
+        return off
+
+
+@dataclass(frozen=True)
 class Scenario:
     """Everything about an episode that is fixed before the first step."""
 
@@ -38,6 +75,7 @@ class Scenario:
     seed: int | None
     lane_centers: np.ndarray  # (lanes,) y of each lane centre [m]
     road_edges: tuple[float, float]  # (y_min, y_max) [m]
+    road: StraightRoad
     landmarks: np.ndarray  # (L, 2)
     landmark_kinds: np.ndarray  # (L,) str, one of LANDMARK_KINDS
     nominal_initial_states: np.ndarray  # (N, 3)
@@ -93,13 +131,39 @@ def nominal_initial_states(config: Mapping[str, Any]) -> np.ndarray:
     return nominal
 
 
+def traffic_terms(
+    config: Mapping[str, Any], road: StraightRoad, nominal: np.ndarray, speeds: np.ndarray, horizon: int
+) -> dict[str, Any]:
+    """The game's proximity and road fields of a config (:mod:`gtpslam_env.game`; empty when off).
+
+    The road limits of driver ``i`` at step ``k`` are the road's edges at its nominal position
+    ``x̄_0 + v_i·k·dt``, inset by ``road_margin``: time-indexed like its lane targets.
+    """
+    out: dict[str, Any] = {}
+    if config.get("proximity") is not None:
+        a, b = config["proximity"]
+        out.update(
+            proximity_length=float(a), proximity_width=float(b), sigma_proximity=float(config["sigma_proximity"])
+        )
+    margin = config.get("road_margin")
+    if margin is not None:
+        x = nominal[:, :1] + speeds[:, None] * float(config["dt"]) * np.arange(horizon + 1)[None, :]
+        out.update(
+            road_low=road.lower_edge(x) + margin,
+            road_high=np.full(x.shape, road.edges[1] - margin),
+            sigma_road=float(config["sigma_road"]),
+        )
+    return out
+
+
 def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenario:
     """Build the scenario of one episode from a validated config and a seed."""
     streams = random_streams(seed)
     k = config_horizon(config)
     width = config["lane_width"]
     centers = np.arange(config["lanes_count"]) * width
-    edges = (float(centers[0] - width / 2), float(centers[-1] + width / 2))
+    road = StraightRoad(centers.astype(float), float(width), config.get("ramp_end"))
+    edges = road.edges
     landmarks, kinds = _landmarks(config, edges, streams["layout"])
 
     n = len(config["start_lanes"])
@@ -113,11 +177,13 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     plan = lane_plan(config, k)
     targets = centers[plan]
     ones = np.ones(n)
+    speeds = vehicle_speeds(config)
     common = dict(
-        speed=float(config["speed"]),
+        speed=speeds,
         dt=float(config["dt"]),
         sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
         sigma_interaction=float(config["sigma_interaction"]),
+        **traffic_terms(config, road, nominal, speeds, k),
     )
     told_objectives = dict(
         lane_targets=targets.astype(float),
@@ -143,6 +209,7 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
         seed=seed,
         lane_centers=centers.astype(float),
         road_edges=edges,
+        road=road,
         landmarks=landmarks,
         landmark_kinds=kinds,
         nominal_initial_states=nominal,

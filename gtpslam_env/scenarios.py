@@ -1,0 +1,172 @@
+"""The scenario suite: named sets of config defaults (config key ``scenario``).
+
+A scenario is a set of config values (vehicles, speeds, lanes, starts, lane changes, road,
+landmarks) layered between :func:`gtpslam_env.config.default_config` and the user's config:
+``default_config() ← SCENARIOS[name].defaults ← the user's overrides``. So
+``config={"scenario": "merge", "noise_std": 0.5}`` is the merge scenario at σ = 0.5, and a
+user key replaces the scenario's. :func:`gtpslam_env.config.validate_config` applies the
+layers and checks the result: a user key that contradicts the scenario (``speeds`` or
+``start_offsets`` of another length than the scenario's vehicles) is a
+:class:`~gtpslam_env.config.ConfigError` naming the scenario.
+
+The paper's ``highway`` keeps the paper's game exactly. The other scenarios add the traffic
+extensions of the game (:mod:`gtpslam_env.game`: a proximity hinge on a 10 m × 4 m safety
+ellipse, and road limits; :data:`TRAFFIC`), used by the world's drivers and by the game every
+estimator is told, because with the paper's 1/d term alone drivers of different speeds close to
+3 m and pass each other through the road's edge. ``dense`` also halves the paper's 1/d weight
+(σ_b = 0.1 instead of 0.05): in a road this full, the paper's weight charges a lane change more
+for the cars beside the target slot than a 4 m lane error costs, so nobody changes lanes.
+The drivers' lane plans say only where each driver wants to be; the passing, merging and
+giving way come from the equilibrium, not from scripted manoeuvres.
+
+========== == ========= ======================================================================
+scenario   N drivers   what happens
+========== == ========= ======================================================================
+highway    4 open-loop the paper's: 1 km, 3 lanes, 30 m/s, four lane changes (the default)
+overtaking 8 feedback  600 m, 3 lanes, speeds 25.5–34.5 m/s (±15 %): in every lane a faster
+                       driver starts behind a slower one and passes it
+merge      8 feedback  450 m; an on-ramp (lane 0) that ends at 300 m beside a 2-lane road; its
+                       three drivers (27 m/s) join lane 1 between the four drivers there (31 m/s)
+dense      16 feedback 360 m, 4 lanes, four per lane 20 m apart (three car lengths of gap),
+                       eight lane changes into the gaps beside them (some into gaps others leave)
+========== == ========= ======================================================================
+
+Drivers (``agents.play_episode(drivers=None)``): open-loop replays of the per-seed equilibrium
+collided in trial designs (overtaking: 1 of 2 seeds; a passing dense road: 1 of 1), because the
+process noise and the start perturbation move drivers that pass at 3–4 m, so the suite's default
+drivers play the feedback Nash strategies (:mod:`agents.feedback`), which react to the true
+states. They also cost one solve per scenario (cached across seeds) instead of one per seed.
+
+This module imports nothing from the package at import time, so the config can read it.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+# Keys a scenario sets per vehicle: a subset of its vehicles keeps these entries.
+PER_VEHICLE_KEYS = ("start_lanes", "start_offsets", "speeds")
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """One scenario of the suite: a name, one line of description and its config defaults."""
+
+    name: str
+    description: str
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    gym_id: str = ""
+    # the drivers of agents.play_episode(drivers=None): "open-loop" (replay of the equilibrium
+    # solved from the true starts) or "feedback" (feedback Nash strategies on the true states)
+    drivers: str = "open-loop"
+
+    @property
+    def n_vehicles(self) -> int | None:
+        lanes = self.defaults.get("start_lanes")
+        return None if lanes is None else len(lanes)
+
+
+# The traffic extensions of the game (gtpslam_env.game) that every scenario but the paper's uses:
+# a safety ellipse of 10 m (two car lengths) along the road and 4 m (a lane) across it, and the road
+# limits with the centre kept 1 m (half a car) inside the edges.
+TRAFFIC: dict[str, Any] = {"proximity": [10.0, 4.0], "road_margin": 1.0}
+
+
+def _spec(name: str, description: str, defaults: dict[str, Any], drivers: str = "open-loop") -> ScenarioSpec:
+    return ScenarioSpec(name, description, defaults, f"gtpslam_env/{name.capitalize()}-v0", drivers)
+
+
+SCENARIOS: dict[str, ScenarioSpec] = {
+    spec.name: spec
+    for spec in (
+        _spec("highway", "the paper's 4-vehicle, 1 km, 3-lane highway at 30 m/s (the default)", {}),
+        _spec(
+            "overtaking",
+            "8 vehicles at speeds spread ±15 % around 30 m/s; faster drivers come up behind slower ones and pass",
+            {
+                "road_length": 600.0,
+                "lanes_count": 3,
+                "start_lanes": [1, 1, 0, 0, 2, 2, 1, 0],
+                "start_offsets": [20.0, 70.0, 0.0, 60.0, 10.0, 80.0, 130.0, 120.0],
+                "speeds": [34.5, 27.0, 33.5, 26.0, 33.0, 25.5, 28.0, 26.5],
+                "lane_changes": [],
+                "landmarks_count": 16,
+                **TRAFFIC,
+            },
+            drivers="feedback",
+        ),
+        _spec(
+            "merge",
+            "an on-ramp that ends at 300 m beside a 2-lane road; its drivers join between the drivers already there",
+            {
+                "road_length": 450.0,
+                "lanes_count": 3,
+                "ramp_end": 300.0,
+                "start_lanes": [1, 1, 1, 0, 0, 0, 2, 1],
+                "start_offsets": [60.0, 30.0, 0.0, 62.0, 32.0, 2.0, 45.0, -28.0],
+                "speeds": [31.0, 31.0, 31.0, 27.0, 27.0, 27.0, 30.0, 31.0],
+                "lane_changes": [[3, 20, 1], [4, 20, 1], [5, 20, 1]],
+                "landmarks_count": 12,
+                **TRAFFIC,
+            },
+            drivers="feedback",
+        ),
+        _spec(
+            "dense",
+            "16 vehicles on 4 lanes, gaps of about two car lengths, eight lane changes into the gaps",
+            {
+                "road_length": 360.0,
+                "lanes_count": 4,
+                "start_lanes": [1, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3],
+                # four per lane, 20 m apart (three car lengths of gap), lanes 0 and 2 10 m ahead of 1 and 3
+                "start_offsets": [40.0, 10.0, 30.0, 50.0, 70.0, 0.0, 20.0, 60.0, 10.0, 30.0, 50.0, 70.0]
+                + [0.0, 20.0, 40.0, 60.0],
+                "speeds": None,
+                # [vehicle, step, lane]: each into the gap beside it, some into gaps that others leave
+                "lane_changes": [[2, 10, 1], [4, 20, 1], [12, 10, 2], [14, 20, 2], [5, 30, 0], [10, 30, 3]]
+                + [[7, 40, 2], [8, 40, 1]],
+                "sigma_interaction": 0.1,
+                "landmarks_count": 12,
+                **TRAFFIC,
+            },
+            drivers="feedback",
+        ),
+    )
+}
+
+DEFAULT_SCENARIO = "highway"
+
+
+def names() -> tuple[str, ...]:
+    """The scenario names, the default first."""
+    return tuple(SCENARIOS)
+
+
+def defaults(name: str) -> dict[str, Any]:
+    """A deep copy of scenario ``name``'s config defaults (``KeyError`` for an unknown name)."""
+    return copy.deepcopy(dict(SCENARIOS[name].defaults))
+
+
+def first_vehicles(name: str, n: int) -> dict[str, Any]:
+    """The config of scenario ``name`` with only its first ``n`` vehicles (their starts, speeds
+    and lane changes): the same road with fewer drivers, for scaling studies."""
+    spec = SCENARIOS[name]
+    total = spec.n_vehicles
+    if total is None:
+        from gtpslam_env.config import default_config
+
+        total = len(default_config()["start_lanes"])
+        base = {k: default_config()[k] for k in ("start_lanes", "start_offsets", "lane_changes")}
+    else:
+        base = defaults(name)
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= total:
+        raise ValueError(f"n = {n!r} vehicles: scenario {name!r} has {total}, expected an integer in [1, {total}]")
+    out: dict[str, Any] = {"scenario": name}
+    for key in PER_VEHICLE_KEYS:
+        if base.get(key) is not None:
+            out[key] = list(base[key])[:n]
+    out["lane_changes"] = [c for c in base.get("lane_changes", []) if c[0] < n]
+    return out
