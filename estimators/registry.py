@@ -52,7 +52,8 @@ BUILTINS: dict[str, Entry] = {
     "potential": Entry("batch", "estimators.potential:PotentialSolve"),
     "bundle-adjustment": Entry("batch", "estimators.bundle_adjustment:BundleAdjustment"),
     "prediction": Entry("batch", "estimators.prediction:Prediction"),
-    "motion-priors": Entry("batch", "estimators.motion_priors:MotionPriors"),  # the ablation: gtp-slam without interactions
+    # the game-prior ablation: gtp-slam without its interaction terms
+    "motion-priors": Entry("batch", "estimators.motion_priors:MotionPriors"),
     "gtp-slam-inverse": Entry("batch", "estimators.gtp_slam_inverse:GTPSLAMInverse"),
     # ORACLE: reads the truth (reads_truth); estimators.run hands it EpisodeLog.oracle_problem()
     "oracle-objectives": Entry("batch", "estimators.oracle_objectives:OracleObjectives"),
