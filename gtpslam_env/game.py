@@ -300,15 +300,45 @@ def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: G
     Lane tracking, heading and control effort plus the interaction with every other
     player. The dynamics term is left out: the simulator satisfies it by construction
     (process noise is the world's, not the player's). The RL reward
-    (:mod:`gtpslam_env.reward`) charges a bounded transform of it.
+    (:mod:`gtpslam_env.reward`) charges a bounded transform of it. :func:`stage_costs_at`
+    is the same over leading batch axes.
     """
-    lane = lane_residual(states_k, game.lane_targets[:, k], game.sigma_lane)[:, 0]
-    heading = heading_residual(states_k, game.sigma_heading)[:, 0]
-    effort = control_residual(controls_prev, game.sigma_control)[:, 0]
+    return stage_costs_at(
+        states_k,
+        controls_prev,
+        game.lane_targets[:, k],
+        game.sigma_lane,
+        game.sigma_heading,
+        game.sigma_control,
+        game.sigma_interaction if game.interactions else None,
+    )
+
+
+def stage_costs_at(
+    states_k: np.ndarray,
+    controls_prev: np.ndarray,
+    lane_y: np.ndarray,
+    sigma_lane: np.ndarray,
+    sigma_heading: np.ndarray,
+    sigma_control: np.ndarray,
+    sigma_interaction: float | None,
+    active: np.ndarray | None = None,
+) -> np.ndarray:
+    """:func:`stage_costs` over leading axes: states ``(..., N, 3)``, controls, lane targets y and
+    the σ's ``(..., N)``; ``sigma_interaction`` ``None``: no interaction terms. ``active``
+    ``(..., N)`` (``None``: all): players still in the game; the others' costs are NaN and they
+    take no part in anyone's interaction term."""
+    lane = lane_residual(states_k, lane_y, sigma_lane)[..., 0]
+    heading = heading_residual(states_k, sigma_heading)[..., 0]
+    effort = control_residual(controls_prev, sigma_control)[..., 0]
     cost = lane**2 + heading**2 + effort**2
-    if game.interactions and game.n_players > 1:
+    n = states_k.shape[-2]
+    if sigma_interaction is not None and n > 1:
         with np.errstate(divide="ignore"):  # the diagonal (a player with itself) is dropped
-            b = interaction_residual(states_k[:, None, :], states_k[None, :, :], game.sigma_interaction)[..., 0]
-        np.fill_diagonal(b, 0.0)
-        cost = cost + (b**2).sum(axis=1)
+            b = interaction_residual(states_k[..., :, None, :], states_k[..., None, :, :], sigma_interaction)[..., 0]
+        drop = np.eye(n, dtype=bool) if active is None else np.eye(n, dtype=bool) | ~active[..., None, :]
+        b = np.where(drop, 0.0, b)
+        cost = cost + (b**2).sum(axis=-1)
+    if active is not None:
+        cost = np.where(active, cost, np.nan)
     return cost

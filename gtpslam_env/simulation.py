@@ -27,16 +27,23 @@ drive it through :meth:`Simulation.start` and :meth:`Simulation.step`.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from gymnasium.utils import seeding
 
-from gtpslam_env import dynamics, sensors
-from gtpslam_env.angles import wrap_angle
+from gtpslam_env.batch import (
+    VEHICLE_LENGTH,
+    VEHICLE_WIDTH,
+    advance,
+    contacts,
+    landmark_returns,
+    next_episode_seed,
+    rectangles_overlap,
+    vehicle_returns,
+)
 from gtpslam_env.errors import EpisodeOverError
-from gtpslam_env.game import Game, stage_costs
+from gtpslam_env.game import Game, stage_costs_at
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.noise import SensorNoise, gaussian
 from gtpslam_env.observation import SensorFrame, flat_layout, flatten_frame, lane_target_table, progress_table
@@ -44,9 +51,7 @@ from gtpslam_env.recorder import EpisodeRecorder
 from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.scenario import Scenario, make_scenario, random_streams
 
-# a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
-VEHICLE_LENGTH = 5.0
-VEHICLE_WIDTH = 2.0
+__all__ = ["VEHICLE_LENGTH", "VEHICLE_WIDTH", "Simulation", "StepOutcome", "agent_names", "rectangles_overlap"]
 
 
 def agent_names(n: int) -> list[str]:
@@ -72,29 +77,6 @@ class StepOutcome:
     truncated: bool  # the horizon was reached
 
 
-def rectangles_overlap(a: np.ndarray, b: np.ndarray, length: float, width: float) -> np.ndarray:
-    """Whether the ``length × width`` rectangles centred at states ``a`` and ``b`` ``(M, 3)``,
-    oriented by their headings, overlap (touching counts): ``(M,)`` bool.
-
-    The separating-axis test: two convex shapes are apart iff their projections on one of
-    the four edge normals are apart. Written here rather than calling highway-env's
-    ``utils.are_polygons_intersecting`` so the simulation needs no highway-env vehicle objects
-    (their poses are copied only when a frame is drawn) and tests all close pairs in one
-    vectorised call; a test checks it agrees with highway-env's on 2,000 random pairs.
-    """
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    ca, sa, cb, sb = np.cos(a[:, 2]), np.sin(a[:, 2]), np.cos(b[:, 2]), np.sin(b[:, 2])
-    axes = np.stack([np.stack([ca, sa], -1), np.stack([-sa, ca], -1), np.stack([cb, sb], -1), np.stack([-sb, cb], -1)])
-    d = b[:, :2] - a[:, :2]  # (M, 2)
-    half_l, half_w = 0.5 * length, 0.5 * width
-    apart = np.zeros(a.shape[0], dtype=bool)
-    for u in axes:  # (M, 2)
-        proj = np.abs(np.einsum("aij,ij->ai", axes, u))  # |each rectangle axis · u|, (4, M)
-        reach = half_l * (proj[0] + proj[2]) + half_w * (proj[1] + proj[3])
-        apart |= np.abs(np.einsum("ij,ij->i", d, u)) > reach
-    return ~apart
-
-
 class Simulation:
     """The highway simulator of one validated config (see the module docstring).
 
@@ -115,7 +97,6 @@ class Simulation:
         n = self.n_vehicles
         self._others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64).reshape(n, n - 1)
         self._pairs = np.triu_indices(n, 1)
-        self._diag2 = VEHICLE_LENGTH**2 + VEHICLE_WIDTH**2
         self._flat = config["observation"] == "flat"
         self._flat_layout = flat_layout(config)
         self._weights = RewardWeights.from_config(config)
@@ -127,7 +108,6 @@ class Simulation:
         self._speed, self._dt = float(config["speed"]), float(config["dt"])
         self._sensing = (config["sensing_range"], config["field_of_view"])
         self._vehicle_sensing = (config["vehicle_sensing_range"], config["vehicle_field_of_view"])
-        self._vehicle_limited = any(v is not None for v in self._vehicle_sensing)
         self._terminate = (bool(config["terminate_on_collision"]), bool(config["terminate_off_road"]))
 
     # --- episodes ---------------------------------------------------------------------
@@ -135,11 +115,8 @@ class Simulation:
     def next_seed(self, seed: int | None = None) -> int:
         """The seed of the next episode: ``seed``, or (``None``) a draw from a generator seeded
         by the last explicit seed (unseeded before any), Gymnasium's ``reset(seed=…)`` rule."""
-        if seed is not None or self._np_random is None:
-            self._np_random, _ = seeding.np_random(seed)
-        if seed is None:
-            seed = int(self._np_random.integers(2**31 - 1))
-        return int(seed)
+        self._np_random, seed = next_episode_seed(self._np_random, seed)
+        return seed
 
     def start(self, seed: int | None = None) -> Scenario:
         """Start an episode: the scenario of ``seed`` (see :meth:`next_seed`), vehicles at
@@ -150,7 +127,6 @@ class Simulation:
         self.scenario = sc
         self._process_rng = streams["process"]
         self._sensor_rng = streams["sensors"]
-        self._edges = sc.road_edges
         self._landmarks = sc.landmarks
         n, k_max = sc.n_vehicles, sc.horizon
         self.recorder = EpisodeRecorder(sc, self._others, self._rb_std, self._rel_std)
@@ -158,7 +134,7 @@ class Simulation:
         self._progress_table = progress_table(k_max, n)
         self.active = np.ones(n, dtype=bool)
         self._all_active = True
-        self._game = sc.true_game
+        self._edges_array = np.asarray(sc.road_edges, dtype=float)
         self.finish_steps = np.full(n, -1, dtype=np.int64)
         self.crashed = np.zeros(n, dtype=bool)  # finished by a collision
         self.k = 0
@@ -186,13 +162,10 @@ class Simulation:
         controls = np.asarray(controls, dtype=float)
         if not self._all_active:
             controls = np.where(stepped, controls, 0.0)
-        new = dynamics.step(self.states, controls, self._speed, self._dt)
+        noise = None
         if self._process_on:
-            w = gaussian(self._process_rng, self._process_std, (self.n_vehicles,))
-            if not self._all_active:
-                w *= stepped[:, None]
-            new += w
-            new[:, 2] = wrap_angle(new[:, 2])
+            noise = gaussian(self._process_rng, self._process_std, (self.n_vehicles,))
+        new = advance(self.states, controls, self._speed, self._dt, noise, None if self._all_active else stepped)
         self.k += 1
         k = self.k
         self.states = new
@@ -225,17 +198,6 @@ class Simulation:
         self.crashed |= mask & self.collision
         self.active = self.active & ~mask
         self._all_active = bool(self.active.all())
-        idx = np.flatnonzero(self.active)
-        g = self.scenario.true_game
-        self._game = replace(
-            g,
-            lane_targets=g.lane_targets[idx],
-            sigma_lane=g.sigma_lane[idx],
-            sigma_heading=g.sigma_heading[idx],
-            sigma_control=g.sigma_control[idx],
-            initial_states=g.initial_states[idx],
-            initial_std=g.initial_std[idx],
-        )
 
     # --- the per-step models ------------------------------------------------------------
 
@@ -244,24 +206,12 @@ class Simulation:
         frame and the recorder."""
         s = self.states
         n = self.n_vehicles
-        truth = sensors.range_bearing(s[:, None, :], self._landmarks)  # (N, L, 2)
-        lm_mask = sensors.in_view(truth[..., 0], truth[..., 1], *self._sensing)
-        z = truth + gaussian(self._sensor_rng, self._rb_std, lm_mask.shape)
-        z[..., 1] = wrap_angle(z[..., 1])
-        rel = sensors.relative_position(s[:, None, :], s[self._others])  # (N, N-1, 2)
-        zr = rel + gaussian(self._sensor_rng, self._rel_std, (n, n - 1))
-        if self._all_active:
-            rel_mask = np.ones((n, n - 1), dtype=bool)
-        else:
-            lm_mask &= self.active[:, None]
-            rel_mask = self.active[:, None] & self.active[self._others]
-        if self._vehicle_limited:
-            rel_mask = rel_mask & sensors.in_view(
-                np.hypot(rel[..., 0], rel[..., 1]), np.arctan2(rel[..., 1], rel[..., 0]), *self._vehicle_sensing
-            )
-        if not (self._all_active and not self._vehicle_limited):
-            zr = np.where(rel_mask[..., None], zr, 0.0)
-        z = np.where(lm_mask[..., None], z, 0.0)
+        all_active = self._all_active
+        lm_noise = gaussian(self._sensor_rng, self._rb_std, (n, self._landmarks.shape[0]))
+        rel_noise = gaussian(self._sensor_rng, self._rel_std, (n, n - 1))
+        z, lm_mask = landmark_returns(s, self._landmarks, lm_noise, *self._sensing, None if all_active else self.active)
+        pair_active = None if all_active else self.active[:, None] & self.active[self._others]
+        zr, rel_mask = vehicle_returns(s, s[self._others], rel_noise, *self._vehicle_sensing, pair_active)
         k = self.k
         self.recorder.record_returns(k, z, lm_mask, zr, rel_mask)
         parts = {
@@ -276,30 +226,22 @@ class Simulation:
         self.frame = SensorFrame(**parts, flat=flatten_frame(parts, self._flat_layout) if self._flat else None)
 
     def contacts(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-vehicle collision and off-road flags ``(N,)`` of the driving vehicles at ``states`` ``(N, 3)``."""
-        y = states[:, 1]
-        off_road = ((y < self._edges[0]) | (y > self._edges[1])) & self.active
-        collision = np.zeros(self.n_vehicles, dtype=bool)
-        a, b = self._pairs
-        if a.size:
-            d = states[a, :2] - states[b, :2]
-            close = np.flatnonzero(np.einsum("ij,ij->i", d, d) < self._diag2)
-            if close.size:
-                i, j = a[close], b[close]
-                hit = rectangles_overlap(states[i], states[j], VEHICLE_LENGTH, VEHICLE_WIDTH)
-                hit &= self.active[i] & self.active[j]
-                collision[i[hit]] = True
-                collision[j[hit]] = True
-        return collision, off_road
+        """Per-vehicle collision and off-road flags ``(N,)`` of the driving vehicles at ``states`` ``(N, 3)``
+        (:func:`gtpslam_env.batch.contacts`)."""
+        return contacts(states, self.active, self._edges_array, self._pairs)
 
     def _stage_costs(self, controls: np.ndarray) -> np.ndarray:
-        if self._all_active:
-            return stage_costs(self.states, controls, self.k, self._game)
-        costs = np.full(self.n_vehicles, np.nan)
-        idx = self.active
-        if idx.any():
-            costs[idx] = stage_costs(self.states[idx], controls[idx], self.k, self._game)
-        return costs
+        g = self.scenario.true_game
+        return stage_costs_at(
+            self.states,
+            controls,
+            g.lane_targets[:, self.k],
+            g.sigma_lane,
+            g.sigma_heading,
+            g.sigma_control,
+            g.sigma_interaction if g.interactions else None,
+            None if self._all_active else self.active,
+        )
 
     # --- results --------------------------------------------------------------------
 

@@ -1,0 +1,462 @@
+"""The batched world: the simulator's per-step models over a leading batch axis, and B worlds in one array call.
+
+Two layers, one source of truth:
+
+- the **step kernels** (:func:`advance`, :func:`landmark_returns`, :func:`vehicle_returns`,
+  :func:`contacts`, :func:`rectangles_overlap`, :func:`opponent_yaw_rates`): plain functions
+  over arrays with any leading axes ``(..., N, 3)``, written once on the model modules
+  (:mod:`gtpslam_env.dynamics`, :mod:`gtpslam_env.sensors`, :mod:`gtpslam_env.game`).
+  :class:`gtpslam_env.simulation.Simulation` (one world) calls them on ``(N, 3)`` arrays,
+  :class:`WorldBatch` on ``(B, N, 3)``;
+- :class:`WorldBatch`: ``B`` worlds of one config, each with its own seed, scenario and random
+  streams, stepped together (the core of :class:`gtpslam_env.envs.vector.HighwayVectorEnv`).
+
+Random streams. World ``b`` with seed ``s`` draws exactly what the single env with seed ``s``
+draws (:func:`gtpslam_env.scenario.random_streams`): the ``"process"`` stream one ``(N, 3)``
+standard normal per step, the ``"sensors"`` stream one ``(N, L, 2)`` and one ``(N, N-1, 2)``
+per state (step 0 at reset). A world draws them in chunks of :data:`NOISE_CHUNK` steps from its
+own generators (a draw of shape ``(C, …)`` is the same numbers as ``C`` consecutive draws), so the
+per-world Python calls are one per chunk, not one per step. Without the episode log only the
+ego's returns are computed (and kept from the draws): nobody else's are observed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from gtpslam_env import dynamics, sensors
+from gtpslam_env.angles import wrap_angle
+from gtpslam_env.config import horizon
+from gtpslam_env.errors import EpisodeOverError
+from gtpslam_env.game import stage_costs_at
+from gtpslam_env.noise import SensorNoise
+from gtpslam_env.observation import flat_layout, flatten_frame, lane_target_table
+from gtpslam_env.reward import RewardWeights, rewards
+from gtpslam_env.scenario import make_scenario, random_streams
+
+# a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
+VEHICLE_LENGTH = 5.0
+VEHICLE_WIDTH = 2.0
+NOISE_CHUNK = 16  # steps of noise a world draws per call to its generators
+
+
+# --- the step kernels (any leading axes) ------------------------------------------------
+
+
+def next_episode_seed(np_random: np.random.Generator | None, seed: int | None) -> tuple[np.random.Generator, int]:
+    """Gymnasium's ``reset(seed=…)`` rule for one world: ``seed``, or (``None``) a draw from a
+    generator seeded by the last explicit seed (unseeded before any). Returns that generator and the seed."""
+    if seed is not None or np_random is None:
+        np_random, _ = seeding.np_random(seed)
+    if seed is None:
+        seed = int(np_random.integers(2**31 - 1))
+    return np_random, int(seed)
+
+
+def advance(
+    states: np.ndarray,
+    controls: np.ndarray,
+    speed: float | np.ndarray,
+    dt: float,
+    process_noise: np.ndarray | None = None,
+    stepped: np.ndarray | None = None,
+) -> np.ndarray:
+    """The states ``(..., N, 3)`` one step on: :func:`gtpslam_env.dynamics.step` plus the process
+    noise ``(..., N, 3)`` (``None``: off) of the vehicles that ``stepped`` ``(..., N)`` (``None``: all),
+    heading wrapped. ``speed``: a number or one per vehicle ``(N,)``."""
+    new = dynamics.step(states, controls, speed, dt)
+    if process_noise is not None:
+        w = process_noise if stepped is None else process_noise * stepped[..., None]
+        new += w
+        new[..., 2] = wrap_angle(new[..., 2])
+    return new
+
+
+def landmark_returns(
+    observers: np.ndarray,
+    landmarks: np.ndarray,
+    noise: np.ndarray,
+    sensing_range: float | None,
+    field_of_view: float | None,
+    active: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Noisy (range, bearing) returns ``(..., M, L, 2)`` (zeros where none) and their mask
+    ``(..., M, L)`` of landmarks ``(..., L, 2)`` seen from observers ``(..., M, 3)``.
+
+    ``noise`` ``(..., M, L, 2)``: the returns' noise; ``active`` ``(..., M)``: observers still
+    driving (``None``: all). Only landmarks within ``sensing_range``/``field_of_view`` return.
+    """
+    truth = sensors.range_bearing(observers[..., :, None, :], landmarks[..., None, :, :])
+    mask = sensors.in_view(truth[..., 0], truth[..., 1], sensing_range, field_of_view)
+    z = truth + noise
+    z[..., 1] = wrap_angle(z[..., 1])
+    if active is not None:
+        mask &= active[..., None]
+    return np.where(mask[..., None], z, 0.0), mask
+
+
+def vehicle_returns(
+    observers: np.ndarray,
+    targets: np.ndarray,
+    noise: np.ndarray,
+    sensing_range: float | None = None,
+    field_of_view: float | None = None,
+    active: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Noisy inter-vehicle returns ``(..., M, T, 2)`` (zeros where none) and their mask ``(..., M, T)``:
+    targets ``(..., M, T, 3)`` in the frames of observers ``(..., M, 3)``.
+
+    ``active`` ``(..., M, T)``: pairs where observer and target both still drive (``None``: all);
+    ``sensing_range``/``field_of_view`` (``None``: unlimited) limit them further.
+    """
+    rel = sensors.relative_position(observers[..., :, None, :], targets)
+    z = rel + noise
+    mask = np.ones(rel.shape[:-1], dtype=bool) if active is None else active
+    if sensing_range is not None or field_of_view is not None:
+        mask = mask & sensors.in_view(
+            np.hypot(rel[..., 0], rel[..., 1]), np.arctan2(rel[..., 1], rel[..., 0]), sensing_range, field_of_view
+        )
+    if active is None and sensing_range is None and field_of_view is None:
+        return z, mask
+    return np.where(mask[..., None], z, 0.0), mask
+
+
+def rectangles_overlap(a: np.ndarray, b: np.ndarray, length: float, width: float) -> np.ndarray:
+    """Whether the ``length × width`` rectangles centred at states ``a`` and ``b`` ``(M, 3)``,
+    oriented by their headings, overlap (touching counts): ``(M,)`` bool.
+
+    The separating-axis test: two convex shapes are apart iff their projections on one of
+    the four edge normals are apart. Written here rather than calling highway-env's
+    ``utils.are_polygons_intersecting`` so the simulation needs no highway-env vehicle objects
+    (their poses are copied only when a frame is drawn) and tests all close pairs in one
+    vectorised call; a test checks it agrees with highway-env's on 2,000 random pairs.
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    ca, sa, cb, sb = np.cos(a[:, 2]), np.sin(a[:, 2]), np.cos(b[:, 2]), np.sin(b[:, 2])
+    axes = np.stack([np.stack([ca, sa], -1), np.stack([-sa, ca], -1), np.stack([cb, sb], -1), np.stack([-sb, cb], -1)])
+    d = b[:, :2] - a[:, :2]  # (M, 2)
+    half_l, half_w = 0.5 * length, 0.5 * width
+    apart = np.zeros(a.shape[0], dtype=bool)
+    for u in axes:  # (M, 2)
+        proj = np.abs(np.einsum("aij,ij->ai", axes, u))  # |each rectangle axis · u|, (4, M)
+        reach = half_l * (proj[0] + proj[2]) + half_w * (proj[1] + proj[3])
+        apart |= np.abs(np.einsum("ij,ij->i", d, u)) > reach
+    return ~apart
+
+
+def contacts(
+    states: np.ndarray, active: np.ndarray, road_edges: np.ndarray, pairs: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vehicle collision and off-road flags ``(..., N)`` of the driving vehicles (``active``
+    ``(..., N)``) at ``states`` ``(..., N, 3)``.
+
+    Off road: the centre beyond a road edge (``road_edges`` ``(..., 2)``: y_min, y_max). Collision:
+    a distance pre-filter on the ``pairs`` (``np.triu_indices(N, 1)``), then the exact rectangle
+    test (:func:`rectangles_overlap`) of the close pairs.
+    """
+    edges = np.asarray(road_edges, dtype=float)
+    y = states[..., 1]
+    off_road = ((y < edges[..., 0, None]) | (y > edges[..., 1, None])) & active
+    collision = np.zeros(states.shape[:-1], dtype=bool)
+    a, b = pairs
+    if a.size:
+        d = states[..., a, :2] - states[..., b, :2]  # (..., P, 2)
+        close = np.einsum("...ij,...ij->...i", d, d) < VEHICLE_LENGTH**2 + VEHICLE_WIDTH**2
+        if close.any():
+            where = np.nonzero(close)
+            batch, p = where[:-1], where[-1]
+            i, j = batch + (a[p],), batch + (b[p],)
+            hit = rectangles_overlap(states[i], states[j], VEHICLE_LENGTH, VEHICLE_WIDTH) & active[i] & active[j]
+            if hit.any():
+                collision[tuple(x[hit] for x in i)] = True
+                collision[tuple(x[hit] for x in j)] = True
+    return collision, off_road
+
+
+def opponent_yaw_rates(actions: np.ndarray, max_yaw_rate: float) -> np.ndarray:
+    """The yaw rates [rad/s] the env applies for built-in opponents' actions (float32, any shape):
+    as :func:`gtpslam_env.action.yaw_rate` does for each, the float32 value clipped to the bound."""
+    return np.clip(np.asarray(actions, dtype=np.float32).astype(np.float64), -max_yaw_rate, max_yaw_rate)
+
+
+# --- B worlds -----------------------------------------------------------------------------
+
+
+class WorldBatch:
+    """``num_worlds`` highway worlds of one validated config, stepped in one array call.
+
+    Each world follows :class:`gtpslam_env.simulation.Simulation` exactly (the same kernels,
+    the same random draws for its seed): the ego (vehicle 0) takes the given yaw rate, the
+    other vehicles the batched opponent policy's (:func:`gtpslam_env.opponents.batch_opponent`).
+    A world's episode ends when the ego finishes (collision or off road, when those terminate)
+    or at the horizon; other vehicles that finish coast on and leave the game, as in the single env.
+
+    Args:
+        config: a validated config.
+        num_worlds: ``B``.
+        opponents: the batched opponent policy (``start(world, scenario)``, ``actions(steps, states, active)``).
+        record_episodes: keep every world's :class:`~gtpslam_env.log.EpisodeLog` (every vehicle's
+            returns; slower). Off: only the ego's returns are computed.
+    """
+
+    def __init__(self, config: Mapping[str, Any], num_worlds: int, opponents: Any, *, record_episodes: bool = False):
+        self.config = config
+        self.num_worlds = b = int(num_worlds)
+        self.n_vehicles = n = len(config["start_lanes"])
+        self.n_landmarks = n_lm = int(config["landmarks_count"])
+        self.horizon = k_max = horizon(config)
+        self.opponents = opponents
+        self.record_episodes = bool(record_episodes)
+        self._others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64).reshape(n, n - 1)
+        self._pairs = np.triu_indices(n, 1)
+        self._weights = RewardWeights.from_config(config)
+        self._process_std = np.asarray(config["process_noise_std"], dtype=float)
+        self._process_on = bool(np.any(self._process_std > 0.0))
+        noise = SensorNoise.from_config(config)
+        self._rb_std, self._rel_std = noise.range_bearing_std, noise.relative_position_std
+        self._speed = np.asarray(config["speed"], dtype=float)  # a number, or one per vehicle (N,)
+        self._dt = float(config["dt"])
+        self._step_length = self._speed * self._dt
+        self._sensing = (config["sensing_range"], config["field_of_view"])
+        self._vehicle_sensing = (config["vehicle_sensing_range"], config["vehicle_field_of_view"])
+        self._terminate = (bool(config["terminate_on_collision"]), bool(config["terminate_off_road"]))
+        self._max_yaw_rate = float(config["max_yaw_rate"])
+        self._flat = config["observation"] == "flat"
+        self._layout = flat_layout(config)
+        self._progress = np.arange(k_max + 1, dtype=float) / k_max
+        # the sensor draw of one state: (N, L, 2) then (N, N-1, 2); the observed (kept) columns
+        self._sensor_size = n * n_lm * 2 + n * (n - 1) * 2
+        if self.record_episodes:
+            self._sensor_cols = slice(None)
+            self._observers = slice(None)
+        else:
+            lm = np.arange(2 * n_lm)
+            rel = n * n_lm * 2 + np.arange(2 * (n - 1))
+            self._sensor_cols = np.concatenate([lm, rel])
+            self._observers = slice(0, 1)
+        m = n if self.record_episodes else 1
+        self._m = m
+        kept = m * n_lm * 2 + m * (n - 1) * 2
+        c = NOISE_CHUNK
+        self._sensor_noise = np.zeros((b, c, kept))
+        self._process_noise = np.zeros((b, c, n, 3))
+        self._sensor_rng: list[np.random.Generator | None] = [None] * b
+        self._process_rng: list[np.random.Generator | None] = [None] * b
+        self._np_random: list[np.random.Generator | None] = [None] * b
+        self.scenarios: list[Any] = [None] * b
+        self.recorders: list[Any] = [None] * b
+        self.seeds = np.full(b, -1, dtype=np.int64)
+        self.states = np.zeros((b, n, 3))
+        self.k = np.zeros(b, dtype=np.int64)
+        self.active = np.zeros((b, n), dtype=bool)
+        self.done = np.ones(b, dtype=bool)
+        self.started = np.zeros(b, dtype=bool)
+        self.finish_steps = np.full((b, n), -1, dtype=np.int64)
+        self.collision = np.zeros((b, n), dtype=bool)
+        self.off_road = np.zeros((b, n), dtype=bool)
+        self.landmarks = np.zeros((b, n_lm, 2))
+        self.road_edges = np.zeros((b, 2))
+        self.lane_targets = np.zeros((b, n, k_max + 1))
+        self.sigma_lane = np.ones((b, n))
+        self.sigma_heading = np.ones((b, n))
+        self.sigma_control = np.ones((b, n))
+        self._sigma_interaction = float(config["sigma_interaction"])
+        self._lane_target_table = np.zeros((b, k_max + 1, m, 3))
+        self._obs: dict[str, np.ndarray] = {
+            "state": np.zeros((b, m, 3)),
+            "landmarks": np.zeros((b, m, n_lm, 2)),
+            "landmarks_mask": np.zeros((b, m, n_lm), dtype=bool),
+            "vehicles": np.zeros((b, m, n - 1, 2)),
+            "vehicles_mask": np.zeros((b, m, n - 1), dtype=bool),
+        }
+
+    # --- episodes ----------------------------------------------------------------------
+
+    def reset(self, worlds: np.ndarray, seeds: Sequence[int | None]) -> None:
+        """Start a new episode in each of ``worlds`` (indices), seeded by ``seeds`` (``None``: the
+        world's next seed, Gymnasium's rule; see :func:`next_episode_seed`)."""
+        worlds = np.asarray(worlds, dtype=np.int64)
+        if worlds.size == 0:
+            return
+        cfg = self.config
+        for w, seed in zip(worlds.tolist(), seeds, strict=True):
+            self._np_random[w], seed = next_episode_seed(self._np_random[w], seed)
+            sc = make_scenario(cfg, seed)
+            streams = random_streams(seed)
+            self._process_rng[w] = streams["process"]
+            self._sensor_rng[w] = streams["sensors"]
+            self.scenarios[w] = sc
+            self.seeds[w] = seed
+            g = sc.true_game
+            self.states[w] = sc.initial_states
+            self.landmarks[w] = sc.landmarks
+            self.road_edges[w] = sc.road_edges
+            self.lane_targets[w] = g.lane_targets
+            self.sigma_lane[w] = g.sigma_lane
+            self.sigma_heading[w] = g.sigma_heading
+            self.sigma_control[w] = g.sigma_control
+            self._lane_target_table[w] = lane_target_table(g.lane_targets, self._dt)[:, self._observers]
+            self.opponents.start(w, sc)
+            if self.record_episodes:
+                from gtpslam_env.recorder import EpisodeRecorder
+
+                self.recorders[w] = EpisodeRecorder(sc, self._others, self._rb_std, self._rel_std)
+                self.recorders[w].record_states(0, sc.initial_states)
+            self._refill_sensor(w)
+        self.k[worlds] = 0
+        self.active[worlds] = True
+        self.done[worlds] = False
+        self.started[worlds] = True
+        self.finish_steps[worlds] = -1
+        self._sense(worlds)
+        collision, off_road = contacts(
+            self.states[worlds], self.active[worlds], self.road_edges[worlds], self._pairs
+        )
+        self.collision[worlds] = collision
+        self.off_road[worlds] = off_road
+
+    def _refill_sensor(self, w: int) -> None:
+        raw = self._sensor_rng[w].standard_normal((NOISE_CHUNK, self._sensor_size))
+        self._sensor_noise[w] = raw[:, self._sensor_cols]
+
+    def _refill_process(self, w: int) -> None:
+        self._process_noise[w] = self._process_rng[w].standard_normal((NOISE_CHUNK, self.n_vehicles, 3))
+
+    # --- one step ------------------------------------------------------------------------
+
+    def step(self, ego_controls: np.ndarray, run: np.ndarray) -> dict[str, np.ndarray]:
+        """Advance the worlds marked ``run`` ``(B,)`` by one step, the ego with yaw rates
+        ``ego_controls`` ``(B,)`` (valid: finite, within the bound). Worlds not run are left as
+        they are. Returns per-world arrays ``(B,)`` of the ego: ``reward``, ``stage_cost``,
+        ``terminated``, ``truncated`` (meaningless where not run)."""
+        if np.any(run & self.done):
+            bad = np.flatnonzero(run & self.done)
+            raise EpisodeOverError(f"worlds {bad.tolist()} have ended their episodes: reset them first")
+        n, b = self.n_vehicles, self.num_worlds
+        all_run = bool(run.all())
+        k = self.k
+        states = self.states
+        stepped = self.active if all_run else self.active & run[:, None]
+        actions = self.opponents.actions(k, states, stepped)
+        controls = opponent_yaw_rates(actions, self._max_yaw_rate)
+        controls[:, 0] = ego_controls
+        controls = np.where(stepped, controls, 0.0)
+        slot = k % NOISE_CHUNK
+        noise = None
+        if self._process_on:
+            for w in np.flatnonzero((slot == 0) & run).tolist():
+                self._refill_process(w)
+            noise = self._process_noise[np.arange(b), slot] * self._process_std
+        new = advance(states, controls, self._speed, self._dt, noise, stepped)
+        if not all_run:
+            new = np.where(run[:, None, None], new, states)
+        x_before = states[..., 0]
+        self.states = new
+        k_new = k + run
+        self.k = k_new
+        if self.record_episodes:
+            for w in np.flatnonzero(run).tolist():
+                self.recorders[w].record_states(int(k_new[w]), new[w])
+                self.recorders[w].record_controls(int(k[w]), controls[w])
+        for w in np.flatnonzero((k_new % NOISE_CHUNK == 0) & run).tolist():
+            self._refill_sensor(w)
+        self._sense(None if all_run else np.flatnonzero(run))
+        collision, off_road = contacts(new, self.active, self.road_edges, self._pairs)
+        self.collision, self.off_road = collision, off_road
+        kk = np.minimum(k_new, self.horizon)
+        lane_y = np.take_along_axis(self.lane_targets, kk[:, None, None], axis=2)[..., 0]
+        costs = stage_costs_at(
+            new,
+            controls,
+            lane_y,
+            self.sigma_lane,
+            self.sigma_heading,
+            self.sigma_control,
+            self._sigma_interaction,
+            self.active,
+        )
+        step_rewards = rewards(x_before, new[..., 0], costs, collision, off_road, self._step_length, self._weights)
+        on_collision, on_off_road = self._terminate
+        terminated = np.zeros((b, n), dtype=bool)
+        if on_collision:
+            terminated |= collision
+        if on_off_road:
+            terminated |= off_road
+        terminated &= run[:, None]
+        truncated = (k_new >= self.horizon) & run
+        if terminated.any():
+            self.finish_steps = np.where(terminated, k_new[:, None], self.finish_steps)
+            self.active = self.active & ~terminated
+        if truncated.any():
+            self.finish_steps = np.where(truncated[:, None] & self.active, k_new[:, None], self.finish_steps)
+        ego_terminated = terminated[:, 0]
+        self.done = self.done | ((ego_terminated | truncated | ~self.active.any(axis=1)) & run)
+        return {
+            "reward": step_rewards[:, 0],
+            "stage_cost": costs[:, 0],
+            "terminated": ego_terminated,
+            "truncated": truncated & ~ego_terminated,
+            "costs": costs,
+            "rewards": step_rewards,
+        }
+
+    def _sense(self, worlds: np.ndarray | None) -> None:
+        """The observed vehicles' returns at the current step of ``worlds`` (``None``: all)."""
+        sel = slice(None) if worlds is None else worlds
+        n, n_lm, m = self.n_vehicles, self.n_landmarks, self._m
+        s = self.states[sel]
+        k = self.k[sel]
+        active = self.active[sel]
+        rows = np.arange(s.shape[0]) if worlds is None else worlds
+        raw = self._sensor_noise[rows, k % NOISE_CHUNK]  # (W, kept)
+        split = m * n_lm * 2
+        lm_noise = raw[:, :split].reshape(-1, m, n_lm, 2) * self._rb_std
+        rel_noise = raw[:, split:].reshape(-1, m, n - 1, 2) * self._rel_std
+        all_active = bool(active.all())
+        observers = s[:, self._observers]
+        obs_active = active[:, self._observers]
+        z, lm_mask = landmark_returns(
+            observers, self.landmarks[sel], lm_noise, *self._sensing, None if all_active else obs_active
+        )
+        others = self._others[self._observers]  # (M, N-1)
+        pair_active = None if all_active else obs_active[..., None] & active[:, others]
+        zr, rel_mask = vehicle_returns(observers, s[:, others], rel_noise, *self._vehicle_sensing, pair_active)
+        obs = self._obs
+        obs["state"][sel] = observers
+        obs["landmarks"][sel] = z
+        obs["landmarks_mask"][sel] = lm_mask
+        obs["vehicles"][sel] = zr
+        obs["vehicles_mask"][sel] = rel_mask
+        if self.record_episodes:
+            for i, w in enumerate(rows.tolist()):
+                self.recorders[w].record_returns(int(k[i]), z[i], lm_mask[i], zr[i], rel_mask[i])
+
+    # --- what the ego sees ----------------------------------------------------------------
+
+    def ego_observation(self) -> dict[str, np.ndarray] | np.ndarray:
+        """Every world's ego observation: a dict of ``(B, …)`` arrays (the single env's keys and
+        dtypes) or, with ``config["observation"] = "flat"``, one ``(B, D)`` float32 array. Fresh arrays."""
+        obs = self._obs
+        b = np.arange(self.num_worlds)
+        parts = {
+            "state": obs["state"][:, 0].copy(),
+            "lane_target": self._lane_target_table[b, np.minimum(self.k, self.horizon), 0],
+            "progress": self._progress[np.minimum(self.k, self.horizon)][:, None],
+            "landmarks": obs["landmarks"][:, 0].copy(),
+            "landmarks_mask": obs["landmarks_mask"][:, 0].view(np.int8).copy(),
+            "vehicles": obs["vehicles"][:, 0].copy(),
+            "vehicles_mask": obs["vehicles_mask"][:, 0].view(np.int8).copy(),
+        }
+        return flatten_frame(parts, self._layout) if self._flat else parts
+
+    def episode_log(self, world: int) -> Any:
+        """World ``world``'s :class:`~gtpslam_env.log.EpisodeLog` so far (needs ``record_episodes``)."""
+        if not self.record_episodes:
+            raise EpisodeOverError("episode logs are off: build the vector env with record_episodes=True")
+        if not self.started[world]:
+            raise EpisodeOverError(f"world {world} has no episode yet: call reset() first")
+        return self.recorders[world].log(int(self.k[world]), self.finish_steps[world])
