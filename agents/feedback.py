@@ -188,33 +188,49 @@ class FeedbackNash:
         key = (step, states.tobytes(), active.tobytes())
         if self._last_call is not None and self._last_call[:3] == key:
             return self._last_call[3].copy()
-        deviation = state_deviation(states, self._states[:, step])
+        u = self.batch_controls(np.array([step]), states[None], active[None], seeds=[seed])[0]
+        self._last_call = (*key, u.copy())
+        return u
+
+    def batch_controls(
+        self, steps: np.ndarray, states: np.ndarray, active: np.ndarray, *, seeds: list[int | None] | None = None
+    ) -> np.ndarray:
+        """Every player's yaw rate ``(M, N)`` in ``M`` worlds at once: steps ``(M,)``, true states
+        ``(M, N, 3)`` (finite), ``active`` ``(M, N)`` bool. The law of :meth:`controls`, world by
+        world (re-linearised worlds one at a time); past the horizon: zeros. ``seeds``: each
+        world's seed, named in errors."""
+        steps = np.asarray(steps, dtype=np.int64)
+        past = steps >= self.horizon
+        kk = np.minimum(steps, self.horizon - 1)
+        deviation = state_deviation(states, self._states[:, kk].transpose(1, 0, 2))
         deviation[~active] = 0.0
-        u = self._controls[:, step] - self._P[step] @ deviation.reshape(-1)
-        if self._closer_than_planned(step, states, active):
-            idx = np.flatnonzero(active)
+        u = self._controls[:, kk].T - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0]
+        for m in np.flatnonzero(self._closer_than_planned(kk, states, active) & ~past).tolist():
+            step = int(kk[m])
+            seed = self.seed if seeds is None else seeds[m]
+            idx = np.flatnonzero(active[m])
             try:
-                correction = self._window_alpha(step, states, idx) - self._window_alpha(step, None, idx)
+                correction = self._window_alpha(step, states[m], idx) - self._window_alpha(step, None, idx)
             except SingularRiccatiError as exc:
                 raise FeedbackNashError(seed, step + exc.step, f"re-linearised step: {exc}") from exc
             if not np.all(np.isfinite(correction)):
                 raise FeedbackNashError(seed, step, "the re-linearised step gave a non-finite correction")
-            u[idx] -= correction
+            u[m, idx] -= correction
             self.relinearised_steps += 1
         u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
-        self._last_call = (*key, u.copy())
+        if past.any():
+            u[past] = 0.0
         return u
 
-    def _closer_than_planned(self, step: int, states: np.ndarray, active: np.ndarray) -> bool:
+    def _closer_than_planned(self, steps: np.ndarray, states: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """``(M,)``: whether some driving pair is closer than planned (see the module docstring)."""
         if self.relinearise_ratio <= 0.0:
-            return False
+            return np.zeros(steps.shape, dtype=bool)
         a, b = self._pairs
-        both = active[a] & active[b]
-        if not both.any():
-            return False
-        d = np.hypot(states[a, 0] - states[b, 0], states[a, 1] - states[b, 1])
-        closer = (d < self.relinearise_ratio * self._nominal_distance[:, step]) & (d < self.relinearise_distance)
-        return bool(np.any(both & closer))
+        both = active[:, a] & active[:, b]
+        d = np.hypot(states[:, a, 0] - states[:, b, 0], states[:, a, 1] - states[:, b, 1])
+        closer = (d < self.relinearise_ratio * self._nominal_distance[:, steps].T) & (d < self.relinearise_distance)
+        return np.any(both & closer, axis=1)
 
     def _window_alpha(self, step: int, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
         """The first affine term of one iLQGames step over the window from ``step`` (``None``: from the nominal)."""
@@ -413,3 +429,57 @@ class NashFeedbackAgent:
         active[self.agent_index] = True
         active[others[seen]] = True
         return states, active
+
+
+class NashFeedbackBatch:
+    """The ``"nash-feedback"`` opponents of ``B`` worlds at once (the vector env's and the fast
+    path of the single env): each world's :func:`feedback_strategies` (shared by content), the
+    law of :class:`NashFeedbackAgent` on every non-ego vehicle in one array call
+    (:meth:`FeedbackNash.batch_controls`), with the same ``active`` rule (the vehicles still driving
+    when inter-vehicle sensing is unlimited, else all) and float32 actions.
+
+    Options as :class:`NashFeedbackAgent`'s; a bad one raises :class:`~gtpslam_env.config.ConfigError`
+    at the first reset.
+    """
+
+    def __init__(self, config: dict[str, Any], num_worlds: int, method: str = "ibr", **solver_options: Any) -> None:
+        self.method = method
+        self.solver_options = solver_options
+        self.strategies: list[FeedbackNash | None] = [None] * int(num_worlds)
+        self.seeds: list[int | None] = [None] * int(num_worlds)
+        limited = config.get("vehicle_sensing_range") is not None or config.get("vehicle_field_of_view") is not None
+        self._mask_is_active = not limited
+
+    def start(self, world: int, scenario: Scenario) -> None:
+        """World ``world`` starts an episode of ``scenario``."""
+        try:
+            self.strategies[world] = feedback_strategies(scenario, self.method, **self.solver_options)
+        except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
+            options = {"method": self.method, **self.solver_options}
+            raise ConfigError(
+                f"config['opponent_options'] = {options!r} is invalid for opponent 'nash-feedback': {exc}"
+            ) from exc
+        self.seeds[world] = scenario.seed
+
+    def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+        """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``;
+        ``stepped`` ``(B, N)``: the vehicles that drive this step (a world with none is not run)."""
+        run = stepped.any(axis=1)
+        active = stepped if self._mask_is_active else np.broadcast_to(run[:, None], stepped.shape)
+        if not np.all(np.isfinite(states[run])):
+            w = int(np.flatnonzero(run & ~np.isfinite(states).all(axis=(1, 2)))[0])
+            raise FeedbackNashError(self.seeds[w], int(steps[w]), f"the states are not finite: {states[w].tolist()}")
+        first = self.strategies[0]
+        if all(fb is first for fb in self.strategies):
+            u = first.batch_controls(steps, states, active, seeds=self.seeds)
+        else:
+            u = np.zeros(states.shape[:2])
+            groups: dict[int, list[int]] = {}
+            for w, fb in enumerate(self.strategies):
+                if fb is not None:
+                    groups.setdefault(id(fb), []).append(w)
+            for worlds in groups.values():
+                fb = self.strategies[worlds[0]]
+                idx = np.asarray(worlds)
+                u[idx] = fb.batch_controls(steps[idx], states[idx], active[idx], seeds=[self.seeds[w] for w in worlds])
+        return u.astype(np.float32)

@@ -93,6 +93,32 @@ def shared_plan(scenario: Scenario, method: str = "ibr", **solver_options: Any) 
 _PLANS: dict[tuple, tuple[weakref.ref, NashPlan]] = {}
 
 
+class NashBatch:
+    """The ``"nash"`` (open-loop) opponents of ``B`` worlds at once: each world's
+    :func:`shared_plan` (solved at its reset, as :class:`NashAgent` does), read at every world's
+    step in one array call; float32 actions. Options as :class:`NashAgent`'s."""
+
+    def __init__(self, config: dict[str, Any], num_worlds: int, method: str = "ibr", **solver_options: Any) -> None:
+        from gtpslam_env.config import horizon
+
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        self.method = method
+        self.solver_options = solver_options
+        self.horizon = horizon(config)
+        self.controls = np.zeros((int(num_worlds), len(config["start_lanes"]), self.horizon + 1))
+
+    def start(self, world: int, scenario: Scenario) -> None:
+        """World ``world`` starts an episode of ``scenario``: its plan (the last column stays 0: past the plan)."""
+        plan = shared_plan(scenario, self.method, **self.solver_options)
+        self.controls[world, :, : plan.solution.controls.shape[1]] = plan.solution.controls
+
+    def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+        """Every vehicle's planned yaw rate ``(B, N)`` float32 at steps ``(B,)``."""
+        k = np.minimum(steps, self.horizon)[:, None, None]
+        return np.take_along_axis(self.controls, k, axis=2)[..., 0].astype(np.float32)
+
+
 class NashAgent:
     """Plays vehicle ``agent_index``'s share of the open-loop Nash equilibrium.
 

@@ -19,6 +19,21 @@ from gtpslam_env.observation import flat_layout
 from gtpslam_env.scenario import Scenario
 
 
+def lane_keeping_yaw_rate(
+    y: np.ndarray, theta: np.ndarray, target: np.ndarray, gain_lateral: float, gain_heading: float, max_yaw_rate: float
+) -> np.ndarray:
+    """The lane-keeping law, elementwise:
+    ``ω = clip(−gain_lateral·(p_y − y_target) − gain_heading·wrap(θ), ±max_yaw_rate)``."""
+    omega = -gain_lateral * (y - target) - gain_heading * wrap_angle(theta)
+    return np.clip(omega, -max_yaw_rate, max_yaw_rate)
+
+
+def random_agent_generator(seed: int | None, agent_index: int) -> np.random.Generator:
+    """The generator of :class:`RandomAgent` ``agent_index`` with ``seed`` (``None``: unseeded)."""
+    entropy = None if seed is None else [int(seed), int(agent_index)]
+    return np.random.default_rng(np.random.SeedSequence(entropy))
+
+
 class LaneKeepingAgent:
     """Steer to the vehicle's lane target with a PD law on lateral error and heading.
 
@@ -79,8 +94,7 @@ class LaneKeepingAgent:
             else:
                 target = self.lane_targets[min(self.step, self.lane_targets.shape[0] - 1)]
         self.step += 1
-        omega = -self.gain_lateral * (y - target) - self.gain_heading * float(wrap_angle(theta))
-        omega = min(max(omega, -self.max_yaw_rate), self.max_yaw_rate)
+        omega = lane_keeping_yaw_rate(y, theta, target, self.gain_lateral, self.gain_heading, self.max_yaw_rate)
         return np.array([omega], dtype=np.float32)
 
     __call__ = act
@@ -108,11 +122,85 @@ class RandomAgent:
         self.max_yaw_rate = float(max_yaw_rate)
         if seed is None and scenario is not None:
             seed = scenario.seed
-        entropy = None if seed is None else [int(seed), self.agent_index]
-        self.rng = np.random.default_rng(np.random.SeedSequence(entropy))
+        self.rng = random_agent_generator(seed, self.agent_index)
 
     def act(self, observation: Mapping[str, np.ndarray] | None = None, step: int | None = None) -> np.ndarray:
         """A fresh uniform yaw rate ``(1,)`` (the observation is ignored)."""
         return self.rng.uniform(-self.max_yaw_rate, self.max_yaw_rate, size=1).astype(np.float32)
 
     __call__ = act
+
+
+class LaneKeepingBatch:
+    """The ``"lane-keeping"`` opponents of ``B`` worlds at once (the vector env's): the law of
+    :class:`LaneKeepingAgent` (:func:`lane_keeping_yaw_rate`) on every vehicle's true state and its
+    lane target at the step, float32 actions. Options as :class:`LaneKeepingAgent`'s."""
+
+    def __init__(
+        self,
+        config: Mapping,
+        num_worlds: int,
+        *,
+        gain_lateral: float = 0.06,
+        gain_heading: float = 2.7,
+        max_yaw_rate: float | None = None,
+    ) -> None:
+        from gtpslam_env.config import horizon
+
+        self.gain_lateral = float(gain_lateral)
+        self.gain_heading = float(gain_heading)
+        self.max_yaw_rate = float(config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
+        self.horizon = horizon(config)
+        self.lane_targets = np.zeros((int(num_worlds), len(config["start_lanes"]), self.horizon + 1))
+
+    def start(self, world: int, scenario: Scenario) -> None:
+        """World ``world`` starts an episode of ``scenario``."""
+        self.lane_targets[world] = scenario.true_game.lane_targets
+
+    def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+        """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``."""
+        k = np.minimum(steps, self.horizon)[:, None, None]
+        target = np.take_along_axis(self.lane_targets, k, axis=2)[..., 0]
+        omega = lane_keeping_yaw_rate(
+            states[..., 1], states[..., 2], target, self.gain_lateral, self.gain_heading, self.max_yaw_rate
+        )
+        return omega.astype(np.float32)
+
+
+class RandomBatch:
+    """The ``"random"`` opponents of ``B`` worlds at once: each vehicle draws from the generator
+    :class:`RandomAgent` would (:func:`random_agent_generator`), one value per step it drives, in
+    chunks of ``chunk`` draws per call (the same numbers). Options as :class:`RandomAgent`'s."""
+
+    def __init__(
+        self, config: Mapping, num_worlds: int, *, seed: int | None = None, max_yaw_rate: float | None = None
+    ) -> None:
+        self.seed = seed
+        self.max_yaw_rate = float(config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
+        self.chunk = 32
+        n = len(config["start_lanes"])
+        b = int(num_worlds)
+        self._rngs: list[list[np.random.Generator | None]] = [[None] * n for _ in range(b)]
+        self._values = np.zeros((b, n, self.chunk))
+        self._cursor = np.full((b, n), self.chunk, dtype=np.int64)
+
+    def start(self, world: int, scenario: Scenario) -> None:
+        """World ``world`` starts an episode of ``scenario``: fresh generators for its vehicles 1..N-1."""
+        seed = scenario.seed if self.seed is None else self.seed
+        row = self._rngs[world]
+        for i in range(1, len(row)):
+            row[i] = random_agent_generator(seed, i)
+        self._cursor[world] = self.chunk
+
+    def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+        """Every driving non-ego vehicle's next draw ``(B, N)`` float32 (others: 0)."""
+        need = stepped.copy()
+        need[:, 0] = False
+        m = self.max_yaw_rate
+        for w, i in zip(*np.nonzero(need & (self._cursor >= self.chunk)), strict=True):
+            self._values[w, i] = self._rngs[w][i].uniform(-m, m, size=self.chunk)
+            self._cursor[w, i] = 0
+        b, n = need.shape
+        values = self._values[np.arange(b)[:, None], np.arange(n)[None, :], np.minimum(self._cursor, self.chunk - 1)]
+        self._cursor += need
+        return np.where(need, values, 0.0).astype(np.float32)

@@ -32,6 +32,15 @@ step ``k`` (the states the observation shows; vehicles that finished keep coasti
 others, the ego included, actually did (``"nash-feedback"`` is one). The array belongs to
 the simulator: read it, do not modify it. Opponents always receive the observation dict, also under
 ``config["observation"] = "flat"``.
+
+Batched form. The built-in names (and ``None``) also have a batched implementation
+(:data:`BATCHED_OPPONENTS`, built by :func:`batch_opponent`) that drives every non-ego vehicle of
+``B`` worlds in one array call and reproduces the per-vehicle policies' actions exactly (float32
+included): ``cls(config, num_worlds, **options)``, then ``start(world, scenario)`` at each world's
+reset and ``actions(steps (B,), states (B, N, 3), stepped (B, N)) -> (B, N) float32`` once per step
+(column 0, the ego, is ignored). The vector env (:mod:`gtpslam_env.envs.vector`) uses them, and
+the Gymnasium env steps its built-in opponents through them with ``B = 1``. ``"nash-receding"``
+(a game solve per vehicle every few steps) has none.
 """
 
 from __future__ import annotations
@@ -71,6 +80,63 @@ class StraightPolicy:
         return np.zeros(1, dtype=np.float32)
 
     act = __call__
+
+
+class StraightBatch:
+    """The batched form of :class:`StraightPolicy` (``None``): zero yaw rates."""
+
+    def __init__(self, config: Mapping[str, Any], num_worlds: int) -> None:
+        self.num_vehicles = len(config["start_lanes"])
+
+    def start(self, world: int, scenario: Scenario) -> None:
+        """Nothing to set up."""
+
+    def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+        """Zeros ``(B, N)`` float32."""
+        return np.zeros(stepped.shape, dtype=np.float32)
+
+
+# the batched forms of the built-in opponents, keyed by name (see the module docstring)
+BATCHED_OPPONENTS: dict[str | None, tuple[str, str]] = {
+    None: ("gtpslam_env.opponents", "StraightBatch"),
+    "lane-keeping": ("agents.scripted", "LaneKeepingBatch"),
+    "random": ("agents.scripted", "RandomBatch"),
+    "nash": ("agents.nash", "NashBatch"),
+    "nash-feedback": ("agents.feedback", "NashFeedbackBatch"),
+}
+_BUILTIN = dict(OPPONENTS)
+
+
+def has_batch_opponent(name: str | None) -> bool:
+    """Whether ``name`` is a built-in opponent with a batched form (and has not been re-registered)."""
+    if name is None:
+        return True
+    return name in BATCHED_OPPONENTS and OPPONENTS.get(name) == _BUILTIN.get(name)
+
+
+def batch_opponent(name: str | None, config: Mapping[str, Any], num_worlds: int, **options: Any) -> Any:
+    """The batched form of opponent ``name`` for ``num_worlds`` worlds of ``config``.
+
+    Raises :class:`~gtpslam_env.config.ConfigError` for an unknown name, a name without a batched
+    form (listing those that have one) and options the policy does not accept.
+    """
+    opponent_class(name)  # an unknown or unavailable name: its own clear error
+    if not has_batch_opponent(name):
+        known = ", ".join(repr(n) for n in BATCHED_OPPONENTS)
+        raise ConfigError(
+            f"config['opponent'] = {name!r} has no batched form, so the vector env cannot drive it: expected one of "
+            f"{known}; use the single env (gym.make) for {name!r}"
+        )
+    module_name, attr = BATCHED_OPPONENTS[name]
+    cls = getattr(importlib.import_module(module_name), attr)
+    try:
+        inspect.signature(cls).bind(config, num_worlds, **options)
+    except TypeError as exc:
+        raise ConfigError(f"config['opponent_options'] = {options!r} is invalid for opponent {name!r}: {exc}") from exc
+    try:
+        return cls(config, num_worlds, **options)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"config['opponent_options'] = {options!r} is invalid for opponent {name!r}: {exc}") from exc
 
 
 def names() -> list[str]:

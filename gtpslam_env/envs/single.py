@@ -17,7 +17,8 @@ from gtpslam_env.game import Game
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.observation import flat_layout, observation_space, with_estimate
-from gtpslam_env.opponents import make_opponent, opponent_class
+from gtpslam_env.batch import opponent_yaw_rates
+from gtpslam_env.opponents import batch_opponent, has_batch_opponent, make_opponent, opponent_class
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
 
@@ -213,6 +214,7 @@ class HighwaySlamEnv(gym.Env):
         self.scene = HighwayScene(cfg, self.render_mode)
         self._estimator = estimator
         self._online = online
+        self._batch_opponents = None
         self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
         self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
@@ -284,10 +286,18 @@ class HighwaySlamEnv(gym.Env):
         sim, cfg = self.sim, self.env_config
         scenario = sim.start(seed)
         self.scene.build(sim)
-        self._opponents = [
-            make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
-        ]
-        self._world_state = [bool(getattr(policy, "uses_world_state", False)) for policy in self._opponents]
+        if has_batch_opponent(cfg["opponent"]):
+            # the built-in opponents: all of them in one call (the vector env's batched form, one world)
+            if self._batch_opponents is None:
+                self._batch_opponents = batch_opponent(cfg["opponent"], cfg, 1, **cfg["opponent_options"])
+            self._batch_opponents.start(0, scenario)
+            self._opponents, self._world_state = [], []
+        else:
+            self._batch_opponents = None
+            self._opponents = [
+                make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
+            ]
+            self._world_state = [bool(getattr(policy, "uses_world_state", False)) for policy in self._opponents]
         self._flat = cfg["observation"] == "flat"
         self._layout = flat_layout(cfg) if self._flat else None
         info = {"step": 0, "collision": bool(sim.collision[0]), "off_road": bool(sim.off_road[0])}
@@ -316,6 +326,9 @@ class HighwaySlamEnv(gym.Env):
         controls = np.zeros(sim.n_vehicles)
         controls[0] = yaw_rate(action, m, "action")
         frame, active, k, states = sim.frame, sim.active, sim.k, sim.states
+        if self._batch_opponents is not None:
+            actions = self._batch_opponents.actions(np.array([k]), states[None], active[None])[0]
+            controls[1:] = np.where(active[1:], opponent_yaw_rates(actions[1:], m), 0.0)
         for i, (policy, world_state) in enumerate(zip(self._opponents, self._world_state, strict=True), start=1):
             if active[i]:
                 observation = frame.observation(i)
