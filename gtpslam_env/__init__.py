@@ -1,6 +1,8 @@
 """gtpslam-env: the GTP-SLAM highway benchmark on highway-env.
 
 ``gym.make("gtpslam_env/Highway-v0")`` is the ego's single-agent view;
+``gym.make_vec("gtpslam_env/Highway-v0", num_envs=B, vectorization_mode="vector_entry_point")``
+steps ``B`` of its worlds in one array call (:class:`gtpslam_env.envs.vector.HighwayVectorEnv`);
 :func:`parallel_env` is the four-vehicle PettingZoo ``ParallelEnv``.
 """
 
@@ -34,6 +36,7 @@ if "gtpslam_env/Highway-v0" not in gymnasium.registry:
     gymnasium.register(
         id="gtpslam_env/Highway-v0",
         entry_point="gtpslam_env.envs.single:HighwaySlamEnv",
+        vector_entry_point="gtpslam_env.envs.vector:HighwayVectorEnv",
         max_episode_steps=horizon(default_config()),
     )
 

@@ -399,7 +399,7 @@ class WorldBatch:
             "reward": step_rewards[:, 0],
             "stage_cost": costs[:, 0],
             "terminated": ego_terminated,
-            "truncated": truncated & ~ego_terminated,
+            "truncated": truncated,
             "costs": costs,
             "rewards": step_rewards,
         }
@@ -437,19 +437,21 @@ class WorldBatch:
 
     # --- what the ego sees ----------------------------------------------------------------
 
-    def ego_observation(self) -> dict[str, np.ndarray] | np.ndarray:
-        """Every world's ego observation: a dict of ``(B, …)`` arrays (the single env's keys and
-        dtypes) or, with ``config["observation"] = "flat"``, one ``(B, D)`` float32 array. Fresh arrays."""
+    def ego_observation(self, worlds: np.ndarray | None = None) -> dict[str, np.ndarray] | np.ndarray:
+        """The ego observation of ``worlds`` (``None``: every world, in order): a dict of ``(W, …)``
+        arrays (the single env's keys and dtypes) or, with ``config["observation"] = "flat"``, one
+        ``(W, D)`` float32 array. Fresh arrays."""
         obs = self._obs
-        b = np.arange(self.num_worlds)
+        rows = np.arange(self.num_worlds) if worlds is None else np.asarray(worlds)
+        k = np.minimum(self.k[rows], self.horizon)
         parts = {
-            "state": obs["state"][:, 0].copy(),
-            "lane_target": self._lane_target_table[b, np.minimum(self.k, self.horizon), 0],
-            "progress": self._progress[np.minimum(self.k, self.horizon)][:, None],
-            "landmarks": obs["landmarks"][:, 0].copy(),
-            "landmarks_mask": obs["landmarks_mask"][:, 0].view(np.int8).copy(),
-            "vehicles": obs["vehicles"][:, 0].copy(),
-            "vehicles_mask": obs["vehicles_mask"][:, 0].view(np.int8).copy(),
+            "state": obs["state"][rows, 0],
+            "lane_target": self._lane_target_table[rows, k, 0],
+            "progress": self._progress[k][:, None],
+            "landmarks": obs["landmarks"][rows, 0],
+            "landmarks_mask": obs["landmarks_mask"][rows, 0].view(np.int8),
+            "vehicles": obs["vehicles"][rows, 0],
+            "vehicles_mask": obs["vehicles_mask"][rows, 0].view(np.int8),
         }
         return flatten_frame(parts, self._layout) if self._flat else parts
 

@@ -1,0 +1,304 @@
+"""The natively batched Gymnasium env: ``B`` highway worlds stepped in one array call.
+
+``gymnasium.make_vec("gtpslam_env/Highway-v0", num_envs=B, vectorization_mode="vector_entry_point")``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from gtpslam_env.action import action_space
+from gtpslam_env.batch import WorldBatch
+from gtpslam_env.config import ConfigError, validate_config
+from gtpslam_env.errors import ActionError, EpisodeOverError
+from gtpslam_env.observation import observation_space
+from gtpslam_env.opponents import batch_opponent
+
+
+def _autoreset_mode(value: AutoresetMode | str) -> AutoresetMode:
+    if isinstance(value, AutoresetMode):
+        return value
+    try:
+        return AutoresetMode(value)
+    except ValueError:
+        options = ", ".join(repr(m.value) for m in AutoresetMode)
+        raise ValueError(f"autoreset_mode = {value!r} is invalid: expected an AutoresetMode or one of {options}") from None
+
+
+class HighwayVectorEnv(VectorEnv):
+    """
+    ## Description
+
+    ``num_envs`` independent worlds of :class:`gtpslam_env.envs.HighwaySlamEnv` (the ego's view,
+    ``gym.make("gtpslam_env/Highway-v0")``), stepped together: the simulation, the ego's sensing,
+    the opponents, the reward, the observations, the episode ends and the resets of all worlds are
+    array calls over a leading world axis (:class:`gtpslam_env.batch.WorldBatch`), with the single
+    env's model functions. World ``i`` with seed ``s`` makes exactly the transitions of the single
+    env with seed ``s`` (its observations, rewards and flags; a test checks it to 1e-9 over whole
+    episodes): the same scenario, the same random draws, the same opponents.
+
+    ## Spaces
+
+    ``single_observation_space`` and ``single_action_space`` are the single env's (the ``Dict``, or
+    the flat float32 ``Box`` with ``config["observation"] = "flat"``; ``Box(-max_yaw_rate,
+    max_yaw_rate, (1,))``); ``observation_space`` and ``action_space`` batch them over the worlds.
+    Actions: an array of shape ``(num_envs, 1)`` (or ``(num_envs,)``) of yaw rates [rad/s]; finite
+    values beyond the bound are clipped (the ``Box`` convention), NaN or ±inf, a wrong shape or a
+    non-numeric array raise :class:`~gtpslam_env.errors.ActionError` naming the world.
+
+    ## Autoreset
+
+    Gymnasium 1.x's :class:`~gymnasium.vector.AutoresetMode`, ``metadata["autoreset_mode"]``:
+
+    - ``NEXT_STEP`` (the default, Gymnasium's default): the step after a world's episode ended
+      resets that world (its action is ignored) and returns the new episode's first observation
+      with reward 0 and both flags ``False``;
+    - ``SAME_STEP``: the step that ends an episode resets the world at once and returns the new
+      first observation; ``info["final_obs"]`` (an object array, one observation per world) and
+      ``info["final_info"]`` hold the last observation and info of the ended episode (masks
+      ``info["_final_obs"]``, ``info["_final_info"]``);
+    - ``DISABLED``: no automatic reset; reset ended worlds with
+      ``reset(options={"reset_mask": mask})`` (stepping one raises
+      :class:`~gtpslam_env.errors.EpisodeOverError`).
+
+    A world's next seed after an autoreset follows Gymnasium's ``reset()`` rule for the single env:
+    a draw from a generator seeded by that world's last explicit seed.
+
+    ## Infos
+
+    The single env's keys, batched Gymnasium style (``info[key]`` an array over the worlds and
+    ``info["_" + key]`` the mask of worlds that have it): ``"step"``, ``"collision"``,
+    ``"off_road"`` (every world) and ``"stage_cost"`` (worlds that stepped). With
+    ``record_episodes=True``, ``info["episode_log"]`` holds the
+    :class:`~gtpslam_env.log.EpisodeLog` of each episode that ended at that step.
+
+    ## Arguments
+
+    ```python
+    import gymnasium as gym, gtpslam_env
+    envs = gym.make_vec("gtpslam_env/Highway-v0", num_envs=1024, vectorization_mode="vector_entry_point",
+                        config={"observation": "flat"})
+    ```
+
+    - ``config``: as the single env's (validated the same way). Not available here, so a
+      :class:`~gtpslam_env.config.ConfigError`: ``online_estimator`` and ``estimator`` (they stay
+      single-env features) and opponents without a batched form (``"nash-receding"``; see
+      :func:`gtpslam_env.opponents.batch_opponent`).
+    - ``autoreset_mode``: see Autoreset (an :class:`~gymnasium.vector.AutoresetMode` or its value).
+    - ``record_episodes``: keep every world's episode log (off by default: it needs every
+      vehicle's returns and a Python call per world and step).
+    - ``max_episode_steps``: truncate an episode after this many steps (what ``gym.make``'s
+      ``TimeLimit`` does for the single env; ``make_vec`` passes the registration's, the default horizon).
+    - ``render_mode``: only ``None`` (draw with the single env).
+    """
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        config: Mapping[str, Any] | None = None,
+        *,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        record_episodes: bool = False,
+        max_episode_steps: int | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs!r} is invalid: expected an integer >= 1")
+        if render_mode is not None:
+            raise ValueError(
+                f"render_mode = {render_mode!r} is invalid for the vector env: expected None "
+                "(draw frames with the single env, gym.make(..., render_mode=...))"
+            )
+        if max_episode_steps is not None and (
+            isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1
+        ):
+            raise ValueError(f"max_episode_steps = {max_episode_steps!r} is invalid: expected None or an integer >= 1")
+        cfg = validate_config(config)
+        for key in ("online_estimator", "estimator"):
+            if cfg[key] is not None:
+                raise ConfigError(
+                    f"config[{key!r}] = {cfg[key]!r} is not available in the vector env: estimators are a "
+                    f"single-env feature; expected None (run the estimator on the single env, or on "
+                    "episode logs: record_episodes=True)"
+                )
+        self.num_envs = int(num_envs)
+        self.env_config = cfg
+        self.autoreset_mode = _autoreset_mode(autoreset_mode)
+        self.render_mode = None
+        self.metadata = {"autoreset_mode": self.autoreset_mode, "render_modes": [], "render_fps": cfg["render_fps"]}
+        opponents = batch_opponent(cfg["opponent"], cfg, self.num_envs, **cfg["opponent_options"])
+        self.world = WorldBatch(cfg, self.num_envs, opponents, record_episodes=record_episodes)
+        self.record_episodes = bool(record_episodes)
+        self._time_limit = self.world.horizon if max_episode_steps is None else int(max_episode_steps)
+        self._max_yaw_rate = float(cfg["max_yaw_rate"])
+        self.single_observation_space = observation_space(cfg)
+        self.single_action_space = action_space(self._max_yaw_rate)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+
+    # --- the Gymnasium API -------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset every world (or those of ``options["reset_mask"]``, a ``(num_envs,)`` bool array).
+
+        ``seed``: ``None`` (each world's next seed), an int ``s`` (world ``i`` gets ``s + i``) or
+        one seed (or ``None``) per world.
+        """
+        b = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * b
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds = [int(seed) + i for i in range(b)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != b:
+                raise ValueError(f"seed has {len(seeds)} entries: expected one per world ({b}), an int or None")
+        mask = np.ones(b, dtype=bool)
+        if options is not None and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"])
+            if mask.shape != (b,) or mask.dtype != np.bool_ or not mask.any():
+                raise ValueError(
+                    f"options['reset_mask'] must be a bool array of shape ({b},) with at least one True, got {mask!r}"
+                )
+        worlds = np.flatnonzero(mask)
+        self.world.reset(worlds, [seeds[i] for i in worlds.tolist()])
+        self._autoreset[worlds] = False
+        if mask.all():
+            return self.world.ego_observation(), self._reset_infos(mask)
+        return self.world.ego_observation(worlds), self._reset_infos(mask)
+
+    def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Apply one yaw rate per world and advance every world 5 Hz (see the class docstring)."""
+        world = self.world
+        if not world.started.all():
+            raise EpisodeOverError("step before reset: call reset() to start every world's episode")
+        mode = self.autoreset_mode
+        reset_now = self._autoreset if mode == AutoresetMode.NEXT_STEP else np.zeros(self.num_envs, dtype=bool)
+        run = ~reset_now
+        if mode == AutoresetMode.DISABLED and world.done.any():
+            ended = np.flatnonzero(world.done).tolist()
+            raise EpisodeOverError(
+                f"worlds {ended} have ended their episodes and autoreset is disabled: reset them first "
+                "(reset(options={'reset_mask': mask}))"
+            )
+        out = world.step(self._yaw_rates(actions, run), run)
+        truncated = out["truncated"] | (world.k >= self._time_limit)
+        truncated &= run
+        terminated = out["terminated"] & run
+        ended = terminated | truncated
+        world.done |= ended
+        rewards = np.where(run, out["reward"], 0.0)
+        infos = self._step_infos(run, out["stage_cost"])
+        if self.record_episodes and ended.any():
+            logs = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(ended).tolist():
+                logs[i] = world.episode_log(i)
+            infos["episode_log"], infos["_episode_log"] = logs, ended.copy()
+        if reset_now.any():
+            world.reset(np.flatnonzero(reset_now), [None] * int(reset_now.sum()))
+            infos["collision"][reset_now] = world.collision[reset_now, 0]
+            infos["off_road"][reset_now] = world.off_road[reset_now, 0]
+        observations = world.ego_observation()
+        if mode == AutoresetMode.SAME_STEP and ended.any():
+            done = np.flatnonzero(ended)
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            final_info: dict[str, Any] = {}
+            for key in ("step", "collision", "off_road", "stage_cost"):
+                final_info[key] = np.where(ended, infos[key], np.zeros_like(infos[key]))
+                final_info["_" + key] = ended.copy()
+            for i in done.tolist():
+                final_obs[i] = self._row(observations, i)
+            world.reset(done, [None] * done.size)
+            fresh = world.ego_observation(done)
+            if isinstance(observations, dict):
+                for key, value in observations.items():
+                    value[done] = fresh[key]
+            else:
+                observations[done] = fresh
+            reset_infos = self._reset_infos(ended)
+            for key in ("step", "collision", "off_road"):
+                infos[key][done] = reset_infos[key][done]
+            infos["_stage_cost"] = infos["_stage_cost"] & ~ended
+            infos["stage_cost"] = np.where(ended, 0.0, infos["stage_cost"])
+            infos["final_obs"], infos["_final_obs"] = final_obs, ended.copy()
+            infos["final_info"], infos["_final_info"] = final_info, ended.copy()
+        elif mode == AutoresetMode.NEXT_STEP:
+            self._autoreset = ended
+        return observations, rewards, terminated, truncated, infos
+
+    def close(self, **kwargs: Any) -> None:
+        """Nothing to release (no viewer)."""
+
+    # --- helpers -------------------------------------------------------------------------------
+
+    def episode_log(self, world: int) -> Any:
+        """World ``world``'s :class:`~gtpslam_env.log.EpisodeLog` so far (needs ``record_episodes=True``);
+        under ``NEXT_STEP`` that is the ended episode until the world's next step."""
+        return self.world.episode_log(int(world))
+
+    @property
+    def seeds(self) -> np.ndarray:
+        """Each world's current episode seed ``(num_envs,)``."""
+        return self.world.seeds.copy()
+
+    def _row(self, observations: Any, i: int) -> Any:
+        if isinstance(observations, dict):
+            return {key: value[i].copy() for key, value in observations.items()}
+        return observations[i].copy()
+
+    def _yaw_rates(self, actions: Any, run: np.ndarray) -> np.ndarray:
+        b, m = self.num_envs, self._max_yaw_rate
+        arr = np.asarray(actions)
+        if arr.dtype.kind not in "fiu":
+            raise ActionError(
+                f"actions = {actions!r} are not numeric: expected yaw rates [rad/s], an array of shape ({b}, 1) "
+                f"in [{-m}, {m}]"
+            )
+        if arr.shape not in ((b, 1), (b,)):
+            raise ActionError(
+                f"actions have shape {arr.shape}: expected ({b}, 1) (or ({b},)), one yaw rate [rad/s] per world "
+                f"in [{-m}, {m}]"
+            )
+        u = arr.reshape(b).astype(np.float64)
+        bad = ~np.isfinite(u) & run
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ActionError(
+                f"actions[{i}] = {u[i]!r} is not finite (world {i}): expected a yaw rate [rad/s] in [{-m}, {m}]"
+            )
+        return np.clip(np.where(run, u, 0.0), -m, m)
+
+    def _reset_infos(self, mask: np.ndarray) -> dict[str, Any]:
+        w = self.world
+        return {
+            "step": np.where(mask, w.k, 0),
+            "_step": mask.copy(),
+            "collision": w.collision[:, 0] & mask,
+            "_collision": mask.copy(),
+            "off_road": w.off_road[:, 0] & mask,
+            "_off_road": mask.copy(),
+        }
+
+    def _step_infos(self, run: np.ndarray, stage_cost: np.ndarray) -> dict[str, Any]:
+        w = self.world
+        every = np.ones(self.num_envs, dtype=bool)
+        step = w.k.copy()
+        step[~run] = 0
+        return {
+            "step": step,
+            "_step": every,
+            "collision": w.collision[:, 0] & run,
+            "_collision": every.copy(),
+            "off_road": w.off_road[:, 0] & run,
+            "_off_road": every.copy(),
+            "stage_cost": np.where(run, stage_cost, 0.0),
+            "_stage_cost": run.copy(),
+        }
