@@ -55,7 +55,9 @@ from gtpslam_env.solver.lq import (
     FeedbackGains,
     SingularRiccatiError,
     feedback_nash_gains,
+    feedback_nash_gains_batch,
     lq_approximation,
+    lq_approximation_batch,
     state_deviation,
 )
 
@@ -205,18 +207,9 @@ class FeedbackNash:
         deviation = state_deviation(states, self._states[:, kk].transpose(1, 0, 2))
         deviation[~active] = 0.0
         u = self._controls[:, kk].T - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0]
-        for m in np.flatnonzero(self._closer_than_planned(kk, states, active) & ~past).tolist():
-            step = int(kk[m])
-            seed = self.seed if seeds is None else seeds[m]
-            idx = np.flatnonzero(active[m])
-            try:
-                correction = self._window_alpha(step, states[m], idx) - self._window_alpha(step, None, idx)
-            except SingularRiccatiError as exc:
-                raise FeedbackNashError(seed, step + exc.step, f"re-linearised step: {exc}") from exc
-            if not np.all(np.isfinite(correction)):
-                raise FeedbackNashError(seed, step, "the re-linearised step gave a non-finite correction")
-            u[m, idx] -= correction
-            self.relinearised_steps += 1
+        relinearise = np.flatnonzero(self._closer_than_planned(kk, states, active) & ~past)
+        if relinearise.size:
+            self._relinearise(u, relinearise, kk, states, active, seeds)
         u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
         if past.any():
             u[past] = 0.0
@@ -232,39 +225,80 @@ class FeedbackNash:
         closer = (d < self.relinearise_ratio * self._nominal_distance[:, steps].T) & (d < self.relinearise_distance)
         return np.any(both & closer, axis=1)
 
-    def _window_alpha(self, step: int, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
-        """The first affine term of one iLQGames step over the window from ``step`` (``None``: from the nominal)."""
-        key = (step, tuple(idx.tolist()))
-        if states is None and key in self._nominal_alpha:
-            return self._nominal_alpha[key]
-        end = min(step + self.relinearise_horizon, self.horizon)
+    def _relinearise(
+        self,
+        u: np.ndarray,
+        worlds: np.ndarray,
+        steps: np.ndarray,
+        states: np.ndarray,
+        active: np.ndarray,
+        seeds: list[int | None] | None,
+    ) -> None:
+        """``u[w] -= α_k(x) − ᾱ_k`` for each world ``w`` of ``worlds`` (see the module docstring); the
+        worlds with the same window length and the same driving vehicles in one batched step."""
+        groups: dict[tuple, list[int]] = {}
+        for w in worlds.tolist():
+            end = min(int(steps[w]) + self.relinearise_horizon, self.horizon)
+            groups.setdefault((end - int(steps[w]), active[w].tobytes()), []).append(w)
+        for group in groups.values():
+            rows = np.asarray(group)
+            idx = np.flatnonzero(active[rows[0]])
+            ks = steps[rows]
+            try:
+                fresh = self._window_alphas(ks, states[rows][:, idx], idx)
+                nominal = self._nominal_alphas(ks, idx)
+            except SingularRiccatiError as exc:
+                w = int(rows[exc.world]) if exc.world < rows.size else int(rows[0])
+                seed = self.seed if seeds is None else seeds[w]
+                raise FeedbackNashError(seed, int(steps[w]) + exc.step, f"re-linearised step: {exc}") from exc
+            correction = fresh - nominal
+            for i, w in enumerate(group):
+                if not np.all(np.isfinite(correction[i])):
+                    seed = self.seed if seeds is None else seeds[w]
+                    raise FeedbackNashError(seed, int(steps[w]), "the re-linearised step gave a non-finite correction")
+                u[w, idx] -= correction[i]
+            self.relinearised_steps += len(group)
+
+    def _nominal_alphas(self, steps: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """:meth:`_window_alphas` from the nominal states (cached per step and set of driving vehicles)."""
+        players = tuple(idx.tolist())
+        missing = sorted({int(k) for k in steps.tolist() if (int(k), players) not in self._nominal_alpha})
+        if missing:
+            ks = np.asarray(missing, dtype=np.int64)
+            for k, alpha in zip(missing, self._window_alphas(ks, None, idx), strict=True):
+                self._nominal_alpha[(k, players)] = alpha
+        return np.stack([self._nominal_alpha[(int(k), players)] for k in steps.tolist()])
+
+    def _window_alphas(self, steps: np.ndarray, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
+        """The first affine terms ``(M, I)`` of one iLQGames step over the windows from ``steps`` ``(M,)``
+        (all of one length) of the players ``idx`` ``(I,)``, from their states ``(M, I, 3)`` (``None``: the nominal)."""
+        m = steps.size
+        end = np.minimum(steps + self.relinearise_horizon, self.horizon)
+        length = int(end[0] - steps[0])
+        t = steps[:, None] + np.arange(length + 1)  # (M, T+1)
         cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
-        P = self._P[step:end][:, idx][:, :, cols]
-        nominal = self._states[idx, step : end + 1]
+        P = self._P[t[:, :-1]][:, :, idx][..., cols]  # (M, T, I, 3I)
+        nominal = self._states[idx][:, t].transpose(1, 0, 2, 3)  # (M, I, T+1, 3)
+        ubar = self._controls[idx][:, t[:, :-1]].transpose(1, 0, 2)  # (M, I, T)
         x = np.empty_like(nominal)
-        u = np.empty((idx.size, end - step))
-        x[:, 0] = nominal[:, 0] if states is None else states[idx]
+        u = np.empty((m, idx.size, length))
+        x[:, :, 0] = nominal[:, :, 0] if states is None else states
         g = self.game
-        for t in range(end - step):
-            dev = state_deviation(x[:, t], nominal[:, t]).reshape(-1)
-            u[:, t] = np.clip(self._controls[idx, step + t] - P[t] @ dev, -self.max_yaw_rate, self.max_yaw_rate)
-            x[:, t + 1] = dynamics.step(x[:, t], u[:, t], g.speed, g.dt)
-        sub = replace(
-            g,
-            lane_targets=g.lane_targets[idx, step : end + 1],
-            sigma_lane=g.sigma_lane[idx],
-            sigma_heading=g.sigma_heading[idx],
-            sigma_control=g.sigma_control[idx],
-            initial_states=x[:, 0],
-            initial_std=np.zeros((idx.size, 3)),
-        )
-        z_end = self.gains.Z[idx, end][:, cols][:, :, cols]
-        zeta_end = z_end @ state_deviation(x[:, -1], nominal[:, -1]).reshape(-1)
-        window = feedback_nash_gains(lq_approximation(sub, x, u), affine=True, terminal=(z_end, zeta_end))
-        alpha = window.alpha[0]
-        if states is None:
-            self._nominal_alpha[key] = alpha
-        return alpha
+        for k in range(length):
+            dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
+            u[:, :, k] = np.clip(ubar[:, :, k] - (P[:, k] @ dev)[..., 0], -self.max_yaw_rate, self.max_yaw_rate)
+            x[:, :, k + 1] = dynamics.step(x[:, :, k], u[:, :, k], g.speed, g.dt)
+        lane = g.lane_targets[idx][:, t].transpose(1, 0, 2)  # (M, I, T+1)
+        sigmas = [
+            np.broadcast_to(np.asarray(s, dtype=float)[idx], (m, idx.size))
+            for s in (g.sigma_lane, g.sigma_heading, g.sigma_control)
+        ]
+        z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]  # (M, I, 3I, 3I)
+        dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
+        zeta_end = (z_end @ dev_end)[..., 0]
+        lq = lq_approximation_batch(x, u, lane, *sigmas, g.speed, g.dt, g.sigma_interaction if g.interactions else None)
+        window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end))
+        return window.alpha[:, 0]
 
     def control(
         self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None

@@ -313,9 +313,7 @@ class WorldBatch:
         self.started[worlds] = True
         self.finish_steps[worlds] = -1
         self._sense(worlds)
-        collision, off_road = contacts(
-            self.states[worlds], self.active[worlds], self.road_edges[worlds], self._pairs
-        )
+        collision, off_road = contacts(self.states[worlds], self.active[worlds], self.road_edges[worlds], self._pairs)
         self.collision[worlds] = collision
         self.off_road[worlds] = off_road
 

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 
 from gtpslam_env.action import action_space, yaw_rate
+from gtpslam_env.batch import opponent_yaw_rates
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
 from gtpslam_env.envs._online_hook import current_estimate, make_online_hook, online_run
@@ -17,7 +18,6 @@ from gtpslam_env.game import Game
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.observation import flat_layout, observation_space, with_estimate
-from gtpslam_env.batch import opponent_yaw_rates
 from gtpslam_env.opponents import batch_opponent, has_batch_opponent, make_opponent, opponent_class
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation

@@ -27,7 +27,9 @@ def _autoreset_mode(value: AutoresetMode | str) -> AutoresetMode:
         return AutoresetMode(value)
     except ValueError:
         options = ", ".join(repr(m.value) for m in AutoresetMode)
-        raise ValueError(f"autoreset_mode = {value!r} is invalid: expected an AutoresetMode or one of {options}") from None
+        raise ValueError(
+            f"autoreset_mode = {value!r} is invalid: expected an AutoresetMode or one of {options}"
+        ) from None
 
 
 class HighwayVectorEnv(VectorEnv):
@@ -114,9 +116,8 @@ class HighwayVectorEnv(VectorEnv):
                 f"render_mode = {render_mode!r} is invalid for the vector env: expected None "
                 "(draw frames with the single env, gym.make(..., render_mode=...))"
             )
-        if max_episode_steps is not None and (
-            isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1
-        ):
+        integer = isinstance(max_episode_steps, (int, np.integer)) and not isinstance(max_episode_steps, bool)
+        if max_episode_steps is not None and (not integer or max_episode_steps < 1):
             raise ValueError(f"max_episode_steps = {max_episode_steps!r} is invalid: expected None or an integer >= 1")
         cfg = validate_config(config)
         for key in ("online_estimator", "estimator"):

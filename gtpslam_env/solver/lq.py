@@ -50,6 +50,7 @@ class SingularRiccatiError(ValueError):
     def __init__(self, step: int, message: str) -> None:
         super().__init__(f"feedback Nash gains, step {step}: {message}")
         self.step = step
+        self.world = 0  # the failing game's index in a batch (feedback_nash_gains_batch)
 
 
 @dataclass(frozen=True)
@@ -75,11 +76,11 @@ class LQGame:
 
     @property
     def n_players(self) -> int:
-        return int(self.R.shape[0])
+        return int(self.R.shape[-2])
 
     @property
     def horizon(self) -> int:
-        return int(self.R.shape[1])
+        return int(self.R.shape[-1])
 
 
 @dataclass(frozen=True)
@@ -140,49 +141,85 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
             f"nominal states {states.shape} / controls {controls.shape}: expected "
             f"{(n_players, k_max + 1, 3)} / {(n_players, k_max)}"
         )
+    lq = lq_approximation_batch(
+        states[None],
+        controls[None],
+        np.asarray(game.lane_targets, dtype=float)[None],
+        np.asarray(game.sigma_lane, dtype=float)[None],
+        np.asarray(game.sigma_heading, dtype=float)[None],
+        np.asarray(game.sigma_control, dtype=float)[None],
+        game.speed,
+        game.dt,
+        game.sigma_interaction if game.interactions else None,
+    )
+    return LQGame(**{f: None if v is None else v[0] for f, v in vars(lq).items()})
+
+
+def lq_approximation_batch(
+    states: np.ndarray,
+    controls: np.ndarray,
+    lane_targets: np.ndarray,
+    sigma_lane: np.ndarray,
+    sigma_heading: np.ndarray,
+    sigma_control: np.ndarray,
+    speed: float,
+    dt: float,
+    sigma_interaction: float | None,
+) -> LQGame:
+    """:func:`lq_approximation` of ``M`` games at once: states ``(M, N, K+1, 3)``, controls
+    ``(M, N, K)``, lane targets ``(M, N, K+1)``, the σ's ``(M, N)``; ``sigma_interaction`` ``None``:
+    no interaction terms. Every field of the returned :class:`LQGame` has a leading ``M`` axis."""
+    states = np.asarray(states, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    m, n_players, k1 = states.shape[:3]
+    k_max = k1 - 1
     if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
         raise ValueError("the nominal trajectory has non-finite entries")
     n = 3 * n_players
-    a, b = dynamics.step_jacobians(states[:, :-1], controls, game.speed, game.dt)  # (N, K, 3, 3), (N, K, 3, 1)
-    A = np.zeros((k_max, n, n))
-    B = np.zeros((k_max, n, n_players))
+    a, b = dynamics.step_jacobians(states[..., :-1, :], controls, speed, dt)  # (M, N, K, 3, 3), (M, N, K, 3, 1)
+    A = np.zeros((m, k_max, n, n))
+    B = np.zeros((m, k_max, n, n_players))
     for i in range(n_players):
         s = slice(3 * i, 3 * i + 3)
-        A[:, s, s] = a[i]
-        B[:, s, i] = b[i, :, :, 0]
+        A[:, :, s, s] = a[:, i]
+        B[:, :, s, i] = b[:, i, :, :, 0]
 
-    sigma_lane = np.asarray(game.sigma_lane, dtype=float)[:, None]
-    sigma_heading = np.asarray(game.sigma_heading, dtype=float)[:, None]
-    sigma_control = np.asarray(game.sigma_control, dtype=float)[:, None]
-    j_lane = _unary_jacobian(lambda x: game_terms.lane_residual(x, game.lane_targets, sigma_lane), states)
+    sigma_lane = np.asarray(sigma_lane, dtype=float)[..., None]
+    sigma_heading = np.asarray(sigma_heading, dtype=float)[..., None]
+    sigma_control = np.asarray(sigma_control, dtype=float)[..., None]
+    j_lane = _unary_jacobian(lambda x: game_terms.lane_residual(x, lane_targets, sigma_lane), states)
     j_heading = _unary_jacobian(lambda x: game_terms.heading_residual(x, sigma_heading), states)
-    r_lane = game_terms.lane_residual(states, game.lane_targets, sigma_lane)
+    r_lane = game_terms.lane_residual(states, lane_targets, sigma_lane)
     r_heading = game_terms.heading_residual(states, sigma_heading)
-    own = np.einsum("nkdc,nkde->nkce", j_lane, j_lane) + np.einsum("nkdc,nkde->nkce", j_heading, j_heading)
-    own_grad = np.einsum("nkdc,nkd->nkc", j_lane, r_lane) + np.einsum("nkdc,nkd->nkc", j_heading, r_heading)
-    Q = np.zeros((n_players, k_max + 1, n, n))
-    q = np.zeros((n_players, k_max + 1, n))
+    own = np.einsum("...nkdc,...nkde->...nkce", j_lane, j_lane) + np.einsum(
+        "...nkdc,...nkde->...nkce", j_heading, j_heading
+    )
+    own_grad = np.einsum("...nkdc,...nkd->...nkc", j_lane, r_lane) + np.einsum(
+        "...nkdc,...nkd->...nkc", j_heading, r_heading
+    )
+    Q = np.zeros((m, n_players, k_max + 1, n, n))
+    q = np.zeros((m, n_players, k_max + 1, n))
     for i in range(n_players):
         s = slice(3 * i, 3 * i + 3)
-        Q[i, :, s, s] = own[i]
-        q[i, :, s] = own_grad[i]
-    if game.interactions:
+        Q[:, i, :, s, s] = own[:, i]
+        q[:, i, :, s] = own_grad[:, i]
+    if sigma_interaction is not None:
         for i in range(n_players):
             for j in range(i + 1, n_players):
-                hi, hj = game_terms.interaction_residual_jacobians(states[i], states[j], game.sigma_interaction)
-                jac = np.zeros((k_max + 1, 1, n))
-                jac[:, :, 3 * i : 3 * i + 3] = hi
-                jac[:, :, 3 * j : 3 * j + 3] = hj
-                gn = np.einsum("kdc,kde->kce", jac, jac)
-                residual = game_terms.interaction_residual(states[i], states[j], game.sigma_interaction)
-                grad = np.einsum("kdc,kd->kc", jac, residual)
-                Q[i] += gn  # the pairwise term is in both players' objectives
-                Q[j] += gn
-                q[i] += grad
-                q[j] += grad
+                hi, hj = game_terms.interaction_residual_jacobians(states[:, i], states[:, j], sigma_interaction)
+                jac = np.zeros((m, k_max + 1, 1, n))
+                jac[..., 3 * i : 3 * i + 3] = hi
+                jac[..., 3 * j : 3 * j + 3] = hj
+                gn = np.einsum("...kdc,...kde->...kce", jac, jac)
+                residual = game_terms.interaction_residual(states[:, i], states[:, j], sigma_interaction)
+                grad = np.einsum("...kdc,...kd->...kc", jac, residual)
+                Q[:, i] += gn  # the pairwise term is in both players' objectives
+                Q[:, j] += gn
+                q[:, i] += grad
+                q[:, j] += grad
     u = controls[..., None]
-    j_control = _unary_jacobian(lambda v: game_terms.control_residual(v[..., 0], sigma_control), u)  # (N,K,1,1,1)
-    j_control = j_control.reshape(n_players, k_max)
+    j_control = _unary_jacobian(lambda v: game_terms.control_residual(v[..., 0], sigma_control), u)  # (M,N,K,1,1)
+    j_control = j_control.reshape(m, n_players, k_max)
     R = j_control**2
     r = j_control * game_terms.control_residual(controls, sigma_control)[..., 0]
     return LQGame(A=A, B=B, Q=Q, R=R, states=states, controls=controls, q=q, r=r)
@@ -212,78 +249,142 @@ def feedback_nash_gains(
     diagonal entry, ×10 per retry, at most 8 retries) is added to its diagonal, i.e. to
     every player's ``R_k^i``, and the step is recorded in ``FeedbackGains.regularised``.
     Raises :class:`SingularRiccatiError` naming the step if it stays singular or a value
-    Hessian turns non-finite.
+    Hessian turns non-finite. :func:`feedback_nash_gains_batch` is the same for ``M`` games at once.
     """
     start = time.perf_counter()
-    k_max, n_players = lq.horizon, lq.n_players
-    n = lq.A.shape[1]
+    batch = LQGame(**{f: None if v is None else v[None] for f, v in vars(lq).items()})
+    if terminal is not None:
+        terminal = (np.asarray(terminal[0], dtype=float)[None], np.asarray(terminal[1], dtype=float)[None])
+    gains = feedback_nash_gains_batch(batch, affine=affine, terminal=terminal, max_condition=max_condition)
+    return FeedbackGains(
+        P=gains.P[0],
+        Z=gains.Z[0],
+        alpha=gains.alpha[0],
+        zeta=gains.zeta[0],
+        regularised=gains.regularised[0],
+        mu=gains.mu[0],
+        max_condition=float(gains.max_condition[0]),
+        wall_time=time.perf_counter() - start,
+    )
+
+
+def feedback_nash_gains_batch(
+    lq: LQGame,
+    *,
+    affine: bool = False,
+    terminal: tuple[np.ndarray, np.ndarray] | None = None,
+    max_condition: float = MAX_CONDITION,
+) -> FeedbackGains:
+    """:func:`feedback_nash_gains` of ``M`` LQ games at once (every field of ``lq`` with a leading
+    ``M`` axis, as :func:`lq_approximation_batch` gives; ``terminal`` ``(M, N, n, n)``, ``(M, N, n)``).
+
+    The returned arrays have a leading ``M`` axis; ``regularised`` and ``mu`` hold one tuple per
+    game and ``max_condition`` is an ``(M,)`` array. A :class:`SingularRiccatiError` carries the
+    index of the game that failed as ``world``.
+    """
+    start = time.perf_counter()
+    m, n_players, k_max = lq.R.shape
+    n = lq.A.shape[-1]
     idx = np.arange(n_players)
-    P = np.empty((k_max, n_players, n))
-    Zs = np.empty((n_players, k_max + 1, n, n))
-    alpha = np.zeros((k_max, n_players))
-    zetas = np.zeros((n_players, k_max + 1, n))
+    P = np.empty((m, k_max, n_players, n))
+    Zs = np.empty((m, n_players, k_max + 1, n, n))
+    alpha = np.zeros((m, k_max, n_players))
+    zetas = np.zeros((m, n_players, k_max + 1, n))
     if affine and (lq.q is None or lq.r is None):
         raise ValueError("affine=True needs the gradients lq.q and lq.r")
     if terminal is not None:
         Z, zeta = np.array(terminal[0], dtype=float), np.array(terminal[1], dtype=float)
     else:
-        Z = lq.Q[:, k_max].copy()
-        zeta = lq.q[:, k_max].copy() if affine else np.zeros((n_players, n))
-    Zs[:, k_max] = Z
-    zetas[:, k_max] = zeta
-    regularised: list[int] = []
-    mus: list[float] = []
-    worst = 0.0
+        Z = lq.Q[:, :, k_max].copy()
+        zeta = lq.q[:, :, k_max].copy() if affine else np.zeros((m, n_players, n))
+    Zs[:, :, k_max] = Z
+    zetas[:, :, k_max] = zeta
+    regularised: list[list[int]] = [[] for _ in range(m)]
+    mus: list[list[float]] = [[] for _ in range(m)]
+    worst = np.zeros(m)
     for k in range(k_max - 1, -1, -1):
-        A, B = lq.A[k], lq.B[k]
-        BZ = (B.T[:, None, :] @ Z)[:, 0]  # row i: B_k^iᵀ Z_{k+1}^i, (N, n)
+        A, B = lq.A[:, k], lq.B[:, k]
+        BZ = (np.swapaxes(B, -1, -2)[:, :, None, :] @ Z)[:, :, 0]  # row i: B_k^iᵀ Z_{k+1}^i, (M, N, n)
         S = BZ @ B  # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j
-        S[idx, idx] += lq.R[:, k]
+        S[:, idx, idx] += lq.R[:, :, k]
         Y = BZ @ A
-        cond = float(np.linalg.cond(S)) if np.all(np.isfinite(S)) else float("inf")
-        worst = max(worst, cond)
-        Pk = None
-        rhs = np.concatenate([Y, (np.einsum("ai,ia->i", B, zeta) + lq.r[:, k])[:, None]], axis=1) if affine else Y
-        if cond <= max_condition:
+        finite = np.isfinite(S).all(axis=(1, 2))
+        cond = np.full(m, np.inf)
+        if finite.all():
+            cond = np.linalg.cond(S)
+        elif finite.any():
+            cond[finite] = np.linalg.cond(S[finite])
+        worst = np.maximum(worst, cond)
+        if affine:
+            rhs = np.concatenate([Y, (np.einsum("mai,mia->mi", B, zeta) + lq.r[:, :, k])[..., None]], axis=-1)
+        else:
+            rhs = Y
+        ok = cond <= max_condition
+        if ok.all():
             Pk = np.linalg.solve(S, rhs)
         else:
-            scale = float(np.max(np.abs(np.diag(S)))) if np.all(np.isfinite(S)) else 0.0
-            mu = 1e-8 * scale
-            for _ in range(8):
-                if not np.isfinite(mu) or mu <= 0.0:
-                    break
-                Sr = S + mu * np.eye(n_players)
-                if float(np.linalg.cond(Sr)) <= max_condition:
-                    Pk = np.linalg.solve(Sr, rhs)
-                    regularised.append(k)
-                    mus.append(mu)
-                    break
-                mu *= 10.0
-            if Pk is None:
-                raise SingularRiccatiError(
-                    k, f"the coupled {n_players}x{n_players} system is singular (condition number {cond:.3g})"
-                )
+            Pk = np.empty(rhs.shape)
+            if ok.any():
+                Pk[ok] = np.linalg.solve(S[ok], rhs[ok])
+            for w in np.flatnonzero(~ok).tolist():
+                Pk[w] = _regularised_solve(S[w], rhs[w], k, w, float(cond[w]), max_condition, regularised, mus)
         if affine:
-            Pk, ak = Pk[:, :n], Pk[:, n]
+            Pk, ak = Pk[..., :n], Pk[..., n]
         F = A - B @ Pk
         if affine:  # with Z = Z_{k+1} still
-            beta = -(B @ ak)
-            zeta = (zeta + Z @ beta) @ F + Pk * (lq.R[:, k] * ak - lq.r[:, k])[:, None] + lq.q[:, k]
-            alpha[k] = ak
-            zetas[:, k] = zeta
-        Z = F.T @ (Z @ F) + lq.R[:, k, None, None] * (Pk[:, :, None] * Pk[:, None, :]) + lq.Q[:, k]
-        Z = 0.5 * (Z + np.swapaxes(Z, 1, 2))
+            beta = -(B @ ak[..., None])
+            zeta = (zeta + (Z @ beta[:, None])[..., 0]) @ F + Pk * (lq.R[:, :, k] * ak - lq.r[:, :, k])[..., None]
+            zeta = zeta + lq.q[:, :, k]
+            alpha[:, k] = ak
+            zetas[:, :, k] = zeta
+        Ft = np.swapaxes(F, -1, -2)[:, None]
+        Z = Ft @ (Z @ F[:, None]) + lq.R[:, :, k, None, None] * (Pk[..., :, None] * Pk[..., None, :]) + lq.Q[:, :, k]
+        Z = 0.5 * (Z + np.swapaxes(Z, -1, -2))
         if not np.all(np.isfinite(Z)):
-            raise SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
-        P[k] = Pk
-        Zs[:, k] = Z
+            w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
+            exc = SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
+            exc.world = w
+            raise exc
+        P[:, k] = Pk
+        Zs[:, :, k] = Z
     return FeedbackGains(
         P=P,
         Z=Zs,
         alpha=alpha,
         zeta=zetas,
-        regularised=tuple(regularised[::-1]),
-        mu=tuple(mus[::-1]),
+        regularised=tuple(tuple(r[::-1]) for r in regularised),
+        mu=tuple(tuple(u[::-1]) for u in mus),
         max_condition=worst,
         wall_time=time.perf_counter() - start,
     )
+
+
+def _regularised_solve(
+    S: np.ndarray,
+    rhs: np.ndarray,
+    k: int,
+    world: int,
+    cond: float,
+    max_condition: float,
+    regularised: list[list[int]],
+    mus: list[list[float]],
+) -> np.ndarray:
+    """One game's step ``k`` with ``μ`` added to the diagonal of its coupled system ``S`` (see
+    :func:`feedback_nash_gains`)."""
+    n_players = S.shape[0]
+    scale = float(np.max(np.abs(np.diag(S)))) if np.all(np.isfinite(S)) else 0.0
+    mu = 1e-8 * scale
+    for _ in range(8):
+        if not np.isfinite(mu) or mu <= 0.0:
+            break
+        Sr = S + mu * np.eye(n_players)
+        if float(np.linalg.cond(Sr)) <= max_condition:
+            regularised[world].append(k)
+            mus[world].append(mu)
+            return np.linalg.solve(Sr, rhs)
+        mu *= 10.0
+    exc = SingularRiccatiError(
+        k, f"the coupled {n_players}x{n_players} system is singular (condition number {cond:.3g})"
+    )
+    exc.world = world
+    raise exc
