@@ -21,15 +21,16 @@ from gtpslam_env.opponents import batch_opponent
 
 
 def _autoreset_mode(value: AutoresetMode | str) -> AutoresetMode:
+    """An :class:`AutoresetMode`, or its value or name in any case (``"NextStep"``, ``"next_step"``, ``"disabled"``)."""
     if isinstance(value, AutoresetMode):
         return value
-    try:
-        return AutoresetMode(value)
-    except ValueError:
-        options = ", ".join(repr(m.value) for m in AutoresetMode)
-        raise ValueError(
-            f"autoreset_mode = {value!r} is invalid: expected an AutoresetMode or one of {options}"
-        ) from None
+    if isinstance(value, str):
+        key = value.replace("_", "").lower()
+        for mode in AutoresetMode:
+            if key in (mode.value.lower(), mode.name.replace("_", "").lower()):
+                return mode
+    options = ", ".join(repr(m.value) for m in AutoresetMode)
+    raise ValueError(f"autoreset_mode = {value!r} is invalid: expected an AutoresetMode or one of {options}")
 
 
 class HighwayVectorEnv(VectorEnv):
@@ -273,7 +274,7 @@ class HighwayVectorEnv(VectorEnv):
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ActionError(
-                f"actions[{i}] = {u[i]!r} is not finite (world {i}): expected a yaw rate [rad/s] in [{-m}, {m}]"
+                f"actions[{i}] = {float(u[i])!r} is not finite (world {i}): expected a yaw rate [rad/s] in [{-m}, {m}]"
             )
         return np.clip(np.where(run, u, 0.0), -m, m)
 
