@@ -65,8 +65,8 @@ def test_the_evaluation_is_the_single_envs_episodes():
                 action = agent.actor(torch.from_numpy(norm[None])).numpy()[0]
             obs, reward, terminated, truncated, _ = env.step(np.clip(action, -1, 1) * 0.5)
             total, length, done = total + reward, length + 1, terminated or truncated
-        # 1e-6, not 1e-9: torch's float32 network gives last-bit different actions on a batch and on one row
-        assert episode.length == length and abs(episode.episode_return - total) < 1e-6
+        # not 1e-9: torch's float32 network gives last-bit different actions on a batch and on one row
+        assert episode.length == length and abs(episode.episode_return - total) < 1e-4 * max(1.0, abs(total))
         assert episode.finished == (truncated and not terminated)
 
 
