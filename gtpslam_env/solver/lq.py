@@ -331,14 +331,18 @@ def feedback_nash_gains_batch(
         if affine:
             Pk, ak = Pk[..., :n], Pk[..., n]
         F = A - B @ Pk
+        # every player's products in one matrix product per game: (N·n, n) stacks (the same numbers)
         if affine:  # with Z = Z_{k+1} still
             beta = -(B @ ak[..., None])
-            zeta = (zeta + (Z @ beta[:, None])[..., 0]) @ F + Pk * (lq.R[:, :, k] * ak - lq.r[:, :, k])[..., None]
+            z_beta = (Z.reshape(m, n_players * n, n) @ beta).reshape(m, n_players, n)
+            zeta = (zeta + z_beta) @ F + Pk * (lq.R[:, :, k] * ak - lq.r[:, :, k])[..., None]
             zeta = zeta + lq.q[:, :, k]
             alpha[:, k] = ak
             zetas[:, :, k] = zeta
-        Ft = np.swapaxes(F, -1, -2)[:, None]
-        Z = Ft @ (Z @ F[:, None]) + lq.R[:, :, k, None, None] * (Pk[..., :, None] * Pk[..., None, :]) + lq.Q[:, :, k]
+        zf = (Z.reshape(m, n_players * n, n) @ F).reshape(m, n_players, n, n).transpose(0, 2, 1, 3)
+        ftzf = (np.swapaxes(F, -1, -2) @ zf.reshape(m, n, n_players * n)).reshape(m, n, n_players, n)
+        effort = lq.R[:, :, k, None, None] * (Pk[..., :, None] * Pk[..., None, :])
+        Z = ftzf.transpose(0, 2, 1, 3) + effort + lq.Q[:, :, k]
         Z = 0.5 * (Z + np.swapaxes(Z, -1, -2))
         if not np.all(np.isfinite(Z)):
             w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
