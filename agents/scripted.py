@@ -151,16 +151,15 @@ class LaneKeepingBatch:
         self.gain_heading = float(gain_heading)
         self.max_yaw_rate = float(config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
         self.horizon = horizon(config)
-        self.lane_targets = np.zeros((int(num_worlds), len(config["start_lanes"]), self.horizon + 1))
+        self.lane_targets = np.zeros((int(num_worlds), self.horizon + 1, len(config["start_lanes"])))  # step-major
 
     def start(self, world: int, scenario: Scenario) -> None:
         """World ``world`` starts an episode of ``scenario``."""
-        self.lane_targets[world] = scenario.true_game.lane_targets
+        self.lane_targets[world] = scenario.true_game.lane_targets.T
 
     def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
         """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``."""
-        k = np.minimum(steps, self.horizon)[:, None, None]
-        target = np.take_along_axis(self.lane_targets, k, axis=2)[..., 0]
+        target = self.lane_targets[np.arange(steps.size), np.minimum(steps, self.horizon)]
         omega = lane_keeping_yaw_rate(
             states[..., 1], states[..., 2], target, self.gain_lateral, self.gain_heading, self.max_yaw_rate
         )

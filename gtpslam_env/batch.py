@@ -260,7 +260,8 @@ class WorldBatch:
         self.off_road = np.zeros((b, n), dtype=bool)
         self.landmarks = np.zeros((b, n_lm, 2))
         self.road_edges = np.zeros((b, 2))
-        self.lane_targets = np.zeros((b, n, k_max + 1))
+        self.lane_targets = np.zeros((b, k_max + 1, n))  # step-major: one world's step is a contiguous row
+        self._table_cache: dict[bytes, np.ndarray] = {}
         self.sigma_lane = np.ones((b, n))
         self.sigma_heading = np.ones((b, n))
         self.sigma_control = np.ones((b, n))
@@ -286,7 +287,7 @@ class WorldBatch:
         for w, seed in zip(worlds.tolist(), seeds, strict=True):
             self._np_random[w], seed = next_episode_seed(self._np_random[w], seed)
             sc = make_scenario(cfg, seed)
-            streams = random_streams(seed)
+            streams = random_streams(seed, ("process", "sensors"))
             self._process_rng[w] = streams["process"]
             self._sensor_rng[w] = streams["sensors"]
             self.scenarios[w] = sc
@@ -295,11 +296,11 @@ class WorldBatch:
             self.states[w] = sc.initial_states
             self.landmarks[w] = sc.landmarks
             self.road_edges[w] = sc.road_edges
-            self.lane_targets[w] = g.lane_targets
+            self.lane_targets[w] = g.lane_targets.T
             self.sigma_lane[w] = g.sigma_lane
             self.sigma_heading[w] = g.sigma_heading
             self.sigma_control[w] = g.sigma_control
-            self._lane_target_table[w] = lane_target_table(g.lane_targets, self._dt)[:, self._observers]
+            self._lane_target_table[w] = self._observed_table(g.lane_targets)
             self.opponents.start(w, sc)
             if self.record_episodes:
                 from gtpslam_env.recorder import EpisodeRecorder
@@ -316,6 +317,17 @@ class WorldBatch:
         collision, off_road = contacts(self.states[worlds], self.active[worlds], self.road_edges[worlds], self._pairs)
         self.collision[worlds] = collision
         self.off_road[worlds] = off_road
+
+    def _observed_table(self, lane_targets: np.ndarray) -> np.ndarray:
+        """The observed vehicles' rows of :func:`gtpslam_env.observation.lane_target_table` (cached: without hidden
+        driver variation every seed has the same lane targets)."""
+        key = lane_targets.tobytes()
+        table = self._table_cache.get(key)
+        if table is None:
+            if len(self._table_cache) > 256:
+                self._table_cache.clear()
+            table = self._table_cache[key] = lane_target_table(lane_targets, self._dt)[:, self._observers]
+        return table
 
     def _refill_sensor(self, w: int) -> None:
         raw = self._sensor_rng[w].standard_normal((NOISE_CHUNK, self._sensor_size))
@@ -365,8 +377,7 @@ class WorldBatch:
         self._sense(None if all_run else np.flatnonzero(run))
         collision, off_road = contacts(new, self.active, self.road_edges, self._pairs)
         self.collision, self.off_road = collision, off_road
-        kk = np.minimum(k_new, self.horizon)
-        lane_y = np.take_along_axis(self.lane_targets, kk[:, None, None], axis=2)[..., 0]
+        lane_y = self.lane_targets[np.arange(b), np.minimum(k_new, self.horizon)]
         costs = stage_costs_at(
             new,
             controls,
@@ -424,11 +435,13 @@ class WorldBatch:
         pair_active = None if all_active else obs_active[..., None] & active[:, others]
         zr, rel_mask = vehicle_returns(observers, s[:, others], rel_noise, *self._vehicle_sensing, pair_active)
         obs = self._obs
-        obs["state"][sel] = observers
-        obs["landmarks"][sel] = z
-        obs["landmarks_mask"][sel] = lm_mask
-        obs["vehicles"][sel] = zr
-        obs["vehicles_mask"][sel] = rel_mask
+        fresh = {"state": observers.copy(), "landmarks": z, "landmarks_mask": lm_mask}
+        fresh.update({"vehicles": zr, "vehicles_mask": rel_mask})
+        for key, value in fresh.items():
+            if worlds is None:
+                obs[key] = value  # fresh arrays every step: no copy needed
+            else:
+                obs[key][sel] = value
         if self.record_episodes:
             for i, w in enumerate(rows.tolist()):
                 self.recorders[w].record_returns(int(k[i]), z[i], lm_mask[i], zr[i], rel_mask[i])

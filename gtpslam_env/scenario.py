@@ -24,10 +24,15 @@ LANDMARK_KINDS = ("speed_limit_sign", "exit_sign", "light_pole")
 STREAMS = ("layout", "perturbation", "driver", "process", "sensors", "odometry")
 
 
-def random_streams(seed: int | None) -> dict[str, np.random.Generator]:
-    """One independent generator per purpose (see ``STREAMS``), all derived from ``seed``."""
+def random_streams(seed: int | None, names: tuple[str, ...] | None = None) -> dict[str, np.random.Generator]:
+    """One independent generator per purpose (see ``STREAMS``), all derived from ``seed``; ``names``: only
+    those (the same generators, fewer built)."""
     children = np.random.SeedSequence(seed).spawn(len(STREAMS))
-    return {name: np.random.default_rng(child) for name, child in zip(STREAMS, children, strict=False)}
+    return {
+        name: np.random.default_rng(child)
+        for name, child in zip(STREAMS, children, strict=False)
+        if names is None or name in names
+    }
 
 
 @dataclass(frozen=True)
