@@ -1,7 +1,9 @@
 """Environment speed, one run: the Gymnasium env with its default reactive opponents, the
-four-vehicle ParallelEnv, and highway-env's ``highway-fast-v0``.
+four-vehicle ParallelEnv, the batched env at B = 1, 64, 1024, and highway-env's ``highway-fast-v0``
+in two configurations.
 
     python -m gtpslam_env speed env [--episodes 20] [--gym-episodes 20] [--highway-steps 300]
+        [--vector-sizes 1 64 1024] [--vector-steps 340]
 
 - Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``, default config): the ego driven by
   :class:`agents.LaneKeepingAgent` so that episodes run to the end of the stretch, the three
@@ -13,7 +15,13 @@ four-vehicle ParallelEnv, and highway-env's ``highway-fast-v0``.
 - ParallelEnv: sensors on, no rendering, every agent sending a zero yaw rate; initial states
   not perturbed so that all four vehicles drive the whole 1 km (166 steps) and every step
   simulates four agents. Resets included.
-- highway-fast-v0: continuous action (random actions), resets included.
+- the batched env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, default config):
+  every world's ego driven by the lane-keeping law (:func:`agents.scripted.lane_keeping_yaw_rate`,
+  :class:`agents.LaneKeepingAgent`'s) on its observation, the default ``"nash-feedback"`` opponents,
+  autoreset (NEXT_STEP) included; env-steps/s = worlds × steps / wall time.
+- highway-fast-v0, two configurations, continuous action (random actions), resets included:
+  *like for like* (``vehicles_count`` 3, ``simulation_frequency`` 5, ``policy_frequency`` 5: four
+  vehicles and a 0.2 s policy step, as here) and highway-env's *default* (1 s policy steps, more vehicles).
 """
 
 from __future__ import annotations
@@ -111,14 +119,42 @@ def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None)
     }
 
 
-def highway_fast_speed(steps: int = 300, seed: int = 0) -> dict[str, float]:
-    """Steps/s of highway-env's ``highway-fast-v0`` with a continuous action (random actions)."""
+# highway-fast-v0 with this env's size and step: 4 vehicles (the controlled one and 3 others), 0.2 s policy steps
+LIKE_FOR_LIKE = {"vehicles_count": 3, "simulation_frequency": 5, "policy_frequency": 5}
+
+
+def vector_env_speed(num_envs: int, steps: int, seed: int = 0) -> dict[str, float]:
+    """Env-steps/s of the batched env with ``num_envs`` worlds over ``steps`` steps (lane-keeping egos, default
+    opponents, autoresets included)."""
+    import gymnasium as gym
+
+    import gtpslam_env  # noqa: F401  (registers the ids)
+    from agents.scripted import lane_keeping_yaw_rate
+
+    envs = gym.make_vec("gtpslam_env/Highway-v0", num_envs=num_envs, vectorization_mode="vector_entry_point")
+    bound = float(envs.single_action_space.high[0])
+    observations, _ = envs.reset(seed=seed)
+    ends = 0
+    start = time.perf_counter()
+    for _ in range(steps):
+        state, target = observations["state"], observations["lane_target"][:, 0]
+        actions = lane_keeping_yaw_rate(state[:, 1], state[:, 2], target, 0.06, 2.7, bound)[:, None]
+        observations, _, terminated, truncated, _ = envs.step(actions.astype(np.float32))
+        ends += int(np.count_nonzero(terminated | truncated))
+    elapsed = time.perf_counter() - start
+    envs.close()
+    return {"num_envs": num_envs, "steps": steps, "env_steps_per_s": num_envs * steps / elapsed, "episode_ends": ends}
+
+
+def highway_fast_speed(steps: int = 300, seed: int = 0, config: dict | None = None) -> dict[str, float]:
+    """Steps/s of highway-env's ``highway-fast-v0`` with a continuous action (random actions); ``config``:
+    overrides of its config (e.g. :data:`LIKE_FOR_LIKE`)."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers highway-env's ids)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        env = gym.make("highway-fast-v0", config={"action": {"type": "ContinuousAction"}})
+        env = gym.make("highway-fast-v0", config={"action": {"type": "ContinuousAction"}, **(config or {})})
         env.action_space.seed(seed)
         env.reset(seed=seed)
         start = time.perf_counter()
@@ -128,8 +164,15 @@ def highway_fast_speed(steps: int = 300, seed: int = 0) -> dict[str, float]:
                 env.reset()
         elapsed = time.perf_counter() - start
         dt = 1.0 / env.unwrapped.config["policy_frequency"]
+        vehicles = int(env.unwrapped.config["vehicles_count"]) + 1
         env.close()
-    return {"steps": steps, "steps_per_s": steps / elapsed, "action": "ContinuousAction", "dt": dt}
+    return {
+        "steps": steps,
+        "steps_per_s": steps / elapsed,
+        "action": "ContinuousAction",
+        "dt": dt,
+        "vehicles": vehicles,
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -144,6 +187,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         help='Gymnasium env episodes with "nash-receding" opponents (default 1, about 6 s each; 0: skip)',
     )
     parser.add_argument("--highway-steps", type=int, default=300, help="highway-fast-v0 steps (default 300)")
+    parser.add_argument(
+        "--vector-sizes", type=int, nargs="*", default=[1, 64, 1024], help="batched env sizes B (default 1 64 1024)"
+    )
+    parser.add_argument(
+        "--vector-steps",
+        type=int,
+        default=340,
+        help="steps of each batched env (default 340: two 166-step episodes per world and their resets)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -152,28 +204,42 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.receding_episodes > 0:
         receding = gym_env_speed(args.receding_episodes, args.seed, {"opponent": "nash-receding"})
     ours = parallel_env_speed(args.episodes, args.seed)
+    vectors = [vector_env_speed(b, args.vector_steps, args.seed) for b in args.vector_sizes]
+    like = highway_fast_speed(args.highway_steps, args.seed, LIKE_FOR_LIKE)
     theirs = highway_fast_speed(args.highway_steps, args.seed)
     print("environment speed (one process, no rendering; resets included)")
-    print(f"{'environment':<64} {'steps/s':>10}")
+    print(f"{'environment':<72} {'steps/s':>10}")
     print(
-        f"{'gtpslam_env Highway-v0, ' + gym_row['opponent'] + ' opponents, lane-keeping ego':<64} "
+        f"{'gtpslam_env Highway-v0, ' + gym_row['opponent'] + ' opponents, lane-keeping ego':<72} "
         f"{gym_row['steps_per_s']:>10.0f}   ({gym_row['steps']} steps, {gym_row['episodes']} seeds, "
         f"{gym_row['ended_early']} ended early; reset {gym_row['reset_s'] * 1e3:.1f} ms)"
     )
     print(
-        f"{'gtpslam_env ParallelEnv (4 agents, zero yaw, sensors on)':<64} {ours['steps_per_s']:>10.0f}"
+        f"{'gtpslam_env ParallelEnv (4 agents, zero yaw, sensors on)':<72} {ours['steps_per_s']:>10.0f}"
         f"   ({ours['agent_steps_per_s']:.0f} agent-steps/s, {ours['steps']} steps)"
     )
+    for row in vectors:
+        name = f"gtpslam_env batched env, B = {row['num_envs']} (nash-feedback, lane-keeping egos)"
+        print(
+            f"{name:<72} {row['env_steps_per_s']:>10.0f}   (env-steps/s; {row['steps']} steps, "
+            f"{row['episode_ends']} episode ends; {row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0)"
+        )
     if receding is not None:
         print(
-            f"{'gtpslam_env Highway-v0, nash-receding opponents, lane-keeping ego':<64} "
+            f"{'gtpslam_env Highway-v0, nash-receding opponents, lane-keeping ego':<72} "
             f"{receding['steps_per_s']:>10.0f}   ({receding['steps']} steps, "
             f"{receding['steps'] / receding['steps_per_s']:.1f} s; re-solves every 10 steps per opponent)"
         )
-    highway_name = "highway-env highway-fast-v0 (" + theirs["action"] + ", random actions)"
-    print(f"{highway_name:<64} {theirs['steps_per_s']:>10.0f}")
+    for label, row in (("like for like", like), ("default", theirs)):
+        name = f"highway-env highway-fast-v0, {label} ({row['vehicles']} vehicles, {row['dt']:g} s steps, random)"
+        print(f"{name:<72} {row['steps_per_s']:>10.0f}")
     print(
-        f"Highway-v0 / highway-fast-v0: {gym_row['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s (target >= 30x)"
+        f"Highway-v0 / highway-fast-v0 like for like (4 vehicles, 0.2 s policy steps): "
+        f"{gym_row['steps_per_s'] / like['steps_per_s']:.1f}x steps/s (target >= 30x)"
+    )
+    print(
+        f"Highway-v0 / highway-fast-v0 default ({theirs['vehicles']} vehicles, {theirs['dt']:g} s policy steps): "
+        f"{gym_row['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s"
     )
     if gym_row["opponent"] == "nash-feedback":
         print(
@@ -185,10 +251,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"full 1 km episode ({ours['episode_steps']:.0f} steps, reset and log included): "
         f"{ours['episode_s'] * 1e3:.1f} ms"
     )
-    print(f"ParallelEnv / highway-fast-v0: {ours['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s")
     print(
-        f"(a step is {ours['dt']:g} s of driving here and {theirs['dt']:g} s in highway-fast-v0: "
-        f"{ours['steps_per_s'] * ours['dt']:.0f} vs {theirs['steps_per_s'] * theirs['dt']:.0f} simulated s per wall s)"
+        f"ParallelEnv / highway-fast-v0: {ours['steps_per_s'] / like['steps_per_s']:.1f}x like for like, "
+        f"{ours['steps_per_s'] / theirs['steps_per_s']:.1f}x default"
+    )
+    print(
+        f"(a step is {ours['dt']:g} s of driving here, {like['dt']:g} s in highway-fast-v0 like for like and "
+        f"{theirs['dt']:g} s by default: {ours['steps_per_s'] * ours['dt']:.0f} vs "
+        f"{like['steps_per_s'] * like['dt']:.0f} / {theirs['steps_per_s'] * theirs['dt']:.0f} simulated s per wall s)"
     )
     return 0
 
