@@ -161,6 +161,8 @@ class FeedbackNash:
         self._pairs = np.triu_indices(n, 1)
         xy = self._states[..., :2]
         self._nominal_distance = np.hypot(*(xy[self._pairs[0]] - xy[self._pairs[1]]).transpose(2, 0, 1))  # (pairs, K+1)
+        # d < ratio·d̄ and d < distance, as one threshold per pair and step
+        self._close_threshold = np.minimum(self.relinearise_ratio * self._nominal_distance, self.relinearise_distance)
         self._nominal_alpha: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
         self._last_call: tuple[int, bytes, bytes, np.ndarray] | None = None
         self.relinearised_steps = 0  # how many calls re-linearised (for diagnostics)
@@ -205,7 +207,8 @@ class FeedbackNash:
         past = steps >= self.horizon
         kk = np.minimum(steps, self.horizon - 1)
         deviation = state_deviation(states, self._states[:, kk].transpose(1, 0, 2))
-        deviation[~active] = 0.0
+        if not active.all():
+            deviation[~active] = 0.0
         u = self._controls[:, kk].T - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0]
         relinearise = np.flatnonzero(self._closer_than_planned(kk, states, active) & ~past)
         if relinearise.size:
@@ -220,10 +223,11 @@ class FeedbackNash:
         if self.relinearise_ratio <= 0.0:
             return np.zeros(steps.shape, dtype=bool)
         a, b = self._pairs
-        both = active[:, a] & active[:, b]
-        d = np.hypot(states[:, a, 0] - states[:, b, 0], states[:, a, 1] - states[:, b, 1])
-        closer = (d < self.relinearise_ratio * self._nominal_distance[:, steps].T) & (d < self.relinearise_distance)
-        return np.any(both & closer, axis=1)
+        gap = states[:, a, :2] - states[:, b, :2]
+        closer = np.hypot(gap[..., 0], gap[..., 1]) < self._close_threshold[:, steps].T
+        if not active.all():
+            closer &= active[:, a] & active[:, b]
+        return closer.any(axis=1)
 
     def _relinearise(
         self,
@@ -481,30 +485,45 @@ class NashFeedbackBatch:
         self.solver_options = solver_options
         self.strategies: list[FeedbackNash | None] = [None] * int(num_worlds)
         self.seeds: list[int | None] = [None] * int(num_worlds)
+        self._shared = False  # every world plays the same strategies (no hidden driver variation)
+        self._counts: dict[int, int] = {}
         limited = config.get("vehicle_sensing_range") is not None or config.get("vehicle_field_of_view") is not None
         self._mask_is_active = not limited
 
     def start(self, world: int, scenario: Scenario) -> None:
         """World ``world`` starts an episode of ``scenario``."""
+        old = self.strategies[world]
         try:
-            self.strategies[world] = feedback_strategies(scenario, self.method, **self.solver_options)
+            fb = self.strategies[world] = feedback_strategies(scenario, self.method, **self.solver_options)
         except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
             options = {"method": self.method, **self.solver_options}
             raise ConfigError(
                 f"config['opponent_options'] = {options!r} is invalid for opponent 'nash-feedback': {exc}"
             ) from exc
         self.seeds[world] = scenario.seed
+        counts = self._counts  # worlds per strategies object: shared when one object serves every world
+        if old is not None:
+            counts[id(old)] -= 1
+            if not counts[id(old)]:
+                del counts[id(old)]
+        counts[id(fb)] = counts.get(id(fb), 0) + 1
+        self._shared = len(counts) == 1 and counts[id(fb)] == len(self.strategies)
 
     def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
         """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``;
         ``stepped`` ``(B, N)``: the vehicles that drive this step (a world with none is not run)."""
-        run = stepped.any(axis=1)
-        active = stepped if self._mask_is_active else np.broadcast_to(run[:, None], stepped.shape)
-        if not np.all(np.isfinite(states[run])):
-            w = int(np.flatnonzero(run & ~np.isfinite(states).all(axis=(1, 2)))[0])
-            raise FeedbackNashError(self.seeds[w], int(steps[w]), f"the states are not finite: {states[w].tolist()}")
+        if self._mask_is_active:
+            active = stepped
+        else:
+            active = np.broadcast_to(stepped.any(axis=1)[:, None], stepped.shape)
+        if not np.isfinite(states).all():
+            bad = active.any(axis=1) & ~np.isfinite(states).all(axis=(1, 2))
+            if bad.any():
+                w = int(np.flatnonzero(bad)[0])
+                message = f"the states are not finite: {states[w].tolist()}"
+                raise FeedbackNashError(self.seeds[w], int(steps[w]), message)
         first = self.strategies[0]
-        if all(fb is first for fb in self.strategies):
+        if self._shared:
             u = first.batch_controls(steps, states, active, seeds=self.seeds)
         else:
             u = np.zeros(states.shape[:2])

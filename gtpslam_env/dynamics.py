@@ -26,7 +26,8 @@ def step(states: np.ndarray, controls: np.ndarray, speed: float, dt: float) -> n
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     theta = states[..., 2]
-    out = np.empty(np.broadcast_shapes(states.shape, controls.shape + (3,)))
+    shape = states.shape if controls.shape == theta.shape else np.broadcast_shapes(states.shape, controls.shape + (3,))
+    out = np.empty(shape)
     out[..., 0] = states[..., 0] + speed * dt * np.cos(theta)
     out[..., 1] = states[..., 1] + speed * dt * np.sin(theta)
     out[..., 2] = wrap_angle(theta + controls * dt)

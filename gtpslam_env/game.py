@@ -294,6 +294,16 @@ def potential(states: np.ndarray, controls: np.ndarray, game: Game, **kwargs) ->
     return float(r @ r)
 
 
+_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    pairs = _PAIRS.get(n)
+    if pairs is None:
+        pairs = _PAIRS[n] = np.triu_indices(n, 1)
+    return pairs
+
+
 def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: Game) -> np.ndarray:
     """Each player's stage cost ``(N,)`` on reaching states ``x_k`` ``(N, 3)`` with ``u_{k-1}``.
 
@@ -334,11 +344,14 @@ def stage_costs_at(
     cost = lane**2 + heading**2 + effort**2
     n = states_k.shape[-2]
     if sigma_interaction is not None and n > 1:
-        with np.errstate(divide="ignore"):  # the diagonal (a player with itself) is dropped
-            b = interaction_residual(states_k[..., :, None, :], states_k[..., None, :, :], sigma_interaction)[..., 0]
-        drop = np.eye(n, dtype=bool) if active is None else np.eye(n, dtype=bool) | ~active[..., None, :]
-        b = np.where(drop, 0.0, b)
-        cost = cost + (b**2).sum(axis=-1)
+        i, j = _pairs(n)  # each pair once (1/d is symmetric, exactly), then every player's row summed in order
+        b2 = interaction_residual(states_k[..., i, :], states_k[..., j, :], sigma_interaction)[..., 0] ** 2
+        if active is not None:
+            b2 = np.where(active[..., i] & active[..., j], b2, 0.0)
+        rows = np.zeros(states_k.shape[:-1] + (n,))
+        rows[..., i, j] = b2
+        rows[..., j, i] = b2
+        cost = cost + rows.sum(axis=-1)
     if active is not None:
         cost = np.where(active, cost, np.nan)
     return cost

@@ -25,7 +25,7 @@ def range_bearing(states: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
     landmarks = np.asarray(landmarks, dtype=float)
     dx = landmarks[..., 0] - states[..., 0]
     dy = landmarks[..., 1] - states[..., 1]
-    out = np.empty(np.broadcast_shapes(dx.shape, dy.shape) + (2,))
+    out = np.empty(dx.shape + (2,))  # dx and dy broadcast alike
     out[..., 0] = np.hypot(dx, dy)
     out[..., 1] = wrap_angle(np.arctan2(dy, dx) - states[..., 2])
     return out
@@ -82,7 +82,7 @@ def relative_position(observers: np.ndarray, targets: np.ndarray) -> np.ndarray:
     dy = targets[..., 1] - observers[..., 1]
     c = np.cos(observers[..., 2])
     s = np.sin(observers[..., 2])
-    out = np.empty(np.broadcast_shapes(dx.shape, c.shape) + (2,))
+    out = np.empty((dx.shape if dx.shape == c.shape else np.broadcast_shapes(dx.shape, c.shape)) + (2,))
     out[..., 0] = c * dx + s * dy
     out[..., 1] = -s * dx + c * dy
     return out
@@ -115,9 +115,11 @@ def in_view(
     field_of_view: float | None,
 ) -> np.ndarray:
     """Mask of returns inside the sensing range and the (centred) field of view [rad]."""
-    mask = np.ones(np.shape(ranges), dtype=bool)
+    if field_of_view is None:
+        if sensing_range is None:
+            return np.ones(np.shape(ranges), dtype=bool)
+        return np.asarray(ranges) <= sensing_range
+    mask = np.abs(np.asarray(bearings)) <= 0.5 * field_of_view
     if sensing_range is not None:
         mask &= np.asarray(ranges) <= sensing_range
-    if field_of_view is not None:
-        mask &= np.abs(np.asarray(bearings)) <= 0.5 * field_of_view
     return mask

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env.batch import (
+    NOISE_CHUNK,
     VEHICLE_LENGTH,
     VEHICLE_WIDTH,
     advance,
@@ -45,7 +46,7 @@ from gtpslam_env.batch import (
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game, stage_costs_at
 from gtpslam_env.log import EpisodeLog
-from gtpslam_env.noise import SensorNoise, gaussian
+from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import SensorFrame, flat_layout, flatten_frame, lane_target_table, progress_table
 from gtpslam_env.recorder import EpisodeRecorder
 from gtpslam_env.reward import RewardWeights, rewards
@@ -106,6 +107,9 @@ class Simulation:
         self._rb_std = noise.range_bearing_std
         self._rel_std = noise.relative_position_std
         self._speed, self._dt = float(config["speed"]), float(config["dt"])
+        # one state's sensor draw: (N, L, 2) landmark noise, then (N, N-1, 2) inter-vehicle noise
+        self._sensor_split = n * int(config["landmarks_count"]) * 2
+        self._sensor_size = self._sensor_split + n * (n - 1) * 2
         self._sensing = (config["sensing_range"], config["field_of_view"])
         self._vehicle_sensing = (config["vehicle_sensing_range"], config["vehicle_field_of_view"])
         self._terminate = (bool(config["terminate_on_collision"]), bool(config["terminate_off_road"]))
@@ -123,10 +127,13 @@ class Simulation:
         their perturbed initial states, and every vehicle's returns at step 0."""
         seed = self.next_seed(seed)
         sc = make_scenario(self.config, seed)
-        streams = random_streams(seed)
+        streams = random_streams(seed, ("process", "sensors"))
         self.scenario = sc
         self._process_rng = streams["process"]
         self._sensor_rng = streams["sensors"]
+        # noise drawn NOISE_CHUNK steps at a time: the same numbers as one draw per step, fewer calls
+        self._process_chunk = np.empty((0, self.n_vehicles, 3))
+        self._sensor_chunk = np.empty((0, self._sensor_size))
         self._landmarks = sc.landmarks
         n, k_max = sc.n_vehicles, sc.horizon
         self.recorder = EpisodeRecorder(sc, self._others, self._rb_std, self._rel_std)
@@ -164,7 +171,10 @@ class Simulation:
             controls = np.where(stepped, controls, 0.0)
         noise = None
         if self._process_on:
-            noise = gaussian(self._process_rng, self._process_std, (self.n_vehicles,))
+            slot = self.k % NOISE_CHUNK
+            if slot == 0:
+                self._process_chunk = self._process_rng.standard_normal((NOISE_CHUNK, self.n_vehicles, 3))
+            noise = self._process_chunk[slot] * self._process_std
         new = advance(self.states, controls, self._speed, self._dt, noise, None if self._all_active else stepped)
         self.k += 1
         k = self.k
@@ -207,8 +217,13 @@ class Simulation:
         s = self.states
         n = self.n_vehicles
         all_active = self._all_active
-        lm_noise = gaussian(self._sensor_rng, self._rb_std, (n, self._landmarks.shape[0]))
-        rel_noise = gaussian(self._sensor_rng, self._rel_std, (n, n - 1))
+        slot = self.k % NOISE_CHUNK
+        if slot == 0:
+            self._sensor_chunk = self._sensor_rng.standard_normal((NOISE_CHUNK, self._sensor_size))
+        raw = self._sensor_chunk[slot]
+        split = self._sensor_split
+        lm_noise = raw[:split].reshape(n, -1, 2) * self._rb_std
+        rel_noise = raw[split:].reshape(n, n - 1, 2) * self._rel_std
         z, lm_mask = landmark_returns(s, self._landmarks, lm_noise, *self._sensing, None if all_active else self.active)
         pair_active = None if all_active else self.active[:, None] & self.active[self._others]
         zr, rel_mask = vehicle_returns(s, s[self._others], rel_noise, *self._vehicle_sensing, pair_active)
