@@ -116,10 +116,11 @@ def test_single_bad_actions_and_end():
 
 
 def test_opponent_returning_nan_is_named(monkeypatch):
-    import gtpslam_env.envs.single as single
+    from gtpslam_env import opponents
 
-    monkeypatch.setattr(single, "make_opponent", lambda *a, **k: lambda obs, step: np.array([np.nan]))
-    env = gym.make("gtpslam_env/Highway-v0")
+    # a registered policy (the built-in ones step through their batched forms and never return NaN)
+    monkeypatch.setitem(opponents.OPPONENTS, "nash", ("tests.gtpslam_env.env_helpers", "StepRecorder"))
+    env = gym.make("gtpslam_env/Highway-v0", config={"opponent": "nash", "opponent_options": {"rate": float("nan")}})
     env.reset(seed=0)
     with pytest.raises(ActionError, match="opponent vehicle_1"):
         env.step(np.zeros(1, dtype=np.float32))
