@@ -21,7 +21,9 @@ it no longer senses, is sensed, collides or is rewarded. So that every vehicle k
 motion model, exactly).
 
 The front ends (:class:`gtpslam_env.envs.HighwaySlamEnv`, :class:`gtpslam_env.envs.HighwayParallelEnv`)
-drive it through :meth:`Simulation.start` and :meth:`Simulation.step`.
+drive it through :meth:`Simulation.start` and :meth:`Simulation.step`. The per-step models are the
+kernels of :mod:`gtpslam_env.batch`, which :class:`gtpslam_env.batch.WorldBatch` (the vector env's
+core) calls on ``B`` worlds at once; noise is drawn ``NOISE_CHUNK`` steps at a time (the same numbers).
 """
 
 from __future__ import annotations

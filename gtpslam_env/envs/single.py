@@ -171,6 +171,10 @@ class HighwaySlamEnv(gym.Env):
       frame, for every vehicle (`vehicles_mask` still marks the vehicles sensed at that step),
       so a policy can be trained on its own belief. The opponents still act on their own observations.
 
+    Many worlds at once: ``gym.make_vec("gtpslam_env/Highway-v0", num_envs=B,
+    vectorization_mode="vector_entry_point")`` (:class:`gtpslam_env.envs.vector.HighwayVectorEnv`)
+    steps ``B`` of this env's worlds in one array call, with the same transitions per seed.
+
     ## Example
 
     >>> import gymnasium as gym, gtpslam_env

@@ -249,3 +249,32 @@ def test_the_policy_protocol_and_bad_input():
     assert agent(None, 166, scenario.initial_states)[0] == 0.0  # past the horizon
     with pytest.raises(ValueError, match="drivers must be one of"):
         agents.play_episode(drivers="closed-loop")
+
+
+def test_batched_controls_are_each_worlds_controls():
+    """``batch_controls`` over many worlds (several re-linearised together, some with a vehicle gone, one past
+    the horizon) gives exactly what ``controls`` gives world by world; the batched opponent (the vector env's)
+    returns those as float32 actions."""
+    scenario = make_scenario(validate_config(), 0)
+    strategies = feedback_strategies(scenario)
+    rng = np.random.default_rng(3)
+    steps = np.array([30, 30, 31, 100, 100, 50, 7, strategies.horizon])
+    states = np.stack([strategies.solution.states[:, min(k, strategies.horizon)] for k in steps])
+    states[:5, 0] += [-5.0, 2.5, 0.0]  # close encounters: re-linearised
+    states[:5, 2] += rng.normal(0.0, 0.3, (5, 3)) * [1.0, 1.0, 0.01]
+    states[5:] += rng.normal(0.0, 0.5, (3, 4, 3)) * [1.0, 1.0, 0.01]
+    active = np.ones((8, 4), dtype=bool)
+    active[1, 3] = active[4, 1] = False  # a vehicle that left the game
+    before = strategies.relinearised_steps
+    batched = strategies.batch_controls(steps, states, active)
+    assert strategies.relinearised_steps - before >= 5
+    for w in range(8):
+        strategies._last_call = None
+        np.testing.assert_array_equal(batched[w], strategies.controls(int(steps[w]), states[w], active[w]))
+    assert np.all(batched[-1] == 0.0)  # past the horizon
+    opponents = agents.feedback.NashFeedbackBatch(validate_config(), 8)
+    for w in range(8):
+        opponents.start(w, scenario)
+    actions = opponents.actions(steps, states, active)
+    assert actions.dtype == np.float32
+    np.testing.assert_array_equal(actions, batched.astype(np.float32))

@@ -181,3 +181,20 @@ def test_bad_nominal_is_rejected(scenario, ibr_solution):
     bad[1, 5, 0] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         lq_approximation(scenario.true_game, bad, ibr_solution.controls)
+
+
+def test_batched_gains_are_each_games_gains(highway_lq):
+    """``feedback_nash_gains_batch`` over stacked LQ games equals ``feedback_nash_gains`` of each, exactly."""
+    lq = highway_lq
+    from gtpslam_env.solver.lq import feedback_nash_gains_batch
+
+    games = [lq, LQGame(**{**vars(lq), "Q": lq.Q * 2.0, "q": lq.q * 0.5}), LQGame(**{**vars(lq), "R": lq.R * 3.0})]
+    stacked = LQGame(**{f: np.stack([getattr(g, f) for g in games]) for f in vars(lq)})
+    for affine in (False, True):
+        batch = feedback_nash_gains_batch(stacked, affine=affine)
+        for m, game in enumerate(games):
+            single = feedback_nash_gains(game, affine=affine)
+            np.testing.assert_array_equal(batch.P[m], single.P)
+            np.testing.assert_array_equal(batch.Z[m], single.Z)
+            np.testing.assert_array_equal(batch.alpha[m], single.alpha)
+            assert batch.regularised[m] == single.regularised
