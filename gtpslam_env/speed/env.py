@@ -3,7 +3,7 @@ four-vehicle ParallelEnv, the batched env at B = 1, 64, 1024, and highway-env's 
 in two configurations.
 
     python -m gtpslam_env speed env [--episodes 20] [--gym-episodes 20] [--highway-steps 300]
-        [--vector-sizes 1 64 1024] [--vector-steps 340]
+        [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents nash-feedback lane-keeping]
 
 - Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``, default config): the ego driven by
   :class:`agents.LaneKeepingAgent` so that episodes run to the end of the stretch, the three
@@ -123,15 +123,18 @@ def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None)
 LIKE_FOR_LIKE = {"vehicles_count": 3, "simulation_frequency": 5, "policy_frequency": 5}
 
 
-def vector_env_speed(num_envs: int, steps: int, seed: int = 0) -> dict[str, float]:
-    """Env-steps/s of the batched env with ``num_envs`` worlds over ``steps`` steps (lane-keeping egos, default
-    opponents, autoresets included)."""
+def vector_env_speed(num_envs: int, steps: int, seed: int = 0, config: dict | None = None) -> dict[str, float]:
+    """Env-steps/s of the batched env with ``num_envs`` worlds over ``steps`` steps (lane-keeping egos, autoresets
+    included); ``config``: overrides (default: none, i.e. the default ``"nash-feedback"`` opponents)."""
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
     from agents.scripted import lane_keeping_yaw_rate
 
-    envs = gym.make_vec("gtpslam_env/Highway-v0", num_envs=num_envs, vectorization_mode="vector_entry_point")
+    envs = gym.make_vec(
+        "gtpslam_env/Highway-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", config=config
+    )
+    opponent = envs.unwrapped.env_config["opponent"]
     bound = float(envs.single_action_space.high[0])
     observations, _ = envs.reset(seed=seed)
     ends = 0
@@ -143,7 +146,13 @@ def vector_env_speed(num_envs: int, steps: int, seed: int = 0) -> dict[str, floa
         ends += int(np.count_nonzero(terminated | truncated))
     elapsed = time.perf_counter() - start
     envs.close()
-    return {"num_envs": num_envs, "steps": steps, "env_steps_per_s": num_envs * steps / elapsed, "episode_ends": ends}
+    return {
+        "num_envs": num_envs,
+        "steps": steps,
+        "env_steps_per_s": num_envs * steps / elapsed,
+        "episode_ends": ends,
+        "opponent": opponent,
+    }
 
 
 def highway_fast_speed(steps: int = 300, seed: int = 0, config: dict | None = None) -> dict[str, float]:
@@ -196,6 +205,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=340,
         help="steps of each batched env (default 340: two 166-step episodes per world and their resets)",
     )
+    parser.add_argument(
+        "--vector-opponents",
+        nargs="*",
+        default=["nash-feedback"],
+        help="opponents of the batched env rows (default nash-feedback; 'none' for straight driving)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -204,7 +219,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.receding_episodes > 0:
         receding = gym_env_speed(args.receding_episodes, args.seed, {"opponent": "nash-receding"})
     ours = parallel_env_speed(args.episodes, args.seed)
-    vectors = [vector_env_speed(b, args.vector_steps, args.seed) for b in args.vector_sizes]
+    vectors = [
+        vector_env_speed(b, args.vector_steps, args.seed, {"opponent": None if name == "none" else name})
+        for name in args.vector_opponents
+        for b in args.vector_sizes
+    ]
     like = highway_fast_speed(args.highway_steps, args.seed, LIKE_FOR_LIKE)
     theirs = highway_fast_speed(args.highway_steps, args.seed)
     print("environment speed (one process, no rendering; resets included)")
@@ -219,7 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"   ({ours['agent_steps_per_s']:.0f} agent-steps/s, {ours['steps']} steps)"
     )
     for row in vectors:
-        name = f"gtpslam_env batched env, B = {row['num_envs']} (nash-feedback, lane-keeping egos)"
+        name = f"gtpslam_env batched env, B = {row['num_envs']} ({row['opponent']} opponents, lane-keeping egos)"
         print(
             f"{name:<72} {row['env_steps_per_s']:>10.0f}   (env-steps/s; {row['steps']} steps, "
             f"{row['episode_ends']} episode ends; {row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0)"
