@@ -48,14 +48,16 @@ import numpy as np
 
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.config import ConfigError
-from gtpslam_env.game import Game
+from gtpslam_env.game import Game, stage_proximity
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.solver import GameSolution
 from gtpslam_env.solver.lq import (
     FeedbackGains,
     SingularRiccatiError,
     feedback_nash_gains,
+    feedback_nash_gains_batch,
     lq_approximation,
+    lq_approximation_batch,
     state_deviation,
 )
 
@@ -159,6 +161,8 @@ class FeedbackNash:
         self._pairs = np.triu_indices(n, 1)
         xy = self._states[..., :2]
         self._nominal_distance = np.hypot(*(xy[self._pairs[0]] - xy[self._pairs[1]]).transpose(2, 0, 1))  # (pairs, K+1)
+        # d < ratio·d̄ and d < distance, as one threshold per pair and step
+        self._close_threshold = np.minimum(self.relinearise_ratio * self._nominal_distance, self.relinearise_distance)
         self._nominal_alpha: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
         self._last_call: tuple[int, bytes, bytes, np.ndarray] | None = None
         self.relinearised_steps = 0  # how many calls re-linearised (for diagnostics)
@@ -188,63 +192,131 @@ class FeedbackNash:
         key = (step, states.tobytes(), active.tobytes())
         if self._last_call is not None and self._last_call[:3] == key:
             return self._last_call[3].copy()
-        deviation = state_deviation(states, self._states[:, step])
-        deviation[~active] = 0.0
-        u = self._controls[:, step] - self._P[step] @ deviation.reshape(-1)
-        if self._closer_than_planned(step, states, active):
-            idx = np.flatnonzero(active)
-            try:
-                correction = self._window_alpha(step, states, idx) - self._window_alpha(step, None, idx)
-            except SingularRiccatiError as exc:
-                raise FeedbackNashError(seed, step + exc.step, f"re-linearised step: {exc}") from exc
-            if not np.all(np.isfinite(correction)):
-                raise FeedbackNashError(seed, step, "the re-linearised step gave a non-finite correction")
-            u[idx] -= correction
-            self.relinearised_steps += 1
-        u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+        u = self.batch_controls(np.array([step]), states[None], active[None], seeds=[seed])[0]
         self._last_call = (*key, u.copy())
         return u
 
-    def _closer_than_planned(self, step: int, states: np.ndarray, active: np.ndarray) -> bool:
-        if self.relinearise_ratio <= 0.0:
-            return False
-        a, b = self._pairs
-        both = active[a] & active[b]
-        if not both.any():
-            return False
-        d = np.hypot(states[a, 0] - states[b, 0], states[a, 1] - states[b, 1])
-        closer = (d < self.relinearise_ratio * self._nominal_distance[:, step]) & (d < self.relinearise_distance)
-        return bool(np.any(both & closer))
+    def batch_controls(
+        self, steps: np.ndarray, states: np.ndarray, active: np.ndarray, *, seeds: list[int | None] | None = None
+    ) -> np.ndarray:
+        """Every player's yaw rate ``(M, N)`` in ``M`` worlds at once: steps ``(M,)``, true states
+        ``(M, N, 3)`` (finite), ``active`` ``(M, N)`` bool. The law of :meth:`controls`, world by
+        world (re-linearised worlds one at a time); past the horizon: zeros. ``seeds``: each
+        world's seed, named in errors."""
+        steps = np.asarray(steps, dtype=np.int64)
+        past = steps >= self.horizon
+        kk = np.minimum(steps, self.horizon - 1)
+        deviation = state_deviation(states, self._states[:, kk].transpose(1, 0, 2))
+        if not active.all():
+            deviation[~active] = 0.0
+        u = self._controls[:, kk].T - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0]
+        relinearise = np.flatnonzero(self._closer_than_planned(kk, states, active) & ~past)
+        if relinearise.size:
+            self._relinearise(u, relinearise, kk, states, active, seeds)
+        u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+        if past.any():
+            u[past] = 0.0
+        return u
 
-    def _window_alpha(self, step: int, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
-        """The first affine term of one iLQGames step over the window from ``step`` (``None``: from the nominal)."""
-        key = (step, tuple(idx.tolist()))
-        if states is None and key in self._nominal_alpha:
-            return self._nominal_alpha[key]
-        end = min(step + self.relinearise_horizon, self.horizon)
+    def _closer_than_planned(self, steps: np.ndarray, states: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """``(M,)``: whether some driving pair is closer than planned (see the module docstring)."""
+        if self.relinearise_ratio <= 0.0:
+            return np.zeros(steps.shape, dtype=bool)
+        a, b = self._pairs
+        gap = states[:, a, :2] - states[:, b, :2]
+        closer = np.hypot(gap[..., 0], gap[..., 1]) < self._close_threshold[:, steps].T
+        if not active.all():
+            closer &= active[:, a] & active[:, b]
+        return closer.any(axis=1)
+
+    def _relinearise(
+        self,
+        u: np.ndarray,
+        worlds: np.ndarray,
+        steps: np.ndarray,
+        states: np.ndarray,
+        active: np.ndarray,
+        seeds: list[int | None] | None,
+    ) -> None:
+        """``u[w] -= α_k(x) − ᾱ_k`` for each world ``w`` of ``worlds`` (see the module docstring); the
+        worlds with the same window length and the same driving vehicles in one batched step."""
+        groups: dict[tuple, list[int]] = {}
+        for w in worlds.tolist():
+            end = min(int(steps[w]) + self.relinearise_horizon, self.horizon)
+            groups.setdefault((end - int(steps[w]), active[w].tobytes()), []).append(w)
+        for group in groups.values():
+            rows = np.asarray(group)
+            idx = np.flatnonzero(active[rows[0]])
+            ks = steps[rows]
+            try:
+                fresh = self._window_alphas(ks, states[rows][:, idx], idx)
+                nominal = self._nominal_alphas(ks, idx)
+            except SingularRiccatiError as exc:
+                w = int(rows[exc.world]) if exc.world < rows.size else int(rows[0])
+                seed = self.seed if seeds is None else seeds[w]
+                raise FeedbackNashError(seed, int(steps[w]) + exc.step, f"re-linearised step: {exc}") from exc
+            correction = fresh - nominal
+            for i, w in enumerate(group):
+                if not np.all(np.isfinite(correction[i])):
+                    seed = self.seed if seeds is None else seeds[w]
+                    raise FeedbackNashError(seed, int(steps[w]), "the re-linearised step gave a non-finite correction")
+                u[w, idx] -= correction[i]
+            self.relinearised_steps += len(group)
+
+    def _nominal_alphas(self, steps: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """:meth:`_window_alphas` from the nominal states (cached per step and set of driving vehicles)."""
+        players = tuple(idx.tolist())
+        missing = sorted({int(k) for k in steps.tolist() if (int(k), players) not in self._nominal_alpha})
+        if missing:
+            ks = np.asarray(missing, dtype=np.int64)
+            for k, alpha in zip(missing, self._window_alphas(ks, None, idx), strict=True):
+                self._nominal_alpha[(k, players)] = alpha
+        return np.stack([self._nominal_alpha[(int(k), players)] for k in steps.tolist()])
+
+    def _window_alphas(self, steps: np.ndarray, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
+        """The first affine terms ``(M, I)`` of one iLQGames step over the windows from ``steps`` ``(M,)``
+        (all of one length) of the players ``idx`` ``(I,)``, from their states ``(M, I, 3)`` (``None``: the nominal)."""
+        m = steps.size
+        end = np.minimum(steps + self.relinearise_horizon, self.horizon)
+        length = int(end[0] - steps[0])
+        t = steps[:, None] + np.arange(length + 1)  # (M, T+1)
         cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
-        P = self._P[step:end][:, idx][:, :, cols]
-        nominal = self._states[idx, step : end + 1]
+        P = self._P[t[:, :-1]][:, :, idx][..., cols]  # (M, T, I, 3I)
+        nominal = self._states[idx][:, t].transpose(1, 0, 2, 3)  # (M, I, T+1, 3)
+        ubar = self._controls[idx][:, t[:, :-1]].transpose(1, 0, 2)  # (M, I, T)
         x = np.empty_like(nominal)
-        u = np.empty((idx.size, end - step))
-        x[:, 0] = nominal[:, 0] if states is None else states[idx]
+        u = np.empty((m, idx.size, length))
+        x[:, :, 0] = nominal[:, :, 0] if states is None else states
         g = self.game
-        for t in range(end - step):
-            dev = state_deviation(x[:, t], nominal[:, t]).reshape(-1)
-            u[:, t] = np.clip(self._controls[idx, step + t] - P[t] @ dev, -self.max_yaw_rate, self.max_yaw_rate)
-            x[:, t + 1] = dynamics.step(x[:, t], u[:, t], g.speed[idx], g.dt)
-        sub = replace(
-            g.players(idx).window(step, end),
-            initial_states=x[:, 0],
-            initial_std=np.zeros((idx.size, 3)),
+        speed = np.asarray(g.speed, dtype=float)[idx]
+        for k in range(length):
+            dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
+            u[:, :, k] = np.clip(ubar[:, :, k] - (P[:, k] @ dev)[..., 0], -self.max_yaw_rate, self.max_yaw_rate)
+            x[:, :, k + 1] = dynamics.step(x[:, :, k], u[:, :, k], speed, g.dt)
+        lane = g.lane_targets[idx][:, t].transpose(1, 0, 2)  # (M, I, T+1)
+        sigmas = [
+            np.broadcast_to(np.asarray(s, dtype=float)[idx], (m, idx.size))
+            for s in (g.sigma_lane, g.sigma_heading, g.sigma_control)
+        ]
+        z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]  # (M, I, 3I, 3I)
+        dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
+        zeta_end = (z_end @ dev_end)[..., 0]
+        road = None
+        if g.road:
+            road = (g.road_low[idx][:, t].transpose(1, 0, 2), g.road_high[idx][:, t].transpose(1, 0, 2), g.sigma_road)
+        lq = lq_approximation_batch(
+            x,
+            u,
+            lane,
+            *sigmas,
+            speed,
+            g.dt,
+            g.sigma_interaction if g.interactions else None,
+            road=road,
+            proximity=stage_proximity(g),
         )
-        z_end = self.gains.Z[idx, end][:, cols][:, :, cols]
-        zeta_end = z_end @ state_deviation(x[:, -1], nominal[:, -1]).reshape(-1)
-        window = feedback_nash_gains(lq_approximation(sub, x, u), affine=True, terminal=(z_end, zeta_end))
-        alpha = window.alpha[0]
-        if states is None:
-            self._nominal_alpha[key] = alpha
-        return alpha
+        window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end))
+        return window.alpha[:, 0]
 
     def control(
         self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None
@@ -412,3 +484,72 @@ class NashFeedbackAgent:
         active[self.agent_index] = True
         active[others[seen]] = True
         return states, active
+
+
+class NashFeedbackBatch:
+    """The ``"nash-feedback"`` opponents of ``B`` worlds at once (the vector env's and the fast
+    path of the single env): each world's :func:`feedback_strategies` (shared by content), the
+    law of :class:`NashFeedbackAgent` on every non-ego vehicle in one array call
+    (:meth:`FeedbackNash.batch_controls`), with the same ``active`` rule (the vehicles still driving
+    when inter-vehicle sensing is unlimited, else all) and float32 actions.
+
+    Options as :class:`NashFeedbackAgent`'s; a bad one raises :class:`~gtpslam_env.config.ConfigError`
+    at the first reset.
+    """
+
+    def __init__(self, config: dict[str, Any], num_worlds: int, method: str = "ibr", **solver_options: Any) -> None:
+        self.method = method
+        self.solver_options = solver_options
+        self.strategies: list[FeedbackNash | None] = [None] * int(num_worlds)
+        self.seeds: list[int | None] = [None] * int(num_worlds)
+        self._shared = False  # every world plays the same strategies (no hidden driver variation)
+        self._counts: dict[int, int] = {}
+        limited = config.get("vehicle_sensing_range") is not None or config.get("vehicle_field_of_view") is not None
+        self._mask_is_active = not limited
+
+    def start(self, world: int, scenario: Scenario) -> None:
+        """World ``world`` starts an episode of ``scenario``."""
+        old = self.strategies[world]
+        try:
+            fb = self.strategies[world] = feedback_strategies(scenario, self.method, **self.solver_options)
+        except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
+            options = {"method": self.method, **self.solver_options}
+            raise ConfigError(
+                f"config['opponent_options'] = {options!r} is invalid for opponent 'nash-feedback': {exc}"
+            ) from exc
+        self.seeds[world] = scenario.seed
+        counts = self._counts  # worlds per strategies object: shared when one object serves every world
+        if old is not None:
+            counts[id(old)] -= 1
+            if not counts[id(old)]:
+                del counts[id(old)]
+        counts[id(fb)] = counts.get(id(fb), 0) + 1
+        self._shared = len(counts) == 1 and counts[id(fb)] == len(self.strategies)
+
+    def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+        """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``;
+        ``stepped`` ``(B, N)``: the vehicles that drive this step (a world with none is not run)."""
+        if self._mask_is_active:
+            active = stepped
+        else:
+            active = np.broadcast_to(stepped.any(axis=1)[:, None], stepped.shape)
+        if not np.isfinite(states).all():
+            bad = active.any(axis=1) & ~np.isfinite(states).all(axis=(1, 2))
+            if bad.any():
+                w = int(np.flatnonzero(bad)[0])
+                message = f"the states are not finite: {states[w].tolist()}"
+                raise FeedbackNashError(self.seeds[w], int(steps[w]), message)
+        first = self.strategies[0]
+        if self._shared:
+            u = first.batch_controls(steps, states, active, seeds=self.seeds)
+        else:
+            u = np.zeros(states.shape[:2])
+            groups: dict[int, list[int]] = {}
+            for w, fb in enumerate(self.strategies):
+                if fb is not None:
+                    groups.setdefault(id(fb), []).append(w)
+            for worlds in groups.values():
+                fb = self.strategies[worlds[0]]
+                idx = np.asarray(worlds)
+                u[idx] = fb.batch_controls(steps[idx], states[idx], active[idx], seeds=[self.seeds[w] for w in worlds])
+        return u.astype(np.float32)

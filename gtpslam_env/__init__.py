@@ -1,8 +1,10 @@
 """gtpslam-env: the GTP-SLAM highway benchmark on highway-env.
 
 ``gym.make("gtpslam_env/Highway-v0")`` is the ego's single-agent view;
-:func:`parallel_env` is the four-vehicle PettingZoo ``ParallelEnv``. The scenario suite
-(:mod:`gtpslam_env.scenarios`) has one Gymnasium id per scenario
+:func:`parallel_env` is the PettingZoo ``ParallelEnv`` (one agent per vehicle);
+``gym.make_vec("gtpslam_env/Highway-v0", num_envs=B, vectorization_mode="vector_entry_point")``
+steps ``B`` of its worlds in one array call (:class:`gtpslam_env.envs.vector.HighwayVectorEnv`).
+The scenario suite (:mod:`gtpslam_env.scenarios`) has one Gymnasium id per scenario
 (``gtpslam_env/Overtaking-v0``, ``gtpslam_env/Merge-v0``, ``gtpslam_env/Dense-v0``) and
 ``parallel_env(config={"scenario": "merge"})`` (or ``parallel_env(scenario="merge")``).
 """
@@ -39,6 +41,7 @@ if "gtpslam_env/Highway-v0" not in gymnasium.registry:
     gymnasium.register(
         id="gtpslam_env/Highway-v0",
         entry_point="gtpslam_env.envs.single:HighwaySlamEnv",
+        vector_entry_point="gtpslam_env.envs.vector:HighwayVectorEnv",
         max_episode_steps=horizon(default_config()),
     )
 for _spec in SCENARIOS.values():

@@ -414,27 +414,86 @@ def potential(states: np.ndarray, controls: np.ndarray, game: Game, **kwargs) ->
     return float(r @ r)
 
 
+_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    pairs = _PAIRS.get(n)
+    if pairs is None:
+        pairs = _PAIRS[n] = np.triu_indices(n, 1)
+    return pairs
+
+
 def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: Game) -> np.ndarray:
     """Each player's stage cost ``(N,)`` on reaching states ``x_k`` ``(N, 3)`` with ``u_{k-1}``.
 
     Lane tracking, heading and control effort (and the road term, if on) plus the interaction
     (and proximity, if on) with every other player. The dynamics term is left out: the
-    simulator satisfies it by construction (process noise is the world's, not the player's). The RL reward
-    (:mod:`gtpslam_env.reward`) charges a bounded transform of it.
+    simulator satisfies it by construction (process noise is the world's, not the player's). The RL
+    reward (:mod:`gtpslam_env.reward`) charges a bounded transform of it. :func:`stage_costs_at` is
+    the same over leading batch axes.
     """
-    lane = lane_residual(states_k, game.lane_targets[:, k], game.sigma_lane)[:, 0]
-    heading = heading_residual(states_k, game.sigma_heading)[:, 0]
-    effort = control_residual(controls_prev, game.sigma_control)[:, 0]
+    return stage_costs_at(
+        states_k,
+        controls_prev,
+        game.lane_targets[:, k],
+        game.sigma_lane,
+        game.sigma_heading,
+        game.sigma_control,
+        game.sigma_interaction if game.interactions else None,
+        road=stage_road(game, k),
+        proximity=stage_proximity(game),
+    )
+
+
+def stage_road(game: Game, k: int) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The road term's arguments of :func:`stage_costs_at` at step ``k`` (``None`` if it is off)."""
+    return (game.road_low[:, k], game.road_high[:, k], game.sigma_road) if game.road else None
+
+
+def stage_proximity(game: Game) -> tuple[float, float, float] | None:
+    """The proximity term's arguments of :func:`stage_costs_at` (``None`` if it is off)."""
+    return (game.proximity_length, game.proximity_width, game.sigma_proximity) if game.proximity else None
+
+
+def stage_costs_at(
+    states_k: np.ndarray,
+    controls_prev: np.ndarray,
+    lane_y: np.ndarray,
+    sigma_lane: np.ndarray,
+    sigma_heading: np.ndarray,
+    sigma_control: np.ndarray,
+    sigma_interaction: float | None,
+    active: np.ndarray | None = None,
+    *,
+    road: tuple[np.ndarray, np.ndarray, float] | None = None,
+    proximity: tuple[float, float, float] | None = None,
+) -> np.ndarray:
+    """:func:`stage_costs` over leading axes: states ``(..., N, 3)``, controls, lane targets y and
+    the σ's ``(..., N)``; ``sigma_interaction`` ``None``: no interaction terms. ``active``
+    ``(..., N)`` (``None``: all): players still in the game; the others' costs are NaN and they
+    take no part in anyone's interaction term. ``road``: ``(low, high, σ_road)`` of the road term
+    (``low``/``high`` ``(..., N)``), ``None`` if off; ``proximity``: ``(length, width, σ_p)`` of the
+    proximity term, ``None`` if off (it applies with the interaction terms only)."""
+    lane = lane_residual(states_k, lane_y, sigma_lane)[..., 0]
+    heading = heading_residual(states_k, sigma_heading)[..., 0]
+    effort = control_residual(controls_prev, sigma_control)[..., 0]
     cost = lane**2 + heading**2 + effort**2
-    if game.road:
-        cost = cost + road_residual(states_k, game.road_low[:, k], game.road_high[:, k], game.sigma_road)[:, 0] ** 2
-    if game.interactions and game.n_players > 1:
-        with np.errstate(divide="ignore"):  # the diagonal (a player with itself) is dropped
-            b = interaction_residual(states_k[:, None, :], states_k[None, :, :], game.sigma_interaction)[..., 0]
-        np.fill_diagonal(b, 0.0)
-        cost = cost + (b**2).sum(axis=1)
-        if game.proximity:
-            p = _proximity(states_k[:, None, :], states_k[None, :, :], game)[..., 0]
-            np.fill_diagonal(p, 0.0)
-            cost = cost + (p**2).sum(axis=1)
+    n = states_k.shape[-2]
+    if road is not None:
+        low, high, sigma_road = road
+        cost = cost + road_residual(states_k, low, high, sigma_road)[..., 0] ** 2
+    if sigma_interaction is not None and n > 1:
+        i, j = _pairs(n)  # each pair once (1/d is symmetric, exactly), then every player's row summed in order
+        b2 = interaction_residual(states_k[..., i, :], states_k[..., j, :], sigma_interaction)[..., 0] ** 2
+        if proximity is not None:
+            b2 = b2 + proximity_residual(states_k[..., i, :], states_k[..., j, :], *proximity)[..., 0] ** 2
+        if active is not None:
+            b2 = np.where(active[..., i] & active[..., j], b2, 0.0)
+        rows = np.zeros(states_k.shape[:-1] + (n,))
+        rows[..., i, j] = b2
+        rows[..., j, i] = b2
+        cost = cost + rows.sum(axis=-1)
+    if active is not None:
+        cost = np.where(active, cost, np.nan)
     return cost

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 
 from gtpslam_env.action import action_space, yaw_rate
+from gtpslam_env.batch import opponent_yaw_rates
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
 from gtpslam_env.envs._online_hook import current_estimate, make_online_hook, online_run
@@ -17,7 +18,7 @@ from gtpslam_env.game import Game
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.observation import flat_layout, observation_space, with_estimate
-from gtpslam_env.opponents import act, make_opponent, opponent_class
+from gtpslam_env.opponents import act, batch_opponent, has_batch_opponent, make_opponent, opponent_class
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
 
@@ -170,6 +171,10 @@ class HighwaySlamEnv(gym.Env):
       frame, for every vehicle (`vehicles_mask` still marks the vehicles sensed at that step),
       so a policy can be trained on its own belief. The opponents still act on their own observations.
 
+    Many worlds at once: ``gym.make_vec("gtpslam_env/Highway-v0", num_envs=B,
+    vectorization_mode="vector_entry_point")`` (:class:`gtpslam_env.envs.vector.HighwayVectorEnv`)
+    steps ``B`` of this env's worlds in one array call, with the same transitions per seed.
+
     ## Example
 
     >>> import gymnasium as gym, gtpslam_env
@@ -212,6 +217,7 @@ class HighwaySlamEnv(gym.Env):
         self.scene = HighwayScene(cfg, self.render_mode)
         self._estimator = estimator
         self._online = online
+        self._batch_opponents = None
         self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
         self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
@@ -283,9 +289,17 @@ class HighwaySlamEnv(gym.Env):
         sim, cfg = self.sim, self.env_config
         scenario = sim.start(seed)
         self.scene.build(sim)
-        self._opponents = [
-            make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
-        ]
+        if has_batch_opponent(cfg["opponent"]):
+            # the built-in opponents: all of them in one call (the vector env's batched form, one world)
+            if self._batch_opponents is None:
+                self._batch_opponents = batch_opponent(cfg["opponent"], cfg, 1, **cfg["opponent_options"])
+            self._batch_opponents.start(0, scenario)
+            self._opponents = []
+        else:
+            self._batch_opponents = None
+            self._opponents = [
+                make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
+            ]
         self._flat = cfg["observation"] == "flat"
         self._layout = flat_layout(cfg) if self._flat else None
         info = {"step": 0, "collision": bool(sim.collision[0]), "off_road": bool(sim.off_road[0])}
@@ -314,6 +328,9 @@ class HighwaySlamEnv(gym.Env):
         controls = np.zeros(sim.n_vehicles)
         controls[0] = yaw_rate(action, m, "action")
         frame, active, k, states = sim.frame, sim.active, sim.k, sim.states
+        if self._batch_opponents is not None:
+            actions = self._batch_opponents.actions(np.array([k]), states[None], active[None])[0]
+            controls[1:] = np.where(active[1:], opponent_yaw_rates(actions[1:], m), 0.0)
         for i, policy in enumerate(self._opponents, start=1):
             if active[i]:
                 observation = frame.observation(i)

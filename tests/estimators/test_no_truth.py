@@ -31,10 +31,11 @@ def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
         **{
             f.name: np.full_like(np.asarray(getattr(log.true_game, f.name), dtype=float), nan)
             for f in dataclasses.fields(log.true_game)
-            if f.name != "interactions"
+            # the speed is validated positive: poisoned with an absurd one instead
+            if f.name not in ("interactions", "speed") and getattr(log.true_game, f.name) is not None
         },
     )
-    true_game = dataclasses.replace(true_game, speed=nan, dt=nan, sigma_interaction=nan)
+    true_game = dataclasses.replace(true_game, speed=1e9, dt=nan, sigma_interaction=nan)
     own = {}  # but the observer's own objective, which it knows (it drives its plan)
     for name in OBJECTIVE_FIELDS:
         value = np.array(getattr(true_game, name))
