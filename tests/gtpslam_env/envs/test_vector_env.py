@@ -204,3 +204,11 @@ def test_episode_logs_are_the_single_envs():
         np.testing.assert_allclose(ours.relative_returns.values, theirs.relative_returns.values, atol=1e-12)
     with pytest.raises(EpisodeOverError, match="record_episodes=True"):
         make_vec(1).episode_log(0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["overtaking", "merge"])
+def test_identical_transitions_in_the_scenario_suite(scenario):
+    """The suite's per-vehicle speeds, on-ramp road and traffic terms (road limits, proximity) in the
+    batched core and the batched feedback opponents: the same transitions as the single env."""
+    assert run_against_single_envs({"scenario": scenario, "horizon": 60}, 2, 70) >= 1
