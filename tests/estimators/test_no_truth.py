@@ -68,6 +68,7 @@ def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
     "name",
     [n for n, e in BUILTINS.items() if e.kind == "batch" and not getattr(estimators.factory(n), "reads_truth", False)],
 )
+@pytest.mark.slow
 def test_estimators_never_read_the_ground_truth(episode, name, observer):
     assert len(episode.odometry) and len(episode.problem(observer).observations.odometry)
     clean = estimators.make(name).estimate(episode.problem(observer))
