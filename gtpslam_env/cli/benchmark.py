@@ -25,6 +25,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "alone in a world bundle adjustment models exactly, with covariances: the consistency check); "
         "--config, --driver-variation, --known-initial-states and --drivers apply on top",
     )
+    from gtpslam_env.scenarios import SCENARIOS
+
+    p.add_argument(
+        "--scenario",
+        choices=list(SCENARIOS),
+        default=None,
+        help="the scenario of the suite (gtpslam_env.scenarios; default: the preset's, highway), with its default "
+        "drivers unless --drivers says otherwise",
+    )
     p.add_argument("--noise", type=float, nargs="+", help="noise levels σ (default: the preset's)")
     p.add_argument("--runs", type=int, help="experiments per noise level (default: the preset's)")
     p.add_argument(
@@ -57,9 +66,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--drivers",
         choices=DRIVERS,
-        default=DRIVERS[0],
-        help="open-loop (default): the vehicles replay their Nash plan; feedback: they play feedback Nash "
-        "strategies on the true states (agents.play_episode's drivers)",
+        default=None,
+        help="open-loop: the vehicles replay their Nash plan; feedback: they play feedback Nash strategies on "
+        "the true states (agents.play_episode's drivers); default: the scenario's (open-loop on highway)",
     )
     p.add_argument(
         "--rpe-delta",
@@ -73,11 +82,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def benchmark_spec(args: argparse.Namespace):
     """The :class:`~gtpslam_env.benchmark.BenchmarkSpec` of parsed ``gtpslam benchmark`` arguments:
-    the preset, then ``--config``, ``--driver-variation`` and ``--known-initial-states`` over its config."""
+    the preset, then ``--scenario``, ``--config``, ``--driver-variation`` and ``--known-initial-states``
+    over its config; ``--drivers`` by default the scenario's default drivers."""
     from gtpslam_env.benchmark.presets import DRIVER_VARIATION
     from gtpslam_env.benchmark.sweep import BenchmarkSpec
+    from gtpslam_env.scenarios import SCENARIOS
 
     config = dict(args.config or {})
+    if args.scenario is not None:
+        config["scenario"] = args.scenario
+    drivers = args.drivers
+    if drivers is None:
+        scenario = config.get("scenario") or BenchmarkSpec.preset(args.preset).config.get("scenario", "highway")
+        drivers = SCENARIOS[scenario].drivers if scenario in SCENARIOS else "open-loop"
     if args.driver_variation:
         config.update(DRIVER_VARIATION)
     if args.known_initial_states:
@@ -89,7 +106,7 @@ def benchmark_spec(args: argparse.Namespace):
         seed=args.seed,
         estimators=tuple(args.estimators) if args.estimators else None,
         config=config,
-        drivers=args.drivers,
+        drivers=drivers,
         rpe_delta=args.rpe_delta,
         covariances=True if args.covariances else None,
     )

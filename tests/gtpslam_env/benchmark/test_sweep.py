@@ -392,3 +392,13 @@ def test_rows_carry_start_errors_and_drivers_reach_play_episode(tmp_path, monkey
     run_benchmark(spec, tmp_path / "f", progress=False)
     assert calls[-1] == {"drivers": "feedback"}
     assert json.loads((tmp_path / "f" / "spec.json").read_text())["spec"]["drivers"] == "feedback"
+
+
+def test_scenario_option_sets_the_config_and_the_scenarios_drivers():
+    spec = _parse("--scenario", "overtaking", "--noise", "0.1", "--runs", "2")
+    assert spec.config["scenario"] == "overtaking" and spec.drivers == "feedback"  # the suite's default drivers
+    assert _parse("--scenario", "merge", "--drivers", "open-loop").drivers == "open-loop"  # --drivers wins
+    assert _parse().drivers == "open-loop" and "scenario" not in _parse().config  # highway: as before
+    assert _parse().fingerprint() == _parse("--drivers", "open-loop").fingerprint()  # old runs still resume
+    with pytest.raises(SystemExit):
+        _parse("--scenario", "ring-road")
