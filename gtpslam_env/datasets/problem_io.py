@@ -1,0 +1,156 @@
+"""Problem files: an estimation :class:`~gtpslam_env.problem.Problem` alone, as one ``.npz``.
+
+The public part of a ``test`` split holds one problem file per episode: what an estimator
+is given (the observer's returns, the told game with its initial-state knowledge, the
+measured landmarks' ids and kinds, the last sensed steps) and nothing else: no states, no
+controls, no landmark positions, no true objectives, no seed. :func:`read_problem` returns a
+:class:`~gtpslam_env.problem.Problem` that every estimator takes (``estimators.run(spec,
+problem)``), with no :class:`~gtpslam_env.log.EpisodeLog` needed.
+
+The format is an episode log's (:mod:`gtpslam_env.log_io`): NumPy's zip of arrays without
+pickles, a JSON ``header`` (schema ``gtpslam-env/problem``, version 1, the observer, the
+number of landmarks, the config of the scenario), one array per field, ``game/<field>``,
+``landmark_returns/<column>``, ``relative_returns/<column>``, ``odometry/<column>``. The arrays
+are checked on reading by the log reader's own checks (shapes, dtypes, finite values,
+indices in range); a file that fails them raises :class:`ProblemFormatError` naming it.
+Written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env import log_io
+from gtpslam_env.atomic import atomic_open
+from gtpslam_env.game import Observations
+from gtpslam_env.log_io import LogFormatError
+from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
+from gtpslam_env.problem import Problem
+
+SCHEMA = "gtpslam-env/problem"
+SCHEMA_VERSION = 1
+
+
+class ProblemFormatError(LogFormatError):
+    """A file that is not a valid gtpslam-env problem file (truncated, corrupted, foreign, another version)."""
+
+
+def problem_arrays(problem: Problem) -> dict[str, np.ndarray]:
+    """Every array a problem file holds, by its name in the file (the header aside)."""
+    if problem.objectives != "nominal":
+        raise ValueError(
+            f"a problem file holds a problem with the told (nominal) objectives, not objectives={problem.objectives!r}"
+        )
+    out: dict[str, np.ndarray] = {
+        "landmark_kinds": np.asarray(problem.landmark_kinds, dtype=str),
+        "landmark_ids": np.asarray(problem.landmark_ids, dtype=np.int64),
+        "last_sensed_steps": np.asarray(problem.last_sensed_steps, dtype=np.int64),
+    }
+    obs = problem.observations
+    for prefix, rec in (
+        ("landmark_returns", obs.landmark_returns),
+        ("relative_returns", obs.relative_returns),
+        ("odometry", obs.odometry),
+    ):
+        for f in fields(rec):
+            out[f"{prefix}/{f.name}"] = np.asarray(getattr(rec, f.name))
+    for f in fields(problem.game):
+        value = getattr(problem.game, f.name)
+        if value is not None:  # an optional term that is off is left out (as in an episode log)
+            out[f"game/{f.name}"] = np.asarray(value)
+    return out
+
+
+def write_problem(problem: Problem, path: str | os.PathLike, config: dict[str, Any] | None = None) -> Path:
+    """Write ``problem`` to ``path`` (``.npz``) atomically, with ``config`` (the scenario's, no seed) in its header."""
+    path = Path(path)
+    arrays = problem_arrays(problem)
+    header = {
+        "schema": SCHEMA,
+        "version": SCHEMA_VERSION,
+        "observer": int(problem.observer),
+        "n_landmarks": int(problem.n_landmarks),
+        "config": config or {},
+    }
+    arrays["header"] = np.array(json.dumps(header))
+    with atomic_open(path, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    return path
+
+
+def read_problem_header(path: str | os.PathLike) -> dict[str, Any]:
+    """The JSON header of the problem file ``path`` (schema, version, observer, n_landmarks, config)."""
+    return _load(Path(path))[0]
+
+
+def read_problem(path: str | os.PathLike) -> Problem:
+    """The :class:`~gtpslam_env.problem.Problem` in the file ``path`` (written by :func:`write_problem`);
+    :class:`ProblemFormatError` if it is not one, naming the file and what is wrong."""
+    path = Path(path)
+    header, a = _load(path)
+    try:
+        init = a.get("game/initial_states")
+        targets = a.get("game/lane_targets")
+        if init is None or targets is None or init.ndim != 2 or targets.ndim != 2:
+            raise ValueError("the game's initial_states / lane_targets are missing or not 2-D")
+        n, k1 = int(init.shape[0]), int(targets.shape[1])
+        game = log_io._game(a, "game", n, k1)
+        m = header.get("n_landmarks")
+        if isinstance(m, bool) or not isinstance(m, int) or m < 0:
+            raise ValueError(f"header n_landmarks = {m!r} is not a count")
+        observer = header.get("observer")
+        if isinstance(observer, bool) or not isinstance(observer, int) or not 0 <= observer < n:
+            raise ValueError(f"header observer = {observer!r} is not a vehicle 0..{n - 1}")
+        lm = log_io._returns(a, "landmark_returns", LandmarkReturns, "landmark", n, k1, m)
+        rel = log_io._returns(a, "relative_returns", RelativeReturns, "target", n, k1, n)
+        odometry = log_io._odometry(a, n, k1 - 1)
+        kinds = log_io._check(a, "landmark_kinds", np.str_, shape=(m,))
+        ids = log_io._check(a, "landmark_ids", np.integer, shape=(m,))
+        last = log_io._check(a, "last_sensed_steps", np.integer, shape=(n,))
+        if m and (np.any(np.diff(ids) <= 0) or ids.min() < 0):
+            raise ValueError("landmark_ids are not distinct ids >= 0 in ascending order")
+        if n and (last.min() < -1 or last.max() > k1 - 1):
+            raise ValueError(f"last_sensed_steps holds a step outside [-1, {k1 - 1}]")
+    except (KeyError, ValueError, TypeError, IndexError) as exc:
+        raise ProblemFormatError(f"{path}: {exc}") from exc
+    return Problem(
+        game=game,
+        observations=Observations(lm, rel, odometry),
+        n_landmarks=m,
+        landmark_kinds=kinds,
+        observer=observer,
+        landmark_ids=ids.astype(np.int64),
+        last_sensed_steps=last.astype(np.int64),
+    )
+
+
+def _load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise ProblemFormatError(f"{path} is not a readable problem file (.npz): {exc}") from exc
+    if not isinstance(arrays, dict) or "header" not in arrays:
+        raise ProblemFormatError(f"{path} is not a gtpslam-env problem file: it has no header")
+    try:
+        header = json.loads(str(arrays.pop("header")))
+    except (ValueError, TypeError) as exc:
+        raise ProblemFormatError(f"{path}: the header is not valid JSON: {exc}") from exc
+    if not isinstance(header, dict) or header.get("schema") != SCHEMA:
+        schema = header.get("schema") if isinstance(header, dict) else None
+        raise ProblemFormatError(f"{path} is not a gtpslam-env problem file (schema {schema!r})")
+    if header.get("version") != SCHEMA_VERSION:
+        raise ProblemFormatError(
+            f"{path} has problem-file version {header.get('version')!r}; "
+            f"this gtpslam-env reads version {SCHEMA_VERSION}"
+        )
+    return header, arrays
