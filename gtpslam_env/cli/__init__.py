@@ -76,4 +76,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 # the commands, in the order `gtpslam --help` lists them (each module registers its own)
-from gtpslam_env.cli import episode, estimate, export, benchmark, speed, scenario  # noqa: E402, F401, I001
+from gtpslam_env.cli import episode, estimate, export, benchmark, speed, scenario, dataset, score  # noqa: E402, F401, I001

@@ -11,6 +11,11 @@ benchmark draws (:func:`gtpslam_env.benchmark.experiment.experiment_seed`: 32-bi
 small integer the examples, tests and RL training use. Within a split the 64-bit hashes make
 a repeat practically impossible; :func:`split_seeds` checks it anyway.
 
+The Minari datasets (:mod:`gtpslam_env.datasets.nash_minari`) store seeds as 64-bit integers
+(HDF5), so theirs come from :func:`minari_seed`: ``MINARI_BASE + int.from_bytes(sha256(key)[:4])``
+with ``MINARI_BASE = 2⁶²`` and ``key = f"gtpslam-env/minari/v1/{name}/{index}"``, in
+``[2⁶², 2⁶² + 2³²)``: above the benchmark's 32-bit seeds, below the splits' ranges.
+
 ``secret``: empty by default (anyone can re-derive the seeds, and thus regenerate the truth
 with the simulator: fine for development). A leaderboard host passes a secret it keeps to
 itself; the seeds are then recorded only in the truth part's manifest.
@@ -22,6 +27,7 @@ import hashlib
 
 SPLITS = ("train", "test")
 SPLIT_BASE = {"train": 1 << 64, "test": 2 << 64}
+MINARI_BASE = 1 << 62
 
 
 def sigma_key(noise_std: float) -> int:
@@ -54,3 +60,11 @@ def split_of_seed(seed: int) -> str | None:
         if base <= int(seed) < base + (1 << 64):
             return split
     return None
+
+
+def minari_seed(name: str, index: int) -> int:
+    """The seed of episode ``index`` of the Minari datasets named ``name`` (see the module doc)."""
+    if isinstance(index, bool) or not isinstance(index, int) or index < 0:
+        raise ValueError(f"episode index {index!r} is invalid: expected an integer >= 0")
+    digest = hashlib.sha256(f"gtpslam-env/minari/v1/{name}/{index}".encode()).digest()
+    return MINARI_BASE + int.from_bytes(digest[:4], "little")
