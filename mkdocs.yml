@@ -73,6 +73,7 @@ nav:
   - Benchmark:
       - benchmark/index.md
       - Results: benchmark/results.md
+  - Datasets and leaderboard: datasets.md
   - Speed: speed.md
   - Glossary: glossary.md
   - Developing: developing.md
