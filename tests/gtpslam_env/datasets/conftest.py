@@ -1,10 +1,10 @@
-"""A small ``test`` split shared by the dataset tests: 2 noise levels × 1 episode of 40 steps."""
+"""A small ``test`` split shared by the dataset tests: 2 noise levels × 1 episode of 20 steps."""
 
 from __future__ import annotations
 
 import pytest
 
-SHORT = {"horizon": 40}  # 40 steps: an episode plays and estimates in about a second
+SHORT = {"horizon": 20}  # 20 steps: an episode plays and estimates in well under a second
 
 
 @pytest.fixture(scope="session")

@@ -33,11 +33,11 @@ def test_manifests_record_versions_code_hashes_and_config(split):
     assert public["dataset_id"] == truth["dataset_id"] and len(public["dataset_id"]) == 16
     assert public["versions"]["gtpslam-env"] and public["versions"]["numpy"] == np.__version__
     assert len(public["code"]) == 16 and public["config"] == SHORT
-    assert public["configs"]["0.5000"]["noise_std"] == 0.5 and public["configs"]["1.0000"]["horizon"] == 40
+    assert public["configs"]["0.5000"]["noise_std"] == 0.5 and public["configs"]["1.0000"]["horizon"] == 20
     assert [e["id"] for e in public["episodes"]] == ["sigma0.5000_ep0000", "sigma1.0000_ep0000"]
     for part, manifest in (("public", public), ("truth", truth)):
         for e in manifest["episodes"]:
-            assert sha256_file(root / part / e["file"]) == e["sha256"] and e["steps"] == 40
+            assert sha256_file(root / part / e["file"]) == e["sha256"] and e["steps"] == 20
     assert truth["public_manifest_sha256"] == sha256_file(root / "public" / "manifest.json")
     assert [e["seed"] for e in truth["episodes"]] == [split_seed("test", "highway", s, 0) for s in (0.5, 1.0)]
     assert all("seed" not in e for e in public["episodes"])

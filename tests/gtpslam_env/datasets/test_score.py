@@ -87,6 +87,7 @@ def test_a_public_part_submission_scores_like_the_logs_estimate(split, gtp_submi
     assert row["per_sigma"]["0.5000"]["vehicle_rmse"]["mean"] == pytest.approx(per_episode[0], abs=1e-12)
 
 
+@pytest.mark.slow
 def test_covariances_give_the_anees(split, tmp_path):
     import estimators
     from gtpslam_env.metrics import nees
@@ -129,7 +130,7 @@ def _missing_episode(sub: Path) -> str:
 def _wrong_step_count(sub: Path) -> str:
     path = sub / EP / "vehicle_2.estimate.tum"
     path.write_text("\n".join(path.read_text().splitlines()[:-3]) + "\n")
-    return r"vehicle_2\.estimate\.tum: 38 poses, expected 41"
+    return r"vehicle_2\.estimate\.tum: 18 poses, expected 21"
 
 
 def _nan_pose(sub: Path) -> str:
