@@ -4,8 +4,9 @@ Subcommands are registered in :data:`COMMANDS` (:func:`register`): each has a he
 a function adding its arguments to its sub-parser and a function running it (returning
 the exit code). Each lives in its own module, which registers it when imported:
 :mod:`~gtpslam_env.cli.episode`, :mod:`~gtpslam_env.cli.estimate`,
-:mod:`~gtpslam_env.cli.export`, :mod:`~gtpslam_env.cli.benchmark` and
-:mod:`~gtpslam_env.cli.speed`; a new command is a new module imported at the end of this one.
+:mod:`~gtpslam_env.cli.export`, :mod:`~gtpslam_env.cli.benchmark`,
+:mod:`~gtpslam_env.cli.speed`, :mod:`~gtpslam_env.cli.dataset` and :mod:`~gtpslam_env.cli.score`
+(``score`` and ``leaderboard``); a new command is a new module imported at the end of this one.
 """
 
 from __future__ import annotations
