@@ -85,7 +85,7 @@ def fit(x: np.ndarray, y: np.ndarray, bound: float, *, hidden: int, epochs: int,
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
-        print(f"  epoch {epoch + 1}/{epochs}: training MSE {total / len(order):.5f} (action / bound)", flush=True)
+        print(f"  epoch {epoch + 1}/{epochs}: training MSE {total / len(order):.3g} (action / bound)", flush=True)
     net.eval()
 
     def policy(obs_flat: np.ndarray) -> np.ndarray:
