@@ -95,10 +95,17 @@ def _make(args: argparse.Namespace) -> int:
 def _estimate(args: argparse.Namespace) -> int:
     import estimators
     from gtpslam_env.datasets import DatasetError, load_problems, write_submission
+    from gtpslam_env.log import LogFormatError
 
     try:
+        estimator = estimators.make(args.estimator)
+    except estimators.EstimatorError as exc:
+        return _fail(str(exc))
+    if getattr(estimator, "reads_truth", False):
+        return _fail(f"{args.estimator!r} is an oracle (it reads the true objectives): a dataset's problems hold none")
+    try:
         problems = load_problems(args.dataset)
-    except DatasetError as exc:
+    except (DatasetError, LogFormatError) as exc:
         return _fail(str(exc))
     start = time.perf_counter()
     for eid, problem in problems.items():

@@ -251,3 +251,15 @@ def test_dataset_make_command(tmp_path, capsys):
     assert len(load_problems(out / "public")) == 1
     assert cli.main([*args, "--config", '{"horizon": 8}']) == 2
     assert "manifest.json exists" in capsys.readouterr().err
+
+
+def test_dataset_estimate_refuses_oracles_and_bad_folders(split, tmp_path, capsys):
+    root, _ = split
+    out = str(tmp_path / "sub")
+    public = str(root / "public")
+    assert cli.main(["dataset", "estimate", public, "--estimator", "oracle-objectives", "--out", out]) == 2
+    assert "is an oracle" in capsys.readouterr().err
+    assert cli.main(["dataset", "estimate", str(tmp_path), "--out", out]) == 2
+    assert "manifest.json does not exist" in capsys.readouterr().err
+    assert cli.main(["dataset", "estimate", str(root / "public"), "--estimator", "nope", "--out", out]) == 2
+    assert "nope" in capsys.readouterr().err
