@@ -12,7 +12,8 @@ from each other).
 - a small, real online estimator (not a built-in), :class:`DeadReckoningOnline`, registered
   process-locally as :data:`DEAD_RECKONING_ONLINE` by :func:`register_dead_reckoning_online`;
 - the measured values of the regression tier: :func:`measured`
-  (``tests/regression/values.json``, re-measured by ``tests/regression/remeasure.py``).
+  (``tests/regression/values.json``, re-measured by ``tests/regression/remeasure.py``) and
+  :func:`check_measured` (a computed value against its measured one, with a margin).
 
 :class:`DeadReckoningOnline`: the observer's state by dead reckoning (the motion model driven
 by its odometry, zero yaw rate without odometry), every other vehicle at its last-seen
@@ -80,6 +81,40 @@ def measured(key: str, actual: Any = None) -> Any:
     if key not in values:
         raise KeyError(f"{key!r} is not in {VALUES}: run python tests/regression/remeasure.py --write")
     return values[key]["value"]
+
+
+MARGINS = ("at most", "at least", "within", "equal")
+
+
+def check_measured(key: str, actual: Any, *, margin: float = 1.25, kind: str = "at most") -> Any:
+    """Assert that ``actual`` (a number or a nested list of them, computed now) keeps to the value
+    measured for ``key`` (:func:`measured`), element by element; returns the measured value.
+
+    ``kind``: ``"at most"`` (an error that may not grow): ``actual <= margin · measured``;
+    ``"at least"`` (an effect that may not shrink): ``actual >= measured / margin``; ``"within"``
+    (a value that may move neither way): ``|actual - measured| <= (margin - 1) · |measured|``;
+    ``"equal"`` (counts, seeds, steps): the same.
+    The failure names the key and how to re-measure it after a change that moves it on purpose."""
+    if kind not in MARGINS:
+        raise ValueError(f"kind = {kind!r} is invalid: expected one of {', '.join(MARGINS)}")
+    if margin < 1.0:
+        raise ValueError(f"margin = {margin!r} is invalid: expected a factor >= 1")
+    was = measured(key, actual)
+    new, old = np.asarray(actual, dtype=float), np.asarray(was, dtype=float)
+    if new.shape != old.shape:
+        raise AssertionError(f"{key}: computed shape {new.shape}, measured {old.shape}")
+    if kind == "equal":
+        ok = bool(np.array_equal(new, old))
+    elif kind == "within":
+        ok = bool(np.all(np.abs(new - old) <= (margin - 1.0) * np.abs(old)))
+    else:
+        ok = bool(np.all(new <= margin * old) if kind == "at most" else np.all(new >= old / margin))
+    assert ok, (
+        f"{key}: computed {new.tolist()}, measured {old.tolist()} ({kind}"
+        + ("" if kind == "equal" else f", margin {margin}×")
+        + f"); if a change moved it on purpose: python tests/regression/remeasure.py {key}"
+    )
+    return was
 
 
 # --- episodes and their comparison

@@ -14,7 +14,7 @@ from agents.feedback import FeedbackNash, FeedbackNashError, NashFeedbackAgent, 
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.opponents import make_opponent
 from gtpslam_env.scenario import make_scenario
-from tests.helpers import measured
+from tests.helpers import check_measured, measured
 
 NO_PROCESS_NOISE = {"process_noise_std": [0.0, 0.0, 0.0]}
 # 5.5 m gaps instead of the default 10-11 m, so that an ego swerving at a neighbour can touch it
@@ -78,12 +78,15 @@ def drive(ego, opponent: str, seed: int, config: dict | None = None):
     return log, collided, min_distance
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts():
     """Against an ego replaying its equilibrium share, the opponents (gains made from the NOMINAL starts)
-    stay near the open-loop equilibrium of the true, perturbed starts. Seeds 0-9, measured: without
-    process noise at most 0.27 m (asserted 0.5 m); with it, laterally at most 0.43 m (asserted 0.5 m;
-    the process noise's along-track random walk cannot be steered away at constant speed)."""
+    stay near the open-loop equilibrium of the true, perturbed starts, seeds 0-9: within 0.5 m without
+    process noise, and laterally within 0.5 m with it (the process noise's along-track random walk
+    cannot be steered away at constant speed). The largest gaps, measured:
+    ``feedback.true_start_equilibrium.largest_gap`` (distance, lateral)."""
+    largest = []
     for config, key in ((NO_PROCESS_NOISE, "distance"), (None, "lateral")):
         worst = 0.0
         for seed in range(10):
@@ -94,29 +97,37 @@ def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts(
             gap = np.hypot(d[..., 0], d[..., 1]) if key == "distance" else np.abs(d[..., 1])
             worst = max(worst, float(gap.max()))
         assert worst < 0.5, (key, worst)
+        largest.append(worst)
+    check_measured("feedback.true_start_equilibrium.largest_gap", largest)
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_opponents_react_to_the_ego_only_in_feedback():
     """Same seed, two egos (lane keeping; swerving at the nearest neighbour), both driving the whole
-    stretch: the feedback opponents drive differently (measured up to 0.13 m apart; asserted > 0.05 m),
-    the open-loop replay identically (exactly)."""
+    stretch: the feedback opponents drive differently (more than 0.05 m apart; measured:
+    ``feedback.swerve_response.largest_difference``), the open-loop replay identically (exactly)."""
     a, _, _ = drive(LaneKeeping, "nash-feedback", 3)
     b, _, _ = drive(SwerveAt, "nash-feedback", 3)
     assert a.steps == b.steps == 166 and not (a.ended_early.any() or b.ended_early.any())
     assert np.abs(a.states[0] - b.states[0]).max() > 5.0  # the egos differ
-    assert np.abs(a.states[1:] - b.states[1:]).max() > 0.05
+    apart = float(np.abs(a.states[1:] - b.states[1:]).max())
+    assert apart > 0.05
+    check_measured("feedback.swerve_response.largest_difference", apart, kind="at least")
     c, _, _ = drive(LaneKeeping, "nash", 3)
     d, _, _ = drive(SwerveAt, "nash", 3)
     np.testing.assert_array_equal(c.states[1:], d.states[1:])
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_a_swerving_ego_meets_opponents_that_give_way():
     """An ego steering at its nearest neighbour, 20 seeds of a dense start (5.5 m gaps, so that the swerve
-    reaches its neighbours; the default 10-11 m gaps cannot be closed at one common speed). Measured:
-    feedback opponents 14 collisions, mean minimum ego distance 5.076 m; open-loop replay 15 collisions,
-    5.069 m (per seed between 6.6 cm closer and 5.7 cm farther). With 7 m gaps: 2 and 2 collisions,
+    reaches its neighbours; the default 10-11 m gaps cannot be closed at one common speed): the feedback
+    opponents collide less often and keep farther away on average than the open-loop replay. Measured
+    (``feedback.swerving_ego.collisions_and_mean_distance``: feedback collisions, mean minimum ego
+    distance [m], open-loop collisions, mean distance): 14, 5.076, 15, 5.069 (per seed between 6.6 cm
+    closer and 5.7 cm farther). With 7 m gaps: 2 and 2 collisions,
     6.0970 and 6.0948 m. The feedback opponents give way, but little: in this game swerving is expensive
     (σ_control = 0.03 rad/s, σ_heading = 0.1 rad against σ_b = 0.05 on 1/d), and an open-loop re-solve
     from the same states moves them as little (test_feedback_is_the_equilibrium_response_of_a_re_solve,
@@ -128,14 +139,20 @@ def test_a_swerving_ego_meets_opponents_that_give_way():
     (fb_hits, fb_dist), (ol_hits, ol_dist) = results["nash-feedback"], results["nash"]
     assert fb_hits < ol_hits
     assert fb_dist.mean() > ol_dist.mean()
+    key = "feedback.swerving_ego.collisions_and_mean_distance"
+    was = check_measured(key, [fb_hits, fb_dist.mean(), ol_hits, ol_dist.mean()], margin=1.2, kind="within")
+    assert abs(fb_dist.mean() - was[1]) < 0.01 and abs(ol_dist.mean() - was[3]) < 0.01  # centimetres matter here
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_feedback_is_the_equilibrium_response_of_a_re_solve():
     """Displace one vehicle from the nominal (1.5 m, 1 m and 0.05 rad, 0.8 m at steps 20, 60, 100): the
     feedback controls match the first controls of the open-loop equilibrium re-solved from the displaced
-    states. Measured: every control within 6e-4 rad/s (asserted 1e-3); the displaced vehicle's change from
-    the nominal reproduced to within 1.8 % (asserted 5 %)."""
+    states, every control within 1e-3 rad/s, and the displaced vehicle's change from the nominal
+    reproduced to within 5 %. The worst of both, measured: ``feedback.re_solve.worst_control_and_change``
+    (6e-4 rad/s and 1.8 % when written)."""
+    worst = [0.0, 0.0]
     strategies = feedback_strategies(make_scenario(validate_config(), 0))
     game = strategies.game
     for k, shift in ((20, [0.0, 1.5, 0.0]), (60, [0.0, -1.0, 0.05]), (100, [0.0, 0.8, 0.0])):
@@ -148,21 +165,25 @@ def test_feedback_is_the_equilibrium_response_of_a_re_solve():
             assert np.abs(u - resolved).max() < 1e-3
             change = resolved[who] - strategies.solution.controls[who, k]
             assert abs(u[who] - resolved[who]) < 0.05 * abs(change)
+            worst = np.maximum(worst, [np.abs(u - resolved).max(), abs(u[who] - resolved[who]) / abs(change)])
+    check_measured("feedback.re_solve.worst_control_and_change", worst.tolist())
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_close_encounters_are_re_linearised():
     """Displace a vehicle to 5-7 m of a neighbour (planned: 11-13 m). The gains made at the nominal
     distances miss most of the neighbour's response (the 1/d curvature grows as 1/d⁴); the re-linearised
-    step reproduces the open-loop re-solve. Measured: re-linearised within 1.1e-3 rad/s of the re-solve
-    for every control (asserted 2e-3); for the nearest neighbour its error is 2-17 % of the gains-only
-    error (asserted < 25 %)."""
+    step reproduces the open-loop re-solve: within 2e-3 rad/s for every control, and for the nearest
+    neighbour its error is under 25 % of the gains-only error. The worst of both, measured:
+    ``feedback.close_encounters.worst_control_and_ratio`` (1.1e-3 rad/s and 17 % when written)."""
     scenario = make_scenario(validate_config(), 0)
     strategies = feedback_strategies(scenario)
     gains_only = FeedbackNash(
         scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_ratio=0
     )
     game = strategies.game
+    worst = [0.0, 0.0]
     for k, who, shift in ((30, 0, [-5.0, 2.5, 0.0]), (30, 0, [4.0, -2.5, 0.0]), (100, 2, [-5.0, -2.5, 0.0])):
         states = strategies.solution.states[:, k].copy()
         states[who] += shift
@@ -177,14 +198,18 @@ def test_close_encounters_are_re_linearised():
         assert strategies.relinearised_steps == before + 1
         linear = gains_only.controls(k, states)
         assert np.abs(u - resolved).max() < 2e-3
-        assert abs(u[neighbour] - resolved[neighbour]) < 0.25 * abs(linear[neighbour] - resolved[neighbour])
+        ratio = abs(u[neighbour] - resolved[neighbour]) / abs(linear[neighbour] - resolved[neighbour])
+        assert ratio < 0.25
+        worst = np.maximum(worst, [np.abs(u - resolved).max(), ratio])
+    check_measured("feedback.close_encounters.worst_control_and_ratio", worst.tolist())
 
 
 @pytest.mark.regression
 @pytest.mark.slow
 def test_feedback_drivers_do_not_drift_off_the_road():
-    """Heading noise 5e-4 rad per step, seeds 0-9: open-loop plans end early (off the road) in 6 episodes,
-    feedback drivers in none (asserted >= 4 and 0). Default noise: the seeds of 0-199 on which the
+    """Heading noise 5e-4 rad per step, seeds 0-9: open-loop plans end early (off the road) in 4 episodes
+    or more, feedback drivers in none (measured: ``feedback.noisy_heading.episodes_ended_early``, open-loop
+    and feedback). Default noise: the seeds of 0-199 on which the
     open-loop drivers end early (measured, ``feedback.open_loop_off_road_seeds``; feedback drivers on
     none of the 200) are checked here."""
     noisy = {"process_noise_std": [0.02, 0.02, 5e-4]}
@@ -193,6 +218,7 @@ def test_feedback_drivers_do_not_drift_off_the_road():
         for d in agents.DRIVERS
     }
     assert early["open-loop"] >= 4 and early["feedback"] == 0
+    check_measured("feedback.noisy_heading.episodes_ended_early", [early["open-loop"], early["feedback"]], kind="equal")
     seeds = measured("feedback.open_loop_off_road_seeds")
     assert seeds  # the default world's drift does send some open-loop episodes off the road
     for seed in seeds:
@@ -201,11 +227,13 @@ def test_feedback_drivers_do_not_drift_off_the_road():
         assert log.steps == 166 and not log.ended_early.any()
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_without_world_states_the_agent_reads_its_observation():
     """Called ``agent(observation, step)`` (no world states), the driver reconstructs the states from its
-    own state and the noisy inter-vehicle returns: measured within 5e-5 rad/s of the world-state action
-    over the first 20 steps of seed 0 (σ = 0.1 m returns; asserted 1e-3)."""
+    own state and the noisy inter-vehicle returns: within 1e-3 rad/s of the world-state action over the
+    first 20 steps of seed 0 (σ = 0.1 m returns; measured: ``feedback.from_observation.worst_action_gap``,
+    5e-5 rad/s when written)."""
     env = gtpslam_env.parallel_env()
     observations, _ = env.reset(seed=0)
     with_states = NashFeedbackAgent(env.scenario, 1)
@@ -218,6 +246,7 @@ def test_without_world_states_the_agent_reads_its_observation():
         observations, *_ = env.step({agent: np.zeros(1, dtype=np.float32) for agent in env.agents})
     env.close()
     assert 0.0 < worst < 1e-3
+    check_measured("feedback.from_observation.worst_action_gap", worst)
 
 
 @pytest.mark.slow

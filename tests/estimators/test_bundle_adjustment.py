@@ -30,7 +30,7 @@ from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr
 from gtpslam_env.solver.point_factors import PointRelativeTerm
 from gtpslam_env.solver.variables import Layout, position_key, state_key
-from tests.helpers import analytic_jacobians, numerical_jacobians
+from tests.helpers import analytic_jacobians, check_measured, numerical_jacobians
 
 # --- synthetic episodes -------------------------------------------------------------------
 
@@ -102,31 +102,37 @@ def high_noise():
 # --- accuracy -----------------------------------------------------------------------------
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_near_zero_noise_recovers_positions_landmarks_and_headings(low_noise):
     log, est = low_noise
     m = rmse(est, log)
     assert est.diagnostics.converged
     # Not ~σ = 1 mm: the ego's game priors (lane, heading, effort) pull it off the true,
-    # interacting trajectory, and the map and every position follow it. Measured: 9 mm
-    # (5 mm of it with noise-free returns); 3 cm leaves room for other seeds.
+    # interacting trajectory, and the map and every position follow it (9 mm when written, 5 mm of
+    # it with noise-free returns); 3 cm leaves room for other seeds.
     assert m["position"] < 0.03 and m["landmark"] < 0.03 and m["landmarks_measured"] > 10
     assert max(m["vehicle_position"]) < 0.03
-    assert heading_rmse(est, log, [1, 2, 3]) < 0.005  # derived from the track: measured 3e-4
+    heading = heading_rmse(est, log, [1, 2, 3])
+    assert heading < 0.005  # derived from the track
+    check_measured("bundle_adjustment.low_noise.position_landmark_heading", [m["position"], m["landmark"], heading])
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_high_noise_errors_are_of_the_order_of_sigma(high_noise):
     log, est = high_noise
     m = rmse(est, log)
     assert est.diagnostics.converged
     # A non-ego position is the ego's (~0.3 m) plus one return of σ = 0.5 per axis
-    # (0.71 m): measured 0.78 m. Metres off would mean a broken solve.
+    # (0.71 m; 0.78 m when written). Metres off would mean a broken solve.
     assert m["ego_position"] < 0.6
     assert all(0.3 < e < 1.2 for e in m["vehicle_position"][1:])
     assert m["landmark"] < 0.6
-    assert heading_rmse(est, log, [1, 2, 3]) < 0.05  # measured 0.02 (window w = 3)
-    assert heading_rmse(est, log, [0]) < 0.05
+    headings = [heading_rmse(est, log, [1, 2, 3]), heading_rmse(est, log, [0])]  # others: window w = 3
+    assert max(headings) < 0.05
+    measured_now = [m["ego_position"], max(m["vehicle_position"][1:]), m["landmark"], *headings]
+    check_measured("bundle_adjustment.high_noise.ego_other_landmark_headings", measured_now)
 
 
 @pytest.mark.slow
@@ -216,6 +222,7 @@ def test_fill_positions_interpolates_inside_and_follows_the_guess_outside():
 # --- initial-state knowledge ------------------------------------------------------------------
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_known_initial_states_of_all_vehicles_are_held_fixed():
     log = make_log(0.05, known="all")
@@ -224,7 +231,9 @@ def test_known_initial_states_of_all_vehicles_are_held_fixed():
     g = problem.game
     assert est.diagnostics.converged
     np.testing.assert_array_equal(est.states[:, 0], g.initial_states)
-    assert rmse(est, log)["position"] < 0.7  # the prior-bias floor (see the README): measured 0.42
+    position = rmse(est, log)["position"]
+    assert position < 0.7  # the prior-bias floor (see the README)
+    check_measured("bundle_adjustment.known_starts.position_rmse", position)
 
 
 @pytest.mark.slow

@@ -22,6 +22,7 @@ from gtpslam_env.log import Problem
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.metrics import rmse
 from gtpslam_env.problem import cut_problem
+from tests.helpers import check_measured
 
 
 @cache
@@ -56,36 +57,44 @@ def largest_difference(a, b) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize("noise", [0.05, 0.5])
+@pytest.mark.regression
 @pytest.mark.slow
 def test_final_estimate_matches_batch_bundle_adjustment(noise):
     log = episode(noise, horizon=None, seed=0)  # the default scenario, K = 166
     problem = log.problem()
     _, run = online(problem)
     ours, theirs = rmse(run.estimate, log), rmse(batch(problem), log)
-    # Measured (seed 0): vehicle position RMSE 0.4405 vs 0.4402 m (σ 0.05), 0.7928 vs 0.7926 m (σ 0.5),
+    # Seed 0, when written: vehicle position RMSE 0.4405 vs 0.4402 m (σ 0.05), 0.7928 vs 0.7926 m (σ 0.5),
     # landmarks 0.4292 vs 0.4292 / 0.4885 vs 0.4885 m, ego 0.4383 vs 0.4379 / 0.4914 vs 0.4910 m:
     # within 0.1 %. 1 % leaves a 10x margin (the issue asks for 10 %).
     for key in ("position", "landmark", "ego_position"):
         assert ours[key] == pytest.approx(theirs[key], rel=0.01), key
-    # Measured: largest differences 6-8 mm (vehicles) and 5-9 mm (landmarks), against errors of ~0.5 m.
+    # largest differences, vehicles and landmarks (6-8 mm and 5-9 mm when written), against errors of ~0.5 m
     veh, lm = largest_difference(run.estimate, batch(problem))
     assert veh < 0.03 and lm < 0.03
+    errors = [ours["position"], ours["landmark"], ours["ego_position"], veh, lm]
+    check_measured(f"bundle_adjustment_online.sigma{noise}.rmse_and_largest_difference", errors)
     assert run.estimate.diagnostics.converged and run.estimate.diagnostics.extra["failed_updates"] == []
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_estimate_at_step_k_matches_batch_of_the_problem_cut_at_k():
     problem = episode(0.5).problem()
     answers, _ = online(problem)
+    largest = [0.0, 0.0]
     for k in (10, 30, 45):
         cut = cut_problem(problem, k)
         np.testing.assert_array_equal(answers[k].landmark_ids, cut.landmark_ids)
         veh, lm = largest_difference(answers[k], batch(cut))
-        # Measured: at most 7 mm (vehicles) and 15 mm (landmarks) against errors of ~0.5-0.8 m:
+        # at most 7 mm (vehicles) and 15 mm (landmarks) when written, against errors of ~0.5-0.8 m:
         # ISAM2 takes one relinearisation step per update, so mid-episode it is not converged.
         assert veh < 0.05 and lm < 0.08, (k, veh, lm)
+        largest = np.maximum(largest, [veh, lm])
+    check_measured("bundle_adjustment_online.cut_at_k.largest_difference", largest.tolist())
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_filtered_trajectory_is_each_steps_own_estimate_and_close_to_the_final():
     log = episode(0.5)
@@ -94,15 +103,17 @@ def test_filtered_trajectory_is_each_steps_own_estimate_and_close_to_the_final()
         np.testing.assert_array_equal(run.filtered[:, k], answers[k].states[:, k])
     filtered = rmse(dataclasses.replace(run.estimate, states=run.filtered), log)["position"]
     final = rmse(run.estimate, log)["position"]
-    # The filtered estimate has seen no later return; here it is about as good (measured 0.6633 vs
-    # 0.6636 m at this seed; 0.458 vs 0.440 m at seed 0, K = 166).
+    # The filtered estimate has seen no later return; here it is about as good (0.6633 vs 0.6636 m at
+    # this seed when written; 0.458 vs 0.440 m at seed 0, K = 166).
     assert 0.8 * final < filtered < 1.3 * final
+    check_measured("bundle_adjustment_online.seed1.filtered_and_final", [filtered, final])
 
 
 @pytest.mark.parametrize(
     "variant",
     ["free ego start", "a vehicle returned twice at some steps", "a vehicle no longer returned", "known starts"],
 )
+@pytest.mark.regression
 @pytest.mark.slow
 def test_every_path_matches_batch(variant):
     problem = episode(0.5).problem()
@@ -125,7 +136,8 @@ def test_every_path_matches_batch(variant):
         assert len(problem.observations.odometry) == problem.horizon
     answers, run = online(problem)
     veh, lm = largest_difference(run.estimate, batch(problem))
-    assert veh < 0.03 and lm < 0.05, (veh, lm)  # measured: 2-8 mm and 4-16 mm
+    assert veh < 0.03 and lm < 0.05, (veh, lm)  # 2-8 mm and 4-16 mm over the variants when written
+    check_measured(f"bundle_adjustment_online.{variant.replace(' ', '_')}.largest_difference", [veh, lm])
     variables = [a.extra["variables"] for a in answers]
     if variant == "a vehicle returned twice at some steps":
         # Twice-returned positions are ISAM2 variables (Point2); once-returned ones are not.
@@ -154,22 +166,26 @@ def test_landmarks_enter_at_their_first_return_and_keep_their_keys():
     assert all(v == 3 for v in vehicles)  # ... while three vehicles are returned every step
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_relinearisation_diagnostics():
     answers, run = online(episode(0.05).problem())
     for a in answers[1:-1]:
         # A new dynamics step is linearised every update (one CustomFactor), more when ISAM2 relinearises.
         assert a.extra["custom_linearizations"] >= 1 and a.extra["new_factors"] >= 4
-    # Incremental: late updates re-eliminate a few variables, not the whole problem (measured 9-13 of ~130).
+    # Incremental: late updates re-eliminate a few variables, not the whole problem (9-13 of ~130 when written).
     late = answers[-10:-1]
     assert all(a.extra["variables_reeliminated"] < 0.25 * a.extra["variables"] for a in late)
     counts = np.array([a.extra["custom_linearizations"] for a in answers])
-    assert np.median(counts) <= 3  # measured: 1 (relinearisations are rare at the default thresholds)
+    assert np.median(counts) <= 3  # relinearisations are rare at the default thresholds (1 when written)
+    most = max(a.extra["variables_reeliminated"] for a in late)
+    check_measured("bundle_adjustment_online.late_reeliminated_and_median_linearisations", [most, np.median(counts)])
     assert run.estimate.diagnostics.extra["final_closing_updates"] >= 1
     assert answers[-1].extra["factors"] > answers[10].extra["factors"]
 
 
 @pytest.mark.parametrize("lag", [None, 2.0])
+@pytest.mark.regression
 @pytest.mark.slow
 def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on(lag):
     problem = episode(0.05).problem()
@@ -203,7 +219,8 @@ def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on(lag):
     good = online(problem, lag=lag)[1].estimate
     final = answers[-1]
     veh = np.hypot(*(final.states[..., :2] - good.states[..., :2]).transpose(2, 0, 1)).max()
-    assert veh < 0.1  # one step's returns lost: the rest of the episode is estimated as before (measured: mm)
+    assert veh < 0.1  # one step's returns lost: the rest of the episode is estimated as before (mm when written)
+    check_measured(f"bundle_adjustment_online.failed_update.lag{lag}.largest_difference", float(veh))
 
 
 @pytest.mark.slow
@@ -225,6 +242,7 @@ def test_options_are_checked():
 
 
 @pytest.mark.parametrize("lag", [1.0, 4.0])
+@pytest.mark.regression
 @pytest.mark.slow
 def test_fixed_lag_smoothing_keeps_a_bounded_window_and_stays_close_to_batch(lag):
     log = episode(0.5)
@@ -232,15 +250,17 @@ def test_fixed_lag_smoothing_keeps_a_bounded_window_and_stays_close_to_batch(lag
     answers, run = online(problem, lag=lag)
     window = np.array([a.extra["window_variables"] for a in answers])
     steps = lag / problem.game.dt + 1
-    # x_k and u_k of the last lag/dt + 1 steps, and the landmarks seen in that time (measured 17 / 49 at most).
+    # x_k and u_k of the last lag/dt + 1 steps, and the landmarks seen in that time (17 / 49 at most when written)
     assert window.max() <= 2 * steps + 15
+    check_measured(f"bundle_adjustment_online.lag{lag}.largest_window", int(window.max()), kind="equal")
     assert answers[-1].extra["variables"] > 2 * window.max()  # the marginalised variables left the window
     np.testing.assert_array_equal(run.estimate.landmarks.shape, (problem.n_landmarks, 2))
     ours, theirs = rmse(run.estimate, log), rmse(batch(problem), log)
-    # Measured: vehicles 0.653 / 0.662 vs 0.663 m, landmarks 0.322 / 0.313 vs 0.310 m (a landmark re-observed
+    # When written: vehicles 0.653 / 0.662 vs 0.663 m, landmarks 0.322 / 0.313 vs 0.310 m (a landmark re-observed
     # within the lag keeps its key and its information; one seen again later starts afresh from its estimate).
     assert ours["position"] == pytest.approx(theirs["position"], rel=0.1)
     assert ours["landmark"] == pytest.approx(theirs["landmark"], rel=0.1)
+    check_measured(f"bundle_adjustment_online.lag{lag}.rmse", [ours["position"], ours["landmark"]])
     assert all(a.converged for a in answers)
 
 
@@ -249,6 +269,7 @@ def test_fixed_lag_option_is_checked():
         BundleAdjustmentOnline(lag=-1.0)
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_when_isam2_keeps_failing_every_later_step_is_predicted_and_the_episode_ends():
     log = episode(0.05)
@@ -272,5 +293,7 @@ def test_when_isam2_keeps_failing_every_later_step_is_predicted_and_the_episode_
     for k in (20, 40, problem.horizon):  # dead reckoning from the last estimate with its last control
         expected = dynamics.step(answers[k - 1].states[0, k - 1], answers[19].controls[0, 18], g.speed[0], g.dt)
         np.testing.assert_allclose(answers[k].states[0, k], expected)
-    # Dead reckoning for 40 of 60 steps: measured 1.9 m (0.17 m when estimating); finite, metres, not a fit.
-    assert 0.5 < rmse(run.estimate, log)["position"] < 5.0
+    # Dead reckoning for 40 of 60 steps: finite, metres, not a fit (1.9 m when written; 0.17 m when estimating).
+    position = rmse(run.estimate, log)["position"]
+    assert 0.5 < position < 5.0
+    check_measured("bundle_adjustment_online.failing_from_step20.position_rmse", position, kind="within")

@@ -12,7 +12,7 @@ import estimators
 from estimators import EstimatorError
 from gtpslam_env.metrics import rmse
 from gtpslam_env.solver import nash_gap
-from tests.helpers import measured
+from tests.helpers import check_measured, measured
 
 SEEDS = range(10)
 COMPARED = ("gtp-slam", "bundle-adjustment", "prediction")
@@ -82,6 +82,7 @@ def test_beats_bundle_adjustment_and_the_prediction_at_high_noise(high_noise):
     assert gtp[0] < 0.35 * pred[0] and gtp[1] < 0.4 * pred[1]
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prior():
     """Inter-vehicle returns cut to 15 m and a 2π/3 forward field of view: the two vehicles
@@ -90,10 +91,12 @@ def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prio
     seeds = range(4)
     scores = _scores(0.5, SPARSE, seeds, COMPARED + ("gtp-slam:starts=free",))
     gtp, ba, pred, free = (scores[n][0] for n in COMPARED + ("gtp-slam:starts=free",))
-    # measured medians over seeds 0-3: GTP-SLAM 1.08 m, BA 2.07, prediction 1.17, free starts 7.61.
+    # medians over seeds 0-3 (GTP-SLAM 1.08 m, BA 2.07, prediction 1.17, free starts 7.61 when written).
     # The margin over the prediction is thin (8 %): the unseen vehicles are as uncertain as
     # their prior, and only the seen ones gain from the measurements.
     assert gtp < pred and gtp < 0.7 * ba and gtp < 0.3 * free
+    was = measured("gtp_slam.sparse.median_position_rmse", [gtp, ba, pred, free])
+    assert gtp < 1.15 * was[0], (gtp, was)  # within 15 % of GTP-SLAM's measured median
     log = agents.play_episode(config={**SPARSE, "noise_std": 0.5}, seed=0)
     problem = log.problem()
     assert not np.isin([2, 3], problem.observations.relative_returns.target).any()
@@ -102,8 +105,9 @@ def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prio
     for starts in ("conditional", "free"):
         est = estimators.make("gtp-slam", starts=starts).estimate(problem)
         moved[starts] = np.abs(est.states[[2, 3], 0, 0] - mean[[2, 3], 0])
-    # measured (seed 0): conditional 0.02 and 0.06 m, free 5.0 and 12.8 m
     assert moved["conditional"].max() < 0.3 and moved["free"].min() > 3.0
+    # seed 0, vehicles 2 and 3 (when written: conditional 0.02 and 0.06 m, free 5.0 and 12.8 m)
+    check_measured("gtp_slam.sparse.seed0.unseen_starts_moved", [moved["conditional"].tolist(), moved["free"].tolist()])
 
 
 @pytest.fixture(scope="module")
@@ -166,6 +170,7 @@ def test_bad_options_and_inputs():
         estimators.make("gtp-slam").estimate({"states": None})
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_player_order_is_configurable_and_observable(episode):
     """From a cold start two rounds of IBR in different orders reach different iterates (each
@@ -179,7 +184,8 @@ def test_player_order_is_configurable_and_observable(episode):
     a, b = paper.estimate(problem), ego_first.estimate(problem)
     assert a.diagnostics.extra["order"] == [1, 2, 3, 0] and b.diagnostics.extra["order"] == [0, 1, 2, 3]
     diff = np.abs(a.states[..., :2] - b.states[..., :2]).max()
-    assert diff > 1.0  # measured 6.8 m
+    assert diff > 1.0
+    check_measured("gtp_slam.seed3.player_order.largest_difference", float(diff), kind="at least")
     warm = estimators.make("gtp-slam", order=(0, 1, 2, 3)).estimate(problem)
     ref = estimators.make("gtp-slam").estimate(problem)
     assert np.abs(warm.states - ref.states).max() < 0.01

@@ -7,6 +7,7 @@ import agents
 import estimators
 import estimators.gtp_slam_inverse as inverse
 from gtpslam_env.benchmark.experiment import true_objectives
+from tests.helpers import check_measured
 
 # the truth has nominal weights (driver_weight_std 0) and planted lane offsets (σ 0.3 m); low noise
 CONFIG = {"noise_std": 0.05, "horizon": 80, "driver_lane_offset_std": 0.3}
@@ -31,12 +32,14 @@ def test_registered_builtin():
     assert not getattr(estimators.factory("gtp-slam-inverse"), "reads_truth", False)
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_weights_do_not_collapse(episode, inferred):
-    # measured on this episode: largest |log-scale| 0.08 (0.23 on seed 2, 0.13 on 3); tolerance 0.3 = 1.5 prior σ
+    # tolerance 0.3 = 1.5 prior σ (when written the largest |log-scale| was 0.23 on seed 2, 0.13 on 3)
     objectives = inferred.diagnostics.extra["objectives"]
     logs = np.array([objectives[j]["log_weights"] for j in _others(episode)])
     assert np.all(np.abs(logs) < 0.3), logs
+    check_measured("gtp_slam_inverse.seed1.largest_log_weight", float(np.abs(logs).max()))
     assert inferred.diagnostics.converged
     # one fit (iterations=1, the default) moved θ: nothing tested its convergence
     assert inferred.diagnostics.extra["objective_converged"] is None
@@ -53,6 +56,7 @@ def test_the_first_solve_frees_exactly_the_inferred_drivers_lanes(episode):
     assert inverse.first_solve_game(game, [1, 3], "nominal") is game
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
     offsets, _ = true_objectives(episode)
@@ -60,8 +64,9 @@ def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
     estimated = np.array([inferred.diagnostics.extra["objectives"][j]["lane_offset"] for j in others])
     error = np.sqrt(np.mean((estimated - offsets[others]) ** 2))
     prior = np.sqrt(np.mean(offsets[others] ** 2))  # the nominal offsets' error
-    # measured: 0.045 m against the prior's 0.264 m (0.048 vs 0.22 and 0.055 vs 0.17 on seeds 2, 3); margin 2x
+    # margin 2x (when written 0.048 vs 0.22 and 0.055 vs 0.17 on seeds 2, 3)
     assert error < 0.5 * prior, (error, prior)
+    check_measured("gtp_slam_inverse.seed1.lane_offset_rmse", error)
     ego = inferred.diagnostics.extra["objectives"][int(episode.config["observer"])]
     assert ego == {"lane_offset": 0.0, "log_weights": [0.0, 0.0, 0.0], "estimated": False}
 

@@ -18,6 +18,7 @@ from gtpslam_env.metrics import rmse
 from gtpslam_env.problem import cut_problem
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr
+from tests.helpers import check_measured
 
 
 def _drive(log, **options):
@@ -36,21 +37,28 @@ def episode():
     return log, answers, run, batch
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_final_estimate_matches_batch(episode):
-    """Measured (seed 0, σ 0.05): position RMSE 0.2202 m online vs 0.2199 m batch, landmarks
-    0.2084 vs 0.2081, largest state difference 2.6 mm. Bounds: 2 % of the batch RMSE, 2 cm."""
+    """Seed 0, σ 0.05: the online RMSEs within 2 % of the batch's, every state within 2 cm of it,
+    the filtered trajectory (each x_k right after step k) within 30 % above the batch smoother.
+    Measured (``gtp_slam_online.seed0.online_batch_filtered``: position RMSE online, batch; landmarks
+    online, batch; largest state difference; filtered position RMSE), when written 0.2202, 0.2199,
+    0.2084, 0.2081, 0.0026, 11 % above the batch."""
     log, _, run, batch = episode
     online, offline = rmse(run.estimate, log), rmse(batch, log)
     assert abs(online["position"] - offline["position"]) < 0.02 * offline["position"]
     assert abs(online["landmark"] - offline["landmark"]) < 0.02 * offline["landmark"]
-    assert np.abs(run.estimate.states - batch.states).max() < 0.02
+    largest = float(np.abs(run.estimate.states - batch.states).max())
+    assert largest < 0.02
     assert run.estimate.diagnostics.converged and not run.estimate.diagnostics.extra["failed_updates"]
-    # the filtered trajectory (each x_k right after step k): measured 11 % above the batch smoother; bound 30 %
     filtered = rmse(dataclasses.replace(run.estimate, states=run.filtered), log)["position"]
     assert filtered < 1.3 * offline["position"]
+    errors = [online["position"], offline["position"], online["landmark"], offline["landmark"], largest, filtered]
+    check_measured("gtp_slam_online.seed0.online_batch_filtered", errors)
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_custom_factors_are_linearised_from_python(episode):
     """ISAM2 holds no CustomFactor: every callback evaluation is one of the Python-side
@@ -59,14 +67,17 @@ def test_custom_factors_are_linearised_from_python(episode):
     for extra in run.updates:
         assert extra["custom_callbacks"] == extra["custom_linearizations"]
     steady = [u["custom_linearizations"] for u in run.updates if not u["certified"]]
-    assert np.median(steady) < 40  # measured 14 per step: the step's ~6 new ones and the moved recent ones
+    assert np.median(steady) < 40  # the step's ~6 new ones and the moved recent ones (14 when written)
+    check_measured("gtp_slam_online.seed0.median_linearisations_per_step", float(np.median(steady)))
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_certified_steps_are_equilibria(episode):
     """At every certified step IBR from ISAM2's estimate did not move it (first round below IBR's
-    1 mm tolerance; measured 0.2 mm), and a fresh best-response round from the answered estimate
-    on the problem so far moves no player either."""
+    1 mm tolerance; the largest, measured: ``gtp_slam_online.seed0.largest_first_round_change``,
+    0.2 mm when written), and a fresh best-response round from the answered estimate on the
+    problem so far moves no player either."""
     log, answers, _, _ = episode
     problem = log.problem()
     certified = answers[-1].extra["certified_steps"]
@@ -83,8 +94,11 @@ def test_certified_steps_are_equilibria(episode):
         )
         assert check.max_change < 1e-3
     assert not answers[49].extra["certified"] and "ibr_rounds" not in answers[49].extra
+    first_round = max(answers[k].extra["first_round_change"] for k in certified)
+    check_measured("gtp_slam_online.seed0.largest_first_round_change", first_round)
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_landmarks_enter_when_first_returned(episode):
     """A landmark enters the estimate at its first return, placed near the truth by it, and
@@ -100,10 +114,13 @@ def test_landmarks_enter_when_first_returned(episode):
     late = max(first, key=first.get)
     k = first[late]
     at_first = answers[k].landmarks[answers[k].landmark_ids.tolist().index(late)]
-    assert np.hypot(*(at_first - log.landmarks[late])) < 1.0  # measured 0.55 m (the worst of all landmarks)
+    placed = float(np.hypot(*(at_first - log.landmarks[late])))
+    assert placed < 1.0  # 0.55 m when written (the worst of all landmarks)
+    check_measured("gtp_slam_online.seed0.latest_landmark_placed_off", placed)
     assert np.abs(run.estimate.landmarks - batch.landmarks).max() < 0.02
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_a_finished_vehicle_stops_growing():
     """Vehicle 2 finishes at step 60 (its returns stop): its variables stop at x_60, its later
@@ -124,9 +141,10 @@ def test_a_finished_vehicle_stops_growing():
         assert np.all(answers[k].controls[2, 60:] == 0.0)
     batch = estimators.make("gtp-slam").estimate(crashed.problem())
     online, offline = rmse(run.estimate, crashed), rmse(batch, crashed)
-    # scored on the steps driven; measured 0.089 m online vs 0.115 m batch (the online start
+    # scored on the steps driven; 0.089 m online vs 0.115 m batch when written (the online start
     # conditioning saw no game terms past the finish): bound 5 % above the batch
     assert online["position"] < 1.05 * offline["position"]
+    check_measured("gtp_slam_online.finished_vehicle.online_batch", [online["position"], offline["position"]])
 
 
 @pytest.mark.slow
@@ -195,14 +213,18 @@ def test_finish_after_follows_the_sensing_config():
         estimators.make("gtp-slam-online", finish_after=0)
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_sparse_sensing_final_estimate_matches_batch():
     # vehicles nothing measures: ISAM2's polish does not converge, so the last step falls back to the
-    # batch's start fixed point (warm). Measured (seed 0, 60 steps, σ 0.5): online 0.515 m, batch 0.514 m,
-    # largest state difference 1 mm; before the fallback online was 1.218 m, 1.56 m off the batch
+    # batch's start fixed point (warm). Seed 0, 60 steps, σ 0.5 (when written online 0.515 m, batch
+    # 0.514 m, largest state difference 1 mm; before the fallback online was 1.218 m, 1.56 m off the batch)
     log = agents.play_episode(config={"noise_std": 0.5, "horizon": 60, **SPARSE_SENSING}, seed=0)
     batch = estimators.make("gtp-slam").estimate(log.problem())
     run = estimators.run("gtp-slam-online", log).online
     assert run.updates[-1]["start_fallback"] is True
-    assert np.abs(run.estimate.states[..., :2] - batch.states[..., :2]).max() < 0.05
-    assert abs(rmse(run.estimate, log)["position"] - rmse(batch, log)["position"]) < 0.02 * rmse(batch, log)["position"]
+    largest = float(np.abs(run.estimate.states[..., :2] - batch.states[..., :2]).max())
+    assert largest < 0.05
+    online, offline = rmse(run.estimate, log)["position"], rmse(batch, log)["position"]
+    assert abs(online - offline) < 0.02 * offline
+    check_measured("gtp_slam_online.sparse_sensing.online_batch_largest_difference", [online, offline, largest])

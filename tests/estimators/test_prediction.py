@@ -9,6 +9,7 @@ from estimators import EstimatorError
 from estimators.initial import landmark_guess
 from gtpslam_env.metrics import rmse
 from gtpslam_env.solver.starts import predict
+from tests.helpers import check_measured
 
 
 @pytest.fixture(scope="module")
@@ -30,12 +31,15 @@ def test_holds_the_starts_at_the_prior_means_and_solves_the_drivers_game(episode
     assert "predicted ego track" in est.diagnostics.extra["landmarks_from"]
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_is_metres_off_but_not_absurd(episode):
-    """The degeneracy guard: measured 1.12 m (seed 3); the start perturbation
-    alone is 1 m σ along the road, so well under a metre would mean a degenerate benchmark."""
+    """The degeneracy guard: the start perturbation alone is 1 m σ along the road, so well under a
+    metre would mean a degenerate benchmark (measured on seed 3: ``prediction.seed3.position_rmse``,
+    1.12 m when written)."""
     m = rmse(estimators.make("prediction").estimate(episode.problem()), episode)
     assert 0.5 < m["position"] < 3.0
+    check_measured("prediction.seed3.position_rmse", m["position"], kind="within")
 
 
 @pytest.mark.slow

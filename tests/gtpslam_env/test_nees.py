@@ -13,7 +13,7 @@ import estimators
 from estimators.base import Covariances
 from gtpslam_env.benchmark import MATCHED
 from gtpslam_env.metrics import anees, anees_bounds, nees
-from tests.helpers import tiny_log
+from tests.helpers import check_measured, tiny_log
 
 
 def fake_estimate(log, position_error, state_cov, landmark_error, landmark_cov):
@@ -110,14 +110,17 @@ def test_anees_bounds_cover_95_percent_of_consistent_runs():
 
 
 @pytest.mark.parametrize("sigma", [0.2, 0.5])
+@pytest.mark.regression
 @pytest.mark.slow
 def test_bundle_adjustment_is_consistent_in_the_matched_setting(sigma):
     """The matched world (gtpslam_env.benchmark.MATCHED: the ego alone, the estimator told the
     simulator's process noise, flat priors, odometry), 50 runs of 40 steps: the ANEES of the
-    vehicle positions and of the landmarks lie inside the 95 % χ² bounds for 50 runs.
+    vehicle positions and of the landmarks lie inside the 95 % χ² bounds for 50 runs
+    [0.742, 1.296], and within 10 % of those measured (``nees.matched.sigma<σ>.anees``, position
+    and landmarks; seeds 0–49).
 
-    Measured (seeds 0–49): position 0.89 at σ 0.2, 0.95 at σ 0.5; landmarks 0.89, 0.95; bounds
-    [0.742, 1.296]. What moves it out (measured): a σ off by a factor 2 scales it by 4 or 1/4;
+    When written: position 0.89 at σ 0.2, 0.95 at σ 0.5; landmarks 0.89, 0.95. What moves it out
+    (measured once, not checked here): a σ off by a factor 2 scales it by 4 or 1/4;
     the default lane/heading/effort priors give 0.740 (at the lower bound) and 0.69 (over-cautious; with process
     noise 3e-4); the process noise at [3e-4, 3e-4, 3e-5] (told exactly) gives 1.6 and 5.8 over
     the full horizon (cos θ's curvature against a millimetre along-track σ)."""
@@ -134,3 +137,4 @@ def test_bundle_adjustment_is_consistent_in_the_matched_setting(sigma):
     assert position.runs == 50 and landmark.runs == 50
     assert position.inside, position
     assert landmark.inside, landmark
+    check_measured(f"nees.matched.sigma{sigma}.anees", [position.value, landmark.value], margin=1.1, kind="within")

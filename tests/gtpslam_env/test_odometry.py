@@ -18,6 +18,7 @@ from gtpslam_env.metrics import rmse
 from gtpslam_env.solver import factors
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.variables import control_key
+from tests.helpers import check_measured
 
 
 def test_residual_by_hand():
@@ -94,13 +95,16 @@ def test_graphs_pick_the_odometry_up(episode):
     assert other.graph.size() == other_off.graph.size()
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_odometry_sharpens_the_ego_heading_at_high_noise():
-    """σ = 0.5, seeds 0-5, odometry σ 0.005 rad/s. Measured medians (ego heading RMSE [rad] /
-    ego position RMSE [m]): gtp-slam 0.00216 / 0.1646 without, 0.00135 / 0.1637 with; bundle
-    adjustment 0.00245 / 0.4237 without, 0.00175 / 0.4249 with. Heading ratios 0.625 and 0.712;
-    asserted < 0.8 (a margin of 0.09 over the larger). Position does not move measurably (the
-    landmark returns dominate it; ratios 0.995 and 1.003): asserted < 1.03."""
+    """σ = 0.5, seeds 0-5, odometry σ 0.005 rad/s: the median ego heading RMSE with odometry is
+    under 0.8 of that without, for gtp-slam and bundle adjustment; the ego position does not move
+    measurably (the landmark returns dominate it): its ratio under 1.03. The ratios (with / without:
+    heading, position), measured: ``odometry.high_noise.<estimator>.ratios``. When written: medians
+    (ego heading RMSE [rad] / ego position RMSE [m]) gtp-slam 0.00216 / 0.1646 without, 0.00135 /
+    0.1637 with; bundle adjustment 0.00245 / 0.4237 without, 0.00175 / 0.4249 with: heading ratios
+    0.625 and 0.712, position 0.995 and 1.003."""
     names = ("gtp-slam", "bundle-adjustment")
     scores = {(n, on): [] for n in names for on in (False, True)}
     for seed in range(6):
@@ -117,3 +121,4 @@ def test_odometry_sharpens_the_ego_heading_at_high_noise():
         off, on = (np.median(np.array(scores[name, flag]), axis=0) for flag in (False, True))
         assert on[0] < 0.8 * off[0], (name, off, on)
         assert on[1] < 1.03 * off[1], (name, off, on)
+        check_measured(f"odometry.high_noise.{name}.ratios", (on / off).tolist(), margin=1.05, kind="within")

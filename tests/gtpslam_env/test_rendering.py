@@ -11,6 +11,7 @@ from gymnasium.wrappers import RecordVideo
 
 import gtpslam_env
 from agents import LaneKeepingAgent
+from tests.helpers import check_measured
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -80,14 +81,16 @@ def colour_count(frame: np.ndarray, colour: tuple[int, int, int]) -> int:
     return int(np.all(frame == colour, axis=2).sum())
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_the_observers_returns_are_drawn_as_rays():
     from gtpslam_env.highway.scene import LANDMARK_RAY_COLOR, VEHICLE_RAY_COLOR
 
     frame = frame_after({})
-    # seed 0, step 5: hundreds of teal (landmark) and orange (vehicle) ray pixels (measured 512 and 283)
-    assert colour_count(frame, LANDMARK_RAY_COLOR) > 300
-    assert colour_count(frame, VEHICLE_RAY_COLOR) > 100
+    # seed 0, step 5: hundreds of teal (landmark) and orange (vehicle) ray pixels
+    pixels = [colour_count(frame, LANDMARK_RAY_COLOR), colour_count(frame, VEHICLE_RAY_COLOR)]
+    assert pixels[0] > 300 and pixels[1] > 100
+    check_measured("rendering.seed0_step5.ray_pixels", pixels, margin=1.2, kind="within")
     blind = frame_after({"sensing_range": 1.0, "vehicle_sensing_range": 1.0})
     assert colour_count(blind, LANDMARK_RAY_COLOR) == 0 and colour_count(blind, VEHICLE_RAY_COLOR) == 0
 

@@ -9,6 +9,7 @@ import pytest
 import gtpslam_env  # noqa: F401  (registers the env)
 from agents import LaneKeepingAgent, RandomAgent
 from gtpslam_env.reward import RewardWeights, cost_term, rewards
+from tests.helpers import check_measured
 
 
 def episode(env, seed: int, make_policy) -> tuple[float, bool, int]:
@@ -29,12 +30,15 @@ def constant(yaw_rate: float):
 
 @pytest.mark.parametrize("opponent", ["nash", "default"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.regression
 @pytest.mark.slow
 def test_finishing_beats_every_constant_yaw_and_the_random_policy_that_end_early(seed, opponent):
-    """Measured ("nash" opponents, seeds 0-2): the lane-keeping ego finishes with 128-132; the
-    constant yaw rates leave the road within 5-139 steps with -48 to +36 (zero yaw drifts off
-    last), random within 11-39 steps with -44 to -27. The same order holds with the default
-    opponents."""
+    """The lane-keeping ego finishes the stretch; every constant yaw rate and the random policy
+    leave the road, with a lower return. Measured: the lane-keeping return and the number of the 12
+    policies that end early (``reward.<opponent>.seed<seed>.finish_return_and_ended_early``). When
+    written ("nash" opponents, seeds 0-2): the ego finished with 128-132; the constant yaw rates
+    left the road within 5-139 steps with -48 to +36 (zero yaw drifts off last), random within
+    11-39 steps with -44 to -27."""
     env = gym.make("gtpslam_env/Highway-v0", config={} if opponent == "default" else {"opponent": opponent})
     finish, finished, steps = episode(env, seed, lambda sc: LaneKeepingAgent(sc, 0))
     assert finished and steps == 166
@@ -48,6 +52,9 @@ def test_finishing_beats_every_constant_yaw_and_the_random_policy_that_end_early
             ended_early += 1
             assert total < finish, f"{name} ended early with {total:.2f} >= {finish:.2f} of the lane-keeping ego"
     assert ended_early >= 11  # every turning policy leaves the road
+    key = f"reward.{opponent}.seed{seed}.finish_return_and_ended_early"
+    was = check_measured(key, [finish, ended_early], margin=1.02, kind="within")
+    assert ended_early == was[1]
     env.close()
 
 

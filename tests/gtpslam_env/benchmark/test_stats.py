@@ -13,6 +13,7 @@ from gtpslam_env.benchmark.stats import (
     paired_comparison,
     sign_test,
 )
+from tests.helpers import check_measured
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 10, 50])
@@ -78,6 +79,7 @@ def test_bootstrap_interval_matches_the_exact_bootstrap_distribution():
         assert bootstrap_median_ci(x, seed=seed) == (order[lo - 1], order[hi - 1])
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_bootstrap_interval_is_seeded_and_well_behaved():
     x = np.random.default_rng(3).normal(size=40)
@@ -87,11 +89,14 @@ def test_bootstrap_interval_is_seeded_and_well_behaved():
     assert bootstrap_median_ci(np.full(9, 0.25)) == (0.25, 0.25)
     assert bootstrap_median_ci(np.array([2.0, np.nan])) == (2.0, 2.0)  # non-finite values are dropped
     assert all(math.isnan(v) for v in bootstrap_median_ci(np.array([np.nan])))
-    # large normal sample: asymptotic width 2 · 1.96 · sqrt(π/2) / sqrt(n) ≈ 0.196 at n = 625;
-    # measured 1.15× that for this seed (0.92–1.15× over seeds 11–14): margin ±25 %
+    # large normal sample: asymptotic width 2 · 1.96 · sqrt(π/2) / sqrt(n) ≈ 0.196 at n = 625, within
+    # ±25 % (0.92–1.15× over seeds 11–14 when written); this seed's ratio is measured
     y = np.random.default_rng(11).normal(size=625)
     lo, hi = bootstrap_median_ci(y)
-    assert hi - lo == pytest.approx(2 * 1.96 * math.sqrt(math.pi / 2) / 25, rel=0.25)
+    asymptotic = 2 * 1.96 * math.sqrt(math.pi / 2) / 25
+    assert hi - lo == pytest.approx(asymptotic, rel=0.25)
+    ratio = (hi - lo) / asymptotic
+    check_measured("stats.bootstrap_ci.seed11.width_over_asymptotic", ratio, margin=1.01, kind="within")
 
 
 @pytest.mark.parametrize(

@@ -27,7 +27,7 @@ from gtpslam_env.benchmark import (
 )
 from gtpslam_env.benchmark import sweep as sweep_module
 from gtpslam_env.benchmark.stats import bootstrap_median_ci
-from tests.helpers import measured
+from tests.helpers import check_measured, measured
 
 SMALL = {"noise": (0.1, 0.5), "runs": 2, "estimators": ("potential", "bundle-adjustment")}
 
@@ -314,6 +314,7 @@ def test_sparse_preset_composes_with_the_mismatch_flags():
         BenchmarkSpec.preset("sparse", config={"vehicle_field_of_view": 7.0})
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_in_the_sparse_preset_other_vehicles_are_out_of_view_for_stretches():
     exp = BenchmarkSpec.preset("sparse", noise=(0.1,), runs=1, estimators=("potential",)).experiments()[0]
@@ -324,8 +325,9 @@ def test_in_the_sparse_preset_other_vehicles_are_out_of_view_for_stretches():
         seen = [np.unique(rel.step[(rel.observer == 0) & (rel.target == j)]).size for j in range(1, 4)]
         unseen[name] = [log.steps + 1 - n for n in seen]
     assert unseen["dense"] == [0, 0, 0]  # the paper's setting: every vehicle at every step
-    # measured: vehicle 1 (ahead) in view at all 167 steps, vehicles 2 and 3 (behind) never
     assert max(unseen["sparse"]) >= 100
+    # the steps each of vehicles 1-3 is out of view (when written: 1, ahead, never; 2 and 3, behind, always)
+    check_measured("sweep.sparse_preset.unseen_steps", unseen["sparse"], kind="equal")
 
 
 def test_drivers_are_part_of_the_fingerprint_and_checked():

@@ -19,7 +19,7 @@ from gtpslam_env.solver.starts import (
     solve_start_conditioned,
     start_gradient,
 )
-from tests.helpers import make_observations, small_game
+from tests.helpers import check_measured, make_observations, small_game
 
 TIGHT = LMOptions(max_iterations=200, relative_tol=1e-14, absolute_tol=1e-14, step_tol=1e-12)
 
@@ -78,10 +78,14 @@ def _one_player_seen(game):
     return obs, true_x0
 
 
+@pytest.mark.regression
 @pytest.mark.slow
 def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
     """dP/dx_0 with the trajectories re-solved (measurements included) from perturbed
-    starts, by finite differences, against the Gauss-Newton sensitivity."""
+    starts, by finite differences, against the Gauss-Newton sensitivity. Gauss-Newton drops
+    second-order residual terms: within 3 % or 0.02; the largest relative and absolute
+    differences, measured: ``starts.equilibrium_push.largest_fd_difference`` (1 % and 0.004
+    when written)."""
     game = _crowded_game()
     obs, _ = _one_player_seen(game)
     landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
@@ -90,6 +94,7 @@ def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
     g = equilibrium_push(game, sol.states, sol.controls, sol.landmarks, obs)
     np.testing.assert_array_equal(g[0], 0.0)  # a known start
     h = 1e-4
+    largest = [0.0, 0.0]
     for i, d in ((1, 0), (2, 0), (2, 1)):
         values = []
         for s in (h, -h):
@@ -99,16 +104,20 @@ def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
             re = solve_potential(held, initial=sol, landmarks=sol.landmarks, observations=obs, lm_options=TIGHT)
             values.append(G.potential(re.states, re.controls, held))
         fd = (values[0] - values[1]) / (2 * h)
-        # Gauss-Newton drops second-order residual terms: measured within 1 % (0.004 absolute)
         assert g[i, d] == pytest.approx(fd, rel=0.03, abs=0.02)
+        largest = np.maximum(largest, [abs(g[i, d] - fd) / abs(fd), abs(g[i, d] - fd)])
+    check_measured("starts.equilibrium_push.largest_fd_difference", largest.tolist())
 
 
 @pytest.mark.parametrize("push", ["equilibrium", "value"])
+@pytest.mark.regression
 @pytest.mark.slow
 def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted(push):
     """Player 2 is never measured: with free starts the 1/d terms push it away, start
     conditioning keeps it at its prior mean; player 1 is measured and its start follows
-    the measurements (the truth here) in both."""
+    the measurements (the truth here) in both. Measured (``starts.one_player_seen.<push>``):
+    player 2's push free and conditioned, player 1's start error free and conditioned [m]; when
+    written 4.9, 0.010 (equilibrium push) or 0.063 (value push), 0.02, 0.02 or 0.003."""
     game = _crowded_game()
     obs, true_x0 = _one_player_seen(game)
     landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
@@ -125,11 +134,10 @@ def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted(push):
     assert cond.converged and cond.iterations >= 2
     push_free = abs(free.states[2, 0, 0] - game.initial_states[2, 0])
     push_cond = abs(cond.solution.states[2, 0, 0] - game.initial_states[2, 0])
-    # measured: free 4.9 m; conditioned 0.010 m (equilibrium push), 0.063 m (value push)
     assert push_free > 2.0 and push_cond < 0.2
-    # player 1's start is fitted to the measurements in both (measured 0.02 m, 0.02 / 0.003 m)
-    for sol in (free, cond.solution):
-        assert abs(sol.states[1, 0, 0] - true_x0[0]) < 0.1
+    fitted = [abs(sol.states[1, 0, 0] - true_x0[0]) for sol in (free, cond.solution)]
+    assert max(fitted) < 0.1  # player 1's start is fitted to the measurements in both
+    check_measured(f"starts.one_player_seen.{push}", [push_free, push_cond, *fitted], kind="within")
 
 
 def test_potential_solver_builds_once_and_solves_as_solve_potential():
@@ -152,6 +160,7 @@ def test_potential_solver_builds_once_and_solves_as_solve_potential():
     assert solver.builds == 2  # another game: built anew
 
 
+@pytest.mark.regression
 def test_interleaved_fixed_point_reaches_the_nested_one():
     """One LM loop with a push per step reaches the fixed point of full solves between pushes,
     with fewer linearisations."""
@@ -176,8 +185,10 @@ def test_interleaved_fixed_point_reaches_the_nested_one():
     assert nested.converged and interleaved.converged
     assert interleaved.iterations >= 2  # the pushes were interleaved, not a single solve
     np.testing.assert_allclose(interleaved.solution.states, nested.solution.states, atol=2e-3)
-    # the moved prior means: the unseen player's is the least determined (measured 5.3e-3 m apart)
+    # the moved prior means: the unseen player's is the least determined (5.3e-3 m apart when written)
     np.testing.assert_allclose(interleaved.game.initial_states, nested.game.initial_states, atol=1e-2)
+    apart = np.abs(interleaved.game.initial_states - nested.game.initial_states).max()
+    check_measured("starts.interleaved.prior_means_apart", apart)
     # the result is an equilibrium of the game it returns: its push there is the one the priors were moved by
     g = equilibrium_push(game, *initial_arrays_of(interleaved.solution), obs)
     np.testing.assert_allclose(g, interleaved.push, atol=0.05 * np.abs(interleaved.push).max())
