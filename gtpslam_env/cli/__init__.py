@@ -6,6 +6,11 @@ the exit code). Each lives in its own module, which registers it when imported:
 :mod:`~gtpslam_env.cli.episode`, :mod:`~gtpslam_env.cli.estimate`,
 :mod:`~gtpslam_env.cli.export`, :mod:`~gtpslam_env.cli.benchmark` and
 :mod:`~gtpslam_env.cli.speed`; a new command is a new module imported at the end of this one.
+
+What several commands share lives here: :func:`config_argument` (``--config``), and for the
+commands that run an estimator on a saved episode (``estimate``, ``export``)
+:func:`add_log_arguments` (the log and ``--estimator``), :func:`load_log` and
+:func:`load_and_run` (the log loaded and the estimator run, or why not, printed).
 """
 
 from __future__ import annotations
@@ -50,6 +55,45 @@ def config_argument(value: str) -> dict[str, Any]:
     if not isinstance(config, dict):
         raise argparse.ArgumentTypeError(f'{value!r} is not a JSON object: expected {{"key": value, ...}}')
     return config
+
+
+LOG_HELP = "an episode log (.npz) from `gtpslam episode --save` or EpisodeLog.save"
+ESTIMATOR_HELP = "a registered estimator, with options as name:key=value,... (default gtp-slam)"
+TRUTH_LINE = "  READS THE TRUTH: an oracle, given the drivers' true objectives (EpisodeLog.oracle_problem())"
+
+
+def add_log_arguments(p: argparse.ArgumentParser) -> None:
+    """The episode log (positional) and ``--estimator`` of a command that runs an estimator on a log."""
+    p.add_argument("log", type=Path, help=LOG_HELP)
+    p.add_argument("--estimator", default="gtp-slam", help=ESTIMATOR_HELP)
+
+
+def load_log(path: Path, command: str) -> Any:
+    """The episode log at ``path``, or None after printing why it cannot be read (``gtpslam COMMAND: error: ...``)."""
+    from gtpslam_env.log import EpisodeLog, LogFormatError
+
+    try:
+        return EpisodeLog.load(path)
+    except FileNotFoundError:
+        print(f"gtpslam {command}: error: no such file: {path}", file=sys.stderr)
+    except LogFormatError as exc:
+        print(f"gtpslam {command}: error: {exc}", file=sys.stderr)
+    return None
+
+
+def load_and_run(path: Path, estimator: str, command: str) -> tuple[Any, Any] | None:
+    """The episode log at ``path`` and the run of ``estimator`` on it (:func:`estimators.run`), or
+    None after printing why either failed (``gtpslam COMMAND: error: ...``; the caller exits 2)."""
+    import estimators
+
+    log = load_log(path, command)
+    if log is None:
+        return None
+    try:
+        return log, estimators.run(estimator, log)
+    except estimators.EstimatorError as exc:
+        print(f"gtpslam {command}: error: {exc}", file=sys.stderr)
+        return None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,50 +9,33 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
-from typing import Any
 
-from gtpslam_env.cli import register
-
-LOG_HELP = "an episode log (.npz) from `gtpslam episode --save` or EpisodeLog.save"
-ESTIMATOR_HELP = "a registered estimator, with options as name:key=value,... (default gtp-slam)"
-TRUTH_LINE = "  READS THE TRUTH: an oracle, given the drivers' true objectives (EpisodeLog.oracle_problem())"
+from gtpslam_env.cli import (  # noqa: F401  (LOG_HELP, ESTIMATOR_HELP, load_log: where they were first defined)
+    ESTIMATOR_HELP,
+    LOG_HELP,
+    TRUTH_LINE,
+    add_log_arguments,
+    load_and_run,
+    load_log,
+    register,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", type=Path, help=LOG_HELP)
-    p.add_argument("--estimator", default="gtp-slam", help=ESTIMATOR_HELP)
+    add_log_arguments(p)
     p.add_argument("--plot", type=Path, help="save truth against estimate to this image (png, svg, pdf)")
     p.add_argument("--json", action="store_true", help="print the metrics and diagnostics as JSON")
 
 
-def load_log(path: Path, command: str) -> Any:
-    """The episode log at ``path``, or None after printing why it cannot be read (``gtpslam COMMAND: error: ...``)."""
-    from gtpslam_env.log import EpisodeLog, LogFormatError
-
-    try:
-        return EpisodeLog.load(path)
-    except FileNotFoundError:
-        print(f"gtpslam {command}: error: no such file: {path}", file=sys.stderr)
-    except LogFormatError as exc:
-        print(f"gtpslam {command}: error: {exc}", file=sys.stderr)
-    return None
-
-
 def run(args: argparse.Namespace) -> int:
-    import estimators
     from gtpslam_env.benchmark.experiment import online_cells
     from gtpslam_env.metrics import rmse
 
-    log = load_log(args.log, "estimate")
-    if log is None:
+    loaded = load_and_run(args.log, args.estimator, "estimate")
+    if loaded is None:
         return 2
-    try:
-        result = estimators.run(args.estimator, log)
-    except estimators.EstimatorError as exc:
-        print(f"gtpslam estimate: error: {exc}", file=sys.stderr)
-        return 2
+    log, result = loaded
     estimate = result.estimate
     online = online_cells(result.online, log) if result.online is not None else None
     metrics = rmse(estimate, log)

@@ -7,19 +7,16 @@ import argparse
 import sys
 from pathlib import Path
 
-from gtpslam_env.cli import register
-from gtpslam_env.cli.estimate import ESTIMATOR_HELP, LOG_HELP, TRUTH_LINE, load_log
+from gtpslam_env.cli import TRUTH_LINE, add_log_arguments, load_and_run, register
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", type=Path, help=LOG_HELP)
-    p.add_argument("--estimator", default="gtp-slam", help=ESTIMATOR_HELP)
+    add_log_arguments(p)
     p.add_argument("--format", default="tum", help="the file format (default tum; the only one so far)")
     p.add_argument("--out", type=Path, required=True, help="the folder to write (created if missing)")
 
 
 def run(args: argparse.Namespace) -> int:
-    import estimators
     from gtpslam_env.export import FORMATS, ExportError, export
     from gtpslam_env.metrics import rmse, rpe
 
@@ -29,13 +26,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.format not in FORMATS:  # before the estimator runs
         return fail(f"unknown format {args.format!r}: expected one of {', '.join(FORMATS)}")
-    log = load_log(args.log, "export")
-    if log is None:
+    loaded = load_and_run(args.log, args.estimator, "export")
+    if loaded is None:
         return 2
-    try:
-        result = estimators.run(args.estimator, log)
-    except estimators.EstimatorError as exc:
-        return fail(str(exc))
+    log, result = loaded
     estimate = result.estimate
     try:
         written = export(estimate, log, args.out, format=args.format)
