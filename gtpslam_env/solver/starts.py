@@ -366,16 +366,7 @@ def solve_start_conditioned(
             pred_initial = (pred.states, pred.controls)
             lm_iterations += pred.iterations
             g = start_gradient(game, pred.states, pred.controls, free)
-    return StartConditioned(
-        solution=sol,
-        game=shifted,
-        push=shifted_push(game, shifted),
-        iterations=len(moves),
-        moves=tuple(moves),
-        converged=converged,
-        lm_iterations=lm_iterations,
-        wall_time=time.perf_counter() - start,
-    )
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations, start)
 
 
 def interleaved_fixed_point(
@@ -464,14 +455,30 @@ def interleaved_fixed_point(
         iterations=solution.iterations + iterations,
         wall_time=solution.wall_time + time.perf_counter() - start,
     )
+    converged = bool(moves and moves[-1] < tol and state.converged)
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start)
+
+
+def _conditioned(
+    game: Game,
+    shifted: Game,
+    solution: GameSolution,
+    moves: list[float],
+    converged: bool,
+    lm_iterations: int,
+    start: float,
+) -> StartConditioned:
+    """The result of a start fixed point: ``solution`` of ``shifted`` (``game`` with its start
+    priors moved; the push read back from them), after the estimation solves that moved the
+    start estimate by ``moves``, timed from ``start``."""
     return StartConditioned(
-        solution=sol,
+        solution=solution,
         game=shifted,
         push=shifted_push(game, shifted),
         iterations=len(moves),
         moves=tuple(moves),
-        converged=bool(moves and moves[-1] < tol and state.converged),
-        lm_iterations=lm_iterations + iterations,
+        converged=converged,
+        lm_iterations=lm_iterations,
         wall_time=time.perf_counter() - start,
     )
 
