@@ -11,6 +11,9 @@ from each other).
   :func:`analytic_jacobians` (of a GTSAM factor);
 - a small, real online estimator (not a built-in), :class:`DeadReckoningOnline`, registered
   process-locally as :data:`DEAD_RECKONING_ONLINE` by :func:`register_dead_reckoning_online`;
+  the fixture :func:`restore_registry` (a module imports it to leave the process registry as
+  it found it after every test);
+- the example scripts, imported: :func:`load_example`;
 - the measured values of the regression tier: :func:`measured`
   (``tests/regression/values.json``, re-measured by ``tests/regression/remeasure.py``) and
   :func:`check_measured` (a computed value against its measured one, with a margin).
@@ -24,16 +27,19 @@ positions its returns place.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
+import sys
 from dataclasses import fields, is_dataclass, replace
 from functools import cache
 from pathlib import Path
-from types import SimpleNamespace
+from types import ModuleType, SimpleNamespace
 from typing import Any
 
 import gtsam
 import numpy as np
+import pytest
 
 import agents
 import estimators
@@ -459,3 +465,29 @@ def register_dead_reckoning_online() -> str:
     if DEAD_RECKONING_ONLINE not in estimators.names(kind="online"):
         estimators.register(DEAD_RECKONING_ONLINE, DeadReckoningOnline, kind="online")
     return DEAD_RECKONING_ONLINE
+
+
+@pytest.fixture(autouse=True)
+def restore_registry():
+    """Every test leaves the process registry of estimators as it found it (autouse where imported)."""
+    from estimators import registry
+
+    before = dict(registry._registered)
+    yield
+    registry._registered.clear()
+    registry._registered.update(before)
+
+
+# --- the example scripts
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def load_example(name: str) -> ModuleType:
+    """``examples/<name>.py`` imported as the module ``name`` (registered in ``sys.modules``: the
+    script's dataclasses look their module up)."""
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module

@@ -9,7 +9,6 @@ import pytest
 import agents
 import estimators
 from estimators import Diagnostics, Estimate, EstimatorError
-from estimators import registry as registry_module
 from estimators.initial import initial_guess
 from estimators.registry import BUILTINS
 from gtpslam_env.config import validate_config
@@ -17,17 +16,9 @@ from gtpslam_env.log import EpisodeLog
 from gtpslam_env.measurements import empty_landmark_returns, empty_relative_returns
 from gtpslam_env.problem import cut_problem
 from gtpslam_env.scenario import make_scenario
+from tests.helpers import restore_registry  # noqa: F401  (autouse: every test leaves the registry as it was)
 
 EXAMPLE = __import__("pathlib").Path(__file__).parents[2] / "examples" / "dead_reckoning_plugin"
-
-
-@pytest.fixture(autouse=True)
-def restore_registry():
-    """Every test leaves the process registry as it found it."""
-    before = dict(registry_module._registered)
-    yield
-    registry_module._registered.clear()
-    registry_module._registered.update(before)
 
 
 @pytest.fixture

@@ -10,8 +10,8 @@ import pytest
 import agents
 import estimators
 from estimators import Diagnostics, Estimate, EstimatorError
-from estimators import registry as registry_module
 from estimators.initial import initial_guess
+from tests.helpers import restore_registry  # noqa: F401  (autouse: every test leaves the registry as it was)
 
 CONFIG = {"noise_std": 0.2, "horizon": 12, "driver_lane_offset_std": 0.3, "driver_weight_std": 0.2}
 
@@ -19,14 +19,6 @@ CONFIG = {"noise_std": 0.2, "horizon": 12, "driver_lane_offset_std": 0.3, "drive
 @pytest.fixture(scope="module")
 def log():
     return agents.play_episode(config=CONFIG, seed=4)
-
-
-@pytest.fixture(autouse=True)
-def restore_registry():
-    before = dict(registry_module._registered)
-    yield
-    registry_module._registered.clear()
-    registry_module._registered.update(before)
 
 
 class Told:

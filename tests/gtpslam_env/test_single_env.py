@@ -30,26 +30,26 @@ def play(env, seed: int, ego=None):
     return records
 
 
+@pytest.mark.parametrize(
+    "modules, forbidden",
+    [
+        # importing the package imports no simulator, agents or estimators
+        ("gtpslam_env", ("agents", "estimators", "highway_env", "pygame")),
+        # the simulator and its models import no highway-env
+        (
+            "gtpslam_env.simulation, gtpslam_env.observation, gtpslam_env.reward, gtpslam_env.recorder, "
+            "agents.scripted",
+            ("highway_env", "pygame"),
+        ),
+    ],
+    ids=["the package", "the simulator"],
+)
 @pytest.mark.slow
-def test_importing_the_package_imports_no_simulator_agents_or_estimators():
+def test_imports_stay_light(modules, forbidden):
     import subprocess
 
     code = (
-        "import sys, gtpslam_env; "
-        "bad = [m for m in sys.modules if m.split('.')[0] in ('agents', 'estimators', 'highway_env', 'pygame')]; "
-        "print(bad); sys.exit(1 if bad else 0)"
-    )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-    assert result.returncode == 0, result.stdout + result.stderr
-
-
-@pytest.mark.slow
-def test_the_simulator_and_its_models_import_no_highway_env():
-    import subprocess
-
-    code = (
-        "import sys, gtpslam_env.simulation, gtpslam_env.observation, gtpslam_env.reward, gtpslam_env.recorder, "
-        "agents.scripted; bad = [m for m in sys.modules if m.split('.')[0] in ('highway_env', 'pygame')]; "
+        f"import sys, {modules}; bad = [m for m in sys.modules if m.split('.')[0] in {forbidden!r}]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)

@@ -3,27 +3,16 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 
+from tests.helpers import load_example
+
 pytest.importorskip("stable_baselines3")
-
-SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "train_ppo.py"
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("train_ppo", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["train_ppo"] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_tiny_training_run_writes_the_curve_and_the_tables(tmp_path):
-    train_ppo = _load()
+    train_ppo = load_example("train_ppo")
     out = tmp_path / "ppo"
     argv = ["--timesteps", "128", "--n-steps", "64", "--seeds", "0", "--eval-episodes", "2", "--out", str(out)]
     rows = train_ppo.main(argv)
@@ -44,6 +33,6 @@ def test_tiny_training_run_writes_the_curve_and_the_tables(tmp_path):
 
 
 def test_bad_arguments_are_named():
-    train_ppo = _load()
+    train_ppo = load_example("train_ppo")
     with pytest.raises(SystemExit):
         train_ppo.parse_args(["--timesteps", "0"])

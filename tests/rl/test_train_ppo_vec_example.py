@@ -5,27 +5,16 @@ Needs torch."""
 from __future__ import annotations
 
 import csv
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 
+from tests.helpers import load_example
+
 pytest.importorskip("torch")
-
-SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "train_ppo_vec.py"
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("train_ppo_vec", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["train_ppo_vec"] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_tiny_training_run_writes_the_tables(tmp_path):
-    train_ppo_vec = _load()
+    train_ppo_vec = load_example("train_ppo_vec")
     out = tmp_path / "ppo_vec"
     argv = ["--timesteps", "256", "--num-envs", "4", "--num-steps", "32", "--minibatches", "2", "--update-epochs", "1",
             "--eval-episodes", "3", "--out", str(out)]  # fmt: skip
@@ -49,7 +38,7 @@ def test_the_evaluation_is_the_single_envs_episodes():
     import numpy as np
     import torch
 
-    train_ppo_vec = _load()
+    train_ppo_vec = load_example("train_ppo_vec")
     args = train_ppo_vec.parse_args(["--eval-episodes", "2", "--eval-seed", "7"])
     torch.manual_seed(0)
     agent = train_ppo_vec.build_agent(76, -1.0)
@@ -71,7 +60,7 @@ def test_the_evaluation_is_the_single_envs_episodes():
 
 
 def test_bad_arguments_are_named():
-    train_ppo_vec = _load()
+    train_ppo_vec = load_example("train_ppo_vec")
     with pytest.raises(SystemExit):
         train_ppo_vec.parse_args(["--timesteps", "0"])
     with pytest.raises(SystemExit):
