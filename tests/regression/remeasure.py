@@ -2,7 +2,8 @@
 
 The regression tests (``@pytest.mark.regression``) compare what they compute on fixed seeds with
 a value measured once, read from ``tests/regression/values.json`` through
-``tests.helpers.measured(key, actual)``. This script runs those tests with
+``tests.helpers.check_measured(key, actual, ...)`` (or ``measured(key, actual)``). Each entry there
+holds the ``value``, the ``test`` that measures it and ``how``. This script runs those tests with
 ``GTPSLAM_REMEASURE`` set, so that each records what it computes now instead of comparing,
 adds the measurements no test makes in full (the scan of seeds 0–199 for open-loop episodes
 that end early), and prints every value with its stored one. ``--write`` stores the new values.
