@@ -126,8 +126,8 @@ def test_a_swerving_ego_meets_opponents_that_give_way():
     reaches its neighbours; the default 10-11 m gaps cannot be closed at one common speed): the feedback
     opponents collide less often and keep farther away on average than the open-loop replay. Measured
     (``feedback.swerving_ego.collisions_and_mean_distance``: feedback collisions, mean minimum ego
-    distance [m], open-loop collisions, mean distance): 14, 5.076, 15, 5.069 (per seed between 6.6 cm
-    closer and 5.7 cm farther). With 7 m gaps: 2 and 2 collisions,
+    distance [m], open-loop collisions, mean distance); the distances differ per seed by centimetres
+    (between 6.6 cm closer and 5.7 cm farther when first measured). With 7 m gaps: 2 and 2 collisions,
     6.0970 and 6.0948 m. The feedback opponents give way, but little: in this game swerving is expensive
     (σ_control = 0.03 rad/s, σ_heading = 0.1 rad against σ_b = 0.05 on 1/d), and an open-loop re-solve
     from the same states moves them as little (test_feedback_is_the_equilibrium_response_of_a_re_solve,
@@ -150,8 +150,7 @@ def test_feedback_is_the_equilibrium_response_of_a_re_solve():
     """Displace one vehicle from the nominal (1.5 m, 1 m and 0.05 rad, 0.8 m at steps 20, 60, 100): the
     feedback controls match the first controls of the open-loop equilibrium re-solved from the displaced
     states, every control within 1e-3 rad/s, and the displaced vehicle's change from the nominal
-    reproduced to within 5 %. The worst of both, measured: ``feedback.re_solve.worst_control_and_change``
-    (6e-4 rad/s and 1.8 % when written)."""
+    reproduced to within 5 %. The worst of both, measured: ``feedback.re_solve.worst_control_and_change``."""
     worst = [0.0, 0.0]
     strategies = feedback_strategies(make_scenario(validate_config(), 0))
     game = strategies.game
@@ -176,7 +175,7 @@ def test_close_encounters_are_re_linearised():
     distances miss most of the neighbour's response (the 1/d curvature grows as 1/d⁴); the re-linearised
     step reproduces the open-loop re-solve: within 2e-3 rad/s for every control, and for the nearest
     neighbour its error is under 25 % of the gains-only error. The worst of both, measured:
-    ``feedback.close_encounters.worst_control_and_ratio`` (1.1e-3 rad/s and 17 % when written)."""
+    ``feedback.close_encounters.worst_control_and_ratio``."""
     scenario = make_scenario(validate_config(), 0)
     strategies = feedback_strategies(scenario)
     gains_only = FeedbackNash(
@@ -232,8 +231,7 @@ def test_feedback_drivers_do_not_drift_off_the_road():
 def test_without_world_states_the_agent_reads_its_observation():
     """Called ``agent(observation, step)`` (no world states), the driver reconstructs the states from its
     own state and the noisy inter-vehicle returns: within 1e-3 rad/s of the world-state action over the
-    first 20 steps of seed 0 (σ = 0.1 m returns; measured: ``feedback.from_observation.worst_action_gap``,
-    5e-5 rad/s when written)."""
+    first 20 steps of seed 0 (σ = 0.1 m returns; measured: ``feedback.from_observation.worst_action_gap``)."""
     env = gtpslam_env.parallel_env()
     observations, _ = env.reset(seed=0)
     with_states = NashFeedbackAgent(env.scenario, 1)

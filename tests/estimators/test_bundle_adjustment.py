@@ -109,7 +109,7 @@ def test_near_zero_noise_recovers_positions_landmarks_and_headings(low_noise):
     m = rmse(est, log)
     assert est.diagnostics.converged
     # Not ~σ = 1 mm: the ego's game priors (lane, heading, effort) pull it off the true,
-    # interacting trajectory, and the map and every position follow it (9 mm when written, 5 mm of
+    # interacting trajectory, and the map and every position follow it (about a centimetre, half of
     # it with noise-free returns); 3 cm leaves room for other seeds.
     assert m["position"] < 0.03 and m["landmark"] < 0.03 and m["landmarks_measured"] > 10
     assert max(m["vehicle_position"]) < 0.03
@@ -125,7 +125,7 @@ def test_high_noise_errors_are_of_the_order_of_sigma(high_noise):
     m = rmse(est, log)
     assert est.diagnostics.converged
     # A non-ego position is the ego's (~0.3 m) plus one return of σ = 0.5 per axis
-    # (0.71 m; 0.78 m when written). Metres off would mean a broken solve.
+    # (0.71 m). Metres off would mean a broken solve.
     assert m["ego_position"] < 0.6
     assert all(0.3 < e < 1.2 for e in m["vehicle_position"][1:])
     assert m["landmark"] < 0.6

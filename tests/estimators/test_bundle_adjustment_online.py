@@ -64,12 +64,11 @@ def test_final_estimate_matches_batch_bundle_adjustment(noise):
     problem = log.problem()
     _, run = online(problem)
     ours, theirs = rmse(run.estimate, log), rmse(batch(problem), log)
-    # Seed 0, when written: vehicle position RMSE 0.4405 vs 0.4402 m (σ 0.05), 0.7928 vs 0.7926 m (σ 0.5),
-    # landmarks 0.4292 vs 0.4292 / 0.4885 vs 0.4885 m, ego 0.4383 vs 0.4379 / 0.4914 vs 0.4910 m:
-    # within 0.1 %. 1 % leaves a 10x margin (the issue asks for 10 %).
+    # Seed 0: the online RMSEs are within 0.1 % of the batch's; 1 % leaves a 10x margin (the issue asks
+    # for 10 %).
     for key in ("position", "landmark", "ego_position"):
         assert ours[key] == pytest.approx(theirs[key], rel=0.01), key
-    # largest differences, vehicles and landmarks (6-8 mm and 5-9 mm when written), against errors of ~0.5 m
+    # largest differences, vehicles and landmarks: millimetres, against errors of ~0.5 m
     veh, lm = largest_difference(run.estimate, batch(problem))
     assert veh < 0.03 and lm < 0.03
     errors = [ours["position"], ours["landmark"], ours["ego_position"], veh, lm]
@@ -87,8 +86,8 @@ def test_estimate_at_step_k_matches_batch_of_the_problem_cut_at_k():
         cut = cut_problem(problem, k)
         np.testing.assert_array_equal(answers[k].landmark_ids, cut.landmark_ids)
         veh, lm = largest_difference(answers[k], batch(cut))
-        # at most 7 mm (vehicles) and 15 mm (landmarks) when written, against errors of ~0.5-0.8 m:
-        # ISAM2 takes one relinearisation step per update, so mid-episode it is not converged.
+        # millimetres to centimetres, against errors of ~0.5-0.8 m: ISAM2 takes one relinearisation
+        # step per update, so mid-episode it is not converged.
         assert veh < 0.05 and lm < 0.08, (k, veh, lm)
         largest = np.maximum(largest, [veh, lm])
     check_measured("bundle_adjustment_online.cut_at_k.largest_difference", largest.tolist())
@@ -103,8 +102,8 @@ def test_filtered_trajectory_is_each_steps_own_estimate_and_close_to_the_final()
         np.testing.assert_array_equal(run.filtered[:, k], answers[k].states[:, k])
     filtered = rmse(dataclasses.replace(run.estimate, states=run.filtered), log)["position"]
     final = rmse(run.estimate, log)["position"]
-    # The filtered estimate has seen no later return; here it is about as good (0.6633 vs 0.6636 m at
-    # this seed when written; 0.458 vs 0.440 m at seed 0, K = 166).
+    # The filtered estimate has seen no later return; here it is about as good (at seed 0, K = 166,
+    # 4 % worse when first measured).
     assert 0.8 * final < filtered < 1.3 * final
     check_measured("bundle_adjustment_online.seed1.filtered_and_final", [filtered, final])
 
@@ -136,7 +135,7 @@ def test_every_path_matches_batch(variant):
         assert len(problem.observations.odometry) == problem.horizon
     answers, run = online(problem)
     veh, lm = largest_difference(run.estimate, batch(problem))
-    assert veh < 0.03 and lm < 0.05, (veh, lm)  # 2-8 mm and 4-16 mm over the variants when written
+    assert veh < 0.03 and lm < 0.05, (veh, lm)  # millimetres
     check_measured(f"bundle_adjustment_online.{variant.replace(' ', '_')}.largest_difference", [veh, lm])
     variables = [a.extra["variables"] for a in answers]
     if variant == "a vehicle returned twice at some steps":
@@ -173,11 +172,11 @@ def test_relinearisation_diagnostics():
     for a in answers[1:-1]:
         # A new dynamics step is linearised every update (one CustomFactor), more when ISAM2 relinearises.
         assert a.extra["custom_linearizations"] >= 1 and a.extra["new_factors"] >= 4
-    # Incremental: late updates re-eliminate a few variables, not the whole problem (9-13 of ~130 when written).
+    # Incremental: late updates re-eliminate a few variables, not the whole problem (~10 % of them).
     late = answers[-10:-1]
     assert all(a.extra["variables_reeliminated"] < 0.25 * a.extra["variables"] for a in late)
     counts = np.array([a.extra["custom_linearizations"] for a in answers])
-    assert np.median(counts) <= 3  # relinearisations are rare at the default thresholds (1 when written)
+    assert np.median(counts) <= 3  # relinearisations are rare at the default thresholds
     most = max(a.extra["variables_reeliminated"] for a in late)
     check_measured("bundle_adjustment_online.late_reeliminated_and_median_linearisations", [most, np.median(counts)])
     assert run.estimate.diagnostics.extra["final_closing_updates"] >= 1
@@ -219,7 +218,7 @@ def test_a_failed_update_keeps_the_last_estimate_predicts_and_goes_on(lag):
     good = online(problem, lag=lag)[1].estimate
     final = answers[-1]
     veh = np.hypot(*(final.states[..., :2] - good.states[..., :2]).transpose(2, 0, 1)).max()
-    assert veh < 0.1  # one step's returns lost: the rest of the episode is estimated as before (mm when written)
+    assert veh < 0.1  # one step's returns lost: the rest of the episode is estimated as before (centimetres)
     check_measured(f"bundle_adjustment_online.failed_update.lag{lag}.largest_difference", float(veh))
 
 
@@ -250,14 +249,14 @@ def test_fixed_lag_smoothing_keeps_a_bounded_window_and_stays_close_to_batch(lag
     answers, run = online(problem, lag=lag)
     window = np.array([a.extra["window_variables"] for a in answers])
     steps = lag / problem.game.dt + 1
-    # x_k and u_k of the last lag/dt + 1 steps, and the landmarks seen in that time (17 / 49 at most when written)
+    # x_k and u_k of the last lag/dt + 1 steps, and the landmarks seen in that time
     assert window.max() <= 2 * steps + 15
     check_measured(f"bundle_adjustment_online.lag{lag}.largest_window", int(window.max()), kind="equal")
     assert answers[-1].extra["variables"] > 2 * window.max()  # the marginalised variables left the window
     np.testing.assert_array_equal(run.estimate.landmarks.shape, (problem.n_landmarks, 2))
     ours, theirs = rmse(run.estimate, log), rmse(batch(problem), log)
-    # When written: vehicles 0.653 / 0.662 vs 0.663 m, landmarks 0.322 / 0.313 vs 0.310 m (a landmark re-observed
-    # within the lag keeps its key and its information; one seen again later starts afresh from its estimate).
+    # Within a few % of the batch (a landmark re-observed within the lag keeps its key and its information;
+    # one seen again later starts afresh from its estimate).
     assert ours["position"] == pytest.approx(theirs["position"], rel=0.1)
     assert ours["landmark"] == pytest.approx(theirs["landmark"], rel=0.1)
     check_measured(f"bundle_adjustment_online.lag{lag}.rmse", [ours["position"], ours["landmark"]])
@@ -293,7 +292,7 @@ def test_when_isam2_keeps_failing_every_later_step_is_predicted_and_the_episode_
     for k in (20, 40, problem.horizon):  # dead reckoning from the last estimate with its last control
         expected = dynamics.step(answers[k - 1].states[0, k - 1], answers[19].controls[0, 18], g.speed[0], g.dt)
         np.testing.assert_allclose(answers[k].states[0, k], expected)
-    # Dead reckoning for 40 of 60 steps: finite, metres, not a fit (1.9 m when written; 0.17 m when estimating).
+    # Dead reckoning for 40 of 60 steps: finite, metres, not a fit (a tenth of that when estimating).
     position = rmse(run.estimate, log)["position"]
     assert 0.5 < position < 5.0
     check_measured("bundle_adjustment_online.failing_from_step20.position_rmse", position, kind="within")

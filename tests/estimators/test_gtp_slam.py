@@ -91,9 +91,8 @@ def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prio
     seeds = range(4)
     scores = _scores(0.5, SPARSE, seeds, COMPARED + ("gtp-slam:starts=free",))
     gtp, ba, pred, free = (scores[n][0] for n in COMPARED + ("gtp-slam:starts=free",))
-    # medians over seeds 0-3 (GTP-SLAM 1.08 m, BA 2.07, prediction 1.17, free starts 7.61 when written).
-    # The margin over the prediction is thin (8 %): the unseen vehicles are as uncertain as
-    # their prior, and only the seen ones gain from the measurements.
+    # medians over seeds 0-3. The margin over the prediction is thin (about 10 %): the unseen vehicles
+    # are as uncertain as their prior, and only the seen ones gain from the measurements.
     assert gtp < pred and gtp < 0.7 * ba and gtp < 0.3 * free
     was = measured("gtp_slam.sparse.median_position_rmse", [gtp, ba, pred, free])
     assert gtp < 1.15 * was[0], (gtp, was)  # within 15 % of GTP-SLAM's measured median
@@ -106,7 +105,7 @@ def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prio
         est = estimators.make("gtp-slam", starts=starts).estimate(problem)
         moved[starts] = np.abs(est.states[[2, 3], 0, 0] - mean[[2, 3], 0])
     assert moved["conditional"].max() < 0.3 and moved["free"].min() > 3.0
-    # seed 0, vehicles 2 and 3 (when written: conditional 0.02 and 0.06 m, free 5.0 and 12.8 m)
+    # seed 0, vehicles 2 and 3: a tenth of a metre conditional, metres free
     check_measured("gtp_slam.sparse.seed0.unseen_starts_moved", [moved["conditional"].tolist(), moved["free"].tolist()])
 
 

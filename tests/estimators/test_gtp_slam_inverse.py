@@ -35,7 +35,7 @@ def test_registered_builtin():
 @pytest.mark.regression
 @pytest.mark.slow
 def test_weights_do_not_collapse(episode, inferred):
-    # tolerance 0.3 = 1.5 prior σ (when written the largest |log-scale| was 0.23 on seed 2, 0.13 on 3)
+    # tolerance 0.3 = 1.5 prior σ (seeds 2 and 3 reached 0.23 and 0.13 when first measured)
     objectives = inferred.diagnostics.extra["objectives"]
     logs = np.array([objectives[j]["log_weights"] for j in _others(episode)])
     assert np.all(np.abs(logs) < 0.3), logs
@@ -64,7 +64,7 @@ def test_recovers_planted_lane_offsets_better_than_the_prior(episode, inferred):
     estimated = np.array([inferred.diagnostics.extra["objectives"][j]["lane_offset"] for j in others])
     error = np.sqrt(np.mean((estimated - offsets[others]) ** 2))
     prior = np.sqrt(np.mean(offsets[others] ** 2))  # the nominal offsets' error
-    # margin 2x (when written 0.048 vs 0.22 and 0.055 vs 0.17 on seeds 2, 3)
+    # margin 2x (seeds 2 and 3: 0.048 vs 0.22 and 0.055 vs 0.17 m when first measured)
     assert error < 0.5 * prior, (error, prior)
     check_measured("gtp_slam_inverse.seed1.lane_offset_rmse", error)
     ego = inferred.diagnostics.extra["objectives"][int(episode.config["observer"])]

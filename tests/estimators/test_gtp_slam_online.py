@@ -42,9 +42,8 @@ def episode():
 def test_final_estimate_matches_batch(episode):
     """Seed 0, σ 0.05: the online RMSEs within 2 % of the batch's, every state within 2 cm of it,
     the filtered trajectory (each x_k right after step k) within 30 % above the batch smoother.
-    Measured (``gtp_slam_online.seed0.online_batch_filtered``: position RMSE online, batch; landmarks
-    online, batch; largest state difference; filtered position RMSE), when written 0.2202, 0.2199,
-    0.2084, 0.2081, 0.0026, 11 % above the batch."""
+    Measured (``gtp_slam_online.seed0.online_batch_filtered``): position RMSE online, batch; landmarks
+    online, batch; largest state difference; filtered position RMSE."""
     log, _, run, batch = episode
     online, offline = rmse(run.estimate, log), rmse(batch, log)
     assert abs(online["position"] - offline["position"]) < 0.02 * offline["position"]
@@ -67,7 +66,7 @@ def test_custom_factors_are_linearised_from_python(episode):
     for extra in run.updates:
         assert extra["custom_callbacks"] == extra["custom_linearizations"]
     steady = [u["custom_linearizations"] for u in run.updates if not u["certified"]]
-    assert np.median(steady) < 40  # the step's ~6 new ones and the moved recent ones (14 when written)
+    assert np.median(steady) < 40  # the step's ~6 new ones and the moved recent ones
     check_measured("gtp_slam_online.seed0.median_linearisations_per_step", float(np.median(steady)))
 
 
@@ -75,9 +74,9 @@ def test_custom_factors_are_linearised_from_python(episode):
 @pytest.mark.slow
 def test_certified_steps_are_equilibria(episode):
     """At every certified step IBR from ISAM2's estimate did not move it (first round below IBR's
-    1 mm tolerance; the largest, measured: ``gtp_slam_online.seed0.largest_first_round_change``,
-    0.2 mm when written), and a fresh best-response round from the answered estimate on the
-    problem so far moves no player either."""
+    1 mm tolerance; the largest, measured: ``gtp_slam_online.seed0.largest_first_round_change``), and
+    a fresh best-response round from the answered estimate on the problem so far moves no player
+    either."""
     log, answers, _, _ = episode
     problem = log.problem()
     certified = answers[-1].extra["certified_steps"]
@@ -115,7 +114,7 @@ def test_landmarks_enter_when_first_returned(episode):
     k = first[late]
     at_first = answers[k].landmarks[answers[k].landmark_ids.tolist().index(late)]
     placed = float(np.hypot(*(at_first - log.landmarks[late])))
-    assert placed < 1.0  # 0.55 m when written (the worst of all landmarks)
+    assert placed < 1.0  # the worst of all landmarks
     check_measured("gtp_slam_online.seed0.latest_landmark_placed_off", placed)
     assert np.abs(run.estimate.landmarks - batch.landmarks).max() < 0.02
 
@@ -141,8 +140,8 @@ def test_a_finished_vehicle_stops_growing():
         assert np.all(answers[k].controls[2, 60:] == 0.0)
     batch = estimators.make("gtp-slam").estimate(crashed.problem())
     online, offline = rmse(run.estimate, crashed), rmse(batch, crashed)
-    # scored on the steps driven; 0.089 m online vs 0.115 m batch when written (the online start
-    # conditioning saw no game terms past the finish): bound 5 % above the batch
+    # scored on the steps driven; online is better here (the online start conditioning saw no game
+    # terms past the finish): bound 5 % above the batch
     assert online["position"] < 1.05 * offline["position"]
     check_measured("gtp_slam_online.finished_vehicle.online_batch", [online["position"], offline["position"]])
 
@@ -217,8 +216,8 @@ def test_finish_after_follows_the_sensing_config():
 @pytest.mark.slow
 def test_sparse_sensing_final_estimate_matches_batch():
     # vehicles nothing measures: ISAM2's polish does not converge, so the last step falls back to the
-    # batch's start fixed point (warm). Seed 0, 60 steps, σ 0.5 (when written online 0.515 m, batch
-    # 0.514 m, largest state difference 1 mm; before the fallback online was 1.218 m, 1.56 m off the batch)
+    # batch's start fixed point (warm). Seed 0, 60 steps, σ 0.5 (before the fallback online was 1.218 m,
+    # 1.56 m off the batch)
     log = agents.play_episode(config={"noise_std": 0.5, "horizon": 60, **SPARSE_SENSING}, seed=0)
     batch = estimators.make("gtp-slam").estimate(log.problem())
     run = estimators.run("gtp-slam-online", log).online

@@ -35,8 +35,7 @@ def test_holds_the_starts_at_the_prior_means_and_solves_the_drivers_game(episode
 @pytest.mark.slow
 def test_is_metres_off_but_not_absurd(episode):
     """The degeneracy guard: the start perturbation alone is 1 m σ along the road, so well under a
-    metre would mean a degenerate benchmark (measured on seed 3: ``prediction.seed3.position_rmse``,
-    1.12 m when written)."""
+    metre would mean a degenerate benchmark (measured on seed 3: ``prediction.seed3.position_rmse``)."""
     m = rmse(estimators.make("prediction").estimate(episode.problem()), episode)
     assert 0.5 < m["position"] < 3.0
     check_measured("prediction.seed3.position_rmse", m["position"], kind="within")

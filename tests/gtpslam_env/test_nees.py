@@ -119,8 +119,7 @@ def test_bundle_adjustment_is_consistent_in_the_matched_setting(sigma):
     [0.742, 1.296], and within 10 % of those measured (``nees.matched.sigma<σ>.anees``, position
     and landmarks; seeds 0–49).
 
-    When written: position 0.89 at σ 0.2, 0.95 at σ 0.5; landmarks 0.89, 0.95. What moves it out
-    (measured once, not checked here): a σ off by a factor 2 scales it by 4 or 1/4;
+    What moves it out (measured once, not checked here): a σ off by a factor 2 scales it by 4 or 1/4;
     the default lane/heading/effort priors give 0.740 (at the lower bound) and 0.69 (over-cautious; with process
     noise 3e-4); the process noise at [3e-4, 3e-4, 3e-5] (told exactly) gives 1.6 and 5.8 over
     the full horizon (cos θ's curvature against a millimetre along-track σ)."""

@@ -101,10 +101,7 @@ def test_odometry_sharpens_the_ego_heading_at_high_noise():
     """σ = 0.5, seeds 0-5, odometry σ 0.005 rad/s: the median ego heading RMSE with odometry is
     under 0.8 of that without, for gtp-slam and bundle adjustment; the ego position does not move
     measurably (the landmark returns dominate it): its ratio under 1.03. The ratios (with / without:
-    heading, position), measured: ``odometry.high_noise.<estimator>.ratios``. When written: medians
-    (ego heading RMSE [rad] / ego position RMSE [m]) gtp-slam 0.00216 / 0.1646 without, 0.00135 /
-    0.1637 with; bundle adjustment 0.00245 / 0.4237 without, 0.00175 / 0.4249 with: heading ratios
-    0.625 and 0.712, position 0.995 and 1.003."""
+    heading, position), measured: ``odometry.high_noise.<estimator>.ratios``."""
     names = ("gtp-slam", "bundle-adjustment")
     scores = {(n, on): [] for n in names for on in (False, True)}
     for seed in range(6):

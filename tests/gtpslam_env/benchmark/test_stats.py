@@ -90,7 +90,7 @@ def test_bootstrap_interval_is_seeded_and_well_behaved():
     assert bootstrap_median_ci(np.array([2.0, np.nan])) == (2.0, 2.0)  # non-finite values are dropped
     assert all(math.isnan(v) for v in bootstrap_median_ci(np.array([np.nan])))
     # large normal sample: asymptotic width 2 · 1.96 · sqrt(π/2) / sqrt(n) ≈ 0.196 at n = 625, within
-    # ±25 % (0.92–1.15× over seeds 11–14 when written); this seed's ratio is measured
+    # ±25 % (0.92–1.15× over seeds 11–14); this seed's ratio is measured
     y = np.random.default_rng(11).normal(size=625)
     lo, hi = bootstrap_median_ci(y)
     asymptotic = 2 * 1.96 * math.sqrt(math.pi / 2) / 25

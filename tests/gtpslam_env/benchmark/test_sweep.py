@@ -326,7 +326,7 @@ def test_in_the_sparse_preset_other_vehicles_are_out_of_view_for_stretches():
         unseen[name] = [log.steps + 1 - n for n in seen]
     assert unseen["dense"] == [0, 0, 0]  # the paper's setting: every vehicle at every step
     assert max(unseen["sparse"]) >= 100
-    # the steps each of vehicles 1-3 is out of view (when written: 1, ahead, never; 2 and 3, behind, always)
+    # the steps each of vehicles 1-3 is out of view: 1 (ahead) never, 2 and 3 (behind) always
     check_measured("sweep.sparse_preset.unseen_steps", unseen["sparse"], kind="equal")
 
 

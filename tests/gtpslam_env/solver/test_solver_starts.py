@@ -83,9 +83,9 @@ def _one_player_seen(game):
 def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
     """dP/dx_0 with the trajectories re-solved (measurements included) from perturbed
     starts, by finite differences, against the Gauss-Newton sensitivity. Gauss-Newton drops
-    second-order residual terms: within 3 % or 0.02; the largest relative and absolute
-    differences, measured: ``starts.equilibrium_push.largest_fd_difference`` (1 % and 0.004
-    when written)."""
+    second-order residual terms: within 3 % or 0.02 (the relative difference is large only on a
+    component near 0). The largest relative and absolute differences, measured:
+    ``starts.equilibrium_push.largest_fd_difference``."""
     game = _crowded_game()
     obs, _ = _one_player_seen(game)
     landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
@@ -116,8 +116,7 @@ def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted(push):
     """Player 2 is never measured: with free starts the 1/d terms push it away, start
     conditioning keeps it at its prior mean; player 1 is measured and its start follows
     the measurements (the truth here) in both. Measured (``starts.one_player_seen.<push>``):
-    player 2's push free and conditioned, player 1's start error free and conditioned [m]; when
-    written 4.9, 0.010 (equilibrium push) or 0.063 (value push), 0.02, 0.02 or 0.003."""
+    player 2's push free and conditioned, player 1's start error free and conditioned [m]."""
     game = _crowded_game()
     obs, true_x0 = _one_player_seen(game)
     landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
@@ -185,7 +184,7 @@ def test_interleaved_fixed_point_reaches_the_nested_one():
     assert nested.converged and interleaved.converged
     assert interleaved.iterations >= 2  # the pushes were interleaved, not a single solve
     np.testing.assert_allclose(interleaved.solution.states, nested.solution.states, atol=2e-3)
-    # the moved prior means: the unseen player's is the least determined (5.3e-3 m apart when written)
+    # the moved prior means: the unseen player's is the least determined (millimetres apart)
     np.testing.assert_allclose(interleaved.game.initial_states, nested.game.initial_states, atol=1e-2)
     apart = np.abs(interleaved.game.initial_states - nested.game.initial_states).max()
     check_measured("starts.interleaved.prior_means_apart", apart)
