@@ -11,8 +11,12 @@ from each other).
   :func:`analytic_jacobians` (of a GTSAM factor);
 - a small, real online estimator (not a built-in), :class:`DeadReckoningOnline`, registered
   process-locally as :data:`DEAD_RECKONING_ONLINE` by :func:`register_dead_reckoning_online`;
+  the fixture :func:`restore_registry` (a module imports it to leave the process registry as
+  it found it after every test);
+- the example scripts, imported: :func:`load_example`;
 - the measured values of the regression tier: :func:`measured`
-  (``tests/regression/values.json``, re-measured by ``tests/regression/remeasure.py``).
+  (``tests/regression/values.json``, re-measured by ``tests/regression/remeasure.py``) and
+  :func:`check_measured` (a computed value against its measured one, with a margin).
 
 :class:`DeadReckoningOnline`: the observer's state by dead reckoning (the motion model driven
 by its odometry, zero yaw rate without odometry), every other vehicle at its last-seen
@@ -23,16 +27,19 @@ positions its returns place.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
+import sys
 from dataclasses import fields, is_dataclass, replace
 from functools import cache
 from pathlib import Path
-from types import SimpleNamespace
+from types import ModuleType, SimpleNamespace
 from typing import Any
 
 import gtsam
 import numpy as np
+import pytest
 
 import agents
 import estimators
@@ -80,6 +87,40 @@ def measured(key: str, actual: Any = None) -> Any:
     if key not in values:
         raise KeyError(f"{key!r} is not in {VALUES}: run python tests/regression/remeasure.py --write")
     return values[key]["value"]
+
+
+MARGINS = ("at most", "at least", "within", "equal")
+
+
+def check_measured(key: str, actual: Any, *, margin: float = 1.25, kind: str = "at most") -> Any:
+    """Assert that ``actual`` (a number or a nested list of them, computed now) keeps to the value
+    measured for ``key`` (:func:`measured`), element by element; returns the measured value.
+
+    ``kind``: ``"at most"`` (an error that may not grow): ``actual <= margin · measured``;
+    ``"at least"`` (an effect that may not shrink): ``actual >= measured / margin``; ``"within"``
+    (a value that may move neither way): ``|actual - measured| <= (margin - 1) · |measured|``;
+    ``"equal"`` (counts, seeds, steps): the same.
+    The failure names the key and how to re-measure it after a change that moves it on purpose."""
+    if kind not in MARGINS:
+        raise ValueError(f"kind = {kind!r} is invalid: expected one of {', '.join(MARGINS)}")
+    if margin < 1.0:
+        raise ValueError(f"margin = {margin!r} is invalid: expected a factor >= 1")
+    was = measured(key, actual)
+    new, old = np.asarray(actual, dtype=float), np.asarray(was, dtype=float)
+    if new.shape != old.shape:
+        raise AssertionError(f"{key}: computed shape {new.shape}, measured {old.shape}")
+    if kind == "equal":
+        ok = bool(np.array_equal(new, old))
+    elif kind == "within":
+        ok = bool(np.all(np.abs(new - old) <= (margin - 1.0) * np.abs(old)))
+    else:
+        ok = bool(np.all(new <= margin * old) if kind == "at most" else np.all(new >= old / margin))
+    assert ok, (
+        f"{key}: computed {new.tolist()}, measured {old.tolist()} ({kind}"
+        + ("" if kind == "equal" else f", margin {margin}×")
+        + f"); if a change moved it on purpose: python tests/regression/remeasure.py {key}"
+    )
+    return was
 
 
 # --- episodes and their comparison
@@ -424,3 +465,29 @@ def register_dead_reckoning_online() -> str:
     if DEAD_RECKONING_ONLINE not in estimators.names(kind="online"):
         estimators.register(DEAD_RECKONING_ONLINE, DeadReckoningOnline, kind="online")
     return DEAD_RECKONING_ONLINE
+
+
+@pytest.fixture(autouse=True)
+def restore_registry():
+    """Every test leaves the process registry of estimators as it found it (autouse where imported)."""
+    from estimators import registry
+
+    before = dict(registry._registered)
+    yield
+    registry._registered.clear()
+    registry._registered.update(before)
+
+
+# --- the example scripts
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def load_example(name: str) -> ModuleType:
+    """``examples/<name>.py`` imported as the module ``name`` (registered in ``sys.modules``: the
+    script's dataclasses look their module up)."""
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
