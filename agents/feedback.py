@@ -84,7 +84,8 @@ class FeedbackNash:
         relinearise_horizon: the re-linearised window [steps].
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
-        road_edges: ``(y_min, y_max)``; a nominal start outside is an error.
+        road_edges: ``(y_min, y_max)``; a nominal start outside is an error (straight roads).
+        road: a road description (:mod:`gtpslam_env.road`); a nominal start off it is an error.
         seed: named in errors only.
         method, solver_options: as in :func:`agents.nash.solve_equilibrium`.
 
@@ -99,6 +100,7 @@ class FeedbackNash:
         *,
         max_yaw_rate: float,
         road_edges: tuple[float, float] | None = None,
+        road: Any = None,
         seed: int | None = None,
         method: str = "ibr",
         relinearise_ratio: float = 0.85,
@@ -132,6 +134,12 @@ class FeedbackNash:
             if off.size:
                 raise FeedbackNashError(
                     seed, 0, f"nominal start of vehicle(s) {off.tolist()} is off the road (y outside [{lo}, {hi}])"
+                )
+        if road is not None:
+            off = np.flatnonzero(road.off_road(nominal))
+            if off.size:
+                raise FeedbackNashError(
+                    seed, 0, f"nominal start of vehicle(s) {off.tolist()} is off the {road.kind} road"
                 )
         self.game = replace(game, initial_states=nominal, initial_std=np.zeros_like(nominal))
         self.max_yaw_rate = float(max_yaw_rate)
@@ -304,6 +312,12 @@ class FeedbackNash:
         road = None
         if g.road:
             road = (g.road_low[idx][:, t].transpose(1, 0, 2), g.road_high[idx][:, t].transpose(1, 0, 2), g.sigma_road)
+        frames = {}
+        if g.curved:
+            frames = {
+                "frames": g.road_frames[idx][:, t].transpose(1, 0, 2, 3),  # (M, I, T+1, 3)
+                "control_ref": g.control_ref[idx][:, t[:, :-1]].transpose(1, 0, 2),  # (M, I, T)
+            }
         lq = lq_approximation_batch(
             x,
             u,
@@ -314,6 +328,7 @@ class FeedbackNash:
             g.sigma_interaction if g.interactions else None,
             road=road,
             proximity=stage_proximity(g),
+            **frames,
         )
         window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end))
         return window.alpha[:, 0]
@@ -339,6 +354,7 @@ def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str,
         game.speed,
         nominal,
         *(() if game.road_low is None else (game.road_low, game.road_high)),
+        *(() if game.road_frames is None else (game.road_frames, game.control_ref)),
     ):
         a = np.ascontiguousarray(np.asarray(arr, dtype=float))
         h.update(repr(a.shape).encode())
@@ -370,7 +386,8 @@ def feedback_strategies(scenario: Scenario, method: str = "ibr", **solver_option
         scenario.true_game,
         scenario.nominal_initial_states,
         max_yaw_rate=max_yaw_rate,
-        road_edges=scenario.road_edges,
+        road_edges=scenario.road_edges if scenario.road.kind == "straight" else None,
+        road=None if scenario.road.kind == "straight" else scenario.road,
         seed=scenario.seed,
         method=method,
         **solver_options,

@@ -34,6 +34,11 @@ def default_config() -> dict[str, Any]:
         "lane_width": 4.0,  # [m]
         # x [m] where lane 0 ends (an on-ramp: off the road beyond it); None: every lane runs on
         "ramp_end": None,
+        # the road's shape (gtpslam_env.road): "straight" (along +x) or "ring" (a closed circle,
+        # lane 0's centre of radius ring_radius, driven counter-clockwise for ``laps`` laps)
+        "road_shape": "straight",
+        "ring_radius": 120.0,  # [m] of the ring's reference line (lane 0's centre); ring only
+        "laps": 2.0,  # laps of the ring the horizon covers (None horizon); ring only
         "speed": 30.0,  # [m/s], constant (Dubins); every vehicle's unless ``speeds`` is set
         "speeds": None,  # [m/s] one constant speed per vehicle; None: every vehicle at ``speed``
         "dt": 0.2,  # [s], simulation and policy period (5 Hz)
@@ -219,6 +224,9 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "scenario": lambda value: None if isinstance(value, str) else "a scenario name",
     "road_length": _number(50.0),
     "ramp_end": _optional(_number(0.0, strict_lo=True)),
+    "road_shape": lambda value: None if value in ("straight", "ring") else "'straight' or 'ring'",
+    "ring_radius": _number(20.0),
+    "laps": _number(0.0, strict_lo=True),
     "lanes_count": _integer(1, 10),
     "lane_width": _number(0.0, strict_lo=True),
     "speed": _number(0.0, strict_lo=True),
@@ -372,6 +380,24 @@ def _check_consistency(config: dict[str, Any]) -> None:
                     f"vehicle {i} starts on the ramp (lane 0) at x = {x} beyond config['ramp_end'] = {ramp}: "
                     "expected ramp starts before the ramp's end"
                 )
+    if config["road_shape"] == "ring":
+        if ramp is not None:
+            raise ConfigError(f"config['ramp_end'] = {ramp!r}: a ring road has no on-ramp, expected None")
+        inner = config["ring_radius"] - (config["lanes_count"] - 0.5) * config["lane_width"]
+        if inner <= 0.0:
+            raise ConfigError(
+                f"config['ring_radius'] = {config['ring_radius']!r} m cannot hold {config['lanes_count']} lanes of "
+                f"{config['lane_width']} m inside it: expected a radius > {(config['lanes_count'] - 0.5) * config['lane_width']}"
+            )
+        v_max, inner_lane = (
+            float(vehicle_speeds(config).max()),
+            config["ring_radius"] - (lanes - 1) * config["lane_width"],
+        )
+        if v_max / inner_lane >= config["max_yaw_rate"]:
+            raise ConfigError(
+                f"config['max_yaw_rate'] = {config['max_yaw_rate']!r} rad/s cannot follow the ring: its inner lane at "
+                f"{v_max} m/s needs {v_max / inner_lane:.3f} rad/s; expected a larger bound or radius"
+            )
     if config["observer"] >= n:
         raise ConfigError(f"config['observer'] = {config['observer']} is invalid: expected an index in [0, {n - 1}]")
     if config["ego_observation"] == "estimate" and config["online_estimator"] is None:
@@ -389,7 +415,10 @@ def vehicle_speeds(config: Mapping[str, Any]) -> np.ndarray:
 
 
 def horizon(config: Mapping[str, Any]) -> int:
-    """The number of steps K of an episode: the configured horizon or the steps covering the road."""
+    """The number of steps K of an episode: the configured horizon or the steps covering the road
+    (``road_length``; on a ring, ``laps`` laps of the reference line)."""
     if config["horizon"] is not None:
         return int(config["horizon"])
+    if config.get("road_shape", "straight") == "ring":  # ``laps`` laps of the reference line
+        return int(config["laps"] * 2.0 * math.pi * config["ring_radius"] // (config["speed"] * config["dt"]))
     return int(config["road_length"] // (config["speed"] * config["dt"]))

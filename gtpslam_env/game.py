@@ -8,9 +8,9 @@ variables each touches (0-based: states ``x_0 … x_K``, controls ``u_0 … u_{K
 term           residual                         applies to
 ============== ================================ =====================================
 initial prior  (x_0 − x̄_0) / σ_0 (θ wrapped)    x_0 of a player whose σ_0 > 0
-lane tracking  (p_y − y_target) / σ_lane        x_0 … x_K
-heading        wrap(θ) / σ_heading              x_0 … x_K
-control effort u / σ_control                    u_0 … u_{K-1}
+lane tracking  (d − d_target) / σ_lane          x_0 … x_K (d = p_y; on a curved road n·(p − o))
+heading        wrap(θ − ψ) / σ_heading          x_0 … x_K (ψ = 0; on a curved road the frame's)
+control effort (u − u_ref) / σ_control          u_0 … u_{K-1} (u_ref = 0; on a curved road v/R)
 dynamics       (f(x_k, u_k) − x_{k+1}) / σ_dyn  k = 0 … K−1 (θ wrapped)
 interaction    (1 / ‖p_i − p_j‖) / σ_b          each pair, x_0 … x_K (symmetric)
 proximity      max(0, 1 − e_ij) / σ_p           each pair, x_0 … x_K (symmetric; off by default)
@@ -42,6 +42,15 @@ because 1/d costs ``(1/(d·σ_b))²`` = 44 at 3 m, no more than a lane offset of
 - road: ``y_lo``/``y_hi`` ``(N, K+1)`` are the lateral limits of each driver's centre at each
   step (the road's edges at its nominal position ``x_0 + v·k·dt``, inset by half a car;
   an on-ramp's lane ends there), so a driver keeps its car on the road.
+
+Curved roads (the ``ring``): the lane, heading, effort, road and proximity terms are charged in
+each driver's *road frame* at each step (``road_frames``: a pose ``(o, ψ)`` on the road where the
+driver is planned to be, and ``control_ref``: the yaw rate that keeps its lane; built by
+:func:`gtpslam_env.road.road_frames`): the lateral coordinate is ``d = n·(p − o)`` with
+``n = (−sin ψ, cos ψ)``, the heading is ``θ − ψ``, the effort ``u − u_ref``, and the proximity
+ellipse is turned by the mean of the pair's frame headings (:func:`pair_angle`). All stay
+affine in the state (the proximity hinge as on the straight road). With ``road_frames=None``
+(every straight-road scenario) they are the paper's terms, bit for bit.
 """
 
 from __future__ import annotations
@@ -91,6 +100,10 @@ class Game:
     road_low: np.ndarray | None = None  # (N, K+1) lowest centre y [m] of each driver's state; None: no road term
     road_high: np.ndarray | None = None  # (N, K+1) highest centre y [m]
     sigma_road: float = 1.0  # [m]
+    # a curved road (gtpslam_env.road): each driver's road frame (o_x, o_y, ψ) at each step and the
+    # lane-keeping yaw rate u_ref of each control; None: the straight road along +x (the paper's terms)
+    road_frames: np.ndarray | None = None  # (N, K+1, 3)
+    control_ref: np.ndarray | None = None  # (N, K) [rad/s]
 
     def __post_init__(self) -> None:
         shape = np.shape(self.lane_targets)
@@ -100,6 +113,15 @@ class Game:
                 raise ValueError(f"{name} must have the lane targets' shape {shape}, got {np.shape(value)}")
         if (self.road_low is None) != (self.road_high is None):
             raise ValueError("road_low and road_high go together: give both or neither")
+        if (self.road_frames is None) != (self.control_ref is None):
+            raise ValueError("road_frames and control_ref go together: give both or neither")
+        if self.road_frames is not None:
+            if np.shape(self.road_frames) != (*shape, 3):
+                raise ValueError(f"road_frames must be (N, K+1, 3) = {(*shape, 3)}, got {np.shape(self.road_frames)}")
+            if np.shape(self.control_ref) != (shape[0], shape[1] - 1):
+                raise ValueError(
+                    f"control_ref must be (N, K) = {(shape[0], shape[1] - 1)}, got {np.shape(self.control_ref)}"
+                )
         n = int(shape[0])
         speed = np.asarray(self.speed, dtype=float)
         if speed.ndim == 0:
@@ -126,10 +148,25 @@ class Game:
         """Whether the road term is on."""
         return self.road_low is not None
 
+    @property
+    def curved(self) -> bool:
+        """Whether the terms are charged in road frames (a curved road, :mod:`gtpslam_env.road`)."""
+        return self.road_frames is not None
+
+    def frames_at(self, k: int) -> np.ndarray | None:
+        """Every player's road frame ``(N, 3)`` at step ``k`` (``None``: straight road)."""
+        return None if self.road_frames is None else self.road_frames[:, k]
+
+    def control_ref_at(self, k: int) -> np.ndarray | None:
+        """Every player's lane-keeping yaw rate ``(N,)`` of control ``u_k`` (``None``: straight road)."""
+        return None if self.control_ref is None else self.control_ref[:, k]
+
     def window(self, start: int, end: int) -> Game:
         """The game of steps ``start … end`` (its time-indexed fields sliced; initial states kept)."""
         cut = slice(int(start), int(end) + 1)
         road = {} if not self.road else {"road_low": self.road_low[:, cut], "road_high": self.road_high[:, cut]}
+        if self.curved:
+            road.update(road_frames=self.road_frames[:, cut], control_ref=self.control_ref[:, int(start) : int(end)])
         return replace(self, lane_targets=self.lane_targets[:, cut], **road)
 
     def fixed_initial(self, i: int) -> bool:
@@ -154,6 +191,8 @@ class Game:
             initial_std=self.initial_std[idx],
             road_low=None if self.road_low is None else self.road_low[idx],
             road_high=None if self.road_high is None else self.road_high[idx],
+            road_frames=None if self.road_frames is None else self.road_frames[idx],
+            control_ref=None if self.control_ref is None else self.control_ref[idx],
         )
 
 
@@ -196,16 +235,40 @@ def initial_residual(x0: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.nd
     return r / std
 
 
-def lane_residual(states: np.ndarray, lane_y: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    return ((states[..., 1] - lane_y) / sigma)[..., None]
+def lateral_offset(states: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+    """The lateral coordinate ``(...)`` of states ``(..., ≥2)``: ``p_y`` on the straight road (``frames``
+    ``None``), ``n·(p − o)`` in road frames ``(..., 3)`` (``n = (−sin ψ, cos ψ)``, :mod:`gtpslam_env.road`)."""
+    if frames is None:
+        return states[..., 1]
+    psi = frames[..., 2]
+    return np.cos(psi) * (states[..., 1] - frames[..., 1]) - np.sin(psi) * (states[..., 0] - frames[..., 0])
 
 
-def heading_residual(states: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    return (wrap_angle(states[..., 2]) / sigma)[..., None]
+def lateral_gradient(frames: np.ndarray | None, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """``∂d/∂p_x``, ``∂d/∂p_y`` of :func:`lateral_offset`, broadcast to ``shape``."""
+    if frames is None:
+        return np.zeros(shape), np.ones(shape)
+    psi = frames[..., 2]
+    return np.broadcast_to(-np.sin(psi), shape), np.broadcast_to(np.cos(psi), shape)
 
 
-def control_residual(controls: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    return (np.asarray(controls, dtype=float) / sigma)[..., None]
+def lane_residual(
+    states: np.ndarray, lane_y: np.ndarray, sigma: np.ndarray, frames: np.ndarray | None = None
+) -> np.ndarray:
+    """Lane tracking ``(d − d_target)/σ_lane`` with ``d`` :func:`lateral_offset` (``p_y`` on the straight road)."""
+    return ((lateral_offset(states, frames) - lane_y) / sigma)[..., None]
+
+
+def heading_residual(states: np.ndarray, sigma: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+    """Heading ``wrap(θ − ψ)/σ_heading`` (``ψ = 0`` on the straight road, the frame's on a curved one)."""
+    theta = states[..., 2] if frames is None else states[..., 2] - frames[..., 2]
+    return (wrap_angle(theta) / sigma)[..., None]
+
+
+def control_residual(controls: np.ndarray, sigma: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+    """Control effort ``(u − u_ref)/σ_control`` (``u_ref = 0`` on the straight road, the lane-keeping yaw rate on a curved one)."""
+    u = np.asarray(controls, dtype=float)
+    return ((u if reference is None else u - reference) / sigma)[..., None]
 
 
 def odometry_residual(controls: np.ndarray, values: np.ndarray, std: np.ndarray) -> np.ndarray:
@@ -249,39 +312,87 @@ def interaction_residual_jacobians(
     return hi, -hi
 
 
+def pair_angle(frames_i: np.ndarray | None, frames_j: np.ndarray | None) -> np.ndarray | None:
+    """The road direction ``(...)`` [rad] a pair's safety ellipse is aligned with: the mean of the two
+    drivers' frame headings (``None`` on the straight road: along +x). Symmetric in ``i``, ``j``."""
+    if frames_i is None or frames_j is None:
+        return None
+    a, b = frames_i[..., 2], frames_j[..., 2]
+    return a + wrap_angle(b - a) / 2.0
+
+
+def _along_across(states_i, states_j, angle):
+    dx = states_i[..., 0] - states_j[..., 0]
+    dy = states_i[..., 1] - states_j[..., 1]
+    if angle is None:
+        return dx, dy
+    c, s = np.cos(angle), np.sin(angle)
+    return c * dx + s * dy, c * dy - s * dx
+
+
 def proximity_residual(
-    states_i: np.ndarray, states_j: np.ndarray, length: float, width: float, sigma: float
+    states_i: np.ndarray,
+    states_j: np.ndarray,
+    length: float,
+    width: float,
+    sigma: float,
+    angle: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The proximity hinge ``max(0, 1 − e)/σ_p`` of each pair (module docstring), ``(..., 1)``."""
-    e = np.hypot((states_i[..., 0] - states_j[..., 0]) / length, (states_i[..., 1] - states_j[..., 1]) / width)
+    """The proximity hinge ``max(0, 1 − e)/σ_p`` of each pair (module docstring), ``(..., 1)``; ``angle``
+    (:func:`pair_angle`, ``None``: +x) turns the ellipse's long axis along a curved road."""
+    along, across = _along_across(states_i, states_j, angle)
+    e = np.hypot(along / length, across / width)
     return (np.maximum(0.0, 1.0 - e) / sigma)[..., None]
 
 
 def proximity_residual_jacobians(
-    states_i: np.ndarray, states_j: np.ndarray, length: float, width: float, sigma: float
+    states_i: np.ndarray,
+    states_j: np.ndarray,
+    length: float,
+    width: float,
+    sigma: float,
+    angle: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """∂r/∂x_i and ∂r/∂x_j of :func:`proximity_residual`, each ``(..., 1, 3)`` (zero outside the ellipse)."""
-    dx = (states_i[..., 0] - states_j[..., 0]) / length
-    dy = (states_i[..., 1] - states_j[..., 1]) / width
+    along, across = _along_across(states_i, states_j, angle)
+    dx = along / length
+    dy = across / width
     e = np.hypot(dx, dy)
     scale = np.where(e < 1.0, -1.0 / (np.maximum(e, 1e-9) * sigma), 0.0)
+    g_along, g_across = scale * dx / length, scale * dy / width
     hi = np.zeros(dx.shape + (1, 3))
-    hi[..., 0, 0] = scale * dx / length
-    hi[..., 0, 1] = scale * dy / width
+    if angle is None:
+        hi[..., 0, 0] = g_along
+        hi[..., 0, 1] = g_across
+    else:
+        c, s = np.cos(angle), np.sin(angle)
+        hi[..., 0, 0] = c * g_along - s * g_across
+        hi[..., 0, 1] = s * g_along + c * g_across
     return hi, -hi
 
 
-def road_residual(states: np.ndarray, low: np.ndarray, high: np.ndarray, sigma: float) -> np.ndarray:
-    """The road hinge ``(max(0, y_lo − p_y) + max(0, p_y − y_hi))/σ_road``, ``(..., 1)``."""
-    y = states[..., 1]
+def road_residual(
+    states: np.ndarray, low: np.ndarray, high: np.ndarray, sigma: float, frames: np.ndarray | None = None
+) -> np.ndarray:
+    """The road hinge ``(max(0, d_lo − d) + max(0, d − d_hi))/σ_road``, ``(..., 1)``, ``d`` the
+    :func:`lateral_offset` (``p_y`` on the straight road)."""
+    y = lateral_offset(states, frames)
     return ((np.maximum(0.0, low - y) + np.maximum(0.0, y - high)) / sigma)[..., None]
 
 
-def road_residual_jacobian(states: np.ndarray, low: np.ndarray, high: np.ndarray, sigma: float) -> np.ndarray:
+def road_residual_jacobian(
+    states: np.ndarray, low: np.ndarray, high: np.ndarray, sigma: float, frames: np.ndarray | None = None
+) -> np.ndarray:
     """∂r/∂x of :func:`road_residual`, ``(..., 1, 3)``."""
-    y = states[..., 1]
+    y = lateral_offset(states, frames)
     h = np.zeros(y.shape + (1, 3))
-    h[..., 0, 1] = (np.where(y > high, 1.0, 0.0) - np.where(y < low, 1.0, 0.0)) / sigma
+    side = (np.where(y > high, 1.0, 0.0) - np.where(y < low, 1.0, 0.0)) / sigma
+    if frames is None:
+        h[..., 0, 1] = side
+    else:
+        gx, gy = lateral_gradient(frames, y.shape)
+        h[..., 0, 0] = side * gx
+        h[..., 0, 1] = side * gy
     return h
 
 
@@ -303,17 +414,22 @@ def _unary_residuals(i: int, states: np.ndarray, controls: np.ndarray, game: Gam
     parts = []
     if not game.fixed_initial(i):
         parts.append(initial_residual(x[0], game.initial_states[i], game.initial_std[i]))
-    parts.append(lane_residual(x, game.lane_targets[i], game.sigma_lane[i]))
-    parts.append(heading_residual(x, game.sigma_heading[i]))
-    parts.append(control_residual(u, game.sigma_control[i]))
+    frames = None if game.road_frames is None else game.road_frames[i]
+    ref = None if game.control_ref is None else game.control_ref[i]
+    parts.append(lane_residual(x, game.lane_targets[i], game.sigma_lane[i], frames))
+    parts.append(heading_residual(x, game.sigma_heading[i], frames))
+    parts.append(control_residual(u, game.sigma_control[i], ref))
     parts.append(dynamics_residual(x[:-1], u, x[1:], game.speed[i], game.dt, game.sigma_dynamics))
     if game.road:
-        parts.append(road_residual(x, game.road_low[i], game.road_high[i], game.sigma_road))
+        parts.append(road_residual(x, game.road_low[i], game.road_high[i], game.sigma_road, frames))
     return parts
 
 
-def _proximity(states_i: np.ndarray, states_j: np.ndarray, game: Game) -> np.ndarray:
-    return proximity_residual(states_i, states_j, game.proximity_length, game.proximity_width, game.sigma_proximity)
+def _proximity(i: int, j: int, states_i: np.ndarray, states_j: np.ndarray, game: Game) -> np.ndarray:
+    angle = None if game.road_frames is None else pair_angle(game.road_frames[i], game.road_frames[j])
+    return proximity_residual(
+        states_i, states_j, game.proximity_length, game.proximity_width, game.sigma_proximity, angle
+    )
 
 
 def _pair_residuals(
@@ -323,7 +439,7 @@ def _pair_residuals(
     if game.interactions:
         parts.append(interaction_residual(states[i], states[j], game.sigma_interaction))
     if game.proximity:
-        parts.append(_proximity(states[i], states[j], game))
+        parts.append(_proximity(i, j, states[i], states[j], game))
     if observations is not None:
         rel = observations.relative_returns
         mask = ((rel.observer == i) & (rel.target == j)) | ((rel.observer == j) & (rel.target == i))
@@ -443,7 +559,16 @@ def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: G
         game.sigma_interaction if game.interactions else None,
         road=stage_road(game, k),
         proximity=stage_proximity(game),
+        **stage_frames(game, k),
     )
+
+
+def stage_frames(game: Game, k: int) -> dict[str, np.ndarray]:
+    """The road frames' arguments of :func:`stage_costs_at` at step ``k`` (empty on the straight road):
+    the frames of ``x_k`` and the lane-keeping yaw rate of ``u_{k−1}``."""
+    if not game.curved:
+        return {}
+    return {"frames": game.road_frames[:, k], "control_ref": game.control_ref[:, max(k - 1, 0)]}
 
 
 def stage_road(game: Game, k: int) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -468,26 +593,31 @@ def stage_costs_at(
     *,
     road: tuple[np.ndarray, np.ndarray, float] | None = None,
     proximity: tuple[float, float, float] | None = None,
+    frames: np.ndarray | None = None,
+    control_ref: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`stage_costs` over leading axes: states ``(..., N, 3)``, controls, lane targets y and
     the σ's ``(..., N)``; ``sigma_interaction`` ``None``: no interaction terms. ``active``
     ``(..., N)`` (``None``: all): players still in the game; the others' costs are NaN and they
     take no part in anyone's interaction term. ``road``: ``(low, high, σ_road)`` of the road term
     (``low``/``high`` ``(..., N)``), ``None`` if off; ``proximity``: ``(length, width, σ_p)`` of the
-    proximity term, ``None`` if off (it applies with the interaction terms only)."""
-    lane = lane_residual(states_k, lane_y, sigma_lane)[..., 0]
-    heading = heading_residual(states_k, sigma_heading)[..., 0]
-    effort = control_residual(controls_prev, sigma_control)[..., 0]
+    proximity term, ``None`` if off (it applies with the interaction terms only). ``frames``
+    ``(..., N, 3)`` and ``control_ref`` ``(..., N)``: the road frames of a curved road
+    (:func:`stage_frames`; ``None``: the straight road)."""
+    lane = lane_residual(states_k, lane_y, sigma_lane, frames)[..., 0]
+    heading = heading_residual(states_k, sigma_heading, frames)[..., 0]
+    effort = control_residual(controls_prev, sigma_control, control_ref)[..., 0]
     cost = lane**2 + heading**2 + effort**2
     n = states_k.shape[-2]
     if road is not None:
         low, high, sigma_road = road
-        cost = cost + road_residual(states_k, low, high, sigma_road)[..., 0] ** 2
+        cost = cost + road_residual(states_k, low, high, sigma_road, frames)[..., 0] ** 2
     if sigma_interaction is not None and n > 1:
         i, j = _pairs(n)  # each pair once (1/d is symmetric, exactly), then every player's row summed in order
         b2 = interaction_residual(states_k[..., i, :], states_k[..., j, :], sigma_interaction)[..., 0] ** 2
         if proximity is not None:
-            b2 = b2 + proximity_residual(states_k[..., i, :], states_k[..., j, :], *proximity)[..., 0] ** 2
+            angle = None if frames is None else pair_angle(frames[..., i, :], frames[..., j, :])
+            b2 = b2 + proximity_residual(states_k[..., i, :], states_k[..., j, :], *proximity, angle)[..., 0] ** 2
         if active is not None:
             b2 = np.where(active[..., i] & active[..., j], b2, 0.0)
         rows = np.zeros(states_k.shape[:-1] + (n,))

@@ -104,11 +104,13 @@ def smallest_gap(states: np.ndarray, finish_steps: np.ndarray | None = None) -> 
     return float(d.min())
 
 
-def count_lane_changes(states: np.ndarray, centers: np.ndarray, settle: float = 1.0) -> int:
+def count_lane_changes(states: np.ndarray, centers: np.ndarray, settle: float = 1.0, road: Any = None) -> int:
     """Lane changes of all vehicles: arrivals within ``settle`` [m] of another lane's centre than
-    the last one reached (the start lane: the nearest centre)."""
+    the last one reached (the start lane: the nearest centre). Lateral offsets are ``y`` or, with a
+    ``road`` (:mod:`gtpslam_env.road`), its :meth:`frenet` offsets."""
     total = 0
-    for y in np.asarray(states)[..., 1]:
+    lateral = np.asarray(states)[..., 1] if road is None else road.frenet(states)[1]
+    for y in lateral:
         near = np.abs(y[:, None] - centers[None, :]) < settle  # (K+1, lanes)
         lane = int(np.argmin(np.abs(centers - y[0])))
         for row in near:
@@ -145,7 +147,7 @@ def measure_seed(
     return SeedInteraction(
         seed=int(seed),
         gap=smallest_gap(log.states, log.finish_steps),
-        lane_changes=count_lane_changes(log.states, sc.lane_centers),
+        lane_changes=count_lane_changes(log.states, sc.lane_centers, road=sc.road),
         collided=collided,
         off_road=off,
         **solved,

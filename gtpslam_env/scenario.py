@@ -18,6 +18,16 @@ import numpy as np
 from gtpslam_env.config import horizon as config_horizon
 from gtpslam_env.config import vehicle_speeds
 from gtpslam_env.game import Game, with_objectives
+from gtpslam_env.road import RingRoad, Road, StraightRoad, lane_start_states, road_frames
+
+__all__ = [
+    "Road",
+    "RingRoad",
+    "Scenario",
+    "StraightRoad",
+    "make_scenario",
+    "make_road",
+]  # the roads live in gtpslam_env.road
 
 LANDMARK_KINDS = ("speed_limit_sign", "exit_sign", "light_pole")
 # New streams go at the end: SeedSequence.spawn gives child i the same entropy whatever
@@ -37,50 +47,14 @@ def random_streams(seed: int | None, names: tuple[str, ...] | None = None) -> di
 
 
 @dataclass(frozen=True)
-class StraightRoad:
-    """The straight road along +x: lane centres, edges and, for an on-ramp, where lane 0 ends.
-
-    ``ramp_end`` (``None``: no ramp): lane 0 exists only for ``x <= ramp_end``; beyond it the
-    road's lower edge is lane 1's. The off-road test (:meth:`off_road`) is the simulator's.
-    """
-
-    lane_centers: np.ndarray  # (lanes,) y of each lane centre [m]
-    lane_width: float
-    ramp_end: float | None = None
-
-    @property
-    def edges(self) -> tuple[float, float]:
-        """``(y_min, y_max)`` [m] of the widest stretch."""
-        half = self.lane_width / 2
-        return float(self.lane_centers[0] - half), float(self.lane_centers[-1] + half)
-
-    def lower_edge(self, x: np.ndarray) -> np.ndarray:
-        """The road's lowest y [m] at each ``x``: lane 0's edge, or lane 1's beyond a ramp's end."""
-        lo = self.edges[0]
-        x = np.asarray(x, dtype=float)
-        if self.ramp_end is None:
-            return np.full(x.shape, lo)
-        return np.where(x > self.ramp_end, lo + self.lane_width, lo)
-
-    def off_road(self, states: np.ndarray) -> np.ndarray:
-        """Whether each state's centre ``(..., 3)`` is beyond a road edge: ``(...)`` bool."""
-        lo, hi = self.edges
-        y = states[..., 1]
-        off = (y < lo) | (y > hi)
-        if self.ramp_end is not None:
-            off |= (states[..., 0] > self.ramp_end) & (y < lo + self.lane_width)
-        return off
-
-
-@dataclass(frozen=True)
 class Scenario:
     """Everything about an episode that is fixed before the first step."""
 
     config: dict[str, Any]
     seed: int | None
-    lane_centers: np.ndarray  # (lanes,) y of each lane centre [m]
-    road_edges: tuple[float, float]  # (y_min, y_max) [m]
-    road: StraightRoad
+    lane_centers: np.ndarray  # (lanes,) lateral offset (y on the straight road) of each lane centre [m]
+    road_edges: tuple[float, float]  # (d_min, d_max) [m]: lateral offsets (y on the straight road)
+    road: Road
     landmarks: np.ndarray  # (L, 2)
     landmark_kinds: np.ndarray  # (L,) str, one of LANDMARK_KINDS
     nominal_initial_states: np.ndarray  # (N, 3)
@@ -113,9 +87,22 @@ def lane_plan(config: Mapping[str, Any], horizon: int) -> np.ndarray:
     return plan
 
 
-def _landmarks(config: Mapping[str, Any], edges: tuple[float, float], rng: np.random.Generator):
+def make_road(config: Mapping[str, Any]) -> Road:
+    """The road description of a validated config (:mod:`gtpslam_env.road`): ``road_shape`` with
+    ``lanes_count`` lanes of ``lane_width`` (and ``ramp_end`` or ``ring_radius``)."""
+    width = float(config["lane_width"])
+    centers = (np.arange(config["lanes_count"]) * config["lane_width"]).astype(float)
+    if config.get("road_shape", "straight") == "ring":
+        return RingRoad(float(config["ring_radius"]), centers, width)
+    return StraightRoad(centers, width, config.get("ramp_end"))
+
+
+def _landmarks(config: Mapping[str, Any], road: Road, rng: np.random.Generator):
+    """Landmarks at even arc-length spacing (seeded jitter) along the road, alternately beyond its
+    lower and upper edges (on a ring: outside and inside it)."""
+    edges = road.edges
     count = config["landmarks_count"]
-    length = config["road_length"]
+    length = road.length if road.closed else config["road_length"]
     spacing = length / max(count, 1)
     x = (np.arange(count) + 0.5) * spacing + rng.uniform(-1.0, 1.0, count) * min(config["landmark_jitter"], spacing / 2)
     lo, hi = config["landmark_offset_range"]
@@ -123,26 +110,32 @@ def _landmarks(config: Mapping[str, Any], edges: tuple[float, float], rng: np.ra
     side = np.arange(count) % 2 == 0  # alternate shoulders
     y = np.where(side, edges[0] - offset, edges[1] + offset)
     kinds = np.asarray(LANDMARK_KINDS, dtype=object)[rng.integers(0, len(LANDMARK_KINDS), count)].astype(str)
-    return np.stack([x, y], axis=1), kinds
+    return road.pose_at(x, y)[:, :2].copy(), kinds
 
 
 def nominal_initial_states(config: Mapping[str, Any]) -> np.ndarray:
-    """The nominal (unperturbed) initial states ``(N, 3)``: ``start_offsets`` along the road,
-    the centre of each vehicle's ``start_lanes`` lane, heading 0."""
+    """The nominal (unperturbed) initial states ``(N, 3)``: ``start_offsets`` along the road (arc
+    length), the centre of each vehicle's ``start_lanes`` lane, heading along the lane
+    (:func:`gtpslam_env.road.lane_start_states`; on the straight road ``(x, y, 0)``)."""
     n = len(config["start_lanes"])
+    offsets = np.asarray(config["start_lanes"]) * float(config["lane_width"])
+    if config.get("road_shape", "straight") == "ring":
+        s = np.asarray(config["start_offsets"], dtype=float)
+        return lane_start_states(make_road(config), s, offsets, vehicle_speeds(config), float(config["dt"]))
     nominal = np.zeros((n, 3))
     nominal[:, 0] = config["start_offsets"]
-    nominal[:, 1] = np.asarray(config["start_lanes"]) * float(config["lane_width"])
+    nominal[:, 1] = offsets
     return nominal
 
 
 def traffic_terms(
-    config: Mapping[str, Any], road: StraightRoad, nominal: np.ndarray, speeds: np.ndarray, horizon: int
+    config: Mapping[str, Any], road: Road, nominal: np.ndarray, speeds: np.ndarray, horizon: int
 ) -> dict[str, Any]:
     """The game's proximity and road fields of a config (:mod:`gtpslam_env.game`; empty when off).
 
     The road limits of driver ``i`` at step ``k`` are the road's edges at its nominal position
-    ``x̄_0 + v_i·k·dt``, inset by ``road_margin``: time-indexed like its lane targets.
+    ``s̄_0 + v_i·k·dt``, inset by ``road_margin``: time-indexed like its lane targets (lateral
+    offsets, read in the road frames on a curved road).
     """
     out: dict[str, Any] = {}
     if config.get("proximity") is not None:
@@ -167,9 +160,9 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     k = config_horizon(config)
     width = config["lane_width"]
     centers = np.arange(config["lanes_count"]) * width
-    road = StraightRoad(centers.astype(float), float(width), config.get("ramp_end"))
+    road = make_road(config)
     edges = road.edges
-    landmarks, kinds = _landmarks(config, edges, streams["layout"])
+    landmarks, kinds = _landmarks(config, road, streams["layout"])
 
     n = len(config["start_lanes"])
     nominal = nominal_initial_states(config)
@@ -183,12 +176,15 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     targets = centers[plan]
     ones = np.ones(n)
     speeds = vehicle_speeds(config)
+    frames, control_ref = road_frames(road, config["start_offsets"], targets.astype(float), speeds, float(config["dt"]))
+    curved = {} if frames is None else {"road_frames": frames, "control_ref": control_ref}
     common = dict(
         speed=speeds,
         dt=float(config["dt"]),
         sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
         sigma_interaction=float(config["sigma_interaction"]),
         **traffic_terms(config, road, nominal, speeds, k),
+        **curved,
     )
     told_objectives = dict(
         lane_targets=targets.astype(float),

@@ -29,7 +29,15 @@ merge      8 feedback  450 m; an on-ramp (lane 0) that ends at 300 m beside a 2-
                        three drivers (27 m/s) join lane 1 between the four drivers there (31 m/s)
 dense      16 feedback 360 m, 4 lanes, four per lane 20 m apart (three car lengths of gap),
                        eight lane changes into the gaps beside them (some into gaps others leave)
+ring       8 feedback  a closed 3-lane ring (R = 120 m, 754 m a lap) for two laps, speeds 27.5–32
+                       m/s: faster drivers pass slower ones; the ego's second lap revisits the
+                       landmarks of its first (loop closures, same landmark ids)
 ========== == ========= ======================================================================
+
+The ``ring`` is the one curved road (``road_shape="ring"``, :class:`gtpslam_env.road.RingRoad`):
+its starts are arc lengths along lane 0's circle, its lanes concentric circles inside it, and
+the game charges lane, heading, effort, road and proximity terms in each driver's road frame
+(:mod:`gtpslam_env.game`).
 
 Drivers (``agents.play_episode(drivers=None)``): open-loop replays of the per-seed equilibrium
 collided in trial designs (overtaking: 1 of 2 seeds; a passing dense road: 1 of 1), because the
@@ -130,6 +138,26 @@ SCENARIOS: dict[str, ScenarioSpec] = {
                 + [[7, 40, 2], [8, 40, 1]],
                 "sigma_interaction": 0.1,
                 "landmarks_count": 12,
+                **TRAFFIC,
+            },
+            drivers="feedback",
+        ),
+        _spec(
+            "ring",
+            "a closed 3-lane ring road (R = 120 m) driven for two laps: 8 vehicles, faster ones pass slower "
+            "ones, and the ego returns to the landmarks it mapped on its first lap (loop closures)",
+            {
+                "road_shape": "ring",
+                "ring_radius": 120.0,
+                "laps": 2.0,
+                "lanes_count": 3,
+                # arc lengths along the ring (754 m a lap): in lanes 0-2 a faster driver starts 50-60 m
+                # behind a slower one and comes up on it within the first lap
+                "start_lanes": [1, 1, 0, 0, 2, 2, 1, 0],
+                "start_offsets": [0.0, 60.0, 180.0, 230.0, 330.0, 390.0, 500.0, 620.0],
+                "speeds": [31.0, 28.0, 32.0, 28.0, 31.5, 27.5, 29.0, 30.0],
+                "lane_changes": [],
+                "landmarks_count": 24,
                 **TRAFFIC,
             },
             drivers="feedback",

@@ -47,7 +47,7 @@ from gtpslam_env.batch import (
 )
 from gtpslam_env.config import vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
-from gtpslam_env.game import Game, stage_costs_at, stage_proximity, stage_road
+from gtpslam_env.game import Game, stage_costs_at, stage_frames, stage_proximity, stage_road
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import SensorFrame, flat_layout, flatten_frame, lane_target_table, progress_table
@@ -169,7 +169,8 @@ class Simulation:
                 f"the episode is over (it ended at step {self.k} of {self.scenario.horizon}): call reset() first"
             )
         stepped = self.active.copy()
-        x_before = self.states[:, 0]
+        states_before = self.states
+        x_before = states_before[:, 0]
         controls = np.asarray(controls, dtype=float)
         if not self._all_active:
             controls = np.where(stepped, controls, 0.0)
@@ -188,8 +189,12 @@ class Simulation:
         self._sense()
         self.collision, self.off_road = self.contacts(new)
         costs = self._stage_costs(controls)
+        if self._road.kind == "straight":
+            x_after = new[:, 0]
+        else:  # the distance gained along the road's reference line
+            x_after, x_before = self._road.progress(states_before, new), np.zeros(self.n_vehicles)
         step_rewards = rewards(
-            x_before, new[:, 0], costs, self.collision, self.off_road, self._speed * self._dt, self._weights
+            x_before, x_after, costs, self.collision, self.off_road, self._speed * self._dt, self._weights
         )
         on_collision, on_off_road = self._terminate
         terminated = np.zeros(self.n_vehicles, dtype=bool)
@@ -262,6 +267,7 @@ class Simulation:
             None if self._all_active else self.active,
             road=stage_road(g, self.k),
             proximity=stage_proximity(g),
+            **stage_frames(g, self.k),
         )
 
     # --- results --------------------------------------------------------------------

@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'vehicle':<10} {'return':>12} {'lane changes':>13}  end")
     for i, agent in enumerate(env.possible_agents):
         asked = int(np.count_nonzero(np.diff(sc.lane_plan[i, : log.steps + 1]) != 0))
-        done = lane_changes(log.states[i, :, 1], sc.lane_centers, int(sc.lane_plan[i, 0]))
+        done = lane_changes(sc.road.frenet(log.states[i])[1], sc.lane_centers, int(sc.lane_plan[i, 0]))
         print(f"{agent:<10} {returns[agent]:>12.2f} {f'{done}/{asked}':>13}  {ended.get(agent, '-')}")
     if log.n_vehicles > 1:
         d, i, j, k = closest_approach(log.states, finish)

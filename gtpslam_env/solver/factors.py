@@ -72,7 +72,17 @@ def add_initial_prior(graph: gtsam.NonlinearFactorGraph, i: int, game: Game) -> 
 
 
 def add_lane_tracking(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Sequence[int]) -> None:
-    """Lane tracking ``(p_y − y_target)/σ_lane`` on player ``i``'s states at ``steps``."""
+    """Lane tracking ``(p_y − y_target)/σ_lane`` on player ``i``'s states at ``steps``; on a curved
+    road ``(n·(p − o) − d_target)/σ_lane`` in the step's road frame: a translation prior at
+    ``o + d_target·n`` whose square-root information ``[nᵀ/σ; 0]`` keeps the normal component only."""
+    if game.curved:
+        frames = game.road_frames[i]
+        for k in steps:
+            o, psi = frames[k, :2], float(frames[k, 2])
+            n = np.array([-np.sin(psi), np.cos(psi)])
+            model = gtsam.noiseModel.Gaussian.SqrtInformation(np.array([n / game.sigma_lane[i], [0.0, 0.0]]))
+            graph.add(gtsam.PoseTranslationPrior2D(state_key(i, k), o + game.lane_targets[i, k] * n, model))
+        return
     model = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 1.0 / game.sigma_lane[i] ** 2]))
     for k in steps:
         target = np.array([0.0, game.lane_targets[i, k]])
@@ -80,21 +90,25 @@ def add_lane_tracking(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, ste
 
 
 def add_heading(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Sequence[int]) -> None:
-    """Heading alignment ``wrap(θ)/σ_heading`` on player ``i``'s states at ``steps``."""
+    """Heading alignment ``wrap(θ − ψ)/σ_heading`` on player ``i``'s states at ``steps`` (``ψ = 0`` on the
+    straight road, the road frame's on a curved one)."""
     model = _isotropic(game.sigma_heading[i])
     zero = gtsam.Rot2(0.0)
     for k in steps:
-        graph.add(gtsam.PoseRotationPrior2D(state_key(i, k), zero, model))
+        ref = zero if not game.curved else gtsam.Rot2(float(game.road_frames[i, k, 2]))
+        graph.add(gtsam.PoseRotationPrior2D(state_key(i, k), ref, model))
 
 
 def add_control_effort(
     graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Sequence[int] | None = None
 ) -> None:
-    """Control effort ``u/σ_control`` on player ``i``'s controls ``u_k``, ``k`` in ``steps`` (default: all)."""
+    """Control effort ``(u − u_ref)/σ_control`` on player ``i``'s controls ``u_k``, ``k`` in ``steps``
+    (default: all); ``u_ref = 0`` on the straight road, the lane-keeping yaw rate on a curved one."""
     model = _isotropic(game.sigma_control[i])
     zero = np.zeros(1)
     for k in range(game.horizon) if steps is None else steps:
-        graph.add(gtsam.PriorFactorVector(control_key(i, k), zero, model))
+        ref = zero if not game.curved else np.array([game.control_ref[i, k]], dtype=float)
+        graph.add(gtsam.PriorFactorVector(control_key(i, k), ref, model))
 
 
 def add_odometry(graph: gtsam.NonlinearFactorGraph, returns: OdometryReturns) -> None:
@@ -313,9 +327,25 @@ class ProximityTerm(InteractionTerm):
     """Proximity ``max(0, 1 − e)/σ_p`` (:func:`gtpslam_env.game.proximity_residual`) for a list of
     player pairs: one factor per step, laid out as :class:`InteractionTerm`."""
 
-    def _compute(self, xa, xb):
+    def __init__(self, pairs: Sequence[tuple[int, int]], game: Game, layout: Layout, base_states: np.ndarray) -> None:
+        super().__init__(pairs, game, layout, base_states)
+        self._angles = None  # (K+1, P) the ellipses' directions on a curved road
+        if game.curved:
+            frames = game.road_frames.transpose(1, 0, 2)  # (K+1, N, 3)
+            self._angles = game_terms.pair_angle(frames[:, self.a], frames[:, self.b])
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        xa, xb = super()._arrays_inputs(states, controls, landmarks)
+        return xa, xb, self._angles
+
+    def _values_inputs(self, m, values):
+        xa, xb = super()._values_inputs(m, values)
+        k = self._steps[m]
+        return xa, xb, None if self._angles is None else self._angles[k : k + 1]
+
+    def _compute(self, xa, xb, angle=None):
         g = self.game
-        args = (g.proximity_length, g.proximity_width, g.sigma_proximity)
+        args = (g.proximity_length, g.proximity_width, g.sigma_proximity, angle)
         r = game_terms.proximity_residual(xa, xb, *args)[..., 0]  # (M, P)
         ha, hb = game_terms.proximity_residual_jacobians(xa, xb, *args)
         ha = to_pose_tangent(ha, xa[..., 2])[..., 0, :]  # (M, P, 3)
@@ -334,19 +364,23 @@ class RoadTerm(CustomTerm):
         for m, k in enumerate(self.steps.tolist()):
             self._add([state_key(i, k)], (0,), m, 1)
 
+    def _frames(self, steps):
+        g = self.game
+        return None if g.road_frames is None else g.road_frames[self.i, steps]
+
     def _arrays_inputs(self, states, controls, landmarks):
         g, s = self.game, self.steps
-        return states[self.i, s], g.road_low[self.i, s], g.road_high[self.i, s]
+        return states[self.i, s], g.road_low[self.i, s], g.road_high[self.i, s], self._frames(s)
 
     def _values_inputs(self, m, values):
         g, k = self.game, int(self.steps[m])
         x = pose_array(values.atPose2(state_key(self.i, k)))
-        return x[None], g.road_low[self.i, k : k + 1], g.road_high[self.i, k : k + 1]
+        return x[None], g.road_low[self.i, k : k + 1], g.road_high[self.i, k : k + 1], self._frames(slice(k, k + 1))
 
-    def _compute(self, x, low, high):
+    def _compute(self, x, low, high, frames=None):
         sigma = self.game.sigma_road
-        r = game_terms.road_residual(x, low, high, sigma)  # (M, 1)
-        h = game_terms.road_residual_jacobian(x, low, high, sigma)
+        r = game_terms.road_residual(x, low, high, sigma, frames)  # (M, 1)
+        h = game_terms.road_residual_jacobian(x, low, high, sigma, frames)
         return r, {0: to_pose_tangent(h, x[..., 2])}  # (M, 1, 3)
 
 

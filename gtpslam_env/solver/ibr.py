@@ -100,7 +100,11 @@ class BestResponse:
 
 
 def dead_reckoning(game: Game) -> tuple[np.ndarray, np.ndarray]:
-    """Each player's rollout of zero controls from its initial state: ``(N, K+1, 3)``, ``(N, K)``."""
+    """Each player's rollout of zero controls (on a curved road: its lane-keeping yaw rates
+    ``game.control_ref``) from its initial state: ``(N, K+1, 3)``, ``(N, K)``."""
+    if game.curved:
+        controls = np.array(game.control_ref, dtype=float)
+        return dynamics.rollout(game.initial_states, controls, game.speed, game.dt), controls
     controls = np.zeros((game.n_players, game.horizon))
     return dynamics.rollout(game.initial_states, controls, game.speed, game.dt), controls
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from functools import partial
 
 import numpy as np
 
@@ -154,6 +153,8 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
         game.sigma_interaction if game.interactions else None,
         road=(game.road_low[None], game.road_high[None], game.sigma_road) if game.road else None,
         proximity=stage_proximity(game),
+        frames=None if game.road_frames is None else game.road_frames[None],
+        control_ref=None if game.control_ref is None else game.control_ref[None],
     )
     return LQGame(**{f: None if v is None else v[0] for f, v in vars(lq).items()})
 
@@ -171,13 +172,16 @@ def lq_approximation_batch(
     *,
     road: tuple[np.ndarray, np.ndarray, float] | None = None,
     proximity: tuple[float, float, float] | None = None,
+    frames: np.ndarray | None = None,
+    control_ref: np.ndarray | None = None,
 ) -> LQGame:
     """:func:`lq_approximation` of ``M`` games at once: states ``(M, N, K+1, 3)``, controls
     ``(M, N, K)``, lane targets ``(M, N, K+1)``, the σ's ``(M, N)``, ``speed`` one for all or per
     player ``(N,)`` / ``(M, N)``; ``sigma_interaction`` ``None``: no interaction terms. ``road``:
     ``(low, high, σ_road)`` with ``low``/``high`` ``(M, N, K+1)`` (``None``: off); ``proximity``:
-    ``(length, width, σ_p)`` (``None``: off; only with the interaction terms). Every field of the
-    returned :class:`LQGame` has a leading ``M`` axis."""
+    ``(length, width, σ_p)`` (``None``: off; only with the interaction terms). ``frames``
+    ``(M, N, K+1, 3)`` and ``control_ref`` ``(M, N, K)``: a curved road's frames (:mod:`gtpslam_env.road`;
+    ``None``: the straight road). Every field of the returned :class:`LQGame` has a leading ``M`` axis."""
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     m, n_players, k1 = states.shape[:3]
@@ -198,10 +202,10 @@ def lq_approximation_batch(
     sigma_lane = np.asarray(sigma_lane, dtype=float)[..., None]
     sigma_heading = np.asarray(sigma_heading, dtype=float)[..., None]
     sigma_control = np.asarray(sigma_control, dtype=float)[..., None]
-    j_lane = _unary_jacobian(lambda x: game_terms.lane_residual(x, lane_targets, sigma_lane), states)
-    j_heading = _unary_jacobian(lambda x: game_terms.heading_residual(x, sigma_heading), states)
-    r_lane = game_terms.lane_residual(states, lane_targets, sigma_lane)
-    r_heading = game_terms.heading_residual(states, sigma_heading)
+    j_lane = _unary_jacobian(lambda x: game_terms.lane_residual(x, lane_targets, sigma_lane, frames), states)
+    j_heading = _unary_jacobian(lambda x: game_terms.heading_residual(x, sigma_heading, frames), states)
+    r_lane = game_terms.lane_residual(states, lane_targets, sigma_lane, frames)
+    r_heading = game_terms.heading_residual(states, sigma_heading, frames)
     own = np.einsum("...nkdc,...nkde->...nkce", j_lane, j_lane) + np.einsum(
         "...nkdc,...nkde->...nkce", j_heading, j_heading
     )
@@ -210,8 +214,8 @@ def lq_approximation_batch(
     )
     if road is not None:
         low, high, sigma_road = road
-        j_road = game_terms.road_residual_jacobian(states, low, high, sigma_road)
-        r_road = game_terms.road_residual(states, low, high, sigma_road)
+        j_road = game_terms.road_residual_jacobian(states, low, high, sigma_road, frames)
+        r_road = game_terms.road_residual(states, low, high, sigma_road, frames)
         own = own + np.einsum("...nkdc,...nkde->...nkce", j_road, j_road)
         own_grad = own_grad + np.einsum("...nkdc,...nkd->...nkc", j_road, r_road)
     Q = np.zeros((m, n_players, k_max + 1, n, n))
@@ -220,40 +224,45 @@ def lq_approximation_batch(
         s = slice(3 * i, 3 * i + 3)
         Q[:, i, :, s, s] = own[:, i]
         q[:, i, :, s] = own_grad[:, i]
+    # each pairwise term as (residual, jacobians) of (states_i, states_j, i, j)
     pair_terms = []
     if sigma_interaction is not None:
         pair_terms.append(
             (
-                partial(game_terms.interaction_residual, sigma=sigma_interaction),
-                partial(game_terms.interaction_residual_jacobians, sigma=sigma_interaction),
+                lambda a, b, i, j: game_terms.interaction_residual(a, b, sigma_interaction),
+                lambda a, b, i, j: game_terms.interaction_residual_jacobians(a, b, sigma_interaction),
             )
         )
         if proximity is not None:
+
+            def angle(i, j):  # the proximity ellipse turns with a curved road
+                return None if frames is None else game_terms.pair_angle(frames[:, i], frames[:, j])
+
             pair_terms.append(
                 (
-                    lambda a, b: game_terms.proximity_residual(a, b, *proximity),
-                    lambda a, b: game_terms.proximity_residual_jacobians(a, b, *proximity),
+                    lambda a, b, i, j: game_terms.proximity_residual(a, b, *proximity, angle(i, j)),
+                    lambda a, b, i, j: game_terms.proximity_residual_jacobians(a, b, *proximity, angle(i, j)),
                 )
             )
     for residual_of, jacobians_of in pair_terms:
         for i in range(n_players):
             for j in range(i + 1, n_players):
-                hi, hj = jacobians_of(states[:, i], states[:, j])
+                hi, hj = jacobians_of(states[:, i], states[:, j], i, j)
                 jac = np.zeros((m, k_max + 1, 1, n))
                 jac[..., 3 * i : 3 * i + 3] = hi
                 jac[..., 3 * j : 3 * j + 3] = hj
                 gn = np.einsum("...kdc,...kde->...kce", jac, jac)
-                residual = residual_of(states[:, i], states[:, j])
+                residual = residual_of(states[:, i], states[:, j], i, j)
                 grad = np.einsum("...kdc,...kd->...kc", jac, residual)
                 Q[:, i] += gn  # the pairwise term is in both players' objectives
                 Q[:, j] += gn
                 q[:, i] += grad
                 q[:, j] += grad
     u = controls[..., None]
-    j_control = _unary_jacobian(lambda v: game_terms.control_residual(v[..., 0], sigma_control), u)  # (M,N,K,1,1)
-    j_control = j_control.reshape(m, n_players, k_max)
+    j_control = _unary_jacobian(lambda v: game_terms.control_residual(v[..., 0], sigma_control, control_ref), u)
+    j_control = j_control.reshape(m, n_players, k_max)  # from (M, N, K, 1, 1)
     R = j_control**2
-    r = j_control * game_terms.control_residual(controls, sigma_control)[..., 0]
+    r = j_control * game_terms.control_residual(controls, sigma_control, control_ref)[..., 0]
     return LQGame(A=A, B=B, Q=Q, R=R, states=states, controls=controls, q=q, r=r)
 
 
