@@ -30,13 +30,14 @@ from gymnasium.utils import seeding
 
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.config import horizon, vehicle_speeds
+from gtpslam_env.config import ConfigError, horizon, vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import stage_costs_at, stage_proximity
 from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import flat_layout, flatten_frame, lane_target_table
 from gtpslam_env.reward import RewardWeights, rewards
-from gtpslam_env.scenario import StraightRoad, make_scenario, random_streams
+from gtpslam_env.road import StraightRoad
+from gtpslam_env.scenario import make_scenario, random_streams
 
 # a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
 VEHICLE_LENGTH = 5.0
@@ -202,6 +203,11 @@ class WorldBatch:
     """
 
     def __init__(self, config: Mapping[str, Any], num_worlds: int, opponents: Any, *, record_episodes: bool = False):
+        if config.get("road_shape", "straight") != "straight":
+            raise ConfigError(
+                f"the batched env does not support scenario {config['scenario']!r} (road_shape "
+                f"{config['road_shape']!r}) yet: it drives straight roads only; use the single or parallel env"
+            )
         self.config = config
         self.num_worlds = b = int(num_worlds)
         self.n_vehicles = n = len(config["start_lanes"])

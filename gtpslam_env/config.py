@@ -387,7 +387,7 @@ def _check_consistency(config: dict[str, Any]) -> None:
         if inner <= 0.0:
             raise ConfigError(
                 f"config['ring_radius'] = {config['ring_radius']!r} m cannot hold {config['lanes_count']} lanes of "
-                f"{config['lane_width']} m inside it: expected a radius > {(config['lanes_count'] - 0.5) * config['lane_width']}"
+                f"{config['lane_width']} m inside it: expected a radius > {config['ring_radius'] - inner}"
             )
         v_max, inner_lane = (
             float(vehicle_speeds(config).max()),

@@ -266,7 +266,8 @@ def heading_residual(states: np.ndarray, sigma: np.ndarray, frames: np.ndarray |
 
 
 def control_residual(controls: np.ndarray, sigma: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
-    """Control effort ``(u − u_ref)/σ_control`` (``u_ref = 0`` on the straight road, the lane-keeping yaw rate on a curved one)."""
+    """Control effort ``(u − u_ref)/σ_control`` (``u_ref = 0`` on the straight road, the lane-keeping
+    yaw rate on a curved one)."""
     u = np.asarray(controls, dtype=float)
     return ((u if reference is None else u - reference) / sigma)[..., None]
 

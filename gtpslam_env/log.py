@@ -19,7 +19,7 @@ from gtpslam_env.game import OBJECTIVE_FIELDS, Game, Observations
 from gtpslam_env.log_io import LogFormatError
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns, empty_odometry_returns
 from gtpslam_env.problem import Problem, cut_game
-from gtpslam_env.scenario import nominal_initial_states
+from gtpslam_env.scenario import make_road, nominal_initial_states
 
 __all__ = ["EpisodeLog", "LogFormatError", "Problem"]
 
@@ -110,6 +110,7 @@ class EpisodeLog:
             observer=observer,
             landmark_ids=ids,
             last_sensed_steps=last,
+            road=make_road(self.config),
         )
 
     def oracle_problem(self, observer: int | None = None) -> Problem:

@@ -7,8 +7,10 @@ interrupted save never leaves a half-written log. :func:`read` checks the schema
 every shape and dtype; a truncated, corrupted or foreign file raises :class:`LogFormatError`.
 :meth:`gtpslam_env.log.EpisodeLog.save` and ``EpisodeLog.load`` call them.
 
-Schema versions: 2 (current) adds the odometry returns and makes ``finish_steps``
-mandatory. Version-1 files are read by migration (:func:`read`).
+Schema versions: 3 (current) adds a curved road's frames to the games (``road_frames``,
+``control_ref``: present when the config's ``road_shape`` is not straight, and required then);
+2 added the odometry returns and made ``finish_steps`` mandatory. Version-2 files are version-3
+files of straight roads (read as they are); version-1 files are read by migration (:func:`read`).
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ from gtpslam_env.game import Game
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns
 
 SCHEMA = "gtpslam-env/episode-log"
-SCHEMA_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+SCHEMA_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 
 
 class LogFormatError(ValueError):
@@ -128,6 +130,12 @@ def _fields(header: dict[str, Any], a: dict[str, np.ndarray]) -> dict[str, Any]:
     lm = _returns(a, "landmark_returns", LandmarkReturns, "landmark", n, k1, landmarks.shape[0])
     rel = _returns(a, "relative_returns", RelativeReturns, "target", n, k1, n)
     games = [_game(a, prefix, n, k1) for prefix in ("true_game", "nominal_game")]
+    shape = config.get("road_shape", "straight")
+    if any(g.curved != (shape != "straight") for g in games):
+        raise ValueError(
+            f"the config's road_shape is {shape!r} but the games {'lack' if shape != 'straight' else 'have'} "
+            "road frames (road_frames, control_ref): the file is inconsistent, re-record the episode"
+        )
     finish = _check(a, "finish_steps", np.integer, shape=(n,))
     if n and (finish.min() < 0 or finish.max() > k1 - 1):
         raise ValueError(f"finish_steps holds a step outside [0, {k1 - 1}]")
@@ -285,4 +293,7 @@ def _traffic_terms(a, prefix: str, n: int, k1: int) -> dict[str, Any]:
     for name in ("road_low", "road_high"):
         if f"{prefix}/{name}" in a:
             out[name] = _check(a, f"{prefix}/{name}", np.floating, shape=(n, k1))
+    if f"{prefix}/road_frames" in a or f"{prefix}/control_ref" in a:  # a curved road (version 3)
+        out["road_frames"] = _check(a, f"{prefix}/road_frames", np.floating, shape=(n, k1, 3))
+        out["control_ref"] = _check(a, f"{prefix}/control_ref", np.floating, shape=(n, k1 - 1))
     return out

@@ -9,6 +9,7 @@ import numpy as np
 
 from gtpslam_env.game import Game, Observations
 from gtpslam_env.measurements import LandmarkReturns
+from gtpslam_env.road import Road
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,9 @@ class Problem:
       step at which the observer sensed it (an inter-vehicle return), −1 if never. After
       it nothing is known of the vehicle: a vehicle that finished (crashed, left the road)
       or drove out of view may be dropped from the interaction terms from there on.
+    - ``road``: the road description (:mod:`gtpslam_env.road`: a :class:`~gtpslam_env.road.StraightRoad`
+      or :class:`~gtpslam_env.road.RingRoad`) the game's lane targets and road frames refer to; a
+      straight-road estimator may ignore it (its game has no frames there).
     """
 
     game: Game
@@ -46,6 +50,7 @@ class Problem:
     landmark_ids: np.ndarray  # (M,) int, the log's landmark ids
     last_sensed_steps: np.ndarray  # (N,) int
     objectives: str = "nominal"  # "nominal" (the others' told objectives) | "true" (an oracle's problem)
+    road: Road | None = None  # the road description (gtpslam_env.road); None: the straight road of the game
 
     @property
     def n_players(self) -> int:

@@ -26,7 +26,8 @@ heading a lane-keeping car has there. The lane term is then ``(n·(p − o) − 
 (linear GTSAM factors, exact LQ). The frames are consistent with the forward-Euler dynamics
 (:mod:`gtpslam_env.dynamics`): a car in lane ``d`` whose yaw rate is ``u_ref = (2/dt)·asin(v·dt /
 (2(R − d)))`` visits points on the circle of radius ``R − d``, and its heading there leads the
-tangent by ``u_ref·dt/2`` (it steers along the chord to the next point); that is the frame's ``ψ``, so lane keeping has zero heading and effort
+tangent by ``u_ref·dt/2`` (it steers along the chord to the next point); that is the frame's
+``ψ``, so lane keeping has zero heading and effort
 residuals and a lane residual of ``d·(cos(u_ref·dt/2) − 1)`` (3 mm at 8 m, R = 120 m, 30 m/s). The
 straight road has no frames (``None``): its game is the paper's, term for term.
 """
@@ -170,7 +171,8 @@ class RingRoad:
         return (d < lo) | (d > hi)
 
     def progress(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
-        """The distance ``(...)`` [m] gained along the reference line from ``before`` to ``after`` (less than half a lap)."""
+        """The distance ``(...)`` [m] gained along the reference line from ``before`` to ``after``
+        (less than half a lap apart)."""
         return self.radius * wrap_angle(self._angle(after) - self._angle(before))
 
     def lane_yaw_rate(self, d: np.ndarray, speed: np.ndarray, dt: float) -> np.ndarray:
@@ -207,7 +209,8 @@ def lane_start_states(
     road: Road, start_s: np.ndarray, offsets: np.ndarray, speeds: np.ndarray, dt: float
 ) -> np.ndarray:
     """Start states ``(N, 3)`` at arc lengths ``start_s`` in lanes at ``offsets``: on the lane,
-    heading as a lane-keeping car there (straight road: ``(s, d, 0)``; ring: the tangent plus the Euler chord's lead)."""
+    heading as a lane-keeping car there (straight road: ``(s, d, 0)``; ring: the tangent plus the
+    Euler chord's lead)."""
     states = road.pose_at(start_s, offsets)
     if isinstance(road, RingRoad):
         states[..., 2] = wrap_angle(states[..., 2] + road.lane_yaw_rate(offsets, speeds, dt) * dt / 2.0)

@@ -168,6 +168,16 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     nominal = nominal_initial_states(config)
     init_std = np.asarray(config["initial_state_std"], dtype=float)
     initial = nominal + streams["perturbation"].standard_normal((n, 3)) * init_std
+    told_std = np.broadcast_to(init_std, (n, 3))
+    if road.closed:
+        # initial_state_std is (along, across, θ) of the road: turned into the world frame at each start,
+        # and told as an isotropic position prior of the larger σ (the Game's prior is world-diagonal)
+        delta = initial - nominal
+        c, s = np.cos(nominal[:, 2]), np.sin(nominal[:, 2])
+        initial = nominal + np.stack(
+            [c * delta[:, 0] - s * delta[:, 1], s * delta[:, 0] + c * delta[:, 1], delta[:, 2]], 1
+        )
+        told_std = np.broadcast_to(np.array([init_std[:2].max(), init_std[:2].max(), init_std[2]]), (n, 3))
 
     offsets = streams["driver"].standard_normal(n) * config["driver_lane_offset_std"]
     log_scales = streams["driver"].standard_normal((n, 3)) * config["driver_weight_std"]
@@ -202,7 +212,7 @@ def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenari
     nominal_game = Game(
         **told_objectives,
         initial_states=np.where(known[:, None], initial, nominal),
-        initial_std=np.where(known[:, None], 0.0, np.broadcast_to(init_std, (n, 3))),
+        initial_std=np.where(known[:, None], 0.0, told_std),
         **{**common, "sigma_dynamics": told_dynamics},
     )
     return Scenario(
