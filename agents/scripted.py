@@ -28,6 +28,19 @@ def lane_keeping_yaw_rate(
     return np.clip(omega, -max_yaw_rate, max_yaw_rate)
 
 
+def road_lane_keeping_yaw_rate(
+    road, states: np.ndarray, target: np.ndarray, speed: np.ndarray, dt: float, gains: tuple[float, float, float]
+) -> np.ndarray:
+    """The lane-keeping law on a curved road (:func:`gtpslam_env.road.lane_error`): the lane's yaw rate
+    plus :func:`lane_keeping_yaw_rate` on the lateral offset and the heading error, clipped; ``gains``
+    ``(gain_lateral, gain_heading, max_yaw_rate)``."""
+    from gtpslam_env.road import lane_error
+
+    d, heading_error, u_ff = lane_error(road, states, speed, dt)
+    gain_lateral, gain_heading, max_yaw_rate = gains
+    return np.clip(u_ff - gain_lateral * (d - target) - gain_heading * heading_error, -max_yaw_rate, max_yaw_rate)
+
+
 def random_agent_generator(seed: int | None, agent_index: int) -> np.random.Generator:
     """The generator of :class:`RandomAgent` ``agent_index`` with ``seed`` (``None``: unseeded)."""
     entropy = None if seed is None else [int(seed), int(agent_index)]
@@ -38,7 +51,7 @@ class LaneKeepingAgent:
     """Steer to the vehicle's lane target with a PD law on lateral error and heading.
 
     ``ω = clip(−gain_lateral·(p_y − y_target) − gain_heading·θ, ±max_yaw_rate)``, where
-    ``y_target`` is the driver's own lane target now, read from the observation's
+    ``y_target`` is the driver's own lane target now (a lateral offset), read from the observation's
     ``"lane_target"`` (its first entry) and ``(p_y, θ)`` from its ``"state"`` (the vehicle's
     own true state). A flat observation (``config["observation"] = "flat"``) is unflattened
     with the scenario's config. Given an observation without ``"lane_target"``, the target
@@ -47,7 +60,9 @@ class LaneKeepingAgent:
     left out, the number of calls since construction (one per step: make one agent per
     episode, or call :meth:`reset`). The default gains are
     about critically damped at 30 m/s and 5 Hz: a 4 m lane change comes within 0.4 m of
-    the new lane in about 3 s, without overshoot.
+    the new lane in about 3 s, without overshoot. On a curved road (the ``ring``) the law adds the
+    lane's yaw rate and reads the lateral offset and the heading error off the road description
+    (:func:`road_lane_keeping_yaw_rate`).
 
     Args:
         scenario: the episode's :class:`~gtpslam_env.scenario.Scenario`.
@@ -72,6 +87,9 @@ class LaneKeepingAgent:
         self.gain_heading = float(gain_heading)
         self.max_yaw_rate = float(scenario.config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
         self.step = 0
+        self._road = None if scenario.road.kind == "straight" else scenario.road
+        self._speed = float(scenario.true_game.speed[self.agent_index])
+        self._dt = float(scenario.config["dt"])
         layout = flat_layout(scenario.config)
         self._flat_size = next(reversed(layout.values()))[0].stop
         self._state_slice, self._target_index = layout["state"][0], layout["lane_target"][0].start
@@ -85,16 +103,21 @@ class LaneKeepingAgent:
         if step is not None:
             self.step = int(step)
         if isinstance(observation, np.ndarray) and observation.shape == (self._flat_size,):
-            _, y, theta = observation[self._state_slice].astype(float)
+            state = observation[self._state_slice].astype(float)
             target = float(observation[self._target_index])
         else:
-            _, y, theta = np.asarray(observation["state"], dtype=float)
+            state = np.asarray(observation["state"], dtype=float)
             if "lane_target" in observation:
                 target = float(observation["lane_target"][0])
             else:
                 target = self.lane_targets[min(self.step, self.lane_targets.shape[0] - 1)]
         self.step += 1
-        omega = lane_keeping_yaw_rate(y, theta, target, self.gain_lateral, self.gain_heading, self.max_yaw_rate)
+        if self._road is not None:
+            gains = (self.gain_lateral, self.gain_heading, self.max_yaw_rate)
+            omega = road_lane_keeping_yaw_rate(self._road, state, target, self._speed, self._dt, gains)
+        else:
+            _, y, theta = state
+            omega = lane_keeping_yaw_rate(y, theta, target, self.gain_lateral, self.gain_heading, self.max_yaw_rate)
         return np.array([omega], dtype=np.float32)
 
     __call__ = act

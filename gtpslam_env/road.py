@@ -184,6 +184,21 @@ class RingRoad:
 Road = StraightRoad | RingRoad
 
 
+def lane_error(
+    road: Road, states: np.ndarray, speed: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What a lane keeper reads of states ``(..., 3)`` at speeds ``(...)``: the lateral offset ``d``, the
+    heading error against a lane-keeping car at the same place (the tangent there plus the Euler
+    chord's lead, wrapped) and that car's yaw rate (the feed-forward): straight road ``(p_y, wrap(θ), 0)``."""
+    states = np.asarray(states, dtype=float)
+    if isinstance(road, StraightRoad):
+        return states[..., 1], wrap_angle(states[..., 2]), np.zeros(states.shape[:-1])
+    s, d = road.frenet(states)
+    u_ff = road.lane_yaw_rate(d, speed, dt)
+    psi = road.pose_at(s, d)[..., 2] + u_ff * dt / 2.0
+    return d, wrap_angle(states[..., 2] - psi), u_ff
+
+
 def road_frames(
     road: Road, start_s: np.ndarray, lane_offsets: np.ndarray, speeds: np.ndarray, dt: float
 ) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:

@@ -424,3 +424,30 @@ def register_dead_reckoning_online() -> str:
     if DEAD_RECKONING_ONLINE not in estimators.names(kind="online"):
         estimators.register(DEAD_RECKONING_ONLINE, DeadReckoningOnline, kind="online")
     return DEAD_RECKONING_ONLINE
+
+
+def curved_game(seed: int = 0, horizon: int = 6) -> Game:
+    """:func:`small_game` with the traffic terms on and random road frames (headings in ±1.2 rad,
+    origins near the random states of :func:`random_arrays`) and lane-keeping yaw rates: every
+    term of a curved road's game, for exact checks."""
+    from dataclasses import replace
+
+    game = small_game(seed=seed, horizon=horizon)
+    rng = np.random.default_rng(100 + seed)
+    n, k1 = game.lane_targets.shape
+    frames = np.empty((n, k1, 3))
+    frames[..., 0] = 10.0 * np.arange(n)[:, None] + 6.0 * np.arange(k1)[None] + rng.normal(size=(n, k1))
+    frames[..., 1] = rng.normal(size=(n, k1))
+    frames[..., 2] = rng.uniform(-1.2, 1.2, (n, k1))
+    return replace(
+        game,
+        speed=np.array([30.0, 27.0, 33.0]),
+        proximity_length=14.0,
+        proximity_width=6.0,
+        sigma_proximity=0.2,
+        road_low=np.full((n, k1), 1.0),
+        road_high=np.full((n, k1), 7.0),
+        sigma_road=0.5,
+        road_frames=frames,
+        control_ref=rng.uniform(0.1, 0.3, (n, k1 - 1)),
+    )
