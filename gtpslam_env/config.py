@@ -371,15 +371,6 @@ def _check_consistency(config: dict[str, Any]) -> None:
             f"expected a list of {n} speeds"
         )
     ramp = config["ramp_end"]
-    if ramp is not None:
-        if config["lanes_count"] < 2:
-            raise ConfigError(f"config['ramp_end'] = {ramp!r} needs a road beside the ramp: expected lanes_count >= 2")
-        for i, (lane, x) in enumerate(zip(config["start_lanes"], config["start_offsets"], strict=True)):
-            if lane == 0 and x >= ramp:
-                raise ConfigError(
-                    f"vehicle {i} starts on the ramp (lane 0) at x = {x} beyond config['ramp_end'] = {ramp}: "
-                    "expected ramp starts before the ramp's end"
-                )
     if config["road_shape"] == "ring":
         if ramp is not None:
             raise ConfigError(f"config['ramp_end'] = {ramp!r}: a ring road has no on-ramp, expected None")
@@ -398,6 +389,15 @@ def _check_consistency(config: dict[str, Any]) -> None:
                 f"config['max_yaw_rate'] = {config['max_yaw_rate']!r} rad/s cannot follow the ring: its inner lane at "
                 f"{v_max} m/s needs {v_max / inner_lane:.3f} rad/s; expected a larger bound or radius"
             )
+    if ramp is not None:
+        if config["lanes_count"] < 2:
+            raise ConfigError(f"config['ramp_end'] = {ramp!r} needs a road beside the ramp: expected lanes_count >= 2")
+        for i, (lane, x) in enumerate(zip(config["start_lanes"], config["start_offsets"], strict=True)):
+            if lane == 0 and x >= ramp:
+                raise ConfigError(
+                    f"vehicle {i} starts on the ramp (lane 0) at x = {x} beyond config['ramp_end'] = {ramp}: "
+                    "expected ramp starts before the ramp's end"
+                )
     if config["observer"] >= n:
         raise ConfigError(f"config['observer'] = {config['observer']} is invalid: expected an index in [0, {n - 1}]")
     if config["ego_observation"] == "estimate" and config["online_estimator"] is None:

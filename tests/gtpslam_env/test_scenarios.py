@@ -19,7 +19,7 @@ from gtpslam_env.log import EpisodeLog
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.simulation import Simulation
 
-SUITE = ("overtaking", "merge", "dense")
+SUITE = ("overtaking", "merge", "dense", "ring")
 CHEAP = {"opponent": "lane-keeping"}  # API checks need no equilibrium solve
 
 
