@@ -42,7 +42,8 @@ def main() -> None:
     specs = [s for s in args.estimators.split(",") if s]
     made = {spec: estimators.make(spec) for spec in specs}
     rows: dict[str, list] = {spec: [] for spec in specs}
-    print(f"{'seed':>4} {'estimator':<20} {'lap 1':>6} {'lap 2':>6} {'revisits':>9} {'with [m]':>9} {'without':>9}  time")
+    header = f"{'seed':>4} {'estimator':<20} {'lap 1':>6} {'lap 2':>6} {'revisits':>9} {'with [m]':>9} {'without':>9}"
+    print(header + "  time")
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         log = agents.play_episode(config=config, seed=seed)
         for spec, est in made.items():
@@ -54,7 +55,8 @@ def main() -> None:
                 f"{r.error_with:>9.3f} {r.error_without:>9.3f}  {time.perf_counter() - start:.1f} s",
                 flush=True,
             )
-    print(f"\nring, {args.seeds} seeds, noise_std {config.get('noise_std', 0.1)}: ego position error at the end of lap 2")
+    noise = config.get("noise_std", 0.1)
+    print(f"\nring, {args.seeds} seeds, noise_std {noise}: the ego's position error at the end of lap 2 [m]")
     print(f"{'estimator':<20} {'with':>8} {'without':>8} {'diff med':>9} {'ratio med':>10} {'helped':>8}")
     for spec, results in rows.items():
         w = np.array([r.error_with for r in results])
