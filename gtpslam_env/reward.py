@@ -8,7 +8,8 @@ One step's reward of a vehicle that drives from ``x_{k-1}`` to ``x_k`` with yaw 
 
 - ``Δx = px_k − px_{k-1}`` is the distance gained along the road (the stretch runs along +x):
   ``v·dt·cos θ`` plus process noise, so about 1 per step when driving along the road, 0 when
-  driving across it and negative when driving backwards;
+  driving across it and negative when driving backwards; on the ``ring`` it is the distance
+  gained along the ring's reference line (:meth:`gtpslam_env.road.RingRoad.progress`);
 - ``c_k`` is the vehicle's stage cost in its own game objective,
   :func:`gtpslam_env.game.stage_costs` (lane tracking, heading, yaw-rate effort and the
   ``(1/(d·σ_b))²`` interaction with every other driving vehicle), kept raw in
