@@ -175,6 +175,13 @@ class LaneKeepingBatch:
         self.max_yaw_rate = float(config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
         self.horizon = horizon(config)
         self.lane_targets = np.zeros((int(num_worlds), self.horizon + 1, len(config["start_lanes"])))  # step-major
+        from gtpslam_env.config import vehicle_speeds
+        from gtpslam_env.scenario import make_road
+
+        road = make_road(config)
+        self._road = None if road.kind == "straight" else road
+        self._speeds = vehicle_speeds(config)
+        self._dt = float(config["dt"])
 
     def start(self, world: int, scenario: Scenario) -> None:
         """World ``world`` starts an episode of ``scenario``."""
@@ -183,6 +190,10 @@ class LaneKeepingBatch:
     def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
         """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``."""
         target = self.lane_targets[np.arange(steps.size), np.minimum(steps, self.horizon)]
+        if self._road is not None:
+            gains = (self.gain_lateral, self.gain_heading, self.max_yaw_rate)
+            omega = road_lane_keeping_yaw_rate(self._road, states, target, self._speeds, self._dt, gains)
+            return omega.astype(np.float32)
         omega = lane_keeping_yaw_rate(
             states[..., 1], states[..., 2], target, self.gain_lateral, self.gain_heading, self.max_yaw_rate
         )

@@ -30,13 +30,13 @@ from gymnasium.utils import seeding
 
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.config import ConfigError, horizon, vehicle_speeds
+from gtpslam_env.config import horizon, vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import stage_costs_at, stage_proximity
 from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import flat_layout, flatten_frame, lane_target_table
 from gtpslam_env.reward import RewardWeights, rewards
-from gtpslam_env.road import StraightRoad
+from gtpslam_env.road import Road
 from gtpslam_env.scenario import make_scenario, random_streams
 
 # a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
@@ -150,12 +150,12 @@ def rectangles_overlap(a: np.ndarray, b: np.ndarray, length: float, width: float
 
 
 def contacts(
-    states: np.ndarray, active: np.ndarray, road: StraightRoad, pairs: tuple[np.ndarray, np.ndarray]
+    states: np.ndarray, active: np.ndarray, road: Road, pairs: tuple[np.ndarray, np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-vehicle collision and off-road flags ``(..., N)`` of the driving vehicles (``active``
     ``(..., N)``) at ``states`` ``(..., N, 3)``.
 
-    Off road: :meth:`gtpslam_env.scenario.StraightRoad.off_road` (the centre beyond a road edge). Collision:
+    Off road: :meth:`gtpslam_env.road.StraightRoad.off_road` (or ``RingRoad``'s) (the centre beyond a road edge). Collision:
     a distance pre-filter on the ``pairs`` (``np.triu_indices(N, 1)``), then the exact rectangle
     test (:func:`rectangles_overlap`) of the close pairs.
     """
@@ -203,11 +203,6 @@ class WorldBatch:
     """
 
     def __init__(self, config: Mapping[str, Any], num_worlds: int, opponents: Any, *, record_episodes: bool = False):
-        if config.get("road_shape", "straight") != "straight":
-            raise ConfigError(
-                f"the batched env does not support scenario {config['scenario']!r} (road_shape "
-                f"{config['road_shape']!r}) yet: it drives straight roads only; use the single or parallel env"
-            )
         self.config = config
         self.num_worlds = b = int(num_worlds)
         self.n_vehicles = n = len(config["start_lanes"])
@@ -263,10 +258,12 @@ class WorldBatch:
         self.collision = np.zeros((b, n), dtype=bool)
         self.off_road = np.zeros((b, n), dtype=bool)
         self.landmarks = np.zeros((b, n_lm, 2))
-        self.road: StraightRoad | None = None  # the config's road: the same in every world
+        self.road: Road | None = None  # the config's road: the same in every world
         self._road_bounds: np.ndarray | None = None  # (B, K+1, 2, N) the road term's y limits, step-major
         self._road_sigma = 0.0
         self._proximity: tuple[float, float, float] | None = None
+        self._frames: np.ndarray | None = None  # (B, K+1, N, 3) a curved road's frames, step-major
+        self._control_ref: np.ndarray | None = None  # (B, K, N) its lane-keeping yaw rates
         self.lane_targets = np.zeros((b, k_max + 1, n))  # step-major: one world's step is a contiguous row
         self._table_cache: dict[bytes, np.ndarray] = {}
         self.sigma_lane = np.ones((b, n))
@@ -310,6 +307,12 @@ class WorldBatch:
                 self._road_bounds[w, :, 1] = g.road_high.T
                 self._road_sigma = g.sigma_road
             self._proximity = stage_proximity(g)
+            if g.curved:
+                if self._frames is None:
+                    self._frames = np.zeros((self.num_worlds, self.horizon + 1, self.n_vehicles, 3))
+                    self._control_ref = np.zeros((self.num_worlds, self.horizon, self.n_vehicles))
+                self._frames[w] = g.road_frames.transpose(1, 0, 2)
+                self._control_ref[w] = g.control_ref.T
             self.lane_targets[w] = g.lane_targets.T
             self.sigma_lane[w] = g.sigma_lane
             self.sigma_heading[w] = g.sigma_heading
@@ -397,6 +400,10 @@ class WorldBatch:
         if self._road_bounds is not None:
             bounds = self._road_bounds[at]  # (B, 2, N)
             road = (bounds[:, 0], bounds[:, 1], self._road_sigma)
+        frames = {}
+        if self._frames is not None:
+            ref_at = (np.arange(b), np.clip(k_new - 1, 0, self.horizon - 1))
+            frames = {"frames": self._frames[at], "control_ref": self._control_ref[ref_at]}
         costs = stage_costs_at(
             new,
             controls,
@@ -408,8 +415,12 @@ class WorldBatch:
             self.active,
             road=road,
             proximity=self._proximity,
+            **frames,
         )
-        step_rewards = rewards(x_before, new[..., 0], costs, collision, off_road, self._step_length, self._weights)
+        x_after = new[..., 0]
+        if self.road.closed:  # the distance gained along the ring's reference line
+            x_before, x_after = np.zeros_like(x_after), self.road.progress(states, new)
+        step_rewards = rewards(x_before, x_after, costs, collision, off_road, self._step_length, self._weights)
         on_collision, on_off_road = self._terminate
         terminated = np.zeros((b, n), dtype=bool)
         if on_collision:

@@ -1,5 +1,5 @@
 """The ``ring`` scenario: its config, road, starts, landmarks and frames; its logs (schema 3) and
-older logs; the batched env's refusal; loop closures (revisited landmark ids, one variable each);
+older logs; the batched env's transitions; loop closures (revisited landmark ids, one variable each);
 and feedback Nash drivers driving two laps on it."""
 
 from __future__ import annotations
@@ -94,13 +94,10 @@ def _with_header(src, dst, version=None, drop=()):
     return dst
 
 
-def test_the_batched_env_refuses_the_ring_with_a_clear_error():
-    import gymnasium as gym
+def test_the_batched_env_makes_the_single_envs_transitions_on_the_ring():
+    from tests.gtpslam_env.envs.test_vector_env import run_against_single_envs
 
-    with pytest.raises(ConfigError, match="does not support scenario 'ring'"):
-        gym.make_vec(
-            "gtpslam_env/Highway-v0", num_envs=2, vectorization_mode="vector_entry_point", config={"scenario": "ring"}
-        )
+    run_against_single_envs({"scenario": "ring", "horizon": 40, "opponent": "lane-keeping"}, 2, 45)
 
 
 def test_the_ego_revisits_its_lap_1_landmarks_under_their_ids():
