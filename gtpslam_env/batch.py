@@ -155,7 +155,7 @@ def contacts(
     """Per-vehicle collision and off-road flags ``(..., N)`` of the driving vehicles (``active``
     ``(..., N)``) at ``states`` ``(..., N, 3)``.
 
-    Off road: :meth:`gtpslam_env.road.StraightRoad.off_road` (or ``RingRoad``'s) (the centre beyond a road edge). Collision:
+    Off road: the road's :meth:`~gtpslam_env.road.StraightRoad.off_road` (the centre beyond an edge). Collision:
     a distance pre-filter on the ``pairs`` (``np.triu_indices(N, 1)``), then the exact rectangle
     test (:func:`rectangles_overlap`) of the close pairs.
     """
