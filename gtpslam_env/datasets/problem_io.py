@@ -33,6 +33,7 @@ from gtpslam_env.game import Observations
 from gtpslam_env.log_io import LogFormatError
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.problem import Problem
+from gtpslam_env.road import RingRoad, Road, StraightRoad
 
 SCHEMA = "gtpslam-env/problem"
 SCHEMA_VERSION = 1
@@ -77,6 +78,7 @@ def write_problem(problem: Problem, path: str | os.PathLike, config: dict[str, A
         "version": SCHEMA_VERSION,
         "observer": int(problem.observer),
         "n_landmarks": int(problem.n_landmarks),
+        "road": _road_header(problem.road),
         "config": config or {},
     }
     arrays["header"] = np.array(json.dumps(header))
@@ -118,6 +120,7 @@ def read_problem(path: str | os.PathLike) -> Problem:
             raise ValueError("landmark_ids are not distinct ids >= 0 in ascending order")
         if n and (last.min() < -1 or last.max() > k1 - 1):
             raise ValueError(f"last_sensed_steps holds a step outside [-1, {k1 - 1}]")
+        road = _road_from_header(header.get("road"))
     except (KeyError, ValueError, TypeError, IndexError) as exc:
         raise ProblemFormatError(f"{path}: {exc}") from exc
     return Problem(
@@ -128,7 +131,41 @@ def read_problem(path: str | os.PathLike) -> Problem:
         observer=observer,
         landmark_ids=ids.astype(np.int64),
         last_sensed_steps=last.astype(np.int64),
+        road=road,
     )
+
+
+def _road_header(road: Road | None) -> dict[str, Any] | None:
+    """The road description as JSON (:mod:`gtpslam_env.road`; ``None`` for none)."""
+    if road is None:
+        return None
+    out: dict[str, Any] = {
+        "shape": "ring" if isinstance(road, RingRoad) else "straight",
+        "lane_centers": [float(c) for c in road.lane_centers],
+        "lane_width": float(road.lane_width),
+    }
+    if isinstance(road, RingRoad):
+        out["radius"] = float(road.radius)
+    else:
+        out["ramp_end"] = None if road.ramp_end is None else float(road.ramp_end)
+    return out
+
+
+def _road_from_header(value: Any) -> Road | None:
+    """The inverse of :func:`_road_header`; ``ValueError`` naming what is wrong."""
+    if value is None:
+        return None
+    if not isinstance(value, dict) or value.get("shape") not in ("straight", "ring"):
+        raise ValueError(f"header road = {value!r} is not a road description (shape 'straight' or 'ring')")
+    try:
+        centers = np.asarray(value["lane_centers"], dtype=float)
+        width = float(value["lane_width"])
+        if value["shape"] == "ring":
+            return RingRoad(float(value["radius"]), centers, width)
+        ramp = value.get("ramp_end")
+        return StraightRoad(centers, width, None if ramp is None else float(ramp))
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"header road = {value!r} lacks or mistypes {exc}") from exc
 
 
 def _load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:

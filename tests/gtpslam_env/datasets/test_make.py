@@ -21,7 +21,9 @@ from gtpslam_env.datasets import (
     read_problem,
 )
 from gtpslam_env.datasets.make import sha256_file
+from gtpslam_env.datasets.problem_io import write_problem
 from gtpslam_env.datasets.seeds import split_seed
+from gtpslam_env.road import RingRoad, StraightRoad
 from tests.gtpslam_env.datasets.conftest import SHORT
 from tests.helpers import assert_same
 
@@ -51,6 +53,22 @@ def test_public_problem_is_the_logs_problem(split):
     for eid, problem in problems.items():
         assert_same(problem, logs[eid].problem(), eid)
         assert logs[eid].seed == split_seed("test", "highway", logs[eid].config["noise_std"], 0)
+
+
+@pytest.mark.parametrize(
+    "road",
+    [
+        StraightRoad(np.array([0.0, 4.0, 8.0]), 4.0, ramp_end=300.0),
+        RingRoad(120.0, np.array([0.0, 4.0, 8.0]), 4.0),
+        None,
+    ],
+    ids=["ramp", "ring", "none"],
+)
+def test_a_problem_file_keeps_its_road(split, tmp_path, road):
+    root, _ = split
+    problem = replace(next(iter(load_problems(root / "public").values())), road=road)
+    write_problem(problem, tmp_path / "p.npz")
+    assert_same(read_problem(tmp_path / "p.npz"), problem)
 
 
 def _public_bytes_and_values(folder: Path) -> tuple[bytes, np.ndarray]:
