@@ -49,6 +49,7 @@ import numpy as np
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.config import ConfigError
 from gtpslam_env.game import Game, stage_proximity
+from gtpslam_env.observation import physical
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.solver import GameSolution
 from gtpslam_env.solver.lq import (
@@ -426,7 +427,7 @@ class NashFeedbackAgent:
         self.n = scenario.n_vehicles
         self.step = 0
         self._others = np.array([j for j in range(self.n) if j != self.agent_index], dtype=np.int64)
-        cfg = scenario.config
+        cfg = self._config = scenario.config
         self._mask_is_active = cfg.get("vehicle_sensing_range") is None and cfg.get("vehicle_field_of_view") is None
 
     def reset(self) -> None:
@@ -474,6 +475,7 @@ class NashFeedbackAgent:
         states = nominal.copy()
         if observation is None:
             raise FeedbackNashError(self.seed, k, "neither world_states nor an observation was given")
+        observation = physical(observation, self._config)
         own = np.asarray(observation["state"], dtype=float)
         states[self.agent_index] = own
         others = np.array([j for j in range(self.n) if j != self.agent_index], dtype=np.int64)

@@ -19,6 +19,7 @@ from gtpslam_env import sensors
 from gtpslam_env.config import validate_config
 from gtpslam_env.dynamics import rollout
 from gtpslam_env.game import Game
+from gtpslam_env.observation import physical
 from gtpslam_env.scenario import Scenario, make_scenario
 from gtpslam_env.solver import GameSolution, solve_ibr, solve_potential
 
@@ -262,6 +263,7 @@ class RecedingHorizonNashAgent:
         self.n = scenario.n_vehicles
         self.step = 0
         self._guess = scenario.nominal_initial_states.copy()
+        self._config = scenario.config
 
     def __call__(self, observation: Any, step: int | None = None) -> np.ndarray:
         if step is not None:
@@ -280,6 +282,7 @@ class RecedingHorizonNashAgent:
             states = plan.states[:, offset].copy()
         else:
             states = self._guess.copy()
+        observation = physical(observation, self._config)
         own = np.asarray(observation["state"], dtype=float)
         states[self.agent_index] = own
         others = np.array([j for j in range(self.n) if j != self.agent_index])

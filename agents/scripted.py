@@ -5,7 +5,9 @@ episode as ``cls(scenario, agent_index, **options)`` and called
 ``policy(observation, step)`` (or ``policy.act(...)``; ``step`` may be left out) once per
 step, returning a yaw-rate action of shape ``(1,)`` (``float32``, within
 ``[-max_yaw_rate, max_yaw_rate]``). The observation may be the dict or the flat vector of
-``config["observation"] = "flat"`` (see :mod:`gtpslam_env.observation`).
+``config["observation"] = "flat"`` (see :mod:`gtpslam_env.observation`), normalised or not as
+the scenario's config has it (``config["normalize_observation"]``): the drivers read it in metres
+and radians (:func:`gtpslam_env.observation.physical`).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.observation import flat_layout
+from gtpslam_env.observation import active_normalization, flat_layout
 from gtpslam_env.scenario import Scenario
 
 
@@ -41,7 +43,9 @@ class LaneKeepingAgent:
     ``y_target`` is the driver's own lane target now, read from the observation's
     ``"lane_target"`` (its first entry) and ``(p_y, θ)`` from its ``"state"`` (the vehicle's
     own true state). A flat observation (``config["observation"] = "flat"``) is unflattened
-    with the scenario's config. Given an observation without ``"lane_target"``, the target
+    with the scenario's config, and a normalised one (``config["normalize_observation"]``, the
+    default) is read back in metres and radians with the scenario's constants. Given an
+    observation without ``"lane_target"``, the target
     is the scenario's lane plan (with the driver's hidden lane offset:
     ``scenario.true_game.lane_targets``) at step ``k``: the ``step`` passed in or, when it is
     left out, the number of calls since construction (one per step: make one agent per
@@ -75,6 +79,13 @@ class LaneKeepingAgent:
         layout = flat_layout(scenario.config)
         self._flat_size = next(reversed(layout.values()))[0].stop
         self._state_slice, self._target_index = layout["state"][0], layout["lane_target"][0].start
+        norm = active_normalization(scenario.config)
+        # (offset, scale) of p_y, θ and the lane target: the observation's normalisation undone
+        self._units = None
+        if norm is not None:
+            state_off, state_scale = norm.offset["state"], norm.scale["state"]
+            target_off, target_scale = norm.offset["lane_target"][0], norm.scale["lane_target"][0]
+            self._units = (state_off[1], state_scale[1], state_scale[2], target_off, target_scale)
 
     def reset(self) -> None:
         """Start again at step 0."""
@@ -84,15 +95,22 @@ class LaneKeepingAgent:
         """The yaw rate ``(1,)`` for an observation (dict or flat) of state ``step`` (default: the call count)."""
         if step is not None:
             self.step = int(step)
+        units = self._units
         if isinstance(observation, np.ndarray) and observation.shape == (self._flat_size,):
             _, y, theta = observation[self._state_slice].astype(float)
             target = float(observation[self._target_index])
+            if units is not None:
+                target = target * units[4] + units[3]
         else:
             _, y, theta = np.asarray(observation["state"], dtype=float)
             if "lane_target" in observation:
                 target = float(observation["lane_target"][0])
+                if units is not None:
+                    target = target * units[4] + units[3]
             else:
                 target = self.lane_targets[min(self.step, self.lane_targets.shape[0] - 1)]
+        if units is not None:
+            y, theta = y * units[1] + units[0], theta * units[2]
         self.step += 1
         omega = lane_keeping_yaw_rate(y, theta, target, self.gain_lateral, self.gain_heading, self.max_yaw_rate)
         return np.array([omega], dtype=np.float32)

@@ -34,7 +34,7 @@ from gtpslam_env.config import horizon, vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import stage_costs_at, stage_proximity
 from gtpslam_env.noise import SensorNoise
-from gtpslam_env.observation import flat_layout, flatten_frame, lane_target_table
+from gtpslam_env.observation import active_normalization, flat_layout, flatten_frame, lane_target_table
 from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.scenario import StraightRoad, make_scenario, random_streams
 
@@ -225,6 +225,7 @@ class WorldBatch:
         self._max_yaw_rate = float(config["max_yaw_rate"])
         self._flat = config["observation"] == "flat"
         self._layout = flat_layout(config)
+        self._norm = active_normalization(config)
         self._progress = np.arange(k_max + 1, dtype=float) / k_max
         # the sensor draw of one state: (N, L, 2) then (N, N-1, 2); the observed (kept) columns
         self._sensor_size = n * n_lm * 2 + n * (n - 1) * 2
@@ -475,10 +476,12 @@ class WorldBatch:
             "lane_target": self._lane_target_table[rows, k, 0],
             "progress": self._progress[k][:, None],
             "landmarks": obs["landmarks"][rows, 0],
-            "landmarks_mask": obs["landmarks_mask"][rows, 0].view(np.int8),
+            "landmarks_mask": obs["landmarks_mask"][rows, 0].astype(np.float64),
             "vehicles": obs["vehicles"][rows, 0],
-            "vehicles_mask": obs["vehicles_mask"][rows, 0].view(np.int8),
+            "vehicles_mask": obs["vehicles_mask"][rows, 0].astype(np.float64),
         }
+        if self._norm is not None:
+            parts = self._norm.apply(parts)
         return flatten_frame(parts, self._layout) if self._flat else parts
 
     def episode_log(self, world: int) -> Any:

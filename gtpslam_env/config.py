@@ -90,6 +90,9 @@ def default_config() -> dict[str, Any]:
         "terminate_on_collision": True,
         "terminate_off_road": True,
         "observation": "dict",  # "dict" | "flat": one Box per agent (gtpslam_env.observation)
+        # scale every observation entry to about [-1, 1] by constants of the config (as highway-env
+        # does; gtpslam_env.observation.normalization); False: metres, radians and seconds
+        "normalize_observation": True,
         # --- the RL reward (gtpslam_env.reward) -----------------------------------
         "reward_progress_weight": 1.0,  # per step-length v·dt of progress along the road
         "reward_cost_weight": 0.5,  # bound of the stage-cost term w_c · c/(c + c_half)
@@ -264,6 +267,7 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "terminate_on_collision": _boolean,
     "terminate_off_road": _boolean,
     "observation": _choice("dict", "flat"),
+    "normalize_observation": _boolean,
     "reward_progress_weight": _number(0.0),
     "reward_cost_weight": _number(0.0),
     "reward_cost_scale": _number(0.0, strict_lo=True),

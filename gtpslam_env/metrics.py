@@ -359,12 +359,17 @@ def lane_changes(y: np.ndarray, centers: np.ndarray, start_lane: int, settle: fl
     return count
 
 
-def closest_approach(states: np.ndarray, finish_steps: np.ndarray) -> tuple[float, int, int, int]:
-    """Smallest distance between two vehicles while both drove: ``(d, i, j, step)``."""
+def closest_approach(
+    states: np.ndarray, finish_steps: np.ndarray, vehicle: int | None = None
+) -> tuple[float, int, int, int]:
+    """Smallest distance between two vehicles' centres while both drove: ``(d, i, j, step)``
+    (``(inf, -1, -1, -1)`` without a pair). ``vehicle``: only the pairs with that vehicle."""
     best = (float("inf"), -1, -1, -1)
     last = states.shape[1] - 1
     for i in range(states.shape[0]):
         for j in range(i + 1, states.shape[0]):
+            if vehicle is not None and vehicle not in (i, j):
+                continue
             end = min(
                 last if finish_steps[i] < 0 else finish_steps[i], last if finish_steps[j] < 0 else finish_steps[j]
             )

@@ -14,11 +14,11 @@ key               shape      content
 ``progress``      (1,)       ``k / K``: how far through the episode (0 at reset, 1 at the horizon)
 ``landmarks``     (L, 2)     its noisy ``(range [m], bearing [rad])`` return of landmark ``l`` (slot
                              ``l`` is landmark ``l``), zeros where there is no return
-``landmarks_mask`` (L,) int8 1 where slot ``l`` holds a return (within ``sensing_range`` and
-                             ``field_of_view``), else 0
+``landmarks_mask`` (L,)      1.0 where slot ``l`` holds a return (within ``sensing_range`` and
+                             ``field_of_view``), else 0.0
 ``vehicles``      (N-1, 2)   the other vehicles' noisy planar positions in its frame,
                              ``R(θ)ᵀ (p_j − p)``, in index order, zeros where there is no return
-``vehicles_mask`` (N-1,) int8 1 where that slot holds a return (that vehicle, and the observer, still
+``vehicles_mask`` (N-1,)     1.0 where that slot holds a return (that vehicle, and the observer, still
                              drive and it is within ``vehicle_sensing_range``/``vehicle_field_of_view``)
 ================= ========== =====================================================================
 
@@ -39,9 +39,38 @@ state instead of the truth and the returns (:func:`estimated_entries`,
 :func:`with_estimate`): its own estimated state, and every other vehicle's estimated
 position in its estimated frame, ``R(θ̂)ᵀ (p̂_j − p̂)``, for every vehicle (the belief
 exists where there is no return); ``vehicles_mask`` still marks the vehicles sensed at
-that step. Masks are ``int8`` 0/1 boxes in the
-dict (``MultiBinary`` cannot have zero entries). Noisy values are unbounded (Gaussian noise);
+that step. Masks are float64 0.0/1.0 boxes in the dict (``MultiBinary`` cannot have zero
+entries, and a learner takes floats). Noisy values are unbounded (Gaussian noise);
 ``"state"`` is bounded by how far a vehicle can drive in the horizon.
+
+Normalisation (``config["normalize_observation"]``, on by default, as highway-env's
+observations are): every entry a policy is given is ``(value − offset) / scale``, with
+constants from the config (:func:`normalization`; ``W = lanes_count·lane_width`` the road
+width, ``y_c = (lanes_count − 1)·lane_width / 2`` the road's centre line, ``v`` the fastest
+vehicle's speed):
+
+================= ================================ ==========================================
+key               offset                           scale
+================= ================================ ==========================================
+``state``         ``(road_length/2, y_c, 0)``      ``(road_length/2, W/2, π)``: the stretch
+                                                   to ``[−1, 1]`` in x, the road's edges to
+                                                   ±1 in y, heading ``[−π, π)`` to ``[−1, 1)``
+``lane_target``   ``(y_c, y_c, 0)``                ``(W/2, W/2, K·dt)``
+``progress``      0                                1 (already in ``[0, 1]``)
+``landmarks``     0                                ``(R, π)``: ``R = sensing_range`` (the
+                                                   road length when unlimited)
+``vehicles``      0                                ``(D, W)``: ``D`` = 5 s of driving at
+                                                   ``v`` (150 m by default, highway-env's
+                                                   range), or ``vehicle_sensing_range`` if
+                                                   shorter; lateral offsets to ±1 across the road
+masks             0                                1
+================= ================================ ==========================================
+
+The observation spaces' bounds are scaled alike. With ``normalize_observation = False``
+entries are in metres, radians and seconds. :func:`physical` turns an observation (dict or
+flat, either units) back into a dict in metres and radians: the scripted drivers of
+:mod:`agents` read it. The simulator's :class:`SensorFrame` keeps the physical arrays
+(the renderer draws them) and the normalised ones beside them.
 
 This module does not import highway-env.
 """
@@ -84,22 +113,90 @@ class SensorFrame:
     lane_target: np.ndarray  # (N, 3)
     progress: np.ndarray  # (N, 1)
     landmarks: np.ndarray  # (N, L, 2)
-    landmarks_mask: np.ndarray  # (N, L) int8
+    landmarks_mask: np.ndarray  # (N, L) float64 0/1
     vehicles: np.ndarray  # (N, N-1, 2)
-    vehicles_mask: np.ndarray  # (N, N-1) int8
+    vehicles_mask: np.ndarray  # (N, N-1) float64 0/1
     flat: np.ndarray | None = None  # (N, D) float32
+    # the keys as a policy gets them (normalised, :func:`normalization`), batched like the fields
+    # above; None: the fields themselves (config["normalize_observation"] off)
+    scaled: Mapping[str, np.ndarray] | None = None
+
+    def physical_observation(self, i: int) -> dict[str, np.ndarray]:
+        """Vehicle ``i``'s observation dict in metres and radians (views into the frame)."""
+        return {key: getattr(self, key)[i] for key in OBSERVATION_KEYS}
 
     def observation(self, i: int) -> dict[str, np.ndarray]:
-        """Vehicle ``i``'s observation dict (views into the frame)."""
+        """Vehicle ``i``'s observation dict as a policy gets it (normalised with
+        ``config["normalize_observation"]``; views into the frame)."""
+        if self.scaled is None:
+            return self.physical_observation(i)
+        return {key: self.scaled[key][i] for key in OBSERVATION_KEYS}
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """The observation's affine scaling: ``normalised = (physical − offset) / scale`` per key.
+
+    ``offset`` and ``scale`` map the scaled keys (``state``, ``lane_target``, ``landmarks``,
+    ``vehicles``) to arrays of the key's last axis, so one :class:`Normalization` applies to one
+    vehicle's entries and to batches alike; the other keys (``progress``, the masks) are already
+    in ``[0, 1]`` and pass unchanged. Built by :func:`normalization`.
+    """
+
+    offset: Mapping[str, np.ndarray]
+    scale: Mapping[str, np.ndarray]
+
+    def apply(self, parts: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The normalised entries of ``parts`` (physical; any of the keys, any leading axes): new arrays."""
+        return {k: (v - self.offset[k]) / self.scale[k] if k in self.scale else v for k, v in parts.items()}
+
+    def invert(self, parts: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The physical entries (metres, radians, seconds) of normalised ``parts``: new arrays."""
         return {
-            "state": self.state[i],
-            "lane_target": self.lane_target[i],
-            "progress": self.progress[i],
-            "landmarks": self.landmarks[i],
-            "landmarks_mask": self.landmarks_mask[i],
-            "vehicles": self.vehicles[i],
-            "vehicles_mask": self.vehicles_mask[i],
+            k: np.asarray(v, dtype=float) * self.scale[k] + self.offset[k] if k in self.scale else v
+            for k, v in parts.items()
         }
+
+
+def normalization(config: Mapping[str, Any]) -> Normalization:
+    """The observation's scaling constants for a validated config (see the module docstring's
+    table), whether or not ``config["normalize_observation"]`` applies them."""
+    lanes, width = int(config["lanes_count"]), float(config["lane_width"])
+    half_road, centre = lanes * width / 2.0, (lanes - 1) * width / 2.0
+    half_length = float(config["road_length"]) / 2.0
+    sensing = config["sensing_range"]
+    landmark_range = float(config["road_length"] if sensing is None else sensing)
+    vehicle_range = 5.0 * float(vehicle_speeds(config).max())
+    if config["vehicle_sensing_range"] is not None:
+        vehicle_range = min(vehicle_range, float(config["vehicle_sensing_range"]))
+    return Normalization(
+        offset={
+            "state": np.array([half_length, centre, 0.0]),
+            "lane_target": np.array([centre, centre, 0.0]),
+            "landmarks": np.zeros(2),
+            "vehicles": np.zeros(2),
+        },
+        scale={
+            "state": np.array([half_length, half_road, math.pi]),
+            "lane_target": np.array([half_road, half_road, horizon(config) * float(config["dt"])]),
+            "landmarks": np.array([landmark_range, math.pi]),
+            "vehicles": np.array([vehicle_range, 2.0 * half_road]),
+        },
+    )
+
+
+def active_normalization(config: Mapping[str, Any]) -> Normalization | None:
+    """:func:`normalization` of a config with ``normalize_observation`` on, else ``None`` (also for
+    a config saved before the key existed: its observations were physical)."""
+    return normalization(config) if config.get("normalize_observation", False) else None
+
+
+def physical(observation: Mapping[str, np.ndarray] | np.ndarray, config: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """An observation of ``config`` (the dict or the flat vector, normalised or not, as the
+    config has it) as a dict in metres, radians and seconds (new arrays where scaled)."""
+    parts = unflatten(observation, config) if isinstance(observation, np.ndarray) else dict(observation)
+    norm = active_normalization(config)
+    return parts if norm is None else norm.invert(parts)
 
 
 def flatten_frame(parts: Mapping[str, np.ndarray], layout: Mapping[str, tuple[slice, tuple[int, ...]]]) -> np.ndarray:
@@ -113,7 +210,8 @@ def flatten_frame(parts: Mapping[str, np.ndarray], layout: Mapping[str, tuple[sl
 
 
 def observation_spaces(config: Mapping[str, Any]) -> dict[str, spaces.Box]:
-    """The component spaces of one vehicle's observation (the dict form) for a validated config."""
+    """The component spaces of one vehicle's observation (the dict form) for a validated config
+    (their bounds normalised with ``config["normalize_observation"]``)."""
     n = len(config["start_lanes"])
     n_landmarks = int(config["landmarks_count"])
     k = horizon(config)
@@ -124,17 +222,21 @@ def observation_spaces(config: Mapping[str, Any]) -> dict[str, spaces.Box]:
     state_high = np.array([offsets.max() + reach, top + reach, math.pi])
     lm_low = np.tile([-np.inf, -math.pi], (n_landmarks, 1))
     lm_high = np.tile([np.inf, math.pi], (n_landmarks, 1))
-    return {
-        "state": spaces.Box(state_low, state_high, dtype=np.float64),
-        "lane_target": spaces.Box(
-            np.array([-np.inf, -np.inf, 0.0]), np.array([np.inf, np.inf, k * config["dt"]]), dtype=np.float64
-        ),
-        "progress": spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float64),
-        "landmarks": spaces.Box(lm_low, lm_high, shape=(n_landmarks, 2), dtype=np.float64),
-        "landmarks_mask": spaces.Box(0, 1, shape=(n_landmarks,), dtype=np.int8),
-        "vehicles": spaces.Box(-np.inf, np.inf, shape=(n - 1, 2), dtype=np.float64),
-        "vehicles_mask": spaces.Box(0, 1, shape=(n - 1,), dtype=np.int8),
+    bounds = {
+        "state": (state_low, state_high),
+        "lane_target": (np.array([-np.inf, -np.inf, 0.0]), np.array([np.inf, np.inf, k * config["dt"]])),
+        "progress": (np.zeros(1), np.ones(1)),
+        "landmarks": (lm_low, lm_high),
+        "landmarks_mask": (np.zeros(n_landmarks), np.ones(n_landmarks)),
+        "vehicles": (np.full((n - 1, 2), -np.inf), np.full((n - 1, 2), np.inf)),
+        "vehicles_mask": (np.zeros(n - 1), np.ones(n - 1)),
     }
+    norm = active_normalization(config)
+    if norm is not None:
+        low = norm.apply({key: lo for key, (lo, _) in bounds.items()})
+        high = norm.apply({key: hi for key, (_, hi) in bounds.items()})
+        bounds = {key: (low[key], high[key]) for key in bounds}
+    return {key: spaces.Box(lo, hi, dtype=np.float64) for key, (lo, hi) in bounds.items()}
 
 
 def flat_layout(config: Mapping[str, Any]) -> dict[str, tuple[slice, tuple[int, ...]]]:
@@ -220,11 +322,15 @@ def with_estimate(
     states: np.ndarray,
     i: int,
     layout: Mapping[str, tuple[slice, tuple[int, ...]]] | None = None,
+    norm: Normalization | None = None,
 ) -> dict[str, np.ndarray] | np.ndarray:
     """Vehicle ``i``'s observation with ``state`` and ``vehicles`` from estimated states ``(N, 3)``
-    (:func:`estimated_entries`); a new dict, or with ``layout`` (:func:`flat_layout`) a new flat
-    float32 row. ``observation`` itself is left as it was."""
+    (:func:`estimated_entries`, normalised by ``norm`` if given, as ``observation`` is); a new
+    dict, or with ``layout`` (:func:`flat_layout`) a new flat float32 row. ``observation`` itself
+    is left as it was."""
     entries = estimated_entries(states, i)
+    if norm is not None:
+        entries = norm.apply(entries)
     if layout is None:
         return {**observation, **entries}
     flat = np.array(observation, dtype=np.float32, copy=True)

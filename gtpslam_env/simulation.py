@@ -50,7 +50,14 @@ from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game, stage_costs_at, stage_proximity, stage_road
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.noise import SensorNoise
-from gtpslam_env.observation import SensorFrame, flat_layout, flatten_frame, lane_target_table, progress_table
+from gtpslam_env.observation import (
+    SensorFrame,
+    active_normalization,
+    flat_layout,
+    flatten_frame,
+    lane_target_table,
+    progress_table,
+)
 from gtpslam_env.recorder import EpisodeRecorder
 from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.scenario import Scenario, make_scenario, random_streams
@@ -103,6 +110,7 @@ class Simulation:
         self._pairs = np.triu_indices(n, 1)
         self._flat = config["observation"] == "flat"
         self._flat_layout = flat_layout(config)
+        self._norm = active_normalization(config)
         self._weights = RewardWeights.from_config(config)
         self._process_std = np.asarray(config["process_noise_std"], dtype=float)
         self._process_on = bool(np.any(self._process_std > 0.0))
@@ -238,11 +246,14 @@ class Simulation:
             "lane_target": self._lane_target_table[k],
             "progress": self._progress_table[k],
             "landmarks": z,
-            "landmarks_mask": lm_mask.view(np.int8),
+            "landmarks_mask": lm_mask.astype(np.float64),
             "vehicles": zr,
-            "vehicles_mask": rel_mask.view(np.int8),
+            "vehicles_mask": rel_mask.astype(np.float64),
         }
-        self.frame = SensorFrame(**parts, flat=flatten_frame(parts, self._flat_layout) if self._flat else None)
+        scaled = None if self._norm is None else self._norm.apply(parts)
+        seen = parts if scaled is None else scaled
+        flat = flatten_frame(seen, self._flat_layout) if self._flat else None
+        self.frame = SensorFrame(**parts, flat=flat, scaled=scaled)
 
     def contacts(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-vehicle collision and off-road flags ``(N,)`` of the driving vehicles at ``states`` ``(N, 3)``

@@ -31,6 +31,8 @@ _LAZY = {
     "GUARD": "stats",
     "ABLATION": "stats",
     "REFERENCE": "stats",
+    "bootstrap_ci": "stats",
+    "bootstrap_mean_ci": "stats",
     "bootstrap_median_ci": "stats",
     "paired_comparison": "stats",
     "sign_test": "stats",

@@ -1,4 +1,4 @@
-"""The benchmark's statistics: bootstrap intervals (of the median, of the gap closed), a paired
+"""The benchmark's statistics: bootstrap intervals (of the median or mean, of the gap closed), a paired
 sign test, and the summary of the rows per (σ, estimator) built on them (:func:`summarise`).
 
 The interval and test functions are plain functions of arrays, deterministic for a given
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,14 +22,16 @@ BOOTSTRAP_SEED = 0
 CONFIDENCE = 0.95
 
 
-def bootstrap_median_ci(
+def bootstrap_ci(
     values: np.ndarray,
+    statistic: Callable[..., np.ndarray] = np.median,
     *,
     confidence: float = CONFIDENCE,
     resamples: int = BOOTSTRAP_RESAMPLES,
     seed: int = BOOTSTRAP_SEED,
 ) -> tuple[float, float]:
-    """The percentile-bootstrap ``confidence`` interval of the median of ``values``.
+    """The percentile-bootstrap ``confidence`` interval of ``statistic`` (``np.median``,
+    ``np.mean``: a reduction taking ``axis=``) of ``values``.
 
     ``resamples`` resamples with replacement, drawn from a generator seeded with ``seed``:
     the same values give the same interval. Non-finite values are dropped; with none left
@@ -43,10 +46,34 @@ def bootstrap_median_ci(
     if x.size == 0:
         return float("nan"), float("nan")
     rng = np.random.default_rng(seed)
-    medians = np.median(x[rng.integers(0, x.size, size=(resamples, x.size))], axis=1)
+    stats = statistic(x[rng.integers(0, x.size, size=(resamples, x.size))], axis=1)
     alpha = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(medians, [alpha, 1.0 - alpha])
+    lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
+
+
+def bootstrap_median_ci(
+    values: np.ndarray,
+    *,
+    confidence: float = CONFIDENCE,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """The percentile-bootstrap ``confidence`` interval of the median of ``values``
+    (:func:`bootstrap_ci` with ``np.median``)."""
+    return bootstrap_ci(values, np.median, confidence=confidence, resamples=resamples, seed=seed)
+
+
+def bootstrap_mean_ci(
+    values: np.ndarray,
+    *,
+    confidence: float = CONFIDENCE,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """The percentile-bootstrap ``confidence`` interval of the mean of ``values`` (a rate, for
+    0/1 values; :func:`bootstrap_ci` with ``np.mean``)."""
+    return bootstrap_ci(values, np.mean, confidence=confidence, resamples=resamples, seed=seed)
 
 
 def bootstrap_gap_closed_ci(

@@ -16,7 +16,13 @@ from gtpslam_env.envs._online_hook import current_estimate, make_online_hook, on
 from gtpslam_env.errors import ActionError, AgentKeyError, EpisodeOverError
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
-from gtpslam_env.observation import flat_layout, observation_space, observation_spaces, with_estimate
+from gtpslam_env.observation import (
+    active_normalization,
+    flat_layout,
+    observation_space,
+    observation_spaces,
+    with_estimate,
+)
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
 
@@ -191,7 +197,7 @@ class HighwayParallelEnv(ParallelEnv):
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
         self.observation_spaces = {a: observation_space(cfg) for a in self.possible_agents}
         self.action_spaces = {a: action_space(cfg["max_yaw_rate"]) for a in self.possible_agents}
-        state_box = observation_spaces(cfg)["state"]
+        state_box = observation_spaces({**cfg, "normalize_observation": False})["state"]  # state() is physical
         n = len(self.possible_agents)
         self.state_space = spaces.Box(np.tile(state_box.low, (n, 1)), np.tile(state_box.high, (n, 1)), dtype=np.float64)
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
@@ -201,6 +207,7 @@ class HighwayParallelEnv(ParallelEnv):
         self._observer = self.possible_agents[cfg["observer"]]
         self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._layout = flat_layout(cfg) if self._flat else None
+        self._norm = active_normalization(cfg)
         self._who = {a: f"actions[{a!r}]" for a in self.possible_agents}
 
     def observation_space(self, agent: str) -> spaces.Space:
@@ -251,7 +258,7 @@ class HighwayParallelEnv(ParallelEnv):
         infos[agent]["estimate"] = self._online.info()
         if self._estimate_observation:
             i = self._index[agent]
-            observations[agent] = with_estimate(observations[agent], self._online.states, i, self._layout)
+            observations[agent] = with_estimate(observations[agent], self._online.states, i, self._layout, self._norm)
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Apply one yaw rate per live agent (see the class docstring) and advance 5 Hz."""
@@ -346,7 +353,8 @@ class HighwayParallelEnv(ParallelEnv):
         return online_run(self._online, self.sim)
 
     def state(self) -> np.ndarray:
-        """The global state: every vehicle's true state ``(N, 3)`` (for centralised critics)."""
+        """The global state: every vehicle's true state ``(N, 3)`` in metres and radians, whatever
+        ``config["normalize_observation"]`` (for centralised critics)."""
         if self.sim.states is None:
             raise EpisodeOverError("no episode yet: call reset() first")
         return self.sim.states.copy()

@@ -17,7 +17,7 @@ from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
-from gtpslam_env.observation import flat_layout, observation_space, with_estimate
+from gtpslam_env.observation import active_normalization, flat_layout, observation_space, with_estimate
 from gtpslam_env.opponents import act, batch_opponent, has_batch_opponent, make_opponent, opponent_class
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
@@ -302,6 +302,7 @@ class HighwaySlamEnv(gym.Env):
             ]
         self._flat = cfg["observation"] == "flat"
         self._layout = flat_layout(cfg) if self._flat else None
+        self._norm = active_normalization(cfg)
         info = {"step": 0, "collision": bool(sim.collision[0]), "off_road": bool(sim.off_road[0])}
         if self._online is not None:
             self._online.start(sim)
@@ -314,7 +315,7 @@ class HighwaySlamEnv(gym.Env):
         frame = self.sim.frame
         observation = frame.flat[0] if self._flat else frame.observation(0)
         if self._estimate_observation:
-            return with_estimate(observation, self._online.states, 0, self._layout)
+            return with_estimate(observation, self._online.states, 0, self._layout, self._norm)
         return observation
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray] | np.ndarray, float, bool, bool, dict[str, Any]]:

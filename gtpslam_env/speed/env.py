@@ -130,17 +130,20 @@ def vector_env_speed(num_envs: int, steps: int, seed: int = 0, config: dict | No
 
     import gtpslam_env  # noqa: F401  (registers the ids)
     from agents.scripted import lane_keeping_yaw_rate
+    from gtpslam_env.observation import physical
 
     envs = gym.make_vec(
         "gtpslam_env/Highway-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", config=config
     )
     opponent = envs.unwrapped.env_config["opponent"]
     bound = float(envs.single_action_space.high[0])
+    cfg = envs.unwrapped.env_config
     observations, _ = envs.reset(seed=seed)
     ends = 0
     start = time.perf_counter()
     for _ in range(steps):
-        state, target = observations["state"], observations["lane_target"][:, 0]
+        seen = physical(observations, cfg)  # metres and radians (the observation is normalised by default)
+        state, target = seen["state"], seen["lane_target"][:, 0]
         actions = lane_keeping_yaw_rate(state[:, 1], state[:, 2], target, 0.06, 2.7, bound)[:, None]
         observations, _, terminated, truncated, _ = envs.step(actions.astype(np.float32))
         ends += int(np.count_nonzero(terminated | truncated))

@@ -15,7 +15,7 @@ from tests.helpers import lane_keeping_drivers
 
 @pytest.mark.slow
 def test_lane_target_and_progress_show_the_plan_and_the_time():
-    env = gtpslam_env.parallel_env()
+    env = gtpslam_env.parallel_env(config={"normalize_observation": False})
     observations, _ = env.reset(seed=0)
     # default plan: vehicle_0 from lane 1 (y = 4) to lane 0 at step 40; vehicle_2 from 2 to 1 at step 90
     np.testing.assert_allclose(observations["vehicle_0"]["lane_target"], [4.0, 0.0, 40 * 0.2])

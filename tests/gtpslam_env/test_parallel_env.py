@@ -63,7 +63,7 @@ def test_spaces_are_cached_and_contain_every_observation():
 
 
 def test_observation_content_matches_truth_and_masks():
-    env = gtpslam_env.parallel_env(config={"noise_std": 1e-6})
+    env = gtpslam_env.parallel_env(config={"noise_std": 1e-6, "normalize_observation": False})
     observations, _ = env.reset(seed=2)
     states = env.state()
     sc = env.scenario
@@ -71,7 +71,7 @@ def test_observation_content_matches_truth_and_masks():
         obs = observations[agent]
         np.testing.assert_array_equal(obs["state"], states[i])
         r = np.hypot(*(sc.landmarks - states[i, :2]).T)
-        np.testing.assert_array_equal(obs["landmarks_mask"], (r <= 100.0).astype(np.int8))
+        np.testing.assert_array_equal(obs["landmarks_mask"], (r <= 100.0).astype(float))
         seen = obs["landmarks_mask"] == 1
         np.testing.assert_allclose(obs["landmarks"][seen, 0], r[seen], atol=1e-4)
         assert np.all(obs["landmarks"][~seen] == 0.0)
@@ -80,7 +80,8 @@ def test_observation_content_matches_truth_and_masks():
         d = states[others, :2] - states[i, :2]
         expected = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
         np.testing.assert_allclose(obs["vehicles"], expected, atol=1e-4)
-        np.testing.assert_array_equal(obs["vehicles_mask"], np.ones(3, dtype=np.int8))
+        np.testing.assert_array_equal(obs["vehicles_mask"], np.ones(3))
+        assert obs["landmarks_mask"].dtype == obs["vehicles_mask"].dtype == np.float64
 
 
 @pytest.mark.slow
