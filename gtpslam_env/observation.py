@@ -267,13 +267,15 @@ def observation_space(config: Mapping[str, Any]) -> spaces.Space:
 
 
 def unflatten(observation: np.ndarray, config: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """The observation dict of a flat observation ``(D,)`` (views into it; masks as floats)."""
+    """The observation dict of a flat observation ``(D,)``, or of a batch ``(..., D)`` (then each
+    entry has the leading axes too; views into it where the layout allows; masks as floats)."""
     flat = np.asarray(observation)
     layout = flat_layout(config)
     size = next(reversed(layout.values()))[0].stop
-    if flat.shape != (size,):
+    if flat.ndim < 1 or flat.shape[-1] != size:
         raise ValueError(f"a flat observation has shape ({size},) for this config: got {flat.shape}")
-    return {key: flat[s].reshape(shape) for key, (s, shape) in layout.items()}
+    lead = flat.shape[:-1]
+    return {key: flat[..., s].reshape(*lead, *shape) for key, (s, shape) in layout.items()}
 
 
 def lane_target_table(lane_targets: np.ndarray, dt: float) -> np.ndarray:

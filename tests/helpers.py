@@ -11,6 +11,8 @@ from each other).
   :func:`analytic_jacobians` (of a GTSAM factor);
 - a small, real online estimator (not a built-in), :class:`DeadReckoningOnline`, registered
   process-locally as :data:`DEAD_RECKONING_ONLINE` by :func:`register_dead_reckoning_online`;
+- policy factories for :mod:`gtpslam_env.evaluation` that misbehave: :func:`two_entry_policy`,
+  :func:`nan_at_step_3_policy`, :func:`interrupted_policy`;
 - the measured values of the regression tier: :func:`measured`
   (``tests/regression/values.json``, re-measured by ``tests/regression/remeasure.py``).
 
@@ -424,3 +426,30 @@ def register_dead_reckoning_online() -> str:
     if DEAD_RECKONING_ONLINE not in estimators.names(kind="online"):
         estimators.register(DEAD_RECKONING_ONLINE, DeadReckoningOnline, kind="online")
     return DEAD_RECKONING_ONLINE
+
+
+# --- policy factories for gtpslam_env.evaluation (specs "tests.helpers:NAME") ------------------
+
+
+def two_entry_policy(scenario, agent_index):
+    """A policy whose action has the wrong shape ``(2,)``."""
+    return lambda observation, step=None: np.zeros(2, dtype=np.float32)
+
+
+def nan_at_step_3_policy(scenario, agent_index):
+    """Zero yaw rates, then NaN at step 3."""
+    return lambda observation, step=None: np.array([np.nan if step == 3 else 0.0], dtype=np.float32)
+
+
+def interrupted_policy(scenario, agent_index):
+    """Zero yaw rates; a ``KeyboardInterrupt`` at step 2 of the episode with the seed's second value."""
+
+    def act(observation, step=None):
+        if scenario.seed % 2 == 1 and step == 2:
+            raise KeyboardInterrupt
+        return np.zeros(1, dtype=np.float32)
+
+    return act
+
+
+NOT_CALLABLE = 42

@@ -4,8 +4,9 @@ Subcommands are registered in :data:`COMMANDS` (:func:`register`): each has a he
 a function adding its arguments to its sub-parser and a function running it (returning
 the exit code). Each lives in its own module, which registers it when imported:
 :mod:`~gtpslam_env.cli.episode`, :mod:`~gtpslam_env.cli.estimate`,
-:mod:`~gtpslam_env.cli.export`, :mod:`~gtpslam_env.cli.benchmark` and
-:mod:`~gtpslam_env.cli.speed`; a new command is a new module imported at the end of this one.
+:mod:`~gtpslam_env.cli.export`, :mod:`~gtpslam_env.cli.benchmark`,
+:mod:`~gtpslam_env.cli.evaluate` and :mod:`~gtpslam_env.cli.speed`; a new command is a new module
+imported at the end of this one.
 """
 
 from __future__ import annotations
@@ -76,4 +77,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 # the commands, in the order `gtpslam --help` lists them (each module registers its own)
-from gtpslam_env.cli import episode, estimate, export, benchmark, speed, scenario  # noqa: E402, F401, I001
+from gtpslam_env.cli import episode, estimate, export, benchmark, evaluate, speed, scenario  # noqa: E402, F401, I001

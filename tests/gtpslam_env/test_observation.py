@@ -9,7 +9,17 @@ import pytest
 import gtpslam_env
 from agents import LaneKeepingAgent
 from gtpslam_env import opponents
-from gtpslam_env.observation import OBSERVATION_KEYS, flat_layout, lane_target_table, unflatten
+from gtpslam_env.config import ConfigError, validate_config
+from gtpslam_env.observation import (
+    OBSERVATION_KEYS,
+    active_normalization,
+    flat_layout,
+    lane_target_table,
+    normalization,
+    observation_spaces,
+    physical,
+    unflatten,
+)
 from tests.helpers import lane_keeping_drivers
 
 
@@ -127,3 +137,102 @@ def test_max_episode_steps_is_registered_and_can_follow_a_longer_horizon():
         observation, _, terminated, truncated, _ = env.step(ego(observation))
         steps, done = steps + 1, terminated or truncated
     assert steps == 200 and truncated and not terminated
+
+
+# --- normalisation (config["normalize_observation"], on by default) ---------------------------
+
+
+def play_both(config: dict, seed: int, steps: int = 30):
+    """The same episode (lane-keeping drivers, which read observations in metres) with and
+    without normalisation: the two envs and every step's observations."""
+    runs = []
+    for normalize in (True, False):
+        env = gtpslam_env.parallel_env(config={**config, "normalize_observation": normalize})
+        observations, _ = env.reset(seed=seed)
+        drivers = lane_keeping_drivers(env)
+        records = [observations]
+        while env.agents and len(records) <= steps:
+            observations, *_ = env.step({a: drivers[a](observations[a]) for a in env.agents})
+            records.append(observations)
+        runs.append((env, records))
+    return runs
+
+
+@pytest.mark.parametrize("mode", ["dict", "flat"])
+def test_normalised_observation_is_the_physical_one_scaled_by_the_documented_constants(mode):
+    (env, scaled), (raw_env, raw) = play_both({"observation": mode}, seed=4)
+    assert env.config["normalize_observation"] and not raw_env.config["normalize_observation"]
+    # the same episode (the flat mode's float32 rounding differs a little between the units)
+    np.testing.assert_allclose(env.episode_log.states, raw_env.episode_log.states, rtol=0, atol=1e-5)
+    norm = normalization(env.config)
+    cfg = env.config
+    half_road = cfg["lanes_count"] * cfg["lane_width"] / 2
+    np.testing.assert_allclose(norm.scale["state"], [cfg["road_length"] / 2, half_road, np.pi])
+    np.testing.assert_allclose(norm.offset["state"], [cfg["road_length"] / 2, (cfg["lanes_count"] - 1) * 2.0, 0.0])
+    np.testing.assert_allclose(norm.scale["landmarks"], [cfg["sensing_range"], np.pi])
+    np.testing.assert_allclose(norm.scale["vehicles"], [5 * cfg["speed"], 2 * half_road])
+    flat = mode == "flat"
+    tol, back_tol = (1e-6, 1e-3) if flat else (1e-12, 1e-9)  # float32 in the flat mode
+    for step, (obs, raw_obs) in enumerate(zip(scaled, raw, strict=True)):
+        for agent in obs:
+            got = unflatten(obs[agent], cfg) if flat else obs[agent]
+            physical_obs = unflatten(raw_obs[agent], cfg) if flat else raw_obs[agent]
+            expected = norm.apply(physical_obs)
+            back = physical(obs[agent], cfg)
+            for key in OBSERVATION_KEYS:
+                np.testing.assert_allclose(got[key], expected[key], rtol=tol, atol=tol, err_msg=f"{step} {key}")
+                np.testing.assert_allclose(back[key], physical_obs[key], rtol=1e-6, atol=back_tol, err_msg=key)
+            assert obs[agent] in env.observation_space(agent)
+            # about [-1, 1]: the state (on the road), lane targets, bearings, ranges, nearby vehicles
+            assert max(np.abs(v).max() for v in got.values()) < 1.5, (step, agent)
+
+
+def test_normalised_spaces_are_the_physical_bounds_scaled_and_masks_are_float():
+    cfg = validate_config({})
+    raw = observation_spaces({**cfg, "normalize_observation": False})
+    scaled = observation_spaces(cfg)
+    norm = normalization(cfg)
+    low = norm.apply({k: s.low for k, s in raw.items()})
+    high = norm.apply({k: s.high for k, s in raw.items()})
+    for key, space in scaled.items():
+        assert space.dtype == np.float64, key
+        np.testing.assert_array_equal(space.low, low[key])
+        np.testing.assert_array_equal(space.high, high[key])
+    assert scaled["state"].low[2] == -1.0 and scaled["state"].high[2] == 1.0  # heading over π
+    assert scaled["landmarks_mask"] == gym.spaces.Box(0.0, 1.0, (20,), np.float64)
+    assert raw["vehicles_mask"] == gym.spaces.Box(0.0, 1.0, (3,), np.float64)  # float in either units
+    env = gym.make("gtpslam_env/Highway-v0", config={"opponent": None})
+    observation, _ = env.reset(seed=0)
+    assert observation["landmarks_mask"].dtype == np.float64 and set(np.unique(observation["landmarks_mask"])) <= {0, 1}
+    # the road's edges map to ±1 in y
+    road_edges = np.array([-cfg["lane_width"] / 2, (cfg["lanes_count"] - 0.5) * cfg["lane_width"]])
+    np.testing.assert_allclose(norm.apply({"state": np.stack([[0, y, 0] for y in road_edges])})["state"][:, 1], [-1, 1])
+
+
+def test_normalisation_follows_the_config_and_its_key_is_validated():
+    cfg = validate_config({"sensing_range": None, "vehicle_sensing_range": 40.0, "road_length": 600.0})
+    norm = normalization(cfg)
+    np.testing.assert_allclose(norm.scale["landmarks"], [600.0, np.pi])  # unlimited sensing: the road length
+    np.testing.assert_allclose(norm.scale["vehicles"][0], 40.0)  # a shorter vehicle sensing range wins
+    assert active_normalization({**cfg, "normalize_observation": False}) is None
+    with pytest.raises(ConfigError, match="normalize_observation.*True or False"):
+        validate_config({"normalize_observation": "yes"})
+
+
+def test_lane_keeping_drives_the_same_from_normalised_and_physical_observations():
+    for mode in ("dict", "flat"):
+        episodes = []
+        for normalize in (True, False):
+            env = gym.make(
+                "gtpslam_env/Highway-v0",
+                config={"observation": mode, "normalize_observation": normalize, "opponent": "lane-keeping"},
+            )
+            observation, _ = env.reset(seed=5)
+            ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
+            done = False
+            while not done:
+                observation, _, terminated, truncated, _ = env.step(ego(observation))
+                done = terminated or truncated
+            assert truncated and not terminated
+            episodes.append(env.unwrapped.episode_log.states)
+        np.testing.assert_allclose(episodes[0], episodes[1], rtol=0, atol=1e-4 if mode == "flat" else 1e-9)

@@ -12,7 +12,7 @@ import gtpslam_env
 from gtpslam_env import ConfigError, sensors
 from gtpslam_env.benchmark import SPARSE_SENSING
 from gtpslam_env.benchmark.presets import DRIVER_VARIATION
-from gtpslam_env.observation import unflatten
+from gtpslam_env.observation import normalization, physical, unflatten
 from tests.helpers import DeadReckoningOnline, lane_keeping_drivers, register_dead_reckoning_online
 
 NAME = register_dead_reckoning_online()
@@ -108,10 +108,11 @@ def agents_lane_keeping(env):
 
 @pytest.mark.slow
 def test_estimate_observation_carries_the_belief_in_dict_and_flat_form():
-    config = {**CONFIG, "ego_observation": "estimate"}
+    raw = {**CONFIG, "normalize_observation": False}
+    config = {**raw, "ego_observation": "estimate"}
     # zero yaw rates: the same episode whatever the observations (a policy would act on the belief)
     env, records = play_parallel(config, seed=3, steps=40, lane_keeping=False)
-    _, true_records = play_parallel(CONFIG, seed=3, steps=40, lane_keeping=False)
+    _, true_records = play_parallel(raw, seed=3, steps=40, lane_keeping=False)
     _, flat_records = play_parallel({**config, "observation": "flat"}, seed=3, steps=40, lane_keeping=False)
     for (obs, infos), (true_obs, _), (flat_obs, _) in zip(records, true_records, flat_records, strict=True):
         states = infos["vehicle_0"]["estimate"]["states"]
@@ -127,6 +128,18 @@ def test_estimate_observation_carries_the_belief_in_dict_and_flat_form():
             np.testing.assert_allclose(flat[key], ego[key], rtol=1e-6, atol=1e-4)  # float32
     # the belief differs from the truth (dead reckoning drifts), so the observation really is the estimate
     assert np.abs(records[-1][0]["vehicle_0"]["state"] - env.state()[0]).max() > 1e-3
+    # normalised (the default), dict and flat: the same entries scaled by the config's constants
+    scaled_env, scaled_records = play_parallel({**CONFIG, "ego_observation": "estimate"}, seed=3, steps=40)
+    _, scaled_flat = play_parallel({**CONFIG, "ego_observation": "estimate", "observation": "flat"}, seed=3, steps=40)
+    _, raw_records = play_parallel(config, seed=3, steps=40)
+    norm = normalization(scaled_env.config)
+    for (obs, _), (flat_obs, _), (raw_obs, _) in zip(scaled_records, scaled_flat, raw_records, strict=True):
+        for agent, ego in obs.items():
+            expected = norm.apply(raw_obs[agent])
+            flat = unflatten(flat_obs[agent], scaled_env.config)
+            for key in ego:
+                np.testing.assert_allclose(ego[key], expected[key], rtol=0, atol=1e-12)
+                np.testing.assert_allclose(flat[key], expected[key], rtol=1e-6, atol=1e-6)  # float32
 
 
 @pytest.mark.slow
@@ -136,7 +149,8 @@ def test_gymnasium_estimate_observation_and_its_space():
     assert env.observation_space.contains(obs)
     for _ in range(20):
         obs, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
-        np.testing.assert_allclose(obs["state"], info["estimate"]["states"][0], atol=1e-12)
+        seen = physical(obs, env.unwrapped.config)  # normalised by default
+        np.testing.assert_allclose(seen["state"], info["estimate"]["states"][0], atol=1e-12)
         assert env.observation_space.contains(obs)
     env.close()
 

@@ -12,6 +12,7 @@ import gtpslam_env  # noqa: F401  (registers the ids)
 from gtpslam_env.config import ConfigError
 from gtpslam_env.envs.vector import HighwayVectorEnv
 from gtpslam_env.errors import ActionError, EpisodeOverError
+from gtpslam_env.observation import physical
 
 ENV_ID = "gtpslam_env/Highway-v0"
 
@@ -35,12 +36,10 @@ def assert_close(a, b, what: str) -> None:
     np.testing.assert_allclose(a.astype(float), b.astype(float), rtol=0, atol=1e-9, err_msg=what)
 
 
-def steering(observations, rng: np.random.Generator, spread: np.ndarray) -> np.ndarray:
+def steering(observations, config, rng: np.random.Generator, spread: np.ndarray) -> np.ndarray:
     """Lane keeping plus per-world noise: the calm worlds finish the stretch, the wild ones leave the road."""
-    flat = not isinstance(observations, dict)
-    y = observations[:, 1] if flat else observations["state"][:, 1]
-    theta = observations[:, 2] if flat else observations["state"][:, 2]
-    target = observations[:, 3] if flat else observations["lane_target"][:, 0]
+    seen = physical(observations, config)  # metres and radians, whatever the observation's units
+    y, theta, target = seen["state"][:, 1], seen["state"][:, 2], seen["lane_target"][:, 0]
     u = -0.06 * (y - target) - 2.7 * theta + rng.normal(0.0, spread)
     u[::5] = 0.9  # beyond the bound: clipped, as in the single env
     return u[:, None].astype(np.float32)
@@ -61,7 +60,7 @@ def run_against_single_envs(config: dict | None, num_envs: int, steps: int, seed
     autoreset = np.zeros(num_envs, dtype=bool)
     ends = 0
     for t in range(steps):
-        actions = steering(vobs, rng, spread)
+        actions = steering(vobs, venv.unwrapped.env_config, rng, spread)
         vobs, vrew, vterm, vtrunc, vinfo = venv.step(actions)
         for i, env in enumerate(envs):
             if autoreset[i]:
@@ -110,6 +109,8 @@ def test_identical_transitions_over_whole_episodes_and_autoresets():
         {"observation": "flat", "opponent": "random"},
         {"opponent": "lane-keeping", "vehicle_sensing_range": 20.0, "field_of_view": 2.0, "noise_std": 0.5},
         {"opponent": None, "terminate_on_collision": False, "horizon": 50},
+        {"normalize_observation": False, "opponent": "lane-keeping"},
+        {"normalize_observation": False, "observation": "flat", "opponent": "random"},
     ],
 )
 def test_identical_transitions_for_other_configs_and_opponents(config):
