@@ -117,7 +117,7 @@ def test_nash_feedback_is_the_default_opponent_of_the_gymnasium_env():
 
 
 def _receding_episode(ego_keeps_lane: bool):
-    config = {**NO_PROCESS_NOISE, "noise_std": 1e-3}
+    config = {**NO_PROCESS_NOISE, "noise_std": 1e-3, "normalize_observation": False}  # the ego's law reads metres
     env = gtpslam_env.parallel_env(config=config)
     obs, _ = env.reset(seed=0)
     scenario = env.scenario

@@ -264,7 +264,8 @@ def test_configure_switches_the_online_estimator_at_the_next_reset():
         env.unwrapped.configure({"online_estimator": "nope"})
     env.unwrapped.configure({"online_estimator": NAME, "ego_observation": "estimate"})
     obs, info = env.reset(seed=0)
-    np.testing.assert_allclose(obs["state"], info["estimate"]["states"][0], atol=1e-12)
+    state = physical(obs, env.unwrapped.config)["state"]  # normalised by default
+    np.testing.assert_allclose(state, info["estimate"]["states"][0], atol=1e-12)
     env.close()
 
 
