@@ -2,9 +2,9 @@
 
 The environment runs with its default settings (default config, default opponents); only
 PPO's own settings are chosen here. For each training seed, PPO (``MultiInputPolicy`` on the
-``Dict`` observation, observations and rewards normalised by SB3's ``VecNormalize``, actions in
+``Dict`` observation, rewards and observations normalised by SB3's ``VecNormalize``, actions in
 ``[-1, 1]`` mapped onto the yaw-rate bound by Gymnasium's ``RescaleAction``, as SB3's tips
-advise; the ``int8`` masks are left unnormalised, see :func:`train`) trains in one process on
+advise; the masks are left unnormalised, see :func:`train`) trains in one process on
 one thread; then PPO (deterministic actions), the lane-keeping driver
 (:class:`agents.LaneKeepingAgent`) and the random policy (:class:`agents.RandomAgent`) each drive
 the same evaluation episodes (seeds ``--eval-seed``, ``--eval-seed`` + 1, ...). An episode is
@@ -105,12 +105,13 @@ def train(seed: int, args: argparse.Namespace) -> TrainingRun:
 
     torch.set_num_threads(1)
     venv = DummyVecEnv([lambda: Monitor(gym.wrappers.RescaleAction(gym.make(ENV_ID), -1.0, 1.0))])
-    # Normalise the float keys only: SB3's DictRolloutBuffer stores each key in its space's dtype, so
-    # normalised int8 masks would be truncated in the buffer and PPO's updates would see other
-    # inputs than its rollouts did (measured: the policy then collapses onto leaving the road).
+    # The env's observation is already scaled to about [-1, 1] (config["normalize_observation"]); the running
+    # normalisation on top is kept as measured in examples/ppo/results.md (it was measured on the raw
+    # observation, where it was needed: a running normalisation is about invariant to the env's fixed scaling).
+    # The 0/1 masks are left as they are, as they were when they were int8.
     spaces = venv.observation_space.spaces
-    float_keys = [key for key, space in spaces.items() if np.issubdtype(space.dtype, np.floating)]
-    venv = VecNormalize(venv, norm_obs=True, norm_obs_keys=float_keys, norm_reward=True, gamma=args.gamma)
+    value_keys = [key for key in spaces if not key.endswith("_mask")]
+    venv = VecNormalize(venv, norm_obs=True, norm_obs_keys=value_keys, norm_reward=True, gamma=args.gamma)
     steps: list[int] = []
     episodes: list[Episode] = []
     running = {"return": 0.0, "length": 0}
