@@ -12,8 +12,9 @@ seeds (:data:`gtpslam_env.evaluation.EVALUATION_SEED` onwards, separate from the
 finish rate, collision and off-road rates, mean return, each with its bootstrap 95 % interval.
 
 Writes into ``--out`` (atomically): ``ppo_<mode>_seed<S>.zip`` (the models, loadable by
-``gtpslam evaluate``), ``results.csv`` and ``results.md`` (the table, the command, the training
-speed). Prints the table. Needs the ``rl`` extra. Example::
+``gtpslam evaluate``) with ``ppo_<mode>_seed<S>.json`` (the training's speed), ``results.csv``
+and ``results.md`` (the table, the command, the training speed). Prints the table.
+``--skip-training`` evaluates the models already there. Needs the ``rl`` extra. Example::
 
     python examples/ppo_defaults.py --timesteps 100000 --seeds 0 --episodes 20 --out examples/ppo_defaults
 """
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 import shlex
 import sys
 import time
@@ -75,7 +77,9 @@ def train(mode: str, seed: int, timesteps: int, path: Path) -> dict[str, float]:
     with atomic_open(path, "wb") as fh:
         fh.write(buffer.getvalue())
     env.close()
-    return {"seconds": wall, "cpu_seconds": cpu, "steps_per_s": timesteps / wall}
+    speed = {"timesteps": timesteps, "seconds": wall, "cpu_seconds": cpu, "steps_per_s": timesteps / wall}
+    atomic_write_text(path.with_suffix(".json"), json.dumps(speed, indent=2) + "\n")
+    return speed
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
@@ -94,6 +98,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
             if not args.skip_training:
                 speeds[path.name] = train(mode, seed, args.timesteps, path)
                 print(f"{path.name}: {args.timesteps} steps in {speeds[path.name]['seconds']:.0f} s", flush=True)
+            elif path.with_suffix(".json").is_file():  # the speed its training recorded
+                speeds[path.name] = json.loads(path.with_suffix(".json").read_text())
             result = evaluate(load_policy(str(path)), config=config, episodes=args.episodes)
             rows.append({"policy": f"PPO {POLICIES[mode]} ({mode})", "training_seed": seed, **result.summary_row()})
     for name in ("lane-keeping", "random"):
@@ -134,7 +140,7 @@ def write(rows: list[dict[str, Any]], speeds: dict[str, dict[str, float]], args,
     text.write("python examples/ppo_defaults.py " + " ".join(shlex.quote(a) for a in argv) + "\n```\n\n")
     for name, s in speeds.items():
         text.write(
-            f"- `{name}`: {args.timesteps} steps in {s['seconds']:.0f} s wall-clock ({s['cpu_seconds']:.0f} s CPU, "
+            f"- `{name}`: {s['timesteps']} steps in {s['seconds']:.0f} s wall-clock ({s['cpu_seconds']:.0f} s CPU, "
             f"{s['steps_per_s']:.0f} steps/s, one torch thread)\n"
         )
     text.write(
