@@ -1,4 +1,6 @@
-"""``examples/ppo_defaults.py`` runs end to end (a tiny budget): models, their speed, the table. Needs the ``rl`` extra."""
+"""``examples/ppo_defaults.py`` runs end to end (a tiny budget): models, their speed, the table.
+
+Needs the ``rl`` extra."""
 
 from __future__ import annotations
 
@@ -36,5 +38,7 @@ def test_tiny_run_trains_saves_evaluates_and_reevaluates(tmp_path, capsys):
     assert "python examples/ppo_defaults.py --timesteps 64" in text and "ppo_flat_seed0.zip" in text
     assert "| lane-keeping | - | 1 | 100% [100%, 100%]" in capsys.readouterr().out
     again = ppo_defaults.main(["--skip-training", "--modes", "flat", "--episodes", "1", "--out", str(out)])
-    assert again[0] == rows[0]  # the saved model, the same evaluation episodes
+    speed = ("episodes_per_s", "steps_per_s")
+    same = [{k: v for k, v in r.items() if k not in speed} for r in (again[0], rows[0])]
+    assert same[0] == same[1]  # the saved model, the same evaluation episodes
     assert "ppo_flat_seed0.zip" in (out / "results.md").read_text()  # the training's speed, from its record
