@@ -14,6 +14,8 @@ from each other).
   the fixture :func:`restore_registry` (a module imports it to leave the process registry as
   it found it after every test);
 - the example scripts, imported: :func:`load_example`;
+- policy factories for :mod:`gtpslam_env.evaluation` that misbehave: :func:`two_entry_policy`,
+  :func:`nan_at_step_3_policy`, :func:`interrupted_policy`;
 - the measured values of the regression tier: :func:`measured`
   (``tests/regression/values.json``, re-measured by ``tests/regression/remeasure.py``) and
   :func:`check_measured` (a computed value against its measured one, with a margin).
@@ -518,3 +520,30 @@ def curved_game(seed: int = 0, horizon: int = 6) -> Game:
         road_frames=frames,
         control_ref=rng.uniform(0.1, 0.3, (n, k1 - 1)),
     )
+
+
+# --- policy factories for gtpslam_env.evaluation (specs "tests.helpers:NAME") ------------------
+
+
+def two_entry_policy(scenario, agent_index):
+    """A policy whose action has the wrong shape ``(2,)``."""
+    return lambda observation, step=None: np.zeros(2, dtype=np.float32)
+
+
+def nan_at_step_3_policy(scenario, agent_index):
+    """Zero yaw rates, then NaN at step 3."""
+    return lambda observation, step=None: np.array([np.nan if step == 3 else 0.0], dtype=np.float32)
+
+
+def interrupted_policy(scenario, agent_index):
+    """Zero yaw rates; a ``KeyboardInterrupt`` at step 2 of the episode with the seed's second value."""
+
+    def act(observation, step=None):
+        if scenario.seed % 2 == 1 and step == 2:
+            raise KeyboardInterrupt
+        return np.zeros(1, dtype=np.float32)
+
+    return act
+
+
+NOT_CALLABLE = 42

@@ -5,8 +5,9 @@ a function adding its arguments to its sub-parser and a function running it (ret
 the exit code). Each lives in its own module, which registers it when imported:
 :mod:`~gtpslam_env.cli.episode`, :mod:`~gtpslam_env.cli.estimate`,
 :mod:`~gtpslam_env.cli.export`, :mod:`~gtpslam_env.cli.benchmark`,
-:mod:`~gtpslam_env.cli.speed`, :mod:`~gtpslam_env.cli.dataset` and :mod:`~gtpslam_env.cli.score`
-(``score`` and ``leaderboard``); a new command is a new module imported at the end of this one.
+:mod:`~gtpslam_env.cli.evaluate`, :mod:`~gtpslam_env.cli.speed`, :mod:`~gtpslam_env.cli.dataset` and
+:mod:`~gtpslam_env.cli.score` (``score`` and ``leaderboard``); a new command is a new module imported
+at the end of this one.
 
 What several commands share lives here: :func:`config_argument` (``--config``), and for the
 commands that run an estimator on a saved episode (``estimate``, ``export``)
@@ -121,4 +122,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 # the commands, in the order `gtpslam --help` lists them (each module registers its own)
-from gtpslam_env.cli import episode, estimate, export, benchmark, speed, scenario, dataset, score  # noqa: E402, F401, I001
+from gtpslam_env.cli import episode, estimate, export, benchmark, evaluate, speed, scenario, dataset, score  # noqa: E402, F401, I001

@@ -16,7 +16,13 @@ from gtpslam_env.envs._online_hook import current_estimate, make_online_hook, on
 from gtpslam_env.errors import ActionError, AgentKeyError, EpisodeOverError
 from gtpslam_env.highway.scene import RENDER_MODES, HighwayScene
 from gtpslam_env.log import EpisodeLog
-from gtpslam_env.observation import flat_layout, observation_space, observation_spaces, with_estimate
+from gtpslam_env.observation import (
+    active_normalization,
+    flat_layout,
+    observation_space,
+    observation_spaces,
+    with_estimate,
+)
 from gtpslam_env.scenario import Scenario
 from gtpslam_env.simulation import Simulation
 
@@ -55,13 +61,26 @@ class HighwayParallelEnv(ParallelEnv):
     | `lane_target`    | (3,)     | (y_now [m], y_next [m], t_next [s]): see below             |
     | `progress`       | (1,)     | k / K: how far through the episode (0 at reset, 1 at the end) |
     | `landmarks`      | (L, 2)   | noisy (range [m], bearing [rad]) of landmark l, 0 if none   |
-    | `landmarks_mask` | (L,) int8| 1 if landmark l is within `sensing_range`/`field_of_view`   |
+    | `landmarks_mask` | (L,)     | 1.0 if landmark l is within `sensing_range`/`field_of_view`, else 0.0 |
     | `vehicles`       | (N-1, 2) | noisy position of each other vehicle (index order) in the agent's frame |
-    | `vehicles_mask`  | (N-1,) int8 | 1 while that vehicle is still driving (and sensed)       |
+    | `vehicles_mask`  | (N-1,)   | 1.0 while that vehicle is still driving (and sensed), else 0.0 |
 
     ``lane_target``: the agent's lane target y at step ``k`` (what the reward's lane term
     charges), the target of its next lane change, and the time until that change,
     ``(k_next − k)·dt``; with no change left, ``y_next = y_now`` and ``t_next = (K − k)·dt``.
+
+    Normalised by default (``config["normalize_observation"] = True``, as highway-env's
+    observations are): every entry a policy gets is ``(value − offset) / scale`` with
+    constants from the config (:func:`gtpslam_env.observation.normalization`; ``W`` the road's
+    width ``lanes_count·lane_width``, ``y_c`` its centre line, default values in brackets):
+    ``state`` x by ``road_length/2`` about ``road_length/2`` (500 m), y by ``W/2`` (6 m) about
+    ``y_c``, θ by π; ``lane_target`` y's as ``state``'s y, ``t_next`` by ``K·dt``;
+    ``landmarks`` range by ``sensing_range`` (100 m; the road length when unlimited), bearing by
+    π; ``vehicles`` x by 5 s of driving at the fastest speed or ``vehicle_sensing_range`` if
+    shorter (150 m), y by ``W`` (12 m); ``progress`` and the masks as they are. So the road's
+    edges are y = ±1 and the entries are about [−1, 1]; the space's bounds are scaled alike.
+    ``normalize_observation = False`` gives the units of the table above;
+    :func:`gtpslam_env.observation.physical` turns an observation back into them.
 
     With ``config["observation"] = "flat"`` the observation is instead one float32 ``Box``
     of ``7 + 3·L + 3·(N−1)`` entries (76 by default; the same space for every agent): the
@@ -191,7 +210,7 @@ class HighwayParallelEnv(ParallelEnv):
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
         self.observation_spaces = {a: observation_space(cfg) for a in self.possible_agents}
         self.action_spaces = {a: action_space(cfg["max_yaw_rate"]) for a in self.possible_agents}
-        state_box = observation_spaces(cfg)["state"]
+        state_box = observation_spaces({**cfg, "normalize_observation": False})["state"]  # state() is physical
         n = len(self.possible_agents)
         self.state_space = spaces.Box(np.tile(state_box.low, (n, 1)), np.tile(state_box.high, (n, 1)), dtype=np.float64)
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
@@ -201,6 +220,7 @@ class HighwayParallelEnv(ParallelEnv):
         self._observer = self.possible_agents[cfg["observer"]]
         self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._layout = flat_layout(cfg) if self._flat else None
+        self._norm = active_normalization(cfg)
         self._who = {a: f"actions[{a!r}]" for a in self.possible_agents}
 
     def observation_space(self, agent: str) -> spaces.Space:
@@ -251,7 +271,7 @@ class HighwayParallelEnv(ParallelEnv):
         infos[agent]["estimate"] = self._online.info()
         if self._estimate_observation:
             i = self._index[agent]
-            observations[agent] = with_estimate(observations[agent], self._online.states, i, self._layout)
+            observations[agent] = with_estimate(observations[agent], self._online.states, i, self._layout, self._norm)
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Apply one yaw rate per live agent (see the class docstring) and advance 5 Hz."""
@@ -346,7 +366,8 @@ class HighwayParallelEnv(ParallelEnv):
         return online_run(self._online, self.sim)
 
     def state(self) -> np.ndarray:
-        """The global state: every vehicle's true state ``(N, 3)`` (for centralised critics)."""
+        """The global state: every vehicle's true state ``(N, 3)`` in metres and radians, whatever
+        ``config["normalize_observation"]`` (for centralised critics)."""
         if self.sim.states is None:
             raise EpisodeOverError("no episode yet: call reset() first")
         return self.sim.states.copy()
