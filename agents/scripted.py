@@ -98,12 +98,12 @@ class LaneKeepingAgent:
         self._flat_size = next(reversed(layout.values()))[0].stop
         self._state_slice, self._target_index = layout["state"][0], layout["lane_target"][0].start
         norm = active_normalization(scenario.config)
-        # (offset, scale) of p_y, θ and the lane target: the observation's normalisation undone
+        # (offset, scale) of the state and of the lane target: the observation's normalisation undone
         self._units = None
         if norm is not None:
             state_off, state_scale = norm.offset["state"], norm.scale["state"]
             target_off, target_scale = norm.offset["lane_target"][0], norm.scale["lane_target"][0]
-            self._units = (state_off[1], state_scale[1], state_scale[2], target_off, target_scale)
+            self._units = (state_off, state_scale, target_off, target_scale)
 
     def reset(self) -> None:
         """Start again at step 0."""
@@ -118,17 +118,17 @@ class LaneKeepingAgent:
             state = observation[self._state_slice].astype(float)
             target = float(observation[self._target_index])
             if units is not None:
-                target = target * units[4] + units[3]
+                target = target * units[3] + units[2]
         else:
             state = np.asarray(observation["state"], dtype=float)
             if "lane_target" in observation:
                 target = float(observation["lane_target"][0])
                 if units is not None:
-                    target = target * units[4] + units[3]
+                    target = target * units[3] + units[2]
             else:
                 target = self.lane_targets[min(self.step, self.lane_targets.shape[0] - 1)]
         if units is not None:
-            y, theta = y * units[1] + units[0], theta * units[2]
+            state = state * units[1] + units[0]
         self.step += 1
         if self._road is not None:
             gains = (self.gain_lateral, self.gain_heading, self.max_yaw_rate)

@@ -66,6 +66,11 @@ key               offset                           scale
 masks             0                                1
 ================= ================================ ==========================================
 
+On a ring (``road_shape="ring"``, radius ``R_ring``) the position entries of ``state`` are
+taken about the ring's centre ``(0, R_ring)`` and scaled by ``R_ring`` (the ring to the unit
+circle), and the landmark range, if unlimited, by the ring's diameter; ``lane_target`` holds
+lateral offsets on every road, so it is scaled as above.
+
 The observation spaces' bounds are scaled alike. With ``normalize_observation = False``
 entries are in metres, radians and seconds. :func:`physical` turns an observation (dict or
 flat, either units) back into a dict in metres and radians: the scripted drivers of
@@ -163,21 +168,27 @@ def normalization(config: Mapping[str, Any]) -> Normalization:
     table), whether or not ``config["normalize_observation"]`` applies them."""
     lanes, width = int(config["lanes_count"]), float(config["lane_width"])
     half_road, centre = lanes * width / 2.0, (lanes - 1) * width / 2.0
-    half_length = float(config["road_length"]) / 2.0
+    if config.get("road_shape", "straight") == "ring":  # the ring's centre (0, R) and radius
+        radius = float(config["ring_radius"])
+        position_offset, position_scale, extent = np.array([0.0, radius]), np.array([radius, radius]), 2.0 * radius
+    else:  # along the road from its middle; across it from its centre line, the edges at ±1
+        half_length = float(config["road_length"]) / 2.0
+        position_offset, position_scale = np.array([half_length, centre]), np.array([half_length, half_road])
+        extent = float(config["road_length"])
     sensing = config["sensing_range"]
-    landmark_range = float(config["road_length"] if sensing is None else sensing)
+    landmark_range = float(extent if sensing is None else sensing)
     vehicle_range = 5.0 * float(vehicle_speeds(config).max())
     if config["vehicle_sensing_range"] is not None:
         vehicle_range = min(vehicle_range, float(config["vehicle_sensing_range"]))
     return Normalization(
         offset={
-            "state": np.array([half_length, centre, 0.0]),
+            "state": np.array([*position_offset, 0.0]),
             "lane_target": np.array([centre, centre, 0.0]),
             "landmarks": np.zeros(2),
             "vehicles": np.zeros(2),
         },
         scale={
-            "state": np.array([half_length, half_road, math.pi]),
+            "state": np.array([*position_scale, math.pi]),
             "lane_target": np.array([half_road, half_road, horizon(config) * float(config["dt"])]),
             "landmarks": np.array([landmark_range, math.pi]),
             "vehicles": np.array([vehicle_range, 2.0 * half_road]),
