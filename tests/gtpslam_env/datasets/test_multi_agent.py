@@ -5,16 +5,17 @@ from __future__ import annotations
 import numpy as np
 
 from gtpslam_env.datasets import load_logs
+from gtpslam_env.observation import physical
 from tests.helpers import run_parallel
 
 
 def test_every_agents_observation_is_in_the_log():
-    """The recipe of docs/datasets.md: agent j's PettingZoo observation at step k from the log's returns."""
+    """The recipe of docs/datasets.md: agent j's PettingZoo observation at step k (in metres) from the log's returns."""
     records, log = run_parallel({"horizon": 10, "noise_std": 0.5}, seed=3)
     for k in (0, 5, 10):
         observations = records[k][0]
         for j in range(log.n_vehicles):
-            obs = observations[f"vehicle_{j}"]
+            obs = physical(observations[f"vehicle_{j}"], log.config)  # normalised by default
             lm = log.landmark_returns.select((log.landmark_returns.observer == j) & (log.landmark_returns.step == k))
             assert np.array_equal(np.flatnonzero(obs["landmarks_mask"]), np.sort(lm.landmark))
             assert np.allclose(obs["landmarks"][lm.landmark], lm.values)
