@@ -7,7 +7,8 @@
   the nominal equilibrium, cached per scenario by :func:`feedback_strategies`) and
   :class:`NashFeedbackAgent` (the reactive opponent ``"nash-feedback"``);
 - :mod:`agents.episodes`: :func:`play_episode`, an episode of Nash drivers (open-loop or feedback);
-- :mod:`agents.scripted`: :class:`LaneKeepingAgent` and :class:`RandomAgent`.
+- :mod:`agents.scripted`: :class:`LaneKeepingAgent`, :class:`RandomAgent` and the aggressive egos
+  :class:`CutInAgent` and :class:`TailgateAgent` (:mod:`gtpslam_env.avoidance` measures them).
 
 The Nash names load GTSAM on first use, so ``from agents import LaneKeepingAgent`` stays light.
 """
@@ -17,7 +18,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from agents.scripted import LaneKeepingAgent, RandomAgent
+from agents.scripted import CutInAgent, LaneKeepingAgent, RandomAgent, TailgateAgent
 
 _LAZY = {
     "play_episode": "agents.episodes",
@@ -34,7 +35,7 @@ _LAZY = {
     "solve_equilibrium": "agents.nash",
 }
 
-__all__ = ["LaneKeepingAgent", "RandomAgent", *_LAZY]
+__all__ = ["CutInAgent", "LaneKeepingAgent", "RandomAgent", "TailgateAgent", *_LAZY]
 
 
 def __getattr__(name: str) -> Any:

@@ -1,11 +1,19 @@
-"""Simple scripted drivers: lane keeping by feedback, and uniform random yaw rates.
+"""Simple scripted drivers: lane keeping by feedback, uniform random yaw rates, and two
+aggressive egos that test whether the other drivers get out of the way.
 
-Both follow the opponent protocol of :mod:`gtpslam_env.opponents`: constructed once per
+- :class:`LaneKeepingAgent`, :class:`RandomAgent` (and their batched forms);
+- :class:`CutInAgent`: steers into the occupied lane next to it, beside the nearest vehicle there;
+- :class:`TailgateAgent`: moves into the lane of the nearest slower vehicle ahead and stays there,
+  closing the gap (its speed is constant: it cannot brake).
+
+All follow the opponent protocol of :mod:`gtpslam_env.opponents`: constructed once per
 episode as ``cls(scenario, agent_index, **options)`` and called
 ``policy(observation, step)`` (or ``policy.act(...)``; ``step`` may be left out) once per
 step, returning a yaw-rate action of shape ``(1,)`` (``float32``, within
 ``[-max_yaw_rate, max_yaw_rate]``). The observation may be the dict or the flat vector of
-``config["observation"] = "flat"`` (see :mod:`gtpslam_env.observation`).
+``config["observation"] = "flat"`` (see :mod:`gtpslam_env.observation`). The aggressive egos
+also take the true ``world_states`` ``(N, 3)`` as a third argument (``uses_world_state``); without
+it they read the other vehicles' positions from the observation's inter-vehicle returns.
 """
 
 from __future__ import annotations
@@ -14,8 +22,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from gtpslam_env import sensors
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.observation import flat_layout
+from gtpslam_env.observation import flat_layout, unflatten
 from gtpslam_env.scenario import Scenario
 
 
@@ -203,3 +212,196 @@ class RandomBatch:
         values = self._values[np.arange(b)[:, None], np.arange(n)[None, :], np.minimum(self._cursor, self.chunk - 1)]
         self._cursor += need
         return np.where(need, values, 0.0).astype(np.float32)
+
+
+class _AggressiveEgo:
+    """The shared part of :class:`CutInAgent` and :class:`TailgateAgent`: pick a target lane once
+    (:meth:`_choose`, called every step until it returns a lane), then hold it with the
+    lane-keeping law (:func:`lane_keeping_yaw_rate`); before that, keep the vehicle's own lane plan."""
+
+    uses_world_state = True
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        agent_index: int = 0,
+        *,
+        gain_lateral: float,
+        gain_heading: float,
+        max_yaw_rate: float | None,
+        reach: float,
+    ) -> None:
+        n = int(scenario.n_vehicles)
+        if isinstance(agent_index, bool) or not isinstance(agent_index, (int, np.integer)) or not 0 <= agent_index < n:
+            raise ValueError(f"agent_index {agent_index!r} is not a vehicle of the scenario (0..{n - 1})")
+        for name, value in (("gain_lateral", gain_lateral), ("gain_heading", gain_heading), ("reach", reach)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        self.agent_index = int(agent_index)
+        self.config = scenario.config
+        self.lane_centers = np.asarray(scenario.lane_centers, dtype=float)
+        self.lane_targets = np.asarray(scenario.true_game.lane_targets[self.agent_index], dtype=float)
+        self.speeds = np.asarray(scenario.true_game.speed, dtype=float)
+        self.gain_lateral = float(gain_lateral)
+        self.gain_heading = float(gain_heading)
+        self.max_yaw_rate = float(scenario.config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
+        self.reach = float(reach)
+        self._others = np.array([j for j in range(n) if j != self.agent_index], dtype=np.int64)
+        self._flat_size = next(reversed(flat_layout(scenario.config).values()))[0].stop
+        self.reset()
+
+    def reset(self) -> None:
+        """Start again at step 0, with no target chosen."""
+        self.step = 0
+        self.target_lane: int | None = None  # the lane held once chosen
+        self.target_vehicle: int | None = None  # the vehicle that made it the choice
+
+    def _lane(self, y: np.ndarray | float) -> np.ndarray:
+        return np.argmin(np.abs(np.asarray(y, dtype=float)[..., None] - self.lane_centers), axis=-1)
+
+    def _seen(self, observation, world_states) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Own state ``(3,)``, the other vehicles' indices and positions ``(M, 2)`` (those driving/sensed)."""
+        if world_states is not None:
+            states = np.asarray(world_states, dtype=float)
+            if states.shape != (self.speeds.size, 3) or not np.all(np.isfinite(states)):
+                raise ValueError(f"world_states must be finite with shape {(self.speeds.size, 3)}, got {states.shape}")
+            own = states[self.agent_index]
+            seen = np.ones(self._others.size, dtype=bool)
+            if observation is not None and not isinstance(observation, np.ndarray) and "vehicles_mask" in observation:
+                limited = self.config.get("vehicle_sensing_range") is not None or (
+                    self.config.get("vehicle_field_of_view") is not None
+                )
+                if not limited:  # the mask is then exactly "still driving"
+                    seen = np.asarray(observation["vehicles_mask"], dtype=bool)
+            return own, self._others[seen], states[self._others[seen], :2]
+        if observation is None:
+            raise ValueError("neither world_states nor an observation was given")
+        if isinstance(observation, np.ndarray) and observation.shape == (self._flat_size,):
+            observation = unflatten(observation, self.config)
+        own = np.asarray(observation["state"], dtype=float)
+        seen = np.asarray(observation["vehicles_mask"], dtype=bool)
+        positions = sensors.position_from_relative(own, np.asarray(observation["vehicles"], dtype=float)[seen])
+        return own, self._others[seen], positions
+
+    def _choose(self, own: np.ndarray, who: np.ndarray, positions: np.ndarray) -> tuple[int, int] | None:
+        raise NotImplementedError
+
+    def act(self, observation=None, step: int | None = None, world_states: np.ndarray | None = None) -> np.ndarray:
+        """The yaw rate ``(1,)`` at state ``step`` (default: the call count)."""
+        if step is not None:
+            self.step = int(step)
+        own, who, positions = self._seen(observation, world_states)
+        if self.target_lane is None and who.size:
+            choice = self._choose(own, who, positions)
+            if choice is not None:
+                self.target_vehicle, self.target_lane = choice
+        if self.target_lane is None:
+            target = self.lane_targets[min(self.step, self.lane_targets.shape[0] - 1)]
+        else:
+            target = self.lane_centers[self.target_lane]
+        self.step += 1
+        omega = lane_keeping_yaw_rate(own[1], own[2], target, self.gain_lateral, self.gain_heading, self.max_yaw_rate)
+        return np.array([omega], dtype=np.float32)
+
+    __call__ = act
+
+
+class CutInAgent(_AggressiveEgo):
+    """An ego that cuts in: it steers into an adjacent lane right beside a vehicle driving there.
+
+    Every step until it has chosen, it looks for a vehicle in a lane next to its own that will be
+    beside it when it arrives: along the road within ``reach`` [m] of it ``lead`` [s] from now, at
+    the two vehicles' speeds (the scenario's). It then steers to the centre of that lane and holds
+    it for the rest of the episode, whatever that vehicle does, so if the vehicle does not get out
+    of the way they collide. The steering is the lane-keeping law with a stiffer lateral gain than
+    :class:`LaneKeepingAgent`'s (default 0.12 rad/s per m: damping ≈ 0.7 at 30 m/s, most of the 4 m
+    move in about 1.5 s). Before it has chosen it follows its own lane plan; where no vehicle ever
+    comes beside it (the paper's ``highway``: one speed, 10 m stagger) it never cuts in.
+    ``target_vehicle``/``target_lane``: the choice (``None`` before it is made).
+
+    Args:
+        scenario: the episode's :class:`~gtpslam_env.scenario.Scenario`.
+        agent_index: the vehicle it drives (the ego of the Gymnasium env: 0).
+        gain_lateral, gain_heading: the lane-keeping law's gains.
+        max_yaw_rate: the bound [rad/s]; default the scenario's.
+        reach: [m] how far along the road the vehicle may be from it on arrival (default 4 m:
+            less than a car length, so a car that holds its lane is hit).
+        lead: [s] the time it takes to arrive.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        agent_index: int = 0,
+        *,
+        gain_lateral: float = 0.12,
+        gain_heading: float = 2.7,
+        max_yaw_rate: float | None = None,
+        reach: float = 4.0,
+        lead: float = 1.5,
+    ) -> None:
+        if isinstance(lead, bool) or not isinstance(lead, (int, float)) or not 0.0 <= lead < float("inf"):
+            raise ValueError(f"lead must be a finite number >= 0 [s], got {lead!r}")
+        self.lead = float(lead)
+        super().__init__(
+            scenario,
+            agent_index,
+            gain_lateral=gain_lateral,
+            gain_heading=gain_heading,
+            max_yaw_rate=max_yaw_rate,
+            reach=reach,
+        )
+
+    def _choose(self, own, who, positions):
+        lane = int(self._lane(own[1]))
+        lanes = self._lane(positions[:, 1])
+        ahead = positions[:, 0] - own[0] + (self.speeds[who] - self.speeds[self.agent_index]) * self.lead
+        beside = (np.abs(lanes - lane) == 1) & (np.abs(ahead) <= self.reach)
+        if not beside.any():
+            return None
+        m = int(np.flatnonzero(beside)[np.argmin(np.abs(ahead[beside]))])
+        return int(who[m]), int(lanes[m])
+
+
+class TailgateAgent(_AggressiveEgo):
+    """An ego that sits in the lane of a slower vehicle ahead and closes the gap.
+
+    Every step until it has chosen, it looks for the nearest vehicle ahead of it (along the road,
+    within ``reach`` [m]) that is slower than itself (the scenario's speeds); it then steers to
+    that vehicle's lane centre and holds it for the rest of the episode. Its speed is constant
+    (the world's Dubins cars cannot brake), so it closes the gap at the speed difference: if the
+    slower vehicle does not change lanes, they collide. With no slower vehicle ahead (the paper's
+    ``highway``: every car at 30 m/s) it follows its own lane plan. Steering and attributes as
+    :class:`CutInAgent`'s (its lateral gain, 0.12, by default too).
+
+    Args:
+        scenario, agent_index, gain_lateral, gain_heading, max_yaw_rate: as :class:`CutInAgent`'s.
+        reach: [m] how far ahead it looks.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        agent_index: int = 0,
+        *,
+        gain_lateral: float = 0.12,
+        gain_heading: float = 2.7,
+        max_yaw_rate: float | None = None,
+        reach: float = 60.0,
+    ) -> None:
+        super().__init__(
+            scenario,
+            agent_index,
+            gain_lateral=gain_lateral,
+            gain_heading=gain_heading,
+            max_yaw_rate=max_yaw_rate,
+            reach=reach,
+        )
+
+    def _choose(self, own, who, positions):
+        dx = positions[:, 0] - own[0]
+        slower = (dx > 0.0) & (dx <= self.reach) & (self.speeds[who] < self.speeds[self.agent_index])
+        if not slower.any():
+            return None
+        m = int(np.flatnonzero(slower)[np.argmin(dx[slower])])
+        return int(who[m]), int(self._lane(positions[m, 1]))

@@ -154,6 +154,13 @@ def measure_seed(
 
 def _events(log, scenario) -> tuple[bool, bool]:
     """Whether the played episode had a collision / a vehicle off the road (re-tested on its states)."""
+    collided, _, off = episode_events(log, scenario)
+    return collided, bool(off.any())
+
+
+def episode_events(log, scenario) -> tuple[bool, list[tuple[int, int]], np.ndarray]:
+    """An episode's contacts, re-tested on its states while the vehicles drove: whether two vehicles
+    collided, the colliding pairs ``(i, j)`` (``i < j``) and which vehicles ``(N,)`` left the road."""
     from gtpslam_env.simulation import VEHICLE_LENGTH, VEHICLE_WIDTH, rectangles_overlap
 
     states = log.states
@@ -161,13 +168,14 @@ def _events(log, scenario) -> tuple[bool, bool]:
     last = np.where(log.finish_steps < 0, k1 - 1, log.finish_steps)
     steps = np.arange(k1)
     driving = steps[None, :] <= last[:, None]  # (N, K+1)
-    off = bool(np.any(scenario.road.off_road(states) & driving))
+    off = np.any(scenario.road.off_road(states) & driving, axis=1)
     i, j = np.triu_indices(n, 1)
     both = driving[i] & driving[j]
     d = np.hypot(*(states[i, :, :2] - states[j, :, :2]).transpose(2, 0, 1))
     pi, kk = np.nonzero(both & (d < np.hypot(VEHICLE_LENGTH, VEHICLE_WIDTH)))
     hit = rectangles_overlap(states[i[pi], kk], states[j[pi], kk], VEHICLE_LENGTH, VEHICLE_WIDTH) if pi.size else []
-    return bool(np.any(hit)), off
+    pairs = sorted({(int(i[p]), int(j[p])) for p in pi[np.asarray(hit, dtype=bool)]}) if pi.size else []
+    return bool(pairs), pairs, off
 
 
 def measure(

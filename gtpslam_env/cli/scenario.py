@@ -1,4 +1,6 @@
-"""``gtpslam scenario [NAME ...]``: how much a scenario's drivers interact (:mod:`gtpslam_env.interaction`)."""
+"""``gtpslam scenario [NAME ...]``: how much a scenario's drivers interact (:mod:`gtpslam_env.interaction`);
+with ``--aggressive KIND``, whether its default opponents get out of the way of an aggressive ego
+(:mod:`gtpslam_env.avoidance`)."""
 
 from __future__ import annotations
 
@@ -30,6 +32,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="the played episodes' drivers (default: the scenario's)",
     )
+    p.add_argument(
+        "--aggressive",
+        choices=("cut-in", "tailgate"),
+        default=None,
+        help="instead: play --seeds seeds with this aggressive ego against the default opponents and "
+        "against the open-loop replay (opponent 'nash'), and print the collisions and the fraction avoided",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ConfigError(f"--seeds {args.seeds}: expected an integer >= 1")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
+    if args.aggressive is not None:
+        return _avoidance(chosen, args, seeds)
     played = None if args.collision_seeds is None else range(args.first_seed, args.first_seed + args.collision_seeds)
     rows = []
     for name in chosen:
@@ -51,9 +62,24 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _avoidance(chosen: list[str], args: argparse.Namespace, seeds: range) -> int:
+    from gtpslam_env import avoidance
+
+    if args.drivers is not None or args.collision_seeds is not None:
+        from gtpslam_env.config import ConfigError
+
+        raise ConfigError("--drivers and --collision-seeds do not apply with --aggressive (the config's opponents)")
+    for n, name in enumerate(chosen):
+        row = avoidance.measure_avoidance(name, args.aggressive, seeds, config=args.config).summary()
+        table = avoidance.format_table([row])
+        print(table if n == 0 else table.splitlines()[-1], flush=True)
+    return 0
+
+
 register(
     "scenario",
-    "measure how much a scenario's drivers interact (departure from non-interacting plans, gaps, collisions)",
+    "measure how much a scenario's drivers interact (departure from non-interacting plans, gaps, collisions), "
+    "or with --aggressive whether they avoid an aggressive ego",
     add_arguments,
     run,
 )

@@ -1,0 +1,68 @@
+"""The avoidance measure (``gtpslam scenario NAME --aggressive KIND``): its arithmetic, one played
+episode, its errors and the command's table."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from gtpslam_env import avoidance
+from gtpslam_env.avoidance import AggressiveEpisode, AvoidanceResult
+from gtpslam_env.cli import main
+from gtpslam_env.config import ConfigError
+
+
+def episodes(opponent: str, collided: list[bool]) -> tuple[AggressiveEpisode, ...]:
+    return tuple(AggressiveEpisode(s, opponent, c, c, False, 3.0 if c else 8.0, 1, 50) for s, c in enumerate(collided))
+
+
+def test_the_fraction_avoided_is_one_minus_the_ratio_of_collisions():
+    result = AvoidanceResult(
+        "overtaking",
+        "cut-in",
+        "nash-feedback",
+        {
+            "nash-feedback": episodes("nash-feedback", [True] + [False] * 9),
+            "nash": episodes("nash", [True] * 5 + [False] * 5),
+        },
+    )
+    assert result.collisions("nash-feedback") == 1 and result.collisions("nash") == 5
+    assert result.avoided == pytest.approx(0.8)
+    row = result.summary()
+    assert row["seeds"] == 10 and row["collisions_replay"] == 5 and row["ego_gap_default"] == 8.0
+    line = avoidance.format_table([row]).splitlines()[-1].split()
+    assert line[:4] == ["overtaking", "cut-in", "10", "10"] and line[-2:] == ["80", "%"]
+
+
+def test_no_replay_collision_leaves_the_fraction_undefined():
+    result = AvoidanceResult(
+        "highway",
+        "tailgate",
+        "nash-feedback",
+        {"nash-feedback": episodes("a", [False]), "nash": episodes("b", [False])},
+    )
+    assert math.isnan(result.avoided)
+    assert avoidance.format_table([result.summary()]).splitlines()[-1].split()[-1] == "n/a"
+
+
+def test_a_played_episode_reports_the_egos_target_and_gap():
+    """A cheap world: the merge road with lane-keeping opponents, which never give way."""
+    ep = avoidance.play_aggressive("merge", "cut-in", "lane-keeping", 0, config={"horizon": 40})
+    assert ep.opponent == "lane-keeping" and 0 < ep.steps <= 40
+    assert ep.ego_gap > 0.0 and (ep.target is None or 1 <= ep.target < 8)
+    assert ep.ego_collided <= ep.collided
+
+
+def test_bad_names_are_config_errors():
+    with pytest.raises(ConfigError, match="'swerve'.*'cut-in', 'tailgate'"):
+        avoidance.measure_avoidance("merge", "swerve", 1)
+    with pytest.raises(ConfigError, match="roundabout"):
+        avoidance.measure_avoidance("roundabout", "cut-in", 1)
+    with pytest.raises(ConfigError, match="replay itself"):
+        avoidance.measure_avoidance("merge", "cut-in", 1, config={"opponent": "nash"})
+
+
+def test_the_command_rejects_options_that_do_not_apply(capsys):
+    assert main(["scenario", "merge", "--aggressive", "cut-in", "--drivers", "feedback"]) == 2
+    assert "--drivers" in capsys.readouterr().err
