@@ -27,8 +27,11 @@ overtaking 8 feedback  600 m, 3 lanes, speeds 25.5–34.5 m/s (±15 %): in every
                        driver starts behind a slower one and passes it
 merge      8 feedback  450 m; an on-ramp (lane 0) that ends at 300 m beside a 2-lane road; its
                        three drivers (27 m/s) join lane 1 between the four drivers there (31 m/s)
-dense      16 feedback 360 m, 4 lanes, four per lane 20 m apart (three car lengths of gap),
-                       eight lane changes into the gaps beside them (some into gaps others leave)
+dense      16 feedback 360 m, 4 lanes, four per lane 20 m apart (three car lengths of gap); in
+                       every lane fast and slow drivers alternate, 3 m/s apart (28–34 m/s, each
+                       lane 1 m/s faster than the one to its right): every fast driver closes on
+                       the slow one ahead and gets by while the cars beside it do the same, so
+                       the moves conflict and the slow drivers move over to make room
 ========== == ========= ======================================================================
 
 Drivers (``agents.play_episode(drivers=None)``): open-loop replays of the per-seed equilibrium
@@ -116,7 +119,8 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         ),
         _spec(
             "dense",
-            "16 vehicles on 4 lanes, gaps of about two car lengths, eight lane changes into the gaps",
+            "16 vehicles on 4 lanes, 20 m apart; in every lane fast drivers close on slow ones and get by beside "
+            "the passes in the next lanes",
             {
                 "road_length": 360.0,
                 "lanes_count": 4,
@@ -124,10 +128,11 @@ SCENARIOS: dict[str, ScenarioSpec] = {
                 # four per lane, 20 m apart (three car lengths of gap), lanes 0 and 2 10 m ahead of 1 and 3
                 "start_offsets": [40.0, 10.0, 30.0, 50.0, 70.0, 0.0, 20.0, 60.0, 10.0, 30.0, 50.0, 70.0]
                 + [0.0, 20.0, 40.0, 60.0],
-                "speeds": None,
-                # [vehicle, step, lane]: each into the gap beside it, some into gaps that others leave
-                "lane_changes": [[2, 10, 1], [4, 20, 1], [12, 10, 2], [14, 20, 2], [5, 30, 0], [10, 30, 3]]
-                + [[7, 40, 2], [8, 40, 1]],
+                # per lane, back to front: fast, slow, fast, slow, 3 m/s apart; each lane 1 m/s faster than the
+                # one to its right (lane 0: 31/28, lane 1: 32/29, lane 2: 33/30, lane 3: 34/31 m/s)
+                "speeds": [32.0, 31.0, 28.0, 31.0, 28.0, 32.0, 29.0, 29.0, 33.0, 30.0, 33.0, 30.0]
+                + [34.0, 31.0, 34.0, 31.0],
+                "lane_changes": [],
                 "sigma_interaction": 0.1,
                 "landmarks_count": 12,
                 **TRAFFIC,

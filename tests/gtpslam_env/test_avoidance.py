@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from gtpslam_env import avoidance
@@ -66,3 +67,34 @@ def test_bad_names_are_config_errors():
 def test_the_command_rejects_options_that_do_not_apply(capsys):
     assert main(["scenario", "merge", "--aggressive", "cut-in", "--drivers", "feedback"]) == 2
     assert "--drivers" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["overtaking", "merge"])
+def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equilibrium(name):
+    """No start perturbation, no process noise: with the ego on its own feedback share, the default
+    opponents drive the nominal equilibrium (the played states equal it while each vehicle drives, to
+    float32 actions: measured < 1e-3 m) and that equilibrium passes the unilateral-deviation check."""
+    import gymnasium as gym
+
+    from agents.feedback import NashFeedbackAgent
+    from gtpslam_env.scenarios import SCENARIOS
+    from gtpslam_env.solver import nash_gap
+
+    quiet = {"initial_state_std": [0.0, 0.0, 0.0], "process_noise_std": [0.0, 0.0, 0.0]}
+    env = gym.make(SCENARIOS[name].gym_id, config=quiet)
+    observation, _ = env.reset(seed=0)
+    world = env.unwrapped
+    ego = NashFeedbackAgent(world.scenario, 0)
+    done, k = False, 0
+    while not done:
+        observation, _, terminated, truncated, _ = env.step(ego(observation, k, world.states))
+        done, k = terminated or truncated, k + 1
+    log = world.episode_log
+    env.close()
+    assert not log.ended_early.any()
+    eq = ego.strategies.solution
+    for i, last in enumerate(log.finish_steps):
+        gap = np.hypot(*(log.states[i, : last + 1, :2] - eq.states[i, : last + 1, :2]).T)
+        assert gap.max() < 0.01, (i, gap.max())
+    assert nash_gap(eq, ego.strategies.game).passed

@@ -64,3 +64,34 @@ def test_the_scenario_command_prints_a_row(capsys):
 def test_the_scenario_command_rejects_an_unknown_name(capsys):
     assert main(["scenario", "roundabout"]) == 2
     assert "roundabout" in capsys.readouterr().err
+
+
+def test_dense_puts_a_fast_driver_behind_a_slow_one_in_every_lane():
+    from gtpslam_env.config import validate_config, vehicle_speeds
+
+    config = validate_config({"scenario": "dense"})
+    lanes, x, v = np.asarray(config["start_lanes"]), np.asarray(config["start_offsets"]), vehicle_speeds(config)
+    for lane in range(config["lanes_count"]):
+        order = np.argsort(x[lanes == lane])
+        speeds, gaps = v[lanes == lane][order], np.diff(x[lanes == lane][order])
+        np.testing.assert_array_equal(gaps, 20.0)  # three car lengths of gap
+        np.testing.assert_array_equal(np.diff(speeds), [-3.0, 3.0, -3.0])  # back to front: fast, slow, ...
+
+
+@pytest.mark.slow
+def test_dense_drivers_depart_from_their_plans_without_touching():
+    """The nominal equilibrium of dense (one 16-driver solve): it converges, moves the median driver
+    more than 2 m from its non-interacting plan (measured 2.22 m; max 5.80 m) and keeps every pair
+    apart (measured 3.56 m centre to centre, side by side) and every car on the road."""
+    from agents.nash import solve_equilibrium
+    from gtpslam_env.config import validate_config
+    from gtpslam_env.scenario import make_scenario
+
+    sc = make_scenario(validate_config({"scenario": "dense", "initial_state_std": [0.0, 0.0, 0.0]}), 0)
+    eq = solve_equilibrium(sc.true_game)
+    free = solve_equilibrium(sc.true_game.without_interactions())
+    assert eq.converged
+    d = interaction.departures(eq.states, free.states)
+    assert np.median(d) > 2.0
+    assert interaction.smallest_gap(eq.states) > 3.0
+    assert not sc.road.off_road(eq.states).any()
