@@ -98,3 +98,27 @@ def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equi
         gap = np.hypot(*(log.states[i, : last + 1, :2] - eq.states[i, : last + 1, :2]).T)
         assert gap.max() < 0.01, (i, gap.max())
     assert nash_gap(eq, ego.strategies.game).passed
+
+
+@pytest.fixture(scope="module")
+def overtaking_cut_in():
+    """Seeds 0-2 of overtaking with the cut-in ego, against the default opponents and the replay."""
+    return avoidance.measure_avoidance("overtaking", "cut-in", 3)
+
+
+@pytest.mark.slow
+def test_the_cut_in_ego_is_aggressive_enough_to_collide_with_the_replay(overtaking_cut_in):
+    """The replay is blind to the ego, so every cut-in that lands on a car hits it (measured 5 of 6 seeds)."""
+    row = overtaking_cut_in.summary()
+    assert row["targeted"] == 3
+    assert row["collisions_replay"] >= 2
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue #18 item 2 is open: the feedback opponents do not get out of the way of a cut-in "
+    "(measured 6 of 6 seeds collide against 5 of 6 with the replay; docs/environments/scenarios.md#aggressive-egos)",
+)
+def test_the_default_opponents_avoid_most_of_the_replays_collisions(overtaking_cut_in):
+    assert overtaking_cut_in.avoided >= 0.8
