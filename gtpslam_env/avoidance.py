@@ -114,7 +114,7 @@ def play_aggressive(
     ``config["opponent"] = opponent`` (``None``: the config's, i.e. the default opponents)."""
     import gymnasium as gym
 
-    from gtpslam_env.interaction import episode_events
+    from gtpslam_env.interaction import episode_events, smallest_gap
 
     cfg = dict(config or {})
     if opponent is not None:
@@ -134,8 +134,6 @@ def play_aggressive(
         collided, pairs, off = episode_events(log, world.scenario)
     finally:
         env.close()
-    from gtpslam_env.interaction import smallest_gap
-
     states, finish = log.states, log.finish_steps
     ego_pairs = [smallest_gap(states[[0, j]], finish[[0, j]]) for j in range(1, states.shape[0])]
     return AggressiveEpisode(
