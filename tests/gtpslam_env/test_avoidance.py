@@ -1,0 +1,124 @@
+"""The avoidance measure (``gtpslam scenario NAME --aggressive KIND``): its arithmetic, one played
+episode, its errors and the command's table."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gtpslam_env import avoidance
+from gtpslam_env.avoidance import AggressiveEpisode, AvoidanceResult
+from gtpslam_env.cli import main
+from gtpslam_env.config import ConfigError
+
+
+def episodes(opponent: str, collided: list[bool]) -> tuple[AggressiveEpisode, ...]:
+    return tuple(AggressiveEpisode(s, opponent, c, c, False, 3.0 if c else 8.0, 1, 50) for s, c in enumerate(collided))
+
+
+def test_the_fraction_avoided_is_one_minus_the_ratio_of_collisions():
+    result = AvoidanceResult(
+        "overtaking",
+        "cut-in",
+        "nash-feedback",
+        {
+            "nash-feedback": episodes("nash-feedback", [True] + [False] * 9),
+            "nash": episodes("nash", [True] * 5 + [False] * 5),
+        },
+    )
+    assert result.collisions("nash-feedback") == 1 and result.collisions("nash") == 5
+    assert result.avoided == pytest.approx(0.8)
+    row = result.summary()
+    assert row["seeds"] == 10 and row["collisions_replay"] == 5 and row["ego_gap_default"] == 8.0
+    line = avoidance.format_table([row]).splitlines()[-1].split()
+    assert line[:4] == ["overtaking", "cut-in", "10", "10"] and line[-2:] == ["80", "%"]
+
+
+def test_no_replay_collision_leaves_the_fraction_undefined():
+    result = AvoidanceResult(
+        "highway",
+        "tailgate",
+        "nash-feedback",
+        {"nash-feedback": episodes("a", [False]), "nash": episodes("b", [False])},
+    )
+    assert math.isnan(result.avoided)
+    assert avoidance.format_table([result.summary()]).splitlines()[-1].split()[-1] == "n/a"
+
+
+def test_a_played_episode_reports_the_egos_target_and_gap():
+    """A cheap world: the merge road with lane-keeping opponents, which never give way."""
+    ep = avoidance.play_aggressive("merge", "cut-in", "lane-keeping", 0, config={"horizon": 40})
+    assert ep.opponent == "lane-keeping" and 0 < ep.steps <= 40
+    assert ep.ego_gap > 0.0 and (ep.target is None or 1 <= ep.target < 8)
+    assert ep.ego_collided <= ep.collided
+
+
+def test_bad_names_are_config_errors():
+    with pytest.raises(ConfigError, match="'swerve'.*'cut-in', 'tailgate'"):
+        avoidance.measure_avoidance("merge", "swerve", 1)
+    with pytest.raises(ConfigError, match="roundabout"):
+        avoidance.measure_avoidance("roundabout", "cut-in", 1)
+    with pytest.raises(ConfigError, match="replay itself"):
+        avoidance.measure_avoidance("merge", "cut-in", 1, config={"opponent": "nash"})
+
+
+def test_the_command_rejects_options_that_do_not_apply(capsys):
+    assert main(["scenario", "merge", "--aggressive", "cut-in", "--drivers", "feedback"]) == 2
+    assert "--drivers" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["overtaking", "merge"])
+def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equilibrium(name):
+    """No start perturbation, no process noise: with the ego on its own feedback share, the default
+    opponents drive the nominal equilibrium (the played states equal it while each vehicle drives, to
+    float32 actions: measured < 1e-3 m) and that equilibrium passes the unilateral-deviation check."""
+    import gymnasium as gym
+
+    from agents.feedback import NashFeedbackAgent
+    from gtpslam_env.scenarios import SCENARIOS
+    from gtpslam_env.solver import nash_gap
+
+    quiet = {"initial_state_std": [0.0, 0.0, 0.0], "process_noise_std": [0.0, 0.0, 0.0]}
+    env = gym.make(SCENARIOS[name].gym_id, config=quiet)
+    observation, _ = env.reset(seed=0)
+    world = env.unwrapped
+    ego = NashFeedbackAgent(world.scenario, 0)
+    done, k = False, 0
+    while not done:
+        observation, _, terminated, truncated, _ = env.step(ego(observation, k, world.states))
+        done, k = terminated or truncated, k + 1
+    log = world.episode_log
+    env.close()
+    assert not log.ended_early.any()
+    eq = ego.strategies.solution
+    for i, last in enumerate(log.finish_steps):
+        gap = np.hypot(*(log.states[i, : last + 1, :2] - eq.states[i, : last + 1, :2]).T)
+        assert gap.max() < 0.01, (i, gap.max())
+    assert nash_gap(eq, ego.strategies.game).passed
+
+
+@pytest.fixture(scope="module")
+def overtaking_cut_in():
+    """Seeds 0-2 of overtaking with the cut-in ego, against the default opponents and the replay."""
+    return avoidance.measure_avoidance("overtaking", "cut-in", 3)
+
+
+@pytest.mark.slow
+def test_the_cut_in_ego_is_aggressive_enough_to_collide_with_the_replay(overtaking_cut_in):
+    """The replay is blind to the ego, so every cut-in that lands on a car hits it (measured 5 of 6 seeds)."""
+    row = overtaking_cut_in.summary()
+    assert row["targeted"] == 3
+    assert row["collisions_replay"] >= 2
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue #18 item 2 is open: the feedback opponents do not get out of the way of a cut-in "
+    "(measured 6 of 6 seeds collide against 5 of 6 with the replay; docs/environments/scenarios.md#aggressive-egos)",
+)
+def test_the_default_opponents_avoid_most_of_the_replays_collisions(overtaking_cut_in):
+    assert overtaking_cut_in.avoided >= 0.8
