@@ -304,7 +304,6 @@ class _AggressiveEgo:
         self.max_yaw_rate = float(scenario.config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
         self.reach = float(reach)
         self._others = np.array([j for j in range(n) if j != self.agent_index], dtype=np.int64)
-        self._flat_size = next(reversed(flat_layout(scenario.config).values()))[0].stop
         self.reset()
 
     def reset(self) -> None:

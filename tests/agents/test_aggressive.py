@@ -10,7 +10,7 @@ import agents
 from agents.scripted import lane_keeping_yaw_rate
 from gtpslam_env import sensors
 from gtpslam_env.config import validate_config
-from gtpslam_env.observation import flat_layout
+from gtpslam_env.observation import active_normalization, flat_layout
 from gtpslam_env.scenario import make_scenario
 
 
@@ -30,13 +30,16 @@ def world(scenario, placed: dict[int, tuple[float, float]]) -> np.ndarray:
 
 
 def observation(scenario, states: np.ndarray) -> dict[str, np.ndarray]:
-    """Vehicle 0's observation of ``states`` with exact returns (only the keys the egos read)."""
+    """Vehicle 0's observation of ``states`` with exact returns (only the keys the egos read),
+    normalised as the scenario's config has it (the default)."""
     own = states[0]
-    return {
+    parts = {
         "state": own.copy(),
         "vehicles": sensors.relative_position(own, states[1:]),
-        "vehicles_mask": np.ones(scenario.n_vehicles - 1, dtype=np.int8),
+        "vehicles_mask": np.ones(scenario.n_vehicles - 1, dtype=np.float64),
     }
+    norm = active_normalization(scenario.config)
+    return parts if norm is None else norm.apply(parts)
 
 
 def test_cut_in_goes_for_the_vehicle_beside_it_and_holds_that_lane():
@@ -85,9 +88,10 @@ def test_tailgate_without_a_slower_vehicle_ahead_keeps_its_plan():
     assert ego.target_vehicle is None
 
 
+@pytest.mark.parametrize("normalize", [True, False], ids=["normalised", "metres"])
 @pytest.mark.parametrize("kind", [agents.CutInAgent, agents.TailgateAgent])
-def test_the_observation_alone_gives_the_same_choice_and_action(kind):
-    sc = overtaking()
+def test_the_observation_alone_gives_the_same_choice_and_action(kind, normalize):
+    sc = make_scenario(validate_config({"scenario": "overtaking", "normalize_observation": normalize}), 0)
     states = world(sc, {4: (101.0, 0.0), 3: (125.0, 0.0)})
     states[0, 2] = 0.05  # a heading, so that the returns' frame matters
     obs = observation(sc, states)
@@ -103,6 +107,12 @@ def test_the_observation_alone_gives_the_same_choice_and_action(kind):
     c = kind(sc, 0)
     c(flat, 0)
     assert c.target_vehicle == a.target_vehicle
+
+
+def test_a_curved_road_is_refused():
+    ring = make_scenario(validate_config({"scenario": "ring"}), 0)
+    with pytest.raises(ValueError, match="straight roads only"):
+        agents.CutInAgent(ring, 0)
 
 
 def test_vehicles_that_stopped_driving_are_not_targets():
