@@ -199,7 +199,7 @@ def check_problem(name: str, problem: Problem) -> None:
     """Raise :class:`EstimatorError` unless ``problem`` is a well-formed estimation problem."""
     if not isinstance(problem, Problem):
         raise EstimatorError(f"estimator {name!r} takes an EpisodeLog.problem(), got {type(problem).__name__}")
-    obs = problem.observations
+    obs = problem.measurements
     for label, returns, count in (
         ("landmark", obs.landmark_returns, problem.n_landmarks),
         ("inter-vehicle", obs.relative_returns, problem.n_players),

@@ -12,7 +12,7 @@ from estimators.base import Covariances, Diagnostics, Estimate, OptionsEstimator
 from estimators.initial import initial_guess
 from gtpslam_env import game as game_terms
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.game import Observations
+from gtpslam_env.game import Measurements
 from gtpslam_env.log import Problem
 from gtpslam_env.solver.covariance import covariance_diagnostics, marginal_covariances
 from gtpslam_env.solver.factors import (
@@ -162,7 +162,7 @@ def build_bundle_adjustment(
     Its ``cost`` is ``game.player_cost(observer, …)`` of the game without interactions:
     the ego's objective, which holds every return of the observer.
     """
-    g, ego, obs = problem.game, problem.observer, problem.observations
+    g, ego, obs = problem.game, problem.observer, problem.measurements
     n, horizon = g.n_players, g.horizon
     rel = obs.relative_returns
     fixed = np.array([g.fixed_initial(i) for i in range(n)])
@@ -202,10 +202,10 @@ def build_bundle_adjustment(
             graph.add(factor)
 
     game = g.without_interactions()
-    observations = Observations(landmark_returns=lm, relative_returns=rel, odometry=obs.odometry)
+    measurements = Measurements(landmark_returns=lm, relative_returns=rel, odometry=obs.odometry)
 
     def cost(s, u, lms):
-        return game_terms.player_cost(ego, s, u, game, landmarks=lms, observations=observations)
+        return game_terms.player_cost(ego, s, u, game, landmarks=lms, measurements=measurements)
 
     return LeastSquaresProblem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)
 

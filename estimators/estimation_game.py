@@ -61,7 +61,7 @@ def condition_starts(
         problem.game,
         joint,
         initial=guess,
-        observations=problem.observations,
+        measurements=problem.measurements,
         push="equilibrium" if starts == "conditional" else "value",
         tol=tol,
         max_iterations=max_iterations,

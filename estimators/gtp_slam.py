@@ -126,7 +126,7 @@ class GTPSLAM(OptionsEstimator):
             )
         start = time.perf_counter()
         guess = initial_guess(problem)
-        obs = problem.observations
+        obs = problem.measurements
         lm = LMOptions(max_iterations=o.max_iterations)
         rounds: list[int] = []
 
@@ -139,7 +139,7 @@ class GTPSLAM(OptionsEstimator):
                 order=o.order,
                 tol=o.tol,
                 max_rounds=o.max_rounds,
-                observations=obs,
+                measurements=obs,
                 lm_options=lm,
             )
             rounds.append(sol.rounds)

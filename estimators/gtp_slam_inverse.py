@@ -13,7 +13,7 @@ The trap. Putting ``θ`` into the estimation game's potential and minimising ove
 the weights collapse: shrinking a weight lowers every cost. Here ``θ`` never enters a cost
 that is minimised over it: it enters only through the drivers' *equilibrium conditions*,
 following Peters, Fridovich-Keil, Rubies-Royo, Tomlin and Stachniss, "Inferring objectives
-in continuous dynamic games from noise-corrupted partial state observations" (RSS 2021):
+in continuous dynamic games from noise-corrupted partial state measurements" (RSS 2021):
 minimise the observation error over ``θ`` and trajectories that satisfy each player's
 first-order (KKT) stationarity conditions for ``θ``. Their formulation is the constrained one
 (the KKT conditions hold exactly) and so is this one; it adds the world's process noise,
@@ -103,7 +103,7 @@ from estimators.gtp_slam import GTPSLAM
 from gtpslam_env import game as game_terms
 from gtpslam_env.benchmark.presets import DRIVER_VARIATION
 from gtpslam_env.config import default_config
-from gtpslam_env.game import WEIGHT_FIELDS, Game, Observations, with_objectives
+from gtpslam_env.game import WEIGHT_FIELDS, Game, Measurements, with_objectives
 from gtpslam_env.measurements import OdometryReturns
 from gtpslam_env.problem import Problem
 from gtpslam_env.solver import LMOptions, best_response, solve_potential
@@ -164,7 +164,7 @@ def plan_fit_residuals(
     starts: np.ndarray,
     plan: tuple[np.ndarray, np.ndarray],
     smoothed: tuple[np.ndarray, np.ndarray, np.ndarray | None],
-    observations: Observations,
+    measurements: Measurements,
     plan_dynamics_std: np.ndarray,
     lm: LMOptions,
 ) -> PlanFit:
@@ -173,7 +173,7 @@ def plan_fit_residuals(
     (1) Its plan: its best response in :func:`plan_game` (from ``starts``) to the others'
     planned trajectories ``plan`` — a trajectory that satisfies its stationarity (KKT)
     conditions exactly. (2) The world drives those controls through the process noise: the
-    trajectory that best explains the ``observations`` of it (the ego's returns of it) given the plan's controls
+    trajectory that best explains the ``measurements`` of it (the ego's returns of it) given the plan's controls
     (held by odometry factors of σ :data:`HOLD_STD`) and the told dynamics σ, from its start
     prior (:func:`tracking_game`). Returns that smoother's whitened residuals
     (:func:`gtpslam_env.game.player_residuals`), warm-started from ``smoothed``
@@ -182,20 +182,20 @@ def plan_fit_residuals(
     br = best_response(i, plan_game(game, theta, starts, plan_dynamics_std), plan[0], plan[1], lm_options=lm)
     u = br.controls[i]
     k = u.shape[0]
-    od = observations.odometry
+    od = measurements.odometry
     held = OdometryReturns(
         np.concatenate([od.step, np.arange(k)]),
         np.concatenate([od.observer, np.full(k, i)]),
         np.concatenate([od.values, u]),
         np.concatenate([od.std, np.full(k, HOLD_STD)]),
     )
-    observations = replace(observations, odometry=held)
+    measurements = replace(measurements, odometry=held)
     tracking = tracking_game(game)
     controls = np.array(smoothed[1], dtype=float)
     controls[i] = u
-    sm = best_response(i, tracking, smoothed[0], controls, smoothed[2], observations, lm_options=lm)
+    sm = best_response(i, tracking, smoothed[0], controls, smoothed[2], measurements, lm_options=lm)
     r = game_terms.player_residuals(
-        i, sm.states, sm.controls, tracking, landmarks=sm.landmarks, observations=observations
+        i, sm.states, sm.controls, tracking, landmarks=sm.landmarks, measurements=measurements
     )
     return PlanFit(r, (br.states, br.controls), (sm.states, sm.controls, sm.landmarks))
 
@@ -215,7 +215,7 @@ def fit_objective(
     starts: np.ndarray,
     plan: tuple[np.ndarray, np.ndarray],
     smoothed: tuple[np.ndarray, np.ndarray, np.ndarray | None],
-    observations: Observations,
+    measurements: Measurements,
     prior_std: np.ndarray,
     plan_dynamics_std: np.ndarray,
     lm: LMOptions,
@@ -229,7 +229,7 @@ def fit_objective(
     def evaluate(t_i, warm_plan, warm_smoothed):
         full = np.array(theta, dtype=float)
         full[i] = t_i
-        fit = plan_fit_residuals(i, game, full, starts, warm_plan, warm_smoothed, observations, plan_dynamics_std, lm)
+        fit = plan_fit_residuals(i, game, full, starts, warm_plan, warm_smoothed, measurements, plan_dynamics_std, lm)
         return np.concatenate([fit.residuals, t_i / prior_std]), fit
 
     t = np.array(theta[i], dtype=float)
@@ -334,7 +334,7 @@ class GTPSLAMInverse(OptionsEstimator):
             o.plan_dynamics_std if o.plan_dynamics_std is not None else default_config()["sigma_dynamics"], dtype=float
         )
         lm = LMOptions(max_iterations=o.max_iterations)
-        rel = problem.observations.relative_returns
+        rel = problem.measurements.relative_returns
         moves: list[float] = []
         error = ""
         converged_theta = False
@@ -352,11 +352,11 @@ class GTPSLAMInverse(OptionsEstimator):
             new = theta.copy()
             smoothed = (estimate.states, estimate.controls, estimate.landmarks)
             for i in inferred:
-                observations = Observations(relative_returns=rel.select(rel.target == i))
-                if not len(observations.relative_returns):
+                measurements = Measurements(relative_returns=rel.select(rel.target == i))
+                if not len(measurements.relative_returns):
                     continue  # never sensed: nothing to infer its objective from, it keeps the prior's
                 fit = fit_objective(
-                    i, game, theta, starts, plan, smoothed, observations, prior_std, plan_std, lm,
+                    i, game, theta, starts, plan, smoothed, measurements, prior_std, plan_std, lm,
                     iterations=o.fit_iterations,
                 )  # fmt: skip
                 new[i] = fit.theta

@@ -18,7 +18,7 @@ from estimators.estimation_game import last_round_cost_drop
 from estimators.online import OnlineEstimate, OnlineStart, StepReturns
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game, Measurements
 from gtpslam_env.measurements import (
     LandmarkReturns,
     OdometryReturns,
@@ -366,11 +366,11 @@ class GTPSLAMOnline(OptionsEstimator):
 
     # --- certification and start conditioning -------------------------------------------
 
-    def _observations(self, ids: np.ndarray) -> Observations:
+    def _measurements(self, ids: np.ndarray) -> Measurements:
         """Every return in ISAM2 so far, the landmarks indexed into ``ids`` (as in a batch problem)."""
         lm = _concat(LandmarkReturns, self._lm_returns)
         lm = replace(lm, landmark=np.searchsorted(ids, lm.landmark).astype(np.int64))
-        return Observations(
+        return Measurements(
             lm, _concat(RelativeReturns, self._rel_returns), _concat(OdometryReturns, self._odo_returns)
         )
 
@@ -402,7 +402,7 @@ class GTPSLAMOnline(OptionsEstimator):
         self._isam.shift_priors(priors)
         self._solved = game
 
-    def _push(self, k: int, ids: np.ndarray, obs: Observations, states, controls, lms, history=None) -> float:
+    def _push(self, k: int, ids: np.ndarray, obs: Measurements, states, controls, lms, history=None) -> float:
         """One start fixed-point iteration at an equilibrium estimate: move the start priors by
         the game's push there (:func:`equilibrium_push` on the problem so far), Anderson-mixed
         with the iterations in ``history`` (a list this call extends) as the batch's fixed
@@ -439,7 +439,7 @@ class GTPSLAMOnline(OptionsEstimator):
         iterations, polished = self._iterate_isam()
         polish = [iterations]
         ids = np.array(sorted(self._landmarks), dtype=np.int64)
-        obs = self._observations(ids)
+        obs = self._measurements(ids)
         game = self._game
         free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
         conditional = o.starts == "conditional" and bool(free)
@@ -465,10 +465,10 @@ class GTPSLAMOnline(OptionsEstimator):
             cond = solve_start_conditioned(
                 cut_game(game, k),
                 lambda g, initial: solve_potential(
-                    g, initial=initial[:2], landmarks=initial[2], observations=obs, lm_options=lm_options
+                    g, initial=initial[:2], landmarks=initial[2], measurements=obs, lm_options=lm_options
                 ),
                 initial=(states, controls, lms if len(ids) else None),
-                observations=obs,
+                measurements=obs,
                 tol=o.start_tol,
                 max_iterations=o.start_iterations,
                 lm_options=lm_options,
@@ -484,7 +484,7 @@ class GTPSLAMOnline(OptionsEstimator):
             order=o.order,
             tol=o.tol,
             max_rounds=o.max_rounds,
-            observations=obs,
+            measurements=obs,
             lm_options=LMOptions(max_iterations=o.max_iterations),
         )
         first = [h for h in sol.history if h.round == 1]

@@ -14,7 +14,7 @@ def landmark_guess(problem: Problem, observer_states: np.ndarray) -> np.ndarray:
     observer's guessed pose; a landmark never measured is placed at the origin (no
     measurement touches it, so estimators keep it there)."""
     out = np.zeros((problem.n_landmarks, 2))
-    lm = problem.observations.landmark_returns
+    lm = problem.measurements.landmark_returns
     if len(lm):
         order = np.lexsort((lm.step, lm.landmark))
         first = order[np.r_[True, np.diff(lm.landmark[order]) != 0]]

@@ -115,7 +115,7 @@ class StepReturns:
     @classmethod
     def of_problem(cls, problem: Problem, k: int) -> StepReturns:
         """Step ``k``'s returns of ``problem`` (landmarks re-keyed to the log's ids)."""
-        obs = problem.observations
+        obs = problem.measurements
         lm = obs.landmark_returns.select(obs.landmark_returns.step == k)
         ids = np.asarray(problem.landmark_ids, dtype=np.int64)
         lm = LandmarkReturns(lm.step, lm.observer, ids[lm.landmark], lm.values, lm.std)

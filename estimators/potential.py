@@ -58,7 +58,7 @@ class PotentialSolve(OptionsEstimator):
         guess = initial_guess(problem)
         lm = LMOptions(max_iterations=o.max_iterations)
 
-        joint = PotentialSolver(problem.observations, lm)  # the joint solves share one factor graph
+        joint = PotentialSolver(problem.measurements, lm)  # the joint solves share one factor graph
 
         cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm)
         if cond is not None:
@@ -72,7 +72,7 @@ class PotentialSolve(OptionsEstimator):
         if o.covariances:
             game = cond.game if cond is not None else problem.game  # the game solved
             cov = potential_covariances(
-                game, sol.states, sol.controls, sol.landmarks, problem.observations, problem.n_landmarks
+                game, sol.states, sol.controls, sol.landmarks, problem.measurements, problem.n_landmarks
             )
         diagnostics = Diagnostics(
             converged=bool(converged),

@@ -192,14 +192,14 @@ def random_policy(env: gym.Env) -> Callable[[Any], np.ndarray]:
 def summary_rows(results: dict[tuple[str, str], list[Episode]]) -> list[dict[str, Any]]:
     rows = []
     for (policy, seed), episodes in results.items():
-        returns = np.array([e.episode_return for e in episodes])
+        episode_returns = np.array([e.episode_return for e in episodes])
         rows.append(
             {
                 "policy": policy,
                 "training_seed": seed,
                 "episodes": len(episodes),
-                "return_mean": float(returns.mean()),
-                "return_std": float(returns.std()),
+                "return_mean": float(episode_returns.mean()),
+                "return_std": float(episode_returns.std()),
                 "finish_rate": float(np.mean([e.finished for e in episodes])),
                 "collisions": sum(e.collision for e in episodes),
                 "off_road": sum(e.off_road for e in episodes),
@@ -226,9 +226,9 @@ def plot_learning_curve(runs: list[TrainingRun], rows: list[dict[str, Any]], arg
     styles = {"lane-keeping": "--", "random": ":"}
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, constrained_layout=True)
     for run in runs:
-        returns = np.array([e.episode_return for e in run.episodes])
+        episode_returns = np.array([e.episode_return for e in run.episodes])
         finished = np.array([e.finished for e in run.episodes], dtype=float)
-        top.plot(run.steps, moving_average(returns, args.window), label=f"PPO, seed {run.seed}")
+        top.plot(run.steps, moving_average(episode_returns, args.window), label=f"PPO, seed {run.seed}")
         bottom.plot(run.steps, moving_average(finished, args.window), label=f"PPO, seed {run.seed}")
     for name, row in reference.items():
         top.axhline(row["return_mean"], color="k", ls=styles.get(name, "-."), lw=1, label=f"{name} (evaluation mean)")

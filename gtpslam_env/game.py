@@ -214,7 +214,7 @@ def with_objectives(game: Game, lane_offsets: np.ndarray, log_weight_scales: np.
 
 
 @dataclass(frozen=True)
-class Observations:
+class Measurements:
     """The measurement terms added to the game in the estimation game.
 
     ``odometry`` (empty unless the config's ``ego_odometry_std`` is set): the observer's
@@ -434,15 +434,15 @@ def _proximity(i: int, j: int, states_i: np.ndarray, states_j: np.ndarray, game:
 
 
 def _pair_residuals(
-    i: int, j: int, states: np.ndarray, game: Game, observations: Observations | None
+    i: int, j: int, states: np.ndarray, game: Game, measurements: Measurements | None
 ) -> list[np.ndarray]:
     parts = []
     if game.interactions:
         parts.append(interaction_residual(states[i], states[j], game.sigma_interaction))
     if game.proximity:
         parts.append(_proximity(i, j, states[i], states[j], game))
-    if observations is not None:
-        rel = observations.relative_returns
+    if measurements is not None:
+        rel = measurements.relative_returns
         mask = ((rel.observer == i) & (rel.target == j)) | ((rel.observer == j) & (rel.target == i))
         if np.any(mask):
             r = rel.select(mask)
@@ -451,11 +451,11 @@ def _pair_residuals(
 
 
 def _landmark_residuals(
-    i: int, states: np.ndarray, landmarks: np.ndarray | None, observations: Observations | None
+    i: int, states: np.ndarray, landmarks: np.ndarray | None, measurements: Measurements | None
 ) -> list[np.ndarray]:
-    if observations is None or landmarks is None:
+    if measurements is None or landmarks is None:
         return []
-    lm = observations.landmark_returns
+    lm = measurements.landmark_returns
     mask = lm.observer == i
     if not np.any(mask):
         return []
@@ -463,10 +463,10 @@ def _landmark_residuals(
     return [landmark_residual(states[i, r.step], landmarks[r.landmark], r.values, r.std)]
 
 
-def _odometry_residuals(i: int, controls: np.ndarray, observations: Observations | None) -> list[np.ndarray]:
-    if observations is None:
+def _odometry_residuals(i: int, controls: np.ndarray, measurements: Measurements | None) -> list[np.ndarray]:
+    if measurements is None:
         return []
-    od = observations.odometry
+    od = measurements.odometry
     mask = od.observer == i
     if not np.any(mask):
         return []
@@ -484,20 +484,20 @@ def player_residuals(
     controls: np.ndarray,
     game: Game,
     landmarks: np.ndarray | None = None,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
 ) -> np.ndarray:
     """Whitened residuals of player ``i``'s objective ``L^i``; their squared norm is its cost.
 
-    ``states`` ``(N, K+1, 3)``, ``controls`` ``(N, K)``. With ``observations`` (and the
+    ``states`` ``(N, K+1, 3)``, ``controls`` ``(N, K)``. With ``measurements`` (and the
     ``landmarks`` they refer to) this is the estimation game's objective: player ``i``
     also owns its landmark and odometry returns and the inter-vehicle returns it shares with others.
     """
     parts = _unary_residuals(i, states, controls, game)
-    parts += _landmark_residuals(i, states, landmarks, observations)
-    parts += _odometry_residuals(i, controls, observations)
+    parts += _landmark_residuals(i, states, landmarks, measurements)
+    parts += _odometry_residuals(i, controls, measurements)
     for j in range(game.n_players):
         if j != i:
-            parts += _pair_residuals(i, j, states, game, observations)
+            parts += _pair_residuals(i, j, states, game, measurements)
     return _flat(parts)
 
 
@@ -512,16 +512,16 @@ def potential_residuals(
     controls: np.ndarray,
     game: Game,
     landmarks: np.ndarray | None = None,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
 ) -> np.ndarray:
     """Whitened residuals of the potential ``p``: every unary term, each pairwise term once."""
     parts: list[np.ndarray] = []
     for i in range(game.n_players):
         parts += _unary_residuals(i, states, controls, game)
-        parts += _landmark_residuals(i, states, landmarks, observations)
-        parts += _odometry_residuals(i, controls, observations)
+        parts += _landmark_residuals(i, states, landmarks, measurements)
+        parts += _odometry_residuals(i, controls, measurements)
         for j in range(i + 1, game.n_players):
-            parts += _pair_residuals(i, j, states, game, observations)
+            parts += _pair_residuals(i, j, states, game, measurements)
     return _flat(parts)
 
 
@@ -628,3 +628,18 @@ def stage_costs_at(
     if active is not None:
         cost = np.where(active, cost, np.nan)
     return cost
+
+
+def __getattr__(name: str):
+    # the class was named Observations before 0.2; plugins that import that name keep working
+    if name == "Observations":
+        import warnings
+
+        warnings.warn(
+            "gtpslam_env.game.Observations is now gtpslam_env.game.Measurements (the sensors' returns, "
+            "not the RL observation); the old name goes in a later release",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return Measurements
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

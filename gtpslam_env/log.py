@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env import log_io
-from gtpslam_env.game import OBJECTIVE_FIELDS, Game, Observations
+from gtpslam_env.game import OBJECTIVE_FIELDS, Game, Measurements
 from gtpslam_env.log_io import LogFormatError
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns, empty_odometry_returns
 from gtpslam_env.problem import Problem, cut_game
@@ -104,7 +104,7 @@ class EpisodeLog:
         last[observer] = self.finish_steps[observer]
         return Problem(
             game=self._told_game(observer),
-            observations=Observations(lm, rel, odo),
+            measurements=Measurements(lm, rel, odo),
             n_landmarks=int(ids.size),
             landmark_kinds=np.asarray(self.landmark_kinds)[ids].copy(),
             observer=observer,

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from gtpslam_env.game import Observations
+from gtpslam_env.game import Measurements
 from gtpslam_env.problem import Problem, cut_problem
 
 
@@ -40,7 +40,7 @@ def lap_steps(states: np.ndarray, road: Any) -> np.ndarray:
 
 def revisited_landmarks(problem: Problem, step: int) -> np.ndarray:
     """The problem's landmark indices returned before ``step`` and again at or after it."""
-    lm = problem.observations.landmark_returns
+    lm = problem.measurements.landmark_returns
     before = np.unique(lm.landmark[lm.step < step])
     after = np.unique(lm.landmark[lm.step >= step])
     return np.intersect1d(before, after)
@@ -49,12 +49,12 @@ def revisited_landmarks(problem: Problem, step: int) -> np.ndarray:
 def without_revisits(problem: Problem, step: int) -> Problem:
     """``problem`` with every landmark return at or after ``step`` of a landmark already returned before
     it removed (the landmarks keep their indices: each still has its earlier returns)."""
-    lm = problem.observations.landmark_returns
+    lm = problem.measurements.landmark_returns
     seen = np.zeros(problem.n_landmarks, dtype=bool)
     seen[lm.landmark[lm.step < step]] = True
     keep = ~((lm.step >= step) & seen[lm.landmark])
-    obs = problem.observations
-    return replace(problem, observations=Observations(lm.select(keep), obs.relative_returns, obs.odometry))
+    obs = problem.measurements
+    return replace(problem, measurements=Measurements(lm.select(keep), obs.relative_returns, obs.odometry))
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ def measure_seed(log: Any, estimator: Any, *, laps: int = 2) -> LoopClosureResul
         est = estimators.run(estimator, p).estimate
         return float(np.hypot(*(est.states[ego, step, :2] - log.states[ego, step, :2])))
 
-    removed = len(problem.observations.landmark_returns) - len(cut.observations.landmark_returns)
+    removed = len(problem.measurements.landmark_returns) - len(cut.measurements.landmark_returns)
     return LoopClosureResult(
         seed=int(log.seed),
         estimator=str(getattr(estimator, "name", type(estimator).__name__)),

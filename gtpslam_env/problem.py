@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game, Measurements
 from gtpslam_env.measurements import LandmarkReturns
 from gtpslam_env.road import Road
 
@@ -24,7 +24,7 @@ class Problem:
       known exactly (held at ``game.initial_states[i]``): the observer's own, or every
       vehicle's with ``known_initial_states="all"``; the others are Gaussian priors
       around their nominal starts with σ ``initial_state_std``.
-    - ``observations``: the observer's landmark, inter-vehicle and odometry returns. The
+    - ``measurements``: the observer's landmark, inter-vehicle and odometry returns. The
       landmark returns' ``landmark`` column is the problem's local index ``0 … M−1``.
     - ``n_landmarks`` ``M``: the landmarks the observer measured at least once; nothing is
       told of the others (neither their count nor their kinds). An estimate's
@@ -43,7 +43,7 @@ class Problem:
     """
 
     game: Game
-    observations: Observations
+    measurements: Measurements
     n_landmarks: int
     landmark_kinds: np.ndarray  # (M,) str
     observer: int
@@ -55,6 +55,18 @@ class Problem:
     @property
     def n_players(self) -> int:
         return self.game.n_players
+
+    @property
+    def observations(self) -> Measurements:
+        """Deprecated name of :attr:`measurements` (the sensors' returns, not the RL observation)."""
+        import warnings
+
+        warnings.warn(
+            "Problem.observations is now Problem.measurements; the old name goes in a later release",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return self.measurements
 
     @property
     def horizon(self) -> int:
@@ -75,7 +87,7 @@ def cut_problem(problem: Problem, k: int) -> Problem:
     for a step outside ``0 … problem.horizon``."""
     if not 0 <= k <= problem.horizon:
         raise ValueError(f"cannot cut a problem of {problem.horizon} steps at step {k}")
-    obs = problem.observations
+    obs = problem.measurements
     lm = obs.landmark_returns.select(obs.landmark_returns.step <= k)
     rel = obs.relative_returns.select(obs.relative_returns.step <= k)
     odo = obs.odometry.select(obs.odometry.step < k)
@@ -87,7 +99,7 @@ def cut_problem(problem: Problem, k: int) -> Problem:
     return replace(
         problem,
         game=cut_game(problem.game, k),
-        observations=Observations(lm, rel, odo),
+        measurements=Measurements(lm, rel, odo),
         n_landmarks=int(local.size),
         landmark_kinds=np.asarray(problem.landmark_kinds)[local].copy(),
         landmark_ids=np.asarray(problem.landmark_ids, dtype=np.int64)[local].copy(),

@@ -4,9 +4,9 @@ from each other).
 - episodes and their comparison: :func:`run_parallel`, :func:`lane_keeping_drivers`,
   :func:`assert_same`, :func:`logs_equal`, :func:`saved_episode`, :func:`tiny_log`,
   :func:`estimate`; recording opponents :class:`StepRecorder`, :class:`WorldStateRecorder`;
-- the solver's inputs: :func:`make_observations` (drawn with the sensor model's own functions,
+- the solver's inputs: :func:`make_measurements` (drawn with the sensor model's own functions,
   :mod:`gtpslam_env.sensors` and :mod:`gtpslam_env.noise`), :func:`small_game`,
-  :func:`random_arrays`, :func:`random_observations`;
+  :func:`random_arrays`, :func:`random_measurements`;
 - Jacobians: :func:`numerical_jacobian` (of any function), :func:`numerical_jacobians` and
   :func:`analytic_jacobians` (of a GTSAM factor);
 - a small, real online estimator (not a built-in), :class:`DeadReckoningOnline`, registered
@@ -52,7 +52,7 @@ from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.config import validate_config
 from gtpslam_env.dynamics import rollout
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game, Measurements
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns, empty_relative_returns
 from gtpslam_env.noise import SensorNoise, gaussian
@@ -258,7 +258,7 @@ def saved_episode(tmp: Path, horizon: int = 40) -> tuple[EpisodeLog, Path]:
 # --- the solver's inputs
 
 
-def make_observations(
+def make_measurements(
     states: np.ndarray,
     landmarks: np.ndarray,
     rng: np.random.Generator,
@@ -266,7 +266,7 @@ def make_observations(
     bearing_sigma: float = 1e-3,
     sensing_range: float = 100.0,
     observer: int = 0,
-) -> Observations:
+) -> Measurements:
     """Noisy returns of the landmarks and of the other vehicles, seen by ``observer`` along ``states``."""
     n, k1, _ = states.shape
     noise = SensorNoise(range_std=sigma, bearing_std=bearing_sigma, relative_std=sigma)
@@ -285,7 +285,7 @@ def make_observations(
     rstd = np.tile(noise.relative_position_std, (len(rs), 1))
     values = z + gaussian(rng, noise.relative_position_std, (len(rs),))
     rel = RelativeReturns(rs, np.full_like(rs, observer), rt, values, rstd)
-    return Observations(landmark_returns=lm, relative_returns=rel)
+    return Measurements(landmark_returns=lm, relative_returns=rel)
 
 
 def small_game(n: int = 3, horizon: int = 6, free_initial=(False, True, True), seed: int = 0) -> Game:
@@ -319,7 +319,7 @@ def random_arrays(game: Game, rng: np.random.Generator, n_landmarks: int = 4):
     return states, controls, landmarks
 
 
-def random_observations(game: Game, states, landmarks, rng: np.random.Generator, observer: int = 0):
+def random_measurements(game: Game, states, landmarks, rng: np.random.Generator, observer: int = 0):
     """Random returns (including step 0) around the true values, observer ``observer``."""
     n, k = game.n_players, game.horizon
     m = 3 * k
@@ -336,7 +336,7 @@ def random_observations(game: Game, states, landmarks, rng: np.random.Generator,
     rstd = rng.uniform(0.05, 0.5, (m, 2))
     z = sensors.relative_position(states[observer, rsteps], states[targets, rsteps]) + rng.normal(size=(m, 2)) * rstd
     rel = RelativeReturns(rsteps, np.full(m, observer), targets, z, rstd)
-    return Observations(landmark_returns=lm, relative_returns=rel)
+    return Measurements(landmark_returns=lm, relative_returns=rel)
 
 
 # --- Jacobians

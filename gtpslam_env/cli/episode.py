@@ -34,14 +34,14 @@ def run(args: argparse.Namespace) -> int:
         agent: make_opponent(cfg["opponent"], env.scenario, i, **cfg["opponent_options"])
         for i, agent in enumerate(env.possible_agents)
     }
-    returns = dict.fromkeys(env.possible_agents, 0.0)
+    episode_returns = dict.fromkeys(env.possible_agents, 0.0)
     ended: dict[str, str] = {}
     while env.agents:
         k, states = env.sim.k, env.sim.states  # the world states, for drivers with uses_world_state
         actions = {agent: act(drivers[agent], observations[agent], k, states) for agent in env.agents}
         observations, rewards, terminations, truncations, infos = env.step(actions)
         for agent, reward in rewards.items():
-            returns[agent] += reward
+            episode_returns[agent] += reward
             if terminations[agent]:
                 why = "collision" if infos[agent]["collision"] else "off road"
                 ended[agent] = f"terminated ({why}) at step {infos[agent]['step']}"
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     for i, agent in enumerate(env.possible_agents):
         asked = int(np.count_nonzero(np.diff(sc.lane_plan[i, : log.steps + 1]) != 0))
         done = lane_changes(sc.road.frenet(log.states[i])[1], sc.lane_centers, int(sc.lane_plan[i, 0]))
-        print(f"{agent:<10} {returns[agent]:>12.2f} {f'{done}/{asked}':>13}  {ended.get(agent, '-')}")
+        print(f"{agent:<10} {episode_returns[agent]:>12.2f} {f'{done}/{asked}':>13}  {ended.get(agent, '-')}")
     if log.n_vehicles > 1:
         d, i, j, k = closest_approach(log.states, finish)
         print(f"closest approach: {d:.2f} m (vehicle_{i} and vehicle_{j} at step {k})")

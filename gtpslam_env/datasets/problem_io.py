@@ -29,7 +29,7 @@ import numpy as np
 
 from gtpslam_env import log_io
 from gtpslam_env.atomic import atomic_open
-from gtpslam_env.game import Observations
+from gtpslam_env.game import Measurements
 from gtpslam_env.log_io import LogFormatError
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.problem import Problem
@@ -54,7 +54,7 @@ def problem_arrays(problem: Problem) -> dict[str, np.ndarray]:
         "landmark_ids": np.asarray(problem.landmark_ids, dtype=np.int64),
         "last_sensed_steps": np.asarray(problem.last_sensed_steps, dtype=np.int64),
     }
-    obs = problem.observations
+    obs = problem.measurements
     for prefix, rec in (
         ("landmark_returns", obs.landmark_returns),
         ("relative_returns", obs.relative_returns),
@@ -125,7 +125,7 @@ def read_problem(path: str | os.PathLike) -> Problem:
         raise ProblemFormatError(f"{path}: {exc}") from exc
     return Problem(
         game=game,
-        observations=Observations(lm, rel, odometry),
+        measurements=Measurements(lm, rel, odometry),
         n_landmarks=m,
         landmark_kinds=kinds,
         observer=observer,

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem, build_problem
 from gtpslam_env.solver.variables import landmark_key, position_key, state_key
 
@@ -218,14 +218,14 @@ def potential_covariances(
     states: np.ndarray,
     controls: np.ndarray,
     landmarks: np.ndarray | None,
-    observations: Observations | None,
+    measurements: Measurements | None,
     n_landmarks: int,
 ) -> MarginalCovariances:
     """World-frame marginal covariances of the estimation game's joint potential problem
     (:func:`gtpslam_env.solver.factors.build_problem` with every player's variables) at
     ``states``/``controls``/``landmarks``: the inverse Gauss–Newton Hessian of the
-    potential of ``game`` with ``observations`` there."""
-    problem = build_problem(game, None, states, controls, landmarks, observations)
+    potential of ``game`` with ``measurements`` there."""
+    problem = build_problem(game, None, states, controls, landmarks, measurements)
     return marginal_covariances(problem, n_landmarks=n_landmarks)
 
 

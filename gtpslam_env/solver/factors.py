@@ -31,7 +31,7 @@ import numpy as np
 
 from gtpslam_env import game as game_terms
 from gtpslam_env import sensors
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game, Measurements
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns
 from gtpslam_env.solver.variables import (
     Layout,
@@ -503,11 +503,11 @@ class LeastSquaresProblem:
             term.unprime()
 
 
-def observed_landmarks(observations: Observations | None, observer: int | None = None) -> tuple[int, ...]:
+def observed_landmarks(measurements: Measurements | None, observer: int | None = None) -> tuple[int, ...]:
     """Sorted indices of the landmarks with at least one return (by ``observer``, if given)."""
-    if observations is None:
+    if measurements is None:
         return ()
-    lm = observations.landmark_returns
+    lm = measurements.landmark_returns
     mask = np.ones(len(lm), dtype=bool) if observer is None else lm.observer == observer
     return tuple(sorted(set(lm.landmark[mask].tolist())))
 
@@ -518,7 +518,7 @@ def build_problem(
     states: np.ndarray,
     controls: np.ndarray,
     landmarks: np.ndarray | None = None,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
     *,
     start_priors: bool = True,
     driver_terms: bool = True,
@@ -536,8 +536,8 @@ def build_problem(
     """
     n = game.n_players
     players = tuple(range(n)) if objective is None else (objective,)
-    has_landmark_terms = observations is not None and landmarks is not None
-    variable_landmarks = observed_landmarks(observations, objective) if has_landmark_terms else ()
+    has_landmark_terms = measurements is not None and landmarks is not None
+    variable_landmarks = observed_landmarks(measurements, objective) if has_landmark_terms else ()
     layout = Layout(
         players=players,
         free_initial=tuple(not game.fixed_initial(i) for i in range(n)),
@@ -572,8 +572,8 @@ def build_problem(
     if driver_terms and game.proximity and pairs:
         terms.append(ProximityTerm(pairs, game, layout, base[0]))
 
-    if observations is not None:
-        rel = observations.relative_returns
+    if measurements is not None:
+        rel = measurements.relative_returns
         if objective is None:
             mask = rel.observer != rel.target
         else:
@@ -589,11 +589,11 @@ def build_problem(
         if len(custom):
             terms.append(RelativeTerm(custom, layout, base[0]))
 
-        odometry = observations.odometry
+        odometry = measurements.odometry
         add_odometry(graph, odometry.select(np.isin(odometry.observer, players)))
 
         if has_landmark_terms:
-            lm = observations.landmark_returns
+            lm = measurements.landmark_returns
             lm = lm.select(np.isin(lm.observer, players))
             pose_var = lm.step >= first_steps[lm.observer]
             add_landmark_returns(graph, lm.select(pose_var))
@@ -608,10 +608,10 @@ def build_problem(
     if objective is None:
 
         def cost(s, u, lms):
-            return game_terms.potential(s, u, game, landmarks=lms, observations=observations)
+            return game_terms.potential(s, u, game, landmarks=lms, measurements=measurements)
     else:
 
         def cost(s, u, lms):
-            return game_terms.player_cost(objective, s, u, game, landmarks=lms, observations=observations)
+            return game_terms.player_cost(objective, s, u, game, landmarks=lms, measurements=measurements)
 
     return LeastSquaresProblem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)

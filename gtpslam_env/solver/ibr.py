@@ -22,7 +22,7 @@ import numpy as np
 from gtpslam_env import dynamics
 from gtpslam_env import game as game_terms
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import LeastSquaresProblem, add_initial_prior, build_problem
 from gtpslam_env.solver.lm import LMOptions, LMResult, gtsam_levenberg_marquardt, levenberg_marquardt
 
@@ -115,14 +115,14 @@ def trajectory_change(old: np.ndarray, new: np.ndarray) -> np.ndarray:
     return d.max(axis=-1)
 
 
-def _check_observations(observations: Observations | None, landmarks: np.ndarray | None) -> None:
-    if observations is None:
+def _check_measurements(measurements: Measurements | None, landmarks: np.ndarray | None) -> None:
+    if measurements is None:
         return
-    lm = observations.landmark_returns
+    lm = measurements.landmark_returns
     if len(lm) == 0:
         return
     if landmarks is None:
-        raise ValueError("observations contain landmark returns: pass `landmarks`, an initial guess (L, 2)")
+        raise ValueError("measurements contain landmark returns: pass `landmarks`, an initial guess (L, 2)")
     observers = np.unique(lm.observer)
     if observers.size > 1:
         raise ValueError(
@@ -188,7 +188,7 @@ def best_response(
     states: np.ndarray,
     controls: np.ndarray,
     landmarks: np.ndarray | None = None,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
     *,
     lm_options: LMOptions | None = None,
     engine: str = "python",
@@ -196,12 +196,12 @@ def best_response(
     """Player ``i``'s best response to the others' current trajectories.
 
     Minimises ``L^i`` over player ``i``'s states (``x_0`` only if not fixed), controls
-    and, when ``observations`` hold its landmark returns, the landmarks it observes,
+    and, when ``measurements`` hold its landmark returns, the landmarks it observes,
     starting from the given arrays. ``engine="gtsam"`` uses GTSAM's stock C++ LM on the
     same factor graph (slow with custom factors; for comparison).
     """
     states = np.asarray(states, dtype=float)
-    problem = build_problem(game, i, states, controls, landmarks, observations)
+    problem = build_problem(game, i, states, controls, landmarks, measurements)
     result = _minimise(problem, lm_options, engine)
     new_states, new_controls, new_landmarks = result.arrays
     return BestResponse(
@@ -226,10 +226,10 @@ def _landmark_change(old: np.ndarray | None, new: np.ndarray | None) -> float:
     return float(np.max(np.hypot(*(np.asarray(new) - np.asarray(old)).T)))
 
 
-def _player_costs(game, states, controls, landmarks, observations) -> np.ndarray:
+def _player_costs(game, states, controls, landmarks, measurements) -> np.ndarray:
     return np.array(
         [
-            game_terms.player_cost(i, states, controls, game, landmarks=landmarks, observations=observations)
+            game_terms.player_cost(i, states, controls, game, landmarks=landmarks, measurements=measurements)
             for i in range(game.n_players)
         ]
     )
@@ -243,7 +243,7 @@ def solve_ibr(
     tol: float = 1e-3,
     max_rounds: int = 50,
     landmarks: np.ndarray | None = None,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
     lm_options: LMOptions | None = None,
     engine: str = "python",
     heading_tol: float = 1e-4,
@@ -259,7 +259,7 @@ def solve_ibr(
     (defaults 1 mm, 1e-4 rad, 1e-3 rad/s: a heading change of 1e-4 rad moves the next
     position by 0.6 mm at 6 m per step); or ``max_rounds`` rounds have run.
     ``initial``: see :func:`initial_arrays` (default: dead reckoning). ``landmarks``: initial guess of the
-    landmark positions ``(L, 2)`` for the estimation game; with ``observations`` None the
+    landmark positions ``(L, 2)`` for the estimation game; with ``measurements`` None the
     problem is the pure driving game. ``engine="gtsam"`` solves each best response with
     GTSAM's stock LM (for comparison). Never raises for non-convergence.
     """
@@ -271,8 +271,8 @@ def solve_ibr(
     if sorted(order) != list(range(n)):
         raise ValueError(f"order must be a permutation of the players 0..{n - 1}, got {order}")
     states, controls, lms = initial_arrays(game, initial, landmarks)
-    _check_observations(observations, lms)
-    pot = game_terms.potential(states, controls, game, landmarks=lms, observations=observations)
+    _check_measurements(measurements, lms)
+    pot = game_terms.potential(states, controls, game, landmarks=lms, measurements=measurements)
     potentials = [pot]
     history: list[BestResponseRecord] = []
     iterations = 0
@@ -284,9 +284,9 @@ def solve_ibr(
         max_change = 0.0
         others = 0.0  # the largest heading/control/landmark change relative to its tolerance
         for i in order:
-            br = best_response(i, game, states, controls, lms, observations, lm_options=lm_options, engine=engine)
+            br = best_response(i, game, states, controls, lms, measurements, lm_options=lm_options, engine=engine)
             states, controls, lms = br.states, br.controls, br.landmarks
-            pot = game_terms.potential(states, controls, game, landmarks=lms, observations=observations)
+            pot = game_terms.potential(states, controls, game, landmarks=lms, measurements=measurements)
             iterations += br.iterations
             max_change = max(max_change, br.change)
             others = max(others, br.heading_change / heading_tol, br.control_change / control_tol)
@@ -318,7 +318,7 @@ def solve_ibr(
         converged=converged,
         rounds=rounds,
         potentials=tuple(potentials),
-        costs=_player_costs(game, states, controls, lms, observations),
+        costs=_player_costs(game, states, controls, lms, measurements),
         iterations=iterations,
         wall_time=time.perf_counter() - start,
         max_change=max_change,
@@ -331,7 +331,7 @@ def solve_potential(
     *,
     initial: Any = None,
     landmarks: np.ndarray | None = None,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
     lm_options: LMOptions | None = None,
     engine: str = "python",
 ) -> GameSolution:
@@ -342,12 +342,12 @@ def solve_potential(
     """
     start = time.perf_counter()
     states, controls, lms = initial_arrays(game, initial, landmarks)
-    _check_observations(observations, lms)
-    problem = build_problem(game, None, states, controls, lms, observations)
-    return _joint_solution(game, problem, observations, _minimise(problem, lm_options, engine), start)
+    _check_measurements(measurements, lms)
+    problem = build_problem(game, None, states, controls, lms, measurements)
+    return _joint_solution(game, problem, measurements, _minimise(problem, lm_options, engine), start)
 
 
-def _joint_solution(game, problem, observations, result: LMResult, start: float) -> GameSolution:
+def _joint_solution(game, problem, measurements, result: LMResult, start: float) -> GameSolution:
     states, controls, lms = result.arrays
     return GameSolution(
         states=states,
@@ -357,7 +357,7 @@ def _joint_solution(game, problem, observations, result: LMResult, start: float)
         converged=result.converged,
         rounds=0,
         potentials=(result.initial_cost, result.cost),
-        costs=_player_costs(game, states, controls, lms, observations),
+        costs=_player_costs(game, states, controls, lms, measurements),
         iterations=result.iterations,
         wall_time=time.perf_counter() - start,
     )
@@ -395,8 +395,8 @@ class PotentialSolver:
     structure rebuilds the graphs. The result is :func:`solve_potential`'s.
     """
 
-    def __init__(self, observations: Observations | None = None, lm_options: LMOptions | None = None) -> None:
-        self.observations = observations
+    def __init__(self, measurements: Measurements | None = None, lm_options: LMOptions | None = None) -> None:
+        self.measurements = measurements
         self.lm_options = lm_options
         # (game, landmarks given, drivers' part, measurement part, joint graph, ordering)
         self._core: tuple | None = None
@@ -407,7 +407,7 @@ class PotentialSolver:
         if core is None or core[1] != (landmarks is not None) or not same_but_start_means(core[0], game):
             drivers = build_problem(game, None, states, controls, None, None, start_priors=False)
             measured = build_problem(
-                game, None, states, controls, landmarks, self.observations, start_priors=False, driver_terms=False
+                game, None, states, controls, landmarks, self.measurements, start_priors=False, driver_terms=False
             )
             graph = gtsam.NonlinearFactorGraph()
             graph.push_back(drivers.graph)
@@ -432,11 +432,11 @@ class PotentialSolver:
         )
 
     def cost_of(self, game: Game):
-        """The potential of ``game`` with these observations, as a function of the full arrays."""
-        observations = self.observations
+        """The potential of ``game`` with these measurements, as a function of the full arrays."""
+        measurements = self.measurements
 
         def cost(s, u, lms):
-            return game_terms.potential(s, u, game, landmarks=lms, observations=observations)
+            return game_terms.potential(s, u, game, landmarks=lms, measurements=measurements)
 
         return cost
 
@@ -465,6 +465,6 @@ class PotentialSolver:
         start = time.perf_counter()
         landmarks = initial[2] if isinstance(initial, Sequence) and len(initial) == 3 else None
         states, controls, lms = initial_arrays(game, initial, landmarks)
-        _check_observations(self.observations, lms)
+        _check_measurements(self.measurements, lms)
         problem = self.problem(game, states, controls, lms)
-        return _joint_solution(game, problem, self.observations, levenberg_marquardt(problem, self.lm_options), start)
+        return _joint_solution(game, problem, self.measurements, levenberg_marquardt(problem, self.lm_options), start)

@@ -15,7 +15,7 @@ import numpy as np
 
 from gtpslam_env import dynamics
 from gtpslam_env import game as game_terms
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.ibr import best_response, initial_arrays
 from gtpslam_env.solver.lm import LMOptions
 
@@ -51,7 +51,7 @@ def nash_gap(
     solution_or_arrays: Any,
     game: Game,
     landmarks: np.ndarray | None = None,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
     *,
     tolerance: float = NASH_TOLERANCE,
     starts: Sequence[str] = ("solution", "perturbed"),
@@ -77,7 +77,7 @@ def nash_gap(
     costs = np.empty(n)
     best = np.empty(n)
     for i in range(n):
-        costs[i] = game_terms.player_cost(i, states, controls, game, landmarks=lms, observations=observations)
+        costs[i] = game_terms.player_cost(i, states, controls, game, landmarks=lms, measurements=measurements)
         best[i] = costs[i]
         for start in starts:
             s0, u0 = states.copy(), controls.copy()
@@ -87,7 +87,7 @@ def nash_gap(
                 u0[i] = 0.0
             if start != "solution":
                 s0[i] = dynamics.rollout(states[i, 0], u0[i], game.speed[i], game.dt)
-            br = best_response(i, game, s0, u0, lms, observations, lm_options=lm_options)
+            br = best_response(i, game, s0, u0, lms, measurements, lm_options=lm_options)
             best[i] = min(best[i], br.cost)
     gaps = np.maximum(0.0, (costs - best) / np.maximum(np.abs(costs), 1e-12))
     return NashGap(gaps=gaps, costs=costs, deviation_costs=best, tolerance=tolerance)

@@ -55,7 +55,7 @@ import gtsam
 import numpy as np
 
 from gtpslam_env import game as game_terms
-from gtpslam_env.game import Game, Observations
+from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potential, start_prior_graph
 from gtpslam_env.solver.lm import LMOptions, LMState, lm_step
@@ -138,7 +138,7 @@ def equilibrium_push(
     states: np.ndarray,
     controls: np.ndarray,
     landmarks: np.ndarray | None = None,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
     *,
     solver: PotentialSolver | None = None,
 ) -> np.ndarray:
@@ -152,7 +152,7 @@ def equilibrium_push(
     sensitivity ``dz/dx_0 = −H_{z z}⁻¹ H_{z x}`` of the equilibrium to the starts), solved by
     GTSAM's sparse elimination. Rows of known starts are zero. ``solver``: a
     :class:`~gtpslam_env.solver.ibr.PotentialSolver` of the estimation game (with
-    ``observations``) whose graphs to reuse; default: built here.
+    ``measurements``) whose graphs to reuse; default: built here.
 
     Moving each start prior mean by ``σ² g / 2`` with this ``g`` makes the start's
     stationarity condition ``∇prior + d meas/dx_0 = 0``: the start is fitted to its prior and
@@ -165,7 +165,7 @@ def equilibrium_push(
     if not free:
         return out
     states = np.asarray(states, dtype=float)
-    solver = solver if solver is not None else PotentialSolver(observations)
+    solver = solver if solver is not None else PotentialSolver(measurements)
     # the start priors are left out: they touch only x_0, which δx_0 = 0 below holds, so they change nothing
     drivers, measured, problem = solver.linearize_parts(game, states, controls, landmarks)
     return _push_from_linear(game, states, free, drivers, measured, problem.layout)
@@ -269,7 +269,7 @@ def solve_start_conditioned(
     solve: Solve,
     *,
     initial: Any,
-    observations: Observations | None = None,
+    measurements: Measurements | None = None,
     push: str = "equilibrium",
     tol: float = 0.05,
     max_iterations: int = 8,
@@ -279,7 +279,7 @@ def solve_start_conditioned(
 ) -> StartConditioned:
     """The start-conditioned estimate (see the module docstring).
 
-    ``solve(game, initial)`` solves the estimation game ``game`` (with ``observations``,
+    ``solve(game, initial)`` solves the estimation game ``game`` (with ``measurements``,
     which the caller binds in) from ``initial`` ``(states, controls, landmarks)`` and
     returns a :class:`GameSolution`. ``push``: which ``g`` moves the start priors:
 
@@ -317,7 +317,7 @@ def solve_start_conditioned(
     pred = predict(game, initial=initial[:2], lm_options=seed_options)  # it only seeds the first push
     lm_iterations = pred.iterations
     g = start_gradient(
-        game, pred.states, pred.controls, free, solver=_solver_of(solve, observations), landmarks=initial[2]
+        game, pred.states, pred.controls, free, solver=_solver_of(solve, measurements), landmarks=initial[2]
     )
     x0 = np.array(game.initial_states, dtype=float)
     pred_initial, est_initial = (pred.states, pred.controls), initial
@@ -353,7 +353,7 @@ def solve_start_conditioned(
         if push == "equilibrium":
             x0 = np.array(sol.states[:, 0], dtype=float)
             g_new = equilibrium_push(
-                game, sol.states, sol.controls, sol.landmarks, observations, solver=_solver_of(solve, observations)
+                game, sol.states, sol.controls, sol.landmarks, measurements, solver=_solver_of(solve, measurements)
             )
             xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
             g = g.copy()
@@ -437,7 +437,7 @@ def interleaved_fixed_point(
             moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
             held = moves[-1] < tol or pushes >= max_pushes
     states, controls, lms = state.arrays
-    observations = solver.observations
+    measurements = solver.measurements
     sol = GameSolution(
         states=states,
         controls=controls,
@@ -448,7 +448,7 @@ def interleaved_fixed_point(
         potentials=(solution.potentials[0], state.cost),
         costs=np.array(
             [
-                game_terms.player_cost(i, states, controls, shifted, landmarks=lms, observations=observations)
+                game_terms.player_cost(i, states, controls, shifted, landmarks=lms, measurements=measurements)
                 for i in range(game.n_players)
             ]
         ),
@@ -483,9 +483,9 @@ def _conditioned(
     )
 
 
-def _solver_of(solve: Solve, observations: Observations | None) -> PotentialSolver | None:
-    """``solve`` if it is a PotentialSolver of these observations (its graphs serve the push)."""
-    return solve if isinstance(solve, PotentialSolver) and solve.observations is observations else None
+def _solver_of(solve: Solve, measurements: Measurements | None) -> PotentialSolver | None:
+    """``solve`` if it is a PotentialSolver of these measurements (its graphs serve the push)."""
+    return solve if isinstance(solve, PotentialSolver) and solve.measurements is measurements else None
 
 
 def shifted_push(game: Game, shifted: Game) -> np.ndarray:

@@ -260,11 +260,11 @@ def test_an_unknown_ego_start_gets_its_initial_prior():
 def test_returns_of_another_observer_are_refused():
     log = make_log(0.05)
     problem = log.problem()
-    rel = problem.observations.relative_returns
+    rel = problem.measurements.relative_returns
     bad = dataclasses.replace(rel, observer=np.full_like(rel.observer, 1))
-    obs = dataclasses.replace(problem.observations, relative_returns=bad)
+    obs = dataclasses.replace(problem.measurements, relative_returns=bad)
     with pytest.raises(EstimatorError, match="observer"):
-        BundleAdjustment().estimate(dataclasses.replace(problem, observations=obs))
+        BundleAdjustment().estimate(dataclasses.replace(problem, measurements=obs))
 
 
 # --- the least-squares problem ----------------------------------------------------------------

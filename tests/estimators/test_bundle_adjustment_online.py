@@ -116,7 +116,7 @@ def test_filtered_trajectory_is_each_steps_own_estimate_and_close_to_the_final()
 @pytest.mark.slow
 def test_every_path_matches_batch(variant):
     problem = episode(0.5).problem()
-    obs, rel = problem.observations, problem.observations.relative_returns
+    obs, rel = problem.measurements, problem.measurements.relative_returns
     if variant == "free ego start":
         std = problem.game.initial_std.copy()
         std[problem.observer] = [0.5, 0.1, 0.01]
@@ -126,13 +126,13 @@ def test_every_path_matches_batch(variant):
         dup = RelativeReturns(dup.step, dup.observer, dup.target, dup.values + 0.3, 2 * dup.std)
         both = RelativeReturns(*(np.concatenate([getattr(rel, f), getattr(dup, f)]) for f in _FIELDS))
         both = both.select(np.argsort(both.step, kind="stable"))
-        problem = dataclasses.replace(problem, observations=dataclasses.replace(obs, relative_returns=both))
+        problem = dataclasses.replace(problem, measurements=dataclasses.replace(obs, relative_returns=both))
     elif variant == "a vehicle no longer returned":  # as a vehicle that finished (crashed) at step 25
         rel = rel.select(~((rel.target == 2) & (rel.step > 25)))
-        problem = dataclasses.replace(problem, observations=dataclasses.replace(obs, relative_returns=rel))
+        problem = dataclasses.replace(problem, measurements=dataclasses.replace(obs, relative_returns=rel))
     else:
         problem = episode(0.5, known_initial_states="all", ego_odometry_std=0.01).problem()
-        assert len(problem.observations.odometry) == problem.horizon
+        assert len(problem.measurements.odometry) == problem.horizon
     answers, run = online(problem)
     veh, lm = largest_difference(run.estimate, batch(problem))
     assert veh < 0.03 and lm < 0.05, (veh, lm)  # millimetres
@@ -153,7 +153,7 @@ _FIELDS = ("step", "observer", "target", "values", "std")
 def test_landmarks_enter_at_their_first_return_and_keep_their_keys():
     problem = episode(0.05).problem()
     answers, _ = online(problem)
-    lm = problem.observations.landmark_returns
+    lm = problem.measurements.landmark_returns
     ids = problem.landmark_ids[lm.landmark]
     for k in (0, 5, 30, problem.horizon):
         np.testing.assert_array_equal(answers[k].landmark_ids, np.unique(ids[lm.step <= k]))

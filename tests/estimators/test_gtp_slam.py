@@ -98,7 +98,7 @@ def test_sparse_sensing_beats_both_baselines_and_keeps_unseen_starts_at_the_prio
     assert gtp < 1.15 * was[0], (gtp, was)  # within 15 % of GTP-SLAM's measured median
     log = agents.play_episode(config={**SPARSE, "noise_std": 0.5}, seed=0)
     problem = log.problem()
-    assert not np.isin([2, 3], problem.observations.relative_returns.target).any()
+    assert not np.isin([2, 3], problem.measurements.relative_returns.target).any()
     mean = problem.game.initial_states
     moved = {}
     for starts in ("conditional", "free"):
@@ -127,7 +127,7 @@ def test_result_is_a_nash_equilibrium_of_the_estimation_game(episode):
     assert d.extra["last_round_cost_drop"] < 1e-6
     game = dataclasses.replace(problem.game, initial_states=np.array(d.extra["start_prior_means"]))
     gap = nash_gap(
-        (est.states, est.controls, est.landmarks), game, landmarks=est.landmarks, observations=problem.observations
+        (est.states, est.controls, est.landmarks), game, landmarks=est.landmarks, measurements=problem.measurements
     )
     assert gap.passed, gap.gaps
     joint = estimators.make("potential").estimate(problem)

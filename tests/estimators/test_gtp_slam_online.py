@@ -89,7 +89,7 @@ def test_certified_steps_are_equilibria(episode):
         game = dataclasses.replace(so_far.game, initial_states=np.array(extra["start_prior_means"]))
         a = answers[k]
         check = solve_ibr(
-            game, initial=(a.states, a.controls, a.landmarks), observations=so_far.observations, max_rounds=1
+            game, initial=(a.states, a.controls, a.landmarks), measurements=so_far.measurements, max_rounds=1
         )
         assert check.max_change < 1e-3
     assert not answers[49].extra["certified"] and "ibr_rounds" not in answers[49].extra
@@ -104,7 +104,7 @@ def test_landmarks_enter_when_first_returned(episode):
     keeps its key (the final map holds every landmark, within the batch's error of it)."""
     log, answers, run, batch = episode
     problem = log.problem()
-    lm = problem.observations.landmark_returns
+    lm = problem.measurements.landmark_returns
     ids = problem.landmark_ids
     first = {int(ids[j]): int(lm.step[lm.landmark == j].min()) for j in range(problem.n_landmarks)}
     assert max(first.values()) > 100  # some are first seen late in the episode

@@ -44,7 +44,7 @@ def test_is_an_equilibrium_of_the_game_without_interactions(episode):
     game = dataclasses.replace(
         problem.game.without_interactions(), initial_states=np.asarray(est.diagnostics.extra["start_prior_means"])
     )
-    gap = nash_gap((est.states, est.controls, est.landmarks), game, observations=problem.observations)
+    gap = nash_gap((est.states, est.controls, est.landmarks), game, measurements=problem.measurements)
     assert gap.passed, gap.gaps
 
 

@@ -70,7 +70,7 @@ def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
 )
 @pytest.mark.slow
 def test_estimators_never_read_the_ground_truth(episode, name, observer):
-    assert len(episode.odometry) and len(episode.problem(observer).observations.odometry)
+    assert len(episode.odometry) and len(episode.problem(observer).measurements.odometry)
     clean = estimators.make(name).estimate(episode.problem(observer))
     bad = poisoned(episode, observer).problem(observer)
     assert bad.n_landmarks == clean.landmarks.shape[0]

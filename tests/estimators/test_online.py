@@ -101,7 +101,7 @@ def test_filtered_row_k_is_the_estimate_available_at_step_k():
 def test_step_returns_of_a_problem_hold_exactly_its_returns():
     problem = episode().problem()
     steps = [StepReturns.of_problem(problem, k) for k in range(problem.horizon + 1)]
-    obs = problem.observations
+    obs = problem.measurements
     assert sum(len(s.landmarks) for s in steps) == len(obs.landmark_returns)
     assert sum(len(s.vehicles) for s in steps) == len(obs.relative_returns)
     seen = np.unique(np.concatenate([s.landmarks.landmark for s in steps]))
@@ -246,10 +246,10 @@ def test_cut_problem_is_the_problem_of_the_log_cut_at_that_step():
         np.testing.assert_array_equal(getattr(cut, name), getattr(expected, name))
     np.testing.assert_array_equal(cut.game.lane_targets, expected.game.lane_targets)
     for part in ("landmark_returns", "relative_returns", "odometry"):
-        a, b = getattr(cut.observations, part), getattr(expected.observations, part)
+        a, b = getattr(cut.measurements, part), getattr(expected.measurements, part)
         for f in dataclasses.fields(a):
             np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name))
-    assert len(cut.observations.odometry) == k
+    assert len(cut.measurements.odometry) == k
     with pytest.raises(ValueError, match="cannot cut"):
         cut_problem(log.problem(), log.steps + 1)
 

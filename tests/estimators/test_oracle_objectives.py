@@ -30,8 +30,8 @@ def test_oracle_problem_holds_the_true_objectives_and_the_told_knowledge(episode
         assert not np.array_equal(getattr(told.game, name)[1:], getattr(episode.true_game, name)[1:])
     for name in ("initial_states", "initial_std", "sigma_dynamics"):
         np.testing.assert_array_equal(getattr(oracle.game, name), getattr(told.game, name))
-    told_values = told.observations.relative_returns.values
-    np.testing.assert_array_equal(oracle.observations.relative_returns.values, told_values)
+    told_values = told.measurements.relative_returns.values
+    np.testing.assert_array_equal(oracle.measurements.relative_returns.values, told_values)
     np.testing.assert_array_equal(oracle.last_sensed_steps, told.last_sensed_steps)
 
 

@@ -179,8 +179,8 @@ def test_check_problem_names_bad_odometry(log):
 
     def with_odometry(step, observer, value, std):
         od = OdometryReturns(np.array([step]), np.array([observer]), np.array([value]), np.array([std]))
-        obs = dataclasses.replace(problem.observations, odometry=od)
-        return dataclasses.replace(problem, observations=obs)
+        obs = dataclasses.replace(problem.measurements, odometry=od)
+        return dataclasses.replace(problem, measurements=obs)
 
     check_problem("x", with_odometry(k - 1, 0, 0.1, 0.01))
     with pytest.raises(EstimatorError, match="odometry returns come from a vehicle other than its observer"):

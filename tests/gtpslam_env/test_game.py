@@ -97,8 +97,8 @@ def test_potential_identity_holds_with_measurements(scenario):
     rel = RelativeReturns(
         steps, np.zeros_like(steps), np.full_like(steps, 2), z_rel + 0.2, np.full((len(steps), 2), 0.1)
     )
-    obs = game.Observations(lm, rel)
-    kw = dict(landmarks=lms, observations=obs)
+    obs = game.Measurements(lm, rel)
+    kw = dict(landmarks=lms, measurements=obs)
     base_p = game.potential(states, controls, g, **kw)
     for i in (0, 2):
         s2 = states.copy()
@@ -145,3 +145,16 @@ def test_stage_costs_match_terms(scenario):
     np.testing.assert_allclose(with_effort - cost, [0.0, 4.0, 1.0, 1.0 / 9.0], rtol=1e-12)
     no_int = game.stage_costs(states[:, k], controls[:, k - 1], k, g.without_interactions())
     assert np.all(no_int < cost)
+
+
+def test_the_old_names_of_the_measurements_still_work_with_a_warning():
+    import agents
+    from gtpslam_env import game
+
+    with pytest.warns(DeprecationWarning, match="Measurements"):
+        assert game.Observations is game.Measurements
+    problem = agents.play_episode(config={"horizon": 5}, seed=0).problem()
+    with pytest.warns(DeprecationWarning, match="Problem.measurements"):
+        assert problem.observations is problem.measurements
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        game.Nope  # noqa: B018

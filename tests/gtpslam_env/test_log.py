@@ -66,7 +66,7 @@ def test_round_trip_preserves_every_field(log, tmp_path):
 def test_problem_holds_only_what_an_estimator_may_see(log):
     problem = log.problem()
     assert problem.observer == 0
-    assert set(np.unique(problem.observations.landmark_returns.observer)) == {0}
+    assert set(np.unique(problem.measurements.landmark_returns.observer)) == {0}
     measured = np.unique(log.landmark_returns.landmark[log.landmark_returns.observer == 0])
     assert problem.n_landmarks == len(measured)
     np.testing.assert_array_equal(problem.landmark_ids, measured)
@@ -157,7 +157,7 @@ def test_problem_of_another_observer_knows_only_its_own_start(log):
         np.testing.assert_array_equal(g.initial_std[i], cfg["initial_state_std"])
     np.testing.assert_array_equal(nominal[0], [cfg["start_offsets"][0], cfg["start_lanes"][0] * cfg["lane_width"], 0.0])
     assert not np.allclose(g.initial_states[0], log.states[0, 0])  # vehicle 0's true start is not handed out
-    assert set(problem.observations.landmark_returns.observer.tolist()) == {2}
+    assert set(problem.measurements.landmark_returns.observer.tolist()) == {2}
     # the configured observer's problem is the scenario's told game (no driver variation here:
     # its own objective, which it is told, is the nominal one)
     told = log.problem().game
@@ -188,7 +188,7 @@ def test_unmeasured_landmarks_are_not_revealed(log):
     observer never measured (other kinds, other count) changes nothing in it."""
     problem = log.problem()
     ids = problem.landmark_ids
-    lm = problem.observations.landmark_returns
+    lm = problem.measurements.landmark_returns
     assert lm.landmark.max() == problem.n_landmarks - 1 and len(np.unique(lm.landmark)) == problem.n_landmarks
     np.testing.assert_array_equal(ids[lm.landmark], log.landmark_returns.landmark[log.landmark_returns.observer == 0])
     np.testing.assert_array_equal(problem.landmark_kinds, log.landmark_kinds[ids])
@@ -200,7 +200,7 @@ def test_unmeasured_landmarks_are_not_revealed(log):
     other = more.problem()
     assert other.n_landmarks == problem.n_landmarks
     np.testing.assert_array_equal(other.landmark_kinds, problem.landmark_kinds)
-    np.testing.assert_array_equal(other.observations.landmark_returns.landmark, lm.landmark)
+    np.testing.assert_array_equal(other.measurements.landmark_returns.landmark, lm.landmark)
 
 
 def test_last_sensed_steps(log):
@@ -279,7 +279,7 @@ def test_version_1_files_that_cannot_be_migrated_say_what_to_do(tmp_path):
 
 
 def test_odometry_is_off_by_default_and_drawn_from_its_own_stream(log, tmp_path):
-    assert len(log.odometry) == 0 and len(log.problem().observations.odometry) == 0
+    assert len(log.odometry) == 0 and len(log.problem().measurements.odometry) == 0
     sigma = 0.5
     config = {**log.config, "ego_odometry_std": sigma}
     fields = {f.name: getattr(log, f.name) for f in dataclasses.fields(log)}
@@ -310,4 +310,4 @@ def test_odometry_is_off_by_default_and_drawn_from_its_own_stream(log, tmp_path)
     loaded = EpisodeLog.load(on.save(tmp_path / "odo.npz"))
     np.testing.assert_array_equal(loaded.odometry.values, od.values)
     p = loaded.problem(observer=3)
-    assert set(p.observations.odometry.observer.tolist()) == {3} and len(p.observations.odometry) == 4
+    assert set(p.measurements.odometry.observer.tolist()) == {3} and len(p.measurements.odometry) == 4

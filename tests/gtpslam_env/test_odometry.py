@@ -42,7 +42,7 @@ def episode():
 @pytest.mark.slow
 def test_the_observers_objective_and_the_potential_hold_it(episode):
     problem = episode.problem()
-    g, obs = problem.game, problem.observations
+    g, obs = problem.game, problem.measurements
     s, u, lms = initial_guess(problem)
     u = u + 0.01
     od = obs.odometry
@@ -50,13 +50,13 @@ def test_the_observers_objective_and_the_potential_hold_it(episode):
     expected = float(((u[0, od.step] - od.values) / od.std) @ ((u[0, od.step] - od.values) / od.std))
     without = dataclasses.replace(obs, odometry=empty_odometry_returns())
     for cost in (
-        lambda o: G.player_cost(0, s, u, g, landmarks=lms, observations=o),
-        lambda o: G.potential(s, u, g, landmarks=lms, observations=o),
+        lambda o: G.player_cost(0, s, u, g, landmarks=lms, measurements=o),
+        lambda o: G.potential(s, u, g, landmarks=lms, measurements=o),
     ):
         assert cost(obs) - cost(without) == pytest.approx(expected, rel=1e-12)
     # another player's objective does not hold the observer's odometry
-    assert G.player_cost(1, s, u, g, landmarks=lms, observations=obs) == pytest.approx(
-        G.player_cost(1, s, u, g, landmarks=lms, observations=without), rel=1e-12
+    assert G.player_cost(1, s, u, g, landmarks=lms, measurements=obs) == pytest.approx(
+        G.player_cost(1, s, u, g, landmarks=lms, measurements=without), rel=1e-12
     )
 
 
@@ -75,15 +75,15 @@ def test_graphs_pick_the_odometry_up(episode):
     """The potential graph, the observer's best response and bundle adjustment: each graph's
     error grows by exactly the odometry cost (2·error = Σ r²)."""
     problem = episode.problem()
-    g, obs = problem.game, problem.observations
+    g, obs = problem.game, problem.measurements
     s, u, lms = initial_guess(problem)
     u = u + 0.01
     od = obs.odometry
     r = (u[0, od.step] - od.values) / od.std
-    without = dataclasses.replace(problem, observations=dataclasses.replace(obs, odometry=empty_odometry_returns()))
+    without = dataclasses.replace(problem, measurements=dataclasses.replace(obs, odometry=empty_odometry_returns()))
     built = {
-        "potential": lambda p: build_problem(g, None, s, u, lms, p.observations),
-        "observer": lambda p: build_problem(g, 0, s, u, lms, p.observations),
+        "potential": lambda p: build_problem(g, None, s, u, lms, p.measurements),
+        "observer": lambda p: build_problem(g, 0, s, u, lms, p.measurements),
         "bundle adjustment": lambda p: build_bundle_adjustment(p, s, u, lms),
     }
     for name, build in built.items():
@@ -91,7 +91,7 @@ def test_graphs_pick_the_odometry_up(episode):
         d = 2.0 * (on.graph.error(on.initial_values()) - off.graph.error(off.initial_values()))
         assert d == pytest.approx(float(r @ r), rel=1e-9), name
     other = build_problem(g, 1, s, u, lms, obs)  # player 1's best response: not its odometry
-    other_off = build_problem(g, 1, s, u, lms, without.observations)
+    other_off = build_problem(g, 1, s, u, lms, without.measurements)
     assert other.graph.size() == other_off.graph.size()
 
 
@@ -108,7 +108,7 @@ def test_odometry_sharpens_the_ego_heading_at_high_noise():
         log = agents.play_episode(config={"noise_std": 0.5, "ego_odometry_std": 0.005}, seed=seed)
         with_odo = log.problem()
         without = dataclasses.replace(
-            with_odo, observations=dataclasses.replace(with_odo.observations, odometry=empty_odometry_returns())
+            with_odo, measurements=dataclasses.replace(with_odo.measurements, odometry=empty_odometry_returns())
         )
         for name in names:
             for on, problem in ((False, without), (True, with_odo)):

@@ -54,7 +54,7 @@ def test_parallel_episode_ends_with_estimators_run_of_its_log(config):
     assert log.steps == 166 and first.sum() < log.measured_landmarks().size  # the map grows
     assert bool(len(log.odometry)) == (config is CONFIG)
     if config is SPARSE:  # some steps without a return of some vehicle
-        assert len(log.problem().observations.relative_returns) < 3 * 167
+        assert len(log.problem().measurements.relative_returns) < 3 * 167
     assert_same_run(env.online_run(), estimators.run(NAME, log).online)
     # each step's info held the estimate of x_k then, which is the filtered trajectory's row k
     filtered = env.online_run().filtered

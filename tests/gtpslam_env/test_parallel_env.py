@@ -341,7 +341,7 @@ def test_episode_log_shapes_noise_and_round_trip(tmp_path):
     path = log.save(tmp_path / "episode.npz")
     logs_equal(gtpslam_env.EpisodeLog.load(path), log)
     problem = log.problem()
-    assert np.all(problem.observations.landmark_returns.observer == 0)
+    assert np.all(problem.measurements.landmark_returns.observer == 0)
     assert problem.horizon == k
 
 

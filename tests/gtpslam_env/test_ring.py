@@ -109,12 +109,12 @@ def test_the_ego_revisits_its_lap_1_landmarks_under_their_ids():
     problem = log.problem()
     revisited = revisited_landmarks(problem, int(laps[0]))
     assert revisited.size >= 0.8 * problem.n_landmarks  # nearly every landmark is seen on both laps
-    lm = problem.observations.landmark_returns
+    lm = problem.measurements.landmark_returns
     for m in revisited[:3]:  # the same local index (one id) on both laps
         steps = lm.step[lm.landmark == m]
         assert steps.min() < laps[0] <= steps.max()
     cut = without_revisits(problem, int(laps[0]))
-    kept = cut.observations.landmark_returns
+    kept = cut.measurements.landmark_returns
     assert cut.n_landmarks == problem.n_landmarks
     assert not np.isin(kept.landmark[kept.step >= laps[0]], revisited).any()
     assert len(kept) < len(lm)

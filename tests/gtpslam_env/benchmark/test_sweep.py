@@ -256,7 +256,7 @@ class Killer(OptionsEstimator):
     Options = Options
 
     def estimate(self, problem):
-        if abs(problem.observations.relative_returns.std[0, 0] - 0.3) < 1e-9:
+        if abs(problem.measurements.relative_returns.std[0, 0] - 0.3) < 1e-9:
             os.kill(os.getpid(), signal.SIGKILL)
         raise RuntimeError("not an estimator")
 '''

@@ -32,5 +32,5 @@ def test_a_train_split_gives_every_vehicles_problem(tmp_path):
     (log,) = load_logs(tmp_path).values()
     for j in range(log.n_vehicles):
         view = log.problem(observer=j)
-        assert view.observer == j and np.all(view.observations.landmark_returns.observer == j)
+        assert view.observer == j and np.all(view.measurements.landmark_returns.observer == j)
         assert view.game.initial_std[j].max() == 0.0  # its own start is known to it

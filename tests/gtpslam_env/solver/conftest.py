@@ -8,7 +8,7 @@ import pytest
 from gtpslam_env.config import validate_config
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import solve_ibr, solve_potential
-from tests.helpers import make_observations
+from tests.helpers import make_measurements
 
 
 @pytest.fixture(scope="session")
@@ -28,14 +28,14 @@ def potential_solution(scenario):
 
 @pytest.fixture(scope="session")
 def estimation(scenario, ibr_solution):
-    """The estimation game of the default scenario, observations from the equilibrium trajectory."""
+    """The estimation game of the default scenario, measurements from the equilibrium trajectory."""
     rng = np.random.default_rng(1)
     truth = ibr_solution.states
-    observations = make_observations(truth, scenario.landmarks, rng)
+    measurements = make_measurements(truth, scenario.landmarks, rng)
     guess = scenario.landmarks + rng.normal(size=scenario.landmarks.shape) * 2.0
     return {
         "game": scenario.nominal_game,
-        "observations": observations,
+        "measurements": measurements,
         "states": truth,
         "landmarks": scenario.landmarks,
         "landmarks_guess": guess,

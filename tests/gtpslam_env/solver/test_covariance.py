@@ -23,7 +23,7 @@ from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import solve_potential
 from gtpslam_env.solver.lm import levenberg_marquardt
 from gtpslam_env.solver.variables import Layout, control_key, landmark_key, position_key, state_key
-from tests.helpers import make_observations, small_game
+from tests.helpers import make_measurements, small_game
 
 
 def single_pose_problem(graph: gtsam.NonlinearFactorGraph, pose: np.ndarray) -> LeastSquaresProblem:
@@ -70,8 +70,8 @@ def test_marginals_equal_the_blocks_of_the_dense_inverse():
     sol = solve_potential(game)
     rng = np.random.default_rng(3)
     landmarks = np.array([[20.0, 12.0], [45.0, -6.0], [70.0, 14.0]])
-    obs = make_observations(sol.states, landmarks, rng, sigma=0.2, bearing_sigma=2e-3)
-    est = solve_potential(game, initial=sol, landmarks=landmarks, observations=obs)
+    obs = make_measurements(sol.states, landmarks, rng, sigma=0.2, bearing_sigma=2e-3)
+    est = solve_potential(game, initial=sol, landmarks=landmarks, measurements=obs)
     problem = build_problem(game, None, est.states, est.controls, est.landmarks, obs)
     cov = marginal_covariances(problem)
     assert cov.issue == ""

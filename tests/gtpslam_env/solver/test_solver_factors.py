@@ -13,7 +13,7 @@ from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.solver import factors
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.variables import Layout, landmark_key, state_key, to_pose_tangent
-from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_observations, small_game
+from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_measurements, small_game
 
 
 def _values_of(*entries):
@@ -108,7 +108,7 @@ def _problems(seed):
     rng = np.random.default_rng(seed)
     game = small_game(seed=seed)
     states, controls, landmarks = random_arrays(game, rng)
-    obs = random_observations(game, states, landmarks, rng)
+    obs = random_measurements(game, states, landmarks, rng)
     # the variables are evaluated away from the base (constants) to catch mix-ups
     moved = (states + rng.normal(size=states.shape) * [0.5, 0.5, 0.05], controls + 0.1, landmarks + 0.5)
     out = []
@@ -161,10 +161,10 @@ def test_potential_graph_error_equals_potential_without_constants():
     game = small_game(free_initial=(True, True, True), seed=4)
     rng = np.random.default_rng(4)
     states, controls, landmarks = random_arrays(game, rng)
-    obs = random_observations(game, states, landmarks, rng)
+    obs = random_measurements(game, states, landmarks, rng)
     problem = build_problem(game, None, states, controls, landmarks, obs)
     values = problem.initial_values()
-    expected = G.potential(states, controls, game, landmarks=landmarks, observations=obs)
+    expected = G.potential(states, controls, game, landmarks=landmarks, measurements=obs)
     assert 2.0 * problem.graph.error(values) == pytest.approx(expected, rel=1e-12)
 
 

@@ -10,7 +10,7 @@ from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import dead_reckoning, solve_potential
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.lm import LMOptions, gtsam_levenberg_marquardt, levenberg_marquardt
-from tests.helpers import make_observations, random_arrays, small_game
+from tests.helpers import make_measurements, random_arrays, small_game
 
 
 def _problem(objective, seed=0):
@@ -18,7 +18,7 @@ def _problem(objective, seed=0):
     scenario = make_scenario(validate_config({"horizon": 30}), seed=seed)
     rng = np.random.default_rng(seed)
     truth = solve_potential(scenario.true_game).states
-    obs = make_observations(truth, scenario.landmarks, rng)
+    obs = make_measurements(truth, scenario.landmarks, rng)
     states, controls = dead_reckoning(scenario.nominal_game)
     guess = scenario.landmarks + rng.normal(size=scenario.landmarks.shape)
     return build_problem(scenario.nominal_game, objective, states, controls, guess, obs)

@@ -19,7 +19,7 @@ from gtpslam_env.solver.starts import (
     solve_start_conditioned,
     start_gradient,
 )
-from tests.helpers import check_measured, make_observations, small_game
+from tests.helpers import check_measured, make_measurements, small_game
 
 TIGHT = LMOptions(max_iterations=200, relative_tol=1e-14, absolute_tol=1e-14, step_tol=1e-12)
 
@@ -67,12 +67,12 @@ def test_moved_prior_adds_the_constant_force_minus_g():
 
 
 def _one_player_seen(game):
-    """Observations of player 1 only (player 2 never seen), from a truth where player 1
+    """Measurements of player 1 only (player 2 never seen), from a truth where player 1
     started 0.8 m ahead of and 0.1 m left of its prior mean."""
     true_x0 = game.initial_states[1] + np.array([0.8, 0.1, 0.0])  # player 1 really started elsewhere
     truth = predict(replace(game, initial_states=np.array([game.initial_states[0], true_x0, game.initial_states[2]])))
     rng = np.random.default_rng(3)
-    obs = make_observations(truth.states, np.array([[30.0, -6.0], [60.0, 14.0]]), rng, sigma=0.05)
+    obs = make_measurements(truth.states, np.array([[30.0, -6.0], [60.0, 14.0]]), rng, sigma=0.05)
     rel = obs.relative_returns
     obs = replace(obs, relative_returns=rel.select(rel.target == 1))
     return obs, true_x0
@@ -90,7 +90,7 @@ def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
     obs, _ = _one_player_seen(game)
     landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
     pred = predict(game)
-    sol = solve_potential(game, initial=pred, landmarks=landmarks, observations=obs, lm_options=TIGHT)
+    sol = solve_potential(game, initial=pred, landmarks=landmarks, measurements=obs, lm_options=TIGHT)
     g = equilibrium_push(game, sol.states, sol.controls, sol.landmarks, obs)
     np.testing.assert_array_equal(g[0], 0.0)  # a known start
     h = 1e-4
@@ -101,7 +101,7 @@ def test_equilibrium_push_is_the_total_derivative_along_the_equilibrium():
             x0 = sol.states[:, 0].copy()
             x0[i, d] += s
             held = held_starts(game, x0)
-            re = solve_potential(held, initial=sol, landmarks=sol.landmarks, observations=obs, lm_options=TIGHT)
+            re = solve_potential(held, initial=sol, landmarks=sol.landmarks, measurements=obs, lm_options=TIGHT)
             values.append(G.potential(re.states, re.controls, held))
         fd = (values[0] - values[1]) / (2 * h)
         assert g[i, d] == pytest.approx(fd, rel=0.03, abs=0.02)
@@ -122,13 +122,13 @@ def test_unseen_start_stays_at_its_prior_mean_and_a_seen_one_is_fitted(push):
     landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
 
     def joint(g, initial):
-        return solve_potential(g, initial=initial[:2], landmarks=initial[2], observations=obs, lm_options=TIGHT)
+        return solve_potential(g, initial=initial[:2], landmarks=initial[2], measurements=obs, lm_options=TIGHT)
 
     prior_prediction = predict(game)
     guess = (prior_prediction.states, prior_prediction.controls, landmarks)
     free = joint(game, guess)
     cond = solve_start_conditioned(
-        game, joint, initial=guess, observations=obs, push=push, tol=1e-3, max_iterations=20, lm_options=TIGHT
+        game, joint, initial=guess, measurements=obs, push=push, tol=1e-3, max_iterations=20, lm_options=TIGHT
     )
     assert cond.converged and cond.iterations >= 2
     push_free = abs(free.states[2, 0, 0] - game.initial_states[2, 0])
@@ -149,7 +149,7 @@ def test_potential_solver_builds_once_and_solves_as_solve_potential():
     for g in (np.zeros((3, 3)), np.array([[0.0, 0.0, 0.0], [40.0, -2.0, 30.0], [-7.0, 1.0, -9.0]])):
         shifted = shifted_start_priors(game, g)
         ours = solver(shifted, (guess.states, guess.controls, landmarks))
-        ref = solve_potential(shifted, initial=guess, landmarks=landmarks, observations=obs, lm_options=TIGHT)
+        ref = solve_potential(shifted, initial=guess, landmarks=landmarks, measurements=obs, lm_options=TIGHT)
         # the same minimum; the elimination ordering differs (round-off): measured 1.4e-6 m
         np.testing.assert_allclose(ours.states, ref.states, atol=1e-5)
         np.testing.assert_allclose(ours.landmarks, ref.landmarks, atol=1e-5)
@@ -174,7 +174,7 @@ def test_interleaved_fixed_point_reaches_the_nested_one():
             game,
             PotentialSolver(obs, TIGHT),
             initial=initial,
-            observations=obs,
+            measurements=obs,
             tol=1e-4,
             max_iterations=30,
             lm_options=TIGHT,
