@@ -5,7 +5,7 @@
   :class:`RecedingHorizonNashAgent` (re-solve every M steps);
 - :mod:`agents.feedback`: :class:`FeedbackNash` (feedback Nash strategies of the LQ game around
   the nominal equilibrium, cached per scenario by :func:`feedback_strategies`) and
-  :class:`NashFeedbackAgent` (the reactive opponent ``"nash-feedback"``);
+  :class:`NashFeedbackAgent` (the reactive opponent ``"feedback"``);
 - :mod:`agents.episodes`: :func:`play_episode`, an episode of Nash drivers (open-loop or feedback);
 - :mod:`agents.scripted`: :class:`LaneKeepingAgent`, :class:`RandomAgent` and the aggressive egos
   :class:`CutInAgent` and :class:`TailgateAgent` (:mod:`gtpslam_env.avoidance` measures them).

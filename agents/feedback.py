@@ -12,7 +12,7 @@ others actually do, ego included, and absorbs the start perturbation and the pro
 :func:`feedback_strategies` caches one :class:`FeedbackNash` per game content (every field
 of the true game except its initial states, plus the nominal starts): with hidden driver
 variation off, every seed of a config shares one solve; with it on, each seed's game differs
-and gets its own. :class:`NashFeedbackAgent` is the opponent ``"nash-feedback"``.
+and gets its own. :class:`NashFeedbackAgent` is the opponent ``"feedback"``.
 
 Far from the nominal. Lane, heading and effort terms are quadratic, so the LQ model is exact
 for them; only the 1/d interaction is not, and its curvature grows as 1/d⁴: gains made at the
@@ -405,7 +405,7 @@ def clear_cache() -> None:
 
 
 class NashFeedbackAgent:
-    """Plays vehicle ``agent_index``'s feedback Nash strategy (``config["opponent"] = "nash-feedback"``).
+    """Plays vehicle ``agent_index``'s feedback Nash strategy (``config["opponent"] = "feedback"``).
 
     ``u_k = clip(ū_k − P_k (x_k − x̄_k), ±max_yaw_rate)`` on every vehicle's true state
     (see :mod:`agents.feedback`; the equilibrium and gains are solved once per scenario
@@ -437,7 +437,7 @@ class NashFeedbackAgent:
         except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
             options = {"method": method, **solver_options}
             raise ConfigError(
-                f"config['opponent_options'] = {options!r} is invalid for opponent 'nash-feedback': {exc}"
+                f"config['opponent_options'] = {options!r} is invalid for opponent 'feedback': {exc}"
             ) from exc
         self.seed = scenario.seed
         self.agent_index = int(agent_index)
@@ -506,7 +506,7 @@ class NashFeedbackAgent:
 
 
 class NashFeedbackBatch:
-    """The ``"nash-feedback"`` opponents of ``B`` worlds at once (the vector env's and the fast
+    """The ``"feedback"`` opponents of ``B`` worlds at once (the vector env's and the fast
     path of the single env): each world's :func:`feedback_strategies` (shared by content), the
     law of :class:`NashFeedbackAgent` on every non-ego vehicle in one array call
     (:meth:`FeedbackNash.batch_controls`), with the same ``active`` rule (the vehicles still driving
@@ -534,7 +534,7 @@ class NashFeedbackBatch:
         except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
             options = {"method": self.method, **self.solver_options}
             raise ConfigError(
-                f"config['opponent_options'] = {options!r} is invalid for opponent 'nash-feedback': {exc}"
+                f"config['opponent_options'] = {options!r} is invalid for opponent 'feedback': {exc}"
             ) from exc
         self.seeds[world] = scenario.seed
         counts = self._counts  # worlds per strategies object: shared when one object serves every world

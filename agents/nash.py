@@ -95,7 +95,7 @@ _PLANS: dict[tuple, tuple[weakref.ref, NashPlan]] = {}
 
 
 class NashBatch:
-    """The ``"nash"`` (open-loop) opponents of ``B`` worlds at once: each world's
+    """The ``"open-loop"`` (open-loop) opponents of ``B`` worlds at once: each world's
     :func:`shared_plan` (solved at its reset, as :class:`NashAgent` does), read at every world's
     step in one array call; float32 actions. Options as :class:`NashAgent`'s."""
 
@@ -123,7 +123,7 @@ class NashBatch:
 class NashAgent:
     """Plays vehicle ``agent_index``'s share of the open-loop Nash equilibrium.
 
-    Built as an opponent policy (``config["opponent"] = "nash"``):
+    Built as an opponent policy (``config["opponent"] = "open-loop"``):
     ``NashAgent(scenario, agent_index, method="ibr", **solver_options)``; the vehicles of
     one scenario share one solve. Called once per step, ``agent(observation)`` returns
     the planned yaw rate at that step as a ``(1,)`` array (``agent(observation, step)``
@@ -226,7 +226,7 @@ class RecedingHorizonNash:
 class RecedingHorizonNashAgent:
     """A Nash opponent that re-solves the equilibrium every ``replan_every`` steps from
     what it sees, so it reacts to a learning ego (``config["opponent"] =
-    "nash-receding"``, ``config["opponent_options"] = {"replan_every": 10, "horizon": 30}``).
+    "receding"``, ``config["opponent_options"] = {"replan_every": 10, "horizon": 30}``).
 
     Each driver plans for itself: at a replan step it solves the game over the next
     ``horizon`` steps (default 30, 6 s; ``None``: to the end of the stretch) from its own
@@ -239,7 +239,7 @@ class RecedingHorizonNashAgent:
     2-core machine, Gymnasium env, lane-keeping ego, seeds 0-1 (``python -m gtpslam_env speed
     env`` prints the first row): defaults (horizon 30, IBR, replan every 10 steps) about 6 s
     per 166-step episode; ``"method": "potential"`` about 3.2 s; ``"horizon": None`` (the
-    whole remaining stretch) about 17 s. For fast reactive opponents use ``"nash-feedback"``
+    whole remaining stretch) about 17 s. For fast reactive opponents use ``"feedback"``
     (:class:`agents.feedback.NashFeedbackAgent`, thousands of steps per second).
     """
 

@@ -8,9 +8,9 @@ The ego (vehicle 0 of the Gymnasium env) is a scripted aggressive driver (:data:
   ahead and holds it, closing the gap at the speed difference (it cannot brake).
 
 Each seed is played twice, with the same world (starts, noise): once with the scenario's default
-opponents (``config["opponent"]``, the feedback Nash strategies ``"nash-feedback"``, which react to
+opponents (``config["opponent"]``, the feedback Nash strategies ``"feedback"``, which react to
 the true states, the ego's included) and once with the open-loop replay of the equilibrium
-(``opponent="nash"``: each opponent replays its share of the equilibrium solved from the true
+(``opponent="open-loop"``: each opponent replays its share of the equilibrium solved from the true
 starts, blind to what the ego does). A seed *collides* if two vehicles touched while both drove
 (the ego or any other pair: a dodge into a third car is no avoidance). The opponents *avoid* the
 fraction ``1 − collisions(default) / collisions(replay)`` of the replay's collisions (undefined
@@ -35,7 +35,9 @@ AGGRESSIVE: dict[str, tuple[str, str]] = {
     "cut-in": ("agents.scripted", "CutInAgent"),
     "tailgate": ("agents.scripted", "TailgateAgent"),
 }
-REPLAY = "nash"  # the open-loop replay of the equilibrium, the reference the default opponents are measured against
+REPLAY = (
+    "open-loop"  # the open-loop replay of the equilibrium, the reference the default opponents are measured against
+)
 
 
 @dataclass(frozen=True)
@@ -157,7 +159,7 @@ def measure_avoidance(
 ) -> AvoidanceResult:
     """Play ``seeds`` (a count: seeds 0…N−1, or the seeds) of ``scenario`` with the aggressive ego
     against the default opponents (the config's ``opponent``) and against the open-loop replay
-    (``"nash"``); see the module docstring."""
+    (``"open-loop"``); see the module docstring."""
     aggressive_class(aggressive)
     if scenario not in SCENARIOS:
         raise ConfigError(f"unknown scenario {scenario!r}: expected one of {', '.join(SCENARIOS)}")

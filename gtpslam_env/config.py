@@ -83,7 +83,7 @@ def default_config() -> dict[str, Any]:
         "road_margin": None,  # [m] the road term keeps each centre this far inside the edges; None: off
         "sigma_road": 0.1,  # [m]
         # --- the front ends ------------------------------------------------------
-        "opponent": "nash-feedback",  # policy of the non-ego vehicles (Gymnasium); see gtpslam_env.opponents
+        "opponent": "feedback",  # policy of the non-ego vehicles (Gymnasium); see gtpslam_env.opponents
         "opponent_options": {},
         "estimator": None,  # name of an estimator run at the episode's end
         "estimator_options": {},
@@ -327,6 +327,17 @@ def validate_config(overrides: Mapping[str, Any] | None = None) -> dict[str, Any
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ConfigError(f"unknown config key {key!r}{hint} (known keys: {', '.join(sorted(config))})")
         config[key] = copy.deepcopy(value)
+    if config["opponent"] in OPPONENT_ALIASES:
+        import warnings
+
+        old = config["opponent"]
+        config["opponent"] = OPPONENT_ALIASES[old]
+        warnings.warn(
+            f"config['opponent'] = {old!r} is now {config['opponent']!r} (one name per driver behaviour: "
+            "open-loop, feedback, receding); the old name goes in a later release",
+            DeprecationWarning,
+            stacklevel=2,
+        )
     for key, check in _CHECKS.items():
         expected = check(config[key])
         if expected is not None:
@@ -348,6 +359,10 @@ def validate_config(overrides: Mapping[str, Any] | None = None) -> dict[str, Any
         keys = ", ".join(k for k in (*PER_VEHICLE_KEYS, "lane_changes") if k not in overrides)
         raise ConfigError(f"{exc} (scenario {name!r} sets {keys}: override them together)") from None
     return config
+
+
+# the opponents' names before 0.2 (gtpslam_env.opponents): validate_config maps them to today's
+OPPONENT_ALIASES = {"nash": "open-loop", "nash-feedback": "feedback", "nash-receding": "receding"}
 
 
 def _check_consistency(config: dict[str, Any]) -> None:

@@ -10,8 +10,8 @@ name           class                                what it does
 lane-keeping   ``agents.scripted.LaneKeepingAgent`` feedback on lateral error and heading
 random         ``agents.scripted.RandomAgent``      seeded uniform yaw rate
 nash           ``agents.nash.NashAgent``            its part of the open-loop Nash equilibrium
-nash-feedback  ``agents.feedback.NashFeedback…``    feedback Nash strategy on the true states
-nash-receding  ``agents.nash.RecedingHorizonNash…`` re-solves every ``replan_every`` steps
+feedback  ``agents.feedback.NashFeedback…``    feedback Nash strategy on the true states
+receding  ``agents.nash.RecedingHorizonNash…`` re-solves every ``replan_every`` steps
 ``None``       (built in)                           zero yaw rate (drives straight)
 ============== ==================================== ===========================================
 
@@ -30,7 +30,7 @@ World state. A policy object with the attribute ``uses_world_state = True`` is c
 ``world_states`` is the ``(N, 3)`` array of every vehicle's true state ``(px, py, θ)`` at
 step ``k`` (the states the observation shows; vehicles that finished keep coasting, see
 :mod:`gtpslam_env.simulation`): a feedback or game-theoretic driver reacts to what the
-others, the ego included, actually did (``"nash-feedback"`` is one). The array belongs to
+others, the ego included, actually did (``"feedback"`` is one). The array belongs to
 the simulator: read it, do not modify it. Opponents always receive the observation dict, also under
 ``config["observation"] = "flat"``.
 
@@ -40,7 +40,7 @@ Batched form. The built-in names (and ``None``) also have a batched implementati
 included): ``cls(config, num_worlds, **options)``, then ``start(world, scenario)`` at each world's
 reset and ``actions(steps (B,), states (B, N, 3), stepped (B, N)) -> (B, N) float32`` once per step
 (column 0, the ego, is ignored). The vector env (:mod:`gtpslam_env.envs.vector`) uses them, and
-the Gymnasium env steps its built-in opponents through them with ``B = 1``. ``"nash-receding"``
+the Gymnasium env steps its built-in opponents through them with ``B = 1``. ``"receding"``
 (a game solve per vehicle every few steps) has none.
 """
 
@@ -59,9 +59,9 @@ from gtpslam_env.scenario import Scenario
 OPPONENTS: dict[str, tuple[str, str]] = {
     "lane-keeping": ("agents.scripted", "LaneKeepingAgent"),
     "random": ("agents.scripted", "RandomAgent"),
-    "nash": ("agents.nash", "NashAgent"),
-    "nash-feedback": ("agents.feedback", "NashFeedbackAgent"),
-    "nash-receding": ("agents.nash", "RecedingHorizonNashAgent"),
+    "open-loop": ("agents.nash", "NashAgent"),
+    "feedback": ("agents.feedback", "NashFeedbackAgent"),
+    "receding": ("agents.nash", "RecedingHorizonNashAgent"),
 }
 
 
@@ -102,8 +102,8 @@ BATCHED_OPPONENTS: dict[str | None, tuple[str, str]] = {
     None: ("gtpslam_env.opponents", "StraightBatch"),
     "lane-keeping": ("agents.scripted", "LaneKeepingBatch"),
     "random": ("agents.scripted", "RandomBatch"),
-    "nash": ("agents.nash", "NashBatch"),
-    "nash-feedback": ("agents.feedback", "NashFeedbackBatch"),
+    "open-loop": ("agents.nash", "NashBatch"),
+    "feedback": ("agents.feedback", "NashFeedbackBatch"),
 }
 _BUILTIN = dict(OPPONENTS)
 

@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=("cut-in", "tailgate"),
         default=None,
         help="instead: play --seeds seeds with this aggressive ego against the default opponents and "
-        "against the open-loop replay (opponent 'nash'), and print the collisions and the fraction avoided",
+        "against the open-loop replay (opponent 'open-loop'), and print the collisions and the fraction avoided",
     )
 
 

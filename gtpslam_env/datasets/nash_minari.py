@@ -5,7 +5,7 @@
 
 - ``gtpslam/<scenario>/nash-v0``: the ego (``vehicle_0``) plays its own share of the feedback
   Nash equilibrium (:class:`agents.feedback.NashFeedbackAgent`: ``u = ū − P(x − x̄)`` on the
-  true states) among the env's default opponents (``"nash-feedback"``, the other shares);
+  true states) among the env's default opponents (``"feedback"``, the other shares);
 - ``gtpslam/<scenario>/nash-noisy-v0``: the same worlds (the same seeds), with Gaussian noise
   of σ ``action_noise`` [rad/s] (default :data:`ACTION_NOISE`) added to each expert action
   (clipped to the action bound); the actions recorded are the ones applied.

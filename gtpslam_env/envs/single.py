@@ -39,10 +39,10 @@ class HighwaySlamEnv(gym.Env):
     The ego vehicle (``vehicle_0``) drives a straight 1 km, three-lane highway at a
     constant 30 m/s among three other vehicles, which are driven by an opponent policy
     (``config["opponent"]``, see :mod:`gtpslam_env.opponents`). The default,
-    ``"nash-feedback"``, plays each vehicle's feedback Nash strategy of the game's LQ
+    ``"feedback"``, plays each vehicle's feedback Nash strategy of the game's LQ
     approximation around its open-loop equilibrium, on the true states, so the opponents
-    react to what the ego actually does; ``"nash"`` replays the open-loop equilibrium plan
-    (blind to the ego); ``"nash-receding"`` re-solves a short-horizon game every few steps;
+    react to what the ego actually does; ``"open-loop"`` replays the open-loop equilibrium plan
+    (blind to the ego); ``"receding"`` re-solves a short-horizon game every few steps;
     ``"lane-keeping"``, ``"random"`` and ``None`` (straight driving) are scripted. Every vehicle is
     asked for lane changes during the episode (its lane plan) and pays for being close to
     the others. The ego senses roadside landmarks with a noisy range-bearing lidar and the

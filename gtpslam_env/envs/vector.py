@@ -90,7 +90,7 @@ class HighwayVectorEnv(VectorEnv):
 
     - ``config``: as the single env's (validated the same way). Not available here, so a
       :class:`~gtpslam_env.config.ConfigError`: ``online_estimator`` and ``estimator`` (they stay
-      single-env features) and opponents without a batched form (``"nash-receding"``; see
+      single-env features) and opponents without a batched form (``"receding"``; see
       :func:`gtpslam_env.opponents.batch_opponent`).
     - ``autoreset_mode``: see Autoreset (an :class:`~gymnasium.vector.AutoresetMode` or its value).
     - ``record_episodes``: keep every world's episode log (off by default: it needs every

@@ -3,21 +3,21 @@ four-vehicle ParallelEnv, the batched env at B = 1, 64, 1024, and highway-env's 
 in two configurations.
 
     python -m gtpslam_env speed env [--episodes 20] [--gym-episodes 20] [--highway-steps 300]
-        [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents nash-feedback lane-keeping]
+        [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
 
 - Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``, default config): the ego driven by
   :class:`agents.LaneKeepingAgent` so that episodes run to the end of the stretch, the three
-  opponents by the default ``"nash-feedback"`` policy; a new seed every episode, resets
+  opponents by the default ``"feedback"`` policy; a new seed every episode, resets
   included. The one-off equilibrium solve and gain recursion of the config (cached, shared by
   every seed) is made before the timing and printed on its own line.
-- the same with ``"nash-receding"`` opponents (``--receding-episodes``, default 1): what
+- the same with ``"receding"`` opponents (``--receding-episodes``, default 1): what
   re-solving the game costs, for comparison.
 - ParallelEnv: sensors on, no rendering, every agent sending a zero yaw rate; initial states
   not perturbed so that all four vehicles drive the whole 1 km (166 steps) and every step
   simulates four agents. Resets included.
 - the batched env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, default config):
   every world's ego driven by the lane-keeping law (:func:`agents.scripted.lane_keeping_yaw_rate`,
-  :class:`agents.LaneKeepingAgent`'s) on its observation, the default ``"nash-feedback"`` opponents,
+  :class:`agents.LaneKeepingAgent`'s) on its observation, the default ``"feedback"`` opponents,
   autoreset (NEXT_STEP) included; env-steps/s = worlds × steps / wall time.
 - highway-fast-v0, two configurations, continuous action (random actions), resets included:
   *like for like* (``vehicles_count`` 3, ``simulation_frequency`` 5, ``policy_frequency`` 5: four
@@ -69,7 +69,7 @@ def parallel_env_speed(episodes: int = 20, seed: int = 0) -> dict[str, float]:
 
 def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None) -> dict[str, float]:
     """Steps/s of the Gymnasium env with a lane-keeping ego (resets included); ``config``: overrides
-    (default: none, i.e. the default ``"nash-feedback"`` opponents)."""
+    (default: none, i.e. the default ``"feedback"`` opponents)."""
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
@@ -85,7 +85,7 @@ def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None)
     gains_s = float("nan")
     relinearised = 0
     strategies = None
-    if opponent == "nash-feedback":
+    if opponent == "feedback":
         strategies = feedback_strategies(env.unwrapped.scenario)
         gains_s = strategies.gains.wall_time
         relinearised = strategies.relinearised_steps
@@ -125,7 +125,7 @@ LIKE_FOR_LIKE = {"vehicles_count": 3, "simulation_frequency": 5, "policy_frequen
 
 def vector_env_speed(num_envs: int, steps: int, seed: int = 0, config: dict | None = None) -> dict[str, float]:
     """Env-steps/s of the batched env with ``num_envs`` worlds over ``steps`` steps (lane-keeping egos, autoresets
-    included); ``config``: overrides (default: none, i.e. the default ``"nash-feedback"`` opponents)."""
+    included); ``config``: overrides (default: none, i.e. the default ``"feedback"`` opponents)."""
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
@@ -196,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--receding-episodes",
         type=int,
         default=1,
-        help='Gymnasium env episodes with "nash-receding" opponents (default 1, about 6 s each; 0: skip)',
+        help='Gymnasium env episodes with "receding" opponents (default 1, about 6 s each; 0: skip)',
     )
     parser.add_argument("--highway-steps", type=int, default=300, help="highway-fast-v0 steps (default 300)")
     parser.add_argument(
@@ -211,8 +211,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--vector-opponents",
         nargs="*",
-        default=["nash-feedback"],
-        help="opponents of the batched env rows (default nash-feedback; 'none' for straight driving)",
+        default=["feedback"],
+        help="opponents of the batched env rows (default feedback; 'none' for straight driving)",
     )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -220,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     gym_row = gym_env_speed(args.gym_episodes, args.seed)
     receding = None
     if args.receding_episodes > 0:
-        receding = gym_env_speed(args.receding_episodes, args.seed, {"opponent": "nash-receding"})
+        receding = gym_env_speed(args.receding_episodes, args.seed, {"opponent": "receding"})
     ours = parallel_env_speed(args.episodes, args.seed)
     vectors = [
         vector_env_speed(b, args.vector_steps, args.seed, {"opponent": None if name == "none" else name})
@@ -248,7 +248,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     if receding is not None:
         print(
-            f"{'gtpslam_env Highway-v0, nash-receding opponents, lane-keeping ego':<72} "
+            f"{'gtpslam_env Highway-v0, receding opponents, lane-keeping ego':<72} "
             f"{receding['steps_per_s']:>10.0f}   ({receding['steps']} steps, "
             f"{receding['steps'] / receding['steps_per_s']:.1f} s; re-solves every 10 steps per opponent)"
         )
@@ -263,7 +263,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"Highway-v0 / highway-fast-v0 default ({theirs['vehicles']} vehicles, {theirs['dt']:g} s policy steps): "
         f"{gym_row['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s"
     )
-    if gym_row["opponent"] == "nash-feedback":
+    if gym_row["opponent"] == "feedback":
         print(
             f"one-off per config, not in the timing: equilibrium solve + gains {gym_row['setup_s'] * 1e3:.0f} ms "
             f"(the coupled Riccati recursion alone {gym_row['gains_s'] * 1e3:.1f} ms); "

@@ -1,4 +1,4 @@
-"""Feedback Nash drivers (``opponent="nash-feedback"``): reactive, cached per scenario, never NaN."""
+"""Feedback Nash drivers (``opponent="feedback"``): reactive, cached per scenario, never NaN."""
 
 from __future__ import annotations
 
@@ -90,7 +90,7 @@ def test_feedback_opponents_follow_the_open_loop_equilibrium_of_the_true_starts(
     for config, key in ((NO_PROCESS_NOISE, "distance"), (None, "lateral")):
         worst = 0.0
         for seed in range(10):
-            log, _, _ = drive(PlanReplay, "nash-feedback", seed, config)
+            log, _, _ = drive(PlanReplay, "feedback", seed, config)
             assert log.steps == 166 and not log.ended_early.any()
             eq = agents.solve_equilibrium(make_scenario(validate_config(config), seed).true_game)
             d = log.states[1:, :, :2] - eq.states[1:, :, :2]
@@ -107,15 +107,15 @@ def test_opponents_react_to_the_ego_only_in_feedback():
     """Same seed, two egos (lane keeping; swerving at the nearest neighbour), both driving the whole
     stretch: the feedback opponents drive differently (more than 0.05 m apart; measured:
     ``feedback.swerve_response.largest_difference``), the open-loop replay identically (exactly)."""
-    a, _, _ = drive(LaneKeeping, "nash-feedback", 3)
-    b, _, _ = drive(SwerveAt, "nash-feedback", 3)
+    a, _, _ = drive(LaneKeeping, "feedback", 3)
+    b, _, _ = drive(SwerveAt, "feedback", 3)
     assert a.steps == b.steps == 166 and not (a.ended_early.any() or b.ended_early.any())
     assert np.abs(a.states[0] - b.states[0]).max() > 5.0  # the egos differ
     apart = float(np.abs(a.states[1:] - b.states[1:]).max())
     assert apart > 0.05
     check_measured("feedback.swerve_response.largest_difference", apart, kind="at least")
-    c, _, _ = drive(LaneKeeping, "nash", 3)
-    d, _, _ = drive(SwerveAt, "nash", 3)
+    c, _, _ = drive(LaneKeeping, "open-loop", 3)
+    d, _, _ = drive(SwerveAt, "open-loop", 3)
     np.testing.assert_array_equal(c.states[1:], d.states[1:])
 
 
@@ -133,10 +133,10 @@ def test_a_swerving_ego_meets_opponents_that_give_way():
     from the same states moves them as little (test_feedback_is_the_equilibrium_response_of_a_re_solve,
     test_close_encounters_are_re_linearised)."""
     results = {}
-    for opponent in ("nash-feedback", "nash"):
+    for opponent in ("feedback", "open-loop"):
         runs = [drive(SwerveAt, opponent, seed, DENSE) for seed in range(20)]
         results[opponent] = (sum(r[1] for r in runs), np.array([r[2] for r in runs]))
-    (fb_hits, fb_dist), (ol_hits, ol_dist) = results["nash-feedback"], results["nash"]
+    (fb_hits, fb_dist), (ol_hits, ol_dist) = results["feedback"], results["open-loop"]
     assert fb_hits < ol_hits
     assert fb_dist.mean() > ol_dist.mean()
     key = "feedback.swerving_ego.collisions_and_mean_distance"
@@ -264,7 +264,7 @@ def test_one_solve_per_scenario_content():
 @pytest.mark.slow
 def test_the_policy_protocol_and_bad_input():
     scenario = make_scenario(validate_config(), 4)
-    agent = make_opponent("nash-feedback", scenario, 2)
+    agent = make_opponent("feedback", scenario, 2)
     assert isinstance(agent, NashFeedbackAgent) and agent.uses_world_state
     action = agent(None, 0, scenario.initial_states)
     assert action.shape == (1,) and action.dtype == np.float32

@@ -91,7 +91,7 @@ def test_the_vehicles_of_a_scenario_share_one_solve():
 def test_nash_opponents_replay_the_equilibrium_in_the_gymnasium_env():
     import gymnasium as gym
 
-    env = gym.make("gtpslam_env/Highway-v0", config={**NO_PROCESS_NOISE, "opponent": "nash"})
+    env = gym.make("gtpslam_env/Highway-v0", config={**NO_PROCESS_NOISE, "opponent": "open-loop"})
     env.reset(seed=0)
     plan = agents.NashPlan(env.unwrapped.scenario.true_game)
     for k in range(plan.solution.controls.shape[1]):
@@ -111,7 +111,7 @@ def test_nash_feedback_is_the_default_opponent_of_the_gymnasium_env():
 
     env = gym.make("gtpslam_env/Highway-v0")
     env.reset(seed=0)
-    assert env.unwrapped.env_config["opponent"] == "nash-feedback"
+    assert env.unwrapped.env_config["opponent"] == "feedback"
     assert all(isinstance(p, NashFeedbackAgent) for p in env.unwrapped._opponents)
     env.close()
 

@@ -22,13 +22,13 @@ def test_the_fraction_avoided_is_one_minus_the_ratio_of_collisions():
     result = AvoidanceResult(
         "overtaking",
         "cut-in",
-        "nash-feedback",
+        "feedback",
         {
-            "nash-feedback": episodes("nash-feedback", [True] + [False] * 9),
-            "nash": episodes("nash", [True] * 5 + [False] * 5),
+            "feedback": episodes("feedback", [True] + [False] * 9),
+            "open-loop": episodes("open-loop", [True] * 5 + [False] * 5),
         },
     )
-    assert result.collisions("nash-feedback") == 1 and result.collisions("nash") == 5
+    assert result.collisions("feedback") == 1 and result.collisions("open-loop") == 5
     assert result.avoided == pytest.approx(0.8)
     row = result.summary()
     assert row["seeds"] == 10 and row["collisions_replay"] == 5 and row["ego_gap_default"] == 8.0
@@ -40,8 +40,8 @@ def test_no_replay_collision_leaves_the_fraction_undefined():
     result = AvoidanceResult(
         "highway",
         "tailgate",
-        "nash-feedback",
-        {"nash-feedback": episodes("a", [False]), "nash": episodes("b", [False])},
+        "feedback",
+        {"feedback": episodes("a", [False]), "open-loop": episodes("b", [False])},
     )
     assert math.isnan(result.avoided)
     assert avoidance.format_table([result.summary()]).splitlines()[-1].split()[-1] == "n/a"
@@ -61,7 +61,7 @@ def test_bad_names_are_config_errors():
     with pytest.raises(ConfigError, match="roundabout"):
         avoidance.measure_avoidance("roundabout", "cut-in", 1)
     with pytest.raises(ConfigError, match="replay itself"):
-        avoidance.measure_avoidance("merge", "cut-in", 1, config={"opponent": "nash"})
+        avoidance.measure_avoidance("merge", "cut-in", 1, config={"opponent": "open-loop"})
 
 
 def test_the_command_rejects_options_that_do_not_apply(capsys):

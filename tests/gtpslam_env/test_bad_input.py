@@ -119,8 +119,10 @@ def test_opponent_returning_nan_is_named(monkeypatch):
     from gtpslam_env import opponents
 
     # a registered policy (the built-in ones step through their batched forms and never return NaN)
-    monkeypatch.setitem(opponents.OPPONENTS, "nash", ("tests.helpers", "StepRecorder"))
-    env = gym.make("gtpslam_env/Highway-v0", config={"opponent": "nash", "opponent_options": {"rate": float("nan")}})
+    monkeypatch.setitem(opponents.OPPONENTS, "open-loop", ("tests.helpers", "StepRecorder"))
+    env = gym.make(
+        "gtpslam_env/Highway-v0", config={"opponent": "open-loop", "opponent_options": {"rate": float("nan")}}
+    )
     env.reset(seed=0)
     with pytest.raises(ActionError, match="opponent vehicle_1"):
         env.step(np.zeros(1, dtype=np.float32))

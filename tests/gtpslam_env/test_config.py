@@ -61,3 +61,12 @@ def test_inconsistent_vehicle_lists_are_rejected():
 def test_non_mapping_config_is_rejected():
     with pytest.raises(ConfigError, match="must be a dict"):
         validate_config([("noise_std", 0.1)])
+
+
+@pytest.mark.parametrize(
+    ("old", "new"), [("nash", "open-loop"), ("nash-feedback", "feedback"), ("nash-receding", "receding")]
+)
+def test_the_opponents_old_names_map_to_the_driver_behaviours_with_a_warning(old, new):
+    with pytest.warns(DeprecationWarning, match=f"is now '{new}'"):
+        assert validate_config({"opponent": old})["opponent"] == new
+    assert validate_config({"opponent": new})["opponent"] == new  # today's name, silently

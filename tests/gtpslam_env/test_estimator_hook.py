@@ -35,11 +35,11 @@ def test_parallel_env_reports_the_estimator_metrics_at_the_end():
 @pytest.mark.regression
 @pytest.mark.slow
 def test_gymnasium_env_reports_the_estimator_metrics_at_the_end():
-    """Seed 0, the ego on its Nash plan, "nash" opponents: bundle adjustment's RMSEs within 25 % of
+    """Seed 0, the ego on its Nash plan, "open-loop" opponents: bundle adjustment's RMSEs within 25 % of
     those measured."""
     import gymnasium as gym
 
-    env = gym.make("gtpslam_env/Highway-v0", config={"estimator": "bundle-adjustment", "opponent": "nash"})
+    env = gym.make("gtpslam_env/Highway-v0", config={"estimator": "bundle-adjustment", "opponent": "open-loop"})
     env.reset(seed=0)
     plan = agents.NashPlan(env.unwrapped.scenario.true_game)
     k, done, info = 0, False, {}

@@ -111,9 +111,9 @@ def test_flat_gymnasium_env_terminates_and_truncates_distinctly():
 def test_opponents_asking_for_the_world_state_get_the_true_states(monkeypatch):
     from tests.helpers import WorldStateRecorder
 
-    monkeypatch.setitem(opponents.OPPONENTS, "nash", ("tests.helpers", "WorldStateRecorder"))
+    monkeypatch.setitem(opponents.OPPONENTS, "open-loop", ("tests.helpers", "WorldStateRecorder"))
     monkeypatch.setattr(WorldStateRecorder, "built", [])
-    env = gym.make("gtpslam_env/Highway-v0", config={"opponent": "nash", "horizon": 6, "observation": "flat"})
+    env = gym.make("gtpslam_env/Highway-v0", config={"opponent": "open-loop", "horizon": 6, "observation": "flat"})
     env.reset(seed=0)
     for _ in range(6):
         env.step(np.array([0.1], dtype=np.float32))

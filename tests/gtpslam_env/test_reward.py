@@ -28,7 +28,7 @@ def constant(yaw_rate: float):
     return lambda scenario: lambda observation: action
 
 
-@pytest.mark.parametrize("opponent", ["nash", "default"])
+@pytest.mark.parametrize("opponent", ["open-loop", "default"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.regression
 @pytest.mark.slow
@@ -36,7 +36,7 @@ def test_finishing_beats_every_constant_yaw_and_the_random_policy_that_end_early
     """The lane-keeping ego finishes the stretch; every constant yaw rate and the random policy
     leave the road, with a lower return. Measured: the lane-keeping return and the number of the 12
     policies that end early (``reward.<opponent>.seed<seed>.finish_return_and_ended_early``). When
-    first measured ("nash" opponents, seeds 0-2) the constant yaw rates left the road within 5-139
+    first measured ("open-loop" opponents, seeds 0-2) the constant yaw rates left the road within 5-139
     steps with -48 to +36 (zero yaw drifts off last), random within 11-39 steps with -44 to -27."""
     env = gym.make("gtpslam_env/Highway-v0", config={} if opponent == "default" else {"opponent": opponent})
     finish, finished, steps = episode(env, seed, lambda sc: LaneKeepingAgent(sc, 0))

@@ -134,22 +134,22 @@ def test_unknown_opponent_is_a_clear_error():
     with pytest.raises(ConfigError, match="'kamikaze' is not a known opponent") as info:
         gym.make("gtpslam_env/Highway-v0", config={"opponent": "kamikaze"})
     assert all(repr(name) in str(info.value) for name in opponents.names())
-    assert {"lane-keeping", "nash", "random"} <= set(opponents.names())
+    assert {"lane-keeping", "open-loop", "random"} <= set(opponents.names())
 
 
 def test_unavailable_opponent_module_is_a_clear_error(monkeypatch):
-    monkeypatch.setitem(opponents.OPPONENTS, "nash", ("agents.not_written_yet", "NashAgent"))
+    monkeypatch.setitem(opponents.OPPONENTS, "open-loop", ("agents.not_written_yet", "NashAgent"))
     with pytest.raises(ConfigError, match="agents.not_written_yet.NashAgent"):
-        gym.make("gtpslam_env/Highway-v0", config={"opponent": "nash"})
+        gym.make("gtpslam_env/Highway-v0", config={"opponent": "open-loop"})
 
 
 def test_opponent_protocol_from_scenario_and_step(monkeypatch):
     from tests.helpers import StepRecorder
 
-    monkeypatch.setitem(opponents.OPPONENTS, "nash", ("tests.helpers", "StepRecorder"))
+    monkeypatch.setitem(opponents.OPPONENTS, "open-loop", ("tests.helpers", "StepRecorder"))
     monkeypatch.setattr(StepRecorder, "built", [])
     env = gym.make(
-        "gtpslam_env/Highway-v0", config={"opponent": "nash", "opponent_options": {"rate": 0.01}, "horizon": 5}
+        "gtpslam_env/Highway-v0", config={"opponent": "open-loop", "opponent_options": {"rate": 0.01}, "horizon": 5}
     )
     play(env, seed=0)
     assert [p.agent_index for p in StepRecorder.built] == [1, 2, 3]

@@ -97,7 +97,7 @@ def test_make_vec_gives_the_batched_env():
 
 
 def test_identical_transitions_over_whole_episodes_and_autoresets():
-    """Default config (nash-feedback opponents): 4 worlds over 400 steps, more than two full 166-step episodes
+    """Default config (feedback opponents): 4 worlds over 400 steps, more than two full 166-step episodes
     for the calm worlds and many early ends (off road, collisions) and autoresets for the wild ones."""
     ends = run_against_single_envs(None, 4, 400)
     assert ends >= 6
@@ -172,8 +172,8 @@ def test_config_is_validated_and_single_env_features_are_refused():
         make_vec(2, {"online_estimator": "gtp-slam-online"})
     with pytest.raises(ConfigError, match="estimator.*single-env feature"):
         make_vec(2, {"estimator": "gtp-slam"})
-    with pytest.raises(ConfigError, match="'nash-receding' has no batched form"):
-        make_vec(2, {"opponent": "nash-receding"})
+    with pytest.raises(ConfigError, match="'receding' has no batched form"):
+        make_vec(2, {"opponent": "receding"})
     with pytest.raises(ConfigError, match="not a known opponent"):
         make_vec(2, {"opponent": "nobody"})
     with pytest.raises(ConfigError, match="opponent_options"):
