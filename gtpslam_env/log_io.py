@@ -48,6 +48,25 @@ def write(log: Any, path: str | os.PathLike) -> Path:
     return path
 
 
+def read_npz_with_header(path: Path, what: str, error: type[Exception]) -> tuple[Any, dict[str, np.ndarray]]:
+    """The JSON ``header`` and the other arrays of the ``.npz`` file ``path`` (a ``what``: "episode
+    log", "problem file"); ``error`` naming the file if it is unreadable or has no valid header."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise error(f"{path} is not a readable {what} (.npz): {exc}") from exc
+    if "header" not in arrays:
+        raise error(f"{path} is not a gtpslam-env {what}: it has no header")
+    try:
+        header = json.loads(str(arrays.pop("header")))
+    except (ValueError, TypeError) as exc:
+        raise error(f"{path}: the header is not valid JSON: {exc}") from exc
+    return header, arrays
+
+
 def read(path: str | os.PathLike) -> dict[str, Any]:
     """The fields of the :class:`~gtpslam_env.log.EpisodeLog` in the file ``path`` (written by
     :func:`write`), as keyword arguments; raises :class:`LogFormatError` if it is not one.
@@ -66,19 +85,7 @@ def read(path: str | os.PathLike) -> dict[str, Any]:
     ambiguous, cannot be migrated and raises :class:`LogFormatError` saying so.
     """
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {name: data[name] for name in data.files}
-    except FileNotFoundError:
-        raise
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
-        raise LogFormatError(f"{path} is not a readable episode log (.npz): {exc}") from exc
-    if not isinstance(arrays, dict) or "header" not in arrays:
-        raise LogFormatError(f"{path} is not a gtpslam-env episode log: it has no header")
-    try:
-        header = json.loads(str(arrays.pop("header")))
-    except (ValueError, TypeError) as exc:
-        raise LogFormatError(f"{path}: the header is not valid JSON: {exc}") from exc
+    header, arrays = read_npz_with_header(path, "episode log", LogFormatError)
     if not isinstance(header, dict) or header.get("schema") != SCHEMA:
         raise LogFormatError(f"{path} is not a gtpslam-env episode log (schema {header.get('schema')!r})")
     version = header.get("version")

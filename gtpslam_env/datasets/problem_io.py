@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -169,19 +168,7 @@ def _road_from_header(value: Any) -> Road | None:
 
 
 def _load(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {name: data[name] for name in data.files}
-    except FileNotFoundError:
-        raise
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
-        raise ProblemFormatError(f"{path} is not a readable problem file (.npz): {exc}") from exc
-    if not isinstance(arrays, dict) or "header" not in arrays:
-        raise ProblemFormatError(f"{path} is not a gtpslam-env problem file: it has no header")
-    try:
-        header = json.loads(str(arrays.pop("header")))
-    except (ValueError, TypeError) as exc:
-        raise ProblemFormatError(f"{path}: the header is not valid JSON: {exc}") from exc
+    header, arrays = log_io.read_npz_with_header(path, "problem file", ProblemFormatError)
     if not isinstance(header, dict) or header.get("schema") != SCHEMA:
         schema = header.get("schema") if isinstance(header, dict) else None
         raise ProblemFormatError(f"{path} is not a gtpslam-env problem file (schema {schema!r})")
