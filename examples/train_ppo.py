@@ -2,9 +2,10 @@
 
 The environment runs with its default settings (default config, default opponents); only
 PPO's own settings are chosen here. For each training seed, PPO (``MultiInputPolicy`` on the
-``Dict`` observation, rewards and observations normalised by SB3's ``VecNormalize``, actions in
+``Dict`` observation as the env gives it, already scaled to about [-1, 1]
+(``config["normalize_observation"]``, the default), rewards scaled by SB3's ``VecNormalize``, actions in
 ``[-1, 1]`` mapped onto the yaw-rate bound by Gymnasium's ``RescaleAction``, as SB3's tips
-advise; the masks are left unnormalised, see :func:`train`) trains in one process on
+advise) trains in one process on
 one thread; then PPO (deterministic actions), the lane-keeping driver
 (:class:`agents.LaneKeepingAgent`) and the random policy (:class:`agents.RandomAgent`) each drive
 the same evaluation episodes (seeds ``--eval-seed``, ``--eval-seed`` + 1, ...). An episode is
@@ -67,7 +68,7 @@ class TrainingRun:
 
     seed: int
     model: Any  # stable_baselines3.PPO
-    normalizer: Any  # stable_baselines3.common.vec_env.VecNormalize (frozen)
+    normalizer: Any  # stable_baselines3.common.vec_env.VecNormalize (frozen; rewards only)
     steps: np.ndarray  # training step at the end of each training episode
     episodes: list[Episode]
     seconds: float  # wall-clock time of model.learn
@@ -105,13 +106,10 @@ def train(seed: int, args: argparse.Namespace) -> TrainingRun:
 
     torch.set_num_threads(1)
     venv = DummyVecEnv([lambda: Monitor(gym.wrappers.RescaleAction(gym.make(ENV_ID), -1.0, 1.0))])
-    # The env's observation is already scaled to about [-1, 1] (config["normalize_observation"]); the running
-    # normalisation on top is kept as measured in examples/ppo/results.md (it was measured on the raw
-    # observation, where it was needed: a running normalisation is about invariant to the env's fixed scaling).
-    # The 0/1 masks are left as they are, as they were when they were int8.
-    spaces = venv.observation_space.spaces
-    value_keys = [key for key in spaces if not key.endswith("_mask")]
-    venv = VecNormalize(venv, norm_obs=True, norm_obs_keys=value_keys, norm_reward=True, gamma=args.gamma)
+    # The env already scales every observation feature to about [-1, 1] by fixed constants
+    # (config["normalize_observation"], on by default), so no running observation statistics are kept here;
+    # only the rewards are scaled by SB3's running estimate of the return's spread (the env does not scale them).
+    venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=args.gamma)
     steps: list[int] = []
     episodes: list[Episode] = []
     running = {"return": 0.0, "length": 0}
@@ -173,7 +171,7 @@ def ppo_policy(run: TrainingRun) -> Callable[[gym.Env], Callable[[Any], np.ndarr
         bound = env.action_space.high
 
         def act(observation: dict[str, np.ndarray]) -> np.ndarray:
-            action, _ = run.model.predict(run.normalizer.normalize_obs(observation), deterministic=True)
+            action, _ = run.model.predict(observation, deterministic=True)
             return action * bound  # undo RescaleAction: PPO acts in [-1, 1]
 
         return act

@@ -6,8 +6,9 @@ in one float32 vector): ``B`` worlds stepped in one array call, autoreset ``NEXT
 episode's end is the reset step; its transition is left out of the updates, and a truncated episode is
 bootstrapped from the value of its last observation). PPO is the CleanRL ``ppo_continuous_action`` recipe:
 separate 64-64 tanh actor and critic, a state-independent Gaussian (initial log std ``--log-std-init``) whose
-action in ``[-1, 1]`` is mapped onto the yaw-rate bound, GAE, clipped surrogate, observations and rewards
-normalised by running statistics (as SB3's ``VecNormalize`` does), one process, one torch thread.
+action in ``[-1, 1]`` is mapped onto the yaw-rate bound, GAE, clipped surrogate, the observation as the env gives it
+(already scaled to about [-1, 1] by fixed constants, ``config["normalize_observation"]``, the default), rewards
+scaled by a running estimate of the return's spread (as SB3's ``VecNormalize`` does), one process, one torch thread.
 
 Evaluation: the trained policy (mean action) drives the evaluation episodes (seeds ``--eval-seed``,
 ``--eval-seed`` + 1, ...) on the batched env, one world per seed: world ``i`` makes exactly the single env's
@@ -151,9 +152,9 @@ def build_agent(obs_dim: int, log_std_init: float):
     return Agent()
 
 
-def train(args: argparse.Namespace) -> tuple[Any, RunningMeanStd, Run]:
-    """Train PPO on the batched env for ``args.timesteps`` steps; returns the agent, its observation statistics
-    and the run (without its evaluation)."""
+def train(args: argparse.Namespace) -> tuple[Any, Run]:
+    """Train PPO on the batched env for ``args.timesteps`` steps; returns the agent and the run (without its
+    evaluation)."""
     import torch
 
     torch.set_num_threads(1)
@@ -165,11 +166,8 @@ def train(args: argparse.Namespace) -> tuple[Any, RunningMeanStd, Run]:
     obs_dim = envs.single_observation_space.shape[0]
     agent = build_agent(obs_dim, args.log_std_init)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    obs_rms, ret_rms = RunningMeanStd((obs_dim,)), RunningMeanStd()
+    ret_rms = RunningMeanStd()
     returns_now = np.zeros(b)
-
-    def normalise(o: np.ndarray) -> np.ndarray:
-        return np.clip((o - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -10.0, 10.0).astype(np.float32)
 
     obs_buf = np.zeros((t_len + 1, b, obs_dim), dtype=np.float32)
     act_buf = np.zeros((t_len, b, 1), dtype=np.float32)
@@ -184,7 +182,6 @@ def train(args: argparse.Namespace) -> tuple[Any, RunningMeanStd, Run]:
 
     wall, cpu = time.perf_counter(), time.process_time()
     raw, _ = envs.reset(seed=args.seed * 1_000_000)
-    obs_rms.update(raw)
     autoreset = np.zeros(b, dtype=bool)
     global_step = 0
     while global_step < args.timesteps:  # environment steps, reset steps not counted
@@ -192,14 +189,13 @@ def train(args: argparse.Namespace) -> tuple[Any, RunningMeanStd, Run]:
         for group in optimizer.param_groups:
             group["lr"] = lr
         for t in range(t_len):
-            obs_buf[t] = normalise(raw)
+            obs_buf[t] = raw
             valid_buf[t] = ~autoreset
             with torch.no_grad():
                 action, logp, _, _ = agent.policy(torch.from_numpy(obs_buf[t]))
             action = action.numpy()
             act_buf[t], logp_buf[t] = action, logp.numpy()
             raw, reward, terminated, truncated, infos = envs.step(np.clip(action, -1.0, 1.0) * bound)
-            obs_rms.update(raw[~autoreset] if (~autoreset).any() else raw)
             done = terminated | truncated
             returns_now = returns_now * args.gamma + reward
             ret_rms.update(returns_now[~autoreset])
@@ -223,7 +219,7 @@ def train(args: argparse.Namespace) -> tuple[Any, RunningMeanStd, Run]:
                 steps_at_end.append(global_step)
             ep_return[done], ep_length[done] = 0.0, 0
             autoreset = done
-        obs_buf[t_len] = normalise(raw)
+        obs_buf[t_len] = raw
         with torch.no_grad():
             values = agent.value(torch.from_numpy(obs_buf.reshape(-1, obs_dim))).numpy().reshape(t_len + 1, b)
         # GAE over valid transitions: a done step bootstraps from its last observation (truncation) or 0
@@ -264,10 +260,10 @@ def train(args: argparse.Namespace) -> tuple[Any, RunningMeanStd, Run]:
     run = Run(
         "PPO, batched env (this script)", args.seed, global_step, wall, cpu, np.asarray(steps_at_end), episodes, []
     )
-    return agent, obs_rms, run
+    return agent, run
 
 
-def evaluate(agent: Any, obs_rms: RunningMeanStd, args: argparse.Namespace) -> list[Episode]:
+def evaluate(agent: Any, args: argparse.Namespace) -> list[Episode]:
     """The policy's mean action on ``args.eval_episodes`` worlds seeded ``args.eval_seed + i``, first episode each."""
     import torch
 
@@ -279,9 +275,8 @@ def evaluate(agent: Any, obs_rms: RunningMeanStd, args: argparse.Namespace) -> l
     total, length = np.zeros(b), np.zeros(b, dtype=np.int64)
     out: list[Episode | None] = [None] * b
     while running.any():
-        obs = np.clip((raw - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -10.0, 10.0).astype(np.float32)
         with torch.no_grad():
-            action = agent.actor(torch.from_numpy(obs)).numpy()
+            action = agent.actor(torch.from_numpy(np.asarray(raw, dtype=np.float32))).numpy()
         raw, reward, terminated, truncated, infos = envs.step(np.clip(action, -1.0, 1.0) * bound)
         total[running] += reward[running]
         length[running] += 1
@@ -391,9 +386,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     """Train (and with ``--baseline`` the SB3 baseline), evaluate and write the outputs; returns the table's rows."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
-    agent, obs_rms, run = train(args)
+    agent, run = train(args)
     run = Run(run.name, run.seed, run.timesteps, run.seconds, run.cpu_seconds, run.steps, run.episodes,
-              evaluate(agent, obs_rms, args))  # fmt: skip
+              evaluate(agent, args))  # fmt: skip
     runs = [run]
     print(f"{run.name}: {run.timesteps} steps in {run.seconds:.1f} s ({run.timesteps / run.seconds:.0f} steps/s)")
     if args.baseline:

@@ -42,16 +42,14 @@ def test_the_evaluation_is_the_single_envs_episodes():
     args = train_ppo_vec.parse_args(["--eval-episodes", "2", "--eval-seed", "7"])
     torch.manual_seed(0)
     agent = train_ppo_vec.build_agent(76, -1.0)
-    stats = train_ppo_vec.RunningMeanStd((76,))
-    batched = train_ppo_vec.evaluate(agent, stats, args)
+    batched = train_ppo_vec.evaluate(agent, args)
     for i, episode in enumerate(batched):
         env = gym.make(train_ppo_vec.ENV_ID, config=train_ppo_vec.CONFIG)
         obs, _ = env.reset(seed=7 + i)
         total, done, length = 0.0, False, 0
         while not done:
-            norm = np.clip((obs - stats.mean) / np.sqrt(stats.var + 1e-8), -10, 10).astype(np.float32)
-            with torch.no_grad():
-                action = agent.actor(torch.from_numpy(norm[None])).numpy()[0]
+            with torch.no_grad():  # the env's observation as it comes (already normalised by the env)
+                action = agent.actor(torch.from_numpy(np.asarray(obs, dtype=np.float32)[None])).numpy()[0]
             obs, reward, terminated, truncated, _ = env.step(np.clip(action, -1, 1) * 0.5)
             total, length, done = total + reward, length + 1, terminated or truncated
         # not 1e-9: torch's float32 network gives last-bit different actions on a batch and on one row
