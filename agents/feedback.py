@@ -331,7 +331,7 @@ class FeedbackNash:
             proximity=stage_proximity(g),
             **frames,
         )
-        window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end))
+        window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False)
         return window.alpha[:, 0]
 
     def control(
@@ -525,17 +525,19 @@ class NashFeedbackBatch:
         self._counts: dict[int, int] = {}
         limited = config.get("vehicle_sensing_range") is not None or config.get("vehicle_field_of_view") is not None
         self._mask_is_active = not limited
+        # without hidden driver variation every seed of the config has the same game: one lookup serves all
+        self._seed_free = not config.get("driver_lane_offset_std") and not config.get("driver_weight_std")
+        self._last: FeedbackNash | None = None
 
     def start(self, world: int, scenario: Scenario) -> None:
-        """World ``world`` starts an episode of ``scenario``."""
+        """World ``world`` starts an episode of ``scenario`` (a scenario of the config this was built with)."""
         old = self.strategies[world]
-        try:
-            fb = self.strategies[world] = feedback_strategies(scenario, self.method, **self.solver_options)
-        except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
-            options = {"method": self.method, **self.solver_options}
-            raise ConfigError(
-                f"config['opponent_options'] = {options!r} is invalid for opponent 'feedback': {exc}"
-            ) from exc
+        last = self._last
+        if self._seed_free and last is not None and self._same_game(last, scenario):
+            fb = self.strategies[world] = last
+        else:
+            fb = self.strategies[world] = self._lookup(scenario)
+            self._last = fb
         self.seeds[world] = scenario.seed
         counts = self._counts  # worlds per strategies object: shared when one object serves every world
         if old is not None:
@@ -544,6 +546,23 @@ class NashFeedbackBatch:
                 del counts[id(old)]
         counts[id(fb)] = counts.get(id(fb), 0) + 1
         self._shared = len(counts) == 1 and counts[id(fb)] == len(self.strategies)
+
+    @staticmethod
+    def _same_game(fb: FeedbackNash, scenario: Scenario) -> bool:
+        """A cheap guard of the reuse: the nominal starts and lane targets the strategies were solved for."""
+        g = scenario.true_game
+        return np.array_equal(fb.game.initial_states, scenario.nominal_initial_states) and np.array_equal(
+            fb.game.lane_targets, g.lane_targets
+        )
+
+    def _lookup(self, scenario: Scenario) -> FeedbackNash:
+        try:
+            return feedback_strategies(scenario, self.method, **self.solver_options)
+        except (TypeError, ValueError) as exc:  # a bad option; FeedbackNashError (cannot solve) passes
+            options = {"method": self.method, **self.solver_options}
+            raise ConfigError(
+                f"config['opponent_options'] = {options!r} is invalid for opponent 'feedback': {exc}"
+            ) from exc
 
     def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
         """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``;

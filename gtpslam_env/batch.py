@@ -37,7 +37,7 @@ from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import active_normalization, flat_layout, flatten_frame, lane_target_table
 from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.road import Road
-from gtpslam_env.scenario import make_scenario, random_streams
+from gtpslam_env.scenario import STREAMS, make_scenario
 
 # a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
 VEHICLE_LENGTH = 5.0
@@ -56,6 +56,14 @@ def next_episode_seed(np_random: np.random.Generator | None, seed: int | None) -
     if seed is None:
         seed = int(np_random.integers(2**31 - 1))
     return np_random, int(seed)
+
+
+def world_stream(seed: int, name: str) -> np.random.Generator:
+    """The generator ``random_streams(seed)[name]`` (:func:`gtpslam_env.scenario.random_streams`), built alone.
+
+    ``SeedSequence(seed).spawn(n)[i]`` is ``SeedSequence(seed, spawn_key=(i,))`` (NumPy's spawn rule), so one
+    stream costs one seed sequence instead of all of them (a test pins the equality)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STREAMS.index(name),)))
 
 
 def advance(
@@ -292,9 +300,8 @@ class WorldBatch:
         for w, seed in zip(worlds.tolist(), seeds, strict=True):
             self._np_random[w], seed = next_episode_seed(self._np_random[w], seed)
             sc = make_scenario(cfg, seed)
-            streams = random_streams(seed, ("process", "sensors"))
-            self._process_rng[w] = streams["process"]
-            self._sensor_rng[w] = streams["sensors"]
+            self._process_rng[w] = world_stream(seed, "process")
+            self._sensor_rng[w] = world_stream(seed, "sensors")
             self.scenarios[w] = sc
             self.seeds[w] = seed
             g = sc.true_game

@@ -315,6 +315,7 @@ def feedback_nash_gains_batch(
     affine: bool = False,
     terminal: tuple[np.ndarray, np.ndarray] | None = None,
     max_condition: float = MAX_CONDITION,
+    exact_condition: bool = True,
 ) -> FeedbackGains:
     """:func:`feedback_nash_gains` of ``M`` LQ games at once (every field of ``lq`` with a leading
     ``M`` axis, as :func:`lq_approximation_batch` gives; ``terminal`` ``(M, N, n, n)``, ``(M, N, n)``).
@@ -322,15 +323,22 @@ def feedback_nash_gains_batch(
     The returned arrays have a leading ``M`` axis; ``regularised`` and ``mu`` hold one tuple per
     game and ``max_condition`` is an ``(M,)`` array. A :class:`SingularRiccatiError` carries the
     index of the game that failed as ``world``.
+
+    ``exact_condition=False`` (the fast path of the re-linearised feedback drivers): each step's
+    systems are inverted once and their condition numbers bounded by ``‖S‖_F ‖S⁻¹‖_F`` (at least
+    the 2-norm condition number); only where that bound exceeds ``max_condition`` is the exact one
+    taken, so the steps regularised are the same as with ``exact_condition=True``, and the gains
+    agree to round-off. ``max_condition`` then reports the bound where it sufficed.
     """
     start = time.perf_counter()
     m, n_players, k_max = lq.R.shape
     n = lq.A.shape[-1]
     idx = np.arange(n_players)
     P = np.empty((m, k_max, n_players, n))
-    Zs = np.empty((m, n_players, k_max + 1, n, n))
+    # step-major buffers (one contiguous block per step), returned as (M, N, K+1, …) views
+    Zs = np.empty((k_max + 1, m, n_players, n, n))
     alpha = np.zeros((m, k_max, n_players))
-    zetas = np.zeros((m, n_players, k_max + 1, n))
+    zetas = np.zeros((k_max + 1, m, n_players, n))
     if affine and (lq.q is None or lq.r is None):
         raise ValueError("affine=True needs the gradients lq.q and lq.r")
     if terminal is not None:
@@ -338,31 +346,37 @@ def feedback_nash_gains_batch(
     else:
         Z = lq.Q[:, :, k_max].copy()
         zeta = lq.q[:, :, k_max].copy() if affine else np.zeros((m, n_players, n))
-    Zs[:, :, k_max] = Z
-    zetas[:, :, k_max] = zeta
+    Zs[k_max] = Z
+    zetas[k_max] = zeta
     regularised: list[list[int]] = [[] for _ in range(m)]
     mus: list[list[float]] = [[] for _ in range(m)]
     worst = np.zeros(m)
+    # matmul takes its fast (BLAS) path on contiguous operands only: transposes are made contiguous first
+    b_rows = np.ascontiguousarray(np.swapaxes(lq.B, -1, -2))[:, :, :, None, :]  # (M, K, N, 1, n): B_k^iᵀ
     for k in range(k_max - 1, -1, -1):
         A, B = lq.A[:, k], lq.B[:, k]
-        BZ = (np.swapaxes(B, -1, -2)[:, :, None, :] @ Z)[:, :, 0]  # row i: B_k^iᵀ Z_{k+1}^i, (M, N, n)
+        BZ = (b_rows[:, k] @ Z)[:, :, 0]  # row i: B_k^iᵀ Z_{k+1}^i, (M, N, n)
         S = BZ @ B  # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j
         S[:, idx, idx] += lq.R[:, :, k]
         Y = BZ @ A
-        finite = np.isfinite(S).all(axis=(1, 2))
-        cond = np.full(m, np.inf)
-        if finite.all():
-            cond = np.linalg.cond(S)
-        elif finite.any():
-            cond[finite] = np.linalg.cond(S[finite])
-        worst = np.maximum(worst, cond)
         if affine:
             rhs = np.concatenate([Y, (np.einsum("mai,mia->mi", B, zeta) + lq.r[:, :, k])[..., None]], axis=-1)
         else:
             rhs = Y
+        inverse = _bounded_inverse(S, max_condition) if not exact_condition else None
+        if inverse is not None:
+            S_inv, cond = inverse
+        else:
+            finite = np.isfinite(S).all(axis=(1, 2))
+            cond = np.full(m, np.inf)
+            if finite.all():
+                cond = np.linalg.cond(S)
+            elif finite.any():
+                cond[finite] = np.linalg.cond(S[finite])
+        worst = np.maximum(worst, cond)
         ok = cond <= max_condition
         if ok.all():
-            Pk = np.linalg.solve(S, rhs)
+            Pk = S_inv @ rhs if inverse is not None else np.linalg.solve(S, rhs)
         else:
             Pk = np.empty(rhs.shape)
             if ok.any():
@@ -379,11 +393,11 @@ def feedback_nash_gains_batch(
             zeta = (zeta + z_beta) @ F + Pk * (lq.R[:, :, k] * ak - lq.r[:, :, k])[..., None]
             zeta = zeta + lq.q[:, :, k]
             alpha[:, k] = ak
-            zetas[:, :, k] = zeta
-        zf = (Z.reshape(m, n_players * n, n) @ F).reshape(m, n_players, n, n).transpose(0, 2, 1, 3)
-        ftzf = (np.swapaxes(F, -1, -2) @ zf.reshape(m, n, n_players * n)).reshape(m, n, n_players, n)
-        effort = lq.R[:, :, k, None, None] * (Pk[..., :, None] * Pk[..., None, :])
-        Z = ftzf.transpose(0, 2, 1, 3) + effort + lq.Q[:, :, k]
+            zetas[k] = zeta
+        zf = (Z.reshape(m, n_players * n, n) @ F).reshape(m, n_players, n, n)  # Z_{k+1}^i F_k
+        Z = np.ascontiguousarray(np.swapaxes(F, -1, -2))[:, None] @ zf  # F_kᵀ Z_{k+1}^i F_k
+        Z += (lq.R[:, :, k, None] * Pk)[..., :, None] * Pk[..., None, :]  # P_k^iᵀ R_k^i P_k^i
+        Z += lq.Q[:, :, k]
         Z = 0.5 * (Z + np.swapaxes(Z, -1, -2))
         if not np.all(np.isfinite(Z)):
             w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
@@ -391,17 +405,34 @@ def feedback_nash_gains_batch(
             exc.world = w
             raise exc
         P[:, k] = Pk
-        Zs[:, :, k] = Z
+        Zs[k] = Z
     return FeedbackGains(
         P=P,
-        Z=Zs,
+        Z=np.moveaxis(Zs, 0, 2),
         alpha=alpha,
-        zeta=zetas,
+        zeta=np.moveaxis(zetas, 0, 2),
         regularised=tuple(tuple(r[::-1]) for r in regularised),
         mu=tuple(tuple(u[::-1]) for u in mus),
         max_condition=worst,
         wall_time=time.perf_counter() - start,
     )
+
+
+def _bounded_inverse(S: np.ndarray, max_condition: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(S⁻¹, cond)`` of the systems ``S`` ``(M, N, N)``: ``cond`` the bound ``‖S‖_F ‖S⁻¹‖_F`` where it is
+    at most ``max_condition``, else the exact 2-norm condition number (∞ if not finite); ``None`` when an
+    ``S`` is not finite or not invertible (the caller takes the exact path)."""
+    if not np.isfinite(S).all():
+        return None
+    try:
+        S_inv = np.linalg.inv(S)
+    except np.linalg.LinAlgError:
+        return None
+    cond = np.sqrt(np.einsum("mij,mij->m", S, S) * np.einsum("mij,mij->m", S_inv, S_inv))
+    over = ~(cond <= max_condition)
+    if over.any():
+        cond[over] = np.linalg.cond(S[over])
+    return S_inv, cond
 
 
 def _regularised_solve(

@@ -319,3 +319,29 @@ def test_batched_controls_are_each_worlds_controls():
     actions = opponents.actions(steps, states, active)
     assert actions.dtype == np.float32
     np.testing.assert_array_equal(actions, batched.astype(np.float32))
+
+
+def test_batched_opponents_share_one_lookup_across_seeds_without_driver_variation():
+    """Without hidden driver variation every seed of a config has the same game: the batched opponents reuse
+    the first world's strategies (the object :func:`feedback_strategies` gives for each seed) without looking
+    them up again, and every world then plays the same object."""
+    config = validate_config()
+    opponents = agents.feedback.NashFeedbackBatch(config, 3)
+    scenarios = [make_scenario(config, seed) for seed in (0, 1, 2)]
+    for w, scenario in enumerate(scenarios):
+        opponents.start(w, scenario)
+    assert all(fb is feedback_strategies(sc) for fb, sc in zip(opponents.strategies, scenarios, strict=True))
+    assert opponents._shared and opponents.seeds == [0, 1, 2]
+
+
+@pytest.mark.slow
+def test_batched_opponents_look_up_each_seed_with_driver_variation():
+    """With hidden driver variation each seed's game differs: each world gets its own seed's strategies."""
+    config = validate_config({"driver_lane_offset_std": 0.3})
+    opponents = agents.feedback.NashFeedbackBatch(config, 2)
+    scenarios = [make_scenario(config, seed) for seed in (0, 1)]
+    for w, scenario in enumerate(scenarios):
+        opponents.start(w, scenario)
+    first, second = opponents.strategies
+    assert first is not second and not opponents._shared
+    assert first is feedback_strategies(scenarios[0]) and second is feedback_strategies(scenarios[1])
