@@ -22,6 +22,9 @@ in two configurations.
 - highway-fast-v0, two configurations, continuous action (random actions), resets included:
   *like for like* (``vehicles_count`` 3, ``simulation_frequency`` 5, ``policy_frequency`` 5: four
   vehicles and a 0.2 s policy step, as here) and highway-env's *default* (1 s policy steps, more vehicles).
+
+Each row prints steps per wall-clock second and per second of the process's CPU time (``time.process_time``):
+on a machine shared with other jobs the wall figures fall with the load, the CPU figures much less.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ def parallel_env_speed(episodes: int = 20, seed: int = 0) -> dict[str, float]:
     env.reset(seed=seed)  # warm-up
     steps, agent_steps = 0, 0
     episode_times = []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for episode in range(episodes):
         t0 = time.perf_counter()
         env.reset(seed=seed + episode)
@@ -55,11 +58,12 @@ def parallel_env_speed(episodes: int = 20, seed: int = 0) -> dict[str, float]:
             steps += 1
         env.episode_log  # noqa: B018  (part of a full episode's cost)
         episode_times.append(time.perf_counter() - t0)
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
     return {
         "steps": steps,
         "steps_per_s": steps / elapsed,
+        "steps_per_cpu_s": steps / cpu,
         "agent_steps_per_s": agent_steps / elapsed,
         "episode_s": float(np.mean(episode_times)),
         "episode_steps": steps / episodes,
@@ -90,7 +94,7 @@ def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None)
         gains_s = strategies.gains.wall_time
         relinearised = strategies.relinearised_steps
     steps, ended_early, reset_times = 0, 0, []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for episode in range(episodes):
         t0 = time.perf_counter()
         observation, _ = env.reset(seed=seed + episode)
@@ -102,7 +106,7 @@ def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None)
             steps += 1
             done = terminated or truncated
         ended_early += bool(terminated)
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
     if strategies is not None:
         relinearised = strategies.relinearised_steps - relinearised
@@ -112,6 +116,7 @@ def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None)
         "episodes": episodes,
         "ended_early": ended_early,
         "steps_per_s": steps / elapsed,
+        "steps_per_cpu_s": steps / cpu,
         "reset_s": float(np.mean(reset_times)),
         "setup_s": setup_s,
         "gains_s": gains_s,
@@ -140,19 +145,20 @@ def vector_env_speed(num_envs: int, steps: int, seed: int = 0, config: dict | No
     cfg = envs.unwrapped.env_config
     observations, _ = envs.reset(seed=seed)
     ends = 0
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for _ in range(steps):
         seen = physical(observations, cfg)  # metres and radians (the observation is normalised by default)
         state, target = seen["state"], seen["lane_target"][:, 0]
         actions = lane_keeping_yaw_rate(state[:, 1], state[:, 2], target, 0.06, 2.7, bound)[:, None]
         observations, _, terminated, truncated, _ = envs.step(actions.astype(np.float32))
         ends += int(np.count_nonzero(terminated | truncated))
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     envs.close()
     return {
         "num_envs": num_envs,
         "steps": steps,
         "env_steps_per_s": num_envs * steps / elapsed,
+        "env_steps_per_cpu_s": num_envs * steps / cpu,
         "episode_ends": ends,
         "opponent": opponent,
     }
@@ -169,18 +175,19 @@ def highway_fast_speed(steps: int = 300, seed: int = 0, config: dict | None = No
         env = gym.make("highway-fast-v0", config={"action": {"type": "ContinuousAction"}, **(config or {})})
         env.action_space.seed(seed)
         env.reset(seed=seed)
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         for _ in range(steps):
             _, _, terminated, truncated, _ = env.step(env.action_space.sample())
             if terminated or truncated:
                 env.reset()
-        elapsed = time.perf_counter() - start
+        elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
         dt = 1.0 / env.unwrapped.config["policy_frequency"]
         vehicles = int(env.unwrapped.config["vehicles_count"]) + 1
         env.close()
     return {
         "steps": steps,
         "steps_per_s": steps / elapsed,
+        "steps_per_cpu_s": steps / cpu,
         "action": "ContinuousAction",
         "dt": dt,
         "vehicles": vehicles,
@@ -230,21 +237,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     like = highway_fast_speed(args.highway_steps, args.seed, LIKE_FOR_LIKE)
     theirs = highway_fast_speed(args.highway_steps, args.seed)
     print("environment speed (one process, no rendering; resets included)")
-    print(f"{'environment':<72} {'steps/s':>10}")
+    print("(steps/s: wall clock; per CPU-s: steps per second of this process's CPU time, what a busy machine hides)")
+    print(f"{'environment':<72} {'steps/s':>10} {'per CPU-s':>10}")
     print(
         f"{'gtpslam_env Highway-v0, ' + gym_row['opponent'] + ' opponents, lane-keeping ego':<72} "
-        f"{gym_row['steps_per_s']:>10.0f}   ({gym_row['steps']} steps, {gym_row['episodes']} seeds, "
+        f"{gym_row['steps_per_s']:>10.0f} {gym_row['steps_per_cpu_s']:>10.0f}   "
+        f"({gym_row['steps']} steps, {gym_row['episodes']} seeds, "
         f"{gym_row['ended_early']} ended early; reset {gym_row['reset_s'] * 1e3:.1f} ms)"
     )
     print(
-        f"{'gtpslam_env ParallelEnv (4 agents, zero yaw, sensors on)':<72} {ours['steps_per_s']:>10.0f}"
+        f"{'gtpslam_env ParallelEnv (4 agents, zero yaw, sensors on)':<72} {ours['steps_per_s']:>10.0f} "
+        f"{ours['steps_per_cpu_s']:>10.0f}"
         f"   ({ours['agent_steps_per_s']:.0f} agent-steps/s, {ours['steps']} steps)"
     )
     for row in vectors:
         name = f"gtpslam_env batched env, B = {row['num_envs']} ({row['opponent']} opponents, lane-keeping egos)"
         print(
-            f"{name:<72} {row['env_steps_per_s']:>10.0f}   (env-steps/s; {row['steps']} steps, "
-            f"{row['episode_ends']} episode ends; {row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0)"
+            f"{name:<72} {row['env_steps_per_s']:>10.0f} {row['env_steps_per_cpu_s']:>10.0f}   (env-steps; "
+            f"{row['steps']} steps, {row['episode_ends']} episode ends; "
+            f"{row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0, "
+            f"{row['env_steps_per_cpu_s'] / gym_row['steps_per_cpu_s']:.1f}x per CPU-s)"
         )
     if receding is not None:
         print(
@@ -254,14 +266,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     for label, row in (("like for like", like), ("default", theirs)):
         name = f"highway-env highway-fast-v0, {label} ({row['vehicles']} vehicles, {row['dt']:g} s steps, random)"
-        print(f"{name:<72} {row['steps_per_s']:>10.0f}")
+        print(f"{name:<72} {row['steps_per_s']:>10.0f} {row['steps_per_cpu_s']:>10.0f}")
     print(
         f"Highway-v0 / highway-fast-v0 like for like (4 vehicles, 0.2 s policy steps): "
-        f"{gym_row['steps_per_s'] / like['steps_per_s']:.1f}x steps/s (target >= 30x)"
+        f"{gym_row['steps_per_s'] / like['steps_per_s']:.1f}x steps/s, "
+        f"{gym_row['steps_per_cpu_s'] / like['steps_per_cpu_s']:.1f}x per CPU-s (target >= 30x)"
     )
     print(
         f"Highway-v0 / highway-fast-v0 default ({theirs['vehicles']} vehicles, {theirs['dt']:g} s policy steps): "
-        f"{gym_row['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s"
+        f"{gym_row['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s, "
+        f"{gym_row['steps_per_cpu_s'] / theirs['steps_per_cpu_s']:.1f}x per CPU-s"
     )
     if gym_row["opponent"] == "feedback":
         print(
