@@ -60,6 +60,9 @@ from gtpslam_env.evaluation import EVALUATION_SEED, Evaluation, Policy, evaluate
 
 ENV_NAME = "gtpslam_env_parallel_flat"  # the name the env is registered under with Ray Tune's registry
 POLICY_ID = "shared"  # the one RLModule every agent maps to
+# RLlib drops an env runner's sample() that takes longer than this (its default, 60 s, is too short on a loaded
+# machine: an iteration then trains on nothing)
+SAMPLE_TIMEOUT_S = 1800.0
 # the self-play summary's metrics: name -> AgentEpisode field
 SELF_PLAY_METRICS = {
     "finish_rate": "finished",
@@ -156,7 +159,12 @@ def ppo_config(args: argparse.Namespace) -> Any:
         PPOConfig()
         .environment(ENV_NAME, env_config=env_config(args), normalize_actions=True, clip_actions=False)
         .framework("torch")
-        .env_runners(num_env_runners=args.workers, num_envs_per_env_runner=1, num_cpus_per_env_runner=1)
+        .env_runners(
+            num_env_runners=args.workers,
+            num_envs_per_env_runner=1,
+            num_cpus_per_env_runner=1,
+            sample_timeout_s=SAMPLE_TIMEOUT_S,
+        )
         .multi_agent(policies={POLICY_ID}, policy_mapping_fn=shared_policy)
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={POLICY_ID: RLModuleSpec()}))
         .training(
@@ -270,7 +278,7 @@ def ego_policy(act: Callable[[np.ndarray], np.ndarray], observation_space: Any) 
     )
 
 
-def train(args: argparse.Namespace, report: Callable[[str], None] = print) -> tuple[Any, list[Iteration], float]:
+def train(args: argparse.Namespace, report: Callable[..., None] = print) -> tuple[Any, list[Iteration], float]:
     """Build the PPO algorithm and run ``args.iterations`` iterations, reporting each; returns the
     algorithm (still running: stop it), the iterations and the total training wall-clock time."""
     import ray.cloudpickle
@@ -290,10 +298,11 @@ def train(args: argparse.Namespace, report: Callable[[str], None] = print) -> tu
         row = iteration_row(result, n_agents, time.perf_counter() - t0, previous)
         previous = row.env_steps
         rows.append(row)
-        report(
+        report(  # flushed: a long run's progress shows in a log file
             f"iteration {row.iteration:3d}: env steps {row.env_steps:7d}, episodes {row.episodes:4d}, "
             f"mean episode return {row.episode_return_mean:8.1f} ({row.agent_return_mean:6.1f} per agent), "
-            f"{row.env_steps_per_s:6.1f} env steps/s ({row.seconds:.1f} s)"
+            f"{row.env_steps_per_s:6.1f} env steps/s ({row.seconds:.1f} s)",
+            flush=True,
         )
     return algo, rows, time.perf_counter() - start
 
