@@ -29,10 +29,11 @@ With ``--out DIR`` it writes (each file atomically, after the evaluation): ``res
 per iteration) and ``evaluation.csv`` (one row per vehicle and self-play episode).
 
 Needs the ``rllib`` extra (RLlib pins gymnasium 1.2.x): ``pip install torch==2.13.0 && pip install
--e ".[rllib]"``. Ray runs with ``--workers`` + 1 CPUs at most (the workers are RLlib's env runners,
-one CPU each; the driver learns). Example::
+-e ".[rllib]"``. Ray is given ``--workers`` CPUs (at least 1): the workers are RLlib's env runners,
+one CPU and one process each, and the driver learns (one torch thread), so the run keeps
+``--workers`` + 1 processes busy. Example::
 
-    nice -n 10 python examples/rllib_ppo.py --iterations 20 --workers 2 --seed 0 --out examples/rllib
+    nice -n 10 python examples/rllib_ppo.py --iterations 36 --workers 2 --seed 0 --out examples/rllib
 """
 
 from __future__ import annotations
@@ -408,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     ray.init(
-        num_cpus=args.workers + 1,  # the env runners, and the driver's share
+        num_cpus=max(args.workers, 1),  # one per env runner (the driver is no Ray task)
         include_dashboard=False,
         logging_level="ERROR",
         runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}},
