@@ -37,6 +37,7 @@ from typing import Literal
 from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError, OptionsEstimator, check_problem
 from estimators.estimation_game import condition_starts, landmarks_or, last_round_cost_drop, start_diagnostics
 from estimators.initial import initial_guess
+from estimators.plan_deviation import check_model_options, plan_deviation_estimate
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions, default_order, solve_ibr
 from gtpslam_env.solver.covariance import covariance_diagnostics, potential_covariances
@@ -55,8 +56,15 @@ class GTPSLAMOptions:
     start_iterations: int = 8  # at most this many start fixed-point iterations
     report_potential_gap: bool = True  # with init="cold", also solve the joint LM to report the gap
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
+    # the estimation model (estimators.plan_deviation): "actual" (the game's costs on the actual
+    # trajectories, the dynamics relaxed) or "plan-deviation" (the game on the drivers' plans, the
+    # process noise a deviation from them, by the told driver model ``drivers``)
+    model: Literal["actual", "plan-deviation"] = "actual"
+    drivers: Literal["open-loop", "feedback"] = "open-loop"  # plan-deviation: how the drivers drive their plans
+    process_std: tuple[float, float, float] | None = None  # plan-deviation: σ_w per step; None: the world's default
 
     def __post_init__(self) -> None:
+        check_model_options(self)
         if self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
             raise ValueError(f"tol must be > 0 and max_rounds, max_iterations >= 1, got {self}")
         if self.start_tol <= 0 or self.start_iterations < 1:
@@ -123,6 +131,16 @@ class GTPSLAM(OptionsEstimator):
             raise EstimatorError(
                 f"estimator 'gtp-slam': order={o.order!r} is not a permutation of the players "
                 f"0..{problem.n_players - 1}"
+            )
+        if o.model == "plan-deviation":
+            return plan_deviation_estimate(
+                problem,
+                o,
+                plan_solver="certified" if o.init == "potential" else "ibr",
+                order=o.order,
+                tol=o.tol,
+                max_rounds=o.max_rounds,
+                default_order=default_order(problem.n_players),
             )
         start = time.perf_counter()
         guess = initial_guess(problem)

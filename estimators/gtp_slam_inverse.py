@@ -100,6 +100,7 @@ import numpy as np
 
 from estimators.base import Estimate, EstimatorError, OptionsEstimator, check_problem
 from estimators.gtp_slam import GTPSLAM
+from estimators.plan_deviation import check_model_options
 from gtpslam_env import game as game_terms
 from gtpslam_env.benchmark.presets import DRIVER_VARIATION
 from gtpslam_env.config import default_config
@@ -284,8 +285,12 @@ class GTPSLAMInverseOptions:
     init: Literal["potential", "cold"] = "potential"  # step (a)'s GTP-SLAM options
     starts: Literal["conditional", "value", "free"] = "conditional"
     max_iterations: int = 100  # per LM solve of step (a)
+    model: Literal["actual", "plan-deviation"] = "actual"  # step (a)'s estimation model (see gtp-slam)
+    drivers: Literal["open-loop", "feedback"] = "open-loop"  # plan-deviation: the told driver model
+    process_std: tuple[float, float, float] | None = None  # plan-deviation: σ_w per step; None: the world's default
 
     def __post_init__(self) -> None:
+        check_model_options(self)
         if self.iterations < 1 or self.max_iterations < 1:
             raise ValueError(f"iterations and max_iterations must be >= 1, got {self}")
         for name in ("tol", "lane_offset_prior_std", "log_weight_prior_std", "max_prior_sigmas"):
@@ -311,7 +316,8 @@ class GTPSLAMInverse(OptionsEstimator):
     default), ``lane_offset_prior_std`` [m] and ``log_weight_prior_std`` (the prior; defaults: the
     benchmark's ``--driver-variation``), ``max_prior_sigmas`` (the valid range),
     ``first_solve`` (``"free-lanes"``: step (a) without the drivers' lane terms; ``"nominal"``),
-    and ``init``/``starts``/``max_iterations`` passed to each GTP-SLAM solve.
+    and ``init``/``starts``/``max_iterations``/``model``/``drivers``/``process_std`` passed to each
+    GTP-SLAM solve (``model="plan-deviation"``: :mod:`estimators.plan_deviation`).
     """
 
     name = "gtp-slam-inverse"
@@ -329,7 +335,14 @@ class GTPSLAMInverse(OptionsEstimator):
         inferred = [i for i in range(n) if i != problem.observer]
         prior_std = np.array([o.lane_offset_prior_std] + [o.log_weight_prior_std] * 3)
         theta = np.zeros((n, 4))
-        solver = GTPSLAM(init=o.init, starts=o.starts, max_iterations=o.max_iterations)
+        solver = GTPSLAM(
+            init=o.init,
+            starts=o.starts,
+            max_iterations=o.max_iterations,
+            model=o.model,
+            drivers=o.drivers,
+            process_std=o.process_std,
+        )
         plan_std = np.asarray(
             o.plan_dynamics_std if o.plan_dynamics_std is not None else default_config()["sigma_dynamics"], dtype=float
         )

@@ -14,6 +14,7 @@ from typing import Literal
 from estimators.base import Covariances, Diagnostics, Estimate, OptionsEstimator, check_problem
 from estimators.estimation_game import condition_starts, landmarks_or, start_diagnostics
 from estimators.initial import initial_guess
+from estimators.plan_deviation import check_model_options, plan_deviation_estimate
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions
 from gtpslam_env.solver.covariance import covariance_diagnostics, potential_covariances
@@ -27,8 +28,12 @@ class PotentialOptions:
     start_tol: float = 0.05  # [prior σ]
     start_iterations: int = 8
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
+    model: Literal["actual", "plan-deviation"] = "actual"  # the estimation model (see gtp-slam)
+    drivers: Literal["open-loop", "feedback"] = "open-loop"  # plan-deviation: the told driver model
+    process_std: tuple[float, float, float] | None = None  # plan-deviation: σ_w per step; None: the world's default
 
     def __post_init__(self) -> None:
+        check_model_options(self)
         if self.max_iterations < 1 or self.start_iterations < 1 or self.start_tol <= 0:
             raise ValueError(f"max_iterations and start_iterations must be >= 1 and start_tol > 0, got {self}")
 
@@ -54,6 +59,8 @@ class PotentialSolve(OptionsEstimator):
     def estimate(self, problem: Problem) -> Estimate:
         check_problem(self.name, problem)
         o = self._options
+        if o.model == "plan-deviation":
+            return plan_deviation_estimate(problem, o, plan_solver="potential")
         start = time.perf_counter()
         guess = initial_guess(problem)
         lm = LMOptions(max_iterations=o.max_iterations)

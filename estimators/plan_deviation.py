@@ -1,0 +1,296 @@
+"""``model="plan-deviation"`` of ``gtp-slam``, ``potential``, ``motion-priors`` and
+``gtp-slam-inverse``: the game acts on the drivers' plans, the process noise is a deviation
+from them (:mod:`gtpslam_env.solver.plan_deviation` has the model and its factors).
+
+What is estimated, and how:
+
+1. The plans: an open-loop Nash equilibrium of the told game with every start held at the
+   plans' starts (:func:`gtpslam_env.solver.starts.held_starts`), by the joint potential LM
+   (``potential``; ``gtp-slam`` then certifies it by IBR from that minimiser, or with
+   ``init="cold"`` runs IBR from dead reckoning). No measurement enters the plans' game, so
+   the plans are an equilibrium of the told game exactly (``nash_gap`` on them passes).
+2. The actual trajectories, the applied controls and the map: one LM on the deviation
+   problem given the plans (process noise, the driver model's applied control, the start
+   priors and every measurement on the actual states).
+3. The starts. Open-loop drivers plan from where they actually start, so the plans' starts
+   are the actual starts' estimate: 1 and 2 alternate (warm-started) until no uncertain
+   start moves more than ``start_tol`` prior σ, at most ``start_iterations`` times. The game
+   exerts no force on a start: a start is a parameter of the plans, fitted to its prior
+   and the measurements through the deviation (the role ``starts="conditional"`` plays in
+   the default model; the ``starts`` option has no effect here). Feedback drivers plan from
+   the told starts (the prior means: the world's feedback drivers plan from the nominal
+   starts) and correct the difference, so 1 and 2 run once.
+
+Approximations, said plainly: the start fit does not differentiate the plan's response to
+its start (the fixed point applies it); feedback drivers are modelled without their
+actuator clip and their re-linearisation near other vehicles (:mod:`agents.feedback`); the
+observer's feedback plan starts at its known actual start (its nominal start is not told).
+The covariances are the deviation problem's Laplace approximation with the plans held: how
+sharply the measurements, the start priors and the process noise pin the actual
+trajectories and the map around the plans.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError
+from estimators.initial import landmark_guess
+from gtpslam_env import dynamics
+from gtpslam_env.config import default_config
+from gtpslam_env.game import Game
+from gtpslam_env.log import Problem
+from gtpslam_env.solver import GameSolution, LMOptions, solve_ibr, solve_potential
+from gtpslam_env.solver.covariance import MarginalCovariances, covariance_diagnostics, marginal_covariances
+from gtpslam_env.solver.lm import LMResult, levenberg_marquardt
+from gtpslam_env.solver.lq import SingularRiccatiError, feedback_nash_gains, lq_approximation, state_deviation
+from gtpslam_env.solver.plan_deviation import (
+    DriverModelError,
+    Plan,
+    build_deviation_problem,
+    check_driver_model,
+    plan_start_response,
+    process_std,
+)
+from gtpslam_env.solver.starts import held_starts
+
+MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the default first
+WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
+
+
+def default_process_std() -> np.ndarray:
+    """The world's documented per-step process noise σ (config ``process_noise_std``), the
+    deviation model's default."""
+    return np.asarray(default_config()["process_noise_std"], dtype=float)
+
+
+@dataclass(frozen=True)
+class PlanDeviationResult:
+    """A plan-deviation estimate.
+
+    ``states``/``controls``/``landmarks``: the actual trajectories, the applied controls and
+    the map. ``plan``: the drivers' plans (and feedback gains); ``plan_game``: the told game
+    held at the plans' starts, of which ``plan_solution`` is an open-loop Nash equilibrium
+    (``nash_gap(plan_solution, plan_game)``). ``deviation``: the last deviation LM.
+    ``start_moves``: per fixed-point iteration, the largest start move [prior σ].
+    """
+
+    states: np.ndarray
+    controls: np.ndarray
+    landmarks: np.ndarray
+    plan: Plan
+    plan_game: Game
+    plan_solution: GameSolution
+    deviation: LMResult
+    converged: bool
+    start_moves: tuple[float, ...]
+    lm_iterations: int
+    ibr_rounds: int
+    wall_time: float
+    covariances: MarginalCovariances | None = None
+    gain_issue: str = ""
+
+    @property
+    def deviation_rms(self) -> float:
+        """RMS [m] over every vehicle and step of the actual position's distance from the plan."""
+        d = state_deviation(self.states, self.plan.states)
+        return float(np.sqrt(np.mean(d[..., 0] ** 2 + d[..., 1] ** 2)))
+
+
+def solve_plan_deviation(
+    problem: Problem,
+    *,
+    drivers: str = "open-loop",
+    process_noise_std=None,
+    plan_solver: str = "potential",
+    order: tuple[int, ...] | None = None,
+    tol: float = 1e-3,
+    max_rounds: int = 20,
+    lm: LMOptions | None = None,
+    start_tol: float = 0.05,
+    start_iterations: int = 8,
+    covariances: bool = False,
+) -> PlanDeviationResult:
+    """The plan-deviation estimate of ``problem`` (module docstring).
+
+    ``drivers``: the driver model (``"open-loop"``, ``"feedback"``; anything else raises
+    :class:`EstimatorError` naming it). ``process_noise_std``: σ_w ``(3,)`` per step (default
+    :func:`default_process_std`). ``plan_solver``: ``"potential"`` (joint LM),
+    ``"certified"`` (joint LM, then IBR from it) or ``"ibr"`` (IBR from dead reckoning, the
+    paper's Algorithm 1 as written); ``order``/``tol``/``max_rounds`` are IBR's.
+    """
+    try:
+        drivers = check_driver_model(drivers)
+    except DriverModelError as exc:
+        raise EstimatorError(str(exc)) from exc
+    if plan_solver not in ("potential", "certified", "ibr"):
+        raise ValueError(f"plan_solver must be 'potential', 'certified' or 'ibr', got {plan_solver!r}")
+    start = time.perf_counter()
+    game = problem.game
+    lm = lm or LMOptions()
+    try:
+        sigma_w = process_std(game, default_process_std() if process_noise_std is None else process_noise_std)
+    except ValueError as exc:
+        raise EstimatorError(f"model 'plan-deviation': {exc}") from exc
+    uncertain = np.array([not game.fixed_initial(i) for i in range(game.n_players)])
+    std = np.where(game.initial_std > 0, game.initial_std, 1.0)
+    counts = {"lm": 0, "rounds": 0}
+
+    def plan_of(held: Game, warm: GameSolution | None, last: bool) -> GameSolution:
+        if plan_solver == "ibr":
+            sol = solve_ibr(held, initial=warm, order=order, tol=tol, max_rounds=max_rounds, lm_options=lm)
+            counts["rounds"] += sol.rounds
+        else:
+            # warm-started near the answer: start LM with little damping (from 1 it takes ~5 steps to fall off)
+            options = lm if warm is None else replace(lm, lambda_initial=min(lm.lambda_initial, WARM_LAMBDA))
+            sol = solve_potential(held, initial=warm, lm_options=options)
+            if plan_solver == "certified" and last:
+                counts["lm"] += sol.iterations
+                sol = solve_ibr(held, initial=sol, order=order, tol=tol, max_rounds=max_rounds, lm_options=lm)
+                counts["rounds"] += sol.rounds
+        counts["lm"] += sol.iterations
+        return sol
+
+    starts = np.array(game.initial_states, dtype=float)
+    feedback = drivers == "feedback"
+    iterations = 1 if feedback else start_iterations
+    warm_plan = None
+    response, responders = None, ()
+    arrays = None
+    moves: list[float] = []
+    fixed_point = feedback
+    for _ in range(iterations):
+        held = held_starts(game, starts)
+        plan_sol = plan_of(held, warm_plan, last=False)
+        gains = None
+        if feedback:
+            try:
+                gains = feedback_nash_gains(lq_approximation(held, plan_sol.states, plan_sol.controls)).P
+            except SingularRiccatiError as exc:
+                raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
+        if not feedback and uncertain.any() and response is None:  # linearised once, at the first plans
+            responders = tuple(int(j) for j in np.flatnonzero(uncertain))
+            response = plan_start_response(held, plan_sol.states, plan_sol.controls, responders)
+        plan = Plan(plan_sol.states, plan_sol.controls, gains, response, responders)
+        if arrays is None:
+            lms = landmark_guess(problem, plan.states[problem.observer])
+            arrays = (plan.states.copy(), plan.controls.copy(), lms)
+        states0 = np.array(arrays[0], dtype=float)
+        for i in np.flatnonzero(~uncertain):
+            states0[i, 0] = game.initial_states[i]
+        dev_problem = build_deviation_problem(game, plan, sigma_w, states0, arrays[1], arrays[2], problem.measurements)
+        dev = levenberg_marquardt(dev_problem, lm)
+        counts["lm"] += dev.iterations
+        arrays = dev.arrays
+        warm_plan = plan_sol
+        if feedback:
+            break
+        moved = state_deviation(arrays[0][:, 0], starts) / std
+        move = float(np.max(np.abs(moved[uncertain]))) if uncertain.any() else 0.0
+        moves.append(move)
+        if move < start_tol:
+            fixed_point = True
+            break
+        new_starts = np.where(uncertain[:, None], arrays[0][:, 0], starts)
+        # warm start of the next plans: the controls moved by their linear response, rolled out
+        step = state_deviation(new_starts[list(responders)], starts[list(responders)])  # (S, 3)
+        u_warm = plan_sol.controls + np.einsum("sc,scik->ik", step, response)
+        warm_plan = (dynamics.rollout(new_starts, u_warm, game.speed, game.dt), u_warm)
+        starts = new_starts
+    if plan_solver == "certified":  # the certificate on the final plans
+        plan_sol = plan_of(held, plan_sol, last=True)
+    states, controls, lms = arrays
+    if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls)) and np.all(np.isfinite(lms))):
+        raise EstimatorError(
+            "model 'plan-deviation': the deviation solve produced non-finite values "
+            f"(plan converged: {plan_sol.converged}, deviation LM converged: {dev.converged})"
+        )
+    cov = marginal_covariances(dev_problem, arrays, n_landmarks=problem.n_landmarks) if covariances else None
+    return PlanDeviationResult(
+        states=np.array(states),
+        controls=np.array(controls),
+        landmarks=np.array(lms if lms is not None else np.zeros((problem.n_landmarks, 2))),
+        plan=Plan(plan_sol.states, plan_sol.controls, plan.gains),
+        plan_game=held,
+        plan_solution=plan_sol,
+        deviation=dev,
+        converged=bool(plan_sol.converged and dev.converged and fixed_point),
+        start_moves=tuple(moves),
+        lm_iterations=int(counts["lm"]),
+        ibr_rounds=int(counts["rounds"]),
+        wall_time=time.perf_counter() - start,
+        covariances=cov,
+    )
+
+
+def plan_deviation_extra(result: PlanDeviationResult, drivers: str) -> dict:
+    """The ``diagnostics.extra`` entries of a plan-deviation estimate."""
+    return {
+        "model": "plan-deviation",
+        "drivers": drivers,
+        "plan_converged": bool(result.plan_solution.converged),
+        "deviation_converged": bool(result.deviation.converged),
+        "deviation_rms": result.deviation_rms,
+        "deviation_cost": float(result.deviation.cost),
+        "start_iterations": len(result.start_moves) if result.start_moves else 1,
+        "start_moves": [float(m) for m in result.start_moves],
+        "start_prior_means": result.plan_game.initial_states.tolist(),
+    }
+
+
+def check_model_options(options) -> None:
+    """:class:`ValueError` unless an estimator's ``model``/``drivers``/``process_std`` options are
+    valid (the option dataclasses' ``__post_init__`` calls it; the estimator turns it into an
+    :class:`EstimatorError` naming the value)."""
+    if options.model not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}, got {options.model!r}")
+    try:
+        check_driver_model(options.drivers)
+    except DriverModelError as exc:
+        raise ValueError(str(exc)) from exc
+    if options.process_std is not None:
+        s = np.asarray(options.process_std, dtype=float)
+        if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s < 0):
+            raise ValueError(f"process_std must be three finite numbers >= 0 (x, y, θ), got {options.process_std!r}")
+
+
+def plan_deviation_estimate(problem: Problem, options, *, plan_solver: str, default_order=None, **ibr) -> Estimate:
+    """The :class:`~estimators.base.Estimate` of ``model="plan-deviation"`` for an estimator with
+    ``options`` (``drivers``, ``process_std``, ``max_iterations``, ``start_tol``,
+    ``start_iterations``, ``covariances``). Diagnostics: ``converged`` (the plans' solve, the
+    deviation LM and the start fixed point), ``potential``/``player_costs`` of the plans in the
+    told game from their starts, ``ibr_rounds`` (the certificate's), and
+    :func:`plan_deviation_extra` in ``extra`` (with ``covariance_time``/``covariance_issue``
+    when ``covariances``)."""
+    result = solve_plan_deviation(
+        problem,
+        drivers=options.drivers,
+        process_noise_std=options.process_std,
+        plan_solver=plan_solver,
+        lm=LMOptions(max_iterations=options.max_iterations),
+        start_tol=options.start_tol,
+        start_iterations=options.start_iterations,
+        covariances=options.covariances,
+        **ibr,
+    )
+    extra = plan_deviation_extra(result, options.drivers)
+    if default_order is not None:
+        order = ibr.get("order")
+        extra["order"] = list(order) if order is not None else list(default_order)
+    if result.covariances is not None:
+        extra.update(covariance_diagnostics(result.covariances))
+    diagnostics = Diagnostics(
+        converged=result.converged,
+        wall_time=result.wall_time,
+        lm_iterations=result.lm_iterations,
+        ibr_rounds=result.ibr_rounds,
+        potential=float(result.plan_solution.potential),
+        player_costs=tuple(float(c) for c in result.plan_solution.costs),
+        extra=extra,
+    )
+    cov = result.covariances
+    covariances = Covariances(cov.states, cov.landmarks) if cov is not None else None
+    return Estimate(result.states, result.controls, result.landmarks, diagnostics, covariances).check(problem)

@@ -1,0 +1,300 @@
+"""The plan-deviation estimation model: the game acts on the drivers' plans, the process
+noise is a deviation from them.
+
+The drivers optimise *plans*: noise-free trajectories ``(x^p, u^p)`` tied by the dynamics
+(:mod:`gtpslam_env.dynamics`), on which the lane, heading, effort and 1/d interaction terms
+of :mod:`gtpslam_env.game` are charged (the 1/d terms between plans). The plans are an
+open-loop Nash equilibrium of the told game from the plans' starts, found by the solver's
+joint potential LM and certified by IBR (:mod:`gtpslam_env.solver.ibr`). What the world
+then does with a plan depends on how the drivers drive it (the *driver model*,
+:data:`DRIVER_MODELS`):
+
+- ``"open-loop"``: the plan is replayed; the actual trajectory accumulates the process
+  noise, ``x_{k+1} = f(x_k, u^p_k) + w_k``, from the plan's start (the plan is solved from
+  the actual start);
+- ``"feedback"``: the driver plays its feedback Nash strategy around the plan,
+  ``u_k = u^p_k − P_k (x_k − x^p_k)`` (full-state feedback, the gains of the told game's LQ
+  approximation along the plan, :func:`gtpslam_env.solver.lq.feedback_nash_gains`), and
+  ``x_{k+1} = f(x_k, u_k) + w_k``; the plan starts at the told starts (the prior means).
+
+This module holds the factors of the *deviation* part: a least-squares problem over the
+actual states, the applied controls ``u_k`` and the landmarks, with the plan as constants:
+
+================ ======================================== =====================================
+term             residual                                 factor
+================ ======================================== =====================================
+process noise    (f(x_k, u_k) − x_{k+1}) / σ_w            :class:`~gtpslam_env.solver.factors.DynamicsTerm`
+                                                          of the game with ``sigma_dynamics = σ_w``
+applied control  (u_k − u^p_k) / σ_tie (open loop)        ``PriorFactorVector``
+                 (u_k − u^p_k + P_k (x_k − x^p_k)) / σ_tie :class:`FeedbackControlTerm`
+start prior      (x_0 − x̄_0) / σ_0                        the game's prior (uncertain starts)
+measurements     the estimation game's                    :func:`~gtpslam_env.solver.factors.build_problem`
+================ ======================================== =====================================
+
+``σ_tie`` (:data:`TIE_STD`) makes the applied control equal the driver model's in all but
+name (50× below the yaw rate ``σ_w,θ / dt`` the process noise stands for); the applied
+controls are variables so that the actual states keep the solver's layout (and the
+odometry returns act on what was applied). The measurements act on the actual states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from gtpslam_env.game import Game, Measurements
+from gtpslam_env.solver.factors import (
+    CustomTerm,
+    DynamicsTerm,
+    LeastSquaresProblem,
+    _pose_or_constant,
+    add_initial_prior,
+    build_problem,
+)
+from gtpslam_env.solver.lq import state_deviation
+from gtpslam_env.solver.variables import Layout, control_key, pose_array, state_key, to_pose_tangent
+
+DRIVER_MODELS = ("open-loop", "feedback")
+TIE_STD = 1e-5  # [rad/s] σ of the applied-control tie (module docstring)
+
+
+class DriverModelError(ValueError):
+    """A driver model the plan-deviation model cannot represent (names it)."""
+
+
+def check_driver_model(drivers: object) -> str:
+    """``drivers`` if it is one of :data:`DRIVER_MODELS`, else :class:`DriverModelError` naming it."""
+    if drivers not in DRIVER_MODELS:
+        raise DriverModelError(
+            f"unknown drivers kind {drivers!r}: the plan-deviation model represents {', '.join(DRIVER_MODELS)}"
+        )
+    return str(drivers)
+
+
+def process_std(game: Game, std: np.ndarray | list | tuple) -> np.ndarray:
+    """The process-noise σ_w ``(3,)`` of the deviation factors: ``std`` (x [m], y [m], θ [rad]
+    per step), each component floored at the game's planning dynamics σ (a zero component
+    means the world follows the plan there exactly: the dynamics σ is the model's hard limit).
+    :class:`ValueError` unless three finite non-negative numbers."""
+    s = np.asarray(std, dtype=float)
+    if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s < 0):
+        raise ValueError(f"process noise σ must be three finite numbers >= 0 (x, y, θ), got {std!r}")
+    return np.maximum(s, np.asarray(game.sigma_dynamics, dtype=float))
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The drivers' plans the deviation is taken from: states ``(N, K+1, 3)`` and controls
+    ``(N, K)`` (noise-free, tied by the dynamics); for feedback drivers the gains ``P``
+    ``(K, N, 3N)`` (``None``: open loop); for open-loop drivers whose plans start at
+    uncertain actual starts, the plan controls' response to those starts (``response``
+    ``(S, 3, N, K)``: ``∂u^p / ∂x_0`` of start player ``starts[s]``'s world-frame start
+    component, :func:`plan_start_response`; ``None``: the plan held)."""
+
+    states: np.ndarray
+    controls: np.ndarray
+    gains: np.ndarray | None = None
+    response: np.ndarray | None = None
+    starts: tuple[int, ...] = ()
+
+
+RESPONSE_STD = 1e-6  # [m, rad] σ of the unary factors that set a start's perturbation in the sensitivity solves
+
+
+def plan_start_response(game: Game, states: np.ndarray, controls: np.ndarray, players: tuple[int, ...]) -> np.ndarray:
+    """``∂u^p/∂x_0`` ``(S, 3, N, K)``: how the equilibrium plan's controls move per unit move of
+    player ``players[s]``'s start (world frame: x [m], y [m], θ [rad]), the others held.
+
+    The implicit-function derivative ``−H_zz⁻¹ H_zs`` of the drivers' game potential at the plan
+    (Gauss–Newton Hessian of the drivers' terms of :func:`~gtpslam_env.solver.factors.build_problem`,
+    linearised there with every start a variable): one sparse solve per direction with the
+    starts set by stiff unary factors (σ :data:`RESPONSE_STD`), minus the solve with none moved.
+    ``states``/``controls`` must be an equilibrium of ``game`` from their starts."""
+    states = np.asarray(states, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    n, k_max = controls.shape
+    free = replace(game, initial_states=states[:, 0], initial_std=np.ones_like(game.initial_std))
+    drivers = build_problem(free, None, states, controls, None, None, start_priors=False)
+    values = drivers.layout.to_values(states, controls, None)
+    drivers.prime(states, controls, None)
+    try:
+        linear = drivers.graph.linearize(values)
+    finally:
+        drivers.unprime()
+    stiff = np.eye(3) / RESPONSE_STD
+    ordering = drivers.graph.orderingCOLAMD()
+
+    def solve(player: int | None, world: np.ndarray | None) -> np.ndarray:
+        graph = gtsam.GaussianFactorGraph()
+        graph.push_back(linear)
+        for j in range(n):
+            target = np.zeros(3)
+            if j == player:
+                c, s = np.cos(states[j, 0, 2]), np.sin(states[j, 0, 2])
+                target = np.array([c * world[0] + s * world[1], -s * world[0] + c * world[1], world[2]])
+            graph.add(state_key(j, 0), stiff, target / RESPONSE_STD)
+        delta = graph.optimize(ordering)
+        return np.array([[delta.at(control_key(i, k))[0] for k in range(k_max)] for i in range(n)])
+
+    base = solve(None, None)
+    out = np.empty((len(players), 3, n, k_max))
+    for m, j in enumerate(players):
+        for c in range(3):
+            out[m, c] = solve(j, np.eye(3)[c]) - base
+    return out
+
+
+class PlanResponseControlTerm(CustomTerm):
+    """The applied control of open-loop drivers whose plans start at uncertain actual starts:
+    ``(u_k^i − u^{p,i}_k − Σ_s ∂u^{p,i}_k/∂x_0^s · (x_0^s − x̄_0^s)) / σ``, the plan's controls
+    linearised in the starts about the plan's own (``x̄_0``; deviation heading wrapped).
+
+    One 1-row factor per player ``i`` and step ``k`` on ``u_k^i`` and the actual starts of
+    ``plan.starts`` (variables of the layout)."""
+
+    def __init__(self, plan: Plan, layout: Layout, sigma: float) -> None:
+        super().__init__()
+        if plan.response is None:
+            raise ValueError("PlanResponseControlTerm needs the plan's start response")
+        self.sigma = float(sigma)
+        self.plan_controls = np.asarray(plan.controls, dtype=float)
+        self.plan_starts = np.asarray(plan.states, dtype=float)[list(plan.starts), 0]  # (S, 3)
+        self.response = np.asarray(plan.response, dtype=float)  # (S, 3, N, K)
+        self.starts = tuple(int(j) for j in plan.starts)
+        n, k_max = self.plan_controls.shape
+        self.n, self.k_max = n, k_max
+        for i in range(n):
+            for k in range(k_max):
+                keys = [control_key(i, k)] + [state_key(j, 0) for j in self.starts]
+                self._add(keys, ("u",) + self.starts, i * k_max + k, 1)
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        x0 = np.asarray(states, dtype=float)[list(self.starts), 0]
+        return x0, np.asarray(controls, dtype=float).reshape(-1), np.arange(self.n * self.k_max)
+
+    def _values_inputs(self, m, values):
+        x0 = np.array([pose_array(values.atPose2(state_key(j, 0))) for j in self.starts]).reshape(-1, 3)
+        i, k = divmod(m, self.k_max)
+        return x0, values.atVector(control_key(i, k))[:1], np.array([m])
+
+    def _compute(self, x0, u, rows):
+        dev = state_deviation(x0, self.plan_starts)  # (S, 3)
+        g = self.response.reshape(len(self.starts), 3, -1)[..., rows]  # (S, 3, M)
+        r = (u - self.plan_controls.reshape(-1)[rows] - np.einsum("sc,scm->m", dev, g)) / self.sigma
+        jac: dict = {"u": np.full((len(rows), 1, 1), 1.0 / self.sigma)}
+        for s, j in enumerate(self.starts):
+            world = -(g[s].T / self.sigma)[:, None, :]  # (M, 1, 3)
+            jac[j] = to_pose_tangent(world, np.full(len(rows), x0[s, 2]))
+        return r[:, None], jac
+
+
+class FeedbackControlTerm(CustomTerm):
+    """The applied control of feedback drivers: ``(u_k^i − u^{p,i}_k + P_k^i (x_k − x^p_k)) / σ``.
+
+    One 1-row factor per player ``i`` and step ``k`` on ``u_k^i`` and every player's actual
+    state ``x_k^j`` that is a variable (a known ``x_0`` is a constant); ``x_k − x^p_k`` is
+    :func:`gtpslam_env.solver.lq.state_deviation` (heading wrapped), the strategy the
+    feedback drivers of :mod:`agents.feedback` play (without their clip and re-linearisation).
+    """
+
+    def __init__(self, plan: Plan, layout: Layout, base_states: np.ndarray, sigma: float) -> None:
+        super().__init__()
+        if plan.gains is None:
+            raise ValueError("FeedbackControlTerm needs the plan's feedback gains")
+        self.layout, self.sigma = layout, float(sigma)
+        self.base = np.array(base_states, dtype=float)
+        self.plan_states = np.asarray(plan.states, dtype=float)
+        self.plan_controls = np.asarray(plan.controls, dtype=float)
+        self.gains = np.asarray(plan.gains, dtype=float)  # (K, N, 3N)
+        n, k_max = self.plan_controls.shape
+        self.n, self.k_max = n, k_max
+        self._factor_players: list[tuple[int, int, tuple[int, ...]]] = []
+        for i in range(n):
+            for k in range(k_max):
+                varying = tuple(j for j in layout.players if k >= layout.first_step(j))
+                keys = [control_key(i, k)] + [state_key(j, k) for j in varying]
+                self._factor_players.append((i, k, varying))
+                self._add(keys, ("u",) + varying, i * k_max + k, 1)
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        x = np.asarray(states, dtype=float)[:, : self.k_max].transpose(1, 0, 2)  # (K, N, 3)
+        xs = np.broadcast_to(x[None], (self.n, self.k_max, self.n, 3)).reshape(-1, self.n, 3)
+        steps = np.tile(np.arange(self.k_max), self.n)
+        players = np.repeat(np.arange(self.n), self.k_max)
+        return xs, np.asarray(controls, dtype=float).reshape(-1), players, steps
+
+    def _values_inputs(self, m, values):
+        i, k, _ = self._factor_players[m]
+        xs = np.array([_pose_or_constant(values, j, k, self.layout, self.base) for j in range(self.n)])
+        u = values.atVector(control_key(i, k))[:1]
+        return xs[None], u, np.array([i]), np.array([k])
+
+    def _compute(self, xs, u, players, steps):
+        xp = self.plan_states[:, steps].transpose(1, 0, 2)  # (M, N, 3)
+        dev = state_deviation(xs, xp).reshape(len(steps), -1)  # (M, 3N)
+        gain = self.gains[steps, players]  # (M, 3N)
+        r = (u - self.plan_controls[players, steps] + np.einsum("mc,mc->m", gain, dev)) / self.sigma
+        jx = to_pose_tangent((gain / self.sigma).reshape(len(steps), self.n, 1, 3), xs[..., 2])  # (M, N, 1, 3)
+        jac: dict = {"u": np.full((len(steps), 1, 1), 1.0 / self.sigma)}
+        for j in self.layout.players:
+            jac[j] = jx[:, j]
+        return r[:, None], jac
+
+
+def build_deviation_problem(
+    game: Game,
+    plan: Plan,
+    sigma_w: np.ndarray,
+    states: np.ndarray,
+    controls: np.ndarray,
+    landmarks: np.ndarray | None,
+    measurements: Measurements | None,
+) -> LeastSquaresProblem:
+    """The deviation problem: the actual states, applied controls and landmarks of every
+    player given the plans (module docstring). ``game`` carries the start knowledge (its
+    uncertain starts' priors act on the actual starts) and the speeds; its drivers' cost
+    terms are not part of it. ``states``/``controls``/``landmarks``: the initial guess and
+    the constants (known starts). ``cost`` is ``2 · graph.error`` at the arrays."""
+    measured = build_problem(
+        game, None, states, controls, landmarks, measurements, start_priors=False, driver_terms=False
+    )
+    layout, base = measured.layout, measured.base
+    graph = gtsam.NonlinearFactorGraph()
+    graph.push_back(measured.graph)
+    terms = list(measured.terms)
+    noisy = replace(game, sigma_dynamics=np.asarray(sigma_w, dtype=float))
+    for i in range(game.n_players):
+        if not game.fixed_initial(i):
+            add_initial_prior(graph, i, game)
+        dyn = DynamicsTerm(i, noisy, layout, base[0])
+        terms.append(dyn)
+        for factor in dyn.factors:
+            graph.add(factor)
+    if plan.response is not None and plan.starts:
+        pr = PlanResponseControlTerm(plan, layout, TIE_STD)
+        terms.append(pr)
+        for factor in pr.factors:
+            graph.add(factor)
+    elif plan.gains is None:
+        tie = gtsam.noiseModel.Isotropic.Sigma(1, TIE_STD)
+        for i in range(game.n_players):
+            for k in range(game.horizon):
+                graph.add(gtsam.PriorFactorVector(control_key(i, k), np.array([plan.controls[i, k]], dtype=float), tie))
+    else:
+        fb = FeedbackControlTerm(plan, layout, base[0], TIE_STD)
+        terms.append(fb)
+        for factor in fb.factors:
+            graph.add(factor)
+    problem = LeastSquaresProblem(graph, layout, terms, base, cost=lambda s, u, lms: 0.0)
+
+    def cost(s, u, lms):
+        problem.prime(s, u, lms)
+        try:
+            return 2.0 * graph.error(layout.to_values(s, u, lms))
+        finally:
+            problem.unprime()
+
+    problem.cost = cost
+    return problem
