@@ -1,0 +1,235 @@
+"""model="plan-deviation": the game on the drivers' plans, the process noise a deviation from them."""
+
+import dataclasses
+
+import gtsam
+import numpy as np
+import pytest
+
+import agents
+import estimators
+from estimators.base import EstimatorError
+from estimators.plan_deviation import solve_plan_deviation
+from gtpslam_env.metrics import rmse
+from gtpslam_env.solver import LMOptions, nash_gap, solve_potential
+from gtpslam_env.solver.plan_deviation import (
+    TIE_STD,
+    DriverModelError,
+    FeedbackControlTerm,
+    Plan,
+    PlanResponseControlTerm,
+    build_deviation_problem,
+    check_driver_model,
+    plan_start_response,
+    process_std,
+)
+from gtpslam_env.solver.starts import held_starts
+from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_measurements, small_game
+
+# --- the factors (fast, exact checks on a small game)
+
+
+def _plan(game, rng, gains=False, response=False):
+    states, controls, landmarks = random_arrays(game, rng)
+    n, k = game.n_players, game.horizon
+    plan = Plan(
+        states + rng.normal(scale=0.3, size=states.shape),
+        controls + rng.normal(scale=0.05, size=controls.shape),
+        gains=rng.normal(scale=0.2, size=(k, n, 3 * n)) if gains else None,
+        response=rng.normal(scale=0.1, size=(2, 3, n, k)) if response else None,
+        starts=(1, 2) if response else (),
+    )
+    return plan, states, controls, landmarks
+
+
+@pytest.mark.parametrize("kind", ["feedback", "response"])
+def test_control_terms_jacobians_match_finite_differences(kind):
+    game = small_game()
+    rng = np.random.default_rng(4)
+    plan, states, controls, landmarks = _plan(game, rng, gains=kind == "feedback", response=kind == "response")
+    problem = build_deviation_problem(
+        game,
+        plan,
+        np.array([0.02, 0.02, 1e-3]),
+        states,
+        controls,
+        landmarks,
+        random_measurements(game, states, landmarks, rng),
+    )
+    cls = FeedbackControlTerm if kind == "feedback" else PlanResponseControlTerm
+    (term,) = [t for t in problem.terms if isinstance(t, cls)]
+    values = problem.initial_values()
+    for factor in term.factors[:: max(1, len(term.factors) // 7)]:
+        for a, b in zip(analytic_jacobians(factor, values), numerical_jacobians(factor, values), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4 / TIE_STD * 1e-6)
+    # primed (vectorised) and unprimed (per factor) evaluations agree
+    unprimed = [f.whitenedError(values) for f in term.factors]
+    term.prime(*problem.base)
+    try:
+        primed = [f.whitenedError(values) for f in term.factors]
+    finally:
+        term.unprime()
+    np.testing.assert_allclose(primed, unprimed, rtol=1e-10, atol=1e-8)
+
+
+def test_deviation_cost_is_the_graph_error_and_the_known_start_is_held():
+    game = small_game()
+    rng = np.random.default_rng(5)
+    plan, states, controls, landmarks = _plan(game, rng)
+    problem = build_deviation_problem(game, plan, np.array([0.02, 0.02, 1e-3]), states, controls, landmarks, None)
+    values = problem.initial_values()
+    assert not values.exists(gtsam.symbol("x", 0))  # player 0's start is known: a constant
+    problem.prime(*problem.base)
+    try:
+        expected = 2.0 * problem.graph.error(values)
+    finally:
+        problem.unprime()
+    assert problem.cost(*problem.base) == pytest.approx(expected, rel=1e-12)
+
+
+def test_plan_start_response_is_the_equilibrium_s_sensitivity():
+    """∂u^p/∂x_0 against re-solving the equilibrium from a moved start (finite differences).
+
+    The response is the Gauss–Newton one: exact for the lane, heading and effort terms, it drops
+    the 1/d terms' second-order part, so it is held to 5 % of the largest response of the start."""
+    game = small_game(horizon=8)
+    held = held_starts(game)
+    eq = solve_potential(held, lm_options=LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12))
+    response = plan_start_response(held, eq.states, eq.controls, (1, 2))
+    h = np.array([0.05, 0.01, 0.001])
+    tight = LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12)
+    for m, j in enumerate((1, 2)):
+        fd = np.empty_like(response[m])
+        for c in range(3):
+            moved = held.initial_states.copy()
+            moved[j, c] += h[c]
+            plus = solve_potential(held_starts(game, moved), initial=eq, lm_options=tight)
+            moved[j, c] -= 2 * h[c]
+            minus = solve_potential(held_starts(game, moved), initial=eq, lm_options=tight)
+            fd[c] = (plus.controls - minus.controls) / (2 * h[c])
+        assert np.abs(fd).max() > 0.1  # a start's heading moves the plan's controls
+        np.testing.assert_allclose(response[m], fd, atol=0.05 * np.abs(fd).max())
+
+
+def test_process_std_is_floored_at_the_planning_dynamics():
+    game = small_game()
+    np.testing.assert_allclose(process_std(game, [0.5, 0.0, 1e-4]), [0.5, 0.04, 0.005])
+    with pytest.raises(ValueError, match="three finite numbers"):
+        process_std(game, [0.1, np.nan, 0.1])
+
+
+# --- bad input
+
+
+def test_unknown_drivers_kind_is_an_error_naming_it():
+    with pytest.raises(DriverModelError, match="'replay'"):
+        check_driver_model("replay")
+    with pytest.raises(EstimatorError, match="'replay'"):
+        estimators.make("gtp-slam", model="plan-deviation", drivers="replay")
+    with pytest.raises(EstimatorError, match="'plan'"):
+        estimators.make("potential", model="plan")
+    with pytest.raises(EstimatorError, match="process_std"):
+        estimators.make("gtp-slam", model="plan-deviation", process_std=(0.1, -1.0, 0.0))
+
+
+# --- on episodes
+
+
+@pytest.fixture(scope="module")
+def open_loop():
+    log = agents.play_episode(config={"noise_std": 0.3, "horizon": 60}, seed=3, drivers="open-loop")
+    return log, log.problem()
+
+
+@pytest.fixture(scope="module")
+def feedback():
+    log = agents.play_episode(config={"noise_std": 0.3, "horizon": 60}, seed=3, drivers="feedback")
+    return log, log.problem()
+
+
+def test_unknown_drivers_kind_in_the_solver_names_it(open_loop):
+    with pytest.raises(EstimatorError, match="'closed-loop'"):
+        solve_plan_deviation(open_loop[1], drivers="closed-loop")
+
+
+@pytest.mark.slow
+def test_open_loop_plans_are_a_nash_equilibrium_from_the_estimated_starts(open_loop):
+    log, problem = open_loop
+    result = solve_plan_deviation(problem, drivers="open-loop", plan_solver="certified")
+    assert result.converged
+    # the plans: an open-loop Nash equilibrium of the told game (no measurement in it) ...
+    gap = nash_gap(result.plan_solution, result.plan_game)
+    assert gap.passed, gap.gaps
+    assert result.plan_solution.method == "ibr" and result.plan_solution.converged  # the IBR certificate
+    # ... from the actual starts' estimate (open-loop drivers plan from where they start)
+    np.testing.assert_allclose(result.plan.states[:, 0], result.plan_game.initial_states)
+    std = np.where(problem.game.initial_std > 0, problem.game.initial_std, 1.0)
+    assert np.abs((result.states[:, 0] - result.plan.states[:, 0]) / std).max() < 0.05
+    # the actual trajectories follow the plan's controls and depart from it by the process noise only
+    np.testing.assert_allclose(result.controls, result.plan.controls, atol=1e-3)
+    assert 0.01 < result.deviation_rms < 2.0
+    assert rmse(estimators.make("gtp-slam", model="plan-deviation").estimate(problem), log)["position"] < 0.5
+
+
+@pytest.mark.slow
+def test_feedback_plans_start_at_the_told_starts_and_the_feedback_acts(feedback):
+    log, problem = feedback
+    result = solve_plan_deviation(problem, drivers="feedback")
+    assert result.converged and result.start_moves == ()
+    np.testing.assert_allclose(result.plan_game.initial_states, problem.game.initial_states)
+    assert nash_gap(result.plan_solution, result.plan_game).passed
+    n, k = problem.n_players, problem.horizon
+    assert result.plan.gains.shape == (k, n, 3 * n)
+    # the applied controls are the feedback strategy's: u = u^p − P (x − x^p)
+    dev = result.states[:, :k] - result.plan.states[:, :k]
+    expected = result.plan.controls - np.einsum("kic,kc->ik", result.plan.gains, dev.transpose(1, 0, 2).reshape(k, -1))
+    np.testing.assert_allclose(result.controls, expected, atol=1e-3)
+    assert (
+        rmse(estimators.make("potential", model="plan-deviation", drivers="feedback").estimate(problem), log)[
+            "position"
+        ]
+        < 0.5
+    )
+
+
+@pytest.mark.slow
+def test_estimators_take_the_model_option_with_covariances(open_loop):
+    log, problem = open_loop
+    for spec in (
+        "gtp-slam:model=plan-deviation",
+        "potential:model=plan-deviation",
+        "motion-priors:model=plan-deviation",
+    ):
+        name, options = estimators.registry.parse_spec(spec)
+        est = estimators.make(name, covariances=True, **options).estimate(problem)
+        extra = est.diagnostics.extra
+        assert extra["model"] == "plan-deviation" and extra["drivers"] == "open-loop"
+        assert est.diagnostics.converged and np.isfinite(est.diagnostics.potential)
+        assert extra["covariance_issue"] == ""
+        cov = est.covariances.states
+        np.testing.assert_array_equal(cov[problem.observer, 0], 0.0)  # the known start
+        assert np.all(np.linalg.eigvalsh(cov[:, 1:]) > 0)
+        assert np.all(np.linalg.eigvalsh(est.covariances.landmarks) > 0)
+    assert extra["interactions"] is False  # motion-priors: the ablation on the same split
+    ablation = estimators.make("motion-priors", model="plan-deviation").estimate(problem)
+    stripped = dataclasses.replace(problem, game=problem.game.without_interactions())
+    same = estimators.make("gtp-slam", model="plan-deviation").estimate(stripped)
+    np.testing.assert_allclose(ablation.states, same.states, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_non_convergence_is_diagnosed_not_a_nan(open_loop):
+    _, problem = open_loop
+    est = estimators.make("potential", model="plan-deviation", max_iterations=1, start_iterations=1).estimate(problem)
+    assert not est.diagnostics.converged
+    assert np.all(np.isfinite(est.states)) and np.all(np.isfinite(est.landmarks))
+    assert est.diagnostics.extra["plan_converged"] is False or est.diagnostics.extra["deviation_converged"] is False
+
+
+@pytest.mark.slow
+def test_the_default_model_is_unchanged(open_loop):
+    _, problem = open_loop
+    default = estimators.make("gtp-slam").estimate(problem)
+    actual = estimators.make("gtp-slam", model="actual").estimate(problem)
+    np.testing.assert_array_equal(default.states, actual.states)
+    assert "model" not in default.diagnostics.extra
