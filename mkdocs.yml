@@ -70,6 +70,7 @@ nav:
       - Online estimation: estimators/online.md
       - How gtp-slam-online works: estimators/gtp-slam-online.md
       - Uncertainty and evo: estimators/uncertainty.md
+      - The plan-deviation model: estimators/plan-deviation.md
   - Benchmark:
       - benchmark/index.md
       - Results: benchmark/results.md

@@ -280,8 +280,10 @@ class GTPSLAMInverseOptions:
     lane_offset_prior_std: float = DRIVER_VARIATION["driver_lane_offset_std"]  # [m]
     log_weight_prior_std: float = DRIVER_VARIATION["driver_weight_std"]
     max_prior_sigmas: float = 6.0  # a parameter further than this from nominal [prior σ] is out of range
-    # step (a)'s first solve: the drivers' lane terms off ("free-lanes": their offsets are unknown) or nominal
-    first_solve: Literal["free-lanes", "nominal"] = "free-lanes"
+    # step (a)'s first solve: the drivers' lane terms off ("free-lanes": their offsets are unknown) or nominal;
+    # None: "free-lanes" with model="actual", "nominal" with "plan-deviation" (whose plans without lane
+    # terms keep their lanes, leaving every lane change to the process noise: 7 m RMSE on seed 1 at σ 0.5)
+    first_solve: Literal["free-lanes", "nominal"] | None = None
     init: Literal["potential", "cold"] = "potential"  # step (a)'s GTP-SLAM options
     starts: Literal["conditional", "value", "free"] = "conditional"
     max_iterations: int = 100  # per LM solve of step (a)
@@ -297,7 +299,7 @@ class GTPSLAMInverseOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} = {value!r} is invalid: expected a finite number > 0")
-        if self.first_solve not in FIRST_SOLVES:
+        if self.first_solve is not None and self.first_solve not in FIRST_SOLVES:
             raise ValueError(f"first_solve = {self.first_solve!r} is invalid: expected one of {FIRST_SOLVES}")
         if self.fit_iterations < 1:
             raise ValueError(f"fit_iterations must be >= 1, got {self.fit_iterations}")
@@ -315,7 +317,8 @@ class GTPSLAMInverse(OptionsEstimator):
     per driver fit), ``plan_dynamics_std`` (the drivers' planning dynamics σ; None: the config
     default), ``lane_offset_prior_std`` [m] and ``log_weight_prior_std`` (the prior; defaults: the
     benchmark's ``--driver-variation``), ``max_prior_sigmas`` (the valid range),
-    ``first_solve`` (``"free-lanes"``: step (a) without the drivers' lane terms; ``"nominal"``),
+    ``first_solve`` (``"free-lanes"``: step (a) without the drivers' lane terms; ``"nominal"``;
+    default ``None``: ``"free-lanes"``, or ``"nominal"`` with ``model="plan-deviation"``),
     and ``init``/``starts``/``max_iterations``/``model``/``drivers``/``process_std`` passed to each
     GTP-SLAM solve (``model="plan-deviation"``: :mod:`estimators.plan_deviation`).
     """
@@ -352,7 +355,8 @@ class GTPSLAMInverse(OptionsEstimator):
         error = ""
         converged_theta = False
         evaluations = 0
-        estimate = solver.estimate(replace(problem, game=first_solve_game(game, inferred, o.first_solve)))
+        first = o.first_solve or ("nominal" if o.model == "plan-deviation" else "free-lanes")
+        estimate = solver.estimate(replace(problem, game=first_solve_game(game, inferred, first)))
         lm_iterations, ibr_rounds = estimate.diagnostics.lm_iterations, estimate.diagnostics.ibr_rounds
         for _ in range(o.iterations):
             starts = np.array(estimate.states[:, 0], dtype=float)
