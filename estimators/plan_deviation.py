@@ -39,7 +39,6 @@ import numpy as np
 
 from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError
 from estimators.initial import landmark_guess
-from gtpslam_env import dynamics
 from gtpslam_env.config import default_config
 from gtpslam_env.game import Game
 from gtpslam_env.log import Problem
@@ -174,7 +173,9 @@ def solve_plan_deviation(
         if not feedback and uncertain.any() and response is None:  # linearised once, at the first plans
             responders = tuple(int(j) for j in np.flatnonzero(uncertain))
             response = plan_start_response(held, plan_sol.states, plan_sol.controls, responders)
-        plan = Plan(plan_sol.states, plan_sol.controls, gains, response, responders)
+        plan = Plan(
+            plan_sol.states, plan_sol.controls, gains, None if response is None else response.controls, responders
+        )
         if arrays is None:
             lms = landmark_guess(problem, plan.states[problem.observer])
             arrays = (plan.states.copy(), plan.controls.copy(), lms)
@@ -195,10 +196,11 @@ def solve_plan_deviation(
             fixed_point = True
             break
         new_starts = np.where(uncertain[:, None], arrays[0][:, 0], starts)
-        # warm start of the next plans: the controls moved by their linear response, rolled out
+        # warm start of the next plans: these moved by their linear response to the starts' move
         step = state_deviation(new_starts[list(responders)], starts[list(responders)])  # (S, 3)
-        u_warm = plan_sol.controls + np.einsum("sc,scik->ik", step, response)
-        warm_plan = (dynamics.rollout(new_starts, u_warm, game.speed, game.dt), u_warm)
+        x_warm = plan_sol.states + np.einsum("sc,scikd->ikd", step, response.states)
+        u_warm = plan_sol.controls + np.einsum("sc,scik->ik", step, response.controls)
+        warm_plan = (x_warm, u_warm)
         starts = new_starts
     if plan_solver == "certified":  # the certificate on the final plans
         plan_sol = plan_of(held, plan_sol, last=True)

@@ -103,9 +103,22 @@ class Plan:
 RESPONSE_STD = 1e-6  # [m, rad] σ of the unary factors that set a start's perturbation in the sensitivity solves
 
 
-def plan_start_response(game: Game, states: np.ndarray, controls: np.ndarray, players: tuple[int, ...]) -> np.ndarray:
-    """``∂u^p/∂x_0`` ``(S, 3, N, K)``: how the equilibrium plan's controls move per unit move of
-    player ``players[s]``'s start (world frame: x [m], y [m], θ [rad]), the others held.
+@dataclass(frozen=True)
+class StartResponse:
+    """The equilibrium plan's linear response to its starts (:func:`plan_start_response`):
+    ``controls`` ``(S, 3, N, K)`` = ``∂u^p/∂x_0`` and ``states`` ``(S, 3, N, K+1, 3)`` =
+    ``∂x^p/∂x_0`` (world frame) per unit move of start player ``s``'s world-frame start
+    component (x [m], y [m], θ [rad])."""
+
+    controls: np.ndarray
+    states: np.ndarray
+
+
+def plan_start_response(
+    game: Game, states: np.ndarray, controls: np.ndarray, players: tuple[int, ...]
+) -> StartResponse:
+    """How the equilibrium plan moves per unit move of player ``players[s]``'s start (world
+    frame), the other starts held: a :class:`StartResponse`.
 
     The implicit-function derivative ``−H_zz⁻¹ H_zs`` of the drivers' game potential at the plan
     (Gauss–Newton Hessian of the drivers' terms of :func:`~gtpslam_env.solver.factors.build_problem`,
@@ -125,25 +138,31 @@ def plan_start_response(game: Game, states: np.ndarray, controls: np.ndarray, pl
         drivers.unprime()
     stiff = np.eye(3) / RESPONSE_STD
     ordering = drivers.graph.orderingCOLAMD()
+    c, s = np.cos(states[..., 2]), np.sin(states[..., 2])
 
-    def solve(player: int | None, world: np.ndarray | None) -> np.ndarray:
+    def solve(player: int | None, world: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         graph = gtsam.GaussianFactorGraph()
         graph.push_back(linear)
         for j in range(n):
             target = np.zeros(3)
-            if j == player:
-                c, s = np.cos(states[j, 0, 2]), np.sin(states[j, 0, 2])
-                target = np.array([c * world[0] + s * world[1], -s * world[0] + c * world[1], world[2]])
+            if j == player:  # the world-frame move in the Pose2 (body-frame) tangent
+                cj, sj = c[j, 0], s[j, 0]
+                target = np.array([cj * world[0] + sj * world[1], -sj * world[0] + cj * world[1], world[2]])
             graph.add(state_key(j, 0), stiff, target / RESPONSE_STD)
         delta = graph.optimize(ordering)
-        return np.array([[delta.at(control_key(i, k))[0] for k in range(k_max)] for i in range(n)])
+        du = np.array([[delta.at(control_key(i, k))[0] for k in range(k_max)] for i in range(n)])
+        body = np.array([[delta.at(state_key(i, k)) for k in range(k_max + 1)] for i in range(n)])
+        dx = np.stack([c * body[..., 0] - s * body[..., 1], s * body[..., 0] + c * body[..., 1], body[..., 2]], axis=-1)
+        return du, dx
 
-    base = solve(None, None)
-    out = np.empty((len(players), 3, n, k_max))
+    base_u, base_x = solve(None, None)
+    out_u = np.empty((len(players), 3, n, k_max))
+    out_x = np.empty((len(players), 3, n, k_max + 1, 3))
     for m, j in enumerate(players):
-        for c in range(3):
-            out[m, c] = solve(j, np.eye(3)[c]) - base
-    return out
+        for comp in range(3):
+            du, dx = solve(j, np.eye(3)[comp])
+            out_u[m, comp], out_x[m, comp] = du - base_u, dx - base_x
+    return StartResponse(out_u, out_x)
 
 
 class PlanResponseControlTerm(CustomTerm):

@@ -96,10 +96,12 @@ def test_plan_start_response_is_the_equilibrium_s_sensitivity():
     held = held_starts(game)
     eq = solve_potential(held, lm_options=LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12))
     response = plan_start_response(held, eq.states, eq.controls, (1, 2))
+    assert response.states.shape == (2, 3, 3, 9, 3)
     h = np.array([0.05, 0.01, 0.001])
     tight = LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12)
     for m, j in enumerate((1, 2)):
-        fd = np.empty_like(response[m])
+        fd = np.empty_like(response.controls[m])
+        fd_x = np.empty_like(response.states[m])
         for c in range(3):
             moved = held.initial_states.copy()
             moved[j, c] += h[c]
@@ -107,8 +109,11 @@ def test_plan_start_response_is_the_equilibrium_s_sensitivity():
             moved[j, c] -= 2 * h[c]
             minus = solve_potential(held_starts(game, moved), initial=eq, lm_options=tight)
             fd[c] = (plus.controls - minus.controls) / (2 * h[c])
+            fd_x[c] = (plus.states - minus.states) / (2 * h[c])
         assert np.abs(fd).max() > 0.1  # a start's heading moves the plan's controls
-        np.testing.assert_allclose(response[m], fd, atol=0.05 * np.abs(fd).max())
+        np.testing.assert_allclose(response.controls[m], fd, atol=0.05 * np.abs(fd).max())
+        np.testing.assert_allclose(response.states[m], fd_x, atol=0.05 * np.abs(fd_x).max())
+        np.testing.assert_allclose(response.states[m, :, j, 0], np.eye(3), atol=1e-6)  # the start itself moves
 
 
 def test_process_std_is_floored_at_the_planning_dynamics():
