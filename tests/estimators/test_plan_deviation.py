@@ -238,3 +238,14 @@ def test_the_default_model_is_unchanged(open_loop):
     actual = estimators.make("gtp-slam", model="actual").estimate(problem)
     np.testing.assert_array_equal(default.states, actual.states)
     assert "model" not in default.diagnostics.extra
+
+
+@pytest.mark.slow
+def test_the_inverse_runs_on_the_plan_deviation_model(open_loop):
+    log, problem = open_loop
+    est = estimators.make("gtp-slam-inverse", model="plan-deviation").estimate(problem)
+    assert est.diagnostics.extra["model"] == "plan-deviation"
+    assert est.diagnostics.extra["objective_error"] == ""
+    # told its first solve "free-lanes", the plans keep their lanes and the process noise has to
+    # make every lane change: the default for this model is the nominal first solve
+    assert rmse(est, log)["position"] < 0.5
