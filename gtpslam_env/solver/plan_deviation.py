@@ -49,7 +49,6 @@ from gtpslam_env.solver.factors import (
     CustomTerm,
     DynamicsTerm,
     LeastSquaresProblem,
-    _pose_or_constant,
     add_initial_prior,
     build_problem,
 )
@@ -209,6 +208,13 @@ class PlanResponseControlTerm(CustomTerm):
         return r[:, None], jac
 
 
+def _state_or_constant(values: gtsam.Values, player: int, step: int, layout: Layout, base: np.ndarray) -> np.ndarray:
+    """Player ``player``'s state at ``step`` from ``values`` if it is a variable of ``layout``, else ``base``'s."""
+    if player in layout.players and step >= layout.first_step(player):
+        return pose_array(values.atPose2(state_key(player, step)))
+    return base[player, step]
+
+
 class FeedbackControlTerm(CustomTerm):
     """The applied control of feedback drivers: ``(u_k^i − u^{p,i}_k + P_k^i (x_k − x^p_k)) / σ``.
 
@@ -246,7 +252,7 @@ class FeedbackControlTerm(CustomTerm):
 
     def _values_inputs(self, m, values):
         i, k, _ = self._factor_players[m]
-        xs = np.array([_pose_or_constant(values, j, k, self.layout, self.base) for j in range(self.n)])
+        xs = np.array([_state_or_constant(values, j, k, self.layout, self.base) for j in range(self.n)])
         u = values.atVector(control_key(i, k))[:1]
         return xs[None], u, np.array([i]), np.array([k])
 
