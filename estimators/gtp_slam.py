@@ -127,7 +127,7 @@ class GTPSLAM(OptionsEstimator):
         start = time.perf_counter()
         guess = initial_guess(problem)
         obs = problem.measurements
-        lm = LMOptions(max_iterations=o.max_iterations)
+        lm = LMOptions(max_iterations=o.max_iterations, extend_steps=True)
         rounds: list[int] = []
 
         joint = PotentialSolver(obs, lm)  # the joint solves share one factor graph

@@ -56,7 +56,7 @@ class PotentialSolve(OptionsEstimator):
         o = self._options
         start = time.perf_counter()
         guess = initial_guess(problem)
-        lm = LMOptions(max_iterations=o.max_iterations)
+        lm = LMOptions(max_iterations=o.max_iterations, extend_steps=True)
 
         joint = PotentialSolver(problem.measurements, lm)  # the joint solves share one factor graph
 

@@ -36,6 +36,13 @@ class LMOptions:
     ``relative_tol · cost + absolute_tol`` or its largest component (tangent units:
     metres, radians, rad/s) is below ``step_tol``; gives up (not converged) after
     ``max_iterations`` linearisations or when λ exceeds ``lambda_max``.
+
+    ``extend_steps`` (off by default): after an accepted step that decreased the cost by
+    more than ``extend_ratio`` times the linear model's prediction (the Gauss–Newton model
+    overestimates the curvature along the step, as the 1/d interaction terms of a crowded
+    road do, and undamped steps then shrink geometrically instead of converging), try the
+    step scaled by 2, 4, … (at most ``max_step_scale``) while the cost keeps decreasing, and
+    keep the best. Each try costs one objective evaluation, no linearisation.
     """
 
     max_iterations: int = 100
@@ -45,6 +52,9 @@ class LMOptions:
     lambda_initial: float = 1.0
     lambda_min: float = 1e-9
     lambda_max: float = 1e12
+    extend_steps: bool = False
+    extend_ratio: float = 1.25
+    max_step_scale: float = 64.0
 
 
 @dataclass(frozen=True)
@@ -147,6 +157,12 @@ def lm_step(
                 if rho < 0.1:
                     state.exponent += 1
                 step = _max_abs(delta)
+                if opts.extend_steps and rho > opts.extend_ratio:
+                    candidate, cand_arrays, cand_cost, scale = _extend(
+                        state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
+                    )
+                    step *= scale
+                    actual = state.cost - cand_cost
                 state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
                 state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
                 return
@@ -156,6 +172,22 @@ def lm_step(
                 return
         state.exponent += raise_by
         raise_by += 1
+
+
+def _extend(values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, max_scale):
+    """The best of ``values`` retracted by ``s·delta``, ``s`` = 1 (``candidate``), 2, 4, … ≤ ``max_scale``,
+    stopping at the first ``s`` that does not decrease the cost; returns it and its ``s``."""
+    best = (candidate, cand_arrays, cand_cost, 1.0)
+    scale = 2.0
+    while scale <= max_scale:
+        trial = values.retract(delta.scale(scale))
+        trial_arrays = arrays_of(trial)
+        trial_cost = cost(*trial_arrays)
+        if not (math.isfinite(trial_cost) and trial_cost < best[2]):
+            break
+        best = (trial, trial_arrays, trial_cost, scale)
+        scale *= 2.0
+    return best
 
 
 def linearize(problem: LeastSquaresProblem, values: gtsam.Values, arrays: Arrays) -> gtsam.GaussianFactorGraph:
