@@ -289,12 +289,8 @@ def solve_start_conditioned(
     - ``"value"``: ``∇V(x̂_0)`` from the prediction from the current start estimate
       (:func:`start_gradient` at :func:`predict`), the Laplace-normalised game prior ``J``.
 
-    ``"equilibrium"`` begins with no push (the first solve is the estimate with the starts
-    free under their priors; measured: seeding it instead with ``∇V`` at the prior means, from
-    a prediction of :data:`SEED_PREDICTION_ITERATIONS` LM iterations, cost a fifth of the
-    estimate, and on a crowded road, where four iterations leave the prediction far from
-    converged, its push made the first solve crawl). ``"value"`` begins from that ``∇V``
-    (it only seeds the fixed point). The iterate (the push for
+    Both begin from ``∇V`` at the prior means (one prediction, at most
+    :data:`SEED_PREDICTION_ITERATIONS` LM iterations: it only seeds the fixed point). The iterate (the push for
     ``"equilibrium"``, the start estimate for ``"value"``) is Anderson-mixed over the last
     ``memory`` iterations; stops when the start estimate moves less than ``tol`` prior σ
     (every component) or after ``max_iterations`` estimation solves. When ``solve`` is a
@@ -317,19 +313,14 @@ def solve_start_conditioned(
         sol = solve(game, initial)
         return StartConditioned(sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0)
     scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
-    pred_initial, lm_iterations = None, 0
-    if push == "equilibrium":
-        g = np.zeros((game.n_players, 3))  # the first solve: the starts free under their priors
-    else:
-        seed_options = replace(lm_options or LMOptions(), max_iterations=SEED_PREDICTION_ITERATIONS)
-        pred = predict(game, initial=initial[:2], lm_options=seed_options)  # it only seeds the first push
-        lm_iterations = pred.iterations
-        g = start_gradient(
-            game, pred.states, pred.controls, free, solver=_solver_of(solve, measurements), landmarks=initial[2]
-        )
-        pred_initial = (pred.states, pred.controls)
+    seed_options = replace(lm_options or LMOptions(), max_iterations=SEED_PREDICTION_ITERATIONS)
+    pred = predict(game, initial=initial[:2], lm_options=seed_options)  # it only seeds the first push
+    lm_iterations = pred.iterations
+    g = start_gradient(
+        game, pred.states, pred.controls, free, solver=_solver_of(solve, measurements), landmarks=initial[2]
+    )
     x0 = np.array(game.initial_states, dtype=float)
-    est_initial = initial
+    pred_initial, est_initial = (pred.states, pred.controls), initial
     xs: list[np.ndarray] = []
     ys: list[np.ndarray] = []
     moves: list[float] = []
