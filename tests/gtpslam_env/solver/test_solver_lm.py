@@ -69,3 +69,40 @@ def test_stock_engine_gives_the_same_best_response():
     assert ours.cost <= stock.cost * (1 + 1e-8)
     with pytest.raises(ValueError, match="engine"):
         best_response(3, game, states, controls, engine="scipy")
+
+
+def _short_model_step(extend: bool):
+    """One LM step on ``c(x) = ‖x − (10, 0)‖²`` from 0 whose linear model overestimates the
+    curvature fourfold (``A = 2I``, ``b = (5, 0)``: the gradient is right, the step too short)."""
+    import gtsam
+
+    from gtpslam_env.solver.lm import LMState, lm_step
+    from gtpslam_env.solver.variables import Layout, landmark_key
+
+    key = landmark_key(0)
+    layout = Layout(players=(), free_initial=(), horizon=0, landmarks=(0,))
+    values = gtsam.Values()
+    values.insert(key, np.zeros(2))
+    linear = gtsam.GaussianFactorGraph()
+    linear.add(key, 2.0 * np.eye(2), np.array([5.0, 0.0]))
+
+    def arrays_of(v):
+        return None, None, v.atVector(key)[None]
+
+    def cost(states, controls, landmarks):
+        return float(np.sum((landmarks[0] - np.array([10.0, 0.0])) ** 2))
+
+    state = LMState(values, arrays_of(values), cost(*arrays_of(values)))
+    ordering = gtsam.Ordering()
+    ordering.push_back(key)
+    lm_step(state, linear, cost, arrays_of, layout, ordering, LMOptions(extend_steps=extend))
+    return state
+
+
+def test_lm_step_extension_lengthens_a_step_the_model_cut_short():
+    plain, extended = _short_model_step(False), _short_model_step(True)
+    # λ = 1: δ = Aᵀb / (AᵀA + λ) = 2; the actual decrease (36) is 1.5× the predicted (24)
+    np.testing.assert_allclose(plain.arrays[2][0], [2.0, 0.0], atol=1e-12)
+    # 2δ and 4δ decrease the cost further, 8δ (x = 16) does not: x = 8, cost 4 instead of 64
+    np.testing.assert_allclose(extended.arrays[2][0], [8.0, 0.0], atol=1e-12)
+    assert extended.cost == pytest.approx(4.0) and plain.cost == pytest.approx(64.0)
