@@ -3,6 +3,8 @@
 - :mod:`agents.nash`: :func:`solve_equilibrium`, :class:`NashPlan`, :class:`NashAgent`
   (open-loop Nash equilibrium), :class:`RecedingHorizonNash` and
   :class:`RecedingHorizonNashAgent` (re-solve every M steps);
+- :mod:`agents.nash_planner`: :class:`NashPlannerAgent`, the game-theoretic planner for the ego
+  (a receding-horizon game solved from what it observes, truth or online estimate);
 - :mod:`agents.feedback`: :class:`FeedbackNash` (feedback Nash strategies of the LQ game around
   the nominal equilibrium, cached per scenario by :func:`feedback_strategies`) and
   :class:`NashFeedbackAgent` (the reactive opponent ``"feedback"``);
@@ -29,6 +31,7 @@ _LAZY = {
     "feedback_strategies": "agents.feedback",
     "NashAgent": "agents.nash",
     "NashPlan": "agents.nash",
+    "NashPlannerAgent": "agents.nash_planner",
     "RecedingHorizonNash": "agents.nash",
     "RecedingHorizonNashAgent": "agents.nash",
     "shared_plan": "agents.nash",

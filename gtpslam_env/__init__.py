@@ -6,7 +6,9 @@
 steps ``B`` of its worlds in one array call (:class:`gtpslam_env.envs.vector.HighwayVectorEnv`).
 The scenario suite (:mod:`gtpslam_env.scenarios`) has one Gymnasium id per scenario
 (``gtpslam_env/Overtaking-v0``, ``gtpslam_env/Merge-v0``, ``gtpslam_env/Dense-v0``) and
-``parallel_env(config={"scenario": "merge"})`` (or ``parallel_env(scenario="merge")``).
+``parallel_env(config={"scenario": "merge"})`` (or ``parallel_env(scenario="merge")``). The RL
+tasks (config key ``task``, :data:`gtpslam_env.scenarios.TASKS`) have theirs too
+(``gtpslam_env/Overtaking-Task-v0``, ``gtpslam_env/Merge-Task-v0``).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import gymnasium
 
 from gtpslam_env.config import ConfigError, default_config, horizon, validate_config
 from gtpslam_env.log import EpisodeLog, LogFormatError
-from gtpslam_env.scenarios import SCENARIOS
+from gtpslam_env.scenarios import SCENARIOS, TASKS
 
 if TYPE_CHECKING:
     from gtpslam_env.envs.parallel import HighwayParallelEnv
@@ -52,6 +54,14 @@ for _spec in SCENARIOS.values():
             kwargs={"scenario": _spec.name},
             max_episode_steps=horizon(validate_config({"scenario": _spec.name})),
         )
+for _task in TASKS.values():
+    if _task.gym_id not in gymnasium.registry:
+        gymnasium.register(
+            id=_task.gym_id,
+            entry_point="gtpslam_env:make_env",
+            kwargs={"scenario": _task.scenario, "task": _task.name},
+            max_episode_steps=horizon(validate_config({"task": _task.name})),
+        )
 
 
 def _with_scenario(config: dict[str, Any] | None, scenario: str | None) -> dict[str, Any] | None:
@@ -66,12 +76,21 @@ def _with_scenario(config: dict[str, Any] | None, scenario: str | None) -> dict[
     return {**(config or {}), "scenario": scenario}
 
 
-def make_env(scenario: str = "highway", config: dict[str, Any] | None = None, **kwargs: Any):
+def make_env(scenario: str = "highway", config: dict[str, Any] | None = None, task: str | None = None, **kwargs: Any):
     """The single-agent env of ``scenario`` (the entry point of the suite's Gymnasium ids):
-    :class:`gtpslam_env.envs.HighwaySlamEnv` with ``config["scenario"] = scenario``."""
+    :class:`gtpslam_env.envs.HighwaySlamEnv` with ``config["scenario"] = scenario`` (and
+    ``config["task"] = task`` when a task is given; a config naming another task is an error)."""
     from gtpslam_env.envs.single import HighwaySlamEnv
 
-    return HighwaySlamEnv(config=_with_scenario(config, scenario), **kwargs)
+    config = _with_scenario(config, scenario)
+    if task is not None:
+        given = config.get("task", task)
+        if given != task:
+            raise ConfigError(
+                f"config['task'] = {given!r} contradicts the task {task!r} of this constructor: leave it out"
+            )
+        config = {**config, "task": task}
+    return HighwaySlamEnv(config=config, **kwargs)
 
 
 def parallel_env(

@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from gtpslam_env.scenarios import DEFAULT_SCENARIO, PER_VEHICLE_KEYS, SCENARIOS
+from gtpslam_env.scenarios import DEFAULT_SCENARIO, PER_VEHICLE_KEYS, SCENARIOS, TASKS
 from gtpslam_env.scenarios import defaults as scenario_defaults
+from gtpslam_env.scenarios import task_defaults
 
 
 class ConfigError(ValueError):
@@ -28,6 +29,9 @@ def default_config() -> dict[str, Any]:
     return {
         # the scenario whose defaults sit between these and the user's keys (gtpslam_env.scenarios)
         "scenario": "highway",
+        # an RL task on the scenario's road (gtpslam_env.scenarios.TASKS), a layer on top of the
+        # scenario's defaults; None: the scenario as it is
+        "task": None,
         # --- road and vehicles ---------------------------------------------------
         "road_length": 1000.0,  # [m]
         "lanes_count": 3,
@@ -225,6 +229,7 @@ def _range_pair(value: Any) -> str | None:
 
 _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "scenario": lambda value: None if isinstance(value, str) else "a scenario name",
+    "task": _optional(lambda value: None if value in TASKS else "one of " + ", ".join(repr(t) for t in TASKS)),
     "road_length": _number(50.0),
     "ramp_end": _optional(_number(0.0, strict_lo=True)),
     "road_shape": lambda value: None if value in ("straight", "ring") else "'straight' or 'ring'",
@@ -288,8 +293,9 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
 }
 
 
-def scenario_config(name: str) -> dict[str, Any]:
-    """:func:`default_config` with scenario ``name``'s defaults on top (:mod:`gtpslam_env.scenarios`)."""
+def scenario_config(name: str, task: str | None = None) -> dict[str, Any]:
+    """:func:`default_config` with scenario ``name``'s defaults on top (:mod:`gtpslam_env.scenarios`),
+    and task ``task``'s on top of those (a task of that scenario; ``None``: none)."""
     if not isinstance(name, str) or name not in SCENARIOS:
         raise ConfigError(
             f"config['scenario'] = {name!r} is invalid: expected one of {', '.join(repr(s) for s in SCENARIOS)}"
@@ -297,6 +303,18 @@ def scenario_config(name: str) -> dict[str, Any]:
     config = default_config()
     config.update(scenario_defaults(name))
     config["scenario"] = name
+    if task is not None:
+        if not isinstance(task, str) or task not in TASKS:
+            raise ConfigError(
+                f"config['task'] = {task!r} is invalid: expected None or one of {', '.join(repr(t) for t in TASKS)}"
+            )
+        if TASKS[task].scenario != name:
+            raise ConfigError(
+                f"config['task'] = {task!r} is a task of scenario {TASKS[task].scenario!r}, but config['scenario'] "
+                f"= {name!r}: leave the scenario out or name {TASKS[task].scenario!r}"
+            )
+        config.update(task_defaults(task))
+        config["task"] = task
     return config
 
 
@@ -318,8 +336,10 @@ def validate_config(overrides: Mapping[str, Any] | None = None) -> dict[str, Any
         return default_config()
     if not isinstance(overrides, Mapping):
         raise ConfigError(f"config must be a dict, got {type(overrides).__name__}: {overrides!r}")
-    name = overrides.get("scenario", DEFAULT_SCENARIO)
-    config = scenario_config(name)
+    task = overrides.get("task")
+    default_name = TASKS[task].scenario if isinstance(task, str) and task in TASKS else DEFAULT_SCENARIO
+    name = overrides.get("scenario", default_name)
+    config = scenario_config(name, task)
     layer_speed = config["speed"]
     for key, value in overrides.items():
         if key not in config:

@@ -11,7 +11,9 @@ Policies (:func:`load_policy`), by spec:
   on the observation) and ``"nash"`` (:class:`agents.NashFeedbackAgent` for the ego: its share
   of the feedback Nash equilibrium of the drivers' game, the policy the default opponents play;
   it reads the true states of every vehicle, so it is privileged, a reference rather than a
-  competitor);
+  competitor), and ``"nash-planner"`` (:class:`agents.NashPlannerAgent`: a receding-horizon game
+  solved from what the ego observes, the truth or its online estimate with
+  ``ego_observation="estimate"``; :mod:`agents.nash_planner`);
 - a path ending in ``.zip``: a Stable-Baselines3 model (PPO, A2C, SAC, TD3, DDPG; the algorithm
   is read from the file), acting deterministically. The env's observation mode follows the
   model's space (``Dict``: ``"dict"``, ``Box``: ``"flat"``) unless the config sets it; a model
@@ -63,7 +65,7 @@ from typing import Any
 import numpy as np
 
 EVALUATION_SEED = 2**31
-BUILTIN_POLICIES = ("random", "lane-keeping", "nash")
+BUILTIN_POLICIES = ("random", "lane-keeping", "nash", "nash-planner")
 ENV_ID = "gtpslam_env/Highway-v0"
 # (summary name, episode field, unit) of every metric, in the order the tables list them
 METRICS = (
@@ -178,9 +180,14 @@ def load_policy(spec: str) -> Policy:
 
 
 def _builtin(name: str) -> Policy:
-    from agents import LaneKeepingAgent, NashFeedbackAgent, RandomAgent
+    import agents
 
-    cls = {"random": RandomAgent, "lane-keeping": LaneKeepingAgent, "nash": NashFeedbackAgent}[name]
+    cls = {
+        "random": agents.RandomAgent,
+        "lane-keeping": agents.LaneKeepingAgent,
+        "nash": agents.NashFeedbackAgent,
+        "nash-planner": agents.NashPlannerAgent,
+    }[name]
     return Policy(name, lambda scenario: cls(scenario, 0))
 
 

@@ -48,6 +48,32 @@ process noise and the start perturbation move drivers that pass at 3–4 m, so t
 drivers play the feedback Nash strategies (:mod:`agents.feedback`), which react to the true
 states. They also cost one solve per scenario (cached across seeds) instead of one per seed.
 
+Tasks (config key ``task``, :data:`TASKS`) are RL and planning tasks on a scenario's road in which
+lane keeping is not near optimal: a fourth layer, ``default_config() ← scenario ← task ← the
+user's overrides``. A task names its scenario (``{"task": "overtake"}`` alone picks
+``overtaking``; a ``scenario`` key that names another is a :class:`~gtpslam_env.config.ConfigError`)
+and sets the traffic and the ego's start and lane plan; each has a Gymnasium id
+(``gtpslam_env/Overtaking-Task-v0``, ``gtpslam_env/Merge-Task-v0``). The traffic of a task keeps
+its lanes and speeds (``opponent="lane-keeping"``): it does not make room, so the ego has to find
+its own way through it, as a driver does among traffic that does not yield. The reward is the
+env's (:mod:`gtpslam_env.reward`), unchanged: finishing pays most (a test per task checks it on
+simple policies).
+
+=========== ========== ================================================================================
+task        scenario   what the ego must do
+=========== ========== ================================================================================
+overtake    overtaking the ego (34.5 m/s, lane 1) is faster than the traffic (five cars at 27 m/s, two
+                       lanes' worth in every lane); 55 m ahead in its lane is a slower car: it must pass
+                       it through a free lane (lane 2 is free until 13 s; lane 0 has a car beside it at
+                       4 s), then may come back to its lane (its lane plan stays lane 1); kept in its
+                       lane it runs into that car after about 7 s
+merge-in    merge      the ego is the merging car: on the on-ramp (lane 0, which ends at 300 m) at
+                       31 m/s, its lane plan asks for lane 1 from 4 s; the main road's traffic (25 m/s)
+                       has a car that comes beside the ego just when that lane change would land, and
+                       a clear gap once the ego has passed it: the ego must time its merge into that
+                       gap before the ramp ends
+=========== ========== ================================================================================
+
 This module imports nothing from the package at import time, so the config can read it.
 """
 
@@ -171,6 +197,69 @@ SCENARIOS: dict[str, ScenarioSpec] = {
 }
 
 DEFAULT_SCENARIO = "highway"
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One RL task: a name, its scenario, what the ego must do, and its config defaults (a layer
+    on top of the scenario's)."""
+
+    name: str
+    scenario: str
+    description: str
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    gym_id: str = ""
+
+    @property
+    def n_vehicles(self) -> int:
+        return len(self.defaults["start_lanes"])
+
+
+# the traffic of every task: it keeps its lanes and speeds (it does not make room for the ego)
+TASK_TRAFFIC: dict[str, Any] = {"opponent": "lane-keeping", "opponent_options": {}}
+
+TASKS: dict[str, TaskSpec] = {
+    spec.name: spec
+    for spec in (
+        TaskSpec(
+            "overtake",
+            "overtaking",
+            "the ego is faster than the traffic: it must pass the slower car ahead in its lane through a free lane",
+            {
+                "start_lanes": [1, 1, 0, 0, 2, 1],
+                "start_offsets": [0.0, 60.0, 30.0, 170.0, 120.0, 200.0],
+                "speeds": [34.5, 27.0, 27.0, 27.0, 27.0, 27.0],
+                "lane_changes": [],
+                **TASK_TRAFFIC,
+            },
+            "gtpslam_env/Overtaking-Task-v0",
+        ),
+        TaskSpec(
+            "merge-in",
+            "merge",
+            "the ego is the merging car: it must time its merge from the on-ramp into a gap of the main road's "
+            "traffic before the ramp ends",
+            {
+                "start_lanes": [0, 1, 1, 1, 2],
+                "start_offsets": [20.0, 53.0, 200.0, -10.0, 80.0],
+                "speeds": [31.0, 25.0, 25.0, 25.0, 25.0],
+                "lane_changes": [[0, 20, 1]],
+                **TASK_TRAFFIC,
+            },
+            "gtpslam_env/Merge-Task-v0",
+        ),
+    )
+}
+
+
+def task_names() -> tuple[str, ...]:
+    """The task names."""
+    return tuple(TASKS)
+
+
+def task_defaults(name: str) -> dict[str, Any]:
+    """A deep copy of task ``name``'s config defaults (``KeyError`` for an unknown name)."""
+    return copy.deepcopy(dict(TASKS[name].defaults))
 
 
 def names() -> tuple[str, ...]:
