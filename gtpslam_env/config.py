@@ -15,9 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from gtpslam_env.scenarios import DEFAULT_SCENARIO, PER_VEHICLE_KEYS, SCENARIOS, TASKS
+from gtpslam_env.scenarios import DEFAULT_SCENARIO, PER_VEHICLE_KEYS, SCENARIOS, TASKS, task_defaults
 from gtpslam_env.scenarios import defaults as scenario_defaults
-from gtpslam_env.scenarios import task_defaults
 
 
 class ConfigError(ValueError):
