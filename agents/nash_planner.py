@@ -45,8 +45,9 @@ from typing import Any
 
 import numpy as np
 
-from agents.nash import RecedingHorizonNash
+from agents.nash import METHODS, solve_equilibrium
 from gtpslam_env import sensors
+from gtpslam_env.dynamics import rollout
 from gtpslam_env.observation import physical
 from gtpslam_env.scenario import Scenario
 
@@ -63,18 +64,6 @@ class PlannerTiming:
     @property
     def seconds_per_step(self) -> float:
         return self.seconds / self.steps if self.steps else 0.0
-
-
-class _Planner(RecedingHorizonNash):
-    """:class:`RecedingHorizonNash` that can also be told to re-plan now (a departure from its plan)."""
-
-    def controls_now(self, step: int, states: np.ndarray, force: bool) -> np.ndarray:
-        if step >= self.game.horizon:
-            return np.zeros(self.game.n_players)
-        periodic = self.plan is None or step - self.plan_start >= self.replan_every
-        if force and not periodic:
-            self._replan(step, np.asarray(states, dtype=float))
-        return self.controls(step, states)
 
 
 class NashPlannerAgent:
@@ -103,9 +92,11 @@ class NashPlannerAgent:
         scenario: Scenario,
         agent_index: int = 0,
         *,
-        horizon: int = 25,
+        horizon: int = 20,
         replan_every: int = 5,
         replan_distance: float | None = 1.0,
+        players: int = 4,
+        radius: float = 80.0,
         method: str = "ibr",
         **solver_options: Any,
     ) -> None:
@@ -113,30 +104,62 @@ class NashPlannerAgent:
             raise ValueError(
                 f"agent_index {agent_index} is not a vehicle of the scenario (0..{scenario.n_vehicles - 1})"
             )
-        if replan_distance is not None and not (
-            isinstance(replan_distance, (int, float)) and not isinstance(replan_distance, bool) and replan_distance > 0
-        ):
-            raise ValueError(f"replan_distance must be None or a number > 0 [m], got {replan_distance!r}")
-        game = replace(scenario.nominal_game, sigma_dynamics=scenario.true_game.sigma_dynamics)
-        self.planner = _Planner(game, replan_every=replan_every, method=method, horizon=horizon, **solver_options)
+        for name, value, lo in (("horizon", horizon, 1), ("replan_every", replan_every, 1), ("players", players, 1)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+                raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+        if replan_every > horizon:
+            raise ValueError(f"replan_every {replan_every} must be at most the horizon {horizon}")
+        for name, value in (("replan_distance", replan_distance), ("radius", radius)):
+            if value is None and name == "replan_distance":
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(f"{name} must be a number > 0 [m], got {value!r}")
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        self.game = replace(scenario.nominal_game, sigma_dynamics=scenario.true_game.sigma_dynamics)
         self.agent_index = int(agent_index)
         self.n = scenario.n_vehicles
+        self.horizon, self.replan_every = int(horizon), int(replan_every)
         self.replan_distance = None if replan_distance is None else float(replan_distance)
+        self.players, self.radius = int(players), float(radius)
+        self.method, self.solver_options = method, solver_options
         self.max_yaw_rate = float(scenario.config["max_yaw_rate"])
         self._config = scenario.config
         self._belief = scenario.config.get("ego_observation") == "estimate" and self.agent_index == int(
             scenario.config.get("observer", 0)
         )
         self._others = np.array([j for j in range(self.n) if j != self.agent_index], dtype=np.int64)
-        self._guess = scenario.nominal_initial_states.copy()
+        self._speed = np.asarray(self.game.speed, dtype=float)
+        self._dt = float(self.game.dt)
+        # every vehicle's predicted state at the current step: the plan's for its players, straight
+        # driving for the others (the next step's prior for what the observation does not show)
+        self._predicted = scenario.nominal_initial_states.astype(float).copy()
+        self._plan = None  # the current GameSolution
+        self._plan_players = np.zeros(0, dtype=np.int64)
+        self._plan_start = 0
         self.step = 0
-        self._steps = self._forced = 0
+        self._steps = self._solves = self._forced = 0
         self._seconds = 0.0
 
     @property
     def timing(self) -> PlannerTiming:
         """The solves and planning seconds since construction."""
-        return PlannerTiming(self._steps, self.planner.solves, self._forced, self._seconds)
+        return PlannerTiming(self._steps, self._solves, self._forced, self._seconds)
+
+    @property
+    def plan(self) -> Any:
+        """The current plan (a :class:`~gtpslam_env.solver.GameSolution` of the players
+        :attr:`plan_players`, from step :attr:`plan_start`), ``None`` before the first step."""
+        return self._plan
+
+    @property
+    def plan_players(self) -> np.ndarray:
+        """The vehicles of the current plan's game, the planner's own first."""
+        return self._plan_players.copy()
+
+    @property
+    def plan_start(self) -> int:
+        return self._plan_start
 
     def stats(self) -> dict[str, float]:
         """:attr:`timing` as a dict (``steps``, ``solves``, ``forced``, ``seconds``, ``seconds_per_step``)."""
@@ -151,12 +174,7 @@ class NashPlannerAgent:
 
     def states_seen(self, observation: Any) -> np.ndarray:
         """Every vehicle's state ``(N, 3)`` as the planner reads it from ``observation`` at the current step."""
-        plan = self.planner.plan
-        if plan is not None:
-            offset = min(self.step - self.planner.plan_start, plan.states.shape[1] - 1)
-            states = plan.states[:, offset].copy()
-        else:
-            states = self._guess.copy()
+        states = self._predicted.copy()
         obs = physical(observation, self._config)
         own = np.asarray(obs["state"], dtype=float)
         states[self.agent_index] = own
@@ -165,34 +183,64 @@ class NashPlannerAgent:
         states[self._others[seen], :2] = sensors.position_from_relative(own, positions)
         return states
 
+    def _choose_players(self, states: np.ndarray) -> np.ndarray:
+        """The planner's own vehicle and the ``players − 1`` nearest others within ``radius``."""
+        d = np.linalg.norm(states[:, :2] - states[self.agent_index, :2], axis=1)
+        near = [j for j in np.argsort(d, kind="stable") if j != self.agent_index and d[j] <= self.radius]
+        return np.array([self.agent_index, *near[: self.players - 1]], dtype=np.int64)
+
     def _departed(self, states: np.ndarray) -> bool:
-        plan = self.planner.plan
-        if plan is None or self.replan_distance is None:
+        if self._plan is None or self.replan_distance is None:
             return False
-        offset = self.step - self.planner.plan_start
-        if offset >= plan.states.shape[1]:
-            return True
-        error = np.linalg.norm(states[:, :2] - plan.states[:, offset, :2], axis=1)
+        offset = self.step - self._plan_start
+        planned = self._plan.states[:, offset, :2]
+        error = np.linalg.norm(states[self._plan_players, :2] - planned, axis=1)
         return bool(error.max() > self.replan_distance)
+
+    def _solve(self, states: np.ndarray) -> None:
+        step = self.step
+        idx = self._choose_players(states)
+        end = min(step + self.horizon, self.game.horizon)
+        sub = replace(
+            self.game.players(idx).window(step, end),
+            initial_states=states[idx].copy(),
+            initial_std=np.zeros((idx.size, 3)),
+        )
+        initial = None
+        if self._plan is not None:  # warm start: each player's rest of the previous plan, padded straight
+            offset = step - self._plan_start
+            u = np.zeros((idx.size, sub.horizon))
+            rows = {int(j): r for r, j in enumerate(self._plan_players)}
+            for r, j in enumerate(idx):
+                if int(j) in rows:
+                    old = self._plan.controls[rows[int(j)], offset : offset + sub.horizon]
+                    u[r, : old.shape[0]] = old
+            initial = (rollout(states[idx], u, sub.speed, sub.dt), u)
+        self._plan = solve_equilibrium(sub, method=self.method, initial=initial, **self.solver_options)
+        self._plan_players, self._plan_start = idx, step
+        self._solves += 1
 
     def __call__(self, observation: Any, step: int | None = None) -> np.ndarray:
         if step is not None:
             self.step = int(step)
+        k = self.step
         states = self.states_seen(observation)
         if not np.all(np.isfinite(states)):
-            raise ValueError(f"the observation at step {self.step} gives non-finite states: {states.tolist()}")
-        plan = self.planner.plan
-        force = plan is not None and self.step - self.planner.plan_start < self.planner.replan_every
-        force = force and self._departed(states)
-        solves = self.planner.solves
-        start = time.perf_counter()
-        u = self.planner.controls_now(self.step, states, force)
-        if self.planner.solves != solves:
-            self._seconds += time.perf_counter() - start
-            self._forced += int(force)
+            raise ValueError(f"the observation at step {k} gives non-finite states: {states.tolist()}")
+        u = np.zeros(self.n)
+        if k < self.game.horizon:
+            periodic = self._plan is None or k - self._plan_start >= self.replan_every
+            forced = not periodic and self._departed(states)
+            if periodic or forced:
+                start = time.perf_counter()
+                self._solve(states)
+                self._seconds += time.perf_counter() - start
+                self._forced += int(forced)
+            u[self._plan_players] = self._plan.controls[:, k - self._plan_start]
+        u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+        self._predicted = rollout(states, u[:, None], self._speed, self._dt)[:, 1]
         self._steps += 1
-        self.step += 1
-        action = float(np.clip(u[self.agent_index], -self.max_yaw_rate, self.max_yaw_rate))
-        return np.array([action], dtype=np.float32)
+        self.step = k + 1
+        return np.array([u[self.agent_index]], dtype=np.float32)
 
     act = __call__

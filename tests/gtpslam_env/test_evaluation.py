@@ -83,7 +83,7 @@ def test_estimate_observation_mode_passes_through():
 @pytest.mark.parametrize(
     ("spec", "match"),
     [
-        ("nash-planner", "not a built-in policy \\(random, lane-keeping, nash\\)"),
+        ("nash-planer", "not a built-in policy \\(random, lane-keeping, nash, nash-planner\\)"),
         ("no_such_module_xyz:policy", "'no_such_module_xyz:policy' does not load: cannot import module"),
         ("tests.helpers:no_such_policy", "has no attribute 'no_such_policy'"),
         ("tests.helpers:NOT_CALLABLE", "is a int, not callable"),
@@ -138,7 +138,7 @@ def test_cli_prints_the_table_and_the_speed_and_names_bad_specs(tmp_path, capsys
     out = capsys.readouterr().out
     assert code == 0 and "episodes/s" in out and "| lane-keeping | highway | 2 | 100% [100%, 100%]" in out
     assert (tmp_path / "summary.csv").read_text().startswith("policy,scenario,episodes,finish_rate")
-    assert main(["evaluate", "nash-planner", "--episodes", "1", "--out", str(tmp_path / "x")]) == 2
-    assert "random, lane-keeping, nash" in capsys.readouterr().err
+    assert main(["evaluate", "nash-planer", "--episodes", "1", "--out", str(tmp_path / "x")]) == 2
+    assert "random, lane-keeping, nash, nash-planner" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
-    assert set(BUILTIN_POLICIES) == {"random", "lane-keeping", "nash"}
+    assert set(BUILTIN_POLICIES) == {"random", "lane-keeping", "nash", "nash-planner"}
