@@ -64,6 +64,7 @@ nav:
       - The world and what an estimator is told: environments/world.md
       - Episode logs: environments/logs.md
       - Reinforcement learning: environments/rl.md
+      - RL tasks and the planner: tasks.md
   - Estimators:
       - estimators/index.md
       - Writing a plugin: estimators/plugins.md
