@@ -387,10 +387,10 @@ def summary_table(evaluations: Sequence[Evaluation]) -> str:
     for ev in evaluations:
         row = ev.summary_row()
         cells = [_cell(name, row) for name, _, _ in METRICS]
+        task = ev.config.get("task")
+        where = ev.scenario if task is None else f"{ev.scenario} (task {task})"
         lines.append(
-            f"| {ev.policy} | {ev.scenario} | {row['episodes']} | "
-            + " | ".join(cells)
-            + f" | {row['episodes_per_s']:.2f} |"
+            f"| {ev.policy} | {where} | {row['episodes']} | " + " | ".join(cells) + f" | {row['episodes_per_s']:.2f} |"
         )
     return "\n".join(lines)
 

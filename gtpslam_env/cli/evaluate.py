@@ -12,7 +12,7 @@ from gtpslam_env.cli import config_argument, register
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from gtpslam_env.evaluation import BUILTIN_POLICIES, EVALUATION_SEED
-    from gtpslam_env.scenarios import DEFAULT_SCENARIO, names
+    from gtpslam_env.scenarios import DEFAULT_SCENARIO, names, task_names
 
     p.add_argument(
         "policy",
@@ -20,7 +20,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"a built-in policy ({', '.join(BUILTIN_POLICIES)}), a Stable-Baselines3 model PATH.zip, "
         "or a policy factory module:callable called factory(scenario, 0) per episode",
     )
-    p.add_argument("--scenario", choices=names(), default=DEFAULT_SCENARIO, help="the scenario (default %(default)s)")
+    p.add_argument(
+        "--scenario", choices=names(), default=None, help=f"the scenario (default {DEFAULT_SCENARIO}, or the task's)"
+    )
+    p.add_argument(
+        "--task", choices=task_names(), default=None, help="an RL task on its scenario's road (config key task)"
+    )
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes (default %(default)s)")
     p.add_argument(
         "--seed",
@@ -41,14 +46,21 @@ def _slug(spec: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gtpslam_env.config import ConfigError
     from gtpslam_env.evaluation import EvaluationError, evaluate, load_policy, summary_table, write_outputs
+    from gtpslam_env.scenarios import DEFAULT_SCENARIO, TASKS
 
     config = dict(args.config or {})
+    if args.task is not None:
+        config["task"] = args.task
+    task = config.get("task")
+    if args.scenario is None:
+        args.scenario = TASKS[task].scenario if task in TASKS else DEFAULT_SCENARIO
     if args.ego_observation is not None:
         config["ego_observation"] = args.ego_observation
     if args.online_estimator is not None:
         config["online_estimator"] = args.online_estimator
-    out = args.out or Path("runs") / "evaluate" / f"{_slug(args.policy)}-{args.scenario}"
+    out = args.out or Path("runs") / "evaluate" / f"{_slug(args.policy)}-{task or args.scenario}"
 
     def progress(j: int, result) -> None:
         if (j + 1) % 10 == 0 or j + 1 == args.episodes:
@@ -59,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         evaluation = evaluate(
             policy, scenario=args.scenario, episodes=args.episodes, seed=args.seed, config=config, progress=progress
         )
-    except EvaluationError as exc:
+    except (EvaluationError, ConfigError) as exc:
         print(f"gtpslam evaluate: error: {exc}", file=sys.stderr)
         return 2
     command = "gtpslam evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else None

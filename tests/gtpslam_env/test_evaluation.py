@@ -142,3 +142,14 @@ def test_cli_prints_the_table_and_the_speed_and_names_bad_specs(tmp_path, capsys
     assert "random, lane-keeping, nash, nash-planner" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
     assert set(BUILTIN_POLICIES) == {"random", "lane-keeping", "nash", "nash-planner"}
+
+
+def test_cli_evaluates_a_task_on_its_scenario_and_names_a_contradiction(tmp_path, capsys):
+    from gtpslam_env.cli import main
+
+    code = main(["evaluate", "lane-keeping", "--task", "merge-in", "--episodes", "2", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 0 and "| lane-keeping | merge (task merge-in) | 2 | 0% [0%, 0%] | 100% [100%, 100%]" in out
+    args = ["evaluate", "lane-keeping", "--task", "merge-in", "--scenario", "overtaking", "--episodes", "1"]
+    assert main([*args, "--out", str(tmp_path / "x")]) == 2
+    assert "'merge-in' is a task of scenario 'merge'" in capsys.readouterr().err
