@@ -4,9 +4,16 @@
 drives one vehicle, by default the ego ``vehicle_0``. Every ``replan_every`` steps, and whenever
 what it observes has departed from its plan by more than ``replan_distance`` metres, it solves the
 driving game over the next ``horizon`` steps from the states it reads in its observation, with the
-one equilibrium solver of the package (:class:`agents.nash.RecedingHorizonNash`, iterative best
-response on the GTSAM factor graphs, warm-started from its previous plan), and plays its own share
-of that equilibrium until the next solve.
+one equilibrium solver of the package (:func:`agents.nash.solve_equilibrium`: iterative best
+response on the GTSAM factor graphs, warm-started from the rest of its previous plan, as
+:class:`agents.nash.RecedingHorizonNash` does for the opponents), and plays its own share of that
+equilibrium until the next solve.
+
+The game is local: the planner's vehicle and the ``players − 1`` nearest others within
+``radius`` metres of it (the others cannot reach it within a short horizon); a vehicle outside the
+game is predicted to drive straight on. The solve's cost grows quickly with the players (cold, on
+this project's loaded 2-core machine: 8 players over 25 steps 1.3 s, 4 players over 15 steps 0.4 s),
+so the local game keeps the planner usable in the 8- and 16-vehicle scenarios.
 
 What it reads (:func:`gtpslam_env.observation.physical` undoes the observation's normalisation and
 the flat layout with the scenario's documented constants):
@@ -18,8 +25,9 @@ the flat layout with the scenario's documented constants):
   unsensed vehicle keeps the position its last plan predicted. On a belief
   (``ego_observation="estimate"`` with an online estimator) every slot holds the estimate, used
   for all;
-- the others' headings, which no observation shows: the headings its last plan predicted for this
-  step (at the first step, the road's direction at the scenario's nominal starts).
+- the others' headings, which no observation shows: the headings it predicted for this step (its
+  plan's for the players of its game, straight driving for the others; at the first step the
+  scenario's nominal starts).
 
 So on the truth it plans from noisy returns (σ = ``noise_std``), and on a belief from the online
 estimator's estimate: the difference of its scores is what the estimate costs (or buys) a planner.
@@ -30,11 +38,11 @@ weight (``true_game.sigma_dynamics``; the told game widens it by the process noi
 estimator but would let a planner bend its kinematics). Its yaw rates are clipped to
 ``max_yaw_rate``.
 
-Speed. One IBR solve of the ``N``-player game over ``horizon`` steps per re-plan; :attr:`timing`
-(and :meth:`NashPlannerAgent.stats`) counts the solves and the seconds spent planning. The defaults
-(``horizon=25`` steps = 5 s, ``replan_every=5`` steps = 1 s, ``replan_distance=1.0`` m) keep a
-100-episode evaluation of the 8-vehicle scenarios to minutes; ``docs/tasks.md`` gives the measured
-planning time per step.
+Speed. One IBR solve of the local game over ``horizon`` steps per re-plan; :attr:`timing` (and
+:meth:`NashPlannerAgent.stats`) counts the solves and the seconds spent planning. The defaults
+(``horizon=20`` steps = 4 s, ``replan_every=5`` steps = 1 s, ``replan_distance=1.0`` m,
+``players=4``, ``radius=80`` m) were chosen for a 100-episode evaluation in minutes rather than
+hours; ``docs/tasks.md`` gives the measured planning time per step.
 """
 
 from __future__ import annotations
@@ -77,10 +85,12 @@ class NashPlannerAgent:
     Args:
         scenario: the episode's :class:`~gtpslam_env.scenario.Scenario`.
         agent_index: the vehicle it drives (default 0, the ego).
-        horizon: steps of each solved game (default 25, 5 s at 5 Hz).
+        horizon: steps of each solved game (default 20, 4 s at 5 Hz; shorter near the end).
         replan_every: steps between periodic solves (default 5).
-        replan_distance: [m] re-plan early when a vehicle's observed position is farther than this
-            from where the current plan put it (``None``: only periodic solves).
+        replan_distance: [m] re-plan early when a vehicle of the game is observed farther than
+            this from where the current plan put it (``None``: only periodic solves).
+        players: vehicles in the solved game, its own included (default 4).
+        radius: [m] only vehicles this close are in the game (default 80).
         method: ``"ibr"`` (the paper's) or ``"potential"``; ``solver_options`` go to the solver
             (:func:`agents.nash.solve_equilibrium`).
     """
