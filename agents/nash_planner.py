@@ -67,11 +67,16 @@ class PlannerTiming:
     steps: int  # steps it acted at
     solves: int  # equilibrium solves (periodic and forced)
     forced: int  # of which forced by a departure from the plan
-    seconds: float  # spent in the solves
+    seconds: float  # wall clock spent in the solves
+    cpu_seconds: float = 0.0  # CPU time of this process spent in the solves (the load-independent figure)
 
     @property
     def seconds_per_step(self) -> float:
         return self.seconds / self.steps if self.steps else 0.0
+
+    @property
+    def cpu_seconds_per_step(self) -> float:
+        return self.cpu_seconds / self.steps if self.steps else 0.0
 
 
 class NashPlannerAgent:
@@ -149,12 +154,12 @@ class NashPlannerAgent:
         self._plan_start = 0
         self.step = 0
         self._steps = self._solves = self._forced = 0
-        self._seconds = 0.0
+        self._seconds = self._cpu_seconds = 0.0
 
     @property
     def timing(self) -> PlannerTiming:
         """The solves and planning seconds since construction."""
-        return PlannerTiming(self._steps, self._solves, self._forced, self._seconds)
+        return PlannerTiming(self._steps, self._solves, self._forced, self._seconds, self._cpu_seconds)
 
     @property
     def plan(self) -> Any:
@@ -172,7 +177,8 @@ class NashPlannerAgent:
         return self._plan_start
 
     def stats(self) -> dict[str, float]:
-        """:attr:`timing` as a dict (``steps``, ``solves``, ``forced``, ``seconds``, ``seconds_per_step``)."""
+        """:attr:`timing` as a dict (``steps``, ``solves``, ``forced``, ``seconds``, ``seconds_per_step``,
+        ``cpu_seconds``, ``cpu_seconds_per_step``)."""
         t = self.timing
         return {
             "steps": t.steps,
@@ -180,6 +186,8 @@ class NashPlannerAgent:
             "forced": t.forced,
             "seconds": t.seconds,
             "seconds_per_step": t.seconds_per_step,
+            "cpu_seconds": t.cpu_seconds,
+            "cpu_seconds_per_step": t.cpu_seconds_per_step,
         }
 
     def states_seen(self, observation: Any) -> np.ndarray:
@@ -242,9 +250,10 @@ class NashPlannerAgent:
             periodic = self._plan is None or k - self._plan_start >= self.replan_every
             forced = not periodic and self._departed(states)
             if periodic or forced:
-                start = time.perf_counter()
+                start, cpu = time.perf_counter(), time.process_time()
                 self._solve(states)
                 self._seconds += time.perf_counter() - start
+                self._cpu_seconds += time.process_time() - cpu
                 self._forced += int(forced)
             u[self._plan_players] = self._plan.controls[:, k - self._plan_start]
         u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)

@@ -183,9 +183,10 @@ def _planner_stats() -> tuple[list[Any], Any]:
     return made, Policy("nash-planner", make)
 
 
-def _seconds_per_step(made: Sequence[Any]) -> float:
+def _seconds_per_step(made: Sequence[Any], cpu: bool = False) -> float:
     steps = sum(a.timing.steps for a in made)
-    return sum(a.timing.seconds for a in made) / steps if steps else float("nan")
+    seconds = sum(a.timing.cpu_seconds if cpu else a.timing.seconds for a in made)
+    return seconds / steps if steps else float("nan")
 
 
 def _command() -> str:
@@ -232,6 +233,7 @@ def evaluate_tasks(args: argparse.Namespace) -> None:
             ev = evaluate(spec, scenario=scenario, episodes=args.episodes, config={"task": task})
             if name == "nash-planner":
                 extra["planning_s_per_step"] = _seconds_per_step(made)
+                extra["planning_cpu_s_per_step"] = _seconds_per_step(made, cpu=True)
             _save(ev, args.out / "evaluations" / task, name, extra)
             print(f"{task} {name}: {len(ev.episodes)} episodes in {ev.seconds:.0f} s", file=sys.stderr, flush=True)
     table(args)
@@ -294,7 +296,11 @@ def planner_table(args: argparse.Namespace) -> None:
             config.update(ego_observation="estimate", online_estimator=estimator)
         made, policy = _planner_stats()
         ev = evaluate(policy, scenario=scenario, episodes=args.episodes, config=config)
-        extra = {"observation": estimator, "planning_s_per_step": _seconds_per_step(made)}
+        extra = {
+            "observation": estimator,
+            "planning_s_per_step": _seconds_per_step(made),
+            "planning_cpu_s_per_step": _seconds_per_step(made, cpu=True),
+        }
         _save(ev, where, estimator, extra)
         print(f"{estimator}: {ev.seconds / len(ev.episodes):.1f} s per episode", file=sys.stderr, flush=True)
     planner_markdown(where)

@@ -47,6 +47,7 @@ def test_it_replans_periodically_and_counts_its_planning_time():
     timing = agent.timing
     assert timing.steps == 12 and timing.solves == 4 and timing.forced == 0  # steps 0, 3, 6, 9
     assert timing.seconds > 0 and timing.seconds_per_step == pytest.approx(timing.seconds / 12)
+    assert timing.cpu_seconds > 0 and timing.cpu_seconds_per_step == pytest.approx(timing.cpu_seconds / 12)
     assert agent.plan_players.tolist()[0] == 0 and agent.plan_players.size == 2
     assert agent.stats()["solves"] == 4
     env.close()
