@@ -1,13 +1,15 @@
 """The RL tasks with headroom and the planner table: train PPO, evaluate every baseline, write the tables.
 
-Two subcommands (run from the repository root; results go into ``examples/tasks/``):
+Subcommands (run from the repository root with the package installed; results go into
+``examples/tasks/``):
 
-``train``: Stable-Baselines3 PPO with its default hyperparameters (``MultiInputPolicy`` on the
-``Dict`` observation, which the env normalises; no wrappers) on each task's Gymnasium id
-(``gtpslam_env/Overtaking-Task-v0``, ``gtpslam_env/Merge-Task-v0``), one run per training seed
-(``--seeds``, default 0 1 2; the env's episodes are seeded from the training seed), saved as
-``models/TASK-seedS.zip``. The training episodes' seeds are below 2³¹, the evaluation protocol's
-at 2³¹ and above (:mod:`gtpslam_env.evaluation`), so no evaluation episode was trained on.
+``train-vec``: the PPO of ``examples/train_ppo_vec.py`` (its defaults: CleanRL-style, 32 batched
+worlds, the flat observation with running normalisation) on each task's batched env, one run per
+training seed (``--seeds``, default 0 1 2; ``--timesteps``, default 100000), saved as
+``models/TASK-seedS.pt`` (the torch state and the observation statistics). Its training worlds
+are seeded ``seed·10⁶ + i``, below the evaluation protocol's 2³¹ (:mod:`gtpslam_env.evaluation`),
+so no evaluation episode was trained on. Stable-Baselines3 models ``models/TASK-seedS.zip``
+(trained elsewhere on the task's Gymnasium id) are evaluated too.
 
 ``evaluate``: ``gtpslam evaluate``'s :func:`gtpslam_env.evaluation.evaluate` of ``random``,
 ``lane-keeping``, every PPO model and ``nash-planner`` (``--policies``) on the fixed evaluation
@@ -21,8 +23,9 @@ GTP-SLAM-online beliefs (``ego_observation="estimate"``) of one scenario or task
 
 Examples::
 
-    python examples/tasks/run_tasks.py train --timesteps 200000 --seeds 0 1 2
+    python examples/tasks/run_tasks.py train-vec --timesteps 50000 --seeds 0 1 2
     python examples/tasks/run_tasks.py evaluate --episodes 100
+    python examples/tasks/run_tasks.py table
     python examples/tasks/run_tasks.py planner --scenario highway --episodes 30
 """
 
@@ -33,7 +36,6 @@ import csv
 import io
 import shlex
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -41,67 +43,6 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-
-
-def _task_env(task: str, seed: int):
-    import gymnasium as gym
-
-    import gtpslam_env  # noqa: F401  (registers the ids)
-    from gtpslam_env.scenarios import TASKS
-
-    env = gym.make(TASKS[task].gym_id)
-    env.reset(seed=seed)
-    return env
-
-
-def _Progress(label: str, total: int):
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class Progress(BaseCallback):
-        """Prints the steps done and the training episodes' finish rate every 10k steps."""
-
-        def __init__(self) -> None:
-            super().__init__()
-            self.finished: list[bool] = []
-            self.start = time.perf_counter()
-
-        def _on_step(self) -> bool:
-            for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
-                if done:
-                    self.finished.append(bool(info.get("TimeLimit.truncated", False)) and not info.get("collision"))
-            if self.num_timesteps % 10_000 == 0:
-                recent = self.finished[-50:]
-                rate = sum(recent) / len(recent) if recent else float("nan")
-                print(
-                    f"{label}: {self.num_timesteps}/{total} steps, {time.perf_counter() - self.start:.0f} s, "
-                    f"finish rate of the last {len(recent)} training episodes {rate:.0%}",
-                    flush=True,
-                )
-            return True
-
-    return Progress()
-
-
-def train(args: argparse.Namespace) -> None:
-    import torch
-    from stable_baselines3 import PPO
-
-    torch.set_num_threads(1)
-    models = args.out / "models"
-    models.mkdir(parents=True, exist_ok=True)
-    for task in args.tasks:
-        for seed in args.seeds:
-            env = _task_env(task, seed)
-            start = time.perf_counter()
-            model = PPO("MultiInputPolicy", env, seed=seed, device="cpu", verbose=0)
-            model.learn(total_timesteps=args.timesteps, callback=_Progress(f"{task} seed {seed}", args.timesteps))
-            seconds = time.perf_counter() - start
-            path = models / f"{task}-seed{seed}.zip"
-            tmp = path.with_suffix(".tmp.zip")
-            model.save(tmp)
-            tmp.replace(path)  # atomic: an interrupted run leaves no half-written model
-            print(f"{task} seed {seed}: {args.timesteps} steps in {seconds:.0f} s -> {path}", flush=True)
-            env.close()
 
 
 def _vec_module():
@@ -189,8 +130,11 @@ def _seconds_per_step(made: Sequence[Any], cpu: bool = False) -> float:
     return seconds / steps if steps else float("nan")
 
 
+_ARGV: list[str] = []  # the arguments of main(), for the commands the outputs record
+
+
 def _command() -> str:
-    return "python examples/tasks/run_tasks.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    return "python examples/tasks/run_tasks.py " + " ".join(shlex.quote(a) for a in _ARGV)
 
 
 def _save(evaluation: Any, where: Path, name: str, extra: dict[str, Any]) -> None:
@@ -333,9 +277,6 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("train", help="train PPO (SB3 defaults) on each task, one model per seed")
-    t.add_argument("--timesteps", type=int, default=200_000)
-    t.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     v = sub.add_parser("train-vec", help="train examples/train_ppo_vec.py's PPO on each task's batched env")
     v.add_argument("--timesteps", type=int, default=100_000)
     v.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -359,12 +300,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         choices=("truth", "bundle-adjustment-online", "gtp-slam-online"),
         default=["truth", "bundle-adjustment-online", "gtp-slam-online"],
     )
-    for s in (t, v, e):
+    for s in (v, e):
         s.add_argument("--tasks", nargs="+", choices=tuple(TASKS), default=list(TASKS))
-    for s in (t, v, e, q, sub.choices["table"]):
+    for s in (v, e, q, sub.choices["table"]):
         s.add_argument("--out", type=Path, default=HERE, help="output directory (default examples/tasks)")
-    args = p.parse_args(argv)
-    commands = {"train": train, "train-vec": train_vec, "evaluate": evaluate_tasks, "planner": planner_table}
+    _ARGV[:] = list(sys.argv[1:] if argv is None else argv)
+    args = p.parse_args(_ARGV)
+    commands = {"train-vec": train_vec, "evaluate": evaluate_tasks, "planner": planner_table}
     {**commands, "table": table}[args.command](args)
 
 
