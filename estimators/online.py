@@ -82,16 +82,20 @@ class OnlineStart:
         With the episode's ``scenario`` (:func:`gtpslam_env.scenario.make_scenario`) the
         objectives are those of its whole configured horizon, as an estimator running during
         the episode knows them (the others' nominal lane targets, the observer's own true
-        ones), and ``vehicles_always_in_view`` from its config; without, the objectives of the
+        ones, and the road's limits and frames of that horizon), and ``vehicles_always_in_view`` from its
+        config; without, the objectives of the
         problem's steps and every vehicle in view."""
         if scenario is None:
             return cls(game=problem.game, observer=problem.observer)
-        targets = np.array(scenario.nominal_game.lane_targets, dtype=float)
+        nominal = scenario.nominal_game
+        targets = np.array(nominal.lane_targets, dtype=float)
         targets[problem.observer] = scenario.true_game.lane_targets[problem.observer]
+        # every per-step field of the whole horizon together (the road's limits and frames are the lane targets' shape)
+        per_step = {name: getattr(nominal, name) for name in ("road_low", "road_high", "road_frames", "control_ref")}
         config = scenario.config
         in_view = config.get("vehicle_sensing_range") is None and config.get("vehicle_field_of_view") is None
         return cls(
-            game=replace(problem.game, lane_targets=targets),
+            game=replace(problem.game, lane_targets=targets, **per_step),
             observer=problem.observer,
             vehicles_always_in_view=bool(in_view),
         )

@@ -16,10 +16,13 @@ import estimators
 from estimators import EstimatorError, OnlineEstimate, OnlineInputError, OnlineStart, StepReturns
 from estimators.online import OnlineDriver
 from gtpslam_env import dynamics
+from gtpslam_env.config import validate_config
 from gtpslam_env.log import EpisodeLog
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.problem import cut_problem
 from gtpslam_env.recorder import draw_odometry
+from gtpslam_env.scenario import make_scenario
+from tests.helpers import run_parallel
 
 
 def run_online(estimator, log):
@@ -371,3 +374,21 @@ def test_speed_online_prints_its_table_and_skips_what_does_not_load(capsys):
     assert "whole episode online (start + every update)" in out
     accuracy = [line for line in out.splitlines() if line.strip().startswith("0.50 bundle-adjustment-online")]
     assert len(accuracy) == 1 and float(accuracy[0].split()[5]) == pytest.approx(1.0, abs=0.05)
+
+
+@pytest.mark.parametrize("scenario", ["overtaking", "merge", "ring"])
+def test_the_online_start_of_a_traffic_road_holds_the_whole_horizons_road_terms(scenario):
+    # regression: the lane targets of the whole horizon came with the road limits of the problem's steps only,
+    # so an online estimator could not start on a road with traffic terms
+    config = validate_config({"scenario": scenario, "horizon": 12, "opponent": "lane-keeping"})
+    sc = make_scenario(config, seed=0)
+    _, log = run_parallel(config, seed=0)
+    start = OnlineStart.of_problem(cut_problem(log.problem(), 0), sc)
+    shape = sc.nominal_game.lane_targets.shape
+    assert start.game.lane_targets.shape == shape
+    for name in ("road_low", "road_high", "road_frames", "control_ref"):
+        expected = getattr(sc.nominal_game, name)
+        if expected is None:
+            assert getattr(start.game, name) is None
+        else:
+            np.testing.assert_array_equal(getattr(start.game, name), expected)
