@@ -36,8 +36,9 @@ evaluated on the same episodes (same scenarios, landmarks, starts and noise). Pe
 
 - *finished*: truncated at the horizon (the end of the stretch), not ended by a collision or by
   leaving the road; *collision*, *off road*: how the ego's episode ended;
-- *progress*: the ego's advance along the road over the distance of the full horizon,
-  ``(x_end − x_0) / (K·v·dt)`` (about 1 for a finished episode);
+- *progress*: the ego's advance along the road (its reference line's arc length; ``x_end − x_0``
+  on a straight road) over the distance of the full horizon ``K·v·dt`` (about 1 for a finished
+  episode, on the ring too);
 - *smallest gap* [m]: the smallest distance from the ego's centre to another vehicle's while
   both drove (:func:`gtpslam_env.metrics.closest_approach`);
 - *return*: the sum of the env's rewards (:mod:`gtpslam_env.reward`).
@@ -330,7 +331,7 @@ def run_episode(env: Any, policy: Policy, seed: int) -> EpisodeResult:
         finished=bool(truncated and not terminated),
         collision=bool(info["collision"]),
         off_road=bool(info["off_road"]),
-        progress=float((states[0, -1, 0] - states[0, 0, 0]) / full),
+        progress=float(world.scenario.road.progress(states[0, :-1], states[0, 1:]).sum() / full),  # along a ring too
         smallest_gap=float(gap),
         episode_return=total,
     )

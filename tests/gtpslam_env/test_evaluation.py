@@ -13,6 +13,8 @@ from gtpslam_env.evaluation import (
     evaluate,
     evaluation_seeds,
     load_policy,
+    make_env,
+    run_episode,
     summary_table,
     write_outputs,
 )
@@ -153,3 +155,11 @@ def test_cli_evaluates_a_task_on_its_scenario_and_names_a_contradiction(tmp_path
     args = ["evaluate", "lane-keeping", "--task", "merge-in", "--scenario", "overtaking", "--episodes", "1"]
     assert main([*args, "--out", str(tmp_path / "x")]) == 2
     assert "'merge-in' is a task of scenario 'merge'" in capsys.readouterr().err
+
+
+def test_progress_is_measured_along_the_ring():
+    # regression: progress was x_end − x_0, about 0.06 for a finished lap of the ring
+    policy = load_policy("lane-keeping")
+    env = make_env(policy, "ring", {"horizon": 40, "opponent": "lane-keeping"})
+    result = run_episode(env, policy, 5)
+    assert result.finished and 0.95 < result.progress < 1.1
