@@ -70,11 +70,11 @@ def train_vec(args: argparse.Namespace) -> None:
         vec.CONFIG = {"observation": "flat", "task": task}  # the module's env config: the task's batched env
         for seed in args.seeds:
             opts = vec.parse_args(["--timesteps", str(args.timesteps), "--seed", str(seed)])
-            agent, obs_rms, run = vec.train(opts)
+            agent, run = vec.train(opts)
             finished = [e.finished for e in run.episodes[-50:]]
             path = models / f"{task}-seed{seed}.pt"
             with atomic_open(path, "wb") as f:
-                torch.save({"agent": agent.state_dict(), "mean": obs_rms.mean, "var": obs_rms.var, "task": task}, f)
+                torch.save({"agent": agent.state_dict(), "task": task}, f)
             print(
                 f"{task} seed {seed}: {run.timesteps} steps in {run.seconds:.0f} s ({run.cpu_seconds:.0f} CPU s); "
                 f"finish rate of the last {len(finished)} training episodes {np.mean(finished):.0%} -> {path}",
@@ -90,8 +90,10 @@ def ppo_policy(path: Path) -> Any:
 
     vec = sys.modules.get("train_ppo_vec") or _vec_module()
     saved = torch.load(path, weights_only=False)
-    mean, var = np.asarray(saved["mean"]), np.asarray(saved["var"])
-    agent = vec.build_agent(mean.shape[0], -1.0)
+    # models trained before the env normalised its observations carry their running statistics
+    mean, var = (np.asarray(saved["mean"]), np.asarray(saved["var"])) if "mean" in saved else (None, None)
+    width = saved["agent"]["actor.0.weight"].shape[1] if mean is None else mean.shape[0]
+    agent = vec.build_agent(width, -1.0)
     agent.load_state_dict(saved["agent"])
     agent.eval()
 
@@ -99,7 +101,8 @@ def ppo_policy(path: Path) -> Any:
         bound = float(scenario.config["max_yaw_rate"])
 
         def act(observation: Any, step: int | None = None) -> np.ndarray:
-            obs = np.clip((observation - mean) / np.sqrt(var + 1e-8), -10.0, 10.0).astype(np.float32)
+            obs = observation if mean is None else np.clip((observation - mean) / np.sqrt(var + 1e-8), -10.0, 10.0)
+            obs = np.asarray(obs, dtype=np.float32)
             with torch.no_grad():
                 a = agent.actor(torch.from_numpy(obs[None]))[0].numpy()
             return np.clip(a, -1.0, 1.0) * bound
