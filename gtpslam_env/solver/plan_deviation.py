@@ -45,6 +45,7 @@ import gtsam
 import numpy as np
 
 from gtpslam_env.game import Game, Measurements
+from gtpslam_env.solver.covariance import rotation_to_world
 from gtpslam_env.solver.factors import (
     CustomTerm,
     DynamicsTerm,
@@ -137,7 +138,7 @@ def plan_start_response(
         drivers.unprime()
     stiff = np.eye(3) / RESPONSE_STD
     ordering = drivers.graph.orderingCOLAMD()
-    c, s = np.cos(states[..., 2]), np.sin(states[..., 2])
+    to_world = rotation_to_world(states[..., 2])  # (N, K+1, 3, 3): Pose2 tangent -> world (x, y, θ)
 
     def solve(player: int | None, world: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         graph = gtsam.GaussianFactorGraph()
@@ -145,13 +146,12 @@ def plan_start_response(
         for j in range(n):
             target = np.zeros(3)
             if j == player:  # the world-frame move in the Pose2 (body-frame) tangent
-                cj, sj = c[j, 0], s[j, 0]
-                target = np.array([cj * world[0] + sj * world[1], -sj * world[0] + cj * world[1], world[2]])
+                target = to_world[j, 0].T @ world
             graph.add(state_key(j, 0), stiff, target / RESPONSE_STD)
         delta = graph.optimize(ordering)
         du = np.array([[delta.at(control_key(i, k))[0] for k in range(k_max)] for i in range(n)])
         body = np.array([[delta.at(state_key(i, k)) for k in range(k_max + 1)] for i in range(n)])
-        dx = np.stack([c * body[..., 0] - s * body[..., 1], s * body[..., 0] + c * body[..., 1], body[..., 2]], axis=-1)
+        dx = np.einsum("nkij,nkj->nki", to_world, body)
         return du, dx
 
     base_u, base_x = solve(None, None)
