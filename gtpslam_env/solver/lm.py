@@ -141,7 +141,9 @@ def lm_step(
         damped.push_back(linear)
         damped.push_back(_damping(layout, lam))
         try:
-            delta = damped.optimize(ordering)
+            # Sequential elimination, not optimize()'s multifrontal: on these chain-and-step
+            # graphs it is about a quarter faster, the same δ to round-off (docs/speed.md).
+            delta = damped.eliminateSequential(ordering).optimize()
         except RuntimeError:  # indeterminant linear system: damp harder
             delta = None
         if delta is not None:
