@@ -205,7 +205,7 @@ def build_bundle_adjustment(
     measurements = Measurements(landmark_returns=lm, relative_returns=rel, odometry=obs.odometry)
 
     def cost(s, u, lms):
-        return game_terms.player_cost(ego, s, u, game, landmarks=lms, measurements=measurements)
+        return game_terms.player_cost_value(ego, s, u, game, landmarks=lms, measurements=measurements)
 
     return LeastSquaresProblem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)
 

@@ -85,8 +85,10 @@ class Prediction(OptionsEstimator):
             controls = np.mean([d.controls for d in draws], axis=0)
             solves = o.samples
         landmarks = landmark_guess(problem, states[problem.observer])
-        potential = game_terms.potential(states, controls, g, landmarks=landmarks, measurements=problem.measurements)
-        costs = [game_terms.player_cost(i, states, controls, held_starts(g)) for i in range(g.n_players)]
+        potential = game_terms.potential_value(
+            states, controls, g, landmarks=landmarks, measurements=problem.measurements
+        )
+        costs = [game_terms.player_cost_value(i, states, controls, held_starts(g)) for i in range(g.n_players)]
         diagnostics = Diagnostics(
             converged=bool(converged),
             wall_time=time.perf_counter() - start,

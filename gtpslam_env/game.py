@@ -531,6 +531,101 @@ def potential(states: np.ndarray, controls: np.ndarray, game: Game, **kwargs) ->
     return float(r @ r)
 
 
+def _sum_squares(parts: list[np.ndarray]) -> float:
+    return float(sum(float(np.vdot(p, p)) for p in parts))
+
+
+def _measurement_residuals(
+    observers: np.ndarray,
+    states: np.ndarray,
+    controls: np.ndarray,
+    landmarks: np.ndarray | None,
+    measurements: Measurements | None,
+    relative: np.ndarray | None,
+) -> list[np.ndarray]:
+    """The landmark and odometry returns of ``observers`` and the inter-vehicle returns selected by
+    the mask ``relative``, each type in one array call."""
+    if measurements is None:
+        return []
+    parts = []
+    lm = measurements.landmark_returns
+    if landmarks is not None:
+        r = lm.select(np.isin(lm.observer, observers))
+        if len(r):
+            parts.append(landmark_residual(states[r.observer, r.step], landmarks[r.landmark], r.values, r.std))
+    od = measurements.odometry.select(np.isin(measurements.odometry.observer, observers))
+    if len(od):
+        parts.append(odometry_residual(controls[od.observer, od.step], od.values, od.std))
+    rel = measurements.relative_returns.select(relative)
+    if len(rel):
+        parts.append(
+            relative_residual(states[rel.observer, rel.step], states[rel.target, rel.step], rel.values, rel.std)
+        )
+    return parts
+
+
+def _pair_terms(a: np.ndarray, b: np.ndarray, states: np.ndarray, game: Game) -> list[np.ndarray]:
+    """The interaction and proximity residuals of the pairs ``(a[m], b[m])``, all pairs in one call."""
+    if not len(a):
+        return []
+    parts = []
+    if game.interactions:
+        parts.append(interaction_residual(states[a], states[b], game.sigma_interaction))
+    if game.proximity:
+        angle = None if game.road_frames is None else pair_angle(game.road_frames[a], game.road_frames[b])
+        parts.append(
+            proximity_residual(
+                states[a], states[b], game.proximity_length, game.proximity_width, game.sigma_proximity, angle
+            )
+        )
+    return parts
+
+
+def potential_value(
+    states: np.ndarray,
+    controls: np.ndarray,
+    game: Game,
+    landmarks: np.ndarray | None = None,
+    measurements: Measurements | None = None,
+) -> float:
+    """:func:`potential`, equal to it to round-off, with each pair term and each return type evaluated
+    for every pair (return) in one array call instead of a Python loop over pairs: the objective the
+    solvers evaluate after each step (at N = 16, 120 pairs, several times faster)."""
+    n = game.n_players
+    parts: list[np.ndarray] = []
+    for i in range(n):
+        parts += _unary_residuals(i, states, controls, game)
+    parts += _pair_terms(*_pairs(n), states, game)
+    if measurements is not None:
+        rel = measurements.relative_returns
+        players = np.arange(n)
+        mask = (rel.observer != rel.target) & np.isin(rel.observer, players) & np.isin(rel.target, players)
+        parts += _measurement_residuals(players, states, controls, landmarks, measurements, mask)
+    return _sum_squares(parts)
+
+
+def player_cost_value(
+    i: int,
+    states: np.ndarray,
+    controls: np.ndarray,
+    game: Game,
+    landmarks: np.ndarray | None = None,
+    measurements: Measurements | None = None,
+) -> float:
+    """:func:`player_cost`, equal to it to round-off, with player ``i``'s pair terms and returns
+    evaluated in one array call per term type (as :func:`potential_value`)."""
+    n = game.n_players
+    parts = _unary_residuals(i, states, controls, game)
+    others = np.array([j for j in range(n) if j != i], dtype=np.int64)
+    parts += _pair_terms(np.full(len(others), i), others, states, game)
+    if measurements is not None:
+        rel = measurements.relative_returns
+        o_i, t_i = rel.observer == i, rel.target == i
+        mask = (o_i & (rel.target >= 0) & (rel.target < n)) ^ (t_i & (rel.observer >= 0) & (rel.observer < n))
+        parts += _measurement_residuals(np.array([i]), states, controls, landmarks, measurements, mask)
+    return _sum_squares(parts)
+
+
 _PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 

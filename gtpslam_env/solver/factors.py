@@ -608,10 +608,10 @@ def build_problem(
     if objective is None:
 
         def cost(s, u, lms):
-            return game_terms.potential(s, u, game, landmarks=lms, measurements=measurements)
+            return game_terms.potential_value(s, u, game, landmarks=lms, measurements=measurements)
     else:
 
         def cost(s, u, lms):
-            return game_terms.player_cost(objective, s, u, game, landmarks=lms, measurements=measurements)
+            return game_terms.player_cost_value(objective, s, u, game, landmarks=lms, measurements=measurements)
 
     return LeastSquaresProblem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)

@@ -229,7 +229,7 @@ def _landmark_change(old: np.ndarray | None, new: np.ndarray | None) -> float:
 def _player_costs(game, states, controls, landmarks, measurements) -> np.ndarray:
     return np.array(
         [
-            game_terms.player_cost(i, states, controls, game, landmarks=landmarks, measurements=measurements)
+            game_terms.player_cost_value(i, states, controls, game, landmarks=landmarks, measurements=measurements)
             for i in range(game.n_players)
         ]
     )
@@ -272,7 +272,7 @@ def solve_ibr(
         raise ValueError(f"order must be a permutation of the players 0..{n - 1}, got {order}")
     states, controls, lms = initial_arrays(game, initial, landmarks)
     _check_measurements(measurements, lms)
-    pot = game_terms.potential(states, controls, game, landmarks=lms, measurements=measurements)
+    pot = game_terms.potential_value(states, controls, game, landmarks=lms, measurements=measurements)
     potentials = [pot]
     history: list[BestResponseRecord] = []
     iterations = 0
@@ -286,7 +286,7 @@ def solve_ibr(
         for i in order:
             br = best_response(i, game, states, controls, lms, measurements, lm_options=lm_options, engine=engine)
             states, controls, lms = br.states, br.controls, br.landmarks
-            pot = game_terms.potential(states, controls, game, landmarks=lms, measurements=measurements)
+            pot = game_terms.potential_value(states, controls, game, landmarks=lms, measurements=measurements)
             iterations += br.iterations
             max_change = max(max_change, br.change)
             others = max(others, br.heading_change / heading_tol, br.control_change / control_tol)
@@ -436,7 +436,7 @@ class PotentialSolver:
         measurements = self.measurements
 
         def cost(s, u, lms):
-            return game_terms.potential(s, u, game, landmarks=lms, measurements=measurements)
+            return game_terms.potential_value(s, u, game, landmarks=lms, measurements=measurements)
 
         return cost
 

@@ -77,7 +77,7 @@ def nash_gap(
     costs = np.empty(n)
     best = np.empty(n)
     for i in range(n):
-        costs[i] = game_terms.player_cost(i, states, controls, game, landmarks=lms, measurements=measurements)
+        costs[i] = game_terms.player_cost_value(i, states, controls, game, landmarks=lms, measurements=measurements)
         best[i] = costs[i]
         for start in starts:
             s0, u0 = states.copy(), controls.copy()

@@ -448,7 +448,7 @@ def interleaved_fixed_point(
         potentials=(solution.potentials[0], state.cost),
         costs=np.array(
             [
-                game_terms.player_cost(i, states, controls, shifted, landmarks=lms, measurements=measurements)
+                game_terms.player_cost_value(i, states, controls, shifted, landmarks=lms, measurements=measurements)
                 for i in range(game.n_players)
             ]
         ),

@@ -158,3 +158,43 @@ def test_the_old_names_of_the_measurements_still_work_with_a_warning():
         assert problem.observations is problem.measurements
     with pytest.raises(AttributeError, match="no attribute 'Nope'"):
         game.Nope  # noqa: B018
+
+
+def _measurements_of_every_observer(g, states, landmarks, rng):
+    """Returns of every player (landmarks, others, odometry) concatenated, as an estimation game has."""
+    from gtpslam_env.measurements import OdometryReturns
+    from tests.helpers import random_measurements
+
+    parts = [random_measurements(g, states, landmarks, rng, observer=o) for o in range(g.n_players)]
+
+    def cat(cls, items, names):
+        return cls(*(np.concatenate([getattr(it, n) for it in items]) for n in names))
+
+    lm = cat(LandmarkReturns, [p.landmark_returns for p in parts], ("step", "observer", "landmark", "values", "std"))
+    rel = cat(RelativeReturns, [p.relative_returns for p in parts], ("step", "observer", "target", "values", "std"))
+    steps = np.arange(g.horizon)
+    odo = OdometryReturns(steps, np.zeros_like(steps), rng.normal(size=g.horizon) * 0.1, np.full(g.horizon, 0.05))
+    return game.Measurements(lm, rel, odo)
+
+
+@pytest.mark.parametrize("world", ["curved", "scenario"])
+def test_vectorised_objectives_equal_the_loops(world, scenario):
+    """``potential_value``/``player_cost_value`` (the solvers' objectives, pair terms in one call) equal
+    ``potential``/``player_cost`` with and without measurements, on a curved road with every term."""
+    from tests.helpers import curved_game, random_arrays
+
+    rng = np.random.default_rng(5)
+    g = curved_game() if world == "curved" else scenario.nominal_game
+    states, controls, landmarks = random_arrays(g, rng)
+    if world == "scenario":  # close pairs, so the proximity hinge is active
+        states[..., 0] = states[0, :, 0][None] + rng.normal(scale=3.0, size=states.shape[:2])
+    meas = _measurements_of_every_observer(g, states, landmarks, rng)
+    for kw in ({}, {"landmarks": landmarks, "measurements": meas}):
+        p = game.potential(states, controls, g, **kw)
+        assert game.potential_value(states, controls, g, **kw) == pytest.approx(p, rel=1e-12)
+        for i in range(g.n_players):
+            c = game.player_cost(i, states, controls, g, **kw)
+            assert game.player_cost_value(i, states, controls, g, **kw) == pytest.approx(c, rel=1e-12)
+    assert game.potential(states, controls, g, landmarks=landmarks, measurements=meas) > game.potential(
+        states, controls, g
+    )
