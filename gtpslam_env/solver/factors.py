@@ -290,7 +290,10 @@ class InteractionTerm(CustomTerm):
         self.b = np.array([p[1] for p in pairs], dtype=np.int64)
         involved = sorted(set(self.a.tolist()) | set(self.b.tolist()))
         self.variable_players = [p for p in involved if p in layout.players]
-        self._masks = {p: ((self.a == p)[:, None], (self.b == p)[:, None]) for p in self.variable_players}
+        # each pair's end in the slot order of variable_players (-1: a constant), for _pair_jacobians
+        slot = {p: v for v, p in enumerate(self.variable_players)}
+        self._slot_a = np.array([slot.get(int(p), -1) for p in self.a], dtype=np.int64)
+        self._slot_b = np.array([slot.get(int(p), -1) for p in self.b], dtype=np.int64)
         self._steps: list[int] = []
         for k in range(game.horizon + 1):
             slots = tuple(p for p in self.variable_players if k >= layout.first_step(p))
@@ -302,6 +305,19 @@ class InteractionTerm(CustomTerm):
     def factor_at(self, k: int) -> int | None:
         """The index in ``factors`` of step ``k``'s factor (``None``: no variable state at ``k``)."""
         return self._factor_of_step.get(k)
+
+    def _pair_jacobians(self, ha, hb, xa, xb) -> dict[int, np.ndarray]:
+        """Slot → ``(M, P, 3)`` tangent Jacobians of every pair's residual with respect to that
+        player's state, from the world-frame ``∂r/∂x_a``, ``∂r/∂x_b`` ``(M, P, 1, 3)``: one scatter of
+        each end's rows into a zeroed array (a pair's two ends are distinct), no pass per player."""
+        m, n_pairs = ha.shape[:2]
+        jac = np.zeros((len(self.variable_players) * n_pairs, m, 3))  # (slot, pair) major: whole-row copies
+        for ends, h, x in ((self._slot_a, ha, xa), (self._slot_b, hb, xb)):
+            pairs = np.flatnonzero(ends >= 0)
+            tangent = to_pose_tangent(h[:, pairs], x[:, pairs, 2])[..., 0, :]  # (M, pairs, 3)
+            jac[ends[pairs] * n_pairs + pairs] = tangent.transpose(1, 0, 2)
+        jac = jac.reshape(len(self.variable_players), n_pairs, m, 3).transpose(0, 2, 1, 3)
+        return {p: jac[v] for v, p in enumerate(self.variable_players)}  # each (M, P, 3)
 
     def _arrays_inputs(self, states, controls, landmarks):
         x = states.transpose(1, 0, 2)  # (K+1, N, 3)
@@ -317,10 +333,7 @@ class InteractionTerm(CustomTerm):
         sigma = self.game.sigma_interaction
         r = game_terms.interaction_residual(xa, xb, sigma)[..., 0]  # (M, P)
         ha, hb = game_terms.interaction_residual_jacobians(xa, xb, sigma)
-        ha = to_pose_tangent(ha, xa[..., 2])[..., 0, :]  # (M, P, 3)
-        hb = to_pose_tangent(hb, xb[..., 2])[..., 0, :]
-        jac = {p: ha * ma + hb * mb for p, (ma, mb) in self._masks.items()}
-        return r, jac
+        return r, self._pair_jacobians(ha, hb, xa, xb)
 
 
 class ProximityTerm(InteractionTerm):
@@ -348,10 +361,7 @@ class ProximityTerm(InteractionTerm):
         args = (g.proximity_length, g.proximity_width, g.sigma_proximity, angle)
         r = game_terms.proximity_residual(xa, xb, *args)[..., 0]  # (M, P)
         ha, hb = game_terms.proximity_residual_jacobians(xa, xb, *args)
-        ha = to_pose_tangent(ha, xa[..., 2])[..., 0, :]  # (M, P, 3)
-        hb = to_pose_tangent(hb, xb[..., 2])[..., 0, :]
-        jac = {p: ha * ma + hb * mb for p, (ma, mb) in self._masks.items()}
-        return r, jac
+        return r, self._pair_jacobians(ha, hb, xa, xb)
 
 
 class RoadTerm(CustomTerm):
