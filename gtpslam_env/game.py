@@ -55,6 +55,7 @@ affine in the state (the proximity hinge as on the straight road). With ``road_f
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -536,24 +537,24 @@ def _sum_squares(parts: list[np.ndarray]) -> float:
 
 
 def _measurement_residuals(
-    observers: np.ndarray,
+    owns: Callable[[np.ndarray], np.ndarray],
     states: np.ndarray,
     controls: np.ndarray,
     landmarks: np.ndarray | None,
     measurements: Measurements | None,
     relative: np.ndarray | None,
 ) -> list[np.ndarray]:
-    """The landmark and odometry returns of ``observers`` and the inter-vehicle returns selected by
-    the mask ``relative``, each type in one array call."""
+    """The landmark and odometry returns whose observers ``owns`` (a mask of an observer array) and
+    the inter-vehicle returns selected by the mask ``relative``, each type in one array call."""
     if measurements is None:
         return []
     parts = []
     lm = measurements.landmark_returns
     if landmarks is not None:
-        r = lm.select(np.isin(lm.observer, observers))
+        r = lm.select(owns(lm.observer))
         if len(r):
             parts.append(landmark_residual(states[r.observer, r.step], landmarks[r.landmark], r.values, r.std))
-    od = measurements.odometry.select(np.isin(measurements.odometry.observer, observers))
+    od = measurements.odometry.select(owns(measurements.odometry.observer))
     if len(od):
         parts.append(odometry_residual(controls[od.observer, od.step], od.values, od.std))
     rel = measurements.relative_returns.select(relative)
@@ -598,9 +599,12 @@ def potential_value(
     parts += _pair_terms(*_pairs(n), states, game)
     if measurements is not None:
         rel = measurements.relative_returns
-        players = np.arange(n)
-        mask = (rel.observer != rel.target) & np.isin(rel.observer, players) & np.isin(rel.target, players)
-        parts += _measurement_residuals(players, states, controls, landmarks, measurements, mask)
+
+        def owns(observer):
+            return (observer >= 0) & (observer < n)
+
+        mask = (rel.observer != rel.target) & owns(rel.observer) & owns(rel.target)
+        parts += _measurement_residuals(owns, states, controls, landmarks, measurements, mask)
     return _sum_squares(parts)
 
 
@@ -622,7 +626,7 @@ def player_cost_value(
         rel = measurements.relative_returns
         o_i, t_i = rel.observer == i, rel.target == i
         mask = (o_i & (rel.target >= 0) & (rel.target < n)) ^ (t_i & (rel.observer >= 0) & (rel.observer < n))
-        parts += _measurement_residuals(np.array([i]), states, controls, landmarks, measurements, mask)
+        parts += _measurement_residuals(lambda observer: observer == i, states, controls, landmarks, measurements, mask)
     return _sum_squares(parts)
 
 
