@@ -7,7 +7,8 @@ On the ``dense`` road (:mod:`gtpslam_env.scenarios`) with its first N vehicles
 
 - Nash solve: :func:`agents.solve_equilibrium` (IBR, the drivers' solve) of the true game;
 - the episode played by those drivers (:func:`agents.play_episode`, warm-started at that solve);
-- each estimator's ``estimate(log.problem())`` (after one warm-up call at the smallest N);
+- each estimator's ``estimate(log.problem())`` (after one warm-up call at the smallest N), wall
+  and CPU time (the process's; on a shared machine the CPU column is the one to compare);
 - an env step: the ParallelEnv stepped with zero yaw rates over one episode (no rendering), per step.
 
 Every time is the median over seeds; the ratio columns divide by the first N's time.
@@ -62,7 +63,9 @@ def measure(
     rows, warmed = [], False
     for n in vehicles:
         config = validate_config(first_vehicles(scenario, int(n)))
-        times: dict[str, list[float]] = {"nash": [], "env_step": [], **{spec: [] for spec, _ in built}}
+        times: dict[str, list[float]] = {"nash": [], "env_step": []}
+        for spec, _ in built:
+            times[spec], times[cpu_column(spec)] = [], []
         for seed in range(seeds):
             sc = make_scenario(config, seed)
             t0 = time.perf_counter()
@@ -73,18 +76,24 @@ def measure(
             for spec, est in built:
                 if not warmed:
                     est.estimate(problem)  # imports and caches
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 est.estimate(problem)
                 times[spec].append(time.perf_counter() - t0)
+                times[cpu_column(spec)].append(time.process_time() - c0)
             warmed = True
             times["env_step"].append(env_step_seconds(dict(config), seed))
         rows.append({"vehicles": int(n), **{k: float(np.median(v)) for k, v in times.items()}})
     return rows
 
 
+def cpu_column(spec: str) -> str:
+    """The row key of an estimator's CPU time."""
+    return f"{spec} CPU"
+
+
 def format_table(rows: Sequence[dict[str, float]], specs: Sequence[str]) -> str:
     """The printed table: times and ratios to the first row."""
-    columns = ["nash", *specs, "env_step"]
+    columns = ["nash", *specs, *(cpu_column(s) for s in specs), "env_step"]
     labels = {c: c + (" [ms]" if c == "env_step" else " [s]") for c in columns}
     head = f"{'N':>3} " + " ".join(f"{labels[c]:>22} {'x':>5}" for c in columns)
     lines = [head, "-" * len(head)]
