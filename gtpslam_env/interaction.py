@@ -37,6 +37,8 @@ class SeedInteraction:
     departures: np.ndarray | None = None  # (N,) [m], per vehicle
     equilibrium_gap: float | None = None  # [m], smallest gap of the open-loop equilibrium
     converged: bool | None = None  # the equilibrium's IBR converged
+    collision_pairs: tuple[tuple[int, int], ...] = ()  # the colliding pairs (i, j), i < j, of the played episode
+    collision_step: int | None = None  # the first step two vehicles touched (None: none did)
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,7 @@ class ScenarioInteraction:
     scenario: str
     drivers: str
     seeds: tuple[SeedInteraction, ...]
+    n_vehicles: int = 0  # the scenario's vehicles
 
     @property
     def solved(self) -> tuple[SeedInteraction, ...]:
@@ -62,24 +65,30 @@ class ScenarioInteraction:
         """Seeds with a collision between two drivers."""
         return sum(s.collided for s in self.seeds)
 
-    def summary(self) -> dict[str, float | int | str]:
-        """The printed row."""
-        d = self.departures
+    @property
+    def colliding_seeds(self) -> tuple[int, ...]:
+        """The seeds whose played episode had a collision (to replay them)."""
+        return tuple(s.seed for s in self.seeds if s.collided)
+
+    def summary(self) -> dict[str, Any]:
+        """The printed row (the equilibrium's figures are NaN when no seed was solved)."""
         solved = self.solved
+        d = self.departures if solved else np.full(1, np.nan)
         return {
             "scenario": self.scenario,
-            "vehicles": int(solved[0].departures.size),
+            "vehicles": int(self.n_vehicles),
             "seeds": len(solved),
             "played": len(self.seeds),
             "drivers": self.drivers,
             "smallest_gap": float(min(s.gap for s in self.seeds)),
-            "equilibrium_gap": float(min(s.equilibrium_gap for s in solved)),
+            "equilibrium_gap": float(min(s.equilibrium_gap for s in solved)) if solved else float("nan"),
             "departure_median": float(np.median(d)),
             "departure_max": float(d.max()),
             "lane_changes": float(np.mean([s.lane_changes for s in self.seeds])),
             "collisions": self.collisions,
             "off_road": sum(s.off_road for s in self.seeds),
             "converged": sum(bool(s.converged) for s in solved),
+            "colliding_seeds": list(self.colliding_seeds),
         }
 
 
@@ -143,15 +152,23 @@ def measure_seed(
         if drivers == "open-loop":  # the drivers' own solve, warm-started at this one (it certifies it)
             options["initial"] = (eq.states, eq.controls)
     log = agents.play_episode(config=dict(config), seed=seed, drivers=drivers, **options)
-    collided, off = _events(log, sc)
+    collided, pairs, off = episode_events(log, sc)
     return SeedInteraction(
         seed=int(seed),
         gap=smallest_gap(log.states, log.finish_steps),
         lane_changes=count_lane_changes(log.states, sc.lane_centers, road=sc.road),
         collided=collided,
-        off_road=off,
+        off_road=bool(off.any()),
+        collision_pairs=tuple(pairs),
+        collision_step=first_contact_step(log) if collided else None,
         **solved,
     )
+
+
+def first_contact_step(log) -> int | None:
+    """The first step at which two driving vehicles of an episode log touched (``None``: never)."""
+    _, steps = _contacts(log)
+    return int(steps.min()) if steps.size else None
 
 
 def _events(log, scenario) -> tuple[bool, bool]:
@@ -160,23 +177,33 @@ def _events(log, scenario) -> tuple[bool, bool]:
     return collided, bool(off.any())
 
 
-def episode_events(log, scenario) -> tuple[bool, list[tuple[int, int]], np.ndarray]:
-    """An episode's contacts, re-tested on its states while the vehicles drove: whether two vehicles
-    collided, the colliding pairs ``(i, j)`` (``i < j``) and which vehicles ``(N,)`` left the road."""
+def _contacts(log) -> tuple[np.ndarray, np.ndarray]:
+    """Every contact of two driving vehicles of an episode log: the pairs ``(C, 2)`` (``i < j``) and the
+    steps ``(C,)``, re-tested on its states (:func:`gtpslam_env.simulation.rectangles_overlap`)."""
     from gtpslam_env.simulation import VEHICLE_LENGTH, VEHICLE_WIDTH, rectangles_overlap
 
     states = log.states
     n, k1 = states.shape[:2]
     last = np.where(log.finish_steps < 0, k1 - 1, log.finish_steps)
-    steps = np.arange(k1)
-    driving = steps[None, :] <= last[:, None]  # (N, K+1)
-    off = np.any(scenario.road.off_road(states) & driving, axis=1)
     i, j = np.triu_indices(n, 1)
-    both = driving[i] & driving[j]
+    both = np.arange(k1)[None, :] <= np.minimum(last[i], last[j])[:, None]
     d = np.hypot(*(states[i, :, :2] - states[j, :, :2]).transpose(2, 0, 1))
     pi, kk = np.nonzero(both & (d < np.hypot(VEHICLE_LENGTH, VEHICLE_WIDTH)))
-    hit = rectangles_overlap(states[i[pi], kk], states[j[pi], kk], VEHICLE_LENGTH, VEHICLE_WIDTH) if pi.size else []
-    pairs = sorted({(int(i[p]), int(j[p])) for p in pi[np.asarray(hit, dtype=bool)]}) if pi.size else []
+    if not pi.size:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    hit = np.asarray(rectangles_overlap(states[i[pi], kk], states[j[pi], kk], VEHICLE_LENGTH, VEHICLE_WIDTH), bool)
+    return np.stack([i[pi[hit]], j[pi[hit]]], axis=1), kk[hit]
+
+
+def episode_events(log, scenario) -> tuple[bool, list[tuple[int, int]], np.ndarray]:
+    """An episode's contacts, re-tested on its states while the vehicles drove: whether two vehicles
+    collided, the colliding pairs ``(i, j)`` (``i < j``) and which vehicles ``(N,)`` left the road."""
+    states = log.states
+    k1 = states.shape[1]
+    last = np.where(log.finish_steps < 0, k1 - 1, log.finish_steps)
+    driving = np.arange(k1)[None, :] <= last[:, None]  # (N, K+1)
+    off = np.any(scenario.road.off_road(states) & driving, axis=1)
+    pairs = sorted({(int(a), int(b)) for a, b in _contacts(log)[0]})
     return bool(pairs), pairs, off
 
 
@@ -190,7 +217,8 @@ def measure(
 ) -> ScenarioInteraction:
     """The interaction figures of ``scenario`` over ``seeds`` (a count: seeds 0…N−1, or the seeds);
     ``drivers``: of the played episodes (``None``: the scenario's default); ``played``: more seeds
-    only played and scored for gaps and collisions (no equilibrium solves)."""
+    (a count: seeds 0…M−1, or the seeds) only played and scored for gaps and collisions (no
+    equilibrium solves). ``seeds=0`` (or empty) with ``played``: only play."""
     cfg = validate_config({**(config or {}), "scenario": scenario})
     drivers = drivers or SCENARIOS[scenario].drivers
 
@@ -201,7 +229,9 @@ def measure(
     rows = [measure_seed(cfg, s, drivers, **solver_options) for s in seed_list]
     extra = [s for s in as_list(played) if s not in seed_list]
     rows += [measure_seed(cfg, s, drivers, solve=False, **solver_options) for s in extra]
-    return ScenarioInteraction(scenario, drivers, tuple(rows))
+    if not rows:
+        raise ValueError(f"scenario {scenario!r}: no seeds to solve or play (seeds={seeds!r}, played={played!r})")
+    return ScenarioInteraction(scenario, drivers, tuple(rows), n_vehicles=len(cfg["start_lanes"]))
 
 
 def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
@@ -215,7 +245,23 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
         lines.append(
             f"{r['scenario']:<11} {r['vehicles']:>3} {r['seeds']:>5} {r['played']:>6} {r['drivers']:<9} "
             f"{r['smallest_gap']:>8.2f} "
-            f"{r['equilibrium_gap']:>7.2f} {r['departure_median']:>8.2f} {r['departure_max']:>8.2f} "
+            f"{_figure(r['equilibrium_gap'], 7)} {_figure(r['departure_median'], 8)} {_figure(r['departure_max'], 8)} "
             f"{r['lane_changes']:>8.1f} {r['collisions']:>8} {r['off_road']:>8} {r['converged']:>5}"
         )
     return "\n".join(lines)
+
+
+def _figure(value: float, width: int) -> str:
+    """``value`` to two decimals in ``width`` characters, ``-`` for NaN (not solved)."""
+    return f"{'-':>{width}}" if np.isnan(value) else f"{value:>{width}.2f}"
+
+
+def format_collisions(result: ScenarioInteraction) -> str:
+    """One line naming the seeds that collided, the pairs and the first contact step (to replay them)."""
+    hits = [s for s in result.seeds if s.collided]
+    if not hits:
+        return f"{result.scenario}: no collision in {len(result.seeds)} played seeds"
+    parts = [
+        f"{s.seed} ({', '.join(f'{i}-{j}' for i, j in s.collision_pairs)} at step {s.collision_step})" for s in hits
+    ]
+    return f"{result.scenario}: collided in seeds " + "; ".join(parts)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 from gtpslam_env.cli import register
-from gtpslam_env.interaction import format_table, measure
+from gtpslam_env.interaction import format_collisions, format_table, measure
 from gtpslam_env.scenarios import names as scenario_names
 
 
@@ -16,15 +16,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("names", nargs="*", metavar="NAME", help=f"scenarios (default all: {', '.join(scenario_names())})")
     from gtpslam_env.cli import config_argument
 
-    p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 (default 5)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=5,
+        help="solve and play seeds first-seed..first-seed+N-1 (default 5; 0 with --collision-seeds: only play)",
+    )
     p.add_argument("--config", type=config_argument, default=None, help="config overrides on top of each scenario")
     p.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     p.add_argument(
         "--collision-seeds",
-        type=int,
+        type=seed_list,
         default=None,
-        help="play seeds first-seed..first-seed+M-1 for the gaps and collisions (default: --seeds); "
-        "those beyond --seeds are only played, not solved",
+        metavar="M|SEEDS",
+        help="also play these seeds for the gaps and collisions: a count M (seeds first-seed..first-seed+M-1) "
+        "or a comma-separated list of seeds and ranges (e.g. 12,57 or 40-59); those not in --seeds are only "
+        "played, not solved. The colliding seeds are printed below the table",
     )
     p.add_argument(
         "--drivers",
@@ -41,6 +48,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def seed_list(text: str) -> int | list[int]:
+    """``--collision-seeds``: a count ``M`` (an int) or a list of seeds and inclusive ranges ``a-b``."""
+    text = text.strip()
+    if text.isdigit():
+        return int(text)
+    seeds: list[int] = []
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()) or (sep and int(hi) < int(lo)):
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: expected a count M or comma-separated seeds and ranges a-b (a <= b), e.g. 12,57,40-59"
+            )
+        seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    return sorted(set(seeds))
+
+
 def run(args: argparse.Namespace) -> int:
     """Print the interaction table of the named scenarios."""
     from gtpslam_env.config import ConfigError
@@ -49,16 +72,21 @@ def run(args: argparse.Namespace) -> int:
     unknown = [n for n in chosen if n not in scenario_names()]
     if unknown:
         raise ConfigError(f"unknown scenario {unknown[0]!r}: expected one of {', '.join(scenario_names())}")
-    if args.seeds < 1:
-        raise ConfigError(f"--seeds {args.seeds}: expected an integer >= 1")
+    if args.seeds < 0 or (args.seeds == 0 and (args.collision_seeds is None or args.aggressive is not None)):
+        raise ConfigError(f"--seeds {args.seeds}: expected an integer >= 1 (0 only with --collision-seeds: only play)")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     if args.aggressive is not None:
         return _avoidance(chosen, args, seeds)
-    played = None if args.collision_seeds is None else range(args.first_seed, args.first_seed + args.collision_seeds)
-    rows = []
+    played = args.collision_seeds
+    if isinstance(played, int):
+        played = range(args.first_seed, args.first_seed + played)
+    results = []
     for name in chosen:
-        rows.append(measure(name, seeds, config=args.config, drivers=args.drivers, played=played).summary())
-        print(format_table(rows[-1:]) if len(rows) == 1 else format_table(rows[-1:]).splitlines()[-1], flush=True)
+        results.append(measure(name, seeds, config=args.config, drivers=args.drivers, played=played))
+        table = format_table([results[-1].summary()])
+        print(table if len(results) == 1 else table.splitlines()[-1], flush=True)
+    for result in results:
+        print(format_collisions(result))
     return 0
 
 

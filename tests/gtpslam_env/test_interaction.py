@@ -56,9 +56,51 @@ def test_the_scenario_command_prints_a_row(capsys):
     assert main(["scenario", "highway", "--seeds", "1", "--collision-seeds", "2", "--config", '{"horizon": 20}']) == 0
     out = capsys.readouterr().out.splitlines()
     assert "dep med" in out[0]
-    row = out[-1].split()
+    row = out[2].split()
     assert row[:5] == ["highway", "4", "1", "2", "open-loop"]  # scenario, N, seeds solved, played, drivers
     assert int(row[-3]) == 0  # no collision in the first 20 steps of the default world
+    assert out[-1] == "highway: no collision in 2 played seeds"
+
+
+def test_the_scenario_command_plays_a_list_of_seeds_without_solving(capsys):
+    cmd = ["scenario", "highway", "--seeds", "0", "--collision-seeds", "3,0-1", "--config", '{"horizon": 10}']
+    assert main(cmd) == 0
+    out = capsys.readouterr().out.splitlines()
+    row = out[2].split()
+    assert row[:5] == ["highway", "4", "0", "3", "open-loop"]  # none solved, seeds 0, 1, 3 played
+    assert row[6:9] == ["-", "-", "-"]  # no equilibrium figures without a solve
+    assert out[-1] == "highway: no collision in 3 played seeds"
+
+
+def test_collision_seeds_are_a_count_or_seeds_and_ranges():
+    import argparse
+
+    from gtpslam_env.cli.scenario import seed_list
+
+    assert seed_list("100") == 100
+    assert seed_list("57,12,40-42,12") == [12, 40, 41, 42, 57]
+    for bad in ("3-1", "a", "1,,2", "-4"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected a count M"):
+            seed_list(bad)
+
+
+def test_the_colliding_seeds_are_named_with_their_pairs_and_first_contact():
+    from types import SimpleNamespace
+
+    s = np.zeros((3, 4, 3))
+    s[:, :, 0] = [[0.0, 10.0, 20.0, 30.0], [50.0, 40.0, 21.0, 40.0], [100.0, 100.0, 100.0, 100.0]]
+    log = SimpleNamespace(states=s, finish_steps=np.array([-1, -1, -1]))
+    assert interaction.first_contact_step(log) == 2
+    assert interaction.first_contact_step(SimpleNamespace(states=s, finish_steps=np.array([1, -1, -1]))) is None
+    row = dict(gap=1.0, lane_changes=0, off_road=False)
+    seeds = (
+        interaction.SeedInteraction(seed=4, collided=False, **row),
+        interaction.SeedInteraction(seed=9, collided=True, collision_pairs=((0, 1), (2, 5)), collision_step=2, **row),
+    )
+    result = interaction.ScenarioInteraction("dense", "feedback", seeds, n_vehicles=3)
+    assert result.colliding_seeds == (9,)
+    assert result.summary()["colliding_seeds"] == [9]
+    assert interaction.format_collisions(result) == "dense: collided in seeds 9 (0-1, 2-5 at step 2)"
 
 
 def test_the_scenario_command_rejects_an_unknown_name(capsys):
