@@ -83,6 +83,8 @@ class FeedbackNash:
             distance (0: never; see the module docstring) ...
         relinearise_distance: ... and closer than this [m].
         relinearise_horizon: the re-linearised window [steps].
+        relinearise_iterations: iLQGames iterations per re-linearised step (default 1, the single
+            step; more roll the window's strategies out again and re-approximate along them).
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
         road_edges: ``(y_min, y_max)``; a nominal start outside is an error (straight roads).
@@ -107,6 +109,7 @@ class FeedbackNash:
         relinearise_ratio: float = 0.85,
         relinearise_distance: float = 8.0,
         relinearise_horizon: int = 20,
+        relinearise_iterations: int = 1,
         **solver_options: Any,
     ) -> None:
         from agents.nash import solve_equilibrium
@@ -124,6 +127,13 @@ class FeedbackNash:
         self.relinearise_ratio = float(relinearise_ratio)
         self.relinearise_distance = float(relinearise_distance)
         self.relinearise_horizon = int(relinearise_horizon)
+        if (
+            isinstance(relinearise_iterations, bool)
+            or not isinstance(relinearise_iterations, int)
+            or relinearise_iterations < 1
+        ):
+            raise ValueError(f"relinearise_iterations must be an integer >= 1, got {relinearise_iterations!r}")
+        self.relinearise_iterations = int(relinearise_iterations)
 
         nominal = np.asarray(nominal_initial_states, dtype=float)
         self.seed = seed
@@ -308,8 +318,6 @@ class FeedbackNash:
             for s in (g.sigma_lane, g.sigma_heading, g.sigma_control)
         ]
         z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]  # (M, I, 3I, 3I)
-        dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
-        zeta_end = (z_end @ dev_end)[..., 0]
         road = None
         if g.road:
             road = (g.road_low[idx][:, t].transpose(1, 0, 2), g.road_high[idx][:, t].transpose(1, 0, 2), g.sigma_road)
@@ -319,20 +327,35 @@ class FeedbackNash:
                 "frames": g.road_frames[idx][:, t].transpose(1, 0, 2, 3),  # (M, I, T+1, 3)
                 "control_ref": g.control_ref[idx][:, t[:, :-1]].transpose(1, 0, 2),  # (M, I, T)
             }
-        lq = lq_approximation_batch(
-            x,
-            u,
-            lane,
-            *sigmas,
-            speed,
-            g.dt,
-            g.sigma_interaction if g.interactions else None,
-            road=road,
-            proximity=stage_proximity(g),
-            **frames,
-        )
-        window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False)
-        return window.alpha[:, 0]
+        total = np.zeros((m, idx.size))
+        for iteration in range(self.relinearise_iterations):
+            dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
+            zeta_end = (z_end @ dev_end)[..., 0]
+            lq = lq_approximation_batch(
+                x,
+                u,
+                lane,
+                *sigmas,
+                speed,
+                g.dt,
+                g.sigma_interaction if g.interactions else None,
+                road=road,
+                proximity=stage_proximity(g),
+                **frames,
+            )
+            window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False)
+            total += window.alpha[:, 0]
+            if iteration + 1 == self.relinearise_iterations:
+                break
+            # the next iLQGames iterate: the window's strategies rolled out from the same first state
+            x_next, u_next = x.copy(), np.empty_like(u)
+            for k in range(length):
+                dev = state_deviation(x_next[:, :, k], x[:, :, k]).reshape(m, -1, 1)
+                step_u = u[:, :, k] - (window.P[:, k] @ dev)[..., 0] - window.alpha[:, k]
+                u_next[:, :, k] = np.clip(step_u, -self.max_yaw_rate, self.max_yaw_rate)
+                x_next[:, :, k + 1] = dynamics.step(x_next[:, :, k], u_next[:, :, k], speed, g.dt)
+            x, u = x_next, u_next
+        return total
 
     def control(
         self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None

@@ -345,3 +345,28 @@ def test_batched_opponents_look_up_each_seed_with_driver_variation():
     first, second = opponents.strategies
     assert first is not second and not opponents._shared
     assert first is feedback_strategies(scenarios[0]) and second is feedback_strategies(scenarios[1])
+
+
+@pytest.mark.slow
+def test_iterated_re_linearisation_converges_towards_the_re_solve():
+    """``relinearise_iterations``: more iLQGames iterations per re-linearised step settle (3 and 5 agree
+    to 2e-4 rad/s) and, for a vehicle displaced to 4 m of a neighbour, bring every action closer to the
+    open-loop re-solve from the displaced states than the single step does (measured: 4.1e-3 rad/s
+    with one iteration, 8.9e-4 with three). One iteration is the default law."""
+    scenario = make_scenario(validate_config(), 0)
+    default = feedback_strategies(scenario)
+    one, three, five = (
+        FeedbackNash(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_iterations=n)
+        for n in (1, 3, 5)
+    )
+    k, states = 30, default.solution.states[:, 30].copy()
+    states[0] += [-7.0, 3.0, 0.0]
+    game = default.game
+    sub = replace(game, lane_targets=game.lane_targets[:, k:], initial_states=states)
+    resolved = agents.solve_equilibrium(sub).controls[:, 0]
+    np.testing.assert_array_equal(one.controls(k, states), default.controls(k, states))
+    error = {n: np.abs(fb.controls(k, states) - resolved).max() for n, fb in ((1, one), (3, three), (5, five))}
+    assert error[3] < 0.5 * error[1]
+    assert np.abs(three.controls(k, states) - five.controls(k, states)).max() < 2e-4
+    with pytest.raises(ValueError, match="relinearise_iterations must be an integer >= 1, got 0"):
+        FeedbackNash(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_iterations=0)
