@@ -26,7 +26,10 @@ coupled recursion with its affine terms is run back to the current step with the
 value Hessian ``Z`` as terminal cost, and its first affine term ``α_k`` corrects the action:
 ``u_k = û_k − (α_k − ᾱ_k)``, where ``ᾱ_k`` is the same step taken from the nominal (so that
 nothing changes when nobody deviates). It costs about 2 ms per re-linearised step and none
-otherwise. Whatever the deviation, the action is clipped to ``±max_yaw_rate``. A vehicle
+otherwise. ``relinearise_iterations`` > 1 (opt-in; default 1) iterates that step: the window's
+strategies are rolled out again from the same first state, the game re-approximated along them,
+and the first affine terms summed, so the correction converges towards the window game's
+equilibrium (each iteration costs one more step). Whatever the deviation, the action is clipped to ``±max_yaw_rate``. A vehicle
 that has left the game (crashed, off the road) is dropped: its deviation is left out of the
 others' feedback and of the re-linearised game. Past the horizon the action is 0.
 
@@ -443,7 +446,7 @@ class NashFeedbackAgent:
     limited vehicle sensing range every vehicle counts as driving. Returns a ``(1,)`` float32.
 
     Options (``config["opponent_options"]``): ``method`` (``"ibr"`` or ``"potential"``),
-    ``relinearise_ratio``, ``relinearise_distance``, ``relinearise_horizon`` (see
+    ``relinearise_ratio``, ``relinearise_distance``, ``relinearise_horizon``, ``relinearise_iterations`` (see
     :class:`FeedbackNash`) and the solver's options; a bad one raises
     :class:`~gtpslam_env.config.ConfigError` at reset.
     """
