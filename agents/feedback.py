@@ -30,8 +30,8 @@ otherwise. ``relinearise_iterations`` > 1 (opt-in; default 1) iterates that step
 strategies are rolled out again from the same first state, the game re-approximated along them,
 and the first affine terms summed, so the correction converges towards the window game's
 equilibrium (each iteration costs one more step). Whatever the deviation, the action is clipped
-to ``±max_yaw_rate``. A vehicle that has left the game (crashed, off the road) is dropped: its deviation is left out of the
-others' feedback and of the re-linearised game. Past the horizon the action is 0.
+to ``±max_yaw_rate``. A vehicle that has left the game (crashed, off the road) is dropped: its
+deviation is left out of the others' feedback and of the re-linearised game. Past the horizon the action is 0.
 
 Errors. A scenario whose equilibrium cannot be solved (IBR not converged, a nominal start
 off the road) or whose Riccati recursion stays singular after regularisation raises
