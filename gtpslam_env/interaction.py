@@ -246,7 +246,8 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
             f"{r['scenario']:<11} {r['vehicles']:>3} {r['seeds']:>5} {r['played']:>6} {r['drivers']:<9} "
             f"{r['smallest_gap']:>8.2f} "
             f"{_figure(r['equilibrium_gap'], 7)} {_figure(r['departure_median'], 8)} {_figure(r['departure_max'], 8)} "
-            f"{r['lane_changes']:>8.1f} {r['collisions']:>8} {r['off_road']:>8} {r['converged']:>5}"
+            f"{r['lane_changes']:>8.1f} {r['collisions']:>8} {r['off_road']:>8} "
+            f"{r['converged'] if r['seeds'] else '-':>5}"
         )
     return "\n".join(lines)
 

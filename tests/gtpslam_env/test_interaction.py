@@ -68,7 +68,7 @@ def test_the_scenario_command_plays_a_list_of_seeds_without_solving(capsys):
     out = capsys.readouterr().out.splitlines()
     row = out[2].split()
     assert row[:5] == ["highway", "4", "0", "3", "open-loop"]  # none solved, seeds 0, 1, 3 played
-    assert row[6:9] == ["-", "-", "-"]  # no equilibrium figures without a solve
+    assert row[6:9] == ["-", "-", "-"] and row[-1] == "-"  # no equilibrium figures without a solve
     assert out[-1] == "highway: no collision in 3 played seeds"
 
 
