@@ -137,3 +137,14 @@ def test_dense_drivers_depart_from_their_plans_without_touching():
     assert np.median(d) > 2.0
     assert interaction.smallest_gap(eq.states) > 3.0
     assert not sc.road.off_road(eq.states).any()
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True, raises=AssertionError, reason="dense seeds 41 and 95 collide (vehicles 7 and 10), see the docs"
+)
+def test_dense_seeds_41_and_95_do_not_collide():
+    """The suite's bar (at most 1 of 100 seeds with a collision) fails on dense by these two seeds of
+    0-99, both the weave of vehicles 7 and 10; strict, so it reports when a change gets them by."""
+    result = interaction.measure("dense", 0, played=[41, 95])
+    assert [(s.seed, s.collision_pairs) for s in result.seeds if s.collided] == []
