@@ -5,6 +5,7 @@ The benchmark's episodes and the estimator tests come from :func:`play_episode`.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,8 @@ def play_episode(
     (:class:`agents.feedback.FeedbackNash`, solved once per scenario content from the
     nominal starts and cached across seeds) on the true states, which corrects the
     process noise and the start perturbation. ``config``: environment overrides;
-    ``seed``: the episode's seed.
+    ``seed``: the episode's seed. The log records ``drivers`` (:attr:`EpisodeLog.drivers`), so
+    its problem tells the estimators the driver model.
     """
     import gtpslam_env
 
@@ -61,12 +63,12 @@ def play_episode(
                 u = strategies.controls(k, env.state(), active, seed=seed)
                 observations, *_ = env.step({a: np.array([u[index[a]]], dtype=np.float32) for a in env.agents})
                 k += 1
-            return env.episode_log
+            return replace(env.episode_log, drivers=drivers)
         plan = NashPlan(env.scenario.true_game, method=method, **solver_options)
         players = {agent: NashAgent(plan, i) for i, agent in enumerate(env.possible_agents)}
         while env.agents:
             actions = {agent: players[agent](observations[agent]) for agent in env.agents}
             observations, *_ = env.step(actions)
-        return env.episode_log
+        return replace(env.episode_log, drivers=drivers)
     finally:
         env.close()

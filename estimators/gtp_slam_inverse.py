@@ -288,7 +288,7 @@ class GTPSLAMInverseOptions:
     starts: Literal["conditional", "value", "free"] = "conditional"
     max_iterations: int = 100  # per LM solve of step (a)
     model: Literal["actual", "plan-deviation"] = "actual"  # step (a)'s estimation model (see gtp-slam)
-    drivers: Literal["open-loop", "feedback"] = "open-loop"  # plan-deviation: the told driver model
+    drivers: Literal["open-loop", "feedback"] | None = None  # plan-deviation: the driver model; None: the problem's
     process_std: tuple[float, float, float] | None = None  # plan-deviation: σ_w per step; None: the world's default
 
     def __post_init__(self) -> None:

@@ -47,6 +47,7 @@ from gtpslam_env.solver.covariance import MarginalCovariances, covariance_diagno
 from gtpslam_env.solver.lm import LMResult, levenberg_marquardt
 from gtpslam_env.solver.lq import SingularRiccatiError, feedback_nash_gains, lq_approximation, state_deviation
 from gtpslam_env.solver.plan_deviation import (
+    DRIVER_MODELS,
     DriverModelError,
     Plan,
     build_deviation_problem,
@@ -249,14 +250,32 @@ def check_model_options(options) -> None:
     :class:`EstimatorError` naming the value)."""
     if options.model not in MODELS:
         raise ValueError(f"model must be one of {', '.join(MODELS)}, got {options.model!r}")
-    try:
-        check_driver_model(options.drivers)
-    except DriverModelError as exc:
-        raise ValueError(str(exc)) from exc
+    if options.drivers is not None:
+        try:
+            check_driver_model(options.drivers)
+        except DriverModelError as exc:
+            raise ValueError(str(exc)) from exc
     if options.process_std is not None:
         s = np.asarray(options.process_std, dtype=float)
         if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s < 0):
             raise ValueError(f"process_std must be three finite numbers >= 0 (x, y, θ), got {options.process_std!r}")
+
+
+def told_driver_model(problem: Problem, drivers: str | None, process_noise_std) -> tuple[str, np.ndarray]:
+    """The driver model the estimate assumes: ``drivers`` and ``process_noise_std`` if given (an
+    estimator option), else what ``problem`` tells (:attr:`Problem.drivers`,
+    :attr:`Problem.process_noise_std`), else open loop and :func:`default_process_std`.
+    :class:`EstimatorError` naming a drivers kind the model cannot represent."""
+    kind = drivers if drivers is not None else problem.drivers if problem.drivers is not None else DRIVER_MODELS[0]
+    try:
+        kind = check_driver_model(kind)
+    except DriverModelError as exc:
+        told = "the estimator's option" if drivers is not None else "the problem's drivers"
+        raise EstimatorError(f"model 'plan-deviation': {told}: {exc}") from exc
+    if process_noise_std is None:
+        process_noise_std = problem.process_noise_std
+    std = default_process_std() if process_noise_std is None else np.asarray(process_noise_std, dtype=float)
+    return kind, std
 
 
 def plan_deviation_estimate(problem: Problem, options, *, plan_solver: str, default_order=None, **ibr) -> Estimate:
@@ -267,10 +286,11 @@ def plan_deviation_estimate(problem: Problem, options, *, plan_solver: str, defa
     told game from their starts, ``ibr_rounds`` (the certificate's), and
     :func:`plan_deviation_extra` in ``extra`` (with ``covariance_time``/``covariance_issue``
     when ``covariances``)."""
+    drivers, process_noise_std = told_driver_model(problem, options.drivers, options.process_std)
     result = solve_plan_deviation(
         problem,
-        drivers=options.drivers,
-        process_noise_std=options.process_std,
+        drivers=drivers,
+        process_noise_std=process_noise_std,
         plan_solver=plan_solver,
         lm=LMOptions(max_iterations=options.max_iterations),
         start_tol=options.start_tol,
@@ -278,7 +298,8 @@ def plan_deviation_estimate(problem: Problem, options, *, plan_solver: str, defa
         covariances=options.covariances,
         **ibr,
     )
-    extra = plan_deviation_extra(result, options.drivers)
+    extra = plan_deviation_extra(result, drivers)
+    extra["process_std"] = [float(v) for v in process_noise_std]
     if default_order is not None:
         order = ibr.get("order")
         extra["order"] = list(order) if order is not None else list(default_order)

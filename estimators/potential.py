@@ -29,7 +29,7 @@ class PotentialOptions:
     start_iterations: int = 8
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
     model: Literal["actual", "plan-deviation"] = "actual"  # the estimation model (see gtp-slam)
-    drivers: Literal["open-loop", "feedback"] = "open-loop"  # plan-deviation: the told driver model
+    drivers: Literal["open-loop", "feedback"] | None = None  # plan-deviation: the driver model; None: the problem's
     process_std: tuple[float, float, float] | None = None  # plan-deviation: σ_w per step; None: the world's default
 
     def __post_init__(self) -> None:

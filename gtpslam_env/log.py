@@ -38,6 +38,9 @@ class EpisodeLog:
     ``odometry``: with ``ego_odometry_std`` set, each vehicle's applied yaw rates
     ``u_0 … u_{f−1}`` (the steps it drove, ``f`` its finish step) plus Gaussian noise of
     that σ; empty otherwise.
+    ``drivers``: how the vehicles were driven (``"open-loop"``, ``"feedback"``: the driver
+    model :meth:`problem` tells an estimator), ``None`` if the recorder did not say (a log
+    of scripted or RL agents, or a file written before it was recorded).
     """
 
     config: dict[str, Any]
@@ -53,6 +56,7 @@ class EpisodeLog:
     nominal_game: Game
     finish_steps: np.ndarray  # (N,) int
     odometry: OdometryReturns = field(default_factory=empty_odometry_returns)
+    drivers: str | None = None  # how the vehicles were driven (agents.play_episode's drivers); None: not recorded
 
     @property
     def n_vehicles(self) -> int:
@@ -90,7 +94,8 @@ class EpisodeLog:
         told nominal, its own is not hidden from itself); every other vehicle's
         start is a prior around its nominal start (config ``start_offsets``, ``start_lanes``)
         with σ ``initial_state_std``, unless ``known_initial_states`` is ``"all"`` (every start
-        known). Only the landmarks the observer measured appear, re-indexed ``0 … M−1``
+        known). The drivers' model is told: how they drive (:attr:`drivers`) and the
+        simulator's process noise σ (config ``process_noise_std``). Only the landmarks the observer measured appear, re-indexed ``0 … M−1``
         (:attr:`Problem.landmark_ids` maps them back to the log's ids).
         """
         observer = self._observer(observer)
@@ -111,6 +116,8 @@ class EpisodeLog:
             landmark_ids=ids,
             last_sensed_steps=last,
             road=make_road(self.config),
+            drivers=self.drivers,
+            process_noise_std=np.array(self.config["process_noise_std"], dtype=float),
         )
 
     def oracle_problem(self, observer: int | None = None) -> Problem:
@@ -155,6 +162,7 @@ class EpisodeLog:
         nominal_game: Game,
         finish_steps: np.ndarray | None = None,
         odometry: OdometryReturns | None = None,
+        drivers: str | None = None,
     ) -> EpisodeLog:
         """A log of the first ``K = controls.shape[1]`` steps (games cut to match);
         ``finish_steps`` defaults to every vehicle driving to the end, ``odometry`` to none
@@ -176,6 +184,7 @@ class EpisodeLog:
             nominal_game=cut_game(nominal_game, steps),
             finish_steps=finish.copy(),
             odometry=empty_odometry_returns() if odometry is None else odometry,
+            drivers=drivers,
         )
 
     # --- persistence ------------------------------------------------------------------

@@ -7,6 +7,8 @@ interrupted save never leaves a half-written log. :func:`read` checks the schema
 every shape and dtype; a truncated, corrupted or foreign file raises :class:`LogFormatError`.
 :meth:`gtpslam_env.log.EpisodeLog.save` and ``EpisodeLog.load`` call them.
 
+The header may name how the vehicles were driven (``drivers``, e.g. ``"open-loop"``; optional
+in every version: a file without it reads as ``drivers=None``, not recorded).
 Schema versions: 3 (current) adds a curved road's frames to the games (``road_frames``,
 ``control_ref``: present when the config's ``road_shape`` is not straight, and required then);
 2 added the odometry returns and made ``finish_steps`` mandatory. Version-2 files are version-3
@@ -42,6 +44,8 @@ def write(log: Any, path: str | os.PathLike) -> Path:
     path = Path(path)
     arrays = _arrays(log)
     header = {"schema": SCHEMA, "version": SCHEMA_VERSION, "config": log.config, "seed": log.seed}
+    if getattr(log, "drivers", None) is not None:  # optional: files without it read as "not recorded"
+        header["drivers"] = log.drivers
     arrays["header"] = np.array(json.dumps(header))
     with atomic_open(path, "wb") as fh:
         np.savez_compressed(fh, **arrays)
@@ -150,6 +154,7 @@ def _fields(header: dict[str, Any], a: dict[str, np.ndarray]) -> dict[str, Any]:
     return {
         "config": config,
         "seed": header.get("seed"),
+        "drivers": _drivers(header.get("drivers")),
         "dt": float(config["dt"]),
         "states": states,
         "controls": controls,
@@ -162,6 +167,13 @@ def _fields(header: dict[str, Any], a: dict[str, np.ndarray]) -> dict[str, Any]:
         "finish_steps": finish,
         "odometry": odometry,
     }
+
+
+def _drivers(value: Any) -> str | None:
+    """The header's optional ``drivers`` (how the episode's vehicles were driven), ``None`` if absent."""
+    if value is None or isinstance(value, str):
+        return value
+    raise ValueError(f"header drivers must be a string, got {value!r}")
 
 
 _KIND_NAMES = {np.floating: "a float dtype", np.integer: "an integer dtype", np.str_: "a string dtype"}

@@ -40,6 +40,12 @@ class Problem:
     - ``road``: the road description (:mod:`gtpslam_env.road`: a :class:`~gtpslam_env.road.StraightRoad`
       or :class:`~gtpslam_env.road.RingRoad`) the game's lane targets and road frames refer to; a
       straight-road estimator may ignore it (its game has no frames there).
+    - ``drivers``: how the drivers drive their plans (``"open-loop"``: replayed; ``"feedback"``:
+      their feedback Nash strategy; :data:`gtpslam_env.benchmark.presets.DRIVERS`), ``None`` if
+      not told (a log that did not record it). ``process_noise_std`` ``(3,)``: the world's
+      per-step process noise σ (x [m], y [m], θ [rad]), ``None`` if not told. The
+      plan-deviation model (:mod:`estimators.plan_deviation`) reads both, so that it does not
+      rely on defaults that may not match the world; a kind it cannot represent raises.
     """
 
     game: Game
@@ -51,6 +57,8 @@ class Problem:
     last_sensed_steps: np.ndarray  # (N,) int
     objectives: str = "nominal"  # "nominal" (the others' told objectives) | "true" (an oracle's problem)
     road: Road | None = None  # the road description (gtpslam_env.road); None: the straight road of the game
+    drivers: str | None = None  # the drivers' model: how they drive their plans; None: not told
+    process_noise_std: np.ndarray | None = None  # (3,) the world's per-step process noise σ; None: not told
 
     @property
     def n_players(self) -> int:

@@ -9,7 +9,7 @@ import pytest
 import agents
 import estimators
 from estimators.base import EstimatorError
-from estimators.plan_deviation import solve_plan_deviation
+from estimators.plan_deviation import default_process_std, solve_plan_deviation, told_driver_model
 from gtpslam_env.metrics import rmse
 from gtpslam_env.solver import LMOptions, nash_gap, solve_potential
 from gtpslam_env.solver.plan_deviation import (
@@ -150,6 +150,32 @@ def open_loop():
 def feedback():
     log = agents.play_episode(config={"noise_std": 0.3, "horizon": 60}, seed=3, drivers="feedback")
     return log, log.problem()
+
+
+def test_the_episode_tells_the_driver_model(open_loop, feedback):
+    assert open_loop[1].drivers == "open-loop" and feedback[1].drivers == "feedback"
+    np.testing.assert_array_equal(open_loop[1].process_noise_std, open_loop[0].config["process_noise_std"])
+
+
+def test_the_estimate_assumes_the_problem_s_driver_model_unless_told_otherwise(open_loop):
+    _, problem = open_loop
+    assert told_driver_model(problem, None, None)[0] == "open-loop"
+    told = dataclasses.replace(problem, drivers="feedback", process_noise_std=np.array([0.05, 0.04, 2e-4]))
+    kind, std = told_driver_model(told, None, None)
+    assert kind == "feedback"
+    np.testing.assert_array_equal(std, [0.05, 0.04, 2e-4])
+    kind, std = told_driver_model(told, "open-loop", (0.01, 0.01, 1e-4))  # an option overrides the problem
+    assert kind == "open-loop"
+    np.testing.assert_array_equal(std, [0.01, 0.01, 1e-4])
+    untold = dataclasses.replace(problem, drivers=None, process_noise_std=None)
+    kind, std = told_driver_model(untold, None, None)
+    assert kind == "open-loop"
+    np.testing.assert_array_equal(std, default_process_std())
+    # a kind the model cannot represent, told by the problem, is an error that names it
+    with pytest.raises(EstimatorError, match="problem's drivers.*'rl-policy'"):
+        estimators.make("gtp-slam", model="plan-deviation").estimate(dataclasses.replace(problem, drivers="rl-policy"))
+    # ... and the default model does not read it
+    estimators.make("motion-priors").estimate(dataclasses.replace(problem, drivers="rl-policy"))
 
 
 def test_unknown_drivers_kind_in_the_solver_names_it(open_loop):

@@ -311,3 +311,19 @@ def test_odometry_is_off_by_default_and_drawn_from_its_own_stream(log, tmp_path)
     np.testing.assert_array_equal(loaded.odometry.values, od.values)
     p = loaded.problem(observer=3)
     assert set(p.measurements.odometry.observer.tolist()) == {3} and len(p.measurements.odometry) == 4
+
+
+def test_the_driver_model_is_recorded_and_told_to_the_problem(log, tmp_path):
+    # a log that did not record how its vehicles were driven tells no driver kind, and the
+    # simulator's process noise from its config
+    assert log.drivers is None and log.problem().drivers is None
+    np.testing.assert_array_equal(log.problem().process_noise_std, log.config["process_noise_std"])
+    assert EpisodeLog.load(log.save(tmp_path / "none.npz")).drivers is None
+    told = dataclasses.replace(log, drivers="feedback")
+    loaded = EpisodeLog.load(told.save(tmp_path / "feedback.npz"))
+    assert loaded.drivers == "feedback" and loaded.problem().drivers == "feedback"
+    header = json.loads(str(np.load(tmp_path / "feedback.npz")["header"]))
+    header["drivers"] = 3
+    _rewrite(tmp_path / "feedback.npz", tmp_path / "bad.npz", header=np.array(json.dumps(header)))
+    with pytest.raises(LogFormatError, match="drivers must be a string, got 3"):
+        EpisodeLog.load(tmp_path / "bad.npz")
