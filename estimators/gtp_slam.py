@@ -60,7 +60,7 @@ class GTPSLAMOptions:
     # trajectories, the dynamics relaxed) or "plan-deviation" (the game on the drivers' plans, the
     # process noise a deviation from them, by the told driver model ``drivers``)
     model: Literal["actual", "plan-deviation"] = "actual"
-    # plan-deviation: how the drivers drive their plans; None: the problem's told model (Problem.drivers), else open loop
+    # plan-deviation: how the drivers drive their plans; None: the problem's (Problem.drivers), else open loop
     drivers: Literal["open-loop", "feedback"] | None = None
     process_std: tuple[float, float, float] | None = None  # plan-deviation: σ_w per step; None: the world's default
 

@@ -95,7 +95,8 @@ class EpisodeLog:
         start is a prior around its nominal start (config ``start_offsets``, ``start_lanes``)
         with σ ``initial_state_std``, unless ``known_initial_states`` is ``"all"`` (every start
         known). The drivers' model is told: how they drive (:attr:`drivers`) and the
-        simulator's process noise σ (config ``process_noise_std``). Only the landmarks the observer measured appear, re-indexed ``0 … M−1``
+        simulator's process noise σ (config ``process_noise_std``).
+        Only the landmarks the observer measured appear, re-indexed ``0 … M−1``
         (:attr:`Problem.landmark_ids` maps them back to the log's ids).
         """
         observer = self._observer(observer)
