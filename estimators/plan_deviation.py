@@ -61,6 +61,26 @@ MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the def
 WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
 
 
+def default_planning_dynamics_std() -> np.ndarray:
+    """The drivers' documented planning dynamics σ (config ``sigma_dynamics``), the default of the
+    plans' game when the problem does not tell it."""
+    return np.asarray(default_config()["sigma_dynamics"], dtype=float)
+
+
+def planning_game(game: Game, planning_dynamics_std) -> Game:
+    """``game`` with the drivers' planning dynamics σ: the game the drivers solved. The told game's
+    ``sigma_dynamics`` adds the process noise to it (the default model's relaxed dynamics factor,
+    :mod:`gtpslam_env.scenario`); the plans are noise-free, so they are solved with the drivers' own.
+    :class:`EstimatorError` unless three finite numbers > 0."""
+    s = np.asarray(planning_dynamics_std, dtype=float)
+    if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise EstimatorError(
+            "model 'plan-deviation': the planning dynamics σ must be three finite numbers > 0, "
+            f"got {planning_dynamics_std!r}"
+        )
+    return replace(game, sigma_dynamics=s)
+
+
 def default_process_std() -> np.ndarray:
     """The world's documented per-step process noise σ (config ``process_noise_std``), the
     deviation model's default."""
@@ -105,6 +125,7 @@ def solve_plan_deviation(
     *,
     drivers: str = "open-loop",
     process_noise_std=None,
+    planning_dynamics_std=None,
     plan_solver: str = "potential",
     order: tuple[int, ...] | None = None,
     tol: float = 1e-3,
@@ -117,8 +138,12 @@ def solve_plan_deviation(
     """The plan-deviation estimate of ``problem`` (module docstring).
 
     ``drivers``: the driver model (``"open-loop"``, ``"feedback"``; anything else raises
-    :class:`EstimatorError` naming it). ``process_noise_std``: σ_w ``(3,)`` per step (default
-    :func:`default_process_std`). ``plan_solver``: ``"potential"`` (joint LM),
+    :class:`EstimatorError` naming it). ``process_noise_std``: σ_w ``(3,)`` per step (default:
+    the problem's :attr:`~gtpslam_env.problem.Problem.process_noise_std`, else
+    :func:`default_process_std`). ``planning_dynamics_std``: the dynamics σ ``(3,)`` the drivers
+    planned with (default: the problem's :attr:`~gtpslam_env.problem.Problem.planning_dynamics_std`,
+    else :func:`default_planning_dynamics_std`); the plans' game uses it, not the told game's
+    ``sigma_dynamics`` (which adds the process noise to it for the default model). ``plan_solver``: ``"potential"`` (joint LM),
     ``"certified"`` (joint LM, then IBR from it) or ``"ibr"`` (IBR from dead reckoning, the
     paper's Algorithm 1 as written); ``order``/``tol``/``max_rounds`` are IBR's.
     """
@@ -129,7 +154,13 @@ def solve_plan_deviation(
     if plan_solver not in ("potential", "certified", "ibr"):
         raise ValueError(f"plan_solver must be 'potential', 'certified' or 'ibr', got {plan_solver!r}")
     start = time.perf_counter()
-    game = problem.game
+    if planning_dynamics_std is None:
+        planning_dynamics_std = problem.planning_dynamics_std
+    if planning_dynamics_std is None:
+        planning_dynamics_std = default_planning_dynamics_std()
+    if process_noise_std is None:
+        process_noise_std = problem.process_noise_std
+    game = planning_game(problem.game, planning_dynamics_std)
     lm = lm or LMOptions()
     try:
         sigma_w = process_std(game, default_process_std() if process_noise_std is None else process_noise_std)

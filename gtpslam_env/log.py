@@ -95,7 +95,8 @@ class EpisodeLog:
         start is a prior around its nominal start (config ``start_offsets``, ``start_lanes``)
         with σ ``initial_state_std``, unless ``known_initial_states`` is ``"all"`` (every start
         known). The drivers' model is told: how they drive (:attr:`drivers`) and the
-        simulator's process noise σ (config ``process_noise_std``).
+        simulator's process noise σ (config ``process_noise_std``) and the dynamics σ they
+        plan with (config ``sigma_dynamics``).
         Only the landmarks the observer measured appear, re-indexed ``0 … M−1``
         (:attr:`Problem.landmark_ids` maps them back to the log's ids).
         """
@@ -119,6 +120,7 @@ class EpisodeLog:
             road=make_road(self.config),
             drivers=self.drivers,
             process_noise_std=np.array(self.config["process_noise_std"], dtype=float),
+            planning_dynamics_std=np.array(self.config["sigma_dynamics"], dtype=float),
         )
 
     def oracle_problem(self, observer: int | None = None) -> Problem:

@@ -43,7 +43,10 @@ class Problem:
     - ``drivers``: how the drivers drive their plans (``"open-loop"``: replayed; ``"feedback"``:
       their feedback Nash strategy; :data:`gtpslam_env.benchmark.presets.DRIVERS`), ``None`` if
       not told (a log that did not record it). ``process_noise_std`` ``(3,)``: the world's
-      per-step process noise σ (x [m], y [m], θ [rad]), ``None`` if not told. The
+      per-step process noise σ (x [m], y [m], θ [rad]), ``None`` if not told.
+      ``planning_dynamics_std`` ``(3,)``: the dynamics σ the drivers plan with (config
+      ``sigma_dynamics``; ``game.sigma_dynamics`` adds the process noise to it, for a model
+      that charges the game on the actual trajectories), ``None`` if not told. The
       plan-deviation model (:mod:`estimators.plan_deviation`) reads both, so that it does not
       rely on defaults that may not match the world; a kind it cannot represent raises.
     """
@@ -59,6 +62,7 @@ class Problem:
     road: Road | None = None  # the road description (gtpslam_env.road); None: the straight road of the game
     drivers: str | None = None  # the drivers' model: how they drive their plans; None: not told
     process_noise_std: np.ndarray | None = None  # (3,) the world's per-step process noise σ; None: not told
+    planning_dynamics_std: np.ndarray | None = None  # (3,) the dynamics σ the drivers plan with; None: not told
 
     @property
     def n_players(self) -> int:
