@@ -143,7 +143,8 @@ def solve_plan_deviation(
     :func:`default_process_std`). ``planning_dynamics_std``: the dynamics σ ``(3,)`` the drivers
     planned with (default: the problem's :attr:`~gtpslam_env.problem.Problem.planning_dynamics_std`,
     else :func:`default_planning_dynamics_std`); the plans' game uses it, not the told game's
-    ``sigma_dynamics`` (which adds the process noise to it for the default model). ``plan_solver``: ``"potential"`` (joint LM),
+    ``sigma_dynamics`` (which adds the process noise to it for the default model).
+    ``plan_solver``: ``"potential"`` (joint LM),
     ``"certified"`` (joint LM, then IBR from it) or ``"ibr"`` (IBR from dead reckoning, the
     paper's Algorithm 1 as written); ``order``/``tol``/``max_rounds`` are IBR's.
     """
