@@ -39,6 +39,7 @@ import numpy as np
 
 from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError
 from estimators.initial import landmark_guess
+from gtpslam_env.angles import wrap_angle
 from gtpslam_env.config import default_config
 from gtpslam_env.game import Game
 from gtpslam_env.log import Problem
@@ -52,13 +53,15 @@ from gtpslam_env.solver.plan_deviation import (
     Plan,
     build_deviation_problem,
     check_driver_model,
-    plan_start_response,
     process_std,
+    secant_start_response,
 )
 from gtpslam_env.solver.starts import held_starts
 
 MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the default first
 WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
+SECANT_STEP = 0.1  # [prior σ] the secant start response's step (gtpslam_env.solver.plan_deviation)
+LINE_SEARCH_STEPS = 4  # the start fit's backtracking: the step, then halved up to 3 times
 
 
 def default_planning_dynamics_std() -> np.ndarray:
@@ -186,55 +189,104 @@ def solve_plan_deviation(
         counts["lm"] += sol.iterations
         return sol
 
-    starts = np.array(game.initial_states, dtype=float)
     feedback = drivers == "feedback"
-    iterations = 1 if feedback else start_iterations
-    warm_plan = None
-    response, responders = None, ()
-    arrays = None
+    fit_starts = not feedback and bool(uncertain.any())
+    responders = tuple(int(j) for j in np.flatnonzero(uncertain)) if fit_starts else ()
+    prior_means = np.array(game.initial_states, dtype=float)
+
+    def deviation_of(plan: Plan, at: Game, guess) -> tuple:
+        states0 = np.array(guess[0], dtype=float)
+        for i in range(game.n_players):
+            if at.fixed_initial(i):
+                states0[i, 0] = at.initial_states[i]
+        dp = build_deviation_problem(at, plan, sigma_w, states0, guess[1], guess[2], problem.measurements)
+        d = levenberg_marquardt(dp, lm)
+        counts["lm"] += d.iterations
+        return dp, d
+
+    def objective(s: np.ndarray, sol: GameSolution, guess) -> tuple[float, LMResult]:
+        """J(s): the start prior at s plus the deviation problem's minimum with the uncertain starts
+        held at s, the plans' starts (the open-loop model's negative log posterior of the starts)."""
+        at = replace(game, initial_states=s, initial_std=np.zeros_like(game.initial_std))
+        _, d = deviation_of(Plan(sol.states, sol.controls), at, guess)
+        r = state_deviation(s, prior_means)[uncertain] / std[uncertain]
+        return float(d.cost + np.sum(r**2)), d
+
+    tight_lm = replace(
+        lm, lambda_initial=WARM_LAMBDA, relative_tol=1e-12, absolute_tol=1e-14, step_tol=1e-10, max_iterations=50
+    )
+
+    def tight(held_game: Game, warm) -> GameSolution:
+        """The equilibrium from ``warm``, converged far enough to difference (the secant response)."""
+        sol = solve_potential(held_game, initial=warm, lm_options=tight_lm)
+        counts["lm"] += sol.iterations
+        return sol
+
+    starts = prior_means.copy()
+    held = held_starts(game, starts)
+    plan_sol = plan_of(held, None, last=False)
+    gains = None
+    if feedback:
+        try:
+            gains = feedback_nash_gains(lq_approximation(held, plan_sol.states, plan_sol.controls)).P
+        except SingularRiccatiError as exc:
+            raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
+    arrays = (
+        plan_sol.states.copy(),
+        plan_sol.controls.copy(),
+        landmark_guess(problem, plan_sol.states[problem.observer]),
+    )
+    if fit_starts:
+        value, held_dev = objective(starts, plan_sol, arrays)
+        arrays = held_dev.arrays
     moves: list[float] = []
-    fixed_point = feedback
-    for _ in range(iterations):
-        held = held_starts(game, starts)
-        plan_sol = plan_of(held, warm_plan, last=False)
-        gains = None
-        if feedback:
-            try:
-                gains = feedback_nash_gains(lq_approximation(held, plan_sol.states, plan_sol.controls)).P
-            except SingularRiccatiError as exc:
-                raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
-        if not feedback and uncertain.any() and response is None:  # linearised once, at the first plans
-            responders = tuple(int(j) for j in np.flatnonzero(uncertain))
-            response = plan_start_response(held, plan_sol.states, plan_sol.controls, responders)
+    fixed_point = not fit_starts
+    for iteration in range(start_iterations + 1 if fit_starts else 1):
+        # the deviation problem with the plans' controls linearised in the starts, at the current plans
+        response = None
+        if fit_starts:
+            plan_sol = tight(held, (plan_sol.states, plan_sol.controls))
+            response = secant_start_response(
+                held, plan_sol.states, plan_sol.controls, responders, SECANT_STEP * std[list(responders)], tight
+            )
         plan = Plan(
             plan_sol.states, plan_sol.controls, gains, None if response is None else response.controls, responders
         )
-        if arrays is None:
-            lms = landmark_guess(problem, plan.states[problem.observer])
-            arrays = (plan.states.copy(), plan.controls.copy(), lms)
-        states0 = np.array(arrays[0], dtype=float)
-        for i in np.flatnonzero(~uncertain):
-            states0[i, 0] = game.initial_states[i]
-        dev_problem = build_deviation_problem(game, plan, sigma_w, states0, arrays[1], arrays[2], problem.measurements)
-        dev = levenberg_marquardt(dev_problem, lm)
-        counts["lm"] += dev.iterations
-        arrays = dev.arrays
-        warm_plan = plan_sol
-        if feedback:
+        dev_problem, dev = deviation_of(plan, game, arrays)
+        if not fit_starts:
+            arrays = dev.arrays
             break
-        moved = state_deviation(arrays[0][:, 0], starts) / std
-        move = float(np.max(np.abs(moved[uncertain]))) if uncertain.any() else 0.0
+        # its starts are the Gauss-Newton step of J from the plans' starts
+        step = np.where(uncertain[:, None], state_deviation(dev.arrays[0][:, 0], starts), 0.0)
+        move = float(np.max(np.abs(step[uncertain] / std[uncertain])))
         moves.append(move)
         if move < start_tol:
             fixed_point = True
+            arrays = dev.arrays
             break
-        new_starts = np.where(uncertain[:, None], arrays[0][:, 0], starts)
-        # warm start of the next plans: these moved by their linear response to the starts' move
-        step = state_deviation(new_starts[list(responders)], starts[list(responders)])  # (S, 3)
-        x_warm = plan_sol.states + np.einsum("sc,scikd->ikd", step, response.states)
-        u_warm = plan_sol.controls + np.einsum("sc,scik->ik", step, response.controls)
-        warm_plan = (x_warm, u_warm)
-        starts = new_starts
+        if iteration == start_iterations:
+            arrays = dev.arrays
+            break
+        # backtracking: the plans re-solved from the moved starts (warm: their linear response to the
+        # move), accepted when J decreases
+        for _ in range(LINE_SEARCH_STEPS):
+            moved = starts + step
+            moved[:, 2] = wrap_angle(moved[:, 2])
+            ds = step[list(responders)]
+            warm = (
+                plan_sol.states + np.einsum("sc,scikd->ikd", ds, response.states),
+                plan_sol.controls + np.einsum("sc,scik->ik", ds, response.controls),
+            )
+            moved_held = held_starts(game, moved)
+            moved_sol = plan_of(moved_held, warm, last=False)
+            moved_value, moved_dev = objective(moved, moved_sol, dev.arrays)
+            if moved_value < value:
+                break
+            step = 0.5 * step
+        else:
+            arrays = dev.arrays  # no decrease along the step: the starts are where J stops falling
+            break
+        starts, held, plan_sol, value, arrays = moved, moved_held, moved_sol, moved_value, moved_dev.arrays
     if plan_solver == "certified":  # the certificate on the final plans
         plan_sol = plan_of(held, plan_sol, last=True)
     states, controls, lms = arrays
