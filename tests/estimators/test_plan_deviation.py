@@ -22,6 +22,7 @@ from gtpslam_env.solver.plan_deviation import (
     check_driver_model,
     plan_start_response,
     process_std,
+    secant_start_response,
 )
 from gtpslam_env.solver.starts import held_starts
 from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_measurements, small_game
@@ -114,6 +115,32 @@ def test_plan_start_response_is_the_equilibrium_s_sensitivity():
         np.testing.assert_allclose(response.controls[m], fd, atol=0.05 * np.abs(fd).max())
         np.testing.assert_allclose(response.states[m], fd_x, atol=0.05 * np.abs(fd_x).max())
         np.testing.assert_allclose(response.states[m, :, j, 0], np.eye(3), atol=1e-6)  # the start itself moves
+
+
+def test_secant_start_response_is_the_equilibrium_s_sensitivity_along_the_road_too():
+    """The secant response re-solves the equilibrium, so it holds where the Gauss–Newton one
+    does not: an along-road start move acts on the others' plans through the 1/d terms alone."""
+    game = small_game(horizon=8)
+    held = held_starts(game)
+    tight = LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12)
+    eq = solve_potential(held, lm_options=tight)
+    h = np.array([0.01, 0.002, 0.0002])
+
+    def solve(g, warm):
+        return solve_potential(g, initial=warm, lm_options=tight)
+
+    secant = secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve)
+    assert secant.controls.shape == (2, 3, 3, 8) and secant.states.shape == (2, 3, 3, 9, 3)
+    for m, j in enumerate((1, 2)):
+        for c in range(3):
+            moved = held.initial_states.copy()
+            moved[j, c] += 5 * h[c]
+            plus = solve(held_starts(game, moved), eq)
+            moved[j, c] -= 10 * h[c]
+            minus = solve(held_starts(game, moved), eq)
+            fd = (plus.controls - minus.controls) / (10 * h[c])
+            np.testing.assert_allclose(secant.controls[m, c], fd, atol=0.01 * np.abs(fd).max() + 1e-9)
+        np.testing.assert_allclose(secant.states[m, :, j, 0], np.eye(3), atol=1e-6)  # the start itself moves
 
 
 def test_process_std_is_floored_at_the_planning_dynamics():
