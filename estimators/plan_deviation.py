@@ -223,6 +223,9 @@ def solve_plan_deviation(
         return sol
 
     starts = prior_means.copy()
+    if feedback and problem.nominal_starts is not None:
+        # the world's feedback drivers plan from the nominal starts, the observer's included
+        starts = np.array(problem.nominal_starts, dtype=float)
     held = held_starts(game, starts)
     plan_sol = plan_of(held, None, last=False)
     gains = None

@@ -96,7 +96,8 @@ class EpisodeLog:
         with σ ``initial_state_std``, unless ``known_initial_states`` is ``"all"`` (every start
         known). The drivers' model is told: how they drive (:attr:`drivers`) and the
         simulator's process noise σ (config ``process_noise_std``) and the dynamics σ they
-        plan with (config ``sigma_dynamics``).
+        plan with (config ``sigma_dynamics``), and the nominal starts (feedback drivers plan
+        from them).
         Only the landmarks the observer measured appear, re-indexed ``0 … M−1``
         (:attr:`Problem.landmark_ids` maps them back to the log's ids).
         """
@@ -121,6 +122,7 @@ class EpisodeLog:
             drivers=self.drivers,
             process_noise_std=np.array(self.config["process_noise_std"], dtype=float),
             planning_dynamics_std=np.array(self.config["sigma_dynamics"], dtype=float),
+            nominal_starts=nominal_initial_states(self.config),
         )
 
     def oracle_problem(self, observer: int | None = None) -> Problem:

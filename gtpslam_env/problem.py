@@ -46,7 +46,10 @@ class Problem:
       per-step process noise σ (x [m], y [m], θ [rad]), ``None`` if not told.
       ``planning_dynamics_std`` ``(3,)``: the dynamics σ the drivers plan with (config
       ``sigma_dynamics``; ``game.sigma_dynamics`` adds the process noise to it, for a model
-      that charges the game on the actual trajectories), ``None`` if not told. The
+      that charges the game on the actual trajectories), ``None`` if not told.
+      ``nominal_starts`` ``(N, 3)``: the scenario's unperturbed starts (config ``start_offsets``,
+      ``start_lanes``), which feedback drivers plan from; for the others they are the prior
+      means, for the observer they differ from its known actual start. ``None`` if not told. The
       plan-deviation model (:mod:`estimators.plan_deviation`) reads both, so that it does not
       rely on defaults that may not match the world; a kind it cannot represent raises.
     """
@@ -63,6 +66,7 @@ class Problem:
     drivers: str | None = None  # the drivers' model: how they drive their plans; None: not told
     process_noise_std: np.ndarray | None = None  # (3,) the world's per-step process noise σ; None: not told
     planning_dynamics_std: np.ndarray | None = None  # (3,) the dynamics σ the drivers plan with; None: not told
+    nominal_starts: np.ndarray | None = None  # (N, 3) the scenario's unperturbed starts; None: not told
 
     @property
     def n_players(self) -> int:

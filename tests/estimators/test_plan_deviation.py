@@ -230,11 +230,17 @@ def test_open_loop_plans_are_a_nash_equilibrium_from_the_estimated_starts(open_l
 
 
 @pytest.mark.slow
-def test_feedback_plans_start_at_the_told_starts_and_the_feedback_acts(feedback):
+def test_feedback_plans_start_at_the_nominal_starts_and_the_feedback_acts(feedback):
     log, problem = feedback
     result = solve_plan_deviation(problem, drivers="feedback")
     assert result.converged and result.start_moves == ()
-    np.testing.assert_allclose(result.plan_game.initial_states, problem.game.initial_states)
+    # the plans start at the nominal starts (the world's feedback drivers plan from them): the
+    # others' prior means, and for the observer not its known actual start
+    np.testing.assert_allclose(result.plan_game.initial_states, problem.nominal_starts)
+    others = np.arange(problem.n_players) != problem.observer
+    np.testing.assert_allclose(problem.nominal_starts[others], problem.game.initial_states[others])
+    assert np.abs(problem.nominal_starts[problem.observer] - problem.game.initial_states[problem.observer]).max() > 0
+    np.testing.assert_allclose(result.states[problem.observer, 0], problem.game.initial_states[problem.observer])
     assert nash_gap(result.plan_solution, result.plan_game).passed
     n, k = problem.n_players, problem.horizon
     assert result.plan.gains.shape == (k, n, 3 * n)
