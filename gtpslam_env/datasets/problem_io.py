@@ -10,7 +10,10 @@ problem)``), with no :class:`~gtpslam_env.log.EpisodeLog` needed.
 The format is an episode log's (:mod:`gtpslam_env.log_io`): NumPy's zip of arrays without
 pickles, a JSON ``header`` (schema ``gtpslam-env/problem``, version 1, the observer, the
 number of landmarks, the config of the scenario), one array per field, ``game/<field>``,
-``landmark_returns/<column>``, ``relative_returns/<column>``, ``odometry/<column>``. The arrays
+``landmark_returns/<column>``, ``relative_returns/<column>``, ``odometry/<column>``. The
+drivers' model is optional (files written before it lack it and read as not told): the header's
+``drivers``, the arrays ``process_noise_std``, ``planning_dynamics_std``, ``nominal_starts``
+(the nominal starts are the scenario's, not the perturbed truth). The arrays
 are checked on reading by the log reader's own checks (shapes, dtypes, finite values,
 indices in range); a file that fails them raises :class:`ProblemFormatError` naming it.
 Written atomically.
@@ -38,6 +41,10 @@ SCHEMA = "gtpslam-env/problem"
 SCHEMA_VERSION = 1
 
 
+# the Problem fields that tell the drivers' model (optional arrays of a problem file)
+DRIVER_MODEL_ARRAYS = ("process_noise_std", "planning_dynamics_std", "nominal_starts")
+
+
 class ProblemFormatError(LogFormatError):
     """A file that is not a valid gtpslam-env problem file (truncated, corrupted, foreign, another version)."""
 
@@ -61,6 +68,10 @@ def problem_arrays(problem: Problem) -> dict[str, np.ndarray]:
     ):
         for f in fields(rec):
             out[f"{prefix}/{f.name}"] = np.asarray(getattr(rec, f.name))
+    for name in DRIVER_MODEL_ARRAYS:  # the drivers' model, when told (optional: older files lack it)
+        value = getattr(problem, name)
+        if value is not None:
+            out[name] = np.asarray(value, dtype=float)
     for f in fields(problem.game):
         value = getattr(problem.game, f.name)
         if value is not None:  # an optional term that is off is left out (as in an episode log)
@@ -80,6 +91,8 @@ def write_problem(problem: Problem, path: str | os.PathLike, config: dict[str, A
         "road": _road_header(problem.road),
         "config": config or {},
     }
+    if problem.drivers is not None:
+        header["drivers"] = problem.drivers
     arrays["header"] = np.array(json.dumps(header))
     with atomic_open(path, "wb") as fh:
         np.savez_compressed(fh, **arrays)
@@ -120,6 +133,9 @@ def read_problem(path: str | os.PathLike) -> Problem:
         if n and (last.min() < -1 or last.max() > k1 - 1):
             raise ValueError(f"last_sensed_steps holds a step outside [-1, {k1 - 1}]")
         road = _road_from_header(header.get("road"))
+        drivers = log_io._drivers(header.get("drivers"))
+        shapes = {"process_noise_std": (3,), "planning_dynamics_std": (3,), "nominal_starts": (n, 3)}
+        told = {name: log_io._check(a, name, np.floating, shape=shapes[name]) if name in a else None for name in shapes}
     except (KeyError, ValueError, TypeError, IndexError) as exc:
         raise ProblemFormatError(f"{path}: {exc}") from exc
     return Problem(
@@ -131,6 +147,8 @@ def read_problem(path: str | os.PathLike) -> Problem:
         landmark_ids=ids.astype(np.int64),
         last_sensed_steps=last.astype(np.int64),
         road=road,
+        drivers=drivers,
+        **told,
     )
 
 
