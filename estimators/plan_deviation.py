@@ -13,18 +13,26 @@ What is estimated, and how:
    problem given the plans (process noise, the driver model's applied control, the start
    priors and every measurement on the actual states).
 3. The starts. Open-loop drivers plan from where they actually start, so the plans' starts
-   are the actual starts' estimate: 1 and 2 alternate (warm-started) until no uncertain
-   start moves more than ``start_tol`` prior σ, at most ``start_iterations`` times. The game
-   exerts no force on a start: a start is a parameter of the plans, fitted to its prior
-   and the measurements through the deviation (the role ``starts="conditional"`` plays in
-   the default model; the ``starts`` option has no effect here). Feedback drivers plan from
-   the told starts (the prior means: the world's feedback drivers plan from the nominal
-   starts) and correct the difference, so 1 and 2 run once.
+   are the actual starts' estimate ``s``, fitted by minimising ``J(s)``: the start prior plus
+   the deviation problem's minimum with the plans solved from ``s``. Each pass linearises the
+   plans' controls in the starts (secants of the equilibrium,
+   :func:`gtpslam_env.solver.plan_deviation.secant_start_response`); the deviation problem
+   with that linearisation is a Gauss–Newton step of ``J``, backtracked (halved up to 3
+   times) until ``J`` decreases; the passes stop when no uncertain start moves more than
+   ``start_tol`` prior σ, at most ``start_iterations`` steps. The game exerts no force on a
+   start: a start is a parameter of the plans (the role ``starts="conditional"`` plays in the
+   default model; the ``starts`` option has no effect here). Feedback drivers plan from the
+   nominal starts (:attr:`~gtpslam_env.problem.Problem.nominal_starts`, else the prior
+   means) and correct the difference, so 1 and 2 run once.
 
-Approximations, said plainly: the start fit does not differentiate the plan's response to
-its start (the fixed point applies it); feedback drivers are modelled without their
-actuator clip and their re-linearisation near other vehicles (:mod:`agents.feedback`); the
-observer's feedback plan starts at its known actual start (its nominal start is not told).
+The driver model is the problem's (:attr:`~gtpslam_env.problem.Problem.drivers`,
+``process_noise_std``, ``planning_dynamics_std``) unless an option overrides it; the plans are
+solved with the drivers' planning dynamics σ, not the told game's ``sigma_dynamics`` (which
+adds the process noise for the default model).
+
+Approximations, said plainly: the start response is a secant over 0.1 prior σ; feedback
+drivers are modelled without their actuator clip and their re-linearisation near other
+vehicles (:mod:`agents.feedback`).
 The covariances are the deviation problem's Laplace approximation with the plans held: how
 sharply the measurements, the start priors and the process noise pin the actual
 trajectories and the map around the plans.

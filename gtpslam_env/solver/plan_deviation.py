@@ -15,7 +15,8 @@ then does with a plan depends on how the drivers drive it (the *driver model*,
 - ``"feedback"``: the driver plays its feedback Nash strategy around the plan,
   ``u_k = u^p_k − P_k (x_k − x^p_k)`` (full-state feedback, the gains of the told game's LQ
   approximation along the plan, :func:`gtpslam_env.solver.lq.feedback_nash_gains`), and
-  ``x_{k+1} = f(x_k, u_k) + w_k``; the plan starts at the told starts (the prior means).
+  ``x_{k+1} = f(x_k, u_k) + w_k``; the plan starts at the nominal starts (the world's
+  feedback drivers plan from them).
 
 This module holds the factors of the *deviation* part: a least-squares problem over the
 actual states, the applied controls ``u_k`` and the landmarks, with the plan as constants:
