@@ -13,18 +13,26 @@ What is estimated, and how:
    problem given the plans (process noise, the driver model's applied control, the start
    priors and every measurement on the actual states).
 3. The starts. Open-loop drivers plan from where they actually start, so the plans' starts
-   are the actual starts' estimate: 1 and 2 alternate (warm-started) until no uncertain
-   start moves more than ``start_tol`` prior σ, at most ``start_iterations`` times. The game
-   exerts no force on a start: a start is a parameter of the plans, fitted to its prior
-   and the measurements through the deviation (the role ``starts="conditional"`` plays in
-   the default model; the ``starts`` option has no effect here). Feedback drivers plan from
-   the told starts (the prior means: the world's feedback drivers plan from the nominal
-   starts) and correct the difference, so 1 and 2 run once.
+   are the actual starts' estimate ``s``, fitted by minimising ``J(s)``: the start prior plus
+   the deviation problem's minimum with the plans solved from ``s``. Each pass linearises the
+   plans' controls in the starts (secants of the equilibrium,
+   :func:`gtpslam_env.solver.plan_deviation.secant_start_response`); the deviation problem
+   with that linearisation is a Gauss–Newton step of ``J``, backtracked (halved up to 3
+   times) until ``J`` decreases; the passes stop when no uncertain start moves more than
+   ``start_tol`` prior σ, at most ``start_iterations`` steps. The game exerts no force on a
+   start: a start is a parameter of the plans (the role ``starts="conditional"`` plays in the
+   default model; the ``starts`` option has no effect here). Feedback drivers plan from the
+   nominal starts (:attr:`~gtpslam_env.problem.Problem.nominal_starts`, else the prior
+   means) and correct the difference, so 1 and 2 run once.
 
-Approximations, said plainly: the start fit does not differentiate the plan's response to
-its start (the fixed point applies it); feedback drivers are modelled without their
-actuator clip and their re-linearisation near other vehicles (:mod:`agents.feedback`); the
-observer's feedback plan starts at its known actual start (its nominal start is not told).
+The driver model is the problem's (:attr:`~gtpslam_env.problem.Problem.drivers`,
+``process_noise_std``, ``planning_dynamics_std``) unless an option overrides it; the plans are
+solved with the drivers' planning dynamics σ, not the told game's ``sigma_dynamics`` (which
+adds the process noise for the default model).
+
+Approximations, said plainly: the start response is a secant over 0.1 prior σ; feedback
+drivers are modelled without their actuator clip and their re-linearisation near other
+vehicles (:mod:`agents.feedback`).
 The covariances are the deviation problem's Laplace approximation with the plans held: how
 sharply the measurements, the start priors and the process noise pin the actual
 trajectories and the map around the plans.
@@ -39,6 +47,7 @@ import numpy as np
 
 from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError
 from estimators.initial import landmark_guess
+from gtpslam_env.angles import wrap_angle
 from gtpslam_env.config import default_config
 from gtpslam_env.game import Game
 from gtpslam_env.log import Problem
@@ -47,17 +56,40 @@ from gtpslam_env.solver.covariance import MarginalCovariances, covariance_diagno
 from gtpslam_env.solver.lm import LMResult, levenberg_marquardt
 from gtpslam_env.solver.lq import SingularRiccatiError, feedback_nash_gains, lq_approximation, state_deviation
 from gtpslam_env.solver.plan_deviation import (
+    DRIVER_MODELS,
     DriverModelError,
     Plan,
     build_deviation_problem,
     check_driver_model,
-    plan_start_response,
     process_std,
+    secant_start_response,
 )
 from gtpslam_env.solver.starts import held_starts
 
 MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the default first
 WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
+SECANT_STEP = 0.1  # [prior σ] the secant start response's step (gtpslam_env.solver.plan_deviation)
+LINE_SEARCH_STEPS = 4  # the start fit's backtracking: the step, then halved up to 3 times
+
+
+def default_planning_dynamics_std() -> np.ndarray:
+    """The drivers' documented planning dynamics σ (config ``sigma_dynamics``), the default of the
+    plans' game when the problem does not tell it."""
+    return np.asarray(default_config()["sigma_dynamics"], dtype=float)
+
+
+def planning_game(game: Game, planning_dynamics_std) -> Game:
+    """``game`` with the drivers' planning dynamics σ: the game the drivers solved. The told game's
+    ``sigma_dynamics`` adds the process noise to it (the default model's relaxed dynamics factor,
+    :mod:`gtpslam_env.scenario`); the plans are noise-free, so they are solved with the drivers' own.
+    :class:`EstimatorError` unless three finite numbers > 0."""
+    s = np.asarray(planning_dynamics_std, dtype=float)
+    if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise EstimatorError(
+            "model 'plan-deviation': the planning dynamics σ must be three finite numbers > 0, "
+            f"got {planning_dynamics_std!r}"
+        )
+    return replace(game, sigma_dynamics=s)
 
 
 def default_process_std() -> np.ndarray:
@@ -104,6 +136,7 @@ def solve_plan_deviation(
     *,
     drivers: str = "open-loop",
     process_noise_std=None,
+    planning_dynamics_std=None,
     plan_solver: str = "potential",
     order: tuple[int, ...] | None = None,
     tol: float = 1e-3,
@@ -116,8 +149,13 @@ def solve_plan_deviation(
     """The plan-deviation estimate of ``problem`` (module docstring).
 
     ``drivers``: the driver model (``"open-loop"``, ``"feedback"``; anything else raises
-    :class:`EstimatorError` naming it). ``process_noise_std``: σ_w ``(3,)`` per step (default
-    :func:`default_process_std`). ``plan_solver``: ``"potential"`` (joint LM),
+    :class:`EstimatorError` naming it). ``process_noise_std``: σ_w ``(3,)`` per step (default:
+    the problem's :attr:`~gtpslam_env.problem.Problem.process_noise_std`, else
+    :func:`default_process_std`). ``planning_dynamics_std``: the dynamics σ ``(3,)`` the drivers
+    planned with (default: the problem's :attr:`~gtpslam_env.problem.Problem.planning_dynamics_std`,
+    else :func:`default_planning_dynamics_std`); the plans' game uses it, not the told game's
+    ``sigma_dynamics`` (which adds the process noise to it for the default model).
+    ``plan_solver``: ``"potential"`` (joint LM),
     ``"certified"`` (joint LM, then IBR from it) or ``"ibr"`` (IBR from dead reckoning, the
     paper's Algorithm 1 as written); ``order``/``tol``/``max_rounds`` are IBR's.
     """
@@ -128,7 +166,13 @@ def solve_plan_deviation(
     if plan_solver not in ("potential", "certified", "ibr"):
         raise ValueError(f"plan_solver must be 'potential', 'certified' or 'ibr', got {plan_solver!r}")
     start = time.perf_counter()
-    game = problem.game
+    if planning_dynamics_std is None:
+        planning_dynamics_std = problem.planning_dynamics_std
+    if planning_dynamics_std is None:
+        planning_dynamics_std = default_planning_dynamics_std()
+    if process_noise_std is None:
+        process_noise_std = problem.process_noise_std
+    game = planning_game(problem.game, planning_dynamics_std)
     lm = lm or LMOptions()
     try:
         sigma_w = process_std(game, default_process_std() if process_noise_std is None else process_noise_std)
@@ -153,55 +197,107 @@ def solve_plan_deviation(
         counts["lm"] += sol.iterations
         return sol
 
-    starts = np.array(game.initial_states, dtype=float)
     feedback = drivers == "feedback"
-    iterations = 1 if feedback else start_iterations
-    warm_plan = None
-    response, responders = None, ()
-    arrays = None
+    fit_starts = not feedback and bool(uncertain.any())
+    responders = tuple(int(j) for j in np.flatnonzero(uncertain)) if fit_starts else ()
+    prior_means = np.array(game.initial_states, dtype=float)
+
+    def deviation_of(plan: Plan, at: Game, guess) -> tuple:
+        states0 = np.array(guess[0], dtype=float)
+        for i in range(game.n_players):
+            if at.fixed_initial(i):
+                states0[i, 0] = at.initial_states[i]
+        dp = build_deviation_problem(at, plan, sigma_w, states0, guess[1], guess[2], problem.measurements)
+        d = levenberg_marquardt(dp, lm)
+        counts["lm"] += d.iterations
+        return dp, d
+
+    def objective(s: np.ndarray, sol: GameSolution, guess) -> tuple[float, LMResult]:
+        """J(s): the start prior at s plus the deviation problem's minimum with the uncertain starts
+        held at s, the plans' starts (the open-loop model's negative log posterior of the starts)."""
+        at = replace(game, initial_states=s, initial_std=np.zeros_like(game.initial_std))
+        _, d = deviation_of(Plan(sol.states, sol.controls), at, guess)
+        r = state_deviation(s, prior_means)[uncertain] / std[uncertain]
+        return float(d.cost + np.sum(r**2)), d
+
+    tight_lm = replace(
+        lm, lambda_initial=WARM_LAMBDA, relative_tol=1e-12, absolute_tol=1e-14, step_tol=1e-10, max_iterations=50
+    )
+
+    def tight(held_game: Game, warm) -> GameSolution:
+        """The equilibrium from ``warm``, converged far enough to difference (the secant response)."""
+        sol = solve_potential(held_game, initial=warm, lm_options=tight_lm)
+        counts["lm"] += sol.iterations
+        return sol
+
+    starts = prior_means.copy()
+    if feedback and problem.nominal_starts is not None:
+        # the world's feedback drivers plan from the nominal starts, the observer's included
+        starts = np.array(problem.nominal_starts, dtype=float)
+    held = held_starts(game, starts)
+    plan_sol = plan_of(held, None, last=False)
+    gains = None
+    if feedback:
+        try:
+            gains = feedback_nash_gains(lq_approximation(held, plan_sol.states, plan_sol.controls)).P
+        except SingularRiccatiError as exc:
+            raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
+    arrays = (
+        plan_sol.states.copy(),
+        plan_sol.controls.copy(),
+        landmark_guess(problem, plan_sol.states[problem.observer]),
+    )
+    if fit_starts:
+        value, held_dev = objective(starts, plan_sol, arrays)
+        arrays = held_dev.arrays
     moves: list[float] = []
-    fixed_point = feedback
-    for _ in range(iterations):
-        held = held_starts(game, starts)
-        plan_sol = plan_of(held, warm_plan, last=False)
-        gains = None
-        if feedback:
-            try:
-                gains = feedback_nash_gains(lq_approximation(held, plan_sol.states, plan_sol.controls)).P
-            except SingularRiccatiError as exc:
-                raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
-        if not feedback and uncertain.any() and response is None:  # linearised once, at the first plans
-            responders = tuple(int(j) for j in np.flatnonzero(uncertain))
-            response = plan_start_response(held, plan_sol.states, plan_sol.controls, responders)
+    fixed_point = not fit_starts
+    for iteration in range(start_iterations + 1 if fit_starts else 1):
+        # the deviation problem with the plans' controls linearised in the starts, at the current plans
+        response = None
+        if fit_starts:
+            plan_sol = tight(held, (plan_sol.states, plan_sol.controls))
+            response = secant_start_response(
+                held, plan_sol.states, plan_sol.controls, responders, SECANT_STEP * std[list(responders)], tight
+            )
         plan = Plan(
             plan_sol.states, plan_sol.controls, gains, None if response is None else response.controls, responders
         )
-        if arrays is None:
-            lms = landmark_guess(problem, plan.states[problem.observer])
-            arrays = (plan.states.copy(), plan.controls.copy(), lms)
-        states0 = np.array(arrays[0], dtype=float)
-        for i in np.flatnonzero(~uncertain):
-            states0[i, 0] = game.initial_states[i]
-        dev_problem = build_deviation_problem(game, plan, sigma_w, states0, arrays[1], arrays[2], problem.measurements)
-        dev = levenberg_marquardt(dev_problem, lm)
-        counts["lm"] += dev.iterations
-        arrays = dev.arrays
-        warm_plan = plan_sol
-        if feedback:
+        dev_problem, dev = deviation_of(plan, game, arrays)
+        if not fit_starts:
+            arrays = dev.arrays
             break
-        moved = state_deviation(arrays[0][:, 0], starts) / std
-        move = float(np.max(np.abs(moved[uncertain]))) if uncertain.any() else 0.0
+        # its starts are the Gauss-Newton step of J from the plans' starts
+        step = np.where(uncertain[:, None], state_deviation(dev.arrays[0][:, 0], starts), 0.0)
+        move = float(np.max(np.abs(step[uncertain] / std[uncertain])))
         moves.append(move)
         if move < start_tol:
             fixed_point = True
+            arrays = dev.arrays
             break
-        new_starts = np.where(uncertain[:, None], arrays[0][:, 0], starts)
-        # warm start of the next plans: these moved by their linear response to the starts' move
-        step = state_deviation(new_starts[list(responders)], starts[list(responders)])  # (S, 3)
-        x_warm = plan_sol.states + np.einsum("sc,scikd->ikd", step, response.states)
-        u_warm = plan_sol.controls + np.einsum("sc,scik->ik", step, response.controls)
-        warm_plan = (x_warm, u_warm)
-        starts = new_starts
+        if iteration == start_iterations:
+            arrays = dev.arrays
+            break
+        # backtracking: the plans re-solved from the moved starts (warm: their linear response to the
+        # move), accepted when J decreases
+        for _ in range(LINE_SEARCH_STEPS):
+            moved = starts + step
+            moved[:, 2] = wrap_angle(moved[:, 2])
+            ds = step[list(responders)]
+            warm = (
+                plan_sol.states + np.einsum("sc,scikd->ikd", ds, response.states),
+                plan_sol.controls + np.einsum("sc,scik->ik", ds, response.controls),
+            )
+            moved_held = held_starts(game, moved)
+            moved_sol = plan_of(moved_held, warm, last=False)
+            moved_value, moved_dev = objective(moved, moved_sol, dev.arrays)
+            if moved_value < value:
+                break
+            step = 0.5 * step
+        else:
+            arrays = dev.arrays  # no decrease along the step: the starts are where J stops falling
+            break
+        starts, held, plan_sol, value, arrays = moved, moved_held, moved_sol, moved_value, moved_dev.arrays
     if plan_solver == "certified":  # the certificate on the final plans
         plan_sol = plan_of(held, plan_sol, last=True)
     states, controls, lms = arrays
@@ -249,14 +345,32 @@ def check_model_options(options) -> None:
     :class:`EstimatorError` naming the value)."""
     if options.model not in MODELS:
         raise ValueError(f"model must be one of {', '.join(MODELS)}, got {options.model!r}")
-    try:
-        check_driver_model(options.drivers)
-    except DriverModelError as exc:
-        raise ValueError(str(exc)) from exc
+    if options.drivers is not None:
+        try:
+            check_driver_model(options.drivers)
+        except DriverModelError as exc:
+            raise ValueError(str(exc)) from exc
     if options.process_std is not None:
         s = np.asarray(options.process_std, dtype=float)
         if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s < 0):
             raise ValueError(f"process_std must be three finite numbers >= 0 (x, y, θ), got {options.process_std!r}")
+
+
+def told_driver_model(problem: Problem, drivers: str | None, process_noise_std) -> tuple[str, np.ndarray]:
+    """The driver model the estimate assumes: ``drivers`` and ``process_noise_std`` if given (an
+    estimator option), else what ``problem`` tells (:attr:`Problem.drivers`,
+    :attr:`Problem.process_noise_std`), else open loop and :func:`default_process_std`.
+    :class:`EstimatorError` naming a drivers kind the model cannot represent."""
+    kind = drivers if drivers is not None else problem.drivers if problem.drivers is not None else DRIVER_MODELS[0]
+    try:
+        kind = check_driver_model(kind)
+    except DriverModelError as exc:
+        told = "the estimator's option" if drivers is not None else "the problem's drivers"
+        raise EstimatorError(f"model 'plan-deviation': {told}: {exc}") from exc
+    if process_noise_std is None:
+        process_noise_std = problem.process_noise_std
+    std = default_process_std() if process_noise_std is None else np.asarray(process_noise_std, dtype=float)
+    return kind, std
 
 
 def plan_deviation_estimate(problem: Problem, options, *, plan_solver: str, default_order=None, **ibr) -> Estimate:
@@ -267,10 +381,11 @@ def plan_deviation_estimate(problem: Problem, options, *, plan_solver: str, defa
     told game from their starts, ``ibr_rounds`` (the certificate's), and
     :func:`plan_deviation_extra` in ``extra`` (with ``covariance_time``/``covariance_issue``
     when ``covariances``)."""
+    drivers, process_noise_std = told_driver_model(problem, options.drivers, options.process_std)
     result = solve_plan_deviation(
         problem,
-        drivers=options.drivers,
-        process_noise_std=options.process_std,
+        drivers=drivers,
+        process_noise_std=process_noise_std,
         plan_solver=plan_solver,
         lm=LMOptions(max_iterations=options.max_iterations),
         start_tol=options.start_tol,
@@ -278,7 +393,8 @@ def plan_deviation_estimate(problem: Problem, options, *, plan_solver: str, defa
         covariances=options.covariances,
         **ibr,
     )
-    extra = plan_deviation_extra(result, options.drivers)
+    extra = plan_deviation_extra(result, drivers)
+    extra["process_std"] = [float(v) for v in process_noise_std]
     if default_order is not None:
         order = ibr.get("order")
         extra["order"] = list(order) if order is not None else list(default_order)

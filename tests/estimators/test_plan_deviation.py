@@ -9,7 +9,7 @@ import pytest
 import agents
 import estimators
 from estimators.base import EstimatorError
-from estimators.plan_deviation import solve_plan_deviation
+from estimators.plan_deviation import default_process_std, solve_plan_deviation, told_driver_model
 from gtpslam_env.metrics import rmse
 from gtpslam_env.solver import LMOptions, nash_gap, solve_potential
 from gtpslam_env.solver.plan_deviation import (
@@ -22,6 +22,7 @@ from gtpslam_env.solver.plan_deviation import (
     check_driver_model,
     plan_start_response,
     process_std,
+    secant_start_response,
 )
 from gtpslam_env.solver.starts import held_starts
 from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_measurements, small_game
@@ -116,6 +117,32 @@ def test_plan_start_response_is_the_equilibrium_s_sensitivity():
         np.testing.assert_allclose(response.states[m, :, j, 0], np.eye(3), atol=1e-6)  # the start itself moves
 
 
+def test_secant_start_response_is_the_equilibrium_s_sensitivity_along_the_road_too():
+    """The secant response re-solves the equilibrium, so it holds where the Gauss–Newton one
+    does not: an along-road start move acts on the others' plans through the 1/d terms alone."""
+    game = small_game(horizon=8)
+    held = held_starts(game)
+    tight = LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12)
+    eq = solve_potential(held, lm_options=tight)
+    h = np.array([0.01, 0.002, 0.0002])
+
+    def solve(g, warm):
+        return solve_potential(g, initial=warm, lm_options=tight)
+
+    secant = secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve)
+    assert secant.controls.shape == (2, 3, 3, 8) and secant.states.shape == (2, 3, 3, 9, 3)
+    for m, j in enumerate((1, 2)):
+        for c in range(3):
+            moved = held.initial_states.copy()
+            moved[j, c] += 5 * h[c]
+            plus = solve(held_starts(game, moved), eq)
+            moved[j, c] -= 10 * h[c]
+            minus = solve(held_starts(game, moved), eq)
+            fd = (plus.controls - minus.controls) / (10 * h[c])
+            np.testing.assert_allclose(secant.controls[m, c], fd, atol=0.01 * np.abs(fd).max() + 1e-9)
+        np.testing.assert_allclose(secant.states[m, :, j, 0], np.eye(3), atol=1e-6)  # the start itself moves
+
+
 def test_process_std_is_floored_at_the_planning_dynamics():
     game = small_game()
     np.testing.assert_allclose(process_std(game, [0.5, 0.0, 1e-4]), [0.5, 0.04, 0.005])
@@ -152,6 +179,32 @@ def feedback():
     return log, log.problem()
 
 
+def test_the_episode_tells_the_driver_model(open_loop, feedback):
+    assert open_loop[1].drivers == "open-loop" and feedback[1].drivers == "feedback"
+    np.testing.assert_array_equal(open_loop[1].process_noise_std, open_loop[0].config["process_noise_std"])
+
+
+def test_the_estimate_assumes_the_problem_s_driver_model_unless_told_otherwise(open_loop):
+    _, problem = open_loop
+    assert told_driver_model(problem, None, None)[0] == "open-loop"
+    told = dataclasses.replace(problem, drivers="feedback", process_noise_std=np.array([0.05, 0.04, 2e-4]))
+    kind, std = told_driver_model(told, None, None)
+    assert kind == "feedback"
+    np.testing.assert_array_equal(std, [0.05, 0.04, 2e-4])
+    kind, std = told_driver_model(told, "open-loop", (0.01, 0.01, 1e-4))  # an option overrides the problem
+    assert kind == "open-loop"
+    np.testing.assert_array_equal(std, [0.01, 0.01, 1e-4])
+    untold = dataclasses.replace(problem, drivers=None, process_noise_std=None)
+    kind, std = told_driver_model(untold, None, None)
+    assert kind == "open-loop"
+    np.testing.assert_array_equal(std, default_process_std())
+    # a kind the model cannot represent, told by the problem, is an error that names it
+    with pytest.raises(EstimatorError, match="problem's drivers.*'rl-policy'"):
+        estimators.make("gtp-slam", model="plan-deviation").estimate(dataclasses.replace(problem, drivers="rl-policy"))
+    # ... and the default model does not read it
+    estimators.make("motion-priors").estimate(dataclasses.replace(problem, drivers="rl-policy"))
+
+
 def test_unknown_drivers_kind_in_the_solver_names_it(open_loop):
     with pytest.raises(EstimatorError, match="'closed-loop'"):
         solve_plan_deviation(open_loop[1], drivers="closed-loop")
@@ -177,11 +230,17 @@ def test_open_loop_plans_are_a_nash_equilibrium_from_the_estimated_starts(open_l
 
 
 @pytest.mark.slow
-def test_feedback_plans_start_at_the_told_starts_and_the_feedback_acts(feedback):
+def test_feedback_plans_start_at_the_nominal_starts_and_the_feedback_acts(feedback):
     log, problem = feedback
     result = solve_plan_deviation(problem, drivers="feedback")
     assert result.converged and result.start_moves == ()
-    np.testing.assert_allclose(result.plan_game.initial_states, problem.game.initial_states)
+    # the plans start at the nominal starts (the world's feedback drivers plan from them): the
+    # others' prior means, and for the observer not its known actual start
+    np.testing.assert_allclose(result.plan_game.initial_states, problem.nominal_starts)
+    others = np.arange(problem.n_players) != problem.observer
+    np.testing.assert_allclose(problem.nominal_starts[others], problem.game.initial_states[others])
+    assert np.abs(problem.nominal_starts[problem.observer] - problem.game.initial_states[problem.observer]).max() > 0
+    np.testing.assert_allclose(result.states[problem.observer, 0], problem.game.initial_states[problem.observer])
     assert nash_gap(result.plan_solution, result.plan_game).passed
     n, k = problem.n_players, problem.horizon
     assert result.plan.gains.shape == (k, n, 3 * n)
