@@ -37,7 +37,7 @@ from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import active_normalization, flat_layout, flatten_frame, lane_target_table
 from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.road import Road
-from gtpslam_env.scenario import STREAMS, make_scenario
+from gtpslam_env.scenario import ScenarioFactory, stream
 
 # a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
 VEHICLE_LENGTH = 5.0
@@ -59,11 +59,8 @@ def next_episode_seed(np_random: np.random.Generator | None, seed: int | None) -
 
 
 def world_stream(seed: int, name: str) -> np.random.Generator:
-    """The generator ``random_streams(seed)[name]`` (:func:`gtpslam_env.scenario.random_streams`), built alone.
-
-    ``SeedSequence(seed).spawn(n)[i]`` is ``SeedSequence(seed, spawn_key=(i,))`` (NumPy's spawn rule), so one
-    stream costs one seed sequence instead of all of them (a test pins the equality)."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STREAMS.index(name),)))
+    """The generator ``random_streams(seed)[name]`` built alone (:func:`gtpslam_env.scenario.stream`)."""
+    return stream(seed, name)
 
 
 def advance(
@@ -217,6 +214,7 @@ class WorldBatch:
         self.n_landmarks = n_lm = int(config["landmarks_count"])
         self.horizon = k_max = horizon(config)
         self.opponents = opponents
+        self._factory = ScenarioFactory(config)  # the seed-free part of every world's scenario, built once
         self.record_episodes = bool(record_episodes)
         self._others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64).reshape(n, n - 1)
         self._pairs = np.triu_indices(n, 1)
@@ -296,36 +294,43 @@ class WorldBatch:
         worlds = np.asarray(worlds, dtype=np.int64)
         if worlds.size == 0:
             return
-        cfg = self.config
+        seeds = list(seeds)
+        if len(seeds) != worlds.size:
+            raise ValueError(f"{len(seeds)} seeds for {worlds.size} worlds: expected one seed per world")
+        drawn = []
         for w, seed in zip(worlds.tolist(), seeds, strict=True):
             self._np_random[w], seed = next_episode_seed(self._np_random[w], seed)
-            sc = make_scenario(cfg, seed)
-            self._process_rng[w] = world_stream(seed, "process")
-            self._sensor_rng[w] = world_stream(seed, "sensors")
+            drawn.append(seed)
+        scenarios = self._factory.build(drawn)  # every world's scenario in one call
+        self.seeds[worlds] = drawn
+        games = [sc.true_game for sc in scenarios]
+        g = games[0]
+        self.road = scenarios[0].road
+        self._proximity = stage_proximity(g)
+        self.states[worlds] = np.stack([sc.initial_states for sc in scenarios])
+        self.landmarks[worlds] = np.stack([sc.landmarks for sc in scenarios])
+        lane_targets = np.stack([game.lane_targets for game in games])  # (W, N, K+1)
+        self.lane_targets[worlds] = lane_targets.transpose(0, 2, 1)
+        for name in ("sigma_lane", "sigma_heading", "sigma_control"):
+            getattr(self, name)[worlds] = np.stack([getattr(game, name) for game in games])
+        if g.road:
+            if self._road_bounds is None:
+                self._road_bounds = np.zeros((self.num_worlds, self.horizon + 1, 2, self.n_vehicles))
+            self._road_bounds[worlds, :, 0] = np.stack([game.road_low.T for game in games])
+            self._road_bounds[worlds, :, 1] = np.stack([game.road_high.T for game in games])
+            self._road_sigma = g.sigma_road
+        if g.curved:
+            if self._frames is None:
+                self._frames = np.zeros((self.num_worlds, self.horizon + 1, self.n_vehicles, 3))
+                self._control_ref = np.zeros((self.num_worlds, self.horizon, self.n_vehicles))
+            self._frames[worlds] = np.stack([game.road_frames.transpose(1, 0, 2) for game in games])
+            self._control_ref[worlds] = np.stack([game.control_ref.T for game in games])
+        self._lane_target_table[worlds] = np.stack([self._observed_table(t) for t in lane_targets])
+        for w, sc in zip(worlds.tolist(), scenarios, strict=True):
+            seed = sc.seed
+            self._process_rng[w] = stream(seed, "process")
+            self._sensor_rng[w] = stream(seed, "sensors")
             self.scenarios[w] = sc
-            self.seeds[w] = seed
-            g = sc.true_game
-            self.states[w] = sc.initial_states
-            self.landmarks[w] = sc.landmarks
-            self.road = sc.road
-            if g.road:
-                if self._road_bounds is None:
-                    self._road_bounds = np.zeros((self.num_worlds, self.horizon + 1, 2, self.n_vehicles))
-                self._road_bounds[w, :, 0] = g.road_low.T
-                self._road_bounds[w, :, 1] = g.road_high.T
-                self._road_sigma = g.sigma_road
-            self._proximity = stage_proximity(g)
-            if g.curved:
-                if self._frames is None:
-                    self._frames = np.zeros((self.num_worlds, self.horizon + 1, self.n_vehicles, 3))
-                    self._control_ref = np.zeros((self.num_worlds, self.horizon, self.n_vehicles))
-                self._frames[w] = g.road_frames.transpose(1, 0, 2)
-                self._control_ref[w] = g.control_ref.T
-            self.lane_targets[w] = g.lane_targets.T
-            self.sigma_lane[w] = g.sigma_lane
-            self.sigma_heading[w] = g.sigma_heading
-            self.sigma_control[w] = g.sigma_control
-            self._lane_target_table[w] = self._observed_table(g.lane_targets)
             self.opponents.start(w, sc)
             if self.record_episodes:
                 from gtpslam_env.recorder import EpisodeRecorder

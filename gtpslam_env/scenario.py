@@ -9,7 +9,7 @@ initial-state perturbation and the hidden driver variation, so changing one sett
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,8 +24,10 @@ __all__ = [
     "Road",
     "RingRoad",
     "Scenario",
+    "ScenarioFactory",
     "StraightRoad",
     "make_scenario",
+    "make_scenarios",
     "make_road",
 ]  # the roads live in gtpslam_env.road
 
@@ -38,12 +40,22 @@ STREAMS = ("layout", "perturbation", "driver", "process", "sensors", "odometry")
 def random_streams(seed: int | None, names: tuple[str, ...] | None = None) -> dict[str, np.random.Generator]:
     """One independent generator per purpose (see ``STREAMS``), all derived from ``seed``; ``names``: only
     those (the same generators, fewer built)."""
+    if seed is not None and names is not None:
+        return {name: stream(seed, name) for name in STREAMS if name in names}
     children = np.random.SeedSequence(seed).spawn(len(STREAMS))
     return {
         name: np.random.default_rng(child)
         for name, child in zip(STREAMS, children, strict=False)
         if names is None or name in names
     }
+
+
+def stream(seed: int, name: str) -> np.random.Generator:
+    """The generator ``random_streams(seed)[name]``, built alone (an integer ``seed``).
+
+    ``SeedSequence(seed).spawn(n)[i]`` is ``SeedSequence(seed, spawn_key=(i,))`` (NumPy's spawn rule), so one
+    stream costs one seed sequence instead of all of them (a test pins the equality)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STREAMS.index(name),)))
 
 
 @dataclass(frozen=True)
@@ -97,20 +109,33 @@ def make_road(config: Mapping[str, Any]) -> Road:
     return StraightRoad(centers, width, config.get("ramp_end"))
 
 
-def _landmarks(config: Mapping[str, Any], road: Road, rng: np.random.Generator):
-    """Landmarks at even arc-length spacing (seeded jitter) along the road, alternately beyond its
-    lower and upper edges (on a ring: outside and inside it)."""
+def _landmark_draws(config: Mapping[str, Any], rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """The ``"layout"`` stream's draws of one seed, in order: the landmarks' jitter, shoulder offsets and kinds."""
+    count = config["landmarks_count"]
+    lo, hi = config["landmark_offset_range"]
+    return rng.uniform(-1.0, 1.0, count), rng.uniform(lo, hi, count), rng.integers(0, len(LANDMARK_KINDS), count)
+
+
+def _landmarks_at(
+    config: Mapping[str, Any], road: Road, jitter: np.ndarray, offset: np.ndarray, kind: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Landmarks ``(..., L, 2)`` at even arc-length spacing (``jitter`` in [-1, 1] of the jitter bound) along the
+    road, ``offset`` beyond its lower and upper edges alternately (on a ring: outside and inside it); ``kind``
+    indexes :data:`LANDMARK_KINDS`. Any leading axes (one per seed)."""
     edges = road.edges
     count = config["landmarks_count"]
     length = road.length if road.closed else config["road_length"]
     spacing = length / max(count, 1)
-    x = (np.arange(count) + 0.5) * spacing + rng.uniform(-1.0, 1.0, count) * min(config["landmark_jitter"], spacing / 2)
-    lo, hi = config["landmark_offset_range"]
-    offset = rng.uniform(lo, hi, count)
+    x = (np.arange(count) + 0.5) * spacing + jitter * min(config["landmark_jitter"], spacing / 2)
     side = np.arange(count) % 2 == 0  # alternate shoulders
     y = np.where(side, edges[0] - offset, edges[1] + offset)
-    kinds = np.asarray(LANDMARK_KINDS, dtype=object)[rng.integers(0, len(LANDMARK_KINDS), count)].astype(str)
-    return road.pose_at(x, y)[:, :2].copy(), kinds
+    kinds = np.asarray(LANDMARK_KINDS, dtype=object)[kind].astype(str)
+    return road.pose_at(x, y)[..., :2].copy(), kinds
+
+
+def _landmarks(config: Mapping[str, Any], road: Road, rng: np.random.Generator):
+    """Landmarks ``(L, 2)`` and their kinds ``(L,)`` of one seed's ``"layout"`` stream (see :func:`_landmarks_at`)."""
+    return _landmarks_at(config, road, *_landmark_draws(config, rng))
 
 
 def nominal_initial_states(config: Mapping[str, Any]) -> np.ndarray:
@@ -154,80 +179,154 @@ def traffic_terms(
     return out
 
 
+class ScenarioFactory:
+    """The scenarios of one validated config, many seeds at a time.
+
+    What does not depend on the seed (the road, the nominal starts, the lane plan and targets, the
+    road frames, the traffic terms, the told dynamics σ) is built once, here; :meth:`build` then
+    draws each seed's streams (:func:`random_streams`: ``"layout"``, ``"perturbation"``,
+    ``"driver"``, the same draws in the same order as one seed alone) and turns them into every
+    seed's landmarks and initial states in one array call. :func:`make_scenario` is its one-seed case, so
+    ``factory.build(seeds)[i]`` is ``make_scenario(config, seeds[i])``, field for field (a test checks it).
+    The batched env keeps one factory and builds its worlds' scenarios with one :meth:`build` per reset.
+    """
+
+    def __init__(self, config: Mapping[str, Any]) -> None:
+        self.config = config
+        self.horizon = k = config_horizon(config)
+        self.n = n = len(config["start_lanes"])
+        width = config["lane_width"]
+        self.centers = np.arange(config["lanes_count"]) * width
+        self.road = road = make_road(config)
+        self.nominal = nominal = nominal_initial_states(config)
+        self.init_std = init_std = np.asarray(config["initial_state_std"], dtype=float)
+        if road.closed:
+            # initial_state_std is (along, across, θ) of the road: turned into the world frame at each start,
+            # and told as an isotropic position prior of the larger σ (the Game's prior is world-diagonal)
+            told = np.array([init_std[:2].max(), init_std[:2].max(), init_std[2]])
+            c, s = np.cos(nominal[:, 2]), np.sin(nominal[:, 2])
+            self._start_frame: tuple[np.ndarray, np.ndarray] | None = (c, s)
+        else:
+            told = init_std
+            self._start_frame = None
+        self.told_std = np.broadcast_to(told, (n, 3))
+        self.plan = plan = lane_plan(config, k)
+        self.targets = targets = self.centers[plan]
+        self.speeds = speeds = vehicle_speeds(config)
+        frames, control_ref = road_frames(
+            road, config["start_offsets"], targets.astype(float), speeds, float(config["dt"])
+        )
+        self._curved = {} if frames is None else {"road_frames": frames, "control_ref": control_ref}
+        self._traffic = traffic_terms(config, road, nominal, speeds, k)
+        self.sigma_dynamics = np.asarray(config["sigma_dynamics"], dtype=float)
+        # The estimator's dynamics factor models the world's process noise too (the paper's Σ_f):
+        # a stiffer one cannot follow the true, noise-driven trajectories.
+        self.told_dynamics = np.hypot(self.sigma_dynamics, np.asarray(config["process_noise_std"], dtype=float))
+        known = config["known_initial_states"]
+        self.known = np.ones(n, dtype=bool) if known == "all" else np.arange(n) == config["observer"]
+
+    def build(self, seeds: Sequence[int | None]) -> list[Scenario]:
+        """The scenario of each of ``seeds`` (``None``: fresh OS entropy, as :func:`random_streams`)."""
+        cfg, n = self.config, self.n
+        seeds = list(seeds)
+        if not seeds:
+            return []
+        draws = []
+        for seed in seeds:
+            streams = random_streams(seed, _SCENARIO_STREAMS)
+            driver = streams["driver"]
+            draws.append(
+                (
+                    *_landmark_draws(cfg, streams["layout"]),
+                    streams["perturbation"].standard_normal((n, 3)),
+                    driver.standard_normal(n),
+                    driver.standard_normal((n, 3)),
+                )
+            )
+        jitter, offset, kind, perturbation, lane_offsets, log_scales = (np.stack(d) for d in zip(*draws, strict=True))
+        landmarks, kinds = _landmarks_at(cfg, self.road, jitter, offset, kind)
+        nominal = self.nominal
+        initial = nominal + perturbation * self.init_std  # (S, N, 3)
+        if self._start_frame is not None:
+            c, s = self._start_frame
+            delta = initial - nominal
+            initial = nominal + np.stack(
+                [c * delta[..., 0] - s * delta[..., 1], s * delta[..., 0] + c * delta[..., 1], delta[..., 2]], -1
+            )
+        lane_offsets = lane_offsets * cfg["driver_lane_offset_std"]
+        log_scales = log_scales * cfg["driver_weight_std"]
+        scales = np.exp(log_scales)
+        initial_told = np.where(self.known[:, None], initial, nominal)
+        initial_std_told = np.where(self.known[:, None], 0.0, self.told_std)
+        return [
+            self._scenario(
+                seed,
+                landmarks[i],
+                kinds[i],
+                initial[i],
+                initial_told[i],
+                initial_std_told,
+                lane_offsets[i],
+                log_scales[i],
+                scales[i],
+            )
+            for i, seed in enumerate(seeds)
+        ]
+
+    def _scenario(self, seed, landmarks, kinds, initial, initial_told, initial_std_told, offsets, log_scales, scales):
+        cfg, n = self.config, self.n
+        ones = np.ones(n)
+        # fresh copies per seed: no two scenarios share a mutable array
+        common = dict(
+            speed=self.speeds.copy(),
+            dt=float(cfg["dt"]),
+            sigma_dynamics=self.sigma_dynamics.copy(),
+            sigma_interaction=float(cfg["sigma_interaction"]),
+            **{key: value.copy() if isinstance(value, np.ndarray) else value for key, value in self._traffic.items()},
+            **{key: value.copy() for key, value in self._curved.items()},
+        )
+        told_objectives = dict(
+            lane_targets=self.targets.astype(float),
+            sigma_lane=cfg["sigma_lane"] * ones,
+            sigma_heading=cfg["sigma_heading"] * ones,
+            sigma_control=cfg["sigma_control"] * ones,
+        )
+        true_game = with_objectives(
+            Game(**told_objectives, initial_states=initial, initial_std=np.zeros((n, 3)), **common), offsets, log_scales
+        )
+        nominal_game = Game(
+            **told_objectives,
+            initial_states=initial_told,
+            initial_std=initial_std_told.copy(),
+            **{**common, "sigma_dynamics": self.told_dynamics.copy()},
+        )
+        return Scenario(
+            config=dict(cfg),
+            seed=seed,
+            lane_centers=self.centers.astype(float),
+            road_edges=self.road.edges,
+            road=self.road,
+            landmarks=landmarks,
+            landmark_kinds=kinds,
+            nominal_initial_states=self.nominal.copy(),
+            initial_states=initial,
+            lane_plan=self.plan.copy(),
+            driver_lane_offsets=offsets,
+            driver_weight_scales=scales,
+            true_game=true_game,
+            nominal_game=nominal_game,
+        )
+
+
+_SCENARIO_STREAMS = ("layout", "perturbation", "driver")
+
+
+def make_scenarios(config: Mapping[str, Any], seeds: Sequence[int | None]) -> list[Scenario]:
+    """The scenarios of ``seeds`` from one validated config, in one call (:class:`ScenarioFactory`):
+    ``make_scenarios(config, seeds)[i]`` is ``make_scenario(config, seeds[i])``."""
+    return ScenarioFactory(config).build(seeds)
+
+
 def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenario:
     """Build the scenario of one episode from a validated config and a seed."""
-    streams = random_streams(seed)
-    k = config_horizon(config)
-    width = config["lane_width"]
-    centers = np.arange(config["lanes_count"]) * width
-    road = make_road(config)
-    edges = road.edges
-    landmarks, kinds = _landmarks(config, road, streams["layout"])
-
-    n = len(config["start_lanes"])
-    nominal = nominal_initial_states(config)
-    init_std = np.asarray(config["initial_state_std"], dtype=float)
-    initial = nominal + streams["perturbation"].standard_normal((n, 3)) * init_std
-    told_std = np.broadcast_to(init_std, (n, 3))
-    if road.closed:
-        # initial_state_std is (along, across, θ) of the road: turned into the world frame at each start,
-        # and told as an isotropic position prior of the larger σ (the Game's prior is world-diagonal)
-        delta = initial - nominal
-        c, s = np.cos(nominal[:, 2]), np.sin(nominal[:, 2])
-        initial = nominal + np.stack(
-            [c * delta[:, 0] - s * delta[:, 1], s * delta[:, 0] + c * delta[:, 1], delta[:, 2]], 1
-        )
-        told_std = np.broadcast_to(np.array([init_std[:2].max(), init_std[:2].max(), init_std[2]]), (n, 3))
-
-    offsets = streams["driver"].standard_normal(n) * config["driver_lane_offset_std"]
-    log_scales = streams["driver"].standard_normal((n, 3)) * config["driver_weight_std"]
-
-    plan = lane_plan(config, k)
-    targets = centers[plan]
-    ones = np.ones(n)
-    speeds = vehicle_speeds(config)
-    frames, control_ref = road_frames(road, config["start_offsets"], targets.astype(float), speeds, float(config["dt"]))
-    curved = {} if frames is None else {"road_frames": frames, "control_ref": control_ref}
-    common = dict(
-        speed=speeds,
-        dt=float(config["dt"]),
-        sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
-        sigma_interaction=float(config["sigma_interaction"]),
-        **traffic_terms(config, road, nominal, speeds, k),
-        **curved,
-    )
-    told_objectives = dict(
-        lane_targets=targets.astype(float),
-        sigma_lane=config["sigma_lane"] * ones,
-        sigma_heading=config["sigma_heading"] * ones,
-        sigma_control=config["sigma_control"] * ones,
-    )
-    true_game = with_objectives(
-        Game(**told_objectives, initial_states=initial, initial_std=np.zeros((n, 3)), **common), offsets, log_scales
-    )
-    known = np.ones(n, dtype=bool) if config["known_initial_states"] == "all" else np.arange(n) == config["observer"]
-    # The estimator's dynamics factor models the world's process noise too (the paper's Σ_f):
-    # a stiffer one cannot follow the true, noise-driven trajectories.
-    told_dynamics = np.hypot(common["sigma_dynamics"], np.asarray(config["process_noise_std"], dtype=float))
-    nominal_game = Game(
-        **told_objectives,
-        initial_states=np.where(known[:, None], initial, nominal),
-        initial_std=np.where(known[:, None], 0.0, told_std),
-        **{**common, "sigma_dynamics": told_dynamics},
-    )
-    return Scenario(
-        config=dict(config),
-        seed=seed,
-        lane_centers=centers.astype(float),
-        road_edges=edges,
-        road=road,
-        landmarks=landmarks,
-        landmark_kinds=kinds,
-        nominal_initial_states=nominal,
-        initial_states=initial,
-        lane_plan=plan,
-        driver_lane_offsets=offsets,
-        driver_weight_scales=np.exp(log_scales),
-        true_game=true_game,
-        nominal_game=nominal_game,
-    )
+    return ScenarioFactory(config).build([seed])[0]

@@ -1,0 +1,85 @@
+"""Scenarios built many seeds at a time (:func:`gtpslam_env.scenario.make_scenarios`) and one at a time."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gtpslam_env.config import validate_config
+from gtpslam_env.scenario import STREAMS, ScenarioFactory, make_scenario, make_scenarios, random_streams
+
+SEEDS = [0, 1, 7, 12345, 2**31 - 2]
+VARIED = {"driver_lane_offset_std": 0.3, "driver_weight_std": 0.2}
+
+
+def assert_same(a, b, path="scenario"):
+    """Field for field, bit for bit (arrays: dtype, shape and bytes)."""
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        assert type(a) is type(b), path
+        for f in dataclasses.fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray), path
+        assert (a.dtype, a.shape) == (b.dtype, b.shape), path
+        assert a.tobytes() == b.tobytes(), path
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for key in a:
+            assert_same(a[key], b[key], f"{path}[{key!r}]")
+    else:
+        assert type(a) is type(b) and a == b, (path, a, b)
+
+
+@pytest.mark.parametrize("scenario", ["highway", "overtaking", "merge", "dense", "ring"])
+@pytest.mark.parametrize("overrides", [{}, VARIED], ids=["nominal", "driver-variation"])
+def test_the_batched_builder_gives_each_seed_its_own_scenario(scenario, overrides):
+    """``make_scenarios(config, seeds)[i]`` is ``make_scenario(config, seeds[i])`` exactly: the same random
+    streams in the same order, whatever the other seeds of the call."""
+    config = validate_config({"scenario": scenario, **overrides})
+    batch = make_scenarios(config, SEEDS)
+    assert [sc.seed for sc in batch] == SEEDS
+    for seed, sc in zip(SEEDS, batch, strict=True):
+        assert_same(sc, make_scenario(config, seed), f"{scenario} seed {seed}")
+    # another order and company: the same scenario per seed
+    assert_same(make_scenarios(config, SEEDS[::-1])[-1], batch[0])
+    # the seeds differ where the seed enters: landmarks and starts (and the hidden driver variation)
+    assert not np.array_equal(batch[0].landmarks, batch[1].landmarks)
+    assert not np.array_equal(batch[0].initial_states, batch[1].initial_states)
+    if overrides:
+        assert not np.array_equal(batch[0].true_game.lane_targets, batch[1].true_game.lane_targets)
+
+
+def test_the_batched_builder_shares_no_array_between_scenarios():
+    """Changing one scenario's arrays in place leaves the others (and later builds) as they were."""
+    config = validate_config()
+    factory = ScenarioFactory(config)
+    a, b = factory.build([3, 4])
+    before = make_scenario(config, 4)
+    for field in ("nominal_initial_states", "lane_plan", "lane_centers"):
+        getattr(a, field)[...] = -1
+    for field in ("lane_targets", "sigma_lane", "speed", "sigma_dynamics", "initial_std"):
+        getattr(a.true_game, field)[...] = -1
+        getattr(a.nominal_game, field)[...] = -1
+    assert_same(b, before)
+    assert_same(factory.build([4])[0], before)
+
+
+def test_the_batched_builder_takes_any_seeds():
+    config = validate_config()
+    assert make_scenarios(config, []) == []
+    fresh = make_scenarios(config, [None, None])  # OS entropy, as make_scenario(config, None)
+    assert [sc.seed for sc in fresh] == [None, None]
+    assert not np.array_equal(fresh[0].landmarks, fresh[1].landmarks)
+
+
+@pytest.mark.parametrize("seed", [0, 5, 2**31 - 2])
+def test_named_streams_are_the_spawned_ones(seed):
+    """``random_streams(seed, names)`` builds only those streams, and they draw what the full set does."""
+    everything = random_streams(seed)
+    some = random_streams(seed, ("driver", "layout"))
+    assert list(some) == ["layout", "driver"]  # STREAMS order
+    for name in some:
+        assert name in STREAMS
+        np.testing.assert_array_equal(some[name].standard_normal(32), everything[name].standard_normal(32))
