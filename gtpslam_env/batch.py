@@ -37,7 +37,7 @@ from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import active_normalization, flat_layout, flatten_frame, lane_target_table
 from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.road import Road
-from gtpslam_env.scenario import ScenarioFactory, stream
+from gtpslam_env.scenario import ScenarioFactory, stream, stream_states
 
 # a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
 VEHICLE_LENGTH = 5.0
@@ -326,10 +326,12 @@ class WorldBatch:
             self._frames[worlds] = np.stack([game.road_frames.transpose(1, 0, 2) for game in games])
             self._control_ref[worlds] = np.stack([game.control_ref.T for game in games])
         self._lane_target_table[worlds] = np.stack([self._observed_table(t) for t in lane_targets])
-        for w, sc in zip(worlds.tolist(), scenarios, strict=True):
-            seed = sc.seed
-            self._process_rng[w] = stream(seed, "process")
-            self._sensor_rng[w] = stream(seed, "sensors")
+        process, sensors_ = stream_states(drawn, "process"), stream_states(drawn, "sensors")
+        for i, (w, sc) in enumerate(zip(worlds.tolist(), scenarios, strict=True)):
+            for rngs, states in ((self._process_rng, process), (self._sensor_rng, sensors_)):
+                if rngs[w] is None:
+                    rngs[w] = np.random.Generator(np.random.PCG64(0))
+                rngs[w].bit_generator.state = states[i]  # the world's own stream(seed, name), a kept generator
             self.scenarios[w] = sc
             self.opponents.start(w, sc)
             if self.record_episodes:

@@ -58,6 +58,85 @@ def stream(seed: int, name: str) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STREAMS.index(name),)))
 
 
+# NumPy's SeedSequence hash and PCG64 seeding constants (numpy/random/bit_generator.pyx, pcg64.h)
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+_MIX_L, _MIX_R, _MASK32 = 0xCA01F9DD, 0x4973F715, 0xFFFFFFFF
+_PCG_MULT, _MASK128 = 0x2360ED051FC65DA44385DF649FCCF645, (1 << 128) - 1
+
+
+def stream_states(seeds: Sequence[int], name: str) -> list[dict[str, Any]]:
+    """``stream(seed, name).bit_generator.state`` for each integer seed, without building the generators.
+
+    Setting a kept generator's ``bit_generator.state`` to one of these is ten times cheaper than building
+    ``default_rng(SeedSequence(seed, spawn_key=(i,)))`` (what a batched reset of many worlds would do per
+    world and stream). For seeds in ``[0, 2³²)`` NumPy's ``SeedSequence`` hash (pool of 4 words, entropy
+    ``[seed, 0, 0, 0, i]``) runs vectorised over the seeds and the PCG64 seeding on its 256-bit output
+    follows; other seeds (and calls of fewer than :data:`KEPT_STREAMS_FROM` seeds) take NumPy's own path. A test
+    pins the states against NumPy's for many seeds.
+    """
+    seeds = [int(s) for s in seeds]
+    key = STREAMS.index(name)
+    states: list[dict[str, Any] | None] = [None] * len(seeds)
+    fast = [i for i, s in enumerate(seeds) if 0 <= s <= _MASK32]
+    if len(fast) < KEPT_STREAMS_FROM:  # too few for the vectorised hash to pay
+        fast = []
+    for i, s in enumerate(seeds):
+        if states[i] is None and (not fast or not 0 <= s <= _MASK32):
+            states[i] = np.random.PCG64(np.random.SeedSequence(s, spawn_key=(key,))).state
+    if fast:
+        words = _seed_sequence_words(np.array([seeds[i] for i in fast], dtype=np.uint64), key)
+        for row, i in enumerate(fast):
+            w = [int(x) for x in words[row]]
+            initstate = (w[1] << 96) | (w[0] << 64) | (w[3] << 32) | w[2]
+            initseq = (w[5] << 96) | (w[4] << 64) | (w[7] << 32) | w[6]
+            inc = ((initseq << 1) | 1) & _MASK128
+            state = (((inc + initstate) & _MASK128) * _PCG_MULT + inc) & _MASK128
+            states[i] = {
+                "bit_generator": "PCG64",
+                "state": {"state": state, "inc": inc},
+                "has_uint32": 0,
+                "uinteger": 0,
+            }
+    return states  # type: ignore[return-value]
+
+
+def _seed_sequence_words(seeds: np.ndarray, key: int) -> np.ndarray:
+    """``SeedSequence(seed, spawn_key=(key,)).generate_state(8, np.uint32)`` ``(S, 8)`` of seeds ``(S,)`` in
+    ``[0, 2³²)``, in uint64 arithmetic masked to 32 bits."""
+    mask = np.uint64(_MASK32)
+    shift = np.uint64(16)
+    hash_const = _INIT_A
+
+    def hashmix(value: np.ndarray) -> np.ndarray:
+        nonlocal hash_const
+        value = value ^ np.uint64(hash_const)
+        hash_const = (hash_const * _MULT_A) & _MASK32
+        value = (value * np.uint64(hash_const)) & mask
+        return value ^ (value >> shift)
+
+    def mix(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        result = (np.uint64(_MIX_L) * x - np.uint64(_MIX_R) * y) & mask
+        return result ^ (result >> shift)
+
+    zeros = np.zeros_like(seeds)
+    entropy = [seeds, zeros, zeros, zeros, np.full_like(seeds, key)]  # run entropy padded to the pool, spawn key
+    pool = [hashmix(entropy[i]) for i in range(4)]
+    for src in range(4):
+        for dst in range(4):
+            if src != dst:
+                pool[dst] = mix(pool[dst], hashmix(pool[src]))
+    for dst in range(4):
+        pool[dst] = mix(pool[dst], hashmix(entropy[4]))
+    out = np.empty((seeds.size, 8), dtype=np.uint64)
+    hash_const = _INIT_B
+    for i in range(8):
+        value = pool[i % 4] ^ np.uint64(hash_const)
+        hash_const = (hash_const * _MULT_B) & _MASK32
+        value = (value * np.uint64(hash_const)) & mask
+        out[:, i] = value ^ (value >> shift)
+    return out
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Everything about an episode that is fixed before the first step."""
@@ -224,6 +303,7 @@ class ScenarioFactory:
         self.told_dynamics = np.hypot(self.sigma_dynamics, np.asarray(config["process_noise_std"], dtype=float))
         known = config["known_initial_states"]
         self.known = np.ones(n, dtype=bool) if known == "all" else np.arange(n) == config["observer"]
+        self._streams: dict[str, np.random.Generator] | None = None
 
     def build(self, seeds: Sequence[int | None]) -> list[Scenario]:
         """The scenario of each of ``seeds`` (``None``: fresh OS entropy, as :func:`random_streams`)."""
@@ -232,8 +312,19 @@ class ScenarioFactory:
         if not seeds:
             return []
         draws = []
+        given = [s for s in seeds if s is not None]
+        # many seeds: kept generators set to each seed's stream states (the same streams, built cheaper)
+        kept = len(given) >= KEPT_STREAMS_FROM
+        states = {name: iter(stream_states(given, name)) for name in _SCENARIO_STREAMS} if kept else {}
+        if kept and self._streams is None:
+            self._streams = {name: np.random.Generator(np.random.PCG64(0)) for name in _SCENARIO_STREAMS}
         for seed in seeds:
-            streams = random_streams(seed, _SCENARIO_STREAMS)
+            if seed is None or not kept:
+                streams = random_streams(seed, _SCENARIO_STREAMS)
+            else:
+                streams = self._streams
+                for name in _SCENARIO_STREAMS:
+                    streams[name].bit_generator.state = next(states[name])
             driver = streams["driver"]
             draws.append(
                 (
@@ -319,6 +410,7 @@ class ScenarioFactory:
 
 
 _SCENARIO_STREAMS = ("layout", "perturbation", "driver")
+KEPT_STREAMS_FROM = 8  # seeds per build from which kept generators are reseeded (stream_states) instead of built
 
 
 def make_scenarios(config: Mapping[str, Any], seeds: Sequence[int | None]) -> list[Scenario]:

@@ -4,6 +4,7 @@ in two configurations.
 
     python -m gtpslam_env speed env [--episodes 20] [--gym-episodes 20] [--highway-steps 300]
         [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
+        [--vector-scenarios overtaking merge dense ring]
 
 - Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``, default config): the ego driven by
   :class:`agents.LaneKeepingAgent` so that episodes run to the end of the stretch, the three
@@ -18,7 +19,9 @@ in two configurations.
 - the batched env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, default config):
   every world's ego driven by the lane-keeping law (:func:`agents.scripted.lane_keeping_yaw_rate`,
   :class:`agents.LaneKeepingAgent`'s) on its observation, the default ``"feedback"`` opponents,
-  autoreset (NEXT_STEP) included; env-steps/s = worlds × steps / wall time.
+  autoreset (NEXT_STEP) included; env-steps/s = worlds × steps / wall time. ``--vector-scenarios``: the
+  same at the largest size for other scenarios of the suite (``config={"scenario": name}``, their default
+  opponents; on the ring the egos' law reads the road's lateral offset and heading error).
 - highway-fast-v0, two configurations, continuous action (random actions), resets included:
   *like for like* (``vehicles_count`` 3, ``simulation_frequency`` 5, ``policy_frequency`` 5: four
   vehicles and a 0.2 s policy step, as here) and highway-env's *default* (1 s policy steps, more vehicles).
@@ -134,7 +137,8 @@ def vector_env_speed(num_envs: int, steps: int, seed: int = 0, config: dict | No
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
-    from agents.scripted import lane_keeping_yaw_rate
+    from agents.scripted import lane_keeping_yaw_rate, road_lane_keeping_yaw_rate
+    from gtpslam_env.config import vehicle_speeds
     from gtpslam_env.observation import physical
 
     envs = gym.make_vec(
@@ -144,12 +148,17 @@ def vector_env_speed(num_envs: int, steps: int, seed: int = 0, config: dict | No
     bound = float(envs.single_action_space.high[0])
     cfg = envs.unwrapped.env_config
     observations, _ = envs.reset(seed=seed)
+    road = envs.unwrapped.world.road
+    ego_speed, dt = float(vehicle_speeds(cfg)[0]), float(cfg["dt"])
     ends = 0
     start, cpu = time.perf_counter(), time.process_time()
     for _ in range(steps):
         seen = physical(observations, cfg)  # metres and radians (the observation is normalised by default)
         state, target = seen["state"], seen["lane_target"][:, 0]
-        actions = lane_keeping_yaw_rate(state[:, 1], state[:, 2], target, 0.06, 2.7, bound)[:, None]
+        if road.kind == "straight":
+            actions = lane_keeping_yaw_rate(state[:, 1], state[:, 2], target, 0.06, 2.7, bound)[:, None]
+        else:  # the ring: the same law on the road's lateral offset and heading error
+            actions = road_lane_keeping_yaw_rate(road, state, target, ego_speed, dt, (0.06, 2.7, bound))[:, None]
         observations, _, terminated, truncated, _ = envs.step(actions.astype(np.float32))
         ends += int(np.count_nonzero(terminated | truncated))
     elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
@@ -221,6 +230,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=["feedback"],
         help="opponents of the batched env rows (default feedback; 'none' for straight driving)",
     )
+    parser.add_argument(
+        "--vector-scenarios",
+        nargs="*",
+        default=[],
+        help="other scenarios of the suite (overtaking, merge, dense, ring) for batched rows at the largest "
+        "--vector-sizes, each with its own default opponents (default: none)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -234,6 +250,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in args.vector_opponents
         for b in args.vector_sizes
     ]
+    if args.vector_scenarios:
+        from gtpslam_env.scenarios import SCENARIOS
+
+        unknown = [name for name in args.vector_scenarios if name not in SCENARIOS]
+        if unknown:
+            parser.error(f"--vector-scenarios {unknown} unknown: expected some of {sorted(SCENARIOS)}")
+        size = max(args.vector_sizes, default=1024)
+        for name in args.vector_scenarios:
+            row = vector_env_speed(size, args.vector_steps, args.seed, {"scenario": name})
+            vectors.append({**row, "scenario": name})
     like = highway_fast_speed(args.highway_steps, args.seed, LIKE_FOR_LIKE)
     theirs = highway_fast_speed(args.highway_steps, args.seed)
     print("environment speed (one process, no rendering; resets included)")
@@ -251,7 +277,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"   ({ours['agent_steps_per_s']:.0f} agent-steps/s, {ours['steps']} steps)"
     )
     for row in vectors:
-        name = f"gtpslam_env batched env, B = {row['num_envs']} ({row['opponent']} opponents, lane-keeping egos)"
+        where = f"{row['scenario']}, " if "scenario" in row else ""
+        name = f"gtpslam_env batched env, {where}B = {row['num_envs']} ({row['opponent']} opponents, lane-keeping egos)"
         print(
             f"{name:<72} {row['env_steps_per_s']:>10.0f} {row['env_steps_per_cpu_s']:>10.0f}   (env-steps; "
             f"{row['steps']} steps, {row['episode_ends']} episode ends; "

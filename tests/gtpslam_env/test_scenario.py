@@ -8,9 +8,18 @@ import numpy as np
 import pytest
 
 from gtpslam_env.config import validate_config
-from gtpslam_env.scenario import STREAMS, ScenarioFactory, make_scenario, make_scenarios, random_streams
+from gtpslam_env.scenario import (
+    KEPT_STREAMS_FROM,
+    STREAMS,
+    ScenarioFactory,
+    make_scenario,
+    make_scenarios,
+    random_streams,
+    stream,
+    stream_states,
+)
 
-SEEDS = [0, 1, 7, 12345, 2**31 - 2]
+SEEDS = [0, 1, 7, 12345, 2**31 - 2, 2**40 + 3, *range(20, 26)]  # more than KEPT_STREAMS_FROM
 VARIED = {"driver_lane_offset_std": 0.3, "driver_weight_std": 0.2}
 
 
@@ -36,8 +45,10 @@ def assert_same(a, b, path="scenario"):
 @pytest.mark.parametrize("overrides", [{}, VARIED], ids=["nominal", "driver-variation"])
 def test_the_batched_builder_gives_each_seed_its_own_scenario(scenario, overrides):
     """``make_scenarios(config, seeds)[i]`` is ``make_scenario(config, seeds[i])`` exactly: the same random
-    streams in the same order, whatever the other seeds of the call."""
+    streams in the same order, whatever the other seeds of the call (many seeds reseed kept generators, one
+    seed builds NumPy's)."""
     config = validate_config({"scenario": scenario, **overrides})
+    assert len(SEEDS) >= KEPT_STREAMS_FROM
     batch = make_scenarios(config, SEEDS)
     assert [sc.seed for sc in batch] == SEEDS
     for seed, sc in zip(SEEDS, batch, strict=True):
@@ -83,3 +94,20 @@ def test_named_streams_are_the_spawned_ones(seed):
     for name in some:
         assert name in STREAMS
         np.testing.assert_array_equal(some[name].standard_normal(32), everything[name].standard_normal(32))
+
+
+def test_stream_states_are_numpys():
+    """The vectorised SeedSequence and PCG64 seeding give NumPy's states (and so its draws), for every stream,
+    seeds across the 32-bit range and beyond it (NumPy's own path), many at a time and few."""
+    rng = np.random.default_rng(0)
+    seeds = [0, 1, 2**31 - 1, 2**32 - 1, 2**32, 2**64 + 5, *rng.integers(0, 2**32, 40).tolist()]
+    for name in STREAMS:
+        for chunk in (seeds, seeds[:3]):
+            states = stream_states(chunk, name)
+            assert len(states) == len(chunk)
+            for seed, state in zip(chunk, states, strict=True):
+                reference = stream(seed, name)
+                assert state == reference.bit_generator.state, (name, seed)
+                kept = np.random.Generator(np.random.PCG64(1))
+                kept.bit_generator.state = state
+                np.testing.assert_array_equal(kept.standard_normal(16), reference.standard_normal(16))
