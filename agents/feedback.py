@@ -331,7 +331,9 @@ class FeedbackNash:
             proximity=stage_proximity(g),
             **frames,
         )
-        window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False)
+        window = feedback_nash_gains_batch(
+            lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False, every_stage=False
+        )
         return window.alpha[:, 0]
 
     def control(

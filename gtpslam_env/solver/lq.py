@@ -316,6 +316,7 @@ def feedback_nash_gains_batch(
     terminal: tuple[np.ndarray, np.ndarray] | None = None,
     max_condition: float = MAX_CONDITION,
     exact_condition: bool = True,
+    every_stage: bool = True,
 ) -> FeedbackGains:
     """:func:`feedback_nash_gains` of ``M`` LQ games at once (every field of ``lq`` with a leading
     ``M`` axis, as :func:`lq_approximation_batch` gives; ``terminal`` ``(M, N, n, n)``, ``(M, N, n)``).
@@ -329,16 +330,21 @@ def feedback_nash_gains_batch(
     the 2-norm condition number); only where that bound exceeds ``max_condition`` is the exact one
     taken, so the steps regularised are the same as with ``exact_condition=True``, and the gains
     agree to round-off. ``max_condition`` then reports the bound where it sufficed.
+
+    ``every_stage=False``: ``P``, ``Z`` and ``zeta`` keep the first stage only (a stage axis of length 1;
+    ``alpha`` stays whole), for callers that need just the first stage's strategy, such as the re-linearised
+    drivers' one iLQGames step: the same numbers, without storing the value Hessians of every stage.
     """
     start = time.perf_counter()
     m, n_players, k_max = lq.R.shape
     n = lq.A.shape[-1]
     idx = np.arange(n_players)
-    P = np.empty((m, k_max, n_players, n))
+    stages = k_max if every_stage else 1  # stored stages of P (Z and zeta: one more, when every stage)
+    P = np.empty((m, stages, n_players, n))
     # step-major buffers (one contiguous block per step), returned as (M, N, K+1, …) views
-    Zs = np.empty((k_max + 1, m, n_players, n, n))
+    Zs = np.empty((stages + every_stage, m, n_players, n, n))
     alpha = np.zeros((m, k_max, n_players))
-    zetas = np.zeros((k_max + 1, m, n_players, n))
+    zetas = np.zeros((stages + every_stage, m, n_players, n))
     if affine and (lq.q is None or lq.r is None):
         raise ValueError("affine=True needs the gradients lq.q and lq.r")
     if terminal is not None:
@@ -346,8 +352,9 @@ def feedback_nash_gains_batch(
     else:
         Z = lq.Q[:, :, k_max].copy()
         zeta = lq.q[:, :, k_max].copy() if affine else np.zeros((m, n_players, n))
-    Zs[k_max] = Z
-    zetas[k_max] = zeta
+    if every_stage:
+        Zs[k_max] = Z
+        zetas[k_max] = zeta
     regularised: list[list[int]] = [[] for _ in range(m)]
     mus: list[list[float]] = [[] for _ in range(m)]
     worst = np.zeros(m)
@@ -393,7 +400,8 @@ def feedback_nash_gains_batch(
             zeta = (zeta + z_beta) @ F + Pk * (lq.R[:, :, k] * ak - lq.r[:, :, k])[..., None]
             zeta = zeta + lq.q[:, :, k]
             alpha[:, k] = ak
-            zetas[k] = zeta
+            if every_stage or k == 0:
+                zetas[k] = zeta
         zf = (Z.reshape(m, n_players * n, n) @ F).reshape(m, n_players, n, n)  # Z_{k+1}^i F_k
         Z = np.ascontiguousarray(np.swapaxes(F, -1, -2))[:, None] @ zf  # F_kᵀ Z_{k+1}^i F_k
         Z += (lq.R[:, :, k, None] * Pk)[..., :, None] * Pk[..., None, :]  # P_k^iᵀ R_k^i P_k^i
@@ -404,8 +412,9 @@ def feedback_nash_gains_batch(
             exc = SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
             exc.world = w
             raise exc
-        P[:, k] = Pk
-        Zs[k] = Z
+        if every_stage or k == 0:
+            P[:, k] = Pk
+            Zs[k] = Z
     return FeedbackGains(
         P=P,
         Z=np.moveaxis(Zs, 0, 2),

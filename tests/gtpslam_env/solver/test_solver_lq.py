@@ -200,3 +200,26 @@ def test_batched_gains_are_each_games_gains(highway_lq):
             np.testing.assert_array_equal(batch.Z[m], single.Z)
             np.testing.assert_array_equal(batch.alpha[m], single.alpha)
             assert batch.regularised[m] == single.regularised
+
+
+def test_first_stage_only_gains_are_the_same_numbers(highway_lq):
+    """``every_stage=False`` (the re-linearised drivers' path) keeps only the first stage of ``P``, ``Z`` and
+    ``zeta`` and the whole ``alpha``, each exactly what the full recursion stores."""
+    from gtpslam_env.solver.lq import feedback_nash_gains_batch
+
+    lq = highway_lq
+    stacked = LQGame(**{f: np.stack([getattr(lq, f), getattr(lq, f)]) for f in vars(lq)})
+    stacked = LQGame(**{**vars(stacked), "Q": stacked.Q * np.array([1.0, 2.0])[:, None, None, None, None]})
+    for affine in (False, True):
+        for exact in (True, False):
+            full = feedback_nash_gains_batch(stacked, affine=affine, exact_condition=exact)
+            first = feedback_nash_gains_batch(stacked, affine=affine, exact_condition=exact, every_stage=False)
+            k_max = stacked.R.shape[-1]
+            assert first.P.shape == (2, 1, *full.P.shape[2:])
+            assert first.Z.shape[2] == 1 and first.zeta.shape[2] == 1
+            assert full.P.shape[1] == k_max and full.Z.shape[2] == k_max + 1
+            np.testing.assert_array_equal(first.P[:, 0], full.P[:, 0])
+            np.testing.assert_array_equal(first.Z[:, :, 0], full.Z[:, :, 0])
+            np.testing.assert_array_equal(first.zeta[:, :, 0], full.zeta[:, :, 0])
+            np.testing.assert_array_equal(first.alpha, full.alpha)
+            assert first.regularised == full.regularised
