@@ -346,9 +346,12 @@ class FeedbackNash:
                 proximity=stage_proximity(g),
                 **frames,
             )
-            window = feedback_nash_gains_batch(lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False)
+            last = iteration + 1 == self.relinearise_iterations
+            window = feedback_nash_gains_batch(
+                lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False, every_stage=not last
+            )  # the last iterate needs only its first stage
             total += window.alpha[:, 0]
-            if iteration + 1 == self.relinearise_iterations:
+            if last:
                 break
             # the next iLQGames iterate: the window's strategies rolled out from the same first state
             x_next, u_next = x.copy(), np.empty_like(u)

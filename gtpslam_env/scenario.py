@@ -9,7 +9,7 @@ initial-state perturbation and the hidden driver variation, so changing one sett
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,8 +24,10 @@ __all__ = [
     "Road",
     "RingRoad",
     "Scenario",
+    "ScenarioFactory",
     "StraightRoad",
     "make_scenario",
+    "make_scenarios",
     "make_road",
 ]  # the roads live in gtpslam_env.road
 
@@ -38,12 +40,101 @@ STREAMS = ("layout", "perturbation", "driver", "process", "sensors", "odometry")
 def random_streams(seed: int | None, names: tuple[str, ...] | None = None) -> dict[str, np.random.Generator]:
     """One independent generator per purpose (see ``STREAMS``), all derived from ``seed``; ``names``: only
     those (the same generators, fewer built)."""
+    if seed is not None and names is not None:
+        return {name: stream(seed, name) for name in STREAMS if name in names}
     children = np.random.SeedSequence(seed).spawn(len(STREAMS))
     return {
         name: np.random.default_rng(child)
         for name, child in zip(STREAMS, children, strict=False)
         if names is None or name in names
     }
+
+
+def stream(seed: int, name: str) -> np.random.Generator:
+    """The generator ``random_streams(seed)[name]``, built alone (an integer ``seed``).
+
+    ``SeedSequence(seed).spawn(n)[i]`` is ``SeedSequence(seed, spawn_key=(i,))`` (NumPy's spawn rule), so one
+    stream costs one seed sequence instead of all of them (a test pins the equality)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STREAMS.index(name),)))
+
+
+# NumPy's SeedSequence hash and PCG64 seeding constants (numpy/random/bit_generator.pyx, pcg64.h)
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+_MIX_L, _MIX_R, _MASK32 = 0xCA01F9DD, 0x4973F715, 0xFFFFFFFF
+_PCG_MULT, _MASK128 = 0x2360ED051FC65DA44385DF649FCCF645, (1 << 128) - 1
+
+
+def stream_states(seeds: Sequence[int], name: str) -> list[dict[str, Any]]:
+    """``stream(seed, name).bit_generator.state`` for each integer seed, without building the generators.
+
+    Setting a kept generator's ``bit_generator.state`` to one of these is ten times cheaper than building
+    ``default_rng(SeedSequence(seed, spawn_key=(i,)))`` (what a batched reset of many worlds would do per
+    world and stream). For seeds in ``[0, 2³²)`` NumPy's ``SeedSequence`` hash (pool of 4 words, entropy
+    ``[seed, 0, 0, 0, i]``) runs vectorised over the seeds and the PCG64 seeding on its 256-bit output
+    follows; other seeds (and calls of fewer than :data:`KEPT_STREAMS_FROM` seeds) take NumPy's own path. A test
+    pins the states against NumPy's for many seeds.
+    """
+    seeds = [int(s) for s in seeds]
+    key = STREAMS.index(name)
+    states: list[dict[str, Any] | None] = [None] * len(seeds)
+    fast = [i for i, s in enumerate(seeds) if 0 <= s <= _MASK32]
+    if len(fast) < KEPT_STREAMS_FROM:  # too few for the vectorised hash to pay
+        fast = []
+    for i, s in enumerate(seeds):
+        if states[i] is None and (not fast or not 0 <= s <= _MASK32):
+            states[i] = np.random.PCG64(np.random.SeedSequence(s, spawn_key=(key,))).state
+    if fast:
+        words = _seed_sequence_words(np.array([seeds[i] for i in fast], dtype=np.uint64), key)
+        for row, i in enumerate(fast):
+            w = [int(x) for x in words[row]]
+            initstate = (w[1] << 96) | (w[0] << 64) | (w[3] << 32) | w[2]
+            initseq = (w[5] << 96) | (w[4] << 64) | (w[7] << 32) | w[6]
+            inc = ((initseq << 1) | 1) & _MASK128
+            state = (((inc + initstate) & _MASK128) * _PCG_MULT + inc) & _MASK128
+            states[i] = {
+                "bit_generator": "PCG64",
+                "state": {"state": state, "inc": inc},
+                "has_uint32": 0,
+                "uinteger": 0,
+            }
+    return states  # type: ignore[return-value]
+
+
+def _seed_sequence_words(seeds: np.ndarray, key: int) -> np.ndarray:
+    """``SeedSequence(seed, spawn_key=(key,)).generate_state(8, np.uint32)`` ``(S, 8)`` of seeds ``(S,)`` in
+    ``[0, 2³²)``, in uint64 arithmetic masked to 32 bits."""
+    mask = np.uint64(_MASK32)
+    shift = np.uint64(16)
+    hash_const = _INIT_A
+
+    def hashmix(value: np.ndarray) -> np.ndarray:
+        nonlocal hash_const
+        value = value ^ np.uint64(hash_const)
+        hash_const = (hash_const * _MULT_A) & _MASK32
+        value = (value * np.uint64(hash_const)) & mask
+        return value ^ (value >> shift)
+
+    def mix(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        result = (np.uint64(_MIX_L) * x - np.uint64(_MIX_R) * y) & mask
+        return result ^ (result >> shift)
+
+    zeros = np.zeros_like(seeds)
+    entropy = [seeds, zeros, zeros, zeros, np.full_like(seeds, key)]  # run entropy padded to the pool, spawn key
+    pool = [hashmix(entropy[i]) for i in range(4)]
+    for src in range(4):
+        for dst in range(4):
+            if src != dst:
+                pool[dst] = mix(pool[dst], hashmix(pool[src]))
+    for dst in range(4):
+        pool[dst] = mix(pool[dst], hashmix(entropy[4]))
+    out = np.empty((seeds.size, 8), dtype=np.uint64)
+    hash_const = _INIT_B
+    for i in range(8):
+        value = pool[i % 4] ^ np.uint64(hash_const)
+        hash_const = (hash_const * _MULT_B) & _MASK32
+        value = (value * np.uint64(hash_const)) & mask
+        out[:, i] = value ^ (value >> shift)
+    return out
 
 
 @dataclass(frozen=True)
@@ -97,20 +188,33 @@ def make_road(config: Mapping[str, Any]) -> Road:
     return StraightRoad(centers, width, config.get("ramp_end"))
 
 
-def _landmarks(config: Mapping[str, Any], road: Road, rng: np.random.Generator):
-    """Landmarks at even arc-length spacing (seeded jitter) along the road, alternately beyond its
-    lower and upper edges (on a ring: outside and inside it)."""
+def _landmark_draws(config: Mapping[str, Any], rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """The ``"layout"`` stream's draws of one seed, in order: the landmarks' jitter, shoulder offsets and kinds."""
+    count = config["landmarks_count"]
+    lo, hi = config["landmark_offset_range"]
+    return rng.uniform(-1.0, 1.0, count), rng.uniform(lo, hi, count), rng.integers(0, len(LANDMARK_KINDS), count)
+
+
+def _landmarks_at(
+    config: Mapping[str, Any], road: Road, jitter: np.ndarray, offset: np.ndarray, kind: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Landmarks ``(..., L, 2)`` at even arc-length spacing (``jitter`` in [-1, 1] of the jitter bound) along the
+    road, ``offset`` beyond its lower and upper edges alternately (on a ring: outside and inside it); ``kind``
+    indexes :data:`LANDMARK_KINDS`. Any leading axes (one per seed)."""
     edges = road.edges
     count = config["landmarks_count"]
     length = road.length if road.closed else config["road_length"]
     spacing = length / max(count, 1)
-    x = (np.arange(count) + 0.5) * spacing + rng.uniform(-1.0, 1.0, count) * min(config["landmark_jitter"], spacing / 2)
-    lo, hi = config["landmark_offset_range"]
-    offset = rng.uniform(lo, hi, count)
+    x = (np.arange(count) + 0.5) * spacing + jitter * min(config["landmark_jitter"], spacing / 2)
     side = np.arange(count) % 2 == 0  # alternate shoulders
     y = np.where(side, edges[0] - offset, edges[1] + offset)
-    kinds = np.asarray(LANDMARK_KINDS, dtype=object)[rng.integers(0, len(LANDMARK_KINDS), count)].astype(str)
-    return road.pose_at(x, y)[:, :2].copy(), kinds
+    kinds = np.asarray(LANDMARK_KINDS, dtype=object)[kind].astype(str)
+    return road.pose_at(x, y)[..., :2].copy(), kinds
+
+
+def _landmarks(config: Mapping[str, Any], road: Road, rng: np.random.Generator):
+    """Landmarks ``(L, 2)`` and their kinds ``(L,)`` of one seed's ``"layout"`` stream (see :func:`_landmarks_at`)."""
+    return _landmarks_at(config, road, *_landmark_draws(config, rng))
 
 
 def nominal_initial_states(config: Mapping[str, Any]) -> np.ndarray:
@@ -154,80 +258,167 @@ def traffic_terms(
     return out
 
 
+class ScenarioFactory:
+    """The scenarios of one validated config, many seeds at a time.
+
+    What does not depend on the seed (the road, the nominal starts, the lane plan and targets, the
+    road frames, the traffic terms, the told dynamics σ) is built once, here; :meth:`build` then
+    draws each seed's streams (:func:`random_streams`: ``"layout"``, ``"perturbation"``,
+    ``"driver"``, the same draws in the same order as one seed alone) and turns them into every
+    seed's landmarks and initial states in one array call. :func:`make_scenario` is its one-seed case, so
+    ``factory.build(seeds)[i]`` is ``make_scenario(config, seeds[i])``, field for field (a test checks it).
+    The batched env keeps one factory and builds its worlds' scenarios with one :meth:`build` per reset.
+    """
+
+    def __init__(self, config: Mapping[str, Any]) -> None:
+        self.config = config
+        self.horizon = k = config_horizon(config)
+        self.n = n = len(config["start_lanes"])
+        width = config["lane_width"]
+        self.centers = np.arange(config["lanes_count"]) * width
+        self.road = road = make_road(config)
+        self.nominal = nominal = nominal_initial_states(config)
+        self.init_std = init_std = np.asarray(config["initial_state_std"], dtype=float)
+        if road.closed:
+            # initial_state_std is (along, across, θ) of the road: turned into the world frame at each start,
+            # and told as an isotropic position prior of the larger σ (the Game's prior is world-diagonal)
+            told = np.array([init_std[:2].max(), init_std[:2].max(), init_std[2]])
+            c, s = np.cos(nominal[:, 2]), np.sin(nominal[:, 2])
+            self._start_frame: tuple[np.ndarray, np.ndarray] | None = (c, s)
+        else:
+            told = init_std
+            self._start_frame = None
+        self.told_std = np.broadcast_to(told, (n, 3))
+        self.plan = plan = lane_plan(config, k)
+        self.targets = targets = self.centers[plan]
+        self.speeds = speeds = vehicle_speeds(config)
+        frames, control_ref = road_frames(
+            road, config["start_offsets"], targets.astype(float), speeds, float(config["dt"])
+        )
+        self._curved = {} if frames is None else {"road_frames": frames, "control_ref": control_ref}
+        self._traffic = traffic_terms(config, road, nominal, speeds, k)
+        self.sigma_dynamics = np.asarray(config["sigma_dynamics"], dtype=float)
+        # The estimator's dynamics factor models the world's process noise too (the paper's Σ_f):
+        # a stiffer one cannot follow the true, noise-driven trajectories.
+        self.told_dynamics = np.hypot(self.sigma_dynamics, np.asarray(config["process_noise_std"], dtype=float))
+        known = config["known_initial_states"]
+        self.known = np.ones(n, dtype=bool) if known == "all" else np.arange(n) == config["observer"]
+        self._streams: dict[str, np.random.Generator] | None = None
+
+    def build(self, seeds: Sequence[int | None]) -> list[Scenario]:
+        """The scenario of each of ``seeds`` (``None``: fresh OS entropy, as :func:`random_streams`)."""
+        cfg, n = self.config, self.n
+        seeds = list(seeds)
+        if not seeds:
+            return []
+        draws = []
+        given = [s for s in seeds if s is not None]
+        # many seeds: kept generators set to each seed's stream states (the same streams, built cheaper)
+        kept = len(given) >= KEPT_STREAMS_FROM
+        states = {name: iter(stream_states(given, name)) for name in _SCENARIO_STREAMS} if kept else {}
+        if kept and self._streams is None:
+            self._streams = {name: np.random.Generator(np.random.PCG64(0)) for name in _SCENARIO_STREAMS}
+        for seed in seeds:
+            if seed is None or not kept:
+                streams = random_streams(seed, _SCENARIO_STREAMS)
+            else:
+                streams = self._streams
+                for name in _SCENARIO_STREAMS:
+                    streams[name].bit_generator.state = next(states[name])
+            driver = streams["driver"]
+            draws.append(
+                (
+                    *_landmark_draws(cfg, streams["layout"]),
+                    streams["perturbation"].standard_normal((n, 3)),
+                    driver.standard_normal(n),
+                    driver.standard_normal((n, 3)),
+                )
+            )
+        jitter, offset, kind, perturbation, lane_offsets, log_scales = (np.stack(d) for d in zip(*draws, strict=True))
+        landmarks, kinds = _landmarks_at(cfg, self.road, jitter, offset, kind)
+        nominal = self.nominal
+        initial = nominal + perturbation * self.init_std  # (S, N, 3)
+        if self._start_frame is not None:
+            c, s = self._start_frame
+            delta = initial - nominal
+            initial = nominal + np.stack(
+                [c * delta[..., 0] - s * delta[..., 1], s * delta[..., 0] + c * delta[..., 1], delta[..., 2]], -1
+            )
+        lane_offsets = lane_offsets * cfg["driver_lane_offset_std"]
+        log_scales = log_scales * cfg["driver_weight_std"]
+        scales = np.exp(log_scales)
+        initial_told = np.where(self.known[:, None], initial, nominal)
+        initial_std_told = np.where(self.known[:, None], 0.0, self.told_std)
+        return [
+            self._scenario(
+                seed,
+                landmarks[i],
+                kinds[i],
+                initial[i],
+                initial_told[i],
+                initial_std_told,
+                lane_offsets[i],
+                log_scales[i],
+                scales[i],
+            )
+            for i, seed in enumerate(seeds)
+        ]
+
+    def _scenario(self, seed, landmarks, kinds, initial, initial_told, initial_std_told, offsets, log_scales, scales):
+        cfg, n = self.config, self.n
+        ones = np.ones(n)
+        # fresh copies per seed: no two scenarios share a mutable array
+        common = dict(
+            speed=self.speeds.copy(),
+            dt=float(cfg["dt"]),
+            sigma_dynamics=self.sigma_dynamics.copy(),
+            sigma_interaction=float(cfg["sigma_interaction"]),
+            **{key: value.copy() if isinstance(value, np.ndarray) else value for key, value in self._traffic.items()},
+            **{key: value.copy() for key, value in self._curved.items()},
+        )
+        told_objectives = dict(
+            lane_targets=self.targets.astype(float),
+            sigma_lane=cfg["sigma_lane"] * ones,
+            sigma_heading=cfg["sigma_heading"] * ones,
+            sigma_control=cfg["sigma_control"] * ones,
+        )
+        true_game = with_objectives(
+            Game(**told_objectives, initial_states=initial, initial_std=np.zeros((n, 3)), **common), offsets, log_scales
+        )
+        nominal_game = Game(
+            **told_objectives,
+            initial_states=initial_told,
+            initial_std=initial_std_told.copy(),
+            **{**common, "sigma_dynamics": self.told_dynamics.copy()},
+        )
+        return Scenario(
+            config=dict(cfg),
+            seed=seed,
+            lane_centers=self.centers.astype(float),
+            road_edges=self.road.edges,
+            road=self.road,
+            landmarks=landmarks,
+            landmark_kinds=kinds,
+            nominal_initial_states=self.nominal.copy(),
+            initial_states=initial,
+            lane_plan=self.plan.copy(),
+            driver_lane_offsets=offsets,
+            driver_weight_scales=scales,
+            true_game=true_game,
+            nominal_game=nominal_game,
+        )
+
+
+_SCENARIO_STREAMS = ("layout", "perturbation", "driver")
+KEPT_STREAMS_FROM = 8  # seeds per build from which kept generators are reseeded (stream_states) instead of built
+
+
+def make_scenarios(config: Mapping[str, Any], seeds: Sequence[int | None]) -> list[Scenario]:
+    """The scenarios of ``seeds`` from one validated config, in one call (:class:`ScenarioFactory`):
+    ``make_scenarios(config, seeds)[i]`` is ``make_scenario(config, seeds[i])``."""
+    return ScenarioFactory(config).build(seeds)
+
+
 def make_scenario(config: Mapping[str, Any], seed: int | None = None) -> Scenario:
     """Build the scenario of one episode from a validated config and a seed."""
-    streams = random_streams(seed)
-    k = config_horizon(config)
-    width = config["lane_width"]
-    centers = np.arange(config["lanes_count"]) * width
-    road = make_road(config)
-    edges = road.edges
-    landmarks, kinds = _landmarks(config, road, streams["layout"])
-
-    n = len(config["start_lanes"])
-    nominal = nominal_initial_states(config)
-    init_std = np.asarray(config["initial_state_std"], dtype=float)
-    initial = nominal + streams["perturbation"].standard_normal((n, 3)) * init_std
-    told_std = np.broadcast_to(init_std, (n, 3))
-    if road.closed:
-        # initial_state_std is (along, across, θ) of the road: turned into the world frame at each start,
-        # and told as an isotropic position prior of the larger σ (the Game's prior is world-diagonal)
-        delta = initial - nominal
-        c, s = np.cos(nominal[:, 2]), np.sin(nominal[:, 2])
-        initial = nominal + np.stack(
-            [c * delta[:, 0] - s * delta[:, 1], s * delta[:, 0] + c * delta[:, 1], delta[:, 2]], 1
-        )
-        told_std = np.broadcast_to(np.array([init_std[:2].max(), init_std[:2].max(), init_std[2]]), (n, 3))
-
-    offsets = streams["driver"].standard_normal(n) * config["driver_lane_offset_std"]
-    log_scales = streams["driver"].standard_normal((n, 3)) * config["driver_weight_std"]
-
-    plan = lane_plan(config, k)
-    targets = centers[plan]
-    ones = np.ones(n)
-    speeds = vehicle_speeds(config)
-    frames, control_ref = road_frames(road, config["start_offsets"], targets.astype(float), speeds, float(config["dt"]))
-    curved = {} if frames is None else {"road_frames": frames, "control_ref": control_ref}
-    common = dict(
-        speed=speeds,
-        dt=float(config["dt"]),
-        sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
-        sigma_interaction=float(config["sigma_interaction"]),
-        **traffic_terms(config, road, nominal, speeds, k),
-        **curved,
-    )
-    told_objectives = dict(
-        lane_targets=targets.astype(float),
-        sigma_lane=config["sigma_lane"] * ones,
-        sigma_heading=config["sigma_heading"] * ones,
-        sigma_control=config["sigma_control"] * ones,
-    )
-    true_game = with_objectives(
-        Game(**told_objectives, initial_states=initial, initial_std=np.zeros((n, 3)), **common), offsets, log_scales
-    )
-    known = np.ones(n, dtype=bool) if config["known_initial_states"] == "all" else np.arange(n) == config["observer"]
-    # The estimator's dynamics factor models the world's process noise too (the paper's Σ_f):
-    # a stiffer one cannot follow the true, noise-driven trajectories.
-    told_dynamics = np.hypot(common["sigma_dynamics"], np.asarray(config["process_noise_std"], dtype=float))
-    nominal_game = Game(
-        **told_objectives,
-        initial_states=np.where(known[:, None], initial, nominal),
-        initial_std=np.where(known[:, None], 0.0, told_std),
-        **{**common, "sigma_dynamics": told_dynamics},
-    )
-    return Scenario(
-        config=dict(config),
-        seed=seed,
-        lane_centers=centers.astype(float),
-        road_edges=edges,
-        road=road,
-        landmarks=landmarks,
-        landmark_kinds=kinds,
-        nominal_initial_states=nominal,
-        initial_states=initial,
-        lane_plan=plan,
-        driver_lane_offsets=offsets,
-        driver_weight_scales=np.exp(log_scales),
-        true_game=true_game,
-        nominal_game=nominal_game,
-    )
+    return ScenarioFactory(config).build([seed])[0]
