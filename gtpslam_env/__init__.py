@@ -32,6 +32,7 @@ __all__ = [
     "LogFormatError",
     "default_config",
     "make_env",
+    "make_vector_env",
     "parallel_env",
     "validate_config",
     "__version__",
@@ -51,6 +52,7 @@ for _spec in SCENARIOS.values():
         gymnasium.register(
             id=_spec.gym_id,
             entry_point="gtpslam_env:make_env",
+            vector_entry_point="gtpslam_env:make_vector_env",
             kwargs={"scenario": _spec.name},
             max_episode_steps=horizon(validate_config({"scenario": _spec.name})),
         )
@@ -59,6 +61,7 @@ for _task in TASKS.values():
         gymnasium.register(
             id=_task.gym_id,
             entry_point="gtpslam_env:make_env",
+            vector_entry_point="gtpslam_env:make_vector_env",
             kwargs={"scenario": _task.scenario, "task": _task.name},
             max_episode_steps=horizon(validate_config({"task": _task.name})),
         )
@@ -76,21 +79,38 @@ def _with_scenario(config: dict[str, Any] | None, scenario: str | None) -> dict[
     return {**(config or {}), "scenario": scenario}
 
 
+def _with_task(config: dict[str, Any] | None, scenario: str, task: str | None) -> dict[str, Any] | None:
+    config = _with_scenario(config, scenario)
+    if task is None:
+        return config
+    given = config.get("task", task)
+    if given != task:
+        raise ConfigError(f"config['task'] = {given!r} contradicts the task {task!r} of this constructor: leave it out")
+    return {**config, "task": task}
+
+
 def make_env(scenario: str = "highway", config: dict[str, Any] | None = None, task: str | None = None, **kwargs: Any):
     """The single-agent env of ``scenario`` (the entry point of the suite's Gymnasium ids):
     :class:`gtpslam_env.envs.HighwaySlamEnv` with ``config["scenario"] = scenario`` (and
     ``config["task"] = task`` when a task is given; a config naming another task is an error)."""
     from gtpslam_env.envs.single import HighwaySlamEnv
 
-    config = _with_scenario(config, scenario)
-    if task is not None:
-        given = config.get("task", task)
-        if given != task:
-            raise ConfigError(
-                f"config['task'] = {given!r} contradicts the task {task!r} of this constructor: leave it out"
-            )
-        config = {**config, "task": task}
-    return HighwaySlamEnv(config=config, **kwargs)
+    return HighwaySlamEnv(config=_with_task(config, scenario, task), **kwargs)
+
+
+def make_vector_env(
+    num_envs: int = 1,
+    scenario: str = "highway",
+    config: dict[str, Any] | None = None,
+    task: str | None = None,
+    **kwargs: Any,
+):
+    """The batched env of ``scenario`` (the vector entry point of the suite's Gymnasium ids, for
+    ``gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")``):
+    :class:`gtpslam_env.envs.HighwayVectorEnv` with the scenario (and task) set as :func:`make_env` sets them."""
+    from gtpslam_env.envs.vector import HighwayVectorEnv
+
+    return HighwayVectorEnv(num_envs, config=_with_task(config, scenario, task), **kwargs)
 
 
 def parallel_env(

@@ -13,6 +13,7 @@ from gtpslam_env.config import ConfigError
 from gtpslam_env.envs.vector import HighwayVectorEnv
 from gtpslam_env.errors import ActionError, EpisodeOverError
 from gtpslam_env.observation import physical
+from gtpslam_env.scenarios import SCENARIOS, TASKS
 
 ENV_ID = "gtpslam_env/Highway-v0"
 
@@ -213,3 +214,27 @@ def test_identical_transitions_in_the_scenario_suite(scenario):
     """The suite's per-vehicle speeds, on-ramp road and traffic terms (road limits, proximity) in the
     batched core and the batched feedback opponents: the same transitions as the single env."""
     assert run_against_single_envs({"scenario": scenario, "horizon": 60}, 2, 70) >= 1
+
+
+SUITE_IDS = [spec.gym_id for spec in SCENARIOS.values() if spec.name != "highway"] + [t.gym_id for t in TASKS.values()]
+
+
+@pytest.mark.parametrize("env_id", SUITE_IDS)
+def test_every_suite_id_has_the_batched_env(env_id):
+    """``make_vec`` on a scenario's or a task's id gives the batched env of that scenario (and task), with
+    the single env's spaces; lane-keeping opponents keep the check free of equilibrium solves."""
+    config = {"opponent": "lane-keeping"}
+    venv = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", config=config)
+    single = gym.make(env_id, config=config)
+    assert isinstance(venv.unwrapped, HighwayVectorEnv)
+    for key in ("scenario", "task", "speeds", "start_offsets"):
+        assert venv.unwrapped.env_config[key] == single.unwrapped.env_config[key], key
+    assert venv.single_observation_space == single.observation_space
+    assert venv.spec.max_episode_steps == single.spec.max_episode_steps
+
+
+def test_a_suite_id_refuses_a_config_of_another_scenario():
+    with pytest.raises(ConfigError, match="contradicts the scenario 'merge'"):
+        gym.make_vec(
+            "gtpslam_env/Merge-v0", num_envs=2, vectorization_mode="vector_entry_point", config={"scenario": "dense"}
+        )
