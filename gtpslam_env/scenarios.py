@@ -248,6 +248,52 @@ TASKS: dict[str, TaskSpec] = {
             },
             "gtpslam_env/Merge-Task-v0",
         ),
+        TaskSpec(
+            "lane-change",
+            "highway",
+            "the ego is faster than the paper's traffic (33 against 30 m/s): it must time its planned lane change "
+            "into lane 0 after it has passed the car beside it there, and before it runs into the car ahead",
+            {
+                # the paper's four vehicles and road; the traffic keeps the paper's 30 m/s
+                "start_lanes": [1, 1, 0, 2],
+                "start_offsets": [0.0, 50.0, 30.0, 40.0],
+                "speeds": [33.0, 30.0, 30.0, 30.0],
+                "lane_changes": [[0, 40, 0]],
+                **TASK_TRAFFIC,
+            },
+            "gtpslam_env/Highway-Task-v0",
+        ),
+        TaskSpec(
+            "thread",
+            "dense",
+            "a fast ego (34 m/s) threads eleven slower cars on four lanes (28-31 m/s, each lane 1 m/s faster than "
+            "the one to its right): out of its lane at once, back into it once it has passed the car there",
+            {
+                # per lane, back to front; each lane's cars share its speed, so the traffic never closes up
+                "start_lanes": [1, 1, 1, 0, 0, 0, 2, 2, 2, 3, 3, 3],
+                "start_offsets": [0.0, 22.0, 90.0, -10.0, 20.0, 60.0, -12.0, 40.0, 75.0, 5.0, 35.0, 70.0],
+                "speeds": [34.0, 29.0, 29.0, 28.0, 28.0, 28.0, 30.0, 30.0, 30.0, 31.0, 31.0, 31.0],
+                "lane_changes": [],
+                **TASK_TRAFFIC,
+            },
+            "gtpslam_env/Dense-Task-v0",
+        ),
+        TaskSpec(
+            "pass-twice",
+            "ring",
+            "a faster ego (33 m/s) on the ring's two laps must pass two slower cars (27 m/s) in its lane: the first "
+            "on the inside (lane 2) while lane 0 has a car beside it, the second on the outside (lane 0) while "
+            "lane 2 has one",
+            {
+                # arc lengths along lane 0's circle; every other car at 27 m/s keeps its lane
+                "start_lanes": [1, 1, 1, 0, 0, 2, 2],
+                "start_offsets": [0.0, 60.0, 240.0, 57.0, 143.0, 120.0, 183.0],
+                "speeds": [33.0, 27.0, 27.0, 27.0, 27.0, 27.0, 27.0],
+                "lane_changes": [],
+                **TASK_TRAFFIC,
+            },
+            "gtpslam_env/Ring-Task-v0",
+        ),
     )
 }
 

@@ -12,7 +12,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import gtpslam_env
-from agents.scripted import lane_keeping_yaw_rate
+from agents.scripted import lane_keeping_yaw_rate, road_lane_keeping_yaw_rate
 from gtpslam_env.config import ConfigError, default_config, validate_config
 from gtpslam_env.evaluation import EVALUATION_SEED
 from gtpslam_env.observation import physical
@@ -20,19 +20,27 @@ from gtpslam_env.scenarios import TASKS, task_names
 
 # a driver that does what each task asks: lane keeping on a lane schedule [(from step, lane)]
 # (overtake: out to the free lane 2 at once, back to lane 1 after passing; merge-in: merge
-# once the car beside has gone by)
-SOLUTIONS = {"overtake": [(0, 1), (3, 2), (45, 1)], "merge-in": [(0, 0), (28, 1)]}
+# once the car beside has gone by; lane-change: the planned change, 20 steps late, once the
+# car beside has been passed; thread: out to lane 2 at once, back once past the car in lane 1;
+# pass-twice: the first pass on the inside, the second on the outside)
+SOLUTIONS = {
+    "overtake": [(0, 1), (3, 2), (45, 1)],
+    "merge-in": [(0, 0), (28, 1)],
+    "lane-change": [(0, 1), (60, 0)],
+    "thread": [(0, 2), (28, 1)],
+    "pass-twice": [(0, 1), (20, 2), (62, 1), (162, 0), (207, 1)],
+}
 SEEDS = (EVALUATION_SEED, EVALUATION_SEED + 1, 7)
 
 
 def _drive(task: str, policy, seed: int) -> tuple[float, bool, bool, bool]:
-    """(return, finished, collision, off_road) of one episode of ``task`` driven by ``policy(obs, k, config)``."""
+    """(return, finished, collision, off_road) of one episode of ``task`` driven by ``policy(obs, k, scenario)``."""
     env = gym.make(TASKS[task].gym_id)
     observation, _ = env.reset(seed=seed)
-    config = env.unwrapped.config
+    scenario = env.unwrapped.scenario
     total, k, done, info = 0.0, 0, False, {}
     while not done:
-        action = np.asarray(policy(observation, k, config), dtype=np.float32).reshape(1)
+        action = np.asarray(policy(observation, k, scenario), dtype=np.float32).reshape(1)
         observation, reward, terminated, truncated, info = env.step(action)
         total += float(reward)
         k += 1
@@ -41,28 +49,36 @@ def _drive(task: str, policy, seed: int) -> tuple[float, bool, bool, bool]:
     return total, bool(truncated and not terminated), bool(info["collision"]), bool(info["off_road"])
 
 
+def _keep(state, target: float, scenario) -> float:
+    """The lane-keeping law to lateral offset ``target`` (on the ring, in the road's frame)."""
+    if scenario.road.kind == "straight":
+        return float(lane_keeping_yaw_rate(state[1], state[2], target, 0.06, 2.7, 0.5))
+    speed, dt = float(scenario.true_game.speed[0]), float(scenario.config["dt"])
+    return float(road_lane_keeping_yaw_rate(scenario.road, state, target, speed, dt, (0.06, 2.7, 0.5)))
+
+
 def _schedule(task: str):
     plan = SOLUTIONS[task]
 
-    def policy(observation, k, config):
-        state = physical(observation, config)["state"]
+    def policy(observation, k, scenario):
+        state = physical(observation, scenario.config)["state"]
         lane = [lane for start, lane in plan if k >= start][-1]
-        return lane_keeping_yaw_rate(state[1], state[2], lane * config["lane_width"], 0.06, 2.7, 0.5)
+        return _keep(state, lane * scenario.config["lane_width"], scenario)
 
     return policy
 
 
-def _lane_keeping(observation, k, config):
-    obs = physical(observation, config)
-    return lane_keeping_yaw_rate(obs["state"][1], obs["state"][2], obs["lane_target"][0], 0.06, 2.7, 0.5)
+def _lane_keeping(observation, k, scenario):
+    obs = physical(observation, scenario.config)
+    return _keep(obs["state"], obs["lane_target"][0], scenario)
 
 
 def _random(seed: int):
     rng = np.random.default_rng(seed)
-    return lambda observation, k, config: rng.uniform(-0.5, 0.5)
+    return lambda observation, k, scenario: rng.uniform(-0.5, 0.5)
 
 
-def _off_the_road(observation, k, config):
+def _off_the_road(observation, k, scenario):
     return -0.5 if k < 8 else 0.0  # steer right until off the road's edge
 
 
