@@ -8,7 +8,8 @@ The scenario suite (:mod:`gtpslam_env.scenarios`) has one Gymnasium id per scena
 (``gtpslam_env/Overtaking-v0``, ``gtpslam_env/Merge-v0``, ``gtpslam_env/Dense-v0``) and
 ``parallel_env(config={"scenario": "merge"})`` (or ``parallel_env(scenario="merge")``). The RL
 tasks (config key ``task``, :data:`gtpslam_env.scenarios.TASKS`) have theirs too
-(``gtpslam_env/Overtaking-Task-v0``, ``gtpslam_env/Merge-Task-v0``).
+(``gtpslam_env/Overtaking-Task-v0``, ``gtpslam_env/Merge-Task-v0``, ``gtpslam_env/Highway-Task-v0``,
+``gtpslam_env/Dense-Task-v0``, ``gtpslam_env/Ring-Task-v0``).
 """
 
 from __future__ import annotations

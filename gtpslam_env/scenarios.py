@@ -52,12 +52,13 @@ Tasks (config key ``task``, :data:`TASKS`) are RL and planning tasks on a scenar
 lane keeping is not near optimal: a fourth layer, ``default_config() ← scenario ← task ← the
 user's overrides``. A task names its scenario (``{"task": "overtake"}`` alone picks
 ``overtaking``; a ``scenario`` key that names another is a :class:`~gtpslam_env.config.ConfigError`)
-and sets the traffic and the ego's start and lane plan; each has a Gymnasium id
-(``gtpslam_env/Overtaking-Task-v0``, ``gtpslam_env/Merge-Task-v0``). The traffic of a task keeps
-its lanes and speeds (``opponent="lane-keeping"``): it does not make room, so the ego has to find
-its own way through it, as a driver does among traffic that does not yield. The reward is the
-env's (:mod:`gtpslam_env.reward`), unchanged: finishing pays most (a test per task checks it on
-simple policies).
+and sets the traffic and the ego's start and lane plan; every scenario has one, and each has a
+Gymnasium id (``gtpslam_env/Overtaking-Task-v0``, ``gtpslam_env/Merge-Task-v0``,
+``gtpslam_env/Highway-Task-v0``, ``gtpslam_env/Dense-Task-v0``, ``gtpslam_env/Ring-Task-v0``).
+The traffic of a task keeps its lanes and speeds (``opponent="lane-keeping"``): it does not
+make room, so the ego has to find its own way through it, as a driver does among traffic that
+does not yield. The reward is the env's (:mod:`gtpslam_env.reward`), unchanged: finishing pays
+most (a test per task checks it on simple policies).
 
 =========== ========== ================================================================================
 task        scenario   what the ego must do
@@ -72,6 +73,20 @@ merge-in    merge      the ego is the merging car: on the on-ramp (lane 0, which
                        has a car that comes beside the ego just when that lane change would land, and
                        a clear gap once the ego has passed it: the ego must time its merge into that
                        gap before the ramp ends
+lane-change highway    the paper's road, game and four vehicles; the traffic keeps the paper's 30 m/s, the
+                       ego is faster (33 m/s, lane 1) and its lane plan is the paper's change to lane 0
+                       at 8 s, when a car is beside it there: it must pass that car first and change
+                       lanes in the window before it runs into the car ahead in lane 1 (about 11-14 s;
+                       lane 2 has a car ahead too); lane keeping changes lanes into the car beside
+thread      dense      a fast ego (34 m/s, lane 1) among eleven slower cars on four lanes (each lane's cars
+                       share its speed, 28-31 m/s, each lane 1 m/s faster than the one to its right):
+                       out to lane 2 at once (lane 0 has a car beside it, and its own lane a car 22 m
+                       ahead), back to its lane once it has passed that car and before it runs into the
+                       car ahead in lane 2
+pass-twice  ring       a faster ego (33 m/s, lane 1) over the ring's two laps must pass two slower cars
+                       (27 m/s) in its lane: the first (caught at about 9 s) on the inside, lane 2, while
+                       lane 0 has a car beside it; the second (at about 37 s) on the outside, lane 0,
+                       while lane 2 has one
 =========== ========== ================================================================================
 
 This module imports nothing from the package at import time, so the config can read it.

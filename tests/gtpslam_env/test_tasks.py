@@ -155,3 +155,14 @@ def test_finishing_pays_most(task):
         random = _drive(task, _random(seed), seed)
         assert finish[1] and crash[2] and off_road[3] and not random[1]
         assert finish[0] > max(crash[0], off_road[0], random[0]) + 40.0, seed
+
+
+@pytest.mark.parametrize("task", task_names())
+def test_each_task_is_a_pettingzoo_env_with_one_agent_per_vehicle(task):
+    from pettingzoo.test import parallel_api_test
+
+    env = gtpslam_env.parallel_env(config={"task": task})
+    env.reset(seed=EVALUATION_SEED)
+    assert len(env.agents) == TASKS[task].n_vehicles
+    assert env.unwrapped.config["task"] == task
+    parallel_api_test(gtpslam_env.parallel_env(config={"task": task}), num_cycles=5)
