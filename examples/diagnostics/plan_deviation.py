@@ -9,7 +9,7 @@ converged (``plan_converged``, ``deviation_converged``, the start fit's ``start_
 ``--oracle-starts`` repeats each spec with the never-sensed vehicles' starts told exactly (held at
 the truth): what the game could give if those starts were known. Example::
 
-    python examples/plan_deviation_diagnose.py --preset sparse --noise 0.05 --runs 6 \\
+    python examples/diagnostics/plan_deviation.py --preset sparse --noise 0.05 --runs 6 \\
         --estimators gtp-slam:model=plan-deviation motion-priors:model=plan-deviation motion-priors
 """
 
