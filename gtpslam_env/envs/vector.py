@@ -1,10 +1,15 @@
 """The natively batched Gymnasium env: ``B`` highway worlds stepped in one array call.
 
-``gymnasium.make_vec("gtpslam_env/Highway-v0", num_envs=B, vectorization_mode="vector_entry_point")``.
+``gymnasium.make_vec("gtpslam_env/Highway-v0", num_envs=B, vectorization_mode="vector_entry_point")``;
+``num_workers=W`` shards the ``B`` worlds over ``W`` worker processes (each steps its ``B/W`` worlds in
+one array call), for the cores of a machine.
 """
 
 from __future__ import annotations
 
+import multiprocessing
+import time
+import traceback
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -98,6 +103,25 @@ class HighwayVectorEnv(VectorEnv):
     - ``max_episode_steps``: truncate an episode after this many steps (what ``gym.make``'s
       ``TimeLimit`` does for the single env; ``make_vec`` passes the registration's, the default horizon).
     - ``render_mode``: only ``None`` (draw with the single env).
+    - ``num_workers``: shard the worlds over this many worker processes (default 1: none, every
+      world in this process). See Sharding.
+    - ``worker_context``: the :mod:`multiprocessing` start method of the workers (``None``: the
+      platform's default; ``"fork"``, ``"spawn"``, ``"forkserver"``).
+
+    ## Sharding
+
+    With ``num_workers = W > 1`` the worlds are split into ``W`` contiguous shards (sizes differing
+    by at most one; world ``i`` keeps its index) and each worker process runs a
+    ``HighwayVectorEnv`` of its shard, stepping it in one array call, while this object
+    splits the actions, sends them and concatenates the replies (through pipes). Everything a world
+    does depends only on its own seed and actions, so the transitions are exactly the unsharded
+    env's (a test checks it to 1e-9 in every autoreset mode), seeds included (``reset(seed=s)``
+    still gives world ``i`` the seed ``s + i``). It pays off when the cores are free and the shards are
+    large (hundreds of worlds): each step costs two pipe round trips. The workers are started in
+    the constructor (each solves its opponents' equilibrium once) and stopped by :meth:`close`;
+    :attr:`world` is then ``None`` (the worlds live in the workers) and an error raised in a worker
+    is raised here with the worker's traceback in its message. :meth:`cpu_time` counts the
+    workers' CPU time too.
     """
 
     def __init__(
@@ -109,6 +133,8 @@ class HighwayVectorEnv(VectorEnv):
         record_episodes: bool = False,
         max_episode_steps: int | None = None,
         render_mode: str | None = None,
+        num_workers: int = 1,
+        worker_context: str | None = None,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs = {num_envs!r} is invalid: expected an integer >= 1")
@@ -120,6 +146,11 @@ class HighwayVectorEnv(VectorEnv):
         integer = isinstance(max_episode_steps, (int, np.integer)) and not isinstance(max_episode_steps, bool)
         if max_episode_steps is not None and (not integer or max_episode_steps < 1):
             raise ValueError(f"max_episode_steps = {max_episode_steps!r} is invalid: expected None or an integer >= 1")
+        workers = isinstance(num_workers, (int, np.integer)) and not isinstance(num_workers, bool)
+        if not workers or not 1 <= num_workers <= num_envs:
+            raise ValueError(
+                f"num_workers = {num_workers!r} is invalid: expected an integer in [1, num_envs = {num_envs}]"
+            )
         cfg = validate_config(config)
         for key in ("online_estimator", "estimator"):
             if cfg[key] is not None:
@@ -133,16 +164,33 @@ class HighwayVectorEnv(VectorEnv):
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
         self.render_mode = None
         self.metadata = {"autoreset_mode": self.autoreset_mode, "render_modes": [], "render_fps": cfg["render_fps"]}
-        opponents = batch_opponent(cfg["opponent"], cfg, self.num_envs, **cfg["opponent_options"])
-        self.world = WorldBatch(cfg, self.num_envs, opponents, record_episodes=record_episodes)
+        self.num_workers = int(num_workers)
         self.record_episodes = bool(record_episodes)
-        self._time_limit = self.world.horizon if max_episode_steps is None else int(max_episode_steps)
+        self.world: WorldBatch | None = None
+        self._pool: _WorkerPool | None = None
+        if self.num_workers == 1:
+            opponents = batch_opponent(cfg["opponent"], cfg, self.num_envs, **cfg["opponent_options"])
+            self.world = WorldBatch(cfg, self.num_envs, opponents, record_episodes=record_episodes)
+            horizon_ = self.world.horizon
+        else:
+            from gtpslam_env.config import horizon as config_horizon
+
+            horizon_ = config_horizon(cfg)
+            options = {
+                "autoreset_mode": self.autoreset_mode,
+                "record_episodes": self.record_episodes,
+                "max_episode_steps": max_episode_steps,
+            }
+            self._pool = _WorkerPool(self.num_envs, self.num_workers, cfg, options, worker_context)
+        self._time_limit = horizon_ if max_episode_steps is None else int(max_episode_steps)
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
         self.single_observation_space = observation_space(cfg)
         self.single_action_space = action_space(self._max_yaw_rate)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._started = np.zeros(self.num_envs, dtype=bool)  # sharded: which worlds have an episode
+        self._ended = np.zeros(self.num_envs, dtype=bool)  # sharded: which worlds' episodes have ended
 
     # --- the Gymnasium API -------------------------------------------------------------------
 
@@ -171,6 +219,12 @@ class HighwayVectorEnv(VectorEnv):
                     f"options['reset_mask'] must be a bool array of shape ({b},) with at least one True, got {mask!r}"
                 )
         worlds = np.flatnonzero(mask)
+        if self._pool is not None:
+            observations, infos = self._pool.reset(seeds, mask)
+            self._autoreset[worlds] = False
+            self._started[worlds] = True
+            self._ended[worlds] = False
+            return observations, infos
         self.world.reset(worlds, [seeds[i] for i in worlds.tolist()])
         self._autoreset[worlds] = False
         if mask.all():
@@ -179,6 +233,8 @@ class HighwayVectorEnv(VectorEnv):
 
     def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Apply one yaw rate per world and advance every world 5 Hz (see the class docstring)."""
+        if self._pool is not None:
+            return self._step_shards(actions)
         world = self.world
         if not world.started.all():
             raise EpisodeOverError("step before reset: call reset() to start every world's episode")
@@ -236,19 +292,54 @@ class HighwayVectorEnv(VectorEnv):
             self._autoreset = ended
         return observations, rewards, terminated, truncated, infos
 
-    def close(self, **kwargs: Any) -> None:
-        """Nothing to release (no viewer)."""
+    def _step_shards(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """:meth:`step` of the sharded env: the checks here (with global world indices), the worlds in the workers."""
+        if not self._started.all():
+            raise EpisodeOverError("step before reset: call reset() to start every world's episode")
+        mode = self.autoreset_mode
+        if mode == AutoresetMode.DISABLED and self._ended.any():
+            ended = np.flatnonzero(self._ended).tolist()
+            raise EpisodeOverError(
+                f"worlds {ended} have ended their episodes and autoreset is disabled: reset them first "
+                "(reset(options={'reset_mask': mask}))"
+            )
+        run = ~self._autoreset if mode == AutoresetMode.NEXT_STEP else np.ones(self.num_envs, dtype=bool)
+        self._yaw_rates(actions, run)  # the checks, with this env's world indices
+        observations, rewards, terminated, truncated, infos = self._pool.step(np.asarray(actions))
+        ended = terminated | truncated
+        if mode == AutoresetMode.NEXT_STEP:
+            self._autoreset = ended
+        elif mode == AutoresetMode.DISABLED:
+            self._ended |= ended
+        return observations, rewards, terminated, truncated, infos
+
+    def cpu_time(self) -> float:
+        """The CPU seconds used so far by this process (``time.process_time``) and, when sharded, by its workers."""
+        return time.process_time() + (0.0 if self._pool is None else self._pool.cpu_time())
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Stop the workers (sharded); nothing to release otherwise (no viewer)."""
+        if self._pool is not None:
+            self._pool.close()
+
+    def __del__(self) -> None:
+        if getattr(self, "_pool", None) is not None and not getattr(self, "closed", True):
+            self._pool.close()
 
     # --- helpers -------------------------------------------------------------------------------
 
     def episode_log(self, world: int) -> Any:
         """World ``world``'s :class:`~gtpslam_env.log.EpisodeLog` so far (needs ``record_episodes=True``);
         under ``NEXT_STEP`` that is the ended episode until the world's next step."""
+        if self._pool is not None:
+            return self._pool.episode_log(int(world))
         return self.world.episode_log(int(world))
 
     @property
     def seeds(self) -> np.ndarray:
         """Each world's current episode seed ``(num_envs,)``."""
+        if self._pool is not None:
+            return self._pool.seeds()
         return self.world.seeds.copy()
 
     def _row(self, observations: Any, i: int) -> Any:
@@ -304,3 +395,191 @@ class HighwayVectorEnv(VectorEnv):
             "stage_cost": np.where(run, stage_cost, 0.0),
             "_stage_cost": run.copy(),
         }
+
+
+# --- sharding over worker processes -----------------------------------------------------------
+
+
+class WorkerError(RuntimeError):
+    """An error raised in a worker of a sharded :class:`HighwayVectorEnv` whose type cannot be rebuilt here."""
+
+
+def _shard_worker(conn: Any, num_envs: int, config: dict[str, Any], options: dict[str, Any]) -> None:
+    """A worker's loop: one unsharded :class:`HighwayVectorEnv` of its shard, driven by commands on ``conn``."""
+    try:
+        env = HighwayVectorEnv(num_envs, config, **options)
+        conn.send(("ok", None))
+    except BaseException as exc:  # noqa: BLE001  (reported to the parent, which raises it)
+        conn.send(("error", (type(exc), str(exc), traceback.format_exc())))
+        conn.close()
+        return
+    while True:
+        try:
+            command, arg = conn.recv()
+        except (EOFError, OSError):  # the parent has gone
+            break
+        try:
+            if command == "step":
+                out: Any = (*env.step(arg), env.world.done.copy())
+            elif command == "reset":
+                out = (*env.reset(seed=arg[0], options=arg[1]), env.world.done.copy())
+            elif command == "episode_log":
+                out = env.episode_log(arg)
+            elif command == "seeds":
+                out = env.seeds
+            elif command == "cpu_time":
+                out = time.process_time()
+            elif command == "close":
+                conn.send(("ok", None))
+                break
+            else:
+                raise ValueError(f"unknown command {command!r}")
+            conn.send(("ok", out))
+        except BaseException as exc:  # noqa: BLE001
+            conn.send(("error", (type(exc), str(exc), traceback.format_exc())))
+    conn.close()
+
+
+def _rebuild_error(shard: int, worlds: range, error: tuple[type, str, str]) -> BaseException:
+    """The worker's exception as the same type where it can be rebuilt from its message, else a :class:`WorkerError`."""
+    kind, message, trace = error
+    text = f"{message} (in worker {shard}, worlds {worlds.start}-{worlds.stop - 1}; its traceback:\n{trace})"
+    try:
+        exc = kind(text)
+    except Exception:  # noqa: BLE001  (an exception type with another constructor)
+        return WorkerError(f"{kind.__name__}: {text}")
+    return exc if isinstance(exc, BaseException) else WorkerError(f"{kind.__name__}: {text}")
+
+
+def _fill(template: Any, size: int) -> Any:
+    """A shard's entry that its worker did not report: zeros, ``False`` or ``None`` of the template's kind."""
+    if isinstance(template, dict):
+        return {key: _fill(value, size) for key, value in template.items()}
+    template = np.asarray(template)
+    if template.dtype == object:
+        return np.full((size, *template.shape[1:]), None, dtype=object)
+    return np.zeros((size, *template.shape[1:]), dtype=template.dtype)
+
+
+def _concatenate(parts: list[Any], sizes: list[int]) -> Any:
+    """Concatenate the shards' batched values (arrays, or dicts of them, ``None`` where a shard has none)."""
+    template = next(p for p in parts if p is not None)
+    if isinstance(template, dict):
+        keys = list(dict.fromkeys(key for p in parts if p is not None for key in p))
+        out = {}
+        for key in keys:
+            values = [None if p is None else p.get(key) for p in parts]
+            out[key] = _concatenate(values, sizes)
+        return out
+    filled = [_fill(template, size) if p is None else p for p, size in zip(parts, sizes, strict=True)]
+    return np.concatenate(filled)
+
+
+class _WorkerPool:
+    """The worker processes of a sharded :class:`HighwayVectorEnv`: shard ``j`` holds worlds ``bounds[j]``."""
+
+    def __init__(
+        self, num_envs: int, num_workers: int, config: dict[str, Any], options: dict[str, Any], context: str | None
+    ) -> None:
+        edges = np.linspace(0, num_envs, num_workers + 1).round().astype(int).tolist()
+        self.shards = [range(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+        ctx = multiprocessing.get_context(context)
+        self._conns: list[Any] = []
+        self._processes: list[Any] = []
+        self._closed = False
+        try:
+            for shard in self.shards:
+                parent, child = ctx.Pipe()
+                process = ctx.Process(
+                    target=_shard_worker, args=(child, len(shard), dict(config), options), daemon=True
+                )
+                process.start()
+                child.close()
+                self._conns.append(parent)
+                self._processes.append(process)
+            self._gather()  # every worker built its env
+        except BaseException:
+            self.close()
+            raise
+
+    def _gather(self, shards: Sequence[int] | None = None) -> list[Any]:
+        """Every asked worker's reply (in shard order); the first error, once all have replied."""
+        shards = range(len(self.shards)) if shards is None else shards
+        replies, error = [], None
+        for j in shards:
+            try:
+                status, value = self._conns[j].recv()
+            except (EOFError, OSError) as exc:
+                status, value = "error", (WorkerError, f"worker {j} died ({exc!r})", "")
+            if status == "error" and error is None:
+                error = _rebuild_error(j, self.shards[j], value)
+            replies.append(value)
+        if error is not None:
+            raise error
+        return replies
+
+    def reset(self, seeds: list[int | None], mask: np.ndarray) -> tuple[Any, dict[str, Any]]:
+        asked = [j for j, shard in enumerate(self.shards) if mask[shard.start : shard.stop].any()]
+        for j in asked:
+            shard = self.shards[j]
+            part = mask[shard.start : shard.stop]
+            options = None if part.all() else {"reset_mask": part.copy()}
+            self._conns[j].send(("reset", (seeds[shard.start : shard.stop], options)))
+        replies = dict(zip(asked, self._gather(asked), strict=True))
+        reset_sizes = [int(mask[self.shards[j].start : self.shards[j].stop].sum()) for j in asked]
+        observations = _concatenate([replies[j][0] for j in asked], reset_sizes)
+        sizes = [len(shard) for shard in self.shards]
+        infos = _concatenate([replies[j][1] if j in replies else None for j in range(len(self.shards))], sizes)
+        return observations, infos
+
+    def step(self, actions: np.ndarray) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        for conn, shard in zip(self._conns, self.shards, strict=True):
+            conn.send(("step", actions[shard.start : shard.stop]))
+        replies = self._gather()
+        sizes = [len(shard) for shard in self.shards]
+        observations, rewards, terminated, truncated, infos = (
+            _concatenate([r[i] for r in replies], sizes) for i in range(5)
+        )
+        return observations, rewards, terminated, truncated, infos
+
+    def _world(self, world: int) -> tuple[int, int]:
+        for j, shard in enumerate(self.shards):
+            if world in shard:
+                return j, world - shard.start
+        raise IndexError(f"world {world} is out of range: expected 0 <= world < {self.shards[-1].stop}")
+
+    def episode_log(self, world: int) -> Any:
+        j, local = self._world(world)
+        self._conns[j].send(("episode_log", local))
+        return self._gather([j])[0]
+
+    def seeds(self) -> np.ndarray:
+        for conn in self._conns:
+            conn.send(("seeds", None))
+        return np.concatenate(self._gather())
+
+    def cpu_time(self) -> float:
+        for conn in self._conns:
+            conn.send(("cpu_time", None))
+        return float(sum(self._gather()))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for conn in self._conns:
+            try:
+                conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for conn, process in zip(self._conns, self._processes, strict=False):
+            try:
+                if conn.poll(5.0):
+                    conn.recv()
+            except (EOFError, OSError):
+                pass
+            process.join(timeout=5.0)
+            if process.is_alive():
+                process.terminate()
+                process.join(timeout=1.0)
+            conn.close()
