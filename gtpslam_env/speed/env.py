@@ -4,7 +4,7 @@ in two configurations.
 
     python -m gtpslam_env speed env [--episodes 20] [--gym-episodes 20] [--highway-steps 300]
         [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
-        [--vector-scenarios overtaking merge dense ring]
+        [--vector-workers 1 2] [--vector-scenarios overtaking merge dense ring]
 
 - Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``, default config): the ego driven by
   :class:`agents.LaneKeepingAgent` so that episodes run to the end of the stretch, the three
@@ -19,7 +19,9 @@ in two configurations.
 - the batched env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``, default config):
   every world's ego driven by the lane-keeping law (:func:`agents.scripted.lane_keeping_yaw_rate`,
   :class:`agents.LaneKeepingAgent`'s) on its observation, the default ``"feedback"`` opponents,
-  autoreset (NEXT_STEP) included; env-steps/s = worlds × steps / wall time. ``--vector-scenarios``: the
+  autoreset (NEXT_STEP) included; env-steps/s = worlds × steps / wall time. ``--vector-workers 1 2``: each
+  row also sharded over 2 worker processes (``num_workers=2``, both cores; its CPU time is the parent's and the
+  workers'). ``--vector-scenarios``: the
   same at the largest size for other scenarios of the suite (``config={"scenario": name}``, their default
   opponents; on the ring the egos' law reads the road's lateral offset and heading error).
 - highway-fast-v0, two configurations, continuous action (random actions), resets included:
@@ -131,27 +133,35 @@ def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None)
 LIKE_FOR_LIKE = {"vehicles_count": 3, "simulation_frequency": 5, "policy_frequency": 5}
 
 
-def vector_env_speed(num_envs: int, steps: int, seed: int = 0, config: dict | None = None) -> dict[str, float]:
+def vector_env_speed(
+    num_envs: int, steps: int, seed: int = 0, config: dict | None = None, num_workers: int = 1
+) -> dict[str, float]:
     """Env-steps/s of the batched env with ``num_envs`` worlds over ``steps`` steps (lane-keeping egos, autoresets
-    included); ``config``: overrides (default: none, i.e. the default ``"feedback"`` opponents)."""
+    included); ``config``: overrides (default: none, i.e. the default ``"feedback"`` opponents); ``num_workers``:
+    shard the worlds over that many worker processes (the CPU time then counts theirs too)."""
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
     from agents.scripted import lane_keeping_yaw_rate, road_lane_keeping_yaw_rate
     from gtpslam_env.config import vehicle_speeds
     from gtpslam_env.observation import physical
+    from gtpslam_env.scenario import make_road
 
     envs = gym.make_vec(
-        "gtpslam_env/Highway-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", config=config
+        "gtpslam_env/Highway-v0",
+        num_envs=num_envs,
+        vectorization_mode="vector_entry_point",
+        config=config,
+        num_workers=num_workers,
     )
     opponent = envs.unwrapped.env_config["opponent"]
     bound = float(envs.single_action_space.high[0])
     cfg = envs.unwrapped.env_config
     observations, _ = envs.reset(seed=seed)
-    road = envs.unwrapped.world.road
+    road = make_road(cfg)
     ego_speed, dt = float(vehicle_speeds(cfg)[0]), float(cfg["dt"])
     ends = 0
-    start, cpu = time.perf_counter(), time.process_time()
+    start, cpu = time.perf_counter(), envs.unwrapped.cpu_time()
     for _ in range(steps):
         seen = physical(observations, cfg)  # metres and radians (the observation is normalised by default)
         state, target = seen["state"], seen["lane_target"][:, 0]
@@ -161,10 +171,11 @@ def vector_env_speed(num_envs: int, steps: int, seed: int = 0, config: dict | No
             actions = road_lane_keeping_yaw_rate(road, state, target, ego_speed, dt, (0.06, 2.7, bound))[:, None]
         observations, _, terminated, truncated, _ = envs.step(actions.astype(np.float32))
         ends += int(np.count_nonzero(terminated | truncated))
-    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
+    elapsed, cpu = time.perf_counter() - start, envs.unwrapped.cpu_time() - cpu
     envs.close()
     return {
         "num_envs": num_envs,
+        "num_workers": num_workers,
         "steps": steps,
         "env_steps_per_s": num_envs * steps / elapsed,
         "env_steps_per_cpu_s": num_envs * steps / cpu,
@@ -231,6 +242,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="opponents of the batched env rows (default feedback; 'none' for straight driving)",
     )
     parser.add_argument(
+        "--vector-workers",
+        type=int,
+        nargs="*",
+        default=[1],
+        help="worker processes of the batched env rows (default 1: one process; e.g. 1 2 for both, "
+        "a sharded row at each size of at least that many worlds)",
+    )
+    parser.add_argument(
         "--vector-scenarios",
         nargs="*",
         default=[],
@@ -246,9 +265,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         receding = gym_env_speed(args.receding_episodes, args.seed, {"opponent": "receding"})
     ours = parallel_env_speed(args.episodes, args.seed)
     vectors = [
-        vector_env_speed(b, args.vector_steps, args.seed, {"opponent": None if name == "none" else name})
+        vector_env_speed(b, args.vector_steps, args.seed, {"opponent": None if name == "none" else name}, workers)
         for name in args.vector_opponents
         for b in args.vector_sizes
+        for workers in args.vector_workers
+        if workers <= b
     ]
     if args.vector_scenarios:
         from gtpslam_env.scenarios import SCENARIOS
@@ -262,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             vectors.append({**row, "scenario": name})
     like = highway_fast_speed(args.highway_steps, args.seed, LIKE_FOR_LIKE)
     theirs = highway_fast_speed(args.highway_steps, args.seed)
-    print("environment speed (one process, no rendering; resets included)")
+    print("environment speed (one process unless workers are named, no rendering; resets included)")
     print("(steps/s: wall clock; per CPU-s: steps per second of this process's CPU time, what a busy machine hides)")
     print(f"{'environment':<72} {'steps/s':>10} {'per CPU-s':>10}")
     print(
@@ -278,6 +299,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     for row in vectors:
         where = f"{row['scenario']}, " if "scenario" in row else ""
+        if row["num_workers"] > 1:
+            where += f"{row['num_workers']} workers, "
         name = f"gtpslam_env batched env, {where}B = {row['num_envs']} ({row['opponent']} opponents, lane-keeping egos)"
         print(
             f"{name:<72} {row['env_steps_per_s']:>10.0f} {row['env_steps_per_cpu_s']:>10.0f}   (env-steps; "
