@@ -360,6 +360,9 @@ def feedback_nash_gains_batch(
     worst = np.zeros(m)
     # matmul takes its fast (BLAS) path on contiguous operands only: transposes are made contiguous first
     b_rows = np.ascontiguousarray(np.swapaxes(lq.B, -1, -2))[:, :, :, None, :]  # (M, K, N, 1, n): B_k^iᵀ
+    fb = np.zeros((m, n, n + 1))  # [F_k | β_k]
+    lhs = np.empty((m, n_players, n, n + 1))  # [F_kᵀ | P_k^iᵀ]
+    rhs_z = np.empty((m, n_players, n + 1, n))  # [Z_{k+1}^i F_k ; R_k^i P_k^i]
     for k in range(k_max - 1, -1, -1):
         A, B = lq.A[:, k], lq.B[:, k]
         BZ = (b_rows[:, k] @ Z)[:, :, 0]  # row i: B_k^iᵀ Z_{k+1}^i, (M, N, n)
@@ -393,21 +396,27 @@ def feedback_nash_gains_batch(
         if affine:
             Pk, ak = Pk[..., :n], Pk[..., n]
         F = A - B @ Pk
-        # every player's products in one matrix product per game: (N·n, n) stacks (the same numbers)
+        # every player's products in one matrix product per game: Z stacked (N·n, n) times [F_k | β_k]
+        fb[..., :n] = F
         if affine:  # with Z = Z_{k+1} still
-            beta = -(B @ ak[..., None])
-            z_beta = (Z.reshape(m, n_players * n, n) @ beta).reshape(m, n_players, n)
-            zeta = (zeta + z_beta) @ F + Pk * (lq.R[:, :, k] * ak - lq.r[:, :, k])[..., None]
+            fb[..., n] = -(B @ ak[..., None])[..., 0]  # β_k
+        zfb = (Z.reshape(m, n_players * n, n) @ fb).reshape(m, n_players, n, n + 1)
+        if affine:
+            zeta = (zeta + zfb[..., n]) @ F + Pk * (lq.R[:, :, k] * ak - lq.r[:, :, k])[..., None]
             zeta = zeta + lq.q[:, :, k]
             alpha[:, k] = ak
             if every_stage or k == 0:
                 zetas[k] = zeta
-        zf = (Z.reshape(m, n_players * n, n) @ F).reshape(m, n_players, n, n)  # Z_{k+1}^i F_k
-        Z = np.ascontiguousarray(np.swapaxes(F, -1, -2))[:, None] @ zf  # F_kᵀ Z_{k+1}^i F_k
-        Z += (lq.R[:, :, k, None] * Pk)[..., :, None] * Pk[..., None, :]  # P_k^iᵀ R_k^i P_k^i
+        # F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i as one product per player: [F_kᵀ | P_k^iᵀ] [Z_{k+1}^i F_k ; R_k^i P_k^i]
+        lhs[..., :n] = np.swapaxes(F, -1, -2)[:, None]
+        lhs[..., n] = Pk
+        rhs_z[:, :, :n] = zfb[..., :n]
+        rhs_z[:, :, n] = lq.R[:, :, k, None] * Pk
+        Z = lhs @ rhs_z
         Z += lq.Q[:, :, k]
-        Z = 0.5 * (Z + np.swapaxes(Z, -1, -2))
-        if not np.all(np.isfinite(Z)):
+        Z += np.swapaxes(Z, -1, -2)
+        Z *= 0.5
+        if not np.isfinite(Z.sum()) and not np.all(np.isfinite(Z)):
             w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
             exc = SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
             exc.world = w
