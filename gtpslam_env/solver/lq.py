@@ -218,12 +218,6 @@ def lq_approximation_batch(
         r_road = game_terms.road_residual(states, low, high, sigma_road, frames)
         own = own + np.einsum("...nkdc,...nkde->...nkce", j_road, j_road)
         own_grad = own_grad + np.einsum("...nkdc,...nkd->...nkc", j_road, r_road)
-    Q = np.zeros((m, n_players, k_max + 1, n, n))
-    q = np.zeros((m, n_players, k_max + 1, n))
-    for i in range(n_players):
-        s = slice(3 * i, 3 * i + 3)
-        Q[:, i, :, s, s] = own[:, i]
-        q[:, i, :, s] = own_grad[:, i]
     # each pairwise term as (residual, jacobians) of (states_i, states_j, i, j)
     pair_terms = []
     if sigma_interaction is not None:
@@ -244,20 +238,37 @@ def lq_approximation_batch(
                     lambda a, b, i, j: game_terms.proximity_residual_jacobians(a, b, *proximity, angle(i, j)),
                 )
             )
+    blocks = []  # (i, j, ∂r/∂x_i, ∂r/∂x_j, r) of every term and pair; a pair's term is in both players' objectives
     for residual_of, jacobians_of in pair_terms:
         for i in range(n_players):
             for j in range(i + 1, n_players):
                 hi, hj = jacobians_of(states[:, i], states[:, j], i, j)
-                jac = np.zeros((m, k_max + 1, 1, n))
-                jac[..., 3 * i : 3 * i + 3] = hi
-                jac[..., 3 * j : 3 * j + 3] = hj
-                gn = np.einsum("...kdc,...kde->...kce", jac, jac)
-                residual = residual_of(states[:, i], states[:, j], i, j)
-                grad = np.einsum("...kdc,...kd->...kc", jac, residual)
-                Q[:, i] += gn  # the pairwise term is in both players' objectives
-                Q[:, j] += gn
-                q[:, i] += grad
-                q[:, j] += grad
+                blocks.append((i, j, hi, hj, residual_of(states[:, i], states[:, j], i, j)))
+    if blocks:
+        # every player's pairwise rows stacked (the same count for each), zero-padded to the joint state:
+        # Jᵀ (M, N, K+1, n, D), so that the Gauss-Newton Hessians of all players are one matrix product
+        rows = sum(hi.shape[-2] for i, j, hi, _, _ in blocks if 0 in (i, j))
+        jac_t = np.zeros((m, n_players, k_max + 1, n, rows))
+        res = np.zeros((m, n_players, k_max + 1, rows, 1))
+        slot = [0] * n_players
+        for i, j, hi, hj, residual in blocks:
+            d = hi.shape[-2]
+            hi_t, hj_t = np.swapaxes(hi, -1, -2), np.swapaxes(hj, -1, -2)  # (M, K+1, 3, d)
+            for player in (i, j):
+                cols = slice(slot[player], slot[player] + d)
+                jac_t[:, player, :, 3 * i : 3 * i + 3, cols] = hi_t
+                jac_t[:, player, :, 3 * j : 3 * j + 3, cols] = hj_t
+                res[:, player, :, cols, 0] = residual
+                slot[player] += d
+        Q = jac_t @ np.ascontiguousarray(np.swapaxes(jac_t, -1, -2))
+        q = (jac_t @ res)[..., 0]
+    else:
+        Q = np.zeros((m, n_players, k_max + 1, n, n))
+        q = np.zeros((m, n_players, k_max + 1, n))
+    for i in range(n_players):
+        s = slice(3 * i, 3 * i + 3)
+        Q[:, i, :, s, s] += own[:, i]
+        q[:, i, :, s] += own_grad[:, i]
     u = controls[..., None]
     j_control = _unary_jacobian(lambda v: game_terms.control_residual(v[..., 0], sigma_control, control_ref), u)
     j_control = j_control.reshape(m, n_players, k_max)  # from (M, N, K, 1, 1)
@@ -407,7 +418,7 @@ def feedback_nash_gains_batch(
             alpha[:, k] = ak
             if every_stage or k == 0:
                 zetas[k] = zeta
-        # F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i as one product per player: [F_kᵀ | P_k^iᵀ] [Z_{k+1}^i F_k ; R_k^i P_k^i]
+        # F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i, one product per player: [F_kᵀ | P_k^iᵀ] [Z_{k+1}^i F_k ; R_k^i P_k^i]
         lhs[..., :n] = np.swapaxes(F, -1, -2)[:, None]
         lhs[..., n] = Pk
         rhs_z[:, :, :n] = zfb[..., :n]
