@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
+from gymnasium.vector.utils import batch_space, create_shared_memory, read_from_shared_memory
 
 from gtpslam_env.action import action_space
 from gtpslam_env.batch import WorldBatch
@@ -404,10 +404,24 @@ class WorkerError(RuntimeError):
     """An error raised in a worker of a sharded :class:`HighwayVectorEnv` whose type cannot be rebuilt here."""
 
 
-def _shard_worker(conn: Any, num_envs: int, config: dict[str, Any], options: dict[str, Any]) -> None:
-    """A worker's loop: one unsharded :class:`HighwayVectorEnv` of its shard, driven by commands on ``conn``."""
+def _write_rows(views: Any, observations: Any, rows: slice) -> None:
+    """Copy a shard's observations (a dict of arrays or one array) into its rows of the shared buffers."""
+    if isinstance(views, Mapping):
+        for key, value in observations.items():
+            views[key][rows] = value
+    else:
+        views[rows] = observations
+
+
+def _shard_worker(
+    conn: Any, shard: range, total: int, config: dict[str, Any], options: dict[str, Any], memory: Any
+) -> None:
+    """A worker's loop: one unsharded :class:`HighwayVectorEnv` of its shard, driven by commands on ``conn``.
+    A step's observations go to the shard's rows of the shared buffers ``memory``; the rest through the pipe."""
     try:
-        env = HighwayVectorEnv(num_envs, config, **options)
+        env = HighwayVectorEnv(len(shard), config, **options)
+        views = read_from_shared_memory(env.single_observation_space, memory, total)
+        rows = slice(shard.start, shard.stop)
         conn.send(("ok", None))
     except BaseException as exc:  # noqa: BLE001  (reported to the parent, which raises it)
         conn.send(("error", (type(exc), str(exc), traceback.format_exc())))
@@ -420,9 +434,11 @@ def _shard_worker(conn: Any, num_envs: int, config: dict[str, Any], options: dic
             break
         try:
             if command == "step":
-                out: Any = (*env.step(arg), env.world.done.copy())
+                observations, *rest = env.step(arg)
+                _write_rows(views, observations, rows)
+                out: Any = (None, *rest)
             elif command == "reset":
-                out = (*env.reset(seed=arg[0], options=arg[1]), env.world.done.copy())
+                out = env.reset(seed=arg[0], options=arg[1])
             elif command == "episode_log":
                 out = env.episode_log(arg)
             elif command == "seeds":
@@ -484,6 +500,12 @@ class _WorkerPool:
         edges = np.linspace(0, num_envs, num_workers + 1).round().astype(int).tolist()
         self.shards = [range(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
         ctx = multiprocessing.get_context(context)
+        # the steps' observations travel through shared buffers (one row per world), not pickled through the pipes
+        self._space = observation_space(config)
+        self._memory = create_shared_memory(self._space, num_envs, ctx)
+        self._views = read_from_shared_memory(self._space, self._memory, num_envs)
+        self._keys: list[str] | None = None  # the observation dict's key order, as the worlds give it
+        self._num_envs = num_envs
         self._conns: list[Any] = []
         self._processes: list[Any] = []
         self._closed = False
@@ -491,7 +513,9 @@ class _WorkerPool:
             for shard in self.shards:
                 parent, child = ctx.Pipe()
                 process = ctx.Process(
-                    target=_shard_worker, args=(child, len(shard), dict(config), options), daemon=True
+                    target=_shard_worker,
+                    args=(child, shard, num_envs, dict(config), options, self._memory),
+                    daemon=True,
                 )
                 process.start()
                 child.close()
@@ -528,6 +552,8 @@ class _WorkerPool:
         replies = dict(zip(asked, self._gather(asked), strict=True))
         reset_sizes = [int(mask[self.shards[j].start : self.shards[j].stop].sum()) for j in asked]
         observations = _concatenate([replies[j][0] for j in asked], reset_sizes)
+        if isinstance(observations, dict):
+            self._keys = list(observations)
         sizes = [len(shard) for shard in self.shards]
         infos = _concatenate([replies[j][1] if j in replies else None for j in range(len(self.shards))], sizes)
         return observations, infos
@@ -537,9 +563,11 @@ class _WorkerPool:
             conn.send(("step", actions[shard.start : shard.stop]))
         replies = self._gather()
         sizes = [len(shard) for shard in self.shards]
-        observations, rewards, terminated, truncated, infos = (
-            _concatenate([r[i] for r in replies], sizes) for i in range(5)
-        )
+        rewards, terminated, truncated, infos = (_concatenate([r[i] for r in replies], sizes) for i in range(1, 5))
+        if isinstance(self._views, Mapping):  # fresh arrays, in the worlds' key order
+            observations: Any = {key: self._views[key].copy() for key in self._keys or self._views}
+        else:
+            observations = self._views.copy()
         return observations, rewards, terminated, truncated, infos
 
     def _world(self, world: int) -> tuple[int, int]:
