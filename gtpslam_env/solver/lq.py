@@ -192,8 +192,9 @@ def lq_approximation_batch(
     speed = np.asarray(speed, dtype=float)
     speed = speed[..., None] if speed.ndim else speed  # per player (..., N): broadcast over the steps
     a, b = dynamics.step_jacobians(states[..., :-1, :], controls, speed, dt)  # (M, N, K, 3, 3), (M, N, K, 3, 1)
-    A = np.zeros((m, k_max, n, n))
-    B = np.zeros((m, k_max, n, n_players))
+    # A, B, Q and q are views of step-major buffers: the Riccati recursion reads one contiguous block per step
+    A = np.zeros((k_max, m, n, n)).transpose(1, 0, 2, 3)
+    B = np.zeros((k_max, m, n, n_players)).transpose(1, 0, 2, 3)
     for i in range(n_players):
         s = slice(3 * i, 3 * i + 3)
         A[:, :, s, s] = a[:, i]
@@ -248,23 +249,24 @@ def lq_approximation_batch(
         # every player's pairwise rows stacked (the same count for each), zero-padded to the joint state:
         # Jᵀ (M, N, K+1, n, D), so that the Gauss-Newton Hessians of all players are one matrix product
         rows = sum(hi.shape[-2] for i, j, hi, _, _ in blocks if 0 in (i, j))
-        jac_t = np.zeros((m, n_players, k_max + 1, n, rows))
-        res = np.zeros((m, n_players, k_max + 1, rows, 1))
+        jac_t = np.zeros((k_max + 1, m, n_players, n, rows))  # step-major
+        res = np.zeros((k_max + 1, m, n_players, rows, 1))
         slot = [0] * n_players
         for i, j, hi, hj, residual in blocks:
             d = hi.shape[-2]
-            hi_t, hj_t = np.swapaxes(hi, -1, -2), np.swapaxes(hj, -1, -2)  # (M, K+1, 3, d)
+            hi_t, hj_t = hi.transpose(1, 0, 3, 2), hj.transpose(1, 0, 3, 2)  # (K+1, M, 3, d)
+            residual_t = residual.transpose(1, 0, 2)
             for player in (i, j):
                 cols = slice(slot[player], slot[player] + d)
-                jac_t[:, player, :, 3 * i : 3 * i + 3, cols] = hi_t
-                jac_t[:, player, :, 3 * j : 3 * j + 3, cols] = hj_t
-                res[:, player, :, cols, 0] = residual
+                jac_t[:, :, player, 3 * i : 3 * i + 3, cols] = hi_t
+                jac_t[:, :, player, 3 * j : 3 * j + 3, cols] = hj_t
+                res[:, :, player, cols, 0] = residual_t
                 slot[player] += d
-        Q = jac_t @ np.ascontiguousarray(np.swapaxes(jac_t, -1, -2))
-        q = (jac_t @ res)[..., 0]
+        Q = (jac_t @ np.ascontiguousarray(np.swapaxes(jac_t, -1, -2))).transpose(1, 2, 0, 3, 4)
+        q = (jac_t @ res)[..., 0].transpose(1, 2, 0, 3)
     else:
-        Q = np.zeros((m, n_players, k_max + 1, n, n))
-        q = np.zeros((m, n_players, k_max + 1, n))
+        Q = np.zeros((k_max + 1, m, n_players, n, n)).transpose(1, 2, 0, 3, 4)
+        q = np.zeros((k_max + 1, m, n_players, n)).transpose(1, 2, 0, 3)
     for i in range(n_players):
         s = slice(3 * i, 3 * i + 3)
         Q[:, i, :, s, s] += own[:, i]
@@ -370,13 +372,13 @@ def feedback_nash_gains_batch(
     mus: list[list[float]] = [[] for _ in range(m)]
     worst = np.zeros(m)
     # matmul takes its fast (BLAS) path on contiguous operands only: transposes are made contiguous first
-    b_rows = np.ascontiguousarray(np.swapaxes(lq.B, -1, -2))[:, :, :, None, :]  # (M, K, N, 1, n): B_k^iᵀ
     fb = np.zeros((m, n, n + 1))  # [F_k | β_k]
-    lhs = np.empty((m, n_players, n, n + 1))  # [F_kᵀ | P_k^iᵀ]
-    rhs_z = np.empty((m, n_players, n + 1, n))  # [Z_{k+1}^i F_k ; R_k^i P_k^i]
+    g = np.empty((m, n_players, n + 1, n))  # [F_k ; P_k^i]
+    h = np.empty((m, n_players, n + 1, n))  # ½ [Z_{k+1}^i F_k ; R_k^i P_k^i]
     for k in range(k_max - 1, -1, -1):
         A, B = lq.A[:, k], lq.B[:, k]
-        BZ = (b_rows[:, k] @ Z)[:, :, 0]  # row i: B_k^iᵀ Z_{k+1}^i, (M, N, n)
+        b_rows = np.ascontiguousarray(np.swapaxes(B, -1, -2))[:, :, None, :]  # (M, N, 1, n): B_k^iᵀ
+        BZ = (b_rows @ Z)[:, :, 0]  # row i: B_k^iᵀ Z_{k+1}^i, (M, N, n)
         S = BZ @ B  # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j
         S[:, idx, idx] += lq.R[:, :, k]
         Y = BZ @ A
@@ -418,15 +420,15 @@ def feedback_nash_gains_batch(
             alpha[:, k] = ak
             if every_stage or k == 0:
                 zetas[k] = zeta
-        # F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i, one product per player: [F_kᵀ | P_k^iᵀ] [Z_{k+1}^i F_k ; R_k^i P_k^i]
-        lhs[..., :n] = np.swapaxes(F, -1, -2)[:, None]
-        lhs[..., n] = Pk
-        rhs_z[:, :, :n] = zfb[..., :n]
-        rhs_z[:, :, n] = lq.R[:, :, k, None] * Pk
-        Z = lhs @ rhs_z
+        # F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i, one product per player: gᵀ h with g = [F_k ; P_k^i] and
+        # h = [Z_{k+1}^i F_k ; R_k^i P_k^i], halved so that adding the transpose symmetrises it
+        g[:, :, :n] = F[:, None]
+        g[:, :, n] = Pk
+        np.multiply(zfb[..., :n], 0.5, out=h[:, :, :n])
+        h[:, :, n] = (0.5 * lq.R[:, :, k, None]) * Pk
+        half = np.swapaxes(g, -1, -2) @ h
+        Z = half + np.swapaxes(half, -1, -2)
         Z += lq.Q[:, :, k]
-        Z += np.swapaxes(Z, -1, -2)
-        Z *= 0.5
         if not np.isfinite(Z.sum()) and not np.all(np.isfinite(Z)):
             w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
             exc = SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
