@@ -303,7 +303,8 @@ class FeedbackNash:
         length = int(end[0] - steps[0])
         t = steps[:, None] + np.arange(length + 1)  # (M, T+1)
         cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
-        P = self._P[t[:, :-1]][:, :, idx][..., cols]  # (M, T, I, 3I)
+        every = idx.size == self.game.n_players  # every player drives: no sub-game to cut out
+        P = self._P[t[:, :-1]] if every else self._P[t[:, :-1]][:, :, idx][..., cols]  # (M, T, I, 3I)
         nominal = self._states[idx][:, t].transpose(1, 0, 2, 3)  # (M, I, T+1, 3)
         ubar = self._controls[idx][:, t[:, :-1]].transpose(1, 0, 2)  # (M, I, T)
         x = np.empty_like(nominal)
@@ -320,7 +321,10 @@ class FeedbackNash:
             np.broadcast_to(np.asarray(s, dtype=float)[idx], (m, idx.size))
             for s in (g.sigma_lane, g.sigma_heading, g.sigma_control)
         ]
-        z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]  # (M, I, 3I, 3I)
+        if every:
+            z_end = self.gains.Z[:, end].transpose(1, 0, 2, 3)  # (M, I, 3I, 3I)
+        else:
+            z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]
         road = None
         if g.road:
             road = (g.road_low[idx][:, t].transpose(1, 0, 2), g.road_high[idx][:, t].transpose(1, 0, 2), g.sigma_road)

@@ -375,6 +375,10 @@ def feedback_nash_gains_batch(
     fb = np.zeros((m, n, n + 1))  # [F_k | β_k]
     g = np.empty((m, n_players, n + 1, n))  # [F_k ; P_k^i]
     h = np.empty((m, n_players, n + 1, n))  # ½ [Z_{k+1}^i F_k ; R_k^i P_k^i]
+    # the per-step products go to buffers made once (fresh temporaries this size fault in new pages each step)
+    zfb_buf = np.empty((m, n_players * n, n + 1))
+    half = np.empty((m, n_players, n, n))
+    z_bufs = (np.empty((m, n_players, n, n)), np.empty((m, n_players, n, n)))
     for k in range(k_max - 1, -1, -1):
         A, B = lq.A[:, k], lq.B[:, k]
         b_rows = np.ascontiguousarray(np.swapaxes(B, -1, -2))[:, :, None, :]  # (M, N, 1, n): B_k^iᵀ
@@ -413,7 +417,7 @@ def feedback_nash_gains_batch(
         fb[..., :n] = F
         if affine:  # with Z = Z_{k+1} still
             fb[..., n] = -(B @ ak[..., None])[..., 0]  # β_k
-        zfb = (Z.reshape(m, n_players * n, n) @ fb).reshape(m, n_players, n, n + 1)
+        zfb = np.matmul(Z.reshape(m, n_players * n, n), fb, out=zfb_buf).reshape(m, n_players, n, n + 1)
         if affine:
             zeta = (zeta + zfb[..., n]) @ F + Pk * (lq.R[:, :, k] * ak - lq.r[:, :, k])[..., None]
             zeta = zeta + lq.q[:, :, k]
@@ -426,8 +430,8 @@ def feedback_nash_gains_batch(
         g[:, :, n] = Pk
         np.multiply(zfb[..., :n], 0.5, out=h[:, :, :n])
         h[:, :, n] = (0.5 * lq.R[:, :, k, None]) * Pk
-        half = np.swapaxes(g, -1, -2) @ h
-        Z = half + np.swapaxes(half, -1, -2)
+        np.matmul(np.swapaxes(g, -1, -2), h, out=half)
+        Z = np.add(half, np.swapaxes(half, -1, -2), out=z_bufs[k % 2])  # not the buffer Z_{k+1} is in
         Z += lq.Q[:, :, k]
         if not np.isfinite(Z.sum()) and not np.all(np.isfinite(Z)):
             w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
