@@ -1,8 +1,8 @@
 """The natively batched Gymnasium env: ``B`` highway worlds stepped in one array call.
 
 ``gymnasium.make_vec("gtpslam_env/Highway-v0", num_envs=B, vectorization_mode="vector_entry_point")``;
-``num_workers=W`` shards the ``B`` worlds over ``W`` worker processes (each steps its ``B/W`` worlds in
-one array call), for the cores of a machine.
+``num_workers=W`` shards the ``B`` worlds over ``W`` processes (this one and ``W - 1`` workers, each
+stepping its ``B/W`` worlds in one array call), for the cores of a machine.
 """
 
 from __future__ import annotations
@@ -103,25 +103,26 @@ class HighwayVectorEnv(VectorEnv):
     - ``max_episode_steps``: truncate an episode after this many steps (what ``gym.make``'s
       ``TimeLimit`` does for the single env; ``make_vec`` passes the registration's, the default horizon).
     - ``render_mode``: only ``None`` (draw with the single env).
-    - ``num_workers``: shard the worlds over this many worker processes (default 1: none, every
-      world in this process). See Sharding.
+    - ``num_workers``: shard the worlds over this many processes, this one and ``num_workers - 1``
+      workers (default 1: every world in this process). See Sharding.
     - ``worker_context``: the :mod:`multiprocessing` start method of the workers (``None``: the
       platform's default; ``"fork"``, ``"spawn"``, ``"forkserver"``).
 
     ## Sharding
 
     With ``num_workers = W > 1`` the worlds are split into ``W`` contiguous shards (sizes differing
-    by at most one; world ``i`` keeps its index) and each worker process runs a
-    ``HighwayVectorEnv`` of its shard, stepping it in one array call, while this object
-    splits the actions, sends them and concatenates the replies (through pipes). Everything a world
-    does depends only on its own seed and actions, so the transitions are exactly the unsharded
-    env's (a test checks it to 1e-9 in every autoreset mode), seeds included (``reset(seed=s)``
-    still gives world ``i`` the seed ``s + i``). It pays off when the cores are free and the shards are
-    large (hundreds of worlds): each step costs two pipe round trips. The workers are started in
+    by at most one; world ``i`` keeps its index): this process steps shard 0 and ``W - 1`` worker
+    processes one shard each, every shard a ``HighwayVectorEnv`` stepped in one array call. A step
+    sends the workers their actions, steps shard 0 meanwhile and gathers the replies (observations
+    through Gymnasium's shared-memory buffers, the rest through pipes). Everything a world does
+    depends only on its own seed and actions, so the transitions are exactly the unsharded env's (a
+    test checks it to 1e-9 in every autoreset mode), seeds included (``reset(seed=s)`` still gives
+    world ``i`` the seed ``s + i``). It pays off when the cores are free and the shards are large
+    (hundreds of worlds): each step costs a pipe round trip per worker. The workers are started in
     the constructor (each solves its opponents' equilibrium once) and stopped by :meth:`close`;
-    :attr:`world` is then ``None`` (the worlds live in the workers) and an error raised in a worker
-    is raised here with the worker's traceback in its message. :meth:`cpu_time` counts the
-    workers' CPU time too.
+    :attr:`world` is then ``None`` (the worlds live in the shards). An error raised in a worker is
+    raised here with the worker's traceback in its message (as a :class:`WorkerError` if its type
+    cannot be rebuilt from a message). :meth:`cpu_time` counts the workers' CPU time too.
     """
 
     def __init__(
@@ -413,6 +414,23 @@ def _write_rows(views: Any, observations: Any, rows: slice) -> None:
         views[rows] = observations
 
 
+def _handle(env: HighwayVectorEnv, views: Any, rows: slice, command: str, arg: Any) -> Any:
+    """One command to a shard's env (in a worker, or the shard this process steps itself)."""
+    if command == "step":
+        observations, *rest = env.step(arg)
+        _write_rows(views, observations, rows)  # the observations go through the shared buffers
+        return (None, *rest)
+    if command == "reset":
+        return env.reset(seed=arg[0], options=arg[1])
+    if command == "episode_log":
+        return env.episode_log(arg)
+    if command == "seeds":
+        return env.seeds
+    if command == "cpu_time":
+        return time.process_time()
+    raise ValueError(f"unknown command {command!r}")
+
+
 def _shard_worker(
     conn: Any, shard: range, total: int, config: dict[str, Any], options: dict[str, Any], memory: Any
 ) -> None:
@@ -432,28 +450,37 @@ def _shard_worker(
             command, arg = conn.recv()
         except (EOFError, OSError):  # the parent has gone
             break
+        if command == "close":
+            conn.send(("ok", None))
+            break
         try:
-            if command == "step":
-                observations, *rest = env.step(arg)
-                _write_rows(views, observations, rows)
-                out: Any = (None, *rest)
-            elif command == "reset":
-                out = env.reset(seed=arg[0], options=arg[1])
-            elif command == "episode_log":
-                out = env.episode_log(arg)
-            elif command == "seeds":
-                out = env.seeds
-            elif command == "cpu_time":
-                out = time.process_time()
-            elif command == "close":
-                conn.send(("ok", None))
-                break
-            else:
-                raise ValueError(f"unknown command {command!r}")
-            conn.send(("ok", out))
+            conn.send(("ok", _handle(env, views, rows, command, arg)))
         except BaseException as exc:  # noqa: BLE001
             conn.send(("error", (type(exc), str(exc), traceback.format_exc())))
     conn.close()
+
+
+class _LocalShard:
+    """Shard 0, stepped in this process, behind a pipe's ``send``/``recv``: ``send`` keeps the command and
+    ``recv`` runs it, so that the workers (sent to first) step their shards meanwhile."""
+
+    def __init__(self, shard: range, config: dict[str, Any], options: dict[str, Any], views: Any) -> None:
+        self.env = HighwayVectorEnv(len(shard), config, **options)
+        self._views, self._rows = views, slice(shard.start, shard.stop)
+        self._command: tuple[str, Any] | None = None
+
+    def send(self, message: tuple[str, Any]) -> None:
+        self._command = message
+
+    def recv(self) -> tuple[str, Any]:
+        command, arg = self._command
+        self._command = None
+        if command == "cpu_time":  # this process's CPU time is counted by the caller already
+            return ("ok", 0.0)
+        try:
+            return ("ok", _handle(self.env, self._views, self._rows, command, arg))
+        except Exception as exc:  # noqa: BLE001  (raised by the caller once the workers have replied)
+            return ("local error", exc)
 
 
 def _rebuild_error(shard: int, worlds: range, error: tuple[type, str, str]) -> BaseException:
@@ -492,7 +519,8 @@ def _concatenate(parts: list[Any], sizes: list[int]) -> Any:
 
 
 class _WorkerPool:
-    """The worker processes of a sharded :class:`HighwayVectorEnv`: shard ``j`` holds worlds ``bounds[j]``."""
+    """The shards of a sharded :class:`HighwayVectorEnv`: shard ``j`` holds worlds ``shards[j]``; shard 0 is
+    stepped in this process, the others in one worker process each."""
 
     def __init__(
         self, num_envs: int, num_workers: int, config: dict[str, Any], options: dict[str, Any], context: str | None
@@ -510,7 +538,7 @@ class _WorkerPool:
         self._processes: list[Any] = []
         self._closed = False
         try:
-            for shard in self.shards:
+            for shard in self.shards[1:]:  # the workers first: they build their envs while this one builds shard 0's
                 parent, child = ctx.Pipe()
                 process = ctx.Process(
                     target=_shard_worker,
@@ -521,13 +549,15 @@ class _WorkerPool:
                 child.close()
                 self._conns.append(parent)
                 self._processes.append(process)
-            self._gather()  # every worker built its env
+            self._conns.insert(0, _LocalShard(self.shards[0], config, options, self._views))
+            self._gather(range(1, len(self.shards)))  # every worker built its env
         except BaseException:
             self.close()
             raise
 
     def _gather(self, shards: Sequence[int] | None = None) -> list[Any]:
-        """Every asked worker's reply (in shard order); the first error, once all have replied."""
+        """Every asked shard's reply (in shard order: shard 0, this process's, runs first, while the workers
+        run theirs); the first error, once all have replied."""
         shards = range(len(self.shards)) if shards is None else shards
         replies, error = [], None
         for j in shards:
@@ -535,7 +565,9 @@ class _WorkerPool:
                 status, value = self._conns[j].recv()
             except (EOFError, OSError) as exc:
                 status, value = "error", (WorkerError, f"worker {j} died ({exc!r})", "")
-            if status == "error" and error is None:
+            if status == "local error" and error is None:
+                error = value  # shard 0, stepped here: its own exception
+            elif status == "error" and error is None:
                 error = _rebuild_error(j, self.shards[j], value)
             replies.append(value)
         if error is not None:
@@ -595,12 +627,13 @@ class _WorkerPool:
         if self._closed:
             return
         self._closed = True
-        for conn in self._conns:
+        remote = [conn for conn in self._conns if not isinstance(conn, _LocalShard)]
+        for conn in remote:
             try:
                 conn.send(("close", None))
             except (BrokenPipeError, OSError):
                 pass
-        for conn, process in zip(self._conns, self._processes, strict=False):
+        for conn, process in zip(remote, self._processes, strict=False):
             try:
                 if conn.poll(5.0):
                     conn.recv()

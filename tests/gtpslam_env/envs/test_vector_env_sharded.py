@@ -116,6 +116,8 @@ def test_errors_name_this_envs_worlds():
         # an error raised in a worker comes back as its own type, naming the worker
         with pytest.raises(EpisodeOverError, match=r"record_episodes=True.*in worker 1, worlds 2-3"):
             sharded.unwrapped.episode_log(3)
+        with pytest.raises(EpisodeOverError, match=r"record_episodes=True"):  # shard 0 runs in this process
+            sharded.unwrapped.episode_log(1)
         sharded.step(np.zeros((4, 1)))  # the workers go on after an error
     finally:
         sharded.close()
@@ -142,12 +144,12 @@ def test_episode_logs_come_back_from_the_workers():
 
 
 def test_close_stops_the_workers_and_cpu_time_counts_them():
-    sharded = make_vec(2, {"opponent": "lane-keeping"}, num_workers=2)
+    sharded = make_vec(3, {"opponent": "lane-keeping"}, num_workers=3)
     sharded.reset(seed=0)
     for _ in range(3):
-        sharded.step(np.zeros((2, 1)))
+        sharded.step(np.zeros((3, 1)))
     processes = sharded.unwrapped._pool._processes
-    assert all(p.is_alive() for p in processes)
+    assert len(processes) == 2 and all(p.is_alive() for p in processes)  # shard 0 is stepped in this process
     assert sharded.unwrapped.cpu_time() > 0.0
     sharded.close()
     assert not any(p.is_alive() for p in processes)
