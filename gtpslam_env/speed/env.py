@@ -1,12 +1,17 @@
-"""Environment speed, one run: the Gymnasium env with its default reactive opponents, the
-four-vehicle ParallelEnv, the batched env at B = 1, 64, 1024, and highway-env's ``highway-fast-v0``
-in two configurations.
+"""Environment speed, one run: the Gymnasium env with its default reactive opponents against highway-env's
+``highway-fast-v0`` in two configurations (interleaved), the four-vehicle ParallelEnv and the batched env at
+B = 1, 64, 1024.
 
-    python -m gtpslam_env speed env [--episodes 20] [--gym-episodes 20] [--highway-steps 300]
-        [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
+    python -m gtpslam_env speed env [--rounds 15] [--gym-episodes 3] [--highway-steps 40] [--default-steps 10]
+        [--episodes 20] [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
         [--vector-scenarios overtaking merge dense ring]
 
-- Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``, default config): the ego driven by
+- The Gymnasium env against highway-fast-v0 (:func:`single_env_comparison`): ``--rounds`` rounds, each timing in
+  turn ``--gym-episodes`` episodes of the Gymnasium env, ``--highway-steps`` steps of highway-fast-v0 like for like
+  and ``--default-steps`` of its default, all in this process, so a change of the machine's load hits all three
+  alike. Each round gives a ratio; the median, quartiles and range over the rounds are printed, wall-clock and per
+  CPU-second, beside each side's totals.
+- the Gymnasium env (``gym.make("gtpslam_env/Highway-v0")``, default config): the ego driven by
   :class:`agents.LaneKeepingAgent` so that episodes run to the end of the stretch, the three
   opponents by the default ``"feedback"`` policy; a new seed every episode, resets
   included. The one-off equilibrium solve and gain recursion of the config (cached, shared by
@@ -22,7 +27,8 @@ in two configurations.
   autoreset (NEXT_STEP) included; env-steps/s = worlds × steps / wall time. ``--vector-scenarios``: the
   same at the largest size for other scenarios of the suite (``config={"scenario": name}``, their default
   opponents; on the ring the egos' law reads the road's lateral offset and heading error).
-- highway-fast-v0, two configurations, continuous action (random actions), resets included:
+- highway-fast-v0, two configurations, continuous action (random actions), resets included (one episode
+  carried on across the rounds, reset where it ends):
   *like for like* (``vehicles_count`` 3, ``simulation_frequency`` 5, ``policy_frequency`` 5: four
   vehicles and a 0.2 s policy step, as here) and highway-env's *default* (1 s policy steps, more vehicles).
 
@@ -36,6 +42,7 @@ import argparse
 import time
 import warnings
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -203,18 +210,204 @@ def highway_fast_speed(steps: int = 300, seed: int = 0, config: dict | None = No
     }
 
 
+class _GymEpisodes:
+    """The Gymnasium env's side of :func:`single_env_comparison`: whole episodes, a new seed each, resets included."""
+
+    def __init__(self, seed: int) -> None:
+        import gymnasium as gym
+
+        import gtpslam_env  # noqa: F401  (registers the ids)
+        from agents import LaneKeepingAgent
+        from agents.feedback import clear_cache, feedback_strategies
+
+        self._agent = LaneKeepingAgent
+        self.env = gym.make("gtpslam_env/Highway-v0")
+        clear_cache()
+        t0 = time.perf_counter()
+        self.env.reset(seed=seed)  # the one-off solve of the config's equilibrium and gains (cached per config)
+        self.setup_s = time.perf_counter() - t0
+        self.strategies = feedback_strategies(self.env.unwrapped.scenario)
+        self.relinearised_before = self.strategies.relinearised_steps
+        self.seed = seed
+
+    def run(self, episodes: int) -> tuple[int, int]:
+        env, steps, ended_early = self.env, 0, 0
+        for _ in range(episodes):
+            self.seed += 1
+            observation, _ = env.reset(seed=self.seed)
+            ego = self._agent(env.unwrapped.scenario, 0)
+            done = False
+            while not done:
+                observation, _, terminated, truncated, _ = env.step(ego(observation))
+                steps += 1
+                done = terminated or truncated
+            ended_early += bool(terminated)
+        return steps, ended_early
+
+
+class _HighwaySteps:
+    """highway-fast-v0's side of :func:`single_env_comparison`: random continuous actions, one episode carried on
+    across calls so its resets fall where its episodes end."""
+
+    def __init__(self, seed: int, config: dict | None) -> None:
+        import gymnasium as gym
+        import highway_env  # noqa: F401  (registers highway-env's ids)
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.env = gym.make("highway-fast-v0", config={"action": {"type": "ContinuousAction"}, **(config or {})})
+            self.env.action_space.seed(seed)
+            self.env.reset(seed=seed)
+        self.dt = 1.0 / self.env.unwrapped.config["policy_frequency"]
+        self.vehicles = int(self.env.unwrapped.config["vehicles_count"]) + 1
+
+    def run(self, steps: int) -> tuple[int, int]:
+        env, resets = self.env, 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for _ in range(steps):
+                _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+                if terminated or truncated:
+                    env.reset()
+                    resets += 1
+        return steps, resets
+
+
+def _timed(run: Any, amount: int) -> tuple[int, int, float, float]:
+    start, cpu = time.perf_counter(), time.process_time()
+    steps, extra = run(amount)
+    return steps, extra, time.perf_counter() - start, time.process_time() - cpu
+
+
+def _summary(values: Sequence[float]) -> dict[str, float]:
+    q1, median, q3 = np.percentile(values, [25, 50, 75])
+    low, high = float(min(values)), float(max(values))
+    return {"median": float(median), "q1": float(q1), "q3": float(q3), "min": low, "max": high}
+
+
+def single_env_comparison(
+    rounds: int = 15,
+    gym_episodes: int = 2,
+    highway_steps: int = 40,
+    default_steps: int = 10,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The Gymnasium env against highway-fast-v0, interleaved in one process so that load changes hit both alike.
+
+    Each of ``rounds`` rounds times, in turn, ``gym_episodes`` whole episodes of ``gym.make("gtpslam_env/Highway-v0")``
+    (default config: the ``"feedback"`` opponents, a :class:`agents.LaneKeepingAgent` ego, a new seed each, resets
+    included), ``highway_steps`` steps of highway-fast-v0 *like for like* (:data:`LIKE_FOR_LIKE`: 4 vehicles, 0.2 s
+    policy steps) and ``default_steps`` steps of highway-fast-v0 at its default (1 s policy steps, 21 vehicles),
+    both with random continuous actions, each carrying its episode on across rounds and resetting where it ends.
+    Every round gives each side's steps per wall-clock second and per CPU-second and the two ratios; the result holds
+    the per-round figures (``"rounds"``), their median, quartiles and range (``"ratios"``) and each side's totals
+    (``"gym"``, ``"like"``, ``"default"``: all its steps over all its time).
+    """
+    ours = _GymEpisodes(seed)
+    like = _HighwaySteps(seed, LIKE_FOR_LIKE)
+    theirs = _HighwaySteps(seed, None)
+    sides = {"gym": (ours.run, gym_episodes), "like": (like.run, highway_steps), "default": (theirs.run, default_steps)}
+    totals = {name: {"steps": 0, "extra": 0, "wall": 0.0, "cpu": 0.0} for name in sides}
+    per_round = []
+    for _ in range(rounds):
+        row = {}
+        for name, (run, amount) in sides.items():  # A B C, A B C, ...
+            steps, extra, wall, cpu = _timed(run, amount)
+            total = totals[name]
+            total["steps"] += steps
+            total["extra"] += extra
+            total["wall"] += wall
+            total["cpu"] += cpu
+            row[name] = (steps / wall, steps / cpu)
+        per_round.append(row)
+    ours.env.close()
+    like.env.close()
+    theirs.env.close()
+    ratios = {
+        f"{other}_{kind}": _summary([r["gym"][j] / r[other][j] for r in per_round])
+        for other in ("like", "default")
+        for j, kind in enumerate(("wall", "cpu"))
+    }
+    result: dict[str, Any] = {"rounds": per_round, "ratios": ratios}
+    for name, total in totals.items():
+        result[name] = {
+            "steps": total["steps"],
+            "steps_per_s": total["steps"] / total["wall"],
+            "steps_per_cpu_s": total["steps"] / total["cpu"],
+        }
+    result["gym"]["ended_early"] = totals["gym"]["extra"]
+    result["gym"]["episodes"] = rounds * gym_episodes
+    result["gym"]["setup_s"] = ours.setup_s
+    result["gym"]["gains_s"] = ours.strategies.gains.wall_time
+    result["gym"]["relinearised"] = ours.strategies.relinearised_steps - ours.relinearised_before
+    for name, side in (("like", like), ("default", theirs)):
+        result[name].update(resets=totals[name]["extra"], dt=side.dt, vehicles=side.vehicles)
+    return result
+
+
+def print_single_env_comparison(result: dict[str, Any]) -> None:
+    """Print :func:`single_env_comparison`'s rows and ratios."""
+    gym_row, like, theirs = result["gym"], result["like"], result["default"]
+    rounds = len(result["rounds"])
+    print(
+        f"the Gymnasium env against highway-fast-v0, interleaved: {rounds} rounds of "
+        f"{gym_row['episodes'] // rounds} Highway-v0 episodes, {like['steps'] // rounds} like-for-like and "
+        f"{theirs['steps'] // rounds} default highway-fast-v0 steps in turn (one process, resets included)"
+    )
+    print(f"{'environment (all rounds)':<72} {'steps/s':>10} {'per CPU-s':>10}")
+    print(
+        f"{'gtpslam_env Highway-v0, feedback opponents, lane-keeping ego':<72} "
+        f"{gym_row['steps_per_s']:>10.0f} {gym_row['steps_per_cpu_s']:>10.0f}   "
+        f"({gym_row['steps']} steps, {gym_row['episodes']} seeds, {gym_row['ended_early']} ended early)"
+    )
+    for label, row in (("like for like", like), ("default", theirs)):
+        name = f"highway-env highway-fast-v0, {label} ({row['vehicles']} vehicles, {row['dt']:g} s steps, random)"
+        print(
+            f"{name:<72} {row['steps_per_s']:>10.0f} {row['steps_per_cpu_s']:>10.0f}   "
+            f"({row['steps']} steps, {row['resets']} resets)"
+        )
+    for other, label in (
+        ("like", "like for like (4 vehicles, 0.2 s policy steps), target >= 30x"),
+        ("default", f"default ({theirs['vehicles']} vehicles, {theirs['dt']:g} s policy steps)"),
+    ):
+        wall, cpu = result["ratios"][f"{other}_wall"], result["ratios"][f"{other}_cpu"]
+        print(
+            f"Highway-v0 / highway-fast-v0 {label}: per round median {wall['median']:.1f}x steps/s "
+            f"(quartiles {wall['q1']:.1f}-{wall['q3']:.1f}, range {wall['min']:.1f}-{wall['max']:.1f}), "
+            f"{cpu['median']:.1f}x per CPU-s ({cpu['q1']:.1f}-{cpu['q3']:.1f}, range {cpu['min']:.1f}-{cpu['max']:.1f})"
+        )
+    print(
+        f"one-off per config, not in the timing: equilibrium solve + gains {gym_row['setup_s'] * 1e3:.0f} ms "
+        f"(the coupled Riccati recursion alone {gym_row['gains_s'] * 1e3:.1f} ms); "
+        f"re-linearised steps in the timed episodes: {gym_row['relinearised']}"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Measure and print both environments' speed."""
     parser = argparse.ArgumentParser(prog="python -m gtpslam_env.speed.env", description=__doc__)
     parser.add_argument("--episodes", type=int, default=20, help="ParallelEnv episodes (default 20)")
-    parser.add_argument("--gym-episodes", type=int, default=20, help="Gymnasium env episodes (default 20)")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=15,
+        help="interleaved rounds of the Gymnasium env against highway-fast-v0 (default 15)",
+    )
+    parser.add_argument(
+        "--gym-episodes", type=int, default=3, help="Gymnasium env episodes per round (default 3, 166 steps each)"
+    )
     parser.add_argument(
         "--receding-episodes",
         type=int,
         default=1,
         help='Gymnasium env episodes with "receding" opponents (default 1, about 6 s each; 0: skip)',
     )
-    parser.add_argument("--highway-steps", type=int, default=300, help="highway-fast-v0 steps (default 300)")
+    parser.add_argument(
+        "--highway-steps", type=int, default=40, help="highway-fast-v0 like-for-like steps per round (default 40)"
+    )
+    parser.add_argument(
+        "--default-steps", type=int, default=10, help="highway-fast-v0 default-config steps per round (default 10)"
+    )
     parser.add_argument(
         "--vector-sizes", type=int, nargs="*", default=[1, 64, 1024], help="batched env sizes B (default 1 64 1024)"
     )
@@ -240,7 +433,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    gym_row = gym_env_speed(args.gym_episodes, args.seed)
+    for name in ("rounds", "gym_episodes", "highway_steps", "default_steps"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}: expected a positive count")
+    comparison = single_env_comparison(
+        args.rounds, args.gym_episodes, args.highway_steps, args.default_steps, args.seed
+    )
+    gym_row = comparison["gym"]
     receding = None
     if args.receding_episodes > 0:
         receding = gym_env_speed(args.receding_episodes, args.seed, {"opponent": "receding"})
@@ -260,17 +459,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in args.vector_scenarios:
             row = vector_env_speed(size, args.vector_steps, args.seed, {"scenario": name})
             vectors.append({**row, "scenario": name})
-    like = highway_fast_speed(args.highway_steps, args.seed, LIKE_FOR_LIKE)
-    theirs = highway_fast_speed(args.highway_steps, args.seed)
+    like, theirs = comparison["like"], comparison["default"]
+    print_single_env_comparison(comparison)
+    print()
     print("environment speed (one process, no rendering; resets included)")
     print("(steps/s: wall clock; per CPU-s: steps per second of this process's CPU time, what a busy machine hides)")
     print(f"{'environment':<72} {'steps/s':>10} {'per CPU-s':>10}")
-    print(
-        f"{'gtpslam_env Highway-v0, ' + gym_row['opponent'] + ' opponents, lane-keeping ego':<72} "
-        f"{gym_row['steps_per_s']:>10.0f} {gym_row['steps_per_cpu_s']:>10.0f}   "
-        f"({gym_row['steps']} steps, {gym_row['episodes']} seeds, "
-        f"{gym_row['ended_early']} ended early; reset {gym_row['reset_s'] * 1e3:.1f} ms)"
-    )
     print(
         f"{'gtpslam_env ParallelEnv (4 agents, zero yaw, sensors on)':<72} {ours['steps_per_s']:>10.0f} "
         f"{ours['steps_per_cpu_s']:>10.0f}"
@@ -290,25 +484,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{'gtpslam_env Highway-v0, receding opponents, lane-keeping ego':<72} "
             f"{receding['steps_per_s']:>10.0f}   ({receding['steps']} steps, "
             f"{receding['steps'] / receding['steps_per_s']:.1f} s; re-solves every 10 steps per opponent)"
-        )
-    for label, row in (("like for like", like), ("default", theirs)):
-        name = f"highway-env highway-fast-v0, {label} ({row['vehicles']} vehicles, {row['dt']:g} s steps, random)"
-        print(f"{name:<72} {row['steps_per_s']:>10.0f} {row['steps_per_cpu_s']:>10.0f}")
-    print(
-        f"Highway-v0 / highway-fast-v0 like for like (4 vehicles, 0.2 s policy steps): "
-        f"{gym_row['steps_per_s'] / like['steps_per_s']:.1f}x steps/s, "
-        f"{gym_row['steps_per_cpu_s'] / like['steps_per_cpu_s']:.1f}x per CPU-s (target >= 30x)"
-    )
-    print(
-        f"Highway-v0 / highway-fast-v0 default ({theirs['vehicles']} vehicles, {theirs['dt']:g} s policy steps): "
-        f"{gym_row['steps_per_s'] / theirs['steps_per_s']:.1f}x steps/s, "
-        f"{gym_row['steps_per_cpu_s'] / theirs['steps_per_cpu_s']:.1f}x per CPU-s"
-    )
-    if gym_row["opponent"] == "feedback":
-        print(
-            f"one-off per config, not in the timing: equilibrium solve + gains {gym_row['setup_s'] * 1e3:.0f} ms "
-            f"(the coupled Riccati recursion alone {gym_row['gains_s'] * 1e3:.1f} ms); "
-            f"re-linearised steps in the timed episodes: {gym_row['relinearised']}"
         )
     print(
         f"full 1 km episode ({ours['episode_steps']:.0f} steps, reset and log included): "

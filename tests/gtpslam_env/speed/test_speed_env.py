@@ -1,0 +1,38 @@
+"""The env speed command's interleaved comparison of the Gymnasium env against highway-fast-v0."""
+
+from __future__ import annotations
+
+import pytest
+
+from gtpslam_env.speed.env import _summary, main, single_env_comparison
+
+
+def test_summary_gives_median_quartiles_and_range():
+    s = _summary([4.0, 1.0, 3.0, 2.0, 5.0])
+    assert (s["min"], s["q1"], s["median"], s["q3"], s["max"]) == (1.0, 2.0, 3.0, 4.0, 5.0)
+
+
+@pytest.mark.parametrize("flag", ["--rounds", "--gym-episodes", "--highway-steps", "--default-steps"])
+def test_counts_must_be_positive(flag, capsys):
+    with pytest.raises(SystemExit):
+        main([flag, "0"])
+    assert f"{flag} 0: expected a positive count" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_comparison_interleaves_rounds_and_counts_every_step():
+    pytest.importorskip("highway_env")
+    result = single_env_comparison(rounds=2, gym_episodes=1, highway_steps=3, default_steps=2, seed=0)
+    assert len(result["rounds"]) == 2
+    assert result["gym"]["episodes"] == 2
+    assert result["gym"]["steps"] == 2 * 166  # the lane-keeping ego drives both episodes to the horizon
+    assert result["gym"]["ended_early"] == 0
+    assert result["like"]["steps"] == 6 and result["default"]["steps"] == 4
+    assert result["like"]["vehicles"] == 4 and result["like"]["dt"] == pytest.approx(0.2)
+    assert result["default"]["dt"] == pytest.approx(1.0)
+    for key in ("like_wall", "like_cpu", "default_wall", "default_cpu"):
+        s = result["ratios"][key]
+        assert 0 < s["min"] <= s["q1"] <= s["median"] <= s["q3"] <= s["max"]
+    # with two rounds, each round's ratio is the smallest or the largest
+    wall = result["ratios"]["like_wall"]
+    assert result["rounds"][0]["gym"][0] / result["rounds"][0]["like"][0] in {wall["min"], wall["max"]}
