@@ -82,6 +82,7 @@ This module does not import highway-env.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -151,9 +152,18 @@ class Normalization:
     offset: Mapping[str, np.ndarray]
     scale: Mapping[str, np.ndarray]
 
+    @functools.cached_property
+    def _centred(self) -> frozenset[str]:
+        # keys whose offset is all zero: ``v − 0`` is ``v`` exactly, so they are only divided
+        return frozenset(k for k, off in self.offset.items() if not np.any(off))
+
     def apply(self, parts: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The normalised entries of ``parts`` (physical; any of the keys, any leading axes): new arrays."""
-        return {k: (v - self.offset[k]) / self.scale[k] if k in self.scale else v for k, v in parts.items()}
+        scale, offset, centred = self.scale, self.offset, self._centred
+        return {
+            k: (v / scale[k] if k in centred else (v - offset[k]) / scale[k]) if k in scale else v
+            for k, v in parts.items()
+        }
 
     def invert(self, parts: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The physical entries (metres, radians, seconds) of normalised ``parts``: new arrays."""

@@ -82,7 +82,7 @@ def relative_position(observers: np.ndarray, targets: np.ndarray) -> np.ndarray:
     dy = targets[..., 1] - observers[..., 1]
     c = np.cos(observers[..., 2])
     s = np.sin(observers[..., 2])
-    out = np.empty((dx.shape if dx.shape == c.shape else np.broadcast_shapes(dx.shape, c.shape)) + (2,))
+    out = np.empty((dx.shape if dx.shape == c.shape else np.broadcast(dx, c).shape) + (2,))
     out[..., 0] = c * dx + s * dy
     out[..., 1] = -s * dx + c * dy
     return out

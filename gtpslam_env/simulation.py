@@ -118,6 +118,7 @@ class Simulation:
         self._rb_std = noise.range_bearing_std
         self._rel_std = noise.relative_position_std
         self._speed, self._dt = vehicle_speeds(config), float(config["dt"])
+        self._step_length = self._speed * self._dt  # each vehicle's v·dt [m], the reward's progress unit
         # one state's sensor draw: (N, L, 2) landmark noise, then (N, N-1, 2) inter-vehicle noise
         self._sensor_split = n * int(config["landmarks_count"]) * 2
         self._sensor_size = self._sensor_split + n * (n - 1) * 2
@@ -143,14 +144,31 @@ class Simulation:
         self._process_rng = streams["process"]
         self._sensor_rng = streams["sensors"]
         self._road = sc.road
-        # noise drawn NOISE_CHUNK steps at a time: the same numbers as one draw per step, fewer calls
+        # noise drawn NOISE_CHUNK steps at a time (the same numbers as one draw per step, fewer calls),
+        # scaled by its σ when drawn: (chunk, N, 3) process noise, (chunk, N, L, 2) and (chunk, N, N-1, 2) sensor noise
         self._process_chunk = np.empty((0, self.n_vehicles, 3))
-        self._sensor_chunk = np.empty((0, self._sensor_size))
+        self._landmark_noise = self._relative_noise = np.empty(0)
         self._landmarks = sc.landmarks
         n, k_max = sc.n_vehicles, sc.horizon
         self.recorder = EpisodeRecorder(sc, self._others, self._rb_std, self._rel_std)
         self._lane_target_table = lane_target_table(sc.true_game.lane_targets, self._dt)
         self._progress_table = progress_table(k_max, n)
+        # the per-episode constants of the observation (normalised once, not every step) and of the stage costs
+        scaled_tables = {"lane_target": self._lane_target_table, "progress": self._progress_table}
+        if self._norm is not None:
+            scaled_tables = self._norm.apply(scaled_tables)
+        self._scaled_lane_target_table, self._scaled_progress_table = (
+            scaled_tables["lane_target"],
+            scaled_tables["progress"],
+        )
+        g = sc.true_game
+        self._cost_weights = (
+            g.sigma_lane,
+            g.sigma_heading,
+            g.sigma_control,
+            g.sigma_interaction if g.interactions else None,
+        )
+        self._proximity = stage_proximity(g)
         self.active = np.ones(n, dtype=bool)
         self._all_active = True
         self._edges_array = np.asarray(sc.road_edges, dtype=float)
@@ -186,8 +204,10 @@ class Simulation:
         if self._process_on:
             slot = self.k % NOISE_CHUNK
             if slot == 0:
-                self._process_chunk = self._process_rng.standard_normal((NOISE_CHUNK, self.n_vehicles, 3))
-            noise = self._process_chunk[slot] * self._process_std
+                self._process_chunk = (
+                    self._process_rng.standard_normal((NOISE_CHUNK, self.n_vehicles, 3)) * self._process_std
+                )
+            noise = self._process_chunk[slot]
         new = advance(self.states, controls, self._speed, self._dt, noise, None if self._all_active else stepped)
         self.k += 1
         k = self.k
@@ -202,14 +222,15 @@ class Simulation:
         else:  # the distance gained along the road's reference line
             x_after, x_before = self._road.progress(states_before, new), np.zeros(self.n_vehicles)
         step_rewards = rewards(
-            x_before, x_after, costs, self.collision, self.off_road, self._speed * self._dt, self._weights
+            x_before, x_after, costs, self.collision, self.off_road, self._step_length, self._weights
         )
         on_collision, on_off_road = self._terminate
-        terminated = np.zeros(self.n_vehicles, dtype=bool)
-        if on_collision:
-            terminated |= self.collision
-        if on_off_road:
-            terminated |= self.off_road
+        if on_collision and on_off_road:
+            terminated = self.collision | self.off_road
+        elif on_collision or on_off_road:
+            terminated = (self.collision if on_collision else self.off_road).copy()
+        else:
+            terminated = np.zeros(self.n_vehicles, dtype=bool)
         truncated = k >= self.scenario.horizon
         if terminated.any():
             self._finish(terminated)
@@ -234,17 +255,18 @@ class Simulation:
         s = self.states
         n = self.n_vehicles
         all_active = self._all_active
-        slot = self.k % NOISE_CHUNK
-        if slot == 0:
-            self._sensor_chunk = self._sensor_rng.standard_normal((NOISE_CHUNK, self._sensor_size))
-        raw = self._sensor_chunk[slot]
-        split = self._sensor_split
-        lm_noise = raw[:split].reshape(n, -1, 2) * self._rb_std
-        rel_noise = raw[split:].reshape(n, n - 1, 2) * self._rel_std
-        z, lm_mask = landmark_returns(s, self._landmarks, lm_noise, *self._sensing, None if all_active else self.active)
-        pair_active = None if all_active else self.active[:, None] & self.active[self._others]
-        zr, rel_mask = vehicle_returns(s, s[self._others], rel_noise, *self._vehicle_sensing, pair_active)
         k = self.k
+        slot = k % NOISE_CHUNK
+        if slot == 0:
+            raw = self._sensor_rng.standard_normal((NOISE_CHUNK, self._sensor_size))
+            split = self._sensor_split
+            self._landmark_noise = raw[:, :split].reshape(NOISE_CHUNK, n, -1, 2) * self._rb_std
+            self._relative_noise = raw[:, split:].reshape(NOISE_CHUNK, n, n - 1, 2) * self._rel_std
+        active = None if all_active else self.active
+        z, lm_mask = landmark_returns(s, self._landmarks, self._landmark_noise[slot], *self._sensing, active)
+        pair_active = None if all_active else self.active[:, None] & self.active[self._others]
+        rel_noise = self._relative_noise[slot]
+        zr, rel_mask = vehicle_returns(s, s[self._others], rel_noise, *self._vehicle_sensing, pair_active)
         self.recorder.record_returns(k, z, lm_mask, zr, rel_mask)
         parts = {
             "state": s.copy(),
@@ -255,7 +277,18 @@ class Simulation:
             "vehicles": zr,
             "vehicles_mask": rel_mask.astype(np.float64),
         }
-        scaled = None if self._norm is None else self._norm.apply(parts)
+        scaled = None
+        if self._norm is not None:  # the per-step keys normalised here, the tables' rows at reset
+            fresh = self._norm.apply({"state": s, "landmarks": z, "vehicles": zr})
+            scaled = {
+                "state": fresh["state"],
+                "lane_target": self._scaled_lane_target_table[k],
+                "progress": self._scaled_progress_table[k],
+                "landmarks": fresh["landmarks"],
+                "landmarks_mask": parts["landmarks_mask"],
+                "vehicles": fresh["vehicles"],
+                "vehicles_mask": parts["vehicles_mask"],
+            }
         seen = parts if scaled is None else scaled
         flat = flatten_frame(seen, self._flat_layout) if self._flat else None
         self.frame = SensorFrame(**parts, flat=flat, scaled=scaled)
@@ -266,19 +299,16 @@ class Simulation:
         return contacts(states, self.active, self._road, self._pairs)
 
     def _stage_costs(self, controls: np.ndarray) -> np.ndarray:
-        g = self.scenario.true_game
+        g, k = self.scenario.true_game, self.k
         return stage_costs_at(
             self.states,
             controls,
-            g.lane_targets[:, self.k],
-            g.sigma_lane,
-            g.sigma_heading,
-            g.sigma_control,
-            g.sigma_interaction if g.interactions else None,
+            g.lane_targets[:, k],
+            *self._cost_weights,
             None if self._all_active else self.active,
-            road=stage_road(g, self.k),
-            proximity=stage_proximity(g),
-            **stage_frames(g, self.k),
+            road=stage_road(g, k),
+            proximity=self._proximity,
+            **stage_frames(g, k),
         )
 
     # --- results --------------------------------------------------------------------
