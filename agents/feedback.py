@@ -363,6 +363,28 @@ class FeedbackNash:
             x, u = x_next, u_next
         return total
 
+    def world_controls(self, step: int, states: np.ndarray, active: np.ndarray, seed: int | None = None) -> np.ndarray:
+        """:meth:`batch_controls` of one world, ``(N,)``: the same numbers with the single world's array
+        calls only (the Gymnasium env's hot path). ``step`` an int, ``states`` ``(N, 3)`` finite float,
+        ``active`` ``(N,)`` bool."""
+        if step >= self.horizon:
+            return np.zeros(self.game.n_players)
+        all_active = active.all()
+        deviation = state_deviation(states, self._states[:, step])
+        if not all_active:
+            deviation[~active] = 0.0
+        u = self._controls[:, step] - (self._P[step] @ deviation.reshape(-1, 1))[:, 0]
+        if self.relinearise_ratio > 0.0:
+            a, b = self._pairs
+            gap = states[a, :2] - states[b, :2]
+            closer = np.hypot(gap[:, 0], gap[:, 1]) < self._close_threshold[:, step]
+            if not all_active:
+                closer &= active[a] & active[b]
+            if closer.any():
+                one = np.zeros(1, dtype=np.int64)
+                self._relinearise(u[None], one, one + step, states[None], active[None], [seed])
+        return np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+
     def control(
         self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None
     ) -> float:
@@ -620,3 +642,11 @@ class NashFeedbackBatch:
                 idx = np.asarray(worlds)
                 u[idx] = fb.batch_controls(steps[idx], states[idx], active[idx], seeds=[self.seeds[w] for w in worlds])
         return u.astype(np.float32)
+
+    def world_actions(self, step: int, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+        """:meth:`actions` of world 0 alone, ``(N,)`` float32 (the same numbers; the Gymnasium env's path):
+        ``step`` an int, true states ``(N, 3)`` float, ``stepped`` ``(N,)`` bool."""
+        active = stepped if self._mask_is_active else np.full(stepped.shape, stepped.any())
+        if not np.isfinite(states).all() and active.any():
+            raise FeedbackNashError(self.seeds[0], step, f"the states are not finite: {states.tolist()}")
+        return self.strategies[0].world_controls(step, states, active, self.seeds[0]).astype(np.float32)

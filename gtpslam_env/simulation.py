@@ -241,6 +241,11 @@ class Simulation:
             self.done = True
         return StepOutcome(k, stepped, costs, step_rewards, self.collision, self.off_road, terminated, truncated)
 
+    @property
+    def all_active(self) -> bool:
+        """Whether every vehicle still drives (no one has finished)."""
+        return self._all_active
+
     def _finish(self, mask: np.ndarray) -> None:
         self.finish_steps[mask] = self.k
         self.crashed |= mask & self.collision

@@ -231,6 +231,7 @@ class HighwaySlamEnv(gym.Env):
         self._estimator = estimator
         self._online = online
         self._batch_opponents = None
+        self._world_actions = None
         self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
         self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
@@ -306,10 +307,13 @@ class HighwaySlamEnv(gym.Env):
             # the built-in opponents: all of them in one call (the vector env's batched form, one world)
             if self._batch_opponents is None:
                 self._batch_opponents = batch_opponent(cfg["opponent"], cfg, 1, **cfg["opponent_options"])
+                # its one-world form where it has one (the same numbers, fewer array calls)
+                self._world_actions = getattr(self._batch_opponents, "world_actions", None)
             self._batch_opponents.start(0, scenario)
             self._opponents = []
         else:
             self._batch_opponents = None
+            self._world_actions = None
             self._opponents = [
                 make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
             ]
@@ -343,8 +347,12 @@ class HighwaySlamEnv(gym.Env):
         controls[0] = yaw_rate(action, m, "action")
         frame, active, k, states = sim.frame, sim.active, sim.k, sim.states
         if self._batch_opponents is not None:
-            actions = self._batch_opponents.actions(np.array([k]), states[None], active[None])[0]
-            controls[1:] = np.where(active[1:], opponent_yaw_rates(actions[1:], m), 0.0)
+            if self._world_actions is not None:
+                actions = self._world_actions(k, states, active)
+            else:
+                actions = self._batch_opponents.actions(np.array([k]), states[None], active[None])[0]
+            rates = opponent_yaw_rates(actions[1:], m)
+            controls[1:] = rates if sim.all_active else np.where(active[1:], rates, 0.0)
         for i, policy in enumerate(self._opponents, start=1):
             if active[i]:
                 observation = frame.observation(i)
