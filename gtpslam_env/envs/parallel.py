@@ -243,7 +243,7 @@ class HighwayParallelEnv(ParallelEnv):
         """Start an episode (``seed``: the scenario's seed; ``options`` are accepted and unused)."""
         sim = self.sim
         sim.start(seed)
-        self.scene.build(sim)
+        self.scene.attach(sim)
         self.agents = list(self.possible_agents)
         frame = sim.frame
         collision, off_road = sim.collision.tolist(), sim.off_road.tolist()

@@ -302,7 +302,7 @@ class HighwaySlamEnv(gym.Env):
             self._pending = None
         sim, cfg = self.sim, self.env_config
         scenario = sim.start(seed)
-        self.scene.build(sim)
+        self.scene.attach(sim)
         if has_batch_opponent(cfg["opponent"]):
             # the built-in opponents: all of them in one call (the vector env's batched form, one world)
             if self._batch_opponents is None:

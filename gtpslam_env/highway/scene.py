@@ -4,8 +4,9 @@
 objects (a :class:`~highway_env.road.road.Road` on :func:`~gtpslam_env.highway.road.highway_network`,
 one :class:`~gtpslam_env.highway.vehicle.DubinsVehicle` per vehicle, one
 :class:`~gtpslam_env.highway.objects.LandmarkObject` per landmark) and draws frames with
-highway-env's viewer. The simulation never reads these objects: poses are copied to them
-only when a frame is drawn, so an episode without rendering costs nothing here.
+highway-env's viewer. The simulation never reads these objects: the objects are made at an
+episode's first frame (:meth:`HighwayScene.attach`) and poses are copied to them only when a frame is
+drawn, so an episode without rendering costs nothing here.
 
 A frame, centred on the observer (``config["observer"]``, the ego by default), shows the
 road; the landmarks (highway-env's blue, green while the observer measures them); the
@@ -106,20 +107,45 @@ class HighwayScene:
             }
         )
         self.observer = int(config["observer"])
-        self.road: Road | None = None
-        self.controlled_vehicles: list[DubinsVehicle] = []
+        self._road: Road | None = None
+        self._vehicles: list[DubinsVehicle] = []
         self.viewer: SceneViewer | None = None
         self.action_type = None
         self.observation_type = None
         self._sim: Simulation | None = None
+        self._built: Any = None  # the scenario whose objects were made (None: not yet)
+
+    @property
+    def road(self) -> Road | None:
+        """The highway-env road with the vehicles and landmarks of the current episode (``None`` before
+        the first :meth:`attach`; made at the first access of an episode)."""
+        self._ensure_built()
+        return self._road
+
+    @property
+    def controlled_vehicles(self) -> list[DubinsVehicle]:
+        """One :class:`~gtpslam_env.highway.vehicle.DubinsVehicle` per vehicle, the ego first."""
+        self._ensure_built()
+        return self._vehicles
 
     @property
     def vehicle(self) -> DubinsVehicle | None:
         """The observer's vehicle (the viewer centres on it)."""
         return self.controlled_vehicles[self.observer] if self.controlled_vehicles else None
 
+    def attach(self, sim: Simulation) -> None:
+        """Follow ``sim``'s new episode; its highway-env objects are made when first needed (a frame, or
+        :attr:`road`/:attr:`controlled_vehicles` read), so an episode that is never drawn builds none."""
+        self._sim = sim
+        self._built = None
+
+    def _ensure_built(self) -> None:
+        sim = self._sim
+        if sim is not None and self._built is not sim.scenario:
+            self.build(sim)
+
     def build(self, sim: Simulation) -> None:
-        """Make the highway-env road, vehicles and landmarks of ``sim``'s new episode."""
+        """Make the highway-env road, vehicles and landmarks of ``sim``'s episode now (at its current poses)."""
         sc = sim.scenario
         road = Road(network=self.network, np_random=np.random.default_rng(0), record_history=False)
         vehicles = []
@@ -133,9 +159,10 @@ class HighwayScene:
             obj = LandmarkObject(position, str(kind), index)
             obj.road = road
             road.objects.append(obj)
-        self.road = road
-        self.controlled_vehicles = vehicles
+        self._road = road
+        self._vehicles = vehicles
         self._sim = sim
+        self._built = sc
 
     def sync(self) -> None:
         """Copy the simulation's poses, crashes and the observer's landmark returns to the objects."""

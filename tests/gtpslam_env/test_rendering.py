@@ -109,3 +109,27 @@ def test_headless_rendering_prints_nothing():
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "(220, 900, 3)"
     assert "XDG_RUNTIME_DIR" not in result.stderr and "error" not in result.stderr.lower(), result.stderr
+
+
+def test_the_highway_env_objects_are_made_only_when_an_episode_is_drawn(monkeypatch):
+    from gtpslam_env.highway.scene import HighwayScene
+
+    builds = []
+    real = HighwayScene.build
+    monkeypatch.setattr(HighwayScene, "build", lambda self, sim: (builds.append(sim.k), real(self, sim)))
+    env = gym.make("gtpslam_env/Highway-v0", render_mode="rgb_array")
+    observation, _ = env.reset(seed=0)
+    ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
+    for _ in range(3):
+        observation, *_ = env.step(ego(observation))
+    assert builds == []  # stepping without drawing makes no highway-env objects
+    first = env.render()
+    env.render()
+    assert builds == [3]  # made once, at the first frame of the episode
+    scene = env.unwrapped.scene
+    np.testing.assert_allclose([v.position for v in scene.controlled_vehicles], env.unwrapped.states[:, :2])
+    env.reset(seed=0)
+    assert builds == [3] and len(scene.road.objects) == 20  # reading the road makes the new episode's
+    assert builds == [3, 0]
+    assert first.shape[2] == 3
+    env.close()
