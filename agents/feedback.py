@@ -369,7 +369,8 @@ class FeedbackNash:
         ``active`` ``(N,)`` bool."""
         if step >= self.horizon:
             return np.zeros(self.game.n_players)
-        all_active = active.all()
+        # np.count_nonzero and np.minimum/maximum: the answers of .all()/.any() and np.clip, less overhead
+        all_active = np.count_nonzero(active) == active.size
         deviation = state_deviation(states, self._states[:, step])
         if not all_active:
             deviation[~active] = 0.0
@@ -380,10 +381,10 @@ class FeedbackNash:
             closer = np.hypot(gap[:, 0], gap[:, 1]) < self._close_threshold[:, step]
             if not all_active:
                 closer &= active[a] & active[b]
-            if closer.any():
+            if np.count_nonzero(closer):
                 one = np.zeros(1, dtype=np.int64)
                 self._relinearise(u[None], one, one + step, states[None], active[None], [seed])
-        return np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
+        return np.minimum(np.maximum(u, -self.max_yaw_rate), self.max_yaw_rate)
 
     def control(
         self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None
@@ -646,7 +647,7 @@ class NashFeedbackBatch:
     def world_actions(self, step: int, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
         """:meth:`actions` of world 0 alone, ``(N,)`` float32 (the same numbers; the Gymnasium env's path):
         ``step`` an int, true states ``(N, 3)`` float, ``stepped`` ``(N,)`` bool."""
-        active = stepped if self._mask_is_active else np.full(stepped.shape, stepped.any())
-        if not np.isfinite(states).all() and active.any():
+        active = stepped if self._mask_is_active else np.full(stepped.shape, np.count_nonzero(stepped) > 0)
+        if np.count_nonzero(np.isfinite(states)) < states.size and np.count_nonzero(active):
             raise FeedbackNashError(self.seeds[0], step, f"the states are not finite: {states.tolist()}")
         return self.strategies[0].world_controls(step, states, active, self.seeds[0]).astype(np.float32)

@@ -103,8 +103,8 @@ def rewards(
     w = weights
     r = (np.asarray(x_after, dtype=float) - x_before) * (w.progress / step_length) - cost_term(stage_cost, w)
     collision, off_road = np.asarray(collision), np.asarray(off_road)
-    if collision.any():
+    if np.count_nonzero(collision):  # .any(), with less overhead
         r = r - w.collision * collision
-    if off_road.any():
+    if np.count_nonzero(off_road):
         r = r - w.off_road * off_road
     return r

@@ -232,12 +232,12 @@ class Simulation:
         else:
             terminated = np.zeros(self.n_vehicles, dtype=bool)
         truncated = k >= self.scenario.horizon
-        if terminated.any():
+        if np.count_nonzero(terminated):  # np.count_nonzero: .any()'s answer at a fraction of its overhead
             self._finish(terminated)
         if truncated:
             self.finish_steps[self.active] = k
             self.done = True
-        elif not self.active.any():
+        elif not np.count_nonzero(self.active):
             self.done = True
         return StepOutcome(k, stepped, costs, step_rewards, self.collision, self.off_road, terminated, truncated)
 
@@ -250,7 +250,7 @@ class Simulation:
         self.finish_steps[mask] = self.k
         self.crashed |= mask & self.collision
         self.active = self.active & ~mask
-        self._all_active = bool(self.active.all())
+        self._all_active = np.count_nonzero(self.active) == self.n_vehicles
 
     # --- the per-step models ------------------------------------------------------------
 
