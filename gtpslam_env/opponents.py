@@ -40,7 +40,9 @@ Batched form. The built-in names (and ``None``) also have a batched implementati
 included): ``cls(config, num_worlds, **options)``, then ``start(world, scenario)`` at each world's
 reset and ``actions(steps (B,), states (B, N, 3), stepped (B, N)) -> (B, N) float32`` once per step
 (column 0, the ego, is ignored). The vector env (:mod:`gtpslam_env.envs.vector`) uses them, and
-the Gymnasium env steps its built-in opponents through them with ``B = 1``. ``"receding"``
+the Gymnasium env steps its built-in opponents through them with ``B = 1``: through
+``world_actions(step, states (N, 3), stepped (N,)) -> (N,) float32`` where the class has it (the
+same numbers as ``actions`` of one world, with fewer array calls; ``"feedback"`` has one). ``"receding"``
 (a game solve per vehicle every few steps) has none.
 """
 

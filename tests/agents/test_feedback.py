@@ -321,6 +321,39 @@ def test_batched_controls_are_each_worlds_controls():
     np.testing.assert_array_equal(actions, batched.astype(np.float32))
 
 
+def test_the_one_world_law_is_the_batched_law_of_one_world():
+    """``world_controls``/``world_actions`` (the Gymnasium env's path) give exactly the batched law's row for
+    each world (re-linearised, a vehicle gone, past the horizon), with either ``active`` rule, and refuse
+    non-finite states."""
+    scenario = make_scenario(validate_config(), 0)
+    strategies = feedback_strategies(scenario)
+    rng = np.random.default_rng(4)
+    steps = np.array([30, 31, 100, 50, 7, strategies.horizon])
+    states = np.stack([strategies.solution.states[:, min(k, strategies.horizon)] for k in steps])
+    states[:3, 0] += [-5.0, 2.5, 0.0]  # close encounters: re-linearised
+    states += rng.normal(0.0, 0.3, states.shape) * [1.0, 1.0, 0.01]
+    active = np.ones((6, 4), dtype=bool)
+    active[1, 3] = active[3, 2] = False
+    batched = strategies.batch_controls(steps, states, active)
+    before = strategies.relinearised_steps
+    for w in range(6):
+        np.testing.assert_array_equal(strategies.world_controls(int(steps[w]), states[w], active[w]), batched[w])
+    assert strategies.relinearised_steps - before >= 2
+    for limited in ({}, {"vehicle_sensing_range": 20.0}):
+        config = validate_config(limited)
+        opponents = agents.feedback.NashFeedbackBatch(config, 1)
+        opponents.start(0, scenario)
+        for w in range(6):
+            one = opponents.world_actions(int(steps[w]), states[w], active[w])
+            assert one.dtype == np.float32
+            rows = slice(w, w + 1)
+            np.testing.assert_array_equal(one, opponents.actions(steps[rows], states[rows], active[rows])[0])
+    bad = states[0].copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(FeedbackNashError, match="not finite"):
+        opponents.world_actions(30, bad, np.ones(4, dtype=bool))
+
+
 def test_batched_opponents_share_one_lookup_across_seeds_without_driver_variation():
     """Without hidden driver variation every seed of a config has the same game: the batched opponents reuse
     the first world's strategies (the object :func:`feedback_strategies` gives for each seed) without looking
