@@ -125,6 +125,18 @@ def plan_game(game: Game, theta: np.ndarray, starts: np.ndarray, plan_dynamics_s
     return held_starts(replace(moved, sigma_dynamics=np.asarray(plan_dynamics_std, dtype=float)), starts)
 
 
+def planning_dynamics_std(problem: Problem, option: tuple[float, float, float] | None) -> np.ndarray:
+    """The dynamics σ ``(3,)`` the drivers planned with: the option ``plan_dynamics_std`` if given,
+    else what the problem tells (:attr:`~gtpslam_env.problem.Problem.planning_dynamics_std`, the
+    episode's config ``sigma_dynamics``), else the config default. Step (a)'s plan-deviation
+    solve reads the same problem field (:func:`estimators.plan_deviation.solve_plan_deviation`)."""
+    if option is not None:
+        return np.asarray(option, dtype=float)
+    if problem.planning_dynamics_std is not None:
+        return np.asarray(problem.planning_dynamics_std, dtype=float)
+    return np.asarray(default_config()["sigma_dynamics"], dtype=float)
+
+
 FIRST_SOLVES = ("free-lanes", "nominal")
 
 
@@ -275,7 +287,8 @@ class GTPSLAMInverseOptions:
     # Levenberg–Marquardt Jacobians per driver in each step (b). Measured (gtpslam benchmark --noise 0.5 --runs 25
     # --driver-variation, fit_iterations 2 / 3 / 1): median vehicle RMSE 0.216 / 0.216 / 0.221 m
     fit_iterations: int = 2
-    # [m, m, rad] the drivers' planning dynamics σ; None: the config default (default_config()["sigma_dynamics"])
+    # [m, m, rad] the drivers' planning dynamics σ; None: the problem's (Problem.planning_dynamics_std), else the
+    # config default (default_config()["sigma_dynamics"]); step (a)'s plan-deviation solves use it too
     plan_dynamics_std: tuple[float, float, float] | None = None
     lane_offset_prior_std: float = DRIVER_VARIATION["driver_lane_offset_std"]  # [m]
     log_weight_prior_std: float = DRIVER_VARIATION["driver_weight_std"]
@@ -314,9 +327,11 @@ class GTPSLAMInverse(OptionsEstimator):
     (see the module docstring).
 
     Options: ``iterations``/``tol`` (the (b)–(a) alternation), ``fit_iterations`` (LM Jacobians
-    per driver fit), ``plan_dynamics_std`` (the drivers' planning dynamics σ; None: the config
-    default), ``lane_offset_prior_std`` [m] and ``log_weight_prior_std`` (the prior; defaults: the
-    benchmark's ``--driver-variation``), ``max_prior_sigmas`` (the valid range),
+    per driver fit), ``plan_dynamics_std`` (the drivers' planning dynamics σ; None: the problem's
+    :attr:`~gtpslam_env.problem.Problem.planning_dynamics_std`, else the config default; step
+    (a)'s plan-deviation solves use the same), ``lane_offset_prior_std`` [m] and
+    ``log_weight_prior_std`` (the prior; defaults: the benchmark's ``--driver-variation``),
+    ``max_prior_sigmas`` (the valid range),
     ``first_solve`` (``"free-lanes"``: step (a) without the drivers' lane terms; ``"nominal"``;
     default ``None``: ``"free-lanes"``, or ``"nominal"`` with ``model="plan-deviation"``),
     and ``init``/``starts``/``max_iterations``/``model``/``drivers``/``process_std`` passed to each
@@ -346,9 +361,9 @@ class GTPSLAMInverse(OptionsEstimator):
             drivers=o.drivers,
             process_std=o.process_std,
         )
-        plan_std = np.asarray(
-            o.plan_dynamics_std if o.plan_dynamics_std is not None else default_config()["sigma_dynamics"], dtype=float
-        )
+        plan_std = planning_dynamics_std(problem, o.plan_dynamics_std)
+        # one planning σ for the fits and for step (a)'s plan-deviation solves (the default model ignores it)
+        told = replace(problem, planning_dynamics_std=plan_std)
         lm = LMOptions(max_iterations=o.max_iterations)
         rel = problem.measurements.relative_returns
         moves: list[float] = []
@@ -356,7 +371,7 @@ class GTPSLAMInverse(OptionsEstimator):
         converged_theta = False
         evaluations = 0
         first = o.first_solve or ("nominal" if o.model == "plan-deviation" else "free-lanes")
-        estimate = solver.estimate(replace(problem, game=first_solve_game(game, inferred, first)))
+        estimate = solver.estimate(replace(told, game=first_solve_game(game, inferred, first)))
         lm_iterations, ibr_rounds = estimate.diagnostics.lm_iterations, estimate.diagnostics.ibr_rounds
         for _ in range(o.iterations):
             starts = np.array(estimate.states[:, 0], dtype=float)
@@ -389,7 +404,7 @@ class GTPSLAMInverse(OptionsEstimator):
                 break
             moves.append(float(np.max(np.abs(new - theta) / prior_std)))
             theta = new
-            estimate = solver.estimate(replace(problem, game=with_objectives(game, theta[:, 0], theta[:, 1:])))
+            estimate = solver.estimate(replace(told, game=with_objectives(game, theta[:, 0], theta[:, 1:])))
             lm_iterations += estimate.diagnostics.lm_iterations
             ibr_rounds += estimate.diagnostics.ibr_rounds
             if moves[-1] < o.tol:

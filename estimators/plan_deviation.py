@@ -248,17 +248,25 @@ def solve_plan_deviation(
         landmark_guess(problem, plan_sol.states[problem.observer]),
     )
     if fit_starts:
+        # the plans the secants difference against: converged as tightly as the secant solves (the
+        # line search's plans below are solved tightly too, so a pass needs no base re-solve)
+        plan_sol = tight(held, (plan_sol.states, plan_sol.controls))
         value, held_dev = objective(starts, plan_sol, arrays)
         arrays = held_dev.arrays
     moves: list[float] = []
     fixed_point = not fit_starts
+    response = None
     for iteration in range(start_iterations + 1 if fit_starts else 1):
         # the deviation problem with the plans' controls linearised in the starts, at the current plans
-        response = None
         if fit_starts:
-            plan_sol = tight(held, (plan_sol.states, plan_sol.controls))
             response = secant_start_response(
-                held, plan_sol.states, plan_sol.controls, responders, SECANT_STEP * std[list(responders)], tight
+                held,
+                plan_sol.states,
+                plan_sol.controls,
+                responders,
+                SECANT_STEP * std[list(responders)],
+                tight,
+                previous=response,
             )
         plan = Plan(
             plan_sol.states, plan_sol.controls, gains, None if response is None else response.controls, responders
@@ -289,7 +297,7 @@ def solve_plan_deviation(
                 plan_sol.controls + np.einsum("sc,scik->ik", ds, response.controls),
             )
             moved_held = held_starts(game, moved)
-            moved_sol = plan_of(moved_held, warm, last=False)
+            moved_sol = tight(moved_held, warm)
             moved_value, moved_dev = objective(moved, moved_sol, dev.arrays)
             if moved_value < value:
                 break

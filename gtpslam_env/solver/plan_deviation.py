@@ -165,6 +165,13 @@ def plan_start_response(
     return StartResponse(out_u, out_x)
 
 
+def road_basis(heading: float) -> np.ndarray:
+    """The ``(3, 3)`` world-frame directions (rows) of a start move along the road (the start's
+    heading), across it and in heading, at a start of heading ``heading`` [rad]."""
+    c, s = np.cos(heading), np.sin(heading)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def secant_start_response(
     game: Game,
     states: np.ndarray,
@@ -172,39 +179,55 @@ def secant_start_response(
     players: tuple[int, ...],
     steps: np.ndarray,
     solve,
+    previous: StartResponse | None = None,
 ) -> StartResponse:
-    """The equilibrium plan's response to its starts by secants: per start player ``players[s]``
-    and world-frame component ``c``, ``(plan(x_0 + h e_c) − plan(x_0)) / h`` with ``h =
-    steps[s, c]`` and the equilibrium re-solved by ``solve(held_game, warm)`` (a
-    :class:`~gtpslam_env.solver.GameSolution`; ``warm``: the ``(states, controls)`` the
-    Gauss–Newton response :func:`plan_start_response` predicts). ``states``/``controls``:
-    the equilibrium of ``game`` from their starts, re-solved here by ``solve`` as the base.
+    """The equilibrium plan's response to its starts: along the road by secants, across it and in
+    heading by the Gauss–Newton response :func:`plan_start_response`, in world-frame columns.
 
-    Why: the Gauss–Newton response leaves out the 1/d terms' second-order part, and an
-    along-road start move acts on the others' plans through those terms alone. With the
-    drivers' stiff planning dynamics that part dominates: the along-road response is 3.4×
-    the Gauss–Newton one on the sparse preset's episodes (the lateral and heading ones
-    agree within 2 %)."""
-    from gtpslam_env.solver.starts import held_starts
+    Per start player ``players[s]`` the along-road column is ``(plan(x_0 + h a) − plan(x_0)) / h``
+    with ``a`` the start's heading direction (:func:`road_basis`), ``h`` the length of
+    ``steps[s]`` (world-frame x, y, θ steps) along ``a``, and the equilibrium re-solved by
+    ``solve(held_game, warm)`` (a :class:`~gtpslam_env.solver.GameSolution`). ``warm`` is the
+    plan moved by ``h`` times the along-road column of ``previous`` (the last pass's response,
+    nearer than the Gauss–Newton one), else of the Gauss–Newton response.
+    ``states``/``controls``: the equilibrium of ``game`` from their starts, converged as tightly
+    as ``solve`` converges (the secants difference against them, no base re-solve).
 
+    Why this split: the Gauss–Newton response leaves out the 1/d terms' second-order part, and
+    an along-road start move acts on the others' plans through those terms alone. With the
+    drivers' stiff planning dynamics that part dominates: the along-road response is 3–4× the
+    Gauss–Newton one on the default and sparse worlds' episodes, while the across-road and
+    heading ones agree within 6 % (and are 4–20× larger per prior σ); measured by
+    ``examples/diagnostics/plan_deviation.py --secants``. One secant solve per uncertain start,
+    not three."""
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     steps = np.asarray(steps, dtype=float)
-    n, k_max = controls.shape
+    from gtpslam_env.solver.starts import held_starts
+
     x0 = states[:, 0].copy()
-    base = solve(held_starts(game, x0), (states, controls))
-    tangent = plan_start_response(game, base.states, base.controls, players)
-    out_u = np.empty((len(players), 3, n, k_max))
-    out_x = np.empty((len(players), 3, n, k_max + 1, 3))
+    tangent = plan_start_response(game, states, controls, players)
+    out_u, out_x = tangent.controls.copy(), tangent.states.copy()
+    guide = previous if previous is not None else tangent
     for m, j in enumerate(players):
-        for c in range(3):
-            h = float(steps[m, c])
-            moved = x0.copy()
-            moved[j, c] += h
-            warm = (base.states + h * tangent.states[m, c], base.controls + h * tangent.controls[m, c])
-            sol = solve(held_starts(game, moved), warm)
-            out_u[m, c] = (sol.controls - base.controls) / h
-            out_x[m, c] = state_deviation(sol.states, base.states) / h
+        basis = road_basis(x0[j, 2])  # rows: along, across, heading (world frame)
+        along = basis[0]
+        h = float(np.linalg.norm(along * steps[m]))
+        moved = x0.copy()
+        moved[j] += h * along
+        warm = (
+            states + h * np.einsum("c,c...->...", along, guide.states[m]),
+            controls + h * np.einsum("c,c...->...", along, guide.controls[m]),
+        )
+        sol = solve(held_starts(game, moved), warm)
+        du_along = (sol.controls - controls) / h
+        dx_along = state_deviation(sol.states, states) / h
+        # world column c = Σ_d basis[d, c] · (column in direction d); only the along-road one replaced
+        du_across = np.einsum("c,c...->...", basis[1], tangent.controls[m])
+        dx_across = np.einsum("c,c...->...", basis[1], tangent.states[m])
+        for c in range(2):
+            out_u[m, c] = basis[0, c] * du_along + basis[1, c] * du_across
+            out_x[m, c] = basis[0, c] * dx_along + basis[1, c] * dx_across
     return StartResponse(out_u, out_x)
 
 

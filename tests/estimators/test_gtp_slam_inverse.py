@@ -97,3 +97,39 @@ def test_bad_options_are_rejected():
         estimators.make("gtp-slam-inverse", plan_dynamics_std=[1e-4, -1.0, 1e-5])
     with pytest.raises(estimators.EstimatorError, match="first_solve"):
         estimators.make("gtp-slam-inverse", first_solve="lanes")
+
+
+def test_the_planning_dynamics_is_the_option_else_the_problem_s_else_the_default():
+    from dataclasses import replace
+
+    from gtpslam_env.config import default_config
+    from tests.helpers import tiny_log
+
+    problem = tiny_log().problem()
+    np.testing.assert_array_equal(inverse.planning_dynamics_std(problem, None), problem.planning_dynamics_std)
+    told = replace(problem, planning_dynamics_std=np.array([1e-3, 2e-3, 1e-4]))
+    np.testing.assert_array_equal(inverse.planning_dynamics_std(told, None), [1e-3, 2e-3, 1e-4])
+    np.testing.assert_array_equal(inverse.planning_dynamics_std(told, (5e-4, 5e-4, 5e-5)), [5e-4, 5e-4, 5e-5])
+    untold = replace(problem, planning_dynamics_std=None)
+    np.testing.assert_array_equal(inverse.planning_dynamics_std(untold, None), default_config()["sigma_dynamics"])
+
+
+@pytest.mark.slow
+def test_the_plan_deviation_inverse_plans_with_the_problem_s_planning_dynamics(episode, monkeypatch):
+    """Every game the drivers plan in (step (a)'s plans and the objective fits') has the dynamics σ
+    the problem tells, not the config default."""
+    from dataclasses import replace
+
+    import estimators.plan_deviation as plan_deviation
+
+    told = np.array([6e-4, 6e-4, 6e-5])  # twice the config default
+    seen = []
+    planning_game, plan_game = plan_deviation.planning_game, inverse.plan_game
+    monkeypatch.setattr(plan_deviation, "planning_game", lambda g, s: seen.append(np.array(s)) or planning_game(g, s))
+    monkeypatch.setattr(inverse, "plan_game", lambda g, t, x0, s: seen.append(np.array(s)) or plan_game(g, t, x0, s))
+    problem = replace(episode.problem(), planning_dynamics_std=told)
+    est = estimators.make("gtp-slam-inverse", model="plan-deviation").estimate(problem)
+    assert est.diagnostics.extra["model"] == "plan-deviation" and est.diagnostics.extra["plan_fits"] > 0
+    assert len(seen) >= 3  # step (a), the joint plan and the fits, and the final solve
+    for s in seen:
+        np.testing.assert_array_equal(s, told)

@@ -22,6 +22,7 @@ from gtpslam_env.solver.plan_deviation import (
     check_driver_model,
     plan_start_response,
     process_std,
+    road_basis,
     secant_start_response,
 )
 from gtpslam_env.solver.starts import held_starts
@@ -118,29 +119,48 @@ def test_plan_start_response_is_the_equilibrium_s_sensitivity():
 
 
 def test_secant_start_response_is_the_equilibrium_s_sensitivity_along_the_road_too():
-    """The secant response re-solves the equilibrium, so it holds where the Gauss–Newton one
-    does not: an along-road start move acts on the others' plans through the 1/d terms alone."""
+    """The along-road column (along the start's heading) re-solves the equilibrium, so it holds
+    where the Gauss–Newton one does not (an along-road start move acts on the others' plans
+    through the 1/d terms alone); the across-road and heading columns are the Gauss–Newton ones,
+    which hold there. The world-frame columns combine them."""
     game = small_game(horizon=8)
     held = held_starts(game)
     tight = LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12)
     eq = solve_potential(held, lm_options=tight)
     h = np.array([0.01, 0.002, 0.0002])
+    solves = []
 
     def solve(g, warm):
+        solves.append(g.initial_states)
         return solve_potential(g, initial=warm, lm_options=tight)
 
     secant = secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve)
     assert secant.controls.shape == (2, 3, 3, 8) and secant.states.shape == (2, 3, 3, 9, 3)
+    assert len(solves) == 2  # one secant per uncertain start: along the road
+    gn = plan_start_response(held, eq.states, eq.controls, (1, 2))
+
+    def fd_along(j, direction, step):
+        moved = held.initial_states.copy()
+        moved[j] += step * direction
+        plus = solve_potential(held_starts(game, moved), initial=eq, lm_options=tight)
+        moved[j] -= 2 * step * direction
+        minus = solve_potential(held_starts(game, moved), initial=eq, lm_options=tight)
+        return (plus.controls - minus.controls) / (2 * step)
+
     for m, j in enumerate((1, 2)):
-        for c in range(3):
-            moved = held.initial_states.copy()
-            moved[j, c] += 5 * h[c]
-            plus = solve(held_starts(game, moved), eq)
-            moved[j, c] -= 10 * h[c]
-            minus = solve(held_starts(game, moved), eq)
-            fd = (plus.controls - minus.controls) / (10 * h[c])
-            np.testing.assert_allclose(secant.controls[m, c], fd, atol=0.01 * np.abs(fd).max() + 1e-9)
+        basis = road_basis(held.initial_states[j, 2])
+        assert abs(basis[0, 1]) > 0.01  # the road is not the world's x axis: the columns mix
+        in_road = np.einsum("dc,c...->d...", basis, secant.controls[m])  # along, across, heading columns
+        gn_road = np.einsum("dc,c...->d...", basis, gn.controls[m])
+        for d, step in enumerate((0.05, 0.01, 0.001)):
+            fd = fd_along(j, basis[d], step)
+            tol = 0.01 if d == 0 else 0.05  # the Gauss–Newton columns hold to 5 % (test above)
+            np.testing.assert_allclose(in_road[d], fd, atol=tol * np.abs(fd).max() + 1e-9)
+        np.testing.assert_allclose(in_road[1:], gn_road[1:], atol=1e-12)
         np.testing.assert_allclose(secant.states[m, :, j, 0], np.eye(3), atol=1e-6)  # the start itself moves
+    # warm-started from a response (the last pass's) the secants give the same columns
+    again = secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve, previous=secant)
+    np.testing.assert_allclose(again.controls, secant.controls, atol=1e-6 * np.abs(secant.controls).max())
 
 
 def test_process_std_is_floored_at_the_planning_dynamics():
