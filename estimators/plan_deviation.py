@@ -15,7 +15,8 @@ What is estimated, and how:
 3. The starts. Open-loop drivers plan from where they actually start, so the plans' starts
    are the actual starts' estimate ``s``, fitted by minimising ``J(s)``: the start prior plus
    the deviation problem's minimum with the plans solved from ``s``. Each pass linearises the
-   plans' controls in the starts (secants of the equilibrium,
+   plans' controls in the starts (along the road by secants of the equilibrium, across it and
+   in heading by its Gauss–Newton response:
    :func:`gtpslam_env.solver.plan_deviation.secant_start_response`); the deviation problem
    with that linearisation is a Gauss–Newton step of ``J``, backtracked (halved up to 3
    times) until ``J`` decreases; the passes stop when no uncertain start moves more than
@@ -30,7 +31,9 @@ The driver model is the problem's (:attr:`~gtpslam_env.problem.Problem.drivers`,
 solved with the drivers' planning dynamics σ, not the told game's ``sigma_dynamics`` (which
 adds the process noise for the default model).
 
-Approximations, said plainly: the start response is a secant over 0.1 prior σ; feedback
+Approximations, said plainly: the start response is a secant over 0.1 prior σ along the road
+and the Gauss–Newton response across it and in heading (which agree with secants within 6 %
+there); feedback
 drivers are modelled without their actuator clip and their re-linearisation near other
 vehicles (:mod:`agents.feedback`).
 The covariances are the deviation problem's Laplace approximation with the plans held: how
@@ -68,7 +71,7 @@ from gtpslam_env.solver.starts import held_starts
 
 MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the default first
 WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
-SECANT_STEP = 0.1  # [prior σ] the secant start response's step (gtpslam_env.solver.plan_deviation)
+SECANT_STEP = 0.1  # [prior σ] the along-road secant's step (gtpslam_env.solver.plan_deviation)
 LINE_SEARCH_STEPS = 4  # the start fit's backtracking: the step, then halved up to 3 times
 
 
