@@ -15,7 +15,8 @@ What is estimated, and how:
 3. The starts. Open-loop drivers plan from where they actually start, so the plans' starts
    are the actual starts' estimate ``s``, fitted by minimising ``J(s)``: the start prior plus
    the deviation problem's minimum with the plans solved from ``s``. Each pass linearises the
-   plans' controls in the starts (secants of the equilibrium,
+   plans' controls in the starts (along the road by secants of the equilibrium, across it and
+   in heading by its Gauss–Newton response:
    :func:`gtpslam_env.solver.plan_deviation.secant_start_response`); the deviation problem
    with that linearisation is a Gauss–Newton step of ``J``, backtracked (halved up to 3
    times) until ``J`` decreases; the passes stop when no uncertain start moves more than
@@ -30,7 +31,9 @@ The driver model is the problem's (:attr:`~gtpslam_env.problem.Problem.drivers`,
 solved with the drivers' planning dynamics σ, not the told game's ``sigma_dynamics`` (which
 adds the process noise for the default model).
 
-Approximations, said plainly: the start response is a secant over 0.1 prior σ; feedback
+Approximations, said plainly: the start response is a secant over 0.1 prior σ along the road
+and the Gauss–Newton response across it and in heading (which agree with secants within 6 %
+there); feedback
 drivers are modelled without their actuator clip and their re-linearisation near other
 vehicles (:mod:`agents.feedback`).
 The covariances are the deviation problem's Laplace approximation with the plans held: how
@@ -68,7 +71,7 @@ from gtpslam_env.solver.starts import held_starts
 
 MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the default first
 WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
-SECANT_STEP = 0.1  # [prior σ] the secant start response's step (gtpslam_env.solver.plan_deviation)
+SECANT_STEP = 0.1  # [prior σ] the along-road secant's step (gtpslam_env.solver.plan_deviation)
 LINE_SEARCH_STEPS = 4  # the start fit's backtracking: the step, then halved up to 3 times
 
 
@@ -248,17 +251,25 @@ def solve_plan_deviation(
         landmark_guess(problem, plan_sol.states[problem.observer]),
     )
     if fit_starts:
+        # the plans the secants difference against: converged as tightly as the secant solves (the
+        # line search's plans below are solved tightly too, so a pass needs no base re-solve)
+        plan_sol = tight(held, (plan_sol.states, plan_sol.controls))
         value, held_dev = objective(starts, plan_sol, arrays)
         arrays = held_dev.arrays
     moves: list[float] = []
     fixed_point = not fit_starts
+    response = None
     for iteration in range(start_iterations + 1 if fit_starts else 1):
         # the deviation problem with the plans' controls linearised in the starts, at the current plans
-        response = None
         if fit_starts:
-            plan_sol = tight(held, (plan_sol.states, plan_sol.controls))
             response = secant_start_response(
-                held, plan_sol.states, plan_sol.controls, responders, SECANT_STEP * std[list(responders)], tight
+                held,
+                plan_sol.states,
+                plan_sol.controls,
+                responders,
+                SECANT_STEP * std[list(responders)],
+                tight,
+                previous=response,
             )
         plan = Plan(
             plan_sol.states, plan_sol.controls, gains, None if response is None else response.controls, responders
@@ -289,7 +300,7 @@ def solve_plan_deviation(
                 plan_sol.controls + np.einsum("sc,scik->ik", ds, response.controls),
             )
             moved_held = held_starts(game, moved)
-            moved_sol = plan_of(moved_held, warm, last=False)
+            moved_sol = tight(moved_held, warm)
             moved_value, moved_dev = objective(moved, moved_sol, dev.arrays)
             if moved_value < value:
                 break
