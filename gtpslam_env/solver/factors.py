@@ -84,9 +84,10 @@ def add_lane_tracking(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, ste
             graph.add(gtsam.PoseTranslationPrior2D(state_key(i, k), o + game.lane_targets[i, k] * n, model))
         return
     model = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 1.0 / game.sigma_lane[i] ** 2]))
+    targets = np.zeros((game.horizon + 1, 2))
+    targets[:, 1] = game.lane_targets[i]
     for k in steps:
-        target = np.array([0.0, game.lane_targets[i, k]])
-        graph.add(gtsam.PoseTranslationPrior2D(state_key(i, k), target, model))
+        graph.add(gtsam.PoseTranslationPrior2D(state_key(i, k), targets[k], model))
 
 
 def add_heading(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Sequence[int]) -> None:
@@ -94,8 +95,9 @@ def add_heading(graph: gtsam.NonlinearFactorGraph, i: int, game: Game, steps: Se
     straight road, the road frame's on a curved one)."""
     model = _isotropic(game.sigma_heading[i])
     zero = gtsam.Rot2(0.0)
+    curved = game.curved
     for k in steps:
-        ref = zero if not game.curved else gtsam.Rot2(float(game.road_frames[i, k, 2]))
+        ref = zero if not curved else gtsam.Rot2(float(game.road_frames[i, k, 2]))
         graph.add(gtsam.PoseRotationPrior2D(state_key(i, k), ref, model))
 
 
@@ -106,8 +108,9 @@ def add_control_effort(
     (default: all); ``u_ref = 0`` on the straight road, the lane-keeping yaw rate on a curved one."""
     model = _isotropic(game.sigma_control[i])
     zero = np.zeros(1)
+    curved = game.curved
     for k in range(game.horizon) if steps is None else steps:
-        ref = zero if not game.curved else np.array([game.control_ref[i, k]], dtype=float)
+        ref = zero if not curved else np.array([game.control_ref[i, k]], dtype=float)
         graph.add(gtsam.PriorFactorVector(control_key(i, k), ref, model))
 
 
@@ -126,17 +129,17 @@ def add_odometry(graph: gtsam.NonlinearFactorGraph, returns: OdometryReturns) ->
 
 def add_landmark_returns(graph: gtsam.NonlinearFactorGraph, returns: LandmarkReturns) -> None:
     """``BearingRangeFactor2D`` per return (observer pose and landmark both variables)."""
-    for m in range(len(returns)):
-        r, b = returns.values[m]
-        sr, sb = returns.std[m]
+    models: dict[tuple[float, float], gtsam.noiseModel.Base] = {}  # returns share a few σ pairs
+    rows = zip(
+        returns.observer.tolist(), returns.step.tolist(), returns.landmark.tolist(),
+        returns.values.tolist(), returns.std.tolist(), strict=True,
+    )  # fmt: skip
+    for observer, step, landmark, (r, b), (sr, sb) in rows:
+        model = models.get((sb, sr))
+        if model is None:
+            model = models[sb, sr] = gtsam.noiseModel.Diagonal.Sigmas(np.array([sb, sr]))
         graph.add(
-            gtsam.BearingRangeFactor2D(
-                state_key(int(returns.observer[m]), int(returns.step[m])),
-                landmark_key(int(returns.landmark[m])),
-                gtsam.Rot2(float(b)),
-                float(r),
-                gtsam.noiseModel.Diagonal.Sigmas(np.array([sb, sr])),
-            )
+            gtsam.BearingRangeFactor2D(state_key(observer, step), landmark_key(landmark), gtsam.Rot2(b), r, model)
         )
 
 
@@ -144,15 +147,15 @@ def add_relative_returns_fixed_target(
     graph: gtsam.NonlinearFactorGraph, returns: RelativeReturns, states: np.ndarray
 ) -> None:
     """``KnownLandmarkFactorPose2`` per return whose target is a constant (from ``states``)."""
-    for m in range(len(returns)):
-        target = states[int(returns.target[m]), int(returns.step[m]), :2].copy()
+    models: dict[tuple[float, ...], gtsam.noiseModel.Base] = {}  # returns share a few σ pairs
+    targets = states[returns.target, returns.step, :2]
+    for m, (observer, step) in enumerate(zip(returns.observer.tolist(), returns.step.tolist(), strict=True)):
+        std = tuple(returns.std[m].tolist())
+        model = models.get(std)
+        if model is None:
+            model = models[std] = gtsam.noiseModel.Diagonal.Sigmas(np.array(std))
         graph.add(
-            gtsam.KnownLandmarkFactorPose2(
-                state_key(int(returns.observer[m]), int(returns.step[m])),
-                target,
-                returns.values[m].copy(),
-                gtsam.noiseModel.Diagonal.Sigmas(returns.std[m].copy()),
-            )
+            gtsam.KnownLandmarkFactorPose2(state_key(observer, step), targets[m], returns.values[m].copy(), model)
         )
 
 
@@ -176,6 +179,7 @@ class CustomTerm:
         self._local_rows: list[int | slice] = []
         self._slots: list[tuple] = []
         self._primed: tuple[np.ndarray, dict] | None = None
+        self._ref = weakref.ref(self)  # what the factors' callbacks hold (see _add)
         # callbacks answered so far (primed or not), and those of them with Jacobians (linearisations);
         # measured: 44 ns per callback, 1.1 ms of a 0.67 s gtp-slam estimate (25,647 callbacks)
         self.evaluations = 0
@@ -188,7 +192,8 @@ class CustomTerm:
         self._slots.append(slots)
         # A weak reference: a callback holding its term strongly would form a cycle through C++
         # (term -> factor -> callback -> term) that Python's GC cannot see, leaking every graph.
-        self.factors.append(gtsam.CustomFactor(_unit(dim), keys, partial(_call_term, weakref.ref(self), m)))
+        model = _UNIT_MODELS.get(dim) or _unit(dim)
+        self.factors.append(gtsam.CustomFactor(model, keys, partial(_call_term, self._ref, m)))
 
     def prime(self, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None) -> None:
         """Evaluate every factor at these arrays; callbacks return the cached results."""

@@ -168,18 +168,20 @@ def equilibrium_push(
     solver = solver if solver is not None else PotentialSolver(measurements)
     # the start priors are left out: they touch only x_0, which δx_0 = 0 below holds, so they change nothing
     drivers, measured, problem = solver.linearize_parts(game, states, controls, landmarks)
-    return _push_from_linear(game, states, free, drivers, measured, problem.layout)
+    return _push_from_linear(game, states, free, drivers, measured, problem.layout, problem.ordering)
 
 
 _EPS = 1e-6
 
 
 @lru_cache(maxsize=64)
-def _linear_term_groups(layout: Layout, starts: tuple[int, ...]) -> list[tuple[list, np.ndarray]]:
+def _linear_term_groups(
+    layout: Layout, starts: tuple[int, ...]
+) -> list[tuple[list, np.ndarray, gtsam.noiseModel.Base]]:
     """The keys of the drivers' gradient grouped as ``(x_k, u_k)`` per player (``x_0`` of
     ``starts`` left out): per group the arguments ``key, A, key, A, …`` of a Jacobian factor
-    ``ε δ`` on them and the group's entries in ``VectorValues.vector()`` (key order) of a
-    gradient over every state and control of ``layout``."""
+    ``ε δ`` on them, the group's entries in ``VectorValues.vector()`` (key order) of a
+    gradient over every state and control of ``layout``, and the factor's unit noise model."""
     dims = {key: dim for key, dim in layout.keys_with_dims() if gtsam.Symbol(key).chr() in (ord("x"), ord("u"))}
     offsets, at = {}, 0
     for key in sorted(dims):
@@ -196,7 +198,7 @@ def _linear_term_groups(layout: Layout, starts: tuple[int, ...]) -> list[tuple[l
                 for key in keys:
                     blocks += [key, np.ascontiguousarray(eye[:, col : col + dims[key]])]
                     col += dims[key]
-                groups.append((blocks, rows))
+                groups.append((blocks, rows, gtsam.noiseModel.Unit.Create(len(rows))))
     return groups
 
 
@@ -207,8 +209,10 @@ def _push_from_linear(
     drivers: gtsam.GaussianFactorGraph,
     measured: gtsam.GaussianFactorGraph,
     layout,
+    ordering: gtsam.Ordering | None = None,
 ) -> np.ndarray:
-    """:func:`equilibrium_push` from the drivers' terms and the measurements linearised at ``states``."""
+    """:func:`equilibrium_push` from the drivers' terms and the measurements linearised at ``states``
+    (``ordering``: an elimination ordering of their variables, e.g. the joint problem's; default COLAMD)."""
     out = np.zeros((game.n_players, 3))
     linear = gtsam.GaussianFactorGraph()
     linear.push_back(drivers)
@@ -222,9 +226,12 @@ def _push_from_linear(
     # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z, one factor per (x_k, u_k) of a player
     # (they share a dynamics factor already, so the pairs add no fill-in)
     grad = grad_p.vector()
-    for blocks, rows in _linear_term_groups(layout, tuple(starts)):
-        system.add(*blocks, grad[rows] / _EPS)
-    delta = system.optimize()
+    for blocks, rows, model in _linear_term_groups(layout, tuple(starts)):
+        # the constructor and push_back: half the cost of GaussianFactorGraph.add's overload resolution
+        system.push_back(gtsam.JacobianFactor(*blocks, grad[rows] / _EPS, model))
+    # sequentially, in the joint problem's ordering if given: as in lm_step, faster than the multifrontal
+    # optimize() (which also recomputes COLAMD), the same λ to round-off
+    delta = system.eliminateSequential(ordering).optimize() if ordering is not None else system.optimize()
     zeros = gtsam.VectorValues()
     for key in starts:
         zeros.insert(key, np.zeros(3))
@@ -418,7 +425,7 @@ def interleaved_fixed_point(
             problem.unprime()
         iterations += 1
         if not held:
-            g_new = _push_from_linear(game, state.arrays[0], free, lin_d, lin_m, problem.layout)
+            g_new = _push_from_linear(game, state.arrays[0], free, lin_d, lin_m, problem.layout, ordering)
             xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
             g = g.copy()
             g[free] = anderson_step(xs, ys).reshape(-1, 3)

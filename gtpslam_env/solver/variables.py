@@ -22,26 +22,29 @@ import numpy as np
 
 # Index stride between players in a key: a player's step k has index player * STRIDE + k.
 STRIDE = 1 << 24
+# gtsam.symbol(c, j) is (ord(c) << 56) | j; the arithmetic is ~5x cheaper than the binding call,
+# and graph building makes tens of thousands of keys (tests/gtpslam_env/solver/test_solver_factors.py holds them equal).
+_X, _U, _L, _P = (ord(c) << 56 for c in "xulp")
 
 
 def state_key(player: int, step: int) -> int:
-    """Key of player ``player``'s state ``x_step``."""
-    return gtsam.symbol("x", player * STRIDE + step)
+    """Key of player ``player``'s state ``x_step`` (``gtsam.symbol("x", player * STRIDE + step)``)."""
+    return _X | (player * STRIDE + step)
 
 
 def control_key(player: int, step: int) -> int:
-    """Key of player ``player``'s control ``u_step``."""
-    return gtsam.symbol("u", player * STRIDE + step)
+    """Key of player ``player``'s control ``u_step`` (``gtsam.symbol("u", player * STRIDE + step)``)."""
+    return _U | (player * STRIDE + step)
 
 
 def landmark_key(index: int) -> int:
-    """Key of landmark ``index``."""
-    return gtsam.symbol("l", index)
+    """Key of landmark ``index`` (``gtsam.symbol("l", index)``)."""
+    return _L | index
 
 
 def position_key(player: int, step: int) -> int:
     """Key of player ``player``'s planar position ``p_step`` (a Point2; no heading)."""
-    return gtsam.symbol("p", player * STRIDE + step)
+    return _P | (player * STRIDE + step)
 
 
 def to_pose_tangent(jac_world: np.ndarray, theta: np.ndarray) -> np.ndarray:

@@ -12,7 +12,15 @@ from gtpslam_env import sensors
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
 from gtpslam_env.solver import factors
 from gtpslam_env.solver.factors import build_problem
-from gtpslam_env.solver.variables import Layout, landmark_key, state_key, to_pose_tangent
+from gtpslam_env.solver.variables import (
+    STRIDE,
+    Layout,
+    control_key,
+    landmark_key,
+    position_key,
+    state_key,
+    to_pose_tangent,
+)
 from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_measurements, small_game
 
 
@@ -28,6 +36,17 @@ def _values_of(*entries):
 
 def _pose(x):
     return gtsam.Pose2(float(x[0]), float(x[1]), float(x[2]))
+
+
+@pytest.mark.parametrize(("player", "step"), [(0, 0), (1, 7), (3, 166), (15, (1 << 24) - 1)])
+def test_keys_are_gtsam_symbols(player, step):
+    # the keys are computed by arithmetic; they must stay GTSAM's symbols (what Symbol() reads back)
+    j = player * STRIDE + step
+    for key_of, c in ((state_key, "x"), (control_key, "u"), (position_key, "p")):
+        key = key_of(player, step)
+        assert key == gtsam.symbol(c, j)
+        assert gtsam.Symbol(key).chr() == ord(c) and gtsam.Symbol(key).index() == j
+    assert landmark_key(step) == gtsam.symbol("l", step)
 
 
 # --- native factors equal the game's residuals -----------------------------------------
