@@ -113,13 +113,15 @@ class Layout:
     def to_values(self, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None) -> gtsam.Values:
         """A fresh ``Values`` with the variables' entries of the full arrays."""
         values = gtsam.Values()
+        insert, pose = values.insert, gtsam.Pose2
         for i in self.players:
             first = self.first_step(i)
-            for k, key in enumerate(self.state_keys(i), start=first):
-                x = states[i, k]
-                values.insert(key, gtsam.Pose2(float(x[0]), float(x[1]), float(x[2])))
-            for k, key in enumerate(self.control_keys(i)):
-                values.insert(key, np.array([controls[i, k]], dtype=float))
+            # Python floats from tolist(): a Pose2 from them costs a third of one from NumPy scalars
+            for key, (x, y, theta) in zip(self.state_keys(i), np.asarray(states[i, first:]).tolist(), strict=True):
+                insert(key, pose(x, y, theta))
+            u = np.asarray(controls[i], dtype=float).reshape(-1, 1)
+            for key, row in zip(self.control_keys(i), u, strict=True):
+                insert(key, row)
         for j in self.landmarks:
             values.insert(landmark_key(j), np.asarray(landmarks[j], dtype=float).copy())
         for i, k in self.positions:
