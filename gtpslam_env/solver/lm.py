@@ -130,7 +130,7 @@ def lm_step(
     accept the first step that decreases ``cost`` (raising λ after each rejection), adapt λ;
     updates ``state`` (``converged``: the accepted step's decrease or size is below the
     tolerances, or the model predicts next to no decrease; ``gave_up``: λ above its maximum)."""
-    base_error = linear.error(state.values.zeroVectors())
+    gradient = linear.gradientAtZero().vector()  # one pass per linearisation (see model_decrease)
     raise_by = 1
     while True:
         lam = max(opts.lambda_initial * 10.0**state.exponent, opts.lambda_min)
@@ -147,7 +147,7 @@ def lm_step(
         except RuntimeError:  # indeterminant linear system: damp harder
             delta = None
         if delta is not None:
-            predicted = 2.0 * (base_error - linear.error(delta))
+            predicted = model_decrease(gradient, delta.vector(), lam)
             candidate = state.values.retract(delta)
             cand_arrays = arrays_of(candidate)
             cand_cost = cost(*cand_arrays)
@@ -174,6 +174,15 @@ def lm_step(
                 return
         state.exponent += raise_by
         raise_by += 1
+
+
+def model_decrease(gradient: np.ndarray, step: np.ndarray, lam: float) -> float:
+    """The decrease ``‖b‖² − ‖Aδ − b‖²`` the linearisation ``Aδ ≈ b`` predicts for the damped
+    Gauss–Newton step ``δ`` = ``step`` solving ``(AᵀA + λI)δ = −g``, ``g = −Aᵀb`` = ``gradient``
+    (``VectorValues.vector()`` of ``gradientAtZero``, the same key order): ``−gᵀδ + λ‖δ‖²``.
+    One gradient pass per linearisation instead of two error passes per tried step; the
+    same figure to round-off."""
+    return float(-(gradient @ step) + lam * (step @ step))
 
 
 def _extend(values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, max_scale):

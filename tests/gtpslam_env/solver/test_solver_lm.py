@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -9,7 +10,14 @@ from gtpslam_env.config import validate_config
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.solver import dead_reckoning, solve_potential
 from gtpslam_env.solver.factors import build_problem
-from gtpslam_env.solver.lm import LMOptions, gtsam_levenberg_marquardt, levenberg_marquardt
+from gtpslam_env.solver.lm import (
+    LMOptions,
+    _damping,
+    gtsam_levenberg_marquardt,
+    levenberg_marquardt,
+    linearize,
+    model_decrease,
+)
 from tests.helpers import make_measurements, random_arrays, small_game
 
 
@@ -106,3 +114,19 @@ def test_lm_step_extension_lengthens_a_step_the_model_cut_short():
     # 2δ and 4δ decrease the cost further, 8δ (x = 16) does not: x = 8, cost 4 instead of 64
     np.testing.assert_allclose(extended.arrays[2][0], [8.0, 0.0], atol=1e-12)
     assert extended.cost == pytest.approx(4.0) and plain.cost == pytest.approx(64.0)
+
+
+@pytest.mark.parametrize("lam", [1e-9, 1e-3, 1.0, 1e3])
+def test_model_decrease_is_the_linearisations_own(lam):
+    # the LM's predicted decrease from the gradient equals 2·(error(0) − error(δ)) of the damped step
+    problem = _problem(None)
+    values = problem.initial_values()
+    linear = linearize(problem, values, problem.arrays(values))
+    damped = gtsam.GaussianFactorGraph()
+    damped.push_back(linear)
+    damped.push_back(_damping(problem.layout, lam))
+    delta = damped.eliminateSequential(problem.graph.orderingCOLAMD()).optimize()
+    expected = 2.0 * (linear.error(values.zeroVectors()) - linear.error(delta))
+    got = model_decrease(linear.gradientAtZero().vector(), delta.vector(), lam)
+    assert expected > 0
+    assert got == pytest.approx(expected, rel=1e-9)
