@@ -61,8 +61,7 @@ from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potentia
 from gtpslam_env.solver.lm import LMOptions, LMState, lm_step
 from gtpslam_env.solver.variables import Layout, control_key, state_key
 
-import os
-SEED_PREDICTION_ITERATIONS = int(os.environ.get("ES_SEED", 4))  # LM iterations of the prediction that seeds the fixed point
+SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
 
 
 def held_starts(game: Game, starts: np.ndarray | None = None) -> Game:
