@@ -95,6 +95,9 @@ class GTPSLAM(OptionsEstimator):
     (largest relative cost drop of a best response in IBR's last round; not
     :func:`gtpslam_env.solver.nash_gap`, which re-solves every player's deviation),
     ``joint_iterations``, ``potentials`` (per IBR round of the last run),
+    ``phase_times`` (wall seconds of each phase: ``prediction``, ``first_solve``, ``fixed_point``
+    of the start fixed point, then ``certificate``, IBR from the joint minimiser, or ``ibr``
+    with ``init="cold"``),
     ``start_iterations``, ``start_moves``, ``start_prior_shift`` (per player, how far the
     start prior mean was moved, in prior σ) and ``start_prior_means`` (the moved means: with
     them, ``dataclasses.replace(problem.game, initial_states=...)`` is the game solved, the
@@ -183,6 +186,10 @@ class GTPSLAM(OptionsEstimator):
                 lm_its += joint_sol.iterations
         lm_its += final.iterations
         wall = time.perf_counter() - start
+        phases = dict(cond.phase_times) if cond is not None else {}
+        if cond is None and joint_sol is not None:
+            phases["first_solve"] = joint_sol.wall_time
+        phases["certificate" if o.init == "potential" else "ibr"] = final.wall_time
         cov = None
         if o.covariances:
             cov = potential_covariances(game, final.states, final.controls, final.landmarks, obs, problem.n_landmarks)
@@ -206,6 +213,7 @@ class GTPSLAM(OptionsEstimator):
                 "last_round_cost_drop": last_round_cost_drop(final),
                 "joint_iterations": int(joint_sol.iterations) if joint_sol is not None else 0,
                 "potentials": [float(p) for p in final.potentials],
+                "phase_times": phases,
                 **start_diagnostics(problem.game, cond),
                 **(covariance_diagnostics(cov) if cov is not None else {}),
             },

@@ -43,7 +43,7 @@ class PotentialSolve(OptionsEstimator):
 
     Diagnostics: ``potential`` and ``player_costs`` of the solved game (with
     ``starts="conditional"``, the one with moved start priors); ``extra``: ``starts``,
-    ``start_iterations``, ``start_moves``, ``start_prior_shift`` (see ``gtp-slam``).
+    ``start_iterations``, ``start_moves``, ``start_prior_shift``, ``phase_times`` (see ``gtp-slam``).
 
     Covariances (option ``covariances=True``; off by default, and then nothing more is
     computed): the inverse Gauss–Newton Hessian of the solved game's potential at the
@@ -89,6 +89,8 @@ class PotentialSolve(OptionsEstimator):
             player_costs=tuple(float(c) for c in sol.costs),
             extra={
                 "starts": o.starts,
+                # wall seconds per phase (see gtp-slam): the start fixed point's, or the one solve's
+                "phase_times": dict(cond.phase_times) if cond is not None else {"first_solve": sol.wall_time},
                 **start_diagnostics(problem.game, cond),
                 **(covariance_diagnostics(cov) if cov is not None else {}),
             },

@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Any
 
@@ -254,7 +254,9 @@ class StartConditioned:
     ``iterations``: estimation solves (interleaved: the first solve plus one per push);
     ``moves``: after each, the largest change of the start estimate in prior σ (interleaved:
     the first solve's, then each pushed LM step's); ``converged``: the last move was below
-    ``tol`` (and, interleaved, the LM converged after it).
+    ``tol`` (and, interleaved, the LM converged after it). ``phase_times``: wall seconds of
+    its phases, ``"prediction"`` (the seed prediction and its gradient), ``"first_solve"``
+    and ``"fixed_point"`` (the pushes and the solves or LM steps after the first solve).
     """
 
     solution: GameSolution
@@ -265,6 +267,7 @@ class StartConditioned:
     converged: bool
     lm_iterations: int
     wall_time: float
+    phase_times: dict[str, float] = field(default_factory=dict)
 
 
 Solve = Callable[[Game, Any], GameSolution]
@@ -326,6 +329,7 @@ def solve_start_conditioned(
     g = start_gradient(
         game, pred.states, pred.controls, free, solver=_solver_of(solve, measurements), landmarks=initial[2]
     )
+    phases = {"prediction": time.perf_counter() - start, "first_solve": 0.0, "fixed_point": 0.0}
     x0 = np.array(game.initial_states, dtype=float)
     pred_initial, est_initial = (pred.states, pred.controls), initial
     xs: list[np.ndarray] = []
@@ -334,7 +338,9 @@ def solve_start_conditioned(
     converged = False
     for _ in range(max_iterations):
         shifted = shifted_start_priors(game, g)
+        solve_start = time.perf_counter()
         sol = solve(shifted, est_initial)
+        phases["first_solve" if not moves else "fixed_point"] += time.perf_counter() - solve_start
         est_initial = (sol.states, sol.controls, sol.landmarks)
         lm_iterations += sol.iterations
         x_in = (x0[free] / scale).ravel()
@@ -356,6 +362,7 @@ def solve_start_conditioned(
                 moves=moves,
                 lm_iterations=lm_iterations,
                 start=start,
+                phase_times=phases,
             )
         if push == "equilibrium":
             x0 = np.array(sol.states[:, 0], dtype=float)
@@ -373,7 +380,8 @@ def solve_start_conditioned(
             pred_initial = (pred.states, pred.controls)
             lm_iterations += pred.iterations
             g = start_gradient(game, pred.states, pred.controls, free)
-    return _conditioned(game, shifted, sol, moves, converged, lm_iterations, start)
+    phases["fixed_point"] = time.perf_counter() - start - phases["prediction"] - phases["first_solve"]
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations, start, phases)
 
 
 def interleaved_fixed_point(
@@ -389,6 +397,7 @@ def interleaved_fixed_point(
     moves: list[float] | None = None,
     lm_iterations: int = 0,
     start: float | None = None,
+    phase_times: dict[str, float] | None = None,
 ) -> StartConditioned:
     """The start fixed point continued from ``solution``, a converged solve of
     ``shifted_start_priors(game, push)``, as one LM loop (see :func:`solve_start_conditioned`).
@@ -398,7 +407,8 @@ def interleaved_fixed_point(
     Anderson-mixes it with the earlier ones (``memory``), moves the start priors by it and
     takes one LM step on that game. When a step moves the start estimate less than ``tol``
     prior σ (or after ``max_pushes`` pushes) the push is held and the LM steps on to
-    convergence. ``moves``: earlier moves to extend (the first solve's).
+    convergence. ``moves``: earlier moves to extend (the first solve's); ``phase_times``: the
+    earlier phases' (``"fixed_point"`` is set to the time from ``start`` not in them).
     """
     start = time.perf_counter() if start is None else start
     opts = lm_options or LMOptions()
@@ -463,7 +473,9 @@ def interleaved_fixed_point(
         wall_time=solution.wall_time + time.perf_counter() - start,
     )
     converged = bool(moves and moves[-1] < tol and state.converged)
-    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start)
+    phases = dict(phase_times or {})
+    phases["fixed_point"] = time.perf_counter() - start - sum(v for k, v in phases.items() if k != "fixed_point")
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start, phases)
 
 
 def _conditioned(
@@ -474,6 +486,7 @@ def _conditioned(
     converged: bool,
     lm_iterations: int,
     start: float,
+    phase_times: dict[str, float] | None = None,
 ) -> StartConditioned:
     """The result of a start fixed point: ``solution`` of ``shifted`` (``game`` with its start
     priors moved; the push read back from them), after the estimation solves that moved the
@@ -487,6 +500,7 @@ def _conditioned(
         converged=converged,
         lm_iterations=lm_iterations,
         wall_time=time.perf_counter() - start,
+        phase_times=dict(phase_times or {}),
     )
 
 

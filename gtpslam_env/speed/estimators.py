@@ -1,7 +1,7 @@
 """Estimator speed: wall time, LM iterations and IBR rounds of each estimator on Nash
 episodes of the default scenario at σ = 0.05 and σ = 0.5 (with their RMSE, for context).
 
-    python -m gtpslam_env.speed.estimators [--seeds 3] [--repeats 1] [--estimators gtp-slam potential ...]
+    python -m gtpslam_env.speed.estimators [--seeds 3] [--repeats 1] [--estimators gtp-slam potential ...] [--phases]
 
 With ``--repeats R`` every estimator runs R times on every episode, the estimators taking
 turns, and each episode's fastest time counts (on a shared machine the load changes within a
@@ -26,7 +26,9 @@ def measure(
 ) -> list[dict[str, float | str]]:
     """One row per (σ, estimator): medians over ``seeds`` episodes (``config`` on top of the
     default scenario) of each episode's fastest of ``repeats`` wall times, each run with
-    :func:`estimators.run` (an oracle is given the log's oracle problem, as in the benchmark)."""
+    :func:`estimators.run` (an oracle is given the log's oracle problem, as in the benchmark).
+    ``phases``: for an estimator that reports ``diagnostics.extra["phase_times"]`` (``gtp-slam``,
+    ``potential``), the median wall seconds of each phase over every run; else empty."""
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     import agents
@@ -40,6 +42,7 @@ def measure(
         for _, est in built:
             estimators.run(est, logs[0])  # warm-up (imports, caches)
         runs: dict[str, list[tuple]] = {}
+        phases: dict[str, list[dict]] = {spec: [] for spec, _ in built}
         fastest: dict[tuple[str, int], float] = {}
         cpu: dict[tuple[str, int], float] = {}
         for _ in range(repeats):
@@ -53,6 +56,8 @@ def measure(
                     d = e.diagnostics
                     fastest[spec, s] = min(fastest.get((spec, s), float("inf")), d.wall_time)
                     runs[spec].append((d.lm_iterations, d.ibr_rounds, m["position"], m["landmark"]))
+                    if d.extra.get("phase_times"):
+                        phases[spec].append(d.extra["phase_times"])
         for spec, _ in built:
             med = np.median(np.array(runs[spec]), axis=0)
             rows.append(
@@ -65,9 +70,30 @@ def measure(
                     "ibr_rounds": med[1],
                     "position": med[2],
                     "landmark": med[3],
+                    "phases": {
+                        k: float(np.median([p.get(k, 0.0) for p in phases[spec]])) for k in _phase_names(phases[spec])
+                    },
                 }
             )
     return rows
+
+
+def _phase_names(phase_times: list[dict]) -> list[str]:
+    names: list[str] = []
+    for p in phase_times:
+        names += [k for k in p if k not in names]
+    return names
+
+
+def format_phases(rows: Sequence[dict]) -> str:
+    """Where the time goes: per (σ, estimator) with phases, each phase's median wall time and share."""
+    lines = []
+    for r in rows:
+        if r.get("phases"):
+            total = sum(r["phases"].values())
+            cells = ", ".join(f"{k} {v:.3f} s ({v / total:.0%})" for k, v in r["phases"].items())
+            lines.append(f"{r['noise_std']:>6.2f}  {r['estimator']:<22} {cells}")
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -78,6 +104,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=1, help="runs per episode, the fastest counts (default 1)")
     parser.add_argument(
         "--driver-variation", action="store_true", help="hidden per-driver objectives, as gtpslam benchmark's"
+    )
+    parser.add_argument(
+        "--phases", action="store_true", help="also print where gtp-slam's and potential's time goes, per phase"
     )
     args = parser.parse_args(argv)
     from gtpslam_env.benchmark.presets import DRIVER_VARIATION
@@ -95,6 +124,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{r['noise_std']:>6.2f}  {r['estimator']:<22} {r['wall_time']:>9.3f} {r['cpu_time']:>8.3f} "
             f"{r['lm_iterations']:>6.0f} {r['ibr_rounds']:>6.0f} {r['position']:>9.3f} {r['landmark']:>8.3f}"
         )
+    if args.phases and any(r["phases"] for r in rows):
+        print("phases (median wall time of every run; the seed prediction and its gradient, the first joint solve,")
+        print("the rest of the start fixed point, IBR from the joint minimiser):")
+        print(format_phases(rows))
     return 0
 
 

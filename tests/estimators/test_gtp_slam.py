@@ -190,3 +190,22 @@ def test_player_order_is_configurable_and_observable(episode):
     assert np.abs(warm.states - ref.states).max() < 0.01
     with pytest.raises(EstimatorError, match=r"order=\(0, 0, 1, 2\) is not a permutation"):
         estimators.make("gtp-slam", order=(0, 0, 1, 2)).estimate(problem)
+
+
+@pytest.mark.parametrize(
+    ("name", "phases"),
+    [
+        ("gtp-slam", ["prediction", "first_solve", "fixed_point", "certificate"]),
+        ("potential", ["prediction", "first_solve", "fixed_point"]),
+        ("gtp-slam:starts=free", ["first_solve", "certificate"]),
+    ],
+)
+def test_phase_times_split_the_wall_time(name, phases):
+    """``phase_times`` names each phase of the estimate, and they add up to its wall time."""
+    log = agents.play_episode(config={"noise_std": 0.2, "horizon": 30}, seed=3)
+    spec, options = estimators.parse_spec(name)
+    d = estimators.make(spec, **options).estimate(log.problem()).diagnostics
+    times = d.extra["phase_times"]
+    assert list(times) == phases
+    assert all(t > 0 for t in times.values())
+    assert 0.8 * d.wall_time < sum(times.values()) <= d.wall_time

@@ -37,3 +37,14 @@ def test_measure_keeps_the_fastest_of_the_repeats_per_episode(monkeypatch):
 def test_measure_rejects_no_repeats():
     with pytest.raises(ValueError, match="repeats must be >= 1, got 0"):
         speed.measure(["bundle-adjustment"], [0.1], seeds=1, repeats=0)
+
+
+def test_measure_reports_the_phases_of_the_game_estimators():
+    rows = speed.measure(["potential", "bundle-adjustment"], [0.1], seeds=1, config={"horizon": 20})
+    by_name = {r["estimator"]: r for r in rows}
+    phases = by_name["potential"]["phases"]
+    assert list(phases) == ["prediction", "first_solve", "fixed_point"]
+    assert all(v > 0 for v in phases.values())
+    assert by_name["bundle-adjustment"]["phases"] == {}
+    table = speed.format_phases(rows)
+    assert "potential" in table and "first_solve" in table and "bundle-adjustment" not in table
