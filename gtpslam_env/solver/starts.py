@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Any
 
@@ -168,18 +168,20 @@ def equilibrium_push(
     solver = solver if solver is not None else PotentialSolver(measurements)
     # the start priors are left out: they touch only x_0, which δx_0 = 0 below holds, so they change nothing
     drivers, measured, problem = solver.linearize_parts(game, states, controls, landmarks)
-    return _push_from_linear(game, states, free, drivers, measured, problem.layout)
+    return _push_from_linear(game, states, free, drivers, measured, problem.layout, problem.ordering)
 
 
 _EPS = 1e-6
 
 
 @lru_cache(maxsize=64)
-def _linear_term_groups(layout: Layout, starts: tuple[int, ...]) -> list[tuple[list, np.ndarray]]:
+def _linear_term_groups(
+    layout: Layout, starts: tuple[int, ...]
+) -> list[tuple[list, np.ndarray, gtsam.noiseModel.Base]]:
     """The keys of the drivers' gradient grouped as ``(x_k, u_k)`` per player (``x_0`` of
     ``starts`` left out): per group the arguments ``key, A, key, A, …`` of a Jacobian factor
-    ``ε δ`` on them and the group's entries in ``VectorValues.vector()`` (key order) of a
-    gradient over every state and control of ``layout``."""
+    ``ε δ`` on them, the group's entries in ``VectorValues.vector()`` (key order) of a
+    gradient over every state and control of ``layout``, and the factor's unit noise model."""
     dims = {key: dim for key, dim in layout.keys_with_dims() if gtsam.Symbol(key).chr() in (ord("x"), ord("u"))}
     offsets, at = {}, 0
     for key in sorted(dims):
@@ -196,7 +198,7 @@ def _linear_term_groups(layout: Layout, starts: tuple[int, ...]) -> list[tuple[l
                 for key in keys:
                     blocks += [key, np.ascontiguousarray(eye[:, col : col + dims[key]])]
                     col += dims[key]
-                groups.append((blocks, rows))
+                groups.append((blocks, rows, gtsam.noiseModel.Unit.Create(len(rows))))
     return groups
 
 
@@ -207,8 +209,10 @@ def _push_from_linear(
     drivers: gtsam.GaussianFactorGraph,
     measured: gtsam.GaussianFactorGraph,
     layout,
+    ordering: gtsam.Ordering | None = None,
 ) -> np.ndarray:
-    """:func:`equilibrium_push` from the drivers' terms and the measurements linearised at ``states``."""
+    """:func:`equilibrium_push` from the drivers' terms and the measurements linearised at ``states``
+    (``ordering``: an elimination ordering of their variables, e.g. the joint problem's; default COLAMD)."""
     out = np.zeros((game.n_players, 3))
     linear = gtsam.GaussianFactorGraph()
     linear.push_back(drivers)
@@ -222,9 +226,12 @@ def _push_from_linear(
     # ½‖ε δ − g/ε‖² = −gᵀδ + O(ε²): the linear term of H_zz λ = ∂P/∂z, one factor per (x_k, u_k) of a player
     # (they share a dynamics factor already, so the pairs add no fill-in)
     grad = grad_p.vector()
-    for blocks, rows in _linear_term_groups(layout, tuple(starts)):
-        system.add(*blocks, grad[rows] / _EPS)
-    delta = system.optimize()
+    for blocks, rows, model in _linear_term_groups(layout, tuple(starts)):
+        # the constructor and push_back: half the cost of GaussianFactorGraph.add's overload resolution
+        system.push_back(gtsam.JacobianFactor(*blocks, grad[rows] / _EPS, model))
+    # sequentially, in the joint problem's ordering if given: as in lm_step, faster than the multifrontal
+    # optimize() (which also recomputes COLAMD), the same λ to round-off
+    delta = system.eliminateSequential(ordering).optimize() if ordering is not None else system.optimize()
     zeros = gtsam.VectorValues()
     for key in starts:
         zeros.insert(key, np.zeros(3))
@@ -247,7 +254,9 @@ class StartConditioned:
     ``iterations``: estimation solves (interleaved: the first solve plus one per push);
     ``moves``: after each, the largest change of the start estimate in prior σ (interleaved:
     the first solve's, then each pushed LM step's); ``converged``: the last move was below
-    ``tol`` (and, interleaved, the LM converged after it).
+    ``tol`` (and, interleaved, the LM converged after it). ``phase_times``: wall seconds of
+    its phases, ``"prediction"`` (the seed prediction and its gradient), ``"first_solve"``
+    and ``"fixed_point"`` (the pushes and the solves or LM steps after the first solve).
     """
 
     solution: GameSolution
@@ -258,6 +267,7 @@ class StartConditioned:
     converged: bool
     lm_iterations: int
     wall_time: float
+    phase_times: dict[str, float] = field(default_factory=dict)
 
 
 Solve = Callable[[Game, Any], GameSolution]
@@ -319,6 +329,7 @@ def solve_start_conditioned(
     g = start_gradient(
         game, pred.states, pred.controls, free, solver=_solver_of(solve, measurements), landmarks=initial[2]
     )
+    phases = {"prediction": time.perf_counter() - start, "first_solve": 0.0, "fixed_point": 0.0}
     x0 = np.array(game.initial_states, dtype=float)
     pred_initial, est_initial = (pred.states, pred.controls), initial
     xs: list[np.ndarray] = []
@@ -327,7 +338,9 @@ def solve_start_conditioned(
     converged = False
     for _ in range(max_iterations):
         shifted = shifted_start_priors(game, g)
+        solve_start = time.perf_counter()
         sol = solve(shifted, est_initial)
+        phases["first_solve" if not moves else "fixed_point"] += time.perf_counter() - solve_start
         est_initial = (sol.states, sol.controls, sol.landmarks)
         lm_iterations += sol.iterations
         x_in = (x0[free] / scale).ravel()
@@ -349,6 +362,7 @@ def solve_start_conditioned(
                 moves=moves,
                 lm_iterations=lm_iterations,
                 start=start,
+                phase_times=phases,
             )
         if push == "equilibrium":
             x0 = np.array(sol.states[:, 0], dtype=float)
@@ -366,7 +380,8 @@ def solve_start_conditioned(
             pred_initial = (pred.states, pred.controls)
             lm_iterations += pred.iterations
             g = start_gradient(game, pred.states, pred.controls, free)
-    return _conditioned(game, shifted, sol, moves, converged, lm_iterations, start)
+    phases["fixed_point"] = time.perf_counter() - start - phases["prediction"] - phases["first_solve"]
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations, start, phases)
 
 
 def interleaved_fixed_point(
@@ -382,6 +397,7 @@ def interleaved_fixed_point(
     moves: list[float] | None = None,
     lm_iterations: int = 0,
     start: float | None = None,
+    phase_times: dict[str, float] | None = None,
 ) -> StartConditioned:
     """The start fixed point continued from ``solution``, a converged solve of
     ``shifted_start_priors(game, push)``, as one LM loop (see :func:`solve_start_conditioned`).
@@ -391,7 +407,8 @@ def interleaved_fixed_point(
     Anderson-mixes it with the earlier ones (``memory``), moves the start priors by it and
     takes one LM step on that game. When a step moves the start estimate less than ``tol``
     prior σ (or after ``max_pushes`` pushes) the push is held and the LM steps on to
-    convergence. ``moves``: earlier moves to extend (the first solve's).
+    convergence. ``moves``: earlier moves to extend (the first solve's); ``phase_times``: the
+    earlier phases' (``"fixed_point"`` is set to the time from ``start`` not in them).
     """
     start = time.perf_counter() if start is None else start
     opts = lm_options or LMOptions()
@@ -418,7 +435,7 @@ def interleaved_fixed_point(
             problem.unprime()
         iterations += 1
         if not held:
-            g_new = _push_from_linear(game, state.arrays[0], free, lin_d, lin_m, problem.layout)
+            g_new = _push_from_linear(game, state.arrays[0], free, lin_d, lin_m, problem.layout, ordering)
             xs, ys = (xs + [g[free].ravel()])[-(memory + 1) :], (ys + [g_new[free].ravel()])[-(memory + 1) :]
             g = g.copy()
             g[free] = anderson_step(xs, ys).reshape(-1, 3)
@@ -456,7 +473,9 @@ def interleaved_fixed_point(
         wall_time=solution.wall_time + time.perf_counter() - start,
     )
     converged = bool(moves and moves[-1] < tol and state.converged)
-    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start)
+    phases = dict(phase_times or {})
+    phases["fixed_point"] = time.perf_counter() - start - sum(v for k, v in phases.items() if k != "fixed_point")
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start, phases)
 
 
 def _conditioned(
@@ -467,6 +486,7 @@ def _conditioned(
     converged: bool,
     lm_iterations: int,
     start: float,
+    phase_times: dict[str, float] | None = None,
 ) -> StartConditioned:
     """The result of a start fixed point: ``solution`` of ``shifted`` (``game`` with its start
     priors moved; the push read back from them), after the estimation solves that moved the
@@ -480,6 +500,7 @@ def _conditioned(
         converged=converged,
         lm_iterations=lm_iterations,
         wall_time=time.perf_counter() - start,
+        phase_times=dict(phase_times or {}),
     )
 
 

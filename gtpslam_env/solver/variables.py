@@ -22,26 +22,29 @@ import numpy as np
 
 # Index stride between players in a key: a player's step k has index player * STRIDE + k.
 STRIDE = 1 << 24
+# gtsam.symbol(c, j) is (ord(c) << 56) | j; the arithmetic is ~5x cheaper than the binding call,
+# and graph building makes tens of thousands of keys (tests/gtpslam_env/solver/test_solver_factors.py holds them equal).
+_X, _U, _L, _P = (ord(c) << 56 for c in "xulp")
 
 
 def state_key(player: int, step: int) -> int:
-    """Key of player ``player``'s state ``x_step``."""
-    return gtsam.symbol("x", player * STRIDE + step)
+    """Key of player ``player``'s state ``x_step`` (``gtsam.symbol("x", player * STRIDE + step)``)."""
+    return _X | (player * STRIDE + step)
 
 
 def control_key(player: int, step: int) -> int:
-    """Key of player ``player``'s control ``u_step``."""
-    return gtsam.symbol("u", player * STRIDE + step)
+    """Key of player ``player``'s control ``u_step`` (``gtsam.symbol("u", player * STRIDE + step)``)."""
+    return _U | (player * STRIDE + step)
 
 
 def landmark_key(index: int) -> int:
-    """Key of landmark ``index``."""
-    return gtsam.symbol("l", index)
+    """Key of landmark ``index`` (``gtsam.symbol("l", index)``)."""
+    return _L | index
 
 
 def position_key(player: int, step: int) -> int:
     """Key of player ``player``'s planar position ``p_step`` (a Point2; no heading)."""
-    return gtsam.symbol("p", player * STRIDE + step)
+    return _P | (player * STRIDE + step)
 
 
 def to_pose_tangent(jac_world: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -110,13 +113,15 @@ class Layout:
     def to_values(self, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None) -> gtsam.Values:
         """A fresh ``Values`` with the variables' entries of the full arrays."""
         values = gtsam.Values()
+        insert, pose = values.insert, gtsam.Pose2
         for i in self.players:
             first = self.first_step(i)
-            for k, key in enumerate(self.state_keys(i), start=first):
-                x = states[i, k]
-                values.insert(key, gtsam.Pose2(float(x[0]), float(x[1]), float(x[2])))
-            for k, key in enumerate(self.control_keys(i)):
-                values.insert(key, np.array([controls[i, k]], dtype=float))
+            # Python floats from tolist(): a Pose2 from them costs a third of one from NumPy scalars
+            for key, (x, y, theta) in zip(self.state_keys(i), np.asarray(states[i, first:]).tolist(), strict=True):
+                insert(key, pose(x, y, theta))
+            u = np.asarray(controls[i], dtype=float).reshape(-1, 1)
+            for key, row in zip(self.control_keys(i), u, strict=True):
+                insert(key, row)
         for j in self.landmarks:
             values.insert(landmark_key(j), np.asarray(landmarks[j], dtype=float).copy())
         for i, k in self.positions:
