@@ -391,6 +391,8 @@ def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str,
         h.update(a.tobytes())
     h.update(repr((game.dt, game.sigma_interaction, game.interactions, max_yaw_rate, method)).encode())
     h.update(repr((game.proximity_length, game.proximity_width, game.sigma_proximity, game.sigma_road)).encode())
+    if game.contact:
+        h.update(repr((game.contact_length, game.contact_width, game.sigma_contact)).encode())
     h.update(repr(sorted(options.items())).encode())
     return h.hexdigest()
 

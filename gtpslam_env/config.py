@@ -83,6 +83,10 @@ def default_config() -> dict[str, Any]:
         # proximity: [a, b] semi-axes [m] (along, across the road) of the safety ellipse; None: off
         "proximity": None,
         "sigma_proximity": 0.05,  # σ_p of the hinge max(0, 1 − e)
+        # contact: [a_c, b_c] semi-axes [m] of the contact ellipse (the two footprints plus a margin) of the
+        # barrier max(0, 1/c − 1)/σ_c, zero outside it and unbounded at full overlap; None: off
+        "contact": None,
+        "sigma_contact": 0.01,  # σ_c of the contact barrier (the suite's, gtpslam_env.scenarios.CONTACT)
         "road_margin": None,  # [m] the road term keeps each centre this far inside the edges; None: off
         "sigma_road": 0.1,  # [m]
         # --- the front ends ------------------------------------------------------
@@ -267,6 +271,8 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "sigma_interaction": _number(0.0, strict_lo=True),
     "proximity": _optional(_vector(2, lo=1e-3)),
     "sigma_proximity": _number(0.0, strict_lo=True),
+    "contact": _optional(_vector(2, lo=1e-3)),
+    "sigma_contact": _number(0.0, strict_lo=True),
     "road_margin": _optional(_number(0.0)),
     "sigma_road": _number(0.0, strict_lo=True),
     "opponent": _string_or_none,

@@ -14,6 +14,7 @@ control effort (u − u_ref) / σ_control          u_0 … u_{K-1} (u_ref = 0; o
 dynamics       (f(x_k, u_k) − x_{k+1}) / σ_dyn  k = 0 … K−1 (θ wrapped)
 interaction    (1 / ‖p_i − p_j‖) / σ_b          each pair, x_0 … x_K (symmetric)
 proximity      max(0, 1 − e_ij) / σ_p           each pair, x_0 … x_K (symmetric; off by default)
+contact        max(0, 1/c_ij − 1) / σ_c         each pair, x_0 … x_K (symmetric; off by default)
 road           (max(0, y_lo − p_y)              x_0 … x_K (off by default)
                + max(0, p_y − y_hi)) / σ_road
 landmark       (h(x, ℓ) − z) / σ (β wrapped)    each landmark return (ego's objective)
@@ -39,6 +40,16 @@ because 1/d costs ``(1/(d·σ_b))²`` = 44 at 3 m, no more than a lane offset of
   grows linearly inside (its cost, a squared hinge, is continuously differentiable). It
   acts only when two cars are about to touch, so lane keeping beside a car in the next lane
   (``e > 1`` there) costs nothing extra.
+- contact: ``c_ij`` is the distance in units of a smaller *contact ellipse* (semi-axes
+  ``contact_length``, ``contact_width``) that holds the two cars' footprints plus a margin; the
+  residual ``max(0, 1/c − 1)/σ_c`` is exactly zero outside it and grows without bound as the cars
+  overlap (as ``1/c``: its cost as ``1/c²``), a barrier with no ceiling at contact, where the
+  proximity hinge is bounded (at most ``1/σ_p²`` a step). It is smooth inside the ellipse and
+  continuously differentiable as a cost at its boundary, so Gauss–Newton, the LQ terms and the
+  GTSAM factors take it like the hinge. The proximity and contact terms are a pair's
+  *close-range* terms: :func:`stage_proximity` gives both terms' constants as one tuple and
+  :func:`close_range_residual` / :func:`close_range_residual_jacobians` stack both residuals, which
+  is how the stage costs, the LQ approximation and the feedback drivers take them.
 - road: ``y_lo``/``y_hi`` ``(N, K+1)`` are the lateral limits of each driver's centre at each
   step (the road's edges at its nominal position ``x_0 + v·k·dt``, inset by half a car;
   an on-ramp's lane ends there), so a driver keeps its car on the road.
@@ -98,6 +109,9 @@ class Game:
     proximity_length: float = 0.0  # [m] safety-ellipse semi-axis along the road; 0: no proximity term
     proximity_width: float = 0.0  # [m] semi-axis across the road
     sigma_proximity: float = 1.0  # σ_p of the hinge 1 − e (dimensionless)
+    contact_length: float = 0.0  # [m] contact-ellipse semi-axis along the road; 0: no contact term
+    contact_width: float = 0.0  # [m] semi-axis across the road
+    sigma_contact: float = 1.0  # σ_c of the barrier 1/c − 1 (dimensionless)
     road_low: np.ndarray | None = None  # (N, K+1) lowest centre y [m] of each driver's state; None: no road term
     road_high: np.ndarray | None = None  # (N, K+1) highest centre y [m]
     sigma_road: float = 1.0  # [m]
@@ -143,6 +157,11 @@ class Game:
     def proximity(self) -> bool:
         """Whether the proximity term is on (and interactions are)."""
         return self.interactions and self.proximity_length > 0.0 and self.proximity_width > 0.0
+
+    @property
+    def contact(self) -> bool:
+        """Whether the contact barrier is on (and interactions are)."""
+        return self.interactions and self.contact_length > 0.0 and self.contact_width > 0.0
 
     @property
     def road(self) -> bool:
@@ -361,8 +380,53 @@ def proximity_residual_jacobians(
     dy = across / width
     e = np.hypot(dx, dy)
     scale = np.where(e < 1.0, -1.0 / (np.maximum(e, 1e-9) * sigma), 0.0)
-    g_along, g_across = scale * dx / length, scale * dy / width
-    hi = np.zeros(dx.shape + (1, 3))
+    return _pair_gradient(scale * dx / length, scale * dy / width, angle)
+
+
+CONTACT_FLOOR = 1e-6  # the contact distance c is floored here: two coincident centres cost 1/(1e-6·σ_c), not ∞
+
+
+def contact_residual(
+    states_i: np.ndarray,
+    states_j: np.ndarray,
+    length: float,
+    width: float,
+    sigma: float,
+    angle: np.ndarray | None = None,
+) -> np.ndarray:
+    """The contact barrier ``max(0, 1/c − 1)/σ_c`` of each pair (module docstring), ``(..., 1)``: ``c``
+    the distance in units of the contact ellipse (semi-axes ``length`` along the road, ``width``
+    across; ``angle`` as in :func:`proximity_residual`). Exactly zero outside the ellipse, unbounded
+    as ``c → 0`` (``c`` floored at :data:`CONTACT_FLOOR`)."""
+    along, across = _along_across(states_i, states_j, angle)
+    c = np.maximum(np.hypot(along / length, across / width), CONTACT_FLOOR)
+    return (np.maximum(0.0, 1.0 / c - 1.0) / sigma)[..., None]
+
+
+def contact_residual_jacobians(
+    states_i: np.ndarray,
+    states_j: np.ndarray,
+    length: float,
+    width: float,
+    sigma: float,
+    angle: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """∂r/∂x_i and ∂r/∂x_j of :func:`contact_residual`, each ``(..., 1, 3)`` (zero outside the ellipse)."""
+    along, across = _along_across(states_i, states_j, angle)
+    dx = along / length
+    dy = across / width
+    c = np.hypot(dx, dy)
+    # dr/dc = −1/(σ c²) and ∂c/∂along = dx/(length·c): together −dx/(σ c³ length)
+    scale = np.where((c < 1.0) & (c > CONTACT_FLOOR), -1.0 / (np.maximum(c, CONTACT_FLOOR) ** 3 * sigma), 0.0)
+    return _pair_gradient(scale * dx / length, scale * dy / width, angle)
+
+
+def _pair_gradient(
+    g_along: np.ndarray, g_across: np.ndarray, angle: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``∂r/∂x_i``, ``∂r/∂x_j`` ``(..., 1, 3)`` of a residual of the pair's (along, across) offset from its
+    gradients in those coordinates (turned back to x, y by ``angle``)."""
+    hi = np.zeros(np.shape(g_along) + (1, 3))
     if angle is None:
         hi[..., 0, 0] = g_along
         hi[..., 0, 1] = g_across
@@ -371,6 +435,34 @@ def proximity_residual_jacobians(
         hi[..., 0, 0] = c * g_along - s * g_across
         hi[..., 0, 1] = s * g_along + c * g_across
     return hi, -hi
+
+
+def close_range_residual(
+    states_i: np.ndarray, states_j: np.ndarray, terms: tuple[float, ...], angle: np.ndarray | None = None
+) -> np.ndarray:
+    """A pair's close-range residuals ``(..., R)``: the proximity hinge (if its ellipse is set) and the
+    contact barrier (if ``terms`` has its constants), stacked in that order. ``terms`` is
+    :func:`stage_proximity`'s tuple ``(length, width, σ_p[, contact_length, contact_width, σ_c])``."""
+    parts = []
+    if terms[0] > 0.0 and terms[1] > 0.0:
+        parts.append(proximity_residual(states_i, states_j, *terms[:3], angle))
+    if len(terms) > 3:
+        parts.append(contact_residual(states_i, states_j, *terms[3:6], angle))
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
+
+
+def close_range_residual_jacobians(
+    states_i: np.ndarray, states_j: np.ndarray, terms: tuple[float, ...], angle: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """∂r/∂x_i and ∂r/∂x_j of :func:`close_range_residual`, each ``(..., R, 3)``."""
+    parts = []
+    if terms[0] > 0.0 and terms[1] > 0.0:
+        parts.append(proximity_residual_jacobians(states_i, states_j, *terms[:3], angle))
+    if len(terms) > 3:
+        parts.append(contact_residual_jacobians(states_i, states_j, *terms[3:6], angle))
+    if len(parts) == 1:
+        return parts[0]
+    return np.concatenate([p[0] for p in parts], axis=-2), np.concatenate([p[1] for p in parts], axis=-2)
 
 
 def road_residual(
@@ -434,6 +526,11 @@ def _proximity(i: int, j: int, states_i: np.ndarray, states_j: np.ndarray, game:
     )
 
 
+def _contact(i: int, j: int, states_i: np.ndarray, states_j: np.ndarray, game: Game) -> np.ndarray:
+    angle = None if game.road_frames is None else pair_angle(game.road_frames[i], game.road_frames[j])
+    return contact_residual(states_i, states_j, game.contact_length, game.contact_width, game.sigma_contact, angle)
+
+
 def _pair_residuals(
     i: int, j: int, states: np.ndarray, game: Game, measurements: Measurements | None
 ) -> list[np.ndarray]:
@@ -442,6 +539,8 @@ def _pair_residuals(
         parts.append(interaction_residual(states[i], states[j], game.sigma_interaction))
     if game.proximity:
         parts.append(_proximity(i, j, states[i], states[j], game))
+    if game.contact:
+        parts.append(_contact(i, j, states[i], states[j], game))
     if measurements is not None:
         rel = measurements.relative_returns
         mask = ((rel.observer == i) & (rel.target == j)) | ((rel.observer == j) & (rel.target == i))
@@ -566,18 +665,22 @@ def _measurement_residuals(
 
 
 def _pair_terms(a: np.ndarray, b: np.ndarray, states: np.ndarray, game: Game) -> list[np.ndarray]:
-    """The interaction and proximity residuals of the pairs ``(a[m], b[m])``, all pairs in one call."""
+    """The interaction, proximity and contact residuals of the pairs ``(a[m], b[m])``, all pairs in one call."""
     if not len(a):
         return []
     parts = []
     if game.interactions:
         parts.append(interaction_residual(states[a], states[b], game.sigma_interaction))
+    angle = None if game.road_frames is None else pair_angle(game.road_frames[a], game.road_frames[b])
     if game.proximity:
-        angle = None if game.road_frames is None else pair_angle(game.road_frames[a], game.road_frames[b])
         parts.append(
             proximity_residual(
                 states[a], states[b], game.proximity_length, game.proximity_width, game.sigma_proximity, angle
             )
+        )
+    if game.contact:
+        parts.append(
+            contact_residual(states[a], states[b], game.contact_length, game.contact_width, game.sigma_contact, angle)
         )
     return parts
 
@@ -676,9 +779,17 @@ def stage_road(game: Game, k: int) -> tuple[np.ndarray, np.ndarray, float] | Non
     return (game.road_low[:, k], game.road_high[:, k], game.sigma_road) if game.road else None
 
 
-def stage_proximity(game: Game) -> tuple[float, float, float] | None:
-    """The proximity term's arguments of :func:`stage_costs_at` (``None`` if it is off)."""
-    return (game.proximity_length, game.proximity_width, game.sigma_proximity) if game.proximity else None
+def stage_proximity(game: Game) -> tuple[float, ...] | None:
+    """The close-range terms' constants, the ``proximity`` argument of :func:`stage_costs_at`, the LQ
+    approximation and the feedback drivers (``None`` if both are off): ``(length, width, σ_p)`` of the
+    proximity hinge (``(0, 0, σ_p)`` if it is off), followed by ``(contact_length, contact_width, σ_c)``
+    when the contact barrier is on. :func:`close_range_residual` takes it."""
+    if not (game.proximity or game.contact):
+        return None
+    hinge = (game.proximity_length, game.proximity_width, game.sigma_proximity) if game.proximity else (0.0, 0.0, 1.0)
+    if not game.contact:
+        return hinge
+    return (*hinge, game.contact_length, game.contact_width, game.sigma_contact)
 
 
 def stage_costs_at(
@@ -700,8 +811,9 @@ def stage_costs_at(
     the σ's ``(..., N)``; ``sigma_interaction`` ``None``: no interaction terms. ``active``
     ``(..., N)`` (``None``: all): players still in the game; the others' costs are NaN and they
     take no part in anyone's interaction term. ``road``: ``(low, high, σ_road)`` of the road term
-    (``low``/``high`` ``(..., N)``), ``None`` if off; ``proximity``: ``(length, width, σ_p)`` of the
-    proximity term, ``None`` if off (it applies with the interaction terms only). ``frames``
+    (``low``/``high`` ``(..., N)``), ``None`` if off; ``proximity``: the close-range terms' constants
+    (:func:`stage_proximity`: the proximity hinge's and, if on, the contact barrier's), ``None`` if
+    off (they apply with the interaction terms only). ``frames``
     ``(..., N, 3)`` and ``control_ref`` ``(..., N)``: the road frames of a curved road
     (:func:`stage_frames`; ``None``: the straight road)."""
     lane = lane_residual(states_k, lane_y, sigma_lane, frames)[..., 0]
@@ -717,7 +829,8 @@ def stage_costs_at(
         b2 = interaction_residual(states_k[..., i, :], states_k[..., j, :], sigma_interaction)[..., 0] ** 2
         if proximity is not None:
             angle = None if frames is None else pair_angle(frames[..., i, :], frames[..., j, :])
-            b2 = b2 + proximity_residual(states_k[..., i, :], states_k[..., j, :], *proximity, angle)[..., 0] ** 2
+            close = close_range_residual(states_k[..., i, :], states_k[..., j, :], proximity, angle)
+            b2 = b2 + (close[..., 0] ** 2 if close.shape[-1] == 1 else np.sum(close**2, axis=-1))
         if active is not None:
             b2 = np.where(active[..., i] & active[..., j], b2, 0.0)
         rows = np.zeros(states_k.shape[:-1] + (n,))

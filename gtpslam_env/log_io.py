@@ -304,9 +304,17 @@ def _speed(speed: np.ndarray, n: int) -> np.ndarray:
 
 
 def _traffic_terms(a, prefix: str, n: int, k1: int) -> dict[str, Any]:
-    """The proximity and road terms' fields (absent in logs of games without them: their defaults)."""
+    """The proximity, contact and road terms' fields (absent in logs of games without them: their defaults)."""
     out: dict[str, Any] = {}
-    for name in ("proximity_length", "proximity_width", "sigma_proximity", "sigma_road"):
+    for name in (
+        "proximity_length",
+        "proximity_width",
+        "sigma_proximity",
+        "sigma_road",
+        "contact_length",
+        "contact_width",
+        "sigma_contact",
+    ):
         if f"{prefix}/{name}" in a:
             out[name] = float(_check(a, f"{prefix}/{name}", np.floating, shape=()))
     for name in ("road_low", "road_high"):

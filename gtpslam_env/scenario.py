@@ -235,7 +235,7 @@ def nominal_initial_states(config: Mapping[str, Any]) -> np.ndarray:
 def traffic_terms(
     config: Mapping[str, Any], road: Road, nominal: np.ndarray, speeds: np.ndarray, horizon: int
 ) -> dict[str, Any]:
-    """The game's proximity and road fields of a config (:mod:`gtpslam_env.game`; empty when off).
+    """The game's proximity, contact and road fields of a config (:mod:`gtpslam_env.game`; empty when off).
 
     The road limits of driver ``i`` at step ``k`` are the road's edges at its nominal position
     ``s̄_0 + v_i·k·dt``, inset by ``road_margin``: time-indexed like its lane targets (lateral
@@ -247,6 +247,9 @@ def traffic_terms(
         out.update(
             proximity_length=float(a), proximity_width=float(b), sigma_proximity=float(config["sigma_proximity"])
         )
+    if config.get("contact") is not None:
+        a, b = config["contact"]
+        out.update(contact_length=float(a), contact_width=float(b), sigma_contact=float(config["sigma_contact"]))
     margin = config.get("road_margin")
     if margin is not None:
         x = nominal[:, :1] + speeds[:, None] * float(config["dt"]) * np.arange(horizon + 1)[None, :]

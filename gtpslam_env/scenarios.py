@@ -124,7 +124,19 @@ class ScenarioSpec:
 # The traffic extensions of the game (gtpslam_env.game) that every scenario but the paper's uses:
 # a safety ellipse of 10 m (two car lengths) along the road and 4 m (a lane) across it, and the road
 # limits with the centre kept 1 m (half a car) inside the edges.
-TRAFFIC: dict[str, Any] = {"proximity": [10.0, 4.0], "road_margin": 1.0}
+#
+# The contact barrier (gtpslam_env.game; docs/environments/scenarios.md, "The contact barrier"): two
+# cars of VEHICLE_LENGTH × VEHICLE_WIDTH = 5 m × 2 m touch when their centres are within 5 m along and
+# 2 m across; the contact ellipse has that rectangle's aspect and runs through its corners grown by
+# CONTACT_MARGIN = 0.25 m: semi-axes √2·(5 + 0.25) = 7.425 m and √2·(2 + 0.25) = 3.182 m. σ_c makes the
+# barrier where the cars touch end to end (c = 5/7.425 = 0.673, the lower of the two on-axis contacts)
+# cost more a step than a whole dodge, CONTACT_DODGE_COST = 1000 (2 m sideways in 1 s and back: a yaw
+# rate of 0.27 rad/s for 10 steps at σ_control = 0.03): σ_c ≤ (1/0.673 − 1)/√1000 = 0.0153, rounded
+# down to 0.01 (2350 a step at that contact, 3490 side by side, 73 at the corners).
+CONTACT_MARGIN = 0.25  # [m]
+CONTACT_DODGE_COST = 1000.0
+CONTACT: dict[str, Any] = {"contact": [7.425, 3.182], "sigma_contact": 0.01}
+TRAFFIC: dict[str, Any] = {"proximity": [10.0, 4.0], "road_margin": 1.0, **CONTACT}
 
 
 def _spec(name: str, description: str, defaults: dict[str, Any], drivers: str = "open-loop") -> ScenarioSpec:

@@ -364,6 +364,18 @@ class ProximityTerm(InteractionTerm):
         return r, self._pair_jacobians(ha, hb, xa, xb)
 
 
+class ContactTerm(ProximityTerm):
+    """Contact barrier ``max(0, 1/c − 1)/σ_c`` (:func:`gtpslam_env.game.contact_residual`) for a list of
+    player pairs: one factor per step, laid out as :class:`ProximityTerm`."""
+
+    def _compute(self, xa, xb, angle=None):
+        g = self.game
+        args = (g.contact_length, g.contact_width, g.sigma_contact, angle)
+        r = game_terms.contact_residual(xa, xb, *args)[..., 0]  # (M, P)
+        ha, hb = game_terms.contact_residual_jacobians(xa, xb, *args)
+        return r, self._pair_jacobians(ha, hb, xa, xb)
+
+
 class RoadTerm(CustomTerm):
     """Road ``(max(0, y_lo − p_y) + max(0, p_y − y_hi))/σ_road`` of player ``i``: a factor per variable state."""
 
@@ -581,6 +593,8 @@ def build_problem(
         terms.append(InteractionTerm(pairs, game, layout, base[0]))
     if driver_terms and game.proximity and pairs:
         terms.append(ProximityTerm(pairs, game, layout, base[0]))
+    if driver_terms and game.contact and pairs:
+        terms.append(ContactTerm(pairs, game, layout, base[0]))
 
     if measurements is not None:
         rel = measurements.relative_returns

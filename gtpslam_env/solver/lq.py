@@ -240,15 +240,15 @@ def lq_approximation_batch(
 
             pair_terms.append(
                 (
-                    lambda a, b, i, j: game_terms.proximity_residual(a, b, *proximity, angle(i, j)),
-                    lambda a, b, i, j: game_terms.proximity_residual_jacobians(a, b, *proximity, angle(i, j)),
+                    lambda a, b, i, j: game_terms.close_range_residual(a, b, proximity, angle(i, j)),
+                    lambda a, b, i, j: game_terms.close_range_residual_jacobians(a, b, proximity, angle(i, j)),
                 )
             )
     for residual_of, jacobians_of in pair_terms:
         for i in range(n_players):
             for j in range(i + 1, n_players):
                 hi, hj = jacobians_of(states[:, i], states[:, j], i, j)
-                jac = np.zeros((m, k_max + 1, 1, n))
+                jac = np.zeros((m, k_max + 1, hi.shape[-2], n))  # rows: the term's residuals
                 jac[..., 3 * i : 3 * i + 3] = hi
                 jac[..., 3 * j : 3 * j + 3] = hj
                 gn = np.einsum("...kdc,...kde->...kce", jac, jac)
