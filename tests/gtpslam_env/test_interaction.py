@@ -140,11 +140,16 @@ def test_dense_drivers_depart_from_their_plans_without_touching():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True, raises=AssertionError, reason="dense seeds 41 and 95 collide (vehicles 7 and 10), see the docs"
-)
 def test_dense_seeds_41_and_95_do_not_collide():
-    """The suite's bar (at most 1 of 100 seeds with a collision) fails on dense by these two seeds of
-    0-99, both the weave of vehicles 7 and 10; strict, so it reports when a change gets them by."""
+    """Without the contact barrier these two seeds of 0-99 collided (the weave of vehicles 7 and 10,
+    docs/environments/scenarios.md#why-dense-seeds-41-and-95-collided); with it they get by, on the road."""
     result = interaction.measure("dense", 0, played=[41, 95])
     assert [(s.seed, s.collision_pairs) for s in result.seeds if s.collided] == []
+    assert not any(s.off_road for s in result.seeds)
+
+
+@pytest.mark.slow
+def test_without_the_contact_barrier_dense_seed_95_collides():
+    """The same seed with the contact barrier off (``contact=None``): the bounded hinge alone lets 7 and 10 touch."""
+    result = interaction.measure("dense", 0, config={"contact": None}, played=[95])
+    assert [(s.seed, s.collision_pairs) for s in result.seeds if s.collided] == [(95, ((7, 10),))]
