@@ -14,6 +14,9 @@ import pytest
 from gtpslam_env import game as G
 from gtpslam_env.batch import VEHICLE_LENGTH, VEHICLE_WIDTH
 from gtpslam_env.config import ConfigError, validate_config
+from gtpslam_env.dynamics import rollout
+from gtpslam_env.log import EpisodeLog
+from gtpslam_env.measurements import empty_landmark_returns, empty_relative_returns
 from gtpslam_env.scenario import make_scenario
 from gtpslam_env.scenarios import CONTACT, CONTACT_DODGE_COST, CONTACT_MARGIN, SCENARIOS
 from gtpslam_env.solver.factors import ContactTerm, build_problem
@@ -207,3 +210,37 @@ def test_close_range_terms_stack_the_hinge_and_the_barrier():
     )
     hi, hj = G.close_range_residual_jacobians(xi, xj, (10.0, 4.0, 0.05, A, B, SIGMA))
     assert hi.shape == (50, 2, 3) and np.array_equal(hj, -hi)
+
+
+def test_an_episode_log_keeps_the_contact_terms(tmp_path):
+    config = validate_config(
+        {
+            "horizon": 3,
+            "start_lanes": [1, 0],
+            "start_offsets": [10.0, 0.0],
+            "lane_changes": [],
+            "landmarks_count": 3,
+            "contact": [7.0, 3.0],
+            "sigma_contact": 0.02,
+        }
+    )
+    sc = make_scenario(config, seed=0)
+    g = sc.true_game
+    assert g.contact and (g.contact_length, g.contact_width, g.sigma_contact) == (7.0, 3.0, 0.02)
+    controls = np.zeros((2, 3))
+    log = EpisodeLog.from_episode(
+        config=config,
+        seed=0,
+        states=rollout(g.initial_states, controls, g.speed, g.dt),
+        controls=controls,
+        landmarks=sc.landmarks,
+        landmark_kinds=sc.landmark_kinds,
+        landmark_returns=empty_landmark_returns(),
+        relative_returns=empty_relative_returns(),
+        true_game=g,
+        nominal_game=sc.nominal_game,
+        finish_steps=np.array([3, 3]),
+    )
+    loaded = EpisodeLog.load(log.save(tmp_path / "ep.npz"))
+    for game in (loaded.true_game, loaded.nominal_game):
+        assert (game.contact_length, game.contact_width, game.sigma_contact) == (7.0, 3.0, 0.02)
