@@ -11,9 +11,11 @@ layers and checks the result: a user key that contradicts the scenario (``speeds
 
 The paper's ``highway`` keeps the paper's game exactly. The other scenarios add the traffic
 extensions of the game (:mod:`gtpslam_env.game`: a proximity hinge on a 10 m × 4 m safety
-ellipse, and road limits; :data:`TRAFFIC`), used by the world's drivers and by the game every
-estimator is told, because with the paper's 1/d term alone drivers of different speeds close to
-3 m and pass each other through the road's edge. ``dense`` also halves the paper's 1/d weight
+ellipse, a contact barrier with no ceiling where two cars' bodies overlap (:data:`CONTACT`), and
+road limits; :data:`TRAFFIC`), used by the world's drivers and by the game every estimator is
+told, because with the paper's 1/d term alone drivers of different speeds close to 3 m and pass
+each other through the road's edge, and the bounded hinge alone let a pair touch where a start
+perturbation closed a planned gap (``dense`` seeds 41 and 95). ``dense`` also halves the paper's 1/d weight
 (σ_b = 0.1 instead of 0.05): in a road this full, the paper's weight charges a lane change more
 for the cars beside the target slot than a 4 m lane error costs, so nobody changes lanes.
 The drivers' lane plans say only where each driver wants to be; the passing, merging and
