@@ -235,8 +235,8 @@ def lq_approximation_batch(
 
             pair_terms.append(
                 (
-                    lambda a, b, i, j: game_terms.proximity_residual(a, b, *proximity, angle(i, j)),
-                    lambda a, b, i, j: game_terms.proximity_residual_jacobians(a, b, *proximity, angle(i, j)),
+                    lambda a, b, i, j: game_terms.close_range_residual(a, b, proximity, angle(i, j)),
+                    lambda a, b, i, j: game_terms.close_range_residual_jacobians(a, b, proximity, angle(i, j)),
                 )
             )
     blocks = []  # (i, j, ∂r/∂x_i, ∂r/∂x_j, r) of every term and pair; a pair's term is in both players' objectives
