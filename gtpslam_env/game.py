@@ -351,6 +351,13 @@ def _along_across(states_i, states_j, angle):
     return c * dx + s * dy, c * dy - s * dx
 
 
+def _ellipse_offset(states_i, states_j, length, width, angle):
+    """A pair's offset in units of an ellipse's semi-axes (along, across the road) and its norm."""
+    along, across = _along_across(states_i, states_j, angle)
+    dx, dy = along / length, across / width
+    return dx, dy, np.hypot(dx, dy)
+
+
 def proximity_residual(
     states_i: np.ndarray,
     states_j: np.ndarray,
@@ -361,8 +368,7 @@ def proximity_residual(
 ) -> np.ndarray:
     """The proximity hinge ``max(0, 1 − e)/σ_p`` of each pair (module docstring), ``(..., 1)``; ``angle``
     (:func:`pair_angle`, ``None``: +x) turns the ellipse's long axis along a curved road."""
-    along, across = _along_across(states_i, states_j, angle)
-    e = np.hypot(along / length, across / width)
+    e = _ellipse_offset(states_i, states_j, length, width, angle)[2]
     return (np.maximum(0.0, 1.0 - e) / sigma)[..., None]
 
 
@@ -375,10 +381,7 @@ def proximity_residual_jacobians(
     angle: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """∂r/∂x_i and ∂r/∂x_j of :func:`proximity_residual`, each ``(..., 1, 3)`` (zero outside the ellipse)."""
-    along, across = _along_across(states_i, states_j, angle)
-    dx = along / length
-    dy = across / width
-    e = np.hypot(dx, dy)
+    dx, dy, e = _ellipse_offset(states_i, states_j, length, width, angle)
     scale = np.where(e < 1.0, -1.0 / (np.maximum(e, 1e-9) * sigma), 0.0)
     return _pair_gradient(scale * dx / length, scale * dy / width, angle)
 
@@ -398,8 +401,7 @@ def contact_residual(
     the distance in units of the contact ellipse (semi-axes ``length`` along the road, ``width``
     across; ``angle`` as in :func:`proximity_residual`). Exactly zero outside the ellipse, unbounded
     as ``c → 0`` (``c`` floored at :data:`CONTACT_FLOOR`)."""
-    along, across = _along_across(states_i, states_j, angle)
-    c = np.maximum(np.hypot(along / length, across / width), CONTACT_FLOOR)
+    c = np.maximum(_ellipse_offset(states_i, states_j, length, width, angle)[2], CONTACT_FLOOR)
     return (np.maximum(0.0, 1.0 / c - 1.0) / sigma)[..., None]
 
 
@@ -412,10 +414,7 @@ def contact_residual_jacobians(
     angle: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """∂r/∂x_i and ∂r/∂x_j of :func:`contact_residual`, each ``(..., 1, 3)`` (zero outside the ellipse)."""
-    along, across = _along_across(states_i, states_j, angle)
-    dx = along / length
-    dy = across / width
-    c = np.hypot(dx, dy)
+    dx, dy, c = _ellipse_offset(states_i, states_j, length, width, angle)
     # dr/dc = −1/(σ c²) and ∂c/∂along = dx/(length·c): together −dx/(σ c³ length)
     scale = np.where((c < 1.0) & (c > CONTACT_FLOOR), -1.0 / (np.maximum(c, CONTACT_FLOOR) ** 3 * sigma), 0.0)
     return _pair_gradient(scale * dx / length, scale * dy / width, angle)
