@@ -126,6 +126,8 @@ class PlanDeviationResult:
     wall_time: float
     covariances: MarginalCovariances | None = None
     gain_issue: str = ""
+    start_stop: str = "not-fitted"
+    secant_passes: tuple[int, ...] = ()
 
     @property
     def deviation_rms(self) -> float:
@@ -257,9 +259,12 @@ def solve_plan_deviation(
         value, held_dev = objective(starts, plan_sol, arrays)
         arrays = held_dev.arrays
     moves: list[float] = []
-    fixed_point = not fit_starts
+    secant_passes: list[int] = []  # indices into moves of the all-secant (safeguard) passes
+    stop = "tolerance" if fit_starts else "not-fitted"
     response = None
-    for iteration in range(start_iterations + 1 if fit_starts else 1):
+    columns = "along"
+    accepted = 0  # accepted start steps
+    while True:
         # the deviation problem with the plans' controls linearised in the starts, at the current plans
         if fit_starts:
             response = secant_start_response(
@@ -270,6 +275,7 @@ def solve_plan_deviation(
                 SECANT_STEP * std[list(responders)],
                 tight,
                 previous=response,
+                columns=columns,
             )
         plan = Plan(
             plan_sol.states, plan_sol.controls, gains, None if response is None else response.controls, responders
@@ -282,11 +288,14 @@ def solve_plan_deviation(
         step = np.where(uncertain[:, None], state_deviation(dev.arrays[0][:, 0], starts), 0.0)
         move = float(np.max(np.abs(step[uncertain] / std[uncertain])))
         moves.append(move)
+        if columns == "all":
+            secant_passes.append(len(moves) - 1)
         if move < start_tol:
-            fixed_point = True
+            stop = "tolerance"
             arrays = dev.arrays
             break
-        if iteration == start_iterations:
+        if accepted == start_iterations:
+            stop = "iterations"
             arrays = dev.arrays
             break
         # backtracking: the plans re-solved from the moved starts (warm: their linear response to the
@@ -306,9 +315,18 @@ def solve_plan_deviation(
                 break
             step = 0.5 * step
         else:
-            arrays = dev.arrays  # no decrease along the step: the starts are where J stops falling
+            if columns == "along":
+                # no descent along the step: the Gauss-Newton columns may be what is off; the same pass
+                # with every column a secant (the step then comes from the equilibrium's own response)
+                columns = "all"
+                continue
+            stop = "no-descent"  # not even the secant step lowers J: the fit stops unconverged
+            arrays = dev.arrays
             break
         starts, held, plan_sol, value, arrays = moved, moved_held, moved_sol, moved_value, moved_dev.arrays
+        accepted += 1
+        columns = "along"
+    fixed_point = stop in ("tolerance", "not-fitted")
     if plan_solver == "certified":  # the certificate on the final plans
         plan_sol = plan_of(held, plan_sol, last=True)
     states, controls, lms = arrays
@@ -328,6 +346,8 @@ def solve_plan_deviation(
         deviation=dev,
         converged=bool(plan_sol.converged and dev.converged and fixed_point),
         start_moves=tuple(moves),
+        start_stop=stop,
+        secant_passes=tuple(secant_passes),
         lm_iterations=int(counts["lm"]),
         ibr_rounds=int(counts["rounds"]),
         wall_time=time.perf_counter() - start,
@@ -346,6 +366,8 @@ def plan_deviation_extra(result: PlanDeviationResult, drivers: str) -> dict:
         "deviation_cost": float(result.deviation.cost),
         "start_iterations": len(result.start_moves) if result.start_moves else 1,
         "start_moves": [float(m) for m in result.start_moves],
+        "start_stop": result.start_stop,
+        "start_secant_passes": list(result.secant_passes),
         "start_prior_means": result.plan_game.initial_states.tolist(),
     }
 

@@ -116,10 +116,19 @@ class StartResponse:
 
 
 def plan_start_response(
-    game: Game, states: np.ndarray, controls: np.ndarray, players: tuple[int, ...]
+    game: Game,
+    states: np.ndarray,
+    controls: np.ndarray,
+    players: tuple[int, ...],
+    directions: np.ndarray | None = None,
 ) -> StartResponse:
     """How the equilibrium plan moves per unit move of player ``players[s]``'s start (world
     frame), the other starts held: a :class:`StartResponse`.
+
+    ``directions`` ``(S, D, 3)``: the world-frame start moves of each player to respond to
+    (column ``d`` of the result is the response to ``directions[s, d]``; default the three
+    world components, ``D = 3``). The response is linear in the move, so any direction is the
+    same combination of the world columns (to rounding); asking for fewer saves their solves.
 
     The implicit-function derivative ``−H_zz⁻¹ H_zs`` of the drivers' game potential at the plan
     (Gauss–Newton Hessian of the drivers' terms of :func:`~gtpslam_env.solver.factors.build_problem`,
@@ -155,13 +164,17 @@ def plan_start_response(
         dx = np.einsum("nkij,nkj->nki", to_world, body)
         return du, dx
 
+    if directions is None:
+        directions = np.broadcast_to(np.eye(3), (len(players), 3, 3))
+    directions = np.asarray(directions, dtype=float)
     base_u, base_x = solve(None, None)
-    out_u = np.empty((len(players), 3, n, k_max))
-    out_x = np.empty((len(players), 3, n, k_max + 1, 3))
+    d_count = directions.shape[1]
+    out_u = np.empty((len(players), d_count, n, k_max))
+    out_x = np.empty((len(players), d_count, n, k_max + 1, 3))
     for m, j in enumerate(players):
-        for comp in range(3):
-            du, dx = solve(j, np.eye(3)[comp])
-            out_u[m, comp], out_x[m, comp] = du - base_u, dx - base_x
+        for d in range(d_count):
+            du, dx = solve(j, directions[m, d])
+            out_u[m, d], out_x[m, d] = du - base_u, dx - base_x
     return StartResponse(out_u, out_x)
 
 
@@ -172,6 +185,9 @@ def road_basis(heading: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+SECANT_COLUMNS = ("along", "all")  # secant_start_response's ``columns``
+
+
 def secant_start_response(
     game: Game,
     states: np.ndarray,
@@ -180,16 +196,23 @@ def secant_start_response(
     steps: np.ndarray,
     solve,
     previous: StartResponse | None = None,
+    columns: str = "along",
 ) -> StartResponse:
-    """The equilibrium plan's response to its starts: along the road by secants, across it and in
-    heading by the Gauss–Newton response :func:`plan_start_response`, in world-frame columns.
+    """The equilibrium plan's response to its starts, in world-frame columns: with
+    ``columns="along"`` along the road by secants, across it and in heading by the Gauss–Newton
+    response :func:`plan_start_response`; with ``columns="all"`` every world column by a secant
+    (three solves per start, the start fit's safeguard, ``estimators.plan_deviation``).
 
     Per start player ``players[s]`` the along-road column is ``(plan(x_0 + h a) − plan(x_0)) / h``
     with ``a`` the start's heading direction (:func:`road_basis`), ``h`` the length of
-    ``steps[s]`` (world-frame x, y, θ steps) along ``a``, and the equilibrium re-solved by
-    ``solve(held_game, warm)`` (a :class:`~gtpslam_env.solver.GameSolution`). ``warm`` is the
-    plan moved by ``h`` times the along-road column of ``previous`` (the last pass's response,
-    nearer than the Gauss–Newton one), else of the Gauss–Newton response.
+    ``steps[s]`` (world-frame x, y, θ steps) along ``a``; with ``columns="all"`` world column
+    ``c`` is ``(plan(x_0 + h_c e_c) − plan(x_0)) / h_c`` with ``h_c = steps[s, c]``. Each
+    equilibrium is re-solved by ``solve(held_game, warm)`` (a
+    :class:`~gtpslam_env.solver.GameSolution`); ``warm`` is the plan moved by the secant's step
+    times ``previous``'s response (the last pass's, nearer than the Gauss–Newton one), else the
+    Gauss–Newton response's. With ``previous`` and ``columns="along"`` the Gauss–Newton response
+    is solved for the across-road and heading directions alone (the along-road one would only
+    warm-start the secant); with ``columns="all"`` and ``previous`` no Gauss–Newton solve is made.
     ``states``/``controls``: the equilibrium of ``game`` from their starts, converged as tightly
     as ``solve`` converges (the secants difference against them, no base re-solve).
 
@@ -200,34 +223,61 @@ def secant_start_response(
     heading ones agree within 6 % (and are 4–20× larger per prior σ); measured by
     ``examples/diagnostics/plan_deviation.py --secants``. One secant solve per uncertain start,
     not three."""
+    if columns not in SECANT_COLUMNS:
+        raise ValueError(f"columns must be one of {', '.join(SECANT_COLUMNS)}, got {columns!r}")
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     steps = np.asarray(steps, dtype=float)
     from gtpslam_env.solver.starts import held_starts
 
+    n, k_max = controls.shape
     x0 = states[:, 0].copy()
-    tangent = plan_start_response(game, states, controls, players)
-    out_u, out_x = tangent.controls.copy(), tangent.states.copy()
-    guide = previous if previous is not None else tangent
-    for m, j in enumerate(players):
-        basis = road_basis(x0[j, 2])  # rows: along, across, heading (world frame)
-        along = basis[0]
-        h = float(np.linalg.norm(along * steps[m]))
+    bases = np.array([road_basis(x0[j, 2]) for j in players]).reshape(len(players), 3, 3)
+
+    def secant(j: int, move: np.ndarray, guide_u: np.ndarray, guide_x: np.ndarray, h: float):
         moved = x0.copy()
-        moved[j] += h * along
-        warm = (
-            states + h * np.einsum("c,c...->...", along, guide.states[m]),
-            controls + h * np.einsum("c,c...->...", along, guide.controls[m]),
+        moved[j] += move
+        sol = solve(held_starts(game, moved), (states + h * guide_x, controls + h * guide_u))
+        return (sol.controls - controls) / h, state_deviation(sol.states, states) / h
+
+    if columns == "all":
+        guide = previous if previous is not None else plan_start_response(game, states, controls, players)
+        out_u = np.empty((len(players), 3, n, k_max))
+        out_x = np.empty((len(players), 3, n, k_max + 1, 3))
+        for m, j in enumerate(players):
+            for c in range(3):
+                h = float(steps[m, c])
+                out_u[m, c], out_x[m, c] = secant(j, h * np.eye(3)[c], guide.controls[m, c], guide.states[m, c], h)
+        return StartResponse(out_u, out_x)
+
+    if previous is not None:  # across the road and in heading only: the along-road solve would only warm-start
+        tangent = plan_start_response(game, states, controls, players, bases[:, 1:])
+        across_u, across_x = tangent.controls[:, 0], tangent.states[:, 0]
+        heading_u, heading_x = tangent.controls[:, 1], tangent.states[:, 1]
+        guide = previous
+    else:
+        tangent = plan_start_response(game, states, controls, players)
+        across_u = np.einsum("mc,mc...->m...", bases[:, 1], tangent.controls)
+        across_x = np.einsum("mc,mc...->m...", bases[:, 1], tangent.states)
+        heading_u, heading_x = tangent.controls[:, 2], tangent.states[:, 2]
+        guide = tangent
+    out_u = np.empty((len(players), 3, n, k_max))
+    out_x = np.empty((len(players), 3, n, k_max + 1, 3))
+    for m, j in enumerate(players):
+        along = bases[m, 0]
+        h = float(np.linalg.norm(along * steps[m]))
+        du_along, dx_along = secant(
+            j,
+            h * along,
+            np.einsum("c,c...->...", along, guide.controls[m]),
+            np.einsum("c,c...->...", along, guide.states[m]),
+            h,
         )
-        sol = solve(held_starts(game, moved), warm)
-        du_along = (sol.controls - controls) / h
-        dx_along = state_deviation(sol.states, states) / h
-        # world column c = Σ_d basis[d, c] · (column in direction d); only the along-road one replaced
-        du_across = np.einsum("c,c...->...", basis[1], tangent.controls[m])
-        dx_across = np.einsum("c,c...->...", basis[1], tangent.states[m])
+        # world column c = Σ_d basis[d, c] · (column in direction d)
         for c in range(2):
-            out_u[m, c] = basis[0, c] * du_along + basis[1, c] * du_across
-            out_x[m, c] = basis[0, c] * dx_along + basis[1, c] * dx_across
+            out_u[m, c] = bases[m, 0, c] * du_along + bases[m, 1, c] * across_u[m]
+            out_x[m, c] = bases[m, 0, c] * dx_along + bases[m, 1, c] * across_x[m]
+        out_u[m, 2], out_x[m, 2] = heading_u[m], heading_x[m]
     return StartResponse(out_u, out_x)
 
 
