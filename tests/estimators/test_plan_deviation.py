@@ -161,6 +161,55 @@ def test_secant_start_response_is_the_equilibrium_s_sensitivity_along_the_road_t
     # warm-started from a response (the last pass's) the secants give the same columns
     again = secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve, previous=secant)
     np.testing.assert_allclose(again.controls, secant.controls, atol=1e-6 * np.abs(secant.controls).max())
+    # ... and, with a previous response, the Gauss–Newton columns from the across-road and heading
+    # solves alone: the same columns to rounding (the response is linear in the start move)
+    for m in range(2):
+        basis = road_basis(held.initial_states[(1, 2)[m], 2])
+        for resp in (again.controls[m], again.states[m]):
+            gn_cols = gn.controls[m] if resp.ndim == 3 else gn.states[m]
+            in_road = np.einsum("dc,c...->d...", basis, resp)[1:]
+            np.testing.assert_allclose(in_road, np.einsum("dc,c...->d...", basis, gn_cols)[1:], atol=1e-12)
+
+
+def test_plan_start_response_in_given_directions_is_the_world_columns_combined():
+    game = small_game(horizon=8)
+    held = held_starts(game)
+    eq = solve_potential(held, lm_options=LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12))
+    world = plan_start_response(held, eq.states, eq.controls, (1, 2))
+    directions = np.array([road_basis(held.initial_states[j, 2])[1:] for j in (1, 2)])  # (2, 2, 3)
+    road = plan_start_response(held, eq.states, eq.controls, (1, 2), directions)
+    assert road.controls.shape == (2, 2, 3, 8) and road.states.shape == (2, 2, 3, 9, 3)
+    np.testing.assert_allclose(road.controls, np.einsum("mdc,mc...->md...", directions, world.controls), atol=1e-12)
+    np.testing.assert_allclose(road.states, np.einsum("mdc,mc...->md...", directions, world.states), atol=1e-12)
+
+
+def test_secant_start_response_with_every_column_a_secant():
+    """``columns="all"`` (the start fit's safeguard): every world column by a secant, three solves
+    per start, each within 1 % of the central finite difference; an unknown ``columns`` names it."""
+    game = small_game(horizon=8)
+    held = held_starts(game)
+    tight = LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12)
+    eq = solve_potential(held, lm_options=tight)
+    h = np.array([0.01, 0.002, 0.0002])
+    solves = []
+
+    def solve(g, warm):
+        solves.append(g.initial_states)
+        return solve_potential(g, initial=warm, lm_options=tight)
+
+    full = secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve, columns="all")
+    assert len(solves) == 6
+    for m, j in enumerate((1, 2)):
+        for c, step in enumerate((0.05, 0.01, 0.001)):
+            moved = held.initial_states.copy()
+            moved[j, c] += step
+            plus = solve_potential(held_starts(game, moved), initial=eq, lm_options=tight)
+            moved[j, c] -= 2 * step
+            minus = solve_potential(held_starts(game, moved), initial=eq, lm_options=tight)
+            fd = (plus.controls - minus.controls) / (2 * step)
+            np.testing.assert_allclose(full.controls[m, c], fd, atol=0.01 * np.abs(fd).max() + 1e-9)
+    with pytest.raises(ValueError, match="columns must be one of along, all, got 'some'"):
+        secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve, columns="some")
 
 
 def test_process_std_is_floored_at_the_planning_dynamics():
@@ -328,3 +377,27 @@ def test_the_inverse_runs_on_the_plan_deviation_model(open_loop):
     # told its first solve "free-lanes", the plans keep their lanes and the process noise has to
     # make every lane change: the default for this model is the nominal first solve
     assert rmse(est, log)["position"] < 0.5
+
+
+@pytest.mark.slow
+def test_the_start_fit_says_which_stop_fired(open_loop, monkeypatch):
+    """Converged only at a step below ``start_tol``: a fit cut off while ``J`` still falls along
+    its step is not converged; a step that does not lower ``J`` is retried with every column a
+    secant, and if that one does not either, the fit stops unconverged (``no-descent``)."""
+    import estimators.plan_deviation as pd
+
+    _, problem = open_loop
+    done = solve_plan_deviation(problem, start_iterations=1)
+    assert len(done.start_moves) >= 2  # J fell along the first step: it was accepted ...
+    assert done.start_moves[0] > 0.05
+    cut = solve_plan_deviation(problem, start_iterations=0)
+    assert (cut.start_stop, cut.converged) == ("iterations", False)  # ... so stopping before it is not converged
+    assert cut.start_moves == done.start_moves[:1]
+    full = solve_plan_deviation(problem)
+    assert full.converged and full.start_stop == "tolerance" and full.start_moves[-1] < 0.05
+    extra = pd.plan_deviation_extra(full, "open-loop")
+    assert extra["start_stop"] == "tolerance" and extra["start_secant_passes"] == list(full.secant_passes)
+    monkeypatch.setattr(pd, "LINE_SEARCH_STEPS", 0)  # no trial step lowers J
+    stuck = solve_plan_deviation(problem)
+    assert (stuck.start_stop, stuck.converged, stuck.secant_passes) == ("no-descent", False, (1,))
+    assert len(stuck.start_moves) == 2 and np.all(np.isfinite(stuck.states))
