@@ -20,7 +20,27 @@ What is estimated, and how:
    :func:`gtpslam_env.solver.plan_deviation.secant_start_response`); the deviation problem
    with that linearisation is a Gauss–Newton step of ``J``, backtracked (halved up to 3
    times) until ``J`` decreases; the passes stop when no uncertain start moves more than
-   ``start_tol`` prior σ, at most ``start_iterations`` steps. The game exerts no force on a
+   ``start_tol`` prior σ, at most ``start_iterations`` steps. The stop
+   (:attr:`PlanDeviationResult.start_stop`, ``diagnostics.extra["start_stop"]``):
+
+   - ``"tolerance"`` (converged): the pass's step is below ``start_tol``: the linearised
+     problem's minimum, the model's own prediction of ``J``'s minimum, is within the
+     tolerance;
+   - ``"iterations"`` (not converged): ``start_iterations`` steps were taken and the next
+     one is not below ``start_tol``;
+   - ``"no-descent"`` (not converged): no halving of the step lowered ``J``, with every
+     column of the response a secant. A step with the Gauss–Newton columns that does not
+     lower ``J`` is no evidence of a stationary point: the 2–6 % error of those columns can
+     turn a short step away from the minimum. So the same pass is made again with every
+     column a secant (``columns="all"`` of
+     :func:`~gtpslam_env.solver.plan_deviation.secant_start_response`, the equilibrium's own
+     response to secant accuracy; its pass index in ``secant_passes``), and its step is
+     judged by the same two rules. Only if it does not lower ``J`` either does the fit stop
+     here. A halved trial step below ``start_tol`` never counts as converged: the step's
+     length, not the trial's, is the model's distance to the minimum;
+   - ``"not-fitted"``: no start is fitted (feedback drivers, or every start known).
+
+   The game exerts no force on a
    start: a start is a parameter of the plans (the role ``starts="conditional"`` plays in the
    default model; the ``starts`` option has no effect here). Feedback drivers plan from the
    nominal starts (:attr:`~gtpslam_env.problem.Problem.nominal_starts`, else the prior
@@ -33,7 +53,7 @@ adds the process noise for the default model).
 
 Approximations, said plainly: the start response is a secant over 0.1 prior σ along the road
 and the Gauss–Newton response across it and in heading (which agree with secants within 6 %
-there); feedback
+there; a secant too in a pass whose step did not lower ``J``); feedback
 drivers are modelled without their actuator clip and their re-linearisation near other
 vehicles (:mod:`agents.feedback`).
 The covariances are the deviation problem's Laplace approximation with the plans held: how
@@ -109,7 +129,11 @@ class PlanDeviationResult:
     the map. ``plan``: the drivers' plans (and feedback gains); ``plan_game``: the told game
     held at the plans' starts, of which ``plan_solution`` is an open-loop Nash equilibrium
     (``nash_gap(plan_solution, plan_game)``). ``deviation``: the last deviation LM.
-    ``start_moves``: per fixed-point iteration, the largest start move [prior σ].
+    ``start_moves``: per start-fit pass, the largest start move of its step [prior σ] (a
+    pass repeated with every column a secant counts twice). ``start_stop``: which stop of the
+    start fit fired (module docstring: ``"tolerance"``, ``"iterations"``, ``"no-descent"``,
+    ``"not-fitted"``); ``secant_passes``: the indices into ``start_moves`` of the passes with
+    every column a secant.
     """
 
     states: np.ndarray
