@@ -44,6 +44,9 @@ _LAZY = {
     "BenchmarkError": "sweep",
     "BenchmarkSpec": "sweep",
     "SweepResult": "sweep",
+    "FolderContents": "sweep",
+    "load_spec": "sweep",
+    "read_folder": "sweep",
     "code_fingerprint": "sweep",
     "run_sweep": "sweep",
 }
@@ -84,4 +87,26 @@ def run_benchmark(
     return {"paths": paths, "timing": timing, "result": result}
 
 
-__all__ = [*_LAZY, "run_benchmark"]
+def report_benchmark(out: str | Path, spec: Any = None) -> dict[str, Any]:
+    """Write every output of the benchmark folder ``out`` from the experiments that have finished,
+    running none: the tables and figures a full run writes, over the finished experiments only
+    (:func:`~gtpslam_env.benchmark.sweep.read_folder`; ``spec``, when given, must be the folder's).
+    Where the spec's experiments are not all done, summary.md opens with the runs missing per σ and
+    estimator. Returns paths, timing and the :class:`~gtpslam_env.benchmark.sweep.FolderContents`."""
+    from gtpslam_env.benchmark.report import write_outputs
+    from gtpslam_env.benchmark.sweep import read_folder
+
+    contents = read_folder(out, spec)
+    timing = {
+        "experiments_total": len(contents.records),
+        "experiments_planned": contents.planned,
+        "experiments_run": 0,
+        "experiments_resumed": len(contents.records),
+        "experiments_from_other_code": contents.other_code,
+        "report_only": True,
+    }
+    paths = write_outputs(Path(out), contents.spec, contents.records, timing, missing=contents.missing)
+    return {"paths": paths, "timing": timing, "contents": contents}
+
+
+__all__ = [*_LAZY, "run_benchmark", "report_benchmark"]

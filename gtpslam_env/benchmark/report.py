@@ -16,6 +16,7 @@ from gtpslam_env.benchmark.stats import ABLATION, GUARD, REFERENCE, has_consiste
 from gtpslam_env.benchmark.tables import (
     csv_text,
     format_markdown,
+    missing_markdown,
     objectives_markdown,
     result_columns,
     rows_of,
@@ -44,12 +45,18 @@ def write_outputs(
     reference: str = REFERENCE,
     guard: str = GUARD,
     ablation: str = ABLATION,
+    missing: list[dict[str, Any]] | None = None,
 ) -> dict[str, Path]:
     """Write results.csv, summary.csv, summary.md, rmse.png, rmse.svg and manifest.json into
     ``out``; the summary compares every estimator with ``reference``, ``guard`` and ``ablation`` (see
     :func:`summarise`).
     Where some estimator gave covariances, also consistency.png and consistency.svg
-    (:func:`plot_consistency`)."""
+    (:func:`plot_consistency`).
+
+    ``missing``: the runs of the spec that have not finished, per σ and estimator
+    (:attr:`~gtpslam_env.benchmark.sweep.FolderContents.missing`, what ``--report-only`` passes); when
+    any is, summary.md opens with the partial-results notice (:func:`missing_markdown`), the figure's
+    title says so and the manifest lists them."""
     rows = rows_of(records)
     summary = summarise(rows, reference=reference, guard=guard, ablation=ablation)
     paths = {
@@ -62,12 +69,18 @@ def write_outputs(
     }
     atomic_write_text(paths["results"], csv_text(rows, result_columns(rows)))
     atomic_write_text(paths["summary"], csv_text(summary, summary_columns(summary)))
-    atomic_write_text(paths["summary_md"], format_markdown(summary) + "\n".join(objectives_markdown(summary, rows)))
+    notice = missing_markdown(missing or [])
+    atomic_write_text(
+        paths["summary_md"],
+        "\n".join(notice) + format_markdown(summary) + "\n".join(objectives_markdown(summary, rows)),
+    )
+    planned = sum(m["planned"] for m in missing or []) // max(len({m["estimator"] for m in missing or []}), 1)
+    count = f"{len(records)} of {planned} experiments (partial)" if notice else f"{len(records)} experiments"
     if summary:
         plot(
             summary,
             [paths["figure_png"], paths["figure_svg"]],
-            title=f"{len(records)} experiments; bands: bootstrap 95 % interval of the median",
+            title=f"{count}; bands: bootstrap 95 % interval of the median",
         )
     if has_consistency(summary):
         paths["consistency_png"] = out / "consistency.png"
@@ -75,7 +88,7 @@ def write_outputs(
         plot_consistency(
             summary,
             [paths["consistency_png"], paths["consistency_svg"]],
-            title=f"{len(records)} experiments; consistency of the estimators' covariances",
+            title=f"{count}; consistency of the estimators' covariances",
         )
     from dataclasses import asdict
 
@@ -95,6 +108,7 @@ def write_outputs(
             if r["rows"]
         ],
         "timing": timing,
+        "missing": [m for m in missing or [] if m["missing"]],
         "versions": package_versions(),
         "code": code_fingerprint(),  # of the code that wrote these outputs; each experiment file has its own
     }

@@ -292,11 +292,7 @@ def run_sweep(
         if bar is not None:
             bar.close()
     elapsed = time.perf_counter() - start
-    records = []
-    for exp in experiments:
-        path = exp_dir / f"{exp.key}.json"
-        if path.exists():
-            records.append(json.loads(path.read_text()))
+    records = [r for exp in experiments if (r := read_record(exp_dir / f"{exp.key}.json", exp)) is not None]
     other = sum(r.get("code") != code for r in records)
     return SweepResult(out=out, done=done, skipped=skipped, elapsed=elapsed, records=records, other_code=other)
 
@@ -319,3 +315,131 @@ def _claim(out: Path, spec: BenchmarkSpec) -> None:
     if out.exists() and any(out.iterdir()):
         raise BenchmarkError(f"{out} exists and is not a benchmark folder: pick another --out")
     atomic_write_text(stamp, body)
+
+
+# --- reading a folder back: the report of a partial or finished sweep ----------------
+
+
+def load_spec(out: str | Path) -> BenchmarkSpec:
+    """The :class:`BenchmarkSpec` stored in ``out/spec.json`` (what :func:`run_sweep` wrote),
+    checked against the fingerprint stored with it."""
+    stamp = Path(out) / "spec.json"
+    if not stamp.is_file():
+        what = "does not exist" if not Path(out).exists() else "has no spec.json"
+        raise BenchmarkError(f"{out} {what}: expected a benchmark folder written by gtpslam benchmark")
+    try:
+        body = json.loads(stamp.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise BenchmarkError(f"{stamp} is not valid JSON ({exc}): expected the spec of a benchmark") from exc
+    if not isinstance(body, dict) or not isinstance(body.get("spec"), dict) or "fingerprint" not in body:
+        raise BenchmarkError(f"{stamp} holds no benchmark spec: expected an object with 'fingerprint' and 'spec'")
+    fields = dict(body["spec"])
+    known = set(BenchmarkSpec.__dataclass_fields__)
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise BenchmarkError(f"{stamp}: unknown spec fields {unknown}: expected some of {sorted(known)}")
+    for name in ("noise", "estimators"):
+        if name in fields:
+            if not isinstance(fields[name], list):
+                raise BenchmarkError(f"{stamp}: spec {name} = {fields[name]!r}: expected a list")
+            fields[name] = tuple(fields[name])
+    try:
+        spec = BenchmarkSpec(**fields)
+    except TypeError as exc:
+        raise BenchmarkError(f"{stamp}: {exc}") from exc
+    if spec.fingerprint() != body["fingerprint"]:
+        raise BenchmarkError(
+            f"{stamp}: its spec has fingerprint {spec.fingerprint()}, the file says {body['fingerprint']!r}: "
+            "expected the two to agree (was the file edited?)"
+        )
+    return spec
+
+
+def read_record(path: Path, exp: Experiment) -> dict[str, Any] | None:
+    """The experiment file ``path`` of ``exp`` (None if it does not exist), checked: valid JSON
+    holding ``exp``'s key and one row per estimator label of ``exp`` at its σ, run and seed."""
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise BenchmarkError(
+            f"{path} is not valid JSON ({exc}): expected a finished experiment; delete it to rerun that experiment"
+        ) from exc
+    labels = [label for label, _, _ in exp.estimators]
+    rows = record.get("rows") if isinstance(record, dict) else None
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise BenchmarkError(f"{path} holds no experiment: expected an object with a list of rows")
+    if record.get("key") != exp.key:
+        raise BenchmarkError(f"{path} holds experiment {record.get('key')!r}: expected {exp.key!r}")
+    for row in rows:
+        got = (row.get("noise_std"), row.get("run"), row.get("seed"))
+        if got != (exp.noise_std, exp.run, exp.seed):
+            raise BenchmarkError(
+                f"{path}: a row of σ, run, seed = {got}: "
+                f"expected {(exp.noise_std, exp.run, exp.seed)} (a foreign file?)"
+            )
+    found = [r.get("estimator") for r in rows]
+    if sorted(map(str, found)) != sorted(labels):
+        raise BenchmarkError(f"{path} has rows of estimators {found}: expected one of each of {labels}")
+    return record
+
+
+@dataclass(frozen=True)
+class FolderContents:
+    """What :func:`read_folder` found: the finished experiments and what the spec still lacks."""
+
+    spec: BenchmarkSpec
+    records: list[dict[str, Any]]  # every finished experiment, in plan order
+    planned: int  # experiments of the spec
+    missing: list[dict[str, Any]]  # per (σ, estimator) of the spec: noise_std, estimator, planned, finished, missing
+    other_code: int  # finished experiments computed by code other than this (code_fingerprint)
+
+    @property
+    def partial(self) -> bool:
+        return any(m["missing"] for m in self.missing)
+
+
+def read_folder(out: str | Path, spec: BenchmarkSpec | None = None) -> FolderContents:
+    """Read the benchmark folder ``out`` without running anything: its spec (which must equal
+    ``spec`` when given) and the experiment files that exist, each checked by :func:`read_record`.
+    A file in ``experiments/`` that is not an experiment of the spec is refused; a leftover
+    ``.tmp`` (a write cut short) is ignored."""
+    out = Path(out)
+    stored = load_spec(out)
+    if spec is not None and spec.fingerprint() != stored.fingerprint():
+        mine, theirs = asdict(spec), asdict(stored)
+        diff = "; ".join(
+            f"{k}: the folder has {theirs[k]!r}, asked for {mine[k]!r}" for k in mine if mine[k] != theirs[k]
+        )
+        raise BenchmarkError(f"{out} holds another benchmark than the one asked for ({diff})")
+    experiments = stored.experiments()
+    exp_dir = out / "experiments"
+    files = {p.name for p in exp_dir.iterdir() if not p.name.startswith(".")} if exp_dir.is_dir() else set()
+    foreign = sorted(files - {f"{e.key}.json" for e in experiments})
+    if foreign:
+        raise BenchmarkError(
+            f"{exp_dir} holds {len(foreign)} file(s) that are no experiment of its spec (e.g. {foreign[0]!r}): "
+            f"expected sigma<σ>_run<r>.json for σ in {list(stored.noise)} and r < {stored.runs}"
+        )
+    records = [r for e in experiments if (r := read_record(exp_dir / f"{e.key}.json", e)) is not None]
+    labels = [label for label, _, _ in experiments[0].estimators]
+    done: dict[tuple[float, str], int] = {}
+    for rec in records:
+        for row in rec["rows"]:
+            key = (float(row["noise_std"]), str(row["estimator"]))
+            done[key] = done.get(key, 0) + 1
+    missing = [
+        {
+            "noise_std": float(s),
+            "estimator": label,
+            "planned": stored.runs,
+            "finished": done.get((float(s), label), 0),
+            "missing": stored.runs - done.get((float(s), label), 0),
+        }
+        for s in stored.noise
+        for label in labels
+    ]
+    code = code_fingerprint()
+    other = sum(r.get("code") != code for r in records)
+    return FolderContents(stored, records, len(experiments), missing, other)

@@ -343,3 +343,42 @@ def format_summary(summary: list[dict[str, Any]]) -> str:
                 f"{1e3 * r['latency_p95_median']:>9.2f}"
             )
     return "\n".join(lines)
+
+
+def _missing_table(missing: list[dict[str, Any]]) -> tuple[list[str], list[float], dict[tuple[float, str], str]]:
+    names = list(dict.fromkeys(m["estimator"] for m in missing))
+    sigmas = list(dict.fromkeys(m["noise_std"] for m in missing))
+    cells = {(m["noise_std"], m["estimator"]): f"{m['missing']} of {m['planned']}" for m in missing}
+    return names, sigmas, cells
+
+
+def missing_markdown(missing: list[dict[str, Any]]) -> list[str]:
+    """The partial-results notice of summary.md (no lines when nothing is missing): how many
+    experiments of the spec have no row, per σ (rows) and estimator (columns). ``missing`` is
+    :attr:`~gtpslam_env.benchmark.sweep.FolderContents.missing`."""
+    if not any(m["missing"] for m in missing):
+        return []
+    names, sigmas, cells = _missing_table(missing)
+    total = sum(m["missing"] for m in missing)
+    planned = sum(m["planned"] for m in missing)
+    out = [
+        f"**Partial results**: {total} of the spec's {planned} estimator runs have not finished; every table "
+        "below is over the finished runs only, and each paired comparison over the episodes both estimators "
+        "finished. Runs missing per σ and estimator:",
+        "",
+        "| σ | " + " | ".join(names) + " |",
+        "|" + "---|" * (len(names) + 1),
+    ]
+    out += [f"| {sig:.2f} | " + " | ".join(cells[(sig, n)] for n in names) + " |" for sig in sigmas]
+    return [*out, "", ""]
+
+
+def format_missing(missing: list[dict[str, Any]]) -> str:
+    """The runs missing per σ and estimator as a fixed-width text table ("" when none is)."""
+    if not any(m["missing"] for m in missing):
+        return ""
+    names, sigmas, cells = _missing_table(missing)
+    width = max(12, *(len(n) for n in names))
+    lines = [f"{'sigma':>6}  " + " ".join(f"{n:>{width}}" for n in names) + "   (runs missing of planned)"]
+    lines += [f"{sig:>6.2f}  " + " ".join(f"{cells[(sig, n)]:>{width}}" for n in names) for sig in sigmas]
+    return "\n".join(lines)

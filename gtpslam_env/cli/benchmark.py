@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--preset",
         choices=list(PRESETS),
-        default="quick",
+        default=None,
         help="quick (default, ~2 min), paper (20 levels x 50 runs), sparse (the paper's levels and runs, "
         f"inter-vehicle returns only within {SPARSE_SENSING['vehicle_sensing_range']:g} m and a "
         f"{math.degrees(SPARSE_SENSING['vehicle_field_of_view']):.0f}° field of view) or matched (the ego "
@@ -51,9 +51,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="covariances=True to the estimators that take it: NEES per row, ANEES in the summary and "
         "consistency.png (the matched preset sets it)",
     )
-    p.add_argument("--seed", type=int, default=0, help="base seed; each run's seed derives from (seed, σ, run)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="base seed (default 0); each run's seed derives from (seed, σ, run)"
+    )
     p.add_argument("--workers", type=int, default=None, help="processes (default: the CPU count)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local process pool or Ray")
+    p.add_argument("--backend", choices=("local", "ray"), default=None, help="local process pool (default) or Ray")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
     p.add_argument("--out", type=Path, help="output folder (default: runs/<preset>-<spec hash>)")
     p.add_argument(
@@ -78,6 +80,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the step offset of the relative pose error columns (metrics.rpe; default 1)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: write the tables and figures of the --out folder from its finished experiments, "
+        "say how many are missing per noise level and estimator; the spec is the folder's (spec flags given "
+        "too must match it)",
+    )
+
+
+SPEC_FLAGS = (  # (argparse dest, flag): the options that decide the spec
+    ("preset", "--preset"),
+    ("scenario", "--scenario"),
+    ("noise", "--noise"),
+    ("runs", "--runs"),
+    ("estimators", "--estimators"),
+    ("covariances", "--covariances"),
+    ("seed", "--seed"),
+    ("driver_variation", "--driver-variation"),
+    ("known_initial_states", "--known-initial-states"),
+    ("config", "--config"),
+    ("drivers", "--drivers"),
+    ("rpe_delta", "--rpe-delta"),
+)
+RUN_FLAGS = (("workers", "--workers"), ("backend", "--backend"), ("address", "--address"))  # how to run
 
 
 def benchmark_spec(args: argparse.Namespace):
@@ -92,18 +118,19 @@ def benchmark_spec(args: argparse.Namespace):
     if args.scenario is not None:
         config["scenario"] = args.scenario
     drivers = args.drivers
+    preset = args.preset or "quick"
     if drivers is None:
-        scenario = config.get("scenario") or BenchmarkSpec.preset(args.preset).config.get("scenario", "highway")
+        scenario = config.get("scenario") or BenchmarkSpec.preset(preset).config.get("scenario", "highway")
         drivers = SCENARIOS[scenario].drivers if scenario in SCENARIOS else "open-loop"
     if args.driver_variation:
         config.update(DRIVER_VARIATION)
     if args.known_initial_states:
         config["known_initial_states"] = args.known_initial_states
     return BenchmarkSpec.preset(
-        args.preset,
+        preset,
         noise=tuple(args.noise) if args.noise else None,
         runs=args.runs,
-        seed=args.seed,
+        seed=0 if args.seed is None else args.seed,
         estimators=tuple(args.estimators) if args.estimators else None,
         config=config,
         drivers=drivers,
@@ -112,8 +139,61 @@ def benchmark_spec(args: argparse.Namespace):
     )
 
 
+def _given(args: argparse.Namespace, flags: tuple[tuple[str, str], ...]) -> list[str]:
+    """The flags of ``flags`` given on the command line (their defaults are None or False)."""
+    return [flag for dest, flag in flags if getattr(args, dest) is not None and getattr(args, dest) is not False]
+
+
+def report_only(args: argparse.Namespace) -> int:
+    """``gtpslam benchmark --report-only``: the outputs of a folder's finished experiments, nothing run."""
+    from gtpslam_env.benchmark import report_benchmark
+    from gtpslam_env.benchmark.stats import summarise
+    from gtpslam_env.benchmark.sweep import BenchmarkError
+    from gtpslam_env.benchmark.tables import format_missing, format_summary
+
+    try:
+        run_flags = _given(args, RUN_FLAGS)
+        if run_flags:
+            raise BenchmarkError(
+                f"{', '.join(run_flags)}: options of how to run experiments; expected none with --report-only, "
+                "which runs none"
+            )
+        spec = benchmark_spec(args) if _given(args, SPEC_FLAGS) else None
+        if args.out is None and spec is None:
+            raise BenchmarkError("--report-only needs --out FOLDER (or the spec flags that name the default folder)")
+        out = args.out or Path("runs") / f"{args.preset or 'quick'}-{spec.fingerprint()}"
+        result = report_benchmark(out, spec)
+    except BenchmarkError as exc:
+        print(f"gtpslam benchmark: error: {exc}", file=sys.stderr)
+        return 2
+    contents = result["contents"]
+    rows = [row for rec in contents.records for row in rec["rows"]]
+    print(
+        f"report of {out}: {len(contents.records)} of {contents.planned} experiments finished "
+        f"({len(contents.spec.noise)} noise levels x {contents.spec.runs} runs, estimators "
+        f"{', '.join(contents.spec.estimators)}); nothing run"
+    )
+    if rows:
+        print(format_summary(summarise(rows)))
+    if contents.partial:
+        print("partial: the tables cover the finished experiments only; missing:")
+        print(format_missing(contents.missing))
+    if contents.other_code:
+        print(
+            f"warning: {contents.other_code} of the experiments were computed by other code than this "
+            "(gtpslam_env, estimators, agents changed since)",
+            file=sys.stderr,
+        )
+    for name, path in result["paths"].items():
+        print(f"  {name}: {path}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import os
+
+    if args.report_only:
+        return report_only(args)
 
     from gtpslam_env.benchmark import run_benchmark
     from gtpslam_env.benchmark.stats import summarise
@@ -122,16 +202,17 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         spec = benchmark_spec(args)
-        out = args.out or Path("runs") / f"{args.preset}-{spec.fingerprint()}"
+        out = args.out or Path("runs") / f"{args.preset or 'quick'}-{spec.fingerprint()}"
         workers = args.workers or os.cpu_count() or 1
+        backend = args.backend or "local"
         n = len(spec.noise) * spec.runs
         print(
             f"benchmark: {len(spec.noise)} noise levels x {spec.runs} runs = {n} experiments, "
             f"estimators {', '.join(spec.estimators)}, drivers {spec.drivers}, "
-            f"{workers} workers ({args.backend}) -> {out}"
+            f"{workers} workers ({backend}) -> {out}"
         )
         result = run_benchmark(
-            spec, out, workers=workers, backend=args.backend, address=args.address, progress=not args.no_progress
+            spec, out, workers=workers, backend=backend, address=args.address, progress=not args.no_progress
         )
     except BenchmarkError as exc:
         print(f"gtpslam benchmark: error: {exc}", file=sys.stderr)
