@@ -118,11 +118,9 @@ def test_plan_start_response_is_the_equilibrium_s_sensitivity():
         np.testing.assert_allclose(response.states[m, :, j, 0], np.eye(3), atol=1e-6)  # the start itself moves
 
 
-def test_secant_start_response_is_the_equilibrium_s_sensitivity_along_the_road_too():
-    """The along-road column (along the start's heading) re-solves the equilibrium, so it holds
-    where the Gauss–Newton one does not (an along-road start move acts on the others' plans
-    through the 1/d terms alone); the across-road and heading columns are the Gauss–Newton ones,
-    which hold there. The world-frame columns combine them."""
+def _secant_setup():
+    """A small held-starts game, its tight equilibrium, secant steps and an equilibrium solver that
+    records the starts it is asked to solve from."""
     game = small_game(horizon=8)
     held = held_starts(game)
     tight = LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12)
@@ -133,6 +131,16 @@ def test_secant_start_response_is_the_equilibrium_s_sensitivity_along_the_road_t
     def solve(g, warm):
         solves.append(g.initial_states)
         return solve_potential(g, initial=warm, lm_options=tight)
+
+    return game, held, tight, eq, h, solve, solves
+
+
+def test_secant_start_response_is_the_equilibrium_s_sensitivity_along_the_road_too():
+    """The along-road column (along the start's heading) re-solves the equilibrium, so it holds
+    where the Gauss–Newton one does not (an along-road start move acts on the others' plans
+    through the 1/d terms alone); the across-road and heading columns are the Gauss–Newton ones,
+    which hold there. The world-frame columns combine them."""
+    game, held, tight, eq, h, solve, solves = _secant_setup()
 
     secant = secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve)
     assert secant.controls.shape == (2, 3, 3, 8) and secant.states.shape == (2, 3, 3, 9, 3)
@@ -186,16 +194,7 @@ def test_plan_start_response_in_given_directions_is_the_world_columns_combined()
 def test_secant_start_response_with_every_column_a_secant():
     """``columns="all"`` (the start fit's safeguard): every world column by a secant, three solves
     per start, each within 1 % of the central finite difference; an unknown ``columns`` names it."""
-    game = small_game(horizon=8)
-    held = held_starts(game)
-    tight = LMOptions(relative_tol=1e-14, absolute_tol=1e-16, step_tol=1e-12)
-    eq = solve_potential(held, lm_options=tight)
-    h = np.array([0.01, 0.002, 0.0002])
-    solves = []
-
-    def solve(g, warm):
-        solves.append(g.initial_states)
-        return solve_potential(g, initial=warm, lm_options=tight)
+    game, held, tight, eq, h, solve, solves = _secant_setup()
 
     full = secant_start_response(held, eq.states, eq.controls, (1, 2), np.tile(h, (2, 1)), solve, columns="all")
     assert len(solves) == 6
