@@ -2,14 +2,63 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from estimators.initial import initial_guess
 from gtpslam_env.game import Game
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import GameSolution, LMOptions
 from gtpslam_env.solver.starts import StartConditioned, solve_start_conditioned
+
+GUESSES = ("dead-reckoning", "motion-priors")  # the joint solves' initial guess (the ``guess`` option)
+
+
+@dataclass(frozen=True)
+class StartingGuess:
+    """The initial guess ``(states, controls, landmarks)`` of the joint solves, with what it cost."""
+
+    values: tuple[np.ndarray, np.ndarray, np.ndarray]
+    lm_iterations: int  # 0 for dead reckoning
+    wall_time: float  # [s]; 0 for dead reckoning
+    converged: bool
+
+
+def starting_guess(problem: Problem, kind: str, options: Any) -> StartingGuess:
+    """The guess the estimation game's joint solves start from (option ``guess``):
+
+    - ``"dead-reckoning"``: :func:`estimators.initial.initial_guess` (each vehicle straight
+      ahead from its start, landmarks from their first returns), what every estimator starts
+      from;
+    - ``"motion-priors"``: the minimiser of the same problem without the interaction terms
+      (``potential`` on :meth:`~gtpslam_env.game.Game.without_interactions`, with ``options``'
+      start handling and LM limits, itself from dead reckoning), so the interaction terms are
+      switched on at an estimate the returns placed (a continuation). From dead reckoning a
+      faster car runs straight through a slower one ahead of it; the first iterates of a solve
+      with the proximity and contact terms then push the pair apart to a side picked by that
+      geometry, not by the returns, and the stiff terms keep it there: in ``overtaking`` and
+      ``ring`` that is a car estimated metres off, on the wrong side of a pass
+      (``docs/benchmark/results.md``). A game without interaction terms (``motion-priors``
+      itself) starts from dead reckoning: the two guesses are the same problem there.
+    """
+    if kind not in GUESSES:
+        raise ValueError(f"guess must be one of {', '.join(GUESSES)}, got {kind!r}")
+    if kind == "dead-reckoning" or not problem.game.interactions:
+        return StartingGuess(initial_guess(problem), 0, 0.0, True)
+    from estimators.potential import PotentialSolve  # potential imports this module
+
+    solve = PotentialSolve(
+        starts=options.starts,
+        max_iterations=options.max_iterations,
+        start_tol=options.start_tol,
+        start_iterations=options.start_iterations,
+    )
+    est = solve.estimate(replace(problem, game=problem.game.without_interactions()))
+    d = est.diagnostics
+    values = (np.asarray(est.states, dtype=float), np.asarray(est.controls, dtype=float), np.asarray(est.landmarks))
+    return StartingGuess(values, int(d.lm_iterations), float(d.wall_time), bool(d.converged))
 
 
 def landmarks_or(solution: GameSolution, guess: np.ndarray) -> np.ndarray:

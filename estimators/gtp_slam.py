@@ -35,8 +35,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 from estimators.base import Covariances, Diagnostics, Estimate, EstimatorError, OptionsEstimator, check_problem
-from estimators.estimation_game import condition_starts, landmarks_or, last_round_cost_drop, start_diagnostics
-from estimators.initial import initial_guess
+from estimators.estimation_game import (
+    condition_starts,
+    landmarks_or,
+    last_round_cost_drop,
+    start_diagnostics,
+    starting_guess,
+)
 from estimators.plan_deviation import check_model_options, plan_deviation_estimate
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions, default_order, solve_ibr
@@ -47,6 +52,9 @@ from gtpslam_env.solver.ibr import PotentialSolver
 @dataclass(frozen=True)
 class GTPSLAMOptions:
     init: Literal["potential", "cold"] = "potential"
+    # the joint solves' initial guess (estimators.estimation_game.starting_guess): dead reckoning, or
+    # the minimiser without the interaction terms (the interaction terms switched on at it)
+    guess: Literal["dead-reckoning", "motion-priors"] = "dead-reckoning"
     starts: Literal["conditional", "value", "free"] = "conditional"
     order: tuple[int, ...] | None = None  # 0-based player order; None: (1, 2, 3, 0), the paper's 2, 3, 4, 1
     tol: float = 1e-3  # [m] IBR position/landmark tolerance (see solve_ibr for the whole-state test)
@@ -66,6 +74,8 @@ class GTPSLAMOptions:
 
     def __post_init__(self) -> None:
         check_model_options(self)
+        if self.model == "plan-deviation" and self.guess != "dead-reckoning":
+            raise ValueError(f"guess={self.guess!r} is for model='actual'; the plan-deviation model has its own start")
         if self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
             raise ValueError(f"tol must be > 0 and max_rounds, max_iterations >= 1, got {self}")
         if self.start_tol <= 0 or self.start_iterations < 1:
@@ -79,6 +89,9 @@ class GTPSLAM(OptionsEstimator):
     which it certifies in one round; ``"cold"``: IBR from dead reckoning, the paper's
     Algorithm 1 as written), ``starts`` (``"conditional"``, default; ``"value"``;
     ``"free"``),
+    ``guess`` (``"dead-reckoning"``, default, or ``"motion-priors"``: the joint solves start from
+    the minimiser of the same problem without the interaction terms,
+    :func:`estimators.estimation_game.starting_guess`; its LM iterations and time are counted),
     ``order`` (0-based best-response order; default non-ego players then the ego),
     ``tol``/``max_rounds`` (IBR's stopping test and round limit Q), ``max_iterations``
     (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point).
@@ -95,7 +108,8 @@ class GTPSLAM(OptionsEstimator):
     (largest relative cost drop of a best response in IBR's last round; not
     :func:`gtpslam_env.solver.nash_gap`, which re-solves every player's deviation),
     ``joint_iterations``, ``potentials`` (per IBR round of the last run),
-    ``phase_times`` (wall seconds of each phase: ``prediction``, ``first_solve``, ``fixed_point``
+    ``guess``, ``phase_times`` (wall seconds of each phase: ``guess`` (with
+    ``guess="motion-priors"``), ``prediction``, ``first_solve``, ``fixed_point``
     of the start fixed point, then ``certificate``, IBR from the joint minimiser, or ``ibr``
     with ``init="cold"``),
     ``start_iterations``, ``start_moves``, ``start_prior_shift`` (per player, how far the
@@ -147,7 +161,8 @@ class GTPSLAM(OptionsEstimator):
                 default_order=default_order(problem.n_players),
             )
         start = time.perf_counter()
-        guess = initial_guess(problem)
+        warm = starting_guess(problem, o.guess, o)
+        guess = warm.values
         obs = problem.measurements
         lm = LMOptions(max_iterations=o.max_iterations, extend_steps=True)
         rounds: list[int] = []
@@ -173,20 +188,22 @@ class GTPSLAM(OptionsEstimator):
         cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm)
         if cond is not None:
             game, joint_sol = cond.game, cond.solution
-        lm_its = cond.lm_iterations if cond is not None else 0
+        lm_its = (cond.lm_iterations if cond is not None else 0) + warm.lm_iterations
         if o.init == "potential":
             if joint_sol is None:
                 joint_sol = joint(game, guess)
                 lm_its += joint_sol.iterations
             final = ibr(game, joint_sol)  # the certificate: IBR from the joint minimiser
         else:
-            final = ibr(game, guess)  # the paper's Algorithm 1 as written: IBR from dead reckoning
+            final = ibr(game, guess)  # the paper's Algorithm 1 as written: IBR from the guess (dead reckoning there)
             if joint_sol is None and o.report_potential_gap:
                 joint_sol = joint(game, guess)
                 lm_its += joint_sol.iterations
         lm_its += final.iterations
         wall = time.perf_counter() - start
-        phases = dict(cond.phase_times) if cond is not None else {}
+        phases = ({"guess": warm.wall_time} if o.guess != "dead-reckoning" else {}) | (
+            dict(cond.phase_times) if cond is not None else {}
+        )
         if cond is None and joint_sol is not None:
             phases["first_solve"] = joint_sol.wall_time
         phases["certificate" if o.init == "potential" else "ibr"] = final.wall_time
@@ -195,7 +212,7 @@ class GTPSLAM(OptionsEstimator):
             cov = potential_covariances(game, final.states, final.controls, final.landmarks, obs, problem.n_landmarks)
         potential = final.potentials[-1] if final.potentials else float("nan")
         joint_min = joint_sol.potentials[-1] if joint_sol is not None else float("nan")
-        converged = final.converged and (cond is None or cond.converged)
+        converged = final.converged and (cond is None or cond.converged) and warm.converged
         if o.init == "potential":
             converged = converged and joint_sol.converged
         diagnostics = Diagnostics(
@@ -207,6 +224,7 @@ class GTPSLAM(OptionsEstimator):
             player_costs=tuple(float(c) for c in final.costs),
             extra={
                 "init": o.init,
+                "guess": o.guess,
                 "starts": o.starts,
                 "order": list(o.order) if o.order is not None else list(default_order(problem.n_players)),
                 "potential_gap": float(potential - joint_min),

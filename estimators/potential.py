@@ -12,8 +12,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from estimators.base import Covariances, Diagnostics, Estimate, OptionsEstimator, check_problem
-from estimators.estimation_game import condition_starts, landmarks_or, start_diagnostics
-from estimators.initial import initial_guess
+from estimators.estimation_game import condition_starts, landmarks_or, start_diagnostics, starting_guess
 from estimators.plan_deviation import check_model_options, plan_deviation_estimate
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions
@@ -24,6 +23,7 @@ from gtpslam_env.solver.ibr import PotentialSolver
 @dataclass(frozen=True)
 class PotentialOptions:
     starts: Literal["conditional", "value", "free"] = "conditional"
+    guess: Literal["dead-reckoning", "motion-priors"] = "dead-reckoning"  # the joint solves' start (see gtp-slam)
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ]
     start_iterations: int = 8
@@ -34,6 +34,8 @@ class PotentialOptions:
 
     def __post_init__(self) -> None:
         check_model_options(self)
+        if self.model == "plan-deviation" and self.guess != "dead-reckoning":
+            raise ValueError(f"guess={self.guess!r} is for model='actual'; the plan-deviation model has its own start")
         if self.max_iterations < 1 or self.start_iterations < 1 or self.start_tol <= 0:
             raise ValueError(f"max_iterations and start_iterations must be >= 1 and start_tol > 0, got {self}")
 
@@ -62,7 +64,8 @@ class PotentialSolve(OptionsEstimator):
         if o.model == "plan-deviation":
             return plan_deviation_estimate(problem, o, plan_solver="potential")
         start = time.perf_counter()
-        guess = initial_guess(problem)
+        warm = starting_guess(problem, o.guess, o)
+        guess = warm.values
         lm = LMOptions(max_iterations=o.max_iterations, extend_steps=True)
 
         joint = PotentialSolver(problem.measurements, lm)  # the joint solves share one factor graph
@@ -73,6 +76,7 @@ class PotentialSolve(OptionsEstimator):
         else:
             sol = joint(problem.game, guess)
             iterations, converged = sol.iterations, sol.converged
+        iterations, converged = iterations + warm.lm_iterations, converged and warm.converged
         wall_time = time.perf_counter() - start
         landmarks = landmarks_or(sol, guess[2])
         cov = None
@@ -88,9 +92,11 @@ class PotentialSolve(OptionsEstimator):
             potential=float(sol.potentials[-1]),
             player_costs=tuple(float(c) for c in sol.costs),
             extra={
+                "guess": o.guess,
                 "starts": o.starts,
                 # wall seconds per phase (see gtp-slam): the start fixed point's, or the one solve's
-                "phase_times": dict(cond.phase_times) if cond is not None else {"first_solve": sol.wall_time},
+                "phase_times": ({"guess": warm.wall_time} if o.guess != "dead-reckoning" else {})
+                | (dict(cond.phase_times) if cond is not None else {"first_solve": sol.wall_time}),
                 **start_diagnostics(problem.game, cond),
                 **(covariance_diagnostics(cov) if cov is not None else {}),
             },
