@@ -1,0 +1,94 @@
+"""The estimation game's shared helpers: the joint solves' starting guess (option ``guess``)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import agents
+import estimators
+from estimators.estimation_game import starting_guess
+from estimators.initial import initial_guess
+from gtpslam_env.metrics import rmse
+from gtpslam_env.solver import nash_gap
+
+
+@pytest.fixture(scope="module")
+def episode():
+    log = agents.play_episode(config={"noise_std": 0.3, "horizon": 40}, seed=3)
+    return log, log.problem()
+
+
+def _options(**kw):
+    return estimators.make("gtp-slam", **kw)._options
+
+
+def test_motion_priors_guess_is_the_minimiser_without_interactions(episode):
+    _, problem = episode
+    warm = starting_guess(problem, "motion-priors", _options())
+    stripped = dataclasses.replace(problem, game=problem.game.without_interactions())
+    reference = estimators.make("potential").estimate(stripped)
+    np.testing.assert_allclose(warm.values[0], reference.states, atol=1e-12)
+    np.testing.assert_allclose(warm.values[2], reference.landmarks, atol=1e-12)
+    assert warm.lm_iterations == reference.diagnostics.lm_iterations > 0
+    assert warm.converged and warm.wall_time > 0
+
+
+def test_dead_reckoning_and_a_game_without_interactions_take_the_common_guess(episode):
+    _, problem = episode
+    common = initial_guess(problem)
+    stripped = dataclasses.replace(problem, game=problem.game.without_interactions())
+    for warm in (
+        starting_guess(problem, "dead-reckoning", _options()),
+        starting_guess(stripped, "motion-priors", _options()),
+    ):
+        assert warm.lm_iterations == 0 and warm.wall_time == 0.0
+        for a, b in zip(warm.values, common, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_motion_priors_ablation_is_unchanged_by_the_option(episode):
+    """``motion-priors`` has no interaction terms: the option cannot make it solve twice."""
+    _, problem = episode
+    a = estimators.make("motion-priors").estimate(problem)
+    b = estimators.make("motion-priors", guess="motion-priors").estimate(problem)
+    np.testing.assert_array_equal(a.states, b.states)
+    assert a.diagnostics.lm_iterations == b.diagnostics.lm_iterations
+
+
+def test_gtp_slam_counts_the_guess_and_reports_it(episode):
+    _, problem = episode
+    est = estimators.make("gtp-slam", guess="motion-priors").estimate(problem)
+    warm = starting_guess(problem, "motion-priors", _options())
+    d = est.diagnostics
+    assert d.extra["guess"] == "motion-priors" and d.converged
+    assert "guess" in d.extra["phase_times"] and d.lm_iterations > warm.lm_iterations
+    assert d.wall_time >= d.extra["phase_times"]["guess"]
+    assert estimators.make("gtp-slam").estimate(problem).diagnostics.extra["guess"] == "dead-reckoning"
+
+
+@pytest.mark.parametrize("name", ["gtp-slam", "potential"])
+def test_bad_guess_is_named(name):
+    with pytest.raises(estimators.EstimatorError, match="guess='bundle'.*dead-reckoning"):
+        estimators.make(name, guess="bundle")
+    with pytest.raises(estimators.EstimatorError, match="plan-deviation model has its own start"):
+        estimators.make(name, guess="motion-priors", model="plan-deviation")
+
+
+@pytest.mark.slow
+def test_the_guess_keeps_a_pass_on_the_side_the_returns_say():
+    """overtaking σ 0.5, run 0 of the benchmark: from dead reckoning the faster car runs through the
+    slower one and the solve sends one of them to the wrong side of the pass (metres off); from the
+    minimiser without the interaction terms the pass stays where the returns put it, and the
+    estimate is still an equilibrium of the (start-conditioned) game."""
+    log = agents.play_episode(config={"scenario": "overtaking", "noise_std": 0.5}, seed=3139112968, drivers="feedback")
+    problem = log.problem()
+    cold = estimators.make("gtp-slam").estimate(problem)
+    warm = estimators.make("gtp-slam", guess="motion-priors").estimate(problem)
+    ablation = estimators.make("motion-priors").estimate(problem)
+    worst = lambda e: float(np.linalg.norm(e.states[..., :2] - log.states[..., :2], axis=-1).max())  # noqa: E731
+    assert worst(cold) > 4.0 > 1.5 > worst(warm)
+    assert rmse(warm, log)["position"] < rmse(ablation, log)["position"] < rmse(cold, log)["position"]
+    game = dataclasses.replace(problem.game, initial_states=np.asarray(warm.diagnostics.extra["start_prior_means"]))
+    gap = nash_gap((warm.states, warm.controls, warm.landmarks), game, measurements=problem.measurements)
+    assert gap.passed, gap.gaps
