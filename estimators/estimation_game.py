@@ -13,52 +13,55 @@ from gtpslam_env.log import Problem
 from gtpslam_env.solver import GameSolution, LMOptions
 from gtpslam_env.solver.starts import StartConditioned, solve_start_conditioned
 
-GUESSES = ("dead-reckoning", "motion-priors")  # the joint solves' initial guess (the ``guess`` option)
+GUESSES = ("auto", "dead-reckoning", "without-interactions")  # the joint solves' initial guess (option ``guess``)
 
 
 @dataclass(frozen=True)
 class StartingGuess:
     """The initial guess ``(states, controls, landmarks)`` of the joint solves, with what it cost."""
 
+    kind: str  # the guess used: "dead-reckoning" or "without-interactions"
     values: tuple[np.ndarray, np.ndarray, np.ndarray]
     lm_iterations: int  # 0 for dead reckoning
     wall_time: float  # [s]; 0 for dead reckoning
     converged: bool
 
 
-def starting_guess(problem: Problem, kind: str, options: Any) -> StartingGuess:
+def starting_guess(problem: Problem, kind: str, max_iterations: int) -> StartingGuess:
     """The guess the estimation game's joint solves start from (option ``guess``):
 
     - ``"dead-reckoning"``: :func:`estimators.initial.initial_guess` (each vehicle straight
       ahead from its start, landmarks from their first returns), what every estimator starts
       from;
-    - ``"motion-priors"``: the minimiser of the same problem without the interaction terms
-      (``potential`` on :meth:`~gtpslam_env.game.Game.without_interactions`, with ``options``'
-      start handling and LM limits, itself from dead reckoning), so the interaction terms are
-      switched on at an estimate the returns placed (a continuation). From dead reckoning a
-      faster car runs straight through a slower one ahead of it; the first iterates of a solve
-      with the proximity and contact terms then push the pair apart to a side picked by that
-      geometry, not by the returns, and the stiff terms keep it there: in ``overtaking`` and
-      ``ring`` that is a car estimated metres off, on the wrong side of a pass
-      (``docs/benchmark/results.md``). A game without interaction terms (``motion-priors``
-      itself) starts from dead reckoning: the two guesses are the same problem there.
+    - ``"without-interactions"``: the minimiser of the same problem without the interaction
+      terms (one joint LM of at most ``max_iterations`` on
+      :meth:`~gtpslam_env.game.Game.without_interactions`, starts free, from dead reckoning), so
+      the interaction terms are switched on at an estimate the returns placed (a continuation);
+    - ``"auto"`` (the default): ``"without-interactions"`` if the game has close-range terms
+      (the proximity hinge or the contact barrier: the suite's scenarios), else dead reckoning
+      (the paper's game on ``highway``, whose results it leaves unchanged).
+
+    Why: from dead reckoning a faster car runs straight through a slower one ahead of it. The
+    first iterates of a solve with the close-range terms push the pair apart to a side picked by
+    that geometry, not by the returns, and the stiff terms then hold it there: in ``overtaking``
+    and ``ring`` a car ends metres off, on the wrong side of a pass
+    (``docs/benchmark/results.md``). A game without interaction terms (``motion-priors``)
+    starts from dead reckoning whatever ``kind`` says: the two guesses are the same problem there.
     """
     if kind not in GUESSES:
         raise ValueError(f"guess must be one of {', '.join(GUESSES)}, got {kind!r}")
-    if kind == "dead-reckoning" or not problem.game.interactions:
-        return StartingGuess(initial_guess(problem), 0, 0.0, True)
+    game = problem.game
+    if kind == "auto":
+        kind = "without-interactions" if game.proximity or game.contact else "dead-reckoning"
+    if kind == "dead-reckoning" or not game.interactions:
+        return StartingGuess("dead-reckoning", initial_guess(problem), 0, 0.0, True)
     from estimators.potential import PotentialSolve  # potential imports this module
 
-    solve = PotentialSolve(
-        starts=options.starts,
-        max_iterations=options.max_iterations,
-        start_tol=options.start_tol,
-        start_iterations=options.start_iterations,
-    )
-    est = solve.estimate(replace(problem, game=problem.game.without_interactions()))
+    solve = PotentialSolve(starts="free", max_iterations=max_iterations)
+    est = solve.estimate(replace(problem, game=game.without_interactions()))
     d = est.diagnostics
     values = (np.asarray(est.states, dtype=float), np.asarray(est.controls, dtype=float), np.asarray(est.landmarks))
-    return StartingGuess(values, int(d.lm_iterations), float(d.wall_time), bool(d.converged))
+    return StartingGuess(kind, values, int(d.lm_iterations), float(d.wall_time), bool(d.converged))
 
 
 def landmarks_or(solution: GameSolution, guess: np.ndarray) -> np.ndarray:

@@ -54,7 +54,7 @@ class GTPSLAMOptions:
     init: Literal["potential", "cold"] = "potential"
     # the joint solves' initial guess (estimators.estimation_game.starting_guess): dead reckoning, or
     # the minimiser without the interaction terms (the interaction terms switched on at it)
-    guess: Literal["dead-reckoning", "motion-priors"] = "dead-reckoning"
+    guess: Literal["auto", "dead-reckoning", "without-interactions"] = "auto"
     starts: Literal["conditional", "value", "free"] = "conditional"
     order: tuple[int, ...] | None = None  # 0-based player order; None: (1, 2, 3, 0), the paper's 2, 3, 4, 1
     tol: float = 1e-3  # [m] IBR position/landmark tolerance (see solve_ibr for the whole-state test)
@@ -74,7 +74,7 @@ class GTPSLAMOptions:
 
     def __post_init__(self) -> None:
         check_model_options(self)
-        if self.model == "plan-deviation" and self.guess != "dead-reckoning":
+        if self.model == "plan-deviation" and self.guess == "without-interactions":
             raise ValueError(f"guess={self.guess!r} is for model='actual'; the plan-deviation model has its own start")
         if self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
             raise ValueError(f"tol must be > 0 and max_rounds, max_iterations >= 1, got {self}")
@@ -89,9 +89,10 @@ class GTPSLAM(OptionsEstimator):
     which it certifies in one round; ``"cold"``: IBR from dead reckoning, the paper's
     Algorithm 1 as written), ``starts`` (``"conditional"``, default; ``"value"``;
     ``"free"``),
-    ``guess`` (``"dead-reckoning"``, default, or ``"motion-priors"``: the joint solves start from
-    the minimiser of the same problem without the interaction terms,
-    :func:`estimators.estimation_game.starting_guess`; its LM iterations and time are counted),
+    ``guess`` (what the joint solves start from, :func:`estimators.estimation_game.starting_guess`:
+    ``"auto"``, default, the minimiser of the same problem without the interaction terms when the
+    game has close-range terms (the suite's scenarios), else dead reckoning; or either of those
+    always, ``"without-interactions"`` or ``"dead-reckoning"``; its LM iterations and time are counted),
     ``order`` (0-based best-response order; default non-ego players then the ego),
     ``tol``/``max_rounds`` (IBR's stopping test and round limit Q), ``max_iterations``
     (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point).
@@ -108,8 +109,8 @@ class GTPSLAM(OptionsEstimator):
     (largest relative cost drop of a best response in IBR's last round; not
     :func:`gtpslam_env.solver.nash_gap`, which re-solves every player's deviation),
     ``joint_iterations``, ``potentials`` (per IBR round of the last run),
-    ``guess``, ``phase_times`` (wall seconds of each phase: ``guess`` (with
-    ``guess="motion-priors"``), ``prediction``, ``first_solve``, ``fixed_point``
+    ``guess`` (the one used), ``phase_times`` (wall seconds of each phase: ``guess`` (if
+    it was solved), ``prediction``, ``first_solve``, ``fixed_point``
     of the start fixed point, then ``certificate``, IBR from the joint minimiser, or ``ibr``
     with ``init="cold"``),
     ``start_iterations``, ``start_moves``, ``start_prior_shift`` (per player, how far the
@@ -161,7 +162,7 @@ class GTPSLAM(OptionsEstimator):
                 default_order=default_order(problem.n_players),
             )
         start = time.perf_counter()
-        warm = starting_guess(problem, o.guess, o)
+        warm = starting_guess(problem, o.guess, o.max_iterations)
         guess = warm.values
         obs = problem.measurements
         lm = LMOptions(max_iterations=o.max_iterations, extend_steps=True)
@@ -201,7 +202,7 @@ class GTPSLAM(OptionsEstimator):
                 lm_its += joint_sol.iterations
         lm_its += final.iterations
         wall = time.perf_counter() - start
-        phases = ({"guess": warm.wall_time} if o.guess != "dead-reckoning" else {}) | (
+        phases = ({"guess": warm.wall_time} if warm.lm_iterations else {}) | (
             dict(cond.phase_times) if cond is not None else {}
         )
         if cond is None and joint_sol is not None:
@@ -224,7 +225,7 @@ class GTPSLAM(OptionsEstimator):
             player_costs=tuple(float(c) for c in final.costs),
             extra={
                 "init": o.init,
-                "guess": o.guess,
+                "guess": warm.kind,
                 "starts": o.starts,
                 "order": list(o.order) if o.order is not None else list(default_order(problem.n_players)),
                 "potential_gap": float(potential - joint_min),

@@ -23,7 +23,7 @@ from gtpslam_env.solver.ibr import PotentialSolver
 @dataclass(frozen=True)
 class PotentialOptions:
     starts: Literal["conditional", "value", "free"] = "conditional"
-    guess: Literal["dead-reckoning", "motion-priors"] = "dead-reckoning"  # the joint solves' start (see gtp-slam)
+    guess: Literal["auto", "dead-reckoning", "without-interactions"] = "auto"  # the joint solves' start (see gtp-slam)
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ]
     start_iterations: int = 8
@@ -34,7 +34,7 @@ class PotentialOptions:
 
     def __post_init__(self) -> None:
         check_model_options(self)
-        if self.model == "plan-deviation" and self.guess != "dead-reckoning":
+        if self.model == "plan-deviation" and self.guess == "without-interactions":
             raise ValueError(f"guess={self.guess!r} is for model='actual'; the plan-deviation model has its own start")
         if self.max_iterations < 1 or self.start_iterations < 1 or self.start_tol <= 0:
             raise ValueError(f"max_iterations and start_iterations must be >= 1 and start_tol > 0, got {self}")
@@ -64,7 +64,7 @@ class PotentialSolve(OptionsEstimator):
         if o.model == "plan-deviation":
             return plan_deviation_estimate(problem, o, plan_solver="potential")
         start = time.perf_counter()
-        warm = starting_guess(problem, o.guess, o)
+        warm = starting_guess(problem, o.guess, o.max_iterations)
         guess = warm.values
         lm = LMOptions(max_iterations=o.max_iterations, extend_steps=True)
 
@@ -92,10 +92,10 @@ class PotentialSolve(OptionsEstimator):
             potential=float(sol.potentials[-1]),
             player_costs=tuple(float(c) for c in sol.costs),
             extra={
-                "guess": o.guess,
+                "guess": warm.kind,
                 "starts": o.starts,
                 # wall seconds per phase (see gtp-slam): the start fixed point's, or the one solve's
-                "phase_times": ({"guess": warm.wall_time} if o.guess != "dead-reckoning" else {})
+                "phase_times": ({"guess": warm.wall_time} if warm.lm_iterations else {})
                 | (dict(cond.phase_times) if cond is not None else {"first_solve": sol.wall_time}),
                 **start_diagnostics(problem.game, cond),
                 **(covariance_diagnostics(cov) if cov is not None else {}),

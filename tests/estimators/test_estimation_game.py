@@ -19,15 +19,12 @@ def episode():
     return log, log.problem()
 
 
-def _options(**kw):
-    return estimators.make("gtp-slam", **kw)._options
-
-
-def test_motion_priors_guess_is_the_minimiser_without_interactions(episode):
+def test_the_guess_without_interactions_is_their_minimiser(episode):
     _, problem = episode
-    warm = starting_guess(problem, "motion-priors", _options())
+    warm = starting_guess(problem, "without-interactions", 100)
+    assert warm.kind == "without-interactions"
     stripped = dataclasses.replace(problem, game=problem.game.without_interactions())
-    reference = estimators.make("potential").estimate(stripped)
+    reference = estimators.make("potential", starts="free").estimate(stripped)
     np.testing.assert_allclose(warm.values[0], reference.states, atol=1e-12)
     np.testing.assert_allclose(warm.values[2], reference.landmarks, atol=1e-12)
     assert warm.lm_iterations == reference.diagnostics.lm_iterations > 0
@@ -35,33 +32,34 @@ def test_motion_priors_guess_is_the_minimiser_without_interactions(episode):
 
 
 def test_dead_reckoning_and_a_game_without_interactions_take_the_common_guess(episode):
+    """Also ``auto`` on the paper's game (no close-range terms): ``highway`` results are unchanged."""
     _, problem = episode
+    assert not (problem.game.proximity or problem.game.contact)
     common = initial_guess(problem)
     stripped = dataclasses.replace(problem, game=problem.game.without_interactions())
-    for warm in (
-        starting_guess(problem, "dead-reckoning", _options()),
-        starting_guess(stripped, "motion-priors", _options()),
-    ):
-        assert warm.lm_iterations == 0 and warm.wall_time == 0.0
-        for a, b in zip(warm.values, common, strict=True):
-            np.testing.assert_array_equal(a, b)
+    cases = [(problem, "dead-reckoning"), (problem, "auto"), (stripped, "without-interactions"), (stripped, "auto")]
+    for prob, kind in cases:
+        warm = starting_guess(prob, kind, 100)
+        assert warm.kind == "dead-reckoning" and warm.lm_iterations == 0 and warm.wall_time == 0.0
+        for x, y in zip(warm.values, common, strict=True):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_motion_priors_ablation_is_unchanged_by_the_option(episode):
     """``motion-priors`` has no interaction terms: the option cannot make it solve twice."""
     _, problem = episode
     a = estimators.make("motion-priors").estimate(problem)
-    b = estimators.make("motion-priors", guess="motion-priors").estimate(problem)
+    b = estimators.make("motion-priors", guess="without-interactions").estimate(problem)
     np.testing.assert_array_equal(a.states, b.states)
     assert a.diagnostics.lm_iterations == b.diagnostics.lm_iterations
 
 
 def test_gtp_slam_counts_the_guess_and_reports_it(episode):
     _, problem = episode
-    est = estimators.make("gtp-slam", guess="motion-priors").estimate(problem)
-    warm = starting_guess(problem, "motion-priors", _options())
+    est = estimators.make("gtp-slam", guess="without-interactions").estimate(problem)
+    warm = starting_guess(problem, "without-interactions", 100)
     d = est.diagnostics
-    assert d.extra["guess"] == "motion-priors" and d.converged
+    assert d.extra["guess"] == "without-interactions" and d.converged
     assert "guess" in d.extra["phase_times"] and d.lm_iterations > warm.lm_iterations
     assert d.wall_time >= d.extra["phase_times"]["guess"]
     assert estimators.make("gtp-slam").estimate(problem).diagnostics.extra["guess"] == "dead-reckoning"
@@ -72,19 +70,22 @@ def test_bad_guess_is_named(name):
     with pytest.raises(estimators.EstimatorError, match="guess='bundle'.*dead-reckoning"):
         estimators.make(name, guess="bundle")
     with pytest.raises(estimators.EstimatorError, match="plan-deviation model has its own start"):
-        estimators.make(name, guess="motion-priors", model="plan-deviation")
+        estimators.make(name, guess="without-interactions", model="plan-deviation")
 
 
 @pytest.mark.slow
 def test_the_guess_keeps_a_pass_on_the_side_the_returns_say():
     """overtaking σ 0.5, run 0 of the benchmark: from dead reckoning the faster car runs through the
     slower one and the solve sends one of them to the wrong side of the pass (metres off); from the
-    minimiser without the interaction terms the pass stays where the returns put it, and the
-    estimate is still an equilibrium of the (start-conditioned) game."""
+    minimiser without the interaction terms (the default there: the suite's game has close-range
+    terms) the pass stays where the returns put it, and the estimate is still an equilibrium of the
+    (start-conditioned) game."""
     log = agents.play_episode(config={"scenario": "overtaking", "noise_std": 0.5}, seed=3139112968, drivers="feedback")
     problem = log.problem()
-    cold = estimators.make("gtp-slam").estimate(problem)
-    warm = estimators.make("gtp-slam", guess="motion-priors").estimate(problem)
+    assert problem.game.contact and problem.game.proximity
+    cold = estimators.make("gtp-slam", guess="dead-reckoning").estimate(problem)
+    warm = estimators.make("gtp-slam").estimate(problem)
+    assert warm.diagnostics.extra["guess"] == "without-interactions"
     ablation = estimators.make("motion-priors").estimate(problem)
     worst = lambda e: float(np.linalg.norm(e.states[..., :2] - log.states[..., :2], axis=-1).max())  # noqa: E731
     assert worst(cold) > 4.0 > 1.5 > worst(warm)
