@@ -11,12 +11,19 @@ The simulator, the Nash agents and every estimator call these functions; nothing
 else in the package writes the motion model again. ``speed`` [m/s] is a scalar or an array
 that broadcasts against the leading axes of ``states`` (each vehicle's own constant speed:
 ``(N,)`` for states ``(N, 3)``, ``(N, 1)`` for states ``(N, K, 3)``).
+
+:func:`advance_loop` is the simulator's step of one world (:func:`gtpslam_env.batch.advance`: this
+step plus process noise) written as a loop, and :data:`ADVANCE_KERNEL` it compiled by
+:mod:`gtpslam_env.jit` (``None`` without numba); a test holds it equal to the NumPy step.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from gtpslam_env import jit
 from gtpslam_env.angles import wrap_angle
 
 STATE_DIM = 3
@@ -64,3 +71,38 @@ def rollout(initial_state: np.ndarray, controls: np.ndarray, speed: float | np.n
     for k in range(controls.shape[-1]):
         out[..., k + 1, :] = step(out[..., k, :], controls[..., k], speed, dt)
     return out
+
+
+def advance_loop(
+    states: np.ndarray,
+    controls: np.ndarray,
+    speed: np.ndarray,
+    dt: float,
+    process_noise: np.ndarray,
+    noisy: bool,
+    stepped: np.ndarray,
+) -> np.ndarray:
+    """:func:`gtpslam_env.batch.advance` of one world as a loop: states ``(N, 3)`` one :func:`step` on
+    under yaw rates ``(N,)`` at speeds ``(N,)``, plus (``noisy``) the process noise ``(N, 3)`` of the
+    vehicles that ``stepped`` ``(N,)`` bool, the heading wrapped again after it."""
+    n = states.shape[0]
+    out = np.empty((n, 3))
+    two_pi = 2.0 * np.pi
+    for i in range(n):
+        theta = states[i, 2]
+        step_length = speed[i] * dt
+        out[i, 0] = states[i, 0] + step_length * math.cos(theta)
+        out[i, 1] = states[i, 1] + step_length * math.sin(theta)
+        # angles.wrap_angle, (a + π) mod 2π − π; the modulo only off [0, 2π), where it is the identity
+        shifted = theta + controls[i] * dt + np.pi
+        out[i, 2] = (shifted if 0.0 <= shifted < two_pi else shifted % two_pi) - np.pi
+        if noisy:
+            on = 1.0 if stepped[i] else 0.0
+            out[i, 0] += process_noise[i, 0] * on
+            out[i, 1] += process_noise[i, 1] * on
+            shifted = out[i, 2] + process_noise[i, 2] * on + np.pi
+            out[i, 2] = (shifted if 0.0 <= shifted < two_pi else shifted % two_pi) - np.pi
+    return out
+
+
+ADVANCE_KERNEL = jit.kernel(advance_loop)

@@ -4,12 +4,25 @@
 ``ℓ`` seen from state ``x = (px, py, θ)``; ``h̄(x_i, x_j) = R(θ_i)ᵀ (p_j − p_i)`` is
 vehicle ``j``'s planar position in vehicle ``i``'s frame. The simulator, the
 estimators and the tests call these functions and nothing else.
+
+The compiled sensing of one world (the ``fast`` extra, :mod:`gtpslam_env.jit`):
+:func:`landmark_returns_loop` and :func:`vehicle_returns_loop` are h and h̄ with the noise, the
+field of view, the sensing range and the finished vehicles of
+:func:`gtpslam_env.batch.landmark_returns` and :func:`gtpslam_env.batch.vehicle_returns`, written as
+loops over one world's ``(N, 3)`` states; :data:`LANDMARK_RETURNS_KERNEL` and
+:data:`VEHICLE_RETURNS_KERNEL` are them compiled (``None`` without numba or with ``GTPSLAM_JIT=0``,
+and the simulator then calls the NumPy kernels). The NumPy functions stay the reference: a test holds
+the loops equal to them on many random worlds, edge cases included. The noise is an input, drawn
+outside (the random streams do not change).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from gtpslam_env import jit
 from gtpslam_env.angles import wrap_angle
 
 LANDMARK_MEASUREMENT_DIM = 2  # (range [m], bearing [rad])
@@ -123,3 +136,90 @@ def in_view(
     if sensing_range is not None:
         mask &= np.asarray(ranges) <= sensing_range
     return mask
+
+
+# --- one world's returns as loops (compiled by gtpslam_env.jit) -----------------------------
+
+
+def landmark_returns_loop(
+    observers: np.ndarray,
+    landmarks: np.ndarray,
+    noise: np.ndarray,
+    sensing_range: float,
+    half_field_of_view: float,
+    active: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gtpslam_env.batch.landmark_returns` of one world as loops: noisy (range, bearing) returns
+    ``(M, L, 2)`` (zeros where none) and their mask ``(M, L)`` of landmarks ``(L, 2)`` seen from
+    observers ``(M, 3)``; ``noise`` ``(M, L, 2)``, ``active`` ``(M,)`` bool.
+
+    ``sensing_range``: ``inf`` for unlimited; ``half_field_of_view``: half the field of view [rad]
+    (``0.5 * field_of_view``, the comparison :func:`in_view` makes), ``inf`` for unlimited.
+    """
+    m, n_lm = observers.shape[0], landmarks.shape[0]
+    z = np.zeros((m, n_lm, 2))
+    mask = np.zeros((m, n_lm), dtype=np.bool_)
+    two_pi = 2.0 * np.pi
+    for i in range(m):
+        if not active[i]:
+            continue
+        px, py, theta = observers[i, 0], observers[i, 1], observers[i, 2]
+        for j in range(n_lm):
+            dx = landmarks[j, 0] - px
+            dy = landmarks[j, 1] - py
+            r = math.hypot(dx, dy)
+            if not r <= sensing_range:  # out of range (or NaN): no return, no bearing needed
+                continue
+            # angles.wrap_angle, (a + π) mod 2π − π; the modulo only off [0, 2π), where it is the identity
+            shifted = math.atan2(dy, dx) - theta + np.pi
+            bearing = (shifted if 0.0 <= shifted < two_pi else shifted % two_pi) - np.pi
+            if not abs(bearing) <= half_field_of_view:
+                continue
+            mask[i, j] = True
+            z[i, j, 0] = r + noise[i, j, 0]
+            shifted = bearing + noise[i, j, 1] + np.pi
+            z[i, j, 1] = (shifted if 0.0 <= shifted < two_pi else shifted % two_pi) - np.pi
+    return z, mask
+
+
+def vehicle_returns_loop(
+    states: np.ndarray,
+    others: np.ndarray,
+    noise: np.ndarray,
+    sensing_range: float,
+    half_field_of_view: float,
+    active: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gtpslam_env.batch.vehicle_returns` of one world as loops: every vehicle's returns
+    ``(N, T, 2)`` (zeros where none) of the vehicles ``others`` ``(N, T)`` (indices into ``states``
+    ``(N, 3)``) in its frame, and their mask ``(N, T)``; ``noise`` ``(N, T, 2)``; ``active`` ``(N,)``
+    bool: a pair returns only if observer and target both still drive. ``sensing_range`` and
+    ``half_field_of_view`` as in :func:`landmark_returns_loop` (``inf``: unlimited).
+    """
+    n, t = others.shape
+    z = np.zeros((n, t, 2))
+    mask = np.zeros((n, t), dtype=np.bool_)
+    limited = sensing_range < np.inf or half_field_of_view < np.inf
+    for i in range(n):
+        if not active[i]:
+            continue
+        px, py, theta = states[i, 0], states[i, 1], states[i, 2]
+        c, s = math.cos(theta), math.sin(theta)
+        for k in range(t):
+            j = others[i, k]
+            if not active[j]:
+                continue
+            dx = states[j, 0] - px
+            dy = states[j, 1] - py
+            x = c * dx + s * dy
+            y = -s * dx + c * dy
+            if limited and not (math.hypot(x, y) <= sensing_range and abs(math.atan2(y, x)) <= half_field_of_view):
+                continue
+            mask[i, k] = True
+            z[i, k, 0] = x + noise[i, k, 0]
+            z[i, k, 1] = y + noise[i, k, 1]
+    return z, mask
+
+
+LANDMARK_RETURNS_KERNEL = jit.kernel(landmark_returns_loop)
+VEHICLE_RETURNS_KERNEL = jit.kernel(vehicle_returns_loop)

@@ -24,16 +24,25 @@ The front ends (:class:`gtpslam_env.envs.HighwaySlamEnv`, :class:`gtpslam_env.en
 drive it through :meth:`Simulation.start` and :meth:`Simulation.step`. The per-step models are the
 kernels of :mod:`gtpslam_env.batch`, which :class:`gtpslam_env.batch.WorldBatch` (the vector env's
 core) calls on ``B`` worlds at once; noise is drawn ``NOISE_CHUNK`` steps at a time (the same numbers).
+
+With the ``fast`` extra (numba, :mod:`gtpslam_env.jit`) one world's motion step, sensing and collision
+test run as compiled loops instead (:data:`gtpslam_env.dynamics.ADVANCE_KERNEL`,
+:data:`gtpslam_env.sensors.LANDMARK_RETURNS_KERNEL` and ``VEHICLE_RETURNS_KERNEL`` and
+:data:`COLLISIONS_KERNEL` here), each held equal to its NumPy kernel by a test and whole episodes
+equal with and without them; the noise is drawn as before, outside the kernels, so every stream
+is unchanged. ``GTPSLAM_JIT=0`` (read at import) turns them off.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from gtpslam_env import dynamics, jit, sensors
 from gtpslam_env.batch import (
     NOISE_CHUNK,
     VEHICLE_LENGTH,
@@ -63,6 +72,54 @@ from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.scenario import Scenario, make_scenario, random_streams
 
 __all__ = ["VEHICLE_LENGTH", "VEHICLE_WIDTH", "Simulation", "StepOutcome", "agent_names", "rectangles_overlap"]
+
+
+def collisions_loop(
+    states: np.ndarray, active: np.ndarray, first: np.ndarray, second: np.ndarray, length: float, width: float
+) -> np.ndarray:
+    """The collision flags ``(N,)`` of :func:`gtpslam_env.batch.contacts` for one world as a loop: for each
+    pair ``(first[p], second[p])`` of driving vehicles (``active`` ``(N,)`` bool) closer than the
+    rectangles' diagonal, the separating-axis test of :func:`gtpslam_env.batch.rectangles_overlap`
+    (touching counts)."""
+    collision = np.zeros(states.shape[0], dtype=np.bool_)
+    diagonal2 = length**2 + width**2
+    half_l, half_w = 0.5 * length, 0.5 * width
+    axes = np.empty((4, 2))
+    for p in range(first.shape[0]):
+        i, j = first[p], second[p]
+        gx, gy = states[i, 0] - states[j, 0], states[i, 1] - states[j, 1]
+        if not (gx * gx + gy * gy < diagonal2) or not (active[i] and active[j]):
+            continue
+        ca, sa = math.cos(states[i, 2]), math.sin(states[i, 2])
+        cb, sb = math.cos(states[j, 2]), math.sin(states[j, 2])
+        axes[0, 0], axes[0, 1], axes[1, 0], axes[1, 1] = ca, sa, -sa, ca
+        axes[2, 0], axes[2, 1], axes[3, 0], axes[3, 1] = cb, sb, -sb, cb
+        dx, dy = states[j, 0] - states[i, 0], states[j, 1] - states[i, 1]
+        apart = False
+        for q in range(4):
+            ux, uy = axes[q, 0], axes[q, 1]
+            p0 = abs(axes[0, 0] * ux + axes[0, 1] * uy)
+            p1 = abs(axes[1, 0] * ux + axes[1, 1] * uy)
+            p2 = abs(axes[2, 0] * ux + axes[2, 1] * uy)
+            p3 = abs(axes[3, 0] * ux + axes[3, 1] * uy)
+            reach = half_l * (p0 + p2) + half_w * (p1 + p3)
+            if abs(dx * ux + dy * uy) > reach:
+                apart = True
+                break
+        if not apart:
+            collision[i] = True
+            collision[j] = True
+    return collision
+
+
+COLLISIONS_KERNEL = jit.kernel(collisions_loop)
+
+
+def _kernel_limits(sensing_range: float | None, field_of_view: float | None) -> tuple[float, float]:
+    return (
+        math.inf if sensing_range is None else float(sensing_range),
+        math.inf if field_of_view is None else 0.5 * field_of_view,
+    )
 
 
 def agent_names(n: int) -> list[str]:
@@ -125,6 +182,10 @@ class Simulation:
         self._sensing = (config["sensing_range"], config["field_of_view"])
         self._vehicle_sensing = (config["vehicle_sensing_range"], config["vehicle_field_of_view"])
         self._terminate = (bool(config["terminate_on_collision"]), bool(config["terminate_off_road"]))
+        # the compiled kernels' limits: inf for unlimited, half the field of view (in_view's comparison)
+        self._kernel_sensing = _kernel_limits(*self._sensing)
+        self._kernel_vehicle_sensing = _kernel_limits(*self._vehicle_sensing)
+        self._no_noise = np.zeros((n, 3))
 
     # --- episodes ---------------------------------------------------------------------
 
@@ -171,6 +232,12 @@ class Simulation:
         self._proximity = stage_proximity(g)
         self.active = np.ones(n, dtype=bool)
         self._all_active = True
+        # the compiled kernels of this episode (module attributes read here: a test can switch them off)
+        self._advance_kernel = dynamics.ADVANCE_KERNEL
+        self._landmark_kernel = sensors.LANDMARK_RETURNS_KERNEL
+        self._vehicle_kernel = sensors.VEHICLE_RETURNS_KERNEL
+        self._collisions_kernel = COLLISIONS_KERNEL
+        self._pairs_kernel = (np.ascontiguousarray(self._pairs[0]), np.ascontiguousarray(self._pairs[1]))
         self._edges_array = np.asarray(sc.road_edges, dtype=float)
         self.finish_steps = np.full(n, -1, dtype=np.int64)
         self.crashed = np.zeros(n, dtype=bool)  # finished by a collision
@@ -208,7 +275,18 @@ class Simulation:
                     self._process_rng.standard_normal((NOISE_CHUNK, self.n_vehicles, 3)) * self._process_std
                 )
             noise = self._process_chunk[slot]
-        new = advance(self.states, controls, self._speed, self._dt, noise, None if self._all_active else stepped)
+        if self._advance_kernel is not None:
+            new = self._advance_kernel(
+                self.states,
+                controls,
+                self._speed,
+                self._dt,
+                self._no_noise if noise is None else noise,
+                noise is not None,
+                stepped,
+            )
+        else:
+            new = advance(self.states, controls, self._speed, self._dt, noise, None if self._all_active else stepped)
         self.k += 1
         k = self.k
         self.states = new
@@ -267,11 +345,19 @@ class Simulation:
             split = self._sensor_split
             self._landmark_noise = raw[:, :split].reshape(NOISE_CHUNK, n, -1, 2) * self._rb_std
             self._relative_noise = raw[:, split:].reshape(NOISE_CHUNK, n, n - 1, 2) * self._rel_std
-        active = None if all_active else self.active
-        z, lm_mask = landmark_returns(s, self._landmarks, self._landmark_noise[slot], *self._sensing, active)
-        pair_active = None if all_active else self.active[:, None] & self.active[self._others]
+        if self._landmark_kernel is not None:
+            z, lm_mask = self._landmark_kernel(
+                s, self._landmarks, self._landmark_noise[slot], *self._kernel_sensing, self.active
+            )
+        else:
+            active = None if all_active else self.active
+            z, lm_mask = landmark_returns(s, self._landmarks, self._landmark_noise[slot], *self._sensing, active)
         rel_noise = self._relative_noise[slot]
-        zr, rel_mask = vehicle_returns(s, s[self._others], rel_noise, *self._vehicle_sensing, pair_active)
+        if self._vehicle_kernel is not None:
+            zr, rel_mask = self._vehicle_kernel(s, self._others, rel_noise, *self._kernel_vehicle_sensing, self.active)
+        else:
+            pair_active = None if all_active else self.active[:, None] & self.active[self._others]
+            zr, rel_mask = vehicle_returns(s, s[self._others], rel_noise, *self._vehicle_sensing, pair_active)
         self.recorder.record_returns(k, z, lm_mask, zr, rel_mask)
         parts = {
             "state": s.copy(),
@@ -301,7 +387,11 @@ class Simulation:
     def contacts(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-vehicle collision and off-road flags ``(N,)`` of the driving vehicles at ``states`` ``(N, 3)``
         (:func:`gtpslam_env.batch.contacts`)."""
-        return contacts(states, self.active, self._road, self._pairs)
+        if self._collisions_kernel is None:
+            return contacts(states, self.active, self._road, self._pairs)
+        off_road = self._road.off_road(states) & self.active
+        first, second = self._pairs_kernel
+        return self._collisions_kernel(states, self.active, first, second, VEHICLE_LENGTH, VEHICLE_WIDTH), off_road
 
     def _stage_costs(self, controls: np.ndarray) -> np.ndarray:
         g, k = self.scenario.true_game, self.k

@@ -176,6 +176,29 @@ def assert_same(a: Any, b: Any, path: str = "") -> None:
         assert a == b, f"{path}: {a!r} != {b!r}"
 
 
+def assert_close(a: Any, b: Any, atol: float, path: str = "") -> None:
+    """:func:`assert_same` with float arrays and floats equal to ``atol`` (NaNs at the same places)."""
+    if is_dataclass(a) and not isinstance(a, type):
+        assert type(a) is type(b), path
+        for f in fields(a):
+            assert_close(getattr(a, f.name), getattr(b, f.name), atol, f"{path}.{f.name}")
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), f"{path}: keys {a.keys()} != {b.keys()}"
+        for key in a:
+            assert_close(a[key], b[key], atol, f"{path}[{key!r}]")
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_close(x, y, atol, f"{path}[{i}]")
+    elif isinstance(a, np.ndarray) and a.dtype.kind == "f":
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, path
+        np.testing.assert_allclose(a, b, rtol=0, atol=atol, err_msg=path)
+    elif isinstance(a, float):
+        assert isinstance(b, float) and (abs(a - b) <= atol or (np.isnan(a) and np.isnan(b))), f"{path}: {a} != {b}"
+    else:
+        assert_same(a, b, path)
+
+
 def logs_equal(a, b) -> None:
     """Exact equality of two episode logs (every field)."""
     assert_same(a, b, "log")
