@@ -66,12 +66,13 @@ affine in the state (the proximity hinge as on the straight road). With ``road_f
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gtpslam_env import dynamics, sensors
+from gtpslam_env import dynamics, jit, sensors
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.measurements import (
     LandmarkReturns,
@@ -839,6 +840,52 @@ def stage_costs_at(
     if active is not None:
         cost = np.where(active, cost, np.nan)
     return cost
+
+
+def straight_stage_costs_loop(
+    states_k: np.ndarray,
+    controls_prev: np.ndarray,
+    lane_y: np.ndarray,
+    sigma_lane: np.ndarray,
+    sigma_heading: np.ndarray,
+    sigma_control: np.ndarray,
+    sigma_interaction: float,
+    active: np.ndarray,
+) -> np.ndarray:
+    """:func:`stage_costs_at` of one world as loops, for its simplest (the default) game only: the straight
+    road without the road and close-range terms. States ``(N, 3)``; controls, lane targets, the σ's
+    and ``active`` ``(N,)``; ``sigma_interaction`` ``nan``: no interaction terms. Compiled as
+    :data:`STRAIGHT_STAGE_COSTS_KERNEL` (the simulator's hot path; every other game takes
+    :func:`stage_costs_at`); a test holds the two equal."""
+    n = states_k.shape[0]
+    cost = np.empty(n)
+    two_pi = 2.0 * np.pi
+    for i in range(n):
+        lane = (states_k[i, 1] - lane_y[i]) / sigma_lane[i]
+        shifted = states_k[i, 2] + np.pi  # angles.wrap_angle; the modulo only off [0, 2π), where it is the identity
+        heading = ((shifted if 0.0 <= shifted < two_pi else shifted % two_pi) - np.pi) / sigma_heading[i]
+        effort = controls_prev[i] / sigma_control[i]
+        cost[i] = lane * lane + heading * heading + effort * effort
+    if not np.isnan(sigma_interaction) and n > 1:
+        pair = np.zeros((n, n))  # each pair's (1/(d σ_b))² once (it is symmetric), then every row summed in order
+        for i in range(n):
+            for j in range(i + 1, n):
+                if active[i] and active[j]:
+                    d = math.hypot(states_k[i, 0] - states_k[j, 0], states_k[i, 1] - states_k[j, 1]) * sigma_interaction
+                    b = 1.0 / d if d != 0.0 else np.inf  # NumPy's 1/0 (numba's Python semantics would raise)
+                    pair[i, j] = pair[j, i] = b * b
+        for i in range(n):
+            total = 0.0
+            for j in range(n):
+                total += pair[i, j]
+            cost[i] += total
+    for i in range(n):
+        if not active[i]:
+            cost[i] = np.nan
+    return cost
+
+
+STRAIGHT_STAGE_COSTS_KERNEL = jit.kernel(straight_stage_costs_loop)
 
 
 def __getattr__(name: str):

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env import dynamics, jit, sensors
+from gtpslam_env import game as game_terms
 from gtpslam_env.batch import (
     NOISE_CHUNK,
     VEHICLE_LENGTH,
@@ -237,6 +238,9 @@ class Simulation:
         self._landmark_kernel = sensors.LANDMARK_RETURNS_KERNEL
         self._vehicle_kernel = sensors.VEHICLE_RETURNS_KERNEL
         self._collisions_kernel = COLLISIONS_KERNEL
+        # the compiled stage costs cover the default game only: the straight road, no road or close-range terms
+        simple = not g.curved and stage_road(g, 0) is None and self._proximity is None
+        self._stage_costs_kernel = game_terms.STRAIGHT_STAGE_COSTS_KERNEL if simple else None
         self._pairs_kernel = (np.ascontiguousarray(self._pairs[0]), np.ascontiguousarray(self._pairs[1]))
         self._edges_array = np.asarray(sc.road_edges, dtype=float)
         self.finish_steps = np.full(n, -1, dtype=np.int64)
@@ -395,6 +399,18 @@ class Simulation:
 
     def _stage_costs(self, controls: np.ndarray) -> np.ndarray:
         g, k = self.scenario.true_game, self.k
+        if self._stage_costs_kernel is not None:
+            sigma_lane, sigma_heading, sigma_control, sigma_interaction = self._cost_weights
+            return self._stage_costs_kernel(
+                self.states,
+                controls,
+                g.lane_targets[:, k],
+                sigma_lane,
+                sigma_heading,
+                sigma_control,
+                math.nan if sigma_interaction is None else float(sigma_interaction),
+                self.active,
+            )
         return stage_costs_at(
             self.states,
             controls,

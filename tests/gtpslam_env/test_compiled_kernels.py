@@ -17,7 +17,7 @@ import pytest
 
 import gtpslam_env  # noqa: F401  (registers the ids)
 from agents import LaneKeepingAgent
-from gtpslam_env import batch, dynamics, jit, sensors, simulation
+from gtpslam_env import batch, dynamics, game, jit, sensors, simulation
 from tests.helpers import assert_close, run_parallel
 
 KERNELS = [
@@ -25,6 +25,7 @@ KERNELS = [
     (sensors, "VEHICLE_RETURNS_KERNEL"),
     (dynamics, "ADVANCE_KERNEL"),
     (simulation, "COLLISIONS_KERNEL"),
+    (game, "STRAIGHT_STAGE_COSTS_KERNEL"),
 ]
 compiled = pytest.mark.skipif(not jit.enabled(), reason="numba (the fast extra) is not installed or GTPSLAM_JIT=0")
 
@@ -191,6 +192,31 @@ def test_collisions_loop_touching_and_apart():
     assert got.tolist() == [False, False]
     got = simulation.collisions_loop(states[:2], np.ones(2, dtype=bool), a, b, 5.0, 2.0)
     assert got.tolist() == [True, True]
+
+
+@pytest.mark.parametrize("sigma_interaction", [None, 0.1, 2.5])
+def test_straight_stage_costs_loop_is_stage_costs_at(sigma_interaction):
+    rng = np.random.default_rng(6)
+    for form in _forms(game.straight_stage_costs_loop, game.STRAIGHT_STAGE_COSTS_KERNEL):
+        for trial in range(80):
+            n = int(rng.integers(1, 7))
+            states = np.column_stack([rng.uniform(0, 40, n), rng.uniform(-6, 6, n), rng.uniform(-4, 4, n)])
+            if trial % 4 == 0 and n > 1:  # edges: headings at ±π, two vehicles on one spot (1/0 = inf)
+                states[0, 2] = rng.choice([np.pi, -np.pi])
+                states[1, :2] = states[0, :2]
+            controls = rng.uniform(-0.5, 0.5, n)
+            lane_y = rng.choice([0.0, 4.0, 8.0], n)
+            sigmas = [rng.uniform(0.2, 3.0, n) for _ in range(3)]
+            active = rng.random(n) < 0.75 if trial % 2 else np.ones(n, dtype=bool)
+            with np.errstate(divide="ignore"):  # NumPy's 1/0 on the shared spot
+                want = game.stage_costs_at(states, controls, lane_y, *sigmas, sigma_interaction, active)
+                want_all = game.stage_costs_at(states, controls, lane_y, *sigmas, sigma_interaction)
+            got = form(states, controls, lane_y, *sigmas, math.nan if sigma_interaction is None else sigma_interaction,
+                       active)  # fmt: skip
+            np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-12)
+            assert np.array_equal(np.isnan(got), ~active)
+            if np.all(active):
+                np.testing.assert_allclose(got, want_all, rtol=1e-14, atol=1e-12)
 
 
 # --- whole episodes with and without the kernels -------------------------------------------
