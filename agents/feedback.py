@@ -42,6 +42,7 @@ step they are met. No NaN action is ever returned.
 from __future__ import annotations
 
 import hashlib
+import math
 import warnings
 from collections import OrderedDict
 from dataclasses import replace
@@ -49,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from gtpslam_env import dynamics, sensors
+from gtpslam_env import dynamics, jit, sensors
 from gtpslam_env.config import ConfigError
 from gtpslam_env.game import Game, stage_proximity
 from gtpslam_env.observation import physical
@@ -369,10 +370,29 @@ class FeedbackNash:
 
     def world_controls(self, step: int, states: np.ndarray, active: np.ndarray, seed: int | None = None) -> np.ndarray:
         """:meth:`batch_controls` of one world, ``(N,)``: the same numbers with the single world's array
-        calls only (the Gymnasium env's hot path). ``step`` an int, ``states`` ``(N, 3)`` finite float,
-        ``active`` ``(N,)`` bool."""
+        calls only (the Gymnasium env's hot path; compiled, :data:`WORLD_CONTROLS_KERNEL`, with the
+        ``fast`` extra). ``step`` an int, ``states`` ``(N, 3)`` finite float, ``active`` ``(N,)`` bool."""
         if step >= self.horizon:
             return np.zeros(self.game.n_players)
+        kernel = WORLD_CONTROLS_KERNEL
+        if kernel is not None:
+            a, b = self._pairs
+            u, close = kernel(
+                states,
+                step,
+                self._states,
+                self._controls,
+                self._P,
+                active,
+                self._close_threshold,
+                a,
+                b,
+                self.relinearise_ratio > 0.0,
+            )
+            if close:
+                one = np.zeros(1, dtype=np.int64)
+                self._relinearise(u[None], one, one + step, states[None], active[None], [seed])
+            return np.minimum(np.maximum(u, -self.max_yaw_rate), self.max_yaw_rate)
         # np.count_nonzero and np.minimum/maximum: the answers of .all()/.any() and np.clip, less overhead
         all_active = np.count_nonzero(active) == active.size
         deviation = state_deviation(states, self._states[:, step])
@@ -398,6 +418,56 @@ class FeedbackNash:
         if step >= self.horizon:
             return 0.0
         return float(self.controls(step, states, active, seed=seed)[player])
+
+
+def world_controls_loop(
+    states: np.ndarray,
+    step: int,
+    nominal_states: np.ndarray,
+    nominal_controls: np.ndarray,
+    gains: np.ndarray,
+    active: np.ndarray,
+    close_threshold: np.ndarray,
+    first: np.ndarray,
+    second: np.ndarray,
+    check_close: bool,
+) -> tuple[np.ndarray, bool]:
+    """:meth:`FeedbackNash.world_controls`'s law as a loop, before the re-linearised correction and the
+    bound: ``u = ū_k − P_k δx_k`` ``(N,)`` with ``δx_k`` :func:`gtpslam_env.solver.lq.state_deviation`
+    of the driving vehicles (zero for the others), and whether (``check_close``) a pair of driving
+    vehicles ``(first[p], second[p])`` is closer than its ``close_threshold[p, step]`` (the
+    re-linearisation test). ``nominal_states`` ``(N, K+1, 3)``, ``nominal_controls`` ``(N, K)``,
+    ``gains`` ``(K, N, 3N)``. Compiled as :data:`WORLD_CONTROLS_KERNEL`; a test holds it equal to the
+    NumPy law."""
+    n = states.shape[0]
+    deviation = np.zeros(3 * n)
+    two_pi = 2.0 * np.pi
+    for i in range(n):
+        if active[i]:
+            deviation[3 * i] = states[i, 0] - nominal_states[i, step, 0]
+            deviation[3 * i + 1] = states[i, 1] - nominal_states[i, step, 1]
+            # angles.wrap_angle; the modulo only off [0, 2π), where it is the identity
+            shifted = states[i, 2] - nominal_states[i, step, 2] + np.pi
+            deviation[3 * i + 2] = (shifted if 0.0 <= shifted < two_pi else shifted % two_pi) - np.pi
+    u = np.empty(n)
+    for i in range(n):
+        total = 0.0
+        for c in range(3 * n):
+            total += gains[step, i, c] * deviation[c]
+        u[i] = nominal_controls[i, step] - total
+    close = False
+    if check_close:
+        for p in range(first.shape[0]):
+            i, j = first[p], second[p]
+            if active[i] and active[j]:
+                gap = math.hypot(states[i, 0] - states[j, 0], states[i, 1] - states[j, 1])
+                if gap < close_threshold[p, step]:
+                    close = True
+                    break
+    return u, close
+
+
+WORLD_CONTROLS_KERNEL = jit.kernel(world_controls_loop)
 
 
 def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str, options: dict) -> str:

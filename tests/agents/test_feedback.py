@@ -321,10 +321,28 @@ def test_batched_controls_are_each_worlds_controls():
     np.testing.assert_array_equal(actions, batched.astype(np.float32))
 
 
-def test_the_one_world_law_is_the_batched_law_of_one_world():
-    """``world_controls``/``world_actions`` (the Gymnasium env's path) give exactly the batched law's row for
+@pytest.mark.parametrize("law", ["numpy", "loop", "compiled"])
+def test_the_one_world_law_is_the_batched_law_of_one_world(law, monkeypatch):
+    """``world_controls``/``world_actions`` (the Gymnasium env's path) give the batched law's row for
     each world (re-linearised, a vehicle gone, past the horizon), with either ``active`` rule, and refuse
-    non-finite states."""
+    non-finite states: exactly on the NumPy path, to round-off (1e-12; one float32 step for the float32
+    actions) with the law's loop (``agents.feedback.world_controls_loop``, as plain Python and compiled:
+    ``WORLD_CONTROLS_KERNEL``, the ``fast`` extra)."""
+    if law == "compiled" and agents.feedback.WORLD_CONTROLS_KERNEL is None:
+        pytest.skip("numba (the fast extra) is not installed or GTPSLAM_JIT=0")
+    compiled = law != "numpy"
+    if law != "compiled":  # the NumPy law, or the kernel's loop run as plain Python
+        monkeypatch.setattr(
+            agents.feedback, "WORLD_CONTROLS_KERNEL", None if law == "numpy" else agents.feedback.world_controls_loop
+        )
+
+    def same(a, b):
+        if not compiled:
+            np.testing.assert_array_equal(a, b)
+        else:
+            atol = 1e-12 if a.dtype == np.float64 else float(np.spacing(np.float32(np.max(np.abs(b)))))
+            np.testing.assert_allclose(a, b, rtol=0, atol=atol)
+
     scenario = make_scenario(validate_config(), 0)
     strategies = feedback_strategies(scenario)
     rng = np.random.default_rng(4)
@@ -337,7 +355,7 @@ def test_the_one_world_law_is_the_batched_law_of_one_world():
     batched = strategies.batch_controls(steps, states, active)
     before = strategies.relinearised_steps
     for w in range(6):
-        np.testing.assert_array_equal(strategies.world_controls(int(steps[w]), states[w], active[w]), batched[w])
+        same(strategies.world_controls(int(steps[w]), states[w], active[w]), batched[w])
     assert strategies.relinearised_steps - before >= 2
     for limited in ({}, {"vehicle_sensing_range": 20.0}):
         config = validate_config(limited)
@@ -347,7 +365,7 @@ def test_the_one_world_law_is_the_batched_law_of_one_world():
             one = opponents.world_actions(int(steps[w]), states[w], active[w])
             assert one.dtype == np.float32
             rows = slice(w, w + 1)
-            np.testing.assert_array_equal(one, opponents.actions(steps[rows], states[rows], active[rows])[0])
+            same(one, opponents.actions(steps[rows], states[rows], active[rows])[0])
     bad = states[0].copy()
     bad[2, 1] = np.nan
     with pytest.raises(FeedbackNashError, match="not finite"):

@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import agents.feedback
 import gtpslam_env  # noqa: F401  (registers the ids)
 from agents import LaneKeepingAgent
 from gtpslam_env import batch, dynamics, game, jit, sensors, simulation
@@ -26,6 +27,7 @@ KERNELS = [
     (dynamics, "ADVANCE_KERNEL"),
     (simulation, "COLLISIONS_KERNEL"),
     (game, "STRAIGHT_STAGE_COSTS_KERNEL"),
+    (agents.feedback, "WORLD_CONTROLS_KERNEL"),
 ]
 compiled = pytest.mark.skipif(not jit.enabled(), reason="numba (the fast extra) is not installed or GTPSLAM_JIT=0")
 
