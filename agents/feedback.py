@@ -189,6 +189,20 @@ class FeedbackNash:
         self._nominal_alpha: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
         self._last_call: tuple[int, bytes, bytes, np.ndarray] | None = None
         self.relinearised_steps = 0  # how many calls re-linearised (for diagnostics)
+        if WORLD_CONTROLS_KERNEL is not None:  # compiled (or loaded from the disk cache) here, not at an episode's step
+            a, b = self._pairs
+            WORLD_CONTROLS_KERNEL(
+                np.ascontiguousarray(self._states[:, 0]),
+                0,
+                self._states,
+                self._controls,
+                self._P,
+                np.ones(n, dtype=bool),
+                self._close_threshold,
+                a,
+                b,
+                self.relinearise_ratio > 0.0,
+            )
 
     def controls(
         self, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None

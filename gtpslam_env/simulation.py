@@ -249,9 +249,29 @@ class Simulation:
         self.done = False
         self.states = sc.initial_states.copy()
         self.recorder.record_states(0, self.states)
+        self._warm_up()
         self._sense()
         self.collision, self.off_road = self.contacts(self.states)
         return sc
+
+    def _warm_up(self) -> None:
+        """Call every compiled kernel of a step once with this episode's arrays (the types of the real
+        calls): the first episode of a process compiles them (or loads them from numba's disk cache) here,
+        so that cost lands at the first reset and never inside an episode; later calls cost microseconds.
+        Draws nothing: the streams are unchanged."""
+        n, s = self.n_vehicles, self.states
+        zeros, active = np.zeros(n), self.active
+        if self._advance_kernel is not None:
+            self._advance_kernel(s, zeros, self._speed, self._dt, self._no_noise, False, active)
+        if self._landmark_kernel is not None:
+            noise = np.zeros((n, self._landmarks.shape[0], 2))
+            self._landmark_kernel(s, self._landmarks, noise, *self._kernel_sensing, active)
+        if self._vehicle_kernel is not None:
+            self._vehicle_kernel(s, self._others, np.zeros((n, n - 1, 2)), *self._kernel_vehicle_sensing, active)
+        if self._collisions_kernel is not None:
+            self._collisions_kernel(s, active, *self._pairs_kernel, VEHICLE_LENGTH, VEHICLE_WIDTH)
+        if self._stage_costs_kernel is not None:
+            self._stage_costs(zeros)
 
     def step(self, controls: np.ndarray) -> StepOutcome:
         """Advance every vehicle by one step with yaw rates ``controls`` ``(N,)`` [rad/s].

@@ -296,6 +296,68 @@ def _summary(values: Sequence[float]) -> dict[str, float]:
     return {"median": float(median), "q1": float(q1), "q3": float(q3), "min": low, "max": high}
 
 
+# a fresh process's first reset and first step of the Gymnasium env (default config: its feedback opponents' one-off
+# equilibrium solve included), then a second reset and step: what the compiled kernels cost before the first episode
+_START_PROBE = """
+import json, time
+import gymnasium as gym
+import gtpslam_env
+from gtpslam_env import jit
+env = gym.make("gtpslam_env/Highway-v0")
+action = env.action_space.sample() * 0
+out = {"kernels": jit.enabled()}
+for name in ("first", "second"):
+    wall, cpu = time.perf_counter(), time.process_time()
+    env.reset(seed=0)
+    env.step(action)
+    out[name] = (time.perf_counter() - wall, time.process_time() - cpu)
+print(json.dumps(out))
+"""
+
+
+def kernel_start_times() -> dict[str, Any]:
+    """What the compiled kernels cost a fresh process before its first episode, in three fresh processes of this
+    tree: with an empty numba cache (``"compile"``: every kernel compiled), again with the cache it left
+    (``"load"``: loaded from disk, what every later process on the machine pays) and with ``GTPSLAM_JIT=0``
+    (``"numpy"``). Each row: the first reset and step ``(wall s, CPU s)`` and the second (``"first"``,
+    ``"second"``). The kernels are compiled (or loaded) at the first reset (the simulator and the feedback drivers
+    call each once there); the ``"numpy"`` row is the rest of that first reset (the opponents' equilibrium solve)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]  # run this tree's package, not an installed one
+    rows: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="gtpslam-numba-cache-") as cache:
+        for name, extra in (("compile", {}), ("load", {}), ("numpy", {"GTPSLAM_JIT": "0"})):
+            env = {**{k: v for k, v in os.environ.items() if k != "GTPSLAM_JIT"}, "NUMBA_CACHE_DIR": cache, **extra}
+            done = subprocess.run(
+                [sys.executable, "-c", _START_PROBE], cwd=root, env=env, capture_output=True, text=True, check=True
+            )
+            rows[name] = json.loads(done.stdout.strip().splitlines()[-1])
+    return rows
+
+
+def print_kernel_start_times(rows: dict[str, Any]) -> None:
+    """Print :func:`kernel_start_times`."""
+    if not rows["compile"]["kernels"]:
+        print("compiled kernels: off (numba not installed or GTPSLAM_JIT=0): nothing to compile")
+        return
+    parts = []
+    labels = {"compile": "empty numba cache (compiles)", "load": "cached (loads)", "numpy": "GTPSLAM_JIT=0"}
+    for name, label in labels.items():
+        wall, cpu = rows[name]["first"]
+        parts.append(f"{label} {wall:.2f} s ({cpu:.2f} CPU-s)")
+    print(
+        "a fresh process's first reset + step (lane-keeping opponents, no equilibrium solve): "
+        + ", ".join(parts)
+        + f"; the second reset + step {rows['load']['second'][0] * 1e3:.1f} ms"
+    )
+
+
 def single_env_comparison(
     rounds: int = 15,
     gym_episodes: int = 2,
@@ -356,6 +418,14 @@ def single_env_comparison(
     return result
 
 
+def _kernels_state() -> str:
+    from gtpslam_env import jit
+
+    if jit.enabled():
+        return f"on (numba {jit.numba.__version__}; compiled or loaded at the first reset, before the timing)"
+    return "off (GTPSLAM_JIT=0 or numba not installed: the NumPy kernels)"
+
+
 def print_single_env_comparison(result: dict[str, Any]) -> None:
     """Print :func:`single_env_comparison`'s rows and ratios."""
     gym_row, like, theirs = result["gym"], result["like"], result["default"]
@@ -387,6 +457,7 @@ def print_single_env_comparison(result: dict[str, Any]) -> None:
             f"(quartiles {wall['q1']:.1f}-{wall['q3']:.1f}, range {wall['min']:.1f}-{wall['max']:.1f}), "
             f"{cpu['median']:.1f}x per CPU-s ({cpu['q1']:.1f}-{cpu['q3']:.1f}, range {cpu['min']:.1f}-{cpu['max']:.1f})"
         )
+    print(f"compiled kernels (the fast extra, numba): {_kernels_state()}")
     print(
         f"one-off per config, not in the timing: equilibrium solve + gains {gym_row['setup_s'] * 1e3:.0f} ms "
         f"(the coupled Riccati recursion alone {gym_row['gains_s'] * 1e3:.1f} ms); "
@@ -449,6 +520,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="other scenarios of the suite (overtaking, merge, dense, ring) for batched rows at the largest "
         "--vector-sizes, each with its own default opponents (default: none)",
     )
+    parser.add_argument(
+        "--kernel-times",
+        action="store_true",
+        help="also time what the compiled kernels cost a fresh process's first reset: compiling (empty numba "
+        "cache), loading the cache, and GTPSLAM_JIT=0, three subprocesses (tens of seconds)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -482,6 +559,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             vectors.append({**row, "scenario": name})
     like, theirs = comparison["like"], comparison["default"]
     print_single_env_comparison(comparison)
+    if args.kernel_times:
+        print_kernel_start_times(kernel_start_times())
     print()
     print("environment speed (one process unless workers are named, no rendering; resets included)")
     print("(steps/s: wall clock; per CPU-s: steps per second of this process's CPU time, what a busy machine hides)")
