@@ -38,6 +38,9 @@ key                        default meaning
 ``collision_penalty``      50.0    ``P_col``, charged at a collision step
 ``off_road_penalty``       50.0    ``P_off``, charged at a step off the road
 ========================== ======= ===============================================
+
+:func:`rewards_loop` is :func:`rewards` written as a loop and :data:`REWARDS_KERNEL` it compiled
+(:mod:`gtpslam_env.jit`, ``None`` without numba): the simulator's hot path; a test holds the two equal.
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from gtpslam_env import jit
 
 REWARD_KEYS = (
     "reward_progress_weight",
@@ -108,3 +113,35 @@ def rewards(
     if np.count_nonzero(off_road):
         r = r - w.off_road * off_road
     return r
+
+
+def rewards_loop(
+    x_before: np.ndarray,
+    x_after: np.ndarray,
+    stage_cost: np.ndarray,
+    collision: np.ndarray,
+    off_road: np.ndarray,
+    step_length: np.ndarray,
+    progress: float,
+    cost: float,
+    cost_scale: float,
+    collision_penalty: float,
+    off_road_penalty: float,
+) -> np.ndarray:
+    """:func:`rewards` as a loop over the vehicles (arrays ``(N,)``, ``step_length`` one per vehicle, the
+    weights as numbers). Compiled as :data:`REWARDS_KERNEL`; its callers keep ``step_length`` and
+    ``cost_scale`` positive (a compiled division by zero raises where NumPy's gives inf)."""
+    n = x_after.shape[0]
+    r = np.empty(n)
+    for i in range(n):
+        r[i] = (x_after[i] - x_before[i]) * (progress / step_length[i]) - cost * (
+            1.0 - cost_scale / (stage_cost[i] + cost_scale)
+        )
+        if collision[i]:
+            r[i] -= collision_penalty
+        if off_road[i]:
+            r[i] -= off_road_penalty
+    return r
+
+
+REWARDS_KERNEL = jit.kernel(rewards_loop)

@@ -25,12 +25,17 @@ drive it through :meth:`Simulation.start` and :meth:`Simulation.step`. The per-s
 kernels of :mod:`gtpslam_env.batch`, which :class:`gtpslam_env.batch.WorldBatch` (the vector env's
 core) calls on ``B`` worlds at once; noise is drawn ``NOISE_CHUNK`` steps at a time (the same numbers).
 
-With the ``fast`` extra (numba, :mod:`gtpslam_env.jit`) one world's motion step, sensing and collision
-test run as compiled loops instead (:data:`gtpslam_env.dynamics.ADVANCE_KERNEL`,
-:data:`gtpslam_env.sensors.LANDMARK_RETURNS_KERNEL` and ``VEHICLE_RETURNS_KERNEL`` and
-:data:`COLLISIONS_KERNEL` here), each held equal to its NumPy kernel by a test and whole episodes
-equal with and without them; the noise is drawn as before, outside the kernels, so every stream
-is unchanged. ``GTPSLAM_JIT=0`` (read at import) turns them off.
+With the ``fast`` extra (numba, :mod:`gtpslam_env.jit`) one world's motion step, sensing, collision
+test, stage costs (of the default game: the straight road without road or close-range terms) and
+rewards run as compiled loops instead (:data:`gtpslam_env.dynamics.ADVANCE_KERNEL`,
+:data:`gtpslam_env.sensors.LANDMARK_RETURNS_KERNEL` and ``VEHICLE_RETURNS_KERNEL``,
+:data:`COLLISIONS_KERNEL` here, :data:`gtpslam_env.game.STRAIGHT_STAGE_COSTS_KERNEL`,
+:data:`gtpslam_env.reward.REWARDS_KERNEL`), each held equal to its NumPy function by a test (to
+1e-12) and whole episodes equal with and without them (to 1e-9); the noise is drawn as before,
+outside the kernels, so every stream is unchanged. Each :meth:`Simulation.start` calls every kernel
+once, so a process compiles them (or loads numba's disk cache) at its first reset, not inside an
+episode. ``GTPSLAM_JIT=0`` (read at import) turns them off; a module attribute set to ``None`` before
+a reset turns one off (what the tests and ``gtpslam speed env --kernel-ablation`` do).
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from gtpslam_env import dynamics, jit, sensors
+from gtpslam_env import dynamics, jit, reward, sensors
 from gtpslam_env import game as game_terms
 from gtpslam_env.batch import (
     NOISE_CHUNK,
@@ -241,6 +246,8 @@ class Simulation:
         # the compiled stage costs cover the default game only: the straight road, no road or close-range terms
         simple = not g.curved and stage_road(g, 0) is None and self._proximity is None
         self._stage_costs_kernel = game_terms.STRAIGHT_STAGE_COSTS_KERNEL if simple else None
+        positive = np.all(self._step_length > 0.0) and self._weights.cost_scale > 0.0  # no division by zero
+        self._rewards_kernel = reward.REWARDS_KERNEL if positive else None
         self._pairs_kernel = (np.ascontiguousarray(self._pairs[0]), np.ascontiguousarray(self._pairs[1]))
         self._edges_array = np.asarray(sc.road_edges, dtype=float)
         self.finish_steps = np.full(n, -1, dtype=np.int64)
@@ -272,6 +279,12 @@ class Simulation:
             self._collisions_kernel(s, active, *self._pairs_kernel, VEHICLE_LENGTH, VEHICLE_WIDTH)
         if self._stage_costs_kernel is not None:
             self._stage_costs(zeros)
+        if self._rewards_kernel is not None:
+            x = s[:, 0] if self._road.kind == "straight" else zeros  # the layouts step() passes
+            flags = np.zeros(n, dtype=bool)
+            w = self._weights
+            self._rewards_kernel(x, x, zeros, flags, flags, self._step_length, w.progress, w.cost, w.cost_scale,
+                                 w.collision, w.off_road)  # fmt: skip
 
     def step(self, controls: np.ndarray) -> StepOutcome:
         """Advance every vehicle by one step with yaw rates ``controls`` ``(N,)`` [rad/s].
@@ -323,9 +336,25 @@ class Simulation:
             x_after = new[:, 0]
         else:  # the distance gained along the road's reference line
             x_after, x_before = self._road.progress(states_before, new), np.zeros(self.n_vehicles)
-        step_rewards = rewards(
-            x_before, x_after, costs, self.collision, self.off_road, self._step_length, self._weights
-        )
+        if self._rewards_kernel is not None:
+            w = self._weights
+            step_rewards = self._rewards_kernel(
+                x_before,
+                x_after,
+                costs,
+                self.collision,
+                self.off_road,
+                self._step_length,
+                w.progress,
+                w.cost,
+                w.cost_scale,
+                w.collision,
+                w.off_road,
+            )
+        else:
+            step_rewards = rewards(
+                x_before, x_after, costs, self.collision, self.off_road, self._step_length, self._weights
+            )
         on_collision, on_off_road = self._terminate
         if on_collision and on_off_road:
             terminated = self.collision | self.off_road

@@ -4,7 +4,7 @@ B = 1, 64, 1024.
 
     python -m gtpslam_env speed env [--rounds 15] [--gym-episodes 3] [--highway-steps 40] [--default-steps 10]
         [--episodes 20] [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
-        [--vector-workers 1 2] [--vector-scenarios overtaking merge dense ring]
+        [--vector-workers 1 2] [--vector-scenarios overtaking merge dense ring] [--kernel-times] [--kernel-ablation 8]
 
 - The Gymnasium env against highway-fast-v0 (:func:`single_env_comparison`): ``--rounds`` rounds, each timing in
   turn ``--gym-episodes`` episodes of the Gymnasium env, ``--highway-steps`` steps of highway-fast-v0 like for like
@@ -358,6 +358,90 @@ def print_kernel_start_times(rows: dict[str, Any]) -> None:
     )
 
 
+# the single env's compiled kernels: (label, module, attribute); each attribute None is that kernel's NumPy path
+SINGLE_ENV_KERNELS = (
+    ("motion step", "gtpslam_env.dynamics", "ADVANCE_KERNEL"),
+    ("landmark returns", "gtpslam_env.sensors", "LANDMARK_RETURNS_KERNEL"),
+    ("inter-vehicle returns", "gtpslam_env.sensors", "VEHICLE_RETURNS_KERNEL"),
+    ("collisions", "gtpslam_env.simulation", "COLLISIONS_KERNEL"),
+    ("stage costs", "gtpslam_env.game", "STRAIGHT_STAGE_COSTS_KERNEL"),
+    ("rewards", "gtpslam_env.reward", "REWARDS_KERNEL"),
+    ("feedback opponents' law", "agents.feedback", "WORLD_CONTROLS_KERNEL"),
+)
+
+
+def kernel_ablation(rounds: int = 8, episodes: int = 2, seed: int = 0) -> dict[str, Any]:
+    """What each compiled kernel buys the Gymnasium env: CPU µs per step (default config, lane-keeping ego, resets
+    included) with every kernel, with none (the NumPy kernels, as ``GTPSLAM_JIT=0``) and with each one alone
+    switched off, interleaved in one process (``rounds`` rounds of ``episodes`` episodes per variant, the same seeds
+    for every variant of a round). Returns each variant's per-round figures and median (``"variants"``) and each
+    kernel's saving, the median over rounds of (its variant − all kernels) (``"saved"``). Empty without numba."""
+    import importlib
+
+    import gymnasium as gym
+
+    import gtpslam_env  # noqa: F401  (registers the ids)
+    from agents import LaneKeepingAgent
+
+    slots = [(label, importlib.import_module(module), name) for label, module, name in SINGLE_ENV_KERNELS]
+    compiled = {label: getattr(module, name) for label, module, name in slots}
+    if any(kernel is None for kernel in compiled.values()):
+        return {"variants": {}, "saved": {}}
+
+    def use(off: set[str]) -> None:
+        for label, module, name in slots:
+            setattr(module, name, None if label in off else compiled[label])
+
+    env = gym.make("gtpslam_env/Highway-v0")
+    env.reset(seed=seed)  # the config's one-off equilibrium solve and the kernels' compile or load
+
+    def run(first_seed: int) -> float:
+        steps, cpu = 0, time.process_time()
+        for episode in range(episodes):
+            observation, _ = env.reset(seed=first_seed + episode)
+            ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
+            done = False
+            while not done:
+                observation, _, terminated, truncated, _ = env.step(ego(observation))
+                steps += 1
+                done = terminated or truncated
+        return (time.process_time() - cpu) / steps * 1e6
+
+    variants = {"all kernels": set(), "no kernels": set(compiled)} | {f"without {label}": {label} for label in compiled}
+    figures: dict[str, list[float]] = {name: [] for name in variants}
+    try:
+        for r in range(rounds):
+            for name, off in variants.items():
+                use(off)
+                figures[name].append(run(seed + 1 + r * episodes))
+    finally:
+        use(set())
+        env.close()
+    base = figures["all kernels"]
+    saved = {
+        label: float(np.median([a - b for a, b in zip(figures[f"without {label}"], base, strict=True)]))
+        for label in compiled
+    }
+    saved["all"] = float(np.median([a - b for a, b in zip(figures["no kernels"], base, strict=True)]))
+    return {"variants": {n: {"rounds": f, "median": float(np.median(f))} for n, f in figures.items()}, "saved": saved}
+
+
+def print_kernel_ablation(result: dict[str, Any]) -> None:
+    """Print :func:`kernel_ablation`."""
+    if not result["variants"]:
+        print("compiled kernels: off (numba not installed or GTPSLAM_JIT=0): no ablation")
+        return
+    v = result["variants"]
+    print(
+        f"what each compiled kernel buys (Highway-v0, CPU us per step, median of {len(v['all kernels']['rounds'])} "
+        f"interleaved rounds): all kernels {v['all kernels']['median']:.0f}, none {v['no kernels']['median']:.0f} "
+        f"(saves {result['saved']['all']:.0f})"
+    )
+    for label, saved in result["saved"].items():
+        if label != "all":
+            print(f"  {label:<28} saves {saved:>6.1f} us a step (alone off: {v[f'without {label}']['median']:.0f})")
+
+
 def single_env_comparison(
     rounds: int = 15,
     gym_episodes: int = 2,
@@ -526,6 +610,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="also time what the compiled kernels cost a fresh process's first reset: compiling (empty numba "
         "cache), loading the cache, and GTPSLAM_JIT=0, three subprocesses (tens of seconds)",
     )
+    parser.add_argument(
+        "--kernel-ablation",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="also time the Gymnasium env with every compiled kernel, none, and each alone off, interleaved in "
+        "ROUNDS rounds of 2 episodes (default 0: skip)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -561,6 +653,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print_single_env_comparison(comparison)
     if args.kernel_times:
         print_kernel_start_times(kernel_start_times())
+    if args.kernel_ablation > 0:
+        print_kernel_ablation(kernel_ablation(args.kernel_ablation, 2, args.seed))
     print()
     print("environment speed (one process unless workers are named, no rendering; resets included)")
     print("(steps/s: wall clock; per CPU-s: steps per second of this process's CPU time, what a busy machine hides)")

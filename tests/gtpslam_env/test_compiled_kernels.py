@@ -18,7 +18,7 @@ import pytest
 import agents.feedback
 import gtpslam_env  # noqa: F401  (registers the ids)
 from agents import LaneKeepingAgent
-from gtpslam_env import batch, dynamics, game, jit, sensors, simulation
+from gtpslam_env import batch, dynamics, game, jit, reward, sensors, simulation
 from tests.helpers import assert_close, run_parallel
 
 KERNELS = [
@@ -28,6 +28,7 @@ KERNELS = [
     (simulation, "COLLISIONS_KERNEL"),
     (game, "STRAIGHT_STAGE_COSTS_KERNEL"),
     (agents.feedback, "WORLD_CONTROLS_KERNEL"),
+    (reward, "REWARDS_KERNEL"),
 ]
 compiled = pytest.mark.skipif(not jit.enabled(), reason="numba (the fast extra) is not installed or GTPSLAM_JIT=0")
 
@@ -219,6 +220,27 @@ def test_straight_stage_costs_loop_is_stage_costs_at(sigma_interaction):
             assert np.array_equal(np.isnan(got), ~active)
             if np.all(active):
                 np.testing.assert_allclose(got, want_all, rtol=1e-14, atol=1e-12)
+
+
+def test_rewards_loop_is_rewards():
+    rng = np.random.default_rng(7)
+    weights = reward.RewardWeights(progress=1.3, cost=0.5, cost_scale=10.0, collision=50.0, off_road=20.0)
+    for form in _forms(reward.rewards_loop, reward.REWARDS_KERNEL):
+        for trial in range(60):
+            n = int(rng.integers(1, 7))
+            x_before = rng.uniform(0, 900, n)
+            x_after = x_before + rng.uniform(-2, 8, n)
+            costs = rng.exponential(20.0, n)
+            if trial % 3 == 0:  # finished vehicles' NaN costs, an infinite cost (1/0 interaction)
+                costs[0] = np.nan if trial % 2 else np.inf
+            collision, off_road = rng.random(n) < 0.3, rng.random(n) < 0.3
+            if trial % 4 == 0:
+                collision[:], off_road[:] = False, False
+            step_length = rng.uniform(4, 7, n)
+            want = reward.rewards(x_before, x_after, costs, collision, off_road, step_length, weights)
+            got = form(x_before, x_after, costs, collision, off_road, step_length, weights.progress, weights.cost,
+                       weights.cost_scale, weights.collision, weights.off_road)  # fmt: skip
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
 # --- whole episodes with and without the kernels -------------------------------------------
