@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from gtpslam_env.speed.env import _summary, main, single_env_comparison
+from gtpslam_env import jit
+from gtpslam_env.speed.env import SINGLE_ENV_KERNELS, _summary, kernel_ablation, main, single_env_comparison
 
 
 def test_summary_gives_median_quartiles_and_range():
@@ -36,3 +37,20 @@ def test_comparison_interleaves_rounds_and_counts_every_step():
     # with two rounds, each round's ratio is the smallest or the largest
     wall = result["ratios"]["like_wall"]
     assert result["rounds"][0]["gym"][0] / result["rounds"][0]["like"][0] in {wall["min"], wall["max"]}
+
+
+@pytest.mark.slow
+def test_kernel_ablation_times_every_variant_and_restores_the_kernels():
+    import importlib
+
+    if not jit.enabled():
+        assert kernel_ablation(rounds=1, episodes=1) == {"variants": {}, "saved": {}}
+        return
+    before = {name: getattr(importlib.import_module(module), name) for _, module, name in SINGLE_ENV_KERNELS}
+    result = kernel_ablation(rounds=2, episodes=1)
+    labels = [label for label, _, _ in SINGLE_ENV_KERNELS]
+    assert set(result["variants"]) == {"all kernels", "no kernels"} | {f"without {label}" for label in labels}
+    assert all(len(v["rounds"]) == 2 and v["median"] > 0 for v in result["variants"].values())
+    assert set(result["saved"]) == {*labels, "all"}
+    after = {name: getattr(importlib.import_module(module), name) for _, module, name in SINGLE_ENV_KERNELS}
+    assert after == before and all(kernel is not None for kernel in after.values())
