@@ -352,7 +352,7 @@ def print_kernel_start_times(rows: dict[str, Any]) -> None:
         wall, cpu = rows[name]["first"]
         parts.append(f"{label} {wall:.2f} s ({cpu:.2f} CPU-s)")
     print(
-        "a fresh process's first reset + step (lane-keeping opponents, no equilibrium solve): "
+        "a fresh process's first reset + step (default config, its one-off equilibrium solve in each row): "
         + ", ".join(parts)
         + f"; the second reset + step {rows['load']['second'][0] * 1e3:.1f} ms"
     )
