@@ -291,6 +291,18 @@ def test_episodes_with_and_without_the_kernels_agree(config, numpy_kernels):
 
 
 @compiled
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["ring", "merge", "overtaking"])
+def test_suite_episodes_with_and_without_the_kernels_agree(scenario, numpy_kernels):
+    # the curved road (its stage costs take the NumPy function, its progress the rewards kernel), the
+    # on-ramp's lane end, eight vehicles; lane-keeping opponents (no equilibrium solve)
+    config = {"scenario": scenario, "opponent": "lane-keeping"}
+    with_kernels = _gym_episode(config, 3)
+    numpy_kernels()
+    assert_close(with_kernels, _gym_episode(config, 3), atol=1e-9)
+
+
+@compiled
 def test_parallel_episode_with_and_without_the_kernels_agree(numpy_kernels):
     with_kernels = run_parallel(seed=5, drivers="random")
     numpy_kernels()
