@@ -30,11 +30,11 @@ so that with no deviation the strategies ``u_k^i = ū_k^i − P_k^i δx_k`` repr
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gtpslam_env import dynamics
+from gtpslam_env import dynamics, jit
 from gtpslam_env import game as game_terms
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, stage_proximity
@@ -349,6 +349,10 @@ def feedback_nash_gains_batch(
     drivers' one iLQGames step: the same numbers, without storing the value Hessians of every stage.
     """
     start = time.perf_counter()
+    if _riccati_kernel is not None and not exact_condition:
+        gains = _compiled_gains(lq, affine, terminal, max_condition, every_stage)
+        if gains is not None:
+            return replace(gains, wall_time=time.perf_counter() - start)
     m, n_players, k_max = lq.R.shape
     n = lq.A.shape[-1]
     idx = np.arange(n_players)
@@ -499,3 +503,233 @@ def _regularised_solve(
     )
     exc.world = world
     raise exc
+
+
+def _compiled_gains(
+    lq: LQGame,
+    affine: bool,
+    terminal: tuple[np.ndarray, np.ndarray] | None,
+    max_condition: float,
+    every_stage: bool,
+) -> FeedbackGains | None:
+    """:func:`feedback_nash_gains_batch` (``exact_condition=False``) by the compiled kernel
+    :func:`_riccati_loops`, or ``None`` where a game needs what only the NumPy path does (a condition
+    bound above ``max_condition``, so the exact condition number and maybe regularisation; a singular or
+    non-finite system; a non-finite value Hessian): the caller then runs the NumPy path on the whole batch,
+    which gives the same numbers, regularisation and errors as without the kernel."""
+    m, n_players, k_max = lq.R.shape
+    n = lq.A.shape[-1]
+    if affine and (lq.q is None or lq.r is None):
+        raise ValueError("affine=True needs the gradients lq.q and lq.r")
+    if terminal is not None:
+        Z0 = np.ascontiguousarray(terminal[0], dtype=float)
+        zeta0 = np.ascontiguousarray(terminal[1], dtype=float)
+    else:
+        Z0 = np.ascontiguousarray(lq.Q[:, :, k_max])
+        zeta0 = np.ascontiguousarray(lq.q[:, :, k_max]) if affine else np.zeros((m, n_players, n))
+    q = lq.q if affine else np.zeros((1, 1, 1, 1))
+    r = lq.r if affine else np.zeros((1, 1, 1))
+    stages = k_max if every_stage else 1
+    P = np.empty((m, stages, n_players, n))
+    Z = np.empty((m, n_players, stages + every_stage, n, n))
+    zeta = np.zeros((m, n_players, stages + every_stage, n))
+    alpha = np.zeros((m, k_max, n_players))
+    worst = np.zeros(m)
+    ok = _riccati_kernel(
+        lq.A, lq.B, lq.Q, lq.R, q, r, Z0, zeta0, affine, every_stage, max_condition, P, Z, zeta, alpha, worst
+    )
+    if not ok:
+        return None
+    empty = tuple(() for _ in range(m))
+    return FeedbackGains(
+        P=P, Z=Z, alpha=alpha, zeta=zeta, regularised=empty, mu=empty, max_condition=worst, wall_time=0.0
+    )
+
+
+def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_condition, P, Z, zeta, alpha, worst):
+    """The coupled Riccati recursion of :func:`feedback_nash_gains_batch` (``exact_condition=False``) as
+    plain loops, world by world (numba compiles it: :data:`_riccati_kernel`). Writes ``P`` ``(M, S, N, n)``,
+    ``Z`` ``(M, N, S', n, n)``, ``zeta`` ``(M, N, S', n)``, ``alpha`` ``(M, K, N)`` and ``worst`` ``(M,)``
+    (``S`` = ``K`` or 1, ``S'`` = ``S + every_stage``); returns ``False``, leaving the outputs partial, as
+    soon as a game needs the NumPy path (see :func:`_compiled_gains`). Each step's coupled system is
+    inverted by Gauss-Jordan elimination with partial pivoting, its condition bounded by ``‖S‖_F ‖S⁻¹‖_F``;
+    ``F_kᵀ Z_{k+1}^i F_k`` is symmetrised as in the NumPy path.
+    """
+    m, n_players, k_max = R.shape
+    n = A.shape[-1]
+    S = np.empty((n_players, n_players))
+    work = np.empty((n_players, 2 * n_players))
+    rhs = np.empty((n_players, n + 1))
+    Pk = np.empty((n_players, n + 1))
+    BZ = np.empty((n_players, n))
+    Ak = np.empty((n, n))
+    Bt = np.empty((n_players, n))  # B_k transposed: row j is B_k^j
+    F = np.empty((n, n))
+    beta = np.empty(n)
+    W = np.empty((n, n))  # Z_{k+1}^i F_k
+    zb = np.empty(n)  # Z_{k+1}^i β_k
+    T = np.empty((n, n))  # F_kᵀ Z_{k+1}^i F_k
+    znew = np.empty(n)
+    Zc = np.empty((n_players, n, n))  # Z_{k+1}, then Z_k
+    zc = np.empty((n_players, n))  # ζ_{k+1}, then ζ_k
+    for w in range(m):
+        for i in range(n_players):
+            for a in range(n):
+                zc[i, a] = zeta0[w, i, a]
+                for b in range(n):
+                    Zc[i, a, b] = Z0[w, i, a, b]
+        if every_stage:
+            for i in range(n_players):
+                for a in range(n):
+                    zeta[w, i, k_max, a] = zc[i, a]
+                    for b in range(n):
+                        Z[w, i, k_max, a, b] = Zc[i, a, b]
+        cond_max = 0.0
+        for k in range(k_max - 1, -1, -1):
+            for a in range(n):
+                for b in range(n):
+                    Ak[a, b] = A[w, k, a, b]
+                for j in range(n_players):
+                    Bt[j, a] = B[w, k, a, j]
+            # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j (+ R_k^i on the diagonal), rhs = [B_k^iᵀ Z_{k+1}^i A_k | B_k^iᵀ ζ + r]
+            for i in range(n_players):
+                for c in range(n):
+                    BZ[i, c] = 0.0
+                for a in range(n):
+                    ba = Bt[i, a]
+                    if ba != 0.0:
+                        for c in range(n):
+                            BZ[i, c] += ba * Zc[i, a, c]
+                for j in range(n_players):
+                    acc = 0.0
+                    for c in range(n):
+                        acc += BZ[i, c] * Bt[j, c]
+                    S[i, j] = acc
+                S[i, i] += R[w, i, k]
+                for b in range(n):
+                    rhs[i, b] = 0.0
+                for c in range(n):
+                    bz = BZ[i, c]
+                    for b in range(n):
+                        rhs[i, b] += bz * Ak[c, b]
+                if affine:
+                    acc = 0.0
+                    for a in range(n):
+                        acc += Bt[i, a] * zc[i, a]
+                    rhs[i, n] = acc + r[w, i, k]
+                else:
+                    rhs[i, n] = 0.0
+            # S⁻¹ by Gauss-Jordan elimination with partial pivoting on [S | I]
+            norm_s = 0.0
+            for i in range(n_players):
+                for j in range(n_players):
+                    if not np.isfinite(S[i, j]):
+                        return False
+                    norm_s += S[i, j] * S[i, j]
+                    work[i, j] = S[i, j]
+                    work[i, n_players + j] = 1.0 if i == j else 0.0
+            for col in range(n_players):
+                pivot = col
+                for i in range(col + 1, n_players):
+                    if abs(work[i, col]) > abs(work[pivot, col]):
+                        pivot = i
+                if work[pivot, col] == 0.0:
+                    return False
+                if pivot != col:
+                    for j in range(2 * n_players):
+                        tmp = work[col, j]
+                        work[col, j] = work[pivot, j]
+                        work[pivot, j] = tmp
+                inv_p = 1.0 / work[col, col]
+                for j in range(2 * n_players):
+                    work[col, j] *= inv_p
+                for i in range(n_players):
+                    if i != col:
+                        f = work[i, col]
+                        if f != 0.0:
+                            for j in range(2 * n_players):
+                                work[i, j] -= f * work[col, j]
+            norm_inv = 0.0
+            for i in range(n_players):
+                for j in range(n_players):
+                    norm_inv += work[i, n_players + j] * work[i, n_players + j]
+            cond = np.sqrt(norm_s * norm_inv)
+            if not cond <= max_condition:
+                return False  # the NumPy path takes the exact condition number and may regularise
+            if cond > cond_max:
+                cond_max = cond
+            for i in range(n_players):
+                for b in range(n + 1):
+                    Pk[i, b] = 0.0
+                for j in range(n_players):
+                    s_inv = work[i, n_players + j]
+                    for b in range(n + 1):
+                        Pk[i, b] += s_inv * rhs[j, b]
+            # F_k = A_k − Σ_j B_k^j P_k^j, β_k = −Σ_j B_k^j α_k^j
+            for a in range(n):
+                for b in range(n):
+                    F[a, b] = Ak[a, b]
+                beta[a] = 0.0
+            for j in range(n_players):
+                for a in range(n):
+                    bj = Bt[j, a]
+                    if bj != 0.0:
+                        for b in range(n):
+                            F[a, b] -= bj * Pk[j, b]
+                        beta[a] -= bj * Pk[j, n]
+            for i in range(n_players):
+                # W = Z_{k+1}^i F_k, zb = Z_{k+1}^i β_k
+                for a in range(n):
+                    for b in range(n):
+                        W[a, b] = 0.0
+                    acc = 0.0
+                    for c in range(n):
+                        z = Zc[i, a, c]
+                        for b in range(n):
+                            W[a, b] += z * F[c, b]
+                        acc += z * beta[c]
+                    zb[a] = acc
+                if affine:
+                    # ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i
+                    g = R[w, i, k] * Pk[i, n] - r[w, i, k]
+                    for b in range(n):
+                        znew[b] = Pk[i, b] * g + q[w, i, k, b]
+                    for c in range(n):
+                        v = zc[i, c] + zb[c]
+                        for b in range(n):
+                            znew[b] += v * F[c, b]
+                    for b in range(n):
+                        zc[i, b] = znew[b]
+                # Z_k^i = F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i + Q_k^i, symmetrised
+                for a in range(n):
+                    for b in range(n):
+                        T[a, b] = 0.0
+                for c in range(n):  # the whole product: rectangular inner loops vectorise, a triangle's do not
+                    for a in range(n):
+                        f = F[c, a]
+                        for b in range(n):
+                            T[a, b] += f * W[c, b]
+                rk = R[w, i, k]
+                for a in range(n):
+                    pa = rk * Pk[i, a]
+                    for b in range(a, n):
+                        v = 0.5 * (T[a, b] + T[b, a]) + pa * Pk[i, b]
+                        Zc[i, a, b] = v + Q[w, i, k, a, b]
+                        Zc[i, b, a] = v + Q[w, i, k, b, a]
+                        if not (np.isfinite(Zc[i, a, b]) and np.isfinite(Zc[i, b, a])):
+                            return False
+            for i in range(n_players):
+                alpha[w, k, i] = Pk[i, n]
+            if every_stage or k == 0:
+                s = k if every_stage else 0
+                for i in range(n_players):
+                    for b in range(n):
+                        P[w, s, i, b] = Pk[i, b]
+                        zeta[w, i, s, b] = zc[i, b] if affine else 0.0
+                        for a in range(n):
+                            Z[w, i, s, a, b] = Zc[i, a, b]
+        worst[w] = cond_max
+    return True
+
+
+_riccati_kernel = jit.kernel(_riccati_loops)

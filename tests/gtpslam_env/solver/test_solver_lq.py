@@ -13,6 +13,7 @@ from gtpslam_env.solver import (
     feedback_nash_gains,
     lq_approximation,
 )
+from gtpslam_env.solver import lq as lq_module
 
 
 def lqr_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -223,3 +224,88 @@ def test_first_stage_only_gains_are_the_same_numbers(highway_lq):
             np.testing.assert_array_equal(first.zeta[:, :, 0], full.zeta[:, :, 0])
             np.testing.assert_array_equal(first.alpha, full.alpha)
             assert first.regularised == full.regularised
+
+
+# --- the compiled Riccati recursion (gtpslam_env.jit; the NumPy path stays the reference) ---
+
+needs_kernel = pytest.mark.skipif(lq_module._riccati_kernel is None, reason="numba not installed or GTPSLAM_JIT=0")
+
+
+def numpy_gains(monkeypatch, lq: LQGame, **options):
+    """:func:`feedback_nash_gains_batch` on its NumPy path (the kernel switched off for this call)."""
+    with monkeypatch.context() as patch:
+        patch.setattr(lq_module, "_riccati_kernel", None)
+        return lq_module.feedback_nash_gains_batch(lq, **options)
+
+
+def assert_same_gains(a, b, rtol: float = 1e-12) -> None:
+    """Every field of two :class:`FeedbackGains` equal to ``rtol`` of each array's largest entry."""
+    for field in ("P", "Z", "alpha", "zeta", "max_condition"):
+        x, y = getattr(a, field), getattr(b, field)
+        assert x.shape == y.shape, field
+        np.testing.assert_allclose(x, y, rtol=0, atol=rtol * max(np.abs(y).max(), 1e-300), err_msg=field)
+    assert a.regularised == b.regularised and a.mu == b.mu
+
+
+def stacked(*games: LQGame) -> LQGame:
+    return LQGame(**{f: np.stack([getattr(g, f) for g in games]) for f in vars(games[0])})
+
+
+@needs_kernel
+def test_compiled_recursion_is_the_numpy_recursion(monkeypatch, highway_lq):
+    """The kernel (``exact_condition=False``, the re-linearised drivers' path) gives the NumPy path's gains,
+    value Hessians, affine terms and condition bounds to 1e-12 of each array's scale (measured 2e-15), on the
+    default scenario's LQ game (three variants stacked) and random games, whole and first stage only."""
+    lq = highway_lq
+    highway = stacked(
+        lq, LQGame(**{**vars(lq), "Q": lq.Q * 2.0, "q": lq.q * 0.5}), LQGame(**{**vars(lq), "R": lq.R * 3.0})
+    )
+    rand = stacked(*(random_lq_game(n_players=3, n=4, k_max=15, seed=s) for s in range(3)))
+    for games in (highway, rand):
+        for affine in (False, True):
+            for every_stage in (True, False):
+                options = {"affine": affine, "exact_condition": False, "every_stage": every_stage}
+                compiled = lq_module.feedback_nash_gains_batch(games, **options)
+                assert_same_gains(compiled, numpy_gains(monkeypatch, games, **options))
+    terminal = (highway.Q[:, :, 5] * 1.5, highway.q[:, :, 5])  # a terminal value function, as the windows use
+    options = {"affine": True, "exact_condition": False, "terminal": terminal}
+    compiled = lq_module.feedback_nash_gains_batch(highway, **options)
+    assert_same_gains(compiled, numpy_gains(monkeypatch, highway, **options))
+
+
+def test_riccati_loops_are_the_numpy_recursion(monkeypatch):
+    """The kernel's source run as plain Python (what numba compiles; also where numba is missing) on a small
+    random game equals the NumPy path to 1e-12."""
+    games = stacked(*(random_lq_game(n_players=2, n=3, k_max=4, seed=s) for s in range(2)))
+    monkeypatch.setattr(lq_module, "_riccati_kernel", lq_module._riccati_loops)
+    plain = lq_module.feedback_nash_gains_batch(games, affine=True, exact_condition=False)
+    assert_same_gains(plain, numpy_gains(monkeypatch, games, affine=True, exact_condition=False))
+
+
+@needs_kernel
+def test_compiled_recursion_leaves_ill_conditioned_and_singular_steps_to_numpy(monkeypatch):
+    """A game whose coupled system needs regularising (or is singular) sends the whole batch to the NumPy
+    path: the same regularised steps and μ's, and the same error naming the step and the world."""
+    well = random_lq_game(seed=0)
+    lq = random_lq_game(seed=1)
+    B = lq.B.copy()
+    B[7, :, 1] = B[7, :, 0]
+    R = lq.R.copy()
+    R[:, 7] = 0.0
+    ill = LQGame(lq.A, B, lq.Q, R, lq.states, lq.controls, lq.q, lq.r)
+    games = stacked(well, ill)
+    options = {"affine": True, "exact_condition": False}
+    compiled = lq_module.feedback_nash_gains_batch(games, **options)
+    assert 7 in compiled.regularised[1] and compiled.regularised[0] == ()
+    assert_same_gains(compiled, numpy_gains(monkeypatch, games, **options), rtol=0.0)
+    singular = random_lq_game(seed=2)
+    Q = np.zeros_like(singular.Q)
+    R = singular.R.copy()
+    R[:, 12] = 0.0
+    Q[:, 13:] = 0.0
+    games = stacked(
+        well, LQGame(singular.A, singular.B, Q, R, singular.states, singular.controls, singular.q, singular.r)
+    )
+    with pytest.raises(SingularRiccatiError, match="step 12: .*singular") as caught:
+        lq_module.feedback_nash_gains_batch(games, **options)
+    assert caught.value.world == 1
