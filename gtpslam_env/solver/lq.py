@@ -240,12 +240,23 @@ def lq_approximation_batch(
                 )
             )
     blocks = []  # (i, j, ∂r/∂x_i, ∂r/∂x_j, r) of every term and pair; a pair's term is in both players' objectives
+    blocks_by_term = []
     for residual_of, jacobians_of in pair_terms:
+        blocks_by_term.append([])
         for i in range(n_players):
             for j in range(i + 1, n_players):
                 hi, hj = jacobians_of(states[:, i], states[:, j], i, j)
-                blocks.append((i, j, hi, hj, residual_of(states[:, i], states[:, j], i, j)))
-    if blocks:
+                blocks_by_term[-1].append((i, j, hi, hj, residual_of(states[:, i], states[:, j], i, j)))
+        blocks.extend(blocks_by_term[-1])
+    if blocks and _pair_terms_kernel is not None:
+        Q = np.zeros((k_max + 1, m, n_players, n, n))  # step-major, as below
+        q = np.zeros((k_max + 1, m, n_players, n))
+        for terms in blocks_by_term:  # one call per kind of term, its pairs stacked
+            pairs = np.array([(i, j) for i, j, _, _, _ in terms], dtype=np.int64)
+            stack = [np.stack([term[c] for term in terms]) for c in (2, 3, 4)]
+            _pair_terms_kernel(pairs, *stack, Q, q)
+        Q, q = Q.transpose(1, 2, 0, 3, 4), q.transpose(1, 2, 0, 3)
+    elif blocks:
         # every player's pairwise rows stacked (the same count for each), zero-padded to the joint state:
         # Jᵀ (M, N, K+1, n, D), so that the Gauss-Newton Hessians of all players are one matrix product
         rows = sum(hi.shape[-2] for i, j, hi, _, _ in blocks if 0 in (i, j))
@@ -277,6 +288,47 @@ def lq_approximation_batch(
     R = j_control**2
     r = j_control * game_terms.control_residual(controls, sigma_control, control_ref)[..., 0]
     return LQGame(A=A, B=B, Q=Q, R=R, states=states, controls=controls, q=q, r=r)
+
+
+def _pair_terms_loops(pairs, hi, hj, residual, Q, q):
+    """Add pairwise terms' Gauss-Newton blocks to both players' ``Q`` ``(K+1, M, N, n, n)`` and ``q``
+    ``(K+1, M, N, n)`` (step-major): for each pair ``(i, j)`` of ``pairs`` ``(P, 2)``, ``JᵀJ`` and ``Jᵀr`` of
+    the rows ``J = [∂r/∂x_i  ∂r/∂x_j]`` (``hi``, ``hj`` ``(P, M, K+1, d, 3)``, ``residual`` ``(P, M, K+1, d)``),
+    which touch only the two players' own 3 × 3 blocks. Plain loops that numba compiles
+    (:data:`_pair_terms_kernel`): the zero-padded matrix product of :func:`lq_approximation_batch`'s NumPy
+    path without the zeros (the same sums, in another order)."""
+    n_pairs, m, k1, d = residual.shape
+    for p in range(n_pairs):
+        oi, oj = 3 * pairs[p, 0], 3 * pairs[p, 1]
+        for k in range(k1):
+            for w in range(m):
+                for a in range(3):
+                    gi = 0.0
+                    gj = 0.0
+                    for row in range(d):
+                        gi += hi[p, w, k, row, a] * residual[p, w, k, row]
+                        gj += hj[p, w, k, row, a] * residual[p, w, k, row]
+                    for c in range(2):
+                        player = pairs[p, c]
+                        q[k, w, player, oi + a] += gi
+                        q[k, w, player, oj + a] += gj
+                    for b in range(3):
+                        ii = 0.0
+                        ij = 0.0
+                        jj = 0.0
+                        for row in range(d):
+                            ii += hi[p, w, k, row, a] * hi[p, w, k, row, b]
+                            ij += hi[p, w, k, row, a] * hj[p, w, k, row, b]
+                            jj += hj[p, w, k, row, a] * hj[p, w, k, row, b]
+                        for c in range(2):
+                            player = pairs[p, c]
+                            Q[k, w, player, oi + a, oi + b] += ii
+                            Q[k, w, player, oi + a, oj + b] += ij
+                            Q[k, w, player, oj + b, oi + a] += ij
+                            Q[k, w, player, oj + a, oj + b] += jj
+
+
+_pair_terms_kernel = jit.kernel(_pair_terms_loops)
 
 
 def feedback_nash_gains(
@@ -527,17 +579,20 @@ def _compiled_gains(
     else:
         Z0 = np.ascontiguousarray(lq.Q[:, :, k_max])
         zeta0 = np.ascontiguousarray(lq.q[:, :, k_max]) if affine else np.zeros((m, n_players, n))
-    q = lq.q if affine else np.zeros((1, 1, 1, 1))
-    r = lq.r if affine else np.zeros((1, 1, 1))
+    # step-major and contiguous (no copies for what lq_approximation_batch gives): one compiled signature
+    A = np.ascontiguousarray(lq.A.transpose(1, 0, 2, 3))
+    B = np.ascontiguousarray(lq.B.transpose(1, 0, 2, 3))
+    Q = np.ascontiguousarray(lq.Q.transpose(2, 0, 1, 3, 4))
+    R = np.ascontiguousarray(lq.R, dtype=float)
+    q = np.ascontiguousarray(lq.q.transpose(2, 0, 1, 3)) if affine else np.zeros((1, 1, 1, 1))
+    r = np.ascontiguousarray(lq.r, dtype=float) if affine else np.zeros((1, 1, 1))
     stages = k_max if every_stage else 1
     P = np.empty((m, stages, n_players, n))
     Z = np.empty((m, n_players, stages + every_stage, n, n))
     zeta = np.zeros((m, n_players, stages + every_stage, n))
     alpha = np.zeros((m, k_max, n_players))
     worst = np.zeros(m)
-    ok = _riccati_kernel(
-        lq.A, lq.B, lq.Q, lq.R, q, r, Z0, zeta0, affine, every_stage, max_condition, P, Z, zeta, alpha, worst
-    )
+    ok = _riccati_kernel(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_condition, P, Z, zeta, alpha, worst)
     if not ok:
         return None
     empty = tuple(() for _ in range(m))
@@ -548,7 +603,9 @@ def _compiled_gains(
 
 def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_condition, P, Z, zeta, alpha, worst):
     """The coupled Riccati recursion of :func:`feedback_nash_gains_batch` (``exact_condition=False``) as
-    plain loops, world by world (numba compiles it: :data:`_riccati_kernel`). Writes ``P`` ``(M, S, N, n)``,
+    plain loops, world by world (numba compiles it: :data:`_riccati_kernel`), on step-major ``A`` ``(K, M, n, n)``,
+    ``B`` ``(K, M, n, N)``, ``Q`` ``(K+1, M, N, n, n)``, ``q`` ``(K+1, M, N, n)`` and ``R``, ``r`` ``(M, N, K)``.
+    Writes ``P`` ``(M, S, N, n)``,
     ``Z`` ``(M, N, S', n, n)``, ``zeta`` ``(M, N, S', n)``, ``alpha`` ``(M, K, N)`` and ``worst`` ``(M,)``
     (``S`` = ``K`` or 1, ``S'`` = ``S + every_stage``); returns ``False``, leaving the outputs partial, as
     soon as a game needs the NumPy path (see :func:`_compiled_gains`). Each step's coupled system is
@@ -588,9 +645,9 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
         for k in range(k_max - 1, -1, -1):
             for a in range(n):
                 for b in range(n):
-                    Ak[a, b] = A[w, k, a, b]
+                    Ak[a, b] = A[k, w, a, b]
                 for j in range(n_players):
-                    Bt[j, a] = B[w, k, a, j]
+                    Bt[j, a] = B[k, w, a, j]
             # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j (+ R_k^i on the diagonal), rhs = [B_k^iᵀ Z_{k+1}^i A_k | B_k^iᵀ ζ + r]
             for i in range(n_players):
                 for c in range(n):
@@ -693,7 +750,7 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
                     # ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i
                     g = R[w, i, k] * Pk[i, n] - r[w, i, k]
                     for b in range(n):
-                        znew[b] = Pk[i, b] * g + q[w, i, k, b]
+                        znew[b] = Pk[i, b] * g + q[k, w, i, b]
                     for c in range(n):
                         v = zc[i, c] + zb[c]
                         for b in range(n):
@@ -714,8 +771,8 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
                     pa = rk * Pk[i, a]
                     for b in range(a, n):
                         v = 0.5 * (T[a, b] + T[b, a]) + pa * Pk[i, b]
-                        Zc[i, a, b] = v + Q[w, i, k, a, b]
-                        Zc[i, b, a] = v + Q[w, i, k, b, a]
+                        Zc[i, a, b] = v + Q[k, w, i, a, b]
+                        Zc[i, b, a] = v + Q[k, w, i, b, a]
                         if not (np.isfinite(Zc[i, a, b]) and np.isfinite(Zc[i, b, a])):
                             return False
             for i in range(n_players):
@@ -733,3 +790,33 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
 
 
 _riccati_kernel = jit.kernel(_riccati_loops)
+
+
+def compile_kernels() -> float:
+    """Compile (or, with numba's on-disk cache, load) the kernels of this module for the argument types the
+    re-linearised feedback drivers pass, on a small synthetic window; returns the seconds it took (0 without
+    kernels). Kernels compile at their first call otherwise: call this before timing anything, so that the
+    compilation does not land in the figures (``gtpslam speed env`` does)."""
+    if _riccati_kernel is None and _pair_terms_kernel is None:
+        return 0.0
+    start = time.perf_counter()
+    n_players, k1 = 2, 3
+    x = np.zeros((1, n_players, k1, 3))
+    x[0, :, :, 0] = np.arange(k1) * 5.0
+    x[0, 1, :, 0] += 10.0
+    x[0, 1, :, 1] = 3.5
+    lq = lq_approximation_batch(
+        x,
+        np.zeros((1, n_players, k1 - 1)),
+        x[..., 1].copy(),
+        np.ones((1, n_players)),
+        np.ones((1, n_players)),
+        np.ones((1, n_players)),
+        np.full(n_players, 25.0),
+        0.2,
+        1.0,
+        proximity=(5.0, 2.0, 1.0),
+    )
+    terminal = (np.ascontiguousarray(lq.Q[:, :, -1]), np.ascontiguousarray(lq.q[:, :, -1]))
+    feedback_nash_gains_batch(lq, affine=True, terminal=terminal, exact_condition=False, every_stage=False)
+    return time.perf_counter() - start

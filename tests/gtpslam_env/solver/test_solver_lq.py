@@ -309,3 +309,49 @@ def test_compiled_recursion_leaves_ill_conditioned_and_singular_steps_to_numpy(m
     with pytest.raises(SingularRiccatiError, match="step 12: .*singular") as caught:
         lq_module.feedback_nash_gains_batch(games, **options)
     assert caught.value.world == 1
+
+
+def lq_terms(monkeypatch, game, states, controls, kernel):
+    """:func:`lq_approximation` of ``game`` with the pairwise-terms kernel ``kernel`` (``None``: NumPy path)."""
+    with monkeypatch.context() as patch:
+        patch.setattr(lq_module, "_pair_terms_kernel", kernel)
+        return lq_approximation(game, states, controls)
+
+
+@pytest.mark.parametrize("which", ["default", "curved"])
+def test_compiled_pair_terms_are_the_numpy_pair_terms(monkeypatch, scenario, ibr_solution, which):
+    """The pairwise terms' Gauss-Newton blocks by the kernel (and by its source as plain Python) equal the
+    zero-padded matrix product of the NumPy path to 1e-12 of the largest entry (measured 2e-16): the default
+    game off its equilibrium, and a curved road's game with the proximity hinge and the road term on."""
+    from tests.helpers import curved_game
+
+    rng = np.random.default_rng(3)
+    if which == "default":
+        game, states, controls = scenario.true_game, ibr_solution.states.copy(), ibr_solution.controls
+        states[..., :2] += rng.normal(0.0, 2.0, states[..., :2].shape)  # closer than planned, in places
+    else:
+        game = curved_game(seed=1)
+        states = game.road_frames + rng.normal(0.0, 0.3, game.road_frames.shape)
+        controls = rng.normal(0.0, 0.1, game.control_ref.shape)
+    reference = lq_terms(monkeypatch, game, states, controls, None)
+    kernels = [lq_module._pair_terms_loops]
+    if lq_module._pair_terms_kernel is not None:
+        kernels.append(lq_module._pair_terms_kernel)
+    for kernel in kernels:
+        got = lq_terms(monkeypatch, game, states, controls, kernel)
+        for field in ("A", "B", "Q", "R", "q", "r"):
+            want = getattr(reference, field)
+            np.testing.assert_allclose(getattr(got, field), want, rtol=0, atol=1e-12 * np.abs(want).max())
+    assert np.abs(reference.Q[0, :, :3, 3:]).max() > 0  # the pairwise terms couple the players
+
+
+@needs_kernel
+def test_compile_kernels_warms_the_drivers_signatures():
+    """``compile_kernels`` compiles (or loads) each kernel for the one argument signature the re-linearised
+    drivers use, so that their first window does not pay it."""
+    lq_module.compile_kernels()
+    for kernel in (lq_module._riccati_kernel, lq_module._pair_terms_kernel):
+        assert kernel.signatures
+    before = [len(k.signatures) for k in (lq_module._riccati_kernel, lq_module._pair_terms_kernel)]
+    assert lq_module.compile_kernels() < 1.0  # compiled already: a quick call
+    assert [len(k.signatures) for k in (lq_module._riccati_kernel, lq_module._pair_terms_kernel)] == before
