@@ -286,13 +286,18 @@ class FeedbackNash:
             self.relinearised_steps += len(group)
 
     def _nominal_alphas(self, steps: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """:meth:`_window_alphas` from the nominal states (cached per step and set of driving vehicles)."""
+        """:meth:`_window_alphas` from the nominal states (cached per step and set of driving vehicles).
+
+        At the first miss of a set of driving vehicles, every step's nominal window is solved at once (one
+        batched call per window length: the windows' fixed cost is paid a few times, not once per step)."""
         players = tuple(idx.tolist())
-        missing = sorted({int(k) for k in steps.tolist() if (int(k), players) not in self._nominal_alpha})
-        if missing:
-            ks = np.asarray(missing, dtype=np.int64)
-            for k, alpha in zip(missing, self._window_alphas(ks, None, idx), strict=True):
-                self._nominal_alpha[(k, players)] = alpha
+        if any((int(k), players) not in self._nominal_alpha for k in steps.tolist()):
+            ks = np.arange(self.horizon, dtype=np.int64)
+            length = np.minimum(ks + self.relinearise_horizon, self.horizon) - ks
+            for n_steps in np.unique(length).tolist():
+                group = ks[length == n_steps]
+                for k, alpha in zip(group.tolist(), self._window_alphas(group, None, idx), strict=True):
+                    self._nominal_alpha[(k, players)] = alpha
         return np.stack([self._nominal_alpha[(int(k), players)] for k in steps.tolist()])
 
     def _window_alphas(self, steps: np.ndarray, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:

@@ -238,3 +238,50 @@ def test_a_suite_id_refuses_a_config_of_another_scenario():
         gym.make_vec(
             "gtpslam_env/Merge-v0", num_envs=2, vectorization_mode="vector_entry_point", config={"scenario": "dense"}
         )
+
+
+def run_batched(num_envs: int, steps: int, config: dict | None = None, seed: int = 300) -> list:
+    """Every observation, reward and flag of ``steps`` steps of the batched env (noisy lane keeping)."""
+    venv = make_vec(num_envs, config)
+    observations, _ = venv.reset(seed=seed)
+    rng = np.random.default_rng(1)
+    spread = np.where(np.arange(num_envs) % 2 == 0, 0.05, 0.3)
+    out = [observations]
+    for _ in range(steps):
+        actions = steering(observations, venv.unwrapped.env_config, rng, spread)
+        observations, reward, terminated, truncated, info = venv.step(actions)
+        out.append((observations, reward, terminated, truncated, info["stage_cost"]))
+    venv.close()
+    return out
+
+
+@pytest.mark.parametrize("config", [None, {"proximity": [10.0, 4.0], "road_margin": 1.0, "contact": [7.425, 3.182]}])
+def test_compiled_kernels_leave_the_transitions_unchanged(monkeypatch, config):
+    """The re-linearised feedback steps with the compiled kernels (``gtpslam_env.jit``) and on the NumPy path
+    (the kernels switched off, as ``GTPSLAM_JIT=0`` does) give the same observations, rewards and flags to
+    1e-9 over a full episode and its autoresets, with re-linearised windows in it; the default game and one with
+    the traffic terms (proximity hinge, contact barrier, road term) on."""
+    import agents.feedback as feedback
+    from gtpslam_env.solver import lq as lq_module
+
+    if lq_module._riccati_kernel is None:
+        pytest.skip("numba not installed or GTPSLAM_JIT=0")
+    calls = []
+    riccati = lq_module._riccati_kernel
+    monkeypatch.setattr(lq_module, "_riccati_kernel", lambda *args: calls.append(1) or riccati(*args))
+    feedback.clear_cache()  # no strategies (and nominal windows) from another test or path
+    steps = 170
+    compiled = run_batched(6, steps, config)
+    assert len(calls) > 10  # the windows went through the kernel
+    monkeypatch.setattr(lq_module, "_riccati_kernel", None)
+    monkeypatch.setattr(lq_module, "_pair_terms_kernel", None)
+    feedback.clear_cache()
+    reference = run_batched(6, steps, config)
+    feedback.clear_cache()
+    assert_close(compiled[0], reference[0], "reset")
+    for t, (got, want) in enumerate(zip(compiled[1:], reference[1:], strict=True)):
+        for a, b, what in zip(
+            got, want, ("observation", "reward", "terminated", "truncated", "stage cost"), strict=True
+        ):
+            assert_close(a, b, f"step {t}, {what}")
+    assert any(np.any(step[2] | step[3]) for step in compiled[1:])  # episode ends and autoresets happened
