@@ -438,6 +438,10 @@ def _shard_worker(
     A step's observations go to the shard's rows of the shared buffers ``memory``; the rest through the pipe."""
     try:
         env = HighwayVectorEnv(len(shard), config, **options)
+        if env.env_config["opponent"] == "feedback":  # their re-linearised windows: compile or load the kernels now
+            from gtpslam_env.solver.lq import compile_kernels
+
+            compile_kernels()
         views = read_from_shared_memory(env.single_observation_space, memory, total)
         rows = slice(shard.start, shard.stop)
         conn.send(("ok", None))

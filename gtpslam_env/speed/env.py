@@ -145,15 +145,20 @@ def vector_env_speed(
 ) -> dict[str, float]:
     """Env-steps/s of the batched env with ``num_envs`` worlds over ``steps`` steps (lane-keeping egos, autoresets
     included); ``config``: overrides (default: none, i.e. the default ``"feedback"`` opponents); ``num_workers``:
-    shard the worlds over that many worker processes (the CPU time then counts theirs too)."""
+    shard the worlds over that many worker processes (the CPU time then counts theirs too). The compiled kernels
+    (:mod:`gtpslam_env.jit`) are compiled or loaded before the timing starts: ``jit_warmup_s`` is what that took
+    (0 without them), ``jit`` whether they are on."""
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
     from agents.scripted import lane_keeping_yaw_rate, road_lane_keeping_yaw_rate
+    from gtpslam_env import jit
     from gtpslam_env.config import vehicle_speeds
     from gtpslam_env.observation import physical
     from gtpslam_env.scenario import make_road
+    from gtpslam_env.solver.lq import compile_kernels
 
+    warmup = compile_kernels()  # in this process; the shards' workers warm up on their first window
     envs = gym.make_vec(
         "gtpslam_env/Highway-v0",
         num_envs=num_envs,
@@ -188,6 +193,8 @@ def vector_env_speed(
         "env_steps_per_cpu_s": num_envs * steps / cpu,
         "episode_ends": ends,
         "opponent": opponent,
+        "jit": jit.enabled(),
+        "jit_warmup_s": warmup,
     }
 
 
@@ -501,6 +508,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{row['steps']} steps, {row['episode_ends']} episode ends; "
             f"{row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0, "
             f"{row['env_steps_per_cpu_s'] / gym_row['steps_per_cpu_s']:.1f}x per CPU-s)"
+        )
+    if vectors:
+        warm = max(row["jit_warmup_s"] for row in vectors)
+        state = "on" if vectors[0]["jit"] else "off (numba not installed or GTPSLAM_JIT=0)"
+        print(
+            f"compiled kernels (gtpslam_env.jit): {state}; compiled or loaded before the timing, "
+            f"{warm:.2f} s at most (about 20 s the first time on a machine, then numba's disk cache)"
         )
     if receding is not None:
         print(
