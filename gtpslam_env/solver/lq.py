@@ -735,17 +735,9 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
                             F[a, b] -= bj * Pk[j, b]
                         beta[a] -= bj * Pk[j, n]
             for i in range(n_players):
-                # W = Z_{k+1}^i F_k, zb = Z_{k+1}^i β_k
-                for a in range(n):
-                    for b in range(n):
-                        W[a, b] = 0.0
-                    acc = 0.0
-                    for c in range(n):
-                        z = Zc[i, a, c]
-                        for b in range(n):
-                            W[a, b] += z * F[c, b]
-                        acc += z * beta[c]
-                    zb[a] = acc
+                # W = Z_{k+1}^i F_k, zb = Z_{k+1}^i β_k (the n³ products by BLAS: twice the loops' speed at N = 8)
+                np.dot(Zc[i], F, W)
+                np.dot(Zc[i], beta, zb)
                 if affine:
                     # ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i
                     g = R[w, i, k] * Pk[i, n] - r[w, i, k]
@@ -758,14 +750,7 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
                     for b in range(n):
                         zc[i, b] = znew[b]
                 # Z_k^i = F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i + Q_k^i, symmetrised
-                for a in range(n):
-                    for b in range(n):
-                        T[a, b] = 0.0
-                for c in range(n):  # the whole product: rectangular inner loops vectorise, a triangle's do not
-                    for a in range(n):
-                        f = F[c, a]
-                        for b in range(n):
-                            T[a, b] += f * W[c, b]
+                np.dot(F.T, W, T)
                 rk = R[w, i, k]
                 for a in range(n):
                     pa = rk * Pk[i, a]
