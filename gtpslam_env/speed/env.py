@@ -462,6 +462,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in ("rounds", "gym_episodes", "highway_steps", "default_steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}: expected a positive count")
+    from gtpslam_env.solver.lq import compile_kernels
+
+    warmup = compile_kernels()  # before any timing: the feedback drivers' windows use the kernels in every env
     comparison = single_env_comparison(
         args.rounds, args.gym_episodes, args.highway_steps, args.default_steps, args.seed
     )
@@ -509,13 +512,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0, "
             f"{row['env_steps_per_cpu_s'] / gym_row['steps_per_cpu_s']:.1f}x per CPU-s)"
         )
-    if vectors:
-        warm = max(row["jit_warmup_s"] for row in vectors)
-        state = "on" if vectors[0]["jit"] else "off (numba not installed or GTPSLAM_JIT=0)"
-        print(
-            f"compiled kernels (gtpslam_env.jit): {state}; compiled or loaded before the timing, "
-            f"{warm:.2f} s at most (about 20 s the first time on a machine, then numba's disk cache)"
-        )
+    from gtpslam_env import jit
+
+    state = "on" if jit.enabled() else "off (numba not installed or GTPSLAM_JIT=0)"
+    print(
+        f"compiled kernels (gtpslam_env.jit): {state}; compiled or loaded before any timing in {warmup:.2f} s "
+        "(about 20 s the first time on a machine, then numba's disk cache)"
+    )
     if receding is not None:
         print(
             f"{'gtpslam_env Highway-v0, receding opponents, lane-keeping ego':<72} "

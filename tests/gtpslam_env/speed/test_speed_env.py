@@ -36,3 +36,17 @@ def test_comparison_interleaves_rounds_and_counts_every_step():
     # with two rounds, each round's ratio is the smallest or the largest
     wall = result["ratios"]["like_wall"]
     assert result["rounds"][0]["gym"][0] / result["rounds"][0]["like"][0] in {wall["min"], wall["max"]}
+
+
+def test_vector_env_speed_warms_the_kernels_up_before_timing():
+    """The batched env's row compiles or loads the compiled kernels before its timing starts and says so."""
+    from gtpslam_env import jit
+    from gtpslam_env.solver import lq
+    from gtpslam_env.speed.env import vector_env_speed
+
+    row = vector_env_speed(2, 3)
+    assert row["jit"] is jit.enabled()
+    assert row["jit_warmup_s"] >= 0.0 and (row["jit_warmup_s"] == 0.0) is (lq._riccati_kernel is None)
+    if lq._riccati_kernel is not None:
+        assert lq._riccati_kernel.signatures and lq._pair_terms_kernel.signatures  # compiled (or loaded) already
+    assert row["env_steps_per_s"] > 0 and row["env_steps_per_cpu_s"] > 0 and row["steps"] == 3
