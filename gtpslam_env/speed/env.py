@@ -198,6 +198,31 @@ def vector_env_speed(
     }
 
 
+def kernel_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0) -> dict[str, list[float]]:
+    """What each compiled kernel buys the batched env (default ``feedback`` opponents): ``rounds`` interleaved
+    rounds of :func:`vector_env_speed` in this process with the kernels of :mod:`gtpslam_env.solver.lq` switched
+    off (the NumPy path, as ``GTPSLAM_JIT=0``), the Riccati kernel alone, and both; each variant's env-steps per
+    CPU-second, round by round (the opponents' strategies re-solved for each, so no window is cached)."""
+    import agents.feedback as feedback
+    from gtpslam_env.solver import lq
+
+    riccati, pairs = lq._riccati_kernel, lq._pair_terms_kernel
+    if riccati is None:
+        raise RuntimeError("no compiled kernels to compare: numba is not installed or GTPSLAM_JIT=0")
+    variants = {"NumPy path": (None, None), "Riccati kernel": (riccati, None), "both kernels": (riccati, pairs)}
+    results: dict[str, list[float]] = {name: [] for name in variants}
+    try:
+        for _ in range(rounds):
+            for name, (a, b) in variants.items():
+                lq._riccati_kernel, lq._pair_terms_kernel = a, b
+                feedback.clear_cache()
+                results[name].append(vector_env_speed(num_envs, steps, seed)["env_steps_per_cpu_s"])
+    finally:
+        lq._riccati_kernel, lq._pair_terms_kernel = riccati, pairs
+        feedback.clear_cache()
+    return results
+
+
 def highway_fast_speed(steps: int = 300, seed: int = 0, config: dict | None = None) -> dict[str, float]:
     """Steps/s of highway-env's ``highway-fast-v0`` with a continuous action (random actions); ``config``:
     overrides of its config (e.g. :data:`LIKE_FOR_LIKE`)."""
@@ -456,6 +481,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="other scenarios of the suite (overtaking, merge, dense, ring) for batched rows at the largest "
         "--vector-sizes, each with its own default opponents (default: none)",
     )
+    parser.add_argument(
+        "--kernel-rounds",
+        type=int,
+        default=0,
+        help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) without the "
+        "compiled kernels, with the Riccati kernel, and with both (default 0: skip)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -490,6 +522,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in args.vector_scenarios:
             row = vector_env_speed(size, args.vector_steps, args.seed, {"scenario": name})
             vectors.append({**row, "scenario": name})
+    kernels = None
+    if args.kernel_rounds > 0:
+        kernels = kernel_comparison(
+            max(args.vector_sizes, default=1024), args.vector_steps, args.kernel_rounds, args.seed
+        )
     like, theirs = comparison["like"], comparison["default"]
     print_single_env_comparison(comparison)
     print()
@@ -519,6 +556,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"compiled kernels (gtpslam_env.jit): {state}; compiled or loaded before any timing in {warmup:.2f} s "
         "(about 20 s the first time on a machine, then numba's disk cache)"
     )
+    if kernels is not None:
+        size = max(args.vector_sizes, default=1024)
+        print(f"what the compiled kernels buy, batched env B = {size}, feedback opponents, env-steps per CPU-s:")
+        base = float(np.median(kernels["NumPy path"]))
+        for name, values in kernels.items():
+            median = float(np.median(values))
+            rounds = " / ".join(f"{v:.0f}" for v in values)
+            print(f"  {name:<16} median {median:>8.0f} ({median / base - 1.0:+.0%})   rounds: {rounds}")
     if receding is not None:
         print(
             f"{'gtpslam_env Highway-v0, receding opponents, lane-keeping ego':<72} "

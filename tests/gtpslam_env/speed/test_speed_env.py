@@ -50,3 +50,17 @@ def test_vector_env_speed_warms_the_kernels_up_before_timing():
     if lq._riccati_kernel is not None:
         assert lq._riccati_kernel.signatures and lq._pair_terms_kernel.signatures  # compiled (or loaded) already
     assert row["env_steps_per_s"] > 0 and row["env_steps_per_cpu_s"] > 0 and row["steps"] == 3
+
+
+@pytest.mark.slow
+def test_kernel_comparison_times_each_variant_and_restores_the_kernels():
+    from gtpslam_env.solver import lq
+    from gtpslam_env.speed.env import kernel_comparison
+
+    if lq._riccati_kernel is None:
+        pytest.skip("numba not installed or GTPSLAM_JIT=0")
+    kernels = (lq._riccati_kernel, lq._pair_terms_kernel)
+    result = kernel_comparison(2, 3, rounds=2)
+    assert list(result) == ["NumPy path", "Riccati kernel", "both kernels"]
+    assert all(len(v) == 2 and min(v) > 0 for v in result.values())
+    assert (lq._riccati_kernel, lq._pair_terms_kernel) == kernels
