@@ -66,6 +66,7 @@ from gtpslam_env.solver.lq import (
 )
 
 CACHE_SIZE = 64
+NOMINAL_CHUNK = 16  # nominal windows per batched call (:meth:`FeedbackNash._nominal_alphas`)
 
 
 class FeedbackNashError(RuntimeError):
@@ -288,16 +289,19 @@ class FeedbackNash:
     def _nominal_alphas(self, steps: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """:meth:`_window_alphas` from the nominal states (cached per step and set of driving vehicles).
 
-        At the first miss of a set of driving vehicles, every step's nominal window is solved at once (one
-        batched call per window length: the windows' fixed cost is paid a few times, not once per step)."""
+        At the first miss of a set of driving vehicles, every step's nominal window is solved (batched calls of
+        up to ``NOMINAL_CHUNK`` windows of one length: the windows' fixed cost is paid a few times, not once per
+        step, and the LQ terms of many players stay small)."""
         players = tuple(idx.tolist())
         if any((int(k), players) not in self._nominal_alpha for k in steps.tolist()):
             ks = np.arange(self.horizon, dtype=np.int64)
             length = np.minimum(ks + self.relinearise_horizon, self.horizon) - ks
             for n_steps in np.unique(length).tolist():
-                group = ks[length == n_steps]
-                for k, alpha in zip(group.tolist(), self._window_alphas(group, None, idx), strict=True):
-                    self._nominal_alpha[(k, players)] = alpha
+                same = ks[length == n_steps]
+                for start in range(0, same.size, NOMINAL_CHUNK):
+                    group = same[start : start + NOMINAL_CHUNK]
+                    for k, alpha in zip(group.tolist(), self._window_alphas(group, None, idx), strict=True):
+                        self._nominal_alpha[(k, players)] = alpha
         return np.stack([self._nominal_alpha[(int(k), players)] for k in steps.tolist()])
 
     def _window_alphas(self, steps: np.ndarray, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
