@@ -554,7 +554,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     state = "on" if jit.enabled() else "off (numba not installed or GTPSLAM_JIT=0)"
     print(
         f"compiled kernels (gtpslam_env.jit): {state}; compiled or loaded before any timing in {warmup:.2f} s "
-        "(about 20 s the first time on a machine, then numba's disk cache)"
+        "(20-60 s the first time on a machine, then numba's disk cache)"
     )
     if kernels is not None:
         size = max(args.vector_sizes, default=1024)
