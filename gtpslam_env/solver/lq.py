@@ -181,7 +181,9 @@ def lq_approximation_batch(
     ``(low, high, σ_road)`` with ``low``/``high`` ``(M, N, K+1)`` (``None``: off); ``proximity``:
     ``(length, width, σ_p)`` (``None``: off; only with the interaction terms). ``frames``
     ``(M, N, K+1, 3)`` and ``control_ref`` ``(M, N, K)``: a curved road's frames (:mod:`gtpslam_env.road`;
-    ``None``: the straight road). Every field of the returned :class:`LQGame` has a leading ``M`` axis."""
+    ``None``: the straight road). Every field of the returned :class:`LQGame` has a leading ``M`` axis.
+    With the compiled kernels (:mod:`gtpslam_env.jit`) the pairwise terms' blocks are added by
+    :func:`_pair_terms_loops` (the same numbers to round-off)."""
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     m, n_players, k1 = states.shape[:3]
@@ -399,6 +401,10 @@ def feedback_nash_gains_batch(
     ``every_stage=False``: ``P``, ``Z`` and ``zeta`` keep the first stage only (a stage axis of length 1;
     ``alpha`` stays whole), for callers that need just the first stage's strategy, such as the re-linearised
     drivers' one iLQGames step: the same numbers, without storing the value Hessians of every stage.
+
+    With the compiled kernels (:mod:`gtpslam_env.jit`), ``exact_condition=False`` runs the recursion compiled
+    (:func:`_riccati_loops`, the same numbers to round-off); a batch with a step that needs the exact condition
+    number or regularisation, or that is singular or not finite, is run on the NumPy path below, whole.
     """
     start = time.perf_counter()
     if _riccati_kernel is not None and not exact_condition:
