@@ -30,11 +30,11 @@ so that with no deviation the strategies ``u_k^i = ū_k^i − P_k^i δx_k`` repr
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gtpslam_env import dynamics
+from gtpslam_env import dynamics, jit
 from gtpslam_env import game as game_terms
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, stage_proximity
@@ -181,7 +181,9 @@ def lq_approximation_batch(
     ``(low, high, σ_road)`` with ``low``/``high`` ``(M, N, K+1)`` (``None``: off); ``proximity``:
     ``(length, width, σ_p)`` (``None``: off; only with the interaction terms). ``frames``
     ``(M, N, K+1, 3)`` and ``control_ref`` ``(M, N, K)``: a curved road's frames (:mod:`gtpslam_env.road`;
-    ``None``: the straight road). Every field of the returned :class:`LQGame` has a leading ``M`` axis."""
+    ``None``: the straight road). Every field of the returned :class:`LQGame` has a leading ``M`` axis.
+    With the compiled kernels (:mod:`gtpslam_env.jit`) the pairwise terms' blocks are added by
+    :func:`_pair_terms_loops` (the same numbers to round-off)."""
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     m, n_players, k1 = states.shape[:3]
@@ -240,12 +242,23 @@ def lq_approximation_batch(
                 )
             )
     blocks = []  # (i, j, ∂r/∂x_i, ∂r/∂x_j, r) of every term and pair; a pair's term is in both players' objectives
+    blocks_by_term = []
     for residual_of, jacobians_of in pair_terms:
+        blocks_by_term.append([])
         for i in range(n_players):
             for j in range(i + 1, n_players):
                 hi, hj = jacobians_of(states[:, i], states[:, j], i, j)
-                blocks.append((i, j, hi, hj, residual_of(states[:, i], states[:, j], i, j)))
-    if blocks:
+                blocks_by_term[-1].append((i, j, hi, hj, residual_of(states[:, i], states[:, j], i, j)))
+        blocks.extend(blocks_by_term[-1])
+    if blocks and _pair_terms_kernel is not None:
+        Q = np.zeros((k_max + 1, m, n_players, n, n))  # step-major, as below
+        q = np.zeros((k_max + 1, m, n_players, n))
+        for terms in blocks_by_term:  # one call per kind of term, its pairs stacked
+            pairs = np.array([(i, j) for i, j, _, _, _ in terms], dtype=np.int64)
+            stack = [np.stack([term[c] for term in terms]) for c in (2, 3, 4)]
+            _pair_terms_kernel(pairs, *stack, Q, q)
+        Q, q = Q.transpose(1, 2, 0, 3, 4), q.transpose(1, 2, 0, 3)
+    elif blocks:
         # every player's pairwise rows stacked (the same count for each), zero-padded to the joint state:
         # Jᵀ (M, N, K+1, n, D), so that the Gauss-Newton Hessians of all players are one matrix product
         rows = sum(hi.shape[-2] for i, j, hi, _, _ in blocks if 0 in (i, j))
@@ -277,6 +290,47 @@ def lq_approximation_batch(
     R = j_control**2
     r = j_control * game_terms.control_residual(controls, sigma_control, control_ref)[..., 0]
     return LQGame(A=A, B=B, Q=Q, R=R, states=states, controls=controls, q=q, r=r)
+
+
+def _pair_terms_loops(pairs, hi, hj, residual, Q, q):
+    """Add pairwise terms' Gauss-Newton blocks to both players' ``Q`` ``(K+1, M, N, n, n)`` and ``q``
+    ``(K+1, M, N, n)`` (step-major): for each pair ``(i, j)`` of ``pairs`` ``(P, 2)``, ``JᵀJ`` and ``Jᵀr`` of
+    the rows ``J = [∂r/∂x_i  ∂r/∂x_j]`` (``hi``, ``hj`` ``(P, M, K+1, d, 3)``, ``residual`` ``(P, M, K+1, d)``),
+    which touch only the two players' own 3 × 3 blocks. Plain loops that numba compiles
+    (:data:`_pair_terms_kernel`): the zero-padded matrix product of :func:`lq_approximation_batch`'s NumPy
+    path without the zeros (the same sums, in another order)."""
+    n_pairs, m, k1, d = residual.shape
+    for p in range(n_pairs):
+        oi, oj = 3 * pairs[p, 0], 3 * pairs[p, 1]
+        for k in range(k1):
+            for w in range(m):
+                for a in range(3):
+                    gi = 0.0
+                    gj = 0.0
+                    for row in range(d):
+                        gi += hi[p, w, k, row, a] * residual[p, w, k, row]
+                        gj += hj[p, w, k, row, a] * residual[p, w, k, row]
+                    for c in range(2):
+                        player = pairs[p, c]
+                        q[k, w, player, oi + a] += gi
+                        q[k, w, player, oj + a] += gj
+                    for b in range(3):
+                        ii = 0.0
+                        ij = 0.0
+                        jj = 0.0
+                        for row in range(d):
+                            ii += hi[p, w, k, row, a] * hi[p, w, k, row, b]
+                            ij += hi[p, w, k, row, a] * hj[p, w, k, row, b]
+                            jj += hj[p, w, k, row, a] * hj[p, w, k, row, b]
+                        for c in range(2):
+                            player = pairs[p, c]
+                            Q[k, w, player, oi + a, oi + b] += ii
+                            Q[k, w, player, oi + a, oj + b] += ij
+                            Q[k, w, player, oj + b, oi + a] += ij
+                            Q[k, w, player, oj + a, oj + b] += jj
+
+
+_pair_terms_kernel = jit.kernel(_pair_terms_loops)
 
 
 def feedback_nash_gains(
@@ -347,8 +401,16 @@ def feedback_nash_gains_batch(
     ``every_stage=False``: ``P``, ``Z`` and ``zeta`` keep the first stage only (a stage axis of length 1;
     ``alpha`` stays whole), for callers that need just the first stage's strategy, such as the re-linearised
     drivers' one iLQGames step: the same numbers, without storing the value Hessians of every stage.
+
+    With the compiled kernels (:mod:`gtpslam_env.jit`), ``exact_condition=False`` runs the recursion compiled
+    (:func:`_riccati_loops`, the same numbers to round-off); a batch with a step that needs the exact condition
+    number or regularisation, or that is singular or not finite, is run on the NumPy path below, whole.
     """
     start = time.perf_counter()
+    if _riccati_kernel is not None and not exact_condition:
+        gains = _compiled_gains(lq, affine, terminal, max_condition, every_stage)
+        if gains is not None:
+            return replace(gains, wall_time=time.perf_counter() - start)
     m, n_players, k_max = lq.R.shape
     n = lq.A.shape[-1]
     idx = np.arange(n_players)
@@ -499,3 +561,253 @@ def _regularised_solve(
     )
     exc.world = world
     raise exc
+
+
+def _compiled_gains(
+    lq: LQGame,
+    affine: bool,
+    terminal: tuple[np.ndarray, np.ndarray] | None,
+    max_condition: float,
+    every_stage: bool,
+) -> FeedbackGains | None:
+    """:func:`feedback_nash_gains_batch` (``exact_condition=False``) by the compiled kernel
+    :func:`_riccati_loops`, or ``None`` where a game needs what only the NumPy path does (a condition
+    bound above ``max_condition``, so the exact condition number and maybe regularisation; a singular or
+    non-finite system; a non-finite value Hessian): the caller then runs the NumPy path on the whole batch,
+    which gives the same numbers, regularisation and errors as without the kernel."""
+    m, n_players, k_max = lq.R.shape
+    n = lq.A.shape[-1]
+    if affine and (lq.q is None or lq.r is None):
+        raise ValueError("affine=True needs the gradients lq.q and lq.r")
+    if terminal is not None:
+        Z0 = np.ascontiguousarray(terminal[0], dtype=float)
+        zeta0 = np.ascontiguousarray(terminal[1], dtype=float)
+    else:
+        Z0 = np.ascontiguousarray(lq.Q[:, :, k_max])
+        zeta0 = np.ascontiguousarray(lq.q[:, :, k_max]) if affine else np.zeros((m, n_players, n))
+    # step-major and contiguous (no copies for what lq_approximation_batch gives): one compiled signature
+    A = np.ascontiguousarray(lq.A.transpose(1, 0, 2, 3))
+    B = np.ascontiguousarray(lq.B.transpose(1, 0, 2, 3))
+    Q = np.ascontiguousarray(lq.Q.transpose(2, 0, 1, 3, 4))
+    R = np.ascontiguousarray(lq.R, dtype=float)
+    q = np.ascontiguousarray(lq.q.transpose(2, 0, 1, 3)) if affine else np.zeros((1, 1, 1, 1))
+    r = np.ascontiguousarray(lq.r, dtype=float) if affine else np.zeros((1, 1, 1))
+    stages = k_max if every_stage else 1
+    P = np.empty((m, stages, n_players, n))
+    Z = np.empty((m, n_players, stages + every_stage, n, n))
+    zeta = np.zeros((m, n_players, stages + every_stage, n))
+    alpha = np.zeros((m, k_max, n_players))
+    worst = np.zeros(m)
+    ok = _riccati_kernel(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_condition, P, Z, zeta, alpha, worst)
+    if not ok:
+        return None
+    empty = tuple(() for _ in range(m))
+    return FeedbackGains(
+        P=P, Z=Z, alpha=alpha, zeta=zeta, regularised=empty, mu=empty, max_condition=worst, wall_time=0.0
+    )
+
+
+def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_condition, P, Z, zeta, alpha, worst):
+    """The coupled Riccati recursion of :func:`feedback_nash_gains_batch` (``exact_condition=False``) as
+    plain loops, world by world (numba compiles it: :data:`_riccati_kernel`), on step-major ``A`` ``(K, M, n, n)``,
+    ``B`` ``(K, M, n, N)``, ``Q`` ``(K+1, M, N, n, n)``, ``q`` ``(K+1, M, N, n)`` and ``R``, ``r`` ``(M, N, K)``.
+    Writes ``P`` ``(M, S, N, n)``,
+    ``Z`` ``(M, N, S', n, n)``, ``zeta`` ``(M, N, S', n)``, ``alpha`` ``(M, K, N)`` and ``worst`` ``(M,)``
+    (``S`` = ``K`` or 1, ``S'`` = ``S + every_stage``); returns ``False``, leaving the outputs partial, as
+    soon as a game needs the NumPy path (see :func:`_compiled_gains`). Each step's coupled system is
+    inverted by Gauss-Jordan elimination with partial pivoting, its condition bounded by ``‖S‖_F ‖S⁻¹‖_F``;
+    ``F_kᵀ Z_{k+1}^i F_k`` is symmetrised as in the NumPy path.
+    """
+    m, n_players, k_max = R.shape
+    n = A.shape[-1]
+    S = np.empty((n_players, n_players))
+    work = np.empty((n_players, 2 * n_players))
+    rhs = np.empty((n_players, n + 1))
+    Pk = np.empty((n_players, n + 1))
+    BZ = np.empty((n_players, n))
+    Ak = np.empty((n, n))
+    Bt = np.empty((n_players, n))  # B_k transposed: row j is B_k^j
+    F = np.empty((n, n))
+    beta = np.empty(n)
+    W = np.empty((n, n))  # Z_{k+1}^i F_k
+    zb = np.empty(n)  # Z_{k+1}^i β_k
+    T = np.empty((n, n))  # F_kᵀ Z_{k+1}^i F_k
+    znew = np.empty(n)
+    Zc = np.empty((n_players, n, n))  # Z_{k+1}, then Z_k
+    zc = np.empty((n_players, n))  # ζ_{k+1}, then ζ_k
+    for w in range(m):
+        for i in range(n_players):
+            for a in range(n):
+                zc[i, a] = zeta0[w, i, a]
+                for b in range(n):
+                    Zc[i, a, b] = Z0[w, i, a, b]
+        if every_stage:
+            for i in range(n_players):
+                for a in range(n):
+                    zeta[w, i, k_max, a] = zc[i, a]
+                    for b in range(n):
+                        Z[w, i, k_max, a, b] = Zc[i, a, b]
+        cond_max = 0.0
+        for k in range(k_max - 1, -1, -1):
+            for a in range(n):
+                for b in range(n):
+                    Ak[a, b] = A[k, w, a, b]
+                for j in range(n_players):
+                    Bt[j, a] = B[k, w, a, j]
+            # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j (+ R_k^i on the diagonal), rhs = [B_k^iᵀ Z_{k+1}^i A_k | B_k^iᵀ ζ + r]
+            for i in range(n_players):
+                for c in range(n):
+                    BZ[i, c] = 0.0
+                for a in range(n):
+                    ba = Bt[i, a]
+                    if ba != 0.0:
+                        for c in range(n):
+                            BZ[i, c] += ba * Zc[i, a, c]
+                for j in range(n_players):
+                    acc = 0.0
+                    for c in range(n):
+                        acc += BZ[i, c] * Bt[j, c]
+                    S[i, j] = acc
+                S[i, i] += R[w, i, k]
+                for b in range(n):
+                    rhs[i, b] = 0.0
+                for c in range(n):
+                    bz = BZ[i, c]
+                    for b in range(n):
+                        rhs[i, b] += bz * Ak[c, b]
+                if affine:
+                    acc = 0.0
+                    for a in range(n):
+                        acc += Bt[i, a] * zc[i, a]
+                    rhs[i, n] = acc + r[w, i, k]
+                else:
+                    rhs[i, n] = 0.0
+            # S⁻¹ by Gauss-Jordan elimination with partial pivoting on [S | I]
+            norm_s = 0.0
+            for i in range(n_players):
+                for j in range(n_players):
+                    if not np.isfinite(S[i, j]):
+                        return False
+                    norm_s += S[i, j] * S[i, j]
+                    work[i, j] = S[i, j]
+                    work[i, n_players + j] = 1.0 if i == j else 0.0
+            for col in range(n_players):
+                pivot = col
+                for i in range(col + 1, n_players):
+                    if abs(work[i, col]) > abs(work[pivot, col]):
+                        pivot = i
+                if work[pivot, col] == 0.0:
+                    return False
+                if pivot != col:
+                    for j in range(2 * n_players):
+                        tmp = work[col, j]
+                        work[col, j] = work[pivot, j]
+                        work[pivot, j] = tmp
+                inv_p = 1.0 / work[col, col]
+                for j in range(2 * n_players):
+                    work[col, j] *= inv_p
+                for i in range(n_players):
+                    if i != col:
+                        f = work[i, col]
+                        if f != 0.0:
+                            for j in range(2 * n_players):
+                                work[i, j] -= f * work[col, j]
+            norm_inv = 0.0
+            for i in range(n_players):
+                for j in range(n_players):
+                    norm_inv += work[i, n_players + j] * work[i, n_players + j]
+            cond = np.sqrt(norm_s * norm_inv)
+            if not cond <= max_condition:
+                return False  # the NumPy path takes the exact condition number and may regularise
+            if cond > cond_max:
+                cond_max = cond
+            for i in range(n_players):
+                for b in range(n + 1):
+                    Pk[i, b] = 0.0
+                for j in range(n_players):
+                    s_inv = work[i, n_players + j]
+                    for b in range(n + 1):
+                        Pk[i, b] += s_inv * rhs[j, b]
+            # F_k = A_k − Σ_j B_k^j P_k^j, β_k = −Σ_j B_k^j α_k^j
+            for a in range(n):
+                for b in range(n):
+                    F[a, b] = Ak[a, b]
+                beta[a] = 0.0
+            for j in range(n_players):
+                for a in range(n):
+                    bj = Bt[j, a]
+                    if bj != 0.0:
+                        for b in range(n):
+                            F[a, b] -= bj * Pk[j, b]
+                        beta[a] -= bj * Pk[j, n]
+            for i in range(n_players):
+                # W = Z_{k+1}^i F_k, zb = Z_{k+1}^i β_k (the n³ products by BLAS: twice the loops' speed at N = 8)
+                np.dot(Zc[i], F, W)
+                np.dot(Zc[i], beta, zb)
+                if affine:
+                    # ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i
+                    g = R[w, i, k] * Pk[i, n] - r[w, i, k]
+                    for b in range(n):
+                        znew[b] = Pk[i, b] * g + q[k, w, i, b]
+                    for c in range(n):
+                        v = zc[i, c] + zb[c]
+                        for b in range(n):
+                            znew[b] += v * F[c, b]
+                    for b in range(n):
+                        zc[i, b] = znew[b]
+                # Z_k^i = F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i + Q_k^i, symmetrised
+                np.dot(F.T, W, T)
+                rk = R[w, i, k]
+                for a in range(n):
+                    pa = rk * Pk[i, a]
+                    for b in range(a, n):
+                        v = 0.5 * (T[a, b] + T[b, a]) + pa * Pk[i, b]
+                        Zc[i, a, b] = v + Q[k, w, i, a, b]
+                        Zc[i, b, a] = v + Q[k, w, i, b, a]
+                        if not (np.isfinite(Zc[i, a, b]) and np.isfinite(Zc[i, b, a])):
+                            return False
+            for i in range(n_players):
+                alpha[w, k, i] = Pk[i, n]
+            if every_stage or k == 0:
+                s = k if every_stage else 0
+                for i in range(n_players):
+                    for b in range(n):
+                        P[w, s, i, b] = Pk[i, b]
+                        zeta[w, i, s, b] = zc[i, b] if affine else 0.0
+                        for a in range(n):
+                            Z[w, i, s, a, b] = Zc[i, a, b]
+        worst[w] = cond_max
+    return True
+
+
+_riccati_kernel = jit.kernel(_riccati_loops)
+
+
+def compile_kernels() -> float:
+    """Compile (or, with numba's on-disk cache, load) the kernels of this module for the argument types the
+    re-linearised feedback drivers pass, on a small synthetic window; returns the seconds it took (0 without
+    kernels). Kernels compile at their first call otherwise: call this before timing anything, so that the
+    compilation does not land in the figures (``gtpslam speed env`` does)."""
+    if _riccati_kernel is None and _pair_terms_kernel is None:
+        return 0.0
+    start = time.perf_counter()
+    n_players, k1 = 2, 3
+    x = np.zeros((1, n_players, k1, 3))
+    x[0, :, :, 0] = np.arange(k1) * 5.0
+    x[0, 1, :, 0] += 10.0
+    x[0, 1, :, 1] = 3.5
+    lq = lq_approximation_batch(
+        x,
+        np.zeros((1, n_players, k1 - 1)),
+        x[..., 1].copy(),
+        np.ones((1, n_players)),
+        np.ones((1, n_players)),
+        np.ones((1, n_players)),
+        np.full(n_players, 25.0),
+        0.2,
+        1.0,
+        proximity=(5.0, 2.0, 1.0),
+    )
+    terminal = (np.ascontiguousarray(lq.Q[:, :, -1]), np.ascontiguousarray(lq.q[:, :, -1]))
+    feedback_nash_gains_batch(lq, affine=True, terminal=terminal, exact_condition=False, every_stage=False)
+    return time.perf_counter() - start

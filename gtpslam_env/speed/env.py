@@ -145,15 +145,20 @@ def vector_env_speed(
 ) -> dict[str, float]:
     """Env-steps/s of the batched env with ``num_envs`` worlds over ``steps`` steps (lane-keeping egos, autoresets
     included); ``config``: overrides (default: none, i.e. the default ``"feedback"`` opponents); ``num_workers``:
-    shard the worlds over that many worker processes (the CPU time then counts theirs too)."""
+    shard the worlds over that many worker processes (the CPU time then counts theirs too). The compiled kernels
+    (:mod:`gtpslam_env.jit`) are compiled or loaded before the timing starts: ``jit_warmup_s`` is what that took
+    (0 without them), ``jit`` whether they are on."""
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
     from agents.scripted import lane_keeping_yaw_rate, road_lane_keeping_yaw_rate
+    from gtpslam_env import jit
     from gtpslam_env.config import vehicle_speeds
     from gtpslam_env.observation import physical
     from gtpslam_env.scenario import make_road
+    from gtpslam_env.solver.lq import compile_kernels
 
+    warmup = compile_kernels()  # in this process; the shards' workers warm up on their first window
     envs = gym.make_vec(
         "gtpslam_env/Highway-v0",
         num_envs=num_envs,
@@ -188,7 +193,34 @@ def vector_env_speed(
         "env_steps_per_cpu_s": num_envs * steps / cpu,
         "episode_ends": ends,
         "opponent": opponent,
+        "jit": jit.enabled(),
+        "jit_warmup_s": warmup,
     }
+
+
+def kernel_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0) -> dict[str, list[float]]:
+    """What each compiled kernel buys the batched env (default ``feedback`` opponents): ``rounds`` interleaved
+    rounds of :func:`vector_env_speed` in this process with the kernels of :mod:`gtpslam_env.solver.lq` switched
+    off (the NumPy path, as ``GTPSLAM_JIT=0``), the Riccati kernel alone, and both; each variant's env-steps per
+    CPU-second, round by round (the opponents' strategies re-solved for each, so no window is cached)."""
+    import agents.feedback as feedback
+    from gtpslam_env.solver import lq
+
+    riccati, pairs = lq._riccati_kernel, lq._pair_terms_kernel
+    if riccati is None:
+        raise RuntimeError("no compiled kernels to compare: numba is not installed or GTPSLAM_JIT=0")
+    variants = {"NumPy path": (None, None), "Riccati kernel": (riccati, None), "both kernels": (riccati, pairs)}
+    results: dict[str, list[float]] = {name: [] for name in variants}
+    try:
+        for _ in range(rounds):
+            for name, (a, b) in variants.items():
+                lq._riccati_kernel, lq._pair_terms_kernel = a, b
+                feedback.clear_cache()
+                results[name].append(vector_env_speed(num_envs, steps, seed)["env_steps_per_cpu_s"])
+    finally:
+        lq._riccati_kernel, lq._pair_terms_kernel = riccati, pairs
+        feedback.clear_cache()
+    return results
 
 
 def highway_fast_speed(steps: int = 300, seed: int = 0, config: dict | None = None) -> dict[str, float]:
@@ -618,12 +650,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="also time the Gymnasium env with every compiled kernel, none, and each alone off, interleaved in "
         "ROUNDS rounds of 2 episodes (default 0: skip)",
     )
+    parser.add_argument(
+        "--vector-kernel-ablation",
+        type=int,
+        default=0,
+        help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) without the "
+        "compiled kernels, with the Riccati kernel, and with both (default 0: skip)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
     for name in ("rounds", "gym_episodes", "highway_steps", "default_steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}: expected a positive count")
+    from gtpslam_env.solver.lq import compile_kernels
+
+    warmup = compile_kernels()  # before any timing: the feedback drivers' windows use the kernels in every env
     comparison = single_env_comparison(
         args.rounds, args.gym_episodes, args.highway_steps, args.default_steps, args.seed
     )
@@ -649,6 +691,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in args.vector_scenarios:
             row = vector_env_speed(size, args.vector_steps, args.seed, {"scenario": name})
             vectors.append({**row, "scenario": name})
+    kernels = None
+    if args.vector_kernel_ablation > 0:
+        kernels = kernel_comparison(
+            max(args.vector_sizes, default=1024), args.vector_steps, args.vector_kernel_ablation, args.seed
+        )
     like, theirs = comparison["like"], comparison["default"]
     print_single_env_comparison(comparison)
     if args.kernel_times:
@@ -675,6 +722,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0, "
             f"{row['env_steps_per_cpu_s'] / gym_row['steps_per_cpu_s']:.1f}x per CPU-s)"
         )
+    from gtpslam_env import jit
+
+    state = "on" if jit.enabled() else "off (numba not installed or GTPSLAM_JIT=0)"
+    print(
+        f"compiled kernels (gtpslam_env.jit): {state}; compiled or loaded before any timing in {warmup:.2f} s "
+        "(20-60 s the first time on a machine, then numba's disk cache)"
+    )
+    if kernels is not None:
+        size = max(args.vector_sizes, default=1024)
+        print(f"what the compiled kernels buy, batched env B = {size}, feedback opponents, env-steps per CPU-s:")
+        base = float(np.median(kernels["NumPy path"]))
+        for name, values in kernels.items():
+            median = float(np.median(values))
+            rounds = " / ".join(f"{v:.0f}" for v in values)
+            print(f"  {name:<16} median {median:>8.0f} ({median / base - 1.0:+.0%})   rounds: {rounds}")
     if receding is not None:
         print(
             f"{'gtpslam_env Highway-v0, receding opponents, lane-keeping ego':<72} "

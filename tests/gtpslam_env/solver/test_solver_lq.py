@@ -13,6 +13,7 @@ from gtpslam_env.solver import (
     feedback_nash_gains,
     lq_approximation,
 )
+from gtpslam_env.solver import lq as lq_module
 
 
 def lqr_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -223,3 +224,134 @@ def test_first_stage_only_gains_are_the_same_numbers(highway_lq):
             np.testing.assert_array_equal(first.zeta[:, :, 0], full.zeta[:, :, 0])
             np.testing.assert_array_equal(first.alpha, full.alpha)
             assert first.regularised == full.regularised
+
+
+# --- the compiled Riccati recursion (gtpslam_env.jit; the NumPy path stays the reference) ---
+
+needs_kernel = pytest.mark.skipif(lq_module._riccati_kernel is None, reason="numba not installed or GTPSLAM_JIT=0")
+
+
+def numpy_gains(monkeypatch, lq: LQGame, **options):
+    """:func:`feedback_nash_gains_batch` on its NumPy path (the kernel switched off for this call)."""
+    with monkeypatch.context() as patch:
+        patch.setattr(lq_module, "_riccati_kernel", None)
+        return lq_module.feedback_nash_gains_batch(lq, **options)
+
+
+def assert_same_gains(a, b, rtol: float = 1e-12) -> None:
+    """Every field of two :class:`FeedbackGains` equal to ``rtol`` of each array's largest entry."""
+    for field in ("P", "Z", "alpha", "zeta", "max_condition"):
+        x, y = getattr(a, field), getattr(b, field)
+        assert x.shape == y.shape, field
+        np.testing.assert_allclose(x, y, rtol=0, atol=rtol * max(np.abs(y).max(), 1e-300), err_msg=field)
+    assert a.regularised == b.regularised and a.mu == b.mu
+
+
+def stacked(*games: LQGame) -> LQGame:
+    return LQGame(**{f: np.stack([getattr(g, f) for g in games]) for f in vars(games[0])})
+
+
+@needs_kernel
+def test_compiled_recursion_is_the_numpy_recursion(monkeypatch, highway_lq):
+    """The kernel (``exact_condition=False``, the re-linearised drivers' path) gives the NumPy path's gains,
+    value Hessians, affine terms and condition bounds to 1e-12 of each array's scale (measured 2e-15), on the
+    default scenario's LQ game (three variants stacked) and random games, whole and first stage only."""
+    lq = highway_lq
+    highway = stacked(
+        lq, LQGame(**{**vars(lq), "Q": lq.Q * 2.0, "q": lq.q * 0.5}), LQGame(**{**vars(lq), "R": lq.R * 3.0})
+    )
+    rand = stacked(*(random_lq_game(n_players=3, n=4, k_max=15, seed=s) for s in range(3)))
+    for games in (highway, rand):
+        for affine in (False, True):
+            for every_stage in (True, False):
+                options = {"affine": affine, "exact_condition": False, "every_stage": every_stage}
+                compiled = lq_module.feedback_nash_gains_batch(games, **options)
+                assert_same_gains(compiled, numpy_gains(monkeypatch, games, **options))
+    terminal = (highway.Q[:, :, 5] * 1.5, highway.q[:, :, 5])  # a terminal value function, as the windows use
+    options = {"affine": True, "exact_condition": False, "terminal": terminal}
+    compiled = lq_module.feedback_nash_gains_batch(highway, **options)
+    assert_same_gains(compiled, numpy_gains(monkeypatch, highway, **options))
+
+
+def test_riccati_loops_are_the_numpy_recursion(monkeypatch):
+    """The kernel's source run as plain Python (what numba compiles; also where numba is missing) on a small
+    random game equals the NumPy path to 1e-12."""
+    games = stacked(*(random_lq_game(n_players=2, n=3, k_max=4, seed=s) for s in range(2)))
+    monkeypatch.setattr(lq_module, "_riccati_kernel", lq_module._riccati_loops)
+    plain = lq_module.feedback_nash_gains_batch(games, affine=True, exact_condition=False)
+    assert_same_gains(plain, numpy_gains(monkeypatch, games, affine=True, exact_condition=False))
+
+
+@needs_kernel
+def test_compiled_recursion_leaves_ill_conditioned_and_singular_steps_to_numpy(monkeypatch):
+    """A game whose coupled system needs regularising (or is singular) sends the whole batch to the NumPy
+    path: the same regularised steps and μ's, and the same error naming the step and the world."""
+    well = random_lq_game(seed=0)
+    lq = random_lq_game(seed=1)
+    B = lq.B.copy()
+    B[7, :, 1] = B[7, :, 0]
+    R = lq.R.copy()
+    R[:, 7] = 0.0
+    ill = LQGame(lq.A, B, lq.Q, R, lq.states, lq.controls, lq.q, lq.r)
+    games = stacked(well, ill)
+    options = {"affine": True, "exact_condition": False}
+    compiled = lq_module.feedback_nash_gains_batch(games, **options)
+    assert 7 in compiled.regularised[1] and compiled.regularised[0] == ()
+    assert_same_gains(compiled, numpy_gains(monkeypatch, games, **options), rtol=0.0)
+    singular = random_lq_game(seed=2)
+    Q = np.zeros_like(singular.Q)
+    R = singular.R.copy()
+    R[:, 12] = 0.0
+    Q[:, 13:] = 0.0
+    games = stacked(
+        well, LQGame(singular.A, singular.B, Q, R, singular.states, singular.controls, singular.q, singular.r)
+    )
+    with pytest.raises(SingularRiccatiError, match="step 12: .*singular") as caught:
+        lq_module.feedback_nash_gains_batch(games, **options)
+    assert caught.value.world == 1
+
+
+def lq_terms(monkeypatch, game, states, controls, kernel):
+    """:func:`lq_approximation` of ``game`` with the pairwise-terms kernel ``kernel`` (``None``: NumPy path)."""
+    with monkeypatch.context() as patch:
+        patch.setattr(lq_module, "_pair_terms_kernel", kernel)
+        return lq_approximation(game, states, controls)
+
+
+@pytest.mark.parametrize("which", ["default", "curved"])
+def test_compiled_pair_terms_are_the_numpy_pair_terms(monkeypatch, scenario, ibr_solution, which):
+    """The pairwise terms' Gauss-Newton blocks by the kernel (and by its source as plain Python) equal the
+    zero-padded matrix product of the NumPy path to 1e-12 of the largest entry (measured 2e-16): the default
+    game off its equilibrium, and a curved road's game with the proximity hinge and the road term on."""
+    from tests.helpers import curved_game
+
+    rng = np.random.default_rng(3)
+    if which == "default":
+        game, states, controls = scenario.true_game, ibr_solution.states.copy(), ibr_solution.controls
+        states[..., :2] += rng.normal(0.0, 2.0, states[..., :2].shape)  # closer than planned, in places
+    else:
+        game = curved_game(seed=1)
+        states = game.road_frames + rng.normal(0.0, 0.3, game.road_frames.shape)
+        controls = rng.normal(0.0, 0.1, game.control_ref.shape)
+    reference = lq_terms(monkeypatch, game, states, controls, None)
+    kernels = [lq_module._pair_terms_loops]
+    if lq_module._pair_terms_kernel is not None:
+        kernels.append(lq_module._pair_terms_kernel)
+    for kernel in kernels:
+        got = lq_terms(monkeypatch, game, states, controls, kernel)
+        for field in ("A", "B", "Q", "R", "q", "r"):
+            want = getattr(reference, field)
+            np.testing.assert_allclose(getattr(got, field), want, rtol=0, atol=1e-12 * np.abs(want).max())
+    assert np.abs(reference.Q[0, :, :3, 3:]).max() > 0  # the pairwise terms couple the players
+
+
+@needs_kernel
+def test_compile_kernels_warms_the_drivers_signatures():
+    """``compile_kernels`` compiles (or loads) each kernel for the one argument signature the re-linearised
+    drivers use, so that their first window does not pay it."""
+    lq_module.compile_kernels()
+    for kernel in (lq_module._riccati_kernel, lq_module._pair_terms_kernel):
+        assert kernel.signatures
+    before = [len(k.signatures) for k in (lq_module._riccati_kernel, lq_module._pair_terms_kernel)]
+    assert lq_module.compile_kernels() < 1.0  # compiled already: a quick call
+    assert [len(k.signatures) for k in (lq_module._riccati_kernel, lq_module._pair_terms_kernel)] == before
