@@ -654,6 +654,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--vector-kernel-ablation",
         type=int,
         default=0,
+        metavar="ROUNDS",
         help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) without the "
         "compiled kernels, with the Riccati kernel, and with both (default 0: skip)",
     )
