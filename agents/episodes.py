@@ -13,6 +13,7 @@ import numpy as np
 from agents.nash import NashAgent, NashPlan
 from gtpslam_env.benchmark.presets import DRIVERS
 from gtpslam_env.log import EpisodeLog
+from gtpslam_env.problem import FEEDBACK_LAW_KEYS
 
 
 def play_episode(
@@ -63,7 +64,8 @@ def play_episode(
                 u = strategies.controls(k, env.state(), active, seed=seed)
                 observations, *_ = env.step({a: np.array([u[index[a]]], dtype=np.float32) for a in env.agents})
                 k += 1
-            return replace(env.episode_log, drivers=drivers)
+            law = {key: getattr(strategies, key) for key in FEEDBACK_LAW_KEYS}  # as they drove, for the estimators
+            return replace(env.episode_log, drivers=drivers, feedback_law=law)
         plan = NashPlan(env.scenario.true_game, method=method, **solver_options)
         players = {agent: NashAgent(plan, i) for i, agent in enumerate(env.possible_agents)}
         while env.agents:

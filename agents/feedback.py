@@ -94,6 +94,8 @@ class FeedbackNash:
         road: a road description (:mod:`gtpslam_env.road`); a nominal start off it is an error.
         seed: named in errors only.
         method, solver_options: as in :func:`agents.nash.solve_equilibrium`.
+        solution: the open-loop equilibrium from the nominal starts, if already solved (not
+            solved again; an estimator's plans: :mod:`estimators.plan_deviation`).
 
     Attributes: ``solution`` (the nominal :class:`~gtpslam_env.solver.GameSolution`),
     ``gains`` (:class:`~gtpslam_env.solver.lq.FeedbackGains`), ``game`` (the nominal-start game).
@@ -113,6 +115,7 @@ class FeedbackNash:
         relinearise_distance: float = 8.0,
         relinearise_horizon: int = 20,
         relinearise_iterations: int = 1,
+        solution: GameSolution | None = None,
         **solver_options: Any,
     ) -> None:
         from agents.nash import solve_equilibrium
@@ -157,7 +160,9 @@ class FeedbackNash:
                 )
         self.game = replace(game, initial_states=nominal, initial_std=np.zeros_like(nominal))
         self.max_yaw_rate = float(max_yaw_rate)
-        self.solution: GameSolution = solve_equilibrium(self.game, method=method, **solver_options)
+        if solution is None:
+            solution = solve_equilibrium(self.game, method=method, **solver_options)
+        self.solution: GameSolution = solution
         if not self.solution.converged:
             raise FeedbackNashError(
                 seed, 0, f"the open-loop equilibrium ({method}) did not converge from the nominal starts"
@@ -227,29 +232,69 @@ class FeedbackNash:
         world's seed, named in errors."""
         steps = np.asarray(steps, dtype=np.int64)
         past = steps >= self.horizon
+        u = np.clip(self.law_controls(steps, states, active, seeds=seeds), -self.max_yaw_rate, self.max_yaw_rate)
+        if past.any():
+            u[past] = 0.0
+        return u
+
+    def law_controls(
+        self,
+        steps: np.ndarray,
+        states: np.ndarray,
+        active: np.ndarray,
+        relinearise: np.ndarray | None = None,
+        *,
+        seeds: list[int | None] | None = None,
+    ) -> np.ndarray:
+        """The law of :meth:`batch_controls` before its clip, ``(M, N)`` (steps past the horizon
+        read as the last step's). ``relinearise`` ``(M,)`` bool: which worlds' steps are
+        re-linearised; ``None``: the trigger's (:meth:`closer_than_planned`), the drivers' own."""
+        steps = np.asarray(steps, dtype=np.int64)
         kk = np.minimum(steps, self.horizon - 1)
         deviation = state_deviation(states, self._states[:, kk].transpose(1, 0, 2))
         if not active.all():
             deviation[~active] = 0.0
         u = self._controls[:, kk].T - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0]
-        relinearise = np.flatnonzero(self._closer_than_planned(kk, states, active) & ~past)
-        if relinearise.size:
-            self._relinearise(u, relinearise, kk, states, active, seeds)
-        u = np.clip(u, -self.max_yaw_rate, self.max_yaw_rate)
-        if past.any():
-            u[past] = 0.0
+        if relinearise is None:
+            relinearise = self._closer_than_planned(kk, states, active) & (steps < self.horizon)
+        worlds = np.flatnonzero(relinearise)
+        if worlds.size:
+            self._relinearise(u, worlds, kk, states, active, seeds)
         return u
+
+    def closer_than_planned(self, steps: np.ndarray, states: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """``(M,)`` bool: whether the drivers re-linearise step ``steps[w]`` at the states ``(M, N, 3)``
+        (some driving pair closer than ``relinearise_ratio`` × its nominal distance and than
+        ``relinearise_distance``; module docstring), ``active`` ``(M, N)`` the driving vehicles."""
+        steps = np.minimum(np.asarray(steps, dtype=np.int64), self.horizon - 1)
+        return self._closer_than_planned(steps, np.asarray(states, dtype=float), np.asarray(active, dtype=bool))
 
     def _closer_than_planned(self, steps: np.ndarray, states: np.ndarray, active: np.ndarray) -> np.ndarray:
         """``(M,)``: whether some driving pair is closer than planned (see the module docstring)."""
         if self.relinearise_ratio <= 0.0:
             return np.zeros(steps.shape, dtype=bool)
         a, b = self._pairs
-        gap = states[:, a, :2] - states[:, b, :2]
-        closer = np.hypot(gap[..., 0], gap[..., 1]) < self._close_threshold[:, steps].T
+        closer = self._trigger_gaps(steps, states) < 0.0
         if not active.all():
             closer &= active[:, a] & active[:, b]
         return closer.any(axis=1)
+
+    def _trigger_gaps(self, steps: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """``(M, P)``: each pair's distance minus its trigger threshold at its step (below 0: closer than planned)."""
+        a, b = self._pairs
+        gap = states[:, a, :2] - states[:, b, :2]
+        return np.hypot(gap[..., 0], gap[..., 1]) - self._close_threshold[:, steps].T
+
+    def trigger_gaps(self, steps: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """How far each pair is from the re-linearisation trigger: ``(M, P)`` its distance minus
+        ``min(relinearise_ratio × nominal distance, relinearise_distance)`` at step ``steps[w]`` and
+        states ``(M, N, 3)`` (the trigger of :meth:`closer_than_planned` fires where a driving pair's
+        gap is below 0; ``+inf`` when it never fires), and the pairs ``(a, b)`` (each ``(P,)``)."""
+        steps = np.minimum(np.asarray(steps, dtype=np.int64), self.horizon - 1)
+        states = np.asarray(states, dtype=float)
+        if self.relinearise_ratio <= 0.0:
+            return np.full((steps.size, self._pairs[0].size), np.inf), self._pairs
+        return self._trigger_gaps(steps, states), self._pairs
 
     def _relinearise(
         self,

@@ -77,13 +77,14 @@ from gtpslam_env.log import Problem
 from gtpslam_env.solver import GameSolution, LMOptions, solve_ibr, solve_potential
 from gtpslam_env.solver.covariance import MarginalCovariances, covariance_diagnostics, marginal_covariances
 from gtpslam_env.solver.lm import LMResult, levenberg_marquardt
-from gtpslam_env.solver.lq import SingularRiccatiError, feedback_nash_gains, lq_approximation, state_deviation
+from gtpslam_env.solver.lq import state_deviation
 from gtpslam_env.solver.plan_deviation import (
     DRIVER_MODELS,
     DriverModelError,
     Plan,
     build_deviation_problem,
     check_driver_model,
+    feedback_flags,
     process_std,
     secant_start_response,
 )
@@ -93,6 +94,8 @@ MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the def
 WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
 SECANT_STEP = 0.1  # [prior σ] the along-road secant's step (gtpslam_env.solver.plan_deviation)
 LINE_SEARCH_STEPS = 4  # the start fit's backtracking: the step, then halved up to 3 times
+FLAG_PASSES = 4  # feedback drivers: the most deviation solves with the law's flags re-evaluated
+FLAG_TOL = 0.05  # feedback drivers: the flags settle when no step's trigger probability moves more
 
 
 def default_planning_dynamics_std() -> np.ndarray:
@@ -152,6 +155,8 @@ class PlanDeviationResult:
     gain_issue: str = ""
     start_stop: str = "not-fitted"
     secant_passes: tuple[int, ...] = ()
+    flag_passes: int = 0
+    flags_settled: bool = True
 
     @property
     def deviation_rms(self) -> float:
@@ -265,12 +270,10 @@ def solve_plan_deviation(
         starts = np.array(problem.nominal_starts, dtype=float)
     held = held_starts(game, starts)
     plan_sol = plan_of(held, None, last=False)
-    gains = None
+    gains = law = flags = None
     if feedback:
-        try:
-            gains = feedback_nash_gains(lq_approximation(held, plan_sol.states, plan_sol.controls)).P
-        except SingularRiccatiError as exc:
-            raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
+        law = feedback_law(held, plan_sol, problem.feedback_law)
+        gains = law.gains.P
     arrays = (
         plan_sol.states.copy(),
         plan_sol.controls.copy(),
@@ -288,6 +291,7 @@ def solve_plan_deviation(
     response = None
     columns = "along"
     accepted = 0  # accepted start steps
+    flag_passes, settled = 0, True  # feedback drivers: the deviation solves with the flags re-evaluated
     while True:
         # the deviation problem with the plans' controls linearised in the starts, at the current plans
         if fit_starts:
@@ -302,9 +306,30 @@ def solve_plan_deviation(
                 columns=columns,
             )
         plan = Plan(
-            plan_sol.states, plan_sol.controls, gains, None if response is None else response.controls, responders
+            plan_sol.states,
+            plan_sol.controls,
+            gains,
+            None if response is None else response.controls,
+            responders,
+            law=law,
+            flags=flags,
         )
         dev_problem, dev = deviation_of(plan, game, arrays)
+        if feedback:
+            # the flags where the drivers leave the linear law, at the solution: solved again with
+            # them until they stop changing (at most FLAG_PASSES solves)
+            flag_passes += 1
+            position_cov = marginal_covariances(dev_problem, dev.arrays, n_landmarks=problem.n_landmarks).states
+            found = feedback_flags(law, dev.arrays[0], position_cov[..., :2, :2])
+            settled = found.settled(flags, FLAG_TOL)
+            if not settled and flags is None:  # the first solve (linear law) flagged nothing: done
+                settled = not found.relinearise.any() and not found.clipped.any()
+            if settled or flag_passes == FLAG_PASSES:
+                arrays = dev.arrays
+                flags = flags if flags is not None else found
+                break
+            flags, arrays = found, dev.arrays
+            continue
         if not fit_starts:
             arrays = dev.arrays
             break
@@ -350,7 +375,7 @@ def solve_plan_deviation(
         starts, held, plan_sol, value, arrays = moved, moved_held, moved_sol, moved_value, moved_dev.arrays
         accepted += 1
         columns = "along"
-    fixed_point = stop in ("tolerance", "not-fitted")
+    fixed_point = stop in ("tolerance", "not-fitted") and settled
     if plan_solver == "certified":  # the certificate on the final plans
         plan_sol = plan_of(held, plan_sol, last=True)
     states, controls, lms = arrays
@@ -364,7 +389,7 @@ def solve_plan_deviation(
         states=np.array(states),
         controls=np.array(controls),
         landmarks=np.array(lms if lms is not None else np.zeros((problem.n_landmarks, 2))),
-        plan=Plan(plan_sol.states, plan_sol.controls, plan.gains),
+        plan=Plan(plan_sol.states, plan_sol.controls, plan.gains, law=law, flags=flags),
         plan_game=held,
         plan_solution=plan_sol,
         deviation=dev,
@@ -376,12 +401,34 @@ def solve_plan_deviation(
         ibr_rounds=int(counts["rounds"]),
         wall_time=time.perf_counter() - start,
         covariances=cov,
+        flag_passes=flag_passes,
+        flags_settled=settled,
     )
 
 
+def feedback_law(held: Game, plan: GameSolution, told: dict | None):
+    """The feedback drivers' law as the world's drivers play it: an :class:`agents.feedback.FeedbackNash`
+    of the plans ``plan`` (an equilibrium of ``held``, the planning game held at the nominal starts,
+    not solved again), with the told law parameters ``told`` (:attr:`Problem.feedback_law
+    <gtpslam_env.problem.Problem.feedback_law>`: the clip and the re-linearisation; a key left out,
+    or ``None``, is the drivers' default, the clip the config default's). :class:`EstimatorError`
+    naming a told parameter the drivers refuse, or gains that cannot be computed."""
+    from agents.feedback import FeedbackNash, FeedbackNashError
+
+    told = dict(told or {})
+    max_yaw_rate = float(told.pop("max_yaw_rate", default_config()["max_yaw_rate"]))
+    try:
+        return FeedbackNash(held, held.initial_states, max_yaw_rate=max_yaw_rate, solution=plan, **told)
+    except (TypeError, ValueError) as exc:
+        raise EstimatorError(f"model 'plan-deviation', feedback drivers: the told law {told!r}: {exc}") from exc
+    except FeedbackNashError as exc:
+        raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
+
+
 def plan_deviation_extra(result: PlanDeviationResult, drivers: str) -> dict:
-    """The ``diagnostics.extra`` entries of a plan-deviation estimate."""
-    return {
+    """The ``diagnostics.extra`` entries of a plan-deviation estimate (with feedback drivers also
+    ``relinearised_steps``, ``clipped_controls``, ``flag_passes``, ``flags_settled``)."""
+    extra = {
         "model": "plan-deviation",
         "drivers": drivers,
         "plan_converged": bool(result.plan_solution.converged),
@@ -394,6 +441,14 @@ def plan_deviation_extra(result: PlanDeviationResult, drivers: str) -> dict:
         "start_secant_passes": list(result.secant_passes),
         "start_prior_means": result.plan_game.initial_states.tolist(),
     }
+    flags = result.plan.flags
+    if flags is not None:
+        extra["relinearised_steps"] = flags.relinearised_steps
+        extra["uncertain_steps"] = flags.uncertain_steps
+        extra["clipped_controls"] = flags.clipped_count
+        extra["flag_passes"] = result.flag_passes
+        extra["flags_settled"] = bool(result.flags_settled)
+    return extra
 
 
 def check_model_options(options) -> None:

@@ -41,6 +41,9 @@ class EpisodeLog:
     ``drivers``: how the vehicles were driven (``"open-loop"``, ``"feedback"``: the driver
     model :meth:`problem` tells an estimator), ``None`` if the recorder did not say (a log
     of scripted or RL agents, or a file written before it was recorded).
+    ``feedback_law``: with feedback drivers, the parameters of their law (the re-linearisation
+    trigger and window, :data:`gtpslam_env.problem.FEEDBACK_LAW_KEYS`) as they drove; ``None``
+    if not recorded (their defaults then; the clip is the config's ``max_yaw_rate``).
     """
 
     config: dict[str, Any]
@@ -57,6 +60,7 @@ class EpisodeLog:
     finish_steps: np.ndarray  # (N,) int
     odometry: OdometryReturns = field(default_factory=empty_odometry_returns)
     drivers: str | None = None  # how the vehicles were driven (agents.play_episode's drivers); None: not recorded
+    feedback_law: dict | None = None  # the feedback drivers' law parameters; None: not recorded (defaults)
 
     @property
     def n_vehicles(self) -> int:
@@ -123,7 +127,13 @@ class EpisodeLog:
             process_noise_std=np.array(self.config["process_noise_std"], dtype=float),
             planning_dynamics_std=np.array(self.config["sigma_dynamics"], dtype=float),
             nominal_starts=nominal_initial_states(self.config),
+            feedback_law=self._told_feedback_law(),
         )
+
+    def _told_feedback_law(self) -> dict | None:
+        """The feedback drivers' law parameters a problem tells (read when its drivers are feedback): the
+        recorded ones over the config's clip."""
+        return {"max_yaw_rate": float(self.config["max_yaw_rate"]), **(self.feedback_law or {})}
 
     def oracle_problem(self, observer: int | None = None) -> Problem:
         """An ORACLE's problem: :meth:`problem` with every driver's told objective replaced by its
@@ -168,6 +178,7 @@ class EpisodeLog:
         finish_steps: np.ndarray | None = None,
         odometry: OdometryReturns | None = None,
         drivers: str | None = None,
+        feedback_law: dict | None = None,
     ) -> EpisodeLog:
         """A log of the first ``K = controls.shape[1]`` steps (games cut to match);
         ``finish_steps`` defaults to every vehicle driving to the end, ``odometry`` to none
@@ -190,6 +201,7 @@ class EpisodeLog:
             finish_steps=finish.copy(),
             odometry=empty_odometry_returns() if odometry is None else odometry,
             drivers=drivers,
+            feedback_law=feedback_law,
         )
 
     # --- persistence ------------------------------------------------------------------

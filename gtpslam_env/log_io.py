@@ -8,7 +8,9 @@ every shape and dtype; a truncated, corrupted or foreign file raises :class:`Log
 :meth:`gtpslam_env.log.EpisodeLog.save` and ``EpisodeLog.load`` call them.
 
 The header may name how the vehicles were driven (``drivers``, e.g. ``"open-loop"``; optional
-in every version: a file without it reads as ``drivers=None``, not recorded).
+in every version: a file without it reads as ``drivers=None``, not recorded), and with feedback
+drivers the parameters of their law (``feedback_law``, keys of
+:data:`gtpslam_env.problem.FEEDBACK_LAW_KEYS`; optional too: absent reads as ``None``, their defaults).
 Schema versions: 3 (current) adds a curved road's frames to the games (``road_frames``,
 ``control_ref``: present when the config's ``road_shape`` is not straight, and required then);
 2 added the odometry returns and made ``finish_steps`` mandatory. Version-2 files are version-3
@@ -29,6 +31,7 @@ import numpy as np
 from gtpslam_env.atomic import atomic_open
 from gtpslam_env.game import Game
 from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeReturns
+from gtpslam_env.problem import check_feedback_law
 
 SCHEMA = "gtpslam-env/episode-log"
 SCHEMA_VERSION = 3
@@ -46,6 +49,8 @@ def write(log: Any, path: str | os.PathLike) -> Path:
     header = {"schema": SCHEMA, "version": SCHEMA_VERSION, "config": log.config, "seed": log.seed}
     if getattr(log, "drivers", None) is not None:  # optional: files without it read as "not recorded"
         header["drivers"] = log.drivers
+    if getattr(log, "feedback_law", None) is not None:  # optional likewise
+        header["feedback_law"] = dict(log.feedback_law)
     arrays["header"] = np.array(json.dumps(header))
     with atomic_open(path, "wb") as fh:
         np.savez_compressed(fh, **arrays)
@@ -155,6 +160,7 @@ def _fields(header: dict[str, Any], a: dict[str, np.ndarray]) -> dict[str, Any]:
         "config": config,
         "seed": header.get("seed"),
         "drivers": _drivers(header.get("drivers")),
+        "feedback_law": check_feedback_law(header.get("feedback_law")),
         "dt": float(config["dt"]),
         "states": states,
         "controls": controls,

@@ -3,13 +3,42 @@ game or a problem to its first ``k`` steps (:func:`cut_game`, :func:`cut_problem
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.measurements import LandmarkReturns
 from gtpslam_env.road import Road
+
+# the feedback drivers' law parameters a problem tells (agents.feedback.FeedbackNash's arguments)
+FEEDBACK_LAW_KEYS = (
+    "max_yaw_rate",
+    "relinearise_ratio",
+    "relinearise_distance",
+    "relinearise_horizon",
+    "relinearise_iterations",
+)
+
+
+def check_feedback_law(value: Any) -> dict[str, float | int] | None:
+    """``value`` as a feedback-law dict (keys of :data:`FEEDBACK_LAW_KEYS`, finite numbers), or
+    ``None``; :class:`ValueError` naming an unknown key or a value that is not a number. The
+    values' ranges are checked where they are used (:class:`agents.feedback.FeedbackNash`)."""
+    if value is None:
+        return None
+    if not isinstance(value, Mapping):
+        raise ValueError(f"the feedback law must be a mapping of {', '.join(FEEDBACK_LAW_KEYS)}, got {value!r}")
+    out: dict[str, float | int] = {}
+    for key, v in value.items():
+        if key not in FEEDBACK_LAW_KEYS:
+            raise ValueError(f"unknown feedback-law key {key!r}: expected one of {', '.join(FEEDBACK_LAW_KEYS)}")
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+            raise ValueError(f"feedback-law {key} must be a finite number, got {v!r}")
+        out[key] = int(v) if isinstance(v, (int, np.integer)) else float(v)
+    return out
 
 
 @dataclass(frozen=True)
@@ -52,6 +81,10 @@ class Problem:
       means, for the observer they differ from its known actual start. ``None`` if not told. The
       plan-deviation model (:mod:`estimators.plan_deviation`) reads both, so that it does not
       rely on defaults that may not match the world; a kind it cannot represent raises.
+      ``feedback_law``: the feedback drivers' law parameters (keys of :data:`FEEDBACK_LAW_KEYS`:
+      the yaw-rate clip and the re-linearisation trigger and window of
+      :class:`agents.feedback.FeedbackNash`); a key left out (or ``None``, not told: a log recorded
+      before they were) means that class's default, and the config's ``max_yaw_rate``.
     """
 
     game: Game
@@ -67,6 +100,7 @@ class Problem:
     process_noise_std: np.ndarray | None = None  # (3,) the world's per-step process noise σ; None: not told
     planning_dynamics_std: np.ndarray | None = None  # (3,) the dynamics σ the drivers plan with; None: not told
     nominal_starts: np.ndarray | None = None  # (N, 3) the scenario's unperturbed starts; None: not told
+    feedback_law: dict | None = None  # the feedback drivers' clip and re-linearisation (FEEDBACK_LAW_KEYS)
 
     @property
     def n_players(self) -> int:

@@ -12,7 +12,8 @@ pickles, a JSON ``header`` (schema ``gtpslam-env/problem``, version 1, the obser
 number of landmarks, the config of the scenario), one array per field, ``game/<field>``,
 ``landmark_returns/<column>``, ``relative_returns/<column>``, ``odometry/<column>``. The
 drivers' model is optional (files written before it lack it and read as not told): the header's
-``drivers``, the arrays ``process_noise_std``, ``planning_dynamics_std``, ``nominal_starts``
+``drivers`` and ``feedback_law`` (the feedback drivers' clip and re-linearisation), the arrays
+``process_noise_std``, ``planning_dynamics_std``, ``nominal_starts``
 (the nominal starts are the scenario's, not the perturbed truth). The arrays
 are checked on reading by the log reader's own checks (shapes, dtypes, finite values,
 indices in range); a file that fails them raises :class:`ProblemFormatError` naming it.
@@ -34,7 +35,7 @@ from gtpslam_env.atomic import atomic_open
 from gtpslam_env.game import Measurements
 from gtpslam_env.log_io import LogFormatError
 from gtpslam_env.measurements import LandmarkReturns, RelativeReturns
-from gtpslam_env.problem import Problem
+from gtpslam_env.problem import Problem, check_feedback_law
 from gtpslam_env.road import RingRoad, Road, StraightRoad
 
 SCHEMA = "gtpslam-env/problem"
@@ -93,6 +94,8 @@ def write_problem(problem: Problem, path: str | os.PathLike, config: dict[str, A
     }
     if problem.drivers is not None:
         header["drivers"] = problem.drivers
+    if problem.feedback_law is not None:
+        header["feedback_law"] = dict(problem.feedback_law)
     arrays["header"] = np.array(json.dumps(header))
     with atomic_open(path, "wb") as fh:
         np.savez_compressed(fh, **arrays)
@@ -134,6 +137,7 @@ def read_problem(path: str | os.PathLike) -> Problem:
             raise ValueError(f"last_sensed_steps holds a step outside [-1, {k1 - 1}]")
         road = _road_from_header(header.get("road"))
         drivers = log_io._drivers(header.get("drivers"))
+        feedback_law = check_feedback_law(header.get("feedback_law"))
         shapes = {"process_noise_std": (3,), "planning_dynamics_std": (3,), "nominal_starts": (n, 3)}
         told = {name: log_io._check(a, name, np.floating, shape=shapes[name]) if name in a else None for name in shapes}
     except (KeyError, ValueError, TypeError, IndexError) as exc:
@@ -148,6 +152,7 @@ def read_problem(path: str | os.PathLike) -> Problem:
         last_sensed_steps=last.astype(np.int64),
         road=road,
         drivers=drivers,
+        feedback_law=feedback_law,
         **told,
     )
 

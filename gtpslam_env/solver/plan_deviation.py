@@ -86,19 +86,144 @@ def process_std(game: Game, std: np.ndarray | list | tuple) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class FeedbackFlags:
+    """Where feedback drivers leave their linear law, at some estimate of the actual states
+    (:func:`feedback_flags`): ``relinearise`` ``(K,)``, the probability that the drivers
+    re-linearised step ``k`` (a pair closer than the trigger); ``clipped`` ``(K, N)`` int, ``±1``
+    where player ``i``'s law at step ``k`` is beyond ``±max_yaw_rate`` (the applied control is the
+    bound), else 0; ``sigma`` ``(K, N)``: the applied-control tie's σ [rad/s], :data:`TIE_STD`
+    widened by the spread of the two laws where the step's flag is uncertain; ``jacobian``
+    ``(K, N, N, 3)``: the re-linearised law's world-frame Jacobian ``∂a^i_k/∂x^j_k`` at the
+    states the flags were evaluated at (zero where ``relinearise`` is 0; :func:`relinearised_law`)."""
+
+    relinearise: np.ndarray
+    clipped: np.ndarray
+    sigma: np.ndarray
+    jacobian: np.ndarray | None = None
+
+    def settled(self, other: FeedbackFlags | None, tol: float) -> bool:
+        """Whether ``other`` clips the same controls and re-linearises every step with a
+        probability within ``tol`` of this one's."""
+        return (
+            other is not None
+            and np.array_equal(self.clipped, other.clipped)
+            and float(np.max(np.abs(self.relinearise - other.relinearise), initial=0.0)) < tol
+        )
+
+    @property
+    def relinearised_steps(self) -> list[int]:
+        """The steps more likely re-linearised than not."""
+        return [int(k) for k in np.flatnonzero(self.relinearise > 0.5)]
+
+    @property
+    def uncertain_steps(self) -> list[int]:
+        """The steps whose tie is widened (the flag's probability strictly between 0 and 1 and
+        the two laws apart)."""
+        return [int(k) for k in np.flatnonzero(np.any(self.sigma > TIE_STD, axis=1))]
+
+    @property
+    def clipped_count(self) -> int:
+        return int(np.count_nonzero(self.clipped))
+
+
+def trigger_probability(law, states: np.ndarray, position_cov: np.ndarray | None = None) -> np.ndarray:
+    """``(K,)``: the probability that the feedback law ``law`` (an :class:`agents.feedback.FeedbackNash`)
+    re-linearises step ``k`` of the actual states ``(N, ≥K, 3)``, every vehicle driving. The
+    trigger is the drivers' own (:meth:`~agents.feedback.FeedbackNash.trigger_gaps`: a pair's
+    distance below its threshold); with ``position_cov`` ``(N, ≥K, 2, 2)`` (the estimate's
+    world-frame position marginals) each pair's gap is Gaussian with the linearised variance
+    ``gᵀ(Σ_a + Σ_b)g`` (``g`` the unit vector between them; the pair's cross-covariance left
+    out), the pairs independent; without (or where it is not finite) the trigger is tested on the
+    states as they are (0 or 1)."""
+    from scipy.special import ndtr
+
+    k_max = law.horizon
+    x = np.asarray(states, dtype=float)[:, :k_max].transpose(1, 0, 2)  # (K, N, 3)
+    gaps, (a, b) = law.trigger_gaps(np.arange(k_max), x)  # (K, P)
+    hard = (gaps < 0.0).astype(float)
+    if position_cov is None:
+        p_pair = hard
+    else:
+        cov = np.asarray(position_cov, dtype=float)[:, :k_max].transpose(1, 0, 2, 3)  # (K, N, 2, 2)
+        d = x[:, a, :2] - x[:, b, :2]
+        g = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+        var = np.einsum("kpi,kpij,kpj->kp", g, cov[:, a] + cov[:, b], g)
+        std = np.sqrt(np.maximum(var, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p_pair = np.where(np.isfinite(std) & (std > 0) & np.isfinite(gaps), ndtr(-gaps / std), hard)
+    return 1.0 - np.prod(1.0 - p_pair, axis=1)
+
+
+def feedback_flags(law, states: np.ndarray, position_cov: np.ndarray | None = None) -> FeedbackFlags:
+    """The :class:`FeedbackFlags` of the feedback law ``law`` (an :class:`agents.feedback.FeedbackNash`)
+    at the actual states ``(N, ≥K, 3)``: the trigger's probability :func:`trigger_probability`
+    ``p_k``; at each step the applied control is the re-linearised law ``a`` with probability
+    ``p_k``, else the linear one ``b`` (:meth:`~agents.feedback.FeedbackNash.law_controls`), a
+    two-point mixture whose moments are the mean ``b + p (a − b)`` and the variance
+    ``p (1 − p) (a − b)²``: the tie is centred on the mean (:class:`FeedbackControlTerm`) with
+    ``σ² = TIE_STD² + p (1 − p) (a − b)²``. ``clipped``: where the mean is beyond the clip."""
+    k_max = law.horizon
+    x = np.asarray(states, dtype=float)[:, :k_max].transpose(1, 0, 2)  # (K, N, 3)
+    steps = np.arange(k_max)
+    active = np.ones(x.shape[:2], dtype=bool)
+    p = trigger_probability(law, states, position_cov)
+    linear = law.law_controls(steps, x, active, np.zeros(k_max, dtype=bool))
+    mean, sigma = linear.copy(), np.full(linear.shape, TIE_STD)
+    some = np.flatnonzero(p > 0.0)
+    jacobian = np.zeros((k_max, x.shape[1], x.shape[1], 3))
+    if some.size:
+        relinearised, jacobian[some] = relinearised_law(law, steps[some], x[some], jacobian=True)
+        w = p[some, None]
+        mean[some] = linear[some] + w * (relinearised - linear[some])
+        sigma[some] = np.sqrt(TIE_STD**2 + w * (1.0 - w) * (relinearised - linear[some]) ** 2)
+    clipped = (np.sign(mean) * (np.abs(mean) > law.max_yaw_rate)).astype(np.int64)
+    return FeedbackFlags(p, clipped, sigma, jacobian)
+
+
+def relinearised_law(law, steps: np.ndarray, xs: np.ndarray, *, jacobian: bool = False):
+    """The feedback law ``law``'s re-linearised control ``(S, N)`` (before the clip) at steps ``(S,)``
+    and states ``(S, N, 3)``, every vehicle driving, in one batched call; with ``jacobian`` also its
+    world-frame Jacobian ``(S, N, N, 3)`` (``∂a^i/∂x^j``) by central differences of
+    :data:`LAW_DIFFERENCE_STEP` (``6N`` more worlds per step)."""
+    steps = np.asarray(steps, dtype=np.int64)
+    xs = np.asarray(xs, dtype=float)
+    n, h = xs.shape[1], LAW_DIFFERENCE_STEP
+    moves = np.zeros((1, 3 * n))
+    if jacobian:
+        moves = np.concatenate([moves, h * np.eye(3 * n), -h * np.eye(3 * n)])  # (1+6N, 3N)
+    worlds = xs[:, None] + moves.reshape(1, -1, n, 3)  # (S, 1 or 1+6N, N, 3)
+    count = worlds.shape[1]
+    u = law.law_controls(
+        np.repeat(steps, count),
+        worlds.reshape(-1, n, 3),
+        np.ones((steps.size * count, n), dtype=bool),
+        np.ones(steps.size * count, dtype=bool),
+    ).reshape(steps.size, count, n)
+    if not jacobian:
+        return u[:, 0]
+    d = (u[:, 1 : 1 + 3 * n] - u[:, 1 + 3 * n :]) / (2 * h)  # (S, 3N, N)
+    return u[:, 0], d.transpose(0, 2, 1).reshape(steps.size, n, n, 3)
+
+
+@dataclass(frozen=True)
 class Plan:
     """The drivers' plans the deviation is taken from: states ``(N, K+1, 3)`` and controls
     ``(N, K)`` (noise-free, tied by the dynamics); for feedback drivers the gains ``P``
     ``(K, N, 3N)`` (``None``: open loop); for open-loop drivers whose plans start at
     uncertain actual starts, the plan controls' response to those starts (``response``
     ``(S, 3, N, K)``: ``∂u^p / ∂x_0`` of start player ``starts[s]``'s world-frame start
-    component, :func:`plan_start_response`; ``None``: the plan held)."""
+    component, :func:`plan_start_response`; ``None``: the plan held). For feedback drivers
+    played as the world plays them, ``law`` (the :class:`agents.feedback.FeedbackNash` of the
+    plan and gains: its clip and re-linearisation) and ``flags`` (:class:`FeedbackFlags`, where
+    the law leaves the linear one; both ``None``: the linear law everywhere)."""
 
     states: np.ndarray
     controls: np.ndarray
     gains: np.ndarray | None = None
     response: np.ndarray | None = None
     starts: tuple[int, ...] = ()
+    law: object | None = None
+    flags: FeedbackFlags | None = None
 
 
 RESPONSE_STD = 1e-6  # [m, rad] σ of the unary factors that set a start's perturbation in the sensitivity solves
@@ -332,13 +457,28 @@ def _state_or_constant(values: gtsam.Values, player: int, step: int, layout: Lay
     return base[player, step]
 
 
+LAW_DIFFERENCE_STEP = 1e-4  # [m, rad] the central differences of the re-linearised law's Jacobian
+
+
 class FeedbackControlTerm(CustomTerm):
-    """The applied control of feedback drivers: ``(u_k^i − u^{p,i}_k + P_k^i (x_k − x^p_k)) / σ``.
+    """The applied control of feedback drivers: ``(u_k^i − π_k^i(x_k)) / σ``, with ``π`` the
+    strategy the feedback drivers of :mod:`agents.feedback` play.
 
     One 1-row factor per player ``i`` and step ``k`` on ``u_k^i`` and every player's actual
-    state ``x_k^j`` that is a variable (a known ``x_0`` is a constant); ``x_k − x^p_k`` is
-    :func:`gtpslam_env.solver.lq.state_deviation` (heading wrapped), the strategy the
-    feedback drivers of :mod:`agents.feedback` play (without their clip and re-linearisation).
+    state ``x_k^j`` that is a variable (a known ``x_0`` is a constant). Where ``plan.flags``
+    says the law is linear, ``π_k^i(x_k) = u^{p,i}_k − P_k^i (x_k − x^p_k)`` (``x_k − x^p_k`` is
+    :func:`gtpslam_env.solver.lq.state_deviation`, heading wrapped; without ``plan.law`` it is
+    this everywhere); at a re-linearised step it is ``plan.law``'s own re-linearised control
+    (:meth:`~agents.feedback.FeedbackNash.law_controls`, the window's iLQGames step from
+    ``x_k``), exact in ``x_k``, with the Jacobian ``plan.flags.jacobian`` held at the states
+    the flags were evaluated at (each re-linearised window costs a batched iLQGames step per
+    evaluation, its Jacobian ``6N`` of them: held, a solve's steps are Gauss–Newton steps
+    with a slightly stale Jacobian, and the caller's next flag pass refreshes it); where
+    the step's flag is uncertain (probability ``p`` strictly between 0 and 1) it is the two
+    laws' mixture mean ``(1 − p)·linear + p·re-linearised`` and the row's σ the flags' widened
+    one; where the flags say clipped it is the bound ``±max_yaw_rate`` (no dependence on
+    ``x_k``). The flags (``p``, σ, clip) are held: the model is smooth within one solve, and
+    the caller re-evaluates them at its solution (:func:`feedback_flags`).
     """
 
     def __init__(self, plan: Plan, layout: Layout, base_states: np.ndarray, sigma: float) -> None:
@@ -350,6 +490,7 @@ class FeedbackControlTerm(CustomTerm):
         self.plan_states = np.asarray(plan.states, dtype=float)
         self.plan_controls = np.asarray(plan.controls, dtype=float)
         self.gains = np.asarray(plan.gains, dtype=float)  # (K, N, 3N)
+        self.law, self.flags = plan.law, plan.flags if plan.law is not None else None
         n, k_max = self.plan_controls.shape
         self.n, self.k_max = n, k_max
         self._factor_players: list[tuple[int, int, tuple[int, ...]]] = []
@@ -378,8 +519,32 @@ class FeedbackControlTerm(CustomTerm):
         dev = state_deviation(xs, xp).reshape(len(steps), -1)  # (M, 3N)
         gain = self.gains[steps, players]  # (M, 3N)
         r = (u - self.plan_controls[players, steps] + np.einsum("mc,mc->m", gain, dev)) / self.sigma
-        jx = to_pose_tangent((gain / self.sigma).reshape(len(steps), self.n, 1, 3), xs[..., 2])  # (M, N, 1, 3)
-        jac: dict = {"u": np.full((len(steps), 1, 1), 1.0 / self.sigma)}
+        world = (gain / self.sigma).reshape(len(steps), self.n, 1, 3)  # ∂r/∂x_j, world frame
+        if self.flags is not None:
+            # r = (u − π)/σ_row with π the two laws' mixture mean (feedback_flags), the bound where clipped
+            sigma = self.flags.sigma[steps, players]
+            r, world = r * (self.sigma / sigma), world * (self.sigma / sigma)[:, None, None, None]
+            p = self.flags.relinearise[steps]
+            relin = np.flatnonzero(p > 0.0)
+            if relin.size:
+                at, first = np.unique(steps[relin], return_index=True)  # a step's rows share its states
+                law = relinearised_law(self.law, at, xs[relin[first]])
+                s_of = np.searchsorted(at, steps[relin])
+                d_law = self.flags.jacobian[at]  # held at the flags' states (a Gauss-Newton approximation)
+                w, sr = p[relin], sigma[relin]
+                linear = u[relin] - r[relin] * sr  # the linear law at these rows
+                mix = linear + w * (law[s_of, players[relin]] - linear)
+                r[relin] = (u[relin] - mix) / sr
+                d_mix = -(d_law[s_of, players[relin]] / sr[:, None, None])[:, :, None, :]  # ∂(−a/σ)/∂x
+                world[relin] = (1.0 - w)[:, None, None, None] * world[relin] + w[:, None, None, None] * d_mix
+            bound = self.flags.clipped[steps, players]
+            held = np.flatnonzero(bound)
+            if held.size:
+                r[held] = (u[held] - bound[held] * self.law.max_yaw_rate) / sigma[held]
+                world[held] = 0.0
+        jx = to_pose_tangent(world, xs[..., 2])  # (M, N, 1, 3)
+        row_sigma = self.sigma if self.flags is None else sigma
+        jac: dict = {"u": np.broadcast_to(1.0 / np.asarray(row_sigma, dtype=float), (len(steps),))[:, None, None]}
         for j in self.layout.players:
             jac[j] = jx[:, j]
         return r[:, None], jac
