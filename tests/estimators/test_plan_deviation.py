@@ -11,6 +11,7 @@ import estimators
 from estimators.base import EstimatorError
 from estimators.plan_deviation import default_process_std, solve_plan_deviation, told_driver_model
 from gtpslam_env.metrics import rmse
+from gtpslam_env.problem import check_feedback_law
 from gtpslam_env.solver import LMOptions, nash_gap, solve_potential
 from gtpslam_env.solver.plan_deviation import (
     TIE_STD,
@@ -20,10 +21,12 @@ from gtpslam_env.solver.plan_deviation import (
     PlanResponseControlTerm,
     build_deviation_problem,
     check_driver_model,
+    feedback_flags,
     plan_start_response,
     process_std,
     road_basis,
     secant_start_response,
+    trigger_probability,
 )
 from gtpslam_env.solver.starts import held_starts
 from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_measurements, small_game
@@ -400,3 +403,187 @@ def test_the_start_fit_says_which_stop_fired(open_loop, monkeypatch):
     stuck = solve_plan_deviation(problem)
     assert (stuck.start_stop, stuck.converged, stuck.secant_passes) == ("no-descent", False, (1,))
     assert len(stuck.start_moves) == 2 and np.all(np.isfinite(stuck.states))
+
+
+# --- feedback drivers as the world drives them: the clip and the re-linearisation
+
+
+def _small_law(**told):
+    """A feedback law of a small game that re-linearises whenever a pair is closer than planned."""
+    from estimators.plan_deviation import feedback_law
+
+    held = held_starts(small_game())
+    return feedback_law(held, solve_potential(held), {"relinearise_ratio": 1.0, "relinearise_distance": 1e3, **told})
+
+
+def test_the_feedback_law_term_is_the_world_s_law_and_its_jacobians_match_finite_differences():
+    law = _small_law(relinearise_horizon=3)
+    game, plan_sol = law.game, law.solution
+    rng = np.random.default_rng(7)
+    states = plan_sol.states + rng.normal(scale=[0.8, 0.8, 0.02], size=plan_sol.states.shape)
+    states[:, 0] = game.initial_states
+    n, k = game.n_players, game.horizon
+    cov = np.broadcast_to(0.5**2 * np.eye(2), (n, k + 1, 2, 2))
+    flags = feedback_flags(law, states, cov)
+    p = flags.relinearise
+    assert np.any((p > 0.01) & (p < 0.99)), p  # some uncertain steps: the mixture is exercised
+    assert np.all(flags.sigma >= TIE_STD) and np.any(flags.sigma > 1.5 * TIE_STD)  # widened where uncertain
+    # without covariances the trigger is the drivers' own test on the states
+    x = states[:, :k].transpose(1, 0, 2)
+    world = law.closer_than_planned(np.arange(k), x, np.ones((k, n), dtype=bool))
+    np.testing.assert_array_equal(trigger_probability(law, states), world.astype(float))
+    # the term's residual at the flags' states is (u − mixture mean) / σ, the mean that of the two laws
+    plan = Plan(plan_sol.states, plan_sol.controls, law.gains.P, law=law, flags=flags)
+    controls = plan_sol.controls + rng.normal(scale=1e-4, size=plan_sol.controls.shape)
+    problem = build_deviation_problem(game, plan, np.array([0.02, 0.02, 1e-3]), states, controls, None, None)
+    (term,) = [t for t in problem.terms if isinstance(t, FeedbackControlTerm)]
+    active = np.ones((k, n), dtype=bool)
+    linear = law.law_controls(np.arange(k), x, active, np.zeros(k, dtype=bool))
+    relinearised = law.law_controls(np.arange(k), x, active, np.ones(k, dtype=bool))
+    mean = linear + p[:, None] * (relinearised - linear)
+    mean = np.where(flags.clipped != 0, flags.clipped * law.max_yaw_rate, mean)
+    term.prime(states, controls, None)
+    try:
+        residuals = np.array([f.whitenedError(problem.initial_values()) for f in term.factors]).reshape(n, k)
+    finally:
+        term.unprime()
+    np.testing.assert_allclose(residuals, (controls - mean.T) / flags.sigma.T, rtol=1e-9, atol=1e-6)
+    values = problem.initial_values()
+    for factor in term.factors:
+        for a, b in zip(analytic_jacobians(factor, values), numerical_jacobians(factor, values), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
+
+
+def test_the_told_feedback_law_reaches_the_model_and_bad_values_are_named():
+    import inspect
+
+    from agents.feedback import FeedbackNash
+
+    law = _small_law(relinearise_horizon=4, max_yaw_rate=0.3)
+    assert (law.relinearise_ratio, law.relinearise_horizon, law.max_yaw_rate) == (1.0, 4, 0.3)
+    # a parameter not told is the drivers' own default (not a copy of it)
+    default = inspect.signature(FeedbackNash).parameters["relinearise_iterations"].default
+    assert law.relinearise_iterations == default
+    with pytest.raises(EstimatorError, match="relinearise_ratio"):
+        _small_law(relinearise_ratio=2.0)
+    with pytest.raises(ValueError, match="'relinearise_raito'"):
+        check_feedback_law({"relinearise_raito": 0.8})
+    with pytest.raises(ValueError, match="relinearise_distance must be a finite number"):
+        check_feedback_law({"relinearise_distance": float("nan")})
+    assert check_feedback_law(None) is None
+
+
+@pytest.fixture(scope="module")
+def feedback_estimate(feedback):
+    log, problem = feedback
+    return solve_plan_deviation(problem, drivers="feedback", covariances=True)
+
+
+def _world_strategies(log):
+    from agents.feedback import feedback_strategies
+    from gtpslam_env.config import validate_config
+    from gtpslam_env.scenario import make_scenario
+
+    return feedback_strategies(make_scenario(validate_config(log.config), log.seed))
+
+
+@pytest.mark.slow
+def test_the_model_s_trigger_is_the_world_s_on_an_episode_that_re_linearises(feedback, feedback_estimate):
+    log, problem = feedback
+    world = _world_strategies(log)
+    k, n = log.steps, log.n_vehicles
+    truth = log.states[:, :k].transpose(1, 0, 2)
+    fired = world.closer_than_planned(np.arange(k), truth, np.ones((k, n), dtype=bool))
+    assert fired.any() and not fired.all()  # the episode re-linearises at some steps, not all
+    law = feedback_estimate.plan.law
+    # the model's law, built from the told problem, tests the world's trigger: on the true states the same steps
+    np.testing.assert_array_equal(trigger_probability(law, log.states) > 0.5, fired)
+    # on the estimate, each step's flag is the world's or uncertain (its tie widened)
+    flags = feedback_estimate.plan.flags
+    assert feedback_estimate.converged and feedback_estimate.flags_settled and feedback_estimate.flag_passes >= 2
+    differ = np.flatnonzero((flags.relinearise > 0.5) != fired)
+    assert set(differ.tolist()) <= set(flags.uncertain_steps), (differ, flags.uncertain_steps)
+    assert set(np.flatnonzero(fired).tolist()) <= set(np.flatnonzero(flags.relinearise > 0.0).tolist())
+
+
+@pytest.mark.slow
+def test_the_logged_controls_are_inside_the_loosened_tie(feedback, feedback_estimate):
+    log, problem = feedback
+    result = feedback_estimate
+    k = log.steps
+    plan = result.plan
+
+    def tie_residuals(p):
+        dp = build_deviation_problem(
+            result.plan_game, p, np.array([0.02, 0.02, 1e-4]), log.states, log.controls, None, None
+        )
+        (term,) = [t for t in dp.terms if isinstance(t, FeedbackControlTerm)]
+        term.prime(log.states, log.controls, None)
+        try:
+            return np.array([f.whitenedError(dp.initial_values())[0] for f in term.factors])
+        finally:
+            term.unprime()
+
+    # the world's applied controls against the model's law on the true states: within a few σ of the tie
+    # (σ widened where the estimate leaves the step's flag uncertain, TIE_STD where the law is exact) ...
+    told = tie_residuals(plan)
+    assert np.abs(told).max() < 5.0, np.abs(told).max()
+    # ... while the linear law alone (no clip, no re-linearisation) misses them by hundreds of σ
+    linear = tie_residuals(dataclasses.replace(plan, law=None, flags=None))
+    assert np.abs(linear).max() > 100.0
+    assert rmse(estimators.make("gtp-slam", model="plan-deviation").estimate(problem), log)["position"] < 0.5
+    assert result.covariances is not None and np.all(np.isfinite(result.covariances.states[1:, 1:]))
+    assert k == result.plan.flags.relinearise.size
+
+
+@pytest.mark.slow
+def test_the_open_loop_path_does_not_read_the_feedback_law(open_loop):
+    _, problem = open_loop
+    a = solve_plan_deviation(problem, drivers="open-loop")
+    b = solve_plan_deviation(
+        dataclasses.replace(problem, feedback_law={"relinearise_ratio": 1.0, "relinearise_distance": 1e3}),
+        drivers="open-loop",
+    )
+    for x, y in ((a.states, b.states), (a.controls, b.controls), (a.landmarks, b.landmarks)):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
+    assert a.plan.law is None and a.plan.flags is None and a.flag_passes == 0
+
+
+def test_a_log_without_the_feedback_law_reads_with_the_defaults(tmp_path, feedback):
+    import json
+
+    from gtpslam_env.datasets.problem_io import read_problem, write_problem
+    from gtpslam_env.log import EpisodeLog
+    from gtpslam_env.log_io import LogFormatError
+
+    log, problem = feedback
+    assert log.feedback_law == {
+        "max_yaw_rate": 0.5,
+        "relinearise_ratio": 0.85,
+        "relinearise_distance": 8.0,
+        "relinearise_horizon": 20,
+        "relinearise_iterations": 1,
+    }  # as the world's drivers drove
+    assert problem.feedback_law == log.feedback_law
+    assert EpisodeLog.load(log.save(tmp_path / "new.npz")).feedback_law == log.feedback_law
+    assert read_problem(write_problem(problem, tmp_path / "p.npz", log.config)).feedback_law == log.feedback_law
+    # a log recorded before the law was: only the config's clip is told, the rest are the drivers' defaults
+    old = dataclasses.replace(log, feedback_law=None)
+    loaded = EpisodeLog.load(old.save(tmp_path / "old.npz"))
+    assert loaded.feedback_law is None
+    assert loaded.problem().feedback_law == {"max_yaw_rate": log.config["max_yaw_rate"]}
+    from estimators.plan_deviation import feedback_law
+
+    held = held_starts(problem.game, problem.nominal_starts)
+    law = feedback_law(held, solve_potential(held), loaded.problem().feedback_law)
+    assert (law.relinearise_ratio, law.relinearise_distance, law.relinearise_horizon) == (0.85, 8.0, 20)
+    # a malformed law in a file is named
+    path = tmp_path / "bad.npz"
+    with np.load(tmp_path / "new.npz") as data:
+        arrays = {name: data[name] for name in data.files}
+    header = json.loads(str(arrays["header"]))
+    header["feedback_law"] = {"relinearise_ratio": "high"}
+    arrays["header"] = np.array(json.dumps(header))
+    np.savez(path, **arrays)
+    with pytest.raises(LogFormatError, match="relinearise_ratio"):
+        EpisodeLog.load(path)
