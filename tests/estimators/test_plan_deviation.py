@@ -315,10 +315,20 @@ def test_feedback_plans_start_at_the_nominal_starts_and_the_feedback_acts(feedba
     assert nash_gap(result.plan_solution, result.plan_game).passed
     n, k = problem.n_players, problem.horizon
     assert result.plan.gains.shape == (k, n, 3 * n)
-    # the applied controls are the feedback strategy's: u = u^p − P (x − x^p)
+    # the applied controls are the feedback strategy's: u = u^p − P (x − x^p) where the law is linear
+    # (no pair near the re-linearisation trigger, no clip) ...
     dev = result.states[:, :k] - result.plan.states[:, :k]
     expected = result.plan.controls - np.einsum("kic,kc->ik", result.plan.gains, dev.transpose(1, 0, 2).reshape(k, -1))
-    np.testing.assert_allclose(result.controls, expected, atol=1e-3)
+    flags = result.plan.flags
+    linear = (flags.relinearise == 0) & ~flags.clipped.any(axis=1)
+    assert linear.any() and not linear.all()
+    np.testing.assert_allclose(result.controls[:, linear], expected[:, linear], atol=1e-3)
+    # ... elsewhere the mixture of the linear and the re-linearised law (the world's own), within its tie
+    x = result.states[:, :k].transpose(1, 0, 2)
+    active = np.ones((k, n), dtype=bool)
+    relinearised = result.plan.law.law_controls(np.arange(k), x, active, np.ones(k, dtype=bool)).T
+    mean = expected + flags.relinearise * (relinearised - expected)
+    assert np.all(np.abs(result.controls - mean)[:, ~linear] < 5.0 * flags.sigma.T[:, ~linear] + 1e-4)
     assert (
         rmse(estimators.make("potential", model="plan-deviation", drivers="feedback").estimate(problem), log)[
             "position"
