@@ -44,7 +44,17 @@ What is estimated, and how:
    start: a start is a parameter of the plans (the role ``starts="conditional"`` plays in the
    default model; the ``starts`` option has no effect here). Feedback drivers plan from the
    nominal starts (:attr:`~gtpslam_env.problem.Problem.nominal_starts`, else the prior
-   means) and correct the difference, so 1 and 2 run once.
+   means) and correct the difference, so 1 runs once.
+4. Feedback drivers' law (:func:`feedback_law`): the world's own
+   (:class:`agents.feedback.FeedbackNash` on the plans, with the told clip and
+   re-linearisation, :attr:`~gtpslam_env.problem.Problem.feedback_law`). Step 2 is repeated:
+   the first solve with the linear law, then, at each solution, the probability that each step
+   was re-linearised (from the solution's marginals,
+   :func:`~gtpslam_env.solver.plan_deviation.trigger_probability`) and the clip are
+   re-evaluated and the deviation solved again with them
+   (:func:`~gtpslam_env.solver.plan_deviation.feedback_flags`), until no probability moves
+   more than :data:`FLAG_TOL`, at most :data:`FLAG_PASSES` solves (``flags_settled`` in
+   ``diagnostics.extra``; unsettled is not converged).
 
 The driver model is the problem's (:attr:`~gtpslam_env.problem.Problem.drivers`,
 ``process_noise_std``, ``planning_dynamics_std``) unless an option overrides it; the plans are
@@ -53,9 +63,11 @@ adds the process noise for the default model).
 
 Approximations, said plainly: the start response is a secant over 0.1 prior σ along the road
 and the Gauss–Newton response across it and in heading (which agree with secants within 6 %
-there; a secant too in a pass whose step did not lower ``J``); feedback
-drivers are modelled without their actuator clip and their re-linearisation near other
-vehicles (:mod:`agents.feedback`).
+there; a secant too in a pass whose step did not lower ``J``); the feedback drivers'
+re-linearisation trigger is taken as a probability from the estimate's marginals (each pair's
+gap Gaussian, the pair's cross-covariance left out), an uncertain step's applied control as the
+moment-matched mixture of both laws, and the re-linearised law's Jacobian is held within one
+solve (:mod:`gtpslam_env.solver.plan_deviation`).
 The covariances are the deviation problem's Laplace approximation with the plans held: how
 sharply the measurements, the start priors and the process noise pin the actual
 trajectories and the map around the plans.
@@ -94,8 +106,9 @@ MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the def
 WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
 SECANT_STEP = 0.1  # [prior σ] the along-road secant's step (gtpslam_env.solver.plan_deviation)
 LINE_SEARCH_STEPS = 4  # the start fit's backtracking: the step, then halved up to 3 times
-FLAG_PASSES = 4  # feedback drivers: the most deviation solves with the law's flags re-evaluated
-FLAG_TOL = 0.05  # feedback drivers: the flags settle when no step's trigger probability moves more
+FLAG_PASSES = 6  # feedback drivers: the most deviation solves with the law's flags re-evaluated
+FLAG_TOL = 0.1  # feedback drivers: the flags settle when no step's trigger probability moves more (so no
+# mixture mean moves more than a tenth of the two laws' difference)
 
 
 def default_planning_dynamics_std() -> np.ndarray:
@@ -157,6 +170,7 @@ class PlanDeviationResult:
     secant_passes: tuple[int, ...] = ()
     flag_passes: int = 0
     flags_settled: bool = True
+    flag_moves: tuple[float, ...] = ()
 
     @property
     def deviation_rms(self) -> float:
@@ -292,6 +306,7 @@ def solve_plan_deviation(
     columns = "along"
     accepted = 0  # accepted start steps
     flag_passes, settled = 0, True  # feedback drivers: the deviation solves with the flags re-evaluated
+    flag_moves: list[float] = []  # per flag pass after the first: the largest move of a trigger probability
     while True:
         # the deviation problem with the plans' controls linearised in the starts, at the current plans
         if fit_starts:
@@ -322,6 +337,8 @@ def solve_plan_deviation(
             position_cov = marginal_covariances(dev_problem, dev.arrays, n_landmarks=problem.n_landmarks).states
             found = feedback_flags(law, dev.arrays[0], position_cov[..., :2, :2])
             settled = found.settled(flags, FLAG_TOL)
+            if flags is not None:
+                flag_moves.append(float(np.max(np.abs(found.relinearise - flags.relinearise), initial=0.0)))
             if not settled and flags is None:  # the first solve (linear law) flagged nothing: done
                 settled = not found.relinearise.any() and not found.clipped.any()
             if settled or flag_passes == FLAG_PASSES:
@@ -403,6 +420,7 @@ def solve_plan_deviation(
         covariances=cov,
         flag_passes=flag_passes,
         flags_settled=settled,
+        flag_moves=tuple(flag_moves),
     )
 
 
@@ -448,6 +466,7 @@ def plan_deviation_extra(result: PlanDeviationResult, drivers: str) -> dict:
         extra["clipped_controls"] = flags.clipped_count
         extra["flag_passes"] = result.flag_passes
         extra["flags_settled"] = bool(result.flags_settled)
+        extra["flag_moves"] = [float(m) for m in result.flag_moves]
     return extra
 
 

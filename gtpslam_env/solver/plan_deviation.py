@@ -16,7 +16,12 @@ then does with a plan depends on how the drivers drive it (the *driver model*,
   ``u_k = u^p_k − P_k (x_k − x^p_k)`` (full-state feedback, the gains of the told game's LQ
   approximation along the plan, :func:`gtpslam_env.solver.lq.feedback_nash_gains`), and
   ``x_{k+1} = f(x_k, u_k) + w_k``; the plan starts at the nominal starts (the world's
-  feedback drivers plan from them).
+  feedback drivers plan from them). As the world's drivers do (:mod:`agents.feedback`), the
+  law is clipped to ``±max_yaw_rate`` and re-linearised at a step where a pair comes closer
+  than the trigger: the model plays the drivers' own law (``Plan.law``, a
+  :class:`agents.feedback.FeedbackNash` on the plans), with the trigger's probability taken
+  from the estimate (:func:`trigger_probability`) and the tie of an uncertain step the
+  two-point mixture of both laws matched in its first two moments (:func:`feedback_flags`).
 
 This module holds the factors of the *deviation* part: a least-squares problem over the
 actual states, the applied controls ``u_k`` and the landmarks, with the plan as constants:
@@ -27,12 +32,13 @@ term             residual                                 factor
 process noise    (f(x_k, u_k) − x_{k+1}) / σ_w            :class:`~gtpslam_env.solver.factors.DynamicsTerm`
                                                           of the game with ``sigma_dynamics = σ_w``
 applied control  (u_k − u^p_k) / σ_tie (open loop)        ``PriorFactorVector``
-                 (u_k − u^p_k + P_k (x_k − x^p_k)) / σ_tie :class:`FeedbackControlTerm`
+                 (u_k − π_k(x_k)) / σ_k (feedback)        :class:`FeedbackControlTerm`
 start prior      (x_0 − x̄_0) / σ_0                        the game's prior (uncertain starts)
 measurements     the estimation game's                    :func:`~gtpslam_env.solver.factors.build_problem`
 ================ ======================================== =====================================
 
-``σ_tie`` (:data:`TIE_STD`) makes the applied control equal the driver model's in all but
+``σ_tie`` (:data:`TIE_STD`; for feedback drivers ``σ_k`` is it widened at the steps whose
+re-linearisation is uncertain) makes the applied control equal the driver model's in all but
 name (50× below the yaw rate ``σ_w,θ / dt`` the process noise stands for); the applied
 controls are variables so that the actual states keep the solver's layout (and the
 odometry returns act on what was applied). The measurements act on the actual states.

@@ -9,7 +9,7 @@ import pytest
 import agents
 import estimators
 from estimators.base import EstimatorError
-from estimators.plan_deviation import default_process_std, solve_plan_deviation, told_driver_model
+from estimators.plan_deviation import FLAG_TOL, default_process_std, solve_plan_deviation, told_driver_model
 from gtpslam_env.metrics import rmse
 from gtpslam_env.problem import check_feedback_law
 from gtpslam_env.solver import LMOptions, nash_gap, solve_potential
@@ -511,6 +511,8 @@ def test_the_model_s_trigger_is_the_world_s_on_an_episode_that_re_linearises(fee
     # on the estimate, each step's flag is the world's or uncertain (its tie widened)
     flags = feedback_estimate.plan.flags
     assert feedback_estimate.converged and feedback_estimate.flags_settled and feedback_estimate.flag_passes >= 2
+    assert len(feedback_estimate.flag_moves) == feedback_estimate.flag_passes - 1
+    assert feedback_estimate.flag_moves[-1] < FLAG_TOL
     differ = np.flatnonzero((flags.relinearise > 0.5) != fired)
     assert set(differ.tolist()) <= set(flags.uncertain_steps), (differ, flags.uncertain_steps)
     assert set(np.flatnonzero(fired).tolist()) <= set(np.flatnonzero(flags.relinearise > 0.0).tolist())
