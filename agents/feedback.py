@@ -95,7 +95,8 @@ class FeedbackNash:
         seed: named in errors only.
         method, solver_options: as in :func:`agents.nash.solve_equilibrium`.
         solution: the open-loop equilibrium from the nominal starts, if already solved (not
-            solved again; an estimator's plans: :mod:`estimators.plan_deviation`).
+            solved again, and its convergence is the caller's to judge; an estimator's plans:
+            :mod:`estimators.plan_deviation`).
 
     Attributes: ``solution`` (the nominal :class:`~gtpslam_env.solver.GameSolution`),
     ``gains`` (:class:`~gtpslam_env.solver.lq.FeedbackGains`), ``game`` (the nominal-start game).
@@ -160,10 +161,11 @@ class FeedbackNash:
                 )
         self.game = replace(game, initial_states=nominal, initial_std=np.zeros_like(nominal))
         self.max_yaw_rate = float(max_yaw_rate)
+        given = solution is not None
         if solution is None:
             solution = solve_equilibrium(self.game, method=method, **solver_options)
         self.solution: GameSolution = solution
-        if not self.solution.converged:
+        if not given and not self.solution.converged:
             raise FeedbackNashError(
                 seed, 0, f"the open-loop equilibrium ({method}) did not converge from the nominal starts"
             )
