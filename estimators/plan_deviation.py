@@ -7,8 +7,12 @@ What is estimated, and how:
 1. The plans: an open-loop Nash equilibrium of the told game with every start held at the
    plans' starts (:func:`gtpslam_env.solver.starts.held_starts`), by the joint potential LM
    (``potential``; ``gtp-slam`` then certifies it by IBR from that minimiser, or with
-   ``init="cold"`` runs IBR from dead reckoning). No measurement enters the plans' game, so
-   the plans are an equilibrium of the told game exactly (``nash_gap`` on them passes).
+   ``init="cold"`` runs IBR from dead reckoning). For feedback drivers ``gtp-slam`` solves them
+   as the drivers do (:mod:`agents.feedback`: IBR from dead reckoning at the nominal starts),
+   so they are the world's equilibrium where the joint LM from cold finds another one (in the
+   ``overtaking`` scenario it stops at a potential of 3e28, the plans through one another).
+   No measurement enters the plans' game, so the plans are an equilibrium of the told game
+   exactly (``nash_gap`` on them passes).
 2. The actual trajectories, the applied controls and the map: one LM on the deviation
    problem given the plans (process noise, the driver model's applied control, the start
    priors and every measurement on the actual states).
@@ -283,7 +287,14 @@ def solve_plan_deviation(
         # the world's feedback drivers plan from the nominal starts, the observer's included
         starts = np.array(problem.nominal_starts, dtype=float)
     held = held_starts(game, starts)
-    plan_sol = plan_of(held, None, last=False)
+    if feedback and plan_solver == "certified":
+        # the drivers' own solve (agents.feedback: IBR from the nominal starts), so the plans are the
+        # world's equilibrium when the joint LM from cold would find another (the overtaking scenario)
+        plan_sol = solve_ibr(held, initial=None, order=order, tol=tol, max_rounds=max_rounds, lm_options=lm)
+        counts["rounds"] += plan_sol.rounds
+        counts["lm"] += plan_sol.iterations
+    else:
+        plan_sol = plan_of(held, None, last=False)
     gains = law = flags = None
     if feedback:
         law = feedback_law(held, plan_sol, problem.feedback_law)
@@ -393,7 +404,7 @@ def solve_plan_deviation(
         accepted += 1
         columns = "along"
     fixed_point = stop in ("tolerance", "not-fitted") and settled
-    if plan_solver == "certified":  # the certificate on the final plans
+    if plan_solver == "certified" and not feedback:  # the certificate on the final plans (feedback: IBR's own)
         plan_sol = plan_of(held, plan_sol, last=True)
     states, controls, lms = arrays
     if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls)) and np.all(np.isfinite(lms))):

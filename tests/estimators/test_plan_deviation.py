@@ -486,7 +486,7 @@ def test_the_told_feedback_law_reaches_the_model_and_bad_values_are_named():
 @pytest.fixture(scope="module")
 def feedback_estimate(feedback):
     log, problem = feedback
-    return solve_plan_deviation(problem, drivers="feedback", covariances=True)
+    return solve_plan_deviation(problem, drivers="feedback", plan_solver="certified", covariances=True)
 
 
 def _world_strategies(log):
@@ -506,6 +506,9 @@ def test_the_model_s_trigger_is_the_world_s_on_an_episode_that_re_linearises(fee
     fired = world.closer_than_planned(np.arange(k), truth, np.ones((k, n), dtype=bool))
     assert fired.any() and not fired.all()  # the episode re-linearises at some steps, not all
     law = feedback_estimate.plan.law
+    # the plans are the drivers' own solve (IBR from the nominal starts): the world's equilibrium
+    np.testing.assert_allclose(feedback_estimate.plan.states, world.solution.states, rtol=0, atol=1e-9)
+    assert feedback_estimate.plan_solution.method == "ibr"
     # the model's law, built from the told problem, tests the world's trigger: on the true states the same steps
     np.testing.assert_array_equal(trigger_probability(law, log.states) > 0.5, fired)
     # on the estimate, each step's flag is the world's or uncertain (its tie widened)
