@@ -7,8 +7,12 @@ What is estimated, and how:
 1. The plans: an open-loop Nash equilibrium of the told game with every start held at the
    plans' starts (:func:`gtpslam_env.solver.starts.held_starts`), by the joint potential LM
    (``potential``; ``gtp-slam`` then certifies it by IBR from that minimiser, or with
-   ``init="cold"`` runs IBR from dead reckoning). No measurement enters the plans' game, so
-   the plans are an equilibrium of the told game exactly (``nash_gap`` on them passes).
+   ``init="cold"`` runs IBR from dead reckoning). For feedback drivers ``gtp-slam`` solves them
+   as the drivers do (:mod:`agents.feedback`: IBR from dead reckoning at the nominal starts),
+   so they are the world's equilibrium where the joint LM from cold finds another one (in the
+   ``overtaking`` scenario it stops at a potential of 3e28, the plans through one another).
+   No measurement enters the plans' game, so the plans are an equilibrium of the told game
+   exactly (``nash_gap`` on them passes).
 2. The actual trajectories, the applied controls and the map: one LM on the deviation
    problem given the plans (process noise, the driver model's applied control, the start
    priors and every measurement on the actual states).
@@ -44,7 +48,17 @@ What is estimated, and how:
    start: a start is a parameter of the plans (the role ``starts="conditional"`` plays in the
    default model; the ``starts`` option has no effect here). Feedback drivers plan from the
    nominal starts (:attr:`~gtpslam_env.problem.Problem.nominal_starts`, else the prior
-   means) and correct the difference, so 1 and 2 run once.
+   means) and correct the difference, so 1 runs once.
+4. Feedback drivers' law (:func:`feedback_law`): the world's own
+   (:class:`agents.feedback.FeedbackNash` on the plans, with the told clip and
+   re-linearisation, :attr:`~gtpslam_env.problem.Problem.feedback_law`). Step 2 is repeated:
+   the first solve with the linear law, then, at each solution, the probability that each step
+   was re-linearised (from the solution's marginals,
+   :func:`~gtpslam_env.solver.plan_deviation.trigger_probability`) and the clip are
+   re-evaluated and the deviation solved again with them
+   (:func:`~gtpslam_env.solver.plan_deviation.feedback_flags`), until no probability moves
+   more than :data:`FLAG_TOL`, at most :data:`FLAG_PASSES` solves (``flags_settled`` in
+   ``diagnostics.extra``; unsettled is not converged).
 
 The driver model is the problem's (:attr:`~gtpslam_env.problem.Problem.drivers`,
 ``process_noise_std``, ``planning_dynamics_std``) unless an option overrides it; the plans are
@@ -53,9 +67,11 @@ adds the process noise for the default model).
 
 Approximations, said plainly: the start response is a secant over 0.1 prior σ along the road
 and the Gauss–Newton response across it and in heading (which agree with secants within 6 %
-there; a secant too in a pass whose step did not lower ``J``); feedback
-drivers are modelled without their actuator clip and their re-linearisation near other
-vehicles (:mod:`agents.feedback`).
+there; a secant too in a pass whose step did not lower ``J``); the feedback drivers'
+re-linearisation trigger is taken as a probability from the estimate's marginals (each pair's
+gap Gaussian, the pair's cross-covariance left out), an uncertain step's applied control as the
+moment-matched mixture of both laws, and the re-linearised law's Jacobian is held within one
+solve (:mod:`gtpslam_env.solver.plan_deviation`).
 The covariances are the deviation problem's Laplace approximation with the plans held: how
 sharply the measurements, the start priors and the process noise pin the actual
 trajectories and the map around the plans.
@@ -77,13 +93,14 @@ from gtpslam_env.log import Problem
 from gtpslam_env.solver import GameSolution, LMOptions, solve_ibr, solve_potential
 from gtpslam_env.solver.covariance import MarginalCovariances, covariance_diagnostics, marginal_covariances
 from gtpslam_env.solver.lm import LMResult, levenberg_marquardt
-from gtpslam_env.solver.lq import SingularRiccatiError, feedback_nash_gains, lq_approximation, state_deviation
+from gtpslam_env.solver.lq import state_deviation
 from gtpslam_env.solver.plan_deviation import (
     DRIVER_MODELS,
     DriverModelError,
     Plan,
     build_deviation_problem,
     check_driver_model,
+    feedback_flags,
     process_std,
     secant_start_response,
 )
@@ -93,6 +110,9 @@ MODELS = ("actual", "plan-deviation")  # the estimator option ``model``: the def
 WARM_LAMBDA = 1e-6  # LM's initial damping for a warm-started plan solve
 SECANT_STEP = 0.1  # [prior σ] the along-road secant's step (gtpslam_env.solver.plan_deviation)
 LINE_SEARCH_STEPS = 4  # the start fit's backtracking: the step, then halved up to 3 times
+FLAG_PASSES = 6  # feedback drivers: the most deviation solves with the law's flags re-evaluated
+FLAG_TOL = 0.1  # feedback drivers: the flags settle when no step's trigger probability moves more (so no
+# mixture mean moves more than a tenth of the two laws' difference)
 
 
 def default_planning_dynamics_std() -> np.ndarray:
@@ -152,6 +172,9 @@ class PlanDeviationResult:
     gain_issue: str = ""
     start_stop: str = "not-fitted"
     secant_passes: tuple[int, ...] = ()
+    flag_passes: int = 0
+    flags_settled: bool = True
+    flag_moves: tuple[float, ...] = ()
 
     @property
     def deviation_rms(self) -> float:
@@ -264,13 +287,18 @@ def solve_plan_deviation(
         # the world's feedback drivers plan from the nominal starts, the observer's included
         starts = np.array(problem.nominal_starts, dtype=float)
     held = held_starts(game, starts)
-    plan_sol = plan_of(held, None, last=False)
-    gains = None
+    if feedback and plan_solver == "certified":
+        # the drivers' own solve (agents.feedback: IBR from the nominal starts), so the plans are the
+        # world's equilibrium when the joint LM from cold would find another (the overtaking scenario)
+        plan_sol = solve_ibr(held, initial=None, order=order, tol=tol, max_rounds=max_rounds, lm_options=lm)
+        counts["rounds"] += plan_sol.rounds
+        counts["lm"] += plan_sol.iterations
+    else:
+        plan_sol = plan_of(held, None, last=False)
+    gains = law = flags = None
     if feedback:
-        try:
-            gains = feedback_nash_gains(lq_approximation(held, plan_sol.states, plan_sol.controls)).P
-        except SingularRiccatiError as exc:
-            raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
+        law = feedback_law(held, plan_sol, problem.feedback_law)
+        gains = law.gains.P
     arrays = (
         plan_sol.states.copy(),
         plan_sol.controls.copy(),
@@ -288,6 +316,8 @@ def solve_plan_deviation(
     response = None
     columns = "along"
     accepted = 0  # accepted start steps
+    flag_passes, settled = 0, True  # feedback drivers: the deviation solves with the flags re-evaluated
+    flag_moves: list[float] = []  # per flag pass after the first: the largest move of a trigger probability
     while True:
         # the deviation problem with the plans' controls linearised in the starts, at the current plans
         if fit_starts:
@@ -302,9 +332,32 @@ def solve_plan_deviation(
                 columns=columns,
             )
         plan = Plan(
-            plan_sol.states, plan_sol.controls, gains, None if response is None else response.controls, responders
+            plan_sol.states,
+            plan_sol.controls,
+            gains,
+            None if response is None else response.controls,
+            responders,
+            law=law,
+            flags=flags,
         )
         dev_problem, dev = deviation_of(plan, game, arrays)
+        if feedback:
+            # the flags where the drivers leave the linear law, at the solution: solved again with
+            # them until they stop changing (at most FLAG_PASSES solves)
+            flag_passes += 1
+            position_cov = marginal_covariances(dev_problem, dev.arrays, n_landmarks=problem.n_landmarks).states
+            found = feedback_flags(law, dev.arrays[0], position_cov[..., :2, :2])
+            settled = found.settled(flags, FLAG_TOL)
+            if flags is not None:
+                flag_moves.append(float(np.max(np.abs(found.relinearise - flags.relinearise), initial=0.0)))
+            if not settled and flags is None:  # the first solve (linear law) flagged nothing: done
+                settled = not found.relinearise.any() and not found.clipped.any()
+            if settled or flag_passes == FLAG_PASSES:
+                arrays = dev.arrays
+                flags = flags if flags is not None else found
+                break
+            flags, arrays = found, dev.arrays
+            continue
         if not fit_starts:
             arrays = dev.arrays
             break
@@ -350,8 +403,8 @@ def solve_plan_deviation(
         starts, held, plan_sol, value, arrays = moved, moved_held, moved_sol, moved_value, moved_dev.arrays
         accepted += 1
         columns = "along"
-    fixed_point = stop in ("tolerance", "not-fitted")
-    if plan_solver == "certified":  # the certificate on the final plans
+    fixed_point = stop in ("tolerance", "not-fitted") and settled
+    if plan_solver == "certified" and not feedback:  # the certificate on the final plans (feedback: IBR's own)
         plan_sol = plan_of(held, plan_sol, last=True)
     states, controls, lms = arrays
     if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls)) and np.all(np.isfinite(lms))):
@@ -364,7 +417,7 @@ def solve_plan_deviation(
         states=np.array(states),
         controls=np.array(controls),
         landmarks=np.array(lms if lms is not None else np.zeros((problem.n_landmarks, 2))),
-        plan=Plan(plan_sol.states, plan_sol.controls, plan.gains),
+        plan=Plan(plan_sol.states, plan_sol.controls, plan.gains, law=law, flags=flags),
         plan_game=held,
         plan_solution=plan_sol,
         deviation=dev,
@@ -376,12 +429,35 @@ def solve_plan_deviation(
         ibr_rounds=int(counts["rounds"]),
         wall_time=time.perf_counter() - start,
         covariances=cov,
+        flag_passes=flag_passes,
+        flags_settled=settled,
+        flag_moves=tuple(flag_moves),
     )
 
 
+def feedback_law(held: Game, plan: GameSolution, told: dict | None):
+    """The feedback drivers' law as the world's drivers play it: an :class:`agents.feedback.FeedbackNash`
+    of the plans ``plan`` (an equilibrium of ``held``, the planning game held at the nominal starts,
+    not solved again), with the told law parameters ``told`` (:attr:`Problem.feedback_law
+    <gtpslam_env.problem.Problem.feedback_law>`: the clip and the re-linearisation; a key left out,
+    or ``None``, is the drivers' default, the clip the config default's). :class:`EstimatorError`
+    naming a told parameter the drivers refuse, or gains that cannot be computed."""
+    from agents.feedback import FeedbackNash, FeedbackNashError
+
+    told = dict(told or {})
+    max_yaw_rate = float(told.pop("max_yaw_rate", default_config()["max_yaw_rate"]))
+    try:
+        return FeedbackNash(held, held.initial_states, max_yaw_rate=max_yaw_rate, solution=plan, **told)
+    except (TypeError, ValueError) as exc:
+        raise EstimatorError(f"model 'plan-deviation', feedback drivers: the told law {told!r}: {exc}") from exc
+    except FeedbackNashError as exc:
+        raise EstimatorError(f"model 'plan-deviation', feedback drivers: {exc}") from exc
+
+
 def plan_deviation_extra(result: PlanDeviationResult, drivers: str) -> dict:
-    """The ``diagnostics.extra`` entries of a plan-deviation estimate."""
-    return {
+    """The ``diagnostics.extra`` entries of a plan-deviation estimate (with feedback drivers also
+    ``relinearised_steps``, ``clipped_controls``, ``flag_passes``, ``flags_settled``)."""
+    extra = {
         "model": "plan-deviation",
         "drivers": drivers,
         "plan_converged": bool(result.plan_solution.converged),
@@ -394,6 +470,15 @@ def plan_deviation_extra(result: PlanDeviationResult, drivers: str) -> dict:
         "start_secant_passes": list(result.secant_passes),
         "start_prior_means": result.plan_game.initial_states.tolist(),
     }
+    flags = result.plan.flags
+    if flags is not None:
+        extra["relinearised_steps"] = flags.relinearised_steps
+        extra["uncertain_steps"] = flags.uncertain_steps
+        extra["clipped_controls"] = flags.clipped_count
+        extra["flag_passes"] = result.flag_passes
+        extra["flags_settled"] = bool(result.flags_settled)
+        extra["flag_moves"] = [float(m) for m in result.flag_moves]
+    return extra
 
 
 def check_model_options(options) -> None:
