@@ -83,13 +83,32 @@ def parallel_env_speed(episodes: int = 20, seed: int = 0) -> dict[str, float]:
     }
 
 
+def lane_keeping_episodes(env, first_seed: int, episodes: int) -> tuple[int, int, list[float]]:
+    """Drive ``episodes`` episodes of the Gymnasium ``env`` (seeds from ``first_seed``) with the
+    lane-keeping ego: (steps, episodes that ended early, each reset's wall seconds)."""
+    from agents import LaneKeepingAgent
+
+    steps, ended_early, reset_times = 0, 0, []
+    for episode in range(episodes):
+        t0 = time.perf_counter()
+        observation, _ = env.reset(seed=first_seed + episode)
+        reset_times.append(time.perf_counter() - t0)
+        ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
+        done = False
+        while not done:
+            observation, _, terminated, truncated, _ = env.step(ego(observation))
+            steps += 1
+            done = terminated or truncated
+        ended_early += bool(terminated)
+    return steps, ended_early, reset_times
+
+
 def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None) -> dict[str, float]:
     """Steps/s of the Gymnasium env with a lane-keeping ego (resets included); ``config``: overrides
     (default: none, i.e. the default ``"feedback"`` opponents)."""
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
-    from agents import LaneKeepingAgent
     from agents.feedback import clear_cache, feedback_strategies
 
     env = gym.make("gtpslam_env/Highway-v0", config=config)
@@ -105,19 +124,8 @@ def gym_env_speed(episodes: int = 20, seed: int = 0, config: dict | None = None)
         strategies = feedback_strategies(env.unwrapped.scenario)
         gains_s = strategies.gains.wall_time
         relinearised = strategies.relinearised_steps
-    steps, ended_early, reset_times = 0, 0, []
     start, cpu = time.perf_counter(), time.process_time()
-    for episode in range(episodes):
-        t0 = time.perf_counter()
-        observation, _ = env.reset(seed=seed + episode)
-        reset_times.append(time.perf_counter() - t0)
-        ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
-        done = False
-        while not done:
-            observation, _, terminated, truncated, _ = env.step(ego(observation))
-            steps += 1
-            done = terminated or truncated
-        ended_early += bool(terminated)
+    steps, ended_early, reset_times = lane_keeping_episodes(env, seed, episodes)
     elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
     if strategies is not None:
@@ -413,7 +421,6 @@ def kernel_ablation(rounds: int = 8, episodes: int = 2, seed: int = 0) -> dict[s
     import gymnasium as gym
 
     import gtpslam_env  # noqa: F401  (registers the ids)
-    from agents import LaneKeepingAgent
 
     slots = [(label, importlib.import_module(module), name) for label, module, name in SINGLE_ENV_KERNELS]
     compiled = {label: getattr(module, name) for label, module, name in slots}
@@ -428,15 +435,8 @@ def kernel_ablation(rounds: int = 8, episodes: int = 2, seed: int = 0) -> dict[s
     env.reset(seed=seed)  # the config's one-off equilibrium solve and the kernels' compile or load
 
     def run(first_seed: int) -> float:
-        steps, cpu = 0, time.process_time()
-        for episode in range(episodes):
-            observation, _ = env.reset(seed=first_seed + episode)
-            ego = LaneKeepingAgent(env.unwrapped.scenario, 0)
-            done = False
-            while not done:
-                observation, _, terminated, truncated, _ = env.step(ego(observation))
-                steps += 1
-                done = terminated or truncated
+        cpu = time.process_time()
+        steps, _, _ = lane_keeping_episodes(env, first_seed, episodes)
         return (time.process_time() - cpu) / steps * 1e6
 
     variants = {"all kernels": set(), "no kernels": set(compiled)} | {f"without {label}": {label} for label in compiled}
