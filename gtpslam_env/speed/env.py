@@ -268,10 +268,8 @@ class _GymEpisodes:
         import gymnasium as gym
 
         import gtpslam_env  # noqa: F401  (registers the ids)
-        from agents import LaneKeepingAgent
         from agents.feedback import clear_cache, feedback_strategies
 
-        self._agent = LaneKeepingAgent
         self.env = gym.make("gtpslam_env/Highway-v0")
         clear_cache()
         t0 = time.perf_counter()
@@ -282,17 +280,8 @@ class _GymEpisodes:
         self.seed = seed
 
     def run(self, episodes: int) -> tuple[int, int]:
-        env, steps, ended_early = self.env, 0, 0
-        for _ in range(episodes):
-            self.seed += 1
-            observation, _ = env.reset(seed=self.seed)
-            ego = self._agent(env.unwrapped.scenario, 0)
-            done = False
-            while not done:
-                observation, _, terminated, truncated, _ = env.step(ego(observation))
-                steps += 1
-                done = terminated or truncated
-            ended_early += bool(terminated)
+        steps, ended_early, _ = lane_keeping_episodes(self.env, self.seed + 1, episodes)
+        self.seed += episodes
         return steps, ended_early
 
 
