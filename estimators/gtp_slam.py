@@ -202,7 +202,7 @@ class GTPSLAM(OptionsEstimator):
                 lm_its += joint_sol.iterations
         lm_its += final.iterations
         wall = time.perf_counter() - start
-        phases = ({"guess": warm.wall_time} if warm.lm_iterations else {}) | (
+        phases = ({"guess": warm.wall_time} if warm.kind != "dead-reckoning" else {}) | (
             dict(cond.phase_times) if cond is not None else {}
         )
         if cond is None and joint_sol is not None:

@@ -95,7 +95,7 @@ class PotentialSolve(OptionsEstimator):
                 "guess": warm.kind,
                 "starts": o.starts,
                 # wall seconds per phase (see gtp-slam): the start fixed point's, or the one solve's
-                "phase_times": ({"guess": warm.wall_time} if warm.lm_iterations else {})
+                "phase_times": ({"guess": warm.wall_time} if warm.kind != "dead-reckoning" else {})
                 | (dict(cond.phase_times) if cond is not None else {"first_solve": sol.wall_time}),
                 **start_diagnostics(problem.game, cond),
                 **(covariance_diagnostics(cov) if cov is not None else {}),
