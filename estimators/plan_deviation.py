@@ -79,8 +79,10 @@ trajectories and the map around the plans.
 
 from __future__ import annotations
 
+import hashlib
 import time
-from dataclasses import dataclass, replace
+from collections import OrderedDict
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -113,6 +115,57 @@ LINE_SEARCH_STEPS = 4  # the start fit's backtracking: the step, then halved up 
 FLAG_PASSES = 6  # feedback drivers: the most deviation solves with the law's flags re-evaluated
 FLAG_TOL = 0.1  # feedback drivers: the flags settle when no step's trigger probability moves more (so no
 # mixture mean moves more than a tenth of the two laws' difference)
+
+
+PLAN_CACHE_SIZE = 16  # plans' solves kept by content (plan_cache)
+_PLAN_CACHE: OrderedDict[str, GameSolution] = OrderedDict()
+
+
+def game_content_key(game: Game, *extra) -> str:
+    """A digest of every field of ``game`` (arrays by dtype, shape and bytes, the rest by ``repr``)
+    and of ``extra`` (``repr``): two games with the same key are the same game."""
+    h = hashlib.sha1()
+    for f in fields(game):
+        v = getattr(game, f.name)
+        h.update(f.name.encode())
+        if isinstance(v, np.ndarray):
+            a = np.ascontiguousarray(v)
+            h.update(repr((a.dtype.str, a.shape)).encode())
+            h.update(a.tobytes())
+        else:
+            h.update(repr(v).encode())
+    h.update(repr(extra).encode())
+    return h.hexdigest()
+
+
+def _copied(sol: GameSolution) -> GameSolution:
+    lms = None if sol.landmarks is None else np.array(sol.landmarks)
+    return replace(
+        sol, states=np.array(sol.states), controls=np.array(sol.controls), landmarks=lms, costs=np.array(sol.costs)
+    )
+
+
+def plan_cache(key: str, solve) -> GameSolution:
+    """``solve()`` memoised by ``key`` (:func:`game_content_key` of the plans' game and the solver's
+    settings; a copy each time, so a caller cannot change the kept one). The plans' first solve
+    depends on the told game alone, not on the measurements: for feedback drivers the equilibrium
+    from the nominal starts, for open-loop drivers the one from the prior means, the same for every
+    episode of a world (``overtaking``: IBR from dead reckoning, most of an estimate's time). The
+    last :data:`PLAN_CACHE_SIZE` are kept; :func:`clear_plan_cache` forgets them."""
+    sol = _PLAN_CACHE.get(key)
+    if sol is None:
+        sol = solve()
+        _PLAN_CACHE[key] = _copied(sol)
+        while len(_PLAN_CACHE) > PLAN_CACHE_SIZE:
+            _PLAN_CACHE.popitem(last=False)
+    else:
+        _PLAN_CACHE.move_to_end(key)
+    return _copied(sol)
+
+
+def clear_plan_cache() -> None:
+    """Forget every plan kept by :func:`plan_cache` (the next estimate solves its plans again)."""
+    _PLAN_CACHE.clear()
 
 
 def default_planning_dynamics_std() -> np.ndarray:
@@ -287,14 +340,26 @@ def solve_plan_deviation(
         # the world's feedback drivers plan from the nominal starts, the observer's included
         starts = np.array(problem.nominal_starts, dtype=float)
     held = held_starts(game, starts)
+    settings = (plan_solver, feedback, order, tol, max_rounds, lm)
     if feedback and plan_solver == "certified":
         # the drivers' own solve (agents.feedback: IBR from the nominal starts), so the plans are the
         # world's equilibrium when the joint LM from cold would find another (the overtaking scenario)
-        plan_sol = solve_ibr(held, initial=None, order=order, tol=tol, max_rounds=max_rounds, lm_options=lm)
+        plan_sol = plan_cache(
+            game_content_key(held, "drivers' IBR", settings),
+            lambda: solve_ibr(held, initial=None, order=order, tol=tol, max_rounds=max_rounds, lm_options=lm),
+        )
         counts["rounds"] += plan_sol.rounds
         counts["lm"] += plan_sol.iterations
     else:
-        plan_sol = plan_of(held, None, last=False)
+
+        def first_plans() -> GameSolution:  # plan_of(held, None, last=False), its counts taken below
+            if plan_solver == "ibr":
+                return solve_ibr(held, initial=None, order=order, tol=tol, max_rounds=max_rounds, lm_options=lm)
+            return solve_potential(held, initial=None, lm_options=lm)
+
+        plan_sol = plan_cache(game_content_key(held, "first plans", settings), first_plans)
+        counts["rounds"] += plan_sol.rounds if plan_solver == "ibr" else 0
+        counts["lm"] += plan_sol.iterations
     gains = law = flags = None
     if feedback:
         law = feedback_law(held, plan_sol, problem.feedback_law)
@@ -307,7 +372,12 @@ def solve_plan_deviation(
     if fit_starts:
         # the plans the secants difference against: converged as tightly as the secant solves (the
         # line search's plans below are solved tightly too, so a pass needs no base re-solve)
-        plan_sol = tight(held, (plan_sol.states, plan_sol.controls))
+        first = plan_sol
+        plan_sol = plan_cache(
+            game_content_key(held, "tight plans", settings),
+            lambda: solve_potential(held, initial=(first.states, first.controls), lm_options=tight_lm),
+        )
+        counts["lm"] += plan_sol.iterations
         value, held_dev = objective(starts, plan_sol, arrays)
         arrays = held_dev.arrays
     moves: list[float] = []

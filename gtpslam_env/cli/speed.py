@@ -15,6 +15,7 @@ SPEED_MODULES = {
     "online": "gtpslam_env.speed.online",
     "covariance": "gtpslam_env.speed.covariance",
     "scale": "gtpslam_env.speed.scale",
+    "plan-deviation": "gtpslam_env.speed.plan_deviation",
 }
 
 

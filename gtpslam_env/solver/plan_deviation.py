@@ -46,7 +46,7 @@ odometry returns act on what was applied). The measurements act on the actual st
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -100,12 +100,37 @@ class FeedbackFlags:
     bound), else 0; ``sigma`` ``(K, N)``: the applied-control tie's σ [rad/s], :data:`TIE_STD`
     widened by the spread of the two laws where the step's flag is uncertain; ``jacobian``
     ``(K, N, N, 3)``: the re-linearised law's world-frame Jacobian ``∂a^i_k/∂x^j_k`` at the
-    states the flags were evaluated at (zero where ``relinearise`` is 0; :func:`relinearised_law`)."""
+    states the flags were evaluated at (zero where ``relinearise`` is 0; :func:`relinearised_law`).
+
+    ``law_cache``: the re-linearised law's values already computed for these flags (:meth:`law_at`),
+    seeded with the ones at the flags' own states; not part of the flags' value."""
 
     relinearise: np.ndarray
     clipped: np.ndarray
     sigma: np.ndarray
     jacobian: np.ndarray | None = None
+    law_cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def law_at(self, law, steps: np.ndarray, xs: np.ndarray) -> np.ndarray:
+        """:func:`relinearised_law` ``(S, N)`` of ``law`` at steps ``(S,)`` and states ``(S, N, 3)``,
+        from :attr:`law_cache` where the same steps and states (bit for bit) were evaluated before.
+        The deviation LM evaluates its cost at a step's candidate and then linearises at the same
+        point once accepted, and its first cost is at the states the flags were found at: each
+        re-linearised window is computed once per point, not two or three times. The last
+        :data:`LAW_CACHE_SIZE` points are kept."""
+        steps = np.ascontiguousarray(steps, dtype=np.int64)
+        xs = np.ascontiguousarray(xs, dtype=float)
+        key = (xs.shape, steps.tobytes(), xs.tobytes())
+        hit = self.law_cache.get(key)
+        if hit is None:
+            hit = relinearised_law(law, steps, xs)
+            self._remember(key, hit)
+        return hit.copy()
+
+    def _remember(self, key: tuple, value: np.ndarray) -> None:
+        while len(self.law_cache) >= LAW_CACHE_SIZE:
+            self.law_cache.pop(next(iter(self.law_cache)))
+        self.law_cache[key] = np.array(value, dtype=float)
 
     def settled(self, other: FeedbackFlags | None, tol: float) -> bool:
         """Whether ``other`` clips the same controls and re-linearises every step with a
@@ -183,7 +208,12 @@ def feedback_flags(law, states: np.ndarray, position_cov: np.ndarray | None = No
         mean[some] = linear[some] + w * (relinearised - linear[some])
         sigma[some] = np.sqrt(TIE_STD**2 + w * (1.0 - w) * (relinearised - linear[some]) ** 2)
     clipped = (np.sign(mean) * (np.abs(mean) > law.max_yaw_rate)).astype(np.int64)
-    return FeedbackFlags(p, clipped, sigma, jacobian)
+    flags = FeedbackFlags(p, clipped, sigma, jacobian)
+    if some.size:
+        at = np.ascontiguousarray(steps[some], dtype=np.int64)
+        xs = np.ascontiguousarray(x[some], dtype=float)
+        flags._remember((xs.shape, at.tobytes(), xs.tobytes()), relinearised)
+    return flags
 
 
 def relinearised_law(law, steps: np.ndarray, xs: np.ndarray, *, jacobian: bool = False):
@@ -464,6 +494,7 @@ def _state_or_constant(values: gtsam.Values, player: int, step: int, layout: Lay
 
 
 LAW_DIFFERENCE_STEP = 1e-4  # [m, rad] the central differences of the re-linearised law's Jacobian
+LAW_CACHE_SIZE = 4  # points whose re-linearised law FeedbackFlags.law_at keeps
 
 
 class FeedbackControlTerm(CustomTerm):
@@ -534,7 +565,7 @@ class FeedbackControlTerm(CustomTerm):
             relin = np.flatnonzero(p > 0.0)
             if relin.size:
                 at, first = np.unique(steps[relin], return_index=True)  # a step's rows share its states
-                law = relinearised_law(self.law, at, xs[relin[first]])
+                law = self.flags.law_at(self.law, at, xs[relin[first]])
                 s_of = np.searchsorted(at, steps[relin])
                 d_law = self.flags.jacobian[at]  # held at the flags' states (a Gauss-Newton approximation)
                 w, sr = p[relin], sigma[relin]

@@ -464,6 +464,46 @@ def test_the_feedback_law_term_is_the_world_s_law_and_its_jacobians_match_finite
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
 
 
+def test_the_re_linearised_law_is_computed_once_per_point_and_the_same_as_without_the_cache(monkeypatch):
+    import gtpslam_env.solver.plan_deviation as pd
+
+    law = _small_law(relinearise_horizon=3)
+    game, plan_sol = law.game, law.solution
+    rng = np.random.default_rng(11)
+    states = plan_sol.states + rng.normal(scale=[0.8, 0.8, 0.02], size=plan_sol.states.shape)
+    states[:, 0] = game.initial_states
+    n, k = game.n_players, game.horizon
+    cov = np.broadcast_to(0.5**2 * np.eye(2), (n, k + 1, 2, 2))
+    flags = feedback_flags(law, states, cov)
+    some = np.flatnonzero(flags.relinearise > 0)
+    assert some.size
+    x = states[:, :k].transpose(1, 0, 2)
+    calls = []
+    real = pd.relinearised_law
+    monkeypatch.setattr(pd, "relinearised_law", lambda *a, **kw: calls.append(a[1]) or real(*a, **kw))
+    # the flags' own states: seeded by feedback_flags, no window solved again; the value is the law's
+    np.testing.assert_allclose(flags.law_at(law, some, x[some]), real(law, some, x[some]), rtol=0, atol=1e-12)
+    assert calls == []
+    moved = x[some] + 1e-3
+    first = flags.law_at(law, some, moved)
+    first[:] = np.nan  # the caller's copy: the cache is not changed through it
+    np.testing.assert_array_equal(flags.law_at(law, some, moved), real(law, some, moved))
+    assert len(calls) == 1
+    # the deviation problem's cost and linearisation with the cache equal a problem with a cold cache
+    plan = Plan(plan_sol.states, plan_sol.controls, law.gains.P, law=law, flags=flags)
+    controls = plan_sol.controls + rng.normal(scale=1e-4, size=plan_sol.controls.shape)
+    sigma_w = np.array([0.02, 0.02, 1e-3])
+    warm_problem = build_deviation_problem(game, plan, sigma_w, states, controls, None, None)
+
+    def cold_cost(at):
+        cold = dataclasses.replace(plan, flags=dataclasses.replace(flags, law_cache={}))
+        return build_deviation_problem(game, cold, sigma_w, states, controls, None, None).cost(at, controls, None)
+
+    for at in (states, states, states + 1e-3, states + 1e-3):  # each point's second time from the cache
+        assert warm_problem.cost(at, controls, None) == cold_cost(at)
+    assert len(flags.law_cache) <= pd.LAW_CACHE_SIZE
+
+
 def test_the_told_feedback_law_reaches_the_model_and_bad_values_are_named():
     import inspect
 
