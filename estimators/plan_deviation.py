@@ -388,6 +388,7 @@ def solve_plan_deviation(
     accepted = 0  # accepted start steps
     flag_passes, settled = 0, True  # feedback drivers: the deviation solves with the flags re-evaluated
     flag_moves: list[float] = []  # per flag pass after the first: the largest move of a trigger probability
+    flag_cov = None  # the last flag pass's marginals (of dev_problem at dev.arrays)
     while True:
         # the deviation problem with the plans' controls linearised in the starts, at the current plans
         if fit_starts:
@@ -415,7 +416,8 @@ def solve_plan_deviation(
             # the flags where the drivers leave the linear law, at the solution: solved again with
             # them until they stop changing (at most FLAG_PASSES solves)
             flag_passes += 1
-            position_cov = marginal_covariances(dev_problem, dev.arrays, n_landmarks=problem.n_landmarks).states
+            flag_cov = marginal_covariances(dev_problem, dev.arrays, n_landmarks=problem.n_landmarks)
+            position_cov = flag_cov.states
             found = feedback_flags(law, dev.arrays[0], position_cov[..., :2, :2])
             settled = found.settled(flags, FLAG_TOL)
             if flags is not None:
@@ -482,7 +484,11 @@ def solve_plan_deviation(
             "model 'plan-deviation': the deviation solve produced non-finite values "
             f"(plan converged: {plan_sol.converged}, deviation LM converged: {dev.converged})"
         )
-    cov = marginal_covariances(dev_problem, arrays, n_landmarks=problem.n_landmarks) if covariances else None
+    cov = None
+    if covariances:
+        # feedback drivers: the last flag pass's marginals are of this problem at these arrays already
+        same = flag_cov is not None and arrays is dev.arrays
+        cov = flag_cov if same else marginal_covariances(dev_problem, arrays, n_landmarks=problem.n_landmarks)
     return PlanDeviationResult(
         states=np.array(states),
         controls=np.array(controls),

@@ -216,17 +216,23 @@ def feedback_flags(law, states: np.ndarray, position_cov: np.ndarray | None = No
     return flags
 
 
-def relinearised_law(law, steps: np.ndarray, xs: np.ndarray, *, jacobian: bool = False):
+def relinearised_law(law, steps: np.ndarray, xs: np.ndarray, *, jacobian: bool = False, differences: str | None = None):
     """The feedback law ``law``'s re-linearised control ``(S, N)`` (before the clip) at steps ``(S,)``
     and states ``(S, N, 3)``, every vehicle driving, in one batched call; with ``jacobian`` also its
-    world-frame Jacobian ``(S, N, N, 3)`` (``∂a^i/∂x^j``) by central differences of
-    :data:`LAW_DIFFERENCE_STEP` (``6N`` more worlds per step)."""
+    world-frame Jacobian ``(S, N, N, 3)`` (``∂a^i/∂x^j``) by finite differences: ``differences``
+    (default :data:`LAW_DIFFERENCES`) ``"forward"``, steps of :data:`LAW_FORWARD_STEP` (``3N`` more
+    worlds per step), or ``"central"``, steps of :data:`LAW_DIFFERENCE_STEP` (``6N`` more)."""
+    differences = LAW_DIFFERENCES if differences is None else differences
+    if differences not in ("forward", "central"):
+        raise ValueError(f"differences must be 'forward' or 'central', got {differences!r}")
     steps = np.asarray(steps, dtype=np.int64)
     xs = np.asarray(xs, dtype=float)
-    n, h = xs.shape[1], LAW_DIFFERENCE_STEP
+    n = xs.shape[1]
+    h = LAW_FORWARD_STEP if differences == "forward" else LAW_DIFFERENCE_STEP
     moves = np.zeros((1, 3 * n))
     if jacobian:
-        moves = np.concatenate([moves, h * np.eye(3 * n), -h * np.eye(3 * n)])  # (1+6N, 3N)
+        ahead = [h * np.eye(3 * n)] + ([-h * np.eye(3 * n)] if differences == "central" else [])
+        moves = np.concatenate([moves, *ahead])  # (1+3N or 1+6N, 3N)
     worlds = xs[:, None] + moves.reshape(1, -1, n, 3)  # (S, 1 or 1+6N, N, 3)
     count = worlds.shape[1]
     u = law.law_controls(
@@ -237,7 +243,10 @@ def relinearised_law(law, steps: np.ndarray, xs: np.ndarray, *, jacobian: bool =
     ).reshape(steps.size, count, n)
     if not jacobian:
         return u[:, 0]
-    d = (u[:, 1 : 1 + 3 * n] - u[:, 1 + 3 * n :]) / (2 * h)  # (S, 3N, N)
+    if differences == "central":
+        d = (u[:, 1 : 1 + 3 * n] - u[:, 1 + 3 * n :]) / (2 * h)  # (S, 3N, N)
+    else:
+        d = (u[:, 1:] - u[:, :1]) / h
     return u[:, 0], d.transpose(0, 2, 1).reshape(steps.size, n, n, 3)
 
 
@@ -494,6 +503,8 @@ def _state_or_constant(values: gtsam.Values, player: int, step: int, layout: Lay
 
 
 LAW_DIFFERENCE_STEP = 1e-4  # [m, rad] the central differences of the re-linearised law's Jacobian
+LAW_FORWARD_STEP = 1e-6  # [m, rad] its forward differences
+LAW_DIFFERENCES = "forward"  # relinearised_law's scheme for the Jacobian (half the windows of "central")
 LAW_CACHE_SIZE = 4  # points whose re-linearised law FeedbackFlags.law_at keeps
 
 

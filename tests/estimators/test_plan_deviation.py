@@ -504,6 +504,25 @@ def test_the_re_linearised_law_is_computed_once_per_point_and_the_same_as_withou
     assert len(flags.law_cache) <= pd.LAW_CACHE_SIZE
 
 
+def test_the_re_linearised_law_s_forward_jacobian_is_the_central_one_to_its_accuracy():
+    from gtpslam_env.solver.plan_deviation import relinearised_law
+
+    law = _small_law(relinearise_horizon=3)
+    rng = np.random.default_rng(5)
+    k = law.horizon
+    states = law.solution.states + rng.normal(scale=[0.5, 0.5, 0.02], size=law.solution.states.shape)
+    steps = np.arange(0, k, 2)
+    x = states[:, :k].transpose(1, 0, 2)[steps]
+    u_c, central = relinearised_law(law, steps, x, jacobian=True, differences="central")
+    u_f, forward = relinearised_law(law, steps, x, jacobian=True, differences="forward")
+    np.testing.assert_array_equal(u_f, u_c)  # the same law at the states
+    np.testing.assert_array_equal(u_f, relinearised_law(law, steps, x))
+    assert np.abs(central).max() > 0.05  # the Jacobian is not trivially small
+    np.testing.assert_allclose(forward, central, rtol=0, atol=1e-6 * np.abs(central).max())
+    with pytest.raises(ValueError, match="differences must be 'forward' or 'central', got 'backward'"):
+        relinearised_law(law, steps, x, jacobian=True, differences="backward")
+
+
 def test_the_told_feedback_law_reaches_the_model_and_bad_values_are_named():
     import inspect
 
