@@ -105,6 +105,7 @@ from gtpslam_env.solver.plan_deviation import (
     feedback_flags,
     process_std,
     secant_start_response,
+    with_law_jacobian,
 )
 from gtpslam_env.solver.starts import held_starts
 
@@ -418,7 +419,8 @@ def solve_plan_deviation(
             flag_passes += 1
             flag_cov = marginal_covariances(dev_problem, dev.arrays, n_landmarks=problem.n_landmarks)
             position_cov = flag_cov.states
-            found = feedback_flags(law, dev.arrays[0], position_cov[..., :2, :2])
+            # the Jacobian only once the flags are to be solved with (the last pass's is never used)
+            found = feedback_flags(law, dev.arrays[0], position_cov[..., :2, :2], jacobian=False)
             settled = found.settled(flags, FLAG_TOL)
             if flags is not None:
                 flag_moves.append(float(np.max(np.abs(found.relinearise - flags.relinearise), initial=0.0)))
@@ -426,9 +428,10 @@ def solve_plan_deviation(
                 settled = not found.relinearise.any() and not found.clipped.any()
             if settled or flag_passes == FLAG_PASSES:
                 arrays = dev.arrays
-                flags = flags if flags is not None else found
+                # (nothing flagged at the first pass: its flags, the Jacobian zero, cost nothing)
+                flags = flags if flags is not None else with_law_jacobian(law, found, dev.arrays[0])
                 break
-            flags, arrays = found, dev.arrays
+            flags, arrays = with_law_jacobian(law, found, dev.arrays[0]), dev.arrays
             continue
         if not fit_starts:
             arrays = dev.arrays

@@ -185,14 +185,19 @@ def trigger_probability(law, states: np.ndarray, position_cov: np.ndarray | None
     return 1.0 - np.prod(1.0 - p_pair, axis=1)
 
 
-def feedback_flags(law, states: np.ndarray, position_cov: np.ndarray | None = None) -> FeedbackFlags:
+def feedback_flags(
+    law, states: np.ndarray, position_cov: np.ndarray | None = None, *, jacobian: bool = True
+) -> FeedbackFlags:
     """The :class:`FeedbackFlags` of the feedback law ``law`` (an :class:`agents.feedback.FeedbackNash`)
     at the actual states ``(N, ≥K, 3)``: the trigger's probability :func:`trigger_probability`
     ``p_k``; at each step the applied control is the re-linearised law ``a`` with probability
     ``p_k``, else the linear one ``b`` (:meth:`~agents.feedback.FeedbackNash.law_controls`), a
     two-point mixture whose moments are the mean ``b + p (a − b)`` and the variance
     ``p (1 − p) (a − b)²``: the tie is centred on the mean (:class:`FeedbackControlTerm`) with
-    ``σ² = TIE_STD² + p (1 − p) (a − b)²``. ``clipped``: where the mean is beyond the clip."""
+    ``σ² = TIE_STD² + p (1 − p) (a − b)²``. ``clipped``: where the mean is beyond the clip.
+    ``jacobian=False``: without the re-linearised law's Jacobian (``None``; :func:`with_law_jacobian`
+    adds it), the flags' other fields the same: a caller that only tests whether the flags settled
+    does not pay for the ``3N`` windows per step."""
     k_max = law.horizon
     x = np.asarray(states, dtype=float)[:, :k_max].transpose(1, 0, 2)  # (K, N, 3)
     steps = np.arange(k_max)
@@ -201,19 +206,35 @@ def feedback_flags(law, states: np.ndarray, position_cov: np.ndarray | None = No
     linear = law.law_controls(steps, x, active, np.zeros(k_max, dtype=bool))
     mean, sigma = linear.copy(), np.full(linear.shape, TIE_STD)
     some = np.flatnonzero(p > 0.0)
-    jacobian = np.zeros((k_max, x.shape[1], x.shape[1], 3))
+    jac = np.zeros((k_max, x.shape[1], x.shape[1], 3)) if jacobian else None
     if some.size:
-        relinearised, jacobian[some] = relinearised_law(law, steps[some], x[some], jacobian=True)
+        if jacobian:
+            relinearised, jac[some] = relinearised_law(law, steps[some], x[some], jacobian=True)
+        else:
+            relinearised = relinearised_law(law, steps[some], x[some])
         w = p[some, None]
         mean[some] = linear[some] + w * (relinearised - linear[some])
         sigma[some] = np.sqrt(TIE_STD**2 + w * (1.0 - w) * (relinearised - linear[some]) ** 2)
     clipped = (np.sign(mean) * (np.abs(mean) > law.max_yaw_rate)).astype(np.int64)
-    flags = FeedbackFlags(p, clipped, sigma, jacobian)
+    flags = FeedbackFlags(p, clipped, sigma, jac)
     if some.size:
         at = np.ascontiguousarray(steps[some], dtype=np.int64)
         xs = np.ascontiguousarray(x[some], dtype=float)
         flags._remember((xs.shape, at.tobytes(), xs.tobytes()), relinearised)
     return flags
+
+
+def with_law_jacobian(law, flags: FeedbackFlags, states: np.ndarray) -> FeedbackFlags:
+    """``flags`` (of :func:`feedback_flags` with ``jacobian=False`` at ``states``) with the
+    re-linearised law's Jacobian at ``states``: the same as ``feedback_flags(..., jacobian=True)``
+    (sharing ``flags``' law cache)."""
+    k_max = law.horizon
+    x = np.asarray(states, dtype=float)[:, :k_max].transpose(1, 0, 2)  # (K, N, 3)
+    jac = np.zeros((k_max, x.shape[1], x.shape[1], 3))
+    some = np.flatnonzero(flags.relinearise > 0.0)
+    if some.size:
+        _, jac[some] = relinearised_law(law, some, x[some], jacobian=True)
+    return replace(flags, jacobian=jac)
 
 
 def relinearised_law(law, steps: np.ndarray, xs: np.ndarray, *, jacobian: bool = False, differences: str | None = None):
@@ -520,7 +541,8 @@ class FeedbackControlTerm(CustomTerm):
     (:meth:`~agents.feedback.FeedbackNash.law_controls`, the window's iLQGames step from
     ``x_k``), exact in ``x_k``, with the Jacobian ``plan.flags.jacobian`` held at the states
     the flags were evaluated at (each re-linearised window costs a batched iLQGames step per
-    evaluation, its Jacobian ``6N`` of them: held, a solve's steps are Gauss–Newton steps
+    evaluation, once per point (:meth:`FeedbackFlags.law_at`), its Jacobian ``3N`` of them
+    (forward differences, :func:`relinearised_law`): held, a solve's steps are Gauss–Newton steps
     with a slightly stale Jacobian, and the caller's next flag pass refreshes it); where
     the step's flag is uncertain (probability ``p`` strictly between 0 and 1) it is the two
     laws' mixture mean ``(1 − p)·linear + p·re-linearised`` and the row's σ the flags' widened

@@ -27,6 +27,7 @@ from gtpslam_env.solver.plan_deviation import (
     road_basis,
     secant_start_response,
     trigger_probability,
+    with_law_jacobian,
 )
 from gtpslam_env.solver.starts import held_starts
 from tests.helpers import analytic_jacobians, numerical_jacobians, random_arrays, random_measurements, small_game
@@ -521,6 +522,15 @@ def test_the_re_linearised_law_s_forward_jacobian_is_the_central_one_to_its_accu
     np.testing.assert_allclose(forward, central, rtol=0, atol=1e-6 * np.abs(central).max())
     with pytest.raises(ValueError, match="differences must be 'forward' or 'central', got 'backward'"):
         relinearised_law(law, steps, x, jacobian=True, differences="backward")
+    # the flags without the Jacobian, then with it, are the flags with it
+    cov = np.broadcast_to(0.5**2 * np.eye(2), states.shape[:2] + (2, 2))
+    whole = feedback_flags(law, states, cov)
+    bare = feedback_flags(law, states, cov, jacobian=False)
+    assert bare.jacobian is None and np.any(whole.relinearise > 0)
+    later = with_law_jacobian(law, bare, states)
+    for name in ("relinearise", "clipped", "sigma", "jacobian"):
+        np.testing.assert_array_equal(getattr(later, name), getattr(whole, name))
+    assert later.law_cache is bare.law_cache
 
 
 def test_the_told_feedback_law_reaches_the_model_and_bad_values_are_named():
