@@ -533,6 +533,38 @@ def test_the_re_linearised_law_s_forward_jacobian_is_the_central_one_to_its_accu
     assert later.law_cache is bare.law_cache
 
 
+def test_the_plans_are_kept_by_the_game_s_content_and_handed_out_as_copies():
+    from estimators.plan_deviation import clear_plan_cache, game_content_key, plan_cache
+
+    game = held_starts(small_game())
+    key = game_content_key(game, "first plans", (1, None))
+    assert key == game_content_key(dataclasses.replace(game), "first plans", (1, None))
+    lanes = game.lane_targets.copy()
+    lanes[0, -1] += 1e-12
+    for other in (
+        dataclasses.replace(game, lane_targets=lanes),  # one array element
+        dataclasses.replace(game, sigma_interaction=game.sigma_interaction * (1 + 1e-15)),  # a scalar
+        dataclasses.replace(game, sigma_dynamics=np.array(game.sigma_dynamics, dtype=np.float32)),  # a dtype
+    ):
+        assert game_content_key(other, "first plans", (1, None)) != key
+    assert game_content_key(game, "first plans", (2, None)) != key  # the solver's settings
+    clear_plan_cache()
+    calls = []
+
+    def solve():
+        calls.append(1)
+        return solve_potential(game)
+
+    first = plan_cache(key, solve)
+    first.states[:] = np.nan  # the caller's copy
+    second = plan_cache(key, solve)
+    assert len(calls) == 1 and np.all(np.isfinite(second.states))
+    np.testing.assert_array_equal(second.states, solve_potential(game).states)
+    clear_plan_cache()
+    plan_cache(key, solve)
+    assert len(calls) == 2
+
+
 def test_the_told_feedback_law_reaches_the_model_and_bad_values_are_named():
     import inspect
 
@@ -671,3 +703,18 @@ def test_a_log_without_the_feedback_law_reads_with_the_defaults(tmp_path, feedba
     np.savez(path, **arrays)
     with pytest.raises(LogFormatError, match="relinearise_ratio"):
         EpisodeLog.load(path)
+
+
+@pytest.mark.slow
+def test_a_second_estimate_from_the_kept_plans_is_the_first(feedback, feedback_estimate):
+    from estimators.plan_deviation import clear_plan_cache
+
+    _, problem = feedback
+    clear_plan_cache()
+    cold = solve_plan_deviation(problem, drivers="feedback", plan_solver="certified", covariances=True)
+    warm = solve_plan_deviation(problem, drivers="feedback", plan_solver="certified", covariances=True)
+    for name in ("states", "controls", "landmarks"):
+        np.testing.assert_array_equal(getattr(cold, name), getattr(warm, name))
+    np.testing.assert_array_equal(cold.covariances.states, warm.covariances.states)
+    np.testing.assert_array_equal(cold.states, feedback_estimate.states)
+    assert (cold.lm_iterations, cold.ibr_rounds) == (warm.lm_iterations, warm.ibr_rounds)
