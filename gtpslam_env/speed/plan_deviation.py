@@ -126,6 +126,20 @@ def ratios(rows: Sequence[dict], model: str, yardstick: str) -> list[str]:
     return out
 
 
+def write_csv(path: str, rows: Sequence[dict]) -> None:
+    """``rows`` (of :func:`measure`) to a CSV file at ``path``, written atomically."""
+    import csv
+    import io
+
+    from gtpslam_env.atomic import atomic_write_text
+
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=list(rows[0]) if rows else [])
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, out.getvalue())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gtpslam speed plan-deviation", description=__doc__.splitlines()[0])
     parser.add_argument("--cases", nargs="+", choices=sorted(CASES), default=list(CASES))
@@ -151,10 +165,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if model and yardstick:
         print("\n".join(ratios(rows, model, yardstick)))
     if args.csv:
-        from gtpslam_env.atomic import atomic_write_text
-
-        lines = [",".join(rows[0])] + [",".join(str(v) for v in r.values()) for r in rows]
-        atomic_write_text(args.csv, "\n".join(lines) + "\n")
+        write_csv(args.csv, rows)
     if profile is not None:
         import pstats
 
