@@ -12,7 +12,9 @@ What is estimated, and how:
    so they are the world's equilibrium where the joint LM from cold finds another one (in the
    ``overtaking`` scenario it stops at a potential of 3e28, the plans through one another).
    No measurement enters the plans' game, so the plans are an equilibrium of the told game
-   exactly (``nash_gap`` on them passes).
+   exactly (``nash_gap`` on them passes). Their first solve depends on the plans' game alone,
+   so it is kept by that game's content (:func:`plan_cache`): feedback drivers' plans, from the
+   nominal starts, are solved once per world and process.
 2. The actual trajectories, the applied controls and the map: one LM on the deviation
    problem given the plans (process noise, the driver model's applied control, the start
    priors and every measurement on the actual states).
