@@ -28,6 +28,7 @@ from functools import partial
 
 import gtsam
 import numpy as np
+from scipy.linalg.lapack import dpstrf as _dpstrf
 
 from gtpslam_env import game as game_terms
 from gtpslam_env import sensors
@@ -304,8 +305,12 @@ class InteractionTerm(CustomTerm):
             slots = tuple(p for p in self.variable_players if k >= layout.first_step(p))
             if slots:
                 self._steps.append(k)
-                self._add([state_key(p, k) for p in slots], slots, k, len(pairs))
+                self._add([state_key(p, k) for p in slots], slots, k, self._step_rows(len(pairs)))
         self._factor_of_step = {k: m for m, k in enumerate(self._steps)}
+
+    def _step_rows(self, n_pairs: int) -> int:
+        """The residual rows of a step's factor: one per pair."""
+        return n_pairs
 
     def factor_at(self, k: int) -> int | None:
         """The index in ``factors`` of step ``k``'s factor (``None``: no variable state at ``k``)."""
@@ -379,6 +384,131 @@ class ContactTerm(ProximityTerm):
         r = game_terms.contact_residual(xa, xb, *args)[..., 0]  # (M, P)
         ha, hb = game_terms.contact_residual_jacobians(xa, xb, *args)
         return r, self._pair_jacobians(ha, hb, xa, xb)
+
+
+class PairTerm(ProximityTerm):
+    """The interaction, proximity and contact terms of a list of pairs together (those the game has),
+    one factor per step whose rows are compressed: exact for the Gauss–Newton model.
+
+    A step's ``P·T`` pair rows (``T`` terms) act on ``2S`` columns only (a pair residual depends on
+    positions, not headings; ``S`` variable players), so the ``2S + 1`` rows of ``R`` with
+    ``RᵀR = [J r]ᵀ[J r]`` (the augmented Gram, factored by LAPACK's pivoted Cholesky ``dpstrf``)
+    carry everything a linearisation holds: ``JᵀJ``, ``Jᵀr`` and ``‖r‖²``, so the linear factor
+    ``‖R_J δ + R_r‖²`` equals ``‖J δ + r‖²`` for every ``δ`` (to round-off) and the factor's error is
+    the terms' cost. GTSAM then eliminates ``2S + 1`` rows a step instead of ``P·T`` (at N = 16 on
+    the dense road 33 instead of 360, and one callback instead of three). The factor's residual is
+    not the terms' residual vector, so its Jacobians are no derivatives of it: only the Gaussian
+    it linearises to (and its error) are the terms'. Rows a pair's hinge leaves at zero add nothing
+    to the Gram, exactly. :func:`build_problem` uses it where it has fewer rows than the separate
+    :class:`InteractionTerm`, :class:`ProximityTerm` and :class:`ContactTerm` (which stay the
+    reference, see ``tests/gtpslam_env/solver/test_solver_pair_term.py``).
+    """
+
+    def __init__(self, pairs: Sequence[tuple[int, int]], game: Game, layout: Layout, base_states: np.ndarray) -> None:
+        super().__init__(pairs, game, layout, base_states)
+        n_slots = len(self.variable_players)
+        self._n = n = 2 * n_slots + 1
+        # a pair end's slot present at a step (a fixed x_0 is a constant): (K+1, S)
+        firsts = np.array([layout.first_step(p) for p in self.variable_players])
+        self._present = np.arange(game.horizon + 1)[:, None] >= firsts[None, :]
+        self._step_index = np.array(self._steps, dtype=np.int64)
+        # where each pair's Gram entries go in the (n, n) augmented Gram: the columns of end a, end b, r
+        ca = 2 * np.maximum(self._slot_a, 0)[:, None] + np.arange(2)  # (P, 2)
+        cb = 2 * np.maximum(self._slot_b, 0)[:, None] + np.arange(2)
+        cr = np.full((len(self.a), 1), n - 1)
+        blocks = [(ca, ca), (cb, cb), (ca, cb), (cb, ca), (ca, cr), (cr, ca), (cb, cr), (cr, cb)]
+        self._gram_index = np.concatenate(
+            [(rows[:, :, None] * n + cols[:, None, :]).reshape(len(self.a), -1) for rows, cols in blocks], axis=1
+        )  # (P, 24)
+
+    def _step_rows(self, n_pairs: int) -> int:
+        return 2 * len(self.variable_players) + 1
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        xa, xb, angle = super()._arrays_inputs(states, controls, landmarks)
+        return xa, xb, angle, self._present, self._step_index
+
+    def _values_inputs(self, m, values):
+        xa, xb, angle = super()._values_inputs(m, values)
+        k = self._steps[m]
+        return xa, xb, angle, self._present[k : k + 1], np.zeros(1, dtype=np.int64)
+
+    def _compute(self, xa, xb, angle, present, steps):
+        """Rows ``(M, n)`` and slot Jacobians ``(M, n, 3)`` at the ``steps`` of ``(M, ...)`` inputs (others zero)."""
+        r, h = pair_rows(self.game, xa, xb, angle)  # (M, P, T), (M, P, T, 2)
+        aug = self._augmented_gram(r[steps], h[steps], xa[steps, :, 2], xb[steps, :, 2], present[steps])
+        root = np.zeros_like(aug)
+        for m in range(len(aug)):
+            root[m] = _gram_root(aug[m])
+        out_r = np.zeros((len(r),) + root.shape[1:2])
+        out_r[steps] = root[:, :, -1]
+        jac = {}
+        for v, p in enumerate(self.variable_players):
+            block = np.zeros((len(r), self._n, 3))
+            block[steps, :, :2] = root[:, :, 2 * v : 2 * v + 2]
+            jac[p] = block
+        return out_r, jac
+
+    def _augmented_gram(self, r, h, theta_a, theta_b, present):
+        """``[J r]ᵀ[J r]`` ``(M, n, n)`` of each step's pair rows, ``J`` in the slots' tangent
+        coordinates (x, y of each; the heading column is zero), assembled pair by pair."""
+        m_steps, n_pairs = r.shape[:2]
+        n = self._n
+
+        def tangent(theta, slot):  # (M, P, T, 2): a world gradient turned into the end's tangent frame
+            c, s = np.cos(theta)[..., None], np.sin(theta)[..., None]
+            t = np.stack([h[..., 0] * c + h[..., 1] * s, -h[..., 0] * s + h[..., 1] * c], axis=-1)
+            live = (slot >= 0)[None, :] & present[:, np.maximum(slot, 0)]
+            return t * live[:, :, None, None]
+
+        ta, tb = tangent(theta_a, self._slot_a), -tangent(theta_b, self._slot_b)
+        aa = np.einsum("mpti,mptj->mpij", ta, ta).reshape(m_steps, n_pairs, 4)
+        bb = np.einsum("mpti,mptj->mpij", tb, tb).reshape(m_steps, n_pairs, 4)
+        ab = np.einsum("mpti,mptj->mpij", ta, tb)
+        ba = ab.transpose(0, 1, 3, 2).reshape(m_steps, n_pairs, 4)
+        ga = np.einsum("mpti,mpt->mpi", ta, r)
+        gb = np.einsum("mpti,mpt->mpi", tb, r)
+        values = np.concatenate([aa, bb, ab.reshape(m_steps, n_pairs, 4), ba, ga, ga, gb, gb], axis=2)
+        index = self._gram_index[None] + (np.arange(m_steps) * n * n)[:, None, None]
+        gram = np.bincount(index.ravel(), values.ravel(), minlength=m_steps * n * n).reshape(m_steps, n, n)
+        gram[:, -1, -1] = np.einsum("mpt,mpt->m", r, r)
+        return gram
+
+
+def pair_rows(game: Game, xa: np.ndarray, xb: np.ndarray, angle: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The pair terms the game has (interaction, proximity, contact, in that order) of the pairs
+    ``(xa, xb)`` ``(..., 3)``: residuals ``(..., T)`` and their world gradients with respect to
+    end a's position ``(..., T, 2)`` (end b's is the negative), from :mod:`gtpslam_env.game`."""
+    res, grad = [], []
+    if game.interactions:
+        res.append(game_terms.interaction_residual(xa, xb, game.sigma_interaction))
+        grad.append(game_terms.interaction_residual_jacobians(xa, xb, game.sigma_interaction)[0])
+    if game.proximity:
+        args = (game.proximity_length, game.proximity_width, game.sigma_proximity, angle)
+        res.append(game_terms.proximity_residual(xa, xb, *args))
+        grad.append(game_terms.proximity_residual_jacobians(xa, xb, *args)[0])
+    if game.contact:
+        args = (game.contact_length, game.contact_width, game.sigma_contact, angle)
+        res.append(game_terms.contact_residual(xa, xb, *args))
+        grad.append(game_terms.contact_residual_jacobians(xa, xb, *args)[0])
+    return np.concatenate(res, axis=-1), np.concatenate(grad, axis=-2)[..., :2]
+
+
+def _gram_root(gram: np.ndarray) -> np.ndarray:
+    """``R`` ``(n, n)`` with ``RᵀR = gram`` for a positive semidefinite ``gram`` (LAPACK's pivoted
+    Cholesky: rows past the numerical rank are zero)."""
+    c, piv, rank, info = _dpstrf(gram, lower=0)
+    if info < 0:
+        raise ValueError(f"pivoted Cholesky of a pair step's Gram failed (LAPACK info {info})")
+    root = np.zeros_like(gram)
+    root[:rank, piv - 1] = np.triu(c)[:rank]
+    return root
+
+
+def _pair_term_rows(game: Game, n_pairs: int, n_slots: int) -> tuple[int, int]:
+    """The rows of a step's separate pair terms and of a :class:`PairTerm`'s factor."""
+    kinds = int(game.interactions) + int(game.proximity) + int(game.contact)
+    return n_pairs * kinds, 2 * n_slots + 1
 
 
 class RoadTerm(CustomTerm):
@@ -549,6 +679,7 @@ def build_problem(
     *,
     start_priors: bool = True,
     driver_terms: bool = True,
+    compress_pairs: bool = True,
 ) -> LeastSquaresProblem:
     """The best-response problem of player ``objective`` (others fixed), or the joint
     potential problem over every player when ``objective`` is None.
@@ -560,6 +691,11 @@ def build_problem(
     ``start_priors=False`` leaves the uncertain starts' prior factors out of the graph,
     ``driver_terms=False`` the drivers' lane, heading, effort, dynamics and interaction
     terms (leaving the measurements). ``cost`` is the whole objective either way.
+
+    The pair terms (interaction, proximity, contact) are one compressed :class:`PairTerm` where
+    that has fewer rows than the separate terms (the close-range games, many pairs);
+    ``compress_pairs=False`` keeps the separate terms (the reference; the same linearisation to
+    round-off). On the default world (interaction only, few pairs) they are always separate.
     """
     n = game.n_players
     players = tuple(range(n)) if objective is None else (objective,)
@@ -594,12 +730,17 @@ def build_problem(
         pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     else:
         pairs = [(objective, j) for j in range(n) if j != objective]
-    if driver_terms and game.interactions and pairs:
-        terms.append(InteractionTerm(pairs, game, layout, base[0]))
-    if driver_terms and game.proximity and pairs:
-        terms.append(ProximityTerm(pairs, game, layout, base[0]))
-    if driver_terms and game.contact and pairs:
-        terms.append(ContactTerm(pairs, game, layout, base[0]))
+    separate, compressed = _pair_term_rows(game, len(pairs), len(players))
+    # a best response (one variable player) has a chain to eliminate either way: the separate terms are cheaper
+    if driver_terms and pairs and compress_pairs and len(players) > 1 and separate > compressed:
+        terms.append(PairTerm(pairs, game, layout, base[0]))
+    else:
+        if driver_terms and game.interactions and pairs:
+            terms.append(InteractionTerm(pairs, game, layout, base[0]))
+        if driver_terms and game.proximity and pairs:
+            terms.append(ProximityTerm(pairs, game, layout, base[0]))
+        if driver_terms and game.contact and pairs:
+            terms.append(ContactTerm(pairs, game, layout, base[0]))
 
     if measurements is not None:
         rel = measurements.relative_returns

@@ -161,7 +161,7 @@ def test_one_contact_residual_in_the_objectives_the_stage_costs_and_the_factors(
         rows[[i, j]] += p[k, 0] ** 2
     np.testing.assert_allclose(stage, rows, rtol=1e-9, atol=1e-12)
     # the factor graph: the contact factors' Jacobians are the residual's, the graph error the potential
-    problem = build_problem(game, None, states, controls)
+    problem = build_problem(game, None, states, controls, compress_pairs=False)  # the separate terms
     terms = [t for t in problem.terms if isinstance(t, ContactTerm)]
     assert len(terms) == 1
     moved = (states + rng.normal(size=states.shape) * [0.3, 0.3, 0.02], controls, None)
