@@ -17,6 +17,10 @@ then only hand out slices. Unprimed (e.g. inside GTSAM's own optimizers) each ca
 reads its variables from the ``Values`` it is given and evaluates the same functions.
 Constants (other players' states held fixed, a known ``x_0``) are taken from the base
 arrays the term was built with.
+
+In a joint problem with many pairs (the close-range games of the scenario suite) the pair terms
+are one :class:`PairTerm` a step whose ``2S + 1`` rows carry the separate terms' Gauss–Newton
+model exactly (``JᵀJ``, ``Jᵀr``, ``‖r‖²``), so GTSAM eliminates far fewer rows.
 """
 
 from __future__ import annotations
