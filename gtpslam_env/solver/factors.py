@@ -420,10 +420,11 @@ class PairTerm(ProximityTerm):
         ca = 2 * np.maximum(self._slot_a, 0)[:, None] + np.arange(2)  # (P, 2)
         cb = 2 * np.maximum(self._slot_b, 0)[:, None] + np.arange(2)
         cr = np.full((len(self.a), 1), n - 1)
-        blocks = [(ca, ca), (cb, cb), (ca, cb), (cb, ca), (ca, cr), (cr, ca), (cb, cr), (cr, cb)]
+        blocks = [(ca, ca), (cb, cb), (ca, cb), (ca, cr), (cb, cr)]  # the upper half (_augmented_gram)
+        self._upper = np.triu(np.ones((n, n)))
         self._gram_index = np.concatenate(
             [(rows[:, :, None] * n + cols[:, None, :]).reshape(len(self.a), -1) for rows, cols in blocks], axis=1
-        )  # (P, 24)
+        )  # (P, 16)
 
     def _step_rows(self, n_pairs: int) -> int:
         return 2 * len(self.variable_players) + 1
@@ -442,16 +443,18 @@ class PairTerm(ProximityTerm):
         r, h = pair_rows(self.game, xa, xb, angle)  # (M, P, T), (M, P, T, 2)
         aug = self._augmented_gram(r[steps], h[steps], xa[steps, :, 2], xb[steps, :, 2], present[steps])
         root = np.zeros_like(aug)
+        upper = self._upper
         for m in range(len(aug)):
-            root[m] = _gram_root(aug[m])
-        out_r = np.zeros((len(r),) + root.shape[1:2])
+            c, piv, rank, info = _dpstrf(aug[m], lower=0)  # LAPACK's pivoted Cholesky: ρᵀρ = Pᵀ aug P
+            if info < 0:
+                raise ValueError(f"pivoted Cholesky of a pair step's Gram failed (LAPACK info {info})")
+            root[m][:rank, piv - 1] = (c * upper)[:rank]  # rows past the numerical rank stay zero
+        n_slots = len(self.variable_players)
+        out_r = np.zeros((len(r), self._n))
         out_r[steps] = root[:, :, -1]
-        jac = {}
-        for v, p in enumerate(self.variable_players):
-            block = np.zeros((len(r), self._n, 3))
-            block[steps, :, :2] = root[:, :, 2 * v : 2 * v + 2]
-            jac[p] = block
-        return out_r, jac
+        jac = np.zeros((n_slots, len(r), self._n, 3))
+        jac[:, steps, :, :2] = root[:, :, :-1].reshape(len(aug), self._n, n_slots, 2).transpose(2, 0, 1, 3)
+        return out_r, {p: jac[v] for v, p in enumerate(self.variable_players)}
 
     def _augmented_gram(self, r, h, theta_a, theta_b, present):
         """``[J r]ᵀ[J r]`` ``(M, n, n)`` of each step's pair rows, ``J`` in the slots' tangent
@@ -459,22 +462,37 @@ class PairTerm(ProximityTerm):
         m_steps, n_pairs = r.shape[:2]
         n = self._n
 
-        def tangent(theta, slot):  # (M, P, T, 2): a world gradient turned into the end's tangent frame
-            c, s = np.cos(theta)[..., None], np.sin(theta)[..., None]
-            t = np.stack([h[..., 0] * c + h[..., 1] * s, -h[..., 0] * s + h[..., 1] * c], axis=-1)
+        def turn(theta, slot):  # cos, sin of the end's heading (world into its tangent frame); 0 for a constant end
             live = (slot >= 0)[None, :] & present[:, np.maximum(slot, 0)]
-            return t * live[:, :, None, None]
+            return np.cos(theta) * live, np.sin(theta) * live
 
-        ta, tb = tangent(theta_a, self._slot_a), -tangent(theta_b, self._slot_b)
-        aa = np.einsum("mpti,mptj->mpij", ta, ta).reshape(m_steps, n_pairs, 4)
-        bb = np.einsum("mpti,mptj->mpij", tb, tb).reshape(m_steps, n_pairs, 4)
-        ab = np.einsum("mpti,mptj->mpij", ta, tb)
-        ba = ab.transpose(0, 1, 3, 2).reshape(m_steps, n_pairs, 4)
-        ga = np.einsum("mpti,mpt->mpi", ta, r)
-        gb = np.einsum("mpti,mpt->mpi", tb, r)
-        values = np.concatenate([aa, bb, ab.reshape(m_steps, n_pairs, 4), ba, ga, ga, gb, gb], axis=2)
+        h0, h1 = h[..., 0], h[..., 1]
+        w00, w01, w11 = (h0 * h0).sum(-1), (h0 * h1).sum(-1), (h1 * h1).sum(-1)  # Σ_t h hᵀ, world frame
+        g0, g1 = (h0 * r).sum(-1), (h1 * r).sum(-1)  # Σ_t h r
+        (ca, sa), (cb, sb) = turn(theta_a, self._slot_a), turn(theta_b, self._slot_b)
+        # end a's tangent rows are T_a h, end b's −T_b h, T = [[c, s], [−s, c]]; W T_bᵀ's columns:
+        wu0, wu1 = w00 * cb + w01 * sb, w01 * cb + w11 * sb
+        wv0, wv1 = w01 * cb - w00 * sb, w11 * cb - w01 * sb
+        cs_a, cs_b = ca * sa, cb * sb
+        # the upper half: the symmetric diagonal blocks halved, the cross block and the gradients whole
+        values = np.empty((m_steps, n_pairs, 16))
+        values[..., 0] = 0.5 * (ca * ca * w00 + 2.0 * cs_a * w01 + sa * sa * w11)
+        values[..., 1] = values[..., 2] = 0.5 * ((ca * ca - sa * sa) * w01 + cs_a * (w11 - w00))
+        values[..., 3] = 0.5 * (sa * sa * w00 - 2.0 * cs_a * w01 + ca * ca * w11)
+        values[..., 4] = 0.5 * (cb * cb * w00 + 2.0 * cs_b * w01 + sb * sb * w11)
+        values[..., 5] = values[..., 6] = 0.5 * ((cb * cb - sb * sb) * w01 + cs_b * (w11 - w00))
+        values[..., 7] = 0.5 * (sb * sb * w00 - 2.0 * cs_b * w01 + cb * cb * w11)
+        values[..., 8] = -(ca * wu0 + sa * wu1)
+        values[..., 9] = -(ca * wv0 + sa * wv1)
+        values[..., 10] = -(ca * wu1 - sa * wu0)
+        values[..., 11] = -(ca * wv1 - sa * wv0)
+        values[..., 12] = ca * g0 + sa * g1
+        values[..., 13] = ca * g1 - sa * g0
+        values[..., 14] = -(cb * g0 + sb * g1)
+        values[..., 15] = -(cb * g1 - sb * g0)
         index = self._gram_index[None] + (np.arange(m_steps) * n * n)[:, None, None]
-        gram = np.bincount(index.ravel(), values.ravel(), minlength=m_steps * n * n).reshape(m_steps, n, n)
+        half = np.bincount(index.ravel(), values.ravel(), minlength=m_steps * n * n).reshape(m_steps, n, n)
+        gram = half + half.transpose(0, 2, 1)
         gram[:, -1, -1] = np.einsum("mpt,mpt->m", r, r)
         return gram
 
@@ -496,17 +514,6 @@ def pair_rows(game: Game, xa: np.ndarray, xb: np.ndarray, angle: np.ndarray | No
         res.append(game_terms.contact_residual(xa, xb, *args))
         grad.append(game_terms.contact_residual_jacobians(xa, xb, *args)[0])
     return np.concatenate(res, axis=-1), np.concatenate(grad, axis=-2)[..., :2]
-
-
-def _gram_root(gram: np.ndarray) -> np.ndarray:
-    """``R`` ``(n, n)`` with ``RᵀR = gram`` for a positive semidefinite ``gram`` (LAPACK's pivoted
-    Cholesky: rows past the numerical rank are zero)."""
-    c, piv, rank, info = _dpstrf(gram, lower=0)
-    if info < 0:
-        raise ValueError(f"pivoted Cholesky of a pair step's Gram failed (LAPACK info {info})")
-    root = np.zeros_like(gram)
-    root[:rank, piv - 1] = np.triu(c)[:rank]
-    return root
 
 
 def _pair_term_rows(game: Game, n_pairs: int, n_slots: int) -> tuple[int, int]:
