@@ -28,11 +28,10 @@ from __future__ import annotations
 import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
+from functools import cache, partial
 
 import gtsam
 import numpy as np
-from scipy.linalg.lapack import dpstrf as _dpstrf
 
 from gtpslam_env import game as game_terms
 from gtpslam_env import sensors
@@ -443,9 +442,9 @@ class PairTerm(ProximityTerm):
         r, h = pair_rows(self.game, xa, xb, angle)  # (M, P, T), (M, P, T, 2)
         aug = self._augmented_gram(r[steps], h[steps], xa[steps, :, 2], xb[steps, :, 2], present[steps])
         root = np.zeros_like(aug)
-        upper = self._upper
+        upper, dpstrf = self._upper, _dpstrf()
         for m in range(len(aug)):
-            c, piv, rank, info = _dpstrf(aug[m], lower=0)  # LAPACK's pivoted Cholesky: ρᵀρ = Pᵀ aug P
+            c, piv, rank, info = dpstrf(aug[m], lower=0)  # LAPACK's pivoted Cholesky: ρᵀρ = Pᵀ aug P
             if info < 0:
                 raise ValueError(f"pivoted Cholesky of a pair step's Gram failed (LAPACK info {info})")
             root[m][:rank, piv - 1] = (c * upper)[:rank]  # rows past the numerical rank stay zero
@@ -514,6 +513,14 @@ def pair_rows(game: Game, xa: np.ndarray, xb: np.ndarray, angle: np.ndarray | No
         res.append(game_terms.contact_residual(xa, xb, *args))
         grad.append(game_terms.contact_residual_jacobians(xa, xb, *args)[0])
     return np.concatenate(res, axis=-1), np.concatenate(grad, axis=-2)[..., :2]
+
+
+@cache
+def _dpstrf():
+    """LAPACK's pivoted Cholesky (imported on first use: SciPy's linalg is not otherwise loaded here)."""
+    from scipy.linalg.lapack import dpstrf
+
+    return dpstrf
 
 
 def _pair_term_rows(game: Game, n_pairs: int, n_slots: int) -> tuple[int, int]:
