@@ -11,7 +11,10 @@ On the ``dense`` road (:mod:`gtpslam_env.scenarios`) with its first N vehicles
   and CPU time (the process's; on a shared machine the CPU column is the one to compare);
 - an env step: the ParallelEnv stepped with zero yaw rates over one episode (no rendering), per step.
 
-Every time is the median over seeds; the ratio columns divide by the first N's time.
+Every time is the median over seeds; the ratio columns divide by the first N's time. A seed whose
+drivers cannot play the episode (:class:`agents.FeedbackNashError`: on the dense road at N = 16,
+seeds 2 and 3, the open-loop equilibrium does not converge from the nominal starts) is left out
+of that N's medians and named in the output (the ``seeds`` column counts the seeds measured).
 """
 
 from __future__ import annotations
@@ -48,8 +51,11 @@ def measure(
     seeds: int = 1,
     specs: Sequence[str] = DEFAULT_ESTIMATORS,
     scenario: str = SCENARIO,
+    skipped: list[tuple[int, int, str]] | None = None,
 ) -> list[dict[str, float]]:
-    """One row per N: median wall times [s] over ``seeds`` of the solve, each estimator and an env step."""
+    """One row per N: median wall times [s] over ``seeds`` of the solve, each estimator and an env step
+    (``seeds``: how many were measured). A seed whose episode cannot be played is left out and, if
+    ``skipped`` is given, appended to it as ``(N, seed, reason)``."""
     import agents
     import estimators
     from gtpslam_env.config import validate_config
@@ -70,8 +76,14 @@ def measure(
             sc = make_scenario(config, seed)
             t0 = time.perf_counter()
             eq = agents.solve_equilibrium(sc.true_game)
-            times["nash"].append(time.perf_counter() - t0)
-            log = agents.play_episode(config=dict(config), seed=seed, initial=(eq.states, eq.controls))
+            nash = time.perf_counter() - t0
+            try:
+                log = agents.play_episode(config=dict(config), seed=seed, initial=(eq.states, eq.controls))
+            except agents.FeedbackNashError as exc:
+                if skipped is not None:
+                    skipped.append((int(n), seed, str(exc)))
+                continue
+            times["nash"].append(nash)
             problem = log.problem()
             for spec, est in built:
                 if not warmed:
@@ -82,7 +94,11 @@ def measure(
                 times[cpu_column(spec)].append(time.process_time() - c0)
             warmed = True
             times["env_step"].append(env_step_seconds(dict(config), seed))
-        rows.append({"vehicles": int(n), **{k: float(np.median(v)) for k, v in times.items()}})
+        if not times["nash"]:
+            raise RuntimeError(f"speed scale: no seed of 0..{seeds - 1} could play the {scenario!r} road at N = {n}")
+        rows.append(
+            {"vehicles": int(n), "seeds": len(times["nash"]), **{k: float(np.median(v)) for k, v in times.items()}}
+        )
     return rows
 
 
@@ -95,12 +111,12 @@ def format_table(rows: Sequence[dict[str, float]], specs: Sequence[str]) -> str:
     """The printed table: times and ratios to the first row."""
     columns = ["nash", *specs, *(cpu_column(s) for s in specs), "env_step"]
     labels = {c: c + (" [ms]" if c == "env_step" else " [s]") for c in columns}
-    head = f"{'N':>3} " + " ".join(f"{labels[c]:>22} {'x':>5}" for c in columns)
+    head = f"{'N':>3} {'seeds':>5} " + " ".join(f"{labels[c]:>22} {'x':>5}" for c in columns)
     lines = [head, "-" * len(head)]
     first = rows[0]
     for r in rows:
         cells = [f"{r[c] * (1e3 if c == 'env_step' else 1.0):>22.3f} {r[c] / first[c]:>5.2f}" for c in columns]
-        lines.append(f"{r['vehicles']:>3} " + " ".join(cells))
+        lines.append(f"{r['vehicles']:>3} {r['seeds']:>5} " + " ".join(cells))
     return "\n".join(lines)
 
 
@@ -112,8 +128,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.seeds < 1 or any(n < 1 for n in args.vehicles):
         p.error("--seeds and --vehicles must be >= 1")
-    rows = measure(args.vehicles, args.seeds, args.estimators)
+    skipped: list[tuple[int, int, str]] = []
+    rows = measure(args.vehicles, args.seeds, args.estimators, skipped=skipped)
     print(f"scale on the {SCENARIO!r} road, {args.seeds} seed(s) per N, one run (medians)")
+    for n, seed, reason in skipped:
+        print(f"N = {n}, seed {seed}: left out ({reason})")
     print(format_table(rows, args.estimators))
     return 0
 
