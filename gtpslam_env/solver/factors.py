@@ -17,6 +17,10 @@ then only hand out slices. Unprimed (e.g. inside GTSAM's own optimizers) each ca
 reads its variables from the ``Values`` it is given and evaluates the same functions.
 Constants (other players' states held fixed, a known ``x_0``) are taken from the base
 arrays the term was built with.
+
+In a joint problem with many pairs (the close-range games of the scenario suite) the pair terms
+are one :class:`PairTerm` a step whose ``2S + 1`` rows carry the separate terms' Gauss–Newton
+model exactly (``JᵀJ``, ``Jᵀr``, ``‖r‖²``), so GTSAM eliminates far fewer rows.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from __future__ import annotations
 import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
+from functools import cache, partial
 
 import gtsam
 import numpy as np
@@ -304,8 +308,12 @@ class InteractionTerm(CustomTerm):
             slots = tuple(p for p in self.variable_players if k >= layout.first_step(p))
             if slots:
                 self._steps.append(k)
-                self._add([state_key(p, k) for p in slots], slots, k, len(pairs))
+                self._add([state_key(p, k) for p in slots], slots, k, self._step_rows(len(pairs)))
         self._factor_of_step = {k: m for m, k in enumerate(self._steps)}
+
+    def _step_rows(self, n_pairs: int) -> int:
+        """The residual rows of a step's factor: one per pair."""
+        return n_pairs
 
     def factor_at(self, k: int) -> int | None:
         """The index in ``factors`` of step ``k``'s factor (``None``: no variable state at ``k``)."""
@@ -379,6 +387,146 @@ class ContactTerm(ProximityTerm):
         r = game_terms.contact_residual(xa, xb, *args)[..., 0]  # (M, P)
         ha, hb = game_terms.contact_residual_jacobians(xa, xb, *args)
         return r, self._pair_jacobians(ha, hb, xa, xb)
+
+
+class PairTerm(ProximityTerm):
+    """The interaction, proximity and contact terms of a list of pairs together (those the game has),
+    one factor per step whose rows are compressed: exact for the Gauss–Newton model.
+
+    A step's ``P·T`` pair rows (``T`` terms) act on ``2S`` columns only (a pair residual depends on
+    positions, not headings; ``S`` variable players), so the ``2S + 1`` rows of ``R`` with
+    ``RᵀR = [J r]ᵀ[J r]`` (the augmented Gram, factored by LAPACK's pivoted Cholesky ``dpstrf``)
+    carry everything a linearisation holds: ``JᵀJ``, ``Jᵀr`` and ``‖r‖²``, so the linear factor
+    ``‖R_J δ + R_r‖²`` equals ``‖J δ + r‖²`` for every ``δ`` (to round-off) and the factor's error is
+    the terms' cost. GTSAM then eliminates ``2S + 1`` rows a step instead of ``P·T`` (at N = 16 on
+    the dense road 33 instead of 360, and one callback instead of three). The factor's residual is
+    not the terms' residual vector, so its Jacobians are no derivatives of it: only the Gaussian
+    it linearises to (and its error) are the terms'. Rows a pair's hinge leaves at zero add nothing
+    to the Gram, exactly. :func:`build_problem` uses it where it has fewer rows than the separate
+    :class:`InteractionTerm`, :class:`ProximityTerm` and :class:`ContactTerm` (which stay the
+    reference, see ``tests/gtpslam_env/solver/test_solver_pair_term.py``).
+    """
+
+    def __init__(self, pairs: Sequence[tuple[int, int]], game: Game, layout: Layout, base_states: np.ndarray) -> None:
+        super().__init__(pairs, game, layout, base_states)
+        n_slots = len(self.variable_players)
+        self._n = n = 2 * n_slots + 1
+        # a pair end's slot present at a step (a fixed x_0 is a constant): (K+1, S)
+        firsts = np.array([layout.first_step(p) for p in self.variable_players])
+        self._present = np.arange(game.horizon + 1)[:, None] >= firsts[None, :]
+        self._step_index = np.array(self._steps, dtype=np.int64)
+        # where each pair's Gram entries go in the (n, n) augmented Gram: the columns of end a, end b, r
+        ca = 2 * np.maximum(self._slot_a, 0)[:, None] + np.arange(2)  # (P, 2)
+        cb = 2 * np.maximum(self._slot_b, 0)[:, None] + np.arange(2)
+        cr = np.full((len(self.a), 1), n - 1)
+        blocks = [(ca, ca), (cb, cb), (ca, cb), (ca, cr), (cb, cr)]  # the upper half (_augmented_gram)
+        self._upper = np.triu(np.ones((n, n)))
+        self._gram_index = np.concatenate(
+            [(rows[:, :, None] * n + cols[:, None, :]).reshape(len(self.a), -1) for rows, cols in blocks], axis=1
+        )  # (P, 16)
+
+    def _step_rows(self, n_pairs: int) -> int:
+        return 2 * len(self.variable_players) + 1
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        xa, xb, angle = super()._arrays_inputs(states, controls, landmarks)
+        return xa, xb, angle, self._present, self._step_index
+
+    def _values_inputs(self, m, values):
+        xa, xb, angle = super()._values_inputs(m, values)
+        k = self._steps[m]
+        return xa, xb, angle, self._present[k : k + 1], np.zeros(1, dtype=np.int64)
+
+    def _compute(self, xa, xb, angle, present, steps):
+        """Rows ``(M, n)`` and slot Jacobians ``(M, n, 3)`` at the ``steps`` of ``(M, ...)`` inputs (others zero)."""
+        r, h = pair_rows(self.game, xa, xb, angle)  # (M, P, T), (M, P, T, 2)
+        aug = self._augmented_gram(r[steps], h[steps], xa[steps, :, 2], xb[steps, :, 2], present[steps])
+        root = np.zeros_like(aug)
+        upper, dpstrf = self._upper, _dpstrf()
+        for m in range(len(aug)):
+            c, piv, rank, info = dpstrf(aug[m], lower=0)  # LAPACK's pivoted Cholesky: ρᵀρ = Pᵀ aug P
+            if info < 0:
+                raise ValueError(f"pivoted Cholesky of a pair step's Gram failed (LAPACK info {info})")
+            root[m][:rank, piv - 1] = (c * upper)[:rank]  # rows past the numerical rank stay zero
+        n_slots = len(self.variable_players)
+        out_r = np.zeros((len(r), self._n))
+        out_r[steps] = root[:, :, -1]
+        jac = np.zeros((n_slots, len(r), self._n, 3))
+        jac[:, steps, :, :2] = root[:, :, :-1].reshape(len(aug), self._n, n_slots, 2).transpose(2, 0, 1, 3)
+        return out_r, {p: jac[v] for v, p in enumerate(self.variable_players)}
+
+    def _augmented_gram(self, r, h, theta_a, theta_b, present):
+        """``[J r]ᵀ[J r]`` ``(M, n, n)`` of each step's pair rows, ``J`` in the slots' tangent
+        coordinates (x, y of each; the heading column is zero), assembled pair by pair."""
+        m_steps, n_pairs = r.shape[:2]
+        n = self._n
+
+        def turn(theta, slot):  # cos, sin of the end's heading (world into its tangent frame); 0 for a constant end
+            live = (slot >= 0)[None, :] & present[:, np.maximum(slot, 0)]
+            return np.cos(theta) * live, np.sin(theta) * live
+
+        h0, h1 = h[..., 0], h[..., 1]
+        w00, w01, w11 = (h0 * h0).sum(-1), (h0 * h1).sum(-1), (h1 * h1).sum(-1)  # Σ_t h hᵀ, world frame
+        g0, g1 = (h0 * r).sum(-1), (h1 * r).sum(-1)  # Σ_t h r
+        (ca, sa), (cb, sb) = turn(theta_a, self._slot_a), turn(theta_b, self._slot_b)
+        # end a's tangent rows are T_a h, end b's −T_b h, T = [[c, s], [−s, c]]; W T_bᵀ's columns:
+        wu0, wu1 = w00 * cb + w01 * sb, w01 * cb + w11 * sb
+        wv0, wv1 = w01 * cb - w00 * sb, w11 * cb - w01 * sb
+        cs_a, cs_b = ca * sa, cb * sb
+        # the upper half: the symmetric diagonal blocks halved, the cross block and the gradients whole
+        values = np.empty((m_steps, n_pairs, 16))
+        values[..., 0] = 0.5 * (ca * ca * w00 + 2.0 * cs_a * w01 + sa * sa * w11)
+        values[..., 1] = values[..., 2] = 0.5 * ((ca * ca - sa * sa) * w01 + cs_a * (w11 - w00))
+        values[..., 3] = 0.5 * (sa * sa * w00 - 2.0 * cs_a * w01 + ca * ca * w11)
+        values[..., 4] = 0.5 * (cb * cb * w00 + 2.0 * cs_b * w01 + sb * sb * w11)
+        values[..., 5] = values[..., 6] = 0.5 * ((cb * cb - sb * sb) * w01 + cs_b * (w11 - w00))
+        values[..., 7] = 0.5 * (sb * sb * w00 - 2.0 * cs_b * w01 + cb * cb * w11)
+        values[..., 8] = -(ca * wu0 + sa * wu1)
+        values[..., 9] = -(ca * wv0 + sa * wv1)
+        values[..., 10] = -(ca * wu1 - sa * wu0)
+        values[..., 11] = -(ca * wv1 - sa * wv0)
+        values[..., 12] = ca * g0 + sa * g1
+        values[..., 13] = ca * g1 - sa * g0
+        values[..., 14] = -(cb * g0 + sb * g1)
+        values[..., 15] = -(cb * g1 - sb * g0)
+        index = self._gram_index[None] + (np.arange(m_steps) * n * n)[:, None, None]
+        half = np.bincount(index.ravel(), values.ravel(), minlength=m_steps * n * n).reshape(m_steps, n, n)
+        gram = half + half.transpose(0, 2, 1)
+        gram[:, -1, -1] = np.einsum("mpt,mpt->m", r, r)
+        return gram
+
+
+def pair_rows(game: Game, xa: np.ndarray, xb: np.ndarray, angle: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The pair terms the game has (interaction, proximity, contact, in that order) of the pairs
+    ``(xa, xb)`` ``(..., 3)``: residuals ``(..., T)`` and their world gradients with respect to
+    end a's position ``(..., T, 2)`` (end b's is the negative), from :mod:`gtpslam_env.game`."""
+    res, grad = [], []
+    if game.interactions:
+        res.append(game_terms.interaction_residual(xa, xb, game.sigma_interaction))
+        grad.append(game_terms.interaction_residual_jacobians(xa, xb, game.sigma_interaction)[0])
+    if game.proximity:
+        args = (game.proximity_length, game.proximity_width, game.sigma_proximity, angle)
+        res.append(game_terms.proximity_residual(xa, xb, *args))
+        grad.append(game_terms.proximity_residual_jacobians(xa, xb, *args)[0])
+    if game.contact:
+        args = (game.contact_length, game.contact_width, game.sigma_contact, angle)
+        res.append(game_terms.contact_residual(xa, xb, *args))
+        grad.append(game_terms.contact_residual_jacobians(xa, xb, *args)[0])
+    return np.concatenate(res, axis=-1), np.concatenate(grad, axis=-2)[..., :2]
+
+
+@cache
+def _dpstrf():
+    """LAPACK's pivoted Cholesky (imported on first use: SciPy's linalg is not otherwise loaded here)."""
+    from scipy.linalg.lapack import dpstrf
+
+    return dpstrf
+
+
+def _pair_term_rows(game: Game, n_pairs: int, n_slots: int) -> tuple[int, int]:
+    """The rows of a step's separate pair terms and of a :class:`PairTerm`'s factor."""
+    kinds = int(game.interactions) + int(game.proximity) + int(game.contact)
+    return n_pairs * kinds, 2 * n_slots + 1
 
 
 class RoadTerm(CustomTerm):
@@ -549,6 +697,7 @@ def build_problem(
     *,
     start_priors: bool = True,
     driver_terms: bool = True,
+    compress_pairs: bool = True,
 ) -> LeastSquaresProblem:
     """The best-response problem of player ``objective`` (others fixed), or the joint
     potential problem over every player when ``objective`` is None.
@@ -560,6 +709,11 @@ def build_problem(
     ``start_priors=False`` leaves the uncertain starts' prior factors out of the graph,
     ``driver_terms=False`` the drivers' lane, heading, effort, dynamics and interaction
     terms (leaving the measurements). ``cost`` is the whole objective either way.
+
+    The pair terms (interaction, proximity, contact) are one compressed :class:`PairTerm` where
+    that has fewer rows than the separate terms (the close-range games, many pairs);
+    ``compress_pairs=False`` keeps the separate terms (the reference; the same linearisation to
+    round-off). On the default world (interaction only, few pairs) they are always separate.
     """
     n = game.n_players
     players = tuple(range(n)) if objective is None else (objective,)
@@ -594,12 +748,17 @@ def build_problem(
         pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     else:
         pairs = [(objective, j) for j in range(n) if j != objective]
-    if driver_terms and game.interactions and pairs:
-        terms.append(InteractionTerm(pairs, game, layout, base[0]))
-    if driver_terms and game.proximity and pairs:
-        terms.append(ProximityTerm(pairs, game, layout, base[0]))
-    if driver_terms and game.contact and pairs:
-        terms.append(ContactTerm(pairs, game, layout, base[0]))
+    separate, compressed = _pair_term_rows(game, len(pairs), len(players))
+    # a best response (one variable player) has a chain to eliminate either way: the separate terms are cheaper
+    if driver_terms and pairs and compress_pairs and len(players) > 1 and separate > compressed:
+        terms.append(PairTerm(pairs, game, layout, base[0]))
+    else:
+        if driver_terms and game.interactions and pairs:
+            terms.append(InteractionTerm(pairs, game, layout, base[0]))
+        if driver_terms and game.proximity and pairs:
+            terms.append(ProximityTerm(pairs, game, layout, base[0]))
+        if driver_terms and game.contact and pairs:
+            terms.append(ContactTerm(pairs, game, layout, base[0]))
 
     if measurements is not None:
         rel = measurements.relative_returns
