@@ -78,15 +78,31 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
     :data:`OBJECTIVES_ORACLE` ran): per σ and inferring estimator (one reporting objectives),
     the fraction of the baseline-to-oracle gap in median vehicle RMSE it closes, its paired
     comparison with each on the same episodes (sign test), its pooled lane-offset RMSE against
-    the prior's and its median weight cosine distance against the prior's."""
+    the prior's and its median weight cosine distance against the prior's.
+
+    Each inferring estimator is measured against the baseline and the oracle run with its own
+    ``model=`` option (``gtp-slam-inverse:model=plan-deviation`` against
+    ``gtp-slam:model=plan-deviation`` and ``oracle-objectives:model=plan-deviation``) where both
+    ran, else against the plain ones: the gap is then the objectives' alone, not the model's."""
     cell = {(r["noise_std"], r["estimator"]): r for r in summary}
     names = list(dict.fromkeys(r["estimator"] for r in summary))
+    plain = {OBJECTIVES_BASELINE, OBJECTIVES_ORACLE}
     inferring = [
-        n for n in names if n not in (OBJECTIVES_BASELINE, OBJECTIVES_ORACLE)
+        n for n in names if n.split(":", 1)[0] not in plain
         and any(math.isfinite(r.get("lane_offset_rmse_pooled", float("nan"))) for r in summary if r["estimator"] == n)
     ]  # fmt: skip
     if OBJECTIVES_BASELINE not in names or OBJECTIVES_ORACLE not in names or not inferring:
         return []
+
+    def references(name: str) -> tuple[str, str]:
+        """The baseline and oracle labels ``name`` is measured against (see above)."""
+        model = [o for o in name.split(":", 1)[1:] for o in o.split(",") if o.startswith("model=")]
+        if model:
+            pair = (f"{OBJECTIVES_BASELINE}:{model[0]}", f"{OBJECTIVES_ORACLE}:{model[0]}")
+            if all(p in names for p in pair):
+                return pair
+        return OBJECTIVES_BASELINE, OBJECTIVES_ORACLE
+
     by = defaultdict(dict)
     for row in rows:
         by[(float(row["noise_std"]), str(row["estimator"]))][int(row["run"])] = row
@@ -97,7 +113,7 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
 
     def gap_interval(sig: float, mine: str, point: float) -> str:
         runs = sorted(by[(sig, mine)])
-        values = [positions(sig, name, runs) for name in (OBJECTIVES_BASELINE, OBJECTIVES_ORACLE, mine)]
+        values = [positions(sig, name, runs) for name in (*references(mine), mine)]
         lo, hi, share = bootstrap_gap_closed_ci(*values)
         if not (math.isfinite(lo) and math.isfinite(point)):
             return f" [gap in {share:.0%} of resamples]" if math.isfinite(share) else ""
@@ -111,7 +127,8 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
     out = [
         "",
         f"Objective inference: the gap in median vehicle RMSE between `{OBJECTIVES_BASELINE}` (told the nominal "
-        f"objectives) and `{OBJECTIVES_ORACLE}` (told the true ones) closed, "
+        f"objectives) and `{OBJECTIVES_ORACLE}` (told the true ones), each run with the estimator's `model=` "
+        "option where it ran, closed, "
         "(baseline − estimator)/(baseline − oracle), with its paired bootstrap 95% interval over the resamples "
         "where the oracle is better (or the share of resamples where it is, when under half are "
         "or the medians show no gap); "
@@ -124,12 +141,10 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
         "|---|---|---|---|---|---|---|---|",
     ]
     for sig in sorted({r["noise_std"] for r in summary}):
-        base, oracle = cell.get((sig, OBJECTIVES_BASELINE)), cell.get((sig, OBJECTIVES_ORACLE))
-        if base is None or oracle is None:
-            continue
         for name in inferring:
-            r = cell.get((sig, name))
-            if r is None:
+            base_name, oracle_name = references(name)
+            base, oracle, r = (cell.get((sig, n)) for n in (base_name, oracle_name, name))
+            if base is None or oracle is None or r is None:
                 continue
             gap = base["position_median"] - oracle["position_median"]
             closed = (base["position_median"] - r["position_median"]) / gap if gap > 0 else float("nan")
@@ -137,8 +152,8 @@ def objectives_markdown(summary: list[dict[str, Any]], rows: list[dict[str, Any]
             closed_cell += gap_interval(sig, name, closed)
             out.append(
                 f"| {sig:.2f} | {name} | {base['position_median']:.3f} / {oracle['position_median']:.3f} / "
-                f"{r['position_median']:.3f} | {closed_cell} | {paired(sig, name, OBJECTIVES_BASELINE)} | "
-                f"{paired(sig, name, OBJECTIVES_ORACLE)} | {r['lane_offset_rmse_pooled']:.3f} "
+                f"{r['position_median']:.3f} | {closed_cell} | {paired(sig, name, base_name)} | "
+                f"{paired(sig, name, oracle_name)} | {r['lane_offset_rmse_pooled']:.3f} "
                 f"[{r['lane_offset_prior_rmse_pooled']:.3f}] | {r['weight_cosine_median']:.4f} "
                 f"[{r['weight_cosine_prior_median']:.4f}] |"
             )

@@ -172,3 +172,34 @@ def test_objective_inference_table_reports_the_gap_closed_and_no_gap():
     row = "| 0.50 | gtp-slam-inverse | 0.400 / 0.500 / 0.350 | — (the oracle is not better) [gap in 0% of resamples] |"
     assert row in lines
     assert "0.100 [0.300]" in lines
+
+
+def test_objective_inference_pairs_each_model_with_its_own_baseline_and_oracle():
+    """A plan-deviation inverse closes the gap between the plan-deviation baseline and oracle, not the default's."""
+    from gtpslam_env.benchmark.tables import objectives_markdown
+
+    recovery = {
+        "lane_offset_rmse": 0.1,
+        "lane_offset_prior_rmse": 0.3,
+        "weight_cosine": 0.01,
+        "weight_cosine_prior": 0.03,
+    }
+    told = {
+        "gtp-slam": [0.50, 0.60, 0.70],
+        "oracle-objectives": [0.40, 0.50, 0.60],
+        "gtp-slam-inverse": [0.45, 0.55, 0.65],
+        "gtp-slam:model=plan-deviation": [0.30, 0.40, 0.50],
+        "oracle-objectives:model=plan-deviation": [0.20, 0.30, 0.40],
+        "gtp-slam-inverse:model=plan-deviation": [0.25, 0.35, 0.45],
+    }
+    out = []
+    for name, values in told.items():
+        extra = recovery if not name.startswith("gtp-slam:") and name != "gtp-slam" else {}
+        out.extend(_row(0.1, run, name, v, **extra) for run, v in enumerate(values))
+    summary = summarise(out, reference="gtp-slam", guard="none")
+    lines = objectives_markdown(summary, out)
+    rows = [line for line in lines if line.startswith("| 0.10 |")]
+    # the oracles are references, not inferring estimators; each inverse closes half of its own model's gap
+    assert [r.split(" | ")[1] for r in rows] == ["gtp-slam-inverse", "gtp-slam-inverse:model=plan-deviation"]
+    assert "| 0.600 / 0.500 / 0.550 | +50% [+50%, +50%] |" in rows[0]
+    assert "| 0.400 / 0.300 / 0.350 | +50% [+50%, +50%] | 3/3 (p 0.25) | 0/3 (p 0.25) |" in rows[1]
