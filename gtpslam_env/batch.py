@@ -228,6 +228,11 @@ class WorldBatch:
         self._step_length = self._speed * self._dt
         self._sensing = (config["sensing_range"], config["field_of_view"])
         self._vehicle_sensing = (config["vehicle_sensing_range"], config["vehicle_field_of_view"])
+        # the compiled sensing over every world (gtpslam_env.jit; None: the NumPy kernels below)
+        self._landmark_kernel = sensors.LANDMARK_RETURNS_BATCH_KERNEL
+        self._vehicle_kernel = sensors.VEHICLE_RETURNS_BATCH_KERNEL
+        self._kernel_sensing = sensors.kernel_limits(*self._sensing)
+        self._kernel_vehicle_sensing = sensors.kernel_limits(*self._vehicle_sensing)
         self._terminate = (bool(config["terminate_on_collision"]), bool(config["terminate_off_road"]))
         self._max_yaw_rate = float(config["max_yaw_rate"])
         self._flat = config["observation"] == "flat"
@@ -472,15 +477,20 @@ class WorldBatch:
         split = m * n_lm * 2
         lm_noise = raw[:, :split].reshape(-1, m, n_lm, 2) * self._rb_std
         rel_noise = raw[:, split:].reshape(-1, m, n - 1, 2) * self._rel_std
-        all_active = bool(active.all())
         observers = s[:, self._observers]
         obs_active = active[:, self._observers]
-        z, lm_mask = landmark_returns(
-            observers, self.landmarks[sel], lm_noise, *self._sensing, None if all_active else obs_active
-        )
         others = self._others[self._observers]  # (M, N-1)
-        pair_active = None if all_active else obs_active[..., None] & active[:, others]
-        zr, rel_mask = vehicle_returns(observers, s[:, others], rel_noise, *self._vehicle_sensing, pair_active)
+        if self._landmark_kernel is not None:  # every world's returns in one compiled pass, the single env's loops
+            landmarks = self.landmarks[sel]
+            z, lm_mask = self._landmark_kernel(observers, landmarks, lm_noise, *self._kernel_sensing, obs_active)
+            zr, rel_mask = self._vehicle_kernel(s, others, rel_noise, *self._kernel_vehicle_sensing, active)
+        else:
+            all_active = bool(active.all())
+            z, lm_mask = landmark_returns(
+                observers, self.landmarks[sel], lm_noise, *self._sensing, None if all_active else obs_active
+            )
+            pair_active = None if all_active else obs_active[..., None] & active[:, others]
+            zr, rel_mask = vehicle_returns(observers, s[:, others], rel_noise, *self._vehicle_sensing, pair_active)
         obs = self._obs
         fresh = {"state": observers.copy(), "landmarks": z, "landmarks_mask": lm_mask}
         fresh.update({"vehicles": zr, "vehicles_mask": rel_mask})

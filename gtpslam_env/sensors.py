@@ -138,6 +138,15 @@ def in_view(
     return mask
 
 
+def kernel_limits(sensing_range: float | None, field_of_view: float | None) -> tuple[float, float]:
+    """The compiled loops' form of a sensing limit: ``(range, half field of view)``, ``inf`` for unlimited
+    (``None``); half the field of view because that is the comparison :func:`in_view` makes."""
+    return (
+        math.inf if sensing_range is None else float(sensing_range),
+        math.inf if field_of_view is None else 0.5 * field_of_view,
+    )
+
+
 # --- one world's returns as loops (compiled by gtpslam_env.jit) -----------------------------
 
 
@@ -223,3 +232,61 @@ def vehicle_returns_loop(
 
 LANDMARK_RETURNS_KERNEL = jit.kernel(landmark_returns_loop)
 VEHICLE_RETURNS_KERNEL = jit.kernel(vehicle_returns_loop)
+
+
+# --- many worlds' returns: the one-world loops over a leading world axis ------------------------
+
+# the one-world bodies the batch loops call: compiled when numba is there (a compiled batch loop can call only
+# compiled functions), else the plain loops (the batch loops then run as plain Python, as the tests do)
+_landmark_world = LANDMARK_RETURNS_KERNEL if LANDMARK_RETURNS_KERNEL is not None else landmark_returns_loop
+_vehicle_world = VEHICLE_RETURNS_KERNEL if VEHICLE_RETURNS_KERNEL is not None else vehicle_returns_loop
+
+
+def landmark_returns_batch_loop(
+    observers: np.ndarray,
+    landmarks: np.ndarray,
+    noise: np.ndarray,
+    sensing_range: float,
+    half_field_of_view: float,
+    active: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`landmark_returns_loop` of ``W`` worlds: observers ``(W, M, 3)``, landmarks ``(W, L, 2)``, noise
+    ``(W, M, L, 2)``, ``active`` ``(W, M)`` bool; returns ``(W, M, L, 2)`` and the mask ``(W, M, L)``, world ``w``'s
+    rows exactly :func:`landmark_returns_loop` of its arrays. Compiled as :data:`LANDMARK_RETURNS_BATCH_KERNEL`
+    (the batched env's sensing in one call)."""
+    w_count, m = observers.shape[0], observers.shape[1]
+    n_lm = landmarks.shape[1]
+    z = np.zeros((w_count, m, n_lm, 2))
+    mask = np.zeros((w_count, m, n_lm), dtype=np.bool_)
+    for w in range(w_count):
+        zw, mw = _landmark_world(observers[w], landmarks[w], noise[w], sensing_range, half_field_of_view, active[w])
+        z[w] = zw
+        mask[w] = mw
+    return z, mask
+
+
+def vehicle_returns_batch_loop(
+    states: np.ndarray,
+    others: np.ndarray,
+    noise: np.ndarray,
+    sensing_range: float,
+    half_field_of_view: float,
+    active: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`vehicle_returns_loop` of ``W`` worlds: states ``(W, N, 3)``, ``others`` ``(M, T)`` (the same in
+    every world; its rows are the observers ``0..M-1``), noise ``(W, M, T, 2)``, ``active`` ``(W, N)`` bool;
+    returns ``(W, M, T, 2)`` and the mask ``(W, M, T)``, world by world :func:`vehicle_returns_loop`. Compiled as
+    :data:`VEHICLE_RETURNS_BATCH_KERNEL`."""
+    w_count = states.shape[0]
+    m, t = others.shape
+    z = np.zeros((w_count, m, t, 2))
+    mask = np.zeros((w_count, m, t), dtype=np.bool_)
+    for w in range(w_count):
+        zw, mw = _vehicle_world(states[w], others, noise[w], sensing_range, half_field_of_view, active[w])
+        z[w] = zw
+        mask[w] = mw
+    return z, mask
+
+
+LANDMARK_RETURNS_BATCH_KERNEL = jit.kernel(landmark_returns_batch_loop)
+VEHICLE_RETURNS_BATCH_KERNEL = jit.kernel(vehicle_returns_batch_loop)

@@ -121,11 +121,7 @@ def collisions_loop(
 COLLISIONS_KERNEL = jit.kernel(collisions_loop)
 
 
-def _kernel_limits(sensing_range: float | None, field_of_view: float | None) -> tuple[float, float]:
-    return (
-        math.inf if sensing_range is None else float(sensing_range),
-        math.inf if field_of_view is None else 0.5 * field_of_view,
-    )
+_kernel_limits = sensors.kernel_limits  # (range, half field of view), inf for unlimited
 
 
 def agent_names(n: int) -> list[str]:
