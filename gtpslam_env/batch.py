@@ -14,9 +14,10 @@ Two layers, one source of truth:
 Random streams. World ``b`` with seed ``s`` draws exactly what the single env with seed ``s``
 draws (:func:`gtpslam_env.scenario.random_streams`): the ``"process"`` stream one ``(N, 3)``
 standard normal per step, the ``"sensors"`` stream one ``(N, L, 2)`` and one ``(N, N-1, 2)``
-per state (step 0 at reset). A world draws them in chunks of :data:`NOISE_CHUNK` steps from its
-own generators (a draw of shape ``(C, …)`` is the same numbers as ``C`` consecutive draws), so the
-per-world Python calls are one per chunk, not one per step. Without the episode log only the
+per state (step 0 at reset). A world draws them in chunks of :data:`BATCH_NOISE_CHUNK` steps
+(:data:`NOISE_CHUNK` with the episode log, which keeps every vehicle's draws) from its own generators (a
+draw of shape ``(C, …)`` is the same numbers as ``C`` consecutive draws), so the per-world Python calls
+are one per chunk, not one per step. Without the episode log only the
 ego's returns are computed (and kept from the draws): nobody else's are observed.
 """
 
@@ -42,7 +43,8 @@ from gtpslam_env.scenario import ScenarioFactory, stream, stream_states
 # a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
 VEHICLE_LENGTH = 5.0
 VEHICLE_WIDTH = 2.0
-NOISE_CHUNK = 16  # steps of noise a world draws per call to its generators
+NOISE_CHUNK = 16  # steps of noise a world draws per call to its generators (the single env; a recording batch)
+BATCH_NOISE_CHUNK = 64  # the same in a batch without the episode log (it keeps the ego's draws only)
 
 
 # --- the step kernels (any leading axes) ------------------------------------------------
@@ -252,7 +254,7 @@ class WorldBatch:
         m = n if self.record_episodes else 1
         self._m = m
         kept = m * n_lm * 2 + m * (n - 1) * 2
-        c = NOISE_CHUNK
+        self._chunk = c = NOISE_CHUNK if self.record_episodes else BATCH_NOISE_CHUNK
         self._sensor_noise = np.zeros((b, c, kept))
         self._process_noise = np.zeros((b, c, n, 3))
         self._sensor_rng: list[np.random.Generator | None] = [None] * b
@@ -367,11 +369,11 @@ class WorldBatch:
         return table
 
     def _refill_sensor(self, w: int) -> None:
-        raw = self._sensor_rng[w].standard_normal((NOISE_CHUNK, self._sensor_size))
+        raw = self._sensor_rng[w].standard_normal((self._chunk, self._sensor_size))
         self._sensor_noise[w] = raw[:, self._sensor_cols]
 
     def _refill_process(self, w: int) -> None:
-        self._process_noise[w] = self._process_rng[w].standard_normal((NOISE_CHUNK, self.n_vehicles, 3))
+        self._process_rng[w].standard_normal(out=self._process_noise[w])  # the same numbers as a fresh draw
 
     # --- one step ------------------------------------------------------------------------
 
@@ -392,7 +394,7 @@ class WorldBatch:
         controls = opponent_yaw_rates(actions, self._max_yaw_rate)
         controls[:, 0] = ego_controls
         controls = np.where(stepped, controls, 0.0)
-        slot = k % NOISE_CHUNK
+        slot = k % self._chunk
         noise = None
         if self._process_on:
             for w in np.flatnonzero((slot == 0) & run).tolist():
@@ -409,7 +411,7 @@ class WorldBatch:
             for w in np.flatnonzero(run).tolist():
                 self.recorders[w].record_states(int(k_new[w]), new[w])
                 self.recorders[w].record_controls(int(k[w]), controls[w])
-        for w in np.flatnonzero((k_new % NOISE_CHUNK == 0) & run).tolist():
+        for w in np.flatnonzero((k_new % self._chunk == 0) & run).tolist():
             self._refill_sensor(w)
         self._sense(None if all_run else np.flatnonzero(run))
         collision, off_road = contacts(new, self.active, self.road, self._pairs)
@@ -473,7 +475,7 @@ class WorldBatch:
         k = self.k[sel]
         active = self.active[sel]
         rows = np.arange(s.shape[0]) if worlds is None else worlds
-        raw = self._sensor_noise[rows, k % NOISE_CHUNK]  # (W, kept)
+        raw = self._sensor_noise[rows, k % self._chunk]  # (W, kept)
         split = m * n_lm * 2
         lm_noise = raw[:, :split].reshape(-1, m, n_lm, 2) * self._rb_std
         rel_noise = raw[:, split:].reshape(-1, m, n - 1, 2) * self._rel_std

@@ -300,10 +300,12 @@ def _pair_terms_loops(pairs, hi, hj, residual, Q, q):
     (:data:`_pair_terms_kernel`): the zero-padded matrix product of :func:`lq_approximation_batch`'s NumPy
     path without the zeros (the same sums, in another order)."""
     n_pairs, m, k1, d = residual.shape
-    for p in range(n_pairs):
-        oi, oj = 3 * pairs[p, 0], 3 * pairs[p, 1]
-        for k in range(k1):
-            for w in range(m):
+    # one (step, world) block of Q at a time, every pair into it (a pair-major order would sweep all of Q once
+    # per pair); each entry still sums the pairs in order, so the numbers are the same
+    for k in range(k1):
+        for w in range(m):
+            for p in range(n_pairs):
+                oi, oj = 3 * pairs[p, 0], 3 * pairs[p, 1]
                 for a in range(3):
                     gi = 0.0
                     gj = 0.0
