@@ -250,7 +250,30 @@ class FeedbackNash:
         world's seed, named in errors."""
         steps = np.asarray(steps, dtype=np.int64)
         past = steps >= self.horizon
-        u = np.clip(self.law_controls(steps, states, active, seeds=seeds), -self.max_yaw_rate, self.max_yaw_rate)
+        kernel = WORLD_CONTROLS_BATCH_KERNEL
+        if kernel is not None and states.dtype == np.float64 and active.dtype == np.bool_:
+            # every world's law and re-linearisation test in one compiled pass (the single env's loop), then the
+            # re-linearised worlds' corrections: the numbers of law_controls, world by world
+            kk = np.minimum(steps, self.horizon - 1)
+            a, b = self._pairs
+            u, close = kernel(
+                states,
+                kk,
+                self._states,
+                self._controls,
+                self._P,
+                active,
+                self._close_threshold,
+                a,
+                b,
+                self.relinearise_ratio > 0.0,
+            )
+            worlds = np.flatnonzero(close & ~past)
+            if worlds.size:
+                self._relinearise(u, worlds, kk, states, active, seeds)
+        else:
+            u = self.law_controls(steps, states, active, seeds=seeds)
+        u = np.minimum(np.maximum(u, -self.max_yaw_rate), self.max_yaw_rate)  # np.clip's numbers
         if past.any():
             u[past] = 0.0
         return u
@@ -538,6 +561,47 @@ def world_controls_loop(
 
 
 WORLD_CONTROLS_KERNEL = jit.kernel(world_controls_loop)
+
+# the one-world loop the batch loop calls: compiled when numba is there, else plain Python (as in the tests)
+_world_controls = WORLD_CONTROLS_KERNEL if WORLD_CONTROLS_KERNEL is not None else world_controls_loop
+
+
+def world_controls_batch_loop(
+    states: np.ndarray,
+    steps: np.ndarray,
+    nominal_states: np.ndarray,
+    nominal_controls: np.ndarray,
+    gains: np.ndarray,
+    active: np.ndarray,
+    close_threshold: np.ndarray,
+    first: np.ndarray,
+    second: np.ndarray,
+    check_close: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`world_controls_loop` of ``M`` worlds of one strategies object: states ``(M, N, 3)``, steps ``(M,)``
+    (each below the horizon), ``active`` ``(M, N)``; the laws ``(M, N)`` and the re-linearisation tests ``(M,)``,
+    world by world :func:`world_controls_loop`. Compiled as :data:`WORLD_CONTROLS_BATCH_KERNEL` (the batched
+    drivers' law, :meth:`FeedbackNash.batch_controls`)."""
+    m, n = states.shape[0], states.shape[1]
+    u = np.empty((m, n))
+    close = np.zeros(m, dtype=np.bool_)
+    for w in range(m):
+        u[w], close[w] = _world_controls(
+            states[w],
+            steps[w],
+            nominal_states,
+            nominal_controls,
+            gains,
+            active[w],
+            close_threshold,
+            first,
+            second,
+            check_close,
+        )
+    return u, close
+
+
+WORLD_CONTROLS_BATCH_KERNEL = jit.kernel(world_controls_batch_loop)
 
 
 def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str, options: dict) -> str:

@@ -335,6 +335,8 @@ def test_the_one_world_law_is_the_batched_law_of_one_world(law, monkeypatch):
         monkeypatch.setattr(
             agents.feedback, "WORLD_CONTROLS_KERNEL", None if law == "numpy" else agents.feedback.world_controls_loop
         )
+    if law == "numpy":  # the batched law on the NumPy path too (law_controls), not its compiled batch loop
+        monkeypatch.setattr(agents.feedback, "WORLD_CONTROLS_BATCH_KERNEL", None)
 
     def same(a, b):
         if not compiled:
