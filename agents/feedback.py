@@ -406,10 +406,13 @@ class FeedbackNash:
         x[:, :, 0] = nominal[:, :, 0] if states is None else states
         g = self.game
         speed = np.asarray(g.speed, dtype=float)[idx]
-        for k in range(length):
-            dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
-            u[:, :, k] = np.clip(ubar[:, :, k] - (P[:, k] @ dev)[..., 0], -self.max_yaw_rate, self.max_yaw_rate)
-            x[:, :, k + 1] = dynamics.step(x[:, :, k], u[:, :, k], speed, g.dt)
+        if WINDOW_ROLLOUT_KERNEL is not None:  # every window's rollout compiled (the law's and the motion's loops)
+            WINDOW_ROLLOUT_KERNEL(x, u, nominal, ubar, P, speed, float(g.dt), self.max_yaw_rate)
+        else:
+            for k in range(length):
+                dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
+                u[:, :, k] = np.clip(ubar[:, :, k] - (P[:, k] @ dev)[..., 0], -self.max_yaw_rate, self.max_yaw_rate)
+                x[:, :, k + 1] = dynamics.step(x[:, :, k], u[:, :, k], speed, g.dt)
         lane = g.lane_targets[idx][:, t].transpose(1, 0, 2)  # (M, I, T+1)
         sigmas = [
             np.broadcast_to(np.asarray(s, dtype=float)[idx], (m, idx.size))
@@ -603,6 +606,41 @@ def world_controls_batch_loop(
 
 WORLD_CONTROLS_BATCH_KERNEL = jit.kernel(world_controls_batch_loop)
 
+_advance_world = dynamics.ADVANCE_KERNEL if dynamics.ADVANCE_KERNEL is not None else dynamics.advance_loop
+
+
+def window_rollout_loop(
+    x: np.ndarray,
+    u: np.ndarray,
+    nominal: np.ndarray,
+    ubar: np.ndarray,
+    gains: np.ndarray,
+    speed: np.ndarray,
+    dt: float,
+    max_yaw_rate: float,
+) -> None:
+    """The rollout of :meth:`FeedbackNash._window_alphas`' windows as loops: from ``x[:, :, 0]`` each window's
+    strategies ``u_k = clip(ū_k − P_k δx_k, ±max_yaw_rate)`` (:func:`world_controls_loop` with every player
+    driving) and :func:`gtpslam_env.dynamics.advance_loop` without noise (:func:`gtpslam_env.dynamics.step`),
+    written into ``x`` ``(M, I, T+1, 3)`` and ``u`` ``(M, I, T)``; ``nominal`` ``(M, I, T+1, 3)``, ``ubar``
+    ``(M, I, T)``, ``gains`` ``(M, T, I, 3I)``, ``speed`` ``(I,)``. Compiled as :data:`WINDOW_ROLLOUT_KERNEL`."""
+    m, n, length = u.shape
+    driving = np.ones(n, dtype=np.bool_)
+    no_noise = np.zeros((n, 3))
+    no_pairs = np.zeros(0, dtype=np.int64)
+    no_threshold = np.zeros((1, 1))
+    for w in range(m):
+        for k in range(length):
+            law, _ = _world_controls(
+                x[w, :, k], k, nominal[w], ubar[w], gains[w], driving, no_threshold, no_pairs, no_pairs, False
+            )
+            for i in range(n):
+                u[w, i, k] = min(max(law[i], -max_yaw_rate), max_yaw_rate)
+            x[w, :, k + 1] = _advance_world(x[w, :, k], u[w, :, k], speed, dt, no_noise, False, driving)
+
+
+WINDOW_ROLLOUT_KERNEL = jit.kernel(window_rollout_loop)
+
 
 def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str, options: dict) -> str:
     h = hashlib.sha1()
@@ -790,6 +828,7 @@ class NashFeedbackBatch:
         # without hidden driver variation every seed of the config has the same game: one lookup serves all
         self._seed_free = not config.get("driver_lane_offset_std") and not config.get("driver_weight_std")
         self._last: FeedbackNash | None = None
+        self._warm: set[int] = set()  # the strategies whose compiled batch loops have run (compiled or loaded)
 
     def start(self, world: int, scenario: Scenario) -> None:
         """World ``world`` starts an episode of ``scenario`` (a scenario of the config this was built with)."""
@@ -800,6 +839,8 @@ class NashFeedbackBatch:
         else:
             fb = self.strategies[world] = self._lookup(scenario)
             self._last = fb
+            if id(fb) not in self._warm:
+                self._warm_kernels(fb, scenario)
         self.seeds[world] = scenario.seed
         counts = self._counts  # worlds per strategies object: shared when one object serves every world
         if old is not None:
@@ -808,6 +849,20 @@ class NashFeedbackBatch:
                 del counts[id(old)]
         counts[id(fb)] = counts.get(id(fb), 0) + 1
         self._shared = len(counts) == 1 and counts[id(fb)] == len(self.strategies)
+
+    def _warm_kernels(self, fb: FeedbackNash, scenario: Scenario) -> None:
+        """Run the compiled batch loops once on this config's arrays (their first call compiles them, or loads
+        numba's disk cache), so that it happens at a reset, not inside an episode's step: the batched law at the
+        nominal start and one nominal re-linearised window (its rollout)."""
+        self._warm.add(id(fb))
+        if WORLD_CONTROLS_BATCH_KERNEL is None:
+            return
+        states = np.ascontiguousarray(scenario.nominal_initial_states, dtype=float)[None]
+        driving = np.ones(states.shape[:2], dtype=bool)
+        active = driving if self._mask_is_active else np.broadcast_to(driving.any(axis=1)[:, None], driving.shape)
+        fb.batch_controls(np.zeros(1, dtype=np.int64), states, active)
+        if fb.relinearise_ratio > 0.0 and WINDOW_ROLLOUT_KERNEL is not None:
+            fb._window_alphas(np.zeros(1, dtype=np.int64), states[:, :, :], np.arange(states.shape[1]))
 
     @staticmethod
     def _same_game(fb: FeedbackNash, scenario: Scenario) -> bool:

@@ -241,6 +241,7 @@ class WorldBatch:
         self._collisions_kernel = COLLISIONS_BATCH_KERNEL
         self._pairs_kernel = (np.ascontiguousarray(self._pairs[0]), np.ascontiguousarray(self._pairs[1]))
         self._no_noise = np.zeros((b, n, 3))
+        self._warm = False
         self._terminate = (bool(config["terminate_on_collision"]), bool(config["terminate_off_road"]))
         self._max_yaw_rate = float(config["max_yaw_rate"])
         self._flat = config["observation"] == "flat"
@@ -359,6 +360,11 @@ class WorldBatch:
         self.started[worlds] = True
         self.finish_steps[worlds] = -1
         self._sense(worlds)
+        if self._advance_kernel is not None and not self._warm:  # compiled (or loaded) at a reset, not in a step
+            self._advance_kernel(
+                self.states, self.states[..., 2], self._speed, self._dt, self._no_noise, False, self.active
+            )
+            self._warm = True
         collision, off_road = self._contacts(self.states[worlds], self.active[worlds])
         self.collision[worlds] = collision
         self.off_road[worlds] = off_road

@@ -161,6 +161,7 @@ BATCH_KERNELS = [
     (dynamics, "ADVANCE_BATCH_KERNEL"),
     (simulation, "COLLISIONS_BATCH_KERNEL"),
     (agents.feedback, "WORLD_CONTROLS_BATCH_KERNEL"),
+    (agents.feedback, "WINDOW_ROLLOUT_KERNEL"),
 ]
 
 
@@ -199,3 +200,27 @@ def test_the_batch_kernels_leave_the_transitions_unchanged(monkeypatch, config, 
             _close(x.values, y.values, kind)
     if record:
         assert any(len(log.relative_returns) and np.any(log.relative_returns.observer > 0) for log in got_logs)
+
+
+@pytest.mark.parametrize("form", ["loop", "compiled"])
+def test_the_window_rollout_loop_is_the_numpy_rollout(monkeypatch, form):
+    """The re-linearised windows rolled out by :func:`agents.feedback.window_rollout_loop` (plain Python and
+    compiled) give the NumPy rollout's first affine terms to round-off: windows from perturbed states, every
+    player driving and one gone, full and cut windows."""
+    if form == "compiled" and agents.feedback.WINDOW_ROLLOUT_KERNEL is None:
+        pytest.skip("numba (the fast extra) is not installed or GTPSLAM_JIT=0")
+    compiled_kernel = agents.feedback.WINDOW_ROLLOUT_KERNEL
+    strategies = agents.feedback.feedback_strategies(make_scenario(validate_config(), 0))
+    rng = np.random.default_rng(5)
+    for steps in (np.array([30, 31, 40]), np.array([strategies.horizon - 5] * 2)):
+        states = np.stack([strategies.solution.states[:, k] for k in steps])
+        states[:, 0] += [-5.0, 0.5, 0.0]
+        states += rng.normal(0.0, 0.3, states.shape) * [1.0, 1.0, 0.02]
+        for idx in (np.arange(4), np.array([0, 1, 3])):
+            monkeypatch.setattr(agents.feedback, "WINDOW_ROLLOUT_KERNEL", None)
+            want = strategies._window_alphas(steps, states[:, idx], idx)
+            kernel = agents.feedback.window_rollout_loop if form == "loop" else compiled_kernel
+            monkeypatch.setattr(agents.feedback, "WINDOW_ROLLOUT_KERNEL", kernel)
+            got = strategies._window_alphas(steps, states[:, idx], idx)
+            np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+            assert np.abs(want).max() > 1e-6  # the windows do correct the law
