@@ -318,6 +318,15 @@ class HighwayVectorEnv(VectorEnv):
         """The CPU seconds used so far by this process (``time.process_time``) and, when sharded, by its workers."""
         return time.process_time() + (0.0 if self._pool is None else self._pool.cpu_time())
 
+    def cpu_times(self) -> list[float]:
+        """:meth:`cpu_time` per process: this one's first, then each worker's (shard order)."""
+        return [time.process_time(), *([] if self._pool is None else self._pool.cpu_times())]
+
+    @property
+    def shard_sizes(self) -> list[int]:
+        """The worlds each process steps (this one's first): ``[num_envs]`` unsharded."""
+        return [self.num_envs] if self._pool is None else [len(shard) for shard in self._pool.shards]
+
     def close_extras(self, **kwargs: Any) -> None:
         """Stop the workers (sharded); nothing to release otherwise (no viewer)."""
         if self._pool is not None:
@@ -623,9 +632,13 @@ class _WorkerPool:
         return np.concatenate(self._gather())
 
     def cpu_time(self) -> float:
-        for conn in self._conns:
+        return float(sum(self.cpu_times()))
+
+    def cpu_times(self) -> list[float]:
+        """Each worker's CPU seconds so far (shard 0, this process's, is left out: the caller counts it)."""
+        for conn in self._conns[1:]:
             conn.send(("cpu_time", None))
-        return float(sum(self._gather()))
+        return [float(t) for t in self._gather(range(1, len(self.shards)))]
 
     def close(self) -> None:
         if self._closed:

@@ -181,7 +181,7 @@ def vector_env_speed(
     road = make_road(cfg)
     ego_speed, dt = float(vehicle_speeds(cfg)[0]), float(cfg["dt"])
     ends = 0
-    start, cpu = time.perf_counter(), envs.unwrapped.cpu_time()
+    start, cpu, cpus = time.perf_counter(), envs.unwrapped.cpu_time(), envs.unwrapped.cpu_times()
     for _ in range(steps):
         seen = physical(observations, cfg)  # metres and radians (the observation is normalised by default)
         state, target = seen["state"], seen["lane_target"][:, 0]
@@ -192,6 +192,8 @@ def vector_env_speed(
         observations, _, terminated, truncated, _ = envs.step(actions.astype(np.float32))
         ends += int(np.count_nonzero(terminated | truncated))
     elapsed, cpu = time.perf_counter() - start, envs.unwrapped.cpu_time() - cpu
+    cpus = [after - before for after, before in zip(envs.unwrapped.cpu_times(), cpus, strict=True)]
+    sizes = envs.unwrapped.shard_sizes
     envs.close()
     return {
         "num_envs": num_envs,
@@ -199,6 +201,8 @@ def vector_env_speed(
         "steps": steps,
         "env_steps_per_s": num_envs * steps / elapsed,
         "env_steps_per_cpu_s": num_envs * steps / cpu,
+        # each process's own (this one first): its worlds' env-steps per second of its CPU time
+        "env_steps_per_cpu_s_per_process": [size * steps / t for size, t in zip(sizes, cpus, strict=True)],
         "episode_ends": ends,
         "opponent": opponent,
         "jit": jit.enabled(),
@@ -710,7 +714,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{name:<72} {row['env_steps_per_s']:>10.0f} {row['env_steps_per_cpu_s']:>10.0f}   (env-steps; "
             f"{row['steps']} steps, {row['episode_ends']} episode ends; "
             f"{row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0, "
-            f"{row['env_steps_per_cpu_s'] / gym_row['steps_per_cpu_s']:.1f}x per CPU-s)"
+            f"{row['env_steps_per_cpu_s'] / gym_row['steps_per_cpu_s']:.1f}x per CPU-s"
+            + (
+                "; per CPU-s of each process " + " / ".join(f"{v:.0f}" for v in row["env_steps_per_cpu_s_per_process"])
+                if row["num_workers"] > 1
+                else ""
+            )
+            + ")"
         )
     from gtpslam_env import jit
 

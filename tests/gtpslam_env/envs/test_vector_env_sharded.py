@@ -151,6 +151,10 @@ def test_close_stops_the_workers_and_cpu_time_counts_them():
     processes = sharded.unwrapped._pool._processes
     assert len(processes) == 2 and all(p.is_alive() for p in processes)  # shard 0 is stepped in this process
     assert sharded.unwrapped.cpu_time() > 0.0
+    times = sharded.unwrapped.cpu_times()  # this process's, then each worker's
+    assert len(times) == 3 and all(t > 0.0 for t in times)
+    assert sharded.unwrapped.shard_sizes == [1, 1, 1]
+    assert make_vec(2).unwrapped.shard_sizes == [2] and len(make_vec(2).unwrapped.cpu_times()) == 1
     sharded.close()
     assert not any(p.is_alive() for p in processes)
     sharded.close()  # twice is fine

@@ -68,6 +68,27 @@ def test_vector_env_speed_warms_the_kernels_up_before_timing():
     if lq._riccati_kernel is not None:
         assert lq._riccati_kernel.signatures and lq._pair_terms_kernel.signatures  # compiled (or loaded) already
     assert row["env_steps_per_s"] > 0 and row["env_steps_per_cpu_s"] > 0 and row["steps"] == 3
+    assert row["env_steps_per_cpu_s_per_process"] == [pytest.approx(row["env_steps_per_cpu_s"], rel=0.01)]
+    if jit.enabled():  # the batched env's own compiled loops ran at its reset, before the timing
+        import agents.feedback
+        from gtpslam_env import dynamics, sensors
+
+        for kernel in (sensors.LANDMARK_RETURNS_BATCH_KERNEL, dynamics.ADVANCE_BATCH_KERNEL):
+            assert kernel.signatures
+        for kernel in (agents.feedback.WORLD_CONTROLS_BATCH_KERNEL, agents.feedback.WINDOW_ROLLOUT_KERNEL):
+            assert kernel.signatures
+
+
+def test_vector_env_speed_reports_each_shards_cpu():
+    from gtpslam_env.speed.env import vector_env_speed
+
+    row = vector_env_speed(4, 3, config={"opponent": "lane-keeping"}, num_workers=2)
+    per_process = row["env_steps_per_cpu_s_per_process"]
+    assert len(per_process) == 2 and all(v > 0 for v in per_process)
+    # the total is the worlds' env-steps over the processes' summed CPU time: between the slowest and fastest
+    assert (
+        min(per_process) <= row["env_steps_per_cpu_s"] * 1.01 and row["env_steps_per_cpu_s"] <= max(per_process) * 1.01
+    )
 
 
 @pytest.mark.slow
