@@ -5,6 +5,7 @@ B = 1, 64, 1024.
     python -m gtpslam_env speed env [--rounds 15] [--gym-episodes 3] [--highway-steps 40] [--default-steps 10]
         [--episodes 20] [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
         [--vector-workers 1 2] [--vector-scenarios overtaking merge dense ring] [--kernel-times] [--kernel-ablation 8]
+        [--vector-batch-ablation 3]
 
 - The Gymnasium env against highway-fast-v0 (:func:`single_env_comparison`): ``--rounds`` rounds, each timing in
   turn ``--gym-episodes`` episodes of the Gymnasium env, ``--highway-steps`` steps of highway-fast-v0 like for like
@@ -231,6 +232,59 @@ def kernel_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0) -> 
                 results[name].append(vector_env_speed(num_envs, steps, seed)["env_steps_per_cpu_s"])
     finally:
         lq._riccati_kernel, lq._pair_terms_kernel = riccati, pairs
+        feedback.clear_cache()
+    return results
+
+
+# the batched env's compiled passes over every world, by what they cover: (module, attribute) switched off
+BATCH_LOOPS = {
+    "sensing": (
+        ("gtpslam_env.sensors", "LANDMARK_RETURNS_BATCH_KERNEL"),
+        ("gtpslam_env.sensors", "VEHICLE_RETURNS_BATCH_KERNEL"),
+    ),
+    "motion and collisions": (
+        ("gtpslam_env.dynamics", "ADVANCE_BATCH_KERNEL"),
+        ("gtpslam_env.simulation", "COLLISIONS_BATCH_KERNEL"),
+    ),
+    "feedback law": (("agents.feedback", "WORLD_CONTROLS_BATCH_KERNEL"),),
+    "window rollout": (("agents.feedback", "WINDOW_ROLLOUT_KERNEL"),),
+}
+
+
+def batch_loop_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0) -> dict[str, list[float]]:
+    """What the batched env's compiled passes over every world buy (default ``feedback`` opponents): ``rounds``
+    interleaved rounds of :func:`vector_env_speed` in this process with every pass on, none (the NumPy kernels,
+    and noise drawn 16 steps at a time as before ``BATCH_NOISE_CHUNK``), and each of :data:`BATCH_LOOPS` (and the
+    64-step noise chunks) alone off; each variant's env-steps per CPU-second, round by round (the opponents'
+    strategies re-solved for each, so no window is cached)."""
+    import importlib
+
+    import agents.feedback as feedback
+    from gtpslam_env import batch
+
+    kernels = {key: getattr(importlib.import_module(key[0]), key[1]) for keys in BATCH_LOOPS.values() for key in keys}
+    if any(kernel is None for kernel in kernels.values()):
+        raise RuntimeError("no compiled kernels to compare: numba is not installed or GTPSLAM_JIT=0")
+    chunk = batch.BATCH_NOISE_CHUNK
+    variants: dict[str, tuple[set, int]] = {"every pass": (set(), chunk), "none": (set(kernels), batch.NOISE_CHUNK)}
+    for name, keys in BATCH_LOOPS.items():
+        variants[f"without {name}"] = (set(keys), chunk)
+    variants["16-step noise chunks"] = (set(), batch.NOISE_CHUNK)
+    results: dict[str, list[float]] = {name: [] for name in variants}
+
+    def use(off: set, noise_chunk: int) -> None:
+        for (module, name), kernel in kernels.items():
+            setattr(importlib.import_module(module), name, None if (module, name) in off else kernel)
+        batch.BATCH_NOISE_CHUNK = noise_chunk
+
+    try:
+        for _ in range(rounds):
+            for name, (off, noise_chunk) in variants.items():
+                use(off, noise_chunk)
+                feedback.clear_cache()
+                results[name].append(vector_env_speed(num_envs, steps, seed)["env_steps_per_cpu_s"])
+    finally:
+        use(set(), chunk)
         feedback.clear_cache()
     return results
 
@@ -651,6 +705,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) without the "
         "compiled kernels, with the Riccati kernel, and with both (default 0: skip)",
     )
+    parser.add_argument(
+        "--vector-batch-ablation",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) with its compiled "
+        "passes over every world on, off, and each alone off (default 0: skip)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -689,6 +751,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.vector_kernel_ablation > 0:
         kernels = kernel_comparison(
             max(args.vector_sizes, default=1024), args.vector_steps, args.vector_kernel_ablation, args.seed
+        )
+    batch_loops = None
+    if args.vector_batch_ablation > 0:
+        batch_loops = batch_loop_comparison(
+            max(args.vector_sizes, default=1024), args.vector_steps, args.vector_batch_ablation, args.seed
         )
     like, theirs = comparison["like"], comparison["default"]
     print_single_env_comparison(comparison)
@@ -737,6 +804,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             median = float(np.median(values))
             rounds = " / ".join(f"{v:.0f}" for v in values)
             print(f"  {name:<16} median {median:>8.0f} ({median / base - 1.0:+.0%})   rounds: {rounds}")
+    if batch_loops is not None:
+        size = max(args.vector_sizes, default=1024)
+        print(f"what the batched env's compiled passes buy, B = {size}, feedback opponents, env-steps per CPU-s:")
+        base = float(np.median(batch_loops["every pass"]))
+        for name, values in batch_loops.items():
+            median = float(np.median(values))
+            rounds = " / ".join(f"{v:.0f}" for v in values)
+            print(f"  {name:<28} median {median:>8.0f} ({median / base - 1.0:+.0%} against every pass)   {rounds}")
     if receding is not None:
         print(
             f"{'gtpslam_env Highway-v0, receding opponents, lane-keeping ego':<72} "

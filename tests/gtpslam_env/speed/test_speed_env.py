@@ -103,3 +103,21 @@ def test_kernel_comparison_times_each_variant_and_restores_the_kernels():
     assert list(result) == ["NumPy path", "Riccati kernel", "both kernels"]
     assert all(len(v) == 2 and min(v) > 0 for v in result.values())
     assert (lq._riccati_kernel, lq._pair_terms_kernel) == kernels
+
+
+@pytest.mark.slow
+def test_batch_loop_comparison_times_each_variant_and_restores_the_loops():
+    import importlib
+
+    from gtpslam_env import batch, jit
+    from gtpslam_env.speed.env import BATCH_LOOPS, batch_loop_comparison
+
+    if not jit.enabled():
+        pytest.skip("numba not installed or GTPSLAM_JIT=0")
+    keys = [key for keys in BATCH_LOOPS.values() for key in keys]
+    before = [getattr(importlib.import_module(module), name) for module, name in keys]
+    result = batch_loop_comparison(2, 3, rounds=2)
+    assert list(result)[:2] == ["every pass", "none"] and len(result) == 2 + len(BATCH_LOOPS) + 1
+    assert all(len(v) == 2 and min(v) > 0 for v in result.values())
+    assert [getattr(importlib.import_module(module), name) for module, name in keys] == before
+    assert batch.BATCH_NOISE_CHUNK == 64
