@@ -235,13 +235,6 @@ class WorldBatch:
         self._vehicle_kernel = sensors.VEHICLE_RETURNS_BATCH_KERNEL
         self._kernel_sensing = sensors.kernel_limits(*self._sensing)
         self._kernel_vehicle_sensing = sensors.kernel_limits(*self._vehicle_sensing)
-        from gtpslam_env.simulation import COLLISIONS_BATCH_KERNEL  # (simulation imports this module)
-
-        self._advance_kernel = dynamics.ADVANCE_BATCH_KERNEL
-        self._collisions_kernel = COLLISIONS_BATCH_KERNEL
-        self._pairs_kernel = (np.ascontiguousarray(self._pairs[0]), np.ascontiguousarray(self._pairs[1]))
-        self._no_noise = np.zeros((b, n, 3))
-        self._warm = False
         self._terminate = (bool(config["terminate_on_collision"]), bool(config["terminate_off_road"]))
         self._max_yaw_rate = float(config["max_yaw_rate"])
         self._flat = config["observation"] == "flat"
@@ -360,12 +353,7 @@ class WorldBatch:
         self.started[worlds] = True
         self.finish_steps[worlds] = -1
         self._sense(worlds)
-        if self._advance_kernel is not None and not self._warm:  # compiled (or loaded) at a reset, not in a step
-            self._advance_kernel(
-                self.states, self.states[..., 2], self._speed, self._dt, self._no_noise, False, self.active
-            )
-            self._warm = True
-        collision, off_road = self._contacts(self.states[worlds], self.active[worlds])
+        collision, off_road = contacts(self.states[worlds], self.active[worlds], self.road, self._pairs)
         self.collision[worlds] = collision
         self.off_road[worlds] = off_road
 
@@ -412,13 +400,7 @@ class WorldBatch:
             for w in np.flatnonzero((slot == 0) & run).tolist():
                 self._refill_process(w)
             noise = self._process_noise[np.arange(b), slot] * self._process_std
-        if self._advance_kernel is not None:
-            new = self._advance_kernel(
-                states, controls, self._speed, self._dt, self._no_noise if noise is None else noise, noise is not None,
-                stepped,
-            )  # fmt: skip
-        else:
-            new = advance(states, controls, self._speed, self._dt, noise, stepped)
+        new = advance(states, controls, self._speed, self._dt, noise, stepped)
         if not all_run:
             new = np.where(run[:, None, None], new, states)
         x_before = states[..., 0]
@@ -432,7 +414,7 @@ class WorldBatch:
         for w in np.flatnonzero((k_new % self._chunk == 0) & run).tolist():
             self._refill_sensor(w)
         self._sense(None if all_run else np.flatnonzero(run))
-        collision, off_road = self._contacts(new, self.active)
+        collision, off_road = contacts(new, self.active, self.road, self._pairs)
         self.collision, self.off_road = collision, off_road
         at = (np.arange(b), np.minimum(k_new, self.horizon))
         lane_y = self.lane_targets[at]
@@ -484,15 +466,6 @@ class WorldBatch:
             "costs": costs,
             "rewards": step_rewards,
         }
-
-    def _contacts(self, states: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`contacts` of worlds' states ``(W, N, 3)`` and ``active`` ``(W, N)``: the collision test compiled
-        over every world when the kernels are on (:func:`gtpslam_env.simulation.collisions_batch_loop`)."""
-        if self._collisions_kernel is None:
-            return contacts(states, active, self.road, self._pairs)
-        off_road = self.road.off_road(states) & active
-        collision = self._collisions_kernel(states, active, *self._pairs_kernel, VEHICLE_LENGTH, VEHICLE_WIDTH)
-        return collision, off_road
 
     def _sense(self, worlds: np.ndarray | None) -> None:
         """The observed vehicles' returns at the current step of ``worlds`` (``None``: all)."""

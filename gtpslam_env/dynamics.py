@@ -106,28 +106,3 @@ def advance_loop(
 
 
 ADVANCE_KERNEL = jit.kernel(advance_loop)
-
-
-# the one-world loop the batch loop calls: compiled when numba is there, else plain Python (as in the tests)
-_advance_world = ADVANCE_KERNEL if ADVANCE_KERNEL is not None else advance_loop
-
-
-def advance_batch_loop(
-    states: np.ndarray,
-    controls: np.ndarray,
-    speed: np.ndarray,
-    dt: float,
-    process_noise: np.ndarray,
-    noisy: bool,
-    stepped: np.ndarray,
-) -> np.ndarray:
-    """:func:`advance_loop` of ``W`` worlds: states ``(W, N, 3)``, yaw rates ``(W, N)``, speeds ``(N,)``, the
-    process noise ``(W, N, 3)`` and ``stepped`` ``(W, N)``; world ``w``'s rows are exactly
-    :func:`advance_loop` of its arrays. Compiled as :data:`ADVANCE_BATCH_KERNEL` (the batched env's motion step)."""
-    out = np.empty(states.shape)
-    for w in range(states.shape[0]):
-        out[w] = _advance_world(states[w], controls[w], speed, dt, process_noise[w], noisy, stepped[w])
-    return out
-
-
-ADVANCE_BATCH_KERNEL = jit.kernel(advance_batch_loop)

@@ -121,25 +121,6 @@ def collisions_loop(
 COLLISIONS_KERNEL = jit.kernel(collisions_loop)
 
 
-# the one-world loop the batch loop calls: compiled when numba is there, else plain Python (as in the tests)
-_collisions_world = COLLISIONS_KERNEL if COLLISIONS_KERNEL is not None else collisions_loop
-
-
-def collisions_batch_loop(
-    states: np.ndarray, active: np.ndarray, first: np.ndarray, second: np.ndarray, length: float, width: float
-) -> np.ndarray:
-    """:func:`collisions_loop` of ``W`` worlds: states ``(W, N, 3)``, ``active`` ``(W, N)`` bool, the pairs
-    ``first``, ``second`` ``(P,)`` of every world; the flags ``(W, N)``, world by world :func:`collisions_loop`.
-    Compiled as :data:`COLLISIONS_BATCH_KERNEL` (the batched env's collision test)."""
-    collision = np.zeros(active.shape, dtype=np.bool_)
-    for w in range(states.shape[0]):
-        collision[w] = _collisions_world(states[w], active[w], first, second, length, width)
-    return collision
-
-
-COLLISIONS_BATCH_KERNEL = jit.kernel(collisions_batch_loop)
-
-
 _kernel_limits = sensors.kernel_limits  # (range, half field of view), inf for unlimited
 
 

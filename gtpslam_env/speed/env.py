@@ -242,10 +242,6 @@ BATCH_LOOPS = {
         ("gtpslam_env.sensors", "LANDMARK_RETURNS_BATCH_KERNEL"),
         ("gtpslam_env.sensors", "VEHICLE_RETURNS_BATCH_KERNEL"),
     ),
-    "motion and collisions": (
-        ("gtpslam_env.dynamics", "ADVANCE_BATCH_KERNEL"),
-        ("gtpslam_env.simulation", "COLLISIONS_BATCH_KERNEL"),
-    ),
     "feedback law": (("agents.feedback", "WORLD_CONTROLS_BATCH_KERNEL"),),
     "window rollout": (("agents.feedback", "WINDOW_ROLLOUT_KERNEL"),),
 }

@@ -1,10 +1,10 @@
 """The batched env's compiled passes over every world (the ``fast`` extra) against the one-world loops they wrap.
 
 Each batch loop (:func:`gtpslam_env.sensors.landmark_returns_batch_loop`, ``vehicle_returns_batch_loop``,
-:func:`gtpslam_env.dynamics.advance_batch_loop`, :func:`gtpslam_env.simulation.collisions_batch_loop`,
 :func:`agents.feedback.world_controls_batch_loop`), as plain Python and compiled, gives each world exactly the
-one-world loop's numbers (the single env's kernels); then the batched env with them and on the NumPy kernels
-makes the same transitions to 1e-9 over whole episodes and their autoresets.
+one-world loop's numbers (the single env's kernels), the windows' rollout loop
+(:func:`agents.feedback.window_rollout_loop`) the NumPy rollout's to round-off; then the batched env with them
+and on the NumPy kernels makes the same transitions to 1e-9 over whole episodes and their autoresets.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import pytest
 
 import agents.feedback
 import gtpslam_env  # noqa: F401  (registers the ids)
-from gtpslam_env import dynamics, jit, sensors, simulation
+from gtpslam_env import jit, sensors
 from gtpslam_env.config import validate_config
 from gtpslam_env.scenario import make_scenario
 
@@ -72,35 +72,6 @@ def test_landmark_and_vehicle_batch_loops_are_the_one_world_loops(limits):
             assert z.shape == (w, m, n - 1, 2) and mask.shape == (w, m, n - 1)
             for i in range(w):
                 _same((z[i], mask[i]), one_veh(states[i], others, rel_noise[i], *kernel_limits, active[i]))
-
-
-def test_advance_and_collision_batch_loops_are_the_one_world_loops():
-    rng = np.random.default_rng(1)
-    one_advance = dynamics.ADVANCE_KERNEL or dynamics.advance_loop
-    one_collisions = simulation.COLLISIONS_KERNEL or simulation.collisions_loop
-    for _ in range(10):
-        w, n = int(rng.integers(1, 9)), int(rng.integers(2, 7))
-        states = _worlds(rng, w, n)
-        states[:, :, 0] *= 0.1  # crowded: many pairs closer than the diagonal, some overlapping
-        states[0, 1] = states[0, 0]  # two cars on one spot
-        states[:, 0, 2] = np.pi - 1e-15  # headings at the wrap
-        controls = rng.uniform(-0.6, 0.6, (w, n))
-        noise = rng.normal(0, [0.1, 0.1, 0.02], (w, n, 3))
-        stepped = rng.random((w, n)) < 0.8
-        stepped[0, :2] = True  # the two on one spot drive: they collide
-        speed = rng.uniform(20, 30, n)
-        first, second = (np.ascontiguousarray(p) for p in np.triu_indices(n, 1))
-        for noisy in (False, True):
-            for form in _forms(dynamics.advance_batch_loop, dynamics.ADVANCE_BATCH_KERNEL):
-                got = form(states, controls, speed, 0.2, noise, noisy, stepped)
-                for i in range(w):
-                    _same(got[i], one_advance(states[i], controls[i], speed, 0.2, noise[i], noisy, stepped[i]))
-        for form in _forms(simulation.collisions_batch_loop, simulation.COLLISIONS_BATCH_KERNEL):
-            got = form(states, stepped, first, second, 5.0, 2.0)
-            assert got.shape == (w, n) and got.dtype == np.bool_
-            for i in range(w):
-                _same(got[i], one_collisions(states[i], stepped[i], first, second, 5.0, 2.0))
-        assert got[0, :2].all()
 
 
 def test_world_controls_batch_loop_is_the_one_world_loop():
@@ -158,8 +129,6 @@ def _close(a, b, what):
 BATCH_KERNELS = [
     (sensors, "LANDMARK_RETURNS_BATCH_KERNEL"),
     (sensors, "VEHICLE_RETURNS_BATCH_KERNEL"),
-    (dynamics, "ADVANCE_BATCH_KERNEL"),
-    (simulation, "COLLISIONS_BATCH_KERNEL"),
     (agents.feedback, "WORLD_CONTROLS_BATCH_KERNEL"),
     (agents.feedback, "WINDOW_ROLLOUT_KERNEL"),
 ]

@@ -71,9 +71,9 @@ def test_vector_env_speed_warms_the_kernels_up_before_timing():
     assert row["env_steps_per_cpu_s_per_process"] == [pytest.approx(row["env_steps_per_cpu_s"], rel=0.01)]
     if jit.enabled():  # the batched env's own compiled loops ran at its reset, before the timing
         import agents.feedback
-        from gtpslam_env import dynamics, sensors
+        from gtpslam_env import sensors
 
-        for kernel in (sensors.LANDMARK_RETURNS_BATCH_KERNEL, dynamics.ADVANCE_BATCH_KERNEL):
+        for kernel in (sensors.LANDMARK_RETURNS_BATCH_KERNEL, sensors.VEHICLE_RETURNS_BATCH_KERNEL):
             assert kernel.signatures
         for kernel in (agents.feedback.WORLD_CONTROLS_BATCH_KERNEL, agents.feedback.WINDOW_ROLLOUT_KERNEL):
             assert kernel.signatures
