@@ -182,7 +182,7 @@ def vector_env_speed(
     road = make_road(cfg)
     ego_speed, dt = float(vehicle_speeds(cfg)[0]), float(cfg["dt"])
     ends = 0
-    start, cpu, cpus = time.perf_counter(), envs.unwrapped.cpu_time(), envs.unwrapped.cpu_times()
+    start, cpus = time.perf_counter(), envs.unwrapped.cpu_times()  # each process's CPU seconds, this one first
     for _ in range(steps):
         seen = physical(observations, cfg)  # metres and radians (the observation is normalised by default)
         state, target = seen["state"], seen["lane_target"][:, 0]
@@ -192,8 +192,9 @@ def vector_env_speed(
             actions = road_lane_keeping_yaw_rate(road, state, target, ego_speed, dt, (0.06, 2.7, bound))[:, None]
         observations, _, terminated, truncated, _ = envs.step(actions.astype(np.float32))
         ends += int(np.count_nonzero(terminated | truncated))
-    elapsed, cpu = time.perf_counter() - start, envs.unwrapped.cpu_time() - cpu
+    elapsed = time.perf_counter() - start
     cpus = [after - before for after, before in zip(envs.unwrapped.cpu_times(), cpus, strict=True)]
+    cpu = sum(cpus)
     sizes = envs.unwrapped.shard_sizes
     envs.close()
     return {
