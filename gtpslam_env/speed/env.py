@@ -5,6 +5,7 @@ B = 1, 64, 1024.
     python -m gtpslam_env speed env [--rounds 15] [--gym-episodes 3] [--highway-steps 40] [--default-steps 10]
         [--episodes 20] [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
         [--vector-workers 1 2] [--vector-scenarios overtaking merge dense ring] [--kernel-times] [--kernel-ablation 8]
+        [--vector-batch-ablation 3]
 
 - The Gymnasium env against highway-fast-v0 (:func:`single_env_comparison`): ``--rounds`` rounds, each timing in
   turn ``--gym-episodes`` episodes of the Gymnasium env, ``--highway-steps`` steps of highway-fast-v0 like for like
@@ -181,7 +182,7 @@ def vector_env_speed(
     road = make_road(cfg)
     ego_speed, dt = float(vehicle_speeds(cfg)[0]), float(cfg["dt"])
     ends = 0
-    start, cpu = time.perf_counter(), envs.unwrapped.cpu_time()
+    start, cpus = time.perf_counter(), envs.unwrapped.cpu_times()  # each process's CPU seconds, this one first
     for _ in range(steps):
         seen = physical(observations, cfg)  # metres and radians (the observation is normalised by default)
         state, target = seen["state"], seen["lane_target"][:, 0]
@@ -191,7 +192,10 @@ def vector_env_speed(
             actions = road_lane_keeping_yaw_rate(road, state, target, ego_speed, dt, (0.06, 2.7, bound))[:, None]
         observations, _, terminated, truncated, _ = envs.step(actions.astype(np.float32))
         ends += int(np.count_nonzero(terminated | truncated))
-    elapsed, cpu = time.perf_counter() - start, envs.unwrapped.cpu_time() - cpu
+    elapsed = time.perf_counter() - start
+    cpus = [after - before for after, before in zip(envs.unwrapped.cpu_times(), cpus, strict=True)]
+    cpu = sum(cpus)
+    sizes = envs.unwrapped.shard_sizes
     envs.close()
     return {
         "num_envs": num_envs,
@@ -199,6 +203,8 @@ def vector_env_speed(
         "steps": steps,
         "env_steps_per_s": num_envs * steps / elapsed,
         "env_steps_per_cpu_s": num_envs * steps / cpu,
+        # each process's own (this one first): its worlds' env-steps per second of its CPU time
+        "env_steps_per_cpu_s_per_process": [size * steps / t for size, t in zip(sizes, cpus, strict=True)],
         "episode_ends": ends,
         "opponent": opponent,
         "jit": jit.enabled(),
@@ -227,6 +233,55 @@ def kernel_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0) -> 
                 results[name].append(vector_env_speed(num_envs, steps, seed)["env_steps_per_cpu_s"])
     finally:
         lq._riccati_kernel, lq._pair_terms_kernel = riccati, pairs
+        feedback.clear_cache()
+    return results
+
+
+# the batched env's compiled passes over every world, by what they cover: (module, attribute) switched off
+BATCH_LOOPS = {
+    "sensing": (
+        ("gtpslam_env.sensors", "LANDMARK_RETURNS_BATCH_KERNEL"),
+        ("gtpslam_env.sensors", "VEHICLE_RETURNS_BATCH_KERNEL"),
+    ),
+    "feedback law": (("agents.feedback", "WORLD_CONTROLS_BATCH_KERNEL"),),
+    "window rollout": (("agents.feedback", "WINDOW_ROLLOUT_KERNEL"),),
+}
+
+
+def batch_loop_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0) -> dict[str, list[float]]:
+    """What the batched env's compiled passes over every world buy (default ``feedback`` opponents): ``rounds``
+    interleaved rounds of :func:`vector_env_speed` in this process with every pass on, none (the NumPy kernels,
+    and noise drawn 16 steps at a time as before ``BATCH_NOISE_CHUNK``), and each of :data:`BATCH_LOOPS` (and the
+    64-step noise chunks) alone off; each variant's env-steps per CPU-second, round by round (the opponents'
+    strategies re-solved for each, so no window is cached)."""
+    import importlib
+
+    import agents.feedback as feedback
+    from gtpslam_env import batch
+
+    kernels = {key: getattr(importlib.import_module(key[0]), key[1]) for keys in BATCH_LOOPS.values() for key in keys}
+    if any(kernel is None for kernel in kernels.values()):
+        raise RuntimeError("no compiled kernels to compare: numba is not installed or GTPSLAM_JIT=0")
+    chunk = batch.BATCH_NOISE_CHUNK
+    variants: dict[str, tuple[set, int]] = {"every pass": (set(), chunk), "none": (set(kernels), batch.NOISE_CHUNK)}
+    for name, keys in BATCH_LOOPS.items():
+        variants[f"without {name}"] = (set(keys), chunk)
+    variants["16-step noise chunks"] = (set(), batch.NOISE_CHUNK)
+    results: dict[str, list[float]] = {name: [] for name in variants}
+
+    def use(off: set, noise_chunk: int) -> None:
+        for (module, name), kernel in kernels.items():
+            setattr(importlib.import_module(module), name, None if (module, name) in off else kernel)
+        batch.BATCH_NOISE_CHUNK = noise_chunk
+
+    try:
+        for _ in range(rounds):
+            for name, (off, noise_chunk) in variants.items():
+                use(off, noise_chunk)
+                feedback.clear_cache()
+                results[name].append(vector_env_speed(num_envs, steps, seed)["env_steps_per_cpu_s"])
+    finally:
+        use(set(), chunk)
         feedback.clear_cache()
     return results
 
@@ -647,6 +702,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) without the "
         "compiled kernels, with the Riccati kernel, and with both (default 0: skip)",
     )
+    parser.add_argument(
+        "--vector-batch-ablation",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) with its compiled "
+        "passes over every world on, off, and each alone off (default 0: skip)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -686,6 +749,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         kernels = kernel_comparison(
             max(args.vector_sizes, default=1024), args.vector_steps, args.vector_kernel_ablation, args.seed
         )
+    batch_loops = None
+    if args.vector_batch_ablation > 0:
+        batch_loops = batch_loop_comparison(
+            max(args.vector_sizes, default=1024), args.vector_steps, args.vector_batch_ablation, args.seed
+        )
     like, theirs = comparison["like"], comparison["default"]
     print_single_env_comparison(comparison)
     if args.kernel_times:
@@ -710,7 +778,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{name:<72} {row['env_steps_per_s']:>10.0f} {row['env_steps_per_cpu_s']:>10.0f}   (env-steps; "
             f"{row['steps']} steps, {row['episode_ends']} episode ends; "
             f"{row['env_steps_per_s'] / gym_row['steps_per_s']:.1f}x Highway-v0, "
-            f"{row['env_steps_per_cpu_s'] / gym_row['steps_per_cpu_s']:.1f}x per CPU-s)"
+            f"{row['env_steps_per_cpu_s'] / gym_row['steps_per_cpu_s']:.1f}x per CPU-s"
+            + (
+                "; per CPU-s of each process " + " / ".join(f"{v:.0f}" for v in row["env_steps_per_cpu_s_per_process"])
+                if row["num_workers"] > 1
+                else ""
+            )
+            + ")"
         )
     from gtpslam_env import jit
 
@@ -727,6 +801,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             median = float(np.median(values))
             rounds = " / ".join(f"{v:.0f}" for v in values)
             print(f"  {name:<16} median {median:>8.0f} ({median / base - 1.0:+.0%})   rounds: {rounds}")
+    if batch_loops is not None:
+        size = max(args.vector_sizes, default=1024)
+        print(f"what the batched env's compiled passes buy, B = {size}, feedback opponents, env-steps per CPU-s:")
+        base = float(np.median(batch_loops["every pass"]))
+        for name, values in batch_loops.items():
+            median = float(np.median(values))
+            rounds = " / ".join(f"{v:.0f}" for v in values)
+            print(f"  {name:<28} median {median:>8.0f} ({median / base - 1.0:+.0%} against every pass)   {rounds}")
     if receding is not None:
         print(
             f"{'gtpslam_env Highway-v0, receding opponents, lane-keeping ego':<72} "
