@@ -11,7 +11,7 @@ from estimators.initial import initial_guess
 from gtpslam_env.game import Game
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import GameSolution, LMOptions
-from gtpslam_env.solver.starts import StartConditioned, solve_start_conditioned
+from gtpslam_env.solver.starts import START_METHODS, StartConditioned, newton_start_conditioned, solve_start_conditioned
 
 GUESSES = ("auto", "dead-reckoning", "without-interactions")  # the joint solves' initial guess (option ``guess``)
 
@@ -102,13 +102,28 @@ def start_diagnostics(game: Game, conditioned: StartConditioned | None) -> dict[
 
 
 def condition_starts(
-    problem: Problem, joint, guess, starts: str, tol: float, max_iterations: int, lm: LMOptions
+    problem: Problem,
+    joint,
+    guess,
+    starts: str,
+    tol: float,
+    max_iterations: int,
+    lm: LMOptions,
+    method: str = "fixed-point",
 ) -> StartConditioned | None:
     """The start-conditioned estimation game (``starts="conditional"`` or ``"value"``) found
     by the joint fixed point of :func:`gtpslam_env.solver.starts.solve_start_conditioned`
-    with the joint solve ``joint(game, initial)``; ``None`` for ``starts="free"``."""
+    with the joint solve ``joint(game, initial)`` (``method="fixed-point"``), or, for
+    ``"conditional"``, by :func:`gtpslam_env.solver.starts.newton_start_conditioned`
+    (``method="newton"``, ``tol`` its stopping tolerance); ``None`` for ``starts="free"``."""
+    if method not in START_METHODS:
+        raise ValueError(f"start_method must be one of {', '.join(START_METHODS)}, got {method!r}")
     if starts == "free":
         return None
+    if method == "newton":
+        if starts != "conditional":
+            raise ValueError(f"start_method='newton' is for starts='conditional', got starts={starts!r}")
+        return newton_start_conditioned(problem.game, joint, initial=guess, tol=tol, lm_options=lm)
     return solve_start_conditioned(
         problem.game,
         joint,

@@ -62,6 +62,9 @@ class GTPSLAMOptions:
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ] the start fixed point stops when no start moves more than this
     start_iterations: int = 8  # at most this many start fixed-point iterations
+    # how the start fixed point is found: "fixed-point" (pushes Anderson-mixed, stops within start_tol of
+    # it) or "newton" (one bilevel Gauss-Newton LM from the guess, no seed prediction; start_tol its tolerance)
+    start_method: Literal["fixed-point", "newton"] = "fixed-point"
     report_potential_gap: bool = True  # with init="cold", also solve the joint LM to report the gap
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
     # the estimation model (estimators.plan_deviation): "actual" (the game's costs on the actual
@@ -186,7 +189,7 @@ class GTPSLAM(OptionsEstimator):
         joint_sol = None
         game = problem.game
         # the game with moved start priors, by the joint fixed point
-        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm)
+        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm, o.start_method)
         if cond is not None:
             game, joint_sol = cond.game, cond.solution
         lm_its = (cond.lm_iterations if cond is not None else 0) + warm.lm_iterations

@@ -27,6 +27,7 @@ class PotentialOptions:
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ]
     start_iterations: int = 8
+    start_method: Literal["fixed-point", "newton"] = "fixed-point"  # see gtp-slam
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
     model: Literal["actual", "plan-deviation"] = "actual"  # the estimation model (see gtp-slam)
     drivers: Literal["open-loop", "feedback"] | None = None  # plan-deviation: the driver model; None: the problem's
@@ -70,7 +71,7 @@ class PotentialSolve(OptionsEstimator):
 
         joint = PotentialSolver(problem.measurements, lm)  # the joint solves share one factor graph
 
-        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm)
+        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm, o.start_method)
         if cond is not None:
             sol, iterations, converged = cond.solution, cond.lm_iterations, cond.converged and cond.solution.converged
         else:

@@ -53,12 +53,13 @@ from typing import Any
 
 import gtsam
 import numpy as np
+import scipy.sparse
 
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import build_problem
-from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, solve_potential, start_prior_graph
-from gtpslam_env.solver.lm import LMOptions, LMState, lm_step
+from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
+from gtpslam_env.solver.lm import LMOptions, LMState, _damping, _extend, lm_step, model_decrease
 from gtpslam_env.solver.variables import Layout, control_key, state_key
 
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
@@ -525,3 +526,228 @@ def anderson_step(xs: list[np.ndarray], gs: list[np.ndarray]) -> np.ndarray:
     d_g = np.stack([b - a for a, b in zip(gs[:-1], gs[1:], strict=True)], axis=1)
     gamma = np.linalg.lstsq(d_f, f[-1], rcond=None)[0]
     return gs[-1] - d_g @ gamma
+
+
+START_METHODS = ("fixed-point", "newton")
+
+
+def _rotation_blocks(states: np.ndarray, free: list[int]) -> np.ndarray:
+    """Per free start, the world-from-tangent rotation ``diag(R(θ), 1)`` ``(len(free), 3, 3)``."""
+    c, s = np.cos(states[free, 0, 2]), np.sin(states[free, 0, 2])
+    out = np.zeros((len(free), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
+class _Columns:
+    """Where each key's tangent block sits in ``VectorValues.vector()`` over every variable (sorted
+    keys) and in the columns of a ``sparseJacobian_`` over a subset of them (also sorted keys)."""
+
+    def __init__(self, layout: Layout, graph_keys) -> None:
+        dims = dict(layout.keys_with_dims())
+        self.offsets, at = {}, 0
+        for key in sorted(dims):
+            self.offsets[key] = at
+            at += dims[key]
+        self.size = at
+        sub = sorted(int(k) for k in graph_keys)
+        self.sub_index = np.concatenate([np.arange(self.offsets[k], self.offsets[k] + dims[k]) for k in sub])
+
+    def rows(self, keys) -> np.ndarray:
+        return np.concatenate([np.arange(self.offsets[k], self.offsets[k] + 3) for k in keys])
+
+
+def _sparse_jacobian(linear: gtsam.GaussianFactorGraph, n_cols: int) -> tuple[scipy.sparse.csr_matrix, np.ndarray]:
+    """``A`` (CSR, ``n_cols`` columns, sorted-key order) and ``b`` of a whitened linear graph."""
+    ijs = linear.sparseJacobian_()
+    i, j, v = ijs[0].astype(np.int64) - 1, ijs[1].astype(np.int64) - 1, ijs[2]
+    m = int(i.max()) + 1 if i.size else 0
+    rhs = j == n_cols
+    b = np.zeros(m)
+    np.add.at(b, i[rhs], v[rhs])
+    a = scipy.sparse.csr_matrix((v[~rhs], (i[~rhs], j[~rhs])), shape=(m, n_cols))
+    return a, b
+
+
+def newton_start_conditioned(
+    game: Game,
+    solver: PotentialSolver,
+    *,
+    initial: Any,
+    tol: float = 1e-3,
+    lm_options: LMOptions | None = None,
+) -> StartConditioned:
+    """The start-conditioned estimate (``push="equilibrium"``) by one bilevel Gauss–Newton LM loop
+    from ``initial``, with no seed prediction and no separate first solve.
+
+    The fixed point of :func:`solve_start_conditioned` is the stationary point of
+    ``prior(x_0) + meas(x_0, z*(x_0))``, ``z*(x_0)`` the estimation game's equilibrium from those
+    starts (see :func:`equilibrium_push`). Each iteration linearises the drivers' terms, the
+    measurements and the start priors once, eliminates the trajectories and the map (the damped
+    system, every variable but the uncertain starts) in one partial elimination, and reads from
+    that Bayes net the inner step ``δz(δx_0) = δz_0 + Z δx_0`` (``Z`` the equilibrium's
+    sensitivity to the starts: one back-substitution per start component). The starts' step
+    minimises the linearised outer objective (the start priors and the measurements along
+    ``δz(δx_0)``, damped), a 9-by-9 solve for three uncertain starts; the push ``g`` is the one
+    whose shifted game's damped LM step this step is, so every accepted step decreases that game's
+    potential, as in :func:`interleaved_fixed_point`. Stops when the LM converged and the last step
+    moved no start more than ``tol`` prior σ: the point is then the fixed point itself, whatever
+    the path (a Newton iteration converges quadratically there), not a point within ``tol`` of it.
+    """
+    start = time.perf_counter()
+    opts = lm_options or LMOptions()
+    free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
+    scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
+    states, controls, lms = initial_arrays(game, initial, initial[2] if len(initial) == 3 else None)
+    drivers, measured = solver.parts(game, states, controls, lms)
+    problem = solver.problem(game, states, controls, lms)
+    starts = [state_key(i, 0) for i in free]
+    joint = gtsam.NonlinearFactorGraph()
+    joint.push_back(drivers.graph)
+    joint.push_back(measured.graph)
+    constrained = gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(joint, starts)
+    z_order = gtsam.Ordering()
+    for j in range(constrained.size() - len(starts)):
+        z_order.push_back(constrained.at(j))
+    x_order = gtsam.Ordering()
+    for key in starts:
+        x_order.push_back(key)
+    values = problem.initial_values()
+    state = LMState(values, problem.arrays(values), 0.0)
+    priors = start_prior_graph(game)
+    columns: _Columns | None = None
+    moves: list[float] = []
+    g = np.zeros((game.n_players, 3))
+    shifted = game
+    iterations = 0
+    n_x = 3 * len(starts)
+    while iterations < opts.max_iterations and not state.gave_up:
+        problem.prime(*state.arrays)
+        try:
+            lin_d = drivers.graph.linearize(state.values)
+            lin_m = measured.graph.linearize(state.values)
+        finally:
+            problem.unprime()
+        lin_s = priors.linearize(state.values)
+        iterations += 1
+        if columns is None:
+            columns = _Columns(problem.layout, lin_m.keys())
+            x_rows = columns.rows(starts)
+        a_m, b_m = _sparse_jacobian(lin_m, len(columns.sub_index))
+        a_s, b_s = lin_s.jacobian(x_order)
+        b_s = b_s.ravel()
+        base = gtsam.GaussianFactorGraph()
+        base.push_back(lin_d)
+        base.push_back(lin_m)
+        grad_dm = base.gradientAtZero().vector()  # −Aᵀb of the drivers and measurements
+        x_in = state.arrays[0][free, 0] / scale
+        raise_by = 1
+        accepted = False
+        while True:
+            lam = max(opts.lambda_initial * 10.0**state.exponent, opts.lambda_min)
+            if lam > opts.lambda_max:
+                state.gave_up = True
+                break
+            damped = gtsam.GaussianFactorGraph()
+            damped.push_back(base)
+            damped.push_back(_damping(problem.layout, lam))
+            try:
+                bayes, rest = damped.eliminatePartialSequential(z_order)
+            except RuntimeError:
+                state.exponent += raise_by
+                raise_by += 1
+                continue
+            given = gtsam.VectorValues()
+            for key in starts:
+                given.insert(key, np.zeros(3))
+            d0 = bayes.optimize(given).vector()
+            sens = np.zeros((columns.size, n_x))  # ∂δ/∂δx_0: the starts' identity, the trajectories' Z
+            for c in range(n_x):
+                given = gtsam.VectorValues()
+                for q, key in enumerate(starts):
+                    e = np.zeros(3)
+                    if q == c // 3:
+                        e[c % 3] = 1.0
+                    given.insert(key, e)
+                sens[:, c] = bayes.optimize(given).vector() - d0
+            a_r, b_r = rest.jacobian(x_order)
+            b_r = b_r.ravel()
+            k_m = a_m @ sens[columns.sub_index]
+            c_m = a_m @ d0[columns.sub_index] - b_m
+            lhs = a_s.T @ a_s + k_m.T @ k_m + lam * np.eye(n_x)
+            dx = np.linalg.solve(lhs, a_s.T @ b_s - k_m.T @ c_m)
+            # the push whose game's damped step this is: the starts' rows of that system
+            g_hat = a_r.T @ (a_r @ dx) - a_r.T @ b_r + a_s.T @ (a_s @ dx) - a_s.T @ b_s
+            delta_vec = d0 + sens @ dx
+            g_new = np.zeros((game.n_players, 3))
+            g_new[free] = 2.0 * np.einsum("pij,pj->pi", _rotation_blocks(state.arrays[0], free), g_hat.reshape(-1, 3))
+            shifted_new = shifted_start_priors(game, g_new)
+            cost = solver.cost_of(shifted_new)
+            cur_cost = cost(*state.arrays)
+            gradient = grad_dm.copy()
+            gradient[x_rows] += -(a_s.T @ b_s) - g_hat
+            delta = gtsam.VectorValues()
+            for key, dim in problem.layout.keys_with_dims():
+                o = columns.offsets[key]
+                delta.insert(key, delta_vec[o : o + dim])
+            predicted = model_decrease(gradient, delta_vec, lam)
+            candidate = state.values.retract(delta)
+            cand_arrays = problem.arrays(candidate)
+            cand_cost = cost(*cand_arrays)
+            actual = cur_cost - cand_cost
+            if actual > 0.0 and np.isfinite(cand_cost):
+                rho = actual / predicted if predicted > 0.0 else 1.0
+                if lam > opts.lambda_min:
+                    state.exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
+                if rho < 0.1:
+                    state.exponent += 1
+                step = float(np.max(np.abs(delta_vec)))
+                if opts.extend_steps and rho > opts.extend_ratio:
+                    candidate, cand_arrays, cand_cost, ext = _extend(
+                        state.values,
+                        delta,
+                        candidate,
+                        cand_arrays,
+                        cand_cost,
+                        cost,
+                        problem.arrays,
+                        opts.max_step_scale,
+                    )
+                    step *= ext
+                    actual = cur_cost - cand_cost
+                state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
+                state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
+                g, shifted, accepted = g_new, shifted_new, True
+                break
+            if predicted <= opts.relative_tol * cur_cost + opts.absolute_tol:
+                state.converged, g, shifted, accepted = True, g_new, shifted_new, True
+                break
+            state.exponent += raise_by
+            raise_by += 1
+        if not accepted:
+            break
+        moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
+        if state.converged and moves[-1] < tol:
+            break
+    s_, u_, l_ = state.arrays
+    measurements = solver.measurements
+    sol = GameSolution(
+        states=s_,
+        controls=u_,
+        landmarks=l_,
+        method="potential",
+        converged=state.converged,
+        rounds=0,
+        potentials=(float("nan"), state.cost),
+        costs=np.array(
+            [
+                game_terms.player_cost_value(i, s_, u_, shifted, landmarks=l_, measurements=measurements)
+                for i in range(game.n_players)
+            ]
+        ),
+        iterations=iterations,
+        wall_time=time.perf_counter() - start,
+    )
+    converged = bool(state.converged and moves and moves[-1] < tol)
+    phases = {"fixed_point": time.perf_counter() - start}
+    return _conditioned(game, shifted, sol, moves, converged, iterations, start, phases)
