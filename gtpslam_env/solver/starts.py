@@ -57,7 +57,7 @@ import scipy.sparse
 
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Measurements
-from gtpslam_env.solver.factors import build_problem
+from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
 from gtpslam_env.solver.lm import LMOptions, LMState, _damping, _extend, lm_step, model_decrease
 from gtpslam_env.solver.variables import Layout, control_key, state_key
@@ -569,6 +569,17 @@ def _sparse_jacobian(linear: gtsam.GaussianFactorGraph, n_cols: int) -> tuple[sc
     return a, b
 
 
+def _given(keys: list[int], values: np.ndarray) -> gtsam.VectorValues:
+    """A VectorValues of ``keys`` (each 3-dimensional) from ``values`` ``(3·len(keys),)``."""
+    out = gtsam.VectorValues()
+    for q, key in enumerate(keys):
+        out.insert(key, np.ascontiguousarray(values[3 * q : 3 * q + 3]))
+    return out
+
+
+REFRESH_MOVE = 0.1  # [prior σ] the outer Hessian is recomputed after a step that moved a start more than this
+
+
 def newton_start_conditioned(
     game: Game,
     solver: PotentialSolver,
@@ -578,49 +589,53 @@ def newton_start_conditioned(
     lm_options: LMOptions | None = None,
 ) -> StartConditioned:
     """The start-conditioned estimate (``push="equilibrium"``) by one bilevel Gauss–Newton LM loop
-    from ``initial``, with no seed prediction and no separate first solve.
+    from ``initial`` ``(states, controls, landmarks)``: no seed prediction, no separate first solve.
 
     The fixed point of :func:`solve_start_conditioned` is the stationary point of
-    ``prior(x_0) + meas(x_0, z*(x_0))``, ``z*(x_0)`` the estimation game's equilibrium from those
-    starts (see :func:`equilibrium_push`). Each iteration linearises the drivers' terms, the
-    measurements and the start priors once, eliminates the trajectories and the map (the damped
-    system, every variable but the uncertain starts) in one partial elimination, and reads from
-    that Bayes net the inner step ``δz(δx_0) = δz_0 + Z δx_0`` (``Z`` the equilibrium's
-    sensitivity to the starts: one back-substitution per start component). The starts' step
-    minimises the linearised outer objective (the start priors and the measurements along
-    ``δz(δx_0)``, damped), a 9-by-9 solve for three uncertain starts; the push ``g`` is the one
-    whose shifted game's damped LM step this step is, so every accepted step decreases that game's
-    potential, as in :func:`interleaved_fixed_point`. Stops when the LM converged and the last step
-    moved no start more than ``tol`` prior σ: the point is then the fixed point itself, whatever
-    the path (a Newton iteration converges quadratically there), not a point within ``tol`` of it.
+    ``prior(x_0) + meas(x_0, z*(x_0))``, ``z*(x_0)`` the estimation game's equilibrium from the
+    starts ``x_0`` (its stationarity condition is the one :func:`equilibrium_push` makes the start
+    priors' moved means satisfy). Each iteration linearises the drivers' terms, the measurements and
+    the start priors once and eliminates every variable but the uncertain starts from the damped
+    system in one partial elimination (the starts ordered last). That Bayes net gives the inner step
+    ``δz(δx_0) = δz_0 + Z δx_0`` (``Z`` the equilibrium's sensitivity to the starts) and, by one
+    transposed back-substitution, the exact gradient of the linearised outer objective (the start
+    priors plus the measurements along ``δz(δx_0)``); its Gauss–Newton Hessian needs ``Z`` itself,
+    one back-substitution per start component, recomputed while the starts still move more than
+    :data:`REFRESH_MOVE` prior σ a step and reused after that (it then only sets the rate). The
+    starts' step solves that small damped system (9 by 9 for three uncertain starts); the push ``g``
+    is the one whose moved-prior game has this step as its damped LM step, so every accepted step
+    decreases that game's potential, as in :func:`interleaved_fixed_point`.
+
+    Stops when the LM has converged and the last step moved no start more than ``tol`` prior σ.
+    The iteration converges to the fixed point itself (measured: the start moves fall by one to two
+    orders of magnitude a step), so where it stops does not depend on the path, unlike the
+    Anderson-mixed pushes, which stop within ``tol`` of a step, not of the fixed point.
+    ``phase_times`` holds ``"fixed_point"`` only (the whole loop).
     """
     start = time.perf_counter()
     opts = lm_options or LMOptions()
     free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
+    if not free:  # every start known: nothing to condition
+        sol = solver(game, initial)
+        return StartConditioned(sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0)
     scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
     states, controls, lms = initial_arrays(game, initial, initial[2] if len(initial) == 3 else None)
     drivers, measured = solver.parts(game, states, controls, lms)
     problem = solver.problem(game, states, controls, lms)
     starts = [state_key(i, 0) for i in free]
-    joint = gtsam.NonlinearFactorGraph()
-    joint.push_back(drivers.graph)
-    joint.push_back(measured.graph)
-    constrained = gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(joint, starts)
-    z_order = gtsam.Ordering()
-    for j in range(constrained.size() - len(starts)):
-        z_order.push_back(constrained.at(j))
-    x_order = gtsam.Ordering()
-    for key in starts:
-        x_order.push_back(key)
+    n_x = 3 * len(starts)
+    z_order, x_order = _start_last_orderings(drivers, measured, starts)
     values = problem.initial_values()
     state = LMState(values, problem.arrays(values), 0.0)
+    initial_potential = solver.cost_of(game)(*state.arrays)
     priors = start_prior_graph(game)
     columns: _Columns | None = None
+    zero = _given(starts, np.zeros(n_x))
+    units = [_given(starts, np.eye(n_x)[c]) for c in range(n_x)]
+    outer_hessian: np.ndarray | None = None
     moves: list[float] = []
-    g = np.zeros((game.n_players, 3))
     shifted = game
     iterations = 0
-    n_x = 3 * len(starts)
     while iterations < opts.max_iterations and not state.gave_up:
         problem.prime(*state.arrays)
         try:
@@ -633,16 +648,18 @@ def newton_start_conditioned(
         if columns is None:
             columns = _Columns(problem.layout, lin_m.keys())
             x_rows = columns.rows(starts)
-        a_m, b_m = _sparse_jacobian(lin_m, len(columns.sub_index))
         a_s, b_s = lin_s.jacobian(x_order)
-        b_s = b_s.ravel()
+        h_s, eta_s = a_s.T @ a_s, a_s.T @ b_s.ravel()
         base = gtsam.GaussianFactorGraph()
         base.push_back(lin_d)
         base.push_back(lin_m)
-        grad_dm = base.gradientAtZero().vector()  # −Aᵀb of the drivers and measurements
+        gradient = base.gradientAtZero().vector()  # −Aᵀb of the drivers and the measurements
+        gradient[x_rows] -= eta_s
+        refresh = outer_hessian is None or (moves and moves[-1] > REFRESH_MOVE)
+        a_m = _sparse_jacobian(lin_m, len(columns.sub_index))[0] if refresh else None
         x_in = state.arrays[0][free, 0] / scale
         raise_by = 1
-        accepted = False
+        step_taken = False
         while True:
             lam = max(opts.lambda_initial * 10.0**state.exponent, opts.lambda_min)
             if lam > opts.lambda_max:
@@ -653,78 +670,42 @@ def newton_start_conditioned(
             damped.push_back(_damping(problem.layout, lam))
             try:
                 bayes, rest = damped.eliminatePartialSequential(z_order)
-            except RuntimeError:
+            except RuntimeError:  # indeterminant linear system: damp harder
                 state.exponent += raise_by
                 raise_by += 1
                 continue
-            given = gtsam.VectorValues()
-            for key in starts:
-                given.insert(key, np.zeros(3))
-            d0 = bayes.optimize(given).vector()
-            sens = np.zeros((columns.size, n_x))  # ∂δ/∂δx_0: the starts' identity, the trajectories' Z
-            for c in range(n_x):
-                given = gtsam.VectorValues()
-                for q, key in enumerate(starts):
-                    e = np.zeros(3)
-                    if q == c // 3:
-                        e[c % 3] = 1.0
-                    given.insert(key, e)
-                sens[:, c] = bayes.optimize(given).vector() - d0
+            d0 = bayes.optimize(zero)  # the inner step with the starts held
+            # the outer gradient at δx_0 = 0: −A_sᵀb_s + Wᵀ J_mᵀ(J_m δ_0 − b_m), W = [I; Z], by one transposed
+            # back-substitution (it adds −R_zxᵀ R_zz⁻ᵀ v_z = Zᵀ v_z to the starts' entries)
+            v = d0.scale(0.0)
+            v.update(lin_m.gradient(d0))
+            adjoint = bayes.backSubstituteTranspose(v)
+            outer_gradient = np.concatenate([adjoint.at(key) for key in starts]) - eta_s
+            if refresh:
+                base_vec = d0.vector()
+                sens = np.stack([bayes.optimize(u).vector() - base_vec for u in units], axis=1)
+                k_m = a_m @ sens[columns.sub_index]
+                outer_hessian = k_m.T @ k_m
+            dx = np.linalg.solve(h_s + outer_hessian + lam * np.eye(n_x), -outer_gradient)
+            delta = bayes.optimize(_given(starts, dx))  # exact for the damped system, every variable
             a_r, b_r = rest.jacobian(x_order)
-            b_r = b_r.ravel()
-            k_m = a_m @ sens[columns.sub_index]
-            c_m = a_m @ d0[columns.sub_index] - b_m
-            lhs = a_s.T @ a_s + k_m.T @ k_m + lam * np.eye(n_x)
-            dx = np.linalg.solve(lhs, a_s.T @ b_s - k_m.T @ c_m)
-            # the push whose game's damped step this is: the starts' rows of that system
-            g_hat = a_r.T @ (a_r @ dx) - a_r.T @ b_r + a_s.T @ (a_s @ dx) - a_s.T @ b_s
-            delta_vec = d0 + sens @ dx
+            # the push whose game's damped system has this step: the starts' rows of that system
+            g_hat = a_r.T @ (a_r @ dx - b_r.ravel()) + h_s @ dx - eta_s
             g_new = np.zeros((game.n_players, 3))
-            g_new[free] = 2.0 * np.einsum("pij,pj->pi", _rotation_blocks(state.arrays[0], free), g_hat.reshape(-1, 3))
+            rotations = _rotation_blocks(state.arrays[0], free)
+            g_new[free] = 2.0 * np.einsum("pij,pj->pi", rotations, g_hat.reshape(-1, 3))
             shifted_new = shifted_start_priors(game, g_new)
             cost = solver.cost_of(shifted_new)
-            cur_cost = cost(*state.arrays)
-            gradient = grad_dm.copy()
-            gradient[x_rows] += -(a_s.T @ b_s) - g_hat
-            delta = gtsam.VectorValues()
-            for key, dim in problem.layout.keys_with_dims():
-                o = columns.offsets[key]
-                delta.insert(key, delta_vec[o : o + dim])
-            predicted = model_decrease(gradient, delta_vec, lam)
-            candidate = state.values.retract(delta)
-            cand_arrays = problem.arrays(candidate)
-            cand_cost = cost(*cand_arrays)
-            actual = cur_cost - cand_cost
-            if actual > 0.0 and np.isfinite(cand_cost):
-                rho = actual / predicted if predicted > 0.0 else 1.0
-                if lam > opts.lambda_min:
-                    state.exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
-                if rho < 0.1:
-                    state.exponent += 1
-                step = float(np.max(np.abs(delta_vec)))
-                if opts.extend_steps and rho > opts.extend_ratio:
-                    candidate, cand_arrays, cand_cost, ext = _extend(
-                        state.values,
-                        delta,
-                        candidate,
-                        cand_arrays,
-                        cand_cost,
-                        cost,
-                        problem.arrays,
-                        opts.max_step_scale,
-                    )
-                    step *= ext
-                    actual = cur_cost - cand_cost
-                state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
-                state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
-                g, shifted, accepted = g_new, shifted_new, True
-                break
-            if predicted <= opts.relative_tol * cur_cost + opts.absolute_tol:
-                state.converged, g, shifted, accepted = True, g_new, shifted_new, True
+            state.cost = cost(*state.arrays)
+            step_gradient = gradient.copy()
+            step_gradient[x_rows] -= g_hat
+            result = _try_step(state, delta, step_gradient, lam, cost, problem.arrays, opts)
+            if result is not None:
+                shifted, step_taken = shifted_new, True
                 break
             state.exponent += raise_by
             raise_by += 1
-        if not accepted:
+        if not step_taken:
             break
         moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
         if state.converged and moves[-1] < tol:
@@ -738,7 +719,7 @@ def newton_start_conditioned(
         method="potential",
         converged=state.converged,
         rounds=0,
-        potentials=(float("nan"), state.cost),
+        potentials=(initial_potential, state.cost),
         costs=np.array(
             [
                 game_terms.player_cost_value(i, s_, u_, shifted, landmarks=l_, measurements=measurements)
@@ -751,3 +732,61 @@ def newton_start_conditioned(
     converged = bool(state.converged and moves and moves[-1] < tol)
     phases = {"fixed_point": time.perf_counter() - start}
     return _conditioned(game, shifted, sol, moves, converged, iterations, start, phases)
+
+
+def _start_last_orderings(
+    drivers: LeastSquaresProblem, measured: LeastSquaresProblem, starts: list[int]
+) -> tuple[gtsam.Ordering, gtsam.Ordering]:
+    """COLAMD of the joint graph with ``starts`` last: the ordering of every other variable (what the
+    partial elimination eliminates) and that of ``starts``."""
+    joint = gtsam.NonlinearFactorGraph()
+    joint.push_back(drivers.graph)
+    joint.push_back(measured.graph)
+    constrained = gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(joint, starts)
+    z_order, x_order = gtsam.Ordering(), gtsam.Ordering()
+    for j in range(constrained.size() - len(starts)):
+        z_order.push_back(constrained.at(j))
+    for key in starts:
+        x_order.push_back(key)
+    return z_order, x_order
+
+
+def _try_step(
+    state: LMState,
+    delta: gtsam.VectorValues,
+    gradient: np.ndarray,
+    lam: float,
+    cost: Callable,
+    arrays_of: Callable,
+    opts: LMOptions,
+) -> bool | None:
+    """:func:`gtpslam_env.solver.lm.lm_step`'s acceptance of the damped step ``delta`` (the system's
+    gradient at zero ``gradient``, in ``delta.vector()``'s order) from ``state`` at ``state.cost``:
+    True (accepted, or converged: no decrease while the model predicts next to none), or None
+    (rejected: raise λ and solve again). Updates ``state`` as ``lm_step`` does."""
+    step_vec = delta.vector()
+    predicted = model_decrease(gradient, step_vec, lam)
+    candidate = state.values.retract(delta)
+    cand_arrays = arrays_of(candidate)
+    cand_cost = cost(*cand_arrays)
+    actual = state.cost - cand_cost
+    if actual > 0.0 and np.isfinite(cand_cost):
+        rho = actual / predicted if predicted > 0.0 else 1.0
+        if lam > opts.lambda_min:
+            state.exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
+        if rho < 0.1:
+            state.exponent += 1
+        step = float(np.max(np.abs(step_vec))) if step_vec.size else 0.0
+        if opts.extend_steps and rho > opts.extend_ratio:
+            candidate, cand_arrays, cand_cost, ext = _extend(
+                state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
+            )
+            step *= ext
+            actual = state.cost - cand_cost
+        state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
+        state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
+        return True
+    if predicted <= opts.relative_tol * state.cost + opts.absolute_tol:
+        state.converged = True
+        return True
+    return None
