@@ -62,9 +62,11 @@ class GTPSLAMOptions:
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ] the start fixed point stops when no start moves more than this
     start_iterations: int = 8  # at most this many start fixed-point iterations
-    # how the start fixed point is found: "fixed-point" (pushes Anderson-mixed, stops within start_tol of
-    # it) or "newton" (one bilevel Gauss-Newton LM from the guess, no seed prediction; start_tol its tolerance)
+    # how the start fixed point is found (starts="conditional"): "fixed-point" (a seed prediction, a joint
+    # solve, then pushes Anderson-mixed into one LM loop, stopping at a step below start_tol) or "newton" (one
+    # bilevel Gauss-Newton LM loop from the guess, to the fixed point itself: gtpslam_env.solver.starts)
     start_method: Literal["fixed-point", "newton"] = "fixed-point"
+    newton_tol: float = 1e-3  # [prior σ] start_method="newton" stops at a converged step below this move
     report_potential_gap: bool = True  # with init="cold", also solve the joint LM to report the gap
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
     # the estimation model (estimators.plan_deviation): "actual" (the game's costs on the actual
@@ -81,8 +83,13 @@ class GTPSLAMOptions:
             raise ValueError(f"guess={self.guess!r} is for model='actual'; the plan-deviation model has its own start")
         if self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
             raise ValueError(f"tol must be > 0 and max_rounds, max_iterations >= 1, got {self}")
-        if self.start_tol <= 0 or self.start_iterations < 1:
-            raise ValueError(f"start_tol must be > 0 and start_iterations >= 1, got {self}")
+        if self.start_tol <= 0 or self.start_iterations < 1 or self.newton_tol <= 0:
+            raise ValueError(f"start_tol must be > 0, newton_tol > 0 and start_iterations >= 1, got {self}")
+        if self.start_method == "newton" and (self.starts != "conditional" or self.model != "actual"):
+            raise ValueError(
+                "start_method='newton' is for starts='conditional' and model='actual', "
+                f"got starts={self.starts!r}, model={self.model!r}"
+            )
 
 
 class GTPSLAM(OptionsEstimator):
@@ -189,7 +196,16 @@ class GTPSLAM(OptionsEstimator):
         joint_sol = None
         game = problem.game
         # the game with moved start priors, by the joint fixed point
-        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm, o.start_method)
+        cond = condition_starts(
+            problem,
+            joint,
+            guess,
+            o.starts,
+            o.start_tol if o.start_method == "fixed-point" else o.newton_tol,
+            o.start_iterations,
+            lm,
+            o.start_method,
+        )
         if cond is not None:
             game, joint_sol = cond.game, cond.solution
         lm_its = (cond.lm_iterations if cond is not None else 0) + warm.lm_iterations

@@ -28,6 +28,7 @@ class PotentialOptions:
     start_tol: float = 0.05  # [prior σ]
     start_iterations: int = 8
     start_method: Literal["fixed-point", "newton"] = "fixed-point"  # see gtp-slam
+    newton_tol: float = 1e-3  # [prior σ] see gtp-slam
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
     model: Literal["actual", "plan-deviation"] = "actual"  # the estimation model (see gtp-slam)
     drivers: Literal["open-loop", "feedback"] | None = None  # plan-deviation: the driver model; None: the problem's
@@ -37,8 +38,15 @@ class PotentialOptions:
         check_model_options(self)
         if self.model == "plan-deviation" and self.guess == "without-interactions":
             raise ValueError(f"guess={self.guess!r} is for model='actual'; the plan-deviation model has its own start")
-        if self.max_iterations < 1 or self.start_iterations < 1 or self.start_tol <= 0:
-            raise ValueError(f"max_iterations and start_iterations must be >= 1 and start_tol > 0, got {self}")
+        if self.max_iterations < 1 or self.start_iterations < 1 or self.start_tol <= 0 or self.newton_tol <= 0:
+            raise ValueError(
+                f"max_iterations and start_iterations must be >= 1 and start_tol, newton_tol > 0, got {self}"
+            )
+        if self.start_method == "newton" and (self.starts != "conditional" or self.model != "actual"):
+            raise ValueError(
+                "start_method='newton' is for starts='conditional' and model='actual', "
+                f"got starts={self.starts!r}, model={self.model!r}"
+            )
 
 
 class PotentialSolve(OptionsEstimator):
@@ -71,7 +79,16 @@ class PotentialSolve(OptionsEstimator):
 
         joint = PotentialSolver(problem.measurements, lm)  # the joint solves share one factor graph
 
-        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm, o.start_method)
+        cond = condition_starts(
+            problem,
+            joint,
+            guess,
+            o.starts,
+            o.start_tol if o.start_method == "fixed-point" else o.newton_tol,
+            o.start_iterations,
+            lm,
+            o.start_method,
+        )
         if cond is not None:
             sol, iterations, converged = cond.solution, cond.lm_iterations, cond.converged and cond.solution.converged
         else:
