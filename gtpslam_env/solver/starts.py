@@ -577,7 +577,7 @@ def _given(keys: list[int], values: np.ndarray) -> gtsam.VectorValues:
     return out
 
 
-REFRESH_MOVE = 0.1  # [prior σ] the outer Hessian is recomputed after a step that moved a start more than this
+REFRESH_MOVE = 0.3  # [prior σ] the outer Hessian is recomputed after a step that moved a start more than this
 
 
 def newton_start_conditioned(
