@@ -136,6 +136,28 @@ def test_result_is_a_nash_equilibrium_of_the_estimation_game(episode):
 
 
 @pytest.mark.slow
+def test_newton_start_method_is_a_certified_equilibrium_at_the_fixed_point(episode):
+    """``start_method="newton"``: IBR certifies its estimate in one round as an equilibrium of the
+    game it reports (the unilateral-deviation check too), the start fixed point converged to
+    ``newton_tol`` (the last start move below it); within centimetres of the default's estimate
+    (which stops within ``start_tol`` of a step, not of the fixed point), in fewer linearisations.
+    Measured at this episode: 9.6 mm apart, 8 against 16 LM iterations."""
+    problem = episode.problem()
+    est = estimators.make("gtp-slam", start_method="newton").estimate(problem)
+    d = est.diagnostics
+    assert d.converged and d.ibr_rounds == 1 and d.extra["last_round_cost_drop"] < 1e-6
+    assert d.extra["start_moves"][-1] < 1e-3 and list(d.extra["phase_times"]) == ["fixed_point", "certificate"]
+    game = dataclasses.replace(problem.game, initial_states=np.array(d.extra["start_prior_means"]))
+    gap = nash_gap(
+        (est.states, est.controls, est.landmarks), game, landmarks=est.landmarks, measurements=problem.measurements
+    )
+    assert gap.passed, gap.gaps
+    default = estimators.make("gtp-slam").estimate(problem)
+    assert np.abs(default.states[..., :2] - est.states[..., :2]).max() < 0.05
+    assert d.lm_iterations < default.diagnostics.lm_iterations
+
+
+@pytest.mark.slow
 def test_cold_ibr_stalls_at_low_noise_and_says_so():
     """The paper's algorithm as written (dead-reckoning start, the starts free) at σ = 0.05:
     IBR uses all its rounds, its potential stays far above the joint minimum, and the error
@@ -165,6 +187,15 @@ def test_bad_options_and_inputs():
         estimators.make("gtp-slam", tol=0.0)
     with pytest.raises(EstimatorError, match="start_tol must be > 0"):
         estimators.make("gtp-slam", start_tol=0.0)
+    with pytest.raises(EstimatorError, match="newton_tol > 0"):
+        estimators.make("potential", start_method="newton", newton_tol=-1.0)
+    with pytest.raises(EstimatorError, match=r"expected one of 'fixed-point', 'newton'"):
+        estimators.make("gtp-slam", start_method="anderson")
+    for name, bad in (("gtp-slam", {"starts": "free"}), ("potential", {"model": "plan-deviation"})):
+        with pytest.raises(
+            EstimatorError, match="start_method='newton' is for starts='conditional' and model='actual'"
+        ):
+            estimators.make(name, start_method="newton", **bad)
     with pytest.raises(EstimatorError, match="takes an EpisodeLog.problem"):
         estimators.make("gtp-slam").estimate({"states": None})
 
@@ -198,6 +229,8 @@ def test_player_order_is_configurable_and_observable(episode):
         ("gtp-slam", ["prediction", "first_solve", "fixed_point", "certificate"]),
         ("potential", ["prediction", "first_solve", "fixed_point"]),
         ("gtp-slam:starts=free", ["first_solve", "certificate"]),
+        ("gtp-slam:start_method=newton", ["fixed_point", "certificate"]),
+        ("potential:start_method=newton", ["fixed_point"]),
     ],
 )
 def test_phase_times_split_the_wall_time(name, phases):

@@ -10,10 +10,11 @@ import pytest
 
 from gtpslam_env import game as G
 from gtpslam_env.solver import LMOptions, solve_potential
-from gtpslam_env.solver.ibr import PotentialSolver
+from gtpslam_env.solver.ibr import PotentialSolver, dead_reckoning
 from gtpslam_env.solver.starts import (
     equilibrium_push,
     held_starts,
+    newton_start_conditioned,
     predict,
     shifted_start_priors,
     solve_start_conditioned,
@@ -192,6 +193,53 @@ def test_interleaved_fixed_point_reaches_the_nested_one():
     g = equilibrium_push(game, *initial_arrays_of(interleaved.solution), obs)
     np.testing.assert_allclose(g, interleaved.push, atol=0.05 * np.abs(interleaved.push).max())
     assert interleaved.lm_iterations < nested.lm_iterations
+
+
+def test_newton_reaches_the_fixed_point_itself_from_any_guess():
+    """The bilevel Gauss-Newton loop, from dead reckoning or from the prediction (no seed push,
+    no separate first solve), reaches the nested fixed point (full solves between pushes, run to
+    1e-6): the same point from both guesses, an equilibrium of the game it returns (the push at the
+    result is the one the priors were moved by), the unseen start at its prior mean and the seen
+    one fitted, in a tenth of the linearisations. Measured: states 2e-6 apart, the push consistent
+    to 2e-10 of its size, 11 against 117 linearisations."""
+    game = _crowded_game()
+    obs, true_x0 = _one_player_seen(game)
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+    prediction = predict(game)
+    nested = solve_start_conditioned(
+        game,
+        PotentialSolver(obs, TIGHT),
+        initial=(prediction.states, prediction.controls, landmarks),
+        measurements=obs,
+        tol=1e-6,
+        max_iterations=40,
+        lm_options=TIGHT,
+        interleave=False,
+    )
+    assert nested.converged
+    runs = []
+    for guess in (dead_reckoning(game), (prediction.states, prediction.controls)):
+        run = newton_start_conditioned(
+            game, PotentialSolver(obs, TIGHT), initial=(*guess, landmarks), tol=1e-6, lm_options=TIGHT
+        )
+        assert run.converged and run.moves[-1] < 1e-6 and run.solution.converged
+        np.testing.assert_allclose(run.solution.states, nested.solution.states, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(run.game.initial_states, nested.game.initial_states, rtol=0, atol=1e-3)
+        g = equilibrium_push(game, *initial_arrays_of(run.solution), obs)
+        np.testing.assert_allclose(g, run.push, rtol=0, atol=1e-6 * np.abs(run.push).max())
+        assert run.lm_iterations * 5 < nested.lm_iterations
+        assert abs(run.solution.states[2, 0, 0] - game.initial_states[2, 0]) < 0.05  # unseen: at its prior mean
+        assert abs(run.solution.states[1, 0, 0] - true_x0[0]) < 0.05  # seen: fitted to the measurements
+        runs.append(run)
+    np.testing.assert_allclose(runs[0].solution.states, runs[1].solution.states, rtol=0, atol=1e-5)
+
+
+def test_newton_with_every_start_known_is_one_solve():
+    game = replace(_crowded_game(), initial_std=np.zeros((3, 3)))
+    run = newton_start_conditioned(game, PotentialSolver(None, TIGHT), initial=(*dead_reckoning(game), None))
+    assert run.converged and run.iterations == 1
+    np.testing.assert_array_equal(run.push, 0.0)
+    np.testing.assert_allclose(run.solution.states, solve_potential(game, lm_options=TIGHT).states, atol=1e-6)
 
 
 def initial_arrays_of(solution):
