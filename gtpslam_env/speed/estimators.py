@@ -78,11 +78,21 @@ def measure(
     return rows
 
 
+def ratio_to(rows: Sequence[dict], reference: str = "bundle-adjustment") -> list[float]:
+    """Per row, its CPU time over ``reference``'s at the same σ (NaN where ``reference`` did not run)."""
+    ref = {r["noise_std"]: r["cpu_time"] for r in rows if r["estimator"] == reference}
+    return [r["cpu_time"] / ref[r["noise_std"]] if ref.get(r["noise_std"]) else float("nan") for r in rows]
+
+
 def _phase_names(phase_times: list[dict]) -> list[str]:
     names: list[str] = []
     for p in phase_times:
         names += [k for k in p if k not in names]
     return names
+
+
+def _width(rows: Sequence[dict]) -> int:
+    return max([22] + [len(r["estimator"]) for r in rows])
 
 
 def format_phases(rows: Sequence[dict]) -> str:
@@ -92,7 +102,7 @@ def format_phases(rows: Sequence[dict]) -> str:
         if r.get("phases"):
             total = sum(r["phases"].values())
             cells = ", ".join(f"{k} {v:.3f} s ({v / total:.0%})" for k, v in r["phases"].items())
-            lines.append(f"{r['noise_std']:>6.2f}  {r['estimator']:<22} {cells}")
+            lines.append(f"{r['noise_std']:>6.2f}  {r['estimator']:<{_width(rows)}} {cells}")
     return "\n".join(lines)
 
 
@@ -115,18 +125,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = measure(args.estimators, args.noise, args.seeds, config, args.repeats)
     fastest = f", each the fastest of {args.repeats} runs" if args.repeats > 1 else ""
     print(f"medians over {args.seeds} Nash episodes of the default scenario (4 vehicles, K=166){fastest}")
+    w = _width(rows)
     print(
-        f"{'sigma':>6}  {'estimator':<22} {'time [s]':>9} {'CPU [s]':>8} {'LM it':>6} {'rounds':>6} "
+        f"{'sigma':>6}  {'estimator':<{w}} {'time [s]':>9} {'CPU [s]':>8} {'× BA':>6} {'LM it':>6} {'rounds':>6} "
         f"{'veh RMSE':>9} {'lm RMSE':>8}"
     )
-    for r in rows:
+    for r, ratio in zip(rows, ratio_to(rows), strict=True):
         print(
-            f"{r['noise_std']:>6.2f}  {r['estimator']:<22} {r['wall_time']:>9.3f} {r['cpu_time']:>8.3f} "
-            f"{r['lm_iterations']:>6.0f} {r['ibr_rounds']:>6.0f} {r['position']:>9.3f} {r['landmark']:>8.3f}"
+            f"{r['noise_std']:>6.2f}  {r['estimator']:<{w}} {r['wall_time']:>9.3f} {r['cpu_time']:>8.3f} "
+            f"{ratio:>6.2f} {r['lm_iterations']:>6.0f} {r['ibr_rounds']:>6.0f} {r['position']:>9.3f} "
+            f"{r['landmark']:>8.3f}"
         )
+    print("× BA: CPU time over bundle-adjustment's at the same σ (nan without it)")
     if args.phases and any(r["phases"] for r in rows):
         print("phases (median wall time of every run; the seed prediction and its gradient, the first joint solve,")
-        print("the rest of the start fixed point, IBR from the joint minimiser):")
+        print("the rest of the start fixed point (start_method=newton: the whole Newton loop), IBR from the joint")
+        print("minimiser):")
         print(format_phases(rows))
     return 0
 

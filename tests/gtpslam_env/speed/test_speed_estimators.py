@@ -48,3 +48,19 @@ def test_measure_reports_the_phases_of_the_game_estimators():
     assert by_name["bundle-adjustment"]["phases"] == {}
     table = speed.format_phases(rows)
     assert "potential" in table and "first_solve" in table and "bundle-adjustment" not in table
+
+
+def test_ratio_to_bundle_adjustment_is_per_noise_level():
+    rows = [
+        {"noise_std": 0.1, "estimator": "gtp-slam", "cpu_time": 0.6},
+        {"noise_std": 0.1, "estimator": "bundle-adjustment", "cpu_time": 0.2},
+        {"noise_std": 0.5, "estimator": "gtp-slam", "cpu_time": 0.9},
+    ]
+    ratios = speed.ratio_to(rows)
+    assert ratios[:2] == pytest.approx([3.0, 1.0])
+    assert ratios[2] != ratios[2]  # NaN: no bundle adjustment at σ 0.5
+
+
+def test_measure_reports_the_newton_start_loop_as_one_phase():
+    rows = speed.measure(["potential:start_method=newton"], [0.1], seeds=1, config={"horizon": 20})
+    assert list(rows[0]["phases"]) == ["fixed_point"] and rows[0]["lm_iterations"] >= 1
