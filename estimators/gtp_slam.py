@@ -105,7 +105,12 @@ class GTPSLAM(OptionsEstimator):
     always, ``"without-interactions"`` or ``"dead-reckoning"``; its LM iterations and time are counted),
     ``order`` (0-based best-response order; default non-ego players then the ego),
     ``tol``/``max_rounds`` (IBR's stopping test and round limit Q), ``max_iterations``
-    (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point).
+    (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point), ``start_method``
+    (``"fixed-point"``, default: the seed prediction, a joint solve and Anderson-mixed pushes,
+    stopping at a step below ``start_tol``; ``"newton"``: one bilevel Gauss–Newton LM loop from the
+    guess to the fixed point itself, :func:`gtpslam_env.solver.starts.newton_start_conditioned`,
+    stopping at a converged step below ``newton_tol``; about half the time, and its phases are
+    ``fixed_point`` and ``certificate`` only).
 
     With ``starts`` other than ``"free"`` the game with moved start priors is found first,
     by the start fixed point on joint solves; then IBR solves that game, from the joint
