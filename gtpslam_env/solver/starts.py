@@ -41,6 +41,12 @@ equilibrium's response ``dz/dx_0`` (the equilibrium's sensitivity to its starts,
 Gauss–Newton Hessian). Its stationarity condition is ``∇prior + d meas/dx_0 = 0``, with
 ``d/dx_0`` the total derivative along the equilibrium; in the linear-Gaussian case the
 start is then set by its prior and the measurements alone.
+
+That condition makes the ``"equilibrium"`` fixed point the stationary point of the bilevel
+objective ``prior(x_0) + meas(x_0, z*(x_0))``. :func:`newton_start_conditioned` finds it by
+Gauss–Newton on that objective, in one LM loop from the guess (the sensitivity ``dz*/dx_0``
+from a partial elimination with the starts last), to the fixed point itself rather than to a
+step below ``tol`` (the estimators' ``start_method="newton"``; about half the linearisations).
 """
 
 from __future__ import annotations
