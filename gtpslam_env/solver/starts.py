@@ -557,7 +557,8 @@ class _Columns:
             at += dims[key]
         self.size = at
         sub = sorted(int(k) for k in graph_keys)
-        self.sub_index = np.concatenate([np.arange(self.offsets[k], self.offsets[k] + dims[k]) for k in sub])
+        blocks = [np.arange(self.offsets[k], self.offsets[k] + dims[k]) for k in sub]
+        self.sub_index = np.concatenate(blocks) if blocks else np.zeros(0, dtype=int)  # no measurements: empty
 
     def rows(self, keys) -> np.ndarray:
         return np.concatenate([np.arange(self.offsets[k], self.offsets[k] + 3) for k in keys])

@@ -234,6 +234,15 @@ def test_newton_reaches_the_fixed_point_itself_from_any_guess():
     np.testing.assert_allclose(runs[0].solution.states, runs[1].solution.states, rtol=0, atol=1e-5)
 
 
+def test_newton_without_measurements_keeps_every_start_at_its_prior_mean():
+    """Nothing measured: the starts' only evidence is their prior, and the game exerts no force on
+    them, so each stays at its prior mean (the prediction)."""
+    game = _crowded_game()
+    run = newton_start_conditioned(game, PotentialSolver(None, TIGHT), initial=(*dead_reckoning(game), None), tol=1e-6)
+    assert run.converged
+    np.testing.assert_allclose(run.solution.states[:, 0], game.initial_states, atol=1e-4)
+
+
 def test_newton_with_every_start_known_is_one_solve():
     game = replace(_crowded_game(), initial_std=np.zeros((3, 3)))
     run = newton_start_conditioned(game, PotentialSolver(None, TIGHT), initial=(*dead_reckoning(game), None))
