@@ -62,6 +62,11 @@ class GTPSLAMOptions:
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ] the start fixed point stops when no start moves more than this
     start_iterations: int = 8  # at most this many start fixed-point iterations
+    # how the start fixed point is found (starts="conditional"): "fixed-point" (a seed prediction, a joint
+    # solve, then pushes Anderson-mixed into one LM loop, stopping at a step below start_tol) or "newton" (one
+    # bilevel Gauss-Newton LM loop from the guess, to the fixed point itself: gtpslam_env.solver.starts)
+    start_method: Literal["fixed-point", "newton"] = "fixed-point"
+    newton_tol: float = 1e-3  # [prior σ] start_method="newton" stops at a converged step below this move
     report_potential_gap: bool = True  # with init="cold", also solve the joint LM to report the gap
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
     # the estimation model (estimators.plan_deviation): "actual" (the game's costs on the actual
@@ -78,8 +83,13 @@ class GTPSLAMOptions:
             raise ValueError(f"guess={self.guess!r} is for model='actual'; the plan-deviation model has its own start")
         if self.tol <= 0 or self.max_rounds < 1 or self.max_iterations < 1:
             raise ValueError(f"tol must be > 0 and max_rounds, max_iterations >= 1, got {self}")
-        if self.start_tol <= 0 or self.start_iterations < 1:
-            raise ValueError(f"start_tol must be > 0 and start_iterations >= 1, got {self}")
+        if self.start_tol <= 0 or self.start_iterations < 1 or self.newton_tol <= 0:
+            raise ValueError(f"start_tol must be > 0, newton_tol > 0 and start_iterations >= 1, got {self}")
+        if self.start_method == "newton" and (self.starts != "conditional" or self.model != "actual"):
+            raise ValueError(
+                "start_method='newton' is for starts='conditional' and model='actual', "
+                f"got starts={self.starts!r}, model={self.model!r}"
+            )
 
 
 class GTPSLAM(OptionsEstimator):
@@ -95,7 +105,12 @@ class GTPSLAM(OptionsEstimator):
     always, ``"without-interactions"`` or ``"dead-reckoning"``; its LM iterations and time are counted),
     ``order`` (0-based best-response order; default non-ego players then the ego),
     ``tol``/``max_rounds`` (IBR's stopping test and round limit Q), ``max_iterations``
-    (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point).
+    (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point), ``start_method``
+    (``"fixed-point"``, default: the seed prediction, a joint solve and Anderson-mixed pushes,
+    stopping at a step below ``start_tol``; ``"newton"``: one bilevel Gauss–Newton LM loop from the
+    guess to the fixed point itself, :func:`gtpslam_env.solver.starts.newton_start_conditioned`,
+    stopping at a converged step below ``newton_tol``; about half the time, and its phases are
+    ``fixed_point`` and ``certificate`` only).
 
     With ``starts`` other than ``"free"`` the game with moved start priors is found first,
     by the start fixed point on joint solves; then IBR solves that game, from the joint
@@ -186,7 +201,16 @@ class GTPSLAM(OptionsEstimator):
         joint_sol = None
         game = problem.game
         # the game with moved start priors, by the joint fixed point
-        cond = condition_starts(problem, joint, guess, o.starts, o.start_tol, o.start_iterations, lm)
+        cond = condition_starts(
+            problem,
+            joint,
+            guess,
+            o.starts,
+            o.start_tol if o.start_method == "fixed-point" else o.newton_tol,
+            o.start_iterations,
+            lm,
+            o.start_method,
+        )
         if cond is not None:
             game, joint_sol = cond.game, cond.solution
         lm_its = (cond.lm_iterations if cond is not None else 0) + warm.lm_iterations
