@@ -146,34 +146,53 @@ def lm_step(
             delta = damped.eliminateSequential(ordering).optimize()
         except RuntimeError:  # indeterminant linear system: damp harder
             delta = None
-        if delta is not None:
-            predicted = model_decrease(gradient, delta.vector(), lam)
-            candidate = state.values.retract(delta)
-            cand_arrays = arrays_of(candidate)
-            cand_cost = cost(*cand_arrays)
-            actual = state.cost - cand_cost
-            if actual > 0.0 and math.isfinite(cand_cost):
-                rho = actual / predicted if predicted > 0.0 else 1.0
-                if lam > opts.lambda_min:
-                    state.exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
-                if rho < 0.1:
-                    state.exponent += 1
-                step = _max_abs(delta)
-                if opts.extend_steps and rho > opts.extend_ratio:
-                    candidate, cand_arrays, cand_cost, scale = _extend(
-                        state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
-                    )
-                    step *= scale
-                    actual = state.cost - cand_cost
-                state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
-                state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
-                return
-            # No decrease while the model predicts next to none: at the optimum.
-            if predicted <= opts.relative_tol * state.cost + opts.absolute_tol:
-                state.converged = True
-                return
+        if delta is not None and try_step(state, delta, gradient, lam, cost, arrays_of, opts):
+            return
         state.exponent += raise_by
         raise_by += 1
+
+
+def try_step(
+    state: LMState,
+    delta: gtsam.VectorValues,
+    gradient: np.ndarray,
+    lam: float,
+    cost: Callable[[np.ndarray, np.ndarray, np.ndarray | None], float],
+    arrays_of: Callable[[gtsam.Values], Arrays],
+    opts: LMOptions,
+) -> bool:
+    """The LM's acceptance of the damped step ``delta`` (solved at λ = ``lam``; ``gradient`` the
+    linearisation's gradient at zero, in ``delta.vector()``'s order) from ``state`` at ``state.cost``:
+    True if it decreases ``cost`` (``state`` moves there, λ adapts, the step is extended if
+    ``opts.extend_steps``) or if no decrease is left while the model predicts next to none
+    (``state.converged``); False if rejected (raise λ and solve again). :func:`lm_step` and the
+    start Newton loop (:mod:`gtpslam_env.solver.starts`) both accept steps by it."""
+    predicted = model_decrease(gradient, delta.vector(), lam)
+    candidate = state.values.retract(delta)
+    cand_arrays = arrays_of(candidate)
+    cand_cost = cost(*cand_arrays)
+    actual = state.cost - cand_cost
+    if actual > 0.0 and math.isfinite(cand_cost):
+        rho = actual / predicted if predicted > 0.0 else 1.0
+        if lam > opts.lambda_min:
+            state.exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
+        if rho < 0.1:
+            state.exponent += 1
+        step = _max_abs(delta)
+        if opts.extend_steps and rho > opts.extend_ratio:
+            candidate, cand_arrays, cand_cost, scale = _extend(
+                state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
+            )
+            step *= scale
+            actual = state.cost - cand_cost
+        state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
+        state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
+        return True
+    # No decrease while the model predicts next to none: at the optimum.
+    if predicted <= opts.relative_tol * state.cost + opts.absolute_tol:
+        state.converged = True
+        return True
+    return False
 
 
 def model_decrease(gradient: np.ndarray, step: np.ndarray, lam: float) -> float:

@@ -65,7 +65,7 @@ from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
-from gtpslam_env.solver.lm import LMOptions, LMState, _damping, _extend, lm_step, model_decrease
+from gtpslam_env.solver.lm import LMOptions, LMState, _damping, lm_step, try_step
 from gtpslam_env.solver.variables import Layout, control_key, state_key
 
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
@@ -706,8 +706,7 @@ def newton_start_conditioned(
             state.cost = cost(*state.arrays)
             step_gradient = gradient.copy()
             step_gradient[x_rows] -= g_hat
-            result = _try_step(state, delta, step_gradient, lam, cost, problem.arrays, opts)
-            if result is not None:
+            if try_step(state, delta, step_gradient, lam, cost, problem.arrays, opts):
                 shifted, step_taken = shifted_new, True
                 break
             state.exponent += raise_by
@@ -756,44 +755,3 @@ def _start_last_orderings(
     for key in starts:
         x_order.push_back(key)
     return z_order, x_order
-
-
-def _try_step(
-    state: LMState,
-    delta: gtsam.VectorValues,
-    gradient: np.ndarray,
-    lam: float,
-    cost: Callable,
-    arrays_of: Callable,
-    opts: LMOptions,
-) -> bool | None:
-    """:func:`gtpslam_env.solver.lm.lm_step`'s acceptance of the damped step ``delta`` (the system's
-    gradient at zero ``gradient``, in ``delta.vector()``'s order) from ``state`` at ``state.cost``:
-    True (accepted, or converged: no decrease while the model predicts next to none), or None
-    (rejected: raise λ and solve again). Updates ``state`` as ``lm_step`` does."""
-    step_vec = delta.vector()
-    predicted = model_decrease(gradient, step_vec, lam)
-    candidate = state.values.retract(delta)
-    cand_arrays = arrays_of(candidate)
-    cand_cost = cost(*cand_arrays)
-    actual = state.cost - cand_cost
-    if actual > 0.0 and np.isfinite(cand_cost):
-        rho = actual / predicted if predicted > 0.0 else 1.0
-        if lam > opts.lambda_min:
-            state.exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
-        if rho < 0.1:
-            state.exponent += 1
-        step = float(np.max(np.abs(step_vec))) if step_vec.size else 0.0
-        if opts.extend_steps and rho > opts.extend_ratio:
-            candidate, cand_arrays, cand_cost, ext = _extend(
-                state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
-            )
-            step *= ext
-            actual = state.cost - cand_cost
-        state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
-        state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
-        return True
-    if predicted <= opts.relative_tol * state.cost + opts.absolute_tol:
-        state.converged = True
-        return True
-    return None
