@@ -460,29 +460,42 @@ def interleaved_fixed_point(
         if not held:
             moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
             held = moves[-1] < tol or pushes >= max_pushes
+    sol = _joint_solution(
+        state,
+        shifted,
+        solver,
+        solution.potentials[0],
+        solution.iterations + iterations,
+        solution.wall_time + time.perf_counter() - start,
+    )
+    converged = bool(moves and moves[-1] < tol and state.converged)
+    phases = dict(phase_times or {})
+    phases["fixed_point"] = time.perf_counter() - start - sum(v for k, v in phases.items() if k != "fixed_point")
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start, phases)
+
+
+def _joint_solution(
+    state: LMState, shifted: Game, solver: PotentialSolver, first_potential: float, iterations: int, wall_time: float
+) -> GameSolution:
+    """The joint solve's iterate ``state`` as the :class:`GameSolution` of ``shifted`` (each player's
+    cost with the solver's measurements), its potential from ``first_potential`` to ``state.cost``."""
     states, controls, lms = state.arrays
-    measurements = solver.measurements
-    sol = GameSolution(
+    costs = [
+        game_terms.player_cost_value(i, states, controls, shifted, landmarks=lms, measurements=solver.measurements)
+        for i in range(shifted.n_players)
+    ]
+    return GameSolution(
         states=states,
         controls=controls,
         landmarks=lms,
         method="potential",
         converged=state.converged,
         rounds=0,
-        potentials=(solution.potentials[0], state.cost),
-        costs=np.array(
-            [
-                game_terms.player_cost_value(i, states, controls, shifted, landmarks=lms, measurements=measurements)
-                for i in range(game.n_players)
-            ]
-        ),
-        iterations=solution.iterations + iterations,
-        wall_time=solution.wall_time + time.perf_counter() - start,
+        potentials=(first_potential, state.cost),
+        costs=np.array(costs),
+        iterations=iterations,
+        wall_time=wall_time,
     )
-    converged = bool(moves and moves[-1] < tol and state.converged)
-    phases = dict(phase_times or {})
-    phases["fixed_point"] = time.perf_counter() - start - sum(v for k, v in phases.items() if k != "fixed_point")
-    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start, phases)
 
 
 def _conditioned(
@@ -716,25 +729,7 @@ def newton_start_conditioned(
         moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
         if state.converged and moves[-1] < tol:
             break
-    s_, u_, l_ = state.arrays
-    measurements = solver.measurements
-    sol = GameSolution(
-        states=s_,
-        controls=u_,
-        landmarks=l_,
-        method="potential",
-        converged=state.converged,
-        rounds=0,
-        potentials=(initial_potential, state.cost),
-        costs=np.array(
-            [
-                game_terms.player_cost_value(i, s_, u_, shifted, landmarks=l_, measurements=measurements)
-                for i in range(game.n_players)
-            ]
-        ),
-        iterations=iterations,
-        wall_time=time.perf_counter() - start,
-    )
+    sol = _joint_solution(state, shifted, solver, initial_potential, iterations, time.perf_counter() - start)
     converged = bool(state.converged and moves and moves[-1] < tol)
     phases = {"fixed_point": time.perf_counter() - start}
     return _conditioned(game, shifted, sol, moves, converged, iterations, start, phases)
