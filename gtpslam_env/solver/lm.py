@@ -133,13 +133,9 @@ def lm_step(
     gradient = linear.gradientAtZero().vector()  # one pass per linearisation (see model_decrease)
     raise_by = 1
     while True:
-        lam = max(opts.lambda_initial * 10.0**state.exponent, opts.lambda_min)
-        if lam > opts.lambda_max:
-            state.gave_up = True
+        damped, lam = damped_system(state, linear, layout, opts)
+        if damped is None:
             return
-        damped = gtsam.GaussianFactorGraph()
-        damped.push_back(linear)
-        damped.push_back(_damping(layout, lam))
         try:
             # Sequential elimination, not optimize()'s multifrontal: on these chain-and-step
             # graphs it is about a quarter faster, the same δ to round-off (docs/speed.md).
@@ -150,6 +146,22 @@ def lm_step(
             return
         state.exponent += raise_by
         raise_by += 1
+
+
+def damped_system(
+    state: LMState, linear: gtsam.GaussianFactorGraph, layout: Layout, opts: LMOptions
+) -> tuple[gtsam.GaussianFactorGraph | None, float]:
+    """``linear`` with the LM's damping at ``state``'s λ (``lambda_initial · 10^exponent``, at least
+    ``lambda_min``) and that λ; ``(None, λ)`` with ``state.gave_up`` set when λ is above ``lambda_max``.
+    :func:`lm_step` and the start Newton loop (:mod:`gtpslam_env.solver.starts`) both damp by it."""
+    lam = max(opts.lambda_initial * 10.0**state.exponent, opts.lambda_min)
+    if lam > opts.lambda_max:
+        state.gave_up = True
+        return None, lam
+    damped = gtsam.GaussianFactorGraph()
+    damped.push_back(linear)
+    damped.push_back(_damping(layout, lam))
+    return damped, lam
 
 
 def try_step(

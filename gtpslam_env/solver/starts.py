@@ -65,7 +65,7 @@ from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
-from gtpslam_env.solver.lm import LMOptions, LMState, _damping, lm_step, try_step
+from gtpslam_env.solver.lm import LMOptions, LMState, damped_system, lm_step, try_step
 from gtpslam_env.solver.variables import Layout, control_key, state_key
 
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
@@ -434,12 +434,7 @@ def interleaved_fixed_point(
     shifted = shifted_start_priors(game, g)
     pushes, held, iterations = 0, max_pushes <= 0, 0
     while iterations < opts.max_iterations and not (state.gave_up or (held and state.converged)):
-        problem.prime(*state.arrays)
-        try:
-            lin_d = drivers.graph.linearize(state.values)
-            lin_m = measured.graph.linearize(state.values)
-        finally:
-            problem.unprime()
+        lin_d, lin_m = _linearize_parts(problem, drivers, measured, state)
         iterations += 1
         if not held:
             g_new = _push_from_linear(game, state.arrays[0], free, lin_d, lin_m, problem.layout, ordering)
@@ -472,6 +467,18 @@ def interleaved_fixed_point(
     phases = dict(phase_times or {})
     phases["fixed_point"] = time.perf_counter() - start - sum(v for k, v in phases.items() if k != "fixed_point")
     return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start, phases)
+
+
+def _linearize_parts(
+    problem: LeastSquaresProblem, drivers: LeastSquaresProblem, measured: LeastSquaresProblem, state: LMState
+) -> tuple[gtsam.GaussianFactorGraph, gtsam.GaussianFactorGraph]:
+    """The drivers' and the measurements' graphs linearised apart at ``state`` (the joint ``problem``'s
+    custom terms primed at its arrays, as :func:`gtpslam_env.solver.lm.linearize` does for one graph)."""
+    problem.prime(*state.arrays)
+    try:
+        return drivers.graph.linearize(state.values), measured.graph.linearize(state.values)
+    finally:
+        problem.unprime()
 
 
 def _joint_solution(
@@ -657,12 +664,7 @@ def newton_start_conditioned(
     shifted = game
     iterations = 0
     while iterations < opts.max_iterations and not state.gave_up:
-        problem.prime(*state.arrays)
-        try:
-            lin_d = drivers.graph.linearize(state.values)
-            lin_m = measured.graph.linearize(state.values)
-        finally:
-            problem.unprime()
+        lin_d, lin_m = _linearize_parts(problem, drivers, measured, state)
         lin_s = priors.linearize(state.values)
         iterations += 1
         if columns is None:
@@ -681,13 +683,9 @@ def newton_start_conditioned(
         raise_by = 1
         step_taken = False
         while True:
-            lam = max(opts.lambda_initial * 10.0**state.exponent, opts.lambda_min)
-            if lam > opts.lambda_max:
-                state.gave_up = True
+            damped, lam = damped_system(state, base, problem.layout, opts)
+            if damped is None:
                 break
-            damped = gtsam.GaussianFactorGraph()
-            damped.push_back(base)
-            damped.push_back(_damping(problem.layout, lam))
             try:
                 bayes, rest = damped.eliminatePartialSequential(z_order)
             except RuntimeError:  # indeterminant linear system: damp harder
