@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from gtpslam_env import dynamics, sensors
+from gtpslam_env import dynamics, jit, sensors
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.config import horizon, vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
@@ -45,6 +45,41 @@ VEHICLE_LENGTH = 5.0
 VEHICLE_WIDTH = 2.0
 NOISE_CHUNK = 16  # steps of noise a world draws per call to its generators (the single env; a recording batch)
 BATCH_NOISE_CHUNK = 64  # the same in a batch without the episode log (it keeps the ego's draws only)
+
+
+def kept_normals_loop(rng, rows, keep, out):
+    """``rows`` draws of ``keep.size`` standard normals from ``rng`` (one ``rng.standard_normal()`` each, in order:
+    the numbers of ``rng.standard_normal((rows, keep.size))``), draw ``c`` of row ``r`` written to ``out[r, keep[c]]``
+    (``keep[c] < 0``: drawn and dropped). numba compiles it (:data:`KEPT_NORMALS_KERNEL`) with its own port of
+    NumPy's ziggurat on the generator's bit generator: the same numbers and the same generator state after, with
+    no call through NumPy per number and no buffer of the dropped draws."""
+    size = keep.size
+    for r in range(rows):
+        for c in range(size):
+            value = rng.standard_normal()
+            j = keep[c]
+            if j >= 0:
+                out[r, j] = value
+
+
+KEPT_NORMALS_KERNEL = jit.kernel(kept_normals_loop)
+_KERNEL_CHECKS: dict[int, bool] = {}
+
+
+def _kernel_matches_numpy(kernel: Any) -> bool:
+    """Whether ``kernel`` (:func:`kept_normals_loop` compiled) gives NumPy's ``standard_normal`` numbers and leaves
+    the generator where NumPy does (checked once per process on 4,096 draws: numba's ziggurat is a port of
+    NumPy's, which NumPy may change)."""
+    known = _KERNEL_CHECKS.get(id(kernel))
+    if known is None:
+        ours, numpy_rng = np.random.default_rng(20261218), np.random.default_rng(20261218)
+        out = np.empty((64, 64))
+        kernel(ours, 64, np.arange(64, dtype=np.int64), out)
+        known = _KERNEL_CHECKS[id(kernel)] = bool(
+            np.array_equal(out, numpy_rng.standard_normal((64, 64)))
+            and ours.bit_generator.state == numpy_rng.bit_generator.state
+        )
+    return known
 
 
 # --- the step kernels (any leading axes) ------------------------------------------------
@@ -254,6 +289,13 @@ class WorldBatch:
         m = n if self.record_episodes else 1
         self._m = m
         kept = m * n_lm * 2 + m * (n - 1) * 2
+        # the sensor draw's columns -> their kept column (-1: dropped), for the compiled draws
+        self._sensor_keep = np.full(self._sensor_size, -1, dtype=np.int64)
+        self._sensor_keep[np.arange(self._sensor_size)[self._sensor_cols]] = np.arange(kept)
+        self._process_keep = np.arange(n * 3, dtype=np.int64)
+        self._normals_kernel = KEPT_NORMALS_KERNEL
+        if self._normals_kernel is not None and not _kernel_matches_numpy(self._normals_kernel):
+            self._normals_kernel = None  # a numba whose normals differ from this NumPy's: keep NumPy's streams
         self._chunk = c = NOISE_CHUNK if self.record_episodes else BATCH_NOISE_CHUNK
         self._sensor_noise = np.zeros((b, c, kept))
         self._process_noise = np.zeros((b, c, n, 3))
@@ -333,6 +375,7 @@ class WorldBatch:
             self._frames[worlds] = np.stack([game.road_frames.transpose(1, 0, 2) for game in games])
             self._control_ref[worlds] = np.stack([game.control_ref.T for game in games])
         self._lane_target_table[worlds] = np.stack([self._observed_table(t) for t in lane_targets])
+        self.k[worlds] = 0  # before the first draws: they are sized by the steps left
         process, sensors_ = stream_states(drawn, "process"), stream_states(drawn, "sensors")
         for i, (w, sc) in enumerate(zip(worlds.tolist(), scenarios, strict=True)):
             for rngs, states in ((self._process_rng, process), (self._sensor_rng, sensors_)):
@@ -347,7 +390,6 @@ class WorldBatch:
                 self.recorders[w] = EpisodeRecorder(sc, self._others, self._rb_std, self._rel_std)
                 self.recorders[w].record_states(0, sc.initial_states)
             self._refill_sensor(w)
-        self.k[worlds] = 0
         self.active[worlds] = True
         self.done[worlds] = False
         self.started[worlds] = True
@@ -369,11 +411,22 @@ class WorldBatch:
         return table
 
     def _refill_sensor(self, w: int) -> None:
-        raw = self._sensor_rng[w].standard_normal((self._chunk, self._sensor_size))
-        self._sensor_noise[w] = raw[:, self._sensor_cols]
+        # the states left in the episode from this one (k, a multiple of the chunk), at most a chunk: a shorter
+        # draw is the first rows of a longer one, and the generator is reseeded at the next reset
+        rows = min(self._chunk, self.horizon + 1 - int(self.k[w]))
+        if self._normals_kernel is not None:
+            self._normals_kernel(self._sensor_rng[w], rows, self._sensor_keep, self._sensor_noise[w])
+        else:
+            raw = self._sensor_rng[w].standard_normal((rows, self._sensor_size))
+            self._sensor_noise[w, :rows] = raw[:, self._sensor_cols]
 
     def _refill_process(self, w: int) -> None:
-        self._process_rng[w].standard_normal(out=self._process_noise[w])  # the same numbers as a fresh draw
+        rows = min(self._chunk, self.horizon - int(self.k[w]))  # the steps left, at most a chunk
+        out = self._process_noise[w, :rows]
+        if self._normals_kernel is not None:
+            self._normals_kernel(self._process_rng[w], rows, self._process_keep, out.reshape(rows, -1))
+        else:
+            self._process_rng[w].standard_normal(out=out)  # the same numbers as a fresh draw
 
     # --- one step ------------------------------------------------------------------------
 
