@@ -307,6 +307,26 @@ class ScenarioFactory:
         known = config["known_initial_states"]
         self.known = np.ones(n, dtype=bool) if known == "all" else np.arange(n) == config["observer"]
         self._streams: dict[str, np.random.Generator] | None = None
+        # the two games of every seed but for its starts (and hidden objectives), built and checked once here;
+        # each seed's are copies of these with its own starts (_derived_game)
+        ones = np.ones(n)
+        common = dict(
+            speed=self.speeds,
+            dt=float(config["dt"]),
+            sigma_interaction=float(config["sigma_interaction"]),
+            lane_targets=self.targets.astype(float),
+            sigma_lane=config["sigma_lane"] * ones,
+            sigma_heading=config["sigma_heading"] * ones,
+            sigma_control=config["sigma_control"] * ones,
+            **self._traffic,
+            **self._curved,
+        )
+        self._true_template = Game(
+            **common, sigma_dynamics=self.sigma_dynamics, initial_states=nominal, initial_std=np.zeros((n, 3))
+        )
+        self._nominal_template = Game(
+            **common, sigma_dynamics=self.told_dynamics, initial_states=nominal, initial_std=np.zeros((n, 3))
+        )
 
     def build(self, seeds: Sequence[int | None]) -> list[Scenario]:
         """The scenario of each of ``seeds`` (``None``: fresh OS entropy, as :func:`random_streams`)."""
@@ -368,34 +388,16 @@ class ScenarioFactory:
         ]
 
     def _scenario(self, seed, landmarks, kinds, initial, initial_told, initial_std_told, offsets, log_scales, scales):
-        cfg, n = self.config, self.n
-        ones = np.ones(n)
-        # fresh copies per seed: no two scenarios share a mutable array
-        common = dict(
-            speed=self.speeds.copy(),
-            dt=float(cfg["dt"]),
-            sigma_dynamics=self.sigma_dynamics.copy(),
-            sigma_interaction=float(cfg["sigma_interaction"]),
-            **{key: value.copy() if isinstance(value, np.ndarray) else value for key, value in self._traffic.items()},
-            **{key: value.copy() for key, value in self._curved.items()},
-        )
-        told_objectives = dict(
-            lane_targets=self.targets.astype(float),
-            sigma_lane=cfg["sigma_lane"] * ones,
-            sigma_heading=cfg["sigma_heading"] * ones,
-            sigma_control=cfg["sigma_control"] * ones,
-        )
-        true_game = with_objectives(
-            Game(**told_objectives, initial_states=initial, initial_std=np.zeros((n, 3)), **common), offsets, log_scales
-        )
-        nominal_game = Game(
-            **told_objectives,
-            initial_states=initial_told,
-            initial_std=initial_std_told.copy(),
-            **{**common, "sigma_dynamics": self.told_dynamics.copy()},
+        base = _derived_game(self._true_template, initial_states=initial)
+        if offsets.any() or log_scales.any():
+            true_game = with_objectives(base, offsets, log_scales)
+        else:  # no hidden variation: with_objectives would add 0 to each lane target and scale each σ by exp(0) = 1
+            true_game = base
+        nominal_game = _derived_game(
+            self._nominal_template, initial_states=initial_told, initial_std=initial_std_told.copy()
         )
         return Scenario(
-            config=dict(cfg),
+            config=dict(self.config),
             seed=seed,
             lane_centers=self.centers.astype(float),
             road_edges=self.road.edges,
@@ -410,6 +412,20 @@ class ScenarioFactory:
             true_game=true_game,
             nominal_game=nominal_game,
         )
+
+
+def _derived_game(template: Game, **fields: Any) -> Game:
+    """``dataclasses.replace(template, **fields)`` with a fresh copy of every other array field (no two
+    scenarios share a mutable array), without running ``Game.__post_init__`` again: the factory's per-seed
+    fields (starts, their σ) have the template's shapes, and its checks read only the lane targets', the
+    road fields' and the speed's shapes and values, which the template passed (a few µs a game instead of
+    tens: most of a batched env's reset)."""
+    game = object.__new__(Game)
+    values = game.__dict__
+    for name, value in template.__dict__.items():
+        values[name] = value.copy() if isinstance(value, np.ndarray) else value
+    values.update(fields)
+    return game
 
 
 _SCENARIO_STREAMS = ("layout", "perturbation", "driver")

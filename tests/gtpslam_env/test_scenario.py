@@ -7,7 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gtpslam_env.config import validate_config
+from gtpslam_env.config import horizon, validate_config, vehicle_speeds
+from gtpslam_env.game import Game, with_objectives
+from gtpslam_env.road import road_frames
 from gtpslam_env.scenario import (
     KEPT_STREAMS_FROM,
     STREAMS,
@@ -17,6 +19,7 @@ from gtpslam_env.scenario import (
     random_streams,
     stream,
     stream_states,
+    traffic_terms,
 )
 
 SEEDS = [0, 1, 7, 12345, 2**31 - 2, 2**40 + 3, *range(20, 26)]  # more than KEPT_STREAMS_FROM
@@ -60,6 +63,52 @@ def test_the_batched_builder_gives_each_seed_its_own_scenario(scenario, override
     assert not np.array_equal(batch[0].initial_states, batch[1].initial_states)
     if overrides:
         assert not np.array_equal(batch[0].true_game.lane_targets, batch[1].true_game.lane_targets)
+
+
+@pytest.mark.parametrize("scenario", ["highway", "overtaking", "merge", "dense", "ring"])
+@pytest.mark.parametrize("overrides", [{}, VARIED], ids=["nominal", "driver-variation"])
+def test_each_seeds_games_are_what_the_game_constructor_gives(scenario, overrides):
+    """The factory copies each seed's games from two games it built and checked once: they are, field for field,
+    ``Game(...)`` of the config's objectives and the seed's starts with ``with_objectives`` of the seed's hidden
+    variation (the driver stream's two draws), and ``Game``'s checks pass them unchanged."""
+    config = validate_config({"scenario": scenario, **overrides})
+    n, k = len(config["start_lanes"]), horizon(config)
+    factory = ScenarioFactory(config)
+    speeds, dt = vehicle_speeds(config), float(config["dt"])
+    targets = factory.centers[factory.plan].astype(float)
+    frames, control_ref = road_frames(factory.road, config["start_offsets"], targets, speeds, dt)
+    curved = {} if frames is None else {"road_frames": frames, "control_ref": control_ref}
+    common = dict(
+        speed=speeds,
+        dt=dt,
+        lane_targets=targets,
+        **{name: config[name] * np.ones(n) for name in ("sigma_lane", "sigma_heading", "sigma_control")},
+        sigma_interaction=float(config["sigma_interaction"]),
+        **traffic_terms(config, factory.road, factory.nominal, speeds, k),
+        **curved,
+    )
+    for sc in factory.build(SEEDS):
+        driver = random_streams(sc.seed, ("driver",))["driver"]
+        offsets = driver.standard_normal(n) * config["driver_lane_offset_std"]
+        log_scales = driver.standard_normal((n, 3)) * config["driver_weight_std"]
+        true_game = Game(
+            **common,
+            sigma_dynamics=np.asarray(config["sigma_dynamics"], dtype=float),
+            initial_states=sc.initial_states,
+            initial_std=np.zeros((n, 3)),
+        )
+        assert_same(sc.true_game, with_objectives(true_game, offsets, log_scales), f"{scenario} {sc.seed} true")
+        told = np.hypot(np.asarray(config["sigma_dynamics"]), np.asarray(config["process_noise_std"]))
+        observed = np.arange(n) == config["observer"]
+        nominal_game = Game(
+            **common,
+            sigma_dynamics=told,
+            initial_states=np.where(observed[:, None], sc.initial_states, sc.nominal_initial_states),
+            initial_std=np.where(observed[:, None], 0.0, factory.told_std),
+        )
+        assert_same(sc.nominal_game, nominal_game, f"{scenario} {sc.seed} nominal")
+        for game in (sc.true_game, sc.nominal_game):
+            assert_same(dataclasses.replace(game), game)
 
 
 def test_the_batched_builder_shares_no_array_between_scenarios():
