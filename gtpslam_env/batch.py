@@ -292,7 +292,6 @@ class WorldBatch:
         # the sensor draw's columns -> their kept column (-1: dropped), for the compiled draws
         self._sensor_keep = np.full(self._sensor_size, -1, dtype=np.int64)
         self._sensor_keep[np.arange(self._sensor_size)[self._sensor_cols]] = np.arange(kept)
-        self._process_keep = np.arange(n * 3, dtype=np.int64)
         self._normals_kernel = KEPT_NORMALS_KERNEL
         if self._normals_kernel is not None and not _kernel_matches_numpy(self._normals_kernel):
             self._normals_kernel = None  # a numba whose normals differ from this NumPy's: keep NumPy's streams
@@ -421,12 +420,10 @@ class WorldBatch:
             self._sensor_noise[w, :rows] = raw[:, self._sensor_cols]
 
     def _refill_process(self, w: int) -> None:
-        rows = min(self._chunk, self.horizon - int(self.k[w]))  # the steps left, at most a chunk
-        out = self._process_noise[w, :rows]
-        if self._normals_kernel is not None:
-            self._normals_kernel(self._process_rng[w], rows, self._process_keep, out.reshape(rows, -1))
-        else:
-            self._process_rng[w].standard_normal(out=out)  # the same numbers as a fresh draw
+        # the steps left, at most a chunk; NumPy's draw here: for 12 numbers a step the compiled call's entry
+        # (about 10 µs to type the generator) costs more than it saves
+        rows = min(self._chunk, self.horizon - int(self.k[w]))
+        self._process_rng[w].standard_normal(out=self._process_noise[w, :rows])  # the same numbers as a fresh draw
 
     # --- one step ------------------------------------------------------------------------
 
