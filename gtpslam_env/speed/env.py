@@ -245,6 +245,7 @@ BATCH_LOOPS = {
     ),
     "feedback law": (("agents.feedback", "WORLD_CONTROLS_BATCH_KERNEL"),),
     "window rollout": (("agents.feedback", "WINDOW_ROLLOUT_KERNEL"),),
+    "compiled noise draws": (("gtpslam_env.batch", "KEPT_NORMALS_KERNEL"),),
 }
 
 
