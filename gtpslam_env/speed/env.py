@@ -5,7 +5,7 @@ B = 1, 64, 1024.
     python -m gtpslam_env speed env [--rounds 15] [--gym-episodes 3] [--highway-steps 40] [--default-steps 10]
         [--episodes 20] [--vector-sizes 1 64 1024] [--vector-steps 340] [--vector-opponents feedback lane-keeping]
         [--vector-workers 1 2] [--vector-scenarios overtaking merge dense ring] [--kernel-times] [--kernel-ablation 8]
-        [--vector-batch-ablation 3]
+        [--vector-batch-ablation 3] [--vector-reset-times 5]
 
 - The Gymnasium env against highway-fast-v0 (:func:`single_env_comparison`): ``--rounds`` rounds, each timing in
   turn ``--gym-episodes`` episodes of the Gymnasium env, ``--highway-steps`` steps of highway-fast-v0 like for like
@@ -284,6 +284,45 @@ def batch_loop_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0)
     finally:
         use(set(), chunk)
         feedback.clear_cache()
+    return results
+
+
+def batch_reset_times(num_envs: int, rounds: int, seed: int = 0) -> dict[str, list[float]]:
+    """What a batched env's reset and noise draws cost, in this process (default config, ``"lane-keeping"``
+    opponents so that no equilibrium is solved): ``rounds`` interleaved rounds, each timing (CPU µs per world) one
+    world's sensor draws for a chunk of :data:`gtpslam_env.batch.BATCH_NOISE_CHUNK` states with the compiled draw
+    (``"compiled draw"``; absent without numba) and with NumPy's (``"NumPy draw"``), every world's
+    ``WorldBatch.reset`` (``"reset"``: scenario, streams, draws, first returns) and the scenario build alone
+    (``"scenario build"``). Fresh seeds every round."""
+    from gtpslam_env import batch
+    from gtpslam_env.config import validate_config
+    from gtpslam_env.opponents import batch_opponent
+
+    config = validate_config({"opponent": "lane-keeping"})
+    world = batch.WorldBatch(config, num_envs, batch_opponent("lane-keeping", config, num_envs))
+    worlds = np.arange(num_envs)
+    world.reset(worlds, [seed + i for i in range(num_envs)])
+    kernel = world._normals_kernel
+    draws = {"NumPy draw": None} if kernel is None else {"compiled draw": kernel, "NumPy draw": None}
+    results: dict[str, list[float]] = {name: [] for name in [*draws, "reset", "scenario build"]}
+    try:
+        for r in range(rounds):
+            seeds = [seed + (r + 1) * num_envs + i for i in range(num_envs)]
+            for name, draw in draws.items():
+                world._normals_kernel = draw
+                start = time.process_time()
+                for w in worlds.tolist():
+                    world._refill_sensor(w)
+                results[name].append((time.process_time() - start) / num_envs * 1e6)
+            world._normals_kernel = kernel
+            start = time.process_time()
+            world.reset(worlds, seeds)
+            results["reset"].append((time.process_time() - start) / num_envs * 1e6)
+            start = time.process_time()
+            world._factory.build(seeds)
+            results["scenario build"].append((time.process_time() - start) / num_envs * 1e6)
+    finally:
+        world._normals_kernel = kernel
     return results
 
 
@@ -711,6 +750,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) with its compiled "
         "passes over every world on, off, and each alone off (default 0: skip)",
     )
+    parser.add_argument(
+        "--vector-reset-times",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="interleaved rounds timing the batched env's reset of the largest --vector-sizes worlds, its scenario "
+        "build and a world's sensor draws compiled and by NumPy, CPU µs per world (default 0: skip)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -755,6 +802,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         batch_loops = batch_loop_comparison(
             max(args.vector_sizes, default=1024), args.vector_steps, args.vector_batch_ablation, args.seed
         )
+    resets = None
+    if args.vector_reset_times > 0:
+        resets = batch_reset_times(max(args.vector_sizes, default=1024), args.vector_reset_times, args.seed)
     like, theirs = comparison["like"], comparison["default"]
     print_single_env_comparison(comparison)
     if args.kernel_times:
@@ -787,6 +837,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             + ")"
         )
+    from gtpslam_env import batch as batch_module
     from gtpslam_env import jit
 
     state = "on" if jit.enabled() else "off (numba not installed or GTPSLAM_JIT=0)"
@@ -810,6 +861,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             median = float(np.median(values))
             rounds = " / ".join(f"{v:.0f}" for v in values)
             print(f"  {name:<28} median {median:>8.0f} ({median / base - 1.0:+.0%} against every pass)   {rounds}")
+    if resets is not None:
+        size = max(args.vector_sizes, default=1024)
+        chunk = batch_module.BATCH_NOISE_CHUNK
+        print(f"the batched env's resets and noise draws, B = {size}, CPU µs per world (median; rounds):")
+        for name, values in resets.items():
+            what = f"sensor draws of {chunk} states" if "draw" in name else name
+            rounds = " / ".join(f"{v:.0f}" for v in values)
+            print(f"  {name:<16} {what:<28} {float(np.median(values)):>8.1f}   {rounds}")
     if receding is not None:
         print(
             f"{'gtpslam_env Highway-v0, receding opponents, lane-keeping ego':<72} "

@@ -121,3 +121,13 @@ def test_batch_loop_comparison_times_each_variant_and_restores_the_loops():
     assert all(len(v) == 2 and min(v) > 0 for v in result.values())
     assert [getattr(importlib.import_module(module), name) for module, name in keys] == before
     assert batch.BATCH_NOISE_CHUNK == 64
+
+
+def test_batch_reset_times_times_each_part():
+    from gtpslam_env import jit
+    from gtpslam_env.speed.env import batch_reset_times
+
+    result = batch_reset_times(4, rounds=2, seed=3)
+    draws = ["compiled draw", "NumPy draw"] if jit.enabled() else ["NumPy draw"]
+    assert list(result) == [*draws, "reset", "scenario build"]
+    assert all(len(v) == 2 and min(v) > 0 for v in result.values())
