@@ -17,8 +17,10 @@ standard normal per step, the ``"sensors"`` stream one ``(N, L, 2)`` and one ``(
 per state (step 0 at reset). A world draws them in chunks of :data:`BATCH_NOISE_CHUNK` steps
 (:data:`NOISE_CHUNK` with the episode log, which keeps every vehicle's draws) from its own generators (a
 draw of shape ``(C, …)`` is the same numbers as ``C`` consecutive draws), so the per-world Python calls
-are one per chunk, not one per step. Without the episode log only the
-ego's returns are computed (and kept from the draws): nobody else's are observed.
+are one per chunk, not one per step; a chunk never reaches past the episode's horizon. Without the episode log only
+the ego's returns are computed (and kept from the draws): nobody else's are observed. With numba the sensor draws
+run compiled (:func:`kept_normals_loop`: numba's port of NumPy's ziggurat on the world's own generator, the same
+numbers and states, checked against NumPy once per process).
 """
 
 from __future__ import annotations
@@ -63,23 +65,20 @@ def kept_normals_loop(rng, rows, keep, out):
 
 
 KEPT_NORMALS_KERNEL = jit.kernel(kept_normals_loop)
-_KERNEL_CHECKS: dict[int, bool] = {}
+_KERNEL_CHECK: list[Any] = [None, False]  # the last kernel checked (held, so its id cannot be reused) and the result
 
 
 def _kernel_matches_numpy(kernel: Any) -> bool:
     """Whether ``kernel`` (:func:`kept_normals_loop` compiled) gives NumPy's ``standard_normal`` numbers and leaves
-    the generator where NumPy does (checked once per process on 4,096 draws: numba's ziggurat is a port of
-    NumPy's, which NumPy may change)."""
-    known = _KERNEL_CHECKS.get(id(kernel))
-    if known is None:
+    the generator where NumPy does (checked once per process and kernel on 4,096 draws: numba's ziggurat is a port
+    of NumPy's, which NumPy may change)."""
+    if _KERNEL_CHECK[0] is not kernel:
         ours, numpy_rng = np.random.default_rng(20261218), np.random.default_rng(20261218)
         out = np.empty((64, 64))
         kernel(ours, 64, np.arange(64, dtype=np.int64), out)
-        known = _KERNEL_CHECKS[id(kernel)] = bool(
-            np.array_equal(out, numpy_rng.standard_normal((64, 64)))
-            and ours.bit_generator.state == numpy_rng.bit_generator.state
-        )
-    return known
+        same = np.array_equal(out, numpy_rng.standard_normal((64, 64)))
+        _KERNEL_CHECK[:] = [kernel, bool(same and ours.bit_generator.state == numpy_rng.bit_generator.state)]
+    return _KERNEL_CHECK[1]
 
 
 # --- the step kernels (any leading axes) ------------------------------------------------
