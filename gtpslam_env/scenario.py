@@ -265,7 +265,8 @@ class ScenarioFactory:
     """The scenarios of one validated config, many seeds at a time.
 
     What does not depend on the seed (the road, the nominal starts, the lane plan and targets, the
-    road frames, the traffic terms, the told dynamics σ) is built once, here; :meth:`build` then
+    road frames, the traffic terms, the told dynamics σ, and the two games but for their starts) is built once,
+    here; :meth:`build` then
     draws each seed's streams (:func:`random_streams`: ``"layout"``, ``"perturbation"``,
     ``"driver"``, the same draws in the same order as one seed alone) and turns them into every
     seed's landmarks and initial states in one array call. :func:`make_scenario` is its one-seed case, so
