@@ -79,15 +79,18 @@ def last_round_cost_drop(solution: GameSolution) -> float:
 
 
 def start_diagnostics(game: Game, conditioned: StartConditioned | None) -> dict[str, Any]:
-    """``start_iterations``, ``start_moves`` (per iteration, largest start move [prior σ])
-    and ``start_prior_shift`` (per player, the largest component of ``(μ' − μ)/σ``; 0 for a
-    known start) and ``start_prior_means`` (``(N, 3)`` as lists: the start prior means of
-    the game that was solved, ``μ'``) of a start-conditioned solve; for ``starts="free"``
-    zeros, empty lists and the unmoved means."""
+    """``start_iterations``, ``start_moves`` (per iteration, largest start move [prior σ]),
+    ``start_stop`` (which stop of the start fit fired:
+    :attr:`gtpslam_env.solver.starts.StartConditioned.stop`), ``start_prior_shift`` (per player,
+    the largest component of ``(μ' − μ)/σ``; 0 for a known start) and ``start_prior_means``
+    (``(N, 3)`` as lists: the start prior means of the game that was solved, ``μ'``) of a
+    start-conditioned solve; for ``starts="free"`` zeros, empty lists, ``"not-fitted"`` and the
+    unmoved means."""
     if conditioned is None:
         return {
             "start_iterations": 0,
             "start_moves": [],
+            "start_stop": "not-fitted",
             "start_prior_shift": [0.0] * game.n_players,
             "start_prior_means": game.initial_states.tolist(),
         }
@@ -96,6 +99,7 @@ def start_diagnostics(game: Game, conditioned: StartConditioned | None) -> dict[
     return {
         "start_iterations": int(conditioned.iterations),
         "start_moves": [float(m) for m in conditioned.moves],
+        "start_stop": conditioned.stop,
         "start_prior_shift": [float(s) for s in shift.max(axis=1)],
         "start_prior_means": conditioned.game.initial_states.tolist(),
     }

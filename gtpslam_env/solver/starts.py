@@ -264,6 +264,11 @@ class StartConditioned:
     ``tol`` (and, interleaved, the LM converged after it). ``phase_times``: wall seconds of
     its phases, ``"prediction"`` (the seed prediction and its gradient), ``"first_solve"``
     and ``"fixed_point"`` (the pushes and the solves or LM steps after the first solve).
+    ``stop``: which stop fired (:data:`START_STOPS`): ``"tolerance"`` (converged),
+    ``"iterations"`` (the push or LM iteration limit), ``"stalled"`` (:func:`newton_start_conditioned`'s
+    start steps stopped contracting near the tolerance, see :func:`start_steps_stalled`),
+    ``"no-descent"`` (no step decreased the cost, λ above its maximum) or ``"not-fitted"``
+    (every start known).
     """
 
     solution: GameSolution
@@ -275,6 +280,7 @@ class StartConditioned:
     lm_iterations: int
     wall_time: float
     phase_times: dict[str, float] = field(default_factory=dict)
+    stop: str = "tolerance"
 
 
 Solve = Callable[[Game, Any], GameSolution]
@@ -328,7 +334,9 @@ def solve_start_conditioned(
     free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
     if not free:  # every start known: nothing to condition
         sol = solve(game, initial)
-        return StartConditioned(sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0)
+        return StartConditioned(
+            sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0, stop="not-fitted"
+        )
     scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
     seed_options = replace(lm_options or LMOptions(), max_iterations=SEED_PREDICTION_ITERATIONS)
     pred = predict(game, initial=initial[:2], lm_options=seed_options)  # it only seeds the first push
@@ -388,7 +396,8 @@ def solve_start_conditioned(
             lm_iterations += pred.iterations
             g = start_gradient(game, pred.states, pred.controls, free)
     phases["fixed_point"] = time.perf_counter() - start - phases["prediction"] - phases["first_solve"]
-    return _conditioned(game, shifted, sol, moves, converged, lm_iterations, start, phases)
+    stop = "tolerance" if converged else "iterations"
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations, start, phases, stop)
 
 
 def interleaved_fixed_point(
@@ -466,7 +475,8 @@ def interleaved_fixed_point(
     converged = bool(moves and moves[-1] < tol and state.converged)
     phases = dict(phase_times or {})
     phases["fixed_point"] = time.perf_counter() - start - sum(v for k, v in phases.items() if k != "fixed_point")
-    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start, phases)
+    stop = "tolerance" if converged else "no-descent" if state.gave_up else "iterations"
+    return _conditioned(game, shifted, sol, moves, converged, lm_iterations + iterations, start, phases, stop)
 
 
 def _linearize_parts(
@@ -514,10 +524,11 @@ def _conditioned(
     lm_iterations: int,
     start: float,
     phase_times: dict[str, float] | None = None,
+    stop: str = "tolerance",
 ) -> StartConditioned:
     """The result of a start fixed point: ``solution`` of ``shifted`` (``game`` with its start
     priors moved; the push read back from them), after the estimation solves that moved the
-    start estimate by ``moves``, timed from ``start``."""
+    start estimate by ``moves``, timed from ``start``, stopped by ``stop``."""
     return StartConditioned(
         solution=solution,
         game=shifted,
@@ -528,6 +539,7 @@ def _conditioned(
         lm_iterations=lm_iterations,
         wall_time=time.perf_counter() - start,
         phase_times=dict(phase_times or {}),
+        stop=stop,
     )
 
 
@@ -555,6 +567,27 @@ def anderson_step(xs: list[np.ndarray], gs: list[np.ndarray]) -> np.ndarray:
 
 
 START_METHODS = ("fixed-point", "newton")
+START_STOPS = ("tolerance", "iterations", "stalled", "no-descent", "not-fitted")
+STALL_WINDOW = 3  # start steps in a row that did not contract ...
+STALL_RATIO = 0.9  # ... each at least this fraction of the one before ...
+STALL_FLOOR = 10.0  # ... the last below this many times the tolerance: the Newton loop has stalled
+
+
+def start_steps_stalled(moves: list[float] | tuple[float, ...], tol: float) -> bool:
+    """Whether the start steps ``moves`` (per iteration, the largest start move [prior σ]) have stopped
+    contracting near the tolerance ``tol``: each of the last :data:`STALL_WINDOW` steps is at least
+    :data:`STALL_RATIO` times the one before, and the last is below :data:`STALL_FLOOR` ``· tol``.
+
+    A converging Newton loop's steps fall by one to two orders of magnitude each; a stalled one
+    repeats a step of the same size (measured on the dense road at σ 1: the starts flip between two
+    points 0.0023–0.0024 prior σ apart, the outer gradient reversing with them, with a fresh Hessian
+    or a reused one: a kink of the bilevel objective, which Gauss–Newton steps across and back).
+    Further iterations would only repeat it, up to the iteration limit; the floor keeps the rule from
+    firing far from the fixed point, where steps may grow for a few iterations."""
+    if len(moves) <= STALL_WINDOW or not moves[-1] < STALL_FLOOR * tol:
+        return False
+    last = moves[-STALL_WINDOW - 1 :]
+    return all(b >= STALL_RATIO * a for a, b in zip(last[:-1], last[1:], strict=True))
 
 
 def _rotation_blocks(states: np.ndarray, free: list[int]) -> np.ndarray:
@@ -633,7 +666,10 @@ def newton_start_conditioned(
     is the one whose moved-prior game has this step as its damped LM step, so every accepted step
     decreases that game's potential, as in :func:`interleaved_fixed_point`.
 
-    Stops when the LM has converged and the last step moved no start more than ``tol`` prior σ.
+    Stops (``stop`` of the result) when the LM has converged and the last step moved no start more
+    than ``tol`` prior σ (``"tolerance"``); when the start steps stall near ``tol``
+    (:func:`start_steps_stalled`: ``"stalled"``, not converged); at ``lm_options.max_iterations``
+    (``"iterations"``); or when no step decreases the cost (``"no-descent"``).
     The iteration converges to the fixed point itself (measured: the start moves fall by one to two
     orders of magnitude a step), so where it stops does not depend on the path, unlike the
     Anderson-mixed pushes, which stop within ``tol`` of a step, not of the fixed point.
@@ -644,7 +680,9 @@ def newton_start_conditioned(
     free = [i for i in range(game.n_players) if not game.fixed_initial(i)]
     if not free:  # every start known: nothing to condition
         sol = solver(game, initial)
-        return StartConditioned(sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0)
+        return StartConditioned(
+            sol, game, np.zeros((game.n_players, 3)), 1, (0.0,), True, sol.iterations, 0.0, stop="not-fitted"
+        )
     scale = np.where(game.initial_std[free] > 0, game.initial_std[free], 1.0)
     states, controls, lms = initial_arrays(game, initial, initial[2] if len(initial) == 3 else None)
     drivers, measured = solver.parts(game, states, controls, lms)
@@ -663,6 +701,7 @@ def newton_start_conditioned(
     moves: list[float] = []
     shifted = game
     iterations = 0
+    stop = "iterations"
     while iterations < opts.max_iterations and not state.gave_up:
         lin_d, lin_m = _linearize_parts(problem, drivers, measured, state)
         lin_s = priors.linearize(state.values)
@@ -723,14 +762,19 @@ def newton_start_conditioned(
             state.exponent += raise_by
             raise_by += 1
         if not step_taken:
+            stop = "no-descent"
             break
         moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
         if state.converged and moves[-1] < tol:
+            stop = "tolerance"
+            break
+        if start_steps_stalled(moves, tol):
+            stop = "stalled"
             break
     sol = _joint_solution(state, shifted, solver, initial_potential, iterations, time.perf_counter() - start)
-    converged = bool(state.converged and moves and moves[-1] < tol)
+    converged = stop == "tolerance"
     phases = {"fixed_point": time.perf_counter() - start}
-    return _conditioned(game, shifted, sol, moves, converged, iterations, start, phases)
+    return _conditioned(game, shifted, sol, moves, converged, iterations, start, phases, stop)
 
 
 def _start_last_orderings(

@@ -1,8 +1,11 @@
 """GTP-SLAM and the estimators on the same game: recovery, comparison, sparse sensing and
 the starts, equilibrium, cold start, player order."""
 
+import csv
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -147,6 +150,7 @@ def test_newton_start_method_is_a_certified_equilibrium_at_the_fixed_point(episo
     d = est.diagnostics
     assert d.converged and d.ibr_rounds == 1 and d.extra["last_round_cost_drop"] < 1e-6
     assert d.extra["start_moves"][-1] < 1e-3 and list(d.extra["phase_times"]) == ["fixed_point", "certificate"]
+    assert d.extra["start_stop"] == "tolerance"
     game = dataclasses.replace(problem.game, initial_states=np.array(d.extra["start_prior_means"]))
     gap = nash_gap(
         (est.states, est.controls, est.landmarks), game, landmarks=est.landmarks, measurements=problem.measurements
@@ -155,6 +159,33 @@ def test_newton_start_method_is_a_certified_equilibrium_at_the_fixed_point(episo
     default = estimators.make("gtp-slam").estimate(problem)
     assert np.abs(default.states[..., :2] - est.states[..., :2]).max() < 0.05
     assert d.lm_iterations < default.diagnostics.lm_iterations
+
+
+@pytest.mark.slow
+def test_newton_stops_at_a_stalled_start_step_and_says_so():
+    """The dense road at σ 1, benchmark run 0 (``examples/suite/dense``): the Newton loop's start
+    steps flip between two points 0.0024 prior σ apart from its 9th iteration on. It stops there
+    (``start_stop="stalled"``, not converged, a finite estimate) instead of at the 120-iteration
+    limit. Measured: 11 start iterations, 32 LM iterations in all against 120, RMSE 0.2469 m
+    either way (+0.01 mm)."""
+    log = _dense_episode(run=0, sigma=1.0)
+    est = estimators.run("gtp-slam:start_method=newton", log).estimate
+    d = est.diagnostics
+    assert d.extra["start_stop"] == "stalled" and not d.converged
+    assert d.extra["start_iterations"] < 20 and d.lm_iterations < 60
+    assert all(np.isfinite(d.extra["start_moves"])) and np.isfinite(est.states).all()
+    assert 0.0015 < d.extra["start_moves"][-1] < 0.01
+    assert rmse(est, log)["position"] < 0.26
+
+
+def _dense_episode(run: int, sigma: float):
+    """Benchmark run ``run`` at σ ``sigma`` of the committed dense results, replayed."""
+    folder = Path(__file__).resolve().parents[2] / "examples" / "suite" / "dense"
+    spec = json.loads((folder / "spec.json").read_text())["spec"]
+    with open(folder / "results.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if float(r["noise_std"]) == sigma and int(r["run"]) == run]
+    seed = int(rows[0]["seed"])
+    return agents.play_episode(config={**spec["config"], "noise_std": sigma}, seed=seed, drivers=spec["drivers"])
 
 
 @pytest.mark.slow

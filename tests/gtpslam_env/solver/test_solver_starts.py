@@ -12,6 +12,7 @@ from gtpslam_env import game as G
 from gtpslam_env.solver import LMOptions, solve_potential
 from gtpslam_env.solver.ibr import PotentialSolver, dead_reckoning
 from gtpslam_env.solver.starts import (
+    START_STOPS,
     equilibrium_push,
     held_starts,
     newton_start_conditioned,
@@ -19,6 +20,7 @@ from gtpslam_env.solver.starts import (
     shifted_start_priors,
     solve_start_conditioned,
     start_gradient,
+    start_steps_stalled,
 )
 from tests.helpers import check_measured, make_measurements, small_game
 
@@ -222,7 +224,7 @@ def test_newton_reaches_the_fixed_point_itself_from_any_guess():
         run = newton_start_conditioned(
             game, PotentialSolver(obs, TIGHT), initial=(*guess, landmarks), tol=1e-6, lm_options=TIGHT
         )
-        assert run.converged and run.moves[-1] < 1e-6 and run.solution.converged
+        assert run.converged and run.moves[-1] < 1e-6 and run.solution.converged and run.stop == "tolerance"
         np.testing.assert_allclose(run.solution.states, nested.solution.states, rtol=0, atol=1e-4)
         np.testing.assert_allclose(run.game.initial_states, nested.game.initial_states, rtol=0, atol=1e-3)
         g = equilibrium_push(game, *initial_arrays_of(run.solution), obs)
@@ -246,9 +248,54 @@ def test_newton_without_measurements_keeps_every_start_at_its_prior_mean():
 def test_newton_with_every_start_known_is_one_solve():
     game = replace(_crowded_game(), initial_std=np.zeros((3, 3)))
     run = newton_start_conditioned(game, PotentialSolver(None, TIGHT), initial=(*dead_reckoning(game), None))
-    assert run.converged and run.iterations == 1
+    assert run.converged and run.iterations == 1 and run.stop == "not-fitted"
     np.testing.assert_array_equal(run.push, 0.0)
     np.testing.assert_allclose(run.solution.states, solve_potential(game, lm_options=TIGHT).states, atol=1e-6)
+
+
+# the start moves of the Newton loop on the dense road at σ 1 (benchmark runs 0, 1 and 3), prior σ
+STALLED_RUN_0 = [0.2446, 0.4482, 0.0947, 0.0999, 0.0414, 0.0102, 0.0048, 0.001, 0.0021, 0.0024, 0.0024, 0.0024]
+CONVERGING_RUN_1 = [0.4864, 0.3106, 0.1367, 0.0975, 0.0653, 0.014, 0.004, 0.0013, 0.0003]
+STALLED_RUN_3 = [0.377, 0.1766, 0.1049, 0.1196, 0.0284, 0.0079, 0.0049, 0.0024, 0.0023, 0.0023, 0.0023]
+
+
+def _first_stall(moves, tol=1e-3):
+    return next((k + 1 for k in range(len(moves)) if start_steps_stalled(moves[: k + 1], tol)), None)
+
+
+def test_stall_rule_fires_on_a_repeated_step_near_the_tolerance_only():
+    """The measured dense-road traces: the two that flip at 0.0023-0.0024 prior σ stall at their
+    third repeated step (iterations 11 and 11 of 120), the converging one never does; steps that stop
+    contracting far from the tolerance (the loop's first iterations) or too few of them do not count."""
+    assert _first_stall(STALLED_RUN_0) == 11
+    assert _first_stall(STALLED_RUN_3) == 11
+    assert _first_stall(CONVERGING_RUN_1) is None
+    assert not start_steps_stalled([0.3, 0.45, 0.5, 0.5], 1e-3)  # not contracting, but far from tol
+    assert not start_steps_stalled([0.002, 0.002, 0.002], 1e-3)  # fewer steps than the window
+    assert start_steps_stalled([0.002, 0.002, 0.002, 0.002], 1e-3)
+    assert not start_steps_stalled([0.004, 0.0035, 0.003, 0.0025], 1e-3)  # still contracting by 12-17 % a step
+    assert "stalled" in START_STOPS
+
+
+def test_fixed_point_reports_why_it_stopped():
+    game = _crowded_game()
+    obs, _ = _one_player_seen(game)
+    guess = predict(game)
+    initial = (guess.states, guess.controls, np.array([[30.0, -6.0], [60.0, 14.0]]))
+    for max_iterations, stop in ((30, "tolerance"), (1, "iterations")):
+        run = solve_start_conditioned(
+            game,
+            PotentialSolver(obs, TIGHT),
+            initial=initial,
+            measurements=obs,
+            tol=1e-4,
+            lm_options=TIGHT,
+            max_iterations=max_iterations,
+        )
+        assert run.stop == stop and run.converged == (stop == "tolerance")
+    short = replace(TIGHT, max_iterations=2)
+    run = newton_start_conditioned(game, PotentialSolver(obs, short), initial=initial, tol=1e-6, lm_options=short)
+    assert run.stop == "iterations" and not run.converged and len(run.moves) == 2
 
 
 def initial_arrays_of(solution):
