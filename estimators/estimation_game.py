@@ -11,7 +11,13 @@ from estimators.initial import initial_guess
 from gtpslam_env.game import Game
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import GameSolution, LMOptions
-from gtpslam_env.solver.starts import START_METHODS, StartConditioned, newton_start_conditioned, solve_start_conditioned
+from gtpslam_env.solver.starts import (
+    NEWTON_LAMBDA_INITIAL,
+    START_METHODS,
+    StartConditioned,
+    newton_start_conditioned,
+    solve_start_conditioned,
+)
 
 GUESSES = ("auto", "dead-reckoning", "without-interactions")  # the joint solves' initial guess (option ``guess``)
 
@@ -119,7 +125,8 @@ def condition_starts(
     by the joint fixed point of :func:`gtpslam_env.solver.starts.solve_start_conditioned`
     with the joint solve ``joint(game, initial)`` (``method="fixed-point"``), or, for
     ``"conditional"``, by :func:`gtpslam_env.solver.starts.newton_start_conditioned`
-    (``method="newton"``, ``tol`` its stopping tolerance); ``None`` for ``starts="free"``."""
+    (``method="newton"``, ``tol`` its stopping tolerance, its LM damping starting at
+    :data:`~gtpslam_env.solver.starts.NEWTON_LAMBDA_INITIAL`); ``None`` for ``starts="free"``."""
     if method not in START_METHODS:
         raise ValueError(f"start_method must be one of {', '.join(START_METHODS)}, got {method!r}")
     if starts == "free":
@@ -127,7 +134,8 @@ def condition_starts(
     if method == "newton":
         if starts != "conditional":
             raise ValueError(f"start_method='newton' is for starts='conditional', got starts={starts!r}")
-        return newton_start_conditioned(problem.game, joint, initial=guess, tol=tol, lm_options=lm)
+        newton = replace(lm, lambda_initial=NEWTON_LAMBDA_INITIAL)
+        return newton_start_conditioned(problem.game, joint, initial=guess, tol=tol, lm_options=newton)
     return solve_start_conditioned(
         problem.game,
         joint,

@@ -45,6 +45,7 @@ from estimators.estimation_game import (
 from estimators.plan_deviation import check_model_options, plan_deviation_estimate
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions, default_order, solve_ibr
+from gtpslam_env.solver.certificate import linearised_certificate
 from gtpslam_env.solver.covariance import covariance_diagnostics, potential_covariances
 from gtpslam_env.solver.ibr import PotentialSolver
 
@@ -67,6 +68,11 @@ class GTPSLAMOptions:
     # bilevel Gauss-Newton LM loop from the guess, to the fixed point itself: gtpslam_env.solver.starts)
     start_method: Literal["fixed-point", "newton"] = "fixed-point"
     newton_tol: float = 1e-3  # [prior σ] start_method="newton" stops at a converged step below this move
+    # init="potential": how the joint minimiser is certified: "ibr" (one IBR round of solved best responses),
+    # "linearised" (every player's Gauss-Newton best-response step from one joint linearisation,
+    # gtpslam_env.solver.certificate; IBR if a step fails the test) or "auto" (linearised with
+    # start_method="newton", ibr with "fixed-point")
+    certificate: Literal["auto", "ibr", "linearised"] = "auto"
     report_potential_gap: bool = True  # with init="cold", also solve the joint LM to report the gap
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
     # the estimation model (estimators.plan_deviation): "actual" (the game's costs on the actual
@@ -109,8 +115,14 @@ class GTPSLAM(OptionsEstimator):
     (``"fixed-point"``, default: the seed prediction, a joint solve and Anderson-mixed pushes,
     stopping at a step below ``start_tol``; ``"newton"``: one bilevel Gauss–Newton LM loop from the
     guess to the fixed point itself, :func:`gtpslam_env.solver.starts.newton_start_conditioned`,
-    stopping at a converged step below ``newton_tol``; about half the time, and its phases are
-    ``fixed_point`` and ``certificate`` only).
+    stopping at a converged step below ``newton_tol`` or at a stalled step, ``extra["start_stop"]``;
+    about half the time, and its phases are ``fixed_point`` and ``certificate`` only),
+    ``certificate`` (with ``init="potential"``: ``"ibr"``, one IBR round of solved best responses
+    from the joint minimiser; ``"linearised"``, every player's Gauss–Newton best-response step from
+    one linearisation of the joint graph, :func:`gtpslam_env.solver.certificate.linearised_certificate`,
+    the same test and the estimate left at the joint minimiser, IBR if a step fails; ``"auto"``,
+    default: linearised with ``start_method="newton"``, ibr with ``"fixed-point"``; which one ran
+    is ``extra["certificate"]``, ``"ibr-fallback"`` when the linearised test failed).
 
     With ``starts`` other than ``"free"`` the game with moved start priors is found first,
     by the start fixed point on joint solves; then IBR solves that game, from the joint
@@ -157,6 +169,12 @@ class GTPSLAM(OptionsEstimator):
 
     name = "gtp-slam"
     Options = GTPSLAMOptions
+
+    def _certificate(self) -> str:
+        o = self._options
+        if o.certificate == "auto":
+            return "linearised" if o.start_method == "newton" else "ibr"
+        return o.certificate
 
     def estimate(self, problem: Problem) -> Estimate:
         check_problem(self.name, problem)
@@ -214,11 +232,21 @@ class GTPSLAM(OptionsEstimator):
         if cond is not None:
             game, joint_sol = cond.game, cond.solution
         lm_its = (cond.lm_iterations if cond is not None else 0) + warm.lm_iterations
+        certificate = ""
         if o.init == "potential":
             if joint_sol is None:
                 joint_sol = joint(game, guess)
                 lm_its += joint_sol.iterations
-            final = ibr(game, joint_sol)  # the certificate: IBR from the joint minimiser
+            certificate = self._certificate()
+            final = None
+            if certificate == "linearised":
+                final = linearised_certificate(game, joint_sol, joint, order=o.order, tol=o.tol)
+                if final is not None:
+                    rounds.append(final.rounds)
+                else:
+                    certificate = "ibr-fallback"
+            if final is None:
+                final = ibr(game, joint_sol)  # the certificate: IBR from the joint minimiser
         else:
             final = ibr(game, guess)  # the paper's Algorithm 1 as written: IBR from the guess (dead reckoning there)
             if joint_sol is None and o.report_potential_gap:
@@ -257,6 +285,7 @@ class GTPSLAM(OptionsEstimator):
                 "joint_iterations": int(joint_sol.iterations) if joint_sol is not None else 0,
                 "potentials": [float(p) for p in final.potentials],
                 "phase_times": phases,
+                **({"certificate": certificate} if certificate else {}),
                 **start_diagnostics(problem.game, cond),
                 **(covariance_diagnostics(cov) if cov is not None else {}),
             },

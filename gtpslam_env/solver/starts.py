@@ -637,7 +637,17 @@ def _given(keys: list[int], values: np.ndarray) -> gtsam.VectorValues:
     return out
 
 
-REFRESH_MOVE = 0.3  # [prior σ] the outer Hessian is recomputed after a step that moved a start more than this
+# The outer Hessian is recomputed after a step that shrank the start move by less than this factor (the first
+# iteration's is reused while the moves contract faster: it then only sets the rate, and they converge as fast).
+# Measured: on the default world (6 episodes) one computation per estimate instead of two to three, the same
+# iterations and RMSE to 1e-6 m; on the dense road at σ 1 the moves contract at 0.6 a step with the first
+# Hessian alone, as fast as with every one recomputed (0.2-0.5) with this rule.
+REFRESH_RATIO = 0.25
+# The estimators' Newton loop starts its LM damping here instead of LMOptions' 1: λ enters the starts' 9-by-9
+# step as λI against a prior Hessian of 1/σ² in the same units, so λ = 1 halves the first steps towards the
+# fixed point. Measured (default world, 6 episodes): 4-5 iterations against 4-5 (σ 0.05) and 4 against 4-5
+# (σ 0.5), the estimates within 1e-6 m of RMSE.
+NEWTON_LAMBDA_INITIAL = 1e-2
 
 
 def newton_start_conditioned(
@@ -660,8 +670,8 @@ def newton_start_conditioned(
     ``δz(δx_0) = δz_0 + Z δx_0`` (``Z`` the equilibrium's sensitivity to the starts) and, by one
     transposed back-substitution, the exact gradient of the linearised outer objective (the start
     priors plus the measurements along ``δz(δx_0)``); its Gauss–Newton Hessian needs ``Z`` itself,
-    one back-substitution per start component, recomputed while the starts still move more than
-    :data:`REFRESH_MOVE` prior σ a step and reused after that (it then only sets the rate). The
+    one back-substitution per start component, computed at the first iteration and again only after
+    a step that contracted the start move by less than :data:`REFRESH_RATIO` (it sets the rate). The
     starts' step solves that small damped system (9 by 9 for three uncertain starts); the push ``g``
     is the one whose moved-prior game has this step as its damped LM step, so every accepted step
     decreases that game's potential, as in :func:`interleaved_fixed_point`.
@@ -716,7 +726,7 @@ def newton_start_conditioned(
         base.push_back(lin_m)
         gradient = base.gradientAtZero().vector()  # −Aᵀb of the drivers and the measurements
         gradient[x_rows] -= eta_s
-        refresh = outer_hessian is None or (moves and moves[-1] > REFRESH_MOVE)
+        refresh = outer_hessian is None or (len(moves) >= 2 and moves[-1] > REFRESH_RATIO * moves[-2])
         a_m = _sparse_jacobian(lin_m, len(columns.sub_index))[0] if refresh else None
         x_in = state.arrays[0][free, 0] / scale
         raise_by = 1

@@ -159,6 +159,14 @@ def test_newton_start_method_is_a_certified_equilibrium_at_the_fixed_point(episo
     default = estimators.make("gtp-slam").estimate(problem)
     assert np.abs(default.states[..., :2] - est.states[..., :2]).max() < 0.05
     assert d.lm_iterations < default.diagnostics.lm_iterations
+    # its certificate is the linearised one; IBR's round of solved best responses certifies the same point
+    assert d.extra["certificate"] == "linearised" and default.diagnostics.extra["certificate"] == "ibr"
+    ibr = estimators.make("gtp-slam", start_method="newton", certificate="ibr").estimate(problem)
+    assert (
+        ibr.diagnostics.converged and ibr.diagnostics.ibr_rounds == 1 and ibr.diagnostics.extra["certificate"] == "ibr"
+    )
+    assert np.abs(ibr.states[..., :2] - est.states[..., :2]).max() < 1e-4
+    assert ibr.diagnostics.lm_iterations == d.lm_iterations + 3  # 4 best responses of one iteration against 1
 
 
 @pytest.mark.slow
@@ -222,6 +230,8 @@ def test_bad_options_and_inputs():
         estimators.make("potential", start_method="newton", newton_tol=-1.0)
     with pytest.raises(EstimatorError, match=r"expected one of 'fixed-point', 'newton'"):
         estimators.make("gtp-slam", start_method="anderson")
+    with pytest.raises(EstimatorError, match=r"expected one of 'auto', 'ibr', 'linearised'"):
+        estimators.make("gtp-slam", certificate="exact")
     for name, bad in (("gtp-slam", {"starts": "free"}), ("potential", {"model": "plan-deviation"})):
         with pytest.raises(
             EstimatorError, match="start_method='newton' is for starts='conditional' and model='actual'"
