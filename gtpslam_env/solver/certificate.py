@@ -80,8 +80,7 @@ def response_steps(
     graph (``solver``'s, reused); ``None`` if a player's system is singular."""
     players = range(game.n_players) if players is None else players
     problem = solver.problem(game, states, controls, landmarks)
-    values = problem.initial_values()
-    linear = linearize(problem, values, problem.arrays(values))
+    linear = linearize(problem, problem.initial_values(), problem.base)  # the base arrays: these, in full
     offsets, at = {}, 0
     for key, dim in sorted(problem.layout.keys_with_dims()):  # sparseJacobian_'s columns: sorted keys
         offsets[key] = at
