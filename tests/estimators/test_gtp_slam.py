@@ -174,8 +174,8 @@ def test_newton_stops_at_a_stalled_start_step_and_says_so():
     """The dense road at σ 1, benchmark run 0 (``examples/suite/dense``): the Newton loop's start
     steps flip between two points 0.0024 prior σ apart from its 9th iteration on. It stops there
     (``start_stop="stalled"``, not converged, a finite estimate) instead of at the 120-iteration
-    limit. Measured: 11 start iterations, 32 LM iterations in all against 120, RMSE 0.2469 m
-    either way (+0.01 mm)."""
+    limit. Measured: 11 start iterations, 16 LM iterations in all against 120, RMSE 0.2469 m
+    either way (+0.02 mm)."""
     log = _dense_episode(run=0, sigma=1.0)
     est = estimators.run("gtp-slam:start_method=newton", log).estimate
     d = est.diagnostics

@@ -253,7 +253,8 @@ def test_newton_with_every_start_known_is_one_solve():
     np.testing.assert_allclose(run.solution.states, solve_potential(game, lm_options=TIGHT).states, atol=1e-6)
 
 
-# the start moves of the Newton loop on the dense road at σ 1 (benchmark runs 0, 1 and 3), prior σ
+# the start moves of the Newton loop on the dense road at σ 1 (benchmark runs 0, 1 and 3), prior σ, measured
+# before the stall rule (and with the LM damping from λ = 1)
 STALLED_RUN_0 = [0.2446, 0.4482, 0.0947, 0.0999, 0.0414, 0.0102, 0.0048, 0.001, 0.0021, 0.0024, 0.0024, 0.0024]
 CONVERGING_RUN_1 = [0.4864, 0.3106, 0.1367, 0.0975, 0.0653, 0.014, 0.004, 0.0013, 0.0003]
 STALLED_RUN_3 = [0.377, 0.1766, 0.1049, 0.1196, 0.0284, 0.0079, 0.0049, 0.0024, 0.0023, 0.0023, 0.0023]
