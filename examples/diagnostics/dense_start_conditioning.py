@@ -9,6 +9,7 @@ converging in 48 of 50 episodes at σ 1; this prints what its start fixed point 
 
     python examples/diagnostics/dense_start_conditioning.py --noise 1.0 --runs 0 3
     python examples/diagnostics/dense_start_conditioning.py --noise 0.5 --runs 0 1 --estimators gtp-slam motion-priors
+    python examples/diagnostics/dense_start_conditioning.py --runs 0 1 3 --estimators gtp-slam:start_method=newton
 """
 
 from __future__ import annotations
@@ -54,7 +55,8 @@ def main() -> None:
             print(
                 f"run {run:>3} {name:<16} rmse {score['position']:.3f} m, worst vehicle "
                 f"{max(score['vehicle_position']):.2f} m, converged {d.converged}, LM {d.lm_iterations}, "
-                f"start iterations {extra.get('start_iterations')}, last moves {moves.tolist()}, "
+                f"start iterations {extra.get('start_iterations')} (stop: {extra.get('start_stop')}), "
+                f"last moves {moves.tolist()}, "
                 f"largest prior shift {np.nanmax(shift):.1f} m, {cpu:.1f} s CPU"
             )
 
