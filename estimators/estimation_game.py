@@ -11,7 +11,13 @@ from estimators.initial import initial_guess
 from gtpslam_env.game import Game
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import GameSolution, LMOptions
-from gtpslam_env.solver.starts import START_METHODS, StartConditioned, newton_start_conditioned, solve_start_conditioned
+from gtpslam_env.solver.starts import (
+    NEWTON_LAMBDA_INITIAL,
+    START_METHODS,
+    StartConditioned,
+    newton_start_conditioned,
+    solve_start_conditioned,
+)
 
 GUESSES = ("auto", "dead-reckoning", "without-interactions")  # the joint solves' initial guess (option ``guess``)
 
@@ -79,15 +85,18 @@ def last_round_cost_drop(solution: GameSolution) -> float:
 
 
 def start_diagnostics(game: Game, conditioned: StartConditioned | None) -> dict[str, Any]:
-    """``start_iterations``, ``start_moves`` (per iteration, largest start move [prior σ])
-    and ``start_prior_shift`` (per player, the largest component of ``(μ' − μ)/σ``; 0 for a
-    known start) and ``start_prior_means`` (``(N, 3)`` as lists: the start prior means of
-    the game that was solved, ``μ'``) of a start-conditioned solve; for ``starts="free"``
-    zeros, empty lists and the unmoved means."""
+    """``start_iterations``, ``start_moves`` (per iteration, largest start move [prior σ]),
+    ``start_stop`` (which stop of the start fit fired:
+    :attr:`gtpslam_env.solver.starts.StartConditioned.stop`), ``start_prior_shift`` (per player,
+    the largest component of ``(μ' − μ)/σ``; 0 for a known start) and ``start_prior_means``
+    (``(N, 3)`` as lists: the start prior means of the game that was solved, ``μ'``) of a
+    start-conditioned solve; for ``starts="free"`` zeros, empty lists, ``"not-fitted"`` and the
+    unmoved means."""
     if conditioned is None:
         return {
             "start_iterations": 0,
             "start_moves": [],
+            "start_stop": "not-fitted",
             "start_prior_shift": [0.0] * game.n_players,
             "start_prior_means": game.initial_states.tolist(),
         }
@@ -96,6 +105,7 @@ def start_diagnostics(game: Game, conditioned: StartConditioned | None) -> dict[
     return {
         "start_iterations": int(conditioned.iterations),
         "start_moves": [float(m) for m in conditioned.moves],
+        "start_stop": conditioned.stop,
         "start_prior_shift": [float(s) for s in shift.max(axis=1)],
         "start_prior_means": conditioned.game.initial_states.tolist(),
     }
@@ -115,7 +125,8 @@ def condition_starts(
     by the joint fixed point of :func:`gtpslam_env.solver.starts.solve_start_conditioned`
     with the joint solve ``joint(game, initial)`` (``method="fixed-point"``), or, for
     ``"conditional"``, by :func:`gtpslam_env.solver.starts.newton_start_conditioned`
-    (``method="newton"``, ``tol`` its stopping tolerance); ``None`` for ``starts="free"``."""
+    (``method="newton"``, ``tol`` its stopping tolerance, its LM damping starting at
+    :data:`~gtpslam_env.solver.starts.NEWTON_LAMBDA_INITIAL`); ``None`` for ``starts="free"``."""
     if method not in START_METHODS:
         raise ValueError(f"start_method must be one of {', '.join(START_METHODS)}, got {method!r}")
     if starts == "free":
@@ -123,7 +134,8 @@ def condition_starts(
     if method == "newton":
         if starts != "conditional":
             raise ValueError(f"start_method='newton' is for starts='conditional', got starts={starts!r}")
-        return newton_start_conditioned(problem.game, joint, initial=guess, tol=tol, lm_options=lm)
+        newton = replace(lm, lambda_initial=NEWTON_LAMBDA_INITIAL)
+        return newton_start_conditioned(problem.game, joint, initial=guess, tol=tol, lm_options=newton)
     return solve_start_conditioned(
         problem.game,
         joint,
