@@ -26,6 +26,9 @@ from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem
 from gtpslam_env.solver.variables import Layout
 
 
+EXTEND_RULES = ("double", "parabola")  # LMOptions.extend_rule
+
+
 @dataclass(frozen=True)
 class LMOptions:
     """Levenberg–Marquardt settings (costs are ``‖r‖²`` of the whitened residuals).
@@ -43,6 +46,15 @@ class LMOptions:
     road do, and undamped steps then shrink geometrically instead of converging), try the
     step scaled by 2, 4, … (at most ``max_step_scale``) while the cost keeps decreasing, and
     keep the best. Each try costs one objective evaluation, no linearisation.
+
+    ``extend_rule`` picks the scales tried: ``"double"`` (default) the sequence above;
+    ``"parabola"`` a line search along the step that fits ``φ(t) = cost(x ⊕ tδ)`` by the
+    parabola through ``φ(0)``, its exact slope ``φ'(0) = 2gᵀδ`` (``g`` the linearisation's
+    gradient, which the Gauss–Newton model has right even where its curvature is wrong) and
+    the last tried ``φ(t)``, tries its minimiser (at most ``max_step_scale``) and refits, at
+    most ``max_extensions`` times while the cost keeps decreasing. On a quadratic whose
+    curvature the model overestimates it lands on the minimum along the step in one try,
+    where doubling stops at the last power of two below it.
     """
 
     max_iterations: int = 100
@@ -55,6 +67,14 @@ class LMOptions:
     extend_steps: bool = False
     extend_ratio: float = 1.25
     max_step_scale: float = 64.0
+    extend_rule: str = "double"
+    max_extensions: int = 3
+
+    def __post_init__(self) -> None:
+        if self.extend_rule not in EXTEND_RULES:
+            raise ValueError(f"LMOptions.extend_rule must be one of {EXTEND_RULES}, got {self.extend_rule!r}")
+        if self.max_extensions < 1:
+            raise ValueError(f"LMOptions.max_extensions must be >= 1, got {self.max_extensions!r}")
 
 
 @dataclass(frozen=True)
@@ -192,9 +212,15 @@ def try_step(
             state.exponent += 1
         step = _max_abs(delta)
         if opts.extend_steps and rho > opts.extend_ratio:
-            candidate, cand_arrays, cand_cost, scale = _extend(
-                state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
-            )
+            if opts.extend_rule == "parabola":
+                slope = 2.0 * float(gradient @ delta.vector())  # dφ/dt at t = 0 of φ(t) = cost(x ⊕ tδ)
+                candidate, cand_arrays, cand_cost, scale = _line_search(
+                    state.values, state.cost, slope, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts
+                )
+            else:
+                candidate, cand_arrays, cand_cost, scale = _extend(
+                    state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
+                )
             step *= scale
             actual = state.cost - cand_cost
         state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
@@ -229,6 +255,33 @@ def _extend(values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, m
             break
         best = (trial, trial_arrays, trial_cost, scale)
         scale *= 2.0
+    return best
+
+
+def parabola_minimiser(cost0: float, slope: float, t: float, cost_t: float) -> float:
+    """The minimiser of the parabola through ``(0, cost0)`` with slope ``slope`` (< 0) there and through
+    ``(t, cost_t)``; ``inf`` if that parabola opens downwards or is a line (no minimum)."""
+    curvature = (cost_t - cost0 - slope * t) / (t * t)
+    return -slope / (2.0 * curvature) if curvature > 0.0 else math.inf
+
+
+def _line_search(values, cost0, slope, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts):
+    """``extend_rule="parabola"``: the best of ``values`` retracted by ``t·delta``, ``t`` = 1
+    (``candidate``, at ``cand_cost``) and the minimisers of the parabolas fitted to ``cost0``, the
+    ``slope`` there and the last accepted ``t`` (at most ``opts.max_step_scale``, at most
+    ``opts.max_extensions`` tries, stopping at the first that does not decrease the cost or is no
+    longer than the best by 5 %); returns it and its ``t``."""
+    best = (candidate, cand_arrays, cand_cost, 1.0)
+    for _ in range(opts.max_extensions):
+        scale = min(parabola_minimiser(cost0, slope, best[3], best[2]), opts.max_step_scale)
+        if not scale > 1.05 * best[3]:
+            break
+        trial = values.retract(delta.scale(scale))
+        trial_arrays = arrays_of(trial)
+        trial_cost = cost(*trial_arrays)
+        if not (math.isfinite(trial_cost) and trial_cost < best[2]):
+            break
+        best = (trial, trial_arrays, trial_cost, scale)
     return best
 
 

@@ -79,7 +79,7 @@ def test_stock_engine_gives_the_same_best_response():
         best_response(3, game, states, controls, engine="scipy")
 
 
-def _short_model_step(extend: bool):
+def _short_model_step(extend: bool, rule: str = "double"):
     """One LM step on ``c(x) = ‖x − (10, 0)‖²`` from 0 whose linear model overestimates the
     curvature fourfold (``A = 2I``, ``b = (5, 0)``: the gradient is right, the step too short)."""
     import gtsam
@@ -103,7 +103,7 @@ def _short_model_step(extend: bool):
     state = LMState(values, arrays_of(values), cost(*arrays_of(values)))
     ordering = gtsam.Ordering()
     ordering.push_back(key)
-    lm_step(state, linear, cost, arrays_of, layout, ordering, LMOptions(extend_steps=extend))
+    lm_step(state, linear, cost, arrays_of, layout, ordering, LMOptions(extend_steps=extend, extend_rule=rule))
     return state
 
 
@@ -114,6 +114,43 @@ def test_lm_step_extension_lengthens_a_step_the_model_cut_short():
     # 2δ and 4δ decrease the cost further, 8δ (x = 16) does not: x = 8, cost 4 instead of 64
     np.testing.assert_allclose(extended.arrays[2][0], [8.0, 0.0], atol=1e-12)
     assert extended.cost == pytest.approx(4.0) and plain.cost == pytest.approx(64.0)
+
+
+def test_lm_line_search_lands_on_the_minimum_along_the_step():
+    plain, searched = _short_model_step(False), _short_model_step(True, "parabola")
+    # φ(t) = (10 − 2t)²: φ(0) = 100, φ'(0) = 2gᵀδ = −40, φ(1) = 64, so the parabola is φ itself and
+    # its minimiser t = 5 puts x at 10 (cost 0), where doubling stopped at x = 8
+    np.testing.assert_allclose(plain.arrays[2][0], [2.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(searched.arrays[2][0], [10.0, 0.0], atol=1e-9)
+    assert searched.cost == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.slow
+def test_lm_line_search_reaches_the_same_optimum():
+    problem = _problem(None, seed=2)
+    doubled = levenberg_marquardt(problem, LMOptions(extend_steps=True))
+    searched = levenberg_marquardt(problem, LMOptions(extend_steps=True, extend_rule="parabola"))
+    assert doubled.converged and searched.converged
+    assert searched.cost == pytest.approx(doubled.cost, rel=1e-7)
+    np.testing.assert_allclose(searched.arrays[0], doubled.arrays[0], atol=1e-4)
+
+
+def test_parabola_minimiser():
+    from gtpslam_env.solver.lm import parabola_minimiser
+
+    # (t − 3)² = 9 − 6t + t²: slope −6 at 0, value 4 at t = 1
+    assert parabola_minimiser(9.0, -6.0, 1.0, 4.0) == pytest.approx(3.0)
+    assert parabola_minimiser(9.0, -6.0, 2.0, 1.0) == pytest.approx(3.0)
+    # opening downwards or a straight line: no minimum
+    assert parabola_minimiser(9.0, -6.0, 1.0, 2.0) == float("inf")
+    assert parabola_minimiser(9.0, -6.0, 1.0, 3.0) == float("inf")
+
+
+def test_lm_options_reject_an_unknown_extend_rule():
+    with pytest.raises(ValueError, match="extend_rule.*'golden'"):
+        LMOptions(extend_rule="golden")
+    with pytest.raises(ValueError, match="max_extensions"):
+        LMOptions(max_extensions=0)
 
 
 @pytest.mark.parametrize("lam", [1e-9, 1e-3, 1.0, 1e3])
