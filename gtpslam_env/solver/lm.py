@@ -25,7 +25,6 @@ import numpy as np
 from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem
 from gtpslam_env.solver.variables import Layout
 
-
 EXTEND_RULES = ("double", "parabola")  # LMOptions.extend_rule
 
 
