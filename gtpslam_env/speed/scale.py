@@ -1,6 +1,7 @@
 """Scale, one run: the Nash solve, the estimators and an env step against the number of vehicles.
 
-    python -m gtpslam_env speed scale [--vehicles 4 8 12 16] [--seeds 1] [--estimators gtp-slam bundle-adjustment]
+    python -m gtpslam_env speed scale [--vehicles 4 8 12 16] [--seeds 1 | --seed-list 0 1 4]
+        [--estimators gtp-slam bundle-adjustment]
 
 On the ``dense`` road (:mod:`gtpslam_env.scenarios`) with its first N vehicles
 (:func:`gtpslam_env.scenarios.first_vehicles`), per N and seed:
@@ -9,7 +10,10 @@ On the ``dense`` road (:mod:`gtpslam_env.scenarios`) with its first N vehicles
 - the episode played by those drivers (:func:`agents.play_episode`, warm-started at that solve);
 - each estimator's ``estimate(log.problem())`` (after one warm-up call at the smallest N), wall
   and CPU time (the process's; on a shared machine the CPU column is the one to compare);
-- an env step: the ParallelEnv stepped with zero yaw rates over one episode (no rendering), per step.
+- an env step: the ParallelEnv stepped with zero yaw rates over one episode (no rendering), per step;
+- per estimator, its LM iterations (``diagnostics.lm_iterations``) and, where it reports them
+  (``diagnostics.extra["phase_times"]``: the guess, the seed prediction, the first joint solve, the
+  start fixed point, the IBR certificate), the wall time of each phase: where N's time goes.
 
 Every time is the median over seeds; the ratio columns divide by the first N's time. A seed whose
 drivers cannot play the episode (:class:`agents.FeedbackNashError`: on the dense road at N = 16,
@@ -48,13 +52,15 @@ def env_step_seconds(config: dict, seed: int) -> float:
 
 def measure(
     vehicles: Sequence[int] = DEFAULT_VEHICLES,
-    seeds: int = 1,
+    seeds: int | Sequence[int] = 1,
     specs: Sequence[str] = DEFAULT_ESTIMATORS,
     scenario: str = SCENARIO,
     skipped: list[tuple[int, int, str]] | None = None,
 ) -> list[dict[str, float]]:
-    """One row per N: median wall times [s] over ``seeds`` of the solve, each estimator and an env step
-    (``seeds``: how many were measured). A seed whose episode cannot be played is left out and, if
+    """One row per N: median wall times [s] over the seeds of the solve, each estimator and an env step
+    (``seeds``: how many were measured), each estimator's CPU time, LM iterations (``"<spec> its"``) and
+    phase wall times (``"<spec> <phase>"``, the phases it reports). ``seeds``: a count (seeds
+    ``0..seeds-1``) or the seeds themselves. A seed whose episode cannot be played is left out and, if
     ``skipped`` is given, appended to it as ``(N, seed, reason)``."""
     import agents
     import estimators
@@ -66,13 +72,14 @@ def measure(
     for spec in specs:
         name, options = estimators.parse_spec(spec)
         built.append((spec, estimators.make(name, **options)))
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     rows, warmed = [], False
     for n in vehicles:
         config = validate_config(first_vehicles(scenario, int(n)))
         times: dict[str, list[float]] = {"nash": [], "env_step": []}
         for spec, _ in built:
             times[spec], times[cpu_column(spec)] = [], []
-        for seed in range(seeds):
+        for seed in seed_list:
             sc = make_scenario(config, seed)
             t0 = time.perf_counter()
             eq = agents.solve_equilibrium(sc.true_game)
@@ -89,13 +96,17 @@ def measure(
                 if not warmed:
                     est.estimate(problem)  # imports and caches
                 t0, c0 = time.perf_counter(), time.process_time()
-                est.estimate(problem)
+                result = est.estimate(problem)
                 times[spec].append(time.perf_counter() - t0)
                 times[cpu_column(spec)].append(time.process_time() - c0)
+                times.setdefault(f"{spec} its", []).append(float(result.diagnostics.lm_iterations))
+                for phase, seconds in result.diagnostics.extra.get("phase_times", {}).items():
+                    times.setdefault(f"{spec} {phase}", []).append(float(seconds))
             warmed = True
             times["env_step"].append(env_step_seconds(dict(config), seed))
         if not times["nash"]:
-            raise RuntimeError(f"speed scale: no seed of 0..{seeds - 1} could play the {scenario!r} road at N = {n}")
+            named = f"0..{seeds - 1}" if isinstance(seeds, int) else ", ".join(map(str, seed_list))
+            raise RuntimeError(f"speed scale: no seed of {named} could play the {scenario!r} road at N = {n}")
         rows.append(
             {"vehicles": int(n), "seeds": len(times["nash"]), **{k: float(np.median(v)) for k, v in times.items()}}
         )
@@ -120,20 +131,44 @@ def format_table(rows: Sequence[dict[str, float]], specs: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def format_breakdown(rows: Sequence[dict[str, float]], specs: Sequence[str]) -> str:
+    """Per estimator and N: its median LM iterations and the median wall time [s] of each phase it
+    reports, with the ratio to the first N's (where the growth is)."""
+    lines = []
+    first = rows[0]
+    for spec in specs:
+        keys = [k for k in first if k.startswith(f"{spec} ") and k not in (cpu_column(spec),)]
+        if not keys:
+            continue
+        labels = [k[len(spec) + 1 :] + ("" if k.endswith(" its") else " [s]") for k in keys]
+        lines.append(f"{spec}: " + "  ".join(f"{lab:>20}" for lab in labels))
+        for r in rows:
+            cells = [f"{r.get(k, float('nan')):>13.3f} {r.get(k, float('nan')) / first[k]:>5.2f}x" for k in keys]
+            lines.append(f"{'N = ' + str(r['vehicles']):>{len(spec) + 1}} " + "  ".join(cells))
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="gtpslam speed scale", description=__doc__.splitlines()[0])
     p.add_argument("--vehicles", type=int, nargs="+", default=list(DEFAULT_VEHICLES), help="the N values")
-    p.add_argument("--seeds", type=int, default=1, help="seeds per N (default 1)")
+    p.add_argument("--seeds", type=int, default=1, help="seeds per N: 0..SEEDS-1 (default 1)")
+    p.add_argument("--seed-list", type=int, nargs="+", default=None, help="these seeds instead of --seeds")
     p.add_argument("--estimators", nargs="+", default=list(DEFAULT_ESTIMATORS), help="estimator specs")
     args = p.parse_args(argv)
     if args.seeds < 1 or any(n < 1 for n in args.vehicles):
         p.error("--seeds and --vehicles must be >= 1")
+    if args.seed_list is not None and any(s < 0 for s in args.seed_list):
+        p.error("--seed-list: seeds must be >= 0")
+    seeds = args.seed_list if args.seed_list is not None else args.seeds
     skipped: list[tuple[int, int, str]] = []
-    rows = measure(args.vehicles, args.seeds, args.estimators, skipped=skipped)
-    print(f"scale on the {SCENARIO!r} road, {args.seeds} seed(s) per N, one run (medians)")
+    rows = measure(args.vehicles, seeds, args.estimators, skipped=skipped)
+    named = f"{args.seeds} seed(s)" if args.seed_list is None else "seeds " + ", ".join(map(str, args.seed_list))
+    print(f"scale on the {SCENARIO!r} road, {named} per N, one run (medians)")
     for n, seed, reason in skipped:
         print(f"N = {n}, seed {seed}: left out ({reason})")
     print(format_table(rows, args.estimators))
+    print("\nLM iterations and phase wall times (medians; x: ratio to the first N)")
+    print(format_breakdown(rows, args.estimators))
     return 0
 
 

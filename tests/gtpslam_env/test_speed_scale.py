@@ -15,6 +15,14 @@ def test_scale_measures_every_column_and_prints_ratios():
     table = scale.format_table(rows, ["bundle-adjustment"]).splitlines()
     assert "env_step [ms]" in table[0] and "bundle-adjustment CPU [s]" in table[0] and len(table) == 4
     assert table[2].split()[3] == "1.00"  # the first N's ratio to itself (after N, seeds, the nash time)
+    assert all(r["bundle-adjustment its"] >= 1 for r in rows)
+    breakdown = scale.format_breakdown(rows, ["bundle-adjustment"]).splitlines()
+    assert "its" in breakdown[0] and len(breakdown) == 3 and breakdown[1].split()[-1] == "1.00x"
+
+
+def test_scale_takes_a_list_of_seeds():
+    rows = scale.measure(vehicles=(2,), seeds=[1], specs=("bundle-adjustment",))
+    assert rows[0]["seeds"] == 1 and rows[0]["bundle-adjustment"] > 0
 
 
 @pytest.mark.slow
