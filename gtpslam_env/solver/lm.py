@@ -16,16 +16,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import gtsam
 import numpy as np
 
-from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem
+from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem, PairTerm
 from gtpslam_env.solver.variables import Layout
 
-EXTEND_RULES = ("double", "parabola")  # LMOptions.extend_rule
+EXTEND_RULES = ("auto", "double", "parabola")  # LMOptions.extend_rule
 
 
 @dataclass(frozen=True)
@@ -46,14 +46,21 @@ class LMOptions:
     step scaled by 2, 4, … (at most ``max_step_scale``) while the cost keeps decreasing, and
     keep the best. Each try costs one objective evaluation, no linearisation.
 
-    ``extend_rule`` picks the scales tried: ``"double"`` (default) the sequence above;
+    ``extend_rule`` picks the scales tried: ``"double"`` the sequence above;
     ``"parabola"`` a line search along the step that fits ``φ(t) = cost(x ⊕ tδ)`` by the
     parabola through ``φ(0)``, its exact slope ``φ'(0) = 2gᵀδ`` (``g`` the linearisation's
     gradient, which the Gauss–Newton model has right even where its curvature is wrong) and
     the last tried ``φ(t)``, tries its minimiser (at most ``max_step_scale``) and refits, at
     most ``max_extensions`` times while the cost keeps decreasing. On a quadratic whose
     curvature the model overestimates it lands on the minimum along the step in one try,
-    where doubling stops at the last power of two below it.
+    where doubling stops at the last power of two below it. ``"auto"`` (default):
+    :func:`levenberg_marquardt` takes ``"parabola"`` on a problem with a compressed pair term
+    (:class:`~gtpslam_env.solver.factors.PairTerm`: the joint solves of a game with close-range
+    terms, whose pair terms' neglected second-order part, negative across each pair's
+    separation, makes the model overestimate the curvature along the step, see
+    ``docs/speed.md``) and ``"double"`` on every other (the default world never builds a
+    ``PairTerm``, so its iterations are unchanged); :func:`lm_step` called directly takes
+    ``"double"`` for ``"auto"``.
     """
 
     max_iterations: int = 100
@@ -66,7 +73,7 @@ class LMOptions:
     extend_steps: bool = False
     extend_ratio: float = 1.25
     max_step_scale: float = 64.0
-    extend_rule: str = "double"
+    extend_rule: str = "auto"
     max_extensions: int = 3
 
     def __post_init__(self) -> None:
@@ -293,6 +300,12 @@ def linearize(problem: LeastSquaresProblem, values: gtsam.Values, arrays: Arrays
         problem.unprime()
 
 
+def extend_rule_for(problem: LeastSquaresProblem) -> str:
+    """What ``extend_rule="auto"`` resolves to on ``problem``: ``"parabola"`` if it has a
+    :class:`~gtpslam_env.solver.factors.PairTerm`, else ``"double"``."""
+    return "parabola" if any(isinstance(term, PairTerm) for term in problem.terms) else "double"
+
+
 def levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None = None) -> LMResult:
     """Minimise ``problem.cost`` from ``problem.base`` with the Python-driven LM loop.
 
@@ -305,6 +318,8 @@ def levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None 
     if values.size() == 0:
         return LMResult(values, arrays, cost, initial_cost, 0, True)
     ordering = problem.ordering if problem.ordering is not None else problem.graph.orderingCOLAMD()
+    if opts.extend_rule == "auto":
+        opts = replace(opts, extend_rule=extend_rule_for(problem))
     state = LMState(values, arrays, cost)
     iterations = 0
     while iterations < opts.max_iterations and not (state.converged or state.gave_up):
