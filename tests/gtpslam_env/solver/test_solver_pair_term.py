@@ -153,3 +153,26 @@ def test_the_separate_terms_stay_where_compression_does_not_pay():
         ProximityTerm,
         ContactTerm,
     ]
+
+
+def test_auto_extension_takes_the_line_search_where_a_pair_term_is():
+    rng = np.random.default_rng(7)
+    game = crowded_game(7)
+    states, controls = close_arrays(game, rng)
+    compressed = build_problem(game, None, states, controls)
+    assert lm.extend_rule_for(compressed) == "parabola"
+    assert lm.extend_rule_for(build_problem(game, None, states, controls, compress_pairs=False)) == "double"
+    assert lm.extend_rule_for(build_problem(game, 1, states, controls)) == "double"  # a best response
+    paper = small_game()
+    s, u, _ = random_arrays(paper, rng)
+    assert lm.extend_rule_for(build_problem(paper, None, s, u)) == "double"
+    # the line search and doubling stop at the same minimiser, to the LM's tolerance: both within
+    # 1 mm of it (its flattest direction is where a relative cost tolerance of 1e-8 stops them)
+    tight = lm.LMOptions(relative_tol=1e-15, absolute_tol=0.0, step_tol=1e-12, max_iterations=500)
+    minimum = lm.levenberg_marquardt(compressed, tight)
+    assert minimum.converged
+    for rule in ("double", "auto"):
+        result = lm.levenberg_marquardt(compressed, lm.LMOptions(extend_steps=True, extend_rule=rule))
+        assert result.converged
+        assert result.cost == pytest.approx(minimum.cost, rel=1e-8)
+        np.testing.assert_allclose(result.arrays[0], minimum.arrays[0], rtol=0, atol=1e-3)
