@@ -16,14 +16,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import gtsam
 import numpy as np
 
-from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem
+from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem, PairTerm
 from gtpslam_env.solver.variables import Layout
+
+EXTEND_RULES = ("auto", "double", "parabola")  # LMOptions.extend_rule
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,22 @@ class LMOptions:
     road do, and undamped steps then shrink geometrically instead of converging), try the
     step scaled by 2, 4, … (at most ``max_step_scale``) while the cost keeps decreasing, and
     keep the best. Each try costs one objective evaluation, no linearisation.
+
+    ``extend_rule`` picks the scales tried: ``"double"`` the sequence above;
+    ``"parabola"`` a line search along the step that fits ``φ(t) = cost(x ⊕ tδ)`` by the
+    parabola through ``φ(0)``, its exact slope ``φ'(0) = 2gᵀδ`` (``g`` the linearisation's
+    gradient, which the Gauss–Newton model has right even where its curvature is wrong) and
+    the last tried ``φ(t)``, tries its minimiser (at most ``max_step_scale``) and refits, at
+    most ``max_extensions`` times while the cost keeps decreasing. On a quadratic whose
+    curvature the model overestimates it lands on the minimum along the step in one try,
+    where doubling stops at the last power of two below it. ``"auto"`` (default):
+    :func:`levenberg_marquardt` takes ``"parabola"`` on a problem with a compressed pair term
+    (:class:`~gtpslam_env.solver.factors.PairTerm`: the joint solves of a game with close-range
+    terms, whose pair terms' neglected second-order part, negative across each pair's
+    separation, makes the model overestimate the curvature along the step, see
+    ``docs/speed.md``) and ``"double"`` on every other (the default world never builds a
+    ``PairTerm``, so its iterations are unchanged); :func:`lm_step` called directly takes
+    ``"double"`` for ``"auto"``.
     """
 
     max_iterations: int = 100
@@ -55,6 +73,14 @@ class LMOptions:
     extend_steps: bool = False
     extend_ratio: float = 1.25
     max_step_scale: float = 64.0
+    extend_rule: str = "auto"
+    max_extensions: int = 3
+
+    def __post_init__(self) -> None:
+        if self.extend_rule not in EXTEND_RULES:
+            raise ValueError(f"LMOptions.extend_rule must be one of {EXTEND_RULES}, got {self.extend_rule!r}")
+        if self.max_extensions < 1:
+            raise ValueError(f"LMOptions.max_extensions must be >= 1, got {self.max_extensions!r}")
 
 
 @dataclass(frozen=True)
@@ -192,9 +218,15 @@ def try_step(
             state.exponent += 1
         step = _max_abs(delta)
         if opts.extend_steps and rho > opts.extend_ratio:
-            candidate, cand_arrays, cand_cost, scale = _extend(
-                state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
-            )
+            if opts.extend_rule == "parabola":
+                slope = 2.0 * float(gradient @ delta.vector())  # dφ/dt at t = 0 of φ(t) = cost(x ⊕ tδ)
+                candidate, cand_arrays, cand_cost, scale = _line_search(
+                    state.values, state.cost, slope, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts
+                )
+            else:
+                candidate, cand_arrays, cand_cost, scale = _extend(
+                    state.values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts.max_step_scale
+                )
             step *= scale
             actual = state.cost - cand_cost
         state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
@@ -232,6 +264,33 @@ def _extend(values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, m
     return best
 
 
+def parabola_minimiser(cost0: float, slope: float, t: float, cost_t: float) -> float:
+    """The minimiser of the parabola through ``(0, cost0)`` with slope ``slope`` (< 0) there and through
+    ``(t, cost_t)``; ``inf`` if that parabola opens downwards or is a line (no minimum)."""
+    curvature = (cost_t - cost0 - slope * t) / (t * t)
+    return -slope / (2.0 * curvature) if curvature > 0.0 else math.inf
+
+
+def _line_search(values, cost0, slope, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts):
+    """``extend_rule="parabola"``: the best of ``values`` retracted by ``t·delta``, ``t`` = 1
+    (``candidate``, at ``cand_cost``) and the minimisers of the parabolas fitted to ``cost0``, the
+    ``slope`` there and the last accepted ``t`` (at most ``opts.max_step_scale``, at most
+    ``opts.max_extensions`` tries, stopping at the first that does not decrease the cost or is no
+    longer than the best by 5 %); returns it and its ``t``."""
+    best = (candidate, cand_arrays, cand_cost, 1.0)
+    for _ in range(opts.max_extensions):
+        scale = min(parabola_minimiser(cost0, slope, best[3], best[2]), opts.max_step_scale)
+        if not scale > 1.05 * best[3]:
+            break
+        trial = values.retract(delta.scale(scale))
+        trial_arrays = arrays_of(trial)
+        trial_cost = cost(*trial_arrays)
+        if not (math.isfinite(trial_cost) and trial_cost < best[2]):
+            break
+        best = (trial, trial_arrays, trial_cost, scale)
+    return best
+
+
 def linearize(problem: LeastSquaresProblem, values: gtsam.Values, arrays: Arrays) -> gtsam.GaussianFactorGraph:
     """``problem.graph`` linearised at ``values`` (whose full arrays are ``arrays``), its custom terms primed."""
     problem.prime(*arrays)
@@ -239,6 +298,12 @@ def linearize(problem: LeastSquaresProblem, values: gtsam.Values, arrays: Arrays
         return problem.graph.linearize(values)
     finally:
         problem.unprime()
+
+
+def extend_rule_for(problem: LeastSquaresProblem) -> str:
+    """What ``extend_rule="auto"`` resolves to on ``problem``: ``"parabola"`` if it has a
+    :class:`~gtpslam_env.solver.factors.PairTerm`, else ``"double"``."""
+    return "parabola" if any(isinstance(term, PairTerm) for term in problem.terms) else "double"
 
 
 def levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None = None) -> LMResult:
@@ -253,6 +318,8 @@ def levenberg_marquardt(problem: LeastSquaresProblem, options: LMOptions | None 
     if values.size() == 0:
         return LMResult(values, arrays, cost, initial_cost, 0, True)
     ordering = problem.ordering if problem.ordering is not None else problem.graph.orderingCOLAMD()
+    if opts.extend_rule == "auto":
+        opts = replace(opts, extend_rule=extend_rule_for(problem))
     state = LMState(values, arrays, cost)
     iterations = 0
     while iterations < opts.max_iterations and not (state.converged or state.gave_up):
