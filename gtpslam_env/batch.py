@@ -31,7 +31,7 @@ from gymnasium.utils import seeding
 
 from gtpslam_env import dynamics, sensors
 from gtpslam_env.angles import wrap_angle
-from gtpslam_env.config import horizon, vehicle_speeds
+from gtpslam_env.config import horizon, require_constant_speed, vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import stage_costs_at, stage_proximity
 from gtpslam_env.noise import SensorNoise
@@ -212,6 +212,7 @@ class WorldBatch:
     def __init__(self, config: Mapping[str, Any], num_worlds: int, opponents: Any, *, record_episodes: bool = False):
         self.config = config
         self.num_worlds = b = int(num_worlds)
+        require_constant_speed(config, "the batched worlds (gtpslam_env.batch, envs/vector.py)")
         self.n_vehicles = n = len(config["start_lanes"])
         self.n_landmarks = n_lm = int(config["landmarks_count"])
         self.horizon = k_max = horizon(config)

@@ -89,6 +89,13 @@ def default_config() -> dict[str, Any]:
         "sigma_contact": 0.01,  # σ_c of the contact barrier (the suite's, gtpslam_env.scenarios.CONTACT)
         "road_margin": None,  # [m] the road term keeps each centre this far inside the edges; None: off
         "sigma_road": 0.1,  # [m]
+        # the drivers' longitudinal control (gtpslam_env.dynamics.LONGITUDINAL): "constant" (each at its own
+        # constant speed, the paper's) or "acceleration" (the speed channel: each control is (ω_k, v_k), the
+        # game charges (v_k − v_pref)/σ_speed and ((v_k − v_{k−1})/dt)/σ_accel; so far the Nash solve only,
+        # the world, the drivers and the estimators refuse it: docs/environments/scenarios.md)
+        "longitudinal": "constant",
+        "sigma_speed": 1.0,  # [m/s] of the speed tracking (the speed channel)
+        "sigma_accel": 1.0,  # [m/s²] of the acceleration (the speed channel)
         # --- the front ends ------------------------------------------------------
         "opponent": "feedback",  # policy of the non-ego vehicles (Gymnasium); see gtpslam_env.opponents
         "opponent_options": {},
@@ -275,6 +282,9 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "sigma_contact": _number(0.0, strict_lo=True),
     "road_margin": _optional(_number(0.0)),
     "sigma_road": _number(0.0, strict_lo=True),
+    "longitudinal": _choice("constant", "acceleration"),
+    "sigma_speed": _number(0.0, strict_lo=True),
+    "sigma_accel": _number(0.0, strict_lo=True),
     "opponent": _string_or_none,
     "opponent_options": _mapping,
     "estimator": _string_or_none,
@@ -448,6 +458,22 @@ def _check_consistency(config: dict[str, Any]) -> None:
         raise ConfigError(
             "config['ego_observation'] = 'estimate' needs an online estimator: set config['online_estimator'] "
             "to one of estimators.names(kind='online'), or use ego_observation 'true'"
+        )
+
+
+SUPPORTED_LONGITUDINAL = ("constant",)  # what the world, the drivers and the estimators model so far
+
+
+def require_constant_speed(config: Mapping[str, Any], what: str) -> None:
+    """Refuse a config whose drivers have the speed channel (``longitudinal = "acceleration"``) in
+    ``what``, a part of the package that does not model it yet: a :class:`ConfigError` naming the option
+    and what is supported, instead of a silently wrong answer."""
+    value = config.get("longitudinal", "constant")
+    if value not in SUPPORTED_LONGITUDINAL:
+        raise ConfigError(
+            f"config['longitudinal'] = {value!r} is not supported by {what} yet: expected one of "
+            f"{', '.join(map(repr, SUPPORTED_LONGITUDINAL))} (the speed channel reaches the game and its Nash "
+            "solve only: gtpslam_env.scenario.make_scenario(config).true_game with gtpslam_env.solver)"
         )
 
 

@@ -1,4 +1,4 @@
-"""Constant-speed Dubins dynamics f: the single source of the motion model.
+"""The motion model f: the single source of the kinematics (constant-speed Dubins, and its speed channel).
 
 The step is the forward-Euler Dubins step, written on SE(2) as
 ``x_{k+1} = x_k ∘ (v·dt, 0, ω·dt)``::
@@ -11,6 +11,15 @@ The simulator, the Nash agents and every estimator call these functions; nothing
 else in the package writes the motion model again. ``speed`` [m/s] is a scalar or an array
 that broadcasts against the leading axes of ``states`` (each vehicle's own constant speed:
 ``(N,)`` for states ``(N, 3)``, ``(N, 1)`` for states ``(N, K, 3)``).
+
+The speed channel (``longitudinal="acceleration"``, :data:`LONGITUDINAL`): each driver's control
+over step ``k`` is the pair ``u_k = (ω_k, v_k)`` (yaw rate, speed over the step) and the motion is the
+same step with ``v`` the control's speed, ``x_{k+1} = x_k ∘ (v_k·dt, 0, ω_k·dt)``: :func:`step` with
+``speed`` the array of ``v_k`` (it broadcasts). With the acceleration ``(v_k − v_{k−1})/dt`` charged
+in the game (:func:`gtpslam_env.game.acceleration_residual`), that is the kinematic unicycle
+``(x, y, θ, v)`` with an acceleration input, reparametrised so the states stay ``Pose2``.
+:func:`split_controls` turns controls of either kind into yaw rates and speeds,
+:func:`speed_jacobian` is ``∂f/∂v`` and :func:`rollout_controls` rolls either kind out.
 
 :func:`advance_loop` is the simulator's step of one world (:func:`gtpslam_env.batch.advance`: this
 step plus process noise) written as a loop, and :data:`ADVANCE_KERNEL` it compiled by
@@ -27,7 +36,34 @@ from gtpslam_env import jit
 from gtpslam_env.angles import wrap_angle
 
 STATE_DIM = 3
-CONTROL_DIM = 1
+CONTROL_DIM = 1  # a constant-speed driver's control: its yaw rate
+# the longitudinal models: "constant" (each driver at its own constant speed, the paper's; controls
+# (..., K) of yaw rates) and "acceleration" (the speed channel; controls (..., K, 2) of (ω_k, v_k))
+LONGITUDINAL = ("constant", "acceleration")
+CONTROL_DIMS = {"constant": 1, "acceleration": 2}
+
+
+def split_controls(
+    controls: np.ndarray, speed: float | np.ndarray, longitudinal: str = "constant"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw rates ``(..., K)`` and speeds over each step ``(..., K)`` of controls of ``longitudinal``.
+
+    ``"constant"``: ``controls`` ``(..., K)`` are yaw rates and every step's speed is ``speed``
+    (broadcast against the leading axes, as :func:`step` takes it); ``"acceleration"``: ``controls``
+    ``(..., K, 2)`` carry ``(ω_k, v_k)`` and ``speed`` is not used.
+    """
+    controls = np.asarray(controls, dtype=float)
+    if longitudinal == "constant":
+        speeds = np.asarray(speed, dtype=float)
+        speeds = speeds[..., None] if speeds.ndim else speeds
+        return controls, np.broadcast_to(speeds, controls.shape)
+    if longitudinal == "acceleration":
+        if controls.shape[-1:] != (2,):
+            raise ValueError(
+                f"controls of the speed channel must end in (ω, v) pairs (..., K, 2), got {controls.shape}"
+            )
+        return controls[..., 0], controls[..., 1]
+    raise ValueError(f"longitudinal must be one of {LONGITUDINAL}, got {longitudinal!r}")
 
 
 def step(states: np.ndarray, controls: np.ndarray, speed: float | np.ndarray, dt: float) -> np.ndarray:
@@ -60,6 +96,36 @@ def step_jacobians(
     b = np.zeros(shape + (3, 1))
     b[..., 2, 0] = dt
     return a, b
+
+
+def speed_jacobian(states: np.ndarray, dt: float) -> np.ndarray:
+    """``∂f/∂v`` ``(..., 3, 1)`` of :func:`step` with respect to the step's speed: ``dt·(cos θ, sin θ, 0)``."""
+    theta = np.asarray(states, dtype=float)[..., 2]
+    b = np.zeros(theta.shape + (3, 1))
+    b[..., 0, 0] = dt * np.cos(theta)
+    b[..., 1, 0] = dt * np.sin(theta)
+    return b
+
+
+def rollout_controls(
+    initial_state: np.ndarray,
+    controls: np.ndarray,
+    speed: float | np.ndarray,
+    dt: float,
+    longitudinal: str = "constant",
+) -> np.ndarray:
+    """States ``(..., K+1, 3)`` from ``initial_state`` ``(..., 3)`` under controls of ``longitudinal``
+    (:func:`split_controls`): :func:`rollout` for ``"constant"``, each step at its control's speed for
+    ``"acceleration"``."""
+    if longitudinal == "constant":
+        return rollout(initial_state, controls, speed, dt)
+    yaw, speeds = split_controls(controls, speed, longitudinal)
+    x = np.asarray(initial_state, dtype=float)
+    out = np.empty(yaw.shape + (3,))
+    out = np.concatenate([x[..., None, :], out], axis=-2)
+    for k in range(yaw.shape[-1]):
+        out[..., k + 1, :] = step(out[..., k, :], yaw[..., k], speeds[..., k], dt)
+    return out
 
 
 def rollout(initial_state: np.ndarray, controls: np.ndarray, speed: float | np.ndarray, dt: float) -> np.ndarray:

@@ -11,6 +11,8 @@ initial prior  (x_0 − x̄_0) / σ_0 (θ wrapped)    x_0 of a player whose σ_0
 lane tracking  (d − d_target) / σ_lane          x_0 … x_K (d = p_y; on a curved road n·(p − o))
 heading        wrap(θ − ψ) / σ_heading          x_0 … x_K (ψ = 0; on a curved road the frame's)
 control effort (u − u_ref) / σ_control          u_0 … u_{K-1} (u_ref = 0; on a curved road v/R)
+speed          (v_k − v_pref) / σ_speed         u_0 … u_{K-1} (the speed channel only)
+acceleration   ((v_k − v_{k−1})/dt) / σ_accel   u_0 … u_{K-1} (the speed channel; v_{−1} known)
 dynamics       (f(x_k, u_k) − x_{k+1}) / σ_dyn  k = 0 … K−1 (θ wrapped)
 interaction    (1 / ‖p_i − p_j‖) / σ_b          each pair, x_0 … x_K (symmetric)
 proximity      max(0, 1 − e_ij) / σ_p           each pair, x_0 … x_K (symmetric; off by default)
@@ -53,6 +55,16 @@ because 1/d costs ``(1/(d·σ_b))²`` = 44 at 3 m, no more than a lane offset of
 - road: ``y_lo``/``y_hi`` ``(N, K+1)`` are the lateral limits of each driver's centre at each
   step (the road's edges at its nominal position ``x_0 + v·k·dt``, inset by half a car;
   an on-ramp's lane ends there), so a driver keeps its car on the road.
+
+The speed channel (``Game.longitudinal = "acceleration"``; the paper's game and every default
+scenario have ``"constant"``): each driver's control over step ``k`` is ``u_k = (ω_k, v_k)``, yaw
+rate and speed over the step (controls ``(N, K, 2)``), the dynamics step drives ``v_k``
+(:mod:`gtpslam_env.dynamics`), the effort term charges ``ω_k`` as before and two unary terms are
+added: speed tracking ``(v_k − v_pref)/σ_speed`` with ``v_pref = Game.speed`` the driver's preferred
+(the constant game's) speed, and acceleration ``((v_k − v_{k−1})/dt)/σ_accel`` with ``v_{−1} =
+Game.initial_speed`` the speed the driver has now (part of its initial condition, known to it). Both
+are unary (each driver's own), so the game stays a potential game. The odometry returns measure the
+yaw rate ``ω_k``.
 
 Curved roads (the ``ring``): the lane, heading, effort, road and proximity terms are charged in
 each driver's *road frame* at each step (``road_frames``: a pose ``(o, ψ)`` on the road where the
@@ -120,6 +132,12 @@ class Game:
     # lane-keeping yaw rate u_ref of each control; None: the straight road along +x (the paper's terms)
     road_frames: np.ndarray | None = None  # (N, K+1, 3)
     control_ref: np.ndarray | None = None  # (N, K) [rad/s]
+    # the speed channel (module docstring): "constant" (the paper's: controls (N, K) of yaw rates at the
+    # constant speeds ``speed``) or "acceleration" (controls (N, K, 2) of (ω_k, v_k), ``speed`` preferred)
+    longitudinal: str = "constant"
+    sigma_speed: float = 1.0  # [m/s] σ of the speed tracking v_k − v_pref
+    sigma_accel: float = 1.0  # [m/s²] σ of the acceleration (v_k − v_{k−1})/dt
+    initial_speed: np.ndarray | None = None  # (N,) [m/s] v_{−1}, each driver's speed now; None: ``speed``
 
     def __post_init__(self) -> None:
         shape = np.shape(self.lane_targets)
@@ -145,6 +163,23 @@ class Game:
         if speed.shape != (n,) or not np.all(np.isfinite(speed)) or np.any(speed <= 0.0):
             raise ValueError(f"speed must be a positive number or one per player {(n,)}, got {self.speed!r}")
         object.__setattr__(self, "speed", speed)
+        if self.longitudinal not in dynamics.LONGITUDINAL:
+            raise ValueError(f"longitudinal must be one of {dynamics.LONGITUDINAL}, got {self.longitudinal!r}")
+        if self.longitudinal == "acceleration":
+            for name in ("sigma_speed", "sigma_accel"):
+                value = getattr(self, name)
+                if not (np.isfinite(value) and value > 0.0):
+                    raise ValueError(f"{name} must be a positive number, got {value!r}")
+            v0 = speed.copy() if self.initial_speed is None else np.asarray(self.initial_speed, dtype=float)
+            if v0.ndim == 0:
+                v0 = np.full(n, float(v0))
+            if v0.shape != (n,) or not np.all(np.isfinite(v0)):
+                raise ValueError(f"initial_speed must be a number or one per player {(n,)}, got {self.initial_speed!r}")
+            object.__setattr__(self, "initial_speed", v0)
+        elif self.initial_speed is not None:
+            raise ValueError(
+                "initial_speed belongs to the speed channel: give it only with longitudinal='acceleration'"
+            )
 
     @property
     def n_players(self) -> int:
@@ -153,6 +188,25 @@ class Game:
     @property
     def horizon(self) -> int:
         return int(self.lane_targets.shape[1] - 1)
+
+    @property
+    def speed_channel(self) -> bool:
+        """Whether the drivers control their speed (``longitudinal == "acceleration"``)."""
+        return self.longitudinal == "acceleration"
+
+    @property
+    def control_dim(self) -> int:
+        """The dimension of one driver's control ``u_k`` (1: yaw rate; 2: yaw rate and speed)."""
+        return dynamics.CONTROL_DIMS[self.longitudinal]
+
+    def controls_shape(self) -> tuple[int, ...]:
+        """The shape of every driver's controls: ``(N, K)``, or ``(N, K, 2)`` with the speed channel."""
+        n, k = self.n_players, self.horizon
+        return (n, k) if not self.speed_channel else (n, k, 2)
+
+    def yaw_rates(self, controls: np.ndarray) -> np.ndarray:
+        """The yaw rates ``(..., K)`` of controls of this game's shape."""
+        return dynamics.split_controls(controls, self.speed, self.longitudinal)[0]
 
     @property
     def proximity(self) -> bool:
@@ -214,6 +268,7 @@ class Game:
             road_high=None if self.road_high is None else self.road_high[idx],
             road_frames=None if self.road_frames is None else self.road_frames[idx],
             control_ref=None if self.control_ref is None else self.control_ref[idx],
+            initial_speed=None if self.initial_speed is None else self.initial_speed[idx],
         )
 
 
@@ -298,8 +353,26 @@ def odometry_residual(controls: np.ndarray, values: np.ndarray, std: np.ndarray)
     return ((np.asarray(controls, dtype=float) - values) / std)[..., None]
 
 
+def speed_residual(speeds: np.ndarray, preferred: float | np.ndarray, sigma: float) -> np.ndarray:
+    """Speed tracking ``(v_k − v_pref)/σ_speed`` ``(..., 1)`` of the speeds over the steps ``(...)``."""
+    return ((np.asarray(speeds, dtype=float) - preferred) / sigma)[..., None]
+
+
+def acceleration_residual(speeds: np.ndarray, initial_speed: float | np.ndarray, dt: float, sigma: float) -> np.ndarray:
+    """Acceleration ``((v_k − v_{k−1})/dt)/σ_accel`` ``(..., K, 1)`` of speeds ``(..., K)`` over the steps,
+    ``v_{−1} = initial_speed`` (broadcast against the leading axes)."""
+    v = np.asarray(speeds, dtype=float)
+    v0 = np.broadcast_to(np.asarray(initial_speed, dtype=float), v.shape[:-1])[..., None]
+    return (np.diff(np.concatenate([v0, v], axis=-1), axis=-1) / (dt * sigma))[..., None]
+
+
 def dynamics_residual(
-    states: np.ndarray, controls: np.ndarray, next_states: np.ndarray, speed: float, dt: float, sigma: np.ndarray
+    states: np.ndarray,
+    controls: np.ndarray,
+    next_states: np.ndarray,
+    speed: float | np.ndarray,
+    dt: float,
+    sigma: np.ndarray,
 ) -> np.ndarray:
     r = dynamics.step(states, controls, speed, dt) - next_states
     r[..., 2] = wrap_angle(r[..., 2])
@@ -314,6 +387,16 @@ def dynamics_residual_jacobians(
     inv = (1.0 / np.asarray(sigma))[:, None]
     c = np.broadcast_to(-np.eye(3) * inv, a.shape)
     return a * inv, b * inv, c
+
+
+def speed_dynamics_residual_jacobians(
+    states: np.ndarray, yaw_rates: np.ndarray, speeds: np.ndarray, dt: float, sigma: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`dynamics_residual_jacobians` of the speed channel, ``u_k = (ω_k, v_k)``: ∂r/∂x_k ``(..., 3, 3)``,
+    ∂r/∂u_k ``(..., 3, 2)`` (columns ω, v), ∂r/∂x_{k+1} ``(..., 3, 3)``."""
+    a, b, c = dynamics_residual_jacobians(states, yaw_rates, speeds, dt, sigma)
+    inv = (1.0 / np.asarray(sigma))[:, None]
+    return a, np.concatenate([b, dynamics.speed_jacobian(states, dt) * inv], axis=-1), c
 
 
 def interaction_residual(states_i: np.ndarray, states_j: np.ndarray, sigma: float) -> np.ndarray:
@@ -512,8 +595,15 @@ def _unary_residuals(i: int, states: np.ndarray, controls: np.ndarray, game: Gam
     ref = None if game.control_ref is None else game.control_ref[i]
     parts.append(lane_residual(x, game.lane_targets[i], game.sigma_lane[i], frames))
     parts.append(heading_residual(x, game.sigma_heading[i], frames))
-    parts.append(control_residual(u, game.sigma_control[i], ref))
-    parts.append(dynamics_residual(x[:-1], u, x[1:], game.speed[i], game.dt, game.sigma_dynamics))
+    if game.speed_channel:
+        yaw, v = u[..., 0], u[..., 1]
+        parts.append(control_residual(yaw, game.sigma_control[i], ref))
+        parts.append(speed_residual(v, game.speed[i], game.sigma_speed))
+        parts.append(acceleration_residual(v, game.initial_speed[i], game.dt, game.sigma_accel))
+        parts.append(dynamics_residual(x[:-1], yaw, x[1:], v, game.dt, game.sigma_dynamics))
+    else:
+        parts.append(control_residual(u, game.sigma_control[i], ref))
+        parts.append(dynamics_residual(x[:-1], u, x[1:], game.speed[i], game.dt, game.sigma_dynamics))
     if game.road:
         parts.append(road_residual(x, game.road_low[i], game.road_high[i], game.sigma_road, frames))
     return parts
@@ -571,7 +661,8 @@ def _odometry_residuals(i: int, controls: np.ndarray, measurements: Measurements
     if not np.any(mask):
         return []
     r = od.select(mask)
-    return [odometry_residual(controls[i, r.step], r.values, r.std)]
+    u = controls[i, r.step]
+    return [odometry_residual(u if u.ndim == 1 else u[..., 0], r.values, r.std)]
 
 
 def _flat(parts: list[np.ndarray]) -> np.ndarray:
@@ -655,7 +746,8 @@ def _measurement_residuals(
             parts.append(landmark_residual(states[r.observer, r.step], landmarks[r.landmark], r.values, r.std))
     od = measurements.odometry.select(owns(measurements.odometry.observer))
     if len(od):
-        parts.append(odometry_residual(controls[od.observer, od.step], od.values, od.std))
+        u = controls[od.observer, od.step]
+        parts.append(odometry_residual(u if u.ndim == 1 else u[..., 0], od.values, od.std))
     rel = measurements.relative_returns.select(relative)
     if len(rel):
         parts.append(

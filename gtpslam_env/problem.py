@@ -102,6 +102,15 @@ class Problem:
     nominal_starts: np.ndarray | None = None  # (N, 3) the scenario's unperturbed starts; None: not told
     feedback_law: dict | None = None  # the feedback drivers' clip and re-linearisation (FEEDBACK_LAW_KEYS)
 
+    def __post_init__(self) -> None:
+        if self.game.speed_channel:
+            from gtpslam_env.config import ConfigError
+
+            raise ConfigError(
+                f"a Problem whose game has longitudinal={self.game.longitudinal!r} (the speed channel): the "
+                "estimators do not model it yet; expected longitudinal='constant'"
+            )
+
     @property
     def n_players(self) -> int:
         return self.game.n_players

@@ -235,13 +235,22 @@ def nominal_initial_states(config: Mapping[str, Any]) -> np.ndarray:
 def traffic_terms(
     config: Mapping[str, Any], road: Road, nominal: np.ndarray, speeds: np.ndarray, horizon: int
 ) -> dict[str, Any]:
-    """The game's proximity, contact and road fields of a config (:mod:`gtpslam_env.game`; empty when off).
+    """The game's speed-channel, proximity, contact and road fields of a config (:mod:`gtpslam_env.game`;
+    empty when off).
 
     The road limits of driver ``i`` at step ``k`` are the road's edges at its nominal position
     ``s̄_0 + v_i·k·dt``, inset by ``road_margin``: time-indexed like its lane targets (lateral
     offsets, read in the road frames on a curved road).
     """
     out: dict[str, Any] = {}
+    if config.get("longitudinal", "constant") != "constant":
+        # the speed channel: each driver prefers its configured speed and drives at it now (v_{−1})
+        out.update(
+            longitudinal=str(config["longitudinal"]),
+            sigma_speed=float(config["sigma_speed"]),
+            sigma_accel=float(config["sigma_accel"]),
+            initial_speed=speeds.astype(float),
+        )
     if config.get("proximity") is not None:
         a, b = config["proximity"]
         out.update(

@@ -60,7 +60,7 @@ from gtpslam_env.batch import (
     rectangles_overlap,
     vehicle_returns,
 )
-from gtpslam_env.config import vehicle_speeds
+from gtpslam_env.config import require_constant_speed, vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game, stage_costs_at, stage_frames, stage_proximity, stage_road
 from gtpslam_env.log import EpisodeLog
@@ -155,6 +155,7 @@ class Simulation:
     """
 
     def __init__(self, config: Mapping[str, Any]) -> None:
+        require_constant_speed(config, "the simulator (gtpslam_env.simulation)")
         self.config = config
         self.n_vehicles = len(config["start_lanes"])
         self.agent_names = agent_names(self.n_vehicles)

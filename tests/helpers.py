@@ -570,3 +570,58 @@ def interrupted_policy(scenario, agent_index):
 
 
 NOT_CALLABLE = 42
+
+
+# --- the speed channel (longitudinal="acceleration")
+
+
+def speed_game(seed: int = 0, **kwargs) -> Game:
+    """:func:`tests.helpers.small_game` with the speed channel, each driver at another current speed."""
+    game = small_game(seed=seed)
+    return replace(
+        game,
+        longitudinal="acceleration",
+        sigma_speed=0.8,
+        sigma_accel=1.5,
+        initial_speed=np.array([29.0, 31.0, 30.5]),
+        **kwargs,
+    )
+
+
+def speed_controls(game: Game, rng: np.random.Generator) -> np.ndarray:
+    """Random speed-channel controls ``(N, K, 2)``: yaw rates of σ 0.3 rad/s, speeds about 30 m/s."""
+    yaw = rng.normal(size=(game.n_players, game.horizon)) * 0.3
+    return np.stack([yaw, 30.0 + rng.normal(size=yaw.shape)], axis=-1)
+
+
+FOLLOW_HORIZON = 30
+
+
+def follow_game(longitudinal: str = "acceleration") -> Game:
+    """Two drivers in one lane they cannot leave (a hard road term), the one behind 5 m/s faster and 20 m
+    back, with the suite's proximity and contact terms: at constant speed it runs into the one ahead
+    within the 6 s horizon; with the speed channel it can brake."""
+    k = FOLLOW_HORIZON
+    extra = {"longitudinal": longitudinal} if longitudinal != "constant" else {}
+    return Game(
+        speed=np.array([30.0, 25.0]),
+        dt=0.2,
+        lane_targets=np.zeros((2, k + 1)),
+        sigma_lane=np.ones(2),
+        sigma_heading=np.full(2, 0.1),
+        sigma_control=np.full(2, 0.03),
+        sigma_dynamics=np.array([3e-4, 3e-4, 3e-5]),
+        sigma_interaction=0.05,
+        initial_states=np.array([[0.0, -0.2, 0.0], [20.0, 0.2, 0.0]]),
+        initial_std=np.zeros((2, 3)),
+        proximity_length=10.0,
+        proximity_width=4.0,
+        sigma_proximity=0.05,
+        contact_length=7.425,
+        contact_width=3.182,
+        sigma_contact=0.01,
+        road_low=np.full((2, k + 1), -0.5),
+        road_high=np.full((2, k + 1), 0.5),
+        sigma_road=0.01,
+        **extra,
+    )

@@ -110,6 +110,14 @@ def add_control_effort(
 ) -> None:
     """Control effort ``(u − u_ref)/σ_control`` on player ``i``'s controls ``u_k``, ``k`` in ``steps``
     (default: all); ``u_ref = 0`` on the straight road, the lane-keeping yaw rate on a curved one."""
+    if game.speed_channel:
+        # u_k = (ω_k, v_k): the effort on ω_k and the speed tracking (v_k − v_pref)/σ_speed in one prior
+        model = gtsam.noiseModel.Diagonal.Sigmas(np.array([game.sigma_control[i], game.sigma_speed], dtype=float))
+        v_pref = float(game.speed[i])
+        for k in range(game.horizon) if steps is None else steps:
+            ref = np.array([0.0 if not game.curved else game.control_ref[i, k], v_pref], dtype=float)
+            graph.add(gtsam.PriorFactorVector(control_key(i, k), ref, model))
+        return
     model = _isotropic(game.sigma_control[i])
     zero = np.zeros(1)
     curved = game.curved
@@ -273,14 +281,51 @@ class DynamicsTerm(CustomTerm):
             xk = self.x0
         u = values.atVector(control_key(i, k))
         xk1 = pose_array(values.atPose2(state_key(i, k + 1)))
-        return xk[None], u[:1], xk1[None]
+        return xk[None], u[None] if self.game.speed_channel else u[:1], xk1[None]
 
     def _compute(self, xk, u, xk1):
         g = self.game
-        v = g.speed[self.i]
-        r = game_terms.dynamics_residual(xk, u, xk1, v, g.dt, g.sigma_dynamics)
-        a, b, c = game_terms.dynamics_residual_jacobians(xk, u, v, g.dt, g.sigma_dynamics)
+        if g.speed_channel:  # u (M, 2): (ω_k, v_k)
+            yaw, v = u[:, 0], u[:, 1]
+            r = game_terms.dynamics_residual(xk, yaw, xk1, v, g.dt, g.sigma_dynamics)
+            a, b, c = game_terms.speed_dynamics_residual_jacobians(xk, yaw, v, g.dt, g.sigma_dynamics)
+        else:
+            v = g.speed[self.i]
+            r = game_terms.dynamics_residual(xk, u, xk1, v, g.dt, g.sigma_dynamics)
+            a, b, c = game_terms.dynamics_residual_jacobians(xk, u, v, g.dt, g.sigma_dynamics)
         return r, {0: to_pose_tangent(a, xk[..., 2]), 1: b, 2: to_pose_tangent(c, xk1[..., 2])}
+
+
+class AccelerationTerm(CustomTerm):
+    """The speed channel's acceleration ``((v_k − v_{k−1})/dt)/σ_accel`` of player ``i``: a factor on
+    ``(u_{k−1}, u_k)`` for ``k ≥ 1`` and on ``u_0`` alone (``v_{−1}`` the game's ``initial_speed``)."""
+
+    def __init__(self, i: int, game: Game) -> None:
+        super().__init__()
+        self.i, self.game = i, game
+        self._add([control_key(i, 0)], (1,), 0, 1)
+        for k in range(1, game.horizon):
+            # unprimed, its own evaluation is of (v_{k−1}, v_k), whose second row is this factor's
+            self._add([control_key(i, k - 1), control_key(i, k)], (0, 1), k, 1, local_row=1)
+
+    def _arrays_inputs(self, states, controls, landmarks):
+        return (np.asarray(controls[self.i], dtype=float)[:, 1],)
+
+    def _values_inputs(self, k, values):
+        v = values.atVector(control_key(self.i, k))[1:]
+        if k == 0:
+            return (v,)
+        return (np.concatenate([values.atVector(control_key(self.i, k - 1))[1:], v]),)
+
+    def _compute(self, v):
+        g = self.game
+        r = game_terms.acceleration_residual(v, g.initial_speed[self.i], g.dt, g.sigma_accel)  # (M, 1)
+        scale = 1.0 / (g.dt * g.sigma_accel)
+        current = np.zeros((len(v), 1, 2))
+        current[:, 0, 1] = scale
+        previous = np.zeros((len(v), 1, 2))
+        previous[:, 0, 1] = -scale
+        return r, {0: previous, 1: current}
 
 
 class InteractionTerm(CustomTerm):
@@ -724,6 +769,7 @@ def build_problem(
         free_initial=tuple(not game.fixed_initial(i) for i in range(n)),
         horizon=game.horizon,
         landmarks=variable_landmarks,
+        control_dim=game.control_dim,
     )
     base = (np.array(states, dtype=float), np.array(controls, dtype=float), None)
     if landmarks is not None:
@@ -741,6 +787,8 @@ def build_problem(
             add_heading(graph, i, game, steps)
             add_control_effort(graph, i, game)
             terms.append(DynamicsTerm(i, game, layout, base[0]))
+            if game.speed_channel:
+                terms.append(AccelerationTerm(i, game))
             if game.road:
                 terms.append(RoadTerm(i, game, layout))
 

@@ -101,7 +101,12 @@ class BestResponse:
 
 def dead_reckoning(game: Game) -> tuple[np.ndarray, np.ndarray]:
     """Each player's rollout of zero controls (on a curved road: its lane-keeping yaw rates
-    ``game.control_ref``) from its initial state: ``(N, K+1, 3)``, ``(N, K)``."""
+    ``game.control_ref``) from its initial state: ``(N, K+1, 3)``, ``(N, K)``. With the speed channel
+    the controls are ``(N, K, 2)``, each driver holding its current speed ``game.initial_speed``."""
+    if game.speed_channel:
+        yaw = np.array(game.control_ref, dtype=float) if game.curved else np.zeros((game.n_players, game.horizon))
+        controls = np.stack([yaw, np.broadcast_to(game.initial_speed[:, None], yaw.shape)], axis=-1)
+        return dynamics.rollout_controls(game.initial_states, controls, None, game.dt, game.longitudinal), controls
     if game.curved:
         controls = np.array(game.control_ref, dtype=float)
         return dynamics.rollout(game.initial_states, controls, game.speed, game.dt), controls
@@ -160,9 +165,10 @@ def initial_arrays(
     n, k = game.n_players, game.horizon
     states = np.array(states, dtype=float)
     controls = np.array(controls, dtype=float)
-    if states.shape != (n, k + 1, 3) or controls.shape != (n, k):
+    if states.shape != (n, k + 1, 3) or controls.shape != game.controls_shape():
         raise ValueError(
-            f"initial states {states.shape} / controls {controls.shape}: expected {(n, k + 1, 3)} / {(n, k)}"
+            f"initial states {states.shape} / controls {controls.shape}: expected {(n, k + 1, 3)} / "
+            f"{game.controls_shape()} (longitudinal={game.longitudinal!r})"
         )
     for i in range(n):
         if game.fixed_initial(i):

@@ -86,7 +86,9 @@ def _damping(layout: Layout, lam: float) -> gtsam.GaussianFactorGraph:
     (cached: IBR's best responses and the joint solves share them)."""
     damp = gtsam.GaussianFactorGraph()
     for i in layout.players:
-        piece = Layout(players=(i,), free_initial=layout.free_initial, horizon=layout.horizon)
+        piece = Layout(
+            players=(i,), free_initial=layout.free_initial, horizon=layout.horizon, control_dim=layout.control_dim
+        )
         damp.push_back(_unit_blocks(tuple(piece.keys_with_dims()), lam))
     rest = Layout(
         players=(),

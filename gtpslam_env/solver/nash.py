@@ -65,7 +65,8 @@ def nash_gap(
     ``(states, controls[, landmarks])``. For each player ``i`` its best response (others
     fixed) is re-solved from each of ``starts``: ``"solution"`` (the candidate itself),
     ``"perturbed"`` (the candidate's controls plus Gaussian noise of ``perturbation`` ×
-    σ_control, rolled out from its ``x_0``), ``"dead_reckoning"`` (zero controls). The
+    σ_control (with the speed channel, its speeds × σ_speed), rolled out from its ``x_0``),
+    ``"dead_reckoning"`` (zero yaw rates; with the speed channel at its current speed). The
     gap of player ``i`` is ``max(0, (L^i − min deviation cost) / L^i)``.
     """
     for s in starts:
@@ -81,12 +82,18 @@ def nash_gap(
         best[i] = costs[i]
         for start in starts:
             s0, u0 = states.copy(), controls.copy()
-            if start == "perturbed":
+            if start == "perturbed" and not game.speed_channel:
                 u0[i] = controls[i] + rng.normal(0.0, perturbation * game.sigma_control[i], k)
+            elif start == "perturbed":  # yaw rates by perturbation × σ_control, speeds by perturbation × σ_speed
+                scale = perturbation * np.array([game.sigma_control[i], game.sigma_speed])
+                u0[i] = controls[i] + rng.normal(0.0, 1.0, (k, 2)) * scale
             elif start == "dead_reckoning":
-                u0[i] = 0.0
+                if game.speed_channel:
+                    u0[i, :, 0], u0[i, :, 1] = 0.0, game.initial_speed[i]
+                else:
+                    u0[i] = 0.0
             if start != "solution":
-                s0[i] = dynamics.rollout(states[i, 0], u0[i], game.speed[i], game.dt)
+                s0[i] = dynamics.rollout_controls(states[i, 0], u0[i], game.speed[i], game.dt, game.longitudinal)
             br = best_response(i, game, s0, u0, lms, measurements, lm_options=lm_options)
             best[i] = min(best[i], br.cost)
     gaps = np.maximum(0.0, (costs - best) / np.maximum(np.abs(costs), 1e-12))

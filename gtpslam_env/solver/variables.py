@@ -77,7 +77,9 @@ class Layout:
     is not fixed); ``landmarks``: indices of the landmarks that are variables;
     ``positions``: sorted ``(player, step)`` pairs whose planar position alone is a
     variable (a Point2 written to ``states[player, step, :2]``; the heading stays a
-    constant). A player in ``players`` must not appear in ``positions``.
+    constant). A player in ``players`` must not appear in ``positions``. ``control_dim``: each
+    control's dimension (1: a yaw rate, the controls ``(N, K)``; 2: the speed channel's
+    ``(ω_k, v_k)``, the controls ``(N, K, 2)``).
     """
 
     players: tuple[int, ...]
@@ -85,6 +87,7 @@ class Layout:
     horizon: int
     landmarks: tuple[int, ...] = ()
     positions: tuple[tuple[int, int], ...] = ()
+    control_dim: int = 1
 
     def __post_init__(self) -> None:
         if list(self.positions) != sorted(set(self.positions)):
@@ -105,7 +108,7 @@ class Layout:
         out = []
         for i in self.players:
             out += [(key, 3) for key in self.state_keys(i)]
-            out += [(key, 1) for key in self.control_keys(i)]
+            out += [(key, self.control_dim) for key in self.control_keys(i)]
         out += [(landmark_key(j), 2) for j in self.landmarks]
         out += [(position_key(i, k), 2) for i, k in self.positions]
         return out
@@ -119,7 +122,7 @@ class Layout:
             # Python floats from tolist(): a Pose2 from them costs a third of one from NumPy scalars
             for key, (x, y, theta) in zip(self.state_keys(i), np.asarray(states[i, first:]).tolist(), strict=True):
                 insert(key, pose(x, y, theta))
-            u = np.asarray(controls[i], dtype=float).reshape(-1, 1)
+            u = np.asarray(controls[i], dtype=float).reshape(-1, self.control_dim)
             for key, row in zip(self.control_keys(i), u, strict=True):
                 insert(key, row)
         for j in self.landmarks:
@@ -145,7 +148,8 @@ class Layout:
             states[i, first:] = poses[start_pose : start_pose + n]
             start_pose += n
             if self.horizon:  # with no controls extractVectors returns a flat empty array
-                controls[i] = us[start_u : start_u + self.horizon, 0]
+                u = us[start_u : start_u + self.horizon]
+                controls[i] = u[:, 0] if self.control_dim == 1 else u
             start_u += self.horizon
         if self.landmarks:
             ls = gtsam.utilities.extractVectors(values, "l")
