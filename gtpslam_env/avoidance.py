@@ -150,6 +150,159 @@ def play_aggressive(
     )
 
 
+def _play_log(scenario: str, aggressive: str, opponent: str, seed: int, config: Mapping[str, Any] | None):
+    """The episode log and scenario of one :func:`play_aggressive` episode."""
+    import gymnasium as gym
+
+    cfg = validate_config({**dict(config or {}), "opponent": opponent, "scenario": scenario})
+    env = gym.make(SCENARIOS[scenario].gym_id, config=cfg)
+    try:
+        observation, _ = env.reset(seed=int(seed))
+        world = env.unwrapped
+        ego = aggressive_class(aggressive)(world.scenario, 0)
+        done, k = False, 0
+        while not done:
+            observation, _, terminated, truncated, _ = env.step(ego(observation, k, world.states))
+            done, k = terminated or truncated, k + 1
+        return world.episode_log, world.scenario, ego.target_vehicle
+    finally:
+        env.close()
+
+
+@dataclass(frozen=True)
+class KnownEgoResponse:
+    """The other drivers' equilibrium answer to a fixed (known) aggressive ego trajectory, one seed."""
+
+    seed: int
+    longitudinal: str
+    collided: bool  # two vehicles' rectangles overlapped at some step
+    ego_collided: bool  # the ego was one of them
+    ego_gap: float  # [m] the smallest ego–other centre distance
+    converged: bool  # the best responses stopped moving (tol 1 cm)
+    rounds: int
+    speed_range: tuple[float, float]  # [m/s] the others' lowest and highest speed (constant: their speeds)
+    max_braking: float  # [m/s²] the others' hardest deceleration (0 at constant speed)
+
+
+def known_ego_response(
+    scenario: str,
+    aggressive: str,
+    seed: int,
+    longitudinal: str,
+    config: Mapping[str, Any] | None = None,
+    *,
+    max_rounds: int = 30,
+    tol: float = 0.01,
+    replay: tuple | None = None,
+) -> KnownEgoResponse:
+    """One seed of :func:`measure_known_ego` (``replay``: the ``(log, scenario, target)`` of the replay's
+    episode, to share between the longitudinal models)."""
+    from dataclasses import replace as dc_replace
+    from types import SimpleNamespace
+
+    from gtpslam_env import dynamics
+    from gtpslam_env.interaction import _contacts
+    from gtpslam_env.solver.ibr import best_response, trajectory_change
+
+    if longitudinal not in dynamics.LONGITUDINAL:
+        raise ConfigError(f"longitudinal {longitudinal!r} is unknown: expected one of {dynamics.LONGITUDINAL}")
+    log, sc, _ = replay if replay is not None else _play_log(scenario, aggressive, REPLAY, seed, config)
+    cfg = validate_config({**dict(config or {}), "scenario": scenario})
+    base = sc.true_game
+    states = np.array(log.states, dtype=float)
+    yaw = np.array(log.controls, dtype=float)
+    if longitudinal == "acceleration":
+        game = dc_replace(
+            base,
+            longitudinal="acceleration",
+            sigma_speed=float(cfg["sigma_speed"]),
+            sigma_accel=float(cfg["sigma_accel"]),
+            initial_speed=base.speed.copy(),
+        )
+        controls = np.stack([yaw, np.broadcast_to(base.speed[:, None], yaw.shape)], axis=-1)
+    else:
+        game = base
+        controls = yaw
+    n = game.n_players
+    # the replayed trajectories of the others, rolled out without the world's process noise
+    for i in range(1, n):
+        states[i] = dynamics.rollout_controls(states[i, 0], controls[i], game.speed[i], game.dt, game.longitudinal)
+    converged, rounds = False, 0
+    while rounds < max_rounds:
+        rounds += 1
+        change = 0.0
+        for i in range(1, n):  # the ego (0) is held at its trajectory
+            br = best_response(i, game, states, controls)
+            change = max(change, float(trajectory_change(states[i], br.states[i])))
+            states, controls = br.states, br.controls
+        if change < tol:
+            converged = True
+            break
+    pairs, _ = _contacts(SimpleNamespace(states=states, finish_steps=np.full(n, -1)))
+    d = np.hypot(*(states[1:, :, :2] - states[:1, :, :2]).transpose(2, 0, 1))
+    if game.speed_channel:
+        v = controls[1:, :, 1]
+        accel = np.diff(np.concatenate([game.initial_speed[1:, None], v], axis=1), axis=1) / game.dt
+        speed_range, braking = (float(v.min()), float(v.max())), float(max(0.0, -accel.min()))
+    else:
+        speed_range, braking = (float(game.speed[1:].min()), float(game.speed[1:].max())), 0.0
+    return KnownEgoResponse(
+        seed=int(seed),
+        longitudinal=longitudinal,
+        collided=bool(len(pairs)),
+        ego_collided=bool(np.any(pairs[:, 0] == 0)) if len(pairs) else False,
+        ego_gap=float(d.min()),
+        converged=converged,
+        rounds=rounds,
+        speed_range=speed_range,
+        max_braking=braking,
+    )
+
+
+def measure_known_ego(
+    scenario: str,
+    aggressive: str,
+    seeds: int | Sequence[int] = 6,
+    config: Mapping[str, Any] | None = None,
+) -> dict[str, tuple[KnownEgoResponse, ...]]:
+    """The other drivers' equilibrium answer to the replay's aggressive ego, held fixed and known to them,
+    with constant speeds and with the speed channel (module docstring), on the same seeds; with the
+    replay's own episodes under ``"replay"`` (as :class:`AggressiveEpisode`)."""
+    aggressive_class(aggressive)
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"unknown scenario {scenario!r}: expected one of {', '.join(SCENARIOS)}")
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
+    out: dict[str, list] = {"replay": [], "constant": [], "acceleration": []}
+    for s in seed_list:
+        played = _play_log(scenario, aggressive, REPLAY, s, config)
+        out["replay"].append(play_aggressive(scenario, aggressive, REPLAY, s, config))
+        for longitudinal in ("constant", "acceleration"):
+            out[longitudinal].append(known_ego_response(scenario, aggressive, s, longitudinal, config, replay=played))
+    return {key: tuple(value) for key, value in out.items()}
+
+
+def format_known_ego(scenario: str, aggressive: str, result: Mapping[str, Sequence[Any]]) -> str:
+    """The printed rows of :func:`measure_known_ego`: per seed, then the totals."""
+    head = (
+        f"{'scenario':<11} {'ego':<9} {'seed':>4} {'replay':>6} {'constant':>8} {'gap [m]':>7} "
+        f"{'speed ch.':>9} {'gap [m]':>7} {'v range [m/s]':>13} {'brake':>6} {'conv':>5}"
+    )
+    lines = [head, "-" * len(head)]
+    for r, c, a in zip(result["replay"], result["constant"], result["acceleration"], strict=True):
+        lines.append(
+            f"{scenario:<11} {aggressive:<9} {r.seed:>4} {'hit' if r.collided else '-':>6} "
+            f"{'hit' if c.collided else '-':>8} {c.ego_gap:>7.2f} {'hit' if a.collided else '-':>9} {a.ego_gap:>7.2f} "
+            f"{a.speed_range[0]:>6.1f}–{a.speed_range[1]:<6.1f} {a.max_braking:>6.2f} "
+            f"{('y' if c.converged else 'n') + '/' + ('y' if a.converged else 'n'):>5}"
+        )
+    totals = {key: sum(e.collided for e in result[key]) for key in ("replay", "constant", "acceleration")}
+    lines.append(
+        f"{scenario:<11} {aggressive:<9} {'all':>4} {totals['replay']:>6} {totals['constant']:>8} {'':>7} "
+        f"{totals['acceleration']:>9}"
+    )
+    return "\n".join(lines)
+
+
 def measure_avoidance(
     scenario: str,
     aggressive: str,

@@ -23,7 +23,7 @@ from gtpslam_env.solver.ibr import (
 )
 from gtpslam_env.solver.lm import LMOptions, LMResult
 from gtpslam_env.solver.lq import FeedbackGains, LQGame, SingularRiccatiError, feedback_nash_gains, lq_approximation
-from gtpslam_env.solver.nash import NASH_TOLERANCE, NashGap, nash_gap
+from gtpslam_env.solver.nash import NASH_TOLERANCE, NashGap, NashSolution, nash_gap, solve_nash
 
 __all__ = [
     "DEFAULT_ORDER",
@@ -36,6 +36,7 @@ __all__ = [
     "LMResult",
     "LQGame",
     "NashGap",
+    "NashSolution",
     "SingularRiccatiError",
     "best_response",
     "dead_reckoning",
@@ -45,6 +46,7 @@ __all__ = [
     "lq_approximation",
     "nash_gap",
     "solve_ibr",
+    "solve_nash",
     "solve_potential",
     "trajectory_change",
 ]

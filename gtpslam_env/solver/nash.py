@@ -3,6 +3,13 @@
 For each player, re-solve its best response with every other player held fixed, from
 the candidate itself and from perturbed starts, and compare the best cost found with
 the candidate's: at an equilibrium no player can lower its cost by deviating alone.
+
+:func:`solve_nash` uses the check as a solver: a joint minimiser of the potential is a *local*
+equilibrium, and where a player's deviation from a perturbed start finds a better trajectory (another
+basin: with the speed channel, a driver that keeps its lane and slows down instead of the joint
+solve's excursion round a slower car), it adopts that deviation and minimises the potential again from
+there. In a potential game a unilateral deviation lowers the potential by exactly what it saves the
+player, so each restart lowers the potential and the loop ends.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ import numpy as np
 from gtpslam_env import dynamics
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Measurements
-from gtpslam_env.solver.ibr import best_response, initial_arrays
+from gtpslam_env.solver.ibr import GameSolution, best_response, initial_arrays, solve_potential
 from gtpslam_env.solver.lm import LMOptions
 
 # Largest relative cost decrease (c − c_deviation) / c a unilateral deviation may achieve
@@ -35,6 +42,10 @@ class NashGap:
     costs: np.ndarray  # (N,) L^i at the candidate
     deviation_costs: np.ndarray  # (N,) the lowest L^i found by a unilateral deviation
     tolerance: float
+    # the best deviation found per player: its states (N, K+1, 3) and controls (the candidate's where
+    # none was better); None when not kept
+    deviation_states: np.ndarray | None = None
+    deviation_controls: np.ndarray | None = None
 
     @property
     def max_gap(self) -> float:
@@ -77,6 +88,7 @@ def nash_gap(
     n, k = game.n_players, game.horizon
     costs = np.empty(n)
     best = np.empty(n)
+    best_states, best_controls = states.copy(), controls.copy()
     for i in range(n):
         costs[i] = game_terms.player_cost_value(i, states, controls, game, landmarks=lms, measurements=measurements)
         best[i] = costs[i]
@@ -95,6 +107,60 @@ def nash_gap(
             if start != "solution":
                 s0[i] = dynamics.rollout_controls(states[i, 0], u0[i], game.speed[i], game.dt, game.longitudinal)
             br = best_response(i, game, s0, u0, lms, measurements, lm_options=lm_options)
-            best[i] = min(best[i], br.cost)
+            if br.cost < best[i]:
+                best[i] = br.cost
+                best_states[i], best_controls[i] = br.states[i], br.controls[i]
     gaps = np.maximum(0.0, (costs - best) / np.maximum(np.abs(costs), 1e-12))
-    return NashGap(gaps=gaps, costs=costs, deviation_costs=best, tolerance=tolerance)
+    return NashGap(
+        gaps=gaps,
+        costs=costs,
+        deviation_costs=best,
+        tolerance=tolerance,
+        deviation_states=best_states,
+        deviation_controls=best_controls,
+    )
+
+
+@dataclass(frozen=True)
+class NashSolution:
+    """What :func:`solve_nash` found: the solution, its Nash check, and the restarts it took."""
+
+    solution: GameSolution
+    gap: NashGap
+    restarts: tuple[int, ...]  # the player whose deviation each restart adopted
+    potentials: tuple[float, ...]  # the potential after the first solve and after each restart
+
+
+def solve_nash(
+    game: Game,
+    *,
+    initial: Any = None,
+    max_restarts: int = 5,
+    tolerance: float = NASH_TOLERANCE,
+    lm_options: LMOptions | None = None,
+    seed: int = 0,
+) -> NashSolution:
+    """An open-loop Nash equilibrium of the driving game ``game`` that passes :func:`nash_gap`.
+
+    Minimises the potential jointly (:func:`~gtpslam_env.solver.ibr.solve_potential` from ``initial``,
+    default dead reckoning), checks it with :func:`nash_gap` (starts ``"solution"`` and ``"perturbed"``,
+    ``seed``), and while a player can lower its cost by more than ``tolerance`` alone, adopts the best
+    such deviation (of the player with the largest gap) and minimises the potential again from there, at
+    most ``max_restarts`` times (see the module docstring). Returns the last solution and its check; the
+    caller reads ``gap.passed`` (never raises for a failed check).
+    """
+    if max_restarts < 0:
+        raise ValueError(f"max_restarts must be >= 0, got {max_restarts}")
+    solution = solve_potential(game, initial=initial, lm_options=lm_options)
+    gap = nash_gap(solution, game, tolerance=tolerance, seed=seed, lm_options=lm_options)
+    restarts: list[int] = []
+    potentials = [solution.potentials[-1]]
+    while not gap.passed and len(restarts) < max_restarts:
+        i = int(np.argmax(gap.gaps))
+        states, controls = solution.states.copy(), solution.controls.copy()
+        states[i], controls[i] = gap.deviation_states[i], gap.deviation_controls[i]
+        solution = solve_potential(game, initial=(states, controls), lm_options=lm_options)
+        gap = nash_gap(solution, game, tolerance=tolerance, seed=seed, lm_options=lm_options)
+        restarts.append(i)
+        potentials.append(solution.potentials[-1])
+    return NashSolution(solution=solution, gap=gap, restarts=tuple(restarts), potentials=tuple(potentials))
