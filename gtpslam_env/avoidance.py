@@ -206,9 +206,9 @@ def known_ego_response(
 
     if longitudinal not in dynamics.LONGITUDINAL:
         raise ConfigError(f"longitudinal {longitudinal!r} is unknown: expected one of {dynamics.LONGITUDINAL}")
-    log, sc, _ = replay if replay is not None else _play_log(scenario, aggressive, REPLAY, seed, config)
+    log, _, _ = replay if replay is not None else _play_log(scenario, aggressive, REPLAY, seed, config)
     cfg = validate_config({**dict(config or {}), "scenario": scenario})
-    base = sc.true_game
+    base = log.true_game  # cut to the steps the episode ran
     states = np.array(log.states, dtype=float)
     yaw = np.array(log.controls, dtype=float)
     if longitudinal == "acceleration":

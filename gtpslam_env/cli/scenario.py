@@ -46,6 +46,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="instead: play --seeds seeds with this aggressive ego against the default opponents and "
         "against the open-loop replay (opponent 'open-loop'), and print the collisions and the fraction avoided",
     )
+    p.add_argument(
+        "--known-ego",
+        action="store_true",
+        help="with --aggressive: instead, hold the replay's aggressive ego trajectory fixed and known to the other "
+        "drivers, let them play the equilibrium around it with constant speeds and with the speed channel "
+        "(longitudinal 'acceleration'), and print per seed whether each collides (gtpslam_env.avoidance."
+        "measure_known_ego)",
+    )
 
 
 def seed_list(text: str) -> int | list[int]:
@@ -75,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
     if args.seeds < 0 or (args.seeds == 0 and (args.collision_seeds is None or args.aggressive is not None)):
         raise ConfigError(f"--seeds {args.seeds}: expected an integer >= 1 (0 only with --collision-seeds: only play)")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
+    if args.known_ego and args.aggressive is None:
+        raise ConfigError("--known-ego needs --aggressive KIND: the aggressive ego whose trajectory the drivers know")
     if args.aggressive is not None:
         return _avoidance(chosen, args, seeds)
     played = args.collision_seeds
@@ -97,6 +107,11 @@ def _avoidance(chosen: list[str], args: argparse.Namespace, seeds: range) -> int
         from gtpslam_env.config import ConfigError
 
         raise ConfigError("--drivers and --collision-seeds do not apply with --aggressive (the config's opponents)")
+    if args.known_ego:
+        for name in chosen:
+            result = avoidance.measure_known_ego(name, args.aggressive, seeds, config=args.config)
+            print(avoidance.format_known_ego(name, args.aggressive, result), flush=True)
+        return 0
     for n, name in enumerate(chosen):
         row = avoidance.measure_avoidance(name, args.aggressive, seeds, config=args.config).summary()
         table = avoidance.format_table([row])

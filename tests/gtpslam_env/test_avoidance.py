@@ -123,3 +123,40 @@ def test_the_cut_in_ego_is_aggressive_enough_to_collide_with_the_replay(overtaki
 )
 def test_the_default_opponents_avoid_most_of_the_replays_collisions(overtaking_cut_in):
     assert overtaking_cut_in.avoided >= 0.8
+
+
+def _response(seed: int, longitudinal: str, collided: bool) -> avoidance.KnownEgoResponse:
+    return avoidance.KnownEgoResponse(
+        seed, longitudinal, collided, collided, 2.5 if collided else 6.0, True, 4, (22.0, 31.5), 2.4
+    )
+
+
+def test_the_known_ego_table_counts_each_models_collisions():
+    result = {
+        "replay": episodes("open-loop", [True, True, False]),
+        "constant": tuple(_response(s, "constant", c) for s, c in enumerate([True, True, False])),
+        "acceleration": tuple(_response(s, "acceleration", c) for s, c in enumerate([False, True, False])),
+    }
+    lines = avoidance.format_known_ego("overtaking", "cut-in", result).splitlines()
+    assert len(lines) == 2 + 3 + 1
+    assert lines[2].split()[:6] == ["overtaking", "cut-in", "0", "hit", "hit", "2.50"]
+    assert lines[2].split()[6:8] == ["-", "6.00"]
+    assert lines[-1].split() == ["overtaking", "cut-in", "all", "2", "2", "1"]
+
+
+@pytest.mark.slow
+def test_a_known_ego_response_on_a_short_episode():
+    """The merge road cut to 30 steps: the drivers answer the replay's ego without the world's noise."""
+    config = {"horizon": 30}
+    for longitudinal in ("constant", "acceleration"):
+        r = avoidance.known_ego_response("merge", "tailgate", 0, longitudinal, config, max_rounds=3)
+        assert r.longitudinal == longitudinal and 1 <= r.rounds <= 3 and r.ego_gap > 0.0
+        assert r.speed_range[0] <= r.speed_range[1]
+        assert (r.max_braking == 0.0) == (longitudinal == "constant")
+    with pytest.raises(ConfigError, match="longitudinal 'brake' is unknown"):
+        avoidance.known_ego_response("merge", "tailgate", 0, "brake", config)
+
+
+def test_known_ego_needs_an_aggressive_ego(capsys):
+    assert main(["scenario", "merge", "--known-ego"]) == 2
+    assert "--known-ego needs --aggressive" in capsys.readouterr().err

@@ -12,7 +12,7 @@ from gtpslam_env import game as G
 from gtpslam_env.interaction import smallest_gap
 from gtpslam_env.solver.factors import build_problem
 from gtpslam_env.solver.ibr import dead_reckoning, initial_arrays, solve_ibr, solve_potential
-from gtpslam_env.solver.nash import nash_gap
+from gtpslam_env.solver.nash import nash_gap, solve_nash
 from gtpslam_env.solver.variables import Layout
 from tests.helpers import (
     FOLLOW_HORIZON,
@@ -128,3 +128,22 @@ def test_a_driver_that_can_brake_follows_where_one_at_constant_speed_collides():
     assert behind.max() < game.speed[0] - 0.3 and behind.min() < 28.5  # the one behind brakes
     assert ahead.max() > game.speed[1] + 1.0  # and the one ahead gives way by speeding up
     assert np.max(np.abs(np.diff(behind) / game.dt)) < 4.0  # within comfortable braking
+
+
+def test_a_nash_gap_keeps_each_players_best_deviation():
+    game = speed_game(seed=3)
+    candidate = solve_potential(game)
+    gap = nash_gap(candidate, game, perturbation=30.0, seed=1)
+    for i in range(game.n_players):
+        states, controls = candidate.states.copy(), candidate.controls.copy()
+        states[i], controls[i] = gap.deviation_states[i], gap.deviation_controls[i]
+        assert G.player_cost_value(i, states, controls, game) == pytest.approx(gap.deviation_costs[i], rel=1e-9)
+
+
+def test_solve_nash_returns_a_checked_equilibrium():
+    game = follow_game()
+    result = solve_nash(game, initial=_braking_start(game))
+    assert result.gap.passed and result.restarts == ()
+    assert result.potentials == (result.solution.potentials[-1],)
+    with pytest.raises(ValueError, match="max_restarts must be >= 0"):
+        solve_nash(game, max_restarts=-1)
