@@ -42,6 +42,10 @@ class LogFormatError(ValueError):
     """A file that is not a valid gtpslam-env episode log (truncated, corrupted, foreign, or of another version)."""
 
 
+# Game fields of the speed channel (gtpslam_env.game): not part of the log's schema yet
+SPEED_CHANNEL_FIELDS = ("longitudinal", "sigma_speed", "sigma_accel", "initial_speed")
+
+
 def write(log: Any, path: str | os.PathLike) -> Path:
     """Write the episode log ``log`` to ``path`` (``.npz``) atomically; returns the path written."""
     path = Path(path)
@@ -128,7 +132,14 @@ def _arrays(log: Any) -> dict[str, np.ndarray]:
         for f in fields(rec):
             out[f"{prefix}/{f.name}"] = np.asarray(getattr(rec, f.name))
     for prefix, game in (("true_game", log.true_game), ("nominal_game", log.nominal_game)):
+        if game.speed_channel:
+            raise ValueError(
+                f"the log's {prefix} has longitudinal={game.longitudinal!r} (the speed channel): episode logs "
+                f"do not hold it yet (schema version {SCHEMA_VERSION}); expected longitudinal='constant'"
+            )
         for f in fields(game):
+            if f.name in SPEED_CHANNEL_FIELDS:  # the speed channel's fields: off, not written (read as their defaults)
+                continue
             if getattr(game, f.name) is not None:  # an optional term that is off is left out
                 out[f"{prefix}/{f.name}"] = np.asarray(getattr(game, f.name))
     return out

@@ -150,3 +150,16 @@ def test_the_parts_without_the_speed_channel_refuse_it():
     game = make_scenario(cfg, 0).nominal_game
     with pytest.raises(ConfigError, match="the estimators do not model it yet"):
         Problem(game, G.Measurements(), 0, np.zeros(0, dtype=str), 0, np.zeros(0, dtype=int), np.zeros(game.n_players))
+
+
+def test_an_episode_log_refuses_the_speed_channel_and_writes_nothing(tmp_path):
+    from tests.helpers import tiny_log
+
+    log = tiny_log()
+    log.save(tmp_path / "constant.npz")  # a constant-speed log keeps its schema: no speed-channel fields
+    with np.load(tmp_path / "constant.npz") as saved:
+        assert not any(name.endswith(("longitudinal", "sigma_speed", "sigma_accel")) for name in saved.files)
+    channel = replace(log, true_game=replace(log.true_game, longitudinal="acceleration"))
+    with pytest.raises(ValueError, match="episode logs do not hold it yet"):
+        channel.save(tmp_path / "channel.npz")
+    assert not (tmp_path / "channel.npz").exists()
