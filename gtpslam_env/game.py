@@ -844,6 +844,11 @@ def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: G
     reward (:mod:`gtpslam_env.reward`) charges a bounded transform of it. :func:`stage_costs_at` is
     the same over leading batch axes.
     """
+    if game.speed_channel:
+        raise ValueError(
+            f"stage_costs of a game with longitudinal={game.longitudinal!r}: the stage costs (the world's and the "
+            "RL reward's) do not charge the speed channel yet; expected longitudinal='constant'"
+        )
     return stage_costs_at(
         states_k,
         controls_prev,

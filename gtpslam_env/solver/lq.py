@@ -133,6 +133,11 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
     of ``game``). Measurement terms and the initial prior are not part of it: the drivers'
     initial states are known, and the strategies act on true states.
     """
+    if game.speed_channel:
+        raise ValueError(
+            f"lq_approximation of a game with longitudinal={game.longitudinal!r}: the LQ feedback recursion does "
+            "not model the speed channel yet (one yaw-rate control per player); expected longitudinal='constant'"
+        )
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     n_players, k_max = game.n_players, game.horizon

@@ -160,3 +160,15 @@ def test_a_known_ego_response_on_a_short_episode():
 def test_known_ego_needs_an_aggressive_ego(capsys):
     assert main(["scenario", "merge", "--known-ego"]) == 2
     assert "--known-ego needs --aggressive" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_with_the_speed_channel_the_game_answers_a_known_cut_in():
+    """Overtaking seed 1: the replay's cut-in ego, held fixed and known, is still hit at constant speeds
+    and not with the speed channel (docs/environments/scenarios.md, the speed channel)."""
+    played = avoidance._play_log("overtaking", "cut-in", avoidance.REPLAY, 1, None)
+    constant = avoidance.known_ego_response("overtaking", "cut-in", 1, "constant", replay=played)
+    channel = avoidance.known_ego_response("overtaking", "cut-in", 1, "acceleration", replay=played)
+    assert constant.converged and constant.ego_collided
+    assert channel.converged and not channel.collided and channel.ego_gap > 6.0
+    assert 0.0 < channel.max_braking < 3.5  # within comfortable braking

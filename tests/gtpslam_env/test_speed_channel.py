@@ -163,3 +163,15 @@ def test_an_episode_log_refuses_the_speed_channel_and_writes_nothing(tmp_path):
     with pytest.raises(ValueError, match="episode logs do not hold it yet"):
         channel.save(tmp_path / "channel.npz")
     assert not (tmp_path / "channel.npz").exists()
+
+
+def test_the_stage_costs_and_the_lq_recursion_refuse_the_speed_channel():
+    from gtpslam_env.solver.ibr import dead_reckoning
+    from gtpslam_env.solver.lq import lq_approximation
+
+    game = speed_game()
+    states, controls = dead_reckoning(game)
+    with pytest.raises(ValueError, match="stage costs .* do not charge the speed channel yet"):
+        G.stage_costs(states[:, 1], controls[:, 0], 1, game)
+    with pytest.raises(ValueError, match="LQ feedback recursion does not model the speed channel yet"):
+        lq_approximation(game, states, controls)
