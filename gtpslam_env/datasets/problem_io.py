@@ -74,6 +74,8 @@ def problem_arrays(problem: Problem) -> dict[str, np.ndarray]:
         if value is not None:
             out[name] = np.asarray(value, dtype=float)
     for f in fields(problem.game):
+        if f.name in log_io.SPEED_CHANNEL_FIELDS:  # off in every Problem (it refuses the speed channel): not written
+            continue
         value = getattr(problem.game, f.name)
         if value is not None:  # an optional term that is off is left out (as in an episode log)
             out[f"game/{f.name}"] = np.asarray(value)

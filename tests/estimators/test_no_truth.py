@@ -31,8 +31,8 @@ def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
         **{
             f.name: np.full_like(np.asarray(getattr(log.true_game, f.name), dtype=float), nan)
             for f in dataclasses.fields(log.true_game)
-            # the speed is validated positive: poisoned with an absurd one instead
-            if f.name not in ("interactions", "speed") and getattr(log.true_game, f.name) is not None
+            # the speed is validated positive: poisoned with an absurd one instead; the longitudinal model is a name
+            if f.name not in ("interactions", "speed", "longitudinal") and getattr(log.true_game, f.name) is not None
         },
     )
     true_game = dataclasses.replace(true_game, speed=1e9, dt=nan, sigma_interaction=nan)
