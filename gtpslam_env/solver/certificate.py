@@ -31,8 +31,7 @@ from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game
 from gtpslam_env.solver.factors import observed_landmarks
 from gtpslam_env.solver.ibr import BestResponseRecord, GameSolution, PotentialSolver, default_order
-from gtpslam_env.solver.lm import linearize
-from gtpslam_env.solver.starts import _sparse_jacobian
+from gtpslam_env.solver.lm import linearize, sparse_jacobian
 from gtpslam_env.solver.variables import control_key, landmark_key
 
 
@@ -85,7 +84,7 @@ def response_steps(
     for key, dim in sorted(problem.layout.keys_with_dims()):  # sparseJacobian_'s columns: sorted keys
         offsets[key] = at
         at += dim
-    a, b = _sparse_jacobian(linear, at)
+    a, b = sparse_jacobian(linear, at)
     a = a.tocsc()
     steps = []
     for i in players:

@@ -21,6 +21,7 @@ from functools import lru_cache
 
 import gtsam
 import numpy as np
+import scipy.sparse
 
 from gtpslam_env.solver.factors import Arrays, LeastSquaresProblem, PairTerm
 from gtpslam_env.solver.variables import Layout
@@ -256,14 +257,23 @@ def _extend(values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, m
     best = (candidate, cand_arrays, cand_cost, 1.0)
     scale = 2.0
     while scale <= max_scale:
-        trial = values.retract(delta.scale(scale))
-        trial_arrays = arrays_of(trial)
-        trial_cost = cost(*trial_arrays)
-        if not (math.isfinite(trial_cost) and trial_cost < best[2]):
+        trial = _trial(values, delta, scale, cost, arrays_of)
+        if not _decreases(trial, best):
             break
-        best = (trial, trial_arrays, trial_cost, scale)
+        best = (*trial, scale)
         scale *= 2.0
     return best
+
+
+def _trial(values, delta, scale, cost, arrays_of):
+    """``values`` retracted by ``scale·delta``, its arrays and its cost."""
+    trial = values.retract(delta.scale(scale))
+    trial_arrays = arrays_of(trial)
+    return trial, trial_arrays, cost(*trial_arrays)
+
+
+def _decreases(trial, best) -> bool:
+    return math.isfinite(trial[2]) and trial[2] < best[2]
 
 
 def parabola_minimiser(cost0: float, slope: float, t: float, cost_t: float) -> float:
@@ -284,13 +294,23 @@ def _line_search(values, cost0, slope, delta, candidate, cand_arrays, cand_cost,
         scale = min(parabola_minimiser(cost0, slope, best[3], best[2]), opts.max_step_scale)
         if not scale > 1.05 * best[3]:
             break
-        trial = values.retract(delta.scale(scale))
-        trial_arrays = arrays_of(trial)
-        trial_cost = cost(*trial_arrays)
-        if not (math.isfinite(trial_cost) and trial_cost < best[2]):
+        trial = _trial(values, delta, scale, cost, arrays_of)
+        if not _decreases(trial, best):
             break
-        best = (trial, trial_arrays, trial_cost, scale)
+        best = (*trial, scale)
     return best
+
+
+def sparse_jacobian(linear: gtsam.GaussianFactorGraph, n_cols: int) -> tuple[scipy.sparse.csr_matrix, np.ndarray]:
+    """``A`` (CSR, ``n_cols`` columns, sorted-key order) and ``b`` of a whitened linear graph."""
+    ijs = linear.sparseJacobian_()
+    i, j, v = ijs[0].astype(np.int64) - 1, ijs[1].astype(np.int64) - 1, ijs[2]
+    m = int(i.max()) + 1 if i.size else 0
+    rhs = j == n_cols
+    b = np.zeros(m)
+    np.add.at(b, i[rhs], v[rhs])
+    a = scipy.sparse.csr_matrix((v[~rhs], (i[~rhs], j[~rhs])), shape=(m, n_cols))
+    return a, b
 
 
 def linearize(problem: LeastSquaresProblem, values: gtsam.Values, arrays: Arrays) -> gtsam.GaussianFactorGraph:

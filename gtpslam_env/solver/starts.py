@@ -59,13 +59,12 @@ from typing import Any
 
 import gtsam
 import numpy as np
-import scipy.sparse
 
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
-from gtpslam_env.solver.lm import LMOptions, LMState, damped_system, lm_step, try_step
+from gtpslam_env.solver.lm import LMOptions, LMState, damped_system, lm_step, sparse_jacobian, try_step
 from gtpslam_env.solver.variables import Layout, control_key, state_key
 
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
@@ -617,18 +616,6 @@ class _Columns:
         return np.concatenate([np.arange(self.offsets[k], self.offsets[k] + 3) for k in keys])
 
 
-def _sparse_jacobian(linear: gtsam.GaussianFactorGraph, n_cols: int) -> tuple[scipy.sparse.csr_matrix, np.ndarray]:
-    """``A`` (CSR, ``n_cols`` columns, sorted-key order) and ``b`` of a whitened linear graph."""
-    ijs = linear.sparseJacobian_()
-    i, j, v = ijs[0].astype(np.int64) - 1, ijs[1].astype(np.int64) - 1, ijs[2]
-    m = int(i.max()) + 1 if i.size else 0
-    rhs = j == n_cols
-    b = np.zeros(m)
-    np.add.at(b, i[rhs], v[rhs])
-    a = scipy.sparse.csr_matrix((v[~rhs], (i[~rhs], j[~rhs])), shape=(m, n_cols))
-    return a, b
-
-
 def _given(keys: list[int], values: np.ndarray) -> gtsam.VectorValues:
     """A VectorValues of ``keys`` (each 3-dimensional) from ``values`` ``(3·len(keys),)``."""
     out = gtsam.VectorValues()
@@ -727,7 +714,7 @@ def newton_start_conditioned(
         gradient = base.gradientAtZero().vector()  # −Aᵀb of the drivers and the measurements
         gradient[x_rows] -= eta_s
         refresh = outer_hessian is None or (len(moves) >= 2 and moves[-1] > REFRESH_RATIO * moves[-2])
-        a_m = _sparse_jacobian(lin_m, len(columns.sub_index))[0] if refresh else None
+        a_m = sparse_jacobian(lin_m, len(columns.sub_index))[0] if refresh else None
         x_in = state.arrays[0][free, 0] / scale
         raise_by = 1
         step_taken = False
