@@ -241,6 +241,24 @@ class FeedbackNash:
         self._last_call = (*key, u.copy())
         return u
 
+    def _compiled_law(self, kernel, states, steps, active):
+        """The law and its re-linearisation test by a compiled kernel (:data:`WORLD_CONTROLS_KERNEL` for one
+        world at an int ``steps``, :data:`WORLD_CONTROLS_BATCH_KERNEL` for worlds at ``steps`` ``(M,)``):
+        ``(u, close)``."""
+        a, b = self._pairs
+        return kernel(
+            states,
+            steps,
+            self._states,
+            self._controls,
+            self._P,
+            active,
+            self._close_threshold,
+            a,
+            b,
+            self.relinearise_ratio > 0.0,
+        )
+
     def batch_controls(
         self, steps: np.ndarray, states: np.ndarray, active: np.ndarray, *, seeds: list[int | None] | None = None
     ) -> np.ndarray:
@@ -255,19 +273,7 @@ class FeedbackNash:
             # every world's law and re-linearisation test in one compiled pass (the single env's loop), then the
             # re-linearised worlds' corrections: the numbers of law_controls, world by world
             kk = np.minimum(steps, self.horizon - 1)
-            a, b = self._pairs
-            u, close = kernel(
-                states,
-                kk,
-                self._states,
-                self._controls,
-                self._P,
-                active,
-                self._close_threshold,
-                a,
-                b,
-                self.relinearise_ratio > 0.0,
-            )
+            u, close = self._compiled_law(kernel, states, kk, active)
             worlds = np.flatnonzero(close & ~past)
             if worlds.size:
                 self._relinearise(u, worlds, kk, states, active, seeds)
@@ -472,19 +478,7 @@ class FeedbackNash:
             return np.zeros(self.game.n_players)
         kernel = WORLD_CONTROLS_KERNEL
         if kernel is not None:
-            a, b = self._pairs
-            u, close = kernel(
-                states,
-                step,
-                self._states,
-                self._controls,
-                self._P,
-                active,
-                self._close_threshold,
-                a,
-                b,
-                self.relinearise_ratio > 0.0,
-            )
+            u, close = self._compiled_law(kernel, states, step, active)
             if close:
                 one = np.zeros(1, dtype=np.int64)
                 self._relinearise(u[None], one, one + step, states[None], active[None], [seed])
