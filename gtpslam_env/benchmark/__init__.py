@@ -40,6 +40,8 @@ _LAZY = {
     "format_summary": "tables",
     "read_table": "tables",
     "write_outputs": "report",
+    "sweep_timing": "timing",
+    "format_timing": "timing",
     "BACKENDS": "sweep",
     "BenchmarkError": "sweep",
     "BenchmarkSpec": "sweep",
@@ -68,7 +70,11 @@ def run_benchmark(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run or resume ``spec`` (a :class:`~gtpslam_env.benchmark.sweep.BenchmarkSpec`) into ``out``
-    and write every output; returns paths and timing."""
+    and write every output; returns paths and timing (``timing["sweep"]``: where the experiments'
+    time went, :func:`~gtpslam_env.benchmark.timing.sweep_timing`; ``timing["outputs_s"]``: the
+    time the tables and figures took, measured after the manifest is written so not in it)."""
+    import time
+
     from gtpslam_env.benchmark.report import write_outputs
     from gtpslam_env.benchmark.sweep import run_sweep
 
@@ -82,8 +88,11 @@ def run_benchmark(
         "experiments_per_s": result.experiments_per_second,
         "workers": workers,
         "backend": backend,
+        "sweep": result.timing,
     }
+    start = time.perf_counter()
     paths = write_outputs(Path(out), spec, result.records, timing)
+    timing = {**timing, "outputs_s": time.perf_counter() - start}
     return {"paths": paths, "timing": timing, "result": result}
 
 

@@ -141,7 +141,7 @@ def recovery(log, estimate, reads_truth: bool) -> dict[str, float]:
 def run_experiment(exp: Experiment) -> dict[str, Any]:
     """Play the episode and run the estimators; never raises for a failing estimator.
 
-    Returns ``{"key", "rows", "episode_time"}`` with one row (a dict of
+    Returns ``{"key", "rows", "episode_time", "total_time", "cpu_time", "start_time"}`` with one row (a dict of
     :data:`ROW_COLUMNS` and the :func:`start_columns`) per estimator; a failure is a
     row with status ``"failed"`` and its error. ``start_dx_<j>`` is the estimate's
     initial x of vehicle ``j`` minus the true one (along the road, [m], signed);
@@ -149,7 +149,57 @@ def run_experiment(exp: Experiment) -> dict[str, Any]:
     ``rpe_position`` [m] and ``rpe_heading`` [rad] ``metrics.rpe`` over ``rpe_delta`` steps;
     the :data:`NEES_COLUMNS` from :func:`nees_cells`.
     An online estimator's row also fills :data:`ONLINE_COLUMNS` (:func:`online_cells`).
+
+    Timing (the record's, not the rows'; :mod:`~gtpslam_env.benchmark.timing` sums them):
+    ``episode_time`` [s] the episode's wall time, ``total_time`` [s] the whole call's,
+    ``cpu_time`` [s] its CPU time (``time.process_time``) and ``start_time`` [s] the wall time of
+    :func:`warm_up`, which the first call in a process runs (0 in later calls); the estimators'
+    own wall times are in their rows.
     """
+    started, cpu = time.perf_counter(), time.process_time()
+    try:
+        start_time = warm_up()
+    except Exception:  # a broken environment: the episode below fails and its rows say why
+        start_time = time.perf_counter() - started
+    record = _run(exp)
+    return {
+        **record,
+        "total_time": time.perf_counter() - started,
+        "cpu_time": time.process_time() - cpu,
+        "start_time": start_time,
+    }
+
+
+_WARM = False  # whether this process has run warm_up
+
+
+def warm_up() -> float:
+    """Load what every experiment needs, once per process: the agents, the estimators, the
+    metrics, and the environment (highway-env; an episode's first reset loads the compiled
+    kernels from numba's cache). Returns its wall time [s] the first time, 0.0 after.
+
+    It runs nothing that an experiment reads back (a reset of a default environment whose
+    episode is discarded), so results do not depend on it; it only moves a worker's start-up
+    cost out of its first episode's ``episode_time``."""
+    global _WARM
+    if _WARM:
+        return 0.0
+    _WARM = True  # once, even if it fails
+    start = time.perf_counter()
+    import agents  # noqa: F401
+    import estimators  # noqa: F401
+    import gtpslam_env
+    import gtpslam_env.metrics  # noqa: F401
+
+    env = gtpslam_env.parallel_env()
+    try:
+        env.reset(seed=0)
+    finally:
+        env.close()
+    return time.perf_counter() - start
+
+
+def _run(exp: Experiment) -> dict[str, Any]:
     import agents
     import estimators
     from gtpslam_env.metrics import rmse, rpe

@@ -28,6 +28,7 @@ from typing import Any
 from gtpslam_env.atomic import atomic_write_text
 from gtpslam_env.benchmark.experiment import Experiment, crashed_result, experiment_seed, run_experiment
 from gtpslam_env.benchmark.presets import DEFAULT_ESTIMATORS, DRIVERS, PRESETS
+from gtpslam_env.benchmark.timing import sweep_timing
 from gtpslam_env.config import validate_config
 
 
@@ -146,7 +147,10 @@ def _serial(experiments: list[Experiment], workers: int, address: str | None) ->
         yield run_experiment(exp)
 
 
-TASKS_PER_WORKER = 50  # then fresh worker processes, so no library's slow leak can add up over a long sweep
+# Then fresh worker processes, so no library's slow leak can add up over a long sweep. Measured: a worker's
+# resident memory 294.6 MB after its first experiment, 298.2 MB after 48 (flat after the first 6), while a
+# restart costs each worker its start-up again (imports, highway-env, the numba cache: ~3 s of a core)
+TASKS_PER_WORKER = 500
 
 
 def _local_pool(experiments: list[Experiment], workers: int, address: str | None) -> Iterator[dict[str, Any]]:
@@ -243,6 +247,8 @@ class SweepResult:
     elapsed: float  # [s]
     records: list[dict[str, Any]]  # every finished experiment, in plan order
     other_code: int = 0  # finished experiments computed by code other than this (code_fingerprint)
+    # where the time of the experiments run in this call went (benchmark.timing.sweep_timing)
+    timing: dict[str, Any] = field(default_factory=dict)
 
     @property
     def experiments_per_second(self) -> float:
@@ -281,10 +287,12 @@ def run_sweep(
     start = time.perf_counter()
     done = 0
     code = code_fingerprint()
+    fresh: list[dict[str, Any]] = []
     try:
         for result in BACKENDS[backend](pending, workers, address):
             result = {**result, "code": code}
             atomic_write_text(exp_dir / f"{result['key']}.json", json.dumps(result, allow_nan=True))
+            fresh.append(result)
             done += 1
             if bar is not None:
                 bar.update(1)
@@ -294,7 +302,10 @@ def run_sweep(
     elapsed = time.perf_counter() - start
     records = [r for exp in experiments if (r := read_record(exp_dir / f"{exp.key}.json", exp)) is not None]
     other = sum(r.get("code") != code for r in records)
-    return SweepResult(out=out, done=done, skipped=skipped, elapsed=elapsed, records=records, other_code=other)
+    timing = sweep_timing(fresh, elapsed, min(workers, max(len(pending), 1)))
+    return SweepResult(
+        out=out, done=done, skipped=skipped, elapsed=elapsed, records=records, other_code=other, timing=timing
+    )
 
 
 def _claim(out: Path, spec: BenchmarkSpec) -> None:

@@ -199,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
     from gtpslam_env.benchmark.stats import summarise
     from gtpslam_env.benchmark.sweep import BenchmarkError
     from gtpslam_env.benchmark.tables import format_summary
+    from gtpslam_env.benchmark.timing import format_timing
 
     try:
         spec = benchmark_spec(args)
@@ -225,6 +226,7 @@ def run(args: argparse.Namespace) -> int:
         f"{timing['experiments_run']} experiments run, {timing['experiments_resumed']} resumed, "
         f"in {timing['elapsed_s']:.1f} s ({rate:.2f} experiments/s)"
     )
+    print(format_timing(timing["sweep"], timing["outputs_s"]))
     failed = sum(r["status"] == "failed" for r in rows)
     if failed:
         print(f"{failed} estimator runs failed: see the error column of {result['paths']['results']}")
