@@ -70,13 +70,17 @@ def run_benchmark(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run or resume ``spec`` (a :class:`~gtpslam_env.benchmark.sweep.BenchmarkSpec`) into ``out``
-    and write every output; returns paths and timing (``timing["sweep"]``: where the experiments'
+    and write every output; returns paths, timing (``timing["sweep"]``: where the experiments'
     time went, :func:`~gtpslam_env.benchmark.timing.sweep_timing`; ``timing["outputs_s"]``: the
-    time the tables and figures took, measured after the manifest is written so not in it)."""
+    time the summary, tables and figures took, measured after the manifest is written so not in
+    it), the :class:`~gtpslam_env.benchmark.sweep.SweepResult` and the ``summary``
+    (:func:`~gtpslam_env.benchmark.stats.summarise` of every finished experiment's rows)."""
     import time
 
     from gtpslam_env.benchmark.report import write_outputs
+    from gtpslam_env.benchmark.stats import summarise
     from gtpslam_env.benchmark.sweep import run_sweep
+    from gtpslam_env.benchmark.tables import rows_of
 
     result = run_sweep(spec, out, workers=workers, backend=backend, address=address, progress=progress)
     timing = {
@@ -91,9 +95,10 @@ def run_benchmark(
         "sweep": result.timing,
     }
     start = time.perf_counter()
-    paths = write_outputs(Path(out), spec, result.records, timing)
+    summary = summarise(rows_of(result.records))
+    paths = write_outputs(Path(out), spec, result.records, timing, summary=summary)
     timing = {**timing, "outputs_s": time.perf_counter() - start}
-    return {"paths": paths, "timing": timing, "result": result}
+    return {"paths": paths, "timing": timing, "result": result, "summary": summary}
 
 
 def report_benchmark(out: str | Path, spec: Any = None) -> dict[str, Any]:

@@ -46,6 +46,7 @@ def write_outputs(
     guard: str = GUARD,
     ablation: str = ABLATION,
     missing: list[dict[str, Any]] | None = None,
+    summary: list[dict[str, Any]] | None = None,
 ) -> dict[str, Path]:
     """Write results.csv, summary.csv, summary.md, rmse.png, rmse.svg and manifest.json into
     ``out``; the summary compares every estimator with ``reference``, ``guard`` and ``ablation`` (see
@@ -56,9 +57,14 @@ def write_outputs(
     ``missing``: the runs of the spec that have not finished, per σ and estimator
     (:attr:`~gtpslam_env.benchmark.sweep.FolderContents.missing`, what ``--report-only`` passes); when
     any is, summary.md opens with the partial-results notice (:func:`missing_markdown`), the figure's
-    title says so and the manifest lists them."""
+    title says so and the manifest lists them.
+
+    ``summary``: :func:`summarise` of these records' rows with these ``reference``, ``guard`` and
+    ``ablation``, if the caller already has it (its bootstrap intervals are the slow part); computed here
+    when None."""
     rows = rows_of(records)
-    summary = summarise(rows, reference=reference, guard=guard, ablation=ablation)
+    if summary is None:
+        summary = summarise(rows, reference=reference, guard=guard, ablation=ablation)
     paths = {
         "results": out / "results.csv",
         "summary": out / "summary.csv",

@@ -196,7 +196,6 @@ def run(args: argparse.Namespace) -> int:
         return report_only(args)
 
     from gtpslam_env.benchmark import run_benchmark
-    from gtpslam_env.benchmark.stats import summarise
     from gtpslam_env.benchmark.sweep import BenchmarkError
     from gtpslam_env.benchmark.tables import format_summary
     from gtpslam_env.benchmark.timing import format_timing
@@ -220,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     timing = result["timing"]
     rows = [row for rec in result["result"].records for row in rec["rows"]]
-    print(format_summary(summarise(rows)))
+    print(format_summary(result["summary"]))
     rate = timing["experiments_per_s"]
     print(
         f"{timing['experiments_run']} experiments run, {timing['experiments_resumed']} resumed, "
