@@ -149,7 +149,7 @@ def _serial(experiments: list[Experiment], workers: int, address: str | None) ->
 
 # Then fresh worker processes, so no library's slow leak can add up over a long sweep. Measured: a worker's
 # resident memory 294.6 MB after its first experiment, 298.2 MB after 48 (flat after the first 6), while a
-# restart costs each worker its start-up again (imports, highway-env, the numba cache: ~3 s of a core)
+# restart costs each worker its start-up again (imports, highway-env, the numba cache: 2.5–2.7 CPU-s)
 TASKS_PER_WORKER = 500
 
 
