@@ -59,12 +59,22 @@ from typing import Any
 
 import gtsam
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
-from gtpslam_env.solver.lm import LMOptions, LMState, damped_system, lm_step, sparse_jacobian, try_step
+from gtpslam_env.solver.lm import (
+    LMOptions,
+    LMState,
+    damped_system,
+    extend_rule_for,
+    lm_step,
+    sparse_jacobian,
+    try_step,
+)
 from gtpslam_env.solver.variables import Layout, control_key, state_key
 
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
@@ -615,6 +625,33 @@ class _Columns:
     def rows(self, keys) -> np.ndarray:
         return np.concatenate([np.arange(self.offsets[k], self.offsets[k] + 3) for k in keys])
 
+    def frontal_entries(self, layout: Layout, bayes: gtsam.GaussianBayesNet) -> np.ndarray:
+        """The entries of ``VectorValues.vector()`` of the frontal variables of ``bayes`` (a sequential
+        elimination's: one a conditional), in the order of its conditionals, which is GTSAM's
+        elimination tree's, not the ordering's."""
+        dims = dict(layout.keys_with_dims())
+        keys = [bayes.at(j).firstFrontalKey() for j in range(bayes.size())]
+        return np.concatenate([np.arange(self.offsets[k], self.offsets[k] + dims[k]) for k in keys])
+
+
+def start_sensitivity(bayes: gtsam.GaussianBayesNet, columns: _Columns, z_entries: np.ndarray, x_rows: np.ndarray):
+    """``W = ∂δ/∂δx_0`` ``(columns.size, len(x_rows))``: the response of every variable's step to the
+    starts' (``x_rows``, identity there) in the Bayes net ``bayes`` of a partial elimination with the
+    starts left as parents, ``Z = −R_zz⁻¹ R_zx`` in the other variables' entries (``z_entries``, those
+    of its frontal variables in the order of its conditionals: :meth:`_Columns.frontal_entries`).
+
+    One sparse triangular solve with the ``len(x_rows)`` right-hand sides at once (scipy), from the
+    conditionals' ``[R S]`` as one sparse matrix: the same ``W`` to round-off as one back-substitution
+    per start component (``bayes.optimize`` of each unit step minus that of zero), which at N = 16
+    (45 start components, 1,900 conditionals) cost 30 times as much."""
+    r = sparse_jacobian(gtsam.GaussianFactorGraph(bayes), columns.size)[0].tocsc()
+    r_zz = r[:, z_entries].tocsr()  # rows: the conditionals in elimination order, so upper triangular
+    rhs = -r[:, x_rows].toarray()
+    out = np.zeros((columns.size, len(x_rows)))
+    out[z_entries] = scipy.sparse.linalg.spsolve_triangular(r_zz, rhs, lower=False)
+    out[x_rows] = np.eye(len(x_rows))
+    return out
+
 
 def _given(keys: list[int], values: np.ndarray) -> gtsam.VectorValues:
     """A VectorValues of ``keys`` (each 3-dimensional) from ``values`` ``(3·len(keys),)``."""
@@ -684,6 +721,8 @@ def newton_start_conditioned(
     states, controls, lms = initial_arrays(game, initial, initial[2] if len(initial) == 3 else None)
     drivers, measured = solver.parts(game, states, controls, lms)
     problem = solver.problem(game, states, controls, lms)
+    if opts.extend_rule == "auto":  # as levenberg_marquardt resolves it: the line search on close-range games
+        opts = replace(opts, extend_rule=extend_rule_for(problem))
     starts = [state_key(i, 0) for i in free]
     n_x = 3 * len(starts)
     z_order, x_order = _start_last_orderings(drivers, measured, starts)
@@ -693,7 +732,6 @@ def newton_start_conditioned(
     priors = start_prior_graph(game)
     columns: _Columns | None = None
     zero = _given(starts, np.zeros(n_x))
-    units = [_given(starts, np.eye(n_x)[c]) for c in range(n_x)]
     outer_hessian: np.ndarray | None = None
     moves: list[float] = []
     shifted = game
@@ -736,8 +774,8 @@ def newton_start_conditioned(
             adjoint = bayes.backSubstituteTranspose(v)
             outer_gradient = np.concatenate([adjoint.at(key) for key in starts]) - eta_s
             if refresh:
-                base_vec = d0.vector()
-                sens = np.stack([bayes.optimize(u).vector() - base_vec for u in units], axis=1)
+                z_entries = columns.frontal_entries(problem.layout, bayes)
+                sens = start_sensitivity(bayes, columns, z_entries, x_rows)
                 k_m = a_m @ sens[columns.sub_index]
                 outer_hessian = k_m.T @ k_m
             dx = np.linalg.solve(h_s + outer_hessian + lam * np.eye(n_x), -outer_gradient)

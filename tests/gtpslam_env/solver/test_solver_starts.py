@@ -5,14 +5,18 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import gtsam
 import numpy as np
 import pytest
 
 from gtpslam_env import game as G
 from gtpslam_env.solver import LMOptions, solve_potential
 from gtpslam_env.solver.ibr import PotentialSolver, dead_reckoning
+from gtpslam_env.solver.lm import _damping
 from gtpslam_env.solver.starts import (
     START_STOPS,
+    _Columns,
+    _start_last_orderings,
     equilibrium_push,
     held_starts,
     newton_start_conditioned,
@@ -20,8 +24,10 @@ from gtpslam_env.solver.starts import (
     shifted_start_priors,
     solve_start_conditioned,
     start_gradient,
+    start_sensitivity,
     start_steps_stalled,
 )
+from gtpslam_env.solver.variables import state_key
 from tests.helpers import check_measured, make_measurements, small_game
 
 TIGHT = LMOptions(max_iterations=200, relative_tol=1e-14, absolute_tol=1e-14, step_tol=1e-12)
@@ -301,3 +307,45 @@ def test_fixed_point_reports_why_it_stopped():
 
 def initial_arrays_of(solution):
     return solution.states, solution.controls, solution.landmarks
+
+
+def test_start_sensitivity_is_one_back_substitution_per_start_component():
+    """The Newton loop's ``W = ∂δ/∂δx_0`` from one triangular solve with every start component's
+    right-hand side equals the response of the damped system's exact solution to each unit start step
+    (one back-substitution of the partial elimination's Bayes net each), and it solves the damped
+    system's other rows: ``H_zz W_z = −H_zx``."""
+    game = _crowded_game()
+    obs, _ = _one_player_seen(game)
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+    states, controls = dead_reckoning(game)
+    solver = PotentialSolver(obs, TIGHT)
+    drivers, measured = solver.parts(game, states, controls, landmarks)
+    lin_d, lin_m, problem = solver.linearize_parts(game, states, controls, landmarks)
+    starts = [state_key(i, 0) for i in (1, 2)]
+    z_order, _ = _start_last_orderings(drivers, measured, starts)
+    damped = gtsam.GaussianFactorGraph()
+    for part in (lin_d, lin_m, _damping(problem.layout, 1e-3)):
+        damped.push_back(part)
+    bayes, _ = damped.eliminatePartialSequential(z_order)
+    columns = _Columns(problem.layout, lin_m.keys())
+    x_rows = columns.rows(starts)
+    w = start_sensitivity(bayes, columns, columns.frontal_entries(problem.layout, bayes), x_rows)
+
+    def given(dx):
+        out = gtsam.VectorValues()
+        for q, key in enumerate(starts):
+            out.insert(key, dx[3 * q : 3 * q + 3])
+        return out
+
+    zero = bayes.optimize(given(np.zeros(6))).vector()
+    expected = np.stack([bayes.optimize(given(np.eye(6)[c])).vector() - zero for c in range(6)], axis=1)
+    assert np.abs(expected).max() > 0.1  # the starts move the trajectories
+    np.testing.assert_allclose(w, expected, rtol=0, atol=1e-9 * np.abs(expected).max())
+    np.testing.assert_array_equal(w[x_rows], np.eye(6))
+    ijs = damped.sparseJacobian_()
+    a = np.zeros((int(ijs[0].max()), columns.size + 1))
+    np.add.at(a, (ijs[0].astype(int) - 1, ijs[1].astype(int) - 1), ijs[2])
+    h = a[:, :-1].T @ a[:, :-1]
+    z_rows = np.setdiff1d(np.arange(columns.size), x_rows)
+    residual = h[np.ix_(z_rows, np.arange(columns.size))] @ w
+    np.testing.assert_allclose(residual, 0.0, atol=1e-8 * np.abs(h).max())
