@@ -777,7 +777,9 @@ def newton_start_conditioned(
                 z_entries = columns.frontal_entries(problem.layout, bayes)
                 sens = start_sensitivity(bayes, columns, z_entries, x_rows)
                 k_m = a_m @ sens[columns.sub_index]
-                outer_hessian = k_m.T @ k_m
+                # einsum, not BLAS: OpenBLAS's threads turn this (2,500 by 45 at N = 16) 0.3 ms product into 50 ms
+                # of spinning when the cores are busy (measured, load 7 on 2 cores); einsum's loop takes 3 ms
+                outer_hessian = np.einsum("ki,kj->ij", k_m, k_m)
             dx = np.linalg.solve(h_s + outer_hessian + lam * np.eye(n_x), -outer_gradient)
             delta = bayes.optimize(_given(starts, dx))  # exact for the damped system, every variable
             a_r, b_r = rest.jacobian(x_order)
