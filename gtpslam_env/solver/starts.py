@@ -634,22 +634,35 @@ class _Columns:
         return np.concatenate([np.arange(self.offsets[k], self.offsets[k] + dims[k]) for k in keys])
 
 
-def start_sensitivity(bayes: gtsam.GaussianBayesNet, columns: _Columns, z_entries: np.ndarray, x_rows: np.ndarray):
-    """``W = ∂δ/∂δx_0`` ``(columns.size, len(x_rows))``: the response of every variable's step to the
-    starts' (``x_rows``, identity there) in the Bayes net ``bayes`` of a partial elimination with the
-    starts left as parents, ``Z = −R_zz⁻¹ R_zx`` in the other variables' entries (``z_entries``, those
-    of its frontal variables in the order of its conditionals: :meth:`_Columns.frontal_entries`).
+def start_sensitivity(
+    bayes: gtsam.GaussianBayesNet, size: int, z_entries: np.ndarray, x_rows: np.ndarray
+) -> np.ndarray:
+    """``W = ∂δ/∂δx_0`` ``(size, len(x_rows))``: the response of every variable's step (``size``
+    entries of ``VectorValues.vector()``) to the starts' (``x_rows``, identity there) in the Bayes net
+    ``bayes`` of a partial elimination with the starts left as parents: ``Z = −R_zz⁻¹ R_zx`` in the
+    other variables' entries ``z_entries``, those of its frontal variables in the order of its
+    conditionals (:meth:`_Columns.frontal_entries`).
 
-    One sparse triangular solve with the ``len(x_rows)`` right-hand sides at once (scipy), from the
-    conditionals' ``[R S]`` as one sparse matrix: the same ``W`` to round-off as one back-substitution
-    per start component (``bayes.optimize`` of each unit step minus that of zero), which at N = 16
-    (45 start components, 1,900 conditionals) cost 30 times as much."""
-    r = sparse_jacobian(gtsam.GaussianFactorGraph(bayes), columns.size)[0].tocsc()
-    r_zz = r[:, z_entries].tocsr()  # rows: the conditionals in elimination order, so upper triangular
-    rhs = -r[:, x_rows].toarray()
-    out = np.zeros((columns.size, len(x_rows)))
+    One sparse triangular solve with the ``len(x_rows)`` right-hand sides at once (scipy), on the
+    conditionals' ``[R S]`` read as one sparse matrix (``sparseJacobian_``, its columns put in
+    elimination order): the same ``W`` to round-off as one back-substitution per start component
+    (``bayes.optimize`` of each unit step minus that of zero), which at N = 16 (45 start components,
+    1,900 conditionals) cost about five times as much."""
+    n_z, n_x = len(z_entries), len(x_rows)
+    ijs = gtsam.GaussianFactorGraph(bayes).sparseJacobian_()  # 1-based; column ``size`` is the rhs
+    rows, cols, vals = ijs[0].astype(np.intp) - 1, ijs[1].astype(np.intp) - 1, ijs[2]
+    position = np.full(size + 1, -1, dtype=np.intp)  # sorted-key entry -> elimination column
+    position[z_entries] = np.arange(n_z)
+    position[x_rows] = n_z + np.arange(n_x)
+    col = position[cols]
+    in_z, in_x = (col >= 0) & (col < n_z), col >= n_z
+    # rows: the conditionals in elimination order, so R_zz is upper triangular
+    r_zz = scipy.sparse.csc_matrix((vals[in_z], (rows[in_z], col[in_z])), shape=(n_z, n_z))
+    rhs = np.zeros((n_z, n_x))
+    np.add.at(rhs, (rows[in_x], col[in_x] - n_z), -vals[in_x])
+    out = np.zeros((size, n_x))
     out[z_entries] = scipy.sparse.linalg.spsolve_triangular(r_zz, rhs, lower=False)
-    out[x_rows] = np.eye(len(x_rows))
+    out[x_rows] = np.eye(n_x)
     return out
 
 
@@ -731,6 +744,7 @@ def newton_start_conditioned(
     initial_potential = solver.cost_of(game)(*state.arrays)
     priors = start_prior_graph(game)
     columns: _Columns | None = None
+    z_entries: np.ndarray | None = None
     zero = _given(starts, np.zeros(n_x))
     outer_hessian: np.ndarray | None = None
     moves: list[float] = []
@@ -774,8 +788,9 @@ def newton_start_conditioned(
             adjoint = bayes.backSubstituteTranspose(v)
             outer_gradient = np.concatenate([adjoint.at(key) for key in starts]) - eta_s
             if refresh:
-                z_entries = columns.frontal_entries(problem.layout, bayes)
-                sens = start_sensitivity(bayes, columns, z_entries, x_rows)
+                if z_entries is None:  # the elimination tree's order: the same graph structure every iteration
+                    z_entries = columns.frontal_entries(problem.layout, bayes)
+                sens = start_sensitivity(bayes, columns.size, z_entries, x_rows)
                 k_m = a_m @ sens[columns.sub_index]
                 # einsum, not BLAS: OpenBLAS's threads turn this (2,500 by 45 at N = 16) 0.3 ms product into 50 ms
                 # of spinning when the cores are busy (measured, load 7 on 2 cores); einsum's loop takes 3 ms

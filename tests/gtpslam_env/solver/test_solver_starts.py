@@ -329,7 +329,7 @@ def test_start_sensitivity_is_one_back_substitution_per_start_component():
     bayes, _ = damped.eliminatePartialSequential(z_order)
     columns = _Columns(problem.layout, lin_m.keys())
     x_rows = columns.rows(starts)
-    w = start_sensitivity(bayes, columns, columns.frontal_entries(problem.layout, bayes), x_rows)
+    w = start_sensitivity(bayes, columns.size, columns.frontal_entries(problem.layout, bayes), x_rows)
 
     def given(dx):
         out = gtsam.VectorValues()
