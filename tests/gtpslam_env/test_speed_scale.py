@@ -20,6 +20,37 @@ def test_scale_measures_every_column_and_prints_ratios():
     assert "its" in breakdown[0] and len(breakdown) == 3 and breakdown[1].split()[-1] == "1.00x"
 
 
+def test_scale_keeps_the_fastest_of_repeats_and_reports_each_seed():
+    per_seed: dict = {}
+    rows = scale.measure(vehicles=(2, 3), seeds=[0, 1], specs=("bundle-adjustment",), repeats=2, per_seed=per_seed)
+    assert sorted(per_seed) == [("bundle-adjustment", 0), ("bundle-adjustment", 1)]
+    for n, row in zip((2, 3), rows, strict=True):
+        cpus = [per_seed[("bundle-adjustment", s)][n] for s in (0, 1)]
+        assert row["bundle-adjustment CPU"] == pytest.approx(sorted(cpus)[0] / 2 + sorted(cpus)[1] / 2)
+    lines = scale.format_per_seed(per_seed, ["bundle-adjustment"]).splitlines()
+    assert len(lines) == 2 and lines[0].startswith("bundle-adjustment, seed 0: N = 2:") and "(1.00x)" in lines[0]
+    ratio = per_seed[("bundle-adjustment", 1)][3] / per_seed[("bundle-adjustment", 1)][2]
+    assert lines[1].endswith(f"({ratio:.2f}x)")
+    with pytest.raises(ValueError, match="repeats must be >= 1"):
+        scale.measure(vehicles=(2,), seeds=1, specs=("bundle-adjustment",), repeats=0)
+
+
+def test_repeats_keep_the_fastest_cpu_time(monkeypatch):
+    """The estimates' CPU times cycle 5, 2, 7 s (a stand-in clock): with three repeats the 2 s one is kept."""
+    clock = {"now": 0.0, "calls": 0}
+    durations = [5.0, 2.0, 7.0]
+
+    def fake_process_time():
+        clock["calls"] += 1
+        if clock["calls"] % 2 == 0:  # the end of an estimate
+            clock["now"] += durations[(clock["calls"] // 2 - 1) % 3]
+        return clock["now"]
+
+    monkeypatch.setattr(scale.time, "process_time", fake_process_time)
+    rows = scale.measure(vehicles=(2,), seeds=1, specs=("bundle-adjustment",), repeats=3)
+    assert rows[0]["bundle-adjustment CPU"] == 2.0 and rows[0]["bundle-adjustment"] > 0
+
+
 def test_scale_takes_a_list_of_seeds():
     rows = scale.measure(vehicles=(2,), seeds=[1], specs=("bundle-adjustment",))
     assert rows[0]["seeds"] == 1 and rows[0]["bundle-adjustment"] > 0
