@@ -707,11 +707,15 @@ def newton_start_conditioned(
     ``δz(δx_0) = δz_0 + Z δx_0`` (``Z`` the equilibrium's sensitivity to the starts) and, by one
     transposed back-substitution, the exact gradient of the linearised outer objective (the start
     priors plus the measurements along ``δz(δx_0)``); its Gauss–Newton Hessian needs ``Z`` itself,
-    one back-substitution per start component, computed at the first iteration and again only after
-    a step that contracted the start move by less than :data:`REFRESH_RATIO` (it sets the rate). The
-    starts' step solves that small damped system (9 by 9 for three uncertain starts); the push ``g``
-    is the one whose moved-prior game has this step as its damped LM step, so every accepted step
-    decreases that game's potential, as in :func:`interleaved_fixed_point`.
+    one sparse triangular solve with every start component as a right-hand side
+    (:func:`start_sensitivity`), computed at the first iteration and again only after a step that
+    contracted the start move by less than :data:`REFRESH_RATIO` (it sets the rate). The starts'
+    step solves that small damped system (9 by 9 for three uncertain starts, 45 by 45 for fifteen);
+    the push ``g`` is the one whose moved-prior game has this step as its damped LM step, so every
+    accepted step decreases that game's potential, as in :func:`interleaved_fixed_point`. A step
+    the model under-predicts is extended as ``lm_options.extend_rule`` says, ``"auto"`` resolved as
+    :func:`~gtpslam_env.solver.lm.levenberg_marquardt` resolves it (the line search on a problem with
+    a compressed pair term, the close-range games; doubling on every other, the default world).
 
     Stops (``stop`` of the result) when the LM has converged and the last step moved no start more
     than ``tol`` prior σ (``"tolerance"``); when the start steps stall near ``tol``
