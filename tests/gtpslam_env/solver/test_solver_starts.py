@@ -349,3 +349,37 @@ def test_start_sensitivity_is_one_back_substitution_per_start_component():
     z_rows = np.setdiff1d(np.arange(columns.size), x_rows)
     residual = h[np.ix_(z_rows, np.arange(columns.size))] @ w
     np.testing.assert_allclose(residual, 0.0, atol=1e-8 * np.abs(h).max())
+
+
+def test_newton_resolves_the_step_extension_as_the_joint_lm_does(monkeypatch):
+    """``extend_rule="auto"`` in the Newton loop: the line search where the joint problem has a
+    compressed pair term (close-range terms, several variable players), doubling where it has none
+    (the default world's kind of game); an explicit rule is kept."""
+    from gtpslam_env.solver import lm, starts
+
+    seen: list[str] = []
+    real = starts.try_step
+
+    def recording(state, delta, gradient, lam, cost, arrays_of, opts):
+        seen.append(opts.extend_rule)
+        return real(state, delta, gradient, lam, cost, arrays_of, opts)
+
+    monkeypatch.setattr(starts, "try_step", recording)
+    plain = _crowded_game()
+    close = replace(
+        small_game(n=4, horizon=12, free_initial=(False, True, True, True), seed=3),
+        initial_states=np.array([[10.0, 4.0, 0.0], [16.0, 5.0, 0.0], [4.0, 3.0, 0.0], [12.0, 0.5, 0.0]]),
+        proximity_length=14.0,
+        proximity_width=6.0,
+        sigma_proximity=0.2,
+    )
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+    for game, rule, expected in ((plain, "auto", "double"), (close, "auto", "parabola"), (close, "double", "double")):
+        obs = make_measurements(predict(game).states, landmarks, np.random.default_rng(3), sigma=0.05)
+        solver = PotentialSolver(obs, TIGHT)
+        problem = solver.problem(game, *dead_reckoning(game), landmarks)
+        assert lm.extend_rule_for(problem) == ("parabola" if game is close else "double")
+        opts = LMOptions(extend_steps=True, extend_rule=rule)
+        seen.clear()
+        run = newton_start_conditioned(game, solver, initial=(*dead_reckoning(game), landmarks), lm_options=opts)
+        assert run.converged and seen and set(seen) == {expected}
