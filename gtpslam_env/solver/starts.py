@@ -59,12 +59,22 @@ from typing import Any
 
 import gtsam
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
 from gtpslam_env import game as game_terms
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
-from gtpslam_env.solver.lm import LMOptions, LMState, damped_system, lm_step, sparse_jacobian, try_step
+from gtpslam_env.solver.lm import (
+    LMOptions,
+    LMState,
+    damped_system,
+    extend_rule_for,
+    lm_step,
+    sparse_jacobian,
+    try_step,
+)
 from gtpslam_env.solver.variables import Layout, control_key, state_key
 
 SEED_PREDICTION_ITERATIONS = 4  # LM iterations of the prediction that seeds the fixed point
@@ -615,6 +625,46 @@ class _Columns:
     def rows(self, keys) -> np.ndarray:
         return np.concatenate([np.arange(self.offsets[k], self.offsets[k] + 3) for k in keys])
 
+    def frontal_entries(self, layout: Layout, bayes: gtsam.GaussianBayesNet) -> np.ndarray:
+        """The entries of ``VectorValues.vector()`` of the frontal variables of ``bayes`` (a sequential
+        elimination's: one a conditional), in the order of its conditionals, which is GTSAM's
+        elimination tree's, not the ordering's."""
+        dims = dict(layout.keys_with_dims())
+        keys = [bayes.at(j).firstFrontalKey() for j in range(bayes.size())]
+        return np.concatenate([np.arange(self.offsets[k], self.offsets[k] + dims[k]) for k in keys])
+
+
+def start_sensitivity(
+    bayes: gtsam.GaussianBayesNet, size: int, z_entries: np.ndarray, x_rows: np.ndarray
+) -> np.ndarray:
+    """``W = ∂δ/∂δx_0`` ``(size, len(x_rows))``: the response of every variable's step (``size``
+    entries of ``VectorValues.vector()``) to the starts' (``x_rows``, identity there) in the Bayes net
+    ``bayes`` of a partial elimination with the starts left as parents: ``Z = −R_zz⁻¹ R_zx`` in the
+    other variables' entries ``z_entries``, those of its frontal variables in the order of its
+    conditionals (:meth:`_Columns.frontal_entries`).
+
+    One sparse triangular solve with the ``len(x_rows)`` right-hand sides at once (scipy), on the
+    conditionals' ``[R S]`` read as one sparse matrix (``sparseJacobian_``, its columns put in
+    elimination order): the same ``W`` to round-off as one back-substitution per start component
+    (``bayes.optimize`` of each unit step minus that of zero), which at N = 16 (45 start components,
+    1,900 conditionals) cost about five times as much."""
+    n_z, n_x = len(z_entries), len(x_rows)
+    ijs = gtsam.GaussianFactorGraph(bayes).sparseJacobian_()  # 1-based; column ``size`` is the rhs
+    rows, cols, vals = ijs[0].astype(np.intp) - 1, ijs[1].astype(np.intp) - 1, ijs[2]
+    position = np.full(size + 1, -1, dtype=np.intp)  # sorted-key entry -> elimination column
+    position[z_entries] = np.arange(n_z)
+    position[x_rows] = n_z + np.arange(n_x)
+    col = position[cols]
+    in_z, in_x = (col >= 0) & (col < n_z), col >= n_z
+    # rows: the conditionals in elimination order, so R_zz is upper triangular
+    r_zz = scipy.sparse.csc_matrix((vals[in_z], (rows[in_z], col[in_z])), shape=(n_z, n_z))
+    rhs = np.zeros((n_z, n_x))
+    np.add.at(rhs, (rows[in_x], col[in_x] - n_z), -vals[in_x])
+    out = np.zeros((size, n_x))
+    out[z_entries] = scipy.sparse.linalg.spsolve_triangular(r_zz, rhs, lower=False)
+    out[x_rows] = np.eye(n_x)
+    return out
+
 
 def _given(keys: list[int], values: np.ndarray) -> gtsam.VectorValues:
     """A VectorValues of ``keys`` (each 3-dimensional) from ``values`` ``(3·len(keys),)``."""
@@ -657,11 +707,15 @@ def newton_start_conditioned(
     ``δz(δx_0) = δz_0 + Z δx_0`` (``Z`` the equilibrium's sensitivity to the starts) and, by one
     transposed back-substitution, the exact gradient of the linearised outer objective (the start
     priors plus the measurements along ``δz(δx_0)``); its Gauss–Newton Hessian needs ``Z`` itself,
-    one back-substitution per start component, computed at the first iteration and again only after
-    a step that contracted the start move by less than :data:`REFRESH_RATIO` (it sets the rate). The
-    starts' step solves that small damped system (9 by 9 for three uncertain starts); the push ``g``
-    is the one whose moved-prior game has this step as its damped LM step, so every accepted step
-    decreases that game's potential, as in :func:`interleaved_fixed_point`.
+    one sparse triangular solve with every start component as a right-hand side
+    (:func:`start_sensitivity`), computed at the first iteration and again only after a step that
+    contracted the start move by less than :data:`REFRESH_RATIO` (it sets the rate). The starts'
+    step solves that small damped system (9 by 9 for three uncertain starts, 45 by 45 for fifteen);
+    the push ``g`` is the one whose moved-prior game has this step as its damped LM step, so every
+    accepted step decreases that game's potential, as in :func:`interleaved_fixed_point`. A step
+    the model under-predicts is extended as ``lm_options.extend_rule`` says, ``"auto"`` resolved as
+    :func:`~gtpslam_env.solver.lm.levenberg_marquardt` resolves it (the line search on a problem with
+    a compressed pair term, the close-range games; doubling on every other, the default world).
 
     Stops (``stop`` of the result) when the LM has converged and the last step moved no start more
     than ``tol`` prior σ (``"tolerance"``); when the start steps stall near ``tol``
@@ -684,6 +738,8 @@ def newton_start_conditioned(
     states, controls, lms = initial_arrays(game, initial, initial[2] if len(initial) == 3 else None)
     drivers, measured = solver.parts(game, states, controls, lms)
     problem = solver.problem(game, states, controls, lms)
+    if opts.extend_rule == "auto":  # as levenberg_marquardt resolves it: the line search on close-range games
+        opts = replace(opts, extend_rule=extend_rule_for(problem))
     starts = [state_key(i, 0) for i in free]
     n_x = 3 * len(starts)
     z_order, x_order = _start_last_orderings(drivers, measured, starts)
@@ -692,8 +748,8 @@ def newton_start_conditioned(
     initial_potential = solver.cost_of(game)(*state.arrays)
     priors = start_prior_graph(game)
     columns: _Columns | None = None
+    z_entries: np.ndarray | None = None
     zero = _given(starts, np.zeros(n_x))
-    units = [_given(starts, np.eye(n_x)[c]) for c in range(n_x)]
     outer_hessian: np.ndarray | None = None
     moves: list[float] = []
     shifted = game
@@ -736,10 +792,13 @@ def newton_start_conditioned(
             adjoint = bayes.backSubstituteTranspose(v)
             outer_gradient = np.concatenate([adjoint.at(key) for key in starts]) - eta_s
             if refresh:
-                base_vec = d0.vector()
-                sens = np.stack([bayes.optimize(u).vector() - base_vec for u in units], axis=1)
+                if z_entries is None:  # the elimination tree's order: the same graph structure every iteration
+                    z_entries = columns.frontal_entries(problem.layout, bayes)
+                sens = start_sensitivity(bayes, columns.size, z_entries, x_rows)
                 k_m = a_m @ sens[columns.sub_index]
-                outer_hessian = k_m.T @ k_m
+                # einsum, not BLAS: OpenBLAS's threads turn this (2,500 by 45 at N = 16) 0.3 ms product into 50 ms
+                # of spinning when the cores are busy (measured, load 7 on 2 cores); einsum's loop takes 3 ms
+                outer_hessian = np.einsum("ki,kj->ij", k_m, k_m)
             dx = np.linalg.solve(h_s + outer_hessian + lam * np.eye(n_x), -outer_gradient)
             delta = bayes.optimize(_given(starts, dx))  # exact for the damped system, every variable
             a_r, b_r = rest.jacobian(x_order)
