@@ -20,6 +20,35 @@ from gtpslam_env.solver.starts import (
 )
 
 GUESSES = ("auto", "dead-reckoning", "without-interactions")  # the joint solves' initial guess (option ``guess``)
+# option ``start_method``: "auto" (the default) or one of the start fits (gtpslam_env.solver.starts.START_METHODS)
+START_METHOD_OPTIONS = ("auto", *START_METHODS)
+
+
+def resolve_start_method(method: str, starts: str, model: str = "actual") -> str:
+    """The start fit option ``start_method`` runs: ``"auto"`` is ``"newton"`` (the bilevel
+    Gauss–Newton loop, :func:`~gtpslam_env.solver.starts.newton_start_conditioned`) where it is
+    supported, ``starts="conditional"`` with ``model="actual"``, and ``"fixed-point"`` otherwise
+    (``starts="value"`` or ``"free"``, the plan-deviation model's own start fit); an explicit
+    method is returned as given. Raises :class:`ValueError` for an unknown method and for
+    ``"newton"`` where it is not supported."""
+    if method not in START_METHOD_OPTIONS:
+        raise ValueError(f"start_method must be one of {', '.join(START_METHOD_OPTIONS)}, got {method!r}")
+    supported = starts == "conditional" and model == "actual"
+    if method == "auto":
+        return "newton" if supported else "fixed-point"
+    if method == "newton" and not supported:
+        raise ValueError(
+            "start_method='newton' is for starts='conditional' and model='actual', "
+            f"got starts={starts!r}, model={model!r}"
+        )
+    return method
+
+
+def with_start_method(estimate, method: str):
+    """``estimate`` with ``extra["start_method"] = method`` (the plan-deviation model's own start fit
+    is reported as ``"fixed-point"``)."""
+    diagnostics = replace(estimate.diagnostics, extra={**estimate.diagnostics.extra, "start_method": method})
+    return replace(estimate, diagnostics=diagnostics)
 
 
 @dataclass(frozen=True)

@@ -39,8 +39,10 @@ from estimators.estimation_game import (
     condition_starts,
     landmarks_or,
     last_round_cost_drop,
+    resolve_start_method,
     start_diagnostics,
     starting_guess,
+    with_start_method,
 )
 from estimators.plan_deviation import check_model_options, plan_deviation_estimate
 from gtpslam_env.log import Problem
@@ -63,15 +65,17 @@ class GTPSLAMOptions:
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ] the start fixed point stops when no start moves more than this
     start_iterations: int = 8  # at most this many start fixed-point iterations
-    # how the start fixed point is found (starts="conditional"): "fixed-point" (a seed prediction, a joint
-    # solve, then pushes Anderson-mixed into one LM loop, stopping at a step below start_tol) or "newton" (one
-    # bilevel Gauss-Newton LM loop from the guess, to the fixed point itself: gtpslam_env.solver.starts)
-    start_method: Literal["fixed-point", "newton"] = "fixed-point"
+    # how the start fixed point is found: "fixed-point" (a seed prediction, a joint solve, then pushes
+    # Anderson-mixed into one LM loop, stopping at a step below start_tol), "newton" (one bilevel Gauss-Newton
+    # LM loop from the guess, to the fixed point itself: gtpslam_env.solver.starts; starts="conditional" with
+    # model="actual" only) or "auto" (newton where it is supported, else fixed-point; the one run is
+    # extra["start_method"])
+    start_method: Literal["auto", "fixed-point", "newton"] = "auto"
     newton_tol: float = 1e-3  # [prior σ] start_method="newton" stops at a converged step below this move
     # init="potential": how the joint minimiser is certified: "ibr" (one IBR round of solved best responses),
     # "linearised" (every player's Gauss-Newton best-response step from one joint linearisation,
-    # gtpslam_env.solver.certificate; IBR if a step fails the test) or "auto" (linearised with
-    # start_method="newton", ibr with "fixed-point")
+    # gtpslam_env.solver.certificate; IBR if a step fails the test) or "auto" (linearised when the start
+    # fit runs "newton", ibr with "fixed-point")
     certificate: Literal["auto", "ibr", "linearised"] = "auto"
     report_potential_gap: bool = True  # with init="cold", also solve the joint LM to report the gap
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
@@ -91,11 +95,7 @@ class GTPSLAMOptions:
             raise ValueError(f"tol must be > 0 and max_rounds, max_iterations >= 1, got {self}")
         if self.start_tol <= 0 or self.start_iterations < 1 or self.newton_tol <= 0:
             raise ValueError(f"start_tol must be > 0, newton_tol > 0 and start_iterations >= 1, got {self}")
-        if self.start_method == "newton" and (self.starts != "conditional" or self.model != "actual"):
-            raise ValueError(
-                "start_method='newton' is for starts='conditional' and model='actual', "
-                f"got starts={self.starts!r}, model={self.model!r}"
-            )
+        resolve_start_method(self.start_method, self.starts, self.model)
 
 
 class GTPSLAM(OptionsEstimator):
@@ -112,17 +112,20 @@ class GTPSLAM(OptionsEstimator):
     ``order`` (0-based best-response order; default non-ego players then the ego),
     ``tol``/``max_rounds`` (IBR's stopping test and round limit Q), ``max_iterations``
     (per LM solve), ``start_tol``/``start_iterations`` (the start fixed point), ``start_method``
-    (``"fixed-point"``, default: the seed prediction, a joint solve and Anderson-mixed pushes,
-    stopping at a step below ``start_tol``; ``"newton"``: one bilevel Gauss–Newton LM loop from the
-    guess to the fixed point itself, :func:`gtpslam_env.solver.starts.newton_start_conditioned`,
-    stopping at a converged step below ``newton_tol`` or at a stalled step, ``extra["start_stop"]``;
-    about half the time, and its phases are ``fixed_point`` and ``certificate`` only),
+    (``"auto"``, default: ``"newton"`` with ``starts="conditional"`` and ``model="actual"``, else
+    ``"fixed-point"``, :func:`estimators.estimation_game.resolve_start_method`; which one ran is
+    ``extra["start_method"]``; ``"newton"``: one bilevel Gauss–Newton LM loop from the guess to the
+    fixed point itself, :func:`gtpslam_env.solver.starts.newton_start_conditioned`, stopping at a
+    converged step below ``newton_tol`` or at a stalled step, ``extra["start_stop"]``, its phases
+    ``fixed_point`` and ``certificate`` only, and with other ``starts`` or the plan-deviation model
+    an error; ``"fixed-point"``: the seed prediction, a joint solve and Anderson-mixed pushes,
+    stopping at a step below ``start_tol``, the default before 2026-12-18, about twice the time),
     ``certificate`` (with ``init="potential"``: ``"ibr"``, one IBR round of solved best responses
     from the joint minimiser; ``"linearised"``, every player's Gauss–Newton best-response step from
     one linearisation of the joint graph, :func:`gtpslam_env.solver.certificate.linearised_certificate`,
     the same test and the estimate left at the joint minimiser, IBR if a step fails; ``"auto"``,
-    default: linearised with ``start_method="newton"``, ibr with ``"fixed-point"``; which one ran
-    is ``extra["certificate"]``, ``"ibr-fallback"`` when the linearised test failed).
+    default: linearised when the start fit runs ``"newton"``, ibr with ``"fixed-point"``; which one
+    ran is ``extra["certificate"]``, ``"ibr-fallback"`` when the linearised test failed).
 
     With ``starts`` other than ``"free"`` the game with moved start priors is found first,
     by the start fixed point on joint solves; then IBR solves that game, from the joint
@@ -131,7 +134,7 @@ class GTPSLAM(OptionsEstimator):
 
     Diagnostics: ``ibr_rounds`` (all IBR rounds run), ``potential`` and ``player_costs`` of
     the solved game; ``extra``: ``init``, ``starts``, ``order`` (the best-response order
-    used), ``potential_gap`` (final potential
+    used), ``start_method`` (the start fit run: ``"newton"`` or ``"fixed-point"``), ``potential_gap`` (final potential
     minus the joint minimum's; ~0 at the joint minimiser), ``last_round_cost_drop``
     (largest relative cost drop of a best response in IBR's last round; not
     :func:`gtpslam_env.solver.nash_gap`, which re-solves every player's deviation),
@@ -170,10 +173,14 @@ class GTPSLAM(OptionsEstimator):
     name = "gtp-slam"
     Options = GTPSLAMOptions
 
+    def _start_method(self) -> str:
+        o = self._options
+        return resolve_start_method(o.start_method, o.starts, o.model)
+
     def _certificate(self) -> str:
         o = self._options
         if o.certificate == "auto":
-            return "linearised" if o.start_method == "newton" else "ibr"
+            return "linearised" if self._start_method() == "newton" else "ibr"
         return o.certificate
 
     def estimate(self, problem: Problem) -> Estimate:
@@ -185,7 +192,7 @@ class GTPSLAM(OptionsEstimator):
                 f"0..{problem.n_players - 1}"
             )
         if o.model == "plan-deviation":
-            return plan_deviation_estimate(
+            est = plan_deviation_estimate(
                 problem,
                 o,
                 plan_solver="certified" if o.init == "potential" else "ibr",
@@ -194,6 +201,7 @@ class GTPSLAM(OptionsEstimator):
                 max_rounds=o.max_rounds,
                 default_order=default_order(problem.n_players),
             )
+            return with_start_method(est, "fixed-point")
         start = time.perf_counter()
         warm = starting_guess(problem, o.guess, o.max_iterations)
         guess = warm.values
@@ -218,16 +226,17 @@ class GTPSLAM(OptionsEstimator):
 
         joint_sol = None
         game = problem.game
+        method = self._start_method()
         # the game with moved start priors, by the joint fixed point
         cond = condition_starts(
             problem,
             joint,
             guess,
             o.starts,
-            o.start_tol if o.start_method == "fixed-point" else o.newton_tol,
+            o.start_tol if method == "fixed-point" else o.newton_tol,
             o.start_iterations,
             lm,
-            o.start_method,
+            method,
         )
         if cond is not None:
             game, joint_sol = cond.game, cond.solution
@@ -279,6 +288,7 @@ class GTPSLAM(OptionsEstimator):
                 "init": o.init,
                 "guess": warm.kind,
                 "starts": o.starts,
+                "start_method": method,
                 "order": list(o.order) if o.order is not None else list(default_order(problem.n_players)),
                 "potential_gap": float(potential - joint_min),
                 "last_round_cost_drop": last_round_cost_drop(final),

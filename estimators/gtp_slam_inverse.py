@@ -99,6 +99,7 @@ from typing import Literal
 import numpy as np
 
 from estimators.base import Estimate, EstimatorError, OptionsEstimator, check_problem
+from estimators.estimation_game import resolve_start_method
 from estimators.gtp_slam import GTPSLAM
 from estimators.plan_deviation import check_model_options
 from gtpslam_env import game as game_terms
@@ -299,6 +300,7 @@ class GTPSLAMInverseOptions:
     first_solve: Literal["free-lanes", "nominal"] | None = None
     init: Literal["potential", "cold"] = "potential"  # step (a)'s GTP-SLAM options
     starts: Literal["conditional", "value", "free"] = "conditional"
+    start_method: Literal["auto", "fixed-point", "newton"] = "auto"  # step (a)'s start fit (see gtp-slam)
     max_iterations: int = 100  # per LM solve of step (a)
     model: Literal["actual", "plan-deviation"] = "actual"  # step (a)'s estimation model (see gtp-slam)
     drivers: Literal["open-loop", "feedback"] | None = None  # plan-deviation: the driver model; None: the problem's
@@ -306,6 +308,7 @@ class GTPSLAMInverseOptions:
 
     def __post_init__(self) -> None:
         check_model_options(self)
+        resolve_start_method(self.start_method, self.starts, self.model)
         if self.iterations < 1 or self.max_iterations < 1:
             raise ValueError(f"iterations and max_iterations must be >= 1, got {self}")
         for name in ("tol", "lane_offset_prior_std", "log_weight_prior_std", "max_prior_sigmas"):
@@ -334,8 +337,8 @@ class GTPSLAMInverse(OptionsEstimator):
     ``max_prior_sigmas`` (the valid range),
     ``first_solve`` (``"free-lanes"``: step (a) without the drivers' lane terms; ``"nominal"``;
     default ``None``: ``"free-lanes"``, or ``"nominal"`` with ``model="plan-deviation"``),
-    and ``init``/``starts``/``max_iterations``/``model``/``drivers``/``process_std`` passed to each
-    GTP-SLAM solve (``model="plan-deviation"``: :mod:`estimators.plan_deviation`).
+    and ``init``/``starts``/``start_method``/``max_iterations``/``model``/``drivers``/``process_std``
+    passed to each GTP-SLAM solve (``model="plan-deviation"``: :mod:`estimators.plan_deviation`).
     """
 
     name = "gtp-slam-inverse"
@@ -356,6 +359,7 @@ class GTPSLAMInverse(OptionsEstimator):
         solver = GTPSLAM(
             init=o.init,
             starts=o.starts,
+            start_method=o.start_method,
             max_iterations=o.max_iterations,
             model=o.model,
             drivers=o.drivers,

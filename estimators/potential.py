@@ -12,7 +12,14 @@ from dataclasses import dataclass
 from typing import Literal
 
 from estimators.base import Covariances, Diagnostics, Estimate, OptionsEstimator, check_problem
-from estimators.estimation_game import condition_starts, landmarks_or, start_diagnostics, starting_guess
+from estimators.estimation_game import (
+    condition_starts,
+    landmarks_or,
+    resolve_start_method,
+    start_diagnostics,
+    starting_guess,
+    with_start_method,
+)
 from estimators.plan_deviation import check_model_options, plan_deviation_estimate
 from gtpslam_env.log import Problem
 from gtpslam_env.solver import LMOptions
@@ -27,7 +34,7 @@ class PotentialOptions:
     max_iterations: int = 100  # per LM solve
     start_tol: float = 0.05  # [prior σ]
     start_iterations: int = 8
-    start_method: Literal["fixed-point", "newton"] = "fixed-point"  # see gtp-slam
+    start_method: Literal["auto", "fixed-point", "newton"] = "auto"  # see gtp-slam
     newton_tol: float = 1e-3  # [prior σ] see gtp-slam
     covariances: bool = False  # also recover the estimate's marginal covariances (costs extra time)
     model: Literal["actual", "plan-deviation"] = "actual"  # the estimation model (see gtp-slam)
@@ -42,11 +49,7 @@ class PotentialOptions:
             raise ValueError(
                 f"max_iterations and start_iterations must be >= 1 and start_tol, newton_tol > 0, got {self}"
             )
-        if self.start_method == "newton" and (self.starts != "conditional" or self.model != "actual"):
-            raise ValueError(
-                "start_method='newton' is for starts='conditional' and model='actual', "
-                f"got starts={self.starts!r}, model={self.model!r}"
-            )
+        resolve_start_method(self.start_method, self.starts, self.model)
 
 
 class PotentialSolve(OptionsEstimator):
@@ -54,7 +57,11 @@ class PotentialSolve(OptionsEstimator):
 
     Diagnostics: ``potential`` and ``player_costs`` of the solved game (with
     ``starts="conditional"``, the one with moved start priors); ``extra``: ``starts``,
-    ``start_iterations``, ``start_moves``, ``start_prior_shift``, ``phase_times`` (see ``gtp-slam``).
+    ``start_method`` (the start fit run), ``start_iterations``, ``start_moves``, ``start_prior_shift``,
+    ``phase_times`` (see ``gtp-slam``). Options as ``gtp-slam``'s of the same names: ``starts``,
+    ``guess``, ``max_iterations``, ``start_tol``/``start_iterations``/``newton_tol``, ``start_method``
+    (``"auto"``, default: the Newton start loop with ``starts="conditional"`` and
+    ``model="actual"``, else the fixed point), ``covariances``, ``model``/``drivers``/``process_std``.
 
     Covariances (option ``covariances=True``; off by default, and then nothing more is
     computed): the inverse Gauss–Newton Hessian of the solved game's potential at the
@@ -71,7 +78,8 @@ class PotentialSolve(OptionsEstimator):
         check_problem(self.name, problem)
         o = self._options
         if o.model == "plan-deviation":
-            return plan_deviation_estimate(problem, o, plan_solver="potential")
+            est = plan_deviation_estimate(problem, o, plan_solver="potential")
+            return with_start_method(est, "fixed-point")
         start = time.perf_counter()
         warm = starting_guess(problem, o.guess, o.max_iterations)
         guess = warm.values
@@ -79,15 +87,16 @@ class PotentialSolve(OptionsEstimator):
 
         joint = PotentialSolver(problem.measurements, lm)  # the joint solves share one factor graph
 
+        method = resolve_start_method(o.start_method, o.starts, o.model)
         cond = condition_starts(
             problem,
             joint,
             guess,
             o.starts,
-            o.start_tol if o.start_method == "fixed-point" else o.newton_tol,
+            o.start_tol if method == "fixed-point" else o.newton_tol,
             o.start_iterations,
             lm,
-            o.start_method,
+            method,
         )
         if cond is not None:
             sol, iterations, converged = cond.solution, cond.lm_iterations, cond.converged and cond.solution.converged
@@ -112,6 +121,7 @@ class PotentialSolve(OptionsEstimator):
             extra={
                 "guess": warm.kind,
                 "starts": o.starts,
+                "start_method": method,
                 # wall seconds per phase (see gtp-slam): the start fixed point's, or the one solve's
                 "phase_times": ({"guess": warm.wall_time} if warm.kind != "dead-reckoning" else {})
                 | (dict(cond.phase_times) if cond is not None else {"first_solve": sol.wall_time}),

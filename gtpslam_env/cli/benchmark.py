@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--preset",
         choices=list(PRESETS),
         default=None,
-        help="quick (default, ~3 min on 2 cores), paper (20 levels x 50 runs), sparse (the paper's levels and runs, "
+        help="quick (default, ~2 min on 2 cores), paper (20 levels x 50 runs), sparse (the paper's levels and runs, "
         f"inter-vehicle returns only within {SPARSE_SENSING['vehicle_sensing_range']:g} m and a "
         f"{math.degrees(SPARSE_SENSING['vehicle_field_of_view']):.0f}° field of view) or matched (the ego "
         "alone in a world bundle adjustment models exactly, with covariances: the consistency check); "

@@ -139,8 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("× BA: CPU time over bundle-adjustment's at the same σ (nan without it)")
     if args.phases and any(r["phases"] for r in rows):
         print("phases (median wall time of every run; the seed prediction and its gradient, the first joint solve,")
-        print("the rest of the start fixed point (start_method=newton: the whole Newton loop), the certificate of")
-        print("the joint minimiser (IBR's round, or with start_method=newton the linearised one):")
+        print("the rest of the start fixed point (the Newton start loop, the default: the whole loop), the certificate")
+        print("of the joint minimiser (the linearised one with Newton, IBR's round with start_method=fixed-point):")
         print(format_phases(rows))
     return 0
 
