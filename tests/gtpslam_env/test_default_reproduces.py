@@ -5,7 +5,11 @@ drivers, and the gtp-slam and bundle-adjustment estimates of the first).
 
 The episodes and bundle adjustment reproduce to 1e-9. GTP-SLAM's start fixed point has since
 been interleaved with its LM (issue "Speed"): it stops within the same ``start_tol`` at the same
-fixed point by another path, so its estimate is held to millimetres, not 1e-9."""
+fixed point by another path, so that estimate, now ``gtp-slam:start_method=fixed-point``, is held
+to millimetres, not 1e-9. Since 2026-12-18 the default start fit is the Newton loop
+(``start_method="auto"``), which converges to the fixed point itself: the default ``gtp-slam``
+estimate is held to ``data/reference_gtp_slam.npz`` (written deliberately by
+``data/make_reference_gtp_slam.py``) to 1e-5 m, and to within 1 mm of the original's RMSE."""
 
 from __future__ import annotations
 
@@ -18,6 +22,7 @@ import agents
 import estimators
 
 REFERENCE = Path(__file__).parent / "data" / "reference_default.npz"
+GTP_SLAM_DEFAULT = Path(__file__).parent / "data" / "reference_gtp_slam.npz"
 
 
 @pytest.fixture(scope="module")
@@ -36,15 +41,37 @@ def test_default_open_loop_episode_reproduces(reference, open_loop_log):
     np.testing.assert_allclose(open_loop_log.controls, reference["open_controls"], rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize(("name", "atol"), [("bundle-adjustment", 1e-9), ("gtp-slam", 5e-3)])
-def test_default_estimates_reproduce(reference, open_loop_log, name, atol):
-    estimate = estimators.make(name).estimate(open_loop_log.problem())
+def _rmse(states, truth):
+    return np.sqrt(np.mean(np.sum((states[:, 1:, :2] - truth[:, 1:, :2]) ** 2, axis=-1)))
+
+
+@pytest.mark.parametrize(
+    ("spec", "name", "atol"),
+    [
+        ("bundle-adjustment", "bundle-adjustment", 1e-9),
+        # the original code's gtp-slam, the default until 2026-12-18
+        ("gtp-slam:start_method=fixed-point", "gtp-slam", 5e-3),
+    ],
+)
+def test_default_estimates_reproduce(reference, open_loop_log, spec, name, atol):
+    estimate = estimators.make(spec).estimate(open_loop_log.problem())
     np.testing.assert_allclose(estimate.states, reference[f"open_{name}_states"], rtol=0, atol=atol)
     np.testing.assert_allclose(estimate.landmarks, reference[f"open_{name}_landmarks"], rtol=0, atol=atol)
-    truth = open_loop_log.states[:, 1:, :2]
-    rmse = np.sqrt(np.mean(np.sum((estimate.states[:, 1:, :2] - truth) ** 2, axis=-1)))
-    before = np.sqrt(np.mean(np.sum((reference[f"open_{name}_states"][:, 1:, :2] - truth) ** 2, axis=-1)))
-    assert abs(rmse - before) < 1e-3  # the accuracy bar of the speed work: within 1 mm
+    before = _rmse(reference[f"open_{name}_states"], open_loop_log.states)
+    assert abs(_rmse(estimate.states, open_loop_log.states) - before) < 1e-3  # the speed work's bar: within 1 mm
+
+
+def test_default_gtp_slam_reproduces_the_newton_reference(reference, open_loop_log):
+    """The default gtp-slam runs the Newton start loop and reproduces its committed estimate; its
+    accuracy stays within 1 mm of the original (fixed-point) estimate's on this episode."""
+    estimate = estimators.make("gtp-slam").estimate(open_loop_log.problem())
+    assert estimate.diagnostics.extra["start_method"] == "newton"
+    with np.load(GTP_SLAM_DEFAULT) as data:
+        assert str(data["start_method"]) == "newton"
+        np.testing.assert_allclose(estimate.states, data["states"], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(estimate.landmarks, data["landmarks"], rtol=0, atol=1e-5)
+    before = _rmse(reference["open_gtp-slam_states"], open_loop_log.states)
+    assert abs(_rmse(estimate.states, open_loop_log.states) - before) < 1e-3
 
 
 def test_default_feedback_episode_reproduces(reference):
