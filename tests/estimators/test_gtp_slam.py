@@ -228,7 +228,7 @@ def test_bad_options_and_inputs():
         estimators.make("gtp-slam", start_tol=0.0)
     with pytest.raises(EstimatorError, match="newton_tol > 0"):
         estimators.make("potential", start_method="newton", newton_tol=-1.0)
-    with pytest.raises(EstimatorError, match=r"expected one of 'fixed-point', 'newton'"):
+    with pytest.raises(EstimatorError, match=r"expected one of 'auto', 'fixed-point', 'newton'"):
         estimators.make("gtp-slam", start_method="anderson")
     with pytest.raises(EstimatorError, match=r"expected one of 'auto', 'ibr', 'linearised'"):
         estimators.make("gtp-slam", certificate="exact")
@@ -267,11 +267,11 @@ def test_player_order_is_configurable_and_observable(episode):
 @pytest.mark.parametrize(
     ("name", "phases"),
     [
-        ("gtp-slam", ["prediction", "first_solve", "fixed_point", "certificate"]),
-        ("potential", ["prediction", "first_solve", "fixed_point"]),
+        ("gtp-slam:start_method=fixed-point", ["prediction", "first_solve", "fixed_point", "certificate"]),
+        ("potential:start_method=fixed-point", ["prediction", "first_solve", "fixed_point"]),
         ("gtp-slam:starts=free", ["first_solve", "certificate"]),
-        ("gtp-slam:start_method=newton", ["fixed_point", "certificate"]),
-        ("potential:start_method=newton", ["fixed_point"]),
+        ("gtp-slam", ["fixed_point", "certificate"]),  # the default: the Newton start loop
+        ("potential", ["fixed_point"]),
     ],
 )
 def test_phase_times_split_the_wall_time(name, phases):

@@ -340,11 +340,11 @@ def test_drivers_are_part_of_the_fingerprint_and_checked():
 
 
 def test_the_fingerprint_of_a_spec_without_drivers_is_unchanged():
-    # the fingerprint examples/paper/manifest.json was written with, before the drivers option existed
-    manifest = json.loads((Path(__file__).parents[3] / "examples" / "paper" / "manifest.json").read_text())
-    fields = manifest["spec"]
-    spec = BenchmarkSpec(**{**fields, "noise": tuple(fields["noise"]), "estimators": tuple(fields["estimators"])})
-    assert spec.fingerprint() == manifest["fingerprint"]
+    # the paper preset's spec and the fingerprint examples/paper/manifest.json was written with before the
+    # drivers option existed (the folder was re-run on 2026-12-18 with the preset's newer estimators)
+    noise = tuple(round(0.05 * i, 2) for i in range(1, 21))
+    spec = BenchmarkSpec(noise=noise, runs=50, seed=0, estimators=("gtp-slam", "bundle-adjustment", "prediction"))
+    assert spec.fingerprint() == "c0b3475927a806f1"
 
 
 SHIFT = np.array([0.0, 1.5, -2.0, 0.25])  # along-road offsets per vehicle [m]

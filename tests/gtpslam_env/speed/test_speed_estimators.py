@@ -40,9 +40,11 @@ def test_measure_rejects_no_repeats():
 
 
 def test_measure_reports_the_phases_of_the_game_estimators():
-    rows = speed.measure(["potential", "bundle-adjustment"], [0.1], seeds=1, config={"horizon": 20})
+    rows = speed.measure(
+        ["potential:start_method=fixed-point", "bundle-adjustment"], [0.1], seeds=1, config={"horizon": 20}
+    )
     by_name = {r["estimator"]: r for r in rows}
-    phases = by_name["potential"]["phases"]
+    phases = by_name["potential:start_method=fixed-point"]["phases"]
     assert list(phases) == ["prediction", "first_solve", "fixed_point"]
     assert all(v > 0 for v in phases.values())
     assert by_name["bundle-adjustment"]["phases"] == {}
@@ -62,5 +64,7 @@ def test_ratio_to_bundle_adjustment_is_per_noise_level():
 
 
 def test_measure_reports_the_newton_start_loop_as_one_phase():
-    rows = speed.measure(["potential:start_method=newton"], [0.1], seeds=1, config={"horizon": 20})
-    assert list(rows[0]["phases"]) == ["fixed_point"] and rows[0]["lm_iterations"] >= 1
+    # the default runs the Newton loop: the same phases as naming it
+    rows = speed.measure(["potential", "potential:start_method=newton"], [0.1], seeds=1, config={"horizon": 20})
+    for row in rows:
+        assert list(row["phases"]) == ["fixed_point"] and row["lm_iterations"] >= 1
