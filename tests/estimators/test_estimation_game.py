@@ -1,4 +1,5 @@
-"""The estimation game's shared helpers: the joint solves' starting guess (option ``guess``)."""
+"""The estimation game's shared helpers: the joint solves' starting guess (option ``guess``) and the
+start fit run (option ``start_method``)."""
 
 import dataclasses
 
@@ -7,7 +8,7 @@ import pytest
 
 import agents
 import estimators
-from estimators.estimation_game import starting_guess
+from estimators.estimation_game import resolve_start_method, starting_guess
 from estimators.initial import initial_guess
 from gtpslam_env.metrics import rmse
 from gtpslam_env.solver import nash_gap
@@ -93,3 +94,52 @@ def test_the_guess_keeps_a_pass_on_the_side_the_returns_say():
     game = dataclasses.replace(problem.game, initial_states=np.asarray(warm.diagnostics.extra["start_prior_means"]))
     gap = nash_gap((warm.states, warm.controls, warm.landmarks), game, measurements=problem.measurements)
     assert gap.passed, gap.gaps
+
+
+def test_auto_start_method_is_newton_where_it_is_supported_else_the_fixed_point():
+    assert resolve_start_method("auto", "conditional", "actual") == "newton"
+    for starts, model in (("value", "actual"), ("free", "actual"), ("conditional", "plan-deviation")):
+        assert resolve_start_method("auto", starts, model) == "fixed-point"
+        with pytest.raises(ValueError, match=f"start_method='newton' is for.*starts={starts!r}, model={model!r}"):
+            resolve_start_method("newton", starts, model)
+    assert resolve_start_method("fixed-point", "conditional", "actual") == "fixed-point"
+    with pytest.raises(ValueError, match="start_method must be one of auto, fixed-point, newton, got 'secant'"):
+        resolve_start_method("secant", "conditional")
+
+
+@pytest.mark.parametrize("name", ["gtp-slam", "potential", "motion-priors"])
+def test_the_estimate_says_which_start_fit_ran(name, episode):
+    """The default runs the Newton loop; ``starts="free"`` stays valid and fits nothing by the fixed
+    point; naming the fixed point runs it."""
+    _, problem = episode
+    default = estimators.make(name).estimate(problem).diagnostics.extra
+    free = estimators.make(name, starts="free").estimate(problem).diagnostics.extra
+    fixed = estimators.make(name, start_method="fixed-point").estimate(problem).diagnostics.extra
+    assert (default["start_method"], free["start_method"], fixed["start_method"]) == (
+        "newton",
+        "fixed-point",
+        "fixed-point",
+    )
+    assert free["start_stop"] == "not-fitted" and "prediction" in fixed["phase_times"]
+    assert "prediction" not in default["phase_times"]
+
+
+def test_gtp_slam_inverse_passes_the_start_method_on(episode, monkeypatch):
+    with pytest.raises(estimators.EstimatorError, match="start_method='newton' is for"):
+        estimators.make("gtp-slam-inverse", start_method="newton", model="plan-deviation")
+    assert estimators.make("gtp-slam-inverse").options["start_method"] == "auto"
+    import estimators.gtp_slam_inverse as inverse
+
+    made = []
+
+    class Stop(Exception):
+        pass
+
+    def recording(**options):
+        made.append(options)
+        raise Stop
+
+    monkeypatch.setattr(inverse, "GTPSLAM", recording)
+    with pytest.raises(Stop):
+        estimators.make("gtp-slam-inverse", start_method="fixed-point").estimate(episode[1])
+    assert made[0]["start_method"] == "fixed-point"

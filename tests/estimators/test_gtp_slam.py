@@ -142,8 +142,9 @@ def test_result_is_a_nash_equilibrium_of_the_estimation_game(episode):
 def test_newton_start_method_is_a_certified_equilibrium_at_the_fixed_point(episode):
     """``start_method="newton"``: IBR certifies its estimate in one round as an equilibrium of the
     game it reports (the unilateral-deviation check too), the start fixed point converged to
-    ``newton_tol`` (the last start move below it); within centimetres of the default's estimate
-    (which stops within ``start_tol`` of a step, not of the fixed point), in fewer linearisations.
+    ``newton_tol`` (the last start move below it); within centimetres of ``start_method="fixed-point"``'s
+    estimate (which stops within ``start_tol`` of a step, not of the fixed point), in fewer
+    linearisations; the default (``"auto"``) runs it.
     Measured at this episode: 9.6 mm apart, 8 against 16 LM iterations."""
     problem = episode.problem()
     est = estimators.make("gtp-slam", start_method="newton").estimate(problem)
@@ -156,11 +157,14 @@ def test_newton_start_method_is_a_certified_equilibrium_at_the_fixed_point(episo
         (est.states, est.controls, est.landmarks), game, landmarks=est.landmarks, measurements=problem.measurements
     )
     assert gap.passed, gap.gaps
-    default = estimators.make("gtp-slam").estimate(problem)
-    assert np.abs(default.states[..., :2] - est.states[..., :2]).max() < 0.05
-    assert d.lm_iterations < default.diagnostics.lm_iterations
+    fixed = estimators.make("gtp-slam", start_method="fixed-point").estimate(problem)
+    assert np.abs(fixed.states[..., :2] - est.states[..., :2]).max() < 0.05
+    assert d.lm_iterations < fixed.diagnostics.lm_iterations
     # its certificate is the linearised one; IBR's round of solved best responses certifies the same point
-    assert d.extra["certificate"] == "linearised" and default.diagnostics.extra["certificate"] == "ibr"
+    assert d.extra["certificate"] == "linearised" and fixed.diagnostics.extra["certificate"] == "ibr"
+    assert (d.extra["start_method"], fixed.diagnostics.extra["start_method"]) == ("newton", "fixed-point")
+    default = estimators.make("gtp-slam").estimate(problem)  # the default is the Newton loop, to the bit
+    assert default.diagnostics.extra["start_method"] == "newton" and np.array_equal(default.states, est.states)
     ibr = estimators.make("gtp-slam", start_method="newton", certificate="ibr").estimate(problem)
     assert (
         ibr.diagnostics.converged and ibr.diagnostics.ibr_rounds == 1 and ibr.diagnostics.extra["certificate"] == "ibr"
