@@ -218,8 +218,10 @@ def test_sparse_sensing_final_estimate_matches_batch():
     # vehicles nothing measures: ISAM2's polish does not converge, so the last step falls back to the
     # batch's start fixed point (warm). Seed 0, 60 steps, σ 0.5 (before the fallback online was 1.218 m,
     # 1.56 m off the batch)
+    # (the batch whose fixed point the fallback runs: start_method="fixed-point"; the default batch's Newton
+    # loop stops elsewhere where vehicles go unseen, by centimetres)
     log = agents.play_episode(config={"noise_std": 0.5, "horizon": 60, **SPARSE_SENSING}, seed=0)
-    batch = estimators.make("gtp-slam").estimate(log.problem())
+    batch = estimators.make("gtp-slam", start_method="fixed-point").estimate(log.problem())
     run = estimators.run("gtp-slam-online", log).online
     assert run.updates[-1]["start_fallback"] is True
     largest = float(np.abs(run.estimate.states[..., :2] - batch.states[..., :2]).max())
