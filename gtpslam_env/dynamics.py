@@ -107,6 +107,38 @@ def speed_jacobian(states: np.ndarray, dt: float) -> np.ndarray:
     return b
 
 
+def speed_after(previous_speed: np.ndarray, acceleration: np.ndarray, dt: float) -> np.ndarray:
+    """The speed over a step ``v_k = v_{k−1} + a_k·dt`` [m/s] from the speed before it and the acceleration
+    over it (the speed channel's longitudinal motion; the world clips it to its speed bounds)."""
+    return np.asarray(previous_speed, dtype=float) + np.asarray(acceleration, dtype=float) * dt
+
+
+def acceleration_of(previous_speed: np.ndarray, speed: np.ndarray, dt: float) -> np.ndarray:
+    """The acceleration ``a_k = (v_k − v_{k−1})/dt`` [m/s²] that takes ``previous_speed`` to ``speed``
+    (the inverse of :func:`speed_after`)."""
+    return (np.asarray(speed, dtype=float) - np.asarray(previous_speed, dtype=float)) / dt
+
+
+def step_with_speed(
+    states: np.ndarray,
+    yaw_rates: np.ndarray,
+    accelerations: np.ndarray,
+    dt: float,
+    speed_bounds: tuple[float, float] | None = None,
+) -> np.ndarray:
+    """One step of the speed channel on 4-states ``(..., 4)`` of ``(x, y, θ, v_{k−1})`` (``v`` the speed over
+    the step before): ``v_k`` = :func:`speed_after` (clipped to ``speed_bounds`` ``(v_min, v_max)`` if given),
+    then :func:`step` at ``v_k``; returns ``(..., 4)`` with ``v_k`` last."""
+    states = np.asarray(states, dtype=float)
+    v = speed_after(states[..., 3], accelerations, dt)
+    if speed_bounds is not None:
+        v = np.minimum(np.maximum(v, speed_bounds[0]), speed_bounds[1])
+    out = np.empty(np.broadcast_shapes(states.shape, v.shape + (4,)))
+    out[..., :3] = step(states[..., :3], yaw_rates, v, dt)
+    out[..., 3] = v
+    return out
+
+
 def rollout_controls(
     initial_state: np.ndarray,
     controls: np.ndarray,

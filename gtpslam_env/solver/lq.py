@@ -55,7 +55,7 @@ class SingularRiccatiError(ValueError):
 
 @dataclass(frozen=True)
 class LQGame:
-    """The LQ approximation of an N-player game along a nominal trajectory (one control per player).
+    """The LQ approximation of an N-player game along a nominal trajectory.
 
     Player ``i``'s cost is ``Σ_k ½δx_kᵀQ_k^iδx_k + q_k^iᵀδx_k + Σ_k ½R_k^i(δu_k^i)² + r_k^i δu_k^i``
     (up to a constant; half the Gauss–Newton model of ``‖residuals‖²``, which has the same minimisers).
@@ -63,6 +63,10 @@ class LQGame:
     (player ``i``'s state Hessian ``JᵀJ`` at each state), ``R`` ``(N, K)`` (its control Hessian),
     ``q`` ``(N, K+1, n)`` and ``r`` ``(N, K)`` the gradients ``Jᵀ·residual`` (``None``: zero),
     with ``n = 3N``; ``states`` ``(N, K+1, 3)`` and ``controls`` ``(N, K)`` the nominal.
+
+    The speed channel (:func:`speed_channel_lq_batch`): each player has the 4-state ``(x, y, θ, v_{k−1})``
+    (``n = 4N``) and the two controls ``(ω_k, a_k)`` (``C = 2N`` columns, ``control_players`` their
+    owners), ``B`` ``(K, n, C)``, ``R``, ``r`` ``(C, K)``, ``states`` ``(N, K+1, 4)``, ``controls`` ``(N, K, 2)``.
     """
 
     A: np.ndarray
@@ -73,9 +77,17 @@ class LQGame:
     controls: np.ndarray
     q: np.ndarray | None = None
     r: np.ndarray | None = None
+    # the player of each control column (C,) when a player has more than one (the speed channel: player i
+    # owns columns 2i (yaw rate) and 2i+1 (acceleration)); None: one control per player, column i is player i's
+    control_players: np.ndarray | None = None
 
     @property
     def n_players(self) -> int:
+        return int(self.Q.shape[-4])
+
+    @property
+    def n_controls(self) -> int:
+        """How many control columns ``C`` (``N`` with one control per player)."""
         return int(self.R.shape[-2])
 
     @property
@@ -133,14 +145,18 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
     of ``game``). Measurement terms and the initial prior are not part of it: the drivers'
     initial states are known, and the strategies act on true states.
     """
-    if game.speed_channel:
-        raise ValueError(
-            f"lq_approximation of a game with longitudinal={game.longitudinal!r}: the LQ feedback recursion does "
-            "not model the speed channel yet (one yaw-rate control per player); expected longitudinal='constant'"
-        )
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     n_players, k_max = game.n_players, game.horizon
+    if game.speed_channel:
+        if states.shape != (n_players, k_max + 1, 3) or controls.shape != (n_players, k_max, 2):
+            raise ValueError(
+                f"nominal states {states.shape} / controls {controls.shape}: expected "
+                f"{(n_players, k_max + 1, 3)} / {(n_players, k_max, 2)} (the speed channel's (ω_k, v_k))"
+            )
+        x4, u2 = speed_channel_nominal(states, controls, game.initial_speed, game.dt)
+        lq = speed_channel_lq_batch(x4[None], u2[None], **_speed_channel_terms(game, 1))
+        return LQGame(**{f: v if v is None or f == "control_players" else v[0] for f, v in vars(lq).items()})
     if states.shape != (n_players, k_max + 1, 3) or controls.shape != (n_players, k_max):
         raise ValueError(
             f"nominal states {states.shape} / controls {controls.shape}: expected "
@@ -197,7 +213,8 @@ def lq_approximation_batch(
         raise ValueError("the nominal trajectory has non-finite entries")
     n = 3 * n_players
     speed = np.asarray(speed, dtype=float)
-    speed = speed[..., None] if speed.ndim else speed  # per player (..., N): broadcast over the steps
+    # per player (N,) / (M, N): broadcast over the steps; (M, N, K): each step's own speed (the speed channel)
+    speed = speed[..., None] if 0 < speed.ndim < 3 else speed
     a, b = dynamics.step_jacobians(states[..., :-1, :], controls, speed, dt)  # (M, N, K, 3, 3), (M, N, K, 3, 1)
     # A, B, Q and q are views of step-major buffers: the Riccati recursion reads one contiguous block per step
     A = np.zeros((k_max, m, n, n)).transpose(1, 0, 2, 3)
@@ -297,6 +314,156 @@ def lq_approximation_batch(
     return LQGame(A=A, B=B, Q=Q, R=R, states=states, controls=controls, q=q, r=r)
 
 
+def speed_channel_nominal(
+    states: np.ndarray, controls: np.ndarray, initial_speed: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A speed-channel trajectory in the LQ coordinates: poses ``(..., N, K+1, 3)`` and the game's controls
+    ``(..., N, K, 2)`` of ``(ω_k, v_k)`` give the 4-states ``(x, y, θ, v_{k−1})`` ``(..., N, K+1, 4)`` (``v_{−1}``
+    ``initial_speed`` ``(..., N)``) and the LQ controls ``(ω_k, a_k)`` ``(..., N, K, 2)``, with ``a_k`` the
+    acceleration of :func:`gtpslam_env.dynamics.acceleration_of`."""
+    states = np.asarray(states, dtype=float)
+    yaw, v = dynamics.split_controls(controls, 0.0, "acceleration")
+    v0 = np.broadcast_to(np.asarray(initial_speed, dtype=float), v.shape[:-1])[..., None]
+    v_prev = np.concatenate([v0, v], axis=-1)  # v_{k−1} of every state k = 0..K
+    x4 = np.concatenate([states, v_prev[..., None]], axis=-1)
+    u2 = np.stack([yaw, dynamics.acceleration_of(v_prev[..., :-1], v, dt)], axis=-1)
+    return x4, u2
+
+
+def _speed_channel_terms(game: Game, m: int) -> dict:
+    """The keyword arguments of :func:`speed_channel_lq_batch` for ``m`` copies of ``game``'s objectives."""
+
+    def rep(a):
+        return np.broadcast_to(np.asarray(a, dtype=float), (m, *np.shape(a)))
+
+    return {
+        "lane_targets": rep(game.lane_targets),
+        "sigma_lane": rep(game.sigma_lane),
+        "sigma_heading": rep(game.sigma_heading),
+        "sigma_control": rep(game.sigma_control),
+        "preferred_speed": rep(game.speed),
+        "sigma_speed": float(game.sigma_speed),
+        "sigma_accel": float(game.sigma_accel),
+        "dt": float(game.dt),
+        "sigma_interaction": game.sigma_interaction if game.interactions else None,
+        "road": (rep(game.road_low), rep(game.road_high), game.sigma_road) if game.road else None,
+        "proximity": stage_proximity(game),
+        "frames": None if game.road_frames is None else rep(game.road_frames),
+        "control_ref": None if game.control_ref is None else rep(game.control_ref),
+    }
+
+
+def speed_channel_lq_batch(
+    states: np.ndarray,
+    controls: np.ndarray,
+    *,
+    lane_targets: np.ndarray,
+    sigma_lane: np.ndarray,
+    sigma_heading: np.ndarray,
+    sigma_control: np.ndarray,
+    preferred_speed: np.ndarray,
+    sigma_speed: float,
+    sigma_accel: float,
+    dt: float,
+    sigma_interaction: float | None,
+    road: tuple[np.ndarray, np.ndarray, float] | None = None,
+    proximity: tuple[float, ...] | None = None,
+    frames: np.ndarray | None = None,
+    control_ref: np.ndarray | None = None,
+) -> LQGame:
+    """The LQ approximation of ``M`` speed-channel games along 4-state trajectories ``(M, N, K+1, 4)`` of
+    ``(x, y, θ, v_{k−1})`` under LQ controls ``(M, N, K, 2)`` of ``(ω_k, a_k)`` (:func:`speed_channel_nominal`).
+
+    The motion is :func:`gtpslam_env.dynamics.step_with_speed` (``v_k = v_{k−1} + a_k·dt``, then the pose step
+    at ``v_k``), so ``A``, ``B`` come from :func:`gtpslam_env.dynamics.step_jacobians` (at ``v_k``) and
+    :func:`gtpslam_env.dynamics.speed_jacobian`. The pose terms are :func:`lq_approximation_batch`'s (at each
+    step's speed ``v_k``); the speed tracking :func:`gtpslam_env.game.speed_residual` of ``v_k`` is a state term
+    of ``x_{k+1}`` (its ``v`` entry) and the acceleration :func:`gtpslam_env.game.acceleration_residual` a
+    control term of ``a_k``, so the objectives stay quadratic in both. Players own control columns
+    ``2i`` (ω) and ``2i+1`` (a); the state has ``n = 4N`` entries, player ``i``'s at ``4i … 4i+3``.
+    ``preferred_speed`` ``(M, N)``; the other arguments as :func:`lq_approximation_batch`'s."""
+    states = np.asarray(states, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    m, n_players, k1 = states.shape[:3]
+    k_max = k1 - 1
+    if states.shape[-1] != 4 or controls.shape != (m, n_players, k_max, 2):
+        raise ValueError(
+            f"speed-channel states {states.shape} / controls {controls.shape}: expected (M, N, K+1, 4) / (M, N, K, 2)"
+        )
+    poses, v_prev = states[..., :3], states[..., 3]
+    yaw, accel = controls[..., 0], controls[..., 1]
+    v = dynamics.speed_after(v_prev[..., :-1], accel, dt)  # (M, N, K): the speed over each step
+    pose = lq_approximation_batch(
+        poses,
+        yaw,
+        lane_targets,
+        sigma_lane,
+        sigma_heading,
+        sigma_control,
+        v,
+        dt,
+        sigma_interaction,
+        road=road,
+        proximity=proximity,
+        frames=frames,
+        control_ref=control_ref,
+    )
+    n = 4 * n_players
+    cols = (4 * np.arange(n_players)[:, None] + np.arange(3)).reshape(-1)  # the pose entries in the 4-state
+    vcol = 4 * np.arange(n_players) + 3
+    A = np.zeros((k_max, m, n, n)).transpose(1, 0, 2, 3)
+    B = np.zeros((k_max, m, n, 2 * n_players)).transpose(1, 0, 2, 3)
+    A[:, :, cols[:, None], cols] = pose.A
+    B[:, :, cols, 0::2] = pose.B
+    dpos = dynamics.speed_jacobian(poses[..., :-1, :], dt)[..., :2, 0]  # (M, N, K, 2): ∂p_{k+1}/∂v_k
+
+    def speed_of(a):
+        return dynamics.speed_after(v_prev[..., :-1], a[..., 0], dt)[..., None]
+
+    dv_da = _unary_jacobian(speed_of, accel[..., None])[..., 0, 0]  # ∂v_k/∂a_k (M, N, K); ∂v_k/∂v_{k−1} = 1
+    for i in range(n_players):
+        for c in range(2):
+            A[:, :, 4 * i + c, vcol[i]] = dpos[:, i, :, c]
+            B[:, :, 4 * i + c, 2 * i + 1] = dpos[:, i, :, c] * dv_da[:, i]
+        A[:, :, vcol[i], vcol[i]] = 1.0
+        B[:, :, vcol[i], 2 * i + 1] = dv_da[:, i]
+    Q = np.zeros((k1, m, n_players, n, n)).transpose(1, 2, 0, 3, 4)
+    q = np.zeros((k1, m, n_players, n)).transpose(1, 2, 0, 3)
+    Q[..., cols[:, None], cols] = pose.Q
+    q[..., cols] = pose.q
+    # speed tracking of v_k, the v entry of x_{k+1}
+    preferred = np.asarray(preferred_speed, dtype=float)[..., None]
+    v_next = v_prev[..., 1:, None]
+    j_speed = _unary_jacobian(lambda s: game_terms.speed_residual(s[..., 0], preferred, sigma_speed), v_next)[..., 0, 0]
+    r_speed = game_terms.speed_residual(v_next[..., 0], preferred, sigma_speed)[..., 0]
+    for i in range(n_players):
+        Q[:, i, 1:, vcol[i], vcol[i]] += j_speed[:, i] ** 2
+        q[:, i, 1:, vcol[i]] += j_speed[:, i] * r_speed[:, i]
+
+    # the acceleration term of a_k: one step of acceleration_residual (v_{k-1}, v_k) with v_k = speed_after(a_k)
+    def accel_residual(a):
+        speeds = dynamics.speed_after(v_prev[..., :-1], a[..., 0], dt)[..., None]
+        return game_terms.acceleration_residual(speeds, v_prev[..., :-1], dt, sigma_accel)[..., 0, :]
+
+    j_accel = _unary_jacobian(accel_residual, accel[..., None])[..., 0, 0]  # (M, N, K)
+    r_accel = accel_residual(accel[..., None])[..., 0]
+    R = np.empty((m, 2 * n_players, k_max))
+    r = np.empty((m, 2 * n_players, k_max))
+    R[:, 0::2], r[:, 0::2] = pose.R, pose.r
+    R[:, 1::2], r[:, 1::2] = j_accel**2, j_accel * r_accel
+    return LQGame(
+        A=A,
+        B=B,
+        Q=Q,
+        R=R,
+        states=states,
+        controls=controls,
+        q=q,
+        r=r,
+        control_players=np.repeat(np.arange(n_players), 2),
+    )
+
+
 def _pair_terms_loops(pairs, hi, hj, residual, Q, q):
     """Add pairwise terms' Gauss-Newton blocks to both players' ``Q`` ``(K+1, M, N, n, n)`` and ``q``
     ``(K+1, M, N, n)`` (step-major): for each pair ``(i, j)`` of ``pairs`` ``(P, 2)``, ``JᵀJ`` and ``Jᵀr`` of
@@ -367,7 +534,9 @@ def feedback_nash_gains(
     Hessian turns non-finite. :func:`feedback_nash_gains_batch` is the same for ``M`` games at once.
     """
     start = time.perf_counter()
-    batch = LQGame(**{f: None if v is None else v[None] for f, v in vars(lq).items()})
+    batch = LQGame(
+        **{f: v if v is None or f == "control_players" else v[None] for f, v in vars(lq).items()}
+    )  # the owners of the control columns are one for the batch
     if terminal is not None:
         terminal = (np.asarray(terminal[0], dtype=float)[None], np.asarray(terminal[1], dtype=float)[None])
     gains = feedback_nash_gains_batch(batch, affine=affine, terminal=terminal, max_condition=max_condition)
@@ -412,8 +581,14 @@ def feedback_nash_gains_batch(
     With the compiled kernels (:mod:`gtpslam_env.jit`), ``exact_condition=False`` runs the recursion compiled
     (:func:`_riccati_loops`, the same numbers to round-off); a batch with a step that needs the exact condition
     number or regularisation, or that is singular or not finite, is run on the NumPy path below, whole.
+
+    Players with more than one control (``lq.control_players``, the speed channel) take
+    :func:`_multi_control_gains`: the same recursion with one row of the coupled system per control column.
     """
     start = time.perf_counter()
+    if lq.control_players is not None:
+        gains = _multi_control_gains(lq, affine, terminal, max_condition, every_stage)
+        return replace(gains, wall_time=time.perf_counter() - start)
     if _riccati_kernel is not None and not exact_condition:
         gains = _compiled_gains(lq, affine, terminal, max_condition, every_stage)
         if gains is not None:
@@ -519,6 +694,106 @@ def feedback_nash_gains_batch(
         mu=tuple(tuple(u[::-1]) for u in mus),
         max_condition=worst,
         wall_time=time.perf_counter() - start,
+    )
+
+
+def _multi_control_gains(
+    lq: LQGame,
+    affine: bool,
+    terminal: tuple[np.ndarray, np.ndarray] | None,
+    max_condition: float,
+    every_stage: bool,
+) -> FeedbackGains:
+    """:func:`feedback_nash_gains_batch` of LQ games whose players own several control columns
+    (``lq.control_players`` ``(C,)``, the owner ``o(c)`` of column ``c``), in NumPy. Player ``i``'s stationarity
+    in its own controls is one row per column it owns, so the coupled system is ``C × C``:
+
+        (R_k^c + B_k^cᵀ Z^{o(c)} B_k^c) P_k^c + B_k^cᵀ Z^{o(c)} Σ_{d≠c} B_k^d P_k^d = B_k^cᵀ Z^{o(c)} A_k
+        (Z^{o(c)} = Z_{k+1}^{o(c)}, the value Hessian of the player that owns column c)
+        Z_k^i = F_kᵀ Z_{k+1}^i F_k + Σ_{c: o(c)=i} R_k^c P_k^cᵀ P_k^c + Q_k^i
+
+    (a player's control Hessian is diagonal: each of its controls is charged by its own term), and the affine
+    terms likewise, ``α_k`` solved from ``[B_k^cᵀ ζ_{k+1}^{o(c)} + r_k^c]_c``. With one column per player it is
+    the recursion of :func:`feedback_nash_gains_batch`. The condition numbers are exact; regularisation as there.
+    """
+    m, n_controls, k_max = lq.R.shape
+    n = lq.A.shape[-1]
+    n_players = lq.Q.shape[1]
+    owners = np.asarray(lq.control_players, dtype=np.int64)
+    if owners.shape != (n_controls,) or owners.min(initial=0) < 0 or owners.max(initial=0) >= n_players:
+        raise ValueError(f"control_players must give each of the {n_controls} controls a player 0..{n_players - 1}")
+    own = np.zeros((n_players, n_controls))
+    own[owners, np.arange(n_controls)] = 1.0  # which player owns which column
+    if affine and (lq.q is None or lq.r is None):
+        raise ValueError("affine=True needs the gradients lq.q and lq.r")
+    stages = k_max if every_stage else 1
+    P = np.empty((m, stages, n_controls, n))
+    Zs = np.empty((stages + every_stage, m, n_players, n, n))
+    zetas = np.zeros((stages + every_stage, m, n_players, n))
+    alpha = np.zeros((m, k_max, n_controls))
+    if terminal is not None:
+        Z, zeta = np.array(terminal[0], dtype=float), np.array(terminal[1], dtype=float)
+    else:
+        Z = np.array(lq.Q[:, :, k_max])
+        zeta = np.array(lq.q[:, :, k_max]) if affine else np.zeros((m, n_players, n))
+    if every_stage:
+        Zs[k_max] = Z
+        zetas[k_max] = zeta
+    regularised: list[list[int]] = [[] for _ in range(m)]
+    mus: list[list[float]] = [[] for _ in range(m)]
+    worst = np.zeros(m)
+    diag = np.arange(n_controls)
+    for k in range(k_max - 1, -1, -1):
+        A, B = lq.A[:, k], lq.B[:, k]  # (M, n, n), (M, n, C)
+        BZ = np.einsum("mac,mcab->mcb", B, Z[:, owners])  # row c: B_k^cᵀ Z_{k+1}^{o(c)}
+        S = BZ @ B
+        S[:, diag, diag] += lq.R[:, :, k]
+        rhs = BZ @ A
+        if affine:
+            rhs = np.concatenate([rhs, (np.einsum("mac,mca->mc", B, zeta[:, owners]) + lq.r[:, :, k])[..., None]], -1)
+        finite = np.isfinite(S).all(axis=(1, 2))
+        cond = np.full(m, np.inf)
+        if finite.any():
+            cond[finite] = np.linalg.cond(S[finite])
+        worst = np.maximum(worst, cond)
+        ok = cond <= max_condition
+        Pk = np.empty(rhs.shape)
+        if ok.any():
+            Pk[ok] = np.linalg.solve(S[ok], rhs[ok])
+        for w in np.flatnonzero(~ok).tolist():
+            Pk[w] = _regularised_solve(S[w], rhs[w], k, w, float(cond[w]), max_condition, regularised, mus)
+        if affine:
+            Pk, ak = Pk[..., :n], Pk[..., n]
+        F = A - B @ Pk
+        ZF = Z @ F[:, None]  # (M, N, n, n)
+        if affine:
+            beta = -(B @ ak[..., None])[..., 0]
+            g = lq.R[:, :, k] * ak - lq.r[:, :, k]  # (M, C)
+            zeta = np.einsum("mia,mab->mib", zeta + (Z @ beta[:, None, :, None])[..., 0], F)
+            zeta = zeta + np.einsum("ic,mc,mcb->mib", own, g, Pk) + lq.q[:, :, k]
+            alpha[:, k] = ak
+        half = np.swapaxes(F, -1, -2)[:, None] @ (0.5 * ZF)
+        Z = half + np.swapaxes(half, -1, -2)
+        Z = Z + np.einsum("ic,mc,mca,mcb->miab", own, lq.R[:, :, k], Pk, Pk) + lq.Q[:, :, k]
+        if not np.all(np.isfinite(Z)):
+            w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
+            exc = SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
+            exc.world = w
+            raise exc
+        if every_stage or k == 0:
+            s = k if every_stage else 0
+            P[:, s] = Pk
+            Zs[s] = Z
+            zetas[s] = zeta
+    return FeedbackGains(
+        P=P,
+        Z=np.moveaxis(Zs, 0, 2),
+        alpha=alpha,
+        zeta=np.moveaxis(zetas, 0, 2),
+        regularised=tuple(tuple(r[::-1]) for r in regularised),
+        mu=tuple(tuple(u[::-1]) for u in mus),
+        max_condition=worst,
+        wall_time=0.0,
     )
 
 
