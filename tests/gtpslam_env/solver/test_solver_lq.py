@@ -192,7 +192,7 @@ def test_batched_gains_are_each_games_gains(highway_lq):
     from gtpslam_env.solver.lq import feedback_nash_gains_batch
 
     games = [lq, LQGame(**{**vars(lq), "Q": lq.Q * 2.0, "q": lq.q * 0.5}), LQGame(**{**vars(lq), "R": lq.R * 3.0})]
-    stacked = LQGame(**{f: np.stack([getattr(g, f) for g in games]) for f in vars(lq)})
+    stacked = LQGame(**{f: np.stack([getattr(g, f) for g in games]) for f in vars(lq) if getattr(lq, f) is not None})
     for affine in (False, True):
         batch = feedback_nash_gains_batch(stacked, affine=affine)
         for m, game in enumerate(games):
@@ -209,7 +209,7 @@ def test_first_stage_only_gains_are_the_same_numbers(highway_lq):
     from gtpslam_env.solver.lq import feedback_nash_gains_batch
 
     lq = highway_lq
-    stacked = LQGame(**{f: np.stack([getattr(lq, f), getattr(lq, f)]) for f in vars(lq)})
+    stacked = LQGame(**{f: np.stack([getattr(lq, f), getattr(lq, f)]) for f in vars(lq) if getattr(lq, f) is not None})
     stacked = LQGame(**{**vars(stacked), "Q": stacked.Q * np.array([1.0, 2.0])[:, None, None, None, None]})
     for affine in (False, True):
         for exact in (True, False):
@@ -248,7 +248,8 @@ def assert_same_gains(a, b, rtol: float = 1e-12) -> None:
 
 
 def stacked(*games: LQGame) -> LQGame:
-    return LQGame(**{f: np.stack([getattr(g, f) for g in games]) for f in vars(games[0])})
+    fields = [f for f in vars(games[0]) if getattr(games[0], f) is not None]  # control_players: None
+    return LQGame(**{f: np.stack([getattr(g, f) for g in games]) for f in fields})
 
 
 @needs_kernel
