@@ -63,6 +63,8 @@ from gtpslam_env.solver.lq import (
     feedback_nash_gains_batch,
     lq_approximation,
     lq_approximation_batch,
+    speed_channel_lq_batch,
+    speed_channel_nominal,
     state_deviation,
 )
 
@@ -119,6 +121,8 @@ class FeedbackNash:
         relinearise_horizon: int = 20,
         relinearise_iterations: int = 1,
         solution: GameSolution | None = None,
+        max_acceleration: float | None = None,
+        speed_bounds: tuple[float, float] | None = None,
         **solver_options: Any,
     ) -> None:
         from agents.nash import solve_equilibrium
@@ -163,8 +167,15 @@ class FeedbackNash:
                 )
         self.game = replace(game, initial_states=nominal, initial_std=np.zeros_like(nominal))
         self.max_yaw_rate = float(max_yaw_rate)
+        self.speed_channel = game.speed_channel
+        self.max_acceleration = None if max_acceleration is None else float(max_acceleration)
+        self.speed_bounds = None if speed_bounds is None else (float(speed_bounds[0]), float(speed_bounds[1]))
+        if not self.speed_channel and (max_acceleration is not None or speed_bounds is not None):
+            raise ValueError(
+                "max_acceleration and speed_bounds belong to the speed channel (longitudinal='acceleration')"
+            )
         given = solution is not None
-        if solution is None:
+        if solution is None:  # with the speed channel: agents.nash.speed_channel_equilibrium (method unused)
             solution = solve_equilibrium(self.game, method=method, **solver_options)
         self.solution: GameSolution = solution
         if not given and not self.solution.converged:
@@ -184,8 +195,14 @@ class FeedbackNash:
                 RuntimeWarning,
                 stacklevel=2,
             )
-        self._states = self.solution.states
-        self._controls = self.solution.controls
+        if self.speed_channel:  # the LQ coordinates: 4-states (x, y, θ, v_{k−1}) and controls (ω_k, a_k)
+            self._states, self._controls = speed_channel_nominal(
+                self.solution.states, self.solution.controls, self.game.initial_speed, self.game.dt
+            )
+        else:
+            self._states = self.solution.states
+            self._controls = self.solution.controls
+        self.state_dim = self._states.shape[-1]
         self._P = self.gains.P
         self.horizon = self.game.horizon
         n = self.game.n_players
@@ -197,7 +214,8 @@ class FeedbackNash:
         self._nominal_alpha: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
         self._last_call: tuple[int, bytes, bytes, np.ndarray] | None = None
         self.relinearised_steps = 0  # how many calls re-linearised (for diagnostics)
-        if WORLD_CONTROLS_KERNEL is not None:  # compiled (or loaded from the disk cache) here, not at an episode's step
+        # compiled (or loaded from the disk cache) here, not at an episode's step
+        if WORLD_CONTROLS_KERNEL is not None and not self.speed_channel:
             a, b = self._pairs
             WORLD_CONTROLS_KERNEL(
                 np.ascontiguousarray(self._states[:, 0]),
@@ -220,16 +238,20 @@ class FeedbackNash:
         ``active`` ``(N,)`` bool: vehicles still in the game (default all); the others'
         deviations are dropped. Past the horizon: zeros. ``seed``: the episode's seed, named
         in errors (default: the seed the strategies were solved for; they are shared by seeds).
+
+        The speed channel: the states are ``(N, 4)`` with each vehicle's current speed (the speed over the
+        step before, ``v_{k−1}``) last, and the controls ``(N, 2)`` are ``(ω_k, a_k)``, yaw rate and
+        acceleration (:meth:`clip`).
         """
         seed = self.seed if seed is None else seed
         step = int(step)
         if step >= self.horizon:
-            return np.zeros(self.game.n_players)
+            return self._zeros(1)[0]
         if step < 0:
             raise FeedbackNashError(seed, step, "negative step")
         states = np.asarray(states, dtype=float)
-        if states.shape != (self.game.n_players, 3):
-            expected = (self.game.n_players, 3)
+        if states.shape != (self.game.n_players, self.state_dim):
+            expected = (self.game.n_players, self.state_dim)
             raise FeedbackNashError(seed, step, f"states have shape {states.shape}: expected {expected}")
         if not np.all(np.isfinite(states)):
             raise FeedbackNashError(seed, step, f"the states are not finite: {states.tolist()}")
@@ -240,6 +262,27 @@ class FeedbackNash:
         u = self.batch_controls(np.array([step]), states[None], active[None], seeds=[seed])[0]
         self._last_call = (*key, u.copy())
         return u
+
+    def _zeros(self, m: int) -> np.ndarray:
+        """The controls past the horizon: ``(M, N)`` (``(M, N, 2)`` with the speed channel) zeros."""
+        return np.zeros((m, self.game.n_players) + ((2,) if self.speed_channel else ()))
+
+    def clip(self, u: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """The action bounds on controls ``(..., N)`` (yaw rates to ``±max_yaw_rate``) or, with the speed channel,
+        ``(..., N, 2)``: the yaw rate so, the acceleration to ``±max_acceleration`` and then to what keeps the
+        speed within ``speed_bounds`` from the current speeds ``states[..., 3]`` (when given)."""
+        if not self.speed_channel:
+            return np.minimum(np.maximum(u, -self.max_yaw_rate), self.max_yaw_rate)  # np.clip's numbers
+        out = np.empty(u.shape)
+        out[..., 0] = np.minimum(np.maximum(u[..., 0], -self.max_yaw_rate), self.max_yaw_rate)
+        a = u[..., 1]
+        if self.max_acceleration is not None:
+            a = np.minimum(np.maximum(a, -self.max_acceleration), self.max_acceleration)
+        if self.speed_bounds is not None:
+            v, dt = states[..., 3], self.game.dt
+            a = np.minimum(np.maximum(a, (self.speed_bounds[0] - v) / dt), (self.speed_bounds[1] - v) / dt)
+        out[..., 1] = a
+        return out
 
     def _compiled_law(self, kernel, states, steps, active):
         """The law and its re-linearisation test by a compiled kernel (:data:`WORLD_CONTROLS_KERNEL` for one
@@ -269,6 +312,11 @@ class FeedbackNash:
         steps = np.asarray(steps, dtype=np.int64)
         past = steps >= self.horizon
         kernel = WORLD_CONTROLS_BATCH_KERNEL
+        if self.speed_channel:  # the NumPy law (the compiled loops are the constant-speed law's)
+            u = self.clip(self.law_controls(steps, states, active, seeds=seeds), states)
+            if past.any():
+                u[past] = 0.0
+            return u
         if kernel is not None and states.dtype == np.float64 and active.dtype == np.bool_:
             # every world's law and re-linearisation test in one compiled pass (the single env's loop), then the
             # re-linearised worlds' corrections: the numbers of law_controls, world by world
@@ -301,7 +349,11 @@ class FeedbackNash:
         deviation = state_deviation(states, self._states[:, kk].transpose(1, 0, 2))
         if not active.all():
             deviation[~active] = 0.0
-        u = self._controls[:, kk].T - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0]
+        if self.speed_channel:
+            ubar = self._controls[:, kk].transpose(1, 0, 2)  # (M, N, 2)
+            u = ubar - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0].reshape(ubar.shape)
+        else:
+            u = self._controls[:, kk].T - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0]
         if relinearise is None:
             relinearise = self._closer_than_planned(kk, states, active) & (steps < self.horizon)
         worlds = np.flatnonzero(relinearise)
@@ -398,6 +450,8 @@ class FeedbackNash:
     def _window_alphas(self, steps: np.ndarray, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
         """The first affine terms ``(M, I)`` of one iLQGames step over the windows from ``steps`` ``(M,)``
         (all of one length) of the players ``idx`` ``(I,)``, from their states ``(M, I, 3)`` (``None``: the nominal)."""
+        if self.speed_channel:
+            return self._speed_window_alphas(steps, states, idx)
         m = steps.size
         end = np.minimum(steps + self.relinearise_horizon, self.horizon)
         length = int(end[0] - steps[0])
@@ -470,12 +524,87 @@ class FeedbackNash:
             x, u = x_next, u_next
         return total
 
+    def _speed_window_alphas(self, steps: np.ndarray, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
+        """:meth:`_window_alphas` of the speed channel: the first affine terms ``(M, I, 2)`` of one iLQGames step
+        (:attr:`relinearise_iterations` of them, summed) of the windows' 4-state game, whose strategies are rolled
+        out by :func:`gtpslam_env.dynamics.step_with_speed` under the bounds of :meth:`clip`."""
+        m = steps.size
+        end = np.minimum(steps + self.relinearise_horizon, self.horizon)
+        length = int(end[0] - steps[0])
+        t = steps[:, None] + np.arange(length + 1)  # (M, T+1)
+        cols = (4 * idx[:, None] + np.arange(4)).reshape(-1)
+        ctrl = (2 * idx[:, None] + np.arange(2)).reshape(-1)
+        P = self._P[t[:, :-1]][:, :, ctrl][..., cols]  # (M, T, 2I, 4I)
+        nominal = self._states[idx][:, t].transpose(1, 0, 2, 3)  # (M, I, T+1, 4)
+        ubar = self._controls[idx][:, t[:, :-1]].transpose(1, 0, 2, 3)  # (M, I, T, 2)
+        x = np.empty_like(nominal)
+        u = np.empty(ubar.shape)
+        x[:, :, 0] = nominal[:, :, 0] if states is None else states
+        g = self.game
+
+        def rollout(x, u, law):
+            for k in range(length):
+                u[:, :, k] = self.clip(law(k, x[:, :, k]), x[:, :, k])
+                x[:, :, k + 1] = dynamics.step_with_speed(x[:, :, k], u[:, :, k, 0], u[:, :, k, 1], g.dt)
+
+        def nominal_law(k, xk):
+            dev = state_deviation(xk, nominal[:, :, k]).reshape(m, -1, 1)
+            return ubar[:, :, k] - (P[:, k] @ dev)[..., 0].reshape(m, idx.size, 2)
+
+        rollout(x, u, nominal_law)
+
+        def pick(a, steps_axis):
+            return np.asarray(a, dtype=float)[idx][:, steps_axis].transpose(1, 0, *range(2, np.ndim(a) + 1))
+
+        sigmas = {
+            name: np.broadcast_to(np.asarray(getattr(g, name), dtype=float)[idx], (m, idx.size))
+            for name in ("sigma_lane", "sigma_heading", "sigma_control")
+        }
+        terms = {
+            "lane_targets": pick(g.lane_targets, t),
+            **sigmas,
+            "preferred_speed": np.broadcast_to(g.speed[idx], (m, idx.size)),
+            "sigma_speed": float(g.sigma_speed),
+            "sigma_accel": float(g.sigma_accel),
+            "dt": float(g.dt),
+            "sigma_interaction": g.sigma_interaction if g.interactions else None,
+            "road": (pick(g.road_low, t), pick(g.road_high, t), g.sigma_road) if g.road else None,
+            "proximity": stage_proximity(g),
+            "frames": pick(g.road_frames, t) if g.curved else None,
+            "control_ref": pick(g.control_ref, t[:, :-1]) if g.curved else None,
+        }
+        z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]  # (M, I, 4I, 4I)
+        total = np.zeros((m, idx.size, 2))
+        for iteration in range(self.relinearise_iterations):
+            dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
+            zeta_end = (z_end @ dev_end)[..., 0]
+            lq = speed_channel_lq_batch(x, u, **terms)
+            last = iteration + 1 == self.relinearise_iterations
+            window = feedback_nash_gains_batch(
+                lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False, every_stage=not last
+            )
+            total += window.alpha[:, 0].reshape(m, idx.size, 2)
+            if last:
+                break
+            x_prev, u_prev = x, u
+            x, u = x_prev.copy(), np.empty_like(u_prev)
+
+            def window_law(k, xk, x_prev=x_prev, u_prev=u_prev, window=window):
+                dev = state_deviation(xk, x_prev[:, :, k]).reshape(m, -1, 1)
+                step_u = (window.P[:, k] @ dev)[..., 0] + window.alpha[:, k]
+                return u_prev[:, :, k] - step_u.reshape(m, idx.size, 2)
+
+            rollout(x, u, window_law)
+        return total
+
     def world_controls(self, step: int, states: np.ndarray, active: np.ndarray, seed: int | None = None) -> np.ndarray:
         """:meth:`batch_controls` of one world, ``(N,)``: the same numbers with the single world's array
         calls only (the Gymnasium env's hot path; compiled, :data:`WORLD_CONTROLS_KERNEL`, with the
         ``fast`` extra). ``step`` an int, ``states`` ``(N, 3)`` finite float, ``active`` ``(N,)`` bool."""
         if step >= self.horizon:
-            return np.zeros(self.game.n_players)
+            return self._zeros(1)[0]
+        if self.speed_channel:
+            return self.batch_controls(np.array([step]), states[None], active[None], seeds=[seed])[0]
         kernel = WORLD_CONTROLS_KERNEL
         if kernel is not None:
             u, close = self._compiled_law(kernel, states, step, active)
@@ -502,12 +631,14 @@ class FeedbackNash:
 
     def control(
         self, player: int, step: int, states: np.ndarray, active: np.ndarray | None = None, *, seed: int | None = None
-    ) -> float:
-        """Player ``player``'s yaw rate at ``step`` (see :meth:`controls`)."""
+    ) -> float | np.ndarray:
+        """Player ``player``'s yaw rate at ``step`` (see :meth:`controls`; the speed channel: its ``(ω, a)``
+        ``(2,)``)."""
         step = int(step)
         if step >= self.horizon:
-            return 0.0
-        return float(self.controls(step, states, active, seed=seed)[player])
+            return self._zeros(1)[0, player] if self.speed_channel else 0.0
+        u = self.controls(step, states, active, seed=seed)[player]
+        return u.copy() if self.speed_channel else float(u)
 
 
 def world_controls_loop(
@@ -656,6 +787,9 @@ def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str,
     h.update(repr((game.proximity_length, game.proximity_width, game.sigma_proximity, game.sigma_road)).encode())
     if game.contact:
         h.update(repr((game.contact_length, game.contact_width, game.sigma_contact)).encode())
+    if game.speed_channel:
+        h.update(repr((game.longitudinal, game.sigma_speed, game.sigma_accel)).encode())
+        h.update(np.ascontiguousarray(game.initial_speed, dtype=float).tobytes())
     h.update(repr(sorted(options.items())).encode())
     return h.hexdigest()
 

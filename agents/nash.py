@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from gtpslam_env import sensors
+from gtpslam_env import dynamics, sensors
 from gtpslam_env.config import validate_config
 from gtpslam_env.dynamics import rollout
 from gtpslam_env.game import Game
@@ -57,8 +57,36 @@ def solve_equilibrium(
                 f"initial_states must be finite with shape {(game.n_players, 3)}, got {initial_states.shape}"
             )
         game = replace(game, initial_states=initial_states, initial_std=np.zeros((game.n_players, 3)))
+    if game.speed_channel:
+        return speed_channel_equilibrium(game, **solver_options)
     solve = solve_ibr if method == "ibr" else solve_potential
     return solve(game, **solver_options)
+
+
+SPEED_CHANNEL_LM_ITERATIONS = 300  # the joint LM needs 100-200 iterations with the speed channel (scenarios.md)
+
+
+def speed_channel_equilibrium(game: Game, *, seed: int = 0, max_restarts: int = 5) -> GameSolution:
+    """The open-loop equilibrium of a game with the speed channel by :func:`gtpslam_env.solver.solve_nash` (the
+    joint minimiser of the potential, checked by :func:`~gtpslam_env.solver.nash_gap` and restarted from the best
+    unilateral deviation while one pays), with ``LMOptions(max_iterations=300)``, from dead reckoning and, if that
+    one fails the check, again from the constant-speed game's equilibrium with every driver at its preferred speed
+    (starts matter: ``docs/environments/scenarios.md``). Of the two, one that passes the check, else the one of
+    lower potential with ``converged=False``."""
+    from gtpslam_env.solver import LMOptions, solve_nash
+
+    options = LMOptions(max_iterations=SPEED_CHANNEL_LM_ITERATIONS)
+    found = [solve_nash(game, max_restarts=max_restarts, lm_options=options, seed=seed)]
+    if not found[0].gap.passed:
+        constant = solve_ibr(replace(game, longitudinal="constant", initial_speed=None))
+        preferred = np.broadcast_to(game.speed[:, None], constant.controls.shape)
+        controls = np.stack([constant.controls, preferred], axis=-1)
+        states = dynamics.rollout_controls(game.initial_states, controls, game.speed, game.dt, "acceleration")
+        found.append(
+            solve_nash(game, initial=(states, controls), max_restarts=max_restarts, lm_options=options, seed=seed)
+        )
+    best = min(found, key=lambda r: (not r.gap.passed, r.potentials[-1]))
+    return replace(best.solution, converged=bool(best.gap.passed))
 
 
 class NashPlan:
