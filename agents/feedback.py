@@ -806,7 +806,13 @@ def feedback_strategies(scenario: Scenario, method: str = "ibr", **solver_option
     driver variation (``driver_lane_offset_std``/``driver_weight_std``) makes their games differ.
     """
     max_yaw_rate = float(scenario.config["max_yaw_rate"])
-    key = _game_key(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate, method, solver_options)
+    bounds: dict[str, Any] = {}
+    if scenario.true_game.speed_channel:  # the world's bounds of the speed channel clip the law
+        cfg = scenario.config
+        bounds = {"max_acceleration": float(cfg["max_acceleration"]), "speed_bounds": tuple(cfg["speed_bounds"])}
+    key = _game_key(
+        scenario.true_game, scenario.nominal_initial_states, max_yaw_rate, method, {**solver_options, **bounds}
+    )
     strategies = _CACHE.get(key)
     if strategies is not None:
         _CACHE.move_to_end(key)
@@ -819,6 +825,7 @@ def feedback_strategies(scenario: Scenario, method: str = "ibr", **solver_option
         road=None if scenario.road.kind == "straight" else scenario.road,
         seed=scenario.seed,
         method=method,
+        **bounds,
         **solver_options,
     )
     _CACHE[key] = strategies
@@ -890,14 +897,15 @@ class NashFeedbackAgent:
             states, active = self._states_seen(observation, k)
         else:
             states = np.asarray(world_states, dtype=float)
-            if states.shape != (self.n, 3) or not np.all(np.isfinite(states)):
+            shape = (self.n, fb.state_dim)
+            if states.shape != shape or not np.all(np.isfinite(states)):
                 raise FeedbackNashError(
-                    self.seed, k, f"world_states must be finite with shape {(self.n, 3)}, got {states.tolist()}"
+                    self.seed, k, f"world_states must be finite with shape {shape}, got {states.tolist()}"
                 )
             active = self._active(observation)
         action = fb.control(self.agent_index, k, states, active, seed=self.seed)
         self.step = k + 1
-        return np.array([action], dtype=np.float32)
+        return np.array(action if fb.speed_channel else [action], dtype=np.float32)
 
     act = __call__
 
@@ -916,6 +924,10 @@ class NashFeedbackAgent:
 
     def _states_seen(self, observation: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
         fb = self.strategies
+        if fb.speed_channel:
+            raise FeedbackNashError(
+                self.seed, k, "with the speed channel the feedback driver needs world_states (N, 4): poses and speeds"
+            )
         nominal = fb.solution.states[:, min(k, fb.horizon)]
         states = nominal.copy()
         if observation is None:
@@ -983,7 +995,7 @@ class NashFeedbackBatch:
         numba's disk cache), so that it happens at a reset, not inside an episode's step: the batched law at the
         nominal start and one nominal re-linearised window (its rollout)."""
         self._warm.add(id(fb))
-        if WORLD_CONTROLS_BATCH_KERNEL is None:
+        if WORLD_CONTROLS_BATCH_KERNEL is None or fb.speed_channel:  # the speed channel's law is NumPy's
             return
         states = np.ascontiguousarray(scenario.nominal_initial_states, dtype=float)[None]
         driving = np.ones(states.shape[:2], dtype=bool)
@@ -1011,7 +1023,8 @@ class NashFeedbackBatch:
 
     def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
         """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``;
-        ``stepped`` ``(B, N)``: the vehicles that drive this step (a world with none is not run)."""
+        ``stepped`` ``(B, N)``: the vehicles that drive this step (a world with none is not run). With the
+        speed channel the states are ``(B, N, 4)`` (pose and speed) and the actions ``(B, N, 2)``, (ω, a)."""
         if self._mask_is_active:
             active = stepped
         else:
@@ -1026,7 +1039,7 @@ class NashFeedbackBatch:
         if self._shared:
             u = first.batch_controls(steps, states, active, seeds=self.seeds)
         else:
-            u = np.zeros(states.shape[:2])
+            u = np.zeros(states.shape[:2] + ((2,) if states.shape[-1] == 4 else ()))
             groups: dict[int, list[int]] = {}
             for w, fb in enumerate(self.strategies):
                 if fb is not None:

@@ -135,17 +135,27 @@ class NashBatch:
         self.method = method
         self.solver_options = solver_options
         self.horizon = horizon(config)
-        self.controls = np.zeros((int(num_worlds), len(config["start_lanes"]), self.horizon + 1))
+        # the speed channel: each step's planned (yaw rate, acceleration), the world's action
+        self.speed_channel = config.get("longitudinal", "constant") == "acceleration"
+        extra = (2,) if self.speed_channel else ()
+        self.controls = np.zeros((int(num_worlds), len(config["start_lanes"]), self.horizon + 1, *extra))
 
     def start(self, world: int, scenario: Scenario) -> None:
         """World ``world`` starts an episode of ``scenario``: its plan (the last column stays 0: past the plan)."""
         plan = shared_plan(scenario, self.method, **self.solver_options)
-        self.controls[world, :, : plan.solution.controls.shape[1]] = plan.solution.controls
+        controls = plan.solution.controls
+        if self.speed_channel:  # the plan's speeds as the accelerations between them, from the initial speeds
+            g = plan.game
+            speeds = controls[..., 1]
+            before = np.concatenate([g.initial_speed[:, None], speeds[:, :-1]], axis=1)
+            controls = np.stack([controls[..., 0], dynamics.acceleration_of(before, speeds, g.dt)], axis=-1)
+        self.controls[world, :, : controls.shape[1]] = controls
 
     def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
-        """Every vehicle's planned yaw rate ``(B, N)`` float32 at steps ``(B,)``."""
-        k = np.minimum(steps, self.horizon)[:, None, None]
-        return np.take_along_axis(self.controls, k, axis=2)[..., 0].astype(np.float32)
+        """Every vehicle's planned yaw rate ``(B, N)`` float32 at steps ``(B,)`` (the speed channel: the planned
+        (yaw rate, acceleration) ``(B, N, 2)``)."""
+        k = np.minimum(steps, self.horizon)
+        return self.controls[np.arange(k.size), :, k].astype(np.float32)
 
 
 class NashAgent:

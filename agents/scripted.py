@@ -102,6 +102,7 @@ class LaneKeepingAgent:
         self.step = 0
         self._road = None if scenario.road.kind == "straight" else scenario.road
         self._speed = float(scenario.true_game.speed[self.agent_index])
+        self._speed_channel = scenario.true_game.speed_channel  # then (yaw rate, acceleration 0): it keeps its speed
         self._dt = float(scenario.config["dt"])
         layout = flat_layout(scenario.config)
         self._flat_size = next(reversed(layout.values()))[0].stop
@@ -145,7 +146,7 @@ class LaneKeepingAgent:
         else:
             _, y, theta = state
             omega = lane_keeping_yaw_rate(y, theta, target, self.gain_lateral, self.gain_heading, self.max_yaw_rate)
-        return np.array([omega], dtype=np.float32)
+        return np.array([omega, 0.0] if self._speed_channel else [omega], dtype=np.float32)
 
     __call__ = act
 
@@ -299,6 +300,8 @@ class _AggressiveEgo:
         self.lane_centers = np.asarray(scenario.lane_centers, dtype=float)
         self.lane_targets = np.asarray(scenario.true_game.lane_targets[self.agent_index], dtype=float)
         self.speeds = np.asarray(scenario.true_game.speed, dtype=float)
+        # the speed channel: world states (N, 4) with the speeds, actions (yaw rate, 0): it keeps its constant speed
+        self._speed_channel = scenario.true_game.speed_channel
         self.gain_lateral = float(gain_lateral)
         self.gain_heading = float(gain_heading)
         self.max_yaw_rate = float(scenario.config["max_yaw_rate"] if max_yaw_rate is None else max_yaw_rate)
@@ -319,8 +322,10 @@ class _AggressiveEgo:
         """Own state ``(3,)``, the other vehicles' indices and positions ``(M, 2)`` (those driving/sensed)."""
         if world_states is not None:
             states = np.asarray(world_states, dtype=float)
-            if states.shape != (self.speeds.size, 3) or not np.all(np.isfinite(states)):
-                raise ValueError(f"world_states must be finite with shape {(self.speeds.size, 3)}, got {states.shape}")
+            shape = (self.speeds.size, 4 if self._speed_channel else 3)
+            if states.shape != shape or not np.all(np.isfinite(states)):
+                raise ValueError(f"world_states must be finite with shape {shape}, got {states.shape}")
+            states = states[:, :3]
             own = states[self.agent_index]
             seen = np.ones(self._others.size, dtype=bool)
             if observation is not None and not isinstance(observation, np.ndarray) and "vehicles_mask" in observation:
@@ -356,7 +361,7 @@ class _AggressiveEgo:
             target = self.lane_centers[self.target_lane]
         self.step += 1
         omega = lane_keeping_yaw_rate(own[1], own[2], target, self.gain_lateral, self.gain_heading, self.max_yaw_rate)
-        return np.array([omega], dtype=np.float32)
+        return np.array([omega, 0.0] if self._speed_channel else [omega], dtype=np.float32)
 
     __call__ = act
 

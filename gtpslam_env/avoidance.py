@@ -52,6 +52,8 @@ class AggressiveEpisode:
     ego_gap: float  # [m] the smallest centre distance between the ego and another vehicle while both drove
     target: int | None  # the vehicle the ego went for (None: it found none and kept its lane plan)
     steps: int  # how many steps the episode ran
+    # [m/s²] the hardest braking of an opponent while it drove (the speed channel; 0 at constant speed)
+    max_braking: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,7 @@ class AvoidanceResult:
             "off_road_replay": sum(e.off_road for e in replay),
             "ego_gap_default": float(np.median([e.ego_gap for e in default])),
             "ego_gap_replay": float(np.median([e.ego_gap for e in replay])),
+            "max_braking_default": float(max(e.max_braking for e in default)),
             "avoided": self.avoided,
         }
 
@@ -138,6 +141,15 @@ def play_aggressive(
         env.close()
     states, finish = log.states, log.finish_steps
     ego_pairs = [smallest_gap(states[[0, j]], finish[[0, j]]) for j in range(1, states.shape[0])]
+    braking = 0.0
+    if log.controls.ndim == 3 and log.steps > 0:  # the speed channel: the speeds over the steps, from v_{−1}
+        from gtpslam_env.dynamics import acceleration_of
+
+        v = log.speeds
+        before = np.concatenate([log.true_game.initial_speed[:, None], v[:, :-1]], axis=1)
+        accel = acceleration_of(before, v, log.dt)[1:]
+        drove = np.arange(log.steps)[None, :] < finish[1:, None]
+        braking = float(max(0.0, -accel[drove].min())) if drove.any() else 0.0
     return AggressiveEpisode(
         seed=int(seed),
         opponent=str(cfg["opponent"]),
@@ -147,6 +159,7 @@ def play_aggressive(
         ego_gap=float(min(ego_pairs)) if ego_pairs else float("inf"),
         target=ego.target_vehicle,
         steps=int(log.steps),
+        max_braking=braking,
     )
 
 
@@ -334,7 +347,7 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     head = (
         f"{'scenario':<11} {'ego':<9} {'seeds':>5} {'target':>6} {'opponents':<14} {'collide':>7} "
         f"{'ego':>4} {'offroad':>7} {'gap [m]':>7} {'replay':>6} {'ego':>4} {'offroad':>7} {'gap [m]':>7} "
-        f"{'avoided':>8}"
+        f"{'avoided':>8} {'brake':>6}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -343,6 +356,7 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
             f"{r['scenario']:<11} {r['aggressive']:<9} {r['seeds']:>5} {r['targeted']:>6} "
             f"{r['default_opponent']:<14} {r['collisions_default']:>7} {r['ego_collisions_default']:>4} "
             f"{r['off_road_default']:>7} {r['ego_gap_default']:>7.2f} {r['collisions_replay']:>6} "
-            f"{r['ego_collisions_replay']:>4} {r['off_road_replay']:>7} {r['ego_gap_replay']:>7.2f} {avoided:>8}"
+            f"{r['ego_collisions_replay']:>4} {r['off_road_replay']:>7} {r['ego_gap_replay']:>7.2f} {avoided:>8} "
+            f"{r.get('max_braking_default', 0.0):>6.2f}"
         )
     return "\n".join(lines)

@@ -91,11 +91,17 @@ def default_config() -> dict[str, Any]:
         "sigma_road": 0.1,  # [m]
         # the drivers' longitudinal control (gtpslam_env.dynamics.LONGITUDINAL): "constant" (each at its own
         # constant speed, the paper's) or "acceleration" (the speed channel: each control is (ω_k, v_k), the
-        # game charges (v_k − v_pref)/σ_speed and ((v_k − v_{k−1})/dt)/σ_accel; so far the Nash solve only,
-        # the world, the drivers and the estimators refuse it: docs/environments/scenarios.md)
+        # game charges (v_k − v_pref)/σ_speed and ((v_k − v_{k−1})/dt)/σ_accel; the world's speeds are states,
+        # every action is (yaw rate, acceleration); the batched worlds and the estimators refuse it:
+        # docs/environments/scenarios.md)
         "longitudinal": "constant",
         "sigma_speed": 1.0,  # [m/s] of the speed tracking (the speed channel)
         "sigma_accel": 1.0,  # [m/s²] of the acceleration (the speed channel)
+        # the world's speed channel: each vehicle's speed stays in [v_min, v_max] [m/s] (no reversing on a
+        # highway; 40 m/s = 144 km/h, 5 m/s above the suite's fastest driver), and each action's acceleration
+        # in ±max_acceleration [m/s²] (8 m/s², about 0.8 g: a car's full braking on dry asphalt)
+        "speed_bounds": [0.0, 40.0],
+        "max_acceleration": 8.0,
         # --- the front ends ------------------------------------------------------
         "opponent": "feedback",  # policy of the non-ego vehicles (Gymnasium); see gtpslam_env.opponents
         "opponent_options": {},
@@ -285,6 +291,12 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "longitudinal": _choice("constant", "acceleration"),
     "sigma_speed": _number(0.0, strict_lo=True),
     "sigma_accel": _number(0.0, strict_lo=True),
+    "speed_bounds": lambda value: (
+        "a list [v_min, v_max] of speeds [m/s] with 0 <= v_min < v_max"
+        if _vector(2)(value) is not None or not value[0] < value[1]
+        else None
+    ),
+    "max_acceleration": _number(0.0, strict_lo=True),
     "opponent": _string_or_none,
     "opponent_options": _mapping,
     "estimator": _string_or_none,
@@ -404,6 +416,15 @@ def _check_consistency(config: dict[str, Any]) -> None:
     n = len(config["start_lanes"])
     if n < 1:
         raise ConfigError("config['start_lanes'] must name at least one vehicle")
+    if config["longitudinal"] == "acceleration" and len(config.get("speeds") or ()) in (0, n):
+        lo, hi = config["speed_bounds"]
+        speeds = vehicle_speeds(config)
+        outside = [i for i, v in enumerate(speeds.tolist()) if not lo <= v <= hi]
+        if outside:
+            raise ConfigError(
+                f"config['speed_bounds'] = {list(config['speed_bounds'])!r} leaves out the speed of vehicle(s) "
+                f"{outside} ({speeds[outside].tolist()} m/s): expected bounds that hold every vehicle's speed"
+            )
     if len(config["start_offsets"]) != n:
         raise ConfigError(
             f"config['start_offsets'] has {len(config['start_offsets'])} entries but "
@@ -461,7 +482,7 @@ def _check_consistency(config: dict[str, Any]) -> None:
         )
 
 
-SUPPORTED_LONGITUDINAL = ("constant",)  # what the world, the drivers and the estimators model so far
+SUPPORTED_LONGITUDINAL = ("constant",)  # what the parts that call require_constant_speed model so far
 
 
 def require_constant_speed(config: Mapping[str, Any], what: str) -> None:
@@ -472,8 +493,8 @@ def require_constant_speed(config: Mapping[str, Any], what: str) -> None:
     if value not in SUPPORTED_LONGITUDINAL:
         raise ConfigError(
             f"config['longitudinal'] = {value!r} is not supported by {what} yet: expected one of "
-            f"{', '.join(map(repr, SUPPORTED_LONGITUDINAL))} (the speed channel reaches the game and its Nash "
-            "solve only: gtpslam_env.scenario.make_scenario(config).true_game with gtpslam_env.solver)"
+            f"{', '.join(map(repr, SUPPORTED_LONGITUDINAL))} (the speed channel reaches the game, its Nash solve, "
+            "the feedback drivers and the single-world envs: docs/environments/scenarios.md)"
         )
 
 

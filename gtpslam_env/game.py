@@ -835,32 +835,50 @@ def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return pairs
 
 
-def stage_costs(states_k: np.ndarray, controls_prev: np.ndarray, k: int, game: Game) -> np.ndarray:
+def stage_costs(
+    states_k: np.ndarray,
+    controls_prev: np.ndarray,
+    k: int,
+    game: Game,
+    *,
+    speeds_before: np.ndarray | None = None,
+    active: np.ndarray | None = None,
+) -> np.ndarray:
     """Each player's stage cost ``(N,)`` on reaching states ``x_k`` ``(N, 3)`` with ``u_{k-1}``.
 
     Lane tracking, heading and control effort (and the road term, if on) plus the interaction
     (and proximity, if on) with every other player. The dynamics term is left out: the
     simulator satisfies it by construction (process noise is the world's, not the player's). The RL
     reward (:mod:`gtpslam_env.reward`) charges a bounded transform of it. :func:`stage_costs_at` is
-    the same over leading batch axes.
+    the same over leading batch axes. ``active`` ``(N,)``: as :func:`stage_costs_at`'s.
+
+    The speed channel: ``controls_prev`` ``(N, 2)`` is ``(ω_{k−1}, v_{k−1})`` and the cost adds the speed
+    tracking :func:`speed_residual` of ``v_{k−1}`` and the acceleration :func:`acceleration_residual` from
+    ``speeds_before`` ``(N,)``, the speeds over the step before (``v_{k−2}``; default, and at ``k = 1``,
+    ``Game.initial_speed``).
     """
-    if game.speed_channel:
-        raise ValueError(
-            f"stage_costs of a game with longitudinal={game.longitudinal!r}: the stage costs (the world's and the "
-            "RL reward's) do not charge the speed channel yet; expected longitudinal='constant'"
-        )
-    return stage_costs_at(
+    controls_prev = np.asarray(controls_prev, dtype=float)
+    yaw = controls_prev[..., 0] if game.speed_channel else controls_prev
+    cost = stage_costs_at(
         states_k,
-        controls_prev,
+        yaw,
         game.lane_targets[:, k],
         game.sigma_lane,
         game.sigma_heading,
         game.sigma_control,
         game.sigma_interaction if game.interactions else None,
+        active,
         road=stage_road(game, k),
         proximity=stage_proximity(game),
         **stage_frames(game, k),
     )
+    if game.speed_channel:
+        v = controls_prev[..., 1]
+        before = game.initial_speed if speeds_before is None or k <= 1 else speeds_before
+        speed = speed_residual(v, game.speed, game.sigma_speed)[..., 0]
+        accel = acceleration_residual(v[:, None], before, game.dt, game.sigma_accel)[:, 0, 0]
+        cost = cost + speed**2 + accel**2
+    return cost
 
 
 def stage_frames(game: Game, k: int) -> dict[str, np.ndarray]:

@@ -29,7 +29,9 @@ class EpisodeLog:
     """The record of one episode (ground truth and measurements).
 
     ``states`` ``(N, K+1, 3)`` are the true states ``x_0 … x_K``; ``controls`` ``(N, K)``
-    the applied yaw rates. ``true_game`` holds the drivers' true objectives and initial
+    the applied yaw rates, or with the speed channel (``true_game.longitudinal = "acceleration"``) the game's
+    controls ``(N, K, 2)``: each step's yaw rate and the speed over it (:attr:`speeds`).
+    ``true_game`` holds the drivers' true objectives and initial
     states, ``nominal_game`` the objectives and initial-state knowledge an estimator is
     told. The returns hold every vehicle's measurements (``observer`` column).
     ``finish_steps`` ``(N,)``: the step at which each vehicle stopped driving (collision or
@@ -70,6 +72,14 @@ class EpisodeLog:
     def ended_early(self) -> np.ndarray:
         """``(N,)`` bool: which vehicles stopped before the last step (crashed or left the road)."""
         return self.finish_steps < self.steps
+
+    @property
+    def speeds(self) -> np.ndarray:
+        """Each vehicle's speed over each step ``(N, K)`` [m/s]: the speed channel's logged speeds, else the
+        constant speeds of the true game."""
+        if self.controls.ndim == 3:
+            return self.controls[..., 1].copy()
+        return np.broadcast_to(self.true_game.speed[:, None], self.controls.shape).copy()
 
     @property
     def steps(self) -> int:

@@ -31,6 +31,8 @@ def odometry_returns(
     ``finish`` step) plus the ``noise`` rows ``0 … K−1`` (:func:`odometry_noise`); none without noise."""
     if noise is None:
         return empty_odometry_returns()
+    if controls.ndim == 3:  # the speed channel's (ω_k, v_k): odometry measures the yaw rate
+        controls = controls[..., 0]
     n, k = controls.shape
     vehicle, step = np.nonzero(np.arange(k)[None, :] < np.asarray(finish)[:, None])
     return OdometryReturns(
@@ -72,7 +74,8 @@ class EpisodeRecorder:
         self.range_bearing_std = np.asarray(range_bearing_std, dtype=float)
         self.relative_std = np.asarray(relative_std, dtype=float)
         self.states = np.empty((n, k_max + 1, 3))
-        self.controls = np.zeros((n, k_max))
+        # the game's controls: yaw rates (N, K), or with the speed channel (ω_k, v_k) pairs (N, K, 2)
+        self.controls = np.zeros((n, k_max) + ((2,) if scenario.true_game.speed_channel else ()))
         self.landmark_values = np.zeros((k_max + 1, n, n_lm, 2))
         self.landmark_mask = np.zeros((k_max + 1, n, n_lm), dtype=bool)
         self.relative_values = np.zeros((k_max + 1, n, n - 1, 2))
@@ -85,7 +88,7 @@ class EpisodeRecorder:
         self.states[:, k] = states
 
     def record_controls(self, k: int, controls: np.ndarray) -> None:
-        """The yaw rates ``(N,)`` applied from step ``k`` to ``k + 1``."""
+        """The yaw rates ``(N,)`` applied from step ``k`` to ``k + 1`` (speed channel: ``(ω_k, v_k)`` ``(N, 2)``)."""
         self.controls[:, k] = controls
 
     def record_returns(
@@ -105,7 +108,7 @@ class EpisodeRecorder:
         return OdometryReturns(
             step=np.array([k], dtype=np.int64),
             observer=np.array([observer], dtype=np.int64),
-            values=np.array([self.controls[observer, k] + self.odometry_noise[k, observer]]),
+            values=np.array([self.controls[observer, k, ...].flat[0] + self.odometry_noise[k, observer]]),
             std=np.array([float(self.odometry_std)]),
         )
 

@@ -60,7 +60,7 @@ from gtpslam_env.batch import (
     rectangles_overlap,
     vehicle_returns,
 )
-from gtpslam_env.config import require_constant_speed, vehicle_speeds
+from gtpslam_env.config import vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
 from gtpslam_env.game import Game, stage_costs_at, stage_frames, stage_proximity, stage_road
 from gtpslam_env.log import EpisodeLog
@@ -155,8 +155,10 @@ class Simulation:
     """
 
     def __init__(self, config: Mapping[str, Any]) -> None:
-        require_constant_speed(config, "the simulator (gtpslam_env.simulation)")
         self.config = config
+        # the speed channel: each vehicle's speed is a state, its control (yaw rate, acceleration)
+        self.speed_channel = config.get("longitudinal", "constant") == "acceleration"
+        self._speed_bounds = tuple(float(v) for v in config["speed_bounds"]) if self.speed_channel else None
         self.n_vehicles = len(config["start_lanes"])
         self.agent_names = agent_names(self.n_vehicles)
         self.scenario: Scenario | None = None
@@ -241,7 +243,7 @@ class Simulation:
         self._vehicle_kernel = sensors.VEHICLE_RETURNS_KERNEL
         self._collisions_kernel = COLLISIONS_KERNEL
         # the compiled stage costs cover the default game only: the straight road, no road or close-range terms
-        simple = not g.curved and stage_road(g, 0) is None and self._proximity is None
+        simple = not g.curved and stage_road(g, 0) is None and self._proximity is None and not self.speed_channel
         self._stage_costs_kernel = game_terms.STRAIGHT_STAGE_COSTS_KERNEL if simple else None
         positive = np.all(self._step_length > 0.0) and self._weights.cost_scale > 0.0  # no division by zero
         self._rewards_kernel = reward.REWARDS_KERNEL if positive else None
@@ -252,6 +254,8 @@ class Simulation:
         self.k = 0
         self.done = False
         self.states = sc.initial_states.copy()
+        # each vehicle's speed now (over the step before; the speed channel's state): its initial speed
+        self.speeds = g.initial_speed.copy() if self.speed_channel else self._speed.copy()
         self.recorder.record_states(0, self.states)
         self._warm_up()
         self._sense()
@@ -275,7 +279,7 @@ class Simulation:
         if self._collisions_kernel is not None:
             self._collisions_kernel(s, active, *self._pairs_kernel, VEHICLE_LENGTH, VEHICLE_WIDTH)
         if self._stage_costs_kernel is not None:
-            self._stage_costs(zeros)
+            self._stage_costs(zeros, None)
         if self._rewards_kernel is not None:
             x = s[:, 0] if self._road.kind == "straight" else zeros  # the layouts step() passes
             flags = np.zeros(n, dtype=bool)
@@ -288,6 +292,11 @@ class Simulation:
 
         ``controls`` must already be valid (finite, within the bound): the front ends
         validate and clip actions. Entries of finished vehicles are ignored.
+
+        The speed channel (``config["longitudinal"] = "acceleration"``): ``controls`` ``(N, 2)`` are each
+        vehicle's yaw rate and acceleration [m/s²]; its speed over the step is
+        :func:`gtpslam_env.dynamics.speed_after` clipped to ``config["speed_bounds"]`` (:attr:`speeds`), and the
+        log records ``(ω_k, v_k)``. A finished vehicle coasts at its last speed.
         """
         if self.scenario is None:
             raise EpisodeOverError("step before reset: call reset() to start an episode")
@@ -299,8 +308,22 @@ class Simulation:
         states_before = self.states
         x_before = states_before[:, 0]
         controls = np.asarray(controls, dtype=float)
-        if not self._all_active:
-            controls = np.where(stepped, controls, 0.0)
+        speeds_before = None
+        if self.speed_channel:
+            if controls.shape != (self.n_vehicles, 2):
+                raise ValueError(f"speed-channel controls must be (N, 2) (yaw rate, acceleration): {controls.shape}")
+            if not self._all_active:
+                controls = np.where(stepped[:, None], controls, 0.0)
+            speeds_before = self.speeds
+            lo, hi = self._speed_bounds
+            self.speeds = np.minimum(np.maximum(dynamics.speed_after(self.speeds, controls[:, 1], self._dt), lo), hi)
+            speed = self.speeds
+            recorded = np.stack([controls[:, 0], self.speeds], axis=1)  # the game's control (ω_k, v_k)
+            controls = np.ascontiguousarray(controls[:, 0])
+        else:
+            if not self._all_active:
+                controls = np.where(stepped, controls, 0.0)
+            speed = recorded = None
         noise = None
         if self._process_on:
             slot = self.k % NOISE_CHUNK
@@ -309,26 +332,28 @@ class Simulation:
                     self._process_rng.standard_normal((NOISE_CHUNK, self.n_vehicles, 3)) * self._process_std
                 )
             noise = self._process_chunk[slot]
+        if speed is None:
+            speed = self._speed
         if self._advance_kernel is not None:
             new = self._advance_kernel(
                 self.states,
                 controls,
-                self._speed,
+                speed,
                 self._dt,
                 self._no_noise if noise is None else noise,
                 noise is not None,
                 stepped,
             )
         else:
-            new = advance(self.states, controls, self._speed, self._dt, noise, None if self._all_active else stepped)
+            new = advance(self.states, controls, speed, self._dt, noise, None if self._all_active else stepped)
         self.k += 1
         k = self.k
         self.states = new
         self.recorder.record_states(k, new)
-        self.recorder.record_controls(k - 1, controls)
+        self.recorder.record_controls(k - 1, controls if recorded is None else recorded)
         self._sense()
         self.collision, self.off_road = self.contacts(new)
-        costs = self._stage_costs(controls)
+        costs = self._stage_costs(controls, speeds_before)
         if self._road.kind == "straight":
             x_after = new[:, 0]
         else:  # the distance gained along the road's reference line
@@ -368,6 +393,14 @@ class Simulation:
         elif not np.count_nonzero(self.active):
             self.done = True
         return StepOutcome(k, stepped, costs, step_rewards, self.collision, self.off_road, terminated, truncated)
+
+    @property
+    def world_states(self) -> np.ndarray:
+        """The states the feedback drivers act on: the poses ``(N, 3)`` (:attr:`states`), or with the speed
+        channel the 4-states ``(N, 4)`` of pose and current speed (:attr:`speeds`)."""
+        if not self.speed_channel:
+            return self.states
+        return np.concatenate([self.states, self.speeds[:, None]], axis=1)
 
     @property
     def all_active(self) -> bool:
@@ -443,8 +476,17 @@ class Simulation:
         first, second = self._pairs_kernel
         return self._collisions_kernel(states, self.active, first, second, VEHICLE_LENGTH, VEHICLE_WIDTH), off_road
 
-    def _stage_costs(self, controls: np.ndarray) -> np.ndarray:
+    def _stage_costs(self, controls: np.ndarray, speeds_before: np.ndarray | None) -> np.ndarray:
         g, k = self.scenario.true_game, self.k
+        if self.speed_channel:  # the speed tracking and acceleration terms too (gtpslam_env.game.stage_costs)
+            return game_terms.stage_costs(
+                self.states,
+                np.stack([controls, self.speeds], axis=1),
+                k,
+                g,
+                speeds_before=speeds_before,
+                active=None if self._all_active else self.active,
+            )
         if self._stage_costs_kernel is not None:
             sigma_lane, sigma_heading, sigma_control, sigma_interaction = self._cost_weights
             return self._stage_costs_kernel(

@@ -47,6 +47,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "against the open-loop replay (opponent 'open-loop'), and print the collisions and the fraction avoided",
     )
     p.add_argument(
+        "--longitudinal",
+        choices=("constant", "acceleration"),
+        default=None,
+        help="with --aggressive: the drivers' longitudinal model (config 'longitudinal'; 'acceleration': the "
+        "speed channel, so the opponents can brake; default the config's). The table's 'brake' column is the "
+        "hardest braking of a default opponent [m/s²]",
+    )
+    p.add_argument(
         "--known-ego",
         action="store_true",
         help="with --aggressive: instead, hold the replay's aggressive ego trajectory fixed and known to the other "
@@ -85,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     if args.known_ego and args.aggressive is None:
         raise ConfigError("--known-ego needs --aggressive KIND: the aggressive ego whose trajectory the drivers know")
+    if args.longitudinal is not None and args.aggressive is None:
+        raise ConfigError("--longitudinal needs --aggressive KIND (give config 'longitudinal' with --config otherwise)")
     if args.aggressive is not None:
         return _avoidance(chosen, args, seeds)
     played = args.collision_seeds
@@ -107,6 +117,12 @@ def _avoidance(chosen: list[str], args: argparse.Namespace, seeds: range) -> int
         from gtpslam_env.config import ConfigError
 
         raise ConfigError("--drivers and --collision-seeds do not apply with --aggressive (the config's opponents)")
+    if args.longitudinal is not None:
+        if args.known_ego:
+            from gtpslam_env.config import ConfigError
+
+            raise ConfigError("--longitudinal does not apply with --known-ego (it plays both models)")
+        args.config = {**(args.config or {}), "longitudinal": args.longitudinal}
     if args.known_ego:
         for name in chosen:
             result = avoidance.measure_known_ego(name, args.aggressive, seeds, config=args.config)

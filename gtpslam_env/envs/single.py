@@ -8,7 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from gtpslam_env.action import action_space, yaw_rate
+from gtpslam_env.action import env_action_space, speed_channel_action, yaw_rate
 from gtpslam_env.batch import opponent_yaw_rates
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
@@ -220,7 +220,7 @@ class HighwaySlamEnv(gym.Env):
         self._pending: dict[str, Any] | None = None
         self._build(self.env_config, make_estimator_hook(self.env_config), _online_hook(self.env_config))
         self.observation_space = observation_space(self.env_config)
-        self.action_space = action_space(self.env_config["max_yaw_rate"])
+        self.action_space = env_action_space(self.env_config)
 
     def _build(self, cfg: dict[str, Any], estimator: Any, online: Any) -> None:
         opponent_class(cfg["opponent"])  # fail now on an unknown or unavailable opponent
@@ -234,6 +234,8 @@ class HighwaySlamEnv(gym.Env):
         self._world_actions = None
         self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
+        self._speed_channel = cfg["longitudinal"] == "acceleration"
+        self._max_acceleration = float(cfg["max_acceleration"])
         self.metadata = {**type(self).metadata, "render_fps": cfg["render_fps"]}
 
     def configure(self, config: Mapping[str, Any] | None) -> None:
@@ -289,8 +291,11 @@ class HighwaySlamEnv(gym.Env):
 
     @property
     def states(self) -> np.ndarray | None:
-        """Every vehicle's true state ``(N, 3)`` now (``None`` before the first reset)."""
-        return self.sim.states
+        """Every vehicle's true state ``(N, 3)`` now (``None`` before the first reset); with the speed channel
+        ``(N, 4)``, the pose and the current speed (:attr:`gtpslam_env.simulation.Simulation.world_states`)."""
+        if self.sim.states is None:
+            return None
+        return self.sim.world_states
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -343,6 +348,8 @@ class HighwaySlamEnv(gym.Env):
         if sim.done:
             raise EpisodeOverError(f"the episode is over (it ended at step {sim.k}): call reset() first")
         m = self._max_yaw_rate
+        if self._speed_channel:
+            return self._step_speed_channel(action)
         controls = np.zeros(sim.n_vehicles)
         controls[0] = yaw_rate(action, m, "action")
         frame, active, k, states = sim.frame, sim.active, sim.k, sim.states
@@ -358,7 +365,40 @@ class HighwaySlamEnv(gym.Env):
                 observation = frame.observation(i)
                 action = act(policy, observation, k, states)
                 controls[i] = yaw_rate(action, m, f"the action of opponent vehicle_{i}")
-        out = sim.step(controls)
+        return self._after_step(sim.step(controls))
+
+    def _step_speed_channel(self, action: Any):
+        """:meth:`step` with the speed channel: every action is (yaw rate, acceleration) (the ego's must be;
+        an opponent's ``(1,)`` action, as the scripted drivers give, is a yaw rate at zero acceleration)."""
+        sim, m, a_max = self.sim, self._max_yaw_rate, self._max_acceleration
+        controls = np.zeros((sim.n_vehicles, 2))
+        controls[0] = speed_channel_action(action, m, a_max, "action")
+        frame, active, k = sim.frame, sim.active, sim.k
+        world = sim.world_states
+        if self._batch_opponents is not None:
+            if self._world_actions is not None:
+                actions = self._world_actions(k, world, active)
+            else:
+                actions = self._batch_opponents.actions(np.array([k]), world[None], active[None])[0]
+            actions = np.asarray(actions, dtype=np.float32).astype(np.float64)
+            if actions.ndim == 1:  # a yaw rate only: the scripted drivers keep their speed
+                actions = np.stack([actions, np.zeros_like(actions)], axis=1)
+            controls[1:, 0] = np.clip(actions[1:, 0], -m, m)
+            controls[1:, 1] = np.clip(actions[1:, 1], -a_max, a_max)
+            if not sim.all_active:
+                controls[1:] = np.where(active[1:, None], controls[1:], 0.0)
+        for i, policy in enumerate(self._opponents, start=1):
+            if active[i]:
+                action_i = np.asarray(act(policy, frame.observation(i), k, world))
+                who = f"the action of opponent vehicle_{i}"
+                if action_i.size == 1:
+                    controls[i, 0] = yaw_rate(action_i, m, who)
+                else:
+                    controls[i] = speed_channel_action(action_i, m, a_max, who)
+        return self._after_step(sim.step(controls))
+
+    def _after_step(self, out):
+        sim = self.sim
         terminated = bool(out.terminated[0])
         if terminated:
             sim.done = True  # the ego's episode ends even if others still drive
