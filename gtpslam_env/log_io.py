@@ -11,10 +11,14 @@ The header may name how the vehicles were driven (``drivers``, e.g. ``"open-loop
 in every version: a file without it reads as ``drivers=None``, not recorded), and with feedback
 drivers the parameters of their law (``feedback_law``, keys of
 :data:`gtpslam_env.problem.FEEDBACK_LAW_KEYS`; optional too: absent reads as ``None``, their defaults).
-Schema versions: 3 (current) adds a curved road's frames to the games (``road_frames``,
+Schema versions: 4 (current) adds the speed channel (``longitudinal = "acceleration"``): its games'
+``longitudinal``, ``sigma_speed``, ``sigma_accel`` and ``initial_speed`` (present then, and required), and
+``controls`` ``(N, K, 2)`` of each step's yaw rate and speed; a log without the speed channel is written as in
+version 3. Version 3 added a curved road's frames to the games (``road_frames``,
 ``control_ref``: present when the config's ``road_shape`` is not straight, and required then);
-2 added the odometry returns and made ``finish_steps`` mandatory. Version-2 files are version-3
-files of straight roads (read as they are); version-1 files are read by migration (:func:`read`).
+2 added the odometry returns and made ``finish_steps`` mandatory. Version-2 and version-3 files are
+version-4 files without the speed channel (read as they are); version-1 files are read by migration
+(:func:`read`).
 """
 
 from __future__ import annotations
@@ -34,15 +38,15 @@ from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeR
 from gtpslam_env.problem import check_feedback_law
 
 SCHEMA = "gtpslam-env/episode-log"
-SCHEMA_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+SCHEMA_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 
 
 class LogFormatError(ValueError):
     """A file that is not a valid gtpslam-env episode log (truncated, corrupted, foreign, or of another version)."""
 
 
-# Game fields of the speed channel (gtpslam_env.game): not part of the log's schema yet
+# Game fields of the speed channel (gtpslam_env.game): written for its games only (schema version 4)
 SPEED_CHANNEL_FIELDS = ("longitudinal", "sigma_speed", "sigma_accel", "initial_speed")
 
 
@@ -132,13 +136,8 @@ def _arrays(log: Any) -> dict[str, np.ndarray]:
         for f in fields(rec):
             out[f"{prefix}/{f.name}"] = np.asarray(getattr(rec, f.name))
     for prefix, game in (("true_game", log.true_game), ("nominal_game", log.nominal_game)):
-        if game.speed_channel:
-            raise ValueError(
-                f"the log's {prefix} has longitudinal={game.longitudinal!r} (the speed channel): episode logs "
-                f"do not hold it yet (schema version {SCHEMA_VERSION}); expected longitudinal='constant'"
-            )
         for f in fields(game):
-            if f.name in SPEED_CHANNEL_FIELDS:  # the speed channel's fields: off, not written (read as their defaults)
+            if f.name in SPEED_CHANNEL_FIELDS and not game.speed_channel:  # off: not written (read as the defaults)
                 continue
             if getattr(game, f.name) is not None:  # an optional term that is off is left out
                 out[f"{prefix}/{f.name}"] = np.asarray(getattr(game, f.name))
@@ -151,12 +150,15 @@ def _fields(header: dict[str, Any], a: dict[str, np.ndarray]) -> dict[str, Any]:
         raise ValueError("header config is not a dict")
     states = _check(a, "states", np.floating, ndim=3, last=3)
     n, k1 = states.shape[:2]
-    controls = _check(a, "controls", np.floating, shape=(n, k1 - 1))
     landmarks = _check(a, "landmarks", np.floating, ndim=2, last=2)
     kinds = _check(a, "landmark_kinds", np.str_, shape=(landmarks.shape[0],))
     lm = _returns(a, "landmark_returns", LandmarkReturns, "landmark", n, k1, landmarks.shape[0])
     rel = _returns(a, "relative_returns", RelativeReturns, "target", n, k1, n)
     games = [_game(a, prefix, n, k1) for prefix in ("true_game", "nominal_game")]
+    if games[0].longitudinal != games[1].longitudinal:
+        raise ValueError("the true and nominal games have different longitudinal models: re-record the episode")
+    # the speed channel's controls are (ω_k, v_k) pairs
+    controls = _check(a, "controls", np.floating, shape=(n, k1 - 1) + ((2,) if games[0].speed_channel else ()))
     shape = config.get("road_shape", "straight")
     if any(g.curved != (shape != "straight") for g in games):
         raise ValueError(
@@ -310,7 +312,27 @@ def _game(a, prefix: str, n: int, k1: int) -> Game:
         initial_std=f("initial_std", shape=(n, 3)),
         interactions=bool(interactions),
         **_traffic_terms(a, prefix, n, k1),
+        **_speed_channel_terms(a, prefix, n),
     )
+
+
+def _speed_channel_terms(a, prefix: str, n: int) -> dict[str, Any]:
+    """The speed channel's game fields (version 4; absent: the constant-speed game, their defaults)."""
+    name = f"{prefix}/longitudinal"
+    if name not in a:
+        for field_name in SPEED_CHANNEL_FIELDS[1:]:
+            if f"{prefix}/{field_name}" in a:
+                raise ValueError(f"array {prefix + '/' + field_name!r} is the speed channel's: {name!r} is missing")
+        return {}
+    longitudinal = a[name]
+    if longitudinal.dtype.kind != "U" or longitudinal.shape != () or str(longitudinal) != "acceleration":
+        raise ValueError(f"array {name!r} must be the string 'acceleration', got {longitudinal!r}")
+    return {
+        "longitudinal": "acceleration",
+        "sigma_speed": float(_check(a, f"{prefix}/sigma_speed", np.floating, shape=())),
+        "sigma_accel": float(_check(a, f"{prefix}/sigma_accel", np.floating, shape=())),
+        "initial_speed": _check(a, f"{prefix}/initial_speed", np.floating, shape=(n,)),
+    }
 
 
 def _speed(speed: np.ndarray, n: int) -> np.ndarray:

@@ -10,7 +10,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from gtpslam_env.action import action_space, yaw_rate
-from gtpslam_env.config import validate_config
+from gtpslam_env.config import require_constant_speed, validate_config
 from gtpslam_env.envs._estimator_hook import make_estimator_hook
 from gtpslam_env.envs._online_hook import current_estimate, make_online_hook, online_run
 from gtpslam_env.errors import ActionError, AgentKeyError, EpisodeOverError
@@ -201,6 +201,7 @@ class HighwayParallelEnv(ParallelEnv):
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode = {render_mode!r} is invalid: expected None, 'human' or 'rgb_array'")
         cfg = validate_config(config)
+        require_constant_speed(cfg, "the PettingZoo env (gtpslam_env.envs.parallel; the Gymnasium env has it)")
         self.sim = Simulation(cfg)
         self.scene = HighwayScene(cfg, render_mode)
         self.render_mode = render_mode

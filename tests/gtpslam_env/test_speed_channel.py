@@ -131,20 +131,15 @@ def test_bad_speed_channel_keys_are_config_errors(key, value, message):
 
 
 def test_the_parts_without_the_speed_channel_refuse_it():
-    import gymnasium as gym
+    from pettingzoo.utils.env import ParallelEnv  # noqa: F401  (the PettingZoo front end is installed)
 
     from gtpslam_env.batch import WorldBatch
+    from gtpslam_env.envs import HighwayParallelEnv
     from gtpslam_env.problem import Problem
-    from gtpslam_env.simulation import Simulation
 
     cfg = validate_config({"scenario": "merge", "longitudinal": "acceleration"})
-    expected = (
-        r"config\['longitudinal'\] = 'acceleration' is not supported by the simulator.*expected one of 'constant'"
-    )
-    with pytest.raises(ConfigError, match=expected):
-        Simulation(cfg)
-    with pytest.raises(ConfigError, match="not supported by the simulator"):
-        gym.make("gtpslam_env/Merge-v0", config={"longitudinal": "acceleration"})
+    with pytest.raises(ConfigError, match="not supported by the PettingZoo env"):
+        HighwayParallelEnv(cfg)
     with pytest.raises(ConfigError, match="not supported by the batched worlds"):
         WorldBatch(cfg, 2, None)
     game = make_scenario(cfg, 0).nominal_game
@@ -152,26 +147,23 @@ def test_the_parts_without_the_speed_channel_refuse_it():
         Problem(game, G.Measurements(), 0, np.zeros(0, dtype=str), 0, np.zeros(0, dtype=int), np.zeros(game.n_players))
 
 
-def test_an_episode_log_refuses_the_speed_channel_and_writes_nothing(tmp_path):
-    from tests.helpers import tiny_log
-
-    log = tiny_log()
-    log.save(tmp_path / "constant.npz")  # a constant-speed log keeps its schema: no speed-channel fields
-    with np.load(tmp_path / "constant.npz") as saved:
-        assert not any(name.endswith(("longitudinal", "sigma_speed", "sigma_accel")) for name in saved.files)
-    channel = replace(log, true_game=replace(log.true_game, longitudinal="acceleration"))
-    with pytest.raises(ValueError, match="episode logs do not hold it yet"):
-        channel.save(tmp_path / "channel.npz")
-    assert not (tmp_path / "channel.npz").exists()
-
-
-def test_the_stage_costs_and_the_lq_recursion_refuse_the_speed_channel():
-    from gtpslam_env.solver.ibr import dead_reckoning
-    from gtpslam_env.solver.lq import lq_approximation
-
+def test_the_stage_costs_charge_the_speed_tracking_and_the_acceleration():
+    """The speed channel's stage cost is the constant game's on the yaw rates plus ``((v − v_pref)/σ_s)²`` and
+    ``((v − v_before)/(dt σ_a))²``."""
     game = speed_game()
-    states, controls = dead_reckoning(game)
-    with pytest.raises(ValueError, match="stage costs .* do not charge the speed channel yet"):
-        G.stage_costs(states[:, 1], controls[:, 0], 1, game)
-    with pytest.raises(ValueError, match="LQ feedback recursion does not model the speed channel yet"):
-        lq_approximation(game, states, controls)
+    rng = np.random.default_rng(3)
+    states = game.initial_states + rng.normal(size=(3, 3)) * [1.0, 0.5, 0.02]
+    u = np.stack([rng.normal(size=3) * 0.1, game.speed + rng.normal(size=3)], axis=1)
+    before = game.initial_speed + 0.5
+    constant = replace(game, longitudinal="constant", initial_speed=None)
+    base = G.stage_costs(states, u[:, 0], 3, constant)
+    expected = base + ((u[:, 1] - game.speed) / game.sigma_speed) ** 2
+    expected += ((u[:, 1] - before) / (game.dt * game.sigma_accel)) ** 2
+    np.testing.assert_allclose(G.stage_costs(states, u, 3, game, speeds_before=before), expected, rtol=1e-12)
+    at_one = base + ((u[:, 1] - game.speed) / game.sigma_speed) ** 2
+    at_one += ((u[:, 1] - game.initial_speed) / (game.dt * game.sigma_accel)) ** 2
+    np.testing.assert_allclose(
+        G.stage_costs(states, u, 1, game, speeds_before=before) - G.stage_costs(states, u[:, 0], 1, constant) + base,
+        at_one,
+        rtol=1e-12,
+    )  # at k = 1 the speed before is the initial speed
