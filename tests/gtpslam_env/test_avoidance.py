@@ -33,7 +33,7 @@ def test_the_fraction_avoided_is_one_minus_the_ratio_of_collisions():
     row = result.summary()
     assert row["seeds"] == 10 and row["collisions_replay"] == 5 and row["ego_gap_default"] == 8.0
     line = avoidance.format_table([row]).splitlines()[-1].split()
-    assert line[:4] == ["overtaking", "cut-in", "10", "10"] and line[-2:] == ["80", "%"]
+    assert line[:4] == ["overtaking", "cut-in", "10", "10"] and line[-3:] == ["80", "%", "0.00"]  # brake: 0
 
 
 def test_no_replay_collision_leaves_the_fraction_undefined():
