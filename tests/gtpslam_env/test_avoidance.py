@@ -44,7 +44,7 @@ def test_no_replay_collision_leaves_the_fraction_undefined():
         {"feedback": episodes("a", [False]), "open-loop": episodes("b", [False])},
     )
     assert math.isnan(result.avoided)
-    assert avoidance.format_table([result.summary()]).splitlines()[-1].split()[-1] == "n/a"
+    assert avoidance.format_table([result.summary()]).splitlines()[-1].split()[-2] == "n/a"
 
 
 def test_a_played_episode_reports_the_egos_target_and_gap():
