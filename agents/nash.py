@@ -9,8 +9,10 @@ states every ``replan_every`` steps, for opponents that react to a learning agen
 
 from __future__ import annotations
 
+import hashlib
 import weakref
-from dataclasses import replace
+from collections import OrderedDict
+from dataclasses import fields, replace
 from typing import Any
 
 import numpy as np
@@ -66,7 +68,36 @@ def solve_equilibrium(
 SPEED_CHANNEL_LM_ITERATIONS = 300  # the joint LM needs 100-200 iterations with the speed channel (scenarios.md)
 
 
+_SPEED_CHANNEL_CACHE: OrderedDict[str, GameSolution] = OrderedDict()
+SPEED_CHANNEL_CACHE_SIZE = 16
+
+
+def _game_digest(game: Game, extra: tuple) -> str:
+    """A digest of every field of ``game`` (arrays by content) and ``extra``."""
+    h = hashlib.sha1(repr(extra).encode())
+    for f in fields(game):
+        value = getattr(game, f.name)
+        if isinstance(value, np.ndarray):
+            h.update(f.name.encode() + repr(value.shape).encode() + np.ascontiguousarray(value, dtype=float).tobytes())
+        else:
+            h.update(f"{f.name}={value!r}".encode())
+    return h.hexdigest()
+
+
 def speed_channel_equilibrium(game: Game, *, seed: int = 0, max_restarts: int = 5) -> GameSolution:
+    """:func:`_speed_channel_equilibrium`, cached by the game's content (the last 16): its solves take minutes,
+    and the episodes of one seed (the replay of each aggressive ego, say) share their game."""
+    key = _game_digest(game, (seed, max_restarts))
+    solution = _SPEED_CHANNEL_CACHE.get(key)
+    if solution is None:
+        solution = _SPEED_CHANNEL_CACHE[key] = _speed_channel_equilibrium(game, seed=seed, max_restarts=max_restarts)
+        while len(_SPEED_CHANNEL_CACHE) > SPEED_CHANNEL_CACHE_SIZE:
+            _SPEED_CHANNEL_CACHE.popitem(last=False)
+    _SPEED_CHANNEL_CACHE.move_to_end(key)
+    return solution
+
+
+def _speed_channel_equilibrium(game: Game, *, seed: int = 0, max_restarts: int = 5) -> GameSolution:
     """The open-loop equilibrium of a game with the speed channel by :func:`gtpslam_env.solver.solve_nash` (the
     joint minimiser of the potential, checked by :func:`~gtpslam_env.solver.nash_gap` and restarted from the best
     unilateral deviation while one pays), with ``LMOptions(max_iterations=300)``, from dead reckoning and, if that
