@@ -33,6 +33,13 @@ equilibrium (each iteration costs one more step). Whatever the deviation, the ac
 to ``±max_yaw_rate``. A vehicle that has left the game (crashed, off the road) is dropped: its
 deviation is left out of the others' feedback and of the re-linearised game. Past the horizon the action is 0.
 
+The speed channel (``longitudinal="acceleration"``): the nominal is
+:func:`agents.nash.speed_channel_equilibrium`, the LQ game has per player the 4-state ``(x, y, θ, v_{k−1})``
+and the controls ``(ω_k, a_k)`` (:func:`gtpslam_env.solver.lq.speed_channel_lq_batch`), the law acts on the
+true 4-states (pose and current speed, ``(N, 4)``) and returns ``(N, 2)`` controls, clipped by :meth:`FeedbackNash.clip`
+(the yaw rate, ``±max_acceleration`` and the world's ``speed_bounds``), re-linearised near another car as
+above (in NumPy: the compiled kernels are the constant-speed law's).
+
 Errors. A scenario whose equilibrium cannot be solved (IBR not converged, a nominal start
 off the road) or whose Riccati recursion stays singular after regularisation raises
 :class:`FeedbackNashError` naming the seed and the step; non-finite states raise it at the

@@ -16,6 +16,10 @@ the scenario's config has it (``config["normalize_observation"]``): the drivers 
 and radians (:func:`gtpslam_env.observation.physical`). The aggressive egos
 also take the true ``world_states`` ``(N, 3)`` as a third argument (``uses_world_state``); without
 it they read the other vehicles' positions from the observation's inter-vehicle returns.
+
+With the speed channel (``longitudinal="acceleration"``) the lane keeper and the aggressive egos keep their
+constant speed: they return ``(yaw rate, 0)`` ``(2,)`` (the env's action), and the aggressive egos take the
+world states ``(N, 4)`` (pose and speed).
 """
 
 from __future__ import annotations

@@ -20,6 +20,11 @@ it no longer senses, is sensed, collides or is rewarded. So that every vehicle k
 ``K+1`` states in the log, its state continues with zero yaw rate and no process noise (the
 motion model, exactly).
 
+With the speed channel (``config["longitudinal"] = "acceleration"``) each vehicle's speed is a state
+(:attr:`Simulation.speeds`): the controls are ``(N, 2)`` (yaw rate, acceleration), the speed over a step is
+:func:`gtpslam_env.dynamics.speed_after` clipped to ``config["speed_bounds"]``, the stage costs charge the
+speed tracking and the acceleration, and the log records each step's ``(ω_k, v_k)``.
+
 The front ends (:class:`gtpslam_env.envs.HighwaySlamEnv`, :class:`gtpslam_env.envs.HighwayParallelEnv`)
 drive it through :meth:`Simulation.start` and :meth:`Simulation.step`. The per-step models are the
 kernels of :mod:`gtpslam_env.batch`, which :class:`gtpslam_env.batch.WorldBatch` (the vector env's
