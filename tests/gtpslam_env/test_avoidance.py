@@ -70,18 +70,21 @@ def test_the_command_rejects_options_that_do_not_apply(capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["overtaking", "merge"])
-def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equilibrium(name):
+@pytest.mark.parametrize(
+    ("name", "longitudinal"), [("overtaking", "constant"), ("merge", "constant"), ("merge", "acceleration")]
+)
+def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equilibrium(name, longitudinal):
     """No start perturbation, no process noise: with the ego on its own feedback share, the default
     opponents drive the nominal equilibrium (the played states equal it while each vehicle drives, to
     float32 actions: measured < 1e-3 m) and that equilibrium passes the unilateral-deviation check."""
     import gymnasium as gym
 
     from agents.feedback import NashFeedbackAgent
+    from agents.nash import SPEED_CHANNEL_LM_ITERATIONS
     from gtpslam_env.scenarios import SCENARIOS
-    from gtpslam_env.solver import nash_gap
+    from gtpslam_env.solver import LMOptions, nash_gap
 
-    quiet = {"initial_state_std": [0.0, 0.0, 0.0], "process_noise_std": [0.0, 0.0, 0.0]}
+    quiet = {"initial_state_std": [0.0, 0.0, 0.0], "process_noise_std": [0.0, 0.0, 0.0], "longitudinal": longitudinal}
     env = gym.make(SCENARIOS[name].gym_id, config=quiet)
     observation, _ = env.reset(seed=0)
     world = env.unwrapped
@@ -97,7 +100,8 @@ def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equi
     for i, last in enumerate(log.finish_steps):
         gap = np.hypot(*(log.states[i, : last + 1, :2] - eq.states[i, : last + 1, :2]).T)
         assert gap.max() < 0.01, (i, gap.max())
-    assert nash_gap(eq, ego.strategies.game).passed
+    options = LMOptions(max_iterations=SPEED_CHANNEL_LM_ITERATIONS) if longitudinal == "acceleration" else None
+    assert nash_gap(eq, ego.strategies.game, lm_options=options).passed
 
 
 @pytest.fixture(scope="module")
