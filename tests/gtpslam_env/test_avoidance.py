@@ -67,6 +67,10 @@ def test_bad_names_are_config_errors():
 def test_the_command_rejects_options_that_do_not_apply(capsys):
     assert main(["scenario", "merge", "--aggressive", "cut-in", "--drivers", "feedback"]) == 2
     assert "--drivers" in capsys.readouterr().err
+    assert main(["scenario", "merge", "--longitudinal", "acceleration"]) == 2
+    assert "--longitudinal needs --aggressive" in capsys.readouterr().err
+    assert main(["scenario", "merge", "--aggressive", "cut-in", "--known-ego", "--longitudinal", "acceleration"]) == 2
+    assert "--longitudinal does not apply with --known-ego" in capsys.readouterr().err
 
 
 @pytest.mark.slow
