@@ -9,13 +9,15 @@ states every ``replan_every`` steps, for opponents that react to a learning agen
 
 from __future__ import annotations
 
+import hashlib
 import weakref
-from dataclasses import replace
+from collections import OrderedDict
+from dataclasses import fields, replace
 from typing import Any
 
 import numpy as np
 
-from gtpslam_env import sensors
+from gtpslam_env import dynamics, sensors
 from gtpslam_env.config import validate_config
 from gtpslam_env.dynamics import rollout
 from gtpslam_env.game import Game
@@ -57,8 +59,65 @@ def solve_equilibrium(
                 f"initial_states must be finite with shape {(game.n_players, 3)}, got {initial_states.shape}"
             )
         game = replace(game, initial_states=initial_states, initial_std=np.zeros((game.n_players, 3)))
+    if game.speed_channel:
+        return speed_channel_equilibrium(game, **solver_options)
     solve = solve_ibr if method == "ibr" else solve_potential
     return solve(game, **solver_options)
+
+
+SPEED_CHANNEL_LM_ITERATIONS = 300  # the joint LM needs 100-200 iterations with the speed channel (scenarios.md)
+
+
+_SPEED_CHANNEL_CACHE: OrderedDict[str, GameSolution] = OrderedDict()
+SPEED_CHANNEL_CACHE_SIZE = 16
+
+
+def _game_digest(game: Game, extra: tuple) -> str:
+    """A digest of every field of ``game`` (arrays by content) and ``extra``."""
+    h = hashlib.sha1(repr(extra).encode())
+    for f in fields(game):
+        value = getattr(game, f.name)
+        if isinstance(value, np.ndarray):
+            h.update(f.name.encode() + repr(value.shape).encode() + np.ascontiguousarray(value, dtype=float).tobytes())
+        else:
+            h.update(f"{f.name}={value!r}".encode())
+    return h.hexdigest()
+
+
+def speed_channel_equilibrium(game: Game, *, seed: int = 0, max_restarts: int = 5) -> GameSolution:
+    """:func:`_speed_channel_equilibrium`, cached by the game's content (the last 16): its solves take minutes,
+    and the episodes of one seed (the replay of each aggressive ego, say) share their game."""
+    key = _game_digest(game, (seed, max_restarts))
+    solution = _SPEED_CHANNEL_CACHE.get(key)
+    if solution is None:
+        solution = _SPEED_CHANNEL_CACHE[key] = _speed_channel_equilibrium(game, seed=seed, max_restarts=max_restarts)
+        while len(_SPEED_CHANNEL_CACHE) > SPEED_CHANNEL_CACHE_SIZE:
+            _SPEED_CHANNEL_CACHE.popitem(last=False)
+    _SPEED_CHANNEL_CACHE.move_to_end(key)
+    return solution
+
+
+def _speed_channel_equilibrium(game: Game, *, seed: int = 0, max_restarts: int = 5) -> GameSolution:
+    """The open-loop equilibrium of a game with the speed channel by :func:`gtpslam_env.solver.solve_nash` (the
+    joint minimiser of the potential, checked by :func:`~gtpslam_env.solver.nash_gap` and restarted from the best
+    unilateral deviation while one pays), with ``LMOptions(max_iterations=300)``, from dead reckoning and, if that
+    one fails the check, again from the constant-speed game's equilibrium with every driver at its preferred speed
+    (starts matter: ``docs/environments/scenarios.md``). Of the two, one that passes the check, else the one of
+    lower potential with ``converged=False``."""
+    from gtpslam_env.solver import LMOptions, solve_nash
+
+    options = LMOptions(max_iterations=SPEED_CHANNEL_LM_ITERATIONS)
+    found = [solve_nash(game, max_restarts=max_restarts, lm_options=options, seed=seed)]
+    if not found[0].gap.passed:
+        constant = solve_ibr(replace(game, longitudinal="constant", initial_speed=None))
+        preferred = np.broadcast_to(game.speed[:, None], constant.controls.shape)
+        controls = np.stack([constant.controls, preferred], axis=-1)
+        states = dynamics.rollout_controls(game.initial_states, controls, game.speed, game.dt, "acceleration")
+        found.append(
+            solve_nash(game, initial=(states, controls), max_restarts=max_restarts, lm_options=options, seed=seed)
+        )
+    best = min(found, key=lambda r: (not r.gap.passed, r.potentials[-1]))
+    return replace(best.solution, converged=bool(best.gap.passed))
 
 
 class NashPlan:
@@ -107,17 +166,27 @@ class NashBatch:
         self.method = method
         self.solver_options = solver_options
         self.horizon = horizon(config)
-        self.controls = np.zeros((int(num_worlds), len(config["start_lanes"]), self.horizon + 1))
+        # the speed channel: each step's planned (yaw rate, acceleration), the world's action
+        self.speed_channel = config.get("longitudinal", "constant") == "acceleration"
+        extra = (2,) if self.speed_channel else ()
+        self.controls = np.zeros((int(num_worlds), len(config["start_lanes"]), self.horizon + 1, *extra))
 
     def start(self, world: int, scenario: Scenario) -> None:
         """World ``world`` starts an episode of ``scenario``: its plan (the last column stays 0: past the plan)."""
         plan = shared_plan(scenario, self.method, **self.solver_options)
-        self.controls[world, :, : plan.solution.controls.shape[1]] = plan.solution.controls
+        controls = plan.solution.controls
+        if self.speed_channel:  # the plan's speeds as the accelerations between them, from the initial speeds
+            g = plan.game
+            speeds = controls[..., 1]
+            before = np.concatenate([g.initial_speed[:, None], speeds[:, :-1]], axis=1)
+            controls = np.stack([controls[..., 0], dynamics.acceleration_of(before, speeds, g.dt)], axis=-1)
+        self.controls[world, :, : controls.shape[1]] = controls
 
     def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
-        """Every vehicle's planned yaw rate ``(B, N)`` float32 at steps ``(B,)``."""
-        k = np.minimum(steps, self.horizon)[:, None, None]
-        return np.take_along_axis(self.controls, k, axis=2)[..., 0].astype(np.float32)
+        """Every vehicle's planned yaw rate ``(B, N)`` float32 at steps ``(B,)`` (the speed channel: the planned
+        (yaw rate, acceleration) ``(B, N, 2)``)."""
+        k = np.minimum(steps, self.horizon)
+        return self.controls[np.arange(k.size), :, k].astype(np.float32)
 
 
 class NashAgent:

@@ -33,7 +33,7 @@ def test_the_fraction_avoided_is_one_minus_the_ratio_of_collisions():
     row = result.summary()
     assert row["seeds"] == 10 and row["collisions_replay"] == 5 and row["ego_gap_default"] == 8.0
     line = avoidance.format_table([row]).splitlines()[-1].split()
-    assert line[:4] == ["overtaking", "cut-in", "10", "10"] and line[-2:] == ["80", "%"]
+    assert line[:4] == ["overtaking", "cut-in", "10", "10"] and line[-3:] == ["80", "%", "0.00"]  # brake: 0
 
 
 def test_no_replay_collision_leaves_the_fraction_undefined():
@@ -44,7 +44,7 @@ def test_no_replay_collision_leaves_the_fraction_undefined():
         {"feedback": episodes("a", [False]), "open-loop": episodes("b", [False])},
     )
     assert math.isnan(result.avoided)
-    assert avoidance.format_table([result.summary()]).splitlines()[-1].split()[-1] == "n/a"
+    assert avoidance.format_table([result.summary()]).splitlines()[-1].split()[-2] == "n/a"
 
 
 def test_a_played_episode_reports_the_egos_target_and_gap():
@@ -67,21 +67,28 @@ def test_bad_names_are_config_errors():
 def test_the_command_rejects_options_that_do_not_apply(capsys):
     assert main(["scenario", "merge", "--aggressive", "cut-in", "--drivers", "feedback"]) == 2
     assert "--drivers" in capsys.readouterr().err
+    assert main(["scenario", "merge", "--longitudinal", "acceleration"]) == 2
+    assert "--longitudinal needs --aggressive" in capsys.readouterr().err
+    assert main(["scenario", "merge", "--aggressive", "cut-in", "--known-ego", "--longitudinal", "acceleration"]) == 2
+    assert "--longitudinal does not apply with --known-ego" in capsys.readouterr().err
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["overtaking", "merge"])
-def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equilibrium(name):
+@pytest.mark.parametrize(
+    ("name", "longitudinal"), [("overtaking", "constant"), ("merge", "constant"), ("merge", "acceleration")]
+)
+def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equilibrium(name, longitudinal):
     """No start perturbation, no process noise: with the ego on its own feedback share, the default
     opponents drive the nominal equilibrium (the played states equal it while each vehicle drives, to
     float32 actions: measured < 1e-3 m) and that equilibrium passes the unilateral-deviation check."""
     import gymnasium as gym
 
     from agents.feedback import NashFeedbackAgent
+    from agents.nash import SPEED_CHANNEL_LM_ITERATIONS
     from gtpslam_env.scenarios import SCENARIOS
-    from gtpslam_env.solver import nash_gap
+    from gtpslam_env.solver import LMOptions, nash_gap
 
-    quiet = {"initial_state_std": [0.0, 0.0, 0.0], "process_noise_std": [0.0, 0.0, 0.0]}
+    quiet = {"initial_state_std": [0.0, 0.0, 0.0], "process_noise_std": [0.0, 0.0, 0.0], "longitudinal": longitudinal}
     env = gym.make(SCENARIOS[name].gym_id, config=quiet)
     observation, _ = env.reset(seed=0)
     world = env.unwrapped
@@ -97,7 +104,8 @@ def test_an_ego_playing_its_equilibrium_share_meets_opponents_that_play_the_equi
     for i, last in enumerate(log.finish_steps):
         gap = np.hypot(*(log.states[i, : last + 1, :2] - eq.states[i, : last + 1, :2]).T)
         assert gap.max() < 0.01, (i, gap.max())
-    assert nash_gap(eq, ego.strategies.game).passed
+    options = LMOptions(max_iterations=SPEED_CHANNEL_LM_ITERATIONS) if longitudinal == "acceleration" else None
+    assert nash_gap(eq, ego.strategies.game, lm_options=options).passed
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +127,9 @@ def test_the_cut_in_ego_is_aggressive_enough_to_collide_with_the_replay(overtaki
     strict=True,
     reason="issue #18 item 2 is open: the feedback opponents do not get out of the way of a cut-in, with the "
     "contact barrier too (measured 6 of 6 seeds collide against 5 of 6 with the replay: an edge-lane car has no "
-    "room to the side at constant speed; docs/environments/scenarios.md#aggressive-egos)",
+    "room to the side at constant speed; docs/environments/scenarios.md#aggressive-egos). With the speed channel "
+    "(longitudinal='acceleration') the feedback drivers avoid none either: overtaking cut-in seeds 0-15, 16 "
+    "collide against the replay's 15 (docs/environments/scenarios.md#the-speed-channel)",
 )
 def test_the_default_opponents_avoid_most_of_the_replays_collisions(overtaking_cut_in):
     assert overtaking_cut_in.avoided >= 0.8
