@@ -677,14 +677,26 @@ def feedback_nash_gains_batch(
         np.matmul(np.swapaxes(g, -1, -2), h, out=half)
         Z = np.add(half, np.swapaxes(half, -1, -2), out=z_bufs[k % 2])  # not the buffer Z_{k+1} is in
         Z += lq.Q[:, :, k]
-        if not np.isfinite(Z.sum()) and not np.all(np.isfinite(Z)):
-            w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
-            exc = SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
-            exc.world = w
-            raise exc
+        _require_finite_value_hessians(Z, k)
         if every_stage or k == 0:
             P[:, k] = Pk
             Zs[k] = Z
+    return _step_major_gains(P, Zs, alpha, zetas, regularised, mus, worst, time.perf_counter() - start)
+
+
+def _require_finite_value_hessians(Z: np.ndarray, k: int) -> None:
+    """Raise :class:`SingularRiccatiError` at step ``k`` naming the first game whose value Hessian ``Z_k^i``
+    ``(M, N, n, n)`` is not finite (the sum is tested first: one pass when every entry is finite)."""
+    if np.isfinite(Z.sum()) or np.all(np.isfinite(Z)):
+        return
+    exc = SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
+    exc.world = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
+    raise exc
+
+
+def _step_major_gains(P, Zs, alpha, zetas, regularised, mus, worst, wall_time: float) -> FeedbackGains:
+    """The recursions' :class:`FeedbackGains` from their step-major buffers (``Zs``, ``zetas`` with the step
+    first, the regularised steps and ``μ`` recorded from the last step backwards)."""
     return FeedbackGains(
         P=P,
         Z=np.moveaxis(Zs, 0, 2),
@@ -693,7 +705,7 @@ def feedback_nash_gains_batch(
         regularised=tuple(tuple(r[::-1]) for r in regularised),
         mu=tuple(tuple(u[::-1]) for u in mus),
         max_condition=worst,
-        wall_time=time.perf_counter() - start,
+        wall_time=wall_time,
     )
 
 
@@ -775,26 +787,13 @@ def _multi_control_gains(
         half = np.swapaxes(F, -1, -2)[:, None] @ (0.5 * ZF)
         Z = half + np.swapaxes(half, -1, -2)
         Z = Z + np.einsum("ic,mc,mca,mcb->miab", own, lq.R[:, :, k], Pk, Pk) + lq.Q[:, :, k]
-        if not np.all(np.isfinite(Z)):
-            w = int(np.flatnonzero(~np.isfinite(Z).all(axis=(1, 2, 3)))[0])
-            exc = SingularRiccatiError(k, "a value-function Hessian Z_k^i is not finite")
-            exc.world = w
-            raise exc
+        _require_finite_value_hessians(Z, k)
         if every_stage or k == 0:
             s = k if every_stage else 0
             P[:, s] = Pk
             Zs[s] = Z
             zetas[s] = zeta
-    return FeedbackGains(
-        P=P,
-        Z=np.moveaxis(Zs, 0, 2),
-        alpha=alpha,
-        zeta=np.moveaxis(zetas, 0, 2),
-        regularised=tuple(tuple(r[::-1]) for r in regularised),
-        mu=tuple(tuple(u[::-1]) for u in mus),
-        max_condition=worst,
-        wall_time=0.0,
-    )
+    return _step_major_gains(P, Zs, alpha, zetas, regularised, mus, worst, 0.0)
 
 
 def _bounded_inverse(S: np.ndarray, max_condition: float) -> tuple[np.ndarray, np.ndarray] | None:
