@@ -645,15 +645,7 @@ def feedback_nash_gains_batch(
             elif finite.any():
                 cond[finite] = np.linalg.cond(S[finite])
         worst = np.maximum(worst, cond)
-        ok = cond <= max_condition
-        if ok.all():
-            Pk = S_inv @ rhs if inverse is not None else np.linalg.solve(S, rhs)
-        else:
-            Pk = np.empty(rhs.shape)
-            if ok.any():
-                Pk[ok] = np.linalg.solve(S[ok], rhs[ok])
-            for w in np.flatnonzero(~ok).tolist():
-                Pk[w] = _regularised_solve(S[w], rhs[w], k, w, float(cond[w]), max_condition, regularised, mus)
+        Pk = _coupled_solve(S, rhs, cond, k, max_condition, regularised, mus, S_inv if inverse is not None else None)
         if affine:
             Pk, ak = Pk[..., :n], Pk[..., n]
         F = A - B @ Pk
@@ -768,12 +760,7 @@ def _multi_control_gains(
         if finite.any():
             cond[finite] = np.linalg.cond(S[finite])
         worst = np.maximum(worst, cond)
-        ok = cond <= max_condition
-        Pk = np.empty(rhs.shape)
-        if ok.any():
-            Pk[ok] = np.linalg.solve(S[ok], rhs[ok])
-        for w in np.flatnonzero(~ok).tolist():
-            Pk[w] = _regularised_solve(S[w], rhs[w], k, w, float(cond[w]), max_condition, regularised, mus)
+        Pk = _coupled_solve(S, rhs, cond, k, max_condition, regularised, mus)
         if affine:
             Pk, ak = Pk[..., :n], Pk[..., n]
         F = A - B @ Pk
@@ -794,6 +781,29 @@ def _multi_control_gains(
             Zs[s] = Z
             zetas[s] = zeta
     return _step_major_gains(P, Zs, alpha, zetas, regularised, mus, worst, 0.0)
+
+
+def _coupled_solve(
+    S: np.ndarray,
+    rhs: np.ndarray,
+    cond: np.ndarray,
+    k: int,
+    max_condition: float,
+    regularised: list[list[int]],
+    mus: list[list[float]],
+    S_inv: np.ndarray | None = None,
+) -> np.ndarray:
+    """The coupled systems ``S P = rhs`` of step ``k`` for every game ``(M, …)``: solved directly (by ``S_inv``
+    if given) where ``cond`` is at most ``max_condition``, by :func:`_regularised_solve` elsewhere."""
+    ok = cond <= max_condition
+    if ok.all():
+        return S_inv @ rhs if S_inv is not None else np.linalg.solve(S, rhs)
+    Pk = np.empty(rhs.shape)
+    if ok.any():
+        Pk[ok] = np.linalg.solve(S[ok], rhs[ok])
+    for w in np.flatnonzero(~ok).tolist():
+        Pk[w] = _regularised_solve(S[w], rhs[w], k, w, float(cond[w]), max_condition, regularised, mus)
+    return Pk
 
 
 def _bounded_inverse(S: np.ndarray, max_condition: float) -> tuple[np.ndarray, np.ndarray] | None:
