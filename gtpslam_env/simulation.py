@@ -328,7 +328,7 @@ class Simulation:
         else:
             if not self._all_active:
                 controls = np.where(stepped, controls, 0.0)
-            speed = recorded = None
+            speed, recorded = self._speed, None
         noise = None
         if self._process_on:
             slot = self.k % NOISE_CHUNK
@@ -337,8 +337,6 @@ class Simulation:
                     self._process_rng.standard_normal((NOISE_CHUNK, self.n_vehicles, 3)) * self._process_std
                 )
             noise = self._process_chunk[slot]
-        if speed is None:
-            speed = self._speed
         if self._advance_kernel is not None:
             new = self._advance_kernel(
                 self.states,
