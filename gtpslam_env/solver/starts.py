@@ -63,6 +63,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from gtpslam_env import game as game_terms
+from gtpslam_env import jit
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
@@ -656,14 +657,45 @@ def start_sensitivity(
     position[x_rows] = n_z + np.arange(n_x)
     col = position[cols]
     in_z, in_x = (col >= 0) & (col < n_z), col >= n_z
-    # rows: the conditionals in elimination order, so R_zz is upper triangular
-    r_zz = scipy.sparse.csc_matrix((vals[in_z], (rows[in_z], col[in_z])), shape=(n_z, n_z))
     rhs = np.zeros((n_z, n_x))
     np.add.at(rhs, (rows[in_x], col[in_x] - n_z), -vals[in_x])
     out = np.zeros((size, n_x))
-    out[z_entries] = scipy.sparse.linalg.spsolve_triangular(r_zz, rhs, lower=False)
+    # rows: the conditionals in elimination order, so R_zz is upper triangular
+    if UPPER_SOLVE_KERNEL is not None:
+        r_zz = scipy.sparse.csr_matrix((vals[in_z], (rows[in_z], col[in_z])), shape=(n_z, n_z))
+        out[z_entries] = UPPER_SOLVE_KERNEL(r_zz.indptr, r_zz.indices, r_zz.data, rhs)
+    else:
+        r_zz = scipy.sparse.csc_matrix((vals[in_z], (rows[in_z], col[in_z])), shape=(n_z, n_z))
+        out[z_entries] = scipy.sparse.linalg.spsolve_triangular(r_zz, rhs, lower=False)
     out[x_rows] = np.eye(n_x)
     return out
+
+
+def upper_solve_loop(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``R⁻¹ rhs`` ``(n, m)`` for an upper-triangular ``R`` ``(n, n)`` in CSR (``indptr``, ``indices``,
+    ``data``; entries below the diagonal are not read): back-substitution row by row, every right-hand
+    side at once. The loop :data:`UPPER_SOLVE_KERNEL` compiles; ``scipy.sparse.linalg.spsolve_triangular``
+    is the reference (the same to round-off, ``tests/gtpslam_env/solver/test_solver_starts.py``)."""
+    n, m = rhs.shape
+    out = rhs.copy()
+    for i in range(n - 1, -1, -1):
+        diag = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            j = indices[p]
+            if j == i:
+                diag = data[p]
+            elif j > i:
+                v = data[p]
+                for c in range(m):
+                    out[i, c] -= v * out[j, c]
+        for c in range(m):
+            out[i, c] /= diag
+    return out
+
+
+# Compiled (the `fast` extra): at N = 16 on the dense road (45 start components, 5,800 rows) SuperLU's
+# triangular solve behind spsolve_triangular took 36 ms a call (docs/speed.md); None without numba.
+UPPER_SOLVE_KERNEL = jit.kernel(upper_solve_loop)
 
 
 def _given(keys: list[int], values: np.ndarray) -> gtsam.VectorValues:

@@ -8,6 +8,8 @@ from dataclasses import replace
 import gtsam
 import numpy as np
 import pytest
+import scipy.sparse
+import scipy.sparse.linalg
 
 from gtpslam_env import game as G
 from gtpslam_env.solver import LMOptions, solve_potential
@@ -26,6 +28,7 @@ from gtpslam_env.solver.starts import (
     start_gradient,
     start_sensitivity,
     start_steps_stalled,
+    upper_solve_loop,
 )
 from gtpslam_env.solver.variables import state_key
 from tests.helpers import check_measured, make_measurements, small_game
@@ -349,6 +352,60 @@ def test_start_sensitivity_is_one_back_substitution_per_start_component():
     z_rows = np.setdiff1d(np.arange(columns.size), x_rows)
     residual = h[np.ix_(z_rows, np.arange(columns.size))] @ w
     np.testing.assert_allclose(residual, 0.0, atol=1e-8 * np.abs(h).max())
+
+
+def _upper_triangular(n: int, seed: int) -> scipy.sparse.csr_matrix:
+    """A sparse upper-triangular matrix with a well-conditioned diagonal and an entry below it
+    (which the solve must not read), as a conditional's ``[R S]`` rows are not."""
+    rng = np.random.default_rng(seed)
+    dense = np.triu(rng.normal(size=(n, n)) * (rng.random((n, n)) < 0.3), k=1)
+    dense[np.arange(n), np.arange(n)] = rng.uniform(1.0, 3.0, size=n) * rng.choice([-1.0, 1.0], size=n)
+    return scipy.sparse.csr_matrix(dense)
+
+
+def test_upper_solve_loop_equals_scipys_triangular_solve():
+    """The back-substitution behind the compiled sensitivity solve equals
+    ``scipy.sparse.linalg.spsolve_triangular`` (the reference) for every right-hand side at once,
+    and solves ``R X = B``."""
+    r = _upper_triangular(40, seed=3)
+    rhs = np.random.default_rng(4).normal(size=(40, 7))
+    x = upper_solve_loop(r.indptr, r.indices, r.data, rhs)
+    expected = scipy.sparse.linalg.spsolve_triangular(r.tocsc(), rhs, lower=False)
+    np.testing.assert_allclose(x, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(r @ x, rhs, atol=1e-10)
+    lower = r.toarray()
+    lower[5, 2] = 100.0  # below the diagonal: not read
+    below = scipy.sparse.csr_matrix(lower)
+    np.testing.assert_array_equal(upper_solve_loop(below.indptr, below.indices, below.data, rhs), x)
+
+
+def test_start_sensitivity_compiled_equals_the_scipy_path(monkeypatch):
+    """``start_sensitivity`` with the compiled back-substitution (the ``fast`` extra) and with SciPy's
+    triangular solve (numba absent or ``GTPSLAM_JIT=0``) give the same ``W`` to round-off."""
+    from gtpslam_env.solver import starts as starts_module
+
+    if starts_module.UPPER_SOLVE_KERNEL is None:
+        pytest.skip("numba is not installed (the `fast` extra) or GTPSLAM_JIT=0")
+    game = _crowded_game()
+    obs, _ = _one_player_seen(game)
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+    states, controls = dead_reckoning(game)
+    solver = PotentialSolver(obs, TIGHT)
+    drivers, measured = solver.parts(game, states, controls, landmarks)
+    lin_d, lin_m, problem = solver.linearize_parts(game, states, controls, landmarks)
+    starts = [state_key(i, 0) for i in (1, 2)]
+    z_order, _ = _start_last_orderings(drivers, measured, starts)
+    damped = gtsam.GaussianFactorGraph()
+    for part in (lin_d, lin_m, _damping(problem.layout, 1e-3)):
+        damped.push_back(part)
+    bayes, _ = damped.eliminatePartialSequential(z_order)
+    columns = _Columns(problem.layout, lin_m.keys())
+    args = (bayes, columns.size, columns.frontal_entries(problem.layout, bayes), columns.rows(starts))
+    compiled = start_sensitivity(*args)
+    monkeypatch.setattr(starts_module, "UPPER_SOLVE_KERNEL", None)
+    reference = start_sensitivity(*args)
+    assert np.abs(reference).max() > 0.1
+    np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-12 * np.abs(reference).max())
 
 
 def test_newton_resolves_the_step_extension_as_the_joint_lm_does(monkeypatch):
