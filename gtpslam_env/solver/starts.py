@@ -644,7 +644,8 @@ def start_sensitivity(
     other variables' entries ``z_entries``, those of its frontal variables in the order of its
     conditionals (:meth:`_Columns.frontal_entries`).
 
-    One sparse triangular solve with the ``len(x_rows)`` right-hand sides at once (scipy), on the
+    One sparse triangular solve with the ``len(x_rows)`` right-hand sides at once (compiled,
+    :data:`UPPER_SOLVE_KERNEL`, where numba is installed; SciPy's otherwise), on the
     conditionals' ``[R S]`` read as one sparse matrix (``sparseJacobian_``, its columns put in
     elimination order): the same ``W`` to round-off as one back-substitution per start component
     (``bayes.optimize`` of each unit step minus that of zero), which at N = 16 (45 start components,
