@@ -214,6 +214,10 @@ class CustomTerm:
     def unprime(self) -> None:
         self._primed = None
 
+    def rebase(self, states: np.ndarray) -> None:
+        """Take the constants (the states held fixed) from ``states`` ``(N, K+1, 3)`` from now on, as
+        if the term had been built with them; a term without constants ignores it."""
+
     def _error(self, m: int, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         self.evaluations += 1
         self.linearizations += H is not None
@@ -282,6 +286,9 @@ class DynamicsTerm(CustomTerm):
         u = values.atVector(control_key(i, k))
         xk1 = pose_array(values.atPose2(state_key(i, k + 1)))
         return xk[None], u[None] if self.game.speed_channel else u[:1], xk1[None]
+
+    def rebase(self, states: np.ndarray) -> None:
+        self.x0 = np.array(states[self.i, 0], dtype=float)
 
     def _compute(self, xk, u, xk1):
         g = self.game
@@ -376,6 +383,9 @@ class InteractionTerm(CustomTerm):
             jac[ends[pairs] * n_pairs + pairs] = tangent.transpose(1, 0, 2)
         jac = jac.reshape(len(self.variable_players), n_pairs, m, 3).transpose(0, 2, 1, 3)
         return {p: jac[v] for v, p in enumerate(self.variable_players)}  # each (M, P, 3)
+
+    def rebase(self, states: np.ndarray) -> None:
+        self.base = np.array(states, dtype=float)
 
     def _arrays_inputs(self, states, controls, landmarks):
         x = states.transpose(1, 0, 2)  # (K+1, N, 3)
@@ -633,6 +643,9 @@ class RelativeTerm(CustomTerm):
                     [state_key(p, k) for p in slots], slots, slice(2 * start, 2 * int(end)), n_rows, slice(0, n_rows)
                 )
 
+    def rebase(self, states: np.ndarray) -> None:
+        self.base = np.array(states, dtype=float)
+
     def _arrays_inputs(self, states, controls, landmarks):
         r = self.ret
         return states[r.observer, r.step], states[r.target, r.step], r.values, r.std, r.observer, r.target
@@ -676,6 +689,9 @@ class FixedPoseLandmarkTerm(CustomTerm):
         for m in range(len(returns)):
             self._add([landmark_key(int(returns.landmark[m]))], (0,), m, 2)
 
+    def rebase(self, states: np.ndarray) -> None:
+        self.poses = np.array(states[self.ret.observer, self.ret.step], dtype=float)
+
     def _arrays_inputs(self, states, controls, landmarks):
         return self.poses, landmarks[self.ret.landmark], self.ret.values, self.ret.std
 
@@ -707,6 +723,10 @@ class LeastSquaresProblem:
     base: Arrays
     cost: Callable[[np.ndarray, np.ndarray, np.ndarray | None], float]
     ordering: gtsam.Ordering | None = None  # the elimination ordering, if known (default: COLAMD of graph)
+    # whether rebase may take the constants from new arrays: build_problem's problems whose constants
+    # all live in the custom terms (False when a native factor holds one, an inter-vehicle return of a
+    # target held fixed: KnownLandmarkFactorPose2); False for a problem assembled elsewhere
+    rebasable: bool = False
 
     def initial_values(self) -> gtsam.Values:
         return self.layout.to_values(*self.base)
@@ -721,6 +741,35 @@ class LeastSquaresProblem:
     def unprime(self) -> None:
         for term in self.terms:
             term.unprime()
+
+    def rebase(self, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None) -> None:
+        """Make this the problem :func:`build_problem` builds from these arrays (same game, objective
+        and measurements): the initial guess and the constants (the other players' states held
+        fixed) are taken from them, the graph, its factors and ``ordering`` are kept. The same
+        linearisation as a fresh build's, bit for bit: the custom terms read the constants, and no
+        native factor holds one (``rebasable``; else a ``ValueError``)."""
+        if not self.rebasable:
+            raise ValueError(
+                "this problem holds constants in native factors (inter-vehicle returns of a target held fixed): "
+                "build it anew with build_problem instead of rebasing it"
+            )
+        old_states, old_controls, old_landmarks = self.base
+        states, controls = np.array(states, dtype=float), np.array(controls, dtype=float)
+        if states.shape != old_states.shape or controls.shape != old_controls.shape:
+            raise ValueError(
+                f"rebase to states {states.shape} / controls {controls.shape}: the problem was built with "
+                f"{old_states.shape} / {old_controls.shape}"
+            )
+        if (landmarks is None) != (old_landmarks is None) or (
+            landmarks is not None and np.shape(landmarks) != old_landmarks.shape
+        ):
+            raise ValueError(
+                f"rebase to landmarks of shape {None if landmarks is None else np.shape(landmarks)}: the problem was "
+                f"built with {None if old_landmarks is None else old_landmarks.shape}"
+            )
+        self.base = (states, controls, None if landmarks is None else np.array(landmarks, dtype=float))
+        for term in self.terms:
+            term.rebase(states)
 
 
 def observed_landmarks(measurements: Measurements | None, observer: int | None = None) -> tuple[int, ...]:
@@ -764,6 +813,7 @@ def build_problem(
     players = tuple(range(n)) if objective is None else (objective,)
     has_landmark_terms = measurements is not None and landmarks is not None
     variable_landmarks = observed_landmarks(measurements, objective) if has_landmark_terms else ()
+    rebasable = True
     layout = Layout(
         players=players,
         free_initial=tuple(not game.fixed_initial(i) for i in range(n)),
@@ -820,7 +870,9 @@ def build_problem(
         first_steps = np.array([layout.first_step(p) for p in range(n)])
         obs_var &= rel.step >= first_steps[rel.observer]
         tgt_var &= rel.step >= first_steps[rel.target]
-        add_relative_returns_fixed_target(graph, rel.select(obs_var & ~tgt_var), base[0])
+        fixed_targets = rel.select(obs_var & ~tgt_var)
+        add_relative_returns_fixed_target(graph, fixed_targets, base[0])
+        rebasable = len(fixed_targets) == 0
         custom = rel.select(tgt_var)
         if len(custom):
             terms.append(RelativeTerm(custom, layout, base[0]))
@@ -850,4 +902,4 @@ def build_problem(
         def cost(s, u, lms):
             return game_terms.player_cost_value(objective, s, u, game, landmarks=lms, measurements=measurements)
 
-    return LeastSquaresProblem(graph=graph, layout=layout, terms=terms, base=base, cost=cost)
+    return LeastSquaresProblem(graph=graph, layout=layout, terms=terms, base=base, cost=cost, rebasable=rebasable)

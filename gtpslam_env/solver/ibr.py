@@ -208,6 +208,19 @@ def best_response(
     """
     states = np.asarray(states, dtype=float)
     problem = build_problem(game, i, states, controls, landmarks, measurements)
+    return _respond(i, problem, states, controls, landmarks, lm_options, engine)
+
+
+def _respond(
+    i: int,
+    problem: LeastSquaresProblem,
+    states: np.ndarray,
+    controls: np.ndarray,
+    landmarks: np.ndarray | None,
+    lm_options: LMOptions | None,
+    engine: str,
+) -> BestResponse:
+    """Player ``i``'s best response on ``problem``, its best-response problem at these arrays."""
     result = _minimise(problem, lm_options, engine)
     new_states, new_controls, new_landmarks = result.arrays
     return BestResponse(
@@ -224,6 +237,37 @@ def best_response(
         control_change=float(np.max(np.abs(new_controls[i] - np.asarray(controls)[i]), initial=0.0)),
         landmark_change=_landmark_change(landmarks, new_landmarks),
     )
+
+
+class BestResponseProblems:
+    """Each player's best-response problem of one game (and measurements), built once and rebased to
+    the latest arrays for every later response (:meth:`LeastSquaresProblem.rebase`): in IBR only the
+    other players' trajectories (constants of the interaction terms) and the initial guess change
+    between a player's responses, not its graph. ``problems(i, states, controls, landmarks)`` is
+    ``build_problem(game, i, states, controls, landmarks, measurements)``'s problem, bit for bit, with
+    the elimination ordering (COLAMD) computed once too. A problem whose native factors hold constants
+    (inter-vehicle returns of a target held fixed, when ``measurements`` has them) is built anew each time.
+    """
+
+    def __init__(self, game: Game, measurements: Measurements | None = None) -> None:
+        self.game = game
+        self.measurements = measurements
+        self._problems: dict[int, LeastSquaresProblem] = {}
+        self.builds = 0  # how many problems were built
+
+    def __call__(
+        self, i: int, states: np.ndarray, controls: np.ndarray, landmarks: np.ndarray | None
+    ) -> LeastSquaresProblem:
+        problem = self._problems.get(i)
+        if problem is not None and (problem.base[2] is None) == (landmarks is None):
+            problem.rebase(states, controls, landmarks)
+            return problem
+        problem = build_problem(self.game, i, states, controls, landmarks, self.measurements)
+        self.builds += 1
+        if problem.rebasable:
+            problem.ordering = problem.graph.orderingCOLAMD()  # what the LM computes otherwise, every time
+            self._problems[i] = problem
+        return problem
 
 
 def _landmark_change(old: np.ndarray | None, new: np.ndarray | None) -> float:
@@ -285,12 +329,13 @@ def solve_ibr(
     converged = False
     rounds = 0
     max_change = float("nan")
+    problems = BestResponseProblems(game, measurements)
     for q in range(1, max_rounds + 1):
         rounds = q
         max_change = 0.0
         others = 0.0  # the largest heading/control/landmark change relative to its tolerance
         for i in order:
-            br = best_response(i, game, states, controls, lms, measurements, lm_options=lm_options, engine=engine)
+            br = _respond(i, problems(i, states, controls, lms), states, controls, lms, lm_options, engine)
             states, controls, lms = br.states, br.controls, br.landmarks
             pot = game_terms.potential_value(states, controls, game, landmarks=lms, measurements=measurements)
             iterations += br.iterations

@@ -161,6 +161,66 @@ def test_primed_linearisation_equals_unprimed(seed):
         np.testing.assert_allclose(primed[1], plain[1], rtol=1e-12, atol=1e-12)
 
 
+def _linearized(problem, values, primed):
+    if primed:
+        problem.prime(*problem.arrays(values))
+    try:
+        return problem.graph.linearize(values).jacobian()
+    finally:
+        problem.unprime()
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_rebased_problem_linearises_bit_for_bit_as_a_fresh_build(seed):
+    """IBR's reuse of a best-response graph (LeastSquaresProblem.rebase): after every other player
+    moved, the rebased problem's linearisation (primed, as the Python LM runs it, and unprimed, as
+    GTSAM's optimizer does), arrays and cost equal those of a problem built at the new arrays."""
+    rng = np.random.default_rng(seed)
+    game = small_game(seed=seed)
+    states, controls, landmarks = random_arrays(game, rng)
+    obs = random_measurements(game, states, landmarks, rng)
+    later = (states + rng.normal(size=states.shape) * [0.5, 0.5, 0.05], controls + 0.1, landmarks + 0.5)
+    at = (later[0] + rng.normal(size=states.shape) * [0.2, 0.2, 0.02], later[1] - 0.05, later[2] - 0.3)
+    rebased = refused = 0
+    for measurements, lms in ((None, None), (obs, landmarks)):
+        for objective in (0, 1, 2, None):
+            problem = build_problem(game, objective, states, controls, lms, measurements)
+            new_lms = None if lms is None else later[2]
+            if not problem.rebasable:  # the observer's returns of targets held fixed live in native factors
+                with pytest.raises(ValueError, match="native factors"):
+                    problem.rebase(later[0], later[1], new_lms)
+                refused += 1
+                continue
+            graph = problem.graph
+            problem.rebase(later[0], later[1], new_lms)
+            assert problem.graph is graph
+            fresh = build_problem(game, objective, later[0], later[1], new_lms, measurements)
+            values = fresh.layout.to_values(at[0], at[1], None if lms is None else at[2])
+            for primed in (True, False):
+                a, b = _linearized(problem, values, primed), _linearized(fresh, values, primed)
+                np.testing.assert_array_equal(a[0], b[0])
+                np.testing.assert_array_equal(a[1], b[1])
+            for x, y in zip(problem.arrays(values), fresh.arrays(values), strict=True):
+                np.testing.assert_array_equal(x, y)
+            assert problem.cost(*problem.arrays(values)) == fresh.cost(*fresh.arrays(values))
+            rebased += 1
+    assert rebased == 7 and refused == 1  # only the observer's best response with measurements is refused
+
+
+def test_rebase_rejects_arrays_of_another_shape():
+    rng = np.random.default_rng(0)
+    game = small_game()
+    states, controls, landmarks = random_arrays(game, rng)
+    problem = build_problem(game, 1, states, controls)
+    with pytest.raises(ValueError, match="states"):
+        problem.rebase(states[:, :-1], controls, None)
+    with pytest.raises(ValueError, match="landmarks"):
+        problem.rebase(states, controls, landmarks)
+    assembled = factors.LeastSquaresProblem(problem.graph, problem.layout, problem.terms, problem.base, problem.cost)
+    with pytest.raises(ValueError, match="build it anew"):
+        assembled.rebase(states, controls, None)  # not known to hold its constants in custom terms only
+
+
 @pytest.mark.parametrize("seed", range(3))
 @pytest.mark.slow
 def test_graph_error_is_the_objective_up_to_constant_terms(seed):

@@ -18,7 +18,9 @@ from gtpslam_env.solver import (
     dead_reckoning,
     solve_ibr,
     solve_potential,
+    trajectory_change,
 )
+from gtpslam_env.solver.ibr import BestResponseProblems
 
 
 def _min_distance(states):
@@ -67,6 +69,42 @@ def test_best_response_changes_only_its_player():
     np.testing.assert_array_equal(br.controls[others], controls[others])
     np.testing.assert_array_equal(br.states[2, 0], states[2, 0])  # fixed initial state
     assert br.cost == pytest.approx(G.player_cost(2, br.states, br.controls, game), rel=1e-12)
+
+
+def test_ibr_reusing_each_players_graph_equals_fresh_best_responses():
+    """solve_ibr builds each player's best-response graph once and rebases it (BestResponseProblems):
+    two rounds of it equal two rounds of best_response built anew each time, bit for bit, though
+    between a player's responses every other player moved."""
+    game = make_scenario(validate_config(), seed=0).true_game
+    sol = solve_ibr(game, max_rounds=2)
+    states, controls = dead_reckoning(game)
+    fresh = []
+    for _ in range(2):
+        for i in DEFAULT_ORDER:
+            br = best_response(i, game, states, controls)
+            assert np.max(trajectory_change(states, br.states)[np.arange(4) != i]) == 0.0
+            states, controls = br.states, br.controls
+            fresh.append((i, br.cost_before, br.cost, br.iterations, br.change))
+    assert [(h.player, h.cost_before, h.cost_after, h.iterations, h.change) for h in sol.history] == fresh
+    assert fresh[4][4] > 0.0  # the second round moves again: its graphs were rebased to moved constants
+    np.testing.assert_array_equal(sol.states, states)
+    np.testing.assert_array_equal(sol.controls, controls)
+
+
+def test_best_response_problems_build_each_player_once(estimation):
+    game, obs = estimation["game"], estimation["measurements"]
+    states, controls = dead_reckoning(game)
+    lms = estimation["landmarks_guess"]
+    problems = BestResponseProblems(game, obs)
+    first = problems(1, states, controls, lms)
+    moved = states + 0.5
+    again = problems(1, moved, controls, lms)
+    assert again is first and problems.builds == 1
+    np.testing.assert_array_equal(again.base[0], moved)
+    assert again.ordering is not None  # COLAMD once, not in every LM run
+    # the observer's graph holds the others' states in native factors (its inter-vehicle returns): built each time
+    assert problems(0, states, controls, lms) is not problems(0, moved, controls, lms)
+    assert problems.builds == 3
 
 
 @pytest.mark.slow
