@@ -311,7 +311,9 @@ def solve_ibr(
     ``initial``: see :func:`initial_arrays` (default: dead reckoning). ``landmarks``: initial guess of the
     landmark positions ``(L, 2)`` for the estimation game; with ``measurements`` None the
     problem is the pure driving game. ``engine="gtsam"`` solves each best response with
-    GTSAM's stock LM (for comparison). Never raises for non-convergence.
+    GTSAM's stock LM (for comparison). Never raises for non-convergence. Each player's
+    best-response graph is built once and rebased to the others' latest trajectories before each
+    of its responses (:class:`BestResponseProblems`): the same responses as building them anew.
     """
     start = time.perf_counter()
     n = game.n_players
