@@ -243,7 +243,8 @@ def assert_same_gains(a, b, rtol: float = 1e-12) -> None:
     for field in ("P", "Z", "alpha", "zeta", "max_condition"):
         x, y = getattr(a, field), getattr(b, field)
         assert x.shape == y.shape, field
-        np.testing.assert_allclose(x, y, rtol=0, atol=rtol * max(np.abs(y).max(), 1e-300), err_msg=field)
+        scale = np.abs(y[np.isfinite(y)]).max(initial=1e-300)  # max_condition is inf at a singular step
+        np.testing.assert_allclose(x, y, rtol=0, atol=rtol * scale, err_msg=field)
     assert a.regularised == b.regularised and a.mu == b.mu
 
 
