@@ -312,11 +312,9 @@ def initial_arrays_of(solution):
     return solution.states, solution.controls, solution.landmarks
 
 
-def test_start_sensitivity_is_one_back_substitution_per_start_component():
-    """The Newton loop's ``W = ∂δ/∂δx_0`` from one triangular solve with every start component's
-    right-hand side equals the response of the damped system's exact solution to each unit start step
-    (one back-substitution of the partial elimination's Bayes net each), and it solves the damped
-    system's other rows: ``H_zz W_z = −H_zx``."""
+def _crowded_partial_elimination():
+    """A crowded game's damped joint system (λ = 1e-3) with players 1 and 2's starts eliminated last:
+    ``(damped graph, partial Bayes net, columns, start keys, layout)``."""
     game = _crowded_game()
     obs, _ = _one_player_seen(game)
     landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
@@ -331,8 +329,17 @@ def test_start_sensitivity_is_one_back_substitution_per_start_component():
         damped.push_back(part)
     bayes, _ = damped.eliminatePartialSequential(z_order)
     columns = _Columns(problem.layout, lin_m.keys())
+    return damped, bayes, columns, starts, problem.layout
+
+
+def test_start_sensitivity_is_one_back_substitution_per_start_component():
+    """The Newton loop's ``W = ∂δ/∂δx_0`` from one triangular solve with every start component's
+    right-hand side equals the response of the damped system's exact solution to each unit start step
+    (one back-substitution of the partial elimination's Bayes net each), and it solves the damped
+    system's other rows: ``H_zz W_z = −H_zx``."""
+    damped, bayes, columns, starts, layout = _crowded_partial_elimination()
     x_rows = columns.rows(starts)
-    w = start_sensitivity(bayes, columns.size, columns.frontal_entries(problem.layout, bayes), x_rows)
+    w = start_sensitivity(bayes, columns.size, columns.frontal_entries(layout, bayes), x_rows)
 
     def given(dx):
         out = gtsam.VectorValues()
@@ -386,21 +393,8 @@ def test_start_sensitivity_compiled_equals_the_scipy_path(monkeypatch):
 
     if starts_module.UPPER_SOLVE_KERNEL is None:
         pytest.skip("numba is not installed (the `fast` extra) or GTPSLAM_JIT=0")
-    game = _crowded_game()
-    obs, _ = _one_player_seen(game)
-    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
-    states, controls = dead_reckoning(game)
-    solver = PotentialSolver(obs, TIGHT)
-    drivers, measured = solver.parts(game, states, controls, landmarks)
-    lin_d, lin_m, problem = solver.linearize_parts(game, states, controls, landmarks)
-    starts = [state_key(i, 0) for i in (1, 2)]
-    z_order, _ = _start_last_orderings(drivers, measured, starts)
-    damped = gtsam.GaussianFactorGraph()
-    for part in (lin_d, lin_m, _damping(problem.layout, 1e-3)):
-        damped.push_back(part)
-    bayes, _ = damped.eliminatePartialSequential(z_order)
-    columns = _Columns(problem.layout, lin_m.keys())
-    args = (bayes, columns.size, columns.frontal_entries(problem.layout, bayes), columns.rows(starts))
+    _, bayes, columns, starts, layout = _crowded_partial_elimination()
+    args = (bayes, columns.size, columns.frontal_entries(layout, bayes), columns.rows(starts))
     compiled = start_sensitivity(*args)
     monkeypatch.setattr(starts_module, "UPPER_SOLVE_KERNEL", None)
     reference = start_sensitivity(*args)
