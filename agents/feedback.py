@@ -65,6 +65,7 @@ from gtpslam_env.scenario import Scenario
 from gtpslam_env.solver import GameSolution
 from gtpslam_env.solver.lq import (
     FeedbackGains,
+    LQGame,
     SingularRiccatiError,
     feedback_nash_gains,
     feedback_nash_gains_batch,
@@ -76,6 +77,7 @@ from gtpslam_env.solver.lq import (
 )
 
 CACHE_SIZE = 64
+PREDICTIONS = ("turn-rate", "heading")  # how the window extrapolates an external player (relinearise_prediction)
 NOMINAL_CHUNK = 16  # nominal windows per batched call (:meth:`FeedbackNash._nominal_alphas`)
 
 
@@ -127,6 +129,9 @@ class FeedbackNash:
         relinearise_distance: float = 8.0,
         relinearise_horizon: int = 20,
         relinearise_iterations: int = 1,
+        relinearise_predict: bool = True,
+        relinearise_tolerance: float = 1e-3,
+        relinearise_prediction: str = "heading",
         solution: GameSolution | None = None,
         max_acceleration: float | None = None,
         speed_bounds: tuple[float, float] | None = None,
@@ -154,6 +159,17 @@ class FeedbackNash:
         ):
             raise ValueError(f"relinearise_iterations must be an integer >= 1, got {relinearise_iterations!r}")
         self.relinearise_iterations = int(relinearise_iterations)
+        if not isinstance(relinearise_predict, (bool, np.bool_)):
+            raise ValueError(f"relinearise_predict must be True or False, got {relinearise_predict!r}")
+        self.relinearise_predict = bool(relinearise_predict)
+        if isinstance(relinearise_tolerance, bool) or not isinstance(relinearise_tolerance, (int, float)):
+            raise ValueError(f"relinearise_tolerance must be a number >= 0, got {relinearise_tolerance!r}")
+        if not 0.0 <= relinearise_tolerance < float("inf"):
+            raise ValueError(f"relinearise_tolerance must be a finite number >= 0, got {relinearise_tolerance!r}")
+        self.relinearise_tolerance = float(relinearise_tolerance)
+        if relinearise_prediction not in PREDICTIONS:
+            raise ValueError(f"relinearise_prediction must be one of {PREDICTIONS}, got {relinearise_prediction!r}")
+        self.relinearise_prediction = str(relinearise_prediction)
 
         nominal = np.asarray(nominal_initial_states, dtype=float)
         self.seed = seed
@@ -218,9 +234,10 @@ class FeedbackNash:
         self._nominal_distance = np.hypot(*(xy[self._pairs[0]] - xy[self._pairs[1]]).transpose(2, 0, 1))  # (pairs, K+1)
         # d < ratio·d̄ and d < distance, as one threshold per pair and step
         self._close_threshold = np.minimum(self.relinearise_ratio * self._nominal_distance, self.relinearise_distance)
-        self._nominal_alpha: dict[tuple[int, tuple[int, ...]], np.ndarray] = {}
+        self._nominal_alpha: dict[tuple, np.ndarray] = {}
         self._last_call: tuple[int, bytes, bytes, np.ndarray] | None = None
         self.relinearised_steps = 0  # how many calls re-linearised (for diagnostics)
+        self.predicted_steps = 0  # how many of them re-linearised around an external player's held deviation
         # compiled (or loaded from the disk cache) here, not at an episode's step
         if WORLD_CONTROLS_KERNEL is not None and not self.speed_channel:
             a, b = self._pairs
@@ -310,17 +327,31 @@ class FeedbackNash:
         )
 
     def batch_controls(
-        self, steps: np.ndarray, states: np.ndarray, active: np.ndarray, *, seeds: list[int | None] | None = None
+        self,
+        steps: np.ndarray,
+        states: np.ndarray,
+        active: np.ndarray,
+        *,
+        seeds: list[int | None] | None = None,
+        external: np.ndarray | None = None,
+        applied: np.ndarray | None = None,
     ) -> np.ndarray:
         """Every player's yaw rate ``(M, N)`` in ``M`` worlds at once: steps ``(M,)``, true states
         ``(M, N, 3)`` (finite), ``active`` ``(M, N)`` bool. The law of :meth:`controls`, world by
         world (re-linearised worlds one at a time); past the horizon: zeros. ``seeds``: each
-        world's seed, named in errors."""
+        world's seed, named in errors.
+
+        ``external`` ``(N,)`` bool: the players whose actions the law does not choose (the Gymnasium env's
+        ego), and ``applied`` ``(M, N)`` (``(M, N, 2)`` with the speed channel) the controls every player
+        applied at the step before (``None``: not known, as at step 0): the re-linearised window predicts an
+        external player by its held deviation (:meth:`held_deviations`, the module docstring)."""
         steps = np.asarray(steps, dtype=np.int64)
         past = steps >= self.horizon
+        held = self.held_deviations(steps, applied, external)
         kernel = WORLD_CONTROLS_BATCH_KERNEL
         if self.speed_channel:  # the NumPy law (the compiled loops are the constant-speed law's)
-            u = self.clip(self.law_controls(steps, states, active, seeds=seeds), states)
+            u = self.law_controls(steps, states, active, seeds=seeds, external=external, held=held)
+            u = self.clip(u, states)
             if past.any():
                 u[past] = 0.0
             return u
@@ -329,11 +360,9 @@ class FeedbackNash:
             # re-linearised worlds' corrections: the numbers of law_controls, world by world
             kk = np.minimum(steps, self.horizon - 1)
             u, close = self._compiled_law(kernel, states, kk, active)
-            worlds = np.flatnonzero(close & ~past)
-            if worlds.size:
-                self._relinearise(u, worlds, kk, states, active, seeds)
+            self._relinearise_worlds(u, close & ~past, kk, states, active, seeds, external, held, past)
         else:
-            u = self.law_controls(steps, states, active, seeds=seeds)
+            u = self.law_controls(steps, states, active, seeds=seeds, external=external, held=held)
         u = np.minimum(np.maximum(u, -self.max_yaw_rate), self.max_yaw_rate)  # np.clip's numbers
         if past.any():
             u[past] = 0.0
@@ -347,12 +376,17 @@ class FeedbackNash:
         relinearise: np.ndarray | None = None,
         *,
         seeds: list[int | None] | None = None,
+        external: np.ndarray | None = None,
+        held: np.ndarray | None = None,
     ) -> np.ndarray:
         """The law of :meth:`batch_controls` before its clip, ``(M, N)`` (steps past the horizon
         read as the last step's). ``relinearise`` ``(M,)`` bool: which worlds' steps are
-        re-linearised; ``None``: the trigger's (:meth:`closer_than_planned`), the drivers' own."""
+        re-linearised; ``None``: the trigger's (:meth:`closer_than_planned`, and with ``external`` and
+        ``held`` the predicted one of :meth:`predicted_closer`), the drivers' own. ``held``: the
+        external players' held control deviations (:meth:`held_deviations`; ``None``: none)."""
         steps = np.asarray(steps, dtype=np.int64)
         kk = np.minimum(steps, self.horizon - 1)
+        past = steps >= self.horizon
         deviation = state_deviation(states, self._states[:, kk].transpose(1, 0, 2))
         if not active.all():
             deviation[~active] = 0.0
@@ -362,11 +396,125 @@ class FeedbackNash:
         else:
             u = self._controls[:, kk].T - (self._P[kk] @ deviation.reshape(steps.size, -1, 1))[..., 0]
         if relinearise is None:
-            relinearise = self._closer_than_planned(kk, states, active) & (steps < self.horizon)
-        worlds = np.flatnonzero(relinearise)
-        if worlds.size:
-            self._relinearise(u, worlds, kk, states, active, seeds)
+            close = self._closer_than_planned(kk, states, active) & ~past
+            self._relinearise_worlds(u, close, kk, states, active, seeds, external, held, past)
+        else:
+            self._relinearise_worlds(
+                u, np.asarray(relinearise, dtype=bool), kk, states, active, seeds, external, held, past, trigger=False
+            )
         return u
+
+    def held_deviations(
+        self, steps: np.ndarray, applied: np.ndarray | None, external: np.ndarray | None
+    ) -> np.ndarray | None:
+        """The external players' held control deviations ``(M, N)`` (``(M, N, 2)`` with the speed channel):
+        ``applied[w, i] − ū_{k−1}^i`` for each external player ``i`` at step ``k = steps[w]`` (zero for the
+        others, at step 0 and past the horizon), or ``None`` without ``external`` or ``applied``. The window
+        predicts player ``i`` by ``u_{k+j}^i = ū_{k+j}^i + held`` (constant-turn-rate extrapolation around its
+        plan; the module docstring)."""
+        if external is None or applied is None:
+            return None
+        steps = np.asarray(steps, dtype=np.int64)
+        external = np.asarray(external, dtype=bool)
+        if external.shape != (self.game.n_players,):
+            raise ValueError(f"external must be a bool array of shape ({self.game.n_players},), got {external.shape}")
+        shape = (steps.size, self.game.n_players) + ((2,) if self.speed_channel else ())
+        applied = np.asarray(applied, dtype=float)
+        if applied.shape != shape:
+            raise ValueError(f"applied controls have shape {applied.shape}: expected {shape}")
+        held = np.zeros(shape)
+        before = steps - 1
+        known = (before >= 0) & (before < self.horizon)
+        if known.any() and external.any():
+            w = np.flatnonzero(known)
+            ext = np.flatnonzero(external)
+            nominal = self._controls[ext][:, before[w]]  # (E, W[, 2])
+            held[w[:, None], ext] = applied[w[:, None], ext] - np.swapaxes(nominal, 0, 1)
+            held[~np.isfinite(held)] = 0.0  # a vehicle that has left (its control unknown): no prediction
+        return held
+
+    def _predicting(self, held: np.ndarray, external: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """``(M,)``: worlds where a driving external player's held deviation exceeds ``relinearise_tolerance``."""
+        size = np.abs(held) if held.ndim == 2 else np.abs(held).max(axis=-1)
+        return ((size > self.relinearise_tolerance) & active & external[None]).any(axis=1)
+
+    def _relinearise_worlds(
+        self,
+        u: np.ndarray,
+        close: np.ndarray,
+        steps: np.ndarray,
+        states: np.ndarray,
+        active: np.ndarray,
+        seeds: list[int | None] | None,
+        external: np.ndarray | None,
+        held: np.ndarray | None,
+        past: np.ndarray,
+        *,
+        trigger: bool = True,
+    ) -> None:
+        """Re-linearise the worlds marked ``close``, and (``trigger``) those whose held-deviation rollout brings an
+        external player closer than planned (:meth:`predicted_closer`); a world with an external deviation above
+        the tolerance is re-linearised around it (the external players fixed at their prediction)."""
+        if held is not None:
+            external = np.asarray(external, dtype=bool)
+            predicting = self._predicting(held, external, active)
+            if self.relinearise_prediction == "heading":  # a heading off the plan's counts; the plan's controls held
+                kk = np.minimum(steps, self.horizon - 1)
+                heading = np.abs(state_deviation(states, self._states[:, kk].transpose(1, 0, 2))[..., 2])
+                predicting |= ((heading > self.relinearise_tolerance) & active & external[None]).any(axis=1)
+                held = np.zeros_like(held)
+            predicting &= ~past
+            if predicting.any():
+                pw = np.flatnonzero(predicting)
+                fire = close[pw].copy()
+                if trigger and self.relinearise_predict and self.relinearise_ratio > 0.0 and not fire.all():
+                    rest = pw[~fire]
+                    fire[~fire] = self._predicted_closer(steps[rest], states[rest], active[rest], external, held[rest])
+                if fire.any():
+                    self._relinearise(u, pw[fire], steps, states, active, seeds, external, held)
+                close = close & ~predicting
+        worlds = np.flatnonzero(close)
+        if worlds.size:
+            self._relinearise(u, worlds, steps, states, active, seeds)
+
+    def predicted_closer(
+        self, steps: np.ndarray, states: np.ndarray, active: np.ndarray, external: np.ndarray, held: np.ndarray
+    ) -> np.ndarray:
+        """``(M,)`` bool: whether the held-deviation rollout of the window from step ``steps[w]`` and states
+        ``(M, N, 3)`` (``(M, N, 4)``) brings a driving pair with an external player closer than the trigger's
+        threshold (:meth:`closer_than_planned`'s) at some step of the window. ``held``: :meth:`held_deviations`."""
+        steps = np.minimum(np.asarray(steps, dtype=np.int64), self.horizon - 1)
+        return self._predicted_closer(
+            steps, np.asarray(states, dtype=float), np.asarray(active, dtype=bool), external, held
+        )
+
+    def _predicted_closer(self, steps, states, active, external, held) -> np.ndarray:
+        external = np.asarray(external, dtype=bool)
+        out = np.zeros(steps.size, dtype=bool)
+        a, b = self._pairs
+        for rows, idx in self._window_groups(steps, active):
+            ext = external[idx]
+            if not ext.any():
+                continue
+            pos = np.full(self.game.n_players, -1)
+            pos[idx] = np.arange(idx.size)
+            pairs = np.flatnonzero((pos[a] >= 0) & (pos[b] >= 0) & (external[a] | external[b]))
+            x = self._window_rollout(steps[rows], states[rows][:, idx], idx, ext, held[rows][:, idx])[0]
+            gap = x[:, pos[a[pairs]], :, :2] - x[:, pos[b[pairs]], :, :2]  # (M', P', T+1, 2)
+            t = steps[rows][:, None] + np.arange(x.shape[2])
+            threshold = self._close_threshold[pairs][:, t].transpose(1, 0, 2)  # (M', P', T+1)
+            out[rows] = (np.hypot(gap[..., 0], gap[..., 1]) < threshold).any(axis=(1, 2))
+        return out
+
+    def _window_groups(self, steps: np.ndarray, active: np.ndarray):
+        """The worlds ``(rows, idx)`` with the same window length and driving vehicles ``idx``."""
+        groups: dict[tuple, list[int]] = {}
+        for w in range(steps.size):
+            end = min(int(steps[w]) + self.relinearise_horizon, self.horizon)
+            groups.setdefault((end - int(steps[w]), active[w].tobytes()), []).append(w)
+        for group in groups.values():
+            rows = np.asarray(group)
+            yield rows, np.flatnonzero(active[rows[0]])
 
     def closer_than_planned(self, steps: np.ndarray, states: np.ndarray, active: np.ndarray) -> np.ndarray:
         """``(M,)`` bool: whether the drivers re-linearise step ``steps[w]`` at the states ``(M, N, 3)``
@@ -410,9 +558,13 @@ class FeedbackNash:
         states: np.ndarray,
         active: np.ndarray,
         seeds: list[int | None] | None,
+        external: np.ndarray | None = None,
+        held: np.ndarray | None = None,
     ) -> None:
         """``u[w] -= α_k(x) − ᾱ_k`` for each world ``w`` of ``worlds`` (see the module docstring); the
-        worlds with the same window length and the same driving vehicles in one batched step."""
+        worlds with the same window length and the same driving vehicles in one batched step. With
+        ``external`` and ``held``: the window's external players are fixed at their held-deviation
+        prediction (a moving obstacle, no strategy of theirs), ``ᾱ_k`` the same window from the nominal."""
         groups: dict[tuple, list[int]] = {}
         for w in worlds.tolist():
             end = min(int(steps[w]) + self.relinearise_horizon, self.horizon)
@@ -421,9 +573,14 @@ class FeedbackNash:
             rows = np.asarray(group)
             idx = np.flatnonzero(active[rows[0]])
             ks = steps[rows]
+            ext = None if external is None or held is None else np.asarray(external, dtype=bool)[idx]
+            if ext is not None and not ext.any():
+                ext = None
             try:
-                fresh = self._window_alphas(ks, states[rows][:, idx], idx)
-                nominal = self._nominal_alphas(ks, idx)
+                fresh = self._window_alphas(
+                    ks, states[rows][:, idx], idx, ext, None if ext is None else held[rows][:, idx]
+                )
+                nominal = self._nominal_alphas(ks, idx, ext)
             except SingularRiccatiError as exc:
                 w = int(rows[exc.world]) if exc.world < rows.size else int(rows[0])
                 seed = self.seed if seeds is None else seeds[w]
@@ -435,51 +592,109 @@ class FeedbackNash:
                     raise FeedbackNashError(seed, int(steps[w]), "the re-linearised step gave a non-finite correction")
                 u[w, idx] -= correction[i]
             self.relinearised_steps += len(group)
+            if ext is not None:
+                self.predicted_steps += len(group)
 
-    def _nominal_alphas(self, steps: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """:meth:`_window_alphas` from the nominal states (cached per step and set of driving vehicles).
+    def _nominal_alphas(self, steps: np.ndarray, idx: np.ndarray, external: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`_window_alphas` from the nominal states (cached per step, set of driving vehicles and of external
+        players among them, ``external`` ``(I,)`` bool or ``None``).
 
         At the first miss of a set of driving vehicles, every step's nominal window is solved (batched calls of
         up to ``NOMINAL_CHUNK`` windows of one length: the windows' fixed cost is paid a few times, not once per
         step, and the LQ terms of many players stay small)."""
         players = tuple(idx.tolist())
-        if any((int(k), players) not in self._nominal_alpha for k in steps.tolist()):
+        fixed = () if external is None else tuple(idx[external].tolist())
+        if any((int(k), players, fixed) not in self._nominal_alpha for k in steps.tolist()):
             ks = np.arange(self.horizon, dtype=np.int64)
             length = np.minimum(ks + self.relinearise_horizon, self.horizon) - ks
             for n_steps in np.unique(length).tolist():
                 same = ks[length == n_steps]
                 for start in range(0, same.size, NOMINAL_CHUNK):
                     group = same[start : start + NOMINAL_CHUNK]
-                    for k, alpha in zip(group.tolist(), self._window_alphas(group, None, idx), strict=True):
-                        self._nominal_alpha[(k, players)] = alpha
-        return np.stack([self._nominal_alpha[(int(k), players)] for k in steps.tolist()])
+                    held = None
+                    if external is not None:
+                        held = np.zeros((group.size, idx.size) + ((2,) if self.speed_channel else ()))
+                    alphas = self._window_alphas(group, None, idx, external, held)
+                    for k, alpha in zip(group.tolist(), alphas, strict=True):
+                        self._nominal_alpha[(k, players, fixed)] = alpha
+        return np.stack([self._nominal_alpha[(int(k), players, fixed)] for k in steps.tolist()])
 
-    def _window_alphas(self, steps: np.ndarray, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
-        """The first affine terms ``(M, I)`` of one iLQGames step over the windows from ``steps`` ``(M,)``
-        (all of one length) of the players ``idx`` ``(I,)``, from their states ``(M, I, 3)`` (``None``: the nominal)."""
-        if self.speed_channel:
-            return self._speed_window_alphas(steps, states, idx)
+    def _window_rollout(
+        self,
+        steps: np.ndarray,
+        states: np.ndarray | None,
+        idx: np.ndarray,
+        external: np.ndarray | None = None,
+        held: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, ...]:
+        """The windows from ``steps`` ``(M,)`` (all of one length) of the players ``idx`` ``(I,)`` rolled out from
+        their states ``(M, I, d)`` (``None``: the nominal) by their feedback strategies, except the external players
+        (``external`` ``(I,)`` bool) at ``ū + held`` (``held`` ``(M, I[, 2])``), under the action bounds:
+        ``(x (M, I, T+1, d), u (M, I, T[, 2]), nominal states, nominal controls, gains (M, T, ·, dI), t (M, T+1))``."""
         m = steps.size
         end = np.minimum(steps + self.relinearise_horizon, self.horizon)
         length = int(end[0] - steps[0])
         t = steps[:, None] + np.arange(length + 1)  # (M, T+1)
-        cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
-        every = idx.size == self.game.n_players  # every player drives: no sub-game to cut out
-        P = self._P[t[:, :-1]] if every else self._P[t[:, :-1]][:, :, idx][..., cols]  # (M, T, I, 3I)
-        nominal = self._states[idx][:, t].transpose(1, 0, 2, 3)  # (M, I, T+1, 3)
-        ubar = self._controls[idx][:, t[:, :-1]].transpose(1, 0, 2)  # (M, I, T)
-        x = np.empty_like(nominal)
-        u = np.empty((m, idx.size, length))
-        x[:, :, 0] = nominal[:, :, 0] if states is None else states
+        d = self.state_dim
+        cols = (d * idx[:, None] + np.arange(d)).reshape(-1)
         g = self.game
+        if self.speed_channel:
+            ctrl = (2 * idx[:, None] + np.arange(2)).reshape(-1)
+            P = self._P[t[:, :-1]][:, :, ctrl][..., cols]  # (M, T, 2I, 4I)
+            ubar = self._controls[idx][:, t[:, :-1]].transpose(1, 0, 2, 3)  # (M, I, T, 2)
+        else:
+            every = idx.size == g.n_players  # every player drives: no sub-game to cut out
+            P = self._P[t[:, :-1]] if every else self._P[t[:, :-1]][:, :, idx][..., cols]  # (M, T, I, 3I)
+            ubar = self._controls[idx][:, t[:, :-1]].transpose(1, 0, 2)  # (M, I, T)
+        nominal = self._states[idx][:, t].transpose(1, 0, 2, 3)  # (M, I, T+1, d)
+        x = np.empty_like(nominal)
+        u = np.empty(ubar.shape)
+        x[:, :, 0] = nominal[:, :, 0] if states is None else states
+        ext = external if external is not None and external.any() else None
         speed = np.asarray(g.speed, dtype=float)[idx]
-        if WINDOW_ROLLOUT_KERNEL is not None:  # every window's rollout compiled (the law's and the motion's loops)
+        if self.speed_channel:
+            for k in range(length):
+                dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
+                law = ubar[:, :, k] - (P[:, k] @ dev)[..., 0].reshape(m, idx.size, 2)
+                if ext is not None:
+                    law[:, ext] = ubar[:, ext, k] + held[:, ext]
+                u[:, :, k] = self.clip(law, x[:, :, k])
+                x[:, :, k + 1] = dynamics.step_with_speed(x[:, :, k], u[:, :, k, 0], u[:, :, k, 1], g.dt)
+        elif WINDOW_ROLLOUT_KERNEL is not None and ext is None:  # the rollout compiled (the law's and motion's loops)
             WINDOW_ROLLOUT_KERNEL(x, u, nominal, ubar, P, speed, float(g.dt), self.max_yaw_rate)
         else:
             for k in range(length):
                 dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
-                u[:, :, k] = np.clip(ubar[:, :, k] - (P[:, k] @ dev)[..., 0], -self.max_yaw_rate, self.max_yaw_rate)
+                law = ubar[:, :, k] - (P[:, k] @ dev)[..., 0]
+                if ext is not None:
+                    law[:, ext] = ubar[:, ext, k] + held[:, ext]
+                u[:, :, k] = np.clip(law, -self.max_yaw_rate, self.max_yaw_rate)
                 x[:, :, k + 1] = dynamics.step(x[:, :, k], u[:, :, k], speed, g.dt)
+        return x, u, nominal, ubar, P, t
+
+    def _window_alphas(
+        self,
+        steps: np.ndarray,
+        states: np.ndarray | None,
+        idx: np.ndarray,
+        external: np.ndarray | None = None,
+        held: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The first affine terms ``(M, I)`` of one iLQGames step over the windows from ``steps`` ``(M,)``
+        (all of one length) of the players ``idx`` ``(I,)``, from their states ``(M, I, 3)`` (``None``: the nominal).
+        ``external`` ``(I,)`` bool and ``held``: players fixed at their held-deviation prediction
+        (:meth:`_window_rollout`): their states are exogenous to the window's LQ game (cut out of it, their
+        interaction terms kept in the others' objectives) and their terms are zero."""
+        if self.speed_channel:
+            return self._speed_window_alphas(steps, states, idx, external, held)
+        m = steps.size
+        x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held)
+        end = t[:, -1]
+        length = t.shape[1] - 1
+        cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
+        every = idx.size == self.game.n_players
+        g = self.game
+        speed = np.asarray(g.speed, dtype=float)[idx]
         lane = g.lane_targets[idx][:, t].transpose(1, 0, 2)  # (M, I, T+1)
         sigmas = [
             np.broadcast_to(np.asarray(s, dtype=float)[idx], (m, idx.size))
@@ -498,10 +713,11 @@ class FeedbackNash:
                 "frames": g.road_frames[idx][:, t].transpose(1, 0, 2, 3),  # (M, I, T+1, 3)
                 "control_ref": g.control_ref[idx][:, t[:, :-1]].transpose(1, 0, 2),  # (M, I, T)
             }
+        keep = np.ones(idx.size, dtype=bool) if external is None or not external.any() else ~external
         total = np.zeros((m, idx.size))
         for iteration in range(self.relinearise_iterations):
             dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
-            zeta_end = (z_end @ dev_end)[..., 0]
+            terminal = (z_end, (z_end @ dev_end)[..., 0])
             lq = lq_approximation_batch(
                 x,
                 u,
@@ -514,51 +730,43 @@ class FeedbackNash:
                 proximity=stage_proximity(g),
                 **frames,
             )
+            if not keep.all():
+                lq, terminal = _exogenous(lq, terminal, keep, 3)
             last = iteration + 1 == self.relinearise_iterations
             window = feedback_nash_gains_batch(
-                lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False, every_stage=not last
+                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=not last
             )  # the last iterate needs only its first stage
-            total += window.alpha[:, 0]
+            total[:, keep] += window.alpha[:, 0]
             if last:
                 break
-            # the next iLQGames iterate: the window's strategies rolled out from the same first state
-            x_next, u_next = x.copy(), np.empty_like(u)
+            # the next iLQGames iterate: the window's strategies rolled out from the same first state (the
+            # external players' controls, and so their states, stay as predicted)
+            x_next, u_next = x.copy(), u.copy()
             for k in range(length):
-                dev = state_deviation(x_next[:, :, k], x[:, :, k]).reshape(m, -1, 1)
-                step_u = u[:, :, k] - (window.P[:, k] @ dev)[..., 0] - window.alpha[:, k]
-                u_next[:, :, k] = np.clip(step_u, -self.max_yaw_rate, self.max_yaw_rate)
+                dev = state_deviation(x_next[:, keep, k], x[:, keep, k]).reshape(m, -1, 1)
+                step_u = u[:, keep, k] - (window.P[:, k] @ dev)[..., 0] - window.alpha[:, k]
+                u_next[:, keep, k] = np.clip(step_u, -self.max_yaw_rate, self.max_yaw_rate)
                 x_next[:, :, k + 1] = dynamics.step(x_next[:, :, k], u_next[:, :, k], speed, g.dt)
             x, u = x_next, u_next
         return total
 
-    def _speed_window_alphas(self, steps: np.ndarray, states: np.ndarray | None, idx: np.ndarray) -> np.ndarray:
+    def _speed_window_alphas(
+        self,
+        steps: np.ndarray,
+        states: np.ndarray | None,
+        idx: np.ndarray,
+        external: np.ndarray | None = None,
+        held: np.ndarray | None = None,
+    ) -> np.ndarray:
         """:meth:`_window_alphas` of the speed channel: the first affine terms ``(M, I, 2)`` of one iLQGames step
         (:attr:`relinearise_iterations` of them, summed) of the windows' 4-state game, whose strategies are rolled
         out by :func:`gtpslam_env.dynamics.step_with_speed` under the bounds of :meth:`clip`."""
         m = steps.size
-        end = np.minimum(steps + self.relinearise_horizon, self.horizon)
-        length = int(end[0] - steps[0])
-        t = steps[:, None] + np.arange(length + 1)  # (M, T+1)
+        x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held)
+        end = t[:, -1]
+        length = t.shape[1] - 1
         cols = (4 * idx[:, None] + np.arange(4)).reshape(-1)
-        ctrl = (2 * idx[:, None] + np.arange(2)).reshape(-1)
-        P = self._P[t[:, :-1]][:, :, ctrl][..., cols]  # (M, T, 2I, 4I)
-        nominal = self._states[idx][:, t].transpose(1, 0, 2, 3)  # (M, I, T+1, 4)
-        ubar = self._controls[idx][:, t[:, :-1]].transpose(1, 0, 2, 3)  # (M, I, T, 2)
-        x = np.empty_like(nominal)
-        u = np.empty(ubar.shape)
-        x[:, :, 0] = nominal[:, :, 0] if states is None else states
         g = self.game
-
-        def rollout(x, u, law):
-            for k in range(length):
-                u[:, :, k] = self.clip(law(k, x[:, :, k]), x[:, :, k])
-                x[:, :, k + 1] = dynamics.step_with_speed(x[:, :, k], u[:, :, k, 0], u[:, :, k, 1], g.dt)
-
-        def nominal_law(k, xk):
-            dev = state_deviation(xk, nominal[:, :, k]).reshape(m, -1, 1)
-            return ubar[:, :, k] - (P[:, k] @ dev)[..., 0].reshape(m, idx.size, 2)
-
-        rollout(x, u, nominal_law)
 
         def pick(a, steps_axis):
             return np.asarray(a, dtype=float)[idx][:, steps_axis].transpose(1, 0, *range(2, np.ndim(a) + 1))
@@ -581,43 +789,66 @@ class FeedbackNash:
             "control_ref": pick(g.control_ref, t[:, :-1]) if g.curved else None,
         }
         z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]  # (M, I, 4I, 4I)
+        keep = np.ones(idx.size, dtype=bool) if external is None or not external.any() else ~external
+        n_keep = int(keep.sum())
         total = np.zeros((m, idx.size, 2))
         for iteration in range(self.relinearise_iterations):
             dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
-            zeta_end = (z_end @ dev_end)[..., 0]
+            terminal = (z_end, (z_end @ dev_end)[..., 0])
             lq = speed_channel_lq_batch(x, u, **terms)
+            if not keep.all():
+                lq, terminal = _exogenous(lq, terminal, keep, 4)
             last = iteration + 1 == self.relinearise_iterations
             window = feedback_nash_gains_batch(
-                lq, affine=True, terminal=(z_end, zeta_end), exact_condition=False, every_stage=not last
+                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=not last
             )
-            total += window.alpha[:, 0].reshape(m, idx.size, 2)
+            total[:, keep] += window.alpha[:, 0].reshape(m, n_keep, 2)
             if last:
                 break
-            x_prev, u_prev = x, u
-            x, u = x_prev.copy(), np.empty_like(u_prev)
-
-            def window_law(k, xk, x_prev=x_prev, u_prev=u_prev, window=window):
-                dev = state_deviation(xk, x_prev[:, :, k]).reshape(m, -1, 1)
+            # the next iterate: the window's strategies from the same first state (external players as predicted)
+            x_next, u_next = x.copy(), u.copy()
+            for k in range(length):
+                dev = state_deviation(x_next[:, keep, k], x[:, keep, k]).reshape(m, -1, 1)
                 step_u = (window.P[:, k] @ dev)[..., 0] + window.alpha[:, k]
-                return u_prev[:, :, k] - step_u.reshape(m, idx.size, 2)
-
-            rollout(x, u, window_law)
+                law = u_next[:, :, k].copy()
+                law[:, keep] = u[:, keep, k] - step_u.reshape(m, n_keep, 2)
+                u_next[:, :, k] = self.clip(law, x_next[:, :, k])
+                x_next[:, :, k + 1] = dynamics.step_with_speed(
+                    x_next[:, :, k], u_next[:, :, k, 0], u_next[:, :, k, 1], g.dt
+                )
+            x, u = x_next, u_next
         return total
 
-    def world_controls(self, step: int, states: np.ndarray, active: np.ndarray, seed: int | None = None) -> np.ndarray:
+    def world_controls(
+        self,
+        step: int,
+        states: np.ndarray,
+        active: np.ndarray,
+        seed: int | None = None,
+        *,
+        external: np.ndarray | None = None,
+        applied: np.ndarray | None = None,
+    ) -> np.ndarray:
         """:meth:`batch_controls` of one world, ``(N,)``: the same numbers with the single world's array
         calls only (the Gymnasium env's hot path; compiled, :data:`WORLD_CONTROLS_KERNEL`, with the
-        ``fast`` extra). ``step`` an int, ``states`` ``(N, 3)`` finite float, ``active`` ``(N,)`` bool."""
+        ``fast`` extra). ``step`` an int, ``states`` ``(N, 3)`` finite float, ``active`` ``(N,)`` bool;
+        ``external``, ``applied`` ``(N,)`` (``(N, 2)``) as :meth:`batch_controls`'s."""
         if step >= self.horizon:
             return self._zeros(1)[0]
+        applied_batch = None if applied is None else np.asarray(applied, dtype=float)[None]
         if self.speed_channel:
-            return self.batch_controls(np.array([step]), states[None], active[None], seeds=[seed])[0]
+            return self.batch_controls(
+                np.array([step]), states[None], active[None], seeds=[seed], external=external, applied=applied_batch
+            )[0]
+        held = self.held_deviations(np.array([step]), applied_batch, external)
         kernel = WORLD_CONTROLS_KERNEL
         if kernel is not None:
             u, close = self._compiled_law(kernel, states, step, active)
-            if close:
+            if close or held is not None:
                 one = np.zeros(1, dtype=np.int64)
-                self._relinearise(u[None], one, one + step, states[None], active[None], [seed])
+                self._relinearise_worlds(
+                    u[None], np.array([close]), one + step, states[None], active[None], [seed], external, held, one > 0
+                )
             return np.minimum(np.maximum(u, -self.max_yaw_rate), self.max_yaw_rate)
         # np.count_nonzero and np.minimum/maximum: the answers of .all()/.any() and np.clip, less overhead
         all_active = np.count_nonzero(active) == active.size
@@ -625,15 +856,19 @@ class FeedbackNash:
         if not all_active:
             deviation[~active] = 0.0
         u = self._controls[:, step] - (self._P[step] @ deviation.reshape(-1, 1))[:, 0]
+        close = False
         if self.relinearise_ratio > 0.0:
             a, b = self._pairs
             gap = states[a, :2] - states[b, :2]
             closer = np.hypot(gap[:, 0], gap[:, 1]) < self._close_threshold[:, step]
             if not all_active:
                 closer &= active[a] & active[b]
-            if np.count_nonzero(closer):
-                one = np.zeros(1, dtype=np.int64)
-                self._relinearise(u[None], one, one + step, states[None], active[None], [seed])
+            close = bool(np.count_nonzero(closer))
+        if close or held is not None:
+            one = np.zeros(1, dtype=np.int64)
+            self._relinearise_worlds(
+                u[None], np.array([close]), one + step, states[None], active[None], [seed], external, held, one > 0
+            )
         return np.minimum(np.maximum(u, -self.max_yaw_rate), self.max_yaw_rate)
 
     def control(
@@ -646,6 +881,33 @@ class FeedbackNash:
             return self._zeros(1)[0, player] if self.speed_channel else 0.0
         u = self.controls(step, states, active, seed=seed)[player]
         return u.copy() if self.speed_channel else float(u)
+
+
+def _exogenous(lq: Any, terminal: tuple[np.ndarray, np.ndarray], keep: np.ndarray, dim: int) -> tuple[Any, tuple]:
+    """The LQ games ``lq`` (a leading world axis) and terminal costs ``(Z, ζ)`` of the players ``keep`` ``(I,)``
+    bool alone, the others' states exogenous: their deviations are zero by construction (they follow the
+    trajectory the game was approximated along), so their state entries, controls and objectives are cut out and
+    the interaction terms with them stay in the kept players' Hessians and gradients. ``dim``: states per player."""
+    players = np.flatnonzero(keep)
+    cols = (dim * players[:, None] + np.arange(dim)).reshape(-1)
+    if lq.control_players is None:
+        ctrl, owners = players, None
+    else:
+        ctrl = np.flatnonzero(keep[lq.control_players])
+        owners = np.searchsorted(players, lq.control_players[ctrl])
+    sub = LQGame(
+        A=lq.A[:, :, cols[:, None], cols],
+        B=lq.B[:, :, cols[:, None], ctrl],
+        Q=lq.Q[:, players][..., cols[:, None], cols],
+        R=lq.R[:, ctrl],
+        states=lq.states[:, players],
+        controls=lq.controls[:, players],
+        q=None if lq.q is None else lq.q[:, players][..., cols],
+        r=None if lq.r is None else lq.r[:, ctrl],
+        control_players=owners,
+    )
+    z, zeta = terminal
+    return sub, (z[:, players][..., cols[:, None], cols], zeta[:, players][..., cols])
 
 
 def world_controls_loop(
@@ -961,7 +1223,14 @@ class NashFeedbackBatch:
 
     Options as :class:`NashFeedbackAgent`'s; a bad one raises :class:`~gtpslam_env.config.ConfigError`
     at the first reset.
+
+    External players. :attr:`external_players` (default ``(0,)``: the Gymnasium envs' ego) are the vehicles
+    whose actions these drivers do not choose. Given the controls every vehicle applied at the step before
+    (``applied``, as the envs pass them), the re-linearised window predicts each external player by its held
+    deviation from its plan and answers that (:meth:`FeedbackNash.batch_controls`, the module docstring).
     """
+
+    predicts_external = True  # actions() and world_actions() take the previous step's applied controls
 
     def __init__(self, config: dict[str, Any], num_worlds: int, method: str = "ibr", **solver_options: Any) -> None:
         self.method = method
@@ -976,6 +1245,13 @@ class NashFeedbackBatch:
         self._seed_free = not config.get("driver_lane_offset_std") and not config.get("driver_weight_std")
         self._last: FeedbackNash | None = None
         self._warm: set[int] = set()  # the strategies whose compiled batch loops have run (compiled or loaded)
+        self.external_players: tuple[int, ...] = (0,)
+
+    def _external(self, fb: FeedbackNash) -> np.ndarray:
+        """The :attr:`external_players` as an ``(N,)`` bool mask of ``fb``'s players."""
+        mask = np.zeros(fb.game.n_players, dtype=bool)
+        mask[list(self.external_players)] = True
+        return mask
 
     def start(self, world: int, scenario: Scenario) -> None:
         """World ``world`` starts an episode of ``scenario`` (a scenario of the config this was built with)."""
@@ -1028,10 +1304,14 @@ class NashFeedbackBatch:
                 f"config['opponent_options'] = {options!r} is invalid for opponent 'feedback': {exc}"
             ) from exc
 
-    def actions(self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+    def actions(
+        self, steps: np.ndarray, states: np.ndarray, stepped: np.ndarray, applied: np.ndarray | None = None
+    ) -> np.ndarray:
         """Every vehicle's action ``(B, N)`` float32 at steps ``(B,)`` and true states ``(B, N, 3)``;
         ``stepped`` ``(B, N)``: the vehicles that drive this step (a world with none is not run). With the
-        speed channel the states are ``(B, N, 4)`` (pose and speed) and the actions ``(B, N, 2)``, (ω, a)."""
+        speed channel the states are ``(B, N, 4)`` (pose and speed) and the actions ``(B, N, 2)``, (ω, a).
+        ``applied`` ``(B, N)`` (``(B, N, 2)``): the controls applied at the step before (``None``: unknown, no
+        prediction of the external players)."""
         if self._mask_is_active:
             active = stepped
         else:
@@ -1044,7 +1324,8 @@ class NashFeedbackBatch:
                 raise FeedbackNashError(self.seeds[w], int(steps[w]), message)
         first = self.strategies[0]
         if self._shared:
-            u = first.batch_controls(steps, states, active, seeds=self.seeds)
+            external = None if applied is None else self._external(first)
+            u = first.batch_controls(steps, states, active, seeds=self.seeds, external=external, applied=applied)
         else:
             u = np.zeros(states.shape[:2] + ((2,) if states.shape[-1] == 4 else ()))
             groups: dict[int, list[int]] = {}
@@ -1054,13 +1335,27 @@ class NashFeedbackBatch:
             for worlds in groups.values():
                 fb = self.strategies[worlds[0]]
                 idx = np.asarray(worlds)
-                u[idx] = fb.batch_controls(steps[idx], states[idx], active[idx], seeds=[self.seeds[w] for w in worlds])
+                u[idx] = fb.batch_controls(
+                    steps[idx],
+                    states[idx],
+                    active[idx],
+                    seeds=[self.seeds[w] for w in worlds],
+                    external=None if applied is None else self._external(fb),
+                    applied=None if applied is None else applied[idx],
+                )
         return u.astype(np.float32)
 
-    def world_actions(self, step: int, states: np.ndarray, stepped: np.ndarray) -> np.ndarray:
+    def world_actions(
+        self, step: int, states: np.ndarray, stepped: np.ndarray, applied: np.ndarray | None = None
+    ) -> np.ndarray:
         """:meth:`actions` of world 0 alone, ``(N,)`` float32 (the same numbers; the Gymnasium env's path):
-        ``step`` an int, true states ``(N, 3)`` float, ``stepped`` ``(N,)`` bool."""
+        ``step`` an int, true states ``(N, 3)`` float, ``stepped`` ``(N,)`` bool, ``applied`` ``(N,)`` (``(N, 2)``)
+        or ``None``."""
         active = stepped if self._mask_is_active else np.full(stepped.shape, np.count_nonzero(stepped) > 0)
         if np.count_nonzero(np.isfinite(states)) < states.size and np.count_nonzero(active):
             raise FeedbackNashError(self.seeds[0], step, f"the states are not finite: {states.tolist()}")
-        return self.strategies[0].world_controls(step, states, active, self.seeds[0]).astype(np.float32)
+        fb = self.strategies[0]
+        external = None if applied is None else self._external(fb)
+        return fb.world_controls(step, states, active, self.seeds[0], external=external, applied=applied).astype(
+            np.float32
+        )

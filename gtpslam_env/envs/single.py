@@ -232,6 +232,7 @@ class HighwaySlamEnv(gym.Env):
         self._online = online
         self._batch_opponents = None
         self._world_actions = None
+        self._predicts = False
         self._estimate_observation = cfg["ego_observation"] == "estimate"
         self._max_yaw_rate = float(cfg["max_yaw_rate"])
         self._speed_channel = cfg["longitudinal"] == "acceleration"
@@ -316,12 +317,16 @@ class HighwaySlamEnv(gym.Env):
                 self._world_actions = getattr(self._batch_opponents, "world_actions", None)
             self._batch_opponents.start(0, scenario)
             self._opponents = []
+            # the drivers that predict the ego by what it does are told the controls of the step before
+            self._predicts = bool(getattr(self._batch_opponents, "predicts_external", False))
         else:
             self._batch_opponents = None
             self._world_actions = None
+            self._predicts = False
             self._opponents = [
                 make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
             ]
+        self._applied = None  # every vehicle's controls at the step before (none yet)
         self._flat = cfg["observation"] == "flat"
         self._layout = flat_layout(cfg) if self._flat else None
         self._norm = active_normalization(cfg)
@@ -354,10 +359,12 @@ class HighwaySlamEnv(gym.Env):
         controls[0] = yaw_rate(action, m, "action")
         frame, active, k, states = sim.frame, sim.active, sim.k, sim.states
         if self._batch_opponents is not None:
+            applied = {"applied": self._applied} if self._predicts else {}
             if self._world_actions is not None:
-                actions = self._world_actions(k, states, active)
+                actions = self._world_actions(k, states, active, **applied)
             else:
-                actions = self._batch_opponents.actions(np.array([k]), states[None], active[None])[0]
+                before = {"applied": self._applied[None]} if self._predicts and self._applied is not None else {}
+                actions = self._batch_opponents.actions(np.array([k]), states[None], active[None], **before)[0]
             rates = opponent_yaw_rates(actions[1:], m)
             controls[1:] = rates if sim.all_active else np.where(active[1:], rates, 0.0)
         for i, policy in enumerate(self._opponents, start=1):
@@ -365,6 +372,7 @@ class HighwaySlamEnv(gym.Env):
                 observation = frame.observation(i)
                 action = act(policy, observation, k, states)
                 controls[i] = yaw_rate(action, m, f"the action of opponent vehicle_{i}")
+        self._applied = controls
         return self._after_step(sim.step(controls))
 
     def _step_speed_channel(self, action: Any):
@@ -376,10 +384,12 @@ class HighwaySlamEnv(gym.Env):
         frame, active, k = sim.frame, sim.active, sim.k
         world = sim.world_states
         if self._batch_opponents is not None:
+            applied = {"applied": self._applied} if self._predicts else {}
             if self._world_actions is not None:
-                actions = self._world_actions(k, world, active)
+                actions = self._world_actions(k, world, active, **applied)
             else:
-                actions = self._batch_opponents.actions(np.array([k]), world[None], active[None])[0]
+                before = {"applied": self._applied[None]} if self._predicts and self._applied is not None else {}
+                actions = self._batch_opponents.actions(np.array([k]), world[None], active[None], **before)[0]
             actions = np.asarray(actions, dtype=np.float32).astype(np.float64)
             if actions.ndim == 1:  # a yaw rate only: the scripted drivers keep their speed
                 actions = np.stack([actions, np.zeros_like(actions)], axis=1)
@@ -395,6 +405,7 @@ class HighwaySlamEnv(gym.Env):
                     controls[i, 0] = yaw_rate(action_i, m, who)
                 else:
                     controls[i] = speed_channel_action(action_i, m, a_max, who)
+        self._applied = controls
         return self._after_step(sim.step(controls))
 
     def _after_step(self, out):
