@@ -423,3 +423,114 @@ def test_iterated_re_linearisation_converges_towards_the_re_solve():
     assert np.abs(three.controls(k, states) - five.controls(k, states)).max() < 2e-4
     with pytest.raises(ValueError, match="relinearise_iterations must be an integer >= 1, got 0"):
         FeedbackNash(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_iterations=0)
+
+
+EXTERNAL = np.array([True, False, False, False])  # the Gymnasium env's ego
+
+
+def test_an_external_player_on_its_plan_leaves_the_law_unchanged():
+    """The ego (external) on its plan, pose and last control (the others off theirs, one close encounter
+    re-linearised): the law with the ego's held-deviation prediction is the law without it (1e-12)."""
+    fb = feedback_strategies(make_scenario(validate_config(), 0))
+    rng = np.random.default_rng(5)
+    steps = np.array([1, 30, 31, 100])
+    states = np.stack([fb.solution.states[:, k] for k in steps])
+    states[:, 1:] += rng.normal(0.0, 0.3, (4, 3, 3)) * [1.0, 1.0, 0.01]
+    states[1, 2] = states[1, 0] + [5.0, -2.5, 0.0]  # close to the ego: re-linearised
+    active = np.ones((4, 4), dtype=bool)
+    applied = fb.solution.controls[:, steps - 1].T.copy()
+    applied[:, 1:] += 0.05  # the others' applied controls are not predicted from
+    held = fb.held_deviations(steps, applied, EXTERNAL)
+    assert np.abs(held).max() < 1e-15
+    before = (fb.relinearised_steps, fb.predicted_steps)
+    plain = fb.batch_controls(steps, states, active)
+    told = fb.batch_controls(steps, states, active, external=EXTERNAL, applied=applied)
+    assert fb.relinearised_steps - before[0] == 2 and fb.predicted_steps == before[1]
+    np.testing.assert_allclose(told, plain, rtol=0.0, atol=1e-12)
+    one = fb.world_controls(30, states[1], active[1], external=EXTERNAL, applied=applied[1])
+    np.testing.assert_allclose(one, plain[1], rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("prediction", ["heading", "turn-rate"])
+def test_an_external_player_steering_into_a_lane_triggers_the_window_early(prediction):
+    """The ego 7 m behind a car in the next lane (8.1 m apart now: the current-distance trigger does not
+    fire), heading into that lane (0.12 rad, yaw rate 0.05 rad/s off its plan): its held-deviation rollout
+    comes within the trigger's threshold, so the step is re-linearised around the prediction, and the car
+    ahead answers it (its control moves), where the law without the prediction leaves it as the gains say."""
+    scenario = make_scenario(validate_config(), 0)
+    fb = FeedbackNash(
+        scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_prediction=prediction
+    )
+    k = 30
+    states = fb.solution.states[:, k].copy()
+    dy = states[1:, 1] - states[0, 1]
+    j = 1 + int(np.argmin(np.where(np.abs(dy) > 2.0, np.abs(states[1:, 0] - states[0, 0]), np.inf)))
+    side = np.sign(states[j, 1] - states[0, 1])
+    states[0, 0] = states[j, 0] - 7.0
+    states[0, 2] = 0.12 * side
+    active = np.ones((1, 4), dtype=bool)
+    applied = fb.solution.controls[:, k - 1].copy()[None]
+    applied[0, 0] += 0.05 * side
+    held = fb.held_deviations(np.array([k]), applied, EXTERNAL)
+    assert not fb.closer_than_planned(np.array([k]), states[None], active)[0]
+    assert fb.predicted_closer(np.array([k]), states[None], active, EXTERNAL, held)[0]
+    before = fb.predicted_steps
+    told = fb.batch_controls(np.array([k]), states[None], active, external=EXTERNAL, applied=applied)[0]
+    plain = fb.batch_controls(np.array([k]), states[None], active)[0]
+    assert fb.predicted_steps == before + 1
+    assert abs(told[j] - plain[j]) > 1e-3
+    quiet = FeedbackNash(
+        scenario.true_game,
+        scenario.nominal_initial_states,
+        max_yaw_rate=0.5,
+        relinearise_prediction=prediction,
+        relinearise_predict=False,
+    )
+    np.testing.assert_array_equal(
+        quiet.batch_controls(np.array([k]), states[None], active, external=EXTERNAL, applied=applied)[0], plain
+    )
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        ("relinearise_predict", 1, "relinearise_predict must be True or False, got 1"),
+        ("relinearise_tolerance", -1.0, "relinearise_tolerance must be a finite number >= 0, got -1.0"),
+        ("relinearise_tolerance", "small", "relinearise_tolerance must be a number >= 0, got 'small'"),
+        ("relinearise_prediction", "constant", "relinearise_prediction must be one of ('turn-rate', 'heading')"),
+    ],
+)
+def test_bad_prediction_options_are_errors(option, value, message):
+    import re
+
+    scenario = make_scenario(validate_config(), 0)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        FeedbackNash(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, **{option: value})
+    with pytest.raises(ConfigError, match=f"opponent_options.*{option}"):
+        NashFeedbackAgent(scenario, 1, **{option: value})
+
+
+def test_held_deviations_refuse_bad_shapes():
+    fb = feedback_strategies(make_scenario(validate_config(), 0))
+    with pytest.raises(ValueError, match=r"applied controls have shape \(1, 3\): expected \(1, 4\)"):
+        fb.held_deviations(np.array([3]), np.zeros((1, 3)), EXTERNAL)
+    with pytest.raises(ValueError, match=r"external must be a bool array of shape \(4,\)"):
+        fb.held_deviations(np.array([3]), np.zeros((1, 4)), EXTERNAL[:2])
+    assert fb.held_deviations(np.array([3]), None, EXTERNAL) is None
+    assert not fb.held_deviations(np.array([0]), np.ones((1, 4)), EXTERNAL).any()  # step 0: nothing to hold
+
+
+def test_the_gymnasium_env_tells_its_feedback_drivers_the_egos_controls():
+    """A swerving ego in the Gymnasium env: the drivers re-linearise around its prediction."""
+    env = gym.make("gtpslam_env/Highway-v0", config={"horizon": 40, **DENSE})
+    observation, _ = env.reset(seed=3)
+    world = env.unwrapped
+    ego = SwerveAt(world.scenario)
+    fb = world._batch_opponents.strategies[0]
+    before = fb.predicted_steps
+    for k in range(40):
+        observation, _, terminated, truncated, _ = env.step(ego(observation, k, world.states))
+        if terminated or truncated:
+            break
+    env.close()
+    assert fb.predicted_steps > before
