@@ -33,6 +33,22 @@ equilibrium (each iteration costs one more step). Whatever the deviation, the ac
 to ``±max_yaw_rate``. A vehicle that has left the game (crashed, off the road) is dropped: its
 deviation is left out of the others' feedback and of the re-linearised game. Past the horizon the action is 0.
 
+External players. The players whose actions the law does not choose (the Gymnasium envs' ego: the
+``"feedback"`` opponents, :class:`NashFeedbackBatch`, are told the controls every vehicle applied at the
+step before) are predicted by what they do, not by their equilibrium strategy. An external player ``e``
+whose control at ``k−1`` was off its plan (``|u_{k−1}^e − ū_{k−1}^e|`` above ``relinearise_tolerance``,
+default 10⁻³ rad/s or m/s²) or, with ``relinearise_prediction="heading"`` (the default), whose heading is
+off its plan by more than that many radians, is rolled out over the window as a moving obstacle:
+``"heading"`` at its plan's controls from its true state (it keeps its heading offset, so its lateral drift
+goes on), ``"turn-rate"`` at its plan's controls plus its held deviation ``u_{k−1}^e − ū_{k−1}^e``
+(constant-turn-rate extrapolation). The other players follow their feedback strategies around it, and a step
+is re-linearised when that rollout brings a driving pair with an external player closer than the threshold
+above at any step of the window (``relinearise_predict``, default on), not only when a pair is close now.
+The window's LQ game then cuts the external players out: their states are exogenous (their interaction terms
+stay in the others' objectives), they get no gains, and ``ᾱ_k`` is the same cut game from the nominal. When
+no external player is off its plan nothing is rolled out and the law is the one above, to the bit. The
+prediction runs in NumPy (the compiled window rollout is the all-players law's).
+
 The speed channel (``longitudinal="acceleration"``): the nominal is
 :func:`agents.nash.speed_channel_equilibrium`, the LQ game has per player the 4-state ``(x, y, θ, v_{k−1})``
 and the controls ``(ω_k, a_k)`` (:func:`gtpslam_env.solver.lq.speed_channel_lq_batch`), the law acts on the
@@ -101,6 +117,12 @@ class FeedbackNash:
         relinearise_horizon: the re-linearised window [steps].
         relinearise_iterations: iLQGames iterations per re-linearised step (default 1, the single
             step; more roll the window's strategies out again and re-approximate along them).
+        relinearise_predict: also re-linearise when the window's prediction of an external player brings it
+            closer than the threshold (default True; module docstring, "External players").
+        relinearise_tolerance: how far off its plan an external player's last control [rad/s, m/s²] (or,
+            with the ``"heading"`` prediction, its heading [rad]) must be to be predicted (default 1e-3).
+        relinearise_prediction: ``"heading"`` (default: its plan's controls from its true state) or
+            ``"turn-rate"`` (its plan's controls plus its last control's deviation, held).
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
         road_edges: ``(y_min, y_max)``; a nominal start outside is an error (straight roads).
@@ -1124,8 +1146,9 @@ class NashFeedbackAgent:
     limited vehicle sensing range every vehicle counts as driving. Returns a ``(1,)`` float32.
 
     Options (``config["opponent_options"]``): ``method`` (``"ibr"`` or ``"potential"``),
-    ``relinearise_ratio``, ``relinearise_distance``, ``relinearise_horizon``, ``relinearise_iterations`` (see
-    :class:`FeedbackNash`) and the solver's options; a bad one raises
+    ``relinearise_ratio``, ``relinearise_distance``, ``relinearise_horizon``, ``relinearise_iterations``,
+    ``relinearise_predict``, ``relinearise_tolerance``, ``relinearise_prediction`` (see :class:`FeedbackNash`)
+    and the solver's options; a bad one raises
     :class:`~gtpslam_env.config.ConfigError` at reset.
     """
 

@@ -251,6 +251,8 @@ class WorldBatch:
         self.n_landmarks = n_lm = int(config["landmarks_count"])
         self.horizon = k_max = horizon(config)
         self.opponents = opponents
+        # feedback drivers predict the ego by what it does: they are told every vehicle's last controls (NaN: none)
+        self._applied = np.full((b, n), np.nan) if getattr(opponents, "predicts_external", False) else None
         self._factory = ScenarioFactory(config)  # the seed-free part of every world's scenario, built once
         self.record_episodes = bool(record_episodes)
         self._others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64).reshape(n, n - 1)
@@ -383,6 +385,8 @@ class WorldBatch:
                 rngs[w].bit_generator.state = states[i]  # the world's own stream(seed, name), a kept generator
             self.scenarios[w] = sc
             self.opponents.start(w, sc)
+            if self._applied is not None:
+                self._applied[w] = np.nan
             if self.record_episodes:
                 from gtpslam_env.recorder import EpisodeRecorder
 
@@ -440,10 +444,15 @@ class WorldBatch:
         k = self.k
         states = self.states
         stepped = self.active if all_run else self.active & run[:, None]
-        actions = self.opponents.actions(k, states, stepped)
+        if self._applied is None:
+            actions = self.opponents.actions(k, states, stepped)
+        else:
+            actions = self.opponents.actions(k, states, stepped, applied=self._applied)
         controls = opponent_yaw_rates(actions, self._max_yaw_rate)
         controls[:, 0] = ego_controls
         controls = np.where(stepped, controls, 0.0)
+        if self._applied is not None:
+            self._applied[run] = controls[run]
         slot = k % self._chunk
         noise = None
         if self._process_on:

@@ -326,7 +326,8 @@ class HighwaySlamEnv(gym.Env):
             self._opponents = [
                 make_opponent(cfg["opponent"], scenario, i, **cfg["opponent_options"]) for i in range(1, sim.n_vehicles)
             ]
-        self._applied = None  # every vehicle's controls at the step before (none yet)
+        # every vehicle's controls at the step before (NaN: none yet), for the drivers that predict the ego
+        self._applied = np.full((sim.n_vehicles, 2) if self._speed_channel else sim.n_vehicles, np.nan)
         self._flat = cfg["observation"] == "flat"
         self._layout = flat_layout(cfg) if self._flat else None
         self._norm = active_normalization(cfg)
@@ -363,7 +364,7 @@ class HighwaySlamEnv(gym.Env):
             if self._world_actions is not None:
                 actions = self._world_actions(k, states, active, **applied)
             else:
-                before = {"applied": self._applied[None]} if self._predicts and self._applied is not None else {}
+                before = {"applied": self._applied[None]} if self._predicts else {}
                 actions = self._batch_opponents.actions(np.array([k]), states[None], active[None], **before)[0]
             rates = opponent_yaw_rates(actions[1:], m)
             controls[1:] = rates if sim.all_active else np.where(active[1:], rates, 0.0)
@@ -388,7 +389,7 @@ class HighwaySlamEnv(gym.Env):
             if self._world_actions is not None:
                 actions = self._world_actions(k, world, active, **applied)
             else:
-                before = {"applied": self._applied[None]} if self._predicts and self._applied is not None else {}
+                before = {"applied": self._applied[None]} if self._predicts else {}
                 actions = self._batch_opponents.actions(np.array([k]), world[None], active[None], **before)[0]
             actions = np.asarray(actions, dtype=np.float32).astype(np.float64)
             if actions.ndim == 1:  # a yaw rate only: the scripted drivers keep their speed

@@ -453,7 +453,7 @@ def test_an_external_player_on_its_plan_leaves_the_law_unchanged():
 
 @pytest.mark.parametrize("prediction", ["heading", "turn-rate"])
 def test_an_external_player_steering_into_a_lane_triggers_the_window_early(prediction):
-    """The ego 7 m behind a car in the next lane (8.1 m apart now: the current-distance trigger does not
+    """The ego 7.5 m behind a car in the next lane (8.3 m apart now: the current-distance trigger does not
     fire), heading into that lane (0.12 rad, yaw rate 0.05 rad/s off its plan): its held-deviation rollout
     comes within the trigger's threshold, so the step is re-linearised around the prediction, and the car
     ahead answers it (its control moves), where the law without the prediction leaves it as the gains say."""
@@ -463,10 +463,10 @@ def test_an_external_player_steering_into_a_lane_triggers_the_window_early(predi
     )
     k = 30
     states = fb.solution.states[:, k].copy()
-    dy = states[1:, 1] - states[0, 1]
-    j = 1 + int(np.argmin(np.where(np.abs(dy) > 2.0, np.abs(states[1:, 0] - states[0, 0]), np.inf)))
+    dx, dy = (states[1:, :2] - states[0, :2]).T
+    j = 1 + int(np.argmin(np.where((np.abs(dy) > 2.0) & (dx > 0.0), dx, np.inf)))  # the nearest car ahead, next lane
     side = np.sign(states[j, 1] - states[0, 1])
-    states[0, 0] = states[j, 0] - 7.0
+    states[0, 0] = states[j, 0] - 7.5
     states[0, 2] = 0.12 * side
     active = np.ones((1, 4), dtype=bool)
     applied = fb.solution.controls[:, k - 1].copy()[None]
