@@ -84,35 +84,20 @@ def _game_digest(game: Game, extra: tuple) -> str:
     return h.hexdigest()
 
 
-def speed_channel_equilibrium(
-    game: Game, *, seed: int = 0, max_restarts: int = 5, warm_start: GameSolution | None = None
-) -> GameSolution:
+def speed_channel_equilibrium(game: Game, *, seed: int = 0, max_restarts: int = 5) -> GameSolution:
     """:func:`_speed_channel_equilibrium`, cached by the game's content (the last 16): its solves take minutes,
-    and the episodes of one seed (the replay of each aggressive ego, say) share their game.
-
-    ``warm_start``: an equilibrium of the same game from other starts (the nominal one, shared by every seed):
-    its controls rolled out from this game's starts are tried first, and kept if the equilibrium found from
-    them passes the unilateral-deviation check (:func:`~gtpslam_env.solver.nash_gap`); else the cold starts."""
-    warm = None
-    if warm_start is not None:
-        warm = (
-            dynamics.rollout_controls(game.initial_states, warm_start.controls, game.speed, game.dt, "acceleration"),
-            np.array(warm_start.controls, dtype=float),
-        )
-    key = _game_digest(game, (seed, max_restarts, warm is not None))
+    and the episodes of one seed (the replay of each aggressive ego, say) share their game."""
+    key = _game_digest(game, (seed, max_restarts))
     solution = _SPEED_CHANNEL_CACHE.get(key)
     if solution is None:
-        solution = _speed_channel_equilibrium(game, seed=seed, max_restarts=max_restarts, warm=warm)
-        _SPEED_CHANNEL_CACHE[key] = solution
+        solution = _SPEED_CHANNEL_CACHE[key] = _speed_channel_equilibrium(game, seed=seed, max_restarts=max_restarts)
         while len(_SPEED_CHANNEL_CACHE) > SPEED_CHANNEL_CACHE_SIZE:
             _SPEED_CHANNEL_CACHE.popitem(last=False)
     _SPEED_CHANNEL_CACHE.move_to_end(key)
     return solution
 
 
-def _speed_channel_equilibrium(
-    game: Game, *, seed: int = 0, max_restarts: int = 5, warm: tuple[np.ndarray, np.ndarray] | None = None
-) -> GameSolution:
+def _speed_channel_equilibrium(game: Game, *, seed: int = 0, max_restarts: int = 5) -> GameSolution:
     """The open-loop equilibrium of a game with the speed channel by :func:`gtpslam_env.solver.solve_nash` (the
     joint minimiser of the potential, checked by :func:`~gtpslam_env.solver.nash_gap` and restarted from the best
     unilateral deviation while one pays), with ``LMOptions(max_iterations=300)``, from dead reckoning and, if that
@@ -122,10 +107,6 @@ def _speed_channel_equilibrium(
     from gtpslam_env.solver import LMOptions, solve_nash
 
     options = LMOptions(max_iterations=SPEED_CHANNEL_LM_ITERATIONS)
-    if warm is not None:  # a warm start (speed_channel_equilibrium's warm_start): kept if it passes the check
-        result = solve_nash(game, initial=warm, max_restarts=max_restarts, lm_options=options, seed=seed)
-        if result.gap.passed:
-            return replace(result.solution, converged=True)
     found = [solve_nash(game, max_restarts=max_restarts, lm_options=options, seed=seed)]
     if not found[0].gap.passed:
         constant = solve_ibr(replace(game, longitudinal="constant", initial_speed=None))
@@ -157,21 +138,12 @@ class NashPlan:
 
 
 def shared_plan(scenario: Scenario, method: str = "ibr", **solver_options: Any) -> NashPlan:
-    """The equilibrium of ``scenario``'s true game, solved once and shared by its agents (with the speed channel
-    warm-started from the nominal starts' equilibrium: :func:`speed_channel_equilibrium`)."""
+    """The equilibrium of ``scenario``'s true game, solved once and shared by its agents."""
     key = (id(scenario), method, tuple(sorted(solver_options.items())))
     entry = _PLANS.get(key)
     if entry is not None and entry[0]() is scenario:
         return entry[1]
-    game = scenario.true_game
-    warm = {}
-    if game.speed_channel and "warm_start" not in solver_options:
-        # the seeds' solves start from the nominal equilibrium (solved once per content; the feedback drivers' own)
-        nominal = scenario.nominal_initial_states
-        nominal_game = replace(game, initial_states=nominal, initial_std=np.zeros_like(nominal))
-        solution = speed_channel_equilibrium(nominal_game, **solver_options)
-        warm = {"warm_start": solution} if solution.converged else {}
-    plan = NashPlan(game, method=method, **solver_options, **warm)
+    plan = NashPlan(scenario.true_game, method=method, **solver_options)
     for stale in [k for k, (ref, _) in _PLANS.items() if ref() is None]:
         del _PLANS[stale]
     _PLANS[key] = (weakref.ref(scenario), plan)
