@@ -37,16 +37,17 @@ External players. The players whose actions the law does not choose (the Gymnasi
 ``"feedback"`` opponents, :class:`NashFeedbackBatch`, are told the controls every vehicle applied at the
 step before) are predicted by what they do, not by their equilibrium strategy. An external player ``e``
 whose control at ``k−1`` was off its plan (``|u_{k−1}^e − ū_{k−1}^e|`` above ``relinearise_tolerance``,
-default 10⁻³ rad/s or m/s²) or, with ``relinearise_prediction="heading"`` (the default), whose heading is
-off its plan by more than that many radians, is rolled out over the window as a moving obstacle:
-``"heading"`` at its plan's controls from its true state (it keeps its heading offset, so its lateral drift
-goes on), ``"turn-rate"`` at its plan's controls plus its held deviation ``u_{k−1}^e − ū_{k−1}^e``
-(constant-turn-rate extrapolation). The other players follow their feedback strategies around it, and a step
-is re-linearised when that rollout brings a driving pair with an external player closer than the threshold
-above at any step of the window (``relinearise_predict``, default on), not only when a pair is close now.
-The window's LQ game then cuts the external players out: their states are exogenous (their interaction terms
-stay in the others' objectives), they get no gains, and ``ᾱ_k`` is the same cut game from the nominal. When
-no external player is off its plan nothing is rolled out and the law is the one above, to the bit. The
+default 10⁻³ rad/s or m/s²) or, with ``relinearise_prediction="constant-velocity"`` (the default), whose
+heading is off its plan by more than that many radians, is rolled out over the window as a moving obstacle:
+``"constant-velocity"`` from its true state at the road's yaw rate (0 on a straight road) and zero
+acceleration (it keeps its heading to the road and its speed), ``"turn-rate"`` at its plan's controls plus
+its held deviation ``u_{k−1}^e − ū_{k−1}^e`` (constant-turn-rate extrapolation around its plan). The other
+players follow their feedback strategies around it, and a step is re-linearised when that rollout brings a
+driving pair with an external player closer than the threshold above at any step of the window
+(``relinearise_predict``, default on), not only when a pair is close now. The window's LQ game then cuts the
+external players out: their states are exogenous (their interaction terms stay in the others' objectives),
+they get no gains, and ``ᾱ_k`` is the same cut game from the nominal with every player on its plan. When no
+external player is off its plan nothing is rolled out and the law is the one above, to the bit. The
 prediction runs in NumPy (the compiled window rollout is the all-players law's).
 
 The speed channel (``longitudinal="acceleration"``): the nominal is
@@ -93,7 +94,10 @@ from gtpslam_env.solver.lq import (
 )
 
 CACHE_SIZE = 64
-PREDICTIONS = ("turn-rate", "heading")  # how the window extrapolates an external player (relinearise_prediction)
+PREDICTIONS = (
+    "constant-velocity",
+    "turn-rate",
+)  # how the window extrapolates an external player (relinearise_prediction)
 NOMINAL_CHUNK = 16  # nominal windows per batched call (:meth:`FeedbackNash._nominal_alphas`)
 
 
@@ -120,9 +124,9 @@ class FeedbackNash:
         relinearise_predict: also re-linearise when the window's prediction of an external player brings it
             closer than the threshold (default True; module docstring, "External players").
         relinearise_tolerance: how far off its plan an external player's last control [rad/s, m/s²] (or,
-            with the ``"heading"`` prediction, its heading [rad]) must be to be predicted (default 1e-3).
-        relinearise_prediction: ``"heading"`` (default: its plan's controls from its true state) or
-            ``"turn-rate"`` (its plan's controls plus its last control's deviation, held).
+            with the ``"constant-velocity"`` prediction, its heading [rad]) must be to be predicted (default 1e-3).
+        relinearise_prediction: ``"constant-velocity"`` (default: its heading to the road and its speed held)
+            or ``"turn-rate"`` (its plan's controls plus its last control's deviation, held).
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
         road_edges: ``(y_min, y_max)``; a nominal start outside is an error (straight roads).
@@ -153,7 +157,7 @@ class FeedbackNash:
         relinearise_iterations: int = 1,
         relinearise_predict: bool = True,
         relinearise_tolerance: float = 1e-3,
-        relinearise_prediction: str = "heading",
+        relinearise_prediction: str = "constant-velocity",
         solution: GameSolution | None = None,
         max_acceleration: float | None = None,
         speed_bounds: tuple[float, float] | None = None,
@@ -480,7 +484,7 @@ class FeedbackNash:
         if held is not None:
             external = np.asarray(external, dtype=bool)
             predicting = self._predicting(held, external, active)
-            if self.relinearise_prediction == "heading":  # a heading off the plan's counts; the plan's controls held
+            if self.relinearise_prediction == "constant-velocity":  # a heading off the plan counts too
                 kk = np.minimum(steps, self.horizon - 1)
                 heading = np.abs(state_deviation(states, self._states[:, kk].transpose(1, 0, 2))[..., 2])
                 predicting |= ((heading > self.relinearise_tolerance) & active & external[None]).any(axis=1)
@@ -636,7 +640,7 @@ class FeedbackNash:
                     held = None
                     if external is not None:
                         held = np.zeros((group.size, idx.size) + ((2,) if self.speed_channel else ()))
-                    alphas = self._window_alphas(group, None, idx, external, held)
+                    alphas = self._window_alphas(group, None, idx, external, held, hold_plan=True)  # on the plan
                     for k, alpha in zip(group.tolist(), alphas, strict=True):
                         self._nominal_alpha[(k, players, fixed)] = alpha
         return np.stack([self._nominal_alpha[(int(k), players, fixed)] for k in steps.tolist()])
@@ -648,11 +652,16 @@ class FeedbackNash:
         idx: np.ndarray,
         external: np.ndarray | None = None,
         held: np.ndarray | None = None,
+        hold_plan: bool | None = None,
     ) -> tuple[np.ndarray, ...]:
         """The windows from ``steps`` ``(M,)`` (all of one length) of the players ``idx`` ``(I,)`` rolled out from
         their states ``(M, I, d)`` (``None``: the nominal) by their feedback strategies, except the external players
         (``external`` ``(I,)`` bool) at ``ū + held`` (``held`` ``(M, I[, 2])``), under the action bounds:
-        ``(x (M, I, T+1, d), u (M, I, T[, 2]), nominal states, nominal controls, gains (M, T, ·, dI), t (M, T+1))``."""
+        ``(x (M, I, T+1, d), u (M, I, T[, 2]), nominal states, nominal controls, gains (M, T, ·, dI), t (M, T+1))``.
+        ``hold_plan``: the external players at ``ū + held`` (True) or at constant velocity (False: the road's yaw
+        rate, zero acceleration); ``None``: as ``relinearise_prediction`` says."""
+        if hold_plan is None:
+            hold_plan = self.relinearise_prediction == "turn-rate"
         m = steps.size
         end = np.minimum(steps + self.relinearise_horizon, self.horizon)
         length = int(end[0] - steps[0])
@@ -674,12 +683,19 @@ class FeedbackNash:
         x[:, :, 0] = nominal[:, :, 0] if states is None else states
         ext = external if external is not None and external.any() else None
         speed = np.asarray(g.speed, dtype=float)[idx]
+        if ext is not None and hold_plan is False:  # constant velocity: its heading to the road and its speed held
+            cv = np.zeros(ubar.shape)
+            if g.curved:
+                (cv[..., 0] if self.speed_channel else cv)[:] = g.control_ref[idx][:, t[:, :-1]].transpose(1, 0, 2)
+            held = cv - ubar  # per step
+        elif ext is not None:
+            held = np.repeat(held[:, :, None], length, axis=2)  # (M, I, T[, 2]): the last deviation, held
         if self.speed_channel:
             for k in range(length):
                 dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
                 law = ubar[:, :, k] - (P[:, k] @ dev)[..., 0].reshape(m, idx.size, 2)
                 if ext is not None:
-                    law[:, ext] = ubar[:, ext, k] + held[:, ext]
+                    law[:, ext] = ubar[:, ext, k] + held[:, ext, k]
                 u[:, :, k] = self.clip(law, x[:, :, k])
                 x[:, :, k + 1] = dynamics.step_with_speed(x[:, :, k], u[:, :, k, 0], u[:, :, k, 1], g.dt)
         elif WINDOW_ROLLOUT_KERNEL is not None and ext is None:  # the rollout compiled (the law's and motion's loops)
@@ -689,7 +705,7 @@ class FeedbackNash:
                 dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
                 law = ubar[:, :, k] - (P[:, k] @ dev)[..., 0]
                 if ext is not None:
-                    law[:, ext] = ubar[:, ext, k] + held[:, ext]
+                    law[:, ext] = ubar[:, ext, k] + held[:, ext, k]
                 u[:, :, k] = np.clip(law, -self.max_yaw_rate, self.max_yaw_rate)
                 x[:, :, k + 1] = dynamics.step(x[:, :, k], u[:, :, k], speed, g.dt)
         return x, u, nominal, ubar, P, t
@@ -701,6 +717,7 @@ class FeedbackNash:
         idx: np.ndarray,
         external: np.ndarray | None = None,
         held: np.ndarray | None = None,
+        hold_plan: bool | None = None,
     ) -> np.ndarray:
         """The first affine terms ``(M, I)`` of one iLQGames step over the windows from ``steps`` ``(M,)``
         (all of one length) of the players ``idx`` ``(I,)``, from their states ``(M, I, 3)`` (``None``: the nominal).
@@ -708,9 +725,9 @@ class FeedbackNash:
         (:meth:`_window_rollout`): their states are exogenous to the window's LQ game (cut out of it, their
         interaction terms kept in the others' objectives) and their terms are zero."""
         if self.speed_channel:
-            return self._speed_window_alphas(steps, states, idx, external, held)
+            return self._speed_window_alphas(steps, states, idx, external, held, hold_plan)
         m = steps.size
-        x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held)
+        x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held, hold_plan)
         end = t[:, -1]
         length = t.shape[1] - 1
         cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
@@ -779,12 +796,13 @@ class FeedbackNash:
         idx: np.ndarray,
         external: np.ndarray | None = None,
         held: np.ndarray | None = None,
+        hold_plan: bool | None = None,
     ) -> np.ndarray:
         """:meth:`_window_alphas` of the speed channel: the first affine terms ``(M, I, 2)`` of one iLQGames step
         (:attr:`relinearise_iterations` of them, summed) of the windows' 4-state game, whose strategies are rolled
         out by :func:`gtpslam_env.dynamics.step_with_speed` under the bounds of :meth:`clip`."""
         m = steps.size
-        x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held)
+        x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held, hold_plan)
         end = t[:, -1]
         length = t.shape[1] - 1
         cols = (4 * idx[:, None] + np.arange(4)).reshape(-1)

@@ -451,7 +451,7 @@ def test_an_external_player_on_its_plan_leaves_the_law_unchanged():
     np.testing.assert_allclose(one, plain[1], rtol=0.0, atol=1e-12)
 
 
-@pytest.mark.parametrize("prediction", ["heading", "turn-rate"])
+@pytest.mark.parametrize("prediction", ["constant-velocity", "turn-rate"])
 def test_an_external_player_steering_into_a_lane_triggers_the_window_early(prediction):
     """The ego 7.5 m behind a car in the next lane (8.3 m apart now: the current-distance trigger does not
     fire), heading into that lane (0.12 rad, yaw rate 0.05 rad/s off its plan): its held-deviation rollout
@@ -497,7 +497,11 @@ def test_an_external_player_steering_into_a_lane_triggers_the_window_early(predi
         ("relinearise_predict", 1, "relinearise_predict must be True or False, got 1"),
         ("relinearise_tolerance", -1.0, "relinearise_tolerance must be a finite number >= 0, got -1.0"),
         ("relinearise_tolerance", "small", "relinearise_tolerance must be a number >= 0, got 'small'"),
-        ("relinearise_prediction", "constant", "relinearise_prediction must be one of ('turn-rate', 'heading')"),
+        (
+            "relinearise_prediction",
+            "constant",
+            "relinearise_prediction must be one of ('constant-velocity', 'turn-rate')",
+        ),
     ],
 )
 def test_bad_prediction_options_are_errors(option, value, message):
