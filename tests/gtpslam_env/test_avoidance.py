@@ -125,11 +125,11 @@ def test_the_cut_in_ego_is_aggressive_enough_to_collide_with_the_replay(overtaki
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="issue #18 item 2 is open: the feedback opponents do not get out of the way of a cut-in, with the "
-    "contact barrier too (measured 6 of 6 seeds collide against 5 of 6 with the replay: an edge-lane car has no "
-    "room to the side at constant speed; docs/environments/scenarios.md#aggressive-egos). With the speed channel "
-    "(longitudinal='acceleration') the feedback drivers avoid none either: overtaking cut-in seeds 0-15, 16 "
-    "collide against the replay's 15 (docs/environments/scenarios.md#the-speed-channel)",
+    reason="issue #18 item 2 is open: at constant speed (this test's world) the feedback drivers, which now "
+    "predict the ego by what it does, still collide with the overtaking cut-in on 6 of 6 seeds (the edge-lane car "
+    "has no room and cannot brake). With the speed channel they avoid 79-100 % of the replay's collisions on seeds "
+    "0-14, but by leaving the road: a car is off the road on 14-15 of 15 overtaking seeds, against none with the "
+    "replay (docs/environments/scenarios.md#the-speed-channel)",
 )
 def test_the_default_opponents_avoid_most_of_the_replays_collisions(overtaking_cut_in):
     assert overtaking_cut_in.avoided >= 0.8
