@@ -700,6 +700,11 @@ class FeedbackNash:
                 x[:, :, k + 1] = dynamics.step_with_speed(x[:, :, k], u[:, :, k, 0], u[:, :, k, 1], g.dt)
         elif WINDOW_ROLLOUT_KERNEL is not None and ext is None:  # the rollout compiled (the law's and motion's loops)
             WINDOW_ROLLOUT_KERNEL(x, u, nominal, ubar, P, speed, float(g.dt), self.max_yaw_rate)
+        elif WINDOW_ROLLOUT_EXTERNAL_KERNEL is not None:  # the prediction compiled likewise
+            fixed_controls = np.ascontiguousarray(ubar + held)
+            WINDOW_ROLLOUT_EXTERNAL_KERNEL(
+                x, u, nominal, ubar, np.ascontiguousarray(P), speed, float(g.dt), self.max_yaw_rate, ext, fixed_controls
+            )
         else:
             for k in range(length):
                 dev = state_deviation(x[:, :, k], nominal[:, :, k]).reshape(m, -1, 1)
@@ -1076,6 +1081,40 @@ def window_rollout_loop(
 WINDOW_ROLLOUT_KERNEL = jit.kernel(window_rollout_loop)
 
 
+def window_rollout_external_loop(
+    x: np.ndarray,
+    u: np.ndarray,
+    nominal: np.ndarray,
+    ubar: np.ndarray,
+    gains: np.ndarray,
+    speed: np.ndarray,
+    dt: float,
+    max_yaw_rate: float,
+    fixed: np.ndarray,
+    fixed_controls: np.ndarray,
+) -> None:
+    """:func:`window_rollout_loop` with the players ``fixed`` ``(I,)`` bool (the external players) at the controls
+    ``fixed_controls`` ``(M, I, T)`` instead of their strategies (clipped to ``±max_yaw_rate`` alike): the
+    prediction of :meth:`FeedbackNash._window_rollout`. Compiled as :data:`WINDOW_ROLLOUT_EXTERNAL_KERNEL`."""
+    m, n, length = u.shape
+    driving = np.ones(n, dtype=np.bool_)
+    no_noise = np.zeros((n, 3))
+    no_pairs = np.zeros(0, dtype=np.int64)
+    no_threshold = np.zeros((1, 1))
+    for w in range(m):
+        for k in range(length):
+            law, _ = _world_controls(
+                x[w, :, k], k, nominal[w], ubar[w], gains[w], driving, no_threshold, no_pairs, no_pairs, False
+            )
+            for i in range(n):
+                value = fixed_controls[w, i, k] if fixed[i] else law[i]
+                u[w, i, k] = min(max(value, -max_yaw_rate), max_yaw_rate)
+            x[w, :, k + 1] = _advance_world(x[w, :, k], u[w, :, k], speed, dt, no_noise, False, driving)
+
+
+WINDOW_ROLLOUT_EXTERNAL_KERNEL = jit.kernel(window_rollout_external_loop)
+
+
 def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str, options: dict) -> str:
     h = hashlib.sha1()
     for arr in (
@@ -1327,6 +1366,11 @@ class NashFeedbackBatch:
         fb.batch_controls(np.zeros(1, dtype=np.int64), states, active)
         if fb.relinearise_ratio > 0.0 and WINDOW_ROLLOUT_KERNEL is not None:
             fb._window_alphas(np.zeros(1, dtype=np.int64), states[:, :, :], np.arange(states.shape[1]))
+        if fb.relinearise_ratio > 0.0 and WINDOW_ROLLOUT_EXTERNAL_KERNEL is not None:  # the ego's prediction
+            n = states.shape[1]
+            fb._window_rollout(
+                np.zeros(1, dtype=np.int64), states[0][None], np.arange(n), self._external(fb), np.zeros((1, n))
+            )
 
     @staticmethod
     def _same_game(fb: FeedbackNash, scenario: Scenario) -> bool:
