@@ -47,8 +47,9 @@ driving pair with an external player closer than the threshold above at any step
 (``relinearise_predict``, default on), not only when a pair is close now. The window's LQ game then cuts the
 external players out: their states are exogenous (their interaction terms stay in the others' objectives),
 they get no gains, and ``ᾱ_k`` is the same cut game from the nominal with every player on its plan. When no
-external player is off its plan nothing is rolled out and the law is the one above, to the bit. The
-prediction runs in NumPy (the compiled window rollout is the all-players law's).
+external player is off its plan nothing is rolled out and the law is the one above, to the bit. With the
+compiled kernels the constant-speed prediction's rollout is compiled (:data:`WINDOW_ROLLOUT_EXTERNAL_KERNEL`);
+the speed channel's runs in NumPy.
 
 The speed channel (``longitudinal="acceleration"``): the nominal is
 :func:`agents.nash.speed_channel_equilibrium`, the LQ game has per player the 4-state ``(x, y, θ, v_{k−1})``
