@@ -701,7 +701,7 @@ class FeedbackNash:
                 x[:, :, k + 1] = dynamics.step_with_speed(x[:, :, k], u[:, :, k, 0], u[:, :, k, 1], g.dt)
         elif WINDOW_ROLLOUT_KERNEL is not None and ext is None:  # the rollout compiled (the law's and motion's loops)
             WINDOW_ROLLOUT_KERNEL(x, u, nominal, ubar, P, speed, float(g.dt), self.max_yaw_rate)
-        elif WINDOW_ROLLOUT_EXTERNAL_KERNEL is not None:  # the prediction compiled likewise
+        elif ext is not None and WINDOW_ROLLOUT_EXTERNAL_KERNEL is not None:  # the prediction compiled likewise
             fixed_controls = np.ascontiguousarray(ubar + held)
             WINDOW_ROLLOUT_EXTERNAL_KERNEL(
                 x, u, nominal, ubar, np.ascontiguousarray(P), speed, float(g.dt), self.max_yaw_rate, ext, fixed_controls
