@@ -33,11 +33,12 @@ equilibrium (each iteration costs one more step). Whatever the deviation, the ac
 to ``±max_yaw_rate``. A vehicle that has left the game (crashed, off the road) is dropped: its
 deviation is left out of the others' feedback and of the re-linearised game. Past the horizon the action is 0.
 
-External players. The players whose actions the law does not choose (the Gymnasium envs' ego: the
-``"feedback"`` opponents, :class:`NashFeedbackBatch`, are told the controls every vehicle applied at the
-step before) are predicted by what they do, not by their equilibrium strategy. An external player ``e``
+External players (opt-in: ``relinearise_prediction``; the default ``"strategy"`` rolls every player out by
+its feedback strategy, as above). The players whose actions the law does not choose (the Gymnasium envs' ego:
+the ``"feedback"`` opponents, :class:`NashFeedbackBatch`, are told the controls every vehicle applied at the
+step before) can be predicted by what they do, not by their equilibrium strategy. An external player ``e``
 whose control at ``k−1`` was off its plan (``|u_{k−1}^e − ū_{k−1}^e|`` above ``relinearise_tolerance``,
-default 10⁻³ rad/s or m/s²) or, with ``relinearise_prediction="constant-velocity"`` (the default), whose
+default 10⁻³ rad/s or m/s²) or, with ``relinearise_prediction="constant-velocity"``, whose
 heading is off its plan by more than that many radians, is rolled out over the window as a moving obstacle:
 ``"constant-velocity"`` from its true state at the road's yaw rate (0 on a straight road) and zero
 acceleration (it keeps its heading to the road and its speed), ``"turn-rate"`` at its plan's controls plus
@@ -47,7 +48,10 @@ driving pair with an external player closer than the threshold above at any step
 (``relinearise_predict``, default on), not only when a pair is close now. The window's LQ game then cuts the
 external players out: their states are exogenous (their interaction terms stay in the others' objectives),
 they get no gains, and ``ᾱ_k`` is the same cut game from the nominal with every player on its plan. When no
-external player is off its plan nothing is rolled out and the law is the one above, to the bit. With the
+external player is off its plan nothing is rolled out and the law is the one above, to the bit. Not the
+default yet: with the speed channel it avoids 79–100 % of the replay's collisions against the aggressive
+egos, but by driving off the road (docs/environments/scenarios.md), and it costs the Gymnasium env about a
+third of its steps/s against an ego off its plan (docs/speed.md). With the
 compiled kernels the constant-speed prediction's rollout is compiled (:data:`WINDOW_ROLLOUT_EXTERNAL_KERNEL`);
 the speed channel's runs in NumPy.
 
@@ -95,10 +99,10 @@ from gtpslam_env.solver.lq import (
 )
 
 CACHE_SIZE = 64
-PREDICTIONS = (
-    "constant-velocity",
-    "turn-rate",
-)  # how the window extrapolates an external player (relinearise_prediction)
+# how the window extrapolates an external player (relinearise_prediction); "strategy", the default, by its
+# feedback strategy like every player: opt in to the others until a dodging driver stays on the road
+# (docs/environments/scenarios.md, the speed channel)
+PREDICTIONS = ("strategy", "constant-velocity", "turn-rate")
 NOMINAL_CHUNK = 16  # nominal windows per batched call (:meth:`FeedbackNash._nominal_alphas`)
 
 
@@ -126,8 +130,9 @@ class FeedbackNash:
             closer than the threshold (default True; module docstring, "External players").
         relinearise_tolerance: how far off its plan an external player's last control [rad/s, m/s²] (or,
             with the ``"constant-velocity"`` prediction, its heading [rad]) must be to be predicted (default 1e-3).
-        relinearise_prediction: ``"constant-velocity"`` (default: its heading to the road and its speed held)
-            or ``"turn-rate"`` (its plan's controls plus its last control's deviation, held).
+        relinearise_prediction: ``"strategy"`` (default: by its feedback strategy, as every player; the
+            options above are then unused), ``"constant-velocity"`` (its heading to the road and its speed
+            held) or ``"turn-rate"`` (its plan's controls plus its last control's deviation, held).
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
         road_edges: ``(y_min, y_max)``; a nominal start outside is an error (straight roads).
@@ -158,7 +163,7 @@ class FeedbackNash:
         relinearise_iterations: int = 1,
         relinearise_predict: bool = True,
         relinearise_tolerance: float = 1e-3,
-        relinearise_prediction: str = "constant-velocity",
+        relinearise_prediction: str = "strategy",
         solution: GameSolution | None = None,
         max_acceleration: float | None = None,
         speed_bounds: tuple[float, float] | None = None,
@@ -438,8 +443,8 @@ class FeedbackNash:
         ``applied[w, i] − ū_{k−1}^i`` for each external player ``i`` at step ``k = steps[w]`` (zero for the
         others, at step 0 and past the horizon), or ``None`` without ``external`` or ``applied``. The window
         predicts player ``i`` by ``u_{k+j}^i = ū_{k+j}^i + held`` (constant-turn-rate extrapolation around its
-        plan; the module docstring)."""
-        if external is None or applied is None:
+        plan; the module docstring). ``None`` too with the ``"strategy"`` prediction (nothing is predicted)."""
+        if external is None or applied is None or self.relinearise_prediction == "strategy":
             return None
         steps = np.asarray(steps, dtype=np.int64)
         external = np.asarray(external, dtype=bool)

@@ -124,8 +124,7 @@ def test_opponents_react_to_the_ego_only_in_feedback():
 def test_a_swerving_ego_meets_opponents_that_give_way():
     """An ego steering at its nearest neighbour, 20 seeds of a dense start (5.5 m gaps, so that the swerve
     reaches its neighbours; the default 10-11 m gaps cannot be closed at one common speed): the feedback
-    opponents collide less often than the open-loop replay and keep as far away on average (within 1 cm;
-    farther by 6.6 mm before the drivers predicted the ego by what it does, 1 mm nearer since). Measured
+    opponents collide less often and keep farther away on average than the open-loop replay. Measured
     (``feedback.swerving_ego.collisions_and_mean_distance``: feedback collisions, mean minimum ego
     distance [m], open-loop collisions, mean distance); the distances differ per seed by centimetres
     (between 6.6 cm closer and 5.7 cm farther when first measured). With 7 m gaps: 2 and 2 collisions,
@@ -139,7 +138,7 @@ def test_a_swerving_ego_meets_opponents_that_give_way():
         results[opponent] = (sum(r[1] for r in runs), np.array([r[2] for r in runs]))
     (fb_hits, fb_dist), (ol_hits, ol_dist) = results["feedback"], results["open-loop"]
     assert fb_hits < ol_hits
-    assert fb_dist.mean() > ol_dist.mean() - 0.01
+    assert fb_dist.mean() > ol_dist.mean()
     key = "feedback.swerving_ego.collisions_and_mean_distance"
     was = check_measured(key, [fb_hits, fb_dist.mean(), ol_hits, ol_dist.mean()], margin=1.2, kind="within")
     assert abs(fb_dist.mean() - was[1]) < 0.01 and abs(ol_dist.mean() - was[3]) < 0.01  # centimetres matter here
@@ -427,12 +426,21 @@ def test_iterated_re_linearisation_converges_towards_the_re_solve():
 
 
 EXTERNAL = np.array([True, False, False, False])  # the Gymnasium env's ego
+PREDICTING = {"relinearise_prediction": "constant-velocity"}  # the opt-in prediction of an external player
+
+
+def _predicting(**options) -> FeedbackNash:
+    """The default scenario's feedback drivers with the ego's prediction switched on."""
+    scenario = make_scenario(validate_config(), 0)
+    return FeedbackNash(
+        scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, **{**PREDICTING, **options}
+    )
 
 
 def test_an_external_player_on_its_plan_leaves_the_law_unchanged():
     """The ego (external) on its plan, pose and last control (the others off theirs, one close encounter
     re-linearised): the law with the ego's held-deviation prediction is the law without it (1e-12)."""
-    fb = feedback_strategies(make_scenario(validate_config(), 0))
+    fb = _predicting()
     rng = np.random.default_rng(5)
     steps = np.array([1, 30, 31, 100])
     states = np.stack([fb.solution.states[:, k] for k in steps])
@@ -501,7 +509,7 @@ def test_an_external_player_steering_into_a_lane_triggers_the_window_early(predi
         (
             "relinearise_prediction",
             "constant",
-            "relinearise_prediction must be one of ('constant-velocity', 'turn-rate')",
+            "relinearise_prediction must be one of ('strategy', 'constant-velocity', 'turn-rate')",
         ),
     ],
 )
@@ -516,7 +524,7 @@ def test_bad_prediction_options_are_errors(option, value, message):
 
 
 def test_held_deviations_refuse_bad_shapes():
-    fb = feedback_strategies(make_scenario(validate_config(), 0))
+    fb = _predicting()
     with pytest.raises(ValueError, match=r"applied controls have shape \(1, 3\): expected \(1, 4\)"):
         fb.held_deviations(np.array([3]), np.zeros((1, 3)), EXTERNAL)
     with pytest.raises(ValueError, match=r"external must be a bool array of shape \(4,\)"):
@@ -526,8 +534,12 @@ def test_held_deviations_refuse_bad_shapes():
 
 
 def test_the_gymnasium_env_tells_its_feedback_drivers_the_egos_controls():
-    """A swerving ego in the Gymnasium env: the drivers re-linearise around its prediction."""
-    env = gym.make("gtpslam_env/Highway-v0", config={"horizon": 40, **DENSE})
+    """A swerving ego in the Gymnasium env: with the prediction switched on the drivers re-linearise around
+    it; by default (``"strategy"``) nothing is predicted."""
+    default = feedback_strategies(make_scenario(validate_config(), 0))
+    assert default.relinearise_prediction == "strategy"
+    assert default.held_deviations(np.array([3]), np.ones((1, 4)), EXTERNAL) is None
+    env = gym.make("gtpslam_env/Highway-v0", config={"horizon": 40, **DENSE, "opponent_options": PREDICTING})
     observation, _ = env.reset(seed=3)
     world = env.unwrapped
     ego = SwerveAt(world.scenario)

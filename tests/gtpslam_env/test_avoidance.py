@@ -125,11 +125,12 @@ def test_the_cut_in_ego_is_aggressive_enough_to_collide_with_the_replay(overtaki
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="issue #18 item 2 is open: at constant speed (this test's world) the feedback drivers, which now "
-    "predict the ego by what it does, still collide with the overtaking cut-in on 6 of 6 seeds (the edge-lane car "
-    "has no room and cannot brake). With the speed channel they avoid 79-100 % of the replay's collisions on seeds "
-    "0-14, but by leaving the road: a car is off the road on 14-15 of 15 overtaking seeds, against none with the "
-    "replay (docs/environments/scenarios.md#the-speed-channel)",
+    reason="issue #18 item 2 is open: at constant speed (this test's world) the default feedback drivers collide "
+    "with the overtaking cut-in on 6 of 6 seeds (the edge-lane car has no room and cannot brake), and so do the "
+    "drivers with the opt-in prediction of the ego (opponent_options relinearise_prediction='constant-velocity'). "
+    "With the speed channel and the prediction they avoid 79-100 % of the replay's collisions on seeds 0-14, but "
+    "by leaving the road: a car is off the road on 14-15 of 15 overtaking seeds, against none with the replay "
+    "(docs/environments/scenarios.md#the-speed-channel)",
 )
 def test_the_default_opponents_avoid_most_of_the_replays_collisions(overtaking_cut_in):
     assert overtaking_cut_in.avoided >= 0.8
