@@ -1316,11 +1316,12 @@ class NashFeedbackBatch:
     deviation from its plan and answers that (:meth:`FeedbackNash.batch_controls`, the module docstring).
     """
 
-    predicts_external = True  # actions() and world_actions() take the previous step's applied controls
-
     def __init__(self, config: dict[str, Any], num_worlds: int, method: str = "ibr", **solver_options: Any) -> None:
         self.method = method
         self.solver_options = solver_options
+        # whether actions() and world_actions() want the previous step's applied controls (the envs then pass
+        # them): only when the ego is predicted by what it does (not the default "strategy" prediction)
+        self.predicts_external = solver_options.get("relinearise_prediction", "strategy") != "strategy"
         self.strategies: list[FeedbackNash | None] = [None] * int(num_worlds)
         self.seeds: list[int | None] = [None] * int(num_worlds)
         self._shared = False  # every world plays the same strategies (no hidden driver variation)
