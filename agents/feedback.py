@@ -52,7 +52,7 @@ external player is off its plan nothing is rolled out and the law is the one abo
 default yet: with the speed channel it avoids 79–100 % of the replay's collisions against the aggressive
 egos, but by driving off the road (docs/environments/scenarios.md), and it costs the Gymnasium env about a
 third of its steps/s against an ego off its plan (docs/speed.md). With the
-compiled kernels the constant-speed prediction's rollout is compiled (:data:`WINDOW_ROLLOUT_EXTERNAL_KERNEL`);
+compiled kernels the constant-speed prediction's rollout is compiled (:data:`WINDOW_ROLLOUT_KERNEL`);
 the speed channel's runs in NumPy.
 
 The speed channel (``longitudinal="acceleration"``): the nominal is
@@ -704,12 +704,20 @@ class FeedbackNash:
                     law[:, ext] = ubar[:, ext, k] + held[:, ext, k]
                 u[:, :, k] = self.clip(law, x[:, :, k])
                 x[:, :, k + 1] = dynamics.step_with_speed(x[:, :, k], u[:, :, k, 0], u[:, :, k, 1], g.dt)
-        elif WINDOW_ROLLOUT_KERNEL is not None and ext is None:  # the rollout compiled (the law's and motion's loops)
-            WINDOW_ROLLOUT_KERNEL(x, u, nominal, ubar, P, speed, float(g.dt), self.max_yaw_rate)
-        elif ext is not None and WINDOW_ROLLOUT_EXTERNAL_KERNEL is not None:  # the prediction compiled likewise
-            fixed_controls = np.ascontiguousarray(ubar + held)
-            WINDOW_ROLLOUT_EXTERNAL_KERNEL(
-                x, u, nominal, ubar, np.ascontiguousarray(P), speed, float(g.dt), self.max_yaw_rate, ext, fixed_controls
+        elif WINDOW_ROLLOUT_KERNEL is not None:  # the rollout compiled (the law's and motion's loops)
+            fixed = ext if ext is not None else np.zeros(idx.size, dtype=bool)
+            fixed_controls = np.ascontiguousarray(ubar + held) if ext is not None else ubar  # read for ext only
+            WINDOW_ROLLOUT_KERNEL(
+                x,
+                u,
+                nominal,
+                ubar,
+                np.ascontiguousarray(P),
+                speed,
+                float(g.dt),
+                self.max_yaw_rate,
+                fixed,
+                fixed_controls,
             )
         else:
             for k in range(length):
@@ -1063,45 +1071,16 @@ def window_rollout_loop(
     speed: np.ndarray,
     dt: float,
     max_yaw_rate: float,
-) -> None:
-    """The rollout of :meth:`FeedbackNash._window_alphas`' windows as loops: from ``x[:, :, 0]`` each window's
-    strategies ``u_k = clip(ū_k − P_k δx_k, ±max_yaw_rate)`` (:func:`world_controls_loop` with every player
-    driving) and :func:`gtpslam_env.dynamics.advance_loop` without noise (:func:`gtpslam_env.dynamics.step`),
-    written into ``x`` ``(M, I, T+1, 3)`` and ``u`` ``(M, I, T)``; ``nominal`` ``(M, I, T+1, 3)``, ``ubar``
-    ``(M, I, T)``, ``gains`` ``(M, T, I, 3I)``, ``speed`` ``(I,)``. Compiled as :data:`WINDOW_ROLLOUT_KERNEL`."""
-    m, n, length = u.shape
-    driving = np.ones(n, dtype=np.bool_)
-    no_noise = np.zeros((n, 3))
-    no_pairs = np.zeros(0, dtype=np.int64)
-    no_threshold = np.zeros((1, 1))
-    for w in range(m):
-        for k in range(length):
-            law, _ = _world_controls(
-                x[w, :, k], k, nominal[w], ubar[w], gains[w], driving, no_threshold, no_pairs, no_pairs, False
-            )
-            for i in range(n):
-                u[w, i, k] = min(max(law[i], -max_yaw_rate), max_yaw_rate)
-            x[w, :, k + 1] = _advance_world(x[w, :, k], u[w, :, k], speed, dt, no_noise, False, driving)
-
-
-WINDOW_ROLLOUT_KERNEL = jit.kernel(window_rollout_loop)
-
-
-def window_rollout_external_loop(
-    x: np.ndarray,
-    u: np.ndarray,
-    nominal: np.ndarray,
-    ubar: np.ndarray,
-    gains: np.ndarray,
-    speed: np.ndarray,
-    dt: float,
-    max_yaw_rate: float,
     fixed: np.ndarray,
     fixed_controls: np.ndarray,
 ) -> None:
-    """:func:`window_rollout_loop` with the players ``fixed`` ``(I,)`` bool (the external players) at the controls
-    ``fixed_controls`` ``(M, I, T)`` instead of their strategies (clipped to ``±max_yaw_rate`` alike): the
-    prediction of :meth:`FeedbackNash._window_rollout`. Compiled as :data:`WINDOW_ROLLOUT_EXTERNAL_KERNEL`."""
+    """The rollout of :meth:`FeedbackNash._window_rollout`'s windows as loops: from ``x[:, :, 0]`` each window's
+    strategies ``u_k = clip(ū_k − P_k δx_k, ±max_yaw_rate)`` (:func:`world_controls_loop` with every player
+    driving), except the players ``fixed`` ``(I,)`` bool (the external players, predicted) at ``fixed_controls``
+    ``(M, I, T)`` (read only for them; clipped alike), and :func:`gtpslam_env.dynamics.advance_loop` without
+    noise (:func:`gtpslam_env.dynamics.step`), written into ``x`` ``(M, I, T+1, 3)`` and ``u`` ``(M, I, T)``;
+    ``nominal`` ``(M, I, T+1, 3)``, ``ubar`` ``(M, I, T)``, ``gains`` ``(M, T, I, 3I)``, ``speed`` ``(I,)``.
+    Compiled as :data:`WINDOW_ROLLOUT_KERNEL`."""
     m, n, length = u.shape
     driving = np.ones(n, dtype=np.bool_)
     no_noise = np.zeros((n, 3))
@@ -1118,7 +1097,7 @@ def window_rollout_external_loop(
             x[w, :, k + 1] = _advance_world(x[w, :, k], u[w, :, k], speed, dt, no_noise, False, driving)
 
 
-WINDOW_ROLLOUT_EXTERNAL_KERNEL = jit.kernel(window_rollout_external_loop)
+WINDOW_ROLLOUT_KERNEL = jit.kernel(window_rollout_loop)
 
 
 def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str, options: dict) -> str:
@@ -1373,7 +1352,7 @@ class NashFeedbackBatch:
         fb.batch_controls(np.zeros(1, dtype=np.int64), states, active)
         if fb.relinearise_ratio > 0.0 and WINDOW_ROLLOUT_KERNEL is not None:
             fb._window_alphas(np.zeros(1, dtype=np.int64), states[:, :, :], np.arange(states.shape[1]))
-        if fb.relinearise_ratio > 0.0 and WINDOW_ROLLOUT_EXTERNAL_KERNEL is not None:  # the ego's prediction
+        if fb.relinearise_ratio > 0.0 and WINDOW_ROLLOUT_KERNEL is not None and self.predicts_external:
             n = states.shape[1]
             fb._window_rollout(
                 np.zeros(1, dtype=np.int64), states[0][None], np.arange(n), self._external(fb), np.zeros((1, n))

@@ -555,8 +555,8 @@ def test_the_gymnasium_env_tells_its_feedback_drivers_the_egos_controls():
 
 @pytest.mark.parametrize("prediction", ["constant-velocity", "turn-rate"])
 def test_the_compiled_prediction_is_the_numpy_prediction(prediction, monkeypatch):
-    """The window's rollout with the ego held at its prediction: compiled (``WINDOW_ROLLOUT_EXTERNAL_KERNEL``, the
-    ``fast`` extra) or as plain Python (``window_rollout_external_loop``), the NumPy loop's numbers (1e-12)."""
+    """The window's rollout with the ego held at its prediction: compiled (``WINDOW_ROLLOUT_KERNEL``, the
+    ``fast`` extra) or as plain Python (``window_rollout_loop``), the NumPy loop's numbers (1e-12)."""
     from agents import feedback
 
     scenario = make_scenario(validate_config(), 0)
@@ -570,8 +570,8 @@ def test_the_compiled_prediction_is_the_numpy_prediction(prediction, monkeypatch
     held[:, 0] = [0.05, -0.2]
     idx = np.arange(4)
     runs = []
-    for kernel in (feedback.WINDOW_ROLLOUT_EXTERNAL_KERNEL, feedback.window_rollout_external_loop, None):
-        monkeypatch.setattr(feedback, "WINDOW_ROLLOUT_EXTERNAL_KERNEL", kernel)
+    for kernel in (feedback.WINDOW_ROLLOUT_KERNEL, feedback.window_rollout_loop, None):
+        monkeypatch.setattr(feedback, "WINDOW_ROLLOUT_KERNEL", kernel)
         runs.append(fb._window_rollout(steps, states, idx, EXTERNAL, held)[:2])
     for x, u in runs[:2]:
         np.testing.assert_allclose(x, runs[2][0], rtol=0.0, atol=1e-12)
