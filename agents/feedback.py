@@ -899,7 +899,8 @@ class FeedbackNash:
             return self.batch_controls(
                 np.array([step]), states[None], active[None], seeds=[seed], external=external, applied=applied_batch
             )[0]
-        held = self.held_deviations(np.array([step]), applied_batch, external)
+        # the env's hot path: nothing to hold unless the controls were passed (drivers that predict the ego)
+        held = None if applied_batch is None else self.held_deviations(np.array([step]), applied_batch, external)
         kernel = WORLD_CONTROLS_KERNEL
         if kernel is not None:
             u, close = self._compiled_law(kernel, states, step, active)

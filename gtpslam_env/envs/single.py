@@ -360,12 +360,7 @@ class HighwaySlamEnv(gym.Env):
         controls[0] = yaw_rate(action, m, "action")
         frame, active, k, states = sim.frame, sim.active, sim.k, sim.states
         if self._batch_opponents is not None:
-            applied = {"applied": self._applied} if self._predicts else {}
-            if self._world_actions is not None:
-                actions = self._world_actions(k, states, active, **applied)
-            else:
-                before = {"applied": self._applied[None]} if self._predicts else {}
-                actions = self._batch_opponents.actions(np.array([k]), states[None], active[None], **before)[0]
+            actions = self._batch_actions(k, states, active)
             rates = opponent_yaw_rates(actions[1:], m)
             controls[1:] = rates if sim.all_active else np.where(active[1:], rates, 0.0)
         for i, policy in enumerate(self._opponents, start=1):
@@ -376,6 +371,16 @@ class HighwaySlamEnv(gym.Env):
         self._applied = controls
         return self._after_step(sim.step(controls))
 
+    def _batch_actions(self, k: int, states: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """The batched opponents' actions at step ``k`` (every vehicle's row; the ego's is ignored), told the
+        controls of the step before when they predict the ego by what it does."""
+        if self._world_actions is not None:
+            if self._predicts:
+                return self._world_actions(k, states, active, applied=self._applied)
+            return self._world_actions(k, states, active)
+        before = {"applied": self._applied[None]} if self._predicts else {}
+        return self._batch_opponents.actions(np.array([k]), states[None], active[None], **before)[0]
+
     def _step_speed_channel(self, action: Any):
         """:meth:`step` with the speed channel: every action is (yaw rate, acceleration) (the ego's must be;
         an opponent's ``(1,)`` action, as the scripted drivers give, is a yaw rate at zero acceleration)."""
@@ -385,12 +390,7 @@ class HighwaySlamEnv(gym.Env):
         frame, active, k = sim.frame, sim.active, sim.k
         world = sim.world_states
         if self._batch_opponents is not None:
-            applied = {"applied": self._applied} if self._predicts else {}
-            if self._world_actions is not None:
-                actions = self._world_actions(k, world, active, **applied)
-            else:
-                before = {"applied": self._applied[None]} if self._predicts else {}
-                actions = self._batch_opponents.actions(np.array([k]), world[None], active[None], **before)[0]
+            actions = self._batch_actions(k, world, active)
             actions = np.asarray(actions, dtype=np.float32).astype(np.float64)
             if actions.ndim == 1:  # a yaw rate only: the scripted drivers keep their speed
                 actions = np.stack([actions, np.zeros_like(actions)], axis=1)
