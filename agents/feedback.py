@@ -96,6 +96,7 @@ from gtpslam_env.solver.lq import (
     speed_channel_lq_batch,
     speed_channel_nominal,
     state_deviation,
+    window_gains_batch,
 )
 
 CACHE_SIZE = 64
@@ -776,24 +777,16 @@ class FeedbackNash:
         for iteration in range(self.relinearise_iterations):
             dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
             terminal = (z_end, (z_end @ dev_end)[..., 0])
-            lq = lq_approximation_batch(
-                x,
-                u,
-                lane,
-                *sigmas,
-                speed,
-                g.dt,
-                g.sigma_interaction if g.interactions else None,
-                road=road,
-                proximity=stage_proximity(g),
-                **frames,
-            )
-            if not keep.all():
-                lq, terminal = _exogenous(lq, terminal, keep, 3)
-            last = iteration + 1 == self.relinearise_iterations
-            window = feedback_nash_gains_batch(
-                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=not last
-            )  # the last iterate needs only its first stage
+            last = iteration + 1 == self.relinearise_iterations  # the last iterate needs only its first stage
+            terms = (x, u, lane, *sigmas, speed, g.dt, g.sigma_interaction if g.interactions else None)
+            options = {"road": road, "proximity": stage_proximity(g), **frames}
+            if keep.all():  # the LQ approximation and its affine Riccati step in one pass (compiled)
+                window = window_gains_batch(*terms, terminal=terminal, every_stage=not last, **options)
+            else:
+                lq, terminal = _exogenous(lq_approximation_batch(*terms, **options), terminal, keep, 3)
+                window = feedback_nash_gains_batch(
+                    lq, affine=True, terminal=terminal, exact_condition=False, every_stage=not last
+                )
             total[:, keep] += window.alpha[:, 0]
             if last:
                 break

@@ -30,12 +30,15 @@ def enabled() -> bool:
     return numba is not None and os.environ.get(ENV_VAR, "1") != "0"
 
 
-def kernel(fn: Callable[..., Any]) -> Callable[..., Any] | None:
+def kernel(fn: Callable[..., Any], *, inline: bool = False) -> Callable[..., Any] | None:
     """``fn`` compiled by numba (nopython mode, cached on disk), or ``None`` if not :func:`enabled`.
 
     Compilation is lazy (at the first call), so importing a module that defines kernels costs
     nothing. ``fn`` itself stays callable as plain Python, which is what the tests compare against.
+    ``inline``: a helper that other kernels call in their inner loops is inlined into them (numba's
+    ``inline="always"``): a call between compiled functions passes each array with its reference
+    count, which costs about as much as a small stage's arithmetic.
     """
     if not enabled():
         return None
-    return numba.njit(cache=True, nogil=True)(fn)
+    return numba.njit(cache=True, nogil=True, **({"inline": "always"} if inline else {}))(fn)

@@ -29,6 +29,7 @@ so that with no deviation the strategies ``u_k^i = ū_k^i − P_k^i δx_k`` repr
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 
@@ -42,6 +43,7 @@ from gtpslam_env.game import Game, stage_proximity
 # A stage's coupled system is regularised when its condition number exceeds this.
 MAX_CONDITION = 1e10
 FD_STEP = 1e-3  # central-difference step of the (affine) unary residuals' Jacobians
+CONTACT_FLOOR = game_terms.CONTACT_FLOOR  # the contact barrier's floor, for the compiled LQ terms
 
 
 class SingularRiccatiError(ValueError):
@@ -203,8 +205,9 @@ def lq_approximation_batch(
     ``(length, width, σ_p)`` (``None``: off; only with the interaction terms). ``frames``
     ``(M, N, K+1, 3)`` and ``control_ref`` ``(M, N, K)``: a curved road's frames (:mod:`gtpslam_env.road`;
     ``None``: the straight road). Every field of the returned :class:`LQGame` has a leading ``M`` axis.
-    With the compiled kernels (:mod:`gtpslam_env.jit`) the pairwise terms' blocks are added by
-    :func:`_pair_terms_loops` (the same numbers to round-off)."""
+    With the compiled kernels (:mod:`gtpslam_env.jit`) the whole approximation is one compiled pass,
+    :func:`_lq_terms_loops` (analytic Jacobians of the unary terms where the NumPy path below takes central
+    differences: the same numbers to round-off)."""
     states = np.asarray(states, dtype=float)
     controls = np.asarray(controls, dtype=float)
     m, n_players, k1 = states.shape[:3]
@@ -215,6 +218,20 @@ def lq_approximation_batch(
     speed = np.asarray(speed, dtype=float)
     # per player (N,) / (M, N): broadcast over the steps; (M, N, K): each step's own speed (the speed channel)
     speed = speed[..., None] if 0 < speed.ndim < 3 else speed
+    if _lq_terms_kernel is not None:
+        return _compiled_lq(
+            states,
+            controls,
+            lane_targets,
+            (sigma_lane, sigma_heading, sigma_control),
+            speed,
+            dt,
+            sigma_interaction,
+            road,
+            proximity,
+            frames,
+            control_ref,
+        )
     a, b = dynamics.step_jacobians(states[..., :-1, :], controls, speed, dt)  # (M, N, K, 3, 3), (M, N, K, 3, 1)
     # A, B, Q and q are views of step-major buffers: the Riccati recursion reads one contiguous block per step
     A = np.zeros((k_max, m, n, n)).transpose(1, 0, 2, 3)
@@ -264,23 +281,12 @@ def lq_approximation_batch(
                 )
             )
     blocks = []  # (i, j, ∂r/∂x_i, ∂r/∂x_j, r) of every term and pair; a pair's term is in both players' objectives
-    blocks_by_term = []
     for residual_of, jacobians_of in pair_terms:
-        blocks_by_term.append([])
         for i in range(n_players):
             for j in range(i + 1, n_players):
                 hi, hj = jacobians_of(states[:, i], states[:, j], i, j)
-                blocks_by_term[-1].append((i, j, hi, hj, residual_of(states[:, i], states[:, j], i, j)))
-        blocks.extend(blocks_by_term[-1])
-    if blocks and _pair_terms_kernel is not None:
-        Q = np.zeros((k_max + 1, m, n_players, n, n))  # step-major, as below
-        q = np.zeros((k_max + 1, m, n_players, n))
-        for terms in blocks_by_term:  # one call per kind of term, its pairs stacked
-            pairs = np.array([(i, j) for i, j, _, _, _ in terms], dtype=np.int64)
-            stack = [np.stack([term[c] for term in terms]) for c in (2, 3, 4)]
-            _pair_terms_kernel(pairs, *stack, Q, q)
-        Q, q = Q.transpose(1, 2, 0, 3, 4), q.transpose(1, 2, 0, 3)
-    elif blocks:
+                blocks.append((i, j, hi, hj, residual_of(states[:, i], states[:, j], i, j)))
+    if blocks:
         # every player's pairwise rows stacked (the same count for each), zero-padded to the joint state:
         # Jᵀ (M, N, K+1, n, D), so that the Gauss-Newton Hessians of all players are one matrix product
         rows = sum(hi.shape[-2] for i, j, hi, _, _ in blocks if 0 in (i, j))
@@ -464,47 +470,305 @@ def speed_channel_lq_batch(
     )
 
 
-def _pair_terms_loops(pairs, hi, hj, residual, Q, q):
-    """Add pairwise terms' Gauss-Newton blocks to both players' ``Q`` ``(K+1, M, N, n, n)`` and ``q``
-    ``(K+1, M, N, n)`` (step-major): for each pair ``(i, j)`` of ``pairs`` ``(P, 2)``, ``JᵀJ`` and ``Jᵀr`` of
-    the rows ``J = [∂r/∂x_i  ∂r/∂x_j]`` (``hi``, ``hj`` ``(P, M, K+1, d, 3)``, ``residual`` ``(P, M, K+1, d)``),
-    which touch only the two players' own 3 × 3 blocks. Plain loops that numba compiles
-    (:data:`_pair_terms_kernel`): the zero-padded matrix product of :func:`lq_approximation_batch`'s NumPy
-    path without the zeros (the same sums, in another order)."""
-    n_pairs, m, k1, d = residual.shape
-    # one (step, world) block of Q at a time, every pair into it (a pair-major order would sweep all of Q once
-    # per pair); each entry still sums the pairs in order, so the numbers are the same
-    for k in range(k1):
-        for w in range(m):
-            for p in range(n_pairs):
-                oi, oj = 3 * pairs[p, 0], 3 * pairs[p, 1]
-                for a in range(3):
-                    gi = 0.0
-                    gj = 0.0
-                    for row in range(d):
-                        gi += hi[p, w, k, row, a] * residual[p, w, k, row]
-                        gj += hj[p, w, k, row, a] * residual[p, w, k, row]
-                    for c in range(2):
-                        player = pairs[p, c]
-                        q[k, w, player, oi + a] += gi
-                        q[k, w, player, oj + a] += gj
-                    for b in range(3):
-                        ii = 0.0
-                        ij = 0.0
-                        jj = 0.0
-                        for row in range(d):
-                            ii += hi[p, w, k, row, a] * hi[p, w, k, row, b]
-                            ij += hi[p, w, k, row, a] * hj[p, w, k, row, b]
-                            jj += hj[p, w, k, row, a] * hj[p, w, k, row, b]
-                        for c in range(2):
-                            player = pairs[p, c]
-                            Q[k, w, player, oi + a, oi + b] += ii
-                            Q[k, w, player, oi + a, oj + b] += ij
-                            Q[k, w, player, oj + b, oi + a] += ij
-                            Q[k, w, player, oj + a, oj + b] += jj
+def _kernel_terms(
+    states: np.ndarray,
+    controls: np.ndarray,
+    lane_targets: np.ndarray,
+    sigmas: tuple[np.ndarray, np.ndarray, np.ndarray],
+    speed: np.ndarray,
+    dt: float,
+    sigma_interaction: float | None,
+    road: tuple[np.ndarray, np.ndarray, float] | None,
+    proximity: tuple[float, ...] | None,
+    frames: np.ndarray | None,
+    control_ref: np.ndarray | None,
+) -> tuple:
+    """The arguments of :func:`_lq_stage_loops` up to ``use_ref`` from :func:`lq_approximation_batch`'s (``speed``
+    broadcastable to ``(M, N, K)``): every array contiguous, the terms that are off passed as flags with placeholder
+    arrays (one compiled signature whatever the game)."""
+    m, n_players, k1 = states.shape[:3]
+    k_max = k1 - 1
+
+    def contiguous(a, shape):  # C-contiguous and writable: one compiled signature, however the caller's arrays are
+        return np.require(np.broadcast_to(np.asarray(a, dtype=float), shape), requirements=["C", "W"])
+
+    placeholder = np.zeros((1, 1, 1))
+    use_road = road is not None
+    use_pairs = sigma_interaction is not None
+    close = np.zeros(6)
+    use_hinge = use_contact = False
+    if use_pairs and proximity is not None:
+        close[: len(proximity)] = proximity
+        use_hinge = bool(proximity[0] > 0.0 and proximity[1] > 0.0)
+        use_contact = len(proximity) > 3
+    return (
+        np.require(states, requirements=["C", "W"]),
+        np.require(controls, requirements=["C", "W"]),
+        contiguous(lane_targets, (m, n_players, k1)),
+        *(contiguous(s, (m, n_players)) for s in sigmas),
+        contiguous(speed, (m, n_players, k_max)),
+        float(dt),
+        float(sigma_interaction) if use_pairs else 1.0,
+        use_pairs,
+        contiguous(road[0], (m, n_players, k1)) if use_road else placeholder,
+        contiguous(road[1], (m, n_players, k1)) if use_road else placeholder,
+        float(road[2]) if use_road else 1.0,
+        use_road,
+        close,
+        use_hinge,
+        use_contact,
+        contiguous(frames, (m, n_players, k1, 3)) if frames is not None else np.zeros((1, 1, 1, 3)),
+        frames is not None,
+        contiguous(control_ref, (m, n_players, k_max)) if control_ref is not None else placeholder,
+        control_ref is not None,
+    )
 
 
-_pair_terms_kernel = jit.kernel(_pair_terms_loops)
+def _compiled_lq(states: np.ndarray, controls: np.ndarray, *terms) -> LQGame:
+    """:func:`lq_approximation_batch` by the compiled kernel :func:`_lq_terms_loops` (``terms``: the arguments of
+    :func:`_kernel_terms` after the trajectory), ``A``, ``B``, ``Q``, ``q`` in step-major buffers as the NumPy
+    path's."""
+    m, n_players, k1 = states.shape[:3]
+    k_max = k1 - 1
+    n = 3 * n_players
+    A = np.empty((k_max, m, n, n))
+    B = np.empty((k_max, m, n, n_players))
+    Q = np.empty((k1, m, n_players, n, n))
+    q = np.empty((k1, m, n_players, n))
+    R = np.empty((m, n_players, k_max))
+    r = np.empty((m, n_players, k_max))
+    _lq_terms_kernel(_kernel_terms(states, controls, *terms), A, B, Q, q, R, r)
+    return LQGame(
+        A=A.transpose(1, 0, 2, 3),
+        B=B.transpose(1, 0, 2, 3),
+        Q=Q.transpose(1, 2, 0, 3, 4),
+        R=R,
+        states=states,
+        controls=controls,
+        q=q.transpose(1, 2, 0, 3),
+        r=r,
+    )
+
+
+def _wrap(angle: float) -> float:
+    """:func:`gtpslam_env.angles.wrap_angle` of one angle (the modulo only off ``[0, 2π)``, where it is the
+    identity)."""
+    shifted = angle + np.pi
+    two_pi = 2.0 * np.pi
+    return (shifted if 0.0 <= shifted < two_pi else shifted % two_pi) - np.pi
+
+
+_wrap_kernel = jit.kernel(_wrap, inline=True)
+# what the LQ terms' loops call: compiled when numba is there, else plain Python (as in the tests)
+_wrap_one = _wrap_kernel if _wrap_kernel is not None else _wrap
+
+
+def _lq_stage_loops(terms, w, k, A_k, Bt_k, Q_k, q_k, R_k, r_k, hi, res, jac):
+    """Stage ``k`` of world ``w`` of :func:`lq_approximation_batch` as loops (compiled: :data:`_lq_stage_one`):
+    writes ``A_k`` ``(n, n)``, ``Bt_k`` ``(N, n)`` (row ``i`` is ``B_k^i``), ``R_k``, ``r_k`` ``(N,)`` (when
+    ``k < K``) and ``Q_k`` ``(N, n, n)``, ``q_k`` ``(N, n)``, all overwritten; ``hi`` ``(3, 3)``, ``res`` ``(3,)``,
+    ``jac`` ``(2, 3)`` scratch; ``terms``: :func:`_kernel_terms`'s tuple (see :func:`_lq_terms_loops`). The formulas are
+    :mod:`gtpslam_env.game`'s residuals and :func:`gtpslam_env.dynamics.step_jacobians`, one scalar at a time,
+    with the unary terms' Jacobians analytic (the NumPy path takes them by central differences: they are affine,
+    so the two agree to round-off):
+
+    - lane ``(d − d*)/σ_lane``, ``d`` :func:`~gtpslam_env.game.lateral_offset` (``∂d/∂p = (−sin ψ, cos ψ)`` in a
+      road frame, ``(0, 1)`` on the straight road); heading ``wrap(θ − ψ)/σ_heading``; the road hinge
+      (:func:`~gtpslam_env.game.road_residual_jacobian`); effort ``(u − u_ref)/σ_control``;
+    - each pair ``i < j``: the interaction ``1/(d σ_b)`` (:func:`~gtpslam_env.game.interaction_residual_jacobians`)
+      and, with it, the close-range rows (:func:`~gtpslam_env.game.close_range_residual_jacobians`: the proximity
+      hinge and the contact barrier, the ellipse turned by :func:`~gtpslam_env.game.pair_angle` on a curved road),
+      their ``JᵀJ`` and ``Jᵀr`` blocks added to both players' objectives (the interaction's first, then the
+      close-range rows', then each player's own terms, as the NumPy path sums them)."""
+    (
+        states,
+        controls,
+        lane,
+        sig_lane,
+        sig_heading,
+        sig_control,
+        speed,
+        dt,
+        sigma_interaction,
+        use_pairs,
+        low,
+        high,
+        sigma_road,
+        use_road,
+        close,
+        use_hinge,
+        use_contact,
+        frames,
+        curved,
+        control_ref,
+        use_ref,
+    ) = terms
+    n_players = states.shape[1]
+    k_max = lane.shape[2] - 1
+    n = 3 * n_players
+    for p in range(n_players):
+        for a in range(n):
+            q_k[p, a] = 0.0
+            for b in range(n):
+                Q_k[p, a, b] = 0.0
+    if k < k_max:
+        for a in range(n):
+            for b in range(n):
+                A_k[a, b] = 0.0
+        for p in range(n_players):
+            for a in range(n):
+                Bt_k[p, a] = 0.0
+        for i in range(n_players):
+            o = 3 * i
+            theta = states[w, i, k, 2]
+            v = speed[w, i, k]
+            A_k[o, o] = 1.0
+            A_k[o + 1, o + 1] = 1.0
+            A_k[o + 2, o + 2] = 1.0
+            A_k[o, o + 2] = -v * dt * math.sin(theta)
+            A_k[o + 1, o + 2] = v * dt * math.cos(theta)
+            Bt_k[i, o + 2] = dt
+            jc = 1.0 / sig_control[w, i]
+            u = controls[w, i, k] - control_ref[w, i, k] if use_ref else controls[w, i, k]
+            R_k[i] = jc * jc
+            r_k[i] = jc * (u / sig_control[w, i])
+    if use_pairs:
+        for part in range(2):  # the interaction rows of every pair, then the close-range rows
+            if part == 1 and not (use_hinge or use_contact):
+                break
+            for i in range(n_players):
+                for j in range(i + 1, n_players):
+                    dx = states[w, i, k, 0] - states[w, j, k, 0]
+                    dy = states[w, i, k, 1] - states[w, j, k, 1]
+                    rows = 0
+                    if part == 0:
+                        d = math.hypot(dx, dy)
+                        d3 = d**3 * sigma_interaction
+                        res[0] = 1.0 / (d * sigma_interaction) if d != 0.0 else np.inf
+                        hi[0, 0] = -dx / d3 if d3 != 0.0 else np.nan
+                        hi[0, 1] = -dy / d3 if d3 != 0.0 else np.nan
+                        hi[0, 2] = 0.0
+                        rows = 1
+                    else:
+                        along, across = dx, dy
+                        c = 1.0
+                        s = 0.0
+                        if curved:
+                            a = frames[w, i, k, 2]
+                            angle = a + _wrap_one(frames[w, j, k, 2] - a) / 2.0
+                            c, s = math.cos(angle), math.sin(angle)
+                            along, across = c * dx + s * dy, c * dy - s * dx
+                        for term in range(2):
+                            if (term == 0 and not use_hinge) or (term == 1 and not use_contact):
+                                continue
+                            length, width, sigma = close[3 * term], close[3 * term + 1], close[3 * term + 2]
+                            ex, ey = along / length, across / width
+                            e = math.hypot(ex, ey)
+                            if term == 0:  # the proximity hinge max(0, 1 − e)/σ_p
+                                res[rows] = max(0.0, 1.0 - e) / sigma
+                                scale = -1.0 / (max(e, 1e-9) * sigma) if e < 1.0 else 0.0
+                            else:  # the contact barrier max(0, 1/c − 1)/σ_c, c floored
+                                floored = max(e, CONTACT_FLOOR)
+                                res[rows] = max(0.0, 1.0 / floored - 1.0) / sigma
+                                inside = e < 1.0 and e > CONTACT_FLOOR
+                                scale = -1.0 / (floored**3 * sigma) if inside else 0.0
+                            g_along, g_across = scale * ex / length, scale * ey / width
+                            if curved:
+                                hi[rows, 0] = c * g_along - s * g_across
+                                hi[rows, 1] = s * g_along + c * g_across
+                            else:
+                                hi[rows, 0] = g_along
+                                hi[rows, 1] = g_across
+                            hi[rows, 2] = 0.0
+                            rows += 1
+                    oi, oj = 3 * i, 3 * j  # ∂r/∂x_j = −∂r/∂x_i: the blocks are ±(hiᵀhi), ±hiᵀr
+                    for a in range(3):
+                        gi = 0.0
+                        for row in range(rows):
+                            gi += hi[row, a] * res[row]
+                        for side in range(2):
+                            player = i if side == 0 else j
+                            q_k[player, oi + a] += gi
+                            q_k[player, oj + a] -= gi
+                        for b in range(3):
+                            ii = 0.0
+                            for row in range(rows):
+                                ii += hi[row, a] * hi[row, b]
+                            for side in range(2):
+                                player = i if side == 0 else j
+                                Q_k[player, oi + a, oi + b] += ii
+                                Q_k[player, oi + a, oj + b] -= ii
+                                Q_k[player, oj + b, oi + a] -= ii
+                                Q_k[player, oj + a, oj + b] += ii
+    for i in range(n_players):
+        o = 3 * i
+        x, y, theta = states[w, i, k, 0], states[w, i, k, 1], states[w, i, k, 2]
+        gx, gy = 0.0, 1.0  # ∂d/∂p of the lateral offset d
+        if curved:
+            psi = frames[w, i, k, 2]
+            gx, gy = -math.sin(psi), math.cos(psi)
+            lateral = gy * (y - frames[w, i, k, 1]) + gx * (x - frames[w, i, k, 0])
+            heading = theta - psi
+        else:
+            lateral = y
+            heading = theta
+        jl = 1.0 / sig_lane[w, i]
+        jh = 1.0 / sig_heading[w, i]
+        r_lane = (lateral - lane[w, i, k]) / sig_lane[w, i]
+        r_heading = _wrap_one(heading) / sig_heading[w, i]
+        jac[0, 0], jac[0, 1] = jl * gx, jl * gy
+        r_road = 0.0
+        if use_road:
+            r_road = (max(0.0, low[w, i, k] - lateral) + max(0.0, lateral - high[w, i, k])) / sigma_road
+            side = ((1.0 if lateral > high[w, i, k] else 0.0) - (1.0 if lateral < low[w, i, k] else 0.0)) / sigma_road
+            jac[1, 0], jac[1, 1] = side * gx, side * gy
+        for a in range(3):
+            grad = jac[0, a] * r_lane + (jh * r_heading if a == 2 else 0.0)
+            if use_road:
+                grad += jac[1, a] * r_road
+            q_k[i, o + a] += grad
+            for b in range(3):
+                h = jac[0, a] * jac[0, b] + (jh * jh if a == 2 and b == 2 else 0.0)
+                if use_road:
+                    h += jac[1, a] * jac[1, b]
+                Q_k[i, o + a, o + b] += h
+
+
+_lq_stage_kernel = jit.kernel(_lq_stage_loops, inline=True)
+# what the compiled loops call: compiled when numba is there, else plain Python (as in the tests)
+_lq_stage_one = _lq_stage_kernel if _lq_stage_kernel is not None else _lq_stage_loops
+
+
+def _lq_terms_loops(terms, A, B, Q, q, R, r):
+    """:func:`lq_approximation_batch` as loops (numba compiles it: :data:`_lq_terms_kernel`): each stage of each
+    world by :func:`_lq_stage_loops`, written into step-major ``A`` ``(K, M, n, n)``, ``B`` ``(K, M, n, N)``,
+    ``Q`` ``(K+1, M, N, n, n)``, ``q`` ``(K+1, M, N, n)`` and ``R``, ``r`` ``(M, N, K)``. States ``(M, N, K+1, 3)``,
+    controls, ``speed`` and ``control_ref`` ``(M, N, K)``, lane targets, road ``low``/``high`` ``(M, N, K+1)``,
+    the σ's ``(M, N)``, ``frames`` ``(M, N, K+1, 3)`` (placeholders where their flag is off); ``close``:
+    :func:`~gtpslam_env.game.stage_proximity`'s constants padded to 6, ``use_hinge``/``use_contact`` which of
+    its terms are on (with ``use_pairs``, the interaction's flag, only)."""
+    m, n_players, k1 = terms[2].shape  # the lane targets (M, N, K+1)
+    n = 3 * n_players
+    hi = np.zeros((3, 3))
+    res = np.zeros(3)
+    jac = np.zeros((2, 3))
+    Bt = np.empty((n_players, n))
+    Rk = np.empty(n_players)
+    rk = np.empty(n_players)
+    A_end = np.empty((n, n))
+    for w in range(m):
+        for k in range(k1):
+            A_k = A[k, w] if k < k1 - 1 else A_end
+            _lq_stage_one(terms, w, k, A_k, Bt, Q[k, w], q[k, w], Rk, rk, hi, res, jac)
+            if k < k1 - 1:
+                for i in range(n_players):
+                    R[w, i, k] = Rk[i]
+                    r[w, i, k] = rk[i]
+                    for a in range(n):
+                        B[k, w, a, i] = Bt[i, a]
+
+
+_lq_terms_kernel = jit.kernel(_lq_terms_loops)
 
 
 def feedback_nash_gains(
@@ -854,6 +1118,111 @@ def _regularised_solve(
     raise exc
 
 
+def window_gains_batch(
+    states: np.ndarray,
+    controls: np.ndarray,
+    lane_targets: np.ndarray,
+    sigma_lane: np.ndarray,
+    sigma_heading: np.ndarray,
+    sigma_control: np.ndarray,
+    speed: float | np.ndarray,
+    dt: float,
+    sigma_interaction: float | None,
+    *,
+    terminal: tuple[np.ndarray, np.ndarray],
+    road: tuple[np.ndarray, np.ndarray, float] | None = None,
+    proximity: tuple[float, ...] | None = None,
+    frames: np.ndarray | None = None,
+    control_ref: np.ndarray | None = None,
+    every_stage: bool = True,
+    max_condition: float = MAX_CONDITION,
+) -> FeedbackGains:
+    """One affine iLQGames step of ``M`` games from a terminal value function ``terminal`` ``(Z, ζ)`` ``(M, N, n, n)``,
+    ``(M, N, n)``: ``feedback_nash_gains_batch(lq_approximation_batch(...), affine=True, terminal=terminal,
+    exact_condition=False, every_stage=every_stage)`` (the re-linearised feedback drivers' windows), the other
+    arguments as :func:`lq_approximation_batch`'s.
+
+    With the compiled kernels (:mod:`gtpslam_env.jit`) it is one pass, :func:`_window_gains_loops`: each stage is
+    approximated and taken by the Riccati step at once, so the LQ game (``Q`` alone is ``(M, N, K+1, n, n)``) is never
+    stored; the same numbers as the composition to round-off. A batch with a game that needs the NumPy path (a step
+    to regularise, a singular or non-finite system) runs the composition above, whole: the same numbers,
+    regularisation and errors as without the kernels."""
+    start = time.perf_counter()
+    states = np.asarray(states, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    m, n_players, k1 = states.shape[:3]
+    k_max, n = k1 - 1, 3 * n_players
+    z_end, zeta_end = (np.asarray(t, dtype=float) for t in terminal)
+    if z_end.shape != (m, n_players, n, n) or zeta_end.shape != (m, n_players, n):
+        raise ValueError(
+            f"terminal value function {z_end.shape} / {zeta_end.shape}: expected {(m, n_players, n, n)} / "
+            f"{(m, n_players, n)} for states {states.shape}"
+        )
+    if controls.shape != (m, n_players, k_max):
+        raise ValueError(f"controls {controls.shape}: expected {(m, n_players, k_max)} for states {states.shape}")
+    if _window_gains_kernel is not None:
+        if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
+            raise ValueError("the nominal trajectory has non-finite entries")
+        v = np.asarray(speed, dtype=float)
+        v = v[..., None] if 0 < v.ndim < 3 else v
+        terms = _kernel_terms(
+            states,
+            controls,
+            lane_targets,
+            (sigma_lane, sigma_heading, sigma_control),
+            v,
+            dt,
+            sigma_interaction,
+            road,
+            proximity,
+            frames,
+            control_ref,
+        )
+        stages = k_max if every_stage else 1
+        P = np.empty((m, stages, n_players, n))
+        Z = np.empty((m, n_players, stages + every_stage, n, n))
+        zeta = np.empty((m, n_players, stages + every_stage, n))
+        alpha = np.zeros((m, k_max, n_players))
+        worst = np.zeros(m)
+        z0, zeta0 = (np.require(t, requirements=["C", "W"]) for t in (z_end, zeta_end))
+        if _window_gains_kernel(terms, z0, zeta0, every_stage, max_condition, P, Z, zeta, alpha, worst):
+            empty = tuple(() for _ in range(m))
+            return FeedbackGains(
+                P=P,
+                Z=Z,
+                alpha=alpha,
+                zeta=zeta,
+                regularised=empty,
+                mu=empty,
+                max_condition=worst,
+                wall_time=time.perf_counter() - start,
+            )
+    lq = lq_approximation_batch(
+        states,
+        controls,
+        lane_targets,
+        sigma_lane,
+        sigma_heading,
+        sigma_control,
+        speed,
+        dt,
+        sigma_interaction,
+        road=road,
+        proximity=proximity,
+        frames=frames,
+        control_ref=control_ref,
+    )
+    gains = feedback_nash_gains_batch(
+        lq,
+        affine=True,
+        terminal=(z_end, zeta_end),
+        exact_condition=False,
+        every_stage=every_stage,
+        max_condition=max_condition,
+    )
+    return replace(gains, wall_time=time.perf_counter() - start)
+
+
 def _compiled_gains(
     lq: LQGame,
     affine: bool,
@@ -898,32 +1267,202 @@ def _compiled_gains(
     )
 
 
+def _riccati_step_loops(
+    Ak, Bt, Qk, qk, Rk, rk, Zc, zc, affine, max_condition, Pk, S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count
+):
+    """One step ``k`` of the coupled Riccati recursion of :func:`feedback_nash_gains_batch` (``exact_condition=False``)
+    for one game, as loops (compiled: :data:`_riccati_step_one`): from ``Z_{k+1}``, ``ζ_{k+1}`` in ``Zc``
+    ``(N, n, n)``, ``zc`` ``(N, n)`` (overwritten with ``Z_k``, ``ζ_k``) and the stage's ``A_k`` ``(n, n)``,
+    ``Bt`` ``(N, n)`` (row ``j`` is ``B_k^j``), ``Q_k`` ``(N, n, n)``, ``q_k`` ``(N, n)`` (read if ``affine``),
+    ``R_k``, ``r_k`` ``(N,)``; writes ``Pk`` ``(N, n+1)`` ``[P_k^i | α_k^i]`` and returns the condition bound
+    ``‖S‖_F ‖S⁻¹‖_F`` of the coupled system, or −1 where the NumPy path must take the step (a bound above
+    ``max_condition``, a singular or non-finite system, a non-finite value Hessian). The rest are scratch:
+    ``S`` ``(N, N)``, ``work`` ``(N, 2N)``, ``rhs`` ``(N, n+1)``, ``BZ`` ``(N, n)``, ``F``, ``W``, ``T`` ``(n, n)``,
+    ``beta``, ``zb``, ``znew`` ``(n,)``, ``cols`` ``(n, n)`` and ``count`` ``(n,)`` int.
+
+    ``S⁻¹`` by Gauss-Jordan elimination with partial pivoting. The products skip the exact zeros of ``A_k``,
+    ``B_k`` and ``F_k = A_k − Σ_j B_k^j P_k^j`` (a car's x and y rows of ``F_k`` have two entries each: only its
+    heading row is dense), and ``F_kᵀ Z_{k+1}^i F_k`` is formed on and above the diagonal and mirrored (it is
+    symmetric; the NumPy path symmetrises ``½(T + Tᵀ)``): the same numbers to round-off."""
+    n_players, n = Bt.shape
+    # the nonzero columns of each row of A_k
+    for c in range(n):
+        count[c] = 0
+        for b in range(n):
+            if Ak[c, b] != 0.0:
+                cols[c, count[c]] = b
+                count[c] += 1
+    # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j (+ R_k^i on the diagonal), rhs = [B_k^iᵀ Z_{k+1}^i A_k | B_k^iᵀ ζ + r]
+    for i in range(n_players):
+        for c in range(n):
+            BZ[i, c] = 0.0
+        for a in range(n):
+            ba = Bt[i, a]
+            if ba != 0.0:
+                for c in range(n):
+                    BZ[i, c] += ba * Zc[i, a, c]
+        for j in range(n_players):
+            acc = 0.0
+            for c in range(n):
+                acc += BZ[i, c] * Bt[j, c]
+            S[i, j] = acc
+        S[i, i] += Rk[i]
+        for b in range(n + 1):
+            rhs[i, b] = 0.0
+        for c in range(n):
+            bz = BZ[i, c]
+            for e in range(count[c]):
+                b = cols[c, e]
+                rhs[i, b] += bz * Ak[c, b]
+        if affine:
+            acc = 0.0
+            for a in range(n):
+                acc += Bt[i, a] * zc[i, a]
+            rhs[i, n] = acc + rk[i]
+    # S⁻¹ by Gauss-Jordan elimination with partial pivoting on [S | I]
+    norm_s = 0.0
+    for i in range(n_players):
+        for j in range(n_players):
+            if not np.isfinite(S[i, j]):
+                return -1.0
+            norm_s += S[i, j] * S[i, j]
+            work[i, j] = S[i, j]
+            work[i, n_players + j] = 1.0 if i == j else 0.0
+    for col in range(n_players):
+        pivot = col
+        for i in range(col + 1, n_players):
+            if abs(work[i, col]) > abs(work[pivot, col]):
+                pivot = i
+        if work[pivot, col] == 0.0:
+            return -1.0
+        if pivot != col:
+            for j in range(2 * n_players):
+                tmp = work[col, j]
+                work[col, j] = work[pivot, j]
+                work[pivot, j] = tmp
+        inv_p = 1.0 / work[col, col]
+        for j in range(2 * n_players):
+            work[col, j] *= inv_p
+        for i in range(n_players):
+            if i != col:
+                f = work[i, col]
+                if f != 0.0:
+                    for j in range(2 * n_players):
+                        work[i, j] -= f * work[col, j]
+    norm_inv = 0.0
+    for i in range(n_players):
+        for j in range(n_players):
+            norm_inv += work[i, n_players + j] * work[i, n_players + j]
+    cond = np.sqrt(norm_s * norm_inv)
+    if not cond <= max_condition:
+        return -1.0  # the NumPy path takes the exact condition number and may regularise
+    for i in range(n_players):
+        for b in range(n + 1):
+            Pk[i, b] = 0.0
+        for j in range(n_players):
+            s_inv = work[i, n_players + j]
+            for b in range(n + 1):
+                Pk[i, b] += s_inv * rhs[j, b]
+    # F_k = A_k − Σ_j B_k^j P_k^j, β_k = −Σ_j B_k^j α_k^j, and the nonzero columns of each row of F_k
+    for a in range(n):
+        for b in range(n):
+            F[a, b] = Ak[a, b]
+        beta[a] = 0.0
+    for j in range(n_players):
+        for a in range(n):
+            bj = Bt[j, a]
+            if bj != 0.0:
+                for b in range(n):
+                    F[a, b] -= bj * Pk[j, b]
+                beta[a] -= bj * Pk[j, n]
+    for i in range(n_players):
+        # W = Z_{k+1}^i F_k, zb = Z_{k+1}^i β_k (the n³ products by BLAS: twice the loops' speed at N = 8)
+        np.dot(Zc[i], F, W)
+        np.dot(Zc[i], beta, zb)
+        if affine:
+            # ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i
+            g = Rk[i] * Pk[i, n] - rk[i]
+            for b in range(n):
+                znew[b] = Pk[i, b] * g + qk[i, b]
+            for c in range(n):
+                v = zc[i, c] + zb[c]
+                for b in range(n):
+                    znew[b] += v * F[c, b]
+            for b in range(n):
+                zc[i, b] = znew[b]
+        # Z_k^i = F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i + Q_k^i, symmetrised
+        np.dot(F.T, W, T)
+        rr = Rk[i]
+        for a in range(n):
+            pa = rr * Pk[i, a]
+            for b in range(a, n):
+                v = 0.5 * (T[a, b] + T[b, a]) + pa * Pk[i, b]
+                Zc[i, a, b] = v + Qk[i, a, b]
+                Zc[i, b, a] = v + Qk[i, b, a]
+                if not (np.isfinite(Zc[i, a, b]) and np.isfinite(Zc[i, b, a])):
+                    return -1.0
+    return cond
+
+
+_riccati_step_kernel = jit.kernel(_riccati_step_loops, inline=True)
+_riccati_step_one = _riccati_step_kernel if _riccati_step_kernel is not None else _riccati_step_loops
+
+
+def _riccati_scratch(n_players, n):
+    """The scratch arrays of :func:`_riccati_step_loops` (after ``Pk``) for ``N`` players and ``n`` states."""
+    return (
+        np.empty((n_players, n_players)),
+        np.empty((n_players, 2 * n_players)),
+        np.empty((n_players, n + 1)),
+        np.empty((n_players, n)),
+        np.empty((n, n)),
+        np.empty(n),
+        np.empty((n, n)),
+        np.empty(n),
+        np.empty((n, n)),
+        np.empty(n),
+        np.empty((n, n), dtype=np.int64),
+        np.empty(n, dtype=np.int64),
+    )
+
+
+_riccati_scratch_kernel = jit.kernel(_riccati_scratch)
+_riccati_scratch_one = _riccati_scratch_kernel if _riccati_scratch_kernel is not None else _riccati_scratch
+
+
+def _store_stage(s, w, Pk, Zc, zc, P, Z, zeta, with_gains):
+    """Keep game ``w``'s value Hessians ``Zc`` and affine terms ``zc`` as stage ``s`` of ``Z``, ``zeta`` and
+    (``with_gains``) its gains ``Pk[:, :n]`` as stage ``s`` of ``P``."""
+    n_players, n1 = Pk.shape
+    n = n1 - 1
+    for i in range(n_players):
+        for b in range(n):
+            if with_gains:
+                P[w, s, i, b] = Pk[i, b]
+            zeta[w, i, s, b] = zc[i, b]
+            for a in range(n):
+                Z[w, i, s, a, b] = Zc[i, a, b]
+
+
+_store_stage_kernel = jit.kernel(_store_stage, inline=True)
+_store_stage_one = _store_stage_kernel if _store_stage_kernel is not None else _store_stage
+
+
 def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_condition, P, Z, zeta, alpha, worst):
     """The coupled Riccati recursion of :func:`feedback_nash_gains_batch` (``exact_condition=False``) as
-    plain loops, world by world (numba compiles it: :data:`_riccati_kernel`), on step-major ``A`` ``(K, M, n, n)``,
-    ``B`` ``(K, M, n, N)``, ``Q`` ``(K+1, M, N, n, n)``, ``q`` ``(K+1, M, N, n)`` and ``R``, ``r`` ``(M, N, K)``.
-    Writes ``P`` ``(M, S, N, n)``,
+    plain loops, world by world and step by step (:func:`_riccati_step_loops`; numba compiles it:
+    :data:`_riccati_kernel`), on step-major ``A`` ``(K, M, n, n)``, ``B`` ``(K, M, n, N)``, ``Q`` ``(K+1, M, N, n, n)``,
+    ``q`` ``(K+1, M, N, n)`` and ``R``, ``r`` ``(M, N, K)``. Writes ``P`` ``(M, S, N, n)``,
     ``Z`` ``(M, N, S', n, n)``, ``zeta`` ``(M, N, S', n)``, ``alpha`` ``(M, K, N)`` and ``worst`` ``(M,)``
     (``S`` = ``K`` or 1, ``S'`` = ``S + every_stage``); returns ``False``, leaving the outputs partial, as
-    soon as a game needs the NumPy path (see :func:`_compiled_gains`). Each step's coupled system is
-    inverted by Gauss-Jordan elimination with partial pivoting, its condition bounded by ``‖S‖_F ‖S⁻¹‖_F``;
-    ``F_kᵀ Z_{k+1}^i F_k`` is symmetrised as in the NumPy path.
-    """
+    soon as a game needs the NumPy path (see :func:`_compiled_gains`)."""
     m, n_players, k_max = R.shape
     n = A.shape[-1]
-    S = np.empty((n_players, n_players))
-    work = np.empty((n_players, 2 * n_players))
-    rhs = np.empty((n_players, n + 1))
     Pk = np.empty((n_players, n + 1))
-    BZ = np.empty((n_players, n))
-    Ak = np.empty((n, n))
+    S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count = _riccati_scratch_one(n_players, n)
     Bt = np.empty((n_players, n))  # B_k transposed: row j is B_k^j
-    F = np.empty((n, n))
-    beta = np.empty(n)
-    W = np.empty((n, n))  # Z_{k+1}^i F_k
-    zb = np.empty(n)  # Z_{k+1}^i β_k
-    T = np.empty((n, n))  # F_kᵀ Z_{k+1}^i F_k
-    znew = np.empty(n)
+    Rk = np.empty(n_players)
+    rk = np.zeros(n_players)
     Zc = np.empty((n_players, n, n))  # Z_{k+1}, then Z_k
     zc = np.empty((n_players, n))  # ζ_{k+1}, then ζ_k
     for w in range(m):
@@ -933,140 +1472,28 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
                 for b in range(n):
                     Zc[i, a, b] = Z0[w, i, a, b]
         if every_stage:
-            for i in range(n_players):
-                for a in range(n):
-                    zeta[w, i, k_max, a] = zc[i, a]
-                    for b in range(n):
-                        Z[w, i, k_max, a, b] = Zc[i, a, b]
+            _store_stage_one(k_max, w, Pk, Zc, zc, P, Z, zeta, False)
         cond_max = 0.0
         for k in range(k_max - 1, -1, -1):
             for a in range(n):
-                for b in range(n):
-                    Ak[a, b] = A[k, w, a, b]
                 for j in range(n_players):
                     Bt[j, a] = B[k, w, a, j]
-            # S[i, j] = B_k^iᵀ Z_{k+1}^i B_k^j (+ R_k^i on the diagonal), rhs = [B_k^iᵀ Z_{k+1}^i A_k | B_k^iᵀ ζ + r]
             for i in range(n_players):
-                for c in range(n):
-                    BZ[i, c] = 0.0
-                for a in range(n):
-                    ba = Bt[i, a]
-                    if ba != 0.0:
-                        for c in range(n):
-                            BZ[i, c] += ba * Zc[i, a, c]
-                for j in range(n_players):
-                    acc = 0.0
-                    for c in range(n):
-                        acc += BZ[i, c] * Bt[j, c]
-                    S[i, j] = acc
-                S[i, i] += R[w, i, k]
-                for b in range(n):
-                    rhs[i, b] = 0.0
-                for c in range(n):
-                    bz = BZ[i, c]
-                    for b in range(n):
-                        rhs[i, b] += bz * Ak[c, b]
+                Rk[i] = R[w, i, k]
                 if affine:
-                    acc = 0.0
-                    for a in range(n):
-                        acc += Bt[i, a] * zc[i, a]
-                    rhs[i, n] = acc + r[w, i, k]
-                else:
-                    rhs[i, n] = 0.0
-            # S⁻¹ by Gauss-Jordan elimination with partial pivoting on [S | I]
-            norm_s = 0.0
-            for i in range(n_players):
-                for j in range(n_players):
-                    if not np.isfinite(S[i, j]):
-                        return False
-                    norm_s += S[i, j] * S[i, j]
-                    work[i, j] = S[i, j]
-                    work[i, n_players + j] = 1.0 if i == j else 0.0
-            for col in range(n_players):
-                pivot = col
-                for i in range(col + 1, n_players):
-                    if abs(work[i, col]) > abs(work[pivot, col]):
-                        pivot = i
-                if work[pivot, col] == 0.0:
-                    return False
-                if pivot != col:
-                    for j in range(2 * n_players):
-                        tmp = work[col, j]
-                        work[col, j] = work[pivot, j]
-                        work[pivot, j] = tmp
-                inv_p = 1.0 / work[col, col]
-                for j in range(2 * n_players):
-                    work[col, j] *= inv_p
-                for i in range(n_players):
-                    if i != col:
-                        f = work[i, col]
-                        if f != 0.0:
-                            for j in range(2 * n_players):
-                                work[i, j] -= f * work[col, j]
-            norm_inv = 0.0
-            for i in range(n_players):
-                for j in range(n_players):
-                    norm_inv += work[i, n_players + j] * work[i, n_players + j]
-            cond = np.sqrt(norm_s * norm_inv)
-            if not cond <= max_condition:
-                return False  # the NumPy path takes the exact condition number and may regularise
-            if cond > cond_max:
-                cond_max = cond
-            for i in range(n_players):
-                for b in range(n + 1):
-                    Pk[i, b] = 0.0
-                for j in range(n_players):
-                    s_inv = work[i, n_players + j]
-                    for b in range(n + 1):
-                        Pk[i, b] += s_inv * rhs[j, b]
-            # F_k = A_k − Σ_j B_k^j P_k^j, β_k = −Σ_j B_k^j α_k^j
-            for a in range(n):
-                for b in range(n):
-                    F[a, b] = Ak[a, b]
-                beta[a] = 0.0
-            for j in range(n_players):
-                for a in range(n):
-                    bj = Bt[j, a]
-                    if bj != 0.0:
-                        for b in range(n):
-                            F[a, b] -= bj * Pk[j, b]
-                        beta[a] -= bj * Pk[j, n]
-            for i in range(n_players):
-                # W = Z_{k+1}^i F_k, zb = Z_{k+1}^i β_k (the n³ products by BLAS: twice the loops' speed at N = 8)
-                np.dot(Zc[i], F, W)
-                np.dot(Zc[i], beta, zb)
-                if affine:
-                    # ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i
-                    g = R[w, i, k] * Pk[i, n] - r[w, i, k]
-                    for b in range(n):
-                        znew[b] = Pk[i, b] * g + q[k, w, i, b]
-                    for c in range(n):
-                        v = zc[i, c] + zb[c]
-                        for b in range(n):
-                            znew[b] += v * F[c, b]
-                    for b in range(n):
-                        zc[i, b] = znew[b]
-                # Z_k^i = F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i + Q_k^i, symmetrised
-                np.dot(F.T, W, T)
-                rk = R[w, i, k]
-                for a in range(n):
-                    pa = rk * Pk[i, a]
-                    for b in range(a, n):
-                        v = 0.5 * (T[a, b] + T[b, a]) + pa * Pk[i, b]
-                        Zc[i, a, b] = v + Q[k, w, i, a, b]
-                        Zc[i, b, a] = v + Q[k, w, i, b, a]
-                        if not (np.isfinite(Zc[i, a, b]) and np.isfinite(Zc[i, b, a])):
-                            return False
+                    rk[i] = r[w, i, k]
+            qk = q[k, w] if affine else q[0, 0]
+            cond = _riccati_step_one(
+                A[k, w], Bt, Q[k, w], qk, Rk, rk, Zc, zc, affine, max_condition, Pk,
+                S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count,
+            )  # fmt: skip
+            if cond < 0.0:
+                return False
+            cond_max = max(cond_max, cond)
             for i in range(n_players):
                 alpha[w, k, i] = Pk[i, n]
             if every_stage or k == 0:
-                s = k if every_stage else 0
-                for i in range(n_players):
-                    for b in range(n):
-                        P[w, s, i, b] = Pk[i, b]
-                        zeta[w, i, s, b] = zc[i, b] if affine else 0.0
-                        for a in range(n):
-                            Z[w, i, s, a, b] = Zc[i, a, b]
+                _store_stage_one(k if every_stage else 0, w, Pk, Zc, zc, P, Z, zeta, True)
         worst[w] = cond_max
     return True
 
@@ -1074,12 +1501,63 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
 _riccati_kernel = jit.kernel(_riccati_loops)
 
 
+def _window_gains_loops(terms, Z0, zeta0, every_stage, max_condition, P, Z, zeta, alpha, worst):
+    """:func:`window_gains_batch` as loops (numba compiles it: :data:`_window_gains_kernel`): for each world, the
+    stages from the last to the first, each approximated (:func:`_lq_stage_loops`, its arguments up to
+    ``use_ref``) and at once taken by the affine Riccati step (:func:`_riccati_step_loops`) from the terminal
+    value ``Z0`` ``(M, N, n, n)``, ``zeta0`` ``(M, N, n)``: nothing of the LQ game is kept beyond its stage.
+    Outputs as :func:`_riccati_loops`'s; ``False`` (outputs partial) where a game needs the NumPy path."""
+    m, n_players, k1 = terms[2].shape  # the lane targets (M, N, K+1)
+    k_max = k1 - 1
+    n = 3 * n_players
+    hi = np.zeros((3, 3))
+    res = np.zeros(3)
+    jac = np.zeros((2, 3))
+    Ak = np.empty((n, n))
+    Bt = np.empty((n_players, n))
+    Qk = np.empty((n_players, n, n))
+    qk = np.empty((n_players, n))
+    Rk = np.empty(n_players)
+    rk = np.empty(n_players)
+    Pk = np.empty((n_players, n + 1))
+    S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count = _riccati_scratch_one(n_players, n)
+    Zc = np.empty((n_players, n, n))
+    zc = np.empty((n_players, n))
+    for w in range(m):
+        for i in range(n_players):
+            for a in range(n):
+                zc[i, a] = zeta0[w, i, a]
+                for b in range(n):
+                    Zc[i, a, b] = Z0[w, i, a, b]
+        if every_stage:
+            _store_stage_one(k_max, w, Pk, Zc, zc, P, Z, zeta, False)
+        cond_max = 0.0
+        for k in range(k_max - 1, -1, -1):
+            _lq_stage_one(terms, w, k, Ak, Bt, Qk, qk, Rk, rk, hi, res, jac)
+            cond = _riccati_step_one(
+                Ak, Bt, Qk, qk, Rk, rk, Zc, zc, True, max_condition, Pk,
+                S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count,
+            )  # fmt: skip
+            if cond < 0.0:
+                return False
+            cond_max = max(cond_max, cond)
+            for i in range(n_players):
+                alpha[w, k, i] = Pk[i, n]
+            if every_stage or k == 0:
+                _store_stage_one(k if every_stage else 0, w, Pk, Zc, zc, P, Z, zeta, True)
+        worst[w] = cond_max
+    return True
+
+
+_window_gains_kernel = jit.kernel(_window_gains_loops)
+
+
 def compile_kernels() -> float:
     """Compile (or, with numba's on-disk cache, load) the kernels of this module for the argument types the
     re-linearised feedback drivers pass, on a small synthetic window; returns the seconds it took (0 without
     kernels). Kernels compile at their first call otherwise: call this before timing anything, so that the
     compilation does not land in the figures (``gtpslam speed env`` does)."""
-    if _riccati_kernel is None and _pair_terms_kernel is None:
+    if _riccati_kernel is None and _lq_terms_kernel is None and _window_gains_kernel is None:
         return 0.0
     start = time.perf_counter()
     n_players, k1 = 2, 3
@@ -1101,4 +1579,18 @@ def compile_kernels() -> float:
     )
     terminal = (np.ascontiguousarray(lq.Q[:, :, -1]), np.ascontiguousarray(lq.q[:, :, -1]))
     feedback_nash_gains_batch(lq, affine=True, terminal=terminal, exact_condition=False, every_stage=False)
+    window_gains_batch(
+        x,
+        np.zeros((1, n_players, k1 - 1)),
+        x[..., 1].copy(),
+        np.ones((1, n_players)),
+        np.ones((1, n_players)),
+        np.ones((1, n_players)),
+        np.full(n_players, 25.0),
+        0.2,
+        1.0,
+        proximity=(5.0, 2.0, 1.0),
+        terminal=terminal,
+        every_stage=False,
+    )
     return time.perf_counter() - start

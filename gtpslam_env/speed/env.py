@@ -215,24 +215,34 @@ def vector_env_speed(
 def kernel_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0) -> dict[str, list[float]]:
     """What each compiled kernel buys the batched env (default ``feedback`` opponents): ``rounds`` interleaved
     rounds of :func:`vector_env_speed` in this process with the kernels of :mod:`gtpslam_env.solver.lq` switched
-    off (the NumPy path, as ``GTPSLAM_JIT=0``), the Riccati kernel alone, and both; each variant's env-steps per
-    CPU-second, round by round (the opponents' strategies re-solved for each, so no window is cached)."""
+    off (the NumPy path, as ``GTPSLAM_JIT=0``), the Riccati kernel alone, the Riccati and the LQ approximation's
+    kernels, and all three (the windows' approximation and Riccati step fused, :func:`~gtpslam_env.solver.lq.
+    window_gains_batch`); each variant's env-steps per CPU-second, round by round (the opponents' strategies
+    re-solved for each, so no window is cached)."""
     import agents.feedback as feedback
     from gtpslam_env.solver import lq
 
-    riccati, pairs = lq._riccati_kernel, lq._pair_terms_kernel
-    if riccati is None:
+    names = ("_riccati_kernel", "_lq_terms_kernel", "_window_gains_kernel")
+    kernels = tuple(getattr(lq, name) for name in names)
+    if kernels[0] is None:
         raise RuntimeError("no compiled kernels to compare: numba is not installed or GTPSLAM_JIT=0")
-    variants = {"NumPy path": (None, None), "Riccati kernel": (riccati, None), "both kernels": (riccati, pairs)}
+    variants = {
+        "NumPy path": (None, None, None),
+        "Riccati kernel": (kernels[0], None, None),
+        "Riccati and LQ kernels": (kernels[0], kernels[1], None),
+        "fused windows": kernels,
+    }
     results: dict[str, list[float]] = {name: [] for name in variants}
     try:
         for _ in range(rounds):
-            for name, (a, b) in variants.items():
-                lq._riccati_kernel, lq._pair_terms_kernel = a, b
+            for name, chosen in variants.items():
+                for attribute, kernel in zip(names, chosen, strict=True):
+                    setattr(lq, attribute, kernel)
                 feedback.clear_cache()
                 results[name].append(vector_env_speed(num_envs, steps, seed)["env_steps_per_cpu_s"])
     finally:
-        lq._riccati_kernel, lq._pair_terms_kernel = riccati, pairs
+        for attribute, kernel in zip(names, kernels, strict=True):
+            setattr(lq, attribute, kernel)
         feedback.clear_cache()
     return results
 

@@ -267,14 +267,14 @@ def test_compiled_kernels_leave_the_transitions_unchanged(monkeypatch, config):
     if lq_module._riccati_kernel is None:
         pytest.skip("numba not installed or GTPSLAM_JIT=0")
     calls = []
-    riccati = lq_module._riccati_kernel
-    monkeypatch.setattr(lq_module, "_riccati_kernel", lambda *args: calls.append(1) or riccati(*args))
+    fused = lq_module._window_gains_kernel
+    monkeypatch.setattr(lq_module, "_window_gains_kernel", lambda *args: calls.append(1) or fused(*args))
     feedback.clear_cache()  # no strategies (and nominal windows) from another test or path
     steps = 170
     compiled = run_batched(6, steps, config)
     assert len(calls) > 10  # the windows went through the kernel
-    monkeypatch.setattr(lq_module, "_riccati_kernel", None)
-    monkeypatch.setattr(lq_module, "_pair_terms_kernel", None)
+    for name in ("_riccati_kernel", "_lq_terms_kernel", "_window_gains_kernel"):
+        monkeypatch.setattr(lq_module, name, None)
     feedback.clear_cache()
     reference = run_batched(6, steps, config)
     feedback.clear_cache()

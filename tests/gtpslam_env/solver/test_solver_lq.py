@@ -280,6 +280,7 @@ def test_riccati_loops_are_the_numpy_recursion(monkeypatch):
     random game equals the NumPy path to 1e-12."""
     games = stacked(*(random_lq_game(n_players=2, n=3, k_max=4, seed=s) for s in range(2)))
     monkeypatch.setattr(lq_module, "_riccati_kernel", lq_module._riccati_loops)
+    plain_helpers(monkeypatch)
     plain = lq_module.feedback_nash_gains_batch(games, affine=True, exact_condition=False)
     assert_same_gains(plain, numpy_gains(monkeypatch, games, affine=True, exact_condition=False))
 
@@ -313,38 +314,171 @@ def test_compiled_recursion_leaves_ill_conditioned_and_singular_steps_to_numpy(m
     assert caught.value.world == 1
 
 
-def lq_terms(monkeypatch, game, states, controls, kernel):
-    """:func:`lq_approximation` of ``game`` with the pairwise-terms kernel ``kernel`` (``None``: NumPy path)."""
+def plain_helpers(patch) -> None:
+    """The compiled kernels' helpers as plain Python (what numba compiles; also where numba is missing)."""
+    for name, plain in (
+        ("_lq_stage_one", lq_module._lq_stage_loops),
+        ("_riccati_step_one", lq_module._riccati_step_loops),
+        ("_store_stage_one", lq_module._store_stage),
+        ("_riccati_scratch_one", lq_module._riccati_scratch),
+        ("_wrap_one", lq_module._wrap),
+    ):
+        patch.setattr(lq_module, name, plain)
+
+
+def all_kernels_off(patch) -> None:
+    for name in ("_riccati_kernel", "_lq_terms_kernel", "_window_gains_kernel"):
+        patch.setattr(lq_module, name, None)
+
+
+def lq_terms(monkeypatch, game, states, controls, kernel, plain=False):
+    """:func:`lq_approximation` of ``game`` with the LQ terms' kernel ``kernel`` (``None``: the NumPy path)."""
     with monkeypatch.context() as patch:
-        patch.setattr(lq_module, "_pair_terms_kernel", kernel)
+        patch.setattr(lq_module, "_lq_terms_kernel", kernel)
+        if plain:
+            plain_helpers(patch)
         return lq_approximation(game, states, controls)
 
 
-@pytest.mark.parametrize("which", ["default", "curved"])
-def test_compiled_pair_terms_are_the_numpy_pair_terms(monkeypatch, scenario, ibr_solution, which):
-    """The pairwise terms' Gauss-Newton blocks by the kernel (and by its source as plain Python) equal the
-    zero-padded matrix product of the NumPy path to 1e-12 of the largest entry (measured 2e-16): the default
-    game off its equilibrium, and a curved road's game with the proximity hinge and the road term on."""
+def traffic_game(which: str):
+    """A game with every term of ``which`` on, and a trajectory off its plan where they all act: the default
+    game off its equilibrium; a curved road's with the proximity hinge and the road term; the same with the
+    contact barrier too, its cars close enough that it is active."""
+    from dataclasses import replace
+
+    from gtpslam_env.config import validate_config
+    from gtpslam_env.scenario import make_scenario
+    from gtpslam_env.solver import solve_ibr
     from tests.helpers import curved_game
 
     rng = np.random.default_rng(3)
     if which == "default":
-        game, states, controls = scenario.true_game, ibr_solution.states.copy(), ibr_solution.controls
+        game = make_scenario(validate_config(), seed=0).true_game
+        solution = solve_ibr(game)
+        states, controls = solution.states.copy(), solution.controls
         states[..., :2] += rng.normal(0.0, 2.0, states[..., :2].shape)  # closer than planned, in places
-    else:
-        game = curved_game(seed=1)
-        states = game.road_frames + rng.normal(0.0, 0.3, game.road_frames.shape)
-        controls = rng.normal(0.0, 0.1, game.control_ref.shape)
+        return game, states, controls
+    game = curved_game(seed=1)
+    if which == "contact":
+        game = replace(game, contact_length=9.0, contact_width=4.0, sigma_contact=0.3)
+    states = game.road_frames + rng.normal(0.0, 0.3, game.road_frames.shape)
+    if which == "contact":  # the second car within the first's contact ellipse at every step
+        states[1, :, :2] = states[0, :, :2] + rng.normal(0.0, 1.5, states[0, :, :2].shape)
+    controls = rng.normal(0.0, 0.1, game.control_ref.shape)
+    return game, states, controls
+
+
+@pytest.mark.parametrize("which", ["default", "curved", "contact"])
+def test_compiled_lq_terms_are_the_numpy_lq_terms(monkeypatch, which):
+    """The compiled LQ approximation (its loops compiled, and as plain Python) equals the NumPy path built from
+    :mod:`gtpslam_env.game`'s residuals and Jacobians to 1e-12 of each array's largest entry (measured 4e-13; the
+    NumPy path's central differences of the affine terms account for it): the dynamics Jacobians, the lane,
+    heading, effort and road terms, the interaction, the proximity hinge and the contact barrier, on the
+    straight road and in curved road frames."""
+    game, states, controls = traffic_game(which)
     reference = lq_terms(monkeypatch, game, states, controls, None)
-    kernels = [lq_module._pair_terms_loops]
-    if lq_module._pair_terms_kernel is not None:
-        kernels.append(lq_module._pair_terms_kernel)
-    for kernel in kernels:
-        got = lq_terms(monkeypatch, game, states, controls, kernel)
+    if which == "contact":  # every close-range term acts somewhere
+        angle = game_terms.pair_angle(game.road_frames[0], game.road_frames[1])
+        close = game_terms.close_range_residual(states[0], states[1], game_terms.stage_proximity(game), angle)
+        assert close.shape[-1] == 2 and (close[:, 0] > 0).any() and (close[:, 1] > 0).any()
+    if which != "default":
+        low = game_terms.lateral_offset(states, game.road_frames) < game.road_low
+        assert low.any()  # the road hinge acts
+    variants = [(lq_module._lq_terms_loops, True)]
+    if lq_module._lq_terms_kernel is not None:
+        variants.append((lq_module._lq_terms_kernel, False))
+    for kernel, plain in variants:
+        got = lq_terms(monkeypatch, game, states, controls, kernel, plain)
         for field in ("A", "B", "Q", "R", "q", "r"):
             want = getattr(reference, field)
+            assert getattr(got, field).shape == want.shape
             np.testing.assert_allclose(getattr(got, field), want, rtol=0, atol=1e-12 * np.abs(want).max())
     assert np.abs(reference.Q[0, :, :3, 3:]).max() > 0  # the pairwise terms couple the players
+
+
+def window_arguments(game, states, controls):
+    """:func:`lq_module.window_gains_batch`'s arguments for two windows of ``game`` (the trajectory and a
+    perturbed copy) and a terminal value function."""
+    x = np.stack([states, states + 0.1])
+    u = np.stack([controls, controls * 0.5])
+    m = x.shape[0]
+
+    def rep(a):
+        return None if a is None else np.broadcast_to(np.asarray(a, dtype=float), (m, *np.shape(a)))
+
+    args = (
+        x,
+        u,
+        rep(game.lane_targets),
+        rep(game.sigma_lane),
+        rep(game.sigma_heading),
+        rep(game.sigma_control),
+        game.speed,
+        game.dt,
+        game.sigma_interaction if game.interactions else None,
+    )
+    options = {
+        "road": (rep(game.road_low), rep(game.road_high), game.sigma_road) if game.road else None,
+        "proximity": game_terms.stage_proximity(game),
+        "frames": rep(game.road_frames),
+        "control_ref": rep(game.control_ref),
+    }
+    lq = lq_module.lq_approximation_batch(*args, **options)
+    terminal = (lq.Q[:, :, -1] * 1.5, lq.q[:, :, -1])
+    return args, options, terminal
+
+
+@pytest.mark.parametrize("which", ["default", "contact"])
+def test_fused_window_is_the_lq_approximation_and_its_riccati_step(monkeypatch, which):
+    """:func:`window_gains_batch` (the windows' approximation and affine Riccati step in one compiled pass, and
+    as plain Python) gives the gains, affine terms, value Hessians and condition bounds of the composition on
+    the NumPy path to 1e-12 of each array's scale (measured 1e-12 on the env's windows), whole and first stage
+    only."""
+    game, states, controls = traffic_game(which)
+    args, options, terminal = window_arguments(game, states, controls)
+    for every_stage in (True, False):
+        with monkeypatch.context() as patch:
+            all_kernels_off(patch)
+            lq = lq_module.lq_approximation_batch(*args, **options)
+            want = lq_module.feedback_nash_gains_batch(
+                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=every_stage
+            )
+            reference = lq_module.window_gains_batch(*args, terminal=terminal, every_stage=every_stage, **options)
+        assert_same_gains(reference, want, rtol=0.0)  # without kernels: the composition itself
+        variants = [(lq_module._window_gains_loops, True)]
+        if lq_module._window_gains_kernel is not None:
+            variants.append((lq_module._window_gains_kernel, False))
+        for kernel, plain in variants:
+            with monkeypatch.context() as patch:
+                patch.setattr(lq_module, "_window_gains_kernel", kernel)
+                if plain:
+                    plain_helpers(patch)
+                got = lq_module.window_gains_batch(*args, terminal=terminal, every_stage=every_stage, **options)
+            assert_same_gains(got, want)
+            assert np.abs(got.alpha).max() > 0.0
+
+
+def test_fused_window_leaves_steps_to_regularise_to_numpy(monkeypatch):
+    """A window whose coupled system needs the exact condition number (``max_condition`` just below the worst
+    step's) runs the composition, whole: the same numbers, regularised steps and μ's as without the fused kernel."""
+    game, states, controls = traffic_game("default")
+    args, options, terminal = window_arguments(game, states, controls)
+    lq = lq_module.lq_approximation_batch(*args, **options)
+    exact = lq_module.feedback_nash_gains_batch(lq, affine=True, terminal=terminal).max_condition
+    limit = float(exact.max()) * (1.0 - 1e-10)
+    got = lq_module.window_gains_batch(*args, terminal=terminal, max_condition=limit, **options)
+    with monkeypatch.context() as patch:
+        patch.setattr(lq_module, "_window_gains_kernel", None)  # the composition (the LQ kernel still on)
+        want = lq_module.window_gains_batch(*args, terminal=terminal, max_condition=limit, **options)
+    assert any(got.regularised) and got.regularised == want.regularised
+    assert_same_gains(got, want, rtol=0.0)
+
+
+def test_fused_window_rejects_a_terminal_of_another_shape():
+    game, states, controls = traffic_game("curved")
+    args, options, (z, zeta) = window_arguments(game, states, controls)
+    with pytest.raises(ValueError, match=r"terminal value function \(2, 3, 8, 8\).*expected \(2, 3, 9, 9\)"):
+        lq_module.window_gains_batch(*args, terminal=(z[..., 1:, 1:], zeta), **options)
 
 
 @needs_kernel
@@ -352,8 +486,9 @@ def test_compile_kernels_warms_the_drivers_signatures():
     """``compile_kernels`` compiles (or loads) each kernel for the one argument signature the re-linearised
     drivers use, so that their first window does not pay it."""
     lq_module.compile_kernels()
-    for kernel in (lq_module._riccati_kernel, lq_module._pair_terms_kernel):
+    kernels = (lq_module._riccati_kernel, lq_module._lq_terms_kernel, lq_module._window_gains_kernel)
+    for kernel in kernels:
         assert kernel.signatures
-    before = [len(k.signatures) for k in (lq_module._riccati_kernel, lq_module._pair_terms_kernel)]
+    before = [len(k.signatures) for k in kernels]
     assert lq_module.compile_kernels() < 1.0  # compiled already: a quick call
-    assert [len(k.signatures) for k in (lq_module._riccati_kernel, lq_module._pair_terms_kernel)] == before
+    assert [len(k.signatures) for k in kernels] == before

@@ -66,7 +66,8 @@ def test_vector_env_speed_warms_the_kernels_up_before_timing():
     assert row["jit"] is jit.enabled()
     assert row["jit_warmup_s"] >= 0.0 and (row["jit_warmup_s"] == 0.0) is (lq._riccati_kernel is None)
     if lq._riccati_kernel is not None:
-        assert lq._riccati_kernel.signatures and lq._pair_terms_kernel.signatures  # compiled (or loaded) already
+        for kernel in (lq._riccati_kernel, lq._lq_terms_kernel, lq._window_gains_kernel):
+            assert kernel.signatures  # compiled (or loaded) already
     assert row["env_steps_per_s"] > 0 and row["env_steps_per_cpu_s"] > 0 and row["steps"] == 3
     assert row["env_steps_per_cpu_s_per_process"] == [pytest.approx(row["env_steps_per_cpu_s"], rel=0.01)]
     if jit.enabled():  # the batched env's own compiled loops ran at its reset, before the timing
@@ -98,11 +99,11 @@ def test_kernel_comparison_times_each_variant_and_restores_the_kernels():
 
     if lq._riccati_kernel is None:
         pytest.skip("numba not installed or GTPSLAM_JIT=0")
-    kernels = (lq._riccati_kernel, lq._pair_terms_kernel)
+    kernels = (lq._riccati_kernel, lq._lq_terms_kernel, lq._window_gains_kernel)
     result = kernel_comparison(2, 3, rounds=2)
-    assert list(result) == ["NumPy path", "Riccati kernel", "both kernels"]
+    assert list(result) == ["NumPy path", "Riccati kernel", "Riccati and LQ kernels", "fused windows"]
     assert all(len(v) == 2 and min(v) > 0 for v in result.values())
-    assert (lq._riccati_kernel, lq._pair_terms_kernel) == kernels
+    assert (lq._riccati_kernel, lq._lq_terms_kernel, lq._window_gains_kernel) == kernels
 
 
 @pytest.mark.slow
