@@ -12,7 +12,13 @@ Around a nominal trajectory ``(x̄_k, ū_k)`` (typically the open-loop equilibri
   ``Q_k^i`` is positive semi-definite by construction. The Jacobians of the lane, heading
   and effort residuals are taken from :mod:`gtpslam_env.game`'s residual functions by a
   central difference (exact to round-off: they are affine); the interaction's from
-  :func:`gtpslam_env.game.interaction_residual_jacobians`.
+  :func:`gtpslam_env.game.interaction_residual_jacobians`. With the compiled kernels
+  (:mod:`gtpslam_env.jit`) the same terms are one compiled pass with the unary Jacobians analytic
+  (:func:`_lq_stage_loops`; the tests hold it to the NumPy path to 1e-12).
+
+:func:`window_gains_batch` is the re-linearised feedback drivers' window: the LQ approximation and
+one affine Riccati step from a terminal value function, fused into one compiled pass when the
+kernels are on (each stage approximated and taken at once, nothing of the LQ game stored).
 
 :func:`feedback_nash_gains` runs the coupled Riccati recursion of N-player LQ games
 (Başar & Olsder ch. 6; iLQGames, Fridovich-Keil et al., ICRA 2020), homogeneous part only,
@@ -1268,7 +1274,7 @@ def _compiled_gains(
 
 
 def _riccati_step_loops(
-    Ak, Bt, Qk, qk, Rk, rk, Zc, zc, affine, max_condition, Pk, S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count
+    Ak, Bt, Qk, qk, Rk, rk, Zc, zc, affine, max_condition, Pk, S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count, H
 ):
     """One step ``k`` of the coupled Riccati recursion of :func:`feedback_nash_gains_batch` (``exact_condition=False``)
     for one game, as loops (compiled: :data:`_riccati_step_one`): from ``Z_{k+1}``, ``ζ_{k+1}`` in ``Zc``
@@ -1276,14 +1282,13 @@ def _riccati_step_loops(
     ``Bt`` ``(N, n)`` (row ``j`` is ``B_k^j``), ``Q_k`` ``(N, n, n)``, ``q_k`` ``(N, n)`` (read if ``affine``),
     ``R_k``, ``r_k`` ``(N,)``; writes ``Pk`` ``(N, n+1)`` ``[P_k^i | α_k^i]`` and returns the condition bound
     ``‖S‖_F ‖S⁻¹‖_F`` of the coupled system, or −1 where the NumPy path must take the step (a bound above
-    ``max_condition``, a singular or non-finite system, a non-finite value Hessian). The rest are scratch:
-    ``S`` ``(N, N)``, ``work`` ``(N, 2N)``, ``rhs`` ``(N, n+1)``, ``BZ`` ``(N, n)``, ``F``, ``W``, ``T`` ``(n, n)``,
-    ``beta``, ``zb``, ``znew`` ``(n,)``, ``cols`` ``(n, n)`` and ``count`` ``(n,)`` int.
+    ``max_condition``, a singular or non-finite system, a non-finite value Hessian). The rest are scratch
+    (:func:`_riccati_scratch`); ``Zc`` must be C-contiguous (its players are stacked into one product).
 
-    ``S⁻¹`` by Gauss-Jordan elimination with partial pivoting. The products skip the exact zeros of ``A_k``,
-    ``B_k`` and ``F_k = A_k − Σ_j B_k^j P_k^j`` (a car's x and y rows of ``F_k`` have two entries each: only its
-    heading row is dense), and ``F_kᵀ Z_{k+1}^i F_k`` is formed on and above the diagonal and mirrored (it is
-    symmetric; the NumPy path symmetrises ``½(T + Tᵀ)``): the same numbers to round-off."""
+    ``S⁻¹`` by Gauss-Jordan elimination with partial pivoting; the products with ``B_k`` and ``A_k`` skip their
+    exact zeros (``B_k`` has a column per player, ``A_k`` is block diagonal). ``F_kᵀ Z_{k+1}^i F_k`` of every player
+    takes two BLAS products a step (``Z_{k+1}^i F_k`` stacked, then ``F_kᵀ`` times them side by side: the same
+    sums as one product per player), symmetrised as in the NumPy path: the same numbers to round-off."""
     n_players, n = Bt.shape
     # the nonzero columns of each row of A_k
     for c in range(n):
@@ -1375,32 +1380,41 @@ def _riccati_step_loops(
                 for b in range(n):
                     F[a, b] -= bj * Pk[j, b]
                 beta[a] -= bj * Pk[j, n]
+    # every player's W_i = Z_{k+1}^i F_k and Z_{k+1}^i β_k in one product each (Zc stacked (N·n, n)), then
+    # F_kᵀ [W_1 … W_N] in one: four small BLAS calls a step instead of 3N (their overhead is most of their cost)
+    stacked = Zc.reshape((n_players * n, n))
+    np.dot(stacked, F, W)
+    np.dot(stacked, beta, zb)
     for i in range(n_players):
-        # W = Z_{k+1}^i F_k, zb = Z_{k+1}^i β_k (the n³ products by BLAS: twice the loops' speed at N = 8)
-        np.dot(Zc[i], F, W)
-        np.dot(Zc[i], beta, zb)
-        if affine:
-            # ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i
+        for a in range(n):
+            for b in range(n):
+                H[a, i * n + b] = W[i * n + a, b]
+    np.dot(F.T, H, T)
+    if affine:
+        # ζ_k^i = F_kᵀ (ζ_{k+1}^i + Z_{k+1}^i β_k) + P_k^iᵀ (R_k^i α_k^i − r_k^i) + q_k^i, every player's F_kᵀ v_i
+        # in one product (the rows v_i in BZ, free by now)
+        for i in range(n_players):
+            for c in range(n):
+                BZ[i, c] = zc[i, c] + zb[i * n + c]
+        np.dot(BZ, F, znew)
+        for i in range(n_players):
             g = Rk[i] * Pk[i, n] - rk[i]
             for b in range(n):
-                znew[b] = Pk[i, b] * g + qk[i, b]
-            for c in range(n):
-                v = zc[i, c] + zb[c]
-                for b in range(n):
-                    znew[b] += v * F[c, b]
-            for b in range(n):
-                zc[i, b] = znew[b]
+                zc[i, b] = znew[i, b] + (Pk[i, b] * g + qk[i, b])
+    for i in range(n_players):
+        o = i * n
         # Z_k^i = F_kᵀ Z_{k+1}^i F_k + P_k^iᵀ R_k^i P_k^i + Q_k^i, symmetrised
-        np.dot(F.T, W, T)
         rr = Rk[i]
+        total = 0.0  # finite iff every new entry is (a sum that overflows only sends the step to the NumPy path)
         for a in range(n):
             pa = rr * Pk[i, a]
             for b in range(a, n):
-                v = 0.5 * (T[a, b] + T[b, a]) + pa * Pk[i, b]
+                v = 0.5 * (T[a, o + b] + T[b, o + a]) + pa * Pk[i, b]
                 Zc[i, a, b] = v + Qk[i, a, b]
                 Zc[i, b, a] = v + Qk[i, b, a]
-                if not (np.isfinite(Zc[i, a, b]) and np.isfinite(Zc[i, b, a])):
-                    return -1.0
+                total += Zc[i, a, b] + Zc[i, b, a]
+        if not np.isfinite(total):
+            return -1.0
     return cond
 
 
@@ -1409,7 +1423,10 @@ _riccati_step_one = _riccati_step_kernel if _riccati_step_kernel is not None els
 
 
 def _riccati_scratch(n_players, n):
-    """The scratch arrays of :func:`_riccati_step_loops` (after ``Pk``) for ``N`` players and ``n`` states."""
+    """The scratch arrays of :func:`_riccati_step_loops` (after ``Pk``) for ``N`` players and ``n`` states: ``S``
+    ``(N, N)``, ``work`` ``(N, 2N)``, ``rhs`` ``(N, n+1)``, ``BZ`` ``(N, n)``, ``F`` ``(n, n)``, ``beta`` ``(n,)``,
+    ``W`` ``(N·n, n)``, ``zb`` ``(N·n,)``, ``T`` ``(n, N·n)``, ``znew`` ``(N, n)``, ``cols`` ``(n, n)`` and ``count``
+    ``(n,)`` int, ``H`` ``(n, N·n)``."""
     return (
         np.empty((n_players, n_players)),
         np.empty((n_players, 2 * n_players)),
@@ -1417,12 +1434,13 @@ def _riccati_scratch(n_players, n):
         np.empty((n_players, n)),
         np.empty((n, n)),
         np.empty(n),
-        np.empty((n, n)),
-        np.empty(n),
-        np.empty((n, n)),
-        np.empty(n),
+        np.empty((n_players * n, n)),
+        np.empty(n_players * n),
+        np.empty((n, n_players * n)),
+        np.empty((n_players, n)),
         np.empty((n, n), dtype=np.int64),
         np.empty(n, dtype=np.int64),
+        np.empty((n, n_players * n)),
     )
 
 
@@ -1459,7 +1477,7 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
     m, n_players, k_max = R.shape
     n = A.shape[-1]
     Pk = np.empty((n_players, n + 1))
-    S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count = _riccati_scratch_one(n_players, n)
+    S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count, H = _riccati_scratch_one(n_players, n)
     Bt = np.empty((n_players, n))  # B_k transposed: row j is B_k^j
     Rk = np.empty(n_players)
     rk = np.zeros(n_players)
@@ -1485,7 +1503,7 @@ def _riccati_loops(A, B, Q, R, q, r, Z0, zeta0, affine, every_stage, max_conditi
             qk = q[k, w] if affine else q[0, 0]
             cond = _riccati_step_one(
                 A[k, w], Bt, Q[k, w], qk, Rk, rk, Zc, zc, affine, max_condition, Pk,
-                S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count,
+                S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count, H,
             )  # fmt: skip
             if cond < 0.0:
                 return False
@@ -1520,7 +1538,7 @@ def _window_gains_loops(terms, Z0, zeta0, every_stage, max_condition, P, Z, zeta
     Rk = np.empty(n_players)
     rk = np.empty(n_players)
     Pk = np.empty((n_players, n + 1))
-    S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count = _riccati_scratch_one(n_players, n)
+    S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count, H = _riccati_scratch_one(n_players, n)
     Zc = np.empty((n_players, n, n))
     zc = np.empty((n_players, n))
     for w in range(m):
@@ -1536,7 +1554,7 @@ def _window_gains_loops(terms, Z0, zeta0, every_stage, max_condition, P, Z, zeta
             _lq_stage_one(terms, w, k, Ak, Bt, Qk, qk, Rk, rk, hi, res, jac)
             cond = _riccati_step_one(
                 Ak, Bt, Qk, qk, Rk, rk, Zc, zc, True, max_condition, Pk,
-                S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count,
+                S, work, rhs, BZ, F, beta, W, zb, T, znew, cols, count, H,
             )  # fmt: skip
             if cond < 0.0:
                 return False
