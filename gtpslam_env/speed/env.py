@@ -750,7 +750,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=0,
         metavar="ROUNDS",
         help="interleaved rounds of the batched env (largest --vector-sizes, feedback opponents) without the "
-        "compiled kernels, with the Riccati kernel, and with both (default 0: skip)",
+        "compiled LQ kernels, with the Riccati kernel, with it and the LQ approximation's, and with the fused "
+        "windows (all three; default 0: skip)",
     )
     parser.add_argument(
         "--vector-batch-ablation",
