@@ -35,9 +35,11 @@ def kernel(fn: Callable[..., Any], *, inline: bool = False) -> Callable[..., Any
 
     Compilation is lazy (at the first call), so importing a module that defines kernels costs
     nothing. ``fn`` itself stays callable as plain Python, which is what the tests compare against.
-    ``inline``: a helper that other kernels call in their inner loops is inlined into them (numba's
-    ``inline="always"``): a call between compiled functions passes each array with its reference
-    count, which costs about as much as a small stage's arithmetic.
+    ``inline``: for a helper that other kernels call in their inner loops, inlined into them (numba's
+    ``inline="always"``, at the cost of a longer compilation): no per-call overhead of passing its
+    arrays (about 5 % of the re-linearised windows' fused pass, :mod:`gtpslam_env.solver.lq`). Such a
+    helper takes at most about 30 arguments: a longer call is compiled as ``f(*args)``, which numba
+    does not inline.
     """
     if not enabled():
         return None

@@ -1,5 +1,7 @@
 """The optional compiled-kernel switch (gtpslam_env.jit)."""
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -33,3 +35,21 @@ def test_without_numba_there_is_no_kernel(monkeypatch):
     monkeypatch.setattr(jit, "numba", None)
     assert not jit.enabled()
     assert jit.kernel(_sum_of_squares) is None
+
+
+_helper = None  # set by the test below: the inlined helper a kernel calls
+
+
+def _twice_the_helper(a):
+    return _helper(a) + _helper(a)
+
+
+def test_an_inlined_helper_gives_the_same_numbers_in_a_kernel_and_alone(monkeypatch):
+    pytest.importorskip("numba")
+    monkeypatch.delenv(jit.ENV_VAR, raising=False)
+    helper = jit.kernel(_sum_of_squares, inline=True)
+    monkeypatch.setattr(sys.modules[__name__], "_helper", helper)  # numba reads it at compilation
+    caller = jit.kernel(_twice_the_helper)
+    a = np.linspace(-2.0, 3.0, 17)
+    assert caller(a) == 2.0 * _sum_of_squares(a)
+    assert helper(a) == pytest.approx(_sum_of_squares(a), rel=1e-15)  # still callable from Python
