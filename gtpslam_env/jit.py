@@ -30,12 +30,17 @@ def enabled() -> bool:
     return numba is not None and os.environ.get(ENV_VAR, "1") != "0"
 
 
-def kernel(fn: Callable[..., Any]) -> Callable[..., Any] | None:
+def kernel(fn: Callable[..., Any], *, inline: bool = False) -> Callable[..., Any] | None:
     """``fn`` compiled by numba (nopython mode, cached on disk), or ``None`` if not :func:`enabled`.
 
     Compilation is lazy (at the first call), so importing a module that defines kernels costs
     nothing. ``fn`` itself stays callable as plain Python, which is what the tests compare against.
+    ``inline``: for a helper that other kernels call in their inner loops, inlined into them (numba's
+    ``inline="always"``, at the cost of a longer compilation): no per-call overhead of passing its
+    arrays (about 5 % of the re-linearised windows' fused pass, :mod:`gtpslam_env.solver.lq`). Such a
+    helper takes at most about 30 arguments: a longer call is compiled as ``f(*args)``, which numba
+    does not inline.
     """
     if not enabled():
         return None
-    return numba.njit(cache=True, nogil=True)(fn)
+    return numba.njit(cache=True, nogil=True, **({"inline": "always"} if inline else {}))(fn)
