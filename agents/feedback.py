@@ -80,6 +80,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env import dynamics, jit, sensors
+from gtpslam_env import game as game_terms
 from gtpslam_env.config import ConfigError
 from gtpslam_env.game import Game, stage_proximity
 from gtpslam_env.observation import physical
@@ -103,6 +104,10 @@ CACHE_SIZE = 64
 # feedback strategy like every player: opt in to the others until a dodging driver stays on the road
 # (docs/environments/scenarios.md, the speed channel)
 PREDICTIONS = ("strategy", "constant-velocity", "turn-rate")
+# how much of the window's iLQGames step the law takes (relinearise_step): "full", the default, all of it;
+# "backtrack" the largest of 1, 1/2, ..., 2^-BACKTRACK_HALVINGS (else 0) that keeps the window on the road
+STEP_RULES = ("full", "backtrack")
+BACKTRACK_HALVINGS = 5
 NOMINAL_CHUNK = 16  # nominal windows per batched call (:meth:`FeedbackNash._nominal_alphas`)
 
 
@@ -133,6 +138,9 @@ class FeedbackNash:
         relinearise_prediction: ``"strategy"`` (default: by its feedback strategy, as every player; the
             options above are then unused), ``"constant-velocity"`` (its heading to the road and its speed
             held) or ``"turn-rate"`` (its plan's controls plus its last control's deviation, held).
+        relinearise_step: ``"full"`` (default: the window's iLQGames step taken whole) or ``"backtrack"`` (its
+            feedforward scaled by the largest of 1, ½, …, 2⁻⁵, else 0, under which the window's cost does not rise
+            and no car is off the road at more of its steps than without the step; module docstring, "Step size").
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
         road_edges: ``(y_min, y_max)``; a nominal start outside is an error (straight roads).
@@ -164,6 +172,7 @@ class FeedbackNash:
         relinearise_predict: bool = True,
         relinearise_tolerance: float = 1e-3,
         relinearise_prediction: str = "strategy",
+        relinearise_step: str = "full",
         solution: GameSolution | None = None,
         max_acceleration: float | None = None,
         speed_bounds: tuple[float, float] | None = None,
@@ -202,6 +211,10 @@ class FeedbackNash:
         if relinearise_prediction not in PREDICTIONS:
             raise ValueError(f"relinearise_prediction must be one of {PREDICTIONS}, got {relinearise_prediction!r}")
         self.relinearise_prediction = str(relinearise_prediction)
+        if relinearise_step not in STEP_RULES:
+            raise ValueError(f"relinearise_step must be one of {STEP_RULES}, got {relinearise_step!r}")
+        self.relinearise_step = str(relinearise_step)
+        self.backtracked_steps = 0  # re-linearised windows whose step was cut below 1 (relinearise_step="backtrack")
 
         nominal = np.asarray(nominal_initial_states, dtype=float)
         self.seed = seed
@@ -214,6 +227,8 @@ class FeedbackNash:
                 raise FeedbackNashError(
                     seed, 0, f"nominal start of vehicle(s) {off.tolist()} is off the road (y outside [{lo}, {hi}])"
                 )
+        self.road = road  # the step-size rule's test of leaving the road (else road_edges, else the road limits)
+        self.road_edges = None if road_edges is None else (float(road_edges[0]), float(road_edges[1]))
         if road is not None:
             off = np.flatnonzero(road.off_road(nominal))
             if off.size:
@@ -748,7 +763,6 @@ class FeedbackNash:
         m = steps.size
         x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held, hold_plan)
         end = t[:, -1]
-        length = t.shape[1] - 1
         cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
         every = idx.size == self.game.n_players
         g = self.game
@@ -772,6 +786,7 @@ class FeedbackNash:
                 "control_ref": g.control_ref[idx][:, t[:, :-1]].transpose(1, 0, 2),  # (M, I, T)
             }
         keep = np.ones(idx.size, dtype=bool) if external is None or not external.any() else ~external
+        backtrack = self.relinearise_step == "backtrack"
         total = np.zeros((m, idx.size))
         for iteration in range(self.relinearise_iterations):
             dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
@@ -792,20 +807,17 @@ class FeedbackNash:
                 lq, terminal = _exogenous(lq, terminal, keep, 3)
             last = iteration + 1 == self.relinearise_iterations
             window = feedback_nash_gains_batch(
-                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=not last
-            )  # the last iterate needs only its first stage
-            total[:, keep] += window.alpha[:, 0]
+                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=backtrack or not last
+            )  # the last iterate needs only its first stage (the step-size rule rolls every stage out)
+            alpha = window.alpha
+            if backtrack:
+                alpha = self._step_sizes(x, u, window, keep, idx, t, states is not None)[:, None, None] * alpha
+            total[:, keep] += alpha[:, 0]
             if last:
                 break
             # the next iLQGames iterate: the window's strategies rolled out from the same first state (the
             # external players' controls, and so their states, stay as predicted)
-            x_next, u_next = x.copy(), u.copy()
-            for k in range(length):
-                dev = state_deviation(x_next[:, keep, k], x[:, keep, k]).reshape(m, -1, 1)
-                step_u = u[:, keep, k] - (window.P[:, k] @ dev)[..., 0] - window.alpha[:, k]
-                u_next[:, keep, k] = np.clip(step_u, -self.max_yaw_rate, self.max_yaw_rate)
-                x_next[:, :, k + 1] = dynamics.step(x_next[:, :, k], u_next[:, :, k], speed, g.dt)
-            x, u = x_next, u_next
+            x, u = self._stepped_rollout(x, u, window.P, alpha, keep, idx)
         return total
 
     def _speed_window_alphas(
@@ -823,7 +835,6 @@ class FeedbackNash:
         m = steps.size
         x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held, hold_plan)
         end = t[:, -1]
-        length = t.shape[1] - 1
         cols = (4 * idx[:, None] + np.arange(4)).reshape(-1)
         g = self.game
 
@@ -850,6 +861,7 @@ class FeedbackNash:
         z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]  # (M, I, 4I, 4I)
         keep = np.ones(idx.size, dtype=bool) if external is None or not external.any() else ~external
         n_keep = int(keep.sum())
+        backtrack = self.relinearise_step == "backtrack"
         total = np.zeros((m, idx.size, 2))
         for iteration in range(self.relinearise_iterations):
             dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
@@ -859,24 +871,141 @@ class FeedbackNash:
                 lq, terminal = _exogenous(lq, terminal, keep, 4)
             last = iteration + 1 == self.relinearise_iterations
             window = feedback_nash_gains_batch(
-                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=not last
+                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=backtrack or not last
             )
-            total[:, keep] += window.alpha[:, 0].reshape(m, n_keep, 2)
+            alpha = window.alpha
+            if backtrack:
+                alpha = self._step_sizes(x, u, window, keep, idx, t, states is not None)[:, None, None] * alpha
+            total[:, keep] += alpha[:, 0].reshape(m, n_keep, 2)
             if last:
                 break
             # the next iterate: the window's strategies from the same first state (external players as predicted)
-            x_next, u_next = x.copy(), u.copy()
+            x, u = self._stepped_rollout(x, u, window.P, alpha, keep, idx)
+        return total
+
+    def _stepped_rollout(
+        self, x: np.ndarray, u: np.ndarray, P: np.ndarray, alpha: np.ndarray, keep: np.ndarray, idx: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The windows' strategies after an iLQGames step, ``u_k = û_k − P_k (x_k − x̂_k) − α_k`` for the players
+        ``keep`` ``(I,)`` bool (the others' controls, and so their states, as in ``(x, u)``), rolled out from the
+        same first state under the action bounds: ``(x, u)`` like ``x`` ``(M, I, T+1, d)``, ``u``. ``P``, ``alpha``:
+        the window's gains and affine terms (every stage)."""
+        m, length = x.shape[0], x.shape[2] - 1
+        g = self.game
+        x_next, u_next = x.copy(), u.copy()
+        if self.speed_channel:
+            n_keep = int(keep.sum())
             for k in range(length):
                 dev = state_deviation(x_next[:, keep, k], x[:, keep, k]).reshape(m, -1, 1)
-                step_u = (window.P[:, k] @ dev)[..., 0] + window.alpha[:, k]
+                step_u = (P[:, k] @ dev)[..., 0] + alpha[:, k]
                 law = u_next[:, :, k].copy()
                 law[:, keep] = u[:, keep, k] - step_u.reshape(m, n_keep, 2)
                 u_next[:, :, k] = self.clip(law, x_next[:, :, k])
                 x_next[:, :, k + 1] = dynamics.step_with_speed(
                     x_next[:, :, k], u_next[:, :, k, 0], u_next[:, :, k, 1], g.dt
                 )
-            x, u = x_next, u_next
-        return total
+            return x_next, u_next
+        speed = np.asarray(g.speed, dtype=float)[idx]
+        for k in range(length):
+            dev = state_deviation(x_next[:, keep, k], x[:, keep, k]).reshape(m, -1, 1)
+            step_u = u[:, keep, k] - (P[:, k] @ dev)[..., 0] - alpha[:, k]
+            u_next[:, keep, k] = np.clip(step_u, -self.max_yaw_rate, self.max_yaw_rate)
+            x_next[:, :, k + 1] = dynamics.step(x_next[:, :, k], u_next[:, :, k], speed, g.dt)
+        return x_next, u_next
+
+    def window_costs(
+        self, x: np.ndarray, u: np.ndarray, idx: np.ndarray, t: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The game's nonlinear costs of windows and how far they leave the road: states ``x`` ``(M, I, T+1, d)``
+        and controls ``u`` ``(M, I, T[, 2])`` of the players ``idx`` ``(I,)`` (all driving) over the steps ``t``
+        ``(M, T+1)``. Returns each player's summed stage costs ``(M, I)`` (:func:`gtpslam_env.game.stage_costs_at`
+        of ``x_{k+1}`` with ``u_k``, plus the speed channel's speed and acceleration terms) and its largest
+        distance beyond its road limits ``(M, I)`` [m] (:func:`gtpslam_env.game.road_residual` with σ = 1; 0 without
+        the road term). The terminal value is left out: the step-size rule compares windows of equal length."""
+        g = self.game
+
+        def pick(a, steps):  # (I, K…) per player -> (M, T, I) at the steps (M, T)
+            return np.moveaxis(np.asarray(a, dtype=float)[idx][:, steps], 0, 2)
+
+        after = t[:, 1:]
+        states = x[:, :, 1:].transpose(0, 2, 1, 3)  # (M, T, I, d)
+        yaw = (u[..., 0] if self.speed_channel else u).transpose(0, 2, 1)  # (M, T, I)
+        road = None
+        if g.road:
+            road = (pick(g.road_low, after), pick(g.road_high, after), g.sigma_road)
+        frames = {}
+        if g.curved:
+            frames = {"frames": pick(g.road_frames, after), "control_ref": pick(g.control_ref, t[:, :-1])}
+        cost = game_terms.stage_costs_at(
+            states[..., :3],
+            yaw,
+            pick(g.lane_targets, after),
+            np.asarray(g.sigma_lane, dtype=float)[idx],
+            np.asarray(g.sigma_heading, dtype=float)[idx],
+            np.asarray(g.sigma_control, dtype=float)[idx],
+            g.sigma_interaction if g.interactions else None,
+            road=road,
+            proximity=stage_proximity(g),
+            **frames,
+        ).sum(axis=1)
+        if self.speed_channel:
+            v = x[:, :, 1:, 3]  # the speeds over the window's steps, v_k = x_{k+1}[3]
+            speed = game_terms.speed_residual(v, np.asarray(g.speed, dtype=float)[idx][None, :, None], g.sigma_speed)
+            accel = game_terms.acceleration_residual(v, x[:, :, 0, 3], g.dt, g.sigma_accel)
+            cost = cost + (speed[..., 0] ** 2).sum(axis=-1) + (accel[..., 0] ** 2).sum(axis=-1)
+        beyond = np.zeros(cost.shape)
+        if road is not None:
+            low, high, _ = road
+            out = game_terms.road_residual(states[..., :3], low, high, 1.0, frames.get("frames"))[..., 0]
+            beyond = out.max(axis=1)
+        return cost, beyond
+
+    def off_road_steps(self, x: np.ndarray) -> np.ndarray:
+        """How many of the states ``x`` ``(M, I, T+1, d)`` (per world and player, ``(M, I)``) are off the road: the
+        world's test (:attr:`road`'s ``off_road``; else a centre outside :attr:`road_edges`; else zeros)."""
+        if self.road is not None:
+            return np.count_nonzero(self.road.off_road(x[..., :3]), axis=-1)
+        if self.road_edges is not None:
+            y = x[..., 1]
+            return np.count_nonzero((y < self.road_edges[0]) | (y > self.road_edges[1]), axis=-1)
+        return np.zeros(x.shape[:2], dtype=np.int64)
+
+    def _step_sizes(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        window: FeedbackGains,
+        keep: np.ndarray,
+        idx: np.ndarray,
+        t: np.ndarray,
+        count: bool,
+    ) -> np.ndarray:
+        """``relinearise_step="backtrack"``: each window's step size ``ε`` ``(M,)``, the largest of 1, ½, …,
+        2^-BACKTRACK_HALVINGS under which the kept players' summed window cost (:meth:`window_costs`) does not
+        rise above that of the window's own rollout (``ε = 0``) and no kept car is off the road
+        (:meth:`off_road_steps`) at more of the window's steps than in it; 0 if none is. ``count``: add the
+        windows cut below 1 to :attr:`backtracked_steps`."""
+        base_cost, _ = self.window_costs(x, u, idx, t)
+        base_total = base_cost[:, keep].sum(axis=1)
+        base_off = self.off_road_steps(x)[:, keep]
+        eps = np.zeros(x.shape[0])
+        pending = np.arange(x.shape[0])
+        for halving in range(BACKTRACK_HALVINGS + 1):
+            e = 0.5**halving
+            xs, us = self._stepped_rollout(
+                x[pending], u[pending], window.P[pending], e * window.alpha[pending], keep, idx
+            )
+            cost, _ = self.window_costs(xs, us, idx, t[pending])
+            ok = (cost[:, keep].sum(axis=1) <= base_total[pending] * (1.0 + 1e-12)) & np.all(
+                self.off_road_steps(xs)[:, keep] <= base_off[pending], axis=1
+            )
+            eps[pending[ok]] = e
+            pending = pending[~ok]
+            if pending.size == 0:
+                break
+        if count:
+            self.backtracked_steps += int(np.count_nonzero(eps < 1.0))
+        return eps
 
     def world_controls(
         self,
@@ -1156,7 +1285,7 @@ def feedback_strategies(scenario: Scenario, method: str = "ibr", **solver_option
         scenario.nominal_initial_states,
         max_yaw_rate=max_yaw_rate,
         road_edges=scenario.road_edges if scenario.road.kind == "straight" else None,
-        road=None if scenario.road.kind == "straight" else scenario.road,
+        road=scenario.road,
         seed=scenario.seed,
         method=method,
         **bounds,

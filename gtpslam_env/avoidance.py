@@ -335,9 +335,11 @@ def measure_avoidance(
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     if not seed_list:
         raise ConfigError("no seeds: expected at least one")
+    # the replay plays the equilibrium open loop: the default opponents' options are not its own
+    replay_config = {k: v for k, v in dict(config or {}).items() if k != "opponent_options"}
     episodes = {
-        name: tuple(play_aggressive(scenario, aggressive, name, s, config, ego_options) for s in seed_list)
-        for name in (default, REPLAY)
+        name: tuple(play_aggressive(scenario, aggressive, name, s, cfg, ego_options) for s in seed_list)
+        for name, cfg in ((default, config), (REPLAY, replay_config))
     }
     return AvoidanceResult(scenario, aggressive, str(default), episodes)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 
 import gymnasium as gym
@@ -577,3 +578,119 @@ def test_the_compiled_prediction_is_the_numpy_prediction(prediction, monkeypatch
         np.testing.assert_allclose(x, runs[2][0], rtol=0.0, atol=1e-12)
         np.testing.assert_allclose(u, runs[2][1], rtol=0.0, atol=1e-12)
     assert np.abs(runs[2][0][:, 0] - fb._window_rollout(steps, states, idx)[0][:, 0]).max() > 0.1  # predicted apart
+
+
+def _window(fb: FeedbackNash, k: int, states: np.ndarray):
+    """A window of the external-player prediction from ``states`` at step ``k``: its rollout ``(x, u)``, the
+    players, its steps and which players the window's game keeps (the ego is external)."""
+    idx = np.arange(fb.game.n_players)
+    x, u, _, _, _, t = fb._window_rollout(np.array([k]), states[None], idx, EXTERNAL, None, hold_plan=False)
+    return x, u, idx, t, ~EXTERNAL
+
+
+def _feedforward(fb: FeedbackNash, x: np.ndarray, player: int, yaw: float):
+    """Window gains with no feedback and a feedforward that turns ``player`` by ``yaw`` [rad/s] at every step
+    (``u_k − α_k``; the window's game keeps players 1…3)."""
+    from gtpslam_env.solver.lq import FeedbackGains
+
+    steps = x.shape[2] - 1
+    alpha = np.zeros((1, steps, 3))
+    alpha[:, :, player - 1] = -yaw
+    return FeedbackGains(
+        P=np.zeros((1, steps, 3, 9)),
+        Z=None,
+        alpha=alpha,
+        zeta=None,
+        regularised=(),
+        mu=(),
+        max_condition=1.0,
+        wall_time=0.0,
+    )
+
+
+def test_the_step_size_rule_keeps_a_dodging_car_on_the_road_and_never_raises_the_window_cost():
+    """``relinearise_step="backtrack"`` on constructed windows. A feedforward that turns a car 0.6 m from the
+    road's edge towards it takes it off the road in the window: the rule halves it until the car stays on, and
+    the step twice as long would not. One that turns a car hard away from its lane raises the window's cost: the
+    rule cuts it to where it does not, and no further than needed. One that changes nothing is taken whole."""
+    scenario = make_scenario(validate_config(), 0)
+    fb = FeedbackNash(
+        scenario.true_game,
+        scenario.nominal_initial_states,
+        max_yaw_rate=0.5,
+        road=scenario.road,
+        relinearise_prediction="constant-velocity",
+        relinearise_step="backtrack",
+    )
+    k = 30
+
+    def check(states, yaw):
+        """The rule's step size for a feedforward turning vehicle 1 by ``yaw``; its window meets both tests and,
+        cut, the step twice as long fails one."""
+        x, u, idx, t, keep = _window(fb, k, states)
+        gains = _feedforward(fb, x, 1, yaw)
+        eps = fb._step_sizes(x, u, gains, keep, idx, t, True)[0]
+        base_cost = fb.window_costs(x, u, idx, t)[0][0, keep].sum()
+        base_off = fb.off_road_steps(x)[0, keep]
+
+        def passes(e):
+            xs, us = fb._stepped_rollout(x, u, gains.P, e * gains.alpha, keep, idx)
+            cost = fb.window_costs(xs, us, idx, t)[0][0, keep].sum()
+            return cost <= base_cost * (1.0 + 1e-12) and np.all(fb.off_road_steps(xs)[0, keep] <= base_off)
+
+        assert passes(eps)
+        if 0.0 < eps < 1.0:
+            assert not passes(2.0 * eps)
+        return eps, passes(1.0), fb.off_road_steps(fb._stepped_rollout(x, u, gains.P, gains.alpha, keep, idx)[0])
+
+    states = fb.solution.states[:, k].copy()
+    states[1, 1] = scenario.road_edges[0] + 0.6  # vehicle 1 in the edge lane, 0.6 m from the edge
+    before = fb.backtracked_steps
+    eps, whole, off = check(states, -0.05)
+    assert off[0, 1] > 0 and not whole  # the whole step leaves the road
+    assert eps < 1.0 and fb.backtracked_steps == before + 1
+    states[1, 1] = 0.0  # on its lane
+    eps, whole, _ = check(states, 0.3)
+    assert eps < 1.0 and not whole  # turning hard away from its lane costs more than it saves
+    assert check(states, 0.0)[0] == 1.0
+
+
+def test_the_step_size_rule_changes_nothing_when_nobody_deviates_and_one_world_is_the_batch():
+    """With ``relinearise_step="backtrack"`` the law at the nominal is the nominal's controls, and one world's law
+    (the env's path) is the batched law of that world; the default rule is ``"full"``."""
+    import inspect
+
+    assert inspect.signature(FeedbackNash).parameters["relinearise_step"].default == "full"
+    scenario = make_scenario(validate_config(), 0)
+    fb = FeedbackNash(
+        scenario.true_game,
+        scenario.nominal_initial_states,
+        max_yaw_rate=0.5,
+        road=scenario.road,
+        relinearise_step="backtrack",
+        **PREDICTING,
+    )
+    steps = np.array([5, 30])
+    states = np.stack([fb.solution.states[:, k] for k in steps])
+    active = np.ones((2, 4), dtype=bool)
+    applied = fb.solution.controls[:, steps - 1].T.copy()
+    np.testing.assert_allclose(
+        fb.batch_controls(steps, states, active, external=EXTERNAL, applied=applied),
+        fb.solution.controls[:, steps].T,
+        rtol=0.0,
+        atol=1e-12,
+    )
+    states[1, 0] = states[1, 1] + [-4.0, 2.0, -0.1]  # the ego cutting at vehicle 1: the window fires
+    applied[1, 0] -= 0.1
+    batch = fb.batch_controls(steps, states, active, external=EXTERNAL, applied=applied)
+    one = fb.world_controls(30, states[1], active[1], external=EXTERNAL, applied=applied[1])
+    np.testing.assert_allclose(one, batch[1], rtol=0.0, atol=1e-12)
+
+
+def test_a_bad_step_size_rule_is_named():
+    scenario = make_scenario(validate_config(), 0)
+    message = "relinearise_step must be one of ('full', 'backtrack'), got 'half'"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        FeedbackNash(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_step="half")
+    with pytest.raises(ConfigError, match="opponent_options.*relinearise_step"):
+        NashFeedbackAgent(scenario, 1, relinearise_step="half")
