@@ -55,6 +55,19 @@ third of its steps/s against an ego off its plan (docs/speed.md). With the
 compiled kernels the constant-speed prediction's rollout is compiled (:data:`WINDOW_ROLLOUT_KERNEL`);
 the speed channel's runs in NumPy.
 
+Step size (opt-in: ``relinearise_step="backtrack"``; the default ``"full"`` takes the window's step whole, as
+above). The window's step is an iLQGames step without a line search: the full feedforward ``α`` of an LQ model
+made along the window's rollout, where the road hinge is flat while the cars are inside their road limits, so the
+step can take a dodging car past the road's edge. With the rule, each window's feedforward is scaled by the
+largest ``ε`` of 1, ½, …, 2⁻⁵ (else 0) under which the window rolled out with the stepped strategies
+``u_k = û_k − P_k δx_k − ε α_k`` (:meth:`FeedbackNash._stepped_rollout`) has a summed nonlinear cost of the kept
+players no higher than the rollout itself (:meth:`FeedbackNash.window_costs`) and no kept car off the road at
+more of its steps (:meth:`FeedbackNash.off_road_steps`, the world's test) — the backtracking of Fridovich-Keil et
+al. with the road as a feasibility test. The nominal window ``ᾱ_k`` takes the same rule, so nothing changes when
+nobody deviates. It applies to every re-linearised window (and iteration); it costs one to six more window
+rollouts per re-linearised step. Measured against the aggressive egos it trades the dodges off the road for
+collisions (docs/environments/scenarios.md, the speed channel).
+
 The speed channel (``longitudinal="acceleration"``): the nominal is
 :func:`agents.nash.speed_channel_equilibrium`, the LQ game has per player the 4-state ``(x, y, θ, v_{k−1})``
 and the controls ``(ω_k, a_k)`` (:func:`gtpslam_env.solver.lq.speed_channel_lq_batch`), the law acts on the

@@ -55,6 +55,25 @@ def test_a_played_episode_reports_the_egos_target_and_gap():
     assert ep.ego_collided <= ep.collided
 
 
+def test_the_replay_is_not_given_the_default_opponents_options(monkeypatch):
+    """``opponent_options`` configure the default opponents (e.g. the feedback drivers' prediction); the replay
+    (``open-loop``), which takes none of them, is played with the rest of the config."""
+    played = []
+
+    def fake(scenario, aggressive, opponent, seed, config=None, ego_options=None):
+        played.append((opponent, dict(config or {})))
+        return AggressiveEpisode(seed, opponent, False, False, False, 8.0, 1, 50)
+
+    monkeypatch.setattr(avoidance, "play_aggressive", fake)
+    options = {"relinearise_prediction": "constant-velocity", "relinearise_step": "backtrack"}
+    config = {"longitudinal": "acceleration", "opponent_options": options}
+    avoidance.measure_avoidance("merge", "cut-in", 1, config=config)
+    assert played == [
+        ("feedback", config),
+        ("open-loop", {"longitudinal": "acceleration"}),
+    ]
+
+
 def test_bad_names_are_config_errors():
     with pytest.raises(ConfigError, match="'swerve'.*'cut-in', 'tailgate'"):
         avoidance.measure_avoidance("merge", "swerve", 1)
