@@ -926,15 +926,12 @@ class FeedbackNash:
             x_next[:, :, k + 1] = dynamics.step(x_next[:, :, k], u_next[:, :, k], speed, g.dt)
         return x_next, u_next
 
-    def window_costs(
-        self, x: np.ndarray, u: np.ndarray, idx: np.ndarray, t: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The game's nonlinear costs of windows and how far they leave the road: states ``x`` ``(M, I, T+1, d)``
+    def window_costs(self, x: np.ndarray, u: np.ndarray, idx: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The game's nonlinear costs of windows: states ``x`` ``(M, I, T+1, d)``
         and controls ``u`` ``(M, I, T[, 2])`` of the players ``idx`` ``(I,)`` (all driving) over the steps ``t``
-        ``(M, T+1)``. Returns each player's summed stage costs ``(M, I)`` (:func:`gtpslam_env.game.stage_costs_at`
-        of ``x_{k+1}`` with ``u_k``, plus the speed channel's speed and acceleration terms) and its largest
-        distance beyond its road limits ``(M, I)`` [m] (:func:`gtpslam_env.game.road_residual` with σ = 1; 0 without
-        the road term). The terminal value is left out: the step-size rule compares windows of equal length."""
+        ``(M, T+1)``: each player's summed stage costs ``(M, I)`` (:func:`gtpslam_env.game.stage_costs_at` of
+        ``x_{k+1}`` with ``u_k``, plus the speed channel's speed and acceleration terms). The terminal value is left
+        out: the step-size rule compares windows of equal length from the same state."""
         g = self.game
 
         def pick(a, steps):  # (I, K…) per player -> (M, T, I) at the steps (M, T)
@@ -966,12 +963,7 @@ class FeedbackNash:
             speed = game_terms.speed_residual(v, np.asarray(g.speed, dtype=float)[idx][None, :, None], g.sigma_speed)
             accel = game_terms.acceleration_residual(v, x[:, :, 0, 3], g.dt, g.sigma_accel)
             cost = cost + (speed[..., 0] ** 2).sum(axis=-1) + (accel[..., 0] ** 2).sum(axis=-1)
-        beyond = np.zeros(cost.shape)
-        if road is not None:
-            low, high, _ = road
-            out = game_terms.road_residual(states[..., :3], low, high, 1.0, frames.get("frames"))[..., 0]
-            beyond = out.max(axis=1)
-        return cost, beyond
+        return cost
 
     def off_road_steps(self, x: np.ndarray) -> np.ndarray:
         """How many of the states ``x`` ``(M, I, T+1, d)`` (per world and player, ``(M, I)``) are off the road: the
@@ -998,7 +990,7 @@ class FeedbackNash:
         rise above that of the window's own rollout (``ε = 0``) and no kept car is off the road
         (:meth:`off_road_steps`) at more of the window's steps than in it; 0 if none is. ``count``: add the
         windows cut below 1 to :attr:`backtracked_steps`."""
-        base_cost, _ = self.window_costs(x, u, idx, t)
+        base_cost = self.window_costs(x, u, idx, t)
         base_total = base_cost[:, keep].sum(axis=1)
         base_off = self.off_road_steps(x)[:, keep]
         eps = np.zeros(x.shape[0])
@@ -1008,7 +1000,7 @@ class FeedbackNash:
             xs, us = self._stepped_rollout(
                 x[pending], u[pending], window.P[pending], e * window.alpha[pending], keep, idx
             )
-            cost, _ = self.window_costs(xs, us, idx, t[pending])
+            cost = self.window_costs(xs, us, idx, t[pending])
             ok = (cost[:, keep].sum(axis=1) <= base_total[pending] * (1.0 + 1e-12)) & np.all(
                 self.off_road_steps(xs)[:, keep] <= base_off[pending], axis=1
             )

@@ -630,12 +630,12 @@ def test_the_step_size_rule_keeps_a_dodging_car_on_the_road_and_never_raises_the
         x, u, idx, t, keep = _window(fb, k, states)
         gains = _feedforward(fb, x, 1, yaw)
         eps = fb._step_sizes(x, u, gains, keep, idx, t, True)[0]
-        base_cost = fb.window_costs(x, u, idx, t)[0][0, keep].sum()
+        base_cost = fb.window_costs(x, u, idx, t)[0, keep].sum()
         base_off = fb.off_road_steps(x)[0, keep]
 
         def passes(e):
             xs, us = fb._stepped_rollout(x, u, gains.P, e * gains.alpha, keep, idx)
-            cost = fb.window_costs(xs, us, idx, t)[0][0, keep].sum()
+            cost = fb.window_costs(xs, us, idx, t)[0, keep].sum()
             return cost <= base_cost * (1.0 + 1e-12) and np.all(fb.off_road_steps(xs)[0, keep] <= base_off)
 
         assert passes(eps)
@@ -694,3 +694,16 @@ def test_a_bad_step_size_rule_is_named():
         FeedbackNash(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5, relinearise_step="half")
     with pytest.raises(ConfigError, match="opponent_options.*relinearise_step"):
         NashFeedbackAgent(scenario, 1, relinearise_step="half")
+
+
+def test_the_window_cost_is_the_games_stage_cost_summed_over_the_window():
+    """:meth:`FeedbackNash.window_costs` of the nominal window from step 30 is each player's
+    :func:`gtpslam_env.game.stage_costs` of its states and controls, summed over the window's steps."""
+    from gtpslam_env.game import stage_costs
+
+    scenario = make_scenario(validate_config(), 0)
+    fb = FeedbackNash(scenario.true_game, scenario.nominal_initial_states, max_yaw_rate=0.5)
+    k = 30
+    x, u, idx, t, _ = _window(fb, k, fb.solution.states[:, k].copy())
+    expected = sum(stage_costs(x[0, :, j + 1], u[0, :, j], int(t[0, j + 1]), fb.game) for j in range(u.shape[2]))
+    np.testing.assert_allclose(fb.window_costs(x, u, idx, t)[0], expected, rtol=1e-12)
