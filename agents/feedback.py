@@ -65,8 +65,9 @@ players no higher than the rollout itself (:meth:`FeedbackNash.window_costs`) an
 more of its steps (:meth:`FeedbackNash.off_road_steps`, the world's test) — the backtracking of Fridovich-Keil et
 al. with the road as a feasibility test. The nominal window ``ᾱ_k`` takes the same rule, so nothing changes when
 nobody deviates. It applies to every re-linearised window (and iteration); it costs one to six more window
-rollouts per re-linearised step. Measured against the aggressive egos it trades the dodges off the road for
-collisions (docs/environments/scenarios.md, the speed channel).
+rollouts per re-linearised step. Measured against the aggressive egos (seeds 0–14) it keeps the overtaking cars on
+the road and turns every such dodge into a collision: the window's game itself prefers the road's edge to the
+contact (docs/environments/scenarios.md, "The dodges off the road").
 
 The speed channel (``longitudinal="acceleration"``): the nominal is
 :func:`agents.nash.speed_channel_equilibrium`, the LQ game has per player the 4-state ``(x, y, θ, v_{k−1})``
