@@ -55,6 +55,20 @@ third of its steps/s against an ego off its plan (docs/speed.md). With the
 compiled kernels the constant-speed prediction's rollout is compiled (:data:`WINDOW_ROLLOUT_KERNEL`);
 the speed channel's runs in NumPy.
 
+Step size (opt-in: ``relinearise_step="backtrack"``; the default ``"full"`` takes the window's step whole, as
+above). The window's step is an iLQGames step without a line search: the full feedforward ``α`` of an LQ model
+made along the window's rollout, where the road hinge is flat while the cars are inside their road limits, so the
+step can take a dodging car past the road's edge. With the rule, each window's feedforward is scaled by the
+largest ``ε`` of 1, ½, …, 2⁻⁵ (else 0) under which the window rolled out with the stepped strategies
+``u_k = û_k − P_k δx_k − ε α_k`` (:meth:`FeedbackNash._stepped_rollout`) has a summed nonlinear cost of the kept
+players no higher than the rollout itself (:meth:`FeedbackNash.window_costs`) and no kept car off the road at
+more of its steps (:meth:`FeedbackNash.off_road_steps`, the world's test) — the backtracking of Fridovich-Keil et
+al. with the road as a feasibility test. The nominal window ``ᾱ_k`` takes the same rule, so nothing changes when
+nobody deviates. It applies to every re-linearised window (and iteration); it costs one to six more window
+rollouts per re-linearised step. Measured against the aggressive egos (seeds 0–14) it keeps the overtaking cars on
+the road and turns every such dodge into a collision: the window's game itself prefers the road's edge to the
+contact (docs/environments/scenarios.md, "The dodges off the road").
+
 The speed channel (``longitudinal="acceleration"``): the nominal is
 :func:`agents.nash.speed_channel_equilibrium`, the LQ game has per player the 4-state ``(x, y, θ, v_{k−1})``
 and the controls ``(ω_k, a_k)`` (:func:`gtpslam_env.solver.lq.speed_channel_lq_batch`), the law acts on the
@@ -80,6 +94,7 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env import dynamics, jit, sensors
+from gtpslam_env import game as game_terms
 from gtpslam_env.config import ConfigError
 from gtpslam_env.game import Game, stage_proximity
 from gtpslam_env.observation import physical
@@ -104,6 +119,10 @@ CACHE_SIZE = 64
 # feedback strategy like every player: opt in to the others until a dodging driver stays on the road
 # (docs/environments/scenarios.md, the speed channel)
 PREDICTIONS = ("strategy", "constant-velocity", "turn-rate")
+# how much of the window's iLQGames step the law takes (relinearise_step): "full", the default, all of it;
+# "backtrack" the largest of 1, 1/2, ..., 2^-BACKTRACK_HALVINGS (else 0) that keeps the window on the road
+STEP_RULES = ("full", "backtrack")
+BACKTRACK_HALVINGS = 5
 NOMINAL_CHUNK = 16  # nominal windows per batched call (:meth:`FeedbackNash._nominal_alphas`)
 
 
@@ -134,6 +153,9 @@ class FeedbackNash:
         relinearise_prediction: ``"strategy"`` (default: by its feedback strategy, as every player; the
             options above are then unused), ``"constant-velocity"`` (its heading to the road and its speed
             held) or ``"turn-rate"`` (its plan's controls plus its last control's deviation, held).
+        relinearise_step: ``"full"`` (default: the window's iLQGames step taken whole) or ``"backtrack"`` (its
+            feedforward scaled by the largest of 1, ½, …, 2⁻⁵, else 0, under which the window's cost does not rise
+            and no car is off the road at more of its steps than without the step; module docstring, "Step size").
         nominal_initial_states: ``(N, 3)``, the starts the equilibrium is solved from.
         max_yaw_rate: the action bound [rad/s].
         road_edges: ``(y_min, y_max)``; a nominal start outside is an error (straight roads).
@@ -165,6 +187,7 @@ class FeedbackNash:
         relinearise_predict: bool = True,
         relinearise_tolerance: float = 1e-3,
         relinearise_prediction: str = "strategy",
+        relinearise_step: str = "full",
         solution: GameSolution | None = None,
         max_acceleration: float | None = None,
         speed_bounds: tuple[float, float] | None = None,
@@ -203,6 +226,10 @@ class FeedbackNash:
         if relinearise_prediction not in PREDICTIONS:
             raise ValueError(f"relinearise_prediction must be one of {PREDICTIONS}, got {relinearise_prediction!r}")
         self.relinearise_prediction = str(relinearise_prediction)
+        if relinearise_step not in STEP_RULES:
+            raise ValueError(f"relinearise_step must be one of {STEP_RULES}, got {relinearise_step!r}")
+        self.relinearise_step = str(relinearise_step)
+        self.backtracked_steps = 0  # re-linearised windows whose step was cut below 1 (relinearise_step="backtrack")
 
         nominal = np.asarray(nominal_initial_states, dtype=float)
         self.seed = seed
@@ -215,6 +242,8 @@ class FeedbackNash:
                 raise FeedbackNashError(
                     seed, 0, f"nominal start of vehicle(s) {off.tolist()} is off the road (y outside [{lo}, {hi}])"
                 )
+        self.road = road  # the step-size rule's test of leaving the road (else road_edges, else the road limits)
+        self.road_edges = None if road_edges is None else (float(road_edges[0]), float(road_edges[1]))
         if road is not None:
             off = np.flatnonzero(road.off_road(nominal))
             if off.size:
@@ -749,7 +778,6 @@ class FeedbackNash:
         m = steps.size
         x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held, hold_plan)
         end = t[:, -1]
-        length = t.shape[1] - 1
         cols = (3 * idx[:, None] + np.arange(3)).reshape(-1)
         every = idx.size == self.game.n_players
         g = self.game
@@ -773,32 +801,32 @@ class FeedbackNash:
                 "control_ref": g.control_ref[idx][:, t[:, :-1]].transpose(1, 0, 2),  # (M, I, T)
             }
         keep = np.ones(idx.size, dtype=bool) if external is None or not external.any() else ~external
+        backtrack = self.relinearise_step == "backtrack"
         total = np.zeros((m, idx.size))
         for iteration in range(self.relinearise_iterations):
             dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
             terminal = (z_end, (z_end @ dev_end)[..., 0])
-            last = iteration + 1 == self.relinearise_iterations  # the last iterate needs only its first stage
+            last = iteration + 1 == self.relinearise_iterations
+            # the last iterate needs only its first stage (the step-size rule rolls every stage out)
+            every_stage = backtrack or not last
             terms = (x, u, lane, *sigmas, speed, g.dt, g.sigma_interaction if g.interactions else None)
             options = {"road": road, "proximity": stage_proximity(g), **frames}
             if keep.all():  # the LQ approximation and its affine Riccati step in one pass (compiled)
-                window = window_gains_batch(*terms, terminal=terminal, every_stage=not last, **options)
+                window = window_gains_batch(*terms, terminal=terminal, every_stage=every_stage, **options)
             else:
                 lq, terminal = _exogenous(lq_approximation_batch(*terms, **options), terminal, keep, 3)
                 window = feedback_nash_gains_batch(
-                    lq, affine=True, terminal=terminal, exact_condition=False, every_stage=not last
+                    lq, affine=True, terminal=terminal, exact_condition=False, every_stage=every_stage
                 )
-            total[:, keep] += window.alpha[:, 0]
+            alpha = window.alpha
+            if backtrack:
+                alpha = self._step_sizes(x, u, window, keep, idx, t, states is not None)[:, None, None] * alpha
+            total[:, keep] += alpha[:, 0]
             if last:
                 break
             # the next iLQGames iterate: the window's strategies rolled out from the same first state (the
             # external players' controls, and so their states, stay as predicted)
-            x_next, u_next = x.copy(), u.copy()
-            for k in range(length):
-                dev = state_deviation(x_next[:, keep, k], x[:, keep, k]).reshape(m, -1, 1)
-                step_u = u[:, keep, k] - (window.P[:, k] @ dev)[..., 0] - window.alpha[:, k]
-                u_next[:, keep, k] = np.clip(step_u, -self.max_yaw_rate, self.max_yaw_rate)
-                x_next[:, :, k + 1] = dynamics.step(x_next[:, :, k], u_next[:, :, k], speed, g.dt)
-            x, u = x_next, u_next
+            x, u = self._stepped_rollout(x, u, window.P, alpha, keep, idx)
         return total
 
     def _speed_window_alphas(
@@ -816,7 +844,6 @@ class FeedbackNash:
         m = steps.size
         x, u, nominal, _, _, t = self._window_rollout(steps, states, idx, external, held, hold_plan)
         end = t[:, -1]
-        length = t.shape[1] - 1
         cols = (4 * idx[:, None] + np.arange(4)).reshape(-1)
         g = self.game
 
@@ -843,6 +870,7 @@ class FeedbackNash:
         z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]  # (M, I, 4I, 4I)
         keep = np.ones(idx.size, dtype=bool) if external is None or not external.any() else ~external
         n_keep = int(keep.sum())
+        backtrack = self.relinearise_step == "backtrack"
         total = np.zeros((m, idx.size, 2))
         for iteration in range(self.relinearise_iterations):
             dev_end = state_deviation(x[:, :, -1], nominal[:, :, -1]).reshape(m, 1, -1, 1)
@@ -852,24 +880,133 @@ class FeedbackNash:
                 lq, terminal = _exogenous(lq, terminal, keep, 4)
             last = iteration + 1 == self.relinearise_iterations
             window = feedback_nash_gains_batch(
-                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=not last
+                lq, affine=True, terminal=terminal, exact_condition=False, every_stage=backtrack or not last
             )
-            total[:, keep] += window.alpha[:, 0].reshape(m, n_keep, 2)
+            alpha = window.alpha
+            if backtrack:
+                alpha = self._step_sizes(x, u, window, keep, idx, t, states is not None)[:, None, None] * alpha
+            total[:, keep] += alpha[:, 0].reshape(m, n_keep, 2)
             if last:
                 break
             # the next iterate: the window's strategies from the same first state (external players as predicted)
-            x_next, u_next = x.copy(), u.copy()
+            x, u = self._stepped_rollout(x, u, window.P, alpha, keep, idx)
+        return total
+
+    def _stepped_rollout(
+        self, x: np.ndarray, u: np.ndarray, P: np.ndarray, alpha: np.ndarray, keep: np.ndarray, idx: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The windows' strategies after an iLQGames step, ``u_k = û_k − P_k (x_k − x̂_k) − α_k`` for the players
+        ``keep`` ``(I,)`` bool (the others' controls, and so their states, as in ``(x, u)``), rolled out from the
+        same first state under the action bounds: ``(x, u)`` like ``x`` ``(M, I, T+1, d)``, ``u``. ``P``, ``alpha``:
+        the window's gains and affine terms (every stage)."""
+        m, length = x.shape[0], x.shape[2] - 1
+        g = self.game
+        x_next, u_next = x.copy(), u.copy()
+        if self.speed_channel:
+            n_keep = int(keep.sum())
             for k in range(length):
                 dev = state_deviation(x_next[:, keep, k], x[:, keep, k]).reshape(m, -1, 1)
-                step_u = (window.P[:, k] @ dev)[..., 0] + window.alpha[:, k]
+                step_u = (P[:, k] @ dev)[..., 0] + alpha[:, k]
                 law = u_next[:, :, k].copy()
                 law[:, keep] = u[:, keep, k] - step_u.reshape(m, n_keep, 2)
                 u_next[:, :, k] = self.clip(law, x_next[:, :, k])
                 x_next[:, :, k + 1] = dynamics.step_with_speed(
                     x_next[:, :, k], u_next[:, :, k, 0], u_next[:, :, k, 1], g.dt
                 )
-            x, u = x_next, u_next
-        return total
+            return x_next, u_next
+        speed = np.asarray(g.speed, dtype=float)[idx]
+        for k in range(length):
+            dev = state_deviation(x_next[:, keep, k], x[:, keep, k]).reshape(m, -1, 1)
+            step_u = u[:, keep, k] - (P[:, k] @ dev)[..., 0] - alpha[:, k]
+            u_next[:, keep, k] = np.clip(step_u, -self.max_yaw_rate, self.max_yaw_rate)
+            x_next[:, :, k + 1] = dynamics.step(x_next[:, :, k], u_next[:, :, k], speed, g.dt)
+        return x_next, u_next
+
+    def window_costs(self, x: np.ndarray, u: np.ndarray, idx: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The game's nonlinear costs of windows: states ``x`` ``(M, I, T+1, d)``
+        and controls ``u`` ``(M, I, T[, 2])`` of the players ``idx`` ``(I,)`` (all driving) over the steps ``t``
+        ``(M, T+1)``: each player's summed stage costs ``(M, I)`` (:func:`gtpslam_env.game.stage_costs_at` of
+        ``x_{k+1}`` with ``u_k``, plus the speed channel's speed and acceleration terms). The terminal value is left
+        out: the step-size rule compares windows of equal length from the same state."""
+        g = self.game
+
+        def pick(a, steps):  # (I, K…) per player -> (M, T, I) at the steps (M, T)
+            return np.moveaxis(np.asarray(a, dtype=float)[idx][:, steps], 0, 2)
+
+        after = t[:, 1:]
+        states = x[:, :, 1:].transpose(0, 2, 1, 3)  # (M, T, I, d)
+        yaw = (u[..., 0] if self.speed_channel else u).transpose(0, 2, 1)  # (M, T, I)
+        road = None
+        if g.road:
+            road = (pick(g.road_low, after), pick(g.road_high, after), g.sigma_road)
+        frames = {}
+        if g.curved:
+            frames = {"frames": pick(g.road_frames, after), "control_ref": pick(g.control_ref, t[:, :-1])}
+        cost = game_terms.stage_costs_at(
+            states[..., :3],
+            yaw,
+            pick(g.lane_targets, after),
+            np.asarray(g.sigma_lane, dtype=float)[idx],
+            np.asarray(g.sigma_heading, dtype=float)[idx],
+            np.asarray(g.sigma_control, dtype=float)[idx],
+            g.sigma_interaction if g.interactions else None,
+            road=road,
+            proximity=stage_proximity(g),
+            **frames,
+        ).sum(axis=1)
+        if self.speed_channel:
+            v = x[:, :, 1:, 3]  # the speeds over the window's steps, v_k = x_{k+1}[3]
+            speed = game_terms.speed_residual(v, np.asarray(g.speed, dtype=float)[idx][None, :, None], g.sigma_speed)
+            accel = game_terms.acceleration_residual(v, x[:, :, 0, 3], g.dt, g.sigma_accel)
+            cost = cost + (speed[..., 0] ** 2).sum(axis=-1) + (accel[..., 0] ** 2).sum(axis=-1)
+        return cost
+
+    def off_road_steps(self, x: np.ndarray) -> np.ndarray:
+        """How many of the states ``x`` ``(M, I, T+1, d)`` (per world and player, ``(M, I)``) are off the road: the
+        world's test (:attr:`road`'s ``off_road``; else a centre outside :attr:`road_edges`; else zeros)."""
+        if self.road is not None:
+            return np.count_nonzero(self.road.off_road(x[..., :3]), axis=-1)
+        if self.road_edges is not None:
+            y = x[..., 1]
+            return np.count_nonzero((y < self.road_edges[0]) | (y > self.road_edges[1]), axis=-1)
+        return np.zeros(x.shape[:2], dtype=np.int64)
+
+    def _step_sizes(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        window: FeedbackGains,
+        keep: np.ndarray,
+        idx: np.ndarray,
+        t: np.ndarray,
+        count: bool,
+    ) -> np.ndarray:
+        """``relinearise_step="backtrack"``: each window's step size ``ε`` ``(M,)``, the largest of 1, ½, …,
+        2^-BACKTRACK_HALVINGS under which the kept players' summed window cost (:meth:`window_costs`) does not
+        rise above that of the window's own rollout (``ε = 0``) and no kept car is off the road
+        (:meth:`off_road_steps`) at more of the window's steps than in it; 0 if none is. ``count``: add the
+        windows cut below 1 to :attr:`backtracked_steps`."""
+        base_cost = self.window_costs(x, u, idx, t)
+        base_total = base_cost[:, keep].sum(axis=1)
+        base_off = self.off_road_steps(x)[:, keep]
+        eps = np.zeros(x.shape[0])
+        pending = np.arange(x.shape[0])
+        for halving in range(BACKTRACK_HALVINGS + 1):
+            e = 0.5**halving
+            xs, us = self._stepped_rollout(
+                x[pending], u[pending], window.P[pending], e * window.alpha[pending], keep, idx
+            )
+            cost = self.window_costs(xs, us, idx, t[pending])
+            ok = (cost[:, keep].sum(axis=1) <= base_total[pending] * (1.0 + 1e-12)) & np.all(
+                self.off_road_steps(xs)[:, keep] <= base_off[pending], axis=1
+            )
+            eps[pending[ok]] = e
+            pending = pending[~ok]
+            if pending.size == 0:
+                break
+        if count:
+            self.backtracked_steps += int(np.count_nonzero(eps < 1.0))
+        return eps
 
     def world_controls(
         self,
@@ -1149,7 +1286,7 @@ def feedback_strategies(scenario: Scenario, method: str = "ibr", **solver_option
         scenario.nominal_initial_states,
         max_yaw_rate=max_yaw_rate,
         road_edges=scenario.road_edges if scenario.road.kind == "straight" else None,
-        road=None if scenario.road.kind == "straight" else scenario.road,
+        road=scenario.road,
         seed=scenario.seed,
         method=method,
         **bounds,
