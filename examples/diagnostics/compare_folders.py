@@ -4,7 +4,8 @@ Two ``gtpslam benchmark`` folders made with the same preset and base seed hold t
 each (σ, run): the ``seed`` column says so, and this script refuses a pair of rows whose seeds
 differ. It prints, per σ, the medians of the vehicle and landmark RMSE of both estimators, in how
 many episodes the first is better (with the two-sided sign test), and whether the first's median is
-at least as good. It lets an estimator be run on its own against a committed folder instead of
+at least as good. Runs that did not converge count, as in the benchmark's medians; failed runs do
+not. It lets an estimator be run on its own against a committed folder instead of
 re-running the folder's estimators, e.g. the plan-deviation model on the paper preset (issue 22):
 
     gtpslam benchmark --preset paper --estimators gtp-slam:model=plan-deviation --out runs/paper-pd
@@ -42,8 +43,9 @@ def read_rows(folder: Path, estimator: str) -> dict[tuple[float, int], dict[str,
 
 
 def value(row: dict[str, str], column: str) -> float:
-    """The row's ``column`` as a float; NaN for a failed run or an empty cell."""
-    if row.get("status", "ok") != "ok" or row.get(column, "") == "":
+    """The row's ``column`` as a float; NaN for a failed run or an empty cell (a run that did not
+    converge counts, as in the benchmark's own medians)."""
+    if row.get("status") == "failed" or row.get(column, "") == "":
         return math.nan
     return float(row[column])
 

@@ -608,20 +608,26 @@ def _feedforward(fb: FeedbackNash, x: np.ndarray, player: int, yaw: float):
     )
 
 
+def _backtracking_law():
+    """The default scenario's feedback law with the ego's prediction and the step-size rule on."""
+    scenario = make_scenario(validate_config(), 0)
+    law = FeedbackNash(
+        scenario.true_game,
+        scenario.nominal_initial_states,
+        max_yaw_rate=0.5,
+        road=scenario.road,
+        relinearise_step="backtrack",
+        **PREDICTING,
+    )
+    return scenario, law
+
+
 def test_the_step_size_rule_keeps_a_dodging_car_on_the_road_and_never_raises_the_window_cost():
     """``relinearise_step="backtrack"`` on constructed windows. A feedforward that turns a car 0.6 m from the
     road's edge towards it takes it off the road in the window: the rule halves it until the car stays on, and
     the step twice as long would not. One that turns a car hard away from its lane raises the window's cost: the
     rule cuts it to where it does not, and no further than needed. One that changes nothing is taken whole."""
-    scenario = make_scenario(validate_config(), 0)
-    fb = FeedbackNash(
-        scenario.true_game,
-        scenario.nominal_initial_states,
-        max_yaw_rate=0.5,
-        road=scenario.road,
-        relinearise_prediction="constant-velocity",
-        relinearise_step="backtrack",
-    )
+    scenario, fb = _backtracking_law()
     k = 30
 
     def check(states, yaw):
@@ -661,15 +667,7 @@ def test_the_step_size_rule_changes_nothing_when_nobody_deviates_and_one_world_i
     import inspect
 
     assert inspect.signature(FeedbackNash).parameters["relinearise_step"].default == "full"
-    scenario = make_scenario(validate_config(), 0)
-    fb = FeedbackNash(
-        scenario.true_game,
-        scenario.nominal_initial_states,
-        max_yaw_rate=0.5,
-        road=scenario.road,
-        relinearise_step="backtrack",
-        **PREDICTING,
-    )
+    _, fb = _backtracking_law()
     steps = np.array([5, 30])
     states = np.stack([fb.solution.states[:, k] for k in steps])
     active = np.ones((2, 4), dtype=bool)
