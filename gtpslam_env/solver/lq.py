@@ -188,6 +188,20 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
     return LQGame(**{f: None if v is None else v[0] for f, v in vars(lq).items()})
 
 
+def _nominal_arrays(
+    states: np.ndarray, controls: np.ndarray, speed: float | np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nominal trajectory of :func:`lq_approximation_batch` and :func:`window_gains_batch` as float arrays
+    (non-finite entries are an error) and ``speed`` broadcast over the steps: per player ``(N,)`` / ``(M, N)`` gets
+    a steps axis; ``(M, N, K)`` (the speed channel: each step's own speed) stays."""
+    states = np.asarray(states, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
+        raise ValueError("the nominal trajectory has non-finite entries")
+    speed = np.asarray(speed, dtype=float)
+    return states, controls, speed[..., None] if 0 < speed.ndim < 3 else speed
+
+
 def lq_approximation_batch(
     states: np.ndarray,
     controls: np.ndarray,
@@ -214,16 +228,10 @@ def lq_approximation_batch(
     With the compiled kernels (:mod:`gtpslam_env.jit`) the whole approximation is one compiled pass,
     :func:`_lq_terms_loops` (analytic Jacobians of the unary terms where the NumPy path below takes central
     differences: the same numbers to round-off)."""
-    states = np.asarray(states, dtype=float)
-    controls = np.asarray(controls, dtype=float)
+    states, controls, speed = _nominal_arrays(states, controls, speed)
     m, n_players, k1 = states.shape[:3]
     k_max = k1 - 1
-    if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
-        raise ValueError("the nominal trajectory has non-finite entries")
     n = 3 * n_players
-    speed = np.asarray(speed, dtype=float)
-    # per player (N,) / (M, N): broadcast over the steps; (M, N, K): each step's own speed (the speed channel)
-    speed = speed[..., None] if 0 < speed.ndim < 3 else speed
     if _lq_terms_kernel is not None:
         return _compiled_lq(
             states,
@@ -1154,8 +1162,8 @@ def window_gains_batch(
     to regularise, a singular or non-finite system) runs the composition above, whole: the same numbers,
     regularisation and errors as without the kernels."""
     start = time.perf_counter()
-    states = np.asarray(states, dtype=float)
-    controls = np.asarray(controls, dtype=float)
+    given_speed = speed  # the NumPy composition below broadcasts it itself
+    states, controls, speed = _nominal_arrays(states, controls, speed)
     m, n_players, k1 = states.shape[:3]
     k_max, n = k1 - 1, 3 * n_players
     z_end, zeta_end = (np.asarray(t, dtype=float) for t in terminal)
@@ -1167,16 +1175,12 @@ def window_gains_batch(
     if controls.shape != (m, n_players, k_max):
         raise ValueError(f"controls {controls.shape}: expected {(m, n_players, k_max)} for states {states.shape}")
     if _window_gains_kernel is not None:
-        if not (np.all(np.isfinite(states)) and np.all(np.isfinite(controls))):
-            raise ValueError("the nominal trajectory has non-finite entries")
-        v = np.asarray(speed, dtype=float)
-        v = v[..., None] if 0 < v.ndim < 3 else v
         terms = _kernel_terms(
             states,
             controls,
             lane_targets,
             (sigma_lane, sigma_heading, sigma_control),
-            v,
+            speed,
             dt,
             sigma_interaction,
             road,
@@ -1210,7 +1214,7 @@ def window_gains_batch(
         sigma_lane,
         sigma_heading,
         sigma_control,
-        speed,
+        given_speed,
         dt,
         sigma_interaction,
         road=road,
