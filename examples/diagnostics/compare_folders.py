@@ -3,8 +3,10 @@
 Two ``gtpslam benchmark`` folders made with the same preset and base seed hold the same episode at
 each (σ, run): the ``seed`` column says so, and this script refuses a pair of rows whose seeds
 differ. It prints, per σ, the medians of the vehicle and landmark RMSE of both estimators, in how
-many episodes the first is better (with the two-sided sign test), and whether the first's median is
-at least as good. Runs that did not converge count, as in the benchmark's medians; failed runs do
+many episodes the first is better (with the two-sided sign test), the median of the per-episode
+differences (first − second, with its 95 % bootstrap interval: the paired effect, which a difference
+of the two medians is not), and whether the first is at least as good, by its median and by the
+paired median difference. Runs that did not converge count, as in the benchmark's medians; failed runs do
 not. It lets an estimator be run on its own against a committed folder instead of
 re-running the folder's estimators, e.g. the plan-deviation model on the paper preset (issue 22):
 
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gtpslam_env.benchmark.stats import sign_test
+from gtpslam_env.benchmark.stats import paired_median_difference, sign_test
 
 COLUMNS = ("position", "landmark")
 
@@ -65,7 +67,8 @@ def compare(first: dict, second: dict) -> list[dict[str, object]]:
             b = np.array([value(second[k], column) for k in keys])
             both = np.isfinite(a) & np.isfinite(b)
             wins, losses = int(np.sum(a[both] < b[both])), int(np.sum(a[both] > b[both]))
-            line[column] = (float(np.nanmedian(a)), float(np.nanmedian(b)), wins, losses, sign_test(wins, losses))
+            diff = paired_median_difference(a, b)
+            line[column] = (float(np.nanmedian(a)), float(np.nanmedian(b)), wins, losses, sign_test(wins, losses), diff)
         line["converged"] = sum(first[k].get("converged", "True") == "True" for k in keys)
         table.append(line)
     return table
@@ -80,21 +83,30 @@ def main() -> None:
     args = parser.parse_args()
     table = compare(read_rows(args.first, args.first_estimator), read_rows(args.second, args.second_estimator))
     a, b = args.first_estimator, args.second_estimator
-    print(f"Medians [m], {a} / {b}; paired: episodes where {a} is lower (two-sided sign test p).\n")
     print(
-        "| σ | runs | vehicles | landmarks | paired, vehicles | paired, landmarks | at least as good (veh / lm)"
-        f" | {a} converged |"
+        f"Medians [m], {a} / {b}; paired: episodes where {a} is lower (two-sided sign test p); paired"
+        " difference: the median of the episodes' differences [mm] with its 95 % bootstrap interval.\n"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| σ | runs | vehicles | landmarks | paired, vehicles | paired, landmarks | paired difference, vehicles"
+        f" | paired difference, landmarks | at least as good by medians / paired (veh; lm) | {a} converged |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for line in table:
         cells = []
         for column in COLUMNS:
             ma, mb, *_ = line[column]
             cells.append(f"{ma:.3f} / {mb:.3f}")
         for column in COLUMNS:
-            _, _, wins, losses, p = line[column]
+            _, _, wins, losses, p, _ = line[column]
             cells.append(f"{wins}/{wins + losses} (p {p:.2g})")
-        good = " / ".join("yes" if line[c][0] <= line[c][1] else "**no**" for c in COLUMNS)
+        for column in COLUMNS:
+            med, lo, hi = line[column][5]
+            cells.append(f"{1e3 * med:+.1f} [{1e3 * lo:+.1f}, {1e3 * hi:+.1f}]")
+        good = "; ".join(
+            ("yes" if line[c][0] <= line[c][1] else "**no**") + " / " + ("yes" if line[c][5][0] <= 0 else "**no**")
+            for c in COLUMNS
+        )
         print(
             f"| {line['sigma']:g} | {line['runs']} | "
             + " | ".join(cells)

@@ -1,5 +1,6 @@
 """The benchmark's statistics: bootstrap intervals (of the median or mean, of the gap closed), a paired
-sign test, and the summary of the rows per (σ, estimator) built on them (:func:`summarise`).
+sign test, the paired median difference, and the summary of the rows per (σ, estimator) built on them
+(:func:`summarise`).
 
 The interval and test functions are plain functions of arrays, deterministic for a given
 seed, so that they can be checked on cases with known answers.
@@ -158,6 +159,32 @@ def paired_comparison(values: np.ndarray, reference: np.ndarray) -> Paired:
     both = np.isfinite(a) & np.isfinite(b)
     wins, losses = int(np.sum(a[both] < b[both])), int(np.sum(a[both] > b[both]))
     return Paired(pairs=int(both.sum()), wins=wins, losses=losses, p_value=sign_test(wins, losses))
+
+
+def paired_median_difference(
+    values: np.ndarray,
+    reference: np.ndarray,
+    *,
+    confidence: float = CONFIDENCE,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float, float]:
+    """The median of the per-episode differences ``values[i] − reference[i]`` (negative: the
+    estimator lower) and its percentile-bootstrap interval, each resample drawing whole episodes.
+
+    Unlike the difference of two medians, it keeps the pairing: two estimators on the same episodes
+    whose values swap around a flat middle of the distribution can have medians apart while the
+    typical episode's difference is near zero. Returns ``(median, low, high)`` over the pairs where
+    both are finite; ``(nan, nan, nan)`` without one.
+    """
+    a = np.asarray(values, dtype=float).ravel()
+    b = np.asarray(reference, dtype=float).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"paired values have {a.size} and {b.size} entries: expected one per episode in both")
+    both = np.isfinite(a) & np.isfinite(b)
+    d = a[both] - b[both]
+    lo, hi = bootstrap_ci(d, np.median, confidence=confidence, resamples=resamples, seed=seed)
+    return (float(np.median(d)) if d.size else float("nan")), lo, hi
 
 
 # --- the summary of the rows ------------------------------------------------------------

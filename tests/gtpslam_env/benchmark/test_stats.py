@@ -11,6 +11,7 @@ from gtpslam_env.benchmark.stats import (
     bootstrap_gap_closed_ci,
     bootstrap_median_ci,
     paired_comparison,
+    paired_median_difference,
     sign_test,
 )
 from tests.helpers import check_measured
@@ -52,6 +53,21 @@ def test_paired_comparison_counts_wins_drops_ties_and_unpaired_runs():
     with pytest.raises(ValueError, match="one per episode"):
         paired_comparison(np.ones(3), np.ones(4))
     assert math.isnan(paired_comparison(np.array([np.nan]), np.array([1.0])).better_fraction)
+
+
+def test_paired_median_difference_keeps_the_pairing():
+    ref = np.array([1.0, 2.0, 3.0, np.nan, 5.0])
+    shifted = paired_median_difference(ref - 0.25, ref)
+    assert shifted == pytest.approx((-0.25, -0.25, -0.25))  # every episode 0.25 lower: no spread
+    # the medians are equal (2.0 and 2.0), the typical episode is 0.5 higher: differences 0.5, 0.6, -1.0
+    est = np.array([1.5, 2.6, 2.0])
+    med, lo, hi = paired_median_difference(est, ref[:3])
+    assert np.median(est) == np.median(ref[:3]) and med == pytest.approx(0.5)
+    assert -1.0 - 1e-12 <= lo <= med <= hi <= 0.6 + 1e-12
+    assert paired_median_difference(est, ref[:3]) == (med, lo, hi)  # seeded
+    assert all(math.isnan(v) for v in paired_median_difference(np.array([np.nan]), np.array([1.0])))
+    with pytest.raises(ValueError, match="one per episode"):
+        paired_median_difference(np.ones(3), np.ones(4))
 
 
 def _exact_bootstrap_median_cdf(n: int, j: int) -> float:
