@@ -18,9 +18,10 @@ per state (step 0 at reset). A world draws them in chunks of :data:`BATCH_NOISE_
 (:data:`NOISE_CHUNK` with the episode log, which keeps every vehicle's draws) from its own generators (a
 draw of shape ``(C, …)`` is the same numbers as ``C`` consecutive draws), so the per-world Python calls
 are one per chunk, not one per step; a chunk never reaches past the episode's horizon. Without the episode log only
-the ego's returns are computed (and kept from the draws): nobody else's are observed. With numba the sensor draws
-run compiled (:func:`kept_normals_loop`: numba's port of NumPy's ziggurat on the world's own generator, the same
-numbers and states, checked against NumPy once per process).
+the ego's returns are computed (and kept from the draws): nobody else's are observed. The streams are kept as raw
+PCG64 states (:mod:`gtpslam_env.normals`), and every world due for noise at a step is refilled in one call: with
+numba one compiled pass of NumPy's PCG64 and ziggurat over those worlds (the same numbers and states, checked
+against NumPy once per process), without it NumPy's ``Generator``, world by world.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from gtpslam_env import dynamics, jit, sensors
+from gtpslam_env import dynamics, normals, sensors
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.config import horizon, require_constant_speed, vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
@@ -47,38 +48,6 @@ VEHICLE_LENGTH = 5.0
 VEHICLE_WIDTH = 2.0
 NOISE_CHUNK = 16  # steps of noise a world draws per call to its generators (the single env; a recording batch)
 BATCH_NOISE_CHUNK = 64  # the same in a batch without the episode log (it keeps the ego's draws only)
-
-
-def kept_normals_loop(rng, rows, keep, out):
-    """``rows`` draws of ``keep.size`` standard normals from ``rng`` (one ``rng.standard_normal()`` each, in order:
-    the numbers of ``rng.standard_normal((rows, keep.size))``), draw ``c`` of row ``r`` written to ``out[r, keep[c]]``
-    (``keep[c] < 0``: drawn and dropped). numba compiles it (:data:`KEPT_NORMALS_KERNEL`) with its own port of
-    NumPy's ziggurat on the generator's bit generator: the same numbers and the same generator state after, with
-    no call through NumPy per number and no buffer of the dropped draws."""
-    size = keep.size
-    for r in range(rows):
-        for c in range(size):
-            value = rng.standard_normal()
-            j = keep[c]
-            if j >= 0:
-                out[r, j] = value
-
-
-KEPT_NORMALS_KERNEL = jit.kernel(kept_normals_loop)
-_KERNEL_CHECK: list[Any] = [None, False]  # the last kernel checked (held, so its id cannot be reused) and the result
-
-
-def _kernel_matches_numpy(kernel: Any) -> bool:
-    """Whether ``kernel`` (:func:`kept_normals_loop` compiled) gives NumPy's ``standard_normal`` numbers and leaves
-    the generator where NumPy does (checked once per process and kernel on 4,096 draws: numba's ziggurat is a port
-    of NumPy's, which NumPy may change)."""
-    if _KERNEL_CHECK[0] is not kernel:
-        ours, numpy_rng = np.random.default_rng(20261218), np.random.default_rng(20261218)
-        out = np.empty((64, 64))
-        kernel(ours, 64, np.arange(64, dtype=np.int64), out)
-        same = np.array_equal(out, numpy_rng.standard_normal((64, 64)))
-        _KERNEL_CHECK[:] = [kernel, bool(same and ours.bit_generator.state == numpy_rng.bit_generator.state)]
-    return _KERNEL_CHECK[1]
 
 
 # --- the step kernels (any leading axes) ------------------------------------------------
@@ -294,14 +263,16 @@ class WorldBatch:
         # the sensor draw's columns -> their kept column (-1: dropped), for the compiled draws
         self._sensor_keep = np.full(self._sensor_size, -1, dtype=np.int64)
         self._sensor_keep[np.arange(self._sensor_size)[self._sensor_cols]] = np.arange(kept)
-        self._normals_kernel = KEPT_NORMALS_KERNEL
-        if self._normals_kernel is not None and not _kernel_matches_numpy(self._normals_kernel):
+        self._process_keep = np.arange(n * 3, dtype=np.int64)
+        self._normals_kernel = normals.KEPT_NORMALS_BATCH_KERNEL
+        if self._normals_kernel is not None and not normals.kernel_matches_numpy(self._normals_kernel):
             self._normals_kernel = None  # a numba whose normals differ from this NumPy's: keep NumPy's streams
         self._chunk = c = NOISE_CHUNK if self.record_episodes else BATCH_NOISE_CHUNK
         self._sensor_noise = np.zeros((b, c, kept))
         self._process_noise = np.zeros((b, c, n, 3))
-        self._sensor_rng: list[np.random.Generator | None] = [None] * b
-        self._process_rng: list[np.random.Generator | None] = [None] * b
+        # each world's "sensors" and "process" streams: raw PCG64 states (gtpslam_env.normals.raw_states)
+        self._sensor_states = np.zeros((b, 4), dtype=np.uint64)
+        self._process_states = np.zeros((b, 4), dtype=np.uint64)
         self._np_random: list[np.random.Generator | None] = [None] * b
         self.scenarios: list[Any] = [None] * b
         self.recorders: list[Any] = [None] * b
@@ -377,12 +348,10 @@ class WorldBatch:
             self._control_ref[worlds] = np.stack([game.control_ref.T for game in games])
         self._lane_target_table[worlds] = np.stack([self._observed_table(t) for t in lane_targets])
         self.k[worlds] = 0  # before the first draws: they are sized by the steps left
-        process, sensors_ = stream_states(drawn, "process"), stream_states(drawn, "sensors")
-        for i, (w, sc) in enumerate(zip(worlds.tolist(), scenarios, strict=True)):
-            for rngs, states in ((self._process_rng, process), (self._sensor_rng, sensors_)):
-                if rngs[w] is None:
-                    rngs[w] = np.random.Generator(np.random.PCG64(0))
-                rngs[w].bit_generator.state = states[i]  # the world's own stream(seed, name), a kept generator
+        self._process_states[worlds] = normals.raw_states(stream_states(drawn, "process"))
+        self._sensor_states[worlds] = normals.raw_states(stream_states(drawn, "sensors"))
+        self._refill_sensor(worlds)
+        for w, sc in zip(worlds.tolist(), scenarios, strict=True):
             self.scenarios[w] = sc
             self.opponents.start(w, sc)
             if self._applied is not None:
@@ -392,7 +361,6 @@ class WorldBatch:
 
                 self.recorders[w] = EpisodeRecorder(sc, self._others, self._rb_std, self._rel_std)
                 self.recorders[w].record_states(0, sc.initial_states)
-            self._refill_sensor(w)
         self.active[worlds] = True
         self.done[worlds] = False
         self.started[worlds] = True
@@ -413,21 +381,28 @@ class WorldBatch:
             table = self._table_cache[key] = lane_target_table(lane_targets, self._dt)[:, self._observers]
         return table
 
-    def _refill_sensor(self, w: int) -> None:
-        # the states left in the episode from this one (k, a multiple of the chunk), at most a chunk: a shorter
-        # draw is the first rows of a longer one, and the generator is reseeded at the next reset
-        rows = min(self._chunk, self.horizon + 1 - int(self.k[w]))
-        if self._normals_kernel is not None:
-            self._normals_kernel(self._sensor_rng[w], rows, self._sensor_keep, self._sensor_noise[w])
-        else:
-            raw = self._sensor_rng[w].standard_normal((rows, self._sensor_size))
-            self._sensor_noise[w, :rows] = raw[:, self._sensor_cols]
+    def _refill_sensor(self, worlds: np.ndarray) -> None:
+        """The next chunk of sensor noise of ``worlds`` (indices), each at a multiple of the chunk: the states left in
+        its episode from this one, at most a chunk (a shorter draw is the first rows of a longer one, and the
+        stream is reseeded at the next reset)."""
+        rows = np.minimum(self._chunk, self.horizon + 1 - self.k[worlds])
+        normals.kept_normals(
+            self._normals_kernel, self._sensor_states, worlds, rows, self._sensor_keep, self._sensor_noise
+        )
 
-    def _refill_process(self, w: int) -> None:
-        # the steps left, at most a chunk; NumPy's draw here: for 12 numbers a step the compiled call's entry
-        # (about 10 µs to type the generator) costs more than it saves
-        rows = min(self._chunk, self.horizon - int(self.k[w]))
-        self._process_rng[w].standard_normal(out=self._process_noise[w, :rows])  # the same numbers as a fresh draw
+    def _refill_process(self, worlds: np.ndarray) -> None:
+        """The next chunk of process noise of ``worlds``: the steps left, at most a chunk."""
+        rows = np.minimum(self._chunk, self.horizon - self.k[worlds])
+        out = self._process_noise.reshape(self.num_worlds, self._chunk, -1)  # a view: (B, C, N * 3)
+        normals.kept_normals(self._normals_kernel, self._process_states, worlds, rows, self._process_keep, out)
+
+    def stream_state(self, world: int, name: str) -> dict[str, Any]:
+        """World ``world``'s ``"sensors"`` or ``"process"`` stream as NumPy's ``bit_generator.state`` (where the
+        single env's generator of that stream would be after the same draws)."""
+        states = {"sensors": self._sensor_states, "process": self._process_states}
+        if name not in states:
+            raise ValueError(f"stream {name!r} is not a noise stream of the batch: expected 'sensors' or 'process'")
+        return normals.state_dict(states[name][int(world)])
 
     # --- one step ------------------------------------------------------------------------
 
@@ -456,8 +431,9 @@ class WorldBatch:
         slot = k % self._chunk
         noise = None
         if self._process_on:
-            for w in np.flatnonzero((slot == 0) & run).tolist():
-                self._refill_process(w)
+            due = np.flatnonzero((slot == 0) & run)
+            if due.size:
+                self._refill_process(due)
             noise = self._process_noise[np.arange(b), slot] * self._process_std
         new = advance(states, controls, self._speed, self._dt, noise, stepped)
         if not all_run:
@@ -470,8 +446,9 @@ class WorldBatch:
             for w in np.flatnonzero(run).tolist():
                 self.recorders[w].record_states(int(k_new[w]), new[w])
                 self.recorders[w].record_controls(int(k[w]), controls[w])
-        for w in np.flatnonzero((k_new % self._chunk == 0) & run).tolist():
-            self._refill_sensor(w)
+        due = np.flatnonzero((k_new % self._chunk == 0) & run)
+        if due.size:
+            self._refill_sensor(due)
         self._sense(None if all_run else np.flatnonzero(run))
         collision, off_road = contacts(new, self.active, self.road, self._pairs)
         self.collision, self.off_road = collision, off_road

@@ -255,7 +255,7 @@ BATCH_LOOPS = {
     ),
     "feedback law": (("agents.feedback", "WORLD_CONTROLS_BATCH_KERNEL"),),
     "window rollout": (("agents.feedback", "WINDOW_ROLLOUT_KERNEL"),),
-    "compiled noise draws": (("gtpslam_env.batch", "KEPT_NORMALS_KERNEL"),),
+    "compiled noise draws": (("gtpslam_env.normals", "KEPT_NORMALS_BATCH_KERNEL"),),
 }
 
 
@@ -299,9 +299,10 @@ def batch_loop_comparison(num_envs: int, steps: int, rounds: int, seed: int = 0)
 
 def batch_reset_times(num_envs: int, rounds: int, seed: int = 0) -> dict[str, list[float]]:
     """What a batched env's reset and noise draws cost, in this process (default config, ``"lane-keeping"``
-    opponents so that no equilibrium is solved): ``rounds`` interleaved rounds, each timing (CPU µs per world) one
-    world's sensor draws for a chunk of :data:`gtpslam_env.batch.BATCH_NOISE_CHUNK` states with the compiled draw
-    (``"compiled draw"``; absent without numba) and with NumPy's (``"NumPy draw"``), every world's
+    opponents so that no equilibrium is solved): ``rounds`` interleaved rounds, each timing (CPU µs per world) the
+    sensor draws of every world for a chunk of :data:`gtpslam_env.batch.BATCH_NOISE_CHUNK` states (one call over the
+    worlds' raw states, :mod:`gtpslam_env.normals`) with the compiled draw (``"compiled draw"``; absent without
+    numba) and with NumPy's (``"NumPy draw"``, world by world), every world's
     ``WorldBatch.reset`` (``"reset"``: scenario, streams, draws, first returns) and the scenario build alone
     (``"scenario build"``). Fresh seeds every round."""
     from gtpslam_env import batch
@@ -321,8 +322,7 @@ def batch_reset_times(num_envs: int, rounds: int, seed: int = 0) -> dict[str, li
             for name, draw in draws.items():
                 world._normals_kernel = draw
                 start = time.process_time()
-                for w in worlds.tolist():
-                    world._refill_sensor(w)
+                world._refill_sensor(worlds)  # every world's chunk, in one call
                 results[name].append((time.process_time() - start) / num_envs * 1e6)
             world._normals_kernel = kernel
             start = time.process_time()

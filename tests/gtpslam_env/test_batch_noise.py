@@ -1,6 +1,6 @@
-"""The batched env's noise draws: the compiled draw (:func:`gtpslam_env.batch.kept_normals_loop`) against NumPy's
-``standard_normal`` (the same numbers, the generator left in the same state), and the env with and without it making
-the same transitions; each world draws only the steps its episode has left."""
+"""The batched env's noise draws: the draw on raw PCG64 states (:mod:`gtpslam_env.normals`, compiled and as plain
+Python) against NumPy's ``standard_normal`` (the same numbers, each state left where NumPy's generator would be), and
+the env with and without it making the same transitions; each world draws only the steps its episode has left."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 import agents.feedback
 import gtpslam_env  # noqa: F401  (registers the ids)
-from gtpslam_env import batch, jit
+from gtpslam_env import batch, jit, normals
 from gtpslam_env.batch import WorldBatch
 from gtpslam_env.config import horizon, validate_config
 from gtpslam_env.opponents import batch_opponent
@@ -18,44 +18,80 @@ from gtpslam_env.opponents import batch_opponent
 compiled = pytest.mark.skipif(not jit.enabled(), reason="numba (the fast extra) is not installed or GTPSLAM_JIT=0")
 
 
-def _forms():
-    """The draw as plain Python and, when numba is there, compiled."""
-    kernel = batch.KEPT_NORMALS_KERNEL
-    return [batch.kept_normals_loop] if kernel is None else [batch.kept_normals_loop, kernel]
+@pytest.fixture
+def plain(monkeypatch):
+    """The draw's helpers as plain Python (what the compiled pass is held to)."""
+    monkeypatch.setattr(normals, "_pcg_next_one", normals.pcg_next)
+    monkeypatch.setattr(normals, "_fast_normals_one", normals.fast_normals)
+    monkeypatch.setattr(normals, "_slow_normal_one", normals.slow_normal)
 
 
-@pytest.mark.parametrize("form", range(2))
-def test_the_kept_draws_are_numpys_draws_and_leave_the_generator_where_numpy_does(form):
-    forms = _forms()
-    if form >= len(forms):
+def _kept(size, rng):
+    """A ``keep`` map of ``size`` draws (``-1``: dropped) and the kept columns."""
+    keep = np.full(size, -1, dtype=np.int64)
+    cols = np.sort(rng.choice(size, int(rng.integers(0, size + 1)), replace=False))
+    keep[cols] = np.arange(cols.size)
+    return keep, cols
+
+
+def _draw(form, states, worlds, rows, keep, out):
+    if form == "numpy":
+        normals.kept_normals(None, states, worlds, rows, keep, out)
+    else:
+        kernel = normals.kept_normals_loop if form == "plain" else normals.KEPT_NORMALS_BATCH_KERNEL
+        with np.errstate(over="ignore"):
+            normals.kept_normals(kernel, states, worlds, rows, keep, out)
+
+
+@pytest.mark.parametrize("form", ["plain", "compiled", "numpy"])
+def test_the_kept_draws_are_numpys_draws_and_leave_each_state_where_numpy_does(request, form):
+    """Several worlds' streams at once, some skipped, each with its own row count: every world's kept columns are
+    its generator's ``standard_normal((rows, size))``, nothing else is written, and its state ends where NumPy's."""
+    if form != "numpy" and normals.KEPT_NORMALS_BATCH_KERNEL is None:
         pytest.skip("numba (the fast extra) is not installed or GTPSLAM_JIT=0")
-    draw = forms[form]
+    if form == "plain":
+        request.getfixturevalue("plain")
     rng = np.random.default_rng(11)
-    for seed in range(12):
-        rows, size = int(rng.integers(1, 70)), int(rng.integers(1, 200))
-        keep = np.full(size, -1, dtype=np.int64)
-        cols = np.sort(rng.choice(size, int(rng.integers(0, size + 1)), replace=False))
-        keep[cols] = np.arange(cols.size)
-        ours, numpys = np.random.default_rng(seed), np.random.default_rng(seed)
-        out = np.full((rows, max(cols.size, 1)), np.nan)
-        draw(ours, rows, keep, out)
-        want = numpys.standard_normal((rows, size))[:, cols]
-        np.testing.assert_array_equal(out[:, : cols.size], want)
-        assert ours.bit_generator.state == numpys.bit_generator.state
-        assert np.isnan(out[:, cols.size :]).all()  # nothing written beyond the kept columns
+    for trial in range(6):
+        size, n_worlds = int(rng.integers(1, 200)), 5
+        keep, cols = _kept(size, rng)
+        gens = [np.random.default_rng(100 * trial + w) for w in range(n_worlds)]
+        states = normals.raw_states([g.bit_generator.state for g in gens])
+        worlds = np.array([0, 2, 3, 4])  # world 1 is not drawn
+        rows = rng.integers(1, 40 if form == "plain" else 70, worlds.size)
+        out = np.full((n_worlds, 70, max(cols.size, 1)), np.nan)
+        _draw(form, states, worlds, rows, keep, out)
+        for i, w in enumerate(worlds.tolist()):
+            want = gens[w].standard_normal((rows[i], size))[:, cols]
+            np.testing.assert_array_equal(out[w, : rows[i], : cols.size], want)
+            assert normals.state_dict(states[w]) == gens[w].bit_generator.state
+            assert np.isnan(out[w, rows[i] :]).all() and np.isnan(out[w, :, cols.size :]).all()
+        assert np.isnan(out[1]).all()
+        assert normals.state_dict(states[1]) == gens[1].bit_generator.state  # not drawn: not moved
 
 
 @compiled
 def test_the_compiled_draws_take_numpys_rare_branches_too():
     """Over two million draws (the ziggurat's wedges and its tail, a few thousand times each) the compiled draw
-    gives NumPy's numbers, and the generator ends where NumPy's does."""
-    ours, numpys = np.random.default_rng(2026), np.random.default_rng(2026)
-    out = np.empty((2048, 1024))
-    batch.KEPT_NORMALS_KERNEL(ours, 2048, np.arange(1024, dtype=np.int64), out)
+    gives NumPy's numbers, and the state ends where NumPy's does."""
+    numpys = np.random.default_rng(2026)
+    states = normals.raw_states([numpys.bit_generator.state])
+    out = np.empty((1, 2048, 1024))
+    _draw("compiled", states, np.array([0]), np.array([2048]), np.arange(1024, dtype=np.int64), out)
     want = numpys.standard_normal((2048, 1024))
-    np.testing.assert_array_equal(out, want)
-    assert ours.bit_generator.state == numpys.bit_generator.state
+    np.testing.assert_array_equal(out[0], want)
+    assert normals.state_dict(states[0]) == numpys.bit_generator.state
     assert np.abs(want).max() > 3.6541528853610088  # past the ziggurat's last layer: the tail branch ran
+
+
+def test_raw_states_round_trip_numpys_state_and_reject_other_bit_generators():
+    gens = [np.random.default_rng(s) for s in (0, 7, 2**40)]
+    states = normals.raw_states([g.bit_generator.state for g in gens])
+    assert states.dtype == np.uint64 and states.shape == (3, 4)
+    for g, row in zip(gens, states, strict=True):
+        assert normals.state_dict(row) == g.bit_generator.state
+    with pytest.raises(ValueError, match="'MT19937' bit generator: expected 'PCG64'"):
+        normals.raw_states([np.random.MT19937(0).state])
 
 
 def _run(config, num_envs, steps):
@@ -82,7 +118,7 @@ def test_the_env_makes_the_same_transitions_with_either_draw(monkeypatch, config
     that end and autoreset (episodes longer than a chunk of draws, and shorter)."""
     agents.feedback.clear_cache()
     got = _run(config, 4, 150)
-    monkeypatch.setattr(batch, "KEPT_NORMALS_KERNEL", None)
+    monkeypatch.setattr(normals, "KEPT_NORMALS_BATCH_KERNEL", None)
     want = _run(config, 4, 150)
     agents.feedback.clear_cache()
     assert any(np.any(step[2] | step[3]) for step in got[1:])
@@ -100,8 +136,8 @@ def test_a_world_draws_only_the_steps_its_episode_has(monkeypatch, kernel):
     """Through a whole episode a world draws ``K + 1`` states' sensor noise and ``K`` steps' process noise
     (not whole chunks past the horizon): its generators end where ``K + 1`` and ``K`` draws leave NumPy's."""
     if kernel == "numpy":
-        monkeypatch.setattr(batch, "KEPT_NORMALS_KERNEL", None)
-    elif batch.KEPT_NORMALS_KERNEL is None:
+        monkeypatch.setattr(normals, "KEPT_NORMALS_BATCH_KERNEL", None)
+    elif normals.KEPT_NORMALS_BATCH_KERNEL is None:
         pytest.skip("numba (the fast extra) is not installed or GTPSLAM_JIT=0")
     config = validate_config({"horizon": 70, "opponent": "lane-keeping", "terminate_on_collision": False})
     world = WorldBatch(config, 2, batch_opponent(config["opponent"], config, 2))
@@ -114,23 +150,30 @@ def test_a_world_draws_only_the_steps_its_episode_has(monkeypatch, kernel):
     for w, seed in enumerate([3, 4]):
         sensors_ = batch.world_stream(seed, "sensors")
         sensors_.standard_normal((k + 1, n * n_lm * 2 + n * (n - 1) * 2))
-        assert world._sensor_rng[w].bit_generator.state == sensors_.bit_generator.state
+        assert world.stream_state(w, "sensors") == sensors_.bit_generator.state
         process = batch.world_stream(seed, "process")
         process.standard_normal((k, n, 3))
-        assert world._process_rng[w].bit_generator.state == process.bit_generator.state
+        assert world.stream_state(w, "process") == process.bit_generator.state
 
 
+@compiled
 def test_a_compiled_draw_that_is_not_numpys_is_not_used(monkeypatch):
     """A numba whose normals differ from this NumPy's (its ziggurat is a port) leaves the env on NumPy's draws."""
+    kernel = normals.KEPT_NORMALS_BATCH_KERNEL
 
-    def shifted(rng, rows, keep, out):
-        batch.kept_normals_loop(rng, rows, keep, out)
+    def shifted(states, worlds, rows, keep, out, *tables):
+        kernel(states, worlds, rows, keep, out, *tables)
         out += 1e-12
 
-    monkeypatch.setattr(batch, "KEPT_NORMALS_KERNEL", shifted)
+    monkeypatch.setattr(normals, "KEPT_NORMALS_BATCH_KERNEL", shifted)
     config = validate_config({"opponent": "lane-keeping"})
     assert WorldBatch(config, 1, batch_opponent(config["opponent"], config, 1))._normals_kernel is None
-    monkeypatch.setattr(batch, "KEPT_NORMALS_KERNEL", batch.kept_normals_loop)
-    assert (
-        WorldBatch(config, 1, batch_opponent(config["opponent"], config, 1))._normals_kernel is batch.kept_normals_loop
-    )
+    monkeypatch.setattr(normals, "KEPT_NORMALS_BATCH_KERNEL", kernel)
+    assert WorldBatch(config, 1, batch_opponent(config["opponent"], config, 1))._normals_kernel is kernel
+
+
+def test_stream_state_names_the_streams():
+    config = validate_config({"opponent": "lane-keeping"})
+    world = WorldBatch(config, 1, batch_opponent(config["opponent"], config, 1))
+    with pytest.raises(ValueError, match="stream 'layout' is not a noise stream of the batch"):
+        world.stream_state(0, "layout")

@@ -1,0 +1,226 @@
+"""NumPy's standard normals of many PCG64 generators at once, drawn on their raw states.
+
+The batched env (:class:`gtpslam_env.batch.WorldBatch`) keeps each world's noise streams as the 128-bit PCG64
+states NumPy's ``Generator`` would hold (``(S, 4)`` uint64 rows: state high and low words, increment high and low
+words; :func:`raw_states`, :func:`state_dict`) and refills every world that needs noise in one call of
+:func:`kept_normals` instead of one ``Generator`` call per world. The numbers, and each stream's state after, are
+exactly ``default_rng(...).standard_normal((rows, size))``'s: the compiled pass (:data:`KEPT_NORMALS_BATCH_KERNEL`)
+runs NumPy's PCG64 step (``pcg64.h``: the 128-bit LCG step, then the XSL-RR output) and NumPy's ziggurat
+(``random_standard_normal`` in ``distributions.c``, with numba's copy of its tables), one number at a time, keeping
+the columns asked for. Without numba (or ``GTPSLAM_JIT=0``) NumPy's own ``Generator`` draws them, world by world,
+from the same states (:func:`numpy_kept_normals`). :func:`kernel_matches_numpy` checks the compiled pass against
+NumPy once per process; a NumPy release whose ziggurat differed would leave the env on NumPy's draws.
+
+Why raw states: a compiled call taking a ``Generator`` pays about 10 µs to type it (once per world and refill),
+and numba's own ``Generator`` support reaches the bit generator through a function pointer per number; here the
+LCG step is inlined, twice as fast (``docs/speed.md``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from gtpslam_env import jit
+from gtpslam_env.scenario import _PCG_MULT
+
+_MASK64 = (1 << 64) - 1
+_M_HI, _M_LO = np.uint64(_PCG_MULT >> 64), np.uint64(_PCG_MULT & _MASK64)  # PCG64's 128-bit LCG multiplier
+_MASK32, _S32, _ONE, _ZERO = np.uint64(0xFFFFFFFF), np.uint64(32), np.uint64(1), np.uint64(0)
+_S8, _S11, _S58, _S63, _S64 = np.uint64(8), np.uint64(11), np.uint64(58), np.uint64(63), np.uint64(64)
+_M52, _FF = np.uint64(0x000FFFFFFFFFFFFF), np.uint64(0xFF)
+_INV53 = 1.0 / 9007199254740992.0  # next_double: the top 53 bits of a draw times 2⁻⁵³
+
+try:  # NumPy's ziggurat tables (ziggurat_constants.h) as numba ships them for its Generator support
+    from numba.np.random._constants import fi_double, ki_double, wi_double, ziggurat_nor_inv_r, ziggurat_nor_r
+
+    ZIGGURAT: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (ki_double.astype(np.uint64), wi_double, fi_double)
+    _NOR_R, _NOR_INV_R = float(ziggurat_nor_r), float(ziggurat_nor_inv_r)
+except ImportError:  # pragma: no cover - the venv without the fast extra
+    ZIGGURAT = None
+    _NOR_R = _NOR_INV_R = 0.0
+
+
+def raw_states(states: Sequence[dict[str, Any]]) -> np.ndarray:
+    """``(S, 4)`` uint64 rows (state high, state low, increment high, increment low) of PCG64 states given as
+    NumPy's ``bit_generator.state`` dicts (what :func:`gtpslam_env.scenario.stream_states` returns)."""
+    out = np.empty((len(states), 4), dtype=np.uint64)
+    for i, st in enumerate(states):
+        if st.get("bit_generator") != "PCG64":
+            raise ValueError(f"state {i} is of a {st.get('bit_generator')!r} bit generator: expected 'PCG64'")
+        s, inc = st["state"]["state"], st["state"]["inc"]
+        out[i] = (s >> 64, s & _MASK64, inc >> 64, inc & _MASK64)
+    return out
+
+
+def state_dict(raw: np.ndarray) -> dict[str, Any]:
+    """NumPy's ``bit_generator.state`` dict of one raw row ``(4,)`` (the inverse of :func:`raw_states`)."""
+    sh, sl, ih, il = (int(x) for x in raw)
+    return {
+        "bit_generator": "PCG64",
+        "state": {"state": (sh << 64) | sl, "inc": (ih << 64) | il},
+        "has_uint32": 0,
+        "uinteger": 0,
+    }
+
+
+def pcg_next(sh, sl, ih, il):
+    """One PCG64 draw (NumPy's ``pcg64_next64``): the state ``(sh, sl)`` stepped by the 128-bit LCG with increment
+    ``(ih, il)``, then the XSL-RR output of the new state. Returns the new state's words and the uint64 draw."""
+    a0, a1 = sl & _MASK32, sl >> _S32
+    b0, b1 = _M_LO & _MASK32, _M_LO >> _S32
+    p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
+    mid = (p00 >> _S32) + (p01 & _MASK32) + (p10 & _MASK32)
+    hi = p11 + (p01 >> _S32) + (p10 >> _S32) + (mid >> _S32) + sh * _M_LO + sl * _M_HI  # the product's high word
+    lo = sl * _M_LO + il
+    hi = hi + ih + (_ONE if lo < il else _ZERO)  # the carry of the low word's sum
+    x = hi ^ lo
+    rot = hi >> _S58
+    return hi, lo, (x >> rot) | (x << ((_S64 - rot) & _S63))
+
+
+_pcg_next_kernel = jit.kernel(pcg_next, inline=True)
+_pcg_next_one = _pcg_next_kernel if _pcg_next_kernel is not None else pcg_next
+
+
+def fast_normals(sh, sl, ih, il, r, c, rows, keep, out, ki, wi):
+    """From row ``r``, column ``c`` on, NumPy's standard normals while each is the ziggurat's first draw (99 % of
+    them), written to ``out[r, keep[c]]`` (``keep[c] < 0``: dropped); stops at the first draw that is not.
+    Returns the state, the position reached, that draw and whether it stopped at one (``False``: ``rows`` done).
+    Apart from :func:`slow_normal` so that the compiled inner loop stays this short (with the rare branches
+    inlined it ran at half the speed)."""
+    size = keep.size
+    while r < rows:
+        while c < size:
+            sh, sl, u = _pcg_next_one(sh, sl, ih, il)
+            idx = np.intp(u & _FF)
+            v = u >> _S8
+            rabs = (v >> _ONE) & _M52
+            if rabs >= ki[idx]:
+                return sh, sl, r, c, u, True
+            x = rabs * wi[idx]
+            if v & _ONE:
+                x = -x
+            j = keep[c]
+            if j >= 0:
+                out[r, j] = x
+            c += 1
+        c = 0
+        r += 1
+    return sh, sl, r, c, _ZERO, False
+
+
+def slow_normal(sh, sl, ih, il, u, ki, wi, fi):
+    """The standard normal whose first ziggurat draw ``u`` failed the fast test: NumPy's wedge and tail branches
+    (its further draws from the state). Returns the state and the number."""
+    while True:
+        idx = np.intp(u & _FF)
+        v = u >> _S8
+        rabs = (v >> _ONE) & _M52
+        x = rabs * wi[idx]
+        if v & _ONE:
+            x = -x
+        if rabs < ki[idx]:
+            return sh, sl, x
+        if idx == 0:  # the tail beyond the last layer
+            while True:
+                sh, sl, d = _pcg_next_one(sh, sl, ih, il)
+                xx = -_NOR_INV_R * np.log1p(-((d >> _S11) * _INV53))
+                sh, sl, d = _pcg_next_one(sh, sl, ih, il)
+                yy = -np.log1p(-((d >> _S11) * _INV53))
+                if yy + yy > xx * xx:
+                    break
+            return sh, sl, (-(_NOR_R + xx) if (rabs >> _S8) & _ONE else _NOR_R + xx)
+        sh, sl, d = _pcg_next_one(sh, sl, ih, il)
+        if (fi[idx - 1] - fi[idx]) * ((d >> _S11) * _INV53) + fi[idx] < np.exp(-0.5 * x * x):
+            return sh, sl, x
+        sh, sl, u = _pcg_next_one(sh, sl, ih, il)
+
+
+_fast_normals_kernel = jit.kernel(fast_normals) if ZIGGURAT is not None else None
+_fast_normals_one = _fast_normals_kernel if _fast_normals_kernel is not None else fast_normals
+_slow_normal_kernel = jit.kernel(slow_normal) if ZIGGURAT is not None else None
+_slow_normal_one = _slow_normal_kernel if _slow_normal_kernel is not None else slow_normal
+
+
+def kept_normals_loop(states, worlds, rows, keep, out, ki, wi, fi):
+    """For each ``i``: ``rows[i]`` rows of ``keep.size`` standard normals from the raw PCG64 state
+    ``states[worlds[i]]`` (the numbers of NumPy's ``standard_normal((rows[i], keep.size))`` on that state), column
+    ``c`` of row ``r`` written to ``out[worlds[i], r, keep[c]]`` (``keep[c] < 0``: drawn and dropped); each state is
+    left where NumPy's would be. ``ki, wi, fi``: :data:`ZIGGURAT`. numba compiles it
+    (:data:`KEPT_NORMALS_BATCH_KERNEL`)."""
+    size = keep.size
+    for i in range(worlds.size):
+        w = worlds[i]
+        sh, sl, ih, il = states[w, 0], states[w, 1], states[w, 2], states[w, 3]
+        out_w = out[w]
+        r, c, n_rows = 0, 0, rows[i]
+        while True:
+            sh, sl, r, c, u, stopped = _fast_normals_one(sh, sl, ih, il, r, c, n_rows, keep, out_w, ki, wi)
+            if not stopped:
+                break
+            sh, sl, x = _slow_normal_one(sh, sl, ih, il, u, ki, wi, fi)
+            j = keep[c]
+            if j >= 0:
+                out_w[r, j] = x
+            c += 1
+            if c == size:
+                c, r = 0, r + 1
+        states[w, 0], states[w, 1] = sh, sl
+
+
+KEPT_NORMALS_BATCH_KERNEL = jit.kernel(kept_normals_loop) if ZIGGURAT is not None else None
+
+_SCRATCH: list[np.random.Generator] = []  # one Generator whose state numpy_kept_normals sets, draws from, reads
+
+
+def numpy_kept_normals(states: np.ndarray, worlds: np.ndarray, rows: np.ndarray, keep: np.ndarray, out: np.ndarray):
+    """:func:`kept_normals_loop` by NumPy's ``Generator`` (the reference, and the path without numba): one
+    ``standard_normal`` call per world, from and back to its raw state."""
+    if not _SCRATCH:
+        _SCRATCH.append(np.random.Generator(np.random.PCG64(0)))
+    rng = _SCRATCH[0]
+    cols = np.flatnonzero(keep >= 0)
+    for w, n in zip(np.asarray(worlds).tolist(), np.asarray(rows).tolist(), strict=True):
+        rng.bit_generator.state = state_dict(states[w])
+        raw = rng.standard_normal((n, keep.size))
+        out[w][:n, keep[cols]] = raw[:, cols]
+        states[w] = raw_states([rng.bit_generator.state])[0]
+
+
+def kept_normals(kernel: Any, states: np.ndarray, worlds: np.ndarray, rows: np.ndarray, keep: np.ndarray, out: Any):
+    """Refill ``out[worlds[i], :rows[i]]`` from the raw states (see :func:`kept_normals_loop`) with ``kernel``
+    (:data:`KEPT_NORMALS_BATCH_KERNEL` or the plain loop, called with :data:`ZIGGURAT`), or NumPy's draws
+    (``kernel`` ``None``)."""
+    if kernel is None:
+        numpy_kept_normals(states, worlds, rows, keep, out)
+    else:
+        kernel(states, worlds, rows, keep, out, *ZIGGURAT)
+
+
+_KERNEL_CHECK: list[Any] = [None, False]  # the last kernel checked (held, so its id cannot be reused) and the result
+
+
+def kernel_matches_numpy(kernel: Any) -> bool:
+    """Whether ``kernel`` gives NumPy's ``standard_normal`` numbers and leaves the states where NumPy does (checked
+    once per process and kernel on 2 × 4,096 draws of two streams, one column in four dropped)."""
+    if kernel is None or ZIGGURAT is None:
+        return False
+    if _KERNEL_CHECK[0] is not kernel:
+        gens = [np.random.default_rng(20261218), np.random.default_rng(20261219)]
+        states = raw_states([g.bit_generator.state for g in gens])
+        keep = np.arange(64, dtype=np.int64)
+        keep[::4] = -1
+        keep[keep >= 0] = np.arange(48)
+        out = np.zeros((2, 64, 48))
+        with np.errstate(over="ignore"):  # the plain-Python form's uint64 products wrap, as intended
+            kernel(states, np.arange(2), np.array([64, 64]), keep, out, *ZIGGURAT)
+        same = all(
+            np.array_equal(out[i], g.standard_normal((64, 64))[:, keep >= 0])
+            and np.array_equal(states[i], raw_states([g.bit_generator.state])[0])
+            for i, g in enumerate(gens)
+        )
+        _KERNEL_CHECK[:] = [kernel, bool(same)]
+    return _KERNEL_CHECK[1]
