@@ -264,6 +264,9 @@ class WorldBatch:
         self._sensor_keep = np.full(self._sensor_size, -1, dtype=np.int64)
         self._sensor_keep[np.arange(self._sensor_size)[self._sensor_cols]] = np.arange(kept)
         self._process_keep = np.arange(n * 3, dtype=np.int64)
+        # the noise is stored scaled by its standard deviations (the same products, taken once at the draw)
+        self._sensor_scale = np.concatenate([np.tile(self._rb_std, n * n_lm), np.tile(self._rel_std, n * (n - 1))])
+        self._process_scale = np.tile(self._process_std, n)
         self._normals_kernel = normals.KEPT_NORMALS_BATCH_KERNEL
         if self._normals_kernel is not None and not normals.kernel_matches_numpy(self._normals_kernel):
             self._normals_kernel = None  # a numba whose normals differ from this NumPy's: keep NumPy's streams
@@ -387,14 +390,22 @@ class WorldBatch:
         stream is reseeded at the next reset)."""
         rows = np.minimum(self._chunk, self.horizon + 1 - self.k[worlds])
         normals.kept_normals(
-            self._normals_kernel, self._sensor_states, worlds, rows, self._sensor_keep, self._sensor_noise
+            self._normals_kernel,
+            self._sensor_states,
+            worlds,
+            rows,
+            self._sensor_keep,
+            self._sensor_scale,
+            self._sensor_noise,
         )
 
     def _refill_process(self, worlds: np.ndarray) -> None:
         """The next chunk of process noise of ``worlds``: the steps left, at most a chunk."""
         rows = np.minimum(self._chunk, self.horizon - self.k[worlds])
         out = self._process_noise.reshape(self.num_worlds, self._chunk, -1)  # a view: (B, C, N * 3)
-        normals.kept_normals(self._normals_kernel, self._process_states, worlds, rows, self._process_keep, out)
+        normals.kept_normals(
+            self._normals_kernel, self._process_states, worlds, rows, self._process_keep, self._process_scale, out
+        )
 
     def stream_state(self, world: int, name: str) -> dict[str, Any]:
         """World ``world``'s ``"sensors"`` or ``"process"`` stream as NumPy's ``bit_generator.state`` (where the
@@ -434,7 +445,7 @@ class WorldBatch:
             due = np.flatnonzero((slot == 0) & run)
             if due.size:
                 self._refill_process(due)
-            noise = self._process_noise[np.arange(b), slot] * self._process_std
+            noise = self._process_noise[np.arange(b), slot]  # scaled at the draw
         new = advance(states, controls, self._speed, self._dt, noise, stepped)
         if not all_run:
             new = np.where(run[:, None, None], new, states)
@@ -511,10 +522,10 @@ class WorldBatch:
         k = self.k[sel]
         active = self.active[sel]
         rows = np.arange(s.shape[0]) if worlds is None else worlds
-        raw = self._sensor_noise[rows, k % self._chunk]  # (W, kept)
-        split = m * n_lm * 2
-        lm_noise = raw[:, :split].reshape(-1, m, n_lm, 2) * self._rb_std
-        rel_noise = raw[:, split:].reshape(-1, m, n - 1, 2) * self._rel_std
+        slot = k % self._chunk
+        split = m * n_lm * 2  # the chunk's rows are scaled already; each gather is a fresh contiguous array
+        lm_noise = self._sensor_noise[rows, slot, :split].reshape(-1, m, n_lm, 2)
+        rel_noise = self._sensor_noise[rows, slot, split:].reshape(-1, m, n - 1, 2)
         observers = s[:, self._observers]
         obs_active = active[:, self._observers]
         others = self._others[self._observers]  # (M, N-1)

@@ -85,9 +85,10 @@ _pcg_next_kernel = jit.kernel(pcg_next, inline=True)
 _pcg_next_one = _pcg_next_kernel if _pcg_next_kernel is not None else pcg_next
 
 
-def fast_normals(sh, sl, ih, il, r, c, rows, keep, out, ki, wi):
+def fast_normals(sh, sl, ih, il, r, c, rows, keep, scale, out, ki, wi):
     """From row ``r``, column ``c`` on, NumPy's standard normals while each is the ziggurat's first draw (99 % of
-    them), written to ``out[r, keep[c]]`` (``keep[c] < 0``: dropped); stops at the first draw that is not.
+    them), times ``scale[c]``, written to ``out[r, keep[c]]`` (``keep[c] < 0``: dropped); stops at the first draw
+    that is not.
     Returns the state, the position reached, that draw and whether it stopped at one (``False``: ``rows`` done).
     Apart from :func:`slow_normal` so that the compiled inner loop stays this short (with the rare branches
     inlined it ran at half the speed)."""
@@ -105,7 +106,7 @@ def fast_normals(sh, sl, ih, il, r, c, rows, keep, out, ki, wi):
                 x = -x
             j = keep[c]
             if j >= 0:
-                out[r, j] = x
+                out[r, j] = x * scale[c]
             c += 1
         c = 0
         r += 1
@@ -145,12 +146,13 @@ _slow_normal_kernel = jit.kernel(slow_normal) if ZIGGURAT is not None else None
 _slow_normal_one = _slow_normal_kernel if _slow_normal_kernel is not None else slow_normal
 
 
-def kept_normals_loop(states, worlds, rows, keep, out, ki, wi, fi):
+def kept_normals_loop(states, worlds, rows, keep, scale, out, ki, wi, fi):
     """For each ``i``: ``rows[i]`` rows of ``keep.size`` standard normals from the raw PCG64 state
     ``states[worlds[i]]`` (the numbers of NumPy's ``standard_normal((rows[i], keep.size))`` on that state), column
-    ``c`` of row ``r`` written to ``out[worlds[i], r, keep[c]]`` (``keep[c] < 0``: drawn and dropped); each state is
-    left where NumPy's would be. ``ki, wi, fi``: :data:`ZIGGURAT`. numba compiles it
-    (:data:`KEPT_NORMALS_BATCH_KERNEL`)."""
+    ``c`` of row ``r`` times ``scale[c]`` written to ``out[worlds[i], r, keep[c]]`` (``keep[c] < 0``: drawn and
+    dropped; the product is the one the caller would take of the drawn number, so the noise comes out scaled by its
+    standard deviations in the same pass); each state is left where NumPy's would be. ``ki, wi, fi``:
+    :data:`ZIGGURAT`. numba compiles it (:data:`KEPT_NORMALS_BATCH_KERNEL`)."""
     size = keep.size
     for i in range(worlds.size):
         w = worlds[i]
@@ -158,13 +160,13 @@ def kept_normals_loop(states, worlds, rows, keep, out, ki, wi, fi):
         out_w = out[w]
         r, c, n_rows = 0, 0, rows[i]
         while True:
-            sh, sl, r, c, u, stopped = _fast_normals_one(sh, sl, ih, il, r, c, n_rows, keep, out_w, ki, wi)
+            sh, sl, r, c, u, stopped = _fast_normals_one(sh, sl, ih, il, r, c, n_rows, keep, scale, out_w, ki, wi)
             if not stopped:
                 break
             sh, sl, x = _slow_normal_one(sh, sl, ih, il, u, ki, wi, fi)
             j = keep[c]
             if j >= 0:
-                out_w[r, j] = x
+                out_w[r, j] = x * scale[c]
             c += 1
             if c == size:
                 c, r = 0, r + 1
@@ -176,7 +178,9 @@ KEPT_NORMALS_BATCH_KERNEL = jit.kernel(kept_normals_loop) if ZIGGURAT is not Non
 _SCRATCH: list[np.random.Generator] = []  # one Generator whose state numpy_kept_normals sets, draws from, reads
 
 
-def numpy_kept_normals(states: np.ndarray, worlds: np.ndarray, rows: np.ndarray, keep: np.ndarray, out: np.ndarray):
+def numpy_kept_normals(
+    states: np.ndarray, worlds: np.ndarray, rows: np.ndarray, keep: np.ndarray, scale: np.ndarray, out: np.ndarray
+) -> None:
     """:func:`kept_normals_loop` by NumPy's ``Generator`` (the reference, and the path without numba): one
     ``standard_normal`` call per world, from and back to its raw state."""
     if not _SCRATCH:
@@ -186,18 +190,20 @@ def numpy_kept_normals(states: np.ndarray, worlds: np.ndarray, rows: np.ndarray,
     for w, n in zip(np.asarray(worlds).tolist(), np.asarray(rows).tolist(), strict=True):
         rng.bit_generator.state = state_dict(states[w])
         raw = rng.standard_normal((n, keep.size))
-        out[w][:n, keep[cols]] = raw[:, cols]
+        out[w][:n, keep[cols]] = raw[:, cols] * scale[cols]
         states[w] = raw_states([rng.bit_generator.state])[0]
 
 
-def kept_normals(kernel: Any, states: np.ndarray, worlds: np.ndarray, rows: np.ndarray, keep: np.ndarray, out: Any):
-    """Refill ``out[worlds[i], :rows[i]]`` from the raw states (see :func:`kept_normals_loop`) with ``kernel``
-    (:data:`KEPT_NORMALS_BATCH_KERNEL` or the plain loop, called with :data:`ZIGGURAT`), or NumPy's draws
-    (``kernel`` ``None``)."""
+def kept_normals(
+    kernel: Any, states: np.ndarray, worlds: np.ndarray, rows: np.ndarray, keep: np.ndarray, scale: np.ndarray, out: Any
+) -> None:
+    """Refill ``out[worlds[i], :rows[i]]`` from the raw states, scaled by ``scale`` (see :func:`kept_normals_loop`),
+    with ``kernel`` (:data:`KEPT_NORMALS_BATCH_KERNEL` or the plain loop, called with :data:`ZIGGURAT`), or NumPy's
+    draws (``kernel`` ``None``)."""
     if kernel is None:
-        numpy_kept_normals(states, worlds, rows, keep, out)
+        numpy_kept_normals(states, worlds, rows, keep, scale, out)
     else:
-        kernel(states, worlds, rows, keep, out, *ZIGGURAT)
+        kernel(states, worlds, rows, keep, scale, out, *ZIGGURAT)
 
 
 _KERNEL_CHECK: list[Any] = [None, False]  # the last kernel checked (held, so its id cannot be reused) and the result
@@ -216,7 +222,7 @@ def kernel_matches_numpy(kernel: Any) -> bool:
         keep[keep >= 0] = np.arange(48)
         out = np.zeros((2, 64, 48))
         with np.errstate(over="ignore"):  # the plain-Python form's uint64 products wrap, as intended
-            kernel(states, np.arange(2), np.array([64, 64]), keep, out, *ZIGGURAT)
+            kernel(states, np.arange(2), np.array([64, 64]), keep, np.ones(64), out, *ZIGGURAT)
         same = all(
             np.array_equal(out[i], g.standard_normal((64, 64))[:, keep >= 0])
             and np.array_equal(states[i], raw_states([g.bit_generator.state])[0])

@@ -34,19 +34,20 @@ def _kept(size, rng):
     return keep, cols
 
 
-def _draw(form, states, worlds, rows, keep, out):
+def _draw(form, states, worlds, rows, keep, scale, out):
     if form == "numpy":
-        normals.kept_normals(None, states, worlds, rows, keep, out)
+        normals.kept_normals(None, states, worlds, rows, keep, scale, out)
     else:
         kernel = normals.kept_normals_loop if form == "plain" else normals.KEPT_NORMALS_BATCH_KERNEL
         with np.errstate(over="ignore"):
-            normals.kept_normals(kernel, states, worlds, rows, keep, out)
+            normals.kept_normals(kernel, states, worlds, rows, keep, scale, out)
 
 
 @pytest.mark.parametrize("form", ["plain", "compiled", "numpy"])
 def test_the_kept_draws_are_numpys_draws_and_leave_each_state_where_numpy_does(request, form):
     """Several worlds' streams at once, some skipped, each with its own row count: every world's kept columns are
-    its generator's ``standard_normal((rows, size))``, nothing else is written, and its state ends where NumPy's."""
+    its generator's ``standard_normal((rows, size))`` times the columns' scales, nothing else is written, and its
+    state ends where NumPy's."""
     if form != "numpy" and normals.KEPT_NORMALS_BATCH_KERNEL is None:
         pytest.skip("numba (the fast extra) is not installed or GTPSLAM_JIT=0")
     if form == "plain":
@@ -59,10 +60,11 @@ def test_the_kept_draws_are_numpys_draws_and_leave_each_state_where_numpy_does(r
         states = normals.raw_states([g.bit_generator.state for g in gens])
         worlds = np.array([0, 2, 3, 4])  # world 1 is not drawn
         rows = rng.integers(1, 40 if form == "plain" else 70, worlds.size)
+        scale = rng.uniform(0.001, 2.0, size)
         out = np.full((n_worlds, 70, max(cols.size, 1)), np.nan)
-        _draw(form, states, worlds, rows, keep, out)
+        _draw(form, states, worlds, rows, keep, scale, out)
         for i, w in enumerate(worlds.tolist()):
-            want = gens[w].standard_normal((rows[i], size))[:, cols]
+            want = gens[w].standard_normal((rows[i], size))[:, cols] * scale[cols]
             np.testing.assert_array_equal(out[w, : rows[i], : cols.size], want)
             assert normals.state_dict(states[w]) == gens[w].bit_generator.state
             assert np.isnan(out[w, rows[i] :]).all() and np.isnan(out[w, :, cols.size :]).all()
@@ -77,7 +79,7 @@ def test_the_compiled_draws_take_numpys_rare_branches_too():
     numpys = np.random.default_rng(2026)
     states = normals.raw_states([numpys.bit_generator.state])
     out = np.empty((1, 2048, 1024))
-    _draw("compiled", states, np.array([0]), np.array([2048]), np.arange(1024, dtype=np.int64), out)
+    _draw("compiled", states, np.array([0]), np.array([2048]), np.arange(1024, dtype=np.int64), np.ones(1024), out)
     want = numpys.standard_normal((2048, 1024))
     np.testing.assert_array_equal(out[0], want)
     assert normals.state_dict(states[0]) == numpys.bit_generator.state
@@ -161,8 +163,8 @@ def test_a_compiled_draw_that_is_not_numpys_is_not_used(monkeypatch):
     """A numba whose normals differ from this NumPy's (its ziggurat is a port) leaves the env on NumPy's draws."""
     kernel = normals.KEPT_NORMALS_BATCH_KERNEL
 
-    def shifted(states, worlds, rows, keep, out, *tables):
-        kernel(states, worlds, rows, keep, out, *tables)
+    def shifted(states, worlds, rows, keep, scale, out, *tables):
+        kernel(states, worlds, rows, keep, scale, out, *tables)
         out += 1e-12
 
     monkeypatch.setattr(normals, "KEPT_NORMALS_BATCH_KERNEL", shifted)
