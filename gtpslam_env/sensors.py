@@ -150,24 +150,19 @@ def kernel_limits(sensing_range: float | None, field_of_view: float | None) -> t
 # --- one world's returns as loops (compiled by gtpslam_env.jit) -----------------------------
 
 
-def landmark_returns_loop(
+def landmark_returns_into(
     observers: np.ndarray,
     landmarks: np.ndarray,
     noise: np.ndarray,
     sensing_range: float,
     half_field_of_view: float,
     active: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`gtpslam_env.batch.landmark_returns` of one world as loops: noisy (range, bearing) returns
-    ``(M, L, 2)`` (zeros where none) and their mask ``(M, L)`` of landmarks ``(L, 2)`` seen from
-    observers ``(M, 3)``; ``noise`` ``(M, L, 2)``, ``active`` ``(M,)`` bool.
-
-    ``sensing_range``: ``inf`` for unlimited; ``half_field_of_view``: half the field of view [rad]
-    (``0.5 * field_of_view``, the comparison :func:`in_view` makes), ``inf`` for unlimited.
-    """
+    z: np.ndarray,
+    mask: np.ndarray,
+) -> None:
+    """:func:`landmark_returns_loop` written into ``z`` ``(M, L, 2)`` and ``mask`` ``(M, L)`` (zeros on entry;
+    only the returns are written): the one body of the one-world and the many-world loops."""
     m, n_lm = observers.shape[0], landmarks.shape[0]
-    z = np.zeros((m, n_lm, 2))
-    mask = np.zeros((m, n_lm), dtype=np.bool_)
     two_pi = 2.0 * np.pi
     for i in range(m):
         if not active[i]:
@@ -188,6 +183,69 @@ def landmark_returns_loop(
             z[i, j, 0] = r + noise[i, j, 0]
             shifted = bearing + noise[i, j, 1] + np.pi
             z[i, j, 1] = (shifted if 0.0 <= shifted < two_pi else shifted % two_pi) - np.pi
+
+
+def vehicle_returns_into(
+    states: np.ndarray,
+    others: np.ndarray,
+    noise: np.ndarray,
+    sensing_range: float,
+    half_field_of_view: float,
+    active: np.ndarray,
+    z: np.ndarray,
+    mask: np.ndarray,
+) -> None:
+    """:func:`vehicle_returns_loop` written into ``z`` ``(N, T, 2)`` and ``mask`` ``(N, T)`` (zeros on entry; only
+    the returns are written)."""
+    n, t = others.shape
+    limited = sensing_range < np.inf or half_field_of_view < np.inf
+    for i in range(n):
+        if not active[i]:
+            continue
+        px, py, theta = states[i, 0], states[i, 1], states[i, 2]
+        c, s = math.cos(theta), math.sin(theta)
+        for k in range(t):
+            j = others[i, k]
+            if not active[j]:
+                continue
+            dx = states[j, 0] - px
+            dy = states[j, 1] - py
+            x = c * dx + s * dy
+            y = -s * dx + c * dy
+            if limited and not (math.hypot(x, y) <= sensing_range and abs(math.atan2(y, x)) <= half_field_of_view):
+                continue
+            mask[i, k] = True
+            z[i, k, 0] = x + noise[i, k, 0]
+            z[i, k, 1] = y + noise[i, k, 1]
+
+
+# the bodies the loops call: compiled and inlined into them when numba is there (a compiled loop can call only
+# compiled functions), else the plain functions (the loops then run as plain Python, as the tests do)
+_landmark_into_kernel = jit.kernel(landmark_returns_into, inline=True)
+_landmark_into = _landmark_into_kernel if _landmark_into_kernel is not None else landmark_returns_into
+_vehicle_into_kernel = jit.kernel(vehicle_returns_into, inline=True)
+_vehicle_into = _vehicle_into_kernel if _vehicle_into_kernel is not None else vehicle_returns_into
+
+
+def landmark_returns_loop(
+    observers: np.ndarray,
+    landmarks: np.ndarray,
+    noise: np.ndarray,
+    sensing_range: float,
+    half_field_of_view: float,
+    active: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gtpslam_env.batch.landmark_returns` of one world as loops: noisy (range, bearing) returns
+    ``(M, L, 2)`` (zeros where none) and their mask ``(M, L)`` of landmarks ``(L, 2)`` seen from
+    observers ``(M, 3)``; ``noise`` ``(M, L, 2)``, ``active`` ``(M,)`` bool.
+
+    ``sensing_range``: ``inf`` for unlimited; ``half_field_of_view``: half the field of view [rad]
+    (``0.5 * field_of_view``, the comparison :func:`in_view` makes), ``inf`` for unlimited.
+    """
+    m, n_lm = observers.shape[0], landmarks.shape[0]
+    z = np.zeros((m, n_lm, 2))
+    mask = np.zeros((m, n_lm), dtype=np.bool_)
+    _landmark_into(observers, landmarks, noise, sensing_range, half_field_of_view, active, z, mask)
     return z, mask
 
 
@@ -208,25 +266,7 @@ def vehicle_returns_loop(
     n, t = others.shape
     z = np.zeros((n, t, 2))
     mask = np.zeros((n, t), dtype=np.bool_)
-    limited = sensing_range < np.inf or half_field_of_view < np.inf
-    for i in range(n):
-        if not active[i]:
-            continue
-        px, py, theta = states[i, 0], states[i, 1], states[i, 2]
-        c, s = math.cos(theta), math.sin(theta)
-        for k in range(t):
-            j = others[i, k]
-            if not active[j]:
-                continue
-            dx = states[j, 0] - px
-            dy = states[j, 1] - py
-            x = c * dx + s * dy
-            y = -s * dx + c * dy
-            if limited and not (math.hypot(x, y) <= sensing_range and abs(math.atan2(y, x)) <= half_field_of_view):
-                continue
-            mask[i, k] = True
-            z[i, k, 0] = x + noise[i, k, 0]
-            z[i, k, 1] = y + noise[i, k, 1]
+    _vehicle_into(states, others, noise, sensing_range, half_field_of_view, active, z, mask)
     return z, mask
 
 
@@ -234,12 +274,7 @@ LANDMARK_RETURNS_KERNEL = jit.kernel(landmark_returns_loop)
 VEHICLE_RETURNS_KERNEL = jit.kernel(vehicle_returns_loop)
 
 
-# --- many worlds' returns: the one-world loops over a leading world axis ------------------------
-
-# the one-world bodies the batch loops call: compiled when numba is there (a compiled batch loop can call only
-# compiled functions), else the plain loops (the batch loops then run as plain Python, as the tests do)
-_landmark_world = LANDMARK_RETURNS_KERNEL if LANDMARK_RETURNS_KERNEL is not None else landmark_returns_loop
-_vehicle_world = VEHICLE_RETURNS_KERNEL if VEHICLE_RETURNS_KERNEL is not None else vehicle_returns_loop
+# --- many worlds' returns: the one-world bodies over a leading world axis ------------------------
 
 
 def landmark_returns_batch_loop(
@@ -253,15 +288,15 @@ def landmark_returns_batch_loop(
     """:func:`landmark_returns_loop` of ``W`` worlds: observers ``(W, M, 3)``, landmarks ``(W, L, 2)``, noise
     ``(W, M, L, 2)``, ``active`` ``(W, M)`` bool; returns ``(W, M, L, 2)`` and the mask ``(W, M, L)``, world ``w``'s
     rows exactly :func:`landmark_returns_loop` of its arrays. Compiled as :data:`LANDMARK_RETURNS_BATCH_KERNEL`
-    (the batched env's sensing in one call)."""
+    (the batched env's sensing in one call; each world's returns written in place, no array per world)."""
     w_count, m = observers.shape[0], observers.shape[1]
     n_lm = landmarks.shape[1]
     z = np.zeros((w_count, m, n_lm, 2))
     mask = np.zeros((w_count, m, n_lm), dtype=np.bool_)
     for w in range(w_count):
-        zw, mw = _landmark_world(observers[w], landmarks[w], noise[w], sensing_range, half_field_of_view, active[w])
-        z[w] = zw
-        mask[w] = mw
+        _landmark_into(
+            observers[w], landmarks[w], noise[w], sensing_range, half_field_of_view, active[w], z[w], mask[w]
+        )
     return z, mask
 
 
@@ -282,9 +317,7 @@ def vehicle_returns_batch_loop(
     z = np.zeros((w_count, m, t, 2))
     mask = np.zeros((w_count, m, t), dtype=np.bool_)
     for w in range(w_count):
-        zw, mw = _vehicle_world(states[w], others, noise[w], sensing_range, half_field_of_view, active[w])
-        z[w] = zw
-        mask[w] = mw
+        _vehicle_into(states[w], others, noise[w], sensing_range, half_field_of_view, active[w], z[w], mask[w])
     return z, mask
 
 
