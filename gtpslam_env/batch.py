@@ -560,19 +560,25 @@ class WorldBatch:
         ``(W, D)`` float32 array. Fresh arrays."""
         obs = self._obs
         rows = np.arange(self.num_worlds) if worlds is None else np.asarray(worlds)
+        sel = slice(None) if worlds is None else rows  # every world: views of the returns (copied or scaled below)
         k = np.minimum(self.k[rows], self.horizon)
         parts = {
-            "state": obs["state"][rows, 0],
+            "state": obs["state"][sel, 0],
             "lane_target": self._lane_target_table[rows, k, 0],
             "progress": self._progress[k][:, None],
-            "landmarks": obs["landmarks"][rows, 0],
-            "landmarks_mask": obs["landmarks_mask"][rows, 0].astype(np.float64),
-            "vehicles": obs["vehicles"][rows, 0],
-            "vehicles_mask": obs["vehicles_mask"][rows, 0].astype(np.float64),
+            "landmarks": obs["landmarks"][sel, 0],
+            "landmarks_mask": obs["landmarks_mask"][sel, 0].astype(np.float64),
+            "vehicles": obs["vehicles"][sel, 0],
+            "vehicles_mask": obs["vehicles_mask"][sel, 0].astype(np.float64),
         }
         if self._norm is not None:
-            parts = self._norm.apply(parts)
-        return flatten_frame(parts, self._layout) if self._flat else parts
+            parts = self._norm.apply(parts)  # new arrays of the scaled keys
+        if self._flat:
+            return flatten_frame(parts, self._layout)
+        if worlds is None and self._norm is None:
+            for key in ("state", "landmarks", "vehicles"):
+                parts[key] = parts[key].copy()
+        return parts
 
     def episode_log(self, world: int) -> Any:
         """World ``world``'s :class:`~gtpslam_env.log.EpisodeLog` so far (needs ``record_episodes``)."""

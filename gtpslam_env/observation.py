@@ -161,16 +161,40 @@ class Normalization:
         """The normalised entries of ``parts`` (physical; any of the keys, any leading axes): new arrays."""
         scale, offset, centred = self.scale, self.offset, self._centred
         return {
-            k: (v / scale[k] if k in centred else (v - offset[k]) / scale[k]) if k in scale else v
+            k: (_by_column(v, None if k in centred else offset[k], scale[k], False) if k in scale else v)
             for k, v in parts.items()
         }
 
     def invert(self, parts: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The physical entries (metres, radians, seconds) of normalised ``parts``: new arrays."""
         return {
-            k: np.asarray(v, dtype=float) * self.scale[k] + self.offset[k] if k in self.scale else v
+            k: _by_column(np.asarray(v, dtype=float), self.offset[k], self.scale[k], True) if k in self.scale else v
             for k, v in parts.items()
         }
+
+
+def _by_column(v: np.ndarray, offset: np.ndarray | None, scale: np.ndarray, invert: bool) -> np.ndarray:
+    """``(v − offset) / scale`` (``offset`` ``None``: ``v / scale``), or with ``invert`` ``v · scale + offset``,
+    over ``v``'s last axis (of 2 or 3 entries), one column at a time: the same operations on each entry as the
+    broadcast expression, but NumPy's inner loop runs along the column instead of over the 2 or 3 entries of the
+    last axis (several times faster on a batch of worlds)."""
+    v = np.asarray(v)
+    if v.ndim < 2 or v.shape[-1] != np.shape(scale)[-1]:  # one vehicle's vector: the broadcast expression
+        if invert:
+            return v * scale + offset
+        return v / scale if offset is None else (v - offset) / scale
+    out = np.empty(v.shape, dtype=np.result_type(v, scale))
+    for c in range(v.shape[-1]):
+        column, target = v[..., c], out[..., c]
+        if invert:
+            np.multiply(column, scale[c], out=target)
+            np.add(target, offset[c], out=target)
+        elif offset is None:
+            np.divide(column, scale[c], out=target)
+        else:
+            np.subtract(column, offset[c], out=target)
+            np.divide(target, scale[c], out=target)
+    return out
 
 
 def normalization(config: Mapping[str, Any]) -> Normalization:
