@@ -648,11 +648,12 @@ class FeedbackNash:
                 seed = self.seed if seeds is None else seeds[w]
                 raise FeedbackNashError(seed, int(steps[w]) + exc.step, f"re-linearised step: {exc}") from exc
             correction = fresh - nominal
-            for i, w in enumerate(group):
-                if not np.all(np.isfinite(correction[i])):
-                    seed = self.seed if seeds is None else seeds[w]
-                    raise FeedbackNashError(seed, int(steps[w]), "the re-linearised step gave a non-finite correction")
-                u[w, idx] -= correction[i]
+            finite = np.isfinite(correction).reshape(rows.size, -1).all(axis=1)
+            if not finite.all():
+                w = int(rows[np.flatnonzero(~finite)[0]])
+                seed = self.seed if seeds is None else seeds[w]
+                raise FeedbackNashError(seed, int(steps[w]), "the re-linearised step gave a non-finite correction")
+            u[rows[:, None], idx] -= correction  # the worlds of a group are distinct: one subtraction each
             self.relinearised_steps += len(group)
             if ext is not None:
                 self.predicted_steps += len(group)
