@@ -705,3 +705,32 @@ def test_the_window_cost_is_the_games_stage_cost_summed_over_the_window():
     x, u, idx, t, _ = _window(fb, k, fb.solution.states[:, k].copy())
     expected = sum(stage_costs(x[0, :, j + 1], u[0, :, j], int(t[0, j + 1]), fb.game) for j in range(u.shape[2]))
     np.testing.assert_allclose(fb.window_costs(x, u, idx, t)[0], expected, rtol=1e-12)
+
+
+def test_a_batch_of_re_linearised_worlds_is_corrected_per_world_and_a_non_finite_one_is_named(monkeypatch):
+    """Several worlds' windows in one group: each world's controls move by its own correction (what it gets
+    re-linearised alone), and a non-finite correction raises naming that world's seed and step."""
+    strategies = feedback_strategies(make_scenario(validate_config(), 0))
+    k = np.array([30, 30, 30])
+    states = np.repeat(strategies.solution.states[:, 30][None], 3, axis=0)
+    states[0, 0] += [-5.0, 2.5, 0.0]
+    states[2, 0] += [4.0, -2.5, 0.0]
+    active = np.ones((3, strategies.game.n_players), dtype=bool)
+    together = np.zeros((3, strategies.game.n_players))
+    strategies._relinearise(together, np.arange(3), k, states, active, [10, 11, 12])
+    for w in range(3):
+        alone = np.zeros((1, strategies.game.n_players))
+        strategies._relinearise(alone, np.array([0]), k[[w]], states[[w]], active[[w]], [10 + w])
+        np.testing.assert_allclose(together[w], alone[0], rtol=0, atol=1e-12)
+    assert np.abs(together[0]).max() > 1e-3 and np.abs(together[2]).max() > 1e-3
+    window_alphas = strategies._window_alphas
+
+    def poisoned(steps, *args, **kwargs):
+        alpha = window_alphas(steps, *args, **kwargs)
+        if args[0] is not None:  # the fresh windows, not the nominal ones
+            alpha[1, 0] = np.nan
+        return alpha
+
+    monkeypatch.setattr(strategies, "_window_alphas", poisoned)
+    with pytest.raises(FeedbackNashError, match="seed 11, step 30: the re-linearised step gave a non-finite"):
+        strategies._relinearise(np.zeros((3, strategies.game.n_players)), np.arange(3), k, states, active, [10, 11, 12])

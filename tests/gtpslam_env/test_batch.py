@@ -15,3 +15,29 @@ def test_a_world_stream_is_the_scenarios_stream(seed):
     streams = random_streams(seed)
     for name in STREAMS:
         np.testing.assert_array_equal(world_stream(seed, name).standard_normal(64), streams[name].standard_normal(64))
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_every_worlds_ego_observation_is_fresh_arrays(normalize):
+    """The ego observation of every world is taken from views of the returns; it is still new arrays: changing
+    them changes neither the world nor a later observation, and none shares memory with the world's returns."""
+    from gtpslam_env.batch import WorldBatch
+    from gtpslam_env.config import validate_config
+    from gtpslam_env.opponents import batch_opponent
+
+    config = validate_config({"opponent": "lane-keeping", "normalize_observation": normalize})
+    world = WorldBatch(config, 3, batch_opponent("lane-keeping", config, 3))
+    world.reset(np.arange(3), [1, 2, 3])
+    world.step(np.zeros(3), np.ones(3, dtype=bool))
+    first = world.ego_observation()
+    again = world.ego_observation()
+    for key, value in first.items():
+        assert not any(np.shares_memory(value, ret) for ret in world._obs.values()), key
+        np.testing.assert_array_equal(value, again[key])
+        value[...] = 7.0
+    later = world.ego_observation()
+    for key, value in later.items():
+        np.testing.assert_array_equal(value, again[key], err_msg=key)
+    subset = world.ego_observation(np.array([2, 0]))
+    for key, value in subset.items():
+        np.testing.assert_array_equal(value, again[key][[2, 0]], err_msg=key)

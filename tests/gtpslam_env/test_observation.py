@@ -236,3 +236,25 @@ def test_lane_keeping_drives_the_same_from_normalised_and_physical_observations(
             assert truncated and not terminated
             episodes.append(env.unwrapped.episode_log.states)
         np.testing.assert_allclose(episodes[0], episodes[1], rtol=0, atol=1e-4 if mode == "flat" else 1e-9)
+
+
+@pytest.mark.parametrize("config", [{}, {"road_shape": "ring"}])
+def test_normalisation_of_a_batch_is_the_broadcast_expression_bit_for_bit(config):
+    """``apply`` and ``invert`` take each column alone (for speed on a batch of worlds): the same numbers as
+    ``(v − offset) / scale`` and ``v · scale + offset`` broadcast, for one vehicle's vectors and batches alike,
+    float32 inputs included, and new arrays."""
+    norm = normalization(validate_config(config))
+    rng = np.random.default_rng(3)
+    for lead in [(), (1,), (5,), (1024,), (64, 20)]:
+        for key, scale in norm.scale.items():
+            offset = norm.offset[key]
+            for dtype in (np.float64, np.float32):
+                v = (rng.normal(size=(*lead, scale.size)) * 50).astype(dtype)
+                got = norm.apply({key: v})[key]
+                want = (v - offset) / scale if np.any(offset) else v / scale
+                assert got.dtype == want.dtype and not np.shares_memory(got, v)
+                np.testing.assert_array_equal(got, want, err_msg=f"{key} {lead} {dtype}")
+                back = norm.invert({key: v})[key]
+                np.testing.assert_array_equal(back, v.astype(float) * scale + offset, err_msg=f"{key} {lead}")
+    masks = {"landmarks_mask": np.ones((4, 20))}
+    assert norm.apply(masks)["landmarks_mask"] is masks["landmarks_mask"]  # unscaled keys pass as they are
