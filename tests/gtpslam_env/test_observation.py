@@ -245,7 +245,7 @@ def test_normalisation_of_a_batch_is_the_broadcast_expression_bit_for_bit(config
     float32 inputs included, and new arrays."""
     norm = normalization(validate_config(config))
     rng = np.random.default_rng(3)
-    for lead in [(), (1,), (5,), (1024,), (64, 20)]:
+    for lead in [(), (1,), (5,), (1024,), (64, 20), (256, 20)]:  # the last by columns
         for key, scale in norm.scale.items():
             offset = norm.offset[key]
             for dtype in (np.float64, np.float32):
