@@ -164,6 +164,9 @@ def landmark_returns_into(
     only the returns are written): the one body of the one-world and the many-world loops."""
     m, n_lm = observers.shape[0], landmarks.shape[0]
     two_pi = 2.0 * np.pi
+    # surely out of range: the squared distance past the squared range by far more than its rounding (a few
+    # ulps), so the (slower) hypot is taken only near or within range; NaN and an infinite range fall through
+    far = sensing_range * sensing_range * (1.0 + 1e-9)
     for i in range(m):
         if not active[i]:
             continue
@@ -171,6 +174,8 @@ def landmark_returns_into(
         for j in range(n_lm):
             dx = landmarks[j, 0] - px
             dy = landmarks[j, 1] - py
+            if dx * dx + dy * dy > far:
+                continue
             r = math.hypot(dx, dy)
             if not r <= sensing_range:  # out of range (or NaN): no return, no bearing needed
                 continue

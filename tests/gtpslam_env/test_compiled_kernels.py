@@ -93,6 +93,27 @@ def test_landmark_returns_loop_at_the_edges():
     assert z[0, 0, 0] == 50.0 and z[0, 1, 1] == -np.pi and z[0, 2, 1] == -np.pi  # wrap_angle's [-π, π)
 
 
+def test_landmark_returns_loop_decides_the_range_as_hypot_does_near_it():
+    """The loop skips ``hypot`` for landmarks surely out of range (their squared distance past the squared range
+    by a relative 1e-9); at and around the range, a few ulps to 1e-8 either side, in every direction, its mask is
+    NumPy's ``hypot(dx, dy) <= range`` exactly, and so are its returns."""
+    observers = np.array([[3.25, -1.5, 0.4]])
+    for sensing_range in (50.0, 100.0, 37.1):
+        angles = np.linspace(-np.pi, np.pi, 29)
+        factors = 1.0 + np.array([-1e-8, -1e-9, -1e-10, -4e-16, -2e-16, 0.0, 2e-16, 4e-16, 1e-10, 1e-9, 2e-9, 1e-8])
+        r = (sensing_range * factors)[:, None] * np.ones_like(angles)
+        landmarks = np.column_stack(
+            [(observers[0, 0] + r * np.cos(angles)).ravel(), (observers[0, 1] + r * np.sin(angles)).ravel()]
+        )
+        noise = np.random.default_rng(2).normal(0, 0.1, (1, landmarks.shape[0], 2))
+        want, want_mask = batch.landmark_returns(observers, landmarks, noise, sensing_range, None, np.ones(1, bool))
+        assert 0 < want_mask.sum() < want_mask.size  # both sides of the range are there
+        for form in _forms(sensors.landmark_returns_loop, sensors.LANDMARK_RETURNS_KERNEL):
+            z, mask = form(observers, landmarks, noise, sensing_range, math.inf, np.ones(1, bool))
+            np.testing.assert_array_equal(mask, want_mask)
+            np.testing.assert_allclose(z, want, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize(("sensing_range", "field_of_view"), LIMITS)
 def test_vehicle_returns_loop_is_the_numpy_kernel(sensing_range, field_of_view):
     rng = np.random.default_rng(2)
