@@ -66,14 +66,42 @@ def state_dict(raw: np.ndarray) -> dict[str, Any]:
     }
 
 
+def mulhi(a, b):
+    """The high 64 bits of the 128-bit product of two uint64 words (from four 32-bit products)."""
+    a0, a1 = a & _MASK32, a >> _S32
+    b0, b1 = b & _MASK32, b >> _S32
+    p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
+    mid = (p00 >> _S32) + (p01 & _MASK32) + (p10 & _MASK32)
+    return p11 + (p01 >> _S32) + (p10 >> _S32) + (mid >> _S32)
+
+
+def _mulhi_intrinsic():
+    """:func:`mulhi` for compiled code: one 128-bit LLVM multiply (a single ``mul`` on x86-64; the four 32-bit
+    products made the LCG step a third slower)."""
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def mulhi64(typingctx, a, b):
+        def codegen(context, builder, signature, args):
+            wide = ir.IntType(128)
+            product = builder.mul(builder.zext(args[0], wide), builder.zext(args[1], wide))
+            return builder.trunc(builder.lshr(product, ir.Constant(wide, 64)), ir.IntType(64))
+
+        return types.uint64(types.uint64, types.uint64), codegen
+
+    return mulhi64
+
+
+# what pcg_next calls: the intrinsic in compiled code, mulhi as plain Python (the tests' plain form sets it so)
+_mulhi = _mulhi_intrinsic() if jit.enabled() else mulhi
+
+
 def pcg_next(sh, sl, ih, il):
     """One PCG64 draw (NumPy's ``pcg64_next64``): the state ``(sh, sl)`` stepped by the 128-bit LCG with increment
     ``(ih, il)``, then the XSL-RR output of the new state. Returns the new state's words and the uint64 draw."""
-    a0, a1 = sl & _MASK32, sl >> _S32
-    b0, b1 = _M_LO & _MASK32, _M_LO >> _S32
-    p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
-    mid = (p00 >> _S32) + (p01 & _MASK32) + (p10 & _MASK32)
-    hi = p11 + (p01 >> _S32) + (p10 >> _S32) + (mid >> _S32) + sh * _M_LO + sl * _M_HI  # the product's high word
+    hi = _mulhi(sl, _M_LO) + sh * _M_LO + sl * _M_HI  # the product's high word
     lo = sl * _M_LO + il
     hi = hi + ih + (_ONE if lo < il else _ZERO)  # the carry of the low word's sum
     x = hi ^ lo

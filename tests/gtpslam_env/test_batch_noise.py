@@ -21,6 +21,7 @@ compiled = pytest.mark.skipif(not jit.enabled(), reason="numba (the fast extra) 
 @pytest.fixture
 def plain(monkeypatch):
     """The draw's helpers as plain Python (what the compiled pass is held to)."""
+    monkeypatch.setattr(normals, "_mulhi", normals.mulhi)
     monkeypatch.setattr(normals, "_pcg_next_one", normals.pcg_next)
     monkeypatch.setattr(normals, "_fast_normals_one", normals.fast_normals)
     monkeypatch.setattr(normals, "_slow_normal_one", normals.slow_normal)
@@ -179,3 +180,24 @@ def test_stream_state_names_the_streams():
     world = WorldBatch(config, 1, batch_opponent(config["opponent"], config, 1))
     with pytest.raises(ValueError, match="stream 'layout' is not a noise stream of the batch"):
         world.stream_state(0, "layout")
+
+
+def test_mulhi_and_the_lcg_step_are_exact(monkeypatch):
+    """``mulhi`` is the high word of the exact 128-bit product; the compiled LCG step (its 128-bit multiply an
+    LLVM intrinsic) gives the plain step's words and draw, on edge and random words."""
+    rng = np.random.default_rng(4)
+    edges = [0, 1, 2, 2**32 - 1, 2**32, 2**63, 2**64 - 1]
+    words = [np.uint64(w) for w in edges] + list(rng.integers(0, 2**64 - 1, 60, dtype=np.uint64, endpoint=True))
+    quads = list(zip(words, words[1:], words[2:], words[3:], strict=False))
+    kernel = normals._pcg_next_kernel
+    compiled = [[int(x) for x in kernel(*q)] for q in quads] if kernel is not None else None
+    monkeypatch.setattr(normals, "_mulhi", normals.mulhi)  # the plain step (the compiled one is already built)
+    with np.errstate(over="ignore"):
+        for a, b in zip(words, words[::-1], strict=True):
+            assert int(normals.mulhi(a, b)) == (int(a) * int(b)) >> 64
+        plain = [[int(x) for x in normals.pcg_next(*q)] for q in quads]
+    for sh, sl, ih, il in quads[:5]:  # the step itself: (s · M + inc) mod 2¹²⁸
+        state = (((int(sh) << 64) | int(sl)) * normals._PCG_MULT + ((int(ih) << 64) | int(il))) % 2**128
+        assert plain[quads.index((sh, sl, ih, il))][:2] == [state >> 64, state & (2**64 - 1)]
+    if compiled is not None:
+        assert compiled == plain
