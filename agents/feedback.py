@@ -793,7 +793,9 @@ class FeedbackNash:
             z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]
         road = None
         if g.road:
-            road = (g.road_low[idx][:, t].transpose(1, 0, 2), g.road_high[idx][:, t].transpose(1, 0, 2), g.sigma_road)
+            road = game_terms.road_tuple(
+                g, g.road_low[idx][:, t].transpose(1, 0, 2), g.road_high[idx][:, t].transpose(1, 0, 2)
+            )
         frames = {}
         if g.curved:
             frames = {
@@ -862,7 +864,7 @@ class FeedbackNash:
             "sigma_accel": float(g.sigma_accel),
             "dt": float(g.dt),
             "sigma_interaction": g.sigma_interaction if g.interactions else None,
-            "road": (pick(g.road_low, t), pick(g.road_high, t), g.sigma_road) if g.road else None,
+            "road": game_terms.road_tuple(g, pick(g.road_low, t), pick(g.road_high, t)) if g.road else None,
             "proximity": stage_proximity(g),
             "frames": pick(g.road_frames, t) if g.curved else None,
             "control_ref": pick(g.control_ref, t[:, :-1]) if g.curved else None,
@@ -938,7 +940,7 @@ class FeedbackNash:
         yaw = (u[..., 0] if self.speed_channel else u).transpose(0, 2, 1)  # (M, T, I)
         road = None
         if g.road:
-            road = (pick(g.road_low, after), pick(g.road_high, after), g.sigma_road)
+            road = game_terms.road_tuple(g, pick(g.road_low, after), pick(g.road_high, after))
         frames = {}
         if g.curved:
             frames = {"frames": pick(g.road_frames, after), "control_ref": pick(g.control_ref, t[:, :-1])}
@@ -1251,6 +1253,8 @@ def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str,
     h.update(repr((game.proximity_length, game.proximity_width, game.sigma_proximity, game.sigma_road)).encode())
     if game.contact:
         h.update(repr((game.contact_length, game.contact_width, game.sigma_contact)).encode())
+    if game.road_barrier:
+        h.update(repr(("road_barrier", *game.road_barrier_terms)).encode())
     if game.speed_channel:
         h.update(repr((game.longitudinal, game.sigma_speed, game.sigma_accel)).encode())
         h.update(np.ascontiguousarray(game.initial_speed, dtype=float).tobytes())

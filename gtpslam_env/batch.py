@@ -35,7 +35,7 @@ from gtpslam_env import dynamics, jit, sensors
 from gtpslam_env.angles import wrap_angle
 from gtpslam_env.config import horizon, require_constant_speed, vehicle_speeds
 from gtpslam_env.errors import EpisodeOverError
-from gtpslam_env.game import stage_costs_at, stage_proximity
+from gtpslam_env.game import road_tuple, stage_costs_at, stage_proximity
 from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import active_normalization, flat_layout, flatten_frame, lane_target_table
 from gtpslam_env.reward import RewardWeights, rewards
@@ -317,7 +317,7 @@ class WorldBatch:
         self.landmarks = np.zeros((b, n_lm, 2))
         self.road: Road | None = None  # the config's road: the same in every world
         self._road_bounds: np.ndarray | None = None  # (B, K+1, 2, N) the road term's y limits, step-major
-        self._road_sigma = 0.0
+        self._road_constants: tuple[float, ...] = ()  # σ_road and, if on, the road barrier's (game.road_tuple)
         self._proximity: tuple[float, float, float] | None = None
         self._frames: np.ndarray | None = None  # (B, K+1, N, 3) a curved road's frames, step-major
         self._control_ref: np.ndarray | None = None  # (B, K, N) its lane-keeping yaw rates
@@ -368,7 +368,7 @@ class WorldBatch:
                 self._road_bounds = np.zeros((self.num_worlds, self.horizon + 1, 2, self.n_vehicles))
             self._road_bounds[worlds, :, 0] = np.stack([game.road_low.T for game in games])
             self._road_bounds[worlds, :, 1] = np.stack([game.road_high.T for game in games])
-            self._road_sigma = g.sigma_road
+            self._road_constants = road_tuple(g, None, None)[2:]
         if g.curved:
             if self._frames is None:
                 self._frames = np.zeros((self.num_worlds, self.horizon + 1, self.n_vehicles, 3))
@@ -480,7 +480,7 @@ class WorldBatch:
         road = None
         if self._road_bounds is not None:
             bounds = self._road_bounds[at]  # (B, 2, N)
-            road = (bounds[:, 0], bounds[:, 1], self._road_sigma)
+            road = (bounds[:, 0], bounds[:, 1], *self._road_constants)
         frames = {}
         if self._frames is not None:
             ref_at = (np.arange(b), np.clip(k_new - 1, 0, self.horizon - 1))

@@ -89,6 +89,10 @@ def default_config() -> dict[str, Any]:
         "sigma_contact": 0.01,  # σ_c of the contact barrier (the suite's, gtpslam_env.scenarios.CONTACT)
         "road_margin": None,  # [m] the road term keeps each centre this far inside the edges; None: off
         "sigma_road": 0.1,  # [m]
+        # road_barrier: [w, σ_rb] [m] of the road barrier max(0, w/e − 1)/σ_rb added to the road term (e the
+        # centre's distance to the nearer road edge: zero while e >= w, unbounded at the edge; gtpslam_env.game),
+        # in the world and the told game alike; needs road_margin; None: off (the hinge alone)
+        "road_barrier": None,
         # the drivers' longitudinal control (gtpslam_env.dynamics.LONGITUDINAL): "constant" (each at its own
         # constant speed, the paper's) or "acceleration" (the speed channel: each control is (ω_k, v_k), the
         # game charges (v_k − v_pref)/σ_speed and ((v_k − v_{k−1})/dt)/σ_accel; the world's speeds are states,
@@ -288,6 +292,7 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "sigma_contact": _number(0.0, strict_lo=True),
     "road_margin": _optional(_number(0.0)),
     "sigma_road": _number(0.0, strict_lo=True),
+    "road_barrier": _optional(_vector(2, lo=1e-3)),
     "longitudinal": _choice("constant", "acceleration"),
     "sigma_speed": _number(0.0, strict_lo=True),
     "sigma_accel": _number(0.0, strict_lo=True),
@@ -475,6 +480,11 @@ def _check_consistency(config: dict[str, Any]) -> None:
                 )
     if config["observer"] >= n:
         raise ConfigError(f"config['observer'] = {config['observer']} is invalid: expected an index in [0, {n - 1}]")
+    if config["road_barrier"] is not None and config["road_margin"] is None:
+        raise ConfigError(
+            f"config['road_barrier'] = {config['road_barrier']!r} extends the road term, which is off "
+            "(config['road_margin'] is None): set road_margin too, or road_barrier None"
+        )
     if config["ego_observation"] == "estimate" and config["online_estimator"] is None:
         raise ConfigError(
             "config['ego_observation'] = 'estimate' needs an online estimator: set config['online_estimator'] "

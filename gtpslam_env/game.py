@@ -19,6 +19,7 @@ proximity      max(0, 1 − e_ij) / σ_p           each pair, x_0 … x_K (symme
 contact        max(0, 1/c_ij − 1) / σ_c         each pair, x_0 … x_K (symmetric; off by default)
 road           (max(0, y_lo − p_y)              x_0 … x_K (off by default)
                + max(0, p_y − y_hi)) / σ_road
+               [+ max(0, w/e − 1) / σ_rb]       (the road barrier; off by default)
 landmark       (h(x, ℓ) − z) / σ (β wrapped)    each landmark return (ego's objective)
 relative       (h̄(x_o, x_t) − z) / σ            each inter-vehicle return (pairwise)
 odometry       (u − z) / σ                      each odometry return (observer's own u)
@@ -55,6 +56,18 @@ because 1/d costs ``(1/(d·σ_b))²`` = 44 at 3 m, no more than a lane offset of
 - road: ``y_lo``/``y_hi`` ``(N, K+1)`` are the lateral limits of each driver's centre at each
   step (the road's edges at its nominal position ``x_0 + v·k·dt``, inset by half a car;
   an on-ramp's lane ends there), so a driver keeps its car on the road.
+- road barrier (an extension of the road term, off by default: ``road_barrier_width`` ``w`` = 0): the
+  hinge is flat inside the limits and charges a centre on the road's edge only ``(inset/σ_road)²`` a
+  step (100 with the suite's inset 1 m and σ_road 0.1 m), less than two cars touching (the contact
+  barrier), so a driver squeezed by another prefers the edge. The barrier adds ``max(0, w/e − 1)/σ_rb``
+  to the road residual, ``e`` the centre's distance to the nearer road *edge* (``e = min(d − d_lo,
+  d_hi − d) + inset``, ``inset`` = ``road_barrier_inset``, the limits' inset from the edges): exactly
+  zero while ``e ≥ w``, unbounded as the centre reaches the edge (``e`` floored at
+  :data:`ROAD_BARRIER_FLOOR`; beyond it the hinge's slope still points back), the contact barrier's
+  form ``1/c − 1`` with ``c = e/w``. It is part of the one road residual (the hinge plus the barrier,
+  one row), so every consumer of the road term (the stage costs, the LQ model, the factor graph) takes
+  it through :func:`road_residual` / :func:`road_residual_jacobian` and the road tuple of
+  :func:`stage_road`.
 
 The speed channel (``Game.longitudinal = "acceleration"``; the paper's game and every default
 scenario have ``"constant"``): each driver's control over step ``k`` is ``u_k = (ω_k, v_k)``, yaw
@@ -128,6 +141,11 @@ class Game:
     road_low: np.ndarray | None = None  # (N, K+1) lowest centre y [m] of each driver's state; None: no road term
     road_high: np.ndarray | None = None  # (N, K+1) highest centre y [m]
     sigma_road: float = 1.0  # [m]
+    # the road barrier (module docstring): its reach w from the edge, the limits' inset from the edges, σ_rb;
+    # road_barrier_width 0: off (the hinge alone, the default)
+    road_barrier_width: float = 0.0  # [m]
+    road_barrier_inset: float = 0.0  # [m]
+    sigma_road_barrier: float = 1.0  # [m]
     # a curved road (gtpslam_env.road): each driver's road frame (o_x, o_y, ψ) at each step and the
     # lane-keeping yaw rate u_ref of each control; None: the straight road along +x (the paper's terms)
     road_frames: np.ndarray | None = None  # (N, K+1, 3)
@@ -156,6 +174,15 @@ class Game:
                 raise ValueError(
                     f"control_ref must be (N, K) = {(shape[0], shape[1] - 1)}, got {np.shape(self.control_ref)}"
                 )
+        if self.road_barrier_width != 0.0:
+            for name in ("road_barrier_width", "sigma_road_barrier"):
+                value = getattr(self, name)
+                if not (np.isfinite(value) and value > 0.0):
+                    raise ValueError(f"{name} must be a positive number, got {value!r}")
+            if not (np.isfinite(self.road_barrier_inset) and self.road_barrier_inset >= 0.0):
+                raise ValueError(f"road_barrier_inset must be a number >= 0, got {self.road_barrier_inset!r}")
+            if self.road_low is None:
+                raise ValueError("the road barrier extends the road term: give road_low and road_high with it")
         n = int(shape[0])
         speed = np.asarray(self.speed, dtype=float)
         if speed.ndim == 0:
@@ -222,6 +249,19 @@ class Game:
     def road(self) -> bool:
         """Whether the road term is on."""
         return self.road_low is not None
+
+    @property
+    def road_barrier(self) -> bool:
+        """Whether the road barrier is on (with the road term)."""
+        return self.road and self.road_barrier_width > 0.0
+
+    @property
+    def road_barrier_terms(self) -> tuple[float, float, float] | None:
+        """The road barrier's constants ``(w, inset, σ_rb)`` (``None`` if off), the ``barrier`` argument of
+        :func:`road_residual`."""
+        if not self.road_barrier:
+            return None
+        return (float(self.road_barrier_width), float(self.road_barrier_inset), float(self.sigma_road_barrier))
 
     @property
     def curved(self) -> bool:
@@ -548,22 +588,70 @@ def close_range_residual_jacobians(
     return np.concatenate([p[0] for p in parts], axis=-2), np.concatenate([p[1] for p in parts], axis=-2)
 
 
+ROAD_BARRIER_FLOOR = 1e-6  # [m] the road barrier's edge distance e is floored here (a centre on the edge: finite)
+
+
+def _edge_distance(y: np.ndarray, low: np.ndarray, high: np.ndarray, inset: float) -> tuple[np.ndarray, np.ndarray]:
+    """The distance ``e`` of lateral offsets ``y`` to the nearer road edge (the limits ``low``/``high`` moved out by
+    ``inset``) and ``∂e/∂y`` (+1 nearer the lower edge, −1 nearer the upper)."""
+    below, above = y - low, high - y
+    lower = below <= above
+    return np.where(lower, below, above) + inset, np.where(lower, 1.0, -1.0)
+
+
+def road_barrier_residual(
+    y: np.ndarray, low: np.ndarray, high: np.ndarray, barrier: tuple[float, float, float]
+) -> np.ndarray:
+    """The road barrier ``max(0, w/e − 1)/σ_rb`` (module docstring) of lateral offsets ``y`` (any shape; the
+    same shape back), ``barrier`` = ``(w, inset, σ_rb)`` (:attr:`Game.road_barrier_terms`), ``e`` floored at
+    :data:`ROAD_BARRIER_FLOOR`."""
+    width, inset, sigma = barrier
+    e = np.maximum(_edge_distance(y, low, high, inset)[0], ROAD_BARRIER_FLOOR)
+    return np.maximum(0.0, width / e - 1.0) / sigma
+
+
+def road_barrier_slope(
+    y: np.ndarray, low: np.ndarray, high: np.ndarray, barrier: tuple[float, float, float]
+) -> np.ndarray:
+    """∂/∂y of :func:`road_barrier_residual` (zero where it is zero or floored)."""
+    width, inset, sigma = barrier
+    e, de = _edge_distance(y, low, high, inset)
+    inside = (e < width) & (e > ROAD_BARRIER_FLOOR)
+    return np.where(inside, -width * de / (np.maximum(e, ROAD_BARRIER_FLOOR) ** 2 * sigma), 0.0)
+
+
 def road_residual(
-    states: np.ndarray, low: np.ndarray, high: np.ndarray, sigma: float, frames: np.ndarray | None = None
+    states: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    sigma: float,
+    frames: np.ndarray | None = None,
+    barrier: tuple[float, float, float] | None = None,
 ) -> np.ndarray:
     """The road hinge ``(max(0, d_lo − d) + max(0, d − d_hi))/σ_road``, ``(..., 1)``, ``d`` the
-    :func:`lateral_offset` (``p_y`` on the straight road)."""
+    :func:`lateral_offset` (``p_y`` on the straight road), plus the road barrier
+    (:func:`road_barrier_residual`) when ``barrier`` = ``(w, inset, σ_rb)`` is given."""
     y = lateral_offset(states, frames)
-    return ((np.maximum(0.0, low - y) + np.maximum(0.0, y - high)) / sigma)[..., None]
+    r = (np.maximum(0.0, low - y) + np.maximum(0.0, y - high)) / sigma
+    if barrier is not None:
+        r = r + road_barrier_residual(y, low, high, barrier)
+    return r[..., None]
 
 
 def road_residual_jacobian(
-    states: np.ndarray, low: np.ndarray, high: np.ndarray, sigma: float, frames: np.ndarray | None = None
+    states: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    sigma: float,
+    frames: np.ndarray | None = None,
+    barrier: tuple[float, float, float] | None = None,
 ) -> np.ndarray:
     """∂r/∂x of :func:`road_residual`, ``(..., 1, 3)``."""
     y = lateral_offset(states, frames)
     h = np.zeros(y.shape + (1, 3))
     side = (np.where(y > high, 1.0, 0.0) - np.where(y < low, 1.0, 0.0)) / sigma
+    if barrier is not None:
+        side = side + road_barrier_slope(y, low, high, barrier)
     if frames is None:
         h[..., 0, 1] = side
     else:
@@ -605,7 +693,9 @@ def _unary_residuals(i: int, states: np.ndarray, controls: np.ndarray, game: Gam
         parts.append(control_residual(u, game.sigma_control[i], ref))
         parts.append(dynamics_residual(x[:-1], u, x[1:], game.speed[i], game.dt, game.sigma_dynamics))
     if game.road:
-        parts.append(road_residual(x, game.road_low[i], game.road_high[i], game.sigma_road, frames))
+        parts.append(
+            road_residual(x, game.road_low[i], game.road_high[i], game.sigma_road, frames, game.road_barrier_terms)
+        )
     return parts
 
 
@@ -889,9 +979,25 @@ def stage_frames(game: Game, k: int) -> dict[str, np.ndarray]:
     return {"frames": game.road_frames[:, k], "control_ref": game.control_ref[:, max(k - 1, 0)]}
 
 
-def stage_road(game: Game, k: int) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """The road term's arguments of :func:`stage_costs_at` at step ``k`` (``None`` if it is off)."""
-    return (game.road_low[:, k], game.road_high[:, k], game.sigma_road) if game.road else None
+def road_tuple(game: Game, low: np.ndarray, high: np.ndarray) -> tuple:
+    """The road term's tuple of the limits ``low``/``high`` (any selection of ``road_low``/``road_high``):
+    ``(low, high, σ_road)``, followed by the barrier's ``(w, inset, σ_rb)`` when it is on. The ``road``
+    argument of :func:`stage_costs_at`, the LQ approximation and the feedback drivers; :func:`road_parts`
+    splits it back."""
+    barrier = game.road_barrier_terms
+    return (low, high, game.sigma_road) if barrier is None else (low, high, game.sigma_road, *barrier)
+
+
+def road_parts(road: tuple) -> tuple[np.ndarray, np.ndarray, float, tuple[float, float, float] | None]:
+    """``(low, high, σ_road, barrier)`` of a :func:`road_tuple` (``barrier`` ``None`` if off), the arguments of
+    :func:`road_residual` after the states (and before/after its ``frames``)."""
+    return road[0], road[1], road[2], (tuple(road[3:6]) if len(road) > 3 else None)
+
+
+def stage_road(game: Game, k: int) -> tuple | None:
+    """The road term's arguments of :func:`stage_costs_at` at step ``k`` (``None`` if it is off): the
+    :func:`road_tuple` of the step's limits."""
+    return road_tuple(game, game.road_low[:, k], game.road_high[:, k]) if game.road else None
 
 
 def stage_proximity(game: Game) -> tuple[float, ...] | None:
@@ -917,7 +1023,7 @@ def stage_costs_at(
     sigma_interaction: float | None,
     active: np.ndarray | None = None,
     *,
-    road: tuple[np.ndarray, np.ndarray, float] | None = None,
+    road: tuple | None = None,
     proximity: tuple[float, float, float] | None = None,
     frames: np.ndarray | None = None,
     control_ref: np.ndarray | None = None,
@@ -925,8 +1031,9 @@ def stage_costs_at(
     """:func:`stage_costs` over leading axes: states ``(..., N, 3)``, controls, lane targets y and
     the σ's ``(..., N)``; ``sigma_interaction`` ``None``: no interaction terms. ``active``
     ``(..., N)`` (``None``: all): players still in the game; the others' costs are NaN and they
-    take no part in anyone's interaction term. ``road``: ``(low, high, σ_road)`` of the road term
-    (``low``/``high`` ``(..., N)``), ``None`` if off; ``proximity``: the close-range terms' constants
+    take no part in anyone's interaction term. ``road``: the road term's :func:`road_tuple`
+    ``(low, high, σ_road[, w, inset, σ_rb])`` (``low``/``high`` ``(..., N)``), ``None`` if off;
+    ``proximity``: the close-range terms' constants
     (:func:`stage_proximity`: the proximity hinge's and, if on, the contact barrier's), ``None`` if
     off (they apply with the interaction terms only). ``frames``
     ``(..., N, 3)`` and ``control_ref`` ``(..., N)``: the road frames of a curved road
@@ -937,8 +1044,8 @@ def stage_costs_at(
     cost = lane**2 + heading**2 + effort**2
     n = states_k.shape[-2]
     if road is not None:
-        low, high, sigma_road = road
-        cost = cost + road_residual(states_k, low, high, sigma_road, frames)[..., 0] ** 2
+        low, high, sigma_road, barrier = road_parts(road)
+        cost = cost + road_residual(states_k, low, high, sigma_road, frames, barrier)[..., 0] ** 2
     if sigma_interaction is not None and n > 1:
         i, j = _pairs(n)  # each pair once (1/d is symmetric, exactly), then every player's row summed in order
         b2 = interaction_residual(states_k[..., i, :], states_k[..., j, :], sigma_interaction)[..., 0] ** 2

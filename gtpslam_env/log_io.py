@@ -11,13 +11,16 @@ The header may name how the vehicles were driven (``drivers``, e.g. ``"open-loop
 in every version: a file without it reads as ``drivers=None``, not recorded), and with feedback
 drivers the parameters of their law (``feedback_law``, keys of
 :data:`gtpslam_env.problem.FEEDBACK_LAW_KEYS`; optional too: absent reads as ``None``, their defaults).
-Schema versions: 4 (current) adds the speed channel (``longitudinal = "acceleration"``): its games'
+Schema versions: 5 (current) adds the road barrier (``road_barrier_width``, ``road_barrier_inset``,
+``sigma_road_barrier``: written for games with it on only, absent reads as off); a log without it is written as in
+version 4. Version 4 added the speed channel (``longitudinal = "acceleration"``): its games'
 ``longitudinal``, ``sigma_speed``, ``sigma_accel`` and ``initial_speed`` (present then, and required), and
 ``controls`` ``(N, K, 2)`` of each step's yaw rate and speed; a log without the speed channel is written as in
 version 3. Version 3 added a curved road's frames to the games (``road_frames``,
 ``control_ref``: present when the config's ``road_shape`` is not straight, and required then);
 2 added the odometry returns and made ``finish_steps`` mandatory. Version-2 and version-3 files are
-version-4 files without the speed channel (read as they are); version-1 files are read by migration
+version-4 files without the speed channel, and version-2 to version-4 files are version-5 files without the road
+barrier (read as they are); version-1 files are read by migration
 (:func:`read`).
 """
 
@@ -38,8 +41,8 @@ from gtpslam_env.measurements import LandmarkReturns, OdometryReturns, RelativeR
 from gtpslam_env.problem import check_feedback_law
 
 SCHEMA = "gtpslam-env/episode-log"
-SCHEMA_VERSION = 4
-READABLE_VERSIONS = (1, 2, 3, 4)
+SCHEMA_VERSION = 5
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 
 
 class LogFormatError(ValueError):
@@ -48,6 +51,8 @@ class LogFormatError(ValueError):
 
 # Game fields of the speed channel (gtpslam_env.game): written for its games only (schema version 4)
 SPEED_CHANNEL_FIELDS = ("longitudinal", "sigma_speed", "sigma_accel", "initial_speed")
+# Game fields of the road barrier (gtpslam_env.game): written for its games only (schema version 5)
+ROAD_BARRIER_FIELDS = ("road_barrier_width", "road_barrier_inset", "sigma_road_barrier")
 
 
 def write(log: Any, path: str | os.PathLike) -> Path:
@@ -138,6 +143,8 @@ def _arrays(log: Any) -> dict[str, np.ndarray]:
     for prefix, game in (("true_game", log.true_game), ("nominal_game", log.nominal_game)):
         for f in fields(game):
             if f.name in SPEED_CHANNEL_FIELDS and not game.speed_channel:  # off: not written (read as the defaults)
+                continue
+            if f.name in ROAD_BARRIER_FIELDS and not game.road_barrier:  # likewise
                 continue
             if getattr(game, f.name) is not None:  # an optional term that is off is left out
                 out[f"{prefix}/{f.name}"] = np.asarray(getattr(game, f.name))
@@ -343,7 +350,8 @@ def _speed(speed: np.ndarray, n: int) -> np.ndarray:
 
 
 def _traffic_terms(a, prefix: str, n: int, k1: int) -> dict[str, Any]:
-    """The proximity, contact and road terms' fields (absent in logs of games without them: their defaults)."""
+    """The proximity, contact and road terms' fields, the road barrier's among them (absent in logs of games without
+    them: their defaults)."""
     out: dict[str, Any] = {}
     for name in (
         "proximity_length",
@@ -353,6 +361,7 @@ def _traffic_terms(a, prefix: str, n: int, k1: int) -> dict[str, Any]:
         "contact_length",
         "contact_width",
         "sigma_contact",
+        *ROAD_BARRIER_FIELDS,
     ):
         if f"{prefix}/{name}" in a:
             out[name] = float(_check(a, f"{prefix}/{name}", np.floating, shape=()))

@@ -267,6 +267,13 @@ def traffic_terms(
             road_high=np.full(x.shape, road.edges[1] - margin),
             sigma_road=float(config["sigma_road"]),
         )
+        barrier = config.get("road_barrier")
+        if barrier is not None:  # e is measured from the road's edges: the limits moved out by the margin
+            out.update(
+                road_barrier_width=float(barrier[0]),
+                road_barrier_inset=float(margin),
+                sigma_road_barrier=float(barrier[1]),
+            )
     return out
 
 

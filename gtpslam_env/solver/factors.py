@@ -608,9 +608,9 @@ class RoadTerm(CustomTerm):
         return x[None], g.road_low[self.i, k : k + 1], g.road_high[self.i, k : k + 1], self._frames(slice(k, k + 1))
 
     def _compute(self, x, low, high, frames=None):
-        sigma = self.game.sigma_road
-        r = game_terms.road_residual(x, low, high, sigma, frames)  # (M, 1)
-        h = game_terms.road_residual_jacobian(x, low, high, sigma, frames)
+        sigma, barrier = self.game.sigma_road, self.game.road_barrier_terms
+        r = game_terms.road_residual(x, low, high, sigma, frames, barrier)  # (M, 1)
+        h = game_terms.road_residual_jacobian(x, low, high, sigma, frames, barrier)
         return r, {0: to_pose_tangent(h, x[..., 2])}  # (M, 1, 3)
 
 

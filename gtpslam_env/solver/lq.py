@@ -50,6 +50,7 @@ from gtpslam_env.game import Game, stage_proximity
 MAX_CONDITION = 1e10
 FD_STEP = 1e-3  # central-difference step of the (affine) unary residuals' Jacobians
 CONTACT_FLOOR = game_terms.CONTACT_FLOOR  # the contact barrier's floor, for the compiled LQ terms
+ROAD_BARRIER_FLOOR = game_terms.ROAD_BARRIER_FLOOR  # the road barrier's, likewise
 
 
 class SingularRiccatiError(ValueError):
@@ -180,7 +181,7 @@ def lq_approximation(game: Game, states: np.ndarray, controls: np.ndarray) -> LQ
         game.speed,
         game.dt,
         game.sigma_interaction if game.interactions else None,
-        road=(game.road_low[None], game.road_high[None], game.sigma_road) if game.road else None,
+        road=game_terms.road_tuple(game, game.road_low[None], game.road_high[None]) if game.road else None,
         proximity=stage_proximity(game),
         frames=None if game.road_frames is None else game.road_frames[None],
         control_ref=None if game.control_ref is None else game.control_ref[None],
@@ -213,7 +214,7 @@ def lq_approximation_batch(
     dt: float,
     sigma_interaction: float | None,
     *,
-    road: tuple[np.ndarray, np.ndarray, float] | None = None,
+    road: tuple | None = None,
     proximity: tuple[float, float, float] | None = None,
     frames: np.ndarray | None = None,
     control_ref: np.ndarray | None = None,
@@ -221,7 +222,8 @@ def lq_approximation_batch(
     """:func:`lq_approximation` of ``M`` games at once: states ``(M, N, K+1, 3)``, controls
     ``(M, N, K)``, lane targets ``(M, N, K+1)``, the σ's ``(M, N)``, ``speed`` one for all or per
     player ``(N,)`` / ``(M, N)``; ``sigma_interaction`` ``None``: no interaction terms. ``road``:
-    ``(low, high, σ_road)`` with ``low``/``high`` ``(M, N, K+1)`` (``None``: off); ``proximity``:
+    the road tuple ``(low, high, σ_road[, w, inset, σ_rb])`` (:func:`~gtpslam_env.game.road_tuple`) with
+    ``low``/``high`` ``(M, N, K+1)`` (``None``: off); ``proximity``:
     ``(length, width, σ_p)`` (``None``: off; only with the interaction terms). ``frames``
     ``(M, N, K+1, 3)`` and ``control_ref`` ``(M, N, K)``: a curved road's frames (:mod:`gtpslam_env.road`;
     ``None``: the straight road). Every field of the returned :class:`LQGame` has a leading ``M`` axis.
@@ -269,9 +271,9 @@ def lq_approximation_batch(
         "...nkdc,...nkd->...nkc", j_heading, r_heading
     )
     if road is not None:
-        low, high, sigma_road = road
-        j_road = game_terms.road_residual_jacobian(states, low, high, sigma_road, frames)
-        r_road = game_terms.road_residual(states, low, high, sigma_road, frames)
+        low, high, sigma_road, barrier = game_terms.road_parts(road)
+        j_road = game_terms.road_residual_jacobian(states, low, high, sigma_road, frames, barrier)
+        r_road = game_terms.road_residual(states, low, high, sigma_road, frames, barrier)
         own = own + np.einsum("...nkdc,...nkde->...nkce", j_road, j_road)
         own_grad = own_grad + np.einsum("...nkdc,...nkd->...nkc", j_road, r_road)
     # each pairwise term as (residual, jacobians) of (states_i, states_j, i, j)
@@ -366,7 +368,7 @@ def _speed_channel_terms(game: Game, m: int) -> dict:
         "sigma_accel": float(game.sigma_accel),
         "dt": float(game.dt),
         "sigma_interaction": game.sigma_interaction if game.interactions else None,
-        "road": (rep(game.road_low), rep(game.road_high), game.sigma_road) if game.road else None,
+        "road": game_terms.road_tuple(game, rep(game.road_low), rep(game.road_high)) if game.road else None,
         "proximity": stage_proximity(game),
         "frames": None if game.road_frames is None else rep(game.road_frames),
         "control_ref": None if game.control_ref is None else rep(game.control_ref),
@@ -386,7 +388,7 @@ def speed_channel_lq_batch(
     sigma_accel: float,
     dt: float,
     sigma_interaction: float | None,
-    road: tuple[np.ndarray, np.ndarray, float] | None = None,
+    road: tuple | None = None,
     proximity: tuple[float, ...] | None = None,
     frames: np.ndarray | None = None,
     control_ref: np.ndarray | None = None,
@@ -492,7 +494,7 @@ def _kernel_terms(
     speed: np.ndarray,
     dt: float,
     sigma_interaction: float | None,
-    road: tuple[np.ndarray, np.ndarray, float] | None,
+    road: tuple | None,
     proximity: tuple[float, ...] | None,
     frames: np.ndarray | None,
     control_ref: np.ndarray | None,
@@ -508,6 +510,9 @@ def _kernel_terms(
 
     placeholder = np.zeros((1, 1, 1))
     use_road = road is not None
+    road_constants = np.array([1.0, 0.0, 0.0, 1.0])  # σ_road, then the barrier's (w, inset, σ_rb); w = 0: off
+    if use_road:
+        road_constants[: len(road) - 2] = road[2:]
     use_pairs = sigma_interaction is not None
     close = np.zeros(6)
     use_hinge = use_contact = False
@@ -526,7 +531,7 @@ def _kernel_terms(
         use_pairs,
         contiguous(road[0], (m, n_players, k1)) if use_road else placeholder,
         contiguous(road[1], (m, n_players, k1)) if use_road else placeholder,
-        float(road[2]) if use_road else 1.0,
+        road_constants,
         use_road,
         close,
         use_hinge,
@@ -588,7 +593,7 @@ def _lq_stage_loops(terms, w, k, A_k, Bt_k, Q_k, q_k, R_k, r_k, hi, res, jac):
 
     - lane ``(d − d*)/σ_lane``, ``d`` :func:`~gtpslam_env.game.lateral_offset` (``∂d/∂p = (−sin ψ, cos ψ)`` in a
       road frame, ``(0, 1)`` on the straight road); heading ``wrap(θ − ψ)/σ_heading``; the road hinge
-      (:func:`~gtpslam_env.game.road_residual_jacobian`); effort ``(u − u_ref)/σ_control``;
+      and, if on, the road barrier (:func:`~gtpslam_env.game.road_residual_jacobian`); effort ``(u − u_ref)/σ_control``;
     - each pair ``i < j``: the interaction ``1/(d σ_b)`` (:func:`~gtpslam_env.game.interaction_residual_jacobians`)
       and, with it, the close-range rows (:func:`~gtpslam_env.game.close_range_residual_jacobians`: the proximity
       hinge and the contact barrier, the ellipse turned by :func:`~gtpslam_env.game.pair_angle` on a curved road),
@@ -607,7 +612,7 @@ def _lq_stage_loops(terms, w, k, A_k, Bt_k, Q_k, q_k, R_k, r_k, hi, res, jac):
         use_pairs,
         low,
         high,
-        sigma_road,
+        road_constants,
         use_road,
         close,
         use_hinge,
@@ -733,8 +738,18 @@ def _lq_stage_loops(terms, w, k, A_k, Bt_k, Q_k, q_k, R_k, r_k, hi, res, jac):
         jac[0, 0], jac[0, 1] = jl * gx, jl * gy
         r_road = 0.0
         if use_road:
-            r_road = (max(0.0, low[w, i, k] - lateral) + max(0.0, lateral - high[w, i, k])) / sigma_road
-            side = ((1.0 if lateral > high[w, i, k] else 0.0) - (1.0 if lateral < low[w, i, k] else 0.0)) / sigma_road
+            lo, up, sigma_road = low[w, i, k], high[w, i, k], road_constants[0]
+            r_road = (max(0.0, lo - lateral) + max(0.0, lateral - up)) / sigma_road
+            side = ((1.0 if lateral > up else 0.0) - (1.0 if lateral < lo else 0.0)) / sigma_road
+            reach = road_constants[1]
+            if reach > 0.0:  # the road barrier max(0, w/e − 1)/σ_rb, e the distance to the nearer edge, floored
+                sigma_barrier = road_constants[3]
+                lower = lateral - lo <= up - lateral
+                edge = (lateral - lo if lower else up - lateral) + road_constants[2]
+                floored = max(edge, ROAD_BARRIER_FLOOR)
+                r_road += max(0.0, reach / floored - 1.0) / sigma_barrier
+                if edge < reach and edge > ROAD_BARRIER_FLOOR:
+                    side += -reach * (1.0 if lower else -1.0) / (floored * floored * sigma_barrier)
             jac[1, 0], jac[1, 1] = side * gx, side * gy
         for a in range(3):
             grad = jac[0, a] * r_lane + (jh * r_heading if a == 2 else 0.0)
@@ -1144,7 +1159,7 @@ def window_gains_batch(
     sigma_interaction: float | None,
     *,
     terminal: tuple[np.ndarray, np.ndarray],
-    road: tuple[np.ndarray, np.ndarray, float] | None = None,
+    road: tuple | None = None,
     proximity: tuple[float, ...] | None = None,
     frames: np.ndarray | None = None,
     control_ref: np.ndarray | None = None,

@@ -343,7 +343,8 @@ def lq_terms(monkeypatch, game, states, controls, kernel, plain=False):
 def traffic_game(which: str):
     """A game with every term of ``which`` on, and a trajectory off its plan where they all act: the default
     game off its equilibrium; a curved road's with the proximity hinge and the road term; the same with the
-    contact barrier too, its cars close enough that it is active."""
+    contact barrier too, its cars close enough that it is active; the curved road's with the road barrier, the
+    cars' edge distances ``e`` on both sides of its reach ``w``."""
     from dataclasses import replace
 
     from gtpslam_env.config import validate_config
@@ -361,6 +362,8 @@ def traffic_game(which: str):
     game = curved_game(seed=1)
     if which == "contact":
         game = replace(game, contact_length=9.0, contact_width=4.0, sigma_contact=0.3)
+    if which == "barrier":  # e = d − 1 + 2 = d + 1 of the lateral offsets d ~ N(0, 0.3): 0.1 to 1.9 m about w
+        game = replace(game, road_barrier_width=1.5, road_barrier_inset=2.0, sigma_road_barrier=0.05)
     states = game.road_frames + rng.normal(0.0, 0.3, game.road_frames.shape)
     if which == "contact":  # the second car within the first's contact ellipse at every step
         states[1, :, :2] = states[0, :, :2] + rng.normal(0.0, 1.5, states[0, :, :2].shape)
@@ -368,13 +371,13 @@ def traffic_game(which: str):
     return game, states, controls
 
 
-@pytest.mark.parametrize("which", ["default", "curved", "contact"])
+@pytest.mark.parametrize("which", ["default", "curved", "contact", "barrier"])
 def test_compiled_lq_terms_are_the_numpy_lq_terms(monkeypatch, which):
     """The compiled LQ approximation (its loops compiled, and as plain Python) equals the NumPy path built from
     :mod:`gtpslam_env.game`'s residuals and Jacobians to 1e-12 of each array's largest entry (measured 4e-13; the
     NumPy path's central differences of the affine terms account for it): the dynamics Jacobians, the lane,
-    heading, effort and road terms, the interaction, the proximity hinge and the contact barrier, on the
-    straight road and in curved road frames."""
+    heading, effort and road terms (the road barrier too), the interaction, the proximity hinge and the contact
+    barrier, on the straight road and in curved road frames."""
     game, states, controls = traffic_game(which)
     reference = lq_terms(monkeypatch, game, states, controls, None)
     if which == "contact":  # every close-range term acts somewhere
@@ -384,6 +387,10 @@ def test_compiled_lq_terms_are_the_numpy_lq_terms(monkeypatch, which):
     if which != "default":
         low = game_terms.lateral_offset(states, game.road_frames) < game.road_low
         assert low.any()  # the road hinge acts
+    if which == "barrier":  # the barrier acts at some steps and is zero at others
+        y = game_terms.lateral_offset(states, game.road_frames)
+        barrier = game_terms.road_barrier_residual(y, game.road_low, game.road_high, game.road_barrier_terms)
+        assert (barrier > 0).any() and (barrier == 0).any()
     variants = [(lq_module._lq_terms_loops, True)]
     if lq_module._lq_terms_kernel is not None:
         variants.append((lq_module._lq_terms_kernel, False))
@@ -418,7 +425,7 @@ def window_arguments(game, states, controls):
         game.sigma_interaction if game.interactions else None,
     )
     options = {
-        "road": (rep(game.road_low), rep(game.road_high), game.sigma_road) if game.road else None,
+        "road": game_terms.road_tuple(game, rep(game.road_low), rep(game.road_high)) if game.road else None,
         "proximity": game_terms.stage_proximity(game),
         "frames": rep(game.road_frames),
         "control_ref": rep(game.control_ref),
@@ -428,7 +435,7 @@ def window_arguments(game, states, controls):
     return args, options, terminal
 
 
-@pytest.mark.parametrize("which", ["default", "contact"])
+@pytest.mark.parametrize("which", ["default", "contact", "barrier"])
 def test_fused_window_is_the_lq_approximation_and_its_riccati_step(monkeypatch, which):
     """:func:`window_gains_batch` (the windows' approximation and affine Riccati step in one compiled pass, and
     as plain Python) gives the gains, affine terms, value Hessians and condition bounds of the composition on
