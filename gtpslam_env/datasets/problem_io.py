@@ -76,6 +76,8 @@ def problem_arrays(problem: Problem) -> dict[str, np.ndarray]:
     for f in fields(problem.game):
         if f.name in log_io.SPEED_CHANNEL_FIELDS:  # off in every Problem (it refuses the speed channel): not written
             continue
+        if f.name in log_io.ROAD_BARRIER_FIELDS and not problem.game.road_barrier:  # off: not written (as in a log)
+            continue
         value = getattr(problem.game, f.name)
         if value is not None:  # an optional term that is off is left out (as in an episode log)
             out[f"game/{f.name}"] = np.asarray(value)
