@@ -89,9 +89,10 @@ def default_config() -> dict[str, Any]:
         "sigma_contact": 0.01,  # σ_c of the contact barrier (the suite's, gtpslam_env.scenarios.CONTACT)
         "road_margin": None,  # [m] the road term keeps each centre this far inside the edges; None: off
         "sigma_road": 0.1,  # [m]
-        # road_barrier: [w, σ_rb] [m] of the road barrier max(0, w/e − 1)/σ_rb added to the road term (e the
-        # centre's distance to the nearer road edge: zero while e >= w, unbounded at the edge; gtpslam_env.game),
-        # in the world and the told game alike; needs road_margin; None: off (the hinge alone)
+        # road_barrier: [w, σ_rb, δ] [m] of the road barrier max(0, w/e − 1)/σ_rb added to the road term (e the
+        # centre's distance to the nearer road edge: zero while e >= w; below e = δ continued along its tangent;
+        # gtpslam_env.game, scenarios.ROAD_BARRIER), in the world and the told game alike; needs road_margin;
+        # None: off (the hinge alone)
         "road_barrier": None,
         # the drivers' longitudinal control (gtpslam_env.dynamics.LONGITUDINAL): "constant" (each at its own
         # constant speed, the paper's) or "acceleration" (the speed channel: each control is (ω_k, v_k), the
@@ -169,6 +170,17 @@ def _optional(check: Callable[[Any], str | None]):
         return None if msg is None else f"None or {msg}"
 
     return wrapped
+
+
+def _road_barrier(value) -> str | None:
+    ok = (
+        isinstance(value, (list, tuple))
+        and len(value) == 3
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    )
+    if ok and 0.0 < value[2] < value[0] and value[1] > 0.0:
+        return None
+    return "a list [w, σ_rb, δ] of finite numbers [m] with w > δ > 0 and σ_rb > 0"
 
 
 def _vector(length: int, lo: float = 0.0):
@@ -292,7 +304,7 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "sigma_contact": _number(0.0, strict_lo=True),
     "road_margin": _optional(_number(0.0)),
     "sigma_road": _number(0.0, strict_lo=True),
-    "road_barrier": _optional(_vector(2, lo=1e-3)),
+    "road_barrier": _optional(_road_barrier),
     "longitudinal": _choice("constant", "acceleration"),
     "sigma_speed": _number(0.0, strict_lo=True),
     "sigma_accel": _number(0.0, strict_lo=True),

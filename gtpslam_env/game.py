@@ -19,7 +19,7 @@ proximity      max(0, 1 − e_ij) / σ_p           each pair, x_0 … x_K (symme
 contact        max(0, 1/c_ij − 1) / σ_c         each pair, x_0 … x_K (symmetric; off by default)
 road           (max(0, y_lo − p_y)              x_0 … x_K (off by default)
                + max(0, p_y − y_hi)) / σ_road
-               [+ max(0, w/e − 1) / σ_rb]       (the road barrier; off by default)
+               [+ max(0, w/e − 1) / σ_rb]       (the road barrier, relaxed below e = δ; off by default)
 landmark       (h(x, ℓ) − z) / σ (β wrapped)    each landmark return (ego's objective)
 relative       (h̄(x_o, x_t) − z) / σ            each inter-vehicle return (pairwise)
 odometry       (u − z) / σ                      each odometry return (observer's own u)
@@ -62,12 +62,14 @@ because 1/d costs ``(1/(d·σ_b))²`` = 44 at 3 m, no more than a lane offset of
   barrier), so a driver squeezed by another prefers the edge. The barrier adds ``max(0, w/e − 1)/σ_rb``
   to the road residual, ``e`` the centre's distance to the nearer road *edge* (``e = min(d − d_lo,
   d_hi − d) + inset``, ``inset`` = ``road_barrier_inset``, the limits' inset from the edges): exactly
-  zero while ``e ≥ w``, unbounded as the centre reaches the edge (``e`` floored at
-  :data:`ROAD_BARRIER_FLOOR`; beyond it the hinge's slope still points back), the contact barrier's
-  form ``1/c − 1`` with ``c = e/w``. It is part of the one road residual (the hinge plus the barrier,
-  one row), so every consumer of the road term (the stage costs, the LQ model, the factor graph) takes
-  it through :func:`road_residual` / :func:`road_residual_jacobian` and the road tuple of
-  :func:`stage_road`.
+  zero while ``e ≥ w``, the contact barrier's form ``1/c − 1`` with ``c = e/w`` nearer the edge, and
+  *relaxed* below ``e = δ`` (``road_barrier_relax``): there it continues along its tangent at ``δ``
+  (slope ``w/(δ² σ_rb)`` per metre, at the edge and past it), so it stays finite and its Gauss–Newton
+  model exact where a rollout runs off the road (the unrelaxed barrier's curvature, ``~1/e³``, wrecked
+  the feedback drivers' window there: docs/environments/scenarios.md, "The road barrier"). It is part
+  of the one road residual (the hinge plus the barrier, one row), so every consumer of the road term
+  (the stage costs, the LQ model, the factor graph) takes it through :func:`road_residual` /
+  :func:`road_residual_jacobian` and the road tuple of :func:`stage_road`.
 
 The speed channel (``Game.longitudinal = "acceleration"``; the paper's game and every default
 scenario have ``"constant"``): each driver's control over step ``k`` is ``u_k = (ω_k, v_k)``, yaw
@@ -141,11 +143,12 @@ class Game:
     road_low: np.ndarray | None = None  # (N, K+1) lowest centre y [m] of each driver's state; None: no road term
     road_high: np.ndarray | None = None  # (N, K+1) highest centre y [m]
     sigma_road: float = 1.0  # [m]
-    # the road barrier (module docstring): its reach w from the edge, the limits' inset from the edges, σ_rb;
-    # road_barrier_width 0: off (the hinge alone, the default)
+    # the road barrier (module docstring): its reach w from the edge, the limits' inset from the edges, σ_rb and
+    # the edge distance δ below which it is relaxed (continued along its tangent); road_barrier_width 0: off
     road_barrier_width: float = 0.0  # [m]
     road_barrier_inset: float = 0.0  # [m]
     sigma_road_barrier: float = 1.0  # [m]
+    road_barrier_relax: float = 0.0  # [m] δ, 0 < δ < w when on
     # a curved road (gtpslam_env.road): each driver's road frame (o_x, o_y, ψ) at each step and the
     # lane-keeping yaw rate u_ref of each control; None: the straight road along +x (the paper's terms)
     road_frames: np.ndarray | None = None  # (N, K+1, 3)
@@ -181,6 +184,11 @@ class Game:
                     raise ValueError(f"{name} must be a positive number, got {value!r}")
             if not (np.isfinite(self.road_barrier_inset) and self.road_barrier_inset >= 0.0):
                 raise ValueError(f"road_barrier_inset must be a number >= 0, got {self.road_barrier_inset!r}")
+            if not (0.0 < self.road_barrier_relax < self.road_barrier_width):
+                raise ValueError(
+                    f"road_barrier_relax must be in (0, road_barrier_width = {self.road_barrier_width!r}), "
+                    f"got {self.road_barrier_relax!r}"
+                )
             if self.road_low is None:
                 raise ValueError("the road barrier extends the road term: give road_low and road_high with it")
         n = int(shape[0])
@@ -256,12 +264,17 @@ class Game:
         return self.road and self.road_barrier_width > 0.0
 
     @property
-    def road_barrier_terms(self) -> tuple[float, float, float] | None:
-        """The road barrier's constants ``(w, inset, σ_rb)`` (``None`` if off), the ``barrier`` argument of
+    def road_barrier_terms(self) -> tuple[float, float, float, float] | None:
+        """The road barrier's constants ``(w, inset, σ_rb, δ)`` (``None`` if off), the ``barrier`` argument of
         :func:`road_residual`."""
         if not self.road_barrier:
             return None
-        return (float(self.road_barrier_width), float(self.road_barrier_inset), float(self.sigma_road_barrier))
+        return (
+            float(self.road_barrier_width),
+            float(self.road_barrier_inset),
+            float(self.sigma_road_barrier),
+            float(self.road_barrier_relax),
+        )
 
     @property
     def curved(self) -> bool:
@@ -588,9 +601,6 @@ def close_range_residual_jacobians(
     return np.concatenate([p[0] for p in parts], axis=-2), np.concatenate([p[1] for p in parts], axis=-2)
 
 
-ROAD_BARRIER_FLOOR = 1e-6  # [m] the road barrier's edge distance e is floored here (a centre on the edge: finite)
-
-
 def _edge_distance(y: np.ndarray, low: np.ndarray, high: np.ndarray, inset: float) -> tuple[np.ndarray, np.ndarray]:
     """The distance ``e`` of lateral offsets ``y`` to the nearer road edge (the limits ``low``/``high`` moved out by
     ``inset``) and ``∂e/∂y`` (+1 nearer the lower edge, −1 nearer the upper)."""
@@ -600,24 +610,26 @@ def _edge_distance(y: np.ndarray, low: np.ndarray, high: np.ndarray, inset: floa
 
 
 def road_barrier_residual(
-    y: np.ndarray, low: np.ndarray, high: np.ndarray, barrier: tuple[float, float, float]
+    y: np.ndarray, low: np.ndarray, high: np.ndarray, barrier: tuple[float, float, float, float]
 ) -> np.ndarray:
     """The road barrier ``max(0, w/e − 1)/σ_rb`` (module docstring) of lateral offsets ``y`` (any shape; the
-    same shape back), ``barrier`` = ``(w, inset, σ_rb)`` (:attr:`Game.road_barrier_terms`), ``e`` floored at
-    :data:`ROAD_BARRIER_FLOOR`."""
-    width, inset, sigma = barrier
-    e = np.maximum(_edge_distance(y, low, high, inset)[0], ROAD_BARRIER_FLOOR)
-    return np.maximum(0.0, width / e - 1.0) / sigma
+    same shape back), ``barrier`` = ``(w, inset, σ_rb, δ)`` (:attr:`Game.road_barrier_terms`); below ``e = δ``
+    its tangent at ``δ``."""
+    width, inset, sigma, relax = barrier
+    e = _edge_distance(y, low, high, inset)[0]
+    clamped = np.maximum(e, relax)
+    tangent = np.where(e < relax, width / (relax * relax * sigma) * (relax - e), 0.0)
+    return np.maximum(0.0, width / clamped - 1.0) / sigma + tangent
 
 
 def road_barrier_slope(
-    y: np.ndarray, low: np.ndarray, high: np.ndarray, barrier: tuple[float, float, float]
+    y: np.ndarray, low: np.ndarray, high: np.ndarray, barrier: tuple[float, float, float, float]
 ) -> np.ndarray:
-    """∂/∂y of :func:`road_barrier_residual` (zero where it is zero or floored)."""
-    width, inset, sigma = barrier
+    """∂/∂y of :func:`road_barrier_residual` (zero where it is zero, constant below ``δ``)."""
+    width, inset, sigma, relax = barrier
     e, de = _edge_distance(y, low, high, inset)
-    inside = (e < width) & (e > ROAD_BARRIER_FLOOR)
-    return np.where(inside, -width * de / (np.maximum(e, ROAD_BARRIER_FLOOR) ** 2 * sigma), 0.0)
+    clamped = np.maximum(e, relax)
+    return np.where(e < width, -width * de / (clamped * clamped * sigma), 0.0)
 
 
 def road_residual(
@@ -626,11 +638,11 @@ def road_residual(
     high: np.ndarray,
     sigma: float,
     frames: np.ndarray | None = None,
-    barrier: tuple[float, float, float] | None = None,
+    barrier: tuple[float, float, float, float] | None = None,
 ) -> np.ndarray:
     """The road hinge ``(max(0, d_lo − d) + max(0, d − d_hi))/σ_road``, ``(..., 1)``, ``d`` the
     :func:`lateral_offset` (``p_y`` on the straight road), plus the road barrier
-    (:func:`road_barrier_residual`) when ``barrier`` = ``(w, inset, σ_rb)`` is given."""
+    (:func:`road_barrier_residual`) when ``barrier`` = ``(w, inset, σ_rb, δ)`` is given."""
     y = lateral_offset(states, frames)
     r = (np.maximum(0.0, low - y) + np.maximum(0.0, y - high)) / sigma
     if barrier is not None:
@@ -644,7 +656,7 @@ def road_residual_jacobian(
     high: np.ndarray,
     sigma: float,
     frames: np.ndarray | None = None,
-    barrier: tuple[float, float, float] | None = None,
+    barrier: tuple[float, float, float, float] | None = None,
 ) -> np.ndarray:
     """∂r/∂x of :func:`road_residual`, ``(..., 1, 3)``."""
     y = lateral_offset(states, frames)
@@ -981,17 +993,17 @@ def stage_frames(game: Game, k: int) -> dict[str, np.ndarray]:
 
 def road_tuple(game: Game, low: np.ndarray, high: np.ndarray) -> tuple:
     """The road term's tuple of the limits ``low``/``high`` (any selection of ``road_low``/``road_high``):
-    ``(low, high, σ_road)``, followed by the barrier's ``(w, inset, σ_rb)`` when it is on. The ``road``
+    ``(low, high, σ_road)``, followed by the barrier's ``(w, inset, σ_rb, δ)`` when it is on. The ``road``
     argument of :func:`stage_costs_at`, the LQ approximation and the feedback drivers; :func:`road_parts`
     splits it back."""
     barrier = game.road_barrier_terms
     return (low, high, game.sigma_road) if barrier is None else (low, high, game.sigma_road, *barrier)
 
 
-def road_parts(road: tuple) -> tuple[np.ndarray, np.ndarray, float, tuple[float, float, float] | None]:
+def road_parts(road: tuple) -> tuple[np.ndarray, np.ndarray, float, tuple[float, float, float, float] | None]:
     """``(low, high, σ_road, barrier)`` of a :func:`road_tuple` (``barrier`` ``None`` if off), the arguments of
     :func:`road_residual` after the states (and before/after its ``frames``)."""
-    return road[0], road[1], road[2], (tuple(road[3:6]) if len(road) > 3 else None)
+    return road[0], road[1], road[2], (tuple(road[3:7]) if len(road) > 3 else None)
 
 
 def stage_road(game: Game, k: int) -> tuple | None:
@@ -1032,7 +1044,7 @@ def stage_costs_at(
     the σ's ``(..., N)``; ``sigma_interaction`` ``None``: no interaction terms. ``active``
     ``(..., N)`` (``None``: all): players still in the game; the others' costs are NaN and they
     take no part in anyone's interaction term. ``road``: the road term's :func:`road_tuple`
-    ``(low, high, σ_road[, w, inset, σ_rb])`` (``low``/``high`` ``(..., N)``), ``None`` if off;
+    ``(low, high, σ_road[, w, inset, σ_rb, δ])`` (``low``/``high`` ``(..., N)``), ``None`` if off;
     ``proximity``: the close-range terms' constants
     (:func:`stage_proximity`: the proximity hinge's and, if on, the contact barrier's), ``None`` if
     off (they apply with the interaction terms only). ``frames``

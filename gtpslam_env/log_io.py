@@ -12,8 +12,8 @@ in every version: a file without it reads as ``drivers=None``, not recorded), an
 drivers the parameters of their law (``feedback_law``, keys of
 :data:`gtpslam_env.problem.FEEDBACK_LAW_KEYS`; optional too: absent reads as ``None``, their defaults).
 Schema versions: 5 (current) adds the road barrier (``road_barrier_width``, ``road_barrier_inset``,
-``sigma_road_barrier``: written for games with it on only, absent reads as off); a log without it is written as in
-version 4. Version 4 added the speed channel (``longitudinal = "acceleration"``): its games'
+``sigma_road_barrier``, ``road_barrier_relax``: written for games with it on only, absent reads as off); a log
+without it is written as in version 4. Version 4 added the speed channel (``longitudinal = "acceleration"``): its games'
 ``longitudinal``, ``sigma_speed``, ``sigma_accel`` and ``initial_speed`` (present then, and required), and
 ``controls`` ``(N, K, 2)`` of each step's yaw rate and speed; a log without the speed channel is written as in
 version 3. Version 3 added a curved road's frames to the games (``road_frames``,
@@ -52,7 +52,7 @@ class LogFormatError(ValueError):
 # Game fields of the speed channel (gtpslam_env.game): written for its games only (schema version 4)
 SPEED_CHANNEL_FIELDS = ("longitudinal", "sigma_speed", "sigma_accel", "initial_speed")
 # Game fields of the road barrier (gtpslam_env.game): written for its games only (schema version 5)
-ROAD_BARRIER_FIELDS = ("road_barrier_width", "road_barrier_inset", "sigma_road_barrier")
+ROAD_BARRIER_FIELDS = ("road_barrier_width", "road_barrier_inset", "sigma_road_barrier", "road_barrier_relax")
 
 
 def write(log: Any, path: str | os.PathLike) -> Path:

@@ -273,6 +273,7 @@ def traffic_terms(
                 road_barrier_width=float(barrier[0]),
                 road_barrier_inset=float(margin),
                 sigma_road_barrier=float(barrier[1]),
+                road_barrier_relax=float(barrier[2]),
             )
     return out
 

@@ -140,6 +140,19 @@ CONTACT_DODGE_COST = 1000.0
 CONTACT: dict[str, Any] = {"contact": [7.425, 3.182], "sigma_contact": 0.01}
 TRAFFIC: dict[str, Any] = {"proximity": [10.0, 4.0], "road_margin": 1.0, **CONTACT}
 
+# The road barrier (opt-in: config["road_barrier"] = ROAD_BARRIER; gtpslam_env.game; docs/environments/scenarios.md,
+# "The road barrier"): max(0, w/e − 1)/σ_rb on the centre's distance e to the nearer road edge. w = 1.5 m: zero
+# while the car's body keeps 0.5 m from the edge (half a car plus 0.5 m; the edge lane's centre is 2 m from it);
+# σ_rb = 0.05 m: at the road limit (the body on the edge, e = 1 m) it charges (0.5/0.05)² = 100 a step, what the
+# hinge charges a centre on the edge. Relaxed (continued along its tangent) below the edge distance δ where it
+# charges what the contact barrier charges two cars touching end to end (r_c = (7.425/5 − 1)/0.01 = 48.5):
+# w/δ − 1 = σ_rb·r_c, δ = 1.5/(1 + 0.05·48.5) = 0.438 m; a centre on the edge then costs 13,700 a step.
+ROAD_BARRIER_REACH = 1.5  # [m] w
+SIGMA_ROAD_BARRIER = 0.05  # [m] σ_rb
+_END_TO_END = (CONTACT["contact"][0] / 5.0 - 1.0) / CONTACT["sigma_contact"]  # r_c end to end (5 m: VEHICLE_LENGTH)
+ROAD_BARRIER_RELAX = ROAD_BARRIER_REACH / (1.0 + SIGMA_ROAD_BARRIER * _END_TO_END)  # [m] δ
+ROAD_BARRIER: dict[str, Any] = {"road_barrier": [ROAD_BARRIER_REACH, SIGMA_ROAD_BARRIER, ROAD_BARRIER_RELAX]}
+
 
 def _spec(name: str, description: str, defaults: dict[str, Any], drivers: str = "open-loop") -> ScenarioSpec:
     return ScenarioSpec(name, description, defaults, f"gtpslam_env/{name.capitalize()}-v0", drivers)

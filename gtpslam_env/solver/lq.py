@@ -50,7 +50,6 @@ from gtpslam_env.game import Game, stage_proximity
 MAX_CONDITION = 1e10
 FD_STEP = 1e-3  # central-difference step of the (affine) unary residuals' Jacobians
 CONTACT_FLOOR = game_terms.CONTACT_FLOOR  # the contact barrier's floor, for the compiled LQ terms
-ROAD_BARRIER_FLOOR = game_terms.ROAD_BARRIER_FLOOR  # the road barrier's, likewise
 
 
 class SingularRiccatiError(ValueError):
@@ -222,7 +221,7 @@ def lq_approximation_batch(
     """:func:`lq_approximation` of ``M`` games at once: states ``(M, N, K+1, 3)``, controls
     ``(M, N, K)``, lane targets ``(M, N, K+1)``, the σ's ``(M, N)``, ``speed`` one for all or per
     player ``(N,)`` / ``(M, N)``; ``sigma_interaction`` ``None``: no interaction terms. ``road``:
-    the road tuple ``(low, high, σ_road[, w, inset, σ_rb])`` (:func:`~gtpslam_env.game.road_tuple`) with
+    the road tuple ``(low, high, σ_road[, w, inset, σ_rb, δ])`` (:func:`~gtpslam_env.game.road_tuple`) with
     ``low``/``high`` ``(M, N, K+1)`` (``None``: off); ``proximity``:
     ``(length, width, σ_p)`` (``None``: off; only with the interaction terms). ``frames``
     ``(M, N, K+1, 3)`` and ``control_ref`` ``(M, N, K)``: a curved road's frames (:mod:`gtpslam_env.road`;
@@ -510,7 +509,7 @@ def _kernel_terms(
 
     placeholder = np.zeros((1, 1, 1))
     use_road = road is not None
-    road_constants = np.array([1.0, 0.0, 0.0, 1.0])  # σ_road, then the barrier's (w, inset, σ_rb); w = 0: off
+    road_constants = np.array([1.0, 0.0, 0.0, 1.0, 0.0])  # σ_road, then the barrier's (w, inset, σ_rb, δ); w = 0: off
     if use_road:
         road_constants[: len(road) - 2] = road[2:]
     use_pairs = sigma_interaction is not None
@@ -742,14 +741,15 @@ def _lq_stage_loops(terms, w, k, A_k, Bt_k, Q_k, q_k, R_k, r_k, hi, res, jac):
             r_road = (max(0.0, lo - lateral) + max(0.0, lateral - up)) / sigma_road
             side = ((1.0 if lateral > up else 0.0) - (1.0 if lateral < lo else 0.0)) / sigma_road
             reach = road_constants[1]
-            if reach > 0.0:  # the road barrier max(0, w/e − 1)/σ_rb, e the distance to the nearer edge, floored
-                sigma_barrier = road_constants[3]
+            if reach > 0.0:  # the road barrier max(0, w/e − 1)/σ_rb, e the distance to the nearer edge, relaxed at δ
+                sigma_barrier, relax = road_constants[3], road_constants[4]
                 lower = lateral - lo <= up - lateral
                 edge = (lateral - lo if lower else up - lateral) + road_constants[2]
-                floored = max(edge, ROAD_BARRIER_FLOOR)
-                r_road += max(0.0, reach / floored - 1.0) / sigma_barrier
-                if edge < reach and edge > ROAD_BARRIER_FLOOR:
-                    side += -reach * (1.0 if lower else -1.0) / (floored * floored * sigma_barrier)
+                clamped = max(edge, relax)
+                tangent = reach / (relax * relax * sigma_barrier) * (relax - edge) if edge < relax else 0.0
+                r_road += max(0.0, reach / clamped - 1.0) / sigma_barrier + tangent
+                if edge < reach:
+                    side += -reach * (1.0 if lower else -1.0) / (clamped * clamped * sigma_barrier)
             jac[1, 0], jac[1, 1] = side * gx, side * gy
         for a in range(3):
             grad = jac[0, a] * r_lane + (jh * r_heading if a == 2 else 0.0)

@@ -1,6 +1,7 @@
 """The road barrier (``config["road_barrier"]``, :mod:`gtpslam_env.game`): its residual and Jacobian, zero well
-inside the road and unbounded at the edge, the hinge unchanged when it is off, the same in the world and the told
-game, validated, kept by the episode log and the problem, seen by the factor graph and the batched env."""
+inside the road, ``w/e − 1`` nearer the edge and its tangent below ``δ``, the hinge unchanged when it is off, the
+same in the world and the told game, validated, kept by the episode log and the problem, seen by the factor graph
+and the batched env."""
 
 from __future__ import annotations
 
@@ -12,16 +13,19 @@ import pytest
 from gtpslam_env import game as G
 from gtpslam_env.config import ConfigError, validate_config
 from gtpslam_env.scenario import make_scenario
+from gtpslam_env.scenarios import CONTACT, ROAD_BARRIER, ROAD_BARRIER_RELAX
+from gtpslam_env.simulation import VEHICLE_LENGTH
 from tests.helpers import curved_game, small_game
 
-BARRIER = (1.5, 1.0, 0.05)  # (w, inset, σ_rb): the suite's geometry, docs/environments/scenarios.md
+DELTA = ROAD_BARRIER_RELAX
+BARRIER = (1.5, 1.0, 0.05, DELTA)  # (w, inset, σ_rb, δ): scenarios.ROAD_BARRIER's with the suite's inset
 
 
 def barrier_game(frames: bool = False) -> G.Game:
     """A small game with the road term (limits 1 and 7 m) and the barrier, on a straight or a curved road."""
     game = curved_game(seed=2) if frames else small_game(seed=2)
     n, k1 = game.lane_targets.shape
-    w, inset, sigma = BARRIER
+    w, inset, sigma, relax = BARRIER
     return replace(
         game,
         road_low=np.full((n, k1), 1.0),
@@ -30,6 +34,7 @@ def barrier_game(frames: bool = False) -> G.Game:
         road_barrier_width=w,
         road_barrier_inset=inset,
         sigma_road_barrier=sigma,
+        road_barrier_relax=relax,
     )
 
 
@@ -41,26 +46,39 @@ def states_at(y: np.ndarray) -> np.ndarray:
     return x
 
 
-def test_the_barrier_is_zero_well_inside_the_road_and_unbounded_at_the_edge():
+def test_the_suite_constants_follow_from_the_geometry():
+    """δ is where the barrier charges what the contact barrier charges two cars touching end to end."""
+    w, sigma, relax = ROAD_BARRIER["road_barrier"]
+    end_to_end = (CONTACT["contact"][0] / VEHICLE_LENGTH - 1.0) / CONTACT["sigma_contact"]
+    assert relax == DELTA and 0.0 < relax < w
+    assert (w / relax - 1.0) / sigma == pytest.approx(end_to_end, rel=1e-12)
+
+
+def test_the_barrier_is_zero_well_inside_the_road_and_its_tangent_past_delta():
     """Limits 1 and 7 m, inset 1 m: the edges at 0 and 8 m. The barrier is exactly zero where the centre is at
-    least w = 1.5 m from both edges, ``(w/e − 1)/σ_rb`` nearer (10 at the limits, e = 1 m), and grows without
-    bound towards each edge (floored at ROAD_BARRIER_FLOOR: finite on the edge)."""
+    least w = 1.5 m from both edges, ``(w/e − 1)/σ_rb`` nearer (10 at the limits, e = 1 m), and below e = δ the
+    tangent there: continuous, as steep as at δ, growing without bound past the edge (13,700 a step on it)."""
     low, high = np.array(1.0), np.array(7.0)
     inside = np.linspace(1.5, 6.5, 41)
     assert np.array_equal(G.road_barrier_residual(inside, low, high, BARRIER), np.zeros(41))
     np.testing.assert_allclose(G.road_barrier_residual(np.array([1.0, 7.0]), low, high, BARRIER), [10.0, 10.0])
-    towards = np.array([1.2, 0.5, 0.1, 1e-2, 1e-4])  # the lower edge at 0
-    r = G.road_barrier_residual(towards, low, high, BARRIER)
-    np.testing.assert_allclose(r, (1.5 / towards - 1.0) / 0.05)
-    assert np.all(np.diff(r) > 0) and r[-1] > 1e5
-    np.testing.assert_allclose(G.road_barrier_residual(8.0 - towards, low, high, BARRIER), r)  # the upper edge
-    on_edge = G.road_barrier_residual(np.array([0.0, -1.0]), low, high, BARRIER)
-    assert np.all(np.isfinite(on_edge)) and np.all(on_edge == (1.5 / G.ROAD_BARRIER_FLOOR - 1.0) / 0.05)
+    near = np.array([1.2, 0.9, 0.6, DELTA])  # the lower edge at 0
+    r = G.road_barrier_residual(near, low, high, BARRIER)
+    np.testing.assert_allclose(r, (1.5 / near - 1.0) / 0.05, rtol=1e-12)
+    np.testing.assert_allclose(G.road_barrier_residual(8.0 - near, low, high, BARRIER), r, rtol=1e-12)  # upper edge
+    slope = 1.5 / (DELTA**2 * 0.05)
+    past = np.array([DELTA - 1e-9, 0.3, 0.0, -1.0, -10.0])
+    np.testing.assert_allclose(
+        G.road_barrier_residual(past, low, high, BARRIER), r[-1] + slope * (DELTA - past), rtol=1e-12
+    )
+    assert G.road_barrier_residual(np.array(0.0), low, high, BARRIER) ** 2 == pytest.approx(13_689.0, rel=1e-3)
+    np.testing.assert_allclose(G.road_barrier_slope(past, low, high, BARRIER), -slope, rtol=1e-12)
     # in the road residual it adds to the hinge, in the one row: hinge 0 inside the limits
     y = np.array([0.5, 1.2, 4.0])
     r = G.road_residual(states_at(y), low, high, 0.1, barrier=BARRIER)[..., 0]
     hinge = np.maximum(0.0, 1.0 - y) / 0.1
-    np.testing.assert_allclose(r, hinge + (1.5 / (y - 1.0 + 1.0) - 1.0).clip(0.0) / 0.05)
+    np.testing.assert_allclose(r, hinge + G.road_barrier_residual(y, low, high, BARRIER))
+    assert r[0] == pytest.approx(hinge[0] + 40.0) and r[2] == 0.0  # e = 0.5 m: (3 − 1)/0.05
 
 
 @pytest.mark.parametrize("frames", [False, True])
@@ -71,7 +89,7 @@ def test_the_road_residual_jacobian_with_the_barrier_matches_finite_differences(
     f = None if game.road_frames is None else game.road_frames[i]
     states = (np.zeros((game.horizon + 1, 3)) if f is None else f.copy()) + rng.normal(0.0, 0.05, (game.horizon + 1, 3))
     # lateral offsets in the barrier's band, in the hinge beyond the lower limit, and well inside
-    d = np.resize([0.3, 1.2, 1.9, 4.0, 6.4, 7.3, 2.3], game.horizon + 1)
+    d = np.resize([0.3, 1.2, 1.9, 4.0, 6.4, 7.3, 2.3, -0.4], game.horizon + 1)
     normal = np.zeros((game.horizon + 1, 2)) if f is None else np.stack([-np.sin(f[:, 2]), np.cos(f[:, 2])], -1)
     if f is None:
         normal[:, 1] = 1.0
@@ -123,6 +141,8 @@ def test_the_game_refuses_a_bad_barrier():
         replace(game, road_barrier_width=float("nan"))
     with pytest.raises(ValueError, match="road_barrier_inset must be a number >= 0, got -0.5"):
         replace(game, road_barrier_inset=-0.5)
+    with pytest.raises(ValueError, match=r"road_barrier_relax must be in \(0, road_barrier_width = 1.5\), got 1.5"):
+        replace(game, road_barrier_relax=1.5)
     with pytest.raises(ValueError, match="extends the road term"):
         replace(game, road_low=None, road_high=None)
 
@@ -130,10 +150,10 @@ def test_the_game_refuses_a_bad_barrier():
 def test_the_config_key_reaches_the_world_and_the_told_game():
     """``road_barrier: [w, σ_rb]`` on a suite scenario: both games (the world's and the one every estimator is
     told) carry it, measured from the edges (the inset is ``road_margin``); off by default, bit for bit."""
-    config = validate_config({"scenario": "overtaking", "road_barrier": [1.5, 0.05]})
+    config = validate_config({"scenario": "overtaking", **ROAD_BARRIER})
     scenario = make_scenario(config, seed=3)
     for game in (scenario.true_game, scenario.nominal_game):
-        assert game.road_barrier_terms == (1.5, config["road_margin"], 0.05)
+        assert game.road_barrier_terms == (1.5, config["road_margin"], 0.05, DELTA)
     plain = make_scenario(validate_config({"scenario": "overtaking"}), seed=3)
     assert not plain.true_game.road_barrier and not plain.nominal_game.road_barrier
     assert validate_config()["road_barrier"] is None
@@ -143,11 +163,18 @@ def test_the_config_key_reaches_the_world_and_the_told_game():
     ("overrides", "message"),
     [
         (
-            {"road_barrier": [1.5, 0.05]},
-            r"config\['road_barrier'\] = \[1.5, 0.05\] extends the road term, which is off",
+            {"road_barrier": [1.5, 0.05, 0.4]},
+            r"config\['road_barrier'\] = \[1.5, 0.05, 0.4\] extends the road term, which is off",
         ),
-        ({"scenario": "merge", "road_barrier": [0.0, 0.05]}, r"config\['road_barrier'\] = \[0.0, 0.05\] is invalid"),
-        ({"scenario": "merge", "road_barrier": [1.5]}, r"config\['road_barrier'\] = \[1.5\] is invalid"),
+        (
+            {"scenario": "merge", "road_barrier": [0.3, 0.05, 0.4]},
+            r"= \[0.3, 0.05, 0.4\] is invalid: expected None or a list",
+        ),
+        ({"scenario": "merge", "road_barrier": [1.5, 0.0, 0.4]}, r"= \[1.5, 0.0, 0.4\] is invalid"),
+        (
+            {"scenario": "merge", "road_barrier": [1.5, 0.05]},
+            r"= \[1.5, 0.05\] is invalid: expected None or a list \[w, σ_rb, δ\]",
+        ),
         ({"scenario": "merge", "road_barrier": 1.5}, r"config\['road_barrier'\] = 1.5 is invalid"),
     ],
 )
@@ -164,7 +191,7 @@ def test_the_episode_log_and_the_problem_keep_the_barrier(tmp_path):
     from gtpslam_env.datasets.problem_io import read_problem, write_problem
     from gtpslam_env.log import EpisodeLog
 
-    for barrier in ([1.5, 0.05], None):
+    for barrier in (ROAD_BARRIER["road_barrier"], None):
         config = {"scenario": "merge", "opponent": "lane-keeping", "horizon": 8, "road_barrier": barrier}
         env = gym.make("gtpslam_env/Merge-v0", config=config)
         env.reset(seed=4)
@@ -181,7 +208,7 @@ def test_the_episode_log_and_the_problem_keep_the_barrier(tmp_path):
             assert got.road_barrier_terms == want.road_barrier_terms
             np.testing.assert_array_equal(got.road_low, want.road_low)
         problem = loaded.problem()
-        assert problem.game.road_barrier_terms == (None if barrier is None else (1.5, 1.0, 0.05))
+        assert problem.game.road_barrier_terms == (None if barrier is None else (1.5, 1.0, 0.05, DELTA))
         file = write_problem(problem, tmp_path / f"problem-{barrier is None}.npz")
         assert read_problem(file).game.road_barrier_terms == problem.game.road_barrier_terms
 
@@ -223,5 +250,5 @@ def test_the_batched_env_makes_the_single_envs_transitions_with_the_barrier():
     env to 1e-9 (the wild worlds run into the barrier and off the road)."""
     from tests.gtpslam_env.envs.test_vector_env import run_against_single_envs
 
-    config = {"opponent": "lane-keeping", "road_margin": 1.0, "road_barrier": [1.5, 0.05], "horizon": 40}
+    config = {"opponent": "lane-keeping", "road_margin": 1.0, **ROAD_BARRIER, "horizon": 40}
     assert run_against_single_envs(config, 3, 60) >= 2

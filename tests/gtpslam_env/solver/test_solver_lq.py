@@ -362,8 +362,10 @@ def traffic_game(which: str):
     game = curved_game(seed=1)
     if which == "contact":
         game = replace(game, contact_length=9.0, contact_width=4.0, sigma_contact=0.3)
-    if which == "barrier":  # e = d − 1 + 2 = d + 1 of the lateral offsets d ~ N(0, 0.3): 0.1 to 1.9 m about w
-        game = replace(game, road_barrier_width=1.5, road_barrier_inset=2.0, sigma_road_barrier=0.05)
+    if which == "barrier":  # e = d − 1 + 2 = d + 1 of the lateral offsets d ~ N(0, 0.3): 0.1 to 1.9 m, about w and δ
+        game = replace(
+            game, road_barrier_width=1.5, road_barrier_inset=2.0, sigma_road_barrier=0.05, road_barrier_relax=0.44
+        )
     states = game.road_frames + rng.normal(0.0, 0.3, game.road_frames.shape)
     if which == "contact":  # the second car within the first's contact ellipse at every step
         states[1, :, :2] = states[0, :, :2] + rng.normal(0.0, 1.5, states[0, :, :2].shape)
@@ -390,7 +392,8 @@ def test_compiled_lq_terms_are_the_numpy_lq_terms(monkeypatch, which):
     if which == "barrier":  # the barrier acts at some steps and is zero at others
         y = game_terms.lateral_offset(states, game.road_frames)
         barrier = game_terms.road_barrier_residual(y, game.road_low, game.road_high, game.road_barrier_terms)
-        assert (barrier > 0).any() and (barrier == 0).any()
+        e = y - game.road_low + 2.0
+        assert (barrier > 0).any() and (barrier == 0).any() and (e < 0.44).any()  # zero, 1/e and the tangent
     variants = [(lq_module._lq_terms_loops, True)]
     if lq_module._lq_terms_kernel is not None:
         variants.append((lq_module._lq_terms_kernel, False))
