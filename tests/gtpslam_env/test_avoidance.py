@@ -202,3 +202,20 @@ def test_with_the_speed_channel_the_game_answers_a_known_cut_in():
     assert constant.converged and constant.ego_collided
     assert channel.converged and not channel.collided and channel.ego_gap > 6.0
     assert 0.0 < channel.max_braking < 3.5  # within comfortable braking
+
+
+@pytest.mark.slow
+def test_with_the_road_barrier_the_predicting_drivers_stay_on_the_road_and_iterated_they_let_the_cut_in_by():
+    """Overtaking cut-in seed 4, speed channel, the ego's prediction and the road barrier
+    (docs/environments/scenarios.md, "The road barrier"): the one-step window keeps every car on the road but the
+    edge-lane car brakes into the ego; iterating the window (3 iterations) lets it pass, no car off the road. Before
+    the barrier was relaxed below δ, six cars left the road on seed 1 of this episode's kind."""
+    from gtpslam_env.scenarios import ROAD_BARRIER
+
+    prediction = {"relinearise_prediction": "constant-velocity"}
+    config = {"longitudinal": "acceleration", **ROAD_BARRIER, "opponent_options": prediction}
+    one_step = avoidance.play_aggressive("overtaking", "cut-in", "feedback", 4, config)
+    assert one_step.target == 3 and one_step.collided and not one_step.off_road
+    iterated = {**config, "opponent_options": {**prediction, "relinearise_iterations": 3}}
+    passed = avoidance.play_aggressive("overtaking", "cut-in", "feedback", 4, iterated)
+    assert not passed.collided and not passed.off_road and passed.ego_gap > 3.0
