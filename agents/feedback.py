@@ -67,7 +67,10 @@ al. with the road as a feasibility test. The nominal window ``ᾱ_k`` takes the 
 nobody deviates. It applies to every re-linearised window (and iteration); it costs one to six more window
 rollouts per re-linearised step. Measured against the aggressive egos (seeds 0–14) it keeps the overtaking cars on
 the road and turns every such dodge into a collision: the window's game itself prefers the road's edge to the
-contact (docs/environments/scenarios.md, "The dodges off the road").
+contact (docs/environments/scenarios.md, "The dodges off the road"). The game's road barrier (opt-in,
+``config["road_barrier"]``, :mod:`gtpslam_env.game`) changes that: with it no car left the road against either ego,
+and the one-step window meets the 80 % bar on three of the four aggressive rows; iterating the window
+(``relinearise_iterations=3``) lets the overtaking cut-in by (docs/environments/scenarios.md, "The road barrier").
 
 The speed channel (``longitudinal="acceleration"``): the nominal is
 :func:`agents.nash.speed_channel_equilibrium`, the LQ game has per player the 4-state ``(x, y, θ, v_{k−1})``
