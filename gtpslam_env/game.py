@@ -65,8 +65,8 @@ because 1/d costs ``(1/(d·σ_b))²`` = 44 at 3 m, no more than a lane offset of
   zero while ``e ≥ w``, the contact barrier's form ``1/c − 1`` with ``c = e/w`` nearer the edge, and
   *relaxed* below ``e = δ`` (``road_barrier_relax``): there it continues along its tangent at ``δ``
   (slope ``w/(δ² σ_rb)`` per metre, at the edge and past it), so it stays finite and its Gauss–Newton
-  model exact where a rollout runs off the road (the unrelaxed barrier's curvature, ``~1/e³``, wrecked
-  the feedback drivers' window there: docs/environments/scenarios.md, "The road barrier"). It is part
+  model exact where a rollout runs off the road (unrelaxed, its Gauss–Newton curvature grows as ``1/e⁴``,
+  and the feedback drivers' windows went wrong there: docs/environments/scenarios.md, "The road barrier"). It is part
   of the one road residual (the hinge plus the barrier, one row), so every consumer of the road term
   (the stage costs, the LQ model, the factor graph) takes it through :func:`road_residual` /
   :func:`road_residual_jacobian` and the road tuple of :func:`stage_road`.
