@@ -67,7 +67,10 @@ al. with the road as a feasibility test. The nominal window ``ᾱ_k`` takes the 
 nobody deviates. It applies to every re-linearised window (and iteration); it costs one to six more window
 rollouts per re-linearised step. Measured against the aggressive egos (seeds 0–14) it keeps the overtaking cars on
 the road and turns every such dodge into a collision: the window's game itself prefers the road's edge to the
-contact (docs/environments/scenarios.md, "The dodges off the road").
+contact (docs/environments/scenarios.md, "The dodges off the road"). The game's road barrier (opt-in,
+``config["road_barrier"]``, :mod:`gtpslam_env.game`) changes that: with it no car left the road against either ego,
+and the one-step window meets the 80 % bar on three of the four aggressive rows; iterating the window
+(``relinearise_iterations=3``) lets the overtaking cut-in by (docs/environments/scenarios.md, "The road barrier").
 
 The speed channel (``longitudinal="acceleration"``): the nominal is
 :func:`agents.nash.speed_channel_equilibrium`, the LQ game has per player the 4-state ``(x, y, θ, v_{k−1})``
@@ -794,7 +797,9 @@ class FeedbackNash:
             z_end = self.gains.Z[idx][:, end].transpose(1, 0, 2, 3)[..., cols, :][..., cols]
         road = None
         if g.road:
-            road = (g.road_low[idx][:, t].transpose(1, 0, 2), g.road_high[idx][:, t].transpose(1, 0, 2), g.sigma_road)
+            road = game_terms.road_tuple(
+                g, g.road_low[idx][:, t].transpose(1, 0, 2), g.road_high[idx][:, t].transpose(1, 0, 2)
+            )
         frames = {}
         if g.curved:
             frames = {
@@ -863,7 +868,7 @@ class FeedbackNash:
             "sigma_accel": float(g.sigma_accel),
             "dt": float(g.dt),
             "sigma_interaction": g.sigma_interaction if g.interactions else None,
-            "road": (pick(g.road_low, t), pick(g.road_high, t), g.sigma_road) if g.road else None,
+            "road": game_terms.road_tuple(g, pick(g.road_low, t), pick(g.road_high, t)) if g.road else None,
             "proximity": stage_proximity(g),
             "frames": pick(g.road_frames, t) if g.curved else None,
             "control_ref": pick(g.control_ref, t[:, :-1]) if g.curved else None,
@@ -939,7 +944,7 @@ class FeedbackNash:
         yaw = (u[..., 0] if self.speed_channel else u).transpose(0, 2, 1)  # (M, T, I)
         road = None
         if g.road:
-            road = (pick(g.road_low, after), pick(g.road_high, after), g.sigma_road)
+            road = game_terms.road_tuple(g, pick(g.road_low, after), pick(g.road_high, after))
         frames = {}
         if g.curved:
             frames = {"frames": pick(g.road_frames, after), "control_ref": pick(g.control_ref, t[:, :-1])}
@@ -1252,6 +1257,8 @@ def _game_key(game: Game, nominal: np.ndarray, max_yaw_rate: float, method: str,
     h.update(repr((game.proximity_length, game.proximity_width, game.sigma_proximity, game.sigma_road)).encode())
     if game.contact:
         h.update(repr((game.contact_length, game.contact_width, game.sigma_contact)).encode())
+    if game.road_barrier:
+        h.update(repr(("road_barrier", *game.road_barrier_terms)).encode())
     if game.speed_channel:
         h.update(repr((game.longitudinal, game.sigma_speed, game.sigma_accel)).encode())
         h.update(np.ascontiguousarray(game.initial_speed, dtype=float).tobytes())
