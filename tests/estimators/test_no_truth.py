@@ -12,6 +12,8 @@ from estimators.registry import BUILTINS
 from gtpslam_env.game import OBJECTIVE_FIELDS
 from gtpslam_env.log import EpisodeLog
 
+ROAD_BARRIER_FIELDS = ("road_barrier_width", "road_barrier_inset", "sigma_road_barrier", "road_barrier_relax")
+
 
 @pytest.fixture(scope="module")
 def episode():
@@ -31,8 +33,11 @@ def poisoned(log: EpisodeLog, observer: int) -> EpisodeLog:
         **{
             f.name: np.full_like(np.asarray(getattr(log.true_game, f.name), dtype=float), nan)
             for f in dataclasses.fields(log.true_game)
-            # the speed is validated positive: poisoned with an absurd one instead; the longitudinal model is a name
-            if f.name not in ("interactions", "speed", "longitudinal") and getattr(log.true_game, f.name) is not None
+            # the speed is validated positive: poisoned with an absurd one instead; the longitudinal model is a name;
+            # the road barrier's constants are the told game's too (off at width 0, and it needs a road term, which
+            # this world has not): left as they are
+            if f.name not in ("interactions", "speed", "longitudinal", *ROAD_BARRIER_FIELDS)
+            and getattr(log.true_game, f.name) is not None
         },
     )
     true_game = dataclasses.replace(true_game, speed=1e9, dt=nan, sigma_interaction=nan)
