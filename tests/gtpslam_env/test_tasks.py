@@ -16,7 +16,7 @@ from agents.scripted import lane_keeping_yaw_rate, road_lane_keeping_yaw_rate
 from gtpslam_env.config import ConfigError, default_config, validate_config
 from gtpslam_env.evaluation import EVALUATION_SEED
 from gtpslam_env.observation import physical
-from gtpslam_env.scenarios import TASKS, task_names
+from gtpslam_env.scenarios import ROAD_BARRIER, TASKS, task_names
 
 # a driver that does what each task asks: lane keeping on a lane schedule [(from step, lane)]
 # (overtake: out to the free lane 2 at once, back to lane 1 after passing; merge-in: merge
@@ -33,9 +33,10 @@ SOLUTIONS = {
 SEEDS = (EVALUATION_SEED, EVALUATION_SEED + 1, 7)
 
 
-def _drive(task: str, policy, seed: int) -> tuple[float, bool, bool, bool]:
-    """(return, finished, collision, off_road) of one episode of ``task`` driven by ``policy(obs, k, scenario)``."""
-    env = gym.make(TASKS[task].gym_id)
+def _drive(task: str, policy, seed: int, config: dict | None = None) -> tuple[float, bool, bool, bool]:
+    """(return, finished, collision, off_road) of one episode of ``task`` driven by ``policy(obs, k, scenario)``
+    (``config``: on top of the task's)."""
+    env = gym.make(TASKS[task].gym_id, config=config)
     observation, _ = env.reset(seed=seed)
     scenario = env.unwrapped.scenario
     total, k, done, info = 0.0, 0, False, {}
@@ -146,15 +147,26 @@ def test_lane_keeping_does_not_finish_and_the_tasks_solution_does(task):
         assert finished and not collision and not off_road, seed
 
 
-@pytest.mark.parametrize("task", task_names())
-def test_finishing_pays_most(task):
+def _finishing_pays_most(task: str, config: dict | None = None) -> None:
     for seed in SEEDS:
-        finish = _drive(task, _schedule(task), seed)
-        crash = _drive(task, _lane_keeping, seed)
-        off_road = _drive(task, _off_the_road, seed)
-        random = _drive(task, _random(seed), seed)
+        finish = _drive(task, _schedule(task), seed, config)
+        crash = _drive(task, _lane_keeping, seed, config)
+        off_road = _drive(task, _off_the_road, seed, config)
+        random = _drive(task, _random(seed), seed, config)
         assert finish[1] and crash[2] and off_road[3] and not random[1]
         assert finish[0] > max(crash[0], off_road[0], random[0]) + 40.0, seed
+
+
+@pytest.mark.parametrize("task", task_names())
+def test_finishing_pays_most(task):
+    _finishing_pays_most(task)
+
+
+# the road barrier (opt-in) charges the reward's stage cost near the road's edge too: finishing must still pay most
+@pytest.mark.parametrize("task", [t for t in task_names() if validate_config({"task": t})["road_margin"] is not None])
+def test_finishing_pays_most_with_the_road_barrier(task):
+    assert validate_config({"task": task, **ROAD_BARRIER})["road_barrier"] is not None
+    _finishing_pays_most(task, dict(ROAD_BARRIER))
 
 
 @pytest.mark.parametrize("task", task_names())
