@@ -91,6 +91,7 @@ import hashlib
 import math
 import warnings
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -101,7 +102,7 @@ from gtpslam_env import game as game_terms
 from gtpslam_env.config import ConfigError
 from gtpslam_env.game import Game, stage_proximity
 from gtpslam_env.observation import physical
-from gtpslam_env.scenario import Scenario
+from gtpslam_env.scenario import Scenario, ScenarioBatch
 from gtpslam_env.solver import GameSolution
 from gtpslam_env.solver.lq import (
     FeedbackGains,
@@ -1469,7 +1470,17 @@ class NashFeedbackBatch:
             self._last = fb
             if id(fb) not in self._warm:
                 self._warm_kernels(fb, scenario)
-        self.seeds[world] = scenario.seed
+        self._count(world, old, fb, scenario.seed)
+
+    def _assign(self, world: int, fb: FeedbackNash, seed: int | None) -> None:
+        """World ``world`` plays ``fb`` from now on (an episode of ``seed``)."""
+        old = self.strategies[world]
+        self.strategies[world] = fb
+        self._count(world, old, fb, seed)
+
+    def _count(self, world: int, old: FeedbackNash | None, fb: FeedbackNash, seed: int | None) -> None:
+        """World ``world`` moved from strategies ``old`` (``None``: none) to ``fb``: the worlds-per-object counts."""
+        self.seeds[world] = seed
         counts = self._counts  # worlds per strategies object: shared when one object serves every world
         if old is not None:
             counts[id(old)] -= 1
@@ -1477,6 +1488,32 @@ class NashFeedbackBatch:
                 del counts[id(old)]
         counts[id(fb)] = counts.get(id(fb), 0) + 1
         self._shared = len(counts) == 1 and counts[id(fb)] == len(self.strategies)
+
+    def start_worlds(self, worlds: Sequence[int], batch: ScenarioBatch) -> None:
+        """:meth:`start` of each of ``worlds`` with ``batch[i]`` (a reset's draws, in order; the same strategies and
+        counts), without building a world's :class:`Scenario` where the last strategies serve it: without hidden
+        driver variation, the reuse guard of :meth:`_same_game` read from the batch's arrays."""
+        worlds = list(worlds)
+        if len(worlds) != len(batch):
+            raise ValueError(f"{len(worlds)} worlds for a batch of {len(batch)} seeds: expected one seed per world")
+        lane_targets = batch.factory.true_objectives(batch)["lane_targets"] if self._seed_free else None
+        nominal = batch.factory.nominal
+        i = 0
+        while i < len(worlds):
+            last = self._last
+            if lane_targets is None or last is None or not np.array_equal(last.game.initial_states, nominal):
+                self.start(worlds[i], batch[i])
+                i += 1
+                continue
+            # the worlds from i on that the last strategies serve (the guard, seed by seed), up to the first that fails
+            same = (lane_targets[i:] == last.game.lane_targets).all(axis=(1, 2))
+            stop = i + (int(np.argmin(same)) if not same.all() else same.size)
+            for j in range(i, stop):
+                self._assign(worlds[j], last, batch.seeds[j])
+            if stop < len(worlds):
+                self.start(worlds[stop], batch[stop])
+                stop += 1
+            i = stop
 
     def _warm_kernels(self, fb: FeedbackNash, scenario: Scenario) -> None:
         """Run the compiled batch loops once on this config's arrays (their first call compiles them, or loads

@@ -41,7 +41,7 @@ from gtpslam_env.noise import SensorNoise
 from gtpslam_env.observation import active_normalization, flat_layout, flatten_frame, lane_target_table
 from gtpslam_env.reward import RewardWeights, rewards
 from gtpslam_env.road import Road
-from gtpslam_env.scenario import ScenarioFactory, stream, stream_states
+from gtpslam_env.scenario import Scenario, ScenarioBatch, ScenarioFactory, stream
 
 # a vehicle's body [m], highway-env's Vehicle.LENGTH and Vehicle.WIDTH (what the viewer draws)
 VEHICLE_LENGTH = 5.0
@@ -277,7 +277,8 @@ class WorldBatch:
         self._sensor_states = np.zeros((b, 4), dtype=np.uint64)
         self._process_states = np.zeros((b, 4), dtype=np.uint64)
         self._np_random: list[np.random.Generator | None] = [None] * b
-        self.scenarios: list[Any] = [None] * b
+        # each world's scenario: (its reset's draws, its index there), the full Scenario built when asked for
+        self._scenarios: list[tuple[ScenarioBatch, int] | Scenario | None] = [None] * b
         self.recorders: list[Any] = [None] * b
         self.seeds = np.full(b, -1, dtype=np.int64)
         self.states = np.zeros((b, n, 3))
@@ -325,43 +326,51 @@ class WorldBatch:
         for w, seed in zip(worlds.tolist(), seeds, strict=True):
             self._np_random[w], seed = next_episode_seed(self._np_random[w], seed)
             drawn.append(seed)
-        scenarios = self._factory.build(drawn)  # every world's scenario in one call
+        batch = self._factory.draw(drawn)  # every world's draws in one call; no Scenario built unless asked for
         self.seeds[worlds] = drawn
-        games = [sc.true_game for sc in scenarios]
-        g = games[0]
-        self.road = scenarios[0].road
+        g = self._factory.true_template  # every seed's road, traffic and curved-road fields
+        objectives = self._factory.true_objectives(batch)
+        self.road = self._factory.road
         self._proximity = stage_proximity(g)
-        self.states[worlds] = np.stack([sc.initial_states for sc in scenarios])
-        self.landmarks[worlds] = np.stack([sc.landmarks for sc in scenarios])
-        lane_targets = np.stack([game.lane_targets for game in games])  # (W, N, K+1)
+        self.states[worlds] = batch.initial_states
+        self.landmarks[worlds] = batch.landmarks
+        lane_targets = objectives["lane_targets"]  # (W, N, K+1)
         self.lane_targets[worlds] = lane_targets.transpose(0, 2, 1)
         for name in ("sigma_lane", "sigma_heading", "sigma_control"):
-            getattr(self, name)[worlds] = np.stack([getattr(game, name) for game in games])
+            getattr(self, name)[worlds] = objectives[name]
         if g.road:
             if self._road_bounds is None:
                 self._road_bounds = np.zeros((self.num_worlds, self.horizon + 1, 2, self.n_vehicles))
-            self._road_bounds[worlds, :, 0] = np.stack([game.road_low.T for game in games])
-            self._road_bounds[worlds, :, 1] = np.stack([game.road_high.T for game in games])
+            self._road_bounds[worlds, :, 0] = g.road_low.T
+            self._road_bounds[worlds, :, 1] = g.road_high.T
             self._road_constants = road_tuple(g, None, None)[2:]
         if g.curved:
             if self._frames is None:
                 self._frames = np.zeros((self.num_worlds, self.horizon + 1, self.n_vehicles, 3))
                 self._control_ref = np.zeros((self.num_worlds, self.horizon, self.n_vehicles))
-            self._frames[worlds] = np.stack([game.road_frames.transpose(1, 0, 2) for game in games])
-            self._control_ref[worlds] = np.stack([game.control_ref.T for game in games])
+            self._frames[worlds] = g.road_frames.transpose(1, 0, 2)
+            self._control_ref[worlds] = g.control_ref.T
         self._lane_target_table[worlds] = np.stack([self._observed_table(t) for t in lane_targets])
         self.k[worlds] = 0  # before the first draws: they are sized by the steps left
-        self._process_states[worlds] = normals.raw_states(stream_states(drawn, "process"))
-        self._sensor_states[worlds] = normals.raw_states(stream_states(drawn, "sensors"))
+        self._process_states[worlds] = normals.stream_raw_states(drawn, "process")
+        self._sensor_states[worlds] = normals.stream_raw_states(drawn, "sensors")
         self._refill_sensor(worlds)
-        for w, sc in zip(worlds.tolist(), scenarios, strict=True):
-            self.scenarios[w] = sc
-            self.opponents.start(w, sc)
-            if self._applied is not None:
-                self._applied[w] = np.nan
-            if self.record_episodes:
-                from gtpslam_env.recorder import EpisodeRecorder
+        world_list = worlds.tolist()
+        for i, w in enumerate(world_list):
+            self._scenarios[w] = (batch, i)
+        start_worlds = getattr(self.opponents, "start_worlds", None)
+        if start_worlds is not None:
+            start_worlds(world_list, batch)
+        else:
+            for w in world_list:
+                self.opponents.start(w, self.scenario(w))
+        if self._applied is not None:
+            self._applied[worlds] = np.nan
+        if self.record_episodes:
+            from gtpslam_env.recorder import EpisodeRecorder
 
+            for w in world_list:
+                sc = self.scenario(w)
                 self.recorders[w] = EpisodeRecorder(sc, self._others, self._rb_std, self._rel_std)
                 self.recorders[w].record_states(0, sc.initial_states)
         self.active[worlds] = True
@@ -372,6 +381,17 @@ class WorldBatch:
         collision, off_road = contacts(self.states[worlds], self.active[worlds], self.road, self._pairs)
         self.collision[worlds] = collision
         self.off_road[worlds] = off_road
+
+    def scenario(self, world: int) -> Scenario:
+        """World ``world``'s :class:`~gtpslam_env.scenario.Scenario` of its current episode (built at the first call
+        after its reset: a reset draws the worlds' arrays only, :meth:`~gtpslam_env.scenario.ScenarioFactory.draw`)."""
+        entry = self._scenarios[int(world)]
+        if entry is None:
+            raise EpisodeOverError(f"world {world} has no episode yet: call reset() first")
+        if isinstance(entry, tuple):
+            batch, i = entry
+            entry = self._scenarios[int(world)] = batch[i]
+        return entry
 
     def _observed_table(self, lane_targets: np.ndarray) -> np.ndarray:
         """The observed vehicles' rows of :func:`gtpslam_env.observation.lane_target_table` (cached: without hidden

@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from gtpslam_env import jit
-from gtpslam_env.scenario import _PCG_MULT
+from gtpslam_env.scenario import _MASK32 as _SEED_MAX
+from gtpslam_env.scenario import _PCG_MULT, STREAMS, _seed_sequence_words, stream_states
 
 _MASK64 = (1 << 64) - 1
 _M_HI, _M_LO = np.uint64(_PCG_MULT >> 64), np.uint64(_PCG_MULT & _MASK64)  # PCG64's 128-bit LCG multiplier
@@ -52,6 +53,31 @@ def raw_states(states: Sequence[dict[str, Any]]) -> np.ndarray:
             raise ValueError(f"state {i} is of a {st.get('bit_generator')!r} bit generator: expected 'PCG64'")
         s, inc = st["state"]["state"], st["state"]["inc"]
         out[i] = (s >> 64, s & _MASK64, inc >> 64, inc & _MASK64)
+    return out
+
+
+def stream_raw_states(seeds: Sequence[int], name: str) -> np.ndarray:
+    """``raw_states(stream_states(seeds, name))`` ``(S, 4)``: each integer seed's stream ``name`` of
+    :func:`gtpslam_env.scenario.random_streams` as a raw PCG64 state. For seeds in ``[0, 2³²)`` NumPy's
+    ``SeedSequence`` hash (:func:`gtpslam_env.scenario._seed_sequence_words`) and PCG64's seeding run in uint64 array
+    arithmetic, with no Python integer per seed; other seeds take :func:`~gtpslam_env.scenario.stream_states`."""
+    seeds = [int(s) for s in seeds]
+    out = np.empty((len(seeds), 4), dtype=np.uint64)
+    fast = np.array([0 <= s <= _SEED_MAX for s in seeds], dtype=bool)
+    if not fast.all():
+        out[~fast] = raw_states(stream_states([s for s, f in zip(seeds, fast, strict=True) if not f], name))
+    if fast.any():
+        given = np.array([s for s, f in zip(seeds, fast, strict=True) if f], dtype=np.uint64)
+        w = _seed_sequence_words(given, STREAMS.index(name))
+        init_hi, init_lo = (w[:, 1] << _S32) | w[:, 0], (w[:, 3] << _S32) | w[:, 2]  # PCG64's initstate
+        seq_hi, seq_lo = (w[:, 5] << _S32) | w[:, 4], (w[:, 7] << _S32) | w[:, 6]  # and initseq
+        inc_hi, inc_lo = (seq_hi << _ONE) | (seq_lo >> _S63), (seq_lo << _ONE) | _ONE  # inc = 2 initseq + 1
+        a_lo = inc_lo + init_lo  # state = (inc + initstate) · M + inc, mod 2¹²⁸ (pcg64.h's srandom)
+        a_hi = inc_hi + init_hi + (a_lo < inc_lo).astype(np.uint64)
+        p_hi, p_lo = mulhi(a_lo, _M_LO) + a_hi * _M_LO + a_lo * _M_HI, a_lo * _M_LO
+        s_lo = p_lo + inc_lo
+        s_hi = p_hi + inc_hi + (s_lo < inc_lo).astype(np.uint64)
+        out[fast] = np.stack([s_hi, s_lo, inc_hi, inc_lo], axis=1)
     return out
 
 

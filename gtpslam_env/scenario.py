@@ -10,20 +10,21 @@ initial-state perturbation and the hidden driver variation, so changing one sett
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from gtpslam_env.config import horizon as config_horizon
 from gtpslam_env.config import vehicle_speeds
-from gtpslam_env.game import Game, with_objectives
+from gtpslam_env.game import WEIGHT_FIELDS, Game, with_objectives
 from gtpslam_env.road import RingRoad, Road, StraightRoad, lane_start_states, road_frames
 
 __all__ = [
     "Road",
     "RingRoad",
     "Scenario",
+    "ScenarioBatch",
     "ScenarioFactory",
     "StraightRoad",
     "make_scenario",
@@ -195,6 +196,21 @@ def _landmark_draws(config: Mapping[str, Any], rng: np.random.Generator) -> tupl
     return rng.uniform(-1.0, 1.0, count), rng.uniform(lo, hi, count), rng.integers(0, len(LANDMARK_KINDS), count)
 
 
+def _seed_draws(
+    config: Mapping[str, Any], n: int, streams: Mapping[str, np.random.Generator]
+) -> tuple[np.ndarray, ...]:
+    """One seed's draws of a scenario, in order: the ``"layout"`` stream's (:func:`_landmark_draws`), the
+    ``"perturbation"`` stream's ``(N, 3)`` start perturbation and the ``"driver"`` stream's ``(N,)`` lane offsets and
+    ``(N, 3)`` weight log-scales (standard normals, scaled by the caller)."""
+    driver = streams["driver"]
+    return (
+        *_landmark_draws(config, streams["layout"]),
+        streams["perturbation"].standard_normal((n, 3)),
+        driver.standard_normal(n),
+        driver.standard_normal((n, 3)),
+    )
+
+
 def _landmarks_at(
     config: Mapping[str, Any], road: Road, jitter: np.ndarray, offset: np.ndarray, kind: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -324,7 +340,8 @@ class ScenarioFactory:
         self.told_dynamics = np.hypot(self.sigma_dynamics, np.asarray(config["process_noise_std"], dtype=float))
         known = config["known_initial_states"]
         self.known = np.ones(n, dtype=bool) if known == "all" else np.arange(n) == config["observer"]
-        self._streams: dict[str, np.random.Generator] | None = None
+        self._layout_stream: np.random.Generator | None = None  # kept, set to each seed's state (many seeds)
+        self._normals_kernel: Any = None  # the compiled normals if they match NumPy's (set with the kept stream)
         # the two games of every seed but for its starts (and hidden objectives), built and checked once here;
         # each seed's are copies of these with its own starts (_derived_game)
         ones = np.ones(n)
@@ -346,36 +363,31 @@ class ScenarioFactory:
             **common, sigma_dynamics=self.told_dynamics, initial_states=nominal, initial_std=np.zeros((n, 3))
         )
 
+    @property
+    def true_template(self) -> Game:
+        """The true game of every seed but for its starts and hidden objectives (built and checked once): its
+        road, traffic and curved-road fields are every seed's. Read it; do not modify it."""
+        return self._true_template
+
     def build(self, seeds: Sequence[int | None]) -> list[Scenario]:
         """The scenario of each of ``seeds`` (``None``: fresh OS entropy, as :func:`random_streams`)."""
+        batch = self.draw(seeds)
+        return [batch[i] for i in range(len(batch))]
+
+    def draw(self, seeds: Sequence[int | None]) -> ScenarioBatch:
+        """Every seed's draws, as stacked arrays (:class:`ScenarioBatch`; its ``[i]`` is ``build(seeds)[i]``): the
+        batched env reads these and builds no :class:`Scenario` (nor its two games) unless one is asked for."""
         cfg, n = self.config, self.n
         seeds = list(seeds)
         if not seeds:
-            return []
-        draws = []
-        given = [s for s in seeds if s is not None]
-        # many seeds: kept generators set to each seed's stream states (the same streams, built cheaper)
-        kept = len(given) >= KEPT_STREAMS_FROM
-        states = {name: iter(stream_states(given, name)) for name in _SCENARIO_STREAMS} if kept else {}
-        if kept and self._streams is None:
-            self._streams = {name: np.random.Generator(np.random.PCG64(0)) for name in _SCENARIO_STREAMS}
-        for seed in seeds:
-            if seed is None or not kept:
-                streams = random_streams(seed, _SCENARIO_STREAMS)
-            else:
-                streams = self._streams
-                for name in _SCENARIO_STREAMS:
-                    streams[name].bit_generator.state = next(states[name])
-            driver = streams["driver"]
-            draws.append(
-                (
-                    *_landmark_draws(cfg, streams["layout"]),
-                    streams["perturbation"].standard_normal((n, 3)),
-                    driver.standard_normal(n),
-                    driver.standard_normal((n, 3)),
-                )
+            return ScenarioBatch(self, (), *(np.zeros((0,) + shape) for shape in self._draw_shapes()))
+        if len(seeds) >= KEPT_STREAMS_FROM and all(s is not None for s in seeds):
+            jitter, offset, kind, perturbation, lane_offsets, log_scales = self._kept_draws(seeds)
+        else:
+            draws = [_seed_draws(cfg, n, random_streams(seed, _SCENARIO_STREAMS)) for seed in seeds]
+            jitter, offset, kind, perturbation, lane_offsets, log_scales = (
+                np.stack(d) for d in zip(*draws, strict=True)
             )
-        jitter, offset, kind, perturbation, lane_offsets, log_scales = (np.stack(d) for d in zip(*draws, strict=True))
         landmarks, kinds = _landmarks_at(cfg, self.road, jitter, offset, kind)
         nominal = self.nominal
         initial = nominal + perturbation * self.init_std  # (S, N, 3)
@@ -389,47 +401,123 @@ class ScenarioFactory:
         log_scales = log_scales * cfg["driver_weight_std"]
         scales = np.exp(log_scales)
         initial_told = np.where(self.known[:, None], initial, nominal)
-        initial_std_told = np.where(self.known[:, None], 0.0, self.told_std)
-        return [
-            self._scenario(
-                seed,
-                landmarks[i],
-                kinds[i],
-                initial[i],
-                initial_told[i],
-                initial_std_told,
-                lane_offsets[i],
-                log_scales[i],
-                scales[i],
-            )
-            for i, seed in enumerate(seeds)
-        ]
+        return ScenarioBatch(
+            self, tuple(seeds), landmarks, kinds, initial, initial_told, lane_offsets, log_scales, scales
+        )
 
-    def _scenario(self, seed, landmarks, kinds, initial, initial_told, initial_std_told, offsets, log_scales, scales):
+    def _kept_draws(self, seeds: list[int]) -> tuple[np.ndarray, ...]:
+        """:func:`_seed_draws` of many integer seeds, stacked: the ``"perturbation"`` and ``"driver"`` streams' standard
+        normals drawn on their raw states in one call each (:func:`gtpslam_env.normals.kept_normals`: the same
+        numbers as each seed's ``Generator``), the ``"layout"`` stream by one kept ``Generator`` set to each seed's
+        state (its uniform and integer draws have no batched form)."""
+        from gtpslam_env import normals  # it imports this module
+
+        n, count = self.n, len(seeds)
+        if self._layout_stream is None:
+            self._layout_stream = np.random.Generator(np.random.PCG64(0))
+            kernel = normals.KEPT_NORMALS_BATCH_KERNEL
+            self._normals_kernel = kernel if normals.kernel_matches_numpy(kernel) else None
+        every = np.arange(count)
+        normal = {}
+        for name, size in (("perturbation", 3 * n), ("driver", 4 * n)):  # driver: the n offsets, then (n, 3)
+            out = np.empty((count, 1, size))
+            keep = np.arange(size, dtype=np.int64)
+            states = normals.stream_raw_states(seeds, name)
+            normals.kept_normals(
+                self._normals_kernel, states, every, np.ones(count, np.int64), keep, np.ones(size), out
+            )
+            normal[name] = out[:, 0]
+        rng = self._layout_stream
+        layout = []
+        for raw in normals.stream_raw_states(seeds, "layout"):
+            rng.bit_generator.state = normals.state_dict(raw)
+            layout.append(_landmark_draws(self.config, rng))
+        jitter, offset, kind = (np.stack(d) for d in zip(*layout, strict=True))
+        driver = normal["driver"]
+        return (
+            jitter,
+            offset,
+            kind,
+            normal["perturbation"].reshape(count, n, 3),
+            driver[:, :n],
+            driver[:, n:].reshape(count, n, 3),
+        )
+
+    def _draw_shapes(self) -> tuple[tuple[int, ...], ...]:
+        """The per-seed shapes of a :class:`ScenarioBatch`'s arrays, in its field order."""
+        n, n_lm = self.n, int(self.config["landmarks_count"])
+        return (n_lm, 2), (n_lm,), (n, 3), (n, 3), (n,), (n, 3), (n, 3)
+
+    def scenario(self, batch: ScenarioBatch, i: int) -> Scenario:
+        """The full :class:`Scenario` of seed ``i`` of ``batch`` (a draw of this factory): its two games and
+        fresh copies of every shared array (no two scenarios share a mutable array)."""
+        offsets, log_scales = batch.driver_lane_offsets[i], batch.driver_log_scales[i]
+        initial = batch.initial_states[
+            i
+        ].copy()  # the scenario's and its true game's (one array, as they are one state)
         base = _derived_game(self._true_template, initial_states=initial)
-        if offsets.any() or log_scales.any():
+        if _varied(offsets, log_scales):
             true_game = with_objectives(base, offsets, log_scales)
         else:  # no hidden variation: with_objectives would add 0 to each lane target and scale each σ by exp(0) = 1
             true_game = base
+        initial_std_told = np.where(self.known[:, None], 0.0, self.told_std)
         nominal_game = _derived_game(
-            self._nominal_template, initial_states=initial_told, initial_std=initial_std_told.copy()
+            self._nominal_template, initial_states=batch.initial_told[i].copy(), initial_std=initial_std_told
         )
         return Scenario(
             config=dict(self.config),
-            seed=seed,
+            seed=batch.seeds[i],
             lane_centers=self.centers.astype(float),
             road_edges=self.road.edges,
             road=self.road,
-            landmarks=landmarks,
-            landmark_kinds=kinds,
+            landmarks=batch.landmarks[i].copy(),
+            landmark_kinds=batch.landmark_kinds[i].copy(),
             nominal_initial_states=self.nominal.copy(),
             initial_states=initial,
             lane_plan=self.plan.copy(),
-            driver_lane_offsets=offsets,
-            driver_weight_scales=scales,
+            driver_lane_offsets=offsets.copy(),
+            driver_weight_scales=batch.driver_weight_scales[i].copy(),
             true_game=true_game,
             nominal_game=nominal_game,
         )
+
+    def true_objectives(self, batch: ScenarioBatch) -> dict[str, np.ndarray]:
+        """The true games' objective fields of every seed of ``batch``, stacked (fresh arrays): ``"lane_targets"``
+        ``(S, N, K+1)`` and the :data:`~gtpslam_env.game.WEIGHT_FIELDS` ``(S, N)``, i.e. ``batch[i].true_game``'s
+        (the template's where a seed has no hidden variation, else :func:`~gtpslam_env.game.with_objectives`'s)."""
+        template = self._true_template
+        out = {name: np.repeat(getattr(template, name)[None], len(batch), axis=0) for name in _OBJECTIVE_FIELDS}
+        offsets, log_scales = batch.driver_lane_offsets, batch.driver_log_scales
+        for i in np.flatnonzero(offsets.any(axis=1) | log_scales.any(axis=(1, 2))).tolist():  # _varied, by seed
+            game = with_objectives(template, offsets[i], log_scales[i])
+            for name, value in out.items():
+                value[i] = getattr(game, name)
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class ScenarioBatch:
+    """The seed-dependent draws of many seeds' scenarios of one :class:`ScenarioFactory`, stacked (leading axis: the
+    seed; :meth:`ScenarioFactory.draw`). ``batch[i]`` is the full :class:`Scenario` of ``seeds[i]`` (built at each
+    access), field for field ``make_scenario(config, seeds[i])``; the batched env reads the arrays alone."""
+
+    factory: ScenarioFactory = field(repr=False)
+    seeds: tuple[int | None, ...]
+    landmarks: np.ndarray  # (S, L, 2)
+    landmark_kinds: np.ndarray  # (S, L) str
+    initial_states: np.ndarray  # (S, N, 3): the perturbed truth
+    initial_told: np.ndarray  # (S, N, 3): the nominal game's starts (the truth where known, else nominal)
+    driver_lane_offsets: np.ndarray  # (S, N) hidden [m]
+    driver_log_scales: np.ndarray  # (S, N, 3) hidden log-scales of σ_lane, σ_heading, σ_control
+    driver_weight_scales: np.ndarray  # (S, N, 3) their exponentials
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+    def __getitem__(self, i: int) -> Scenario:
+        if not -len(self.seeds) <= i < len(self.seeds):
+            raise IndexError(f"seed index {i} is out of range for a batch of {len(self.seeds)} seeds")
+        return self.factory.scenario(self, i % len(self.seeds))
 
 
 def _derived_game(template: Game, **fields: Any) -> Game:
@@ -446,8 +534,14 @@ def _derived_game(template: Game, **fields: Any) -> Game:
     return game
 
 
+def _varied(offsets: np.ndarray, log_scales: np.ndarray) -> bool:
+    """Whether a seed has hidden driver variation (a non-zero lane offset or weight log-scale)."""
+    return bool(offsets.any() or log_scales.any())
+
+
 _SCENARIO_STREAMS = ("layout", "perturbation", "driver")
-KEPT_STREAMS_FROM = 8  # seeds per build from which kept generators are reseeded (stream_states) instead of built
+_OBJECTIVE_FIELDS = ("lane_targets", *WEIGHT_FIELDS)
+KEPT_STREAMS_FROM = 8  # integer seeds per draw from which the streams' raw states are used instead of Generators
 
 
 def make_scenarios(config: Mapping[str, Any], seeds: Sequence[int | None]) -> list[Scenario]:
