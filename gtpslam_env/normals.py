@@ -19,6 +19,7 @@ LCG step is inlined, twice as fast (``docs/speed.md``).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -258,6 +259,153 @@ def kept_normals(
         numpy_kept_normals(states, worlds, rows, keep, scale, out)
     else:
         kernel(states, worlds, rows, keep, scale, out, *ZIGGURAT)
+
+
+def uniforms_loop(states, low, width, out):
+    """For each row ``s``: ``out[s, j] = low + width · next_double`` for ``j < out.shape[1]`` from the raw PCG64 state
+    ``states[s]`` (left after the draws): NumPy's ``Generator.uniform(low, low + width, size)`` (``random_uniform``
+    in ``distributions.c``; ``next_double`` the draw's top 53 bits times 2⁻⁵³). numba compiles it
+    (:data:`UNIFORMS_KERNEL`)."""
+    for s in range(states.shape[0]):
+        sh, sl, ih, il = states[s, 0], states[s, 1], states[s, 2], states[s, 3]
+        for j in range(out.shape[1]):
+            sh, sl, u = _pcg_next_one(sh, sl, ih, il)
+            out[s, j] = low + width * ((u >> _S11) * _INV53)
+        states[s, 0], states[s, 1] = sh, sl
+
+
+def bounded_loop(states, buffered, bound, out):
+    """For each row ``s``: ``out.shape[1]`` integers in ``[0, bound]`` (``bound`` < 2³² − 1) from the raw PCG64 state
+    ``states[s]`` and its buffered 32-bit half ``buffered[s]`` (−1: none; NumPy's ``has_uint32``/``uinteger``), both
+    left after the draws: NumPy's ``Generator.integers(0, bound + 1, size)`` (``random_bounded_uint64_fill``:
+    Lemire's rejection on 32-bit draws, ``next_uint32`` taking the low half of a 64-bit draw and buffering the high
+    one). numba compiles it (:data:`BOUNDED_KERNEL`)."""
+    excl = np.uint64(bound) + _ONE
+    threshold = (_MASK32 - np.uint64(bound)) % excl
+    for s in range(states.shape[0]):
+        sh, sl, ih, il = states[s, 0], states[s, 1], states[s, 2], states[s, 3]
+        buf = buffered[s]
+        for j in range(out.shape[1]):
+            while True:
+                if buf >= 0:
+                    x = np.uint64(buf)
+                    buf = -1
+                else:
+                    sh, sl, u = _pcg_next_one(sh, sl, ih, il)
+                    x = u & _MASK32
+                    buf = np.int64(u >> _S32)
+                m = x * excl
+                # leftover ≥ excl passes at once; below it, NumPy redraws while leftover < threshold (≤ excl)
+                if (m & _MASK32) >= threshold:
+                    break
+            out[s, j] = np.int64(m >> _S32)
+        states[s, 0], states[s, 1] = sh, sl
+        buffered[s] = buf
+
+
+UNIFORMS_KERNEL = jit.kernel(uniforms_loop)
+BOUNDED_KERNEL = jit.kernel(bounded_loop)
+
+
+@dataclass(frozen=True)
+class RawStreams:
+    """``S`` PCG64 streams on raw states ``(S, 4)`` (:func:`raw_states`; advanced in place) that draw, in one call for
+    all, what ``S`` NumPy ``Generator`` s on those states would: ``standard_normal``, ``uniform`` and ``integers``
+    return ``(S, *size)``, row ``s`` the numbers of stream ``s`` (each stream's successive calls continue it, as a
+    ``Generator``'s). The compiled passes (:data:`KEPT_NORMALS_BATCH_KERNEL`, :data:`UNIFORMS_KERNEL`,
+    :data:`BOUNDED_KERNEL`) where they match NumPy (:func:`raw_kernels_match_numpy`), else NumPy's ``Generator``
+    stream by stream. ``buffered`` ``(S,)``: each stream's buffered 32-bit half (−1: none)."""
+
+    states: np.ndarray
+    buffered: np.ndarray
+
+    @classmethod
+    def of(cls, states: np.ndarray) -> RawStreams:
+        """Streams on raw states ``(S, 4)`` (copied) with empty 32-bit buffers (a fresh ``Generator``'s)."""
+        states = np.array(states, dtype=np.uint64)
+        return cls(states, np.full(states.shape[0], -1, dtype=np.int64))
+
+    def standard_normal(self, size: int | tuple[int, ...]) -> np.ndarray:
+        """``Generator.standard_normal(size)`` of every stream: ``(S, *size)``."""
+        shape = (size,) if isinstance(size, int) else tuple(size)
+        count, streams = int(np.prod(shape)), self.states.shape[0]
+        out = np.empty((streams, 1, count))
+        kernel = KEPT_NORMALS_BATCH_KERNEL if raw_kernels_match_numpy() else None
+        every, keep = np.arange(streams), np.arange(count, dtype=np.int64)
+        kept_normals(kernel, self.states, every, np.ones(streams, dtype=np.int64), keep, np.ones(count), out)
+        return out.reshape((streams, *shape))
+
+    def uniform(self, low: float, high: float, size: int) -> np.ndarray:
+        """``Generator.uniform(low, high, size)`` of every stream: ``(S, size)``."""
+        out = np.empty((self.states.shape[0], int(size)))
+        low, width = float(low), float(high) - float(low)  # NumPy's range: high − low in doubles
+        if raw_kernels_match_numpy():
+            UNIFORMS_KERNEL(self.states, low, width, out)
+        else:
+            self._numpy(lambda rng: rng.uniform(low, high, size), out)
+        return out
+
+    def integers(self, low: int, high: int, size: int) -> np.ndarray:
+        """``Generator.integers(low, high, size)`` (int64, ``high`` excluded) of every stream: ``(S, size)``."""
+        out = np.empty((self.states.shape[0], int(size)), dtype=np.int64)
+        bound = int(high) - 1 - int(low)
+        if bound < 0:
+            raise ValueError(f"integers({low}, {high}): expected low < high")
+        if raw_kernels_match_numpy() and 0 < bound < 0xFFFFFFFF:
+            BOUNDED_KERNEL(self.states, self.buffered, bound, out)
+            out += int(low)
+        else:
+            self._numpy(lambda rng: rng.integers(low, high, size), out)
+        return out
+
+    def _numpy(self, draw: Any, out: np.ndarray) -> None:
+        """``out[s] = draw(Generator on stream s)``, each stream's state and buffer read and written back."""
+        if not _SCRATCH:
+            _SCRATCH.append(np.random.Generator(np.random.PCG64(0)))
+        rng = _SCRATCH[0]
+        for s in range(self.states.shape[0]):
+            state = state_dict(self.states[s])
+            if self.buffered[s] >= 0:
+                state.update(has_uint32=1, uinteger=int(self.buffered[s]))
+            rng.bit_generator.state = state
+            out[s] = draw(rng)
+            after = rng.bit_generator.state
+            self.states[s] = raw_states([after])[0]
+            self.buffered[s] = after["uinteger"] if after["has_uint32"] else -1
+
+
+_RAW_CHECK: list[bool | None] = [None]
+
+
+def raw_kernels_match_numpy() -> bool:
+    """Whether the compiled passes give NumPy's ``standard_normal``, ``uniform`` and ``integers`` numbers and leave the
+    states (and 32-bit buffers) where NumPy does; checked once per process on a few thousand draws of three streams."""
+    if _RAW_CHECK[0] is None:
+        ok = (
+            KEPT_NORMALS_BATCH_KERNEL is not None
+            and UNIFORMS_KERNEL is not None
+            and kernel_matches_numpy(KEPT_NORMALS_BATCH_KERNEL)
+        )
+        if ok:
+            gens = [np.random.default_rng(seed) for seed in (20261218, 7, 2**40 + 3)]
+            states = raw_states([g.bit_generator.state for g in gens])
+            buffered = np.full(len(gens), -1, dtype=np.int64)
+            uniforms, ints = np.empty((len(gens), 999)), np.empty((len(gens), 333), dtype=np.int64)
+            with np.errstate(over="ignore"):
+                UNIFORMS_KERNEL(states, -1.0, 2.0, uniforms)
+                BOUNDED_KERNEL(states, buffered, 2, ints)
+                more = np.empty((len(gens), 77), dtype=np.int64)
+                BOUNDED_KERNEL(states, buffered, 1_000_000, more)
+            for i, g in enumerate(gens):
+                after = (g.uniform(-1.0, 1.0, 999), g.integers(0, 3, 333), g.integers(0, 1_000_001, 77))
+                st = g.bit_generator.state
+                ok = ok and all(
+                    np.array_equal(a, b) for a, b in zip(after, (uniforms[i], ints[i], more[i]), strict=True)
+                )
+                ok = ok and np.array_equal(states[i], raw_states([st])[0])
+                ok = ok and int(buffered[i]) == (st["uinteger"] if st["has_uint32"] else -1)
+        _RAW_CHECK[0] = bool(ok)
+    return bool(_RAW_CHECK[0])
 
 
 _KERNEL_CHECK: list[Any] = [None, False]  # the last kernel checked (held, so its id cannot be reused) and the result

@@ -189,7 +189,7 @@ def make_road(config: Mapping[str, Any]) -> Road:
     return StraightRoad(centers, width, config.get("ramp_end"))
 
 
-def _landmark_draws(config: Mapping[str, Any], rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+def _landmark_draws(config: Mapping[str, Any], rng: Any) -> tuple[np.ndarray, ...]:
     """The ``"layout"`` stream's draws of one seed, in order: the landmarks' jitter, shoulder offsets and kinds."""
     count = config["landmarks_count"]
     lo, hi = config["landmark_offset_range"]
@@ -340,8 +340,6 @@ class ScenarioFactory:
         self.told_dynamics = np.hypot(self.sigma_dynamics, np.asarray(config["process_noise_std"], dtype=float))
         known = config["known_initial_states"]
         self.known = np.ones(n, dtype=bool) if known == "all" else np.arange(n) == config["observer"]
-        self._layout_stream: np.random.Generator | None = None  # kept, set to each seed's state (many seeds)
-        self._normals_kernel: Any = None  # the compiled normals if they match NumPy's (set with the kept stream)
         # the two games of every seed but for its starts (and hidden objectives), built and checked once here;
         # each seed's are copies of these with its own starts (_derived_game)
         ones = np.ones(n)
@@ -406,42 +404,12 @@ class ScenarioFactory:
         )
 
     def _kept_draws(self, seeds: list[int]) -> tuple[np.ndarray, ...]:
-        """:func:`_seed_draws` of many integer seeds, stacked: the ``"perturbation"`` and ``"driver"`` streams' standard
-        normals drawn on their raw states in one call each (:func:`gtpslam_env.normals.kept_normals`: the same
-        numbers as each seed's ``Generator``), the ``"layout"`` stream by one kept ``Generator`` set to each seed's
-        state (its uniform and integer draws have no batched form)."""
+        """:func:`_seed_draws` of many integer seeds at once, stacked: each stream of every seed on its raw PCG64 state
+        (:class:`gtpslam_env.normals.RawStreams`: the same numbers as each seed's ``Generator``, one call per draw)."""
         from gtpslam_env import normals  # it imports this module
 
-        n, count = self.n, len(seeds)
-        if self._layout_stream is None:
-            self._layout_stream = np.random.Generator(np.random.PCG64(0))
-            kernel = normals.KEPT_NORMALS_BATCH_KERNEL
-            self._normals_kernel = kernel if normals.kernel_matches_numpy(kernel) else None
-        every = np.arange(count)
-        normal = {}
-        for name, size in (("perturbation", 3 * n), ("driver", 4 * n)):  # driver: the n offsets, then (n, 3)
-            out = np.empty((count, 1, size))
-            keep = np.arange(size, dtype=np.int64)
-            states = normals.stream_raw_states(seeds, name)
-            normals.kept_normals(
-                self._normals_kernel, states, every, np.ones(count, np.int64), keep, np.ones(size), out
-            )
-            normal[name] = out[:, 0]
-        rng = self._layout_stream
-        layout = []
-        for raw in normals.stream_raw_states(seeds, "layout"):
-            rng.bit_generator.state = normals.state_dict(raw)
-            layout.append(_landmark_draws(self.config, rng))
-        jitter, offset, kind = (np.stack(d) for d in zip(*layout, strict=True))
-        driver = normal["driver"]
-        return (
-            jitter,
-            offset,
-            kind,
-            normal["perturbation"].reshape(count, n, 3),
-            driver[:, :n],
-            driver[:, n:].reshape(count, n, 3),
-        )
+        streams = {name: normals.RawStreams.of(normals.stream_raw_states(seeds, name)) for name in _SCENARIO_STREAMS}
+        return _seed_draws(self.config, self.n, streams)
 
     def _draw_shapes(self) -> tuple[tuple[int, ...], ...]:
         """The per-seed shapes of a :class:`ScenarioBatch`'s arrays, in its field order."""
