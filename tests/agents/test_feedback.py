@@ -734,3 +734,46 @@ def test_a_batch_of_re_linearised_worlds_is_corrected_per_world_and_a_non_finite
     monkeypatch.setattr(strategies, "_window_alphas", poisoned)
     with pytest.raises(FeedbackNashError, match="seed 11, step 30: the re-linearised step gave a non-finite"):
         strategies._relinearise(np.zeros((3, strategies.game.n_players)), np.arange(3), k, states, active, [10, 11, 12])
+
+
+@pytest.mark.parametrize("overrides", [{}, {"driver_lane_offset_std": 0.3}], ids=["seed-free", "driver-variation"])
+def test_starting_many_worlds_from_a_draw_is_starting_each(overrides, monkeypatch):
+    """``start_worlds(worlds, factory.draw(seeds))`` leaves the batched opponents as ``start(w, scenario)`` of each
+    world in turn does (the same strategies objects, seeds, counts and sharing), and looks strategies up only where
+    ``start`` would (without driver variation: once; with it: every seed's own scenario)."""
+    from gtpslam_env.scenario import ScenarioFactory
+
+    config = validate_config(overrides)
+    looked_up = []
+
+    class Strategies:  # what _lookup returns: the reuse guard reads its game (solved from the nominal starts)
+        def __init__(self, scenario):
+            self.game = replace(scenario.true_game, initial_states=scenario.nominal_initial_states)
+            self.scenario = scenario
+            looked_up.append(self)
+
+    monkeypatch.setattr(agents.feedback.NashFeedbackBatch, "_lookup", lambda self, sc: Strategies(sc))
+    monkeypatch.setattr(agents.feedback.NashFeedbackBatch, "_warm_kernels", lambda self, fb, sc: None)
+    factory = ScenarioFactory(config)
+    seeds = list(range(40, 52))
+    worlds = [3, 0, 5, 1, 2, 4, 7, 6, 9, 8, 11, 10]
+    one, many = (agents.feedback.NashFeedbackBatch(config, 12) for _ in range(2))
+    for w, seed in zip(worlds, seeds, strict=True):
+        one.start(w, make_scenario(config, seed))
+    by_one = list(looked_up)
+    looked_up.clear()
+    many.start_worlds(worlds, factory.draw(seeds))
+    assert len(looked_up) == len(by_one) == (1 if not overrides else len(seeds))
+    for a, b in zip(looked_up, by_one, strict=True):
+        assert a.scenario.seed == b.scenario.seed
+        np.testing.assert_array_equal(a.game.lane_targets, b.game.lane_targets)
+    assert many.seeds == one.seeds and many._shared == one._shared == (not overrides)
+    assert sorted(many._counts.values()) == sorted(one._counts.values())
+    index = {id(fb): i for i, fb in enumerate(looked_up)}
+    assert [index[id(fb)] for fb in many.strategies] == [
+        {id(fb): i for i, fb in enumerate(by_one)}[id(fb)] for fb in one.strategies
+    ]
+    many.start_worlds(worlds[:2], factory.draw(seeds[:2]))  # a second reset of some worlds: the counts follow
+    assert sum(many._counts.values()) == 12
+    with pytest.raises(ValueError, match="one seed per world"):
+        many.start_worlds([0, 1], factory.draw(seeds[:3]))

@@ -201,3 +201,68 @@ def test_mulhi_and_the_lcg_step_are_exact(monkeypatch):
         assert plain[quads.index((sh, sl, ih, il))][:2] == [state >> 64, state & (2**64 - 1)]
     if compiled is not None:
         assert compiled == plain
+
+
+def test_stream_raw_states_are_numpys():
+    """The array-arithmetic seeding gives each seed's stream state exactly (NumPy's path beyond 32-bit seeds)."""
+    from gtpslam_env.scenario import STREAMS, stream
+
+    rng = np.random.default_rng(3)
+    seeds = [0, 1, 2**31 - 1, 2**32 - 1, 2**32, 2**64 + 5, *rng.integers(0, 2**32, 60).tolist()]
+    for name in STREAMS:
+        for chunk in (seeds, seeds[:2], []):
+            raw = normals.stream_raw_states(chunk, name)
+            assert raw.shape == (len(chunk), 4) and raw.dtype == np.uint64
+            for seed, row in zip(chunk, raw, strict=True):
+                assert normals.state_dict(row) == stream(seed, name).bit_generator.state, (name, seed)
+
+
+@pytest.mark.parametrize("form", ["compiled", "numpy"])
+def test_raw_streams_draw_what_generators_draw(form, monkeypatch):
+    """Interleaved uniform, integer and normal draws of many streams: each row is what that stream's ``Generator``
+    draws in the same order, and the states and 32-bit buffers are left where its would be (an odd count of
+    integers leaves the high half of a draw buffered for the next call)."""
+    if form == "compiled" and not normals.raw_kernels_match_numpy():
+        pytest.skip("no compiled raw-state passes (numba missing or GTPSLAM_JIT=0)")
+    if form == "numpy":
+        monkeypatch.setattr(normals, "_RAW_CHECK", [False])
+    gens = [np.random.default_rng(seed) for seed in range(40)]
+    streams = normals.RawStreams.of(normals.raw_states([g.bit_generator.state for g in gens]))
+
+    def draws(rng):
+        return (
+            rng.uniform(-1.0, 1.0, 20),
+            rng.integers(0, 3, 21),
+            rng.uniform(3.0, 9.5, 7),
+            rng.integers(5, 1_000_005, 5),
+            rng.standard_normal((4, 3)),
+            rng.integers(0, 2, 3),
+            rng.integers(4, 5, 3),  # one value: NumPy draws nothing
+            rng.standard_normal(5),
+        )
+
+    got = draws(streams)
+    for i, g in enumerate(gens):
+        for ours, theirs in zip(got, draws(g), strict=True):
+            assert ours[i].dtype == theirs.dtype
+            np.testing.assert_array_equal(ours[i], theirs)
+        state = g.bit_generator.state
+        assert normals.state_dict(streams.states[i])["state"] == state["state"]
+        assert streams.buffered[i] == (state["uinteger"] if state["has_uint32"] else -1)
+    with pytest.raises(ValueError, match="expected low < high"):
+        streams.integers(3, 3, 2)
+
+
+def test_the_raw_state_uniforms_and_integers_as_plain_python_are_numpys(plain):
+    """The passes the compiled ones are held to, run as plain Python on two streams."""
+    gens = [np.random.default_rng(11), np.random.default_rng(12)]
+    states = normals.raw_states([g.bit_generator.state for g in gens])
+    buffered = np.full(2, -1, dtype=np.int64)
+    uniforms, ints = np.empty((2, 9)), np.empty((2, 7), dtype=np.int64)
+    with np.errstate(over="ignore"):
+        normals.uniforms_loop(states, -1.0, 2.0, uniforms)
+        normals.bounded_loop(states, buffered, 2, ints)
+    for i, g in enumerate(gens):
+        np.testing.assert_array_equal(uniforms[i], g.uniform(-1.0, 1.0, 9))
+        np.testing.assert_array_equal(ints[i], g.integers(0, 3, 7))
+        assert buffered[i] == g.bit_generator.state["uinteger"]

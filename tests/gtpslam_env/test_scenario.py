@@ -160,3 +160,44 @@ def test_stream_states_are_numpys():
                 kept = np.random.Generator(np.random.PCG64(1))
                 kept.bit_generator.state = state
                 np.testing.assert_array_equal(kept.standard_normal(16), reference.standard_normal(16))
+
+
+@pytest.mark.parametrize("scenario", ["highway", "overtaking", "merge", "dense", "ring"])
+@pytest.mark.parametrize("overrides", [{}, VARIED], ids=["nominal", "driver-variation"])
+def test_a_draw_of_many_seeds_holds_each_seeds_scenario_and_true_objectives(scenario, overrides):
+    """``factory.draw(seeds)`` (what a batched reset reads, on the streams' raw states) holds every seed's arrays:
+    ``draw(seeds)[i]`` is ``make_scenario(config, seeds[i])`` field for field, its arrays are the scenario's, and
+    :meth:`~gtpslam_env.scenario.ScenarioFactory.true_objectives` is each scenario's true game's objective fields."""
+    config = validate_config({"scenario": scenario, **overrides})
+    factory = ScenarioFactory(config)
+    seeds = [*SEEDS, 2**32 - 1, 2**32, *range(900, 930)]  # NumPy's seeding path beyond 32 bits too
+    batch = factory.draw(seeds)
+    assert len(batch) == len(seeds) and batch.seeds == tuple(seeds)
+    objectives = factory.true_objectives(batch)
+    for i, seed in enumerate(seeds):
+        reference = make_scenario(config, seed)
+        assert_same(batch[i], reference, f"{scenario} seed {seed}")
+        np.testing.assert_array_equal(batch.initial_states[i], reference.initial_states)
+        np.testing.assert_array_equal(batch.landmarks[i], reference.landmarks)
+        for name, value in objectives.items():
+            assert_same(value[i], getattr(reference.true_game, name), f"{scenario} seed {seed} {name}")
+    with pytest.raises(IndexError, match="out of range"):
+        batch[len(seeds)]
+    assert_same(batch[-1], make_scenario(config, seeds[-1]))
+
+
+def test_a_draw_builds_fresh_scenarios_and_takes_any_seeds():
+    """Two scenarios of one draw index share no array with each other or with the draw; few seeds, unseeded ones
+    and none at all take NumPy's generators."""
+    config = validate_config()
+    factory = ScenarioFactory(config)
+    batch = factory.draw(list(range(10)))
+    a, b = batch[3], batch[3]
+    a.landmarks[...] = -1
+    a.initial_states[...] = -1
+    assert_same(b, make_scenario(config, 3))
+    assert_same(batch[3], make_scenario(config, 3))
+    assert len(factory.draw([])) == 0
+    few = factory.draw([5, None])
+    assert_same(few[0], make_scenario(config, 5))
+    assert few.seeds[1] is None and few.landmarks.shape == (2, config["landmarks_count"], 2)
