@@ -40,7 +40,8 @@ Batched form. The built-in names (and ``None``) also have a batched implementati
 included): ``cls(config, num_worlds, **options)``, then ``start(world, scenario)`` at each world's
 reset (or, where the class has it, ``start_worlds(worlds, batch)`` once per reset with the reset's
 :class:`~gtpslam_env.scenario.ScenarioBatch`: the same as ``start(worlds[i], batch[i])`` of each, and the batch
-builds a world's full scenario only when asked for; ``"feedback"`` has one) and ``actions(steps (B,), states (B, N, 3), stepped (B, N)) -> (B, N) float32`` once per step
+builds a world's full scenario only when asked for; ``"feedback"`` has one) and
+``actions(steps (B,), states (B, N, 3), stepped (B, N)) -> (B, N) float32`` once per step
 (column 0, the ego, is ignored). The vector env (:mod:`gtpslam_env.envs.vector`) uses them, and
 the Gymnasium env steps its built-in opponents through them with ``B = 1``: through
 ``world_actions(step, states (N, 3), stepped (N,)) -> (N,) float32`` where the class has it (the
