@@ -303,8 +303,10 @@ def batch_reset_times(num_envs: int, rounds: int, seed: int = 0) -> dict[str, li
     sensor draws of every world for a chunk of :data:`gtpslam_env.batch.BATCH_NOISE_CHUNK` states (one call over the
     worlds' raw states, :mod:`gtpslam_env.normals`) with the compiled draw (``"compiled draw"``; absent without
     numba) and with NumPy's (``"NumPy draw"``, world by world), every world's
-    ``WorldBatch.reset`` (``"reset"``: scenario, streams, draws, first returns) and the scenario build alone
-    (``"scenario build"``). Fresh seeds every round."""
+    ``WorldBatch.reset`` (``"reset"``: scenario draws, streams, noise draws, first returns), the scenario draws alone
+    (``"scenario draw"``: :meth:`~gtpslam_env.scenario.ScenarioFactory.draw`, what the reset reads) and the full
+    scenarios' build (``"scenario build"``: every seed's :class:`~gtpslam_env.scenario.Scenario` and its two games,
+    what a reset built before it read the draws alone). Fresh seeds every round."""
     from gtpslam_env import batch
     from gtpslam_env.config import validate_config
     from gtpslam_env.opponents import batch_opponent
@@ -315,7 +317,7 @@ def batch_reset_times(num_envs: int, rounds: int, seed: int = 0) -> dict[str, li
     world.reset(worlds, [seed + i for i in range(num_envs)])
     kernel = world._normals_kernel
     draws = {"NumPy draw": None} if kernel is None else {"compiled draw": kernel, "NumPy draw": None}
-    results: dict[str, list[float]] = {name: [] for name in [*draws, "reset", "scenario build"]}
+    results: dict[str, list[float]] = {name: [] for name in [*draws, "reset", "scenario draw", "scenario build"]}
     try:
         for r in range(rounds):
             seeds = [seed + (r + 1) * num_envs + i for i in range(num_envs)]
@@ -328,6 +330,9 @@ def batch_reset_times(num_envs: int, rounds: int, seed: int = 0) -> dict[str, li
             start = time.process_time()
             world.reset(worlds, seeds)
             results["reset"].append((time.process_time() - start) / num_envs * 1e6)
+            start = time.process_time()
+            world._factory.draw(seeds)
+            results["scenario draw"].append((time.process_time() - start) / num_envs * 1e6)
             start = time.process_time()
             world._factory.build(seeds)
             results["scenario build"].append((time.process_time() - start) / num_envs * 1e6)

@@ -130,5 +130,5 @@ def test_batch_reset_times_times_each_part():
 
     result = batch_reset_times(4, rounds=2, seed=3)
     draws = ["compiled draw", "NumPy draw"] if jit.enabled() else ["NumPy draw"]
-    assert list(result) == [*draws, "reset", "scenario build"]
+    assert list(result) == [*draws, "reset", "scenario draw", "scenario build"]
     assert all(len(v) == 2 and min(v) > 0 for v in result.values())
