@@ -299,12 +299,13 @@ class ScenarioFactory:
 
     What does not depend on the seed (the road, the nominal starts, the lane plan and targets, the
     road frames, the traffic terms, the told dynamics σ, and the two games but for their starts) is built once,
-    here; :meth:`build` then
-    draws each seed's streams (:func:`random_streams`: ``"layout"``, ``"perturbation"``,
-    ``"driver"``, the same draws in the same order as one seed alone) and turns them into every
-    seed's landmarks and initial states in one array call. :func:`make_scenario` is its one-seed case, so
-    ``factory.build(seeds)[i]`` is ``make_scenario(config, seeds[i])``, field for field (a test checks it).
-    The batched env keeps one factory and builds its worlds' scenarios with one :meth:`build` per reset.
+    here; :meth:`draw` then draws each seed's streams (:func:`random_streams`: ``"layout"``, ``"perturbation"``,
+    ``"driver"``, the same draws in the same order as one seed alone; many integer seeds on the streams' raw
+    states, :class:`gtpslam_env.normals.RawStreams`) and turns them into every seed's landmarks and initial states
+    in one array call (a :class:`ScenarioBatch`), and :meth:`build` into full scenarios. :func:`make_scenario` is
+    its one-seed case, so ``factory.build(seeds)[i]`` is ``make_scenario(config, seeds[i])``, field for field (a
+    test checks it). The batched env keeps one factory and reads one :meth:`draw` per reset (no
+    :class:`Scenario` built unless one is asked for).
     """
 
     def __init__(self, config: Mapping[str, Any]) -> None:
