@@ -62,6 +62,16 @@ class LMOptions:
     ``docs/speed.md``) and ``"double"`` on every other (the default world never builds a
     ``PairTerm``, so its iterations are unchanged); :func:`lm_step` called directly takes
     ``"double"`` for ``"auto"``.
+
+    ``shrink_steps`` (off by default): the other side of ``extend_steps``. After an accepted
+    step that decreased the cost by less than ``shrink_ratio`` times the linear model's
+    prediction (the model underestimates the curvature along the step and the step
+    overshoots, as it does along each pair's separation of the 1/d interaction terms, whose
+    curvature there the Gauss–Newton model leaves out: the iterates then converge linearly
+    at that overshoot), try the minimiser ``t`` in ``[0.1, 0.95)`` of the parabola through
+    ``φ(0)``, the exact slope ``φ'(0) = 2gᵀδ`` and ``φ(1)`` (as ``"parabola"`` fits it) and
+    keep ``x ⊕ tδ`` if its cost is lower. One objective evaluation, no linearisation; λ adapts
+    from the unit step's ratio as without it.
     """
 
     max_iterations: int = 100
@@ -76,12 +86,16 @@ class LMOptions:
     max_step_scale: float = 64.0
     extend_rule: str = "auto"
     max_extensions: int = 3
+    shrink_steps: bool = False
+    shrink_ratio: float = 0.75
 
     def __post_init__(self) -> None:
         if self.extend_rule not in EXTEND_RULES:
             raise ValueError(f"LMOptions.extend_rule must be one of {EXTEND_RULES}, got {self.extend_rule!r}")
         if self.max_extensions < 1:
             raise ValueError(f"LMOptions.max_extensions must be >= 1, got {self.max_extensions!r}")
+        if not 0.0 < self.shrink_ratio <= 1.0:
+            raise ValueError(f"LMOptions.shrink_ratio must be in (0, 1], got {self.shrink_ratio!r}")
 
 
 @dataclass(frozen=True)
@@ -232,6 +246,13 @@ def try_step(
                 )
             step *= scale
             actual = state.cost - cand_cost
+        elif opts.shrink_steps and rho < opts.shrink_ratio:
+            slope = 2.0 * float(gradient @ delta.vector())
+            candidate, cand_arrays, cand_cost, scale = _shrink(
+                state.values, state.cost, slope, delta, candidate, cand_arrays, cand_cost, cost, arrays_of
+            )
+            step *= scale
+            actual = state.cost - cand_cost
         state.values, state.arrays, state.cost = candidate, cand_arrays, cand_cost
         state.converged = actual <= opts.relative_tol * cand_cost + opts.absolute_tol or step <= opts.step_tol
         return True
@@ -263,6 +284,18 @@ def _extend(values, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, m
         best = (*trial, scale)
         scale *= 2.0
     return best
+
+
+def _shrink(values, cost0, slope, delta, candidate, cand_arrays, cand_cost, cost, arrays_of):
+    """``shrink_steps``: ``values`` retracted by ``t·delta``, ``t`` the minimiser of the parabola
+    through ``(0, cost0)`` with ``slope`` there and ``(1, cand_cost)`` if it is in ``[0.1, 0.95)``
+    and its cost is below ``cand_cost``, else the unit step ``candidate``; returns it and its ``t``."""
+    t = parabola_minimiser(cost0, slope, 1.0, cand_cost)
+    if 0.1 <= t < 0.95:
+        trial = _trial(values, delta, t, cost, arrays_of)
+        if math.isfinite(trial[2]) and trial[2] < cand_cost:
+            return (*trial, t)
+    return candidate, cand_arrays, cand_cost, 1.0
 
 
 def _trial(values, delta, scale, cost, arrays_of):

@@ -64,6 +64,7 @@ import scipy.sparse.linalg
 
 from gtpslam_env import game as game_terms
 from gtpslam_env import jit
+from gtpslam_env.angles import wrap_angle
 from gtpslam_env.game import Game, Measurements
 from gtpslam_env.solver.factors import LeastSquaresProblem, build_problem
 from gtpslam_env.solver.ibr import GameSolution, PotentialSolver, initial_arrays, solve_potential, start_prior_graph
@@ -718,6 +719,13 @@ REFRESH_RATIO = 0.25
 # fixed point. Measured (default world, 6 episodes): 4-5 iterations against 4-5 (σ 0.05) and 4 against 4-5
 # (σ 0.5), the estimates within 1e-6 m of RMSE.
 NEWTON_LAMBDA_INITIAL = 1e-2
+# The Newton loop also stops at a start move below tol whose whole step (the largest change of any state,
+# control or landmark entry: m, rad, rad/s) is below this, before the LM's own relative-decrease test fires:
+# the loop converges quadratically there (start moves 1 → 0.02 → 2e-4 → 2e-6 prior σ on the default world),
+# so the step it would still take is of the order of this bound squared. Measured (paper preset, gtp-slam and
+# motion-priors): 4 → 3 iterations in most episodes, the estimates within 2e-4 m (docs/speed.md, "The presets'
+# compute").
+NEWTON_STEP_TOL = 1e-3
 
 
 def newton_start_conditioned(
@@ -750,8 +758,9 @@ def newton_start_conditioned(
     :func:`~gtpslam_env.solver.lm.levenberg_marquardt` resolves it (the line search on a problem with
     a compressed pair term, the close-range games; doubling on every other, the default world).
 
-    Stops (``stop`` of the result) when the LM has converged and the last step moved no start more
-    than ``tol`` prior σ (``"tolerance"``); when the start steps stall near ``tol``
+    Stops (``stop`` of the result) when the last step moved no start more than ``tol`` prior σ and
+    either the LM has converged or that whole step was below :data:`NEWTON_STEP_TOL`
+    (``"tolerance"``); when the start steps stall near ``tol``
     (:func:`start_steps_stalled`: ``"stalled"``, not converged); at ``lm_options.max_iterations``
     (``"iterations"``); or when no step decreases the cost (``"no-descent"``).
     The iteration converges to the fixed point itself (measured: the start moves fall by one to two
@@ -805,6 +814,7 @@ def newton_start_conditioned(
         refresh = outer_hessian is None or (len(moves) >= 2 and moves[-1] > REFRESH_RATIO * moves[-2])
         a_m = sparse_jacobian(lin_m, len(columns.sub_index))[0] if refresh else None
         x_in = state.arrays[0][free, 0] / scale
+        arrays_in = state.arrays
         raise_by = 1
         step_taken = False
         while True:
@@ -854,16 +864,29 @@ def newton_start_conditioned(
             stop = "no-descent"
             break
         moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
-        if state.converged and moves[-1] < tol:
+        small_step = _largest_change(arrays_in, state.arrays) < NEWTON_STEP_TOL
+        if (state.converged or small_step) and moves[-1] < tol:
             stop = "tolerance"
             break
         if start_steps_stalled(moves, tol):
             stop = "stalled"
             break
-    sol = _joint_solution(state, shifted, solver, initial_potential, iterations, time.perf_counter() - start)
     converged = stop == "tolerance"
+    state.converged = state.converged or converged  # the small-step stop converges the joint iterate too
+    sol = _joint_solution(state, shifted, solver, initial_potential, iterations, time.perf_counter() - start)
     phases = {"fixed_point": time.perf_counter() - start}
     return _conditioned(game, shifted, sol, moves, converged, iterations, start, phases, stop)
+
+
+def _largest_change(before: tuple, after: tuple) -> float:
+    """The largest change of any entry between two ``(states, controls, landmarks)`` [m, rad, rad/s],
+    headings wrapped."""
+    d_states = np.asarray(after[0], dtype=float) - np.asarray(before[0], dtype=float)
+    d_states[..., 2] = wrap_angle(d_states[..., 2])
+    changes = [np.abs(d_states), np.abs(np.asarray(after[1], dtype=float) - np.asarray(before[1], dtype=float))]
+    if before[2] is not None and after[2] is not None:
+        changes.append(np.abs(np.asarray(after[2], dtype=float) - np.asarray(before[2], dtype=float)))
+    return float(max(np.max(c, initial=0.0) for c in changes))
 
 
 def _start_last_orderings(
