@@ -142,11 +142,6 @@ def _damping(layout: Layout, lam: float) -> gtsam.GaussianFactorGraph:
     return damp
 
 
-def _max_abs(delta: gtsam.VectorValues) -> float:
-    v = delta.vector()
-    return float(np.max(np.abs(v))) if v.size else 0.0
-
-
 @dataclass
 class LMState:
     """The iterate of a Python-driven LM loop: ``values``/``arrays`` at ``cost``; λ is
@@ -222,7 +217,8 @@ def try_step(
     ``opts.extend_steps``) or if no decrease is left while the model predicts next to none
     (``state.converged``); False if rejected (raise λ and solve again). :func:`lm_step` and the
     start Newton loop (:mod:`gtpslam_env.solver.starts`) both accept steps by it."""
-    predicted = model_decrease(gradient, delta.vector(), lam)
+    step_vector = delta.vector()  # one copy out of GTSAM per tried step (0.3 ms on the default world's joint problem)
+    predicted = model_decrease(gradient, step_vector, lam)
     candidate = state.values.retract(delta)
     cand_arrays = arrays_of(candidate)
     cand_cost = cost(*cand_arrays)
@@ -233,10 +229,10 @@ def try_step(
             state.exponent -= 2 if rho > 0.75 else 1 if rho > 0.25 else 0
         if rho < 0.1:
             state.exponent += 1
-        step = _max_abs(delta)
+        step = float(np.max(np.abs(step_vector))) if step_vector.size else 0.0
         if opts.extend_steps and rho > opts.extend_ratio:
             if opts.extend_rule == "parabola":
-                slope = 2.0 * float(gradient @ delta.vector())  # dφ/dt at t = 0 of φ(t) = cost(x ⊕ tδ)
+                slope = 2.0 * float(gradient @ step_vector)  # dφ/dt at t = 0 of φ(t) = cost(x ⊕ tδ)
                 candidate, cand_arrays, cand_cost, scale = _line_search(
                     state.values, state.cost, slope, delta, candidate, cand_arrays, cand_cost, cost, arrays_of, opts
                 )
@@ -247,7 +243,7 @@ def try_step(
             step *= scale
             actual = state.cost - cand_cost
         elif opts.shrink_steps and rho < opts.shrink_ratio:
-            slope = 2.0 * float(gradient @ delta.vector())
+            slope = 2.0 * float(gradient @ step_vector)
             candidate, cand_arrays, cand_cost, scale = _shrink(
                 state.values, state.cost, slope, delta, candidate, cand_arrays, cand_cost, cost, arrays_of
             )

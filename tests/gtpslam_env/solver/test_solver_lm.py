@@ -135,6 +135,65 @@ def test_lm_line_search_reaches_the_same_optimum():
     np.testing.assert_allclose(searched.arrays[0], doubled.arrays[0], atol=1e-4)
 
 
+def _long_model_step(shrink: bool, lam: float = 0.25):
+    """One LM step at λ = ``lam`` on ``c(x) = 1.6‖x − (5, 0)‖²`` from 0 whose linear model (``A = I``,
+    ``b = (8, 0)``: the gradient is right) underestimates the curvature 1.6-fold, so the step overshoots."""
+    from gtpslam_env.solver.lm import LMState, lm_step
+    from gtpslam_env.solver.variables import Layout, landmark_key
+
+    key = landmark_key(0)
+    layout = Layout(players=(), free_initial=(), horizon=0, landmarks=(0,))
+    values = gtsam.Values()
+    values.insert(key, np.zeros(2))
+    linear = gtsam.GaussianFactorGraph()
+    linear.add(key, np.eye(2), np.array([8.0, 0.0]))
+
+    def arrays_of(v):
+        return None, None, v.atVector(key)[None]
+
+    def cost(states, controls, landmarks):
+        return float(1.6 * np.sum((landmarks[0] - np.array([5.0, 0.0])) ** 2))
+
+    state = LMState(values, arrays_of(values), cost(*arrays_of(values)))
+    ordering = gtsam.Ordering()
+    ordering.push_back(key)
+    lm_step(state, linear, cost, arrays_of, layout, ordering, LMOptions(lambda_initial=lam, shrink_steps=shrink))
+    return state
+
+
+def test_lm_step_shrinking_lands_on_the_minimum_along_an_overshooting_step():
+    plain, shrunk = _long_model_step(False), _long_model_step(True)
+    # δ = b / (1 + λ) = 6.4: the cost falls 40 → 3.136, 60 % of the predicted 61.44 (ρ < shrink_ratio 0.75);
+    # φ(t) = 1.6 (5 − 6.4 t)² is the parabola through φ(0), φ'(0) = 2gᵀδ = −102.4 and φ(1): t = 0.78125, x = 5
+    np.testing.assert_allclose(plain.arrays[2][0], [6.4, 0.0], atol=1e-12)
+    np.testing.assert_allclose(shrunk.arrays[2][0], [5.0, 0.0], atol=1e-9)
+    assert shrunk.cost == pytest.approx(0.0, abs=1e-12) and plain.cost == pytest.approx(3.136)
+
+
+def test_lm_step_shrinking_leaves_a_well_predicted_step_alone():
+    # λ = 1: δ = b / (1 + λ) = 4, the cost falls 40 → 1.6, 80 % of the predicted 48 (ρ above shrink_ratio 0.75)
+    for shrink in (False, True):
+        state = _long_model_step(shrink, lam=1.0)
+        np.testing.assert_allclose(state.arrays[2][0], [4.0, 0.0], atol=1e-12)
+        assert state.cost == pytest.approx(1.6)
+
+
+@pytest.mark.slow
+def test_lm_shrinking_reaches_the_same_optimum_in_fewer_iterations():
+    """The prediction's problem of the default scenario (K = 30): the same optimum to 1e-6 of the cost
+    and 1e-3 m, in no more linearisations (measured on the full horizon: 10-11 → 7)."""
+    from gtpslam_env.solver.starts import held_starts
+
+    game = held_starts(make_scenario(validate_config(), seed=3).nominal_game)
+    states, controls = dead_reckoning(game)
+    plain = levenberg_marquardt(build_problem(game, None, states, controls))
+    shrunk = levenberg_marquardt(build_problem(game, None, states, controls), LMOptions(shrink_steps=True))
+    assert plain.converged and shrunk.converged
+    assert shrunk.cost == pytest.approx(plain.cost, rel=1e-6)
+    assert shrunk.iterations < plain.iterations
+    np.testing.assert_allclose(shrunk.arrays[0][..., :2], plain.arrays[0][..., :2], rtol=0, atol=1e-3)
+
+
 def test_parabola_minimiser():
     from gtpslam_env.solver.lm import parabola_minimiser
 
@@ -144,6 +203,12 @@ def test_parabola_minimiser():
     # opening downwards or a straight line: no minimum
     assert parabola_minimiser(9.0, -6.0, 1.0, 2.0) == float("inf")
     assert parabola_minimiser(9.0, -6.0, 1.0, 3.0) == float("inf")
+
+
+def test_lm_options_reject_a_shrink_ratio_outside_zero_one():
+    for bad in (0.0, -0.5, 1.5):
+        with pytest.raises(ValueError, match=f"shrink_ratio.*{bad}"):
+            LMOptions(shrink_ratio=bad)
 
 
 def test_lm_options_reject_an_unknown_extend_rule():

@@ -434,3 +434,28 @@ def test_newton_resolves_the_step_extension_as_the_joint_lm_does(monkeypatch):
         seen.clear()
         run = newton_start_conditioned(game, solver, initial=(*dead_reckoning(game), landmarks), lm_options=opts)
         assert run.converged and seen and set(seen) == {expected}
+
+
+def test_newton_stops_at_a_small_step_before_the_lm_decrease_test(monkeypatch):
+    """The loop stops once a step below ``tol`` moved nothing by more than ``NEWTON_STEP_TOL``, without
+    waiting for the LM's relative-decrease test: converged, at the point the longer loop reaches to
+    within the square of that step (here 1e-6 m), in fewer iterations."""
+    from gtpslam_env.solver import starts
+
+    game = _crowded_game()
+    obs, _ = _one_player_seen(game)
+    landmarks = np.array([[30.0, -6.0], [60.0, 14.0]])
+    opts = LMOptions(extend_steps=True, lambda_initial=starts.NEWTON_LAMBDA_INITIAL)
+
+    def run():
+        solver = PotentialSolver(obs, opts)
+        return newton_start_conditioned(game, solver, initial=(*dead_reckoning(game), landmarks), lm_options=opts)
+
+    short = run()
+    monkeypatch.setattr(starts, "NEWTON_STEP_TOL", 0.0)  # the LM's own test only, as before
+    long = run()
+    for r in (short, long):
+        assert r.converged and r.stop == "tolerance" and r.solution.converged
+    assert short.iterations < long.iterations
+    np.testing.assert_allclose(short.solution.states, long.solution.states, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(short.game.initial_states, long.game.initial_states, rtol=0, atol=1e-6)
