@@ -41,13 +41,17 @@ class PredictionOptions:
     samples: int = 16  # with starts="samples": draws of the uncertain starts
     seed: int = 0  # with starts="samples": the draws' seed
     max_iterations: int = 100  # per LM solve
-    # the LM's line search back along an overshooting step (LMOptions.shrink_steps): 10-11 → 7 LM iterations on
-    # the paper preset, the prediction within 3.1e-4 m of what it gives without (docs/speed.md, "The presets' compute")
+    # the LM's line search back along an overshooting step (LMOptions.shrink_steps) and its first damping (from
+    # dead reckoning the first Gauss-Newton steps are predicted well, ρ ≈ 1, so λ = 1 only halves them): 10-11 → 6
+    # LM iterations on the paper preset, the prediction within 3.3e-4 m (docs/speed.md, "The presets' compute")
     shrink_steps: bool = True
+    lambda_initial: float = 1e-2
 
     def __post_init__(self) -> None:
         if self.samples < 1 or self.max_iterations < 1:
             raise ValueError(f"samples and max_iterations must be >= 1, got {self}")
+        if not self.lambda_initial > 0:
+            raise ValueError(f"lambda_initial must be > 0, got {self.lambda_initial!r}")
         if not isinstance(self.shrink_steps, bool):
             raise ValueError(f"shrink_steps must be True or False, got {self.shrink_steps!r}")
 
@@ -56,7 +60,8 @@ class Prediction(OptionsEstimator):
     """The drivers' game solved from the prior-mean starts, held fixed, with no measurements
     (landmarks from their first returns along the predicted ego track; see the module).
 
-    Its LM shortens steps that overshoot (``shrink_steps``, :class:`~gtpslam_env.solver.LMOptions`).
+    Its LM shortens steps that overshoot (``shrink_steps``, :class:`~gtpslam_env.solver.LMOptions`) and starts
+    its damping at ``lambda_initial``.
 
     Diagnostics: ``lm_iterations`` (all solves), ``potential`` (the estimation game's
     potential at the estimate, with the landmarks placed as above), ``player_costs`` (of
@@ -71,7 +76,7 @@ class Prediction(OptionsEstimator):
         check_problem(self.name, problem)
         o = self._options
         start = time.perf_counter()
-        lm = LMOptions(max_iterations=o.max_iterations, shrink_steps=o.shrink_steps)
+        lm = LMOptions(max_iterations=o.max_iterations, shrink_steps=o.shrink_steps, lambda_initial=o.lambda_initial)
         g = problem.game
         mean = predict(g, initial=dead_reckoning(g), lm_options=lm)
         states, controls = mean.states, mean.controls

@@ -61,3 +61,5 @@ def test_bad_options():
         estimators.make("prediction", samples=0)
     with pytest.raises(EstimatorError, match="one of 'mean', 'samples'"):
         estimators.make("prediction", starts="draws")
+    with pytest.raises(EstimatorError, match="lambda_initial must be > 0, got 0.0"):
+        estimators.make("prediction", lambda_initial=0.0)
