@@ -722,10 +722,11 @@ NEWTON_LAMBDA_INITIAL = 1e-2
 # The Newton loop also stops at a start move below tol whose whole step (the largest change of any state,
 # control or landmark entry: m, rad, rad/s) is below this, before the LM's own relative-decrease test fires:
 # the loop converges quadratically there (start moves 1 → 0.02 → 2e-4 → 2e-6 prior σ on the default world),
-# so the step it would still take is of the order of this bound squared. Measured (paper preset, gtp-slam and
-# motion-priors): 4 → 3 iterations in most episodes, the estimates within 2e-4 m (docs/speed.md, "The presets'
-# compute").
-NEWTON_STEP_TOL = 1e-3
+# so the step it would still take is of the order of this bound squared [m]. Measured (20 paper-preset
+# episodes): gtp-slam 4.2 → 3.4 start iterations, motion-priors 4.0 → 3.05, the estimates within 1.8e-4 m and
+# their RMSE within 2.8e-5 m of the loop without this stop; 1e-3 stopped early in half as many episodes
+# (docs/speed.md, "The presets' compute").
+NEWTON_STEP_TOL = 1e-2
 
 
 def newton_start_conditioned(
