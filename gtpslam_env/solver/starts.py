@@ -727,6 +727,10 @@ NEWTON_LAMBDA_INITIAL = 1e-2
 # their RMSE within 2.8e-5 m of the loop without this stop; 1e-3 stopped early in half as many episodes
 # (docs/speed.md, "The presets' compute").
 NEWTON_STEP_TOL = 1e-2
+# ... and only while the start moves contract quadratically: the last at most this fraction of the one before
+# (0.006-0.03 on the default world). On the dense road at σ 1 the moves fall 4.5e-3 → 8.1e-4 (0.18) and then
+# flip between points 0.0023 prior σ apart (a kink, see start_steps_stalled): no convergence to stop at.
+NEWTON_STOP_CONTRACTION = 0.1
 
 
 def newton_start_conditioned(
@@ -760,8 +764,8 @@ def newton_start_conditioned(
     a compressed pair term, the close-range games; doubling on every other, the default world).
 
     Stops (``stop`` of the result) when the last step moved no start more than ``tol`` prior σ and
-    either the LM has converged or that whole step was below :data:`NEWTON_STEP_TOL`
-    (``"tolerance"``); when the start steps stall near ``tol``
+    either the LM has converged or that whole step was below :data:`NEWTON_STEP_TOL` with the start
+    moves contracting by :data:`NEWTON_STOP_CONTRACTION` (``"tolerance"``); when the start steps stall near ``tol``
     (:func:`start_steps_stalled`: ``"stalled"``, not converged); at ``lm_options.max_iterations``
     (``"iterations"``); or when no step decreases the cost (``"no-descent"``).
     The iteration converges to the fixed point itself (measured: the start moves fall by one to two
@@ -865,7 +869,11 @@ def newton_start_conditioned(
             stop = "no-descent"
             break
         moves.append(float(np.abs(state.arrays[0][free, 0] / scale - x_in).max()))
-        small_step = _largest_change(arrays_in, state.arrays) < NEWTON_STEP_TOL
+        small_step = (
+            len(moves) >= 2
+            and moves[-1] <= NEWTON_STOP_CONTRACTION * moves[-2]
+            and _largest_change(arrays_in, state.arrays) < NEWTON_STEP_TOL
+        )
         if (state.converged or small_step) and moves[-1] < tol:
             stop = "tolerance"
             break
