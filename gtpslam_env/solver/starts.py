@@ -724,8 +724,8 @@ NEWTON_LAMBDA_INITIAL = 1e-2
 # the loop converges quadratically there (start moves 1 → 0.02 → 2e-4 → 2e-6 prior σ on the default world),
 # so the step it would still take is of the order of this bound squared [m]. Measured (20 paper-preset
 # episodes): gtp-slam 4.2 → 3.4 start iterations, motion-priors 4.0 → 3.05, the estimates within 1.8e-4 m and
-# their RMSE within 2.8e-5 m of the loop without this stop; 1e-3 stopped early in half as many episodes
-# (docs/speed.md, "The presets' compute").
+# their RMSE within 2.8e-5 m of the loop without this stop (before the proviso below, which changes 2 of the
+# quick preset's 280 such rows); 1e-3 stopped early in half as many episodes (docs/speed.md, "The presets' compute").
 NEWTON_STEP_TOL = 1e-2
 # ... and only while the start moves contract quadratically: the last at most this fraction of the one before
 # (0.006-0.03 on the default world). On the dense road at σ 1 the moves fall 4.5e-3 → 8.1e-4 (0.18) and then
