@@ -421,9 +421,8 @@ class ScenarioFactory:
         """The full :class:`Scenario` of seed ``i`` of ``batch`` (a draw of this factory): its two games and
         fresh copies of every shared array (no two scenarios share a mutable array)."""
         offsets, log_scales = batch.driver_lane_offsets[i], batch.driver_log_scales[i]
-        initial = batch.initial_states[
-            i
-        ].copy()  # the scenario's and its true game's (one array, as they are one state)
+        # the scenario's and its true game's (one array, as they are one state)
+        initial = batch.initial_states[i].copy()
         base = _derived_game(self._true_template, initial_states=initial)
         if _varied(offsets, log_scales):
             true_game = with_objectives(base, offsets, log_scales)
