@@ -79,11 +79,9 @@ def test_stock_engine_gives_the_same_best_response():
         best_response(3, game, states, controls, engine="scipy")
 
 
-def _short_model_step(extend: bool, rule: str = "double"):
-    """One LM step on ``c(x) = ‖x − (10, 0)‖²`` from 0 whose linear model overestimates the
-    curvature fourfold (``A = 2I``, ``b = (5, 0)``: the gradient is right, the step too short)."""
-    import gtsam
-
+def _one_lm_step(a: float, b: float, curvature: float, target: float, options):
+    """One LM step from x = 0 on ``c(x) = curvature·‖x − (target, 0)‖²`` with the linear model ``A = a·I``,
+    ``b = (b, 0)`` (its gradient right when ``a·b = curvature·target``)."""
     from gtpslam_env.solver.lm import LMState, lm_step
     from gtpslam_env.solver.variables import Layout, landmark_key
 
@@ -92,19 +90,25 @@ def _short_model_step(extend: bool, rule: str = "double"):
     values = gtsam.Values()
     values.insert(key, np.zeros(2))
     linear = gtsam.GaussianFactorGraph()
-    linear.add(key, 2.0 * np.eye(2), np.array([5.0, 0.0]))
+    linear.add(key, a * np.eye(2), np.array([b, 0.0]))
 
     def arrays_of(v):
         return None, None, v.atVector(key)[None]
 
     def cost(states, controls, landmarks):
-        return float(np.sum((landmarks[0] - np.array([10.0, 0.0])) ** 2))
+        return float(curvature * np.sum((landmarks[0] - np.array([target, 0.0])) ** 2))
 
     state = LMState(values, arrays_of(values), cost(*arrays_of(values)))
     ordering = gtsam.Ordering()
     ordering.push_back(key)
-    lm_step(state, linear, cost, arrays_of, layout, ordering, LMOptions(extend_steps=extend, extend_rule=rule))
+    lm_step(state, linear, cost, arrays_of, layout, ordering, options)
     return state
+
+
+def _short_model_step(extend: bool, rule: str = "double"):
+    """One LM step on ``c(x) = ‖x − (10, 0)‖²`` from 0 whose linear model overestimates the
+    curvature fourfold (``A = 2I``, ``b = (5, 0)``: the gradient is right, the step too short)."""
+    return _one_lm_step(2.0, 5.0, 1.0, 10.0, LMOptions(extend_steps=extend, extend_rule=rule))
 
 
 def test_lm_step_extension_lengthens_a_step_the_model_cut_short():
@@ -138,27 +142,7 @@ def test_lm_line_search_reaches_the_same_optimum():
 def _long_model_step(shrink: bool, lam: float = 0.25):
     """One LM step at λ = ``lam`` on ``c(x) = 1.6‖x − (5, 0)‖²`` from 0 whose linear model (``A = I``,
     ``b = (8, 0)``: the gradient is right) underestimates the curvature 1.6-fold, so the step overshoots."""
-    from gtpslam_env.solver.lm import LMState, lm_step
-    from gtpslam_env.solver.variables import Layout, landmark_key
-
-    key = landmark_key(0)
-    layout = Layout(players=(), free_initial=(), horizon=0, landmarks=(0,))
-    values = gtsam.Values()
-    values.insert(key, np.zeros(2))
-    linear = gtsam.GaussianFactorGraph()
-    linear.add(key, np.eye(2), np.array([8.0, 0.0]))
-
-    def arrays_of(v):
-        return None, None, v.atVector(key)[None]
-
-    def cost(states, controls, landmarks):
-        return float(1.6 * np.sum((landmarks[0] - np.array([5.0, 0.0])) ** 2))
-
-    state = LMState(values, arrays_of(values), cost(*arrays_of(values)))
-    ordering = gtsam.Ordering()
-    ordering.push_back(key)
-    lm_step(state, linear, cost, arrays_of, layout, ordering, LMOptions(lambda_initial=lam, shrink_steps=shrink))
-    return state
+    return _one_lm_step(1.0, 8.0, 1.6, 5.0, LMOptions(lambda_initial=lam, shrink_steps=shrink))
 
 
 def test_lm_step_shrinking_lands_on_the_minimum_along_an_overshooting_step():
