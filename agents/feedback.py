@@ -1461,25 +1461,23 @@ class NashFeedbackBatch:
 
     def start(self, world: int, scenario: Scenario) -> None:
         """World ``world`` starts an episode of ``scenario`` (a scenario of the config this was built with)."""
-        old = self.strategies[world]
         last = self._last
-        if self._seed_free and last is not None and self._same_game(last, scenario):
-            fb = self.strategies[world] = last
+        if (
+            self._seed_free
+            and last is not None
+            and self._serves(last, scenario.nominal_initial_states, scenario.true_game.lane_targets)
+        ):
+            fb = last
         else:
-            fb = self.strategies[world] = self._lookup(scenario)
-            self._last = fb
+            fb = self._last = self._lookup(scenario)
             if id(fb) not in self._warm:
                 self._warm_kernels(fb, scenario)
-        self._count(world, old, fb, scenario.seed)
+        self._assign(world, fb, scenario.seed)
 
     def _assign(self, world: int, fb: FeedbackNash, seed: int | None) -> None:
-        """World ``world`` plays ``fb`` from now on (an episode of ``seed``)."""
+        """World ``world`` plays ``fb`` from now on (an episode of ``seed``), and the worlds-per-object counts."""
         old = self.strategies[world]
         self.strategies[world] = fb
-        self._count(world, old, fb, seed)
-
-    def _count(self, world: int, old: FeedbackNash | None, fb: FeedbackNash, seed: int | None) -> None:
-        """World ``world`` moved from strategies ``old`` (``None``: none) to ``fb``: the worlds-per-object counts."""
         self.seeds[world] = seed
         counts = self._counts  # worlds per strategies object: shared when one object serves every world
         if old is not None:
@@ -1492,7 +1490,7 @@ class NashFeedbackBatch:
     def start_worlds(self, worlds: Sequence[int], batch: ScenarioBatch) -> None:
         """:meth:`start` of each of ``worlds`` with ``batch[i]`` (a reset's draws, in order; the same strategies and
         counts), without building a world's :class:`Scenario` where the last strategies serve it: without hidden
-        driver variation, the reuse guard of :meth:`_same_game` read from the batch's arrays."""
+        driver variation, the reuse guard :meth:`_serves` on the batch's arrays."""
         worlds = list(worlds)
         if len(worlds) != len(batch):
             raise ValueError(f"{len(worlds)} worlds for a batch of {len(batch)} seeds: expected one seed per world")
@@ -1501,12 +1499,12 @@ class NashFeedbackBatch:
         i = 0
         while i < len(worlds):
             last = self._last
-            if lane_targets is None or last is None or not np.array_equal(last.game.initial_states, nominal):
+            if lane_targets is None or last is None:
                 self.start(worlds[i], batch[i])
                 i += 1
                 continue
             # the worlds from i on that the last strategies serve (the guard, seed by seed), up to the first that fails
-            same = (lane_targets[i:] == last.game.lane_targets).all(axis=(1, 2))
+            same = self._serves(last, nominal, lane_targets[i:])  # (S,)
             stop = i + (int(np.argmin(same)) if not same.all() else same.size)
             for j in range(i, stop):
                 self._assign(worlds[j], last, batch.seeds[j])
@@ -1535,12 +1533,11 @@ class NashFeedbackBatch:
             )
 
     @staticmethod
-    def _same_game(fb: FeedbackNash, scenario: Scenario) -> bool:
-        """A cheap guard of the reuse: the nominal starts and lane targets the strategies were solved for."""
-        g = scenario.true_game
-        return np.array_equal(fb.game.initial_states, scenario.nominal_initial_states) and np.array_equal(
-            fb.game.lane_targets, g.lane_targets
-        )
+    def _serves(fb: FeedbackNash, nominal: np.ndarray, lane_targets: np.ndarray) -> np.ndarray:
+        """A cheap guard of the reuse: whether ``fb`` was solved for the nominal starts ``nominal`` and the lane
+        targets ``lane_targets`` ``(N, K+1)`` (a bool), or for each of a stack ``(S, N, K+1)`` (``(S,)`` bools)."""
+        same_lanes = (lane_targets == fb.game.lane_targets).all(axis=(-2, -1))
+        return np.logical_and(np.array_equal(fb.game.initial_states, nominal), same_lanes)
 
     def _lookup(self, scenario: Scenario) -> FeedbackNash:
         try:
